@@ -1,0 +1,99 @@
+"""The in-memory scene: what a USD stage (schema v1, DESIGN §6) describes, in the internal frame.
+
+Every length is in centimetres, every frame is Y-up (x–z is the horizontal plane), whatever the source stage
+used; ``scenes.load`` does the conversion. Arrays are ``numpy`` float64 / int64.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+class SceneError(ValueError):
+    """A scene that cannot be used; the message names the file, the prim and the attribute."""
+
+
+@dataclass(kw_only=True)
+class EmitterSpec:
+    """A bleed point: where, which way and how fast new blood particles enter the cavity."""
+
+    position: np.ndarray
+    """Bleed point, the centre of the jet's row of new particles [cm], shape (3,)."""
+    direction: np.ndarray
+    """Unit jet direction in the world frame, shape (3,)."""
+    rate: float = 1.0
+    """Mean emission rate [particles / step]."""
+    speed: float = 5.0
+    """Jet speed of a new particle [cm/s]."""
+    max_particles: int = 500
+    """Most particles this emitter ever emits (the simulation's particle capacity per world)."""
+    width: float = 1.0
+    """Spread of a row of new particles across the jet, perpendicular to it in the horizontal plane [cm]."""
+    count_across: int = 3
+    """Particles per row across the jet; a row is emitted every ``count_across / rate`` steps."""
+    start_step: int = 0
+    """Simulation step of the first row [steps]."""
+
+
+@dataclass(kw_only=True)
+class SuctionSpec:
+    """The suction tool: its start, its strength and the height above which blood counts as removed."""
+
+    start: np.ndarray
+    """Nozzle tip start position [cm], shape (3,)."""
+    strength: float = 100.0
+    """Lift strength K of the Gaussian displacement field [cm³ / step] (paper §III-B)."""
+    sigma: np.ndarray = field(default_factory=lambda: np.array([np.sqrt(0.5), np.sqrt(0.5)]))
+    """Standard deviations (σx, σz) of the Gaussian lift [cm], shape (2,)."""
+    y_goal: float = 9.0
+    """Height at which a lifted particle counts as removed and leaves the simulation [cm]."""
+    height: float = 5.0
+    """Length of the tool's column above the nozzle tip [cm] (drawn, and kept out of the tissue)."""
+
+
+@dataclass(kw_only=True)
+class Landmarks:
+    """Points that the handcrafted baselines use (DESIGN §3b, §6)."""
+
+    flow_ends: list[np.ndarray] = field(default_factory=list)
+    """Where the blood's flow ends, one (3,) point each [cm]; a baseline that uses the end averages over them."""
+    flow_middle: np.ndarray | None = None
+    """The middle of the blood's flow [cm], shape (3,), or None."""
+    end_to_emit_paths: list[np.ndarray] = field(default_factory=list)
+    """Polylines from a flow end to the emitter, each (k, 3) [cm]; empty: straight from end to emitter."""
+
+
+@dataclass(kw_only=True)
+class Scene:
+    """A cavity, its bleed, the suction tool and the landmarks, in cm, Y-up."""
+
+    name: str
+    """Short name (the built-in name, or the file's stem)."""
+    tissue_vertices: np.ndarray
+    """Vertices of the watertight collision solid (tissue ∪ obstacles) [cm], shape (V, 3)."""
+    tissue_triangles: np.ndarray
+    """Triangles of the collision solid, outward-facing (counter-clockwise seen from outside), shape (T, 3)."""
+    emitter: EmitterSpec
+    """The bleed."""
+    suction: SuctionSpec
+    """The suction tool."""
+    domain_min: np.ndarray
+    """Lower corner of the simulation box [cm], shape (3,)."""
+    domain_max: np.ndarray
+    """Upper corner of the simulation box [cm], shape (3,)."""
+    tool_min: np.ndarray
+    """Lower corner of the box the nozzle tip must stay in [cm], shape (3,); its y is the lowest tip height."""
+    tool_max: np.ndarray
+    """Upper corner of the box the nozzle tip must stay in [cm], shape (3,)."""
+    obstacle_boxes: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
+    """Axis-aligned bounds (min, max) of each obstacle prim [cm]; the nozzle stays out of them (inflated)."""
+    landmarks: Landmarks = field(default_factory=Landmarks)
+    """Landmarks for the baselines."""
+    source: str | None = None
+    """Path of the USD file it came from, or None for a scene built in code."""
+    source_meters_per_unit: float = 0.01
+    """``metersPerUnit`` of the source stage (0.01: centimetres)."""
+    source_up_axis: str = "Y"
+    """Up axis of the source stage ("Y" or "Z")."""
