@@ -1,1 +1,60 @@
+"""Warp kernels of the fluid model, one file per pipeline stage; only ``@wp.func`` and ``@wp.kernel`` live here.
 
+All kernels belong to one Warp module (``MODULE``), so Warp compiles them once, in one unit. Kernel parameters
+are grouped ``# Model:`` (constants), ``# State in:`` (read), ``# Out:`` (written), inputs before outputs.
+
+Why accumulators: Warp cannot differentiate a variable mutated inside a loop of dynamic length, so every sum over
+a particle's neighbours is ``wp.atomic_add``-ed into an output array (zeroed before the launch; thread ``i`` only
+adds into slot ``i``, so the sum is deterministic) and a separate element-wise kernel reads it.
+"""
+
+from .common import MODULE, STATUS_ACTIVE, STATUS_REMOVED, STATUS_WAITING
+from .sph import poly6, spiky_grad
+from .neighbors import build_neighbor_list, offset_worlds
+from .density import accumulate_density, compute_lambda, accumulate_delta, apply_delta
+from .suction import suction_displacement, apply_suction
+from .boundary import closest_point_triangle, project_particle, apply_boundaries
+from .integrate import (
+    EmitterData,
+    emit_particles,
+    emitted_count,
+    predict_positions,
+    update_velocities,
+    accumulate_xsph,
+    accumulate_vorticity,
+    accumulate_vorticity_gradient,
+    apply_viscosity_vorticity,
+    count_status,
+)
+from .loss import accumulate_horizon_loss
+
+__all__ = [
+    "MODULE",
+    "STATUS_WAITING",
+    "STATUS_ACTIVE",
+    "STATUS_REMOVED",
+    "poly6",
+    "spiky_grad",
+    "build_neighbor_list",
+    "offset_worlds",
+    "accumulate_density",
+    "compute_lambda",
+    "accumulate_delta",
+    "apply_delta",
+    "suction_displacement",
+    "apply_suction",
+    "closest_point_triangle",
+    "project_particle",
+    "apply_boundaries",
+    "EmitterData",
+    "emit_particles",
+    "emitted_count",
+    "predict_positions",
+    "update_velocities",
+    "accumulate_xsph",
+    "accumulate_vorticity",
+    "accumulate_vorticity_gradient",
+    "apply_viscosity_vorticity",
+    "count_status",
+    "accumulate_horizon_loss",
+]

@@ -1,0 +1,241 @@
+"""Emission, prediction, velocity update and removal (paper Alg. 1 lines 1–2, 10–11), and the optional
+XSPH viscosity and vorticity confinement (Macklin & Müller 2013, eq. 15–17; off by default, DESIGN §3)."""
+
+import warp as wp
+
+from .common import MODULE, STATUS_ACTIVE, STATUS_REMOVED, STATUS_WAITING
+from .sph import poly6, spiky_grad
+
+
+@wp.struct
+class EmitterData:
+    """A bleed on the device: a row of ``count_across`` particles every ``period`` steps."""
+
+    position: wp.vec3  # centre of a row [cm]
+    velocity: wp.vec3  # jet velocity of a new particle [cm/s]
+    across: wp.vec3  # spacing vector between neighbours of a row [cm]
+    period: float  # steps between rows
+    count_across: int  # particles per row
+    start_step: int  # step of the first row
+    max_particles: int  # particles this emitter ever emits
+
+
+# Number of particles an emitter has emitted once the steps before ``step`` have run (rows are emitted at the
+# start of steps start, start + period, ...).
+@wp.func(module=MODULE)
+def emitted_count(emitter: EmitterData, step: int) -> int:
+    if step <= emitter.start_step:
+        return 0
+    rows = int(wp.floor(float(step - 1 - emitter.start_step) / emitter.period + 1.0e-4)) + 1
+    return wp.min(rows * emitter.count_across, emitter.max_particles)
+
+
+# Emission (a bleed): copies the state and turns on, at their bleed point and with the jet's velocity, the waiting
+# particles whose row is due at this step; advances the step counter. Slot k of a world is emitted in row
+# k // count_across, at step start + row · period.
+@wp.kernel(module=MODULE)
+def emit_particles(
+    # Model:
+    particles_per_world: int,
+    emitters: wp.array(dtype=EmitterData),
+    # State in:
+    sim_step_in: wp.array(dtype=int),
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_v_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    # Out:
+    sim_step_out: wp.array(dtype=int),
+    particle_x_out: wp.array(dtype=wp.vec3),
+    particle_v_out: wp.array(dtype=wp.vec3),
+    particle_status_out: wp.array(dtype=int),
+):
+    i = wp.tid()
+    step = sim_step_in[0]
+    if i == 0:
+        sim_step_out[0] = step + 1
+    x = particle_x_in[i]
+    v = particle_v_in[i]
+    status = particle_status_in[i]
+    if status == STATUS_WAITING:
+        e = emitters[i // particles_per_world]
+        k = i % particles_per_world
+        if k < emitted_count(e, step + 1):
+            slot = k % e.count_across
+            x = e.position + e.across * (float(slot) - 0.5 * float(e.count_across - 1))
+            v = e.velocity
+            status = STATUS_ACTIVE
+    particle_x_out[i] = x
+    particle_v_out[i] = v
+    particle_status_out[i] = status
+
+
+# Alg. 1 lines 1–2: v_i ← v_i + Δt g, x*_i ← x_i + Δt v_i for the active particles.
+@wp.kernel(module=MODULE)
+def predict_positions(
+    # Model:
+    gravity: wp.vec3,
+    dt: float,
+    # State in:
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_v_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    # Out:
+    particle_x_out: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    x = particle_x_in[i]
+    if particle_status_in[i] == STATUS_ACTIVE:
+        x = x + (particle_v_in[i] + gravity * dt) * dt
+    particle_x_out[i] = x
+
+
+# Alg. 1 lines 10–11: v_i ← (x*_i − x_i) / Δt, bounded by ``max_speed`` (a CFL-style guard), x_i ← x*_i; a particle
+# lifted to y ≥ y_goal is removed: it keeps its position, stops, and leaves the simulation (DESIGN §4 rule 3).
+@wp.kernel(module=MODULE)
+def update_velocities(
+    # Model:
+    dt: float,
+    max_speed: float,
+    y_goal: float,
+    # State in:
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_x_pred_in: wp.array(dtype=wp.vec3),
+    particle_v_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    # Out:
+    particle_x_out: wp.array(dtype=wp.vec3),
+    particle_v_out: wp.array(dtype=wp.vec3),
+    particle_status_out: wp.array(dtype=int),
+):
+    i = wp.tid()
+    status = particle_status_in[i]
+    x = particle_x_in[i]
+    v = particle_v_in[i]
+    if status == STATUS_ACTIVE:
+        xp = particle_x_pred_in[i]
+        v = (xp - x) / dt
+        speed2 = wp.dot(v, v)
+        if speed2 > max_speed * max_speed:
+            v = v * (max_speed / wp.sqrt(speed2))
+        x = xp
+        if x[1] >= y_goal:
+            status = STATUS_REMOVED
+            v = wp.vec3(0.0)
+    particle_x_out[i] = x
+    particle_v_out[i] = v
+    particle_status_out[i] = status
+
+
+# XSPH viscosity, summed (PBF eq. 17): Σ_j (v_j − v_i) W(x_i − x_j), into a zeroed accumulator.
+@wp.kernel(module=MODULE)
+def accumulate_xsph(
+    # Model:
+    kernel_radius: float,
+    # State in:
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_v_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    neighbor_list_in: wp.array2d(dtype=int),
+    neighbor_count_in: wp.array(dtype=int),
+    # Out:
+    xsph_out: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    if particle_status_in[i] != STATUS_ACTIVE:
+        return
+    xi = particle_x_in[i]
+    vi = particle_v_in[i]
+    for k in range(neighbor_count_in[i]):
+        j = neighbor_list_in[i, k]
+        r = xi - particle_x_in[j]
+        wp.atomic_add(xsph_out, i, (particle_v_in[j] - vi) * poly6(wp.dot(r, r), kernel_radius))
+
+
+# Vorticity, summed (PBF eq. 15): ω_i = Σ_j (v_j − v_i) × ∇_j W(x_i − x_j), into a zeroed accumulator.
+@wp.kernel(module=MODULE)
+def accumulate_vorticity(
+    # Model:
+    kernel_radius: float,
+    # State in:
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_v_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    neighbor_list_in: wp.array2d(dtype=int),
+    neighbor_count_in: wp.array(dtype=int),
+    # Out:
+    omega_out: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    if particle_status_in[i] != STATUS_ACTIVE:
+        return
+    xi = particle_x_in[i]
+    vi = particle_v_in[i]
+    for k in range(neighbor_count_in[i]):
+        j = neighbor_list_in[i, k]
+        # ∇_j W(x_i − x_j) = −∇W(x_i − x_j)
+        wp.atomic_add(omega_out, i, wp.cross(particle_v_in[j] - vi, -spiky_grad(xi - particle_x_in[j], kernel_radius)))
+
+
+# Location vector of vorticity confinement (PBF eq. 16): η_i = Σ_j |ω_j| ∇W(x_i − x_j), into a zeroed accumulator.
+@wp.kernel(module=MODULE)
+def accumulate_vorticity_gradient(
+    # Model:
+    kernel_radius: float,
+    # State in:
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    omega_in: wp.array(dtype=wp.vec3),
+    neighbor_list_in: wp.array2d(dtype=int),
+    neighbor_count_in: wp.array(dtype=int),
+    # Out:
+    eta_out: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    if particle_status_in[i] != STATUS_ACTIVE:
+        return
+    xi = particle_x_in[i]
+    for k in range(neighbor_count_in[i]):
+        j = neighbor_list_in[i, k]
+        wp.atomic_add(eta_out, i, wp.length(omega_in[j]) * spiky_grad(xi - particle_x_in[j], kernel_radius))
+
+
+# XSPH and vorticity confinement applied to the velocities (PBF eq. 16–17):
+# v_i ← v_i + c Σ_j (v_j − v_i) W_ij + Δt ε (N_i × ω_i), N_i = η_i / |η_i|.
+@wp.kernel(module=MODULE)
+def apply_viscosity_vorticity(
+    # Model:
+    xsph_c: float,
+    vorticity_epsilon: float,
+    dt: float,
+    # State in:
+    particle_v_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    xsph_in: wp.array(dtype=wp.vec3),
+    omega_in: wp.array(dtype=wp.vec3),
+    eta_in: wp.array(dtype=wp.vec3),
+    # Out:
+    particle_v_out: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    v = particle_v_in[i]
+    if particle_status_in[i] == STATUS_ACTIVE:
+        v = v + xsph_in[i] * xsph_c
+        eta = eta_in[i]
+        eta_len = wp.length(eta)
+        if eta_len > 1.0e-9:
+            v = v + wp.cross(eta / eta_len, omega_in[i]) * (vorticity_epsilon * dt)
+    particle_v_out[i] = v
+
+
+# Particles per world in each status (waiting, active, removed), for metrics and the emitter's bookkeeping.
+@wp.kernel(module=MODULE)
+def count_status(
+    # Model:
+    particles_per_world: int,
+    # State in:
+    particle_status_in: wp.array(dtype=int),
+    # Out:
+    status_count_out: wp.array2d(dtype=int),
+):
+    i = wp.tid()
+    wp.atomic_add(status_count_out, i // particles_per_world, particle_status_in[i], 1)

@@ -1,0 +1,93 @@
+"""The suction model of the paper, §III-B: a Gaussian lift along ŷ and a pull toward the nozzle.
+
+Δu_i = K · exp(−dx² / (2σx²) − dz² / (2σz²)) / (2π σx σz)                 (paper eq. 3)
+Δp_i = (x_e − x_i) / |x_e − x_i| · a / (|x_e − x_i|² + d)                   (paper eq. 4; a = 1 in the paper)
+
+Both are switched on near the tool only, by smooth logistic gates (as the authors' code does): a box in x and z
+around the nozzle and a height gate that opens above the nozzle tip minus an offset.
+"""
+
+import warp as wp
+
+from .common import MODULE, STATUS_ACTIVE
+
+
+# Smooth step from 0 to 1 that rises from 12 % to 88 % over ``width`` around s = 0.
+@wp.func(module=MODULE)
+def logistic_gate(s: float, width: float) -> float:
+    return 1.0 / (1.0 + wp.exp(-4.0 * s / width))
+
+
+# solveSuctionDisplacements (Alg. 1 line 7): ŷ Δu_i + Δp_i for a particle at x and the nozzle tip at e.
+@wp.func(module=MODULE)
+def suction_displacement(
+    x: wp.vec3,
+    e: wp.vec3,
+    strength: float,
+    sigma_x: float,
+    sigma_z: float,
+    pull_strength: float,
+    pull_softening: float,
+    gate_half_extent: float,
+    gate_width: float,
+    gate_height_offset: float,
+) -> wp.vec3:
+    dx = x[0] - e[0]
+    dz = x[2] - e[2]
+    lift = (
+        strength
+        * wp.exp(-dx * dx / (2.0 * sigma_x * sigma_x) - dz * dz / (2.0 * sigma_z * sigma_z))
+        / (2.0 * wp.pi * sigma_x * sigma_z)
+    )
+    r = e - x
+    r2 = wp.dot(r, r)
+    pull = r * (pull_strength / (wp.sqrt(r2 + 1.0e-12) * (r2 + pull_softening)))
+    gate = (
+        logistic_gate(gate_half_extent + dx, gate_width)
+        * logistic_gate(gate_half_extent - dx, gate_width)
+        * logistic_gate(gate_half_extent + dz, gate_width)
+        * logistic_gate(gate_half_extent - dz, gate_width)
+        * logistic_gate(x[1] - (e[1] - gate_height_offset), gate_width)
+    )
+    return (wp.vec3(0.0, lift, 0.0) + pull) * gate
+
+
+# Alg. 1 line 8, the suction part: x*_i ← x*_i + ŷ Δu_i + Δp_i for the active particles of each world, with the
+# nozzle of world w at nozzle_x[nozzle_row, w] (a row per horizon step when a rollout records a trajectory).
+@wp.kernel(module=MODULE)
+def apply_suction(
+    # Model:
+    particles_per_world: int,
+    strength: float,
+    sigma_x: float,
+    sigma_z: float,
+    pull_strength: float,
+    pull_softening: float,
+    gate_half_extent: float,
+    gate_width: float,
+    gate_height_offset: float,
+    # State in:
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    nozzle_x_in: wp.array2d(dtype=wp.vec3),
+    nozzle_row: int,
+    # Out:
+    particle_x_out: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    x = particle_x_in[i]
+    if particle_status_in[i] == STATUS_ACTIVE:
+        e = nozzle_x_in[nozzle_row, i // particles_per_world]
+        x = x + suction_displacement(
+            x,
+            e,
+            strength,
+            sigma_x,
+            sigma_z,
+            pull_strength,
+            pull_softening,
+            gate_half_extent,
+            gate_width,
+            gate_height_offset,
+        )
+    particle_x_out[i] = x

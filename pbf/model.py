@@ -1,0 +1,295 @@
+"""The Model (constants), State (per step) and Control (inputs) of the fluid simulation.
+
+A model holds ``num_worlds`` independent copies of one cavity: world ``w`` owns particle slots
+``[w · particles_per_world, (w + 1) · particles_per_world)``; each world has its own emitter and nozzle, and the
+neighbour search never mixes worlds. One world is the ordinary case.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from hemosuction.kernels import STATUS_ACTIVE, STATUS_REMOVED, STATUS_WAITING, EmitterData
+
+from .emitter import Emitter
+from .params import SimParams, SuctionParams
+
+
+def lattice_density(spacing: float, kernel_radius: float, mass: float, self_term: bool) -> float:
+    """Poly6 density of a particle inside an infinite cubic lattice of the given spacing [g/cm³]."""
+    n = int(np.ceil(kernel_radius / spacing)) + 1
+    g = np.arange(-n, n + 1) * spacing
+    r2 = (g[:, None, None] ** 2 + g[None, :, None] ** 2 + g[None, None, :] ** 2).ravel()
+    r2 = r2[r2 < kernel_radius**2]
+    if not self_term:
+        r2 = r2[r2 > 1e-12]
+    h = kernel_radius
+    return float(mass * np.sum(315.0 / (64.0 * np.pi * h**9) * (h * h - r2) ** 3))
+
+
+class State:
+    """Everything that changes from step to step, for all worlds at once."""
+
+    def __init__(self, particle_count: int, device, requires_grad: bool):
+        self.particle_x = wp.zeros(particle_count, dtype=wp.vec3, device=device, requires_grad=requires_grad)
+        """Particle positions [cm], shape [particle_count]."""
+        self.particle_v = wp.zeros(particle_count, dtype=wp.vec3, device=device, requires_grad=requires_grad)
+        """Particle velocities [cm/s], shape [particle_count]."""
+        self.particle_status = wp.zeros(particle_count, dtype=int, device=device)
+        """0 waiting to be emitted, 1 active (blood in the cavity), 2 removed by suction; shape [particle_count]."""
+        self.sim_step = wp.zeros(1, dtype=int, device=device)
+        """Steps simulated so far, shape [1] (on the device, so that emission can be captured in a graph)."""
+
+    @property
+    def particle_count(self) -> int:
+        return self.particle_x.shape[0]
+
+    @property
+    def requires_grad(self) -> bool:
+        return self.particle_x.requires_grad
+
+    def assign(self, other: "State") -> None:
+        """Copy ``other`` into this state's arrays (gradients are not copied)."""
+        wp.copy(self.particle_x, other.particle_x)
+        wp.copy(self.particle_v, other.particle_v)
+        wp.copy(self.particle_status, other.particle_status)
+        wp.copy(self.sim_step, other.sim_step)
+
+    def step_index(self) -> int:
+        """The step counter on the host."""
+        return int(self.sim_step.numpy()[0])
+
+    def to_numpy(self) -> dict[str, np.ndarray]:
+        """Positions, velocities and status on the host."""
+        return {
+            "particle_x": self.particle_x.numpy(),
+            "particle_v": self.particle_v.numpy(),
+            "particle_status": self.particle_status.numpy(),
+            "sim_step": self.sim_step.numpy(),
+        }
+
+    def set_numpy(self, particle_x=None, particle_v=None, particle_status=None, sim_step=None) -> None:
+        """Overwrite any of the arrays from host data."""
+        for name, value in (
+            ("particle_x", particle_x),
+            ("particle_v", particle_v),
+            ("particle_status", particle_status),
+            ("sim_step", sim_step),
+        ):
+            if value is None:
+                continue
+            target = getattr(self, name)
+            src = np.asarray(value)
+            if name == "sim_step":
+                src = np.atleast_1d(src)
+            target.assign(src.astype(target.numpy().dtype).reshape(target.numpy().shape))
+
+
+class Control:
+    """The inputs of a step: the nozzle tip of each world and whether the suction is on.
+
+    ``nozzle_x`` has a row per step of a planned trajectory and a column per world; a step reads row ``row``.
+    """
+
+    def __init__(self, nozzle_x: wp.array2d, row: int = 0, suction: bool = True):
+        self.nozzle_x = nozzle_x
+        """Nozzle tip positions [cm], shape [rows, num_worlds]."""
+        self.row = row
+        """The row of ``nozzle_x`` this step uses."""
+        self.suction = suction
+        """Whether the suction is on."""
+
+    def set_nozzle(self, positions) -> None:
+        """Set row ``row`` to one (3,) position for every world, or a (num_worlds, 3) array."""
+        p = np.asarray(positions, dtype=np.float32)
+        rows, worlds = self.nozzle_x.shape
+        host = self.nozzle_x.numpy()
+        host[self.row] = np.broadcast_to(p, (worlds, 3))
+        self.nozzle_x.assign(host)
+
+
+@dataclass
+class Model:
+    """Constants of a simulation: parameters, the tissue solid, the domain, the emitters, the world layout."""
+
+    params: SimParams
+    suction: SuctionParams
+    emitters: list[Emitter]
+    mesh_points: wp.array
+    mesh_indices: wp.array
+    mesh: wp.Mesh
+    domain_min: np.ndarray
+    domain_max: np.ndarray
+    particles_per_world: int
+    device: wp.context.Device
+    rest_density: float = field(init=False)
+    emitter_data: wp.array = field(init=False)
+
+    def __post_init__(self):
+        self.rest_density = lattice_density(
+            self.params.rest_spacing, self.params.kernel_radius, self.params.particle_mass, self.params.self_density
+        )
+        self.emitter_data = wp.array(
+            [e.to_device() for e in self.emitters], dtype=EmitterData, device=self.device
+        )
+
+    @property
+    def num_worlds(self) -> int:
+        return len(self.emitters)
+
+    @property
+    def particle_count(self) -> int:
+        """Particle slots over all worlds."""
+        return self.particles_per_world * self.num_worlds
+
+    @property
+    def world_spacing(self) -> float:
+        """How far apart the worlds are laid out for the neighbour search [cm]."""
+        extent = float(np.max(self.domain_max - self.domain_min))
+        return extent + 4.0 * self.params.search_radius
+
+    @classmethod
+    def from_mesh(
+        cls,
+        vertices,
+        triangles,
+        *,
+        emitters: list[Emitter],
+        domain_min,
+        domain_max,
+        params: SimParams | None = None,
+        suction: SuctionParams | None = None,
+        particles_per_world: int | None = None,
+        device=None,
+    ) -> "Model":
+        """A model of a watertight tissue solid (vertices [cm], outward triangles) and one emitter per world."""
+        device = wp.get_device(device)
+        params = params or SimParams()
+        suction = suction or SuctionParams()
+        if not emitters:
+            raise ValueError("Model needs at least one emitter (one per world)")
+        verts = np.asarray(vertices, dtype=np.float32).reshape(-1, 3)
+        tris = np.asarray(triangles, dtype=np.int32).reshape(-1, 3)
+        if len(tris) == 0:
+            raise ValueError("Model needs a tissue solid with at least one triangle")
+        if tris.min() < 0 or tris.max() >= len(verts):
+            raise ValueError("Model: a tissue triangle indexes a vertex that does not exist")
+        points = wp.array(verts, dtype=wp.vec3, device=device)
+        indices = wp.array(tris.ravel(), dtype=int, device=device)
+        mesh = wp.Mesh(points=points, indices=indices)
+        capacity = particles_per_world or max(e.max_particles for e in emitters)
+        return cls(
+            params=params,
+            suction=suction,
+            emitters=list(emitters),
+            mesh_points=points,
+            mesh_indices=indices,
+            mesh=mesh,
+            domain_min=np.asarray(domain_min, dtype=float),
+            domain_max=np.asarray(domain_max, dtype=float),
+            particles_per_world=int(capacity),
+            device=device,
+        )
+
+    @classmethod
+    def from_scene(
+        cls,
+        scene,
+        *,
+        params: SimParams | None = None,
+        suction: SuctionParams | None = None,
+        num_worlds: int = 1,
+        emitters: list[Emitter] | None = None,
+        device=None,
+    ) -> "Model":
+        """A model of a ``scenes.Scene``: its solid, domain and emitter (``num_worlds`` copies, or one world per
+        given emitter); the suction parameters default to the scene's (K, σ, y_goal)."""
+        if suction is None:
+            s = scene.suction
+            suction = SuctionParams(
+                strength=float(s.strength),
+                sigma_x=float(s.sigma[0]),
+                sigma_z=float(s.sigma[1]),
+                y_goal=float(s.y_goal),
+            )
+        if emitters is None:
+            emitters = [Emitter.from_spec(scene.emitter)] * num_worlds
+        return cls.from_mesh(
+            scene.tissue_vertices,
+            scene.tissue_triangles,
+            emitters=emitters,
+            domain_min=scene.domain_min,
+            domain_max=scene.domain_max,
+            params=params,
+            suction=suction,
+            device=device,
+        )
+
+    def state(self, requires_grad: bool = False) -> State:
+        """A fresh state: every slot waiting, parked outside the domain, step 0."""
+        state = State(self.particle_count, self.device, requires_grad)
+        # Waiting slots sit apart from each other below the domain, so they never crowd a hash-grid cell.
+        k = np.arange(self.particle_count, dtype=np.float32)
+        parked = np.zeros((self.particle_count, 3), dtype=np.float32)
+        parked[:, 0] = self.domain_min[0] + (k % 64) * 2.0 * self.params.search_radius
+        parked[:, 1] = self.domain_min[1] - 10.0 * self.params.search_radius
+        parked[:, 2] = self.domain_min[2] + (k // 64) * 2.0 * self.params.search_radius
+        state.particle_x.assign(parked)
+        return state
+
+    def state_with_particles(self, particle_x, particle_v=None, requires_grad: bool = False) -> State:
+        """A state whose first slots of every world hold the given particles, active (the rest wait).
+
+        ``particle_x`` [cm] has shape (n, 3) (the same in every world) or (num_worlds, n, 3); likewise
+        ``particle_v`` [cm/s] (default zero). The step counter starts at 0.
+        """
+        x = np.asarray(particle_x, dtype=np.float32)
+        if x.ndim == 2:
+            x = np.broadcast_to(x, (self.num_worlds, *x.shape))
+        if x.ndim != 3 or x.shape[0] != self.num_worlds or x.shape[2] != 3:
+            raise ValueError(f"Model.state_with_particles: particle_x of shape {x.shape}, expected (n, 3)")
+        n = x.shape[1]
+        if n > self.particles_per_world:
+            raise ValueError(
+                f"Model.state_with_particles: {n} particles exceed the {self.particles_per_world} slots of a world"
+            )
+        if not np.all(np.isfinite(x)):
+            raise ValueError("Model.state_with_particles: particle_x holds a non-finite value")
+        v = np.zeros_like(x) if particle_v is None else np.broadcast_to(np.asarray(particle_v, np.float32), x.shape)
+        state = self.state(requires_grad)
+        px = state.particle_x.numpy()
+        pv = np.zeros_like(px)
+        status = np.zeros(self.particle_count, dtype=np.int32)
+        for w in range(self.num_worlds):
+            base = w * self.particles_per_world
+            px[base : base + n] = x[w]
+            pv[base : base + n] = v[w]
+            status[base : base + n] = STATUS_ACTIVE
+        state.set_numpy(particle_x=px, particle_v=pv, particle_status=status)
+        return state
+
+    def control(self, rows: int = 1, requires_grad: bool = False) -> Control:
+        """A control with ``rows`` nozzle positions per world, all at the origin, suction on."""
+        nozzle = wp.zeros((rows, self.num_worlds), dtype=wp.vec3, device=self.device, requires_grad=requires_grad)
+        return Control(nozzle, row=0, suction=True)
+
+    def status_counts(self, state: State) -> np.ndarray:
+        """Particles per world in each status: shape (num_worlds, 3) = (waiting, active, removed)."""
+        from hemosuction.kernels import count_status
+
+        counts = wp.zeros((self.num_worlds, 3), dtype=int, device=self.device)
+        wp.launch(
+            count_status,
+            dim=self.particle_count,
+            inputs=[self.particles_per_world, state.particle_status],
+            outputs=[counts],
+            device=self.device,
+            record_tape=False,
+        )
+        return counts.numpy()
+
+
+__all__ = ["Model", "State", "Control", "lattice_density", "STATUS_WAITING", "STATUS_ACTIVE", "STATUS_REMOVED"]

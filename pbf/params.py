@@ -1,0 +1,119 @@
+"""Parameters of the fluid model and of the suction tool, in cm, s (DESIGN §3).
+
+Defaults are the authors' experiment settings (DESIGN §3, §3b); every field names its unit.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+
+@dataclass(kw_only=True)
+class SimParams:
+    """Position-based fluid solver settings (paper Alg. 1; Macklin & Müller 2013)."""
+
+    dt: float = 0.01
+    """Time step [s]."""
+    iterations: int = 3
+    """Density-constraint solver iterations per step."""
+    particle_radius: float = 0.3
+    """Particle radius, kept from the tissue surface and the domain walls [cm]."""
+    kernel_radius: float = 1.1
+    """SPH smoothing length h [cm]."""
+    search_factor: float = 1.05
+    """Neighbour search radius as a multiple of h (the skin keeps finite differences clear of list changes)."""
+    max_neighbors: int = 200
+    """Capacity of a neighbour row; more neighbours are counted as overflow (never silently dropped)."""
+    particle_mass: float = 1.0
+    """Particle mass (normalised) [g]."""
+    rest_spacing: float = 0.7613
+    """Rest spacing of a cubic lattice [cm]; the rest density is the density it has (0.7613 → ρ0 = 1.00, the
+    authors' normalised value with the own term left out)."""
+    self_density: bool = False
+    """Include a particle's own W(0) in its density (the authors' code leaves it out)."""
+    relaxation: float = 100.0
+    """Constraint relaxation ε of λ (PBF eq. 11) [(1/cm)²]."""
+    scorr_k: float = 0.001
+    """Artificial pressure strength k of s_corr (PBF eq. 13)."""
+    scorr_dq: float = 0.3
+    """Artificial pressure reference distance Δq as a fraction of h."""
+    scorr_n: float = 4.0
+    """Artificial pressure exponent n."""
+    gravity: tuple[float, float, float] = (0.0, -981.0, 0.0)
+    """Gravity [cm/s²]."""
+    xsph_viscosity: float = 0.0
+    """XSPH viscosity coefficient c (PBF eq. 17); 0 turns it off (the authors' default)."""
+    vorticity_epsilon: float = 0.0
+    """Vorticity confinement strength ε (PBF eq. 16), in the normalised SPH units; 0 turns it off (default)."""
+    max_speed: float = 250.0
+    """Speed bound of a particle after a step, a CFL-style guard against blow-up [cm/s]."""
+    boundary_query_distance: float = 3.0
+    """Farthest a particle is looked for from the tissue surface; deeper particles count as outside [cm]."""
+    suction_each_iteration: bool = False
+    """Apply the suction inside every solver iteration, as Alg. 1 prints it (default: once per step after the
+    iterations, as the authors' code did; it produced the published numbers)."""
+
+    def __post_init__(self) -> None:
+        checks = {
+            "dt": self.dt > 0,
+            "iterations": self.iterations >= 0,
+            "particle_radius": self.particle_radius > 0,
+            "kernel_radius": self.kernel_radius > 0,
+            "search_factor": self.search_factor >= 1.0,
+            "max_neighbors": self.max_neighbors >= 1,
+            "particle_mass": self.particle_mass > 0,
+            "rest_spacing": 0 < self.rest_spacing < self.kernel_radius,
+            "relaxation": self.relaxation >= 0,
+            "max_speed": self.max_speed > 0,
+            "boundary_query_distance": self.boundary_query_distance > self.particle_radius,
+        }
+        for name, ok in checks.items():
+            value = getattr(self, name)
+            if not ok or (isinstance(value, float) and not math.isfinite(value)):
+                raise ValueError(f"SimParams.{name} = {value!r} is out of range")
+
+    @property
+    def search_radius(self) -> float:
+        """Neighbour search radius [cm]."""
+        return self.search_factor * self.kernel_radius
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(kw_only=True)
+class SuctionParams:
+    """The suction model (paper §III-B) and the gates that switch it on near the tool (DESIGN §3b)."""
+
+    strength: float = 100.0
+    """Lift strength K [cm³ per step]: the lift is K · N₂(dx, dz; σx, σz) [cm per step]."""
+    sigma_x: float = math.sqrt(0.5)
+    """Standard deviation σx of the Gaussian lift [cm]."""
+    sigma_z: float = math.sqrt(0.5)
+    """Standard deviation σz of the Gaussian lift [cm]."""
+    pull_strength: float = 4.0
+    """Pull numerator a: the pull is a / (|r|² + d) [cm per step]."""
+    pull_softening: float = 2.0
+    """Pull softening d of the paper's eq. 4 [cm²]."""
+    gate_half_extent: float = 1.5
+    """Half extent of the box in x and z around the nozzle where suction acts [cm]."""
+    gate_width: float = 0.5
+    """Width over which each logistic gate rises from 12 % to 88 % [cm]."""
+    gate_height_offset: float = 1.0
+    """The height gate opens at the nozzle tip minus this [cm]."""
+    y_goal: float = 9.0
+    """A particle lifted to this height is removed [cm] (the paper writes 10; the authors' code used 9)."""
+
+    def __post_init__(self) -> None:
+        for name in ("strength", "sigma_x", "sigma_z", "pull_softening", "gate_width"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"SuctionParams.{name} = {value!r} must be finite and > 0")
+        for name in ("pull_strength", "gate_half_extent", "gate_height_offset", "y_goal"):
+            value = getattr(self, name)
+            if not math.isfinite(value):
+                raise ValueError(f"SuctionParams.{name} = {value!r} must be finite")
+
+    def to_dict(self) -> dict:
+        return asdict(self)

@@ -1,0 +1,107 @@
+"""A differentiable horizon: h steps recorded on a ``wp.Tape``, the loss of paper eq. 5–6, and dL/dU for
+U = the nozzle tip at each step of the horizon (what Algorithm 2 descends on).
+
+Each step has its own scratch (fresh arrays per iteration) and its own neighbour list (DESIGN §4 rules 1–2). The
+buffers are allocated once and reused across calls: every call first overwrites what it later reads. On a CUDA
+device the first call captures forward, backward and the zeroing of gradients as one CUDA graph, and later calls
+replay it (rule 6); on the CPU the same code runs eagerly.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from hemosuction import kernels as K
+
+from .model import Control, Model, State
+from .solver import SolverPBF
+
+
+class Rollout:
+    """Simulate ``horizon`` steps from a state under a nozzle trajectory; the loss per world and its gradient."""
+
+    def __init__(self, model: Model, horizon: int, solver: SolverPBF | None = None, use_graph: bool | None = None):
+        if horizon < 1:
+            raise ValueError(f"Rollout.horizon = {horizon!r} must be >= 1")
+        self.model = model
+        self.horizon = int(horizon)
+        self.solver = solver or SolverPBF(model)
+        self.states = [model.state(requires_grad=(t > 0)) for t in range(horizon + 1)]
+        """states[t] is the state after t steps; states[0] is the start (written by ``run``)."""
+        self.scratch = [self.solver.make_scratch(requires_grad=True) for _ in range(horizon)]
+        self.nozzle_x = wp.zeros((horizon, model.num_worlds), dtype=wp.vec3, device=model.device, requires_grad=True)
+        """U: the nozzle tip of each world at each step [cm], shape [horizon, num_worlds]."""
+        self.controls = [Control(self.nozzle_x, row=t, suction=True) for t in range(horizon)]
+        self.loss = wp.zeros(model.num_worlds, dtype=float, device=model.device, requires_grad=True)
+        """Horizon loss of each world, shape [num_worlds]."""
+        self._loss_seed = wp.ones(model.num_worlds, dtype=float, device=model.device)
+        self.tape = wp.Tape()
+        self.use_graph = model.device.is_cuda if use_graph is None else bool(use_graph)
+        self._graph = None
+
+    @property
+    def final_state(self) -> State:
+        return self.states[-1]
+
+    def forward(self) -> None:
+        """Run the horizon from ``states[0]`` under ``nozzle_x`` and accumulate the loss (records if a tape is on)."""
+        m = self.model
+        self.loss.zero_()
+        for t in range(self.horizon):
+            self.solver.step(self.states[t], self.states[t + 1], self.controls[t], scratch=self.scratch[t])
+            wp.launch(
+                K.accumulate_horizon_loss,
+                dim=m.particle_count,
+                inputs=[
+                    m.particles_per_world,
+                    m.emitter_data,
+                    m.suction.y_goal,
+                    float(self.horizon),
+                    self.states[t + 1].sim_step,
+                    self.states[t + 1].particle_x,
+                    self.states[t + 1].particle_status,
+                ],
+                outputs=[self.loss],
+                device=m.device,
+            )
+
+    def _forward_backward(self) -> None:
+        self.tape.reset()
+        with self.tape:
+            self.forward()
+        self.tape.backward(grads={self.loss: self._loss_seed})
+
+    def _load(self, state0: State, nozzle) -> None:
+        self.states[0].assign(state0)
+        u = np.asarray(nozzle, dtype=np.float32)
+        if u.ndim == 2:  # (horizon, 3): the same trajectory for every world
+            u = np.repeat(u[:, None, :], self.model.num_worlds, axis=1)
+        if u.shape != (self.horizon, self.model.num_worlds, 3):
+            raise ValueError(
+                f"Rollout: nozzle trajectory of shape {u.shape}, expected ({self.horizon}, 3) or "
+                f"({self.horizon}, {self.model.num_worlds}, 3)"
+            )
+        self.nozzle_x.assign(u)
+
+    def loss_and_grad(self, state0: State, nozzle) -> tuple[np.ndarray, np.ndarray]:
+        """Loss per world (shape [num_worlds]) and dL/dU (shape [horizon, num_worlds, 3]) for a start state and a
+        trajectory of shape (horizon, 3) (every world) or (horizon, num_worlds, 3)."""
+        self._load(state0, nozzle)
+        if self.use_graph:
+            if self._graph is None:
+                self._forward_backward()  # compile every module before capturing
+                with wp.ScopedCapture(device=self.model.device) as capture:
+                    self._forward_backward()
+                self._graph = capture.graph
+            # The graph starts with tape.reset(), which zeroes every gradient the previous replay left.
+            wp.capture_launch(self._graph)
+        else:
+            self._forward_backward()
+        return self.loss.numpy().copy(), self.nozzle_x.grad.numpy().copy()
+
+    def loss_only(self, state0: State, nozzle) -> np.ndarray:
+        """Loss per world without recording a tape (for line searches and finite differences)."""
+        self._load(state0, nozzle)
+        self.forward()
+        return self.loss.numpy().copy()

@@ -1,0 +1,272 @@
+"""Algorithm 1 of the paper: the position-based fluid step with the suction model.
+
+``SolverPBF.step(state_in, state_out, control, dt)`` never writes ``state_in``; every intermediate of a step lives in
+a ``StepScratch`` with a fresh array for each solver iteration, so that a ``wp.Tape`` can record any number of steps
+as long as each recorded step has its own scratch (DESIGN §4 rules 1–3).
+
+The order inside a step follows the authors' code (DESIGN §3, §3b):
+
+    emit → predict (gravity) → boundaries → neighbour list → iterations (λ, Δx) → suction → boundaries → velocities
+
+With ``SimParams.suction_each_iteration`` the suction and the boundaries run inside every iteration, as Alg. 1
+prints them.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+import warp._src.context as _wp_context
+
+from hemosuction import kernels as K
+
+from .model import Control, Model, State
+
+
+class StepScratch:
+    """Every intermediate array of one step: neighbour list, predicted positions, one set per iteration."""
+
+    def __init__(self, model: Model, requires_grad: bool):
+        n = model.particle_count
+        p = model.params
+        dev = model.device
+        rg = requires_grad
+        iters = max(p.iterations, 0)
+        self.requires_grad = requires_grad
+
+        def vec() -> wp.array:
+            return wp.zeros(n, dtype=wp.vec3, device=dev, requires_grad=rg)
+
+        def scalar() -> wp.array:
+            return wp.zeros(n, dtype=float, device=dev, requires_grad=rg)
+
+        self.neighbor_list = wp.zeros((n, p.max_neighbors), dtype=int, device=dev)
+        """Neighbour indices of each particle, shape [particle_count, max_neighbors]."""
+        self.neighbor_count = wp.zeros(n, dtype=int, device=dev)
+        """Neighbours in each row, shape [particle_count]."""
+        self.neighbor_overflow = wp.zeros(1, dtype=int, device=dev)
+        """Neighbours that did not fit a row (0 unless max_neighbors is too small), shape [1]."""
+        self.grid_x = wp.zeros(n, dtype=wp.vec3, device=dev) if model.num_worlds > 1 else None
+        """Positions shifted per world for the hash grid (batched worlds only)."""
+        self.particle_x_emit = vec()
+        self.particle_v_emit = vec()
+        self.particle_status_emit = wp.zeros(n, dtype=int, device=dev)
+        self.particle_x_pred = vec()
+        self.particle_x_bound = vec()
+        self.density = [scalar() for _ in range(iters)]
+        self.grad_self = [vec() for _ in range(iters)]
+        self.grad_sq = [scalar() for _ in range(iters)]
+        self.lam = [scalar() for _ in range(iters)]
+        self.delta = [vec() for _ in range(iters)]
+        self.particle_x_iter = [vec() for _ in range(iters)]
+        each = p.suction_each_iteration
+        self.particle_x_iter_suction = [vec() for _ in range(iters)] if each else []
+        self.particle_x_iter_bound = [vec() for _ in range(iters)] if each else []
+        self.particle_x_suction = vec()
+        self.particle_x_final = vec()
+        viscous = p.xsph_viscosity != 0.0 or p.vorticity_epsilon != 0.0
+        self.particle_v_raw = vec() if viscous else None
+        self.xsph = vec() if viscous else None
+        self.omega = vec() if viscous else None
+        self.eta = vec() if viscous else None
+        self._accumulators = [*self.density, *self.grad_self, *self.grad_sq, *self.delta]
+        self._accumulators += [a for a in (self.xsph, self.omega, self.eta) if a is not None]
+
+    def reset(self) -> None:
+        """Zero the accumulators (the sums that kernels add into) and the overflow counter."""
+        for a in self._accumulators:
+            a.zero_()
+        self.neighbor_overflow.zero_()
+
+
+class SolverPBF:
+    """Position-based fluids with the suction displacement (paper Alg. 1)."""
+
+    def __init__(self, model: Model):
+        self.model = model
+        p = model.params
+        extent = model.domain_max - model.domain_min
+        cells = [int(min(128, max(4, round(float(e) / p.search_radius) + 2))) for e in extent]
+        cells[0] = min(256, cells[0] * model.num_worlds)
+        self.grid = wp.HashGrid(*cells, device=model.device)
+        self._scratch: StepScratch | None = None
+
+    def make_scratch(self, requires_grad: bool) -> StepScratch:
+        """The intermediates of one step (a recorded horizon needs one per step)."""
+        return StepScratch(self.model, requires_grad)
+
+    def _launch(self, kernel, inputs, outputs, record: bool = True):
+        wp.launch(
+            kernel,
+            dim=self.model.particle_count,
+            inputs=inputs,
+            outputs=outputs,
+            device=self.model.device,
+            record_tape=record,
+        )
+
+    def find_neighbors(self, particle_x: wp.array, status: wp.array, scratch: StepScratch) -> None:
+        """FindNeighboringParticles (Alg. 1 line 3) into the scratch's neighbour list; not recorded on a tape."""
+        m = self.model
+        p = m.params
+        grid_x = particle_x
+        if scratch.grid_x is not None:
+            self._launch(K.offset_worlds, [m.particles_per_world, m.world_spacing, particle_x], [scratch.grid_x], False)
+            grid_x = scratch.grid_x
+        self.grid.build(grid_x, p.search_radius)
+        self._launch(
+            K.build_neighbor_list,
+            [self.grid.id, p.search_radius, m.particles_per_world, grid_x, status],
+            [scratch.neighbor_list, scratch.neighbor_count, scratch.neighbor_overflow],
+            False,
+        )
+
+    def _boundaries(self, x_in: wp.array, status: wp.array, x_out: wp.array) -> None:
+        m = self.model
+        p = m.params
+        self._launch(
+            K.apply_boundaries,
+            [
+                m.mesh.id,
+                m.mesh_points,
+                m.mesh_indices,
+                p.particle_radius,
+                p.boundary_query_distance,
+                wp.vec3(*m.domain_min),
+                wp.vec3(*m.domain_max),
+                x_in,
+                status,
+            ],
+            [x_out],
+        )
+
+    def _suction(self, x_in: wp.array, status: wp.array, control: Control, x_out: wp.array) -> None:
+        m = self.model
+        s = m.suction
+        self._launch(
+            K.apply_suction,
+            [
+                m.particles_per_world,
+                s.strength,
+                s.sigma_x,
+                s.sigma_z,
+                s.pull_strength,
+                s.pull_softening,
+                s.gate_half_extent,
+                s.gate_width,
+                s.gate_height_offset,
+                x_in,
+                status,
+                control.nozzle_x,
+                control.row,
+            ],
+            [x_out],
+        )
+
+    def step(
+        self,
+        state_in: State,
+        state_out: State,
+        control: Control,
+        dt: float | None = None,
+        scratch: StepScratch | None = None,
+    ) -> None:
+        """Advance ``state_in`` by one step into ``state_out`` (Alg. 1). ``state_in`` is never written.
+
+        ``scratch`` holds this step's intermediates; while a tape records, every step needs its own.
+        """
+        m = self.model
+        p = m.params
+        dt = p.dt if dt is None else float(dt)
+        if state_in is state_out:
+            raise ValueError("SolverPBF.step: state_in and state_out must be different states")
+        if scratch is None:
+            if _wp_context.runtime.tape is not None:
+                raise RuntimeError(
+                    "SolverPBF.step: while a wp.Tape records, pass a scratch of its own for every step "
+                    "(solver.make_scratch(requires_grad=True)); reusing one corrupts the gradients"
+                )
+            if self._scratch is None or self._scratch.requires_grad != state_in.requires_grad:
+                self._scratch = self.make_scratch(state_in.requires_grad)
+            scratch = self._scratch
+        ws = scratch
+        ws.reset()
+        status = ws.particle_status_emit
+
+        # Emission of the bleed (discrete: writes the copy, never the input).
+        self._launch(
+            K.emit_particles,
+            [m.particles_per_world, m.emitter_data, state_in.sim_step, state_in.particle_x, state_in.particle_v,
+             state_in.particle_status],
+            [state_out.sim_step, ws.particle_x_emit, ws.particle_v_emit, status],
+        )
+        # Alg. 1 lines 1–2: external forces and predicted positions; the walls after gravity.
+        self._launch(
+            K.predict_positions,
+            [wp.vec3(*p.gravity), dt, ws.particle_x_emit, ws.particle_v_emit, status],
+            [ws.particle_x_pred],
+        )
+        self._boundaries(ws.particle_x_pred, status, ws.particle_x_bound)
+        # Alg. 1 line 3: neighbours of the predicted positions, fixed for the whole step.
+        self.find_neighbors(ws.particle_x_bound, status, ws)
+
+        # Alg. 1 lines 4–9: the solver iterations.
+        x = ws.particle_x_bound
+        for k in range(p.iterations):
+            self._launch(
+                K.accumulate_density,
+                [p.kernel_radius, p.particle_mass, m.rest_density, 1.0 if p.self_density else 0.0, x, status,
+                 ws.neighbor_list, ws.neighbor_count],
+                [ws.density[k], ws.grad_self[k], ws.grad_sq[k]],
+            )
+            self._launch(
+                K.compute_lambda,
+                [m.rest_density, p.relaxation, status, ws.density[k], ws.grad_self[k], ws.grad_sq[k]],
+                [ws.lam[k]],
+            )
+            self._launch(
+                K.accumulate_delta,
+                [p.kernel_radius, p.particle_mass, m.rest_density, p.scorr_k, p.scorr_dq * p.kernel_radius,
+                 p.scorr_n, x, status, ws.lam[k], ws.neighbor_list, ws.neighbor_count],
+                [ws.delta[k]],
+            )
+            self._launch(K.apply_delta, [x, ws.delta[k]], [ws.particle_x_iter[k]])
+            x = ws.particle_x_iter[k]
+            if p.suction_each_iteration:
+                if control.suction:
+                    self._suction(x, status, control, ws.particle_x_iter_suction[k])
+                    x = ws.particle_x_iter_suction[k]
+                self._boundaries(x, status, ws.particle_x_iter_bound[k])
+                x = ws.particle_x_iter_bound[k]
+
+        # Suction once per step after the iterations (the authors' order), then the walls.
+        if control.suction and not p.suction_each_iteration:
+            self._suction(x, status, control, ws.particle_x_suction)
+            x = ws.particle_x_suction
+        self._boundaries(x, status, ws.particle_x_final)
+
+        # Alg. 1 lines 10–11: velocities from the displacement; removal above y_goal.
+        viscous = ws.particle_v_raw is not None
+        self._launch(
+            K.update_velocities,
+            [dt, p.max_speed, m.suction.y_goal, ws.particle_x_emit, ws.particle_x_final, ws.particle_v_emit, status],
+            [state_out.particle_x, ws.particle_v_raw if viscous else state_out.particle_v, state_out.particle_status],
+        )
+        if viscous:
+            self._viscosity_vorticity(state_out, ws, dt)
+
+    def _viscosity_vorticity(self, state_out: State, ws: StepScratch, dt: float) -> None:
+        """XSPH viscosity and vorticity confinement on the new velocities (options, off by default)."""
+        p = self.model.params
+        h = p.kernel_radius
+        x = state_out.particle_x
+        status = state_out.particle_status
+        nbr = [ws.neighbor_list, ws.neighbor_count]
+        self._launch(K.accumulate_xsph, [h, x, ws.particle_v_raw, status, *nbr], [ws.xsph])
+        if p.vorticity_epsilon != 0.0:
+            self._launch(K.accumulate_vorticity, [h, x, ws.particle_v_raw, status, *nbr], [ws.omega])
+            self._launch(K.accumulate_vorticity_gradient, [h, x, status, ws.omega, *nbr], [ws.eta])
+        self._launch(
+            K.apply_viscosity_vorticity,
+            [p.xsph_viscosity, p.vorticity_epsilon, dt, ws.particle_v_raw, status, ws.xsph, ws.omega, ws.eta],
+            [state_out.particle_v],
+        )

@@ -1,0 +1,262 @@
+"""Every differentiable kernel against central finite differences (``warp.autograd.gradcheck``), and the
+non-differentiable ones against references."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+from warp.autograd import gradcheck
+
+from hemosuction import kernels as K
+from hemosuction.pbf import Emitter, SimParams
+from hemosuction.scenes.box import box_solid
+
+from _helpers import brute_neighbors, nan_vec3, neighbor_arrays
+
+P = SimParams()
+H = P.kernel_radius
+RNG_SEED = 7
+
+
+def cluster(n=12, spread=1.6, seed=RNG_SEED, offset=(0.0, 0.0, 0.0)):
+    """Random particles in a cube of side ``spread`` [cm], at least 0.2 apart and no pair within 0.05 of the kernel
+    radius (where the kernels' second derivatives jump, so finite differences would be off by O(eps))."""
+    rng = np.random.default_rng(seed)
+    pts = []
+    while len(pts) < n:
+        p = rng.uniform(0, spread, 3)
+        d = [np.linalg.norm(p - q) for q in pts]
+        if all(r > 0.2 and abs(r - H) > 0.05 for r in d):
+            pts.append(p)
+    return np.asarray(pts, np.float32) + np.asarray(offset, np.float32)
+
+
+def vec3(x, rg=True):
+    return wp.array(np.asarray(x, np.float32), dtype=wp.vec3, requires_grad=rg)
+
+
+def scalars(x, rg=True):
+    return wp.array(np.asarray(x, np.float32), dtype=float, requires_grad=rg)
+
+
+def status(n, value=1):
+    return wp.array(np.full(n, value, np.int32), dtype=int)
+
+
+def check(kernel, dim, inputs, outputs, eps=1e-3, atol=2e-3, rtol=2e-2):
+    assert gradcheck(kernel, dim=dim, inputs=inputs, outputs=outputs, eps=eps, atol=atol, rtol=rtol,
+                     raise_exception=False, show_summary=True), f"gradcheck failed for {kernel.key}"
+
+
+def test_gradcheck_accumulate_density():
+    """ρ, ∇_i C_i and Σ|∇_j C_i|² have the gradients of their finite differences."""
+    x = cluster()
+    nbr, cnt = neighbor_arrays(x, P.search_radius)
+    n = len(x)
+    check(K.accumulate_density, n, [H, 1.0, 1.0, 0.0, vec3(x), status(n), nbr, cnt],
+          [scalars(np.zeros(n)), vec3(np.zeros((n, 3))), scalars(np.zeros(n))])
+
+
+def test_gradcheck_compute_lambda():
+    """λ = −C / (Σ|∇C|² + ε) is differentiated correctly in ρ and the gradient sums."""
+    rng = np.random.default_rng(1)
+    n = 10
+    check(K.compute_lambda, n,
+          [1.0, 0.7, status(n), scalars(rng.uniform(0.5, 2.0, n)), vec3(rng.normal(size=(n, 3))),
+           scalars(rng.uniform(0.1, 2.0, n))],
+          [scalars(np.zeros(n))])
+
+
+def test_gradcheck_accumulate_delta():
+    """Δx with s_corr is differentiated correctly in positions and λ."""
+    x = cluster()
+    nbr, cnt = neighbor_arrays(x, P.search_radius)
+    n = len(x)
+    lam = np.random.default_rng(2).normal(0, 0.05, n)
+    check(K.accumulate_delta, n,
+          [H, 1.0, 1.0, 0.1, 0.3 * H, 4.0, vec3(x), status(n), scalars(lam), nbr, cnt],
+          [vec3(np.zeros((n, 3)))])
+
+
+def test_gradcheck_apply_delta():
+    """x + Δx passes gradients to both."""
+    rng = np.random.default_rng(3)
+    check(K.apply_delta, 8, [vec3(rng.normal(size=(8, 3))), vec3(rng.normal(size=(8, 3)))], [nan_vec3(8)])
+
+
+def _nozzle(e):
+    return wp.array(np.asarray([[e]], np.float32), dtype=wp.vec3, requires_grad=True)
+
+
+def test_gradcheck_apply_suction():
+    """The gated Gaussian lift and the pull are differentiated in particle and nozzle positions."""
+    rng = np.random.default_rng(4)
+    x = rng.uniform([1.0, 1.0, 1.0], [3.0, 2.5, 3.0], (16, 3))
+    check(K.apply_suction, 16,
+          [16, 100.0, 0.7, 0.7, 4.0, 2.0, 1.5, 0.5, 1.0, vec3(x), status(16), _nozzle([2.0, 1.2, 2.0]), 0],
+          [nan_vec3(16)], eps=1e-3, atol=5e-3, rtol=2e-2)
+
+
+@pytest.fixture(scope="module")
+def slab():
+    v, f = box_solid([0.0, 0.0, 0.0], [4.0, 1.0, 4.0])
+    points = wp.array(v.astype(np.float32), dtype=wp.vec3)
+    indices = wp.array(f.ravel().astype(np.int32), dtype=int)
+    return wp.Mesh(points=points, indices=indices), points, indices
+
+
+def test_gradcheck_apply_boundaries(slab):
+    """Projection out of the solid and into the box passes the gradient of the projection (I − nnᵀ on a face)."""
+    mesh, points, indices = slab
+    # Inside the slab, within the radius above it, and free: away from edges so the feature stays fixed.
+    x = np.array([[1.0, 0.8, 1.5], [2.0, 1.1, 2.5], [3.0, 2.0, 1.0], [1.5, 0.95, 2.0], [2.5, 1.45, 2.0]])
+    check(K.apply_boundaries, len(x),
+          [mesh.id, points, indices, 0.3, 3.0, wp.vec3(-10.0), wp.vec3(10.0), vec3(x), status(len(x))],
+          [nan_vec3(len(x))])
+
+
+def test_boundaries_push_out_of_solid(slab):
+    """A particle inside the tissue or too close to it ends exactly one radius above its surface."""
+    mesh, points, indices = slab
+    x = vec3([[1.0, 0.7, 1.5], [2.0, 1.1, 2.5], [3.0, 2.0, 1.0]], rg=False)
+    out = nan_vec3(3, requires_grad=False)
+    wp.launch(K.apply_boundaries, 3, inputs=[mesh.id, points, indices, 0.3, 3.0, wp.vec3(-10.0), wp.vec3(10.0), x,
+                                             status(3)], outputs=[out])
+    y = out.numpy()
+    np.testing.assert_allclose(y[:2, 1], [1.3, 1.3], atol=1e-5)
+    np.testing.assert_allclose(y[2], [3.0, 2.0, 1.0], atol=1e-6)
+
+
+def _emitters(n_worlds=1, **kw):
+    e = Emitter(position=(1.0, 1.0, 1.0), direction=(1.0, 0.0, 0.0), **kw)
+    return wp.array([e.to_device()] * n_worlds, dtype=K.EmitterData)
+
+
+def test_gradcheck_emit_particles():
+    """Emission copies positions and velocities of the others with unit gradient (and writes every slot)."""
+    n = 9
+    rng = np.random.default_rng(5)
+    st = np.ones(n, np.int32)
+    st[6:] = 0
+    outs = [wp.zeros(1, dtype=int), nan_vec3(n), nan_vec3(n), wp.zeros(n, dtype=int)]
+    check(K.emit_particles, n,
+          [n, _emitters(max_particles=n), wp.array([3], dtype=int), vec3(rng.normal(size=(n, 3))),
+           vec3(rng.normal(size=(n, 3))), wp.array(st, dtype=int)], outs)
+
+
+def test_emission_schedule():
+    """Rows of 3 particles every 3 steps at 1 particle/step, centred on the bleed, with the jet's velocity."""
+    n = 12
+    e = Emitter(position=(1.0, 1.0, 1.0), direction=(2.0, 0.0, 0.0), rate=1.0, speed=5.0, max_particles=7)
+    emitters = wp.array([e.to_device()], dtype=K.EmitterData)
+    step = wp.array([0], dtype=int)
+    x, v, st = vec3(np.zeros((n, 3)), False), vec3(np.zeros((n, 3)), False), wp.zeros(n, dtype=int)
+    active = []
+    for s in range(10):
+        out = [wp.zeros(1, dtype=int), vec3(np.zeros((n, 3)), False), vec3(np.zeros((n, 3)), False),
+               wp.zeros(n, dtype=int)]
+        wp.launch(K.emit_particles, n, inputs=[n, emitters, step, x, v, st], outputs=out)
+        step, x, v, st = out
+        active.append(int((st.numpy() == 1).sum()))
+        assert active[-1] == e.emitted_count(s + 1)
+    assert active == [3, 3, 3, 6, 6, 6, 7, 7, 7, 7]
+    xs = x.numpy()[:3]
+    np.testing.assert_allclose(xs[:, 2], [0.5, 1.0, 1.5], atol=1e-6)
+    np.testing.assert_allclose(v.numpy()[:7], np.tile([5.0, 0.0, 0.0], (7, 1)), atol=1e-6)
+    assert (st.numpy()[7:] == 0).all()
+
+
+def test_gradcheck_predict_positions():
+    """x + Δt (v + Δt g) is differentiated in x and v."""
+    rng = np.random.default_rng(6)
+    check(K.predict_positions, 8,
+          [wp.vec3(0.0, -981.0, 0.0), 0.01, vec3(rng.normal(size=(8, 3))), vec3(rng.normal(size=(8, 3))), status(8)],
+          [nan_vec3(8)])
+
+
+def test_gradcheck_update_velocities():
+    """v = (x* − x)/Δt is differentiated in x and x* (speeds below the bound, heights below y_goal)."""
+    rng = np.random.default_rng(8)
+    x = rng.uniform(1, 3, (8, 3))
+    xp = x + rng.normal(0, 0.02, (8, 3))
+    check(K.update_velocities, 8,
+          [0.01, 250.0, 9.0, vec3(x), vec3(xp), vec3(np.zeros((8, 3))), status(8)],
+          [nan_vec3(8), nan_vec3(8), wp.zeros(8, dtype=int)], eps=1e-4, atol=2e-2, rtol=2e-2)
+
+
+def test_update_velocities_removes_lifted_and_bounds_speed():
+    """A particle at or above y_goal is removed and stopped; a fast one is slowed to the bound."""
+    x = vec3([[1.0, 1.0, 1.0], [1.0, 8.0, 1.0]], False)
+    xp = vec3([[2.0, 1.0, 1.0], [1.0, 9.5, 1.0]], False)
+    xo, vo, so = nan_vec3(2, False), nan_vec3(2, False), wp.zeros(2, dtype=int)
+    wp.launch(K.update_velocities, 2, inputs=[0.01, 50.0, 9.0, x, xp, vec3(np.zeros((2, 3)), False), status(2)],
+              outputs=[xo, vo, so])
+    np.testing.assert_allclose(vo.numpy(), [[50.0, 0.0, 0.0], [0.0, 0.0, 0.0]], atol=1e-4)
+    assert list(so.numpy()) == [1, 2]
+
+
+def test_gradcheck_xsph_and_vorticity():
+    """XSPH, ω, η and their application are differentiated in positions and velocities."""
+    x = cluster(10)
+    n = len(x)
+    nbr, cnt = neighbor_arrays(x, P.search_radius)
+    v = np.random.default_rng(9).normal(0, 1.0, (n, 3))
+    check(K.accumulate_xsph, n, [H, vec3(x), vec3(v), status(n), nbr, cnt], [vec3(np.zeros((n, 3)))])
+    check(K.accumulate_vorticity, n, [H, vec3(x), vec3(v), status(n), nbr, cnt], [vec3(np.zeros((n, 3)))])
+    omega = np.random.default_rng(10).normal(0, 1.0, (n, 3))
+    check(K.accumulate_vorticity_gradient, n, [H, vec3(x), status(n), vec3(omega), nbr, cnt],
+          [vec3(np.zeros((n, 3)))])
+    rng = np.random.default_rng(11)
+    check(K.apply_viscosity_vorticity, n,
+          [0.1, 0.5, 0.01, vec3(v), status(n), vec3(rng.normal(size=(n, 3))), vec3(omega),
+           vec3(rng.normal(size=(n, 3)))],
+          [nan_vec3(n)])
+
+
+def test_gradcheck_horizon_loss():
+    """½ (y_goal − y)² / (h N_f) is differentiated in the heights; particles above y_goal give none."""
+    rng = np.random.default_rng(12)
+    x = rng.uniform([0, 1, 0], [4, 10, 4], (10, 3))
+    check(K.accumulate_horizon_loss, 10,
+          [10, _emitters(max_particles=10), 9.0, 10.0, wp.array([7], dtype=int), vec3(x), status(10)],
+          [scalars(np.zeros(1))])
+
+
+def test_neighbor_list_matches_brute_force():
+    """Hash-grid neighbour lists hold exactly the brute-force neighbours (active, same world, within radius)."""
+    rng = np.random.default_rng(13)
+    n, per_world = 400, 200
+    x = rng.uniform(0, 5, (n, 3)).astype(np.float32)
+    active = rng.random(n) > 0.2
+    st = wp.array(active.astype(np.int32), dtype=int)
+    grid_x = wp.zeros(n, dtype=wp.vec3)
+    wp.launch(K.offset_worlds, n, inputs=[per_world, 20.0, vec3(x, False)], outputs=[grid_x])
+    grid = wp.HashGrid(16, 16, 16)
+    grid.build(grid_x, P.search_radius)
+    nbr = wp.full((n, 200), -7, dtype=int)
+    cnt = wp.full(n, -7, dtype=int)
+    overflow = wp.zeros(1, dtype=int)
+    wp.launch(K.build_neighbor_list, n, inputs=[grid.id, P.search_radius, per_world, grid_x, st],
+              outputs=[nbr, cnt, overflow])
+    ref = brute_neighbors(x, active, P.search_radius, per_world)
+    table, counts = nbr.numpy(), cnt.numpy()
+    for i in range(n):
+        assert sorted(table[i, : counts[i]]) == list(ref[i]), f"particle {i}"
+    assert overflow.numpy()[0] == 0
+    assert sum(len(r) for r in ref) > 500  # the check covered real neighbourhoods
+
+
+def test_neighbor_overflow_is_counted():
+    """Neighbours beyond a row's capacity are counted, not silently dropped."""
+    x = cluster(20, spread=0.9, seed=3)
+    n = len(x)
+    grid = wp.HashGrid(8, 8, 8)
+    xa = vec3(x, False)
+    grid.build(xa, P.search_radius)
+    nbr, cnt, overflow = wp.zeros((n, 4), dtype=int), wp.zeros(n, dtype=int), wp.zeros(1, dtype=int)
+    wp.launch(K.build_neighbor_list, n, inputs=[grid.id, P.search_radius, n, xa, status(n)],
+              outputs=[nbr, cnt, overflow])
+    full = sum(len(r) for r in brute_neighbors(x, np.ones(n, bool), P.search_radius))
+    assert (cnt.numpy() == 4).all()
+    assert overflow.numpy()[0] == full - 4 * n
