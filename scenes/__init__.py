@@ -1,1 +1,30 @@
+"""Scenes: the in-memory :class:`Scene` (cm, Y up), the USD loader (schema v1) and the built-in cavities.
 
+``load(path)`` reads a user stage, ``resolve(name_or_path)`` a built-in name or a path, ``builtin_names()``
+lists the built-ins, ``author_builtin(name, out_path)`` regenerates one, ``wall_emitters()`` gives the
+heatmap's 92 bleeds. ``pxr`` and ``manifold3d`` are imported only when a stage is read or written.
+"""
+
+from .author import author_builtin, builtin_scene, write_stage
+from .builtin import builtin_names, builtin_path, load_builtin, resolve, wall_emitters
+from .load import SceneDescription, load, signed_distance
+from .scene import EmitterSpec, Landmarks, Scene, SceneError, SuctionSpec
+
+__all__ = [
+    "EmitterSpec",
+    "Landmarks",
+    "Scene",
+    "SceneDescription",
+    "SceneError",
+    "SuctionSpec",
+    "author_builtin",
+    "builtin_names",
+    "builtin_path",
+    "builtin_scene",
+    "load",
+    "load_builtin",
+    "resolve",
+    "signed_distance",
+    "wall_emitters",
+    "write_stage",
+]

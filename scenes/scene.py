@@ -63,6 +63,9 @@ class Landmarks:
     """The middle of the blood's flow [cm], shape (3,), or None."""
     end_to_emit_paths: list[np.ndarray] = field(default_factory=list)
     """Polylines from a flow end to the emitter, each (k, 3) [cm]; empty: straight from end to emitter."""
+    fixed_emission: np.ndarray | None = None
+    """Where the fixed-at-emission baseline holds the nozzle [cm], shape (3,); ``scenes.load`` fills it in
+    (from a ``fixedEmission`` Xform, else the emitter's position lowered to the tool's lowest height)."""
 
 
 @dataclass(kw_only=True)

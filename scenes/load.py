@@ -1,0 +1,733 @@
+"""Read a USD stage (hemosuction scene schema, version 1) into a :class:`Scene` in centimetres, Y up.
+
+The schema (DESIGN §6), as this loader reads it. Lengths are in stage units unless a line says cm.
+
+* Stage: root layer ``customLayerData["hemosuction:schemaVersion"] = 1`` (an int); any ``metersPerUnit``
+  (default 0.01) and ``upAxis`` "Y" or "Z". A Z-up stage is turned into Y-up by the proper (right-handed)
+  rotation of −90° about x, ``(x, y, z) -> (x, z, −y)``: stage z becomes up, stage y becomes −z.
+* Roles: a prim takes part through a custom **string** attribute ``hemosuction:role``. Other prims are
+  ignored; an unknown role is an error. Inactive prims are skipped; instance proxies are read. Animated
+  values (and transforms) are read at their earliest time sample.
+* ``"tissue"`` / ``"obstacle"``: ``UsdGeom.Mesh`` prims (at least one tissue). World transforms are
+  honoured, polygons of any size are fan-triangulated (so they must be planar and convex), exactly coincident
+  points are merged, ``orientation = "leftHanded"`` and mirroring transforms are respected. Each mesh must
+  be watertight: every edge is shared by exactly two faces that run it in opposite directions. A mesh that
+  is closed but inside-out is turned outward. All tissue and obstacle meshes are united (manifold3d) into
+  one watertight, outward-facing collision solid; each obstacle's axis-aligned bounds go to
+  ``Scene.obstacle_boxes``.
+* ``"emitter"``: exactly one Xform (any ``UsdGeom.Xformable``); its world translation is the bleed point,
+  which must not lie deeper than :data:`INSIDE_TOLERANCE` inside the solid. Attributes:
+  ``hemosuction:emitter:direction`` float3 (world frame, non-zero), ``:rate`` float > 0 [particles/step],
+  ``:speed`` float ≥ 0 [stage units/s], ``:maxParticles`` int ≥ 1, optional ``:width`` float > 0 [stage
+  units] (default 1.0 cm: the authors' 3 particles 0.5 cm apart).
+* ``"suction"``: exactly one Xform; its world translation is the nozzle tip's start. Optional:
+  ``hemosuction:suction:strength`` float > 0 (K [stage units³/step], default 100 cm³),
+  ``:sigma`` float2 > 0 ((σ along the first, σ along the second horizontal axis) [stage units]; the
+  horizontal axes are (x, z) in a Y-up stage and (x, y) in a Z-up one; default (√0.5, √0.5) cm),
+  ``:yGoal`` float (the removal height, a coordinate along the up axis, default 9 cm; it must lie above the
+  tool's lowest height and inside the domain), ``:height`` float > 0 (tool column length, default 5 cm),
+  ``hemosuction:toolMin`` / ``hemosuction:toolMax`` float3 (the box the nozzle tip stays in; see below).
+* Landmarks, all optional (a baseline that needs a missing one refuses the scene): Xforms ``"flowEnd"``
+  (any number, in prim order), ``"flowMiddle"`` (at most one), ``"fixedEmission"`` (at most one: where the
+  fixed-at-emission baseline holds the nozzle; default the emitter's position with y set to the tool's
+  lowest height, clipped into the tool box); ``UsdGeom.BasisCurves`` ``"endToEmitPath"`` with
+  ``type = "linear"``, every curve of it one polyline of ≥ 2 points, from a flow end to the emitter.
+* Domain: optional float3 ``hemosuction:domainMin`` / ``hemosuction:domainMax`` on the default prim.
+  Default: the solid's bounds in x and z, and in y from the solid's lowest point to y_goal + 1 cm.
+* Tool box: ``hemosuction:toolMin`` / ``toolMax`` on the suction prim, each defaulting independently to
+  the domain's x and z bounds, y from the lowest top of the tissue (the lowest vertex of an upward-facing
+  triangle, normal·ŷ > 0.5, inside the domain's x–z: the floor's top) up to y_goal.
+
+Anything else is rejected with a :class:`SceneError` whose message reads
+``FILE: <PRIM PATH> ATTRIBUTE: what is wrong``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .scene import EmitterSpec, Landmarks, Scene, SceneError, SuctionSpec
+
+SCHEMA_VERSION = 1
+"""The schema version this loader reads."""
+SCHEMA_KEY = "hemosuction:schemaVersion"
+"""Key of the schema version in the root layer's customLayerData."""
+ROLE_ATTR = "hemosuction:role"
+"""Custom string attribute that gives a prim its part in the scene."""
+ROLES = ("tissue", "obstacle", "emitter", "suction", "flowEnd", "flowMiddle", "fixedEmission", "endToEmitPath")
+"""Every role value the schema knows."""
+INSIDE_TOLERANCE = 0.3
+"""How deep a bleed point may lie inside the solid before it is rejected [cm]: one particle radius
+(DESIGN §3); the solver's wall projection pushes such particles out on their first step. The authors' own
+bleed points sit on the floor, y = 1, inside the r = 0.5 fillet by 0.08 cm."""
+
+ROTATION_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+"""Rotation that maps Z-up stage coordinates to the internal Y-up frame: (x, y, z) -> (x, z, −y), det = +1."""
+
+_FLOAT = ("float", "double", "half")
+_FLOAT2 = ("GfVec2f", "GfVec2d", "GfVec2h")
+_FLOAT3 = ("GfVec3f", "GfVec3d", "GfVec3h")
+_INT = ("int", "int64", "unsigned int", "unsigned long", "long")
+
+
+def scene_error(file: str, prim: str, attribute: str, problem: str) -> SceneError:
+    """The one message format: ``FILE: <PRIM> ATTRIBUTE: problem``."""
+    return SceneError(f"{file}: <{prim}> {attribute}: {problem}")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# What a stage says, already in cm and Y up (the loader's intermediate; scenes.author builds it in code).
+# ----------------------------------------------------------------------------------------------------------
+
+
+@dataclass(kw_only=True)
+class MeshPart:
+    """One tissue or obstacle mesh in the world frame [cm, Y up], polygons as USD stores them."""
+
+    prim_path: str
+    """Prim path (for messages), e.g. ``/Cavity/Tissue``."""
+    role: str
+    """``"tissue"`` or ``"obstacle"``."""
+    vertices: np.ndarray
+    """Points in the world frame [cm], shape (V, 3)."""
+    face_counts: np.ndarray
+    """Vertices per polygon, shape (F,)."""
+    face_indices: np.ndarray
+    """Polygon vertex indices, counter-clockwise seen from outside, shape (sum(face_counts),)."""
+
+
+@dataclass(kw_only=True)
+class SceneDescription:
+    """Everything a schema-v1 stage states, converted to cm / Y up, before the loader derives the rest."""
+
+    name: str
+    """Short name of the scene."""
+    meshes: list[MeshPart]
+    """Tissue and obstacle meshes."""
+    emitter: EmitterSpec
+    """The bleed."""
+    suction: SuctionSpec
+    """The suction tool."""
+    landmarks: Landmarks = field(default_factory=Landmarks)
+    """Landmarks; ``fixed_emission`` None means the default."""
+    domain_min: np.ndarray | None = None
+    """Lower corner of the simulation box [cm]; None (or a NaN component) takes the default."""
+    domain_max: np.ndarray | None = None
+    """Upper corner of the simulation box [cm]; None (or a NaN component) takes the default."""
+    tool_min: np.ndarray | None = None
+    """Lower corner of the nozzle's box [cm]; None (or a NaN component) takes the default."""
+    tool_max: np.ndarray | None = None
+    """Upper corner of the nozzle's box [cm]; None (or a NaN component) takes the default."""
+    source: str | None = None
+    """File it came from, or None."""
+    source_meters_per_unit: float = 0.01
+    """``metersPerUnit`` of the source stage."""
+    source_up_axis: str = "Y"
+    """Up axis of the source stage."""
+    emitter_path: str = "/Emitter"
+    """Prim path of the emitter (for messages)."""
+    suction_path: str = "/Suction"
+    """Prim path of the suction tool (for messages)."""
+    default_prim_path: str = "/"
+    """Prim path of the default prim (for messages about the domain)."""
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Geometry: triangulation, watertightness, union, inside tests.
+# ----------------------------------------------------------------------------------------------------------
+
+
+def triangulate(face_counts: np.ndarray, face_indices: np.ndarray) -> np.ndarray:
+    """Fan-triangulate polygons (v0, v1, …, vk−1) into (v0, vi, vi+1); returns (T, 3) int64."""
+    counts = np.asarray(face_counts, dtype=np.int64)
+    indices = np.asarray(face_indices, dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    tris_per_face = counts - 2
+    face_of_tri = np.repeat(np.arange(len(counts)), tris_per_face)
+    # Position of each triangle inside its polygon's fan: 0 … k−3.
+    offset = np.arange(len(face_of_tri)) - np.repeat(np.cumsum(tris_per_face) - tris_per_face, tris_per_face)
+    base = starts[face_of_tri]
+    return np.stack([indices[base], indices[base + offset + 1], indices[base + offset + 2]], axis=1)
+
+
+def _edge_problem(triangles: np.ndarray) -> str | None:
+    """Why a triangle mesh is not closed and consistently oriented, or None when it is."""
+    directed = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+    undirected = np.sort(directed, axis=1)
+    keys, uses = np.unique(undirected, axis=0, return_counts=True)
+    bad = uses != 2
+    if bad.any():
+        a, b = keys[bad][0]
+        return (
+            f"not watertight: {int(bad.sum())} edge(s) are not shared by exactly two faces "
+            f"(e.g. the edge between points {a} and {b} is used by {int(uses[bad][0])} face(s))"
+        )
+    keys_directed, uses_directed = np.unique(directed, axis=0, return_counts=True)
+    if (uses_directed > 1).any():
+        a, b = keys_directed[uses_directed > 1][0]
+        return (
+            f"faces are not consistently oriented: {int((uses_directed > 1).sum())} edge(s) run the same way "
+            f"in both of their faces (e.g. the edge from point {a} to point {b})"
+        )
+    return None
+
+
+def signed_volume(vertices: np.ndarray, triangles: np.ndarray) -> float:
+    """Volume enclosed by a closed triangle mesh, positive when it faces outward [length³]."""
+    a, b, c = (vertices[triangles[:, k]] for k in range(3))
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def closed_solid(part: MeshPart, file: str) -> tuple[np.ndarray, np.ndarray]:
+    """Triangulate a mesh part, merge coincident points, check it is watertight and face it outward.
+
+    Returns (vertices [cm] (V, 3) float64, triangles (T, 3) int64), counter-clockwise seen from outside.
+    """
+    where = (file, part.prim_path)
+    vertices = np.asarray(part.vertices, dtype=np.float64)
+    if len(part.face_counts) == 0:
+        raise scene_error(*where, "faceVertexCounts", "the mesh has no faces")
+    triangles = triangulate(part.face_counts, part.face_indices)
+    # Points at exactly the same place are one point (DCC tools split them at UV seams).
+    unique, inverse = np.unique(vertices, axis=0, return_inverse=True)
+    triangles = inverse.reshape(-1)[triangles]
+    triangles = triangles[
+        (triangles[:, 0] != triangles[:, 1]) & (triangles[:, 1] != triangles[:, 2]) & (triangles[:, 2] != triangles[:, 0])
+    ]
+    if len(triangles) < 4:
+        raise scene_error(*where, "faceVertexIndices", "the mesh encloses no volume (fewer than 4 triangles)")
+    used, compact = np.unique(triangles, return_inverse=True)
+    vertices, triangles = unique[used], compact.reshape(-1, 3)
+    problem = _edge_problem(triangles)
+    if problem:
+        raise scene_error(*where, "faceVertexIndices", problem)
+    volume = signed_volume(vertices, triangles)
+    extent = float(np.ptp(vertices, axis=0).max())
+    if not abs(volume) > 1e-12 * extent**3:
+        raise scene_error(*where, "points", "the mesh encloses no volume")
+    if volume < 0:  # closed but inside-out: turn it outward
+        triangles = triangles[:, ::-1].copy()
+    return vertices, triangles
+
+
+def union_solids(solids: list[tuple[np.ndarray, np.ndarray]], file: str, paths: list[str]):
+    """Unite closed, outward meshes into one watertight solid (manifold3d, float64).
+
+    Returns (vertices (V, 3) float64, triangles (T, 3) int64), outward-facing.
+    """
+    import manifold3d
+
+    manifolds = []
+    for (vertices, triangles), path in zip(solids, paths):
+        mesh = manifold3d.Mesh64(
+            vert_properties=np.ascontiguousarray(vertices, dtype=np.float64),
+            tri_verts=np.ascontiguousarray(triangles, dtype=np.uint64),
+        )
+        solid = manifold3d.Manifold(mesh)
+        if solid.status() != manifold3d.Error.NoError:
+            raise scene_error(file, path, "faceVertexIndices", f"not a manifold solid ({solid.status().name})")
+        manifolds.append(solid)
+    united = manifold3d.Manifold.batch_boolean(manifolds, manifold3d.OpType.Add)
+    result = united.to_mesh64()
+    vertices = np.array(result.vert_properties, dtype=np.float64)[:, :3]
+    triangles = np.array(result.tri_verts, dtype=np.int64)
+    if len(triangles) == 0 or united.volume() <= 0:
+        raise scene_error(file, paths[0], "points", "the tissue solid is empty")
+    return vertices, triangles
+
+
+def winding_numbers(vertices: np.ndarray, triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Generalised winding number of a closed outward mesh at each point: 1 inside, 0 outside, shape (n,)."""
+    points = np.atleast_2d(np.asarray(points, dtype=np.float64))
+    tri = vertices[triangles]  # (T, 3, 3)
+    out = np.empty(len(points))
+    for start in range(0, len(points), 128):
+        p = points[start : start + 128, None, None, :]
+        a, b, c = (tri[None, :, k, :] - p[:, :, 0, :] for k in range(3))
+        la, lb, lc = (np.linalg.norm(v, axis=-1) for v in (a, b, c))
+        numerator = np.einsum("ptk,ptk->pt", a, np.cross(b, c))
+        denominator = (
+            la * lb * lc
+            + np.einsum("ptk,ptk->pt", a, b) * lc
+            + np.einsum("ptk,ptk->pt", b, c) * la
+            + np.einsum("ptk,ptk->pt", c, a) * lb
+        )
+        out[start : start + 128] = 2.0 * np.arctan2(numerator, denominator).sum(axis=1) / (4.0 * math.pi)
+    return out
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    ab = b - a
+    t = np.einsum("...k,...k->...", p - a, ab) / np.maximum(np.einsum("...k,...k->...", ab, ab), 1e-300)
+    t = np.clip(t, 0.0, 1.0)
+    return np.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
+
+
+def unsigned_distances(vertices: np.ndarray, triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Distance from each point to the nearest triangle, shape (n,)."""
+    points = np.atleast_2d(np.asarray(points, dtype=np.float64))
+    tri = vertices[triangles]
+    a0, b0, c0 = tri[:, 0], tri[:, 1], tri[:, 2]
+    normal = np.cross(b0 - a0, c0 - a0)
+    length = np.linalg.norm(normal, axis=-1)
+    unit = normal / np.maximum(length, 1e-300)[:, None]
+    out = np.empty(len(points))
+    for start in range(0, len(points), 128):
+        p = points[start : start + 128, None, :]
+        height = np.einsum("ptk,tk->pt", p - a0, unit)
+        q = p - height[..., None] * unit
+        # q lies inside the triangle when it is on the inner side of all three edges.
+        inside = length > 0
+        for u, v in ((a0, b0), (b0, c0), (c0, a0)):
+            inside = inside & (np.einsum("ptk,tk->pt", np.cross(v - u, q - u), unit) >= 0)
+        edges = np.minimum(
+            np.minimum(_segment_distance(p, a0, b0), _segment_distance(p, b0, c0)), _segment_distance(p, c0, a0)
+        )
+        out[start : start + 128] = np.where(inside, np.abs(height), edges).min(axis=1)
+    return out
+
+
+def signed_distance(scene: Scene, points) -> np.ndarray:
+    """Signed distance from points to the scene's collision solid [cm], negative inside, shape (n,)."""
+    vertices, triangles = scene.tissue_vertices, scene.tissue_triangles
+    distance = unsigned_distances(vertices, triangles, points)
+    return np.where(winding_numbers(vertices, triangles, points) > 0.5, -distance, distance)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# From a description to a Scene: union, defaults, cross-checks.
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _lowest_top(vertices: np.ndarray, triangles: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float | None:
+    """Lowest vertex height of an upward-facing triangle (normal·ŷ > 0.5) whose centroid is inside lo–hi in x–z."""
+    tri = vertices[triangles]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normal /= np.maximum(np.linalg.norm(normal, axis=1), 1e-300)[:, None]
+    centroid = tri.mean(axis=1)
+    keep = (
+        (normal[:, 1] > 0.5)
+        & (centroid[:, 0] >= lo[0]) & (centroid[:, 0] <= hi[0])
+        & (centroid[:, 2] >= lo[2]) & (centroid[:, 2] <= hi[2])
+    )  # fmt: skip
+    return float(tri[keep][:, :, 1].min()) if keep.any() else None
+
+
+def _given_or(given: np.ndarray | None, default: np.ndarray) -> np.ndarray:
+    """The given corner, its NaN (or None: all) components replaced by the default's."""
+    if given is None:
+        return np.array(default, dtype=float)
+    given = np.array(given, dtype=float)
+    return np.where(np.isnan(given), default, given)
+
+
+def build_scene(description: SceneDescription) -> Scene:
+    """Unite the meshes, fill in the defaults and cross-check a description; the loader's last stage."""
+    d = description
+    file = d.source or "<scene built in code>"
+    tissue = [m for m in d.meshes if m.role == "tissue"]
+    if not tissue:
+        raise scene_error(file, "/", ROLE_ATTR, 'no Mesh prim has role "tissue" (a scene needs at least one)')
+    solids = [closed_solid(m, file) for m in d.meshes]
+    vertices, triangles = union_solids(solids, file, [m.prim_path for m in d.meshes])
+    obstacle_boxes = [
+        (solid[0].min(axis=0), solid[0].max(axis=0)) for m, solid in zip(d.meshes, solids) if m.role == "obstacle"
+    ]
+    suction = d.suction
+
+    # Domain: given, or the solid's x–z bounds and y from its bottom to y_goal + 1.
+    low, high = vertices.min(axis=0), vertices.max(axis=0)
+    domain_min = _given_or(d.domain_min, low)
+    domain_max = _given_or(d.domain_max, np.array([high[0], suction.y_goal + 1.0, high[2]]))
+    if not (domain_min < domain_max).all():
+        raise scene_error(
+            file, d.default_prim_path, "hemosuction:domainMin", f"domain is empty: min {domain_min} max {domain_max} cm"
+        )
+
+    # Tool box: given, or the domain's x–z, y from the lowest tissue top to y_goal.
+    top = _lowest_top(vertices, triangles, domain_min, domain_max)
+    tool_min = _given_or(d.tool_min, np.array([domain_min[0], domain_min[1] if top is None else top, domain_min[2]]))
+    tool_max = _given_or(d.tool_max, np.array([domain_max[0], suction.y_goal, domain_max[2]]))
+    if not (tool_min <= tool_max).all():
+        raise scene_error(file, d.suction_path, "hemosuction:toolMin", f"tool box is empty: min {tool_min} max {tool_max} cm")
+    if not (tool_min[1] < suction.y_goal <= domain_max[1]):
+        raise scene_error(
+            file,
+            d.suction_path,
+            "hemosuction:suction:yGoal",
+            f"y_goal {suction.y_goal:g} cm must lie above the tool's lowest height {tool_min[1]:g} cm "
+            f"and not above the domain's top {domain_max[1]:g} cm",
+        )
+
+    scene = Scene(
+        name=d.name,
+        tissue_vertices=vertices,
+        tissue_triangles=triangles,
+        emitter=d.emitter,
+        suction=suction,
+        domain_min=domain_min,
+        domain_max=domain_max,
+        tool_min=tool_min,
+        tool_max=tool_max,
+        obstacle_boxes=obstacle_boxes,
+        landmarks=d.landmarks,
+        source=d.source,
+        source_meters_per_unit=d.source_meters_per_unit,
+        source_up_axis=d.source_up_axis,
+    )
+
+    depth = -float(signed_distance(scene, d.emitter.position[None])[0])
+    if depth > INSIDE_TOLERANCE:
+        raise scene_error(
+            file,
+            d.emitter_path,
+            "xformOp (world translation)",
+            f"the bleed point {np.round(d.emitter.position, 4).tolist()} cm lies {depth:.3g} cm inside the "
+            f"tissue solid (at most {INSIDE_TOLERANCE} cm allowed)",
+        )
+    if scene.landmarks.fixed_emission is None:
+        point = np.array(d.emitter.position, dtype=float)
+        point[1] = tool_min[1]
+        scene.landmarks = Landmarks(
+            flow_ends=d.landmarks.flow_ends,
+            flow_middle=d.landmarks.flow_middle,
+            end_to_emit_paths=d.landmarks.end_to_emit_paths,
+            fixed_emission=np.clip(point, tool_min, tool_max),
+        )
+    return scene
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Reading a stage.
+# ----------------------------------------------------------------------------------------------------------
+
+
+class _StageReader:
+    """Reads attributes with type and value checks, converting stage units and up axis to cm, Y up."""
+
+    def __init__(self, stage, file: str):
+        from pxr import Usd, UsdGeom
+
+        self.stage = stage
+        self.file = file
+        self.time = Usd.TimeCode.EarliestTime()
+        self.cache = UsdGeom.XformCache(self.time)
+        meters = UsdGeom.GetStageMetersPerUnit(stage)
+        if not (math.isfinite(meters) and meters > 0):
+            raise scene_error(file, "/", "metersPerUnit", f"must be a finite number > 0, got {meters!r}")
+        up = str(UsdGeom.GetStageUpAxis(stage))
+        if up not in ("Y", "Z"):
+            raise scene_error(file, "/", "upAxis", f'must be "Y" or "Z", got {up!r}')
+        self.meters_per_unit = float(meters)
+        self.up_axis = up
+        self.scale = self.meters_per_unit / 0.01  # stage units -> cm
+        self.rotation = np.eye(3) if up == "Y" else ROTATION_Z_UP
+
+    # -- conversions --------------------------------------------------------------------------------------
+    def point(self, p) -> np.ndarray:
+        """A position in stage units and axes -> cm, Y up."""
+        return self.rotation @ np.asarray(p, dtype=np.float64) * self.scale + 0.0  # + 0.0: no −0
+
+    def world_matrix(self, prim) -> np.ndarray:
+        matrix = np.array(self.cache.GetLocalToWorldTransform(prim), dtype=np.float64)
+        if not np.isfinite(matrix).all():
+            raise scene_error(self.file, str(prim.GetPath()), "xformOpOrder", "the world transform is not finite")
+        return matrix
+
+    def world_translation(self, prim) -> np.ndarray:
+        return self.point(self.world_matrix(prim)[3, :3])
+
+    def world_points(self, prim, local: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Local points -> world cm Y up; also whether the transform mirrors (flips the winding)."""
+        matrix = self.world_matrix(prim)
+        world = local @ matrix[:3, :3] + matrix[3, :3]
+        return (world @ self.rotation.T) * self.scale + 0.0, bool(np.linalg.det(matrix[:3, :3]) < 0)
+
+    # -- typed attribute access ---------------------------------------------------------------------------
+    def raw(self, prim, name: str, kinds: tuple[str, ...], kind_name: str, *, required: bool):
+        attr = prim.GetAttribute(name)
+        path = str(prim.GetPath())
+        if not attr or not attr.HasAuthoredValue():
+            if required:
+                raise scene_error(self.file, path, name, f"missing (a {kind_name} is required)")
+            return None
+        type_name = attr.GetTypeName()
+        if type_name.isArray or type_name.type.typeName not in kinds:
+            raise scene_error(self.file, path, name, f"must be of type {kind_name}, got {type_name}")
+        value = attr.Get(self.time)
+        if value is None:
+            raise scene_error(self.file, path, name, "has no value")
+        return value
+
+    def number(self, prim, name, *, required=False, low=None, low_inclusive=True, scale=1.0) -> float | None:
+        value = self.raw(prim, name, _FLOAT, "float", required=required)
+        if value is None:
+            return None
+        value = float(value)
+        bound = "" if low is None else (f" ≥ {low:g}" if low_inclusive else f" > {low:g}")
+        ok = math.isfinite(value) and (low is None or (value >= low if low_inclusive else value > low))
+        if not ok:
+            raise scene_error(
+                self.file, str(prim.GetPath()), name, f"must be a finite number{bound}, got {value!r}"
+            )
+        return value * scale
+
+    def integer(self, prim, name, *, required=False, low=None) -> int | None:
+        value = self.raw(prim, name, _INT, "int", required=required)
+        if value is None:
+            return None
+        if low is not None and value < low:
+            raise scene_error(self.file, str(prim.GetPath()), name, f"must be an integer ≥ {low}, got {value}")
+        return int(value)
+
+    def vector(self, prim, name, size, *, required=False) -> np.ndarray | None:
+        kinds, kind_name = (_FLOAT2, "float2") if size == 2 else (_FLOAT3, "float3")
+        value = self.raw(prim, name, kinds, kind_name, required=required)
+        if value is None:
+            return None
+        value = np.array(list(value), dtype=np.float64)
+        if not np.isfinite(value).all():
+            raise scene_error(self.file, str(prim.GetPath()), name, f"must be finite, got {value.tolist()}")
+        return value
+
+    def box(self, prim, low_name, high_name) -> tuple[np.ndarray, np.ndarray]:
+        """An optional float3 min/max pair -> the box's internal corners [cm, Y up]; NaN where not given.
+
+        Either corner may be missing. A Z-up stage's rotation (x, y, z) -> (x, z, −y) makes the internal
+        minimum along z come from the stage's *maximum* along y, so components are picked per axis.
+        """
+        nan = np.full(3, np.nan)
+        low, high = self.vector(prim, low_name, 3), self.vector(prim, high_name, 3)
+        if low is not None and high is not None and not (low < high).all():
+            raise scene_error(
+                self.file, str(prim.GetPath()), low_name, f"must be below {high_name} in every axis: {low} vs {high}"
+            )
+        low = nan if low is None else low
+        high = nan if high is None else high
+        if self.up_axis == "Y":
+            return low * self.scale + 0.0, high * self.scale + 0.0
+        return (
+            np.array([low[0], low[2], -high[1]]) * self.scale + 0.0,
+            np.array([high[0], high[2], -low[1]]) * self.scale + 0.0,
+        )
+
+
+def _read_mesh(reader: _StageReader, prim, role: str) -> MeshPart:
+    from pxr import UsdGeom
+
+    path, file = str(prim.GetPath()), reader.file
+    if not prim.IsA(UsdGeom.Mesh):
+        raise scene_error(file, path, ROLE_ATTR, f'role "{role}" needs a UsdGeom.Mesh, got a {prim.GetTypeName() or "typeless prim"}')
+    mesh = UsdGeom.Mesh(prim)
+    points = mesh.GetPointsAttr().Get(reader.time)
+    counts = mesh.GetFaceVertexCountsAttr().Get(reader.time)
+    indices = mesh.GetFaceVertexIndicesAttr().Get(reader.time)
+    if points is None or len(points) == 0:
+        raise scene_error(file, path, "points", "missing or empty")
+    if counts is None or indices is None:
+        raise scene_error(file, path, "faceVertexCounts", "missing (with faceVertexIndices)")
+    local = np.array(points, dtype=np.float64).reshape(-1, 3)
+    counts = np.array(counts, dtype=np.int64)
+    indices = np.array(indices, dtype=np.int64)
+    if not np.isfinite(local).all():
+        raise scene_error(file, path, "points", "contains non-finite values")
+    if (counts < 3).any():
+        raise scene_error(file, path, "faceVertexCounts", f"a face has {int(counts.min())} vertices (at least 3)")
+    if counts.sum() != len(indices):
+        raise scene_error(
+            file, path, "faceVertexIndices", f"has {len(indices)} entries but faceVertexCounts sums to {counts.sum()}"
+        )
+    if len(indices) and (indices.min() < 0 or indices.max() >= len(local)):
+        raise scene_error(file, path, "faceVertexIndices", f"an index is outside the {len(local)} points")
+    world, mirrored = reader.world_points(prim, local)
+    left_handed = str(mesh.GetOrientationAttr().Get(reader.time)) == "leftHanded"
+    if mirrored != left_handed:  # reverse every polygon so that counter-clockwise faces outward
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        indices = np.concatenate([indices[s : s + c][::-1] for s, c in zip(starts, counts)])
+    return MeshPart(prim_path=path, role=role, vertices=world, face_counts=counts, face_indices=indices)
+
+
+def _read_emitter(reader: _StageReader, prim) -> EmitterSpec:
+    ns = "hemosuction:emitter:"
+    direction = reader.vector(prim, ns + "direction", 3, required=True)
+    direction = reader.rotation @ direction
+    norm = float(np.linalg.norm(direction))
+    if not norm > 1e-12:
+        raise scene_error(reader.file, str(prim.GetPath()), ns + "direction", "has zero length")
+    width = reader.number(prim, ns + "width", low=0.0, low_inclusive=False, scale=reader.scale)
+    return EmitterSpec(
+        position=reader.world_translation(prim),
+        direction=direction / norm,
+        rate=reader.number(prim, ns + "rate", required=True, low=0.0, low_inclusive=False),
+        speed=reader.number(prim, ns + "speed", required=True, low=0.0, scale=reader.scale),
+        max_particles=reader.integer(prim, ns + "maxParticles", required=True, low=1),
+        width=1.0 if width is None else width,
+    )
+
+
+def _read_suction(reader: _StageReader, prim) -> tuple[SuctionSpec, np.ndarray | None, np.ndarray | None]:
+    ns = "hemosuction:suction:"
+    defaults = SuctionSpec(start=np.zeros(3))
+    strength = reader.number(prim, ns + "strength", low=0.0, low_inclusive=False, scale=reader.scale**3)
+    sigma = reader.vector(prim, ns + "sigma", 2)
+    if sigma is not None and not (sigma > 0).all():
+        raise scene_error(reader.file, str(prim.GetPath()), ns + "sigma", f"both values must be > 0, got {sigma.tolist()}")
+    y_goal = reader.number(prim, ns + "yGoal", scale=reader.scale)
+    height = reader.number(prim, ns + "height", low=0.0, low_inclusive=False, scale=reader.scale)
+    tool_min, tool_max = reader.box(prim, "hemosuction:toolMin", "hemosuction:toolMax")
+    spec = SuctionSpec(
+        start=reader.world_translation(prim),
+        strength=defaults.strength if strength is None else strength,
+        sigma=defaults.sigma if sigma is None else sigma * reader.scale,
+        y_goal=defaults.y_goal if y_goal is None else y_goal,
+        height=defaults.height if height is None else height,
+    )
+    return spec, tool_min, tool_max
+
+
+def _read_paths(reader: _StageReader, prim) -> list[np.ndarray]:
+    from pxr import UsdGeom
+
+    path, file = str(prim.GetPath()), reader.file
+    if not prim.IsA(UsdGeom.BasisCurves):
+        raise scene_error(file, path, ROLE_ATTR, 'role "endToEmitPath" needs a UsdGeom.BasisCurves')
+    curves = UsdGeom.BasisCurves(prim)
+    kind = str(curves.GetTypeAttr().Get(reader.time))
+    if kind != "linear":
+        raise scene_error(file, path, "type", f'must be "linear", got "{kind}"')
+    points = curves.GetPointsAttr().Get(reader.time)
+    counts = curves.GetCurveVertexCountsAttr().Get(reader.time)
+    if points is None or counts is None or len(counts) == 0:
+        raise scene_error(file, path, "curveVertexCounts", "missing or empty (with points)")
+    local = np.array(points, dtype=np.float64).reshape(-1, 3)
+    counts = np.array(counts, dtype=np.int64)
+    if (counts < 2).any() or counts.sum() != len(local) or not np.isfinite(local).all():
+        raise scene_error(file, path, "curveVertexCounts", "every curve needs ≥ 2 finite points, summing to len(points)")
+    world, _ = reader.world_points(prim, local)
+    return np.split(world, np.cumsum(counts)[:-1])
+
+
+def _read_point(reader: _StageReader, prim, role: str) -> np.ndarray:
+    from pxr import UsdGeom
+
+    if not prim.IsA(UsdGeom.Xformable):
+        raise scene_error(reader.file, str(prim.GetPath()), ROLE_ATTR, f'role "{role}" needs an Xform')
+    return reader.world_translation(prim)
+
+
+def _open_stage(path: Path):
+    from pxr import Tf, Usd
+
+    file = str(path)
+    if path.is_dir():
+        raise SceneError(f"{file}: is a folder, not a USD file")
+    if not path.is_file():
+        raise SceneError(f"{file}: no such file")
+    if not os.access(path, os.R_OK):
+        raise SceneError(f"{file}: cannot be read (permission denied)")
+    try:
+        stage = Usd.Stage.Open(file, Usd.Stage.LoadAll)
+    except Tf.ErrorException as exc:
+        # pxr's text is "Error in 'Function' at line N in file F : 'what went wrong'", one per error.
+        reasons = re.findall(r" : '(.*?)'\s*(?=Error in|$)", str(exc), flags=re.S)
+        detail = "; ".join(" ".join(r.split()) for r in reasons) or " ".join(str(exc).split())[-300:]
+        raise SceneError(f"{file}: not a readable USD stage: {detail}") from None
+    if stage is None:
+        raise SceneError(f"{file}: not a readable USD stage")
+    return stage
+
+
+def read_description(stage, file: str, name: str) -> SceneDescription:
+    """Read a schema-v1 stage into a description in cm, Y up (no union, no defaults yet)."""
+    from pxr import Usd, UsdGeom
+
+    version = stage.GetRootLayer().customLayerData.get(SCHEMA_KEY)
+    where = (file, "/", f'customLayerData["{SCHEMA_KEY}"]')
+    if version is None:
+        raise scene_error(*where, f"missing from the root layer (this loader reads schema version {SCHEMA_VERSION})")
+    if isinstance(version, bool) or not isinstance(version, int) or version != SCHEMA_VERSION:
+        raise scene_error(*where, f"is {version!r}; this loader reads schema version {SCHEMA_VERSION} (an int)")
+    reader = _StageReader(stage, file)
+
+    meshes: list[MeshPart] = []
+    emitters, suctions, middles, fixed = [], [], [], []
+    landmarks = Landmarks()
+    for prim in Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)):
+        attr = prim.GetAttribute(ROLE_ATTR)
+        if not attr or not attr.HasAuthoredValue():
+            continue
+        role = reader.raw(prim, ROLE_ATTR, ("string",), "string", required=True)
+        if role not in ROLES:
+            raise scene_error(file, str(prim.GetPath()), ROLE_ATTR, f"unknown role {role!r} (known: {', '.join(ROLES)})")
+        if role in ("tissue", "obstacle"):
+            meshes.append(_read_mesh(reader, prim, role))
+        elif role == "endToEmitPath":
+            landmarks.end_to_emit_paths.extend(_read_paths(reader, prim))
+        else:
+            if not prim.IsA(UsdGeom.Xformable):
+                raise scene_error(file, str(prim.GetPath()), ROLE_ATTR, f'role "{role}" needs an Xform')
+            {"emitter": emitters, "suction": suctions, "flowMiddle": middles, "fixedEmission": fixed}.get(
+                role, []
+            ).append(prim)
+            if role == "flowEnd":
+                landmarks.flow_ends.append(_read_point(reader, prim, role))
+
+    for role, prims, most in (("emitter", emitters, 1), ("suction", suctions, 1), ("flowMiddle", middles, 1), ("fixedEmission", fixed, 1)):
+        if len(prims) > most:
+            raise scene_error(
+                file,
+                str(prims[1].GetPath()),
+                ROLE_ATTR,
+                f'a second prim with role "{role}" (the first is <{prims[0].GetPath()}>); a scene has at most one',
+            )
+    if not meshes or all(m.role != "tissue" for m in meshes):
+        raise scene_error(file, "/", ROLE_ATTR, 'no Mesh prim has role "tissue" (a scene needs at least one)')
+    if not emitters:
+        raise scene_error(file, "/", ROLE_ATTR, 'no Xform has role "emitter" (a scene needs exactly one)')
+    if not suctions:
+        raise scene_error(file, "/", ROLE_ATTR, 'no Xform has role "suction" (a scene needs exactly one)')
+    if middles:
+        landmarks.flow_middle = _read_point(reader, middles[0], "flowMiddle")
+    if fixed:
+        landmarks.fixed_emission = _read_point(reader, fixed[0], "fixedEmission")
+
+    emitter = _read_emitter(reader, emitters[0])
+    suction, tool_min, tool_max = _read_suction(reader, suctions[0])
+    default_prim = stage.GetDefaultPrim()
+    domain_min = domain_max = None
+    if default_prim:
+        domain_min, domain_max = reader.box(default_prim, "hemosuction:domainMin", "hemosuction:domainMax")
+    return SceneDescription(
+        name=name,
+        meshes=meshes,
+        emitter=emitter,
+        suction=suction,
+        landmarks=landmarks,
+        domain_min=domain_min,
+        domain_max=domain_max,
+        tool_min=tool_min,
+        tool_max=tool_max,
+        source=file,
+        source_meters_per_unit=reader.meters_per_unit,
+        source_up_axis=reader.up_axis,
+        emitter_path=str(emitters[0].GetPath()),
+        suction_path=str(suctions[0].GetPath()),
+        default_prim_path=str(default_prim.GetPath()) if default_prim else "/",
+    )
+
+
+def load(path: str | os.PathLike, *, name: str | None = None) -> Scene:
+    """Read a schema-v1 USD stage into a Scene in cm, Y up; raises SceneError naming file, prim, attribute.
+
+    ``name`` defaults to the file's stem.
+    """
+    path = Path(path)
+    stage = _open_stage(path)
+    description = read_description(stage, str(path), name or path.stem)
+    return build_scene(description)
