@@ -7,8 +7,9 @@ edge gets a concave quarter-circle fillet of radius 0.5 (``segments_per_quarter`
 the vertical wall–wall corners stay sharp above the fillet, and the bottom corners blend the two fillets.
 The walls are therefore 0.5 thick and rise to y = 3. An obstacle block x ∈ [0.5, 6.5], z ∈ [2.9, 5.3],
 y ∈ [1, 3] (a separate "obstacle" mesh, six quads, sunk into wall and floor: see ``cavity_obstacle``)
-stands against the x = 0.5 wall, so the blood runs in a U-shaped channel. Booleans and hulls are manifold3d's (float64); points are rounded to float32 (as a
-stage stores them) so that a scene built here equals the same scene loaded back.
+stands against the x = 0.5 wall, so the blood runs in a U-shaped channel. Booleans and hulls are
+manifold3d's (float64); points are rounded to float32 (as a stage stores them) so that a scene built here
+equals the same scene loaded back.
 
 Built-ins (``BUILTIN_NAMES``): ``case1`` (bleed at (0.7, 1, 1), jet +x), ``case2`` (bleed at (9.3, 1, 4),
 jet −x) and ``cavity`` (the heatmap's cavity: case 1's bleed as a placeholder, replaced per run by
@@ -218,6 +219,11 @@ def _prim_name(path: str) -> str:
     return path.rstrip("/").rsplit("/", 1)[-1]
 
 
+def _full_box(low, high) -> bool:
+    """Both corners given and finite (a box with defaulted components is left to the loader's defaults)."""
+    return low is not None and high is not None and bool(np.isfinite(low).all() and np.isfinite(high).all())
+
+
 def build_stage(description: SceneDescription, *, meters_per_unit: float = 0.01, up_axis: str = "Y"):
     """An in-memory ``Usd.Stage`` (schema v1) that states a description in the given units and up axis.
 
@@ -266,13 +272,10 @@ def build_stage(description: SceneDescription, *, meters_per_unit: float = 0.01,
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y if up_axis == "Y" else UsdGeom.Tokens.z)
     root = UsdGeom.Xform.Define(stage, "/Cavity").GetPrim()
     stage.SetDefaultPrim(root)
-    for low, high, low_name, high_name, prim in (
-        (d.domain_min, d.domain_max, "hemosuction:domainMin", "hemosuction:domainMax", root),
-    ):
-        if low is not None and high is not None and np.isfinite(low).all() and np.isfinite(high).all():
-            a, b = box_to_stage(low, high)
-            custom(prim, low_name, Sdf.ValueTypeNames.Float3, vec3f(a))
-            custom(prim, high_name, Sdf.ValueTypeNames.Float3, vec3f(b))
+    if _full_box(d.domain_min, d.domain_max):
+        a, b = box_to_stage(d.domain_min, d.domain_max)
+        custom(root, "hemosuction:domainMin", Sdf.ValueTypeNames.Float3, vec3f(a))
+        custom(root, "hemosuction:domainMax", Sdf.ValueTypeNames.Float3, vec3f(b))
 
     for part in d.meshes:
         mesh = UsdGeom.Mesh.Define(stage, f"/Cavity/{_prim_name(part.prim_path)}")
@@ -298,7 +301,7 @@ def build_stage(description: SceneDescription, *, meters_per_unit: float = 0.01,
     custom(prim, ns + "sigma", Sdf.ValueTypeNames.Float2, Gf.Vec2f(*(float(v * per_cm) for v in s.sigma)))
     custom(prim, ns + "yGoal", Sdf.ValueTypeNames.Float, float(s.y_goal * per_cm))
     custom(prim, ns + "height", Sdf.ValueTypeNames.Float, float(s.height * per_cm))
-    if d.tool_min is not None and d.tool_max is not None:
+    if _full_box(d.tool_min, d.tool_max):
         a, b = box_to_stage(d.tool_min, d.tool_max)
         custom(prim, "hemosuction:toolMin", Sdf.ValueTypeNames.Float3, vec3f(a))
         custom(prim, "hemosuction:toolMax", Sdf.ValueTypeNames.Float3, vec3f(b))

@@ -34,9 +34,11 @@ The schema (DESIGN §6), as this loader reads it. Lengths are in stage units unl
   ``type = "linear"``, every curve of it one polyline of ≥ 2 points, from a flow end to the emitter.
 * Domain: optional float3 ``hemosuction:domainMin`` / ``hemosuction:domainMax`` on the default prim.
   Default: the solid's bounds in x and z, and in y from the solid's lowest point to y_goal + 1 cm.
-* Tool box: ``hemosuction:toolMin`` / ``toolMax`` on the suction prim, each defaulting independently to
-  the domain's x and z bounds, y from the lowest top of the tissue (the lowest vertex of an upward-facing
-  triangle, normal·ŷ > 0.5, inside the domain's x–z: the floor's top) up to y_goal.
+* Tool box: ``hemosuction:toolMin`` / ``toolMax`` on the suction prim; either may be missing, and each
+  missing corner takes the domain's x and z bounds and, in y, the lowest top of the tissue (the lowest
+  vertex of an upward-facing triangle, normal·ŷ > 0.5, inside the domain's x–z: the floor's top) for the
+  minimum and y_goal for the maximum. The nozzle start is not checked against it (the controller projects).
+  Domain corners may likewise be given one at a time.
 
 Anything else is rejected with a :class:`SceneError` whose message reads
 ``FILE: <PRIM PATH> ATTRIBUTE: what is wrong``.
@@ -197,9 +199,8 @@ def closed_solid(part: MeshPart, file: str) -> tuple[np.ndarray, np.ndarray]:
     # Points at exactly the same place are one point (DCC tools split them at UV seams).
     unique, inverse = np.unique(vertices, axis=0, return_inverse=True)
     triangles = inverse.reshape(-1)[triangles]
-    triangles = triangles[
-        (triangles[:, 0] != triangles[:, 1]) & (triangles[:, 1] != triangles[:, 2]) & (triangles[:, 2] != triangles[:, 0])
-    ]
+    a, b, c = triangles.T
+    triangles = triangles[(a != b) & (b != c) & (c != a)]  # drop triangles collapsed by the merge
     if len(triangles) < 4:
         raise scene_error(*where, "faceVertexIndices", "the mesh encloses no volume (fewer than 4 triangles)")
     used, compact = np.unique(triangles, return_inverse=True)
@@ -306,7 +307,7 @@ def signed_distance(scene: Scene, points) -> np.ndarray:
 
 
 def _lowest_top(vertices: np.ndarray, triangles: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float | None:
-    """Lowest vertex height of an upward-facing triangle (normal·ŷ > 0.5) whose centroid is inside lo–hi in x–z."""
+    """Lowest vertex height of an upward-facing triangle (normal·ŷ > 0.5) with its centroid in lo–hi in x–z."""
     tri = vertices[triangles]
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     normal /= np.maximum(np.linalg.norm(normal, axis=1), 1e-300)[:, None]
@@ -355,7 +356,9 @@ def build_scene(description: SceneDescription) -> Scene:
     tool_min = _given_or(d.tool_min, np.array([domain_min[0], domain_min[1] if top is None else top, domain_min[2]]))
     tool_max = _given_or(d.tool_max, np.array([domain_max[0], suction.y_goal, domain_max[2]]))
     if not (tool_min <= tool_max).all():
-        raise scene_error(file, d.suction_path, "hemosuction:toolMin", f"tool box is empty: min {tool_min} max {tool_max} cm")
+        raise scene_error(
+            file, d.suction_path, "hemosuction:toolMin", f"tool box is empty: min {tool_min} max {tool_max} cm"
+        )
     if not (tool_min[1] < suction.y_goal <= domain_max[1]):
         raise scene_error(
             file,
@@ -523,7 +526,8 @@ def _read_mesh(reader: _StageReader, prim, role: str) -> MeshPart:
 
     path, file = str(prim.GetPath()), reader.file
     if not prim.IsA(UsdGeom.Mesh):
-        raise scene_error(file, path, ROLE_ATTR, f'role "{role}" needs a UsdGeom.Mesh, got a {prim.GetTypeName() or "typeless prim"}')
+        kind = prim.GetTypeName() or "typeless prim"
+        raise scene_error(file, path, ROLE_ATTR, f'role "{role}" needs a UsdGeom.Mesh, got a {kind}')
     mesh = UsdGeom.Mesh(prim)
     points = mesh.GetPointsAttr().Get(reader.time)
     counts = mesh.GetFaceVertexCountsAttr().Get(reader.time)
@@ -577,7 +581,9 @@ def _read_suction(reader: _StageReader, prim) -> tuple[SuctionSpec, np.ndarray |
     strength = reader.number(prim, ns + "strength", low=0.0, low_inclusive=False, scale=reader.scale**3)
     sigma = reader.vector(prim, ns + "sigma", 2)
     if sigma is not None and not (sigma > 0).all():
-        raise scene_error(reader.file, str(prim.GetPath()), ns + "sigma", f"both values must be > 0, got {sigma.tolist()}")
+        raise scene_error(
+            reader.file, str(prim.GetPath()), ns + "sigma", f"both values must be > 0, got {sigma.tolist()}"
+        )
     y_goal = reader.number(prim, ns + "yGoal", scale=reader.scale)
     height = reader.number(prim, ns + "height", low=0.0, low_inclusive=False, scale=reader.scale)
     tool_min, tool_max = reader.box(prim, "hemosuction:toolMin", "hemosuction:toolMax")
@@ -608,17 +614,11 @@ def _read_paths(reader: _StageReader, prim) -> list[np.ndarray]:
     local = np.array(points, dtype=np.float64).reshape(-1, 3)
     counts = np.array(counts, dtype=np.int64)
     if (counts < 2).any() or counts.sum() != len(local) or not np.isfinite(local).all():
-        raise scene_error(file, path, "curveVertexCounts", "every curve needs ≥ 2 finite points, summing to len(points)")
+        raise scene_error(
+            file, path, "curveVertexCounts", "every curve needs ≥ 2 finite points, the counts summing to len(points)"
+        )
     world, _ = reader.world_points(prim, local)
     return np.split(world, np.cumsum(counts)[:-1])
-
-
-def _read_point(reader: _StageReader, prim, role: str) -> np.ndarray:
-    from pxr import UsdGeom
-
-    if not prim.IsA(UsdGeom.Xformable):
-        raise scene_error(reader.file, str(prim.GetPath()), ROLE_ATTR, f'role "{role}" needs an Xform')
-    return reader.world_translation(prim)
 
 
 def _open_stage(path: Path):
@@ -656,46 +656,47 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
     reader = _StageReader(stage, file)
 
     meshes: list[MeshPart] = []
-    emitters, suctions, middles, fixed = [], [], [], []
-    landmarks = Landmarks()
+    paths: list[np.ndarray] = []
+    points: dict[str, list] = {role: [] for role in ("emitter", "suction", "flowEnd", "flowMiddle", "fixedEmission")}
     for prim in Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)):
         attr = prim.GetAttribute(ROLE_ATTR)
         if not attr or not attr.HasAuthoredValue():
             continue
         role = reader.raw(prim, ROLE_ATTR, ("string",), "string", required=True)
         if role not in ROLES:
-            raise scene_error(file, str(prim.GetPath()), ROLE_ATTR, f"unknown role {role!r} (known: {', '.join(ROLES)})")
+            known = ", ".join(ROLES)
+            raise scene_error(file, str(prim.GetPath()), ROLE_ATTR, f"unknown role {role!r} (known: {known})")
         if role in ("tissue", "obstacle"):
             meshes.append(_read_mesh(reader, prim, role))
         elif role == "endToEmitPath":
-            landmarks.end_to_emit_paths.extend(_read_paths(reader, prim))
+            paths.extend(_read_paths(reader, prim))
         else:
             if not prim.IsA(UsdGeom.Xformable):
                 raise scene_error(file, str(prim.GetPath()), ROLE_ATTR, f'role "{role}" needs an Xform')
-            {"emitter": emitters, "suction": suctions, "flowMiddle": middles, "fixedEmission": fixed}.get(
-                role, []
-            ).append(prim)
-            if role == "flowEnd":
-                landmarks.flow_ends.append(_read_point(reader, prim, role))
+            points[role].append(prim)
 
-    for role, prims, most in (("emitter", emitters, 1), ("suction", suctions, 1), ("flowMiddle", middles, 1), ("fixedEmission", fixed, 1)):
-        if len(prims) > most:
+    for role in ("emitter", "suction", "flowMiddle", "fixedEmission"):
+        prims = points[role]
+        if len(prims) > 1:
             raise scene_error(
                 file,
                 str(prims[1].GetPath()),
                 ROLE_ATTR,
                 f'a second prim with role "{role}" (the first is <{prims[0].GetPath()}>); a scene has at most one',
             )
-    if not meshes or all(m.role != "tissue" for m in meshes):
+    if all(m.role != "tissue" for m in meshes):
         raise scene_error(file, "/", ROLE_ATTR, 'no Mesh prim has role "tissue" (a scene needs at least one)')
+    emitters, suctions = points["emitter"], points["suction"]
     if not emitters:
         raise scene_error(file, "/", ROLE_ATTR, 'no Xform has role "emitter" (a scene needs exactly one)')
     if not suctions:
         raise scene_error(file, "/", ROLE_ATTR, 'no Xform has role "suction" (a scene needs exactly one)')
-    if middles:
-        landmarks.flow_middle = _read_point(reader, middles[0], "flowMiddle")
-    if fixed:
-        landmarks.fixed_emission = _read_point(reader, fixed[0], "fixedEmission")
+    landmarks = Landmarks(
+        flow_ends=[reader.world_translation(prim) for prim in points["flowEnd"]],
+        flow_middle=reader.world_translation(points["flowMiddle"][0]) if points["flowMiddle"] else None,
+        end_to_emit_paths=paths,
+        fixed_emission=reader.world_translation(points["fixedEmission"][0]) if points["fixedEmission"] else None,
+    )
 
     emitter = _read_emitter(reader, emitters[0])
     suction, tool_min, tool_max = _read_suction(reader, suctions[0])
@@ -727,7 +728,13 @@ def load(path: str | os.PathLike, *, name: str | None = None) -> Scene:
 
     ``name`` defaults to the file's stem.
     """
+    from pxr import Tf
+
     path = Path(path)
     stage = _open_stage(path)
-    description = read_description(stage, str(path), name or path.stem)
+    try:
+        description = read_description(stage, str(path), name or path.stem)
+    except Tf.ErrorException as exc:  # anything pxr itself trips over, still without its traceback
+        detail = " ".join(str(exc).split())[-300:]
+        raise SceneError(f"{path}: USD could not read the stage: {detail}") from None
     return build_scene(description)

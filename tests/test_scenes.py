@@ -130,7 +130,9 @@ def test_shipped_builtins_match_their_authoring(name):
     assert scenes.resolve(name).name == name
 
 
-@pytest.mark.parametrize(("meters_per_unit", "up_axis"), [(1.0, "Y"), (0.001, "Y"), (0.01, "Z"), (1.0, "Z"), (0.001, "Z")])
+@pytest.mark.parametrize(
+    ("meters_per_unit", "up_axis"), [(1.0, "Y"), (0.001, "Y"), (0.01, "Z"), (1.0, "Z"), (0.001, "Z")]
+)
 def test_units_and_up_axis_convert_to_cm_y_up(meters_per_unit, up_axis, tmp_path, case1_scene):
     """The same scene written in m / mm / cm and Y-up / Z-up loads to the same cm, Y-up scene."""
     path = tmp_path / "converted.usda"
@@ -248,9 +250,8 @@ def test_builtin_solid_is_watertight_outward_and_separates_fluid_from_tissue():
     tissue = [[5, 0.5, 4], [0.25, 2, 1.5], [9.75, 2, 4], [5, 2, 0.25], [5, 2, 7.95], [3, 2, 4], [0.55, 1.05, 1.5]]
     assert (scenes.signed_distance(scene, fluid) > 0).all()
     assert (scenes.signed_distance(scene, tissue) < 0).all()
-    assert scene.obstacle_boxes[0][0] == pytest.approx([0.25, 0.5, 2.9]) and scene.obstacle_boxes[0][1] == pytest.approx(
-        [6.5, 3, 5.3]
-    )
+    ((low, high),) = scene.obstacle_boxes  # the block sinks into wall and floor (see author.cavity_obstacle)
+    assert low == pytest.approx([0.25, 0.5, 2.9]) and high == pytest.approx([6.5, 3, 5.3])
 
 
 def test_builtin_bleeds_and_landmarks_are_where_design_puts_them():
@@ -298,7 +299,7 @@ def test_wall_emitters_are_92_inside_the_fluid_and_face_away_from_their_walls():
 # Rejections: each names the file, the prim and the attribute
 # ----------------------------------------------------------------------------------------------------------
 
-E, S = "/Cavity/Emitter", "/Cavity/Suction"
+E, S, PATH1 = "/Cavity/Emitter", "/Cavity/Suction", "/Cavity/Landmarks/EndToEmitPath1"
 F, I, F2, F3, STR = (
     Sdf.ValueTypeNames.Float,
     Sdf.ValueTypeNames.Int,
@@ -333,43 +334,58 @@ def _move_emitter(stage):
 
 
 def _cubic_path(stage):
-    UsdGeom.BasisCurves(stage.GetPrimAtPath("/Cavity/Landmarks/EndToEmitPath1")).GetTypeAttr().Set("cubic")
+    UsdGeom.BasisCurves(stage.GetPrimAtPath(PATH1)).GetTypeAttr().Set("cubic")
 
 
+EM, SU = "hemosuction:emitter:", "hemosuction:suction:"
+
+
+def _schema(value):
+    """An edit that sets the root layer's customLayerData (None: empty)."""
+    data = {} if value is None else {"hemosuction:schemaVersion": value}
+    return lambda stage: setattr(stage.GetRootLayer(), "customLayerData", data)
+
+
+def _remove(path, name):
+    """An edit that removes an attribute."""
+    return lambda stage: stage.GetPrimAtPath(path).RemoveProperty(name)
+
+
+# case: (edit, prim the message must name, attribute it must name)
 REJECTIONS = {
-    "schema missing": (lambda s: setattr(s.GetRootLayer(), "customLayerData", {}), "/", "hemosuction:schemaVersion"),
-    "schema 2": (lambda s: setattr(s.GetRootLayer(), "customLayerData", {"hemosuction:schemaVersion": 2}), "/", "schemaVersion"),
-    "schema string": (lambda s: setattr(s.GetRootLayer(), "customLayerData", {"hemosuction:schemaVersion": "1"}), "/", "schemaVersion"),
+    "schema missing": (_schema(None), "/", "hemosuction:schemaVersion"),
+    "schema 2": (_schema(2), "/", "hemosuction:schemaVersion"),
+    "schema string": (_schema("1"), "/", "hemosuction:schemaVersion"),
     "no tissue": (_set("/Cavity/Tissue", "hemosuction:role", STR, "obstacle"), "/", "hemosuction:role"),
     "tissue not watertight": (_remove_face, "/Cavity/Tissue", "faceVertexIndices"),
     "tissue misoriented": (_flip_face, "/Cavity/Tissue", "faceVertexIndices"),
-    "no emitter": (lambda s: s.RemovePrim(E), "/", "hemosuction:role"),
+    "no emitter": (lambda stage: stage.RemovePrim(E), "/", "hemosuction:role"),
     "two emitters": (_second_emitter, E + "2", "hemosuction:role"),
     "emitter inside tissue": (_move_emitter, E, "translation"),
-    "rate zero": (_set(E, "hemosuction:emitter:rate", F, 0.0), E, "hemosuction:emitter:rate"),
-    "rate negative": (_set(E, "hemosuction:emitter:rate", F, -1.0), E, "hemosuction:emitter:rate"),
-    "rate nan": (_set(E, "hemosuction:emitter:rate", F, NAN), E, "hemosuction:emitter:rate"),
-    "rate inf": (_set(E, "hemosuction:emitter:rate", F, INF), E, "hemosuction:emitter:rate"),
-    "rate missing": (lambda s: s.GetPrimAtPath(E).RemoveProperty("hemosuction:emitter:rate"), E, "hemosuction:emitter:rate"),
-    "speed negative": (_set(E, "hemosuction:emitter:speed", F, -5.0), E, "hemosuction:emitter:speed"),
-    "speed nan": (_set(E, "hemosuction:emitter:speed", F, NAN), E, "hemosuction:emitter:speed"),
-    "maxParticles zero": (_set(E, "hemosuction:emitter:maxParticles", I, 0), E, "hemosuction:emitter:maxParticles"),
-    "width zero": (_set(E, "hemosuction:emitter:width", F, 0.0), E, "hemosuction:emitter:width"),
-    "direction zero": (_set(E, "hemosuction:emitter:direction", F3, Gf.Vec3f(0, 0, 0)), E, "hemosuction:emitter:direction"),
-    "direction nan": (_set(E, "hemosuction:emitter:direction", F3, Gf.Vec3f(NAN, 0, 0)), E, "hemosuction:emitter:direction"),
-    "strength zero": (_set(S, "hemosuction:suction:strength", F, 0.0), S, "hemosuction:suction:strength"),
-    "strength nan": (_set(S, "hemosuction:suction:strength", F, NAN), S, "hemosuction:suction:strength"),
-    "sigma zero": (_set(S, "hemosuction:suction:sigma", F2, Gf.Vec2f(0.0, 0.7)), S, "hemosuction:suction:sigma"),
-    "sigma nan": (_set(S, "hemosuction:suction:sigma", F2, Gf.Vec2f(NAN, 0.7)), S, "hemosuction:suction:sigma"),
-    "yGoal above domain": (_set(S, "hemosuction:suction:yGoal", F, 20.0), S, "hemosuction:suction:yGoal"),
-    "rate of type string": (_set(E, "hemosuction:emitter:rate", STR, "1"), E, "hemosuction:emitter:rate"),
-    "maxParticles of type float": (_set(E, "hemosuction:emitter:maxParticles", F, 500.0), E, "hemosuction:emitter:maxParticles"),
-    "direction of type float": (_set(E, "hemosuction:emitter:direction", F, 1.0), E, "hemosuction:emitter:direction"),
-    "sigma of type float": (_set(S, "hemosuction:suction:sigma", F, 0.7), S, "hemosuction:suction:sigma"),
+    "rate zero": (_set(E, EM + "rate", F, 0.0), E, EM + "rate"),
+    "rate negative": (_set(E, EM + "rate", F, -1.0), E, EM + "rate"),
+    "rate nan": (_set(E, EM + "rate", F, NAN), E, EM + "rate"),
+    "rate inf": (_set(E, EM + "rate", F, INF), E, EM + "rate"),
+    "rate missing": (_remove(E, EM + "rate"), E, EM + "rate"),
+    "speed negative": (_set(E, EM + "speed", F, -5.0), E, EM + "speed"),
+    "speed nan": (_set(E, EM + "speed", F, NAN), E, EM + "speed"),
+    "maxParticles zero": (_set(E, EM + "maxParticles", I, 0), E, EM + "maxParticles"),
+    "width zero": (_set(E, EM + "width", F, 0.0), E, EM + "width"),
+    "direction zero": (_set(E, EM + "direction", F3, Gf.Vec3f(0, 0, 0)), E, EM + "direction"),
+    "direction nan": (_set(E, EM + "direction", F3, Gf.Vec3f(NAN, 0, 0)), E, EM + "direction"),
+    "strength zero": (_set(S, SU + "strength", F, 0.0), S, SU + "strength"),
+    "strength nan": (_set(S, SU + "strength", F, NAN), S, SU + "strength"),
+    "sigma zero": (_set(S, SU + "sigma", F2, Gf.Vec2f(0.0, 0.7)), S, SU + "sigma"),
+    "sigma nan": (_set(S, SU + "sigma", F2, Gf.Vec2f(NAN, 0.7)), S, SU + "sigma"),
+    "yGoal above domain": (_set(S, SU + "yGoal", F, 20.0), S, SU + "yGoal"),
+    "rate of type string": (_set(E, EM + "rate", STR, "1"), E, EM + "rate"),
+    "maxParticles of type float": (_set(E, EM + "maxParticles", F, 500.0), E, EM + "maxParticles"),
+    "direction of type float": (_set(E, EM + "direction", F, 1.0), E, EM + "direction"),
+    "sigma of type float": (_set(S, SU + "sigma", F, 0.7), S, SU + "sigma"),
     "role of type token": (_set(E, "hemosuction:role", Sdf.ValueTypeNames.Token, "emitter"), E, "hemosuction:role"),
     "unknown role": (_set(E, "hemosuction:role", STR, "bleed"), E, "hemosuction:role"),
     "tissue role on an Xform": (_set(S, "hemosuction:role", STR, "tissue"), S, "hemosuction:role"),
-    "cubic path": (_cubic_path, "/Cavity/Landmarks/EndToEmitPath1", "type"),
+    "cubic path": (_cubic_path, PATH1, "type"),
 }
 
 
