@@ -45,14 +45,18 @@ def closest_point_triangle(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3) -> wp
     return a + ab * (vb * denom) + ac * (vc * denom)
 
 
-# One particle out of the solid and into the box: a point inside the solid, or closer than the radius to its
-# surface, moves along the outward direction to the surface plus the radius; then it is clamped into
-# [domain_lo + r, domain_hi − r]. Points farther than ``query_distance`` from the surface are taken as outside.
+# One particle out of the solid and into the box. A particle inside the solid, or closer than the radius to its
+# surface, moves along the outward normal to the surface plus the radius; then it is clamped into
+# [domain_lo + r, domain_hi − r]. The face is the one the particle crossed on its way from ``x_prev`` (a position
+# known to be outside, e.g. the start of the step), found by a ray query, so that a fast particle cannot tunnel
+# through a thin wall; else the closest face (two rounds, for concave corners). Points farther than
+# ``query_distance`` from the surface count as outside.
 @wp.func(module=MODULE)
 def project_particle(
     mesh: wp.uint64,
     mesh_points: wp.array(dtype=wp.vec3),
     mesh_indices: wp.array(dtype=int),
+    x_prev: wp.vec3,
     x: wp.vec3,
     radius: float,
     query_distance: float,
@@ -60,6 +64,19 @@ def project_particle(
     domain_hi: wp.vec3,
 ) -> wp.vec3:
     y = x
+    path = y - x_prev
+    path_len = wp.length(path)
+    crossed = int(0)
+    if path_len > 1.0e-7:
+        ray = wp.mesh_query_ray(mesh, x_prev, path / path_len, path_len)
+        if ray.result:
+            if wp.dot(ray.normal, path) < 0.0:  # entered the solid through this face on the way
+                a = mesh_points[mesh_indices[ray.face * 3 + 0]]
+                b = mesh_points[mesh_indices[ray.face * 3 + 1]]
+                c = mesh_points[mesh_indices[ray.face * 3 + 2]]
+                n = wp.normalize(wp.cross(b - a, c - a))
+                y = y - n * (wp.dot(y - a, n) - radius)
+                crossed = 1
     # Two rounds, so that a particle in a concave corner leaves both faces.
     for _round in range(2):
         q = wp.mesh_query_point_sign_normal(mesh, y, query_distance)
@@ -70,7 +87,7 @@ def project_particle(
             cp = closest_point_triangle(y, a, b, c)
             d = y - cp
             dist = wp.length(d)
-            if q.sign < 0.0 or dist < radius:
+            if q.sign < 0.0 or dist < radius - 1.0e-6:
                 n = wp.normalize(wp.cross(b - a, c - a))
                 if dist > 1.0e-6:
                     n = d * (q.sign / dist)
@@ -84,7 +101,8 @@ def project_particle(
     )
 
 
-# computeBoundaryCollision for every active particle, into a fresh array.
+# computeBoundaryCollision for every active particle, into a fresh array; ``particle_x_prev_in`` is where each
+# particle started the step (outside the solid).
 @wp.kernel(module=MODULE)
 def apply_boundaries(
     # Model:
@@ -96,6 +114,7 @@ def apply_boundaries(
     domain_lo: wp.vec3,
     domain_hi: wp.vec3,
     # State in:
+    particle_x_prev_in: wp.array(dtype=wp.vec3),
     particle_x_in: wp.array(dtype=wp.vec3),
     particle_status_in: wp.array(dtype=int),
     # Out:
@@ -105,6 +124,7 @@ def apply_boundaries(
     x = particle_x_in[i]
     if particle_status_in[i] == STATUS_ACTIVE:
         x = project_particle(
-            mesh, mesh_points, mesh_indices, x, particle_radius, query_distance, domain_lo, domain_hi
+            mesh, mesh_points, mesh_indices, particle_x_prev_in[i], x, particle_radius, query_distance,
+            domain_lo, domain_hi,
         )
     particle_x_out[i] = x

@@ -120,7 +120,7 @@ class SolverPBF:
             False,
         )
 
-    def _boundaries(self, x_in: wp.array, status: wp.array, x_out: wp.array) -> None:
+    def _boundaries(self, x_prev: wp.array, x_in: wp.array, status: wp.array, x_out: wp.array) -> None:
         m = self.model
         p = m.params
         self._launch(
@@ -133,6 +133,7 @@ class SolverPBF:
                 p.boundary_query_distance,
                 wp.vec3(*m.domain_min),
                 wp.vec3(*m.domain_max),
+                x_prev,
                 x_in,
                 status,
             ],
@@ -205,7 +206,7 @@ class SolverPBF:
             [wp.vec3(*p.gravity), dt, ws.particle_x_emit, ws.particle_v_emit, status],
             [ws.particle_x_pred],
         )
-        self._boundaries(ws.particle_x_pred, status, ws.particle_x_bound)
+        self._boundaries(ws.particle_x_emit, ws.particle_x_pred, status, ws.particle_x_bound)
         # Alg. 1 line 3: neighbours of the predicted positions, fixed for the whole step.
         self.find_neighbors(ws.particle_x_bound, status, ws)
 
@@ -235,14 +236,14 @@ class SolverPBF:
                 if control.suction:
                     self._suction(x, status, control, ws.particle_x_iter_suction[k])
                     x = ws.particle_x_iter_suction[k]
-                self._boundaries(x, status, ws.particle_x_iter_bound[k])
+                self._boundaries(ws.particle_x_emit, x, status, ws.particle_x_iter_bound[k])
                 x = ws.particle_x_iter_bound[k]
 
         # Suction once per step after the iterations (the authors' order), then the walls.
         if control.suction and not p.suction_each_iteration:
             self._suction(x, status, control, ws.particle_x_suction)
             x = ws.particle_x_suction
-        self._boundaries(x, status, ws.particle_x_final)
+        self._boundaries(ws.particle_x_emit, x, status, ws.particle_x_final)
 
         # Alg. 1 lines 10–11: velocities from the displacement; removal above y_goal.
         viscous = ws.particle_v_raw is not None

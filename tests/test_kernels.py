@@ -112,19 +112,23 @@ def test_gradcheck_apply_boundaries(slab):
     # Inside the slab, within the radius above it, and free: away from edges so the feature stays fixed.
     x = np.array([[1.0, 0.8, 1.5], [2.0, 1.1, 2.5], [3.0, 2.0, 1.0], [1.5, 0.95, 2.0], [2.5, 1.45, 2.0]])
     check(K.apply_boundaries, len(x),
-          [mesh.id, points, indices, 0.3, 3.0, wp.vec3(-10.0), wp.vec3(10.0), vec3(x), status(len(x))],
+          [mesh.id, points, indices, 0.3, 3.0, wp.vec3(-10.0), wp.vec3(10.0), vec3(x + [0.0, 0.5, 0.0], rg=False),
+           vec3(x), status(len(x))],
           [nan_vec3(len(x))])
 
 
 def test_boundaries_push_out_of_solid(slab):
     """A particle inside the tissue or too close to it ends exactly one radius above its surface."""
     mesh, points, indices = slab
-    x = vec3([[1.0, 0.7, 1.5], [2.0, 1.1, 2.5], [3.0, 2.0, 1.0]], rg=False)
-    out = nan_vec3(3, requires_grad=False)
-    wp.launch(K.apply_boundaries, 3, inputs=[mesh.id, points, indices, 0.3, 3.0, wp.vec3(-10.0), wp.vec3(10.0), x,
-                                             status(3)], outputs=[out])
+    x = vec3([[1.0, 0.7, 1.5], [2.0, 1.1, 2.5], [3.0, 2.0, 1.0], [2.0, 0.05, 2.0]], rg=False)
+    # Each started the step above the slab; the last fell through 95 % of it in one step (it must not tunnel).
+    x_prev = vec3([[1.0, 1.5, 1.5], [2.0, 1.5, 2.5], [3.0, 2.5, 1.0], [2.0, 1.5, 2.0]], rg=False)
+    out = nan_vec3(4, requires_grad=False)
+    wp.launch(K.apply_boundaries, 4, inputs=[mesh.id, points, indices, 0.3, 3.0, wp.vec3(-10.0), wp.vec3(10.0),
+                                             x_prev, x, status(4)], outputs=[out])
     y = out.numpy()
-    np.testing.assert_allclose(y[:2, 1], [1.3, 1.3], atol=1e-5)
+    np.testing.assert_allclose(y[[0, 1, 3], 1], [1.3, 1.3, 1.3], atol=1e-5)
+    np.testing.assert_allclose(y[[0, 1, 3]][:, [0, 2]], [[1.0, 1.5], [2.0, 2.5], [2.0, 2.0]], atol=1e-5)
     np.testing.assert_allclose(y[2], [3.0, 2.0, 1.0], atol=1e-6)
 
 

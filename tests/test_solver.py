@@ -1,0 +1,198 @@
+"""Physics of the solver (paper Alg. 1): invariants that hold whatever the implementation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+import warp as wp
+
+from hemosuction import kernels as K
+from hemosuction.pbf import Emitter, Model, SimParams, SolverPBF, SuctionParams
+from hemosuction.scenes.box import box_scene, box_solid
+
+from _helpers import neighbor_arrays
+
+NEVER = 10**9  # an emitter start step that never comes: the fluid is what the test places
+
+
+def block(n_side: int, spacing: float, origin) -> np.ndarray:
+    g = np.stack(np.meshgrid(*[np.arange(n_side)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    return g * spacing + np.asarray(origin, float)
+
+
+def model_with(particles: int, params: SimParams | None = None, size=(4.0, 4.0), suction=None,
+               vertices=None, triangles=None) -> Model:
+    scene = box_scene(size=size, max_particles=particles)
+    if vertices is not None:
+        scene.tissue_vertices, scene.tissue_triangles = vertices, triangles
+    emitter = Emitter.from_spec(scene.emitter)
+    emitter.start_step = NEVER
+    return Model.from_scene(scene, params=params, suction=suction, emitters=[emitter])
+
+
+def run(model: Model, state, steps: int, nozzle=(0.0, 0.0, 0.0), suction=False):
+    solver = SolverPBF(model)
+    a, b = model.state(), model.state()
+    a.assign(state)
+    control = model.control()
+    control.set_nozzle(nozzle)
+    control.suction = suction
+    for _ in range(steps):
+        solver.step(a, b, control)
+        a, b = b, a
+    return a, solver
+
+
+def density_correction(x: np.ndarray, params: SimParams, rest_density: float):
+    """One density iteration (λ and Δx) of positions ``x`` with brute-force neighbours."""
+    n = len(x)
+    nbr, cnt = neighbor_arrays(x, params.search_radius)
+    xa = wp.array(x.astype(np.float32), dtype=wp.vec3)
+    st = wp.ones(n, dtype=int)
+    rho, gs, gq = wp.zeros(n, dtype=float), wp.zeros(n, dtype=wp.vec3), wp.zeros(n, dtype=float)
+    h = params.kernel_radius
+    wp.launch(K.accumulate_density, n, inputs=[h, 1.0, rest_density, 0.0, xa, st, nbr, cnt], outputs=[rho, gs, gq])
+    lam = wp.zeros(n, dtype=float)
+    wp.launch(K.compute_lambda, n, inputs=[rest_density, params.relaxation, st, rho, gs, gq], outputs=[lam])
+    dx = wp.zeros(n, dtype=wp.vec3)
+    wp.launch(K.accumulate_delta, n, inputs=[h, 1.0, rest_density, params.scorr_k, params.scorr_dq * h,
+                                             params.scorr_n, xa, st, lam, nbr, cnt], outputs=[dx])
+    return dx.numpy(), lam.numpy(), rho.numpy()
+
+
+def test_compressed_pair_is_pushed_apart():
+    """Two particles closer than the rest spacing (with neighbours that make them over-dense) move apart."""
+    p = SimParams()
+    x = np.array([[0.0, 0.0, 0.0], [0.3, 0.0, 0.0]])
+    # A dense shell around the pair makes both over-dense (C > 0, λ < 0).
+    shell = block(3, 0.45, (-0.3, -0.45, -0.45))
+    x = np.vstack([x, shell[np.linalg.norm(shell - [0.15, 0, 0], axis=1) > 0.35]])
+    dx, lam, _ = density_correction(x, p, rest_density=1.0)
+    assert lam[0] < 0 and lam[1] < 0
+    axis = x[1] - x[0]
+    assert np.dot(dx[0], axis) < 0 and np.dot(dx[1], axis) > 0
+    # A lone pair: the same through the whole solver step (no gravity, no walls in reach).
+    model = model_with(2, SimParams(gravity=(0.0, 0.0, 0.0), relaxation=1.0))
+    pair = np.array([[2.0, 5.0, 2.0], [2.2, 5.0, 2.0]])
+    state = model.state_with_particles(pair)
+    state.set_numpy(sim_step=NEVER)
+    out, _ = run(model, state, 1)
+    y = out.particle_x.numpy()[:2]
+    assert np.linalg.norm(y[1] - y[0]) > 0.2 + 1e-4
+
+
+def test_density_corrections_conserve_momentum():
+    """Internal density corrections sum to zero (Δx_ij = −Δx_ji): the fluid's centre of mass does not drift."""
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0, 2.0, (60, 3))
+    dx, _, _ = density_correction(x, SimParams(), rest_density=1.0)
+    total = np.abs(dx).sum()
+    assert total > 1e-3  # real corrections happened
+    np.testing.assert_allclose(dx.sum(axis=0), 0.0, atol=1e-5 * total)
+
+
+def settled_density_error(iterations: int, relaxation: float = 100.0, steps: int = 300) -> float:
+    """Mean relative density error ρ/ρ0 − 1 of a 5³ block settled on the floor of a box."""
+    p = SimParams(iterations=iterations, relaxation=relaxation)
+    model = model_with(125, p, size=(4.4, 4.4))
+    state = model.state_with_particles(block(5, p.rest_spacing, (0.4, 1.4, 0.4)))
+    state.set_numpy(sim_step=NEVER)
+    out, solver = run(model, state, steps)
+    active = out.particle_status.numpy() == 1
+    rho = solver._scratch.density[-1].numpy()[active]
+    return float(np.mean(rho / model.rest_density - 1.0))
+
+
+def test_settled_pool_density_error_falls_with_iterations():
+    """With the authors' soft relaxation (ε = 100) the pool is compressible, and more iterations make it less so."""
+    errors = [settled_density_error(k) for k in (3, 6, 12)]
+    assert errors[0] > errors[1] > errors[2] > 0.0
+
+
+def test_settled_pool_near_rest_density_when_stiff():
+    """With a stiff constraint (ε = 1) and enough iterations the settled pool is within 2 % of rest density."""
+    assert abs(settled_density_error(12, relaxation=1.0)) <= 0.02
+
+
+FLOOR = ([-1.0, 0.0, -1.0], [5.0, 1.0, 5.0])
+BUMP = ([1.2, 0.5, 1.2], [2.8, 2.0, 2.8])
+
+
+def tissue_with_bump():
+    """A floor slab with a box on it: a watertight solid with convex and concave edges."""
+    floor = trimesh.Trimesh(*box_solid(*FLOOR))
+    bump = trimesh.Trimesh(*box_solid(*BUMP))
+    solid = trimesh.boolean.union([floor, bump], engine="manifold")
+    assert solid.is_watertight and solid.volume > 0
+    return solid
+
+
+def inside_tissue(x: np.ndarray) -> np.ndarray:
+    """Points strictly inside the floor or the bump (the exact solid, not the mesh)."""
+    def inside(box):
+        lo, hi = (np.asarray(b) for b in box)
+        return np.all((x > lo + 1e-4) & (x < hi - 1e-4), axis=1)
+    return inside(FLOOR) | inside(BUMP)
+
+
+def test_drop_onto_tissue_never_ends_inside():
+    """1000 steps of a block dropped onto a tissue solid: at no checked step is a particle inside the tissue."""
+    solid = tissue_with_bump()
+    p = SimParams()
+    model = model_with(125, p, vertices=np.asarray(solid.vertices), triangles=np.asarray(solid.faces))
+    state = model.state_with_particles(block(5, p.rest_spacing, (0.45, 3.5, 0.45)))
+    state.set_numpy(sim_step=NEVER)
+    solver = SolverPBF(model)
+    a, b = model.state(), model.state()
+    a.assign(state)
+    control = model.control()
+    control.suction = False
+    inside_counts = []
+    for step in range(1000):
+        solver.step(a, b, control)
+        a, b = b, a
+        if step % 100 == 99:
+            x = a.particle_x.numpy()[a.particle_status.numpy() == 1]
+            assert len(x) == 125
+            inside_counts.append(int(inside_tissue(x).sum()))
+    assert inside_counts == [0] * 10
+    x = a.particle_x.numpy()[:125]
+    # The fluid came to rest on the tissue: on the floor or the bump, none below the floor top.
+    assert x[:, 1].min() >= 1.0 + p.particle_radius - 1e-3
+    assert np.all(np.isfinite(x))
+
+
+def test_suction_removes_particles_under_the_nozzle_and_leaves_distant_ones():
+    """A nozzle over one end of a long pool removes the blood there and none at the far end."""
+    p = SimParams()
+    model = model_with(96, p, size=(12.0, 3.0))
+    g = np.stack(np.meshgrid(np.arange(16), np.arange(2), np.arange(3), indexing="ij"), -1).reshape(-1, 3)
+    x = g * p.rest_spacing + [0.6, 1.35, 0.6]
+    state = model.state_with_particles(x)
+    state.set_numpy(sim_step=NEVER)
+    settled, _ = run(model, state, 100)
+    before = settled.particle_x.numpy()[: len(x)]
+    near = np.abs(before[:, 0] - 2.0) < 0.6
+    far = before[:, 0] > 7.0
+    assert near.sum() >= 5 and far.sum() >= 20
+    after, _ = run(model, settled, 30, nozzle=(2.0, 1.0, 1.4), suction=True)
+    status = after.particle_status.numpy()[: len(x)]
+    assert (status[near] == 2).all()
+    assert (status[far] == 1).all()
+    counts = model.status_counts(after)
+    assert counts[0, 2] == (status == 2).sum() and counts[0, 1] + counts[0, 2] == len(x)
+
+
+def test_suction_each_iteration_lifts_more():
+    """Alg. 1's printed order (suction in every iteration) lifts more than the authors' once-per-step order."""
+    heights = {}
+    for each in (False, True):
+        p = SimParams(suction_each_iteration=each, gravity=(0.0, 0.0, 0.0))
+        model = model_with(27, p, suction=SuctionParams(strength=1.0, pull_strength=0.0))
+        state = model.state_with_particles(block(3, 0.76, (1.2, 1.4, 1.2)))
+        state.set_numpy(sim_step=NEVER)
+        out, _ = run(model, state, 1, nozzle=(1.96, 1.0, 1.96), suction=True)
+        heights[each] = out.particle_x.numpy()[:27, 1].mean()
+    lift_once, lift_each = heights[False] - 2.16, heights[True] - 2.16
+    assert lift_once > 0.05 and lift_each > 2.0 * lift_once
