@@ -34,9 +34,8 @@ def _positive(name: str, value: int) -> None:
 
 
 def _run_step(args: argparse.Namespace) -> int:
-    import warp as wp
-
     from .bench import bench_step, emit
+    from .warp_setup import init_warp
 
     for n in args.particles:
         _positive("--particles", n)
@@ -45,8 +44,7 @@ def _run_step(args: argparse.Namespace) -> int:
     _positive("--repeats", args.repeats)
     if args.iterations < 0:
         raise SystemExit(f"hemosuction bench: --iterations must be >= 0, got {args.iterations}")
-    wp.config.quiet = True
-    wp.init()
+    device = init_warp(args.device)
     for n in args.particles:
-        emit(bench_step(n, args.iterations, args.device, steps=args.steps, horizon=args.horizon, repeats=args.repeats))
+        emit(bench_step(n, args.iterations, device, steps=args.steps, horizon=args.horizon, repeats=args.repeats))
     return 0

@@ -1,0 +1,68 @@
+"""The README's Quickstart, CI and the installed package agree."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import re
+import subprocess
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def quickstart_commands() -> list[str]:
+    text = (ROOT / "README.md").read_text()
+    block = re.search(r"## Quickstart.*?```bash\n(.*?)```", text, re.S)
+    assert block, "README.md has no Quickstart code block"
+    return [line.strip() for line in block.group(1).splitlines() if line.strip()]
+
+
+def test_quickstart_is_two_commands_and_ci_runs_the_second():
+    """The Quickstart is exactly two commands, and .ci/run ends by running the second one verbatim."""
+    commands = quickstart_commands()
+    assert len(commands) == 2
+    assert "pip install" in commands[0] and "hemosuction" in commands[0]
+    ci = (ROOT / ".ci" / "run").read_text().strip().splitlines()
+    assert ci[-1].strip() == commands[1]
+
+
+def test_top_level_folders_install_under_hemosuction():
+    """kernels/, pbf/, mpc/, scenes/, tools/ are importable as hemosuction.<name>, from the folder of that name, and
+    the built-in scenes ship as package data."""
+    import importlib
+
+    for name in ("kernels", "pbf", "mpc", "scenes", "tools"):
+        module = importlib.import_module(f"hemosuction.{name}")
+        assert pathlib.Path(module.__file__).parent.name == name
+    from hemosuction.scenes import builtin_names, builtin_path
+
+    for name in builtin_names():
+        assert builtin_path(name).is_file()
+
+
+def test_bench_step_prints_valid_json():
+    """``hemosuction bench step`` on a small size prints one JSON object with the documented keys."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "hemosuction.tools.cli", "bench", "step", "--particles", "64", "--iterations", "2",
+         "--device", "cpu", "--steps", "2", "--repeats", "1", "--horizon", "2"],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
+    assert len(lines) == 1
+    record = json.loads(lines[0])
+    for key in ("device", "particles", "iterations", "forward_ms", "forward_backward_ms"):
+        assert key in record
+    assert record["device"] == "cpu" and record["particles"] == 64 and record["iterations"] == 2
+    assert record["forward_ms"] > 0 and record["forward_backward_ms"] > 0
+
+
+def test_bench_rejects_bad_sizes():
+    """A non-positive particle count is a usage error that names the flag, not a traceback."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "hemosuction.tools.cli", "bench", "step", "--particles", "0", "--device", "cpu"],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode != 0
+    assert "--particles" in proc.stderr and "Traceback" not in proc.stderr

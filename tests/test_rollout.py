@@ -1,0 +1,145 @@
+"""The taped horizon (``pbf.Rollout``): dL/dU against central finite differences, tape hygiene, and the
+independence of batched worlds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+
+from hemosuction.pbf import Emitter, Model, Rollout, SimParams, SolverPBF
+from hemosuction.scenes.box import box_scene
+
+HORIZON = 10
+
+
+def settled_box(steps: int = 80, **model_kw):
+    """60 particles emitted into a 5 × 4 cm box and left to pool, suction off."""
+    scene = box_scene(size=(5.0, 4.0), max_particles=60)
+    model = Model.from_scene(scene, **model_kw)
+    solver = SolverPBF(model)
+    a, b = model.state(), model.state()
+    control = model.control()
+    control.suction = False
+    for _ in range(steps):
+        solver.step(a, b, control)
+        a, b = b, a
+    return model, solver, a
+
+
+def trajectory(start, horizon=HORIZON):
+    """A short straight nozzle path [cm]."""
+    return (np.asarray(start, np.float32) + np.linspace(0.0, 0.3, horizon)[:, None] * [1.0, 0.0, 0.5]).astype(
+        np.float32
+    )
+
+
+def finite_difference(rollout: Rollout, state, u: np.ndarray, eps: float) -> np.ndarray:
+    fd = np.zeros_like(u)
+    for t in range(u.shape[0]):
+        for c in range(3):
+            up, um = u.copy(), u.copy()
+            up[t, c] += eps
+            um[t, c] -= eps
+            fd[t, c] = (rollout.loss_only(state, up)[0] - rollout.loss_only(state, um)[0]) / (2.0 * eps)
+    return fd
+
+
+def relative_error(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
+
+
+def test_rollout_gradient_matches_finite_differences():
+    """dL/dU of a 10-step rollout in a box (default physics: gravity, walls, removal) is within 1 % of central
+    finite differences."""
+    model, solver, state = settled_box()
+    rollout = Rollout(model, HORIZON, solver=solver)
+    u = trajectory([3.5, 1.0, 2.5])
+    loss, grad = rollout.loss_and_grad(state, u)
+    assert loss[0] > 0 and (rollout.final_state.particle_status.numpy() == 2).any()  # suction acted
+    fd = finite_difference(rollout, state, u, eps=3e-3)
+    assert np.linalg.norm(fd) > 0.1
+    assert relative_error(grad[:, 0], fd) <= 1e-2
+
+
+def test_rollout_gradient_matches_finite_differences_free_blob():
+    """The same for a blob without gravity and away from walls, where nothing is discontinuous but removal."""
+    scene = box_scene(size=(8.0, 8.0), max_particles=64)
+    model = Model.from_scene(scene, params=SimParams(gravity=(0.0, 0.0, 0.0)))
+    g = np.stack(np.meshgrid(*[np.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3) * 0.72 + [3.0, 4.0, 3.0]
+    state = model.state_with_particles(g + np.random.default_rng(0).normal(0, 0.05, g.shape))
+    state.set_numpy(sim_step=10**6)  # the emitter is spent
+    rollout = Rollout(model, HORIZON)
+    for start in ([6.0, 4.0, 4.0], [4.0, 3.0, 6.0]):
+        u = trajectory(start)
+        _, grad = rollout.loss_and_grad(state, u)
+        fd = finite_difference(rollout, state, u, eps=3e-3)
+        assert relative_error(grad[:, 0], fd) <= 1e-2, start
+
+
+def test_rollout_does_not_write_its_start_state():
+    """A rollout reads the start state and never writes it; the same call twice gives the same loss and gradient."""
+    model, solver, state = settled_box(steps=40)
+    before = state.to_numpy()
+    rollout = Rollout(model, 5, solver=solver)
+    u = trajectory([3.0, 1.0, 2.0], 5)
+    l1, g1 = rollout.loss_and_grad(state, u)
+    l2, g2 = rollout.loss_and_grad(state, u)
+    after = state.to_numpy()
+    for key in before:
+        np.testing.assert_array_equal(before[key], after[key])
+    np.testing.assert_array_equal(l1, l2)
+    np.testing.assert_array_equal(g1, g2)
+
+
+_VERIFY_SCRIPT = """
+import sys
+import numpy as np
+import warp as wp
+wp.config.log_level = wp.LOG_WARNING
+wp.config.verify_autograd_array_access = True  # must be set before the kernels are compiled
+sys.path.insert(0, {tests!r})
+from test_rollout import settled_box, trajectory
+from hemosuction.pbf import Rollout, SimParams
+model, solver, state = settled_box(steps=20, params=SimParams(xsph_viscosity=0.01, vorticity_epsilon=0.01))
+which = sys.argv[1]
+if which == "rollout":
+    Rollout(model, 4, solver=solver).loss_and_grad(state, trajectory([3.0, 1.0, 2.0], 4))
+else:  # one scratch shared by two recorded steps: the misuse the check exists for
+    s0, s1, s2 = model.state(True), model.state(True), model.state(True)
+    s0.assign(state)
+    shared = solver.make_scratch(True)
+    control = model.control(requires_grad=True)
+    with wp.Tape():
+        solver.step(s0, s1, control, scratch=shared)
+        solver.step(s1, s2, control, scratch=shared)
+print("done")
+"""
+
+
+def test_rollout_records_no_array_overwrite(tmp_path):
+    """Under ``verify_autograd_array_access`` a rollout (XSPH and vorticity on) reports no overwritten array, while
+    reusing one scratch for two recorded steps does (the check can fail)."""
+    import pathlib
+    import subprocess
+    import sys
+
+    script = tmp_path / "verify.py"
+    script.write_text(_VERIFY_SCRIPT.format(tests=str(pathlib.Path(__file__).parent)))
+    marker = "may corrupt gradient computation"
+    outputs = {}
+    for which in ("rollout", "shared"):
+        proc = subprocess.run([sys.executable, str(script), which], capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0 and "done" in proc.stdout, proc.stderr[-2000:]
+        outputs[which] = proc.stdout + proc.stderr
+    assert marker not in outputs["rollout"]
+    assert marker in outputs["shared"]
+
+
+def test_step_refuses_shared_scratch_while_taping():
+    """Stepping on a tape without a scratch of its own is refused with a message that says why."""
+    model, solver, state = settled_box(steps=5)
+    out = model.state(True)
+    with wp.Tape():
+        with pytest.raises(RuntimeError, match="scratch of its own"):
+            solver.step(state, out, model.control())
