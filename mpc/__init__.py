@@ -1,1 +1,39 @@
+"""Suction control: Algorithm 2 (``MPCController``), Algorithm 3 (``select_start``), the handcrafted baselines,
+the metrics of the paper, and the episode runner."""
 
+from .constraints import ToolConstraints
+from .controller import MPCController, MPCParams, PlanInfo, normalize_gradient
+from .episode import EpisodeResult, StepRecord, make_policies, run_episode, warm_up
+from .metrics import SuctionMetrics, average_metrics, path_length, remaining_fraction, suction_metrics, tau
+from .policies import POLICY_NAMES, FixedPolicy, MPCPolicy, PathPolicy, Policy, baseline_variants, fixed_emission_point
+from .start import StartResult, replicate_state, sample_candidates, select_start
+
+__all__ = [
+    "ToolConstraints",
+    "MPCController",
+    "MPCParams",
+    "PlanInfo",
+    "normalize_gradient",
+    "EpisodeResult",
+    "StepRecord",
+    "make_policies",
+    "run_episode",
+    "warm_up",
+    "SuctionMetrics",
+    "average_metrics",
+    "path_length",
+    "remaining_fraction",
+    "suction_metrics",
+    "tau",
+    "POLICY_NAMES",
+    "FixedPolicy",
+    "MPCPolicy",
+    "PathPolicy",
+    "Policy",
+    "baseline_variants",
+    "fixed_emission_point",
+    "StartResult",
+    "replicate_state",
+    "sample_candidates",
+    "select_start",
+]

@@ -1,0 +1,173 @@
+"""One suction episode, as in the paper's experiments (§IV-A): the cavity fills during a warm-up with the suction
+off, then a policy moves the nozzle with the suction on while the bleed goes on."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from hemosuction.pbf import Model, SimParams, SolverPBF, State, SuctionParams
+
+from .constraints import ToolConstraints
+from .controller import MPCParams
+from .metrics import SuctionMetrics, remaining_fraction, suction_metrics
+from .policies import MPCPolicy, Policy, baseline_variants
+
+
+@dataclass
+class StepRecord:
+    """What an observer sees after each simulated step."""
+
+    step: int
+    """Simulation step just completed (0-based over warm-up and control)."""
+    phase: str
+    """"warmup" or "control"."""
+    state: State
+    """The state after the step (read-only for the observer)."""
+    nozzle: np.ndarray
+    """Nozzle tip during the step [cm]."""
+    remaining: float | None = None
+    """f(t) after the step (control phase)."""
+    plan: np.ndarray | None = None
+    """The MPC's planned horizon [cm], shape (h, 3), if any."""
+    loss: float | None = None
+    """The MPC's best horizon loss this step, if any."""
+    grad_norm: float | None = None
+    """|dL/dU| at the MPC's first iteration this step, if any."""
+    iterations: int | None = None
+    """MPC iterations this step, if any."""
+
+
+@dataclass
+class EpisodeResult:
+    """The outcome of one episode."""
+
+    policy: str
+    remaining: np.ndarray
+    """f(t) for t = t0 … t0 + steps (first value 1 unless the cavity was empty)."""
+    nozzle_path: np.ndarray
+    """Nozzle tip at t0 and during each control step [cm], shape (steps + 1, 3)."""
+    metrics: SuctionMetrics
+    start: np.ndarray
+    """Nozzle start [cm]."""
+    blood_at_t0: int
+    """Particles below y_goal when suction starts."""
+    emitted: int
+    """Particles emitted by the end."""
+    losses: list = field(default_factory=list)
+    """The MPC's best loss per control step (empty for baselines)."""
+    grad_norms: list = field(default_factory=list)
+    iterations: list = field(default_factory=list)
+    skipped_updates: int = 0
+    """MPC updates skipped for a non-finite loss or gradient."""
+    start_candidates: dict | None = None
+    """Algorithm 3's candidates and their remaining counts (MPC only)."""
+    wall_time: dict = field(default_factory=dict)
+    """Seconds spent in warm-up, start selection and control."""
+    neighbor_overflow: int = 0
+    """Neighbours dropped because a row was full (0 unless SimParams.max_neighbors is too small)."""
+
+
+def warm_up(model: Model, solver: SolverPBF, steps: int, nozzle, observer: Callable | None = None) -> State:
+    """Fill the cavity: ``steps`` steps from empty with the suction off."""
+    a, b = model.state(), model.state()
+    control = model.control()
+    control.set_nozzle(nozzle)
+    control.suction = False
+    for t in range(steps):
+        solver.step(a, b, control)
+        a, b = b, a
+        if observer is not None:
+            observer(StepRecord(step=t, phase="warmup", state=a, nozzle=np.asarray(nozzle, float)))
+    return a
+
+
+def run_episode(
+    scene,
+    policy: Policy,
+    model: Model,
+    *,
+    warmup: int = 200,
+    steps: int = 300,
+    solver: SolverPBF | None = None,
+    observer: Callable[[StepRecord], None] | None = None,
+    start_state: State | None = None,
+) -> EpisodeResult:
+    """Warm up (or start from ``start_state``), let ``policy`` choose its start, then run ``steps`` control steps."""
+    solver = solver or SolverPBF(model)
+    clock = {}
+    t = time.perf_counter()
+    if start_state is None:
+        state = warm_up(model, solver, warmup, scene.suction.start, observer)
+    else:
+        state = model.state()
+        state.assign(start_state)
+        warmup = 0
+    clock["warmup"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    start = np.asarray(policy.reset(scene, state), dtype=float)
+    clock["start_selection"] = time.perf_counter() - t
+
+    below = [int(model.status_counts(state)[0, 1])]
+    path = [start.copy()]
+    control = model.control()
+    control.suction = True
+    nozzle = start.copy()
+    other = model.state()
+    losses, grad_norms, iterations = [], [], []
+    skipped = 0
+    t = time.perf_counter()
+    for k in range(steps):
+        nozzle = np.asarray(policy.act(state, k), dtype=float)
+        control.set_nozzle(nozzle)
+        solver.step(state, other, control)
+        state, other = other, state
+        below.append(int(model.status_counts(state)[0, 1]))
+        path.append(nozzle.copy())
+        info = getattr(policy, "last_info", None)
+        record = StepRecord(step=warmup + k, phase="control", state=state, nozzle=nozzle,
+                            remaining=below[-1] / below[0] if below[0] > 0 else 0.0)
+        if info is not None:
+            losses.append(float(info.loss[0]))
+            grad_norms.append(float(info.grad_norm[0]))
+            iterations.append(int(info.iterations))
+            skipped += int(info.skipped)
+            record.plan, record.loss = info.plan[0], float(info.loss[0])
+            record.grad_norm, record.iterations = float(info.grad_norm[0]), int(info.iterations)
+        if observer is not None:
+            observer(record)
+    clock["control"] = time.perf_counter() - t
+
+    remaining = remaining_fraction(below)
+    start_info = None
+    sr = getattr(policy, "start_result", None)
+    if sr is not None:
+        start_info = {"candidates": sr.candidates.tolist(), "remaining": [int(v) for v in sr.remaining],
+                      "best_index": sr.best_index}
+    emitted = int(model.emitters[0].emitted_count(state.step_index()))
+    overflow = int(solver._scratch.neighbor_overflow.numpy()[0]) if solver._scratch is not None else 0
+    return EpisodeResult(
+        policy=policy.name, remaining=remaining, nozzle_path=np.asarray(path), metrics=suction_metrics(remaining, path),
+        start=start, blood_at_t0=below[0], emitted=emitted, losses=losses, grad_norms=grad_norms,
+        iterations=iterations, skipped_updates=skipped, start_candidates=start_info, wall_time=clock,
+        neighbor_overflow=overflow,
+    )
+
+
+def make_policies(name: str, scene, model: Model, *, mpc: MPCParams | None = None, start_samples: int = 10,
+                  lookahead: int = 100, seed: int = 0, batched_start: bool = True,
+                  constraints: ToolConstraints | None = None) -> list:
+    """The variants of policy ``name`` for ``scene`` (several for a baseline on a scene with several ends/paths)."""
+    mpc = mpc or MPCParams()
+    constraints = constraints or ToolConstraints.from_scene(scene, max_step=mpc.max_step)
+    if name == "mpc":
+        return [MPCPolicy(model, constraints, mpc, start_samples=start_samples, lookahead=lookahead, seed=seed,
+                          batched_start=batched_start)]
+    return baseline_variants(name, scene, constraints)
+
+
+__all__ = ["EpisodeResult", "StepRecord", "run_episode", "warm_up", "make_policies", "SimParams", "SuctionParams"]

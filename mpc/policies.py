@@ -1,0 +1,157 @@
+"""Suction policies: the MPC of the paper and the four handcrafted baselines (paper §IV-A, DESIGN §3b).
+
+Every policy has the same interface: ``reset(scene, state) -> start`` (the nozzle position when suction starts)
+and ``act(state, step) -> nozzle position`` for the next simulation step.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from hemosuction.pbf import Model, SolverPBF, State
+
+from .constraints import ToolConstraints
+from .controller import MPCController, MPCParams, PlanInfo
+
+
+class Policy(Protocol):
+    """A suction policy."""
+
+    name: str
+
+    def reset(self, scene, state: State) -> np.ndarray:
+        """Prepare for an episode from ``state`` (the end of the warm-up); return the nozzle's start [cm]."""
+
+    def act(self, state: State, step: int) -> np.ndarray:
+        """The nozzle position [cm] for control step ``step`` (0 at t0)."""
+
+
+class FixedPolicy:
+    """Holds the nozzle at one point (fixed at emission, at the flow's end or its middle)."""
+
+    def __init__(self, name: str, point, constraints: ToolConstraints):
+        self.name = name
+        self.point = constraints.project_point(point)
+        self.last_info: PlanInfo | None = None
+
+    def reset(self, scene, state: State) -> np.ndarray:
+        return self.point.copy()
+
+    def act(self, state: State, step: int) -> np.ndarray:
+        return self.point.copy()
+
+
+class PathPolicy:
+    """Moves the nozzle along a polyline at a constant speed (end-to-emit), then holds its last point."""
+
+    def __init__(self, name: str, waypoints, constraints: ToolConstraints, speed: float | None = None):
+        self.name = name
+        pts = np.array([constraints.project_point(p) for p in np.asarray(waypoints, dtype=float).reshape(-1, 3)])
+        self.waypoints = pts
+        self.speed = constraints.max_step if speed is None else float(speed)
+        """Distance along the path per step [cm] (at most the step limit, default exactly it)."""
+        seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        self._cum = np.concatenate([[0.0], np.cumsum(seg)])
+        self.last_info: PlanInfo | None = None
+
+    def position_at(self, distance: float) -> np.ndarray:
+        """The point at arc length ``distance`` [cm] along the path."""
+        d = float(np.clip(distance, 0.0, self._cum[-1]))
+        k = int(np.clip(np.searchsorted(self._cum, d, side="right") - 1, 0, len(self.waypoints) - 2)) if len(
+            self.waypoints) > 1 else 0
+        if len(self.waypoints) == 1:
+            return self.waypoints[0].copy()
+        seg = self._cum[k + 1] - self._cum[k]
+        s = 0.0 if seg <= 0 else (d - self._cum[k]) / seg
+        return self.waypoints[k] + s * (self.waypoints[k + 1] - self.waypoints[k])
+
+    def reset(self, scene, state: State) -> np.ndarray:
+        return self.waypoints[0].copy()
+
+    def act(self, state: State, step: int) -> np.ndarray:
+        # The arc-length step is the speed; the infinity-norm step limit then holds because |Δ|∞ ≤ |Δ|₂.
+        return self.position_at((step + 1) * self.speed)
+
+
+class MPCPolicy:
+    """Algorithm 2, started where Algorithm 3 says (or at a given point)."""
+
+    name = "mpc"
+
+    def __init__(self, model: Model, constraints: ToolConstraints, params: MPCParams | None = None, *,
+                 solver: SolverPBF | None = None, start_samples: int = 10, lookahead: int = 100,
+                 batched_start: bool = True, seed: int = 0, start=None):
+        self.model = model
+        self.constraints = constraints
+        self.params = params or MPCParams()
+        self.controller = MPCController(model, constraints, self.params, solver=solver)
+        self.start_samples = int(start_samples)
+        self.lookahead = int(lookahead)
+        self.batched_start = bool(batched_start)
+        self.seed = int(seed)
+        self.fixed_start = None if start is None else np.asarray(start, dtype=float)
+        self.nozzle: np.ndarray | None = None
+        self.last_info: PlanInfo | None = None
+        self.start_result = None
+
+    def reset(self, scene, state: State) -> np.ndarray:
+        from .start import select_start
+
+        if self.fixed_start is not None or self.start_samples <= 0:
+            start = self.fixed_start if self.fixed_start is not None else np.asarray(scene.suction.start, float)
+            start = self.constraints.project_point(start)
+        else:
+            self.start_result = select_start(
+                self.model, state, self.constraints, self.params, samples=self.start_samples,
+                lookahead=self.lookahead, seed=self.seed, batched=self.batched_start,
+            )
+            start = self.start_result.best
+        self.nozzle = start.copy()
+        self.controller.reset(start)
+        return start.copy()
+
+    def act(self, state: State, step: int) -> np.ndarray:
+        target, info = self.controller.act(state, self.nozzle)
+        self.last_info = info
+        self.nozzle = target[0]
+        return self.nozzle.copy()
+
+
+POLICY_NAMES = ("mpc", "fixed-emission", "fixed-end", "fixed-middle", "end-to-emit")
+
+
+def fixed_emission_point(scene) -> np.ndarray:
+    """The point the fixed-at-emission baseline uses: the scene's landmark, else the bleed at the tool's lowest
+    height."""
+    lm = scene.landmarks
+    if getattr(lm, "fixed_emission", None) is not None:
+        return np.asarray(lm.fixed_emission, float)
+    p = np.asarray(scene.emitter.position, float).copy()
+    p[1] = float(scene.tool_min[1])
+    return p
+
+
+def baseline_variants(name: str, scene, constraints: ToolConstraints) -> list:
+    """The handcrafted policy ``name`` for this scene; a scene with several flow ends (or end-to-emit paths) gives one
+    variant each, and the run reports their average (Table II's "(avg)")."""
+    lm = scene.landmarks
+    if name == "fixed-emission":
+        return [FixedPolicy(name, fixed_emission_point(scene), constraints)]
+    if name == "fixed-end":
+        if not lm.flow_ends:
+            raise ValueError(f"scene {scene.name!r} has no flowEnd landmark, which policy 'fixed-end' needs")
+        return [FixedPolicy(name, end, constraints) for end in lm.flow_ends]
+    if name == "fixed-middle":
+        if lm.flow_middle is None:
+            raise ValueError(f"scene {scene.name!r} has no flowMiddle landmark, which policy 'fixed-middle' needs")
+        return [FixedPolicy(name, lm.flow_middle, constraints)]
+    if name == "end-to-emit":
+        if lm.end_to_emit_paths:
+            return [PathPolicy(name, path, constraints) for path in lm.end_to_emit_paths]
+        if not lm.flow_ends:
+            raise ValueError(f"scene {scene.name!r} has neither endToEmitPath nor flowEnd, which 'end-to-emit' needs")
+        emit = fixed_emission_point(scene)
+        return [PathPolicy(name, [end, emit], constraints) for end in lm.flow_ends]
+    raise ValueError(f"unknown policy {name!r}; choose one of {', '.join(POLICY_NAMES)}")

@@ -1,0 +1,109 @@
+"""Algorithm 3 of the paper: choose the nozzle's start by Monte-Carlo look-ahead.
+
+Candidates are sampled uniformly from the particle positions; from a copy of the state, each runs the MPC
+(Algorithm 2) for ``lookahead`` steps; the one that leaves the fewest particles below y_goal wins. Batched, the
+candidates are the worlds of one model and share every launch; unbatched, they run one after another."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hemosuction.pbf import Model, SolverPBF, State
+
+from .constraints import ToolConstraints
+from .controller import MPCController, MPCParams
+
+
+@dataclass
+class StartResult:
+    """The candidates of Algorithm 3 and what each left behind."""
+
+    candidates: np.ndarray
+    """Candidate starts [cm], shape (k, 3)."""
+    remaining: np.ndarray
+    """Particles left below y_goal after the look-ahead, shape (k,)."""
+    best_index: int
+    """The winner (the first of the fewest)."""
+
+    @property
+    def best(self) -> np.ndarray:
+        return self.candidates[self.best_index].copy()
+
+
+def sample_candidates(model: Model, state: State, constraints: ToolConstraints, samples: int,
+                      seed: int) -> np.ndarray:
+    """``samples`` particle positions of world 0 drawn uniformly (without replacement when there are enough),
+    made feasible for the nozzle."""
+    x = state.particle_x.numpy()[: model.particles_per_world]
+    active = state.particle_status.numpy()[: model.particles_per_world] == 1
+    pts = x[active]
+    if len(pts) == 0:
+        raise ValueError("select_start: there is no blood to sample a start from (no active particle)")
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(len(pts), size=samples, replace=len(pts) < samples)
+    return np.array([constraints.project_point(p) for p in pts[idx]])
+
+
+def replicate_state(source_model: Model, source: State, target_model: Model) -> State:
+    """World 0 of ``source`` copied into every world of ``target_model`` (same scene, same capacity)."""
+    n = source_model.particles_per_world
+    if target_model.particles_per_world != n:
+        raise ValueError("replicate_state: the models differ in particles per world")
+    host = source.to_numpy()
+    b = target_model.num_worlds
+    state = target_model.state()
+    state.set_numpy(
+        particle_x=np.tile(host["particle_x"][:n], (b, 1)),
+        particle_v=np.tile(host["particle_v"][:n], (b, 1)),
+        particle_status=np.tile(host["particle_status"][:n], b),
+        sim_step=host["sim_step"],
+    )
+    return state
+
+
+def _lookahead(model: Model, state: State, starts: np.ndarray, constraints: ToolConstraints, params: MPCParams,
+               lookahead: int) -> np.ndarray:
+    """Run the MPC for ``lookahead`` steps from ``state`` in every world (world w starts at starts[w]); return the
+    particles left below y_goal per world."""
+    solver = SolverPBF(model)
+    controller = MPCController(model, constraints, params, solver=solver)
+    controller.reset(starts)
+    a, b = model.state(), model.state()
+    a.assign(state)
+    control = model.control()
+    nozzle = starts.copy()
+    for _ in range(lookahead):
+        nozzle, _ = controller.act(a, nozzle)
+        control.set_nozzle(nozzle)
+        solver.step(a, b, control)
+        a, b = b, a
+    return model.status_counts(a)[:, 1]
+
+
+def select_start(model: Model, state: State, constraints: ToolConstraints, params: MPCParams | None = None, *,
+                 samples: int = 10, lookahead: int = 100, seed: int = 0, batched: bool = True) -> StartResult:
+    """Algorithm 3 from ``state`` (world 0 of ``model``)."""
+    params = params or MPCParams()
+    if samples < 1:
+        raise ValueError(f"select_start: samples = {samples!r} must be >= 1")
+    candidates = sample_candidates(model, state, constraints, samples, seed)
+    one = Model.from_mesh(
+        model.mesh_points.numpy(), model.mesh_indices.numpy().reshape(-1, 3), emitters=model.emitters[:1],
+        domain_min=model.domain_min, domain_max=model.domain_max, params=model.params, suction=model.suction,
+        particles_per_world=model.particles_per_world, device=model.device,
+    ) if model.num_worlds != 1 else model
+    if batched:
+        many = Model.from_mesh(
+            model.mesh_points.numpy(), model.mesh_indices.numpy().reshape(-1, 3),
+            emitters=[model.emitters[0]] * samples, domain_min=model.domain_min, domain_max=model.domain_max,
+            params=model.params, suction=model.suction, particles_per_world=model.particles_per_world,
+            device=model.device,
+        )
+        remaining = _lookahead(many, replicate_state(one, state, many), candidates, constraints, params, lookahead)
+    else:
+        remaining = np.array([
+            _lookahead(one, state, candidates[k : k + 1], constraints, params, lookahead)[0] for k in range(samples)
+        ])
+    return StartResult(candidates=candidates, remaining=np.asarray(remaining), best_index=int(np.argmin(remaining)))
