@@ -13,7 +13,7 @@ from .sph import poly6, spiky_grad
 from .neighbors import build_neighbor_list, offset_worlds
 from .density import accumulate_density, compute_lambda, accumulate_delta, apply_delta
 from .suction import suction_displacement, apply_suction
-from .boundary import closest_point_triangle, project_particle, apply_boundaries
+from .boundary import CONTACT_SLOTS, closest_point_triangle, project_onto_contact, find_contacts, apply_contacts
 from .integrate import (
     EmitterData,
     emit_particles,
@@ -44,8 +44,10 @@ __all__ = [
     "suction_displacement",
     "apply_suction",
     "closest_point_triangle",
-    "project_particle",
-    "apply_boundaries",
+    "CONTACT_SLOTS",
+    "project_onto_contact",
+    "find_contacts",
+    "apply_contacts",
     "EmitterData",
     "emit_particles",
     "emitted_count",

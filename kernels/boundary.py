@@ -1,10 +1,10 @@
 """Boundary handling, paper Alg. 1 line 9 (computeBoundaryCollision): particles are projected out of the
 watertight tissue solid to its surface plus the particle radius, and into the domain box.
 
-The closest point is found by a BVH query of the ``wp.Mesh`` (its sign test needs a watertight solid, DESIGN §4
-rule 4); the projected position is then recomputed from the triangle's vertices with differentiable arithmetic,
-so gradients flow to the particle position (not to the mesh vertices). The feature (face, edge or vertex) chosen
-by the query is a constant of the backward pass, like the neighbour set.
+Two kernels: ``find_contacts`` queries the ``wp.Mesh`` BVH for the faces a particle must leave (discrete, not
+recorded on the tape, like the neighbour search), and ``apply_contacts`` recomputes the projections from those
+faces' vertices with differentiable arithmetic, so gradients flow to the particle positions (not to the mesh
+vertices) and the backward pass never walks the BVH. The contact faces are a constant of the backward pass.
 """
 
 import warp as wp
@@ -45,86 +45,128 @@ def closest_point_triangle(p: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3) -> wp
     return a + ab * (vb * denom) + ac * (vc * denom)
 
 
-# One particle out of the solid and into the box. A particle inside the solid, or closer than the radius to its
-# surface, moves along the outward normal to the surface plus the radius; then it is clamped into
-# [domain_lo + r, domain_hi − r]. The face is the one the particle crossed on its way from ``x_prev`` (a position
-# known to be outside, e.g. the start of the step), found by a ray query, so that a fast particle cannot tunnel
-# through a thin wall; else the closest face (two rounds, for concave corners). Points farther than
-# ``query_distance`` from the surface count as outside.
+CONTACT_NONE = wp.constant(0)
+"""No contact in this slot."""
+CONTACT_CROSSED = wp.constant(1)
+"""The particle crossed this face on its way in: onto the face's plane, plus the radius."""
+CONTACT_OUTSIDE = wp.constant(2)
+"""Outside but closer than the radius to this face: out along the direction from its closest point."""
+CONTACT_INSIDE = wp.constant(3)
+"""Inside the solid, nearest to this face: out through its closest point."""
+CONTACT_SLOTS = wp.constant(3)
+"""Projections per particle and boundary pass: the crossed face, then up to two closest faces (concave corners)."""
+
+
+# One projection onto a contact face found by ``find_contacts``; differentiable in x (the face is a constant).
 @wp.func(module=MODULE)
-def project_particle(
-    mesh: wp.uint64,
+def project_onto_contact(
     mesh_points: wp.array(dtype=wp.vec3),
     mesh_indices: wp.array(dtype=int),
-    x_prev: wp.vec3,
+    face: int,
+    kind: int,
     x: wp.vec3,
     radius: float,
-    query_distance: float,
-    domain_lo: wp.vec3,
-    domain_hi: wp.vec3,
 ) -> wp.vec3:
-    y = x
-    path = y - x_prev
-    path_len = wp.length(path)
-    crossed = int(0)
-    if path_len > 1.0e-7:
-        ray = wp.mesh_query_ray(mesh, x_prev, path / path_len, path_len)
-        if ray.result:
-            if wp.dot(ray.normal, path) < 0.0:  # entered the solid through this face on the way
-                a = mesh_points[mesh_indices[ray.face * 3 + 0]]
-                b = mesh_points[mesh_indices[ray.face * 3 + 1]]
-                c = mesh_points[mesh_indices[ray.face * 3 + 2]]
-                n = wp.normalize(wp.cross(b - a, c - a))
-                y = y - n * (wp.dot(y - a, n) - radius)
-                crossed = 1
-    # Two rounds, so that a particle in a concave corner leaves both faces.
-    for _round in range(2):
-        q = wp.mesh_query_point_sign_normal(mesh, y, query_distance)
-        if q.result:
-            a = mesh_points[mesh_indices[q.face * 3 + 0]]
-            b = mesh_points[mesh_indices[q.face * 3 + 1]]
-            c = mesh_points[mesh_indices[q.face * 3 + 2]]
-            cp = closest_point_triangle(y, a, b, c)
-            d = y - cp
-            dist = wp.length(d)
-            if q.sign < 0.0 or dist < radius - 1.0e-6:
-                n = wp.normalize(wp.cross(b - a, c - a))
-                if dist > 1.0e-6:
-                    n = d * (q.sign / dist)
-                y = cp + n * radius
-    lo = domain_lo + wp.vec3(radius)
-    hi = domain_hi - wp.vec3(radius)
-    return wp.vec3(
-        wp.clamp(y[0], lo[0], hi[0]),
-        wp.clamp(y[1], lo[1], hi[1]),
-        wp.clamp(y[2], lo[2], hi[2]),
-    )
+    if kind == CONTACT_NONE:
+        return x
+    a = mesh_points[mesh_indices[face * 3 + 0]]
+    b = mesh_points[mesh_indices[face * 3 + 1]]
+    c = mesh_points[mesh_indices[face * 3 + 2]]
+    n = wp.normalize(wp.cross(b - a, c - a))
+    if kind == CONTACT_CROSSED:
+        return x - n * (wp.dot(x - a, n) - radius)
+    cp = closest_point_triangle(x, a, b, c)
+    d = x - cp
+    dist = wp.length(d)
+    if dist > 1.0e-6:
+        if kind == CONTACT_INSIDE:
+            n = -d / dist
+        else:
+            n = d / dist
+    return cp + n * radius
 
 
-# computeBoundaryCollision for every active particle, into a fresh array; ``particle_x_prev_in`` is where each
-# particle started the step (outside the solid).
+# computeBoundaryCollision, the discrete part (not differentiable, like the neighbour search): which faces each
+# particle is projected onto. The face a particle crossed on its way from ``particle_x_prev_in`` (where it started
+# the step, outside the solid) is found by a ray, so that a fast particle cannot tunnel through a thin wall; then
+# the closest face within ``query_distance`` if the particle is inside the solid or closer than its radius, twice
+# (for concave corners). The sign test needs a watertight solid (DESIGN §4 rule 4).
 @wp.kernel(module=MODULE)
-def apply_boundaries(
+def find_contacts(
     # Model:
     mesh: wp.uint64,
     mesh_points: wp.array(dtype=wp.vec3),
     mesh_indices: wp.array(dtype=int),
     particle_radius: float,
     query_distance: float,
-    domain_lo: wp.vec3,
-    domain_hi: wp.vec3,
     # State in:
     particle_x_prev_in: wp.array(dtype=wp.vec3),
     particle_x_in: wp.array(dtype=wp.vec3),
     particle_status_in: wp.array(dtype=int),
     # Out:
+    contact_face_out: wp.array2d(dtype=int),
+    contact_kind_out: wp.array2d(dtype=int),
+):
+    i = wp.tid()
+    for k in range(CONTACT_SLOTS):
+        contact_face_out[i, k] = -1
+        contact_kind_out[i, k] = CONTACT_NONE
+    if particle_status_in[i] != STATUS_ACTIVE:
+        return
+    y = particle_x_in[i]
+    path = y - particle_x_prev_in[i]
+    path_len = wp.length(path)
+    if path_len > 1.0e-7:
+        ray = wp.mesh_query_ray(mesh, particle_x_prev_in[i], path / path_len, path_len)
+        if ray.result:
+            if wp.dot(ray.normal, path) < 0.0:  # entered the solid through this face on the way
+                contact_face_out[i, 0] = ray.face
+                contact_kind_out[i, 0] = CONTACT_CROSSED
+                y = project_onto_contact(mesh_points, mesh_indices, ray.face, CONTACT_CROSSED, y, particle_radius)
+    slot = int(1)
+    for _round in range(2):
+        if slot == _round + 1:
+            q = wp.mesh_query_point_sign_normal(mesh, y, query_distance)
+            if q.result:
+                a = mesh_points[mesh_indices[q.face * 3 + 0]]
+                b = mesh_points[mesh_indices[q.face * 3 + 1]]
+                c = mesh_points[mesh_indices[q.face * 3 + 2]]
+                dist = wp.length(y - closest_point_triangle(y, a, b, c))
+                if q.sign < 0.0 or dist < particle_radius - 1.0e-6:
+                    kind = CONTACT_OUTSIDE
+                    if q.sign < 0.0:
+                        kind = CONTACT_INSIDE
+                    contact_face_out[i, slot] = q.face
+                    contact_kind_out[i, slot] = kind
+                    y = project_onto_contact(mesh_points, mesh_indices, q.face, kind, y, particle_radius)
+                    slot += 1
+
+
+# computeBoundaryCollision, the differentiable part: the projections onto the contact faces, then into the domain
+# box [domain_lo + r, domain_hi − r]; into a fresh array.
+@wp.kernel(module=MODULE)
+def apply_contacts(
+    # Model:
+    mesh_points: wp.array(dtype=wp.vec3),
+    mesh_indices: wp.array(dtype=int),
+    particle_radius: float,
+    domain_lo: wp.vec3,
+    domain_hi: wp.vec3,
+    # State in:
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    contact_face_in: wp.array2d(dtype=int),
+    contact_kind_in: wp.array2d(dtype=int),
+    # Out:
     particle_x_out: wp.array(dtype=wp.vec3),
 ):
     i = wp.tid()
-    x = particle_x_in[i]
+    y = particle_x_in[i]
     if particle_status_in[i] == STATUS_ACTIVE:
-        x = project_particle(
-            mesh, mesh_points, mesh_indices, particle_x_prev_in[i], x, particle_radius, query_distance,
-            domain_lo, domain_hi,
-        )
-    particle_x_out[i] = x
+        for k in range(CONTACT_SLOTS):
+            y = project_onto_contact(mesh_points, mesh_indices, contact_face_in[i, k], contact_kind_in[i, k], y,
+                                     particle_radius)
+        lo = domain_lo + wp.vec3(particle_radius)
+        hi = domain_hi - wp.vec3(particle_radius)
+        y = wp.vec3(wp.clamp(y[0], lo[0], hi[0]), wp.clamp(y[1], lo[1], hi[1]), wp.clamp(y[2], lo[2], hi[2]))
+    particle_x_out[i] = y

@@ -70,6 +70,15 @@ def compute_lambda(
     lambda_out[i] = -c / (wp.dot(g, g) + grad_sq_in[i] + relaxation)
 
 
+# (W / W(Δq))ⁿ of s_corr; the usual n = 4 by two squarings instead of a general power.
+@wp.func(module=MODULE)
+def artificial_pressure_power(q: float, n: float) -> float:
+    if n == 4.0:
+        q2 = q * q
+        return q2 * q2
+    return wp.pow(q, n)
+
+
 # solveDensityConstraint (Alg. 1 line 6, paper eq. 1): the position correction Δx_i, with the artificial
 # pressure s_corr against particle clustering, summed into a zeroed accumulator.
 @wp.kernel(module=MODULE)
@@ -101,7 +110,7 @@ def accumulate_delta(
     for k in range(neighbor_count_in[i]):
         j = neighbor_list_in[i, k]
         r = xi - particle_x_in[j]
-        s_corr = -scorr_k * wp.pow(poly6(wp.dot(r, r), h) / w_dq, scorr_n)
+        s_corr = -scorr_k * artificial_pressure_power(poly6(wp.dot(r, r), h) / w_dq, scorr_n)
         wp.atomic_add(delta_out, i, (li + lambda_in[j] + s_corr) * scale * spiky_grad(r, h))
 
 

@@ -12,7 +12,8 @@ def poly6(r2: float, h: float) -> float:
     if r2 >= h2:
         return 0.0
     d = h2 - r2
-    return 315.0 / (64.0 * wp.pi * wp.pow(h, 9.0)) * d * d * d
+    h3 = h2 * h
+    return 315.0 / (64.0 * wp.pi * h3 * h3 * h3) * d * d * d
 
 
 # Gradient of the Spiky kernel, ∇W(r, h) = −45 / (π h⁶) (h − |r|)² r / |r| for 0 < |r| < h. The paper (eq. 2)
@@ -24,4 +25,5 @@ def spiky_grad(r: wp.vec3, h: float) -> wp.vec3:
         return wp.vec3(0.0)
     d = wp.sqrt(r2)
     c = h - d
-    return r * (-45.0 / (wp.pi * wp.pow(h, 6.0)) * c * c / d)
+    h3 = h * h * h
+    return r * (-45.0 / (wp.pi * h3 * h3) * c * c / d)

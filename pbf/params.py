@@ -48,8 +48,10 @@ class SimParams:
     """Vorticity confinement strength ε (PBF eq. 16), in the normalised SPH units; 0 turns it off (default)."""
     max_speed: float = 250.0
     """Speed bound of a particle after a step, a CFL-style guard against blow-up [cm/s]."""
-    boundary_query_distance: float = 3.0
-    """Farthest a particle is looked for from the tissue surface; deeper particles count as outside [cm]."""
+    boundary_query_distance: float = 1.0
+    """How far from the tissue surface the closest-point query looks [cm]. Particles that cross the surface are
+    caught by a ray from where they started the step, whatever the depth; this only bounds how deep a particle that
+    starts a step inside the tissue (e.g. emitted there) can be and still be pushed out."""
     suction_each_iteration: bool = False
     """Apply the suction inside every solver iteration, as Alg. 1 prints it (default: once per step after the
     iterations, as the authors' code did; it produced the published numbers)."""

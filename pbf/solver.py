@@ -68,6 +68,11 @@ class StepScratch:
         self.xsph = vec() if viscous else None
         self.omega = vec() if viscous else None
         self.eta = vec() if viscous else None
+        passes = 2 + (iters if each else 0)
+        self.contact_face = [wp.zeros((n, K.CONTACT_SLOTS), dtype=int, device=dev) for _ in range(passes)]
+        """Faces each particle is projected onto, per boundary pass of the step (-1: none)."""
+        self.contact_kind = [wp.zeros((n, K.CONTACT_SLOTS), dtype=int, device=dev) for _ in range(passes)]
+        self._next_contact = 0
         self._accumulators = [*self.density, *self.grad_self, *self.grad_sq, *self.delta]
         self._accumulators += [a for a in (self.xsph, self.omega, self.eta) if a is not None]
 
@@ -76,6 +81,13 @@ class StepScratch:
         for a in self._accumulators:
             a.zero_()
         self.neighbor_overflow.zero_()
+        self._next_contact = 0
+
+    def next_contacts(self) -> tuple[wp.array, wp.array]:
+        """The contact arrays of the step's next boundary pass."""
+        k = self._next_contact
+        self._next_contact += 1
+        return self.contact_face[k], self.contact_kind[k]
 
 
 class SolverPBF:
@@ -120,23 +132,23 @@ class SolverPBF:
             False,
         )
 
-    def _boundaries(self, x_prev: wp.array, x_in: wp.array, status: wp.array, x_out: wp.array) -> None:
+    def _boundaries(self, x_prev: wp.array, x_in: wp.array, status: wp.array, x_out: wp.array,
+                    ws: StepScratch) -> None:
+        """computeBoundaryCollision (Alg. 1 line 9): the contact faces (not recorded), then the projection."""
         m = self.model
         p = m.params
+        face, kind = ws.next_contacts()
         self._launch(
-            K.apply_boundaries,
-            [
-                m.mesh.id,
-                m.mesh_points,
-                m.mesh_indices,
-                p.particle_radius,
-                p.boundary_query_distance,
-                wp.vec3(*m.domain_min),
-                wp.vec3(*m.domain_max),
-                x_prev,
-                x_in,
-                status,
-            ],
+            K.find_contacts,
+            [m.mesh.id, m.mesh_points, m.mesh_indices, p.particle_radius, p.boundary_query_distance, x_prev, x_in,
+             status],
+            [face, kind],
+            False,
+        )
+        self._launch(
+            K.apply_contacts,
+            [m.mesh_points, m.mesh_indices, p.particle_radius, wp.vec3(*m.domain_min), wp.vec3(*m.domain_max), x_in,
+             status, face, kind],
             [x_out],
         )
 
@@ -206,7 +218,7 @@ class SolverPBF:
             [wp.vec3(*p.gravity), dt, ws.particle_x_emit, ws.particle_v_emit, status],
             [ws.particle_x_pred],
         )
-        self._boundaries(ws.particle_x_emit, ws.particle_x_pred, status, ws.particle_x_bound)
+        self._boundaries(ws.particle_x_emit, ws.particle_x_pred, status, ws.particle_x_bound, ws)
         # Alg. 1 line 3: neighbours of the predicted positions, fixed for the whole step.
         self.find_neighbors(ws.particle_x_bound, status, ws)
 
@@ -236,14 +248,14 @@ class SolverPBF:
                 if control.suction:
                     self._suction(x, status, control, ws.particle_x_iter_suction[k])
                     x = ws.particle_x_iter_suction[k]
-                self._boundaries(ws.particle_x_emit, x, status, ws.particle_x_iter_bound[k])
+                self._boundaries(ws.particle_x_emit, x, status, ws.particle_x_iter_bound[k], ws)
                 x = ws.particle_x_iter_bound[k]
 
         # Suction once per step after the iterations (the authors' order), then the walls.
         if control.suction and not p.suction_each_iteration:
             self._suction(x, status, control, ws.particle_x_suction)
             x = ws.particle_x_suction
-        self._boundaries(ws.particle_x_emit, x, status, ws.particle_x_final)
+        self._boundaries(ws.particle_x_emit, x, status, ws.particle_x_final, ws)
 
         # Alg. 1 lines 10–11: velocities from the displacement; removal above y_goal.
         viscous = ws.particle_v_raw is not None

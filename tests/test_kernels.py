@@ -106,30 +106,47 @@ def slab():
     return wp.Mesh(points=points, indices=indices), points, indices
 
 
-def test_gradcheck_apply_boundaries(slab):
-    """Projection out of the solid and into the box passes the gradient of the projection (I − nnᵀ on a face)."""
+def contacts(slab, x_prev, x):
+    """The contact faces of ``find_contacts`` for particles that moved from ``x_prev`` to ``x``."""
     mesh, points, indices = slab
-    # Inside the slab, within the radius above it, and free: away from edges so the feature stays fixed.
-    x = np.array([[1.0, 0.8, 1.5], [2.0, 1.1, 2.5], [3.0, 2.0, 1.0], [1.5, 0.95, 2.0], [2.5, 1.45, 2.0]])
-    check(K.apply_boundaries, len(x),
-          [mesh.id, points, indices, 0.3, 3.0, wp.vec3(-10.0), wp.vec3(10.0), vec3(x + [0.0, 0.5, 0.0], rg=False),
-           vec3(x), status(len(x))],
+    n = len(x)
+    face = wp.full((n, K.CONTACT_SLOTS), -7, dtype=int)
+    kind = wp.full((n, K.CONTACT_SLOTS), -7, dtype=int)
+    wp.launch(K.find_contacts, n, inputs=[mesh.id, points, indices, 0.3, 1.0, vec3(x_prev, False), vec3(x, False),
+                                          status(n)], outputs=[face, kind])
+    return face, kind
+
+
+def test_gradcheck_apply_contacts(slab):
+    """Projection onto the contact faces and into the box passes the gradient of the projection (I − nnᵀ on a
+    face); particles inside, within the radius, free, and one that fell through most of the slab."""
+    mesh, points, indices = slab
+    x = np.array([[1.0, 0.8, 1.5], [2.0, 1.1, 2.5], [3.0, 2.0, 1.0], [1.5, 0.95, 2.0], [2.5, 1.45, 2.0],
+                  [2.0, 0.1, 2.0]])
+    x_prev = x + [0.0, 0.5, 0.0]
+    x_prev[-1, 1] = 1.5
+    face, kind = contacts(slab, x_prev, x)
+    assert (kind.numpy()[:, 0] == 1).sum() == 3  # three crossed the top face on the way
+    check(K.apply_contacts, len(x),
+          [points, indices, 0.3, wp.vec3(-10.0), wp.vec3(10.0), vec3(x), status(len(x)), face, kind],
           [nan_vec3(len(x))])
 
 
 def test_boundaries_push_out_of_solid(slab):
-    """A particle inside the tissue or too close to it ends exactly one radius above its surface."""
+    """A particle inside the tissue or too close to it ends exactly one radius above its surface, one that fell
+    through 95 % of the slab in one step does not tunnel, and a free one does not move."""
     mesh, points, indices = slab
-    x = vec3([[1.0, 0.7, 1.5], [2.0, 1.1, 2.5], [3.0, 2.0, 1.0], [2.0, 0.05, 2.0]], rg=False)
-    # Each started the step above the slab; the last fell through 95 % of it in one step (it must not tunnel).
-    x_prev = vec3([[1.0, 1.5, 1.5], [2.0, 1.5, 2.5], [3.0, 2.5, 1.0], [2.0, 1.5, 2.0]], rg=False)
+    x = np.array([[1.0, 0.7, 1.5], [2.0, 1.1, 2.5], [3.0, 2.0, 1.0], [2.0, 0.05, 2.0]])
+    x_prev = np.array([[1.0, 1.5, 1.5], [2.0, 1.5, 2.5], [3.0, 2.5, 1.0], [2.0, 1.5, 2.0]])
+    face, kind = contacts(slab, x_prev, x)
     out = nan_vec3(4, requires_grad=False)
-    wp.launch(K.apply_boundaries, 4, inputs=[mesh.id, points, indices, 0.3, 3.0, wp.vec3(-10.0), wp.vec3(10.0),
-                                             x_prev, x, status(4)], outputs=[out])
+    wp.launch(K.apply_contacts, 4, inputs=[points, indices, 0.3, wp.vec3(-10.0), wp.vec3(10.0), vec3(x, False),
+                                           status(4), face, kind], outputs=[out])
     y = out.numpy()
     np.testing.assert_allclose(y[[0, 1, 3], 1], [1.3, 1.3, 1.3], atol=1e-5)
     np.testing.assert_allclose(y[[0, 1, 3]][:, [0, 2]], [[1.0, 1.5], [2.0, 2.5], [2.0, 2.0]], atol=1e-5)
     np.testing.assert_allclose(y[2], [3.0, 2.0, 1.0], atol=1e-6)
+    assert (kind.numpy()[2] == 0).all() and (face.numpy()[2] == -1).all()
 
 
 def _emitters(n_worlds=1, **kw):
