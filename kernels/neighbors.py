@@ -23,7 +23,8 @@ def offset_worlds(
 
 
 # FindNeighboringParticles (paper Alg. 1, line 3): every active particle of the same world within the search
-# radius, itself excluded, written into a fixed-capacity row; rows that overflow are counted, never silently cut.
+# radius, itself excluded, written into a fixed-capacity row in ascending order; rows that overflow are counted,
+# never silently cut.
 @wp.kernel(module=MODULE)
 def build_neighbor_list(
     # Model:
@@ -56,4 +57,13 @@ def build_neighbor_list(
                         count += 1
                     else:
                         wp.atomic_add(neighbor_overflow_out, 0, 1)
+        # Ascending order, whatever order the grid visits its cells in: the sums over a row are then the same in
+        # every world of a batch and on every run.
+        for a in range(1, count):
+            key = neighbor_list_out[i, a]
+            b = a - 1
+            while b >= 0 and neighbor_list_out[i, b] > key:
+                neighbor_list_out[i, b + 1] = neighbor_list_out[i, b]
+                b -= 1
+            neighbor_list_out[i, b + 1] = key
     neighbor_count_out[i] = count

@@ -263,7 +263,7 @@ def test_neighbor_list_matches_brute_force():
     ref = brute_neighbors(x, active, P.search_radius, per_world)
     table, counts = nbr.numpy(), cnt.numpy()
     for i in range(n):
-        assert sorted(table[i, : counts[i]]) == list(ref[i]), f"particle {i}"
+        assert list(table[i, : counts[i]]) == list(ref[i]), f"particle {i}"  # ascending, like the reference
     assert overflow.numpy()[0] == 0
     assert sum(len(r) for r in ref) > 500  # the check covered real neighbourhoods
 

@@ -1,0 +1,196 @@
+"""Suction control: metrics, constraints, the baselines, Algorithm 2 (MPC) and Algorithm 3 (start selection)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hemosuction.mpc import (
+    FixedPolicy,
+    MPCController,
+    MPCParams,
+    PathPolicy,
+    ToolConstraints,
+    average_metrics,
+    make_policies,
+    normalize_gradient,
+    path_length,
+    remaining_fraction,
+    replicate_state,
+    run_episode,
+    select_start,
+    suction_metrics,
+    tau,
+    warm_up,
+)
+from hemosuction.mpc.policies import POLICY_NAMES
+from hemosuction.pbf import Emitter, Model, SolverPBF
+from hemosuction.scenes.box import box_scene
+
+
+# ---------------------------------------------------------------- metrics
+
+def test_tau_and_residual_on_synthetic_curves():
+    """τ is the first step at or below the level; a curve that never gets there gives None, never a number."""
+    f = np.array([1.0, 0.8, 0.6, 0.5, 0.3, 0.12, 0.1, 0.2])
+    assert tau(f, 0.5) == 3 and tau(f, 0.1) == 6 and tau(f, 0.4) == 4
+    m = suction_metrics(f, np.zeros((len(f), 3)))
+    assert m.residual == pytest.approx(0.2) and m.tau50 == 3 and m.tau90 == 6 and m.tau60 == 4
+    flat = suction_metrics(np.array([1.0, 0.9, 0.7, 0.65]), np.zeros((4, 3)))
+    assert flat.tau50 is None and flat.tau90 is None and flat.tau60 is None
+    assert flat.to_dict()["tau50"] is None
+
+
+def test_remaining_fraction_and_path_length():
+    """f(t) is normalised by the count at t0 (and may exceed 1 while the bleed outpaces suction); path lengths add
+    the segments, in 3-D and in the x–z plane."""
+    np.testing.assert_allclose(remaining_fraction([200, 220, 100, 0]), [1.0, 1.1, 0.5, 0.0])
+    np.testing.assert_allclose(remaining_fraction([0, 0]), [0.0, 0.0])
+    p = np.array([[0, 0, 0], [3, 4, 0], [3, 4, 1]], float)
+    assert path_length(p) == pytest.approx(6.0)
+    assert path_length(p, horizontal=True) == pytest.approx(4.0)
+
+
+def test_average_metrics_keeps_undefined_tau_undefined():
+    """Averaging variants (Table II's "(avg)") gives None for a τ that any variant never reached."""
+    a = suction_metrics(np.array([1.0, 0.4, 0.05]), np.zeros((3, 3)))
+    b = suction_metrics(np.array([1.0, 0.6, 0.45]), np.zeros((3, 3)))
+    avg = average_metrics([a, b])
+    assert avg["residual"] == pytest.approx(0.25) and avg["tau50"] == pytest.approx(1.5) and avg["tau90"] is None
+
+
+# ---------------------------------------------------------------- constraints and gradient normalisation
+
+def test_normalize_gradient_per_step():
+    """A step's gradient whose largest component is ≥ 1 is divided by it; smaller ones are left alone."""
+    g = np.array([[[4.0, -2.0, 1.0], [0.5, 0.2, -0.1]]])
+    n = normalize_gradient(g)
+    np.testing.assert_allclose(n[0, 0], [1.0, -0.5, 0.25])
+    np.testing.assert_allclose(n[0, 1], [0.5, 0.2, -0.1])
+
+
+@pytest.fixture(scope="module")
+def constraints():
+    return ToolConstraints(lower=np.array([0.0, 1.0, 0.0]), upper=np.array([9.5, 9.0, 7.7]),
+                           obstacles=[(np.array([0.0, 0.5, 2.4]), np.array([7.0, 3.0, 5.8]))], max_step=0.05)
+
+
+def test_projected_trajectory_is_feasible_and_within_the_step_limit(constraints):
+    """After projection every point is in the box, out of the obstacle, and at most 0.05 cm per coordinate from the
+    one before (and the first from the nozzle now)."""
+    rng = np.random.default_rng(0)
+    start = np.array([8.0, 1.0, 1.0])
+    for _ in range(20):
+        traj = start + rng.normal(0, 2.0, (10, 3))
+        out = constraints.project_trajectory(start, traj)
+        steps = np.abs(np.diff(np.vstack([start, out]), axis=0))
+        assert steps.max() <= 0.05 + 1e-12
+        assert (out >= constraints.lower - 1e-12).all() and (out <= constraints.upper + 1e-12).all()
+        lo, hi = constraints.obstacles[0]
+        assert not np.any(np.all((out > lo) & (out < hi), axis=1))
+
+
+def test_point_inside_obstacle_leaves_through_nearest_side(constraints):
+    """A point inside the inflated obstacle moves to its nearest vertical side."""
+    p = constraints.project_point([6.9, 1.0, 4.0])
+    np.testing.assert_allclose(p, [7.0, 1.0, 4.0])
+
+
+def test_path_policy_moves_at_constant_speed(constraints):
+    """End-to-emit moves 0.05 cm per step along its waypoints and stops at the last one."""
+    policy = PathPolicy("end-to-emit", [[8.0, 1.0, 7.0], [8.0, 1.0, 6.0], [9.0, 1.0, 6.0]], constraints)
+    start = policy.reset(None, None)
+    pts = np.array([start] + [policy.act(None, k) for k in range(60)])
+    d = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    np.testing.assert_allclose(d[:39], 0.05, atol=1e-9)
+    np.testing.assert_allclose(pts[-1], [9.0, 1.0, 6.0])
+    assert FixedPolicy("fixed-end", [1.0, 0.0, 1.0], constraints).act(None, 5)[1] == 1.0  # lifted into the box
+
+
+# ---------------------------------------------------------------- episodes on a small scene
+
+@pytest.fixture(scope="module")
+def small():
+    """A 6 × 4 cm box filled for 60 steps by a bleed at one end (landmarks: end and middle)."""
+    scene = box_scene(size=(6.0, 4.0), max_particles=120)
+    model = Model.from_scene(scene)
+    solver = SolverPBF(model)
+    state = warm_up(model, solver, 60, scene.suction.start)
+    return scene, model, solver, state
+
+
+def test_mpc_horizon_loss_falls_over_iterations(small):
+    """On a fixed state the MPC's horizon loss falls over its gradient iterations."""
+    scene, model, solver, state = small
+    params = MPCParams(horizon=8, iterations=8)
+    ctl = MPCController(model, ToolConstraints.from_scene(scene), params, solver=solver)
+    start = np.array([5.0, 1.0, 2.0])
+    ctl.reset(start)
+    info = ctl.solve(state, start)
+    losses = info.losses[:, 0]
+    assert info.iterations == 8 and len(losses) == 8
+    assert losses[-1] < losses[0] - 0.1 and np.all(np.diff(losses) < 1e-3) and info.loss[0] == losses.min()
+    assert np.isfinite(info.grad_norm[0]) and info.grad_norm[0] > 0
+
+
+@pytest.mark.parametrize("name", POLICY_NAMES)
+def test_every_policy_runs_an_episode_within_the_step_limit(small, name):
+    """Each policy runs end to end; every executed nozzle move is within 0.05 cm per coordinate."""
+    scene, model, solver, state = small
+    mpc = MPCParams(horizon=4, iterations=2)
+    for policy in make_policies(name, scene, model, mpc=mpc, start_samples=2, lookahead=3, seed=1):
+        result = run_episode(scene, policy, model, steps=12, solver=solver, start_state=state)
+        assert result.policy == name and len(result.remaining) == 13 and result.remaining[0] == 1.0
+        assert result.blood_at_t0 == int(model.status_counts(state)[0, 1])
+        moves = np.abs(np.diff(result.nozzle_path, axis=0))
+        assert moves.max() <= 0.05 + 1e-6
+        assert 0.0 <= result.metrics.residual
+        if name == "mpc":
+            assert len(result.losses) == 12 and result.start_candidates is not None
+
+
+def test_mpc_clears_more_than_doing_nothing(small):
+    """Over 40 steps the MPC (starting at the pool) removes blood: the remaining fraction falls below 1."""
+    scene, model, solver, state = small
+    policy = make_policies("mpc", scene, model, mpc=MPCParams(horizon=5, iterations=3), start_samples=0)[0]
+    policy.fixed_start = np.array([3.0, 1.0, 2.0])
+    result = run_episode(scene, policy, model, steps=40, solver=solver, start_state=state)
+    assert result.remaining[-1] < 0.8
+
+
+def test_batched_start_selection_equals_one_at_a_time(small):
+    """Algorithm 3 with its candidates as batched worlds gives exactly the counts of running them one by one."""
+    scene, model, solver, state = small
+    c = ToolConstraints.from_scene(scene)
+    params = MPCParams(horizon=3, iterations=2)
+    batched = select_start(model, state, c, params, samples=3, lookahead=6, seed=4, batched=True)
+    serial = select_start(model, state, c, params, samples=3, lookahead=6, seed=4, batched=False)
+    np.testing.assert_array_equal(batched.candidates, serial.candidates)
+    np.testing.assert_array_equal(batched.remaining, serial.remaining)
+    assert batched.best_index == serial.best_index == int(np.argmin(serial.remaining))
+    assert len(set(serial.remaining.tolist())) > 1 or serial.remaining[0] < model.status_counts(state)[0, 1]
+
+
+def test_batched_worlds_step_like_single_worlds(small):
+    """Worlds of one model with different nozzles evolve exactly like separate single-world models."""
+    scene, model, solver, state = small
+    nozzles = np.array([[2.0, 1.0, 2.0], [4.5, 1.0, 1.0], [5.0, 1.0, 3.0]])
+    many = Model.from_scene(scene, num_worlds=3)
+    batched = replicate_state(model, state, many)
+    sb = SolverPBF(many)
+    other = many.state()
+    ctl = many.control()
+    ctl.set_nozzle(nozzles)
+    for _ in range(15):
+        sb.step(batched, other, ctl)
+        batched, other = other, batched
+    xb = batched.particle_x.numpy().reshape(3, -1, 3)
+    for w in range(3):
+        a, b = model.state(), model.state()
+        a.assign(state)
+        c1 = model.control()
+        c1.set_nozzle(nozzles[w])
+        for _ in range(15):
+            solver.step(a, b, c1)
+            a, b = b, a
+        np.testing.assert_array_equal(xb[w], a.particle_x.numpy())
