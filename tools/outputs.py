@@ -1,0 +1,141 @@
+"""Output files of ``hemosuction run``, written atomically.
+
+Every file goes to a temporary name in its final folder (``.<name>.<pid>.<random>.tmp<suffix>``) and is moved into
+place by ``os.replace`` only when complete, so a run that is killed or fails never leaves a partial file under the
+final name (at worst a hidden ``.tmp`` file next to it). Missing parent folders are created.
+
+- ``write_json(path, data)``: a JSON summary (NaN and infinity are written as ``null``, never as bare tokens).
+- ``PointsWriter``: a USD stage with the active particles as a time-sampled ``UsdGeom.Points`` prim, one sample
+  per simulation step (time code = step, ``timeCodesPerSecond`` = 1 / dt = 100), in cm (``metersPerUnit`` 0.01),
+  Y up, with the tissue solid as a static ``UsdGeom.Mesh``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def temporary_path(path: str | os.PathLike) -> Path:
+    """A fresh temporary file in ``path``'s folder (created, with the parents), keeping ``path``'s suffix so that
+    format-by-suffix writers (USD) pick the right format. The caller moves it into place or removes it."""
+    final = Path(path)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(dir=final.parent, prefix=f".{final.name}.{os.getpid()}.", suffix=f".tmp{final.suffix}")
+    os.close(fd)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(name, 0o666 & ~umask)  # mkstemp makes it private; the final file gets the usual permissions
+    return Path(name)
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike):
+    """``with atomic_path(final) as tmp:`` write ``tmp``; on a clean exit it replaces ``final``, on an exception
+    it is removed and ``final`` is left as it was."""
+    tmp = temporary_path(path)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        raise
+
+
+def jsonable(value):
+    """``value`` with numpy scalars and arrays turned into Python ones and non-finite floats into ``None``."""
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return jsonable(value.tolist())
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        f = float(value)
+        return f if math.isfinite(f) else None
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def write_json(path: str | os.PathLike, data: dict) -> Path:
+    """Write ``data`` as indented JSON to ``path``, atomically; returns the path."""
+    text = json.dumps(jsonable(data), indent=2, allow_nan=False) + "\n"
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return Path(path)
+
+
+class PointsWriter:
+    """Collects the active particles of every step into an in-memory USD stage and writes it on ``close``.
+
+    ``prims`` are the names of the ``UsdGeom.Points`` prims under ``/World`` (one per episode variant); each sample
+    is written with ``add(prim, step, points)``: positions [cm], shape (n, 3), n may change from step to step."""
+
+    def __init__(self, path: str | os.PathLike, *, prims=("Blood",), dt: float = 0.01, particle_radius: float = 0.3,
+                 tissue_vertices=None, tissue_triangles=None):
+        from pxr import Gf, Tf, Usd, UsdGeom, Vt
+
+        self.path = Path(path)
+        self._Vt, self._Gf = Vt, Gf
+        self.stage = Usd.Stage.CreateInMemory()
+        self.stage.SetMetadata("comment", "hemosuction run: active blood particles, one time sample per step")
+        UsdGeom.SetStageUpAxis(self.stage, UsdGeom.Tokens.y)
+        UsdGeom.SetStageMetersPerUnit(self.stage, 0.01)
+        self.stage.SetTimeCodesPerSecond(1.0 / dt)
+        world = UsdGeom.Xform.Define(self.stage, "/World")
+        self.stage.SetDefaultPrim(world.GetPrim())
+        if tissue_vertices is not None and tissue_triangles is not None:
+            mesh = UsdGeom.Mesh.Define(self.stage, "/World/Tissue")
+            tris = np.asarray(tissue_triangles, dtype=np.int32).reshape(-1, 3)
+            mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.asarray(tissue_vertices, dtype=np.float32)))
+            mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(tris), 3, dtype=np.int32)))
+            mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(tris.ravel()))
+            mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+            mesh.CreateDisplayColorAttr([Gf.Vec3f(0.85, 0.6, 0.55)])
+        self._points = {}
+        for name in prims:
+            pts = UsdGeom.Points.Define(self.stage, f"/World/{Tf.MakeValidIdentifier(str(name))}")
+            pts.CreateDisplayColorAttr([Gf.Vec3f(0.6, 0.02, 0.02)])
+            self._points[name] = (pts.CreatePointsAttr(), pts.CreateWidthsAttr(), pts)
+        self._width = 2.0 * float(particle_radius)
+        self._first: int | None = None
+        self._last: int | None = None
+
+    @property
+    def prims(self) -> list[str]:
+        """Names of the Points prims, in order."""
+        return list(self._points)
+
+    def add(self, prim: str, step: int, points) -> None:
+        """One time sample (time code ``step``) of prim ``prim``: positions [cm], shape (n, 3)."""
+        attr, widths, _ = self._points[prim]
+        p = np.ascontiguousarray(np.asarray(points, dtype=np.float32).reshape(-1, 3))
+        attr.Set(self._Vt.Vec3fArray.FromNumpy(p), float(step))
+        widths.Set(self._Vt.FloatArray.FromNumpy(np.full(len(p), self._width, dtype=np.float32)), float(step))
+        self._first = step if self._first is None else min(self._first, step)
+        self._last = step if self._last is None else max(self._last, step)
+
+    def close(self) -> Path:
+        """Write the stage (atomically) and return its path."""
+        if self._first is not None:
+            self.stage.SetStartTimeCode(float(self._first))
+            self.stage.SetEndTimeCode(float(self._last))
+        with atomic_path(self.path) as tmp:
+            if not self.stage.GetRootLayer().Export(str(tmp)):
+                raise OSError(f"could not write the USD stage {self.path}")
+        return self.path
+
+
+__all__ = ["atomic_path", "jsonable", "temporary_path", "write_json", "PointsWriter"]
