@@ -1,0 +1,447 @@
+"""``hemosuction run``: one suction episode of the paper (§IV-A) with a policy, recorded.
+
+    hemosuction run [--scene case1] [--policy mpc] [--preset paper|quick] [--rrd out/case1.rrd] [--usd PATH] …
+
+The cavity fills for ``--warmup`` steps with the suction off, then the policy moves the nozzle for ``--steps``
+steps with the suction on while the bleed goes on (steps of dt = 0.01 s; lengths in cm, y up). Outputs, each
+written to a temporary name and renamed when complete (parent folders created):
+
+- ``--json`` (always; default next to ``--rrd``, else ``out/<scene>-<policy>.json``): the summary. Keys:
+  ``scene``, ``policy``, ``preset``, ``settings`` (the episode and optimiser settings used), ``not_paper_settings``
+  (``{name: {"value", "paper"}}``), ``params`` (``sim``: ``SimParams``, ``suction``: ``SuctionParams``, ``mpc``:
+  ``MPCParams``, each ``to_dict()``), ``flags`` (the command line as parsed), ``seed``, ``device``, ``versions``,
+  the metrics ``residual``, ``tau50``, ``tau90``, ``tau60`` (steps from t0; ``null`` when never reached),
+  ``path_length``, ``path_length_xz`` [cm], ``remaining`` (f(t) for t = t0 … t0 + steps: steps + 1 values),
+  ``nozzle_path`` (tip at t0 and each control step [cm]), ``blood_at_t0``, ``start`` (the nozzle's start and, for
+  the MPC, Algorithm 3's candidates), ``variants`` (one entry per variant with its own metrics, curve, path,
+  start, MPC losses / gradient norms / iterations per step and wall time), ``warnings`` (list of strings),
+  ``wall_time`` [s] and ``outputs``. A policy that runs as several variants (a baseline on a scene with two flow
+  ends or two end-to-emit paths) reports their average at the top level, as Table II does: the metrics by
+  ``mpc.average_metrics`` (a τ only when every variant reached it), ``remaining`` the mean curve,
+  ``nozzle_path`` and ``start`` ``null``.
+- ``--rrd``: a rerun recording with a default blueprint (entities: ``hemosuction.tools.viewer``); ``--connect``
+  streams the same to a running viewer, ``--serve`` serves it for a viewer to open.
+- ``--usd``: the active particles as a time-sampled ``UsdGeom.Points`` (one sample per step, 100 per second).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+from . import presets
+
+_DEFAULT_GRPC = "127.0.0.1:9876"
+
+
+def _integer(minimum: int):
+    """An argparse type: an integer >= ``minimum`` (argparse names the flag in the error)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        return value
+
+    parse.__name__ = f"integer >= {minimum}"
+    return parse
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"a port is 1 … 65535, got {value}")
+    return value
+
+
+def _preset_help(name: str, unit: str) -> str:
+    paper, quick = presets.PRESETS["paper"][name], presets.PRESETS["quick"][name]
+    text = f"default {paper}" if paper == quick else f"paper {paper}, quick {quick}"
+    return f"{unit} ({text})"
+
+
+def register(subparsers) -> None:
+    """Add the ``run`` subcommand."""
+    from hemosuction.mpc import POLICY_NAMES
+
+    quick = presets.describe_differences(presets.PRESETS["quick"]).split(": ", 1)[1]
+    quick = textwrap.fill(f"the same episode with a lighter optimiser: {quick}", width=100,
+                          initial_indent="  quick   ", subsequent_indent=" " * 10)
+    parser = subparsers.add_parser(
+        "run",
+        help="run one suction episode (MPC or a baseline) and record it",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=(
+            "Run one suction episode of the paper (§IV-A): the cavity fills for --warmup steps with the suction off,\n"
+            "then --policy moves the nozzle for --steps steps with the suction on while the bleed goes on.\n"
+            "Units: lengths in cm, y up; time in steps of dt = 0.01 s (300 steps = 3 s).\n"
+            "Prints the residual (fraction of blood left below y_goal at the end), tau50 / tau90 (steps from the\n"
+            "start of suction until 50 % / 90 % is removed, 'never' if not reached) and the nozzle's path length."
+        ),
+        epilog=(
+            "presets:\n"
+            "  paper   the paper's settings (default; ~12 min on a 2-core CPU for the MPC, most of it in the\n"
+            "          start-point search, Algorithm 3)\n"
+            f"{quick}\n"
+            "A flag given explicitly overrides the preset.\n\n"
+            "example:\n"
+            "  hemosuction run --preset quick --rrd out/case1.rrd      then: rerun out/case1.rrd"
+        ),
+    )
+    parser.add_argument("--scene", default="case1", metavar="NAME|PATH",
+                        help="a built-in scene (see 'hemosuction scene list') or a USD file (default case1)")
+    parser.add_argument("--policy", default="mpc", choices=POLICY_NAMES,
+                        help="the MPC of the paper or a handcrafted baseline (default mpc)")
+    parser.add_argument("--preset", default="paper", choices=tuple(presets.PRESETS),
+                        help="named settings: paper (default) or quick (see below)")
+    g = parser.add_argument_group("episode (steps of dt = 0.01 s)")
+    g.add_argument("--warmup", type=_integer(0), metavar="STEPS",
+                   help=_preset_help("warmup", "steps with the suction off before control"))
+    g.add_argument("--steps", type=_integer(1), metavar="STEPS",
+                   help=_preset_help("steps", "control steps with the suction on"))
+    g = parser.add_argument_group("MPC (Algorithms 2 and 3; ignored by the baselines)")
+    g.add_argument("--horizon", type=_integer(1), metavar="STEPS",
+                   help=_preset_help("horizon", "planning horizon h, in steps"))
+    g.add_argument("--iterations", type=_integer(1), metavar="N",
+                   help=_preset_help("iterations", "most gradient iterations per control step"))
+    g.add_argument("--start-samples", type=_integer(0), metavar="N",
+                   help=_preset_help("start_samples", "start candidates of Algorithm 3; 0: start at the scene's "
+                                     "suction point"))
+    g.add_argument("--lookahead", type=_integer(1), metavar="STEPS",
+                   help=_preset_help("lookahead", "steps each start candidate runs the MPC for"))
+    g.add_argument("--seed", type=_integer(0), default=0,
+                   help="seed of the start-candidate sampling (default 0); the same seed gives the same run")
+    parser.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: Warp's default)")
+    g = parser.add_argument_group("outputs (written to a temporary name, renamed when complete)")
+    g.add_argument("--rrd", type=Path, metavar="PATH", help="save a rerun recording (open it with: rerun PATH)")
+    g.add_argument("--json", type=Path, metavar="PATH",
+                   help="the JSON summary (default: next to --rrd, else out/<scene>-<policy>.json)")
+    g.add_argument("--usd", type=Path, metavar="PATH",
+                   help="the active particles as time-sampled UsdGeom.Points (cm, y up, 100 samples per second)")
+    g.add_argument("--connect", nargs="?", const=_DEFAULT_GRPC, metavar="ADDR",
+                   help=f"stream live to a running rerun viewer at host:port or a rerun+http:// URL "
+                        f"(default {_DEFAULT_GRPC})")
+    g.add_argument("--serve", nargs="?", const=9876, type=_port, metavar="PORT",
+                   help="serve the stream over gRPC for a viewer to open (default port 9876); after the run it keeps "
+                        "serving until Ctrl-C")
+    parser.set_defaults(func=_run)
+
+
+def _fail(message: str) -> int:
+    print(f"hemosuction run: {message}", file=sys.stderr)
+    return 2
+
+
+def _versions() -> dict:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": sys.version.split()[0]}
+    for key, dist in (("hemosuction", "hemosuction"), ("warp", "warp-lang"), ("numpy", "numpy"),
+                      ("usd-core", "usd-core"), ("rerun-sdk", "rerun-sdk")):
+        try:
+            out[key] = version(dist)
+        except PackageNotFoundError:
+            out[key] = None
+    return out
+
+
+def _viewer_reachable(url: str) -> bool:
+    import socket
+    from urllib.parse import urlparse
+
+    parsed = urlparse(url)
+    try:
+        with socket.create_connection((parsed.hostname or "127.0.0.1", parsed.port or 9876), timeout=2.0):
+            return True
+    except OSError:
+        return False
+
+
+def _fmt_tau(value) -> str:
+    return "never" if value is None else f"{value:g} steps"
+
+
+def metrics_line(m: dict) -> str:
+    """The metrics as one line: residual, τ50, τ90, path length."""
+    return (f"residual {100 * m['residual']:.1f} %   tau50 {_fmt_tau(m['tau50'])}   tau90 {_fmt_tau(m['tau90'])}   "
+            f"path {m['path_length']:.2f} cm (x–z {m['path_length_xz']:.2f} cm)")
+
+
+def _variant_description(policy) -> str:
+    import numpy as np
+
+    def vec(p):
+        return "(" + ", ".join(f"{float(c):g}" for c in np.asarray(p).ravel()) + ")"
+
+    if hasattr(policy, "waypoints"):
+        return "path " + " → ".join(vec(p) for p in policy.waypoints)
+    if hasattr(policy, "point"):
+        return "at " + vec(policy.point)
+    return policy.name
+
+
+def _run(args: argparse.Namespace) -> int:
+    clock = time.perf_counter()
+    settings = presets.resolve(args.preset, vars(args))
+    settings["seed"] = args.seed
+    json_path = args.json or (args.rrd.with_suffix(".json") if args.rrd else None)
+    outputs = [p for p in (args.rrd, json_path, args.usd) if p is not None]
+    if len({p.resolve() for p in outputs}) != len(outputs):
+        return _fail("--rrd, --json and --usd must name different files")
+    connect = None
+    if args.connect is not None:
+        from .viewer import grpc_url
+
+        connect = grpc_url(args.connect)
+        if not _viewer_reachable(connect):
+            return _fail(f"--connect: no rerun viewer is listening at {connect} (start one with: rerun)")
+
+    import warp as wp
+
+    from hemosuction.scenes import SceneError, resolve
+
+    from .warp_setup import init_warp
+
+    device = init_warp(args.device)
+    try:
+        scene = resolve(args.scene)
+    except SceneError as exc:
+        return _fail(str(exc))
+    if json_path is None:
+        json_path = Path("out") / f"{scene.name}-{args.policy}.json"
+    with wp.ScopedDevice(device):
+        return execute(args, settings, scene, device, json_path, connect, clock)
+
+
+def execute(args, settings: dict, scene, device, json_path: Path, connect: str | None, clock: float) -> int:
+    """Run the episode(s) of ``args.policy`` on ``scene`` and write the outputs; returns the exit status."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from hemosuction.mpc import MPCParams, make_policies, run_episode, warm_up
+    from hemosuction.pbf import Model, SimParams, SolverPBF
+
+    from .outputs import PointsWriter, write_json
+    from .viewer import EpisodeRecorder, NullViewer, RerunViewer, default_blueprint, make_frame
+
+    sim = SimParams()
+    model = Model.from_scene(scene, params=sim, device=device)
+    solver = SolverPBF(model)
+    mpc = MPCParams(horizon=settings["horizon"], iterations=settings["iterations"])
+    try:
+        policies = make_policies(args.policy, scene, model, mpc=mpc, start_samples=settings["start_samples"],
+                                 lookahead=settings["lookahead"], seed=settings["seed"])
+    except ValueError as exc:
+        return _fail(str(exc))
+    labels = [""] if len(policies) == 1 else [f"{args.policy}-{k + 1}" for k in range(len(policies))]
+    is_mpc = args.policy == "mpc"
+    warnings = []
+    note = presets.describe_differences(settings, mpc=is_mpc)
+    print(f"hemosuction run: scene {scene.name}, policy {args.policy}"
+          + (f" ({len(policies)} variants, averaged)" if len(policies) > 1 else "")
+          + f", device {device.alias}, preset {args.preset}; {settings['warmup']} warm-up + {settings['steps']} "
+          f"control steps of dt = {sim.dt:g} s")
+    if note:
+        print(f"  {note}")
+        warnings.append(note)
+
+    usd = None
+    if args.usd:
+        prims = ["Blood"] if len(policies) == 1 else [f"Blood_{k + 1}" for k in range(len(policies))]
+        usd = PointsWriter(args.usd, prims=prims, dt=sim.dt, particle_radius=sim.particle_radius,
+                           tissue_vertices=scene.tissue_vertices, tissue_triangles=scene.tissue_triangles)
+    drawing = bool(args.rrd or connect or args.serve)
+    if drawing:
+        viewer = RerunViewer(rrd=args.rrd, connect=connect, serve=args.serve,
+                             blueprint=default_blueprint(labels, show_mpc=is_mpc),
+                             name=f"{scene.name} {args.policy}")
+        if viewer.serve_url:
+            print(f"  serving the recording at {viewer.serve_url} (open it with: rerun {viewer.serve_url})")
+    else:
+        viewer = NullViewer()
+    floor = float(scene.tool_min[1])
+    recorders = [EpisodeRecorder(viewer, scene, variant=v, particle_radius=sim.particle_radius) for v in labels]
+
+    try:
+        EpisodeRecorder.log_scene(viewer, scene)
+        for r in recorders:
+            r.begin(show_mpc=is_mpc)
+        # Warm-up, shared by the variants: drawn live with one variant, replayed into each one's subtree otherwise.
+        recording = drawing or usd is not None
+        replay = []
+
+        def on_warmup(record):
+            frame = make_frame(record, model, floor)
+            if len(recorders) == 1:
+                recorders[0].log(frame)
+            else:
+                replay.append(frame)
+            if usd is not None:
+                for prim in usd.prims:
+                    usd.add(prim, frame.step, frame.particles)
+
+        print(f"  warm-up: {settings['warmup']} steps with the suction off (a first run also compiles Warp's "
+              "kernels) …", flush=True)
+        t = time.perf_counter()
+        start_state = warm_up(model, solver, settings["warmup"], scene.suction.start,
+                              on_warmup if recording else None)
+        warm_time = time.perf_counter() - t
+        blood = int(model.status_counts(start_state)[0, 1])
+        if blood == 0:
+            if is_mpc and settings["start_samples"] > 0:
+                viewer.abort()
+                return _fail("there is no blood after the warm-up to sample a start from; use a longer --warmup or "
+                             "--start-samples 0")
+            warnings.append("no blood in the cavity when suction starts: the remaining fraction is 0 throughout")
+
+        results = []
+        for k, (policy, recorder) in enumerate(zip(policies, recorders)):
+            for frame in replay:
+                recorder.log(frame)
+            label = recorder.variant or args.policy
+            if len(policies) > 1:
+                print(f"  variant {k + 1} of {len(policies)}: {_variant_description(policy)}")
+            if is_mpc and settings["start_samples"] > 0:
+                print(f"  choosing the start (Algorithm 3): {settings['start_samples']} candidates × "
+                      f"{settings['lookahead']} look-ahead steps, up to {settings['iterations']} iterations each …",
+                      flush=True)
+            bar = None
+            prim = None if usd is None else usd.prims[k]
+
+            def on_step(record, policy=policy, recorder=recorder, prim=prim):
+                nonlocal bar
+                if bar is None:
+                    sr = getattr(policy, "start_result", None)
+                    if sr is not None:
+                        print(f"  start {np.round(sr.best, 3).tolist()} cm: candidate {sr.best_index + 1} of "
+                              f"{len(sr.candidates)} left {int(sr.remaining[sr.best_index])} particles below y_goal",
+                              flush=True)
+                    bar = tqdm(total=settings["steps"], desc=label, unit="step", file=sys.stderr, mininterval=0.5,
+                               dynamic_ncols=True)
+                if recording:
+                    frame = make_frame(record, model, floor, step=settings["warmup"] + record.step)
+                    recorder.log(frame)
+                    if prim is not None:
+                        usd.add(prim, frame.step, frame.particles)
+                bar.update(1)
+                if record.remaining is not None:
+                    bar.set_postfix_str(f"f {record.remaining:.3f}", refresh=False)
+
+            try:
+                result = run_episode(scene, policy, model, warmup=settings["warmup"], steps=settings["steps"],
+                                     solver=solver, observer=on_step, start_state=start_state)
+            finally:
+                if bar is not None:
+                    bar.close()
+            result.wall_time["warmup"] = warm_time
+            results.append((policy, recorder, result))
+            if len(policies) > 1:
+                print(f"  {label}: {metrics_line(result.metrics.to_dict())}")
+
+        summary = _summary(args, settings, scene, device, sim, model, mpc, results, warnings, blood)
+        summary["wall_time"]["total"] = time.perf_counter() - clock
+        summary["outputs"] = {"json": str(json_path), "rrd": str(args.rrd) if args.rrd else None,
+                              "usd": str(args.usd) if args.usd else None}
+        if usd is not None:
+            usd.close()
+        if getattr(viewer, "serve_url", None):
+            print(f"  still serving at {viewer.serve_url}; press Ctrl-C to stop", flush=True)
+            try:
+                while True:
+                    time.sleep(1.0)
+            except KeyboardInterrupt:
+                pass
+        viewer.close()
+        write_json(json_path, summary)
+    except KeyboardInterrupt:
+        viewer.abort()
+        print("hemosuction run: interrupted; no output was written", file=sys.stderr)
+        return 130
+    except BaseException:
+        viewer.abort()
+        raise
+
+    print(f"{scene.name} / {args.policy}" + (" (average)" if len(results) > 1 else "") + ": "
+          + metrics_line(summary))
+    for w in summary["warnings"]:
+        print(f"  warning: {w}")
+    print("  wrote " + ", ".join(str(p) for p in (args.rrd, args.usd, json_path) if p)
+          + f"   ({summary['wall_time']['total']:.1f} s)")
+    return 0
+
+
+def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, blood) -> dict:
+    import numpy as np
+
+    from hemosuction.mpc import average_metrics
+
+    variants = []
+    for (policy, recorder, r) in results:
+        start = {"position": r.start}
+        if r.start_candidates is not None:
+            start.update(r.start_candidates)
+        variants.append({
+            "label": recorder.variant or args.policy,
+            "description": _variant_description(policy),
+            **r.metrics.to_dict(),
+            "remaining": r.remaining,
+            "nozzle_path": r.nozzle_path,
+            "start": start,
+            "blood_at_t0": r.blood_at_t0,
+            "emitted": r.emitted,
+            "losses": r.losses,
+            "grad_norms": r.grad_norms,
+            "iterations": r.iterations,
+            "skipped_updates": r.skipped_updates,
+            "neighbor_overflow": r.neighbor_overflow,
+            "wall_time": r.wall_time,
+        })
+        tag = f"{recorder.variant}: " if recorder.variant else ""
+        if r.skipped_updates:
+            warnings.append(f"{tag}{r.skipped_updates} MPC updates were skipped for a non-finite loss or gradient")
+        if r.neighbor_overflow:
+            warnings.append(f"{tag}{r.neighbor_overflow} neighbours were dropped from full rows (raise "
+                            "SimParams.max_neighbors)")
+    if len(results) == 1:
+        top = dict(results[0][2].metrics.to_dict())
+        remaining, path, start = variants[0]["remaining"], variants[0]["nozzle_path"], variants[0]["start"]
+    else:
+        top = average_metrics([r.metrics for _, _, r in results])
+        remaining = np.mean([r.remaining for _, _, r in results], axis=0)
+        path, start = None, None
+    wall = {key: float(sum(r.wall_time.get(key, 0.0) for _, _, r in results))
+            for key in ("start_selection", "control")}
+    wall["warmup"] = float(results[0][2].wall_time.get("warmup", 0.0))
+    return {
+        "scene": {"name": scene.name, "source": scene.source},
+        "policy": args.policy,
+        "preset": args.preset,
+        "settings": settings,
+        "not_paper_settings": {k: {"value": v, "paper": p}
+                               for k, (v, p) in presets.differences(settings, mpc=args.policy == "mpc").items()},
+        "params": {"sim": sim.to_dict(), "suction": model.suction.to_dict(), "mpc": mpc.to_dict()},
+        "flags": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k not in ("func",)},
+        "seed": settings["seed"],
+        "device": {"alias": device.alias, "name": device.name},
+        "versions": _versions(),
+        **{k: top[k] for k in ("residual", "tau50", "tau90", "tau60", "path_length", "path_length_xz")},
+        "remaining": remaining,
+        "nozzle_path": path,
+        "blood_at_t0": blood,
+        "start": start,
+        "variants": variants,
+        "warnings": warnings,
+        "wall_time": wall,
+    }
+
+
+__all__ = ["register", "execute", "metrics_line"]
