@@ -1,0 +1,219 @@
+"""``hemosuction run``: every policy end to end, the recording, the JSON summary, the USD points, usage errors and
+atomic outputs. Runs in-process on the built-in scenes with tiny settings (the kernels compile once)."""
+
+from __future__ import annotations
+
+import json
+import socket
+
+import numpy as np
+import pytest
+
+from hemosuction.mpc import POLICY_NAMES
+from hemosuction.tools import presets
+from hemosuction.tools.cli import main
+
+WARMUP, STEPS = 30, 10
+TINY = ["--warmup", str(WARMUP), "--steps", str(STEPS), "--horizon", "3", "--iterations", "2",
+        "--start-samples", "2", "--lookahead", "3", "--device", "cpu"]
+
+DOCUMENTED_KEYS = {
+    "scene", "policy", "preset", "settings", "not_paper_settings", "params", "flags", "seed", "device", "versions",
+    "residual", "tau50", "tau90", "tau60", "path_length", "path_length_xz", "remaining", "nozzle_path",
+    "blood_at_t0", "start", "variants", "warnings", "wall_time", "outputs",
+}
+
+
+def run(*argv) -> int:
+    return main(["run", *TINY, *map(str, argv)])
+
+
+def rrd_steps(path) -> dict:
+    """Entity path → the ``step`` values of its rows (empty for static entities)."""
+    from rerun.chunk import RrdReader
+
+    out: dict[str, list] = {}
+    for chunk in RrdReader(path).store().stream():
+        rows = out.setdefault(chunk.entity_path.strip("/"), [])
+        batch = chunk.to_record_batch()
+        if "step" in batch.schema.names:
+            rows.extend(batch.column("step").to_pylist())
+    return out
+
+
+@pytest.fixture(scope="module")
+def mpc_run(tmp_path_factory):
+    """One small MPC run on case1 with every output."""
+    out = tmp_path_factory.mktemp("mpc")
+    paths = {"rrd": out / "rec" / "case1.rrd", "json": out / "case1.json", "usd": out / "case1.usda"}
+    code = run("--scene", "case1", "--policy", "mpc", "--seed", "3", "--rrd", paths["rrd"], "--json", paths["json"],
+               "--usd", paths["usd"])
+    assert code == 0
+    return paths, json.loads(paths["json"].read_text())
+
+
+@pytest.mark.parametrize("policy", POLICY_NAMES)
+def test_every_policy_runs_end_to_end(policy, tmp_path):
+    """Each policy runs through the CLI on case1, reports a curve of steps + 1 values from 1 and keeps the step
+    limit on every executed step."""
+    path = tmp_path / "s.json"
+    assert run("--policy", policy, "--json", path) == 0
+    s = json.loads(path.read_text())
+    assert s["policy"] == policy and len(s["remaining"]) == STEPS + 1
+    assert s["remaining"][0] == 1.0 and s["residual"] >= 0.0  # f may exceed 1: the bleed goes on
+    assert len(s["nozzle_path"]) == STEPS + 1
+    steps = np.abs(np.diff(np.asarray(s["nozzle_path"]), axis=0))
+    assert np.all(steps <= 0.05 + 1e-6)
+
+
+def test_two_flow_ends_are_averaged(tmp_path):
+    """fixed-end on case2 runs once per flow end and reports their average at the top level."""
+    path = tmp_path / "s.json"
+    assert run("--scene", "case2", "--policy", "fixed-end", "--json", path, "--rrd", tmp_path / "r.rrd") == 0
+    s = json.loads(path.read_text())
+    assert len(s["variants"]) == 2 and s["nozzle_path"] is None
+    assert s["residual"] == pytest.approx(np.mean([v["residual"] for v in s["variants"]]))
+    np.testing.assert_allclose(s["remaining"], np.mean([v["remaining"] for v in s["variants"]], axis=0))
+    steps = rrd_steps(tmp_path / "r.rrd")
+    for v in ("fixed-end-1", "fixed-end-2"):
+        assert sorted(steps[f"world/{v}/particles"]) == list(range(WARMUP + STEPS))
+        assert sorted(steps[f"plots/remaining/{v}"]) == list(range(WARMUP, WARMUP + STEPS))
+
+
+def test_recording_holds_the_entities_and_one_frame_per_step(mpc_run):
+    """The .rrd has the scene, particles, tool, plan, path and the three series, one particle frame per step."""
+    from rerun.chunk import RrdReader
+
+    paths, _ = mpc_run
+    steps = rrd_steps(paths["rrd"])
+    for entity in ("world", "world/tissue", "world/domain", "world/particles", "world/nozzle", "world/tool",
+                   "world/plan", "world/path", "plots/remaining", "plots/loss", "plots/grad_norm"):
+        assert entity in steps, entity
+    every = list(range(WARMUP + STEPS))
+    control = list(range(WARMUP, WARMUP + STEPS))
+    assert sorted(steps["world/particles"]) == every
+    assert sorted(steps["world/nozzle"]) == every
+    assert sorted(steps["plots/remaining"]) == control
+    assert sorted(steps["plots/loss"]) == control
+    assert sorted(steps["world/plan"]) == control
+    assert RrdReader(paths["rrd"]).blueprints(), "no default blueprint"
+
+
+def test_json_has_the_documented_keys(mpc_run):
+    """The summary has every documented key, every parameter set and the versions."""
+    _, s = mpc_run
+    assert DOCUMENTED_KEYS <= set(s)
+    assert {"sim", "suction", "mpc"} == set(s["params"])
+    assert s["params"]["mpc"]["iterations"] == 2 and s["params"]["mpc"]["horizon"] == 3
+    assert s["params"]["sim"]["dt"] == 0.01 and s["params"]["suction"]["y_goal"] == 9.0
+    assert s["settings"]["start_samples"] == 2 and s["seed"] == 3
+    assert {"hemosuction", "warp", "numpy", "usd-core", "rerun-sdk"} <= set(s["versions"])
+    assert len(s["start"]["candidates"]) == 2 and len(s["variants"][0]["losses"]) == STEPS
+    assert s["not_paper_settings"]["iterations"] == {"value": 2, "paper": 21}
+    assert s["warnings"] and "--iterations 2 (paper 21)" in s["warnings"][0]
+
+
+def test_unreached_taus_are_null(tmp_path):
+    """A τ the curve never reaches is written as JSON null, not as a number."""
+    path = tmp_path / "s.json"
+    assert run("--policy", "fixed-end", "--json", path) == 0
+    s = json.loads(path.read_text())
+    assert min(s["remaining"]) > 0.1 and s["tau90"] is None
+    assert '"tau90": null' in path.read_text()
+
+
+def test_same_seed_gives_the_same_metrics(mpc_run, tmp_path):
+    """Rerunning with the same --seed reproduces the metrics, the curve and the start exactly."""
+    _, first = mpc_run
+    path = tmp_path / "again.json"
+    assert run("--policy", "mpc", "--seed", "3", "--json", path) == 0
+    again = json.loads(path.read_text())
+    for key in ("residual", "tau50", "tau90", "tau60", "path_length", "remaining", "nozzle_path", "start"):
+        assert again[key] == first[key], key
+
+
+def test_usd_points_have_one_sample_per_step(mpc_run):
+    """The USD file opens with pxr: Points with one time sample per step, 100 per second, cm, y up."""
+    from pxr import Usd, UsdGeom
+
+    paths, s = mpc_run
+    stage = Usd.Stage.Open(str(paths["usd"]))
+    assert stage.GetTimeCodesPerSecond() == 100
+    assert UsdGeom.GetStageMetersPerUnit(stage) == pytest.approx(0.01)
+    assert UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.y
+    points = UsdGeom.Points(stage.GetPrimAtPath("/World/Blood"))
+    times = points.GetPointsAttr().GetTimeSamples()
+    assert times == [float(t) for t in range(WARMUP + STEPS)]
+    last = np.asarray(points.GetPointsAttr().Get(times[-1]))
+    assert last.shape[1] == 3 and 0 < len(last) <= s["variants"][0]["emitted"]
+    assert stage.GetPrimAtPath("/World/Tissue").IsA(UsdGeom.Mesh)
+
+
+@pytest.mark.parametrize("flag,value", [
+    ("--steps", "0"), ("--steps", "-5"), ("--warmup", "-1"), ("--iterations", "nan"), ("--horizon", "0"),
+    ("--lookahead", "0"), ("--start-samples", "-2"), ("--seed", "-1"), ("--iterations", "2.5"), ("--serve", "0"),
+])
+def test_bad_numbers_are_usage_errors(flag, value, capsys):
+    """A bad number exits with status 2 and a message that names the flag, without a traceback."""
+    with pytest.raises(SystemExit) as exc:
+        main(["run", flag, value])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert flag in err and "Traceback" not in err
+
+
+def test_bad_scene_is_a_clean_error(tmp_path, capsys):
+    """A scene that does not exist prints the loader's message and exits 2."""
+    assert run("--scene", tmp_path / "missing.usda", "--json", tmp_path / "s.json") == 2
+    err = capsys.readouterr().err
+    assert "missing.usda" in err and "Traceback" not in err
+    assert not (tmp_path / "s.json").exists()
+
+
+def test_connect_without_a_viewer_is_a_clean_error(tmp_path, capsys):
+    """--connect to a port where no viewer listens fails at once, naming the flag."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    assert run("--connect", f"127.0.0.1:{port}", "--json", tmp_path / "s.json") == 2
+    assert "--connect" in capsys.readouterr().err
+
+
+def test_failed_run_leaves_no_partial_output(tmp_path, monkeypatch):
+    """A run that fails mid-episode leaves no file under any final name and no temporary behind; an older file
+    under the final name stays as it was."""
+    import hemosuction.mpc as mpc
+
+    real = mpc.run_episode
+
+    def failing(*args, observer=None, **kwargs):
+        def boom(record):
+            observer(record)
+            if record.step == 4:
+                raise RuntimeError("simulated failure")
+        return real(*args, observer=boom, **kwargs)
+
+    monkeypatch.setattr(mpc, "run_episode", failing)
+    (tmp_path / "s.json").write_text("old\n")
+    with pytest.raises(RuntimeError, match="simulated failure"):
+        run("--policy", "fixed-middle", "--rrd", tmp_path / "r.rrd", "--usd", tmp_path / "p.usda",
+            "--json", tmp_path / "s.json")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.json"]
+    assert (tmp_path / "s.json").read_text() == "old\n"
+
+
+def test_quick_preset_prints_what_differs(tmp_path, capsys):
+    """The quick preset names each setting that is not the paper's; explicit flags win over a preset; a baseline
+    run names only the episode settings it uses."""
+    assert presets.differences(presets.PRESETS["paper"]) == {}
+    q = presets.PRESETS["quick"]
+    line = presets.describe_differences(q)
+    for name in ("iterations", "start_samples", "lookahead"):
+        assert f"{presets.flag(name)} {q[name]} (paper {presets.PAPER[name]})" in line
+    quick = presets.resolve("quick", {"iterations": None, "lookahead": 7})
+    assert quick["lookahead"] == 7 and quick["iterations"] == q["iterations"]
+    code = main(["run", "--preset", "quick", "--policy", "fixed-middle", "--warmup", "20", "--steps", "3",
+                 "--device", "cpu", "--json", str(tmp_path / "s.json")])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "--warmup 20 (paper 200), --steps 3 (paper 300)" in out and "--iterations" not in out
