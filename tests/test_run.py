@@ -179,6 +179,47 @@ def test_connect_without_a_viewer_is_a_clean_error(tmp_path, capsys):
     assert "--connect" in capsys.readouterr().err
 
 
+def test_connect_streams_to_a_listening_viewer(tmp_path):
+    """--connect host:port streams to a rerun gRPC server that listens there (here one served in-process)."""
+    import uuid
+
+    import rerun as rr
+
+    from hemosuction.tools.viewer import grpc_url
+
+    assert grpc_url("9876") == grpc_url("127.0.0.1:9876") == "rerun+http://127.0.0.1:9876/proxy"
+    assert grpc_url("host") == "rerun+http://host:9876/proxy"
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = rr.RecordingStream("viewer", recording_id=uuid.uuid4())
+    server.serve_grpc(grpc_port=port)
+    try:
+        assert run("--policy", "fixed-middle", "--connect", f"127.0.0.1:{port}", "--json", tmp_path / "s.json") == 0
+    finally:
+        server.disconnect()
+    assert json.loads((tmp_path / "s.json").read_text())["flags"]["connect"] == f"127.0.0.1:{port}"
+
+
+def test_serve_serves_the_stream_while_it_waits(tmp_path, monkeypatch):
+    """--serve listens on its port until the wait ends (Ctrl-C), then the recording is written."""
+    from hemosuction.tools import run_cli
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    seen = []
+
+    def wait(url):
+        seen.append(url)
+        socket.create_connection(("127.0.0.1", port), timeout=5).close()  # raises if nothing listens
+
+    monkeypatch.setattr(run_cli, "wait_while_serving", wait)
+    assert run("--policy", "fixed-middle", "--serve", port, "--rrd", tmp_path / "r.rrd") == 0
+    assert seen == [f"rerun+http://127.0.0.1:{port}/proxy"]
+    assert sorted(rrd_steps(tmp_path / "r.rrd")["world/particles"]) == list(range(WARMUP + STEPS))
+
+
 def test_failed_run_leaves_no_partial_output(tmp_path, monkeypatch):
     """A run that fails mid-episode leaves no file under any final name and no temporary behind; an older file
     under the final name stays as it was."""

@@ -166,6 +166,16 @@ def _viewer_reachable(url: str) -> bool:
         return False
 
 
+def wait_while_serving(url: str) -> None:
+    """Keep the process (and so the gRPC server) alive until Ctrl-C, so that viewers can still open the stream."""
+    print(f"  still serving at {url}; press Ctrl-C to stop", flush=True)
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
+
+
 def _fmt_tau(value) -> str:
     return "never" if value is None else f"{value:g} steps"
 
@@ -354,12 +364,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         if usd is not None:
             usd.close()
         if getattr(viewer, "serve_url", None):
-            print(f"  still serving at {viewer.serve_url}; press Ctrl-C to stop", flush=True)
-            try:
-                while True:
-                    time.sleep(1.0)
-            except KeyboardInterrupt:
-                pass
+            wait_while_serving(viewer.serve_url)
         viewer.close()
         write_json(json_path, summary)
     except KeyboardInterrupt:

@@ -121,7 +121,9 @@ def grpc_url(address: str) -> str:
     """A rerun gRPC URL from ``host:port``, ``port`` or a full ``rerun+http://…/proxy`` URL."""
     if "://" in address:
         return address
-    host, _, port = address.rpartition(":")
+    host, colon, port = address.rpartition(":")
+    if not colon and not port.isdigit():
+        host, port = port, ""
     return f"rerun+http://{host or '127.0.0.1'}:{port or 9876}/proxy"
 
 
