@@ -170,6 +170,13 @@ def test_bad_scene_is_a_clean_error(tmp_path, capsys):
     assert not (tmp_path / "s.json").exists()
 
 
+def test_unknown_device_is_a_clean_error(tmp_path, capsys):
+    """--device naming a device that does not exist exits 2 and says which devices there are."""
+    assert main(["run", "--device", "nosuch:7", "--json", str(tmp_path / "s.json")]) == 2
+    err = capsys.readouterr().err
+    assert "--device" in err and "cpu" in err
+
+
 def test_connect_without_a_viewer_is_a_clean_error(tmp_path, capsys):
     """--connect to a port where no viewer listens fails at once, naming the flag."""
     with socket.socket() as s:

@@ -221,7 +221,13 @@ def _run(args: argparse.Namespace) -> int:
 
     from .warp_setup import init_warp
 
-    device = init_warp(args.device)
+    try:
+        device = init_warp(args.device)
+    except SystemExit as exc:  # an unknown device: a usage error, with Warp's list of devices
+        if not isinstance(exc.code, str):
+            raise
+        print(exc.code, file=sys.stderr)
+        return 2
     try:
         scene = resolve(args.scene)
     except SceneError as exc:
