@@ -1,6 +1,7 @@
 """Warp kernels of the fluid model, one file per pipeline stage; only ``@wp.func`` and ``@wp.kernel`` live here.
 
-All kernels belong to one Warp module (``MODULE``), so Warp compiles them once, in one unit. Kernel parameters
+The kernels live in two Warp modules, so Warp compiles them in two units: ``MODULE`` (differentiable, with
+backward code) and ``DISCRETE_MODULE`` (neighbour lists, contact search and counts: never differentiated). Kernel parameters
 are grouped ``# Model:`` (constants), ``# State in:`` (read), ``# Out:`` (written), inputs before outputs.
 
 Why accumulators: Warp cannot differentiate a variable mutated inside a loop of dynamic length, so every sum over
@@ -8,9 +9,9 @@ a particle's neighbours is ``wp.atomic_add``-ed into an output array (zeroed bef
 adds into slot ``i``, so the sum is deterministic) and a separate element-wise kernel reads it.
 """
 
-from .common import MODULE, STATUS_ACTIVE, STATUS_REMOVED, STATUS_WAITING
+from .common import DISCRETE_MODULE, MODULE, STATUS_ACTIVE, STATUS_REMOVED, STATUS_WAITING
 from .sph import poly6, spiky_grad
-from .neighbors import build_neighbor_list, offset_worlds
+from .neighbors import build_neighbor_list, sort_neighbor_rows
 from .density import accumulate_density, compute_lambda, accumulate_delta, apply_delta
 from .suction import suction_displacement, apply_suction
 from .boundary import CONTACT_SLOTS, closest_point_triangle, project_onto_contact, find_contacts, apply_contacts
@@ -30,13 +31,14 @@ from .loss import accumulate_horizon_loss
 
 __all__ = [
     "MODULE",
+    "DISCRETE_MODULE",
     "STATUS_WAITING",
     "STATUS_ACTIVE",
     "STATUS_REMOVED",
     "poly6",
     "spiky_grad",
     "build_neighbor_list",
-    "offset_worlds",
+    "sort_neighbor_rows",
     "accumulate_density",
     "compute_lambda",
     "accumulate_delta",

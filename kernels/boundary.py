@@ -9,7 +9,7 @@ vertices) and the backward pass never walks the BVH. The contact faces are a con
 
 import warp as wp
 
-from .common import MODULE, STATUS_ACTIVE
+from .common import DISCRETE_MODULE, MODULE, STATUS_ACTIVE
 
 
 # Closest point to p on triangle (a, b, c), by Voronoi regions (Ericson, Real-Time Collision Detection, §5.1.5).
@@ -91,7 +91,7 @@ def project_onto_contact(
 # the step, outside the solid) is found by a ray, so that a fast particle cannot tunnel through a thin wall; then
 # the closest face within ``query_distance`` if the particle is inside the solid or closer than its radius, twice
 # (for concave corners). The sign test needs a watertight solid (DESIGN §4 rule 4).
-@wp.kernel(module=MODULE)
+@wp.kernel(module=DISCRETE_MODULE)
 def find_contacts(
     # Model:
     mesh: wp.uint64,

@@ -3,7 +3,12 @@
 import warp as wp
 
 MODULE = "hemosuction_kernels"
-"""Name of the one Warp module that holds every kernel and function of the package."""
+"""Name of the Warp module that holds every differentiable kernel and every function of the package."""
+
+DISCRETE_MODULE = "hemosuction_discrete"
+"""Name of the Warp module of the discrete, never-differentiated kernels (neighbour lists, contact search, counts):
+compiled without backward code, and outside the autograd array-access checks since no tape records them."""
+wp.get_module(DISCRETE_MODULE).options.update({"enable_backward": False, "verify_autograd_array_access": False})
 
 STATUS_WAITING = wp.constant(0)
 """Particle slot not emitted yet: not simulated, not counted."""

@@ -3,7 +3,7 @@ XSPH viscosity and vorticity confinement (Macklin & Müller 2013, eq. 15–17; o
 
 import warp as wp
 
-from .common import MODULE, STATUS_ACTIVE, STATUS_REMOVED, STATUS_WAITING
+from .common import DISCRETE_MODULE, MODULE, STATUS_ACTIVE, STATUS_REMOVED, STATUS_WAITING
 from .sph import poly6, spiky_grad
 
 
@@ -228,7 +228,7 @@ def apply_viscosity_vorticity(
 
 
 # Particles per world in each status (waiting, active, removed), for metrics and the emitter's bookkeeping.
-@wp.kernel(module=MODULE)
+@wp.kernel(module=DISCRETE_MODULE)
 def count_status(
     # Model:
     particles_per_world: int,

@@ -127,6 +127,7 @@ class Model:
     device: wp.context.Device
     rest_density: float = field(init=False)
     emitter_data: wp.array = field(init=False)
+    particle_world: wp.array = field(init=False)
 
     def __post_init__(self):
         self.rest_density = lattice_density(
@@ -135,6 +136,11 @@ class Model:
         self.emitter_data = wp.array(
             [e.to_device() for e in self.emitters], dtype=EmitterData, device=self.device
         )
+        self.particle_world = wp.array(
+            np.arange(self.particle_count, dtype=np.int32) // self.particles_per_world, dtype=wp.int32,
+            device=self.device,
+        )
+        """World of each particle slot, shape [particle_count] (groups of the hash grid)."""
 
     @property
     def num_worlds(self) -> int:
@@ -144,12 +150,6 @@ class Model:
     def particle_count(self) -> int:
         """Particle slots over all worlds."""
         return self.particles_per_world * self.num_worlds
-
-    @property
-    def world_spacing(self) -> float:
-        """How far apart the worlds are laid out for the neighbour search [cm]."""
-        extent = float(np.max(self.domain_max - self.domain_min))
-        return extent + 4.0 * self.params.search_radius
 
     @classmethod
     def from_mesh(

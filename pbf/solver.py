@@ -40,13 +40,13 @@ class StepScratch:
             return wp.zeros(n, dtype=float, device=dev, requires_grad=rg)
 
         self.neighbor_list = wp.zeros((n, p.max_neighbors), dtype=int, device=dev)
-        """Neighbour indices of each particle, shape [particle_count, max_neighbors]."""
+        """Neighbour indices of each particle in ascending order, shape [particle_count, max_neighbors]."""
+        self.neighbor_found = wp.zeros((n, p.max_neighbors), dtype=int, device=dev)
+        """The same in the order the hash grid found them."""
         self.neighbor_count = wp.zeros(n, dtype=int, device=dev)
         """Neighbours in each row, shape [particle_count]."""
         self.neighbor_overflow = wp.zeros(1, dtype=int, device=dev)
         """Neighbours that did not fit a row (0 unless max_neighbors is too small), shape [1]."""
-        self.grid_x = wp.zeros(n, dtype=wp.vec3, device=dev) if model.num_worlds > 1 else None
-        """Positions shifted per world for the hash grid (batched worlds only)."""
         self.particle_x_emit = vec()
         self.particle_v_emit = vec()
         self.particle_status_emit = wp.zeros(n, dtype=int, device=dev)
@@ -98,8 +98,8 @@ class SolverPBF:
         p = model.params
         extent = model.domain_max - model.domain_min
         cells = [int(min(128, max(4, round(float(e) / p.search_radius) + 2))) for e in extent]
-        cells[0] = min(256, cells[0] * model.num_worlds)
         self.grid = wp.HashGrid(*cells, device=model.device)
+        self.grid.reserve(model.particle_count, with_groups=True)
         self._scratch: StepScratch | None = None
 
     def make_scratch(self, requires_grad: bool) -> StepScratch:
@@ -120,16 +120,15 @@ class SolverPBF:
         """FindNeighboringParticles (Alg. 1 line 3) into the scratch's neighbour list; not recorded on a tape."""
         m = self.model
         p = m.params
-        grid_x = particle_x
-        if scratch.grid_x is not None:
-            self._launch(K.offset_worlds, [m.particles_per_world, m.world_spacing, particle_x], [scratch.grid_x], False)
-            grid_x = scratch.grid_x
-        self.grid.build(grid_x, p.search_radius)
+        self.grid.build(particle_x, p.search_radius, groups=m.particle_world)
         self._launch(
             K.build_neighbor_list,
-            [self.grid.id, p.search_radius, m.particles_per_world, grid_x, status],
-            [scratch.neighbor_list, scratch.neighbor_count, scratch.neighbor_overflow],
+            [self.grid.id, p.search_radius, m.particles_per_world, particle_x, status],
+            [scratch.neighbor_found, scratch.neighbor_count, scratch.neighbor_overflow],
             False,
+        )
+        self._launch(
+            K.sort_neighbor_rows, [scratch.neighbor_found, scratch.neighbor_count], [scratch.neighbor_list], False
         )
 
     def _boundaries(self, x_prev: wp.array, x_in: wp.array, status: wp.array, x_out: wp.array,

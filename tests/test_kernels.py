@@ -251,15 +251,16 @@ def test_neighbor_list_matches_brute_force():
     x = rng.uniform(0, 5, (n, 3)).astype(np.float32)
     active = rng.random(n) > 0.2
     st = wp.array(active.astype(np.int32), dtype=int)
-    grid_x = wp.zeros(n, dtype=wp.vec3)
-    wp.launch(K.offset_worlds, n, inputs=[per_world, 20.0, vec3(x, False)], outputs=[grid_x])
+    grid_x = vec3(x, False)
     grid = wp.HashGrid(16, 16, 16)
-    grid.build(grid_x, P.search_radius)
+    grid.build(grid_x, P.search_radius, groups=wp.array(np.arange(n, dtype=np.int32) // per_world, dtype=wp.int32))
     nbr = wp.full((n, 200), -7, dtype=int)
     cnt = wp.full(n, -7, dtype=int)
     overflow = wp.zeros(1, dtype=int)
+    found = wp.full((n, 200), -7, dtype=int)
     wp.launch(K.build_neighbor_list, n, inputs=[grid.id, P.search_radius, per_world, grid_x, st],
-              outputs=[nbr, cnt, overflow])
+              outputs=[found, cnt, overflow])
+    wp.launch(K.sort_neighbor_rows, n, inputs=[found, cnt], outputs=[nbr])
     ref = brute_neighbors(x, active, P.search_radius, per_world)
     table, counts = nbr.numpy(), cnt.numpy()
     for i in range(n):
@@ -274,7 +275,7 @@ def test_neighbor_overflow_is_counted():
     n = len(x)
     grid = wp.HashGrid(8, 8, 8)
     xa = vec3(x, False)
-    grid.build(xa, P.search_radius)
+    grid.build(xa, P.search_radius, groups=wp.zeros(n, dtype=wp.int32))
     nbr, cnt, overflow = wp.zeros((n, 4), dtype=int), wp.zeros(n, dtype=int), wp.zeros(1, dtype=int)
     wp.launch(K.build_neighbor_list, n, inputs=[grid.id, P.search_radius, n, xa, status(n)],
               outputs=[nbr, cnt, overflow])

@@ -136,6 +136,22 @@ def test_rollout_records_no_array_overwrite(tmp_path):
     assert marker in outputs["shared"]
 
 
+def test_graph_replay_equals_eager_rollout():
+    """Replaying the captured graph gives exactly the eager loss and gradient, also after the trajectory and the
+    start state change (the graph re-reads both)."""
+    model, solver, state = settled_box(steps=40)
+    eager = Rollout(model, 6, solver=solver, use_graph=False)
+    graph = Rollout(model, 6, solver=solver, use_graph=True)
+    later = model.state()
+    SolverPBF(model).step(state, later, model.control())
+    for start, u in ((state, trajectory([3.0, 1.0, 2.0], 6)), (later, trajectory([3.6, 1.0, 2.4], 6))):
+        le, ge = eager.loss_and_grad(start, u)
+        lg, gg = graph.loss_and_grad(start, u)
+        np.testing.assert_array_equal(le, lg)
+        np.testing.assert_array_equal(ge, gg)
+    assert graph._graph is not None and eager._graph is None
+
+
 def test_step_refuses_shared_scratch_while_taping():
     """Stepping on a tape without a scratch of its own is refused with a message that says why."""
     model, solver, state = settled_box(steps=5)
