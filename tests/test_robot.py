@@ -1,0 +1,212 @@
+"""Robot-frame trajectories (paper eq. 7–8), the simulated robot and the MPC in closed loop with it."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from hemosuction.tools import robot_cli
+from hemosuction.tools.robot import (
+    MAX_STEP,
+    Frames,
+    RobotClient,
+    SetpointGenerator,
+    SimulatedRobot,
+    base_setpoints,
+    check_rigid,
+    load_nozzle_path,
+    load_transform,
+)
+
+
+def _cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="hemosuction")
+    robot_cli.register(parser.add_subparsers())
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+def _rigid(angle: float = 0.4, axis=(0.2, 1.0, -0.3), t=(0.1, -0.05, 0.3)) -> np.ndarray:
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    m = np.eye(4)
+    m[:3, :3] = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+    m[:3, 3] = t
+    return m
+
+
+def _read_csv(path):
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    return rows[0], np.array(rows[1:], dtype=float)
+
+
+# ---------------------------------------------------------------- transforms
+
+
+def test_rigid_transform_accepted_and_each_defect_named():
+    """A rotation plus translation passes; scale, shear, a mirror, a bad last row, NaN and a wrong shape are refused
+    with a message that names the defect."""
+    np.testing.assert_allclose(check_rigid(_rigid()), _rigid())
+    cases = {
+        "orthonormal": np.diag([2.0, 2.0, 2.0, 1.0]),
+        "det R": np.diag([1.0, 1.0, -1.0, 1.0]),
+        "last row": np.vstack([np.eye(4)[:3], [0.0, 0.0, 0.1, 1.0]]),
+        "non-finite": np.where(np.eye(4) > 0, np.nan, 0.0),
+        "4x4": np.eye(3),
+    }
+    shear = np.eye(4)
+    shear[0, 1] = 0.2
+    cases["orthonormal "] = shear
+    for word, m in cases.items():
+        with pytest.raises(ValueError, match=word.strip()):
+            check_rigid(m)
+
+
+def test_load_transform_reads_json_object_bare_list_and_npy(tmp_path):
+    """The three file forms give the same matrix; a missing file is a ValueError naming it."""
+    m = _rigid()
+    (tmp_path / "a.json").write_text(json.dumps({"matrix": m.tolist()}))
+    (tmp_path / "b.json").write_text(json.dumps(m.tolist()))
+    np.save(tmp_path / "c.npy", m)
+    for name in ("a.json", "b.json", "c.npy"):
+        np.testing.assert_allclose(load_transform(tmp_path / name), m)
+    np.testing.assert_allclose(load_transform(None), np.eye(4))
+    with pytest.raises(ValueError, match="nope.json"):
+        load_transform(tmp_path / "nope.json")
+
+
+def test_frames_convert_cm_to_m_and_back():
+    """Scene cm → camera → base applies 0.01, then R, then T; base_to_scene inverts it."""
+    t, r = _rigid(), _rigid(1.1, (1, 0, 0), (0.02, 0.0, -0.01))
+    frames = Frames(t, r)
+    x = np.array([[1.0, 2.0, 3.0], [9.0, 1.0, 7.0]])
+    expected = (np.c_[x * 0.01, np.ones(2)] @ (t @ r).T)[:, :3]
+    np.testing.assert_allclose(frames.scene_to_base(x), expected)
+    np.testing.assert_allclose(frames.base_to_scene(frames.scene_to_base(x)), x, atol=1e-12)
+
+
+# ---------------------------------------------------------------- eq. 7–8
+
+
+def test_setpoints_follow_small_moves_exactly_and_clip_large_ones():
+    """A move within γs is taken whole (b_t+1 = T x_e,t); a longer one is γs along d_t; no step exceeds γs."""
+    frames = Frames(_rigid(), np.eye(4))
+    rng = np.random.default_rng(0)
+    path = np.cumsum(np.r_[[[2.0, 1.0, 2.0]], rng.uniform(-0.03, 0.03, (40, 3))], axis=0)  # steps < 0.75 mm
+    sp = base_setpoints(path, frames)
+    np.testing.assert_allclose(sp, frames.scene_to_base(path), atol=1e-12)
+
+    far = np.array([[2.0, 1.0, 2.0], [6.0, 1.0, 5.0]])  # 5 cm = 50 mm away, then held
+    sp = base_setpoints(np.r_[far, np.repeat(far[1:], 80, axis=0)], frames)
+    steps = np.linalg.norm(np.diff(sp, axis=0), axis=1)
+    assert steps.max() <= MAX_STEP + 1e-12
+    np.testing.assert_allclose(steps[:66], MAX_STEP)  # 0.05 m / 0.75 mm = 66.7 full steps
+    d = frames.scene_to_base(far[1]) - frames.scene_to_base(far[0])
+    np.testing.assert_allclose(sp[1] - sp[0], MAX_STEP * d / np.linalg.norm(d))
+    np.testing.assert_allclose(sp[-1], frames.scene_to_base(far[1]), atol=1e-12)
+
+
+def test_setpoints_start_where_given():
+    """--start sets b_0; the first set-point moves from there toward the first target."""
+    sp = base_setpoints([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], start=[0.01, 0.0, 0.0])
+    np.testing.assert_allclose(sp[0], [0.01, 0.0, 0.0])
+    np.testing.assert_allclose(sp[1], [0.01 - MAX_STEP, 0.0, 0.0])
+    with pytest.raises(ValueError, match="non-finite"):
+        SetpointGenerator([0.0, np.nan, 0.0])
+
+
+def test_simulated_robot_lags_and_respects_the_step_limit():
+    """With a lag the tip covers 1 − exp(−dt/τ) of the way per period; never more than γs; it converges."""
+    bot = SimulatedRobot([0.0, 0.0, 0.0], lag=0.02, period=0.01)
+    assert isinstance(bot, RobotClient)
+    bot.send_setpoint([0.0005, 0.0, 0.0])
+    np.testing.assert_allclose(bot.read_tip(), [0.0005 * (1 - np.exp(-0.5)), 0.0, 0.0])
+    tips = []
+    for _ in range(200):
+        bot.send_setpoint([0.01, 0.0, 0.0])
+        tips.append(bot.read_tip())
+    steps = np.linalg.norm(np.diff(np.r_[[[0.0005 * (1 - np.exp(-0.5)), 0, 0]], tips], axis=0), axis=1)
+    assert steps.max() <= MAX_STEP + 1e-15
+    np.testing.assert_allclose(tips[-1], [0.01, 0.0, 0.0], atol=1e-9)
+
+
+# ---------------------------------------------------------------- run files and the CLI
+
+
+def _run_json(tmp_path, path, variants=None):
+    data = {"nozzle_path": path, "variants": variants or [{"label": "mpc", "nozzle_path": path}]}
+    p = tmp_path / "run.json"
+    p.write_text(json.dumps(data))
+    return p
+
+
+def test_load_nozzle_path_from_run_json_npy_csv_and_variants(tmp_path):
+    """The run's nozzle_path, a .npy and a CSV (header and step column allowed) give the same points; a run of two
+    variants needs --variant."""
+    path = [[1.0, 1.0, 1.0], [1.05, 1.0, 1.0], [1.1, 1.0, 1.05]]
+    np.testing.assert_allclose(load_nozzle_path(_run_json(tmp_path, path)), path)
+    np.save(tmp_path / "p.npy", np.array(path))
+    np.testing.assert_allclose(load_nozzle_path(tmp_path / "p.npy"), path)
+    (tmp_path / "p.csv").write_text("t,x,y,z\n" + "".join(f"{k},{a},{b},{c}\n" for k, (a, b, c) in enumerate(path)))
+    np.testing.assert_allclose(load_nozzle_path(tmp_path / "p.csv"), path)
+    two = _run_json(tmp_path, None, [{"label": "end 1", "nozzle_path": path}, {"label": "end 2", "nozzle_path": path[:2]}])
+    with pytest.raises(ValueError, match="--variant"):
+        load_nozzle_path(two)
+    assert len(load_nozzle_path(two, "end 2")) == 2
+
+
+def test_cli_export_writes_header_and_rows_atomically(tmp_path):
+    """``robot export`` writes t,x,y,z (one row per set-point, t from 0) within the step limit, and no temp file."""
+    path = [[1.0, 1.0, 1.0]] + [[1.0 + 0.05 * k, 1.0, 1.0 + 0.05 * k] for k in range(1, 31)]
+    (tmp_path / "T.json").write_text(json.dumps({"matrix": _rigid().tolist()}))
+    out = tmp_path / "sub" / "traj.csv"
+    rc = _cli(["robot", "export", "--run", str(_run_json(tmp_path, path)), "--transform", str(tmp_path / "T.json"),
+               "--out", str(out)])
+    assert rc == 0
+    header, rows = _read_csv(out)
+    assert header == ["t", "x", "y", "z"]
+    assert rows.shape == (31, 4) and rows[0, 0] == 0 and rows[-1, 0] == 30
+    assert np.linalg.norm(np.diff(rows[:, 1:], axis=0), axis=1).max() <= MAX_STEP + 1e-12
+    np.testing.assert_allclose(rows[:, 1:], base_setpoints(path, Frames(_rigid())), atol=1e-12)
+    assert sorted(p.name for p in out.parent.iterdir()) == ["traj.csv"]
+
+
+def test_cli_export_refuses_a_non_rigid_transform(tmp_path, capsys):
+    """A scaled transform is exit 2 with the problem on stderr and no output file."""
+    (tmp_path / "T.json").write_text(json.dumps(np.diag([2.0, 2.0, 2.0, 1.0]).tolist()))
+    out = tmp_path / "traj.csv"
+    rc = _cli(["robot", "export", "--run", str(_run_json(tmp_path, [[1, 1, 1], [1, 1, 2]])), "--transform",
+               str(tmp_path / "T.json"), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "not orthonormal" in err and "T.json" in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_cli_follow_closed_loop_replans_while_the_robot_lags(tmp_path):
+    """``robot follow`` with tiny settings: one row per control step, the tip never moves more than γs a step and
+    trails the MPC's targets, and the summary JSON holds the curve."""
+    out = tmp_path / "follow.csv"
+    common = ["--scene", "case1", "--warmup", "20", "--steps", "5", "--iterations", "2", "--horizon", "3",
+              "--start-samples", "0", "--lag", "0.02", "--device", "cpu"]
+    assert _cli(["robot", "follow", *common, "--out", str(out)]) == 0
+    header, rows = _read_csv(out)
+    assert header[0] == "step" and rows.shape[0] == 5
+    col = {name: k for k, name in enumerate(header)}
+    tips = rows[:, [col["tip_x_m"], col["tip_y_m"], col["tip_z_m"]]]
+    targets = rows[:, [col["target_x_cm"], col["target_y_cm"], col["target_z_cm"]]]
+    tips_scene = rows[:, [col["tip_scene_x_cm"], col["tip_scene_y_cm"], col["tip_scene_z_cm"]]]
+    np.testing.assert_allclose(tips_scene * 0.01, tips, atol=1e-12)  # identity frames: the same point, in m
+    assert np.linalg.norm(np.diff(tips, axis=0), axis=1).max() <= MAX_STEP + 1e-12
+    assert np.linalg.norm(targets - tips_scene, axis=1).min() > 0  # it lags behind its target
+    assert np.all(np.isfinite(rows))
+
+    summary_path = tmp_path / "follow.json"
+    assert _cli(["robot", "follow", *common, "--out", str(summary_path)]) == 0
+    summary = json.loads(summary_path.read_text())
+    assert len(summary["remaining"]) == 6 and summary["remaining"][0] == 1.0
+    assert summary["tracking_error_cm"]["max"] > 0 and "residual" in summary

@@ -1,0 +1,202 @@
+"""``hemosuction robot``: robot-frame trajectories from a run, and the MPC in closed loop with a simulated robot.
+
+    hemosuction robot export --run RUN.json --transform T.json [--registration R.json] [--max-step 0.00075]
+                             [--start X Y Z] [--variant LABEL] --out traj.csv
+    hemosuction robot follow [--scene case1] [--steps 300] [--warmup 200] [--lag 0.02] … --out follow.csv
+
+Frames (see ``hemosuction.tools.robot``): scene [cm] → (cm → m, then the registration R, the ArUco pose) → camera
+[m] → (T^b_c, the transform) → robot base [m]. Set-points follow the paper's eq. 7–8: each moves toward the
+transformed target by at most γs (``--max-step``, default 0.75 mm).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .robot import MAX_STEP
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return value
+
+
+def _nonnegative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
+    if not (value >= 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
+    return value
+
+
+def _integer(minimum: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        return value
+
+    parse.__name__ = f"integer >= {minimum}"
+    return parse
+
+
+def register(subparsers) -> None:
+    """Add the ``robot`` subcommand and its actions."""
+    parser = subparsers.add_parser(
+        "robot",
+        help="robot-frame set-points from a run (eq. 7-8), MPC in closed loop with a simulated robot",
+        description=(
+            "Robot-frame trajectories (paper §IV-B). Scene points [cm] go to the camera by the registration "
+            "(--registration, the ArUco pose of the cavity; the scene is converted from cm to m first) and to the "
+            "robot base by the camera-to-base transform T^b_c (--transform). Both are rigid 4x4 matrices in metres, "
+            "given as JSON ({\"matrix\": [[...]]} or a bare 4x4 list) or .npy; identity by default."
+        ),
+    )
+    actions = parser.add_subparsers(dest="robot_action", metavar="ACTION")
+    parser.set_defaults(func=lambda args: (parser.print_help(), 2)[1])
+
+    export = actions.add_parser(
+        "export",
+        help="base-frame set-points [m] of a run's nozzle path, as CSV (t,x,y,z)",
+        description=(
+            "Base-frame set-points b_0 ... b_k [m] for a run's nozzle path (its tip at t0, then one target per control "
+            "step): b_t+1 = b_t + d_t with d_t = T R x_e,t - b_t shortened to --max-step (eq. 7-8). Writes a header "
+            "and one row 't,x,y,z' per step (t = 0: the start), atomically."
+        ),
+    )
+    export.add_argument("--run", required=True, metavar="RUN",
+                        help="the JSON summary of 'hemosuction run' (its nozzle_path), or a .npy / .csv of x,y,z "
+                             "points [cm]")
+    export.add_argument("--variant", metavar="LABEL",
+                        help="for a run of several variants (two flow ends), the one to export (label or index)")
+    export.add_argument("--transform", metavar="T", help="camera-to-base transform T^b_c (.json or .npy, m); "
+                                                         "default identity")
+    export.add_argument("--registration", metavar="R", help="scene-to-camera registration (.json or .npy, m); "
+                                                            "default identity")
+    export.add_argument("--max-step", type=_positive_float, default=MAX_STEP, metavar="M",
+                        help=f"largest set-point move per step, gamma_s [m] (default {MAX_STEP:g} = 0.75 mm)")
+    export.add_argument("--start", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                        help="b_0, the robot's tip when the run starts [m, base frame] (default: the path's first "
+                             "point, transformed)")
+    export.add_argument("--out", required=True, metavar="CSV", help="output CSV (t,x,y,z; metres, base frame)")
+    export.set_defaults(func=_export)
+
+    follow = actions.add_parser(
+        "follow",
+        help="run the MPC in closed loop against a simulated robot that lags behind its set-points",
+        description=(
+            "Closed loop: the cavity fills for --warmup steps; then every control step reads the simulated robot's "
+            "tip, re-plans the MPC from the fluid state with the nozzle there, sends the eq. 7-8 set-point "
+            "(<= --max-step) and steps the fluid with the nozzle where the robot got to. The robot covers the "
+            "fraction 1 - exp(-dt/lag) of the way to a set-point per step (dt = 0.01 s). Units: scene cm, robot m."
+        ),
+    )
+    follow.add_argument("--scene", default="case1", metavar="NAME|PATH",
+                        help="a built-in scene or a USD file (default case1)")
+    follow.add_argument("--steps", type=_integer(1), default=300, help="control steps (default 300)")
+    follow.add_argument("--warmup", type=_integer(0), default=200, help="warm-up steps, suction off (default 200)")
+    follow.add_argument("--horizon", type=_integer(1), default=10, help="MPC horizon h [steps] (default 10)")
+    follow.add_argument("--iterations", type=_integer(1), default=21,
+                        help="most MPC gradient iterations per step (default 21)")
+    follow.add_argument("--start-samples", type=_integer(0), default=10,
+                        help="start candidates of Algorithm 3; 0: the scene's suction start (default 10)")
+    follow.add_argument("--lookahead", type=_integer(1), default=100,
+                        help="steps each start candidate runs the MPC for (default 100)")
+    follow.add_argument("--seed", type=_integer(0), default=0, help="seed of the start sampling (default 0)")
+    follow.add_argument("--lag", type=_nonnegative_float, default=0.0, metavar="S",
+                        help="the robot's first-order time constant [s] (default 0: no lag beyond the step limit)")
+    follow.add_argument("--max-step", type=_positive_float, default=MAX_STEP, metavar="M",
+                        help=f"gamma_s [m] (default {MAX_STEP:g})")
+    follow.add_argument("--transform", metavar="T", help="camera-to-base transform (.json or .npy, m); default identity")
+    follow.add_argument("--registration", metavar="R", help="scene-to-camera registration (.json or .npy, m); "
+                                                            "default identity")
+    follow.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: Warp's default)")
+    follow.add_argument("--out", required=True, metavar="PATH",
+                        help="per-step CSV (targets cm, set-points m, tips m, f(t)); a .json suffix writes the "
+                             "summary with the same arrays instead")
+    follow.set_defaults(func=_follow)
+
+
+def _fail(message: str) -> int:
+    print(f"hemosuction robot: {message}", file=sys.stderr)
+    return 2
+
+
+def _export(args: argparse.Namespace) -> int:
+    from .robot import Frames, base_setpoints, load_nozzle_path, load_transform, write_trajectory
+
+    try:
+        frames = Frames(load_transform(args.transform, "--transform"),
+                        load_transform(args.registration, "--registration"))
+        path = load_nozzle_path(args.run, args.variant)
+        setpoints = base_setpoints(path, frames, max_step=args.max_step, start=args.start)
+        out = write_trajectory(args.out, setpoints)
+    except ValueError as exc:
+        return _fail(str(exc))
+    except OSError as exc:
+        return _fail(f"cannot write {args.out!r}: {exc}")
+    print(f"wrote {out}: {len(setpoints)} set-points (base frame, m; step <= {args.max_step:g} m)")
+    return 0
+
+
+def _follow(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .robot import FollowResult, Frames, follow, load_transform, write_csv, write_json
+
+    try:
+        frames = Frames(load_transform(args.transform, "--transform"),
+                        load_transform(args.registration, "--registration"))
+    except ValueError as exc:
+        return _fail(str(exc))
+
+    import warp as wp
+
+    from hemosuction.mpc import MPCParams
+    from hemosuction.scenes import SceneError, resolve
+
+    from .warp_setup import init_warp
+
+    device = init_warp(args.device)
+    try:
+        scene = resolve(args.scene)
+    except (SceneError, KeyError, OSError) as exc:
+        return _fail(f"--scene: {exc}")
+    mpc = MPCParams(horizon=args.horizon, iterations=args.iterations)
+    from tqdm import tqdm
+
+    with wp.ScopedDevice(device), tqdm(total=args.steps, desc="follow", unit="step", file=sys.stderr,
+                                       mininterval=0.5, disable=None) as bar:
+        result = follow(scene, frames=frames, steps=args.steps, warmup=args.warmup, mpc=mpc,
+                        start_samples=args.start_samples, lookahead=args.lookahead, max_step=args.max_step,
+                        lag=args.lag, device=device, seed=args.seed, observer=lambda k: bar.update(1))
+    out = Path(args.out)
+    try:
+        if out.suffix.lower() == ".json":
+            summary = {"scene": scene.name, "device": device.alias, "lag_s": args.lag, "max_step_m": args.max_step,
+                       "mpc": mpc.to_dict(), "warmup": args.warmup, "steps": args.steps,
+                       "transform": frames.transform, "registration": frames.registration, **result.to_dict()}
+            write_json(out, summary)
+        else:
+            write_csv(out, FollowResult.HEADER, result.rows())
+    except OSError as exc:
+        return _fail(f"cannot write {args.out!r}: {exc}")
+    err = result.tracking_error
+    residual = result.metrics.get("residual")
+    print(f"robot follow: {args.steps} steps, residual {residual:.3f}, tracking error mean "
+          f"{10 * err.mean():.3f} mm, max {10 * err.max():.3f} mm; wrote {out}")
+    return 0
+
+
+__all__ = ["register"]
