@@ -1,0 +1,172 @@
+"""Blood volume from images: HSV segmentation, the Beer–Lambert calibration, the CLI (calibrate, estimate, curve).
+
+The images are synthetic: a pale tissue bowl under a pool of dyed water whose flat surface sits at a given level,
+rendered per channel by Beer–Lambert (blood attenuates G and B strongly, R weakly), with pixel noise, in BGR.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from hemosuction.tools import bloodvolume_cli
+from hemosuction.tools.bloodvolume import (
+    Calibration,
+    HSVThresholds,
+    calibrate,
+    estimate,
+    segment,
+)
+
+H, W = 120, 160
+PIXEL_AREA = 0.01
+"""cm² per pixel (1 mm pixels)."""
+TISSUE = np.array([170.0, 185.0, 220.0])
+"""I0, pale pink tissue (B, G, R)."""
+MU = np.array([8.0, 6.0, 0.4])
+"""Attenuation of the dyed water (B, G, R) [1/cm]."""
+CALIBRATION_LEVELS = (0.3, 0.6, 1.0)
+HELD_OUT_LEVELS = (0.2, 0.45, 0.8, 1.2)
+
+
+def _cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="hemosuction")
+    bloodvolume_cli.register(parser.add_subparsers())
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+def render(level: float, seed: int, noise: float = 1.5, shape=(H, W)) -> tuple[np.ndarray, float]:
+    """A BGR image of the pool whose surface is at ``level`` [cm] above the bowl's bottom, and its true volume."""
+    h, w = shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    bowl = 1.2 * (((xx - w / 2) / (0.375 * w)) ** 2 + ((yy - h / 2) / (0.375 * h)) ** 2)  # tissue height [cm]
+    depth = np.maximum(level - bowl, 0.0)
+    image = TISSUE * np.exp(-MU * depth[..., None]) + np.random.default_rng(seed).normal(0.0, noise, (h, w, 3))
+    return np.clip(np.rint(image), 0, 255).astype(np.uint8), float(depth.sum() * PIXEL_AREA)
+
+
+@pytest.fixture(scope="module")
+def calib() -> Calibration:
+    images, volumes = zip(*(render(level, seed) for seed, level in enumerate(CALIBRATION_LEVELS)))
+    return calibrate(list(images), list(volumes), PIXEL_AREA)
+
+
+def test_segmentation_takes_red_on_both_sides_of_hue_zero_and_leaves_pale_tissue():
+    """Reds of hue ≈ 2 and ≈ 175 (OpenCV) are blood; pale tissue, a saturated green and a dark pixel are not."""
+    colours_bgr = [(20, 30, 200), (60, 10, 200), (170, 185, 220), (30, 200, 30), (3, 3, 12)]
+    image = np.array([colours_bgr], dtype=np.uint8)
+    hues = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)[0, :, 0]
+    assert hues[0] < 10 and hues[1] > 170  # the two sides of hue 0
+    assert segment(image).tolist() == [[True, True, False, False, False]]
+    one_range = HSVThresholds(hue_ranges=[(0, 10)])
+    assert segment(image, one_range).tolist() == [[True, False, False, False, False]]
+
+
+def test_volume_within_5_percent_on_images_not_used_in_calibration(calib):
+    """Held-out levels, inside and outside the calibrated range, are estimated within 5 % of the true volume."""
+    errors = []
+    for seed, level in enumerate(HELD_OUT_LEVELS, start=100):
+        image, truth = render(level, seed)
+        errors.append(abs(estimate(image, calib).volume_ml - truth) / truth)
+    assert max(errors) < 0.05, errors
+    # Blood attenuates B and G far more than R, and the fit finds that.
+    b, g, r = calib.attenuation
+    assert b > g > 5 * r > 0
+
+
+def test_calibration_round_trips_through_json(calib, tmp_path):
+    """A saved calibration loads back to the same estimates."""
+    path = calib.save(tmp_path / "calib.json")
+    again = Calibration.load(path)
+    image, _ = render(0.5, 7)
+    assert estimate(image, again).volume_ml == pytest.approx(estimate(image, calib).volume_ml, rel=1e-12)
+
+
+def test_bad_calibration_input_is_named():
+    """Fewer than two volumes, a count mismatch, images of different sizes, a bad pixel area: ValueErrors."""
+    a, va = render(0.4, 0)
+    b, vb = render(0.8, 1)
+    small, vs = render(0.8, 2, shape=(60, 80))
+    with pytest.raises(ValueError, match="at least two"):
+        calibrate([a], [va], PIXEL_AREA)
+    with pytest.raises(ValueError, match="one volume per image"):
+        calibrate([a, b], [va], PIXEL_AREA)
+    with pytest.raises(ValueError, match="different sizes"):
+        calibrate([a, small], [va, vs], PIXEL_AREA)
+    with pytest.raises(ValueError, match="pixel area"):
+        calibrate([a, b], [va, vb], float("nan"))
+    with pytest.raises(ValueError, match="finite"):
+        calibrate([a, b], [va, float("inf")], PIXEL_AREA)
+
+
+def test_estimate_refuses_an_image_of_another_size(calib):
+    """The pixel area belongs to the calibration's image size; another size is an error that says both."""
+    image, _ = render(0.5, 3, shape=(60, 80))
+    with pytest.raises(ValueError, match="80x60.*160x120"):
+        estimate(image, calib)
+
+
+def test_cli_calibrate_estimate_and_curve(tmp_path, capsys):
+    """calibrate writes JSON, estimate prints one JSON object with volume_ml, curve writes a CSV normalised by the
+    first frame and a PNG."""
+    paths, volumes = [], []
+    for seed, level in enumerate(CALIBRATION_LEVELS):
+        image, v = render(level, seed)
+        paths.append(str(tmp_path / f"cal{seed}.png"))
+        cv2.imwrite(paths[-1], image)
+        volumes.append(str(v))
+    calib_path = tmp_path / "calib.json"
+    assert _cli(["bloodvolume", "calibrate", *paths, "--volumes", *volumes, "--pixel-area", str(PIXEL_AREA),
+                 "--out", str(calib_path)]) == 0
+    assert json.loads(calib_path.read_text())["format"] == "hemosuction-bloodvolume-calibration"
+    capsys.readouterr()
+
+    image, truth = render(0.7, 42)
+    cv2.imwrite(str(tmp_path / "frame.png"), image)
+    assert _cli(["bloodvolume", "estimate", str(tmp_path / "frame.png"), "--calib", str(calib_path)]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["volume_ml"] == pytest.approx(truth, rel=0.05)
+
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    levels = (1.0, 0.8, 0.6, 0.4)
+    for k, level in enumerate(levels):
+        cv2.imwrite(str(frames / f"f{k:03d}.png"), render(level, 50 + k)[0])
+    out = tmp_path / "curve.csv"
+    assert _cli(["bloodvolume", "curve", str(frames), "--calib", str(calib_path), "--out", str(out)]) == 0
+    with open(out, newline="") as f:
+        rows = list(csv.DictReader(f))
+    normalized = [float(r["normalized"]) for r in rows]
+    assert len(rows) == 4 and normalized[0] == 1.0 and all(np.diff(normalized) < 0)
+    truths = [render(level, 0)[1] for level in levels]
+    np.testing.assert_allclose(normalized, np.array(truths) / truths[0], rtol=0.06)
+    assert (tmp_path / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_cli_bad_input_exits_2_with_the_message(tmp_path, capsys):
+    """One volume, or frames of different sizes, give exit 2 and the reason on stderr (no traceback)."""
+    image, v = render(0.5, 0)
+    cv2.imwrite(str(tmp_path / "a.png"), image)
+    assert _cli(["bloodvolume", "calibrate", str(tmp_path / "a.png"), "--volumes", str(v), "--pixel-area", "0.01",
+                 "--out", str(tmp_path / "c.json")]) == 2
+    err = capsys.readouterr().err
+    assert "at least two" in err and "Traceback" not in err and not (tmp_path / "c.json").exists()
+
+    images = [render(0.4, 1)[0], render(0.8, 2)[0]]
+    calib = calibrate(images, [render(0.4, 1)[1], render(0.8, 2)[1]], PIXEL_AREA)
+    calib.save(tmp_path / "c.json")
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    cv2.imwrite(str(frames / "0.png"), images[0])
+    cv2.imwrite(str(frames / "1.png"), render(0.4, 3, shape=(60, 80))[0])
+    assert _cli(["bloodvolume", "curve", str(frames), "--calib", str(tmp_path / "c.json"), "--out",
+                 str(tmp_path / "curve.csv")]) == 2
+    assert "different sizes" in capsys.readouterr().err
+    assert _cli(["bloodvolume", "estimate", str(tmp_path / "missing.png"), "--calib", str(tmp_path / "c.json")]) == 2
+    assert "missing.png" in capsys.readouterr().err

@@ -1,0 +1,183 @@
+"""``hemosuction bloodvolume``: blood volume from endoscope images (paper §IV-B, Fig. 7).
+
+    hemosuction bloodvolume calibrate IMAGES… --volumes V… --pixel-area A --out calib.json
+    hemosuction bloodvolume estimate IMAGE --calib calib.json          prints one JSON object with volume_ml
+    hemosuction bloodvolume curve FOLDER --calib calib.json --out curve.csv [--png curve.png] [--fps 30]
+
+Blood is segmented by HSV thresholds (OpenCV units: hue 0-179, saturation and value 0-255; red wraps around hue 0,
+so the default takes hues 0-10 and 170-179); its depth comes from a per-channel Beer-Lambert fit to images of known
+volumes; volume = sum over blood pixels of depth [cm] x pixel area [cm^2] = ml.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _hue_range(text: str) -> tuple[int, int]:
+    try:
+        lo, hi = (int(v) for v in text.replace(",", "-").split("-"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LOW-HIGH in 0-179 (OpenCV hue), got {text!r}") from None
+    if not 0 <= lo <= hi <= 179:
+        raise argparse.ArgumentTypeError(f"need 0 <= LOW <= HIGH <= 179, got {text!r}")
+    return lo, hi
+
+
+def _byte(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer 0-255, got {text!r}") from None
+    if not 0 <= value <= 255:
+        raise argparse.ArgumentTypeError(f"must be in 0-255, got {value}")
+    return value
+
+
+def _finite(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if value != value or value in (float("inf"), float("-inf")):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+    return value
+
+
+def register(subparsers) -> None:
+    """Add the ``bloodvolume`` subcommand and its actions."""
+    parser = subparsers.add_parser(
+        "bloodvolume",
+        help="blood volume from endoscope images: calibrate, estimate, suction curve",
+        description=(
+            "Blood volume from images (paper §IV-B): HSV segmentation, a Beer-Lambert depth model fitted per colour "
+            "channel to images of known volumes, volume = sum of depth x pixel area over the blood pixels. Lengths "
+            "in cm, areas in cm^2 per pixel, volumes in ml (= cm^3)."
+        ),
+    )
+    actions = parser.add_subparsers(dest="bloodvolume_action", metavar="ACTION")
+    parser.set_defaults(func=lambda args: (parser.print_help(), 2)[1])
+
+    cal = actions.add_parser(
+        "calibrate",
+        help="fit the depth model to images of known volumes",
+        description="Fit the Beer-Lambert depth model (per channel) to two or more images of known blood volumes, all "
+                    "of one size, taken with the camera and lighting of the later estimates; write it as JSON.",
+    )
+    cal.add_argument("images", nargs="+", metavar="IMAGE", help="images of the cavity holding known volumes")
+    cal.add_argument("--volumes", nargs="+", type=_finite, required=True, metavar="V",
+                     help="the volume each image shows [ml], in the same order")
+    cal.add_argument("--pixel-area", type=_finite, required=True, metavar="A",
+                     help="tissue area one pixel covers [cm^2 per pixel]")
+    cal.add_argument("--background", metavar="IMAGE",
+                     help="an image of the empty cavity for the tissue colour I0 (default: the non-blood pixels)")
+    cal.add_argument("--hue", type=_hue_range, action="append", metavar="LOW-HIGH",
+                     help="a blood hue range in OpenCV units 0-179; repeat for red's two ranges "
+                          "(default 0-10 and 170-179)")
+    cal.add_argument("--sat-min", type=_byte, default=100, help="lowest blood saturation, 0-255 (default 100)")
+    cal.add_argument("--sat-max", type=_byte, default=255, help="highest blood saturation (default 255)")
+    cal.add_argument("--val-min", type=_byte, default=20, help="lowest blood value, 0-255 (default 20)")
+    cal.add_argument("--val-max", type=_byte, default=255, help="highest blood value (default 255)")
+    cal.add_argument("--smooth", type=_finite, default=1.0, metavar="PX",
+                     help="Gaussian sigma applied to every image before segmentation and depth [pixels] (default 1; "
+                          "0: off); kept in the calibration")
+    cal.add_argument("--out", required=True, metavar="JSON", help="the calibration file to write")
+    cal.set_defaults(func=_calibrate)
+
+    est = actions.add_parser("estimate", help="the blood volume one image shows (prints JSON)",
+                             description="Print one JSON object: image, volume_ml, blood_pixels, area_cm2, "
+                                         "mean_depth_cm.")
+    est.add_argument("image", metavar="IMAGE")
+    est.add_argument("--calib", required=True, metavar="JSON", help="a file written by 'bloodvolume calibrate'")
+    est.set_defaults(func=_estimate)
+
+    curve = actions.add_parser(
+        "curve",
+        help="volume over a folder of frames, normalised by the first (Fig. 7): CSV and PNG",
+        description="Estimate every image of a folder (sorted by name; png, jpg, bmp, tif) and write the volume and "
+                    "the volume normalised by the first frame as CSV, and a plot of the normalised curve as PNG.",
+    )
+    curve.add_argument("folder", metavar="FOLDER")
+    curve.add_argument("--calib", required=True, metavar="JSON")
+    curve.add_argument("--out", required=True, metavar="CSV", help="columns frame,file,[time_s,]volume_ml,normalized")
+    curve.add_argument("--png", metavar="PNG", help="the plot (default: --out with the suffix .png)")
+    curve.add_argument("--fps", type=_finite, metavar="HZ", help="frame rate, to add a time column and axis [1/s]")
+    curve.set_defaults(func=_curve)
+
+
+def _fail(message: str) -> int:
+    print(f"hemosuction bloodvolume: {message}", file=sys.stderr)
+    return 2
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .bloodvolume import HSVThresholds, calibrate, read_image
+
+    try:
+        if len(args.images) != len(args.volumes):
+            raise ValueError(f"{len(args.images)} images but {len(args.volumes)} --volumes (one volume per image)")
+        thresholds = HSVThresholds(hue_ranges=args.hue or [(0, 10), (170, 179)], sat_min=args.sat_min,
+                                   sat_max=args.sat_max, val_min=args.val_min, val_max=args.val_max)
+        images = [read_image(p) for p in args.images]
+        background = read_image(args.background) if args.background else None
+        calib = calibrate(images, args.volumes, args.pixel_area, thresholds=thresholds, background_image=background,
+                          smooth=args.smooth, names=[Path(p).name for p in args.images])
+        calib.save(args.out)
+    except ValueError as exc:
+        return _fail(str(exc))
+    except OSError as exc:
+        return _fail(f"cannot write {args.out!r}: {exc}")
+    print(json.dumps({"calibration": str(args.out), "attenuation_per_cm": dict(zip("BGR", calib.attenuation)),
+                      "background": dict(zip("BGR", calib.background)), **calib.fit}))
+    return 0
+
+
+def _estimate(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .bloodvolume import Calibration, estimate, read_image
+
+    try:
+        calib = Calibration.load(args.calib)
+        result = estimate(read_image(args.image), calib, Path(args.image).name)
+    except ValueError as exc:
+        return _fail(str(exc))
+    print(json.dumps({"image": str(args.image), **result.to_dict()}))
+    return 0
+
+
+def _curve(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .bloodvolume import Calibration, frame_files, plot_curve, volume_curve
+    from .robot import write_csv
+
+    if args.fps is not None and args.fps <= 0:
+        return _fail(f"--fps must be > 0, got {args.fps:g}")
+    out = Path(args.out)
+    png = Path(args.png) if args.png else out.with_suffix(".png")
+    if png.resolve() == out.resolve():
+        return _fail("--out and --png must name different files")
+    try:
+        calib = Calibration.load(args.calib)
+        files = frame_files(args.folder)
+        volumes, normalized = volume_curve(files, calib)
+        header = ["frame", "file"] + (["time_s"] if args.fps else []) + ["volume_ml", "normalized"]
+        rows = [[k, f.name] + ([k / args.fps] if args.fps else []) + [float(v), float(n)]
+                for k, (f, v, n) in enumerate(zip(files, volumes, normalized))]
+        write_csv(out, header, rows)
+        plot_curve(png, normalized, fps=args.fps, title=f"blood volume, {Path(args.folder).name}")
+    except ValueError as exc:
+        return _fail(str(exc))
+    except OSError as exc:
+        return _fail(f"cannot write the curve: {exc}")
+    print(f"wrote {out} and {png}: {len(files)} frames, volume {volumes[0]:.3g} -> {volumes[-1]:.3g} ml "
+          f"({normalized[-1]:.1%} of the first frame)")
+    return 0
+
+
+__all__ = ["register"]
