@@ -28,25 +28,32 @@ def device_record(device) -> dict:
     }
 
 
-def dam_break(particles: int, *, iterations: int, device, num_worlds: int = 1):
-    """A cube of ``particles`` at rest spacing in the corner of a box that is twice as long: model and state."""
-    from hemosuction.pbf import Emitter, Model, SimParams
+def dam_break(particles: int, *, iterations: int, device, num_worlds: int = 1, layers: int = 4):
+    """A block of ``particles`` at rest spacing, ``layers`` deep, in the corner of a box half again as wide: model
+    and state. (A tall cube does not hold up: with the authors' soft constraint, ε = 100 at dt = 0.01 s, a column
+    more than a few centimetres deep collapses onto itself and explodes; the blood films of the paper are 1–3 layers.)
+
+    y_goal is one centimetre above the block's top, so that no particle counts as removed before suction acts."""
+    from hemosuction.pbf import Emitter, Model, SimParams, SuctionParams
     from hemosuction.scenes.box import box_solid
 
     params = SimParams(iterations=iterations)
     s = params.rest_spacing
-    side = int(np.ceil(particles ** (1.0 / 3.0)))
+    layers = max(1, min(int(layers), int(particles)))
+    side = int(np.ceil(np.sqrt(particles / layers)))
     length = side * s
+    top = 1.0 + params.particle_radius + 0.05 + layers * s
     lo = np.array([0.0, 0.0, 0.0])
-    hi = np.array([2.0 * length + 2.0, 1.0 + 3.0 * length + 2.0, length + 1.0])
+    hi = np.array([1.5 * length + 1.0, top + 2.0, 1.5 * length + 1.0])
     verts, tris = box_solid([-1.0, -1.0, -1.0], [hi[0] + 1.0, 1.0, hi[2] + 1.0])
-    grid = np.stack(np.meshgrid(*[np.arange(side)] * 3, indexing="ij"), -1).reshape(-1, 3)[:particles]
+    grid = np.stack(np.meshgrid(np.arange(side), np.arange(layers), np.arange(side), indexing="ij"), -1)
+    grid = grid.reshape(-1, 3)[:particles]
     x = grid * s + np.array([0.5 + 0.5 * s, 1.0 + params.particle_radius + 0.05, 0.5 + 0.5 * s])
     # The emitter never fires: the block is the whole fluid.
     emitter = Emitter(position=(1.0, 2.0, 1.0), direction=(1.0, 0.0, 0.0), max_particles=particles,
                       start_step=10**9)
     model = Model.from_mesh(verts, tris, emitters=[emitter] * num_worlds, domain_min=lo, domain_max=hi,
-                            params=params, device=device)
+                            params=params, suction=SuctionParams(y_goal=top + 1.0), device=device)
     return model, model.state_with_particles(x)
 
 
@@ -63,7 +70,8 @@ def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon
         model, state = dam_break(particles, iterations=iterations, device=dev)
         solver = SolverPBF(model)
         control = model.control()
-        control.set_nozzle(np.asarray(model.domain_max) * [0.75, 0.0, 0.5] + [0.0, 1.0, 0.0])
+        # Suction on (its kernel runs) but at the far corner, away from the fluid, so the count stays N.
+        control.set_nozzle([model.domain_max[0] - 0.5, 1.0, model.domain_max[2] - 0.5])
         a, b = model.state(), model.state()
         a.assign(state)
         for _ in range(5):  # compile, settle the first contacts
@@ -93,8 +101,9 @@ def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon
         **device_record(dev),
         "particles": int(particles),
         "iterations": int(iterations),
-        "scene": "dam break (cube at rest spacing, box twice as long)",
+        "scene": "dam break (block 4 layers deep at rest spacing, box half again as wide)",
         "steps_timed": steps,
+        "particles_active": int(model.status_counts(a)[0, 1]),
         "forward_ms": _median_ms(fwd),
         "forward_backward_ms": _median_ms(fb),
         "forward_backward_horizon": horizon,
@@ -106,3 +115,170 @@ def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon
 
 def emit(record: dict) -> None:
     print(json.dumps(record), flush=True)
+
+
+def mpc_fixture(config: str, device):
+    """A filled cavity and an MPC controller for ``bench mpc``.
+
+    ``authors``: case1 as the authors' code ran it (201 particles after the 200-step warm-up, at most 500; h = 10,
+    21 iterations). ``paper``: the paper's size, N = 2000 particles: the dam-break pool of ``bench step`` (case1's
+    cavity cannot hold 2000 particles at rest), settled for 100 steps; h = 10, 10 iterations."""
+    from hemosuction.mpc import MPCController, MPCParams, ToolConstraints, warm_up
+    from hemosuction.pbf import Model, SolverPBF
+    from hemosuction.scenes import resolve
+    from hemosuction.scenes.box import box_scene
+
+    if config == "paper":
+        model, state = dam_break(2000, iterations=3, device=device)
+        solver = SolverPBF(model)
+        a, b = model.state(), model.state()
+        a.assign(state)
+        control = model.control()
+        control.suction = False
+        for _ in range(100):
+            solver.step(a, b, control)
+            a, b = b, a
+        state = a
+        lo, hi = model.domain_min, model.domain_max
+        scene = box_scene(size=(hi[0] - lo[0], hi[2] - lo[2]), y_goal=float(model.suction.y_goal))
+        params = MPCParams(horizon=10, iterations=10, stop_loss=0.0)
+        x = state.particle_x.numpy()[state.particle_status.numpy() == 1]
+        nozzle = np.array([x[:, 0].mean(), 1.0, x[:, 2].mean()])
+    elif config == "authors":
+        scene = resolve("case1")
+        model = Model.from_scene(scene, device=device)
+        solver = SolverPBF(model)
+        state = warm_up(model, solver, 200, scene.suction.start)
+        params = MPCParams(horizon=10, iterations=21, stop_loss=0.0)
+        nozzle = np.asarray(scene.landmarks.flow_middle, float)
+    else:
+        raise ValueError(f"bench mpc: unknown configuration {config!r} (authors, paper)")
+    controller = MPCController(model, ToolConstraints.from_scene(scene), params, solver=solver)
+    return model, state, controller, nozzle
+
+
+def bench_mpc(config: str, device, repeats: int = 5) -> dict:
+    """Median wall time of one MPC control step (Algorithm 2: every iteration runs the horizon forward and back).
+
+    Early stopping is off (``stop_loss = 0``), so every step runs all its iterations: the worst case."""
+    dev = wp.get_device(device)
+    with wp.ScopedDevice(dev):
+        model, state, controller, nozzle = mpc_fixture(config, dev)
+        controller.reset(nozzle)
+        controller.act(state, nozzle)  # compile, capture the graph
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            target, info = controller.act(state, nozzle)
+            wp.synchronize_device(dev)
+            times.append(time.perf_counter() - t0)
+    p = controller.params
+    return {
+        "benchmark": "mpc",
+        **device_record(dev),
+        "config": config,
+        "scene": "case1" if config == "authors" else "dam-break pool",
+        "particles_active": int(model.status_counts(state)[0, 1]),
+        "particle_slots": int(model.particle_count),
+        "horizon": p.horizon,
+        "iterations": p.iterations,
+        "control_step_ms": _median_ms(times),
+        "per_iteration_ms": _median_ms(times) / p.iterations,
+        "repeats": repeats,
+        "cuda_graph": bool(controller.rollout.use_graph),
+        "authors_cpu_control_step_ms": 3750.0 if config == "authors" else None,
+    }
+
+
+def bench_start(device, samples: int = 10, lookahead: int = 10, iterations: int = 21, horizon: int = 10) -> dict:
+    """Algorithm 3 on case1: ``samples`` candidates batched as worlds vs one at a time, and a single candidate."""
+    from hemosuction.mpc import MPCParams, ToolConstraints, select_start, warm_up
+    from hemosuction.pbf import Model, SolverPBF
+    from hemosuction.scenes import resolve
+
+    dev = wp.get_device(device)
+    with wp.ScopedDevice(dev):
+        scene = resolve("case1")
+        model = Model.from_scene(scene, device=dev)
+        state = warm_up(model, SolverPBF(model), 200, scene.suction.start)
+        c = ToolConstraints.from_scene(scene)
+        params = MPCParams(horizon=horizon, iterations=iterations, stop_loss=0.0)
+        select_start(model, state, c, params, samples=2, lookahead=1, batched=True)  # compile
+        select_start(model, state, c, params, samples=samples, lookahead=1, batched=True)
+
+        def timed(**kw):
+            t0 = time.perf_counter()
+            result = select_start(model, state, c, params, lookahead=lookahead, seed=0, **kw)
+            wp.synchronize_device(dev)
+            return time.perf_counter() - t0, result
+
+        t_one, _ = timed(samples=1, batched=True)
+        t_batched, rb = timed(samples=samples, batched=True)
+        t_serial, rs = timed(samples=samples, batched=False)
+    return {
+        "benchmark": "start",
+        **device_record(dev),
+        "scene": "case1",
+        "samples": samples,
+        "lookahead": lookahead,
+        "horizon": horizon,
+        "iterations": iterations,
+        "one_candidate_s": t_one,
+        "batched_s": t_batched,
+        "one_at_a_time_s": t_serial,
+        "batched_over_one": t_batched / t_one,
+        "serial_over_batched": t_serial / t_batched,
+        "same_choice": bool(rb.best_index == rs.best_index),
+    }
+
+
+def find_peer_script() -> str | None:
+    """``shared/peers/splishsplash_pbf.py`` beside the project checkout, if there is one."""
+    import pathlib
+
+    here = pathlib.Path(__file__).resolve()
+    for base in [pathlib.Path.cwd(), *pathlib.Path.cwd().parents, *here.parents]:
+        for candidate in (base / "shared" / "peers" / "splishsplash_pbf.py",
+                          base.parent / "shared" / "peers" / "splishsplash_pbf.py"):
+            if candidate.is_file():
+                return str(candidate)
+    return None
+
+
+def bench_peer(device, side: int = 13, iterations: int = 3, peer_python: str | None = None,
+               peer_script: str | None = None, threads: int = 2, steps: int = 30) -> dict:
+    """The project's forward step beside SPlisHSPlasH's PBF at the same particle count and iterations, in one run.
+
+    Skips (``"skipped"`` says why) when the peer script or ``pysplishsplash`` is missing."""
+    import os
+    import subprocess
+    import sys
+
+    script = peer_script or os.environ.get("HEMOSUCTION_PEER_SCRIPT") or find_peer_script()
+    python = peer_python or os.environ.get("HEMOSUCTION_PEER_PYTHON") or (
+        "/tmp/peer/bin/python" if os.path.exists("/tmp/peer/bin/python") else sys.executable)
+    record = {"benchmark": "peer", **device_record(device), "peer": "SPlisHSPlasH PBF", "peer_python": python}
+    if not script:
+        return {**record, "skipped": "peer script splishsplash_pbf.py not found (--peer-script)"}
+    probe = subprocess.run([python, "-c", "import pysplishsplash"], capture_output=True, text=True)
+    if probe.returncode != 0:
+        return {**record, "skipped": f"pysplishsplash is not installed for {python} "
+                                     "(python3 -m venv /tmp/peer && /tmp/peer/bin/pip install pysplishsplash)"}
+    proc = subprocess.run([python, script, "--side", str(side), "--iterations", str(iterations),
+                           "--threads", str(threads)], capture_output=True, text=True, timeout=1800)
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
+    if proc.returncode != 0 or not lines:
+        return {**record, "skipped": f"the peer failed: {(proc.stderr or proc.stdout)[-500:]}"}
+    peer = json.loads(lines[-1])
+    ours = bench_step(int(peer["particles"]), iterations, device, steps=steps, horizon=2, repeats=2)
+    return {
+        **record,
+        "particles": ours["particles"],
+        "iterations": iterations,
+        "peer_threads": threads,
+        "peer_ms_per_step": peer["ms_per_step"],
+        "peer_dt": 0.005,
+        "forward_ms": ours["forward_ms"],
+        "ratio_ours_over_peer": ours["forward_ms"] / peer["ms_per_step"],
+        "note": "ours: 1 CPU thread (Warp runs CPU kernels serially), dt 0.01 s; peer: its own timer of SimStep",
+    }
