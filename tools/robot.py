@@ -315,7 +315,7 @@ def _jsonable(v):
 
 def _cell(v):
     if isinstance(v, (float, np.floating)):
-        return repr(float(v))
+        return f"{float(v):.12g}"  # 12 significant digits: below a nanometre for set-points in metres
     return v
 
 

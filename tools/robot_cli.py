@@ -176,11 +176,14 @@ def _follow(args: argparse.Namespace) -> int:
     mpc = MPCParams(horizon=args.horizon, iterations=args.iterations)
     from tqdm import tqdm
 
-    with wp.ScopedDevice(device), tqdm(total=args.steps, desc="follow", unit="step", file=sys.stderr,
-                                       mininterval=0.5, disable=None) as bar:
-        result = follow(scene, frames=frames, steps=args.steps, warmup=args.warmup, mpc=mpc,
-                        start_samples=args.start_samples, lookahead=args.lookahead, max_step=args.max_step,
-                        lag=args.lag, device=device, seed=args.seed, observer=lambda k: bar.update(1))
+    try:
+        with wp.ScopedDevice(device), tqdm(total=args.steps, desc="follow", unit="step", file=sys.stderr,
+                                           mininterval=0.5, disable=None) as bar:
+            result = follow(scene, frames=frames, steps=args.steps, warmup=args.warmup, mpc=mpc,
+                            start_samples=args.start_samples, lookahead=args.lookahead, max_step=args.max_step,
+                            lag=args.lag, device=device, seed=args.seed, observer=lambda k: bar.update(1))
+    except ValueError as exc:  # e.g. a scene the MPC cannot use
+        return _fail(str(exc))
     out = Path(args.out)
     try:
         if out.suffix.lower() == ".json":
