@@ -1,4 +1,4 @@
-"""Start the fluid from what a camera sees: particles seeded where blood is observed (beyond the paper: its future work).
+"""Start the fluid from what a camera sees: particles seeded where blood is observed (the paper's future work).
 
 An *observation* is a blood mask and a per-pixel blood depth from a camera looking down into the cavity:
 

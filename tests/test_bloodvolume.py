@@ -113,8 +113,7 @@ def test_estimate_refuses_an_image_of_another_size(calib):
 
 
 def test_cli_calibrate_estimate_and_curve(tmp_path, capsys):
-    """calibrate writes JSON, estimate prints one JSON object with volume_ml, curve writes a CSV normalised by the
-    first frame and a PNG."""
+    """calibrate writes JSON, estimate prints JSON with volume_ml, curve writes a CSV (first frame = 1) and a PNG."""
     paths, volumes = [], []
     for seed, level in enumerate(CALIBRATION_LEVELS):
         image, v = render(level, seed)

@@ -51,8 +51,7 @@ def _channel_observation(camera: Camera, x=(0.7, 9.3), z=(0.6, 2.8)):
 
 
 def test_seeded_volume_matches_the_observation_and_stays_out_of_the_tissue(scene, device):
-    """n · spacing³ is within 10 % of Σ depth × footprint, every particle is at least its radius from the tissue, and
-    the engine makes a state of them."""
+    """n · spacing³ is within 10 % of Σ depth × footprint, no particle is within its radius of the tissue."""
     camera = _top_down()
     mask, depth = _channel_observation(camera)
     volume = observed_volume(mask, depth, camera, scene)
@@ -73,8 +72,7 @@ def test_defaults_are_the_solver_rest_spacing_and_particle_radius():
 
 
 def test_footprints_of_a_tilted_camera_add_up_to_the_floor_area(scene):
-    """A camera tilted 10° about x sees a 6 × 1 cm patch of flat floor: the footprints sum to 6 cm² and the rays
-    land on the floor."""
+    """A camera tilted 10° sees a 6 × 1 cm patch of floor: its rays land there, its footprints sum to 6 cm²."""
     a = np.deg2rad(-10.0)  # its optical axis leans toward +z
     tilt = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
     shape = (160, 400)  # fine pixels (≈ 0.017 cm), so the patch's outline costs < 1 % of its area
@@ -105,8 +103,7 @@ def test_observation_round_trips_through_npz(tmp_path):
 
 
 def test_bad_observations_are_named(scene, tmp_path):
-    """An empty mask, mismatched shapes, non-finite or negative depth, a non-rigid pose, a camera looking up, rays
-    that miss the tissue and an incomplete file each give a ValueError that says so."""
+    """Empty mask, shape mismatch, bad depth, non-rigid pose, upward camera, missed rays, bad file: named errors."""
     camera = _top_down()
     mask, depth = _channel_observation(camera)
     cases = [

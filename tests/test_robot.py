@@ -49,8 +49,7 @@ def _read_csv(path):
 
 
 def test_rigid_transform_accepted_and_each_defect_named():
-    """A rotation plus translation passes; scale, shear, a mirror, a bad last row, NaN and a wrong shape are refused
-    with a message that names the defect."""
+    """A rotation + translation passes; scale, shear, mirror, bad last row, NaN, wrong shape are refused by name."""
     np.testing.assert_allclose(check_rigid(_rigid()), _rigid())
     cases = {
         "orthonormal": np.diag([2.0, 2.0, 2.0, 1.0]),
@@ -146,15 +145,15 @@ def _run_json(tmp_path, path, variants=None):
 
 
 def test_load_nozzle_path_from_run_json_npy_csv_and_variants(tmp_path):
-    """The run's nozzle_path, a .npy and a CSV (header and step column allowed) give the same points; a run of two
-    variants needs --variant."""
+    """A run's nozzle_path, a .npy and a CSV give the same points; a run of two variants needs --variant."""
     path = [[1.0, 1.0, 1.0], [1.05, 1.0, 1.0], [1.1, 1.0, 1.05]]
     np.testing.assert_allclose(load_nozzle_path(_run_json(tmp_path, path)), path)
     np.save(tmp_path / "p.npy", np.array(path))
     np.testing.assert_allclose(load_nozzle_path(tmp_path / "p.npy"), path)
     (tmp_path / "p.csv").write_text("t,x,y,z\n" + "".join(f"{k},{a},{b},{c}\n" for k, (a, b, c) in enumerate(path)))
     np.testing.assert_allclose(load_nozzle_path(tmp_path / "p.csv"), path)
-    two = _run_json(tmp_path, None, [{"label": "end 1", "nozzle_path": path}, {"label": "end 2", "nozzle_path": path[:2]}])
+    variants = [{"label": "end 1", "nozzle_path": path}, {"label": "end 2", "nozzle_path": path[:2]}]
+    two = _run_json(tmp_path, None, variants)
     with pytest.raises(ValueError, match="--variant"):
         load_nozzle_path(two)
     assert len(load_nozzle_path(two, "end 2")) == 2
@@ -188,8 +187,7 @@ def test_cli_export_refuses_a_non_rigid_transform(tmp_path, capsys):
 
 
 def test_cli_follow_closed_loop_replans_while_the_robot_lags(tmp_path):
-    """``robot follow`` with tiny settings: one row per control step, the tip never moves more than γs a step and
-    trails the MPC's targets, and the summary JSON holds the curve."""
+    """``robot follow`` (tiny settings): a row per step, tip steps ≤ γs, the tip trails its target, JSON has f(t)."""
     out = tmp_path / "follow.csv"
     common = ["--scene", "case1", "--warmup", "20", "--steps", "5", "--iterations", "2", "--horizon", "3",
               "--start-samples", "0", "--lag", "0.02", "--device", "cpu"]

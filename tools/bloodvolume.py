@@ -5,8 +5,8 @@ which wraps around hue 0, takes two ranges, e.g. 0–10 and 170–179) and its s
 bounds (0–255). The thresholds are set by hand, as in the paper, and stored in the calibration.
 
 **Depth.** Light that crosses blood of depth d is attenuated per colour channel c by Beer–Lambert,
-``I_c = I0_c · exp(−μ_c · d)``, so each channel gives a depth ``d_c = (ln I0_c − ln I_c) / μ_c``. I0 (per channel)
-is the median of the pixels that are not blood (the tissue, or an image of the empty cavity if one is given).
+``I_c = I0_c · exp(−μ_c · d)``, so each channel gives a depth ``d_c = (ln I0_c − ln I_c) / μ_c``. I0 (per
+channel) is the median of the pixels that are not blood (the tissue, or an image of the empty cavity if one is given).
 The calibration fits the μ_c from images of known volumes in two stages:
 
 1. the *ratios* μ_c : μ_ref are a colour property and need no volumes: over the blood pixels where both channels
@@ -14,8 +14,8 @@ The calibration fits the μ_c from images of known volumes in two stages:
 2. one common scale, fitted by least squares so that ``Σ_blood depth · pixel_area`` matches the known volumes.
 
 A pixel's depth combines its channels by inverse variance: with a fixed pixel noise, the depth read from channel c
-has a standard deviation ∝ 1 / (μ_c I_c), so channel c weighs (μ_c I_c)², and a channel clipped at 0 or 255 weighs
-nothing. Depths are clipped at 0. **Volume** = Σ over blood pixels of depth × pixel area: depth in cm and area in
+has a standard deviation ∝ 1 / (μ_c I_c), so channel c weighs (μ_c I_c)², and a channel the sensor clipped (below 2
+or above 253) weighs nothing. Depths are clipped at 0. **Volume** = Σ over blood pixels of depth × pixel area: depth in cm and area in
 cm² per pixel give cm³ = ml.
 
 Before either step an image is smoothed by a Gaussian of ``smooth`` pixels (default 1; 0: off), which keeps sensor

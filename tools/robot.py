@@ -241,7 +241,8 @@ def load_nozzle_path(path, variant: str | None = None) -> np.ndarray:
         elif variant.isdigit() and int(variant) < len(variants):
             chosen = variants[int(variant)]
         else:
-            raise ValueError(f"run: {str(path)!r} has no variant {variant!r}; its variants: {', '.join(labels) or 'none'}")
+            raise ValueError(f"run: {str(path)!r} has no variant {variant!r}; its variants: "
+                             f"{', '.join(labels) or 'none'}")
         points = chosen.get("nozzle_path")
     else:
         points = data.get("nozzle_path")

@@ -118,7 +118,8 @@ def register(subparsers) -> None:
                         help="the robot's first-order time constant [s] (default 0: no lag beyond the step limit)")
     follow.add_argument("--max-step", type=_positive_float, default=MAX_STEP, metavar="M",
                         help=f"gamma_s [m] (default {MAX_STEP:g})")
-    follow.add_argument("--transform", metavar="T", help="camera-to-base transform (.json or .npy, m); default identity")
+    follow.add_argument("--transform", metavar="T",
+                        help="camera-to-base transform (.json or .npy, m); default identity")
     follow.add_argument("--registration", metavar="R", help="scene-to-camera registration (.json or .npy, m); "
                                                             "default identity")
     follow.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: Warp's default)")
