@@ -9,7 +9,7 @@ a particle's neighbours is ``wp.atomic_add``-ed into an output array (zeroed bef
 adds into slot ``i``, so the sum is deterministic) and a separate element-wise kernel reads it.
 """
 
-from .common import DISCRETE_MODULE, MODULE, STATUS_ACTIVE, STATUS_REMOVED, STATUS_WAITING
+from .common import DISCRETE_MODULE, MODULE, STATUS_ACTIVE, STATUS_COUNT, STATUS_LOST, STATUS_REMOVED, STATUS_WAITING
 from .sph import poly6, spiky_grad
 from .neighbors import build_neighbor_list, sort_neighbor_rows
 from .density import accumulate_density, compute_lambda, accumulate_delta, apply_delta
@@ -35,6 +35,8 @@ __all__ = [
     "STATUS_WAITING",
     "STATUS_ACTIVE",
     "STATUS_REMOVED",
+    "STATUS_LOST",
+    "STATUS_COUNT",
     "poly6",
     "spiky_grad",
     "build_neighbor_list",

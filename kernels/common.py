@@ -16,3 +16,7 @@ STATUS_ACTIVE = wp.constant(1)
 """Particle in the cavity: simulated and counted as blood."""
 STATUS_REMOVED = wp.constant(2)
 """Particle lifted to y >= y_goal by the suction: frozen, out of the simulation."""
+STATUS_LOST = wp.constant(3)
+"""Particle whose step came out non-finite: deactivated where it last was, and counted (a numerical failure)."""
+STATUS_COUNT = 4
+"""Number of particle states."""

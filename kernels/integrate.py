@@ -3,7 +3,7 @@ XSPH viscosity and vorticity confinement (Macklin & Müller 2013, eq. 15–17; o
 
 import warp as wp
 
-from .common import DISCRETE_MODULE, MODULE, STATUS_ACTIVE, STATUS_REMOVED, STATUS_WAITING
+from .common import DISCRETE_MODULE, MODULE, STATUS_ACTIVE, STATUS_LOST, STATUS_REMOVED, STATUS_WAITING
 from .sph import poly6, spiky_grad
 
 
@@ -90,7 +90,9 @@ def predict_positions(
 
 
 # Alg. 1 lines 10–11: v_i ← (x*_i − x_i) / Δt, bounded by ``max_speed`` (a CFL-style guard), x_i ← x*_i; a particle
-# lifted to y ≥ y_goal is removed: it keeps its position, stops, and leaves the simulation (DESIGN §4 rule 3).
+# lifted to y ≥ y_goal is removed: it keeps its position, stops, and leaves the simulation (DESIGN §4 rule 3). A
+# particle whose new position is not finite is lost: it stays where it was, stops and is counted, never kept as
+# garbage. (The domain box clamps every active particle, so none can leave the scene's bounds.)
 @wp.kernel(module=MODULE)
 def update_velocities(
     # Model:
@@ -113,13 +115,17 @@ def update_velocities(
     v = particle_v_in[i]
     if status == STATUS_ACTIVE:
         xp = particle_x_pred_in[i]
-        v = (xp - x) / dt
-        speed2 = wp.dot(v, v)
-        if speed2 > max_speed * max_speed:
-            v = v * (max_speed / wp.sqrt(speed2))
-        x = xp
-        if x[1] >= y_goal:
-            status = STATUS_REMOVED
+        if wp.isfinite(xp[0]) and wp.isfinite(xp[1]) and wp.isfinite(xp[2]):
+            v = (xp - x) / dt
+            speed2 = wp.dot(v, v)
+            if speed2 > max_speed * max_speed:
+                v = v * (max_speed / wp.sqrt(speed2))
+            x = xp
+            if x[1] >= y_goal:
+                status = STATUS_REMOVED
+                v = wp.vec3(0.0)
+        else:
+            status = STATUS_LOST
             v = wp.vec3(0.0)
     particle_x_out[i] = x
     particle_v_out[i] = v
@@ -227,7 +233,7 @@ def apply_viscosity_vorticity(
     particle_v_out[i] = v
 
 
-# Particles per world in each status (waiting, active, removed), for metrics and the emitter's bookkeeping.
+# Particles per world in each status (waiting, active, removed, lost), for metrics and the emitter's bookkeeping.
 @wp.kernel(module=DISCRETE_MODULE)
 def count_status(
     # Model:

@@ -69,6 +69,8 @@ class EpisodeResult:
     """Seconds spent in warm-up, start selection and control."""
     neighbor_overflow: int = 0
     """Neighbours dropped because a row was full (0 unless SimParams.max_neighbors is too small)."""
+    lost_particles: int = 0
+    """Particles deactivated because their step came out non-finite (0 in a healthy run)."""
 
 
 def warm_up(model: Model, solver: SolverPBF, steps: int, nozzle, observer: Callable | None = None) -> State:
@@ -150,11 +152,12 @@ def run_episode(
                       "best_index": sr.best_index}
     emitted = int(model.emitters[0].emitted_count(state.step_index()))
     overflow = int(solver._scratch.neighbor_overflow.numpy()[0]) if solver._scratch is not None else 0
+    lost = int(model.status_counts(state)[0, 3])
     return EpisodeResult(
         policy=policy.name, remaining=remaining, nozzle_path=np.asarray(path), metrics=suction_metrics(remaining, path),
         start=start, blood_at_t0=below[0], emitted=emitted, losses=losses, grad_norms=grad_norms,
         iterations=iterations, skipped_updates=skipped, start_candidates=start_info, wall_time=clock,
-        neighbor_overflow=overflow,
+        neighbor_overflow=overflow, lost_particles=lost,
     )
 
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from hemosuction.kernels import STATUS_ACTIVE, STATUS_REMOVED, STATUS_WAITING, EmitterData
+from hemosuction.kernels import STATUS_ACTIVE, STATUS_COUNT, STATUS_LOST, STATUS_REMOVED, STATUS_WAITING, EmitterData
 
 from .emitter import Emitter
 from .params import SimParams, SuctionParams
@@ -39,7 +39,8 @@ class State:
         self.particle_v = wp.zeros(particle_count, dtype=wp.vec3, device=device, requires_grad=requires_grad)
         """Particle velocities [cm/s], shape [particle_count]."""
         self.particle_status = wp.zeros(particle_count, dtype=int, device=device)
-        """0 waiting to be emitted, 1 active (blood in the cavity), 2 removed by suction; shape [particle_count]."""
+        """0 waiting to be emitted, 1 active (blood in the cavity), 2 removed by suction, 3 lost (non-finite);
+        shape [particle_count]."""
         self.sim_step = wp.zeros(1, dtype=int, device=device)
         """Steps simulated so far, shape [1] (on the device, so that emission can be captured in a graph)."""
 
@@ -203,10 +204,13 @@ class Model:
         suction: SuctionParams | None = None,
         num_worlds: int = 1,
         emitters: list[Emitter] | None = None,
+        extra_particles: int = 0,
         device=None,
     ) -> "Model":
         """A model of a ``scenes.Scene``: its solid, domain and emitter (``num_worlds`` copies, or one world per
-        given emitter); the suction parameters default to the scene's (K, σ, y_goal)."""
+        given emitter); the suction parameters default to the scene's (K, σ, y_goal). ``extra_particles`` adds
+        slots beyond the emitter's maximum, for particles placed by ``state_with_particles`` (e.g. seeded from an
+        observation)."""
         if suction is None:
             s = scene.suction
             suction = SuctionParams(
@@ -217,6 +221,7 @@ class Model:
             )
         if emitters is None:
             emitters = [Emitter.from_spec(scene.emitter)] * num_worlds
+        capacity = max(e.max_particles for e in emitters) + int(extra_particles)
         return cls.from_mesh(
             scene.tissue_vertices,
             scene.tissue_triangles,
@@ -225,6 +230,7 @@ class Model:
             domain_max=scene.domain_max,
             params=params,
             suction=suction,
+            particles_per_world=capacity,
             device=device,
         )
 
@@ -241,10 +247,11 @@ class Model:
         return state
 
     def state_with_particles(self, particle_x, particle_v=None, requires_grad: bool = False) -> State:
-        """A state whose first slots of every world hold the given particles, active (the rest wait).
+        """A state whose last ``n`` slots of every world hold the given particles, active (the rest wait).
 
         ``particle_x`` [cm] has shape (n, 3) (the same in every world) or (num_worlds, n, 3); likewise
-        ``particle_v`` [cm/s] (default zero). The step counter starts at 0.
+        ``particle_v`` [cm/s] (default zero). The step counter starts at 0. The emitter fills slots from the first
+        one, so it keeps its schedule as long as the world has room for both (``from_scene(extra_particles=n)``).
         """
         x = np.asarray(particle_x, dtype=np.float32)
         if x.ndim == 2:
@@ -264,7 +271,7 @@ class Model:
         pv = np.zeros_like(px)
         status = np.zeros(self.particle_count, dtype=np.int32)
         for w in range(self.num_worlds):
-            base = w * self.particles_per_world
+            base = (w + 1) * self.particles_per_world - n
             px[base : base + n] = x[w]
             pv[base : base + n] = v[w]
             status[base : base + n] = STATUS_ACTIVE
@@ -277,10 +284,10 @@ class Model:
         return Control(nozzle, row=0, suction=True)
 
     def status_counts(self, state: State) -> np.ndarray:
-        """Particles per world in each status: shape (num_worlds, 3) = (waiting, active, removed)."""
+        """Particles per world in each status: shape (num_worlds, 4) = (waiting, active, removed, lost)."""
         from hemosuction.kernels import count_status
 
-        counts = wp.zeros((self.num_worlds, 3), dtype=int, device=self.device)
+        counts = wp.zeros((self.num_worlds, STATUS_COUNT), dtype=int, device=self.device)
         wp.launch(
             count_status,
             dim=self.particle_count,
@@ -292,4 +299,5 @@ class Model:
         return counts.numpy()
 
 
-__all__ = ["Model", "State", "Control", "lattice_density", "STATUS_WAITING", "STATUS_ACTIVE", "STATUS_REMOVED"]
+__all__ = ["Model", "State", "Control", "lattice_density", "STATUS_WAITING", "STATUS_ACTIVE", "STATUS_REMOVED",
+           "STATUS_LOST"]

@@ -8,12 +8,15 @@ heatmap's 92 bleeds. ``pxr`` and ``manifold3d`` are imported only when a stage i
 from .author import author_builtin, builtin_scene, write_stage
 from .builtin import builtin_names, builtin_path, load_builtin, resolve, wall_emitters
 from .load import SceneDescription, load, signed_distance
+from .observation import Camera, Observation, from_observation, load_observation, observed_volume, save_observation
 from .scene import EmitterSpec, Landmarks, Scene, SceneError, SuctionSpec
 
 __all__ = [
+    "Camera",
     "EmitterSpec",
     "Landmarks",
     "Scene",
+    "Observation",
     "SceneDescription",
     "SceneError",
     "SuctionSpec",
@@ -21,9 +24,13 @@ __all__ = [
     "builtin_names",
     "builtin_path",
     "builtin_scene",
+    "from_observation",
     "load",
     "load_builtin",
+    "load_observation",
+    "observed_volume",
     "resolve",
+    "save_observation",
     "signed_distance",
     "wall_emitters",
     "write_stage",

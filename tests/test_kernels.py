@@ -207,14 +207,16 @@ def test_gradcheck_update_velocities():
 
 
 def test_update_velocities_removes_lifted_and_bounds_speed():
-    """A particle at or above y_goal is removed and stopped; a fast one is slowed to the bound."""
-    x = vec3([[1.0, 1.0, 1.0], [1.0, 8.0, 1.0]], False)
-    xp = vec3([[2.0, 1.0, 1.0], [1.0, 9.5, 1.0]], False)
-    xo, vo, so = nan_vec3(2, False), nan_vec3(2, False), wp.zeros(2, dtype=int)
-    wp.launch(K.update_velocities, 2, inputs=[0.01, 50.0, 9.0, x, xp, vec3(np.zeros((2, 3)), False), status(2)],
+    """A particle at or above y_goal is removed and stopped; a fast one is slowed to the bound; one whose step came
+    out non-finite is lost: it keeps its last finite position and stops."""
+    x = vec3([[1.0, 1.0, 1.0], [1.0, 8.0, 1.0], [2.0, 2.0, 2.0]], False)
+    xp = vec3([[2.0, 1.0, 1.0], [1.0, 9.5, 1.0], [np.nan, 2.0, 2.0]], False)
+    xo, vo, so = nan_vec3(3, False), nan_vec3(3, False), wp.zeros(3, dtype=int)
+    wp.launch(K.update_velocities, 3, inputs=[0.01, 50.0, 9.0, x, xp, vec3(np.ones((3, 3)), False), status(3)],
               outputs=[xo, vo, so])
-    np.testing.assert_allclose(vo.numpy(), [[50.0, 0.0, 0.0], [0.0, 0.0, 0.0]], atol=1e-4)
-    assert list(so.numpy()) == [1, 2]
+    np.testing.assert_allclose(vo.numpy(), [[50.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], atol=1e-4)
+    np.testing.assert_allclose(xo.numpy()[2], [2.0, 2.0, 2.0])
+    assert list(so.numpy()) == [1, 2, 3]
 
 
 def test_gradcheck_xsph_and_vorticity():

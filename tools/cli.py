@@ -14,7 +14,7 @@ import importlib
 import sys
 
 # Subcommand modules, in the order ``--help`` lists them.
-_SUBCOMMANDS = ("run", "scene", "bench")
+_SUBCOMMANDS = ("run", "scene", "bench", "robot", "bloodvolume")
 
 
 def build_parser() -> argparse.ArgumentParser:
