@@ -414,11 +414,14 @@ def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, 
             "iterations": r.iterations,
             "skipped_updates": r.skipped_updates,
             "neighbor_overflow": r.neighbor_overflow,
+            "lost_particles": int(getattr(r, "lost_particles", 0)),
             "wall_time": r.wall_time,
         })
         tag = f"{recorder.variant}: " if recorder.variant else ""
         if r.skipped_updates:
             warnings.append(f"{tag}{r.skipped_updates} MPC updates were skipped for a non-finite loss or gradient")
+        if getattr(r, "lost_particles", 0):
+            warnings.append(f"{tag}{r.lost_particles} particles were lost to a non-finite step and deactivated")
         if r.neighbor_overflow:
             warnings.append(f"{tag}{r.neighbor_overflow} neighbours were dropped from full rows (raise "
                             "SimParams.max_neighbors)")
