@@ -32,12 +32,14 @@ def emitted_count(emitter: EmitterData, step: int) -> int:
 
 # Emission (a bleed): copies the state and turns on, at their bleed point and with the jet's velocity, the waiting
 # particles whose row is due at this step; advances the step counter. Slot k of a world is emitted in row
-# k // count_across, at step start + row · period.
+# k // count_across, due at step start + row · period; a row due a fraction of a step earlier starts that fraction
+# of a step's travel down the jet (so rows emitted in the same step never coincide).
 @wp.kernel(module=MODULE)
 def emit_particles(
     # Model:
     particles_per_world: int,
     emitters: wp.array(dtype=EmitterData),
+    dt: float,
     # State in:
     sim_step_in: wp.array(dtype=int),
     particle_x_in: wp.array(dtype=wp.vec3),
@@ -61,7 +63,10 @@ def emit_particles(
         k = i % particles_per_world
         if k < emitted_count(e, step + 1):
             slot = k % e.count_across
-            x = e.position + e.across * (float(slot) - 0.5 * float(e.count_across - 1))
+            # A row due part-way through the step (more than one row per step) starts that far down the jet.
+            due = float(e.start_step) + float(k // e.count_across) * e.period
+            age = wp.clamp(float(step) - due, 0.0, 1.0)
+            x = e.position + e.across * (float(slot) - 0.5 * float(e.count_across - 1)) + e.velocity * (age * dt)
             v = e.velocity
             status = STATUS_ACTIVE
     particle_x_out[i] = x

@@ -207,7 +207,7 @@ class SolverPBF:
         # Emission of the bleed (discrete: writes the copy, never the input).
         self._launch(
             K.emit_particles,
-            [m.particles_per_world, m.emitter_data, state_in.sim_step, state_in.particle_x, state_in.particle_v,
+            [m.particles_per_world, m.emitter_data, dt, state_in.sim_step, state_in.particle_x, state_in.particle_v,
              state_in.particle_status],
             [state_out.sim_step, ws.particle_x_emit, ws.particle_v_emit, status],
         )

@@ -162,7 +162,7 @@ def test_gradcheck_emit_particles():
     st[6:] = 0
     outs = [wp.zeros(1, dtype=int), nan_vec3(n), nan_vec3(n), wp.zeros(n, dtype=int)]
     check(K.emit_particles, n,
-          [n, _emitters(max_particles=n), wp.array([3], dtype=int), vec3(rng.normal(size=(n, 3))),
+          [n, _emitters(max_particles=n), 0.01, wp.array([3], dtype=int), vec3(rng.normal(size=(n, 3))),
            vec3(rng.normal(size=(n, 3))), wp.array(st, dtype=int)], outs)
 
 
@@ -177,7 +177,7 @@ def test_emission_schedule():
     for s in range(10):
         out = [wp.zeros(1, dtype=int), vec3(np.zeros((n, 3)), False), vec3(np.zeros((n, 3)), False),
                wp.zeros(n, dtype=int)]
-        wp.launch(K.emit_particles, n, inputs=[n, emitters, step, x, v, st], outputs=out)
+        wp.launch(K.emit_particles, n, inputs=[n, emitters, 0.01, step, x, v, st], outputs=out)
         step, x, v, st = out
         active.append(int((st.numpy() == 1).sum()))
         assert active[-1] == e.emitted_count(s + 1)
@@ -186,6 +186,25 @@ def test_emission_schedule():
     np.testing.assert_allclose(xs[:, 2], [0.5, 1.0, 1.5], atol=1e-6)
     np.testing.assert_allclose(v.numpy()[:7], np.tile([5.0, 0.0, 0.0], (7, 1)), atol=1e-6)
     assert (st.numpy()[7:] == 0).all()
+
+
+def test_fast_bleed_rows_of_one_step_do_not_coincide():
+    """At 6 particles per step (rows of 3 due every half step) a row due half a step before the step that emits it
+    starts half a step's travel down the jet, so two rows emitted together never coincide."""
+    n = 9
+    e = Emitter(position=(1.0, 1.0, 1.0), direction=(1.0, 0.0, 0.0), rate=6.0, speed=10.0, max_particles=n)
+    emitters = wp.array([e.to_device()], dtype=K.EmitterData)
+    step, x, v, st = wp.array([0], dtype=int), vec3(np.zeros((n, 3)), False), vec3(np.zeros((n, 3)), False), \
+        wp.zeros(n, dtype=int)
+    for _ in range(2):
+        out = [wp.zeros(1, dtype=int), vec3(np.zeros((n, 3)), False), vec3(np.zeros((n, 3)), False),
+               wp.zeros(n, dtype=int)]
+        wp.launch(K.emit_particles, n, inputs=[n, emitters, 0.01, step, x, v, st], outputs=out)
+        step, x, v, st = out
+    assert (st.numpy() == 1).all()  # row 0 at step 0; rows 1 (due 0.5) and 2 (due 1.0) at step 1
+    xs = x.numpy()
+    np.testing.assert_allclose(xs[3:6, 0], 1.0 + 0.5 * 10.0 * 0.01, atol=1e-6)
+    np.testing.assert_allclose(xs[6:9, 0], 1.0, atol=1e-6)
 
 
 def test_gradcheck_predict_positions():
