@@ -1,0 +1,91 @@
+"""The same engine on a CUDA device (skipped where there is none, as on CI): gradients, graphs, batched worlds, and
+agreement with the CPU."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+
+from hemosuction.mpc import replicate_state, warm_up
+from hemosuction.pbf import Model, Rollout, SolverPBF
+from hemosuction.scenes.box import box_scene
+
+pytestmark = pytest.mark.skipif(not wp.is_cuda_available(), reason="needs a CUDA device")
+
+
+def settled(device, steps=80):
+    scene = box_scene(size=(5.0, 4.0), max_particles=60)
+    model = Model.from_scene(scene, device=device)
+    solver = SolverPBF(model)
+    with wp.ScopedDevice(device):
+        state = warm_up(model, solver, steps, scene.suction.start)
+    return scene, model, solver, state
+
+
+def trajectory(start, horizon=10):
+    return (np.asarray(start, np.float32) + np.linspace(0.0, 0.3, horizon)[:, None] * [1.0, 0.0, 0.5]).astype(
+        np.float32)
+
+
+def test_cuda_rollout_gradient_matches_finite_differences():
+    """On CUDA, dL/dU of the 10-step box rollout is within 1 % of central finite differences."""
+    scene, model, solver, state = settled("cuda:0")
+    with wp.ScopedDevice("cuda:0"):
+        rollout = Rollout(model, 10, solver=solver)
+        u = trajectory([3.5, 1.0, 2.5])
+        _, grad = rollout.loss_and_grad(state, u)
+        fd = np.zeros_like(u)
+        eps = 3e-3
+        for t in range(10):
+            for c in range(3):
+                up, um = u.copy(), u.copy()
+                up[t, c] += eps
+                um[t, c] -= eps
+                fd[t, c] = (rollout.loss_only(state, up)[0] - rollout.loss_only(state, um)[0]) / (2 * eps)
+    assert np.linalg.norm(grad[:, 0] - fd) / np.linalg.norm(fd) <= 1e-2
+
+
+def test_cuda_graph_replay_equals_eager():
+    """The captured CUDA graph gives the eager loss and gradient, for a new trajectory too."""
+    scene, model, solver, state = settled("cuda:0", steps=40)
+    with wp.ScopedDevice("cuda:0"):
+        eager = Rollout(model, 6, solver=solver, use_graph=False)
+        graph = Rollout(model, 6, solver=solver, use_graph=True)
+        for start in ([3.0, 1.0, 2.0], [3.6, 1.0, 2.4]):
+            le, ge = eager.loss_and_grad(state, trajectory(start, 6))
+            lg, gg = graph.loss_and_grad(state, trajectory(start, 6))
+            np.testing.assert_allclose(le, lg, rtol=1e-6)
+            np.testing.assert_allclose(ge, gg, rtol=1e-5, atol=1e-6)
+
+
+def test_cuda_batched_worlds_equal_single_worlds():
+    """On CUDA, worlds of one model evolve like separate single-world models."""
+    scene, model, solver, state = settled("cuda:0", steps=40)
+    nozzles = np.array([[2.0, 1.0, 2.0], [4.0, 1.0, 1.0]])
+    with wp.ScopedDevice("cuda:0"):
+        many = Model.from_scene(scene, num_worlds=2, device="cuda:0")
+        batched = replicate_state(model, state, many)
+        sb, other, ctl = SolverPBF(many), many.state(), many.control()
+        ctl.set_nozzle(nozzles)
+        for _ in range(10):
+            sb.step(batched, other, ctl)
+            batched, other = other, batched
+        xb = batched.particle_x.numpy().reshape(2, -1, 3)
+        for w in range(2):
+            a, b = model.state(), model.state()
+            a.assign(state)
+            c1 = model.control()
+            c1.set_nozzle(nozzles[w])
+            for _ in range(10):
+                solver.step(a, b, c1)
+                a, b = b, a
+            np.testing.assert_allclose(xb[w], a.particle_x.numpy(), atol=1e-5)
+
+
+def test_cuda_agrees_with_cpu():
+    """20 steps of the box warm-up give the same particles on CUDA and on the CPU (to float rounding)."""
+    _, _, _, gpu = settled("cuda:0", steps=20)
+    _, _, _, cpu = settled("cpu", steps=20)
+    np.testing.assert_array_equal(gpu.particle_status.numpy(), cpu.particle_status.numpy())
+    np.testing.assert_allclose(gpu.particle_x.numpy(), cpu.particle_x.numpy(), atol=1e-3)
