@@ -256,7 +256,8 @@ def test_quick_preset_prints_what_differs(tmp_path, capsys):
     assert presets.differences(presets.PRESETS["paper"]) == {}
     q = presets.PRESETS["quick"]
     line = presets.describe_differences(q)
-    for name in ("iterations", "start_samples", "lookahead"):
+    assert presets.differences(q)
+    for name in presets.differences(q):
         assert f"{presets.flag(name)} {q[name]} (paper {presets.PAPER[name]})" in line
     quick = presets.resolve("quick", {"iterations": None, "lookahead": 7})
     assert quick["lookahead"] == 7 and quick["iterations"] == q["iterations"]

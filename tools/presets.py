@@ -3,11 +3,16 @@
 ``paper`` is the paper's experiment (§IV-A, DESIGN §3b, §5): 200 warm-up steps, 300 controlled steps, horizon 10,
 up to 21 gradient iterations per control step, Algorithm 3 with 10 candidates × 100 look-ahead steps.
 
-``quick`` keeps the paper's episode (same warm-up, same 300 steps, same horizon, same physics) and spends less on
-the optimiser, so that the README's first command finishes in a few minutes on a 2-core CPU, Warp's kernel
-compilation included. On that CPU the MPC costs about 0.03 s per gradient iteration per control step, and
-Algorithm 3 about 0.025 s per candidate × look-ahead step × iteration; the paper's settings need about 12 minutes
-(8 of them in Algorithm 3), ``quick`` about 2 (see the README for a measured run).
+``quick`` keeps the paper's episode, physics and controller (200 + 300 steps, horizon 10, 21 iterations) and
+only shortens the start-point search (Algorithm 3) from 10 candidates to 4, which is where most of the time goes.
+Measured on the project's 2-core CPU (case1, seeds 0, 1, 2; Warp's kernels already compiled):
+
+    paper   ~200 s   residual 3.5 / 2.0 / 4.5 %   tau50 40 / 37 / 34   tau90 199 / 166 / 154
+    quick   ~95 s    residual 3.5 / 4.5 / 6.0 %   tau50 40 / 37 / 36   tau90 168 / 187 / 166
+
+Lighter optimisers cost quality more than they save time: 5 iterations with 4 candidates × 30 look-ahead steps
+ran in 30–40 s but left 13–17 % of the blood and never reached tau90; the look-ahead needs its 100 steps and the
+controller its 21 iterations to find the far channel.
 
 A flag given on the command line always wins over the preset; ``differences`` lists what ends up not the paper's.
 """
@@ -31,7 +36,7 @@ PAPER = {
 
 PRESETS = {
     "paper": dict(PAPER),
-    "quick": {**PAPER, "iterations": 5, "start_samples": 4, "lookahead": 30},
+    "quick": {**PAPER, "start_samples": 4},
 }
 """Every preset, complete (each names a value for every setting)."""
 

@@ -74,7 +74,8 @@ def register(subparsers) -> None:
     from hemosuction.mpc import POLICY_NAMES
 
     quick = presets.describe_differences(presets.PRESETS["quick"]).split(": ", 1)[1]
-    quick = textwrap.fill(f"the same episode with a lighter optimiser: {quick}", width=100,
+    quick = textwrap.fill(f"the same episode and controller with a shorter start-point search: {quick} "
+                          "(~1.5 min on a 2-core CPU)", width=100,
                           initial_indent="  quick   ", subsequent_indent=" " * 10)
     parser = subparsers.add_parser(
         "run",
@@ -89,7 +90,7 @@ def register(subparsers) -> None:
         ),
         epilog=(
             "presets:\n"
-            "  paper   the paper's settings (default; ~12 min on a 2-core CPU for the MPC, most of it in the\n"
+            "  paper   the paper's settings (default; the MPC takes ~3.5 min on a 2-core CPU, most of it in the\n"
             "          start-point search, Algorithm 3)\n"
             f"{quick}\n"
             "A flag given explicitly overrides the preset.\n\n"
