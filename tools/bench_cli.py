@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from .cli_types import MAX_STEPS, integer
+
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
@@ -18,12 +20,15 @@ def register(subparsers) -> None:
         description="Median time of one forward step, and of one taped step including its backward pass, of a "
         "dam-break block of N particles (cm, s; dt = 0.01 s).",
     )
-    step.add_argument("--particles", type=int, nargs="+", default=[1728], help="particle counts (default 1728)")
-    step.add_argument("--iterations", type=int, default=3, help="solver iterations per step (default 3)")
+    step.add_argument("--particles", type=integer(1, 10_000_000), nargs="+", default=[1728],
+        help="particle counts (default 1728)")
+    step.add_argument("--iterations", type=integer(0, 1000), default=3,
+        help="solver iterations per step (default 3)")
     step.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: Warp's default)")
-    step.add_argument("--steps", type=int, default=30, help="forward steps timed (default 30)")
-    step.add_argument("--horizon", type=int, default=5, help="steps per taped forward+backward (default 5)")
-    step.add_argument("--repeats", type=int, default=5, help="taped forward+backward repeats (default 5)")
+    step.add_argument("--steps", type=integer(1, MAX_STEPS), default=30, help="forward steps timed (default 30)")
+    step.add_argument("--horizon", type=integer(1, 1000), default=5,
+        help="steps per taped forward+backward (default 5)")
+    step.add_argument("--repeats", type=integer(1), default=5, help="taped forward+backward repeats (default 5)")
     step.set_defaults(func=_run_step)
 
     mpc = sub.add_parser(
@@ -35,7 +40,7 @@ def register(subparsers) -> None:
     )
     mpc.add_argument("--config", choices=("authors", "paper"), nargs="+", default=["authors", "paper"])
     mpc.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
-    mpc.add_argument("--repeats", type=int, default=5, help="control steps timed (default 5)")
+    mpc.add_argument("--repeats", type=integer(1), default=5, help="control steps timed (default 5)")
     mpc.set_defaults(func=_run_mpc)
 
     start = sub.add_parser(
@@ -44,10 +49,12 @@ def register(subparsers) -> None:
         description="Start-point selection on case1 with N candidates as batched worlds, one at a time, and a single "
         "candidate (the look-ahead is shortened to keep the run short; every iteration runs).",
     )
-    start.add_argument("--samples", type=int, default=10, help="candidates (default 10)")
-    start.add_argument("--lookahead", type=int, default=10, help="MPC steps per candidate (default 10; paper 100)")
-    start.add_argument("--iterations", type=int, default=21, help="MPC iterations per step (default 21)")
-    start.add_argument("--horizon", type=int, default=10, help="MPC horizon (default 10)")
+    start.add_argument("--samples", type=integer(1, 1000), default=10, help="candidates (default 10)")
+    start.add_argument("--lookahead", type=integer(1, MAX_STEPS), default=10,
+        help="MPC steps per candidate (default 10; paper 100)")
+    start.add_argument("--iterations", type=integer(1, 1000), default=21,
+        help="MPC iterations per step (default 21)")
+    start.add_argument("--horizon", type=integer(1, 1000), default=10, help="MPC horizon (default 10)")
     start.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
     start.set_defaults(func=_run_start)
 
@@ -57,26 +64,22 @@ def register(subparsers) -> None:
         description="SPlisHSPlasH's PBF (pip pysplishsplash, in its own venv) on a dam-break block, then this "
         "project's forward step at the same particle count and iterations, with the ratio.",
     )
-    peer.add_argument("--side", type=int, default=13, help="peer block side: about (side-1)^3 particles (13: 1728)")
-    peer.add_argument("--iterations", type=int, default=3)
-    peer.add_argument("--threads", type=int, default=2, help="OpenMP threads of the peer (default 2)")
-    peer.add_argument("--peer-python", default=None, help="python with pysplishsplash (default /tmp/peer/bin/python)")
+    peer.add_argument("--side", type=integer(2, 200), default=13,
+        help="peer block side: about (side-1)^3 particles (13: 1728)")
+    peer.add_argument("--iterations", type=integer(0, 1000), default=3)
+    peer.add_argument("--threads", type=integer(1, 1024), default=2, help="OpenMP threads of the peer (default 2)")
+    peer.add_argument("--peer-python", default=None,
+        help="python with pysplishsplash (default /tmp/peer/bin/python)")
     peer.add_argument("--peer-script", default=None, help="path of splishsplash_pbf.py (default: shared/peers/)")
     peer.add_argument("--device", default="cpu", help="Warp device for our side (default cpu)")
     peer.set_defaults(func=_run_peer)
     parser.set_defaults(func=lambda args: (parser.print_help(), 2)[1])
 
 
-def _positive(name: str, value: int) -> None:
-    if value < 1:
-        raise SystemExit(f"hemosuction bench: {name} must be >= 1, got {value}")
-
-
 def _run_mpc(args: argparse.Namespace) -> int:
     from .bench import bench_mpc, emit
     from .warp_setup import init_warp
 
-    _positive("--repeats", args.repeats)
     device = init_warp(args.device)
     for config in args.config:
         emit(bench_mpc(config, device, repeats=args.repeats))
@@ -87,8 +90,6 @@ def _run_start(args: argparse.Namespace) -> int:
     from .bench import bench_start, emit
     from .warp_setup import init_warp
 
-    for name in ("samples", "lookahead", "iterations", "horizon"):
-        _positive("--" + name, getattr(args, name))
     device = init_warp(args.device)
     emit(bench_start(device, samples=args.samples, lookahead=args.lookahead, iterations=args.iterations,
                      horizon=args.horizon))
@@ -99,8 +100,6 @@ def _run_peer(args: argparse.Namespace) -> int:
     from .bench import bench_peer, emit
     from .warp_setup import init_warp
 
-    _positive("--side", args.side)
-    _positive("--threads", args.threads)
     device = init_warp(args.device)
     emit(bench_peer(device, side=args.side, iterations=args.iterations, peer_python=args.peer_python,
                     peer_script=args.peer_script, threads=args.threads))
@@ -112,13 +111,7 @@ def _run_step(args: argparse.Namespace) -> int:
     from .warp_setup import init_warp
 
     for n in args.particles:
-        _positive("--particles", n)
-    _positive("--steps", args.steps)
-    _positive("--horizon", args.horizon)
-    _positive("--repeats", args.repeats)
-    if args.iterations < 0:
-        raise SystemExit(f"hemosuction bench: --iterations must be >= 0, got {args.iterations}")
-    device = init_warp(args.device)
+        device = init_warp(args.device)
     for n in args.particles:
         emit(bench_step(n, args.iterations, device, steps=args.steps, horizon=args.horizon, repeats=args.repeats))
     return 0
