@@ -1,0 +1,204 @@
+"""``hemosuction experiment``: the table (records, files, mean ± std over seeds), the sweep (records, resume after an
+interrupted run, heatmaps) and the execution backends (in-process, process pool, Ray) agreeing record for record.
+Tiny settings throughout; the CLI is driven through ``experiment_cli.register`` on a parser of its own."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from hemosuction.scenes import wall_emitters
+from hemosuction.tools import experiment as ex
+from hemosuction.tools import experiment_cli, plots
+
+TINY = ["--warmup", "20", "--steps", "8", "--iterations", "2", "--horizon", "3", "--start-samples", "2",
+        "--lookahead", "2", "--device", "cpu"]
+SETTINGS = {"warmup": 20, "steps": 8, "horizon": 3, "iterations": 2, "start_samples": 2, "lookahead": 2}
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def experiment(*argv) -> int:
+    parser = argparse.ArgumentParser(prog="hemosuction")
+    experiment_cli.register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["experiment", *map(str, argv)])
+    return args.func(args)
+
+
+def is_png(path) -> bool:
+    return path.is_file() and path.read_bytes()[:8] == PNG
+
+
+@pytest.fixture(scope="module")
+def case2_table(tmp_path_factory):
+    """Every policy on case2 with two seeds."""
+    out = tmp_path_factory.mktemp("table")
+    assert experiment("table", "--scene", "case2", "--out", out, "--runs", 2, "--seed", 4, *TINY) == 0
+    return out, json.loads((out / "table.json").read_text())
+
+
+def test_table_has_every_policy_and_its_files(case2_table, capsys):
+    """table.json holds residual, τ50, τ90 and path length per policy; table.csv a row each; curves.png exists."""
+    out, table = case2_table
+    assert list(table["policies"]) == ["mpc", "fixed-emission", "fixed-end", "fixed-middle", "end-to-emit"]
+    for p in table["policies"].values():
+        assert {"residual", "tau50", "tau90", "path_length", "std", "per_seed"} <= set(p)
+        assert p["residual"] >= 0 and len(p["per_seed"]) == 2
+    rows = list(csv.DictReader((out / "table.csv").open()))
+    assert [r["policy"] for r in rows] == list(table["policies"])
+    assert is_png(out / "curves.png")
+    assert table["seeds"] == [4, 5] and table["settings"] == SETTINGS
+
+
+def test_table_mean_and_std_over_seeds(case2_table):
+    """With --runs 2 each metric is the mean of the per-seed values with their sample std; baselines have std 0."""
+    _, table = case2_table
+    for name, p in table["policies"].items():
+        values = [s["residual"] for s in p["per_seed"]]
+        assert p["residual"] == pytest.approx(np.mean(values))
+        assert p["std"]["residual"] == pytest.approx(np.std(values, ddof=1))
+        if name != "mpc":
+            assert p["std"]["residual"] == 0.0 and p["std"]["path_length"] == 0.0
+    curves = table["policies"]["mpc"]["per_seed"]
+    assert all(len(c["remaining"]) == 8 + 1 and c["remaining"][0] == 1.0 for c in curves)
+
+
+def test_table_averages_variants(case2_table):
+    """A baseline with two flow ends on case2 is labelled "(avg)" and reports the mean of its two variants."""
+    out, table = case2_table
+    assert table["policies"]["fixed-end"]["label"] == "Fixed: end (avg)"
+    records = [json.loads(line) for line in (out / "runs.jsonl").read_text().splitlines()]
+    r = next(r for r in records if r["policy"] == "fixed-end")
+    assert len(r["variants"]) == 2 and r["nozzle_path"] is None
+    assert r["residual"] == pytest.approx(np.mean([v["residual"] for v in r["variants"]]))
+    np.testing.assert_allclose(r["remaining"], np.mean([v["remaining"] for v in r["variants"]], axis=0))
+
+
+def test_format_table_paper_layout():
+    """Rows residual, τ50, τ90 (then path), a column per policy, "–" for a τ never reached, "(k/N)" for a partial
+    one."""
+    runs = [{"policy": "mpc", "seed": s, "residual": 0.05, "tau50": 30 + s, "tau90": None if s else 150,
+             "tau60": 40, "path_length": 3.0, "path_length_xz": 2.5, "variants": [{}], "remaining": [1.0, 0.5],
+             "start": [0, 1, 0], "lost_particles": 0, "wall_time": {}} for s in (0, 1)]
+    text = ex.format_table(ex.summarize_table(runs, ["mpc"]))
+    lines = text.splitlines()
+    assert "Our method" in lines[0]
+    assert lines[2].startswith("Residual") and "5.0 ± 0.0 %" in lines[2]
+    assert lines[3].startswith("tau50") and "30.5 ± 0.707" in lines[3]
+    assert lines[4].startswith("tau90") and "150 (1/2)" in lines[4]
+    none = ex.summarize_table([{**runs[0], "tau90": None}], ["mpc"])
+    assert ex.format_table(none).splitlines()[4].split()[-1] == "–"
+
+
+def test_table_refuses_other_settings_in_same_folder(case2_table, capsys):
+    """A folder made with other settings is refused (exit 2), and an unknown policy is a usage error."""
+    out, _ = case2_table
+    assert experiment("table", "--scene", "case2", "--out", out, *TINY, "--steps", 9) == 2
+    assert "other settings" in capsys.readouterr().err
+    assert experiment("table", "--scene", "case2", "--out", out, "--policies", "nope", *TINY) == 2
+
+
+def test_table_rerun_reuses_the_journal(case2_table, capsys):
+    """Running the same table again runs nothing and writes the same numbers."""
+    out, table = case2_table
+    lines = (out / "runs.jsonl").read_text()
+    assert experiment("table", "--scene", "case2", "--out", out, "--runs", 2, "--seed", 4, *TINY) == 0
+    assert "10 of 10 runs already in" in capsys.readouterr().out
+    assert (out / "runs.jsonl").read_text() == lines
+    again = json.loads((out / "table.json").read_text())
+    assert again["policies"]["mpc"]["per_seed"] == table["policies"]["mpc"]["per_seed"]
+
+
+def test_parse_points():
+    """--points: all, an evenly spread count, or indices and ranges; anything else is an error."""
+    assert ex.parse_points("all", 92) == list(range(92))
+    assert ex.parse_points("3", 92) == [0, 46, 91]
+    assert ex.parse_points("8", 92)[-1] == 91 and len(ex.parse_points("8", 92)) == 8
+    assert ex.parse_points("5,1,2-4", 92) == [1, 2, 3, 4, 5]
+    assert ex.parse_points("7,", 92) == [7]
+    for bad in ("0", "93", "x", "5-2", "90-92", ","):
+        with pytest.raises(ValueError):
+            ex.parse_points(bad, 92)
+
+
+def test_sweep_records_resume_and_heatmaps(tmp_path, capsys):
+    """Two of three points, then all three: only the third runs, the first two records stay byte for byte; a line
+    cut short by a kill is dropped and its run done again; sweep.json has one record per (point, seed) and the three
+    heatmaps exist."""
+    out = tmp_path / "sweep"
+    assert experiment("sweep", "--out", out, "--points", "0,1", *TINY) == 0
+    journal = out / "sweep.jsonl"
+    first = journal.read_text().splitlines()
+    assert len(first) == 2
+    capsys.readouterr()
+    assert experiment("sweep", "--out", out, "--points", "0-2", *TINY) == 0
+    printed = capsys.readouterr().out
+    assert "2 already in" in printed and "point 2 seed 0" in printed and "point 0 seed 0" not in printed
+    lines = journal.read_text().splitlines()
+    assert lines[:2] == first and len(lines) == 3
+
+    journal.write_text("\n".join(lines[:2]) + "\n" + lines[2][: len(lines[2]) // 2])  # killed mid-write
+    assert experiment("sweep", "--out", out, "--points", "0-2", *TINY) == 0
+    assert "1 incomplete line" in capsys.readouterr().out
+    again = journal.read_text().splitlines()
+    assert len(again) == 3 and ex.comparable(json.loads(again[2])) == ex.comparable(json.loads(lines[2]))
+
+    data = json.loads((out / "sweep.json").read_text())
+    assert [(r["point"], r["seed"]) for r in data["records"]] == [(0, 0), (1, 0), (2, 0)]
+    assert [p["point"] for p in data["points"]] == [0, 1, 2]
+    for r in data["records"]:
+        assert set(ex.RECORD_KEYS) <= set(r) and r["policy"] == "mpc" and r["settings"] == SETTINGS
+        assert len(r["remaining"]) == 8 + 1 and len(r["nozzle_path"]) == 8 + 1
+    np.testing.assert_allclose(data["records"][2]["emitter"]["position"], wall_emitters()[2].position)
+    for _, name, _ in ex.HEATMAPS:
+        assert is_png(out / name)
+
+
+def test_sweep_runs_each_seed(tmp_path):
+    """--runs 2 gives records for seeds seed and seed + 1 at each point, with different start candidates."""
+    out = tmp_path / "sweep"
+    assert experiment("sweep", "--out", out, "--points", "10,", "--runs", 2, "--seed", 7, *TINY) == 0
+    data = json.loads((out / "sweep.json").read_text())
+    assert [(r["point"], r["seed"]) for r in data["records"]] == [(10, 7), (10, 8)]
+    assert data["records"][0]["start"] != data["records"][1]["start"]
+    assert data["points"][0]["runs"] == 2
+
+
+def test_heatmap_marks_undefined_values(tmp_path):
+    """A heatmap draws a tile for each point, also where the metric is undefined (a τ never reached)."""
+    points = [{"point": 0, "position": [0.75, 1.0, 0.7], "tau60": None},
+              {"point": 1, "position": [9.3, 1.0, 4.0], "tau60": 12.0}]
+    assert is_png(plots.heatmap(tmp_path / "h.png", points, "tau60", label="tau60"))
+    assert is_png(plots.heatmap(tmp_path / "none.png", points[:1], "tau60"))
+
+
+@pytest.fixture(scope="module")
+def pool_records():
+    """Two sweep runs in a spawned pool of two workers."""
+    specs = ex.sweep_specs([3, 40], 1, SETTINGS, seed=1, device="cpu")
+    records = {s.key: (r, e) for s, r, e in ex.execute(specs, workers=2)}
+    return specs, records
+
+
+def test_same_spec_same_record_in_process_and_pool(pool_records):
+    """A run gives the same record (timings aside) in this process and in a spawned pool worker."""
+    specs, pool = pool_records
+    here = {s.key: r for s, r, e in ex.execute(specs, workers=1)}
+    assert set(here) == set(pool) == {s.key for s in specs}
+    for key, (record, error) in pool.items():
+        assert error is None
+        assert ex.comparable(record) == ex.comparable(here[key])
+
+
+def test_ray_backend_matches_pool(pool_records):
+    """Sweep records from a local Ray instance equal those of the process pool (timings aside)."""
+    pytest.importorskip("ray", reason="the Ray backend is optional: pip install ray to test it")
+    specs, pool = pool_records
+    ray_records = {s.key: (r, e) for s, r, e in ex.execute(specs, backend="ray", workers=2)}
+    assert set(ray_records) == set(pool)
+    for key, (record, error) in ray_records.items():
+        assert error is None
+        assert ex.comparable(record) == ex.comparable(pool[key][0])

@@ -1,0 +1,658 @@
+"""The paper's experiments (§IV-A): Tables I–II, the suction curves of Fig. 4 and the emission-point sweep of Fig. 5.
+
+Everything is built from one unit of work, a **run**: one policy on one scene (optionally with the bleed moved to
+one of the heatmap's wall emitters, ``scenes.wall_emitters()``), with given settings and seed, from an empty cavity
+through the warm-up and the controlled steps. ``run_policy`` does one run and returns its **record**, a JSON-ready
+dict (keys: ``RECORD_KEYS``); the same spec and seed give the same record in any process (the CPU solver is
+deterministic; only ``wall_time`` differs, see ``comparable``).
+
+- Tables: ``table_specs`` lists the runs (policy × seed), ``summarize_table`` turns their records into per-policy
+  mean ± standard deviation, ``format_table`` prints them in the paper's layout, ``write_table`` writes
+  ``table.json``, ``table.csv`` and ``curves.png``.
+- Sweeps: ``sweep_specs`` lists the runs (wall emitter × seed); ``run_sweep`` runs what its folder does not hold yet
+  and appends each record to ``sweep.jsonl`` as it completes, then writes ``sweep.json`` and the heatmaps.
+- Execution: ``execute(specs, backend=…)`` yields ``(spec, record, error)`` as runs complete, in this process
+  (``workers`` 1), in a local process pool (spawn context; each worker initialises Warp itself) or on a Ray
+  cluster (``ray.init(address=…)``; a local Ray instance when no address is given). Only the calling process
+  writes files.
+
+Both commands keep a **journal** (``Journal``): one JSON record per line, appended and fsync'ed as each run
+completes, so a killed command loses at most the runs in flight; a re-run with the same folder and settings skips
+every run the journal holds. A journal remembers the settings it was made with (``config.json``) and refuses
+records of other settings.
+
+Units: lengths in cm, time in simulation steps of dt = 0.01 s; τ's count steps from the start of suction t0.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Callable, Iterable, Iterator
+
+import numpy as np
+
+from .outputs import jsonable, write_json
+
+SWEEP_SCENE = "cavity"
+"""The sweep's scene: the built-in cavity without its own bleed; each run puts the bleed at one wall emitter."""
+
+METRICS = ("residual", "tau50", "tau90", "tau60", "path_length", "path_length_xz")
+"""The metrics of a record (``mpc.SuctionMetrics``): residual (fraction), τ's [steps from t0, None when never
+reached], path lengths [cm]."""
+
+TAUS = ("tau50", "tau90", "tau60")
+
+POLICY_LABELS = {
+    "mpc": "Our method",
+    "fixed-emission": "Fixed: emission",
+    "fixed-end": "Fixed: end",
+    "fixed-middle": "Fixed: middle",
+    "end-to-emit": "End-to-emit",
+}
+"""Column headings of the paper's tables; a policy run as several variants gets " (avg)" as in Table II."""
+
+RECORD_KEYS = (
+    "key", "scene", "policy", "point", "seed", "settings", "device", "emitter", *METRICS, "remaining",
+    "nozzle_path", "start", "variants", "blood_at_t0", "emitted", "lost_particles", "neighbor_overflow",
+    "skipped_updates", "wall_time",
+)
+"""Keys of a record. ``point``: index into ``scenes.wall_emitters()`` or None (the scene's own bleed);
+``emitter``: the bleed used (position [cm], direction, speed [cm/s]); ``remaining``: f(t) for t = t0 … t0 + steps;
+``nozzle_path``: tip at t0 and each control step [cm] (None for a policy of several variants); ``start``: the
+nozzle's start [cm] (None for several variants); ``variants``: per variant its metrics and start, and with
+several variants also its ``remaining`` and ``nozzle_path`` (a policy of one variant has one entry); ``wall_time``: seconds of warm-up, start selection and control
+(the only key that differs between two runs of the same spec)."""
+
+TIMING_KEYS = ("wall_time",)
+
+
+# --------------------------------------------------------------------------------------------------------- runs
+
+@dataclass(frozen=True)
+class RunSpec:
+    """What one run is: everything ``run_policy`` needs, picklable (sent to pool workers and Ray tasks)."""
+
+    scene: str
+    """A built-in scene name or a USD path."""
+    policy: str
+    """One of ``mpc.POLICY_NAMES``."""
+    settings: dict
+    """``warmup``, ``steps``, ``horizon``, ``iterations``, ``start_samples``, ``lookahead`` (``tools.presets``)."""
+    seed: int = 0
+    """Seed of Algorithm 3's start sampling (the baselines ignore it)."""
+    point: int | None = None
+    """Index into ``scenes.wall_emitters()``: the run's bleed; None keeps the scene's own."""
+    device: str | None = None
+    """Warp device alias (``cpu``, ``cuda:0``); None: Warp's default."""
+
+    @property
+    def key(self) -> str:
+        """The run's identity in a journal: scene, policy, point and seed (the settings are the journal's)."""
+        point = "-" if self.point is None else str(self.point)
+        return f"{Path(self.scene).name}/{self.policy}/point={point}/seed={self.seed}"
+
+
+_WARP_DEVICES: dict = {}
+
+
+def ensure_warp(device: str | None = None):
+    """Initialise Warp once per process (quietly) and return the device; pool workers and Ray tasks call it."""
+    if device not in _WARP_DEVICES:
+        from .warp_setup import init_warp
+
+        _WARP_DEVICES[device] = init_warp(device)
+    return _WARP_DEVICES[device]
+
+
+def sweep_scene(scene, point: int):
+    """``scene`` with its bleed moved to wall emitter ``point`` (so the fixed-at-emission point follows it)."""
+    from hemosuction.scenes import wall_emitters
+
+    emitters = wall_emitters(scene)
+    if not 0 <= point < len(emitters):
+        raise ValueError(f"wall emitter {point} does not exist (0 … {len(emitters) - 1})")
+    return replace(scene, emitter=emitters[point], landmarks=replace(scene.landmarks, fixed_emission=None))
+
+
+def run_policy(scene: str, policy: str, settings: dict, *, seed: int = 0, point: int | None = None,
+               device: str | None = None, observer: Callable | None = None) -> dict:
+    """One run (see ``RunSpec``) from an empty cavity: warm-up, the policy's start, the controlled steps.
+
+    Returns the record (``RECORD_KEYS``), JSON-ready: plain lists, floats and ints, None for an undefined τ. A
+    policy with several variants (a baseline on a scene with two flow ends or paths) runs each from the same
+    warm-up and reports their average at the top level like ``hemosuction run`` (``mpc.average_metrics``: a τ only
+    when every variant reached it; the mean curve). ``observer`` is called after every control step with the
+    ``mpc.StepRecord`` (progress bars)."""
+    import warp as wp
+
+    from hemosuction.mpc import MPCParams, average_metrics, make_policies, run_episode, warm_up
+    from hemosuction.pbf import Emitter, Model, SimParams, SolverPBF
+    from hemosuction.scenes import resolve
+
+    spec = RunSpec(scene=str(scene), policy=policy, settings=dict(settings), seed=int(seed), point=point,
+                   device=device)
+    dev = ensure_warp(device)
+    sc = resolve(scene)
+    if point is not None:
+        sc = sweep_scene(sc, point)
+    s = spec.settings
+    with wp.ScopedDevice(dev):
+        model = Model.from_scene(sc, params=SimParams(), emitters=[Emitter.from_spec(sc.emitter)], device=dev)
+        solver = SolverPBF(model)
+        mpc = MPCParams(horizon=s["horizon"], iterations=s["iterations"])
+        policies = make_policies(policy, sc, model, mpc=mpc, start_samples=s["start_samples"],
+                                 lookahead=s["lookahead"], seed=spec.seed)
+        t = time.perf_counter()
+        start_state = warm_up(model, solver, s["warmup"], sc.suction.start)
+        warm_time = time.perf_counter() - t
+        results = [run_episode(sc, p, model, warmup=s["warmup"], steps=s["steps"], solver=solver,
+                               start_state=start_state, observer=observer) for p in policies]
+
+    variants = [{**r.metrics.to_dict(), "start": r.start} for r in results]
+    if len(results) > 1:
+        for v, r in zip(variants, results):
+            v.update(remaining=r.remaining, nozzle_path=r.nozzle_path)
+    if len(results) == 1:
+        top = results[0].metrics.to_dict()
+        remaining, path, start = results[0].remaining, results[0].nozzle_path, results[0].start
+    else:
+        top = average_metrics([r.metrics for r in results])
+        remaining, path, start = np.mean([r.remaining for r in results], axis=0), None, None
+    wall = {k: float(sum(r.wall_time.get(k, 0.0) for r in results)) for k in ("start_selection", "control")}
+    wall["warmup"] = warm_time
+    record = {
+        "key": spec.key,
+        "scene": sc.name,
+        "policy": policy,
+        "point": point,
+        "seed": spec.seed,
+        "settings": s,
+        "device": dev.alias,
+        "emitter": {"position": sc.emitter.position, "direction": sc.emitter.direction, "speed": sc.emitter.speed},
+        **{k: top[k] for k in METRICS},
+        "remaining": remaining,
+        "nozzle_path": path,
+        "start": start,
+        "variants": variants,
+        "blood_at_t0": int(results[0].blood_at_t0),
+        "emitted": int(max(r.emitted for r in results)),
+        "lost_particles": int(sum(r.lost_particles for r in results)),
+        "neighbor_overflow": int(sum(r.neighbor_overflow for r in results)),
+        "skipped_updates": int(sum(r.skipped_updates for r in results)),
+        "wall_time": wall,
+    }
+    # Through JSON once, so a record in memory equals the same record read back from a journal.
+    return json.loads(json.dumps(jsonable(record), allow_nan=False))
+
+
+def run_spec(spec: RunSpec, observer: Callable | None = None) -> dict:
+    """``run_policy`` of a ``RunSpec``."""
+    return run_policy(spec.scene, spec.policy, spec.settings, seed=spec.seed, point=spec.point, device=spec.device,
+                      observer=observer)
+
+
+def _run_safely(spec: RunSpec, observer: Callable | None = None) -> tuple[RunSpec, dict | None, str | None]:
+    """``(spec, record, None)``, or ``(spec, None, traceback)`` when the run raised: one failing run does not stop
+    the others (the journal does not get it, so a re-run retries it)."""
+    try:
+        return spec, run_spec(spec, observer), None
+    except Exception:  # noqa: BLE001 - reported to the caller with its traceback
+        return spec, None, traceback.format_exc()
+
+
+def comparable(record: dict) -> dict:
+    """The record without its timings: what two runs of the same spec and seed agree on exactly."""
+    return {k: v for k, v in record.items() if k not in TIMING_KEYS}
+
+
+# --------------------------------------------------------------------------------------------------- execution
+
+BACKENDS = ("pool", "ray")
+
+
+def execute(specs: Iterable[RunSpec], *, backend: str = "pool", workers: int = 1, address: str | None = None,
+            progress: bool = False) -> Iterator[tuple[RunSpec, dict | None, str | None]]:
+    """Run ``specs`` and yield ``(spec, record, error)`` as each completes (in completion order; ``error`` is a
+    traceback, or None).
+
+    ``pool``: ``workers`` 1 runs them one after another in this process; more start a process pool of that size
+    (spawn context, so each worker imports Warp and initialises it itself). ``ray``: one Ray task per run (one CPU
+    each) on the cluster at ``address``, or on a local Ray instance with ``workers`` CPUs when ``address`` is None;
+    every node must have hemosuction installed. Ray is shut down afterwards only if this call started it.
+    ``progress``: a progress bar of the control steps on stderr for each run done in this process."""
+    specs = list(specs)
+    if not specs:
+        return
+    if backend == "pool":
+        if workers <= 1:
+            for spec in specs:
+                yield _run_inline(spec, progress)
+            return
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(min(workers, len(specs)), initializer=ensure_warp, initargs=(specs[0].device,)) as pool:
+            try:
+                yield from pool.imap_unordered(_run_safely, specs)
+            except BaseException:
+                pool.terminate()
+                raise
+        return
+    if backend == "ray":
+        yield from _execute_ray(specs, workers=workers, address=address)
+        return
+    raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+
+
+def _run_inline(spec: RunSpec, progress: bool):
+    if not progress:
+        return _run_safely(spec)
+    from tqdm import tqdm
+
+    where = spec.policy if spec.point is None else f"point {spec.point}"
+    label = f"{where} seed {spec.seed}" + (" (Algorithm 3 first)" if spec.policy == "mpc" and
+                                          spec.settings["start_samples"] > 0 else "")
+    with tqdm(desc=label, unit="step", file=sys.stderr, mininterval=1.0, dynamic_ncols=True, leave=False) as bar:
+        return _run_safely(spec, lambda record: bar.update(1))
+
+
+def _execute_ray(specs: list[RunSpec], *, workers: int, address: str | None):
+    try:
+        import ray
+    except ImportError as exc:
+        raise RuntimeError("the Ray backend needs the 'ray' package (pip install ray)") from exc
+    started = False
+    if not ray.is_initialized():
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=max(1, workers), include_dashboard=False, log_to_driver=False)
+        started = True
+    try:
+        task = ray.remote(num_cpus=1)(_run_safely)
+        pending = {task.remote(spec): spec for spec in specs}
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            ref = done[0]
+            spec = pending.pop(ref)
+            try:
+                yield ray.get(ref)
+            except Exception:  # noqa: BLE001 - a task that died (worker lost): reported like a failed run
+                yield spec, None, traceback.format_exc()
+    except BaseException:
+        for ref in list(pending):
+            ray.cancel(ref, force=True)
+        raise
+    finally:
+        if started:
+            ray.shutdown()
+
+
+# ----------------------------------------------------------------------------------------------------- journal
+
+class JournalError(ValueError):
+    """A journal folder that holds records made with other settings."""
+
+
+class Journal:
+    """Records of completed runs, one JSON object per line of ``path``, each appended and fsync'ed as it comes.
+
+    ``config`` (the settings every record shares) is kept in ``<path stem>-config.json`` next to it; opening a
+    journal whose config differs raises ``JournalError``. A line cut short by a kill is dropped on opening (the
+    file is rewritten without it), so appending goes on cleanly."""
+
+    def __init__(self, path: str | os.PathLike, config: dict):
+        self.path = Path(path)
+        self.config_path = self.path.with_name(self.path.stem + "-config.json")
+        self.config = jsonable(config)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if self.config_path.exists():
+            old = json.loads(self.config_path.read_text(encoding="utf-8"))
+            if old != self.config:
+                diff = sorted(k for k in set(old) | set(self.config) if old.get(k) != self.config.get(k))
+                raise JournalError(
+                    f"{self.path.parent} holds runs made with other settings ({', '.join(diff)} differ: "
+                    f"{ {k: old.get(k) for k in diff} } there, { {k: self.config.get(k) for k in diff} } now); "
+                    "use another output folder or delete it")
+        else:
+            write_json(self.config_path, self.config)
+        self.records: dict[str, dict] = {}
+        self.dropped = 0
+        if self.path.exists():
+            self._load()
+
+    def _load(self) -> None:
+        good = []
+        text = self.path.read_text(encoding="utf-8")
+        for line in text.splitlines():
+            if not line.strip():
+                continue
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                self.dropped += 1
+                continue
+            self.records[record["key"]] = record
+            good.append(line)
+        if self.dropped or (text and not text.endswith("\n")):
+            from .outputs import atomic_path
+
+            with atomic_path(self.path) as tmp:
+                tmp.write_text("".join(line + "\n" for line in good), encoding="utf-8")
+
+    def __contains__(self, key: str) -> bool:
+        return key in self.records
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def append(self, record: dict) -> None:
+        """Add one record to the file (written, flushed and fsync'ed before returning)."""
+        line = json.dumps(jsonable(record), allow_nan=False)
+        with open(self.path, "a", encoding="utf-8") as f:
+            f.write(line + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        self.records[record["key"]] = json.loads(line)
+
+
+def journal_config(kind: str, scene: str, settings: dict, device: str) -> dict:
+    """What every record of a journal shares: the command, the scene, the settings and the device."""
+    return {"kind": kind, "scene": str(scene), "settings": {k: settings[k] for k in sorted(settings)},
+            "device": device, "format": 1}
+
+
+@dataclass
+class Progress:
+    """What ``run_journaled`` did."""
+
+    ran: list = field(default_factory=list)
+    """Keys of the runs it ran, in completion order."""
+    skipped: list = field(default_factory=list)
+    """Keys of the runs the journal already held."""
+    failed: dict = field(default_factory=dict)
+    """Key → traceback of the runs that raised."""
+
+
+def run_journaled(journal: Journal, specs: list[RunSpec], *, backend: str = "pool", workers: int = 1,
+                  address: str | None = None, on_record: Callable | None = None, progress: bool = False
+                  ) -> Progress:
+    """Run the specs the journal does not hold, appending each record as it completes (``progress``: see
+    ``execute``)."""
+    done = Progress()
+    done.skipped = [spec.key for spec in specs if spec.key in journal]
+    todo = [spec for spec in specs if spec.key not in journal]
+    for spec, record, error in execute(todo, backend=backend, workers=workers, address=address, progress=progress):
+        if error is not None:
+            done.failed[spec.key] = error
+        else:
+            journal.append(record)
+            done.ran.append(spec.key)
+        if on_record is not None:
+            on_record(spec, record, error, len(done.ran) + len(done.failed), len(todo))
+    return done
+
+
+# ------------------------------------------------------------------------------------------------------ tables
+
+def table_specs(scene: str, policies: list[str], settings: dict, seeds: list[int], device: str | None) -> list:
+    """The runs of a table: every policy with every seed."""
+    return [RunSpec(scene=str(scene), policy=p, settings=dict(settings), seed=s, device=device)
+            for p in policies for s in seeds]
+
+
+def applicable_policies(scene, policies: Iterable[str]) -> tuple[list[str], dict]:
+    """The policies that can run on ``scene`` (a baseline needs its landmarks) and, for the others, why not."""
+    from hemosuction.mpc import ToolConstraints, baseline_variants
+
+    ok, why = [], {}
+    constraints = ToolConstraints.from_scene(scene)
+    for p in policies:
+        if p == "mpc":
+            ok.append(p)
+            continue
+        try:
+            baseline_variants(p, scene, constraints)
+        except ValueError as exc:
+            why[p] = str(exc)
+        else:
+            ok.append(p)
+    return ok, why
+
+
+def summarize(values: list) -> dict:
+    """Mean, sample standard deviation (ddof 1; None for one value) and count of the values that are not None,
+    out of ``n``; mean and std are None when no value is defined (a τ never reached)."""
+    defined = [float(v) for v in values if v is not None]
+    return {
+        "mean": float(np.mean(defined)) if defined else None,
+        "std": float(np.std(defined, ddof=1)) if len(defined) > 1 else None,
+        "reached": len(defined),
+        "n": len(values),
+    }
+
+
+def summarize_table(records: list[dict], policies: list[str]) -> dict:
+    """Per policy (in ``policies``' order): each metric's mean (the policy's ``residual``, ``tau50``, … keys),
+    ``std`` and ``reached`` per metric, the variant count, and ``per_seed`` (seed, metrics, curve, wall time)."""
+    out = {}
+    for p in policies:
+        runs = sorted((r for r in records if r["policy"] == p), key=lambda r: r["seed"])
+        if not runs:
+            continue
+        stats = {k: summarize([r[k] for r in runs]) for k in METRICS}
+        variants = len(runs[0]["variants"])
+        out[p] = {
+            "label": POLICY_LABELS.get(p, p) + (" (avg)" if variants > 1 else ""),
+            **{k: stats[k]["mean"] for k in METRICS},
+            "std": {k: stats[k]["std"] for k in METRICS},
+            "reached": {k: stats[k]["reached"] for k in METRICS},
+            "runs": len(runs),
+            "variants": variants,
+            "seeds": [r["seed"] for r in runs],
+            "per_seed": [{"seed": r["seed"], **{k: r[k] for k in METRICS}, "remaining": r["remaining"],
+                          "start": r["start"], "lost_particles": r["lost_particles"],
+                          "wall_time": r["wall_time"]} for r in runs],
+        }
+    return out
+
+
+def _cell(summary: dict, key: str) -> str:
+    mean, std, reached, n = summary[key], summary["std"][key], summary["reached"][key], summary["runs"]
+    if mean is None:
+        return "–"
+    if key == "residual":
+        text = f"{100 * mean:.1f}" + (f" ± {100 * std:.1f}" if std is not None else "") + " %"
+    elif key.startswith("tau"):
+        text = f"{mean:.4g}" + (f" ± {std:.3g}" if std is not None else "")
+    else:
+        text = f"{mean:.2f}" + (f" ± {std:.2f}" if std is not None else "")
+    if reached < n:
+        text += f" ({reached}/{n})"
+    return text
+
+
+TABLE_ROWS = (("residual", "Residual"), ("tau50", "tau50"), ("tau90", "tau90"), ("path_length", "path [cm]"))
+"""Rows of the printed table: the paper's three, then the nozzle's path length."""
+
+
+def format_table(summary: dict, title: str = "") -> str:
+    """The table in the paper's layout: a row per metric (residual, τ50, τ90, then path length), a column per
+    policy; "–" where a τ was never reached; with several seeds "mean ± std", and "(k/N)" when only k of N seeds
+    reached a τ (the mean is over those k)."""
+    cols = list(summary)
+    head = [""] + [summary[p]["label"] for p in cols]
+    rows = [[label] + [_cell(summary[p], key) for p in cols] for key, label in TABLE_ROWS]
+    widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
+
+    def line(cells):
+        return "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+
+    rule = "-" * len(line(head))
+    body = [line(head), rule, *[line(r) for r in rows[:3]], rule, line(rows[3])]
+    return "\n".join(([title] if title else []) + body)
+
+
+def write_table_csv(path: str | os.PathLike, summary: dict) -> Path:
+    """One row per policy: label, runs, and per metric its mean, std and how many runs reached it (τ's); an empty
+    cell where undefined. Written atomically."""
+    import csv
+    import io
+
+    from .outputs import atomic_path
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    header = ["policy", "label", "runs", "variants"]
+    for k in METRICS:
+        header += [f"{k}_mean", f"{k}_std"] + ([f"{k}_reached"] if k in TAUS else [])
+    w.writerow(header)
+
+    def num(v):
+        return "" if v is None else f"{v:.12g}"
+
+    for p, s in summary.items():
+        row = [p, s["label"], s["runs"], s["variants"]]
+        for k in METRICS:
+            row += [num(s[k]), num(s["std"][k])] + ([s["reached"][k]] if k in TAUS else [])
+        w.writerow(row)
+    with atomic_path(path) as tmp:
+        tmp.write_text(buf.getvalue(), encoding="utf-8")
+    return Path(path)
+
+
+def write_table(out_dir: str | os.PathLike, *, scene: str, settings: dict, seeds: list[int], records: list[dict],
+                policies: list[str], device: str, skipped_policies: dict | None = None, extra: dict | None = None
+                ) -> dict:
+    """Write ``table.json``, ``table.csv`` and ``curves.png`` into ``out_dir``; returns the table as written."""
+    from . import plots, presets
+
+    out = Path(out_dir)
+    summary = summarize_table(records, policies)
+    table = {
+        "scene": scene,
+        "settings": settings,
+        "not_paper_settings": {k: {"value": v, "paper": p} for k, (v, p) in presets.differences(settings).items()},
+        "seeds": seeds,
+        "runs": len(seeds),
+        "device": device,
+        "date": time.strftime("%Y-%m-%d"),
+        "std": "sample standard deviation over seeds (ddof 1); a tau's mean and std are over the seeds that reached it",
+        "policies": summary,
+        "not_run": skipped_policies or {},
+        **(extra or {}),
+    }
+    write_json(out / "table.json", table)
+    write_table_csv(out / "table.csv", summary)
+    plots.suction_curves(out / "curves.png", summary, warmup=settings["warmup"], title=f"{scene}: suction curves")
+    return table
+
+
+# ------------------------------------------------------------------------------------------------------ sweeps
+
+def parse_points(text: str, count: int) -> list[int]:
+    """``all``; ``N`` (N points spread evenly over the ``count`` wall emitters, in their order around the cavity);
+    or a comma list of indices and ranges ``i-j`` (``3,7,10-12``; one index alone is written ``5,``)."""
+    text = text.strip()
+    if text == "all":
+        return list(range(count))
+    if text.isdigit():
+        n = int(text)
+        if not 1 <= n <= count:
+            raise ValueError(f"--points {n}: choose 1 … {count} points")
+        return sorted({int(round(v)) for v in np.linspace(0, count - 1, n)}) if n > 1 else [0]
+    points = []
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        lo, _, hi = part.partition("-")
+        if not lo.isdigit() or (hi and not hi.isdigit()):
+            raise ValueError(f"--points: {part!r} is not an index or a range i-j")
+        a, b = int(lo), int(hi or lo)
+        if a > b or b >= count:
+            raise ValueError(f"--points: {part!r} is out of 0 … {count - 1}")
+        points.extend(range(a, b + 1))
+    if not points:
+        raise ValueError("--points: no index given")
+    return sorted(set(points))
+
+
+def sweep_specs(points: list[int], runs: int, settings: dict, seed: int, device: str | None,
+                policy: str = "mpc") -> list:
+    """The runs of a sweep: every point with seeds ``seed`` … ``seed + runs - 1``, point by point."""
+    return [RunSpec(scene=SWEEP_SCENE, policy=policy, settings=dict(settings), seed=seed + r, point=p, device=device)
+            for p in points for r in range(runs)]
+
+
+def point_summary(records: list[dict]) -> list[dict]:
+    """Per wall emitter (ascending): its position and direction and, over its runs, each metric's mean (τ's over the
+    runs that reached them), std and count."""
+    by_point: dict[int, list] = {}
+    for r in records:
+        by_point.setdefault(r["point"], []).append(r)
+    out = []
+    for p in sorted(by_point):
+        rs = sorted(by_point[p], key=lambda r: r["seed"])
+        stats = {k: summarize([r[k] for r in rs]) for k in METRICS}
+        out.append({"point": p, "position": rs[0]["emitter"]["position"], "direction": rs[0]["emitter"]["direction"],
+                    "runs": len(rs), "seeds": [r["seed"] for r in rs], **{k: stats[k]["mean"] for k in METRICS},
+                    "std": {k: stats[k]["std"] for k in METRICS}, "reached": {k: stats[k]["reached"] for k in METRICS}})
+    return out
+
+
+HEATMAPS = (
+    ("path_length_xz", "heatmap_path_length.png", "trajectory length in x–z [cm]"),
+    ("residual", "heatmap_residual.png", "residual (fraction of blood left)"),
+    ("tau60", "heatmap_tau60.png", "tau60 [steps]"),
+)
+"""The sweep's heatmaps: (metric, file name, colour-bar label)."""
+
+
+def write_sweep(out_dir: str | os.PathLike, journal: Journal, extra: dict | None = None) -> dict:
+    """Write ``sweep.json`` (the config, every record of the journal sorted by point and seed, the per-point
+    summary) and the heatmap PNGs (``HEATMAPS``) into ``out_dir``; returns what ``sweep.json`` holds."""
+    from . import plots
+
+    out = Path(out_dir)
+    records = sorted(journal.records.values(), key=lambda r: (r["point"], r["seed"]))
+    points = point_summary(records)
+    data = {**journal.config, "date": time.strftime("%Y-%m-%d"), "count": len(records), **(extra or {}),
+            "points": points, "records": records}
+    write_json(out / "sweep.json", data)
+    for metric, name, label in HEATMAPS:
+        plots.heatmap(out / name, points, metric, label=label,
+                      title=f"MPC at {len(points)} emission points: {label}")
+    return data
+
+
+def report_line(spec: RunSpec, record: dict | None, error: str | None, done: int, total: int) -> str:
+    """One progress line for a completed run."""
+    where = spec.policy if spec.point is None else f"point {spec.point}"
+    head = f"  [{done}/{total}] {where} seed {spec.seed}: "
+    if error is not None:
+        return head + "FAILED: " + error.strip().splitlines()[-1]
+
+    def tau(v):
+        return "–" if v is None else f"{v:g}"
+
+    wall = sum(record["wall_time"].values())
+    return head + (f"residual {100 * record['residual']:.1f} %  tau50 {tau(record['tau50'])}  "
+                   f"tau90 {tau(record['tau90'])}  tau60 {tau(record['tau60'])}  "
+                   f"path x–z {record['path_length_xz']:.2f} cm  ({wall:.1f} s)")
+
+
+def stderr(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+__all__ = [
+    "BACKENDS", "HEATMAPS", "METRICS", "POLICY_LABELS", "RECORD_KEYS", "SWEEP_SCENE", "Journal", "JournalError",
+    "Progress", "RunSpec", "applicable_policies", "comparable", "ensure_warp", "execute", "format_table",
+    "journal_config", "parse_points", "point_summary", "report_line", "run_journaled", "run_policy", "run_spec",
+    "summarize", "summarize_table", "sweep_scene", "sweep_specs", "table_specs", "write_sweep", "write_table",
+    "write_table_csv",
+]

@@ -1,0 +1,289 @@
+"""``hemosuction experiment``: the paper's experiments (§IV-A).
+
+    hemosuction experiment table --scene case1 --out out/table1 [--runs N] [--policies mpc,…] [--workers W] …
+    hemosuction experiment sweep --out out/sweep [--points all|N|i,j,k] [--runs R] [--workers W]
+                                 [--backend pool|ray] [--address ADDR] …
+
+Both accept the run flags of ``hemosuction run`` (``--preset``, ``--warmup``, ``--steps``, ``--horizon``,
+``--iterations``, ``--start-samples``, ``--lookahead``, ``--seed``, ``--device``); run ``i`` of ``--runs N`` uses
+seed ``--seed + i``. Each completed run is appended to a journal in the output folder (``runs.jsonl`` for a table,
+``sweep.jsonl`` for a sweep); running the same command again skips what the journal holds, so a killed command
+loses only the runs in flight. A folder made with other settings is refused (exit 2).
+
+Outputs: ``table``: ``table.json``, ``table.csv``, ``curves.png`` (see ``experiment.write_table``); ``sweep``:
+``sweep.json`` and ``heatmap_path_length.png``, ``heatmap_residual.png``, ``heatmap_tau60.png``. Exit status 0; 1
+when some run failed (the others are kept); 2 for a usage error; 130 when interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from . import presets
+from .run_cli import _integer
+
+_PROG = "hemosuction experiment"
+
+
+def _help(name: str, text: str) -> str:
+    paper, quick = presets.PRESETS["paper"][name], presets.PRESETS["quick"][name]
+    return f"{text} (" + (f"default {paper}" if paper == quick else f"paper {paper}, quick {quick}") + ")"
+
+
+def _add_run_flags(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``hemosuction run`` that set an episode and its optimiser."""
+    parser.add_argument("--preset", default="paper", choices=tuple(presets.PRESETS),
+                        help="named settings of 'hemosuction run': paper (default) or quick; a flag overrides it")
+    g = parser.add_argument_group("episode (steps of dt = 0.01 s)")
+    g.add_argument("--warmup", type=_integer(0), metavar="STEPS", help=_help("warmup", "steps with the suction off"))
+    g.add_argument("--steps", type=_integer(1), metavar="STEPS", help=_help("steps", "control steps"))
+    g = parser.add_argument_group("MPC (Algorithms 2 and 3; ignored by the baselines)")
+    g.add_argument("--horizon", type=_integer(1), metavar="STEPS", help=_help("horizon", "planning horizon h"))
+    g.add_argument("--iterations", type=_integer(1), metavar="N",
+                   help=_help("iterations", "most gradient iterations per control step"))
+    g.add_argument("--start-samples", type=_integer(0), metavar="N",
+                   help=_help("start_samples", "start candidates of Algorithm 3; 0: the scene's suction point"))
+    g.add_argument("--lookahead", type=_integer(1), metavar="STEPS",
+                   help=_help("lookahead", "steps each start candidate runs the MPC for"))
+    g.add_argument("--seed", type=_integer(0), default=0,
+                   help="seed of the first run (default 0); run i of --runs uses seed + i")
+    parser.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: Warp's default)")
+
+
+def register(subparsers) -> None:
+    """Add the ``experiment`` subcommand with ``table`` and ``sweep``."""
+    from hemosuction.mpc import POLICY_NAMES
+
+    from .experiment import BACKENDS
+
+    parser = subparsers.add_parser(
+        "experiment", help="the paper's experiments: Tables I-II with the suction curves, the emission-point sweep",
+        description="The paper's experiments (§IV-A). Lengths in cm, time in steps of dt = 0.01 s.")
+    sub = parser.add_subparsers(dest="experiment", metavar="EXPERIMENT")
+    parser.set_defaults(func=lambda args: (parser.print_help(), 2)[1])
+
+    t = sub.add_parser(
+        "table", formatter_class=argparse.RawDescriptionHelpFormatter,
+        help="Table I / II: MPC and the four baselines on one scene, with the suction curves (Fig. 4)",
+        description=(
+            "Run the MPC and the handcrafted baselines on one scene and print the paper's table (Table I for\n"
+            "case1, Table II for case2): residual (blood left at the end, as a fraction of t0's), tau50 / tau90\n"
+            "(steps from t0 until 50 % / 90 % is removed; '–' if never), and the nozzle's path length.\n"
+            "A baseline with several flow ends or paths reports their average, '(avg)'. With --runs N every policy\n"
+            "runs with N seeds (the baselines are deterministic: their std is 0) and cells read mean ± std;\n"
+            "'(k/N)' marks a tau reached by only k seeds (its mean is over those)."),
+        epilog=("writes DIR/table.json, DIR/table.csv, DIR/curves.png and the journal DIR/runs.jsonl\n\n"
+                "example (about 10 minutes on a 2-core CPU):\n"
+                "  hemosuction experiment table --scene case1 --out out/table1"),
+    )
+    t.add_argument("--scene", default="case1", metavar="NAME|PATH", help="case1 (Table I, default), case2 "
+                   "(Table II), or another built-in or USD scene")
+    t.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
+    t.add_argument("--runs", type=_integer(1), default=1, metavar="N", help="seeds per policy (default 1)")
+    t.add_argument("--policies", default="all", metavar="P,…",
+                   help=f"comma list of policies (default all the scene supports): {', '.join(POLICY_NAMES)}")
+    t.add_argument("--workers", type=_integer(1), default=1, metavar="W",
+                   help="runs at once in a local process pool (default 1: one after another in this process)")
+    _add_run_flags(t)
+    t.set_defaults(func=_table)
+
+    s = sub.add_parser(
+        "sweep", formatter_class=argparse.RawDescriptionHelpFormatter,
+        help="Fig. 5: the MPC with the bleed at each wall emitter of the cavity; heatmaps",
+        description=(
+            "Run the MPC on the built-in cavity with the bleed at each chosen wall emitter (92 along the 8 straight\n"
+            "wall segments, 0.2 cm off the wall, jetting along its inward normal at 5 cm/s; the paper used 76 of\n"
+            "them × 5 runs), and draw heatmaps over the cavity of the nozzle's x–z path length, the residual and\n"
+            "tau60 (steps until 60 % is removed). Each record (point, seed) is appended to DIR/sweep.jsonl as it\n"
+            "completes; the same command again skips what is there."),
+        epilog=("--points: 'all' (default); N (N points spread evenly around the cavity); or indices and ranges,\n"
+                "e.g. '0,5,10-12' (one index alone: '7,').\n\n"
+                "writes DIR/sweep.jsonl (journal), DIR/sweep.json (all records and a per-point summary) and\n"
+                "DIR/heatmap_path_length.png, DIR/heatmap_residual.png, DIR/heatmap_tau60.png\n\n"
+                "examples:\n"
+                "  hemosuction experiment sweep --out out/sweep --points 8 --preset quick --workers 2\n"
+                "  hemosuction experiment sweep --out out/sweep --runs 5 --backend ray --address ray://head:10001"),
+    )
+    s.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
+    s.add_argument("--points", default="all", metavar="all|N|i,j,k", help="which wall emitters (default all)")
+    s.add_argument("--runs", type=_integer(1), default=1, metavar="R", help="seeds per point (default 1)")
+    s.add_argument("--workers", type=_integer(1), default=1, metavar="W",
+                   help="pool: processes at once (default 1: in this process); ray without --address: CPUs of the "
+                        "local Ray instance")
+    s.add_argument("--backend", default="pool", choices=BACKENDS,
+                   help="pool: a local process pool (default); ray: Ray tasks, one CPU each")
+    s.add_argument("--address", default=None, metavar="ADDR",
+                   help="Ray cluster address for ray.init (e.g. auto, ray://host:10001); default: a local Ray "
+                        "instance (every node needs hemosuction installed)")
+    _add_run_flags(s)
+    s.set_defaults(func=_sweep)
+
+
+def _fail(command: str, message: str) -> int:
+    print(f"{_PROG} {command}: {message}", file=sys.stderr)
+    return 2
+
+
+def _setup(command: str, args):
+    """Settings and the Warp device alias, or an exit status."""
+    settings = presets.resolve(args.preset, vars(args))
+    from .experiment import ensure_warp
+
+    try:
+        device = ensure_warp(args.device)
+    except SystemExit as exc:
+        if not isinstance(exc.code, str):
+            raise
+        return None, _fail(command, exc.code.removeprefix("hemosuction: "))
+    return settings, device.alias
+
+
+def _scene_ref(text: str) -> str:
+    """A built-in name as given, a file as an absolute path (pool workers and Ray tasks resolve it again)."""
+    from hemosuction.scenes import builtin_names
+
+    if text in builtin_names() and not Path(text).is_file():
+        return text
+    return str(Path(text).resolve())
+
+
+def _print_failures(failed: dict) -> None:
+    for key, error in failed.items():
+        print(f"  {key} failed:\n" + "\n".join("    " + line for line in error.rstrip().splitlines()),
+              file=sys.stderr)
+
+
+def _table(args: argparse.Namespace) -> int:
+    from hemosuction.mpc import POLICY_NAMES
+    from hemosuction.scenes import SceneError, resolve
+
+    from . import experiment as ex
+
+    clock = time.perf_counter()
+    settings, device = _setup("table", args)
+    if settings is None:
+        return device
+    try:
+        scene = resolve(args.scene)
+    except SceneError as exc:
+        return _fail("table", str(exc))
+    if args.policies == "all":
+        wanted = list(POLICY_NAMES)
+    else:
+        wanted = [p.strip() for p in args.policies.split(",") if p.strip()]
+        unknown = [p for p in wanted if p not in POLICY_NAMES]
+        if unknown or not wanted:
+            return _fail("table", f"--policies: unknown {', '.join(unknown) or '(none given)'}; choose from "
+                         f"{', '.join(POLICY_NAMES)}")
+    policies, not_run = ex.applicable_policies(scene, wanted)
+    if args.policies != "all" and not_run:
+        return _fail("table", "; ".join(not_run.values()))
+    ref = _scene_ref(args.scene)
+    try:
+        journal = ex.Journal(args.out / "runs.jsonl", ex.journal_config("table", ref, settings, device))
+    except ex.JournalError as exc:
+        return _fail("table", str(exc))
+    seeds = [args.seed + r for r in range(args.runs)]
+    specs = ex.table_specs(ref, policies, settings, seeds, device)
+
+    print(f"{_PROG} table: scene {scene.name}, {len(policies)} policies × {len(seeds)} seed(s) "
+          f"{seeds[0]}…{seeds[-1]}, device {device}, preset {args.preset}; {settings['warmup']} warm-up + "
+          f"{settings['steps']} control steps", flush=True)
+    note = presets.describe_differences(settings)
+    if note:
+        print(f"  {note}")
+    for p, why in not_run.items():
+        print(f"  not run: {p} ({why})")
+    done = sum(s.key in journal for s in specs)
+    if done:
+        print(f"  {done} of {len(specs)} runs already in {journal.path} (skipped; delete the folder to rerun)")
+    if journal.dropped:
+        print(f"  dropped {journal.dropped} incomplete line(s) from {journal.path}")
+    try:
+        progress = ex.run_journaled(journal, specs, workers=args.workers, progress=sys.stderr.isatty(),
+                                    on_record=lambda *a: print(ex.report_line(*a), flush=True))
+    except KeyboardInterrupt:
+        print(f"{_PROG} table: interrupted; {len(journal)} runs are kept in {journal.path} (run the same command "
+              "to go on)", file=sys.stderr)
+        return 130
+    _print_failures(progress.failed)
+    records = [journal.records[s.key] for s in specs if s.key in journal]
+    have = [p for p in policies if any(r["policy"] == p for r in records)]
+    if not have:
+        return 1
+    title = f"{scene.name}: " + (f"{len(seeds)} seeds, mean ± std" if len(seeds) > 1 else f"seed {seeds[0]}")
+    table = ex.write_table(args.out, scene=scene.name, settings=settings, seeds=seeds, records=records,
+                           policies=have, device=device, skipped_policies=not_run,
+                           extra={"preset": args.preset, "failed": sorted(progress.failed)})
+    print()
+    print(ex.format_table(table["policies"], title))
+    print()
+    lost = sum(r["lost_particles"] for r in records)
+    if lost:
+        print(f"  warning: {lost} particles were lost to non-finite steps (see runs.jsonl)")
+    print(f"  wrote {args.out / 'table.json'}, {args.out / 'table.csv'}, {args.out / 'curves.png'}   "
+          f"({time.perf_counter() - clock:.1f} s)")
+    return 1 if progress.failed else 0
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from hemosuction.scenes import wall_emitters
+
+    from . import experiment as ex
+
+    clock = time.perf_counter()
+    try:
+        points = ex.parse_points(args.points, len(wall_emitters()))
+    except ValueError as exc:
+        return _fail("sweep", str(exc))
+    if args.backend == "pool" and args.address:
+        return _fail("sweep", "--address is for --backend ray")
+    if args.backend == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            return _fail("sweep", "--backend ray needs the 'ray' package (pip install ray)")
+    settings, device = _setup("sweep", args)
+    if settings is None:
+        return device
+    try:
+        journal = ex.Journal(args.out / "sweep.jsonl", ex.journal_config("sweep", ex.SWEEP_SCENE, settings, device))
+    except ex.JournalError as exc:
+        return _fail("sweep", str(exc))
+    specs = ex.sweep_specs(points, args.runs, settings, args.seed, device)
+    todo = sum(s.key not in journal for s in specs)
+    where = (f"Ray at {args.address}" if args.address else "a local Ray instance") if args.backend == "ray" else (
+        f"a pool of {args.workers} processes" if args.workers > 1 else "this process")
+    print(f"{_PROG} sweep: MPC at {len(points)} wall emitter(s) × {args.runs} seed(s) = {len(specs)} runs, "
+          f"{len(specs) - todo} already in {journal.path}; {todo} to run on {where}, device {device}, preset "
+          f"{args.preset}; {settings['warmup']} warm-up + {settings['steps']} control steps", flush=True)
+    note = presets.describe_differences(settings)
+    if note:
+        print(f"  {note}")
+    if journal.dropped:
+        print(f"  dropped {journal.dropped} incomplete line(s) from {journal.path}")
+    interrupted = False
+    progress = ex.Progress()
+    try:
+        progress = ex.run_journaled(journal, specs, backend=args.backend, workers=args.workers,
+                                    address=args.address, progress=sys.stderr.isatty(),
+                                    on_record=lambda *a: print(ex.report_line(*a), flush=True))
+    except KeyboardInterrupt:
+        interrupted = True
+        print(f"{_PROG} sweep: interrupted; {len(journal)} runs are kept in {journal.path} (run the same command "
+              "to go on)", file=sys.stderr)
+    _print_failures(progress.failed)
+    if len(journal):
+        ex.write_sweep(args.out, journal, extra={"preset": args.preset})
+        print(f"  wrote {args.out / 'sweep.json'} ({len(journal)} records) and "
+              + ", ".join(str(args.out / name) for _, name, _ in ex.HEATMAPS)
+              + f"   ({time.perf_counter() - clock:.1f} s)")
+    if interrupted:
+        return 130
+    return 1 if progress.failed else 0
+
+
+__all__ = ["register"]
