@@ -66,8 +66,9 @@ RECORD_KEYS = (
 ``emitter``: the bleed used (position [cm], direction, speed [cm/s]); ``remaining``: f(t) for t = t0 … t0 + steps;
 ``nozzle_path``: tip at t0 and each control step [cm] (None for a policy of several variants); ``start``: the
 nozzle's start [cm] (None for several variants); ``variants``: per variant its metrics and start, and with
-several variants also its ``remaining`` and ``nozzle_path`` (a policy of one variant has one entry); ``wall_time``: seconds of warm-up, start selection and control
-(the only key that differs between two runs of the same spec)."""
+several variants also its ``remaining`` and ``nozzle_path`` (a policy of one variant has one entry);
+``wall_time``: seconds of warm-up, start selection and control (the only key that differs between two runs of
+the same spec)."""
 
 TIMING_KEYS = ("wall_time",)
 

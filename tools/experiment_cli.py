@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 from . import presets
-from .run_cli import _integer
+from .cli_types import MAX_STEPS, integer
 
 _PROG = "hemosuction experiment"
 
@@ -38,17 +38,19 @@ def _add_run_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="paper", choices=tuple(presets.PRESETS),
                         help="named settings of 'hemosuction run': paper (default) or quick; a flag overrides it")
     g = parser.add_argument_group("episode (steps of dt = 0.01 s)")
-    g.add_argument("--warmup", type=_integer(0), metavar="STEPS", help=_help("warmup", "steps with the suction off"))
-    g.add_argument("--steps", type=_integer(1), metavar="STEPS", help=_help("steps", "control steps"))
+    g.add_argument("--warmup", type=integer(0, MAX_STEPS), metavar="STEPS",
+                   help=_help("warmup", "steps with the suction off"))
+    g.add_argument("--steps", type=integer(1, MAX_STEPS), metavar="STEPS", help=_help("steps", "control steps"))
     g = parser.add_argument_group("MPC (Algorithms 2 and 3; ignored by the baselines)")
-    g.add_argument("--horizon", type=_integer(1), metavar="STEPS", help=_help("horizon", "planning horizon h"))
-    g.add_argument("--iterations", type=_integer(1), metavar="N",
+    g.add_argument("--horizon", type=integer(1, MAX_STEPS), metavar="STEPS",
+                   help=_help("horizon", "planning horizon h"))
+    g.add_argument("--iterations", type=integer(1), metavar="N",
                    help=_help("iterations", "most gradient iterations per control step"))
-    g.add_argument("--start-samples", type=_integer(0), metavar="N",
+    g.add_argument("--start-samples", type=integer(0), metavar="N",
                    help=_help("start_samples", "start candidates of Algorithm 3; 0: the scene's suction point"))
-    g.add_argument("--lookahead", type=_integer(1), metavar="STEPS",
+    g.add_argument("--lookahead", type=integer(1, MAX_STEPS), metavar="STEPS",
                    help=_help("lookahead", "steps each start candidate runs the MPC for"))
-    g.add_argument("--seed", type=_integer(0), default=0,
+    g.add_argument("--seed", type=integer(0, 2**31 - 1), default=0,
                    help="seed of the first run (default 0); run i of --runs uses seed + i")
     parser.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: Warp's default)")
 
@@ -82,10 +84,10 @@ def register(subparsers) -> None:
     t.add_argument("--scene", default="case1", metavar="NAME|PATH", help="case1 (Table I, default), case2 "
                    "(Table II), or another built-in or USD scene")
     t.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
-    t.add_argument("--runs", type=_integer(1), default=1, metavar="N", help="seeds per policy (default 1)")
+    t.add_argument("--runs", type=integer(1), default=1, metavar="N", help="seeds per policy (default 1)")
     t.add_argument("--policies", default="all", metavar="P,…",
                    help=f"comma list of policies (default all the scene supports): {', '.join(POLICY_NAMES)}")
-    t.add_argument("--workers", type=_integer(1), default=1, metavar="W",
+    t.add_argument("--workers", type=integer(1), default=1, metavar="W",
                    help="runs at once in a local process pool (default 1: one after another in this process)")
     _add_run_flags(t)
     t.set_defaults(func=_table)
@@ -109,8 +111,8 @@ def register(subparsers) -> None:
     )
     s.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
     s.add_argument("--points", default="all", metavar="all|N|i,j,k", help="which wall emitters (default all)")
-    s.add_argument("--runs", type=_integer(1), default=1, metavar="R", help="seeds per point (default 1)")
-    s.add_argument("--workers", type=_integer(1), default=1, metavar="W",
+    s.add_argument("--runs", type=integer(1), default=1, metavar="R", help="seeds per point (default 1)")
+    s.add_argument("--workers", type=integer(1), default=1, metavar="W",
                    help="pool: processes at once (default 1: in this process); ray without --address: CPUs of the "
                         "local Ray instance")
     s.add_argument("--backend", default="pool", choices=BACKENDS,
