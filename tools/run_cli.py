@@ -287,6 +287,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         viewer = NullViewer()
     floor = float(scene.tool_min[1])
     recorders = [EpisodeRecorder(viewer, scene, variant=v, particle_radius=sim.particle_radius) for v in labels]
+    written = []
 
     try:
         EpisodeRecorder.log_scene(viewer, scene)
@@ -369,14 +370,18 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         summary["outputs"] = {"json": str(json_path), "rrd": str(args.rrd) if args.rrd else None,
                               "usd": str(args.usd) if args.usd else None}
         if usd is not None:
-            usd.close()
+            written.append(usd.close())
         if getattr(viewer, "serve_url", None):
             wait_while_serving(viewer.serve_url)
         viewer.close()
+        if args.rrd:
+            written.append(args.rrd)
         write_json(json_path, summary)
     except KeyboardInterrupt:
         viewer.abort()
-        print("hemosuction run: interrupted; no output was written", file=sys.stderr)
+        done = ", ".join(str(p) for p in written)
+        print("hemosuction run: interrupted; " + (f"only {done} was written" if done else "no output was written"),
+              file=sys.stderr)
         return 130
     except BaseException:
         viewer.abort()
