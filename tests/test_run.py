@@ -152,6 +152,7 @@ def test_usd_points_have_one_sample_per_step(mpc_run):
 @pytest.mark.parametrize("flag,value", [
     ("--steps", "0"), ("--steps", "-5"), ("--warmup", "-1"), ("--iterations", "nan"), ("--horizon", "0"),
     ("--lookahead", "0"), ("--start-samples", "-2"), ("--seed", "-1"), ("--iterations", "2.5"), ("--serve", "0"),
+    ("--steps", "1e12"),
 ])
 def test_bad_numbers_are_usage_errors(flag, value, capsys):
     """A bad number exits with status 2 and a message that names the flag, without a traceback."""

@@ -33,24 +33,9 @@ import time
 from pathlib import Path
 
 from . import presets
+from .cli_types import MAX_STEPS, integer
 
 _DEFAULT_GRPC = "127.0.0.1:9876"
-
-
-def _integer(minimum: int):
-    """An argparse type: an integer >= ``minimum`` (argparse names the flag in the error)."""
-
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
-        return value
-
-    parse.__name__ = f"integer >= {minimum}"
-    return parse
 
 
 def _port(text: str) -> int:
@@ -105,21 +90,21 @@ def register(subparsers) -> None:
     parser.add_argument("--preset", default="paper", choices=tuple(presets.PRESETS),
                         help="named settings: paper (default) or quick (see below)")
     g = parser.add_argument_group("episode (steps of dt = 0.01 s)")
-    g.add_argument("--warmup", type=_integer(0), metavar="STEPS",
+    g.add_argument("--warmup", type=integer(0, MAX_STEPS), metavar="STEPS",
                    help=_preset_help("warmup", "steps with the suction off before control"))
-    g.add_argument("--steps", type=_integer(1), metavar="STEPS",
+    g.add_argument("--steps", type=integer(1, MAX_STEPS), metavar="STEPS",
                    help=_preset_help("steps", "control steps with the suction on"))
     g = parser.add_argument_group("MPC (Algorithms 2 and 3; ignored by the baselines)")
-    g.add_argument("--horizon", type=_integer(1), metavar="STEPS",
+    g.add_argument("--horizon", type=integer(1, MAX_STEPS), metavar="STEPS",
                    help=_preset_help("horizon", "planning horizon h, in steps"))
-    g.add_argument("--iterations", type=_integer(1), metavar="N",
+    g.add_argument("--iterations", type=integer(1), metavar="N",
                    help=_preset_help("iterations", "most gradient iterations per control step"))
-    g.add_argument("--start-samples", type=_integer(0), metavar="N",
+    g.add_argument("--start-samples", type=integer(0), metavar="N",
                    help=_preset_help("start_samples", "start candidates of Algorithm 3; 0: start at the scene's "
                                      "suction point"))
-    g.add_argument("--lookahead", type=_integer(1), metavar="STEPS",
+    g.add_argument("--lookahead", type=integer(1, MAX_STEPS), metavar="STEPS",
                    help=_preset_help("lookahead", "steps each start candidate runs the MPC for"))
-    g.add_argument("--seed", type=_integer(0), default=0,
+    g.add_argument("--seed", type=integer(0, 2**32 - 1), default=0,
                    help="seed of the start-candidate sampling (default 0); the same seed gives the same run")
     parser.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: Warp's default)")
     g = parser.add_argument_group("outputs (written to a temporary name, renamed when complete)")
