@@ -59,16 +59,17 @@ POLICY_LABELS = {
 
 RECORD_KEYS = (
     "key", "scene", "policy", "point", "seed", "settings", "device", "emitter", *METRICS, "remaining",
-    "nozzle_path", "start", "variants", "blood_at_t0", "emitted", "lost_particles", "neighbor_overflow",
-    "skipped_updates", "wall_time",
+    "nozzle_path", "start", "start_candidates", "variants", "blood_at_t0", "emitted", "lost_particles",
+    "neighbor_overflow", "skipped_updates", "wall_time",
 )
 """Keys of a record. ``point``: index into ``scenes.wall_emitters()`` or None (the scene's own bleed);
 ``emitter``: the bleed used (position [cm], direction, speed [cm/s]); ``remaining``: f(t) for t = t0 … t0 + steps;
 ``nozzle_path``: tip at t0 and each control step [cm] (None for a policy of several variants); ``start``: the
-nozzle's start [cm] (None for several variants); ``variants``: per variant its metrics and start, and with
-several variants also its ``remaining`` and ``nozzle_path`` (a policy of one variant has one entry);
-``wall_time``: seconds of warm-up, start selection and control (the only key that differs between two runs of
-the same spec)."""
+nozzle's start [cm] (None for several variants); ``start_candidates``: Algorithm 3's ``candidates`` [cm], the
+particles each left below y_goal (``remaining``) and the winner's ``best_index`` (MPC with start samples, else
+None); ``variants``: per variant its metrics and start, and with several variants also its ``remaining`` and
+``nozzle_path`` (a policy of one variant has one entry); ``wall_time``: seconds of warm-up, start selection and
+control (the only key that differs between two runs of the same spec)."""
 
 TIMING_KEYS = ("wall_time",)
 
@@ -180,6 +181,7 @@ def run_policy(scene: str, policy: str, settings: dict, *, seed: int = 0, point:
         "remaining": remaining,
         "nozzle_path": path,
         "start": start,
+        "start_candidates": results[0].start_candidates,
         "variants": variants,
         "blood_at_t0": int(results[0].blood_at_t0),
         "emitted": int(max(r.emitted for r in results)),

@@ -88,7 +88,7 @@ def _draw_cavity(ax) -> None:
 
 
 def heatmap(path: str | os.PathLike, points: list[dict], metric: str, *, label: str = "", title: str = "",
-            tile: float = 0.4, cmap: str = "viridis") -> Path:
+            tile: float = 0.36, cmap: str = "viridis") -> Path:
     """Tiles of side ``tile`` [cm] at each point's x–z ``position``, coloured by ``point[metric]`` (None: grey
     with a cross), over the cavity's plan, with a colour bar."""
     from matplotlib import colormaps
@@ -117,7 +117,7 @@ def heatmap(path: str | os.PathLike, points: list[dict], metric: str, *, label: 
             ax.plot([x], [z], marker="x", color="black", markersize=4, zorder=4)
     fig.colorbar(ScalarMappable(norm=norm, cmap=colors), ax=ax, label=label, shrink=0.85)
     if missing:
-        ax.text(0.01, -0.14, "grey ×: not reached in any run", transform=ax.transAxes, fontsize=8)
+        ax.text(0.0, -0.2, "grey ×: not reached in any run", transform=ax.transAxes, fontsize=8)
     if title:
         ax.set_title(title, fontsize=10)
     return _save(fig, path)
