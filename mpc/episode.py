@@ -73,9 +73,13 @@ class EpisodeResult:
     """Particles deactivated because their step came out non-finite (0 in a healthy run)."""
 
 
-def warm_up(model: Model, solver: SolverPBF, steps: int, nozzle, observer: Callable | None = None) -> State:
-    """Fill the cavity: ``steps`` steps from empty with the suction off."""
+def warm_up(model: Model, solver: SolverPBF, steps: int, nozzle, observer: Callable | None = None,
+            initial: State | None = None) -> State:
+    """Fill the cavity: ``steps`` steps with the suction off, from empty or from ``initial`` (e.g. particles seeded
+    from an observation)."""
     a, b = model.state(), model.state()
+    if initial is not None:
+        a.assign(initial)
     control = model.control()
     control.set_nozzle(nozzle)
     control.suction = False

@@ -95,6 +95,8 @@ class MPCPolicy:
         self.nozzle: np.ndarray | None = None
         self.last_info: PlanInfo | None = None
         self.start_result = None
+        self.start_progress = None
+        """Optional ``callable(n)`` told of Algorithm 3's look-ahead steps as they are done (for progress bars)."""
 
     def reset(self, scene, state: State) -> np.ndarray:
         from .start import select_start
@@ -105,7 +107,7 @@ class MPCPolicy:
         else:
             self.start_result = select_start(
                 self.model, state, self.constraints, self.params, samples=self.start_samples,
-                lookahead=self.lookahead, seed=self.seed, batched=self.batched_start,
+                lookahead=self.lookahead, seed=self.seed, batched=self.batched_start, progress=self.start_progress,
             )
             start = self.start_result.best
         self.nozzle = start.copy()

@@ -64,7 +64,7 @@ def replicate_state(source_model: Model, source: State, target_model: Model) -> 
 
 
 def _lookahead(model: Model, state: State, starts: np.ndarray, constraints: ToolConstraints, params: MPCParams,
-               lookahead: int) -> np.ndarray:
+               lookahead: int, progress=None) -> np.ndarray:
     """Run the MPC for ``lookahead`` steps from ``state`` in every world (world w starts at starts[w]); return the
     particles left below y_goal per world."""
     solver = SolverPBF(model)
@@ -79,12 +79,16 @@ def _lookahead(model: Model, state: State, starts: np.ndarray, constraints: Tool
         control.set_nozzle(nozzle)
         solver.step(a, b, control)
         a, b = b, a
+        if progress is not None:
+            progress(1)
     return model.status_counts(a)[:, 1]
 
 
 def select_start(model: Model, state: State, constraints: ToolConstraints, params: MPCParams | None = None, *,
-                 samples: int = 10, lookahead: int = 100, seed: int = 0, batched: bool = True) -> StartResult:
-    """Algorithm 3 from ``state`` (world 0 of ``model``)."""
+                 samples: int = 10, lookahead: int = 100, seed: int = 0, batched: bool = True,
+                 progress=None) -> StartResult:
+    """Algorithm 3 from ``state`` (world 0 of ``model``). ``progress(n)`` is called after every n look-ahead steps
+    done (``lookahead`` calls batched, ``samples × lookahead`` one at a time)."""
     params = params or MPCParams()
     if samples < 1:
         raise ValueError(f"select_start: samples = {samples!r} must be >= 1")
@@ -101,9 +105,11 @@ def select_start(model: Model, state: State, constraints: ToolConstraints, param
             params=model.params, suction=model.suction, particles_per_world=model.particles_per_world,
             device=model.device,
         )
-        remaining = _lookahead(many, replicate_state(one, state, many), candidates, constraints, params, lookahead)
+        remaining = _lookahead(many, replicate_state(one, state, many), candidates, constraints, params, lookahead,
+                               progress)
     else:
         remaining = np.array([
-            _lookahead(one, state, candidates[k : k + 1], constraints, params, lookahead)[0] for k in range(samples)
+            _lookahead(one, state, candidates[k : k + 1], constraints, params, lookahead, progress)[0]
+            for k in range(samples)
         ])
     return StartResult(candidates=candidates, remaining=np.asarray(remaining), best_index=int(np.argmin(remaining)))

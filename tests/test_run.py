@@ -267,3 +267,33 @@ def test_quick_preset_prints_what_differs(tmp_path, capsys):
     assert code == 0
     out = capsys.readouterr().out
     assert "--warmup 20 (paper 200), --steps 3 (paper 300)" in out and "--iterations" not in out
+
+
+def test_init_from_an_observation_seeds_the_cavity(tmp_path):
+    """``--init-from OBS.npz`` starts from the particles a camera saw: they are the blood at t0 (no warm-up), and a
+    bad observation file is a usage error naming the flag."""
+    from hemosuction.scenes import resolve
+    from hemosuction.scenes.observation import Camera, from_observation, save_observation
+
+    scene = resolve("case1")
+    w, h = 80, 64
+    camera = Camera.looking_down((5.0, 30.0, 4.1), w, h, fx=230.0)
+    v, u = np.mgrid[0:h, 0:w]
+    d = camera.ray_directions(u, v)
+    p = camera.center + ((1.0 - camera.center[1]) / d[..., 1])[..., None] * d
+    mask = (p[..., 0] > 1.0) & (p[..., 0] < 8.0) & (p[..., 2] > 0.7) & (p[..., 2] < 2.6)
+    depth = np.where(mask, 1.0, np.nan)
+    obs = tmp_path / "obs.npz"
+    save_observation(obs, mask, depth, camera)
+    expected = len(from_observation(mask, depth, camera, scene))
+    assert expected > 10
+    out = tmp_path / "seeded.json"
+    assert main(["run", "--policy", "fixed-middle", "--steps", "3", "--init-from", str(obs), "--json", str(out)]) == 0
+    summary = json.loads(out.read_text())
+    assert summary["settings"]["warmup"] == 0
+    assert summary["blood_at_t0"] == expected
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not an npz")
+    assert main(["run", "--policy", "fixed-middle", "--steps", "3", "--init-from", str(bad),
+                 "--json", str(tmp_path / "bad.json")]) == 2
+    assert not (tmp_path / "bad.json").exists()

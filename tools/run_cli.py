@@ -104,6 +104,10 @@ def register(subparsers) -> None:
                                      "suction point"))
     g.add_argument("--lookahead", type=integer(1, MAX_STEPS), metavar="STEPS",
                    help=_preset_help("lookahead", "steps each start candidate runs the MPC for"))
+    g.add_argument("--init-from", type=Path, metavar="OBS.npz",
+                   help="start from the blood a camera saw (an observation .npz: mask, depth [cm], intrinsics, "
+                        "camera-to-scene pose; see hemosuction.scenes.observation) instead of an empty cavity; the "
+                        "warm-up then defaults to 0 steps")
     g.add_argument("--seed", type=integer(0, 2**32 - 1), default=0,
                    help="seed of the start-candidate sampling (default 0); the same seed gives the same run")
     parser.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: Warp's default)")
@@ -236,8 +240,21 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     from .viewer import EpisodeRecorder, NullViewer, RerunViewer, default_blueprint, make_frame
 
     sim = SimParams()
-    model = Model.from_scene(scene, params=sim, device=device)
+    seeded = None
+    if args.init_from is not None:
+        from hemosuction.scenes import from_observation, load_observation
+
+        try:
+            obs = load_observation(args.init_from)
+            seeded = from_observation(obs.mask, obs.depth, obs.camera, scene)
+        except (OSError, ValueError) as exc:
+            return _fail(f"--init-from {args.init_from}: {exc}")
+        if args.warmup is None:
+            settings["warmup"] = 0
+    model = Model.from_scene(scene, params=sim, device=device,
+                             extra_particles=0 if seeded is None else len(seeded))
     solver = SolverPBF(model)
+    initial = None if seeded is None else model.state_with_particles(seeded)
     mpc = MPCParams(horizon=settings["horizon"], iterations=settings["iterations"])
     try:
         policies = make_policies(args.policy, scene, model, mpc=mpc, start_samples=settings["start_samples"],
@@ -295,8 +312,10 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         print(f"  warm-up: {settings['warmup']} steps with the suction off (a first run also compiles Warp's "
               "kernels) …", flush=True)
         t = time.perf_counter()
+        if seeded is not None:
+            print(f"  seeded {len(seeded)} particles from {args.init_from}")
         start_state = warm_up(model, solver, settings["warmup"], scene.suction.start,
-                              on_warmup if recording else None)
+                              on_warmup if recording else None, initial=initial)
         warm_time = time.perf_counter() - t
         blood = int(model.status_counts(start_state)[0, 1])
         if blood == 0:
@@ -317,12 +336,19 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
                 print(f"  choosing the start (Algorithm 3): {settings['start_samples']} candidates × "
                       f"{settings['lookahead']} look-ahead steps, up to {settings['iterations']} iterations each …",
                       flush=True)
+                start_bar = tqdm(total=settings["lookahead"], desc="start", unit="step", file=sys.stderr,
+                                 mininterval=0.5, leave=False)
+                policy.start_progress = start_bar.update
+            else:
+                start_bar = None
             bar = None
             prim = None if usd is None else usd.prims[k]
 
-            def on_step(record, policy=policy, recorder=recorder, prim=prim):
+            def on_step(record, policy=policy, recorder=recorder, prim=prim, start_bar=start_bar):
                 nonlocal bar
                 if bar is None:
+                    if start_bar is not None:
+                        start_bar.close()
                     sr = getattr(policy, "start_result", None)
                     if sr is not None:
                         print(f"  start {np.round(sr.best, 3).tolist()} cm: candidate {sr.best_index + 1} of "
