@@ -9,7 +9,7 @@ from typing import Callable
 
 import numpy as np
 
-from hemosuction.pbf import Model, SimParams, SolverPBF, State, SuctionParams
+from hemosuction.pbf import GraphStepper, Model, SimParams, SolverPBF, State, SuctionParams
 
 from .constraints import ToolConstraints
 from .controller import MPCParams
@@ -83,8 +83,9 @@ def warm_up(model: Model, solver: SolverPBF, steps: int, nozzle, observer: Calla
     control = model.control()
     control.set_nozzle(nozzle)
     control.suction = False
+    stepper = GraphStepper(solver, control)
     for t in range(steps):
-        solver.step(a, b, control)
+        stepper.step(a, b)
         a, b = b, a
         if observer is not None:
             observer(StepRecord(step=t, phase="warmup", state=a, nozzle=np.asarray(nozzle, float)))
@@ -122,6 +123,7 @@ def run_episode(
     path = [start.copy()]
     control = model.control()
     control.suction = True
+    stepper = GraphStepper(solver, control)
     nozzle = start.copy()
     other = model.state()
     losses, grad_norms, iterations = [], [], []
@@ -130,7 +132,7 @@ def run_episode(
     for k in range(steps):
         nozzle = np.asarray(policy.act(state, k), dtype=float)
         control.set_nozzle(nozzle)
-        solver.step(state, other, control)
+        stepper.step(state, other)
         state, other = other, state
         below.append(int(model.status_counts(state)[0, 1]))
         path.append(nozzle.copy())
@@ -155,7 +157,7 @@ def run_episode(
         start_info = {"candidates": sr.candidates.tolist(), "remaining": [int(v) for v in sr.remaining],
                       "best_index": sr.best_index}
     emitted = int(model.emitters[0].emitted_count(state.step_index()))
-    overflow = int(solver._scratch.neighbor_overflow.numpy()[0]) if solver._scratch is not None else 0
+    overflow = int(stepper.scratch.neighbor_overflow.numpy()[0])
     lost = int(model.status_counts(state)[0, 3])
     return EpisodeResult(
         policy=policy.name, remaining=remaining, nozzle_path=np.asarray(path), metrics=suction_metrics(remaining, path),

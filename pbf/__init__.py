@@ -5,7 +5,7 @@ from .emitter import Emitter
 from .model import Control, Model, State, lattice_density
 from .params import SimParams, SuctionParams
 from .rollout import Rollout
-from .solver import SolverPBF, StepScratch
+from .solver import GraphStepper, SolverPBF, StepScratch
 
 __all__ = [
     "Emitter",
@@ -16,6 +16,7 @@ __all__ = [
     "SimParams",
     "SuctionParams",
     "Rollout",
+    "GraphStepper",
     "SolverPBF",
     "StepScratch",
 ]

@@ -46,7 +46,8 @@ class StepScratch:
         self.neighbor_count = wp.zeros(n, dtype=int, device=dev)
         """Neighbours in each row, shape [particle_count]."""
         self.neighbor_overflow = wp.zeros(1, dtype=int, device=dev)
-        """Neighbours that did not fit a row (0 unless max_neighbors is too small), shape [1]."""
+        """Neighbours that did not fit a row, summed over every step this scratch served (0 unless max_neighbors
+        is too small), shape [1]."""
         self.particle_x_emit = vec()
         self.particle_v_emit = vec()
         self.particle_status_emit = wp.zeros(n, dtype=int, device=dev)
@@ -77,10 +78,9 @@ class StepScratch:
         self._accumulators += [a for a in (self.xsph, self.omega, self.eta) if a is not None]
 
     def reset(self) -> None:
-        """Zero the accumulators (the sums that kernels add into) and the overflow counter."""
+        """Zero the accumulators (the sums that kernels add into); the overflow counter keeps counting."""
         for a in self._accumulators:
             a.zero_()
-        self.neighbor_overflow.zero_()
         self._next_contact = 0
 
     def next_contacts(self) -> tuple[wp.array, wp.array]:
@@ -282,3 +282,40 @@ class SolverPBF:
             [p.xsph_viscosity, p.vorticity_epsilon, dt, ws.particle_v_raw, status, ws.xsph, ws.omega, ws.eta],
             [state_out.particle_v],
         )
+
+
+class GraphStepper:
+    """``SolverPBF.step`` replayed from captured graphs (CUDA, and the CPU since Warp 1.19).
+
+    One graph per (state_in, state_out, suction on/off) triple, captured on first use and replayed after; the nozzle
+    is read from the control's device array, so moving it needs no new capture. Ping-ponging two states therefore
+    captures two graphs. Results equal ``SolverPBF.step`` bit for bit (tested); ``eager=True`` runs it directly.
+    """
+
+    def __init__(self, solver: SolverPBF, control: Control, eager: bool = False):
+        self.solver = solver
+        self.control = control
+        self.eager = eager
+        self._graphs: dict = {}
+        self._scratch = solver.make_scratch(requires_grad=False)
+
+    def step(self, state_in: State, state_out: State) -> None:
+        """One step from ``state_in`` into ``state_out`` under the control given at construction."""
+        if self.eager:
+            self.solver.step(state_in, state_out, self.control, scratch=self._scratch)
+            return
+        key = (id(state_in), id(state_out), bool(self.control.suction))
+        graph = self._graphs.get(key)
+        if graph is None:
+            device = self.solver.model.device
+            self.solver.step(state_in, state_out, self.control, scratch=self._scratch)  # load modules first
+            with wp.ScopedCapture(device=device) as capture:
+                self.solver.step(state_in, state_out, self.control, scratch=self._scratch)
+            # Keep the states alive with their graph. The replay below recomputes state_out from the unchanged
+            # state_in, so the eager step above (which compiled the modules) is simply done again.
+            graph = self._graphs[key] = (capture.graph, state_in, state_out)
+        wp.capture_launch(graph[0])
+
+    @property
+    def scratch(self) -> StepScratch:
+        return self._scratch

@@ -8,7 +8,7 @@ import trimesh
 import warp as wp
 
 from hemosuction import kernels as K
-from hemosuction.pbf import Emitter, Model, SimParams, SolverPBF, SuctionParams
+from hemosuction.pbf import Emitter, GraphStepper, Model, SimParams, SolverPBF, SuctionParams
 from hemosuction.scenes.box import box_scene, box_solid
 
 from _helpers import neighbor_arrays
@@ -196,3 +196,24 @@ def test_suction_each_iteration_lifts_more():
         heights[each] = out.particle_x.numpy()[:27, 1].mean()
     lift_once, lift_each = heights[False] - 2.16, heights[True] - 2.16
     assert lift_once > 0.05 and lift_each > 2.0 * lift_once
+
+
+def test_graph_stepper_equals_eager_steps():
+    """Replaying captured step graphs (ping-pong, nozzle moved between steps) gives the eager steps bit for bit."""
+    scene = box_scene(size=(5.0, 4.0), max_particles=60)
+    model = Model.from_scene(scene)
+    finals = []
+    for eager in (True, False):
+        solver = SolverPBF(model)
+        control = model.control()
+        stepper = GraphStepper(solver, control, eager=eager)
+        a, b = model.state(), model.state()
+        for k in range(60):
+            control.suction = k >= 40
+            control.set_nozzle([2.0 + 0.02 * k, 1.0, 2.0])
+            stepper.step(a, b)
+            a, b = b, a
+        finals.append(a.to_numpy())
+    assert (finals[0]["particle_status"] == 2).any()  # the suction acted
+    for key in finals[0]:
+        np.testing.assert_array_equal(finals[0][key], finals[1][key])

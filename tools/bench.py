@@ -62,7 +62,8 @@ def _median_ms(samples: list[float]) -> float:
 
 
 def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon: int = 5, repeats: int = 5) -> dict:
-    """Forward step and taped forward+backward step of the dam break, median ms per step."""
+    """Forward step (replayed from a captured graph, and eager) and taped forward+backward step of the dam break,
+    median ms per step."""
     from hemosuction.pbf import Rollout, SolverPBF
 
     dev = wp.get_device(device)
@@ -72,19 +73,25 @@ def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon
         control = model.control()
         # Suction on (its kernel runs) but at the far corner, away from the fluid, so the count stays N.
         control.set_nozzle([model.domain_max[0] - 0.5, 1.0, model.domain_max[2] - 0.5])
-        a, b = model.state(), model.state()
-        a.assign(state)
-        for _ in range(5):  # compile, settle the first contacts
-            solver.step(a, b, control)
-            a, b = b, a
-        wp.synchronize_device(dev)
-        fwd = []
-        for _ in range(steps):
-            t0 = time.perf_counter()
-            solver.step(a, b, control)
+        from hemosuction.pbf import GraphStepper
+
+        fwd = {}
+        for mode in ("eager", "graph"):
+            stepper = GraphStepper(solver, control, eager=(mode == "eager"))
+            a, b = model.state(), model.state()
+            a.assign(state)
+            for _ in range(5):  # compile, capture, settle the first contacts
+                stepper.step(a, b)
+                a, b = b, a
             wp.synchronize_device(dev)
-            fwd.append(time.perf_counter() - t0)
-            a, b = b, a
+            times = []
+            for _ in range(steps):
+                t0 = time.perf_counter()
+                stepper.step(a, b)
+                wp.synchronize_device(dev)
+                times.append(time.perf_counter() - t0)
+                a, b = b, a
+            fwd[mode] = times
 
         rollout = Rollout(model, horizon, solver=solver)
         u = np.repeat(control.nozzle_x.numpy()[:1, 0], horizon, axis=0)
@@ -95,7 +102,7 @@ def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon
             rollout.loss_and_grad(a, u)
             wp.synchronize_device(dev)
             fb.append((time.perf_counter() - t0) / horizon)
-        counts = solver._scratch.neighbor_count.numpy()
+        counts = stepper.scratch.neighbor_count.numpy()
     return {
         "benchmark": "step",
         **device_record(dev),
@@ -104,10 +111,11 @@ def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon
         "scene": "dam break (block 4 layers deep at rest spacing, box half again as wide)",
         "steps_timed": steps,
         "particles_active": int(model.status_counts(a)[0, 1]),
-        "forward_ms": _median_ms(fwd),
+        "forward_ms": _median_ms(fwd["graph"]),
+        "forward_eager_ms": _median_ms(fwd["eager"]),
         "forward_backward_ms": _median_ms(fb),
         "forward_backward_horizon": horizon,
-        "backward_to_forward": statistics.median(fb) / statistics.median(fwd),
+        "backward_to_forward": statistics.median(fb) / statistics.median(fwd["graph"]),
         "mean_neighbors": float(counts[counts > 0].mean()) if np.any(counts > 0) else 0.0,
         "cuda_graph": bool(rollout.use_graph),
     }
