@@ -14,7 +14,7 @@ import importlib
 import sys
 
 # Subcommand modules, in the order ``--help`` lists them.
-_SUBCOMMANDS = ("run", "scene", "bench", "robot", "bloodvolume")
+_SUBCOMMANDS = ("run", "scene", "experiment", "robot", "bloodvolume", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -28,13 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in _SUBCOMMANDS:
-        try:
-            module = importlib.import_module(f"hemosuction.tools.{name}_cli")
-        except ModuleNotFoundError as exc:  # a subcommand module not written yet must not break the others
-            if exc.name == f"hemosuction.tools.{name}_cli":
-                continue
-            raise
-        module.register(sub)
+        importlib.import_module(f"hemosuction.tools.{name}_cli").register(sub)
     return parser
 
 
