@@ -4,9 +4,10 @@ written atomically (``outputs.atomic_path``).
 - ``suction_curves``: the remaining fraction f(t) against the simulation step, one line per policy, the x axis
   starting at the warm-up's end as in Fig. 4 (with several seeds: the mean, and the band between the lowest and the
   highest seed).
-- ``heatmap``: one metric of the emission-point sweep as tiles at the wall emitters' x–z positions over the cavity's
-  plan (tissue walls and the obstacle drawn), as in Fig. 5; a tile whose metric is undefined (a τ never reached) is
-  grey with a cross.
+- ``heatmap``: one metric of the emission-point sweep as tiles at the wall emitters over the cavity's plan (tissue
+  walls and the obstacle drawn), as in Fig. 5: each tile sits on the wall just behind its emitter, so that two
+  emitters 0.05 cm apart in a corner stay apart; a tile whose metric is undefined (a τ never reached) is grey with
+  a cross.
 """
 
 from __future__ import annotations
@@ -87,10 +88,25 @@ def _draw_cavity(ax) -> None:
     ax.set_ylabel("z [cm]")
 
 
+def _tile_centre(point: dict, tile: float) -> tuple[float, float]:
+    """Where a point's tile goes in x–z: on the wall behind its emitter (the tile's inner edge on the wall's surface,
+    ``WALL_OFFSET`` behind the bleed, against its jet direction), so that the emitters of two walls that meet in a
+    corner get tiles side by side; at the point itself when it has no direction."""
+    from hemosuction.scenes.builtin import WALL_OFFSET
+
+    x, z = float(point["position"][0]), float(point["position"][2])
+    d = np.array([point.get("direction", [0.0, 0.0, 0.0])[i] for i in (0, 2)], dtype=float)
+    n = float(np.linalg.norm(d))
+    if n > 0:
+        x, z = np.array([x, z]) - d / n * (WALL_OFFSET + tile / 2)
+    return float(x), float(z)
+
+
 def heatmap(path: str | os.PathLike, points: list[dict], metric: str, *, label: str = "", title: str = "",
             tile: float = 0.36, cmap: str = "viridis") -> Path:
-    """Tiles of side ``tile`` [cm] at each point's x–z ``position``, coloured by ``point[metric]`` (None: grey
-    with a cross), over the cavity's plan, with a colour bar."""
+    """Tiles of side ``tile`` [cm], one per point on the wall behind its emitter (``position`` [cm] and jet
+    ``direction``; without a direction at the position), coloured by ``point[metric]`` (None: grey with a cross),
+    over the cavity's plan, with a colour bar."""
     from matplotlib import colormaps
     from matplotlib.cm import ScalarMappable
     from matplotlib.colors import Normalize
@@ -108,7 +124,7 @@ def heatmap(path: str | os.PathLike, points: list[dict], metric: str, *, label: 
     colors = colormaps[cmap]
     missing = False
     for p, v in zip(points, values):
-        x, z = float(p["position"][0]), float(p["position"][2])
+        x, z = _tile_centre(p, tile)
         face = "#c7c7c7" if v is None else colors(norm(v))
         ax.add_patch(Rectangle((x - tile / 2, z - tile / 2), tile, tile, facecolor=face, edgecolor="black",
                                linewidth=0.4, zorder=3))
