@@ -41,8 +41,6 @@ class StepScratch:
 
         self.neighbor_list = wp.zeros((n, p.max_neighbors), dtype=int, device=dev)
         """Neighbour indices of each particle in ascending order, shape [particle_count, max_neighbors]."""
-        self.neighbor_found = wp.zeros((n, p.max_neighbors), dtype=int, device=dev)
-        """The same in the order the hash grid found them."""
         self.neighbor_count = wp.zeros(n, dtype=int, device=dev)
         """Neighbours in each row, shape [particle_count]."""
         self.neighbor_overflow = wp.zeros(1, dtype=int, device=dev)
@@ -100,6 +98,9 @@ class SolverPBF:
         cells = [int(min(128, max(4, round(float(e) / p.search_radius) + 2))) for e in extent]
         self.grid = wp.HashGrid(*cells, device=model.device)
         self.grid.reserve(model.particle_count, with_groups=True)
+        self.neighbor_found = wp.zeros((model.particle_count, p.max_neighbors), dtype=int, device=model.device)
+        """Neighbour rows in the order the hash grid found them, before sorting (shared by every step: each step
+        sorts it into its own scratch's list right away)."""
         self._scratch: StepScratch | None = None
 
     def make_scratch(self, requires_grad: bool) -> StepScratch:
@@ -124,11 +125,11 @@ class SolverPBF:
         self._launch(
             K.build_neighbor_list,
             [self.grid.id, p.search_radius, m.particles_per_world, particle_x, status],
-            [scratch.neighbor_found, scratch.neighbor_count, scratch.neighbor_overflow],
+            [self.neighbor_found, scratch.neighbor_count, scratch.neighbor_overflow],
             False,
         )
         self._launch(
-            K.sort_neighbor_rows, [scratch.neighbor_found, scratch.neighbor_count], [scratch.neighbor_list], False
+            K.sort_neighbor_rows, [self.neighbor_found, scratch.neighbor_count], [scratch.neighbor_list], False
         )
 
     def _boundaries(self, x_prev: wp.array, x_in: wp.array, status: wp.array, x_out: wp.array,
