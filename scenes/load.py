@@ -40,6 +40,13 @@ The schema (DESIGN §6), as this loader reads it. Lengths are in stage units unl
   minimum and y_goal for the maximum. The nozzle start is not checked against it (the controller projects).
   Domain corners may likewise be given one at a time.
 
+* Types and limits: a schema attribute must hold its declared type (``points`` an array of float3,
+  ``faceVertexCounts`` / ``faceVertexIndices`` / ``curveVertexCounts`` arrays of ints; ``orientation``
+  "rightHanded" or "leftHanded"), whatever type the file gives it. Every op that ``xformOpOrder`` names must
+  exist and hold a finite value of its op's type, on the prim and on each ancestor. After conversion to cm,
+  every coordinate and length must be finite and at most :data:`LENGTH_LIMIT` in magnitude, every other
+  number finite; ``maxParticles`` is at most :data:`MAX_PARTICLES`.
+
 Anything else is rejected with a :class:`SceneError` whose message reads
 ``FILE: <PRIM PATH> ATTRIBUTE: what is wrong``.
 """
@@ -68,6 +75,11 @@ INSIDE_TOLERANCE = 0.3
 """How deep a bleed point may lie inside the solid before it is rejected [cm]: one particle radius
 (DESIGN §3); the solver's wall projection pushes such particles out on their first step. The authors' own
 bleed points sit on the floor, y = 1, inside the r = 0.5 fillet by 0.08 cm."""
+LENGTH_LIMIT = 1e5
+"""Largest magnitude of a coordinate or length after conversion [cm] (1 km): the solver's float32 positions
+still resolve 0.01 cm there, and a larger value is a unit mistake (or an overflow waiting to happen)."""
+MAX_PARTICLES = 10_000_000
+"""Largest ``maxParticles`` (a per-world particle buffer of ~1 GB; the benchmarks' own ceiling)."""
 
 ROTATION_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 """Rotation that maps Z-up stage coordinates to the internal Y-up frame: (x, y, z) -> (x, z, −y), det = +1."""
@@ -81,6 +93,20 @@ _INT = ("int", "int64", "unsigned int", "unsigned long", "long")
 def scene_error(file: str, prim: str, attribute: str, problem: str) -> SceneError:
     """The one message format: ``FILE: <PRIM> ATTRIBUTE: problem``."""
     return SceneError(f"{file}: <{prim}> {attribute}: {problem}")
+
+
+def _tf_reason(exc) -> str:
+    """The reasons in a pxr ``Tf.ErrorException`` without its C++ locations (its last 300 characters if none)."""
+    # pxr's text is "Error in 'Function' at line N in file F : 'what went wrong'", one per error.
+    reasons = re.findall(r" : '(.*?)'\s*(?=Error in|$)", str(exc), flags=re.S)
+    return "; ".join(" ".join(r.split()) for r in reasons) or " ".join(str(exc).split())[-300:]
+
+
+def _type_name(value) -> str:
+    """The USD type name of a value as read (``float[]``, ``bool``…), for messages."""
+    from pxr import Sdf
+
+    return str(Sdf.GetValueTypeNameForValue(value)) or type(value).__name__  # "" for a type pxr does not name
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -421,6 +447,7 @@ class _StageReader:
         self.file = file
         self.time = Usd.TimeCode.EarliestTime()
         self.cache = UsdGeom.XformCache(self.time)
+        self.checked_xforms: set[str] = set()
         meters = UsdGeom.GetStageMetersPerUnit(stage)
         if not (math.isfinite(meters) and meters > 0):
             raise scene_error(file, "/", "metersPerUnit", f"must be a finite number > 0, got {meters!r}")
@@ -437,20 +464,83 @@ class _StageReader:
         """A position in stage units and axes -> cm, Y up."""
         return self.rotation @ np.asarray(p, dtype=np.float64) * self.scale + 0.0  # + 0.0: no −0
 
+    def in_limits(self, prim, name: str, value_cm, what: str = "a coordinate"):
+        """Check that lengths converted to cm are finite and within :data:`LENGTH_LIMIT`; returns them."""
+        value_cm = np.asarray(value_cm, dtype=np.float64)
+        largest = float(np.abs(value_cm).max(initial=0.0)) if np.isfinite(value_cm).all() else math.inf
+        if largest > LENGTH_LIMIT:
+            units = f" (stage units × {self.scale:g} cm per unit)" if self.scale != 1.0 else ""
+            size = "not finite" if math.isinf(largest) else f"{largest:.3g} cm"
+            raise scene_error(
+                self.file,
+                str(prim.GetPath()),
+                name,
+                f"{what} in cm{units} is {size}; the loader takes at most {LENGTH_LIMIT:g} cm (1 km)",
+            )
+        return value_cm
+
+    def check_xform_ops(self, prim) -> None:
+        """Every op that ``xformOpOrder`` names, on the prim and its ancestors, exists and is finite and valid."""
+        from pxr import Tf, UsdGeom
+
+        while prim and not prim.IsPseudoRoot():
+            path = str(prim.GetPath())
+            if path in self.checked_xforms:
+                return
+            self.checked_xforms.add(path)
+            xformable = UsdGeom.Xformable(prim)
+            if not xformable:
+                prim = prim.GetParent()
+                continue
+            order_attr = xformable.GetXformOpOrderAttr()
+            order = order_attr.Get(self.time) if order_attr.HasAuthoredValue() else None
+            names = np.asarray(order if order is not None else [], dtype=object)
+            if names.ndim != 1 or not all(isinstance(n, str) for n in names):
+                raise scene_error(self.file, path, "xformOpOrder", f"must be a token[], got {_type_name(order)}")
+            for entry in names:
+                if entry == "!resetXformStack!":
+                    continue
+                inverse = entry.startswith("!invert!")  # e.g. a pivot's closing translate
+                name = entry.removeprefix("!invert!")
+                attr = prim.GetAttribute(name)
+                if not attr:
+                    raise scene_error(self.file, path, "xformOpOrder", f"names {entry!r}, which the prim does not have")
+                try:
+                    op = UsdGeom.XformOp(attr, inverse)
+                    matrix = np.array(op.GetOpTransform(self.time), dtype=np.float64) if op else None
+                except Tf.ErrorException as exc:
+                    reason = _tf_reason(exc).removesuffix(" Returning identity matrix.")
+                    raise scene_error(self.file, path, name, f"not a valid xform op: {reason}") from None
+                if matrix is None:
+                    raise scene_error(self.file, path, name, "not a valid xform op")
+                if not np.isfinite(matrix).all():
+                    raise scene_error(self.file, path, name, f"must be finite, got {attr.Get(self.time)}")
+            prim = prim.GetParent()
+
     def world_matrix(self, prim) -> np.ndarray:
-        matrix = np.array(self.cache.GetLocalToWorldTransform(prim), dtype=np.float64)
+        from pxr import Tf
+
+        self.check_xform_ops(prim)
+        try:
+            matrix = np.array(self.cache.GetLocalToWorldTransform(prim), dtype=np.float64)
+        except Tf.ErrorException as exc:  # the ops are checked above; this is whatever else USD trips over
+            raise scene_error(self.file, str(prim.GetPath()), "xformOpOrder", _tf_reason(exc)) from None
         if not np.isfinite(matrix).all():
             raise scene_error(self.file, str(prim.GetPath()), "xformOpOrder", "the world transform is not finite")
         return matrix
 
     def world_translation(self, prim) -> np.ndarray:
-        return self.point(self.world_matrix(prim)[3, :3])
+        position = self.point(self.world_matrix(prim)[3, :3])
+        return self.in_limits(prim, "xformOp (world translation)", position, "the world translation")
 
     def world_points(self, prim, local: np.ndarray) -> tuple[np.ndarray, bool]:
         """Local points -> world cm Y up; also whether the transform mirrors (flips the winding)."""
         matrix = self.world_matrix(prim)
-        world = local @ matrix[:3, :3] + matrix[3, :3]
-        return (world @ self.rotation.T) * self.scale + 0.0, bool(np.linalg.det(matrix[:3, :3]) < 0)
+        with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported by in_limits
+            world = local @ matrix[:3, :3] + matrix[3, :3]
+            world = (world @ self.rotation.T) * self.scale + 0.0
+        self.in_limits(prim, "points", world, "a point in the world frame")
+        return world, bool(np.linalg.det(matrix[:3, :3]) < 0)
 
     # -- typed attribute access ---------------------------------------------------------------------------
     def raw(self, prim, name: str, kinds: tuple[str, ...], kind_name: str, *, required: bool):
@@ -458,7 +548,7 @@ class _StageReader:
         path = str(prim.GetPath())
         if not attr or not attr.HasAuthoredValue():
             if required:
-                raise scene_error(self.file, path, name, f"missing (a {kind_name} is required)")
+                raise scene_error(self.file, path, name, f"missing (required, of type {kind_name})")
             return None
         type_name = attr.GetTypeName()
         if type_name.isArray or type_name.type.typeName not in kinds:
@@ -468,7 +558,10 @@ class _StageReader:
             raise scene_error(self.file, path, name, "has no value")
         return value
 
-    def number(self, prim, name, *, required=False, low=None, low_inclusive=True, scale=1.0) -> float | None:
+    def number(
+        self, prim, name, *, required=False, low=None, low_inclusive=True, scale=1.0, length=False
+    ) -> float | None:
+        """A float attribute times ``scale``; ``length``: a coordinate or length, held to LENGTH_LIMIT [cm]."""
         value = self.raw(prim, name, _FLOAT, "float", required=required)
         if value is None:
             return None
@@ -479,15 +572,43 @@ class _StageReader:
             raise scene_error(
                 self.file, str(prim.GetPath()), name, f"must be a finite number{bound}, got {value!r}"
             )
-        return value * scale
+        scaled = value * scale
+        if low is not None and not low_inclusive and not scaled > low * scale:  # underflow to zero
+            raise scene_error(
+                self.file, str(prim.GetPath()), name, f"{value:g} is 0 in cm (× {scale:g} from stage units)"
+            )
+        if length:
+            self.in_limits(prim, name, scaled, "the value")
+        elif not math.isfinite(scaled):
+            raise scene_error(
+                self.file, str(prim.GetPath()), name, f"{value:g} is not finite in cm (× {scale:g} from stage units)"
+            )
+        return scaled
 
-    def integer(self, prim, name, *, required=False, low=None) -> int | None:
+    def integer(self, prim, name, *, required=False, low=None, high=None) -> int | None:
         value = self.raw(prim, name, _INT, "int", required=required)
         if value is None:
             return None
-        if low is not None and value < low:
-            raise scene_error(self.file, str(prim.GetPath()), name, f"must be an integer ≥ {low}, got {value}")
+        if (low is not None and value < low) or (high is not None and value > high):
+            span = f"≥ {low}" if high is None else f"in [{low}, {high}]"
+            raise scene_error(self.file, str(prim.GetPath()), name, f"must be an integer {span}, got {value}")
         return int(value)
+
+    def array(self, prim, name: str, kind: str) -> np.ndarray | None:
+        """A schema array attribute, whatever type the file authored it with: ``kind`` "float3" -> (n, 3)
+        float64, "int" -> (n,) int64; None where it has no value. Refuses any other type."""
+        attr = prim.GetAttribute(name)
+        value = attr.Get(self.time) if attr and attr.HasAuthoredValue() else None
+        if value is None:
+            return None
+        array = np.asarray(value)
+        if kind == "float3":
+            ok, wanted = array.ndim == 2 and array.shape[1] == 3 and array.dtype.kind == "f", "a float3[] (point3f[])"
+        else:
+            ok, wanted = array.ndim == 1 and array.dtype.kind in "iu", "an int[]"
+        if not ok:
+            raise scene_error(self.file, str(prim.GetPath()), name, f"must be {wanted}, got {_type_name(value)}")
+        return array.astype(np.float64 if kind == "float3" else np.int64)
 
     def vector(self, prim, name, size, *, required=False) -> np.ndarray | None:
         kinds, kind_name = (_FLOAT2, "float2") if size == 2 else (_FLOAT3, "float3")
@@ -511,6 +632,9 @@ class _StageReader:
             raise scene_error(
                 self.file, str(prim.GetPath()), low_name, f"must be below {high_name} in every axis: {low} vs {high}"
             )
+        for name, corner in ((low_name, low), (high_name, high)):
+            if corner is not None:
+                self.in_limits(prim, name, corner * self.scale, "a corner")
         low = nan if low is None else low
         high = nan if high is None else high
         if self.up_axis == "Y":
@@ -529,16 +653,16 @@ def _read_mesh(reader: _StageReader, prim, role: str) -> MeshPart:
         kind = prim.GetTypeName() or "typeless prim"
         raise scene_error(file, path, ROLE_ATTR, f'role "{role}" needs a UsdGeom.Mesh, got a {kind}')
     mesh = UsdGeom.Mesh(prim)
-    points = mesh.GetPointsAttr().Get(reader.time)
-    counts = mesh.GetFaceVertexCountsAttr().Get(reader.time)
-    indices = mesh.GetFaceVertexIndicesAttr().Get(reader.time)
-    if points is None or len(points) == 0:
+    local = reader.array(prim, "points", "float3")
+    counts = reader.array(prim, "faceVertexCounts", "int")
+    indices = reader.array(prim, "faceVertexIndices", "int")
+    if local is None or len(local) == 0:
         raise scene_error(file, path, "points", "missing or empty")
     if counts is None or indices is None:
         raise scene_error(file, path, "faceVertexCounts", "missing (with faceVertexIndices)")
-    local = np.array(points, dtype=np.float64).reshape(-1, 3)
-    counts = np.array(counts, dtype=np.int64)
-    indices = np.array(indices, dtype=np.int64)
+    orientation = mesh.GetOrientationAttr().Get(reader.time)
+    if orientation not in ("rightHanded", "leftHanded"):
+        raise scene_error(file, path, "orientation", f'must be "rightHanded" or "leftHanded", got {orientation!r}')
     if not np.isfinite(local).all():
         raise scene_error(file, path, "points", "contains non-finite values")
     if (counts < 3).any():
@@ -550,8 +674,7 @@ def _read_mesh(reader: _StageReader, prim, role: str) -> MeshPart:
     if len(indices) and (indices.min() < 0 or indices.max() >= len(local)):
         raise scene_error(file, path, "faceVertexIndices", f"an index is outside the {len(local)} points")
     world, mirrored = reader.world_points(prim, local)
-    left_handed = str(mesh.GetOrientationAttr().Get(reader.time)) == "leftHanded"
-    if mirrored != left_handed:  # reverse every polygon so that counter-clockwise faces outward
+    if mirrored != (orientation == "leftHanded"):  # reverse every polygon so that counter-clockwise faces outward
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         indices = np.concatenate([indices[s : s + c][::-1] for s, c in zip(starts, counts)])
     return MeshPart(prim_path=path, role=role, vertices=world, face_counts=counts, face_indices=indices)
@@ -561,16 +684,17 @@ def _read_emitter(reader: _StageReader, prim) -> EmitterSpec:
     ns = "hemosuction:emitter:"
     direction = reader.vector(prim, ns + "direction", 3, required=True)
     direction = reader.rotation @ direction
-    norm = float(np.linalg.norm(direction))
-    if not norm > 1e-12:
+    largest = float(np.abs(direction).max())
+    if not largest > 0:
         raise scene_error(reader.file, str(prim.GetPath()), ns + "direction", "has zero length")
-    width = reader.number(prim, ns + "width", low=0.0, low_inclusive=False, scale=reader.scale)
+    direction = direction / largest  # first, so that neither a huge nor a tiny vector over- or underflows
+    width = reader.number(prim, ns + "width", low=0.0, low_inclusive=False, scale=reader.scale, length=True)
     return EmitterSpec(
         position=reader.world_translation(prim),
-        direction=direction / norm,
+        direction=direction / np.linalg.norm(direction),
         rate=reader.number(prim, ns + "rate", required=True, low=0.0, low_inclusive=False),
         speed=reader.number(prim, ns + "speed", required=True, low=0.0, scale=reader.scale),
-        max_particles=reader.integer(prim, ns + "maxParticles", required=True, low=1),
+        max_particles=reader.integer(prim, ns + "maxParticles", required=True, low=1, high=MAX_PARTICLES),
         width=1.0 if width is None else width,
     )
 
@@ -578,14 +702,17 @@ def _read_emitter(reader: _StageReader, prim) -> EmitterSpec:
 def _read_suction(reader: _StageReader, prim) -> tuple[SuctionSpec, np.ndarray | None, np.ndarray | None]:
     ns = "hemosuction:suction:"
     defaults = SuctionSpec(start=np.zeros(3))
-    strength = reader.number(prim, ns + "strength", low=0.0, low_inclusive=False, scale=reader.scale**3)
+    volume = reader.scale * reader.scale * reader.scale  # not scale**3, which raises on overflow
+    strength = reader.number(prim, ns + "strength", low=0.0, low_inclusive=False, scale=volume)
     sigma = reader.vector(prim, ns + "sigma", 2)
     if sigma is not None and not (sigma > 0).all():
         raise scene_error(
             reader.file, str(prim.GetPath()), ns + "sigma", f"both values must be > 0, got {sigma.tolist()}"
         )
-    y_goal = reader.number(prim, ns + "yGoal", scale=reader.scale)
-    height = reader.number(prim, ns + "height", low=0.0, low_inclusive=False, scale=reader.scale)
+    if sigma is not None and not (reader.in_limits(prim, ns + "sigma", sigma * reader.scale, "the value") > 0).all():
+        raise scene_error(reader.file, str(prim.GetPath()), ns + "sigma", f"{sigma.tolist()} is 0 in cm (underflow)")
+    y_goal = reader.number(prim, ns + "yGoal", scale=reader.scale, length=True)
+    height = reader.number(prim, ns + "height", low=0.0, low_inclusive=False, scale=reader.scale, length=True)
     tool_min, tool_max = reader.box(prim, "hemosuction:toolMin", "hemosuction:toolMax")
     spec = SuctionSpec(
         start=reader.world_translation(prim),
@@ -607,12 +734,10 @@ def _read_paths(reader: _StageReader, prim) -> list[np.ndarray]:
     kind = str(curves.GetTypeAttr().Get(reader.time))
     if kind != "linear":
         raise scene_error(file, path, "type", f'must be "linear", got "{kind}"')
-    points = curves.GetPointsAttr().Get(reader.time)
-    counts = curves.GetCurveVertexCountsAttr().Get(reader.time)
-    if points is None or counts is None or len(counts) == 0:
+    local = reader.array(prim, "points", "float3")
+    counts = reader.array(prim, "curveVertexCounts", "int")
+    if local is None or counts is None or len(counts) == 0:
         raise scene_error(file, path, "curveVertexCounts", "missing or empty (with points)")
-    local = np.array(points, dtype=np.float64).reshape(-1, 3)
-    counts = np.array(counts, dtype=np.int64)
     if (counts < 2).any() or counts.sum() != len(local) or not np.isfinite(local).all():
         raise scene_error(
             file, path, "curveVertexCounts", "every curve needs ≥ 2 finite points, the counts summing to len(points)"
@@ -634,10 +759,7 @@ def _open_stage(path: Path):
     try:
         stage = Usd.Stage.Open(file, Usd.Stage.LoadAll)
     except Tf.ErrorException as exc:
-        # pxr's text is "Error in 'Function' at line N in file F : 'what went wrong'", one per error.
-        reasons = re.findall(r" : '(.*?)'\s*(?=Error in|$)", str(exc), flags=re.S)
-        detail = "; ".join(" ".join(r.split()) for r in reasons) or " ".join(str(exc).split())[-300:]
-        raise SceneError(f"{file}: not a readable USD stage: {detail}") from None
+        raise SceneError(f"{file}: not a readable USD stage: {_tf_reason(exc)}") from None
     if stage is None:
         raise SceneError(f"{file}: not a readable USD stage")
     return stage
