@@ -15,6 +15,17 @@ import argparse
 import json
 import sys
 
+from .cli_types import integer, number
+
+MAX_VOLUME_ML = 10_000.0
+"""Largest --volumes entry [ml]: 10 l, twice an adult's blood."""
+MAX_PIXEL_AREA = 100.0
+"""Largest --pixel-area [cm^2 per pixel]: a 10 cm x 10 cm pixel; a larger one is a unit mistake."""
+MAX_SMOOTH = 1000.0
+"""Largest --smooth sigma [pixels]."""
+MAX_FPS = 1e6
+"""Largest --fps [1/s]."""
+
 
 def _hue_range(text: str) -> tuple[int, int]:
     try:
@@ -24,26 +35,6 @@ def _hue_range(text: str) -> tuple[int, int]:
     if not 0 <= lo <= hi <= 179:
         raise argparse.ArgumentTypeError(f"need 0 <= LOW <= HIGH <= 179, got {text!r}")
     return lo, hi
-
-
-def _byte(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer 0-255, got {text!r}") from None
-    if not 0 <= value <= 255:
-        raise argparse.ArgumentTypeError(f"must be in 0-255, got {value}")
-    return value
-
-
-def _finite(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if value != value or value in (float("inf"), float("-inf")):
-        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
-    return value
 
 
 def register(subparsers) -> None:
@@ -67,22 +58,23 @@ def register(subparsers) -> None:
                     "of one size, taken with the camera and lighting of the later estimates; write it as JSON.",
     )
     cal.add_argument("images", nargs="+", metavar="IMAGE", help="images of the cavity holding known volumes")
-    cal.add_argument("--volumes", nargs="+", type=_finite, required=True, metavar="V",
-                     help="the volume each image shows [ml], in the same order")
-    cal.add_argument("--pixel-area", type=_finite, required=True, metavar="A",
-                     help="tissue area one pixel covers [cm^2 per pixel]")
+    cal.add_argument("--volumes", nargs="+", type=number(0.0, MAX_VOLUME_ML), required=True, metavar="V",
+                     help=f"the volume each image shows [ml], in [0, {MAX_VOLUME_ML:g}], in the same order")
+    cal.add_argument("--pixel-area", type=number(0.0, MAX_PIXEL_AREA, strict_minimum=True), required=True,
+                     metavar="A", help=f"tissue area one pixel covers [cm^2 per pixel], in (0, {MAX_PIXEL_AREA:g}]")
     cal.add_argument("--background", metavar="IMAGE",
                      help="an image of the empty cavity for the tissue colour I0 (default: the non-blood pixels)")
     cal.add_argument("--hue", type=_hue_range, action="append", metavar="LOW-HIGH",
                      help="a blood hue range in OpenCV units 0-179; repeat for red's two ranges "
                           "(default 0-10 and 170-179)")
-    cal.add_argument("--sat-min", type=_byte, default=100, help="lowest blood saturation, 0-255 (default 100)")
-    cal.add_argument("--sat-max", type=_byte, default=255, help="highest blood saturation (default 255)")
-    cal.add_argument("--val-min", type=_byte, default=20, help="lowest blood value, 0-255 (default 20)")
-    cal.add_argument("--val-max", type=_byte, default=255, help="highest blood value (default 255)")
-    cal.add_argument("--smooth", type=_finite, default=1.0, metavar="PX",
-                     help="Gaussian sigma applied to every image before segmentation and depth [pixels] (default 1; "
-                          "0: off); kept in the calibration")
+    cal.add_argument("--sat-min", type=integer(0, 255), default=100,
+                     help="lowest blood saturation, 0-255 (default 100)")
+    cal.add_argument("--sat-max", type=integer(0, 255), default=255, help="highest blood saturation (default 255)")
+    cal.add_argument("--val-min", type=integer(0, 255), default=20, help="lowest blood value, 0-255 (default 20)")
+    cal.add_argument("--val-max", type=integer(0, 255), default=255, help="highest blood value (default 255)")
+    cal.add_argument("--smooth", type=number(0.0, MAX_SMOOTH), default=1.0, metavar="PX",
+                     help=f"Gaussian sigma applied to every image before segmentation and depth [pixels], in "
+                          f"[0, {MAX_SMOOTH:g}] (default 1; 0: off); kept in the calibration")
     cal.add_argument("--out", required=True, metavar="JSON", help="the calibration file to write")
     cal.set_defaults(func=_calibrate)
 
@@ -103,7 +95,8 @@ def register(subparsers) -> None:
     curve.add_argument("--calib", required=True, metavar="JSON")
     curve.add_argument("--out", required=True, metavar="CSV", help="columns frame,file,[time_s,]volume_ml,normalized")
     curve.add_argument("--png", metavar="PNG", help="the plot (default: --out with the suffix .png)")
-    curve.add_argument("--fps", type=_finite, metavar="HZ", help="frame rate, to add a time column and axis [1/s]")
+    curve.add_argument("--fps", type=number(0.0, MAX_FPS, strict_minimum=True), metavar="HZ",
+                       help="frame rate, to add a time column and axis [1/s]")
     curve.set_defaults(func=_curve)
 
 
@@ -156,8 +149,6 @@ def _curve(args: argparse.Namespace) -> int:
     from .bloodvolume import Calibration, frame_files, plot_curve, volume_curve
     from .robot import write_csv
 
-    if args.fps is not None and args.fps <= 0:
-        return _fail(f"--fps must be > 0, got {args.fps:g}")
     out = Path(args.out)
     png = Path(args.png) if args.png else out.with_suffix(".png")
     if png.resolve() == out.resolve():

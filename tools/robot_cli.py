@@ -14,41 +14,16 @@ from __future__ import annotations
 import argparse
 import sys
 
+from .cli_types import MAX_STEPS, integer, number
 from .robot import MAX_STEP
 
 
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
-    if not (value > 0 and value < float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
-    return value
-
-
-def _nonnegative_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
-    if not (value >= 0 and value < float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
-    return value
-
-
-def _integer(minimum: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
-        return value
-
-    parse.__name__ = f"integer >= {minimum}"
-    return parse
+MAX_STEP_LIMIT = 0.1
+"""Largest --max-step a flag accepts [m]: 10 m/s at the 100 Hz control rate, far beyond any surgical robot."""
+MAX_LAG = 3600.0
+"""Largest --lag a flag accepts [s]."""
+MAX_REACH = 10.0
+"""Largest |coordinate| of --start [m, base frame]; a larger one is a unit mistake (mm for m)."""
 
 
 def register(subparsers) -> None:
@@ -84,11 +59,13 @@ def register(subparsers) -> None:
                                                          "default identity")
     export.add_argument("--registration", metavar="R", help="scene-to-camera registration (.json or .npy, m); "
                                                             "default identity")
-    export.add_argument("--max-step", type=_positive_float, default=MAX_STEP, metavar="M",
-                        help=f"largest set-point move per step, gamma_s [m] (default {MAX_STEP:g} = 0.75 mm)")
-    export.add_argument("--start", type=float, nargs=3, metavar=("X", "Y", "Z"),
-                        help="b_0, the robot's tip when the run starts [m, base frame] (default: the path's first "
-                             "point, transformed)")
+    step_type = number(0.0, MAX_STEP_LIMIT, strict_minimum=True)
+    export.add_argument("--max-step", type=step_type, default=MAX_STEP, metavar="M",
+                        help=f"largest set-point move per step, gamma_s [m], in (0, {MAX_STEP_LIMIT:g}] "
+                             f"(default {MAX_STEP:g} = 0.75 mm)")
+    export.add_argument("--start", type=number(-MAX_REACH, MAX_REACH), nargs=3, metavar=("X", "Y", "Z"),
+                        help=f"b_0, the robot's tip when the run starts [m, base frame], each within +-{MAX_REACH:g} "
+                             "(default: the path's first point, transformed)")
     export.add_argument("--out", required=True, metavar="CSV", help="output CSV (t,x,y,z; metres, base frame)")
     export.set_defaults(func=_export)
 
@@ -104,20 +81,22 @@ def register(subparsers) -> None:
     )
     follow.add_argument("--scene", default="case1", metavar="NAME|PATH",
                         help="a built-in scene or a USD file (default case1)")
-    follow.add_argument("--steps", type=_integer(1), default=300, help="control steps (default 300)")
-    follow.add_argument("--warmup", type=_integer(0), default=200, help="warm-up steps, suction off (default 200)")
-    follow.add_argument("--horizon", type=_integer(1), default=10, help="MPC horizon h [steps] (default 10)")
-    follow.add_argument("--iterations", type=_integer(1), default=21,
+    follow.add_argument("--steps", type=integer(1, MAX_STEPS), default=300, help="control steps (default 300)")
+    follow.add_argument("--warmup", type=integer(0, MAX_STEPS), default=200,
+                        help="warm-up steps, suction off (default 200)")
+    follow.add_argument("--horizon", type=integer(1, MAX_STEPS), default=10, help="MPC horizon h [steps] (default 10)")
+    follow.add_argument("--iterations", type=integer(1), default=21,
                         help="most MPC gradient iterations per step (default 21)")
-    follow.add_argument("--start-samples", type=_integer(0), default=10,
+    follow.add_argument("--start-samples", type=integer(0), default=10,
                         help="start candidates of Algorithm 3; 0: the scene's suction start (default 10)")
-    follow.add_argument("--lookahead", type=_integer(1), default=100,
+    follow.add_argument("--lookahead", type=integer(1, MAX_STEPS), default=100,
                         help="steps each start candidate runs the MPC for (default 100)")
-    follow.add_argument("--seed", type=_integer(0), default=0, help="seed of the start sampling (default 0)")
-    follow.add_argument("--lag", type=_nonnegative_float, default=0.0, metavar="S",
-                        help="the robot's first-order time constant [s] (default 0: no lag beyond the step limit)")
-    follow.add_argument("--max-step", type=_positive_float, default=MAX_STEP, metavar="M",
-                        help=f"gamma_s [m] (default {MAX_STEP:g})")
+    follow.add_argument("--seed", type=integer(0, 2**32 - 1), default=0, help="seed of the start sampling (default 0)")
+    follow.add_argument("--lag", type=number(0.0, MAX_LAG), default=0.0, metavar="S",
+                        help=f"the robot's first-order time constant [s], in [0, {MAX_LAG:g}] (default 0: no lag "
+                             "beyond the step limit)")
+    follow.add_argument("--max-step", type=step_type, default=MAX_STEP, metavar="M",
+                        help=f"gamma_s [m], in (0, {MAX_STEP_LIMIT:g}] (default {MAX_STEP:g})")
     follow.add_argument("--transform", metavar="T",
                         help="camera-to-base transform (.json or .npy, m); default identity")
     follow.add_argument("--registration", metavar="R", help="scene-to-camera registration (.json or .npy, m); "
