@@ -11,6 +11,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from .cli_types import number
+
 
 def register(subparsers) -> None:
     """Add the ``scene`` subcommand and its actions."""
@@ -40,7 +42,10 @@ def register(subparsers) -> None:
     author.add_argument("name", metavar="NAME", help="a built-in name (see 'scene list')")
     author.add_argument("--out", required=True, metavar="PATH", help="output file; its suffix picks the format")
     author.add_argument(
-        "--meters-per-unit", type=float, default=0.01, help="stage units to write in [m per unit] (default 0.01: cm)"
+        "--meters-per-unit",
+        type=number(0.0, 1e6, strict_minimum=True),
+        default=0.01,
+        help="stage units to write in [m per unit], in (0, 1e6] (default 0.01: cm)",
     )
     author.add_argument("--up-axis", choices=("Y", "Z"), default="Y", help="stage up axis to write (default Y)")
     author.set_defaults(func=_author)
