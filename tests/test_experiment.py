@@ -87,7 +87,7 @@ def test_format_table_paper_layout():
     lines = text.splitlines()
     assert "Our method" in lines[0]
     assert lines[2].startswith("Residual") and "5.0 ± 0.0 %" in lines[2]
-    assert lines[3].startswith("tau50") and "30.5 ± 0.707" in lines[3]
+    assert lines[3].startswith("tau50") and "30.5 ± 0.7" in lines[3]
     assert lines[4].startswith("tau90") and "150 (1/2)" in lines[4]
     none = ex.summarize_table([{**runs[0], "tau90": None}], ["mpc"])
     assert ex.format_table(none).splitlines()[4].split()[-1] == "–"

@@ -473,7 +473,7 @@ def _cell(summary: dict, key: str) -> str:
     if key == "residual":
         text = f"{100 * mean:.1f}" + (f" ± {100 * std:.1f}" if std is not None else "") + " %"
     elif key.startswith("tau"):
-        text = f"{mean:.4g}" + (f" ± {std:.3g}" if std is not None else "")
+        text = f"{mean:g}" if std is None else f"{mean:.1f} ± {std:.1f}"
     else:
         text = f"{mean:.2f}" + (f" ± {std:.2f}" if std is not None else "")
     if reached < n:
