@@ -50,7 +50,7 @@ def _add_run_flags(parser: argparse.ArgumentParser) -> None:
                    help=_help("start_samples", "start candidates of Algorithm 3; 0: the scene's suction point"))
     g.add_argument("--lookahead", type=integer(1, MAX_STEPS), metavar="STEPS",
                    help=_help("lookahead", "steps each start candidate runs the MPC for"))
-    g.add_argument("--seed", type=integer(0, 2**31 - 1), default=0,
+    g.add_argument("--seed", type=integer(0, 2**32 - 1), default=0,
                    help="seed of the first run (default 0); run i of --runs uses seed + i")
     parser.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: Warp's default)")
 
