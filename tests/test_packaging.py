@@ -66,3 +66,18 @@ def test_bench_rejects_bad_sizes():
     )
     assert proc.returncode != 0
     assert "--particles" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_a_flag_given_as_double_dash_is_refused_by_name(capsys):
+    """``--steps=--`` (which Python 3.11's argparse turns into an empty list, skipping the type) is a usage error
+    naming the flag."""
+    import pytest
+
+    from hemosuction.tools.cli import main
+
+    for argv in (["run", "--steps=--"], ["bench", "step", "--repeats=--"]):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2
+        err = capsys.readouterr().err
+        assert argv[-1].split("=")[0] in err and "Traceback" not in err

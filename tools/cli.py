@@ -32,9 +32,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _single_value_actions(parser: argparse.ArgumentParser, argv: list[str]):
+    """The single-value options of the parser (and of the subcommands that ``argv`` names)."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                if name in argv:
+                    yield from _single_value_actions(sub, argv)
+        elif action.option_strings and action.nargs is None and isinstance(action, argparse._StoreAction):
+            yield action
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
+    # Python 3.11's argparse takes '--flag=--' as an empty list without calling the type: refuse it by name.
+    for action in _single_value_actions(parser, argv):
+        if isinstance(getattr(args, action.dest, None), list):
+            parser.error(f"argument {'/'.join(action.option_strings)}: expected one value")
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
