@@ -767,8 +767,8 @@ numbers_as_text = st.one_of(
     st.text(max_size=8),
 )
 """Strings a user might type for a number, and some nobody should."""
-# Not "--": Python 3.11's argparse turns "--flag=--" into [] without calling the flag's type (a stdlib bug that
-# only a check after parse_args, in tools/cli.py, can catch); it is reported, not fuzzed here.
+# Not "--": Python 3.11's argparse turns "--flag=--" into [] without calling the flag's type (a stdlib bug); these
+# tests parse only, and the check after parse_args in tools/cli.py main() catches it (tests/test_packaging.py).
 numbers_as_text = numbers_as_text.filter(lambda text: text != "--")
 
 
