@@ -39,6 +39,8 @@ class StepRecord:
     """|dL/dU| at the MPC's first iteration this step, if any."""
     iterations: int | None = None
     """MPC iterations this step, if any."""
+    skipped: int = 0
+    """MPC updates skipped this step because the loss or gradient was not finite."""
 
 
 @dataclass
@@ -146,6 +148,7 @@ def run_episode(
             skipped += int(info.skipped)
             record.plan, record.loss = info.plan[0], float(info.loss[0])
             record.grad_norm, record.iterations = float(info.grad_norm[0]), int(info.iterations)
+            record.skipped = int(info.skipped)
         if observer is not None:
             observer(record)
     clock["control"] = time.perf_counter() - t

@@ -194,3 +194,54 @@ def test_batched_worlds_step_like_single_worlds(small):
             solver.step(a, b, c1)
             a, b = b, a
         np.testing.assert_array_equal(xb[w], a.particle_x.numpy())
+
+
+def test_non_finite_loss_or_gradient_skips_the_update(small):
+    """An iteration whose loss or gradient is not finite changes nothing: it is counted, never becomes the best, and
+    the applied nozzle stays finite and within the step limit."""
+    scene, model, solver, state = small
+    ctl = MPCController(model, ToolConstraints.from_scene(scene), MPCParams(horizon=4, iterations=4), solver=solver)
+    real = ctl.rollout.loss_and_grad
+    calls = []
+
+    def flaky(state0, u):
+        loss, grad = real(state0, u)
+        calls.append(len(calls))
+        if len(calls) in (2, 3):  # a NaN loss, then an infinite gradient
+            if len(calls) == 2:
+                loss = loss * np.nan
+            else:
+                grad = grad.copy()
+                grad[0, 0, 0] = np.inf
+        return loss, grad
+
+    ctl.rollout.loss_and_grad = flaky
+    start = np.array([5.0, 1.0, 2.0])
+    ctl.reset(start)
+    target, info = ctl.act(state, start)
+    assert info.skipped == 2 and len(calls) == 4
+    assert np.isfinite(info.loss).all() and np.isfinite(info.plan).all() and np.isfinite(target).all()
+    assert np.abs(target[0] - start).max() <= 0.05 + 1e-9
+
+
+def test_skipped_updates_reach_the_recording_text_log():
+    """A control step with skipped MPC updates writes a warning line to the viewer's text log at that step."""
+    from hemosuction.scenes.box import box_scene
+    from hemosuction.tools.viewer import EpisodeRecorder, Frame, Viewer
+
+    class Capture(Viewer):
+        def __init__(self):
+            self.texts = []
+
+        def log_text(self, name, text, level="WARN"):
+            self.texts.append((name, text, level))
+
+    viewer = Capture()
+    recorder = EpisodeRecorder(viewer, box_scene())
+    frame = Frame(step=7, control=True, particles=np.zeros((0, 3)), classes=np.zeros(0, np.uint16),
+                  nozzle=np.zeros(3), remaining=0.5, loss=1.0, grad_norm=0.1, skipped=2)
+    recorder.log(frame)
+    recorder.log(Frame(step=8, control=True, particles=np.zeros((0, 3)), classes=np.zeros(0, np.uint16),
+                       nozzle=np.zeros(3), remaining=0.5))
+    assert len(viewer.texts) == 1 and "2 MPC update(s) skipped" in viewer.texts[0][1]
+    assert viewer.texts[0][2] == "WARN"

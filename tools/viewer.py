@@ -74,6 +74,9 @@ class Viewer:
     def log_classes(self, name: str, classes: dict) -> None:
         """Labels and colours of class ids, ``{id: (label, rgb)}``, for the points under ``name`` (static)."""
 
+    def log_text(self, name: str, text: str, level: str = "WARN") -> None:
+        """A line of the text log at this frame (``level``: INFO, WARN, ERROR)."""
+
     def log_series_style(self, name: str, label: str, color=None) -> None:
         """Name (and colour) of the time series ``name`` (static)."""
 
@@ -189,6 +192,9 @@ class RerunViewer(Viewer):
     def log_series_style(self, name, label, color=None) -> None:
         self.rec.log(name, self._rr.SeriesLines(names=label, colors=color), static=True)
 
+    def log_text(self, name, text, level="WARN") -> None:
+        self.rec.log(name, self._rr.TextLog(str(text), level=level))
+
     def close(self) -> None:
         if self._closed:
             return
@@ -229,6 +235,8 @@ class Frame:
     remaining: float | None = None
     loss: float | None = None
     grad_norm: float | None = None
+    skipped: int = 0
+    """MPC updates skipped at this step (non-finite loss or gradient)."""
 
 
 def make_frame(record, model, floor: float, step: int | None = None) -> Frame:
@@ -248,7 +256,8 @@ def make_frame(record, model, floor: float, step: int | None = None) -> Frame:
         classes[near & rising] = LIFTED
     return Frame(step=record.step if step is None else step, control=control, particles=x, classes=classes,
                  nozzle=nozzle, plan=None if record.plan is None else np.asarray(record.plan, float),
-                 remaining=record.remaining, loss=record.loss, grad_norm=record.grad_norm)
+                 remaining=record.remaining, loss=record.loss, grad_norm=record.grad_norm,
+                 skipped=int(getattr(record, "skipped", 0)))
 
 
 class EpisodeRecorder:
@@ -305,6 +314,9 @@ class EpisodeRecorder:
                 v.log_scalar(self.plot("loss"), frame.loss)
             if frame.grad_norm is not None:
                 v.log_scalar(self.plot("grad_norm"), frame.grad_norm)
+            if frame.skipped:
+                v.log_text(self.plot("log"), f"step {frame.step}: {frame.skipped} MPC update(s) skipped for a "
+                                             "non-finite loss or gradient; the trajectory kept its last finite value")
         v.end_frame()
 
 
