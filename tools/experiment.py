@@ -338,10 +338,11 @@ class Journal:
                 continue
             try:
                 record = json.loads(line)
-            except json.JSONDecodeError:
+                key = record["key"]
+            except (json.JSONDecodeError, KeyError, TypeError):
                 self.dropped += 1
                 continue
-            self.records[record["key"]] = record
+            self.records[key] = record
             good.append(line)
         if self.dropped or (text and not text.endswith("\n")):
             from .outputs import atomic_path
