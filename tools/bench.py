@@ -269,8 +269,10 @@ def bench_peer(device, side: int = 13, iterations: int = 3, peer_python: str | N
     if not script:
         return {**record, "skipped": "peer script splishsplash_pbf.py not found (--peer-script)"}
     # find_spec, not import: the wheel's bundled GL libraries can crash a plain import (the peer script preloads them)
-    probe = subprocess.run([python, "-c", "import importlib.util, sys; "
-                            "sys.exit(importlib.util.find_spec('pysplishsplash') is None)"], capture_output=True, text=True)
+    probe = subprocess.run(
+        [python, "-c", "import importlib.util, sys; sys.exit(importlib.util.find_spec('pysplishsplash') is None)"],
+        capture_output=True, text=True,
+    )
     if probe.returncode != 0:
         return {**record, "skipped": f"pysplishsplash is not installed for {python} "
                                      "(python3 -m venv /tmp/peer && /tmp/peer/bin/pip install pysplishsplash)"}
