@@ -33,10 +33,15 @@ def lattice_density(spacing: float, kernel_radius: float, mass: float, self_term
 class State:
     """Everything that changes from step to step, for all worlds at once."""
 
-    def __init__(self, particle_count: int, device, requires_grad: bool):
-        self.particle_x = wp.zeros(particle_count, dtype=wp.vec3, device=device, requires_grad=requires_grad)
+    def __init__(self, particle_count: int, device, requires_grad: bool, arena=None):
+        def vec3() -> wp.array:  # a view of the arena when there is one (see pbf.arena)
+            if arena is not None:
+                return arena.array(particle_count, wp.vec3)
+            return wp.zeros(particle_count, dtype=wp.vec3, device=device, requires_grad=requires_grad)
+
+        self.particle_x = vec3()
         """Particle positions [cm], shape [particle_count]."""
-        self.particle_v = wp.zeros(particle_count, dtype=wp.vec3, device=device, requires_grad=requires_grad)
+        self.particle_v = vec3()
         """Particle velocities [cm/s], shape [particle_count]."""
         self.particle_status = wp.zeros(particle_count, dtype=int, device=device)
         """0 waiting to be emitted, 1 active (blood in the cavity), 2 removed by suction, 3 lost (non-finite);
@@ -234,9 +239,10 @@ class Model:
             device=device,
         )
 
-    def state(self, requires_grad: bool = False) -> State:
-        """A fresh state: every slot waiting, parked outside the domain, step 0."""
-        state = State(self.particle_count, self.device, requires_grad)
+    def state(self, requires_grad: bool = False, arena=None) -> State:
+        """A fresh state: every slot waiting, parked outside the domain, step 0. With an ``Arena`` (pbf.arena),
+        positions and velocities are views of it and ``requires_grad`` is the arena's."""
+        state = State(self.particle_count, self.device, requires_grad, arena)
         # Waiting slots sit apart from each other below the domain, so they never crowd a hash-grid cell.
         k = np.arange(self.particle_count, dtype=np.float32)
         parked = np.zeros((self.particle_count, 3), dtype=np.float32)

@@ -16,8 +16,9 @@ import warp as wp
 
 from hemosuction import kernels as K
 
+from .arena import Arena, ArenaLayout
 from .model import Control, Model, State
-from .solver import SolverPBF
+from .solver import SolverPBF, StepScratch
 
 
 class Rollout:
@@ -29,15 +30,31 @@ class Rollout:
         self.model = model
         self.horizon = int(horizon)
         self.solver = solver or SolverPBF(model)
-        self.states = [model.state(requires_grad=(t > 0)) for t in range(horizon + 1)]
+        # Every float array of the horizon lives in two arenas (pbf.arena): the accumulators with the loss, zeroed
+        # by one memset per forward pass, and the rest; each backward pass starts by zeroing both gradient blocks.
+        n, b = model.particle_count, model.num_worlds
+        main, acc = ArenaLayout(), ArenaLayout()
+        for _ in range(horizon):
+            StepScratch.layout(model, main, acc)
+            main.add(n, wp.vec3)  # the state after the step: positions and velocities
+            main.add(n, wp.vec3)
+        main.add((horizon, b), wp.vec3)
+        acc.add(b, float)
+        self.arena = Arena(main.nbytes, model.device, requires_grad=True)
+        self.accumulators = Arena(acc.nbytes, model.device, requires_grad=True)
+        self.states = [model.state()] + [model.state(arena=self.arena) for _ in range(horizon)]
         """states[t] is the state after t steps; states[0] is the start (written by ``run``)."""
-        self.scratch = [self.solver.make_scratch(requires_grad=True) for _ in range(horizon)]
-        self.nozzle_x = wp.zeros((horizon, model.num_worlds), dtype=wp.vec3, device=model.device, requires_grad=True)
+        self.scratch = [
+            self.solver.make_scratch(requires_grad=True, arena=self.arena, accumulators=self.accumulators)
+            for _ in range(horizon)
+        ]
+        self.nozzle_x = self.arena.array((horizon, b), wp.vec3)
         """U: the nozzle tip of each world at each step [cm], shape [horizon, num_worlds]."""
         self.controls = [Control(self.nozzle_x, row=t, suction=True) for t in range(horizon)]
-        self.loss = wp.zeros(model.num_worlds, dtype=float, device=model.device, requires_grad=True)
+        self.loss = self.accumulators.array(b, float)
         """Horizon loss of each world, shape [num_worlds]."""
-        self._loss_seed = wp.ones(model.num_worlds, dtype=float, device=model.device)
+        self._loss_seed = wp.ones(b, dtype=float, device=model.device)
+        self._outside: list[wp.array] | None = None
         self.tape = wp.Tape()
         self.use_graph = True if use_graph is None else bool(use_graph)
         self._graph = None
@@ -49,7 +66,7 @@ class Rollout:
     def forward(self) -> None:
         """Run the horizon from ``states[0]`` under ``nozzle_x`` and accumulate the loss (records if a tape is on)."""
         m = self.model
-        self.loss.zero_()
+        self.accumulators.zero_()  # every step's neighbour sums and the loss
         for t in range(self.horizon):
             self.solver.step(self.states[t], self.states[t + 1], self.controls[t], scratch=self.scratch[t])
             wp.launch(
@@ -68,11 +85,32 @@ class Rollout:
                 device=m.device,
             )
 
+    def _zero_gradients(self) -> None:
+        """``Tape.reset`` in three memsets instead of one per array: the two arenas' gradient blocks, and any
+        gradient the tape found outside them (none, unless a caller passes arrays of its own)."""
+        tape = self.tape
+        if wp.config.verify_autograd_array_access:  # Warp's read-flag bookkeeping lives in reset()
+            tape.reset()
+            return
+        tape.launches = []
+        tape.scopes = []
+        self.arena.zero_grad_()
+        self.accumulators.zero_grad_()
+        if self._outside is None:  # the first pass: fresh gradients are zero, and the tape has not seen any yet
+            return
+        for g in self._outside:
+            g.zero_()
+
     def _forward_backward(self) -> None:
-        self.tape.reset()
+        self._zero_gradients()
         with self.tape:
             self.forward()
         self.tape.backward(grads={self.loss: self._loss_seed})
+        if self._outside is None:
+            self._outside = [
+                g for g in self.tape.gradients.values()
+                if isinstance(g, wp.array) and not (self.arena.holds_grad(g) or self.accumulators.holds_grad(g))
+            ]
 
     def _load(self, state0: State, nozzle) -> None:
         self.states[0].assign(state0)
@@ -96,7 +134,7 @@ class Rollout:
                 with wp.ScopedCapture(device=self.model.device) as capture:
                     self._forward_backward()
                 self._graph = capture.graph
-            # The graph starts with tape.reset(), which zeroes every gradient the previous replay left.
+            # The graph starts by zeroing every gradient the previous replay left.
             wp.capture_launch(self._graph)
         else:
             self._forward_backward()

@@ -19,25 +19,71 @@ import warp._src.context as _wp_context
 
 from hemosuction import kernels as K
 
+from .arena import Arena, ArenaLayout
 from .model import Control, Model, State
 
 
-class StepScratch:
-    """Every intermediate array of one step: neighbour list, predicted positions, one set per iteration."""
+def _scratch_spec(params) -> list[tuple[str, int | None, type, bool]]:
+    """The float arrays of a step's scratch: (attribute, copies (None: one array, k: a list of k), dtype,
+    accumulator). Accumulators are the sums kernels add into; they are zeroed before every step."""
+    iters = max(params.iterations, 0)
+    each = iters if params.suction_each_iteration else 0
+    viscous = params.xsph_viscosity != 0.0 or params.vorticity_epsilon != 0.0
+    vec, scalar = wp.vec3, float
+    spec = [
+        ("density", iters, scalar, True),
+        ("grad_self", iters, vec, True),
+        ("grad_sq", iters, scalar, True),
+        ("delta", iters, vec, True),
+        ("particle_x_emit", None, vec, False),
+        ("particle_v_emit", None, vec, False),
+        ("particle_x_pred", None, vec, False),
+        ("particle_x_bound", None, vec, False),
+        ("lam", iters, scalar, False),
+        ("particle_x_iter", iters, vec, False),
+        ("particle_x_iter_suction", each, vec, False),
+        ("particle_x_iter_bound", each, vec, False),
+        ("particle_x_suction", None, vec, False),
+        ("particle_x_final", None, vec, False),
+    ]
+    if viscous:
+        spec += [("xsph", None, vec, True), ("omega", None, vec, True), ("eta", None, vec, True),
+                 ("particle_v_raw", None, vec, False)]
+    return spec
 
-    def __init__(self, model: Model, requires_grad: bool):
+
+class StepScratch:
+    """Every intermediate array of one step: neighbour list, predicted positions, one set per iteration.
+
+    The float arrays are views into two arenas, one for the accumulators and one for the rest, so that zeroing the
+    accumulators (every step) and the gradients (every backward pass) is one memset each. A rollout passes arenas
+    shared by all its steps and zeroes them itself; a scratch made alone owns its arenas.
+    """
+
+    def __init__(self, model: Model, requires_grad: bool, arena: Arena | None = None,
+                 accumulators: Arena | None = None):
         n = model.particle_count
         p = model.params
         dev = model.device
-        rg = requires_grad
         iters = max(p.iterations, 0)
         self.requires_grad = requires_grad
-
-        def vec() -> wp.array:
-            return wp.zeros(n, dtype=wp.vec3, device=dev, requires_grad=rg)
-
-        def scalar() -> wp.array:
-            return wp.zeros(n, dtype=float, device=dev, requires_grad=rg)
+        spec = _scratch_spec(p)
+        self.owns_accumulators = accumulators is None
+        if arena is None or accumulators is None:
+            main_layout, acc_layout = StepScratch.layout(model)
+            arena = arena or Arena(main_layout.nbytes, dev, requires_grad)
+            accumulators = accumulators or Arena(acc_layout.nbytes, dev, requires_grad)
+        self.arena = arena
+        """Where the scratch's float arrays live (with their gradients)."""
+        self.accumulators = accumulators
+        """Where the scratch's accumulators live (zeroed before each step by their owner)."""
+        self.xsph = self.omega = self.eta = self.particle_v_raw = None
+        for name, copies, dtype, acc in spec:
+            src = accumulators if acc else arena
+            if copies is None:
+                setattr(self, name, src.array(n, dtype))
+            else:
+                setattr(self, name, [src.array(n, dtype) for _ in range(copies)])
 
         self.neighbor_list = wp.zeros((n, p.max_neighbors), dtype=int, device=dev)
         """Neighbour indices of each particle in ascending order, shape [particle_count, max_neighbors]."""
@@ -46,39 +92,29 @@ class StepScratch:
         self.neighbor_overflow = wp.zeros(1, dtype=int, device=dev)
         """Neighbours that did not fit a row, summed over every step this scratch served (0 unless max_neighbors
         is too small), shape [1]."""
-        self.particle_x_emit = vec()
-        self.particle_v_emit = vec()
         self.particle_status_emit = wp.zeros(n, dtype=int, device=dev)
-        self.particle_x_pred = vec()
-        self.particle_x_bound = vec()
-        self.density = [scalar() for _ in range(iters)]
-        self.grad_self = [vec() for _ in range(iters)]
-        self.grad_sq = [scalar() for _ in range(iters)]
-        self.lam = [scalar() for _ in range(iters)]
-        self.delta = [vec() for _ in range(iters)]
-        self.particle_x_iter = [vec() for _ in range(iters)]
-        each = p.suction_each_iteration
-        self.particle_x_iter_suction = [vec() for _ in range(iters)] if each else []
-        self.particle_x_iter_bound = [vec() for _ in range(iters)] if each else []
-        self.particle_x_suction = vec()
-        self.particle_x_final = vec()
-        viscous = p.xsph_viscosity != 0.0 or p.vorticity_epsilon != 0.0
-        self.particle_v_raw = vec() if viscous else None
-        self.xsph = vec() if viscous else None
-        self.omega = vec() if viscous else None
-        self.eta = vec() if viscous else None
-        passes = 2 + (iters if each else 0)
+        passes = 2 + (iters if p.suction_each_iteration else 0)
         self.contact_face = [wp.zeros((n, K.CONTACT_SLOTS), dtype=int, device=dev) for _ in range(passes)]
         """Faces each particle is projected onto, per boundary pass of the step (-1: none)."""
         self.contact_kind = [wp.zeros((n, K.CONTACT_SLOTS), dtype=int, device=dev) for _ in range(passes)]
         self._next_contact = 0
-        self._accumulators = [*self.density, *self.grad_self, *self.grad_sq, *self.delta]
-        self._accumulators += [a for a in (self.xsph, self.omega, self.eta) if a is not None]
+
+    @staticmethod
+    def layout(model: Model, main: ArenaLayout | None = None,
+               accumulators: ArenaLayout | None = None) -> tuple[ArenaLayout, ArenaLayout]:
+        """Add one scratch's arrays to the layouts of a main arena and an accumulator arena (new ones if None)."""
+        main = main or ArenaLayout()
+        accumulators = accumulators or ArenaLayout()
+        for _, copies, dtype, acc in _scratch_spec(model.params):
+            for _ in range(1 if copies is None else copies):
+                (accumulators if acc else main).add(model.particle_count, dtype)
+        return main, accumulators
 
     def reset(self) -> None:
-        """Zero the accumulators (the sums that kernels add into); the overflow counter keeps counting."""
-        for a in self._accumulators:
-            a.zero_()
+        """Zero the accumulators if this scratch owns them (else its owner does); the overflow counter keeps
+        counting."""
+        if self.owns_accumulators:
+            self.accumulators.zero_()
         self._next_contact = 0
 
     def next_contacts(self) -> tuple[wp.array, wp.array]:
@@ -103,9 +139,10 @@ class SolverPBF:
         sorts it into its own scratch's list right away)."""
         self._scratch: StepScratch | None = None
 
-    def make_scratch(self, requires_grad: bool) -> StepScratch:
-        """The intermediates of one step (a recorded horizon needs one per step)."""
-        return StepScratch(self.model, requires_grad)
+    def make_scratch(self, requires_grad: bool, arena: Arena | None = None,
+                     accumulators: Arena | None = None) -> StepScratch:
+        """The intermediates of one step (a recorded horizon needs one per step); see ``StepScratch``."""
+        return StepScratch(self.model, requires_grad, arena, accumulators)
 
     def _launch(self, kernel, inputs, outputs, record: bool = True):
         wp.launch(

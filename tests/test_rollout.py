@@ -152,6 +152,22 @@ def test_graph_replay_equals_eager_rollout():
     assert graph._graph is not None and eager._graph is None
 
 
+def test_reused_rollout_equals_a_fresh_one():
+    """Every gradient is zeroed between calls (two memsets over the rollout's arenas): a rollout reused for a new
+    trajectory gives exactly what a fresh one gives, where a gradient left from earlier calls would add to it."""
+    model, solver, state = settled_box(steps=40)
+    used = Rollout(model, 6, solver=solver)
+    for _ in range(3):
+        used.loss_and_grad(state, trajectory([3.0, 1.0, 2.0], 6))
+    u = trajectory([3.6, 1.0, 2.4], 6)
+    lu, gu = used.loss_and_grad(state, u)
+    lf, gf = Rollout(model, 6, solver=solver).loss_and_grad(state, u)
+    np.testing.assert_array_equal(lu, lf)
+    np.testing.assert_array_equal(gu, gf)
+    assert np.any(gf != 0.0)
+    assert used._outside == [], "a gradient outside the arenas would need a memset of its own"
+
+
 def test_step_refuses_shared_scratch_while_taping():
     """Stepping on a tape without a scratch of its own is refused with a message that says why."""
     model, solver, state = settled_box(steps=5)
