@@ -11,7 +11,7 @@ adds into slot ``i``, so the sum is deterministic) and a separate element-wise k
 
 from .common import DISCRETE_MODULE, MODULE, STATUS_ACTIVE, STATUS_COUNT, STATUS_LOST, STATUS_REMOVED, STATUS_WAITING
 from .sph import poly6, spiky_grad
-from .neighbors import build_neighbor_list, sort_neighbor_rows
+from .neighbors import bin_particles, cell_coord, cell_key, find_neighbors, scatter_particles, sort_neighbor_rows
 from .density import accumulate_density, compute_lambda, accumulate_delta, apply_delta
 from .suction import suction_displacement, apply_suction
 from .boundary import CONTACT_SLOTS, closest_point_triangle, project_onto_contact, find_contacts, apply_contacts
@@ -39,7 +39,11 @@ __all__ = [
     "STATUS_COUNT",
     "poly6",
     "spiky_grad",
-    "build_neighbor_list",
+    "cell_coord",
+    "cell_key",
+    "bin_particles",
+    "scatter_particles",
+    "find_neighbors",
     "sort_neighbor_rows",
     "accumulate_density",
     "compute_lambda",

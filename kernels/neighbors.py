@@ -1,65 +1,163 @@
-"""Per-step neighbour lists from a ``wp.HashGrid`` grouped by world (not differentiable: the neighbour set is a
-constant of the backward pass, DESIGN §4 rule 2)."""
+"""Per-step neighbour lists from a uniform cell grid built by counting sort (not differentiable: the neighbour set
+is a constant of the backward pass, DESIGN §4 rule 2).
+
+The grid is a table of cells of side ≥ the search radius, one block of cells per world, so a query never meets
+another world's particles. A domain too large for a dense table is hashed into a smaller one; then cells (and worlds)
+can share a slot, and every candidate is still checked for world and distance.
+
+Build, every step: ``bin_particles`` (cell key and rank in its cell, by an atomic count), an exclusive scan of the
+counts (cell starts), ``scatter_particles`` (particles sorted by cell). Query: ``find_neighbors`` runs
+``threads_per_row`` threads per particle, each over a share of the 27 cells around it, and appends to the particle's
+row by an atomic counter; ``sort_neighbor_rows`` then puts each row in ascending order, so that every sum over a row
+runs in the same order in every world of a batch, on every run and on every device.
+"""
 
 import warp as wp
 
-from .common import DISCRETE_MODULE, MODULE, STATUS_ACTIVE
+from .common import DISCRETE_MODULE, STATUS_ACTIVE
 
 
-# FindNeighboringParticles (paper Alg. 1, line 3): every active particle of the same world within the search
-# radius, itself excluded, written into a fixed-capacity row in the grid's order; rows that overflow are counted,
-# never silently cut.
+# The cell of a point, clamped into the grid (clamping keeps neighbours within one cell of each other).
+@wp.func(module=DISCRETE_MODULE)
+def cell_coord(x: wp.vec3, origin: wp.vec3, inv_cell: float, dims: wp.vec3i) -> wp.vec3i:
+    q = (x - origin) * inv_cell
+    return wp.vec3i(
+        wp.clamp(int(wp.floor(q[0])), 0, dims[0] - 1),
+        wp.clamp(int(wp.floor(q[1])), 0, dims[1] - 1),
+        wp.clamp(int(wp.floor(q[2])), 0, dims[2] - 1),
+    )
+
+
+# The table slot of a world's cell: its dense index, or (hashed > 0) a spatial hash of it modulo the table size.
+@wp.func(module=DISCRETE_MODULE)
+def cell_key(world: int, c: wp.vec3i, dims: wp.vec3i, table_size: int, hashed: int) -> int:
+    if hashed == 0:
+        return ((world * dims[2] + c[2]) * dims[1] + c[1]) * dims[0] + c[0]
+    h = (wp.uint32(c[0]) * wp.uint32(73856093)) ^ (wp.uint32(c[1]) * wp.uint32(19349663))
+    h = h ^ (wp.uint32(c[2]) * wp.uint32(83492791)) ^ (wp.uint32(world) * wp.uint32(2654435761))
+    return int(h % wp.uint32(table_size))
+
+
+# Counting sort, pass 1: each active particle's cell and its rank among the cell's particles; the counts are
+# zeroed before the launch. Also empties every neighbour row of the step.
 @wp.kernel(module=DISCRETE_MODULE)
-def build_neighbor_list(
+def bin_particles(
     # Model:
-    grid: wp.uint64,
-    search_radius: float,
+    origin: wp.vec3,
+    inv_cell: float,
+    dims: wp.vec3i,
+    table_size: int,
+    hashed: int,
     particles_per_world: int,
     # State in:
     particle_x_in: wp.array(dtype=wp.vec3),
     particle_status_in: wp.array(dtype=int),
     # Out:
+    cell_count_out: wp.array(dtype=int),
+    particle_cell_out: wp.array(dtype=int),
+    particle_rank_out: wp.array(dtype=int),
+    neighbor_found_count_out: wp.array(dtype=int),
+):
+    i = wp.tid()
+    neighbor_found_count_out[i] = 0
+    if particle_status_in[i] != STATUS_ACTIVE:
+        particle_cell_out[i] = -1
+        return
+    c = cell_coord(particle_x_in[i], origin, inv_cell, dims)
+    key = cell_key(i // particles_per_world, c, dims, table_size, hashed)
+    particle_cell_out[i] = key
+    particle_rank_out[i] = wp.atomic_add(cell_count_out, key, 1)
+
+
+# Counting sort, pass 3 (after the scan of the counts): each active particle into its cell's range.
+@wp.kernel(module=DISCRETE_MODULE)
+def scatter_particles(
+    # State in:
+    cell_start_in: wp.array(dtype=int),
+    particle_cell_in: wp.array(dtype=int),
+    particle_rank_in: wp.array(dtype=int),
+    # Out:
+    cell_particles_out: wp.array(dtype=int),
+):
+    i = wp.tid()
+    key = particle_cell_in[i]
+    if key >= 0:
+        cell_particles_out[cell_start_in[key] + particle_rank_in[i]] = i
+
+
+# FindNeighboringParticles (paper Alg. 1, line 3): every active particle of the same world within the search
+# radius, itself excluded. Thread (i, t) scans cells t, t + T, ... (T = threads_per_row) of the 27 around particle
+# i and appends what it finds to row i; entries past the row's capacity are counted by ``sort_neighbor_rows``.
+@wp.kernel(module=DISCRETE_MODULE)
+def find_neighbors(
+    # Model:
+    origin: wp.vec3,
+    inv_cell: float,
+    dims: wp.vec3i,
+    table_size: int,
+    hashed: int,
+    particles_per_world: int,
+    search_radius: float,
+    threads_per_row: int,
+    # State in:
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_cell_in: wp.array(dtype=int),
+    cell_start_in: wp.array(dtype=int),
+    cell_count_in: wp.array(dtype=int),
+    cell_particles_in: wp.array(dtype=int),
+    # Out:
+    neighbor_found_count_out: wp.array(dtype=int),
+    neighbor_found_out: wp.array2d(dtype=int),
+):
+    i, t = wp.tid()
+    if particle_cell_in[i] < 0:
+        return
+    world = i // particles_per_world
+    xi = particle_x_in[i]
+    c = cell_coord(xi, origin, inv_cell, dims)
+    capacity = neighbor_found_out.shape[1]
+    r2max = search_radius * search_radius
+    for o in range(t, 27, threads_per_row):
+        cc = wp.vec3i(c[0] + o % 3 - 1, c[1] + (o // 3) % 3 - 1, c[2] + o // 9 - 1)
+        if cc[0] < 0 or cc[1] < 0 or cc[2] < 0 or cc[0] >= dims[0] or cc[1] >= dims[1] or cc[2] >= dims[2]:
+            continue
+        key = cell_key(world, cc, dims, table_size, hashed)
+        start = cell_start_in[key]
+        for s in range(start, start + cell_count_in[key]):
+            j = cell_particles_in[s]
+            if j != i and j // particles_per_world == world:
+                d = xi - particle_x_in[j]
+                if wp.dot(d, d) < r2max:
+                    slot = wp.atomic_add(neighbor_found_count_out, i, 1)
+                    if slot < capacity:
+                        neighbor_found_out[i, slot] = j
+
+
+# The rows of ``find_neighbors`` in ascending order (each entry goes to its rank), whatever order the threads
+# appended them in; thread (i, t) ranks entries t, t + T, ... of row i. Entries past the capacity are counted.
+@wp.kernel(module=DISCRETE_MODULE)
+def sort_neighbor_rows(
+    # Model:
+    threads_per_row: int,
+    # State in:
+    neighbor_found_count_in: wp.array(dtype=int),
+    neighbor_found_in: wp.array2d(dtype=int),
+    # Out:
     neighbor_list_out: wp.array2d(dtype=int),
     neighbor_count_out: wp.array(dtype=int),
     neighbor_overflow_out: wp.array(dtype=int),
 ):
-    i = wp.tid()
-    capacity = neighbor_list_out.shape[1]
-    count = int(0)
-    if particle_status_in[i] == STATUS_ACTIVE:
-        xi = particle_x_in[i]
-        r2max = search_radius * search_radius
-        # The grid is grouped by world, so a query visits only this world's particles.
-        query = wp.hash_grid_query(grid, xi, search_radius, i // particles_per_world)
-        j = int(0)
-        while wp.hash_grid_query_next(query, j):
-            if j != i and particle_status_in[j] == STATUS_ACTIVE:
-                d = xi - particle_x_in[j]
-                if wp.dot(d, d) < r2max:
-                    if count < capacity:
-                        neighbor_list_out[i, count] = j
-                        count += 1
-                    else:
-                        wp.atomic_add(neighbor_overflow_out, 0, 1)
-    neighbor_count_out[i] = count
-
-
-# The rows of ``build_neighbor_list`` in ascending order (each entry goes to its rank), whatever order the grid
-# visited its cells in: the sums over a row are then the same in every world of a batch and on every run.
-@wp.kernel(module=DISCRETE_MODULE)
-def sort_neighbor_rows(
-    # State in:
-    neighbor_list_in: wp.array2d(dtype=int),
-    neighbor_count_in: wp.array(dtype=int),
-    # Out:
-    neighbor_list_out: wp.array2d(dtype=int),
-):
-    i = wp.tid()
-    count = neighbor_count_in[i]
-    for a in range(count):
-        key = neighbor_list_in[i, a]
+    i, t = wp.tid()
+    found = neighbor_found_count_in[i]
+    count = wp.min(found, neighbor_list_out.shape[1])
+    if t == 0:
+        neighbor_count_out[i] = count
+        if found > count:
+            wp.atomic_add(neighbor_overflow_out, 0, found - count)
+    for a in range(t, count, threads_per_row):
+        key = neighbor_found_in[i, a]
         rank = int(0)
         for b in range(count):
-            if neighbor_list_in[i, b] < key:
+            if neighbor_found_in[i, b] < key:
                 rank += 1
         neighbor_list_out[i, rank] = key

@@ -21,6 +21,7 @@ from hemosuction import kernels as K
 
 from .arena import Arena, ArenaLayout
 from .model import Control, Model, State
+from .neighbors import NeighborGrid
 
 
 def _scratch_spec(params) -> list[tuple[str, int | None, type, bool]]:
@@ -130,13 +131,8 @@ class SolverPBF:
     def __init__(self, model: Model):
         self.model = model
         p = model.params
-        extent = model.domain_max - model.domain_min
-        cells = [int(min(128, max(4, round(float(e) / p.search_radius) + 2))) for e in extent]
-        self.grid = wp.HashGrid(*cells, device=model.device)
-        self.grid.reserve(model.particle_count, with_groups=True)
-        self.neighbor_found = wp.zeros((model.particle_count, p.max_neighbors), dtype=int, device=model.device)
-        """Neighbour rows in the order the hash grid found them, before sorting (shared by every step: each step
-        sorts it into its own scratch's list right away)."""
+        self.neighbors = NeighborGrid.for_model(model)
+        """The neighbour search (a cell grid rebuilt every step)."""
         self._scratch: StepScratch | None = None
 
     def make_scratch(self, requires_grad: bool, arena: Arena | None = None,
@@ -156,18 +152,8 @@ class SolverPBF:
 
     def find_neighbors(self, particle_x: wp.array, status: wp.array, scratch: StepScratch) -> None:
         """FindNeighboringParticles (Alg. 1 line 3) into the scratch's neighbour list; not recorded on a tape."""
-        m = self.model
-        p = m.params
-        self.grid.build(particle_x, p.search_radius, groups=m.particle_world)
-        self._launch(
-            K.build_neighbor_list,
-            [self.grid.id, p.search_radius, m.particles_per_world, particle_x, status],
-            [self.neighbor_found, scratch.neighbor_count, scratch.neighbor_overflow],
-            False,
-        )
-        self._launch(
-            K.sort_neighbor_rows, [self.neighbor_found, scratch.neighbor_count], [scratch.neighbor_list], False
-        )
+        self.neighbors.build(particle_x, status, scratch.neighbor_list, scratch.neighbor_count,
+                             scratch.neighbor_overflow)
 
     def _boundaries(self, x_prev: wp.array, x_in: wp.array, status: wp.array, x_out: wp.array,
                     ws: StepScratch) -> None:

@@ -265,28 +265,45 @@ def test_gradcheck_horizon_loss():
           [scalars(np.zeros(1))])
 
 
-def test_neighbor_list_matches_brute_force():
-    """Hash-grid neighbour lists hold exactly the brute-force neighbours (active, same world, within radius)."""
-    rng = np.random.default_rng(13)
-    n, per_world = 400, 200
-    x = rng.uniform(0, 5, (n, 3)).astype(np.float32)
-    active = rng.random(n) > 0.2
-    st = wp.array(active.astype(np.int32), dtype=int)
-    grid_x = vec3(x, False)
-    grid = wp.HashGrid(16, 16, 16)
-    grid.build(grid_x, P.search_radius, groups=wp.array(np.arange(n, dtype=np.int32) // per_world, dtype=wp.int32))
-    nbr = wp.full((n, 200), -7, dtype=int)
+def neighbor_rows(x, active, per_world, capacity=200, domain=(0.0, 5.0), threads=None, max_dense=None):
+    """Rows, counts and overflow of ``pbf.NeighborGrid`` over points ``x`` (optionally with a hashed table or
+    another thread split)."""
+    import hemosuction.pbf.neighbors as N
+
+    n = len(x)
+    saved = N.MAX_DENSE_CELLS
+    if max_dense is not None:
+        N.MAX_DENSE_CELLS = max_dense
+    try:
+        grid = N.NeighborGrid(domain_min=[domain[0]] * 3, domain_max=[domain[1]] * 3, search_radius=P.search_radius,
+                              particle_count=n, particles_per_world=per_world, max_neighbors=capacity, device="cpu")
+    finally:
+        N.MAX_DENSE_CELLS = saved
+    if threads is not None:
+        grid.query_threads, grid.sort_threads = threads
+    nbr = wp.full((n, capacity), -7, dtype=int)
     cnt = wp.full(n, -7, dtype=int)
     overflow = wp.zeros(1, dtype=int)
-    found = wp.full((n, 200), -7, dtype=int)
-    wp.launch(K.build_neighbor_list, n, inputs=[grid.id, P.search_radius, per_world, grid_x, st],
-              outputs=[found, cnt, overflow])
-    wp.launch(K.sort_neighbor_rows, n, inputs=[found, cnt], outputs=[nbr])
+    grid.build(vec3(x, False), wp.array(active.astype(np.int32), dtype=int), nbr, cnt, overflow)
+    return grid, nbr.numpy(), cnt.numpy(), int(overflow.numpy()[0])
+
+
+@pytest.mark.parametrize("threads, max_dense", [(None, None), ((27, 32), None), ((4, 3), 100)],
+                         ids=["dense", "threads-27-32", "hashed-4-3"])
+def test_neighbor_list_matches_brute_force(threads, max_dense):
+    """Neighbour rows hold exactly the brute-force neighbours (active, same world, within radius), in ascending
+    order, with the dense cell table, with several threads a row, and with a hashed table that mixes cells and
+    worlds in its slots. Points outside the domain fall into its border cells and are still found."""
+    rng = np.random.default_rng(13)
+    n, per_world = 400, 200
+    x = rng.uniform(-0.5, 5.5, (n, 3)).astype(np.float32)
+    active = rng.random(n) > 0.2
+    grid, table, counts, overflow = neighbor_rows(x, active, per_world, threads=threads, max_dense=max_dense)
+    assert grid.hashed == (max_dense is not None)
     ref = brute_neighbors(x, active, P.search_radius, per_world)
-    table, counts = nbr.numpy(), cnt.numpy()
     for i in range(n):
-        assert list(table[i, : counts[i]]) == list(ref[i]), f"particle {i}"  # ascending, like the reference
-    assert overflow.numpy()[0] == 0
+        assert list(table[i, : counts[i]]) == list(ref[i]), f"particle {i}"
+    assert overflow == 0
     assert sum(len(r) for r in ref) > 500  # the check covered real neighbourhoods
 
 
@@ -294,12 +311,7 @@ def test_neighbor_overflow_is_counted():
     """Neighbours beyond a row's capacity are counted, not silently dropped."""
     x = cluster(20, spread=0.9, seed=3)
     n = len(x)
-    grid = wp.HashGrid(8, 8, 8)
-    xa = vec3(x, False)
-    grid.build(xa, P.search_radius, groups=wp.zeros(n, dtype=wp.int32))
-    nbr, cnt, overflow = wp.zeros((n, 4), dtype=int), wp.zeros(n, dtype=int), wp.zeros(1, dtype=int)
-    wp.launch(K.build_neighbor_list, n, inputs=[grid.id, P.search_radius, n, xa, status(n)],
-              outputs=[nbr, cnt, overflow])
+    _, _, counts, overflow = neighbor_rows(x, np.ones(n, bool), n, capacity=4, domain=(-3.0, 3.0))
     full = sum(len(r) for r in brute_neighbors(x, np.ones(n, bool), P.search_radius))
-    assert (cnt.numpy() == 4).all()
-    assert overflow.numpy()[0] == full - 4 * n
+    assert (counts == 4).all()
+    assert overflow == full - 4 * n

@@ -1,0 +1,86 @@
+"""The neighbour search of a step (paper Alg. 1 line 3): a uniform cell grid over the model's domain, rebuilt by
+counting sort every step, queried into fixed-capacity rows (kernels/neighbors.py says how)."""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from hemosuction import kernels as K
+
+from .model import Model
+
+MAX_DENSE_CELLS = 1 << 22
+"""Largest dense cell table (cells of every world); a larger domain is hashed into a table of about 2 slots a
+particle."""
+
+
+class NeighborGrid:
+    """Cells of side = the search radius over the domain, one block of cells per world, and the buffers of a build.
+
+    On a GPU several threads share a particle's query and its row sort (27 and 32), which shortens the serial chain
+    of each thread where a small scene leaves most of the GPU idle; on the CPU one thread does a whole row.
+    """
+
+    def __init__(self, *, domain_min, domain_max, search_radius: float, particle_count: int,
+                 particles_per_world: int, max_neighbors: int, device):
+        n = int(particle_count)
+        self.device = wp.get_device(device)
+        dev = self.device
+        self.particle_count = n
+        self.particles_per_world = int(particles_per_world)
+        self.search_radius = float(search_radius)
+        r = self.search_radius
+        extent = np.asarray(domain_max, float) - np.asarray(domain_min, float)
+        dims = [max(1, int(np.ceil(e / r))) for e in extent]
+        worlds = -(-n // self.particles_per_world)
+        dense = worlds * int(np.prod(dims, dtype=np.int64))
+        self.hashed = dense > MAX_DENSE_CELLS
+        """Whether the table is hashed (the domain has more cells than ``MAX_DENSE_CELLS``)."""
+        self.table_size = max(1024, 1 << int(np.ceil(np.log2(2 * n)))) if self.hashed else dense
+        self.dims = wp.vec3i(*dims)
+        self.origin = wp.vec3(*[float(v) for v in domain_min])
+        self.inv_cell = 1.0 / r
+        self.cell_count = wp.zeros(self.table_size, dtype=int, device=dev)
+        self.cell_start = wp.zeros(self.table_size, dtype=int, device=dev)
+        self.cell_particles = wp.zeros(n, dtype=int, device=dev)
+        """Active particles sorted by cell; cell k holds [cell_start[k], cell_start[k] + cell_count[k])."""
+        self.particle_cell = wp.zeros(n, dtype=int, device=dev)
+        self.particle_rank = wp.zeros(n, dtype=int, device=dev)
+        self.found_count = wp.zeros(n, dtype=int, device=dev)
+        self.found = wp.zeros((n, int(max_neighbors)), dtype=int, device=dev)
+        """Neighbour rows in the order the threads found them, before sorting (shared by every step: each step sorts
+        it into its own list right away)."""
+        gpu = dev.is_cuda
+        self.query_threads = 27 if gpu else 1
+        self.sort_threads = 32 if gpu else 1
+
+    @classmethod
+    def for_model(cls, model: Model) -> "NeighborGrid":
+        """The grid over a model's domain at its search radius."""
+        p = model.params
+        return cls(domain_min=model.domain_min, domain_max=model.domain_max, search_radius=p.search_radius,
+                   particle_count=model.particle_count, particles_per_world=model.particles_per_world,
+                   max_neighbors=p.max_neighbors, device=model.device)
+
+    def build(self, particle_x: wp.array, particle_status: wp.array, neighbor_list: wp.array,
+              neighbor_count: wp.array, neighbor_overflow: wp.array) -> None:
+        """The sorted neighbour rows of every active particle into ``neighbor_list`` / ``neighbor_count``; entries
+        past a row's capacity are added to ``neighbor_overflow``."""
+        n = self.particle_count
+        dev = self.device
+        grid = [self.origin, self.inv_cell, self.dims, self.table_size, int(self.hashed), self.particles_per_world]
+        self.cell_count.zero_()
+        wp.launch(K.bin_particles, dim=n, inputs=[*grid, particle_x, particle_status],
+                  outputs=[self.cell_count, self.particle_cell, self.particle_rank, self.found_count], device=dev,
+                  record_tape=False)
+        wp.utils.array_scan(self.cell_count, self.cell_start, inclusive=False)
+        wp.launch(K.scatter_particles, dim=n, inputs=[self.cell_start, self.particle_cell, self.particle_rank],
+                  outputs=[self.cell_particles], device=dev, record_tape=False)
+        wp.launch(K.find_neighbors, dim=(n, self.query_threads),
+                  inputs=[*grid, self.search_radius, self.query_threads, particle_x, self.particle_cell, self.cell_start,
+                          self.cell_count, self.cell_particles],
+                  outputs=[self.found_count, self.found], device=dev, record_tape=False)
+        wp.launch(K.sort_neighbor_rows, dim=(n, self.sort_threads),
+                  inputs=[self.sort_threads, self.found_count, self.found],
+                  outputs=[neighbor_list, neighbor_count, neighbor_overflow], device=dev, record_tape=False)
