@@ -111,7 +111,7 @@ class MPCController:
             self.reset(now)
         # Warm start: the previous plan shifted by one step, its last point repeated, made feasible from here.
         u = np.concatenate([self.plan[:, 1:], self.plan[:, -1:]], axis=1)
-        u = np.stack([self.constraints.project_trajectory(now[w], u[w]) for w in range(b)])
+        u = self.constraints.project_trajectories(now, u)
         best_u = u.copy()
         best_loss = np.full(b, np.inf)
         first_grad_norm = np.zeros(b)
@@ -135,9 +135,9 @@ class MPCController:
             if done.all() or it == prm.iterations:
                 break
             step = lr * normalize_gradient(np.where(finite[:, None, None], grad, 0.0))
-            for w in range(b):
-                if finite[w] and not done[w]:
-                    u[w] = self.constraints.project_trajectory(now[w], u[w] - step[w])
+            move = finite & ~done
+            if move.any():
+                u[move] = self.constraints.project_trajectories(now[move], u[move] - step[move])
             if it % prm.lr_decay_every == 0:
                 lr *= prm.lr_decay
         # A world whose every evaluation was non-finite keeps its warm start.
@@ -151,6 +151,5 @@ class MPCController:
         """One control step: the nozzle target(s) to apply now (the plan's first point, within the step limit)."""
         info = self.solve(state, nozzle)
         now = np.broadcast_to(np.asarray(nozzle, dtype=float), info.plan[:, 0].shape)
-        target = np.stack([self.constraints.project_point(self.constraints.clip_step(now[w], info.plan[w, 0]))
-                           for w in range(len(now))])
+        target = self.constraints.project_points(self.constraints.clip_step(now, info.plan[:, 0]))
         return target, info
