@@ -1,18 +1,19 @@
 """Warp kernels of the fluid model, one file per pipeline stage; only ``@wp.func`` and ``@wp.kernel`` live here.
 
 The kernels live in two Warp modules, so Warp compiles them in two units: ``MODULE`` (differentiable, with
-backward code) and ``DISCRETE_MODULE`` (neighbour lists, contact search and counts: never differentiated). Kernel parameters
-are grouped ``# Model:`` (constants), ``# State in:`` (read), ``# Out:`` (written), inputs before outputs.
+backward code) and ``DISCRETE_MODULE`` (neighbour lists, contact search and counts: never differentiated). Kernel
+parameters are grouped ``# Model:`` (constants), ``# State in:`` (read), ``# Out:`` (written), inputs before outputs.
 
 Why accumulators: Warp cannot differentiate a variable mutated inside a loop of dynamic length, so every sum over
-a particle's neighbours is ``wp.atomic_add``-ed into an output array (zeroed before the launch; thread ``i`` only
-adds into slot ``i``, so the sum is deterministic) and a separate element-wise kernel reads it.
+a particle's neighbours is ``wp.atomic_add``-ed into an output array (zeroed before the launch; each slot is added
+into by one thread only, so the sum is deterministic) and a separate element-wise kernel reads it. On a GPU a row's
+sum is split over ``PARTIALS`` threads, each with a slot of its own, added in a fixed order (density.py).
 """
 
 from .common import DISCRETE_MODULE, MODULE, STATUS_ACTIVE, STATUS_COUNT, STATUS_LOST, STATUS_REMOVED, STATUS_WAITING
 from .sph import poly6, spiky_grad
 from .neighbors import bin_particles, cell_coord, cell_key, find_neighbors, scatter_particles, sort_neighbor_rows
-from .density import accumulate_density, compute_lambda, accumulate_delta, apply_delta
+from .density import PARTIALS, accumulate_density, compute_lambda, accumulate_delta, apply_delta
 from .suction import suction_displacement, apply_suction
 from .boundary import CONTACT_SLOTS, closest_point_triangle, project_onto_contact, find_contacts, apply_contacts
 from .integrate import (
@@ -45,6 +46,7 @@ __all__ = [
     "scatter_particles",
     "find_neighbors",
     "sort_neighbor_rows",
+    "PARTIALS",
     "accumulate_density",
     "compute_lambda",
     "accumulate_delta",

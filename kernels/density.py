@@ -10,9 +10,15 @@ import warp as wp
 from .common import MODULE, STATUS_ACTIVE
 from .sph import poly6, spiky_grad
 
+PARTIALS = wp.constant(4)
+"""Partial sums a neighbour sum is split into: ``accumulate_*`` launched with shape (n, T), T ≤ PARTIALS, lets
+thread (i, t) add neighbours t, t + T, ... of row i into slot [i, t] alone, so each slot is summed in one order; the
+next kernel adds the PARTIALS slots in a fixed order. Deterministic on any device and for any T; with T = 1 (the CPU)
+the other slots stay 0 and the sums are bit for bit those of one thread a row."""
+
 
 # computeDensityConstraintMultiplier, part 1 (Alg. 1 line 5): ρ_i, ∇_i C_i and Σ_{j≠i} |∇_j C_i|² of every
-# active particle, summed over its neighbour row into zeroed accumulators.
+# active particle, summed over its neighbour row into zeroed partial sums (see PARTIALS).
 @wp.kernel(module=MODULE)
 def accumulate_density(
     # Model:
@@ -20,34 +26,37 @@ def accumulate_density(
     particle_mass: float,
     rest_density: float,
     self_weight: float,
+    threads_per_row: int,
     # State in:
     particle_x_in: wp.array(dtype=wp.vec3),
     particle_status_in: wp.array(dtype=int),
     neighbor_list_in: wp.array2d(dtype=int),
     neighbor_count_in: wp.array(dtype=int),
     # Out:
-    density_out: wp.array(dtype=float),
-    grad_self_out: wp.array(dtype=wp.vec3),
-    grad_sq_out: wp.array(dtype=float),
+    density_out: wp.array2d(dtype=float),
+    grad_self_out: wp.array2d(dtype=wp.vec3),
+    grad_sq_out: wp.array2d(dtype=float),
 ):
-    i = wp.tid()
+    i, t = wp.tid()
     if particle_status_in[i] != STATUS_ACTIVE:
         return
     h = kernel_radius
     xi = particle_x_in[i]
     scale = particle_mass / rest_density
     # A particle's own term W(0) is optional (the authors' code leaves it out).
-    wp.atomic_add(density_out, i, self_weight * particle_mass * poly6(0.0, h))
-    for k in range(neighbor_count_in[i]):
+    if t == 0:
+        wp.atomic_add(density_out, i, 0, self_weight * particle_mass * poly6(0.0, h))
+    for k in range(t, neighbor_count_in[i], threads_per_row):
         j = neighbor_list_in[i, k]
         r = xi - particle_x_in[j]
-        wp.atomic_add(density_out, i, particle_mass * poly6(wp.dot(r, r), h))
+        wp.atomic_add(density_out, i, t, particle_mass * poly6(wp.dot(r, r), h))
         g = spiky_grad(r, h) * scale
-        wp.atomic_add(grad_self_out, i, g)
-        wp.atomic_add(grad_sq_out, i, wp.dot(g, g))
+        wp.atomic_add(grad_self_out, i, t, g)
+        wp.atomic_add(grad_sq_out, i, t, wp.dot(g, g))
 
 
-# computeDensityConstraintMultiplier, part 2: λ_i = −C_i / (Σ_k |∇_k C_i|² + ε) with ε the relaxation.
+# computeDensityConstraintMultiplier, part 2: λ_i = −C_i / (Σ_k |∇_k C_i|² + ε) with ε the relaxation, from the
+# partial sums added in a fixed order.
 @wp.kernel(module=MODULE)
 def compute_lambda(
     # Model:
@@ -55,9 +64,9 @@ def compute_lambda(
     relaxation: float,
     # State in:
     particle_status_in: wp.array(dtype=int),
-    density_in: wp.array(dtype=float),
-    grad_self_in: wp.array(dtype=wp.vec3),
-    grad_sq_in: wp.array(dtype=float),
+    density_in: wp.array2d(dtype=float),
+    grad_self_in: wp.array2d(dtype=wp.vec3),
+    grad_sq_in: wp.array2d(dtype=float),
     # Out:
     lambda_out: wp.array(dtype=float),
 ):
@@ -65,9 +74,15 @@ def compute_lambda(
     if particle_status_in[i] != STATUS_ACTIVE:
         lambda_out[i] = 0.0
         return
-    c = density_in[i] / rest_density - 1.0
-    g = grad_self_in[i]
-    lambda_out[i] = -c / (wp.dot(g, g) + grad_sq_in[i] + relaxation)
+    rho = density_in[i, 0]
+    g = grad_self_in[i, 0]
+    g2 = grad_sq_in[i, 0]
+    for t in range(1, PARTIALS):
+        rho += density_in[i, t]
+        g += grad_self_in[i, t]
+        g2 += grad_sq_in[i, t]
+    c = rho / rest_density - 1.0
+    lambda_out[i] = -c / (wp.dot(g, g) + g2 + relaxation)
 
 
 # (W / W(Δq))ⁿ of s_corr; the usual n = 4 by two squarings instead of a general power.
@@ -80,7 +95,7 @@ def artificial_pressure_power(q: float, n: float) -> float:
 
 
 # solveDensityConstraint (Alg. 1 line 6, paper eq. 1): the position correction Δx_i, with the artificial
-# pressure s_corr against particle clustering, summed into a zeroed accumulator.
+# pressure s_corr against particle clustering, summed into zeroed partial sums (see PARTIALS).
 @wp.kernel(module=MODULE)
 def accumulate_delta(
     # Model:
@@ -90,6 +105,7 @@ def accumulate_delta(
     scorr_k: float,
     scorr_dq: float,
     scorr_n: float,
+    threads_per_row: int,
     # State in:
     particle_x_in: wp.array(dtype=wp.vec3),
     particle_status_in: wp.array(dtype=int),
@@ -97,9 +113,9 @@ def accumulate_delta(
     neighbor_list_in: wp.array2d(dtype=int),
     neighbor_count_in: wp.array(dtype=int),
     # Out:
-    delta_out: wp.array(dtype=wp.vec3),
+    delta_out: wp.array2d(dtype=wp.vec3),
 ):
-    i = wp.tid()
+    i, t = wp.tid()
     if particle_status_in[i] != STATUS_ACTIVE:
         return
     h = kernel_radius
@@ -107,21 +123,25 @@ def accumulate_delta(
     li = lambda_in[i]
     w_dq = poly6(scorr_dq * scorr_dq, h)
     scale = particle_mass / rest_density
-    for k in range(neighbor_count_in[i]):
+    for k in range(t, neighbor_count_in[i], threads_per_row):
         j = neighbor_list_in[i, k]
         r = xi - particle_x_in[j]
         s_corr = -scorr_k * artificial_pressure_power(poly6(wp.dot(r, r), h) / w_dq, scorr_n)
-        wp.atomic_add(delta_out, i, (li + lambda_in[j] + s_corr) * scale * spiky_grad(r, h))
+        wp.atomic_add(delta_out, i, t, (li + lambda_in[j] + s_corr) * scale * spiky_grad(r, h))
 
 
-# Alg. 1 line 8, the density part: x*_i ← x*_i + Δx_i, into a fresh array (the input is never written).
+# Alg. 1 line 8, the density part: x*_i ← x*_i + Δx_i (its partial sums added in a fixed order), into a fresh
+# array (the input is never written).
 @wp.kernel(module=MODULE)
 def apply_delta(
     # State in:
     particle_x_in: wp.array(dtype=wp.vec3),
-    delta_in: wp.array(dtype=wp.vec3),
+    delta_in: wp.array2d(dtype=wp.vec3),
     # Out:
     particle_x_out: wp.array(dtype=wp.vec3),
 ):
     i = wp.tid()
-    particle_x_out[i] = particle_x_in[i] + delta_in[i]
+    d = delta_in[i, 0]
+    for t in range(1, PARTIALS):
+        d += delta_in[i, t]
+    particle_x_out[i] = particle_x_in[i] + d

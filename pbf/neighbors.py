@@ -78,8 +78,8 @@ class NeighborGrid:
         wp.launch(K.scatter_particles, dim=n, inputs=[self.cell_start, self.particle_cell, self.particle_rank],
                   outputs=[self.cell_particles], device=dev, record_tape=False)
         wp.launch(K.find_neighbors, dim=(n, self.query_threads),
-                  inputs=[*grid, self.search_radius, self.query_threads, particle_x, self.particle_cell, self.cell_start,
-                          self.cell_count, self.cell_particles],
+                  inputs=[*grid, self.search_radius, self.query_threads, particle_x, self.particle_cell,
+                          self.cell_start, self.cell_count, self.cell_particles],
                   outputs=[self.found_count, self.found], device=dev, record_tape=False)
         wp.launch(K.sort_neighbor_rows, dim=(n, self.sort_threads),
                   inputs=[self.sort_threads, self.found_count, self.found],

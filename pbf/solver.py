@@ -26,7 +26,8 @@ from .neighbors import NeighborGrid
 
 def _scratch_spec(params) -> list[tuple[str, int | None, type, bool]]:
     """The float arrays of a step's scratch: (attribute, copies (None: one array, k: a list of k), dtype,
-    accumulator). Accumulators are the sums kernels add into; they are zeroed before every step."""
+    accumulator). Accumulators are the sums kernels add into; they are zeroed before every step. The density sums
+    have ``K.PARTIALS`` columns (kernels/density.py), the rest one value a particle."""
     iters = max(params.iterations, 0)
     each = iters if params.suction_each_iteration else 0
     viscous = params.xsph_viscosity != 0.0 or params.vorticity_epsilon != 0.0
@@ -51,6 +52,11 @@ def _scratch_spec(params) -> list[tuple[str, int | None, type, bool]]:
         spec += [("xsph", None, vec, True), ("omega", None, vec, True), ("eta", None, vec, True),
                  ("particle_v_raw", None, vec, False)]
     return spec
+
+
+def _scratch_shape(name: str, n: int) -> tuple[int, ...]:
+    """Shape of a scratch array: the density sums keep ``K.PARTIALS`` partial sums a particle."""
+    return (n, K.PARTIALS) if name in ("density", "grad_self", "grad_sq", "delta") else (n,)
 
 
 class StepScratch:
@@ -81,10 +87,11 @@ class StepScratch:
         self.xsph = self.omega = self.eta = self.particle_v_raw = None
         for name, copies, dtype, acc in spec:
             src = accumulators if acc else arena
+            shape = _scratch_shape(name, n)
             if copies is None:
-                setattr(self, name, src.array(n, dtype))
+                setattr(self, name, src.array(shape, dtype))
             else:
-                setattr(self, name, [src.array(n, dtype) for _ in range(copies)])
+                setattr(self, name, [src.array(shape, dtype) for _ in range(copies)])
 
         self.neighbor_list = wp.zeros((n, p.max_neighbors), dtype=int, device=dev)
         """Neighbour indices of each particle in ascending order, shape [particle_count, max_neighbors]."""
@@ -106,9 +113,9 @@ class StepScratch:
         """Add one scratch's arrays to the layouts of a main arena and an accumulator arena (new ones if None)."""
         main = main or ArenaLayout()
         accumulators = accumulators or ArenaLayout()
-        for _, copies, dtype, acc in _scratch_spec(model.params):
+        for name, copies, dtype, acc in _scratch_spec(model.params):
             for _ in range(1 if copies is None else copies):
-                (accumulators if acc else main).add(model.particle_count, dtype)
+                (accumulators if acc else main).add(_scratch_shape(name, model.particle_count), dtype)
         return main, accumulators
 
     def reset(self) -> None:
@@ -133,6 +140,9 @@ class SolverPBF:
         p = model.params
         self.neighbors = NeighborGrid.for_model(model)
         """The neighbour search (a cell grid rebuilt every step)."""
+        self.sum_threads = K.PARTIALS if wp.get_device(model.device).is_cuda else 1
+        """Threads a particle's neighbour sums are split over (kernels/density.py, PARTIALS): on a GPU they shorten
+        each thread's serial chain where a small scene leaves most of the GPU idle; on the CPU one thread a row."""
         self._scratch: StepScratch | None = None
 
     def make_scratch(self, requires_grad: bool, arena: Arena | None = None,
@@ -140,10 +150,10 @@ class SolverPBF:
         """The intermediates of one step (a recorded horizon needs one per step); see ``StepScratch``."""
         return StepScratch(self.model, requires_grad, arena, accumulators)
 
-    def _launch(self, kernel, inputs, outputs, record: bool = True):
+    def _launch(self, kernel, inputs, outputs, record: bool = True, dim=None):
         wp.launch(
             kernel,
-            dim=self.model.particle_count,
+            dim=self.model.particle_count if dim is None else dim,
             inputs=inputs,
             outputs=outputs,
             device=self.model.device,
@@ -246,13 +256,15 @@ class SolverPBF:
         self.find_neighbors(ws.particle_x_bound, status, ws)
 
         # Alg. 1 lines 4–9: the solver iterations.
+        T = self.sum_threads
         x = ws.particle_x_bound
         for k in range(p.iterations):
             self._launch(
                 K.accumulate_density,
-                [p.kernel_radius, p.particle_mass, m.rest_density, 1.0 if p.self_density else 0.0, x, status,
+                [p.kernel_radius, p.particle_mass, m.rest_density, 1.0 if p.self_density else 0.0, T, x, status,
                  ws.neighbor_list, ws.neighbor_count],
                 [ws.density[k], ws.grad_self[k], ws.grad_sq[k]],
+                dim=(m.particle_count, T),
             )
             self._launch(
                 K.compute_lambda,
@@ -262,8 +274,9 @@ class SolverPBF:
             self._launch(
                 K.accumulate_delta,
                 [p.kernel_radius, p.particle_mass, m.rest_density, p.scorr_k, p.scorr_dq * p.kernel_radius,
-                 p.scorr_n, x, status, ws.lam[k], ws.neighbor_list, ws.neighbor_count],
+                 p.scorr_n, T, x, status, ws.lam[k], ws.neighbor_list, ws.neighbor_count],
                 [ws.delta[k]],
+                dim=(m.particle_count, T),
             )
             self._launch(K.apply_delta, [x, ws.delta[k]], [ws.particle_x_iter[k]])
             x = ws.particle_x_iter[k]

@@ -49,40 +49,65 @@ def check(kernel, dim, inputs, outputs, eps=1e-3, atol=2e-3, rtol=2e-2):
                      raise_exception=False, show_summary=True), f"gradcheck failed for {kernel.key}"
 
 
-def test_gradcheck_accumulate_density():
-    """ρ, ∇_i C_i and Σ|∇_j C_i|² have the gradients of their finite differences."""
+def partials(n, dtype=float):
+    """Zeroed partial sums of shape (n, PARTIALS) (kernels/density.py)."""
+    return wp.zeros((n, K.PARTIALS), dtype=dtype, requires_grad=True)
+
+
+@pytest.mark.parametrize("threads", [1, 3])
+def test_gradcheck_accumulate_density(threads):
+    """ρ, ∇_i C_i and Σ|∇_j C_i|² have the gradients of their finite differences, one thread a row or split."""
     x = cluster()
     nbr, cnt = neighbor_arrays(x, P.search_radius)
     n = len(x)
-    check(K.accumulate_density, n, [H, 1.0, 1.0, 0.0, vec3(x), status(n), nbr, cnt],
-          [scalars(np.zeros(n)), vec3(np.zeros((n, 3))), scalars(np.zeros(n))])
+    check(K.accumulate_density, (n, threads), [H, 1.0, 1.0, 0.0, threads, vec3(x), status(n), nbr, cnt],
+          [partials(n), partials(n, wp.vec3), partials(n)])
 
 
 def test_gradcheck_compute_lambda():
-    """λ = −C / (Σ|∇C|² + ε) is differentiated correctly in ρ and the gradient sums."""
+    """λ = −C / (Σ|∇C|² + ε) is differentiated correctly in every partial sum of ρ and of the gradient sums."""
     rng = np.random.default_rng(1)
     n = 10
+    shape = (n, K.PARTIALS)
     check(K.compute_lambda, n,
-          [1.0, 0.7, status(n), scalars(rng.uniform(0.5, 2.0, n)), vec3(rng.normal(size=(n, 3))),
-           scalars(rng.uniform(0.1, 2.0, n))],
+          [1.0, 0.7, status(n), scalars(rng.uniform(0.1, 0.5, shape)), vec3(rng.normal(size=(*shape, 3))),
+           scalars(rng.uniform(0.05, 0.5, shape))],
           [scalars(np.zeros(n))])
 
 
-def test_gradcheck_accumulate_delta():
-    """Δx with s_corr is differentiated correctly in positions and λ."""
+@pytest.mark.parametrize("threads", [1, 3])
+def test_gradcheck_accumulate_delta(threads):
+    """Δx with s_corr is differentiated correctly in positions and λ, one thread a row or split."""
     x = cluster()
     nbr, cnt = neighbor_arrays(x, P.search_radius)
     n = len(x)
     lam = np.random.default_rng(2).normal(0, 0.05, n)
-    check(K.accumulate_delta, n,
-          [H, 1.0, 1.0, 0.1, 0.3 * H, 4.0, vec3(x), status(n), scalars(lam), nbr, cnt],
-          [vec3(np.zeros((n, 3)))])
+    check(K.accumulate_delta, (n, threads),
+          [H, 1.0, 1.0, 0.1, 0.3 * H, 4.0, threads, vec3(x), status(n), scalars(lam), nbr, cnt],
+          [partials(n, wp.vec3)])
 
 
 def test_gradcheck_apply_delta():
-    """x + Δx passes gradients to both."""
+    """x + Σ partial Δx passes gradients to the position and to every partial sum."""
     rng = np.random.default_rng(3)
-    check(K.apply_delta, 8, [vec3(rng.normal(size=(8, 3))), vec3(rng.normal(size=(8, 3)))], [nan_vec3(8)])
+    check(K.apply_delta, 8, [vec3(rng.normal(size=(8, 3))), vec3(rng.normal(size=(8, K.PARTIALS, 3)))],
+          [nan_vec3(8)])
+
+
+def test_partial_sums_add_up_to_the_whole():
+    """Split over 3 threads, the partial sums of ρ add up to the one-thread sum, and more than one slot is used."""
+    x = cluster()
+    nbr, cnt = neighbor_arrays(x, P.search_radius)
+    n = len(x)
+    sums = []
+    for threads in (1, 3):
+        out = [partials(n), partials(n, wp.vec3), partials(n)]
+        wp.launch(K.accumulate_density, (n, threads), inputs=[H, 1.0, 1.0, 1.0, threads, vec3(x), status(n), nbr, cnt],
+                  outputs=out)
+        sums.append(out[0].numpy())
+    assert np.count_nonzero(sums[0][:, 1:]) == 0
+    assert np.count_nonzero(sums[1][:, 1:]) > 0
+    np.testing.assert_allclose(sums[1].sum(axis=1), sums[0][:, 0], rtol=1e-5)
 
 
 def _nozzle(e):

@@ -50,15 +50,17 @@ def density_correction(x: np.ndarray, params: SimParams, rest_density: float):
     nbr, cnt = neighbor_arrays(x, params.search_radius)
     xa = wp.array(x.astype(np.float32), dtype=wp.vec3)
     st = wp.ones(n, dtype=int)
-    rho, gs, gq = wp.zeros(n, dtype=float), wp.zeros(n, dtype=wp.vec3), wp.zeros(n, dtype=float)
+    shape = (n, K.PARTIALS)
+    rho, gs, gq = wp.zeros(shape, dtype=float), wp.zeros(shape, dtype=wp.vec3), wp.zeros(shape, dtype=float)
     h = params.kernel_radius
-    wp.launch(K.accumulate_density, n, inputs=[h, 1.0, rest_density, 0.0, xa, st, nbr, cnt], outputs=[rho, gs, gq])
+    wp.launch(K.accumulate_density, shape, inputs=[h, 1.0, rest_density, 0.0, K.PARTIALS, xa, st, nbr, cnt],
+              outputs=[rho, gs, gq])
     lam = wp.zeros(n, dtype=float)
     wp.launch(K.compute_lambda, n, inputs=[rest_density, params.relaxation, st, rho, gs, gq], outputs=[lam])
-    dx = wp.zeros(n, dtype=wp.vec3)
-    wp.launch(K.accumulate_delta, n, inputs=[h, 1.0, rest_density, params.scorr_k, params.scorr_dq * h,
-                                             params.scorr_n, xa, st, lam, nbr, cnt], outputs=[dx])
-    return dx.numpy(), lam.numpy(), rho.numpy()
+    dx = wp.zeros(shape, dtype=wp.vec3)
+    wp.launch(K.accumulate_delta, shape, inputs=[h, 1.0, rest_density, params.scorr_k, params.scorr_dq * h,
+                                                 params.scorr_n, K.PARTIALS, xa, st, lam, nbr, cnt], outputs=[dx])
+    return dx.numpy().sum(axis=1), lam.numpy(), rho.numpy().sum(axis=1)
 
 
 def test_compressed_pair_is_pushed_apart():
@@ -100,7 +102,7 @@ def settled_density_error(iterations: int, relaxation: float = 100.0, steps: int
     state.set_numpy(sim_step=NEVER)
     out, solver = run(model, state, steps)
     active = out.particle_status.numpy() == 1
-    rho = solver._scratch.density[-1].numpy()[active]
+    rho = solver._scratch.density[-1].numpy().sum(axis=1)[active]
     return float(np.mean(rho / model.rest_density - 1.0))
 
 
@@ -217,3 +219,29 @@ def test_graph_stepper_equals_eager_steps():
     assert (finals[0]["particle_status"] == 2).any()  # the suction acted
     for key in finals[0]:
         np.testing.assert_array_equal(finals[0][key], finals[1][key])
+
+
+def test_neighbour_sums_split_over_threads_match_one_thread():
+    """Splitting every neighbour sum over PARTIALS threads (as on a GPU) changes only the order of float additions:
+    a few steps of a settled pool match one thread a row to float precision, and the split itself is
+    deterministic (two runs agree bit for bit)."""
+    p = SimParams()
+    model = model_with(125, p, size=(4.4, 4.4))
+    state = model.state_with_particles(block(5, 0.9 * p.rest_spacing, (0.4, 1.4, 0.4)))
+    state.set_numpy(sim_step=NEVER)
+    runs = []
+    for threads in (1, K.PARTIALS, K.PARTIALS):
+        solver = SolverPBF(model)
+        solver.sum_threads = threads
+        a, b = model.state(), model.state()
+        a.assign(state)
+        control = model.control()
+        control.suction = False
+        for _ in range(3):
+            solver.step(a, b, control)
+            a, b = b, a
+        runs.append(a.particle_x.numpy())
+    moved = np.abs(runs[0] - state.particle_x.numpy()).max()
+    assert moved > 1e-3  # the steps did something
+    np.testing.assert_allclose(runs[1], runs[0], atol=1e-4 * max(1.0, moved))
+    np.testing.assert_array_equal(runs[1], runs[2])
