@@ -30,3 +30,28 @@ def neighbor_arrays(x: np.ndarray, radius: float, capacity: int = 64, device="cp
 def nan_vec3(n: int, requires_grad: bool = True, device="cpu"):
     """An output array pre-filled with NaN, so anything a kernel forgets to write shows up."""
     return wp.array(np.full((n, 3), np.nan, np.float32), dtype=wp.vec3, device=device, requires_grad=requires_grad)
+
+
+def neighbor_rows(x, active, per_world, radius, capacity=200, domain=(0.0, 5.0), threads=None, max_dense=None,
+                  device="cpu"):
+    """Rows, counts and overflow of ``pbf.NeighborGrid`` over points ``x`` (optionally with a hashed table or
+    another thread split)."""
+    import hemosuction.pbf.neighbors as N
+
+    n = len(x)
+    saved = N.MAX_DENSE_CELLS
+    if max_dense is not None:
+        N.MAX_DENSE_CELLS = max_dense
+    try:
+        grid = N.NeighborGrid(domain_min=[domain[0]] * 3, domain_max=[domain[1]] * 3, search_radius=radius,
+                              particle_count=n, particles_per_world=per_world, max_neighbors=capacity, device=device)
+    finally:
+        N.MAX_DENSE_CELLS = saved
+    if threads is not None:
+        grid.query_threads, grid.sort_threads = threads
+    nbr = wp.full((n, capacity), -7, dtype=int, device=device)
+    cnt = wp.full(n, -7, dtype=int, device=device)
+    overflow = wp.zeros(1, dtype=int, device=device)
+    grid.build(wp.array(np.asarray(x, np.float32), dtype=wp.vec3, device=device),
+               wp.array(active.astype(np.int32), dtype=int, device=device), nbr, cnt, overflow)
+    return grid, nbr.numpy(), cnt.numpy(), int(overflow.numpy()[0])

@@ -8,8 +8,10 @@ import pytest
 import warp as wp
 
 from hemosuction.mpc import replicate_state, warm_up
-from hemosuction.pbf import Model, Rollout, SolverPBF
+from hemosuction.pbf import Model, Rollout, SimParams, SolverPBF
 from hemosuction.scenes.box import box_scene
+
+from _helpers import brute_neighbors, neighbor_rows
 
 pytestmark = pytest.mark.skipif(not wp.is_cuda_available(), reason="needs a CUDA device")
 
@@ -89,3 +91,27 @@ def test_cuda_agrees_with_cpu():
     _, _, _, cpu = settled("cpu", steps=20)
     np.testing.assert_array_equal(gpu.particle_status.numpy(), cpu.particle_status.numpy())
     np.testing.assert_allclose(gpu.particle_x.numpy(), cpu.particle_x.numpy(), atol=1e-3)
+
+
+@pytest.mark.parametrize("max_dense", [None, 100], ids=["dense", "hashed"])
+def test_cuda_neighbor_rows_match_brute_force(max_dense):
+    """On CUDA (27 threads a query, 32 a row sort), the rows hold exactly the brute-force neighbours, ascending."""
+    radius = SimParams().search_radius
+    rng = np.random.default_rng(13)
+    n, per_world = 400, 200
+    x = rng.uniform(-0.5, 5.5, (n, 3)).astype(np.float32)
+    active = rng.random(n) > 0.2
+    grid, table, counts, overflow = neighbor_rows(x, active, per_world, radius, max_dense=max_dense,
+                                                  device="cuda:0")
+    assert grid.query_threads > 1 and grid.sort_threads > 1
+    ref = brute_neighbors(x, active, radius, per_world)
+    for i in range(n):
+        assert list(table[i, : counts[i]]) == list(ref[i]), f"particle {i}"
+    assert overflow == 0
+
+
+def test_cuda_steps_are_deterministic():
+    """Two runs of the same steps on CUDA give bit-identical particles: the neighbour rows are sorted and every
+    split sum has one slot a thread, so no float addition order depends on thread timing."""
+    runs = [settled("cuda:0", steps=30)[3].particle_x.numpy() for _ in range(2)]
+    np.testing.assert_array_equal(runs[0], runs[1])

@@ -12,7 +12,7 @@ from hemosuction import kernels as K
 from hemosuction.pbf import Emitter, SimParams
 from hemosuction.scenes.box import box_solid
 
-from _helpers import brute_neighbors, nan_vec3, neighbor_arrays
+from _helpers import brute_neighbors, nan_vec3, neighbor_arrays, neighbor_rows
 
 P = SimParams()
 H = P.kernel_radius
@@ -290,29 +290,6 @@ def test_gradcheck_horizon_loss():
           [scalars(np.zeros(1))])
 
 
-def neighbor_rows(x, active, per_world, capacity=200, domain=(0.0, 5.0), threads=None, max_dense=None):
-    """Rows, counts and overflow of ``pbf.NeighborGrid`` over points ``x`` (optionally with a hashed table or
-    another thread split)."""
-    import hemosuction.pbf.neighbors as N
-
-    n = len(x)
-    saved = N.MAX_DENSE_CELLS
-    if max_dense is not None:
-        N.MAX_DENSE_CELLS = max_dense
-    try:
-        grid = N.NeighborGrid(domain_min=[domain[0]] * 3, domain_max=[domain[1]] * 3, search_radius=P.search_radius,
-                              particle_count=n, particles_per_world=per_world, max_neighbors=capacity, device="cpu")
-    finally:
-        N.MAX_DENSE_CELLS = saved
-    if threads is not None:
-        grid.query_threads, grid.sort_threads = threads
-    nbr = wp.full((n, capacity), -7, dtype=int)
-    cnt = wp.full(n, -7, dtype=int)
-    overflow = wp.zeros(1, dtype=int)
-    grid.build(vec3(x, False), wp.array(active.astype(np.int32), dtype=int), nbr, cnt, overflow)
-    return grid, nbr.numpy(), cnt.numpy(), int(overflow.numpy()[0])
-
-
 @pytest.mark.parametrize("threads, max_dense", [(None, None), ((27, 32), None), ((4, 3), 100)],
                          ids=["dense", "threads-27-32", "hashed-4-3"])
 def test_neighbor_list_matches_brute_force(threads, max_dense):
@@ -323,7 +300,8 @@ def test_neighbor_list_matches_brute_force(threads, max_dense):
     n, per_world = 400, 200
     x = rng.uniform(-0.5, 5.5, (n, 3)).astype(np.float32)
     active = rng.random(n) > 0.2
-    grid, table, counts, overflow = neighbor_rows(x, active, per_world, threads=threads, max_dense=max_dense)
+    grid, table, counts, overflow = neighbor_rows(x, active, per_world, P.search_radius, threads=threads,
+                                                 max_dense=max_dense)
     assert grid.hashed == (max_dense is not None)
     ref = brute_neighbors(x, active, P.search_radius, per_world)
     for i in range(n):
@@ -336,7 +314,7 @@ def test_neighbor_overflow_is_counted():
     """Neighbours beyond a row's capacity are counted, not silently dropped."""
     x = cluster(20, spread=0.9, seed=3)
     n = len(x)
-    _, _, counts, overflow = neighbor_rows(x, np.ones(n, bool), n, capacity=4, domain=(-3.0, 3.0))
+    _, _, counts, overflow = neighbor_rows(x, np.ones(n, bool), n, P.search_radius, capacity=4, domain=(-3.0, 3.0))
     full = sum(len(r) for r in brute_neighbors(x, np.ones(n, bool), P.search_radius))
     assert (counts == 4).all()
     assert overflow == full - 4 * n
