@@ -28,12 +28,14 @@ def device_record(device) -> dict:
     }
 
 
-def dam_break(particles: int, *, iterations: int, device, num_worlds: int = 1, layers: int = 4):
+def dam_break(particles: int, *, iterations: int, device, num_worlds: int = 1, layers: int = 4,
+              order: str = "grid"):
     """A block of ``particles`` at rest spacing, ``layers`` deep, in the corner of a box half again as wide: model
     and state. (A tall cube does not hold up: with the authors' soft constraint, ε = 100 at dt = 0.01 s, a column
     more than a few centimetres deep collapses onto itself and explodes; the blood films of the paper are 1–3 layers.)
 
-    y_goal is one centimetre above the block's top, so that no particle counts as removed before suction acts."""
+    y_goal is one centimetre above the block's top, so that no particle counts as removed before suction acts.
+    ``order="shuffled"`` stores the particles in a random (seeded) order instead of the lattice's."""
     from hemosuction.pbf import Emitter, Model, SimParams, SuctionParams
     from hemosuction.scenes.box import box_solid
 
@@ -49,6 +51,10 @@ def dam_break(particles: int, *, iterations: int, device, num_worlds: int = 1, l
     grid = np.stack(np.meshgrid(np.arange(side), np.arange(layers), np.arange(side), indexing="ij"), -1)
     grid = grid.reshape(-1, 3)[:particles]
     x = grid * s + np.array([0.5 + 0.5 * s, 1.0 + params.particle_radius + 0.05, 0.5 + 0.5 * s])
+    if order == "shuffled":
+        x = x[np.random.default_rng(0).permutation(len(x))]
+    elif order != "grid":
+        raise ValueError(f"dam_break: order={order!r} (grid, shuffled)")
     # The emitter never fires: the block is the whole fluid.
     emitter = Emitter(position=(1.0, 2.0, 1.0), direction=(1.0, 0.0, 0.0), max_particles=particles,
                       start_step=10**9)
@@ -61,14 +67,15 @@ def _median_ms(samples: list[float]) -> float:
     return 1000.0 * statistics.median(samples)
 
 
-def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon: int = 5, repeats: int = 5) -> dict:
+def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon: int = 5, repeats: int = 5,
+               order: str = "grid") -> dict:
     """Forward step (replayed from a captured graph, and eager) and taped forward+backward step of the dam break,
     median ms per step."""
     from hemosuction.pbf import Rollout, SolverPBF
 
     dev = wp.get_device(device)
     with wp.ScopedDevice(dev):
-        model, state = dam_break(particles, iterations=iterations, device=dev)
+        model, state = dam_break(particles, iterations=iterations, device=dev, order=order)
         solver = SolverPBF(model)
         control = model.control()
         # Suction on (its kernel runs) but at the far corner, away from the fluid, so the count stays N.
@@ -109,6 +116,7 @@ def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon
         "particles": int(particles),
         "iterations": int(iterations),
         "scene": "dam break (block 4 layers deep at rest spacing, box half again as wide)",
+        "particle_order": order,
         "steps_timed": steps,
         "particles_active": int(model.status_counts(a)[0, 1]),
         "forward_ms": _median_ms(fwd["graph"]),

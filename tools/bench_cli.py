@@ -29,6 +29,9 @@ def register(subparsers) -> None:
     step.add_argument("--horizon", type=integer(1, 1000), default=5,
         help="steps per taped forward+backward (default 5)")
     step.add_argument("--repeats", type=integer(1), default=5, help="taped forward+backward repeats (default 5)")
+    step.add_argument("--order", choices=("grid", "shuffled"), default="grid",
+        help="particle order in memory: the block's lattice order (neighbours close in memory) or a random "
+        "permutation (how much memory locality is worth; default grid)")
     step.set_defaults(func=_run_step)
 
     mpc = sub.add_parser(
@@ -110,8 +113,8 @@ def _run_step(args: argparse.Namespace) -> int:
     from .bench import bench_step, emit
     from .warp_setup import init_warp
 
+    device = init_warp(args.device)
     for n in args.particles:
-        device = init_warp(args.device)
-    for n in args.particles:
-        emit(bench_step(n, args.iterations, device, steps=args.steps, horizon=args.horizon, repeats=args.repeats))
+        emit(bench_step(n, args.iterations, device, steps=args.steps, horizon=args.horizon, repeats=args.repeats,
+                        order=args.order))
     return 0
