@@ -29,6 +29,7 @@ from .integrate import (
     count_status,
 )
 from .loss import accumulate_horizon_loss
+from .plan import begin_plan_iteration, clip_tool_step, project_tool_point, update_plan
 
 __all__ = [
     "MODULE",
@@ -69,4 +70,8 @@ __all__ = [
     "apply_viscosity_vorticity",
     "count_status",
     "accumulate_horizon_loss",
+    "project_tool_point",
+    "clip_tool_step",
+    "update_plan",
+    "begin_plan_iteration",
 ]

@@ -34,7 +34,7 @@ def cell_key(world: int, c: wp.vec3i, dims: wp.vec3i, table_size: int, hashed: i
     if hashed == 0:
         return ((world * dims[2] + c[2]) * dims[1] + c[1]) * dims[0] + c[0]
     h = (wp.uint32(c[0]) * wp.uint32(73856093)) ^ (wp.uint32(c[1]) * wp.uint32(19349663))
-    h = h ^ (wp.uint32(c[2]) * wp.uint32(83492791)) ^ (wp.uint32(world) * wp.uint32(2654435761))
+    h = h ^ (wp.uint32(c[2]) * wp.uint32(83492791)) ^ (wp.uint32(world) * wp.uint32(1597334677))
     return int(h % wp.uint32(table_size))
 
 

@@ -245,3 +245,87 @@ def test_skipped_updates_reach_the_recording_text_log():
                        nozzle=np.zeros(3), remaining=0.5))
     assert len(viewer.texts) == 1 and "2 MPC update(s) skipped" in viewer.texts[0][1]
     assert viewer.texts[0][2] == "WARN"
+
+
+@pytest.mark.parametrize("stop_loss", [0.0, "early"])
+def test_update_on_device_matches_the_host(small, stop_loss):
+    """Algorithm 2 with its update on the device (kernels/plan.py, one graph an iteration) plans what the host's
+    numpy update plans, to float32 precision: two worlds from different starts, an obstacle the nozzle is pushed out
+    of, three control steps; with an early stop too (the worlds stop at different iterations)."""
+    from hemosuction.mpc import replicate_state
+
+    scene, model, _, state = small
+    many = Model.from_scene(scene, num_worlds=2)
+    batched = replicate_state(model, state, many)
+    box = ToolConstraints.from_scene(scene)
+    constraints = ToolConstraints(lower=box.lower, upper=box.upper, max_step=box.max_step,
+                                  obstacles=[(np.array([3.0, 0.0, 1.6]), np.array([3.6, 9.0, 2.4]))])
+    starts = np.array([[3.7, 1.0, 2.0], [1.5, 1.0, 3.0]])
+    if stop_loss == "early":
+        probe = MPCController(many, constraints, MPCParams(horizon=6, iterations=6), update_on_device=False)
+        probe.reset(starts)
+        losses = probe.solve(batched, starts).losses
+        stop_loss = float(losses[1:3, 1].mean())  # world 1 stops at iteration 3, world 0 (lower loss) at once
+    params = MPCParams(horizon=6, iterations=6, stop_loss=stop_loss)
+    runs = []
+    for on_device in (False, True):
+        ctl = MPCController(many, constraints, params, update_on_device=on_device)
+        nozzle = starts.copy()
+        ctl.reset(nozzle)
+        infos = []
+        for _ in range(3):
+            nozzle, info = ctl.act(batched, nozzle)
+            infos.append((nozzle.copy(), info))
+        runs.append(infos)
+    if params.stop_loss > 0:
+        assert runs[0][0][1].iterations == 3
+    moved = False
+    for (n_host, i_host), (n_dev, i_dev) in zip(*runs):
+        assert i_dev.iterations == i_host.iterations and i_dev.skipped == i_host.skipped == 0
+        np.testing.assert_allclose(i_dev.plan, i_host.plan, atol=2e-4)
+        np.testing.assert_allclose(n_dev, n_host, atol=2e-4)
+        np.testing.assert_allclose(i_dev.losses, i_host.losses, rtol=1e-3, atol=1e-5)
+        np.testing.assert_allclose(i_dev.loss, i_host.loss, rtol=1e-3, atol=1e-5)
+        np.testing.assert_allclose(i_dev.grad_norm, i_host.grad_norm, rtol=1e-3)
+        moved |= np.abs(i_host.plan - i_host.plan[:, :1]).max() > 0.01
+    assert moved  # the plans did move
+    obstacle_lo, obstacle_hi = constraints.obstacles[0]
+    for _, info in runs[1]:  # (float32 on the device: a point pushed out onto a side may sit 1e-7 inside it)
+        inside = np.all((info.plan > obstacle_lo + 1e-5) & (info.plan < obstacle_hi - 1e-5), axis=-1)
+        assert not inside.any()
+
+
+def test_update_plan_kernel_skips_non_finite_worlds():
+    """The device update leaves a world whose loss or gradient is not finite as it was (counted, never the best);
+    a finite world takes its step, becomes the best, and is projected out of the obstacle."""
+    import warp as wp
+
+    from hemosuction import kernels as K
+
+    h, b = 3, 3
+    u = np.tile(np.array([2.0, 1.0, 2.0], np.float32), (h, b, 1))
+    grad = np.tile(np.array([-4.0, 0.0, 0.0], np.float32), (h, b, 1))  # downhill is +x, into the obstacle
+    grad[1, 2, 1] = np.inf
+    loss = np.array([1.0, np.nan, 2.0], np.float32)
+    arrays = dict(
+        nozzle_x=wp.array(u, dtype=wp.vec3), best_loss=wp.array(np.full(b, np.inf, np.float32), dtype=float),
+        best=wp.zeros((h, b), dtype=wp.vec3), done=wp.zeros(b, dtype=int), history=wp.zeros((4, b), dtype=float),
+        norm=wp.zeros(b, dtype=float), skipped=wp.zeros(1, dtype=int), running=wp.zeros(1, dtype=int),
+    )
+    obstacle_lo = wp.array([[2.1, 0.0, 1.0]], dtype=wp.vec3)
+    obstacle_hi = wp.array([[3.0, 9.0, 3.0]], dtype=wp.vec3)
+    wp.launch(K.update_plan, dim=b,
+              inputs=[h, 4, 0.0, 0.3, 0.95, 20, 0.05, wp.vec3(0.0, 1.0, 0.0), wp.vec3(9.0, 9.0, 9.0), obstacle_lo,
+                      obstacle_hi, wp.array([1], dtype=int), wp.array(u[0], dtype=wp.vec3), wp.array(loss, dtype=float),
+                      wp.array(grad, dtype=wp.vec3)],
+              outputs=list(arrays.values()))
+    out = {k: v.numpy() for k, v in arrays.items()}
+    assert out["skipped"][0] == 2 and out["running"][0] == 3
+    np.testing.assert_array_equal(out["best_loss"], [1.0, np.inf, np.inf])
+    np.testing.assert_array_equal(out["nozzle_x"][:, 1:], u[:, 1:])  # the non-finite worlds did not move
+    np.testing.assert_array_equal(out["best"][:, 0], u[:, 0])  # the best is the trajectory that was evaluated
+    # World 0: the normalised step is 0.3 cm in +x, to x = 2.3 inside the obstacle: pushed out through its nearest
+    # side (x = 2.1), then clipped to 0.05 a step from the nozzle at x = 2.0.
+    np.testing.assert_allclose(out["nozzle_x"][:, 0, 0], [2.05, 2.1, 2.1], atol=1e-6)
+    assert np.isnan(out["norm"][1:]).all() and out["norm"][0] == pytest.approx(np.sqrt(3 * 16.0))
+    np.testing.assert_array_equal(out["history"][0, :1], [1.0])

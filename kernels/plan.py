@@ -1,0 +1,147 @@
+"""Algorithm 2's update of the trajectory on the device (paper §IV-A), so that a whole MPC iteration (the horizon
+forward and back, then this update) is one captured graph with nothing to copy to the host in between.
+
+Mirrors ``mpc.controller.MPCController.solve`` and ``mpc.constraints.ToolConstraints`` (tests compare them): the
+best trajectory kept, the early stop, the gradient of each step rescaled so that its largest component is at most 1,
+the learning rate and its decay, and the projection onto the tool's feasible set. Never differentiated.
+"""
+
+import warp as wp
+
+from .common import DISCRETE_MODULE
+
+
+# The feasible point nearest to p: into the box [lower, upper], then out of each (inflated) obstacle through its
+# nearest x–z side that lies in the box, any side if none does (ToolConstraints.project_points).
+@wp.func(module=DISCRETE_MODULE)
+def project_tool_point(
+    p: wp.vec3,
+    lower: wp.vec3,
+    upper: wp.vec3,
+    obstacle_lo: wp.array(dtype=wp.vec3),
+    obstacle_hi: wp.array(dtype=wp.vec3),
+) -> wp.vec3:
+    q = wp.vec3(wp.clamp(p[0], lower[0], upper[0]), wp.clamp(p[1], lower[1], upper[1]),
+                wp.clamp(p[2], lower[2], upper[2]))
+    for o in range(obstacle_lo.shape[0]):
+        lo = obstacle_lo[o]
+        hi = obstacle_hi[o]
+        if q[0] > lo[0] and q[1] > lo[1] and q[2] > lo[2] and q[0] < hi[0] and q[1] < hi[1] and q[2] < hi[2]:
+            # Exits in the order x low, x high, z low, z high; the first smallest wins (as the host's argmin).
+            dist = wp.vec4(q[0] - lo[0], hi[0] - q[0], q[2] - lo[2], hi[2] - q[2])
+            value = wp.vec4(lo[0], hi[0], lo[2], hi[2])
+            in_box = wp.vec4(0.0)
+            any_in_box = int(0)
+            for k in range(4):
+                axis = 0
+                if k >= 2:
+                    axis = 2
+                if lower[axis] <= value[k] and value[k] <= upper[axis]:
+                    in_box[k] = 1.0
+                    any_in_box = 1
+            best = int(-1)
+            best_dist = float(0.0)
+            for k in range(4):
+                if any_in_box == 0 or in_box[k] > 0.0:
+                    if best < 0 or dist[k] < best_dist:
+                        best = k
+                        best_dist = dist[k]
+            if best < 2:
+                q[0] = value[best]
+            else:
+                q[2] = value[best]
+    return q
+
+
+# ``target`` moved toward ``previous`` so that no coordinate changes by more than ``max_step``.
+@wp.func(module=DISCRETE_MODULE)
+def clip_tool_step(previous: wp.vec3, target: wp.vec3, max_step: float) -> wp.vec3:
+    d = target - previous
+    return previous + wp.vec3(wp.clamp(d[0], -max_step, max_step), wp.clamp(d[1], -max_step, max_step),
+                              wp.clamp(d[2], -max_step, max_step))
+
+
+# Algorithm 2, one iteration's bookkeeping and update for world w (one thread a world), after the horizon's loss
+# and dL/dU: record the loss, keep the best trajectory, stop the world once its loss is at most ``stop_loss``, and
+# unless this is the last iteration step U ← Π(U − α · normalise(dL/dU)) from the nozzle's position now. Counts the
+# worlds still running into ``running_out`` (zeroed by ``begin_plan_iteration``).
+@wp.kernel(module=DISCRETE_MODULE)
+def update_plan(
+    # Model:
+    horizon: int,
+    iterations: int,
+    stop_loss: float,
+    learning_rate: float,
+    lr_decay: float,
+    lr_decay_every: int,
+    max_step: float,
+    lower: wp.vec3,
+    upper: wp.vec3,
+    obstacle_lo: wp.array(dtype=wp.vec3),
+    obstacle_hi: wp.array(dtype=wp.vec3),
+    # State in:
+    iteration_in: wp.array(dtype=int),
+    nozzle_now_in: wp.array(dtype=wp.vec3),
+    loss_in: wp.array(dtype=float),
+    nozzle_grad_in: wp.array2d(dtype=wp.vec3),
+    # Out:
+    nozzle_x_out: wp.array2d(dtype=wp.vec3),
+    best_loss_out: wp.array(dtype=float),
+    best_nozzle_x_out: wp.array2d(dtype=wp.vec3),
+    done_out: wp.array(dtype=int),
+    loss_history_out: wp.array2d(dtype=float),
+    first_grad_norm_out: wp.array(dtype=float),
+    skipped_out: wp.array(dtype=int),
+    running_out: wp.array(dtype=int),
+):
+    w = wp.tid()
+    it = iteration_in[0]  # 1-based
+    loss = loss_in[w]
+    finite = wp.isfinite(loss)
+    g2 = float(0.0)
+    for t in range(horizon):
+        g = nozzle_grad_in[t, w]
+        if not (wp.isfinite(g[0]) and wp.isfinite(g[1]) and wp.isfinite(g[2])):
+            finite = False
+        g2 += wp.dot(g, g)
+    loss_history_out[it - 1, w] = loss
+    done = done_out[w] != 0
+    if not finite and not done:
+        wp.atomic_add(skipped_out, 0, 1)
+    if it == 1:
+        if finite:
+            first_grad_norm_out[w] = wp.sqrt(g2)
+        else:
+            first_grad_norm_out[w] = wp.nan
+    if finite and not done and loss < best_loss_out[w]:
+        best_loss_out[w] = loss
+        for t in range(horizon):
+            best_nozzle_x_out[t, w] = nozzle_x_out[t, w]
+    if finite and loss <= stop_loss:
+        done = True
+        done_out[w] = 1
+    if not done:
+        wp.atomic_add(running_out, 0, 1)
+    if it >= iterations or done or not finite:
+        return
+    lr = learning_rate * wp.pow(lr_decay, float((it - 1) // lr_decay_every))
+    prev = nozzle_now_in[w]
+    for t in range(horizon):
+        g = nozzle_grad_in[t, w]
+        scale = wp.max(wp.abs(g[0]), wp.max(wp.abs(g[1]), wp.abs(g[2])))
+        if scale >= 1.0:
+            g = g / scale
+        target = project_tool_point(nozzle_x_out[t, w] - lr * g, lower, upper, obstacle_lo, obstacle_hi)
+        prev = project_tool_point(clip_tool_step(prev, target, max_step), lower, upper, obstacle_lo, obstacle_hi)
+        nozzle_x_out[t, w] = prev
+
+
+# Before each iteration: count it, and zero the count of worlds still running.
+@wp.kernel(module=DISCRETE_MODULE)
+def begin_plan_iteration(
+    # Out:
+    iteration_out: wp.array(dtype=int),
+    running_out: wp.array(dtype=int),
+):
+    iteration_out[0] = iteration_out[0] + 1
+    running_out[0] = 0
