@@ -64,7 +64,9 @@ def clip_tool_step(previous: wp.vec3, target: wp.vec3, max_step: float) -> wp.ve
 # Algorithm 2, one iteration's bookkeeping and update for world w (one thread a world), after the horizon's loss
 # and dL/dU: record the loss, keep the best trajectory, stop the world once its loss is at most ``stop_loss``, and
 # unless this is the last iteration step U ← Π(U − α · normalise(dL/dU)) from the nozzle's position now. Counts the
-# worlds still running into ``running_out`` (zeroed by ``begin_plan_iteration``).
+# worlds still running into ``running_out`` (zeroed by ``begin_plan_iteration``). The trajectory, the best loss,
+# the stop flags and the skip counts are updated in place: each ``*_in`` is launched with its ``*_out`` array (one
+# thread reads and writes only its own world's entries).
 @wp.kernel(module=DISCRETE_MODULE)
 def update_plan(
     # Model:
@@ -84,6 +86,10 @@ def update_plan(
     nozzle_now_in: wp.array(dtype=wp.vec3),
     loss_in: wp.array(dtype=float),
     nozzle_grad_in: wp.array2d(dtype=wp.vec3),
+    nozzle_x_in: wp.array2d(dtype=wp.vec3),
+    best_loss_in: wp.array(dtype=float),
+    done_in: wp.array(dtype=int),
+    skipped_in: wp.array(dtype=int),
     # Out:
     nozzle_x_out: wp.array2d(dtype=wp.vec3),
     best_loss_out: wp.array(dtype=float),
@@ -105,18 +111,18 @@ def update_plan(
             finite = False
         g2 += wp.dot(g, g)
     loss_history_out[it - 1, w] = loss
-    done = done_out[w] != 0
+    done = done_in[w] != 0
     if not finite and not done:
-        wp.atomic_add(skipped_out, 0, 1)
+        skipped_out[w] = skipped_in[w] + 1
     if it == 1:
         if finite:
             first_grad_norm_out[w] = wp.sqrt(g2)
         else:
             first_grad_norm_out[w] = wp.nan
-    if finite and not done and loss < best_loss_out[w]:
+    if finite and not done and loss < best_loss_in[w]:
         best_loss_out[w] = loss
         for t in range(horizon):
-            best_nozzle_x_out[t, w] = nozzle_x_out[t, w]
+            best_nozzle_x_out[t, w] = nozzle_x_in[t, w]
     if finite and loss <= stop_loss:
         done = True
         done_out[w] = 1
@@ -131,7 +137,7 @@ def update_plan(
         scale = wp.max(wp.abs(g[0]), wp.max(wp.abs(g[1]), wp.abs(g[2])))
         if scale >= 1.0:
             g = g / scale
-        target = project_tool_point(nozzle_x_out[t, w] - lr * g, lower, upper, obstacle_lo, obstacle_hi)
+        target = project_tool_point(nozzle_x_in[t, w] - lr * g, lower, upper, obstacle_lo, obstacle_hi)
         prev = project_tool_point(clip_tool_step(prev, target, max_step), lower, upper, obstacle_lo, obstacle_hi)
         nozzle_x_out[t, w] = prev
 

@@ -3,10 +3,10 @@ the metrics of the paper, and the episode runner."""
 
 from .constraints import ToolConstraints
 from .controller import MPCController, MPCParams, PlanInfo, normalize_gradient
-from .episode import EpisodeResult, StepRecord, make_policies, run_episode, warm_up
+from .episode import EpisodeResult, StepRecord, make_policies, run_episode, run_mpc_episodes, warm_up
 from .metrics import SuctionMetrics, average_metrics, path_length, remaining_fraction, suction_metrics, tau
 from .policies import POLICY_NAMES, FixedPolicy, MPCPolicy, PathPolicy, Policy, baseline_variants, fixed_emission_point
-from .start import StartResult, replicate_state, sample_candidates, select_start
+from .start import StartResult, replicate_state, sample_candidates, select_start, select_starts
 
 __all__ = [
     "ToolConstraints",
@@ -18,6 +18,7 @@ __all__ = [
     "StepRecord",
     "make_policies",
     "run_episode",
+    "run_mpc_episodes",
     "warm_up",
     "SuctionMetrics",
     "average_metrics",
@@ -36,4 +37,5 @@ __all__ = [
     "replicate_state",
     "sample_candidates",
     "select_start",
+    "select_starts",
 ]

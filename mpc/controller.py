@@ -81,7 +81,9 @@ class PlanInfo:
     losses: np.ndarray
     """Loss of every iteration, shape (iterations, num_worlds)."""
     skipped: int = 0
-    """Updates skipped because the loss or gradient was not finite."""
+    """Updates skipped because the loss or gradient was not finite (all worlds)."""
+    skipped_per_world: np.ndarray | None = None
+    """The same per world, shape (num_worlds,)."""
 
 
 class MPCController:
@@ -127,14 +129,14 @@ class MPCController:
         done = np.zeros(b, dtype=bool)
         lr = prm.learning_rate
         losses = []
-        skipped = 0
+        skipped = np.zeros(b, dtype=int)
         it = 0
         for it in range(1, prm.iterations + 1):
             loss, grad = self.rollout.loss_and_grad(state, np.transpose(u, (1, 0, 2)))
             grad = np.transpose(grad, (1, 0, 2))  # (b, h, 3)
             losses.append(loss.copy())
             finite = np.isfinite(loss) & np.all(np.isfinite(grad), axis=(1, 2))
-            skipped += int(np.sum(~finite & ~done))
+            skipped += ~finite & ~done
             if it == 1:
                 first_grad_norm = np.where(finite, np.linalg.norm(grad.reshape(b, -1), axis=1), np.nan)
             better = finite & (loss < best_loss) & ~done
@@ -154,7 +156,7 @@ class MPCController:
         best_u[never] = u[never]
         self.plan = best_u
         return PlanInfo(plan=best_u.copy(), loss=best_loss, grad_norm=first_grad_norm, iterations=it,
-                        losses=np.asarray(losses), skipped=skipped)
+                        losses=np.asarray(losses), skipped=int(skipped.sum()), skipped_per_world=skipped)
 
     def _solve_on_device(self, state: State, now: np.ndarray, u: np.ndarray) -> PlanInfo:
         """``solve`` with every iteration replayed as one graph: forward, backward and ``K.update_plan``; the host
@@ -177,7 +179,7 @@ class MPCController:
         self.plan = best_u
         return PlanInfo(plan=best_u.copy(), loss=best_loss, grad_norm=dp.first_grad_norm.numpy().astype(float),
                         iterations=it, losses=dp.loss_history.numpy()[:it].astype(float),
-                        skipped=int(dp.skipped.numpy()[0]))
+                        skipped=int(dp.skipped.numpy().sum()), skipped_per_world=dp.skipped.numpy().astype(int))
 
     def act(self, state: State, nozzle) -> tuple[np.ndarray, PlanInfo]:
         """One control step: the nozzle target(s) to apply now (the plan's first point, within the step limit)."""
@@ -207,7 +209,7 @@ class _DevicePlan:
         self.done = wp.zeros(b, dtype=int, device=dev)
         self.loss_history = wp.zeros((prm.iterations, b), dtype=float, device=dev)
         self.first_grad_norm = wp.zeros(b, dtype=float, device=dev)
-        self.skipped = wp.zeros(1, dtype=int, device=dev)
+        self.skipped = wp.zeros(b, dtype=int, device=dev)
         self.running = wp.zeros(1, dtype=int, device=dev)
         self.iteration = wp.zeros(1, dtype=int, device=dev)
         self._graph = None
@@ -237,7 +239,8 @@ class _DevicePlan:
             dim=ctl.model.num_worlds,
             inputs=[prm.horizon, prm.iterations, prm.stop_loss, prm.learning_rate, prm.lr_decay, prm.lr_decay_every,
                     c.max_step, wp.vec3(*c.lower), wp.vec3(*c.upper), self.obstacle_lo, self.obstacle_hi,
-                    self.iteration, self.nozzle_now, r.loss, r.nozzle_x.grad],
+                    self.iteration, self.nozzle_now, r.loss, r.nozzle_x.grad, r.nozzle_x, self.best_loss, self.done,
+                    self.skipped],
             outputs=[r.nozzle_x, self.best_loss, self.best_nozzle_x, self.done, self.loss_history,
                      self.first_grad_norm, self.skipped, self.running],
             device=dev,

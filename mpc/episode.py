@@ -12,7 +12,7 @@ import numpy as np
 from hemosuction.pbf import GraphStepper, Model, SimParams, SolverPBF, State, SuctionParams
 
 from .constraints import ToolConstraints
-from .controller import MPCParams
+from .controller import MPCController, MPCParams
 from .metrics import SuctionMetrics, remaining_fraction, suction_metrics
 from .policies import MPCPolicy, Policy, baseline_variants
 
@@ -170,6 +170,90 @@ def run_episode(
     )
 
 
+def run_mpc_episodes(
+    model: Model,
+    constraints: ToolConstraints,
+    params: MPCParams,
+    start_state: State,
+    *,
+    steps: int,
+    warmup: int,
+    start_samples: int,
+    lookahead: int,
+    seeds,
+    default_start,
+    solver: SolverPBF | None = None,
+    observer: Callable[[StepRecord], None] | None = None,
+) -> list[EpisodeResult]:
+    """The MPC episode of every world of ``model`` at once (each world its own bleed, e.g. the points of a sweep):
+    Algorithm 3 for all worlds side by side (``select_starts``, world w with ``seeds[w]``), then Algorithm 2 for
+    all worlds in the same launches. World w's result equals ``run_episode`` of an ``MPCPolicy`` on that world
+    alone; the timings in ``wall_time`` are the batch's divided by its worlds. ``observer`` sees world 0's steps."""
+    from .start import select_starts
+
+    solver = solver or SolverPBF(model)
+    b = model.num_worlds
+    clock = {}
+    t = time.perf_counter()
+    start_results = None
+    if start_samples > 0:
+        start_results = select_starts(model, start_state, constraints, params, samples=start_samples,
+                                      lookahead=lookahead, seeds=seeds)
+        starts = np.stack([r.best for r in start_results])
+    else:
+        starts = np.tile(constraints.project_point(np.asarray(default_start, float)), (b, 1))
+    clock["start_selection"] = time.perf_counter() - t
+
+    controller = MPCController(model, constraints, params, solver=solver)
+    controller.reset(starts)
+    state, other = model.state(), model.state()
+    state.assign(start_state)
+    below = [model.status_counts(state)[:, 1].astype(int)]
+    path = [starts.copy()]
+    control = model.control()
+    control.suction = True
+    stepper = GraphStepper(solver, control)
+    nozzle = starts.copy()
+    losses, grad_norms, iterations, skipped = [], [], [], np.zeros(b, dtype=int)
+    t = time.perf_counter()
+    for k in range(steps):
+        nozzle, info = controller.act(state, nozzle)
+        control.set_nozzle(nozzle)
+        stepper.step(state, other)
+        state, other = other, state
+        below.append(model.status_counts(state)[:, 1].astype(int))
+        path.append(nozzle.copy())
+        losses.append(info.loss.astype(float))
+        grad_norms.append(info.grad_norm.astype(float))
+        iterations.append(int(info.iterations))
+        skipped += info.skipped_per_world
+        if observer is not None:
+            observer(StepRecord(step=warmup + k, phase="control", state=state, nozzle=nozzle[0],
+                                remaining=below[-1][0] / below[0][0] if below[0][0] > 0 else 0.0))
+    clock["control"] = time.perf_counter() - t
+
+    below, path = np.asarray(below), np.asarray(path)
+    overflow = int(stepper.scratch.neighbor_overflow.numpy()[0])
+    counts = model.status_counts(state)
+    step = state.step_index()
+    results = []
+    for w in range(b):
+        remaining = remaining_fraction(list(below[:, w]))
+        sr = start_results[w] if start_results is not None else None
+        start_info = None if sr is None else {"candidates": sr.candidates.tolist(),
+                                              "remaining": [int(v) for v in sr.remaining],
+                                              "best_index": sr.best_index}
+        results.append(EpisodeResult(
+            policy="mpc", remaining=remaining, nozzle_path=path[:, w], metrics=suction_metrics(remaining, path[:, w]),
+            start=starts[w], blood_at_t0=int(below[0, w]), emitted=int(model.emitters[w].emitted_count(step)),
+            losses=[float(v[w]) for v in losses], grad_norms=[float(v[w]) for v in grad_norms],
+            iterations=iterations, skipped_updates=int(skipped[w]), start_candidates=start_info,
+            wall_time={k: v / b for k, v in clock.items()}, neighbor_overflow=overflow,
+            lost_particles=int(counts[w, 3]),
+        ))
+    return results
+
+
 def make_policies(name: str, scene, model: Model, *, mpc: MPCParams | None = None, start_samples: int = 10,
                   lookahead: int = 100, seed: int = 0, batched_start: bool = True,
                   constraints: ToolConstraints | None = None) -> list:
@@ -182,4 +266,5 @@ def make_policies(name: str, scene, model: Model, *, mpc: MPCParams | None = Non
     return baseline_variants(name, scene, constraints)
 
 
-__all__ = ["EpisodeResult", "StepRecord", "run_episode", "warm_up", "make_policies", "SimParams", "SuctionParams"]
+__all__ = ["EpisodeResult", "StepRecord", "run_episode", "run_mpc_episodes", "warm_up", "make_policies", "SimParams",
+           "SuctionParams"]

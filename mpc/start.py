@@ -33,31 +33,35 @@ class StartResult:
 
 
 def sample_candidates(model: Model, state: State, constraints: ToolConstraints, samples: int,
-                      seed: int) -> np.ndarray:
-    """``samples`` particle positions of world 0 drawn uniformly (without replacement when there are enough),
+                      seed: int, world: int = 0) -> np.ndarray:
+    """``samples`` particle positions of ``world`` drawn uniformly (without replacement when there are enough),
     made feasible for the nozzle."""
-    x = state.particle_x.numpy()[: model.particles_per_world]
-    active = state.particle_status.numpy()[: model.particles_per_world] == 1
+    n = model.particles_per_world
+    x = state.particle_x.numpy()[world * n : (world + 1) * n]
+    active = state.particle_status.numpy()[world * n : (world + 1) * n] == 1
     pts = x[active]
     if len(pts) == 0:
-        raise ValueError("select_start: there is no blood to sample a start from (no active particle)")
+        raise ValueError(f"select_start: there is no blood in world {world} to sample a start from (no active "
+                         "particle)")
     rng = np.random.default_rng(seed)
     idx = rng.choice(len(pts), size=samples, replace=len(pts) < samples)
     return np.array([constraints.project_point(p) for p in pts[idx]])
 
 
-def replicate_state(source_model: Model, source: State, target_model: Model) -> State:
-    """World 0 of ``source`` copied into every world of ``target_model`` (same scene, same capacity)."""
+def replicate_state(source_model: Model, source: State, target_model: Model, worlds=None) -> State:
+    """Worlds of ``source`` copied into the worlds of ``target_model`` (same scene, same capacity): target world k
+    gets source world ``worlds[k]`` (default: world 0 into every world)."""
     n = source_model.particles_per_world
     if target_model.particles_per_world != n:
         raise ValueError("replicate_state: the models differ in particles per world")
     host = source.to_numpy()
     b = target_model.num_worlds
+    rows = np.concatenate([np.arange(w * n, (w + 1) * n) for w in (worlds if worlds is not None else [0] * b)])
     state = target_model.state()
     state.set_numpy(
-        particle_x=np.tile(host["particle_x"][:n], (b, 1)),
-        particle_v=np.tile(host["particle_v"][:n], (b, 1)),
-        particle_status=np.tile(host["particle_status"][:n], b),
+        particle_x=host["particle_x"][rows],
+        particle_v=host["particle_v"][rows],
+        particle_status=host["particle_status"][rows],
         sim_step=host["sim_step"],
     )
     return state
@@ -84,6 +88,32 @@ def _lookahead(model: Model, state: State, starts: np.ndarray, constraints: Tool
     return model.status_counts(a)[:, 1]
 
 
+def select_starts(model: Model, state: State, constraints: ToolConstraints, params: MPCParams | None = None, *,
+                  samples: int = 10, lookahead: int = 100, seeds=None, progress=None) -> list[StartResult]:
+    """Algorithm 3 for every world of ``model`` at once: world w's candidates are drawn from its own blood with
+    ``seeds[w]`` (default 0 for all), and all worlds' candidates run side by side as the worlds of one model (each
+    with its world's bleed). Each world's result equals ``select_start`` of that world alone."""
+    params = params or MPCParams()
+    if samples < 1:
+        raise ValueError(f"select_start: samples = {samples!r} must be >= 1")
+    b = model.num_worlds
+    seeds = [0] * b if seeds is None else [int(v) for v in seeds]
+    if len(seeds) != b:
+        raise ValueError(f"select_starts: {len(seeds)} seeds for {b} worlds")
+    candidates = [sample_candidates(model, state, constraints, samples, seeds[w], world=w) for w in range(b)]
+    worlds = [w for w in range(b) for _ in range(samples)]
+    many = Model.from_mesh(
+        model.mesh_points.numpy(), model.mesh_indices.numpy().reshape(-1, 3),
+        emitters=[model.emitters[w] for w in worlds], domain_min=model.domain_min, domain_max=model.domain_max,
+        params=model.params, suction=model.suction, particles_per_world=model.particles_per_world,
+        device=model.device,
+    )
+    remaining = _lookahead(many, replicate_state(model, state, many, worlds), np.concatenate(candidates),
+                           constraints, params, lookahead, progress).reshape(b, samples)
+    return [StartResult(candidates=candidates[w], remaining=np.asarray(remaining[w]),
+                        best_index=int(np.argmin(remaining[w]))) for w in range(b)]
+
+
 def select_start(model: Model, state: State, constraints: ToolConstraints, params: MPCParams | None = None, *,
                  samples: int = 10, lookahead: int = 100, seed: int = 0, batched: bool = True,
                  progress=None) -> StartResult:
@@ -98,18 +128,12 @@ def select_start(model: Model, state: State, constraints: ToolConstraints, param
         domain_min=model.domain_min, domain_max=model.domain_max, params=model.params, suction=model.suction,
         particles_per_world=model.particles_per_world, device=model.device,
     ) if model.num_worlds != 1 else model
+    start = replicate_state(model, state, one) if one is not model else state
     if batched:
-        many = Model.from_mesh(
-            model.mesh_points.numpy(), model.mesh_indices.numpy().reshape(-1, 3),
-            emitters=[model.emitters[0]] * samples, domain_min=model.domain_min, domain_max=model.domain_max,
-            params=model.params, suction=model.suction, particles_per_world=model.particles_per_world,
-            device=model.device,
-        )
-        remaining = _lookahead(many, replicate_state(one, state, many), candidates, constraints, params, lookahead,
-                               progress)
-    else:
-        remaining = np.array([
-            _lookahead(one, state, candidates[k : k + 1], constraints, params, lookahead, progress)[0]
-            for k in range(samples)
-        ])
+        return select_starts(one, start, constraints, params, samples=samples, lookahead=lookahead, seeds=[seed],
+                             progress=progress)[0]
+    remaining = np.array([
+        _lookahead(one, start, candidates[k : k + 1], constraints, params, lookahead, progress)[0]
+        for k in range(samples)
+    ])
     return StartResult(candidates=candidates, remaining=np.asarray(remaining), best_index=int(np.argmin(remaining)))

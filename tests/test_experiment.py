@@ -158,12 +158,14 @@ def test_sweep_records_resume_and_heatmaps(tmp_path, capsys):
 
 
 def test_sweep_runs_each_seed(tmp_path):
-    """--runs 2 gives records for seeds seed and seed + 1 at each point, with different start candidates."""
+    """--runs 2 gives records for seeds seed and seed + 1 at each point, with different start candidates; with
+    --batch 2 the two runs share one model (and the journal says so)."""
     out = tmp_path / "sweep"
-    assert experiment("sweep", "--out", out, "--points", "10,", "--runs", 2, "--seed", 7, *TINY) == 0
+    assert experiment("sweep", "--out", out, "--points", "10,", "--runs", 2, "--seed", 7, "--batch", 2, *TINY) == 0
     data = json.loads((out / "sweep.json").read_text())
     assert [(r["point"], r["seed"]) for r in data["records"]] == [(10, 7), (10, 8)]
     assert data["records"][0]["start"] != data["records"][1]["start"]
+    assert [r["wall_time"]["batch"] for r in data["records"]] == [2, 2]
     assert data["points"][0]["runs"] == 2
 
 
@@ -202,3 +204,25 @@ def test_ray_backend_matches_pool(pool_records):
     for key, (record, error) in ray_records.items():
         assert error is None
         assert ex.comparable(record) == ex.comparable(pool[key][0])
+
+
+def test_batched_runs_equal_single_runs(pool_records):
+    """MPC runs of several points and seeds batched as the worlds of one model give record for record what each
+    gives alone (timings aside), also in a pool worker; a baseline run is never batched."""
+    specs, pool = pool_records
+    more = specs + ex.sweep_specs([3], 1, SETTINGS, seed=2, device="cpu")  # another seed: batched too
+    baseline = ex.sweep_specs([3], 1, SETTINGS, seed=1, device="cpu", policy="fixed-middle")
+    tasks = ex.make_batches(more + baseline, 4)
+    assert tasks[0] == more and tasks[1] == baseline[0]
+    batched = {s.key: (r, e) for s, r, e in ex.execute(more, batch=4)}
+    assert set(batched) == {s.key for s in more}
+    alone = {s.key: r for s, r, e in ex.execute(more[2:], workers=1)}
+    alone.update({key: rec for key, (rec, _) in pool.items()})
+    for key, (record, error) in batched.items():
+        assert error is None, error
+        assert record["wall_time"]["batch"] == 3
+        assert ex.comparable(record) == ex.comparable(alone[key])
+    in_pool = {s.key: (r, e) for s, r, e in ex.execute(more, batch=2, workers=2)}
+    for key, (record, error) in in_pool.items():
+        assert error is None, error
+        assert ex.comparable(record) == ex.comparable(alone[key])

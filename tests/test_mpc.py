@@ -282,6 +282,7 @@ def test_update_on_device_matches_the_host(small, stop_loss):
     moved = False
     for (n_host, i_host), (n_dev, i_dev) in zip(*runs):
         assert i_dev.iterations == i_host.iterations and i_dev.skipped == i_host.skipped == 0
+        np.testing.assert_array_equal(i_dev.skipped_per_world, [0, 0])
         np.testing.assert_allclose(i_dev.plan, i_host.plan, atol=2e-4)
         np.testing.assert_allclose(n_dev, n_host, atol=2e-4)
         np.testing.assert_allclose(i_dev.losses, i_host.losses, rtol=1e-3, atol=1e-5)
@@ -310,17 +311,19 @@ def test_update_plan_kernel_skips_non_finite_worlds():
     arrays = dict(
         nozzle_x=wp.array(u, dtype=wp.vec3), best_loss=wp.array(np.full(b, np.inf, np.float32), dtype=float),
         best=wp.zeros((h, b), dtype=wp.vec3), done=wp.zeros(b, dtype=int), history=wp.zeros((4, b), dtype=float),
-        norm=wp.zeros(b, dtype=float), skipped=wp.zeros(1, dtype=int), running=wp.zeros(1, dtype=int),
+        norm=wp.zeros(b, dtype=float), skipped=wp.zeros(b, dtype=int), running=wp.zeros(1, dtype=int),
     )
     obstacle_lo = wp.array([[2.1, 0.0, 1.0]], dtype=wp.vec3)
     obstacle_hi = wp.array([[3.0, 9.0, 3.0]], dtype=wp.vec3)
     wp.launch(K.update_plan, dim=b,
               inputs=[h, 4, 0.0, 0.3, 0.95, 20, 0.05, wp.vec3(0.0, 1.0, 0.0), wp.vec3(9.0, 9.0, 9.0), obstacle_lo,
                       obstacle_hi, wp.array([1], dtype=int), wp.array(u[0], dtype=wp.vec3), wp.array(loss, dtype=float),
-                      wp.array(grad, dtype=wp.vec3)],
+                      wp.array(grad, dtype=wp.vec3), arrays["nozzle_x"], arrays["best_loss"], arrays["done"],
+                      arrays["skipped"]],
               outputs=list(arrays.values()))
     out = {k: v.numpy() for k, v in arrays.items()}
-    assert out["skipped"][0] == 2 and out["running"][0] == 3
+    np.testing.assert_array_equal(out["skipped"], [0, 1, 1])
+    assert out["running"][0] == 3
     np.testing.assert_array_equal(out["best_loss"], [1.0, np.inf, np.inf])
     np.testing.assert_array_equal(out["nozzle_x"][:, 1:], u[:, 1:])  # the non-finite worlds did not move
     np.testing.assert_array_equal(out["best"][:, 0], u[:, 0])  # the best is the trajectory that was evaluated

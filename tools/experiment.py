@@ -156,6 +156,15 @@ def run_policy(scene: str, policy: str, settings: dict, *, seed: int = 0, point:
         results = [run_episode(sc, p, model, warmup=s["warmup"], steps=s["steps"], solver=solver,
                                start_state=start_state, observer=observer) for p in policies]
 
+    return _record(spec, sc, dev, results, warm_time)
+
+
+def _record(spec: RunSpec, sc, dev, results: list, warm_time: float) -> dict:
+    """The record of a run (``RECORD_KEYS``) from its episode results (one per variant), JSON-ready."""
+    from hemosuction.mpc import average_metrics
+
+    s = spec.settings
+    policy, point = spec.policy, spec.point
     variants = [{**r.metrics.to_dict(), "start": r.start} for r in results]
     if len(results) > 1:
         for v, r in zip(variants, results):
@@ -168,6 +177,8 @@ def run_policy(scene: str, policy: str, settings: dict, *, seed: int = 0, point:
         remaining, path, start = np.mean([r.remaining for r in results], axis=0), None, None
     wall = {k: float(sum(r.wall_time.get(k, 0.0) for r in results)) for k in ("start_selection", "control")}
     wall["warmup"] = warm_time
+    if len(results) == 1 and "batch" in results[0].wall_time:
+        wall["batch"] = results[0].wall_time["batch"]
     record = {
         "key": spec.key,
         "scene": sc.name,
@@ -200,13 +211,78 @@ def run_spec(spec: RunSpec, observer: Callable | None = None) -> dict:
                       observer=observer)
 
 
-def _run_safely(spec: RunSpec, observer: Callable | None = None) -> tuple[RunSpec, dict | None, str | None]:
-    """``(spec, record, None)``, or ``(spec, None, traceback)`` when the run raised: one failing run does not stop
-    the others (the journal does not get it, so a re-run retries it)."""
+def batchable(a: RunSpec, b: RunSpec) -> bool:
+    """Whether two runs can share one model as two of its worlds: MPC runs of one scene, settings and device (the
+    points and seeds may differ)."""
+    return (a.policy == b.policy == "mpc" and a.scene == b.scene and a.settings == b.settings
+            and a.device == b.device)
+
+
+def run_batch(specs: list[RunSpec], observer: Callable | None = None) -> list[dict]:
+    """The records of several MPC runs (``batchable``) simulated as the worlds of one model: one warm-up, one
+    Algorithm 3 and one Algorithm 2 for all of them, in the same launches. Each record equals ``run_spec`` of its
+    spec alone, but for ``wall_time`` (the batch's times divided by its runs, with ``batch`` = their number)."""
+    if len(specs) == 1:
+        return [run_spec(specs[0], observer)]
+    for other in specs[1:]:
+        if not batchable(specs[0], other):
+            raise ValueError(f"run_batch: {other.key} cannot share a model with {specs[0].key}")
+    import warp as wp
+
+    from hemosuction.mpc import MPCParams, ToolConstraints, run_mpc_episodes, warm_up
+    from hemosuction.pbf import Emitter, Model, SimParams, SolverPBF
+    from hemosuction.scenes import resolve
+
+    dev = ensure_warp(specs[0].device)
+    base = resolve(specs[0].scene)
+    scenes = [sweep_scene(base, spec.point) if spec.point is not None else base for spec in specs]
+    s = specs[0].settings
+    with wp.ScopedDevice(dev):
+        model = Model.from_scene(scenes[0], params=SimParams(), emitters=[Emitter.from_spec(sc.emitter) for sc in scenes],
+                                 device=dev)
+        solver = SolverPBF(model)
+        mpc = MPCParams(horizon=s["horizon"], iterations=s["iterations"])
+        t = time.perf_counter()
+        start_state = warm_up(model, solver, s["warmup"], scenes[0].suction.start)
+        warm_time = (time.perf_counter() - t) / len(specs)
+        results = run_mpc_episodes(
+            model, ToolConstraints.from_scene(scenes[0], max_step=mpc.max_step), mpc, start_state, steps=s["steps"],
+            warmup=s["warmup"], start_samples=s["start_samples"], lookahead=s["lookahead"],
+            seeds=[spec.seed for spec in specs], default_start=scenes[0].suction.start, solver=solver,
+            observer=observer)
+    records = []
+    for spec, sc, result in zip(specs, scenes, results):
+        result.wall_time["batch"] = len(specs)
+        records.append(_record(spec, sc, dev, [result], warm_time))
+    return records
+
+
+def _run_safely(spec, observer: Callable | None = None) -> list[tuple[RunSpec, dict | None, str | None]]:
+    """``[(spec, record, None)]`` for a spec or for each spec of a batch (a list of them), or the same with
+    ``(spec, None, traceback)`` when the run raised: one failing run does not stop the others (the journal does not
+    get it, so a re-run retries it)."""
+    specs = spec if isinstance(spec, list) else [spec]
     try:
-        return spec, run_spec(spec, observer), None
+        return [(sp, record, None) for sp, record in zip(specs, run_batch(specs, observer))]
     except Exception:  # noqa: BLE001 - reported to the caller with its traceback
-        return spec, None, traceback.format_exc()
+        error = traceback.format_exc()
+        return [(sp, None, error) for sp in specs]
+
+
+def make_batches(specs: list[RunSpec], batch: int) -> list:
+    """``specs`` in groups of at most ``batch`` runs that can share a model (``batchable``), in their order; a run
+    that can be batched with none stays a single spec."""
+    if batch <= 1:
+        return list(specs)
+    groups: list[list[RunSpec]] = []
+    for spec in specs:
+        for g in groups:
+            if len(g) < batch and batchable(g[0], spec):
+                g.append(spec)
+                break
+        else:
+            groups.append([spec])
+    return [g[0] if len(g) == 1 else g for g in groups]
 
 
 def comparable(record: dict) -> dict:
@@ -220,7 +296,7 @@ BACKENDS = ("pool", "ray")
 
 
 def execute(specs: Iterable[RunSpec], *, backend: str = "pool", workers: int = 1, address: str | None = None,
-            progress: bool = False) -> Iterator[tuple[RunSpec, dict | None, str | None]]:
+            progress: bool = False, batch: int = 1) -> Iterator[tuple[RunSpec, dict | None, str | None]]:
     """Run ``specs`` and yield ``(spec, record, error)`` as each completes (in completion order; ``error`` is a
     traceback, or None).
 
@@ -228,44 +304,50 @@ def execute(specs: Iterable[RunSpec], *, backend: str = "pool", workers: int = 1
     (spawn context, so each worker imports Warp and initialises it itself). ``ray``: one Ray task per run (one CPU
     each) on the cluster at ``address``, or on a local Ray instance with ``workers`` CPUs when ``address`` is None;
     every node must have hemosuction installed. Ray is shut down afterwards only if this call started it.
-    ``progress``: a progress bar of the control steps on stderr for each run done in this process."""
+    ``progress``: a progress bar of the control steps on stderr for each run done in this process. ``batch``: up to
+    this many MPC runs share one model as its worlds (``run_batch``; on a GPU they cost little more than one)."""
     specs = list(specs)
     if not specs:
         return
+    tasks = make_batches(specs, batch)
     if backend == "pool":
         if workers <= 1:
-            for spec in specs:
-                yield _run_inline(spec, progress)
+            for task in tasks:
+                yield from _run_inline(task, progress)
             return
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
-        with ctx.Pool(min(workers, len(specs)), initializer=ensure_warp, initargs=(specs[0].device,)) as pool:
+        with ctx.Pool(min(workers, len(tasks)), initializer=ensure_warp, initargs=(specs[0].device,)) as pool:
             try:
-                yield from pool.imap_unordered(_run_safely, specs)
+                for results in pool.imap_unordered(_run_safely, tasks):
+                    yield from results
             except BaseException:
                 pool.terminate()
                 raise
         return
     if backend == "ray":
-        yield from _execute_ray(specs, workers=workers, address=address)
+        yield from _execute_ray(tasks, workers=workers, address=address)
         return
     raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
 
 
-def _run_inline(spec: RunSpec, progress: bool):
+def _run_inline(task, progress: bool):
     if not progress:
-        return _run_safely(spec)
+        return _run_safely(task)
     from tqdm import tqdm
 
+    spec = task[0] if isinstance(task, list) else task
     where = spec.policy if spec.point is None else f"point {spec.point}"
+    if isinstance(task, list):
+        where = f"{len(task)} runs batched from {where}"
     label = f"{where} seed {spec.seed}" + (" (Algorithm 3 first)" if spec.policy == "mpc" and
                                           spec.settings["start_samples"] > 0 else "")
     with tqdm(desc=label, unit="step", file=sys.stderr, mininterval=1.0, dynamic_ncols=True, leave=False) as bar:
-        return _run_safely(spec, lambda record: bar.update(1))
+        return _run_safely(task, lambda record: bar.update(1))
 
 
-def _execute_ray(specs: list[RunSpec], *, workers: int, address: str | None):
+def _execute_ray(tasks: list, *, workers: int, address: str | None):
     try:
         import ray
     except ImportError as exc:
@@ -279,15 +361,17 @@ def _execute_ray(specs: list[RunSpec], *, workers: int, address: str | None):
         started = True
     try:
         task = ray.remote(num_cpus=1)(_run_safely)
-        pending = {task.remote(spec): spec for spec in specs}
+        pending = {task.remote(t): t for t in tasks}
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)
             ref = done[0]
-            spec = pending.pop(ref)
+            t = pending.pop(ref)
             try:
-                yield ray.get(ref)
+                results = ray.get(ref)
             except Exception:  # noqa: BLE001 - a task that died (worker lost): reported like a failed run
-                yield spec, None, traceback.format_exc()
+                error = traceback.format_exc()
+                results = [(sp, None, error) for sp in (t if isinstance(t, list) else [t])]
+            yield from results
     except BaseException:
         for ref in list(pending):
             ray.cancel(ref, force=True)
@@ -385,14 +469,15 @@ class Progress:
 
 
 def run_journaled(journal: Journal, specs: list[RunSpec], *, backend: str = "pool", workers: int = 1,
-                  address: str | None = None, on_record: Callable | None = None, progress: bool = False
-                  ) -> Progress:
-    """Run the specs the journal does not hold, appending each record as it completes (``progress``: see
-    ``execute``)."""
+                  address: str | None = None, on_record: Callable | None = None, progress: bool = False,
+                  batch: int = 1) -> Progress:
+    """Run the specs the journal does not hold, appending each record as it completes (``progress``, ``batch``:
+    see ``execute``)."""
     done = Progress()
     done.skipped = [spec.key for spec in specs if spec.key in journal]
     todo = [spec for spec in specs if spec.key not in journal]
-    for spec, record, error in execute(todo, backend=backend, workers=workers, address=address, progress=progress):
+    for spec, record, error in execute(todo, backend=backend, workers=workers, address=address, progress=progress,
+                                       batch=batch):
         if error is not None:
             done.failed[spec.key] = error
         else:

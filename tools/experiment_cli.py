@@ -89,6 +89,9 @@ def register(subparsers) -> None:
                    help=f"comma list of policies (default all the scene supports): {', '.join(POLICY_NAMES)}")
     t.add_argument("--workers", type=integer(1), default=1, metavar="W",
                    help="runs at once in a local process pool (default 1: one after another in this process)")
+    t.add_argument("--batch", type=integer(1, 1024), default=1, metavar="B",
+                   help="MPC seeds simulated together as the worlds of one model (default 1). On a GPU a batch of "
+                        "8–16 costs little more than one run; the records are those of the runs alone")
     _add_run_flags(t)
     t.set_defaults(func=_table)
 
@@ -107,6 +110,7 @@ def register(subparsers) -> None:
                 "DIR/heatmap_path_length.png, DIR/heatmap_residual.png, DIR/heatmap_tau60.png\n\n"
                 "examples:\n"
                 "  hemosuction experiment sweep --out out/sweep --points 8 --preset quick --workers 2\n"
+                "  hemosuction experiment sweep --out out/sweep --points all --device cuda:0 --batch 16\n"
                 "  hemosuction experiment sweep --out out/sweep --runs 5 --backend ray --address ray://head:10001"),
     )
     s.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
@@ -120,6 +124,9 @@ def register(subparsers) -> None:
     s.add_argument("--address", default=None, metavar="ADDR",
                    help="Ray cluster address for ray.init (e.g. auto, ray://host:10001); default: a local Ray "
                         "instance (every node needs hemosuction installed)")
+    s.add_argument("--batch", type=integer(1, 1024), default=1, metavar="B",
+                   help="runs (points and seeds) simulated together as the worlds of one model (default 1). On a "
+                        "GPU a batch of 8–16 costs little more than one run; the records are those of the runs alone")
     _add_run_flags(s)
     s.set_defaults(func=_sweep)
 
@@ -206,7 +213,7 @@ def _table(args: argparse.Namespace) -> int:
         print(f"  dropped {journal.dropped} incomplete line(s) from {journal.path}")
     try:
         progress = ex.run_journaled(journal, specs, workers=args.workers, progress=sys.stderr.isatty(),
-                                    on_record=lambda *a: print(ex.report_line(*a), flush=True))
+                                    on_record=lambda *a: print(ex.report_line(*a), flush=True), batch=args.batch)
     except KeyboardInterrupt:
         print(f"{_PROG} table: interrupted; {len(journal)} runs are kept in {journal.path} (run the same command "
               "to go on)", file=sys.stderr)
@@ -272,7 +279,7 @@ def _sweep(args: argparse.Namespace) -> int:
     try:
         progress = ex.run_journaled(journal, specs, backend=args.backend, workers=args.workers,
                                     address=args.address, progress=sys.stderr.isatty(),
-                                    on_record=lambda *a: print(ex.report_line(*a), flush=True))
+                                    on_record=lambda *a: print(ex.report_line(*a), flush=True), batch=args.batch)
     except KeyboardInterrupt:
         interrupted = True
         print(f"{_PROG} sweep: interrupted; {len(journal)} runs are kept in {journal.path} (run the same command "
