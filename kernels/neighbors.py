@@ -7,7 +7,7 @@ can share a slot, and every candidate is still checked for world and distance.
 
 Build, every step: ``bin_particles`` (cell key and rank in its cell, by an atomic count), an exclusive scan of the
 counts (cell starts), ``scatter_particles`` (particles sorted by cell). Query: ``find_neighbors`` runs
-``threads_per_row`` threads per particle, each over a share of the 27 cells around it, and appends to the particle's
+``threads_per_row`` threads per particle, each over a share of the cells around it, and appends to the particle's
 row by an atomic counter; ``sort_neighbor_rows`` then puts each row in ascending order, so that every sum over a row
 runs in the same order in every world of a batch, on every run and on every device.
 """
@@ -86,8 +86,10 @@ def scatter_particles(
 
 
 # FindNeighboringParticles (paper Alg. 1, line 3): every active particle of the same world within the search
-# radius, itself excluded. Thread (i, t) scans cells t, t + T, ... (T = threads_per_row) of the 27 around particle
-# i and appends what it finds to row i; entries past the row's capacity are counted by ``sort_neighbor_rows``.
+# radius, itself excluded. The 27 cells around particle i are scanned as 9 runs of 3 x-adjacent cells, which are
+# adjacent in a dense table (27 single cells in a hashed one, where the world of each candidate is checked too);
+# thread (i, t) takes runs t, t + T, ... (T = threads_per_row) and appends what it finds to row i. Entries past
+# the row's capacity are counted by ``sort_neighbor_rows``.
 @wp.kernel(module=DISCRETE_MODULE)
 def find_neighbors(
     # Model:
@@ -117,15 +119,24 @@ def find_neighbors(
     c = cell_coord(xi, origin, inv_cell, dims)
     capacity = neighbor_found_out.shape[1]
     r2max = search_radius * search_radius
-    for o in range(t, 27, threads_per_row):
-        cc = wp.vec3i(c[0] + o % 3 - 1, c[1] + (o // 3) % 3 - 1, c[2] + o // 9 - 1)
-        if cc[0] < 0 or cc[1] < 0 or cc[2] < 0 or cc[0] >= dims[0] or cc[1] >= dims[1] or cc[2] >= dims[2]:
+    runs = 9
+    if hashed != 0:
+        runs = 27
+    for o in range(t, runs, threads_per_row):
+        x0 = wp.max(c[0] - 1, 0)
+        x1 = wp.min(c[0] + 1, dims[0] - 1)
+        cy = c[1] + o % 3 - 1
+        cz = c[2] + (o // 3) % 3 - 1
+        if hashed != 0:
+            x0 = c[0] + o // 9 - 1
+            x1 = x0
+        if x0 < 0 or x1 >= dims[0] or cy < 0 or cz < 0 or cy >= dims[1] or cz >= dims[2]:
             continue
-        key = cell_key(world, cc, dims, table_size, hashed)
-        start = cell_start_in[key]
-        for s in range(start, start + cell_count_in[key]):
+        k0 = cell_key(world, wp.vec3i(x0, cy, cz), dims, table_size, hashed)
+        k1 = cell_key(world, wp.vec3i(x1, cy, cz), dims, table_size, hashed)
+        for s in range(cell_start_in[k0], cell_start_in[k1] + cell_count_in[k1]):
             j = cell_particles_in[s]
-            if j != i and j // particles_per_world == world:
+            if j != i and (hashed == 0 or j // particles_per_world == world):
                 d = xi - particle_x_in[j]
                 if wp.dot(d, d) < r2max:
                     slot = wp.atomic_add(neighbor_found_count_out, i, 1)

@@ -18,8 +18,9 @@ particle."""
 class NeighborGrid:
     """Cells of side = the search radius over the domain, one block of cells per world, and the buffers of a build.
 
-    On a GPU several threads share a particle's query and its row sort (27 and 32), which shortens the serial chain
-    of each thread where a small scene leaves most of the GPU idle; on the CPU one thread does a whole row.
+    On a GPU several threads share a particle's query (9 runs of cells, or 27 cells when hashed) and its row sort
+    (32), which shortens the serial chain of each thread where a small scene leaves most of the GPU idle; on the CPU
+    one thread does a whole row.
     """
 
     def __init__(self, *, domain_min, domain_max, search_radius: float, particle_count: int,
@@ -52,7 +53,7 @@ class NeighborGrid:
         """Neighbour rows in the order the threads found them, before sorting (shared by every step: each step sorts
         it into its own list right away)."""
         gpu = dev.is_cuda
-        self.query_threads = 27 if gpu else 1
+        self.query_threads = (27 if self.hashed else 9) if gpu else 1
         self.sort_threads = 32 if gpu else 1
 
     @classmethod
