@@ -89,7 +89,9 @@ def scatter_particles(
 # radius, itself excluded. The 27 cells around particle i are scanned as 9 runs of 3 x-adjacent cells, which are
 # adjacent in a dense table (27 single cells in a hashed one, where the world of each candidate is checked too);
 # thread (i, t) takes runs t, t + T, ... (T = threads_per_row) and appends what it finds to row i. Entries past
-# the row's capacity are counted by ``sort_neighbor_rows``.
+# the row's capacity are counted by ``sort_neighbor_rows``. With ``sort_in_place`` (one thread a row, the CPU) the
+# thread keeps its row sorted as it goes (insertion: the rows arrive nearly sorted, cell by cell) and writes the
+# final count and the overflow itself, so no sort pass is needed.
 @wp.kernel(module=DISCRETE_MODULE)
 def find_neighbors(
     # Model:
@@ -101,6 +103,7 @@ def find_neighbors(
     particles_per_world: int,
     search_radius: float,
     threads_per_row: int,
+    sort_in_place: int,
     # State in:
     particle_x_in: wp.array(dtype=wp.vec3),
     particle_cell_in: wp.array(dtype=int),
@@ -110,6 +113,7 @@ def find_neighbors(
     # Out:
     neighbor_found_count_out: wp.array(dtype=int),
     neighbor_found_out: wp.array2d(dtype=int),
+    neighbor_overflow_out: wp.array(dtype=int),
 ):
     i, t = wp.tid()
     if particle_cell_in[i] < 0:
@@ -141,7 +145,16 @@ def find_neighbors(
                 if wp.dot(d, d) < r2max:
                     slot = wp.atomic_add(neighbor_found_count_out, i, 1)
                     if slot < capacity:
+                        if sort_in_place != 0:
+                            while slot > 0 and neighbor_found_out[i, slot - 1] > j:
+                                neighbor_found_out[i, slot] = neighbor_found_out[i, slot - 1]
+                                slot -= 1
                         neighbor_found_out[i, slot] = j
+    if sort_in_place != 0:
+        found = neighbor_found_count_out[i]
+        if found > capacity:
+            neighbor_found_count_out[i] = capacity
+            wp.atomic_add(neighbor_overflow_out, 0, found - capacity)
 
 
 # The rows of ``find_neighbors`` in ascending order (each entry goes to its rank), whatever order the threads

@@ -71,17 +71,22 @@ class NeighborGrid:
         n = self.particle_count
         dev = self.device
         grid = [self.origin, self.inv_cell, self.dims, self.table_size, int(self.hashed), self.particles_per_world]
+        # One thread a row keeps the row sorted as it goes, straight into the step's list; several need a sort pass.
+        in_place = self.query_threads == 1
+        count, rows = (neighbor_count, neighbor_list) if in_place else (self.found_count, self.found)
         self.cell_count.zero_()
         wp.launch(K.bin_particles, dim=n, inputs=[*grid, particle_x, particle_status],
-                  outputs=[self.cell_count, self.particle_cell, self.particle_rank, self.found_count], device=dev,
+                  outputs=[self.cell_count, self.particle_cell, self.particle_rank, count], device=dev,
                   record_tape=False)
         wp.utils.array_scan(self.cell_count, self.cell_start, inclusive=False)
         wp.launch(K.scatter_particles, dim=n, inputs=[self.cell_start, self.particle_cell, self.particle_rank],
                   outputs=[self.cell_particles], device=dev, record_tape=False)
         wp.launch(K.find_neighbors, dim=(n, self.query_threads),
-                  inputs=[*grid, self.search_radius, self.query_threads, particle_x, self.particle_cell,
-                          self.cell_start, self.cell_count, self.cell_particles],
-                  outputs=[self.found_count, self.found], device=dev, record_tape=False)
+                  inputs=[*grid, self.search_radius, self.query_threads, int(in_place), particle_x,
+                          self.particle_cell, self.cell_start, self.cell_count, self.cell_particles],
+                  outputs=[count, rows, neighbor_overflow], device=dev, record_tape=False)
+        if in_place:
+            return
         wp.launch(K.sort_neighbor_rows, dim=(n, self.sort_threads),
                   inputs=[self.sort_threads, self.found_count, self.found],
                   outputs=[neighbor_list, neighbor_count, neighbor_overflow], device=dev, record_tape=False)

@@ -132,8 +132,19 @@ def test_rollout_records_no_array_overwrite(tmp_path):
         proc = subprocess.run([sys.executable, str(script), which], capture_output=True, text=True, timeout=600)
         assert proc.returncode == 0 and "done" in proc.stdout, proc.stderr[-2000:]
         outputs[which] = proc.stdout + proc.stderr
-    assert marker not in outputs["rollout"]
-    assert marker in outputs["shared"]
+    # Warp's codegen check also looks at the discrete module's kernels (neighbour rows kept sorted in place, the
+    # plan update), which no tape ever records: only warnings about a differentiable kernel count.
+    from hemosuction import kernels as K
+
+    discrete = {k.key for k in vars(K).values() if isinstance(k, wp.Kernel) and k.module.name == K.DISCRETE_MODULE}
+    assert {"find_neighbors", "find_contacts"} <= discrete
+
+    def recorded_warnings(text):
+        return [line for line in text.splitlines()
+                if marker in line and not any(f"in kernel {name} " in line for name in discrete)]
+
+    assert recorded_warnings(outputs["rollout"]) == []
+    assert recorded_warnings(outputs["shared"])
 
 
 def test_graph_replay_equals_eager_rollout():
