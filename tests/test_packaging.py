@@ -58,6 +58,25 @@ def test_bench_step_prints_valid_json():
     assert record["forward_ms"] > 0 and record["forward_backward_ms"] > 0
 
 
+def test_bench_profile_counts_the_operations_of_an_iteration():
+    """``hemosuction bench profile`` prints one JSON object per configuration: every operation of an MPC iteration
+    by name, forward and backward, with counts that add up to the total."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "hemosuction.tools.cli", "bench", "profile", "--config", "authors", "--device", "cpu",
+         "--repeats", "1"],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
+    assert len(lines) == 1
+    record = json.loads(lines[0])
+    assert record["device"] == "cpu" and record["config"] == "authors" and record["horizon"] == 10
+    names = {op["name"]: op["count"] for op in record["operations"]}
+    assert names["accumulate_density"] == names["accumulate_density (backward)"] == 10 * 3  # h steps × iterations
+    assert names["find_neighbors"] == 10 and "find_neighbors (backward)" not in names  # never taped
+    assert sum(names.values()) == record["operations_per_iteration"]
+
+
 def test_bench_rejects_bad_sizes():
     """A non-positive particle count is a usage error that names the flag, not a traceback."""
     proc = subprocess.run(

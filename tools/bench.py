@@ -206,6 +206,73 @@ def bench_mpc(config: str, device, repeats: int = 5) -> dict:
     }
 
 
+def bench_profile(config: str, device, repeats: int = 3) -> dict:
+    """Where one MPC iteration's time goes (``config`` as ``bench mpc``): the horizon forward and backward run
+    eagerly, every kernel launch, memset, copy and scan counted and timed. On a GPU the times are Warp's CUDA
+    activity timers (device time of each operation); on the CPU each launch is timed as it runs (kernels run
+    synchronously there; the times include Warp's launch overhead). ``operations_per_iteration`` is what a captured
+    graph holds as nodes (the CUDA scan adds a few of its own), the figure that bounds a GPU iteration from below."""
+    import collections
+
+    dev = wp.get_device(device)
+    with wp.ScopedDevice(dev):
+        model, state, controller, nozzle = mpc_fixture(config, dev)
+        r = controller.rollout
+        u = np.repeat(np.asarray(nozzle, np.float32)[None], r.horizon, axis=0)
+        r.loss_and_grad(state, u)  # compile, capture
+        replay = []
+        for _ in range(repeats):
+            wp.synchronize_device(dev)
+            t0 = time.perf_counter()
+            r.loss_and_grad(state, u)
+            wp.synchronize_device(dev)
+            replay.append(time.perf_counter() - t0)
+        ops: dict = collections.defaultdict(lambda: [0, 0.0])
+        if dev.is_cuda:
+            with wp.ScopedTimer("profile", print=False, synchronize=True, cuda_filter=wp.TIMING_ALL) as timer:
+                r._forward_backward()
+            for res in timer.timing_results:
+                ops[res.name][0] += 1
+                ops[res.name][1] += res.elapsed
+            timing = "CUDA activity timers (device time)"
+        else:
+            timing = "host clock around each operation (CPU kernels run synchronously; includes launch overhead)"
+            launch, zero, scan = wp.launch, wp.array.zero_, wp.utils.array_scan
+
+            def timed(name, fn):
+                def call(*args, **kwargs):
+                    t0 = time.perf_counter()
+                    out = fn(*args, **kwargs)
+                    key = name(args, kwargs)
+                    ops[key][0] += 1
+                    ops[key][1] += 1000.0 * (time.perf_counter() - t0)
+                    return out
+                return call
+
+            wp.launch = timed(lambda a, k: (a[0] if a else k["kernel"]).key + (" (backward)" if k.get("adjoint")
+                                                                                 else ""), launch)
+            wp.array.zero_ = timed(lambda a, k: "memset", zero)
+            wp.utils.array_scan = timed(lambda a, k: "scan", scan)
+            try:
+                r._forward_backward()
+            finally:
+                wp.launch, wp.array.zero_, wp.utils.array_scan = launch, zero, scan
+    top = sorted(ops.items(), key=lambda kv: -kv[1][1])
+    return {
+        "benchmark": "profile",
+        **device_record(dev),
+        "config": config,
+        "particles_active": int(model.status_counts(state)[0, 1]),
+        "particle_slots": int(model.particle_count),
+        "horizon": r.horizon,
+        "iteration_graph_ms": _median_ms(replay),
+        "operations_per_iteration": int(sum(v[0] for v in ops.values())),
+        "profiled_ms": float(sum(v[1] for v in ops.values())),
+        "timing": timing,
+        "operations": [{"name": k, "count": v[0], "ms": round(v[1], 4)} for k, v in top],
+    }
+
+
 def bench_start(device, samples: int = 10, lookahead: int = 10, iterations: int = 21, horizon: int = 10) -> dict:
     """Algorithm 3 on case1: ``samples`` candidates batched as worlds vs one at a time, and a single candidate."""
     from hemosuction.mpc import MPCParams, ToolConstraints, select_start, warm_up

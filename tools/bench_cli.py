@@ -46,6 +46,18 @@ def register(subparsers) -> None:
     mpc.add_argument("--repeats", type=integer(1), default=5, help="control steps timed (default 5)")
     mpc.set_defaults(func=_run_mpc)
 
+    profile = sub.add_parser(
+        "profile",
+        help="where one MPC iteration's time goes, per kernel",
+        description="One MPC iteration (the horizon forward and backward) run eagerly with every kernel launch, "
+        "memset and scan counted and timed (CUDA activity timers on a GPU); the count is the number of graph nodes "
+        "an iteration replays. Configurations as bench mpc.",
+    )
+    profile.add_argument("--config", choices=("authors", "paper"), nargs="+", default=["authors", "paper"])
+    profile.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
+    profile.add_argument("--repeats", type=integer(1), default=3, help="graph replays timed (default 3)")
+    profile.set_defaults(func=_run_profile)
+
     start = sub.add_parser(
         "start",
         help="Algorithm 3: batched candidates vs one at a time",
@@ -86,6 +98,16 @@ def _run_mpc(args: argparse.Namespace) -> int:
     device = init_warp(args.device)
     for config in args.config:
         emit(bench_mpc(config, device, repeats=args.repeats))
+    return 0
+
+
+def _run_profile(args: argparse.Namespace) -> int:
+    from .bench import bench_profile, emit
+    from .warp_setup import init_warp
+
+    device = init_warp(args.device)
+    for config in args.config:
+        emit(bench_profile(config, device, repeats=args.repeats))
     return 0
 
 
