@@ -202,6 +202,7 @@ def bench_mpc(config: str, device, repeats: int = 5) -> dict:
         "per_iteration_ms": _median_ms(times) / p.iterations,
         "repeats": repeats,
         "cuda_graph": bool(controller.rollout.use_graph),
+        "update_on_device": bool(controller.update_on_device),
         "authors_cpu_control_step_ms": 3750.0 if config == "authors" else None,
     }
 
