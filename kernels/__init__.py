@@ -13,7 +13,15 @@ sum is split over ``PARTIALS`` threads, each with a slot of its own, added in a 
 from .common import DISCRETE_MODULE, MODULE, STATUS_ACTIVE, STATUS_COUNT, STATUS_LOST, STATUS_REMOVED, STATUS_WAITING
 from .sph import poly6, spiky_grad
 from .neighbors import bin_particles, cell_coord, cell_key, find_neighbors, scatter_particles, sort_neighbor_rows
-from .density import PARTIALS, accumulate_density, compute_lambda, accumulate_delta, apply_delta
+from .density import (
+    PARTIALS,
+    accumulate_density,
+    accumulate_density_backward,
+    compute_lambda,
+    accumulate_delta,
+    accumulate_delta_backward,
+    apply_delta,
+)
 from .suction import suction_displacement, apply_suction
 from .boundary import CONTACT_SLOTS, closest_point_triangle, project_onto_contact, find_contacts, apply_contacts
 from .integrate import (
@@ -49,6 +57,8 @@ __all__ = [
     "sort_neighbor_rows",
     "PARTIALS",
     "accumulate_density",
+    "accumulate_density_backward",
+    "accumulate_delta_backward",
     "compute_lambda",
     "accumulate_delta",
     "apply_delta",

@@ -7,7 +7,7 @@ s_corr = −k (W(x_i − x_j) / W(Δq))ⁿ                                      
 
 import warp as wp
 
-from .common import MODULE, STATUS_ACTIVE
+from .common import DISCRETE_MODULE, MODULE, STATUS_ACTIVE
 from .sph import poly6, spiky_grad
 
 PARTIALS = wp.constant(4)
@@ -145,3 +145,138 @@ def apply_delta(
     for t in range(1, PARTIALS):
         d += delta_in[i, t]
     particle_x_out[i] = particle_x_in[i] + d
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Hand-written adjoints of the two neighbour sums. Warp's generated adjoint of a loop over a neighbour row replays
+# the row's forward arithmetic before its reverse pass (half of a paper-size MPC iteration on the CPU); these compute
+# each pair's derivative once. Recorded on the tape by ``pbf.SolverPBF`` with ``Tape.record_func``; tests compare
+# them with Warp's generated adjoints and the rollout gradient with finite differences.
+
+
+# dW/d(r²) of poly6: −3 · 315 / (64 π h⁹) (h² − r²)² for r² < h².
+@wp.func(module=MODULE)
+def poly6_dr2(r2: float, h: float) -> float:
+    h2 = h * h
+    if r2 >= h2:
+        return 0.0
+    d = h2 - r2
+    h3 = h2 * h
+    return -3.0 * 315.0 / (64.0 * wp.pi * h3 * h3 * h3) * d * d
+
+
+# J v with J = ∂ spiky_grad(r) / ∂r = f I + (f'(|r|) / |r|) r rᵀ, where spiky_grad(r) = f(|r|) r,
+# f(d) = k (h − d)² / d, f'(d) = −k (h − d)(h + d) / d², k = −45 / (π h⁶) (J is symmetric).
+@wp.func(module=MODULE)
+def spiky_grad_jvp(r: wp.vec3, h: float, v: wp.vec3) -> wp.vec3:
+    r2 = wp.dot(r, r)
+    if r2 >= h * h or r2 < 1.0e-12:
+        return wp.vec3(0.0)
+    d = wp.sqrt(r2)
+    c = h - d
+    h3 = h * h * h
+    k = -45.0 / (wp.pi * h3 * h3)
+    f = k * c * c / d
+    fp = -k * c * (h + d) / r2
+    return v * f + r * (fp / d * wp.dot(r, v))
+
+
+# d/dq of ``artificial_pressure_power``.
+@wp.func(module=MODULE)
+def artificial_pressure_power_derivative(q: float, n: float) -> float:
+    if n == 4.0:
+        return 4.0 * q * q * q
+    return n * wp.pow(q, n - 1.0)
+
+
+# Adjoint of ``accumulate_density``: from the gradients of the partial sums [i, t] to the positions.
+@wp.kernel(module=DISCRETE_MODULE)
+def accumulate_density_backward(
+    # Model:
+    kernel_radius: float,
+    particle_mass: float,
+    rest_density: float,
+    threads_per_row: int,
+    # State in:
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    neighbor_list_in: wp.array2d(dtype=int),
+    neighbor_count_in: wp.array(dtype=int),
+    adj_density_in: wp.array2d(dtype=float),
+    adj_grad_self_in: wp.array2d(dtype=wp.vec3),
+    adj_grad_sq_in: wp.array2d(dtype=float),
+    # Out:
+    adj_particle_x_out: wp.array(dtype=wp.vec3),
+):
+    i, t = wp.tid()
+    if particle_status_in[i] != STATUS_ACTIVE:
+        return
+    h = kernel_radius
+    xi = particle_x_in[i]
+    scale = particle_mass / rest_density
+    a_rho = adj_density_in[i, t]
+    a_g = adj_grad_self_in[i, t]
+    a_sq = adj_grad_sq_in[i, t]
+    adj_xi = wp.vec3(0.0)
+    for k in range(t, neighbor_count_in[i], threads_per_row):
+        j = neighbor_list_in[i, k]
+        r = xi - particle_x_in[j]
+        g = spiky_grad(r, h) * scale
+        adj_g = a_g + g * (2.0 * a_sq)
+        adj_r = r * (2.0 * particle_mass * poly6_dr2(wp.dot(r, r), h) * a_rho) + spiky_grad_jvp(r, h, adj_g) * scale
+        adj_xi += adj_r
+        wp.atomic_sub(adj_particle_x_out, j, adj_r)
+    wp.atomic_add(adj_particle_x_out, i, adj_xi)
+
+
+# Adjoint of ``accumulate_delta``: from the gradients of the partial sums [i, t] to the positions and to λ.
+@wp.kernel(module=DISCRETE_MODULE)
+def accumulate_delta_backward(
+    # Model:
+    kernel_radius: float,
+    particle_mass: float,
+    rest_density: float,
+    scorr_k: float,
+    scorr_dq: float,
+    scorr_n: float,
+    threads_per_row: int,
+    # State in:
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    lambda_in: wp.array(dtype=float),
+    neighbor_list_in: wp.array2d(dtype=int),
+    neighbor_count_in: wp.array(dtype=int),
+    adj_delta_in: wp.array2d(dtype=wp.vec3),
+    # Out:
+    adj_particle_x_out: wp.array(dtype=wp.vec3),
+    adj_lambda_out: wp.array(dtype=float),
+):
+    i, t = wp.tid()
+    if particle_status_in[i] != STATUS_ACTIVE:
+        return
+    h = kernel_radius
+    xi = particle_x_in[i]
+    li = lambda_in[i]
+    w_dq = poly6(scorr_dq * scorr_dq, h)
+    scale = particle_mass / rest_density
+    a = adj_delta_in[i, t]
+    adj_xi = wp.vec3(0.0)
+    adj_li = float(0.0)
+    for k in range(t, neighbor_count_in[i], threads_per_row):
+        j = neighbor_list_in[i, k]
+        r = xi - particle_x_in[j]
+        r2 = wp.dot(r, r)
+        q = poly6(r2, h) / w_dq
+        s_corr = -scorr_k * artificial_pressure_power(q, scorr_n)
+        grad = spiky_grad(r, h)
+        # Δ += (λ_i + λ_j + s_corr) · scale · ∇W
+        adj_coeff = scale * wp.dot(grad, a)
+        adj_r = spiky_grad_jvp(r, h, a * ((li + lambda_in[j] + s_corr) * scale))
+        ds_dr2 = -scorr_k * artificial_pressure_power_derivative(q, scorr_n) * poly6_dr2(r2, h) / w_dq
+        adj_r += r * (2.0 * ds_dr2 * adj_coeff)
+        adj_li += adj_coeff
+        wp.atomic_add(adj_lambda_out, j, adj_coeff)
+        adj_xi += adj_r
+        wp.atomic_sub(adj_particle_x_out, j, adj_r)
+    wp.atomic_add(adj_particle_x_out, i, adj_xi)
+    wp.atomic_add(adj_lambda_out, i, adj_li)

@@ -185,6 +185,46 @@ class SolverPBF:
             [x_out],
         )
 
+    def _density_sums(self, x: wp.array, status: wp.array, ws: StepScratch, k: int) -> None:
+        """computeDensityConstraintMultiplier's neighbour sums (Alg. 1 line 5); on a tape, with the hand-written
+        adjoint (kernels/density.py) in place of Warp's generated one."""
+        m = self.model
+        p = m.params
+        T = self.sum_threads
+        dim = (m.particle_count, T)
+        nbr = [ws.neighbor_list, ws.neighbor_count]
+        outputs = [ws.density[k], ws.grad_self[k], ws.grad_sq[k]]
+        self._launch(K.accumulate_density, [p.kernel_radius, p.particle_mass, m.rest_density,
+                                            1.0 if p.self_density else 0.0, T, x, status, *nbr], outputs,
+                     record=False, dim=dim)
+        tape = _wp_context.runtime.tape
+        if tape is not None and x.requires_grad:
+            def backward():
+                self._launch(K.accumulate_density_backward,
+                             [p.kernel_radius, p.particle_mass, m.rest_density, T, x, status, *nbr,
+                              *[a.grad for a in outputs]], [x.grad], record=False, dim=dim)
+
+            tape.record_func(backward, arrays=[x, *outputs])
+
+    def _delta_sums(self, x: wp.array, status: wp.array, ws: StepScratch, k: int) -> None:
+        """solveDensityConstraint's neighbour sums (Alg. 1 line 6); on a tape, with the hand-written adjoint."""
+        m = self.model
+        p = m.params
+        T = self.sum_threads
+        dim = (m.particle_count, T)
+        nbr = [ws.neighbor_list, ws.neighbor_count]
+        model = [p.kernel_radius, p.particle_mass, m.rest_density, p.scorr_k, p.scorr_dq * p.kernel_radius,
+                 p.scorr_n, T]
+        lam, delta = ws.lam[k], ws.delta[k]
+        self._launch(K.accumulate_delta, [*model, x, status, lam, *nbr], [delta], record=False, dim=dim)
+        tape = _wp_context.runtime.tape
+        if tape is not None and x.requires_grad:
+            def backward():
+                self._launch(K.accumulate_delta_backward, [*model, x, status, lam, *nbr, delta.grad],
+                             [x.grad, lam.grad], record=False, dim=dim)
+
+            tape.record_func(backward, arrays=[x, lam, delta])
+
     def _suction(self, x_in: wp.array, status: wp.array, control: Control, x_out: wp.array) -> None:
         m = self.model
         s = m.suction
@@ -256,28 +296,15 @@ class SolverPBF:
         self.find_neighbors(ws.particle_x_bound, status, ws)
 
         # Alg. 1 lines 4–9: the solver iterations.
-        T = self.sum_threads
         x = ws.particle_x_bound
         for k in range(p.iterations):
-            self._launch(
-                K.accumulate_density,
-                [p.kernel_radius, p.particle_mass, m.rest_density, 1.0 if p.self_density else 0.0, T, x, status,
-                 ws.neighbor_list, ws.neighbor_count],
-                [ws.density[k], ws.grad_self[k], ws.grad_sq[k]],
-                dim=(m.particle_count, T),
-            )
+            self._density_sums(x, status, ws, k)
             self._launch(
                 K.compute_lambda,
                 [m.rest_density, p.relaxation, status, ws.density[k], ws.grad_self[k], ws.grad_sq[k]],
                 [ws.lam[k]],
             )
-            self._launch(
-                K.accumulate_delta,
-                [p.kernel_radius, p.particle_mass, m.rest_density, p.scorr_k, p.scorr_dq * p.kernel_radius,
-                 p.scorr_n, T, x, status, ws.lam[k], ws.neighbor_list, ws.neighbor_count],
-                [ws.delta[k]],
-                dim=(m.particle_count, T),
-            )
+            self._delta_sums(x, status, ws, k)
             self._launch(K.apply_delta, [x, ws.delta[k]], [ws.particle_x_iter[k]])
             x = ws.particle_x_iter[k]
             if p.suction_each_iteration:

@@ -94,6 +94,57 @@ def test_gradcheck_apply_delta():
           [nan_vec3(8)])
 
 
+def _auto_adjoint(kernel, dim, inputs, outputs, seeds, wrt):
+    """Warp's generated adjoint: the gradients of ``wrt`` for output gradients ``seeds``."""
+    tape = wp.Tape()
+    with tape:
+        wp.launch(kernel, dim, inputs=inputs, outputs=outputs)
+    tape.backward(grads=dict(zip(outputs, seeds)))
+    return [a.grad.numpy().copy() for a in wrt]
+
+
+@pytest.mark.parametrize("threads", [1, 3])
+def test_hand_written_adjoints_match_warps(threads):
+    """The hand-written adjoints of the two neighbour sums give the gradients Warp generates for them (positions,
+    and λ for Δx), for random output gradients, one thread a row or split."""
+    x = cluster(16, spread=1.8, seed=5)
+    nbr, cnt = neighbor_arrays(x, P.search_radius)
+    n = len(x)
+    rng = np.random.default_rng(21)
+    shape = (n, K.PARTIALS)
+    dim = (n, threads)
+    st = status(n)
+
+    def seed(dtype):
+        values = rng.normal(size=(*shape, 3) if dtype is wp.vec3 else shape).astype(np.float32)
+        values[:, threads:] = 0.0  # slots no thread writes
+        return wp.array(values, dtype=dtype)
+
+    xa = vec3(x)
+    seeds = [seed(float), seed(wp.vec3), seed(float)]
+    auto = _auto_adjoint(K.accumulate_density, dim, [H, 1.0, 1.0, 0.0, threads, xa, st, nbr, cnt],
+                         [partials(n), partials(n, wp.vec3), partials(n)], seeds, [xa])[0]
+    hand = wp.zeros(n, dtype=wp.vec3)
+    wp.launch(K.accumulate_density_backward, dim, inputs=[H, 1.0, 1.0, threads, vec3(x), st, nbr, cnt, *seeds],
+              outputs=[hand])
+    assert np.abs(auto).max() > 0.1
+    np.testing.assert_allclose(hand.numpy(), auto, rtol=1e-4, atol=1e-4 * np.abs(auto).max())
+
+    lam = rng.normal(0, 0.05, n)
+    xa, la = vec3(x), scalars(lam)
+    seeds = [seed(wp.vec3)]
+    auto_x, auto_l = _auto_adjoint(K.accumulate_delta, dim,
+                                   [H, 1.0, 1.0, 0.1, 0.3 * H, 4.0, threads, xa, st, la, nbr, cnt],
+                                   [partials(n, wp.vec3)], seeds, [xa, la])
+    hand_x, hand_l = wp.zeros(n, dtype=wp.vec3), wp.zeros(n, dtype=float)
+    wp.launch(K.accumulate_delta_backward, dim,
+              inputs=[H, 1.0, 1.0, 0.1, 0.3 * H, 4.0, threads, vec3(x), st, scalars(lam), nbr, cnt, *seeds],
+              outputs=[hand_x, hand_l])
+    assert np.abs(auto_x).max() > 0.1 and np.abs(auto_l).max() > 0.1
+    np.testing.assert_allclose(hand_x.numpy(), auto_x, rtol=1e-4, atol=1e-4 * np.abs(auto_x).max())
+    np.testing.assert_allclose(hand_l.numpy(), auto_l, rtol=1e-4, atol=1e-4 * np.abs(auto_l).max())
+
+
 def test_partial_sums_add_up_to_the_whole():
     """Split over 3 threads, the partial sums of ρ add up to the one-thread sum, and more than one slot is used."""
     x = cluster()
