@@ -212,7 +212,8 @@ def bench_profile(config: str, device, repeats: int = 3) -> dict:
     eagerly, every kernel launch, memset, copy and scan counted and timed. On a GPU the times are Warp's CUDA
     activity timers (device time of each operation); on the CPU each launch is timed as it runs (kernels run
     synchronously there; the times include Warp's launch overhead). ``operations_per_iteration`` is what a captured
-    graph holds as nodes (the CUDA scan adds a few of its own), the figure that bounds a GPU iteration from below."""
+    graph holds as nodes (the CUDA scan adds a few of its own), the figure that bounds a GPU iteration from below.
+    The profiled pass runs ``repeats`` times; counts and times are per iteration (means)."""
     import collections
 
     dev = wp.get_device(device)
@@ -231,7 +232,8 @@ def bench_profile(config: str, device, repeats: int = 3) -> dict:
         ops: dict = collections.defaultdict(lambda: [0, 0.0])
         if dev.is_cuda:
             with wp.ScopedTimer("profile", print=False, synchronize=True, cuda_filter=wp.TIMING_ALL) as timer:
-                r._forward_backward()
+                for _ in range(repeats):
+                    r._forward_backward()
             for res in timer.timing_results:
                 ops[res.name][0] += 1
                 ops[res.name][1] += res.elapsed
@@ -255,9 +257,11 @@ def bench_profile(config: str, device, repeats: int = 3) -> dict:
             wp.array.zero_ = timed(lambda a, k: "memset", zero)
             wp.utils.array_scan = timed(lambda a, k: "scan", scan)
             try:
-                r._forward_backward()
+                for _ in range(repeats):
+                    r._forward_backward()
             finally:
                 wp.launch, wp.array.zero_, wp.utils.array_scan = launch, zero, scan
+    ops = {k: [v[0] // repeats, v[1] / repeats] for k, v in ops.items()}  # per iteration (mean over the repeats)
     top = sorted(ops.items(), key=lambda kv: -kv[1][1])
     return {
         "benchmark": "profile",

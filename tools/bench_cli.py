@@ -55,7 +55,7 @@ def register(subparsers) -> None:
     )
     profile.add_argument("--config", choices=("authors", "paper"), nargs="+", default=["authors", "paper"])
     profile.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
-    profile.add_argument("--repeats", type=integer(1), default=3, help="graph replays timed (default 3)")
+    profile.add_argument("--repeats", type=integer(1), default=3, help="graph replays timed, and profiled passes averaged (default 3)")
     profile.set_defaults(func=_run_profile)
 
     start = sub.add_parser(
