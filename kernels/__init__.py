@@ -15,6 +15,7 @@ from .sph import poly6, spiky_grad
 from .neighbors import bin_particles, cell_coord, cell_key, find_neighbors, scatter_particles, sort_neighbor_rows
 from .density import (
     PARTIALS,
+    corrected_position,
     accumulate_density,
     accumulate_density_backward,
     compute_lambda,
@@ -56,6 +57,7 @@ __all__ = [
     "find_neighbors",
     "sort_neighbor_rows",
     "PARTIALS",
+    "corrected_position",
     "accumulate_density",
     "accumulate_density_backward",
     "accumulate_delta_backward",

@@ -17,8 +17,51 @@ next kernel adds the PARTIALS slots in a fixed order. Deterministic on any devic
 the other slots stay 0 and the sums are bit for bit those of one thread a row."""
 
 
-# computeDensityConstraintMultiplier, part 1 (Alg. 1 line 5): ρ_i, ∇_i C_i and Σ_{j≠i} |∇_j C_i|² of every
-# active particle, summed over its neighbour row into zeroed partial sums (see PARTIALS).
+# x_i + Δx_i (Alg. 1 line 8) with Δx_i's partial sums added in a fixed order; x_i alone if ``apply_delta`` is 0.
+@wp.func(module=MODULE)
+def corrected_position(
+    particle_x: wp.array(dtype=wp.vec3), delta: wp.array2d(dtype=wp.vec3), apply_delta: int, i: int
+) -> wp.vec3:
+    x = particle_x[i]
+    if apply_delta == 0:
+        return x
+    d = delta[i, 0]
+    for t in range(1, PARTIALS):
+        d += delta[i, t]
+    return x + d
+
+
+# computeDensityConstraintMultiplier, part 2 (PBF eq. 11): λ_i = −C_i / (Σ_k |∇_k C_i|² + ε), ε the relaxation,
+# from particle i's partial sums added in a fixed order; 0 for a particle that is not active.
+@wp.func(module=MODULE)
+def compute_lambda(
+    rest_density: float,
+    relaxation: float,
+    particle_status: wp.array(dtype=int),
+    density: wp.array2d(dtype=float),
+    grad_self: wp.array2d(dtype=wp.vec3),
+    grad_sq: wp.array2d(dtype=float),
+    i: int,
+) -> float:
+    if particle_status[i] != STATUS_ACTIVE:
+        return 0.0
+    rho = density[i, 0]
+    g = grad_self[i, 0]
+    g2 = grad_sq[i, 0]
+    for t in range(1, PARTIALS):
+        rho += density[i, t]
+        g += grad_self[i, t]
+        g2 += grad_sq[i, t]
+    c = rho / rest_density - 1.0
+    return -c / (wp.dot(g, g) + g2 + relaxation)
+
+
+# computeDensityConstraintMultiplier, part 1 (Alg. 1 line 5): ρ_i, ∇_i C_i and Σ_{j≠i} |∇_j C_i|² of every active
+# particle, summed over its neighbour row into zeroed partial sums (see PARTIALS). With ``apply_delta`` = 1 the
+# positions are those after the previous iteration's correction, x + Δx (Alg. 1 line 8), applied here on the fly
+# so that an iteration needs two launches, not four; they are also written to ``particle_x_out`` (by thread 0 of
+# each row) for the Δx pass and the next iteration. With ``apply_delta`` = 0 the positions are ``particle_x_in``
+# and ``particle_x_out`` is not written.
 @wp.kernel(module=MODULE)
 def accumulate_density(
     # Model:
@@ -27,62 +70,37 @@ def accumulate_density(
     rest_density: float,
     self_weight: float,
     threads_per_row: int,
+    apply_delta: int,
     # State in:
     particle_x_in: wp.array(dtype=wp.vec3),
+    delta_in: wp.array2d(dtype=wp.vec3),
     particle_status_in: wp.array(dtype=int),
     neighbor_list_in: wp.array2d(dtype=int),
     neighbor_count_in: wp.array(dtype=int),
     # Out:
+    particle_x_out: wp.array(dtype=wp.vec3),
     density_out: wp.array2d(dtype=float),
     grad_self_out: wp.array2d(dtype=wp.vec3),
     grad_sq_out: wp.array2d(dtype=float),
 ):
     i, t = wp.tid()
+    xi = corrected_position(particle_x_in, delta_in, apply_delta, i)
+    if apply_delta != 0 and t == 0:
+        particle_x_out[i] = xi
     if particle_status_in[i] != STATUS_ACTIVE:
         return
     h = kernel_radius
-    xi = particle_x_in[i]
     scale = particle_mass / rest_density
     # A particle's own term W(0) is optional (the authors' code leaves it out).
     if t == 0:
         wp.atomic_add(density_out, i, 0, self_weight * particle_mass * poly6(0.0, h))
     for k in range(t, neighbor_count_in[i], threads_per_row):
         j = neighbor_list_in[i, k]
-        r = xi - particle_x_in[j]
+        r = xi - corrected_position(particle_x_in, delta_in, apply_delta, j)
         wp.atomic_add(density_out, i, t, particle_mass * poly6(wp.dot(r, r), h))
         g = spiky_grad(r, h) * scale
         wp.atomic_add(grad_self_out, i, t, g)
         wp.atomic_add(grad_sq_out, i, t, wp.dot(g, g))
-
-
-# computeDensityConstraintMultiplier, part 2: λ_i = −C_i / (Σ_k |∇_k C_i|² + ε) with ε the relaxation, from the
-# partial sums added in a fixed order.
-@wp.kernel(module=MODULE)
-def compute_lambda(
-    # Model:
-    rest_density: float,
-    relaxation: float,
-    # State in:
-    particle_status_in: wp.array(dtype=int),
-    density_in: wp.array2d(dtype=float),
-    grad_self_in: wp.array2d(dtype=wp.vec3),
-    grad_sq_in: wp.array2d(dtype=float),
-    # Out:
-    lambda_out: wp.array(dtype=float),
-):
-    i = wp.tid()
-    if particle_status_in[i] != STATUS_ACTIVE:
-        lambda_out[i] = 0.0
-        return
-    rho = density_in[i, 0]
-    g = grad_self_in[i, 0]
-    g2 = grad_sq_in[i, 0]
-    for t in range(1, PARTIALS):
-        rho += density_in[i, t]
-        g += grad_self_in[i, t]
-        g2 += grad_sq_in[i, t]
-    c = rho / rest_density - 1.0
-    lambda_out[i] = -c / (wp.dot(g, g) + g2 + relaxation)
 
 
 # (W / W(Δq))ⁿ of s_corr; the usual n = 4 by two squarings instead of a general power.
@@ -94,14 +112,17 @@ def artificial_pressure_power(q: float, n: float) -> float:
     return wp.pow(q, n)
 
 
-# solveDensityConstraint (Alg. 1 line 6, paper eq. 1): the position correction Δx_i, with the artificial
-# pressure s_corr against particle clustering, summed into zeroed partial sums (see PARTIALS).
+# solveDensityConstraint (Alg. 1 line 6, paper eq. 1): the position correction Δx_i, with the artificial pressure
+# s_corr against particle clustering, summed into zeroed partial sums (see PARTIALS). The multipliers λ_i, λ_j are
+# computed here from the density sums (``compute_lambda``), so they need no launch of their own; thread 0 of each
+# row writes λ_i to ``lambda_out`` for the backward pass.
 @wp.kernel(module=MODULE)
 def accumulate_delta(
     # Model:
     kernel_radius: float,
     particle_mass: float,
     rest_density: float,
+    relaxation: float,
     scorr_k: float,
     scorr_dq: float,
     scorr_n: float,
@@ -109,29 +130,35 @@ def accumulate_delta(
     # State in:
     particle_x_in: wp.array(dtype=wp.vec3),
     particle_status_in: wp.array(dtype=int),
-    lambda_in: wp.array(dtype=float),
+    density_in: wp.array2d(dtype=float),
+    grad_self_in: wp.array2d(dtype=wp.vec3),
+    grad_sq_in: wp.array2d(dtype=float),
     neighbor_list_in: wp.array2d(dtype=int),
     neighbor_count_in: wp.array(dtype=int),
     # Out:
+    lambda_out: wp.array(dtype=float),
     delta_out: wp.array2d(dtype=wp.vec3),
 ):
     i, t = wp.tid()
+    li = compute_lambda(rest_density, relaxation, particle_status_in, density_in, grad_self_in, grad_sq_in, i)
+    if t == 0:
+        lambda_out[i] = li
     if particle_status_in[i] != STATUS_ACTIVE:
         return
     h = kernel_radius
     xi = particle_x_in[i]
-    li = lambda_in[i]
     w_dq = poly6(scorr_dq * scorr_dq, h)
     scale = particle_mass / rest_density
     for k in range(t, neighbor_count_in[i], threads_per_row):
         j = neighbor_list_in[i, k]
+        lj = compute_lambda(rest_density, relaxation, particle_status_in, density_in, grad_self_in, grad_sq_in, j)
         r = xi - particle_x_in[j]
         s_corr = -scorr_k * artificial_pressure_power(poly6(wp.dot(r, r), h) / w_dq, scorr_n)
-        wp.atomic_add(delta_out, i, t, (li + lambda_in[j] + s_corr) * scale * spiky_grad(r, h))
+        wp.atomic_add(delta_out, i, t, (li + lj + s_corr) * scale * spiky_grad(r, h))
 
 
-# Alg. 1 line 8, the density part: x*_i ← x*_i + Δx_i (its partial sums added in a fixed order), into a fresh
-# array (the input is never written).
+# Alg. 1 line 8 after the last iteration: x*_i ← x*_i + Δx_i (its partial sums added in a fixed order), into a fresh
+# array (the input is never written). Earlier iterations apply it inside the next ``accumulate_density``.
 @wp.kernel(module=MODULE)
 def apply_delta(
     # State in:
@@ -141,10 +168,7 @@ def apply_delta(
     particle_x_out: wp.array(dtype=wp.vec3),
 ):
     i = wp.tid()
-    d = delta_in[i, 0]
-    for t in range(1, PARTIALS):
-        d += delta_in[i, t]
-    particle_x_out[i] = particle_x_in[i] + d
+    particle_x_out[i] = corrected_position(particle_x_in, delta_in, 1, i)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -189,47 +213,65 @@ def artificial_pressure_power_derivative(q: float, n: float) -> float:
     return n * wp.pow(q, n - 1.0)
 
 
-# Adjoint of ``accumulate_density``: from the gradients of the partial sums [i, t] to the positions.
+# Adjoint of ``accumulate_density`` and of λ: from the gradient of λ_i (``adj_lambda_in``, complete once
+# ``accumulate_delta_backward`` has run) through ρ_i and the gradient sums to the positions the sums were taken at
+# (``particle_x_in``: the ``particle_x_out`` of the forward launch if it applied Δx, else its ``particle_x_in``).
+# Those positions' own gradient passes on to the previous iteration in its ``accumulate_delta_backward``.
 @wp.kernel(module=DISCRETE_MODULE)
 def accumulate_density_backward(
     # Model:
     kernel_radius: float,
     particle_mass: float,
     rest_density: float,
+    relaxation: float,
     threads_per_row: int,
     # State in:
     particle_x_in: wp.array(dtype=wp.vec3),
     particle_status_in: wp.array(dtype=int),
+    density_in: wp.array2d(dtype=float),
+    grad_self_in: wp.array2d(dtype=wp.vec3),
+    grad_sq_in: wp.array2d(dtype=float),
     neighbor_list_in: wp.array2d(dtype=int),
     neighbor_count_in: wp.array(dtype=int),
-    adj_density_in: wp.array2d(dtype=float),
-    adj_grad_self_in: wp.array2d(dtype=wp.vec3),
-    adj_grad_sq_in: wp.array2d(dtype=float),
+    adj_lambda_in: wp.array(dtype=float),
     # Out:
     adj_particle_x_out: wp.array(dtype=wp.vec3),
 ):
     i, t = wp.tid()
     if particle_status_in[i] != STATUS_ACTIVE:
         return
+    # λ = −c / S with c = ρ / ρ0 − 1, S = g·g + Σ|∇C|² + ε: the same adjoint for every partial slot of a sum.
+    rho = density_in[i, 0]
+    g = grad_self_in[i, 0]
+    g2 = grad_sq_in[i, 0]
+    for s in range(1, PARTIALS):
+        rho += density_in[i, s]
+        g += grad_self_in[i, s]
+        g2 += grad_sq_in[i, s]
+    c = rho / rest_density - 1.0
+    inv_s = 1.0 / (wp.dot(g, g) + g2 + relaxation)
+    a_lam = adj_lambda_in[i]
+    a_rho = -a_lam * inv_s / rest_density
+    a_sq = a_lam * c * inv_s * inv_s
+    a_g = g * (2.0 * a_sq)
     h = kernel_radius
     xi = particle_x_in[i]
     scale = particle_mass / rest_density
-    a_rho = adj_density_in[i, t]
-    a_g = adj_grad_self_in[i, t]
-    a_sq = adj_grad_sq_in[i, t]
     adj_xi = wp.vec3(0.0)
     for k in range(t, neighbor_count_in[i], threads_per_row):
         j = neighbor_list_in[i, k]
         r = xi - particle_x_in[j]
-        g = spiky_grad(r, h) * scale
-        adj_g = a_g + g * (2.0 * a_sq)
+        gj = spiky_grad(r, h) * scale
+        adj_g = a_g + gj * (2.0 * a_sq)
         adj_r = r * (2.0 * particle_mass * poly6_dr2(wp.dot(r, r), h) * a_rho) + spiky_grad_jvp(r, h, adj_g) * scale
         adj_xi += adj_r
         wp.atomic_sub(adj_particle_x_out, j, adj_r)
     wp.atomic_add(adj_particle_x_out, i, adj_xi)
 
 
-# Adjoint of ``accumulate_delta``: from the gradients of the partial sums [i, t] to the positions and to λ.
+# Adjoint of ``accumulate_delta`` and of the x + Δx that follows it (applied by the next ``accumulate_density`` or
+# by ``apply_delta``): from the gradient of the corrected positions (``adj_particle_x_next_in``, complete by now)
+# to the positions before the correction and to λ (``lambda_in``: the values the forward launch wrote).
 @wp.kernel(module=DISCRETE_MODULE)
 def accumulate_delta_backward(
     # Model:
@@ -246,12 +288,15 @@ def accumulate_delta_backward(
     lambda_in: wp.array(dtype=float),
     neighbor_list_in: wp.array2d(dtype=int),
     neighbor_count_in: wp.array(dtype=int),
-    adj_delta_in: wp.array2d(dtype=wp.vec3),
+    adj_particle_x_next_in: wp.array(dtype=wp.vec3),
     # Out:
     adj_particle_x_out: wp.array(dtype=wp.vec3),
     adj_lambda_out: wp.array(dtype=float),
 ):
     i, t = wp.tid()
+    a = adj_particle_x_next_in[i]  # x_next = x + Σ_t Δ[i, t]: the adjoint of x and of every slot Δ[i, t]
+    if t == 0:
+        wp.atomic_add(adj_particle_x_out, i, a)
     if particle_status_in[i] != STATUS_ACTIVE:
         return
     h = kernel_radius
@@ -259,7 +304,6 @@ def accumulate_delta_backward(
     li = lambda_in[i]
     w_dq = poly6(scorr_dq * scorr_dq, h)
     scale = particle_mass / rest_density
-    a = adj_delta_in[i, t]
     adj_xi = wp.vec3(0.0)
     adj_li = float(0.0)
     for k in range(t, neighbor_count_in[i], threads_per_row):

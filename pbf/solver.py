@@ -185,45 +185,56 @@ class SolverPBF:
             [x_out],
         )
 
-    def _density_sums(self, x: wp.array, status: wp.array, ws: StepScratch, k: int) -> None:
-        """computeDensityConstraintMultiplier's neighbour sums (Alg. 1 line 5); on a tape, with the hand-written
-        adjoint (kernels/density.py) in place of Warp's generated one."""
+    def _density_sums(self, x: wp.array, delta: wp.array | None, status: wp.array, x_out: wp.array,
+                      ws: StepScratch, k: int) -> wp.array:
+        """computeDensityConstraintMultiplier's neighbour sums (Alg. 1 line 5) at ``x`` + ``delta`` (the previous
+        iteration's correction, applied on the fly and written to ``x_out``) or at ``x`` if ``delta`` is None; on a
+        tape, with the hand-written adjoint (kernels/density.py). Returns the positions the sums were taken at."""
         m = self.model
         p = m.params
         T = self.sum_threads
         dim = (m.particle_count, T)
         nbr = [ws.neighbor_list, ws.neighbor_count]
-        outputs = [ws.density[k], ws.grad_self[k], ws.grad_sq[k]]
+        sums = [ws.density[k], ws.grad_self[k], ws.grad_sq[k]]
+        apply = delta is not None
+        x_at = x_out if apply else x
         self._launch(K.accumulate_density, [p.kernel_radius, p.particle_mass, m.rest_density,
-                                            1.0 if p.self_density else 0.0, T, x, status, *nbr], outputs,
+                                            1.0 if p.self_density else 0.0, T, int(apply), x,
+                                            delta if apply else ws.delta[k], status, *nbr], [x_at, *sums],
                      record=False, dim=dim)
         tape = _wp_context.runtime.tape
         if tape is not None and x.requires_grad:
+            lam = ws.lam[k]
+
             def backward():
                 self._launch(K.accumulate_density_backward,
-                             [p.kernel_radius, p.particle_mass, m.rest_density, T, x, status, *nbr,
-                              *[a.grad for a in outputs]], [x.grad], record=False, dim=dim)
+                             [p.kernel_radius, p.particle_mass, m.rest_density, p.relaxation, T, x_at, status, *sums,
+                              *nbr, lam.grad], [x_at.grad], record=False, dim=dim)
 
-            tape.record_func(backward, arrays=[x, *outputs])
+            tape.record_func(backward, arrays=[x_at, *sums, lam])
+        return x_at
 
-    def _delta_sums(self, x: wp.array, status: wp.array, ws: StepScratch, k: int) -> None:
-        """solveDensityConstraint's neighbour sums (Alg. 1 line 6); on a tape, with the hand-written adjoint."""
+    def _delta_sums(self, x: wp.array, status: wp.array, x_next: wp.array, ws: StepScratch, k: int) -> None:
+        """solveDensityConstraint's neighbour sums (Alg. 1 line 6) with λ (line 5) computed inside; ``x_next`` is
+        where x + Δx will be written (by the next iteration's density sums or ``apply_delta``), whose gradient the
+        hand-written adjoint starts from."""
         m = self.model
         p = m.params
         T = self.sum_threads
         dim = (m.particle_count, T)
         nbr = [ws.neighbor_list, ws.neighbor_count]
-        model = [p.kernel_radius, p.particle_mass, m.rest_density, p.scorr_k, p.scorr_dq * p.kernel_radius,
-                 p.scorr_n, T]
+        model = [p.kernel_radius, p.particle_mass, m.rest_density]
+        scorr = [p.scorr_k, p.scorr_dq * p.kernel_radius, p.scorr_n, T]
         lam, delta = ws.lam[k], ws.delta[k]
-        self._launch(K.accumulate_delta, [*model, x, status, lam, *nbr], [delta], record=False, dim=dim)
+        self._launch(K.accumulate_delta, [*model, p.relaxation, *scorr, x, status, ws.density[k], ws.grad_self[k],
+                                          ws.grad_sq[k], *nbr], [lam, delta], record=False, dim=dim)
         tape = _wp_context.runtime.tape
         if tape is not None and x.requires_grad:
             def backward():
-                self._launch(K.accumulate_delta_backward, [*model, x, status, lam, *nbr, delta.grad],
+                self._launch(K.accumulate_delta_backward, [*model, *scorr, x, status, lam, *nbr, x_next.grad],
                              [x.grad, lam.grad], record=False, dim=dim)
 
-            tape.record_func(backward, arrays=[x, lam, delta])
+            tape.record_func(backward, arrays=[x, lam, delta, x_next])
 
     def _suction(self, x_in: wp.array, status: wp.array, control: Control, x_out: wp.array) -> None:
         m = self.model
@@ -295,24 +306,26 @@ class SolverPBF:
         # Alg. 1 line 3: neighbours of the predicted positions, fixed for the whole step.
         self.find_neighbors(ws.particle_x_bound, status, ws)
 
-        # Alg. 1 lines 4–9: the solver iterations.
+        # Alg. 1 lines 4–9: the solver iterations, two launches each: the density sums (which apply the previous
+        # iteration's Δx on the fly) and the Δx sums (which compute λ on the fly).
         x = ws.particle_x_bound
+        pending = None  # Δx of the last iteration, not applied yet
         for k in range(p.iterations):
-            self._density_sums(x, status, ws, k)
-            self._launch(
-                K.compute_lambda,
-                [m.rest_density, p.relaxation, status, ws.density[k], ws.grad_self[k], ws.grad_sq[k]],
-                [ws.lam[k]],
-            )
-            self._delta_sums(x, status, ws, k)
-            self._launch(K.apply_delta, [x, ws.delta[k]], [ws.particle_x_iter[k]])
-            x = ws.particle_x_iter[k]
+            x = self._density_sums(x, pending, status, ws.particle_x_iter[k - 1] if pending is not None else None,
+                                   ws, k)
+            self._delta_sums(x, status, ws.particle_x_iter[k], ws, k)
+            pending = ws.delta[k]
             if p.suction_each_iteration:
+                self._launch(K.apply_delta, [x, pending], [ws.particle_x_iter[k]], record=False)
+                x, pending = ws.particle_x_iter[k], None
                 if control.suction:
                     self._suction(x, status, control, ws.particle_x_iter_suction[k])
                     x = ws.particle_x_iter_suction[k]
                 self._boundaries(ws.particle_x_emit, x, status, ws.particle_x_iter_bound[k], ws)
                 x = ws.particle_x_iter_bound[k]
+        if pending is not None:  # Alg. 1 line 8 of the last iteration (its adjoint is in accumulate_delta_backward)
+            self._launch(K.apply_delta, [x, pending], [ws.particle_x_iter[p.iterations - 1]], record=False)
+            x = ws.particle_x_iter[p.iterations - 1]
 
         # Suction once per step after the iterations (the authors' order), then the walls.
         if control.suction and not p.suction_each_iteration:

@@ -32,6 +32,11 @@ def nan_vec3(n: int, requires_grad: bool = True, device="cpu"):
     return wp.array(np.full((n, 3), np.nan, np.float32), dtype=wp.vec3, device=device, requires_grad=requires_grad)
 
 
+def nan_scalars(n: int, requires_grad: bool = True, device="cpu"):
+    """A float output array pre-filled with NaN."""
+    return wp.array(np.full(n, np.nan, np.float32), dtype=float, device=device, requires_grad=requires_grad)
+
+
 def neighbor_rows(x, active, per_world, radius, capacity=200, domain=(0.0, 5.0), threads=None, max_dense=None,
                   device="cpu"):
     """Rows, counts and overflow of ``pbf.NeighborGrid`` over points ``x`` (optionally with a hashed table or

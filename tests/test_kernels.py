@@ -12,7 +12,7 @@ from hemosuction import kernels as K
 from hemosuction.pbf import Emitter, SimParams
 from hemosuction.scenes.box import box_solid
 
-from _helpers import brute_neighbors, nan_vec3, neighbor_arrays, neighbor_rows
+from _helpers import brute_neighbors, nan_scalars, nan_vec3, neighbor_arrays, neighbor_rows
 
 P = SimParams()
 H = P.kernel_radius
@@ -54,37 +54,64 @@ def partials(n, dtype=float):
     return wp.zeros((n, K.PARTIALS), dtype=dtype, requires_grad=True)
 
 
-@pytest.mark.parametrize("threads", [1, 3])
-def test_gradcheck_accumulate_density(threads):
-    """ρ, ∇_i C_i and Σ|∇_j C_i|² have the gradients of their finite differences, one thread a row or split."""
-    x = cluster()
+def small_deltas(n, seed):
+    """Partial sums of a previous iteration's Δx [cm], small enough to keep every pair off the kernel radius."""
+    return vec3(np.random.default_rng(seed).normal(0.0, 0.004, (n, K.PARTIALS, 3)))
+
+
+def density_inputs(x, threads, apply, delta):
     nbr, cnt = neighbor_arrays(x, P.search_radius)
+    return [H, 1.0, 1.0, 0.0, threads, apply, vec3(x), delta, status(len(x)), nbr, cnt]
+
+
+@pytest.mark.parametrize("threads", [1, 3])
+@pytest.mark.parametrize("apply", [0, 1])
+def test_gradcheck_accumulate_density(threads, apply):
+    """ρ, ∇_i C_i and Σ|∇_j C_i|² have the gradients of their finite differences, one thread a row or split, at the
+    positions given or at those corrected by a previous Δx on the fly (then also written out)."""
+    x = cluster()
     n = len(x)
-    check(K.accumulate_density, (n, threads), [H, 1.0, 1.0, 0.0, threads, vec3(x), status(n), nbr, cnt],
-          [partials(n), partials(n, wp.vec3), partials(n)])
+    x_out = nan_vec3(n) if apply else vec3(np.zeros((n, 3)))  # not written without a Δx to apply
+    check(K.accumulate_density, (n, threads), density_inputs(x, threads, apply, small_deltas(n, 3)),
+          [x_out, partials(n), partials(n, wp.vec3), partials(n)])
 
 
-def test_gradcheck_compute_lambda():
-    """λ = −C / (Σ|∇C|² + ε) is differentiated correctly in every partial sum of ρ and of the gradient sums."""
-    rng = np.random.default_rng(1)
-    n = 10
+def random_density_sums(n, seed):
+    """Partial sums of ρ, ∇_i C_i and Σ|∇_j C_i|² spread over every slot, with C ≠ 0 and λ well conditioned."""
+    rng = np.random.default_rng(seed)
     shape = (n, K.PARTIALS)
-    check(K.compute_lambda, n,
-          [1.0, 0.7, status(n), scalars(rng.uniform(0.1, 0.5, shape)), vec3(rng.normal(size=(*shape, 3))),
-           scalars(rng.uniform(0.05, 0.5, shape))],
-          [scalars(np.zeros(n))])
+    return [scalars(rng.uniform(0.1, 0.5, shape)), vec3(rng.normal(0.0, 0.3, (*shape, 3))),
+            scalars(rng.uniform(0.05, 0.5, shape))]
+
+
+def delta_inputs(x, threads, sums):
+    nbr, cnt = neighbor_arrays(x, P.search_radius)
+    return [H, 1.0, 1.0, 0.7, 0.1, 0.3 * H, 4.0, threads, vec3(x), status(len(x)), *sums, nbr, cnt]
 
 
 @pytest.mark.parametrize("threads", [1, 3])
 def test_gradcheck_accumulate_delta(threads):
-    """Δx with s_corr is differentiated correctly in positions and λ, one thread a row or split."""
+    """Δx with s_corr, and λ = −C / (Σ|∇C|² + ε) computed inside, are differentiated correctly in the positions and
+    in every partial slot of the density sums, one thread a row or split."""
     x = cluster()
-    nbr, cnt = neighbor_arrays(x, P.search_radius)
     n = len(x)
-    lam = np.random.default_rng(2).normal(0, 0.05, n)
-    check(K.accumulate_delta, (n, threads),
-          [H, 1.0, 1.0, 0.1, 0.3 * H, 4.0, threads, vec3(x), status(n), scalars(lam), nbr, cnt],
-          [partials(n, wp.vec3)])
+    check(K.accumulate_delta, (n, threads), delta_inputs(x, threads, random_density_sums(n, 1)),
+          [nan_scalars(n), partials(n, wp.vec3)])
+
+
+def test_lambda_is_minus_c_over_gradient_norm():
+    """λ written by the Δx pass is −C / (|Σ∇_i C|² + Σ|∇_j C|² + ε), from all partial slots, and 0 where inactive."""
+    x = cluster()
+    n = len(x)
+    sums = random_density_sums(n, 4)
+    inputs = delta_inputs(x, 1, sums)
+    inputs[9] = wp.array(np.r_[np.zeros(1, np.int32), np.ones(n - 1, np.int32)], dtype=int)
+    lam = nan_scalars(n)
+    wp.launch(K.accumulate_delta, (n, 1), inputs=inputs, outputs=[lam, partials(n, wp.vec3)])
+    rho, g, g2 = (a.numpy().sum(axis=1) for a in sums)
+    expected = -(rho - 1.0) / ((g * g).sum(axis=1) + g2 + 0.7)
+    assert lam.numpy()[0] == 0.0
+    np.testing.assert_allclose(lam.numpy()[1:], expected[1:], rtol=1e-5)
 
 
 def test_gradcheck_apply_delta():
@@ -94,68 +121,56 @@ def test_gradcheck_apply_delta():
           [nan_vec3(8)])
 
 
-def _auto_adjoint(kernel, dim, inputs, outputs, seeds, wrt):
-    """Warp's generated adjoint: the gradients of ``wrt`` for output gradients ``seeds``."""
-    tape = wp.Tape()
-    with tape:
-        wp.launch(kernel, dim, inputs=inputs, outputs=outputs)
-    tape.backward(grads=dict(zip(outputs, seeds)))
-    return [a.grad.numpy().copy() for a in wrt]
-
-
 @pytest.mark.parametrize("threads", [1, 3])
 def test_hand_written_adjoints_match_warps(threads):
-    """The hand-written adjoints of the two neighbour sums give the gradients Warp generates for them (positions,
-    and λ for Δx), for random output gradients, one thread a row or split."""
+    """One solver iteration as the solver launches it (density sums at x + Δx_prev applied on the fly, Δx with λ
+    inside, x + Δx): the hand-written adjoints give the gradients Warp generates for it, for a random gradient of
+    the corrected positions, one thread a row or split."""
     x = cluster(16, spread=1.8, seed=5)
-    nbr, cnt = neighbor_arrays(x, P.search_radius)
     n = len(x)
     rng = np.random.default_rng(21)
-    shape = (n, K.PARTIALS)
     dim = (n, threads)
+    x_prev, d_prev = vec3(x), small_deltas(n, 8)
+    x_k, lam, d_k, x_next = nan_vec3(n), nan_scalars(n), partials(n, wp.vec3), nan_vec3(n)
+    sums = [partials(n), partials(n, wp.vec3), partials(n)]
+    seed = wp.array(rng.normal(size=(n, 3)).astype(np.float32), dtype=wp.vec3)
+    d_in = density_inputs(x, threads, 1, d_prev)
+    d_in[6] = x_prev
+    nbr, cnt = d_in[9], d_in[10]
+    tape = wp.Tape()
+    with tape:
+        wp.launch(K.accumulate_density, dim, inputs=d_in, outputs=[x_k, *sums])
+        e_in = delta_inputs(x, threads, sums)
+        e_in[8] = x_k
+        wp.launch(K.accumulate_delta, dim, inputs=e_in, outputs=[lam, d_k])
+        wp.launch(K.apply_delta, n, inputs=[x_k, d_k], outputs=[x_next])
+    tape.backward(grads={x_next: seed})
+    auto_x, auto_d = x_prev.grad.numpy(), d_prev.grad.numpy()
+
+    adj_x, adj_lam = wp.zeros(n, dtype=wp.vec3), wp.zeros(n, dtype=float)
     st = status(n)
-
-    def seed(dtype):
-        values = rng.normal(size=(*shape, 3) if dtype is wp.vec3 else shape).astype(np.float32)
-        values[:, threads:] = 0.0  # slots no thread writes
-        return wp.array(values, dtype=dtype)
-
-    xa = vec3(x)
-    seeds = [seed(float), seed(wp.vec3), seed(float)]
-    auto = _auto_adjoint(K.accumulate_density, dim, [H, 1.0, 1.0, 0.0, threads, xa, st, nbr, cnt],
-                         [partials(n), partials(n, wp.vec3), partials(n)], seeds, [xa])[0]
-    hand = wp.zeros(n, dtype=wp.vec3)
-    wp.launch(K.accumulate_density_backward, dim, inputs=[H, 1.0, 1.0, threads, vec3(x), st, nbr, cnt, *seeds],
-              outputs=[hand])
-    assert np.abs(auto).max() > 0.1
-    np.testing.assert_allclose(hand.numpy(), auto, rtol=1e-4, atol=1e-4 * np.abs(auto).max())
-
-    lam = rng.normal(0, 0.05, n)
-    xa, la = vec3(x), scalars(lam)
-    seeds = [seed(wp.vec3)]
-    auto_x, auto_l = _auto_adjoint(K.accumulate_delta, dim,
-                                   [H, 1.0, 1.0, 0.1, 0.3 * H, 4.0, threads, xa, st, la, nbr, cnt],
-                                   [partials(n, wp.vec3)], seeds, [xa, la])
-    hand_x, hand_l = wp.zeros(n, dtype=wp.vec3), wp.zeros(n, dtype=float)
-    wp.launch(K.accumulate_delta_backward, dim,
-              inputs=[H, 1.0, 1.0, 0.1, 0.3 * H, 4.0, threads, vec3(x), st, scalars(lam), nbr, cnt, *seeds],
-              outputs=[hand_x, hand_l])
-    assert np.abs(auto_x).max() > 0.1 and np.abs(auto_l).max() > 0.1
-    np.testing.assert_allclose(hand_x.numpy(), auto_x, rtol=1e-4, atol=1e-4 * np.abs(auto_x).max())
-    np.testing.assert_allclose(hand_l.numpy(), auto_l, rtol=1e-4, atol=1e-4 * np.abs(auto_l).max())
+    wp.launch(K.accumulate_delta_backward, dim, inputs=[H, 1.0, 1.0, 0.1, 0.3 * H, 4.0, threads, x_k, st, lam, nbr,
+                                                        cnt, seed], outputs=[adj_x, adj_lam])
+    wp.launch(K.accumulate_density_backward, dim, inputs=[H, 1.0, 1.0, 0.7, threads, x_k, st, *sums, nbr, cnt,
+                                                          adj_lam], outputs=[adj_x])
+    hand = adj_x.numpy()  # x_k = x_prev + Σ Δ_prev: its gradient is that of x_prev and of every slot of Δ_prev
+    assert np.abs(hand - seed.numpy()).max() > 0.1  # more than the pass-through of x + Δx
+    np.testing.assert_allclose(hand, auto_x, rtol=1e-4, atol=1e-4 * np.abs(auto_x).max())
+    for t in range(K.PARTIALS):
+        np.testing.assert_allclose(hand, auto_d[:, t], rtol=1e-4, atol=1e-4 * np.abs(auto_x).max())
 
 
 def test_partial_sums_add_up_to_the_whole():
     """Split over 3 threads, the partial sums of ρ add up to the one-thread sum, and more than one slot is used."""
     x = cluster()
-    nbr, cnt = neighbor_arrays(x, P.search_radius)
     n = len(x)
     sums = []
     for threads in (1, 3):
-        out = [partials(n), partials(n, wp.vec3), partials(n)]
-        wp.launch(K.accumulate_density, (n, threads), inputs=[H, 1.0, 1.0, 1.0, threads, vec3(x), status(n), nbr, cnt],
-                  outputs=out)
-        sums.append(out[0].numpy())
+        out = [vec3(np.zeros((n, 3))), partials(n), partials(n, wp.vec3), partials(n)]
+        inputs = density_inputs(x, threads, 0, partials(n, wp.vec3))
+        inputs[3] = 1.0
+        wp.launch(K.accumulate_density, (n, threads), inputs=inputs, outputs=out)
+        sums.append(out[1].numpy())
     assert np.count_nonzero(sums[0][:, 1:]) == 0
     assert np.count_nonzero(sums[1][:, 1:]) > 0
     np.testing.assert_allclose(sums[1].sum(axis=1), sums[0][:, 0], rtol=1e-5)

@@ -73,7 +73,9 @@ def test_bench_profile_counts_the_operations_of_an_iteration():
     assert record["device"] == "cpu" and record["config"] == "authors" and record["horizon"] == 10
     names = {op["name"]: op["count"] for op in record["operations"]}
     assert names["accumulate_density"] == names["accumulate_density_backward"] == 10 * 3  # h steps × iterations
-    assert names["compute_lambda"] == names["compute_lambda (backward)"] == 10 * 3  # Warp's generated adjoint
+    assert names["apply_suction"] == names["apply_suction (backward)"] == 10  # Warp's generated adjoint
+    assert names["apply_delta"] == 10 and "apply_delta (backward)" not in names  # once a step, its adjoint fused
+    assert "compute_lambda" not in names  # computed inside accumulate_delta
     assert names["find_neighbors"] == 10 and "find_neighbors (backward)" not in names  # never taped
     assert sum(names.values()) == record["operations_per_iteration"]
 
