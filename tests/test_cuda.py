@@ -85,6 +85,7 @@ def test_cuda_batched_worlds_equal_single_worlds():
             np.testing.assert_allclose(xb[w], a.particle_x.numpy(), atol=1e-5)
 
 
+@pytest.mark.skipif(not wp.is_cpu_available(), reason="this Warp build cannot compile CPU kernels")
 def test_cuda_agrees_with_cpu():
     """20 steps of the box warm-up give the same particles on CUDA and on the CPU (to float rounding)."""
     _, _, _, gpu = settled("cuda:0", steps=20)

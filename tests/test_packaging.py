@@ -103,3 +103,13 @@ def test_a_flag_given_as_double_dash_is_refused_by_name(capsys):
         assert exc.value.code == 2
         err = capsys.readouterr().err
         assert argv[-1].split("=")[0] in err and "Traceback" not in err
+
+
+def test_bench_profile_names_cuda_activities_as_on_the_cpu():
+    """GPU profiles name operations as CPU profiles do, so the two can be compared line by line."""
+    from hemosuction.tools.bench import _cuda_operation_name
+
+    assert _cuda_operation_name("forward kernel find_contacts_087d7a60") == "find_contacts"
+    assert _cuda_operation_name("backward kernel apply_contacts_bfe93a2e") == "apply_contacts (backward)"
+    assert _cuda_operation_name("forward kernel accumulate_delta_backward_4d0ce35c") == "accumulate_delta_backward"
+    assert _cuda_operation_name("memset device") == "memset"

@@ -207,6 +207,17 @@ def bench_mpc(config: str, device, repeats: int = 5) -> dict:
     }
 
 
+def _cuda_operation_name(name: str) -> str:
+    """A CUDA activity's name as the CPU profile names it: ``forward kernel find_contacts_087d7a60`` is
+    ``find_contacts``, ``backward kernel apply_contacts_…`` is ``apply_contacts (backward)``, memsets ``memset``."""
+    import re
+
+    m = re.fullmatch(r"(forward|backward) kernel (\w+?)(_[0-9a-f]{8})?", name)
+    if m:
+        return m.group(2) + (" (backward)" if m.group(1) == "backward" else "")
+    return "memset" if name.startswith("memset") else name
+
+
 def bench_profile(config: str, device, repeats: int = 3) -> dict:
     """Where one MPC iteration's time goes (``config`` as ``bench mpc``): the horizon forward and backward run
     eagerly, every kernel launch, memset, copy and scan counted and timed. On a GPU the times are Warp's CUDA
@@ -235,8 +246,9 @@ def bench_profile(config: str, device, repeats: int = 3) -> dict:
                 for _ in range(repeats):
                     r._forward_backward()
             for res in timer.timing_results:
-                ops[res.name][0] += 1
-                ops[res.name][1] += res.elapsed
+                name = _cuda_operation_name(res.name)
+                ops[name][0] += 1
+                ops[name][1] += res.elapsed
             timing = "CUDA activity timers (device time)"
         else:
             timing = "host clock around each operation (CPU kernels run synchronously; includes launch overhead)"
