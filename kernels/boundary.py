@@ -86,11 +86,21 @@ def project_onto_contact(
     return cp + n * radius
 
 
+# The domain box [domain_lo + r, domain_hi − r] a particle of radius r must stay in.
+@wp.func(module=MODULE)
+def clamp_into_domain(y: wp.vec3, domain_lo: wp.vec3, domain_hi: wp.vec3, radius: float) -> wp.vec3:
+    lo = domain_lo + wp.vec3(radius)
+    hi = domain_hi - wp.vec3(radius)
+    return wp.vec3(wp.clamp(y[0], lo[0], hi[0]), wp.clamp(y[1], lo[1], hi[1]), wp.clamp(y[2], lo[2], hi[2]))
+
+
 # computeBoundaryCollision, the discrete part (not differentiable, like the neighbour search): which faces each
 # particle is projected onto. The face a particle crossed on its way from ``particle_x_prev_in`` (where it started
 # the step, outside the solid) is found by a ray, so that a fast particle cannot tunnel through a thin wall; then
 # the closest face within ``query_distance`` if the particle is inside the solid or closer than its radius, twice
-# (for concave corners). The sign test needs a watertight solid (DESIGN §4 rule 4).
+# (for concave corners). The sign test needs a watertight solid (DESIGN §4 rule 4). The projected positions, clamped
+# into the domain box, are written too: they are ``apply_contacts``'s output, bit for bit (the same projections in
+# the same order), so the forward pass needs no second launch; the tape runs ``apply_contacts``'s adjoint.
 @wp.kernel(module=DISCRETE_MODULE)
 def find_contacts(
     # Model:
@@ -99,6 +109,8 @@ def find_contacts(
     mesh_indices: wp.array(dtype=int),
     particle_radius: float,
     query_distance: float,
+    domain_lo: wp.vec3,
+    domain_hi: wp.vec3,
     # State in:
     particle_x_prev_in: wp.array(dtype=wp.vec3),
     particle_x_in: wp.array(dtype=wp.vec3),
@@ -106,14 +118,16 @@ def find_contacts(
     # Out:
     contact_face_out: wp.array2d(dtype=int),
     contact_kind_out: wp.array2d(dtype=int),
+    particle_x_out: wp.array(dtype=wp.vec3),
 ):
     i = wp.tid()
     for k in range(CONTACT_SLOTS):
         contact_face_out[i, k] = -1
         contact_kind_out[i, k] = CONTACT_NONE
-    if particle_status_in[i] != STATUS_ACTIVE:
-        return
     y = particle_x_in[i]
+    if particle_status_in[i] != STATUS_ACTIVE:
+        particle_x_out[i] = y
+        return
     path = y - particle_x_prev_in[i]
     path_len = wp.length(path)
     if path_len > 1.0e-7:
@@ -140,10 +154,11 @@ def find_contacts(
                     contact_kind_out[i, slot] = kind
                     y = project_onto_contact(mesh_points, mesh_indices, q.face, kind, y, particle_radius)
                     slot += 1
+    particle_x_out[i] = clamp_into_domain(y, domain_lo, domain_hi, particle_radius)
 
 
 # computeBoundaryCollision, the differentiable part: the projections onto the contact faces, then into the domain
-# box [domain_lo + r, domain_hi − r]; into a fresh array.
+# box; into a fresh array. The solver runs only its adjoint (``find_contacts`` writes the same positions).
 @wp.kernel(module=MODULE)
 def apply_contacts(
     # Model:
@@ -166,7 +181,5 @@ def apply_contacts(
         for k in range(CONTACT_SLOTS):
             y = project_onto_contact(mesh_points, mesh_indices, contact_face_in[i, k], contact_kind_in[i, k], y,
                                      particle_radius)
-        lo = domain_lo + wp.vec3(particle_radius)
-        hi = domain_hi - wp.vec3(particle_radius)
-        y = wp.vec3(wp.clamp(y[0], lo[0], hi[0]), wp.clamp(y[1], lo[1], hi[1]), wp.clamp(y[2], lo[2], hi[2]))
+        y = clamp_into_domain(y, domain_lo, domain_hi, particle_radius)
     particle_x_out[i] = y

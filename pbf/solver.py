@@ -167,23 +167,29 @@ class SolverPBF:
 
     def _boundaries(self, x_prev: wp.array, x_in: wp.array, status: wp.array, x_out: wp.array,
                     ws: StepScratch) -> None:
-        """computeBoundaryCollision (Alg. 1 line 9): the contact faces (not recorded), then the projection."""
+        """computeBoundaryCollision (Alg. 1 line 9): the contact faces and the projected positions in one launch
+        (kernels/boundary.py); on a tape, the adjoint of the projection onto those faces (``apply_contacts``)."""
         m = self.model
         p = m.params
         face, kind = ws.next_contacts()
+        lo, hi = wp.vec3(*m.domain_min), wp.vec3(*m.domain_max)
         self._launch(
             K.find_contacts,
-            [m.mesh.id, m.mesh_points, m.mesh_indices, p.particle_radius, p.boundary_query_distance, x_prev, x_in,
-             status],
-            [face, kind],
+            [m.mesh.id, m.mesh_points, m.mesh_indices, p.particle_radius, p.boundary_query_distance, lo, hi, x_prev,
+             x_in, status],
+            [face, kind, x_out],
             False,
         )
-        self._launch(
-            K.apply_contacts,
-            [m.mesh_points, m.mesh_indices, p.particle_radius, wp.vec3(*m.domain_min), wp.vec3(*m.domain_max), x_in,
-             status, face, kind],
-            [x_out],
-        )
+        tape = _wp_context.runtime.tape
+        if tape is not None and x_in.requires_grad:
+            inputs = [m.mesh_points, m.mesh_indices, p.particle_radius, lo, hi, x_in, status, face, kind]
+
+            def backward():
+                wp.launch(K.apply_contacts, dim=m.particle_count, inputs=inputs, outputs=[x_out],
+                          adj_inputs=[tape.get_adjoint(a) for a in inputs], adj_outputs=[x_out.grad],
+                          adjoint=True, device=m.device, record_tape=False)
+
+            tape.record_func(backward, arrays=[x_in, x_out])
 
     def _density_sums(self, x: wp.array, delta: wp.array | None, status: wp.array, x_out: wp.array,
                       ws: StepScratch, k: int) -> wp.array:

@@ -197,15 +197,39 @@ def slab():
     return wp.Mesh(points=points, indices=indices), points, indices
 
 
-def contacts(slab, x_prev, x):
-    """The contact faces of ``find_contacts`` for particles that moved from ``x_prev`` to ``x``."""
+def contacts(slab, x_prev, x, st=None, box=(-10.0, 10.0)):
+    """The contact faces of ``find_contacts`` for particles that moved from ``x_prev`` to ``x``, and the projected
+    positions it writes."""
     mesh, points, indices = slab
     n = len(x)
     face = wp.full((n, K.CONTACT_SLOTS), -7, dtype=int)
     kind = wp.full((n, K.CONTACT_SLOTS), -7, dtype=int)
-    wp.launch(K.find_contacts, n, inputs=[mesh.id, points, indices, 0.3, 1.0, vec3(x_prev, False), vec3(x, False),
-                                          status(n)], outputs=[face, kind])
+    out = nan_vec3(n, requires_grad=False)
+    wp.launch(K.find_contacts, n, inputs=[mesh.id, points, indices, 0.3, 1.0, wp.vec3(box[0]), wp.vec3(box[1]),
+                                          vec3(x_prev, False), vec3(x, False), status(n) if st is None else st],
+              outputs=[face, kind, out])
+    contacts.positions = out.numpy()
     return face, kind
+
+
+def test_find_contacts_writes_what_apply_contacts_computes(slab):
+    """The positions ``find_contacts`` writes are ``apply_contacts``'s output on its faces, bit for bit (the solver
+    launches only the first forward), for inside, near, free, tunnelling, out-of-box and inactive particles."""
+    mesh, points, indices = slab
+    x = np.array([[1.0, 0.7, 1.5], [2.0, 1.1, 2.5], [3.0, 2.0, 1.0], [2.0, 0.05, 2.0], [3.9, 2.0, 0.1],
+                  [1.0, 0.5, 1.0]])
+    x_prev = x + [0.0, 0.8, 0.0]
+    x_prev[3, 1] = 1.5
+    st = wp.array([1, 1, 1, 1, 1, 0], dtype=int)
+    face, kind = contacts(slab, x_prev, x, st, box=(0.0, 4.0))
+    found = contacts.positions
+    out = nan_vec3(len(x), requires_grad=False)
+    wp.launch(K.apply_contacts, len(x), inputs=[points, indices, 0.3, wp.vec3(0.0), wp.vec3(4.0), vec3(x, False), st,
+                                                face, kind], outputs=[out])
+    np.testing.assert_array_equal(found, out.numpy())
+    np.testing.assert_array_equal(found[5], x[5].astype(np.float32))  # inactive: left where it is
+    assert found[4, 0] == np.float32(3.7) and found[4, 2] == np.float32(0.3)  # into the box
+    assert (kind.numpy()[[0, 1, 3]] > 0).any(axis=1).all()
 
 
 def test_gradcheck_apply_contacts(slab):
