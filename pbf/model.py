@@ -185,7 +185,9 @@ class Model:
             raise ValueError("Model: a tissue triangle indexes a vertex that does not exist")
         points = wp.array(verts, dtype=wp.vec3, device=device)
         indices = wp.array(tris.ravel(), dtype=int, device=device)
-        mesh = wp.Mesh(points=points, indices=indices)
+        # A static mesh queried twice a step: the SAH tree (Warp's CPU default; its CUDA default, LBVH, builds faster
+        # and queries slower), and the same tree on every device.
+        mesh = wp.Mesh(points=points, indices=indices, bvh_constructor="sah")
         capacity = particles_per_world or max(e.max_particles for e in emitters)
         return cls(
             params=params,

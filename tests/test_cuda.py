@@ -38,7 +38,9 @@ def test_cuda_rollout_gradient_matches_finite_differences():
         u = trajectory([3.5, 1.0, 2.5])
         _, grad = rollout.loss_and_grad(state, u)
         fd = np.zeros_like(u)
-        eps = 3e-3
+        # As on the CPU (test_rollout, where eps = 3e-3 leaves 0.7 % truncation error and 1e-3 0.17 %): at 3e-3
+        # gradient and difference were 1.3 % apart on an H100.
+        eps = 1e-3
         for t in range(10):
             for c in range(3):
                 up, um = u.copy(), u.copy()

@@ -57,7 +57,9 @@ def test_rollout_gradient_matches_finite_differences():
     u = trajectory([3.5, 1.0, 2.5])
     loss, grad = rollout.loss_and_grad(state, u)
     assert loss[0] > 0 and (rollout.final_state.particle_status.numpy() == 2).any()  # suction acted
-    fd = finite_difference(rollout, state, u, eps=3e-3)
+    # eps = 1e-3: with walls the central difference's truncation error dominates (0.17 %, 0.70 %, 6.8 % against
+    # the gradient at eps = 1e-3, 3e-3, 1e-2 here); without them (below) float32 rounding does, and 3e-3 is better.
+    fd = finite_difference(rollout, state, u, eps=1e-3)
     assert np.linalg.norm(fd) > 0.1
     assert relative_error(grad[:, 0], fd) <= 1e-2
 
