@@ -31,6 +31,21 @@ def corrected_position(
     return x + d
 
 
+# ρ_i, ∇_i C_i and Σ_{j≠i} |∇_j C_i|² of particle i: its partial sums added in a fixed order.
+@wp.func(module=MODULE)
+def density_totals(
+    density: wp.array2d(dtype=float), grad_self: wp.array2d(dtype=wp.vec3), grad_sq: wp.array2d(dtype=float), i: int
+):
+    rho = density[i, 0]
+    g = grad_self[i, 0]
+    g2 = grad_sq[i, 0]
+    for t in range(1, PARTIALS):
+        rho += density[i, t]
+        g += grad_self[i, t]
+        g2 += grad_sq[i, t]
+    return rho, g, g2
+
+
 # computeDensityConstraintMultiplier, part 2 (PBF eq. 11): λ_i = −C_i / (Σ_k |∇_k C_i|² + ε), ε the relaxation,
 # from particle i's partial sums added in a fixed order; 0 for a particle that is not active.
 @wp.func(module=MODULE)
@@ -45,13 +60,7 @@ def compute_lambda(
 ) -> float:
     if particle_status[i] != STATUS_ACTIVE:
         return 0.0
-    rho = density[i, 0]
-    g = grad_self[i, 0]
-    g2 = grad_sq[i, 0]
-    for t in range(1, PARTIALS):
-        rho += density[i, t]
-        g += grad_self[i, t]
-        g2 += grad_sq[i, t]
+    rho, g, g2 = density_totals(density, grad_self, grad_sq, i)
     c = rho / rest_density - 1.0
     return -c / (wp.dot(g, g) + g2 + relaxation)
 
@@ -241,13 +250,7 @@ def accumulate_density_backward(
     if particle_status_in[i] != STATUS_ACTIVE:
         return
     # λ = −c / S with c = ρ / ρ0 − 1, S = g·g + Σ|∇C|² + ε: the same adjoint for every partial slot of a sum.
-    rho = density_in[i, 0]
-    g = grad_self_in[i, 0]
-    g2 = grad_sq_in[i, 0]
-    for s in range(1, PARTIALS):
-        rho += density_in[i, s]
-        g += grad_self_in[i, s]
-        g2 += grad_sq_in[i, s]
+    rho, g, g2 = density_totals(density_in, grad_self_in, grad_sq_in, i)
     c = rho / rest_density - 1.0
     inv_s = 1.0 / (wp.dot(g, g) + g2 + relaxation)
     a_lam = adj_lambda_in[i]
