@@ -79,6 +79,21 @@ def test_rollout_gradient_matches_finite_differences_free_blob():
         assert relative_error(grad[:, 0], fd) <= 1e-2, start
 
 
+@pytest.mark.parametrize("threads", [1, 4])
+def test_rollout_gradient_matches_finite_differences_suction_each_iteration(threads):
+    """The same for the boxed pool with the suction and the walls inside every solver iteration (Alg. 1 as the
+    paper prints it), where each iteration's x + Δx is applied by its own launch and the next iteration's density
+    sums read the walls' output; with one thread a row and with the GPU's split of 4."""
+    model, solver, state = settled_box(params=SimParams(suction_each_iteration=True))
+    solver.sum_threads = threads
+    rollout = Rollout(model, HORIZON, solver=solver)
+    u = trajectory([3.5, 1.0, 2.5])
+    _, grad = rollout.loss_and_grad(state, u)
+    fd = finite_difference(rollout, state, u, eps=1e-3)
+    assert np.linalg.norm(fd) > 0.1
+    assert relative_error(grad[:, 0], fd) <= 1e-2
+
+
 def test_rollout_does_not_write_its_start_state():
     """A rollout reads the start state and never writes it; the same call twice gives the same loss and gradient."""
     model, solver, state = settled_box(steps=40)
