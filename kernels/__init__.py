@@ -6,8 +6,9 @@ parameters are grouped ``# Model:`` (constants), ``# State in:`` (read), ``# Out
 
 Why accumulators: Warp cannot differentiate a variable mutated inside a loop of dynamic length, so every sum over
 a particle's neighbours is ``wp.atomic_add``-ed into an output array (zeroed before the launch; each slot is added
-into by one thread only, so the sum is deterministic) and a separate element-wise kernel reads it. On a GPU a row's
-sum is split over ``PARTIALS`` threads, each with a slot of its own, added in a fixed order (density.py).
+into by one thread only, so the sum is deterministic) and the next launch reads it: the Δx pass computes λ from
+the density sums, the next density pass applies x + Δx (density.py). On a GPU a row's sum is split over
+``PARTIALS`` threads, each with a slot of its own, added in a fixed order.
 """
 
 from .common import DISCRETE_MODULE, MODULE, STATUS_ACTIVE, STATUS_COUNT, STATUS_LOST, STATUS_REMOVED, STATUS_WAITING
