@@ -191,11 +191,12 @@ class SolverPBF:
 
             tape.record_func(backward, arrays=[x_in, x_out])
 
-    def _density_sums(self, x: wp.array, delta: wp.array | None, status: wp.array, x_out: wp.array,
-                      ws: StepScratch, k: int) -> wp.array:
-        """computeDensityConstraintMultiplier's neighbour sums (Alg. 1 line 5) at ``x`` + ``delta`` (the previous
-        iteration's correction, applied on the fly and written to ``x_out``) or at ``x`` if ``delta`` is None; on a
-        tape, with the hand-written adjoint (kernels/density.py). Returns the positions the sums were taken at."""
+    def _density_sums(self, x: wp.array, delta: wp.array | None, status: wp.array, ws: StepScratch,
+                      k: int) -> wp.array:
+        """computeDensityConstraintMultiplier's neighbour sums (Alg. 1 line 5) of iteration ``k`` at ``x`` +
+        ``delta`` (the previous iteration's correction, applied on the fly and written to its output array
+        ``particle_x_iter[k - 1]``) or at ``x`` if ``delta`` is None; on a tape, with the hand-written adjoint
+        (kernels/density.py). Returns the positions the sums were taken at."""
         m = self.model
         p = m.params
         T = self.sum_threads
@@ -203,7 +204,7 @@ class SolverPBF:
         nbr = [ws.neighbor_list, ws.neighbor_count]
         sums = [ws.density[k], ws.grad_self[k], ws.grad_sq[k]]
         apply = delta is not None
-        x_at = x_out if apply else x
+        x_at = ws.particle_x_iter[k - 1] if apply else x
         self._launch(K.accumulate_density, [p.kernel_radius, p.particle_mass, m.rest_density,
                                             1.0 if p.self_density else 0.0, T, int(apply), x,
                                             delta if apply else ws.delta[k], status, *nbr], [x_at, *sums],
@@ -317,8 +318,7 @@ class SolverPBF:
         x = ws.particle_x_bound
         pending = None  # Δx of the last iteration, not applied yet
         for k in range(p.iterations):
-            x = self._density_sums(x, pending, status, ws.particle_x_iter[k - 1] if pending is not None else None,
-                                   ws, k)
+            x = self._density_sums(x, pending, status, ws, k)
             self._delta_sums(x, status, ws.particle_x_iter[k], ws, k)
             pending = ws.delta[k]
             if p.suction_each_iteration:
