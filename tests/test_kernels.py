@@ -189,6 +189,24 @@ def test_gradcheck_apply_suction():
           [nan_vec3(16)], eps=1e-3, atol=5e-3, rtol=2e-2)
 
 
+def test_apply_suction_gradient_is_finite_far_from_the_nozzle():
+    """A particle 40 cm from the nozzle (80 gate widths) is not moved, and its gradient is exactly the identity: the
+    gates' logistic would overflow to inf there and make the derivative NaN."""
+    x = np.array([[42.0, 1.2, 2.0], [2.0, 1.3, 2.0], [2.0, 1.2, -38.0]])
+    xa, e = vec3(x), _nozzle([2.0, 1.2, 2.0])
+    out = nan_vec3(3)
+    tape = wp.Tape()
+    with tape:
+        wp.launch(K.apply_suction, 3, inputs=[3, 100.0, 0.7, 0.7, 4.0, 2.0, 1.5, 0.5, 1.0, xa, status(3), e, 0],
+                  outputs=[out])
+    tape.backward(grads={out: wp.array(np.ones((3, 3), np.float32), dtype=wp.vec3)})
+    g = xa.grad.numpy()
+    np.testing.assert_array_equal(out.numpy()[[0, 2]], x[[0, 2]].astype(np.float32))
+    np.testing.assert_array_equal(g[[0, 2]], np.ones((2, 3), np.float32))
+    assert np.isfinite(g).all() and np.isfinite(e.grad.numpy()).all()
+    assert np.abs(g[1] - 1.0).max() > 1e-3  # the particle under the nozzle is moved, and its gradient shows it
+
+
 @pytest.fixture(scope="module")
 def slab():
     v, f = box_solid([0.0, 0.0, 0.0], [4.0, 1.0, 4.0])
