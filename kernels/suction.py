@@ -12,12 +12,16 @@ import warp as wp
 from .common import MODULE, STATUS_ACTIVE
 
 
-# Smooth step from 0 to 1 that rises from 12 % to 88 % over ``width`` around s = 0. The exponent is capped at 80:
-# beyond it the gate is below 2e-35 either way, but exp would overflow to inf at 89 and make the derivative
-# inf / inf = NaN (far from the nozzle, e.g. 20 widths away), even where it multiplies a zero gradient.
+# Smooth step from 0 to 1 that rises from 12 % to 88 % over ``width`` around s = 0; exactly 0 once the exponent
+# passes 30 (7.5 widths below the step), where the gate is below 1e-13 (a displacement below 1e-11 cm). Without the
+# cut, exp overflows to inf at 89 and the derivative is inf / inf = NaN, even where it multiplies a zero gradient;
+# a cut further out leaves denormal gradients, slow on a CPU (the paper-size pool's backward pass: +12 % at 80).
 @wp.func(module=MODULE)
 def logistic_gate(s: float, width: float) -> float:
-    return 1.0 / (1.0 + wp.exp(wp.min(-4.0 * s / width, 80.0)))
+    u = -4.0 * s / width
+    if u > 30.0:
+        return 0.0
+    return 1.0 / (1.0 + wp.exp(u))
 
 
 # solveSuctionDisplacements (Alg. 1 line 7): ŷ Δu_i + Δp_i for a particle at x and the nozzle tip at e.
