@@ -113,3 +113,20 @@ def test_bench_profile_names_cuda_activities_as_on_the_cpu():
     assert _cuda_operation_name("backward kernel apply_contacts_bfe93a2e") == "apply_contacts (backward)"
     assert _cuda_operation_name("forward kernel accumulate_delta_backward_4d0ce35c") == "accumulate_delta_backward"
     assert _cuda_operation_name("memset device") == "memset"
+
+
+def test_bench_mpc_times_a_finite_descent():
+    """``hemosuction bench mpc`` prints one JSON record per configuration, and in both the descent it times had a
+    finite loss and gradient at every iteration (the paper-size pool's gradient was once NaN far from the nozzle,
+    which made the timing one of skipped updates)."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "hemosuction.tools.cli", "bench", "mpc", "--config", "paper", "authors", "--device",
+         "cpu", "--repeats", "1"],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    records = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
+    assert [r["config"] for r in records] == ["paper", "authors"]
+    for r in records:
+        assert r["device"] == "cpu" and r["control_step_ms"] > 0
+        assert r["updates_skipped"] == 0, r["config"]
