@@ -221,10 +221,10 @@ class SolverPBF:
             tape.record_func(backward, arrays=[x_at, *sums, lam])
         return x_at
 
-    def _delta_sums(self, x: wp.array, status: wp.array, x_next: wp.array, ws: StepScratch, k: int) -> None:
-        """solveDensityConstraint's neighbour sums (Alg. 1 line 6) with λ (line 5) computed inside; ``x_next`` is
-        where x + Δx will be written (by the next iteration's density sums or ``apply_delta``), whose gradient the
-        hand-written adjoint starts from."""
+    def _delta_sums(self, x: wp.array, status: wp.array, ws: StepScratch, k: int) -> None:
+        """solveDensityConstraint's neighbour sums (Alg. 1 line 6) of iteration ``k`` with λ (line 5) computed
+        inside. x + Δx will be written to ``particle_x_iter[k]`` (by the next iteration's density sums or by
+        ``apply_delta``); the hand-written adjoint starts from that array's gradient."""
         m = self.model
         p = m.params
         T = self.sum_threads
@@ -232,7 +232,7 @@ class SolverPBF:
         nbr = [ws.neighbor_list, ws.neighbor_count]
         model = [p.kernel_radius, p.particle_mass, m.rest_density]
         scorr = [p.scorr_k, p.scorr_dq * p.kernel_radius, p.scorr_n, T]
-        lam, delta = ws.lam[k], ws.delta[k]
+        lam, delta, x_next = ws.lam[k], ws.delta[k], ws.particle_x_iter[k]
         self._launch(K.accumulate_delta, [*model, p.relaxation, *scorr, x, status, ws.density[k], ws.grad_self[k],
                                           ws.grad_sq[k], *nbr], [lam, delta], record=False, dim=dim)
         tape = _wp_context.runtime.tape
@@ -319,7 +319,7 @@ class SolverPBF:
         pending = None  # Δx of the last iteration, not applied yet
         for k in range(p.iterations):
             x = self._density_sums(x, pending, status, ws, k)
-            self._delta_sums(x, status, ws.particle_x_iter[k], ws, k)
+            self._delta_sums(x, status, ws, k)
             pending = ws.delta[k]
             if p.suction_each_iteration:
                 self._launch(K.apply_delta, [x, pending], [ws.particle_x_iter[k]], record=False)
