@@ -5,11 +5,11 @@ lists the built-ins, ``author_builtin(name, out_path)`` regenerates one, ``wall_
 heatmap's 92 bleeds. ``pxr`` and ``manifold3d`` are imported only when a stage is read or written.
 """
 
-from .author import author_builtin, builtin_scene, write_stage
-from .builtin import builtin_names, builtin_path, load_builtin, resolve, wall_emitters
-from .load import SceneDescription, load, signed_distance
+from .author import builtin_scene, write_stage
+from .builtin import author_builtin, builtin_names, builtin_path, load_builtin, resolve, wall_emitters
+from .load import SceneDescription, describe, load, signed_distance
 from .observation import Camera, Observation, from_observation, load_observation, observed_volume, save_observation
-from .scene import EmitterSpec, Landmarks, Scene, SceneError, SuctionSpec
+from .scene import EmitterSpec, Landmarks, Scene, SceneError, SuctionSpec, solid_hash
 
 __all__ = [
     "Camera",
@@ -24,6 +24,7 @@ __all__ = [
     "builtin_names",
     "builtin_path",
     "builtin_scene",
+    "describe",
     "from_observation",
     "load",
     "load_builtin",
@@ -32,6 +33,7 @@ __all__ = [
     "resolve",
     "save_observation",
     "signed_distance",
+    "solid_hash",
     "wall_emitters",
     "write_stage",
 ]

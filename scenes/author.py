@@ -27,7 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .load import ROLE_ATTR, SCHEMA_KEY, SCHEMA_VERSION, MeshPart, SceneDescription, build_scene
+from .load import (
+    ROLE_ATTR, SCHEMA_KEY, SCHEMA_VERSION, MeshPart, SceneDescription, build_scene, closed_solid, union_solids,
+)
 from .scene import EmitterSpec, Landmarks, Scene, SuctionSpec
 
 # The cavity [cm] (DESIGN §3b).
@@ -147,7 +149,7 @@ def _point(x, y, z) -> np.ndarray:
     return np.array([x, y, z], dtype=np.float64)
 
 
-def builtin_description(name: str, *, segments_per_quarter: int = 8) -> SceneDescription:
+def builtin_description(name: str, *, segments_per_quarter: int = 8, with_solid: bool = False) -> SceneDescription:
     """What a built-in scene's stage states (cm, Y up), built in code.
 
     Case 1 (DESIGN §3b): bleed (0.7, 1, 1) jetting +x; nozzle start and fixed-emission point (1, 1, 1);
@@ -156,6 +158,10 @@ def builtin_description(name: str, *, segments_per_quarter: int = 8) -> SceneDes
     and (1, 1, 1); end-to-emit (2,1,7) → (7,1,7) → (7,1,4) and (2,1,2) → (7,1,2) → (7,1,4). The paper ran no
     fixed-middle baseline for case 2; its flow middle here is (6, 1, 7), the middle by arc length of the first
     end-to-emit path (on the high-z branch). ``cavity``: case 1's bleed and start, no landmarks.
+
+    Tissue and obstacle come from this machine's manifold3d (a boolean and a hull), so their triangles may differ
+    from one release of it to the next; ``with_solid`` also unites them here into the description's ``solid``, as
+    the shipped stages carry it (see ``scenes.builtin``).
     """
     if name not in BUILTIN_NAMES:
         raise KeyError(f"no built-in scene {name!r}; built-ins: {', '.join(BUILTIN_NAMES)}")
@@ -189,9 +195,16 @@ def builtin_description(name: str, *, segments_per_quarter: int = 8) -> SceneDes
     suction = SuctionSpec(
         start=start, strength=100.0, sigma=np.array([math.sqrt(0.5), math.sqrt(0.5)]), y_goal=9.0, height=5.0
     )
+    solid = None
+    if with_solid:
+        parts = [closed_solid(m, "<built in code>") for m in meshes]
+        vertices, triangles = union_solids(parts, "<built in code>", [m.prim_path for m in meshes])
+        solid = MeshPart(prim_path="/Cavity/Solid", role="solid", vertices=_float32(vertices),
+                         face_counts=np.full(len(triangles), 3), face_indices=triangles.reshape(-1))
     return SceneDescription(
         name=name,
         meshes=meshes,
+        solid=solid,
         emitter=emitter,
         suction=suction,
         landmarks=landmarks,
@@ -206,7 +219,9 @@ def builtin_description(name: str, *, segments_per_quarter: int = 8) -> SceneDes
 
 
 def builtin_scene(name: str) -> Scene:
-    """A built-in scene built in code, without a stage (equal to loading its shipped ``.usda``)."""
+    """A built-in scene authored in code now, without a stage: the shipped ``.usda`` in every field, but with walls
+    from this machine's manifold3d, which may be triangulated differently (same surface and volume). What runs is
+    the shipped stage (``scenes.load_builtin``); this is for regenerating and checking it."""
     return build_scene(builtin_description(name))
 
 
@@ -277,7 +292,7 @@ def build_stage(description: SceneDescription, *, meters_per_unit: float = 0.01,
         custom(root, "hemosuction:domainMin", Sdf.ValueTypeNames.Float3, vec3f(a))
         custom(root, "hemosuction:domainMax", Sdf.ValueTypeNames.Float3, vec3f(b))
 
-    for part in d.meshes:
+    for part in d.meshes + ([d.solid] if d.solid is not None else []):
         mesh = UsdGeom.Mesh.Define(stage, f"/Cavity/{_prim_name(part.prim_path)}")
         points = to_stage(part.vertices)
         mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(points.astype(np.float32)))
@@ -286,6 +301,8 @@ def build_stage(description: SceneDescription, *, meters_per_unit: float = 0.01,
         mesh.CreateExtentAttr(Vt.Vec3fArray([vec3f(points.min(axis=0)), vec3f(points.max(axis=0))]))
         mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
         custom(mesh.GetPrim(), ROLE_ATTR, Sdf.ValueTypeNames.String, part.role)
+        if part.role == "solid":  # the walls the fluid meets, drawn by a DCC tool only on request
+            mesh.CreatePurposeAttr(UsdGeom.Tokens.guide)
 
     e, ns = d.emitter, "hemosuction:emitter:"
     prim = xform(f"/Cavity/{_prim_name(d.emitter_path)}", "emitter", e.position)
@@ -343,10 +360,3 @@ def write_stage(
         if temporary.exists():
             temporary.unlink()
     return out_path
-
-
-def author_builtin(
-    name: str, out_path: str | os.PathLike, *, meters_per_unit: float = 0.01, up_axis: str = "Y"
-) -> Path:
-    """Author a built-in scene by code and write it to ``out_path`` (atomically); returns the path."""
-    return write_stage(builtin_description(name), out_path, meters_per_unit=meters_per_unit, up_axis=up_axis)

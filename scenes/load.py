@@ -14,7 +14,14 @@ The schema (DESIGN §6), as this loader reads it. Lengths are in stage units unl
   be watertight: every edge is shared by exactly two faces that run it in opposite directions. A mesh that
   is closed but inside-out is turned outward. All tissue and obstacle meshes are united (manifold3d) into
   one watertight, outward-facing collision solid; each obstacle's axis-aligned bounds go to
-  ``Scene.obstacle_boxes``.
+  ``Scene.obstacle_boxes``. The united solid is checked: watertight and outward, its bounds those of the meshes,
+  its volume between the largest mesh's and their sum.
+* ``"solid"``: optional, at most one ``UsdGeom.Mesh``: the collision solid itself, already united (the built-in
+  stages carry one, so that their walls do not depend on the boolean library's version). When present it is used
+  as it stands (triangulated, points neither merged nor reordered; it must be watertight, consistently oriented,
+  and is turned outward if inside-out) instead of the union, after a check that it is that union: the same
+  bounds, volume, centroid and second moments, each within :data:`SOLID_TOLERANCE` (``check_same_solid``). A
+  stale solid (the meshes edited, the solid not) is refused; delete the prim to have the loader unite the meshes.
 * ``"emitter"``: exactly one Xform (any ``UsdGeom.Xformable``); its world translation is the bleed point,
   which must not lie deeper than :data:`INSIDE_TOLERANCE` inside the solid. Attributes:
   ``hemosuction:emitter:direction`` float3 (world frame, non-zero), ``:rate`` float > 0 [particles/step],
@@ -69,8 +76,14 @@ SCHEMA_KEY = "hemosuction:schemaVersion"
 """Key of the schema version in the root layer's customLayerData."""
 ROLE_ATTR = "hemosuction:role"
 """Custom string attribute that gives a prim its part in the scene."""
-ROLES = ("tissue", "obstacle", "emitter", "suction", "flowEnd", "flowMiddle", "fixedEmission", "endToEmitPath")
+ROLES = (
+    "tissue", "obstacle", "solid", "emitter", "suction", "flowEnd", "flowMiddle", "fixedEmission", "endToEmitPath",
+)
 """Every role value the schema knows."""
+SOLID_TOLERANCE = 1e-5
+"""How far a stage's own solid (role "solid") may differ from the union of its meshes: in volume, relative, and
+in bounds, relative to the scene's size (float32 points and a boolean library's rounding stay far below it; a
+mesh moved by 0.1 mm in a 10 cm scene does not)."""
 INSIDE_TOLERANCE = 0.3
 """How deep a bleed point may lie inside the solid before it is rejected [cm]: one particle radius
 (DESIGN §3); the solver's wall projection pushes such particles out on their first step. The authors' own
@@ -78,6 +91,9 @@ bleed points sit on the floor, y = 1, inside the r = 0.5 fillet by 0.08 cm."""
 LENGTH_LIMIT = 1e5
 """Largest magnitude of a coordinate or length after conversion [cm] (1 km): the solver's float32 positions
 still resolve 0.01 cm there, and a larger value is a unit mistake (or an overflow waiting to happen)."""
+TOOL_REACH = 2.0
+"""How far from the nozzle the suction acts in x–z [cm]: ``pbf.SuctionParams``' gate, 1.5 cm, plus its 0.5 cm
+logistic width. A tool box farther than this from the bleed could never clear the pool."""
 MAX_PARTICLES = 10_000_000
 """Largest ``maxParticles`` (a per-world particle buffer of ~1 GB; the benchmarks' own ceiling)."""
 
@@ -138,6 +154,8 @@ class SceneDescription:
     """Short name of the scene."""
     meshes: list[MeshPart]
     """Tissue and obstacle meshes."""
+    solid: MeshPart | None = None
+    """The stage's own collision solid (role ``"solid"``: their union, precomputed), or None to unite them."""
     emitter: EmitterSpec
     """The bleed."""
     suction: SuctionSpec
@@ -158,6 +176,8 @@ class SceneDescription:
     """``metersPerUnit`` of the source stage."""
     source_up_axis: str = "Y"
     """Up axis of the source stage."""
+    landmark_points: list[tuple[str, str, np.ndarray]] = field(default_factory=list)
+    """Every landmark's points for the checks' messages: (prim path, attribute, points [cm] (k, 3))."""
     emitter_path: str = "/Emitter"
     """Prim path of the emitter (for messages)."""
     suction_path: str = "/Suction"
@@ -269,6 +289,108 @@ def union_solids(solids: list[tuple[np.ndarray, np.ndarray]], file: str, paths: 
     return vertices, triangles
 
 
+def given_solid(part: MeshPart, file: str) -> tuple[np.ndarray, np.ndarray]:
+    """A stage's own collision solid (role ``"solid"``) as it stands: fan-triangulated, its points neither merged
+    nor reordered (so that the solid the simulation gets is exactly the stored one), checked watertight and
+    consistently oriented, and turned outward if it is inside-out. Returns (vertices [cm] (V, 3) float64,
+    triangles (T, 3) int64)."""
+    where = (file, part.prim_path)
+    if len(part.face_counts) == 0:
+        raise scene_error(*where, "faceVertexCounts", "the solid has no faces")
+    vertices = np.asarray(part.vertices, dtype=np.float64)
+    triangles = triangulate(part.face_counts, part.face_indices)
+    if len(triangles) < 4:
+        raise scene_error(*where, "faceVertexIndices", "the solid encloses no volume (fewer than 4 triangles)")
+    problem = _edge_problem(triangles)
+    if problem:
+        raise scene_error(*where, "faceVertexIndices", problem + " (in a solid, points at one place must be one point)")
+    volume = signed_volume(vertices, triangles)
+    extent = float(np.ptp(vertices[np.unique(triangles)], axis=0).max())
+    if not abs(volume) > 1e-12 * extent**3:
+        raise scene_error(*where, "points", "the solid encloses no volume")
+    if volume < 0:
+        triangles = triangles[:, ::-1].copy()
+    return vertices, triangles
+
+
+def _solid_facts(vertices: np.ndarray, triangles: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """(volume, lower corner, upper corner) of a solid, over the points its triangles use."""
+    used = vertices[np.unique(triangles)]
+    return signed_volume(vertices, triangles), used.min(axis=0), used.max(axis=0)
+
+
+def mass_moments(vertices: np.ndarray, triangles: np.ndarray, origin) -> tuple[float, np.ndarray, np.ndarray]:
+    """Volume [length³], centroid (3,) and central second moment per volume (3, 3) [length²] of a closed, outward
+    mesh, by signed tetrahedra from ``origin`` (a point near the solid keeps the sums well conditioned). They do not
+    depend on how the surface is triangulated; moving or turning a part changes them."""
+    a, b, c = (vertices[triangles[:, k]] - origin for k in range(3))
+    det = np.einsum("ij,ij->i", a, np.cross(b, c))
+    volume = det.sum() / 6.0
+    s = a + b + c
+    first = (det[:, None] * s).sum(axis=0) / 24.0
+    second = (np.einsum("t,tik,til->kl", det, np.stack([a, b, c], axis=1), np.stack([a, b, c], axis=1))
+              + np.einsum("t,tk,tl->kl", det, s, s)) / 120.0
+    centroid = first / volume
+    return float(volume), centroid + origin, second / volume - np.outer(centroid, centroid)
+
+
+def _vec_text(v) -> str:
+    return "(" + ", ".join(f"{float(c):.6g}" for c in v) + ")"
+
+
+def check_united(united, parts: list[tuple[np.ndarray, np.ndarray]], file: str, path: str) -> None:
+    """Refuse a union that is not a plausible solid of the parts: not watertight or not outward, bounds other than
+    the parts' bounds, or a volume outside [largest part's, sum of the parts']. Guards against the boolean
+    library (whatever its version) returning something else than the union."""
+    import manifold3d
+
+    vertices, triangles = united
+    library = f"manifold3d {getattr(manifold3d, '__version__', '')}".strip()
+    problem = _edge_problem(triangles)
+    if problem:
+        raise scene_error(file, path, "points", f"the united tissue solid ({library}) is {problem}")
+    volume, low, high = _solid_facts(vertices, triangles)
+    facts = [_solid_facts(v, t) for v, t in parts]
+    part_low = np.min([f[1] for f in facts], axis=0)
+    part_high = np.max([f[2] for f in facts], axis=0)
+    size = float(np.max(part_high - part_low))
+    largest, total = max(f[0] for f in facts), sum(f[0] for f in facts)
+    slack = SOLID_TOLERANCE * total
+    if not largest - slack <= volume <= total + slack:
+        raise scene_error(file, path, "points", f"the united tissue solid ({library}) encloses {volume:.6g} cm³, "
+                          f"outside [{largest:.6g}, {total:.6g}] cm³ (the largest mesh, all meshes together)")
+    if np.abs(low - part_low).max() > SOLID_TOLERANCE * size or np.abs(high - part_high).max() > SOLID_TOLERANCE * size:
+        raise scene_error(file, path, "points", f"the united tissue solid ({library}) spans {_vec_text(low)} – "
+                          f"{_vec_text(high)} cm, not the meshes' {_vec_text(part_low)} – {_vec_text(part_high)} cm")
+
+
+def check_same_solid(solid, united, file: str, path: str) -> None:
+    """Refuse a stage's own solid that is not the union of its meshes: the two must agree in bounds, volume,
+    centroid and second moments (``mass_moments``), each within ``SOLID_TOLERANCE`` (relative to the volume, to
+    the scene's size, to its square); how either is triangulated does not matter."""
+    _, low, high = _solid_facts(*solid)
+    _, union_low, union_high = _solid_facts(*united)
+    size = float(np.max(union_high - union_low))
+    origin = (union_low + union_high) / 2.0
+    volume, centroid, spread = mass_moments(*solid, origin)
+    union_volume, union_centroid, union_spread = mass_moments(*united, origin)
+    differences = {
+        "bounds": max(np.abs(low - union_low).max(), np.abs(high - union_high).max()) / size,
+        "volume": abs(volume - union_volume) / abs(union_volume),
+        "centroid": float(np.abs(centroid - union_centroid).max()) / size,
+        "second moments": float(np.abs(spread - union_spread).max()) / size**2,
+    }
+    differ = [name for name, value in differences.items() if not value <= SOLID_TOLERANCE]
+    if differ:
+        raise scene_error(
+            file, path, "points",
+            f"the solid is not the union of the tissue and obstacle meshes (they differ in {', '.join(differ)}: "
+            f"the solid {volume:.6g} cm³ centred at {_vec_text(centroid)}, the union {union_volume:.6g} cm³ at "
+            f"{_vec_text(union_centroid)} cm); after editing the meshes, delete this prim (the loader then unites "
+            "them) or export their union again",
+        )
+
+
 def winding_numbers(vertices: np.ndarray, triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Generalised winding number of a closed outward mesh at each point: 1 inside, 0 outside, shape (n,)."""
     points = np.atleast_2d(np.asarray(points, dtype=np.float64))
@@ -354,6 +476,74 @@ def _given_or(given: np.ndarray | None, default: np.ndarray) -> np.ndarray:
     return np.where(np.isnan(given), default, given)
 
 
+def _outside_box(points: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray | None:
+    """The first of ``points`` (k, 3) outside the box [low, high], or None."""
+    out = np.any((points < low) | (points > high), axis=1)
+    return points[np.argmax(out)] if out.any() else None
+
+
+def _heights_below(vertices: np.ndarray, triangles: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """Heights where the vertical line through ``point`` meets the solid's triangles (any order)."""
+    tri = vertices[triangles]
+    (ax, az), (bx, bz), (cx, cz) = tri[:, 0, [0, 2]].T, tri[:, 1, [0, 2]].T, tri[:, 2, [0, 2]].T
+    px, pz = point[0], point[2]
+    area = (bx - ax) * (cz - az) - (cx - ax) * (bz - az)
+    ok = np.abs(area) > 1e-300
+    area = np.where(ok, area, 1.0)
+    u = ((bx - px) * (cz - pz) - (cx - px) * (bz - pz)) / area
+    v = ((cx - px) * (az - pz) - (ax - px) * (cz - pz)) / area
+    w = 1.0 - u - v
+    hit = ok & (u >= 0) & (v >= 0) & (w >= 0)
+    return (u * tri[:, 0, 1] + v * tri[:, 1, 1] + w * tri[:, 2, 1])[hit]
+
+
+def check_placement(scene: Scene, d: SceneDescription) -> None:
+    """What the schema cannot say: the bleed in the cavity's fluid region (inside the domain box, not deeper than
+    :data:`INSIDE_TOLERANCE` in the solid, not above its rim, tissue below it), the nozzle's start and every
+    landmark inside the domain box, and a tool box that comes within :data:`TOOL_REACH` of the bleed with a
+    lowest height below the rim (so the nozzle can reach the pool). Raises SceneError naming prim and attribute."""
+    file = d.source or "<scene built in code>"
+    where = "xformOp (world translation)"
+    low, high = scene.domain_min, scene.domain_max
+    bleed = np.asarray(d.emitter.position, dtype=float)
+    box = f"{_vec_text(low)} – {_vec_text(high)} cm"
+    if _outside_box(bleed[None], low, high) is not None:
+        raise scene_error(file, d.emitter_path, where, f"the bleed point {_vec_text(bleed)} cm lies outside the "
+                          f"domain box {box}")
+    depth = -float(signed_distance(scene, bleed[None])[0])
+    if depth > INSIDE_TOLERANCE:
+        raise scene_error(file, d.emitter_path, where, f"the bleed point {np.round(bleed, 4).tolist()} cm lies "
+                          f"{depth:.3g} cm inside the tissue solid (at most {INSIDE_TOLERANCE} cm allowed)")
+    rim = float(scene.tissue_vertices[np.unique(scene.tissue_triangles)][:, 1].max())
+    if bleed[1] > rim + INSIDE_TOLERANCE:
+        raise scene_error(file, d.emitter_path, where, f"the bleed point {_vec_text(bleed)} cm lies above the "
+                          f"tissue's rim (its highest point, y = {rim:.6g} cm): the blood would not enter the cavity")
+    below = _heights_below(scene.tissue_vertices, scene.tissue_triangles, bleed)
+    if not (below <= bleed[1] + INSIDE_TOLERANCE).any():
+        raise scene_error(file, d.emitter_path, where, f"there is no tissue below the bleed point {_vec_text(bleed)} "
+                          "cm: its blood would fall to the bottom of the domain")
+    start = np.asarray(d.suction.start, dtype=float)
+    if _outside_box(start[None], low, high) is not None:
+        raise scene_error(file, d.suction_path, where, f"the nozzle's start {_vec_text(start)} cm lies outside the "
+                          f"domain box {box}")
+    for path, attribute, points in d.landmark_points:
+        point = _outside_box(np.asarray(points, dtype=float), low, high)
+        if point is not None:
+            raise scene_error(file, path, attribute, f"the landmark point {_vec_text(point)} cm lies outside the "
+                              f"domain box {box}")
+    nearest = np.clip(bleed, scene.tool_min, scene.tool_max)
+    gap = float(np.hypot(*(bleed - nearest)[[0, 2]]))
+    if gap > TOOL_REACH:
+        raise scene_error(file, d.suction_path, "hemosuction:toolMin", f"the tool box {_vec_text(scene.tool_min)} "
+                          f"– {_vec_text(scene.tool_max)} cm keeps the nozzle {gap:.3g} cm from the bleed at "
+                          f"{_vec_text(bleed)} cm in x–z (the suction reaches {TOOL_REACH:g} cm): it could not reach "
+                          "the pool")
+    if scene.tool_min[1] > rim:
+        raise scene_error(file, d.suction_path, "hemosuction:toolMin", f"the nozzle's lowest height "
+                          f"{scene.tool_min[1]:.6g} cm lies above the tissue's rim (y = {rim:.6g} cm): it could not "
+                          "reach the pool")
+
+
 def build_scene(description: SceneDescription) -> Scene:
     """Unite the meshes, fill in the defaults and cross-check a description; the loader's last stage."""
     d = description
@@ -362,7 +552,13 @@ def build_scene(description: SceneDescription) -> Scene:
     if not tissue:
         raise scene_error(file, "/", ROLE_ATTR, 'no Mesh prim has role "tissue" (a scene needs at least one)')
     solids = [closed_solid(m, file) for m in d.meshes]
-    vertices, triangles = union_solids(solids, file, [m.prim_path for m in d.meshes])
+    united = union_solids(solids, file, [m.prim_path for m in d.meshes])
+    check_united(united, solids, file, tissue[0].prim_path)
+    if d.solid is not None:
+        vertices, triangles = given_solid(d.solid, file)
+        check_same_solid((vertices, triangles), united, file, d.solid.prim_path)
+    else:
+        vertices, triangles = united
     obstacle_boxes = [
         (solid[0].min(axis=0), solid[0].max(axis=0)) for m, solid in zip(d.meshes, solids) if m.role == "obstacle"
     ]
@@ -411,15 +607,7 @@ def build_scene(description: SceneDescription) -> Scene:
         source_up_axis=d.source_up_axis,
     )
 
-    depth = -float(signed_distance(scene, d.emitter.position[None])[0])
-    if depth > INSIDE_TOLERANCE:
-        raise scene_error(
-            file,
-            d.emitter_path,
-            "xformOp (world translation)",
-            f"the bleed point {np.round(d.emitter.position, 4).tolist()} cm lies {depth:.3g} cm inside the "
-            f"tissue solid (at most {INSIDE_TOLERANCE} cm allowed)",
-        )
+    check_placement(scene, d)
     if scene.landmarks.fixed_emission is None:
         point = np.array(d.emitter.position, dtype=float)
         point[1] = tool_min[1]
@@ -750,12 +938,17 @@ def _open_stage(path: Path):
     from pxr import Tf, Usd
 
     file = str(path)
-    if path.is_dir():
-        raise SceneError(f"{file}: is a folder, not a USD file")
-    if not path.is_file():
-        raise SceneError(f"{file}: no such file")
-    if not os.access(path, os.R_OK):
-        raise SceneError(f"{file}: cannot be read (permission denied)")
+    try:
+        if "\0" in file:
+            raise SceneError(f"{file!r}: a path cannot hold a NUL character")
+        if path.is_dir():
+            raise SceneError(f"{file}: is a folder, not a USD file")
+        if not path.is_file():
+            raise SceneError(f"{file}: no such file")
+        if not os.access(path, os.R_OK):
+            raise SceneError(f"{file}: cannot be read (permission denied)")
+    except OSError as exc:  # e.g. a name too long for the file system
+        raise SceneError(f"{file}: {exc.strerror or exc}") from None
     try:
         stage = Usd.Stage.Open(file, Usd.Stage.LoadAll)
     except Tf.ErrorException as exc:
@@ -778,7 +971,9 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
     reader = _StageReader(stage, file)
 
     meshes: list[MeshPart] = []
+    solids: list[MeshPart] = []
     paths: list[np.ndarray] = []
+    path_prims: list[str] = []
     points: dict[str, list] = {role: [] for role in ("emitter", "suction", "flowEnd", "flowMiddle", "fixedEmission")}
     for prim in Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)):
         attr = prim.GetAttribute(ROLE_ATTR)
@@ -790,8 +985,12 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
             raise scene_error(file, str(prim.GetPath()), ROLE_ATTR, f"unknown role {role!r} (known: {known})")
         if role in ("tissue", "obstacle"):
             meshes.append(_read_mesh(reader, prim, role))
+        elif role == "solid":
+            solids.append(_read_mesh(reader, prim, role))
         elif role == "endToEmitPath":
-            paths.extend(_read_paths(reader, prim))
+            curves = _read_paths(reader, prim)
+            paths.extend(curves)
+            path_prims.extend([str(prim.GetPath())] * len(curves))
         else:
             if not prim.IsA(UsdGeom.Xformable):
                 raise scene_error(file, str(prim.GetPath()), ROLE_ATTR, f'role "{role}" needs an Xform')
@@ -806,6 +1005,9 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
                 ROLE_ATTR,
                 f'a second prim with role "{role}" (the first is <{prims[0].GetPath()}>); a scene has at most one',
             )
+    if len(solids) > 1:
+        raise scene_error(file, solids[1].prim_path, ROLE_ATTR, f'a second prim with role "solid" (the first is '
+                          f'<{solids[0].prim_path}>); a scene has at most one')
     if all(m.role != "tissue" for m in meshes):
         raise scene_error(file, "/", ROLE_ATTR, 'no Mesh prim has role "tissue" (a scene needs at least one)')
     emitters, suctions = points["emitter"], points["suction"]
@@ -820,6 +1022,10 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
         fixed_emission=reader.world_translation(points["fixedEmission"][0]) if points["fixedEmission"] else None,
     )
 
+    marks = points["flowEnd"] + points["flowMiddle"] + points["fixedEmission"]
+    landmark_points = [(str(prim.GetPath()), "xformOp (world translation)", reader.world_translation(prim)[None])
+                       for prim in marks]
+    landmark_points += [(path, "points", curve) for path, curve in zip(path_prims, paths)]
     emitter = _read_emitter(reader, emitters[0])
     suction, tool_min, tool_max = _read_suction(reader, suctions[0])
     default_prim = stage.GetDefaultPrim()
@@ -829,6 +1035,7 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
     return SceneDescription(
         name=name,
         meshes=meshes,
+        solid=solids[0] if solids else None,
         emitter=emitter,
         suction=suction,
         landmarks=landmarks,
@@ -839,14 +1046,15 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
         source=file,
         source_meters_per_unit=reader.meters_per_unit,
         source_up_axis=reader.up_axis,
+        landmark_points=landmark_points,
         emitter_path=str(emitters[0].GetPath()),
         suction_path=str(suctions[0].GetPath()),
         default_prim_path=str(default_prim.GetPath()) if default_prim else "/",
     )
 
 
-def load(path: str | os.PathLike, *, name: str | None = None) -> Scene:
-    """Read a schema-v1 USD stage into a Scene in cm, Y up; raises SceneError naming file, prim, attribute.
+def describe(path: str | os.PathLike, *, name: str | None = None) -> SceneDescription:
+    """What a schema-v1 USD stage states, in cm, Y up (before the union and the defaults); raises SceneError.
 
     ``name`` defaults to the file's stem.
     """
@@ -855,8 +1063,15 @@ def load(path: str | os.PathLike, *, name: str | None = None) -> Scene:
     path = Path(path)
     stage = _open_stage(path)
     try:
-        description = read_description(stage, str(path), name or path.stem)
+        return read_description(stage, str(path), name or path.stem)
     except Tf.ErrorException as exc:  # anything pxr itself trips over, still without its traceback
         detail = " ".join(str(exc).split())[-300:]
         raise SceneError(f"{path}: USD could not read the stage: {detail}") from None
-    return build_scene(description)
+
+
+def load(path: str | os.PathLike, *, name: str | None = None) -> Scene:
+    """Read a schema-v1 USD stage into a Scene in cm, Y up; raises SceneError naming file, prim, attribute.
+
+    ``name`` defaults to the file's stem.
+    """
+    return build_scene(describe(path, name=name))

@@ -6,6 +6,7 @@ used; ``scenes.load`` does the conversion. Arrays are ``numpy`` float64 / int64.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -13,6 +14,16 @@ import numpy as np
 
 class SceneError(ValueError):
     """A scene that cannot be used; the message names the file, the prim and the attribute."""
+
+
+def solid_hash(vertices, triangles) -> str:
+    """A short fingerprint of a collision solid exactly as the simulation gets it (float32 points, int32
+    triangles, in their order): 12 hex digits of SHA-256. Two solids with one hash are the same walls bit for bit;
+    a boolean library that re-triangulates them changes it."""
+    digest = hashlib.sha256()
+    digest.update(np.ascontiguousarray(np.asarray(vertices).reshape(-1, 3), dtype="<f4").tobytes())
+    digest.update(np.ascontiguousarray(np.asarray(triangles).reshape(-1, 3), dtype="<i4").tobytes())
+    return digest.hexdigest()[:12]
 
 
 @dataclass(kw_only=True)
@@ -100,3 +111,9 @@ class Scene:
     """``metersPerUnit`` of the source stage (0.01: centimetres)."""
     source_up_axis: str = "Y"
     """Up axis of the source stage ("Y" or "Z")."""
+
+    @property
+    def solid_hash(self) -> str:
+        """Fingerprint of the collision solid (``solid_hash``): printed in summaries and written to run records,
+        so that a changed solid is visible."""
+        return solid_hash(self.tissue_vertices, self.tissue_triangles)

@@ -635,12 +635,12 @@ def test_pivot_and_inverse_ops_load(folder):
     """A pivot (translate, rotate, !invert! translate), as DCC tools write it, is honoured, not refused."""
     stage = base_stage()
     xformable = UsdGeom.Xformable(stage.GetPrimAtPath(E))
-    xformable.AddTranslateOp(UsdGeom.XformOp.PrecisionDouble, "pivot").Set(Gf.Vec3d(5, 5, 5))
+    xformable.AddTranslateOp(UsdGeom.XformOp.PrecisionDouble, "pivot").Set(Gf.Vec3d(1, 0, 1))
     xformable.AddRotateYOp().Set(90.0)
     xformable.AddTranslateOp(UsdGeom.XformOp.PrecisionDouble, "pivot", isInverseOp=True)
     scene = load_checked(write(stage, folder))
     # (0, 0, 0) − pivot, turned 90° about y ((x, z) -> (z, −x)), + pivot, + the base translation (1, 1.1, 4).
-    assert scene.emitter.position == pytest.approx([1.0, 1.1, 14.0])
+    assert scene.emitter.position == pytest.approx([1.0, 1.1, 6.0])
 
 
 def _wrong_types(allowed):

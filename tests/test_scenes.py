@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import math
 import shutil
 import subprocess
@@ -49,11 +50,26 @@ def assert_meshes_close(va, ta, vb, tb, tol: float, *, same_triangles: bool) -> 
         assert _canonical(match[ta]) == _canonical(tb), "triangles differ"
 
 
+def assert_same_surface(va, ta, vb, tb, tol: float) -> None:
+    """Two solids are the same walls, however each is triangulated: each one's vertices and face centres lie on the
+    other's surface (within tol relative to the 10 cm scene size), and they enclose the same volume (relative
+    tol)."""
+    for (v1, t1), (v2, t2) in (((va, ta), (vb, tb)), ((vb, tb), (va, ta))):
+        probes = np.concatenate([v1[np.unique(t1)], v1[t1].mean(axis=1)])
+        gap = unsigned_distances(v2, t2, probes).max()
+        assert gap <= tol * 10.0, f"surfaces differ: a point of one lies {gap:.3g} cm off the other"
+    assert signed_volume(va, ta) == pytest.approx(signed_volume(vb, tb), rel=tol), "volumes differ"
+
+
 def assert_scenes_close(a: scenes.Scene, b: scenes.Scene, tol: float = 1e-5, *, same_triangles=False) -> None:
-    """Every field of two scenes agrees within tol (relative to the 10 cm scene size); see assert_meshes_close."""
-    assert_meshes_close(
-        a.tissue_vertices, a.tissue_triangles, b.tissue_vertices, b.tissue_triangles, tol, same_triangles=same_triangles
-    )
+    """Every field of two scenes agrees within tol (relative to the 10 cm scene size): the solids as
+    assert_same_surface (with ``same_triangles``: as assert_meshes_close, point for point and triangle for
+    triangle)."""
+    if same_triangles:
+        assert_meshes_close(a.tissue_vertices, a.tissue_triangles, b.tissue_vertices, b.tissue_triangles, tol,
+                            same_triangles=True)
+    else:
+        assert_same_surface(a.tissue_vertices, a.tissue_triangles, b.tissue_vertices, b.tissue_triangles, tol)
     for field in ("domain_min", "domain_max", "tool_min", "tool_max"):
         _close(getattr(a, field), getattr(b, field), tol, field)
     for field in ("position", "direction", "rate", "speed", "width"):
@@ -78,7 +94,7 @@ def assert_scenes_close(a: scenes.Scene, b: scenes.Scene, tol: float = 1e-5, *, 
 
 @pytest.fixture(scope="module")
 def case1_file(tmp_path_factory):
-    """Case 1 written to a fresh cm, Y-up stage."""
+    """Case 1's shipped data written to a fresh cm, Y-up stage (its solid included)."""
     return scenes.author_builtin("case1", tmp_path_factory.mktemp("base") / "case1.usda")
 
 
@@ -86,6 +102,11 @@ def case1_file(tmp_path_factory):
 def case1_scene():
     """Case 1 built in code."""
     return scenes.builtin_scene("case1")
+
+
+def _drop_solid(stage):
+    """The stage without its own solid: the loader unites the meshes (for edits that change them)."""
+    stage.RemovePrim("/Cavity/Solid")
 
 
 def edited(base, tmp_path, edit, name="edited.usda"):
@@ -116,18 +137,121 @@ def _set(path: str, name: str, type_name, value):
 
 @pytest.mark.parametrize("name", scenes.builtin_names())
 def test_author_save_load_round_trip(name, tmp_path):
-    """A built-in authored in code, saved and loaded back equals the scene built in code."""
-    path = scenes.author_builtin(name, tmp_path / f"{name}.usda")
-    loaded = scenes.load(path)
-    assert loaded.name == name and loaded.source == str(path)
-    assert_scenes_close(loaded, scenes.builtin_scene(name), tol=1e-6, same_triangles=True)
+    """A built-in authored in code, saved and loaded back, equals the scene built in code triangle for triangle:
+    without a solid (the loader unites the meshes) and with one (united by the author code)."""
+    built = scenes.builtin_scene(name)
+    plain = scenes.write_stage(author.builtin_description(name), tmp_path / f"{name}.usda")
+    loaded = scenes.load(plain)
+    assert loaded.name == name and loaded.source == str(plain)
+    assert_scenes_close(loaded, built, tol=1e-6, same_triangles=True)
+    with_solid = scenes.author_builtin(name, tmp_path / f"{name}-solid.usda", from_code=True)
+    assert Usd.Stage.Open(str(with_solid)).GetPrimAtPath("/Cavity/Solid")
+    assert_scenes_close(scenes.load(with_solid), built, tol=1e-6, same_triangles=True)
 
 
 @pytest.mark.parametrize("name", scenes.builtin_names())
 def test_shipped_builtins_match_their_authoring(name):
-    """The committed .usda files are what the author code produces now (regenerate them if this fails)."""
-    assert_scenes_close(scenes.load_builtin(name), scenes.builtin_scene(name), tol=1e-6, same_triangles=True)
+    """The committed .usda files hold the walls the author code makes now: the same surface and volume, however
+    this machine's manifold3d triangulates them (the triangles themselves are pinned by the next test)."""
+    assert_scenes_close(scenes.load_builtin(name), scenes.builtin_scene(name), tol=1e-6)
     assert scenes.resolve(name).name == name
+
+
+# The built-ins' collision solids as shipped (made by manifold3d 3.5.5; every result in docs/RESULTS.md ran on
+# them): (Scene.solid_hash, vertices, triangles, volume [cm³]).
+PINNED_SOLIDS = {
+    "case1": ("ebd22b892083", 238, 472, 146.8368),
+    "case2": ("ebd22b892083", 238, 472, 146.8368),
+    "cavity": ("ebd22b892083", 238, 472, 146.8368),
+}
+
+
+@pytest.mark.parametrize("name", scenes.builtin_names())
+def test_builtin_solids_are_pinned(name):
+    """The walls the fluid meets in a built-in are the shipped ones bit for bit, whatever boolean library is
+    installed: a changed solid changes every result, so this names what changed."""
+    scene = scenes.load_builtin(name)
+    pinned_hash, pinned_vertices, pinned_triangles, pinned_volume = PINNED_SOLIDS[name]
+    volume = signed_volume(scene.tissue_vertices, scene.tissue_triangles)
+    changes = [
+        f"{what} {now} (pinned {then})"
+        for what, now, then in (
+            ("vertices", len(scene.tissue_vertices), pinned_vertices),
+            ("triangles", len(scene.tissue_triangles), pinned_triangles),
+            ("volume", f"{volume:.7g} cm³", f"{pinned_volume:.7g} cm³"),
+        )
+        if now != then
+    ] or ["the same counts and volume: points or triangle order moved"]
+    assert scene.solid_hash == pinned_hash, (
+        f"{name}'s collision solid changed: hash {scene.solid_hash} (pinned {pinned_hash}); " + "; ".join(changes)
+        + ". If this is meant, re-run docs/RESULTS.md on the new walls, then update PINNED_SOLIDS."
+    )
+    assert f"{volume:.7g}" == f"{pinned_volume:.7g}"
+
+
+def test_solid_hash_sees_what_the_simulation_sees():
+    """The hash changes with a point moved by one float32 step and with the triangle order, not with float64 noise
+    below float32's resolution."""
+    scene = scenes.load_builtin("case1")
+    v, t = scene.tissue_vertices.copy(), scene.tissue_triangles.copy()
+    base = scenes.solid_hash(v, t)
+    assert scenes.solid_hash(v * (1 + 1e-12), t) == base
+    moved = v.copy()
+    moved[5, 1] = np.nextafter(np.float32(moved[5, 1]), np.float32(10))
+    assert scenes.solid_hash(moved, t) != base
+    assert scenes.solid_hash(v, t[::-1]) != base
+
+
+def test_a_stage_of_the_shipped_data_runs_on_the_shipped_walls(tmp_path):
+    """`scene author` writes the shipped data: in mm and Z up it loads to the built-in's solid point for point
+    (float32 rounding aside) and triangle for triangle."""
+    path = scenes.author_builtin("case2", tmp_path / "case2-mm.usda", meters_per_unit=0.001, up_axis="Z")
+    assert_scenes_close(scenes.load(path), scenes.load_builtin("case2"), tol=1e-6, same_triangles=True)
+    cm = scenes.author_builtin("case2", tmp_path / "case2.usda")
+    assert scenes.load(cm).solid_hash == scenes.load_builtin("case2").solid_hash
+
+
+def test_a_stale_solid_is_refused_and_without_it_the_meshes_are_united(case1_file, tmp_path):
+    """Moving the obstacle 1 mm without re-exporting the solid is refused, naming the solid prim and saying what to
+    do; with the solid deleted the loader unites the moved meshes."""
+
+    def move_obstacle(stage):
+        attr = UsdGeom.Mesh(stage.GetPrimAtPath("/Cavity/Obstacle")).GetPointsAttr()
+        attr.Set(Vt.Vec3fArray.FromNumpy((np.array(attr.Get()) + [0.0, 0.0, 0.1]).astype(np.float32)))
+
+    stale = edited(case1_file, tmp_path, move_obstacle)
+    with pytest.raises(scenes.SceneError) as info:
+        scenes.load(stale)
+    message = str(info.value)
+    assert message.startswith(f"{stale}: </Cavity/Solid> points: ") and "not the union" in message, message
+    assert "delete this prim" in message
+    united = scenes.load(edited(stale, tmp_path, _drop_solid, name="united.usda"))
+    assert united.obstacle_boxes[0][0][2] == pytest.approx(3.0)
+    assert signed_volume(united.tissue_vertices, united.tissue_triangles) == pytest.approx(146.8368, rel=1e-6)
+    assert united.solid_hash != scenes.load_builtin("case1").solid_hash
+
+
+def test_a_broken_union_is_refused(case1_file, tmp_path, monkeypatch):
+    """Whatever the boolean library returns is checked: a union that lost a face, or that does not span the meshes,
+    is refused naming the tissue prim."""
+    loader = importlib.import_module("hemosuction.scenes.load")  # the module (the package exports a function)
+    path = edited(case1_file, tmp_path, _drop_solid)
+    unite = loader.union_solids
+
+    def lose_a_face(solids, file, paths):
+        v, t = unite(solids, file, paths)
+        return v, t[1:]
+
+    def shrink(solids, file, paths):
+        v, t = unite(solids, file, paths)
+        return v * 0.9, t
+
+    for broken, words in ((lose_a_face, "not watertight"), (shrink, "outside")):
+        monkeypatch.setattr(loader, "union_solids", broken)
+        with pytest.raises(scenes.SceneError) as info:
+            scenes.load(path)
+        assert str(info.value).startswith(f"{path}: </Cavity/Tissue> points: the united tissue solid (manifold3d")
+        assert words in str(info.value), str(info.value)
 
 
 @pytest.mark.parametrize(
@@ -196,6 +320,7 @@ def test_polygons_of_any_size_are_triangulated(case1_file, tmp_path):
     faces = [[0, 5, 4, 3, 2, 1], [6, 7, 8, 9, 10, 11]] + [[k, (k + 1) % 6, (k + 1) % 6 + 6, k + 6] for k in range(6)]
 
     def edit(stage):
+        _drop_solid(stage)
         mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/Cavity/Obstacle"))
         mesh.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(points.astype(np.float32)))
         mesh.GetFaceVertexCountsAttr().Set([len(f) for f in faces])
@@ -337,6 +462,22 @@ def _cubic_path(stage):
     UsdGeom.BasisCurves(stage.GetPrimAtPath(PATH1)).GetTypeAttr().Set("cubic")
 
 
+def _move(path, position):
+    """An edit that moves an Xform's translate op to ``position`` (stage units)."""
+    return lambda stage: UsdGeom.Xformable(stage.GetPrimAtPath(path)).GetOrderedXformOps()[0].Set(Gf.Vec3d(*position))
+
+
+def _wide_domain_bleed_beside_the_tissue(stage):
+    stage.GetPrimAtPath("/Cavity").GetAttribute("hemosuction:domainMax").Set(Gf.Vec3f(20, 10, 8.2))
+    stage.GetPrimAtPath("/Cavity/Suction").GetAttribute("hemosuction:toolMax").Set(Gf.Vec3f(20, 9, 7.7))
+    _move(E, (15.0, 1.5, 4.0))(stage)
+
+
+def _path_leaves_the_domain(stage):
+    UsdGeom.BasisCurves(stage.GetPrimAtPath(PATH1)).GetPointsAttr().Set(
+        Vt.Vec3fArray([Gf.Vec3f(2, 1, 7), Gf.Vec3f(7, 1, 7), Gf.Vec3f(7, 1, -5), Gf.Vec3f(2, 1, 2)]))
+
+
 EM, SU = "hemosuction:emitter:", "hemosuction:suction:"
 
 
@@ -386,7 +527,29 @@ REJECTIONS = {
     "unknown role": (_set(E, "hemosuction:role", STR, "bleed"), E, "hemosuction:role"),
     "tissue role on an Xform": (_set(S, "hemosuction:role", STR, "tissue"), S, "hemosuction:role"),
     "cubic path": (_cubic_path, PATH1, "type"),
+    # Placement (beyond the schema): scenes.load.check_placement.
+    "emitter far outside the domain": (_move(E, (5.0, 1.5, 60.5)), E, "translation"),
+    "emitter above the rim": (_move(E, (5.0, 4.0, 1.5)), E, "translation"),
+    "no tissue below the emitter": (_wide_domain_bleed_beside_the_tissue, E, "translation"),
+    "suction start outside the domain": (_move(S, (5.0, 1.0, 20.0)), S, "translation"),
+    "flow end outside the domain": (_move("/Cavity/Landmarks/FlowEnd1", (1.0, 1.0, 70.0)),
+                                    "/Cavity/Landmarks/FlowEnd1", "translation"),
+    "path outside the domain": (_path_leaves_the_domain, PATH1, "points"),
+    "tool box far from the bleed": (_set(S, "hemosuction:toolMin", F3, Gf.Vec3f(8, 1, 6)), S, "hemosuction:toolMin"),
+    "tool box above the rim": (_set(S, "hemosuction:toolMin", F3, Gf.Vec3f(0, 5, 0)), S, "hemosuction:toolMin"),
 }
+
+PLACEMENT_WORDS = {
+    "emitter far outside the domain": "outside the domain box",
+    "emitter above the rim": "above the tissue's rim",
+    "no tissue below the emitter": "no tissue below",
+    "suction start outside the domain": "outside the domain box",
+    "flow end outside the domain": "outside the domain box",
+    "path outside the domain": "(7, 1, -5)",
+    "tool box far from the bleed": "could not reach the pool",
+    "tool box above the rim": "above the tissue's rim",
+}
+"""What each placement rejection must say (so that an earlier, unrelated check cannot pass for it)."""
 
 
 @pytest.mark.parametrize("case", list(REJECTIONS))
@@ -399,6 +562,7 @@ def test_malformed_stage_is_rejected_naming_prim_and_attribute(case, case1_file,
     message = str(info.value)
     assert message.startswith(f"{path}: <{prim}> "), message
     assert attribute in message, message
+    assert PLACEMENT_WORDS.get(case, "") in message, message
 
 
 @pytest.mark.parametrize("content", [b"hello, not a stage", b"#usda 1.0\n(\n garbage {{\n"])

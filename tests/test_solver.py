@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import trimesh
 import warp as wp
 
 from hemosuction import kernels as K
 from hemosuction.pbf import Emitter, GraphStepper, Model, SimParams, SolverPBF, SuctionParams
 from hemosuction.scenes.box import box_scene, box_solid
+from hemosuction.scenes.load import _edge_problem, signed_volume, union_solids
 
 from _helpers import neighbor_arrays
 
@@ -123,12 +123,11 @@ BUMP = ([1.2, 0.5, 1.2], [2.8, 2.0, 2.8])
 
 
 def tissue_with_bump():
-    """A floor slab with a box on it: a watertight solid with convex and concave edges."""
-    floor = trimesh.Trimesh(*box_solid(*FLOOR))
-    bump = trimesh.Trimesh(*box_solid(*BUMP))
-    solid = trimesh.boolean.union([floor, bump], engine="manifold")
-    assert solid.is_watertight and solid.volume > 0
-    return solid
+    """A floor slab with a box on it: a watertight solid with convex and concave edges (vertices, triangles)."""
+    vertices, triangles = union_solids([box_solid(*FLOOR), box_solid(*BUMP)], "<test>", ["floor", "bump"])
+    assert _edge_problem(triangles) is None
+    assert signed_volume(vertices, triangles) == pytest.approx(6 * 1 * 6 + 1.6 * 1.0 * 1.6)
+    return vertices, triangles
 
 
 def inside_tissue(x: np.ndarray) -> np.ndarray:
@@ -141,9 +140,9 @@ def inside_tissue(x: np.ndarray) -> np.ndarray:
 
 def test_drop_onto_tissue_never_ends_inside():
     """1000 steps of a block dropped onto a tissue solid: at no checked step is a particle inside the tissue."""
-    solid = tissue_with_bump()
+    vertices, triangles = tissue_with_bump()
     p = SimParams()
-    model = model_with(125, p, vertices=np.asarray(solid.vertices), triangles=np.asarray(solid.faces))
+    model = model_with(125, p, vertices=vertices, triangles=triangles)
     state = model.state_with_particles(block(5, p.rest_spacing, (0.45, 3.5, 0.45)))
     state.set_numpy(sim_step=NEVER)
     solver = SolverPBF(model)

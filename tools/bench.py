@@ -141,7 +141,7 @@ def mpc_fixture(config: str, device):
     cavity cannot hold 2000 particles at rest), settled for 100 steps; h = 10, 10 iterations."""
     from hemosuction.mpc import MPCController, MPCParams, ToolConstraints, warm_up
     from hemosuction.pbf import Model, SolverPBF
-    from hemosuction.scenes import builtin_scene
+    from hemosuction.scenes import load_builtin
     from hemosuction.scenes.box import box_scene
 
     if config == "paper":
@@ -161,7 +161,7 @@ def mpc_fixture(config: str, device):
         x = state.particle_x.numpy()[state.particle_status.numpy() == 1]
         nozzle = np.array([x[:, 0].mean(), 1.0, x[:, 2].mean()])
     elif config == "authors":
-        scene = builtin_scene("case1")  # built in code: the GPU machine may lack usd-core
+        scene = load_builtin("case1")  # the shipped walls, as `hemosuction run` has them
         model = Model.from_scene(scene, device=device)
         solver = SolverPBF(model)
         state = warm_up(model, solver, 200, scene.suction.start)
@@ -295,11 +295,11 @@ def bench_start(device, samples: int = 10, lookahead: int = 10, iterations: int 
     """Algorithm 3 on case1: ``samples`` candidates batched as worlds vs one at a time, and a single candidate."""
     from hemosuction.mpc import MPCParams, ToolConstraints, select_start, warm_up
     from hemosuction.pbf import Model, SolverPBF
-    from hemosuction.scenes import builtin_scene
+    from hemosuction.scenes import load_builtin
 
     dev = wp.get_device(device)
     with wp.ScopedDevice(dev):
-        scene = builtin_scene("case1")
+        scene = load_builtin("case1")
         model = Model.from_scene(scene, device=dev)
         state = warm_up(model, SolverPBF(model), 200, scene.suction.start)
         c = ToolConstraints.from_scene(scene)

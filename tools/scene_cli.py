@@ -3,7 +3,7 @@
     hemosuction scene list                      the built-in scenes
     hemosuction scene show NAME|PATH            what a scene holds, after conversion to cm / Y up
     hemosuction scene validate PATH             exit 0 and "OK …", or exit 2 and the problem on stderr
-    hemosuction scene author NAME --out PATH    regenerate a built-in stage (written atomically)
+    hemosuction scene author NAME --out PATH    a built-in's shipped stage, in any units (written atomically)
 """
 
 from __future__ import annotations
@@ -38,7 +38,11 @@ def register(subparsers) -> None:
     validate.add_argument("path", metavar="PATH", help="a USD file (.usda, .usdc, .usd)")
     validate.set_defaults(func=_validate)
 
-    author = actions.add_parser("author", help="write a built-in scene's stage, authored by code")
+    author = actions.add_parser(
+        "author", help="write a built-in scene's stage (its shipped data, solid included), to start a scene of one's own",
+        description="Write a built-in's shipped stage in the given units and up axis. It carries the tissue and "
+                    "obstacle meshes and their union (role \"solid\"), the walls the fluid meets: after editing "
+                    "the meshes, delete /Cavity/Solid so that the loader unites them again.")
     author.add_argument("name", metavar="NAME", help="a built-in name (see 'scene list')")
     author.add_argument("--out", required=True, metavar="PATH", help="output file; its suffix picks the format")
     author.add_argument(
@@ -79,7 +83,7 @@ def summary(scene) -> str:
         f"source    metersPerUnit {scene.source_meters_per_unit:g}, up axis {scene.source_up_axis}"
         "  (shown in cm, y up)",
         f"solid     {len(scene.tissue_vertices)} vertices, {len(scene.tissue_triangles)} triangles, "
-        f"bounds {_vec(low)} – {_vec(high)} cm",
+        f"bounds {_vec(low)} – {_vec(high)} cm, hash {scene.solid_hash}",
     ]
     for k, (a, b) in enumerate(scene.obstacle_boxes, start=1):
         lines.append(f"obstacle  {k}: {_vec(a)} – {_vec(b)} cm")
@@ -124,7 +128,8 @@ def _validate(args) -> int:
         print(exc, file=sys.stderr)
         return 2
     print(
-        f"OK {args.path}: scene '{scene.name}', schema v1, {len(scene.tissue_triangles)} triangles, "
+        f"OK {args.path}: scene '{scene.name}', schema v1, {len(scene.tissue_triangles)} triangles "
+        f"(solid {scene.solid_hash}), "
         f"{len(scene.obstacle_boxes)} obstacle(s), {len(scene.landmarks.flow_ends)} flow end(s)"
     )
     return 0
@@ -133,13 +138,20 @@ def _validate(args) -> int:
 def _author(args) -> int:
     from hemosuction.scenes import author_builtin, builtin_names
 
+    from .outputs import OutputError, OutputPaths
+
     if args.name not in builtin_names():
         print(f"no built-in scene {args.name!r}; built-ins: {', '.join(builtin_names())}", file=sys.stderr)
         return 2
-    try:
-        path = author_builtin(args.name, args.out, meters_per_unit=args.meters_per_unit, up_axis=args.up_axis)
-    except (OSError, ValueError) as exc:
-        print(f"{args.out}: {exc}", file=sys.stderr)
-        return 2
+    with OutputPaths() as outputs:
+        try:
+            outputs.file("--out", args.out)
+            path = author_builtin(args.name, args.out, meters_per_unit=args.meters_per_unit, up_axis=args.up_axis)
+        except OutputError as exc:
+            print(f"hemosuction scene author: {exc}", file=sys.stderr)
+            return 2
+        except (OSError, ValueError) as exc:
+            print(f"hemosuction scene author: --out {args.out}: {exc}", file=sys.stderr)
+            return 2
     print(f"wrote {path} (built-in '{args.name}', metersPerUnit {args.meters_per_unit:g}, up axis {args.up_axis})")
     return 0
