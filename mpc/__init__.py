@@ -3,7 +3,7 @@ the metrics of the paper, and the episode runner."""
 
 from .constraints import ToolConstraints
 from .controller import MPCController, MPCParams, PlanInfo, normalize_gradient
-from .episode import EpisodeResult, StepRecord, make_policies, run_episode, run_mpc_episodes, warm_up
+from .episode import EpisodeResult, Interrupted, StepRecord, make_policies, run_episode, run_mpc_episodes, warm_up
 from .metrics import SuctionMetrics, average_metrics, path_length, remaining_fraction, suction_metrics, tau
 from .policies import POLICY_NAMES, FixedPolicy, MPCPolicy, PathPolicy, Policy, baseline_variants, fixed_emission_point
 from .start import StartResult, replicate_state, sample_candidates, select_start, select_starts
@@ -15,6 +15,7 @@ __all__ = [
     "PlanInfo",
     "normalize_gradient",
     "EpisodeResult",
+    "Interrupted",
     "StepRecord",
     "make_policies",
     "run_episode",

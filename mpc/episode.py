@@ -17,6 +17,17 @@ from .metrics import SuctionMetrics, remaining_fraction, suction_metrics
 from .policies import MPCPolicy, Policy, baseline_variants
 
 
+class Interrupted(Exception):
+    """A loop stopped before its end because its ``stop()`` returned True (Ctrl-C in the command line)."""
+
+    def __init__(self, phase: str, steps: int):
+        super().__init__(f"interrupted in the {phase} after {steps} steps")
+        self.phase = phase
+        """Where: "warmup" or "start" (Algorithm 3's look-ahead)."""
+        self.steps = steps
+        """Steps that phase had completed."""
+
+
 @dataclass
 class StepRecord:
     """What an observer sees after each simulated step."""
@@ -73,12 +84,14 @@ class EpisodeResult:
     """Neighbours dropped because a row was full (0 unless SimParams.max_neighbors is too small)."""
     lost_particles: int = 0
     """Particles deactivated because their step came out non-finite (0 in a healthy run)."""
+    interrupted: bool = False
+    """The control loop was stopped early (``stop``): ``remaining`` and the metrics cover the steps done."""
 
 
 def warm_up(model: Model, solver: SolverPBF, steps: int, nozzle, observer: Callable | None = None,
-            initial: State | None = None) -> State:
+            initial: State | None = None, stop: Callable[[], bool] | None = None) -> State:
     """Fill the cavity: ``steps`` steps with the suction off, from empty or from ``initial`` (e.g. particles seeded
-    from an observation)."""
+    from an observation). ``stop()`` is asked after every step; True raises ``Interrupted``."""
     a, b = model.state(), model.state()
     if initial is not None:
         a.assign(initial)
@@ -91,6 +104,8 @@ def warm_up(model: Model, solver: SolverPBF, steps: int, nozzle, observer: Calla
         a, b = b, a
         if observer is not None:
             observer(StepRecord(step=t, phase="warmup", state=a, nozzle=np.asarray(nozzle, float)))
+        if stop is not None and stop() and t + 1 < steps:
+            raise Interrupted("warmup", t + 1)
     return a
 
 
@@ -104,13 +119,17 @@ def run_episode(
     solver: SolverPBF | None = None,
     observer: Callable[[StepRecord], None] | None = None,
     start_state: State | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> EpisodeResult:
-    """Warm up (or start from ``start_state``), let ``policy`` choose its start, then run ``steps`` control steps."""
+    """Warm up (or start from ``start_state``), let ``policy`` choose its start, then run ``steps`` control steps.
+
+    ``stop()`` is asked after every step: during the warm-up True raises ``Interrupted``; during control it ends
+    the episode there, with ``interrupted`` set and the metrics of the steps done."""
     solver = solver or SolverPBF(model)
     clock = {}
     t = time.perf_counter()
     if start_state is None:
-        state = warm_up(model, solver, warmup, scene.suction.start, observer)
+        state = warm_up(model, solver, warmup, scene.suction.start, observer, stop=stop)
     else:
         state = model.state()
         state.assign(start_state)
@@ -130,6 +149,7 @@ def run_episode(
     other = model.state()
     losses, grad_norms, iterations = [], [], []
     skipped = 0
+    interrupted = False
     t = time.perf_counter()
     for k in range(steps):
         nozzle = np.asarray(policy.act(state, k), dtype=float)
@@ -151,6 +171,9 @@ def run_episode(
             record.skipped = int(info.skipped)
         if observer is not None:
             observer(record)
+        if stop is not None and stop() and k + 1 < steps:
+            interrupted = True
+            break
     clock["control"] = time.perf_counter() - t
 
     remaining = remaining_fraction(below)
@@ -166,7 +189,7 @@ def run_episode(
         policy=policy.name, remaining=remaining, nozzle_path=np.asarray(path), metrics=suction_metrics(remaining, path),
         start=start, blood_at_t0=below[0], emitted=emitted, losses=losses, grad_norms=grad_norms,
         iterations=iterations, skipped_updates=skipped, start_candidates=start_info, wall_time=clock,
-        neighbor_overflow=overflow, lost_particles=lost,
+        neighbor_overflow=overflow, lost_particles=lost, interrupted=interrupted,
     )
 
 
@@ -266,5 +289,5 @@ def make_policies(name: str, scene, model: Model, *, mpc: MPCParams | None = Non
     return baseline_variants(name, scene, constraints)
 
 
-__all__ = ["EpisodeResult", "StepRecord", "run_episode", "run_mpc_episodes", "warm_up", "make_policies", "SimParams",
+__all__ = ["EpisodeResult", "Interrupted", "StepRecord", "run_episode", "run_mpc_episodes", "warm_up", "make_policies", "SimParams",
            "SuctionParams"]

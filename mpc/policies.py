@@ -97,6 +97,9 @@ class MPCPolicy:
         self.start_result = None
         self.start_progress = None
         """Optional ``callable(n)`` told of Algorithm 3's look-ahead steps as they are done (for progress bars)."""
+        self.stop = None
+        """Optional ``callable() -> bool`` asked after each look-ahead step; True stops Algorithm 3 (raising
+        ``mpc.Interrupted``)."""
 
     def reset(self, scene, state: State) -> np.ndarray:
         from .start import select_start
@@ -108,6 +111,7 @@ class MPCPolicy:
             self.start_result = select_start(
                 self.model, state, self.constraints, self.params, samples=self.start_samples,
                 lookahead=self.lookahead, seed=self.seed, batched=self.batched_start, progress=self.start_progress,
+                stop=self.stop,
             )
             start = self.start_result.best
         self.nozzle = start.copy()

@@ -68,9 +68,9 @@ def replicate_state(source_model: Model, source: State, target_model: Model, wor
 
 
 def _lookahead(model: Model, state: State, starts: np.ndarray, constraints: ToolConstraints, params: MPCParams,
-               lookahead: int, progress=None) -> np.ndarray:
+               lookahead: int, progress=None, stop=None) -> np.ndarray:
     """Run the MPC for ``lookahead`` steps from ``state`` in every world (world w starts at starts[w]); return the
-    particles left below y_goal per world."""
+    particles left below y_goal per world. ``stop()`` True after a step raises ``mpc.Interrupted``."""
     solver = SolverPBF(model)
     controller = MPCController(model, constraints, params, solver=solver)
     controller.reset(starts)
@@ -78,18 +78,22 @@ def _lookahead(model: Model, state: State, starts: np.ndarray, constraints: Tool
     a.assign(state)
     control = model.control()
     nozzle = starts.copy()
-    for _ in range(lookahead):
+    for step in range(lookahead):
         nozzle, _ = controller.act(a, nozzle)
         control.set_nozzle(nozzle)
         solver.step(a, b, control)
         a, b = b, a
         if progress is not None:
             progress(1)
+        if stop is not None and stop():
+            from .episode import Interrupted
+
+            raise Interrupted("start", step + 1)
     return model.status_counts(a)[:, 1]
 
 
 def select_starts(model: Model, state: State, constraints: ToolConstraints, params: MPCParams | None = None, *,
-                  samples: int = 10, lookahead: int = 100, seeds=None, progress=None) -> list[StartResult]:
+                  samples: int = 10, lookahead: int = 100, seeds=None, progress=None, stop=None) -> list[StartResult]:
     """Algorithm 3 for every world of ``model`` at once: world w's candidates are drawn from its own blood with
     ``seeds[w]`` (default 0 for all), and all worlds' candidates run side by side as the worlds of one model (each
     with its world's bleed). Each world's result equals ``select_start`` of that world alone."""
@@ -109,14 +113,14 @@ def select_starts(model: Model, state: State, constraints: ToolConstraints, para
         device=model.device,
     )
     remaining = _lookahead(many, replicate_state(model, state, many, worlds), np.concatenate(candidates),
-                           constraints, params, lookahead, progress).reshape(b, samples)
+                           constraints, params, lookahead, progress, stop).reshape(b, samples)
     return [StartResult(candidates=candidates[w], remaining=np.asarray(remaining[w]),
                         best_index=int(np.argmin(remaining[w]))) for w in range(b)]
 
 
 def select_start(model: Model, state: State, constraints: ToolConstraints, params: MPCParams | None = None, *,
                  samples: int = 10, lookahead: int = 100, seed: int = 0, batched: bool = True,
-                 progress=None) -> StartResult:
+                 progress=None, stop=None) -> StartResult:
     """Algorithm 3 from ``state`` (world 0 of ``model``). ``progress(n)`` is called after every n look-ahead steps
     done (``lookahead`` calls batched, ``samples × lookahead`` one at a time)."""
     params = params or MPCParams()
@@ -131,9 +135,9 @@ def select_start(model: Model, state: State, constraints: ToolConstraints, param
     start = replicate_state(model, state, one) if one is not model else state
     if batched:
         return select_starts(one, start, constraints, params, samples=samples, lookahead=lookahead, seeds=[seed],
-                             progress=progress)[0]
+                             progress=progress, stop=stop)[0]
     remaining = np.array([
-        _lookahead(one, start, candidates[k : k + 1], constraints, params, lookahead, progress)[0]
+        _lookahead(one, start, candidates[k : k + 1], constraints, params, lookahead, progress, stop)[0]
         for k in range(samples)
     ])
     return StartResult(candidates=candidates, remaining=np.asarray(remaining), best_index=int(np.argmin(remaining)))

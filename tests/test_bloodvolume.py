@@ -169,3 +169,21 @@ def test_cli_bad_input_exits_2_with_the_message(tmp_path, capsys):
     assert "different sizes" in capsys.readouterr().err
     assert _cli(["bloodvolume", "estimate", str(tmp_path / "missing.png"), "--calib", str(tmp_path / "c.json")]) == 2
     assert "missing.png" in capsys.readouterr().err
+
+
+def test_cli_bad_output_paths_are_refused_before_reading_frames(tmp_path, capsys):
+    """`curve` and `calibrate` check --out (and --png) first: a folder, a file used as a folder or a device is exit
+    2 naming the flag; a folder made for --out goes again when a later check fails."""
+    (tmp_path / "file.txt").write_text("x")
+    cases = [
+        (["curve", str(tmp_path / "frames"), "--calib", "c.json", "--out", str(tmp_path)], "--out", "is a folder"),
+        (["curve", str(tmp_path / "frames"), "--calib", "c.json", "--out", str(tmp_path / "new" / "c.csv"),
+          "--png", str(tmp_path / "file.txt" / "c.png")], "--png", "is a file, not a folder"),
+        (["calibrate", "a.png", "b.png", "--volumes", "1", "2", "--pixel-area", "0.01", "--out", "/dev/null"],
+         "--out", "not a regular file"),
+    ]
+    for argv, flag, words in cases:
+        assert _cli(["bloodvolume", *argv]) == 2
+        err = capsys.readouterr().err
+        assert f"{flag} " in err and words in err and "Traceback" not in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file.txt"]

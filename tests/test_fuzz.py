@@ -825,3 +825,54 @@ def test_shared_types_bound_both_ends():
     for bad in ("0", "1.5", "nan", "inf", "-inf", "x"):
         with pytest.raises(argparse.ArgumentTypeError):
             parse(bad)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Output paths: every path a user can type is written, or refused (exit 2) naming the flag, before any work.
+# ----------------------------------------------------------------------------------------------------------
+
+PATH_PARTS = st.one_of(
+    st.sampled_from(["out", "a b", ".", "..", "", "x.json", "x.rrd", "-", "~", "é", "a" * 300, "file.txt", "dir",
+                     ".hidden", "nul\0byte", "new/deeper"]),
+    st.text(alphabet=st.characters(codec="utf-8", exclude_characters="/"), min_size=1, max_size=12),
+)
+ROOTS = ["", "/dev/null", "/proc/nope", "/dev/null/x", "file.txt", "dir", "/proc/self/status"]
+"""Where a typed path may start: the test's own folder (relative paths), devices, a pseudo-filesystem, an
+existing file and an existing folder. Nothing else outside the test's folder is ever written."""
+OUTPUT_FLAGS = [
+    (["run"], "--json", "file"), (["run"], "--rrd", "file"), (["run"], "--usd", "file"),
+    (["scene", "author", "case1"], "--out", "file"),
+    (["experiment", "table"], "--out", "folder"),
+    (["robot", "follow"], "--out", "file"),
+]
+"""Every output flag fuzzed: the command around it, and whether it names a file or a folder."""
+
+
+@settings(FUZZ, max_examples=150 * SCALE)
+@given(where=st.sampled_from(OUTPUT_FLAGS), root=st.sampled_from(ROOTS), parts=st.lists(PATH_PARTS, max_size=3))
+def test_output_paths_are_written_or_refused_naming_the_flag(tmp_path_factory, where, root, parts):
+    """Any typed output path either passes the up-front checks or exits 2 with a message naming the flag and the
+    path; never a traceback; and the checks leave no folder behind (the commands' work itself is stubbed out)."""
+    from hemosuction import scenes as scene_package
+    from hemosuction.tools import experiment_cli, robot_cli
+    from hemosuction.tools import run_cli as run_module
+
+    home = tmp_path_factory.mktemp("paths")
+    (home / "file.txt").write_text("x")
+    (home / "dir").mkdir()
+    command, flag, kind = where
+    text = "/".join([root, *parts]) if root else "/".join(parts)
+    note(repr(text))
+    with pytest.MonkeyPatch.context() as patch:
+        patch.chdir(home)
+        for module, name in ((run_module, "execute"), (experiment_cli, "_table_in"), (robot_cli, "_follow_checked"),
+                             (scene_package, "author_builtin")):
+            patch.setattr(module, name, lambda *a, **k: 0)
+        with time_bound():
+            status, out, err = run_cli([*command, flag, text])
+    assert "Traceback" not in err, err
+    assert status in (0, 2), (status, out, err)
+    if status == 2 and "usage:" not in err:
+        assert flag in err, err
+    left = sorted(str(p.relative_to(home)) for p in home.rglob("*"))
+    assert left == ["dir", "file.txt"], left

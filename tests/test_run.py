@@ -20,7 +20,7 @@ TINY = ["--warmup", str(WARMUP), "--steps", str(STEPS), "--horizon", "3", "--ite
 DOCUMENTED_KEYS = {
     "scene", "policy", "preset", "settings", "not_paper_settings", "params", "flags", "seed", "device", "versions",
     "residual", "tau50", "tau90", "tau60", "path_length", "path_length_xz", "remaining", "nozzle_path",
-    "blood_at_t0", "start", "variants", "warnings", "wall_time", "outputs",
+    "blood_at_t0", "start", "variants", "interrupted", "interruption", "warnings", "wall_time", "outputs",
 }
 
 
@@ -297,3 +297,128 @@ def test_init_from_an_observation_seeds_the_cavity(tmp_path):
     assert main(["run", "--policy", "fixed-middle", "--steps", "3", "--init-from", str(bad),
                  "--json", str(tmp_path / "bad.json")]) == 2
     assert not (tmp_path / "bad.json").exists()
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Output paths, interruptions, and what a run says about itself
+# ----------------------------------------------------------------------------------------------------------
+
+def _no_simulation(monkeypatch):
+    """Fail the test if the run gets as far as simulating."""
+    import hemosuction.mpc as mpc
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the run started simulating before its outputs were checked")
+
+    monkeypatch.setattr(mpc, "warm_up", refuse)
+
+
+@pytest.mark.parametrize("case", ["missing root", "parent is a file", "a folder", "a device", "under a device",
+                                  "no name", "nul byte"])
+def test_bad_output_paths_exit_2_before_simulating_and_leave_no_folders(case, tmp_path, monkeypatch, capsys):
+    """Each unwritable output path is a usage error naming the flag and the path, before any simulation; folders
+    created for the other outputs are removed again."""
+    (tmp_path / "file.txt").write_text("x")
+    flag, path, words = {
+        "missing root": ("--json", "/proc/nope/x.json", "cannot create the folder /proc/nope"),
+        "parent is a file": ("--json", tmp_path / "file.txt" / "x.json", "is a file, not a folder"),
+        "a folder": ("--json", tmp_path, "is a folder"),
+        "a device": ("--usd", "/dev/null", "not a regular file"),
+        "under a device": ("--rrd", "/dev/null/r.rrd", "is a file, not a folder"),
+        "no name": ("--rrd", tmp_path / "..", "names no file"),
+        "nul byte": ("--usd", f"{tmp_path}/a\0b.usda", "--usd"),
+    }[case]
+    _no_simulation(monkeypatch)
+    others = ["--rrd", tmp_path / "new" / "deep" / "r.rrd"] if flag != "--rrd" else ["--json", tmp_path / "n" / "s.json"]
+    assert run("--policy", "fixed-middle", *others, flag, path) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"hemosuction run: {flag} ") and words in err and "Traceback" not in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file.txt"]
+
+
+def _signal_at(monkeypatch, name: str, step: int, signals=(2,)):
+    """Make ``mpc.<name>`` send itself the given signals (numbers) right after simulation step ``step``."""
+    import os
+
+    import hemosuction.mpc as mpc
+
+    real = getattr(mpc, name)
+
+    def wrapped(*args, observer=None, **kwargs):
+        if name == "warm_up" and len(args) > 4:
+            args, observer = args[:4], args[4]
+
+        def send(record):
+            if observer is not None:
+                observer(record)
+            if record.step == step:
+                for sig in signals:
+                    os.kill(os.getpid(), sig)
+        return real(*args, observer=send, **kwargs)
+
+    monkeypatch.setattr(mpc, name, wrapped)
+
+
+def test_interrupt_in_control_keeps_the_recording_and_the_metrics_so_far(tmp_path, monkeypatch):
+    """A SIGINT during control ends the run after that step: exit 130, the .rrd with every step done, the JSON
+    with interrupted = true and the metrics of the steps done; no temporaries left."""
+    import signal as signals
+
+    _signal_at(monkeypatch, "run_episode", 3, (signals.SIGINT,))  # control steps count from 0
+    out = tmp_path / "o"
+    assert run("--policy", "fixed-middle", "--rrd", out / "r.rrd", "--usd", out / "p.usda") == 130
+    summary = json.loads((out / "r.json").read_text())
+    assert summary["interrupted"] is True
+    assert summary["interruption"] == {"phase": "control", "steps_done": 4, "variant": "fixed-middle",
+                                       "signal": "SIGINT", "variants_done": 0}
+    assert len(summary["remaining"]) == 5 and summary["residual"] == pytest.approx(summary["remaining"][-1])
+    assert sorted(rrd_steps(out / "r.rrd")["world/particles"]) == list(range(WARMUP + 4))
+    assert sorted(p.name for p in out.iterdir()) == ["p.usda", "r.json", "r.rrd"]
+
+
+def test_sigterm_in_the_warmup_writes_what_was_done(tmp_path, monkeypatch):
+    """A SIGTERM during the warm-up of a two-variant baseline stops it there: exit 130, no metrics (null), the
+    recording of the warm-up so far in both variants' subtrees."""
+    import signal as signals
+
+    _signal_at(monkeypatch, "warm_up", 9, (signals.SIGTERM,))
+    assert run("--scene", "case2", "--policy", "fixed-end", "--rrd", tmp_path / "r.rrd") == 130
+    summary = json.loads((tmp_path / "r.json").read_text())
+    assert summary["interruption"]["phase"] == "warmup" and summary["interruption"]["steps_done"] == 10
+    assert summary["interruption"]["signal"] == "SIGTERM"
+    assert summary["residual"] is None and summary["variants"] == [] and summary["remaining"] == []
+    steps = rrd_steps(tmp_path / "r.rrd")
+    assert sorted(steps["world/fixed-end-1/particles"]) == sorted(steps["world/fixed-end-2/particles"]) == list(
+        range(10))
+
+
+def test_a_second_signal_aborts_and_leaves_nothing(tmp_path, monkeypatch, capsys):
+    """Two Ctrl-C in a row abort at once: exit 130, no output, no temporaries, no folder made for the outputs."""
+    import signal as signals
+
+    _signal_at(monkeypatch, "run_episode", 2, (signals.SIGINT, signals.SIGINT))
+    assert run("--policy", "fixed-middle", "--rrd", tmp_path / "new" / "r.rrd") == 130
+    assert "aborted; no output was written" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_residual_above_100_percent_is_explained(tmp_path, capsys):
+    """When the bleed outpaces the suction the summary says so, in the JSON and on the terminal."""
+    path = tmp_path / "s.json"
+    assert run("--policy", "fixed-end", "--json", path) == 0  # far from the bleed, for 10 steps
+    summary = json.loads(path.read_text())
+    assert summary["residual"] > 1.0
+    note = [w for w in summary["warnings"] if "residual above 100 %" in w]
+    assert note and "bleed added blood faster than the suction removed it" in note[0]
+    assert "residual above 100 %" in capsys.readouterr().out
+
+
+def test_a_cpu_run_prints_no_cuda_driver_warning(tmp_path):
+    """On a machine without a GPU, a run on the CPU does not print Warp's CUDA-driver warning."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "hemosuction.tools.cli", "run", *TINY, "--policy", "fixed-middle",
+                           "--json", str(tmp_path / "s.json")], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "CUDA driver" not in proc.stderr and "CUDA driver" not in proc.stdout

@@ -109,21 +109,25 @@ def _calibrate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from .bloodvolume import HSVThresholds, calibrate, read_image
+    from .outputs import OutputError, OutputPaths
 
-    try:
-        if len(args.images) != len(args.volumes):
-            raise ValueError(f"{len(args.images)} images but {len(args.volumes)} --volumes (one volume per image)")
-        thresholds = HSVThresholds(hue_ranges=args.hue or [(0, 10), (170, 179)], sat_min=args.sat_min,
-                                   sat_max=args.sat_max, val_min=args.val_min, val_max=args.val_max)
-        images = [read_image(p) for p in args.images]
-        background = read_image(args.background) if args.background else None
-        calib = calibrate(images, args.volumes, args.pixel_area, thresholds=thresholds, background_image=background,
-                          smooth=args.smooth, names=[Path(p).name for p in args.images])
-        calib.save(args.out)
-    except ValueError as exc:
-        return _fail(str(exc))
-    except OSError as exc:
-        return _fail(f"cannot write {args.out!r}: {exc}")
+    with OutputPaths() as outputs:  # the output checked before the images are read; no empty folder left
+        try:
+            outputs.file("--out", args.out)
+            if len(args.images) != len(args.volumes):
+                raise ValueError(f"{len(args.images)} images but {len(args.volumes)} --volumes (one volume per image)")
+            thresholds = HSVThresholds(hue_ranges=args.hue or [(0, 10), (170, 179)], sat_min=args.sat_min,
+                                       sat_max=args.sat_max, val_min=args.val_min, val_max=args.val_max)
+            images = [read_image(p) for p in args.images]
+            background = read_image(args.background) if args.background else None
+            calib = calibrate(images, args.volumes, args.pixel_area, thresholds=thresholds,
+                              background_image=background, smooth=args.smooth,
+                              names=[Path(p).name for p in args.images])
+            calib.save(args.out)
+        except (OutputError, ValueError) as exc:
+            return _fail(str(exc))
+        except OSError as exc:
+            return _fail(f"cannot write {args.out!r}: {exc}")
     print(json.dumps({"calibration": str(args.out), "attenuation_per_cm": dict(zip("BGR", calib.attenuation)),
                       "background": dict(zip("BGR", calib.background)), **calib.fit}))
     return 0
@@ -147,25 +151,28 @@ def _curve(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from .bloodvolume import Calibration, frame_files, plot_curve, volume_curve
+    from .outputs import OutputError, OutputPaths
     from .robot import write_csv
 
-    out = Path(args.out)
-    png = Path(args.png) if args.png else out.with_suffix(".png")
-    if png.resolve() == out.resolve():
-        return _fail("--out and --png must name different files")
-    try:
-        calib = Calibration.load(args.calib)
-        files = frame_files(args.folder)
-        volumes, normalized = volume_curve(files, calib)
-        header = ["frame", "file"] + (["time_s"] if args.fps else []) + ["volume_ml", "normalized"]
-        rows = [[k, f.name] + ([k / args.fps] if args.fps else []) + [float(v), float(n)]
-                for k, (f, v, n) in enumerate(zip(files, volumes, normalized))]
-        write_csv(out, header, rows)
-        plot_curve(png, normalized, fps=args.fps, title=f"blood volume, {Path(args.folder).name}")
-    except ValueError as exc:
-        return _fail(str(exc))
-    except OSError as exc:
-        return _fail(f"cannot write the curve: {exc}")
+    with OutputPaths() as outputs:  # both outputs checked before any frame is read; no empty folder left
+        try:
+            out = outputs.file("--out", args.out)
+            png = outputs.file("--png" if args.png else "--png (default: --out as .png)",
+                               args.png if args.png else out.with_suffix(".png"))
+            if png.resolve() == out.resolve():
+                return _fail("--out and --png must name different files")
+            calib = Calibration.load(args.calib)
+            files = frame_files(args.folder)
+            volumes, normalized = volume_curve(files, calib)
+            header = ["frame", "file"] + (["time_s"] if args.fps else []) + ["volume_ml", "normalized"]
+            rows = [[k, f.name] + ([k / args.fps] if args.fps else []) + [float(v), float(n)]
+                    for k, (f, v, n) in enumerate(zip(files, volumes, normalized))]
+            write_csv(out, header, rows)
+            plot_curve(png, normalized, fps=args.fps, title=f"blood volume, {Path(args.folder).name}")
+        except (OutputError, ValueError) as exc:
+            return _fail(str(exc))
+        except OSError as exc:
+            return _fail(f"cannot write the curve: {exc}")
     print(f"wrote {out} and {png}: {len(files)} frames, volume {volumes[0]:.3g} -> {volumes[-1]:.3g} ml "
           f"({normalized[-1]:.1%} of the first frame)")
     return 0

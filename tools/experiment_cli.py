@@ -166,6 +166,23 @@ def _print_failures(failed: dict) -> None:
 
 
 def _table(args: argparse.Namespace) -> int:
+    from .interrupts import EXIT_INTERRUPTED, interrupt_on_sigterm
+    from .outputs import OutputError, OutputPaths
+
+    with OutputPaths() as outputs:  # --out checked first; a folder made for it goes again if nothing lands there
+        try:
+            outputs.folder("--out", args.out)
+        except OutputError as exc:
+            return _fail("table", str(exc))
+        try:
+            with interrupt_on_sigterm():  # SIGTERM takes Ctrl-C's way out: the journal keeps every finished run
+                return _table_in(args)
+        except KeyboardInterrupt:  # outside the runs (their own handler reports the journal)
+            print(f"{_PROG} table: interrupted", file=sys.stderr)
+            return EXIT_INTERRUPTED
+
+
+def _table_in(args: argparse.Namespace) -> int:
     from hemosuction.mpc import POLICY_NAMES
     from hemosuction.scenes import SceneError, resolve
 
@@ -239,6 +256,23 @@ def _table(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
+    from .interrupts import EXIT_INTERRUPTED, interrupt_on_sigterm
+    from .outputs import OutputError, OutputPaths
+
+    with OutputPaths() as outputs:  # --out checked first; a folder made for it goes again if nothing lands there
+        try:
+            outputs.folder("--out", args.out)
+        except OutputError as exc:
+            return _fail("sweep", str(exc))
+        try:
+            with interrupt_on_sigterm():  # SIGTERM takes Ctrl-C's way out: the journal keeps every finished run
+                return _sweep_in(args)
+        except KeyboardInterrupt:  # outside the runs (their own handler reports the journal)
+            print(f"{_PROG} sweep: interrupted", file=sys.stderr)
+            return EXIT_INTERRUPTED
+
+
+def _sweep_in(args: argparse.Namespace) -> int:
     from hemosuction.scenes import wall_emitters
 
     from . import experiment as ex

@@ -4,6 +4,8 @@ Every file goes to a temporary name in its final folder (``.<name>.<pid>.<random
 place by ``os.replace`` only when complete, so a run that is killed or fails never leaves a partial file under the
 final name (at worst a hidden ``.tmp`` file next to it). Missing parent folders are created.
 
+- ``OutputPaths``: every output path of a command checked before any long work starts (a file where a file is
+  meant, its folder creatable and writable), the folders it had to create removed again if they end up empty.
 - ``write_json(path, data)``: a JSON summary (NaN and infinity are written as ``null``, never as bare tokens).
 - ``PointsWriter``: a USD stage with the active particles as a time-sampled ``UsdGeom.Points`` prim, one sample
   per simulation step (time code = step, ``timeCodesPerSecond`` = 1 / dt = 100), in cm (``metersPerUnit`` 0.01),
@@ -20,6 +22,101 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+
+
+class OutputError(ValueError):
+    """An output path that cannot be written; the message names the flag and the path."""
+
+
+class OutputPaths:
+    """The output paths of one command, checked up front.
+
+    ``file(flag, path)`` and ``folder(flag, path)`` check a path (raising ``OutputError`` naming the flag, the
+    path and the reason) and create the folders it needs; ``cleanup()`` removes each folder they created that is
+    still empty (deepest first), so a command that fails or is interrupted leaves no empty folders behind. Use it
+    as a context manager to clean up on the way out."""
+
+    def __init__(self):
+        self.created: list[Path] = []
+        """Folders created by the checks, in creation order."""
+
+    def __enter__(self) -> "OutputPaths":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.cleanup()
+
+    def file(self, flag: str, path: str | os.PathLike) -> Path:
+        """Check that ``path`` can be written as a file (atomically, through a temporary name in its folder)."""
+        path = Path(path)
+        try:
+            if "\0" in str(path):
+                raise OutputError(f"{flag} {str(path)!r}: a path cannot hold a NUL character")
+            if not str(path) or path.name in ("", ".", ".."):
+                raise OutputError(f"{flag} {str(path)!r}: names no file")
+            if path.is_dir():
+                raise OutputError(f"{flag} {path}: is a folder; name a file in it")
+            if path.exists() and not path.is_file():
+                raise OutputError(f"{flag} {path}: exists and is not a regular file (a device or a pipe)")
+            self._make_folder(flag, path, path.parent)
+        except ValueError as exc:  # e.g. an embedded NUL byte
+            raise exc if isinstance(exc, OutputError) else OutputError(f"{flag} {path!r}: {exc}") from None
+        except OSError as exc:  # e.g. a name too long for the file system
+            raise OutputError(f"{flag} {path}: {exc.strerror or exc}") from None
+        return path
+
+    def folder(self, flag: str, path: str | os.PathLike) -> Path:
+        """Check that ``path`` is (or can be made) a folder that files can be written in; creates it."""
+        path = Path(path)
+        try:
+            if "\0" in str(path):
+                raise OutputError(f"{flag} {str(path)!r}: a path cannot hold a NUL character")
+            if not str(path):
+                raise OutputError(f"{flag} '': names no folder")
+            if path.exists() and not path.is_dir():
+                raise OutputError(f"{flag} {path}: is a file, not a folder")
+            self._make_folder(flag, path, path)
+        except ValueError as exc:
+            raise exc if isinstance(exc, OutputError) else OutputError(f"{flag} {path!r}: {exc}") from None
+        except OSError as exc:
+            raise OutputError(f"{flag} {path}: {exc.strerror or exc}") from None
+        return path
+
+    def _make_folder(self, flag: str, path: Path, folder: Path) -> None:
+        missing = []
+        probe = folder
+        while not probe.exists():
+            if probe.is_symlink():
+                raise OutputError(f"{flag} {path}: {probe} is a broken link")
+            missing.append(probe)
+            if probe.parent == probe:
+                break
+            probe = probe.parent
+        if probe.exists() and not probe.is_dir():
+            raise OutputError(f"{flag} {path}: {probe} is a file, not a folder")
+        for new in reversed(missing):
+            try:
+                new.mkdir()
+            except FileExistsError:
+                if not new.is_dir():
+                    raise OutputError(f"{flag} {path}: {new} is a file, not a folder") from None
+            except OSError as exc:
+                raise OutputError(f"{flag} {path}: cannot create the folder {new}: {exc.strerror or exc}") from None
+            else:
+                self.created.append(new)
+        try:  # writable, for whoever runs this (root too): create and remove a file there
+            fd, name = tempfile.mkstemp(dir=folder, prefix=".hemosuction-probe.")
+            os.close(fd)
+            os.unlink(name)
+        except OSError as exc:
+            raise OutputError(f"{flag} {path}: cannot write in {folder}: {exc.strerror or exc}") from None
+
+    def cleanup(self) -> None:
+        """Remove the folders the checks created that are still empty."""
+        for folder in reversed(self.created):
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+        self.created = [f for f in self.created if f.exists()]
 
 
 def temporary_path(path: str | os.PathLike) -> Path:
@@ -138,4 +235,4 @@ class PointsWriter:
         return self.path
 
 
-__all__ = ["atomic_path", "jsonable", "temporary_path", "write_json", "PointsWriter"]
+__all__ = ["OutputError", "OutputPaths", "atomic_path", "jsonable", "temporary_path", "write_json", "PointsWriter"]

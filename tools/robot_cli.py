@@ -114,23 +114,43 @@ def _fail(message: str) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
+    from .outputs import OutputError, OutputPaths
     from .robot import Frames, base_setpoints, load_nozzle_path, load_transform, write_trajectory
 
-    try:
-        frames = Frames(load_transform(args.transform, "--transform"),
-                        load_transform(args.registration, "--registration"))
-        path = load_nozzle_path(args.run, args.variant)
-        setpoints = base_setpoints(path, frames, max_step=args.max_step, start=args.start)
-        out = write_trajectory(args.out, setpoints)
-    except ValueError as exc:
-        return _fail(str(exc))
-    except OSError as exc:
-        return _fail(f"cannot write {args.out!r}: {exc}")
+    with OutputPaths() as outputs:
+        try:
+            outputs.file("--out", args.out)
+            frames = Frames(load_transform(args.transform, "--transform"),
+                            load_transform(args.registration, "--registration"))
+            path = load_nozzle_path(args.run, args.variant)
+            setpoints = base_setpoints(path, frames, max_step=args.max_step, start=args.start)
+            out = write_trajectory(args.out, setpoints)
+        except (OutputError, ValueError) as exc:
+            return _fail(str(exc))
+        except OSError as exc:
+            return _fail(f"cannot write {args.out!r}: {exc}")
     print(f"wrote {out}: {len(setpoints)} set-points (base frame, m; step <= {args.max_step:g} m)")
     return 0
 
 
 def _follow(args: argparse.Namespace) -> int:
+    from .interrupts import EXIT_INTERRUPTED, interrupt_on_sigterm
+    from .outputs import OutputError, OutputPaths
+
+    with OutputPaths() as outputs:  # --out checked before the run; a folder made for it goes if nothing is written
+        try:
+            outputs.file("--out", args.out)
+        except OutputError as exc:
+            return _fail(str(exc))
+        try:
+            with interrupt_on_sigterm():
+                return _follow_checked(args)
+        except KeyboardInterrupt:
+            print("hemosuction robot follow: interrupted; nothing was written", file=sys.stderr)
+            return EXIT_INTERRUPTED
+
+
+def _follow_checked(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from .robot import FollowResult, Frames, follow, load_transform, write_csv, write_json

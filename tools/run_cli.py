@@ -14,14 +14,20 @@ written to a temporary name and renamed when complete (parent folders created):
   ``path_length``, ``path_length_xz`` [cm], ``remaining`` (f(t) for t = t0 … t0 + steps: steps + 1 values),
   ``nozzle_path`` (tip at t0 and each control step [cm]), ``blood_at_t0``, ``start`` (the nozzle's start and, for
   the MPC, Algorithm 3's candidates), ``variants`` (one entry per variant with its own metrics, curve, path,
-  start, MPC losses / gradient norms / iterations per step and wall time), ``warnings`` (list of strings),
-  ``wall_time`` [s] and ``outputs``. A policy that runs as several variants (a baseline on a scene with two flow
+  start, MPC losses / gradient norms / iterations per step and wall time), ``interrupted`` (bool) and
+  ``interruption`` (``null``, or the ``signal``, the ``phase`` it came in (``warmup``, ``start``, ``control``),
+  ``steps_done`` in that phase, the ``variant`` and ``variants_done``: the metrics then cover the steps done),
+  ``warnings`` (list of strings; a residual above 100 % is explained there), ``wall_time`` [s] and ``outputs``;
+  ``scene`` holds ``name``, ``source`` and ``solid_hash`` (``Scene.solid_hash``). A policy that runs as several variants (a baseline on a scene with two flow
   ends or two end-to-emit paths) reports their average at the top level, as Table II does: the metrics by
   ``mpc.average_metrics`` (a τ only when every variant reached it), ``remaining`` the mean curve,
   ``nozzle_path`` and ``start`` ``null``.
 - ``--rrd``: a rerun recording with a default blueprint (entities: ``hemosuction.tools.viewer``); ``--connect``
   streams the same to a running viewer, ``--serve`` serves it for a viewer to open.
 - ``--usd``: the active particles as a time-sampled ``UsdGeom.Points`` (one sample per step, 100 per second).
+
+Every output path is checked before the simulation starts (exit 2 naming the flag and the path). Ctrl-C or SIGTERM
+stops the run after the current step and writes what was done (exit 130); a second Ctrl-C aborts at once.
 """
 
 from __future__ import annotations
@@ -193,49 +199,69 @@ def _run(args: argparse.Namespace) -> int:
     clock = time.perf_counter()
     settings = presets.resolve(args.preset, vars(args))
     settings["seed"] = args.seed
-    json_path = args.json or (args.rrd.with_suffix(".json") if args.rrd else None)
-    outputs = [p for p in (args.rrd, json_path, args.usd) if p is not None]
-    if len({p.resolve() for p in outputs}) != len(outputs):
-        return _fail("--rrd, --json and --usd must name different files")
-    connect = None
-    if args.connect is not None:
-        from .viewer import grpc_url
-
-        connect = grpc_url(args.connect)
-        if not _viewer_reachable(connect):
-            return _fail(f"--connect: no rerun viewer is listening at {connect} (start one with: rerun)")
-
-    import warp as wp
-
     from hemosuction.scenes import SceneError, resolve
 
-    from .warp_setup import init_warp
+    from .outputs import OutputError, OutputPaths
 
-    try:
-        device = init_warp(args.device)
-    except SystemExit as exc:  # an unknown device: a usage error, with Warp's list of devices
-        if not isinstance(exc.code, str):
-            raise
-        print(exc.code, file=sys.stderr)
-        return 2
     try:
         scene = resolve(args.scene)
     except SceneError as exc:
         return _fail(str(exc))
-    if json_path is None:
-        json_path = Path("out") / f"{scene.name}-{args.policy}.json"
-    with wp.ScopedDevice(device):
-        return execute(args, settings, scene, device, json_path, connect, clock)
+    # Every output path is checked (and its folders made) before any simulation; folders made for a run that then
+    # fails or is interrupted before writing into them are removed again.
+    with OutputPaths() as outputs:
+        try:
+            if args.rrd is not None:
+                outputs.file("--rrd", args.rrd)
+            json_path = args.json or (args.rrd.with_suffix(".json") if args.rrd else None)
+            if json_path is None:
+                json_path = Path("out") / f"{scene.name}-{args.policy}.json"
+            outputs.file("--json" if args.json or not args.rrd else "--json (default: next to --rrd)", json_path)
+            if args.usd is not None:
+                outputs.file("--usd", args.usd)
+        except OutputError as exc:
+            return _fail(str(exc))
+        named = [p for p in (args.rrd, json_path, args.usd) if p is not None]
+        if len({p.resolve() for p in named}) != len(named):
+            return _fail("--rrd, --json and --usd must name different files")
+        connect = None
+        if args.connect is not None:
+            from .viewer import grpc_url
+
+            connect = grpc_url(args.connect)
+            if not _viewer_reachable(connect):
+                return _fail(f"--connect: no rerun viewer is listening at {connect} (start one with: rerun)")
+
+        import warp as wp
+
+        from .interrupts import GracefulStop
+        from .warp_setup import init_warp
+
+        try:
+            device = init_warp(args.device)
+        except SystemExit as exc:  # an unknown device: a usage error, with Warp's list of devices
+            if not isinstance(exc.code, str):
+                raise
+            print(exc.code, file=sys.stderr)
+            return 2
+        with wp.ScopedDevice(device), GracefulStop("hemosuction run") as stop:
+            return execute(args, settings, scene, device, json_path, connect, clock, stop=stop)
 
 
-def execute(args, settings: dict, scene, device, json_path: Path, connect: str | None, clock: float) -> int:
-    """Run the episode(s) of ``args.policy`` on ``scene`` and write the outputs; returns the exit status."""
+def execute(args, settings: dict, scene, device, json_path: Path, connect: str | None, clock: float,
+            stop=None) -> int:
+    """Run the episode(s) of ``args.policy`` on ``scene`` and write the outputs; returns the exit status.
+
+    ``stop()`` (``tools.interrupts.GracefulStop``) is asked after every simulation step: once it is True the run
+    ends there, closes the recording with what it holds, writes the JSON summary with ``"interrupted": true`` and
+    the metrics of the steps done, and returns 130."""
     import numpy as np
     from tqdm import tqdm
 
-    from hemosuction.mpc import MPCParams, make_policies, run_episode, warm_up
+    from hemosuction.mpc import Interrupted, MPCParams, make_policies, run_episode, warm_up
     from hemosuction.pbf import Model, SimParams, SolverPBF
 
+    from .interrupts import EXIT_INTERRUPTED
     from .outputs import PointsWriter, write_json
     from .viewer import EpisodeRecorder, NullViewer, RerunViewer, default_blueprint, make_frame
 
@@ -265,7 +291,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     is_mpc = args.policy == "mpc"
     warnings = []
     note = presets.describe_differences(settings, mpc=is_mpc)
-    print(f"hemosuction run: scene {scene.name}, policy {args.policy}"
+    print(f"hemosuction run: scene {scene.name} (solid {scene.solid_hash}), policy {args.policy}"
           + (f" ({len(policies)} variants, averaged)" if len(policies) > 1 else "")
           + f", device {device.alias}, preset {args.preset}; {settings['warmup']} warm-up + {settings['steps']} "
           f"control steps of dt = {sim.dt:g} s")
@@ -290,6 +316,10 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     floor = float(scene.tool_min[1])
     recorders = [EpisodeRecorder(viewer, scene, variant=v, particle_radius=sim.particle_radius) for v in labels]
     written = []
+    interruption = None
+    results = []
+    blood = 0
+    warm_time = 0.0
 
     try:
         EpisodeRecorder.log_scene(viewer, scene)
@@ -314,19 +344,28 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         t = time.perf_counter()
         if seeded is not None:
             print(f"  seeded {len(seeded)} particles from {args.init_from}")
-        start_state = warm_up(model, solver, settings["warmup"], scene.suction.start,
-                              on_warmup if recording else None, initial=initial)
+        try:
+            start_state = warm_up(model, solver, settings["warmup"], scene.suction.start,
+                                  on_warmup if recording else None, initial=initial, stop=stop)
+        except Interrupted as exc:
+            interruption = {"phase": exc.phase, "steps_done": exc.steps}
+            for recorder in recorders:  # several variants: the warm-up so far into each one's subtree
+                for frame in replay:
+                    recorder.log(frame)
+            start_state = None
         warm_time = time.perf_counter() - t
-        blood = int(model.status_counts(start_state)[0, 1])
-        if blood == 0:
+        if start_state is not None:
+            blood = int(model.status_counts(start_state)[0, 1])
+        if start_state is not None and blood == 0:
             if is_mpc and settings["start_samples"] > 0:
                 viewer.abort()
                 return _fail("there is no blood after the warm-up to sample a start from; use a longer --warmup or "
                              "--start-samples 0")
             warnings.append("no blood in the cavity when suction starts: the remaining fraction is 0 throughout")
 
-        results = []
         for k, (policy, recorder) in enumerate(zip(policies, recorders)):
+            if interruption is not None:
+                break
             for frame in replay:
                 recorder.log(frame)
             label = recorder.variant or args.policy
@@ -339,6 +378,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
                 start_bar = tqdm(total=settings["lookahead"], desc="start", unit="step", file=sys.stderr,
                                  mininterval=0.5, leave=False)
                 policy.start_progress = start_bar.update
+                policy.stop = stop
             else:
                 start_bar = None
             bar = None
@@ -367,22 +407,34 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
 
             try:
                 result = run_episode(scene, policy, model, warmup=settings["warmup"], steps=settings["steps"],
-                                     solver=solver, observer=on_step, start_state=start_state)
+                                     solver=solver, observer=on_step, start_state=start_state, stop=stop)
+            except Interrupted as exc:
+                interruption = {"phase": exc.phase, "steps_done": exc.steps, "variant": label}
+                break
             finally:
                 if bar is not None:
                     bar.close()
+                if start_bar is not None:
+                    start_bar.close()
             result.wall_time["warmup"] = warm_time
             results.append((policy, recorder, result))
+            if result.interrupted:
+                interruption = {"phase": "control", "steps_done": len(result.remaining) - 1, "variant": label}
+                break
             if len(policies) > 1:
                 print(f"  {label}: {metrics_line(result.metrics.to_dict())}")
 
-        summary = _summary(args, settings, scene, device, sim, model, mpc, results, warnings, blood)
+        if interruption is not None:
+            interruption["signal"] = getattr(stop, "signal", None)
+            interruption["variants_done"] = sum(not r.interrupted for _, _, r in results)
+        summary = _summary(args, settings, scene, device, sim, model, mpc, results, warnings, blood, interruption)
+        summary["wall_time"]["warmup"] = warm_time
         summary["wall_time"]["total"] = time.perf_counter() - clock
         summary["outputs"] = {"json": str(json_path), "rrd": str(args.rrd) if args.rrd else None,
                               "usd": str(args.usd) if args.usd else None}
         if usd is not None:
             written.append(usd.close())
-        if getattr(viewer, "serve_url", None):
+        if getattr(viewer, "serve_url", None) and interruption is None:
             wait_while_serving(viewer.serve_url)
         viewer.close()
         if args.rrd:
@@ -391,23 +443,32 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     except KeyboardInterrupt:
         viewer.abort()
         done = ", ".join(str(p) for p in written)
-        print("hemosuction run: interrupted; " + (f"only {done} was written" if done else "no output was written"),
+        print("hemosuction run: aborted; " + (f"only {done} was written" if done else "no output was written"),
               file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     except BaseException:
         viewer.abort()
         raise
 
+    files = ", ".join(str(p) for p in (args.rrd, args.usd, json_path) if p)
+    if interruption is not None:
+        where = {"warmup": "the warm-up", "start": "the start-point search (Algorithm 3)",
+                 "control": "control"}[interruption["phase"]]
+        print(f"hemosuction run: interrupted ({interruption['signal'] or 'stop'}) in {where} after "
+              f"{interruption['steps_done']} steps; wrote what was done: {files}", file=sys.stderr)
+        if summary["residual"] is not None:
+            print(f"  so far: {metrics_line(summary)}", file=sys.stderr)
+        return EXIT_INTERRUPTED
     print(f"{scene.name} / {args.policy}" + (" (average)" if len(results) > 1 else "") + ": "
           + metrics_line(summary))
     for w in summary["warnings"]:
         print(f"  warning: {w}")
-    print("  wrote " + ", ".join(str(p) for p in (args.rrd, args.usd, json_path) if p)
-          + f"   ({summary['wall_time']['total']:.1f} s)")
+    print(f"  wrote {files}   ({summary['wall_time']['total']:.1f} s)")
     return 0
 
 
-def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, blood) -> dict:
+def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, blood, interruption=None) -> dict:
+    """The JSON summary (module docstring); ``results`` may be empty or end in an interrupted episode."""
     import numpy as np
 
     from hemosuction.mpc import average_metrics
@@ -432,6 +493,7 @@ def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, 
             "skipped_updates": r.skipped_updates,
             "neighbor_overflow": r.neighbor_overflow,
             "lost_particles": int(getattr(r, "lost_particles", 0)),
+            "interrupted": r.interrupted,
             "wall_time": r.wall_time,
         })
         tag = f"{recorder.variant}: " if recorder.variant else ""
@@ -442,7 +504,15 @@ def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, 
         if r.neighbor_overflow:
             warnings.append(f"{tag}{r.neighbor_overflow} neighbours were dropped from full rows (raise "
                             "SimParams.max_neighbors)")
-    if len(results) == 1:
+        if r.metrics.residual > 1.0:
+            left = int(round(r.remaining[-1] * r.blood_at_t0))
+            warnings.append(f"{tag}residual above 100 %: {left} particles lie below y_goal at the end against "
+                            f"{r.blood_at_t0} when suction started; the bleed added blood faster than the suction "
+                            "removed it")
+    if not results:
+        top = dict.fromkeys(("residual", "tau50", "tau90", "tau60", "path_length", "path_length_xz"))
+        remaining, path, start = [], None, None
+    elif len(results) == 1:
         top = dict(results[0][2].metrics.to_dict())
         remaining, path, start = variants[0]["remaining"], variants[0]["nozzle_path"], variants[0]["start"]
     else:
@@ -451,9 +521,8 @@ def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, 
         path, start = None, None
     wall = {key: float(sum(r.wall_time.get(key, 0.0) for _, _, r in results))
             for key in ("start_selection", "control")}
-    wall["warmup"] = float(results[0][2].wall_time.get("warmup", 0.0))
     return {
-        "scene": {"name": scene.name, "source": scene.source},
+        "scene": {"name": scene.name, "source": scene.source, "solid_hash": scene.solid_hash},
         "policy": args.policy,
         "preset": args.preset,
         "settings": settings,
@@ -470,6 +539,8 @@ def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, 
         "blood_at_t0": blood,
         "start": start,
         "variants": variants,
+        "interrupted": interruption is not None,
+        "interruption": interruption,
         "warnings": warnings,
         "wall_time": wall,
     }

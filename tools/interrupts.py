@@ -1,0 +1,72 @@
+"""Ctrl-C and SIGTERM for the command line: stop a long loop at a clean point instead of losing what it did.
+
+``GracefulStop`` (``hemosuction run``): the first SIGINT or SIGTERM only asks the running loop to stop after its
+current simulation step (the loop polls the object: ``stop()`` is True from then on), so the command can still
+close its recording and write its summary; a second one aborts at once (``KeyboardInterrupt``).
+
+``interrupt_on_sigterm`` (experiments, robot runs): SIGTERM raised as ``KeyboardInterrupt`` like Ctrl-C, so that
+a killed command takes the same way out (journals kept, temporaries removed, exit 130).
+
+Handlers are installed only in the main thread (Python's rule), and the previous ones come back on exit.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import sys
+import threading
+
+EXIT_INTERRUPTED = 130
+"""Exit status of an interrupted command (128 + SIGINT, as shells report it)."""
+
+
+class GracefulStop:
+    """``with GracefulStop("hemosuction run") as stop:`` … ``if stop(): break``; ``stop.signal`` names the signal."""
+
+    def __init__(self, prog: str):
+        self.prog = prog
+        self.signal: str | None = None
+        """Name of the first signal received (``SIGINT``, ``SIGTERM``), or None."""
+        self._previous: dict = {}
+
+    def __call__(self) -> bool:
+        return self.signal is not None
+
+    def _handle(self, signum, frame) -> None:
+        if self.signal is not None:
+            raise KeyboardInterrupt
+        self.signal = signal.Signals(signum).name
+        print(f"\n{self.prog}: {self.signal}: stopping after the current step and keeping what was done "
+              "(press Ctrl-C again to abort at once) …", file=sys.stderr, flush=True)
+
+    def __enter__(self) -> "GracefulStop":
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous.clear()
+
+
+@contextlib.contextmanager
+def interrupt_on_sigterm():
+    """SIGTERM raises ``KeyboardInterrupt`` (like Ctrl-C) inside the block."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handle(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, handle)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+__all__ = ["EXIT_INTERRUPTED", "GracefulStop", "interrupt_on_sigterm"]
