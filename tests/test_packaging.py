@@ -27,6 +27,40 @@ def test_quickstart_is_two_commands_and_ci_runs_the_second():
     assert ci[-1].strip() == commands[1]
 
 
+def _pins() -> dict[str, str]:
+    from packaging.utils import canonicalize_name
+
+    pins = {}
+    for line in (ROOT / "constraints.txt").read_text().splitlines():
+        line = line.split("#", 1)[0].strip()
+        if line:
+            name, _, version = line.partition("==")
+            assert version, f"constraints.txt: {line!r} is not an exact pin (name==version)"
+            pins[canonicalize_name(name)] = version
+    return pins
+
+
+def test_every_dependency_is_bounded_and_locked_within_its_bounds():
+    """Each dependency of pyproject.toml (extras included) has an upper bound, the lock pins it, and the pin lies
+    inside the range; the Quickstart and CI install with the lock."""
+    import tomllib
+
+    from packaging.requirements import Requirement
+    from packaging.utils import canonicalize_name
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    pins = _pins()
+    specs = project["dependencies"] + [d for extra in project["optional-dependencies"].values() for d in extra]
+    for text in specs:
+        requirement = Requirement(text)
+        assert any(s.operator in ("<", "<=", "==", "~=") for s in requirement.specifier), f"{text}: no upper bound"
+        name = canonicalize_name(requirement.name)
+        assert name in pins, f"{requirement.name} is not pinned in constraints.txt"
+        assert requirement.specifier.contains(pins[name]), f"constraints.txt pins {name}=={pins[name]}, outside {text}"
+    assert "-c constraints.txt" in quickstart_commands()[0]
+    assert 'pip install -q -c constraints.txt ".[dev]"' in (ROOT / ".ci" / "run").read_text()
+
+
 def test_top_level_folders_install_under_hemosuction():
     """kernels/, pbf/, mpc/, scenes/, tools/ are importable as hemosuction.<name>, from the folder of that name, and
     the built-in scenes ship as package data."""
