@@ -1,9 +1,15 @@
-"""Suction control: Algorithm 2 (``MPCController``), Algorithm 3 (``select_start``), the handcrafted baselines,
-the metrics of the paper, and the episode runner."""
+"""Suction control: Algorithm 2 (``MPCController``), Algorithm 3 (``select_start``), the handcrafted baselines, the
+metrics of the paper, the one closed loop (``ClosedLoop``) and the episode assembled from a scene (``Episode``).
+
+The flow of a run: ``Episode(scene, policy, settings)`` builds the model, the solver, the loop and the policy;
+``warm_up()`` fills the cavity; ``run()`` lets each policy variant choose its start and act every step of the loop
+(``act → set nozzle → step → count → observe``); the results carry the paper's metrics.
+"""
 
 from .constraints import ToolConstraints
 from .controller import MPCController, MPCParams, PlanInfo, normalize_gradient
-from .episode import EpisodeResult, Interrupted, StepRecord, make_policies, run_episode, run_mpc_episodes, warm_up
+from .episode import Episode, EpisodeResult, EpisodeSettings, make_policies
+from .loop import ClosedLoop, Interrupted, LoopRun, StepRecord
 from .metrics import SuctionMetrics, average_metrics, path_length, remaining_fraction, suction_metrics, tau
 from .policies import POLICY_NAMES, FixedPolicy, MPCPolicy, PathPolicy, Policy, baseline_variants, fixed_emission_point
 from .start import StartResult, replicate_state, sample_candidates, select_start, select_starts
@@ -14,13 +20,14 @@ __all__ = [
     "MPCParams",
     "PlanInfo",
     "normalize_gradient",
+    "ClosedLoop",
+    "Episode",
     "EpisodeResult",
+    "EpisodeSettings",
     "Interrupted",
+    "LoopRun",
     "StepRecord",
     "make_policies",
-    "run_episode",
-    "run_mpc_episodes",
-    "warm_up",
     "SuctionMetrics",
     "average_metrics",
     "path_length",

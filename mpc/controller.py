@@ -217,7 +217,7 @@ class _DevicePlan:
     def start(self, state: State, now: np.ndarray, u: np.ndarray) -> None:
         """Load the start state, the nozzle now and the warm start; reset the bookkeeping."""
         r = self.controller.rollout
-        r.states[0].assign(state)
+        r.set_start(state)
         r.nozzle_x.assign(np.transpose(u, (1, 0, 2)).astype(np.float32))
         self.nozzle_now.assign(np.asarray(now, np.float32))
         self.best_loss.fill_(np.inf)
@@ -233,7 +233,7 @@ class _DevicePlan:
         r = ctl.rollout
         dev = ctl.model.device
         wp.launch(K.begin_plan_iteration, dim=1, outputs=[self.iteration, self.running], device=dev)
-        r._forward_backward()
+        r.forward_backward()
         wp.launch(
             K.update_plan,
             dim=ctl.model.num_worlds,

@@ -1,5 +1,17 @@
-"""One suction episode, as in the paper's experiments (§IV-A): the cavity fills during a warm-up with the suction
-off, then a policy moves the nozzle with the suction on while the bleed goes on."""
+"""One suction episode, as in the paper's experiments (§IV-A), assembled from a scene and its settings.
+
+``Episode(scene, policy, settings)`` builds everything an episode needs: the model (one world per bleed: the scene's
+own, or the given ``emitters``, e.g. the points of a sweep), the solver, the closed loop (``mpc.loop``) and the
+policy's variants (a baseline on a scene with two flow ends has two). Then
+
+    episode.warm_up()      the cavity fills for ``settings.warmup`` steps with the suction off
+    episode.run()          each variant from that state: its start (Algorithm 3 for the MPC), then
+                           ``settings.steps`` control steps with the suction on while the bleed goes on
+
+``run`` returns an ``EpisodeResult`` per world of every variant. ``hemosuction run``, the experiments (tables,
+sweeps, batches), ``robot follow`` and the benchmarks all build their runs here; the command line only parses
+flags, draws progress and writes files.
+"""
 
 from __future__ import annotations
 
@@ -9,54 +21,48 @@ from typing import Callable
 
 import numpy as np
 
-from hemosuction.pbf import GraphStepper, Model, SimParams, SolverPBF, State, SuctionParams
+from hemosuction.pbf import Model, SimParams, SolverPBF, State, SuctionParams
 
 from .constraints import ToolConstraints
-from .controller import MPCController, MPCParams
+from .controller import MPCParams
+from .loop import ClosedLoop, Interrupted, LoopRun, StepRecord, Tool
 from .metrics import SuctionMetrics, remaining_fraction, suction_metrics
 from .policies import MPCPolicy, Policy, baseline_variants
 
 
-class Interrupted(Exception):
-    """A loop stopped before its end because its ``stop()`` returned True (Ctrl-C in the command line)."""
+@dataclass(kw_only=True)
+class EpisodeSettings:
+    """How long an episode runs and how hard the MPC works (defaults: the paper's, DESIGN §3b)."""
 
-    def __init__(self, phase: str, steps: int):
-        super().__init__(f"interrupted in the {phase} after {steps} steps")
-        self.phase = phase
-        """Where: "warmup" or "start" (Algorithm 3's look-ahead)."""
-        self.steps = steps
-        """Steps that phase had completed."""
+    warmup: int = 200
+    """Steps with the suction off before control [steps of dt]."""
+    steps: int = 300
+    """Control steps with the suction on [steps of dt]."""
+    horizon: int = 10
+    """The MPC's planning horizon h [steps]."""
+    iterations: int = 21
+    """Most gradient iterations of Algorithm 2 per control step."""
+    start_samples: int = 10
+    """Start candidates of Algorithm 3 (0: start at the scene's suction point)."""
+    lookahead: int = 100
+    """Steps each start candidate runs the MPC for [steps]."""
+    seed: int = 0
+    """Seed of Algorithm 3's candidate sampling (world w of a batch: ``Episode(seeds=…)``)."""
 
+    @classmethod
+    def from_dict(cls, settings: dict) -> "EpisodeSettings":
+        """From a dict with (some of) these keys (``tools.presets``); other keys are ignored."""
+        names = cls.__dataclass_fields__
+        return cls(**{k: int(v) for k, v in settings.items() if k in names})
 
-@dataclass
-class StepRecord:
-    """What an observer sees after each simulated step."""
-
-    step: int
-    """Simulation step just completed (0-based over warm-up and control)."""
-    phase: str
-    """"warmup" or "control"."""
-    state: State
-    """The state after the step (read-only for the observer)."""
-    nozzle: np.ndarray
-    """Nozzle tip during the step [cm]."""
-    remaining: float | None = None
-    """f(t) after the step (control phase)."""
-    plan: np.ndarray | None = None
-    """The MPC's planned horizon [cm], shape (h, 3), if any."""
-    loss: float | None = None
-    """The MPC's best horizon loss this step, if any."""
-    grad_norm: float | None = None
-    """|dL/dU| at the MPC's first iteration this step, if any."""
-    iterations: int | None = None
-    """MPC iterations this step, if any."""
-    skipped: int = 0
-    """MPC updates skipped this step because the loss or gradient was not finite."""
+    def mpc(self) -> MPCParams:
+        """Algorithm 2's parameters: the authors' defaults with this horizon and these iterations."""
+        return MPCParams(horizon=self.horizon, iterations=self.iterations)
 
 
 @dataclass
 class EpisodeResult:
-    """The outcome of one episode."""
+    """The outcome of one episode in one world."""
 
     policy: str
     remaining: np.ndarray
@@ -69,7 +75,8 @@ class EpisodeResult:
     blood_at_t0: int
     """Particles below y_goal when suction starts."""
     emitted: int
-    """Particles emitted by the end."""
+    """Particles the bleed emitted by the end (counted on the device: slots no longer waiting, less the particles
+    seeded from an observation)."""
     losses: list = field(default_factory=list)
     """The MPC's best loss per control step (empty for baselines)."""
     grad_norms: list = field(default_factory=list)
@@ -79,7 +86,7 @@ class EpisodeResult:
     start_candidates: dict | None = None
     """Algorithm 3's candidates and their remaining counts (MPC only)."""
     wall_time: dict = field(default_factory=dict)
-    """Seconds spent in warm-up, start selection and control."""
+    """Seconds spent in start selection and control (a batch's divided by its worlds)."""
     neighbor_overflow: int = 0
     """Neighbours dropped because a row was full (0 unless SimParams.max_neighbors is too small)."""
     lost_particles: int = 0
@@ -88,206 +95,133 @@ class EpisodeResult:
     """The control loop was stopped early (``stop``): ``remaining`` and the metrics cover the steps done."""
 
 
-def warm_up(model: Model, solver: SolverPBF, steps: int, nozzle, observer: Callable | None = None,
-            initial: State | None = None, stop: Callable[[], bool] | None = None) -> State:
-    """Fill the cavity: ``steps`` steps with the suction off, from empty or from ``initial`` (e.g. particles seeded
-    from an observation). ``stop()`` is asked after every step; True raises ``Interrupted``."""
-    a, b = model.state(), model.state()
-    if initial is not None:
-        a.assign(initial)
-    control = model.control()
-    control.set_nozzle(nozzle)
-    control.suction = False
-    stepper = GraphStepper(solver, control)
-    for t in range(steps):
-        stepper.step(a, b)
-        a, b = b, a
-        if observer is not None:
-            observer(StepRecord(step=t, phase="warmup", state=a, nozzle=np.asarray(nozzle, float)))
-        if stop is not None and stop() and t + 1 < steps:
-            raise Interrupted("warmup", t + 1)
-    return a
-
-
-def run_episode(
-    scene,
-    policy: Policy,
-    model: Model,
-    *,
-    warmup: int = 200,
-    steps: int = 300,
-    solver: SolverPBF | None = None,
-    observer: Callable[[StepRecord], None] | None = None,
-    start_state: State | None = None,
-    stop: Callable[[], bool] | None = None,
-) -> EpisodeResult:
-    """Warm up (or start from ``start_state``), let ``policy`` choose its start, then run ``steps`` control steps.
-
-    ``stop()`` is asked after every step: during the warm-up True raises ``Interrupted``; during control it ends
-    the episode there, with ``interrupted`` set and the metrics of the steps done."""
-    solver = solver or SolverPBF(model)
-    clock = {}
-    t = time.perf_counter()
-    if start_state is None:
-        state = warm_up(model, solver, warmup, scene.suction.start, observer, stop=stop)
-    else:
-        state = model.state()
-        state.assign(start_state)
-        warmup = 0
-    clock["warmup"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    start = np.asarray(policy.reset(scene, state), dtype=float)
-    clock["start_selection"] = time.perf_counter() - t
-
-    below = [int(model.status_counts(state)[0, 1])]
-    path = [start.copy()]
-    control = model.control()
-    control.suction = True
-    stepper = GraphStepper(solver, control)
-    nozzle = start.copy()
-    other = model.state()
-    losses, grad_norms, iterations = [], [], []
-    skipped = 0
-    interrupted = False
-    t = time.perf_counter()
-    for k in range(steps):
-        nozzle = np.asarray(policy.act(state, k), dtype=float)
-        control.set_nozzle(nozzle)
-        stepper.step(state, other)
-        state, other = other, state
-        below.append(int(model.status_counts(state)[0, 1]))
-        path.append(nozzle.copy())
-        info = getattr(policy, "last_info", None)
-        record = StepRecord(step=warmup + k, phase="control", state=state, nozzle=nozzle,
-                            remaining=below[-1] / below[0] if below[0] > 0 else 0.0)
-        if info is not None:
-            losses.append(float(info.loss[0]))
-            grad_norms.append(float(info.grad_norm[0]))
-            iterations.append(int(info.iterations))
-            skipped += int(info.skipped)
-            record.plan, record.loss = info.plan[0], float(info.loss[0])
-            record.grad_norm, record.iterations = float(info.grad_norm[0]), int(info.iterations)
-            record.skipped = int(info.skipped)
-        if observer is not None:
-            observer(record)
-        if stop is not None and stop() and k + 1 < steps:
-            interrupted = True
-            break
-    clock["control"] = time.perf_counter() - t
-
-    remaining = remaining_fraction(below)
-    start_info = None
-    sr = getattr(policy, "start_result", None)
-    if sr is not None:
-        start_info = {"candidates": sr.candidates.tolist(), "remaining": [int(v) for v in sr.remaining],
-                      "best_index": sr.best_index}
-    emitted = int(model.emitters[0].emitted_count(state.step_index()))
-    overflow = int(stepper.scratch.neighbor_overflow.numpy()[0])
-    lost = int(model.status_counts(state)[0, 3])
-    return EpisodeResult(
-        policy=policy.name, remaining=remaining, nozzle_path=np.asarray(path), metrics=suction_metrics(remaining, path),
-        start=start, blood_at_t0=below[0], emitted=emitted, losses=losses, grad_norms=grad_norms,
-        iterations=iterations, skipped_updates=skipped, start_candidates=start_info, wall_time=clock,
-        neighbor_overflow=overflow, lost_particles=lost, interrupted=interrupted,
-    )
-
-
-def run_mpc_episodes(
-    model: Model,
-    constraints: ToolConstraints,
-    params: MPCParams,
-    start_state: State,
-    *,
-    steps: int,
-    warmup: int,
-    start_samples: int,
-    lookahead: int,
-    seeds,
-    default_start,
-    solver: SolverPBF | None = None,
-    observer: Callable[[StepRecord], None] | None = None,
-) -> list[EpisodeResult]:
-    """The MPC episode of every world of ``model`` at once (each world its own bleed, e.g. the points of a sweep):
-    Algorithm 3 for all worlds side by side (``select_starts``, world w with ``seeds[w]``), then Algorithm 2 for
-    all worlds in the same launches. World w's result equals ``run_episode`` of an ``MPCPolicy`` on that world
-    alone; the timings in ``wall_time`` are the batch's divided by its worlds. ``observer`` sees world 0's steps."""
-    from .start import select_starts
-
-    solver = solver or SolverPBF(model)
-    b = model.num_worlds
-    clock = {}
-    t = time.perf_counter()
-    start_results = None
-    if start_samples > 0:
-        start_results = select_starts(model, start_state, constraints, params, samples=start_samples,
-                                      lookahead=lookahead, seeds=seeds)
-        starts = np.stack([r.best for r in start_results])
-    else:
-        starts = np.tile(constraints.project_point(np.asarray(default_start, float)), (b, 1))
-    clock["start_selection"] = time.perf_counter() - t
-
-    controller = MPCController(model, constraints, params, solver=solver)
-    controller.reset(starts)
-    state, other = model.state(), model.state()
-    state.assign(start_state)
-    below = [model.status_counts(state)[:, 1].astype(int)]
-    path = [starts.copy()]
-    control = model.control()
-    control.suction = True
-    stepper = GraphStepper(solver, control)
-    nozzle = starts.copy()
-    losses, grad_norms, iterations, skipped = [], [], [], np.zeros(b, dtype=int)
-    t = time.perf_counter()
-    for k in range(steps):
-        nozzle, info = controller.act(state, nozzle)
-        control.set_nozzle(nozzle)
-        stepper.step(state, other)
-        state, other = other, state
-        below.append(model.status_counts(state)[:, 1].astype(int))
-        path.append(nozzle.copy())
-        losses.append(info.loss.astype(float))
-        grad_norms.append(info.grad_norm.astype(float))
-        iterations.append(int(info.iterations))
-        skipped += info.skipped_per_world
-        if observer is not None:
-            observer(StepRecord(step=warmup + k, phase="control", state=state, nozzle=nozzle[0],
-                                remaining=below[-1][0] / below[0][0] if below[0][0] > 0 else 0.0))
-    clock["control"] = time.perf_counter() - t
-
-    below, path = np.asarray(below), np.asarray(path)
-    overflow = int(stepper.scratch.neighbor_overflow.numpy()[0])
-    counts = model.status_counts(state)
-    step = state.step_index()
-    results = []
-    for w in range(b):
-        remaining = remaining_fraction(list(below[:, w]))
-        sr = start_results[w] if start_results is not None else None
-        start_info = None if sr is None else {"candidates": sr.candidates.tolist(),
-                                              "remaining": [int(v) for v in sr.remaining],
-                                              "best_index": sr.best_index}
-        results.append(EpisodeResult(
-            policy="mpc", remaining=remaining, nozzle_path=path[:, w], metrics=suction_metrics(remaining, path[:, w]),
-            start=starts[w], blood_at_t0=int(below[0, w]), emitted=int(model.emitters[w].emitted_count(step)),
-            losses=[float(v[w]) for v in losses], grad_norms=[float(v[w]) for v in grad_norms],
-            iterations=iterations, skipped_updates=int(skipped[w]), start_candidates=start_info,
-            wall_time={k: v / b for k, v in clock.items()}, neighbor_overflow=overflow,
-            lost_particles=int(counts[w, 3]),
-        ))
-    return results
-
-
 def make_policies(name: str, scene, model: Model, *, mpc: MPCParams | None = None, start_samples: int = 10,
-                  lookahead: int = 100, seed: int = 0, batched_start: bool = True,
-                  constraints: ToolConstraints | None = None) -> list:
+                  lookahead: int = 100, seeds=(0,), batched_start: bool = True,
+                  constraints: ToolConstraints | None = None, solver: SolverPBF | None = None) -> list:
     """The variants of policy ``name`` for ``scene`` (several for a baseline on a scene with several ends/paths)."""
     mpc = mpc or MPCParams()
     constraints = constraints or ToolConstraints.from_scene(scene, max_step=mpc.max_step)
     if name == "mpc":
-        return [MPCPolicy(model, constraints, mpc, start_samples=start_samples, lookahead=lookahead, seed=seed,
-                          batched_start=batched_start)]
+        return [MPCPolicy(model, constraints, mpc, solver=solver, start_samples=start_samples, lookahead=lookahead,
+                          seeds=seeds, batched_start=batched_start)]
     return baseline_variants(name, scene, constraints)
 
 
-__all__ = ["EpisodeResult", "Interrupted", "StepRecord", "run_episode", "run_mpc_episodes", "warm_up", "make_policies", "SimParams",
-           "SuctionParams"]
+class Episode:
+    """A scene and its settings assembled for one policy (module docstring).
+
+    ``emitters``: one bleed per world (default: the scene's, one world); ``seeds``: Algorithm 3's seed per world
+    (default ``settings.seed`` everywhere); ``seeded``: particles [cm] (n, 3) placed in the cavity before the
+    warm-up (``scenes.from_observation``); ``sim`` / ``suction``: the physics (default: the authors', the suction
+    from the scene)."""
+
+    def __init__(self, scene, policy: str | None, settings: EpisodeSettings | None = None, *, emitters=None, seeds=None,
+                 seeded=None, sim: SimParams | None = None, suction: SuctionParams | None = None,
+                 mpc: MPCParams | None = None, device=None, batched_start: bool = True):
+        self.scene = scene
+        self.settings = settings or EpisodeSettings()
+        self.mpc = mpc or self.settings.mpc()
+        """Algorithm 2's parameters (default: the authors', with the settings' horizon and iterations)."""
+        self.seeded = 0 if seeded is None else len(seeded)
+        self.model = Model.from_scene(scene, params=sim or SimParams(), suction=suction, emitters=emitters,
+                                      extra_particles=self.seeded, device=device)
+        self.loop = ClosedLoop(self.model)
+        self.solver = self.loop.solver
+        self.constraints = ToolConstraints.from_scene(scene, max_step=self.mpc.max_step)
+        worlds = self.model.num_worlds
+        seeds = [self.settings.seed] * worlds if seeds is None else [int(s) for s in seeds]
+        self.policies = [] if policy is None else make_policies(
+            policy, scene, self.model, mpc=self.mpc, start_samples=self.settings.start_samples,
+            lookahead=self.settings.lookahead, seeds=seeds, batched_start=batched_start,
+            constraints=self.constraints, solver=self.solver)
+        """The policy's variants, each run from the same warm-up (none for ``policy=None``: a warm-up only)."""
+        self.initial = None if seeded is None else self.model.state_with_particles(seeded)
+        self.start_state: State | None = None
+        """The state at the end of the warm-up (each variant starts from it)."""
+        self.wall_time: dict = {}
+
+    def warm_up(self, *, observer: Callable[[StepRecord], None] | None = None,
+                stop: Callable[[], bool] | None = None) -> State:
+        """Fill the cavity: ``settings.warmup`` steps with the suction off and the nozzle at the scene's start, from
+        an empty cavity or the seeded particles. ``stop()`` True raises ``Interrupted``."""
+        t = time.perf_counter()
+        self.loop.state.assign(self.initial if self.initial is not None else self.model.state())
+        run = self.loop.run(self.settings.warmup, nozzle=self.scene.suction.start, suction=False, count=False,
+                            observer=observer, stop=stop, phase="warmup")
+        self.wall_time["warmup"] = time.perf_counter() - t
+        if run.interrupted:
+            raise Interrupted("warmup", run.steps)
+        self.start_state = self.model.state()
+        self.start_state.assign(self.loop.state)
+        return self.start_state
+
+    def run_policy(self, policy: Policy, *, observer: Callable[[StepRecord], None] | None = None,
+                   stop: Callable[[], bool] | None = None, progress: Callable | None = None,
+                   tool: Tool | None = None) -> list[EpisodeResult]:
+        """One variant from the end of the warm-up: its start, then the control steps; a result per world.
+
+        ``tool``: a hook that turns each target into the tool's position (``mpc.loop.Tool``); if it has a
+        ``reset(start)`` method, that returns where the tool is at t0. ``progress(n)``: Algorithm 3's look-ahead
+        steps as they are done. ``stop()`` ends the control phase early (the results say ``interrupted``) and
+        Algorithm 3 with ``Interrupted``."""
+        if self.start_state is None:
+            self.warm_up()
+        s = self.settings
+        self.loop.state.assign(self.start_state)
+        t = time.perf_counter()
+        start = np.array(np.broadcast_to(np.asarray(policy.reset(self.scene, self.loop.state, progress=progress,
+                                                                 stop=stop), dtype=float),
+                                         (self.model.num_worlds, 3)))
+        start_time = time.perf_counter() - t
+        nozzle = start if tool is None or not hasattr(tool, "reset") else tool.reset(start)
+        t = time.perf_counter()
+        run = self.loop.run(s.steps, nozzle=nozzle, act=policy.act, tool=tool, observer=observer, stop=stop,
+                            first_step=s.warmup)
+        clock = {"start_selection": start_time, "control": time.perf_counter() - t}
+        return self._results(policy, start, run, clock)
+
+    def run(self, *, observer: Callable[[StepRecord], None] | None = None, stop: Callable[[], bool] | None = None,
+            progress: Callable | None = None, tool: Tool | None = None,
+            on_variant: Callable | None = None) -> list[list[EpisodeResult]]:
+        """Every variant in turn (``run_policy``; ``on_variant(k, policy)`` before each); per variant its results
+        per world. Stops after a variant that was interrupted."""
+        if self.start_state is None:
+            self.warm_up(stop=stop)
+        out = []
+        for k, policy in enumerate(self.policies):
+            if on_variant is not None:
+                on_variant(k, policy)
+            out.append(self.run_policy(policy, observer=observer, stop=stop, progress=progress, tool=tool))
+            if out[-1][0].interrupted:
+                break
+        return out
+
+    def _results(self, policy: Policy, start: np.ndarray, run: LoopRun, clock: dict) -> list[EpisodeResult]:
+        """The loop's arrays, world by world."""
+        worlds = self.model.num_worlds
+        counts = self.model.status_counts(self.loop.state)
+        per_world = self.model.particles_per_world
+        starts = getattr(policy, "start_results", None)
+        infos = [i for i in run.infos if i is not None]
+        results = []
+        for w in range(worlds):
+            remaining = remaining_fraction(list(run.below[:, w]))
+            path = run.nozzle[:, w]
+            sr = starts[w] if starts is not None else None
+            results.append(EpisodeResult(
+                policy=policy.name, remaining=remaining, nozzle_path=path, metrics=suction_metrics(remaining, path),
+                start=start[w], blood_at_t0=int(run.below[0, w]),
+                emitted=int(per_world - counts[w, 0] - self.seeded),
+                losses=[float(i.loss[w]) for i in infos], grad_norms=[float(i.grad_norm[w]) for i in infos],
+                iterations=[int(i.iterations) for i in infos],
+                skipped_updates=int(sum(int(i.skipped_per_world[w]) for i in infos)),
+                start_candidates=None if sr is None else {"candidates": sr.candidates.tolist(),
+                                                          "remaining": [int(v) for v in sr.remaining],
+                                                          "best_index": sr.best_index},
+                wall_time={k: v / worlds for k, v in clock.items()}, neighbor_overflow=run.neighbor_overflow,
+                lost_particles=int(counts[w, 3]), interrupted=run.interrupted,
+            ))
+        return results
+
+
+__all__ = ["Episode", "EpisodeResult", "EpisodeSettings", "Interrupted", "StepRecord", "make_policies"]

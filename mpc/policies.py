@@ -1,12 +1,15 @@
 """Suction policies: the MPC of the paper and the four handcrafted baselines (paper §IV-A, DESIGN §3b).
 
-Every policy has the same interface: ``reset(scene, state) -> start`` (the nozzle position when suction starts)
-and ``act(state, step) -> nozzle position`` for the next simulation step.
+Every policy has the same interface, over every world of the model at once: ``reset(scene, state) -> start`` (the
+nozzle where suction starts: (3,) for every world or (num_worlds, 3)) and ``act(state, nozzle, step) -> (target,
+info)``: the nozzle's target for the next simulation step from where the nozzle is now (``mpc.ClosedLoop`` passes
+the tool's position, which a lagging robot may hold short of the last target), and the MPC's ``PlanInfo`` (None for
+a baseline).
 """
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import Callable, Protocol
 
 import numpy as np
 
@@ -21,11 +24,13 @@ class Policy(Protocol):
 
     name: str
 
-    def reset(self, scene, state: State) -> np.ndarray:
-        """Prepare for an episode from ``state`` (the end of the warm-up); return the nozzle's start [cm]."""
+    def reset(self, scene, state: State, *, progress: Callable | None = None,
+              stop: Callable[[], bool] | None = None) -> np.ndarray:
+        """Prepare for an episode from ``state`` (the end of the warm-up); return the nozzle's start [cm].
+        ``progress(n)`` and ``stop()`` serve a long preparation (Algorithm 3)."""
 
-    def act(self, state: State, step: int) -> np.ndarray:
-        """The nozzle position [cm] for control step ``step`` (0 at t0)."""
+    def act(self, state: State, nozzle: np.ndarray, step: int) -> tuple[np.ndarray, PlanInfo | None]:
+        """The nozzle's target [cm] for control step ``step`` (0 at t0) with the nozzle now at ``nozzle``."""
 
 
 class FixedPolicy:
@@ -34,13 +39,12 @@ class FixedPolicy:
     def __init__(self, name: str, point, constraints: ToolConstraints):
         self.name = name
         self.point = constraints.project_point(point)
-        self.last_info: PlanInfo | None = None
 
-    def reset(self, scene, state: State) -> np.ndarray:
+    def reset(self, scene, state: State, *, progress=None, stop=None) -> np.ndarray:
         return self.point.copy()
 
-    def act(self, state: State, step: int) -> np.ndarray:
-        return self.point.copy()
+    def act(self, state: State, nozzle: np.ndarray, step: int) -> tuple[np.ndarray, None]:
+        return self.point.copy(), None
 
 
 class PathPolicy:
@@ -54,7 +58,6 @@ class PathPolicy:
         """Distance along the path per step [cm] (at most the step limit, default exactly it)."""
         seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
         self._cum = np.concatenate([[0.0], np.cumsum(seg)])
-        self.last_info: PlanInfo | None = None
 
     def position_at(self, distance: float) -> np.ndarray:
         """The point at arc length ``distance`` [cm] along the path."""
@@ -67,22 +70,23 @@ class PathPolicy:
         s = 0.0 if seg <= 0 else (d - self._cum[k]) / seg
         return self.waypoints[k] + s * (self.waypoints[k + 1] - self.waypoints[k])
 
-    def reset(self, scene, state: State) -> np.ndarray:
+    def reset(self, scene, state: State, *, progress=None, stop=None) -> np.ndarray:
         return self.waypoints[0].copy()
 
-    def act(self, state: State, step: int) -> np.ndarray:
+    def act(self, state: State, nozzle: np.ndarray, step: int) -> tuple[np.ndarray, None]:
         # The arc-length step is the speed; the infinity-norm step limit then holds because |Δ|∞ ≤ |Δ|₂.
-        return self.position_at((step + 1) * self.speed)
+        return self.position_at((step + 1) * self.speed), None
 
 
 class MPCPolicy:
-    """Algorithm 2, started where Algorithm 3 says (or at a given point)."""
+    """Algorithm 2 in every world of the model, started where Algorithm 3 says (world w drawing its candidates with
+    ``seeds[w]``), or at a given point, or at the scene's suction start (``start_samples`` 0)."""
 
     name = "mpc"
 
     def __init__(self, model: Model, constraints: ToolConstraints, params: MPCParams | None = None, *,
                  solver: SolverPBF | None = None, start_samples: int = 10, lookahead: int = 100,
-                 batched_start: bool = True, seed: int = 0, start=None):
+                 batched_start: bool = True, seeds=(0,), start=None):
         self.model = model
         self.constraints = constraints
         self.params = params or MPCParams()
@@ -90,39 +94,41 @@ class MPCPolicy:
         self.start_samples = int(start_samples)
         self.lookahead = int(lookahead)
         self.batched_start = bool(batched_start)
-        self.seed = int(seed)
+        """Algorithm 3's candidates side by side as worlds (else one at a time; one world only)."""
+        self.seeds = [int(s) for s in seeds]
+        if len(self.seeds) == 1 and model.num_worlds > 1:
+            self.seeds = self.seeds * model.num_worlds
+        if len(self.seeds) != model.num_worlds:
+            raise ValueError(f"MPCPolicy: {len(self.seeds)} seeds for {model.num_worlds} worlds")
         self.fixed_start = None if start is None else np.asarray(start, dtype=float)
-        self.nozzle: np.ndarray | None = None
-        self.last_info: PlanInfo | None = None
-        self.start_result = None
-        self.start_progress = None
-        """Optional ``callable(n)`` told of Algorithm 3's look-ahead steps as they are done (for progress bars)."""
-        self.stop = None
-        """Optional ``callable() -> bool`` asked after each look-ahead step; True stops Algorithm 3 (raising
-        ``mpc.Interrupted``)."""
+        self.start_results = None
+        """Algorithm 3's ``StartResult`` of each world, after ``reset`` (None without a start search)."""
 
-    def reset(self, scene, state: State) -> np.ndarray:
-        from .start import select_start
+    def reset(self, scene, state: State, *, progress=None, stop=None) -> np.ndarray:
+        from .start import select_start, select_starts
 
+        worlds = self.model.num_worlds
+        self.start_results = None
         if self.fixed_start is not None or self.start_samples <= 0:
             start = self.fixed_start if self.fixed_start is not None else np.asarray(scene.suction.start, float)
-            start = self.constraints.project_point(start)
+            starts = np.tile(self.constraints.project_point(start), (worlds, 1))
         else:
-            self.start_result = select_start(
-                self.model, state, self.constraints, self.params, samples=self.start_samples,
-                lookahead=self.lookahead, seed=self.seed, batched=self.batched_start, progress=self.start_progress,
-                stop=self.stop,
-            )
-            start = self.start_result.best
-        self.nozzle = start.copy()
-        self.controller.reset(start)
-        return start.copy()
+            if self.batched_start or worlds > 1:
+                self.start_results = select_starts(
+                    self.model, state, self.constraints, self.params, samples=self.start_samples,
+                    lookahead=self.lookahead, seeds=self.seeds, progress=progress, stop=stop,
+                )
+            else:
+                self.start_results = [select_start(
+                    self.model, state, self.constraints, self.params, samples=self.start_samples,
+                    lookahead=self.lookahead, seed=self.seeds[0], batched=False, progress=progress, stop=stop,
+                )]
+            starts = np.stack([r.best for r in self.start_results])
+        self.controller.reset(starts)
+        return starts.copy()
 
-    def act(self, state: State, step: int) -> np.ndarray:
-        target, info = self.controller.act(state, self.nozzle)
-        self.last_info = info
-        self.nozzle = target[0]
-        return self.nozzle.copy()
+    def act(self, state: State, nozzle: np.ndarray, step: int) -> tuple[np.ndarray, PlanInfo]:
+        return self.controller.act(state, nozzle)
 
 
 POLICY_NAMES = ("mpc", "fixed-emission", "fixed-end", "fixed-middle", "end-to-emit")

@@ -71,25 +71,24 @@ def _lookahead(model: Model, state: State, starts: np.ndarray, constraints: Tool
                lookahead: int, progress=None, stop=None) -> np.ndarray:
     """Run the MPC for ``lookahead`` steps from ``state`` in every world (world w starts at starts[w]); return the
     particles left below y_goal per world. ``stop()`` True after a step raises ``mpc.Interrupted``."""
-    solver = SolverPBF(model)
-    controller = MPCController(model, constraints, params, solver=solver)
+    from .loop import ClosedLoop, Interrupted
+
+    loop = ClosedLoop(model)
+    controller = MPCController(model, constraints, params, solver=loop.solver)
     controller.reset(starts)
-    a, b = model.state(), model.state()
-    a.assign(state)
-    control = model.control()
-    nozzle = starts.copy()
-    for step in range(lookahead):
-        nozzle, _ = controller.act(a, nozzle)
-        control.set_nozzle(nozzle)
-        solver.step(a, b, control)
-        a, b = b, a
+    loop.state.assign(state)
+
+    def act(now, nozzle, step):
+        return controller.act(now, nozzle)
+
+    def observe(record):
         if progress is not None:
             progress(1)
-        if stop is not None and stop():
-            from .episode import Interrupted
 
-            raise Interrupted("start", step + 1)
-    return model.status_counts(a)[:, 1]
+    run = loop.run(lookahead, nozzle=starts, act=act, count=False, observer=observe, stop=stop, phase="lookahead")
+    if run.interrupted or (stop is not None and stop()):  # a stop during the last step ends the search too
+        raise Interrupted("start", run.steps)
+    return loop.counts_below()
 
 
 def select_starts(model: Model, state: State, constraints: ToolConstraints, params: MPCParams | None = None, *,

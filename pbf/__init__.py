@@ -2,8 +2,7 @@
 the emitter and the taped horizon rollout."""
 
 from .arena import Arena, ArenaLayout
-from .emitter import Emitter
-from .model import Control, Model, State, lattice_density
+from .model import Control, Model, State, emitter_data, lattice_density
 from .neighbors import NeighborGrid
 from .params import SimParams, SuctionParams
 from .rollout import Rollout
@@ -13,10 +12,10 @@ __all__ = [
     "Arena",
     "ArenaLayout",
     "NeighborGrid",
-    "Emitter",
     "Control",
     "Model",
     "State",
+    "emitter_data",
     "lattice_density",
     "SimParams",
     "SuctionParams",

@@ -25,7 +25,7 @@ def _count(shape) -> int:
 
 
 def _nbytes(count: int, dtype) -> int:
-    size = int(count) * wp._src.types.type_size_in_bytes(dtype)
+    size = int(count) * wp.types.type_size_in_bytes(dtype)
     return -(-size // ALIGNMENT) * ALIGNMENT
 
 

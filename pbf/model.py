@@ -14,7 +14,6 @@ import warp as wp
 
 from hemosuction.kernels import STATUS_ACTIVE, STATUS_COUNT, STATUS_LOST, STATUS_REMOVED, STATUS_WAITING, EmitterData
 
-from .emitter import Emitter
 from .params import SimParams, SuctionParams
 
 
@@ -109,12 +108,38 @@ class Control:
         """Whether the suction is on."""
 
     def set_nozzle(self, positions) -> None:
-        """Set row ``row`` to one (3,) position for every world, or a (num_worlds, 3) array."""
-        p = np.asarray(positions, dtype=np.float32)
+        """Set row ``row`` to one (3,) position for every world, or a (num_worlds, 3) array (one copy to the
+        device; the other rows are not touched)."""
         rows, worlds = self.nozzle_x.shape
-        host = self.nozzle_x.numpy()
-        host[self.row] = np.broadcast_to(p, (worlds, 3))
-        self.nozzle_x.assign(host)
+        p = np.ascontiguousarray(np.broadcast_to(np.asarray(positions, dtype=np.float32), (worlds, 3)))
+        if rows == 1:
+            self.nozzle_x.assign(p.reshape(1, worlds, 3))
+            return
+        row = wp.array(p, dtype=wp.vec3, device=self.nozzle_x.device)
+        wp.copy(self.nozzle_x.flatten(), row, dest_offset=self.row * worlds, count=worlds)
+
+
+def emitter_data(emitter) -> EmitterData:
+    """The kernels' form of an emitter (a ``scenes.EmitterSpec``, or anything with its fields): the jet's velocity
+    [cm/s], the spacing vector of a row, horizontal and perpendicular to the jet (along x for a vertical jet) [cm],
+    and the schedule."""
+    d = np.asarray(emitter.direction, dtype=float)
+    d = d / np.linalg.norm(d)
+    side = np.cross(d, [0.0, 1.0, 0.0])
+    if np.linalg.norm(side) < 1e-6:  # a vertical jet: spread along x
+        side = np.array([1.0, 0.0, 0.0])
+    side = side / np.linalg.norm(side)
+    count = int(emitter.count_across)
+    spacing = float(emitter.width) / (count - 1) if count > 1 else 0.0
+    data = EmitterData()
+    data.position = wp.vec3(*(float(v) for v in emitter.position))
+    data.velocity = wp.vec3(*(d * float(emitter.speed)))
+    data.across = wp.vec3(*(side * spacing))
+    data.period = float(count / float(emitter.rate))
+    data.count_across = count
+    data.start_step = int(emitter.start_step)
+    data.max_particles = int(emitter.max_particles)
+    return data
 
 
 @dataclass
@@ -123,7 +148,8 @@ class Model:
 
     params: SimParams
     suction: SuctionParams
-    emitters: list[Emitter]
+    emitters: list
+    """One emitter per world (``scenes.EmitterSpec``)."""
     mesh_points: wp.array
     mesh_indices: wp.array
     mesh: wp.Mesh
@@ -140,7 +166,7 @@ class Model:
             self.params.rest_spacing, self.params.kernel_radius, self.params.particle_mass, self.params.self_density
         )
         self.emitter_data = wp.array(
-            [e.to_device() for e in self.emitters], dtype=EmitterData, device=self.device
+            [emitter_data(e) for e in self.emitters], dtype=EmitterData, device=self.device
         )
         self.particle_world = wp.array(
             np.arange(self.particle_count, dtype=np.int32) // self.particles_per_world, dtype=wp.int32,
@@ -163,7 +189,7 @@ class Model:
         vertices,
         triangles,
         *,
-        emitters: list[Emitter],
+        emitters: list,
         domain_min,
         domain_max,
         params: SimParams | None = None,
@@ -210,7 +236,7 @@ class Model:
         params: SimParams | None = None,
         suction: SuctionParams | None = None,
         num_worlds: int = 1,
-        emitters: list[Emitter] | None = None,
+        emitters: list | None = None,
         extra_particles: int = 0,
         device=None,
     ) -> "Model":
@@ -227,7 +253,7 @@ class Model:
                 y_goal=float(s.y_goal),
             )
         if emitters is None:
-            emitters = [Emitter.from_spec(scene.emitter)] * num_worlds
+            emitters = [scene.emitter] * num_worlds
         capacity = max(e.max_particles for e in emitters) + int(extra_particles)
         return cls.from_mesh(
             scene.tissue_vertices,

@@ -63,12 +63,13 @@ class Rollout:
     def final_state(self) -> State:
         return self.states[-1]
 
-    def forward(self) -> None:
-        """Run the horizon from ``states[0]`` under ``nozzle_x`` and accumulate the loss (records if a tape is on)."""
+    def forward(self, tape: wp.Tape | None = None) -> None:
+        """Run the horizon from ``states[0]`` under ``nozzle_x`` and accumulate the loss; inside ``with tape:``, pass
+        ``tape`` so that the solver records its own adjoints on it."""
         m = self.model
         self.accumulators.zero_()  # every step's neighbour sums and the loss
         for t in range(self.horizon):
-            self.solver.step(self.states[t], self.states[t + 1], self.controls[t], scratch=self.scratch[t])
+            self.solver.step(self.states[t], self.states[t + 1], self.controls[t], scratch=self.scratch[t], tape=tape)
             wp.launch(
                 K.accumulate_horizon_loss,
                 dim=m.particle_count,
@@ -101,10 +102,17 @@ class Rollout:
         for g in self._outside:
             g.zero_()
 
-    def _forward_backward(self) -> None:
+    def set_start(self, state: State) -> None:
+        """Copy ``state`` into the horizon's start (``states[0]``)."""
+        self.states[0].assign(state)
+
+    def forward_backward(self) -> None:
+        """One pass as a graph replays it: zero the gradients, record the horizon from the start state under
+        ``nozzle_x``, and backpropagate the loss into ``nozzle_x.grad`` (dL/dU, shape [horizon, num_worlds]).
+        Eager; ``loss_and_grad`` loads, captures and replays it."""
         self._zero_gradients()
         with self.tape:
-            self.forward()
+            self.forward(self.tape)
         self.tape.backward(grads={self.loss: self._loss_seed})
         if self._outside is None:
             self._outside = [
@@ -113,7 +121,7 @@ class Rollout:
             ]
 
     def _load(self, state0: State, nozzle) -> None:
-        self.states[0].assign(state0)
+        self.set_start(state0)
         u = np.asarray(nozzle, dtype=np.float32)
         if u.ndim == 2:  # (horizon, 3): the same trajectory for every world
             u = np.repeat(u[:, None, :], self.model.num_worlds, axis=1)
@@ -130,14 +138,14 @@ class Rollout:
         self._load(state0, nozzle)
         if self.use_graph:
             if self._graph is None:
-                self._forward_backward()  # compile every module before capturing
+                self.forward_backward()  # compile every module before capturing
                 with wp.ScopedCapture(device=self.model.device) as capture:
-                    self._forward_backward()
+                    self.forward_backward()
                 self._graph = capture.graph
             # The graph starts by zeroing every gradient the previous replay left.
             wp.capture_launch(self._graph)
         else:
-            self._forward_backward()
+            self.forward_backward()
         return self.loss.numpy().copy(), self.nozzle_x.grad.numpy().copy()
 
     def loss_only(self, state0: State, nozzle) -> np.ndarray:

@@ -2,7 +2,10 @@
 
 ``SolverPBF.step(state_in, state_out, control, dt)`` never writes ``state_in``; every intermediate of a step lives in
 a ``StepScratch`` with a fresh array for each solver iteration, so that a ``wp.Tape`` can record any number of steps
-as long as each recorded step has its own scratch (DESIGN §4 rules 1–3).
+as long as each recorded step has its own scratch (DESIGN §4 rules 1–3). A recorded step is told its tape
+(``step(…, scratch=…, tape=…)``, as ``pbf.Rollout`` does): the hand-written adjoints of the neighbour sums and the
+wall projection are recorded on it with ``Tape.record_func`` (Warp has no public way to find the tape that is
+recording, and these adjoints are not Warp's generated ones).
 
 The order inside a step follows the authors' code (DESIGN §3, §3b):
 
@@ -15,7 +18,6 @@ prints them.
 from __future__ import annotations
 
 import warp as wp
-import warp._src.context as _wp_context
 
 from hemosuction import kernels as K
 
@@ -166,7 +168,7 @@ class SolverPBF:
                              scratch.neighbor_overflow)
 
     def _boundaries(self, x_prev: wp.array, x_in: wp.array, status: wp.array, x_out: wp.array,
-                    ws: StepScratch) -> None:
+                    ws: StepScratch, tape: wp.Tape | None) -> None:
         """computeBoundaryCollision (Alg. 1 line 9): the contact faces and the projected positions in one launch
         (kernels/boundary.py); on a tape, the adjoint of the projection onto those faces (``apply_contacts``)."""
         m = self.model
@@ -180,7 +182,6 @@ class SolverPBF:
             [face, kind, x_out],
             False,
         )
-        tape = _wp_context.runtime.tape
         if tape is not None and x_in.requires_grad:
             inputs = [m.mesh_points, m.mesh_indices, p.particle_radius, lo, hi, x_in, status, face, kind]
 
@@ -192,7 +193,7 @@ class SolverPBF:
             tape.record_func(backward, arrays=[x_in, x_out])
 
     def _density_sums(self, x: wp.array, delta: wp.array | None, status: wp.array, ws: StepScratch,
-                      k: int) -> wp.array:
+                      k: int, tape: wp.Tape | None) -> wp.array:
         """computeDensityConstraintMultiplier's neighbour sums (Alg. 1 line 5) of iteration ``k`` at ``x`` +
         ``delta`` (the previous iteration's correction, applied on the fly and written to its output array
         ``particle_x_iter[k - 1]``) or at ``x`` if ``delta`` is None; on a tape, with the hand-written adjoint
@@ -209,7 +210,6 @@ class SolverPBF:
                                             1.0 if p.self_density else 0.0, T, int(apply), x,
                                             delta if apply else ws.delta[k], status, *nbr], [x_at, *sums],
                      record=False, dim=dim)
-        tape = _wp_context.runtime.tape
         if tape is not None and x.requires_grad:
             lam = ws.lam[k]
 
@@ -221,7 +221,7 @@ class SolverPBF:
             tape.record_func(backward, arrays=[x_at, *sums, lam])
         return x_at
 
-    def _delta_sums(self, x: wp.array, status: wp.array, ws: StepScratch, k: int) -> None:
+    def _delta_sums(self, x: wp.array, status: wp.array, ws: StepScratch, k: int, tape: wp.Tape | None) -> None:
         """solveDensityConstraint's neighbour sums (Alg. 1 line 6) of iteration ``k`` with λ (line 5) computed
         inside. x + Δx will be written to ``particle_x_iter[k]`` (by the next iteration's density sums or by
         ``apply_delta``); the hand-written adjoint starts from that array's gradient."""
@@ -235,7 +235,6 @@ class SolverPBF:
         lam, delta, x_next = ws.lam[k], ws.delta[k], ws.particle_x_iter[k]
         self._launch(K.accumulate_delta, [*model, p.relaxation, *scorr, x, status, ws.density[k], ws.grad_self[k],
                                           ws.grad_sq[k], *nbr], [lam, delta], record=False, dim=dim)
-        tape = _wp_context.runtime.tape
         if tape is not None and x.requires_grad:
             def backward():
                 self._launch(K.accumulate_delta_backward, [*model, *scorr, x, status, lam, *nbr, x_next.grad],
@@ -273,10 +272,12 @@ class SolverPBF:
         control: Control,
         dt: float | None = None,
         scratch: StepScratch | None = None,
+        tape: wp.Tape | None = None,
     ) -> None:
         """Advance ``state_in`` by one step into ``state_out`` (Alg. 1). ``state_in`` is never written.
 
-        ``scratch`` holds this step's intermediates; while a tape records, every step needs its own.
+        ``scratch`` holds this step's intermediates. To record the step, run it inside ``with tape:`` and pass that
+        ``tape`` (the solver records its hand-written adjoints on it) and a scratch of the step's own.
         """
         m = self.model
         p = m.params
@@ -284,9 +285,9 @@ class SolverPBF:
         if state_in is state_out:
             raise ValueError("SolverPBF.step: state_in and state_out must be different states")
         if scratch is None:
-            if _wp_context.runtime.tape is not None:
+            if tape is not None:
                 raise RuntimeError(
-                    "SolverPBF.step: while a wp.Tape records, pass a scratch of its own for every step "
+                    "SolverPBF.step: a recorded step needs a scratch of its own "
                     "(solver.make_scratch(requires_grad=True)); reusing one corrupts the gradients"
                 )
             if self._scratch is None or self._scratch.requires_grad != state_in.requires_grad:
@@ -309,7 +310,7 @@ class SolverPBF:
             [wp.vec3(*p.gravity), dt, ws.particle_x_emit, ws.particle_v_emit, status],
             [ws.particle_x_pred],
         )
-        self._boundaries(ws.particle_x_emit, ws.particle_x_pred, status, ws.particle_x_bound, ws)
+        self._boundaries(ws.particle_x_emit, ws.particle_x_pred, status, ws.particle_x_bound, ws, tape)
         # Alg. 1 line 3: neighbours of the predicted positions, fixed for the whole step.
         self.find_neighbors(ws.particle_x_bound, status, ws)
 
@@ -318,8 +319,8 @@ class SolverPBF:
         x = ws.particle_x_bound
         pending = None  # Δx of the last iteration, not applied yet
         for k in range(p.iterations):
-            x = self._density_sums(x, pending, status, ws, k)
-            self._delta_sums(x, status, ws, k)
+            x = self._density_sums(x, pending, status, ws, k, tape)
+            self._delta_sums(x, status, ws, k, tape)
             pending = ws.delta[k]
             if p.suction_each_iteration:
                 self._launch(K.apply_delta, [x, pending], [ws.particle_x_iter[k]], record=False)
@@ -327,7 +328,7 @@ class SolverPBF:
                 if control.suction:
                     self._suction(x, status, control, ws.particle_x_iter_suction[k])
                     x = ws.particle_x_iter_suction[k]
-                self._boundaries(ws.particle_x_emit, x, status, ws.particle_x_iter_bound[k], ws)
+                self._boundaries(ws.particle_x_emit, x, status, ws.particle_x_iter_bound[k], ws, tape)
                 x = ws.particle_x_iter_bound[k]
         if pending is not None:  # Alg. 1 line 8 of the last iteration (its adjoint is in accumulate_delta_backward)
             self._launch(K.apply_delta, [x, pending], [ws.particle_x_iter[p.iterations - 1]], record=False)
@@ -337,7 +338,7 @@ class SolverPBF:
         if control.suction and not p.suction_each_iteration:
             self._suction(x, status, control, ws.particle_x_suction)
             x = ws.particle_x_suction
-        self._boundaries(ws.particle_x_emit, x, status, ws.particle_x_final, ws)
+        self._boundaries(ws.particle_x_emit, x, status, ws.particle_x_final, ws, tape)
 
         # Alg. 1 lines 10–11: velocities from the displacement; removal above y_goal.
         viscous = ws.particle_v_raw is not None

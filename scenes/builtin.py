@@ -96,7 +96,7 @@ def wall_emitters(scene: Scene | None = None) -> list[EmitterSpec]:
     projection lifts them). Rate, particle cap, width and row size are copied from ``scene.emitter`` when a
     scene is given (the geometry is always the built-in cavity's), else the ``EmitterSpec`` defaults.
     """
-    template = scene.emitter if scene is not None else EmitterSpec(position=np.zeros(3), direction=np.zeros(3))
+    template = scene.emitter if scene is not None else EmitterSpec(position=np.zeros(3), direction=np.ones(3))
     emitters = []
     for _label, start, end, normal, spacing in WALL_SEGMENTS:
         start, end, normal = np.array(start), np.array(end), np.array(normal)

@@ -7,6 +7,7 @@ used; ``scenes.load`` does the conversion. Arrays are ``numpy`` float64 / int64.
 from __future__ import annotations
 
 import hashlib
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,7 +29,11 @@ def solid_hash(vertices, triangles) -> str:
 
 @dataclass(kw_only=True)
 class EmitterSpec:
-    """A bleed point: where, which way and how fast new blood particles enter the cavity."""
+    """A bleed point: where, which way and how fast new blood particles enter the cavity.
+
+    The one description of an emitter from the stage to the kernel: ``scenes`` reads it, ``pbf.Model`` holds one
+    per world and turns it into the kernels' ``EmitterData`` (``pbf.emitter_data``), which counts what it emitted
+    (nothing on the host does)."""
 
     position: np.ndarray
     """Bleed point, the centre of the jet's row of new particles [cm], shape (3,)."""
@@ -46,6 +51,28 @@ class EmitterSpec:
     """Particles per row across the jet; a row is emitted every ``count_across / rate`` steps."""
     start_step: int = 0
     """Simulation step of the first row [steps]."""
+
+    def __post_init__(self) -> None:
+        self.position = np.asarray(self.position, dtype=float)
+        self.direction = np.asarray(self.direction, dtype=float)
+        checks = {
+            "position": self.position.shape == (3,) and bool(np.isfinite(self.position).all()),
+            "direction": self.direction.shape == (3,) and bool(np.isfinite(self.direction).all())
+            and float(np.linalg.norm(self.direction)) >= 1e-9,
+            "rate": math.isfinite(self.rate) and self.rate > 0,
+            "speed": math.isfinite(self.speed) and self.speed >= 0,
+            "max_particles": int(self.max_particles) >= 1,
+            "width": math.isfinite(self.width) and self.width >= 0,
+            "count_across": int(self.count_across) >= 1,
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise ValueError(f"EmitterSpec.{name} = {getattr(self, name)!r} is out of range")
+
+    @property
+    def period(self) -> float:
+        """Steps between two rows [steps]."""
+        return self.count_across / self.rate
 
 
 @dataclass(kw_only=True)

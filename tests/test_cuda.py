@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from hemosuction.mpc import replicate_state, warm_up
+from hemosuction.mpc import Episode, EpisodeSettings, replicate_state
 from hemosuction.pbf import Model, Rollout, SimParams, SolverPBF
 from hemosuction.scenes.box import box_scene
 
@@ -18,11 +18,10 @@ pytestmark = pytest.mark.skipif(not wp.is_cuda_available(), reason="needs a CUDA
 
 def settled(device, steps=80):
     scene = box_scene(size=(5.0, 4.0), max_particles=60)
-    model = Model.from_scene(scene, device=device)
-    solver = SolverPBF(model)
     with wp.ScopedDevice(device):
-        state = warm_up(model, solver, steps, scene.suction.start)
-    return scene, model, solver, state
+        episode = Episode(scene, None, EpisodeSettings(warmup=steps), device=device)
+        state = episode.warm_up()
+    return scene, episode.model, episode.solver, state
 
 
 def trajectory(start, horizon=10):

@@ -9,7 +9,8 @@ import warp as wp
 from warp.autograd import gradcheck
 
 from hemosuction import kernels as K
-from hemosuction.pbf import Emitter, SimParams
+from hemosuction.pbf import SimParams, emitter_data
+from hemosuction.scenes import EmitterSpec
 from hemosuction.scenes.box import box_solid
 
 from _helpers import brute_neighbors, nan_scalars, nan_vec3, neighbor_arrays, neighbor_rows
@@ -283,8 +284,8 @@ def test_boundaries_push_out_of_solid(slab):
 
 
 def _emitters(n_worlds=1, **kw):
-    e = Emitter(position=(1.0, 1.0, 1.0), direction=(1.0, 0.0, 0.0), **kw)
-    return wp.array([e.to_device()] * n_worlds, dtype=K.EmitterData)
+    e = EmitterSpec(position=(1.0, 1.0, 1.0), direction=(1.0, 0.0, 0.0), **kw)
+    return wp.array([emitter_data(e)] * n_worlds, dtype=K.EmitterData)
 
 
 def test_gradcheck_emit_particles():
@@ -302,8 +303,8 @@ def test_gradcheck_emit_particles():
 def test_emission_schedule():
     """Rows of 3 particles every 3 steps at 1 particle/step, centred on the bleed, with the jet's velocity."""
     n = 12
-    e = Emitter(position=(1.0, 1.0, 1.0), direction=(2.0, 0.0, 0.0), rate=1.0, speed=5.0, max_particles=7)
-    emitters = wp.array([e.to_device()], dtype=K.EmitterData)
+    e = EmitterSpec(position=(1.0, 1.0, 1.0), direction=(2.0, 0.0, 0.0), rate=1.0, speed=5.0, max_particles=7)
+    emitters = wp.array([emitter_data(e)], dtype=K.EmitterData)
     step = wp.array([0], dtype=int)
     x, v, st = vec3(np.zeros((n, 3)), False), vec3(np.zeros((n, 3)), False), wp.zeros(n, dtype=int)
     active = []
@@ -313,7 +314,6 @@ def test_emission_schedule():
         wp.launch(K.emit_particles, n, inputs=[n, emitters, 0.01, step, x, v, st], outputs=out)
         step, x, v, st = out
         active.append(int((st.numpy() == 1).sum()))
-        assert active[-1] == e.emitted_count(s + 1)
     assert active == [3, 3, 3, 6, 6, 6, 7, 7, 7, 7]
     xs = x.numpy()[:3]
     np.testing.assert_allclose(xs[:, 2], [0.5, 1.0, 1.5], atol=1e-6)
@@ -325,8 +325,8 @@ def test_fast_bleed_rows_of_one_step_do_not_coincide():
     """At 6 particles per step (rows of 3 due every half step) a row due half a step before the step that emits it
     starts half a step's travel down the jet, so two rows emitted together never coincide."""
     n = 9
-    e = Emitter(position=(1.0, 1.0, 1.0), direction=(1.0, 0.0, 0.0), rate=6.0, speed=10.0, max_particles=n)
-    emitters = wp.array([e.to_device()], dtype=K.EmitterData)
+    e = EmitterSpec(position=(1.0, 1.0, 1.0), direction=(1.0, 0.0, 0.0), rate=6.0, speed=10.0, max_particles=n)
+    emitters = wp.array([emitter_data(e)], dtype=K.EmitterData)
     step, x, v, st = wp.array([0], dtype=int), vec3(np.zeros((n, 3)), False), vec3(np.zeros((n, 3)), False), \
         wp.zeros(n, dtype=int)
     for _ in range(2):

@@ -12,19 +12,18 @@ from hemosuction.mpc import (
     PathPolicy,
     ToolConstraints,
     average_metrics,
-    make_policies,
     normalize_gradient,
     path_length,
     remaining_fraction,
+    Episode,
+    EpisodeSettings,
     replicate_state,
-    run_episode,
     select_start,
     suction_metrics,
     tau,
-    warm_up,
 )
 from hemosuction.mpc.policies import POLICY_NAMES
-from hemosuction.pbf import Emitter, Model, SolverPBF
+from hemosuction.pbf import Model, SolverPBF
 from hemosuction.scenes.box import box_scene
 
 
@@ -100,11 +99,11 @@ def test_path_policy_moves_at_constant_speed(constraints):
     """End-to-emit moves 0.05 cm per step along its waypoints and stops at the last one."""
     policy = PathPolicy("end-to-emit", [[8.0, 1.0, 7.0], [8.0, 1.0, 6.0], [9.0, 1.0, 6.0]], constraints)
     start = policy.reset(None, None)
-    pts = np.array([start] + [policy.act(None, k) for k in range(60)])
+    pts = np.array([start] + [policy.act(None, start, k)[0] for k in range(60)])
     d = np.linalg.norm(np.diff(pts, axis=0), axis=1)
     np.testing.assert_allclose(d[:39], 0.05, atol=1e-9)
     np.testing.assert_allclose(pts[-1], [9.0, 1.0, 6.0])
-    assert FixedPolicy("fixed-end", [1.0, 0.0, 1.0], constraints).act(None, 5)[1] == 1.0  # lifted into the box
+    assert FixedPolicy("fixed-end", [1.0, 0.0, 1.0], constraints).act(None, None, 5)[0][1] == 1.0  # lifted into the box
 
 
 # ---------------------------------------------------------------- episodes on a small scene
@@ -113,10 +112,8 @@ def test_path_policy_moves_at_constant_speed(constraints):
 def small():
     """A 6 × 4 cm box filled for 60 steps by a bleed at one end (landmarks: end and middle)."""
     scene = box_scene(size=(6.0, 4.0), max_particles=120)
-    model = Model.from_scene(scene)
-    solver = SolverPBF(model)
-    state = warm_up(model, solver, 60, scene.suction.start)
-    return scene, model, solver, state
+    episode = Episode(scene, None, EpisodeSettings(warmup=60))
+    return scene, episode.model, episode.solver, episode.warm_up()
 
 
 def test_mpc_horizon_loss_falls_over_iterations(small):
@@ -137,9 +134,9 @@ def test_mpc_horizon_loss_falls_over_iterations(small):
 def test_every_policy_runs_an_episode_within_the_step_limit(small, name):
     """Each policy runs end to end; every executed nozzle move is within 0.05 cm per coordinate."""
     scene, model, solver, state = small
-    mpc = MPCParams(horizon=4, iterations=2)
-    for policy in make_policies(name, scene, model, mpc=mpc, start_samples=2, lookahead=3, seed=1):
-        result = run_episode(scene, policy, model, steps=12, solver=solver, start_state=state)
+    settings = EpisodeSettings(warmup=60, steps=12, horizon=4, iterations=2, start_samples=2, lookahead=3, seed=1)
+    episode = Episode(scene, name, settings)
+    for (result,) in episode.run():
         assert result.policy == name and len(result.remaining) == 13 and result.remaining[0] == 1.0
         assert result.blood_at_t0 == int(model.status_counts(state)[0, 1])
         moves = np.abs(np.diff(result.nozzle_path, axis=0))
@@ -152,9 +149,9 @@ def test_every_policy_runs_an_episode_within_the_step_limit(small, name):
 def test_mpc_clears_more_than_doing_nothing(small):
     """Over 40 steps the MPC (starting at the pool) removes blood: the remaining fraction falls below 1."""
     scene, model, solver, state = small
-    policy = make_policies("mpc", scene, model, mpc=MPCParams(horizon=5, iterations=3), start_samples=0)[0]
-    policy.fixed_start = np.array([3.0, 1.0, 2.0])
-    result = run_episode(scene, policy, model, steps=40, solver=solver, start_state=state)
+    episode = Episode(scene, "mpc", EpisodeSettings(warmup=60, steps=40, horizon=5, iterations=3, start_samples=0))
+    episode.policies[0].fixed_start = np.array([3.0, 1.0, 2.0])
+    (result,), = episode.run()
     assert result.remaining[-1] < 0.8
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from hemosuction.pbf import Emitter, Model, Rollout, SimParams, SolverPBF
+from hemosuction.pbf import Model, Rollout, SimParams, SolverPBF
 from hemosuction.scenes.box import box_scene
 
 HORIZON = 10
@@ -127,9 +127,9 @@ else:  # one scratch shared by two recorded steps: the misuse the check exists f
     s0.assign(state)
     shared = solver.make_scratch(True)
     control = model.control(requires_grad=True)
-    with wp.Tape():
-        solver.step(s0, s1, control, scratch=shared)
-        solver.step(s1, s2, control, scratch=shared)
+    with wp.Tape() as tape:
+        solver.step(s0, s1, control, scratch=shared, tape=tape)
+        solver.step(s1, s2, control, scratch=shared, tape=tape)
 print("done")
 """
 
@@ -200,6 +200,6 @@ def test_step_refuses_shared_scratch_while_taping():
     """Stepping on a tape without a scratch of its own is refused with a message that says why."""
     model, solver, state = settled_box(steps=5)
     out = model.state(True)
-    with wp.Tape():
+    with wp.Tape() as tape:
         with pytest.raises(RuntimeError, match="scratch of its own"):
-            solver.step(state, out, model.control())
+            solver.step(state, out, model.control(), tape=tape)

@@ -231,18 +231,18 @@ def test_serve_serves_the_stream_while_it_waits(tmp_path, monkeypatch):
 def test_failed_run_leaves_no_partial_output(tmp_path, monkeypatch):
     """A run that fails mid-episode leaves no file under any final name and no temporary behind; an older file
     under the final name stays as it was."""
-    import hemosuction.mpc as mpc
+    from hemosuction.mpc import Episode
 
-    real = mpc.run_episode
+    real = Episode.run_policy
 
-    def failing(*args, observer=None, **kwargs):
+    def failing(self, policy, *, observer=None, **kwargs):
         def boom(record):
             observer(record)
-            if record.step == 4:
+            if record.step == WARMUP + 4:
                 raise RuntimeError("simulated failure")
-        return real(*args, observer=boom, **kwargs)
+        return real(self, policy, observer=boom, **kwargs)
 
-    monkeypatch.setattr(mpc, "run_episode", failing)
+    monkeypatch.setattr(Episode, "run_policy", failing)
     (tmp_path / "s.json").write_text("old\n")
     with pytest.raises(RuntimeError, match="simulated failure"):
         run("--policy", "fixed-middle", "--rrd", tmp_path / "r.rrd", "--usd", tmp_path / "p.usda",
@@ -305,12 +305,12 @@ def test_init_from_an_observation_seeds_the_cavity(tmp_path):
 
 def _no_simulation(monkeypatch):
     """Fail the test if the run gets as far as simulating."""
-    import hemosuction.mpc as mpc
+    from hemosuction.mpc import Episode
 
     def refuse(*args, **kwargs):
         raise AssertionError("the run started simulating before its outputs were checked")
 
-    monkeypatch.setattr(mpc, "warm_up", refuse)
+    monkeypatch.setattr(Episode, "warm_up", refuse)
 
 
 @pytest.mark.parametrize("case", ["missing root", "parent is a file", "a folder", "a device", "under a device",
@@ -337,26 +337,24 @@ def test_bad_output_paths_exit_2_before_simulating_and_leave_no_folders(case, tm
 
 
 def _signal_at(monkeypatch, name: str, step: int, signals=(2,)):
-    """Make ``mpc.<name>`` send itself the given signals (numbers) right after simulation step ``step``."""
+    """Make ``mpc.Episode.<name>`` (``warm_up`` or ``run_policy``) send the process the given signals right after
+    simulation step ``step``."""
     import os
 
-    import hemosuction.mpc as mpc
+    from hemosuction.mpc import Episode
 
-    real = getattr(mpc, name)
+    real = getattr(Episode, name)
 
-    def wrapped(*args, observer=None, **kwargs):
-        if name == "warm_up" and len(args) > 4:
-            args, observer = args[:4], args[4]
-
+    def wrapped(self, *args, observer=None, **kwargs):
         def send(record):
             if observer is not None:
                 observer(record)
             if record.step == step:
                 for sig in signals:
                     os.kill(os.getpid(), sig)
-        return real(*args, observer=send, **kwargs)
+        return real(self, *args, observer=send, **kwargs)
 
-    monkeypatch.setattr(mpc, name, wrapped)
+    monkeypatch.setattr(Episode, name, wrapped)
 
 
 def test_interrupt_in_control_keeps_the_recording_and_the_metrics_so_far(tmp_path, monkeypatch):
@@ -364,7 +362,7 @@ def test_interrupt_in_control_keeps_the_recording_and_the_metrics_so_far(tmp_pat
     with interrupted = true and the metrics of the steps done; no temporaries left."""
     import signal as signals
 
-    _signal_at(monkeypatch, "run_episode", 3, (signals.SIGINT,))  # control steps count from 0
+    _signal_at(monkeypatch, "run_policy", WARMUP + 3, (signals.SIGINT,))
     out = tmp_path / "o"
     assert run("--policy", "fixed-middle", "--rrd", out / "r.rrd", "--usd", out / "p.usda") == 130
     summary = json.loads((out / "r.json").read_text())
@@ -396,7 +394,7 @@ def test_a_second_signal_aborts_and_leaves_nothing(tmp_path, monkeypatch, capsys
     """Two Ctrl-C in a row abort at once: exit 130, no output, no temporaries, no folder made for the outputs."""
     import signal as signals
 
-    _signal_at(monkeypatch, "run_episode", 2, (signals.SIGINT, signals.SIGINT))
+    _signal_at(monkeypatch, "run_policy", WARMUP + 2, (signals.SIGINT, signals.SIGINT))
     assert run("--policy", "fixed-middle", "--rrd", tmp_path / "new" / "r.rrd") == 130
     assert "aborted; no output was written" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []

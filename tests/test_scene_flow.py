@@ -7,8 +7,7 @@ import functools
 import numpy as np
 import pytest
 
-from hemosuction.mpc import warm_up
-from hemosuction.pbf import Model, SolverPBF
+from hemosuction.mpc import Episode, EpisodeSettings
 from hemosuction.scenes import resolve, signed_distance
 
 OBSTACLE_Z = (2.9, 5.3)  # the obstacle block's z extent: the low channel is below, the high channel above
@@ -18,8 +17,8 @@ OBSTACLE_Z = (2.9, 5.3)  # the obstacle block's z extent: the low channel is bel
 def warmed(name: str):
     """The scene after the paper's 200-step warm-up (suction off): scene, model, active positions."""
     scene = resolve(name)
-    model = Model.from_scene(scene)
-    state = warm_up(model, SolverPBF(model), 200, scene.suction.start)
+    episode = Episode(scene, None, EpisodeSettings(warmup=200))
+    model, state = episode.model, episode.warm_up()
     x = state.particle_x.numpy()[state.particle_status.numpy() == 1]
     return scene, model, x
 
@@ -28,7 +27,7 @@ def warmed(name: str):
 def test_warm_up_fills_without_loss_or_leak(name):
     """After the 200-step warm-up every emitted particle is still in the cavity, above the tissue."""
     scene, model, x = warmed(name)
-    assert len(x) == model.emitters[0].emitted_count(200) == 201
+    assert len(x) == 201  # 67 rows of 3, one every 3 steps (the first at step 0)
     assert np.all(signed_distance(scene, x) > 0.25)
 
 

@@ -7,7 +7,9 @@ import pytest
 import warp as wp
 
 from hemosuction import kernels as K
-from hemosuction.pbf import Emitter, GraphStepper, Model, SimParams, SolverPBF, SuctionParams
+from dataclasses import replace
+
+from hemosuction.pbf import GraphStepper, Model, SimParams, SolverPBF, SuctionParams
 from hemosuction.scenes.box import box_scene, box_solid
 from hemosuction.scenes.load import _edge_problem, signed_volume, union_solids
 
@@ -26,7 +28,7 @@ def model_with(particles: int, params: SimParams | None = None, size=(4.0, 4.0),
     scene = box_scene(size=size, max_particles=particles)
     if vertices is not None:
         scene.tissue_vertices, scene.tissue_triangles = vertices, triangles
-    emitter = Emitter.from_spec(scene.emitter)
+    emitter = replace(scene.emitter)
     emitter.start_step = NEVER
     return Model.from_scene(scene, params=params, suction=suction, emitters=[emitter])
 

@@ -36,7 +36,8 @@ def dam_break(particles: int, *, iterations: int, device, num_worlds: int = 1, l
 
     y_goal is one centimetre above the block's top, so that no particle counts as removed before suction acts.
     ``order="shuffled"`` stores the particles in a random (seeded) order instead of the lattice's."""
-    from hemosuction.pbf import Emitter, Model, SimParams, SuctionParams
+    from hemosuction.pbf import Model, SimParams, SuctionParams
+    from hemosuction.scenes import EmitterSpec
     from hemosuction.scenes.box import box_solid
 
     params = SimParams(iterations=iterations)
@@ -56,7 +57,7 @@ def dam_break(particles: int, *, iterations: int, device, num_worlds: int = 1, l
     elif order != "grid":
         raise ValueError(f"dam_break: order={order!r} (grid, shuffled)")
     # The emitter never fires: the block is the whole fluid.
-    emitter = Emitter(position=(1.0, 2.0, 1.0), direction=(1.0, 0.0, 0.0), max_particles=particles,
+    emitter = EmitterSpec(position=(1.0, 2.0, 1.0), direction=(1.0, 0.0, 0.0), max_particles=particles,
                       start_step=10**9)
     model = Model.from_mesh(verts, tris, emitters=[emitter] * num_worlds, domain_min=lo, domain_max=hi,
                             params=params, suction=SuctionParams(y_goal=top + 1.0), device=device)
@@ -70,46 +71,44 @@ def _median_ms(samples: list[float]) -> float:
 def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon: int = 5, repeats: int = 5,
                order: str = "grid") -> dict:
     """Forward step (replayed from a captured graph, and eager) and taped forward+backward step of the dam break,
-    median ms per step."""
+    median ms per step. The forward steps run in ``mpc.ClosedLoop`` (the nozzle held still), timed step by step."""
+    from hemosuction.mpc import ClosedLoop
     from hemosuction.pbf import Rollout, SolverPBF
 
     dev = wp.get_device(device)
     with wp.ScopedDevice(dev):
         model, state = dam_break(particles, iterations=iterations, device=dev, order=order)
         solver = SolverPBF(model)
-        control = model.control()
         # Suction on (its kernel runs) but at the far corner, away from the fluid, so the count stays N.
-        control.set_nozzle([model.domain_max[0] - 0.5, 1.0, model.domain_max[2] - 0.5])
-        from hemosuction.pbf import GraphStepper
-
+        corner = [model.domain_max[0] - 0.5, 1.0, model.domain_max[2] - 0.5]
         fwd = {}
         for mode in ("eager", "graph"):
-            stepper = GraphStepper(solver, control, eager=(mode == "eager"))
-            a, b = model.state(), model.state()
-            a.assign(state)
-            for _ in range(5):  # compile, capture, settle the first contacts
-                stepper.step(a, b)
-                a, b = b, a
+            loop = ClosedLoop(model, solver, eager=(mode == "eager"))
+            loop.state.assign(state)
+            loop.run(5, nozzle=corner, count=False)  # compile, capture, settle the first contacts
             wp.synchronize_device(dev)
             times = []
-            for _ in range(steps):
-                t0 = time.perf_counter()
-                stepper.step(a, b)
+            clock = [time.perf_counter()]
+
+            def tick(record, times=times, clock=clock):
                 wp.synchronize_device(dev)
-                times.append(time.perf_counter() - t0)
-                a, b = b, a
+                now = time.perf_counter()
+                times.append(now - clock[0])
+                clock[0] = now
+
+            loop.run(steps, nozzle=corner, count=False, observer=tick)
             fwd[mode] = times
 
         rollout = Rollout(model, horizon, solver=solver)
-        u = np.repeat(control.nozzle_x.numpy()[:1, 0], horizon, axis=0)
-        rollout.loss_and_grad(a, u)  # compile the adjoints, capture the graph on CUDA
+        u = np.repeat(np.asarray(corner, np.float32)[None], horizon, axis=0)
+        rollout.loss_and_grad(loop.state, u)  # compile the adjoints, capture the graph on CUDA
         fb = []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            rollout.loss_and_grad(a, u)
+            rollout.loss_and_grad(loop.state, u)
             wp.synchronize_device(dev)
             fb.append((time.perf_counter() - t0) / horizon)
-        counts = stepper.scratch.neighbor_count.numpy()
+        counts = loop.stepper.scratch.neighbor_count.numpy()
     return {
         "benchmark": "step",
         **device_record(dev),
@@ -118,7 +117,7 @@ def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon
         "scene": "dam break (block 4 layers deep at rest spacing, box half again as wide)",
         "particle_order": order,
         "steps_timed": steps,
-        "particles_active": int(model.status_counts(a)[0, 1]),
+        "particles_active": int(loop.counts_below()[0]),
         "forward_ms": _median_ms(fwd["graph"]),
         "forward_eager_ms": _median_ms(fwd["eager"]),
         "forward_backward_ms": _median_ms(fb),
@@ -136,25 +135,20 @@ def emit(record: dict) -> None:
 def mpc_fixture(config: str, device):
     """A filled cavity and an MPC controller for ``bench mpc``.
 
-    ``authors``: case1 as the authors' code ran it (201 particles after the 200-step warm-up, at most 500; h = 10,
-    21 iterations). ``paper``: the paper's size, N = 2000 particles: the dam-break pool of ``bench step`` (case1's
-    cavity cannot hold 2000 particles at rest), settled for 100 steps; h = 10, 10 iterations."""
-    from hemosuction.mpc import MPCController, MPCParams, ToolConstraints, warm_up
-    from hemosuction.pbf import Model, SolverPBF
+    ``authors``: case1 as the authors' code ran it (``mpc.Episode``: 201 particles after the 200-step warm-up, at
+    most 500; h = 10, 21 iterations). ``paper``: the paper's size, N = 2000 particles: the dam-break pool of
+    ``bench step`` (case1's cavity cannot hold 2000 particles at rest), settled for 100 steps in ``mpc.ClosedLoop``;
+    h = 10, 10 iterations. Early stopping is off in both (``stop_loss = 0``)."""
+    from hemosuction.mpc import ClosedLoop, Episode, EpisodeSettings, MPCController, MPCParams, ToolConstraints
     from hemosuction.scenes import load_builtin
     from hemosuction.scenes.box import box_scene
 
     if config == "paper":
         model, state = dam_break(2000, iterations=3, device=device)
-        solver = SolverPBF(model)
-        a, b = model.state(), model.state()
-        a.assign(state)
-        control = model.control()
-        control.suction = False
-        for _ in range(100):
-            solver.step(a, b, control)
-            a, b = b, a
-        state = a
+        loop = ClosedLoop(model)
+        loop.state.assign(state)
+        loop.run(100, nozzle=np.zeros(3), suction=False, count=False)
+        state, solver = loop.state, loop.solver
         lo, hi = model.domain_min, model.domain_max
         scene = box_scene(size=(hi[0] - lo[0], hi[2] - lo[2]), y_goal=float(model.suction.y_goal))
         params = MPCParams(horizon=10, iterations=10, stop_loss=0.0)
@@ -162,11 +156,11 @@ def mpc_fixture(config: str, device):
         nozzle = np.array([x[:, 0].mean(), 1.0, x[:, 2].mean()])
     elif config == "authors":
         scene = load_builtin("case1")  # the shipped walls, as `hemosuction run` has them
-        model = Model.from_scene(scene, device=device)
-        solver = SolverPBF(model)
-        state = warm_up(model, solver, 200, scene.suction.start)
         params = MPCParams(horizon=10, iterations=21, stop_loss=0.0)
+        episode = Episode(scene, "mpc", EpisodeSettings(warmup=200), mpc=params, device=device)
+        model, state = episode.model, episode.warm_up()
         nozzle = np.asarray(scene.landmarks.flow_middle, float)
+        return model, state, episode.policies[0].controller, nozzle
     else:
         raise ValueError(f"bench mpc: unknown configuration {config!r} (authors, paper)")
     controller = MPCController(model, ToolConstraints.from_scene(scene), params, solver=solver)
@@ -245,7 +239,7 @@ def bench_profile(config: str, device, repeats: int = 3) -> dict:
         if dev.is_cuda:
             with wp.ScopedTimer("profile", print=False, synchronize=True, cuda_filter=wp.TIMING_ALL) as timer:
                 for _ in range(repeats):
-                    r._forward_backward()
+                    r.forward_backward()
             for res in timer.timing_results:
                 name = _cuda_operation_name(res.name)
                 ops[name][0] += 1
@@ -271,7 +265,7 @@ def bench_profile(config: str, device, repeats: int = 3) -> dict:
             wp.utils.array_scan = timed(lambda a, k: "scan", scan)
             try:
                 for _ in range(repeats):
-                    r._forward_backward()
+                    r.forward_backward()
             finally:
                 wp.launch, wp.array.zero_, wp.utils.array_scan = launch, zero, scan
     ops = {k: [v[0] // repeats, v[1] / repeats] for k, v in ops.items()}  # per iteration (mean over the repeats)
@@ -293,17 +287,14 @@ def bench_profile(config: str, device, repeats: int = 3) -> dict:
 
 def bench_start(device, samples: int = 10, lookahead: int = 10, iterations: int = 21, horizon: int = 10) -> dict:
     """Algorithm 3 on case1: ``samples`` candidates batched as worlds vs one at a time, and a single candidate."""
-    from hemosuction.mpc import MPCParams, ToolConstraints, select_start, warm_up
-    from hemosuction.pbf import Model, SolverPBF
+    from hemosuction.mpc import Episode, EpisodeSettings, MPCParams, select_start
     from hemosuction.scenes import load_builtin
 
     dev = wp.get_device(device)
     with wp.ScopedDevice(dev):
-        scene = load_builtin("case1")
-        model = Model.from_scene(scene, device=dev)
-        state = warm_up(model, SolverPBF(model), 200, scene.suction.start)
-        c = ToolConstraints.from_scene(scene)
         params = MPCParams(horizon=horizon, iterations=iterations, stop_loss=0.0)
+        episode = Episode(load_builtin("case1"), "mpc", EpisodeSettings(warmup=200), mpc=params, device=dev)
+        model, state, c = episode.model, episode.warm_up(), episode.constraints
         select_start(model, state, c, params, samples=2, lookahead=1, batched=True)  # compile
         select_start(model, state, c, params, samples=samples, lookahead=1, batched=True)
 

@@ -124,7 +124,8 @@ def sweep_scene(scene, point: int):
 
 def run_policy(scene: str, policy: str, settings: dict, *, seed: int = 0, point: int | None = None,
                device: str | None = None, observer: Callable | None = None) -> dict:
-    """One run (see ``RunSpec``) from an empty cavity: warm-up, the policy's start, the controlled steps.
+    """One run (see ``RunSpec``) from an empty cavity: warm-up, the policy's start, the controlled steps
+    (``mpc.Episode``).
 
     Returns the record (``RECORD_KEYS``), JSON-ready: plain lists, floats and ints, None for an undefined τ. A
     policy with several variants (a baseline on a scene with two flow ends or paths) runs each from the same
@@ -133,8 +134,7 @@ def run_policy(scene: str, policy: str, settings: dict, *, seed: int = 0, point:
     ``mpc.StepRecord`` (progress bars)."""
     import warp as wp
 
-    from hemosuction.mpc import MPCParams, average_metrics, make_policies, run_episode, warm_up
-    from hemosuction.pbf import Emitter, Model, SimParams, SolverPBF
+    from hemosuction.mpc import Episode, EpisodeSettings
     from hemosuction.scenes import resolve
 
     spec = RunSpec(scene=str(scene), policy=policy, settings=dict(settings), seed=int(seed), point=point,
@@ -143,20 +143,11 @@ def run_policy(scene: str, policy: str, settings: dict, *, seed: int = 0, point:
     sc = resolve(scene)
     if point is not None:
         sc = sweep_scene(sc, point)
-    s = spec.settings
     with wp.ScopedDevice(dev):
-        model = Model.from_scene(sc, params=SimParams(), emitters=[Emitter.from_spec(sc.emitter)], device=dev)
-        solver = SolverPBF(model)
-        mpc = MPCParams(horizon=s["horizon"], iterations=s["iterations"])
-        policies = make_policies(policy, sc, model, mpc=mpc, start_samples=s["start_samples"],
-                                 lookahead=s["lookahead"], seed=spec.seed)
-        t = time.perf_counter()
-        start_state = warm_up(model, solver, s["warmup"], sc.suction.start)
-        warm_time = time.perf_counter() - t
-        results = [run_episode(sc, p, model, warmup=s["warmup"], steps=s["steps"], solver=solver,
-                               start_state=start_state, observer=observer) for p in policies]
-
-    return _record(spec, sc, dev, results, warm_time)
+        episode = Episode(sc, policy, EpisodeSettings.from_dict({**spec.settings, "seed": spec.seed}), device=dev)
+        episode.warm_up()
+        results = [world[0] for world in episode.run(observer=observer)]
+    return _record(spec, sc, dev, results, episode.wall_time["warmup"])
 
 
 def _record(spec: RunSpec, sc, dev, results: list, warm_time: float) -> dict:
@@ -219,9 +210,10 @@ def batchable(a: RunSpec, b: RunSpec) -> bool:
 
 
 def run_batch(specs: list[RunSpec], observer: Callable | None = None) -> list[dict]:
-    """The records of several MPC runs (``batchable``) simulated as the worlds of one model: one warm-up, one
-    Algorithm 3 and one Algorithm 2 for all of them, in the same launches. Each record equals ``run_spec`` of its
-    spec alone, but for ``wall_time`` (the batch's times divided by its runs, with ``batch`` = their number)."""
+    """The records of several MPC runs (``batchable``) simulated as the worlds of one model (``mpc.Episode`` with a
+    bleed and a seed per world): one warm-up, one Algorithm 3 and one Algorithm 2 for all of them, in the same
+    launches. Each record equals ``run_spec`` of its spec alone, but for ``wall_time`` (the batch's times divided
+    by its runs, with ``batch`` = their number)."""
     if len(specs) == 1:
         return [run_spec(specs[0], observer)]
     for other in specs[1:]:
@@ -229,27 +221,18 @@ def run_batch(specs: list[RunSpec], observer: Callable | None = None) -> list[di
             raise ValueError(f"run_batch: {other.key} cannot share a model with {specs[0].key}")
     import warp as wp
 
-    from hemosuction.mpc import MPCParams, ToolConstraints, run_mpc_episodes, warm_up
-    from hemosuction.pbf import Emitter, Model, SimParams, SolverPBF
+    from hemosuction.mpc import Episode, EpisodeSettings
     from hemosuction.scenes import resolve
 
     dev = ensure_warp(specs[0].device)
     base = resolve(specs[0].scene)
     scenes = [sweep_scene(base, spec.point) if spec.point is not None else base for spec in specs]
-    s = specs[0].settings
     with wp.ScopedDevice(dev):
-        model = Model.from_scene(scenes[0], params=SimParams(), emitters=[Emitter.from_spec(sc.emitter) for sc in scenes],
-                                 device=dev)
-        solver = SolverPBF(model)
-        mpc = MPCParams(horizon=s["horizon"], iterations=s["iterations"])
-        t = time.perf_counter()
-        start_state = warm_up(model, solver, s["warmup"], scenes[0].suction.start)
-        warm_time = (time.perf_counter() - t) / len(specs)
-        results = run_mpc_episodes(
-            model, ToolConstraints.from_scene(scenes[0], max_step=mpc.max_step), mpc, start_state, steps=s["steps"],
-            warmup=s["warmup"], start_samples=s["start_samples"], lookahead=s["lookahead"],
-            seeds=[spec.seed for spec in specs], default_start=scenes[0].suction.start, solver=solver,
-            observer=observer)
+        episode = Episode(scenes[0], "mpc", EpisodeSettings.from_dict(specs[0].settings), device=dev,
+                          emitters=[sc.emitter for sc in scenes], seeds=[spec.seed for spec in specs])
+        episode.warm_up()
+        (results,) = episode.run(observer=observer)
+    warm_time = episode.wall_time["warmup"] / len(specs)
     records = []
     for spec, sc, result in zip(specs, scenes, results):
         result.wall_time["batch"] = len(specs)

@@ -433,70 +433,71 @@ class FollowResult:
         }
 
 
+class RobotTool:
+    """The closed loop's tool (``mpc.loop.Tool``) for a robot: each MPC target [cm, scene] becomes the eq. 7–8
+    set-point [m, base] sent to the robot, and the tip the robot then reports, back in the scene, is where the
+    nozzle is for the fluid and for the next plan. Keeps what it sent and measured, step by step."""
+
+    def __init__(self, frames: Frames, *, max_step: float = MAX_STEP, lag: float = 0.0, period: float = 0.01,
+                 robot: RobotClient | None = None):
+        self.frames = frames
+        self.max_step, self.lag, self.period = max_step, lag, period
+        self.robot = robot
+        self.targets: list = []
+        self.setpoints: list = []
+        self.tips: list = []
+        """Measured tips [m, base frame], the start first."""
+        self._generator: SetpointGenerator | None = None
+
+    def reset(self, start) -> np.ndarray:
+        """Put the robot (a :class:`SimulatedRobot`, unless one was given) at the nozzle's start [cm], shape (1, 3);
+        returns where it measures its tip, in the scene [cm], shape (1, 3)."""
+        start_b = self.frames.scene_to_base(np.asarray(start, dtype=float).reshape(-1, 3)[0])
+        if self.robot is None:
+            self.robot = SimulatedRobot(start_b, max_step=self.max_step, lag=self.lag, period=self.period)
+        tip = np.asarray(self.robot.read_tip(), dtype=float)
+        self._generator = SetpointGenerator(tip, self.max_step)
+        self.targets, self.setpoints, self.tips = [], [], [tip]
+        return self.frames.base_to_scene(tip)[None]
+
+    def __call__(self, targets) -> np.ndarray:
+        target = np.asarray(targets, dtype=float).reshape(-1, 3)[0]
+        setpoint = self._generator.next(self.frames.scene_to_base(target))
+        self.robot.send_setpoint(setpoint)
+        tip = np.asarray(self.robot.read_tip(), dtype=float)
+        self.targets.append(target)
+        self.setpoints.append(setpoint)
+        self.tips.append(tip)
+        return self.frames.base_to_scene(tip)[None]
+
+
 def follow(scene, *, frames: Frames | None = None, steps: int = 300, warmup: int = 200, mpc=None,
            start_samples: int = 10, lookahead: int = 100, max_step: float = MAX_STEP, lag: float = 0.0,
            robot: RobotClient | None = None, device=None, seed: int = 0, observer=None) -> FollowResult:
     """Run the MPC in closed loop against a robot (default: a :class:`SimulatedRobot` at the MPC's start).
 
-    The cavity fills for ``warmup`` steps with the suction off; Algorithm 3 (``start_samples`` candidates,
-    ``lookahead`` steps; 0 samples: the scene's start) picks the start, where the robot begins. Then every control
-    step: read the measured tip, convert it into the scene, re-plan from the fluid state with the nozzle *there*
-    (``mpc.MPCParams``), convert the target into the base frame, send the eq. 7–8 set-point (≤ ``max_step`` [m]),
-    and step the fluid once with the nozzle at the tip the robot reached. ``observer(k, result_so_far)`` is called
-    after each step if given (for progress bars).
+    The episode (``mpc.Episode``): the cavity fills for ``warmup`` steps with the suction off; Algorithm 3
+    (``start_samples`` candidates, ``lookahead`` steps; 0 samples: the scene's start) picks the start, where the
+    robot begins. Then every control step of the loop re-plans from the fluid state with the nozzle where the robot
+    measured its tip (``mpc.MPCParams``), and the :class:`RobotTool` turns the target into the eq. 7–8 set-point
+    (≤ ``max_step`` [m]) and steps the fluid with the nozzle at the tip the robot reached. ``observer`` sees the
+    ``mpc.StepRecord`` of every control step (for progress bars).
     """
     import warp as wp
 
-    from hemosuction.mpc import MPCParams, make_policies, remaining_fraction, suction_metrics, warm_up
-    from hemosuction.pbf import Model, SolverPBF
+    from hemosuction.mpc import Episode, EpisodeSettings, MPCParams
 
     frames = frames or Frames()
     mpc = mpc or MPCParams()
-    device = wp.get_device(device)
-    model = Model.from_scene(scene, device=device)
-    solver = SolverPBF(model)
-    state = warm_up(model, solver, warmup, scene.suction.start)
-    policy = make_policies("mpc", scene, model, mpc=mpc, start_samples=start_samples, lookahead=lookahead,
-                           seed=seed)[0]
-    start = np.asarray(policy.reset(scene, state), dtype=float)
-    start_b = frames.scene_to_base(start)
-    robot = robot if robot is not None else SimulatedRobot(start_b, max_step=max_step, lag=lag,
-                                                            period=model.params.dt)
-    generator = SetpointGenerator(robot.read_tip(), max_step)
-
-    control = model.control()
-    control.suction = True
-    other = model.state()
-    below = [int(model.status_counts(state)[0, 1])]
-    tip_b = np.asarray(robot.read_tip(), dtype=float)
-    tips, tips_scene = [tip_b], [frames.base_to_scene(tip_b)]
-    targets, setpoints, losses = [], [], []
-    for k in range(steps):
-        policy.nozzle = tips_scene[-1].copy()  # re-plan from where the robot is, not where it was told to go
-        target = np.asarray(policy.act(state, k), dtype=float)
-        setpoint = generator.next(frames.scene_to_base(target))
-        robot.send_setpoint(setpoint)
-        tip_b = np.asarray(robot.read_tip(), dtype=float)
-        tip_s = frames.base_to_scene(tip_b)
-        control.set_nozzle(tip_s)
-        solver.step(state, other, control)
-        state, other = other, state
-        below.append(int(model.status_counts(state)[0, 1]))
-        targets.append(target)
-        setpoints.append(setpoint)
-        tips.append(tip_b)
-        tips_scene.append(tip_s)
-        info = getattr(policy, "last_info", None)
-        if info is not None:
-            losses.append(float(info.loss[0]))
-        if observer is not None:
-            observer(k)
-    remaining = remaining_fraction(below)
-    path = np.asarray(tips_scene)
+    settings = EpisodeSettings(warmup=warmup, steps=steps, horizon=mpc.horizon, iterations=mpc.iterations,
+                               start_samples=start_samples, lookahead=lookahead, seed=seed)
+    episode = Episode(scene, "mpc", settings, mpc=mpc, device=wp.get_device(device))
+    tool = RobotTool(frames, max_step=max_step, lag=lag, period=episode.model.params.dt, robot=robot)
+    (result,), = episode.run(observer=observer, tool=tool)
     return FollowResult(
-        targets=np.asarray(targets).reshape(-1, 3), setpoints=np.asarray(setpoints).reshape(-1, 3),
-        tips=np.asarray(tips), tips_scene=path, remaining=np.asarray(remaining, dtype=float),
-        metrics=suction_metrics(remaining, path).to_dict(), losses=losses, blood_at_t0=below[0],
+        targets=np.asarray(tool.targets).reshape(-1, 3), setpoints=np.asarray(tool.setpoints).reshape(-1, 3),
+        tips=np.asarray(tool.tips), tips_scene=result.nozzle_path, remaining=np.asarray(result.remaining, float),
+        metrics=result.metrics.to_dict(), losses=result.losses, blood_at_t0=result.blood_at_t0,
     )
 
 
@@ -505,6 +506,7 @@ __all__ = [
     "Frames",
     "FollowResult",
     "RobotClient",
+    "RobotTool",
     "SetpointGenerator",
     "SimulatedRobot",
     "base_setpoints",

@@ -181,7 +181,7 @@ def _follow_checked(args: argparse.Namespace) -> int:
                                            mininterval=0.5, disable=None) as bar:
             result = follow(scene, frames=frames, steps=args.steps, warmup=args.warmup, mpc=mpc,
                             start_samples=args.start_samples, lookahead=args.lookahead, max_step=args.max_step,
-                            lag=args.lag, device=device, seed=args.seed, observer=lambda k: bar.update(1))
+                            lag=args.lag, device=device, seed=args.seed, observer=lambda record: bar.update(1))
     except ValueError as exc:  # e.g. a scene the MPC cannot use
         return _fail(str(exc))
     out = Path(args.out)

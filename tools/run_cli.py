@@ -250,7 +250,8 @@ def _run(args: argparse.Namespace) -> int:
 
 def execute(args, settings: dict, scene, device, json_path: Path, connect: str | None, clock: float,
             stop=None) -> int:
-    """Run the episode(s) of ``args.policy`` on ``scene`` and write the outputs; returns the exit status.
+    """Run the episode(s) of ``args.policy`` on ``scene`` (``mpc.Episode``) and write the outputs; returns the exit
+    status.
 
     ``stop()`` (``tools.interrupts.GracefulStop``) is asked after every simulation step: once it is True the run
     ends there, closes the recording with what it holds, writes the JSON summary with ``"interrupted": true`` and
@@ -258,14 +259,12 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     import numpy as np
     from tqdm import tqdm
 
-    from hemosuction.mpc import Interrupted, MPCParams, make_policies, run_episode, warm_up
-    from hemosuction.pbf import Model, SimParams, SolverPBF
+    from hemosuction.mpc import Episode, EpisodeSettings, Interrupted
 
     from .interrupts import EXIT_INTERRUPTED
     from .outputs import PointsWriter, write_json
     from .viewer import EpisodeRecorder, NullViewer, RerunViewer, default_blueprint, make_frame
 
-    sim = SimParams()
     seeded = None
     if args.init_from is not None:
         from hemosuction.scenes import from_observation, load_observation
@@ -277,16 +276,11 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
             return _fail(f"--init-from {args.init_from}: {exc}")
         if args.warmup is None:
             settings["warmup"] = 0
-    model = Model.from_scene(scene, params=sim, device=device,
-                             extra_particles=0 if seeded is None else len(seeded))
-    solver = SolverPBF(model)
-    initial = None if seeded is None else model.state_with_particles(seeded)
-    mpc = MPCParams(horizon=settings["horizon"], iterations=settings["iterations"])
     try:
-        policies = make_policies(args.policy, scene, model, mpc=mpc, start_samples=settings["start_samples"],
-                                 lookahead=settings["lookahead"], seed=settings["seed"])
-    except ValueError as exc:
+        episode = Episode(scene, args.policy, EpisodeSettings.from_dict(settings), seeded=seeded, device=device)
+    except ValueError as exc:  # a baseline that needs a landmark the scene lacks
         return _fail(str(exc))
+    model, sim, policies = episode.model, episode.model.params, episode.policies
     labels = [""] if len(policies) == 1 else [f"{args.policy}-{k + 1}" for k in range(len(policies))]
     is_mpc = args.policy == "mpc"
     warnings = []
@@ -315,18 +309,17 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         viewer = NullViewer()
     floor = float(scene.tool_min[1])
     recorders = [EpisodeRecorder(viewer, scene, variant=v, particle_radius=sim.particle_radius) for v in labels]
+    recording = drawing or usd is not None
     written = []
     interruption = None
     results = []
     blood = 0
-    warm_time = 0.0
 
     try:
         EpisodeRecorder.log_scene(viewer, scene)
         for r in recorders:
             r.begin(show_mpc=is_mpc)
         # Warm-up, shared by the variants: drawn live with one variant, replayed into each one's subtree otherwise.
-        recording = drawing or usd is not None
         replay = []
 
         def on_warmup(record):
@@ -341,19 +334,16 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
 
         print(f"  warm-up: {settings['warmup']} steps with the suction off (a first run also compiles Warp's "
               "kernels) …", flush=True)
-        t = time.perf_counter()
         if seeded is not None:
             print(f"  seeded {len(seeded)} particles from {args.init_from}")
         try:
-            start_state = warm_up(model, solver, settings["warmup"], scene.suction.start,
-                                  on_warmup if recording else None, initial=initial, stop=stop)
+            start_state = episode.warm_up(observer=on_warmup if recording else None, stop=stop)
         except Interrupted as exc:
             interruption = {"phase": exc.phase, "steps_done": exc.steps}
             for recorder in recorders:  # several variants: the warm-up so far into each one's subtree
                 for frame in replay:
                     recorder.log(frame)
             start_state = None
-        warm_time = time.perf_counter() - t
         if start_state is not None:
             blood = int(model.status_counts(start_state)[0, 1])
         if start_state is not None and blood == 0:
@@ -371,16 +361,13 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
             label = recorder.variant or args.policy
             if len(policies) > 1:
                 print(f"  variant {k + 1} of {len(policies)}: {_variant_description(policy)}")
+            start_bar = None
             if is_mpc and settings["start_samples"] > 0:
                 print(f"  choosing the start (Algorithm 3): {settings['start_samples']} candidates × "
                       f"{settings['lookahead']} look-ahead steps, up to {settings['iterations']} iterations each …",
                       flush=True)
                 start_bar = tqdm(total=settings["lookahead"], desc="start", unit="step", file=sys.stderr,
                                  mininterval=0.5, leave=False)
-                policy.start_progress = start_bar.update
-                policy.stop = stop
-            else:
-                start_bar = None
             bar = None
             prim = None if usd is None else usd.prims[k]
 
@@ -389,7 +376,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
                 if bar is None:
                     if start_bar is not None:
                         start_bar.close()
-                    sr = getattr(policy, "start_result", None)
+                    sr = (getattr(policy, "start_results", None) or [None])[0]
                     if sr is not None:
                         print(f"  start {np.round(sr.best, 3).tolist()} cm: candidate {sr.best_index + 1} of "
                               f"{len(sr.candidates)} left {int(sr.remaining[sr.best_index])} particles below y_goal",
@@ -397,7 +384,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
                     bar = tqdm(total=settings["steps"], desc=label, unit="step", file=sys.stderr, mininterval=0.5,
                                dynamic_ncols=True)
                 if recording:
-                    frame = make_frame(record, model, floor, step=settings["warmup"] + record.step)
+                    frame = make_frame(record, model, floor)
                     recorder.log(frame)
                     if prim is not None:
                         usd.add(prim, frame.step, frame.particles)
@@ -406,8 +393,8 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
                     bar.set_postfix_str(f"f {record.remaining:.3f}", refresh=False)
 
             try:
-                result = run_episode(scene, policy, model, warmup=settings["warmup"], steps=settings["steps"],
-                                     solver=solver, observer=on_step, start_state=start_state, stop=stop)
+                (result,) = episode.run_policy(policy, observer=on_step, stop=stop,
+                                               progress=start_bar.update if start_bar is not None else None)
             except Interrupted as exc:
                 interruption = {"phase": exc.phase, "steps_done": exc.steps, "variant": label}
                 break
@@ -416,7 +403,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
                     bar.close()
                 if start_bar is not None:
                     start_bar.close()
-            result.wall_time["warmup"] = warm_time
+            result.wall_time["warmup"] = episode.wall_time["warmup"]
             results.append((policy, recorder, result))
             if result.interrupted:
                 interruption = {"phase": "control", "steps_done": len(result.remaining) - 1, "variant": label}
@@ -427,8 +414,9 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         if interruption is not None:
             interruption["signal"] = getattr(stop, "signal", None)
             interruption["variants_done"] = sum(not r.interrupted for _, _, r in results)
-        summary = _summary(args, settings, scene, device, sim, model, mpc, results, warnings, blood, interruption)
-        summary["wall_time"]["warmup"] = warm_time
+        summary = _summary(args, settings, scene, device, sim, model, episode.mpc, results, warnings, blood,
+                           interruption)
+        summary["wall_time"]["warmup"] = episode.wall_time.get("warmup", 0.0)
         summary["wall_time"]["total"] = time.perf_counter() - clock
         summary["outputs"] = {"json": str(json_path), "rrd": str(args.rrd) if args.rrd else None,
                               "usd": str(args.usd) if args.usd else None}
