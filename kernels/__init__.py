@@ -39,7 +39,10 @@ from .integrate import (
     count_status,
 )
 from .loss import accumulate_horizon_loss
-from .plan import begin_plan_iteration, clip_tool_step, project_tool_point, update_plan
+from .plan import (
+    begin_plan_iteration, clip_tool_step, finish_plan, project_tool_point, project_tool_points, update_plan,
+    warm_start_plan,
+)
 
 __all__ = [
     "MODULE",
@@ -87,4 +90,7 @@ __all__ = [
     "clip_tool_step",
     "update_plan",
     "begin_plan_iteration",
+    "project_tool_points",
+    "warm_start_plan",
+    "finish_plan",
 ]

@@ -1,9 +1,16 @@
-"""Algorithm 2's update of the trajectory on the device (paper §IV-A), so that a whole MPC iteration (the horizon
-forward and back, then this update) is one captured graph with nothing to copy to the host in between.
+"""Algorithm 2 of the paper (§IV-A) on the device: the one implementation of the MPC's update and of the tool's
+constraints, on every device, in float32. A control step of ``mpc.MPCController`` is
 
-Mirrors ``mpc.controller.MPCController.solve`` and ``mpc.constraints.ToolConstraints`` (tests compare them): the
-best trajectory kept, the early stop, the gradient of each step rescaled so that its largest component is at most 1,
-the learning rate and its decay, and the projection onto the tool's feasible set. Never differentiated.
+    warm_start_plan      U ← Π(previous best shifted by one step), reachable from the nozzle now
+    iterations × [begin_plan_iteration, the horizon forward and backward (pbf.Rollout), update_plan]
+    finish_plan          the best U kept (a world that never saw a finite loss keeps its warm start), and the
+                         first action, clipped to the step limit and made feasible
+
+where an iteration is one captured graph with nothing copied to the host in between (the host reads one int, the
+worlds still running, to stop early). ``project_tool_points`` serves everything else that needs a feasible point
+(the baselines' landmarks, Algorithm 3's candidates). U has the rollout's layout everywhere: [horizon, num_worlds].
+The tests check these kernels against an independent float64 reference of Algorithm 2 (tests/_reference.py).
+Never differentiated.
 """
 
 import warp as wp
@@ -151,3 +158,78 @@ def begin_plan_iteration(
 ):
     iteration_out[0] = iteration_out[0] + 1
     running_out[0] = 0
+
+
+# Every point made feasible (project_tool_point): the baselines' landmarks, Algorithm 3's candidates.
+@wp.kernel(module=DISCRETE_MODULE)
+def project_tool_points(
+    # Model:
+    lower: wp.vec3,
+    upper: wp.vec3,
+    obstacle_lo: wp.array(dtype=wp.vec3),
+    obstacle_hi: wp.array(dtype=wp.vec3),
+    # In:
+    point_in: wp.array(dtype=wp.vec3),
+    # Out:
+    point_out: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    point_out[i] = project_tool_point(point_in[i], lower, upper, obstacle_lo, obstacle_hi)
+
+
+# The warm start of a control step for world w: the previous best trajectory shifted by one step (its last point
+# repeated), each point made feasible and reachable from the one before, starting from the nozzle now:
+# u_t = Π(clip(u_{t-1}, Π(best_{min(t+1, h-1)}))) with u_{-1} the nozzle.
+@wp.kernel(module=DISCRETE_MODULE)
+def warm_start_plan(
+    # Model:
+    horizon: int,
+    max_step: float,
+    lower: wp.vec3,
+    upper: wp.vec3,
+    obstacle_lo: wp.array(dtype=wp.vec3),
+    obstacle_hi: wp.array(dtype=wp.vec3),
+    # State in:
+    best_nozzle_x_in: wp.array2d(dtype=wp.vec3),
+    nozzle_now_in: wp.array(dtype=wp.vec3),
+    # Out:
+    nozzle_x_out: wp.array2d(dtype=wp.vec3),
+):
+    w = wp.tid()
+    prev = nozzle_now_in[w]
+    for t in range(horizon):
+        target = project_tool_point(best_nozzle_x_in[wp.min(t + 1, horizon - 1), w], lower, upper, obstacle_lo,
+                                    obstacle_hi)
+        prev = project_tool_point(clip_tool_step(prev, target, max_step), lower, upper, obstacle_lo, obstacle_hi)
+        nozzle_x_out[t, w] = prev
+
+
+# The end of a control step for world w: a world whose every iteration was non-finite keeps its warm start (the
+# trajectory it last evaluated) as its best; the action to apply is the best trajectory's first point, clipped to
+# the step limit from the nozzle now and made feasible. ``best_nozzle_x`` is updated in place (launched as in and
+# out; one thread reads and writes only its own world).
+@wp.kernel(module=DISCRETE_MODULE)
+def finish_plan(
+    # Model:
+    horizon: int,
+    max_step: float,
+    lower: wp.vec3,
+    upper: wp.vec3,
+    obstacle_lo: wp.array(dtype=wp.vec3),
+    obstacle_hi: wp.array(dtype=wp.vec3),
+    # State in:
+    best_loss_in: wp.array(dtype=float),
+    nozzle_x_in: wp.array2d(dtype=wp.vec3),
+    nozzle_now_in: wp.array(dtype=wp.vec3),
+    best_nozzle_x_in: wp.array2d(dtype=wp.vec3),
+    # Out:
+    best_nozzle_x_out: wp.array2d(dtype=wp.vec3),
+    target_out: wp.array(dtype=wp.vec3),
+):
+    w = wp.tid()
+    if not wp.isfinite(best_loss_in[w]):
+        for t in range(horizon):
+            best_nozzle_x_out[t, w] = nozzle_x_in[t, w]
+    first = best_nozzle_x_in[0, w]
+    target_out[w] = project_tool_point(clip_tool_step(nozzle_now_in[w], first, max_step), lower, upper,
+                                       obstacle_lo, obstacle_hi)

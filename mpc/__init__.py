@@ -7,7 +7,7 @@ The flow of a run: ``Episode(scene, policy, settings)`` builds the model, the so
 """
 
 from .constraints import ToolConstraints
-from .controller import MPCController, MPCParams, PlanInfo, normalize_gradient
+from .controller import MPCController, MPCParams, PlanInfo
 from .episode import Episode, EpisodeResult, EpisodeSettings, make_policies
 from .loop import ClosedLoop, Interrupted, LoopRun, StepRecord
 from .metrics import SuctionMetrics, average_metrics, path_length, remaining_fraction, suction_metrics, tau
@@ -19,7 +19,6 @@ __all__ = [
     "MPCController",
     "MPCParams",
     "PlanInfo",
-    "normalize_gradient",
     "ClosedLoop",
     "Episode",
     "EpisodeResult",

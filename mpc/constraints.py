@@ -1,11 +1,19 @@
 """Where the nozzle may go (paper §III-C; DESIGN §3b): a box above the tissue, out of the obstacles (inflated), and
-at most ``max_step`` per step in every coordinate."""
+at most ``max_step`` per step in every coordinate.
+
+``ToolConstraints`` holds the feasible set; the projection onto it is the kernels' (``kernels/plan.py``:
+``project_tool_point``, the same function that Algorithm 2's update uses on the device), launched on the device the
+constraints were made for, in float32.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 import numpy as np
+import warp as wp
+
+from hemosuction import kernels as K
 
 
 @dataclass(kw_only=True)
@@ -20,59 +28,50 @@ class ToolConstraints:
     """Obstacle bounds (min, max) [cm], already inflated; the tip is pushed out of them in x–z."""
     max_step: float = 0.05
     """Largest move per step in each coordinate (infinity norm) [cm] (0.05 cm = 0.5 mm, paper §IV-A)."""
+    device: str | None = None
+    """Warp device the projections run on (None: Warp's default)."""
+
+    def __post_init__(self) -> None:
+        self.lower = np.asarray(self.lower, dtype=float)
+        self.upper = np.asarray(self.upper, dtype=float)
+        self._device_arrays: dict = {}
 
     @classmethod
-    def from_scene(cls, scene, *, max_step: float = 0.05, inflate: float = 0.5) -> "ToolConstraints":
+    def from_scene(cls, scene, *, max_step: float = 0.05, inflate: float = 0.5, device=None) -> "ToolConstraints":
         """The scene's tool box and its obstacles inflated by ``inflate`` [cm] in x and z."""
         pad = np.array([inflate, 0.0, inflate])
         obstacles = [(np.asarray(lo, float) - pad, np.asarray(hi, float) + pad) for lo, hi in scene.obstacle_boxes]
         return cls(lower=np.asarray(scene.tool_min, float), upper=np.asarray(scene.tool_max, float),
-                   obstacles=obstacles, max_step=float(max_step))
+                   obstacles=obstacles, max_step=float(max_step),
+                   device=None if device is None else str(wp.get_device(device)))
+
+    def kernel_inputs(self, device=None) -> list:
+        """The constraints as the plan kernels take them: lower, upper (vec3), obstacle lows and highs (arrays of
+        vec3, [obstacles]), on ``device`` (default: the constraints' own)."""
+        dev = wp.get_device(device if device is not None else self.device)
+        if dev.alias not in self._device_arrays:
+            lo = np.asarray([o[0] for o in self.obstacles], np.float32).reshape(-1, 3)
+            hi = np.asarray([o[1] for o in self.obstacles], np.float32).reshape(-1, 3)
+            self._device_arrays[dev.alias] = (wp.array(lo, dtype=wp.vec3, device=dev),
+                                              wp.array(hi, dtype=wp.vec3, device=dev))
+        obstacle_lo, obstacle_hi = self._device_arrays[dev.alias]
+        return [wp.vec3(*self.lower), wp.vec3(*self.upper), obstacle_lo, obstacle_hi]
 
     def project_points(self, points) -> np.ndarray:
-        """The feasible point nearest to each of ``points`` (shape (..., 3)): the box, then out of each obstacle
-        through its nearest x–z side that lies in the box (any side if none does). Vectorised over the points."""
-        q = np.clip(np.asarray(points, dtype=float), self.lower, self.upper)
-        flat = q.reshape(-1, 3)
-        for lo, hi in self.obstacles:
-            inside = np.all(flat > lo, axis=1) & np.all(flat < hi, axis=1)
-            if not inside.any():
-                continue
-            p = flat[inside]
-            # Exits in the order (x low, x high, z low, z high): argmin's first minimum then breaks ties as the
-            # tuple order (distance, axis, value) would. The tool is a vertical column: never under an obstacle.
-            dist = np.stack([p[:, 0] - lo[0], hi[0] - p[:, 0], p[:, 2] - lo[2], hi[2] - p[:, 2]], axis=1)
-            axis = np.array([0, 0, 2, 2])
-            value = np.array([lo[0], hi[0], lo[2], hi[2]])
-            in_box = (self.lower[axis] <= value) & (value <= self.upper[axis])
-            choice = np.argmin(np.where(in_box, dist, np.inf) if in_box.any() else dist, axis=1)
-            p[np.arange(len(p)), axis[choice]] = value[choice]
-            flat[inside] = p
-        return flat.reshape(q.shape)
+        """The feasible point nearest to each of ``points`` (shape (..., 3)) [cm]: the box, then out of each obstacle
+        through its nearest x–z side that lies in the box (any side if none does). One launch of
+        ``kernels.project_tool_points``; float32, returned as float64."""
+        p = np.asarray(points, dtype=float)
+        flat = np.ascontiguousarray(p.reshape(-1, 3), dtype=np.float32)
+        if len(flat) == 0:
+            return p.copy()
+        dev = wp.get_device(self.device)
+        points_in = wp.array(flat, dtype=wp.vec3, device=dev)
+        points_out = wp.empty_like(points_in)
+        wp.launch(K.project_tool_points, dim=len(flat), inputs=[*self.kernel_inputs(dev), points_in],
+                  outputs=[points_out], device=dev)
+        return points_out.numpy().astype(float).reshape(p.shape)
 
     def project_point(self, p) -> np.ndarray:
         """The feasible point nearest to ``p`` (``project_points`` of one point)."""
         return self.project_points(p)
-
-    def clip_step(self, previous, target) -> np.ndarray:
-        """``target`` moved toward ``previous`` so that no coordinate changes by more than ``max_step``
-        (broadcasts over leading axes)."""
-        prev = np.asarray(previous, dtype=float)
-        return prev + np.clip(np.asarray(target, dtype=float) - prev, -self.max_step, self.max_step)
-
-    def project_trajectories(self, start, trajectories) -> np.ndarray:
-        """Each point of every trajectory (shape (b, h, 3)) made feasible and reachable from the one before,
-        starting from ``start`` (shape (b, 3), the nozzle of each); vectorised over the b trajectories."""
-        traj = np.asarray(trajectories, dtype=float)
-        out = np.empty_like(traj)
-        prev = np.broadcast_to(np.asarray(start, dtype=float), (traj.shape[0], 3))
-        for t in range(traj.shape[1]):
-            prev = self.project_points(self.clip_step(prev, self.project_points(traj[:, t])))
-            out[:, t] = prev
-        return out
-
-    def project_trajectory(self, start, trajectory) -> np.ndarray:
-        """Each point of ``trajectory`` (shape (h, 3)) made feasible and reachable from the one before, starting
-        from ``start`` (the nozzle now)."""
-        traj = np.asarray(trajectory, dtype=float).reshape(1, -1, 3)
-        return self.project_trajectories(np.asarray(start, dtype=float).reshape(1, 3), traj)[0]

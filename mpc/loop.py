@@ -156,7 +156,7 @@ class ClosedLoop:
         if below:
             record.remaining = below[-1][0] / below[0][0] if below[0][0] > 0 else 0.0
         if info is not None:
-            record.plan, record.loss = info.plan[0], float(info.loss[0])
+            record.plan, record.loss = info.plan[:, 0], float(info.loss[0])
             record.grad_norm, record.iterations = float(info.grad_norm[0]), int(info.iterations)
             record.skipped = int(info.skipped_per_world[0]) if info.skipped_per_world is not None else int(info.skipped)
         return record

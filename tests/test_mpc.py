@@ -12,7 +12,6 @@ from hemosuction.mpc import (
     PathPolicy,
     ToolConstraints,
     average_metrics,
-    normalize_gradient,
     path_length,
     remaining_fraction,
     Episode,
@@ -25,6 +24,8 @@ from hemosuction.mpc import (
 from hemosuction.mpc.policies import POLICY_NAMES
 from hemosuction.pbf import Model, SolverPBF
 from hemosuction.scenes.box import box_scene
+
+import _reference as R
 
 
 # ---------------------------------------------------------------- metrics
@@ -60,33 +61,54 @@ def test_average_metrics_keeps_undefined_tau_undefined():
 
 # ---------------------------------------------------------------- constraints and gradient normalisation
 
-def test_normalize_gradient_per_step():
-    """A step's gradient whose largest component is ≥ 1 is divided by it; smaller ones are left alone."""
-    g = np.array([[[4.0, -2.0, 1.0], [0.5, 0.2, -0.1]]])
-    n = normalize_gradient(g)
-    np.testing.assert_allclose(n[0, 0], [1.0, -0.5, 0.25])
-    np.testing.assert_allclose(n[0, 1], [0.5, 0.2, -0.1])
-
-
 @pytest.fixture(scope="module")
 def constraints():
     return ToolConstraints(lower=np.array([0.0, 1.0, 0.0]), upper=np.array([9.5, 9.0, 7.7]),
                            obstacles=[(np.array([0.0, 0.5, 2.4]), np.array([7.0, 3.0, 5.8]))], max_step=0.05)
 
 
-def test_projected_trajectory_is_feasible_and_within_the_step_limit(constraints):
-    """After projection every point is in the box, out of the obstacle, and at most 0.05 cm per coordinate from the
-    one before (and the first from the nozzle now)."""
+def test_projection_kernel_matches_the_float64_reference(constraints):
+    """ToolConstraints.project_points (the kernel, float32) gives the reference's feasible points: out of the box,
+    inside the obstacle near each side, and on the box's edge where the nearest side lies outside the box."""
     rng = np.random.default_rng(0)
-    start = np.array([8.0, 1.0, 1.0])
-    for _ in range(20):
-        traj = start + rng.normal(0, 2.0, (10, 3))
-        out = constraints.project_trajectory(start, traj)
-        steps = np.abs(np.diff(np.vstack([start, out]), axis=0))
-        assert steps.max() <= 0.05 + 1e-12
-        assert (out >= constraints.lower - 1e-12).all() and (out <= constraints.upper + 1e-12).all()
-        lo, hi = constraints.obstacles[0]
-        assert not np.any(np.all((out > lo) & (out < hi), axis=1))
+    points = np.concatenate([
+        rng.uniform([-2, -1, -2], [12, 11, 10], (300, 3)),  # anywhere, mostly outside the box
+        rng.uniform([0.0, 1.0, 2.4], [7.0, 3.0, 5.8], (300, 3)),  # inside the obstacle
+        [[6.9, 1.0, 4.0], [0.05, 2.0, 4.0], [3.0, 2.0, 2.45], [3.5, 2.0, 4.1]],
+    ])
+    c = constraints
+    got = c.project_points(points)
+    want = R.project_points(c.lower, c.upper, c.obstacles, points)
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    lo, hi = c.obstacles[0]
+    assert not np.any(np.all((got > lo + 1e-5) & (got < hi - 1e-5), axis=1))
+    assert (got >= c.lower - 1e-6).all() and (got <= c.upper + 1e-6).all()
+
+
+def test_warm_start_kernel_is_feasible_and_matches_the_reference(constraints):
+    """The warm start (kernels.warm_start_plan) shifts the previous plan by a step and makes each point feasible and
+    at most 0.05 cm per coordinate from the one before (the first from the nozzle now), as the reference does."""
+    import warp as wp
+
+    from hemosuction import kernels as K
+
+    rng = np.random.default_rng(1)
+    h, b = 10, 6
+    c = constraints
+    now = np.array([[8.0, 1.0, 1.0]] * 3 + [[3.0, 1.5, 2.3]] * 3)
+    previous = now[None] + rng.normal(0, 2.0, (h, b, 3))
+    out = wp.zeros((h, b), dtype=wp.vec3)
+    wp.launch(K.warm_start_plan, dim=b, inputs=[h, c.max_step, *c.kernel_inputs(), wp.array(previous.astype(np.float32),
+              dtype=wp.vec3), wp.array(now.astype(np.float32), dtype=wp.vec3)], outputs=[out])
+    got = out.numpy()
+    for w in range(b):
+        shifted = np.concatenate([previous[1:, w], previous[-1:, w]])
+        want = R.feasible_trajectory(c.lower, c.upper, c.obstacles, c.max_step, now[w], shifted)
+        np.testing.assert_allclose(got[:, w], want, atol=2e-5)
+        steps = np.abs(np.diff(np.vstack([now[w], got[:, w]]), axis=0))
+        assert steps.max() <= 0.05 + 1e-6
+    lo, hi = c.obstacles[0]
+    assert not np.any(np.all((got > lo + 1e-5) & (got < hi - 1e-5), axis=-1))
 
 
 def test_point_inside_obstacle_leaves_through_nearest_side(constraints):
@@ -198,27 +220,28 @@ def test_non_finite_loss_or_gradient_skips_the_update(small):
     the applied nozzle stays finite and within the step limit."""
     scene, model, solver, state = small
     ctl = MPCController(model, ToolConstraints.from_scene(scene), MPCParams(horizon=4, iterations=4), solver=solver)
-    real = ctl.rollout.loss_and_grad
+    ctl.rollout.use_graph = False  # eager iterations, so that each one can be poisoned from here
+    real = ctl.rollout.forward_backward
     calls = []
 
-    def flaky(state0, u):
-        loss, grad = real(state0, u)
+    def flaky():
+        real()
         calls.append(len(calls))
-        if len(calls) in (2, 3):  # a NaN loss, then an infinite gradient
-            if len(calls) == 2:
-                loss = loss * np.nan
-            else:
-                grad = grad.copy()
-                grad[0, 0, 0] = np.inf
-        return loss, grad
+        if len(calls) == 2:  # a NaN loss
+            ctl.rollout.loss.fill_(np.nan)
+        elif len(calls) == 3:  # an infinite gradient
+            grad = ctl.rollout.nozzle_x.grad.numpy()
+            grad[0, 0, 0] = np.inf
+            ctl.rollout.nozzle_x.grad.assign(grad)
 
-    ctl.rollout.loss_and_grad = flaky
+    ctl.rollout.forward_backward = flaky
     start = np.array([5.0, 1.0, 2.0])
     ctl.reset(start)
     target, info = ctl.act(state, start)
     assert info.skipped == 2 and len(calls) == 4
-    assert np.isfinite(info.loss).all() and np.isfinite(info.plan).all() and np.isfinite(target).all()
-    assert np.abs(target[0] - start).max() <= 0.05 + 1e-9
+    assert np.isnan(info.losses[1, 0]) and np.isfinite(info.loss).all()
+    assert np.isfinite(info.plan).all() and np.isfinite(target).all()
+    assert np.abs(target[0] - start).max() <= 0.05 + 1e-6
 
 
 def test_skipped_updates_reach_the_recording_text_log():
@@ -245,11 +268,12 @@ def test_skipped_updates_reach_the_recording_text_log():
 
 
 @pytest.mark.parametrize("stop_loss", [0.0, "early"])
-def test_update_on_device_matches_the_host(small, stop_loss):
-    """Algorithm 2 with its update on the device (kernels/plan.py, one graph an iteration) plans what the host's
-    numpy update plans, to float32 precision: two worlds from different starts, an obstacle the nozzle is pushed out
-    of, three control steps; with an early stop too (the worlds stop at different iterations)."""
+def test_mpc_matches_the_float64_reference(small, stop_loss):
+    """Algorithm 2 on the device (kernels/plan.py, float32, one graph an iteration) plans what the float64 reference
+    plans on the same rollout, to float32 precision: two worlds from different starts, an obstacle the nozzle is
+    pushed out of, three control steps; with an early stop too (the worlds stop at different iterations)."""
     from hemosuction.mpc import replicate_state
+    from hemosuction.pbf import Rollout
 
     scene, model, _, state = small
     many = Model.from_scene(scene, num_worlds=2)
@@ -258,39 +282,36 @@ def test_update_on_device_matches_the_host(small, stop_loss):
     constraints = ToolConstraints(lower=box.lower, upper=box.upper, max_step=box.max_step,
                                   obstacles=[(np.array([3.0, 0.0, 1.6]), np.array([3.6, 9.0, 2.4]))])
     starts = np.array([[3.7, 1.0, 2.0], [1.5, 1.0, 3.0]])
+    reference = R.ReferenceMPC(Rollout(many, 6), constraints, MPCParams(horizon=6, iterations=6))
     if stop_loss == "early":
-        probe = MPCController(many, constraints, MPCParams(horizon=6, iterations=6), update_on_device=False)
-        probe.reset(starts)
-        losses = probe.solve(batched, starts).losses
+        reference.reset(starts)
+        losses = reference.act(batched, starts)[4]
         stop_loss = float(losses[1:3, 1].mean())  # world 1 stops at iteration 3, world 0 (lower loss) at once
     params = MPCParams(horizon=6, iterations=6, stop_loss=stop_loss)
-    runs = []
-    for on_device in (False, True):
-        ctl = MPCController(many, constraints, params, update_on_device=on_device)
-        nozzle = starts.copy()
-        ctl.reset(nozzle)
-        infos = []
-        for _ in range(3):
-            nozzle, info = ctl.act(batched, nozzle)
-            infos.append((nozzle.copy(), info))
-        runs.append(infos)
-    if params.stop_loss > 0:
-        assert runs[0][0][1].iterations == 3
+    reference.p = params
+    ctl = MPCController(many, constraints, params)
+    ref_nozzle, nozzle = starts.copy(), starts.copy()
+    reference.reset(starts)
+    ctl.reset(starts)
     moved = False
-    for (n_host, i_host), (n_dev, i_dev) in zip(*runs):
-        assert i_dev.iterations == i_host.iterations and i_dev.skipped == i_host.skipped == 0
-        np.testing.assert_array_equal(i_dev.skipped_per_world, [0, 0])
-        np.testing.assert_allclose(i_dev.plan, i_host.plan, atol=2e-4)
-        np.testing.assert_allclose(n_dev, n_host, atol=2e-4)
-        np.testing.assert_allclose(i_dev.losses, i_host.losses, rtol=1e-3, atol=1e-5)
-        np.testing.assert_allclose(i_dev.loss, i_host.loss, rtol=1e-3, atol=1e-5)
-        np.testing.assert_allclose(i_dev.grad_norm, i_host.grad_norm, rtol=1e-3)
-        moved |= np.abs(i_host.plan - i_host.plan[:, :1]).max() > 0.01
+    for step in range(3):
+        ref_nozzle, plan, best, iterations, losses, skipped, norm = reference.act(batched, ref_nozzle)
+        nozzle, info = ctl.act(batched, nozzle)
+        if params.stop_loss > 0 and step == 0:
+            assert iterations == 3
+        assert info.iterations == iterations and info.skipped == 0
+        np.testing.assert_array_equal(info.skipped_per_world, skipped)
+        np.testing.assert_allclose(info.plan, plan, atol=2e-4)
+        np.testing.assert_allclose(nozzle, ref_nozzle, atol=2e-4)
+        np.testing.assert_allclose(info.losses, losses, rtol=1e-3, atol=1e-5)
+        np.testing.assert_allclose(info.loss, best, rtol=1e-3, atol=1e-5)
+        np.testing.assert_allclose(info.grad_norm, norm, rtol=1e-3)
+        moved |= np.abs(plan - plan[:1]).max() > 0.01
     assert moved  # the plans did move
     obstacle_lo, obstacle_hi = constraints.obstacles[0]
-    for _, info in runs[1]:  # (float32 on the device: a point pushed out onto a side may sit 1e-7 inside it)
-        inside = np.all((info.plan > obstacle_lo + 1e-5) & (info.plan < obstacle_hi - 1e-5), axis=-1)
-        assert not inside.any()
+    # (float32 on the device: a point pushed out onto a side may sit 1e-7 inside it)
+    inside = np.all((info.plan > obstacle_lo + 1e-5) & (info.plan < obstacle_hi - 1e-5), axis=-1)
+    assert not inside.any()
 
 
 def test_update_plan_kernel_skips_non_finite_worlds():

@@ -196,7 +196,6 @@ def bench_mpc(config: str, device, repeats: int = 5) -> dict:
         "per_iteration_ms": _median_ms(times) / p.iterations,
         "repeats": repeats,
         "cuda_graph": bool(controller.rollout.use_graph),
-        "update_on_device": bool(controller.update_on_device),
         "updates_skipped": int(info.skipped),  # non-finite loss or gradient: a timing of a broken descent if > 0
         "authors_cpu_control_step_ms": 3750.0 if config == "authors" else None,
     }

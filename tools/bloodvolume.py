@@ -224,7 +224,7 @@ class Calibration:
 
     def save(self, path) -> Path:
         """Write the calibration as JSON, atomically."""
-        from .robot import write_json
+        from .outputs import write_json
 
         return write_json(path, self.to_dict())
 

@@ -151,8 +151,7 @@ def _curve(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from .bloodvolume import Calibration, frame_files, plot_curve, volume_curve
-    from .outputs import OutputError, OutputPaths
-    from .robot import write_csv
+    from .outputs import OutputError, OutputPaths, write_csv
 
     with OutputPaths() as outputs:  # both outputs checked before any frame is read; no empty folder left
         try:

@@ -574,29 +574,19 @@ def format_table(summary: dict, title: str = "") -> str:
 def write_table_csv(path: str | os.PathLike, summary: dict) -> Path:
     """One row per policy: label, runs, and per metric its mean, std and how many runs reached it (τ's); an empty
     cell where undefined. Written atomically."""
-    import csv
-    import io
+    from .outputs import write_csv
 
-    from .outputs import atomic_path
-
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
     header = ["policy", "label", "runs", "variants"]
     for k in METRICS:
         header += [f"{k}_mean", f"{k}_std"] + ([f"{k}_reached"] if k in TAUS else [])
-    w.writerow(header)
-
-    def num(v):
-        return "" if v is None else f"{v:.12g}"
-
+    rows = []
     for p, s in summary.items():
         row = [p, s["label"], s["runs"], s["variants"]]
         for k in METRICS:
-            row += [num(s[k]), num(s["std"][k])] + ([s["reached"][k]] if k in TAUS else [])
-        w.writerow(row)
-    with atomic_path(path) as tmp:
-        tmp.write_text(buf.getvalue(), encoding="utf-8")
-    return Path(path)
+            row += ["" if s[k] is None else float(s[k]), "" if s["std"][k] is None else float(s["std"][k])]
+            row += [s["reached"][k]] if k in TAUS else []
+        rows.append(row)
+    return write_csv(path, header, rows)
 
 
 def write_table(out_dir: str | os.PathLike, *, scene: str, settings: dict, seeds: list[int], records: list[dict],

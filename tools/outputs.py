@@ -7,6 +7,8 @@ final name (at worst a hidden ``.tmp`` file next to it). Missing parent folders 
 - ``OutputPaths``: every output path of a command checked before any long work starts (a file where a file is
   meant, its folder creatable and writable), the folders it had to create removed again if they end up empty.
 - ``write_json(path, data)``: a JSON summary (NaN and infinity are written as ``null``, never as bare tokens).
+- ``write_csv(path, header, rows)``: a table (floats with 12 significant digits).
+Every command writes its JSON and CSV files through these two.
 - ``PointsWriter``: a USD stage with the active particles as a time-sampled ``UsdGeom.Points`` prim, one sample
   per simulation step (time code = step, ``timeCodesPerSecond`` = 1 / dt = 100), in cm (``metersPerUnit`` 0.01),
   Y up, with the tissue solid as a static ``UsdGeom.Mesh``.
@@ -15,6 +17,8 @@ final name (at worst a hidden ``.tmp`` file next to it). Missing parent folders 
 from __future__ import annotations
 
 import contextlib
+import csv
+import io
 import json
 import math
 import os
@@ -166,6 +170,24 @@ def jsonable(value):
     return value
 
 
+def _cell(value):
+    if isinstance(value, (float, np.floating)):
+        return f"{float(value):.12g}"  # 12 significant digits: below a nanometre for set-points in metres
+    return value
+
+
+def write_csv(path: str | os.PathLike, header: list[str], rows) -> Path:
+    """Write a CSV with a header row, atomically; floats with 12 significant digits, other cells as they are."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(header)
+    for row in rows:
+        writer.writerow([_cell(v) for v in row])
+    with atomic_path(path) as tmp:
+        tmp.write_text(buffer.getvalue(), encoding="utf-8")
+    return Path(path)
+
+
 def write_json(path: str | os.PathLike, data: dict) -> Path:
     """Write ``data`` as indented JSON to ``path``, atomically; returns the path."""
     text = json.dumps(jsonable(data), indent=2, allow_nan=False) + "\n"
@@ -235,4 +257,5 @@ class PointsWriter:
         return self.path
 
 
-__all__ = ["OutputError", "OutputPaths", "atomic_path", "jsonable", "temporary_path", "write_json", "PointsWriter"]
+__all__ = ["OutputError", "OutputPaths", "PointsWriter", "atomic_path", "jsonable", "temporary_path", "write_csv",
+           "write_json"]

@@ -274,54 +274,10 @@ def _read_csv_points(path: Path) -> np.ndarray:
     return np.asarray(rows, dtype=float).reshape(-1, 3)
 
 
-def write_csv(path, header: list[str], rows) -> Path:
-    """Write a CSV with a header atomically (a temporary name in the same folder, then ``os.replace``)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(header)
-            for row in rows:
-                w.writerow([_cell(v) for v in row])
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
-
-
-def write_json(path, data) -> Path:
-    """Write JSON atomically (temporary name, then ``os.replace``)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        tmp.write_text(json.dumps(data, indent=1, default=_jsonable) + "\n")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
-
-
-def _jsonable(v):
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    if isinstance(v, np.generic):
-        return v.item()
-    raise TypeError(f"not JSON serialisable: {type(v).__name__}")
-
-
-def _cell(v):
-    if isinstance(v, (float, np.floating)):
-        return f"{float(v):.12g}"  # 12 significant digits: below a nanometre for set-points in metres
-    return v
-
-
 def write_trajectory(path, setpoints) -> Path:
     """Write set-points [m] as ``t,x,y,z`` rows (t the control step, 0 for the start), atomically."""
+    from .outputs import write_csv
+
     sp = check_path(setpoints, "set-points")
     return write_csv(path, ["t", "x", "y", "z"], ([t, *p] for t, p in enumerate(sp)))
 
@@ -517,7 +473,5 @@ __all__ = [
     "invert_rigid",
     "load_nozzle_path",
     "load_transform",
-    "write_csv",
-    "write_json",
     "write_trajectory",
 ]

@@ -153,7 +153,8 @@ def _follow(args: argparse.Namespace) -> int:
 def _follow_checked(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from .robot import FollowResult, Frames, follow, load_transform, write_csv, write_json
+    from .outputs import write_csv, write_json
+    from .robot import FollowResult, Frames, follow, load_transform
 
     try:
         frames = Frames(load_transform(args.transform, "--transform"),

@@ -1,0 +1,107 @@
+"""An independent float64 reference of Algorithm 2 and of the tool's constraints (paper §IV-A, DESIGN §3b), in numpy,
+written from the paper and the authors' settings rather than from the kernels: ``mpc.MPCController`` and
+``mpc.ToolConstraints`` (kernels/plan.py, float32 on the device) are tested against it. The package has no host copy
+of it; only the tests do.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def project_points(lower, upper, obstacles, points) -> np.ndarray:
+    """The feasible point nearest to each point (..., 3): into the box [lower, upper], then out of each (inflated)
+    obstacle through its nearest x–z side whose coordinate lies in the box (any side if none does); ties go to the
+    first of x low, x high, z low, z high. The tool is a vertical column, so it never leaves an obstacle upward."""
+    q = np.clip(np.asarray(points, dtype=float), lower, upper)
+    flat = q.reshape(-1, 3).copy()
+    for lo, hi in obstacles:
+        for i, p in enumerate(flat):
+            if not (np.all(p > lo) and np.all(p < hi)):
+                continue
+            exits = [(p[0] - lo[0], 0, lo[0]), (hi[0] - p[0], 0, hi[0]), (p[2] - lo[2], 2, lo[2]),
+                     (hi[2] - p[2], 2, hi[2])]
+            inside_box = [e for e in exits if lower[e[1]] <= e[2] <= upper[e[1]]]
+            distance, axis, value = min(inside_box or exits, key=lambda e: e[0])  # min keeps the first of equals
+            flat[i, axis] = value
+    return flat.reshape(q.shape)
+
+
+def clip_step(previous, target, max_step: float) -> np.ndarray:
+    """``target`` moved toward ``previous`` so that no coordinate changes by more than ``max_step``."""
+    previous = np.asarray(previous, dtype=float)
+    return previous + np.clip(np.asarray(target, dtype=float) - previous, -max_step, max_step)
+
+
+def feasible_trajectory(lower, upper, obstacles, max_step, start, trajectory) -> np.ndarray:
+    """Each point of a trajectory (h, 3) made feasible and reachable from the one before, from ``start``."""
+    out = np.empty_like(np.asarray(trajectory, dtype=float))
+    prev = np.asarray(start, dtype=float)
+    for t, point in enumerate(np.asarray(trajectory, dtype=float)):
+        prev = project_points(lower, upper, obstacles, clip_step(prev, project_points(lower, upper, obstacles, point),
+                                                                 max_step))
+        out[t] = prev
+    return out
+
+
+def normalize_gradient(grad) -> np.ndarray:
+    """Each step's gradient divided by its largest absolute component when that is at least 1 (paper §IV-A)."""
+    g = np.asarray(grad, dtype=float)
+    scale = np.max(np.abs(g), axis=-1, keepdims=True)
+    return np.where(scale >= 1.0, g / np.maximum(scale, 1e-30), g)
+
+
+class ReferenceMPC:
+    """Algorithm 2 in float64 for every world, on a ``pbf.Rollout`` (its loss and dL/dU are the only things taken
+    from the package): warm start, gradient iterations with the best trajectory kept, the early stop and the skip of
+    non-finite evaluations, and the first action within the step limit."""
+
+    def __init__(self, rollout, constraints, params):
+        self.rollout, self.c, self.p = rollout, constraints, params
+        self.plan = None  # (h, b, 3)
+
+    def reset(self, nozzle) -> None:
+        b, h = self.rollout.model.num_worlds, self.p.horizon
+        self.plan = np.repeat(np.broadcast_to(np.asarray(nozzle, float), (b, 3))[None], h, axis=0).copy()
+
+    def _feasible(self, now, u):
+        c = self.c
+        return np.stack([feasible_trajectory(c.lower, c.upper, c.obstacles, c.max_step, now[w], u[:, w])
+                         for w in range(u.shape[1])], axis=1)
+
+    def act(self, state, nozzle):
+        """(targets (b, 3), plan (h, b, 3), best loss (b,), iterations, loss per iteration (it, b), skipped (b,),
+        first gradient norm (b,))."""
+        p, c = self.p, self.c
+        b = self.rollout.model.num_worlds
+        now = np.broadcast_to(np.asarray(nozzle, float), (b, 3))
+        u = self._feasible(now, np.concatenate([self.plan[1:], self.plan[-1:]], axis=0))
+        best_u, best_loss = u.copy(), np.full(b, np.inf)
+        done, skipped = np.zeros(b, bool), np.zeros(b, int)
+        first_norm, losses, lr = np.zeros(b), [], p.learning_rate
+        it = 0
+        for it in range(1, p.iterations + 1):
+            loss, grad = self.rollout.loss_and_grad(state, u.astype(np.float32))
+            loss, grad = loss.astype(float), grad.astype(float)
+            losses.append(loss)
+            finite = np.isfinite(loss) & np.all(np.isfinite(grad), axis=(0, 2))
+            skipped += ~finite & ~done
+            if it == 1:
+                first_norm = np.where(finite, np.sqrt((grad ** 2).sum(axis=(0, 2))), np.nan)
+            better = finite & (loss < best_loss) & ~done
+            best_loss = np.where(better, loss, best_loss)
+            best_u[:, better] = u[:, better]
+            done |= finite & (loss <= p.stop_loss)
+            if done.all() or it == p.iterations:
+                break
+            move = finite & ~done
+            step = lr * normalize_gradient(np.where(finite[None, :, None], grad, 0.0))
+            if move.any():
+                u[:, move] = self._feasible(now[move], u[:, move] - step[:, move])
+            if it % p.lr_decay_every == 0:
+                lr *= p.lr_decay
+        never = ~np.isfinite(best_loss)
+        best_u[:, never] = u[:, never]
+        self.plan = best_u
+        targets = project_points(c.lower, c.upper, c.obstacles, clip_step(now, best_u[0], c.max_step))
+        return targets, best_u.copy(), best_loss, it, np.asarray(losses), skipped, first_norm
