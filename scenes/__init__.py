@@ -3,13 +3,21 @@
 ``load(path)`` reads a user stage, ``resolve(name_or_path)`` a built-in name or a path, ``builtin_names()``
 lists the built-ins, ``author_builtin(name, out_path)`` regenerates one, ``wall_emitters()`` gives the
 heatmap's 92 bleeds. ``pxr`` and ``manifold3d`` are imported only when a stage is read or written.
+
+Modules: ``scene`` (:class:`Scene`, its parts and the :class:`SceneDescription` a stage states), ``usd`` (the
+schema and reading a stage: ``describe``), ``geometry`` (mesh geometry: union, solid checks, ``signed_distance``),
+``build`` (from a description to a Scene: ``build_scene``, ``load``), ``author`` (the built-ins in code, writing
+stages), ``builtin`` (the shipped built-ins), ``observation`` (particles from a camera's view), ``box`` (a box
+scene in code).
 """
 
 from .author import builtin_scene, write_stage
 from .builtin import author_builtin, builtin_names, builtin_path, load_builtin, resolve, wall_emitters
-from .load import SceneDescription, describe, load, signed_distance
+from .build import load
+from .geometry import signed_distance
 from .observation import Camera, Observation, from_observation, load_observation, observed_volume, save_observation
-from .scene import EmitterSpec, Landmarks, Scene, SceneError, SuctionSpec, solid_hash
+from .scene import EmitterSpec, Landmarks, Scene, SceneDescription, SceneError, SuctionSpec, solid_hash
+from .usd import describe
 
 __all__ = [
     "Camera",

@@ -1,4 +1,4 @@
-"""Author the built-in cavities (DESIGN §3b) in code and write scene stages (schema v1, see ``scenes.load``).
+"""Author the built-in cavities (DESIGN §3b) in code and write scene stages (schema v1, see ``scenes.usd``).
 
 The cavity, in cm, Y up: a block [0, 10] × [0, 3] × [0, 8.2] minus a cavity over the fluid region
 x ∈ [0.5, 9.5], z ∈ [0.5, 7.7] from the floor top y = 1 upward. The cavity is the convex hull of four
@@ -27,10 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .load import (
-    ROLE_ATTR, SCHEMA_KEY, SCHEMA_VERSION, MeshPart, SceneDescription, build_scene, closed_solid, union_solids,
-)
-from .scene import EmitterSpec, Landmarks, Scene, SuctionSpec
+from .build import build_scene
+from .geometry import closed_solid, union_solids
+from .scene import EmitterSpec, Landmarks, MeshPart, Scene, SceneDescription, SuctionSpec
+from .usd import ROLE_ATTR, ROTATION_Z_UP, SCHEMA_KEY, SCHEMA_VERSION
 
 # The cavity [cm] (DESIGN §3b).
 FLOOR_TOP = 1.0
@@ -246,8 +246,6 @@ def build_stage(description: SceneDescription, *, meters_per_unit: float = 0.01,
     (x, y, z) -> (x, −z, y). Meshes go under the default prim ``/Cavity`` by their prim names.
     """
     from pxr import Gf, Sdf, Usd, UsdGeom, Vt
-
-    from .load import ROTATION_Z_UP
 
     if up_axis not in ("Y", "Z"):
         raise ValueError(f'up_axis must be "Y" or "Z", got {up_axis!r}')

@@ -20,8 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from .author import BUILTIN_NAMES, FLOOR_TOP, FLUID_X, FLUID_Z, OBSTACLE_X, OBSTACLE_Z, builtin_description, write_stage
-from .load import describe, load
+from .build import load
 from .scene import EmitterSpec, Scene
+from .usd import describe
 
 WALL_OFFSET = 0.2
 """How far a wall emitter sits off its wall, inside the fluid [cm]."""

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .load import signed_distance
+from .geometry import signed_distance
 from .scene import Scene
 
 REST_SPACING = 0.7613

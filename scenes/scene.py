@@ -1,7 +1,8 @@
 """The in-memory scene: what a USD stage (schema v1, DESIGN §6) describes, in the internal frame.
 
 Every length is in centimetres, every frame is Y-up (x–z is the horizontal plane), whatever the source stage
-used; ``scenes.load`` does the conversion. Arrays are ``numpy`` float64 / int64.
+used; ``scenes.usd`` does the conversion. Arrays are ``numpy`` float64 / int64. A :class:`SceneDescription`
+(with its :class:`MeshPart` meshes) is what a stage states before ``scenes.build`` unites and completes it.
 """
 
 from __future__ import annotations
@@ -102,7 +103,7 @@ class Landmarks:
     end_to_emit_paths: list[np.ndarray] = field(default_factory=list)
     """Polylines from a flow end to the emitter, each (k, 3) [cm]; empty: straight from end to emitter."""
     fixed_emission: np.ndarray | None = None
-    """Where the fixed-at-emission baseline holds the nozzle [cm], shape (3,); ``scenes.load`` fills it in
+    """Where the fixed-at-emission baseline holds the nozzle [cm], shape (3,); ``build.build_scene`` fills it in
     (from a ``fixedEmission`` Xform, else the emitter's position lowered to the tool's lowest height)."""
 
 
@@ -144,3 +145,64 @@ class Scene:
         """Fingerprint of the collision solid (``solid_hash``): printed in summaries and written to run records,
         so that a changed solid is visible."""
         return solid_hash(self.tissue_vertices, self.tissue_triangles)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# What a stage says, already in cm and Y up (the loader's intermediate; scenes.author builds it in code).
+# ----------------------------------------------------------------------------------------------------------
+
+
+@dataclass(kw_only=True)
+class MeshPart:
+    """One tissue or obstacle mesh in the world frame [cm, Y up], polygons as USD stores them."""
+
+    prim_path: str
+    """Prim path (for messages), e.g. ``/Cavity/Tissue``."""
+    role: str
+    """``"tissue"`` or ``"obstacle"``."""
+    vertices: np.ndarray
+    """Points in the world frame [cm], shape (V, 3)."""
+    face_counts: np.ndarray
+    """Vertices per polygon, shape (F,)."""
+    face_indices: np.ndarray
+    """Polygon vertex indices, counter-clockwise seen from outside, shape (sum(face_counts),)."""
+
+
+@dataclass(kw_only=True)
+class SceneDescription:
+    """Everything a schema-v1 stage states, converted to cm / Y up, before the loader derives the rest."""
+
+    name: str
+    """Short name of the scene."""
+    meshes: list[MeshPart]
+    """Tissue and obstacle meshes."""
+    solid: MeshPart | None = None
+    """The stage's own collision solid (role ``"solid"``: their union, precomputed), or None to unite them."""
+    emitter: EmitterSpec
+    """The bleed."""
+    suction: SuctionSpec
+    """The suction tool."""
+    landmarks: Landmarks = field(default_factory=Landmarks)
+    """Landmarks; ``fixed_emission`` None means the default."""
+    domain_min: np.ndarray | None = None
+    """Lower corner of the simulation box [cm]; None (or a NaN component) takes the default."""
+    domain_max: np.ndarray | None = None
+    """Upper corner of the simulation box [cm]; None (or a NaN component) takes the default."""
+    tool_min: np.ndarray | None = None
+    """Lower corner of the nozzle's box [cm]; None (or a NaN component) takes the default."""
+    tool_max: np.ndarray | None = None
+    """Upper corner of the nozzle's box [cm]; None (or a NaN component) takes the default."""
+    source: str | None = None
+    """File it came from, or None."""
+    source_meters_per_unit: float = 0.01
+    """``metersPerUnit`` of the source stage."""
+    source_up_axis: str = "Y"
+    """Up axis of the source stage."""
+    landmark_points: list[tuple[str, str, np.ndarray]] = field(default_factory=list)
+    """Every landmark's points for the checks' messages: (prim path, attribute, points [cm] (k, 3))."""
+    emitter_path: str = "/Emitter"
+    """Prim path of the emitter (for messages)."""
+    suction_path: str = "/Suction"
+    """Prim path of the suction tool (for messages)."""
+    default_prim_path: str = "/"
+    """Prim path of the default prim (for messages about the domain)."""

@@ -15,7 +15,8 @@ from scipy.spatial import cKDTree
 
 from hemosuction import scenes
 from hemosuction.scenes import author, builtin
-from hemosuction.scenes.load import INSIDE_TOLERANCE, _edge_problem, signed_volume, triangulate, unsigned_distances
+from hemosuction.scenes.build import INSIDE_TOLERANCE
+from hemosuction.scenes.geometry import edge_problem, signed_volume, triangulate, unsigned_distances
 
 # ----------------------------------------------------------------------------------------------------------
 # Helpers
@@ -234,7 +235,7 @@ def test_a_stale_solid_is_refused_and_without_it_the_meshes_are_united(case1_fil
 def test_a_broken_union_is_refused(case1_file, tmp_path, monkeypatch):
     """Whatever the boolean library returns is checked: a union that lost a face, or that does not span the meshes,
     is refused naming the tissue prim."""
-    loader = importlib.import_module("hemosuction.scenes.load")  # the module (the package exports a function)
+    loader = importlib.import_module("hemosuction.scenes.build")  # the module whose build_scene calls union_solids
     path = edited(case1_file, tmp_path, _drop_solid)
     unite = loader.union_solids
 
@@ -270,7 +271,7 @@ def test_units_and_up_axis_convert_to_cm_y_up(meters_per_unit, up_axis, tmp_path
 
 def test_z_up_rotation_is_proper_and_maps_up_to_y():
     """The Z-up → Y-up rotation is right-handed (det +1) and sends stage z to internal y."""
-    from hemosuction.scenes.load import ROTATION_Z_UP
+    from hemosuction.scenes.usd import ROTATION_Z_UP
 
     assert np.isclose(np.linalg.det(ROTATION_Z_UP), 1.0)
     assert np.allclose(ROTATION_Z_UP @ [0, 0, 1], [0, 1, 0])
@@ -366,7 +367,7 @@ def test_default_domain_tool_box_and_fixed_emission(case1_file, tmp_path):
 def test_builtin_solid_is_watertight_outward_and_separates_fluid_from_tissue():
     """The cavity solid is closed and outward; channel points are outside it, floor/wall/obstacle points inside."""
     scene = scenes.load_builtin("cavity")
-    assert _edge_problem(scene.tissue_triangles) is None
+    assert edge_problem(scene.tissue_triangles) is None
     volume = signed_volume(scene.tissue_vertices, scene.tissue_triangles)
     # Block − cavity + obstacle, plus the fillets' (1 − π/4) r² cross-section along the 33.1 cm of walls.
     expected = 10 * 3 * 8.2 - 9 * 2 * 7.2 + 6 * 2 * 2.4 + (1 - math.pi / 4) * 0.25 * (2 * 9 + 2 * 7.2 - 2.4)
@@ -527,7 +528,7 @@ REJECTIONS = {
     "unknown role": (_set(E, "hemosuction:role", STR, "bleed"), E, "hemosuction:role"),
     "tissue role on an Xform": (_set(S, "hemosuction:role", STR, "tissue"), S, "hemosuction:role"),
     "cubic path": (_cubic_path, PATH1, "type"),
-    # Placement (beyond the schema): scenes.load.check_placement.
+    # Placement (beyond the schema): scenes.build.check_placement.
     "emitter far outside the domain": (_move(E, (5.0, 1.5, 60.5)), E, "translation"),
     "emitter above the rim": (_move(E, (5.0, 4.0, 1.5)), E, "translation"),
     "no tissue below the emitter": (_wide_domain_bleed_beside_the_tissue, E, "translation"),

@@ -11,7 +11,7 @@ from dataclasses import replace
 
 from hemosuction.pbf import GraphStepper, Model, SimParams, SolverPBF, SuctionParams
 from hemosuction.scenes.box import box_scene, box_solid
-from hemosuction.scenes.load import _edge_problem, signed_volume, union_solids
+from hemosuction.scenes.geometry import edge_problem, signed_volume, union_solids
 
 from _helpers import neighbor_arrays
 
@@ -127,7 +127,7 @@ BUMP = ([1.2, 0.5, 1.2], [2.8, 2.0, 2.8])
 def tissue_with_bump():
     """A floor slab with a box on it: a watertight solid with convex and concave edges (vertices, triangles)."""
     vertices, triangles = union_solids([box_solid(*FLOOR), box_solid(*BUMP)], "<test>", ["floor", "bump"])
-    assert _edge_problem(triangles) is None
+    assert edge_problem(triangles) is None
     assert signed_volume(vertices, triangles) == pytest.approx(6 * 1 * 6 + 1.6 * 1.0 * 1.6)
     return vertices, triangles
 

@@ -20,7 +20,7 @@ def register(subparsers) -> None:
         "scene",
         help="list, show, validate and author USD scenes",
         description=(
-            "Scenes are USD stages (schema v1, see hemosuction.scenes.load). Any metersPerUnit and up axis (Y or Z) "
+            "Scenes are USD stages (schema v1, see hemosuction.scenes.usd). Any metersPerUnit and up axis (Y or Z) "
             "is accepted; everything shown is converted to centimetres with y up."
         ),
     )

@@ -1,0 +1,169 @@
+"""From a :class:`SceneDescription` to a :class:`Scene`: unite the meshes, fill in the defaults (domain, tool box,
+fixed-emission point) and cross-check the placement; ``load(path)`` reads a stage (``scenes.usd``) and builds it.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from .geometry import (
+    check_same_solid, check_united, closed_solid, given_solid, heights_below, lowest_top, signed_distance,
+    union_solids, vec_text,
+)
+from .scene import Landmarks, Scene, SceneDescription
+from .usd import ROLE_ATTR, describe, scene_error
+
+INSIDE_TOLERANCE = 0.3
+"""How deep a bleed point may lie inside the solid before it is rejected [cm]: one particle radius
+(DESIGN §3); the solver's wall projection pushes such particles out on their first step. The authors' own
+bleed points sit on the floor, y = 1, inside the r = 0.5 fillet by 0.08 cm."""
+TOOL_REACH = 2.0
+"""How far from the nozzle the suction acts in x–z [cm]: ``pbf.SuctionParams``' gate, 1.5 cm, plus its 0.5 cm
+logistic width. A tool box farther than this from the bleed could never clear the pool."""
+
+
+def _given_or(given: np.ndarray | None, default: np.ndarray) -> np.ndarray:
+    """The given corner, its NaN (or None: all) components replaced by the default's."""
+    if given is None:
+        return np.array(default, dtype=float)
+    given = np.array(given, dtype=float)
+    return np.where(np.isnan(given), default, given)
+
+
+def _outside_box(points: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray | None:
+    """The first of ``points`` (k, 3) outside the box [low, high], or None."""
+    out = np.any((points < low) | (points > high), axis=1)
+    return points[np.argmax(out)] if out.any() else None
+
+
+def check_placement(scene: Scene, d: SceneDescription) -> None:
+    """What the schema cannot say: the bleed in the cavity's fluid region (inside the domain box, not deeper than
+    :data:`INSIDE_TOLERANCE` in the solid, not above its rim, tissue below it), the nozzle's start and every
+    landmark inside the domain box, and a tool box that comes within :data:`TOOL_REACH` of the bleed with a
+    lowest height below the rim (so the nozzle can reach the pool). Raises SceneError naming prim and attribute."""
+    file = d.source or "<scene built in code>"
+    where = "xformOp (world translation)"
+    low, high = scene.domain_min, scene.domain_max
+    bleed = np.asarray(d.emitter.position, dtype=float)
+    box = f"{vec_text(low)} – {vec_text(high)} cm"
+    if _outside_box(bleed[None], low, high) is not None:
+        raise scene_error(file, d.emitter_path, where, f"the bleed point {vec_text(bleed)} cm lies outside the "
+                          f"domain box {box}")
+    depth = -float(signed_distance(scene, bleed[None])[0])
+    if depth > INSIDE_TOLERANCE:
+        raise scene_error(file, d.emitter_path, where, f"the bleed point {np.round(bleed, 4).tolist()} cm lies "
+                          f"{depth:.3g} cm inside the tissue solid (at most {INSIDE_TOLERANCE} cm allowed)")
+    rim = float(scene.tissue_vertices[np.unique(scene.tissue_triangles)][:, 1].max())
+    if bleed[1] > rim + INSIDE_TOLERANCE:
+        raise scene_error(file, d.emitter_path, where, f"the bleed point {vec_text(bleed)} cm lies above the "
+                          f"tissue's rim (its highest point, y = {rim:.6g} cm): the blood would not enter the cavity")
+    below = heights_below(scene.tissue_vertices, scene.tissue_triangles, bleed)
+    if not (below <= bleed[1] + INSIDE_TOLERANCE).any():
+        raise scene_error(file, d.emitter_path, where, f"there is no tissue below the bleed point {vec_text(bleed)} "
+                          "cm: its blood would fall to the bottom of the domain")
+    start = np.asarray(d.suction.start, dtype=float)
+    if _outside_box(start[None], low, high) is not None:
+        raise scene_error(file, d.suction_path, where, f"the nozzle's start {vec_text(start)} cm lies outside the "
+                          f"domain box {box}")
+    for path, attribute, points in d.landmark_points:
+        point = _outside_box(np.asarray(points, dtype=float), low, high)
+        if point is not None:
+            raise scene_error(file, path, attribute, f"the landmark point {vec_text(point)} cm lies outside the "
+                              f"domain box {box}")
+    nearest = np.clip(bleed, scene.tool_min, scene.tool_max)
+    gap = float(np.hypot(*(bleed - nearest)[[0, 2]]))
+    if gap > TOOL_REACH:
+        raise scene_error(file, d.suction_path, "hemosuction:toolMin", f"the tool box {vec_text(scene.tool_min)} "
+                          f"– {vec_text(scene.tool_max)} cm keeps the nozzle {gap:.3g} cm from the bleed at "
+                          f"{vec_text(bleed)} cm in x–z (the suction reaches {TOOL_REACH:g} cm): it could not reach "
+                          "the pool")
+    if scene.tool_min[1] > rim:
+        raise scene_error(file, d.suction_path, "hemosuction:toolMin", f"the nozzle's lowest height "
+                          f"{scene.tool_min[1]:.6g} cm lies above the tissue's rim (y = {rim:.6g} cm): it could not "
+                          "reach the pool")
+
+
+def build_scene(description: SceneDescription) -> Scene:
+    """Unite the meshes, fill in the defaults and cross-check a description; the loader's last stage."""
+    d = description
+    file = d.source or "<scene built in code>"
+    tissue = [m for m in d.meshes if m.role == "tissue"]
+    if not tissue:
+        raise scene_error(file, "/", ROLE_ATTR, 'no Mesh prim has role "tissue" (a scene needs at least one)')
+    solids = [closed_solid(m, file) for m in d.meshes]
+    united = union_solids(solids, file, [m.prim_path for m in d.meshes])
+    check_united(united, solids, file, tissue[0].prim_path)
+    if d.solid is not None:
+        vertices, triangles = given_solid(d.solid, file)
+        check_same_solid((vertices, triangles), united, file, d.solid.prim_path)
+    else:
+        vertices, triangles = united
+    obstacle_boxes = [
+        (solid[0].min(axis=0), solid[0].max(axis=0)) for m, solid in zip(d.meshes, solids) if m.role == "obstacle"
+    ]
+    suction = d.suction
+
+    # Domain: given, or the solid's x–z bounds and y from its bottom to y_goal + 1.
+    low, high = vertices.min(axis=0), vertices.max(axis=0)
+    domain_min = _given_or(d.domain_min, low)
+    domain_max = _given_or(d.domain_max, np.array([high[0], suction.y_goal + 1.0, high[2]]))
+    if not (domain_min < domain_max).all():
+        raise scene_error(
+            file, d.default_prim_path, "hemosuction:domainMin", f"domain is empty: min {domain_min} max {domain_max} cm"
+        )
+
+    # Tool box: given, or the domain's x–z, y from the lowest tissue top to y_goal.
+    top = lowest_top(vertices, triangles, domain_min, domain_max)
+    tool_min = _given_or(d.tool_min, np.array([domain_min[0], domain_min[1] if top is None else top, domain_min[2]]))
+    tool_max = _given_or(d.tool_max, np.array([domain_max[0], suction.y_goal, domain_max[2]]))
+    if not (tool_min <= tool_max).all():
+        raise scene_error(
+            file, d.suction_path, "hemosuction:toolMin", f"tool box is empty: min {tool_min} max {tool_max} cm"
+        )
+    if not (tool_min[1] < suction.y_goal <= domain_max[1]):
+        raise scene_error(
+            file,
+            d.suction_path,
+            "hemosuction:suction:yGoal",
+            f"y_goal {suction.y_goal:g} cm must lie above the tool's lowest height {tool_min[1]:g} cm "
+            f"and not above the domain's top {domain_max[1]:g} cm",
+        )
+
+    scene = Scene(
+        name=d.name,
+        tissue_vertices=vertices,
+        tissue_triangles=triangles,
+        emitter=d.emitter,
+        suction=suction,
+        domain_min=domain_min,
+        domain_max=domain_max,
+        tool_min=tool_min,
+        tool_max=tool_max,
+        obstacle_boxes=obstacle_boxes,
+        landmarks=d.landmarks,
+        source=d.source,
+        source_meters_per_unit=d.source_meters_per_unit,
+        source_up_axis=d.source_up_axis,
+    )
+
+    check_placement(scene, d)
+    if scene.landmarks.fixed_emission is None:
+        point = np.array(d.emitter.position, dtype=float)
+        point[1] = tool_min[1]
+        scene.landmarks = Landmarks(
+            flow_ends=d.landmarks.flow_ends,
+            flow_middle=d.landmarks.flow_middle,
+            end_to_emit_paths=d.landmarks.end_to_emit_paths,
+            fixed_emission=np.clip(point, tool_min, tool_max),
+        )
+    return scene
+
+
+def load(path: str | os.PathLike, *, name: str | None = None) -> Scene:
+    """Read a schema-v1 USD stage into a Scene in cm, Y up; raises SceneError naming file, prim, attribute.
+
+    ``name`` defaults to the file's stem.
+    """
+    return build_scene(describe(path, name=name))

@@ -1,0 +1,314 @@
+"""Geometry of the collision solid, in cm, Y up: triangulation, watertightness, the union of meshes (manifold3d),
+the checks of a united or a stage's own solid, mass moments, winding numbers, distances and the signed distance,
+heights below a point and the lowest top.
+
+numpy and manifold3d only (manifold3d imported when a union is made); no pxr. ``scenes.build`` uses it to turn a
+:class:`SceneDescription` into a :class:`Scene`; its errors are :class:`SceneError` in ``scenes.usd``'s format.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .scene import MeshPart, Scene
+from .usd import scene_error
+
+SOLID_TOLERANCE = 1e-5
+"""How far a stage's own solid (role "solid") may differ from the union of its meshes: in volume, relative, and
+in bounds, relative to the scene's size (float32 points and a boolean library's rounding stay far below it; a
+mesh moved by 0.1 mm in a 10 cm scene does not)."""
+
+
+def triangulate(face_counts: np.ndarray, face_indices: np.ndarray) -> np.ndarray:
+    """Fan-triangulate polygons (v0, v1, …, vk−1) into (v0, vi, vi+1); returns (T, 3) int64."""
+    counts = np.asarray(face_counts, dtype=np.int64)
+    indices = np.asarray(face_indices, dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    tris_per_face = counts - 2
+    face_of_tri = np.repeat(np.arange(len(counts)), tris_per_face)
+    # Position of each triangle inside its polygon's fan: 0 … k−3.
+    offset = np.arange(len(face_of_tri)) - np.repeat(np.cumsum(tris_per_face) - tris_per_face, tris_per_face)
+    base = starts[face_of_tri]
+    return np.stack([indices[base], indices[base + offset + 1], indices[base + offset + 2]], axis=1)
+
+
+def edge_problem(triangles: np.ndarray) -> str | None:
+    """Why a triangle mesh is not closed and consistently oriented, or None when it is."""
+    directed = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+    undirected = np.sort(directed, axis=1)
+    keys, uses = np.unique(undirected, axis=0, return_counts=True)
+    bad = uses != 2
+    if bad.any():
+        a, b = keys[bad][0]
+        return (
+            f"not watertight: {int(bad.sum())} edge(s) are not shared by exactly two faces "
+            f"(e.g. the edge between points {a} and {b} is used by {int(uses[bad][0])} face(s))"
+        )
+    keys_directed, uses_directed = np.unique(directed, axis=0, return_counts=True)
+    if (uses_directed > 1).any():
+        a, b = keys_directed[uses_directed > 1][0]
+        return (
+            f"faces are not consistently oriented: {int((uses_directed > 1).sum())} edge(s) run the same way "
+            f"in both of their faces (e.g. the edge from point {a} to point {b})"
+        )
+    return None
+
+
+def signed_volume(vertices: np.ndarray, triangles: np.ndarray) -> float:
+    """Volume enclosed by a closed triangle mesh, positive when it faces outward [length³]."""
+    a, b, c = (vertices[triangles[:, k]] for k in range(3))
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def closed_solid(part: MeshPart, file: str) -> tuple[np.ndarray, np.ndarray]:
+    """Triangulate a mesh part, merge coincident points, check it is watertight and face it outward.
+
+    Returns (vertices [cm] (V, 3) float64, triangles (T, 3) int64), counter-clockwise seen from outside.
+    """
+    where = (file, part.prim_path)
+    vertices = np.asarray(part.vertices, dtype=np.float64)
+    if len(part.face_counts) == 0:
+        raise scene_error(*where, "faceVertexCounts", "the mesh has no faces")
+    triangles = triangulate(part.face_counts, part.face_indices)
+    # Points at exactly the same place are one point (DCC tools split them at UV seams).
+    unique, inverse = np.unique(vertices, axis=0, return_inverse=True)
+    triangles = inverse.reshape(-1)[triangles]
+    a, b, c = triangles.T
+    triangles = triangles[(a != b) & (b != c) & (c != a)]  # drop triangles collapsed by the merge
+    if len(triangles) < 4:
+        raise scene_error(*where, "faceVertexIndices", "the mesh encloses no volume (fewer than 4 triangles)")
+    used, compact = np.unique(triangles, return_inverse=True)
+    vertices, triangles = unique[used], compact.reshape(-1, 3)
+    problem = edge_problem(triangles)
+    if problem:
+        raise scene_error(*where, "faceVertexIndices", problem)
+    volume = signed_volume(vertices, triangles)
+    extent = float(np.ptp(vertices, axis=0).max())
+    if not abs(volume) > 1e-12 * extent**3:
+        raise scene_error(*where, "points", "the mesh encloses no volume")
+    if volume < 0:  # closed but inside-out: turn it outward
+        triangles = triangles[:, ::-1].copy()
+    return vertices, triangles
+
+
+def union_solids(solids: list[tuple[np.ndarray, np.ndarray]], file: str, paths: list[str]):
+    """Unite closed, outward meshes into one watertight solid (manifold3d, float64).
+
+    Returns (vertices (V, 3) float64, triangles (T, 3) int64), outward-facing.
+    """
+    import manifold3d
+
+    manifolds = []
+    for (vertices, triangles), path in zip(solids, paths):
+        mesh = manifold3d.Mesh64(
+            vert_properties=np.ascontiguousarray(vertices, dtype=np.float64),
+            tri_verts=np.ascontiguousarray(triangles, dtype=np.uint64),
+        )
+        solid = manifold3d.Manifold(mesh)
+        if solid.status() != manifold3d.Error.NoError:
+            raise scene_error(file, path, "faceVertexIndices", f"not a manifold solid ({solid.status().name})")
+        manifolds.append(solid)
+    united = manifold3d.Manifold.batch_boolean(manifolds, manifold3d.OpType.Add)
+    result = united.to_mesh64()
+    vertices = np.array(result.vert_properties, dtype=np.float64)[:, :3]
+    triangles = np.array(result.tri_verts, dtype=np.int64)
+    if len(triangles) == 0 or united.volume() <= 0:
+        raise scene_error(file, paths[0], "points", "the tissue solid is empty")
+    return vertices, triangles
+
+
+def given_solid(part: MeshPart, file: str) -> tuple[np.ndarray, np.ndarray]:
+    """A stage's own collision solid (role ``"solid"``) as it stands: fan-triangulated, its points neither merged
+    nor reordered (so that the solid the simulation gets is exactly the stored one), checked watertight and
+    consistently oriented, and turned outward if it is inside-out. Returns (vertices [cm] (V, 3) float64,
+    triangles (T, 3) int64)."""
+    where = (file, part.prim_path)
+    if len(part.face_counts) == 0:
+        raise scene_error(*where, "faceVertexCounts", "the solid has no faces")
+    vertices = np.asarray(part.vertices, dtype=np.float64)
+    triangles = triangulate(part.face_counts, part.face_indices)
+    if len(triangles) < 4:
+        raise scene_error(*where, "faceVertexIndices", "the solid encloses no volume (fewer than 4 triangles)")
+    problem = edge_problem(triangles)
+    if problem:
+        raise scene_error(*where, "faceVertexIndices", problem + " (in a solid, points at one place must be one point)")
+    volume = signed_volume(vertices, triangles)
+    extent = float(np.ptp(vertices[np.unique(triangles)], axis=0).max())
+    if not abs(volume) > 1e-12 * extent**3:
+        raise scene_error(*where, "points", "the solid encloses no volume")
+    if volume < 0:
+        triangles = triangles[:, ::-1].copy()
+    return vertices, triangles
+
+
+def solid_facts(vertices: np.ndarray, triangles: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """(volume, lower corner, upper corner) of a solid, over the points its triangles use."""
+    used = vertices[np.unique(triangles)]
+    return signed_volume(vertices, triangles), used.min(axis=0), used.max(axis=0)
+
+
+def mass_moments(vertices: np.ndarray, triangles: np.ndarray, origin) -> tuple[float, np.ndarray, np.ndarray]:
+    """Volume [length³], centroid (3,) and central second moment per volume (3, 3) [length²] of a closed, outward
+    mesh, by signed tetrahedra from ``origin`` (a point near the solid keeps the sums well conditioned). They do not
+    depend on how the surface is triangulated; moving or turning a part changes them."""
+    a, b, c = (vertices[triangles[:, k]] - origin for k in range(3))
+    det = np.einsum("ij,ij->i", a, np.cross(b, c))
+    volume = det.sum() / 6.0
+    s = a + b + c
+    first = (det[:, None] * s).sum(axis=0) / 24.0
+    second = (np.einsum("t,tik,til->kl", det, np.stack([a, b, c], axis=1), np.stack([a, b, c], axis=1))
+              + np.einsum("t,tk,tl->kl", det, s, s)) / 120.0
+    centroid = first / volume
+    return float(volume), centroid + origin, second / volume - np.outer(centroid, centroid)
+
+
+def vec_text(v) -> str:
+    return "(" + ", ".join(f"{float(c):.6g}" for c in v) + ")"
+
+
+def check_united(united, parts: list[tuple[np.ndarray, np.ndarray]], file: str, path: str) -> None:
+    """Refuse a union that is not a plausible solid of the parts: not watertight or not outward, bounds other than
+    the parts' bounds, or a volume outside [largest part's, sum of the parts']. Guards against the boolean
+    library (whatever its version) returning something else than the union."""
+    import manifold3d
+
+    vertices, triangles = united
+    library = f"manifold3d {getattr(manifold3d, '__version__', '')}".strip()
+    problem = edge_problem(triangles)
+    if problem:
+        raise scene_error(file, path, "points", f"the united tissue solid ({library}) is {problem}")
+    volume, low, high = solid_facts(vertices, triangles)
+    facts = [solid_facts(v, t) for v, t in parts]
+    part_low = np.min([f[1] for f in facts], axis=0)
+    part_high = np.max([f[2] for f in facts], axis=0)
+    size = float(np.max(part_high - part_low))
+    largest, total = max(f[0] for f in facts), sum(f[0] for f in facts)
+    slack = SOLID_TOLERANCE * total
+    if not largest - slack <= volume <= total + slack:
+        raise scene_error(file, path, "points", f"the united tissue solid ({library}) encloses {volume:.6g} cm³, "
+                          f"outside [{largest:.6g}, {total:.6g}] cm³ (the largest mesh, all meshes together)")
+    if np.abs(low - part_low).max() > SOLID_TOLERANCE * size or np.abs(high - part_high).max() > SOLID_TOLERANCE * size:
+        raise scene_error(file, path, "points", f"the united tissue solid ({library}) spans {vec_text(low)} – "
+                          f"{vec_text(high)} cm, not the meshes' {vec_text(part_low)} – {vec_text(part_high)} cm")
+
+
+def check_same_solid(solid, united, file: str, path: str) -> None:
+    """Refuse a stage's own solid that is not the union of its meshes: the two must agree in bounds, volume,
+    centroid and second moments (``mass_moments``), each within ``SOLID_TOLERANCE`` (relative to the volume, to
+    the scene's size, to its square); how either is triangulated does not matter."""
+    _, low, high = solid_facts(*solid)
+    _, union_low, union_high = solid_facts(*united)
+    size = float(np.max(union_high - union_low))
+    origin = (union_low + union_high) / 2.0
+    volume, centroid, spread = mass_moments(*solid, origin)
+    union_volume, union_centroid, union_spread = mass_moments(*united, origin)
+    differences = {
+        "bounds": max(np.abs(low - union_low).max(), np.abs(high - union_high).max()) / size,
+        "volume": abs(volume - union_volume) / abs(union_volume),
+        "centroid": float(np.abs(centroid - union_centroid).max()) / size,
+        "second moments": float(np.abs(spread - union_spread).max()) / size**2,
+    }
+    differ = [name for name, value in differences.items() if not value <= SOLID_TOLERANCE]
+    if differ:
+        raise scene_error(
+            file, path, "points",
+            f"the solid is not the union of the tissue and obstacle meshes (they differ in {', '.join(differ)}: "
+            f"the solid {volume:.6g} cm³ centred at {vec_text(centroid)}, the union {union_volume:.6g} cm³ at "
+            f"{vec_text(union_centroid)} cm); after editing the meshes, delete this prim (the loader then unites "
+            "them) or export their union again",
+        )
+
+
+def winding_numbers(vertices: np.ndarray, triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Generalised winding number of a closed outward mesh at each point: 1 inside, 0 outside, shape (n,)."""
+    points = np.atleast_2d(np.asarray(points, dtype=np.float64))
+    tri = vertices[triangles]  # (T, 3, 3)
+    out = np.empty(len(points))
+    for start in range(0, len(points), 128):
+        p = points[start : start + 128, None, None, :]
+        a, b, c = (tri[None, :, k, :] - p[:, :, 0, :] for k in range(3))
+        la, lb, lc = (np.linalg.norm(v, axis=-1) for v in (a, b, c))
+        numerator = np.einsum("ptk,ptk->pt", a, np.cross(b, c))
+        denominator = (
+            la * lb * lc
+            + np.einsum("ptk,ptk->pt", a, b) * lc
+            + np.einsum("ptk,ptk->pt", b, c) * la
+            + np.einsum("ptk,ptk->pt", c, a) * lb
+        )
+        out[start : start + 128] = 2.0 * np.arctan2(numerator, denominator).sum(axis=1) / (4.0 * math.pi)
+    return out
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    ab = b - a
+    t = np.einsum("...k,...k->...", p - a, ab) / np.maximum(np.einsum("...k,...k->...", ab, ab), 1e-300)
+    t = np.clip(t, 0.0, 1.0)
+    return np.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
+
+
+def unsigned_distances(vertices: np.ndarray, triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Distance from each point to the nearest triangle, shape (n,)."""
+    points = np.atleast_2d(np.asarray(points, dtype=np.float64))
+    tri = vertices[triangles]
+    a0, b0, c0 = tri[:, 0], tri[:, 1], tri[:, 2]
+    normal = np.cross(b0 - a0, c0 - a0)
+    length = np.linalg.norm(normal, axis=-1)
+    unit = normal / np.maximum(length, 1e-300)[:, None]
+    out = np.empty(len(points))
+    for start in range(0, len(points), 128):
+        p = points[start : start + 128, None, :]
+        height = np.einsum("ptk,tk->pt", p - a0, unit)
+        q = p - height[..., None] * unit
+        # q lies inside the triangle when it is on the inner side of all three edges.
+        inside = length > 0
+        for u, v in ((a0, b0), (b0, c0), (c0, a0)):
+            inside = inside & (np.einsum("ptk,tk->pt", np.cross(v - u, q - u), unit) >= 0)
+        edges = np.minimum(
+            np.minimum(_segment_distance(p, a0, b0), _segment_distance(p, b0, c0)), _segment_distance(p, c0, a0)
+        )
+        out[start : start + 128] = np.where(inside, np.abs(height), edges).min(axis=1)
+    return out
+
+
+def signed_distance(scene: Scene, points) -> np.ndarray:
+    """Signed distance from points to the scene's collision solid [cm], negative inside, shape (n,)."""
+    vertices, triangles = scene.tissue_vertices, scene.tissue_triangles
+    distance = unsigned_distances(vertices, triangles, points)
+    return np.where(winding_numbers(vertices, triangles, points) > 0.5, -distance, distance)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Heights: the lowest top of the tissue, where a vertical line meets the solid.
+# ----------------------------------------------------------------------------------------------------------
+
+
+def lowest_top(vertices: np.ndarray, triangles: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float | None:
+    """Lowest vertex height of an upward-facing triangle (normal·ŷ > 0.5) with its centroid in lo–hi in x–z."""
+    tri = vertices[triangles]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normal /= np.maximum(np.linalg.norm(normal, axis=1), 1e-300)[:, None]
+    centroid = tri.mean(axis=1)
+    keep = (
+        (normal[:, 1] > 0.5)
+        & (centroid[:, 0] >= lo[0]) & (centroid[:, 0] <= hi[0])
+        & (centroid[:, 2] >= lo[2]) & (centroid[:, 2] <= hi[2])
+    )  # fmt: skip
+    return float(tri[keep][:, :, 1].min()) if keep.any() else None
+
+
+def heights_below(vertices: np.ndarray, triangles: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """Heights where the vertical line through ``point`` meets the solid's triangles (any order)."""
+    tri = vertices[triangles]
+    (ax, az), (bx, bz), (cx, cz) = tri[:, 0, [0, 2]].T, tri[:, 1, [0, 2]].T, tri[:, 2, [0, 2]].T
+    px, pz = point[0], point[2]
+    area = (bx - ax) * (cz - az) - (cx - ax) * (bz - az)
+    ok = np.abs(area) > 1e-300
+    area = np.where(ok, area, 1.0)
+    u = ((bx - px) * (cz - pz) - (cx - px) * (bz - pz)) / area
+    v = ((cx - px) * (az - pz) - (ax - px) * (cz - pz)) / area
+    w = 1.0 - u - v
+    hit = ok & (u >= 0) & (v >= 0) & (w >= 0)
+    return (u * tri[:, 0, 1] + v * tri[:, 1, 1] + w * tri[:, 2, 1])[hit]
+
