@@ -40,8 +40,8 @@ from .integrate import (
 )
 from .loss import accumulate_horizon_loss
 from .plan import (
-    begin_plan_iteration, clip_tool_step, finish_plan, project_tool_point, project_tool_points, update_plan,
-    warm_start_plan,
+    ToolLimits, begin_plan_iteration, clip_tool_step, finish_plan, project_tool_point, project_tool_points,
+    update_plan, warm_start_plan,
 )
 
 __all__ = [
@@ -91,6 +91,7 @@ __all__ = [
     "update_plan",
     "begin_plan_iteration",
     "project_tool_points",
+    "ToolLimits",
     "warm_start_plan",
     "finish_plan",
 ]

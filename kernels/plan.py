@@ -18,16 +18,30 @@ import warp as wp
 from .common import DISCRETE_MODULE
 
 
+@wp.struct
+class ToolLimits:
+    """Where the nozzle may go (mpc.ToolConstraints on the device): the box, the inflated obstacles, the step limit."""
+
+    lower: wp.vec3
+    """Lower corner of the box the tip stays in [cm]."""
+    upper: wp.vec3
+    """Upper corner of that box [cm]."""
+    obstacle_lo: wp.array(dtype=wp.vec3)
+    """Lower corners of the inflated obstacles [cm], shape [obstacles]."""
+    obstacle_hi: wp.array(dtype=wp.vec3)
+    """Upper corners of the inflated obstacles [cm], shape [obstacles]."""
+    max_step: float
+    """Largest move per step in each coordinate [cm]."""
+
+
 # The feasible point nearest to p: into the box [lower, upper], then out of each (inflated) obstacle through its
 # nearest x–z side that lies in the box, any side if none does (ToolConstraints.project_points).
 @wp.func(module=DISCRETE_MODULE)
-def project_tool_point(
-    p: wp.vec3,
-    lower: wp.vec3,
-    upper: wp.vec3,
-    obstacle_lo: wp.array(dtype=wp.vec3),
-    obstacle_hi: wp.array(dtype=wp.vec3),
-) -> wp.vec3:
+def project_tool_point(p: wp.vec3, limits: ToolLimits) -> wp.vec3:
+    lower = limits.lower
+    upper = limits.upper
+    obstacle_lo = limits.obstacle_lo
+    obstacle_hi = limits.obstacle_hi
     q = wp.vec3(wp.clamp(p[0], lower[0], upper[0]), wp.clamp(p[1], lower[1], upper[1]),
                 wp.clamp(p[2], lower[2], upper[2]))
     for o in range(obstacle_lo.shape[0]):
@@ -83,11 +97,7 @@ def update_plan(
     learning_rate: float,
     lr_decay: float,
     lr_decay_every: int,
-    max_step: float,
-    lower: wp.vec3,
-    upper: wp.vec3,
-    obstacle_lo: wp.array(dtype=wp.vec3),
-    obstacle_hi: wp.array(dtype=wp.vec3),
+    limits: ToolLimits,
     # State in:
     iteration_in: wp.array(dtype=int),
     nozzle_now_in: wp.array(dtype=wp.vec3),
@@ -144,8 +154,8 @@ def update_plan(
         scale = wp.max(wp.abs(g[0]), wp.max(wp.abs(g[1]), wp.abs(g[2])))
         if scale >= 1.0:
             g = g / scale
-        target = project_tool_point(nozzle_x_in[t, w] - lr * g, lower, upper, obstacle_lo, obstacle_hi)
-        prev = project_tool_point(clip_tool_step(prev, target, max_step), lower, upper, obstacle_lo, obstacle_hi)
+        target = project_tool_point(nozzle_x_in[t, w] - lr * g, limits)
+        prev = project_tool_point(clip_tool_step(prev, target, limits.max_step), limits)
         nozzle_x_out[t, w] = prev
 
 
@@ -164,17 +174,14 @@ def begin_plan_iteration(
 @wp.kernel(module=DISCRETE_MODULE)
 def project_tool_points(
     # Model:
-    lower: wp.vec3,
-    upper: wp.vec3,
-    obstacle_lo: wp.array(dtype=wp.vec3),
-    obstacle_hi: wp.array(dtype=wp.vec3),
+    limits: ToolLimits,
     # In:
     point_in: wp.array(dtype=wp.vec3),
     # Out:
     point_out: wp.array(dtype=wp.vec3),
 ):
     i = wp.tid()
-    point_out[i] = project_tool_point(point_in[i], lower, upper, obstacle_lo, obstacle_hi)
+    point_out[i] = project_tool_point(point_in[i], limits)
 
 
 # The warm start of a control step for world w: the previous best trajectory shifted by one step (its last point
@@ -184,11 +191,7 @@ def project_tool_points(
 def warm_start_plan(
     # Model:
     horizon: int,
-    max_step: float,
-    lower: wp.vec3,
-    upper: wp.vec3,
-    obstacle_lo: wp.array(dtype=wp.vec3),
-    obstacle_hi: wp.array(dtype=wp.vec3),
+    limits: ToolLimits,
     # State in:
     best_nozzle_x_in: wp.array2d(dtype=wp.vec3),
     nozzle_now_in: wp.array(dtype=wp.vec3),
@@ -198,9 +201,8 @@ def warm_start_plan(
     w = wp.tid()
     prev = nozzle_now_in[w]
     for t in range(horizon):
-        target = project_tool_point(best_nozzle_x_in[wp.min(t + 1, horizon - 1), w], lower, upper, obstacle_lo,
-                                    obstacle_hi)
-        prev = project_tool_point(clip_tool_step(prev, target, max_step), lower, upper, obstacle_lo, obstacle_hi)
+        target = project_tool_point(best_nozzle_x_in[wp.min(t + 1, horizon - 1), w], limits)
+        prev = project_tool_point(clip_tool_step(prev, target, limits.max_step), limits)
         nozzle_x_out[t, w] = prev
 
 
@@ -212,11 +214,7 @@ def warm_start_plan(
 def finish_plan(
     # Model:
     horizon: int,
-    max_step: float,
-    lower: wp.vec3,
-    upper: wp.vec3,
-    obstacle_lo: wp.array(dtype=wp.vec3),
-    obstacle_hi: wp.array(dtype=wp.vec3),
+    limits: ToolLimits,
     # State in:
     best_loss_in: wp.array(dtype=float),
     nozzle_x_in: wp.array2d(dtype=wp.vec3),
@@ -231,5 +229,4 @@ def finish_plan(
         for t in range(horizon):
             best_nozzle_x_out[t, w] = nozzle_x_in[t, w]
     first = best_nozzle_x_in[0, w]
-    target_out[w] = project_tool_point(clip_tool_step(nozzle_now_in[w], first, max_step), lower, upper,
-                                       obstacle_lo, obstacle_hi)
+    target_out[w] = project_tool_point(clip_tool_step(nozzle_now_in[w], first, limits.max_step), limits)

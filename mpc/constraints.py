@@ -45,17 +45,20 @@ class ToolConstraints:
                    obstacles=obstacles, max_step=float(max_step),
                    device=None if device is None else str(wp.get_device(device)))
 
-    def kernel_inputs(self, device=None) -> list:
-        """The constraints as the plan kernels take them: lower, upper (vec3), obstacle lows and highs (arrays of
-        vec3, [obstacles]), on ``device`` (default: the constraints' own)."""
+    def limits(self, device=None) -> K.ToolLimits:
+        """The constraints as the plan kernels take them (``kernels.ToolLimits``), on ``device`` (default: the
+        constraints' own); made once a device."""
         dev = wp.get_device(device if device is not None else self.device)
         if dev.alias not in self._device_arrays:
-            lo = np.asarray([o[0] for o in self.obstacles], np.float32).reshape(-1, 3)
-            hi = np.asarray([o[1] for o in self.obstacles], np.float32).reshape(-1, 3)
-            self._device_arrays[dev.alias] = (wp.array(lo, dtype=wp.vec3, device=dev),
-                                              wp.array(hi, dtype=wp.vec3, device=dev))
-        obstacle_lo, obstacle_hi = self._device_arrays[dev.alias]
-        return [wp.vec3(*self.lower), wp.vec3(*self.upper), obstacle_lo, obstacle_hi]
+            limits = K.ToolLimits()
+            limits.lower, limits.upper = wp.vec3(*self.lower), wp.vec3(*self.upper)
+            limits.obstacle_lo = wp.array(np.asarray([o[0] for o in self.obstacles], np.float32).reshape(-1, 3),
+                                          dtype=wp.vec3, device=dev)
+            limits.obstacle_hi = wp.array(np.asarray([o[1] for o in self.obstacles], np.float32).reshape(-1, 3),
+                                          dtype=wp.vec3, device=dev)
+            limits.max_step = float(self.max_step)
+            self._device_arrays[dev.alias] = limits
+        return self._device_arrays[dev.alias]
 
     def project_points(self, points) -> np.ndarray:
         """The feasible point nearest to each of ``points`` (shape (..., 3)) [cm]: the box, then out of each obstacle
@@ -68,8 +71,8 @@ class ToolConstraints:
         dev = wp.get_device(self.device)
         points_in = wp.array(flat, dtype=wp.vec3, device=dev)
         points_out = wp.empty_like(points_in)
-        wp.launch(K.project_tool_points, dim=len(flat), inputs=[*self.kernel_inputs(dev), points_in],
-                  outputs=[points_out], device=dev)
+        wp.launch(K.project_tool_points, dim=len(flat), inputs=[self.limits(dev), points_in], outputs=[points_out],
+                  device=dev)
         return points_out.numpy().astype(float).reshape(p.shape)
 
     def project_point(self, p) -> np.ndarray:

@@ -114,9 +114,6 @@ class MPCController:
         p = np.broadcast_to(np.asarray(nozzle, dtype=np.float32), (b, 3))
         self.best_nozzle_x.assign(np.ascontiguousarray(np.broadcast_to(p, (h, b, 3))))
 
-    def _constraints(self) -> list:
-        c = self.constraints
-        return [c.max_step, *c.kernel_inputs(self.model.device)]
 
     def _iteration(self) -> None:
         """One iteration of Algorithm 2: count it, the horizon forward and backward, the update (kernels/plan.py)."""
@@ -129,7 +126,7 @@ class MPCController:
             K.update_plan,
             dim=self.model.num_worlds,
             inputs=[prm.horizon, prm.iterations, prm.stop_loss, prm.learning_rate, prm.lr_decay, prm.lr_decay_every,
-                    *self._constraints(), self.iteration, self.nozzle_now, r.loss, r.nozzle_x.grad, r.nozzle_x,
+                    self.constraints.limits(dev), self.iteration, self.nozzle_now, r.loss, r.nozzle_x.grad, r.nozzle_x,
                     self.best_loss, self.done, self.skipped],
             outputs=[r.nozzle_x, self.best_loss, self.best_nozzle_x, self.done, self.loss_history,
                      self.first_grad_norm, self.skipped, self.running],
@@ -162,7 +159,8 @@ class MPCController:
         r.set_start(state)
         self.nozzle_now.assign(np.ascontiguousarray(np.broadcast_to(np.asarray(nozzle, np.float32), (b, 3))))
         # Warm start: the previous plan shifted by one step, its last point repeated, made feasible from here.
-        wp.launch(K.warm_start_plan, dim=b, inputs=[h, *self._constraints(), self.best_nozzle_x, self.nozzle_now],
+        limits = self.constraints.limits(dev)
+        wp.launch(K.warm_start_plan, dim=b, inputs=[h, limits, self.best_nozzle_x, self.nozzle_now],
                   outputs=[r.nozzle_x], device=dev)
         self.best_loss.fill_(np.inf)
         self.done.zero_()
@@ -175,7 +173,7 @@ class MPCController:
             if self.running.numpy()[0] == 0:
                 break
         wp.launch(K.finish_plan, dim=b,
-                  inputs=[h, *self._constraints(), self.best_loss, r.nozzle_x, self.nozzle_now, self.best_nozzle_x],
+                  inputs=[h, limits, self.best_loss, r.nozzle_x, self.nozzle_now, self.best_nozzle_x],
                   outputs=[self.best_nozzle_x, self.target], device=dev)
         skipped = self.skipped.numpy().astype(int)
         return PlanInfo(plan=self.best_nozzle_x.numpy().astype(float), loss=self.best_loss.numpy().astype(float),

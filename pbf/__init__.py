@@ -1,5 +1,11 @@
-"""The differentiable position-based fluid model: parameters, Model / State / Control, the solver (paper Alg. 1),
-the emitter and the taped horizon rollout."""
+"""The differentiable position-based fluid model: parameters, Model / State / Control, the solver (paper Alg. 1)
+and the taped horizon rollout.
+
+``Model.from_scene(scene)`` holds the constants (the walls as a ``wp.Mesh``, one ``scenes.EmitterSpec`` per world,
+turned into the kernels' ``EmitterData`` by ``emitter_data``); ``model.state()`` and ``model.control()`` are what
+changes; ``SolverPBF.step(state_in, state_out, control)`` is one step; ``Rollout`` records ``horizon`` steps on a
+tape for dL/dU. Time-stepping loops live one level up, in ``mpc.ClosedLoop``.
+"""
 
 from .arena import Arena, ArenaLayout
 from .model import Control, Model, State, emitter_data, lattice_density

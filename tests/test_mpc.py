@@ -98,8 +98,8 @@ def test_warm_start_kernel_is_feasible_and_matches_the_reference(constraints):
     now = np.array([[8.0, 1.0, 1.0]] * 3 + [[3.0, 1.5, 2.3]] * 3)
     previous = now[None] + rng.normal(0, 2.0, (h, b, 3))
     out = wp.zeros((h, b), dtype=wp.vec3)
-    wp.launch(K.warm_start_plan, dim=b, inputs=[h, c.max_step, *c.kernel_inputs(), wp.array(previous.astype(np.float32),
-              dtype=wp.vec3), wp.array(now.astype(np.float32), dtype=wp.vec3)], outputs=[out])
+    wp.launch(K.warm_start_plan, dim=b, inputs=[h, c.limits(), wp.array(previous.astype(np.float32), dtype=wp.vec3),
+                                                wp.array(now.astype(np.float32), dtype=wp.vec3)], outputs=[out])
     got = out.numpy()
     for w in range(b):
         shifted = np.concatenate([previous[1:, w], previous[-1:, w]])
@@ -331,11 +331,10 @@ def test_update_plan_kernel_skips_non_finite_worlds():
         best=wp.zeros((h, b), dtype=wp.vec3), done=wp.zeros(b, dtype=int), history=wp.zeros((4, b), dtype=float),
         norm=wp.zeros(b, dtype=float), skipped=wp.zeros(b, dtype=int), running=wp.zeros(1, dtype=int),
     )
-    obstacle_lo = wp.array([[2.1, 0.0, 1.0]], dtype=wp.vec3)
-    obstacle_hi = wp.array([[3.0, 9.0, 3.0]], dtype=wp.vec3)
+    limits = ToolConstraints(lower=np.array([0.0, 1.0, 0.0]), upper=np.array([9.0, 9.0, 9.0]), max_step=0.05,
+                             obstacles=[(np.array([2.1, 0.0, 1.0]), np.array([3.0, 9.0, 3.0]))]).limits()
     wp.launch(K.update_plan, dim=b,
-              inputs=[h, 4, 0.0, 0.3, 0.95, 20, 0.05, wp.vec3(0.0, 1.0, 0.0), wp.vec3(9.0, 9.0, 9.0), obstacle_lo,
-                      obstacle_hi, wp.array([1], dtype=int), wp.array(u[0], dtype=wp.vec3), wp.array(loss, dtype=float),
+              inputs=[h, 4, 0.0, 0.3, 0.95, 20, limits, wp.array([1], dtype=int), wp.array(u[0], dtype=wp.vec3), wp.array(loss, dtype=float),
                       wp.array(grad, dtype=wp.vec3), arrays["nozzle_x"], arrays["best_loss"], arrays["done"],
                       arrays["skipped"]],
               outputs=list(arrays.values()))
