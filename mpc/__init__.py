@@ -8,7 +8,7 @@ The flow of a run: ``Episode(scene, policy, settings)`` builds the model, the so
 
 from .constraints import ToolConstraints
 from .controller import MPCController, MPCParams, PlanInfo
-from .episode import Episode, EpisodeResult, EpisodeSettings, make_policies
+from .episode import Episode, EpisodeResult, EpisodeSettings, average_variants, make_policies
 from .loop import ClosedLoop, Interrupted, LoopRun, StepRecord
 from .metrics import SuctionMetrics, average_metrics, path_length, remaining_fraction, suction_metrics, tau
 from .policies import POLICY_NAMES, FixedPolicy, MPCPolicy, PathPolicy, Policy, baseline_variants, fixed_emission_point
@@ -26,6 +26,7 @@ __all__ = [
     "Interrupted",
     "LoopRun",
     "StepRecord",
+    "average_variants",
     "make_policies",
     "SuctionMetrics",
     "average_metrics",

@@ -26,7 +26,7 @@ from hemosuction.pbf import Model, SimParams, SolverPBF, State, SuctionParams
 from .constraints import ToolConstraints
 from .controller import MPCParams
 from .loop import ClosedLoop, Interrupted, LoopRun, StepRecord, Tool
-from .metrics import SuctionMetrics, remaining_fraction, suction_metrics
+from .metrics import SuctionMetrics, average_metrics, remaining_fraction, suction_metrics
 from .policies import MPCPolicy, Policy, baseline_variants
 
 
@@ -93,6 +93,21 @@ class EpisodeResult:
     """Particles deactivated because their step came out non-finite (0 in a healthy run)."""
     interrupted: bool = False
     """The control loop was stopped early (``stop``): ``remaining`` and the metrics cover the steps done."""
+
+
+def average_variants(results: list[EpisodeResult]) -> dict:
+    """What a policy reports at the top level (Table II's "(avg)" for several variants): ``metrics`` (one
+    variant's own; for several ``mpc.average_metrics``: a τ only when every variant reached it), ``remaining``
+    (the curve, or the mean curve), ``nozzle_path`` and ``start`` (None for several variants) and ``wall_time``
+    (start selection and control, summed over the variants). The curves must be of one length."""
+    if len(results) == 1:
+        r = results[0]
+        top, remaining, path, start = r.metrics.to_dict(), r.remaining, r.nozzle_path, r.start
+    else:
+        top = average_metrics([r.metrics for r in results])
+        remaining, path, start = np.mean([r.remaining for r in results], axis=0), None, None
+    wall = {k: float(sum(r.wall_time.get(k, 0.0) for r in results)) for k in ("start_selection", "control")}
+    return {"metrics": top, "remaining": remaining, "nozzle_path": path, "start": start, "wall_time": wall}
 
 
 def make_policies(name: str, scene, model: Model, *, mpc: MPCParams | None = None, start_samples: int = 10,
@@ -224,4 +239,5 @@ class Episode:
         return results
 
 
-__all__ = ["Episode", "EpisodeResult", "EpisodeSettings", "Interrupted", "StepRecord", "make_policies"]
+__all__ = ["Episode", "EpisodeResult", "EpisodeSettings", "Interrupted", "StepRecord", "average_variants",
+           "make_policies"]

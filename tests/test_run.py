@@ -420,3 +420,33 @@ def test_a_cpu_run_prints_no_cuda_driver_warning(tmp_path):
                            "--json", str(tmp_path / "s.json")], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "CUDA driver" not in proc.stderr and "CUDA driver" not in proc.stdout
+
+
+def test_interrupt_in_the_second_variant_reports_the_first_in_full(tmp_path, monkeypatch):
+    """Stopped during the second of two variants (fixed-end on case2), the summary holds the first variant whole
+    and the second as far as it got; the top level is the first variant's (the one that ran to the end)."""
+    import os
+    import signal as signals
+
+    from hemosuction.mpc import Episode
+
+    real = Episode.run_policy
+    calls = []
+
+    def second_variant_stopped(self, policy, *, observer=None, **kwargs):
+        calls.append(policy)
+
+        def send(record):
+            observer(record)
+            if len(calls) == 2 and record.step == WARMUP + 4:
+                os.kill(os.getpid(), signals.SIGINT)
+        return real(self, policy, observer=send, **kwargs)
+
+    monkeypatch.setattr(Episode, "run_policy", second_variant_stopped)
+    assert run("--scene", "case2", "--policy", "fixed-end", "--json", tmp_path / "s.json") == 130
+    summary = json.loads((tmp_path / "s.json").read_text())
+    first, second = summary["variants"]
+    assert summary["interruption"]["variant"] == "fixed-end-2" and summary["interruption"]["variants_done"] == 1
+    assert not first["interrupted"] and len(first["remaining"]) == STEPS + 1
+    assert second["interrupted"] and len(second["remaining"]) == 6
+    assert summary["residual"] == first["residual"] and summary["remaining"] == first["remaining"]

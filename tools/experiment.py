@@ -152,7 +152,7 @@ def run_policy(scene: str, policy: str, settings: dict, *, seed: int = 0, point:
 
 def _record(spec: RunSpec, sc, dev, results: list, warm_time: float) -> dict:
     """The record of a run (``RECORD_KEYS``) from its episode results (one per variant), JSON-ready."""
-    from hemosuction.mpc import average_metrics
+    from hemosuction.mpc import average_variants
 
     s = spec.settings
     policy, point = spec.policy, spec.point
@@ -160,13 +160,9 @@ def _record(spec: RunSpec, sc, dev, results: list, warm_time: float) -> dict:
     if len(results) > 1:
         for v, r in zip(variants, results):
             v.update(remaining=r.remaining, nozzle_path=r.nozzle_path)
-    if len(results) == 1:
-        top = results[0].metrics.to_dict()
-        remaining, path, start = results[0].remaining, results[0].nozzle_path, results[0].start
-    else:
-        top = average_metrics([r.metrics for r in results])
-        remaining, path, start = np.mean([r.remaining for r in results], axis=0), None, None
-    wall = {k: float(sum(r.wall_time.get(k, 0.0) for r in results)) for k in ("start_selection", "control")}
+    summary = average_variants(results)
+    top, remaining, path, start = (summary[k] for k in ("metrics", "remaining", "nozzle_path", "start"))
+    wall = summary["wall_time"]
     wall["warmup"] = warm_time
     if len(results) == 1 and "batch" in results[0].wall_time:
         wall["batch"] = results[0].wall_time["batch"]

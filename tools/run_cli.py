@@ -457,9 +457,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
 
 def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, blood, interruption=None) -> dict:
     """The JSON summary (module docstring); ``results`` may be empty or end in an interrupted episode."""
-    import numpy as np
-
-    from hemosuction.mpc import average_metrics
+    from hemosuction.mpc import average_variants
 
     variants = []
     for (policy, recorder, r) in results:
@@ -497,18 +495,16 @@ def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, 
             warnings.append(f"{tag}residual above 100 %: {left} particles lie below y_goal at the end against "
                             f"{r.blood_at_t0} when suction started; the bleed added blood faster than the suction "
                             "removed it")
-    if not results:
+    # The top level: the variants that ran to the end (as Table II averages them), else the one interrupted.
+    complete = [r for _, _, r in results if not r.interrupted] or [r for _, _, r in results]
+    if not complete:
         top = dict.fromkeys(("residual", "tau50", "tau90", "tau60", "path_length", "path_length_xz"))
-        remaining, path, start = [], None, None
-    elif len(results) == 1:
-        top = dict(results[0][2].metrics.to_dict())
-        remaining, path, start = variants[0]["remaining"], variants[0]["nozzle_path"], variants[0]["start"]
+        remaining, path, start, wall = [], None, None, {"start_selection": 0.0, "control": 0.0}
     else:
-        top = average_metrics([r.metrics for _, _, r in results])
-        remaining = np.mean([r.remaining for _, _, r in results], axis=0)
-        path, start = None, None
-    wall = {key: float(sum(r.wall_time.get(key, 0.0) for _, _, r in results))
-            for key in ("start_selection", "control")}
+        top_level = average_variants(complete)
+        top, remaining, path, wall = (top_level[k] for k in ("metrics", "remaining", "nozzle_path", "wall_time"))
+        start = variants[0]["start"] if len(complete) == 1 else None
+        wall = {k: float(sum(r.wall_time.get(k, 0.0) for _, _, r in results)) for k in wall}
     return {
         "scene": {"name": scene.name, "source": scene.source, "solid_hash": scene.solid_hash},
         "policy": args.policy,
