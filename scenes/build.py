@@ -146,6 +146,8 @@ def build_scene(description: SceneDescription) -> Scene:
         source=d.source,
         source_meters_per_unit=d.source_meters_per_unit,
         source_up_axis=d.source_up_axis,
+        layers=list(d.layers),
+        warnings=list(d.warnings),
     )
 
     check_placement(scene, d)
@@ -161,9 +163,11 @@ def build_scene(description: SceneDescription) -> Scene:
     return scene
 
 
-def load(path: str | os.PathLike, *, name: str | None = None) -> Scene:
+def load(path: str | os.PathLike, *, name: str | None = None, allow_composition_errors: bool = False) -> Scene:
     """Read a schema-v1 USD stage into a Scene in cm, Y up; raises SceneError naming file, prim, attribute.
 
-    ``name`` defaults to the file's stem.
+    ``name`` defaults to the file's stem. A stage that USD could not compose as written (a missing sublayer, a
+    reference cycle, an asset that is not a layer) is refused, each problem named (layer, prim, arc), unless
+    ``allow_composition_errors``: then it loads as USD composed it, with the problems in ``Scene.warnings``.
     """
-    return build_scene(describe(path, name=name))
+    return build_scene(describe(path, name=name, allow_composition_errors=allow_composition_errors))

@@ -78,14 +78,15 @@ def author_builtin(
     return write_stage(description, out_path, meters_per_unit=meters_per_unit, up_axis=up_axis)
 
 
-def resolve(name_or_path: str | os.PathLike) -> Scene:
-    """A built-in scene by name (``case1``, ``case2``, ``cavity``), else the USD file at that path.
+def resolve(name_or_path: str | os.PathLike, *, allow_composition_errors: bool = False) -> Scene:
+    """A built-in scene by name (``case1``, ``case2``, ``cavity``), else the USD file at that path
+    (``scenes.load``, with ``allow_composition_errors``).
 
     An existing file wins over a built-in of the same name.
     """
     if isinstance(name_or_path, str) and name_or_path in BUILTIN_NAMES and not Path(name_or_path).is_file():
         return load_builtin(name_or_path)
-    return load(name_or_path)
+    return load(name_or_path, allow_composition_errors=allow_composition_errors)
 
 
 def wall_emitters(scene: Scene | None = None) -> list[EmitterSpec]:

@@ -139,6 +139,11 @@ class Scene:
     """``metersPerUnit`` of the source stage (0.01: centimetres)."""
     source_up_axis: str = "Y"
     """Up axis of the source stage ("Y" or "Z")."""
+    layers: list[str] = field(default_factory=list)
+    """The layer files the stage composed (its root layer first), as absolute paths; empty for a scene built in
+    code."""
+    warnings: list[str] = field(default_factory=list)
+    """What USD reported while composing the stage and was let through (``allow_composition_errors``)."""
 
     @property
     def solid_hash(self) -> str:
@@ -198,6 +203,10 @@ class SceneDescription:
     """``metersPerUnit`` of the source stage."""
     source_up_axis: str = "Y"
     """Up axis of the source stage."""
+    layers: list[str] = field(default_factory=list)
+    """The layer files the stage composed, its root layer first (absolute paths)."""
+    warnings: list[str] = field(default_factory=list)
+    """Composition problems let through (``allow_composition_errors``), in the loader's message format."""
     landmark_points: list[tuple[str, str, np.ndarray]] = field(default_factory=list)
     """Every landmark's points for the checks' messages: (prim path, attribute, points [cm] (k, 3))."""
     emitter_path: str = "/Emitter"

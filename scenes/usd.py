@@ -433,6 +433,7 @@ def _read_paths(reader: _StageReader, prim) -> list[np.ndarray]:
 
 
 def _open_stage(path: Path):
+    """Open a stage with USD's own diagnostics caught (none reach the terminal): (stage, what USD warned of)."""
     from pxr import Tf, Usd
 
     file = str(path)
@@ -447,13 +448,63 @@ def _open_stage(path: Path):
             raise SceneError(f"{file}: cannot be read (permission denied)")
     except OSError as exc:  # e.g. a name too long for the file system
         raise SceneError(f"{file}: {exc.strerror or exc}") from None
-    try:
-        stage = Usd.Stage.Open(file, Usd.Stage.LoadAll)
-    except Tf.ErrorException as exc:
-        raise SceneError(f"{file}: not a readable USD stage: {_tf_reason(exc)}") from None
+    with Tf.DiagnosticTrap() as trap:
+        try:
+            stage = Usd.Stage.Open(file, Usd.Stage.LoadAll)
+        except Tf.ErrorException as exc:
+            trap.Clear()
+            raise SceneError(f"{file}: not a readable USD stage: {_tf_reason(exc)}") from None
+        noted = [" ".join(str(d.commentary).split()) for d in trap.GetWarnings()]
+        trap.Clear()  # reported below, in the loader's words
     if stage is None:
         raise SceneError(f"{file}: not a readable USD stage")
-    return stage
+    return stage, noted
+
+
+def _arc(error) -> str:
+    """The composition arc a Pcp error is about, as the stage's metadata names it."""
+    kind = str(error.errorType).rsplit("_", 1)[-1]
+    text = str(error)
+    if "Sublayer" in kind:
+        return "subLayers"
+    if "payload" in text:
+        return "payload"
+    if "reference" in text:
+        return "references"
+    if "inherit" in text:
+        return "inherits"
+    if "specialize" in text:
+        return "specializes"
+    if "variant" in text.lower():
+        return "variantSets"
+    return "composition"
+
+
+def composition_problems(stage, file: str) -> list[str]:
+    """Every error USD met while composing ``stage`` (a sublayer or a referenced or payloaded asset that could not
+    be opened, an arc cycle, …), each as ``FILE: <PRIM> ARC: what USD says``, with USD's session-layer noise
+    removed."""
+    problems = []
+    for error in stage.GetCompositionErrors():
+        site = error.rootSite
+        prim = str(site.path) if site is not None else "/"
+        text = re.sub(r",@anon:[^@]*@", "", " ".join(str(error).split()))
+        text = re.sub(r"^In <[^>]*>: ", "", text)
+        problems.append(f"{file}: <{prim}> {_arc(error)}: {text}")
+    return problems
+
+
+def used_layers(stage) -> list[str]:
+    """The layer files a stage composed, the root layer first (anonymous layers left out), as absolute paths."""
+    root = stage.GetRootLayer()
+    out = [root.realPath or root.identifier]
+    for layer in stage.GetUsedLayers():
+        if layer.anonymous or layer == root or layer == stage.GetSessionLayer():
+            continue
+        path = layer.realPath or layer.identifier
+        if path not in out:
+            out.append(path)
+    return out
 
 
 def read_description(stage, file: str, name: str) -> SceneDescription:
@@ -551,17 +602,31 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
     )
 
 
-def describe(path: str | os.PathLike, *, name: str | None = None) -> SceneDescription:
+def describe(path: str | os.PathLike, *, name: str | None = None,
+             allow_composition_errors: bool = False) -> SceneDescription:
     """What a schema-v1 USD stage states, in cm, Y up (before the union and the defaults); raises SceneError.
 
-    ``name`` defaults to the file's stem.
-    """
+    ``name`` defaults to the file's stem. A stage that did not compose as written is refused with every problem
+    named (``composition_problems``), unless ``allow_composition_errors``: then they go to ``warnings``. USD's own
+    log lines never reach the terminal."""
     from pxr import Tf
 
     path = Path(path)
-    stage = _open_stage(path)
-    try:
-        return read_description(stage, str(path), name or path.stem)
-    except Tf.ErrorException as exc:  # anything pxr itself trips over, still without its traceback
-        detail = " ".join(str(exc).split())[-300:]
-        raise SceneError(f"{path}: USD could not read the stage: {detail}") from None
+    stage, noted = _open_stage(path)
+    problems = composition_problems(stage, str(path))
+    if problems and not allow_composition_errors:
+        raise SceneError("\n".join(problems) + "\n(USD could not compose the stage as written; "
+                         "--allow-composition-errors, or load(allow_composition_errors=True), loads it as composed)")
+    with Tf.DiagnosticTrap() as trap:
+        try:
+            description = read_description(stage, str(path), name or path.stem)
+        except Tf.ErrorException as exc:  # anything pxr itself trips over, still without its traceback
+            detail = " ".join(str(exc).split())[-300:]
+            raise SceneError(f"{path}: USD could not read the stage: {detail}") from None
+        finally:
+            noted += [" ".join(str(d.commentary).split()) for d in trap.GetWarnings()]
+            trap.Clear()
+    described = {p.split(": ", 2)[-1] for p in problems}
+    description.warnings = problems + [f"{path}: USD: {n}" for n in noted if not any(d in n for d in described)]
+    description.layers = used_layers(stage)
+    return description

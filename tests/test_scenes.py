@@ -612,3 +612,108 @@ def test_cli_author_then_validate_ok_and_bad(tmp_path):
     rejected = _cli("validate", str(bad))
     assert rejected.returncode == 2 and rejected.stdout == ""
     assert f"<{E}> hemosuction:emitter:rate" in rejected.stderr and "Traceback" not in rejected.stderr
+
+
+# ----------------------------------------------------------------------------------------------------------
+# USD composition: a stage that did not compose as written is refused, in the loader's words
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _with_arc(base, tmp_path, name, arc, target, prim="/Cavity/Extra"):
+    """The case 1 stage plus one composition arc: a sublayer, or a reference or payload on a new prim."""
+
+    def edit(stage):
+        layer = stage.GetRootLayer()
+        if arc == "subLayers":
+            layer.subLayerPaths.append(target)
+            return
+        spec = Sdf.CreatePrimInLayer(layer, prim)
+        spec.specifier = Sdf.SpecifierDef
+        if arc == "references":
+            asset, target_prim = (target, "") if isinstance(target, str) else target
+            spec.referenceList.Prepend(Sdf.Reference(asset, target_prim))
+        else:
+            spec.payloadList.Prepend(Sdf.Payload(target))
+
+    return edited(base, tmp_path, edit, name=name)
+
+
+COMPOSITION = {
+    "missing sublayer": ("subLayers", "missing.usda", "/", "Could not load sublayer @missing.usda@"),
+    "reference to a non-USD file": ("references", "/etc/passwd", "/Cavity/Extra", "Could not open asset @/etc/passwd@"),
+    "payload to a missing file": ("payload", "nothere.usda", "/Cavity/Extra", "Could not open asset @nothere.usda@"),
+}
+
+
+@pytest.mark.parametrize("case", list(COMPOSITION))
+def test_a_stage_that_did_not_compose_is_refused_naming_layer_prim_and_arc(case, case1_file, tmp_path, capfd):
+    """A missing sublayer, a reference to a file that is not a layer, a payload to a missing file: each is a
+    SceneError naming the file, the prim and the arc, with no USD log line on the terminal; allowed, the stage
+    loads with the problem among its warnings."""
+    arc, target, prim, words = COMPOSITION[case]
+    path = _with_arc(case1_file, tmp_path, "broken.usda", arc, target)
+    capfd.readouterr()
+    with pytest.raises(scenes.SceneError) as info:
+        scenes.load(path)
+    message = str(info.value)
+    assert message.startswith(f"{path}: <{prim}> {arc}: ") and words in message, message
+    assert "anon:" not in message and "--allow-composition-errors" in message
+    scene = scenes.load(path, allow_composition_errors=True)
+    assert any(w.startswith(f"{path}: <{prim}> {arc}: ") and words in w for w in scene.warnings), scene.warnings
+    assert scene.solid_hash == scenes.load_builtin("case1").solid_hash
+    captured = capfd.readouterr()
+    assert "Warning: in" not in captured.err + captured.out and "stage.cpp" not in captured.err, captured.err
+
+
+def test_a_reference_cycle_is_refused(case1_file, tmp_path):
+    """a.usda references b.usda, which references a.usda: refused, naming the prim and the cycle."""
+    layer = Sdf.Layer.CreateNew(str(tmp_path / "b.usda"))
+    spec = Sdf.CreatePrimInLayer(layer, "/Loop")
+    spec.specifier = Sdf.SpecifierDef
+    spec.referenceList.Prepend(Sdf.Reference("./a.usda", "/Cavity/Extra"))
+    layer.Save()
+    path = _with_arc(case1_file, tmp_path, "a.usda", "references", ("./b.usda", "/Loop"))
+    with pytest.raises(scenes.SceneError) as info:
+        scenes.load(path)
+    message = str(info.value)
+    assert message.startswith(f"{path}: </Cavity/Extra> references: Cycle detected"), message
+
+
+def test_a_stage_composed_of_two_layers_loads_as_its_flattened_self(tmp_path):
+    """A valid stage whose cavity comes by reference from a second layer in another folder loads to the same walls
+    as that stage flattened; `scene show` names the second layer as coming from outside the stage's folder."""
+    parts = scenes.author_builtin("case1", tmp_path / "lib" / "parts.usda")
+    root = tmp_path / "scene" / "root.usda"
+    root.parent.mkdir()
+    layer = Sdf.Layer.CreateNew(str(root))
+    layer.customLayerData = {"hemosuction:schemaVersion": 1}
+    layer.pseudoRoot.SetInfo("metersPerUnit", 0.01)
+    layer.pseudoRoot.SetInfo("upAxis", "Y")
+    spec = Sdf.CreatePrimInLayer(layer, "/Cavity")
+    spec.specifier = Sdf.SpecifierDef
+    spec.typeName = "Xform"
+    spec.referenceList.Prepend(Sdf.Reference("../lib/parts.usda", "/Cavity"))
+    layer.defaultPrim = "Cavity"
+    layer.Save()
+    composed = scenes.load(root)
+    assert composed.warnings == [] and composed.layers[0] == str(root.resolve())
+    assert str(parts.resolve()) in composed.layers
+    flat = tmp_path / "flat.usda"
+    Usd.Stage.Open(str(root)).Flatten().Export(str(flat))
+    flattened = scenes.load(flat)
+    assert composed.solid_hash == flattened.solid_hash == scenes.load_builtin("case1").solid_hash
+    assert_scenes_close(composed, flattened, tol=1e-9, same_triangles=True)
+    show = _cli("show", str(root))
+    assert show.returncode == 0 and f"from outside the stage's folder: {parts.resolve()}" in show.stdout, show.stdout
+
+
+def test_cli_validate_refuses_a_broken_composition_and_allows_it_on_request(case1_file, tmp_path):
+    """`scene validate` exits 2 with the loader's message (no USD log lines); with --allow-composition-errors it
+    says OK and lists the problem as a warning."""
+    path = _with_arc(case1_file, tmp_path, "broken.usda", "subLayers", "missing.usda")
+    refused = _cli("validate", str(path))
+    assert refused.returncode == 2 and refused.stderr.startswith(f"{path}: </> subLayers: "), refused.stderr
+    assert "Warning: in" not in refused.stderr
+    allowed = _cli("validate", str(path), "--allow-composition-errors")
+    assert allowed.returncode == 0 and "1 warning(s)" in allowed.stdout and "missing.usda" in allowed.stdout
+    assert "Warning: in" not in allowed.stderr

@@ -18,7 +18,8 @@ written to a temporary name and renamed when complete (parent folders created):
   ``interruption`` (``null``, or the ``signal``, the ``phase`` it came in (``warmup``, ``start``, ``control``),
   ``steps_done`` in that phase, the ``variant`` and ``variants_done``: the metrics then cover the steps done),
   ``warnings`` (list of strings; a residual above 100 % is explained there), ``wall_time`` [s] and ``outputs``;
-  ``scene`` holds ``name``, ``source`` and ``solid_hash`` (``Scene.solid_hash``). A policy that runs as several variants (a baseline on a scene with two flow
+  ``scene`` holds ``name``, ``source``, ``solid_hash`` (``Scene.solid_hash``), ``layers`` (the layer files the stage
+  composed) and ``warnings`` (composition problems let through by ``--allow-composition-errors``). A policy that runs as several variants (a baseline on a scene with two flow
   ends or two end-to-emit paths) reports their average at the top level, as Table II does: the metrics by
   ``mpc.average_metrics`` (a τ only when every variant reached it), ``remaining`` the mean curve,
   ``nozzle_path`` and ``start`` ``null``.
@@ -40,6 +41,7 @@ from pathlib import Path
 
 from . import presets
 from .cli_types import MAX_STEPS, integer
+from .scene_cli import add_composition_flag
 
 _DEFAULT_GRPC = "127.0.0.1:9876"
 
@@ -116,6 +118,7 @@ def register(subparsers) -> None:
                         "warm-up then defaults to 0 steps")
     g.add_argument("--seed", type=integer(0, 2**32 - 1), default=0,
                    help="seed of the start-candidate sampling (default 0); the same seed gives the same run")
+    add_composition_flag(parser)
     parser.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: Warp's default)")
     g = parser.add_argument_group("outputs (written to a temporary name, renamed when complete)")
     g.add_argument("--rrd", type=Path, metavar="PATH", help="save a rerun recording (open it with: rerun PATH)")
@@ -204,7 +207,7 @@ def _run(args: argparse.Namespace) -> int:
     from .outputs import OutputError, OutputPaths
 
     try:
-        scene = resolve(args.scene)
+        scene = resolve(args.scene, allow_composition_errors=args.allow_composition_errors)
     except SceneError as exc:
         return _fail(str(exc))
     # Every output path is checked (and its folders made) before any simulation; folders made for a run that then
@@ -292,6 +295,9 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     if note:
         print(f"  {note}")
         warnings.append(note)
+    for warning in scene.warnings:  # composition problems let through by --allow-composition-errors
+        print(f"  warning: {warning}")
+        warnings.append(warning)
 
     usd = None
     if args.usd:
@@ -506,7 +512,8 @@ def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, 
         start = variants[0]["start"] if len(complete) == 1 else None
         wall = {k: float(sum(r.wall_time.get(k, 0.0) for _, _, r in results)) for k in wall}
     return {
-        "scene": {"name": scene.name, "source": scene.source, "solid_hash": scene.solid_hash},
+        "scene": {"name": scene.name, "source": scene.source, "solid_hash": scene.solid_hash, "layers": scene.layers,
+                  "warnings": scene.warnings},
         "policy": args.policy,
         "preset": args.preset,
         "settings": settings,

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from .cli_types import number
 
@@ -32,10 +33,12 @@ def register(subparsers) -> None:
 
     show = actions.add_parser("show", help="summarise a scene (built-in name or USD path), in cm, y up")
     show.add_argument("scene", metavar="NAME|PATH", help="a built-in name (see 'scene list') or a USD file")
+    add_composition_flag(show)
     show.set_defaults(func=_show)
 
     validate = actions.add_parser("validate", help="check a USD file against the scene schema (exit 0 OK, 2 bad)")
     validate.add_argument("path", metavar="PATH", help="a USD file (.usda, .usdc, .usd)")
+    add_composition_flag(validate)
     validate.set_defaults(func=_validate)
 
     author = actions.add_parser(
@@ -53,6 +56,14 @@ def register(subparsers) -> None:
     )
     author.add_argument("--up-axis", choices=("Y", "Z"), default="Y", help="stage up axis to write (default Y)")
     author.set_defaults(func=_author)
+
+
+def add_composition_flag(parser: argparse.ArgumentParser) -> None:
+    """``--allow-composition-errors``: load a stage that USD could not compose as written (refused by default)."""
+    parser.add_argument("--allow-composition-errors", action="store_true",
+                        help="load a stage that USD could not compose as written (a missing sublayer, a reference "
+                             "cycle, an asset that is not a layer) as USD composed it, listing the problems as "
+                             "warnings; by default such a stage is refused (exit 2)")
 
 
 def _help(parser: argparse.ArgumentParser) -> int:
@@ -104,14 +115,29 @@ def summary(scene) -> str:
             lines.append("          end-to-emit " + " → ".join(_vec(p) for p in path))
     else:
         lines.append("          end-to-emit none (straight from each end to the emitter)")
+    if scene.layers:
+        home = Path(scene.layers[0]).resolve().parent
+        outside = [layer for layer in scene.layers[1:] if not _inside(layer, home)]
+        lines.append(f"layers    {len(scene.layers)} composed: " + ", ".join(Path(p).name for p in scene.layers))
+        lines.append("          from outside the stage's folder: " + (", ".join(outside) or "none"))
+    for warning in scene.warnings:
+        lines.append(f"warning   {warning}")
     return "\n".join(lines)
+
+
+def _inside(path: str, folder: Path) -> bool:
+    try:
+        Path(path).resolve().relative_to(folder)
+    except ValueError:
+        return False
+    return True
 
 
 def _show(args) -> int:
     from hemosuction.scenes import SceneError, resolve
 
     try:
-        scene = resolve(args.scene)
+        scene = resolve(args.scene, allow_composition_errors=args.allow_composition_errors)
     except SceneError as exc:
         print(exc, file=sys.stderr)
         return 2
@@ -123,7 +149,7 @@ def _validate(args) -> int:
     from hemosuction.scenes import SceneError, load
 
     try:
-        scene = load(args.path)
+        scene = load(args.path, allow_composition_errors=args.allow_composition_errors)
     except SceneError as exc:
         print(exc, file=sys.stderr)
         return 2
@@ -131,7 +157,10 @@ def _validate(args) -> int:
         f"OK {args.path}: scene '{scene.name}', schema v1, {len(scene.tissue_triangles)} triangles "
         f"(solid {scene.solid_hash}), "
         f"{len(scene.obstacle_boxes)} obstacle(s), {len(scene.landmarks.flow_ends)} flow end(s)"
+        + (f", {len(scene.warnings)} warning(s):" if scene.warnings else "")
     )
+    for warning in scene.warnings:
+        print(f"  warning: {warning}")
     return 0
 
 
