@@ -184,10 +184,13 @@ class Episode:
         s = self.settings
         self.loop.state.assign(self.start_state)
         t = time.perf_counter()
-        start = np.array(np.broadcast_to(np.asarray(policy.reset(self.scene, self.loop.state, progress=progress,
-                                                                 stop=stop), dtype=float),
-                                         (self.model.num_worlds, 3)))
-        start_time = time.perf_counter() - t
+        try:
+            start = np.array(np.broadcast_to(np.asarray(policy.reset(self.scene, self.loop.state, progress=progress,
+                                                                     stop=stop), dtype=float),
+                                             (self.model.num_worlds, 3)))
+        finally:
+            start_time = time.perf_counter() - t
+            self.wall_time["start_selection"] = self.wall_time.get("start_selection", 0.0) + start_time
         nozzle = start if tool is None or not hasattr(tool, "reset") else tool.reset(start)
         t = time.perf_counter()
         run = self.loop.run(s.steps, nozzle=nozzle, act=policy.act, tool=tool, observer=observer, stop=stop,

@@ -38,6 +38,14 @@ def _outside_box(points: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.nd
     return points[np.argmax(out)] if out.any() else None
 
 
+def _scale_hint(low: np.ndarray, high: np.ndarray, d: SceneDescription) -> str:
+    """A pointer to the stage's units for messages about boxes and heights that do not fit the tissue: the usual
+    cause is a stage in mm or m whose ``metersPerUnit`` is missing (read as cm)."""
+    size = high - low
+    return (f" (the tissue spans {size[0]:.4g} × {size[1]:.4g} × {size[2]:.4g} cm, read with metersPerUnit "
+            f"{d.source_meters_per_unit:g}: if that is not its size, set the stage's metersPerUnit)")
+
+
 def check_placement(scene: Scene, d: SceneDescription) -> None:
     """What the schema cannot say: the bleed in the cavity's fluid region (inside the domain box, not deeper than
     :data:`INSIDE_TOLERANCE` in the solid, not above its rim, tissue below it), the nozzle's start and every
@@ -53,8 +61,9 @@ def check_placement(scene: Scene, d: SceneDescription) -> None:
                           f"domain box {box}")
     depth = -float(signed_distance(scene, bleed[None])[0])
     if depth > INSIDE_TOLERANCE:
-        raise scene_error(file, d.emitter_path, where, f"the bleed point {np.round(bleed, 4).tolist()} cm lies "
-                          f"{depth:.3g} cm inside the tissue solid (at most {INSIDE_TOLERANCE} cm allowed)")
+        raise scene_error(file, d.emitter_path, where, f"the bleed point {vec_text(bleed)} cm lies "
+                          f"{depth:.3g} cm inside the walls (tissue and obstacles; at most {INSIDE_TOLERANCE} cm "
+                          "allowed)")
     rim = float(scene.tissue_vertices[np.unique(scene.tissue_triangles)][:, 1].max())
     if bleed[1] > rim + INSIDE_TOLERANCE:
         raise scene_error(file, d.emitter_path, where, f"the bleed point {vec_text(bleed)} cm lies above the "
@@ -111,7 +120,8 @@ def build_scene(description: SceneDescription) -> Scene:
     domain_max = _given_or(d.domain_max, np.array([high[0], suction.y_goal + 1.0, high[2]]))
     if not (domain_min < domain_max).all():
         raise scene_error(
-            file, d.default_prim_path, "hemosuction:domainMin", f"domain is empty: min {domain_min} max {domain_max} cm"
+            file, d.default_prim_path, "hemosuction:domainMin",
+            f"domain is empty: min {domain_min} max {domain_max} cm" + _scale_hint(low, high, d),
         )
 
     # Tool box: given, or the domain's x–z, y from the lowest tissue top to y_goal.
@@ -120,7 +130,8 @@ def build_scene(description: SceneDescription) -> Scene:
     tool_max = _given_or(d.tool_max, np.array([domain_max[0], suction.y_goal, domain_max[2]]))
     if not (tool_min <= tool_max).all():
         raise scene_error(
-            file, d.suction_path, "hemosuction:toolMin", f"tool box is empty: min {tool_min} max {tool_max} cm"
+            file, d.suction_path, "hemosuction:toolMin",
+            f"tool box is empty: min {tool_min} max {tool_max} cm" + _scale_hint(low, high, d),
         )
     if not (tool_min[1] < suction.y_goal <= domain_max[1]):
         raise scene_error(
@@ -128,7 +139,7 @@ def build_scene(description: SceneDescription) -> Scene:
             d.suction_path,
             "hemosuction:suction:yGoal",
             f"y_goal {suction.y_goal:g} cm must lie above the tool's lowest height {tool_min[1]:g} cm "
-            f"and not above the domain's top {domain_max[1]:g} cm",
+            f"and not above the domain's top {domain_max[1]:g} cm" + _scale_hint(low, high, d),
         )
 
     scene = Scene(

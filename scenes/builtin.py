@@ -21,7 +21,7 @@ import numpy as np
 
 from .author import BUILTIN_NAMES, FLOOR_TOP, FLUID_X, FLUID_Z, OBSTACLE_X, OBSTACLE_Z, builtin_description, write_stage
 from .build import load
-from .scene import EmitterSpec, Scene
+from .scene import EmitterSpec, Scene, SceneError
 from .usd import describe
 
 WALL_OFFSET = 0.2
@@ -86,7 +86,12 @@ def resolve(name_or_path: str | os.PathLike, *, allow_composition_errors: bool =
     """
     if isinstance(name_or_path, str) and name_or_path in BUILTIN_NAMES and not Path(name_or_path).is_file():
         return load_builtin(name_or_path)
-    return load(name_or_path, allow_composition_errors=allow_composition_errors)
+    try:
+        return load(name_or_path, allow_composition_errors=allow_composition_errors)
+    except SceneError as exc:
+        if str(exc).endswith(": no such file"):
+            raise SceneError(f"{exc} (and no built-in scene has that name: {', '.join(BUILTIN_NAMES)})") from None
+        raise
 
 
 def wall_emitters(scene: Scene | None = None) -> list[EmitterSpec]:

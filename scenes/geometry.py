@@ -34,8 +34,10 @@ def triangulate(face_counts: np.ndarray, face_indices: np.ndarray) -> np.ndarray
     return np.stack([indices[base], indices[base + offset + 1], indices[base + offset + 2]], axis=1)
 
 
-def edge_problem(triangles: np.ndarray) -> str | None:
-    """Why a triangle mesh is not closed and consistently oriented, or None when it is."""
+def edge_problem(triangles: np.ndarray, point_name=None) -> str | None:
+    """Why a triangle mesh is not closed and consistently oriented, or None when it is; ``point_name(k)`` says
+    how to name point k in the message (default: its index)."""
+    name = point_name or str
     directed = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
     undirected = np.sort(directed, axis=1)
     keys, uses = np.unique(undirected, axis=0, return_counts=True)
@@ -44,14 +46,14 @@ def edge_problem(triangles: np.ndarray) -> str | None:
         a, b = keys[bad][0]
         return (
             f"not watertight: {int(bad.sum())} edge(s) are not shared by exactly two faces "
-            f"(e.g. the edge between points {a} and {b} is used by {int(uses[bad][0])} face(s))"
+            f"(e.g. the edge between points {name(a)} and {name(b)} is used by {int(uses[bad][0])} face(s))"
         )
     keys_directed, uses_directed = np.unique(directed, axis=0, return_counts=True)
     if (uses_directed > 1).any():
         a, b = keys_directed[uses_directed > 1][0]
         return (
             f"faces are not consistently oriented: {int((uses_directed > 1).sum())} edge(s) run the same way "
-            f"in both of their faces (e.g. the edge from point {a} to point {b})"
+            f"in both of their faces (e.g. the edge from point {name(a)} to point {name(b)})"
         )
     return None
 
@@ -81,7 +83,10 @@ def closed_solid(part: MeshPart, file: str) -> tuple[np.ndarray, np.ndarray]:
         raise scene_error(*where, "faceVertexIndices", "the mesh encloses no volume (fewer than 4 triangles)")
     used, compact = np.unique(triangles, return_inverse=True)
     vertices, triangles = unique[used], compact.reshape(-1, 3)
-    problem = edge_problem(triangles)
+    # Name a point as the file does: its first index in ``points``, and where it is.
+    first = np.empty(len(unique), dtype=np.int64)
+    first[inverse.reshape(-1)[::-1]] = np.arange(len(part.vertices))[::-1]
+    problem = edge_problem(triangles, lambda k: f"{first[used[k]]} {vec_text(vertices[k])} cm")
     if problem:
         raise scene_error(*where, "faceVertexIndices", problem)
     volume = signed_volume(vertices, triangles)

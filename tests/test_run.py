@@ -450,3 +450,34 @@ def test_interrupt_in_the_second_variant_reports_the_first_in_full(tmp_path, mon
     assert not first["interrupted"] and len(first["remaining"]) == STEPS + 1
     assert second["interrupted"] and len(second["remaining"]) == 6
     assert summary["residual"] == first["residual"] and summary["remaining"] == first["remaining"]
+
+
+def test_a_ctrl_c_no_command_handles_is_one_line_and_130(monkeypatch, capsys):
+    """A KeyboardInterrupt outside a command's own handling (e.g. during start-up) ends in exit 130 and one line, not
+    a traceback."""
+    from hemosuction.tools import scene_cli
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(scene_cli, "_list", interrupted)
+    assert main(["scene", "list"]) == 130
+    err = capsys.readouterr().err
+    assert err == "hemosuction: interrupted\n"
+
+
+def test_a_closed_pipe_on_stdout_is_quiet(tmp_path):
+    """`hemosuction … | head` that stops reading: the command ends quietly (exit 1) at the first line it cannot
+    print, without a traceback and without a half-written output."""
+    import subprocess
+    import sys
+
+    for argv, output in ((["scene", "show", "case1"], None),
+                         (["run", *TINY, "--policy", "fixed-middle", "--json", str(tmp_path / "s.json")],
+                          tmp_path / "s.json")):
+        proc = subprocess.Popen([sys.executable, "-m", "hemosuction.tools.cli", *argv], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE)
+        proc.stdout.close()  # nobody reads: the first print meets a broken pipe
+        err = proc.stderr.read().decode()
+        assert proc.wait(timeout=300) == 1 and "Traceback" not in err and "BrokenPipe" not in err, err
+        assert not [p for p in tmp_path.iterdir() if ".tmp" in p.name]

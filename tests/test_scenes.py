@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import re
 import math
 import shutil
 import subprocess
@@ -717,3 +718,50 @@ def test_cli_validate_refuses_a_broken_composition_and_allows_it_on_request(case
     allowed = _cli("validate", str(path), "--allow-composition-errors")
     assert allowed.returncode == 0 and "1 warning(s)" in allowed.stdout and "missing.usda" in allowed.stdout
     assert "Warning: in" not in allowed.stderr
+
+
+def test_a_hole_is_named_by_the_file_s_point_indices(case1_file, tmp_path):
+    """A face deleted from the obstacle (six quads: its points are 0…7 in the file) is reported with an edge of that
+    face, by the indices the file gives its points, and where they are."""
+
+    def drop_face(stage):
+        _drop_solid(stage)
+        mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/Cavity/Obstacle"))
+        counts, indices = list(mesh.GetFaceVertexCountsAttr().Get()), list(mesh.GetFaceVertexIndicesAttr().Get())
+        mesh.GetFaceVertexCountsAttr().Set(counts[1:])
+        mesh.GetFaceVertexIndicesAttr().Set(indices[4:])
+
+    quad = [0, 3, 2, 1]  # the obstacle's first face (scenes.author.box_mesh)
+    with pytest.raises(scenes.SceneError) as info:
+        scenes.load(edited(case1_file, tmp_path, drop_face))
+    message = str(info.value)
+    match = re.search(r"between points (\d+) \(([^)]*)\) cm and (\d+) \(([^)]*)\) cm", message)
+    assert match and "</Cavity/Obstacle> faceVertexIndices: not watertight" in message, message
+    a, b = int(match[1]), int(match[3])
+    assert {a, b} <= set(quad) and abs(quad.index(a) - quad.index(b)) in (1, 3), message
+    stage = Usd.Stage.Open(str(case1_file))
+    points = np.array(UsdGeom.Mesh(stage.GetPrimAtPath("/Cavity/Obstacle")).GetPointsAttr().Get())
+    assert np.allclose([float(v) for v in match[2].split(",")], points[a], atol=1e-4)
+
+
+def test_a_stage_in_mm_without_meters_per_unit_is_told_to_set_it(tmp_path):
+    """Case 1 written in mm without its boxes and removal height (as a user's own stage often is), then its metersPerUnit removed (so
+    read as cm): refused, and the message says what the tissue's size came out as and to set metersPerUnit."""
+    path = scenes.author_builtin("case1", tmp_path / "mm.usda", meters_per_unit=0.001)
+    stage = Usd.Stage.Open(str(path))
+    for prim, name in (("/Cavity", "hemosuction:domainMin"), ("/Cavity", "hemosuction:domainMax"),
+                       ("/Cavity/Suction", "hemosuction:toolMin"), ("/Cavity/Suction", "hemosuction:toolMax"),
+                       ("/Cavity/Suction", "hemosuction:suction:yGoal")):
+        stage.GetPrimAtPath(prim).RemoveProperty(name)
+    stage.GetRootLayer().pseudoRoot.ClearInfo("metersPerUnit")
+    stage.GetRootLayer().Save()
+    with pytest.raises(scenes.SceneError) as info:
+        scenes.load(path)
+    assert "the tissue spans 100 × 30 × 82 cm, read with metersPerUnit 0.01" in str(info.value), str(info.value)
+    assert "set the stage's metersPerUnit" in str(info.value)
+
+
+def test_a_missing_scene_names_the_built_ins():
+    """`resolve` of a name that is neither a file nor a built-in says which built-ins there are."""
+    with pytest.raises(scenes.SceneError, match="no such file .and no built-in scene has that name: case1, case2"):
+        scenes.resolve("case3")

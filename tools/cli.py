@@ -44,6 +44,25 @@ def _single_value_actions(parser: argparse.ArgumentParser, argv: list[str]):
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``hemosuction ARGV``; returns the exit status. A Ctrl-C (or SIGTERM) that no command handles itself ends
+    the process with 130 and one line, never a traceback; a closed pipe on stdout (``… | head``) ends it quietly."""
+    from .interrupts import EXIT_INTERRUPTED, interrupt_on_sigterm
+
+    try:
+        with interrupt_on_sigterm():
+            return _main(argv)
+    except KeyboardInterrupt:
+        print("hemosuction: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        import os
+
+        # The reader of stdout went away (``| head``): say nothing more, and let Python's final flush not fail.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
+
+
+def _main(argv: list[str] | None) -> int:
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)

@@ -178,7 +178,8 @@ def _table(args: argparse.Namespace) -> int:
             with interrupt_on_sigterm():  # SIGTERM takes Ctrl-C's way out: the journal keeps every finished run
                 return _table_in(args)
         except KeyboardInterrupt:  # outside the runs (their own handler reports the journal)
-            print(f"{_PROG} table: interrupted", file=sys.stderr)
+            print(f"{_PROG} table: interrupted; every finished run is kept in {args.out} (run the same command to "
+                  "go on and write the table)", file=sys.stderr)
             return EXIT_INTERRUPTED
 
 
@@ -247,6 +248,10 @@ def _table_in(args: argparse.Namespace) -> int:
     print()
     print(ex.format_table(table["policies"], title))
     print()
+    over = sorted({r["policy"] for r in records if r["residual"] is not None and r["residual"] > 1.0})
+    if over:
+        print(f"  note: a residual above 100 % ({', '.join(over)}) means more blood lies below y_goal at the end than "
+              "when suction started: the bleed added blood faster than the suction removed it")
     lost = sum(r["lost_particles"] for r in records)
     if lost:
         print(f"  warning: {lost} particles were lost to non-finite steps (see runs.jsonl)")
@@ -268,7 +273,8 @@ def _sweep(args: argparse.Namespace) -> int:
             with interrupt_on_sigterm():  # SIGTERM takes Ctrl-C's way out: the journal keeps every finished run
                 return _sweep_in(args)
         except KeyboardInterrupt:  # outside the runs (their own handler reports the journal)
-            print(f"{_PROG} sweep: interrupted", file=sys.stderr)
+            print(f"{_PROG} sweep: interrupted; every finished run is kept in {args.out} (run the same command to "
+                  "go on and write the heatmaps)", file=sys.stderr)
             return EXIT_INTERRUPTED
 
 

@@ -38,7 +38,7 @@ class GracefulStop:
             raise KeyboardInterrupt
         self.signal = signal.Signals(signum).name
         print(f"\n{self.prog}: {self.signal}: stopping after the current step and keeping what was done "
-              "(press Ctrl-C again to abort at once) …", file=sys.stderr, flush=True)
+              "(a second Ctrl-C or SIGTERM aborts at once) …", file=sys.stderr, flush=True)
 
     def __enter__(self) -> "GracefulStop":
         if threading.current_thread() is threading.main_thread():

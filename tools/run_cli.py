@@ -79,7 +79,8 @@ def register(subparsers) -> None:
             "then --policy moves the nozzle for --steps steps with the suction on while the bleed goes on.\n"
             "Units: lengths in cm, y up; time in steps of dt = 0.01 s (300 steps = 3 s).\n"
             "Prints the residual (fraction of blood left below y_goal at the end), tau50 / tau90 (steps from the\n"
-            "start of suction until 50 % / 90 % is removed, 'never' if not reached) and the nozzle's path length."
+            "start of suction until 50 % / 90 % is removed, 'never' if not reached) and the nozzle's path length;\n"
+            "the JSON also holds tau60 (60 % removed, the metric of the paper's Fig. 5 heatmap)."
         ),
         epilog=(
             "presets:\n"
@@ -121,7 +122,8 @@ def register(subparsers) -> None:
     add_composition_flag(parser)
     parser.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: Warp's default)")
     g = parser.add_argument_group("outputs (written to a temporary name, renamed when complete)")
-    g.add_argument("--rrd", type=Path, metavar="PATH", help="save a rerun recording (open it with: rerun PATH)")
+    g.add_argument("--rrd", type=Path, metavar="PATH", help="save a rerun recording (open it with: rerun PATH; check it "
+                   "without a screen: rerun rrd verify PATH)")
     g.add_argument("--json", type=Path, metavar="PATH",
                    help="the JSON summary (default: next to --rrd, else out/<scene>-<policy>.json)")
     g.add_argument("--usd", type=Path, metavar="PATH",
@@ -423,6 +425,8 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         summary = _summary(args, settings, scene, device, sim, model, episode.mpc, results, warnings, blood,
                            interruption)
         summary["wall_time"]["warmup"] = episode.wall_time.get("warmup", 0.0)
+        if interruption is not None and interruption["phase"] == "start":  # the search that was cut short
+            summary["wall_time"]["start_selection"] = episode.wall_time.get("start_selection", 0.0)
         summary["wall_time"]["total"] = time.perf_counter() - clock
         summary["outputs"] = {"json": str(json_path), "rrd": str(args.rrd) if args.rrd else None,
                               "usd": str(args.usd) if args.usd else None}

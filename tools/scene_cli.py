@@ -37,7 +37,7 @@ def register(subparsers) -> None:
     show.set_defaults(func=_show)
 
     validate = actions.add_parser("validate", help="check a USD file against the scene schema (exit 0 OK, 2 bad)")
-    validate.add_argument("path", metavar="PATH", help="a USD file (.usda, .usdc, .usd)")
+    validate.add_argument("path", metavar="PATH", help="a USD file (.usda, .usdc, .usd), or a built-in name")
     add_composition_flag(validate)
     validate.set_defaults(func=_validate)
 
@@ -146,10 +146,10 @@ def _show(args) -> int:
 
 
 def _validate(args) -> int:
-    from hemosuction.scenes import SceneError, load
+    from hemosuction.scenes import SceneError, resolve
 
     try:
-        scene = load(args.path, allow_composition_errors=args.allow_composition_errors)
+        scene = resolve(args.path, allow_composition_errors=args.allow_composition_errors)
     except SceneError as exc:
         print(exc, file=sys.stderr)
         return 2

@@ -207,14 +207,15 @@ class RerunViewer(Viewer):
             os.replace(self._tmp, self.rrd)
 
     def abort(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        try:
-            self.rec.disconnect()
-        finally:
-            if self._tmp is not None and self._tmp.exists():
-                self._tmp.unlink()
+        if not self._closed:
+            self._closed = True
+            try:
+                self.rec.disconnect()
+            except Exception:  # noqa: BLE001 - giving up anyway; the temporary goes below
+                pass
+        # Also after a close() cut short (a second Ctrl-C while it flushed): the temporary never stays behind.
+        if self._tmp is not None and self._tmp.exists():
+            self._tmp.unlink()
 
 
 @dataclass
