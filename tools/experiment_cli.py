@@ -165,22 +165,27 @@ def _print_failures(failed: dict) -> None:
               file=sys.stderr)
 
 
-def _table(args: argparse.Namespace) -> int:
-    from .interrupts import EXIT_INTERRUPTED, interrupt_on_sigterm
+def _in_folder(command: str, args: argparse.Namespace, body, writes: str) -> int:
+    """``body(args)`` with ``--out`` checked first (a folder made for it goes again if nothing lands there) and a
+    Ctrl-C or SIGTERM outside the runs' own handling (which reports the journal) answered in one line, exit 130."""
+    from .interrupts import EXIT_INTERRUPTED
     from .outputs import OutputError, OutputPaths
 
-    with OutputPaths() as outputs:  # --out checked first; a folder made for it goes again if nothing lands there
+    with OutputPaths() as outputs:
         try:
             outputs.folder("--out", args.out)
         except OutputError as exc:
-            return _fail("table", str(exc))
+            return _fail(command, str(exc))
         try:
-            with interrupt_on_sigterm():  # SIGTERM takes Ctrl-C's way out: the journal keeps every finished run
-                return _table_in(args)
-        except KeyboardInterrupt:  # outside the runs (their own handler reports the journal)
-            print(f"{_PROG} table: interrupted; every finished run is kept in {args.out} (run the same command to "
-                  "go on and write the table)", file=sys.stderr)
+            return body(args)
+        except KeyboardInterrupt:
+            print(f"{_PROG} {command}: interrupted; every finished run is kept in {args.out} (run the same command to "
+                  f"go on and write {writes})", file=sys.stderr)
             return EXIT_INTERRUPTED
+
+
+def _table(args: argparse.Namespace) -> int:
+    return _in_folder("table", args, _table_in, "the table")
 
 
 def _table_in(args: argparse.Namespace) -> int:
@@ -261,21 +266,7 @@ def _table_in(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from .interrupts import EXIT_INTERRUPTED, interrupt_on_sigterm
-    from .outputs import OutputError, OutputPaths
-
-    with OutputPaths() as outputs:  # --out checked first; a folder made for it goes again if nothing lands there
-        try:
-            outputs.folder("--out", args.out)
-        except OutputError as exc:
-            return _fail("sweep", str(exc))
-        try:
-            with interrupt_on_sigterm():  # SIGTERM takes Ctrl-C's way out: the journal keeps every finished run
-                return _sweep_in(args)
-        except KeyboardInterrupt:  # outside the runs (their own handler reports the journal)
-            print(f"{_PROG} sweep: interrupted; every finished run is kept in {args.out} (run the same command to "
-                  "go on and write the heatmaps)", file=sys.stderr)
-            return EXIT_INTERRUPTED
+    return _in_folder("sweep", args, _sweep_in, "the heatmaps")
 
 
 def _sweep_in(args: argparse.Namespace) -> int:

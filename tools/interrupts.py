@@ -4,8 +4,8 @@
 current simulation step (the loop polls the object: ``stop()`` is True from then on), so the command can still
 close its recording and write its summary; a second one aborts at once (``KeyboardInterrupt``).
 
-``interrupt_on_sigterm`` (experiments, robot runs): SIGTERM raised as ``KeyboardInterrupt`` like Ctrl-C, so that
-a killed command takes the same way out (journals kept, temporaries removed, exit 130).
+``interrupt_on_sigterm`` (``tools.cli.main``, around every command): SIGTERM raised as ``KeyboardInterrupt`` like
+Ctrl-C, so that a killed command takes the same way out (journals kept, temporaries removed, exit 130).
 
 Handlers are installed only in the main thread (Python's rule), and the previous ones come back on exit.
 """

@@ -134,7 +134,7 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _follow(args: argparse.Namespace) -> int:
-    from .interrupts import EXIT_INTERRUPTED, interrupt_on_sigterm
+    from .interrupts import EXIT_INTERRUPTED
     from .outputs import OutputError, OutputPaths
 
     with OutputPaths() as outputs:  # --out checked before the run; a folder made for it goes if nothing is written
@@ -142,9 +142,8 @@ def _follow(args: argparse.Namespace) -> int:
             outputs.file("--out", args.out)
         except OutputError as exc:
             return _fail(str(exc))
-        try:
-            with interrupt_on_sigterm():
-                return _follow_checked(args)
+        try:  # (SIGTERM arrives as KeyboardInterrupt: tools.cli.main)
+            return _follow_checked(args)
         except KeyboardInterrupt:
             print("hemosuction robot follow: interrupted; nothing was written", file=sys.stderr)
             return EXIT_INTERRUPTED
