@@ -46,6 +46,33 @@ def _scale_hint(low: np.ndarray, high: np.ndarray, d: SceneDescription) -> str:
             f"{d.source_meters_per_unit:g}: if that is not its size, set the stage's metersPerUnit)")
 
 
+def tissue_rim(scene: Scene) -> float:
+    """The tissue's highest point [cm]."""
+    return float(scene.tissue_vertices[np.unique(scene.tissue_triangles)][:, 1].max())
+
+
+def bleed_problem(scene: Scene, bleed) -> str | None:
+    """Why blood from a bleed at ``bleed`` [cm] would not enter the cavity (outside the domain box, deeper than
+    :data:`INSIDE_TOLERANCE` in the walls, above the rim, no tissue below it), or None when it would."""
+    bleed = np.asarray(bleed, dtype=float)
+    low, high = scene.domain_min, scene.domain_max
+    if _outside_box(bleed[None], low, high) is not None:
+        return f"the bleed point {vec_text(bleed)} cm lies outside the domain box {vec_text(low)} – {vec_text(high)} cm"
+    depth = -float(signed_distance(scene, bleed[None])[0])
+    if depth > INSIDE_TOLERANCE:
+        return (f"the bleed point {vec_text(bleed)} cm lies {depth:.3g} cm inside the walls (tissue and obstacles; at "
+                f"most {INSIDE_TOLERANCE} cm allowed)")
+    rim = tissue_rim(scene)
+    if bleed[1] > rim + INSIDE_TOLERANCE:
+        return (f"the bleed point {vec_text(bleed)} cm lies above the tissue's rim (its highest point, y = {rim:.6g} "
+                "cm): the blood would not enter the cavity")
+    below = heights_below(scene.tissue_vertices, scene.tissue_triangles, bleed)
+    if not (below <= bleed[1] + INSIDE_TOLERANCE).any():
+        return (f"there is no tissue below the bleed point {vec_text(bleed)} cm: its blood would fall to the bottom of "
+                "the domain")
+    return None
+
+
 def check_placement(scene: Scene, d: SceneDescription) -> None:
     """What the schema cannot say: the bleed in the cavity's fluid region (inside the domain box, not deeper than
     :data:`INSIDE_TOLERANCE` in the solid, not above its rim, tissue below it), the nozzle's start and every
@@ -56,22 +83,10 @@ def check_placement(scene: Scene, d: SceneDescription) -> None:
     low, high = scene.domain_min, scene.domain_max
     bleed = np.asarray(d.emitter.position, dtype=float)
     box = f"{vec_text(low)} – {vec_text(high)} cm"
-    if _outside_box(bleed[None], low, high) is not None:
-        raise scene_error(file, d.emitter_path, where, f"the bleed point {vec_text(bleed)} cm lies outside the "
-                          f"domain box {box}")
-    depth = -float(signed_distance(scene, bleed[None])[0])
-    if depth > INSIDE_TOLERANCE:
-        raise scene_error(file, d.emitter_path, where, f"the bleed point {vec_text(bleed)} cm lies "
-                          f"{depth:.3g} cm inside the walls (tissue and obstacles; at most {INSIDE_TOLERANCE} cm "
-                          "allowed)")
-    rim = float(scene.tissue_vertices[np.unique(scene.tissue_triangles)][:, 1].max())
-    if bleed[1] > rim + INSIDE_TOLERANCE:
-        raise scene_error(file, d.emitter_path, where, f"the bleed point {vec_text(bleed)} cm lies above the "
-                          f"tissue's rim (its highest point, y = {rim:.6g} cm): the blood would not enter the cavity")
-    below = heights_below(scene.tissue_vertices, scene.tissue_triangles, bleed)
-    if not (below <= bleed[1] + INSIDE_TOLERANCE).any():
-        raise scene_error(file, d.emitter_path, where, f"there is no tissue below the bleed point {vec_text(bleed)} "
-                          "cm: its blood would fall to the bottom of the domain")
+    problem = bleed_problem(scene, bleed)
+    if problem is not None:
+        raise scene_error(file, d.emitter_path, where, problem)
+    rim = tissue_rim(scene)
     start = np.asarray(d.suction.start, dtype=float)
     if _outside_box(start[None], low, high) is not None:
         raise scene_error(file, d.suction_path, where, f"the nozzle's start {vec_text(start)} cm lies outside the "
