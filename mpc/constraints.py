@@ -35,6 +35,7 @@ class ToolConstraints:
         self.lower = np.asarray(self.lower, dtype=float)
         self.upper = np.asarray(self.upper, dtype=float)
         self._device_arrays: dict = {}
+        self._point_arrays: dict = {}
 
     @classmethod
     def from_scene(cls, scene, *, max_step: float = 0.05, inflate: float = 0.5, device=None) -> "ToolConstraints":
@@ -69,10 +70,16 @@ class ToolConstraints:
         if len(flat) == 0:
             return p.copy()
         dev = wp.get_device(self.device)
-        points_in = wp.array(flat, dtype=wp.vec3, device=dev)
-        points_out = wp.empty_like(points_in)
-        wp.launch(K.project_tool_points, dim=len(flat), inputs=[self.limits(dev), points_in], outputs=[points_out],
-                  device=dev)
+        key = (dev.alias, len(flat))
+        if key not in self._point_arrays:  # kept, launch and all: a closed loop projects every step
+            points_in = wp.empty(len(flat), dtype=wp.vec3, device=dev)
+            points_out = wp.empty(len(flat), dtype=wp.vec3, device=dev)
+            launch = wp.launch(K.project_tool_points, dim=len(flat), inputs=[self.limits(dev), points_in],
+                               outputs=[points_out], device=dev, record_cmd=True)
+            self._point_arrays[key] = (points_in, points_out, launch)
+        points_in, points_out, launch = self._point_arrays[key]
+        points_in.assign(flat)
+        launch.launch()
         return points_out.numpy().astype(float).reshape(p.shape)
 
     def project_point(self, p) -> np.ndarray:

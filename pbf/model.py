@@ -160,6 +160,7 @@ class Model:
     rest_density: float = field(init=False)
     emitter_data: wp.array = field(init=False)
     particle_world: wp.array = field(init=False)
+    status_count_array: wp.array = field(init=False, repr=False)
 
     def __post_init__(self):
         self.rest_density = lattice_density(
@@ -173,6 +174,9 @@ class Model:
             device=self.device,
         )
         """World of each particle slot, shape [particle_count] (groups of the hash grid)."""
+        self.status_count_array = wp.zeros((self.num_worlds, STATUS_COUNT), dtype=int, device=self.device)
+        """Where ``status_counts`` counts, shape [num_worlds, 4] (made once: counting follows every step)."""
+        self._count_launches: dict = {}
 
     @property
     def num_worlds(self) -> int:
@@ -267,6 +271,20 @@ class Model:
             device=device,
         )
 
+    def set_emitters(self, emitters: list) -> None:
+        """Give the worlds new emitters (one ``scenes.EmitterSpec`` per world, within the worlds' particle slots).
+        The device array is overwritten in place, so graphs captured before (``GraphStepper``, ``Rollout``) emit
+        with the new ones."""
+        emitters = list(emitters)
+        if len(emitters) != self.num_worlds:
+            raise ValueError(f"Model.set_emitters: {len(emitters)} emitters for {self.num_worlds} worlds")
+        too_many = [e.max_particles for e in emitters if e.max_particles > self.particles_per_world]
+        if too_many:
+            raise ValueError(f"Model.set_emitters: an emitter of {too_many[0]} particles exceeds the "
+                             f"{self.particles_per_world} slots of a world")
+        self.emitters = emitters
+        self.emitter_data.assign(wp.array([emitter_data(e) for e in emitters], dtype=EmitterData, device=self.device))
+
     def state(self, requires_grad: bool = False, arena=None) -> State:
         """A fresh state: every slot waiting, parked outside the domain, step 0. With an ``Arena`` (pbf.arena),
         positions and velocities are views of it and ``requires_grad`` is the arena's."""
@@ -321,16 +339,17 @@ class Model:
         """Particles per world in each status: shape (num_worlds, 4) = (waiting, active, removed, lost)."""
         from hemosuction.kernels import count_status
 
-        counts = wp.zeros((self.num_worlds, STATUS_COUNT), dtype=int, device=self.device)
-        wp.launch(
-            count_status,
-            dim=self.particle_count,
-            inputs=[self.particles_per_world, state.particle_status],
-            outputs=[counts],
-            device=self.device,
-            record_tape=False,
-        )
-        return counts.numpy()
+        counts = self.status_count_array
+        counts.zero_()
+        launch = self._count_launches.get(state.particle_status.ptr)
+        if launch is None:  # recorded once per state (a loop ping-pongs two)
+            if len(self._count_launches) >= 16:
+                self._count_launches.clear()
+            launch = self._count_launches[state.particle_status.ptr] = wp.launch(
+                count_status, dim=self.particle_count, inputs=[self.particles_per_world, state.particle_status],
+                outputs=[counts], device=self.device, record_tape=False, record_cmd=True)
+        launch.launch()
+        return counts.numpy().copy()
 
 
 __all__ = ["Model", "State", "Control", "lattice_density", "STATUS_WAITING", "STATUS_ACTIVE", "STATUS_REMOVED",
