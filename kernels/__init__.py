@@ -39,6 +39,7 @@ from .integrate import (
     count_status,
 )
 from .loss import accumulate_horizon_loss
+from .observe import cast_height_rays, splat_blood_depth, splat_weight
 from .plan import (
     ToolLimits, begin_plan_iteration, clip_tool_step, finish_plan, project_tool_point, project_tool_points,
     update_plan, warm_start_plan,
@@ -86,6 +87,9 @@ __all__ = [
     "apply_viscosity_vorticity",
     "count_status",
     "accumulate_horizon_loss",
+    "cast_height_rays",
+    "splat_blood_depth",
+    "splat_weight",
     "project_tool_point",
     "clip_tool_step",
     "update_plan",

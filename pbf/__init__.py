@@ -8,6 +8,7 @@ tape for dL/dU. Time-stepping loops live one level up, in ``mpc.ClosedLoop``.
 """
 
 from .arena import Arena, ArenaLayout
+from .blood_map import BloodMap
 from .model import Control, Model, State, emitter_data, lattice_density
 from .neighbors import NeighborGrid
 from .params import SimParams, SuctionParams
@@ -17,6 +18,7 @@ from .solver import GraphStepper, SolverPBF, StepScratch
 __all__ = [
     "Arena",
     "ArenaLayout",
+    "BloodMap",
     "NeighborGrid",
     "Control",
     "Model",
