@@ -738,6 +738,9 @@ FLAGS = [
     (["bench", "step"], "--steps", "int", 1, False, SENSIBLE, ABSURD),
     (["bench", "step"], "--horizon", "int", 1, False, SENSIBLE, ABSURD),
     (["bench", "step"], "--repeats", "int", 1, False, SENSIBLE, ABSURD),
+    (["bench", "env"], "--worlds", "int", 1, False, SENSIBLE, ABSURD),
+    (["bench", "env"], "--steps", "int", 1, False, SENSIBLE, ABSURD),
+    (["bench", "env"], "--warmup", "int", 0, False, SENSIBLE, ABSURD),
     (REQUIRED["export"], "--max-step", "float", 0.0, True, 0.05, 1e3),  # [m]
     (REQUIRED["calibrate"], "--pixel-area", "float", 0.0, True, 10.0, 1e6),  # [cm² / pixel]
     (REQUIRED["calibrate"] + ["--pixel-area", "0.01"], "--smooth", "float", 0.0, False, 100.0, 1e9),  # [pixels]

@@ -1,6 +1,7 @@
 """Benchmarks: JSON out, the device named in every record, medians over repeats; nothing here asserts on time.
 
-Only Warp and numpy are imported, so ``hemosuction bench`` runs where usd-core and rerun are absent.
+Only Warp and numpy are imported at the top, so ``hemosuction bench`` runs where usd-core and rerun are absent (the
+benchmarks that load a scene import ``hemosuction.scenes`` when they run; ``bench env`` needs the ``gym`` extra).
 """
 
 from __future__ import annotations
@@ -321,6 +322,95 @@ def bench_start(device, samples: int = 10, lookahead: int = 10, iterations: int 
         "serial_over_batched": t_serial / t_batched,
         "same_choice": bool(rb.best_index == rs.best_index),
     }
+
+
+def _per_step_ms(dev, step, steps: int) -> float:
+    """Median wall time of ``step()`` [ms], the device synchronised after each."""
+    times = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        step()
+        wp.synchronize_device(dev)
+        times.append(time.perf_counter() - t0)
+    return _median_ms(times)
+
+
+def bench_env(device, scene: str = "case1", worlds=(1, 64), steps: int = 50, warmup: int = 200,
+              observation: str = "image") -> list[dict]:
+    """The Gymnasium environments' cost per step beside the solver's own step, in one run (``hemosuction.envs``).
+
+    ``single``: ``SuctionEnv.step`` (random actions within the step limit) against, from the same filled cavity,
+    the replayed ``SolverPBF.step`` graph the env runs and the eager ``SolverPBF.step``; the overhead is the env's
+    median over the graph's. ``vector``: ``SuctionVectorEnv.step`` for each B in ``worlds``, and its ratio to B = 1.
+    Needs the ``gym`` extra (gymnasium)."""
+    from hemosuction.envs import SuctionEnv, SuctionVectorEnv
+    from hemosuction.pbf import SolverPBF
+
+    dev = wp.get_device(device)
+    records = []
+    rng = np.random.default_rng(0)
+    with wp.ScopedDevice(dev):
+        env = SuctionEnv(scene, warmup=warmup, max_steps=10 * steps + 10, observation=observation, device=dev)
+        env.reset(seed=0)
+        w = env.worlds
+        filled = w.model.state()
+        filled.assign(w.loop.state)
+        actions = rng.uniform(-w.max_step, w.max_step, (2 * steps + 5, 3))
+        moves = iter(actions)
+        for _ in range(5):  # compile, capture
+            env.step(next(moves))
+        env_ms = _per_step_ms(dev, lambda: env.step(next(moves)), steps)
+        # The same step without the env: the graph the env replays, and the solver called directly.
+        stepper, control = w.loop.stepper, w.loop.control
+        a, b = w.model.state(), w.model.state()
+        a.assign(filled)
+        control.set_nozzle(w.nozzle)
+        pair = [a, b]
+
+        def graph_step():
+            stepper.step(pair[0], pair[1])
+            pair.reverse()
+
+        for _ in range(3):
+            graph_step()
+        graph_ms = _per_step_ms(dev, graph_step, steps)
+        solver = SolverPBF(w.model)
+        a.assign(filled)
+        scratch = solver.make_scratch(requires_grad=False)
+
+        def eager_step():
+            solver.step(pair[0], pair[1], control, scratch=scratch)
+            pair.reverse()
+
+        eager_step()
+        eager_ms = _per_step_ms(dev, eager_step, steps)
+        records.append({
+            "benchmark": "env", **device_record(dev), "kind": "single", "scene": scene, "observation": observation,
+            "image_shape": list(w.blood_map.shape) if w.blood_map is not None else None,
+            "particles_active": int(w.model.status_counts(w.loop.state)[0, 1]),
+            "particle_slots": int(w.model.particle_count), "steps_timed": steps,
+            "env_step_ms": env_ms, "solver_step_graph_ms": graph_ms, "solver_step_eager_ms": eager_ms,
+            "overhead_over_graph": env_ms / graph_ms - 1.0, "overhead_over_eager": env_ms / eager_ms - 1.0,
+        })
+        base = None
+        for count in worlds:
+            vec = SuctionVectorEnv(int(count), scene, warmup=warmup, max_steps=10 * steps + 10,
+                                   observation=observation, device=dev)
+            vec.reset(seed=0)
+            batch = rng.uniform(-vec.worlds.max_step, vec.worlds.max_step, (2 * steps + 5, int(count), 3))
+            moves = iter(batch)
+            for _ in range(5):
+                vec.step(next(moves))
+            ms = _per_step_ms(dev, lambda: vec.step(next(moves)), steps)
+            base = ms if base is None and int(count) == int(worlds[0]) else base
+            records.append({
+                "benchmark": "env", **device_record(dev), "kind": "vector", "scene": scene, "observation": observation,
+                "worlds": int(count), "particle_slots": int(vec.worlds.model.particle_count),
+                "particles_active": int(vec.worlds.model.status_counts(vec.worlds.loop.state)[:, 1].sum()),
+                "steps_timed": steps, "step_ms": ms, "per_world_ms": ms / int(count),
+                f"over_{int(worlds[0])}_worlds": ms / base,
+            })
+    return records
 
 
 def find_peer_script() -> str | None:

@@ -73,6 +73,21 @@ def register(subparsers) -> None:
     start.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
     start.set_defaults(func=_run_start)
 
+    env = sub.add_parser(
+        "env",
+        help="the Gymnasium environments' step beside the solver's",
+        description="SuctionEnv.step beside SolverPBF.step (replayed graph and eager) from the same filled cavity, "
+        "and SuctionVectorEnv.step for each number of worlds with its ratio to the first (needs the gym extra).",
+    )
+    env.add_argument("--scene", default="case1", help="built-in scene or USD path (default case1)")
+    env.add_argument("--worlds", type=integer(1, 100_000), nargs="+", default=[1, 64],
+        help="vector env sizes; ratios are to the first (default 1 64)")
+    env.add_argument("--steps", type=integer(1, MAX_STEPS), default=50, help="steps timed (default 50)")
+    env.add_argument("--warmup", type=integer(0, MAX_STEPS), default=200, help="warm-up steps (default 200)")
+    env.add_argument("--observation", choices=("image", "particles"), default="image")
+    env.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
+    env.set_defaults(func=_run_env)
+
     peer = sub.add_parser(
         "peer",
         help="forward step beside SPlisHSPlasH's PBF",
@@ -118,6 +133,22 @@ def _run_start(args: argparse.Namespace) -> int:
     device = init_warp(args.device)
     emit(bench_start(device, samples=args.samples, lookahead=args.lookahead, iterations=args.iterations,
                      horizon=args.horizon))
+    return 0
+
+
+def _run_env(args: argparse.Namespace) -> int:
+    from .bench import bench_env, emit
+    from .warp_setup import init_warp
+
+    try:
+        import gymnasium  # noqa: F401
+    except ImportError:
+        print("hemosuction bench env: needs gymnasium: pip install \"hemosuction[gym]\"")
+        return 2
+    device = init_warp(args.device)
+    for record in bench_env(device, scene=args.scene, worlds=args.worlds, steps=args.steps, warmup=args.warmup,
+                            observation=args.observation):
+        emit(record)
     return 0
 
 

@@ -1,0 +1,79 @@
+"""The project's policies as agents of the Gymnasium environments: the paper's MPC and the four baselines.
+
+    env = SuctionEnv("case1")
+    agent = PolicyAgent("mpc", env)           # or fixed-emission, fixed-end, fixed-middle, end-to-emit
+    obs, info = env.reset(seed=0)
+    obs = agent.begin(obs)                    # its start (Algorithm 3 for the MPC): the nozzle placed at t0
+    while True:
+        obs, reward, terminated, truncated, info = env.step(agent.act(obs))
+        if terminated or truncated:
+            break
+
+The MPC is model-based: it plans on the env's own simulation (its state and model, ``env.unwrapped.worlds``), as
+``hemosuction run`` does, so an episode through the env is ``mpc.Episode``'s episode step for step. The action is
+the policy's target less the nozzle's position. On a ``SuctionVectorEnv`` one agent acts for every world (the MPC
+batched over them, world w's Algorithm 3 seeded ``seed + w``); after an autoreset, call ``begin`` again for a
+fresh start (the MPC's plan is per episode).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hemosuction.mpc import MPCParams, make_policies
+from hemosuction.mpc.policies import POLICY_NAMES
+
+
+class PolicyAgent:
+    """Policy ``name`` (``mpc.POLICY_NAMES``) acting through ``env`` (a ``SuctionEnv`` or ``SuctionVectorEnv``,
+    wrapped or not). MPC settings as ``hemosuction run``'s (the paper's by default); ``variant``: which one of a
+    baseline with several (e.g. ``fixed-end`` on a cavity with two flow ends)."""
+
+    def __init__(self, name: str, env, *, horizon: int = 10, iterations: int = 21, start_samples: int = 10,
+                 lookahead: int = 100, seed: int = 0, variant: int = 0):
+        if name not in POLICY_NAMES:
+            raise ValueError(f"PolicyAgent: unknown policy {name!r}; choose one of {', '.join(POLICY_NAMES)}")
+        self.name = name
+        self.env = env.unwrapped if hasattr(env, "unwrapped") else env
+        self.settings = {"horizon": int(horizon), "iterations": int(iterations), "start_samples": int(start_samples),
+                         "lookahead": int(lookahead), "seed": int(seed), "variant": int(variant)}
+        self.policy = None
+        self._worlds = None
+        self._step = 0
+
+    def _policy(self):
+        worlds = self.env.worlds
+        if self.policy is None or self._worlds is not worlds:  # a new cavity or physics: a new model
+            s = self.settings
+            mpc = MPCParams(horizon=s["horizon"], iterations=s["iterations"], max_step=worlds.max_step)
+            variants = make_policies(self.name, worlds.scene, worlds.model, mpc=mpc, start_samples=s["start_samples"],
+                                     lookahead=s["lookahead"], seeds=[s["seed"] + w for w in range(worlds.num_worlds)],
+                                     constraints=worlds.constraints, solver=worlds.loop.solver)
+            if not 0 <= s["variant"] < len(variants):
+                raise ValueError(f"PolicyAgent: variant {s['variant']} of {self.name!r}, which has {len(variants)} "
+                                 f"on scene {worlds.scene.name!r}")
+            self.policy, self._worlds = variants[s["variant"]], worlds
+        return self.policy
+
+    def begin(self, observation=None):
+        """At t0 (after ``env.reset``): the policy chooses its start and the nozzle is put there; returns the
+        observation from there."""
+        policy = self._policy()
+        worlds = self.env.worlds
+        start = policy.reset(worlds.scene, worlds.loop.state)
+        self._step = 0
+        return self.env.place_nozzle(start)
+
+    def act(self, observation=None) -> np.ndarray:
+        """The action for this step: the policy's target less where the nozzle is [cm], (3,) or (B, 3)."""
+        if self.policy is None:
+            raise RuntimeError("PolicyAgent.act: call begin() after the env's reset() first")
+        worlds = self.env.worlds
+        target, _ = self.policy.act(worlds.loop.state, worlds.nozzle.copy(), self._step)
+        self._step += 1
+        action = np.broadcast_to(np.asarray(target, float), worlds.nozzle.shape) - worlds.nozzle
+        vector = hasattr(self.env, "num_envs")
+        return (action if vector else action[0]).astype(np.float32)
+
+
+__all__ = ["PolicyAgent"]

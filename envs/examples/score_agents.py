@@ -1,0 +1,97 @@
+"""Score agents through the Gymnasium API: a random agent, the paper's MPC and a baseline, on a few cavities.
+
+    python -m hemosuction.envs.examples.score_agents --scenes case1 case2 --seeds 0 1 2
+
+Every agent gets the same episodes (the env reset with the same seeds) and acts only through ``env.step``; the MPC
+and the baseline are ``envs.PolicyAgent``s (they choose their start at t0, as in ``hemosuction run``), the random
+agent starts where the scene puts the nozzle and moves uniformly within the step limit. Prints a Markdown table of
+the paper's metrics (residual, τ50, τ90) and the return (blood removed [ml]) per cavity and agent, means over the
+seeds. Add your own agent: anything with ``begin(obs) -> obs`` and ``act(obs) -> action``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+from hemosuction.envs import PolicyAgent, SuctionEnv
+
+
+class RandomAgent:
+    """Uniform displacements within the action space, from its own seeded generator."""
+
+    def __init__(self, env, seed: int = 0):
+        self.space = env.action_space
+        self.space.seed(seed)
+
+    def begin(self, observation):
+        return observation
+
+    def act(self, observation):
+        return self.space.sample()
+
+
+def episode(env, agent, seed: int) -> dict:
+    """One episode of ``agent`` in ``env`` from ``reset(seed)``: the metrics at its end and the return."""
+    obs, _ = env.reset(seed=seed)
+    obs = agent.begin(obs)
+    total = 0.0
+    while True:
+        obs, reward, terminated, truncated, info = env.step(agent.act(obs))
+        total += reward
+        if terminated or truncated:
+            return {**info["metrics"], "return_ml": total}
+
+
+def _mean(values) -> str:
+    """The mean of a τ over the seeds, or – when a seed never reached it (``mpc.average_metrics``' rule)."""
+    return "–" if any(v is None for v in values) else f"{np.mean(values):.1f}"
+
+
+def _count(minimum: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {value}")
+        return value
+    return parse
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m hemosuction.envs.examples.score_agents", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenes", nargs="+", default=["case1", "case2"], help="built-in names or USD paths")
+    p.add_argument("--seeds", type=_count(0), nargs="+", default=[0])
+    p.add_argument("--agents", nargs="+", default=["random", "mpc", "fixed-middle"],
+                   help="random, or any policy name (mpc, fixed-emission, fixed-end, fixed-middle, end-to-emit)")
+    p.add_argument("--warmup", type=_count(0), default=200)
+    p.add_argument("--steps", type=_count(1), default=300, help="control steps per episode")
+    p.add_argument("--iterations", type=_count(1), default=5, help="MPC iterations per step (paper 21)")
+    p.add_argument("--horizon", type=_count(1), default=10)
+    p.add_argument("--start-samples", type=_count(0), default=4, help="Algorithm 3 candidates (paper 10)")
+    p.add_argument("--lookahead", type=_count(1), default=20, help="Algorithm 3 look-ahead steps (paper 100)")
+    p.add_argument("--device", default=None)
+    args = p.parse_args(argv)
+    print("| scene | agent | residual % | τ50 | τ90 | return (ml) |")
+    print("|---|---|---:|---:|---:|---:|")
+    for scene in args.scenes:
+        env = SuctionEnv(scene, warmup=args.warmup, max_steps=args.steps, device=args.device)
+        for name in args.agents:
+            agent = RandomAgent(env) if name == "random" else PolicyAgent(
+                name, env, horizon=args.horizon, iterations=args.iterations, start_samples=args.start_samples,
+                lookahead=args.lookahead)
+            runs = [episode(env, agent, seed) for seed in args.seeds]
+            print(f"| {env.worlds.scene.name} | {name} | {100 * np.mean([r['residual'] for r in runs]):.1f} | "
+                  f"{_mean([r['tau50'] for r in runs])} | {_mean([r['tau90'] for r in runs])} | "
+                  f"{np.mean([r['return_ml'] for r in runs]):.1f} |", flush=True)
+        env.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

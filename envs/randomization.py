@@ -1,0 +1,158 @@
+"""Domain randomisation: what changes from one episode to the next, drawn at each reset from the env's generator.
+
+``Randomization`` says which quantities vary and how much; ``draw(rng)`` makes one ``Draw`` from a seeded
+``numpy.random.Generator``, always in the same order (cavity, fluid, bleed), so an env reset with the same seed
+gets the same episode on any machine. Everything is off by default (the scene as it is, the authors' physics).
+
+- ``scenes``: a list of scenes (built-in names, USD paths or ``scenes.Scene``) to draw the cavity from;
+  ``cavity_kinds``: a procedural cavity of one of these kinds (``scenes.procedural``) from a drawn seed instead.
+- ``fluid``: ``SimParams`` fields and (low, high) ranges, drawn uniformly (e.g. ``{"xsph_viscosity": (0, 0.05)}``).
+- ``bleed_rate`` / ``bleed_speed``: factors (low, high) on the scene's emission rate and jet speed.
+- ``bleed_offset``: the bleed point moved by up to this much in x and z [cm], redrawn (up to 100 times) until the
+  blood would still enter the cavity (``scenes.build.bleed_problem``); ``bleed_turn``: the jet turned about the
+  vertical by up to this many degrees.
+
+The cavity and the fluid belong to a model; a ``SuctionVectorEnv``'s worlds share one, drawn from world 0's
+generator when every world resets together, while each world draws its own bleed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hemosuction.pbf import SimParams
+
+BLEED_TRIES = 100
+"""Draws of a bleed offset before giving up on a cavity where it cannot be placed."""
+
+
+def _range(name: str, value, low_bound: float = -math.inf) -> tuple[float, float] | None:
+    if value is None:
+        return None
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"Randomization.{name}: expected a (low, high) pair, got {value!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and low_bound <= lo <= hi):
+        raise ValueError(f"Randomization.{name}: expected finite low <= high (low >= {low_bound:g}), got "
+                         f"({lo:g}, {hi:g})")
+    return lo, hi
+
+
+@dataclass(kw_only=True)
+class Randomization:
+    """Which quantities vary per episode and by how much (module docstring); None / 0 leaves one as the scene has
+    it."""
+
+    scenes: list | None = None
+    """Cavities to draw from uniformly (built-in names, USD paths, ``scenes.Scene``)."""
+    cavity_kinds: list[str] | None = None
+    """Procedural cavity kinds (``scenes.procedural``) to draw a kind and a seed from."""
+    fluid: dict = field(default_factory=dict)
+    """``SimParams`` field → (low, high), drawn uniformly (an integer field gets a rounded draw)."""
+    bleed_rate: tuple[float, float] | None = None
+    """Factor (low, high) on the emission rate [particles / step]."""
+    bleed_speed: tuple[float, float] | None = None
+    """Factor (low, high) on the jet speed [cm/s]."""
+    bleed_offset: float = 0.0
+    """Largest move of the bleed point along x and along z [cm]."""
+    bleed_turn: float = 0.0
+    """Largest turn of the jet about the vertical [degrees]."""
+
+    def __post_init__(self) -> None:
+        if self.scenes is not None and self.cavity_kinds is not None:
+            raise ValueError("Randomization: give scenes or cavity_kinds, not both")
+        if self.scenes is not None and len(self.scenes) == 0:
+            raise ValueError("Randomization.scenes: the list is empty")
+        if self.cavity_kinds is not None:
+            from hemosuction.scenes import procedural
+
+            self.cavity_kinds = [str(k) for k in self.cavity_kinds]
+            unknown = [k for k in self.cavity_kinds if k not in procedural.KINDS]
+            if unknown or not self.cavity_kinds:
+                raise ValueError(f"Randomization.cavity_kinds: {unknown or 'none given'}; choose from "
+                                 f"{', '.join(procedural.KINDS)}")
+        fields = {f.name: f for f in dataclasses.fields(SimParams)}
+        fluid = {}
+        for name, value in dict(self.fluid).items():
+            if name not in fields or fields[name].type not in ("float", "int", float, int):
+                numeric = sorted(n for n, f in fields.items() if f.type in ("float", "int", float, int))
+                raise ValueError(f"Randomization.fluid: {name!r} is not a numeric SimParams field ({', '.join(numeric)})")
+            fluid[name] = _range(f"fluid[{name!r}]", value)
+        self.fluid = fluid
+        self.bleed_rate = _range("bleed_rate", self.bleed_rate, 1e-6)
+        self.bleed_speed = _range("bleed_speed", self.bleed_speed, 0.0)
+        for name in ("bleed_offset", "bleed_turn"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"Randomization.{name}: expected a finite value >= 0, got {v!r}")
+            setattr(self, name, v)
+
+    @property
+    def varies_model(self) -> bool:
+        """Whether a draw can change the cavity or the physics (a new model), not just the bleed."""
+        return bool(self.scenes or self.cavity_kinds or self.fluid)
+
+    def draw_model(self, rng: np.random.Generator, scene, sim: SimParams) -> tuple[object, SimParams, dict]:
+        """The cavity and the physics of one episode: (scene or scene source, SimParams, what was drawn). The scene
+        comes back as given, as an entry of ``scenes`` (name, path or Scene) or as a generated ``Scene``."""
+        drawn = {}
+        if self.scenes is not None:
+            k = int(rng.integers(len(self.scenes)))
+            scene = self.scenes[k]
+            drawn["scene_index"] = k
+        elif self.cavity_kinds is not None:
+            from hemosuction.scenes import procedural
+
+            kind = self.cavity_kinds[int(rng.integers(len(self.cavity_kinds)))]
+            seed = int(rng.integers(2**31))
+            scene = procedural.generate_scene(kind, seed)
+            drawn["cavity"] = {"kind": kind, "seed": seed}
+        if self.fluid:
+            fields = {f.name: f for f in dataclasses.fields(SimParams)}
+            values = {}
+            for name, (lo, hi) in self.fluid.items():
+                v = float(rng.uniform(lo, hi))
+                values[name] = int(round(v)) if fields[name].type in ("int", int) else v
+            sim = dataclasses.replace(sim, **values)
+            drawn["fluid"] = values
+        return scene, sim, drawn
+
+    def draw_bleed(self, rng: np.random.Generator, scene) -> tuple[object, dict]:
+        """The bleed of one episode in ``scene`` (an ``EmitterSpec``) and what was drawn."""
+        from hemosuction.scenes.build import bleed_problem
+
+        e, drawn = scene.emitter, {}
+        changes = {}
+        if self.bleed_rate is not None:
+            drawn["bleed_rate_factor"] = float(rng.uniform(*self.bleed_rate))
+            changes["rate"] = e.rate * drawn["bleed_rate_factor"]
+        if self.bleed_speed is not None:
+            drawn["bleed_speed_factor"] = float(rng.uniform(*self.bleed_speed))
+            changes["speed"] = e.speed * drawn["bleed_speed_factor"]
+        if self.bleed_turn > 0:
+            angle = math.radians(float(rng.uniform(-self.bleed_turn, self.bleed_turn)))
+            c, s = math.cos(angle), math.sin(angle)
+            d = np.asarray(e.direction, float)
+            changes["direction"] = np.array([c * d[0] + s * d[2], d[1], -s * d[0] + c * d[2]])
+            drawn["bleed_turn_degrees"] = math.degrees(angle)
+        if self.bleed_offset > 0:
+            for _ in range(BLEED_TRIES):
+                offset = rng.uniform(-self.bleed_offset, self.bleed_offset, size=2)
+                position = np.asarray(e.position, float) + np.array([offset[0], 0.0, offset[1]])
+                if bleed_problem(scene, position) is None:
+                    break
+            else:
+                raise ValueError(f"Randomization.bleed_offset = {self.bleed_offset:g} cm: no valid bleed point found "
+                                 f"in {BLEED_TRIES} draws around {np.round(e.position, 4).tolist()} cm in scene "
+                                 f"{scene.name!r}; the last: {bleed_problem(scene, position)}")
+            changes["position"] = position
+            drawn["bleed_position"] = position.tolist()
+        return (dataclasses.replace(e, **changes) if changes else e), drawn
+
+
+__all__ = ["Randomization"]

@@ -1,0 +1,364 @@
+"""The Gymnasium environments: the API contract, vector worlds equal single envs, seeds, bad input, the project's
+policies as agents equal to ``mpc.Episode``, the blood map against a reference, rendering and recording."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import gymnasium as gym
+
+from gymnasium.utils.env_checker import check_env  # noqa: E402
+
+import hemosuction.envs as envs  # noqa: E402
+from hemosuction.envs.worlds import SuctionWorlds  # noqa: E402
+from hemosuction.mpc import Episode, EpisodeSettings  # noqa: E402
+from hemosuction.pbf import BloodMap  # noqa: E402
+from hemosuction.scenes import load_builtin  # noqa: E402
+
+SHORT = {"warmup": 40, "max_steps": 12}
+RANDOM = envs.Randomization(bleed_rate=(0.5, 1.5), bleed_speed=(0.8, 1.2), bleed_offset=0.3, bleed_turn=20.0)
+
+
+def _actions(seed: int, n: int, worlds: int | None = None) -> np.ndarray:
+    shape = (n, 3) if worlds is None else (n, worlds, 3)
+    return np.random.default_rng(seed).uniform(-0.06, 0.06, shape).astype(np.float32)  # some beyond the limit
+
+
+def _episode(env, seed: int, actions) -> tuple[list, list]:
+    obs, _ = env.reset(seed=seed)
+    observations, rewards = [obs], []
+    for a in actions:
+        obs, r, *_ = env.step(a)
+        observations.append(obs)
+        rewards.append(r)
+    return observations, rewards
+
+
+@pytest.mark.parametrize("observation", ["image", "particles"])
+def test_gymnasium_env_checker_passes(observation):
+    env = envs.SuctionEnv("case1", observation=observation, warmup=20, max_steps=8, render_mode="rgb_array")
+    check_env(env, skip_render_check=False)
+    env.close()
+
+
+def test_make_and_make_vec_give_the_suction_envs():
+    env = gym.make(envs.ENV_ID, **SHORT)
+    assert isinstance(env.unwrapped, envs.SuctionEnv)
+    vec = gym.make_vec(envs.ENV_ID, num_envs=3, **SHORT)
+    assert isinstance(vec, envs.SuctionVectorEnv) and vec.num_envs == 3
+    assert vec.worlds.model.num_worlds == 3  # one model, three worlds: no Python loop over environments
+    obs, _ = vec.reset(seed=0)
+    assert obs["image"].shape == (3, 32, 32, 2) and vec.observation_space.contains(obs)
+    assert vec.action_space.shape == (3, 3)
+
+
+def test_vector_worlds_equal_single_envs_step_for_step():
+    """World i of a vector env reset with seed s is SuctionEnv reset with seed s + i, bleeds drawn at random."""
+    b, n = 3, 10
+    actions = _actions(1, n, b)
+    vec = envs.SuctionVectorEnv(b, "case1", randomization=RANDOM, **SHORT)
+    v_obs, v_rew = _episode(vec, 5, actions)
+    for i in range(b):
+        single = envs.SuctionEnv("case1", randomization=RANDOM, **SHORT)
+        s_obs, s_rew = _episode(single, 5 + i, actions[:, i])
+        for k, (vo, so) in enumerate(zip(v_obs, s_obs)):
+            for key in so:
+                np.testing.assert_array_equal(vo[key][i], so[key], err_msg=f"world {i}, step {k}, {key}")
+        np.testing.assert_array_equal(np.asarray(v_rew)[:, i], s_rew)
+    assert not np.array_equal(v_obs[-1]["image"][0], v_obs[-1]["image"][1])  # the draws differ between worlds
+
+
+def test_a_seed_reproduces_an_episode_and_another_seed_draws_another():
+    env = envs.SuctionEnv("case1", randomization=RANDOM, **SHORT)
+    actions = _actions(2, 6)
+    first, r1 = _episode(env, 11, actions)
+    again, r2 = _episode(env, 11, actions)
+    other, _ = _episode(env, 12, actions)
+    for a, b in zip(first, again):
+        np.testing.assert_array_equal(a["image"], b["image"])
+    assert r1 == r2
+    assert not np.array_equal(first[-1]["image"], other[-1]["image"])
+
+
+def test_randomization_draws_within_its_ranges_and_rebuilds_the_model_for_the_fluid():
+    r = envs.Randomization(bleed_rate=(0.5, 0.6), fluid={"xsph_viscosity": (0.01, 0.02), "iterations": (2, 4)})
+    env = envs.SuctionEnv("case1", randomization=r, **SHORT)
+    _, info = env.reset(seed=0)
+    drawn = info["randomization"]
+    assert 0.5 <= drawn["bleed_rate_factor"] <= 0.6
+    assert env.worlds.model.emitters[0].rate == pytest.approx(drawn["bleed_rate_factor"])
+    params = env.worlds.model.params
+    assert params.xsph_viscosity == drawn["fluid"]["xsph_viscosity"] and 0.01 <= params.xsph_viscosity <= 0.02
+    assert params.iterations in (2, 3, 4) and isinstance(params.iterations, int)
+
+
+def test_randomization_draws_the_cavity_from_a_list():
+    r = envs.Randomization(scenes=["case1", "case2"])
+    env = envs.SuctionEnv(randomization=r, **SHORT)
+    names = {env.reset(seed=s)[1]["scene"] for s in range(8)}
+    assert names == {"case1", "case2"}
+
+
+def test_one_world_reset_alone_continues_as_if_alone():
+    """A world refilled while the others run (a vector env's autoreset) steps like a fresh single world, and the
+    others are not disturbed."""
+    scene = load_builtin("case1")
+    a = _actions(3, 8, 2)
+    pair = SuctionWorlds(scene, 2, warmup=30, max_steps=50)
+    pair.reset([0, 1], [scene.emitter] * 2)
+    for k in range(4):
+        pair.step(a[k])
+    pair.reset([1], [scene.emitter])  # world 1 anew at the model's step 34
+    alone = SuctionWorlds(scene, 1, warmup=30, max_steps=50)
+    alone.reset([0], [scene.emitter])
+    undisturbed = SuctionWorlds(scene, 2, warmup=30, max_steps=50)
+    undisturbed.reset([0, 1], [scene.emitter] * 2)
+    for k in range(4):
+        undisturbed.step(a[k])
+    for k in range(4, 8):
+        out = pair.step(a[k])
+        ref = alone.step(a[k][1:])
+        ref0 = undisturbed.step(a[k])
+        for key in ("blood_particles", "removed_particles", "reward"):
+            assert out[key][1] == ref[key][0], key
+            assert out[key][0] == ref0[key][0], key
+        np.testing.assert_array_equal(pair.observe()["image"][1], alone.observe()["image"][0])
+        np.testing.assert_array_equal(pair.observe()["image"][0], undisturbed.observe()["image"][0])
+    assert pair.steps.tolist() == [8, 4]
+
+
+def test_vector_env_autoresets_on_the_next_step():
+    vec = envs.SuctionVectorEnv(2, "case1", warmup=20, max_steps=3)
+    first, first_info = vec.reset(seed=0)
+    for _ in range(2):
+        vec.step(np.zeros((2, 3)))
+    _, _, terminated, truncated, info = vec.step(np.zeros((2, 3)))
+    assert truncated.all() and not terminated.any()
+    assert info["_metrics"].all() and np.all(info["metrics"]["residual"] > 0)
+    obs, reward, terminated, truncated, info = vec.step(np.full((2, 3), 0.05))  # ignored: the worlds reset
+    assert not truncated.any() and not terminated.any() and np.all(reward == 0)
+    np.testing.assert_array_equal(obs["image"], first["image"])
+    np.testing.assert_array_equal(obs["nozzle"], first["nozzle"])
+    assert info["_scene"].all() and np.all(info["blood_particles"] == first_info["blood_particles"])
+    assert vec.worlds.steps.tolist() == [0, 0]
+
+
+def test_actions_are_clipped_to_the_step_limit_and_the_tool_box():
+    env = envs.SuctionEnv("case1", **SHORT)
+    obs, _ = env.reset(seed=0)
+    before = obs["nozzle"].copy()
+    obs, *_ = env.step(np.array([1.0, 1.0, -0.02]))
+    np.testing.assert_allclose(obs["nozzle"] - before, [0.05, 0.05, -0.02], atol=1e-6)
+    lower = env.worlds.constraints.lower
+    env.reset(seed=0, options={"nozzle": lower - 5.0})
+    obs, *_ = env.step(np.array([-0.05, -0.05, -0.05]))
+    assert np.all(obs["nozzle"] >= lower.astype(np.float32) - 1e-6)
+
+
+@pytest.mark.parametrize("action, message", [
+    (np.array([np.nan, 0.0, 0.0]), r"action\[0\] = nan: the displacement must be finite"),
+    (np.array([0.0, np.inf, 0.0]), r"action\[1\] = inf"),
+    (np.zeros(2), r"shape \(3,\), got shape \(2,\)"),
+    (np.zeros((2, 3)), r"shape \(3,\), got shape \(2, 3\)"),
+    ("left", r"expected numbers"),
+])
+def test_bad_actions_are_refused_with_the_reason(action, message):
+    env = envs.SuctionEnv("case1", **SHORT)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=message):
+        env.step(action)
+
+
+def test_vector_bad_actions_name_the_world():
+    vec = envs.SuctionVectorEnv(2, "case1", **SHORT)
+    vec.reset(seed=0)
+    a = np.zeros((2, 3))
+    a[1, 2] = np.nan
+    with pytest.raises(ValueError, match=r"actions\[1, 2\] = nan"):
+        vec.step(a)
+    with pytest.raises(ValueError, match=r"shape \(2, 3\), got shape \(3,\)"):
+        vec.step(np.zeros(3))
+
+
+def test_stepping_outside_an_episode_is_refused():
+    env = envs.SuctionEnv("case1", warmup=10, max_steps=1)
+    with pytest.raises(RuntimeError, match="call reset"):
+        env.step(np.zeros(3))
+    env.reset(seed=0)
+    env.step(np.zeros(3))
+    with pytest.raises(RuntimeError, match="episode is over"):
+        env.step(np.zeros(3))
+    with pytest.raises(RuntimeError, match="place_nozzle: world 0 has already taken 1 control steps"):
+        env.place_nozzle([5.0, 1.0, 1.0])
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"observation": "pixels"}, r"observation='pixels': choose one of image, particles"),
+    ({"image_shape": (2, 32)}, r"image_shape: expected an integer >= 4, got 2"),
+    ({"image_shape": 32}, r"image_shape: expected \(rows, columns\)"),
+    ({"max_steps": 0}, r"max_steps: expected an integer >= 1"),
+    ({"max_step": -0.1}, r"max_step: expected a finite number > 0"),
+    ({"render_mode": "human"}, r"render_mode='human': choose one of rgb_array"),
+    ({"scene": "no/such/cavity.usda"}, r"no/such/cavity.usda.*no such file"),
+    ({"randomization": {"bleed_rate": (1, 2)}}, r"randomization: expected an envs.Randomization"),
+])
+def test_bad_settings_are_refused_naming_the_parameter(kwargs, message):
+    with pytest.raises(Exception, match=message):
+        envs.SuctionEnv(**{"warmup": 5, **kwargs})
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"fluid": {"viscosity": (0, 1)}}, r"'viscosity' is not a numeric SimParams field"),
+    ({"bleed_rate": (2.0, 1.0)}, r"bleed_rate: expected finite low <= high"),
+    ({"bleed_offset": -1}, r"bleed_offset: expected a finite value >= 0"),
+    ({"scenes": []}, r"scenes: the list is empty"),
+])
+def test_bad_randomization_is_refused_naming_the_field(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        envs.Randomization(**kwargs)
+
+
+def test_a_bleed_that_cannot_be_placed_is_refused_with_the_last_reason():
+    env = envs.SuctionEnv("case1", randomization=envs.Randomization(bleed_offset=200.0), **SHORT)
+    with pytest.raises(ValueError, match="no valid bleed point found.*outside the domain box"):
+        env.reset(seed=0)
+
+
+def test_rewards_are_the_removed_volume_less_the_path_penalty():
+    env = envs.SuctionEnv("case1", path_penalty=2.0, **SHORT)
+    obs, _ = env.reset(seed=0)
+    volume = env.worlds.particle_volume
+    total, removed, path = 0.0, 0, 0.0
+    for a in _actions(4, 10):
+        obs, r, _, _, info = env.step(a)
+        total += r
+    removed, path = info["removed_particles"], info["path_length"]
+    assert removed > 0 and path > 0
+    assert total == pytest.approx(removed * volume - 2.0 * path, rel=1e-9)
+    assert info["remaining"] == pytest.approx(info["blood_particles"] / env.worlds.blood[0, 0])
+
+
+@pytest.mark.parametrize("policy", ["mpc", "fixed-middle", "end-to-emit"])
+def test_the_projects_policies_through_the_env_equal_the_episode(policy):
+    """PolicyAgent through SuctionEnv gives mpc.Episode's remaining-blood curve and nozzle path."""
+    scene = load_builtin("case1")
+    settings = EpisodeSettings(warmup=40, steps=6, horizon=3, iterations=2, start_samples=2, lookahead=2)
+    ref = Episode(scene, policy, settings).run()[0][0]
+    env = envs.SuctionEnv(scene, warmup=40, max_steps=6)
+    agent = envs.PolicyAgent(policy, env, horizon=3, iterations=2, start_samples=2, lookahead=2)
+    obs, _ = env.reset(seed=0)
+    obs = agent.begin(obs)
+    path = [obs["nozzle"]]
+    while True:
+        obs, _, terminated, truncated, info = env.step(agent.act(obs))
+        path.append(obs["nozzle"])
+        if terminated or truncated:
+            break
+    np.testing.assert_allclose(np.asarray(path), ref.nozzle_path, atol=1e-6)
+    assert info["metrics"]["residual"] == pytest.approx(ref.metrics.residual)
+    np.testing.assert_array_equal(env.worlds.blood[0, : len(ref.remaining)] / env.worlds.blood[0, 0], ref.remaining)
+
+
+def test_mpc_agent_acts_for_every_world_of_a_vector_env():
+    vec = envs.SuctionVectorEnv(2, "case1", warmup=40, max_steps=3)
+    agent = envs.PolicyAgent("mpc", vec, horizon=3, iterations=2, start_samples=0)
+    obs, _ = vec.reset(seed=0)
+    obs = agent.begin(obs)
+    action = agent.act(obs)
+    assert action.shape == (2, 3) and np.all(np.abs(action) <= 0.05 + 1e-6)
+
+
+def _reference_depth(x, active, origin, pixel, radius, volume, shape):
+    """The splat written out in numpy, per particle: weights normalised over the unbounded grid."""
+    rows, cols = shape
+    depth = np.zeros(shape)
+    for p in x[active]:
+        fu, fv = (p[0] - origin[0]) / pixel - 0.5, (p[2] - origin[1]) / pixel - 0.5
+        r = radius / pixel
+        us = np.arange(int(np.floor(fu - r)) - 1, int(np.floor(fu + r)) + 3)
+        vs = np.arange(int(np.floor(fv - r)) - 1, int(np.floor(fv + r)) + 3)
+        uu, vv = np.meshgrid(us, vs)
+        w = np.clip(r * r - (uu - fu) ** 2 - (vv - fv) ** 2, 0, None) ** 3
+        w = w / w.sum() * volume / pixel**2
+        inside = (uu >= 0) & (uu < cols) & (vv >= 0) & (vv < rows)
+        np.add.at(depth, (vv[inside], uu[inside]), w[inside])
+    return depth
+
+
+def test_blood_map_matches_a_reference_and_keeps_the_volume():
+    scene = load_builtin("case1")
+    episode = Episode(scene, None, EpisodeSettings(warmup=80))
+    state = episode.warm_up()
+    m = BloodMap(episode.model, (24, 30))
+    depth = m.depth(state)[0]
+    x = state.particle_x.numpy().astype(float)
+    active = state.particle_status.numpy() == 1
+    ref = _reference_depth(x, active, m.origin, m.pixel_size, m.radius, m.particle_volume, m.shape)
+    np.testing.assert_allclose(depth, ref, atol=1e-5)
+    assert depth.sum() * m.pixel_area == pytest.approx(active.sum() * m.particle_volume, rel=1e-5)
+    # The tissue under each pixel: the cavity's floor (y = 1) inside the walls, the rim (y = 3) on them.
+    centres = m.pixel_centres()
+    inside = (centres[..., 0] > 1.2) & (centres[..., 0] < 8.8) & (centres[..., 1] > 1.2) & (centres[..., 1] < 7.0)
+    off_block = (centres[..., 0] > 6.9) | (centres[..., 1] < 2.5) | (centres[..., 1] > 5.7)
+    np.testing.assert_allclose(m.heights[inside & off_block], 1.0, atol=1e-5)
+    rim = (centres[..., 0] > 0.05) & (centres[..., 0] < 0.45) & (centres[..., 1] > 0.5) & (centres[..., 1] < 7.7)
+    np.testing.assert_allclose(m.heights[rim], 3.0, atol=1e-5)
+
+
+def test_render_shows_the_blood_red_and_the_nozzle_dark():
+    env = envs.SuctionEnv("case1", render_mode="rgb_array", **SHORT)
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
+    m = env._render_map
+    depth = m.depth(env.worlds.loop.state)[0]
+    blood, dry = depth > 0.3, (depth == 0) & (m.heights > 0.5)
+    assert blood.any() and dry.any()
+    red = frame[..., 0].astype(float) / (frame[..., 1].astype(float) + 1.0)
+    assert np.median(red[blood]) > 2.0 * np.median(red[dry])
+    v, u = m.pixel_of(env.worlds.nozzle[0])
+    assert frame[v, u].max() < 40
+
+
+def test_record_writes_the_rrd_at_close_and_refuses_a_bad_path(tmp_path):
+    path = tmp_path / "sub" / "env.rrd"
+    env = envs.SuctionEnv("case1", record=path, **SHORT)
+    env.reset(seed=0)
+    for a in _actions(5, 4):
+        env.step(a)
+    assert not path.exists()
+    env.close()
+    assert path.stat().st_size > 0
+    assert [p.name for p in path.parent.iterdir()] == ["env.rrd"]  # no temporary left
+    (tmp_path / "folder.rrd").mkdir()
+    with pytest.raises(ValueError, match="record .*folder.rrd: is a folder"):
+        envs.SuctionEnv("case1", record=tmp_path / "folder.rrd", **SHORT)
+
+
+def test_bench_env_prints_the_env_beside_the_solver():
+    import json
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-m", "hemosuction.tools.cli", "bench", "env", "--worlds", "1", "2", "--steps", "3",
+         "--warmup", "20", "--device", "cpu"], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    records = [json.loads(line) for line in out.stdout.splitlines()]
+    single, one, two = records
+    assert single["kind"] == "single" and single["device"] == "cpu" and single["image_shape"] == [32, 32]
+    for key in ("env_step_ms", "solver_step_graph_ms", "solver_step_eager_ms"):
+        assert single[key] > 0
+    assert single["overhead_over_graph"] == pytest.approx(single["env_step_ms"] / single["solver_step_graph_ms"] - 1)
+    assert (one["worlds"], two["worlds"]) == (1, 2) and two["particle_slots"] == 2 * one["particle_slots"]
+    assert one["over_1_worlds"] == 1.0 and two["over_1_worlds"] == pytest.approx(two["step_ms"] / one["step_ms"])
+
+
+def test_the_example_scores_agents_through_the_api(capsys):
+    from hemosuction.envs.examples.score_agents import main
+
+    assert main(["--scenes", "case1", "--agents", "random", "fixed-middle", "--warmup", "30", "--steps", "5"]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| case1")]
+    assert [r.split("|")[2].strip() for r in rows] == ["random", "fixed-middle"]
+    assert all(float(r.split("|")[3]) > 0.0 and float(r.split("|")[6]) >= 0.0 for r in rows)  # residual, return
