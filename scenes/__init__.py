@@ -2,13 +2,15 @@
 
 ``load(path)`` reads a user stage, ``resolve(name_or_path)`` a built-in name or a path, ``builtin_names()``
 lists the built-ins, ``author_builtin(name, out_path)`` regenerates one, ``wall_emitters()`` gives the
-heatmap's 92 bleeds. ``pxr`` and ``manifold3d`` are imported only when a stage is read or written.
+heatmap's 92 bleeds; ``generate_cavity(kind, seed)`` / ``write_cavity(kind, seed, out_path)`` draw a procedural
+cavity and ``SUITES`` / ``suite_stages(name)`` / ``write_suite(name, folder)`` name and write fixed sets of them.
+``pxr`` and ``manifold3d`` are imported only when a stage is read or written.
 
 Modules: ``scene`` (:class:`Scene`, its parts and the :class:`SceneDescription` a stage states), ``usd`` (the
 schema and reading a stage: ``describe``), ``geometry`` (mesh geometry: union, solid checks, ``signed_distance``),
 ``build`` (from a description to a Scene: ``build_scene``, ``load``), ``author`` (the built-ins in code, writing
-stages), ``builtin`` (the shipped built-ins), ``observation`` (particles from a camera's view), ``box`` (a box
-scene in code).
+stages), ``builtin`` (the shipped built-ins), ``procedural`` (cavities drawn from a seed, and the suites),
+``observation`` (particles from a camera's view), ``box`` (a box scene in code).
 """
 
 from .author import builtin_scene, write_stage
@@ -16,12 +18,16 @@ from .builtin import author_builtin, builtin_names, builtin_path, load_builtin, 
 from .build import load
 from .geometry import signed_distance
 from .observation import Camera, Observation, from_observation, load_observation, observed_volume, save_observation
+from .procedural import SUITES, CavitySpec, GeneratedCavity, generate_cavity, suite_stages, write_cavity, write_suite
 from .scene import EmitterSpec, Landmarks, Scene, SceneDescription, SceneError, SuctionSpec, solid_hash
 from .usd import describe
 
 __all__ = [
+    "SUITES",
     "Camera",
+    "CavitySpec",
     "EmitterSpec",
+    "GeneratedCavity",
     "Landmarks",
     "Scene",
     "Observation",
@@ -34,6 +40,7 @@ __all__ = [
     "builtin_scene",
     "describe",
     "from_observation",
+    "generate_cavity",
     "load",
     "load_builtin",
     "load_observation",
@@ -42,6 +49,9 @@ __all__ = [
     "save_observation",
     "signed_distance",
     "solid_hash",
+    "suite_stages",
     "wall_emitters",
+    "write_cavity",
     "write_stage",
+    "write_suite",
 ]

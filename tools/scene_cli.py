@@ -4,6 +4,9 @@
     hemosuction scene show NAME|PATH            what a scene holds, after conversion to cm / Y up
     hemosuction scene validate PATH             exit 0 and "OK …", or exit 2 and the problem on stderr
     hemosuction scene author NAME --out PATH    a built-in's shipped stage, in any units (written atomically)
+    hemosuction scene generate --kind KIND --seed N --out PATH [--meters-per-unit M] [--up-axis Y|Z]
+    hemosuction scene generate --suite NAME --out DIR
+                                                procedural cavities (scenes.procedural), written atomically
 """
 
 from __future__ import annotations
@@ -56,6 +59,50 @@ def register(subparsers) -> None:
     )
     author.add_argument("--up-axis", choices=("Y", "Z"), default="Y", help="stage up axis to write (default Y)")
     author.set_defaults(func=_author)
+    _register_generate(actions)
+
+
+_GENERATE_EPILOG = """\
+kinds (lengths in cm; every cavity 2-6 deep, at most 17 x 17, turned by a drawn multiple of 90 degrees):
+  trough   a rounded rectangle 9-14 x 5-8 whose floor slopes 1-5 %, a tissue ridge 0.4-0.9 high across it
+           (wall to wall, or leaving a gap at one side); the bleed upstream of the ridge
+  bowl     an elliptical basin (semi-axes 3-6.5) with a rounded floor, up to two pockets and up to two pillars
+           (obstacles the nozzle keeps out of); the bleed anywhere on its wall
+  channel  a channel 2.2-3 wide with closed ends, L-, U- or T-shaped (by seed % 3: 0 L, 1 U, 2 T), sloping away
+           from the bleed at one end
+  pools    two or three round pools joined by shallow passes; the bleed on the first pool's wall
+
+Every cavity is drawn from numpy's default_rng by kind and seed (the same ones give the same file, byte for byte);
+its bleed sits on a wall at a drawn height, direction and speed (3.5-8 cm/s, 1-2 particles/step); it passes 'scene
+validate', fills during the warm-up (the cavity holds all the bleed ever emits), its tool box spans the whole pool,
+and it carries the landmarks of every baseline (flowEnd, flowMiddle, fixedEmission, endToEmitPath) and its walls as
+a "solid" mesh. --suite standard writes 24 fixed cavities, trough-01 ... pools-06 (each kind with seeds 1-6, written
+in cm, m and mm, Y and Z up), one DIR/NAME.usda each.
+"""
+
+
+def _register_generate(actions) -> None:
+    from hemosuction.scenes.procedural import KINDS, MAX_SEED, SUITES
+
+    from .cli_types import integer
+
+    generate = actions.add_parser(
+        "generate", help="write procedural cavities: one (--kind, --seed) or a named suite (--suite)",
+        description="Write a procedural cavity (troughs, bowls, channels, pools; see below) drawn from a seed, or "
+                    "every cavity of a named suite, as schema-v1 stages (written atomically).",
+        epilog=_GENERATE_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    which = generate.add_mutually_exclusive_group(required=True)
+    which.add_argument("--kind", choices=KINDS, help="the kind of cavity to draw (with --seed)")
+    which.add_argument("--suite", choices=tuple(SUITES), help="write every cavity of this suite into --out (a folder)")
+    generate.add_argument("--seed", type=integer(0, MAX_SEED), metavar="N",
+                          help=f"seed of the draw, an integer in [0, {MAX_SEED}] (with --kind)")
+    generate.add_argument("--out", required=True, metavar="PATH",
+                          help="with --kind: the file to write (.usda, .usdc or .usd); with --suite: the folder")
+    generate.add_argument("--meters-per-unit", type=number(0.0, 1e6, strict_minimum=True), metavar="M",
+                          help="stage units to write in [m per unit], in (0, 1e6] (default 0.01: cm; with --kind)")
+    generate.add_argument("--up-axis", choices=("Y", "Z"),
+                          help="stage up axis to write (default Y; with --kind)")
+    generate.set_defaults(func=_generate)
 
 
 def add_composition_flag(parser: argparse.ArgumentParser) -> None:
@@ -183,4 +230,59 @@ def _author(args) -> int:
             print(f"hemosuction scene author: --out {args.out}: {exc}", file=sys.stderr)
             return 2
     print(f"wrote {path} (built-in '{args.name}', metersPerUnit {args.meters_per_unit:g}, up axis {args.up_axis})")
+    return 0
+
+
+_USD_SUFFIXES = (".usda", ".usdc", ".usd")
+
+
+def _generate(args) -> int:
+    """``scene generate``: the flags checked, every output path checked (and its folders made) before any drawing,
+    then each stage drawn and written atomically (``scenes.procedural.write_cavity``)."""
+    from hemosuction.scenes import procedural
+
+    from .outputs import OutputError, OutputPaths
+
+    def fail(message: str) -> int:
+        print(f"hemosuction scene generate: {message}", file=sys.stderr)
+        return 2
+
+    if args.kind is not None and args.seed is None:
+        return fail("--seed: required with --kind (the seed of the draw)")
+    if args.suite is not None:
+        given = [flag for flag, value in (("--seed", args.seed), ("--meters-per-unit", args.meters_per_unit),
+                                          ("--up-axis", args.up_axis)) if value is not None]
+        if given:
+            return fail(f"{given[0]}: not with --suite (each of its cavities has its own seed, units and up axis)")
+    meters_per_unit = 0.01 if args.meters_per_unit is None else args.meters_per_unit
+    up_axis = args.up_axis or "Y"
+    with OutputPaths() as outputs:
+        try:
+            if args.suite is None:
+                if Path(args.out).suffix not in _USD_SUFFIXES:
+                    raise OutputError(f"--out {args.out}: the suffix picks the format: {', '.join(_USD_SUFFIXES)}")
+                outputs.file("--out", args.out)
+            else:
+                specs = procedural.suite_stages(args.suite)
+                folder = outputs.folder("--out", args.out)
+                for spec in specs:
+                    outputs.file("--out", folder / f"{spec.name}.usda")
+        except OutputError as exc:
+            return fail(str(exc))
+        try:
+            if args.suite is None:
+                path = procedural.write_cavity(args.kind, args.seed, args.out, meters_per_unit=meters_per_unit,
+                                               up_axis=up_axis)
+                print(f"wrote {path} ({args.kind}, seed {args.seed}, metersPerUnit {meters_per_unit:g}, "
+                      f"up axis {up_axis})")
+                return 0
+            for spec in specs:
+                path = spec.write(folder)
+                print(f"wrote {path} ({spec.kind}, seed {spec.seed}, metersPerUnit {spec.meters_per_unit:g}, "
+                      f"up axis {spec.up_axis})", flush=True)
+        except RuntimeError as exc:  # a seed with no valid draw (none is known)
+            return fail(f"--seed {args.seed}: {exc}")
+        except (OSError, ValueError) as exc:
+            return fail(f"--out {args.out}: {exc}")
+    print(f"suite '{args.suite}': {len(specs)} cavities in {args.out}")
     return 0
