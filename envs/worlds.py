@@ -4,7 +4,7 @@
 step alike by construction. One step, for every world at once:
 
     target = tool box ∩ (nozzle + clip(action, ±max_step))     (mpc.ToolConstraints, the MPC's own projection)
-    mpc.ClosedLoop.run(1, nozzle=target)                        (solver.step(a, b, control); a, b = b, a)
+    mpc.ClosedLoop.advance(target)                              (solver.step(a, b, control); a, b = b, a)
     counts per world → reward = removed this step [ml] − path_penalty · |move| [cm]
     terminated: no blood left in the cavity; truncated: max_steps control steps done
 
@@ -166,7 +166,7 @@ class SuctionWorlds:
         a = np.clip(self.check_actions(actions), -self.max_step, self.max_step)
         target = self.constraints.project_points(self.nozzle + a)
         move = np.linalg.norm(target - self.nozzle, axis=1)
-        self.loop.run(1, nozzle=target, count=False)
+        self.loop.advance(target)
         counts = self.model.status_counts(self.loop.state)
         blood, removed_total = counts[:, 1].astype(int), counts[:, 2].astype(int)
         removed_now = removed_total - self._removed_total

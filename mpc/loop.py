@@ -120,7 +120,7 @@ class ClosedLoop:
         self.control.set_nozzle(x)
         overflow = self.stepper.scratch.neighbor_overflow
         overflow_before = int(overflow.numpy()[0])
-        a, b = self.state, self._next
+        a = self.state
         below = [self.counts_below()] if count else []
         path = [x.copy()]
         infos = []
@@ -132,9 +132,8 @@ class ClosedLoop:
                 target = np.array(np.broadcast_to(np.asarray(target, dtype=float), (worlds, 3)))
                 x = np.array(tool(target), dtype=float).reshape(worlds, 3) if tool is not None else target
                 self.control.set_nozzle(x)
-            self.stepper.step(a, b)
-            a, b = b, a
-            self.state, self._next = a, b
+            self._step()
+            a = self.state
             done = k + 1
             if count:
                 below.append(self.counts_below())
@@ -150,6 +149,17 @@ class ClosedLoop:
             below=np.asarray(below, dtype=int).reshape(-1, worlds), nozzle=np.asarray(path),
             infos=infos, neighbor_overflow=int(overflow.numpy()[0]) - overflow_before,
         )
+
+    def advance(self, nozzle, *, suction: bool = True) -> None:
+        """One step of every world with the nozzle at ``nozzle`` ((3,) or (num_worlds, 3) [cm]), nothing counted or
+        observed: ``run``'s step alone, for a caller that counts and observes itself (``hemosuction.envs``)."""
+        self.control.suction = bool(suction)
+        self.control.set_nozzle(nozzle)
+        self._step()
+
+    def _step(self) -> None:
+        self.stepper.step(self.state, self._next)
+        self.state, self._next = self._next, self.state
 
     def _record(self, step: int, phase: str, x: np.ndarray, below: list, info: PlanInfo | None) -> StepRecord:
         record = StepRecord(step=step, phase=phase, state=self.state, nozzle=x[0].copy())
