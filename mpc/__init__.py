@@ -11,7 +11,8 @@ from .controller import MPCController, MPCParams, PlanInfo
 from .episode import Episode, EpisodeResult, EpisodeSettings, average_variants, make_policies
 from .loop import ClosedLoop, Interrupted, LoopRun, StepRecord
 from .metrics import SuctionMetrics, average_metrics, path_length, remaining_fraction, suction_metrics, tau
-from .policies import POLICY_NAMES, FixedPolicy, MPCPolicy, PathPolicy, Policy, baseline_variants, fixed_emission_point
+from .global_policy import GlobalParams, MPCGlobalPolicy
+from .policies import PAPER_POLICIES, POLICY_NAMES, FixedPolicy, MPCPolicy, PathPolicy, Policy, baseline_variants, fixed_emission_point
 from .start import StartResult, replicate_state, sample_candidates, select_start, select_starts
 
 __all__ = [
@@ -35,6 +36,9 @@ __all__ = [
     "suction_metrics",
     "tau",
     "POLICY_NAMES",
+    "PAPER_POLICIES",
+    "GlobalParams",
+    "MPCGlobalPolicy",
     "FixedPolicy",
     "MPCPolicy",
     "PathPolicy",

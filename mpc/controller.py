@@ -108,11 +108,18 @@ class MPCController:
         self.iteration = wp.zeros(1, dtype=int, device=dev)
         self._graph = None
 
-    def reset(self, nozzle) -> None:
-        """Start from the nozzle position(s): shape (3,) or (num_worlds, 3); the first plan holds it still."""
+    def reset(self, nozzle, worlds=None) -> None:
+        """Start from the nozzle position(s): shape (3,) or (num_worlds, 3); the first plan holds it still. With
+        ``worlds`` (indices) only those worlds' plans start anew; the others keep theirs."""
         b, h = self.model.num_worlds, self.params.horizon
         p = np.broadcast_to(np.asarray(nozzle, dtype=np.float32), (b, 3))
-        self.best_nozzle_x.assign(np.ascontiguousarray(np.broadcast_to(p, (h, b, 3))))
+        if worlds is None:
+            self.best_nozzle_x.assign(np.ascontiguousarray(np.broadcast_to(p, (h, b, 3))))
+            return
+        plan = self.best_nozzle_x.numpy()
+        worlds = np.asarray(worlds, dtype=int)
+        plan[:, worlds] = p[worlds][None]
+        self.best_nozzle_x.assign(plan)
 
 
     def _iteration(self) -> None:

@@ -27,6 +27,7 @@ from .constraints import ToolConstraints
 from .controller import MPCParams
 from .loop import ClosedLoop, Interrupted, LoopRun, StepRecord, Tool
 from .metrics import SuctionMetrics, average_metrics, remaining_fraction, suction_metrics
+from .global_policy import MPCGlobalPolicy
 from .policies import MPCPolicy, Policy, baseline_variants
 
 
@@ -112,14 +113,67 @@ def average_variants(results: list[EpisodeResult]) -> dict:
 
 def make_policies(name: str, scene, model: Model, *, mpc: MPCParams | None = None, start_samples: int = 10,
                   lookahead: int = 100, seeds=(0,), batched_start: bool = True,
-                  constraints: ToolConstraints | None = None, solver: SolverPBF | None = None) -> list:
-    """The variants of policy ``name`` for ``scene`` (several for a baseline on a scene with several ends/paths)."""
+                  constraints: ToolConstraints | None = None, solver: SolverPBF | None = None,
+                  episode_steps: int | None = None) -> list:
+    """The variants of policy ``name`` for ``scene`` (several for a baseline on a scene with several ends/paths);
+    ``episode_steps``: the control steps of the episode, for a policy that plans to its end (``mpc-global``)."""
     mpc = mpc or MPCParams()
     constraints = constraints or ToolConstraints.from_scene(scene, max_step=mpc.max_step)
     if name == "mpc":
         return [MPCPolicy(model, constraints, mpc, solver=solver, start_samples=start_samples, lookahead=lookahead,
                           seeds=seeds, batched_start=batched_start)]
+    if name == "mpc-global":
+        return [MPCGlobalPolicy(model, constraints, mpc, solver=solver, start_samples=start_samples,
+                                lookahead=lookahead, seeds=seeds, batched_start=batched_start,
+                                episode_steps=episode_steps)]
+    if ":" in name:
+        return plugin_policies(name, scene=scene, model=model, constraints=constraints, mpc=mpc, solver=solver,
+                               seeds=list(seeds), start_samples=start_samples, lookahead=lookahead,
+                               episode_steps=episode_steps)
     return baseline_variants(name, scene, constraints)
+
+
+PLUGIN_ARGUMENTS = ("scene", "model", "constraints", "mpc", "solver", "seeds", "start_samples", "lookahead",
+                    "episode_steps")
+"""What a plugged-in policy's constructor may take (by keyword; it takes the ones it names)."""
+
+
+def plugin_policies(spec: str, **available) -> list:
+    """A policy from outside the project, ``"module:Class"`` (``module`` importable, e.g. on ``PYTHONPATH``).
+
+    ``Class`` is called with the keywords of ``PLUGIN_ARGUMENTS`` that its signature names (all of them if it takes
+    ``**kwargs``): the scene, the model (``num_worlds`` worlds), the tool's constraints, Algorithm 2's parameters,
+    the solver, the per-world seeds, Algorithm 3's settings and the episode's control steps. It returns a policy
+    (``mpc.Policy``: ``name``, ``reset(scene, state, *, progress, stop) -> start``, ``act(state, nozzle, step) ->
+    (target, info)``) or a list of variants."""
+    import importlib
+    import inspect
+
+    module_name, _, attr = spec.partition(":")
+    if not module_name or not attr:
+        raise ValueError(f"policy {spec!r}: a plugged-in policy is written module:Class")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise ValueError(f"policy {spec!r}: cannot import module {module_name!r} ({exc})") from None
+    factory = getattr(module, attr, None)
+    if not callable(factory):
+        raise ValueError(f"policy {spec!r}: module {module_name!r} has no class or function {attr!r}")
+    try:
+        parameters = inspect.signature(factory).parameters
+    except (TypeError, ValueError):
+        parameters = {}
+    takes_all = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values())
+    made = factory(**{k: v for k, v in available.items() if takes_all or k in parameters})
+    variants = list(made) if isinstance(made, (list, tuple)) else [made]
+    for policy in variants:
+        missing = [m for m in ("reset", "act") if not callable(getattr(policy, m, None))]
+        if missing:
+            raise ValueError(f"policy {spec!r}: {type(policy).__name__} has no {' or '.join(missing)} method "
+                             "(see mpc.Policy)")
+        if not getattr(policy, "name", None):
+            policy.name = spec
+    return variants
 
 
 class Episode:
@@ -148,7 +202,7 @@ class Episode:
         self.policies = [] if policy is None else make_policies(
             policy, scene, self.model, mpc=self.mpc, start_samples=self.settings.start_samples,
             lookahead=self.settings.lookahead, seeds=seeds, batched_start=batched_start,
-            constraints=self.constraints, solver=self.solver)
+            constraints=self.constraints, solver=self.solver, episode_steps=self.settings.steps)
         """The policy's variants, each run from the same warm-up (none for ``policy=None``: a warm-up only)."""
         self.initial = None if seeded is None else self.model.state_with_particles(seeded)
         self.start_state: State | None = None
@@ -242,5 +296,5 @@ class Episode:
         return results
 
 
-__all__ = ["Episode", "EpisodeResult", "EpisodeSettings", "Interrupted", "StepRecord", "average_variants",
-           "make_policies"]
+__all__ = ["Episode", "EpisodeResult", "EpisodeSettings", "Interrupted", "PLUGIN_ARGUMENTS", "StepRecord",
+           "average_variants", "make_policies", "plugin_policies"]

@@ -131,7 +131,11 @@ class MPCPolicy:
         return self.controller.act(state, nozzle)
 
 
-POLICY_NAMES = ("mpc", "fixed-emission", "fixed-end", "fixed-middle", "end-to-emit")
+PAPER_POLICIES = ("mpc", "fixed-emission", "fixed-end", "fixed-middle", "end-to-emit")
+"""The policies of the paper's tables: its MPC (Algorithms 2–3) and the four handcrafted baselines."""
+POLICY_NAMES = (*PAPER_POLICIES, "mpc-global")
+"""Every policy by name: the paper's and ``mpc-global`` (``mpc.global_policy``: Algorithm 2 with a global choice of
+where to be)."""
 
 
 def fixed_emission_point(scene) -> np.ndarray:

@@ -50,6 +50,7 @@ TAUS = ("tau50", "tau90", "tau60")
 
 POLICY_LABELS = {
     "mpc": "Our method",
+    "mpc-global": "MPC, global",
     "fixed-emission": "Fixed: emission",
     "fixed-end": "Fixed: end",
     "fixed-middle": "Fixed: middle",
@@ -199,10 +200,10 @@ def run_spec(spec: RunSpec, observer: Callable | None = None) -> dict:
 
 
 def batchable(a: RunSpec, b: RunSpec) -> bool:
-    """Whether two runs can share one model as two of its worlds: MPC runs of one scene, settings and device (the
-    points and seeds may differ)."""
-    return (a.policy == b.policy == "mpc" and a.scene == b.scene and a.settings == b.settings
-            and a.device == b.device)
+    """Whether two runs can share one model as two of its worlds: runs of one MPC policy on one scene, with one
+    settings and device (the points and seeds may differ)."""
+    return (a.policy == b.policy and a.policy in ("mpc", "mpc-global") and a.scene == b.scene
+            and a.settings == b.settings and a.device == b.device)
 
 
 def run_batch(specs: list[RunSpec], observer: Callable | None = None) -> list[dict]:
@@ -320,7 +321,7 @@ def _run_inline(task, progress: bool):
     where = spec.policy if spec.point is None else f"point {spec.point}"
     if isinstance(task, list):
         where = f"{len(task)} runs batched from {where}"
-    label = f"{where} seed {spec.seed}" + (" (Algorithm 3 first)" if spec.policy == "mpc" and
+    label = f"{where} seed {spec.seed}" + (" (Algorithm 3 first)" if spec.policy in ("mpc", "mpc-global") and
                                           spec.settings["start_samples"] > 0 else "")
     with tqdm(desc=label, unit="step", file=sys.stderr, mininterval=1.0, dynamic_ncols=True, leave=False) as bar:
         return _run_safely(task, lambda record: bar.update(1))
@@ -482,7 +483,7 @@ def applicable_policies(scene, policies: Iterable[str]) -> tuple[list[str], dict
     ok, why = [], {}
     constraints = ToolConstraints.from_scene(scene)
     for p in policies:
-        if p == "mpc":
+        if p in ("mpc", "mpc-global") or ":" in p:  # the MPCs, and a plugged-in module:Class, run anywhere
             ok.append(p)
             continue
         try:

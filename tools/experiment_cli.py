@@ -86,7 +86,8 @@ def register(subparsers) -> None:
     t.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
     t.add_argument("--runs", type=integer(1), default=1, metavar="N", help="seeds per policy (default 1)")
     t.add_argument("--policies", default="all", metavar="P,…",
-                   help=f"comma list of policies (default all the scene supports): {', '.join(POLICY_NAMES)}")
+                   help=f"comma list of policies (default: the paper's five, those the scene supports): "
+                   f"{', '.join(POLICY_NAMES)}")
     t.add_argument("--workers", type=integer(1), default=1, metavar="W",
                    help="runs at once in a local process pool (default 1: one after another in this process)")
     t.add_argument("--batch", type=integer(1, 1024), default=1, metavar="B",
@@ -189,7 +190,7 @@ def _table(args: argparse.Namespace) -> int:
 
 
 def _table_in(args: argparse.Namespace) -> int:
-    from hemosuction.mpc import POLICY_NAMES
+    from hemosuction.mpc import PAPER_POLICIES, POLICY_NAMES
     from hemosuction.scenes import SceneError, resolve
 
     from . import experiment as ex
@@ -203,7 +204,7 @@ def _table_in(args: argparse.Namespace) -> int:
     except SceneError as exc:
         return _fail("table", str(exc))
     if args.policies == "all":
-        wanted = list(POLICY_NAMES)
+        wanted = list(PAPER_POLICIES)
     else:
         wanted = [p.strip() for p in args.policies.split(",") if p.strip()]
         unknown = [p for p in wanted if p not in POLICY_NAMES]

@@ -287,7 +287,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         return _fail(str(exc))
     model, sim, policies = episode.model, episode.model.params, episode.policies
     labels = [""] if len(policies) == 1 else [f"{args.policy}-{k + 1}" for k in range(len(policies))]
-    is_mpc = args.policy == "mpc"
+    is_mpc = args.policy in ("mpc", "mpc-global")
     warnings = []
     note = presets.describe_differences(settings, mpc=is_mpc)
     print(f"hemosuction run: scene {scene.name} (solid {scene.solid_hash}), policy {args.policy}"
@@ -522,7 +522,7 @@ def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, 
         "preset": args.preset,
         "settings": settings,
         "not_paper_settings": {k: {"value": v, "paper": p}
-                               for k, (v, p) in presets.differences(settings, mpc=args.policy == "mpc").items()},
+                               for k, (v, p) in presets.differences(settings, mpc=args.policy in ("mpc", "mpc-global")).items()},
         "params": {"sim": sim.to_dict(), "suction": model.suction.to_dict(), "mpc": mpc.to_dict()},
         "flags": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k not in ("func",)},
         "seed": settings["seed"],

@@ -1,0 +1,103 @@
+"""``mpc-global``: Algorithm 2 locally, a look-ahead over batched worlds to decide where to be."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from hemosuction.mpc import Episode, EpisodeSettings, GlobalParams, ToolConstraints
+from hemosuction.mpc.global_policy import blood_goals, travel_step
+from hemosuction.scenes.box import box_scene
+
+SPACING = 0.7613
+
+
+def _block(x0: float, z0: float = 1.3, nx: int = 3, nz: int = 4) -> np.ndarray:
+    g = np.stack(np.meshgrid(np.arange(nx), np.arange(nz)), -1).reshape(-1, 2)
+    return np.column_stack([x0 + g[:, 0] * SPACING, np.full(len(g), 1.35), z0 + g[:, 1] * SPACING])
+
+
+def _two_pools(bleed: bool):
+    """A flat 8 × 5 cm box, the nozzle starting over a pool at x ≈ 1–2.5 and another pool at x ≈ 5.5–7, 4 cm away
+    (beyond the suction's reach); with ``bleed`` False the emitter never fires."""
+    scene = box_scene(size=(8.0, 5.0), emitter_position=(1.0, 1.0, 2.5), max_particles=300)
+    if not bleed:
+        scene.emitter = dataclasses.replace(scene.emitter, start_step=10**6)
+    scene.suction.start = np.array([1.5, 1.0, 2.5])
+    return scene, np.vstack([_block(1.0), _block(5.5)])
+
+
+def _far_left(episode) -> int:
+    state = episode.loop.state
+    x, active = state.particle_x.numpy(), state.particle_status.numpy() == 1
+    return int((x[active][:, 0] > 4.0).sum())
+
+
+def test_blood_goals_rank_cells_by_blood_discounted_by_travel():
+    near = _block(3.0, nx=2, nz=2)      # 4 particles, 3 cm from the nozzle
+    far = _block(9.0, nx=3, nz=3)       # 9 particles, 9 cm away
+    here = _block(0.0, nx=2, nz=2)      # under the nozzle: never a goal
+    x = np.vstack([near, far, here])
+    nozzle = np.array([0.3, 1.0, 1.6])
+    cells, scores, far_fraction = blood_goals(x, nozzle, reach=1.5, cell=1.0, max_step=0.05, travel_cost=100.0,
+                                              count=2)
+    assert far_fraction == pytest.approx(13 / 17)
+    assert np.all(np.abs(cells - nozzle[[0, 2]]).max(axis=1) > 1.5)  # outside the gate
+    assert 8.0 < cells[0][0] < 11.0 and scores[0] > scores[1]  # 9 particles at 180 steps beat 4 at 60
+    cheap = blood_goals(x, nozzle, reach=1.5, cell=1.0, max_step=0.05, travel_cost=10.0, count=1)[0]
+    assert 1.8 < cheap[0][0] < 5.0  # a dearer trip prefers the nearer pool
+    assert len(blood_goals(here, nozzle, 1.5, 1.0, 0.05, 100.0, 3)[0]) == 0  # nothing outside the gate
+
+
+def test_travel_steps_keep_the_step_limit_and_the_tool_box():
+    c = ToolConstraints(lower=np.array([0.0, 1.0, 0.0]), upper=np.array([8.0, 9.0, 5.0]), max_step=0.05)
+    nozzle = np.array([[1.0, 1.0, 1.0], [7.99, 1.0, 4.99]])
+    goal = np.array([[6.0, 0.0, 3.0], [20.0, 1.0, 20.0]])
+    for _ in range(40):
+        moved = travel_step(c, nozzle, goal)
+        assert np.max(np.abs(moved - nozzle)) <= 0.05 + 1e-6
+        assert np.all(moved >= c.lower - 1e-6) and np.all(moved <= c.upper + 1e-6)
+        nozzle = moved
+    np.testing.assert_allclose(nozzle[1], [8.0, 1.0, 5.0], atol=1e-6)
+
+
+def test_it_goes_to_blood_the_mpc_cannot_feel_and_clears_it():
+    """With no bleed, the paper's MPC clears the pool it starts over and parks; mpc-global goes to the far pool."""
+    scene, seeded = _two_pools(bleed=False)
+    settings = EpisodeSettings(warmup=30, steps=200, horizon=6, iterations=3, start_samples=0)
+    runs = {}
+    for policy in ("mpc", "mpc-global"):
+        episode = Episode(scene, policy, settings, seeded=seeded)
+        runs[policy] = (episode.run()[0][0], _far_left(episode), episode)
+    assert runs["mpc"][1] >= 8  # the far pool is still there
+    assert runs["mpc-global"][1] == 0
+    assert runs["mpc-global"][0].metrics.residual < runs["mpc"][0].metrics.residual - 0.3
+    decisions = runs["mpc-global"][2].policies[0].decisions
+    assert decisions[0]["go"] and decisions[0]["left"][0] > min(decisions[0]["left"][1:])
+    path = runs["mpc-global"][0].nozzle_path
+    assert np.max(np.abs(np.diff(path, axis=0))) <= 0.05 + 1e-6
+
+
+def test_a_trip_that_cannot_pay_off_before_the_episode_ends_is_not_taken():
+    scene, seeded = _two_pools(bleed=False)
+    settings = EpisodeSettings(warmup=30, steps=60, horizon=6, iterations=3, start_samples=0)
+    episode = Episode(scene, "mpc-global", settings, seeded=seeded)
+    episode.run()
+    assert episode.policies[0].decisions and not any(d["go"] for d in episode.policies[0].decisions)
+    assert _far_left(episode) >= 8
+
+
+def test_until_it_first_looks_it_is_the_papers_mpc():
+    scene, seeded = _two_pools(bleed=True)
+    settings = EpisodeSettings(warmup=30, steps=20, horizon=6, iterations=3, start_samples=0)
+    paths = [Episode(scene, p, settings, seeded=seeded).run()[0][0].nozzle_path for p in ("mpc", "mpc-global")]
+    np.testing.assert_array_equal(paths[0], paths[1])  # hold = 25 > 20 steps: no look yet
+
+
+def test_bad_global_params_are_named():
+    with pytest.raises(ValueError, match="GlobalParams.window"):
+        GlobalParams(window=0)
+    with pytest.raises(ValueError, match="GlobalParams.far_fraction"):
+        GlobalParams(far_fraction=1.5)
