@@ -127,7 +127,9 @@ class SuctionBase:
         if not r.varies_model:
             return {}
         if r.cavity_kinds and not build:
-            rng.integers(len(r.cavity_kinds)), rng.integers(2**31)  # the same draws as a built one, discarded
+            from hemosuction.scenes.procedural import MAX_SEED
+
+            rng.integers(len(r.cavity_kinds)), rng.integers(MAX_SEED + 1)  # the same draws as a built one, discarded
             _, sim, drawn = Randomization(fluid=r.fluid).draw_model(rng, None, self.base_sim)
             return drawn
         source, sim, drawn = r.draw_model(rng, self.base_scene, self.base_sim)

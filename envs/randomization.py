@@ -109,8 +109,8 @@ class Randomization:
             from hemosuction.scenes import procedural
 
             kind = self.cavity_kinds[int(rng.integers(len(self.cavity_kinds)))]
-            seed = int(rng.integers(2**31))
-            scene = procedural.generate_scene(kind, seed)
+            seed = int(rng.integers(procedural.MAX_SEED + 1))
+            scene = procedural.generate_cavity(kind, seed).scene()
             drawn["cavity"] = {"kind": kind, "seed": seed}
         if self.fluid:
             fields = {f.name: f for f in dataclasses.fields(SimParams)}

@@ -362,3 +362,17 @@ def test_the_example_scores_agents_through_the_api(capsys):
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| case1")]
     assert [r.split("|")[2].strip() for r in rows] == ["random", "fixed-middle"]
     assert all(float(r.split("|")[3]) > 0.0 and float(r.split("|")[6]) >= 0.0 for r in rows)  # residual, return
+
+
+def test_randomization_draws_a_procedural_cavity_per_reset():
+    r = envs.Randomization(cavity_kinds=["channel", "pools"])
+    env = envs.SuctionEnv(randomization=r, warmup=30, max_steps=3)
+    infos = [env.reset(seed=s)[1] for s in (0, 1, 0)]
+    cavities = [i["randomization"]["cavity"] for i in infos]
+    assert cavities[0] == cavities[2] and cavities[0] != cavities[1]
+    assert {c["kind"] for c in cavities} <= {"channel", "pools"}
+    assert infos[0]["solid_hash"] == infos[2]["solid_hash"] != infos[1]["solid_hash"]
+    obs, *_ = env.step(np.zeros(3))
+    assert env.observation_space.contains(obs) and infos[2]["blood_particles"] > 0
+    with pytest.raises(ValueError, match="observation='particles'.*use observation='image'"):
+        envs.SuctionEnv(randomization=r, observation="particles")
