@@ -35,8 +35,16 @@ class PolicyAgent:
             raise ValueError(f"PolicyAgent: unknown policy {name!r}; choose one of {', '.join(POLICY_NAMES)}")
         self.name = name
         self.env = env.unwrapped if hasattr(env, "unwrapped") else env
-        self.settings = {"horizon": int(horizon), "iterations": int(iterations), "start_samples": int(start_samples),
-                         "lookahead": int(lookahead), "seed": int(seed), "variant": int(variant)}
+        if not hasattr(self.env, "worlds") or not hasattr(self.env, "place_nozzle"):
+            raise ValueError(f"PolicyAgent: {type(self.env).__name__} is not a hemosuction suction env (SuctionEnv or "
+                             "SuctionVectorEnv)")
+        settings = {"horizon": horizon, "iterations": iterations, "start_samples": start_samples,
+                    "lookahead": lookahead, "seed": seed, "variant": variant}
+        least = {"horizon": 1, "iterations": 1, "start_samples": 0, "lookahead": 1, "seed": 0, "variant": 0}
+        for key, value in settings.items():
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least[key]:
+                raise ValueError(f"PolicyAgent: {key} must be an integer >= {least[key]}, got {value!r}")
+        self.settings = {k: int(v) for k, v in settings.items()}
         self.policy = None
         self._worlds = None
         self._step = 0
@@ -48,7 +56,8 @@ class PolicyAgent:
             mpc = MPCParams(horizon=s["horizon"], iterations=s["iterations"], max_step=worlds.max_step)
             variants = make_policies(self.name, worlds.scene, worlds.model, mpc=mpc, start_samples=s["start_samples"],
                                      lookahead=s["lookahead"], seeds=[s["seed"] + w for w in range(worlds.num_worlds)],
-                                     constraints=worlds.constraints, solver=worlds.loop.solver)
+                                     constraints=worlds.constraints, solver=worlds.loop.solver,
+                                     episode_steps=worlds.max_steps)
             if not 0 <= s["variant"] < len(variants):
                 raise ValueError(f"PolicyAgent: variant {s['variant']} of {self.name!r}, which has {len(variants)} "
                                  f"on scene {worlds.scene.name!r}")
@@ -58,8 +67,10 @@ class PolicyAgent:
     def begin(self, observation=None):
         """At t0 (after ``env.reset``): the policy chooses its start and the nozzle is put there; returns the
         observation from there."""
-        policy = self._policy()
         worlds = self.env.worlds
+        if not worlds.ready.all():
+            raise RuntimeError("PolicyAgent.begin: the env has no episode yet: call env.reset() first")
+        policy = self._policy()
         start = policy.reset(worlds.scene, worlds.loop.state)
         self._step = 0
         return self.env.place_nozzle(start)
@@ -72,8 +83,9 @@ class PolicyAgent:
         target, _ = self.policy.act(worlds.loop.state, worlds.nozzle.copy(), self._step)
         self._step += 1
         action = np.broadcast_to(np.asarray(target, float), worlds.nozzle.shape) - worlds.nozzle
-        vector = hasattr(self.env, "num_envs")
-        return (action if vector else action[0]).astype(np.float32)
+        # Within the action space even where float rounding puts a step at the limit a hair beyond it.
+        action = np.clip(action.astype(np.float32), -np.float32(worlds.max_step), np.float32(worlds.max_step))
+        return action if hasattr(self.env, "num_envs") else action[0]
 
 
 __all__ = ["PolicyAgent"]

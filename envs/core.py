@@ -38,7 +38,7 @@ class SuctionBase:
 
     render_modes = ("rgb_array",)
 
-    def _setup(self, num_worlds: int, *, scene="case1", observation: str = "image", image_shape=(32, 32),
+    def _setup(self, num_worlds: int, *, scene=None, observation: str = "image", image_shape=(32, 32),
                warmup: int = 200, max_steps: int = 300, max_step: float = 0.05, path_penalty: float = 0.0,
                sim: SimParams | None = None, randomization: Randomization | None = None,
                render_mode: str | None = None, record=None, device=None) -> None:
@@ -67,6 +67,10 @@ class SuctionBase:
             raise ValueError("observation='particles' has one slot per particle of one cavity; with the cavity drawn "
                              "per episode (randomization.scenes / cavity_kinds) use observation='image'")
         varies_cavity = bool(self.randomization.scenes or self.randomization.cavity_kinds)
+        if varies_cavity and scene is not None:
+            raise ValueError(f"scene={scene!r} and a randomization that draws the cavity (scenes / cavity_kinds): "
+                             "give one of them")
+        scene = "case1" if scene is None else scene
         if record is not None and varies_cavity:
             raise ValueError("record: a recording shows one cavity; it cannot be made while randomization draws the "
                              "cavity per episode (scenes / cavity_kinds)")

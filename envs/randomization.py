@@ -66,8 +66,15 @@ class Randomization:
     def __post_init__(self) -> None:
         if self.scenes is not None and self.cavity_kinds is not None:
             raise ValueError("Randomization: give scenes or cavity_kinds, not both")
-        if self.scenes is not None and len(self.scenes) == 0:
-            raise ValueError("Randomization.scenes: the list is empty")
+        if self.scenes is not None:
+            if isinstance(self.scenes, (str, bytes)) or not hasattr(self.scenes, "__len__"):
+                raise ValueError(f"Randomization.scenes: expected a list of scenes (names, paths or Scenes), got "
+                                 f"{self.scenes!r}")
+            self.scenes = list(self.scenes)
+            if not self.scenes:
+                raise ValueError("Randomization.scenes: the list is empty")
+        if self.cavity_kinds is not None and isinstance(self.cavity_kinds, (str, bytes)):
+            raise ValueError(f"Randomization.cavity_kinds: expected a list of kinds, got {self.cavity_kinds!r}")
         if self.cavity_kinds is not None:
             from hemosuction.scenes import procedural
 

@@ -2,12 +2,15 @@
 
 The same entities as ``hemosuction run`` records (the tissue, the particles, the nozzle and tool, f(t)), each
 episode under its own subtree ``world/episode-<k>`` on the ``step`` timeline (warm-up included, from 0), world 0 of a
-vector env. The file is written to a temporary name and moved into place by ``close()`` (the env's ``close``).
+vector env. The file is written to a temporary name and moved into place by ``close()`` (the env's ``close``), or
+when the interpreter exits if the env was never closed (a script that raised, or forgot): the episodes recorded until
+then are kept.
 """
 
 from __future__ import annotations
 
 import os
+import weakref
 
 from hemosuction.mpc import StepRecord
 
@@ -19,9 +22,11 @@ class EnvRecording:
         from hemosuction.tools.outputs import OutputPaths
         from hemosuction.tools.viewer import EpisodeRecorder, RerunViewer
 
-        with OutputPaths() as outputs:
-            self.path = outputs.file("record", path)
+        outputs = OutputPaths()
+        self.path = outputs.file("record", path)
+        self._outputs = outputs
         self.viewer = RerunViewer(rrd=self.path, name="hemosuction env")
+        self._finalizer = weakref.finalize(self, self.viewer.close)  # at exit, if nobody closed it
         EpisodeRecorder.log_scene(self.viewer, scene)
         self._recorder_type = EpisodeRecorder
         self.scene = scene
@@ -45,11 +50,14 @@ class EnvRecording:
 
     def close(self) -> None:
         """Write the file (moved into place)."""
+        self._finalizer.detach()
         self.viewer.close()
 
     def abort(self) -> None:
-        """Give up the recording: nothing is left behind."""
+        """Give up the recording: nothing is left behind (nor a folder made for it)."""
+        self._finalizer.detach()
         self.viewer.abort()
+        self._outputs.cleanup()
 
 
 __all__ = ["EnvRecording"]

@@ -32,7 +32,7 @@ class SuctionEnv(SuctionBase, gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 100}
 
-    def __init__(self, scene="case1", *, observation: str = "image", image_shape=(32, 32), warmup: int = 200,
+    def __init__(self, scene=None, *, observation: str = "image", image_shape=(32, 32), warmup: int = 200,
                  max_steps: int = 300, max_step: float = 0.05, path_penalty: float = 0.0, sim=None,
                  randomization=None, render_mode: str | None = None, record=None, device=None):
         self._setup(1, scene=scene, observation=observation, image_shape=image_shape, warmup=warmup,

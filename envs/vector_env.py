@@ -12,7 +12,8 @@ world resetting alone has its warm-up run while the others are set aside (``envs
 of the whole model; worlds that reach ``max_steps`` together reset together.
 
 Infos are Gymnasium's vector form: ``info[key]`` an array over the worlds and ``info["_" + key]`` a mask of the
-worlds it is set for (``metrics`` only for the worlds whose episode ended this step).
+worlds it is set for (``metrics`` only for the worlds whose episode ended this step; a τ that was not reached is NaN
+there, None in ``SuctionEnv``'s info).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ class SuctionVectorEnv(SuctionBase, VectorEnv):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 100, "autoreset_mode": AutoresetMode.NEXT_STEP}
 
-    def __init__(self, num_envs: int = 1, scene="case1", *, observation: str = "image", image_shape=(32, 32),
+    def __init__(self, num_envs: int = 1, scene=None, *, observation: str = "image", image_shape=(32, 32),
                  warmup: int = 200, max_steps: int = 300, max_step: float = 0.05, path_penalty: float = 0.0, sim=None,
                  randomization=None, render_mode: str | None = None, record=None, device=None):
         self._setup(num_envs, scene=scene, observation=observation, image_shape=image_shape, warmup=warmup,
@@ -72,6 +73,8 @@ class SuctionVectorEnv(SuctionBase, VectorEnv):
         """One control step of every world, those whose episode ended last step reset instead."""
         if self._rngs is None:
             raise RuntimeError("SuctionVectorEnv.step: call reset() first")
+        if self.closed:
+            raise RuntimeError("SuctionVectorEnv.step: the env is closed")
         w = self.worlds
         out = w.step(w.check_actions(actions, "SuctionVectorEnv.step: actions"))
         reward = out["reward"].astype(float)
@@ -82,8 +85,9 @@ class SuctionVectorEnv(SuctionBase, VectorEnv):
             if k not in ("reward", "terminated", "truncated"):
                 info[k], info["_" + k] = v, np.ones(self.num_envs, bool)
         finished = np.flatnonzero(ended & ~self._autoreset)
-        for i in finished:
-            info = self._add_info(info, {"metrics": w.metrics(int(i))}, int(i))
+        for i in finished:  # a τ not reached is None in SuctionEnv's info, NaN in the vector's float arrays
+            metrics = {k: (np.nan if v is None else float(v)) for k, v in w.metrics(int(i)).items()}
+            info = self._add_info(info, {"metrics": metrics}, int(i))
         resetting = np.flatnonzero(self._autoreset)
         if len(resetting):
             if len(resetting) == self.num_envs:

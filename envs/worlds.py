@@ -6,7 +6,8 @@ step alike by construction. One step, for every world at once:
     target = tool box ∩ (nozzle + clip(action, ±max_step))     (mpc.ToolConstraints, the MPC's own projection)
     mpc.ClosedLoop.advance(target)                              (solver.step(a, b, control); a, b = b, a)
     counts per world → reward = removed this step [ml] − path_penalty · |move| [cm]
-    terminated: no blood left in the cavity; truncated: max_steps control steps done
+    terminated: no blood left in the cavity and none still to come (the bleed has emitted all it will);
+    truncated: max_steps control steps done
 
 ``reset(worlds, emitters)`` refills the given worlds: an empty cavity, ``warmup`` steps with the suction off and the
 nozzle at the scene's start (as ``mpc.Episode.warm_up``). When only some worlds reset (a vector env's autoreset),
@@ -77,6 +78,8 @@ class SuctionWorlds:
         self._removed_total = np.zeros(b, dtype=int)
         self.observer = None
         """Called with each step's ``mpc.StepRecord`` of world 0, warm-up included (a recording)."""
+        self.ready = np.zeros(b, dtype=bool)
+        """Which worlds have been filled (``reset``) since the worlds were made."""
 
     @property
     def num_worlds(self) -> int:
@@ -112,6 +115,7 @@ class SuctionWorlds:
                                                     + shift) if w in worlds else model.emitters[w]
                                 for w in range(self.num_worlds)])
         counts = model.status_counts(loop.state)
+        self.ready[worlds] = True
         for w in worlds:
             self.nozzle[w] = self.start
             self.steps[w] = 0
@@ -186,7 +190,7 @@ class SuctionWorlds:
                                      nozzle=target[0].copy(), remaining=float(remaining[0])))
         return {
             "reward": removed_now * self.particle_volume - self.path_penalty * move,
-            "terminated": blood == 0,
+            "terminated": (blood == 0) & (counts[:, 0] == 0),
             "truncated": self.steps >= self.max_steps,
             "step": self.steps.copy(),
             "blood_particles": blood,

@@ -376,3 +376,59 @@ def test_randomization_draws_a_procedural_cavity_per_reset():
     assert env.observation_space.contains(obs) and infos[2]["blood_particles"] > 0
     with pytest.raises(ValueError, match="observation='particles'.*use observation='image'"):
         envs.SuctionEnv(randomization=r, observation="particles")
+
+
+def test_vector_metrics_carry_a_tau_not_reached_as_nan():
+    """Worlds ending together, some having reached τ50 and some not (a new user's crash)."""
+    vec = gym.make_vec(envs.ENV_ID, num_envs=8, max_steps=68)
+    vec.reset(seed=0)
+    vec.action_space.seed(0)
+    for _ in range(68):
+        *_, info = vec.step(vec.action_space.sample())
+    tau50 = info["metrics"]["tau50"]
+    assert info["_metrics"].all() and np.isnan(tau50).any() and np.isfinite(tau50).any()
+
+
+def test_an_episode_ends_only_when_the_cavity_is_clear_and_the_bleed_spent():
+    env = envs.SuctionEnv("case1", warmup=0, max_steps=4)
+    env.reset(seed=0)
+    for _ in range(4):
+        _, _, terminated, truncated, info = env.step(np.zeros(3))
+        assert not terminated
+    assert truncated and info["blood_particles"] >= 0
+
+
+def test_more_mistakes_of_a_new_user_are_named():
+    with pytest.raises(ValueError, match="Randomization.scenes: expected a list"):
+        envs.Randomization(scenes="case1")
+    with pytest.raises(ValueError, match="scene='case2' and a randomization that draws the cavity"):
+        envs.SuctionEnv("case2", randomization=envs.Randomization(scenes=["case1"]))
+    env = envs.SuctionEnv("case1", **SHORT)
+    with pytest.raises(RuntimeError, match="call env.reset"):
+        envs.PolicyAgent("fixed-middle", env).begin()
+    with pytest.raises(ValueError, match="horizon must be an integer >= 1, got 0"):
+        envs.PolicyAgent("mpc", env, horizon=0)
+    with pytest.raises(ValueError, match="lookahead must be an integer >= 1, got 2.5"):
+        envs.PolicyAgent("mpc", env, lookahead=2.5)
+    with pytest.raises(ValueError, match="CartPoleEnv is not a hemosuction suction env"):
+        envs.PolicyAgent("mpc", gym.make("CartPole-v1"))
+    vec = envs.SuctionVectorEnv(2, "case1", **SHORT)
+    vec.reset(seed=0)
+    vec.close()
+    with pytest.raises(RuntimeError, match="the env is closed"):
+        vec.step(np.zeros((2, 3)))
+
+
+def test_a_recording_is_kept_when_the_script_never_closes_the_env(tmp_path):
+    import subprocess
+    import sys
+
+    path = tmp_path / "kept.rrd"
+    script = ("import numpy as np, hemosuction.envs as e\n"
+              f"env = e.SuctionEnv('case1', warmup=10, max_steps=5, record={str(path)!r})\n"
+              "env.reset(seed=0)\n"
+              "for _ in range(3): env.step(np.zeros(3))\n"
+              "raise SystemExit(3)\n")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 3, out.stderr
+    assert path.stat().st_size > 0 and [p.name for p in tmp_path.iterdir()] == ["kept.rrd"]

@@ -101,3 +101,21 @@ def test_bad_global_params_are_named():
         GlobalParams(window=0)
     with pytest.raises(ValueError, match="GlobalParams.far_fraction"):
         GlobalParams(far_fraction=1.5)
+
+
+def test_bench_policy_times_both_mpcs_from_the_same_cavity():
+    import json
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-m", "hemosuction.tools.cli", "bench", "policy", "--steps", "4", "--warmup", "20",
+         "--iterations", "1", "--horizon", "2", "--device", "cpu"], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    mpc, glob = (json.loads(line) for line in out.stdout.splitlines())
+    assert (mpc["policy"], glob["policy"]) == ("mpc", "mpc-global") and mpc["mean_over_mpc"] == 1.0
+    assert glob["mean_over_mpc"] == pytest.approx(glob["step_ms_mean"] / mpc["step_ms_mean"])
+    assert mpc["step_ms_median"] > 0 and glob["looks"] == 0  # 4 steps: before its first look
+    bad = subprocess.run([sys.executable, "-m", "hemosuction.tools.cli", "bench", "policy", "--policies", "greedy"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--policies: unknown greedy" in bad.stderr

@@ -324,6 +324,54 @@ def bench_start(device, samples: int = 10, lookahead: int = 10, iterations: int 
     }
 
 
+def bench_policy(device, policies=("mpc", "mpc-global"), scene: str = "case1", steps: int = 100,
+                 warmup: int = 200, horizon: int = 10, iterations: int = 21) -> list[dict]:
+    """Wall time per control step of whole episodes (``mpc.Episode``: the warm-up, then ``steps`` control steps from
+    the scene's suction start, Algorithm 3 skipped), for each policy from the same filled cavity, in one run: the
+    median step and the mean (which carries what a policy does only now and then, e.g. ``mpc-global``'s
+    look-aheads)."""
+    from hemosuction.mpc import Episode, EpisodeSettings, MPCParams
+    from hemosuction.scenes import resolve
+
+    dev = wp.get_device(device)
+    records = []
+    with wp.ScopedDevice(dev):
+        sc = resolve(scene)
+        settings = EpisodeSettings(warmup=warmup, steps=steps, horizon=horizon, iterations=iterations,
+                                   start_samples=0)
+        for name in policies:
+            params = MPCParams(horizon=horizon, iterations=iterations, stop_loss=0.0)
+            episode = Episode(sc, name, settings, mpc=params, device=dev)
+            episode.warm_up()
+            times = []
+            clock = [0.0]
+
+            def tick(record, times=times, clock=clock):
+                wp.synchronize_device(dev)
+                now = time.perf_counter()
+                if clock[0]:
+                    times.append(now - clock[0])
+                clock[0] = now
+
+            clock[0] = time.perf_counter()
+            result = episode.run(observer=tick)[0][0]
+            policy = episode.policies[0]
+            looks = getattr(policy, "decisions", [])
+            records.append({
+                "benchmark": "policy", **device_record(dev), "policy": name, "scene": sc.name, "steps": steps,
+                "horizon": horizon, "iterations": iterations, "early_stop": False,
+                "step_ms_median": _median_ms(times[1:]), "step_ms_mean": 1000.0 * float(np.mean(times[1:])),
+                "looks": len(looks), "moves": int(sum(d["go"] for d in looks)),
+                "residual": float(result.metrics.residual),
+                "note": "the first control step (compilation, graph capture) is left out",
+            })
+    base = next((r for r in records if r["policy"] == "mpc"), None)
+    for r in records:
+        if base is not None:
+            r["mean_over_mpc"] = r["step_ms_mean"] / base["step_ms_mean"]
+    return records
+
+
 def _per_step_ms(dev, step, steps: int) -> float:
     """Median wall time of ``step()`` [ms], the device synchronised after each."""
     times = []

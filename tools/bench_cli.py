@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from .cli_types import MAX_STEPS, integer
 
@@ -73,6 +74,22 @@ def register(subparsers) -> None:
     start.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
     start.set_defaults(func=_run_start)
 
+    policy = sub.add_parser(
+        "policy",
+        help="control steps of whole episodes, per policy (mpc beside mpc-global)",
+        description="Median and mean wall time per control step over an episode of each policy from the same filled "
+        "cavity (warm-up, then the control steps from the scene's suction start; every MPC iteration runs).",
+    )
+    policy.add_argument("--policies", nargs="+", default=["mpc", "mpc-global"],
+        help="policy names (default mpc mpc-global; ratios are to mpc)")
+    policy.add_argument("--scene", default="case1", help="built-in scene or USD path (default case1)")
+    policy.add_argument("--steps", type=integer(2, MAX_STEPS), default=100, help="control steps (default 100)")
+    policy.add_argument("--warmup", type=integer(0, MAX_STEPS), default=200, help="warm-up steps (default 200)")
+    policy.add_argument("--horizon", type=integer(1, 1000), default=10, help="MPC horizon (default 10)")
+    policy.add_argument("--iterations", type=integer(1, 1000), default=21, help="MPC iterations (default 21)")
+    policy.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
+    policy.set_defaults(func=_run_policy)
+
     env = sub.add_parser(
         "env",
         help="the Gymnasium environments' step beside the solver's",
@@ -136,6 +153,26 @@ def _run_start(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_policy(args: argparse.Namespace) -> int:
+    from hemosuction.mpc import POLICY_NAMES
+
+    from .bench import bench_policy, emit
+    from .warp_setup import init_warp
+
+    unknown = [p for p in args.policies if p not in POLICY_NAMES and ":" not in p]
+    if unknown:
+        print(f"hemosuction bench policy: --policies: unknown {', '.join(unknown)}; choose from "
+              f"{', '.join(POLICY_NAMES)} or module:Class", file=sys.stderr)
+        return 2
+    if _scene_problem("policy", args.scene):
+        return 2
+    device = init_warp(args.device)
+    for record in bench_policy(device, args.policies, scene=args.scene, steps=args.steps, warmup=args.warmup,
+                               horizon=args.horizon, iterations=args.iterations):
+        emit(record)
+    return 0
+
+
 def _run_env(args: argparse.Namespace) -> int:
     from .bench import bench_env, emit
     from .warp_setup import init_warp
@@ -143,13 +180,27 @@ def _run_env(args: argparse.Namespace) -> int:
     try:
         import gymnasium  # noqa: F401
     except ImportError:
-        print("hemosuction bench env: needs gymnasium: pip install \"hemosuction[gym]\"")
+        print("hemosuction bench env: needs gymnasium: pip install \"hemosuction[gym]\"", file=sys.stderr)
+        return 2
+    if _scene_problem("env", args.scene):
         return 2
     device = init_warp(args.device)
     for record in bench_env(device, scene=args.scene, worlds=args.worlds, steps=args.steps, warmup=args.warmup,
                             observation=args.observation):
         emit(record)
     return 0
+
+
+def _scene_problem(bench: str, scene: str) -> bool:
+    """Whether ``--scene`` names no loadable scene (then it said why, on stderr)."""
+    from hemosuction.scenes import SceneError, resolve
+
+    try:
+        resolve(scene)
+    except SceneError as exc:
+        print(f"hemosuction bench {bench}: --scene: {exc}", file=sys.stderr)
+        return True
+    return False
 
 
 def _run_peer(args: argparse.Namespace) -> int:

@@ -17,6 +17,13 @@ import sys
 import numpy as np
 
 from hemosuction.envs import PolicyAgent, SuctionEnv
+from hemosuction.envs.core import load_scene
+from hemosuction.mpc import POLICY_NAMES
+from hemosuction.scenes import SceneError
+
+
+class _Help(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """The module docstring as written, and every flag's default."""
 
 
 class RandomAgent:
@@ -64,22 +71,39 @@ def _count(minimum: int):
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m hemosuction.envs.examples.score_agents", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+                                formatter_class=_Help)
     p.add_argument("--scenes", nargs="+", default=["case1", "case2"], help="built-in names or USD paths")
-    p.add_argument("--seeds", type=_count(0), nargs="+", default=[0])
+    p.add_argument("--seeds", type=_count(0), nargs="+", default=[0], help="env reset seeds, one episode each")
     p.add_argument("--agents", nargs="+", default=["random", "mpc", "fixed-middle"],
-                   help="random, or any policy name (mpc, fixed-emission, fixed-end, fixed-middle, end-to-emit)")
-    p.add_argument("--warmup", type=_count(0), default=200)
+                   help="random, or a policy: " + ", ".join(POLICY_NAMES))
+    p.add_argument("--warmup", type=_count(0), default=200, help="steps the cavity fills before control")
     p.add_argument("--steps", type=_count(1), default=300, help="control steps per episode")
     p.add_argument("--iterations", type=_count(1), default=5, help="MPC iterations per step (paper 21)")
-    p.add_argument("--horizon", type=_count(1), default=10)
+    p.add_argument("--horizon", type=_count(1), default=10, help="MPC horizon")
     p.add_argument("--start-samples", type=_count(0), default=4, help="Algorithm 3 candidates (paper 10)")
     p.add_argument("--lookahead", type=_count(1), default=20, help="Algorithm 3 look-ahead steps (paper 100)")
-    p.add_argument("--device", default=None)
+    p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: Warp's)")
     args = p.parse_args(argv)
+    unknown = [a for a in args.agents if a != "random" and a not in POLICY_NAMES]
+    if unknown:
+        p.error(f"argument --agents: unknown {', '.join(unknown)}; choose from random, {', '.join(POLICY_NAMES)}")
+    try:
+        scenes = [load_scene(s) for s in args.scenes]
+    except SceneError as exc:
+        p.error(f"argument --scenes: {exc}")
+    try:
+        score(scenes, args)
+    except KeyboardInterrupt:
+        print("score_agents: interrupted; the rows above are complete", file=sys.stderr)
+        return 130
+    return 0
+
+
+def score(scenes, args) -> None:
+    """Print the table's rows, one per scene and agent, as they are done."""
     print("| scene | agent | residual % | τ50 | τ90 | return (ml) |")
     print("|---|---|---:|---:|---:|---:|")
-    for scene in args.scenes:
+    for scene in scenes:
         env = SuctionEnv(scene, warmup=args.warmup, max_steps=args.steps, device=args.device)
         for name in args.agents:
             agent = RandomAgent(env) if name == "random" else PolicyAgent(
@@ -90,7 +114,6 @@ def main(argv=None) -> int:
                   f"{_mean([r['tau50'] for r in runs])} | {_mean([r['tau90'] for r in runs])} | "
                   f"{np.mean([r['return_ml'] for r in runs]):.1f} |", flush=True)
         env.close()
-    return 0
 
 
 if __name__ == "__main__":
