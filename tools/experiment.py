@@ -225,7 +225,7 @@ def run_batch(specs: list[RunSpec], observer: Callable | None = None) -> list[di
     base = resolve(specs[0].scene)
     scenes = [sweep_scene(base, spec.point) if spec.point is not None else base for spec in specs]
     with wp.ScopedDevice(dev):
-        episode = Episode(scenes[0], "mpc", EpisodeSettings.from_dict(specs[0].settings), device=dev,
+        episode = Episode(scenes[0], specs[0].policy, EpisodeSettings.from_dict(specs[0].settings), device=dev,
                           emitters=[sc.emitter for sc in scenes], seeds=[spec.seed for spec in specs])
         episode.warm_up()
         (results,) = episode.run(observer=observer)

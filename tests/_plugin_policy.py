@@ -1,0 +1,51 @@
+"""A policy from outside the project, for ``tests/test_benchmark.py``: plugged in as ``_plugin_policy:TowardsBlood``
+(pytest puts tests/ on the path, so this module imports as ``_plugin_policy``).
+
+``TowardsBlood`` starts each world at a point of the tool box drawn from that world's seed (at the tool's lowest
+height), then moves at the tool's step limit towards the centroid of its world's active blood, projected into the
+tool box. It only uses what ``mpc.episode.plugin_policies`` hands a plug-in (the model, the constraints, the seeds),
+so it shows the interface a user's controller needs; it is deterministic for a seed, and different seeds differ.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class TowardsBlood:
+    """Seeded start, then straight at the blood's centroid (module docstring); lengths in cm."""
+
+    def __init__(self, model, constraints, seeds):
+        self.model = model
+        self.constraints = constraints
+        self.seeds = [int(s) for s in seeds]
+
+    def reset(self, scene, state, *, progress=None, stop=None) -> np.ndarray:
+        c = self.constraints
+        starts = []
+        for seed in self.seeds:
+            rng = np.random.default_rng([seed, 15])
+            p = c.lower + rng.uniform(0.2, 0.8, 3) * (c.upper - c.lower)
+            p[1] = c.lower[1]
+            starts.append(p)
+        return c.project_points(np.array(starts))
+
+    def act(self, state, nozzle, step):
+        c, b = self.constraints, self.model.num_worlds
+        n = self.model.particles_per_world
+        x = state.particle_x.numpy().reshape(b, n, 3)
+        active = state.particle_status.numpy().reshape(b, n) == 1
+        here = np.array(np.broadcast_to(np.asarray(nozzle, float), (b, 3)))
+        goal = here.copy()
+        for w in range(b):
+            if active[w].any():
+                goal[w] = x[w][active[w]].mean(axis=0)
+                goal[w, 1] = c.lower[1]
+        return c.project_points(here + np.clip(goal - here, -c.max_step, c.max_step)), None
+
+
+class NotAPolicy:
+    """Has neither ``reset`` nor ``act``: the run that makes it fails with a message naming the policy."""
+
+    def __init__(self, **kwargs):
+        pass

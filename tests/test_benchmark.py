@@ -1,0 +1,300 @@
+"""``hemosuction benchmark``: the scored benchmark end to end at tiny settings on two cavities of the standard suite,
+with two of the project's policies and a plugged-in one (``tests/_plugin_policy.py``): the files, every number of
+the summary, the CSV and the Markdown report against the journal's records, resuming, an interrupted run, a failing
+plug-in, batching, and the refusal of bad input before any simulation. Driven through ``tools.cli.main``."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from hemosuction.tools import benchmark as bm
+from hemosuction.tools import cli
+from hemosuction.tools import experiment as ex
+
+TINY = ["--warmup", "20", "--steps", "5", "--iterations", "1", "--horizon", "2", "--start-samples", "0",
+        "--lookahead", "1", "--device", "cpu", "--workers", "1"]
+SETTINGS = {"warmup": 20, "steps": 5, "horizon": 2, "iterations": 1, "start_samples": 0, "lookahead": 1}
+CAVITIES = ["trough-01", "channel-02"]
+PLUGIN = "_plugin_policy:TowardsBlood"
+POLICIES = ["mpc", "fixed-end", PLUGIN]
+SPACING = 0.7613
+"""The solver's rest spacing [cm]: one particle is SPACING³ cm³ of blood."""
+PNG = b"\x89PNG\r\n\x1a\n"
+ARGS = ["--suite", "standard", "--cavities", ",".join(CAVITIES), "--policies", ",".join(POLICIES), "--runs", 2,
+        "--seed", 3, *TINY]
+
+
+def benchmark(*argv) -> int:
+    return cli.main(["benchmark", *map(str, argv)])
+
+
+def lines(path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    """Three policies × two cavities × seeds 3 and 4."""
+    out = tmp_path_factory.mktemp("bench")
+    assert benchmark("run", "--out", out, *ARGS) == 0
+    return out, json.loads((out / "summary.json").read_text()), lines(out / "runs.jsonl")
+
+
+def test_writes_every_file(bench):
+    """The journal (12 runs), the two stages only, summary.json, results.csv, two PNGs and report.md."""
+    out, summary, records = bench
+    assert {p.name for p in out.iterdir()} == {"runs.jsonl", "runs-config.json", "cavities", "summary.json",
+                                              "results.csv", "residuals.png", "curves.png", "report.md"}
+    assert sorted(p.name for p in (out / "cavities").iterdir()) == ["channel-02.usda", "trough-01.usda"]
+    for name in ("residuals.png", "curves.png"):
+        assert (out / name).read_bytes()[:8] == PNG
+    assert len(records) == 12 and all(set(ex.RECORD_KEYS) <= set(r) for r in records)
+    assert {(bm.cavity_name(r), r["policy"], r["seed"]) for r in records} == {
+        (c, p, s) for c in CAVITIES for p in POLICIES for s in (3, 4)}
+    assert all(r["settings"] == SETTINGS for r in records)
+    assert summary["cavities"] == CAVITIES and summary["policies"] == POLICIES and summary["seeds"] == [3, 4]
+    assert summary["settings"] == SETTINGS and summary["missing"] == []
+    config = json.loads((out / "runs-config.json").read_text())
+    assert config["kind"] == "benchmark" and config["suite"] == "standard"
+
+
+def expected_cells(records) -> dict:
+    """(cavity, policy) → the scores computed here from the journal's records."""
+    out = {}
+    for c in CAVITIES:
+        for p in POLICIES:
+            runs = sorted((r for r in records if bm.cavity_name(r) == c and r["policy"] == p), key=lambda r: r["seed"])
+            left = [r["remaining"][-1] * r["blood_at_t0"] * SPACING**3 for r in runs]
+            wall = [r["wall_time"]["warmup"] + r["wall_time"]["start_selection"] + r["wall_time"]["control"]
+                    for r in runs]
+            tau50 = [r["tau50"] for r in runs if r["tau50"] is not None]
+            out[c, p] = {"residual": [r["residual"] for r in runs], "blood_left_ml": left, "wall_time": wall,
+                         "path_length": [r["path_length"] for r in runs], "tau50": tau50}
+    return out
+
+
+def test_scores_match_the_journal(bench):
+    """Every cell's mean and sample std over the seeds, the blood left in ml, the wall time and the τ's, the best
+    residual per cavity and each policy's median, worst and wins, recomputed from the records."""
+    _, summary, records = bench
+    cells = expected_cells(records)
+    for (c, p), want in cells.items():
+        got = summary["results"][c]["policies"][p]
+        assert got["runs"] == 2 and got["seeds"] == [3, 4]
+        for m in ("residual", "blood_left_ml", "wall_time", "path_length"):
+            assert got[m]["mean"] == pytest.approx(np.mean(want[m]), rel=1e-12), (c, p, m)
+            assert got[m]["std"] == pytest.approx(np.std(want[m], ddof=1), abs=1e-12), (c, p, m)
+        assert got["tau50"]["reached"] == len(want["tau50"])
+        assert got["tau50"]["mean"] == (pytest.approx(np.mean(want["tau50"])) if want["tau50"] else None)
+    # The plug-in's start is drawn from the seed: its two seeds are two different runs.
+    plug = [r for r in records if r["policy"] == PLUGIN and bm.cavity_name(r) == "trough-01"]
+    assert plug[0]["start"] != plug[1]["start"]
+    means = {k: np.mean(v["residual"]) for k, v in cells.items()}
+    for c in CAVITIES:
+        low = min(means[c, p] for p in POLICIES)
+        best = summary["results"][c]["best"]
+        assert best["residual"] == pytest.approx(low)
+        assert best["policies"] == [p for p in POLICIES if means[c, p] - low <= 1e-9]
+        assert best["run"]["residual"] == min(r["residual"] for r in records if bm.cavity_name(r) == c)
+    for p in POLICIES:
+        per = [means[c, p] for c in CAVITIES]
+        t = summary["totals"][p]
+        assert t["median_residual"] == pytest.approx(np.median(per))
+        assert t["worst_residual"] == pytest.approx(max(per))
+        assert t["wins"] == sum(p in summary["results"][c]["best"]["policies"] for c in CAVITIES)
+    assert sum(t["wins"] for t in summary["totals"].values()) >= len(CAVITIES)
+
+
+def test_csv_and_report_hold_the_same_numbers(bench):
+    """results.csv: a row per cavity and policy with the journal's means; report.md: each policy's residual per
+    cavity as 'mean ± std %' (the best in bold), its median and worst; the same text from `benchmark report`."""
+    out, summary, records = bench
+    cells = expected_cells(records)
+    rows = list(csv.DictReader((out / "results.csv").open()))
+    assert [(r["cavity"], r["policy"]) for r in rows] == [(c, p) for c in CAVITIES for p in POLICIES]
+    for r in rows:
+        want = cells[r["cavity"], r["policy"]]
+        assert float(r["residual_mean"]) == pytest.approx(np.mean(want["residual"]), rel=1e-10)
+        assert float(r["blood_left_ml_mean"]) == pytest.approx(np.mean(want["blood_left_ml"]), rel=1e-10)
+        assert int(r["win"]) == (r["policy"] in summary["results"][r["cavity"]]["best"]["policies"])
+    report = (out / "report.md").read_text()
+    table = report.split("## Residual per cavity")[1].split("##")[0]
+    head = [line for line in table.splitlines() if line.startswith("| cavity")][0]
+    assert head.split(" | ")[1:1 + len(POLICIES)] == [f"`{p}`" for p in POLICIES]
+    for c in CAVITIES:
+        row = [line for line in table.splitlines() if line.startswith(f"| {c} |")][0].strip("| ").split(" | ")
+        for p, text in zip(POLICIES, row[1:]):
+            values = cells[c, p]["residual"]
+            want = f"{100 * np.mean(values):.1f} ± {100 * np.std(values, ddof=1):.1f} %"
+            if p in summary["results"][c]["best"]["policies"]:
+                want = f"**{want}**"
+            assert text == want, (c, p)
+    per_policy = report.split("## Per policy")[1].split("##")[0]
+    for p in POLICIES:
+        row = [line for line in per_policy.splitlines() if line.startswith(f"| `{p}` |")][0]
+        per = [np.mean(cells[c, p]["residual"]) for c in CAVITIES]
+        assert f"| {100 * np.median(per):.1f} % |" in row and f"{100 * max(per):.1f} %" in row
+
+
+def test_report_command_prints_the_report(bench, capsys):
+    out, _, _ = bench
+    capsys.readouterr()
+    assert benchmark("report", out) == 0
+    assert capsys.readouterr().out == (out / "report.md").read_text()
+
+
+def test_rerun_runs_nothing_new(bench, capsys):
+    """The same command again: every run comes from the journal, the stages are not rewritten, the scores are the
+    same."""
+    out, summary, _ = bench
+    journal = (out / "runs.jsonl").read_text()
+    stamps = {p.name: p.stat().st_mtime_ns for p in (out / "cavities").iterdir()}
+    capsys.readouterr()
+    assert benchmark("run", "--out", out, *ARGS) == 0
+    text = capsys.readouterr().out
+    assert "12 runs, 12 already in" in text and "0 to run" in text and "[1/" not in text
+    assert (out / "runs.jsonl").read_text() == journal
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "cavities").iterdir()} == stamps
+    again = json.loads((out / "summary.json").read_text())
+    assert again["results"] == summary["results"] and again["totals"] == summary["totals"]
+
+
+def test_changed_settings_are_refused(bench, capsys):
+    out, _, _ = bench
+    journal = (out / "runs.jsonl").read_text()
+    assert benchmark("run", "--out", out, *ARGS, "--steps", 6) == 2
+    err = capsys.readouterr().err
+    assert "other settings" in err and "settings differ" in err and "'steps': 6" in err
+    assert (out / "runs.jsonl").read_text() == journal
+
+
+@pytest.mark.parametrize("change, message", [
+    (["--policies", "mpc,nope"], "--policies: unknown policy 'nope'"),
+    (["--policies", "mpc,_plugin_policy:Missing"], "'_plugin_policy:Missing': module '_plugin_policy'"),
+    (["--policies", "no_such_module_xq:Policy"], "cannot import module 'no_such_module_xq'"),
+    (["--policies", "_plugin_policy:"], "written module:Class"),
+    (["--cavities", "trough-01,trough-99"], "--cavities: unknown trough-99; suite 'standard' has trough-01"),
+    (["--suite", "nope"], "--suite: no suite 'nope'; suites: standard"),
+    (["--address", "auto"], "--address is for --backend ray"),
+])
+def test_bad_input_is_refused_before_any_work(tmp_path, capsys, change, message):
+    """Exit 2 with a message naming the flag and the name; no folder, no stage, no journal is made."""
+    out = tmp_path / "new"
+    args = ARGS + change  # argparse keeps the last of a repeated flag
+    assert benchmark("run", "--out", out, *args) == 2
+    err = capsys.readouterr().err
+    assert message in err
+    if "--cavities" in change:
+        assert "pools-06" in err  # every name of the suite is listed
+    assert not out.exists()
+
+
+def test_bad_flags_and_outputs(tmp_path, capsys):
+    """A bad value names its flag (argparse, exit 2); an --out that is a file is refused before any work."""
+    with pytest.raises(SystemExit) as exc:
+        benchmark("run", "--out", tmp_path / "x", *ARGS, "--runs", 0)
+    assert exc.value.code == 2 and "--runs" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        benchmark("run", "--out", tmp_path / "x", "--suite", "standard", *TINY)  # --policies is required
+    assert "--policies" in capsys.readouterr().err
+    (tmp_path / "file").write_text("")
+    assert benchmark("run", "--out", tmp_path / "file", *ARGS) == 2
+    assert "--out" in capsys.readouterr().err
+
+
+def test_report_of_a_folder_without_a_benchmark(tmp_path, capsys):
+    assert benchmark("report", tmp_path) == 2
+    assert "holds no benchmark" in capsys.readouterr().err
+    assert benchmark("report", tmp_path / "missing") == 2
+    assert "no such folder" in capsys.readouterr().err
+    (tmp_path / "runs-config.json").write_text(json.dumps({"kind": "table", "scene": "case1"}))
+    assert benchmark("report", tmp_path) == 2
+    assert "holds no benchmark" in capsys.readouterr().err
+
+
+def test_interrupt_keeps_the_journal_and_resumes(tmp_path, capsys, monkeypatch):
+    """Ctrl-C after the first run: exit 130, the run is in the journal and the message says how to go on; `report`
+    scores what is there; the same command then runs only the second seed."""
+    real = ex.execute
+
+    def interrupted(*args, **kwargs):
+        for k, item in enumerate(real(*args, **kwargs)):
+            if k == 1:
+                raise KeyboardInterrupt
+            yield item
+
+    out = tmp_path / "b"
+    args = ["--out", out, "--suite", "standard", "--cavities", "trough-01", "--policies", "fixed-end", "--runs", 2,
+            *TINY]
+    monkeypatch.setattr(ex, "execute", interrupted)
+    assert benchmark("run", *args) == 130
+    err = capsys.readouterr().err
+    assert "interrupted" in err and "run the same command to go on" in err
+    assert len(lines(out / "runs.jsonl")) == 1 and not (out / "summary.json").exists()
+    assert benchmark("report", out) == 0
+    assert "| trough-01 |" in capsys.readouterr().out
+    monkeypatch.setattr(ex, "execute", real)
+    assert benchmark("run", *args) == 0
+    assert "2 runs, 1 already in" in capsys.readouterr().out
+    assert [r["seed"] for r in lines(out / "runs.jsonl")] == [0, 1]
+
+
+def test_a_failing_plugin_is_reported_and_the_rest_scored(tmp_path, capsys):
+    """A plug-in whose object is no policy fails its runs (exit 1, the reason named); the others are scored and the
+    failed runs are listed as missing."""
+    out = tmp_path / "b"
+    code = benchmark("run", "--out", out, "--suite", "standard", "--cavities", "channel-02", "--policies",
+                     "fixed-middle,_plugin_policy:NotAPolicy", *TINY)
+    assert code == 1
+    assert "'_plugin_policy:NotAPolicy': NotAPolicy has no reset or act method" in capsys.readouterr().err
+    summary = json.loads((out / "summary.json").read_text())
+    assert list(summary["totals"]) == ["fixed-middle"]
+    assert summary["missing"] == ["channel-02/_plugin_policy:NotAPolicy/seed=0"]
+    assert "Not in the journal" in (out / "report.md").read_text()
+
+
+def test_batched_seeds_run_their_own_policy(tmp_path, monkeypatch):
+    """--batch 2 runs the two seeds of mpc-global as the worlds of one model, with mpc-global's policy (not
+    mpc's), and records each seed."""
+    import hemosuction.mpc as mpc
+
+    made = []
+
+    class Spy(mpc.Episode):
+        def __init__(self, scene, policy, *args, **kwargs):
+            made.append((policy, kwargs.get("seeds")))
+            super().__init__(scene, policy, *args, **kwargs)
+
+    monkeypatch.setattr(mpc, "Episode", Spy)
+    out = tmp_path / "b"
+    assert benchmark("run", "--out", out, "--suite", "standard", "--cavities", "trough-01", "--policies",
+                     "mpc-global", "--runs", 2, "--batch", 2, *TINY) == 0
+    assert made == [("mpc-global", [0, 1])]
+    records = lines(out / "runs.jsonl")
+    assert sorted(r["seed"] for r in records) == [0, 1]
+    assert all(r["policy"] == "mpc-global" and r["wall_time"]["batch"] == 2 for r in records)
+
+
+def test_ties_are_a_win_for_each():
+    """Two policies with the same mean residual on a cavity both win it (shared); median, mean and worst are over
+    the per-cavity means."""
+    def record(cavity, policy, seed, residual):
+        return {"key": f"{cavity}.usda/{policy}/point=-/seed={seed}", "policy": policy, "seed": seed,
+                "residual": residual, "tau50": None, "tau90": None, "path_length": 1.0, "variants": [{}],
+                "remaining": [1.0, residual], "blood_at_t0": 10, "wall_time": {"warmup": 1.0, "batch": 4}}
+
+    records = [record("a", "p", 0, 0.2), record("a", "q", 0, 0.2), record("b", "p", 0, 0.5),
+               record("b", "q", 0, 0.1), record("c", "p", 0, 0.3), record("c", "q", 0, 0.9)]
+    s = bm.summarize_benchmark(records, ["a", "b", "c"], ["p", "q"], volume=2.0)
+    assert s["cavities"]["a"]["best"]["policies"] == ["p", "q"]
+    assert (s["policies"]["p"]["wins"], s["policies"]["p"]["shared_wins"]) == (2, 1)
+    assert (s["policies"]["q"]["wins"], s["policies"]["q"]["shared_wins"]) == (2, 1)
+    assert s["policies"]["p"]["median_residual"] == pytest.approx(0.3)
+    assert (s["policies"]["q"]["worst_residual"], s["policies"]["q"]["worst_cavity"]) == (0.9, "c")
+    cell = s["cavities"]["b"]["policies"]["q"]
+    assert cell["blood_left_ml"]["mean"] == pytest.approx(0.1 * 10 * 2.0)
+    assert cell["wall_time"]["mean"] == 1.0  # the batch count is not a time

@@ -1,0 +1,660 @@
+"""The scored benchmark (issue 15): every cavity of a procedural suite × every policy × every seed, scored.
+
+A benchmark is made of the experiments' unit of work (``tools.experiment``): each (cavity, policy, seed) is a
+``RunSpec`` whose scene is the cavity's stage ``OUT/cavities/NAME.usda`` (written once from its
+``scenes.procedural.CavitySpec``; a stage already there is kept, since the journal's runs ran on it), run by
+``experiment.run_spec`` from an empty cavity (the warm-up, the policy's start, the control steps) through
+``experiment.execute`` (in this process, a process pool or Ray; MPC seeds of one cavity optionally batched as the
+worlds of one model), its record appended to the journal ``OUT/runs.jsonl`` (``experiment.Journal``) as it
+completes. A re-run with the same settings skips what the journal holds; a folder made with other settings
+(episode and MPC settings, suite, device, the cavity generator's version) is refused. More cavities, policies or
+seeds may be added to a folder later: only the new runs run, and the files score the command's own selection.
+
+Policies are the project's (``mpc.POLICY_NAMES``) or plugged in from Python as ``module:Class``
+(``mpc.episode.plugin_policies``); ``parse_policies`` checks every name before anything runs.
+
+Scores, per cavity and policy, each as mean, sample standard deviation (ddof 1) and count over the seeds
+(``experiment.summarize``; a τ over the seeds that reached it):
+
+- ``residual``: f at the end, the blood below y_goal as a fraction of the blood there at t0 (above 1 when the
+  bleed added more than the suction removed);
+- ``tau50``, ``tau90``: control steps (dt = 0.01 s) from t0 until half / 90 % of it is removed (None: never);
+- ``blood_left_ml``: the blood below y_goal at the end [ml = cm³]: particles there × the rest spacing³
+  (0.7613³ cm³, ``pbf.SimParams.rest_spacing``), i.e. ``remaining[-1] · blood_at_t0 · spacing³``;
+- ``path_length``: the nozzle's path over the control steps [cm];
+- ``wall_time``: seconds of the run's warm-up, start selection and control (a batch's shared by its runs).
+
+Per policy (``summarize_benchmark``): the median, mean and worst (largest) of its per-cavity mean residuals, and its
+**wins**: the cavities where its mean residual is the lowest of all policies run there. Ties (means within
+``TIE_TOLERANCE``) count as a win for **each** tied policy; ``shared_wins`` says how many of its wins were tied.
+Per cavity: the best mean residual any policy reached (and which), and the best single run (policy, seed), so that
+progress on a cavity is visible.
+
+Files (``write_benchmark``; every one written atomically through ``tools.outputs`` / ``plots``): ``runs.jsonl`` and
+``runs-config.json`` (the journal), ``summary.json`` (selection, settings, every score, the curves),
+``results.csv`` (a row per cavity and policy), ``residuals.png`` (per-cavity mean residual of each policy, grouped
+bars with the seeds' std), ``curves.png`` (f(t) per cavity, a small panel each, a line per policy) and
+``report.md`` (``format_report``: the Markdown tables). ``load_benchmark(DIR)`` rebuilds the summary from a
+folder's journal (``hemosuction benchmark report``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import experiment as ex
+from .outputs import atomic_path, write_csv, write_json
+
+JOURNAL = "runs.jsonl"
+"""The journal's file name in the output folder (its config: ``runs-config.json``)."""
+CAVITY_FOLDER = "cavities"
+"""Sub-folder of the output folder that holds the cavities' stages, ``NAME.usda``."""
+OUTPUTS = ("summary.json", "results.csv", "residuals.png", "curves.png", "report.md")
+"""What ``write_benchmark`` writes into the output folder (besides the journal)."""
+KIND = "benchmark"
+"""The journal config's ``kind``: how a benchmark folder is told from an experiment's."""
+FORMAT = 1
+"""Version of the journal config's layout."""
+CELL_METRICS = ("residual", "tau50", "tau90", "blood_left_ml", "path_length", "wall_time")
+"""Scores of a run and of a (cavity, policy) cell (module docstring)."""
+WALL_KEYS = ("warmup", "start_selection", "control")
+"""Parts of a record's ``wall_time`` [s] that add up to a run's wall time (``batch`` is a count, not a time)."""
+TIE_TOLERANCE = 1e-9
+"""Mean residuals closer than this (a fraction) tie for a cavity's win."""
+
+
+class BenchmarkError(ValueError):
+    """Bad input to a benchmark (a suite, cavity or policy name; a folder without a benchmark); the message names
+    the flag or the folder."""
+
+
+# ------------------------------------------------------------------------------------------------- selection
+
+def select_cavities(suite: str, names: list[str] | None = None) -> list:
+    """The ``CavitySpec``s of ``suite`` (``scenes.procedural.SUITES``) in the suite's order, all of them or those in
+    ``names``. An unknown suite or cavity raises ``BenchmarkError`` naming the flag and listing the choices."""
+    from hemosuction.scenes.procedural import SUITES
+
+    if suite not in SUITES:
+        raise BenchmarkError(f"--suite: no suite {suite!r}; suites: {', '.join(SUITES)}")
+    specs = list(SUITES[suite])
+    if names is None:
+        return specs
+    known = [s.name for s in specs]
+    unknown = [n for n in names if n not in known]
+    if unknown or not names:
+        raise BenchmarkError(f"--cavities: {'unknown ' + ', '.join(unknown) if unknown else 'none given'}; suite "
+                             f"{suite!r} has {', '.join(known)}")
+    return [s for s in specs if s.name in names]
+
+
+def parse_names(text: str) -> list[str]:
+    """A comma list, stripped, without empty items or repeats, in its order."""
+    out: list[str] = []
+    for part in (p.strip() for p in text.split(",")):
+        if part and part not in out:
+            out.append(part)
+    return out
+
+
+def check_plugin(name: str) -> None:
+    """Check that plug-in ``module:Class`` can be made: the module imports and has a callable ``Class`` (the class
+    is called only in the run, with the model: ``mpc.episode.plugin_policies``). Raises ``BenchmarkError``."""
+    import importlib
+
+    module_name, _, attr = name.partition(":")
+    if not module_name or not attr or ":" in attr:
+        raise BenchmarkError(f"--policies: {name!r}: a plugged-in policy is written module:Class")
+    try:
+        module = importlib.import_module(module_name)
+    except Exception as exc:  # noqa: BLE001 - ImportError, or whatever the module raises on import
+        raise BenchmarkError(f"--policies: {name!r}: cannot import module {module_name!r} "
+                             f"({type(exc).__name__}: {exc})") from None
+    if not callable(getattr(module, attr, None)):
+        raise BenchmarkError(f"--policies: {name!r}: module {module_name!r} ({getattr(module, '__file__', '?')}) "
+                             f"has no class or function {attr!r}")
+
+
+def parse_policies(text: str) -> list[str]:
+    """``--policies``: ``all`` (every policy of ``mpc.POLICY_NAMES``) or a comma list of those names and plug-ins
+    ``module:Class``, each checked (``check_plugin``); raises ``BenchmarkError`` naming the first bad one."""
+    from hemosuction.mpc import POLICY_NAMES
+
+    if text.strip() == "all":
+        return list(POLICY_NAMES)
+    names = parse_names(text)
+    if not names:
+        raise BenchmarkError(f"--policies: none given; choose from {', '.join(POLICY_NAMES)} or a plug-in "
+                             "module:Class")
+    for name in names:
+        if ":" in name:
+            check_plugin(name)
+        elif name not in POLICY_NAMES:
+            raise BenchmarkError(f"--policies: unknown policy {name!r}; choose from {', '.join(POLICY_NAMES)} or a "
+                                 "plug-in module:Class (an importable module and its class)")
+    return names
+
+
+# ------------------------------------------------------------------------------------------------------ plan
+
+def journal_config(suite: str, settings: dict, device: str) -> dict:
+    """What every run of a benchmark folder shares: the suite, its generator's version, the settings, the device."""
+    from hemosuction.scenes.procedural import GENERATOR_VERSION
+
+    return {"kind": KIND, "suite": suite, "generator": GENERATOR_VERSION,
+            "settings": {k: settings[k] for k in sorted(settings)}, "device": device, "format": FORMAT}
+
+
+def cavity_name(record_or_spec) -> str:
+    """The cavity of a record or ``RunSpec``: the stem of its stage's file name (the first part of its key)."""
+    key = record_or_spec["key"] if isinstance(record_or_spec, dict) else record_or_spec.key
+    return Path(key.split("/", 1)[0]).stem
+
+
+def write_cavities(folder: str | os.PathLike, cavities: list) -> dict[str, Path]:
+    """``folder/cavities/NAME.usda`` for each ``CavitySpec`` (absolute paths, by name), written atomically
+    (``CavitySpec.write``) unless already there: a stage the journal's runs ran on is kept as it is."""
+    where = Path(folder) / CAVITY_FOLDER
+    where.mkdir(parents=True, exist_ok=True)
+    paths = {}
+    for spec in cavities:
+        path = where / f"{spec.name}.usda"
+        if not path.is_file():
+            spec.write(where)
+        paths[spec.name] = path.resolve()
+    return paths
+
+
+@dataclass
+class Plan:
+    """A benchmark ready to run: its folder, selection, journal, stages and runs."""
+
+    folder: Path
+    suite: str
+    cavities: list[str]
+    """Cavity names, in the suite's order."""
+    policies: list[str]
+    seeds: list[int]
+    settings: dict
+    """``tools.presets`` settings (steps of dt = 0.01 s, counts)."""
+    device: str
+    """Warp device alias."""
+    journal: ex.Journal
+    paths: dict = field(default_factory=dict)
+    """Cavity name → its stage [absolute path]."""
+    not_run: dict = field(default_factory=dict)
+    """Cavity → {policy: why it cannot run there} (a baseline without its landmark)."""
+    specs: list = field(default_factory=list)
+    """The runs (``RunSpec``), cavity by cavity, policy by policy, seed by seed."""
+
+    @property
+    def todo(self) -> int:
+        """Runs the journal does not hold yet."""
+        return sum(s.key not in self.journal for s in self.specs)
+
+
+def plan_benchmark(folder: str | os.PathLike, *, suite: str, cavities: list, policies: list[str], seeds: list[int],
+                   settings: dict, device: str) -> Plan:
+    """Open the folder's journal (``experiment.JournalError`` if it was made with other settings; before anything is
+    written), write the missing stages (``write_cavities``), find where each policy can run
+    (``experiment.applicable_policies``) and list the runs. ``cavities``: ``CavitySpec``s (``select_cavities``);
+    ``device``: a Warp alias (``experiment.ensure_warp(...).alias``)."""
+    from hemosuction.scenes import resolve
+
+    folder = Path(folder)
+    journal = ex.Journal(folder / JOURNAL, journal_config(suite, settings, device))
+    paths = write_cavities(folder, cavities)
+    plan = Plan(folder=folder, suite=suite, cavities=[c.name for c in cavities], policies=list(policies),
+                seeds=[int(s) for s in seeds], settings=dict(settings), device=device, journal=journal, paths=paths)
+    for name in plan.cavities:
+        ok, why = ex.applicable_policies(resolve(str(paths[name])), plan.policies)
+        if why:
+            plan.not_run[name] = why
+        plan.specs += [ex.RunSpec(scene=str(paths[name]), policy=p, settings=dict(settings), seed=s, device=device)
+                       for p in ok for s in plan.seeds]
+    return plan
+
+
+def run_plan(plan: Plan, *, backend: str = "pool", workers: int = 1, address: str | None = None, batch: int = 1,
+             on_record=None, progress: bool = False) -> ex.Progress:
+    """Run what the journal does not hold (``experiment.run_journaled``; the arguments as ``experiment.execute``)."""
+    return ex.run_journaled(plan.journal, plan.specs, backend=backend, workers=workers, address=address,
+                            on_record=on_record, progress=progress, batch=batch)
+
+
+# ------------------------------------------------------------------------------------------------------ scores
+
+def particle_volume() -> float:
+    """Blood per particle [cm³ = ml]: the rest spacing³ of the solver's default parameters (0.7613³)."""
+    from hemosuction.pbf import SimParams
+
+    return float(SimParams().rest_spacing) ** 3
+
+
+def run_scores(record: dict, volume: float) -> dict:
+    """A record's scores (``CELL_METRICS``); ``volume``: blood per particle [cm³]."""
+    wall = record["wall_time"]
+    return {
+        "residual": record["residual"],
+        "tau50": record["tau50"],
+        "tau90": record["tau90"],
+        "blood_left_ml": float(record["remaining"][-1]) * int(record["blood_at_t0"]) * volume,
+        "path_length": record["path_length"],
+        "wall_time": float(sum(float(wall.get(k, 0.0)) for k in WALL_KEYS)),
+    }
+
+
+def _cell(runs: list[dict], volume: float) -> dict:
+    scores = [run_scores(r, volume) for r in runs]
+    curves = np.array([r["remaining"] for r in runs], dtype=float)
+    return {
+        "runs": len(runs),
+        "seeds": [r["seed"] for r in runs],
+        "variants": len(runs[0]["variants"]),
+        **{m: ex.summarize([s[m] for s in scores]) for m in CELL_METRICS},
+        "remaining": curves.mean(axis=0).tolist(),
+        "per_seed": [{"seed": r["seed"], **s} for r, s in zip(runs, scores)],
+    }
+
+
+def summarize_benchmark(records: list[dict], cavities: list[str], policies: list[str], *,
+                        seeds: list[int] | None = None, volume: float | None = None) -> dict:
+    """Scores of the records of the given cavities and policies (and seeds, if given), in those orders:
+
+    ``{"cavities": {cavity: {"policies": {policy: cell}, "best": best}}, "policies": {policy: totals}}``, where a
+    cell holds per score (``CELL_METRICS``) ``{"mean", "std", "reached", "n"}``, the run count, the seeds, the
+    variant count, the mean curve f(t) (``remaining``) and ``per_seed``; ``best`` the lowest mean residual there
+    (``residual``, the ``policies`` reaching it) and the best single run (``run``: residual, policy, seed); totals
+    the ``median_residual``, ``mean_residual``, ``worst_residual`` (and ``worst_cavity``) over the cavities it ran
+    on, ``wins`` (ties counted for each tied policy), ``shared_wins`` (how many of those were tied), ``won`` (those
+    cavities), ``label``, ``cavities``, ``runs`` and ``wall_time`` (its runs' seconds, summed). A policy without
+    any record is left out of the totals. ``volume``: blood per particle [cm³] (default ``particle_volume()``)."""
+    volume = particle_volume() if volume is None else float(volume)
+    wanted = set(seeds) if seeds is not None else None
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in records:
+        if wanted is None or r["seed"] in wanted:
+            groups.setdefault((cavity_name(r), r["policy"]), []).append(r)
+    out_cavities: dict[str, dict] = {}
+    for c in cavities:
+        cells = {p: _cell(sorted(groups[c, p], key=lambda r: r["seed"]), volume)
+                 for p in policies if (c, p) in groups}
+        means = {p: cell["residual"]["mean"] for p, cell in cells.items() if cell["residual"]["mean"] is not None}
+        best: dict = {"residual": None, "policies": [], "run": None}
+        if means:
+            low = min(means.values())
+            best["residual"] = low
+            best["policies"] = [p for p, m in means.items() if m - low <= TIE_TOLERANCE]
+            runs = [(s["residual"], p, s["seed"]) for p, cell in cells.items() for s in cell["per_seed"]
+                    if s["residual"] is not None]
+            r, p, s = min(runs, key=lambda t: t[0])
+            best["run"] = {"residual": r, "policy": p, "seed": s}
+        out_cavities[c] = {"policies": cells, "best": best}
+    totals = {}
+    for p in policies:
+        per = {c: d["policies"][p]["residual"]["mean"] for c, d in out_cavities.items()
+               if p in d["policies"] and d["policies"][p]["residual"]["mean"] is not None}
+        cells = [d["policies"][p] for d in out_cavities.values() if p in d["policies"]]
+        if not cells:
+            continue
+        wins = [c for c, d in out_cavities.items() if p in d["best"]["policies"]]
+        worst = max(per, key=per.get) if per else None
+        totals[p] = {
+            "label": ex.POLICY_LABELS.get(p, p),
+            "cavities": len(per),
+            "runs": sum(cell["runs"] for cell in cells),
+            "median_residual": float(np.median(list(per.values()))) if per else None,
+            "mean_residual": float(np.mean(list(per.values()))) if per else None,
+            "worst_residual": per[worst] if worst is not None else None,
+            "worst_cavity": worst,
+            "wins": len(wins),
+            "shared_wins": sum(len(out_cavities[c]["best"]["policies"]) > 1 for c in wins),
+            "won": wins,
+            "wall_time": float(sum(s["wall_time"] for cell in cells for s in cell["per_seed"])),
+        }
+    return {"cavities": out_cavities, "policies": totals}
+
+
+def benchmark_summary(config: dict, records: list[dict], *, cavities: list[str], policies: list[str],
+                      seeds: list[int], extra: dict | None = None) -> dict:
+    """What ``summary.json`` holds: the journal's config (suite, generator, settings, device), the selection, the
+    settings that are not the paper's, how the scores are made (``notes``), the scores (``summarize_benchmark``),
+    the runs not in the journal (``missing``: failed or not run yet) and ``extra`` (e.g. the preset)."""
+    from . import presets
+
+    settings = config["settings"]
+    volume = particle_volume()
+    scores = summarize_benchmark(records, cavities, policies, seeds=seeds, volume=volume)
+    have = {(cavity_name(r), r["policy"], r["seed"]) for r in records}
+    missing = [f"{c}/{p}/seed={s}" for c in cavities for p in policies for s in seeds
+               if (c, p, s) not in have and p not in (extra or {}).get("not_run", {}).get(c, {})]
+    return {
+        **{k: config[k] for k in ("kind", "suite", "generator", "settings", "device")},
+        "not_paper_settings": {k: {"value": v, "paper": p} for k, (v, p) in presets.differences(settings).items()},
+        "cavities": list(cavities),
+        "policies": list(policies),
+        "seeds": list(seeds),
+        "date": time.strftime("%Y-%m-%d"),
+        "particle_volume_ml": volume,
+        "notes": {
+            "std": "sample standard deviation over seeds (ddof 1); a tau's mean and std are over the seeds that "
+                   "reached it ('reached' of 'n')",
+            "residual": "blood below y_goal at the end as a fraction of that at t0 (above 1: the bleed added more "
+                        "than the suction removed)",
+            "blood_left_ml": "particles below y_goal at the end x rest spacing^3 [cm^3 = ml]",
+            "wins": "cavities where the policy's mean residual is the lowest; a tie (within "
+                    f"{TIE_TOLERANCE:g}) counts as a win for each tied policy ('shared_wins' of them)",
+            "wall_time": "seconds of warm-up, start selection and control per run (a batch's shared by its runs)",
+        },
+        **(extra or {}),
+        "missing": missing,
+        "results": scores["cavities"],
+        "totals": scores["policies"],
+    }
+
+
+# ------------------------------------------------------------------------------------------------------ report
+
+def _pct(value) -> str:
+    return "–" if value is None else f"{100 * value:.1f} %"
+
+
+def stat_text(stats: dict, metric: str) -> str:
+    """A cell's score as printed: residual in % (``52.4 ± 1.3 %``), τ's in steps (``'(k/N)'`` when only k of N
+    seeds reached it, "–" when none did), ml, cm and s with two decimals; "± std" with several seeds."""
+    mean, std, reached, n = stats["mean"], stats["std"], stats["reached"], stats["n"]
+    if mean is None:
+        return "–"
+    if metric == "residual":
+        text = f"{100 * mean:.1f}" + (f" ± {100 * std:.1f}" if std is not None else "") + " %"
+    elif metric.startswith("tau"):
+        text = f"{mean:g}" if std is None else f"{mean:.1f} ± {std:.1f}"
+    else:
+        text = f"{mean:.2f}" + (f" ± {std:.2f}" if std is not None else "")
+    if reached < n:
+        text += f" ({reached}/{n})"
+    return text
+
+
+def _table(head: list[str], rows: list[list[str]], align: str) -> list[str]:
+    rule = ["---" if a == "l" else "---:" for a in align]
+    return ["| " + " | ".join(r) + " |" for r in [head, rule, *rows]]
+
+
+def _settings_line(summary: dict) -> str:
+    from .presets import SETTINGS
+
+    s, diff = summary["settings"], summary.get("not_paper_settings") or {}
+    text = ", ".join(f"{k} {s[k]}" + (f" (paper {diff[k]['paper']})" if k in diff else "")
+                     for k in [*SETTINGS, *sorted(set(s) - set(SETTINGS))] if k in s)
+    return text + ("" if diff else " (the paper's)")
+
+
+def format_report(summary: dict, *, detail: bool = True) -> str:
+    """The benchmark as Markdown: a title with the selection and settings; per policy its median, mean and worst
+    residual and wins; a row per cavity with each policy's mean residual (± std over seeds; the cavity's lowest in
+    bold) and the best any policy reached; with ``detail`` a row per cavity and policy with every score."""
+    cavities, policies = summary["cavities"], [p for p in summary["policies"] if p in summary["totals"]]
+    results, totals = summary["results"], summary["totals"]
+    seeds = summary["seeds"]
+    lines = [f"# Benchmark `{summary['suite']}`: {len(cavities)} cavities × {len(summary['policies'])} policies × "
+             f"{len(seeds)} seed(s)", "",
+             f"- seeds {', '.join(map(str, seeds))}; device {summary['device']}"
+             + (f"; preset {summary['preset']}" if summary.get("preset") else ""),
+             f"- settings (steps of dt = 0.01 s): {_settings_line(summary)}",
+             "- residual: blood below y_goal at the end as a fraction of that at t0, mean ± sample std over seeds",
+             "- wins: cavities where a policy's mean residual is the lowest; a tie counts as a win for each tied "
+             "policy", ""]
+    if summary.get("missing"):
+        lines += [f"Not in the journal (failed or not run yet): {len(summary['missing'])} run(s): "
+                  + ", ".join(summary["missing"][:10]) + (" …" if len(summary["missing"]) > 10 else ""), ""]
+    not_run = summary.get("not_run") or {}
+    for c, why in not_run.items():
+        lines.append(f"Not run on {c}: " + "; ".join(f"`{p}` ({w})" for p, w in why.items()))
+    if not_run:
+        lines.append("")
+    lines += ["## Per policy", ""]
+    rows = []
+    for p in policies:
+        t = totals[p]
+        worst = "–" if t["worst_cavity"] is None else f"{_pct(t['worst_residual'])} ({t['worst_cavity']})"
+        wins = f"{t['wins']}" + (f" ({t['shared_wins']} shared)" if t["shared_wins"] else "")
+        rows.append([f"`{p}`", _pct(t["median_residual"]), _pct(t["mean_residual"]), worst, wins,
+                     f"{t['cavities']}", f"{t['runs']}", f"{t['wall_time']:.1f}"])
+    lines += _table(["policy", "median residual", "mean residual", "worst residual", "wins", "cavities", "runs",
+                     "wall time [s]"], rows, "lrrrrrrr")
+    lines += ["", "## Residual per cavity", ""]
+    rows = []
+    for c in cavities:
+        cell_row = [c]
+        best = results[c]["best"]
+        for p in policies:
+            cell = results[c]["policies"].get(p)
+            text = "–" if cell is None else stat_text(cell["residual"], "residual")
+            if cell is not None and p in best["policies"]:
+                text = f"**{text}**"
+            cell_row.append(text)
+        best_text = "–" if best["residual"] is None else (
+            f"{_pct(best['residual'])} ({', '.join(best['policies'])})")
+        run = best["run"]
+        run_text = "–" if run is None else f"{_pct(run['residual'])} ({run['policy']}, seed {run['seed']})"
+        rows.append([*cell_row, best_text, run_text])
+    lines += _table(["cavity", *[f"`{p}`" for p in policies], "best mean", "best run"], rows,
+                    "l" + "r" * (len(policies) + 2))
+    if detail:
+        lines += ["", "## Every score per cavity and policy", "",
+                  "tau50 / tau90: control steps until 50 % / 90 % is removed ('–': never; '(k/N)': k of N seeds "
+                  "reached it, the mean is over those); blood left: below y_goal at the end; '(avg of k)': a "
+                  "baseline with k flow ends or paths there, their average.", ""]
+        rows = []
+        for c in cavities:
+            for p in policies:
+                cell = results[c]["policies"].get(p)
+                if cell is None:
+                    continue
+                avg = f" (avg of {cell['variants']})" if cell["variants"] > 1 else ""
+                rows.append([c, f"`{p}`{avg}", *[stat_text(cell[m], m) for m in CELL_METRICS]])
+        lines += _table(["cavity", "policy", "residual", "tau50", "tau90", "blood left [ml]", "path [cm]",
+                         "wall time [s]"], rows, "llrrrrrr")
+    return "\n".join(lines) + "\n"
+
+
+def write_results_csv(path: str | os.PathLike, summary: dict) -> Path:
+    """A row per cavity and policy: per score its mean and std (τ's also how many seeds reached them), the cavity's
+    best mean residual and whether this policy won there (1, ties included); empty cells where undefined."""
+    header = ["cavity", "policy", "runs", "variants"]
+    for m in CELL_METRICS:
+        header += [f"{m}_mean", f"{m}_std"] + ([f"{m}_reached"] if m.startswith("tau") else [])
+    header += ["best_residual", "win"]
+    rows = []
+    for c in summary["cavities"]:
+        res = summary["results"][c]
+        for p in summary["policies"]:
+            cell = res["policies"].get(p)
+            if cell is None:
+                continue
+            row = [c, p, cell["runs"], cell["variants"]]
+            for m in CELL_METRICS:
+                st = cell[m]
+                row += ["" if st["mean"] is None else float(st["mean"]), "" if st["std"] is None else float(st["std"])]
+                row += [st["reached"]] if m.startswith("tau") else []
+            best = res["best"]["residual"]
+            row += ["" if best is None else float(best), int(p in res["best"]["policies"])]
+            rows.append(row)
+    return write_csv(path, header, rows)
+
+
+# ------------------------------------------------------------------------------------------------------ figures
+
+def _colors(policies: list[str]) -> dict:
+    from matplotlib import colormaps
+
+    from .plots import POLICY_COLORS
+
+    spare = [colormaps["tab10"](i) for i in (4, 5, 6, 8, 9)]  # the tab10 colours the paper's policies leave
+    others = [p for p in policies if p not in POLICY_COLORS]
+    return {p: POLICY_COLORS[p] if p in POLICY_COLORS else spare[others.index(p) % len(spare)] for p in policies}
+
+
+def plot_residuals(path: str | os.PathLike, summary: dict) -> Path:
+    """Grouped bars: per cavity each policy's mean residual [%] with its std over seeds as an error bar, and the
+    cavity's best mean residual as a dashed line across its group."""
+    from .plots import _figure, _save
+
+    cavities = summary["cavities"]
+    policies = [p for p in summary["policies"] if p in summary["totals"]]
+    colors = _colors(policies)
+    width = 0.8 / max(1, len(policies))
+    fig = _figure(max(6.4, 0.1 * len(cavities) * max(3, len(policies)) + 2.5), 4.2)
+    ax = fig.add_subplot(1, 1, 1)
+    x = np.arange(len(cavities))
+    handles = []
+    for k, p in enumerate(policies):
+        means, errs = [], []
+        for c in cavities:
+            cell = summary["results"][c]["policies"].get(p)
+            st = None if cell is None else cell["residual"]
+            means.append(np.nan if st is None or st["mean"] is None else 100 * st["mean"])
+            errs.append(0.0 if st is None or st["std"] is None else 100 * st["std"])
+        handles.append(ax.bar(x - 0.4 + width * (k + 0.5), means, width, yerr=errs, color=colors[p],
+                              error_kw={"elinewidth": 0.7, "capsize": 1.5}))
+    best = np.array([np.nan if b is None else 100 * b
+                     for b in (summary["results"][c]["best"]["residual"] for c in cavities)])
+    handles.append(ax.hlines(best, x - 0.45, x + 0.45, colors="black", linestyles="dashed", linewidth=0.9,
+                             zorder=4))
+    ax.set_xticks(x, cavities, rotation=60, ha="right", fontsize=8)
+    ax.set_xlim(-0.6, len(cavities) - 0.4)
+    ax.set_ylabel("residual [% of the blood at t0]")
+    ax.set_ylim(bottom=0.0)
+    ax.grid(True, axis="y", alpha=0.3)
+    # Labels given explicitly: matplotlib drops an artist's own label that starts with "_" (a plug-in's module).
+    ax.legend(handles, [p for p in policies] + ["best mean"], fontsize=7, loc="upper left",
+              bbox_to_anchor=(1.0, 1.0))
+    ax.set_title(f"suite {summary['suite']}: residual per cavity (mean over {len(summary['seeds'])} seed(s))",
+                 fontsize=10)
+    return _save(fig, path)
+
+
+def plot_curves(path: str | os.PathLike, summary: dict) -> Path:
+    """One small panel per cavity: the remaining blood f(t) against the control step (t − t0), one line per policy
+    (the mean over its seeds)."""
+    from matplotlib.lines import Line2D
+
+    from .plots import _figure, _save
+
+    cavities = summary["cavities"]
+    policies = [p for p in summary["policies"] if p in summary["totals"]]
+    colors = _colors(policies)
+    cols = min(6, max(1, len(cavities)))
+    rows = math.ceil(len(cavities) / cols)
+    fig = _figure(2.4 * cols, 1.9 * rows + 0.6)
+    for i, c in enumerate(cavities):
+        ax = fig.add_subplot(rows, cols, i + 1)
+        for p in policies:
+            cell = summary["results"][c]["policies"].get(p)
+            if cell is not None:
+                curve = np.asarray(cell["remaining"], dtype=float)
+                ax.plot(np.arange(len(curve)), curve, color=colors[p], linewidth=1.1)
+        ax.set_title(c, fontsize=8)
+        ax.set_ylim(bottom=0.0)
+        ax.tick_params(labelsize=6)
+        ax.grid(True, alpha=0.3)
+        if i % cols == 0:
+            ax.set_ylabel("f(t)", fontsize=7)
+        if i >= len(cavities) - cols:
+            ax.set_xlabel("control step", fontsize=7)
+    fig.suptitle(f"suite {summary['suite']}: remaining blood f(t) (fraction of t0), mean over seeds", fontsize=9)
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    fig.legend([Line2D([], [], color=colors[p]) for p in policies], [p for p in policies],
+               loc="upper center", bbox_to_anchor=(0.5, 0.0), ncols=min(6, len(policies)), fontsize=7,
+               frameon=False)
+    return _save(fig, path)
+
+
+def write_benchmark(folder: str | os.PathLike, summary: dict) -> dict:
+    """Write ``OUTPUTS`` into ``folder`` from a ``benchmark_summary``; returns the paths by file name."""
+    folder = Path(folder)
+    write_json(folder / "summary.json", summary)
+    write_results_csv(folder / "results.csv", summary)
+    plot_residuals(folder / "residuals.png", summary)
+    plot_curves(folder / "curves.png", summary)
+    with atomic_path(folder / "report.md") as tmp:
+        tmp.write_text(format_report(summary), encoding="utf-8")
+    return {name: folder / name for name in OUTPUTS}
+
+
+# ------------------------------------------------------------------------------------------------------ reading
+
+def load_benchmark(folder: str | os.PathLike) -> dict:
+    """The summary of a benchmark folder rebuilt from its journal (so it holds every run finished so far): the
+    selection of its ``summary.json`` when there is one, else every cavity, policy and seed the journal holds.
+    Raises ``BenchmarkError`` when the folder holds no benchmark or no finished run."""
+    folder = Path(folder)
+    config_path = folder / (Path(JOURNAL).stem + "-config.json")
+    if not folder.is_dir():
+        raise BenchmarkError(f"{folder}: no such folder (run 'hemosuction benchmark run --out {folder}' first)")
+    try:
+        config = json.loads(config_path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise BenchmarkError(f"{folder} holds no benchmark: no {config_path.name} (run 'hemosuction benchmark run "
+                             f"--out {folder}' first)") from None
+    except (OSError, ValueError) as exc:
+        raise BenchmarkError(f"{config_path}: cannot read it ({exc})") from None
+    if not isinstance(config, dict) or config.get("kind") != KIND:
+        kind = config.get("kind") if isinstance(config, dict) else None
+        raise BenchmarkError(f"{folder} holds no benchmark: its {config_path.name} is of "
+                             f"{'an experiment ' + repr(kind) if kind else 'something else'}")
+    journal = ex.Journal(folder / JOURNAL, config)
+    records = list(journal.records.values())
+    if not records:
+        raise BenchmarkError(f"{folder} holds a benchmark without any finished run yet ({journal.path} is empty)")
+    saved = {}
+    try:
+        saved = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        pass
+    if saved.get("kind") == KIND and all(k in saved for k in ("cavities", "policies", "seeds")):
+        cavities, policies, seeds = saved["cavities"], saved["policies"], saved["seeds"]
+        extra = {k: saved[k] for k in ("preset", "not_run") if k in saved}
+    else:
+        from hemosuction.scenes.procedural import SUITES
+
+        present = {cavity_name(r) for r in records}
+        order = [s.name for s in SUITES.get(config["suite"], ())]
+        cavities = [c for c in order if c in present] + sorted(present - set(order))
+        policies = list(dict.fromkeys(r["policy"] for r in records))
+        seeds = sorted({r["seed"] for r in records})
+        extra = {}
+    return benchmark_summary(config, records, cavities=cavities, policies=policies, seeds=seeds, extra=extra)
+
+
+def progress_line(spec, record: dict | None, error: str | None, done: int, total: int,
+                  volume: float | None = None) -> str:
+    """One line for a completed run: its cavity, policy and seed, then its residual, blood left, τ's and time."""
+    head = f"  [{done}/{total}] {cavity_name(spec)} {spec.policy} seed {spec.seed}: "
+    if error is not None:
+        return head + "FAILED: " + error.strip().splitlines()[-1]
+    s = run_scores(record, particle_volume() if volume is None else volume)
+
+    def tau(v):
+        return "–" if v is None else f"{v:g}"
+
+    return head + (f"residual {100 * s['residual']:.1f} %  blood left {s['blood_left_ml']:.2f} ml  "
+                   f"tau50 {tau(s['tau50'])}  tau90 {tau(s['tau90'])}  path {s['path_length']:.2f} cm  "
+                   f"({s['wall_time']:.1f} s)")
+
+
+__all__ = [
+    "CAVITY_FOLDER", "CELL_METRICS", "JOURNAL", "KIND", "OUTPUTS", "TIE_TOLERANCE", "BenchmarkError", "Plan",
+    "benchmark_summary", "cavity_name", "check_plugin", "format_report", "journal_config", "load_benchmark",
+    "parse_names", "parse_policies", "particle_volume", "plan_benchmark", "plot_curves", "plot_residuals",
+    "progress_line", "run_plan", "run_scores", "select_cavities", "stat_text", "summarize_benchmark",
+    "write_benchmark", "write_cavities", "write_results_csv",
+]

@@ -1,0 +1,208 @@
+"""``hemosuction benchmark``: score policies on a suite of procedural cavities (``tools.benchmark``).
+
+    hemosuction benchmark run --suite NAME --policies P,P,… --out DIR [--runs N] [--seed S] [--cavities C,C,…]
+                              [--batch B] [--backend pool|ray] [--workers W] [--address ADDR] [--device D]
+                              [--preset paper|quick] [--warmup …] [--steps …] [--horizon …] [--iterations …]
+                              [--start-samples …] [--lookahead …]
+    hemosuction benchmark report DIR
+
+``run`` checks every input before any work (the suite, the cavities, each policy: a project name or an importable
+``module:Class``, the backend, ``--out``), opens the journal ``DIR/runs.jsonl`` (a folder made with other settings
+is refused), writes the stages ``DIR/cavities/NAME.usda``, runs every (cavity × policy × seed) the journal does not
+hold yet, one progress line each, and writes ``summary.json``, ``results.csv``, ``residuals.png``, ``curves.png``
+and ``report.md``, then prints the summary tables. Run ``i`` of ``--runs N`` uses seed ``--seed + i``. ``report``
+prints the Markdown tables of a folder, rebuilt from its journal.
+
+Exit status 0; 1 when some run failed (the others are kept and scored); 2 for a usage error (a flag, a name, a
+folder); 130 when interrupted (Ctrl-C or SIGTERM: every finished run stays in the journal; the same command goes on).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from . import presets
+from .cli_types import integer
+from .experiment_cli import _add_run_flags
+
+_PROG = "hemosuction benchmark"
+
+
+def register(subparsers) -> None:
+    """Add the ``benchmark`` subcommand with ``run`` and ``report``."""
+    from hemosuction.mpc import POLICY_NAMES
+
+    from .experiment import BACKENDS
+
+    parser = subparsers.add_parser(
+        "benchmark", help="score policies on a suite of procedural cavities: residuals, wins, plots, a report",
+        description="Score suction policies on a named suite of procedural cavities. Lengths in cm, "
+                    "time in steps of dt = 0.01 s.")
+    sub = parser.add_subparsers(dest="benchmark", metavar="ACTION")
+    parser.set_defaults(func=lambda args: (parser.print_help(), 2)[1])
+
+    r = sub.add_parser(
+        "run", formatter_class=argparse.RawDescriptionHelpFormatter,
+        help="run every cavity × policy × seed of a suite (resumable) and score them",
+        description=(
+            "Run every policy on every cavity of a suite, each from an empty cavity (warm-up, then the policy),\n"
+            "with --runs seeds, and score it: residual (blood below y_goal at the end as a fraction of t0's),\n"
+            "tau50 / tau90 (steps until 50 % / 90 % is removed), blood left [ml], path length [cm], wall time [s],\n"
+            "each as mean ± std over seeds. Per policy: the median and worst residual over the cavities and its\n"
+            "wins (cavities where its mean residual is the lowest; a tie is a win for each tied policy). Per\n"
+            "cavity: the best residual any policy reached. Each finished run is appended to DIR/runs.jsonl; the\n"
+            "same command again skips those, and more cavities, policies or seeds can be added later."),
+        epilog=(
+            "writes DIR/cavities/NAME.usda, DIR/runs.jsonl (journal), DIR/summary.json, DIR/results.csv,\n"
+            "DIR/residuals.png, DIR/curves.png and DIR/report.md\n\n"
+            "examples:\n"
+            "  hemosuction benchmark run --suite standard --policies all --runs 3 --out out/bench --workers 2\n"
+            "  hemosuction benchmark run --suite standard --policies mpc,mymodule:MyPolicy --cavities trough-01 \\\n"
+            "      --out out/mine --preset quick\n"
+            "  hemosuction benchmark run --suite standard --policies mpc,mpc-global --runs 3 --batch 3 \\\n"
+            "      --device cuda:0 --out out/gpu"),
+    )
+    r.add_argument("--suite", required=True, metavar="NAME", help="the suite of cavities, e.g. standard (24)")
+    r.add_argument("--policies", required=True, metavar="P,…",
+                   help=f"comma list of {', '.join(POLICY_NAMES)} (all: these six) and plug-ins module:Class (the "
+                        "module importable, e.g. on PYTHONPATH; see mpc.episode.plugin_policies)")
+    r.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
+    r.add_argument("--cavities", default=None, metavar="C,…", help="only these cavities of the suite (default all)")
+    r.add_argument("--runs", type=integer(1), default=1, metavar="N", help="seeds per cavity and policy (default 1)")
+    r.add_argument("--workers", type=integer(1), default=1, metavar="W",
+                   help="pool: processes at once (default 1: in this process); ray without --address: CPUs of the "
+                        "local Ray instance")
+    r.add_argument("--backend", default="pool", choices=BACKENDS,
+                   help="pool: a local process pool (default); ray: Ray tasks, one CPU each")
+    r.add_argument("--address", default=None, metavar="ADDR",
+                   help="Ray cluster address for ray.init (e.g. auto); default: a local Ray instance (every node "
+                        "needs hemosuction installed and DIR on a shared file system)")
+    r.add_argument("--batch", type=integer(1, 1024), default=1, metavar="B",
+                   help="MPC seeds of one cavity simulated together as the worlds of one model (default 1); the "
+                        "records are those of the runs alone")
+    _add_run_flags(r)
+    r.set_defaults(func=_run)
+
+    rep = sub.add_parser(
+        "report", help="print the Markdown tables of a benchmark folder",
+        description="Print the Markdown tables of a benchmark folder (report.md's), rebuilt from its journal: every "
+                    "run finished so far, also of a run that was interrupted.")
+    rep.add_argument("dir", type=Path, metavar="DIR", help="a folder written by 'hemosuction benchmark run'")
+    rep.set_defaults(func=_report)
+
+
+def _fail(command: str, message: str) -> int:
+    print(f"{_PROG} {command}: {message}", file=sys.stderr)
+    return 2
+
+
+def _run(args: argparse.Namespace) -> int:
+    """Check the names and the backend, then ``--out`` (a folder made for it goes again if nothing lands there),
+    then run; a Ctrl-C or SIGTERM is answered in one line that says how to go on, exit 130."""
+    from . import benchmark as bm
+    from .interrupts import EXIT_INTERRUPTED
+    from .outputs import OutputError, OutputPaths
+
+    try:
+        cavities = bm.select_cavities(args.suite, None if args.cavities is None else bm.parse_names(args.cavities))
+        policies = bm.parse_policies(args.policies)
+    except bm.BenchmarkError as exc:
+        return _fail("run", str(exc))
+    if args.backend == "pool" and args.address:
+        return _fail("run", "--address is for --backend ray")
+    if args.backend == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            return _fail("run", "--backend ray needs the 'ray' package (pip install ray)")
+    with OutputPaths() as outputs:
+        try:
+            outputs.folder("--out", args.out)
+        except OutputError as exc:
+            return _fail("run", str(exc))
+        try:
+            return _run_in(args, cavities, policies)
+        except KeyboardInterrupt:
+            print(f"{_PROG} run: interrupted; every finished run is kept in {args.out / bm.JOURNAL} (run the same "
+                  "command to go on and write the summary)", file=sys.stderr)
+            return EXIT_INTERRUPTED
+
+
+def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> int:
+    from hemosuction.scenes import SceneError
+
+    from . import benchmark as bm
+    from . import experiment as ex
+
+    clock = time.perf_counter()
+    settings = presets.resolve(args.preset, vars(args))
+    try:
+        device = ex.ensure_warp(args.device).alias
+    except SystemExit as exc:
+        if not isinstance(exc.code, str):
+            raise
+        return _fail("run", exc.code.removeprefix("hemosuction: "))
+    seeds = [args.seed + r for r in range(args.runs)]
+    try:
+        plan = bm.plan_benchmark(args.out, suite=args.suite, cavities=cavities, policies=policies, seeds=seeds,
+                                 settings=settings, device=device)
+    except ex.JournalError as exc:
+        return _fail("run", str(exc))
+    except SceneError as exc:
+        return _fail("run", f"a cavity's stage in {args.out / bm.CAVITY_FOLDER} does not load: {exc}")
+    journal = plan.journal
+    where = (f"Ray at {args.address}" if args.address else "a local Ray instance") if args.backend == "ray" else (
+        f"a pool of {args.workers} processes" if args.workers > 1 else "this process")
+    print(f"{_PROG} run: suite {args.suite}, {len(plan.cavities)} cavities × {len(policies)} policies × "
+          f"{len(seeds)} seed(s) {seeds[0]}…{seeds[-1]} = {len(plan.specs)} runs, {len(plan.specs) - plan.todo} "
+          f"already in {journal.path}; {plan.todo} to run on {where}, device {device}, preset {args.preset}; "
+          f"{settings['warmup']} warm-up + {settings['steps']} control steps", flush=True)
+    note = presets.describe_differences(settings)
+    if note:
+        print(f"  {note}")
+    for c, why in plan.not_run.items():
+        for p, reason in why.items():
+            print(f"  not run: {p} on {c} ({reason})")
+    if journal.dropped:
+        print(f"  dropped {journal.dropped} incomplete line(s) from {journal.path}")
+    volume = bm.particle_volume()
+    try:
+        progress = bm.run_plan(plan, backend=args.backend, workers=args.workers, address=args.address,
+                               batch=args.batch, progress=sys.stderr.isatty(),
+                               on_record=lambda *a: print(bm.progress_line(*a, volume=volume), flush=True))
+    except KeyboardInterrupt:
+        print(f"{_PROG} run: interrupted; {len(journal)} finished run(s) are kept in {journal.path} (run the same "
+              "command to go on and write the summary)", file=sys.stderr)
+        return 130
+    for key, error in progress.failed.items():
+        print(f"  {key} failed:\n" + "\n".join("    " + line for line in error.rstrip().splitlines()),
+              file=sys.stderr)
+    records = [journal.records[s.key] for s in plan.specs if s.key in journal]
+    if not records:
+        print(f"{_PROG} run: no run finished; nothing to score", file=sys.stderr)
+        return 1
+    summary = bm.benchmark_summary(journal.config, records, cavities=plan.cavities, policies=plan.policies,
+                                   seeds=plan.seeds, extra={"preset": args.preset, "not_run": plan.not_run,
+                                                            "failed": sorted(progress.failed)})
+    files = bm.write_benchmark(args.out, summary)
+    print()
+    print(bm.format_report(summary, detail=False))
+    print(f"  wrote {', '.join(str(p) for p in files.values())}   ({time.perf_counter() - clock:.1f} s)")
+    return 1 if progress.failed else 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from . import benchmark as bm
+
+    try:
+        summary = bm.load_benchmark(args.dir)
+    except bm.BenchmarkError as exc:
+        return _fail("report", str(exc))
+    sys.stdout.write(bm.format_report(summary))
+    return 0
+
+
+__all__ = ["register"]
