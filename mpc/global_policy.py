@@ -62,11 +62,18 @@ class GlobalParams:
     """Leave only when the best cell leaves this fraction fewer particles than staying (and at least 2 fewer)."""
     stuck: int = 5
     """Steps without progress after which a travel ends where it is [steps]."""
+    decide: str = "lookahead"
+    """How a look decides: ``"lookahead"`` (the options simulated side by side, the default) or ``"picture"`` (the
+    ablation without simulation: go to the best cell when its discounted blood exceeds ``advantage`` times the blood
+    in the gate now)."""
+    advantage: float = 2.0
+    """``decide="picture"``: how much more blood a cell must promise than the gate holds now."""
 
     def __post_init__(self) -> None:
         checks = {"window": self.window >= 1, "hold": self.hold >= 0, "far_fraction": 0 <= self.far_fraction <= 1,
                   "cell": self.cell > 0, "travel_cost": self.travel_cost > 0, "candidates": self.candidates >= 1,
-                  "lookahead": self.lookahead >= 1, "margin": self.margin >= 0, "stuck": self.stuck >= 1}
+                  "lookahead": self.lookahead >= 1, "margin": self.margin >= 0, "stuck": self.stuck >= 1,
+                  "decide": self.decide in ("lookahead", "picture"), "advantage": self.advantage > 0}
         for name, ok in checks.items():
             if not ok:
                 raise ValueError(f"GlobalParams.{name} = {getattr(self, name)!r} is out of range")
@@ -184,6 +191,17 @@ class MPCGlobalPolicy(MPCPolicy):
             looking.append((int(w), len(cells), far))
         if not looking:
             return
+        if g.decide == "picture":
+            for w, options, far in looking:
+                gate = np.all(np.abs(x[w][active[w]][:, [0, 2]] - nozzle[w][[0, 2]]) <= reach, axis=1).sum()
+                best = blood_goals(x[w][active[w]], nozzle[w], reach, g.cell, c.max_step, g.travel_cost, 1)[1][0]
+                go = best > g.advantage * max(int(gate), 1)
+                self.decisions.append({"step": int(step), "world": w, "nozzle": nozzle[w].tolist(),
+                                       "options": goals[w * k: w * k + 2].tolist(), "gate": int(gate),
+                                       "score": float(best), "far_fraction": far, "go": bool(go)})
+                if go:
+                    self.mode[w], self.goal[w], self.still[w] = TRAVEL, goals[w * k + 1], 0
+            return
         self.look.set_emitters([e for e in self.model.emitters for _ in range(k)])
         self.look_loop.state.assign(replicate_state(self.model, state, self.look, [w for w in range(b) for _ in range(k)]))
         horizon = g.lookahead if self.episode_steps is None else min(g.lookahead, self.episode_steps - step)
@@ -202,4 +220,25 @@ class MPCGlobalPolicy(MPCPolicy):
                 self.mode[w], self.goal[w], self.still[w] = TRAVEL, goals[w * k + best], 0
 
 
-__all__ = ["GlobalParams", "MPCGlobalPolicy", "blood_goals", "travel_step"]
+def picture_only(**kwargs) -> MPCGlobalPolicy:
+    """The ablation of ``mpc-global`` without its look-ahead (``decide="picture"``), as a plug-in policy:
+    ``--policies hemosuction.mpc.global_policy:picture_only`` (takes ``mpc.PLUGIN_ARGUMENTS``)."""
+    return _ablation("mpc-global, picture only", GlobalParams(decide="picture"), **kwargs)
+
+
+def no_travel_cost(**kwargs) -> MPCGlobalPolicy:
+    """The ablation of ``mpc-global`` whose picture does not discount a cell by its travel (plug-in, as
+    ``picture_only``)."""
+    return _ablation("mpc-global, no travel cost", GlobalParams(travel_cost=1e12), **kwargs)
+
+
+def _ablation(name: str, params: GlobalParams, *, model, constraints, mpc=None, solver=None, seeds=(0,),
+              start_samples: int = 10, lookahead: int = 100, episode_steps: int | None = None,
+              **_) -> MPCGlobalPolicy:
+    policy = MPCGlobalPolicy(model, constraints, mpc, solver=solver, start_samples=start_samples, lookahead=lookahead,
+                             seeds=seeds, global_params=params, episode_steps=episode_steps)
+    policy.name = name
+    return policy
+
+
+__all__ = ["GlobalParams", "MPCGlobalPolicy", "blood_goals", "no_travel_cost", "picture_only", "travel_step"]
