@@ -719,6 +719,7 @@ REQUIRED = {
     "calibrate": ["bloodvolume", "calibrate", "a.png", "b.png", "--volumes", "0", "1", "--out", "c.json"],
     "follow": ["robot", "follow", "--out", "f.csv"],
     "curve": ["bloodvolume", "curve", "frames", "--calib", "c.json", "--out", "c.csv"],
+    "benchmark": ["benchmark", "run", "--suite", "standard", "--policies", "mpc", "--out", "b"],
 }
 """The other arguments each command needs to parse."""
 SENSIBLE, ABSURD = 1000, 10**12
@@ -738,6 +739,12 @@ FLAGS = [
     (["bench", "step"], "--steps", "int", 1, False, SENSIBLE, ABSURD),
     (["bench", "step"], "--horizon", "int", 1, False, SENSIBLE, ABSURD),
     (["bench", "step"], "--repeats", "int", 1, False, SENSIBLE, ABSURD),
+    (REQUIRED["benchmark"], "--runs", "int", 1, False, SENSIBLE, ABSURD),
+    (REQUIRED["benchmark"], "--workers", "int", 1, False, SENSIBLE, ABSURD),
+    (REQUIRED["benchmark"], "--batch", "int", 1, False, 1024, 1024),
+    (REQUIRED["benchmark"], "--steps", "int", 1, False, SENSIBLE, ABSURD),
+    (["bench", "policy"], "--steps", "int", 2, False, SENSIBLE, ABSURD),
+    (["bench", "policy"], "--iterations", "int", 1, False, SENSIBLE, ABSURD),
     (["bench", "env"], "--worlds", "int", 1, False, SENSIBLE, ABSURD),
     (["bench", "env"], "--steps", "int", 1, False, SENSIBLE, ABSURD),
     (["bench", "env"], "--warmup", "int", 0, False, SENSIBLE, ABSURD),

@@ -122,8 +122,6 @@ def test_bench_policy_times_both_mpcs_from_the_same_cavity():
 
 
 def test_the_picture_only_ablation_goes_by_the_picture_without_simulating():
-    from hemosuction.mpc.global_policy import picture_only
-
     scene, seeded = _two_pools(bleed=False)
     settings = EpisodeSettings(warmup=30, steps=200, horizon=6, iterations=3, start_samples=0)
     episode = Episode(scene, "hemosuction.mpc.global_policy:picture_only", settings, seeded=seeded)
@@ -133,4 +131,3 @@ def test_the_picture_only_ablation_goes_by_the_picture_without_simulating():
     first = policy.decisions[0]
     assert first["go"] and first["score"] > 2.0 * max(first["gate"], 1) and "left" not in first
     assert _far_left(episode) == 0 and result.metrics.residual < 0.2
-    assert callable(picture_only)

@@ -123,13 +123,15 @@ def check_plugin(name: str) -> None:
 
 
 def parse_policies(text: str) -> list[str]:
-    """``--policies``: ``all`` (every policy of ``mpc.POLICY_NAMES``) or a comma list of those names and plug-ins
+    """``--policies``: a comma list of ``mpc.POLICY_NAMES`` names, ``all`` (every one of them) and plug-ins
     ``module:Class``, each checked (``check_plugin``); raises ``BenchmarkError`` naming the first bad one."""
     from hemosuction.mpc import POLICY_NAMES
 
-    if text.strip() == "all":
-        return list(POLICY_NAMES)
-    names = parse_names(text)
+    names = []
+    for name in parse_names(text):  # "all" stands for the project's policies, also inside a list
+        for one in (POLICY_NAMES if name == "all" else [name]):
+            if one not in names:
+                names.append(one)
     if not names:
         raise BenchmarkError(f"--policies: none given; choose from {', '.join(POLICY_NAMES)} or a plug-in "
                              "module:Class")
