@@ -347,11 +347,17 @@ def write_stage(
     The stage goes to a temporary name in the same folder, then ``os.replace`` puts it in place, so a reader
     never sees half a file. Returns the path written.
     """
-    out_path = Path(out_path)
     stage = build_stage(description, meters_per_unit=meters_per_unit, up_axis=up_axis)
+    return export_layer(stage.GetRootLayer(), out_path)
+
+
+def export_layer(layer, out_path: str | os.PathLike) -> Path:
+    """Write a stage's root layer to ``out_path`` (format from the suffix) through a temporary name in the same folder
+    and ``os.replace``, so that a reader never sees half a file. Returns the path written."""
+    out_path = Path(out_path)
     temporary = out_path.with_name(f".{out_path.stem}.{os.getpid()}.tmp{out_path.suffix or '.usda'}")
     try:
-        if not stage.GetRootLayer().Export(str(temporary)):
+        if not layer.Export(str(temporary)):
             raise OSError(f"{out_path}: USD could not write the stage")
         os.replace(temporary, out_path)
     finally:

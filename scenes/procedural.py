@@ -67,7 +67,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .author import _float32, box_mesh, build_stage
+from .author import _float32, box_mesh, build_stage, export_layer
 from .build import build_scene
 from .geometry import _segment_distance, closed_solid, heights_below, signed_distance, signed_volume, union_solids
 from .scene import EmitterSpec, Landmarks, MeshPart, Scene, SceneDescription, SceneError, SuctionSpec
@@ -720,15 +720,7 @@ def write_cavity(kind: str, seed: int, out_path: str | os.PathLike, *, meters_pe
         f"v{GENERATOR_VERSION}): kind {kind}, seed {seed}; regenerate with: hemosuction scene generate --kind {kind} "
         f"--seed {seed} --meters-per-unit {meters_per_unit:g} --up-axis {up_axis} --out FILE"
     )
-    temporary = out_path.with_name(f".{out_path.stem}.{os.getpid()}.tmp{out_path.suffix or '.usda'}")
-    try:
-        if not layer.Export(str(temporary)):
-            raise OSError(f"{out_path}: USD could not write the stage")
-        os.replace(temporary, out_path)
-    finally:
-        if temporary.exists():
-            temporary.unlink()
-    return out_path
+    return export_layer(layer, out_path)
 
 
 def suite_names() -> tuple[str, ...]:

@@ -371,18 +371,9 @@ def _pct(value) -> str:
 def stat_text(stats: dict, metric: str) -> str:
     """A cell's score as printed: residual in % (``52.4 ± 1.3 %``), τ's in steps (``'(k/N)'`` when only k of N
     seeds reached it, "–" when none did), ml, cm and s with two decimals; "± std" with several seeds."""
-    mean, std, reached, n = stats["mean"], stats["std"], stats["reached"], stats["n"]
-    if mean is None:
-        return "–"
-    if metric == "residual":
-        text = f"{100 * mean:.1f}" + (f" ± {100 * std:.1f}" if std is not None else "") + " %"
-    elif metric.startswith("tau"):
-        text = f"{mean:g}" if std is None else f"{mean:.1f} ± {std:.1f}"
-    else:
-        text = f"{mean:.2f}" + (f" ± {std:.2f}" if std is not None else "")
-    if reached < n:
-        text += f" ({reached}/{n})"
-    return text
+    from .experiment import stat_cell
+
+    return stat_cell(metric, stats["mean"], stats["std"], stats["reached"], stats["n"])
 
 
 def _table(head: list[str], rows: list[list[str]], align: str) -> list[str]:

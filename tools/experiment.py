@@ -532,8 +532,9 @@ def summarize_table(records: list[dict], policies: list[str]) -> dict:
     return out
 
 
-def _cell(summary: dict, key: str) -> str:
-    mean, std, reached, n = summary[key], summary["std"][key], summary["reached"][key], summary["runs"]
+def stat_cell(key: str, mean, std, reached: int, n: int) -> str:
+    """A table cell of metric ``key``: residual in % (``52.4 ± 1.3 %``), τ's in steps, other metrics with two
+    decimals; "± std" with several runs, ``(k/N)`` when only k of N runs reached it, "–" when none did."""
     if mean is None:
         return "–"
     if key == "residual":
@@ -545,6 +546,10 @@ def _cell(summary: dict, key: str) -> str:
     if reached < n:
         text += f" ({reached}/{n})"
     return text
+
+
+def _cell(summary: dict, key: str) -> str:
+    return stat_cell(key, summary[key], summary["std"][key], summary["reached"][key], summary["runs"])
 
 
 TABLE_ROWS = (("residual", "Residual"), ("tau50", "tau50"), ("tau90", "tau90"), ("path_length", "path [cm]"))
