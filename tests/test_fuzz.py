@@ -744,6 +744,7 @@ FLAGS = [
     (REQUIRED["benchmark"], "--batch", "int", 1, False, 1024, 1024),
     (REQUIRED["benchmark"], "--steps", "int", 1, False, SENSIBLE, ABSURD),
     (["bench", "policy"], "--steps", "int", 2, False, SENSIBLE, ABSURD),
+    (["bench", "mpc"], "--worlds", "int", 1, False, 4096, 4096),
     (["bench", "policy"], "--iterations", "int", 1, False, SENSIBLE, ABSURD),
     (["bench", "env"], "--worlds", "int", 1, False, SENSIBLE, ABSURD),
     (["bench", "env"], "--steps", "int", 1, False, SENSIBLE, ABSURD),

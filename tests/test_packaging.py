@@ -164,3 +164,13 @@ def test_bench_mpc_times_a_finite_descent():
     for r in records:
         assert r["device"] == "cpu" and r["control_step_ms"] > 0
         assert r["updates_skipped"] == 0, r["config"]
+
+
+def test_bench_mpc_solves_several_worlds_in_one_record():
+    """``bench mpc --worlds 2``: one record, two independent MPC problems in the same launches."""
+    out = subprocess.run(
+        [sys.executable, "-m", "hemosuction.tools.cli", "bench", "mpc", "--config", "authors", "--worlds", "2",
+         "--repeats", "1", "--device", "cpu"], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    (record,) = [json.loads(line) for line in out.stdout.splitlines()]
+    assert record["worlds"] == 2 and record["particle_slots"] == 1000 and record["updates_skipped"] == 0

@@ -133,8 +133,9 @@ def emit(record: dict) -> None:
     print(json.dumps(record), flush=True)
 
 
-def mpc_fixture(config: str, device):
-    """A filled cavity and an MPC controller for ``bench mpc``.
+def mpc_fixture(config: str, device, worlds: int = 1):
+    """A filled cavity and an MPC controller for ``bench mpc``, in ``worlds`` identical independent worlds (B MPC
+    problems solved in the same launches).
 
     ``authors``: case1 as the authors' code ran it (``mpc.Episode``: 201 particles after the 200-step warm-up, at
     most 500; h = 10, 21 iterations). ``paper``: the paper's size, N = 2000 particles: the dam-break pool of
@@ -145,7 +146,7 @@ def mpc_fixture(config: str, device):
     from hemosuction.scenes.box import box_scene
 
     if config == "paper":
-        model, state = dam_break(2000, iterations=3, device=device)
+        model, state = dam_break(2000, iterations=3, device=device, num_worlds=worlds)
         loop = ClosedLoop(model)
         loop.state.assign(state)
         loop.run(100, nozzle=np.zeros(3), suction=False, count=False)
@@ -158,7 +159,8 @@ def mpc_fixture(config: str, device):
     elif config == "authors":
         scene = load_builtin("case1")  # the shipped walls, as `hemosuction run` has them
         params = MPCParams(horizon=10, iterations=21, stop_loss=0.0)
-        episode = Episode(scene, "mpc", EpisodeSettings(warmup=200), mpc=params, device=device)
+        episode = Episode(scene, "mpc", EpisodeSettings(warmup=200), mpc=params, device=device,
+                          emitters=[scene.emitter] * worlds)
         model, state = episode.model, episode.warm_up()
         nozzle = np.asarray(scene.landmarks.flow_middle, float)
         return model, state, episode.policies[0].controller, nozzle
@@ -168,13 +170,13 @@ def mpc_fixture(config: str, device):
     return model, state, controller, nozzle
 
 
-def bench_mpc(config: str, device, repeats: int = 5) -> dict:
+def bench_mpc(config: str, device, repeats: int = 5, worlds: int = 1) -> dict:
     """Median wall time of one MPC control step (Algorithm 2: every iteration runs the horizon forward and back).
 
     Early stopping is off (``stop_loss = 0``), so every step runs all its iterations: the worst case."""
     dev = wp.get_device(device)
     with wp.ScopedDevice(dev):
-        model, state, controller, nozzle = mpc_fixture(config, dev)
+        model, state, controller, nozzle = mpc_fixture(config, dev, worlds)
         controller.reset(nozzle)
         controller.act(state, nozzle)  # compile, capture the graph
         times = []
@@ -189,6 +191,7 @@ def bench_mpc(config: str, device, repeats: int = 5) -> dict:
         **device_record(dev),
         "config": config,
         "scene": "case1" if config == "authors" else "dam-break pool",
+        "worlds": int(model.num_worlds),
         "particles_active": int(model.status_counts(state)[0, 1]),
         "particle_slots": int(model.particle_count),
         "horizon": p.horizon,
@@ -224,7 +227,7 @@ def bench_profile(config: str, device, repeats: int = 3) -> dict:
 
     dev = wp.get_device(device)
     with wp.ScopedDevice(dev):
-        model, state, controller, nozzle = mpc_fixture(config, dev)
+        model, state, controller, nozzle = mpc_fixture(config, dev, worlds)
         r = controller.rollout
         u = np.repeat(np.asarray(nozzle, np.float32)[None], r.horizon, axis=0)
         r.loss_and_grad(state, u)  # compile, capture

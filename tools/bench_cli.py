@@ -45,6 +45,8 @@ def register(subparsers) -> None:
     mpc.add_argument("--config", choices=("authors", "paper"), nargs="+", default=["authors", "paper"])
     mpc.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
     mpc.add_argument("--repeats", type=integer(1), default=5, help="control steps timed (default 5)")
+    mpc.add_argument("--worlds", type=integer(1, 4096), nargs="+", default=[1],
+        help="independent MPC problems solved in the same launches, one record each (default 1)")
     mpc.set_defaults(func=_run_mpc)
 
     profile = sub.add_parser(
@@ -129,7 +131,8 @@ def _run_mpc(args: argparse.Namespace) -> int:
 
     device = init_warp(args.device)
     for config in args.config:
-        emit(bench_mpc(config, device, repeats=args.repeats))
+        for worlds in args.worlds:
+            emit(bench_mpc(config, device, repeats=args.repeats, worlds=worlds))
     return 0
 
 
