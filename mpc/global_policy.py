@@ -62,6 +62,12 @@ class GlobalParams:
     """Leave only when the best cell leaves this fraction fewer particles than staying (and at least 2 fewer)."""
     stuck: int = 5
     """Steps without progress after which a travel ends where it is [steps]."""
+    tour: int = 0
+    """Cells of a tour option (``plan_tour``: the fullest cells whose gates do not overlap, from the farthest back to
+    where the nozzle is); 0 or 1: none, the default (tried on a few troughs, where a tour could not come back to the
+    bleed before the episode ended; ``with_tour`` turns it on for the ablation)."""
+    dwell: int = 5
+    """Steps the tour holds at each of its cells [steps]."""
     decide: str = "lookahead"
     """How a look decides: ``"lookahead"`` (the options simulated side by side, the default) or ``"picture"`` (the
     ablation without simulation: go to the best cell when its discounted blood exceeds ``advantage`` times the blood
@@ -73,7 +79,8 @@ class GlobalParams:
         checks = {"window": self.window >= 1, "hold": self.hold >= 0, "far_fraction": 0 <= self.far_fraction <= 1,
                   "cell": self.cell > 0, "travel_cost": self.travel_cost > 0, "candidates": self.candidates >= 1,
                   "lookahead": self.lookahead >= 1, "margin": self.margin >= 0, "stuck": self.stuck >= 1,
-                  "decide": self.decide in ("lookahead", "picture"), "advantage": self.advantage > 0}
+                  "decide": self.decide in ("lookahead", "picture"), "advantage": self.advantage > 0,
+                  "tour": self.tour >= 0, "dwell": self.dwell >= 0}
         for name, ok in checks.items():
             if not ok:
                 raise ValueError(f"GlobalParams.{name} = {getattr(self, name)!r} is out of range")
@@ -85,12 +92,68 @@ def travel_step(constraints: ToolConstraints, nozzle: np.ndarray, goal: np.ndarr
     return constraints.project_points(nozzle + np.clip(goal - nozzle, -m, m))
 
 
-def blood_goals(x: np.ndarray, nozzle: np.ndarray, reach: float, cell: float, max_step: float,
-                travel_cost: float, count: int) -> tuple[np.ndarray, np.ndarray, float]:
-    """The ``count`` best places to go for the blood ``x`` [cm] (n, 3) (active particles of one world) from
-    ``nozzle``: centres (x, z) [cm] of the grid cells whose gate boxes (half-side ``reach``) hold the most blood
-    from outside the nozzle's own gate, discounted by travel, among the cells whose centres lie outside that gate,
-    best first, with their scores; and the fraction of the blood outside that gate. Fewer (or none) where fewer cells hold blood."""
+class Routes:
+    """A nozzle route per world: waypoints [cm] visited in order at the step limit, ``dwell`` steps held at each but
+    the last (held for good); a waypoint the nozzle gets no closer to for ``stuck`` steps (a wall in the way) is
+    passed. The look-ahead's options and the executed trips are both routes."""
+
+    def __init__(self, constraints: ToolConstraints, waypoints: list, dwell: int, stuck: int):
+        self.constraints = constraints
+        self.waypoints = [np.asarray(p, float).reshape(-1, 3) for p in waypoints]
+        self.last = np.array([len(p) - 1 for p in self.waypoints])
+        self.index = np.zeros(len(self.waypoints), dtype=int)
+        self.clock = np.zeros(len(self.waypoints), dtype=int)
+        self.still = np.zeros(len(self.waypoints), dtype=int)
+        self.dwell, self.stuck = int(dwell), int(stuck)
+        self.done = np.zeros(len(self.waypoints), dtype=bool)
+        """At the last waypoint (or stuck short of it)."""
+
+    def step(self, nozzle: np.ndarray) -> np.ndarray:
+        """The next target of every route from ``nozzle`` (k, 3) [cm]."""
+        aim = np.array([p[i] for p, i in zip(self.waypoints, self.index)])
+        moved = travel_step(self.constraints, nozzle, aim)
+        there = np.max(np.abs(aim - moved), axis=1) <= self.constraints.max_step * 1.001
+        self.still = np.where(~there & (np.max(np.abs(moved - nozzle), axis=1) < 1e-4), self.still + 1, 0)
+        self.clock = np.where(there, self.clock + 1, 0)
+        reached = there | (self.still >= self.stuck)
+        final = self.index >= self.last
+        self.done |= final & reached
+        move_on = ~final & ((there & (self.clock > self.dwell)) | (self.still >= self.stuck))
+        self.index = np.where(move_on, self.index + 1, self.index)
+        self.clock[move_on], self.still[move_on] = 0, 0
+        return moved
+
+
+def plan_tour(cells: np.ndarray, values: np.ndarray, start_xz: np.ndarray, reach: float, count: int) -> np.ndarray:
+    """A sweep over the blood and back: up to ``count`` cells (x, z) [cm], the fullest first among cells at least
+    ``reach`` apart (their gates do not overlap), visited from the one farthest from ``start_xz`` nearest-next, and
+    then ``start_xz`` itself (where the nozzle held, usually by the bleed), so that the sweep ends where the blood
+    keeps coming."""
+    chosen = []
+    for k in np.argsort(-values, kind="stable"):
+        if values[k] <= 0 or len(chosen) == count:
+            break
+        if all(np.max(np.abs(cells[k] - c)) >= reach for c in chosen):
+            chosen.append(cells[k])
+    if not chosen:
+        return np.zeros((0, 2))
+    start = np.asarray(start_xz, float)
+    left = list(range(len(chosen)))
+    first = max(left, key=lambda i: float(np.max(np.abs(chosen[i] - start))))
+    order, here = [], chosen[first]
+    while left:
+        j = min(left, key=lambda i: float(np.max(np.abs(chosen[i] - here))))
+        order.append(chosen[j])
+        here = chosen[j]
+        left.remove(j)
+    return np.asarray([*order, start]).reshape(-1, 2)
+
+
+def blood_picture(x: np.ndarray, nozzle: np.ndarray, reach: float, cell: float):
+    """The blood ``x`` [cm] (n, 3) (active particles of one world) seen from ``nozzle``: the centres (x, z) [cm] of an
+    x–z grid of ``cell`` over it, each cell's value (the particles outside the nozzle's gate, half-side ``reach``,
+    that lie in the cell's own gate box; 0 for a cell whose centre is inside the nozzle's gate) and the fraction of
+    the blood outside the nozzle's gate."""
     if len(x) == 0:
         return np.zeros((0, 2)), np.zeros(0), 0.0
     xz, here = x[:, [0, 2]], nozzle[[0, 2]]
@@ -103,11 +166,20 @@ def blood_goals(x: np.ndarray, nozzle: np.ndarray, reach: float, cell: float, ma
     shape = np.maximum(np.ceil((xz.max(axis=0) + reach - lo) / cell).astype(int), 1)
     centres = lo + (np.stack(np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij"), -1) + 0.5) * cell
     centres = centres.reshape(-1, 2)
-    inside = np.all(np.abs(xz[None, :, :] - centres[:, None, :]) <= reach, axis=2)
-    value = inside.sum(axis=1).astype(float)
+    value = np.all(np.abs(xz[None, :, :] - centres[:, None, :]) <= reach, axis=2).sum(axis=1).astype(float)
     away = np.any(np.abs(centres - here) > reach, axis=1)
-    steps = np.max(np.abs(centres - here), axis=1) / max_step
-    score = np.where(away & (value > 0), value / (1.0 + steps / travel_cost), 0.0)
+    return centres, np.where(away, value, 0.0), far
+
+
+def blood_goals(x: np.ndarray, nozzle: np.ndarray, reach: float, cell: float, max_step: float,
+                travel_cost: float, count: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """The ``count`` best places to go for the blood ``x`` [cm] (n, 3) from ``nozzle``: the cells of
+    ``blood_picture`` by value discounted by travel, value / (1 + steps / travel_cost) (steps: the infinity-norm
+    distance over the step limit), best first, with their scores; and the fraction of the blood outside the gate.
+    Fewer (or none) where fewer cells hold blood."""
+    centres, value, far = blood_picture(x, nozzle, reach, cell)
+    steps = np.max(np.abs(centres - nozzle[[0, 2]]), axis=1) / max_step
+    score = value / (1.0 + steps / travel_cost)
     order = [k for k in np.argsort(-score, kind="stable") if score[k] > 0][:count]
     return centres[order], score[order], far
 
@@ -128,8 +200,8 @@ class MPCGlobalPolicy(MPCPolicy):
         """Control steps of an episode, if known: a look-ahead then ends where the episode ends (the residual is
         counted there), so a trip that cannot pay off before the end is not taken."""
         g = self.global_params
-        self.options = 1 + g.candidates
-        """Look-ahead worlds per world: staying, then the candidate cells."""
+        self.options = 1 + g.candidates + (1 if g.tour > 1 else 0)
+        """Look-ahead worlds per world: staying, the candidate cells, the tour."""
         self.look = Model.from_mesh(
             model.mesh_points.numpy(), model.mesh_indices.numpy().reshape(-1, 3),
             emitters=[e for e in model.emitters for _ in range(self.options)], domain_min=model.domain_min,
@@ -144,10 +216,10 @@ class MPCGlobalPolicy(MPCPolicy):
         start = super().reset(scene, state, progress=progress, stop=stop)
         b = self.model.num_worlds
         self.mode = np.full(b, LOCAL)
-        self.goal = np.zeros((b, 3))
+        self.routes: list[Routes | None] = [None] * b
+        """Each travelling world's route (a cell, or a tour of cells)."""
         self.held = np.zeros(b, dtype=int)
         """Steps since the spot was taken (the start or an arrival)."""
-        self.still = np.zeros(b, dtype=int)
         self.decisions = []
         return start
 
@@ -159,71 +231,96 @@ class MPCGlobalPolicy(MPCPolicy):
         due = np.flatnonzero((self.mode == LOCAL) & (self.held >= g.hold) & ((self.held - g.hold) % g.window == 0))
         if len(due):
             self._look(state, nozzle, due, step)
-        travelling = np.flatnonzero(self.mode == TRAVEL)
-        if len(travelling):
-            moved = travel_step(self.constraints, nozzle[travelling], self.goal[travelling])
-            target[travelling] = moved
-            gap = np.max(np.abs(self.goal[travelling] - moved), axis=1)
-            still = np.max(np.abs(moved - nozzle[travelling]), axis=1) < 1e-4
-            self.still[travelling] = np.where(still, self.still[travelling] + 1, 0)
-            arrived = travelling[(gap <= self.constraints.max_step * 1.001) | (self.still[travelling] >= g.stuck)]
-            if len(arrived):
-                self.mode[arrived], self.held[arrived] = LOCAL, 0
-                self.controller.reset(target, worlds=arrived)  # Algorithm 2 plans afresh from where it arrived
+        arrived = []
+        for w in np.flatnonzero(self.mode == TRAVEL):
+            route = self.routes[w]
+            target[w] = route.step(nozzle[w][None])[0]
+            if route.done[0]:
+                arrived.append(w)
+        if arrived:
+            self.mode[arrived], self.held[arrived] = LOCAL, 0
+            for w in arrived:
+                self.routes[w] = None
+            self.controller.reset(target, worlds=arrived)  # Algorithm 2 plans afresh from where it arrived
         return target, info
 
     def _look(self, state: State, nozzle: np.ndarray, worlds: np.ndarray, step: int) -> None:
-        """Weigh the best cells against staying for the given worlds, by a look-ahead over batched worlds."""
+        """Weigh the best cells (and a tour of the fullest) against staying for the given worlds, by a look-ahead
+        over batched worlds (or by the picture alone: ``decide="picture"``)."""
         g, c, b, k = self.global_params, self.constraints, self.model.num_worlds, self.options
         n = self.model.particles_per_world
         x = state.particle_x.numpy().reshape(b, n, 3)
         active = state.particle_status.numpy().reshape(b, n) == 1
         reach = float(self.model.suction.gate_half_extent)
-        goals = np.repeat(nozzle, k, axis=0)  # every option stays unless it is a candidate cell below
+        low = c.lower[1]
+        # Every option is a route; an option that is not filled in below stays where the nozzle is.
+        routes = [nozzle[w][None] for w in range(b) for _ in range(k)]
         looking = []
         for w in worlds:
-            cells, scores, far = blood_goals(x[w][active[w]], nozzle[w], reach, g.cell, c.max_step, g.travel_cost,
+            blood = x[w][active[w]]
+            cells, scores, far = blood_goals(blood, nozzle[w], reach, g.cell, c.max_step, g.travel_cost,
                                              g.candidates)
             if far < g.far_fraction or len(cells) == 0:
                 continue
-            for j, (cx, cz) in enumerate(cells):
-                goals[w * k + 1 + j] = c.project_point(np.array([cx, c.lower[1], cz]))
-            looking.append((int(w), len(cells), far))
+            on_floor = [c.project_point(np.array([cx, low, cz])) for cx, cz in cells]
+            for j, point in enumerate(on_floor):
+                routes[w * k + 1 + j] = point[None]
+            options = 1 + len(cells)
+            if g.tour > 1:
+                centres, value, _ = blood_picture(blood, nozzle[w], reach, g.cell)
+                tour = plan_tour(centres, value, nozzle[w][[0, 2]], reach, g.tour)
+                if len(tour) > 1:
+                    routes[w * k + k - 1] = c.project_points(np.column_stack([tour[:, 0], np.full(len(tour), low),
+                                                                               tour[:, 1]]))
+                    options = k
+            looking.append((int(w), options, far, [float(v) for v in scores], blood, on_floor))
         if not looking:
             return
         if g.decide == "picture":
-            for w, options, far in looking:
-                gate = np.all(np.abs(x[w][active[w]][:, [0, 2]] - nozzle[w][[0, 2]]) <= reach, axis=1).sum()
-                best = blood_goals(x[w][active[w]], nozzle[w], reach, g.cell, c.max_step, g.travel_cost, 1)[1][0]
-                go = best > g.advantage * max(int(gate), 1)
+            for w, options, far, scores, blood, on_floor in looking:
+                gate = int(np.all(np.abs(blood[:, [0, 2]] - nozzle[w][[0, 2]]) <= reach, axis=1).sum())
+                go = scores[0] > g.advantage * max(gate, 1)
                 self.decisions.append({"step": int(step), "world": w, "nozzle": nozzle[w].tolist(),
-                                       "options": goals[w * k: w * k + 2].tolist(), "gate": int(gate),
-                                       "score": float(best), "far_fraction": far, "go": bool(go)})
+                                       "options": [on_floor[0].tolist()], "gate": gate, "score": scores[0],
+                                       "far_fraction": far, "go": bool(go)})
                 if go:
-                    self.mode[w], self.goal[w], self.still[w] = TRAVEL, goals[w * k + 1], 0
+                    self._travel(w, on_floor[0][None], tour=False)
             return
         self.look.set_emitters([e for e in self.model.emitters for _ in range(k)])
         self.look_loop.state.assign(replicate_state(self.model, state, self.look, [w for w in range(b) for _ in range(k)]))
         horizon = g.lookahead if self.episode_steps is None else min(g.lookahead, self.episode_steps - step)
+        trips = Routes(c, routes, g.dwell, g.stuck)
         run = self.look_loop.run(max(horizon, 1), nozzle=np.repeat(nozzle, k, axis=0),
-                                 act=lambda now, at, s: (travel_step(c, at, goals), None), count=False,
-                                 phase="lookahead")
+                                 act=lambda now, at, s: (trips.step(at), None), count=False, phase="lookahead")
         left = self.look_loop.counts_below().reshape(b, k)
-        for w, options, far in looking:
-            stay, best = int(left[w, 0]), 1 + int(np.argmin(left[w, 1:1 + options]))
+        for w, options, far, scores, blood, on_floor in looking:
+            used = [0, *range(1, 1 + len(on_floor)), *([k - 1] if options == k and g.tour > 1 else [])]
+            stay = int(left[w, 0])
+            best = min(used[1:], key=lambda j: left[w, j])
             go = left[w, best] < stay - max(2.0, g.margin * stay)
             self.decisions.append({"step": int(step), "world": w, "nozzle": nozzle[w].tolist(),
-                                   "options": goals[w * k: w * k + 1 + options].tolist(),
-                                   "left": [int(v) for v in left[w, :1 + options]], "far_fraction": far,
-                                   "lookahead": run.steps, "go": bool(go)})
+                                   "options": [routes[w * k + j].tolist() for j in used],
+                                   "left": [int(left[w, j]) for j in used], "far_fraction": far,
+                                   "lookahead": run.steps, "go": bool(go),
+                                   "choice": None if not go else ("tour" if best == k - 1 and g.tour > 1 else "cell")})
             if go:
-                self.mode[w], self.goal[w], self.still[w] = TRAVEL, goals[w * k + best], 0
+                self._travel(w, routes[w * k + best], tour=len(routes[w * k + best]) > 1)
+
+    def _travel(self, w: int, waypoints: np.ndarray, tour: bool) -> None:
+        g = self.global_params
+        self.mode[w] = TRAVEL
+        self.routes[w] = Routes(self.constraints, [waypoints], g.dwell if tour else 0, g.stuck)
 
 
 def picture_only(**kwargs) -> MPCGlobalPolicy:
     """The ablation of ``mpc-global`` without its look-ahead (``decide="picture"``), as a plug-in policy:
     ``--policies hemosuction.mpc.global_policy:picture_only`` (takes ``mpc.PLUGIN_ARGUMENTS``)."""
     return _ablation("mpc-global, picture only", GlobalParams(decide="picture"), **kwargs)
+
+
+def with_tour(**kwargs) -> MPCGlobalPolicy:
+    """``mpc-global`` with a tour of 6 cells among its look-ahead options (plug-in, as ``picture_only``)."""
+    return _ablation("mpc-global, with a tour", GlobalParams(tour=6), **kwargs)
 
 
 def no_travel_cost(**kwargs) -> MPCGlobalPolicy:
@@ -241,4 +338,5 @@ def _ablation(name: str, params: GlobalParams, *, model, constraints, mpc=None, 
     return policy
 
 
-__all__ = ["GlobalParams", "MPCGlobalPolicy", "blood_goals", "no_travel_cost", "picture_only", "travel_step"]
+__all__ = ["GlobalParams", "MPCGlobalPolicy", "Routes", "blood_goals", "blood_picture", "no_travel_cost",
+           "picture_only", "plan_tour", "travel_step", "with_tour"]

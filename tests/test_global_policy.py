@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from hemosuction.mpc import Episode, EpisodeSettings, GlobalParams, ToolConstraints
-from hemosuction.mpc.global_policy import blood_goals, travel_step
+from hemosuction.mpc.global_policy import Routes, blood_goals, plan_tour, travel_step
 from hemosuction.scenes.box import box_scene
 
 SPACING = 0.7613
@@ -131,3 +131,27 @@ def test_the_picture_only_ablation_goes_by_the_picture_without_simulating():
     first = policy.decisions[0]
     assert first["go"] and first["score"] > 2.0 * max(first["gate"], 1) and "left" not in first
     assert _far_left(episode) == 0 and result.metrics.residual < 0.2
+
+
+def test_a_route_visits_its_waypoints_in_order_dwells_and_passes_one_it_cannot_reach():
+    c = ToolConstraints(lower=np.array([0.0, 1.0, 0.0]), upper=np.array([8.0, 9.0, 5.0]), max_step=0.05)
+    wall = np.array([[1.0, 1.0, 1.0], [1.0, 1.0, 9.0], [2.0, 1.0, 1.0]])  # the second lies beyond the tool box
+    routes = Routes(c, [wall, np.array([[0.5, 1.0, 1.0]])], dwell=3, stuck=4)
+    nozzle = np.array([[0.5, 1.0, 1.0], [0.5, 1.0, 1.0]])
+    seen = []
+    for _ in range(400):
+        nozzle = routes.step(nozzle)
+        seen.append(routes.index[0])
+        if routes.done.all():
+            break
+    assert routes.done.all() and seen == sorted(seen) and set(seen) == {0, 1, 2}
+    np.testing.assert_allclose(nozzle[0], [2.0, 1.0, 1.0], atol=0.05 + 1e-6)  # arrived: within a step of it
+    np.testing.assert_allclose(nozzle[1], [0.5, 1.0, 1.0])  # a route to where it stands is done at once
+
+
+def test_a_tour_sweeps_from_the_farthest_full_cell_back_to_the_start():
+    cells = np.array([[2.0, 1.0], [2.5, 1.0], [6.0, 1.0], [9.0, 1.0], [9.0, 4.0]])
+    values = np.array([5.0, 9.0, 4.0, 3.0, 0.0])
+    tour = plan_tour(cells, values, np.array([0.0, 1.0]), reach=1.5, count=3)
+    # [2.0, 1.0] overlaps the fuller [2.5, 1.0]; the empty cell is left out; farthest first, the start last.
+    np.testing.assert_allclose(tour, [[9.0, 1.0], [6.0, 1.0], [2.5, 1.0], [0.0, 1.0]])
