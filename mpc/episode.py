@@ -24,7 +24,7 @@ import numpy as np
 from hemosuction.pbf import Model, SimParams, SolverPBF, State, SuctionParams
 
 from .constraints import ToolConstraints
-from .controller import MPCParams
+from .controller import MPCParams, PlanInfo
 from .loop import ClosedLoop, Interrupted, LoopRun, StepRecord, Tool
 from .metrics import SuctionMetrics, average_metrics, remaining_fraction, suction_metrics
 from .global_policy import MPCGlobalPolicy
@@ -164,16 +164,65 @@ def plugin_policies(spec: str, **available) -> list:
     except (TypeError, ValueError):
         parameters = {}
     takes_all = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values())
-    made = factory(**{k: v for k, v in available.items() if takes_all or k in parameters})
+    try:
+        made = factory(**{k: v for k, v in available.items() if takes_all or k in parameters})
+    except TypeError as exc:
+        raise ValueError(f"policy {spec!r}: calling {attr} failed ({exc}); it is called with those of these "
+                         f"keywords that it names: {', '.join(PLUGIN_ARGUMENTS)}") from None
     variants = list(made) if isinstance(made, (list, tuple)) else [made]
     for policy in variants:
+        if isinstance(policy, type):
+            raise ValueError(f"policy {spec!r}: {attr} returned the class {policy.__name__}, not a policy (an "
+                             "instance of it; see mpc.Policy)")
         missing = [m for m in ("reset", "act") if not callable(getattr(policy, m, None))]
         if missing:
             raise ValueError(f"policy {spec!r}: {type(policy).__name__} has no {' or '.join(missing)} method "
                              "(see mpc.Policy)")
         if not getattr(policy, "name", None):
             policy.name = spec
-    return variants
+    constraints, worlds = available["constraints"], available["model"].num_worlds
+    return [CheckedPolicy(policy, constraints, worlds, spec) for policy in variants]
+
+
+class CheckedPolicy:
+    """A plugged-in policy held to the tool, as the project's policies are by construction: its start and every
+    target must be finite points of shape (3,) or (num_worlds, 3) [cm] (else ``ValueError`` naming the policy and the
+    step); the start is put into the tool box, every target within the step limit of the nozzle and into the box
+    (``ToolConstraints``, the MPC's own projection). ``act``'s second value passes on if it is a ``PlanInfo``."""
+
+    def __init__(self, policy, constraints: ToolConstraints, num_worlds: int, spec: str):
+        self.policy, self.constraints, self.num_worlds, self.spec = policy, constraints, int(num_worlds), spec
+        self.name = policy.name
+
+    def __getattr__(self, name: str):  # what the policy itself offers (decisions, start_results, ...)
+        return getattr(self.policy, name)
+
+    def reset(self, scene, state: State, *, progress=None, stop=None) -> np.ndarray:
+        start = self._points(self.policy.reset(scene, state, progress=progress, stop=stop), "reset's start")
+        return self.constraints.project_points(start)
+
+    def act(self, state: State, nozzle, step: int):
+        out = self.policy.act(state, nozzle, step)
+        if not (isinstance(out, tuple) and len(out) == 2):
+            raise ValueError(f"policy {self.spec!r}: act must return (target, info), got {type(out).__name__} at "
+                             f"step {step}")
+        target = self._points(out[0], f"act's target at step {step}")
+        here = np.broadcast_to(np.asarray(nozzle, float), target.shape)
+        m = self.constraints.max_step
+        target = self.constraints.project_points(here + np.clip(target - here, -m, m))
+        return target, (out[1] if isinstance(out[1], PlanInfo) else None)
+
+    def _points(self, value, what: str) -> np.ndarray:
+        try:
+            p = np.asarray(value, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"policy {self.spec!r}: {what} is not numbers: {value!r}") from None
+        b = self.num_worlds
+        if p.shape not in ((3,), (b, 3)):
+            raise ValueError(f"policy {self.spec!r}: {what} has shape {p.shape}; expected (3,) or ({b}, 3) [cm]")
+        if not np.all(np.isfinite(p)):
+            raise ValueError(f"policy {self.spec!r}: {what} is not finite: {np.round(p, 4).tolist()}")
+        return np.array(np.broadcast_to(p, (b, 3)))
 
 
 class Episode:
@@ -296,5 +345,6 @@ class Episode:
         return results
 
 
-__all__ = ["Episode", "EpisodeResult", "EpisodeSettings", "Interrupted", "PLUGIN_ARGUMENTS", "StepRecord",
+__all__ = ["CheckedPolicy", "Episode", "EpisodeResult", "EpisodeSettings", "Interrupted", "PLUGIN_ARGUMENTS",
+           "StepRecord",
            "average_variants", "make_policies", "plugin_policies"]

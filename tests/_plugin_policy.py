@@ -49,3 +49,27 @@ class NotAPolicy:
 
     def __init__(self, **kwargs):
         pass
+
+
+class NaNTarget(TowardsBlood):
+    """Starts well, then returns a NaN target: the run fails, naming the policy and the step, and is not scored."""
+
+    def act(self, state, nozzle, step):
+        return np.full(3, np.nan), None
+
+
+class Teleport(TowardsBlood):
+    """Starts far outside the tool box and asks for its corners in turn: held to the box and the step limit."""
+
+    def reset(self, scene, state, *, progress=None, stop=None):
+        return np.full(3, 1000.0)
+
+    def act(self, state, nozzle, step):
+        return (self.constraints.upper if step % 2 else self.constraints.lower).copy(), None
+
+
+class WrongShape(TowardsBlood):
+    """Returns a target of two coordinates."""
+
+    def act(self, state, nozzle, step):
+        return np.zeros(2), None

@@ -168,7 +168,7 @@ def test_changed_settings_are_refused(bench, capsys):
     journal = (out / "runs.jsonl").read_text()
     assert benchmark("run", "--out", out, *ARGS, "--steps", 6) == 2
     err = capsys.readouterr().err
-    assert "other settings" in err and "settings differ" in err and "'steps': 6" in err
+    assert "other settings (settings.steps: 5 there, 6 now)" in err
     assert (out / "runs.jsonl").read_text() == journal
 
 

@@ -571,6 +571,19 @@ def plot_curves(path: str | os.PathLike, summary: dict) -> Path:
     return _save(fig, path)
 
 
+def journal_scope(records: list[dict], suite: str, cavities=(), policies=(), seeds=()) -> tuple[list, list, list]:
+    """What a folder's summary covers: every cavity, policy and seed its journal holds runs of, with the given ones
+    (a command's own) first where they are present; cavities in the suite's order, seeds sorted."""
+    from hemosuction.scenes.procedural import SUITES
+
+    present = {cavity_name(r) for r in records} | set(cavities)
+    order = [s.name for s in SUITES.get(suite, ())]
+    cavities = [c for c in order if c in present] + sorted(present - set(order))
+    policies = list(dict.fromkeys([*policies, *(r["policy"] for r in records)]))
+    seeds = sorted({*seeds, *(r["seed"] for r in records)})
+    return cavities, policies, seeds
+
+
 def write_benchmark(folder: str | os.PathLike, summary: dict) -> dict:
     """Write ``OUTPUTS`` into ``folder`` from a ``benchmark_summary``; returns the paths by file name."""
     folder = Path(folder)
@@ -613,18 +626,11 @@ def load_benchmark(folder: str | os.PathLike) -> dict:
         saved = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
     except (OSError, ValueError):
         pass
-    if saved.get("kind") == KIND and all(k in saved for k in ("cavities", "policies", "seeds")):
-        cavities, policies, seeds = saved["cavities"], saved["policies"], saved["seeds"]
-        extra = {k: saved[k] for k in ("preset", "not_run") if k in saved}
-    else:
-        from hemosuction.scenes.procedural import SUITES
-
-        present = {cavity_name(r) for r in records}
-        order = [s.name for s in SUITES.get(config["suite"], ())]
-        cavities = [c for c in order if c in present] + sorted(present - set(order))
-        policies = list(dict.fromkeys(r["policy"] for r in records))
-        seeds = sorted({r["seed"] for r in records})
-        extra = {}
+    if saved.get("kind") != KIND:
+        saved = {}
+    cavities, policies, seeds = journal_scope(records, config["suite"], saved.get("cavities", ()),
+                                              saved.get("policies", ()), saved.get("seeds", ()))
+    extra = {k: saved[k] for k in ("preset", "not_run") if k in saved}
     return benchmark_summary(config, records, cavities=cavities, policies=policies, seeds=seeds, extra=extra)
 
 

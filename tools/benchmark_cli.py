@@ -180,13 +180,14 @@ def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> in
     for key, error in progress.failed.items():
         print(f"  {key} failed:\n" + "\n".join("    " + line for line in error.rstrip().splitlines()),
               file=sys.stderr)
-    records = [journal.records[s.key] for s in plan.specs if s.key in journal]
+    records = list(journal.records.values())  # the whole folder: earlier commands' policies and seeds too
     if not records:
         print(f"{_PROG} run: no run finished; nothing to score", file=sys.stderr)
         return 1
-    summary = bm.benchmark_summary(journal.config, records, cavities=plan.cavities, policies=plan.policies,
-                                   seeds=plan.seeds, extra={"preset": args.preset, "not_run": plan.not_run,
-                                                            "failed": sorted(progress.failed)})
+    cavities, policies, seeds = bm.journal_scope(records, args.suite, plan.cavities, plan.policies, plan.seeds)
+    summary = bm.benchmark_summary(journal.config, records, cavities=cavities, policies=policies, seeds=seeds,
+                                   extra={"preset": args.preset, "not_run": plan.not_run,
+                                          "failed": sorted(progress.failed)})
     files = bm.write_benchmark(args.out, summary)
     print()
     print(bm.format_report(summary, detail=False))

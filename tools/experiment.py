@@ -363,6 +363,18 @@ def _execute_ray(tasks: list, *, workers: int, address: str | None):
 
 # ----------------------------------------------------------------------------------------------------- journal
 
+def _differences(there: dict, now: dict, prefix: str = "") -> list[str]:
+    """``key: old there, new now`` for every leaf that differs between two configurations (nested dicts walked)."""
+    out = []
+    for key in sorted(set(there) | set(now)):
+        a, b = there.get(key), now.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key}: {a!r} there, {b!r} now")
+    return out
+
+
 class JournalError(ValueError):
     """A journal folder that holds records made with other settings."""
 
@@ -382,11 +394,9 @@ class Journal:
         if self.config_path.exists():
             old = json.loads(self.config_path.read_text(encoding="utf-8"))
             if old != self.config:
-                diff = sorted(k for k in set(old) | set(self.config) if old.get(k) != self.config.get(k))
                 raise JournalError(
-                    f"{self.path.parent} holds runs made with other settings ({', '.join(diff)} differ: "
-                    f"{ {k: old.get(k) for k in diff} } there, { {k: self.config.get(k) for k in diff} } now); "
-                    "use another output folder or delete it")
+                    f"{self.path.parent} holds runs made with other settings ({'; '.join(_differences(old, self.config))}"
+                    "); use another output folder or delete it")
         else:
             write_json(self.config_path, self.config)
         self.records: dict[str, dict] = {}

@@ -1,0 +1,45 @@
+"""Plugged-in policies (``module:Class``, ``mpc.episode.plugin_policies``): held to the tool box and the step limit
+like the project's own, and refused with the policy named when they return what no tool can do."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from hemosuction.mpc import Episode, EpisodeSettings
+from hemosuction.scenes import load_builtin
+from hemosuction.tools import cli
+
+SETTINGS = EpisodeSettings(warmup=20, steps=6, start_samples=0)
+
+
+def test_a_plugged_in_policy_is_held_to_the_tool_box_and_the_step_limit():
+    scene = load_builtin("case1")
+    result = Episode(scene, "_plugin_policy:Teleport", SETTINGS).run()[0][0]
+    lower, upper = scene.tool_min, scene.tool_max
+    assert np.all(result.nozzle_path >= lower - 1e-5) and np.all(result.nozzle_path <= upper + 1e-5)
+    assert np.max(np.abs(np.diff(result.nozzle_path, axis=0))) <= 0.05 + 1e-6
+
+
+@pytest.mark.parametrize("plugin, message", [
+    ("_plugin_policy:NaNTarget", r"policy '_plugin_policy:NaNTarget': act's target at step 0 is not finite"),
+    ("_plugin_policy:WrongShape", r"act's target at step 0 has shape \(2,\); expected \(3,\) or \(1, 3\)"),
+    ("_plugin_policy:NotAPolicy", r"NotAPolicy has no reset or act method"),
+])
+def test_what_no_tool_can_do_is_refused_naming_the_policy(plugin, message):
+    with pytest.raises(ValueError, match=message):
+        Episode(load_builtin("case1"), plugin, SETTINGS).run()
+
+
+def test_a_failing_plugin_is_not_scored_by_the_benchmark(tmp_path, capsys):
+    tiny = ["--warmup", "20", "--steps", "4", "--iterations", "1", "--horizon", "2", "--start-samples", "0",
+            "--lookahead", "1", "--device", "cpu", "--workers", "1"]
+    code = cli.main(["benchmark", "run", "--suite", "standard", "--cavities", "trough-01", "--policies",
+                     "fixed-emission,_plugin_policy:NaNTarget", "--out", str(tmp_path / "b"), *tiny])
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "act's target at step 0 is not finite" in err
+    records = [json.loads(line) for line in (tmp_path / "b" / "runs.jsonl").read_text().splitlines()]
+    assert [r["policy"] for r in records] == ["fixed-emission"]
