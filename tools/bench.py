@@ -227,7 +227,7 @@ def bench_profile(config: str, device, repeats: int = 3) -> dict:
 
     dev = wp.get_device(device)
     with wp.ScopedDevice(dev):
-        model, state, controller, nozzle = mpc_fixture(config, dev, worlds)
+        model, state, controller, nozzle = mpc_fixture(config, dev)
         r = controller.rollout
         u = np.repeat(np.asarray(nozzle, np.float32)[None], r.horizon, axis=0)
         r.loss_and_grad(state, u)  # compile, capture
