@@ -335,7 +335,10 @@ def benchmark_summary(config: dict, records: list[dict], *, cavities: list[str],
     volume = particle_volume()
     scores = summarize_benchmark(records, cavities, policies, seeds=seeds, volume=volume)
     have = {(cavity_name(r), r["policy"], r["seed"]) for r in records}
-    missing = [f"{c}/{p}/seed={s}" for c in cavities for p in policies for s in seeds
+    # A policy is due the seeds it was run with anywhere in the folder (a deterministic baseline may be run with one),
+    # or every seed if it has none yet.
+    run_seeds = {p: sorted({r["seed"] for r in records if r["policy"] == p}) or list(seeds) for p in policies}
+    missing = [f"{c}/{p}/seed={s}" for c in cavities for p in policies for s in run_seeds[p]
                if (c, p, s) not in have and p not in (extra or {}).get("not_run", {}).get(c, {})]
     return {
         **{k: config[k] for k in ("kind", "suite", "generator", "settings", "device")},
