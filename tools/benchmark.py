@@ -607,13 +607,15 @@ def load_benchmark(folder: str | os.PathLike) -> dict:
     Raises ``BenchmarkError`` when the folder holds no benchmark or no finished run."""
     folder = Path(folder)
     config_path = folder / (Path(JOURNAL).stem + "-config.json")
+    hint = f"run 'hemosuction benchmark run --suite NAME --policies P,… --out {folder}' first"
+    if folder.exists() and not folder.is_dir():
+        raise BenchmarkError(f"{folder}: is a file; name the folder a benchmark run wrote")
     if not folder.is_dir():
-        raise BenchmarkError(f"{folder}: no such folder (run 'hemosuction benchmark run --out {folder}' first)")
+        raise BenchmarkError(f"{folder}: no such folder ({hint})")
     try:
         config = json.loads(config_path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise BenchmarkError(f"{folder} holds no benchmark: no {config_path.name} (run 'hemosuction benchmark run "
-                             f"--out {folder}' first)") from None
+        raise BenchmarkError(f"{folder} holds no benchmark: no {config_path.name} ({hint})") from None
     except (OSError, ValueError) as exc:
         raise BenchmarkError(f"{config_path}: cannot read it ({exc})") from None
     if not isinstance(config, dict) or config.get("kind") != KIND:

@@ -117,7 +117,7 @@ def _run(args: argparse.Namespace) -> int:
         try:
             import ray  # noqa: F401
         except ImportError:
-            return _fail("run", "--backend ray needs the 'ray' package (pip install ray)")
+            return _fail("run", '--backend ray needs the ray package (pip install -c constraints.txt ".[ray]")')
     with OutputPaths() as outputs:
         try:
             outputs.folder("--out", args.out)

@@ -286,7 +286,7 @@ def _sweep_in(args: argparse.Namespace) -> int:
         try:
             import ray  # noqa: F401
         except ImportError:
-            return _fail("sweep", "--backend ray needs the 'ray' package (pip install ray)")
+            return _fail("sweep", '--backend ray needs the ray package (pip install -c constraints.txt ".[ray]")')
     settings, device = _setup("sweep", args)
     if settings is None:
         return device
