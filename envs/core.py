@@ -130,14 +130,8 @@ class SuctionBase:
         r = self.randomization
         if not r.varies_model:
             return {}
-        if r.cavity_kinds and not build:
-            from hemosuction.scenes.procedural import MAX_SEED
-
-            rng.integers(len(r.cavity_kinds)), rng.integers(MAX_SEED + 1)  # the same draws as a built one, discarded
-            _, sim, drawn = Randomization(fluid=r.fluid).draw_model(rng, None, self.base_sim)
-            return drawn
-        source, sim, drawn = r.draw_model(rng, self.base_scene, self.base_sim)
-        if not build:
+        source, sim, drawn = r.draw_model(rng, self.base_scene, self.base_sim, generate=build)
+        if not build:  # the same draws as a built one (the world's stream stays SuctionEnv's), nothing made
             return drawn
         key = (id(source) if r.cavity_kinds else (drawn.get("scene_index"), str(source)), sim)
         if key != self._scene_key:

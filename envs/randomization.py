@@ -104,9 +104,11 @@ class Randomization:
         """Whether a draw can change the cavity or the physics (a new model), not just the bleed."""
         return bool(self.scenes or self.cavity_kinds or self.fluid)
 
-    def draw_model(self, rng: np.random.Generator, scene, sim: SimParams) -> tuple[object, SimParams, dict]:
+    def draw_model(self, rng: np.random.Generator, scene, sim: SimParams, *,
+                   generate: bool = True) -> tuple[object, SimParams, dict]:
         """The cavity and the physics of one episode: (scene or scene source, SimParams, what was drawn). The scene
-        comes back as given, as an entry of ``scenes`` (name, path or Scene) or as a generated ``Scene``."""
+        comes back as given, as an entry of ``scenes`` (name, path or Scene) or as a generated ``Scene`` (None with
+        ``generate`` False: the draws are made, the cavity is not built)."""
         drawn = {}
         if self.scenes is not None:
             k = int(rng.integers(len(self.scenes)))
@@ -117,7 +119,7 @@ class Randomization:
 
             kind = self.cavity_kinds[int(rng.integers(len(self.cavity_kinds)))]
             seed = int(rng.integers(procedural.MAX_SEED + 1))
-            scene = procedural.generate_cavity(kind, seed).scene()
+            scene = procedural.generate_cavity(kind, seed).scene() if generate else None
             drawn["cavity"] = {"kind": kind, "seed": seed}
         if self.fluid:
             fields = {f.name: f for f in dataclasses.fields(SimParams)}
