@@ -19,6 +19,10 @@ Algorithm 2 for every step near the blood and adds, per world:
    when the projection holds it still for ``stuck`` steps (a wall in the way); then Algorithm 2 takes over from there
    with a fresh plan.
 
+5. **A sweep at the start**: at t0 the nozzle may start anywhere, so Algorithm 3's start is weighed, by the same
+   look-ahead to the episode's end, against a sweep that starts at the farthest of the fullest cells and comes back
+   through the others to Algorithm 3's start; where it leaves less blood the nozzle starts the sweep.
+
 The controller runs every step in every world (a travelling world's plan is not used); a look costs ``lookahead``
 forward steps of (1 + ``candidates``) worlds per world of the model, without gradients.
 """
@@ -67,7 +71,9 @@ class GlobalParams:
     where the nozzle is); 0 or 1: none, the default (tried on a few troughs, where a tour could not come back to the
     bleed before the episode ended; ``with_tour`` turns it on for the ablation)."""
     dwell: int = 5
-    """Steps the tour holds at each of its cells [steps]."""
+    """Steps a tour or a sweep holds at each of its cells [steps]."""
+    sweep: int = 6
+    """Cells of the start sweep weighed against Algorithm 3's start at t0 (``_sweep_start``); 0: none."""
     decide: str = "lookahead"
     """How a look decides: ``"lookahead"`` (the options simulated side by side, the default) or ``"picture"`` (the
     ablation without simulation: go to the best cell when its discounted blood exceeds ``advantage`` times the blood
@@ -80,7 +86,7 @@ class GlobalParams:
                   "cell": self.cell > 0, "travel_cost": self.travel_cost > 0, "candidates": self.candidates >= 1,
                   "lookahead": self.lookahead >= 1, "margin": self.margin >= 0, "stuck": self.stuck >= 1,
                   "decide": self.decide in ("lookahead", "picture"), "advantage": self.advantage > 0,
-                  "tour": self.tour >= 0, "dwell": self.dwell >= 0}
+                  "tour": self.tour >= 0, "dwell": self.dwell >= 0, "sweep": self.sweep >= 0}
         for name, ok in checks.items():
             if not ok:
                 raise ValueError(f"GlobalParams.{name} = {getattr(self, name)!r} is out of range")
@@ -221,6 +227,55 @@ class MPCGlobalPolicy(MPCPolicy):
         self.held = np.zeros(b, dtype=int)
         """Steps since the spot was taken (the start or an arrival)."""
         self.decisions = []
+        if self.global_params.sweep > 1:
+            start = self._sweep_start(state, np.array(start, dtype=float))
+        return start
+
+    def _sweep_start(self, state: State, start: np.ndarray) -> np.ndarray:
+        """At t0 the nozzle may start anywhere: weigh Algorithm 3's start against a sweep that starts at the farthest
+        of the fullest cells and comes back through the others to Algorithm 3's start (``plan_tour``), by a
+        look-ahead to the episode's end; the worlds where the sweep leaves less blood start it."""
+        g, c, b, k = self.global_params, self.constraints, self.model.num_worlds, self.options
+        n = self.model.particles_per_world
+        x = state.particle_x.numpy().reshape(b, n, 3)
+        active = state.particle_status.numpy().reshape(b, n) == 1
+        reach = float(self.model.suction.gate_half_extent)
+        routes = [start[w][None] for w in range(b) for _ in range(k)]
+        first = np.repeat(start, k, axis=0)
+        sweeps = {}
+        for w in range(b):
+            centres, value, far = blood_picture(x[w][active[w]], start[w], reach, g.cell)
+            if far < g.far_fraction:
+                continue
+            tour = plan_tour(centres, value, start[w][[0, 2]], reach, g.sweep)
+            if len(tour) < 3:  # a sweep needs a cell to start at, one on the way, and the way back
+                continue
+            points = c.project_points(np.column_stack([tour[:, 0], np.full(len(tour), c.lower[1]), tour[:, 1]]))
+            points[-1] = start[w]
+            first[w * k + 1], routes[w * k + 1] = points[0], points[1:]
+            sweeps[w] = points
+        if not sweeps:
+            return start
+        self.look.set_emitters([e for e in self.model.emitters for _ in range(k)])
+        self.look_loop.state.assign(replicate_state(self.model, state, self.look, [w for w in range(b) for _ in range(k)]))
+        horizon = g.lookahead if self.episode_steps is None else min(g.lookahead, self.episode_steps)
+        trips = Routes(c, routes, g.dwell, g.stuck)
+        self.look_loop.run(max(horizon, 1), nozzle=first, act=lambda now, at, s: (trips.step(at), None),
+                           count=False, phase="lookahead")
+        left = self.look_loop.counts_below().reshape(b, k)
+        swept = []
+        for w, points in sweeps.items():
+            go = left[w, 1] < left[w, 0] - max(2.0, g.margin * left[w, 0])
+            self.decisions.append({"step": 0, "world": w, "nozzle": start[w].tolist(), "options": points.tolist(),
+                                   "left": [int(left[w, 0]), int(left[w, 1])], "lookahead": horizon, "go": bool(go),
+                                   "choice": "sweep start" if go else None})
+            if go:
+                start[w] = points[0]
+                self.mode[w] = TRAVEL
+                self.routes[w] = Routes(c, [points[1:]], g.dwell, g.stuck)
+                swept.append(w)
+        if swept:
+            self.controller.reset(start, worlds=swept)
         return start
 
     def act(self, state: State, nozzle: np.ndarray, step: int) -> tuple[np.ndarray, PlanInfo]:
@@ -313,14 +368,19 @@ class MPCGlobalPolicy(MPCPolicy):
 
 
 def picture_only(**kwargs) -> MPCGlobalPolicy:
-    """The ablation of ``mpc-global`` without its look-ahead (``decide="picture"``), as a plug-in policy:
+    """The ablation of ``mpc-global`` without any look-ahead (``decide="picture"``, no start sweep), as a plug-in:
     ``--policies hemosuction.mpc.global_policy:picture_only`` (takes ``mpc.PLUGIN_ARGUMENTS``)."""
-    return _ablation("mpc-global, picture only", GlobalParams(decide="picture"), **kwargs)
+    return _ablation("mpc-global, picture only", GlobalParams(decide="picture", sweep=0), **kwargs)
 
 
 def with_tour(**kwargs) -> MPCGlobalPolicy:
     """``mpc-global`` with a tour of 6 cells among its look-ahead options (plug-in, as ``picture_only``)."""
     return _ablation("mpc-global, with a tour", GlobalParams(tour=6), **kwargs)
+
+
+def no_sweep(**kwargs) -> MPCGlobalPolicy:
+    """``mpc-global`` without its start sweep (plug-in, as ``picture_only``)."""
+    return _ablation("mpc-global, no start sweep", GlobalParams(sweep=0), **kwargs)
 
 
 def no_travel_cost(**kwargs) -> MPCGlobalPolicy:
@@ -338,5 +398,5 @@ def _ablation(name: str, params: GlobalParams, *, model, constraints, mpc=None, 
     return policy
 
 
-__all__ = ["GlobalParams", "MPCGlobalPolicy", "Routes", "blood_goals", "blood_picture", "no_travel_cost",
+__all__ = ["GlobalParams", "MPCGlobalPolicy", "Routes", "blood_goals", "blood_picture", "no_sweep", "no_travel_cost",
            "picture_only", "plan_tour", "travel_step", "with_tour"]

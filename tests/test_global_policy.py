@@ -115,7 +115,7 @@ def test_bench_policy_times_both_mpcs_from_the_same_cavity():
     mpc, glob = (json.loads(line) for line in out.stdout.splitlines())
     assert (mpc["policy"], glob["policy"]) == ("mpc", "mpc-global") and mpc["mean_over_mpc"] == 1.0
     assert glob["mean_over_mpc"] == pytest.approx(glob["step_ms_mean"] / mpc["step_ms_mean"])
-    assert mpc["step_ms_median"] > 0 and glob["looks"] == 0  # 4 steps: before its first look
+    assert mpc["step_ms_median"] > 0 and glob["looks"] <= 1  # 4 steps: at most the start sweep's weighing
     bad = subprocess.run([sys.executable, "-m", "hemosuction.tools.cli", "bench", "policy", "--policies", "greedy"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "--policies: unknown greedy" in bad.stderr
@@ -128,6 +128,7 @@ def test_the_picture_only_ablation_goes_by_the_picture_without_simulating():
     result = episode.run()[0][0]
     policy = episode.policies[0]
     assert policy.name == "mpc-global, picture only" and policy.global_params.decide == "picture"
+    assert policy.global_params.sweep == 0
     first = policy.decisions[0]
     assert first["go"] and first["score"] > 2.0 * max(first["gate"], 1) and "left" not in first
     assert _far_left(episode) == 0 and result.metrics.residual < 0.2
@@ -155,3 +156,19 @@ def test_a_tour_sweeps_from_the_farthest_full_cell_back_to_the_start():
     tour = plan_tour(cells, values, np.array([0.0, 1.0]), reach=1.5, count=3)
     # [2.0, 1.0] overlaps the fuller [2.5, 1.0]; the empty cell is left out; farthest first, the start last.
     np.testing.assert_allclose(tour, [[9.0, 1.0], [6.0, 1.0], [2.5, 1.0], [0.0, 1.0]])
+
+
+def test_at_the_start_a_sweep_from_the_far_pool_back_is_weighed_against_algorithm_3s_start():
+    """No bleed, two pools: starting at the far pool and sweeping back clears both; the look-ahead says so."""
+    scene, seeded = _two_pools(bleed=False)
+    settings = EpisodeSettings(warmup=30, steps=200, horizon=6, iterations=3, start_samples=0)
+    episode = Episode(scene, "mpc-global", settings, seeded=seeded)
+    result = episode.run()[0][0]
+    first = episode.policies[0].decisions[0]
+    assert first["step"] == 0 and first["choice"] == "sweep start" and first["left"][1] < first["left"][0]
+    assert result.start[0] > 4.0  # it started over the far pool, not over the scene's start at x = 1.5
+    np.testing.assert_allclose(first["options"][-1], scene.suction.start, atol=1e-6)  # and swept back there
+    assert _far_left(episode) == 0 and result.metrics.residual < 0.1
+    short = Episode(scene, "hemosuction.mpc.global_policy:no_sweep", settings, seeded=seeded)
+    short.run()
+    assert all(d["step"] > 0 for d in short.policies[0].decisions)
