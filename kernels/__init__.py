@@ -25,7 +25,10 @@ from .density import (
     apply_delta,
 )
 from .suction import suction_displacement, apply_suction
-from .boundary import CONTACT_SLOTS, closest_point_triangle, project_onto_contact, find_contacts, apply_contacts
+from .boundary import (
+    CONTACT_SLOTS, closest_point_triangle, project_onto_contact, find_contacts, apply_contacts, wall_distance,
+    wall_gradient, project_onto_wall, sample_wall_sdf, refine_wall_sdf, find_wall_contacts, apply_wall_contacts,
+)
 from .integrate import (
     EmitterData,
     emit_particles,
@@ -76,6 +79,13 @@ __all__ = [
     "project_onto_contact",
     "find_contacts",
     "apply_contacts",
+    "wall_distance",
+    "wall_gradient",
+    "project_onto_wall",
+    "sample_wall_sdf",
+    "refine_wall_sdf",
+    "find_wall_contacts",
+    "apply_wall_contacts",
     "EmitterData",
     "emit_particles",
     "emitted_count",

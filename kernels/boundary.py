@@ -183,3 +183,265 @@ def apply_contacts(
                                      particle_radius)
         y = clamp_into_domain(y, domain_lo, domain_hi, particle_radius)
     particle_x_out[i] = y
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Walls as a signed-distance grid (issue 16; the authors' code, too, pushed particles out along a voxel SDF's
+# gradient, DESIGN §3). The tissue solid's signed distance φ (negative inside) is sampled once, at model build, on a
+# regular grid of cell ``wall_cell`` that covers the solid plus a margin (``sample_wall_sdf``, from the exact mesh
+# query); contacts then read φ by trilinear interpolation, eight reads a particle, with no BVH walk. The discrete part
+# (``find_wall_contacts``) decides which projections a particle gets and with which normals; the differentiable part
+# (``apply_wall_contacts``) recomputes them with φ read again at the moving point, so the gradient of a push is
+# I − n ∇φᵀ (the tangent plane of the wall), the normal and a crossing's surface point being constants of the
+# backward pass, like the contact faces of the mesh path above.
+# ---------------------------------------------------------------------------------------------------------------------
+
+WALL_TRACE_STEPS = wp.constant(24)
+"""Sphere-tracing steps along a particle's path through the grid before giving up on finding a crossing."""
+WALL_HIT_DISTANCE = wp.constant(1.0e-3)
+"""φ below which the trace has reached the surface [cm]."""
+
+
+# φ at x [cm], by trilinear interpolation of the grid (origin = the centre of cell (0, 0, 0)). Beyond the grid, which
+# encloses the solid with a margin, a lower bound of the distance: max(d, φ(x_c) − d) for the distance d to the
+# nearest grid point x_c (φ is 1-Lipschitz and the solid lies inside the grid), so a sphere trace never overshoots.
+@wp.func(module=MODULE)
+def wall_distance(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, x: wp.vec3) -> float:
+    q = (x - origin) / cell
+    qc = wp.vec3(
+        wp.clamp(q[0], 0.0, float(sdf.shape[0] - 1)),
+        wp.clamp(q[1], 0.0, float(sdf.shape[1] - 1)),
+        wp.clamp(q[2], 0.0, float(sdf.shape[2] - 1)),
+    )
+    i = wp.min(int(wp.floor(qc[0])), sdf.shape[0] - 2)
+    j = wp.min(int(wp.floor(qc[1])), sdf.shape[1] - 2)
+    k = wp.min(int(wp.floor(qc[2])), sdf.shape[2] - 2)
+    fx = qc[0] - float(i)
+    fy = qc[1] - float(j)
+    fz = qc[2] - float(k)
+    c00 = sdf[i, j, k] * (1.0 - fx) + sdf[i + 1, j, k] * fx
+    c10 = sdf[i, j + 1, k] * (1.0 - fx) + sdf[i + 1, j + 1, k] * fx
+    c01 = sdf[i, j, k + 1] * (1.0 - fx) + sdf[i + 1, j, k + 1] * fx
+    c11 = sdf[i, j + 1, k + 1] * (1.0 - fx) + sdf[i + 1, j + 1, k + 1] * fx
+    c0 = c00 * (1.0 - fy) + c10 * fy
+    c1 = c01 * (1.0 - fy) + c11 * fy
+    d = c0 * (1.0 - fz) + c1 * fz
+    out = wp.length(q - qc) * cell
+    if out > 0.0:
+        d = wp.max(out, d - out)
+    return d
+
+
+# ∇φ at x [1], the exact gradient of the trilinear interpolant inside the cell of x (at the nearest grid point for x
+# beyond the grid).
+@wp.func(module=MODULE)
+def wall_gradient(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, x: wp.vec3) -> wp.vec3:
+    q = (x - origin) / cell
+    qc = wp.vec3(
+        wp.clamp(q[0], 0.0, float(sdf.shape[0] - 1)),
+        wp.clamp(q[1], 0.0, float(sdf.shape[1] - 1)),
+        wp.clamp(q[2], 0.0, float(sdf.shape[2] - 1)),
+    )
+    i = wp.min(int(wp.floor(qc[0])), sdf.shape[0] - 2)
+    j = wp.min(int(wp.floor(qc[1])), sdf.shape[1] - 2)
+    k = wp.min(int(wp.floor(qc[2])), sdf.shape[2] - 2)
+    fx = qc[0] - float(i)
+    fy = qc[1] - float(j)
+    fz = qc[2] - float(k)
+    v000 = sdf[i, j, k]
+    v100 = sdf[i + 1, j, k]
+    v010 = sdf[i, j + 1, k]
+    v110 = sdf[i + 1, j + 1, k]
+    v001 = sdf[i, j, k + 1]
+    v101 = sdf[i + 1, j, k + 1]
+    v011 = sdf[i, j + 1, k + 1]
+    v111 = sdf[i + 1, j + 1, k + 1]
+    gx = ((v100 - v000) * (1.0 - fy) + (v110 - v010) * fy) * (1.0 - fz) + (
+        (v101 - v001) * (1.0 - fy) + (v111 - v011) * fy) * fz
+    gy = ((v010 - v000) * (1.0 - fx) + (v110 - v100) * fx) * (1.0 - fz) + (
+        (v011 - v001) * (1.0 - fx) + (v111 - v101) * fx) * fz
+    gz = ((v001 - v000) * (1.0 - fx) + (v101 - v100) * fx) * (1.0 - fy) + (
+        (v011 - v010) * (1.0 - fx) + (v111 - v110) * fx) * fy
+    return wp.vec3(gx, gy, gz) / cell
+
+
+# One projection decided by ``find_wall_contacts``; differentiable in x (the normal n and the surface point s are
+# constants). A crossing goes onto the tangent plane at s, plus the radius; a push moves x along n until φ = r
+# (to first order: by r − φ(x)).
+@wp.func(module=MODULE)
+def project_onto_wall(
+    sdf: wp.array3d(dtype=float),
+    origin: wp.vec3,
+    cell: float,
+    kind: int,
+    n: wp.vec3,
+    s: wp.vec3,
+    x: wp.vec3,
+    radius: float,
+) -> wp.vec3:
+    if kind == CONTACT_NONE:
+        return x
+    if kind == CONTACT_CROSSED:
+        return x - n * (wp.dot(x - s, n) - radius)
+    return x + n * (radius - wall_distance(sdf, origin, cell, x))
+
+
+# Sampling the signed distance of the tissue solid at the grid points (once, at model build), coarse grid first:
+# exact at every point, up to ``max_distance``. The sign is the winding number's, which stays right where the closest
+# point lies on a sharp edge between long thin triangles (the normal-based sign does not, there).
+@wp.kernel(module=DISCRETE_MODULE)
+def sample_wall_sdf(
+    # Model:
+    mesh: wp.uint64,
+    origin: wp.vec3,
+    cell: float,
+    max_distance: float,
+    # Out:
+    sdf_out: wp.array3d(dtype=float),
+):
+    i, j, k = wp.tid()
+    p = origin + wp.vec3(float(i), float(j), float(k)) * cell
+    q = wp.mesh_query_point_sign_winding_number(mesh, p, max_distance)
+    d = max_distance
+    if q.result:
+        d = wp.length(p - wp.mesh_eval_position(mesh, q.face, q.u, q.v)) * q.sign
+    sdf_out[i, j, k] = d
+
+
+# The fine grid from the coarse one: a point the coarse grid puts beyond ``band`` (+ its own error bound
+# ``coarse_error``) keeps the coarse value, which is all a sphere trace needs there; nearer points get the exact
+# distance, their sign from the coarse grid where they lie further than ``sign_band`` from the surface (the coarse
+# error cannot flip it), else from the winding number. Exact where contacts happen, at a fraction of the queries.
+@wp.kernel(module=DISCRETE_MODULE)
+def refine_wall_sdf(
+    # Model:
+    mesh: wp.uint64,
+    coarse_sdf: wp.array3d(dtype=float),
+    coarse_origin: wp.vec3,
+    coarse_cell: float,
+    coarse_error: float,
+    band: float,
+    sign_band: float,
+    origin: wp.vec3,
+    cell: float,
+    # Out:
+    sdf_out: wp.array3d(dtype=float),
+):
+    i, j, k = wp.tid()
+    p = origin + wp.vec3(float(i), float(j), float(k)) * cell
+    dc = wall_distance(coarse_sdf, coarse_origin, coarse_cell, p)
+    d = dc
+    if wp.abs(dc) <= band + coarse_error:
+        q = wp.mesh_query_point_no_sign(mesh, p, band + 2.0 * coarse_error)
+        if q.result:
+            d = wp.length(p - wp.mesh_eval_position(mesh, q.face, q.u, q.v))
+            if d > sign_band:
+                d = d * wp.sign(dc)
+            else:
+                w = wp.mesh_query_point_sign_winding_number(mesh, p, d + cell)
+                if w.result:
+                    d = d * w.sign
+                else:
+                    d = d * wp.sign(dc)
+    sdf_out[i, j, k] = d
+
+
+# computeBoundaryCollision on the distance grid, the discrete part: which projections a particle gets. A particle
+# that started the step outside the solid is traced along its path (sphere tracing: steps of φ); if the path reaches
+# the surface, it crossed there, and goes onto the tangent plane at that point plus the radius, so a fast particle
+# cannot tunnel through a thin wall. Then, twice (concave corners), a particle with φ < r is pushed along ∇φ to φ = r.
+# The positions written, clamped into the domain box, are ``apply_wall_contacts``'s output bit for bit.
+@wp.kernel(module=DISCRETE_MODULE)
+def find_wall_contacts(
+    # Model:
+    sdf: wp.array3d(dtype=float),
+    origin: wp.vec3,
+    cell: float,
+    particle_radius: float,
+    domain_lo: wp.vec3,
+    domain_hi: wp.vec3,
+    # State in:
+    particle_x_prev_in: wp.array(dtype=wp.vec3),
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    # Out:
+    contact_kind_out: wp.array2d(dtype=int),
+    contact_normal_out: wp.array2d(dtype=wp.vec3),
+    contact_point_out: wp.array(dtype=wp.vec3),
+    particle_x_out: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    for k in range(CONTACT_SLOTS):
+        contact_kind_out[i, k] = CONTACT_NONE
+        contact_normal_out[i, k] = wp.vec3(0.0)
+    contact_point_out[i] = wp.vec3(0.0)
+    y = particle_x_in[i]
+    if particle_status_in[i] != STATUS_ACTIVE:
+        particle_x_out[i] = y
+        return
+    a = particle_x_prev_in[i]
+    path = y - a
+    path_len = wp.length(path)
+    if path_len > 1.0e-7 and wall_distance(sdf, origin, cell, a) > 0.0:
+        u = path / path_len
+        t = float(0.0)
+        steps = int(0)
+        while t <= path_len and steps < WALL_TRACE_STEPS:
+            s = a + u * t
+            d = wall_distance(sdf, origin, cell, s)
+            if d < WALL_HIT_DISTANCE:
+                g = wall_gradient(sdf, origin, cell, s)
+                if wp.length(g) > 1.0e-6:
+                    n = wp.normalize(g)
+                    s = s - n * d  # onto the surface (the trace stops up to WALL_HIT_DISTANCE short of it)
+                    contact_kind_out[i, 0] = CONTACT_CROSSED
+                    contact_normal_out[i, 0] = n
+                    contact_point_out[i] = s
+                    y = project_onto_wall(sdf, origin, cell, CONTACT_CROSSED, n, s, y, particle_radius)
+                t = path_len + 1.0
+            t = t + d
+            steps += 1
+    for k in range(1, CONTACT_SLOTS):
+        d = wall_distance(sdf, origin, cell, y)
+        if d < particle_radius - 1.0e-6:
+            g = wall_gradient(sdf, origin, cell, y)
+            if wp.length(g) > 1.0e-6:
+                n = wp.normalize(g)
+                kind = CONTACT_OUTSIDE
+                if d < 0.0:
+                    kind = CONTACT_INSIDE
+                contact_kind_out[i, k] = kind
+                contact_normal_out[i, k] = n
+                y = project_onto_wall(sdf, origin, cell, kind, n, y, y, particle_radius)
+    particle_x_out[i] = clamp_into_domain(y, domain_lo, domain_hi, particle_radius)
+
+
+# computeBoundaryCollision on the distance grid, the differentiable part: the projections ``find_wall_contacts``
+# chose, then into the domain box; into a fresh array. The solver runs only its adjoint.
+@wp.kernel(module=MODULE)
+def apply_wall_contacts(
+    # Model:
+    sdf: wp.array3d(dtype=float),
+    origin: wp.vec3,
+    cell: float,
+    particle_radius: float,
+    domain_lo: wp.vec3,
+    domain_hi: wp.vec3,
+    # State in:
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    contact_kind_in: wp.array2d(dtype=int),
+    contact_normal_in: wp.array2d(dtype=wp.vec3),
+    contact_point_in: wp.array(dtype=wp.vec3),
+    # Out:
+    particle_x_out: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    y = particle_x_in[i]
+    if particle_status_in[i] == STATUS_ACTIVE:
+        s = contact_point_in[i]
+        for k in range(CONTACT_SLOTS):
+            y = project_onto_wall(sdf, origin, cell, contact_kind_in[i, k], contact_normal_in[i, k], s, y,
+                                  particle_radius)
+        y = clamp_into_domain(y, domain_lo, domain_hi, particle_radius)
+    particle_x_out[i] = y

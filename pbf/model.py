@@ -15,6 +15,7 @@ import warp as wp
 from hemosuction.kernels import STATUS_ACTIVE, STATUS_COUNT, STATUS_LOST, STATUS_REMOVED, STATUS_WAITING, EmitterData
 
 from .params import SimParams, SuctionParams
+from .walls import WallGrid, wall_band, wall_margin
 
 
 def lattice_density(spacing: float, kernel_radius: float, mass: float, self_term: bool) -> float:
@@ -157,6 +158,8 @@ class Model:
     domain_max: np.ndarray
     particles_per_world: int
     device: wp.context.Device
+    walls: WallGrid | None = None
+    """The tissue solid's signed-distance grid (``SimParams.walls == "sdf"``), else None (the mesh is queried)."""
     rest_density: float = field(init=False)
     emitter_data: wp.array = field(init=False)
     particle_world: wp.array = field(init=False)
@@ -218,6 +221,11 @@ class Model:
         # A static mesh queried twice a step: the SAH tree (Warp's CPU default; its CUDA default, LBVH, builds faster
         # and queries slower), and the same tree on every device.
         mesh = wp.Mesh(points=points, indices=indices, bvh_constructor="sah")
+        walls = None
+        if params.walls == "sdf":
+            r, cell = params.particle_radius, params.wall_cell
+            walls = WallGrid.build(mesh, verts, tris, cell=cell, margin=wall_margin(r, cell),
+                                   band=wall_band(r, cell), device=device)
         capacity = particles_per_world or max(e.max_particles for e in emitters)
         return cls(
             params=params,
@@ -230,6 +238,7 @@ class Model:
             domain_max=np.asarray(domain_max, dtype=float),
             particles_per_world=int(capacity),
             device=device,
+            walls=walls,
         )
 
     @classmethod

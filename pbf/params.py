@@ -51,7 +51,14 @@ class SimParams:
     boundary_query_distance: float = 1.0
     """How far from the tissue surface the closest-point query looks [cm]. Particles that cross the surface are
     caught by a ray from where they started the step, whatever the depth; this only bounds how deep a particle that
-    starts a step inside the tissue (e.g. emitted there) can be and still be pushed out."""
+    starts a step inside the tissue (e.g. emitted there) can be and still be pushed out (``walls="mesh"``; the grid
+    of ``walls="sdf"`` pushes out from any depth)."""
+    walls: str = "sdf"
+    """How the tissue walls are met: ``"sdf"``, the solid's signed distance sampled once on a grid and read by
+    trilinear interpolation (O(1) a particle; pbf/walls.py), or ``"mesh"``, the exact closest-point and ray queries
+    of the mesh's BVH every pass (the code before issue 16)."""
+    wall_cell: float = 0.05
+    """Spacing of the wall distance grid [cm] (``walls="sdf"``)."""
     suction_each_iteration: bool = False
     """Apply the suction inside every solver iteration, as Alg. 1 prints it (default: once per step after the
     iterations, as the authors' code did; it produced the published numbers)."""
@@ -69,7 +76,10 @@ class SimParams:
             "relaxation": self.relaxation >= 0,
             "max_speed": self.max_speed > 0,
             "boundary_query_distance": self.boundary_query_distance > self.particle_radius,
+            "wall_cell": 0 < self.wall_cell <= self.particle_radius,
         }
+        if self.walls not in ("sdf", "mesh"):
+            raise ValueError(f"SimParams.walls = {self.walls!r} must be 'sdf' or 'mesh'")
         for name, ok in checks.items():
             value = getattr(self, name)
             if not ok or (isinstance(value, float) and not math.isfinite(value)):

@@ -104,9 +104,17 @@ class StepScratch:
         is too small), shape [1]."""
         self.particle_status_emit = wp.zeros(n, dtype=int, device=dev)
         passes = 2 + (iters if p.suction_each_iteration else 0)
-        self.contact_face = [wp.zeros((n, K.CONTACT_SLOTS), dtype=int, device=dev) for _ in range(passes)]
-        """Faces each particle is projected onto, per boundary pass of the step (-1: none)."""
+        grid = model.walls is not None
         self.contact_kind = [wp.zeros((n, K.CONTACT_SLOTS), dtype=int, device=dev) for _ in range(passes)]
+        """What each particle's projections of a boundary pass are (kernels/boundary.py CONTACT_*), per pass."""
+        self.contact_face = [wp.zeros((n, K.CONTACT_SLOTS), dtype=int, device=dev) for _ in range(passes)] \
+            if not grid else None
+        """Faces each particle is projected onto, per boundary pass of the step (-1: none; ``walls="mesh"``)."""
+        self.contact_normal = [wp.zeros((n, K.CONTACT_SLOTS), dtype=wp.vec3, device=dev) for _ in range(passes)] \
+            if grid else None
+        """Normals of each particle's projections, per boundary pass (``walls="sdf"``)."""
+        self.contact_point = [wp.zeros(n, dtype=wp.vec3, device=dev) for _ in range(passes)] if grid else None
+        """Where a particle's path crossed the surface, per boundary pass (``walls="sdf"``)."""
         self._next_contact = 0
 
     @staticmethod
@@ -127,11 +135,14 @@ class StepScratch:
             self.accumulators.zero_()
         self._next_contact = 0
 
-    def next_contacts(self) -> tuple[wp.array, wp.array]:
-        """The contact arrays of the step's next boundary pass."""
+    def next_contacts(self) -> list[wp.array]:
+        """The contact arrays of the step's next boundary pass: (face, kind) for the mesh, (kind, normal, point)
+        for the distance grid."""
         k = self._next_contact
         self._next_contact += 1
-        return self.contact_face[k], self.contact_kind[k]
+        if self.contact_face is not None:
+            return [self.contact_face[k], self.contact_kind[k]]
+        return [self.contact_kind[k], self.contact_normal[k], self.contact_point[k]]
 
 
 class SolverPBF:
@@ -169,24 +180,29 @@ class SolverPBF:
 
     def _boundaries(self, x_prev: wp.array, x_in: wp.array, status: wp.array, x_out: wp.array,
                     ws: StepScratch, tape: wp.Tape | None) -> None:
-        """computeBoundaryCollision (Alg. 1 line 9): the contact faces and the projected positions in one launch
-        (kernels/boundary.py); on a tape, the adjoint of the projection onto those faces (``apply_contacts``)."""
+        """computeBoundaryCollision (Alg. 1 line 9): the contacts and the projected positions in one launch
+        (kernels/boundary.py: on the distance grid, or on the mesh); on a tape, the adjoint of the projections
+        (``apply_wall_contacts`` / ``apply_contacts``)."""
         m = self.model
         p = m.params
-        face, kind = ws.next_contacts()
+        contacts = ws.next_contacts()
         lo, hi = wp.vec3(*m.domain_min), wp.vec3(*m.domain_max)
-        self._launch(
-            K.find_contacts,
-            [m.mesh.id, m.mesh_points, m.mesh_indices, p.particle_radius, p.boundary_query_distance, lo, hi, x_prev,
-             x_in, status],
-            [face, kind, x_out],
-            False,
-        )
+        if m.walls is not None:
+            g = m.walls
+            walls = [g.sdf, wp.vec3(*g.origin), g.cell, p.particle_radius, lo, hi]
+            find, find_inputs = K.find_wall_contacts, [*walls, x_prev, x_in, status]
+            apply, inputs = K.apply_wall_contacts, [*walls, x_in, status, *contacts]
+        else:
+            find = K.find_contacts
+            find_inputs = [m.mesh.id, m.mesh_points, m.mesh_indices, p.particle_radius, p.boundary_query_distance,
+                           lo, hi, x_prev, x_in, status]
+            apply, inputs = K.apply_contacts, [m.mesh_points, m.mesh_indices, p.particle_radius, lo, hi, x_in,
+                                               status, *contacts]
+        self._launch(find, find_inputs, [*contacts, x_out], False)
         if tape is not None and x_in.requires_grad:
-            inputs = [m.mesh_points, m.mesh_indices, p.particle_radius, lo, hi, x_in, status, face, kind]
 
             def backward():
-                wp.launch(K.apply_contacts, dim=m.particle_count, inputs=inputs, outputs=[x_out],
+                wp.launch(apply, dim=m.particle_count, inputs=inputs, outputs=[x_out],
                           adj_inputs=[tape.get_adjoint(a) for a in inputs], adj_outputs=[x_out.grad],
                           adjoint=True, device=m.device, record_tape=False)
 

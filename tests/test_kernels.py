@@ -283,6 +283,111 @@ def test_boundaries_push_out_of_solid(slab):
     assert (kind.numpy()[2] == 0).all() and (face.numpy()[2] == -1).all()
 
 
+@pytest.fixture(scope="module")
+def slab_grid(slab):
+    """The slab's signed-distance grid (pbf/walls.py), as the solver builds it."""
+    from hemosuction.pbf.walls import WallGrid
+
+    mesh, points, indices = slab
+    return WallGrid.build(mesh, points.numpy(), indices.numpy().reshape(-1, 3), cell=0.05, margin=0.8, band=0.4, device="cpu")
+
+
+def wall_contacts(grid, x_prev, x, st=None, box=(-10.0, 10.0)):
+    """The contacts of ``find_wall_contacts`` for particles that moved from ``x_prev`` to ``x`` (kind, normal,
+    point), and the projected positions it writes (``wall_contacts.positions``)."""
+    n = len(x)
+    kind = wp.full((n, K.CONTACT_SLOTS), -7, dtype=int)
+    normal = wp.full((n, K.CONTACT_SLOTS), wp.vec3(7.0), dtype=wp.vec3)
+    point = wp.full(n, wp.vec3(7.0), dtype=wp.vec3)
+    out = nan_vec3(n, requires_grad=False)
+    wp.launch(K.find_wall_contacts, n, inputs=[*wall_model(grid, box), vec3(x_prev, False), vec3(x, False),
+                                               status(n) if st is None else st], outputs=[kind, normal, point, out])
+    wall_contacts.positions = out.numpy()
+    return kind, normal, point
+
+
+def wall_model(grid, box=(-10.0, 10.0)):
+    return [grid.sdf, wp.vec3(*grid.origin), grid.cell, 0.3, wp.vec3(box[0]), wp.vec3(box[1])]
+
+
+def test_find_wall_contacts_writes_what_apply_wall_contacts_computes(slab_grid):
+    """On the distance grid too, the positions the discrete pass writes are the differentiable pass's output on its
+    contacts, bit for bit, for inside, near, free, tunnelling, out-of-box and inactive particles."""
+    x = np.array([[1.0, 0.7, 1.5], [2.0, 1.1, 2.5], [3.0, 2.0, 1.0], [2.0, 0.05, 2.0], [3.9, 2.0, 0.1],
+                  [1.0, 0.5, 1.0]])
+    x_prev = x + [0.0, 0.8, 0.0]
+    x_prev[3, 1] = 1.5
+    st = wp.array([1, 1, 1, 1, 1, 0], dtype=int)
+    kind, normal, point = wall_contacts(slab_grid, x_prev, x, st, box=(0.0, 4.0))
+    found = wall_contacts.positions
+    out = nan_vec3(len(x), requires_grad=False)
+    wp.launch(K.apply_wall_contacts, len(x), inputs=[*wall_model(slab_grid, (0.0, 4.0)), vec3(x, False), st, kind,
+                                                     normal, point], outputs=[out])
+    np.testing.assert_array_equal(found, out.numpy())
+    np.testing.assert_array_equal(found[5], x[5].astype(np.float32))  # inactive: left where it is
+    assert found[4, 0] == np.float32(3.7) and found[4, 2] == np.float32(0.3)  # into the box
+    assert (kind.numpy()[[0, 1, 3]] > 0).any(axis=1).all()
+
+
+def test_gradcheck_apply_wall_contacts(slab_grid):
+    """The grid's projections pass the gradient of a projection onto the wall's tangent plane (I − n ∇φᵀ), for
+    particles inside, within the radius, free, and one that fell through most of the slab."""
+    x = np.array([[1.0, 0.8, 1.5], [2.0, 1.1, 2.5], [3.0, 2.0, 1.0], [1.5, 0.95, 2.0], [2.5, 1.22, 2.0],
+                  [2.0, 0.1, 2.0], [0.12, 0.93, 2.0]])
+    x_prev = x + [0.0, 0.5, 0.0]
+    x_prev[5, 1] = 1.5
+    x_prev[6] = [0.12, 1.4, 2.0]
+    kind, normal, point = wall_contacts(slab_grid, x_prev, x)
+    assert (kind.numpy()[:, 0] == 1).sum() == 4  # four crossed the top face on the way
+    assert (kind.numpy()[:, 1] == 2).sum() >= 1  # one was only too close: pushed along ∇φ
+    check(K.apply_wall_contacts, len(x), [*wall_model(slab_grid), vec3(x), status(len(x)), kind, normal, point],
+          [nan_vec3(len(x))])
+    # The Jacobian of a pushed particle is the tangent projection: moving it along the normal does nothing.
+    tape = wp.Tape()
+    xa = vec3(x)
+    out = nan_vec3(len(x))
+    with tape:
+        wp.launch(K.apply_wall_contacts, len(x), inputs=[*wall_model(slab_grid), xa, status(len(x)), kind, normal,
+                                                         point], outputs=[out])
+    tape.backward(grads={out: wp.array(np.tile([0.0, 1.0, 0.0], (len(x), 1)).astype(np.float32), dtype=wp.vec3)})
+    np.testing.assert_allclose(xa.grad.numpy()[[0, 1, 3, 5]], 0.0, atol=1e-4)
+    np.testing.assert_allclose(xa.grad.numpy()[2], [0.0, 1.0, 0.0], atol=1e-6)
+
+
+def test_wall_grid_pushes_out_of_solid_and_stops_tunnelling(slab_grid):
+    """On the grid, a particle inside the tissue or too close to it ends one radius above its surface, one that fell
+    through 95 % of the slab in one step comes back on the side it came from, a free one does not move."""
+    x = np.array([[1.0, 0.7, 1.5], [2.0, 1.1, 2.5], [3.0, 2.0, 1.0], [2.0, 0.05, 2.0]])
+    x_prev = np.array([[1.0, 1.5, 1.5], [2.0, 1.5, 2.5], [3.0, 2.5, 1.0], [2.0, 1.5, 2.0]])
+    kind, _, _ = wall_contacts(slab_grid, x_prev, x)
+    y = wall_contacts.positions
+    np.testing.assert_allclose(y[[0, 1, 3], 1], [1.3, 1.3, 1.3], atol=1e-5)
+    np.testing.assert_allclose(y[[0, 1, 3]][:, [0, 2]], [[1.0, 1.5], [2.0, 2.5], [2.0, 2.0]], atol=1e-5)
+    np.testing.assert_array_equal(y[2], np.float32([3.0, 2.0, 1.0]))
+    assert (kind.numpy()[2] == 0).all()
+
+
+def test_wall_grid_stops_a_particle_crossing_a_thin_wall():
+    """A wall 0.5 cm thick (the built-in cavity's), crossed past its middle in one step: the trace along the path
+    finds where it entered, so the particle ends on its own side, one radius from the wall, on the grid as on the
+    mesh; without the trace the push would have taken it to the far side."""
+    from hemosuction.pbf.walls import WallGrid
+
+    v, f = box_solid([2.0, 0.0, 0.0], [2.5, 3.0, 4.0])
+    points = wp.array(v.astype(np.float32), dtype=wp.vec3)
+    indices = wp.array(f.ravel().astype(np.int32), dtype=int)
+    mesh = wp.Mesh(points=points, indices=indices)
+    grid = WallGrid.build(mesh, v, f, cell=0.05, margin=0.8, band=0.4, device="cpu")
+    x_prev = np.array([[1.65, 1.5, 2.0], [1.62, 1.0, 1.0], [2.85, 2.0, 3.0]])
+    x = np.array([[2.4, 1.5, 2.0], [2.4, 1.2, 1.3], [2.1, 2.0, 3.0]])  # the last crosses from the far side
+    kind, normal, point = wall_contacts(grid, x_prev, x)
+    y = wall_contacts.positions
+    face, mkind = contacts((mesh, points, indices), x_prev, x)
+    np.testing.assert_allclose(y[:, 0], [1.7, 1.7, 2.8], atol=1e-4)
+    np.testing.assert_allclose(y, contacts.positions, atol=1e-4)
+    np.testing.assert_array_equal(kind.numpy()[:, 0], [1, 1, 1])
+
+
 def _emitters(n_worlds=1, **kw):
     e = EmitterSpec(position=(1.0, 1.0, 1.0), direction=(1.0, 0.0, 0.0), **kw)
     return wp.array([emitter_data(e)] * n_worlds, dtype=K.EmitterData)

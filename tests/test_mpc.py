@@ -307,6 +307,10 @@ def test_mpc_matches_the_float64_reference(small, stop_loss):
         np.testing.assert_allclose(info.loss, best, rtol=1e-3, atol=1e-5)
         np.testing.assert_allclose(info.grad_norm, norm, rtol=1e-3)
         moved |= np.abs(plan - plan[:1]).max() > 0.01
+        # Each control step from the same start: a rollout's loss is chaotic in the nozzle path (a particle lifted
+        # to y_goal or not), so float32 and float64 plans carried over several steps drift apart by more than
+        # rounding; the next step starts both from the device's plan.
+        reference.plan, ref_nozzle = info.plan.astype(float), nozzle.copy()
     assert moved  # the plans did move
     obstacle_lo, obstacle_hi = constraints.obstacles[0]
     # (float32 on the device: a point pushed out onto a side may sit 1e-7 inside it)

@@ -150,7 +150,8 @@ def test_bench_profile_names_cuda_activities_as_on_the_cpu():
 
 
 def test_bench_mpc_times_a_finite_descent():
-    """``hemosuction bench mpc`` prints one JSON record per configuration, and in both the descent it times had a
+    """``hemosuction bench mpc`` prints one JSON record per configuration and wall model, and in each the descent it
+    times had a
     finite loss and gradient at every iteration (the paper-size pool's gradient was once NaN far from the nozzle,
     which made the timing one of skipped updates)."""
     proc = subprocess.run(
@@ -160,17 +161,19 @@ def test_bench_mpc_times_a_finite_descent():
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     records = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
-    assert [r["config"] for r in records] == ["paper", "authors"]
+    assert [(r["config"], r["walls"]) for r in records] == [("paper", "sdf"), ("paper", "mesh"), ("authors", "sdf"),
+                                                            ("authors", "mesh")]  # the mesh: the same-run baseline
     for r in records:
         assert r["device"] == "cpu" and r["control_step_ms"] > 0
         assert r["updates_skipped"] == 0, r["config"]
+        assert r["wall_cell"] == (0.05 if r["walls"] == "sdf" else None)
 
 
 def test_bench_mpc_solves_several_worlds_in_one_record():
     """``bench mpc --worlds 2``: one record, two independent MPC problems in the same launches."""
     out = subprocess.run(
         [sys.executable, "-m", "hemosuction.tools.cli", "bench", "mpc", "--config", "authors", "--worlds", "2",
-         "--repeats", "1", "--device", "cpu"], capture_output=True, text=True, timeout=600)
+         "--repeats", "1", "--device", "cpu", "--walls", "sdf"], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     (record,) = [json.loads(line) for line in out.stdout.splitlines()]
     assert record["worlds"] == 2 and record["particle_slots"] == 1000 and record["updates_skipped"] == 0

@@ -140,10 +140,12 @@ def inside_tissue(x: np.ndarray) -> np.ndarray:
     return inside(FLOOR) | inside(BUMP)
 
 
-def test_drop_onto_tissue_never_ends_inside():
-    """1000 steps of a block dropped onto a tissue solid: at no checked step is a particle inside the tissue."""
+@pytest.mark.parametrize("walls", ["sdf", "mesh"])
+def test_drop_onto_tissue_never_ends_inside(walls):
+    """1000 steps of a block dropped onto a tissue solid: at no checked step is a particle inside the tissue, with
+    the walls as a distance grid or as the mesh."""
     vertices, triangles = tissue_with_bump()
-    p = SimParams()
+    p = SimParams(walls=walls)
     model = model_with(125, p, vertices=vertices, triangles=triangles)
     state = model.state_with_particles(block(5, p.rest_spacing, (0.45, 3.5, 0.45)))
     state.set_numpy(sim_step=NEVER)

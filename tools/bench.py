@@ -30,7 +30,7 @@ def device_record(device) -> dict:
 
 
 def dam_break(particles: int, *, iterations: int, device, num_worlds: int = 1, layers: int = 4,
-              order: str = "grid"):
+              order: str = "grid", walls: str = "sdf"):
     """A block of ``particles`` at rest spacing, ``layers`` deep, in the corner of a box half again as wide: model
     and state. (A tall cube does not hold up: with the authors' soft constraint, ε = 100 at dt = 0.01 s, a column
     more than a few centimetres deep collapses onto itself and explodes; the blood films of the paper are 1–3 layers.)
@@ -41,7 +41,7 @@ def dam_break(particles: int, *, iterations: int, device, num_worlds: int = 1, l
     from hemosuction.scenes import EmitterSpec
     from hemosuction.scenes.box import box_solid
 
-    params = SimParams(iterations=iterations)
+    params = SimParams(iterations=iterations, walls=walls)
     s = params.rest_spacing
     layers = max(1, min(int(layers), int(particles)))
     side = int(np.ceil(np.sqrt(particles / layers)))
@@ -133,20 +133,21 @@ def emit(record: dict) -> None:
     print(json.dumps(record), flush=True)
 
 
-def mpc_fixture(config: str, device, worlds: int = 1):
+def mpc_fixture(config: str, device, worlds: int = 1, walls: str = "sdf"):
     """A filled cavity and an MPC controller for ``bench mpc``, in ``worlds`` identical independent worlds (B MPC
     problems solved in the same launches).
 
     ``authors``: case1 as the authors' code ran it (``mpc.Episode``: 201 particles after the 200-step warm-up, at
     most 500; h = 10, 21 iterations). ``paper``: the paper's size, N = 2000 particles: the dam-break pool of
     ``bench step`` (case1's cavity cannot hold 2000 particles at rest), settled for 100 steps in ``mpc.ClosedLoop``;
-    h = 10, 10 iterations. Early stopping is off in both (``stop_loss = 0``)."""
+    h = 10, 10 iterations. Early stopping is off in both (``stop_loss = 0``). ``walls``: ``SimParams.walls``."""
     from hemosuction.mpc import ClosedLoop, Episode, EpisodeSettings, MPCController, MPCParams, ToolConstraints
+    from hemosuction.pbf import SimParams
     from hemosuction.scenes import load_builtin
     from hemosuction.scenes.box import box_scene
 
     if config == "paper":
-        model, state = dam_break(2000, iterations=3, device=device, num_worlds=worlds)
+        model, state = dam_break(2000, iterations=3, device=device, num_worlds=worlds, walls=walls)
         loop = ClosedLoop(model)
         loop.state.assign(state)
         loop.run(100, nozzle=np.zeros(3), suction=False, count=False)
@@ -160,7 +161,7 @@ def mpc_fixture(config: str, device, worlds: int = 1):
         scene = load_builtin("case1")  # the shipped walls, as `hemosuction run` has them
         params = MPCParams(horizon=10, iterations=21, stop_loss=0.0)
         episode = Episode(scene, "mpc", EpisodeSettings(warmup=200), mpc=params, device=device,
-                          emitters=[scene.emitter] * worlds)
+                          emitters=[scene.emitter] * worlds, sim=SimParams(walls=walls))
         model, state = episode.model, episode.warm_up()
         nozzle = np.asarray(scene.landmarks.flow_middle, float)
         return model, state, episode.policies[0].controller, nozzle
@@ -170,13 +171,13 @@ def mpc_fixture(config: str, device, worlds: int = 1):
     return model, state, controller, nozzle
 
 
-def bench_mpc(config: str, device, repeats: int = 5, worlds: int = 1) -> dict:
+def bench_mpc(config: str, device, repeats: int = 5, worlds: int = 1, walls: str = "sdf") -> dict:
     """Median wall time of one MPC control step (Algorithm 2: every iteration runs the horizon forward and back).
 
     Early stopping is off (``stop_loss = 0``), so every step runs all its iterations: the worst case."""
     dev = wp.get_device(device)
     with wp.ScopedDevice(dev):
-        model, state, controller, nozzle = mpc_fixture(config, dev, worlds)
+        model, state, controller, nozzle = mpc_fixture(config, dev, worlds, walls)
         controller.reset(nozzle)
         controller.act(state, nozzle)  # compile, capture the graph
         times = []
@@ -192,6 +193,8 @@ def bench_mpc(config: str, device, repeats: int = 5, worlds: int = 1) -> dict:
         "config": config,
         "scene": "case1" if config == "authors" else "dam-break pool",
         "worlds": int(model.num_worlds),
+        "walls": model.params.walls,
+        "wall_cell": model.params.wall_cell if model.walls is not None else None,
         "particles_active": int(model.status_counts(state)[0, 1]),
         "particle_slots": int(model.particle_count),
         "horizon": p.horizon,
@@ -216,7 +219,7 @@ def _cuda_operation_name(name: str) -> str:
     return "memset" if name.startswith("memset") else name
 
 
-def bench_profile(config: str, device, repeats: int = 3) -> dict:
+def bench_profile(config: str, device, repeats: int = 3, walls: str = "sdf") -> dict:
     """Where one MPC iteration's time goes (``config`` as ``bench mpc``): the horizon forward and backward run
     eagerly, every kernel launch, memset, copy and scan counted and timed. On a GPU the times are Warp's CUDA
     activity timers (device time of each operation); on the CPU each launch is timed as it runs (kernels run
@@ -227,7 +230,7 @@ def bench_profile(config: str, device, repeats: int = 3) -> dict:
 
     dev = wp.get_device(device)
     with wp.ScopedDevice(dev):
-        model, state, controller, nozzle = mpc_fixture(config, dev)
+        model, state, controller, nozzle = mpc_fixture(config, dev, walls=walls)
         r = controller.rollout
         u = np.repeat(np.asarray(nozzle, np.float32)[None], r.horizon, axis=0)
         r.loss_and_grad(state, u)  # compile, capture
@@ -277,6 +280,7 @@ def bench_profile(config: str, device, repeats: int = 3) -> dict:
         "benchmark": "profile",
         **device_record(dev),
         "config": config,
+        "walls": model.params.walls,
         "particles_active": int(model.status_counts(state)[0, 1]),
         "particle_slots": int(model.particle_count),
         "horizon": r.horizon,

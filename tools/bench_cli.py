@@ -47,6 +47,8 @@ def register(subparsers) -> None:
     mpc.add_argument("--repeats", type=integer(1), default=5, help="control steps timed (default 5)")
     mpc.add_argument("--worlds", type=integer(1, 4096), nargs="+", default=[1],
         help="independent MPC problems solved in the same launches, one record each (default 1)")
+    mpc.add_argument("--walls", choices=("sdf", "mesh"), nargs="+", default=["sdf", "mesh"],
+                     help="SimParams.walls, one record each (default: sdf, then mesh, the baseline before issue 16)")
     mpc.set_defaults(func=_run_mpc)
 
     profile = sub.add_parser(
@@ -59,6 +61,8 @@ def register(subparsers) -> None:
     profile.add_argument("--config", choices=("authors", "paper"), nargs="+", default=["authors", "paper"])
     profile.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
     profile.add_argument("--repeats", type=integer(1), default=3, help="graph replays timed, and profiled passes averaged (default 3)")
+    profile.add_argument("--walls", choices=("sdf", "mesh"), nargs="+", default=["sdf"],
+                         help="SimParams.walls, one record each (default sdf)")
     profile.set_defaults(func=_run_profile)
 
     start = sub.add_parser(
@@ -132,7 +136,8 @@ def _run_mpc(args: argparse.Namespace) -> int:
     device = init_warp(args.device)
     for config in args.config:
         for worlds in args.worlds:
-            emit(bench_mpc(config, device, repeats=args.repeats, worlds=worlds))
+            for walls in args.walls:
+                emit(bench_mpc(config, device, repeats=args.repeats, worlds=worlds, walls=walls))
     return 0
 
 
@@ -142,7 +147,8 @@ def _run_profile(args: argparse.Namespace) -> int:
 
     device = init_warp(args.device)
     for config in args.config:
-        emit(bench_profile(config, device, repeats=args.repeats))
+        for walls in args.walls:
+            emit(bench_profile(config, device, repeats=args.repeats, walls=walls))
     return 0
 
 

@@ -1,0 +1,114 @@
+"""The tissue walls as a signed-distance grid (issue 16): contacts in O(1) a particle, without walking the BVH.
+
+At model build the united tissue solid's signed distance φ (cm, negative inside) is sampled on a regular grid of
+cell ``SimParams.wall_cell`` over the solid's bounding box plus a margin: exactly (the closest point of the
+``wp.Mesh``, the winding number's sign) within ``wall_band`` of the surface, from a coarse exact grid beyond
+(``kernels.sample_wall_sdf``, ``refine_wall_sdf``); every boundary pass then reads φ and ∇φ by trilinear
+interpolation (``kernels.find_wall_contacts`` / ``apply_wall_contacts``). The exact mesh query stays available as
+``SimParams(walls="mesh")``.
+
+Accuracy (tests/test_walls.py measures it against the mesh query): where φ is smooth the interpolation error is of
+order cell² × curvature; along the kinks of φ, which start at unfilleted concave edges of the solid (an obstacle
+standing on the floor), it is of order cell/4, and there it underestimates φ, so particles stay a hair further from
+the corner, never closer. A grid is built once per (mesh, cell, margin, device) and shared by every model of the
+process that needs the same one (the MPC's rollouts, the start candidates, the tests).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from hemosuction import kernels as K
+
+MAX_WALL_CELLS = 1 << 26
+"""Largest distance grid (64 M cells, 256 MB of float32); a finer ``wall_cell`` over a larger solid is refused."""
+
+COARSE = 4
+"""The coarse grid of a build takes every COARSE-th point."""
+
+_CACHE: dict = {}
+_CACHE_SIZE = 8
+
+
+@dataclass(frozen=True)
+class WallGrid:
+    """The signed distance of the tissue solid on a grid, and where the grid lies."""
+
+    sdf: wp.array
+    """φ at the grid points [cm], negative inside the solid, shape ``dims``."""
+    origin: tuple[float, float, float]
+    """The grid point (0, 0, 0) [cm]."""
+    cell: float
+    """Spacing of the grid points [cm]."""
+
+    @property
+    def dims(self) -> tuple[int, int, int]:
+        return tuple(int(d) for d in self.sdf.shape)
+
+    @property
+    def upper(self) -> np.ndarray:
+        """The last grid point [cm]."""
+        return np.asarray(self.origin) + (np.asarray(self.dims) - 1) * self.cell
+
+    @classmethod
+    def build(cls, mesh: wp.Mesh, vertices: np.ndarray, triangles: np.ndarray, *, cell: float, margin: float,
+              band: float, device) -> "WallGrid":
+        """The grid of a tissue solid (``mesh`` of ``vertices`` [cm] and ``triangles``) with ``cell`` spacing over its
+        bounding box grown by ``margin`` [cm], exact within ``band`` of the surface [cm]; the same arrays as an
+        earlier call with the same solid and settings."""
+        device = wp.get_device(device)
+        v = np.ascontiguousarray(vertices, dtype=np.float32)
+        t = np.ascontiguousarray(triangles, dtype=np.int32)
+        digest = hashlib.sha256(v.tobytes() + b"|" + t.tobytes()).hexdigest()
+        key = (digest, float(cell), float(margin), float(band), device.alias)
+        grid = _CACHE.get(key)
+        if grid is not None:
+            return grid
+        lo = v.min(axis=0).astype(float) - margin
+        hi = v.max(axis=0).astype(float) + margin
+        dims = tuple(int(np.ceil((hi[a] - lo[a]) / cell)) + 1 for a in range(3))
+        cells = int(np.prod(dims, dtype=np.int64))
+        if cells > MAX_WALL_CELLS:
+            raise ValueError(
+                f"SimParams.wall_cell = {cell:g} cm: the distance grid of this tissue solid would have "
+                f"{dims[0]} x {dims[1]} x {dims[2]} = {cells:,} cells (at most {MAX_WALL_CELLS:,}); use a coarser "
+                f"wall_cell or walls='mesh'"
+            )
+        # Coarse first (every COARSE-th point, exact), then the fine points near the surface exactly and the others
+        # from the coarse grid (kernels/boundary.py refine_wall_sdf). The coarse interpolant is within
+        # (√3 / 2) · its cell of φ (φ is 1-Lipschitz), which bounds what "near" must include.
+        coarse_cell = COARSE * float(cell)
+        coarse_dims = tuple(-(-(d - 1) // COARSE) + 1 for d in dims)
+        coarse = wp.zeros(coarse_dims, dtype=float, device=device)
+        reach = float(np.linalg.norm(hi - lo)) + 1.0
+        wp.launch(K.sample_wall_sdf, dim=coarse_dims, inputs=[mesh.id, wp.vec3(*lo), coarse_cell, reach],
+                  outputs=[coarse], device=device)
+        error = 0.5 * np.sqrt(3.0) * coarse_cell
+        sdf = wp.zeros(dims, dtype=float, device=device)
+        wp.launch(K.refine_wall_sdf, dim=dims,
+                  inputs=[mesh.id, coarse, wp.vec3(*lo), coarse_cell, error, float(band), error, wp.vec3(*lo),
+                          float(cell)], outputs=[sdf], device=device)
+        grid = cls(sdf=sdf, origin=tuple(float(x) for x in lo), cell=float(cell))
+        if len(_CACHE) >= _CACHE_SIZE:
+            _CACHE.pop(next(iter(_CACHE)))
+        _CACHE[key] = grid
+        return grid
+
+
+def wall_band(particle_radius: float, cell: float) -> float:
+    """Within what distance of the surface the grid is exact [cm]: where particles are pushed (φ < r), and the
+    cells around them that the gradient reads."""
+    return float(particle_radius) + 2.0 * float(cell)
+
+
+def wall_margin(particle_radius: float, cell: float) -> float:
+    """How far the grid reaches beyond the solid's bounding box [cm]: beyond it φ is only bounded from below, so it
+    must reach past every place a particle can be pushed from (φ < r) with room for a trace's steps."""
+    return 2.0 * float(particle_radius) + 4.0 * float(cell)
+
+
+__all__ = ["WallGrid", "wall_band", "wall_margin", "MAX_WALL_CELLS"]

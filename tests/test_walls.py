@@ -1,0 +1,167 @@
+"""The walls as a signed-distance grid (pbf/walls.py) against the exact mesh query it replaces: distances, signs and
+normals on the built-in cavity and on procedural ones, the settings that choose it, and a whole controlled episode
+on each."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+
+from hemosuction import kernels as K
+from hemosuction.pbf import Model, SimParams
+from hemosuction.pbf.walls import WallGrid
+from hemosuction.scenes import procedural
+from hemosuction.scenes.builtin import load_builtin
+
+
+@wp.kernel
+def exact_distance(mesh: wp.uint64, x_in: wp.array(dtype=wp.vec3), d_out: wp.array(dtype=float),
+                   n_out: wp.array(dtype=wp.vec3)):
+    """The reference: the signed distance to the closest point of the mesh (winding-number sign), and the
+    direction away from it."""
+    i = wp.tid()
+    q = wp.mesh_query_point_sign_winding_number(mesh, x_in[i], 1.0e3)
+    d = x_in[i] - wp.mesh_eval_position(mesh, q.face, q.u, q.v)
+    d_out[i] = wp.length(d) * q.sign
+    n_out[i] = wp.normalize(d) * q.sign
+
+
+@wp.kernel
+def grid_distance(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, x_in: wp.array(dtype=wp.vec3),
+                  d_out: wp.array(dtype=float), g_out: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    d_out[i] = K.wall_distance(sdf, origin, cell, x_in[i])
+    g_out[i] = K.wall_gradient(sdf, origin, cell, x_in[i])
+
+
+def compare(model: Model, n: int = 200_000, seed: int = 0):
+    """Exact and grid φ, exact normal and grid ∇φ at random points of the model's tissue box grown by 0.5 cm."""
+    v = model.mesh_points.numpy()
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(v.min(axis=0) - 0.5, v.max(axis=0) + 0.5, size=(n, 3)).astype(np.float32)
+    xa = wp.array(x, dtype=wp.vec3)
+    exact_d, exact_n = wp.zeros(n, dtype=float), wp.zeros(n, dtype=wp.vec3)
+    grid_d, grid_g = wp.zeros(n, dtype=float), wp.zeros(n, dtype=wp.vec3)
+    wp.launch(exact_distance, n, inputs=[model.mesh.id, xa], outputs=[exact_d, exact_n])
+    g = model.walls
+    wp.launch(grid_distance, n, inputs=[g.sdf, wp.vec3(*g.origin), g.cell, xa], outputs=[grid_d, grid_g])
+    return exact_d.numpy(), exact_n.numpy(), grid_d.numpy(), grid_g.numpy()
+
+
+CAVITIES = ["case1", "trough-02", "bowl-03", "pools-05"]
+
+
+def cavity(name: str):
+    if name.startswith("case"):
+        return load_builtin(name)
+    kind, seed = name.split("-")
+    return procedural.generate_cavity(kind, int(seed)).scene()
+
+
+@pytest.mark.parametrize("name", CAVITIES)
+def test_grid_distance_matches_the_mesh_query_where_particles_touch_the_walls(name):
+    """At the default cell (0.05 cm), in the band where contacts happen (fluid side, φ < 0.35 cm): 99.9 % of the
+    points within 0.01 cm of the exact distance, all within 0.02 cm (the worst: just off convex edges, where the
+    grid reads φ long, and on the kinks of φ that start at concave edges, where it reads short); the sign right
+    wherever |φ| > one cell; ∇φ within 4° of the exact normal for 95 % of the band (the rest turn with φ's kinks
+    and around edges, within a cell)."""
+    model = Model.from_scene(cavity(name), device="cpu")
+    assert model.params.walls == "sdf" and model.walls.cell == 0.05
+    d, n, gd, gg = compare(model)
+    band = (d > -0.02) & (d < 0.35)
+    assert band.sum() > 5_000
+    err = gd[band] - d[band]
+    assert np.quantile(np.abs(err), 0.999) <= 0.01
+    assert np.abs(err).max() <= 0.02
+    clear = np.abs(d) > model.walls.cell
+    assert np.array_equal(np.sign(gd[clear]), np.sign(d[clear]))
+    g = gg[band] / np.linalg.norm(gg[band], axis=1, keepdims=True)
+    cos = np.sum(g * n[band], axis=1)
+    assert np.quantile(cos, 0.05) >= np.cos(np.radians(4.0))
+
+
+def test_grid_far_from_the_walls_is_coarse_and_beyond_it_a_lower_bound():
+    """Beyond the exact band the grid holds the coarse grid's values, within its error bound (√3/2 of a coarse cell)
+    of φ; outside the grid φ is only bounded: below the exact distance (a sphere trace cannot step through a wall)
+    and above the particle radius (no push from there)."""
+    from hemosuction.pbf.walls import COARSE, wall_band
+
+    model = Model.from_scene(load_builtin("case1"), device="cpu")
+    d, _, gd, _ = compare(model, n=50_000, seed=3)
+    far = np.abs(d) > wall_band(model.params.particle_radius, model.walls.cell)
+    assert np.abs(gd[far] - d[far]).max() <= 0.5 * np.sqrt(3.0) * COARSE * model.walls.cell
+    assert np.array_equal(np.sign(gd[far]), np.sign(d[far]))
+    x_far = np.array([[5.0, 8.5, 4.0], [5.0, 5.0, 4.0], [-3.0, 2.0, 4.0]], np.float32)
+    xa = wp.array(x_far, dtype=wp.vec3)
+    gd, gg = wp.zeros(3, dtype=float), wp.zeros(3, dtype=wp.vec3)
+    g = model.walls
+    wp.launch(grid_distance, 3, inputs=[g.sdf, wp.vec3(*g.origin), g.cell, xa], outputs=[gd, gg])
+    assert np.all(gd.numpy() > model.params.particle_radius)
+    assert np.all(gd.numpy() <= [7.5, 4.0, 3.0 + 1e-4])
+
+
+def test_grids_are_built_once_per_solid_and_setting():
+    """Two models of one cavity share one grid; another cell, or another cavity, gets its own."""
+    scene = load_builtin("case1")
+    a = Model.from_scene(scene, device="cpu")
+    b = Model.from_scene(scene, num_worlds=3, device="cpu")
+    c = Model.from_scene(scene, params=SimParams(wall_cell=0.1), device="cpu")
+    d = Model.from_scene(load_builtin("case2"), device="cpu")  # the same tissue, another bleed
+    e = Model.from_scene(cavity("bowl-03"), device="cpu")
+    assert a.walls is b.walls and a.walls is d.walls
+    assert c.walls is not a.walls and c.walls.cell == 0.1 and c.walls.dims[0] < a.walls.dims[0]
+    assert e.walls is not a.walls
+    assert Model.from_scene(scene, params=SimParams(walls="mesh"), device="cpu").walls is None
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("walls", "voxels", "SimParams.walls = 'voxels' must be 'sdf' or 'mesh'"),
+    ("wall_cell", 0.0, "SimParams.wall_cell = 0.0 is out of range"),
+    ("wall_cell", 0.5, "SimParams.wall_cell = 0.5 is out of range"),
+    ("wall_cell", float("nan"), "SimParams.wall_cell = nan is out of range"),
+])
+def test_bad_wall_settings_are_refused(field, value, message):
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        SimParams(**{field: value})
+
+
+def test_a_grid_too_large_is_refused_naming_the_setting(monkeypatch):
+    """A cell so fine that the grid would not fit is refused before anything is sampled, naming wall_cell."""
+    from hemosuction.pbf import walls
+
+    monkeypatch.setattr(walls, "MAX_WALL_CELLS", 100_000)
+    with pytest.raises(ValueError, match=r"SimParams.wall_cell = 0.04 cm: .* cells \(at most 100,000\)"):
+        Model.from_scene(load_builtin("case1"), params=SimParams(wall_cell=0.04), device="cpu")
+
+
+def test_bleeding_cavity_keeps_its_blood_out_of_the_tissue():
+    """The built-in cavity's bleed for 300 steps: with either wall model every active particle stays outside the
+    tissue by the exact mesh distance (none nearer than half the radius; the mesh's own passes leave a particle at
+    a concave corner 0.05 cm short of the radius, the grid no nearer than that) and none is lost, and the two wall models
+    leave the blood in the same place to within half a centimetre (the flow is chaotic; its mean is not)."""
+    from hemosuction.pbf import SolverPBF
+
+    scene = load_builtin("case1")
+    reference = Model.from_scene(scene, params=SimParams(walls="mesh"), device="cpu")
+    centroids, nearest = {}, {}
+    for walls in ("sdf", "mesh"):
+        model = Model.from_scene(scene, params=SimParams(walls=walls), device="cpu")
+        solver = SolverPBF(model)
+        a, b = model.state(), model.state()
+        control = model.control()
+        control.suction = False
+        for _ in range(300):
+            solver.step(a, b, control)
+            a, b = b, a
+        st = a.particle_status.numpy()
+        x = a.particle_x.numpy()[st == 1]
+        assert (st == 3).sum() == 0 and len(x) > 250, walls
+        xa = wp.array(x, dtype=wp.vec3)
+        d, n = wp.zeros(len(x), dtype=float), wp.zeros(len(x), dtype=wp.vec3)
+        wp.launch(exact_distance, len(x), inputs=[reference.mesh.id, xa], outputs=[d, n])
+        assert d.numpy().min() >= 0.5 * model.params.particle_radius, walls
+        centroids[walls] = x.mean(axis=0)
+        nearest[walls] = d.numpy().min()
+    assert np.linalg.norm(centroids["sdf"] - centroids["mesh"]) < 0.5
+    assert nearest["sdf"] >= nearest["mesh"] - 0.01
