@@ -15,7 +15,7 @@ import warp as wp
 from hemosuction.kernels import STATUS_ACTIVE, STATUS_COUNT, STATUS_LOST, STATUS_REMOVED, STATUS_WAITING, EmitterData
 
 from .params import SimParams, SuctionParams
-from .walls import WallGrid, wall_band, wall_margin
+from .walls import WallGrid, walls_for
 
 
 def lattice_density(spacing: float, kernel_radius: float, mass: float, self_term: bool) -> float:
@@ -159,7 +159,8 @@ class Model:
     particles_per_world: int
     device: wp.context.Device
     walls: WallGrid | None = None
-    """The tissue solid's signed-distance grid (``SimParams.walls == "sdf"``), else None (the mesh is queried)."""
+    """The tissue solid's signed-distance grid (``SimParams.walls``: "sdf", or "auto" where it fits), else None (the
+    mesh is queried)."""
     rest_density: float = field(init=False)
     emitter_data: wp.array = field(init=False)
     particle_world: wp.array = field(init=False)
@@ -180,6 +181,11 @@ class Model:
         self.status_count_array = wp.zeros((self.num_worlds, STATUS_COUNT), dtype=int, device=self.device)
         """Where ``status_counts`` counts, shape [num_worlds, 4] (made once: counting follows every step)."""
         self._count_launches: dict = {}
+
+    @property
+    def wall_model(self) -> str:
+        """How this model meets its walls: ``"sdf"`` (the distance grid) or ``"mesh"`` (the BVH query)."""
+        return "mesh" if self.walls is None else "sdf"
 
     @property
     def num_worlds(self) -> int:
@@ -221,11 +227,7 @@ class Model:
         # A static mesh queried twice a step: the SAH tree (Warp's CPU default; its CUDA default, LBVH, builds faster
         # and queries slower), and the same tree on every device.
         mesh = wp.Mesh(points=points, indices=indices, bvh_constructor="sah")
-        walls = None
-        if params.walls == "sdf":
-            r, cell = params.particle_radius, params.wall_cell
-            walls = WallGrid.build(mesh, verts, tris, cell=cell, margin=wall_margin(r, cell),
-                                   band=wall_band(r, cell), device=device)
+        walls = walls_for(params, mesh, verts, tris, device)
         capacity = particles_per_world or max(e.max_particles for e in emitters)
         return cls(
             params=params,

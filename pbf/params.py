@@ -53,10 +53,11 @@ class SimParams:
     caught by a ray from where they started the step, whatever the depth; this only bounds how deep a particle that
     starts a step inside the tissue (e.g. emitted there) can be and still be pushed out (``walls="mesh"``; the grid
     of ``walls="sdf"`` pushes out from any depth)."""
-    walls: str = "sdf"
+    walls: str = "auto"
     """How the tissue walls are met: ``"sdf"``, the solid's signed distance sampled once on a grid and read by
-    trilinear interpolation (O(1) a particle; pbf/walls.py), or ``"mesh"``, the exact closest-point and ray queries
-    of the mesh's BVH every pass (the code before issue 16)."""
+    trilinear interpolation (O(1) a particle; pbf/walls.py), ``"mesh"``, the exact closest-point and ray queries of
+    the mesh's BVH every pass (the code before issue 16), or ``"auto"``, the grid where it fits in
+    ``pbf.walls.MAX_WALL_CELLS`` cells (every shipped and procedural cavity), else the mesh."""
     wall_cell: float = 0.05
     """Spacing of the wall distance grid [cm] (``walls="sdf"``)."""
     suction_each_iteration: bool = False
@@ -78,8 +79,8 @@ class SimParams:
             "boundary_query_distance": self.boundary_query_distance > self.particle_radius,
             "wall_cell": 0 < self.wall_cell <= self.particle_radius,
         }
-        if self.walls not in ("sdf", "mesh"):
-            raise ValueError(f"SimParams.walls = {self.walls!r} must be 'sdf' or 'mesh'")
+        if self.walls not in ("auto", "sdf", "mesh"):
+            raise ValueError(f"SimParams.walls = {self.walls!r} must be 'auto', 'sdf' or 'mesh'")
         for name, ok in checks.items():
             value = getattr(self, name)
             if not ok or (isinstance(value, float) and not math.isfinite(value)):

@@ -5,7 +5,7 @@ cell ``SimParams.wall_cell`` over the solid's bounding box plus a margin: exactl
 ``wp.Mesh``, the winding number's sign) within ``wall_band`` of the surface, from a coarse exact grid beyond
 (``kernels.sample_wall_sdf``, ``refine_wall_sdf``); every boundary pass then reads φ and ∇φ by trilinear
 interpolation (``kernels.find_wall_contacts`` / ``apply_wall_contacts``). The exact mesh query stays available as
-``SimParams(walls="mesh")``.
+``SimParams(walls="mesh")``; the default, ``"auto"``, takes the grid wherever it fits in ``MAX_WALL_CELLS`` cells.
 
 Accuracy (tests/test_walls.py measures it against the mesh query): where φ is smooth the interpolation error is of
 order cell² × curvature; along the kinks of φ, which start at unfilleted concave edges of the solid (an obstacle
@@ -68,9 +68,7 @@ class WallGrid:
         grid = _CACHE.get(key)
         if grid is not None:
             return grid
-        lo = v.min(axis=0).astype(float) - margin
-        hi = v.max(axis=0).astype(float) + margin
-        dims = tuple(int(np.ceil((hi[a] - lo[a]) / cell)) + 1 for a in range(3))
+        lo, hi, dims = grid_box(v, cell, margin)
         cells = int(np.prod(dims, dtype=np.int64))
         if cells > MAX_WALL_CELLS:
             raise ValueError(
@@ -99,6 +97,30 @@ class WallGrid:
         return grid
 
 
+def grid_box(vertices: np.ndarray, cell: float, margin: float) -> tuple[np.ndarray, np.ndarray, tuple[int, int, int]]:
+    """The first and last grid points [cm] and the grid's shape, for a solid of these vertices."""
+    v = np.asarray(vertices, dtype=np.float32)
+    lo = v.min(axis=0).astype(float) - margin
+    hi = v.max(axis=0).astype(float) + margin
+    return lo, hi, tuple(int(np.ceil((hi[a] - lo[a]) / cell)) + 1 for a in range(3))
+
+
+def walls_for(params, mesh: wp.Mesh, vertices: np.ndarray, triangles: np.ndarray, device) -> WallGrid | None:
+    """The grid a model with ``params`` (``SimParams``) meets its walls on, or None for the mesh query:
+    ``walls="sdf"`` always the grid (refused if too large), ``"mesh"`` never, ``"auto"`` the grid where it has at
+    most ``MAX_WALL_CELLS`` cells (a solid of up to about 20 × 10 × 20 cm at the default cell), else the mesh."""
+    if params.walls == "mesh":
+        return None
+    r, cell = params.particle_radius, params.wall_cell
+    margin = wall_margin(r, cell)
+    if params.walls == "auto":
+        dims = grid_box(vertices, cell, margin)[2]
+        if int(np.prod(dims, dtype=np.int64)) > MAX_WALL_CELLS:
+            return None
+    return WallGrid.build(mesh, vertices, triangles, cell=cell, margin=margin, band=wall_band(r, cell),
+                          device=device)
+
+
 def wall_band(particle_radius: float, cell: float) -> float:
     """Within what distance of the surface the grid is exact [cm]: where particles are pushed (φ < r), and the
     cells around them that the gradient reads."""
@@ -111,4 +133,4 @@ def wall_margin(particle_radius: float, cell: float) -> float:
     return 2.0 * float(particle_radius) + 4.0 * float(cell)
 
 
-__all__ = ["WallGrid", "wall_band", "wall_margin", "MAX_WALL_CELLS"]
+__all__ = ["WallGrid", "walls_for", "grid_box", "wall_band", "wall_margin", "MAX_WALL_CELLS"]

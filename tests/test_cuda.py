@@ -117,3 +117,30 @@ def test_cuda_steps_are_deterministic():
     split sum has one slot a thread, so no float addition order depends on thread timing."""
     runs = [settled("cuda:0", steps=30)[3].particle_x.numpy() for _ in range(2)]
     np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_cuda_wall_grid_matches_the_mesh_query():
+    """The wall distance grid built on CUDA (pbf/walls.py) reads the exact mesh distance of case1's walls where
+    particles touch them, as on the CPU (tests/test_walls.py), and a bleed stays out of the tissue for 200 steps."""
+    from hemosuction.scenes.builtin import load_builtin
+
+    from test_walls import compare, exact_distance
+
+    with wp.ScopedDevice("cuda:0"):
+        model = Model.from_scene(load_builtin("case1"), device="cuda:0")
+        d, _, gd, _ = compare(model)
+        band = (d > -0.02) & (d < 0.35)
+        err = np.abs(gd[band] - d[band])
+        assert np.quantile(err, 0.999) <= 0.01 and err.max() <= 0.02
+        solver = SolverPBF(model)
+        a, b = model.state(), model.state()
+        control = model.control()
+        control.suction = False
+        for _ in range(200):
+            solver.step(a, b, control)
+            a, b = b, a
+        x = a.particle_x.numpy()[a.particle_status.numpy() == 1]
+        xd = wp.array(x, dtype=wp.vec3)
+        dist, n = wp.zeros(len(x), dtype=float), wp.zeros(len(x), dtype=wp.vec3)
+        wp.launch(exact_distance, len(x), inputs=[model.mesh.id, xd], outputs=[dist, n])
+        assert len(x) > 150 and dist.numpy().min() >= 0.5 * model.params.particle_radius

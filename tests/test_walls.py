@@ -67,7 +67,7 @@ def test_grid_distance_matches_the_mesh_query_where_particles_touch_the_walls(na
     wherever |φ| > one cell; ∇φ within 4° of the exact normal for 95 % of the band (the rest turn with φ's kinks
     and around edges, within a cell)."""
     model = Model.from_scene(cavity(name), device="cpu")
-    assert model.params.walls == "sdf" and model.walls.cell == 0.05
+    assert model.wall_model == "sdf" and model.walls.cell == 0.05
     d, n, gd, gg = compare(model)
     band = (d > -0.02) & (d < 0.35)
     assert band.sum() > 5_000
@@ -116,7 +116,7 @@ def test_grids_are_built_once_per_solid_and_setting():
 
 
 @pytest.mark.parametrize("field, value, message", [
-    ("walls", "voxels", "SimParams.walls = 'voxels' must be 'sdf' or 'mesh'"),
+    ("walls", "voxels", "SimParams.walls = 'voxels' must be 'auto', 'sdf' or 'mesh'"),
     ("wall_cell", 0.0, "SimParams.wall_cell = 0.0 is out of range"),
     ("wall_cell", 0.5, "SimParams.wall_cell = 0.5 is out of range"),
     ("wall_cell", float("nan"), "SimParams.wall_cell = nan is out of range"),
@@ -126,13 +126,17 @@ def test_bad_wall_settings_are_refused(field, value, message):
         SimParams(**{field: value})
 
 
-def test_a_grid_too_large_is_refused_naming_the_setting(monkeypatch):
-    """A cell so fine that the grid would not fit is refused before anything is sampled, naming wall_cell."""
+def test_a_grid_too_large_is_refused_or_left_to_the_mesh(monkeypatch):
+    """A grid that would not fit: ``walls="sdf"`` refuses it before anything is sampled, naming wall_cell;
+    ``"auto"`` (the default) meets those walls with the mesh query instead, and says so in ``wall_model``."""
     from hemosuction.pbf import walls
 
     monkeypatch.setattr(walls, "MAX_WALL_CELLS", 100_000)
     with pytest.raises(ValueError, match=r"SimParams.wall_cell = 0.04 cm: .* cells \(at most 100,000\)"):
-        Model.from_scene(load_builtin("case1"), params=SimParams(wall_cell=0.04), device="cpu")
+        Model.from_scene(load_builtin("case1"), params=SimParams(walls="sdf", wall_cell=0.04), device="cpu")
+    model = Model.from_scene(load_builtin("case1"), params=SimParams(wall_cell=0.04), device="cpu")
+    assert model.walls is None and model.wall_model == "mesh"
+    assert Model.from_scene(load_builtin("case1"), params=SimParams(wall_cell=0.3), device="cpu").wall_model == "sdf"
 
 
 def test_bleeding_cavity_keeps_its_blood_out_of_the_tissue():

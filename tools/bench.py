@@ -30,7 +30,7 @@ def device_record(device) -> dict:
 
 
 def dam_break(particles: int, *, iterations: int, device, num_worlds: int = 1, layers: int = 4,
-              order: str = "grid", walls: str = "sdf"):
+              order: str = "grid", walls: str = "auto"):
     """A block of ``particles`` at rest spacing, ``layers`` deep, in the corner of a box half again as wide: model
     and state. (A tall cube does not hold up: with the authors' soft constraint, ε = 100 at dt = 0.01 s, a column
     more than a few centimetres deep collapses onto itself and explodes; the blood films of the paper are 1–3 layers.)
@@ -116,6 +116,7 @@ def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon
         "particles": int(particles),
         "iterations": int(iterations),
         "scene": "dam break (block 4 layers deep at rest spacing, box half again as wide)",
+        "walls": model.wall_model,
         "particle_order": order,
         "steps_timed": steps,
         "particles_active": int(loop.counts_below()[0]),
@@ -133,7 +134,7 @@ def emit(record: dict) -> None:
     print(json.dumps(record), flush=True)
 
 
-def mpc_fixture(config: str, device, worlds: int = 1, walls: str = "sdf"):
+def mpc_fixture(config: str, device, worlds: int = 1, walls: str = "auto"):
     """A filled cavity and an MPC controller for ``bench mpc``, in ``worlds`` identical independent worlds (B MPC
     problems solved in the same launches).
 
@@ -193,7 +194,7 @@ def bench_mpc(config: str, device, repeats: int = 5, worlds: int = 1, walls: str
         "config": config,
         "scene": "case1" if config == "authors" else "dam-break pool",
         "worlds": int(model.num_worlds),
-        "walls": model.params.walls,
+        "walls": model.wall_model,
         "wall_cell": model.params.wall_cell if model.walls is not None else None,
         "particles_active": int(model.status_counts(state)[0, 1]),
         "particle_slots": int(model.particle_count),
@@ -280,7 +281,7 @@ def bench_profile(config: str, device, repeats: int = 3, walls: str = "sdf") -> 
         "benchmark": "profile",
         **device_record(dev),
         "config": config,
-        "walls": model.params.walls,
+        "walls": model.wall_model,
         "particles_active": int(model.status_counts(state)[0, 1]),
         "particle_slots": int(model.particle_count),
         "horizon": r.horizon,

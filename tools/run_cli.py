@@ -524,6 +524,7 @@ def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, 
         "not_paper_settings": {k: {"value": v, "paper": p}
                                for k, (v, p) in presets.differences(settings, mpc=args.policy in ("mpc", "mpc-global")).items()},
         "params": {"sim": sim.to_dict(), "suction": model.suction.to_dict(), "mpc": mpc.to_dict()},
+        "walls": model.wall_model,
         "flags": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k not in ("func",)},
         "seed": settings["seed"],
         "device": {"alias": device.alias, "name": device.name},
