@@ -101,6 +101,24 @@ def test_table_refuses_other_settings_in_same_folder(case2_table, capsys):
     assert experiment("table", "--scene", "case2", "--out", out, "--policies", "nope", *TINY) == 2
 
 
+def test_a_folder_of_another_physics_is_not_resumed(case2_table, capsys, tmp_path):
+    """The journal records SimParams (the wall model among them): runs made with other walls, or by a version that
+    did not record the physics, are refused by name, not mixed with new ones."""
+    import json
+    import shutil
+
+    out, _ = case2_table
+    for change, message in ((lambda c: c["sim"].update(walls="mesh"), "sim.walls: 'mesh' there, 'auto' now"),
+                            (lambda c: c.pop("sim"), "sim: not recorded there (the runs of an earlier version)")):
+        old = tmp_path / message[:8].replace(" ", "_").replace(":", "").replace(".", "_")
+        shutil.copytree(out, old)
+        config = json.loads((old / "runs-config.json").read_text())
+        change(config)
+        (old / "runs-config.json").write_text(json.dumps(config))
+        assert experiment("table", "--scene", "case2", "--out", old, "--runs", 2, "--seed", 4, *TINY) == 2
+        assert message in capsys.readouterr().err
+
+
 def test_table_rerun_reuses_the_journal(case2_table, capsys):
     """Running the same table again runs nothing and writes the same numbers."""
     out, table = case2_table

@@ -147,11 +147,13 @@ def parse_policies(text: str) -> list[str]:
 # ------------------------------------------------------------------------------------------------------ plan
 
 def journal_config(suite: str, settings: dict, device: str) -> dict:
-    """What every run of a benchmark folder shares: the suite, its generator's version, the settings, the device."""
+    """What every run of a benchmark folder shares: the suite, its generator's version, the settings, the device,
+    the physics."""
     from hemosuction.scenes.procedural import GENERATOR_VERSION
 
     return {"kind": KIND, "suite": suite, "generator": GENERATOR_VERSION,
-            "settings": {k: settings[k] for k in sorted(settings)}, "device": device, "format": FORMAT}
+            "settings": {k: settings[k] for k in sorted(settings)}, "device": device, "sim": ex.physics_config(),
+            "format": FORMAT}
 
 
 def cavity_name(record_or_spec) -> str:

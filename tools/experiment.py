@@ -370,6 +370,8 @@ def _differences(there: dict, now: dict, prefix: str = "") -> list[str]:
         a, b = there.get(key), now.get(key)
         if isinstance(a, dict) and isinstance(b, dict):
             out += _differences(a, b, f"{prefix}{key}.")
+        elif key not in there and isinstance(b, dict):
+            out.append(f"{prefix}{key}: not recorded there (the runs of an earlier version)")
         elif a != b:
             out.append(f"{prefix}{key}: {a!r} there, {b!r} now")
     return out
@@ -440,10 +442,18 @@ class Journal:
         self.records[record["key"]] = json.loads(line)
 
 
+def physics_config() -> dict:
+    """The fluid model every run of a journal shares: ``SimParams``' defaults (the wall model included), so that
+    records of one physics are never resumed with another."""
+    from hemosuction.pbf import SimParams
+
+    return SimParams().to_dict()
+
+
 def journal_config(kind: str, scene: str, settings: dict, device: str) -> dict:
-    """What every record of a journal shares: the command, the scene, the settings and the device."""
+    """What every record of a journal shares: the command, the scene, the settings, the device and the physics."""
     return {"kind": kind, "scene": str(scene), "settings": {k: settings[k] for k in sorted(settings)},
-            "device": device, "format": 1}
+            "device": device, "sim": physics_config(), "format": 1}
 
 
 @dataclass
