@@ -51,7 +51,8 @@ class Randomization:
     scenes: list | None = None
     """Cavities to draw from uniformly (built-in names, USD paths, ``scenes.Scene``)."""
     cavity_kinds: list[str] | None = None
-    """Procedural cavity kinds (``scenes.procedural``) to draw a kind and a seed from."""
+    """Procedural cavity kinds (``scenes.procedural``) to draw a kind and a seed from. On the CPU their walls are met
+    with the mesh query when ``SimParams.walls`` is "auto" (a wall grid would take seconds to sample at each reset)."""
     fluid: dict = field(default_factory=dict)
     """``SimParams`` field → (low, high), drawn uniformly (an integer field gets a rounded draw)."""
     bleed_rate: tuple[float, float] | None = None

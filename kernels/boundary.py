@@ -324,10 +324,12 @@ def refine_wall_sdf(
     sign_band: float,
     origin: wp.vec3,
     cell: float,
+    first_x: int,
     # Out:
     sdf_out: wp.array3d(dtype=float),
 ):
     i, j, k = wp.tid()
+    i += first_x  # a build runs slab by slab (x = first_x …), so that a long one can be interrupted between slabs
     p = origin + wp.vec3(float(i), float(j), float(k)) * cell
     dc = wall_distance(coarse_sdf, coarse_origin, coarse_cell, p)
     d = dc

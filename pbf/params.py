@@ -57,7 +57,9 @@ class SimParams:
     """How the tissue walls are met: ``"sdf"``, the solid's signed distance sampled once on a grid and read by
     trilinear interpolation (O(1) a particle; pbf/walls.py), ``"mesh"``, the exact closest-point and ray queries of
     the mesh's BVH every pass (the code before issue 16), or ``"auto"``, the grid where it fits in
-    ``pbf.walls.MAX_WALL_CELLS`` cells (every shipped and procedural cavity), else the mesh."""
+    ``pbf.walls.MAX_WALL_CELLS`` cells (every shipped and procedural cavity), else the mesh; the Gymnasium
+    environments that draw a new procedural cavity every episode (``Randomization.cavity_kinds``) on the CPU take the
+    mesh for "auto", since a grid takes seconds to sample there and would serve one episode."""
     wall_cell: float = 0.05
     """Spacing of the wall distance grid [cm] (``walls="sdf"``)."""
     suction_each_iteration: bool = False
@@ -65,6 +67,10 @@ class SimParams:
     iterations, as the authors' code did; it produced the published numbers)."""
 
     def __post_init__(self) -> None:
+        for name, f in self.__dataclass_fields__.items():  # numbers must be numbers (not strings, not bools)
+            value = getattr(self, name)
+            if f.type in ("float", "int") and (isinstance(value, bool) or not isinstance(value, (int, float))):
+                raise ValueError(f"SimParams.{name} = {value!r} must be a number")
         checks = {
             "dt": self.dt > 0,
             "iterations": self.iterations >= 0,
@@ -81,10 +87,12 @@ class SimParams:
         }
         if self.walls not in ("auto", "sdf", "mesh"):
             raise ValueError(f"SimParams.walls = {self.walls!r} must be 'auto', 'sdf' or 'mesh'")
+        ranges = {"wall_cell": f"(0, particle_radius = {self.particle_radius:g}] cm"}
         for name, ok in checks.items():
             value = getattr(self, name)
             if not ok or (isinstance(value, float) and not math.isfinite(value)):
-                raise ValueError(f"SimParams.{name} = {value!r} is out of range")
+                within = f" (it must lie in {ranges[name]})" if name in ranges else ""
+                raise ValueError(f"SimParams.{name} = {value!r} is out of range{within}")
 
     @property
     def search_radius(self) -> float:

@@ -17,6 +17,7 @@ process that needs the same one (the MPC's rollouts, the start candidates, the t
 from __future__ import annotations
 
 import hashlib
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,9 +30,13 @@ MAX_WALL_CELLS = 1 << 26
 
 COARSE = 4
 """The coarse grid of a build takes every COARSE-th point."""
+SLAB_CELLS = 1 << 21
+"""Cells sampled per launch of a build."""
 
 _CACHE: dict = {}
 _CACHE_SIZE = 8
+CACHE_BYTES = 256 << 20
+"""The grids a process keeps for reuse: at most 8 and 256 MB (the oldest go first; a model holds on to its own)."""
 
 
 @dataclass(frozen=True)
@@ -44,6 +49,12 @@ class WallGrid:
     """The grid point (0, 0, 0) [cm]."""
     cell: float
     """Spacing of the grid points [cm]."""
+    build_seconds: float = 0.0
+    """How long sampling it took [s] (once per process and solid; a model that reuses it took none)."""
+
+    @property
+    def nbytes(self) -> int:
+        return int(np.prod(self.dims)) * 4
 
     @property
     def dims(self) -> tuple[int, int, int]:
@@ -68,6 +79,7 @@ class WallGrid:
         grid = _CACHE.get(key)
         if grid is not None:
             return grid
+        started = time.perf_counter()
         lo, hi, dims = grid_box(v, cell, margin)
         cells = int(np.prod(dims, dtype=np.int64))
         if cells > MAX_WALL_CELLS:
@@ -87,13 +99,21 @@ class WallGrid:
                   outputs=[coarse], device=device)
         error = 0.5 * np.sqrt(3.0) * coarse_cell
         sdf = wp.zeros(dims, dtype=float, device=device)
-        wp.launch(K.refine_wall_sdf, dim=dims,
-                  inputs=[mesh.id, coarse, wp.vec3(*lo), coarse_cell, error, float(band), error, wp.vec3(*lo),
-                          float(cell)], outputs=[sdf], device=device)
-        grid = cls(sdf=sdf, origin=tuple(float(x) for x in lo), cell=float(cell))
-        if len(_CACHE) >= _CACHE_SIZE:
-            _CACHE.pop(next(iter(_CACHE)))
+        # Slabs of about SLAB_CELLS cells: on the CPU a large grid takes seconds, and Python (a Ctrl-C) only gets a
+        # word in between launches.
+        slab = max(1, SLAB_CELLS // (dims[1] * dims[2]))
+        for first in range(0, dims[0], slab):
+            wp.launch(K.refine_wall_sdf, dim=(min(slab, dims[0] - first), dims[1], dims[2]),
+                      inputs=[mesh.id, coarse, wp.vec3(*lo), coarse_cell, error, float(band), error, wp.vec3(*lo),
+                              float(cell), first], outputs=[sdf], device=device)
+        wp.synchronize_device(device)
+        grid = cls(sdf=sdf, origin=tuple(float(x) for x in lo), cell=float(cell),
+                   build_seconds=time.perf_counter() - started)
         _CACHE[key] = grid
+        while len(_CACHE) > _CACHE_SIZE or sum(g.nbytes for g in _CACHE.values()) > CACHE_BYTES:
+            _CACHE.pop(next(iter(_CACHE)))  # the oldest first; the one just built stays
+            if len(_CACHE) == 1:
+                break
         return grid
 
 
@@ -108,7 +128,8 @@ def grid_box(vertices: np.ndarray, cell: float, margin: float) -> tuple[np.ndarr
 def walls_for(params, mesh: wp.Mesh, vertices: np.ndarray, triangles: np.ndarray, device) -> WallGrid | None:
     """The grid a model with ``params`` (``SimParams``) meets its walls on, or None for the mesh query:
     ``walls="sdf"`` always the grid (refused if too large), ``"mesh"`` never, ``"auto"`` the grid where it has at
-    most ``MAX_WALL_CELLS`` cells (a solid of up to about 20 × 10 × 20 cm at the default cell), else the mesh."""
+    most ``MAX_WALL_CELLS`` cells, else the mesh. The cells count the solid's bounding box grown by ``wall_margin``:
+    at the default 0.05 cm cell, e.g. 20 × 10 × 20 cm or 35 × 4 × 35 cm fits, 40 × 10 × 40 cm does not."""
     if params.walls == "mesh":
         return None
     r, cell = params.particle_radius, params.wall_cell

@@ -13,7 +13,7 @@ from gymnasium.utils.env_checker import check_env  # noqa: E402
 import hemosuction.envs as envs  # noqa: E402
 from hemosuction.envs.worlds import SuctionWorlds  # noqa: E402
 from hemosuction.mpc import Episode, EpisodeSettings  # noqa: E402
-from hemosuction.pbf import BloodMap  # noqa: E402
+from hemosuction.pbf import BloodMap, SimParams  # noqa: E402
 from hemosuction.scenes import load_builtin  # noqa: E402
 
 SHORT = {"warmup": 40, "max_steps": 12}
@@ -374,6 +374,12 @@ def test_randomization_draws_a_procedural_cavity_per_reset():
     assert infos[0]["solid_hash"] == infos[2]["solid_hash"] != infos[1]["solid_hash"]
     obs, *_ = env.step(np.zeros(3))
     assert env.observation_space.contains(obs) and infos[2]["blood_particles"] > 0
+    # A new cavity every episode on the CPU: "auto" meets its walls with the mesh (a grid would serve one episode);
+    # a fixed cavity gets the grid, and an explicit walls="sdf" is kept.
+    assert env.worlds.model.wall_model == "mesh"
+    assert envs.SuctionEnv(warmup=30).worlds.model.wall_model == "sdf"
+    kept = envs.SuctionEnv(randomization=r, warmup=30, sim=SimParams(walls="sdf", wall_cell=0.1))
+    assert kept.worlds.model.wall_model == "sdf"
     with pytest.raises(ValueError, match="observation='particles'.*use observation='image'"):
         envs.SuctionEnv(randomization=r, observation="particles")
 

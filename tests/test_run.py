@@ -20,7 +20,8 @@ TINY = ["--warmup", str(WARMUP), "--steps", str(STEPS), "--horizon", "3", "--ite
 DOCUMENTED_KEYS = {
     "scene", "policy", "preset", "settings", "not_paper_settings", "params", "flags", "seed", "device", "versions",
     "residual", "tau50", "tau90", "tau60", "path_length", "path_length_xz", "remaining", "nozzle_path",
-    "blood_at_t0", "start", "variants", "interrupted", "interruption", "warnings", "wall_time", "outputs",
+    "blood_at_t0", "start", "variants", "interrupted", "interruption", "warnings", "wall_time", "outputs", "walls",
+    "wall_grid",
 }
 
 
@@ -111,6 +112,8 @@ def test_json_has_the_documented_keys(mpc_run):
     assert len(s["start"]["candidates"]) == 2 and len(s["variants"][0]["losses"]) == STEPS
     assert s["not_paper_settings"]["iterations"] == {"value": 2, "paper": 21}
     assert s["warnings"] and "--iterations 2 (paper 21)" in s["warnings"][0]
+    assert s["walls"] == "sdf" and s["params"]["sim"]["walls"] == "auto"
+    assert s["wall_grid"]["cell"] == 0.05 and len(s["wall_grid"]["dims"]) == 3 and s["wall_grid"]["build_seconds"] >= 0
 
 
 def test_unreached_taus_are_null(tmp_path):

@@ -169,3 +169,39 @@ def test_bleeding_cavity_keeps_its_blood_out_of_the_tissue():
         nearest[walls] = d.numpy().min()
     assert np.linalg.norm(centroids["sdf"] - centroids["mesh"]) < 0.5
     assert nearest["sdf"] >= nearest["mesh"] - 0.01
+
+
+def test_a_grid_built_in_slabs_is_the_same_grid(monkeypatch):
+    """A build runs slab by slab so that a Ctrl-C gets through on a slow CPU; slabs of any size give the same
+    grid, bit for bit."""
+    from hemosuction.pbf import walls
+
+    scene = load_builtin("case1")
+    whole = Model.from_scene(scene, device="cpu").walls
+    monkeypatch.setattr(walls, "_CACHE", {})
+    monkeypatch.setattr(walls, "SLAB_CELLS", 5_000)
+    thin = Model.from_scene(scene, device="cpu").walls
+    assert thin is not whole and thin.build_seconds > 0.0
+    np.testing.assert_array_equal(thin.sdf.numpy(), whole.sdf.numpy())
+
+
+def test_the_grid_cache_is_bounded_in_bytes(monkeypatch):
+    """The process keeps grids for reuse up to CACHE_BYTES: beyond it the oldest go (a model keeps its own)."""
+    from hemosuction.pbf import walls
+
+    monkeypatch.setattr(walls, "_CACHE", {})
+    a = Model.from_scene(load_builtin("case1"), device="cpu")
+    monkeypatch.setattr(walls, "CACHE_BYTES", a.walls.nbytes + 1)
+    b = Model.from_scene(cavity("bowl-03"), params=SimParams(wall_cell=0.1), device="cpu")
+    assert list(walls._CACHE.values()) == [b.walls]
+    assert a.walls.sdf.shape == a.walls.dims  # still the model's
+    assert Model.from_scene(load_builtin("case1"), device="cpu").walls is not a.walls  # built again
+
+
+def test_numbers_that_are_not_numbers_are_refused_by_name():
+    with pytest.raises(ValueError, match=r"SimParams.wall_cell = '0.05' must be a number"):
+        SimParams(wall_cell="0.05")
+    with pytest.raises(ValueError, match=r"SimParams.wall_cell = True must be a number"):
+        SimParams(wall_cell=True)
+    with pytest.raises(ValueError, match=r"must lie in \(0, particle_radius = 0.3\] cm"):
+        SimParams(wall_cell=1.0)

@@ -17,7 +17,10 @@ written to a temporary name and renamed when complete (parent folders created):
   start, MPC losses / gradient norms / iterations per step and wall time), ``interrupted`` (bool) and
   ``interruption`` (``null``, or the ``signal``, the ``phase`` it came in (``warmup``, ``start``, ``control``),
   ``steps_done`` in that phase, the ``variant`` and ``variants_done``: the metrics then cover the steps done),
-  ``warnings`` (list of strings; a residual above 100 % is explained there), ``wall_time`` [s] and ``outputs``;
+  ``warnings`` (list of strings; a residual above 100 % is explained there), ``wall_time`` [s], ``outputs``,
+  ``walls`` (how the fluid met the tissue: ``"sdf"``, the distance grid, or ``"mesh"``, the BVH query; see
+  ``SimParams.walls``) and ``wall_grid`` (``null`` for the mesh, else the grid's ``cell`` [cm], ``dims``, ``origin``
+  [cm] and ``build_seconds``, what sampling it took when the process first built it);
   ``scene`` holds ``name``, ``source``, ``solid_hash`` (``Scene.solid_hash``), ``layers`` (the layer files the stage
   composed) and ``warnings`` (composition problems let through by ``--allow-composition-errors``). A policy that runs as several variants (a baseline on a scene with two flow
   ends or two end-to-emit paths) reports their average at the top level, as Table II does: the metrics by
@@ -34,6 +37,7 @@ stops the run after the current step and writes what was done (exit 130); a seco
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import textwrap
 import time
@@ -135,6 +139,29 @@ def register(subparsers) -> None:
                    help="serve the stream over gRPC for a viewer to open (default port 9876); after the run it keeps "
                         "serving until Ctrl-C")
     parser.set_defaults(func=_run)
+
+
+def _walls_text(model) -> str:
+    """How the model meets its walls, for the header line."""
+    g = model.walls
+    if g is None:
+        return "the mesh query"
+    return f"a {g.cell:g} cm distance grid ({' x '.join(str(d) for d in g.dims)})"
+
+
+def _announce_wall_grid(scene, device) -> None:
+    """Say so before a wall grid that takes a while to sample (seconds on a CPU; once per solid and process)."""
+    from hemosuction.pbf import SimParams
+    from hemosuction.pbf.walls import MAX_WALL_CELLS, grid_box, wall_margin
+
+    p = SimParams()
+    if p.walls == "mesh" or device.is_cuda:
+        return
+    dims = grid_box(scene.tissue_vertices, p.wall_cell, wall_margin(p.particle_radius, p.wall_cell))[2]
+    cells = math.prod(dims)
+    if 8_000_000 < cells <= MAX_WALL_CELLS:
+        print(f"hemosuction run: sampling the walls' distance grid ({cells / 1e6:.0f} M cells; seconds on a CPU, "
+              "once per solid)", flush=True)
 
 
 def _fail(message: str) -> int:
@@ -281,6 +308,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
             return _fail(f"--init-from {args.init_from}: {exc}")
         if args.warmup is None:
             settings["warmup"] = 0
+    _announce_wall_grid(scene, device)
     try:
         episode = Episode(scene, args.policy, EpisodeSettings.from_dict(settings), seeded=seeded, device=device)
     except ValueError as exc:  # a baseline that needs a landmark the scene lacks
@@ -293,7 +321,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     print(f"hemosuction run: scene {scene.name} (solid {scene.solid_hash}), policy {args.policy}"
           + (f" ({len(policies)} variants, averaged)" if len(policies) > 1 else "")
           + f", device {device.alias}, preset {args.preset}; {settings['warmup']} warm-up + {settings['steps']} "
-          f"control steps of dt = {sim.dt:g} s")
+          f"control steps of dt = {sim.dt:g} s; walls: {_walls_text(model)}")
     if note:
         print(f"  {note}")
         warnings.append(note)
@@ -525,6 +553,9 @@ def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, 
                                for k, (v, p) in presets.differences(settings, mpc=args.policy in ("mpc", "mpc-global")).items()},
         "params": {"sim": sim.to_dict(), "suction": model.suction.to_dict(), "mpc": mpc.to_dict()},
         "walls": model.wall_model,
+        "wall_grid": None if model.walls is None else {
+            "cell": model.walls.cell, "dims": list(model.walls.dims), "origin": list(model.walls.origin),
+            "build_seconds": model.walls.build_seconds},
         "flags": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k not in ("func",)},
         "seed": settings["seed"],
         "device": {"alias": device.alias, "name": device.name},
