@@ -202,20 +202,35 @@ WALL_HIT_DISTANCE = wp.constant(1.0e-3)
 """φ below which the trace has reached the surface [cm]."""
 
 
-# φ at x [cm], by trilinear interpolation of the grid (origin = the centre of cell (0, 0, 0)). Beyond the grid, which
-# encloses the solid with a margin, a lower bound of the distance: max(d, φ(x_c) − d) for the distance d to the
-# nearest grid point x_c (φ is 1-Lipschitz and the solid lies inside the grid), so a sphere trace never overshoots.
+# Where x lies in the grid, in cells from its origin, clamped into the grid (beyond it, the nearest grid point).
 @wp.func(module=MODULE)
-def wall_distance(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, x: wp.vec3) -> float:
+def grid_coordinates(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, x: wp.vec3) -> wp.vec3:
     q = (x - origin) / cell
-    qc = wp.vec3(
+    return wp.vec3(
         wp.clamp(q[0], 0.0, float(sdf.shape[0] - 1)),
         wp.clamp(q[1], 0.0, float(sdf.shape[1] - 1)),
         wp.clamp(q[2], 0.0, float(sdf.shape[2] - 1)),
     )
-    i = wp.min(int(wp.floor(qc[0])), sdf.shape[0] - 2)
-    j = wp.min(int(wp.floor(qc[1])), sdf.shape[1] - 2)
-    k = wp.min(int(wp.floor(qc[2])), sdf.shape[2] - 2)
+
+
+# The grid cell (its lowest corner) that holds the clamped grid coordinates qc.
+@wp.func(module=MODULE)
+def grid_cell(sdf: wp.array3d(dtype=float), qc: wp.vec3) -> wp.vec3i:
+    return wp.vec3i(
+        wp.min(int(wp.floor(qc[0])), sdf.shape[0] - 2),
+        wp.min(int(wp.floor(qc[1])), sdf.shape[1] - 2),
+        wp.min(int(wp.floor(qc[2])), sdf.shape[2] - 2),
+    )
+
+
+# φ at x [cm], by trilinear interpolation of the grid (origin = the grid point (0, 0, 0)). Beyond the grid, which
+# encloses the solid with a margin, a lower bound of the distance: max(d, φ(x_c) − d) for the distance d to the
+# nearest grid point x_c (φ is 1-Lipschitz and the solid lies inside the grid), so a sphere trace never overshoots.
+@wp.func(module=MODULE)
+def wall_distance(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, x: wp.vec3) -> float:
+    qc = grid_coordinates(sdf, origin, cell, x)
+    c = grid_cell(sdf, qc)
+    i, j, k = c[0], c[1], c[2]
     fx = qc[0] - float(i)
     fy = qc[1] - float(j)
     fz = qc[2] - float(k)
@@ -226,7 +241,7 @@ def wall_distance(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, x:
     c0 = c00 * (1.0 - fy) + c10 * fy
     c1 = c01 * (1.0 - fy) + c11 * fy
     d = c0 * (1.0 - fz) + c1 * fz
-    out = wp.length(q - qc) * cell
+    out = wp.length((x - origin) / cell - qc) * cell
     if out > 0.0:
         d = wp.max(out, d - out)
     return d
@@ -236,15 +251,9 @@ def wall_distance(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, x:
 # beyond the grid).
 @wp.func(module=MODULE)
 def wall_gradient(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, x: wp.vec3) -> wp.vec3:
-    q = (x - origin) / cell
-    qc = wp.vec3(
-        wp.clamp(q[0], 0.0, float(sdf.shape[0] - 1)),
-        wp.clamp(q[1], 0.0, float(sdf.shape[1] - 1)),
-        wp.clamp(q[2], 0.0, float(sdf.shape[2] - 1)),
-    )
-    i = wp.min(int(wp.floor(qc[0])), sdf.shape[0] - 2)
-    j = wp.min(int(wp.floor(qc[1])), sdf.shape[1] - 2)
-    k = wp.min(int(wp.floor(qc[2])), sdf.shape[2] - 2)
+    qc = grid_coordinates(sdf, origin, cell, x)
+    c = grid_cell(sdf, qc)
+    i, j, k = c[0], c[1], c[2]
     fx = qc[0] - float(i)
     fy = qc[1] - float(j)
     fz = qc[2] - float(k)
