@@ -49,10 +49,12 @@ def relative_error(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.linalg.norm(a - b) / np.linalg.norm(b))
 
 
-def test_rollout_gradient_matches_finite_differences():
+@pytest.mark.parametrize("walls", ["sdf", "mesh"])
+def test_rollout_gradient_matches_finite_differences(walls):
     """dL/dU of a 10-step rollout in a box (default physics: gravity, walls, removal) is within 1 % of central
-    finite differences."""
-    model, solver, state = settled_box()
+    finite differences, with the walls as a distance grid and as the mesh."""
+    model, solver, state = settled_box(params=SimParams(walls=walls))
+    assert model.wall_model == walls
     rollout = Rollout(model, HORIZON, solver=solver)
     u = trajectory([3.5, 1.0, 2.5])
     loss, grad = rollout.loss_and_grad(state, u)
@@ -62,6 +64,26 @@ def test_rollout_gradient_matches_finite_differences():
     fd = finite_difference(rollout, state, u, eps=1e-3)
     assert np.linalg.norm(fd) > 0.1
     assert relative_error(grad[:, 0], fd) <= 1e-2
+
+
+def test_rollout_gradient_matches_finite_differences_in_the_cavity():
+    """The built-in cavity after its warm-up, the nozzle over the blood by the bleed (fillets, the corner of two
+    walls): dL/dU of a 2-step rollout on the wall grid within 3 % of central differences. eps = 3e-3: on this
+    scene the float32 rounding of the loss dominates the difference below eps ≈ 1e-3 (20–80 % off at 3e-4, on the
+    grid and on the mesh alike)."""
+    from hemosuction.mpc import Episode, EpisodeSettings
+    from hemosuction.scenes.builtin import load_builtin
+
+    episode = Episode(load_builtin("case1"), None, EpisodeSettings(warmup=200))
+    state = episode.warm_up()
+    assert episode.model.wall_model == "sdf"
+    rollout = Rollout(episode.model, 2)
+    u = trajectory([2.0, 1.0, 1.2], horizon=2)
+    loss, grad = rollout.loss_and_grad(state, u)
+    assert loss[0] > 0
+    fd = finite_difference(rollout, state, u, eps=3e-3)
+    assert np.linalg.norm(fd) > 0.1
+    assert relative_error(grad[:, 0], fd) <= 3e-2
 
 
 def test_rollout_gradient_matches_finite_differences_free_blob():
