@@ -42,6 +42,10 @@ from .integrate import (
     count_status,
 )
 from .loss import accumulate_horizon_loss
+from .surface import (
+    adhesion_integral, adhesion_spline, cohesion_spline, accumulate_fluid_density, accumulate_surface_normals,
+    accumulate_surface_tension, apply_surface_forces,
+)
 from .observe import cast_height_rays, splat_blood_depth, splat_weight
 from .plan import (
     ToolLimits, begin_plan_iteration, clip_tool_step, finish_plan, project_tool_point, project_tool_points,
@@ -86,6 +90,13 @@ __all__ = [
     "refine_wall_sdf",
     "find_wall_contacts",
     "apply_wall_contacts",
+    "cohesion_spline",
+    "adhesion_spline",
+    "adhesion_integral",
+    "accumulate_fluid_density",
+    "accumulate_surface_normals",
+    "accumulate_surface_tension",
+    "apply_surface_forces",
     "EmitterData",
     "emit_particles",
     "emitted_count",

@@ -46,6 +46,12 @@ class SimParams:
     """XSPH viscosity coefficient c (PBF eq. 17); 0 turns it off (the authors' default)."""
     vorticity_epsilon: float = 0.0
     """Vorticity confinement strength ε (PBF eq. 16), in the normalised SPH units; 0 turns it off (default)."""
+    cohesion: float = 0.0
+    """Surface tension γ of Akinci, Akinci and Teschner 2013 (cohesion and curvature, kernels/surface.py), in the
+    model's units (cm, s, g; the forces scale as γ m² C(r) and γ m n); 0 turns it off (the default)."""
+    adhesion: float = 0.0
+    """Adhesion to the tissue walls (Akinci et al. 2013, kernels/surface.py): the pull toward the wall on a particle
+    resting on it [cm/s²] (981 pulls as hard as gravity); 0 turns it off (the default). Needs the wall grid."""
     max_speed: float = 250.0
     """Speed bound of a particle after a step, a CFL-style guard against blow-up [cm/s]."""
     boundary_query_distance: float = 1.0
@@ -84,6 +90,8 @@ class SimParams:
             "max_speed": self.max_speed > 0,
             "boundary_query_distance": self.boundary_query_distance > self.particle_radius,
             "wall_cell": 0 < self.wall_cell <= self.particle_radius,
+            "cohesion": self.cohesion >= 0,
+            "adhesion": self.adhesion >= 0,
         }
         if self.walls not in ("auto", "sdf", "mesh"):
             raise ValueError(f"SimParams.walls = {self.walls!r} must be 'auto', 'sdf' or 'mesh'")

@@ -17,6 +17,8 @@ prints them.
 
 from __future__ import annotations
 
+import math
+
 import warp as wp
 
 from hemosuction import kernels as K
@@ -53,6 +55,9 @@ def _scratch_spec(params) -> list[tuple[str, int | None, type, bool]]:
     if viscous:
         spec += [("xsph", None, vec, True), ("omega", None, vec, True), ("eta", None, vec, True),
                  ("particle_v_raw", None, vec, False)]
+    if params.cohesion != 0.0 or params.adhesion != 0.0:
+        spec += [("fluid_density", None, scalar, True), ("surface_normal", None, vec, True),
+                 ("surface_force", None, vec, True), ("particle_x_surface", None, vec, False)]
     return spec
 
 
@@ -87,6 +92,7 @@ class StepScratch:
         self.accumulators = accumulators
         """Where the scratch's accumulators live (zeroed before each step by their owner)."""
         self.xsph = self.omega = self.eta = self.particle_v_raw = None
+        self.fluid_density = self.surface_normal = self.surface_force = self.particle_x_surface = None
         for name, copies, dtype, acc in spec:
             src = accumulators if acc else arena
             shape = _scratch_shape(name, n)
@@ -145,6 +151,21 @@ class StepScratch:
         return [self.contact_kind[k], self.contact_normal[k], self.contact_point[k]]
 
 
+def adhesion_integral(d: float, h: float) -> float:
+    """G(d) of kernels/surface.py on the host: the same midpoint rule, in float64."""
+    if d <= 0.0 or d >= h:
+        return 0.0
+    a = max(d, 0.5 * h)
+    nodes = int(K.surface.ADHESION_NODES)
+    step = (h - a) / nodes
+    total = 0.0
+    for k in range(nodes):
+        r = a + (k + 0.5) * step
+        if 2.0 * r > h and r < h:
+            total += 0.007 / h**3.25 * max(-4.0 * r * r / h + 6.0 * r - 2.0 * h, 0.0) ** 0.25
+    return 2.0 * math.pi * d * total * step
+
+
 class SolverPBF:
     """Position-based fluids with the suction displacement (paper Alg. 1)."""
 
@@ -157,6 +178,15 @@ class SolverPBF:
         """Threads a particle's neighbour sums are split over (kernels/density.py, PARTIALS): on a GPU they shorten
         each thread's serial chain where a small scene leaves most of the GPU idle; on the CPU one thread a row."""
         self._scratch: StepScratch | None = None
+        self.adhesion_scale = 0.0
+        """``SimParams.adhesion`` / G(r) (kernels/surface.py): the adhesion kernel's factor."""
+        self._no_grid = wp.zeros((2, 2, 2), dtype=float, device=model.device)
+        if p.adhesion != 0.0:
+            if model.walls is None:
+                raise ValueError(
+                    "SimParams.adhesion needs the wall distance grid (SimParams.walls='sdf', or 'auto' where the "
+                    "grid fits), and this model meets its walls with the mesh query")
+            self.adhesion_scale = p.adhesion / adhesion_integral(p.particle_radius, p.kernel_radius)
 
     def make_scratch(self, requires_grad: bool, arena: Arena | None = None,
                      accumulators: Arena | None = None) -> StepScratch:
@@ -330,9 +360,13 @@ class SolverPBF:
         # Alg. 1 line 3: neighbours of the predicted positions, fixed for the whole step.
         self.find_neighbors(ws.particle_x_bound, status, ws)
 
+        # Surface tension and adhesion (options, off by default), on the predicted positions.
+        x = ws.particle_x_bound
+        if ws.particle_x_surface is not None:
+            x = self._surface_forces(x, status, ws, dt)
+
         # Alg. 1 lines 4–9: the solver iterations, two launches each: the density sums (which apply the previous
         # iteration's Δx on the fly) and the Δx sums (which compute λ on the fly).
-        x = ws.particle_x_bound
         pending = None  # Δx of the last iteration, not applied yet
         for k in range(p.iterations):
             x = self._density_sums(x, pending, status, ws, k, tape)
@@ -365,6 +399,27 @@ class SolverPBF:
         )
         if viscous:
             self._viscosity_vorticity(state_out, ws, dt)
+
+    def _surface_forces(self, x: wp.array, status: wp.array, ws: StepScratch, dt: float) -> wp.array:
+        """Surface tension and adhesion (Akinci et al. 2013, kernels/surface.py) moving the predicted positions by
+        Δt² F / m, into ``particle_x_surface``."""
+        m = self.model
+        p = m.params
+        h, mass = p.kernel_radius, p.particle_mass
+        nbr = [ws.neighbor_list, ws.neighbor_count]
+        if p.cohesion != 0.0:
+            self._launch(K.accumulate_fluid_density, [h, mass, 1.0 if p.self_density else 0.0, x, status, *nbr],
+                         [ws.fluid_density])
+            self._launch(K.accumulate_surface_normals, [h, mass, x, status, ws.fluid_density, *nbr],
+                         [ws.surface_normal])
+            self._launch(K.accumulate_surface_tension, [h, mass, m.rest_density, p.cohesion, x, status,
+                                                        ws.fluid_density, ws.surface_normal, *nbr],
+                         [ws.surface_force])
+        g = m.walls
+        grid = [g.sdf, wp.vec3(*g.origin), g.cell] if g is not None else [self._no_grid, wp.vec3(0.0), 1.0]
+        self._launch(K.apply_surface_forces, [h, mass, dt, self.adhesion_scale, *grid, x, status, ws.surface_force],
+                     [ws.particle_x_surface])
+        return ws.particle_x_surface
 
     def _viscosity_vorticity(self, state_out: State, ws: StepScratch, dt: float) -> None:
         """XSPH viscosity and vorticity confinement on the new velocities (options, off by default)."""

@@ -133,25 +133,27 @@ def walls_for(params, mesh: wp.Mesh, vertices: np.ndarray, triangles: np.ndarray
     if params.walls == "mesh":
         return None
     r, cell = params.particle_radius, params.wall_cell
-    margin = wall_margin(r, cell)
+    reach = params.kernel_radius if params.adhesion != 0.0 else 0.0
+    margin = wall_margin(r, cell, reach)
     if params.walls == "auto":
         dims = grid_box(vertices, cell, margin)[2]
         if int(np.prod(dims, dtype=np.int64)) > MAX_WALL_CELLS:
             return None
-    return WallGrid.build(mesh, vertices, triangles, cell=cell, margin=margin, band=wall_band(r, cell),
+    return WallGrid.build(mesh, vertices, triangles, cell=cell, margin=margin, band=wall_band(r, cell, reach),
                           device=device)
 
 
-def wall_band(particle_radius: float, cell: float) -> float:
+def wall_band(particle_radius: float, cell: float, reach: float = 0.0) -> float:
     """Within what distance of the surface the grid is exact [cm]: where particles are pushed (φ < r), and the
-    cells around them that the gradient reads."""
-    return float(particle_radius) + 2.0 * float(cell)
+    cells around them that the gradient reads; with adhesion (``reach`` = the kernel radius), as far as it acts."""
+    return max(float(particle_radius), float(reach)) + 2.0 * float(cell)
 
 
-def wall_margin(particle_radius: float, cell: float) -> float:
+def wall_margin(particle_radius: float, cell: float, reach: float = 0.0) -> float:
     """How far the grid reaches beyond the solid's bounding box [cm]: beyond it φ is only bounded from below, so it
-    must reach past every place a particle can be pushed from (φ < r) with room for a trace's steps."""
-    return 2.0 * float(particle_radius) + 4.0 * float(cell)
+    must reach past every place a particle can be pushed from (φ < r) with room for a trace's steps, and with
+    adhesion (``reach`` = the kernel radius) past where it acts."""
+    return max(2.0 * float(particle_radius) + 4.0 * float(cell), float(reach) + 4.0 * float(cell))
 
 
 __all__ = ["WallGrid", "walls_for", "grid_box", "wall_band", "wall_margin", "MAX_WALL_CELLS"]

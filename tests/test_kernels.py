@@ -388,6 +388,54 @@ def test_wall_grid_stops_a_particle_crossing_a_thin_wall():
     np.testing.assert_array_equal(kind.numpy()[:, 0], [1, 1, 1])
 
 
+def surface_inputs(x):
+    nbr, cnt = neighbor_arrays(x, P.search_radius)
+    return nbr, cnt
+
+
+def test_gradcheck_surface_tension_kernels():
+    """Akinci et al.'s surface tension (kernels/surface.py): the density, normal and force sums against central
+    differences, in the positions and in the sums they read."""
+    x = cluster(10, spread=1.4, seed=11)
+    nbr, cnt = surface_inputs(x)
+    n = len(x)
+    check(K.accumulate_fluid_density, n, [H, 1.0, 0.0, vec3(x), status(n), nbr, cnt],
+          [wp.zeros(n, dtype=float, requires_grad=True)], eps=1e-3)
+    rho = scalars(np.random.default_rng(2).uniform(0.6, 1.2, n))
+    check(K.accumulate_surface_normals, n, [H, 1.0, vec3(x), status(n), rho, nbr, cnt],
+          [wp.zeros(n, dtype=wp.vec3, requires_grad=True)], eps=1e-3)
+    normals = vec3(np.random.default_rng(3).normal(0.0, 0.5, (n, 3)))
+    check(K.accumulate_surface_tension, n, [H, 1.0, 1.0, 2.0, vec3(x), status(n), rho, normals, nbr, cnt],
+          [wp.zeros(n, dtype=wp.vec3, requires_grad=True)], eps=1e-3)
+
+
+def test_gradcheck_apply_surface_forces(slab_grid):
+    """The forces applied to the positions, with the adhesion of the wall grid (φ, ∇φ and G(φ) differentiated)."""
+    x = np.array([[1.0, 1.35, 1.5], [2.0, 1.7, 2.5], [3.0, 1.95, 1.0], [1.5, 3.5, 2.0], [2.5, 1.45, 3.0]])
+    force = vec3(np.random.default_rng(4).normal(0.0, 5.0, (len(x), 3)))
+    g = slab_grid
+    check(K.apply_surface_forces, len(x), [H, 1.0, 0.01, 500.0, g.sdf, wp.vec3(*g.origin), g.cell, vec3(x),
+                                           status(len(x)), force], [nan_vec3(len(x))], eps=1e-3)
+
+
+def test_adhesion_pulls_toward_the_wall_within_the_kernel_radius(slab_grid):
+    """Above the slab's top (y = 1): a particle resting on it (φ = r) is pulled down by exactly ``adhesion`` (the
+    setting's meaning), one at φ ≥ h and one far off are not pulled, one at h/2 < φ < h is pulled down too."""
+    from hemosuction.pbf.solver import adhesion_integral
+
+    x = np.array([[2.0, 1.3, 2.0], [2.0, 1.0 + H + 0.05, 2.0], [2.0, 1.8, 2.0], [2.0, 4.0, 2.0]])
+    out = nan_vec3(len(x), requires_grad=False)
+    g = slab_grid
+    a, dt = 700.0, 0.01
+    wp.launch(K.apply_surface_forces, len(x), inputs=[H, 1.0, dt, a / adhesion_integral(0.3, H), g.sdf,
+                                                      wp.vec3(*g.origin), g.cell, vec3(x, False), status(len(x)),
+                                                      wp.zeros(len(x), dtype=wp.vec3)], outputs=[out])
+    dy = (out.numpy() - x.astype(np.float32))[:, 1] / dt**2
+    assert dy[0] == pytest.approx(-a, rel=1e-3)
+    assert dy[1] == 0.0 and dy[3] == 0.0 and dy[2] < 0.0
+    np.testing.assert_array_equal((out.numpy() - x.astype(np.float32))[:, [0, 2]], 0.0)
+
+
 def _emitters(n_worlds=1, **kw):
     e = EmitterSpec(position=(1.0, 1.0, 1.0), direction=(1.0, 0.0, 0.0), **kw)
     return wp.array([emitter_data(e)] * n_worlds, dtype=K.EmitterData)

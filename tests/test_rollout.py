@@ -66,6 +66,19 @@ def test_rollout_gradient_matches_finite_differences(walls):
     assert relative_error(grad[:, 0], fd) <= 1e-2
 
 
+def test_rollout_gradient_matches_finite_differences_with_surface_tension_and_adhesion():
+    """The same box with Akinci et al.'s surface tension and adhesion on (kernels/surface.py): dL/dU of the 10-step
+    rollout within 1 % of central differences."""
+    model, solver, state = settled_box(params=SimParams(cohesion=1.0, adhesion=500.0))
+    rollout = Rollout(model, HORIZON, solver=solver)
+    u = trajectory([3.5, 1.0, 2.5])
+    loss, grad = rollout.loss_and_grad(state, u)
+    assert loss[0] > 0
+    fd = finite_difference(rollout, state, u, eps=1e-3)
+    assert np.linalg.norm(fd) > 0.1
+    assert relative_error(grad[:, 0], fd) <= 1e-2
+
+
 def test_rollout_gradient_matches_finite_differences_in_the_cavity():
     """The built-in cavity after its warm-up, the nozzle over the blood by the bleed (fillets, the corner of two
     walls): dL/dU of a 2-step rollout on the wall grid within 3 % of central differences. eps = 3e-3: on this

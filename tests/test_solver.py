@@ -249,3 +249,76 @@ def test_neighbour_sums_split_over_threads_match_one_thread():
     assert moved > 1e-3  # the steps did something
     np.testing.assert_allclose(runs[1], runs[0], atol=1e-4 * max(1.0, moved))
     np.testing.assert_array_equal(runs[1], runs[2])
+
+
+def _free_block(shape, params, lo=6.0):
+    """A block of particles at rest spacing in mid-air, far from a floor slab, emitter idle: model and state."""
+    from hemosuction.scenes import EmitterSpec
+
+    v, f = box_solid([-1.0, -1.0, -1.0], [21.0, 0.0, 21.0])
+    n = int(np.prod(shape))
+    e = EmitterSpec(position=(1.0, 2.0, 1.0), direction=(1.0, 0.0, 0.0), max_particles=n, start_step=NEVER)
+    model = Model.from_mesh(v, f, emitters=[e], domain_min=[0.0, 0.0, 0.0], domain_max=[20.0, 20.0, 20.0],
+                            params=params, suction=SuctionParams(y_goal=30.0))
+    g = np.stack(np.meshgrid(*[np.arange(k) for k in shape], indexing="ij"), -1).reshape(-1, 3)
+    return model, model.state_with_particles(g * params.rest_spacing + lo)
+
+
+def _aspect(x: np.ndarray) -> float:
+    """sqrt of the largest over the smallest principal second moment: 1 for a ball, 4.2 for a 12 × 3 × 3 block."""
+    y = x - x.mean(axis=0)
+    ev = np.linalg.eigvalsh(y.T @ y / len(y))
+    return float(np.sqrt(ev[-1] / ev[0]))
+
+
+def test_cohesion_pulls_a_block_of_fluid_toward_a_rounder_shape():
+    """Surface tension (Akinci et al. 2013, SimParams.cohesion), no gravity: a 12 × 3 × 3 block keeps its length
+    without it (aspect 4.2 → > 3.8 after 300 steps) and draws itself into a drop with it (→ < 2.2)."""
+    aspects = {}
+    for gamma in (0.0, 1.0):
+        p = SimParams(gravity=(0.0, 0.0, 0.0), cohesion=gamma)
+        model, state = _free_block((12, 3, 3), p)
+        out, _ = run(model, state, 300)
+        active = out.particle_status.numpy() == 1
+        assert active.sum() == 108
+        aspects[gamma] = _aspect(out.particle_x.numpy()[active])
+    assert aspects[0.0] > 3.8 and aspects[1.0] < 2.2, aspects
+
+
+def _ceiling(adhesion: float, steps: int):
+    """A 5 × 5 film of particles put one radius under a horizontal ceiling (the underside of a slab at y = 6),
+    gravity on: the share of its particles within 1 cm of the ceiling after ``steps``, and their median distance
+    [cm]."""
+    from hemosuction.scenes import EmitterSpec
+
+    p = SimParams(adhesion=adhesion, wall_cell=0.1)
+    v, f = box_solid([-5.0, 6.0, -1.0], [15.0, 7.0, 7.0])
+    e = EmitterSpec(position=(1.0, 1.0, 1.0), direction=(1.0, 0.0, 0.0), max_particles=25, start_step=NEVER)
+    model = Model.from_mesh(v, f, emitters=[e], domain_min=[-10.0, -10.0, -2.0], domain_max=[20.0, 12.0, 8.0],
+                            params=p, suction=SuctionParams(y_goal=30.0))
+    assert model.walls is not None and model.walls.cell == 0.1
+    g = np.stack(np.meshgrid(np.arange(5), np.arange(5), indexing="ij"), -1).reshape(-1, 2)
+    x = np.c_[3.5 + g[:, 0] * p.rest_spacing, np.full(25, 6.0 - p.particle_radius), 1.5 + g[:, 1] * p.rest_spacing]
+    out, _ = run(model, model.state_with_particles(x), steps)
+    d = 6.0 - out.particle_x.numpy()[out.particle_status.numpy() == 1][:, 1]
+    return float(np.mean(d < 1.0)), float(np.median(d))
+
+
+def test_adhesion_holds_blood_under_an_overhang():
+    """Adhesion to the walls (Akinci et al. 2013 on the wall grid, SimParams.adhesion [cm/s²]): with a pull of twice
+    gravity on a particle resting on the wall, a film of blood under a ceiling stays on it for 100 steps, one radius
+    from it; without, it falls to the domain's floor (15.7 cm). (A second layer, 1.06 cm from the wall, feels little
+    of it, G(d) → 0 at d = h, and falls unless surface tension holds it; at these particle sizes gravity wins.)"""
+    held, held_median = _ceiling(2000.0, 100)
+    fallen, fallen_median = _ceiling(0.0, 100)
+    assert held == 1.0 and held_median == pytest.approx(0.3, abs=0.02)
+    assert fallen == 0.0 and fallen_median > 10.0
+
+
+def test_adhesion_needs_the_wall_grid_and_the_settings_must_be_positive():
+    scene = box_scene(size=(4.0, 4.0))
+    with pytest.raises(ValueError, match=r"SimParams.adhesion needs the wall distance grid"):
+        SolverPBF(Model.from_scene(scene, params=SimParams(adhesion=100.0, walls="mesh")))
+    for name in ("cohesion", "adhesion"):
+        with pytest.raises(ValueError, match=rf"SimParams.{name} = -1.0 is out of range"):
+            SimParams(**{name: -1.0})

@@ -1,0 +1,189 @@
+"""Surface tension and adhesion (Akinci, Akinci and Teschner 2013, "Versatile surface tension and adhesion for SPH
+fluids", ACM Trans. Graph. 32(6)): options of the fluid (``SimParams.cohesion``, ``SimParams.adhesion``; off by
+default, so the paper's tables stay as they are).
+
+Surface tension (their eq. 1–5), between fluid particles i and j of one world, x_ij = x_i − x_j:
+
+    n_i     = h Σ_j (m / ρ_j) ∇W(x_ij)                         the "surface normal" (large at the surface only)
+    F_coh   = −γ m m C(|x_ij|) x_ij / |x_ij|                   cohesion, with Akinci's spline C (eq. 2)
+    F_curv  = −γ m (n_i − n_j)                                 curvature: minimises the surface area
+    F_st,i  = Σ_j K_ij (F_coh + F_curv),  K_ij = 2 ρ0 / (ρ_i + ρ_j)
+
+Adhesion (their eq. 6–7) pulls a fluid particle toward the wall with Akinci's spline A. Their walls are boundary
+particles; ours are a signed-distance field (pbf/walls.py), so the wall is a plane of uniformly spread samples at the
+particle's distance d = φ and the sum over boundary particles becomes an integral over that plane. Its normal
+component is
+
+    G(d) = 2π d ∫_{max(d, h/2)}^{h} A(ρ) dρ      (0 < d < h; ρ = the distance to a point of the plane)
+
+taken here by a fixed midpoint rule, and the pull is a G(d) / G(r) (−∇φ): ``SimParams.adhesion`` = a is the
+acceleration [cm/s²] on a particle resting on the wall (d = the particle radius r), so it reads as a fraction of
+gravity. Both forces act on the predicted positions, after the neighbour search and before the density iterations:
+x ← x + Δt² F / m (Algorithm 1 line 1's external forces, evaluated where the neighbour list is).
+
+Every sum is ``atomic_add``-ed into a zeroed accumulator (kernels/__init__.py says why), and Warp generates the
+adjoints (tests/test_kernels.py checks each against finite differences).
+"""
+
+import warp as wp
+
+from .boundary import grid_coordinates, wall_distance, wall_gradient
+from .common import MODULE, STATUS_ACTIVE
+from .sph import poly6, spiky_grad
+
+ADHESION_NODES = wp.constant(16)
+"""Midpoint-rule nodes of the adhesion integral G(d)."""
+
+
+# Akinci's cohesion spline C(r) (their eq. 2): attractive beyond h/2, repulsive nearer, zero beyond h.
+@wp.func(module=MODULE)
+def cohesion_spline(r: float, h: float) -> float:
+    if r >= h or r <= 0.0:
+        return 0.0
+    h3 = h * h * h
+    t = (h - r) * (h - r) * (h - r) * r * r * r
+    c = 32.0 / (wp.pi * h3 * h3 * h3)
+    if 2.0 * r > h:
+        return c * t
+    return c * (2.0 * t - h3 * h3 / 64.0)
+
+
+# Akinci's adhesion spline A(r) (their eq. 7): non-zero on h/2 < r < h only.
+@wp.func(module=MODULE)
+def adhesion_spline(r: float, h: float) -> float:
+    if 2.0 * r <= h or r >= h:
+        return 0.0
+    s = wp.max(-4.0 * r * r / h + 6.0 * r - 2.0 * h, 0.0)
+    return 0.007 / wp.pow(h, 3.25) * wp.pow(s, 0.25)
+
+
+# G(d): the normal pull of a plane of boundary samples at distance d (the module docstring), by the midpoint rule.
+@wp.func(module=MODULE)
+def adhesion_integral(d: float, h: float) -> float:
+    if d <= 0.0 or d >= h:
+        return 0.0
+    a = wp.max(d, 0.5 * h)
+    step = (h - a) / float(ADHESION_NODES)
+    total = float(0.0)
+    for k in range(ADHESION_NODES):
+        total = total + adhesion_spline(a + (float(k) + 0.5) * step, h)
+    return 2.0 * wp.pi * d * total * step
+
+
+# The fluid density ρ_i = Σ_j m W(x_ij) (+ the particle's own W(0) with ``self_term``), for K_ij and n_i.
+@wp.kernel(module=MODULE)
+def accumulate_fluid_density(
+    # Model:
+    kernel_radius: float,
+    particle_mass: float,
+    self_term: float,
+    # State in:
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    neighbor_list_in: wp.array2d(dtype=int),
+    neighbor_count_in: wp.array(dtype=int),
+    # Out:
+    density_out: wp.array(dtype=float),
+):
+    i = wp.tid()
+    if particle_status_in[i] != STATUS_ACTIVE:
+        return
+    xi = particle_x_in[i]
+    wp.atomic_add(density_out, i, self_term * particle_mass * poly6(0.0, kernel_radius))
+    for k in range(neighbor_count_in[i]):
+        r = xi - particle_x_in[neighbor_list_in[i, k]]
+        wp.atomic_add(density_out, i, particle_mass * poly6(wp.dot(r, r), kernel_radius))
+
+
+# Akinci eq. 3: n_i = h Σ_j (m / ρ_j) ∇W(x_ij).
+@wp.kernel(module=MODULE)
+def accumulate_surface_normals(
+    # Model:
+    kernel_radius: float,
+    particle_mass: float,
+    # State in:
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    density_in: wp.array(dtype=float),
+    neighbor_list_in: wp.array2d(dtype=int),
+    neighbor_count_in: wp.array(dtype=int),
+    # Out:
+    normal_out: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    if particle_status_in[i] != STATUS_ACTIVE:
+        return
+    xi = particle_x_in[i]
+    for k in range(neighbor_count_in[i]):
+        j = neighbor_list_in[i, k]
+        g = spiky_grad(xi - particle_x_in[j], kernel_radius)
+        wp.atomic_add(normal_out, i, g * (kernel_radius * particle_mass / wp.max(density_in[j], 1.0e-6)))
+
+
+# Akinci eq. 1, 4, 5: F_st,i = Σ_j K_ij (−γ m m C(|x_ij|) x̂_ij − γ m (n_i − n_j)), K_ij = 2 ρ0 / (ρ_i + ρ_j).
+@wp.kernel(module=MODULE)
+def accumulate_surface_tension(
+    # Model:
+    kernel_radius: float,
+    particle_mass: float,
+    rest_density: float,
+    cohesion: float,
+    # State in:
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    density_in: wp.array(dtype=float),
+    normal_in: wp.array(dtype=wp.vec3),
+    neighbor_list_in: wp.array2d(dtype=int),
+    neighbor_count_in: wp.array(dtype=int),
+    # Out:
+    force_out: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    if particle_status_in[i] != STATUS_ACTIVE:
+        return
+    xi = particle_x_in[i]
+    m = particle_mass
+    for k in range(neighbor_count_in[i]):
+        j = neighbor_list_in[i, k]
+        r = xi - particle_x_in[j]
+        d = wp.length(r)
+        f = -(normal_in[i] - normal_in[j]) * (cohesion * m)
+        if d > 1.0e-6:
+            f = f - r * (cohesion * m * m * cohesion_spline(d, kernel_radius) / d)
+        kij = 2.0 * rest_density / wp.max(density_in[i] + density_in[j], 1.0e-6)
+        wp.atomic_add(force_out, i, f * kij)
+
+
+# The forces applied to the predicted positions: x ← x + Δt² (F_st / m − a G(φ) / G(r) ∇φ / |∇φ|). The adhesion
+# reads the wall grid (``adhesion_scale`` = a / G(r); 0 turns it off).
+@wp.kernel(module=MODULE)
+def apply_surface_forces(
+    # Model:
+    kernel_radius: float,
+    particle_mass: float,
+    dt: float,
+    adhesion_scale: float,
+    sdf: wp.array3d(dtype=float),
+    origin: wp.vec3,
+    cell: float,
+    # State in:
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    force_in: wp.array(dtype=wp.vec3),
+    # Out:
+    particle_x_out: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    x = particle_x_in[i]
+    if particle_status_in[i] == STATUS_ACTIVE:
+        a = force_in[i] / particle_mass
+        # Only inside the grid, which then reaches beyond the kernel radius (pbf/walls.py wall_margin): beyond it φ
+        # is only bounded from below.
+        if adhesion_scale != 0.0 and wp.length((x - origin) / cell - grid_coordinates(sdf, origin, cell, x)) == 0.0:
+            d = wall_distance(sdf, origin, cell, x)
+            g = wall_gradient(sdf, origin, cell, x)
+            glen = wp.length(g)
+            if glen > 1.0e-6 and d > 0.0 and d < kernel_radius:
+                a = a - g * (adhesion_scale * adhesion_integral(d, kernel_radius) / glen)
+        x = x + a * (dt * dt)
+    particle_x_out[i] = x
