@@ -49,6 +49,15 @@ def relative_error(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.linalg.norm(a - b) / np.linalg.norm(b))
 
 
+def gradient_error(rollout: Rollout, state, u: np.ndarray, eps: float) -> tuple[float, np.ndarray]:
+    """The relative error of the rollout's dL/dU against central differences at ``eps``, and the rollout's loss
+    (the differences must not vanish: a test of a flat loss could not fail)."""
+    loss, grad = rollout.loss_and_grad(state, u)
+    fd = finite_difference(rollout, state, u, eps=eps)
+    assert np.linalg.norm(fd) > 0.1
+    return relative_error(grad[:, 0], fd), loss
+
+
 @pytest.mark.parametrize("walls", ["sdf", "mesh"])
 def test_rollout_gradient_matches_finite_differences(walls):
     """dL/dU of a 10-step rollout in a box (default physics: gravity, walls, removal) is within 1 % of central
@@ -70,13 +79,8 @@ def test_rollout_gradient_matches_finite_differences_with_surface_tension_and_ad
     """The same box with Akinci et al.'s surface tension and adhesion on (kernels/surface.py): dL/dU of the 10-step
     rollout within 1 % of central differences."""
     model, solver, state = settled_box(params=SimParams(cohesion=1.0, adhesion=500.0))
-    rollout = Rollout(model, HORIZON, solver=solver)
-    u = trajectory([3.5, 1.0, 2.5])
-    loss, grad = rollout.loss_and_grad(state, u)
-    assert loss[0] > 0
-    fd = finite_difference(rollout, state, u, eps=1e-3)
-    assert np.linalg.norm(fd) > 0.1
-    assert relative_error(grad[:, 0], fd) <= 1e-2
+    error, loss = gradient_error(Rollout(model, HORIZON, solver=solver), state, trajectory([3.5, 1.0, 2.5]), 1e-3)
+    assert loss[0] > 0 and error <= 1e-2
 
 
 def test_rollout_gradient_matches_finite_differences_in_the_cavity():
@@ -90,13 +94,8 @@ def test_rollout_gradient_matches_finite_differences_in_the_cavity():
     episode = Episode(load_builtin("case1"), None, EpisodeSettings(warmup=200))
     state = episode.warm_up()
     assert episode.model.wall_model == "sdf"
-    rollout = Rollout(episode.model, 2)
-    u = trajectory([2.0, 1.0, 1.2], horizon=2)
-    loss, grad = rollout.loss_and_grad(state, u)
-    assert loss[0] > 0
-    fd = finite_difference(rollout, state, u, eps=3e-3)
-    assert np.linalg.norm(fd) > 0.1
-    assert relative_error(grad[:, 0], fd) <= 3e-2
+    error, loss = gradient_error(Rollout(episode.model, 2), state, trajectory([2.0, 1.0, 1.2], horizon=2), 3e-3)
+    assert loss[0] > 0 and error <= 3e-2
 
 
 def test_rollout_gradient_matches_finite_differences_free_blob():
