@@ -43,8 +43,8 @@ from .integrate import (
 )
 from .loss import accumulate_horizon_loss
 from .surface import (
-    adhesion_integral, adhesion_spline, cohesion_spline, accumulate_fluid_density, accumulate_surface_normals,
-    accumulate_surface_tension, apply_surface_forces,
+    adhesion_pull, cohesion_spline, accumulate_fluid_density, accumulate_surface_normals, accumulate_surface_tension,
+    apply_surface_tension, apply_adhesion,
 )
 from .observe import cast_height_rays, splat_blood_depth, splat_weight
 from .plan import (
@@ -91,12 +91,12 @@ __all__ = [
     "find_wall_contacts",
     "apply_wall_contacts",
     "cohesion_spline",
-    "adhesion_spline",
-    "adhesion_integral",
+    "adhesion_pull",
     "accumulate_fluid_density",
     "accumulate_surface_normals",
     "accumulate_surface_tension",
-    "apply_surface_forces",
+    "apply_surface_tension",
+    "apply_adhesion",
     "EmitterData",
     "emit_particles",
     "emitted_count",

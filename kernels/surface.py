@@ -16,10 +16,12 @@ component is
 
     G(d) = 2π d ∫_{max(d, h/2)}^{h} A(ρ) dρ      (0 < d < h; ρ = the distance to a point of the plane)
 
-taken here by a fixed midpoint rule, and the pull is a G(d) / G(r) (−∇φ): ``SimParams.adhesion`` = a is the
-acceleration [cm/s²] on a particle resting on the wall (d = the particle radius r), so it reads as a fraction of
-gravity. Both forces act on the predicted positions, after the neighbour search and before the density iterations:
-x ← x + Δt² F / m (Algorithm 1 line 1's external forces, evaluated where the neighbour list is).
+integrated on the host and read from a table, and the pull is a G(d) / G(r) (−∇φ): ``SimParams.adhesion`` = a is
+the acceleration [cm/s²] on a particle resting on the wall (d = the particle radius r), so it reads as a fraction of
+gravity. It acts on the tissue's walls only (not on the domain box), within the kernel radius, and like gravity:
+before the walls (Algorithm 1 line 1), from where the particle starts the step. Surface tension needs the neighbour
+list, so it acts on the predicted positions after the neighbour search, before the density iterations:
+x ← x + Δt² F_st / m.
 
 Every sum is ``atomic_add``-ed into a zeroed accumulator (kernels/__init__.py says why), and Warp generates the
 adjoints (tests/test_kernels.py checks each against finite differences).
@@ -31,8 +33,8 @@ from .boundary import grid_coordinates, wall_distance, wall_gradient
 from .common import MODULE, STATUS_ACTIVE
 from .sph import poly6, spiky_grad
 
-ADHESION_NODES = wp.constant(16)
-"""Midpoint-rule nodes of the adhesion integral G(d)."""
+ADHESION_TABLE = 257
+"""Samples of G(d) / G(r) over 0 ≤ d ≤ h in the adhesion's table."""
 
 
 # Akinci's cohesion spline C(r) (their eq. 2): attractive beyond h/2, repulsive nearer, zero beyond h.
@@ -48,35 +50,28 @@ def cohesion_spline(r: float, h: float) -> float:
     return c * (2.0 * t - h3 * h3 / 64.0)
 
 
-# Akinci's adhesion spline A(r) (their eq. 7): non-zero on h/2 < r < h only.
+# G(d) / G(r) at d [cm], by linear interpolation of its table (``profile``: G at d = k h / (n − 1), k = 0 … n − 1,
+# divided by G at the particle radius; the solver computes it on the host, pbf/solver.py adhesion_profile); 0 beyond
+# the kernel radius. A table, not a quadrature here: nodes that move with d would make G's derivative ragged near h,
+# where A rises as (h − ρ)^(1/4).
 @wp.func(module=MODULE)
-def adhesion_spline(r: float, h: float) -> float:
-    if 2.0 * r <= h or r >= h:
-        return 0.0
-    s = wp.max(-4.0 * r * r / h + 6.0 * r - 2.0 * h, 0.0)
-    return 0.007 / wp.pow(h, 3.25) * wp.pow(s, 0.25)
-
-
-# G(d): the normal pull of a plane of boundary samples at distance d (the module docstring), by the midpoint rule.
-@wp.func(module=MODULE)
-def adhesion_integral(d: float, h: float) -> float:
+def adhesion_pull(profile: wp.array(dtype=float), d: float, h: float) -> float:
     if d <= 0.0 or d >= h:
         return 0.0
-    a = wp.max(d, 0.5 * h)
-    step = (h - a) / float(ADHESION_NODES)
-    total = float(0.0)
-    for k in range(ADHESION_NODES):
-        total = total + adhesion_spline(a + (float(k) + 0.5) * step, h)
-    return 2.0 * wp.pi * d * total * step
+    q = d / h * float(profile.shape[0] - 1)
+    k = wp.min(int(wp.floor(q)), profile.shape[0] - 2)
+    f = q - float(k)
+    return profile[k] * (1.0 - f) + profile[k + 1] * f
 
 
-# The fluid density ρ_i = Σ_j m W(x_ij) (+ the particle's own W(0) with ``self_term``), for K_ij and n_i.
+# The fluid density ρ_i = m W(0) + Σ_j m W(x_ij), for K_ij and n_i: the standard SPH density with the particle's own
+# term (whatever ``SimParams.self_density`` says for the constraint), so that it never nears 0 (an isolated pair
+# near the kernel's edge would make n_i and K_ij blow up).
 @wp.kernel(module=MODULE)
 def accumulate_fluid_density(
     # Model:
     kernel_radius: float,
     particle_mass: float,
-    self_term: float,
     # State in:
     particle_x_in: wp.array(dtype=wp.vec3),
     particle_status_in: wp.array(dtype=int),
@@ -89,7 +84,7 @@ def accumulate_fluid_density(
     if particle_status_in[i] != STATUS_ACTIVE:
         return
     xi = particle_x_in[i]
-    wp.atomic_add(density_out, i, self_term * particle_mass * poly6(0.0, kernel_radius))
+    wp.atomic_add(density_out, i, particle_mass * poly6(0.0, kernel_radius))
     for k in range(neighbor_count_in[i]):
         r = xi - particle_x_in[neighbor_list_in[i, k]]
         wp.atomic_add(density_out, i, particle_mass * poly6(wp.dot(r, r), kernel_radius))
@@ -154,18 +149,12 @@ def accumulate_surface_tension(
         wp.atomic_add(force_out, i, f * kij)
 
 
-# The forces applied to the predicted positions: x ← x + Δt² (F_st / m − a G(φ) / G(r) ∇φ / |∇φ|). The adhesion
-# reads the wall grid (``adhesion_scale`` = a / G(r); 0 turns it off).
+# Surface tension applied to the predicted positions: x ← x + Δt² F_st / m.
 @wp.kernel(module=MODULE)
-def apply_surface_forces(
+def apply_surface_tension(
     # Model:
-    kernel_radius: float,
     particle_mass: float,
     dt: float,
-    adhesion_scale: float,
-    sdf: wp.array3d(dtype=float),
-    origin: wp.vec3,
-    cell: float,
     # State in:
     particle_x_in: wp.array(dtype=wp.vec3),
     particle_status_in: wp.array(dtype=int),
@@ -176,14 +165,39 @@ def apply_surface_forces(
     i = wp.tid()
     x = particle_x_in[i]
     if particle_status_in[i] == STATUS_ACTIVE:
-        a = force_in[i] / particle_mass
-        # Only inside the grid, which then reaches beyond the kernel radius (pbf/walls.py wall_margin): beyond it φ
-        # is only bounded from below.
-        if adhesion_scale != 0.0 and wp.length((x - origin) / cell - grid_coordinates(sdf, origin, cell, x)) == 0.0:
-            d = wall_distance(sdf, origin, cell, x)
-            g = wall_gradient(sdf, origin, cell, x)
+        x = x + force_in[i] * (dt * dt / particle_mass)
+    particle_x_out[i] = x
+
+
+# Adhesion applied as an external force beside gravity, before the walls (Algorithm 1 line 1): x ← x − Δt² a
+# G(φ)/G(r) ∇φ/|∇φ|, φ and ∇φ read where the particle starts the step. The walls that follow hold a particle pulled
+# against them as they hold one that gravity pulls down, however strong the pull. Only inside the grid, which then
+# reaches beyond the kernel radius (pbf/walls.py wall_margin): beyond it φ is only bounded from below.
+@wp.kernel(module=MODULE)
+def apply_adhesion(
+    # Model:
+    kernel_radius: float,
+    adhesion: float,
+    dt: float,
+    profile: wp.array(dtype=float),
+    sdf: wp.array3d(dtype=float),
+    origin: wp.vec3,
+    cell: float,
+    # State in:
+    particle_x_start_in: wp.array(dtype=wp.vec3),
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    # Out:
+    particle_x_out: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    x = particle_x_in[i]
+    if particle_status_in[i] == STATUS_ACTIVE:
+        s = particle_x_start_in[i]
+        if wp.length((s - origin) / cell - grid_coordinates(sdf, origin, cell, s)) == 0.0:
+            d = wall_distance(sdf, origin, cell, s)
+            g = wall_gradient(sdf, origin, cell, s)
             glen = wp.length(g)
-            if glen > 1.0e-6 and d > 0.0 and d < kernel_radius:
-                a = a - g * (adhesion_scale * adhesion_integral(d, kernel_radius) / glen)
-        x = x + a * (dt * dt)
+            if glen > 1.0e-6:
+                x = x - g * (adhesion * adhesion_pull(profile, d, kernel_radius) * dt * dt / glen)
     particle_x_out[i] = x

@@ -6,6 +6,7 @@ Defaults are the authors' experiment settings (DESIGN §3, §3b); every field na
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import asdict, dataclass, field
 
 
@@ -47,11 +48,17 @@ class SimParams:
     vorticity_epsilon: float = 0.0
     """Vorticity confinement strength ε (PBF eq. 16), in the normalised SPH units; 0 turns it off (default)."""
     cohesion: float = 0.0
-    """Surface tension γ of Akinci, Akinci and Teschner 2013 (cohesion and curvature, kernels/surface.py), in the
-    model's units (cm, s, g; the forces scale as γ m² C(r) and γ m n); 0 turns it off (the default)."""
+    """Surface tension γ of Akinci, Akinci and Teschner 2013 (cohesion and curvature, kernels/surface.py), in this
+    model's units (cm, s, g; their values do not carry over). 0 turns it off (the default). γ = 1 draws a free
+    12 × 3 × 3 block into a drop in about 5 s without gravity; under gravity, at these particle sizes (0.76 cm), γ up
+    to about 3 barely changes a pool. Costs ≈ 16 % a step (three more neighbour passes; case1, 500 particles, this
+    project's CPU)."""
     adhesion: float = 0.0
     """Adhesion to the tissue walls (Akinci et al. 2013, kernels/surface.py): the pull toward the wall on a particle
-    resting on it [cm/s²] (981 pulls as hard as gravity); 0 turns it off (the default). Needs the wall grid."""
+    resting on it [cm/s²]: 981 pulls as hard as gravity; 500–3000 spreads a pool visibly and holds a film under an
+    overhang. 0 turns it off (the default). It acts like gravity (before the walls, which hold any pull), on the
+    tissue only (not the domain box), within the kernel radius, and along the wall's normal only: the model has no
+    friction along walls, so it does not stop blood sliding down a slope. Needs the wall grid; costs ≈ 3 % a step."""
     max_speed: float = 250.0
     """Speed bound of a particle after a step, a CFL-style guard against blow-up [cm/s]."""
     boundary_query_distance: float = 1.0
@@ -65,7 +72,8 @@ class SimParams:
     the mesh's BVH every pass (the code before issue 16), or ``"auto"``, the grid where it fits in
     ``pbf.walls.MAX_WALL_CELLS`` cells (every shipped and procedural cavity), else the mesh; the Gymnasium
     environments that draw a new procedural cavity every episode (``Randomization.cavity_kinds``) on the CPU take the
-    mesh for "auto", since a grid takes seconds to sample there and would serve one episode."""
+    mesh for "auto" (unless ``adhesion`` needs the grid), since a grid takes seconds to sample there and would serve
+    one episode."""
     wall_cell: float = 0.05
     """Spacing of the wall distance grid [cm] (``walls="sdf"``)."""
     suction_each_iteration: bool = False
@@ -75,7 +83,7 @@ class SimParams:
     def __post_init__(self) -> None:
         for name, f in self.__dataclass_fields__.items():  # numbers must be numbers (not strings, not bools)
             value = getattr(self, name)
-            if f.type in ("float", "int") and (isinstance(value, bool) or not isinstance(value, (int, float))):
+            if f.type in ("float", "int") and (isinstance(value, bool) or not isinstance(value, numbers.Real)):
                 raise ValueError(f"SimParams.{name} = {value!r} must be a number")
         checks = {
             "dt": self.dt > 0,
@@ -95,7 +103,12 @@ class SimParams:
         }
         if self.walls not in ("auto", "sdf", "mesh"):
             raise ValueError(f"SimParams.walls = {self.walls!r} must be 'auto', 'sdf' or 'mesh'")
-        ranges = {"wall_cell": f"(0, particle_radius = {self.particle_radius:g}] cm"}
+        if self.adhesion != 0.0 and not self.particle_radius < self.kernel_radius:
+            raise ValueError(f"SimParams.adhesion = {self.adhesion!r} needs particle_radius < kernel_radius (the pull is "
+                             f"scaled to a particle resting on the wall, one radius off it; here "
+                             f"{self.particle_radius:g} >= {self.kernel_radius:g} cm)")
+        ranges = {"wall_cell": f"(0, particle_radius = {self.particle_radius:g}] cm", "cohesion": "[0, ∞)",
+                  "adhesion": "[0, ∞) cm/s²"}
         for name, ok in checks.items():
             value = getattr(self, name)
             if not ok or (isinstance(value, float) and not math.isfinite(value)):

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import warp as wp
 
 from hemosuction import kernels as K
@@ -55,9 +56,11 @@ def _scratch_spec(params) -> list[tuple[str, int | None, type, bool]]:
     if viscous:
         spec += [("xsph", None, vec, True), ("omega", None, vec, True), ("eta", None, vec, True),
                  ("particle_v_raw", None, vec, False)]
-    if params.cohesion != 0.0 or params.adhesion != 0.0:
+    if params.cohesion != 0.0:
         spec += [("fluid_density", None, scalar, True), ("surface_normal", None, vec, True),
                  ("surface_force", None, vec, True), ("particle_x_surface", None, vec, False)]
+    if params.adhesion != 0.0:
+        spec += [("particle_x_adhesion", None, vec, False)]
     return spec
 
 
@@ -93,6 +96,7 @@ class StepScratch:
         """Where the scratch's accumulators live (zeroed before each step by their owner)."""
         self.xsph = self.omega = self.eta = self.particle_v_raw = None
         self.fluid_density = self.surface_normal = self.surface_force = self.particle_x_surface = None
+        self.particle_x_adhesion = None
         for name, copies, dtype, acc in spec:
             src = accumulators if acc else arena
             shape = _scratch_shape(name, n)
@@ -151,19 +155,25 @@ class StepScratch:
         return [self.contact_kind[k], self.contact_normal[k], self.contact_point[k]]
 
 
-def adhesion_integral(d: float, h: float) -> float:
-    """G(d) of kernels/surface.py on the host: the same midpoint rule, in float64."""
-    if d <= 0.0 or d >= h:
-        return 0.0
-    a = max(d, 0.5 * h)
-    nodes = int(K.surface.ADHESION_NODES)
-    step = (h - a) / nodes
-    total = 0.0
-    for k in range(nodes):
-        r = a + (k + 0.5) * step
-        if 2.0 * r > h and r < h:
-            total += 0.007 / h**3.25 * max(-4.0 * r * r / h + 6.0 * r - 2.0 * h, 0.0) ** 0.25
-    return 2.0 * math.pi * d * total * step
+def adhesion_strength(d, h: float) -> np.ndarray:
+    """G(d) of kernels/surface.py (Akinci et al.'s adhesion spline A integrated over a wall plane at distance d [cm]),
+    in float64 by a 4 000-point midpoint rule: 2π d ∫_{max(d, h/2)}^{h} A(ρ) dρ for 0 < d < h, else 0."""
+    d = np.atleast_1d(np.asarray(d, dtype=float))
+    out = np.zeros_like(d)
+    for k, dk in enumerate(d):
+        if not 0.0 < dk < h:
+            continue
+        a = max(dk, 0.5 * h)
+        rho = a + (np.arange(4000) + 0.5) * (h - a) / 4000
+        spline = 0.007 / h**3.25 * np.maximum(-4.0 * rho * rho / h + 6.0 * rho - 2.0 * h, 0.0) ** 0.25
+        out[k] = 2.0 * math.pi * dk * spline.sum() * (h - a) / 4000
+    return out
+
+
+def adhesion_profile(particle_radius: float, kernel_radius: float, samples: int) -> np.ndarray:
+    """The table kernels/surface.py reads: G(d) / G(r) at d = k h / (samples − 1)."""
+    d = np.linspace(0.0, kernel_radius, samples)
+    return adhesion_strength(d, kernel_radius) / adhesion_strength(particle_radius, kernel_radius)[0]
 
 
 class SolverPBF:
@@ -178,15 +188,16 @@ class SolverPBF:
         """Threads a particle's neighbour sums are split over (kernels/density.py, PARTIALS): on a GPU they shorten
         each thread's serial chain where a small scene leaves most of the GPU idle; on the CPU one thread a row."""
         self._scratch: StepScratch | None = None
-        self.adhesion_scale = 0.0
-        """``SimParams.adhesion`` / G(r) (kernels/surface.py): the adhesion kernel's factor."""
-        self._no_grid = wp.zeros((2, 2, 2), dtype=float, device=model.device)
+        self.adhesion_profile = None
+        """G(d) / G(r) over 0 ≤ d ≤ h, the adhesion's table (kernels/surface.py), when ``SimParams.adhesion`` ≠ 0."""
         if p.adhesion != 0.0:
             if model.walls is None:
                 raise ValueError(
                     "SimParams.adhesion needs the wall distance grid (SimParams.walls='sdf', or 'auto' where the "
                     "grid fits), and this model meets its walls with the mesh query")
-            self.adhesion_scale = p.adhesion / adhesion_integral(p.particle_radius, p.kernel_radius)
+            self.adhesion_profile = wp.array(
+                adhesion_profile(p.particle_radius, p.kernel_radius, K.surface.ADHESION_TABLE).astype(np.float32),
+                dtype=float, device=model.device)
 
     def make_scratch(self, requires_grad: bool, arena: Arena | None = None,
                      accumulators: Arena | None = None) -> StepScratch:
@@ -356,14 +367,21 @@ class SolverPBF:
             [wp.vec3(*p.gravity), dt, ws.particle_x_emit, ws.particle_v_emit, status],
             [ws.particle_x_pred],
         )
-        self._boundaries(ws.particle_x_emit, ws.particle_x_pred, status, ws.particle_x_bound, ws, tape)
+        x = ws.particle_x_pred
+        if ws.particle_x_adhesion is not None:  # an external force beside gravity, before the walls (option)
+            g = m.walls
+            self._launch(K.apply_adhesion, [p.kernel_radius, p.adhesion, dt, self.adhesion_profile, g.sdf,
+                                            wp.vec3(*g.origin), g.cell, ws.particle_x_emit, x, status],
+                         [ws.particle_x_adhesion])
+            x = ws.particle_x_adhesion
+        self._boundaries(ws.particle_x_emit, x, status, ws.particle_x_bound, ws, tape)
         # Alg. 1 line 3: neighbours of the predicted positions, fixed for the whole step.
         self.find_neighbors(ws.particle_x_bound, status, ws)
 
-        # Surface tension and adhesion (options, off by default), on the predicted positions.
+        # Surface tension (an option, off by default), on the predicted positions.
         x = ws.particle_x_bound
         if ws.particle_x_surface is not None:
-            x = self._surface_forces(x, status, ws, dt)
+            x = self._surface_tension(x, status, ws, dt)
 
         # Alg. 1 lines 4–9: the solver iterations, two launches each: the density sums (which apply the previous
         # iteration's Δx on the fly) and the Δx sums (which compute λ on the fly).
@@ -400,25 +418,18 @@ class SolverPBF:
         if viscous:
             self._viscosity_vorticity(state_out, ws, dt)
 
-    def _surface_forces(self, x: wp.array, status: wp.array, ws: StepScratch, dt: float) -> wp.array:
-        """Surface tension and adhesion (Akinci et al. 2013, kernels/surface.py) moving the predicted positions by
-        Δt² F / m, into ``particle_x_surface``."""
+    def _surface_tension(self, x: wp.array, status: wp.array, ws: StepScratch, dt: float) -> wp.array:
+        """Surface tension (Akinci et al. 2013, kernels/surface.py) moving the predicted positions by Δt² F / m, into
+        ``particle_x_surface``."""
         m = self.model
         p = m.params
         h, mass = p.kernel_radius, p.particle_mass
         nbr = [ws.neighbor_list, ws.neighbor_count]
-        if p.cohesion != 0.0:
-            self._launch(K.accumulate_fluid_density, [h, mass, 1.0 if p.self_density else 0.0, x, status, *nbr],
-                         [ws.fluid_density])
-            self._launch(K.accumulate_surface_normals, [h, mass, x, status, ws.fluid_density, *nbr],
-                         [ws.surface_normal])
-            self._launch(K.accumulate_surface_tension, [h, mass, m.rest_density, p.cohesion, x, status,
-                                                        ws.fluid_density, ws.surface_normal, *nbr],
-                         [ws.surface_force])
-        g = m.walls
-        grid = [g.sdf, wp.vec3(*g.origin), g.cell] if g is not None else [self._no_grid, wp.vec3(0.0), 1.0]
-        self._launch(K.apply_surface_forces, [h, mass, dt, self.adhesion_scale, *grid, x, status, ws.surface_force],
-                     [ws.particle_x_surface])
+        self._launch(K.accumulate_fluid_density, [h, mass, x, status, *nbr], [ws.fluid_density])
+        self._launch(K.accumulate_surface_normals, [h, mass, x, status, ws.fluid_density, *nbr], [ws.surface_normal])
+        self._launch(K.accumulate_surface_tension, [h, mass, m.rest_density, p.cohesion, x, status, ws.fluid_density,
+                                                    ws.surface_normal, *nbr], [ws.surface_force])
+        self._launch(K.apply_surface_tension, [mass, dt, x, status, ws.surface_force], [ws.particle_x_surface])
         return ws.particle_x_surface
 
     def _viscosity_vorticity(self, state_out: State, ws: StepScratch, dt: float) -> None:

@@ -399,7 +399,7 @@ def test_gradcheck_surface_tension_kernels():
     x = cluster(10, spread=1.4, seed=11)
     nbr, cnt = surface_inputs(x)
     n = len(x)
-    check(K.accumulate_fluid_density, n, [H, 1.0, 0.0, vec3(x), status(n), nbr, cnt],
+    check(K.accumulate_fluid_density, n, [H, 1.0, vec3(x), status(n), nbr, cnt],
           [wp.zeros(n, dtype=float, requires_grad=True)], eps=1e-3)
     rho = scalars(np.random.default_rng(2).uniform(0.6, 1.2, n))
     check(K.accumulate_surface_normals, n, [H, 1.0, vec3(x), status(n), rho, nbr, cnt],
@@ -409,31 +409,59 @@ def test_gradcheck_surface_tension_kernels():
           [wp.zeros(n, dtype=wp.vec3, requires_grad=True)], eps=1e-3)
 
 
-def test_gradcheck_apply_surface_forces(slab_grid):
-    """The forces applied to the positions, with the adhesion of the wall grid (φ, ∇φ and G(φ) differentiated)."""
-    x = np.array([[1.0, 1.35, 1.5], [2.0, 1.7, 2.5], [3.0, 1.95, 1.0], [1.5, 3.5, 2.0], [2.5, 1.45, 3.0]])
-    force = vec3(np.random.default_rng(4).normal(0.0, 5.0, (len(x), 3)))
+def adhesion_table():
+    from hemosuction.pbf.solver import adhesion_profile
+
+    return wp.array(adhesion_profile(0.3, H, K.surface.ADHESION_TABLE).astype(np.float32), dtype=float)
+
+
+def test_gradcheck_apply_surface_tension_and_adhesion(slab_grid):
+    """The forces applied to the positions: surface tension's in the force sums, adhesion's in where the particle
+    started (φ, ∇φ and the table of G(φ) differentiated), above the slab and against its side."""
+    x = np.array([[1.0, 1.35, 1.5], [2.0, 1.7, 2.5], [3.0, 1.95, 1.0], [1.5, 3.5, 2.0], [2.5, 1.45, 3.0],
+                  [-0.45, 0.6, 2.0]])
+    n = len(x)
+    force = vec3(np.random.default_rng(4).normal(0.0, 5.0, (n, 3)))
+    check(K.apply_surface_tension, n, [1.0, 0.01, vec3(x), status(n), force], [nan_vec3(n)])
     g = slab_grid
-    check(K.apply_surface_forces, len(x), [H, 1.0, 0.01, 500.0, g.sdf, wp.vec3(*g.origin), g.cell, vec3(x),
-                                           status(len(x)), force], [nan_vec3(len(x))], eps=1e-3)
+    moved = x + np.random.default_rng(5).normal(0.0, 0.05, (n, 3))
+    check(K.apply_adhesion, n, [H, 800.0, 0.01, adhesion_table(), g.sdf, wp.vec3(*g.origin), g.cell, vec3(x),
+                                vec3(moved), status(n)], [nan_vec3(n)], eps=1e-3)
 
 
 def test_adhesion_pulls_toward_the_wall_within_the_kernel_radius(slab_grid):
-    """Above the slab's top (y = 1): a particle resting on it (φ = r) is pulled down by exactly ``adhesion`` (the
-    setting's meaning), one at φ ≥ h and one far off are not pulled, one at h/2 < φ < h is pulled down too."""
-    from hemosuction.pbf.solver import adhesion_integral
-
-    x = np.array([[2.0, 1.3, 2.0], [2.0, 1.0 + H + 0.05, 2.0], [2.0, 1.8, 2.0], [2.0, 4.0, 2.0]])
+    """Above the slab's top (y = 1): a particle resting on it (φ = r) is pulled down by ``adhesion`` (the setting's
+    meaning), one at h/2 < φ < h harder (Akinci's spline peaks there), one at φ ≥ h and one far off not at all."""
+    x = np.array([[2.0, 1.3, 2.0], [2.0, 1.0 + H + 0.05, 2.0], [2.0, 1.7, 2.0], [2.0, 4.0, 2.0]])
     out = nan_vec3(len(x), requires_grad=False)
     g = slab_grid
     a, dt = 700.0, 0.01
-    wp.launch(K.apply_surface_forces, len(x), inputs=[H, 1.0, dt, a / adhesion_integral(0.3, H), g.sdf,
-                                                      wp.vec3(*g.origin), g.cell, vec3(x, False), status(len(x)),
-                                                      wp.zeros(len(x), dtype=wp.vec3)], outputs=[out])
-    dy = (out.numpy() - x.astype(np.float32))[:, 1] / dt**2
-    assert dy[0] == pytest.approx(-a, rel=1e-3)
-    assert dy[1] == 0.0 and dy[3] == 0.0 and dy[2] < 0.0
-    np.testing.assert_array_equal((out.numpy() - x.astype(np.float32))[:, [0, 2]], 0.0)
+    wp.launch(K.apply_adhesion, len(x), inputs=[H, a, dt, adhesion_table(), g.sdf, wp.vec3(*g.origin), g.cell,
+                                                vec3(x, False), vec3(x, False), status(len(x))], outputs=[out])
+    step = out.numpy() - x.astype(np.float32)
+    dy = step[:, 1] / dt**2
+    assert dy[0] == pytest.approx(-a, rel=2e-3)
+    assert dy[1] == 0.0 and dy[3] == 0.0 and dy[2] < -a
+    np.testing.assert_array_equal(step[:, [0, 2]], 0.0)
+
+
+def test_the_adhesion_table_is_akincis_integral():
+    """G(d) / G(r) against an independent quadrature of Akinci's spline over the wall plane (scipy): 1 at the
+    particle radius, 0 at and beyond h, peaked between."""
+    from scipy.integrate import dblquad
+
+    from hemosuction.pbf.solver import adhesion_strength
+
+    def spline(r):
+        return 0.007 / H**3.25 * max(-4.0 * r * r / H + 6.0 * r - 2.0 * H, 0.0) ** 0.25 if 0.5 * H < r < H else 0.0
+
+    for d in (0.3, 0.6, 0.9):
+        plane, _ = dblquad(lambda s, t: spline(np.hypot(d, s)) * d / np.hypot(d, s) * s, 0.0, 2.0 * np.pi,
+                           0.0, H, epsabs=1e-12)
+        assert adhesion_strength(d, H)[0] == pytest.approx(plane, rel=1e-3)
+    table = adhesion_table().numpy()
+    k = int(round(0.3 / H * (len(table) - 1)))
+    assert table[-1] == 0.0 and table.max() > 1.0 and abs(table[k] - 1.0) < 0.05
 
 
 def _emitters(n_worlds=1, **kw):

@@ -83,15 +83,16 @@ def test_rollout_gradient_matches_finite_differences_with_surface_tension_and_ad
     assert loss[0] > 0 and error <= 1e-2
 
 
-def test_rollout_gradient_matches_finite_differences_in_the_cavity():
+@pytest.mark.parametrize("physics", [{}, {"cohesion": 1.0, "adhesion": 1000.0}], ids=["default", "akinci"])
+def test_rollout_gradient_matches_finite_differences_in_the_cavity(physics):
     """The built-in cavity after its warm-up, the nozzle over the blood by the bleed (fillets, the corner of two
-    walls): dL/dU of a 2-step rollout on the wall grid within 3 % of central differences. eps = 3e-3: on this
-    scene the float32 rounding of the loss dominates the difference below eps ≈ 1e-3 (20–80 % off at 3e-4, on the
-    grid and on the mesh alike)."""
+    walls): dL/dU of a 2-step rollout on the wall grid within 3 % of central differences, with the default physics
+    and with surface tension and adhesion. eps = 3e-3: on this scene the float32 rounding of the loss dominates the
+    difference below eps ≈ 1e-3 (20–80 % off at 3e-4 with the default physics, on the grid and on the mesh alike)."""
     from hemosuction.mpc import Episode, EpisodeSettings
     from hemosuction.scenes.builtin import load_builtin
 
-    episode = Episode(load_builtin("case1"), None, EpisodeSettings(warmup=200))
+    episode = Episode(load_builtin("case1"), None, EpisodeSettings(warmup=200), sim=SimParams(**physics))
     state = episode.warm_up()
     assert episode.model.wall_model == "sdf"
     error, loss = gradient_error(Rollout(episode.model, 2), state, trajectory([2.0, 1.0, 1.2], horizon=2), 3e-3)

@@ -273,16 +273,17 @@ def _aspect(x: np.ndarray) -> float:
 
 def test_cohesion_pulls_a_block_of_fluid_toward_a_rounder_shape():
     """Surface tension (Akinci et al. 2013, SimParams.cohesion), no gravity: a 12 × 3 × 3 block keeps its length
-    without it (aspect 4.2 → > 3.8 after 300 steps) and draws itself into a drop with it (→ < 2.2)."""
+    without it (aspect 4.2 → 4.5 after 500 steps) and draws itself into a drop with γ = 1 (→ 1.2; the drop wobbles
+    on the way: 4.1, 3.5, 2.8 after 100, 200, 300 steps)."""
     aspects = {}
     for gamma in (0.0, 1.0):
         p = SimParams(gravity=(0.0, 0.0, 0.0), cohesion=gamma)
         model, state = _free_block((12, 3, 3), p)
-        out, _ = run(model, state, 300)
+        out, _ = run(model, state, 500)
         active = out.particle_status.numpy() == 1
         assert active.sum() == 108
         aspects[gamma] = _aspect(out.particle_x.numpy()[active])
-    assert aspects[0.0] > 3.8 and aspects[1.0] < 2.2, aspects
+    assert aspects[0.0] > 3.8 and aspects[1.0] < 2.0, aspects
 
 
 def _ceiling(adhesion: float, steps: int):
@@ -317,8 +318,47 @@ def test_adhesion_holds_blood_under_an_overhang():
 
 def test_adhesion_needs_the_wall_grid_and_the_settings_must_be_positive():
     scene = box_scene(size=(4.0, 4.0))
-    with pytest.raises(ValueError, match=r"SimParams.adhesion needs the wall distance grid"):
-        SolverPBF(Model.from_scene(scene, params=SimParams(adhesion=100.0, walls="mesh")))
+    with pytest.raises(ValueError, match=r"SimParams.adhesion = 100 needs the wall distance grid.*walls = 'mesh'"):
+        Model.from_scene(scene, params=SimParams(adhesion=100.0, walls="mesh"))
+    with pytest.raises(ValueError, match=r"needs particle_radius < kernel_radius"):
+        SimParams(adhesion=100.0, particle_radius=1.2, wall_cell=0.05, boundary_query_distance=1.5)
     for name in ("cohesion", "adhesion"):
         with pytest.raises(ValueError, match=rf"SimParams.{name} = -1.0 is out of range"):
             SimParams(**{name: -1.0})
+
+
+def test_strong_adhesion_never_pulls_blood_into_the_tissue():
+    """Adhesion acts like gravity, before the walls: in the built-in cavity a pull of 10 000 cm/s² (1 cm a step on a
+    particle resting on a wall, the floor's thickness) for 150 steps leaves every particle outside the tissue by the
+    exact mesh distance."""
+    from hemosuction.scenes.builtin import load_builtin
+
+    scene = load_builtin("case1")
+    model = Model.from_scene(scene, params=SimParams(adhesion=1.0e4))
+    out, _ = run(model, model.state(), 150)
+    x = out.particle_x.numpy()[out.particle_status.numpy() == 1]
+    assert len(x) > 100 and (out.particle_status.numpy() == 3).sum() == 0
+    mesh = wp.Mesh(points=model.mesh_points, indices=model.mesh_indices)
+    d = wp.zeros(len(x), dtype=float)
+    wp.launch(_signed_mesh_distance, len(x), inputs=[mesh.id, wp.array(x, dtype=wp.vec3)], outputs=[d])
+    assert d.numpy().min() >= 0.5 * model.params.particle_radius
+
+
+@wp.kernel
+def _signed_mesh_distance(mesh: wp.uint64, x_in: wp.array(dtype=wp.vec3), d_out: wp.array(dtype=float)):
+    i = wp.tid()
+    q = wp.mesh_query_point_sign_winding_number(mesh, x_in[i], 1.0e3)
+    d_out[i] = wp.length(x_in[i] - wp.mesh_eval_position(mesh, q.face, q.u, q.v)) * q.sign
+
+
+@pytest.mark.parametrize("gap", [1.0, 1.05, 1.09])
+def test_cohesion_of_a_lone_pair_near_the_kernel_edge_stays_gentle(gap):
+    """Two particles alone, no gravity, 1.0–1.09 cm apart (h = 1.1): surface tension pulls them together by less
+    than a millimetre in a step (its density keeps each particle's own term, so n_i and K_ij stay bounded; without
+    it a new user saw 3.3 cm, the speed cap)."""
+    p = SimParams(gravity=(0.0, 0.0, 0.0), cohesion=3.0)
+    model, _ = _free_block((2, 1, 1), p)
+    x = np.array([[6.0, 6.0, 6.0], [6.0 + gap, 6.0, 6.0]])
+    out, _ = run(model, model.state_with_particles(x), 1)
+    moved = np.linalg.norm(out.particle_x.numpy()[-2:] - x, axis=1)
+    assert moved.max() < 0.1
