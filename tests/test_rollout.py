@@ -153,7 +153,8 @@ wp.config.verify_autograd_array_access = True  # must be set before the kernels 
 sys.path.insert(0, {tests!r})
 from test_rollout import settled_box, trajectory
 from hemosuction.pbf import Rollout, SimParams
-model, solver, state = settled_box(steps=20, params=SimParams(xsph_viscosity=0.01, vorticity_epsilon=0.01))
+model, solver, state = settled_box(steps=20, params=SimParams(xsph_viscosity=0.01, vorticity_epsilon=0.01,
+                                                              cohesion=1.0, adhesion=500.0))
 which = sys.argv[1]
 if which == "rollout":
     Rollout(model, 4, solver=solver).loss_and_grad(state, trajectory([3.0, 1.0, 2.0], 4))
@@ -170,7 +171,8 @@ print("done")
 
 
 def test_rollout_records_no_array_overwrite(tmp_path):
-    """Under ``verify_autograd_array_access`` a rollout (XSPH and vorticity on) reports no overwritten array, while
+    """Under ``verify_autograd_array_access`` a rollout (XSPH, vorticity, surface tension and adhesion on) reports no
+    overwritten array, while
     reusing one scratch for two recorded steps does (the check can fail)."""
     import pathlib
     import subprocess
