@@ -172,8 +172,7 @@ print("done")
 
 def test_rollout_records_no_array_overwrite(tmp_path):
     """Under ``verify_autograd_array_access`` a rollout (XSPH, vorticity, surface tension and adhesion on) reports no
-    overwritten array, while
-    reusing one scratch for two recorded steps does (the check can fail)."""
+    overwritten array, while reusing one scratch for two recorded steps does (the check can fail)."""
     import pathlib
     import subprocess
     import sys
