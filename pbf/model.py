@@ -230,7 +230,7 @@ class Model:
         walls = walls_for(params, mesh, verts, tris, device)
         if params.adhesion != 0.0 and walls is None:
             raise ValueError(
-                f"SimParams.adhesion = {params.adhesion:g} needs the wall distance grid, and this model meets its walls "
+                f"SimParams.adhesion = {params.adhesion!r} needs the wall distance grid, and this model meets its walls "
                 f"with the mesh query (SimParams.walls = {params.walls!r}"
                 + (": the grid of this solid would not fit in pbf.walls.MAX_WALL_CELLS; use a coarser wall_cell)"
                    if params.walls == "auto" else ")"))

@@ -56,9 +56,12 @@ class SimParams:
     adhesion: float = 0.0
     """Adhesion to the tissue walls (Akinci et al. 2013, kernels/surface.py): the pull toward the wall on a particle
     resting on it [cm/s²]: 981 pulls as hard as gravity; 500–3000 spreads a pool visibly and holds a film under an
-    overhang. 0 turns it off (the default). It acts like gravity (before the walls, which hold any pull), on the
-    tissue only (not the domain box), within the kernel radius, and along the wall's normal only: the model has no
-    friction along walls, so it does not stop blood sliding down a slope. Needs the wall grid; costs ≈ 3 % a step."""
+    overhang. 0 turns it off (the default); at most particle_radius / dt² (3000 at the defaults: a stronger pull
+    moves a resting particle more than its radius a step, which the walls cannot hold). It acts like gravity (before
+    the walls), on the tissue only (not the domain box), within the kernel radius, and along the wall's normal only:
+    the model has no friction along walls, so it does not stop blood sliding down a slope. Needs the wall grid;
+    costs ≈ 3 % a step. Its gradients match finite differences as well as the default physics' up to about 1000;
+    at 3000 the loss is rougher (4–10 % off in case1)."""
     max_speed: float = 250.0
     """Speed bound of a particle after a step, a CFL-style guard against blow-up [cm/s]."""
     boundary_query_distance: float = 1.0
@@ -103,6 +106,12 @@ class SimParams:
         }
         if self.walls not in ("auto", "sdf", "mesh"):
             raise ValueError(f"SimParams.walls = {self.walls!r} must be 'auto', 'sdf' or 'mesh'")
+        if math.isfinite(self.adhesion) and self.adhesion * self.dt**2 > self.particle_radius:
+            raise ValueError(
+                f"SimParams.adhesion = {self.adhesion!r} moves a particle resting on a wall "
+                f"{self.adhesion * self.dt**2:g} cm a step (adhesion · dt²), more than its radius "
+                f"({self.particle_radius:g} cm): the walls cannot hold that pull; at most particle_radius / dt² = "
+                f"{self.particle_radius / self.dt**2:g} cm/s²")
         if self.adhesion != 0.0 and not self.particle_radius < self.kernel_radius:
             raise ValueError(f"SimParams.adhesion = {self.adhesion!r} needs particle_radius < kernel_radius (the pull is "
                              f"scaled to a particle resting on the wall, one radius off it; here "

@@ -318,7 +318,7 @@ def test_adhesion_holds_blood_under_an_overhang():
 
 def test_adhesion_needs_the_wall_grid_and_the_settings_must_be_positive():
     scene = box_scene(size=(4.0, 4.0))
-    with pytest.raises(ValueError, match=r"SimParams.adhesion = 100 needs the wall distance grid.*walls = 'mesh'"):
+    with pytest.raises(ValueError, match=r"SimParams.adhesion = 100.0 needs the wall distance grid.*walls = 'mesh'"):
         Model.from_scene(scene, params=SimParams(adhesion=100.0, walls="mesh"))
     with pytest.raises(ValueError, match=r"needs particle_radius < kernel_radius"):
         SimParams(adhesion=100.0, particle_radius=1.2, wall_cell=0.05, boundary_query_distance=1.5)
@@ -327,17 +327,21 @@ def test_adhesion_needs_the_wall_grid_and_the_settings_must_be_positive():
             SimParams(**{name: -1.0})
 
 
-def test_strong_adhesion_never_pulls_blood_into_the_tissue():
-    """Adhesion acts like gravity, before the walls: in the built-in cavity a pull of 10 000 cm/s² (1 cm a step on a
-    particle resting on a wall, the floor's thickness) for 150 steps leaves every particle outside the tissue by the
-    exact mesh distance."""
+def test_the_strongest_adhesion_allowed_never_pulls_blood_into_the_tissue():
+    """Adhesion acts like gravity, before the walls: in the built-in cavity the strongest pull allowed (particle_radius
+    / dt² = 3000 cm/s²: a resting particle pulled its radius a step) for 300 steps leaves every particle outside the
+    tissue by the exact mesh distance; a stronger one, which the walls cannot hold (a new user saw blood pulled
+    through the 1 cm floor at 20 000), is refused."""
     from hemosuction.scenes.builtin import load_builtin
 
+    with pytest.raises(ValueError, match=r"SimParams.adhesion = 3001.0 moves a particle resting on a wall .* at most "
+                                         r"particle_radius / dt² = 3000 cm/s²"):
+        SimParams(adhesion=3001.0)
     scene = load_builtin("case1")
-    model = Model.from_scene(scene, params=SimParams(adhesion=1.0e4))
-    out, _ = run(model, model.state(), 150)
+    model = Model.from_scene(scene, params=SimParams(adhesion=3000.0))
+    out, _ = run(model, model.state(), 300)
     x = out.particle_x.numpy()[out.particle_status.numpy() == 1]
-    assert len(x) > 100 and (out.particle_status.numpy() == 3).sum() == 0
+    assert len(x) > 250 and (out.particle_status.numpy() == 3).sum() == 0
     mesh = wp.Mesh(points=model.mesh_points, indices=model.mesh_indices)
     d = wp.zeros(len(x), dtype=float)
     wp.launch(_signed_mesh_distance, len(x), inputs=[mesh.id, wp.array(x, dtype=wp.vec3)], outputs=[d])
