@@ -28,6 +28,7 @@ from .suction import suction_displacement, apply_suction
 from .boundary import (
     CONTACT_SLOTS, closest_point_triangle, project_onto_contact, find_contacts, apply_contacts, wall_distance,
     wall_gradient, project_onto_wall, sample_wall_sdf, refine_wall_sdf, find_wall_contacts, apply_wall_contacts,
+    push_out_of_tissue,
 )
 from .integrate import (
     EmitterData,
@@ -47,6 +48,7 @@ from .surface import (
     apply_surface_tension, apply_adhesion,
 )
 from .observe import cast_height_rays, splat_blood_depth, splat_weight
+from .view import accumulate_view_mismatch, camera_point, cast_view_rays, find_view_pixels, splat_view_depth
 from .plan import (
     ToolLimits, begin_plan_iteration, clip_tool_step, finish_plan, project_tool_point, project_tool_points,
     update_plan, warm_start_plan,
@@ -89,6 +91,7 @@ __all__ = [
     "sample_wall_sdf",
     "refine_wall_sdf",
     "find_wall_contacts",
+    "push_out_of_tissue",
     "apply_wall_contacts",
     "cohesion_spline",
     "adhesion_pull",
@@ -110,6 +113,11 @@ __all__ = [
     "accumulate_horizon_loss",
     "cast_height_rays",
     "splat_blood_depth",
+    "splat_view_depth",
+    "accumulate_view_mismatch",
+    "camera_point",
+    "cast_view_rays",
+    "find_view_pixels",
     "splat_weight",
     "project_tool_point",
     "clip_tool_step",

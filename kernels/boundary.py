@@ -456,3 +456,38 @@ def apply_wall_contacts(
                                   particle_radius)
         y = clamp_into_domain(y, domain_lo, domain_hi, particle_radius)
     particle_x_out[i] = y
+
+
+# Put particles that a correction moved (``mpc.StateCorrector``) back outside the tissue: a particle inside the
+# solid, or closer than its radius r to it, goes to r from its closest surface point (outward), twice for concave
+# corners, then into the domain box. Not on a tape: a correction is a discrete edit of the state.
+@wp.kernel(module=DISCRETE_MODULE)
+def push_out_of_tissue(
+    # Model:
+    mesh: wp.uint64,
+    radius: float,
+    query_distance: float,
+    domain_lo: wp.vec3,
+    domain_hi: wp.vec3,
+    # State in:
+    particle_status_in: wp.array(dtype=int),
+    # Out:
+    particle_x_out: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    if particle_status_in[i] != STATUS_ACTIVE:
+        return
+    x = particle_x_out[i]
+    for _ in range(2):
+        q = wp.mesh_query_point_sign_normal(mesh, x, query_distance)
+        if q.result:
+            cp = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
+            d = x - cp
+            dist = wp.length(d)
+            if dist > 1.0e-6:
+                n = d / dist
+                if q.sign < 0.0:
+                    n = -n
+                if q.sign < 0.0 or dist < radius:
+                    x = cp + n * radius
+    particle_x_out[i] = clamp_into_domain(x, domain_lo, domain_hi, radius)

@@ -231,18 +231,19 @@ class Episode:
     ``emitters``: one bleed per world (default: the scene's, one world); ``seeds``: Algorithm 3's seed per world
     (default ``settings.seed`` everywhere); ``seeded``: particles [cm] (n, 3) placed in the cavity before the
     warm-up (``scenes.from_observation``); ``sim`` / ``suction``: the physics (default: the authors', the suction
-    from the scene)."""
+    from the scene); ``extra_particles``: spare slots per world beyond the emitter's and the seeded particles (for a
+    state correction that adds particles, ``mpc.StateCorrector``)."""
 
     def __init__(self, scene, policy: str | None, settings: EpisodeSettings | None = None, *, emitters=None, seeds=None,
                  seeded=None, sim: SimParams | None = None, suction: SuctionParams | None = None,
-                 mpc: MPCParams | None = None, device=None, batched_start: bool = True):
+                 mpc: MPCParams | None = None, device=None, batched_start: bool = True, extra_particles: int = 0):
         self.scene = scene
         self.settings = settings or EpisodeSettings()
         self.mpc = mpc or self.settings.mpc()
         """Algorithm 2's parameters (default: the authors', with the settings' horizon and iterations)."""
         self.seeded = 0 if seeded is None else len(seeded)
         self.model = Model.from_scene(scene, params=sim or SimParams(), suction=suction, emitters=emitters,
-                                      extra_particles=self.seeded, device=device)
+                                      extra_particles=self.seeded + int(extra_particles), device=device)
         self.loop = ClosedLoop(self.model)
         self.solver = self.loop.solver
         self.constraints = ToolConstraints.from_scene(scene, max_step=self.mpc.max_step)

@@ -4,11 +4,13 @@ and the taped horizon rollout.
 ``Model.from_scene(scene)`` holds the constants (the walls as a ``wp.Mesh``, one ``scenes.EmitterSpec`` per world,
 turned into the kernels' ``EmitterData`` by ``emitter_data``); ``model.state()`` and ``model.control()`` are what
 changes; ``SolverPBF.step(state_in, state_out, control)`` is one step; ``Rollout`` records ``horizon`` steps on a
-tape for dL/dU. Time-stepping loops live one level up, in ``mpc.ClosedLoop``.
+tape for dL/dU; ``CameraView`` renders what a camera sees of the blood (differentiably). Time-stepping loops live one
+level up, in ``mpc.ClosedLoop``.
 """
 
 from .arena import Arena, ArenaLayout
 from .blood_map import BloodMap
+from .camera import CameraView, shade, unshade
 from .model import Control, Model, State, emitter_data, lattice_density
 from .neighbors import NeighborGrid
 from .params import SimParams, SuctionParams
@@ -19,6 +21,9 @@ __all__ = [
     "Arena",
     "ArenaLayout",
     "BloodMap",
+    "CameraView",
+    "shade",
+    "unshade",
     "NeighborGrid",
     "Control",
     "Model",

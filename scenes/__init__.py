@@ -10,14 +10,15 @@ Modules: ``scene`` (:class:`Scene`, its parts and the :class:`SceneDescription` 
 schema and reading a stage: ``describe``), ``geometry`` (mesh geometry: union, solid checks, ``signed_distance``),
 ``build`` (from a description to a Scene: ``build_scene``, ``load``), ``author`` (the built-ins in code, writing
 stages), ``builtin`` (the shipped built-ins), ``procedural`` (cavities drawn from a seed, and the suites),
-``observation`` (particles from a camera's view), ``box`` (a box scene in code).
+``camera`` (the pinhole camera, a scene's default view), ``observation`` (particles from a camera's view), ``box`` (a box scene in code).
 """
 
 from .author import builtin_scene, write_stage
 from .builtin import author_builtin, builtin_names, builtin_path, load_builtin, resolve, wall_emitters
 from .build import load
 from .geometry import signed_distance
-from .observation import Camera, Observation, from_observation, load_observation, observed_volume, save_observation
+from .camera import Camera, default_camera
+from .observation import Observation, from_observation, load_observation, observed_volume, save_observation
 from .procedural import SUITES, CavitySpec, GeneratedCavity, generate_cavity, suite_stages, write_cavity, write_suite
 from .scene import EmitterSpec, Landmarks, Scene, SceneDescription, SceneError, SuctionSpec, solid_hash
 from .usd import describe
@@ -38,6 +39,7 @@ __all__ = [
     "builtin_names",
     "builtin_path",
     "builtin_scene",
+    "default_camera",
     "describe",
     "from_observation",
     "generate_cavity",

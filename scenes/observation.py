@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .camera import Camera
 from .geometry import signed_distance
 from .scene import Scene
 
@@ -45,88 +46,6 @@ PARTICLE_RADIUS = 0.3
 """Default clearance from the tissue [cm]: ``hemosuction.pbf.SimParams().particle_radius``."""
 OBSERVATION_VERSION = 1
 """Version of the ``.npz`` observation format."""
-
-
-# ----------------------------------------------------------------------------------------------------------
-# The camera.
-# ----------------------------------------------------------------------------------------------------------
-
-
-def _check_pose(pose) -> np.ndarray:
-    try:
-        m = np.asarray(pose, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError("camera pose: expected a 4x4 matrix of numbers") from None
-    if m.shape != (4, 4):
-        raise ValueError(f"camera pose: expected a 4x4 matrix, got shape {m.shape}")
-    if not np.all(np.isfinite(m)):
-        raise ValueError("camera pose: holds a non-finite value")
-    if not np.allclose(m[3], [0, 0, 0, 1], atol=1e-6):
-        raise ValueError(f"camera pose: last row is {m[3].tolist()}, a rigid transform has 0 0 0 1")
-    r = m[:3, :3]
-    err = float(np.max(np.abs(r.T @ r - np.eye(3))))
-    if err > 1e-4:
-        raise ValueError(f"camera pose: the rotation block is not orthonormal (max |R^T R - I| = {err:.3g})")
-    if abs(np.linalg.det(r) - 1.0) > 1e-4:
-        raise ValueError(f"camera pose: det R = {np.linalg.det(r):.6g}, a rigid transform has det R = +1")
-    return m
-
-
-@dataclass(kw_only=True)
-class Camera:
-    """A pinhole camera: intrinsics [pixels] and its pose in the scene [cm] (OpenCV axes: +z forward, +y down)."""
-
-    fx: float
-    """Focal length along image x [pixels]."""
-    fy: float
-    """Focal length along image y [pixels]."""
-    cx: float
-    """Principal point, image x [pixels] (pixel centres at integers)."""
-    cy: float
-    """Principal point, image y [pixels]."""
-    pose: np.ndarray
-    """Camera to scene, rigid 4×4 [cm]: its columns are the camera's x, y, z axes and its centre, in the scene."""
-
-    def __post_init__(self) -> None:
-        for name in ("fx", "fy", "cx", "cy"):
-            v = getattr(self, name)
-            try:
-                v = float(np.asarray(v).reshape(()))
-            except (TypeError, ValueError):
-                raise ValueError(f"camera {name}: expected a number, got {v!r}") from None
-            if not math.isfinite(v):
-                raise ValueError(f"camera {name}: must be finite, got {v!r}")
-            setattr(self, name, v)
-        if self.fx <= 0 or self.fy <= 0:
-            raise ValueError(f"camera focal lengths must be > 0 [pixels], got fx={self.fx:g}, fy={self.fy:g}")
-        self.pose = _check_pose(self.pose)
-
-    @classmethod
-    def looking_down(cls, center, width: int, height: int, fx: float, fy: float | None = None) -> "Camera":
-        """A camera at ``center`` [cm] looking straight down (−y), image right = scene +x, image down = scene +z,
-        its principal point at the centre of a ``width`` × ``height`` image."""
-        pose = np.eye(4)
-        pose[:3, 0] = (1.0, 0.0, 0.0)  # camera x (image right)
-        pose[:3, 1] = (0.0, 0.0, 1.0)  # camera y (image down)
-        pose[:3, 2] = (0.0, -1.0, 0.0)  # camera z (forward): down
-        pose[:3, 3] = np.asarray(center, dtype=float)
-        return cls(fx=fx, fy=fx if fy is None else fy, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0, pose=pose)
-
-    @property
-    def center(self) -> np.ndarray:
-        """The camera centre in the scene [cm], shape (3,)."""
-        return self.pose[:3, 3].copy()
-
-    def ray_directions(self, u, v) -> np.ndarray:
-        """Scene-frame directions (not normalised; camera-z component 1) of the rays through image points (u, v)."""
-        u, v = np.asarray(u, float), np.asarray(v, float)
-        local = np.stack([(u - self.cx) / self.fx, (v - self.cy) / self.fy, np.ones_like(u)], axis=-1)
-        return local @ self.pose[:3, :3].T
-
-    def project(self, points) -> np.ndarray:
-        """Image coordinates (u, v) [pixels] of scene points [cm], shape (..., 2) (points in front of the camera)."""
-        p = (np.asarray(points, float) - self.pose[:3, 3]) @ self.pose[:3, :3]
-        return np.stack([self.fx * p[..., 0] / p[..., 2] + self.cx, self.fy * p[..., 1] / p[..., 2] + self.cy], -1)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -308,6 +227,13 @@ def _sdf_gradient(scene: Scene, points: np.ndarray, eps: float = 1e-3) -> np.nda
     return np.where(n > 1e-9, g / np.maximum(n, 1e-9), np.array([0.0, 1.0, 0.0]))
 
 
+def _check_lattice(spacing: float, clearance: float) -> None:
+    if not (math.isfinite(spacing) and spacing > 0):
+        raise ValueError(f"spacing must be a finite length > 0 [cm], got {spacing!r}")
+    if not (math.isfinite(clearance) and clearance >= 0):
+        raise ValueError(f"clearance must be a finite length >= 0 [cm], got {clearance!r}")
+
+
 def from_observation(mask, depth, camera: Camera, scene: Scene, *, spacing: float = REST_SPACING,
                      clearance: float = PARTICLE_RADIUS) -> np.ndarray:
     """Particle positions [cm], shape (n, 3), that fill the observed blood, ready for ``Model.state_with_particles``.
@@ -322,12 +248,21 @@ def from_observation(mask, depth, camera: Camera, scene: Scene, *, spacing: floa
     gradient; one that cannot be (after a few tries) is dropped. A ValueError names bad input: an empty mask,
     mismatched shapes, non-finite or negative depths, a camera that does not look down, rays that miss the tissue.
     """
-    if not (math.isfinite(spacing) and spacing > 0):
-        raise ValueError(f"spacing must be a finite length > 0 [cm], got {spacing!r}")
-    if not (math.isfinite(clearance) and clearance >= 0):
-        raise ValueError(f"clearance must be a finite length >= 0 [cm], got {clearance!r}")
+    _check_lattice(spacing, clearance)
     cols = blood_columns(mask, depth, camera, scene)
+    return particles_from_columns(cols, scene, spacing=spacing, clearance=clearance)
+
+
+def particles_from_columns(cols: BloodColumns, scene: Scene, *, spacing: float = REST_SPACING,
+                           clearance: float = PARTICLE_RADIUS, allow_empty: bool = False) -> np.ndarray:
+    """Particle positions [cm], shape (n, 3), that fill the blood columns ``cols`` (their surface points, footprints
+    and depths): :func:`from_observation` after its rays are cast, for a caller that cast them itself (the state
+    correction of ``mpc.StateCorrector`` casts a camera's rays once and seeds from them every few steps).
+    ``allow_empty``: less than half a particle of volume gives no particles instead of a ValueError."""
+    _check_lattice(spacing, clearance)
     keep = cols.depth > 0
+    if allow_empty and (not keep.any() or cols.volume < 0.5 * spacing**3):
+        return np.zeros((0, 3))
     if not keep.any() or cols.volume <= 0:
         raise ValueError("observation: the blood pixels all have depth 0, so there is no volume to seed")
     surface, area, d = cols.surface[keep], cols.footprint[keep], cols.depth[keep]
@@ -354,10 +289,10 @@ def from_observation(mask, depth, camera: Camera, scene: Scene, *, spacing: floa
     if len(x) == 0:
         raise ValueError(f"observation: the observed volume {cols.volume:.3g} cm^3 is less than half a particle "
                          f"({cell_volume:.3g} cm^3)")
-    return _keep_out(x, scene, clearance)
+    return keep_out(x, scene, clearance)
 
 
-def _keep_out(x: np.ndarray, scene: Scene, clearance: float, tries: int = 8) -> np.ndarray:
+def keep_out(x: np.ndarray, scene: Scene, clearance: float, tries: int = 8) -> np.ndarray:
     """Push particles out of the tissue (to ``clearance`` from its surface) and into the domain; drop the stuck."""
     lo = np.asarray(scene.domain_min, float) + clearance
     hi = np.asarray(scene.domain_max, float) - clearance
@@ -384,6 +319,8 @@ __all__ = [
     "cast_rays",
     "from_observation",
     "load_observation",
+    "keep_out",
     "observed_volume",
+    "particles_from_columns",
     "save_observation",
 ]

@@ -3,6 +3,8 @@
     hemosuction experiment table --scene case1 --out out/table1 [--runs N] [--policies mpc,…] [--workers W] …
     hemosuction experiment sweep --out out/sweep [--points all|N|i,j,k] [--runs R] [--workers W]
                                  [--backend pool|ray] [--address ADDR] …
+    hemosuction experiment twin --scene case1 --out out/twin [--modes oracle,open,masks,identify] [--runs N]
+                                [--correct-every K] [--adhesion A] [--viscosity C] [--bleed-factor F] …
 
 Both accept the run flags of ``hemosuction run`` (``--preset``, ``--warmup``, ``--steps``, ``--horizon``,
 ``--iterations``, ``--start-samples``, ``--lookahead``, ``--seed``, ``--device``); run ``i`` of ``--runs N`` uses
@@ -11,7 +13,8 @@ seed ``--seed + i``. Each completed run is appended to a journal in the output f
 loses only the runs in flight. A folder made with other settings is refused (exit 2).
 
 Outputs: ``table``: ``table.json``, ``table.csv``, ``curves.png`` (see ``experiment.write_table``); ``sweep``:
-``sweep.json`` and ``heatmap_path_length.png``, ``heatmap_residual.png``, ``heatmap_tau60.png``. Exit status 0; 1
+``sweep.json`` and ``heatmap_path_length.png``, ``heatmap_residual.png``, ``heatmap_tau60.png``; ``twin``:
+``twin.json``, ``twin.md`` (``tools.twin``; journal ``twin.jsonl``). Exit status 0; 1
 when some run failed (the others are kept); 2 for a usage error; 130 when interrupted.
 """
 
@@ -23,7 +26,7 @@ import time
 from pathlib import Path
 
 from . import presets
-from .cli_types import MAX_STEPS, integer
+from .cli_types import MAX_STEPS, integer, number
 
 _PROG = "hemosuction experiment"
 
@@ -56,7 +59,7 @@ def _add_run_flags(parser: argparse.ArgumentParser) -> None:
 
 
 def register(subparsers) -> None:
-    """Add the ``experiment`` subcommand with ``table`` and ``sweep``."""
+    """Add the ``experiment`` subcommand with ``table``, ``sweep`` and ``twin``."""
     from hemosuction.mpc import POLICY_NAMES
 
     from .experiment import BACKENDS
@@ -95,6 +98,40 @@ def register(subparsers) -> None:
                         "8–16 costs little more than one run; the records are those of the runs alone")
     _add_run_flags(t)
     t.set_defaults(func=_table)
+
+    w = sub.add_parser(
+        "twin", formatter_class=argparse.RawDescriptionHelpFormatter,
+        help="the twin experiment: the controller sees a cavity of unknown physics only through the camera",
+        description=(
+            "A 'true' simulation of the scene with physics the controller does not know (adhesion to the tissue,\n"
+            "XSPH viscosity, a stronger bleed) plays the real cavity; the controller plans on its own simulation\n"
+            "(the default physics) and is scored on the truth. Runs: (a) oracle: it is given the true state every\n"
+            "step; (b) open: it is given nothing; (c) masks: every K steps it is given a camera frame of the truth\n"
+            "(8-bit Beer-Lambert colour) and corrects its simulation toward it; (d) identify: as (c), and it\n"
+            "estimates the bleed rate from the blood volume the frames show. The camera is the scene's\n"
+            "(scenes.default_camera: straight down over the domain)."),
+        epilog=("writes DIR/twin.json, DIR/twin.md and the journal DIR/twin.jsonl\n\n"
+                "example (a few minutes on a 2-core CPU):\n"
+                "  hemosuction experiment twin --scene case1 --out out/twin --preset quick"),
+    )
+    w.add_argument("--scene", default="case1", metavar="NAME|PATH", help="a built-in or USD scene (default case1)")
+    w.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
+    w.add_argument("--runs", type=integer(1), default=3, metavar="N", help="seeds per mode (default 3)")
+    w.add_argument("--modes", default="oracle,open,masks,identify", metavar="M,…",
+                   help="comma list of runs (default all four): oracle, open, masks, identify")
+    w.add_argument("--policy", default="mpc", metavar="NAME", help=f"the controller (default mpc): "
+                   f"{', '.join(POLICY_NAMES)}")
+    g = w.add_argument_group("the truth and the correction")
+    g.add_argument("--correct-every", type=integer(1, MAX_STEPS), default=10, metavar="K",
+                   help="control steps between two corrections (default 10)")
+    g.add_argument("--adhesion", type=number(0.0, 3000.0), default=1500.0, metavar="CM/S2",
+                   help="the truth's adhesion to the tissue [cm/s^2] (default 1500)")
+    g.add_argument("--viscosity", type=number(0.0, 1.0), default=0.05, metavar="C",
+                   help="the truth's XSPH viscosity (default 0.05)")
+    g.add_argument("--bleed-factor", type=number(0.1, 10.0), default=1.5, metavar="F",
+                   help="the truth bleeds F times the scene's rate (default 1.5)")
+    _add_run_flags(w)
+    w.set_defaults(func=_twin)
 
     s = sub.add_parser(
         "sweep", formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -325,6 +362,69 @@ def _sweep_in(args: argparse.Namespace) -> int:
     if interrupted:
         return 130
     return 1 if progress.failed else 0
+
+
+def _twin(args: argparse.Namespace) -> int:
+    return _in_folder("twin", args, _twin_in, "the twin table")
+
+
+def _twin_in(args: argparse.Namespace) -> int:
+    from hemosuction.mpc import POLICY_NAMES, EpisodeSettings
+    from hemosuction.mpc.twin import TWIN_MODES, TwinSettings, run_twin, twin_record
+    from hemosuction.scenes import SceneError, default_camera, resolve
+
+    from . import experiment as ex
+    from . import twin as tw
+
+    clock = time.perf_counter()
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    unknown = [m for m in modes if m not in TWIN_MODES]
+    if unknown or not modes:
+        return _fail("twin", f"--modes: unknown {', '.join(unknown) or '(none given)'}; choose from "
+                     f"{', '.join(TWIN_MODES)}")
+    if args.policy not in POLICY_NAMES and ":" not in args.policy:
+        return _fail("twin", f"--policy: unknown {args.policy!r}; choose from {', '.join(POLICY_NAMES)}")
+    settings, device = _setup("twin", args)
+    if settings is None:
+        return device
+    try:
+        scene = resolve(args.scene)
+    except SceneError as exc:
+        return _fail("twin", str(exc))
+    twin = TwinSettings(adhesion=args.adhesion, xsph_viscosity=args.viscosity, bleed_factor=args.bleed_factor,
+                        correct_every=args.correct_every)
+    camera = default_camera(scene)
+    camera_info = {"fx": camera.fx, "fy": camera.fy, "width": camera.width, "height": camera.height,
+                   "pose": camera.pose.tolist()}
+    config = tw.twin_config(_scene_ref(args.scene), settings, device, twin, args.policy, camera_info)
+    try:
+        journal = tw.open_journal(args.out, config)
+    except ex.JournalError as exc:
+        return _fail("twin", str(exc))
+    seeds = [args.seed + r for r in range(args.runs)]
+    todo = [(m, s) for s in seeds for m in modes if tw.run_key(m, s) not in journal]
+    print(f"{_PROG} twin: scene {scene.name}, policy {args.policy}, {len(modes)} mode(s) × {len(seeds)} seed(s), "
+          f"{len(todo)} to run ({len(modes) * len(seeds) - len(todo)} in {journal.path}), device {device}, preset "
+          f"{args.preset}; truth: adhesion {twin.adhesion:g} cm/s^2, viscosity {twin.xsph_viscosity:g}, bleed x"
+          f"{twin.bleed_factor:g}; correction every {twin.correct_every} steps; camera {camera.width}x{camera.height}",
+          flush=True)
+    for i, (mode, seed) in enumerate(todo):
+        episode = EpisodeSettings.from_dict({**settings, "seed": seed})
+        result = run_twin(scene, mode, episode, twin, policy=args.policy, camera=camera, device=device)
+        record = {"key": tw.run_key(mode, seed), "seed": seed, **twin_record(result)}
+        journal.append(record)
+        tau = ", ".join(f"{k} {'–' if record[k] is None else record[k]}" for k in ("tau50", "tau90"))
+        rate = f", bleed rate {result.rate_estimates[-1]:.2f} (true {result.true_rate:g})" if result.rate_estimates \
+            else ""
+        print(f"  [{i + 1}/{len(todo)}] {mode} seed {seed}: residual {record['residual'] * 100:.1f} %, {tau}{rate}",
+              flush=True)
+    records = [journal.records[tw.run_key(m, s)] for s in seeds for m in modes]
+    table = tw.write_twin(args.out, scene=scene.name, config=config, records=records, modes=modes)
+    print()
+    print(table["table"])
+    print()
+    print(f"  wrote {args.out / 'twin.json'}, {args.out / 'twin.md'}   ({time.perf_counter() - clock:.1f} s)")
+    return 0
 
 
 __all__ = ["register"]

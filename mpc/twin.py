@@ -1,0 +1,245 @@
+"""The twin experiment (issue 17): the controller meets a cavity whose physics it does not know, and sees it only
+through the camera.
+
+Two simulations of one scene run side by side, stepped with the same nozzle:
+
+- the **truth** plays the real cavity: physics the controller does not know (``TwinSettings``: adhesion to the
+  tissue, XSPH viscosity, and a bleed ``bleed_factor`` times the scene's); every score is the truth's;
+- the **controller's own** simulation (the default physics, the scene's bleed) is what its policy plans on
+  (Algorithm 2 rolls its horizon out from this state, Algorithm 3 picks the start from it).
+
+What the controller is told of the truth depends on the run:
+
+- ``oracle`` (a): the true state itself, every step (``correction.place_particles``);
+- ``open`` (b): nothing: it plans on its own simulation from its own warm-up;
+- ``masks`` (c): every ``correct_every`` steps (and at t0) a frame of the truth's camera (``pbf.shade``, 8-bit
+  Beer–Lambert colour), from which it reads the blood's thickness (``pbf.unshade``) and corrects its simulation
+  toward it (``correction.StateCorrector``: particles removed and added where the images disagree, then nudged down
+  the image loss's gradient);
+- ``identify`` (d): as ``masks``, and the bleed rate estimated from the blood volume the frames show
+  (``correction.BleedRateEstimator``) and given to its simulation's emitter.
+
+``run_twin(scene, mode, settings, twin)`` runs one and returns a ``TwinResult``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from hemosuction.pbf import SimParams
+from hemosuction.pbf.camera import CameraView, shade, unshade
+from hemosuction.scenes import EmitterSpec, default_camera
+
+from .correction import BleedRateEstimator, StateCorrector, place_particles, with_rate
+from .episode import Episode, EpisodeSettings
+from .loop import Interrupted
+from .metrics import SuctionMetrics, remaining_fraction, suction_metrics
+
+TWIN_MODES = ("oracle", "open", "masks", "identify")
+"""The twin experiment's runs: (a) the true state, (b) no correction, (c) correction from the frames, (d) correction
+and identification of the bleed rate."""
+
+
+@dataclass(kw_only=True)
+class TwinSettings:
+    """What the truth has that the controller does not know, and how the controller corrects itself."""
+
+    adhesion: float = 1500.0
+    """The truth's adhesion to the tissue [cm/s²] (``SimParams.adhesion``; the controller's is 0)."""
+    xsph_viscosity: float = 0.05
+    """The truth's XSPH viscosity (``SimParams.xsph_viscosity``; the controller's is 0)."""
+    bleed_factor: float = 1.5
+    """The truth bleeds this many times the scene's rate (and up to this many times its particles)."""
+    correct_every: int = 10
+    """Control steps between two corrections (runs ``masks`` and ``identify``)."""
+    nudge_iterations: int = 10
+    """Gradient steps on the image loss in a correction (``StateCorrector.iterations``)."""
+    nudge_step: float = 0.1
+    """The most a particle moves in one of them [cm]."""
+    rate_gain: float = 0.5
+    """Gain of the bleed-rate update (``BleedRateEstimator.gain``)."""
+
+    def __post_init__(self) -> None:
+        checks = {
+            "adhesion": 0.0 <= self.adhesion,
+            "xsph_viscosity": 0.0 <= self.xsph_viscosity <= 1.0,
+            "bleed_factor": 0.0 < self.bleed_factor <= 10.0,
+            "correct_every": int(self.correct_every) >= 1,
+            "nudge_iterations": int(self.nudge_iterations) >= 0,
+            "nudge_step": 0.0 < self.nudge_step <= 1.0,
+            "rate_gain": 0.0 < self.rate_gain <= 1.0,
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise ValueError(f"TwinSettings.{name} = {getattr(self, name)!r} is out of range")
+
+    def truth_physics(self, base: SimParams | None = None) -> SimParams:
+        """The truth's ``SimParams``: ``base`` (default: the authors') with this adhesion and viscosity."""
+        return dataclasses.replace(base or SimParams(), adhesion=float(self.adhesion),
+                                   xsph_viscosity=float(self.xsph_viscosity))
+
+    def truth_emitter(self, emitter: EmitterSpec) -> EmitterSpec:
+        """The truth's bleed: ``bleed_factor`` times the rate and the particles of ``emitter``."""
+        return dataclasses.replace(emitter, rate=emitter.rate * self.bleed_factor,
+                                   max_particles=int(np.ceil(emitter.max_particles * self.bleed_factor)))
+
+
+@dataclass
+class TwinResult:
+    """One twin run, scored on the truth."""
+
+    mode: str
+    policy: str
+    remaining: np.ndarray
+    """The truth's f(t), t0 … t0 + steps."""
+    nozzle_path: np.ndarray
+    """The nozzle at t0 and during each control step [cm], shape (steps + 1, 3)."""
+    metrics: SuctionMetrics
+    blood_at_t0: int
+    """The truth's particles below y_goal at t0."""
+    true_rate: float
+    """The truth's bleed rate [particles / step]."""
+    rate_estimates: list = field(default_factory=list)
+    """Run ``identify``: the estimate after each correction (the scene's rate first) [particles / step]."""
+    corrections: list = field(default_factory=list)
+    """Per correction: step, particles removed / added / dropped, image loss before and after, seconds."""
+    image_error: list = field(default_factory=list)
+    """Per correction (runs ``masks``, ``identify``) or every ``correct_every`` steps (``oracle``, ``open``): the
+    relative image error |D_sim − D_seen|₁ / |D_seen|₁ before the correction (how far the controller's picture had
+    drifted)."""
+    wall_time: dict = field(default_factory=dict)
+    """Seconds: ``start_selection``, ``control`` (the policy's steps and both simulations), ``correction``."""
+    interrupted: bool = False
+
+
+def _true_particles(truth: Episode) -> tuple[np.ndarray, np.ndarray]:
+    data = truth.loop.state.to_numpy()
+    active = data["particle_status"] == 1
+    return data["particle_x"][active], data["particle_v"][active]
+
+
+def _emitted(episode: Episode) -> int:
+    """Particles the (single) world's emitter has emitted: its slots no longer waiting."""
+    status = episode.loop.state.particle_status.numpy()[: episode.model.particles_per_world]
+    cap = int(episode.model.emitters[0].max_particles)
+    return int(np.sum(status[:cap] != 0))
+
+
+def run_twin(scene, mode: str, settings: EpisodeSettings | None = None, twin: TwinSettings | None = None, *,
+             policy: str = "mpc", camera=None, device=None, stop: Callable[[], bool] | None = None,
+             progress: Callable | None = None, on_step: Callable[[int], None] | None = None) -> TwinResult:
+    """One run of the twin experiment (module docstring) on ``scene`` with ``policy`` (default the MPC).
+
+    ``camera``: the endoscope (default ``scenes.default_camera``); ``stop()`` True ends the control phase early
+    (the result says ``interrupted``); ``progress(n)``: Algorithm 3's look-ahead steps; ``on_step(k)`` after each
+    control step."""
+    if mode not in TWIN_MODES:
+        raise ValueError(f"twin mode {mode!r}: choose from {', '.join(TWIN_MODES)}")
+    settings = settings or EpisodeSettings()
+    twin = twin or TwinSettings()
+    camera = camera or default_camera(scene)
+    true_emitter = twin.truth_emitter(scene.emitter)
+    truth = Episode(scene, None, settings, sim=twin.truth_physics(), emitters=[true_emitter], device=device)
+    # The controller's emitter may bleed as long as the truth's (identification can raise its rate); spare slots
+    # hold what a correction adds, up to the whole true state.
+    own_emitter = dataclasses.replace(scene.emitter, max_particles=true_emitter.max_particles)
+    own = Episode(scene, policy, settings, emitters=[own_emitter], device=device,
+                  extra_particles=true_emitter.max_particles)
+    chosen = own.policies[0]
+    truth_view, own_view = CameraView(truth.model, camera), CameraView(own.model, camera)
+    corrector = StateCorrector(own.model, own_view, scene, iterations=twin.nudge_iterations, step=twin.nudge_step)
+    estimator = BleedRateEstimator(scene.emitter.rate, gain=twin.rate_gain)
+    particle_volume = own_view.particle_volume
+    footprint = own_view.surface[1]
+    result = TwinResult(mode=mode, policy=chosen.name, remaining=np.ones(1), nozzle_path=np.zeros((1, 3)),
+                        metrics=suction_metrics(np.ones(1), np.zeros((1, 3))), blood_at_t0=0,
+                        true_rate=true_emitter.rate)
+    clock = {"start_selection": 0.0, "control": 0.0, "correction": 0.0}
+
+    def seen() -> np.ndarray:  # what the controller is given: a frame, read back as thickness
+        return unshade(shade(truth_view.depth(truth.loop.state)[0]))
+
+    def volume(depth: np.ndarray) -> float:
+        return float(np.sum(depth * footprint))
+
+    def image_error(observed: np.ndarray) -> float:
+        mine = own_view.depth(own.loop.state)[0]
+        return float(np.sum(np.abs(mine - observed)) / max(np.sum(observed), 1e-9))
+
+    def correct(step: int) -> float:
+        t = time.perf_counter()
+        observed = seen()
+        result.image_error.append(image_error(observed))
+        done = corrector.correct(own.loop.state, observed)[0]
+        result.corrections.append({"step": step, **done.to_dict()})
+        clock["correction"] += time.perf_counter() - t
+        return volume(observed)
+
+    truth.warm_up(stop=stop)
+    own.warm_up(stop=stop)
+    if mode == "oracle":
+        place_particles(own.model, own.loop.state, 0, *_true_particles(truth))
+    seen_volume = correct(0) if mode in ("masks", "identify") else None
+    predicted_from = volume(own_view.depth(own.loop.state)[0])
+    t = time.perf_counter()
+    start = np.asarray(chosen.reset(scene, own.loop.state, progress=progress, stop=stop), dtype=float).reshape(-1, 3)
+    clock["start_selection"] = time.perf_counter() - t
+    x = start[:1].copy()
+    below = [int(truth.loop.counts_below()[0])]
+    path = [x[0].copy()]
+    k_every = int(twin.correct_every)
+    t = time.perf_counter()
+    for k in range(settings.steps):
+        target, _ = chosen.act(own.loop.state, x, k)
+        x = np.array(np.broadcast_to(np.asarray(target, dtype=float), (1, 3)))
+        truth.loop.advance(x)
+        own.loop.advance(x)
+        below.append(int(truth.loop.counts_below()[0]))
+        path.append(x[0].copy())
+        if mode == "oracle":
+            place_particles(own.model, own.loop.state, 0, *_true_particles(truth))
+        if (k + 1) % k_every == 0:
+            if mode in ("masks", "identify"):
+                if mode == "identify":
+                    observed = seen()
+                    rate = estimator.update(volume(observed) - seen_volume,
+                                            volume(own_view.depth(own.loop.state)[0]) - predicted_from,
+                                            k_every, particle_volume)
+                    step_now = own.loop.state.step_index()
+                    own.model.set_emitters([with_rate(own.model.emitters[0], rate, step_now, _emitted(own))])
+                seen_volume = correct(k + 1)
+                predicted_from = volume(own_view.depth(own.loop.state)[0])
+            else:
+                result.image_error.append(image_error(seen()))
+        if on_step is not None:
+            on_step(k)
+        if stop is not None and stop() and k + 1 < settings.steps:
+            result.interrupted = True
+            break
+    clock["control"] = time.perf_counter() - t - clock["correction"]
+    result.remaining = remaining_fraction(below)
+    result.nozzle_path = np.asarray(path)
+    result.metrics = suction_metrics(result.remaining, result.nozzle_path)
+    result.blood_at_t0 = below[0]
+    result.rate_estimates = list(estimator.history) if mode == "identify" else []
+    result.wall_time = clock
+    return result
+
+
+def twin_record(result: TwinResult) -> dict:
+    """A JSON-ready record of one run (the journal's line, without its key)."""
+    return {
+        "mode": result.mode, "policy": result.policy, **result.metrics.to_dict(),
+        "blood_at_t0": result.blood_at_t0, "remaining": [float(v) for v in result.remaining],
+        "true_rate": result.true_rate, "rate_estimates": result.rate_estimates,
+        "corrections": result.corrections, "image_error": result.image_error, "wall_time": result.wall_time,
+        "interrupted": result.interrupted,
+    }
+
+
+__all__ = ["TWIN_MODES", "Interrupted", "TwinResult", "TwinSettings", "run_twin", "twin_record"]

@@ -1,0 +1,113 @@
+"""``hemosuction experiment twin``'s work: the twin experiment's runs journaled, summarised and tabled (issue 17).
+
+Each run (a mode of ``mpc.twin`` with a seed) is one journal record (``twin.jsonl``, resumable as the other
+experiments); ``summarise`` gives per mode the mean ± std of the truth's residual, τ50, τ90, the final bleed-rate
+estimate and the correction's share of the control time, and for the correcting modes the fraction of the gap
+between no correction (b) and the oracle (a) that they close; ``format_twin`` prints it as Markdown.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from .experiment import Journal, journal_config, write_json
+
+GAP_MODES = ("masks", "identify")
+"""The modes whose share of the (b) − (a) residual gap is reported."""
+
+
+def twin_config(scene_ref: str, settings: dict, device: str, twin, policy: str, camera: dict) -> dict:
+    """What every record of a twin journal shares (the experiment's config plus the truth's physics and camera)."""
+    config = journal_config("twin", scene_ref, settings, device)
+    config.update({"twin": dataclasses.asdict(twin), "policy": policy, "camera": camera})
+    return config
+
+
+def open_journal(out: Path, config: dict) -> Journal:
+    return Journal(Path(out) / "twin.jsonl", config)
+
+
+def run_key(mode: str, seed: int) -> str:
+    return f"{mode}/seed{seed}"
+
+
+def _stats(values: list) -> dict:
+    have = [float(v) for v in values if v is not None]
+    if not have:
+        return {"mean": None, "std": None, "n": 0, "of": len(values)}
+    return {"mean": float(np.mean(have)), "std": float(np.std(have)), "n": len(have), "of": len(values)}
+
+
+def summarise(records: list[dict], modes: list[str]) -> dict:
+    """Per mode: residual, τ50, τ90 (mean, std, how many runs reached it), final rate estimate, correction share."""
+    out = {}
+    for mode in modes:
+        mine = [r for r in records if r["mode"] == mode]
+        if not mine:
+            continue
+        control = [r["wall_time"]["control"] + r["wall_time"]["correction"] for r in mine]
+        share = [r["wall_time"]["correction"] / c if c > 0 else 0.0 for r, c in zip(mine, control)]
+        out[mode] = {
+            "runs": len(mine),
+            "residual": _stats([r["residual"] for r in mine]),
+            "tau50": _stats([r["tau50"] for r in mine]),
+            "tau90": _stats([r["tau90"] for r in mine]),
+            "rate_estimate": _stats([r["rate_estimates"][-1] if r["rate_estimates"] else None for r in mine]),
+            "true_rate": mine[0]["true_rate"],
+            "image_error": _stats([float(np.mean(r["image_error"])) if r["image_error"] else None for r in mine]),
+            "correction_share": _stats(share),
+        }
+    if "oracle" in out and "open" in out:
+        a, b = out["oracle"]["residual"]["mean"], out["open"]["residual"]["mean"]
+        for mode in GAP_MODES:
+            if mode in out:
+                gap = b - a
+                out[mode]["gap_closed"] = None if abs(gap) < 1e-9 else (b - out[mode]["residual"]["mean"]) / gap
+    return out
+
+
+def _cell(stat: dict, scale: float = 1.0, digits: int = 1) -> str:
+    if stat["mean"] is None:
+        return "–"
+    text = f"{stat['mean'] * scale:.{digits}f} ± {stat['std'] * scale:.{digits}f}"
+    return text + (f" ({stat['n']}/{stat['of']})" if stat["n"] < stat["of"] else "")
+
+
+LABELS = {"oracle": "(a) oracle: the true state", "open": "(b) no correction", "masks": "(c) correction from frames",
+          "identify": "(d) correction + bleed rate"}
+
+
+def format_twin(summary: dict, title: str) -> str:
+    """The summary as a Markdown table."""
+    lines = [f"**{title}**", "",
+             "| run | residual [%] | τ50 | τ90 | gap closed | image error | bleed rate | correction share |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for mode, s in summary.items():
+        gap = s.get("gap_closed")
+        rate = "–" if s["rate_estimate"]["mean"] is None else (
+            f"{_cell(s['rate_estimate'], digits=2)} (true {s['true_rate']:g})")
+        lines.append(f"| {LABELS.get(mode, mode)} | {_cell(s['residual'], 100.0)} | {_cell(s['tau50'], digits=0)} | "
+                     f"{_cell(s['tau90'], digits=0)} | {'–' if gap is None else f'{gap * 100:.0f} %'} | "
+                     f"{_cell(s['image_error'], 100.0, 0)} % | {rate} | "
+                     f"{_cell(s['correction_share'], 100.0)} % |")
+    return "\n".join(lines)
+
+
+def write_twin(out: Path, *, scene: str, config: dict, records: list[dict], modes: list[str]) -> dict:
+    """``twin.json`` (config, summary, records) and ``twin.md`` (the table) in ``out``, each written atomically."""
+    from .outputs import atomic_path
+
+    summary = summarise(records, modes)
+    seeds = sorted({int(r["seed"]) for r in records})
+    title = f"{scene}: twin experiment, {len(seeds)} seed(s), mean ± std"
+    table = format_twin(summary, title)
+    write_json(Path(out) / "twin.json", {"config": config, "summary": summary, "records": records})
+    with atomic_path(Path(out) / "twin.md") as tmp:
+        tmp.write_text(table + "\n", encoding="utf-8")
+    return {"summary": summary, "table": table}
+
+
+__all__ = ["GAP_MODES", "format_twin", "open_journal", "run_key", "summarise", "twin_config", "write_twin"]
