@@ -144,3 +144,31 @@ def test_cuda_wall_grid_matches_the_mesh_query():
         dist, n = wp.zeros(len(x), dtype=float), wp.zeros(len(x), dtype=wp.vec3)
         wp.launch(exact_distance, len(x), inputs=[model.mesh.id, xd], outputs=[dist, n])
         assert len(x) > 150 and dist.numpy().min() >= 0.5 * model.params.particle_radius
+
+
+def test_cuda_camera_view_and_its_gradient_agree_with_the_cpu():
+    """The camera's thickness image and the image loss's gradient on CUDA equal the CPU's (float sums in another
+    order), and a correction on CUDA cuts the image loss as on the CPU (issue 17)."""
+    from hemosuction.mpc import StateCorrector
+    from hemosuction.pbf import CameraView
+    from hemosuction.scenes import default_camera, resolve
+    from hemosuction.scenes.observation import keep_out
+
+    scene = resolve("case1")
+    rng = np.random.default_rng(2)
+    x = keep_out(np.column_stack([rng.uniform(2, 8, 90), rng.uniform(1, 3, 90), rng.uniform(2, 6, 90)]), scene, 0.3)
+    out = {}
+    for device in ("cpu", "cuda:0"):
+        with wp.ScopedDevice(device):
+            model = Model.from_scene(scene, extra_particles=200, device=device)
+            view = CameraView(model, default_camera(scene))
+            state = model.state_with_particles(x)
+            observed = view.depth(model.state_with_particles(x[:60] + [0.4, 0.0, 0.3]))[0]
+            xs = wp.clone(state.particle_x, requires_grad=True)
+            loss, grad = view.gradient(xs, state.particle_status, observed)
+            [done] = StateCorrector(model, view, scene).correct(state, observed)
+            out[device] = (view.depth(model.state_with_particles(x))[0], loss, grad, done)
+    np.testing.assert_allclose(out["cuda:0"][0], out["cpu"][0], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(out["cuda:0"][1], out["cpu"][1], rtol=1e-4)
+    np.testing.assert_allclose(out["cuda:0"][2], out["cpu"][2], rtol=1e-3, atol=1e-4)
+    assert out["cuda:0"][3].loss_after < 0.5 * out["cuda:0"][3].loss_before
