@@ -48,7 +48,9 @@ from .surface import (
     apply_surface_tension, apply_adhesion,
 )
 from .observe import cast_height_rays, splat_blood_depth, splat_weight
-from .view import accumulate_view_mismatch, camera_point, cast_view_rays, find_view_pixels, splat_view_depth
+from .view import (
+    accumulate_view_mismatch, camera_point, cast_view_rays, find_view_pixels, image_point, splat_view_depth,
+)
 from .plan import (
     ToolLimits, begin_plan_iteration, clip_tool_step, finish_plan, project_tool_point, project_tool_points,
     update_plan, warm_start_plan,
@@ -116,6 +118,7 @@ __all__ = [
     "splat_view_depth",
     "accumulate_view_mismatch",
     "camera_point",
+    "image_point",
     "cast_view_rays",
     "find_view_pixels",
     "splat_weight",

@@ -33,6 +33,16 @@ def camera_point(rotation: wp.mat33, center: wp.vec3, x: wp.vec3) -> wp.vec3:
     return wp.transpose(rotation) * (x - center)
 
 
+@wp.func(module=MODULE)
+def image_point(rotation: wp.mat33, center: wp.vec3, focal: wp.vec2, principal: wp.vec2, x: wp.vec3) -> wp.vec3:
+    """(u, v, distance along the view): x's image point [pixels] and how far it lies in front of the camera [cm];
+    u = v = 0 with distance 0 for a point closer than ``VIEW_MIN_DISTANCE`` (not seen)."""
+    p = camera_point(rotation, center, x)
+    if p[2] <= VIEW_MIN_DISTANCE:
+        return wp.vec3(0.0)
+    return wp.vec3(focal[0] * p[0] / p[2] + principal[0], focal[1] * p[1] / p[2] + principal[1], p[2])
+
+
 # The blood's thickness along the view (module docstring): every active particle splats 4V/(πa²)(1 − ρ²)³ into the
 # pixels of its footprint's ellipse. Sums by atomic addition (in float: the order varies on the GPU, as in a loss).
 @wp.kernel(module=MODULE)
@@ -55,11 +65,11 @@ def splat_view_depth(
     if particle_status_in[i] != STATUS_ACTIVE:
         return
     world = i // particles_per_world
-    p = camera_point(rotation, center, particle_x_in[i])
-    if p[2] <= VIEW_MIN_DISTANCE:
+    p = image_point(rotation, center, focal, principal, particle_x_in[i])
+    if p[2] <= 0.0:
         return
-    fu = focal[0] * p[0] / p[2] + principal[0]
-    fv = focal[1] * p[1] / p[2] + principal[1]
+    fu = p[0]
+    fv = p[1]
     ru = radius * focal[0] / p[2]
     rv = radius * focal[1] / p[2]
     amplitude = 4.0 * particle_volume / (3.14159265358979 * radius * radius)
@@ -143,10 +153,10 @@ def find_view_pixels(
     pixel_out[i] = -1
     if particle_status_in[i] != STATUS_ACTIVE:
         return
-    p = camera_point(rotation, center, particle_x_in[i])
-    if p[2] <= VIEW_MIN_DISTANCE:
+    p = image_point(rotation, center, focal, principal, particle_x_in[i])
+    if p[2] <= 0.0:
         return
-    u = int(wp.round(focal[0] * p[0] / p[2] + principal[0]))
-    v = int(wp.round(focal[1] * p[1] / p[2] + principal[1]))
+    u = int(wp.round(p[0]))
+    v = int(wp.round(p[1]))
     if u >= 0 and u < cols and v >= 0 and v < rows:
         pixel_out[i] = v * cols + u
