@@ -25,6 +25,7 @@ What the controller is told of the truth depends on the run:
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -33,7 +34,7 @@ import numpy as np
 
 from hemosuction.pbf import SimParams
 from hemosuction.pbf.camera import CameraView, shade, unshade
-from hemosuction.scenes import EmitterSpec, default_camera
+from hemosuction.scenes import EmitterSpec, default_camera, resolve
 
 from .correction import BleedRateEstimator, StateCorrector, place_particles, with_rate
 from .episode import Episode, EpisodeSettings
@@ -113,7 +114,8 @@ class TwinResult:
     relative image error |D_sim − D_seen|₁ / |D_seen|₁ before the correction (how far the controller's picture had
     drifted)."""
     wall_time: dict = field(default_factory=dict)
-    """Seconds: ``start_selection``, ``control`` (the policy's steps and both simulations), ``correction``."""
+    """Seconds: ``start_selection``, ``control`` (the control loop: the policy's steps and both simulations, without
+    the corrections), ``correction`` (the corrections during the loop), ``first_correction`` (the one at t0)."""
     interrupted: bool = False
 
 
@@ -135,9 +137,12 @@ def run_twin(scene, mode: str, settings: EpisodeSettings | None = None, twin: Tw
              progress: Callable | None = None, on_step: Callable[[int], None] | None = None) -> TwinResult:
     """One run of the twin experiment (module docstring) on ``scene`` with ``policy`` (default the MPC).
 
-    ``camera``: the endoscope (default ``scenes.default_camera``); ``stop()`` True ends the control phase early
-    (the result says ``interrupted``); ``progress(n)``: Algorithm 3's look-ahead steps; ``on_step(k)`` after each
-    control step."""
+    ``scene``: a ``scenes.Scene`` or a built-in name or path (``scenes.resolve``); ``camera``: the endoscope
+    (default ``scenes.default_camera``); ``stop()`` True ends the control phase early (the result says
+    ``interrupted``) and the warm-ups or Algorithm 3 with ``Interrupted``; ``progress(n)``: Algorithm 3's look-ahead
+    steps; ``on_step(k)`` after each control step."""
+    if isinstance(scene, (str, os.PathLike)):
+        scene = resolve(scene)
     if mode not in TWIN_MODES:
         raise ValueError(f"twin mode {mode!r}: choose from {', '.join(TWIN_MODES)}")
     settings = settings or EpisodeSettings()
@@ -159,7 +164,7 @@ def run_twin(scene, mode: str, settings: EpisodeSettings | None = None, twin: Tw
     result = TwinResult(mode=mode, policy=chosen.name, remaining=np.ones(1), nozzle_path=np.zeros((1, 3)),
                         metrics=suction_metrics(np.ones(1), np.zeros((1, 3))), blood_at_t0=0,
                         true_rate=true_emitter.rate)
-    clock = {"start_selection": 0.0, "control": 0.0, "correction": 0.0}
+    clock = {"start_selection": 0.0, "control": 0.0, "correction": 0.0, "first_correction": 0.0}
 
     def seen() -> np.ndarray:  # what the controller is given: a frame, read back as thickness
         return unshade(shade(truth_view.depth(truth.loop.state)[0]))
@@ -185,6 +190,7 @@ def run_twin(scene, mode: str, settings: EpisodeSettings | None = None, twin: Tw
     if mode == "oracle":
         place_particles(own.model, own.loop.state, 0, *_true_particles(truth))
     seen_volume = correct(0) if mode in ("masks", "identify") else None
+    clock["first_correction"], clock["correction"] = clock["correction"], 0.0  # t0's, before the control loop
     predicted_from = volume(own_view.depth(own.loop.state)[0])
     t = time.perf_counter()
     start = np.asarray(chosen.reset(scene, own.loop.state, progress=progress, stop=stop), dtype=float).reshape(-1, 3)

@@ -49,6 +49,20 @@ def test_corrections_reduce_the_image_loss_and_the_drift(runs):
         assert np.mean(r.image_error[1:]) < 0.9 * np.mean(runs["open"].image_error)
 
 
+def test_wall_times_split_the_loop_from_its_corrections(runs):
+    for mode, r in runs.items():
+        wall = r.wall_time
+        assert wall["control"] > 0 and wall["correction"] >= 0 and wall["first_correction"] >= 0, mode
+        assert (wall["correction"] > 0) == (mode in ("masks", "identify"))
+        assert 0.0 <= tw.correction_share(twin_record_of(r)) < 1.0
+
+
+def twin_record_of(result):
+    from hemosuction.mpc.twin import twin_record
+
+    return twin_record(result)
+
+
 def test_identify_estimates_the_rate_after_each_correction(runs):
     r = runs["identify"]
     assert len(r.rate_estimates) == 1 + 4 and r.rate_estimates[0] == 1.0
@@ -106,12 +120,24 @@ def test_experiment_twin_rejects_bad_flags(tmp_path, capsys):
     assert "missing.usda" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         experiment("twin", "--out", tmp_path / "c", "--bleed-factor", "0", *FLAGS)
+    assert experiment("twin", "--out", tmp_path / "d", "--policy", "nomodule:Cls", *FLAGS) == 2
+    assert "cannot import module 'nomodule'" in capsys.readouterr().err
+    (tmp_path / "e" / "twin.md").mkdir(parents=True)  # an output path that cannot be written: refused before any run
+    assert experiment("twin", "--out", tmp_path / "e", *FLAGS) == 2
+    assert "twin.md is not a file" in capsys.readouterr().err
+    assert not (tmp_path / "e" / "twin.jsonl").exists()
 
 
 def test_summary_reports_the_gap_closed():
     records = [{"mode": m, "residual": r, "tau50": 10, "tau90": None, "rate_estimates": [], "true_rate": 1.5,
-                "image_error": [0.1], "wall_time": {"control": 1.0, "correction": 0.1}}
+                "image_error": [0.1], "wall_time": {"control": 1.0, "correction": 0.1, "first_correction": 0.0},
+                "corrections": []}
                for m, r in (("oracle", 0.1), ("open", 0.5), ("masks", 0.2))]
     s = tw.summarise(records, ["oracle", "open", "masks"])
     assert s["masks"]["gap_closed"] == pytest.approx(0.75)
     assert s["masks"]["tau90"]["n"] == 0
+    # A gap inside the seeds' spread is not turned into a fraction.
+    noisy = records + [dict(records[0], residual=0.9), dict(records[1], residual=0.1)]
+    s = tw.summarise(noisy, ["oracle", "open", "masks"])
+    assert s["masks"]["gap_closed"] is None
+    assert "gap within spread" in tw.format_twin(s, "t")

@@ -385,7 +385,8 @@ class Journal:
     """Records of completed runs, one JSON object per line of ``path``, each appended and fsync'ed as it comes.
 
     ``config`` (the settings every record shares) is kept in ``<path stem>-config.json`` next to it; opening a
-    journal whose config differs raises ``JournalError``. A line cut short by a kill is dropped on opening (the
+    journal whose config differs raises ``JournalError`` (unless it holds no record yet: then the new config
+    replaces the old). A line cut short by a kill is dropped on opening (the
     file is rewritten without it), so appending goes on cleanly."""
 
     def __init__(self, path: str | os.PathLike, config: dict):
@@ -395,7 +396,9 @@ class Journal:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if self.config_path.exists():
             old = json.loads(self.config_path.read_text(encoding="utf-8"))
-            if old != self.config:
+            if old != self.config and not (self.path.exists() and self.path.read_text(encoding="utf-8").strip()):
+                write_json(self.config_path, self.config)  # no record was made with the old settings
+            elif old != self.config:
                 raise JournalError(
                     f"{self.path.parent} holds runs made with other settings ({'; '.join(_differences(old, self.config))}"
                     "); use another output folder or delete it")

@@ -65,7 +65,8 @@ def register(subparsers) -> None:
     from .experiment import BACKENDS
 
     parser = subparsers.add_parser(
-        "experiment", help="the paper's experiments: Tables I-II with the suction curves, the emission-point sweep",
+        "experiment", help="the paper's experiments: Tables I-II with the suction curves, the emission-point sweep; "
+        "the twin experiment (a cavity seen only through the camera)",
         description="The paper's experiments (§IV-A). Lengths in cm, time in steps of dt = 0.01 s.")
     sub = parser.add_subparsers(dest="experiment", metavar="EXPERIMENT")
     parser.set_defaults(func=lambda args: (parser.print_help(), 2)[1])
@@ -110,7 +111,8 @@ def register(subparsers) -> None:
             "(8-bit Beer-Lambert colour) and corrects its simulation toward it; (d) identify: as (c), and it\n"
             "estimates the bleed rate from the blood volume the frames show. The camera is the scene's\n"
             "(scenes.default_camera: straight down over the domain)."),
-        epilog=("writes DIR/twin.json, DIR/twin.md and the journal DIR/twin.jsonl\n\n"
+        epilog=("writes DIR/twin.json, DIR/twin.md (the table, its columns explained under it) and the journal\n"
+                "DIR/twin.jsonl (with DIR/twin-config.json, the settings it was made with)\n\n"
                 "example (a few minutes on a 2-core CPU):\n"
                 "  hemosuction experiment twin --scene case1 --out out/twin --preset quick"),
     )
@@ -383,7 +385,21 @@ def _twin_in(args: argparse.Namespace) -> int:
         return _fail("twin", f"--modes: unknown {', '.join(unknown) or '(none given)'}; choose from "
                      f"{', '.join(TWIN_MODES)}")
     if args.policy not in POLICY_NAMES and ":" not in args.policy:
-        return _fail("twin", f"--policy: unknown {args.policy!r}; choose from {', '.join(POLICY_NAMES)}")
+        return _fail("twin", f"--policy: unknown {args.policy!r}; choose from {', '.join(POLICY_NAMES)} or a "
+                     "plugged-in module:Class")
+    if ":" in args.policy:
+        import importlib
+
+        module_name, _, attr = args.policy.partition(":")
+        try:
+            found = callable(getattr(importlib.import_module(module_name), attr, None))
+        except ImportError as exc:
+            return _fail("twin", f"--policy {args.policy}: cannot import module {module_name!r} ({exc})")
+        if not found:
+            return _fail("twin", f"--policy {args.policy}: module {module_name!r} has no class or function {attr!r}")
+    for name in ("twin.json", "twin.md", "twin.jsonl", "twin-config.json"):
+        if (args.out / name).exists() and not (args.out / name).is_file():
+            return _fail("twin", f"--out {args.out}: {args.out / name} is not a file; move it away")
     settings, device = _setup("twin", args)
     if settings is None:
         return device
@@ -408,9 +424,20 @@ def _twin_in(args: argparse.Namespace) -> int:
           f"{args.preset}; truth: adhesion {twin.adhesion:g} cm/s^2, viscosity {twin.xsph_viscosity:g}, bleed x"
           f"{twin.bleed_factor:g}; correction every {twin.correct_every} steps; camera {camera.width}x{camera.height}",
           flush=True)
+    note = presets.describe_differences(settings)
+    if note:
+        print(f"  {note}")
+    if len(seeds) > 1 and (settings["start_samples"] == 0 or args.policy not in ("mpc", "mpc-global")):
+        print("  note: the seed drives only Algorithm 3's start sampling, so with --start-samples 0 or a baseline "
+              "policy every seed gives the same run")
+    if journal.dropped:
+        print(f"  dropped {journal.dropped} incomplete line(s) from {journal.path}")
     for i, (mode, seed) in enumerate(todo):
         episode = EpisodeSettings.from_dict({**settings, "seed": seed})
-        result = run_twin(scene, mode, episode, twin, policy=args.policy, camera=camera, device=device)
+        try:
+            result = run_twin(scene, mode, episode, twin, policy=args.policy, camera=camera, device=device)
+        except ValueError as exc:
+            return _fail("twin", f"{mode} seed {seed}: {exc}")
         record = {"key": tw.run_key(mode, seed), "seed": seed, **twin_record(result)}
         journal.append(record)
         tau = ", ".join(f"{k} {'–' if record[k] is None else record[k]}" for k in ("tau50", "tau90"))

@@ -41,6 +41,19 @@ def _stats(values: list) -> dict:
     return {"mean": float(np.mean(have)), "std": float(np.std(have)), "n": len(have), "of": len(values)}
 
 
+def correction_share(record: dict) -> float:
+    """The corrections' time during the control loop over the loop's time without them: what correcting every
+    ``correct_every`` steps adds to a control step. (Records written before ``first_correction`` was kept counted
+    t0's correction in ``correction`` and took it from ``control``; its time is that correction's own.)"""
+    wall = record["wall_time"]
+    if "first_correction" in wall:
+        during, rest = wall["correction"], wall["control"]
+    else:
+        first = record["corrections"][0]["seconds"] if record["corrections"] else 0.0
+        during, rest = wall["correction"] - first, wall["control"] + first
+    return during / rest if rest > 0 else 0.0
+
+
 def summarise(records: list[dict], modes: list[str]) -> dict:
     """Per mode: residual, τ50, τ90 (mean, std, how many runs reached it), final rate estimate, correction share."""
     out = {}
@@ -48,8 +61,7 @@ def summarise(records: list[dict], modes: list[str]) -> dict:
         mine = [r for r in records if r["mode"] == mode]
         if not mine:
             continue
-        control = [r["wall_time"]["control"] + r["wall_time"]["correction"] for r in mine]
-        share = [r["wall_time"]["correction"] / c if c > 0 else 0.0 for r, c in zip(mine, control)]
+        share = [correction_share(r) for r in mine]
         out[mode] = {
             "runs": len(mine),
             "residual": _stats([r["residual"] for r in mine]),
@@ -61,11 +73,13 @@ def summarise(records: list[dict], modes: list[str]) -> dict:
             "correction_share": _stats(share),
         }
     if "oracle" in out and "open" in out:
-        a, b = out["oracle"]["residual"]["mean"], out["open"]["residual"]["mean"]
+        a, b = out["oracle"]["residual"], out["open"]["residual"]
+        gap = b["mean"] - a["mean"]
+        resolved = gap > max(a["std"], b["std"], 1e-9)
         for mode in GAP_MODES:
             if mode in out:
-                gap = b - a
-                out[mode]["gap_closed"] = None if abs(gap) < 1e-9 else (b - out[mode]["residual"]["mean"]) / gap
+                out[mode]["gap"] = gap
+                out[mode]["gap_closed"] = (b["mean"] - out[mode]["residual"]["mean"]) / gap if resolved else None
     return out
 
 
@@ -80,6 +94,15 @@ LABELS = {"oracle": "(a) oracle: the true state", "open": "(b) no correction", "
           "identify": "(d) correction + bleed rate"}
 
 
+LEGEND = (
+    "Scored on the truth. residual: its blood left below y_goal at the end, as a fraction of t0's; τ50 / τ90: steps "
+    "from t0 until 50 % / 90 % was removed ('(k/N)': reached by k of N runs). gap closed: (b − this) / (b − a) of the "
+    "residual, shown where the gap b − a exceeds both runs' seed spread. image error: |D_sim − D_seen|₁ / |D_seen|₁ "
+    "of the controller's picture against the frame, just before each correction (every K steps for (a), (b); (a)'s "
+    "is the frame's 8-bit rounding). bleed rate: the estimate at the end [particles / step]. correction share: the "
+    "corrections' time during the control loop over the loop's time without them.")
+
+
 def format_twin(summary: dict, title: str) -> str:
     """The summary as a Markdown table."""
     lines = [f"**{title}**", "",
@@ -89,10 +112,17 @@ def format_twin(summary: dict, title: str) -> str:
         gap = s.get("gap_closed")
         rate = "–" if s["rate_estimate"]["mean"] is None else (
             f"{_cell(s['rate_estimate'], digits=2)} (true {s['true_rate']:g})")
+        if gap is not None:
+            gap_text = f"{gap * 100:.0f} %"
+        elif "gap" in s:
+            gap_text = "– (gap within spread)"
+        else:
+            gap_text = "–"
         lines.append(f"| {LABELS.get(mode, mode)} | {_cell(s['residual'], 100.0)} | {_cell(s['tau50'], digits=0)} | "
-                     f"{_cell(s['tau90'], digits=0)} | {'–' if gap is None else f'{gap * 100:.0f} %'} | "
+                     f"{_cell(s['tau90'], digits=0)} | {gap_text} | "
                      f"{_cell(s['image_error'], 100.0, 0)} % | {rate} | "
                      f"{_cell(s['correction_share'], 100.0)} % |")
+    lines += ["", LEGEND]
     return "\n".join(lines)
 
 
