@@ -10,14 +10,14 @@ Modules: ``scene`` (:class:`Scene`, its parts and the :class:`SceneDescription` 
 schema and reading a stage: ``describe``), ``geometry`` (mesh geometry: union, solid checks, ``signed_distance``),
 ``build`` (from a description to a Scene: ``build_scene``, ``load``), ``author`` (the built-ins in code, writing
 stages), ``builtin`` (the shipped built-ins), ``procedural`` (cavities drawn from a seed, and the suites),
-``camera`` (the pinhole camera, a scene's default view), ``observation`` (particles from a camera's view), ``box`` (a box scene in code).
+``camera`` (the pinhole camera, a stage's own or a scene's default view), ``observation`` (particles from a camera's view), ``box`` (a box scene in code).
 """
 
 from .author import builtin_scene, write_stage
 from .builtin import author_builtin, builtin_names, builtin_path, load_builtin, resolve, wall_emitters
 from .build import load
 from .geometry import signed_distance
-from .camera import Camera, default_camera
+from .camera import Camera, CameraSpec, camera_from_spec, default_camera, scene_camera
 from .observation import Observation, from_observation, load_observation, observed_volume, save_observation
 from .procedural import SUITES, CavitySpec, GeneratedCavity, generate_cavity, suite_stages, write_cavity, write_suite
 from .scene import EmitterSpec, Landmarks, Scene, SceneDescription, SceneError, SuctionSpec, solid_hash
@@ -26,6 +26,7 @@ from .usd import describe
 __all__ = [
     "SUITES",
     "Camera",
+    "CameraSpec",
     "CavitySpec",
     "EmitterSpec",
     "GeneratedCavity",
@@ -39,6 +40,7 @@ __all__ = [
     "builtin_names",
     "builtin_path",
     "builtin_scene",
+    "camera_from_spec",
     "default_camera",
     "describe",
     "from_observation",
@@ -49,6 +51,7 @@ __all__ = [
     "observed_volume",
     "resolve",
     "save_observation",
+    "scene_camera",
     "signed_distance",
     "solid_hash",
     "suite_stages",

@@ -336,7 +336,35 @@ def build_stage(description: SceneDescription, *, meters_per_unit: float = 0.01,
         curves.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(to_stage(path).astype(np.float32)))
         curves.CreateCurveVertexCountsAttr(Vt.IntArray([len(path)]))
         custom(curves.GetPrim(), ROLE_ATTR, Sdf.ValueTypeNames.String, "endToEmitPath")
+    if d.camera is not None:
+        _define_camera(stage, d.camera, to_stage, inverse, custom)
     return stage
+
+
+CAMERA_FOCAL_LENGTH = 10.0
+"""``focalLength`` a written camera gets (USD's tenths of a scene unit; only its ratio to the apertures matters)."""
+
+
+def _define_camera(stage, spec, to_stage, inverse, custom) -> None:
+    """A ``UsdGeom.Camera`` (role "camera") that states ``spec``: OpenCV axes back to USD's (+y up, looking along
+    −z), the pose as one matrix op in the stage's units and up axis."""
+    from pxr import Gf, Sdf, UsdGeom
+
+    camera = UsdGeom.Camera.Define(stage, spec.prim_path)
+    rotation = spec.pose[:3, :3]
+    rows = [inverse @ rotation[:, 0], inverse @ -rotation[:, 1], inverse @ -rotation[:, 2]]
+    matrix = np.eye(4)
+    matrix[:3, :3] = np.array(rows)
+    matrix[3, :3] = to_stage(spec.pose[:3, 3])
+    camera.AddTransformOp(UsdGeom.XformOp.PrecisionDouble).Set(Gf.Matrix4d(*(float(v) for v in matrix.ravel())))
+    camera.CreateProjectionAttr(UsdGeom.Tokens.perspective)
+    camera.CreateFocalLengthAttr(CAMERA_FOCAL_LENGTH)
+    camera.CreateHorizontalApertureAttr(float(2.0 * spec.tan_half_x * CAMERA_FOCAL_LENGTH))
+    camera.CreateVerticalApertureAttr(float(2.0 * spec.tan_half_y * CAMERA_FOCAL_LENGTH))
+    custom(camera.GetPrim(), ROLE_ATTR, Sdf.ValueTypeNames.String, "camera")
+    if spec.resolution is not None:
+        custom(camera.GetPrim(), "hemosuction:camera:resolution", Sdf.ValueTypeNames.Int2,
+               Gf.Vec2i(*(int(v) for v in spec.resolution)))
 
 
 def write_stage(

@@ -8,6 +8,7 @@ import os
 
 import numpy as np
 
+from .camera import camera_from_spec
 from .geometry import (
     check_same_solid, check_united, closed_solid, given_solid, heights_below, lowest_top, signed_distance,
     union_solids, vec_text,
@@ -177,6 +178,12 @@ def build_scene(description: SceneDescription) -> Scene:
     )
 
     check_placement(scene, d)
+    if d.camera is not None:
+        try:
+            scene.camera = camera_from_spec(d.camera, scene)
+        except ValueError as exc:
+            attribute = "hemosuction:camera:resolution" if "resolution" in str(exc) else "xformOpOrder"
+            raise scene_error(file, d.camera.prim_path, attribute, str(exc)) from None
     if scene.landmarks.fixed_emission is None:
         point = np.array(d.emitter.position, dtype=float)
         point[1] = tool_min[1]

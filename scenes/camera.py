@@ -3,9 +3,12 @@
 
 Convention (OpenCV's): the camera looks along its +z axis, image x (column u) runs along camera +x and image y
 (row v) along camera +y; pixel (u, v) is centred at integer coordinates, so the ray of pixel (u, v) is
-``pose · ((u − cx) / fx, (v − cy) / fy, 1)`` from the camera centre. A scene may carry its own camera (a
-``UsdGeom.Camera`` in the stage, DESIGN §6); :func:`default_camera` is the one every scene has otherwise: straight
-down from above the domain, like an endoscope over the cavity, framing the domain's x–z extent.
+``pose · ((u − cx) / fx, (v − cy) / fy, 1)`` from the camera centre.
+
+A scene may carry its own camera: a ``UsdGeom.Camera`` with ``hemosuction:role = "camera"`` in the stage
+(``scenes.usd`` reads it into a :class:`CameraSpec`, ``scenes.build`` settles its image size). :func:`scene_camera`
+gives that one, or :func:`default_camera`, the one every scene has otherwise: straight down from above the domain,
+like an endoscope over the cavity, framing the domain's x–z extent.
 """
 
 from __future__ import annotations
@@ -96,6 +99,32 @@ class Camera:
         return cls(fx=fx, fy=fx if fy is None else fy, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0, pose=pose,
                    width=width, height=height)
 
+    @classmethod
+    def from_field_of_view(cls, pose, tan_half_x: float, tan_half_y: float, width: int, height: int) -> "Camera":
+        """A camera whose image of ``width`` × ``height`` pixels spans ``±tan_half_x`` / ``±tan_half_y`` (the tangents
+        of half its horizontal and vertical fields of view), its principal point at the image's centre."""
+        for name, v in (("tan_half_x", tan_half_x), ("tan_half_y", tan_half_y)):
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"camera {name}: expected a finite number > 0, got {v!r}")
+        return cls(fx=width / (2.0 * tan_half_x), fy=height / (2.0 * tan_half_y), cx=(width - 1) / 2.0,
+                   cy=(height - 1) / 2.0, pose=pose, width=width, height=height)
+
+    def resized(self, width: int) -> "Camera":
+        """The same camera making images ``width`` pixels wide (the height in proportion, at least 1): the same
+        view, finer or coarser pixels."""
+        if self.width is None or self.height is None:
+            raise ValueError("camera: resized() needs a camera with an image size")
+        if isinstance(width, bool) or not float(width).is_integer() or not 1 <= int(width) <= MAX_IMAGE_SIDE:
+            raise ValueError(f"camera width: expected a whole number of pixels in 1..{MAX_IMAGE_SIDE}, got {width!r}")
+        s = int(width) / self.width
+        height = max(1, int(round(self.height * s)))
+        if height > MAX_IMAGE_SIDE:
+            raise ValueError(f"camera width {width}: the image would be {height} pixels high, more than "
+                             f"{MAX_IMAGE_SIDE}")
+        sy = height / self.height
+        return Camera(fx=self.fx * s, fy=self.fy * sy, cx=s * (self.cx + 0.5) - 0.5, cy=sy * (self.cy + 0.5) - 0.5,
+                      pose=self.pose, width=int(width), height=height)
+
     @property
     def center(self) -> np.ndarray:
         """The camera centre in the scene [cm], shape (3,)."""
@@ -133,4 +162,69 @@ def default_camera(scene, pixel_size: float = DEFAULT_PIXEL_SIZE, height: float 
     return Camera.looking_down(center, max(width, 1), max(rows, 1), fx=fx)
 
 
-__all__ = ["Camera", "DEFAULT_CAMERA_HEIGHT", "DEFAULT_PIXEL_SIZE", "MAX_IMAGE_SIDE", "default_camera"]
+@dataclass(kw_only=True)
+class CameraSpec:
+    """A stage's own camera as the stage states it, in cm, Y up (``scenes.usd``), before its image size is settled
+    (``camera_from_spec``)."""
+
+    prim_path: str
+    """Prim path of the ``UsdGeom.Camera`` (for messages), e.g. ``/Cavity/Endoscope``."""
+    pose: np.ndarray
+    """Camera to scene, rigid 4×4 [cm], OpenCV axes (+z forward, +y down: USD's camera looks along its −z with +y
+    up, so its y and z axes are negated)."""
+    tan_half_x: float
+    """tan of half the horizontal field of view (horizontalAperture / (2 focalLength))."""
+    tan_half_y: float
+    """tan of half the vertical field of view (verticalAperture / (2 focalLength))."""
+    resolution: tuple[int, int] | None = None
+    """(width, height) [pixels] from ``hemosuction:camera:resolution``, or None: see ``camera_from_spec``."""
+
+    @classmethod
+    def from_camera(cls, camera: Camera, prim_path: str = "/Cavity/Endoscope") -> "CameraSpec":
+        """The spec that states ``camera`` (its principal point must be the image's centre), e.g. to write a
+        scene's camera into a stage (``scenes.write_stage``)."""
+        if camera.width is None or camera.height is None:
+            raise ValueError("CameraSpec.from_camera: the camera needs an image size")
+        if abs(camera.cx - (camera.width - 1) / 2) > 1e-6 or abs(camera.cy - (camera.height - 1) / 2) > 1e-6:
+            raise ValueError("CameraSpec.from_camera: a USD camera's principal point is the image's centre; this "
+                             f"camera's is ({camera.cx:g}, {camera.cy:g}) in a {camera.width} x {camera.height} image")
+        return cls(prim_path=prim_path, pose=camera.pose.copy(), tan_half_x=camera.width / (2.0 * camera.fx),
+                   tan_half_y=camera.height / (2.0 * camera.fy), resolution=(camera.width, camera.height))
+
+
+def camera_from_spec(spec: CameraSpec, scene, pixel_size: float = DEFAULT_PIXEL_SIZE) -> Camera:
+    """The camera a stage states, its image size settled: the stage's ``hemosuction:camera:resolution``, else as
+    wide as makes pixels of ``pixel_size`` [cm] at the domain's centre (as :func:`default_camera`'s on the floor),
+    the height in the field of view's proportion. Raises ValueError if the camera does not look at the domain (its
+    centre behind the camera or outside the image)."""
+    lo, hi = np.asarray(scene.domain_min, float), np.asarray(scene.domain_max, float)
+    middle = 0.5 * (lo + hi)
+    depth = float((middle - spec.pose[:3, 3]) @ spec.pose[:3, 2])
+    where = f"the domain's centre ({', '.join(f'{c:.4g}' for c in middle)}) cm"
+    if not depth > 0:
+        raise ValueError(f"the camera does not look at the cavity: {where} lies {-depth:.4g} cm behind it")
+    if spec.resolution is not None:
+        width, height = spec.resolution
+    else:
+        width = int(np.ceil(2.0 * spec.tan_half_x * depth / pixel_size))
+        if width > MAX_IMAGE_SIDE:
+            raise ValueError(f"the camera would need a {width}-pixel-wide image for pixels of {pixel_size:g} cm at "
+                             f"{where}, more than {MAX_IMAGE_SIDE}: give hemosuction:camera:resolution")
+        width = max(width, 1)
+        height = max(1, int(round(width * spec.tan_half_y / spec.tan_half_x)))
+    camera = Camera.from_field_of_view(spec.pose, spec.tan_half_x, spec.tan_half_y, width, height)
+    u, v = camera.project(middle)
+    if not (-0.5 <= u <= camera.width - 0.5 and -0.5 <= v <= camera.height - 0.5):
+        raise ValueError(f"the camera does not look at the cavity: {where} falls outside its image, at pixel "
+                         f"({u:.4g}, {v:.4g}) of {camera.width} x {camera.height}")
+    return camera
+
+
+def scene_camera(scene) -> Camera:
+    """The scene's camera: its own (a stage's ``UsdGeom.Camera``, ``Scene.camera``) or else :func:`default_camera`."""
+    own = getattr(scene, "camera", None)
+    return own if own is not None else default_camera(scene)
+
+
+__all__ = ["Camera", "CameraSpec", "DEFAULT_CAMERA_HEIGHT", "DEFAULT_PIXEL_SIZE", "MAX_IMAGE_SIDE", "camera_from_spec",
+           "default_camera", "scene_camera"]

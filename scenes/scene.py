@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .camera import Camera, CameraSpec
+
 
 class SceneError(ValueError):
     """A scene that cannot be used; the message names the file, the prim and the attribute."""
@@ -144,6 +146,9 @@ class Scene:
     code."""
     warnings: list[str] = field(default_factory=list)
     """What USD reported while composing the stage and was let through (``allow_composition_errors``)."""
+    camera: Camera | None = None
+    """The stage's own endoscope camera (role ``"camera"``), its image size settled, or None: the scene then has
+    ``scenes.default_camera`` (``scenes.scene_camera`` gives whichever it has)."""
 
     @property
     def solid_hash(self) -> str:
@@ -215,3 +220,5 @@ class SceneDescription:
     """Prim path of the suction tool (for messages)."""
     default_prim_path: str = "/"
     """Prim path of the default prim (for messages about the domain)."""
+    camera: CameraSpec | None = None
+    """The stage's camera (role ``"camera"``), or None."""

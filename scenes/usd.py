@@ -44,6 +44,13 @@ The schema (DESIGN §6), as this loader reads it. Lengths are in stage units unl
   fixed-at-emission baseline holds the nozzle; default the emitter's position with y set to the tool's
   lowest height, clipped into the tool box); ``UsdGeom.BasisCurves`` ``"endToEmitPath"`` with
   ``type = "linear"``, every curve of it one polyline of ≥ 2 points, from a flow end to the emitter.
+* ``"camera"``: optional, at most one ``UsdGeom.Camera``: the endoscope (``scenes.camera``; without one a scene has
+  the default view, straight down over the domain). ``projection`` must be "perspective", the apertures' offsets 0,
+  and its world transform rigid up to a uniform scale (no shear, no mirror). USD's camera looks along its local −z
+  with +y up. Its field of view comes from ``focalLength`` and ``horizontalAperture`` / ``verticalAperture`` (their
+  schema fallbacks where not authored; only their ratios matter). Optional ``hemosuction:camera:resolution`` int2
+  (width, height) [pixels], each 1–4096; default: pixels of 0.4 cm at the domain's centre, the height in the
+  apertures' proportion. The domain's centre must lie in front of the camera and inside its image.
 * Domain: optional float3 ``hemosuction:domainMin`` / ``hemosuction:domainMax`` on the default prim.
   Default: the solid's bounds in x and z, and in y from the solid's lowest point to y_goal + 1 cm.
 * Tool box: ``hemosuction:toolMin`` / ``toolMax`` on the suction prim; either may be missing, and each
@@ -72,6 +79,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .camera import MAX_IMAGE_SIDE, CameraSpec
 from .scene import EmitterSpec, Landmarks, MeshPart, SceneDescription, SceneError, SuctionSpec
 
 SCHEMA_VERSION = 1
@@ -82,6 +90,7 @@ ROLE_ATTR = "hemosuction:role"
 """Custom string attribute that gives a prim its part in the scene."""
 ROLES = (
     "tissue", "obstacle", "solid", "emitter", "suction", "flowEnd", "flowMiddle", "fixedEmission", "endToEmitPath",
+    "camera",
 )
 """Every role value the schema knows."""
 LENGTH_LIMIT = 1e5
@@ -97,6 +106,7 @@ _FLOAT = ("float", "double", "half")
 _FLOAT2 = ("GfVec2f", "GfVec2d", "GfVec2h")
 _FLOAT3 = ("GfVec3f", "GfVec3d", "GfVec3h")
 _INT = ("int", "int64", "unsigned int", "unsigned long", "long")
+_INT2 = ("GfVec2i",)
 
 
 def scene_error(file: str, prim: str, attribute: str, problem: str) -> SceneError:
@@ -410,6 +420,61 @@ def _read_suction(reader: _StageReader, prim) -> tuple[SuctionSpec, np.ndarray |
     return spec, tool_min, tool_max
 
 
+def _read_camera(reader: _StageReader, prim) -> CameraSpec:
+    """A ``UsdGeom.Camera`` (role "camera") -> its pose in cm, Y up (OpenCV axes) and its field of view."""
+    from pxr import UsdGeom
+
+    path, file = str(prim.GetPath()), reader.file
+    if not prim.IsA(UsdGeom.Camera):
+        kind = prim.GetTypeName() or "typeless prim"
+        raise scene_error(file, path, ROLE_ATTR, f'role "camera" needs a UsdGeom.Camera, got a {kind}')
+    camera = UsdGeom.Camera(prim)
+    projection = camera.GetProjectionAttr().Get(reader.time)
+    if projection != UsdGeom.Tokens.perspective:
+        raise scene_error(file, path, "projection", f'must be "perspective" (the camera is a pinhole), got '
+                          f"{projection!r}")
+
+    def positive(attr) -> float:
+        value = attr.Get(reader.time)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
+            raise scene_error(file, path, attr.GetName(), f"must be a finite number > 0, got {value!r}")
+        return float(value)
+
+    focal = positive(camera.GetFocalLengthAttr())
+    h_aperture = positive(camera.GetHorizontalApertureAttr())
+    v_aperture = positive(camera.GetVerticalApertureAttr())
+    for attr in (camera.GetHorizontalApertureOffsetAttr(), camera.GetVerticalApertureOffsetAttr()):
+        value = attr.Get(reader.time)
+        if value not in (None, 0, 0.0):
+            raise scene_error(file, path, attr.GetName(), f"must be 0 (the principal point is the image's centre), "
+                              f"got {value!r}")
+    resolution = None
+    size = reader.raw(prim, "hemosuction:camera:resolution", _INT2, "int2", required=False)
+    if size is not None:
+        resolution = (int(size[0]), int(size[1]))
+        if not all(1 <= v <= MAX_IMAGE_SIDE for v in resolution):
+            raise scene_error(file, path, "hemosuction:camera:resolution", f"(width, height) must each be in "
+                              f"1..{MAX_IMAGE_SIDE} pixels, got {list(resolution)}")
+    matrix = reader.world_matrix(prim)  # USD's row-vector convention: rows 0-2 are the local axes in the stage
+    axes = matrix[:3, :3]
+    lengths = np.linalg.norm(axes, axis=1)
+    if not (lengths > 0).all():
+        raise scene_error(file, path, "xformOpOrder", "the camera's world transform collapses an axis")
+    unit = axes / lengths[:, None]
+    if np.max(np.abs(unit @ unit.T - np.eye(3))) > 1e-4 or np.ptp(lengths) > 1e-4 * lengths.max():
+        raise scene_error(file, path, "xformOpOrder", "the camera's world transform must be a rotation and a "
+                          f"translation (a uniform scale is ignored); its axes have lengths {lengths.round(6).tolist()} "
+                          f"and are {'not ' if np.max(np.abs(unit @ unit.T - np.eye(3))) > 1e-4 else ''}orthogonal")
+    if np.linalg.det(unit) < 0:
+        raise scene_error(file, path, "xformOpOrder", "the camera's world transform mirrors (det < 0)")
+    x, y, z = (reader.rotation @ unit[k] for k in range(3))
+    pose = np.eye(4)
+    pose[:3, 0], pose[:3, 1], pose[:3, 2] = x, -y, -z  # USD camera (+y up, looks along −z) -> OpenCV axes
+    pose[:3, 3] = reader.world_translation(prim)
+    return CameraSpec(prim_path=path, pose=pose, tan_half_x=h_aperture / (2.0 * focal),
+                      tan_half_y=v_aperture / (2.0 * focal), resolution=resolution)
+
+
 def _read_paths(reader: _StageReader, prim) -> list[np.ndarray]:
     from pxr import UsdGeom
 
@@ -523,6 +588,7 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
     solids: list[MeshPart] = []
     paths: list[np.ndarray] = []
     path_prims: list[str] = []
+    cameras: list = []
     points: dict[str, list] = {role: [] for role in ("emitter", "suction", "flowEnd", "flowMiddle", "fixedEmission")}
     for prim in Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)):
         attr = prim.GetAttribute(ROLE_ATTR)
@@ -536,6 +602,8 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
             meshes.append(_read_mesh(reader, prim, role))
         elif role == "solid":
             solids.append(_read_mesh(reader, prim, role))
+        elif role == "camera":
+            cameras.append(prim)
         elif role == "endToEmitPath":
             curves = _read_paths(reader, prim)
             paths.extend(curves)
@@ -557,6 +625,9 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
     if len(solids) > 1:
         raise scene_error(file, solids[1].prim_path, ROLE_ATTR, f'a second prim with role "solid" (the first is '
                           f'<{solids[0].prim_path}>); a scene has at most one')
+    if len(cameras) > 1:
+        raise scene_error(file, str(cameras[1].GetPath()), ROLE_ATTR, f'a second prim with role "camera" (the first '
+                          f'is <{cameras[0].GetPath()}>); a scene has at most one')
     if all(m.role != "tissue" for m in meshes):
         raise scene_error(file, "/", ROLE_ATTR, 'no Mesh prim has role "tissue" (a scene needs at least one)')
     emitters, suctions = points["emitter"], points["suction"]
@@ -599,6 +670,7 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
         emitter_path=str(emitters[0].GetPath()),
         suction_path=str(suctions[0].GetPath()),
         default_prim_path=str(default_prim.GetPath()) if default_prim else "/",
+        camera=_read_camera(reader, cameras[0]) if cameras else None,
     )
 
 

@@ -14,7 +14,7 @@ import importlib
 import sys
 
 # Subcommand modules, in the order ``--help`` lists them.
-_SUBCOMMANDS = ("run", "scene", "experiment", "benchmark", "robot", "bloodvolume", "bench")
+_SUBCOMMANDS = ("run", "render", "scene", "experiment", "benchmark", "robot", "bloodvolume", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -8,6 +8,7 @@ final name (at worst a hidden ``.tmp`` file next to it). Missing parent folders 
   meant, its folder creatable and writable), the folders it had to create removed again if they end up empty.
 - ``write_json(path, data)``: a JSON summary (NaN and infinity are written as ``null``, never as bare tokens).
 - ``write_csv(path, header, rows)``: a table (floats with 12 significant digits).
+- ``write_image(path, image)``: an 8-bit RGB or grey image (OpenCV, its format from the suffix).
 Every command writes its JSON and CSV files through these two.
 - ``PointsWriter``: a USD stage with the active particles as a time-sampled ``UsdGeom.Points`` prim, one sample
   per simulation step (time code = step, ``timeCodesPerSecond`` = 1 / dt = 100), in cm (``metersPerUnit`` 0.01),
@@ -148,6 +149,23 @@ def atomic_path(path: str | os.PathLike):
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
         raise
+
+
+def write_image(path: str | os.PathLike, image) -> Path:
+    """Write an 8-bit image atomically, its format from the suffix (OpenCV): (rows, columns, 3) RGB (stored as the
+    file format's BGR) or (rows, columns) grey."""
+    import cv2
+
+    image = np.asarray(image)
+    if image.dtype != np.uint8 or image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
+        raise ValueError(f"write_image {path}: expected a uint8 (rows, columns[, 3]) image, got {image.dtype} "
+                         f"{image.shape}")
+    ok, data = cv2.imencode(Path(path).suffix or ".png", image[..., ::-1] if image.ndim == 3 else image)
+    if not ok:
+        raise OSError(f"{path}: OpenCV could not encode the image")
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data.tobytes())
+    return Path(path)
 
 
 def jsonable(value):

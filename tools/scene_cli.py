@@ -134,6 +134,8 @@ def _vec(v) -> str:
 
 def summary(scene) -> str:
     """A human-readable summary of a scene, in cm, y up."""
+    from hemosuction.scenes import scene_camera
+
     e, s, m = scene.emitter, scene.suction, scene.landmarks
     low, high = scene.tissue_vertices.min(axis=0), scene.tissue_vertices.max(axis=0)
     lines = [
@@ -162,6 +164,10 @@ def summary(scene) -> str:
             lines.append("          end-to-emit " + " → ".join(_vec(p) for p in path))
     else:
         lines.append("          end-to-emit none (straight from each end to the emitter)")
+    camera = scene_camera(scene)
+    whose = "the stage's" if scene.camera is not None else "default (straight down)"
+    lines.append(f"camera    {whose}: at {_vec(camera.center)} cm looking along {_vec(camera.pose[:3, 2])}, "
+                 f"{camera.width} x {camera.height} pixels, fx {camera.fx:.4g} fy {camera.fy:.4g}")
     if scene.layers:
         home = Path(scene.layers[0]).resolve().parent
         outside = [layer for layer in scene.layers[1:] if not _inside(layer, home)]

@@ -1,0 +1,153 @@
+"""``hemosuction render`` (tools/render.py, tools/render_cli.py): what the camera sees of a run, end to end on case1
+at tiny settings: the files, the colour model the frames follow, the volume they hold, the stage's own camera, and
+bad input and Ctrl-C."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from hemosuction.pbf.camera import BLOOD_ATTENUATION_RGB, MASK_DEPTH
+from hemosuction.scenes import CameraSpec, default_camera, resolve
+from hemosuction.scenes.author import builtin_description, write_stage
+from hemosuction.tools import render_cli
+from hemosuction.tools.cli import main
+from hemosuction.tools.render import TOOL_RGB, surface_normals
+
+FLAGS = ["--policy", "fixed-middle", "--warmup", "40", "--steps", "10", "--every", "10", "--width", "64",
+         "--device", "cpu"]
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    out = tmp_path_factory.mktemp("render") / "frames"
+    assert main(["render", "--scene", "case1", "--out", str(out), *FLAGS]) == 0
+    return out, json.loads((out / "render.json").read_text())
+
+
+def _rgb(path):
+    return cv2.imread(str(path), cv2.IMREAD_COLOR)[..., ::-1].astype(float)
+
+
+def test_render_writes_a_frame_a_mask_and_a_depth_every_k_steps(rendered):
+    out, info = rendered
+    assert info["format"] == "hemosuction-render" and info["interrupted"] is False
+    assert [f["step"] for f in info["frames"]] == [0, 10, 20, 30, 40, 50]
+    assert [f["phase"] for f in info["frames"]] == ["warmup"] * 5 + ["control"]
+    cam = info["camera"]
+    assert cam["source"] == "default" and cam["width"] == 64 and cam["height"] == 54
+    for f in info["frames"]:
+        frame, mask = _rgb(out / f["frame"]), cv2.imread(str(out / f["mask"]), cv2.IMREAD_GRAYSCALE)
+        depth = np.load(out / f["depth"])
+        assert frame.shape == (54, 64, 3) and mask.shape == depth.shape == (54, 64)
+        np.testing.assert_array_equal(mask == 255, depth > MASK_DEPTH)
+    assert not list(out.rglob(".*tmp*"))  # nothing left under a temporary name
+
+
+def test_the_view_holds_the_blood_that_was_emitted(rendered):
+    """All of case1's blood lies in the default camera's view: the volume the images hold is the particles'."""
+    out, info = rendered
+    volume = info["colour_model"]["particle_volume_cm3"]
+    assert info["frames"][0]["particles"] == 0 and info["frames"][0]["volume_ml"] == 0.0
+    for f in info["frames"][1:]:
+        assert f["particles"] > 0
+        assert f["volume_ml"] == pytest.approx(f["particles"] * volume, rel=0.05)
+
+
+def test_frames_follow_beer_lambert_over_the_empty_cavity(rendered):
+    """Green read back from each frame over the empty cavity's is the thickness (to 8 bits), except under the tool;
+    where no blood lies the frame is the empty cavity."""
+    out, info = rendered
+    empty = _rgb(out / info["empty"])
+    for f in info["frames"][1:]:
+        frame, depth = _rgb(out / f["frame"]), np.load(out / f["depth"])
+        tool = np.all(frame == TOOL_RGB, axis=-1)
+        assert tool.any()  # the nozzle is drawn
+        clear = (depth == 0) & ~tool
+        np.testing.assert_array_equal(frame[clear], empty[clear])
+        readable = ~tool & (depth < 2.0) & (empty[..., 1] > 60)
+        read = np.log(np.maximum(empty[..., 1], 0.5) / np.maximum(frame[..., 1], 0.5)) / BLOOD_ATTENUATION_RGB[1]
+        np.testing.assert_allclose(read[readable], depth[readable], atol=0.05)
+
+
+def test_surface_normals_of_a_plane_and_a_tilted_plane():
+    rows, cols = np.mgrid[0:6, 0:7].astype(float)
+    flat = np.stack([cols, np.zeros_like(cols), rows], axis=-1)
+    hit = np.ones((6, 7), bool)
+    n = surface_normals(flat, hit, np.array([3.0, 10.0, 3.0]))
+    np.testing.assert_allclose(n, np.broadcast_to([0, 1, 0], n.shape), atol=1e-12)
+    tilted = np.stack([cols, 0.5 * cols, rows], axis=-1)
+    hit[2, 3] = False  # a hole: its neighbours fall back to one-sided differences
+    n = surface_normals(tilted, hit, np.array([3.0, 10.0, 3.0]))
+    expected = np.array([-0.5, 1.0, 0.0]) / np.sqrt(1.25)
+    np.testing.assert_allclose(n[hit], np.broadcast_to(expected, n[hit].shape), atol=1e-12)
+    assert not n[2, 3].any()
+
+
+def test_render_uses_the_stages_own_camera(tmp_path):
+    scene = resolve("case1")
+    cam = default_camera(scene)
+    pose = cam.pose.copy()
+    pose[:3, 3] += [1.0, -10.0, 0.5]  # 10 cm closer, off-centre
+    description = builtin_description("case1", with_solid=True)
+    description.camera = CameraSpec.from_camera(type(cam)(fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, pose=pose,
+                                                          width=cam.width, height=cam.height))
+    stage = write_stage(description, tmp_path / "own.usda")
+    out = tmp_path / "frames"
+    flags = [f for f in FLAGS]
+    flags[flags.index("--width") + 1] = "0"  # the camera's own resolution
+    assert main(["render", "--scene", str(stage), "--out", str(out), *flags, "--warmup", "10", "--steps", "1"]) == 0
+    info = json.loads((out / "render.json").read_text())
+    assert info["camera"]["source"] == "stage"
+    assert (info["camera"]["width"], info["camera"]["height"]) == (cam.width, cam.height)
+    np.testing.assert_allclose(info["camera"]["pose"], pose)
+
+
+def test_bad_output_folders_are_refused_before_any_run(tmp_path, capsys):
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "notes.txt").write_text("mine")
+    assert main(["render", "--out", str(busy), *FLAGS]) == 2
+    assert "--out" in capsys.readouterr().err
+    a_file = tmp_path / "file"
+    a_file.write_text("")
+    assert main(["render", "--out", str(a_file), *FLAGS]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err
+    assert main(["render", "--scene", str(tmp_path / "missing.usda"), "--out", str(tmp_path / "x"), *FLAGS]) == 2
+    err = capsys.readouterr().err
+    assert "missing.usda" in err and not (tmp_path / "x").exists()
+    assert (busy / "notes.txt").read_text() == "mine" and sorted(p.name for p in busy.iterdir()) == ["notes.txt"]
+
+
+def test_an_interrupted_render_keeps_its_frames_and_says_so(tmp_path):
+    """Ctrl-C (the stop flag) during the warm-up: the frames written stay, render.json lists them and says
+    interrupted, exit 130."""
+    parser = argparse.ArgumentParser()
+    render_cli.register(parser.add_subparsers())
+    out = tmp_path / "frames"
+    args = parser.parse_args(["render", "--out", str(out), *FLAGS])
+    from hemosuction.tools import presets
+
+    settings = presets.resolve(args.preset, vars(args))
+    settings["seed"] = args.seed
+    scene = resolve("case1")
+    calls = {"n": 0}
+
+    def stop():
+        calls["n"] += 1
+        return calls["n"] > 25
+
+    out.mkdir()
+    for sub in ("frames", "masks", "depth"):
+        (out / sub).mkdir()
+    camera = default_camera(scene).resized(64)
+    assert render_cli._execute(args, settings, scene, camera, out, "cpu", stop, 0.0) == 130
+    info = json.loads((out / "render.json").read_text())
+    assert info["interrupted"] is True
+    assert [f["step"] for f in info["frames"]] == [0, 10, 20]
+    assert sorted(p.name for p in (out / "frames").iterdir()) == ["frame_00000.png", "frame_00010.png",
+                                                                  "frame_00020.png"]

@@ -1,0 +1,195 @@
+"""A stage's own camera (scenes/usd.py role "camera", scenes/camera.py): read in any units and up axis, checked
+against USD's own projection, written back by scenes.write_stage, and refused with the reason."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from hemosuction.scenes import Camera, CameraSpec, SceneError, default_camera, load, resolve, scene_camera
+from hemosuction.scenes.author import builtin_description, write_stage
+
+
+@pytest.fixture(scope="module")
+def case1():
+    return resolve("case1")
+
+
+def _tilted(case1, degrees: float = 20.0) -> Camera:
+    """case1's default camera turned about x through the domain's centre."""
+    cam = default_camera(case1)
+    middle = 0.5 * (case1.domain_min + case1.domain_max)
+    a = math.radians(degrees)
+    rot = np.array([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]])
+    pose = cam.pose.copy()
+    pose[:3, :3] = rot @ pose[:3, :3]
+    pose[:3, 3] = middle + rot @ (pose[:3, 3] - middle)
+    return Camera(fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, pose=pose, width=cam.width, height=cam.height)
+
+
+def _stage_with(tmp_path, edit, *, meters_per_unit=0.01, up_axis="Y", name="cam.usda"):
+    """case1 written as a stage, then ``edit(stage)`` (pxr), saved."""
+    from pxr import Usd
+
+    path = write_stage(builtin_description("case1", with_solid=True), tmp_path / name,
+                       meters_per_unit=meters_per_unit, up_axis=up_axis)
+    stage = Usd.Stage.Open(str(path))
+    edit(stage)
+    stage.GetRootLayer().Save()
+    return path
+
+
+def _define(stage, path="/Cavity/Endoscope", role=True):
+    from pxr import Sdf, UsdGeom
+
+    camera = UsdGeom.Camera.Define(stage, path)
+    if role:
+        camera.GetPrim().CreateAttribute("hemosuction:role", Sdf.ValueTypeNames.String, custom=True).Set("camera")
+    return camera
+
+
+@pytest.mark.parametrize("meters_per_unit, up_axis", [(0.01, "Y"), (1.0, "Z"), (0.001, "Z")])
+def test_a_written_camera_reads_back_in_any_units_and_up_axis(case1, tmp_path, meters_per_unit, up_axis):
+    description = builtin_description("case1", with_solid=True)
+    camera = _tilted(case1)
+    description.camera = CameraSpec.from_camera(camera)
+    scene = load(write_stage(description, tmp_path / "c.usda", meters_per_unit=meters_per_unit, up_axis=up_axis))
+    got = scene.camera
+    assert (got.width, got.height) == (camera.width, camera.height)
+    np.testing.assert_allclose(got.pose, camera.pose, atol=1e-9 * max(1.0, 1 / meters_per_unit))
+    assert got.fx == pytest.approx(camera.fx, rel=1e-6) and got.fy == pytest.approx(camera.fy, rel=1e-6)
+    assert scene_camera(scene) is got
+
+
+def test_a_dcc_camera_projects_as_usd_itself_projects(tmp_path):
+    """A camera authored as a DCC tool would (translate, rotate, USD's default apertures, no resolution) in a Z-up
+    stage in metres: every corner of the domain lands on the pixel that USD's own view and projection matrices
+    (Gf.Frustum) give, so the pose conversion, the −z look direction and the field of view agree with USD."""
+    from pxr import Gf, Usd, UsdGeom
+
+    def edit(stage):
+        camera = _define(stage)
+        xf = UsdGeom.Xformable(camera.GetPrim())
+        xf.AddTranslateOp().Set(Gf.Vec3d(0.06, -0.03, 0.45))  # stage units (m), Z up: 40 cm above the top, off-centre
+        xf.AddRotateXYZOp().Set(Gf.Vec3f(3.0, -2.0, 15.0))   # looking down (Z-up's default camera looks along −z)
+
+    path = _stage_with(tmp_path, edit, meters_per_unit=1.0, up_axis="Z")
+    scene = load(path)
+    cam = scene.camera
+    assert cam is not None and cam.width >= 8
+    stage = Usd.Stage.Open(str(path))
+    usd_camera = UsdGeom.Camera(stage.GetPrimAtPath("/Cavity/Endoscope")).GetCamera(Usd.TimeCode.EarliestTime())
+    frustum = usd_camera.frustum
+    view, projection = frustum.ComputeViewMatrix(), frustum.ComputeProjectionMatrix()
+    lo, hi = scene.domain_min, scene.domain_max
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    for p in corners:
+        stage_point = Gf.Vec3d(p[0] / 100.0, -p[2] / 100.0, p[1] / 100.0)  # cm Y-up -> m Z-up
+        ndc = projection.Transform(view.Transform(stage_point))
+        expected_u = (ndc[0] + 1.0) / 2.0 * cam.width - 0.5  # NDC ±1 at the apertures' edges; image y runs down
+        expected_v = (1.0 - ndc[1]) / 2.0 * cam.height - 0.5
+        u, v = cam.project(p)
+        assert (u, v) == pytest.approx((expected_u, expected_v), abs=1e-6 * cam.width)
+
+
+def test_without_a_camera_a_scene_has_the_default_one(case1):
+    assert case1.camera is None
+    cam = scene_camera(case1)
+    assert (cam.width, cam.height) == (25, 21) and np.allclose(cam.pose[:3, 2], [0, -1, 0])
+
+
+def test_the_default_resolution_gives_the_default_pixel_size(tmp_path, case1):
+    spec = CameraSpec.from_camera(default_camera(case1))
+    spec.resolution = None
+    description = builtin_description("case1", with_solid=True)
+    description.camera = spec
+    cam = load(write_stage(description, tmp_path / "c.usda")).camera
+    depth = float((0.5 * (case1.domain_min + case1.domain_max) - cam.center) @ cam.pose[:3, 2])
+    assert depth / cam.fx == pytest.approx(0.4, rel=0.05)  # one pixel's size at the domain's centre [cm]
+
+
+def test_resized_keeps_the_view(case1):
+    cam = _tilted(case1)
+    big = cam.resized(4 * cam.width)
+    points = np.array([[2.0, 1.0, 3.0], [8.0, 2.5, 6.0]])
+    np.testing.assert_allclose((big.project(points) + 0.5) / 4, cam.project(points) + 0.5, rtol=0, atol=0.03)
+    with pytest.raises(ValueError, match="width"):
+        cam.resized(0)
+
+
+def _error(tmp_path, edit, **kw) -> str:
+    name = f"bad{len(list(tmp_path.iterdir()))}.usda"  # a new file each time: USD keeps an opened layer in memory
+    with pytest.raises(SceneError) as info:
+        load(_stage_with(tmp_path, edit, name=name, **kw))
+    return str(info.value)
+
+
+def test_bad_cameras_are_refused_naming_prim_and_attribute(tmp_path):
+    from pxr import Gf, Sdf, UsdGeom
+
+    def down(camera):
+        xf = UsdGeom.Xformable(camera.GetPrim())
+        xf.AddTranslateOp().Set(Gf.Vec3d(5.0, 50.0, 4.1))
+        xf.AddRotateXOp().Set(-90.0)
+        return camera
+
+    msg = _error(tmp_path, lambda s: down(_define(s)).CreateProjectionAttr("orthographic"))
+    assert "</Cavity/Endoscope> projection" in msg and "perspective" in msg
+
+    def xform(stage):
+        prim = UsdGeom.Xform.Define(stage, "/Cavity/NotACamera").GetPrim()
+        prim.CreateAttribute("hemosuction:role", Sdf.ValueTypeNames.String, custom=True).Set("camera")
+
+    assert "needs a UsdGeom.Camera, got a Xform" in _error(tmp_path, xform)
+
+    def two(stage):
+        down(_define(stage, "/Cavity/A"))
+        down(_define(stage, "/Cavity/B"))
+
+    assert "</Cavity/B> hemosuction:role: a second prim with role \"camera\"" in _error(tmp_path, two)
+    msg = _error(tmp_path, lambda s: down(_define(s)).CreateHorizontalApertureOffsetAttr(1.0))
+    assert "horizontalApertureOffset: must be 0" in msg
+    msg = _error(tmp_path, lambda s: down(_define(s)).CreateFocalLengthAttr(-3.0))
+    assert "focalLength: must be a finite number > 0" in msg
+
+    def squashed(stage):
+        UsdGeom.Xformable(down(_define(stage)).GetPrim()).AddScaleOp().Set(Gf.Vec3f(1.0, 2.0, 1.0))
+
+    assert "must be a rotation and a translation" in _error(tmp_path, squashed)
+
+    def resolution(stage):
+        down(_define(stage)).GetPrim().CreateAttribute("hemosuction:camera:resolution", Sdf.ValueTypeNames.Int2,
+                                                       custom=True).Set(Gf.Vec2i(0, 40))
+
+    assert "hemosuction:camera:resolution: (width, height) must each be in 1..4096" in _error(tmp_path, resolution)
+
+    def away(stage):  # at the same place, looking up
+        camera = _define(stage)
+        xf = UsdGeom.Xformable(camera.GetPrim())
+        xf.AddTranslateOp().Set(Gf.Vec3d(5.0, 50.0, 4.1))
+        xf.AddRotateXOp().Set(90.0)
+
+    msg = _error(tmp_path, away)
+    assert "</Cavity/Endoscope> xformOpOrder: the camera does not look at the cavity" in msg and "behind it" in msg
+
+    def aside(stage):  # looking down, 40 cm to the side: the cavity is outside its narrow view
+        camera = _define(stage)
+        xf = UsdGeom.Xformable(camera.GetPrim())
+        xf.AddTranslateOp().Set(Gf.Vec3d(45.0, 50.0, 4.1))
+        xf.AddRotateXOp().Set(-90.0)
+
+    assert "falls outside its image" in _error(tmp_path, aside)
+
+
+def test_scene_show_names_the_camera(tmp_path, capsys):
+    from hemosuction.tools.cli import main
+
+    assert main(["scene", "show", "case1"]) == 0
+    assert "camera    default (straight down)" in capsys.readouterr().out
+    description = builtin_description("case1", with_solid=True)
+    description.camera = CameraSpec.from_camera(_tilted(resolve("case1")))
+    path = write_stage(description, tmp_path / "c.usda")
+    assert main(["scene", "show", str(path)]) == 0
+    assert "camera    the stage's: at" in capsys.readouterr().out

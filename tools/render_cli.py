@@ -1,0 +1,187 @@
+"""``hemosuction render``: what the scene's camera sees of a run, as RGB frames and blood masks (``tools.render``).
+
+    hemosuction render --scene case1 --out out/frames [--policy mpc] [--every 10] [--width 320] [run flags]
+
+Writes into ``--out`` (a new or empty folder): ``frames/frame_SSSSS.png`` (RGB), ``masks/mask_SSSSS.png`` (255 where
+the view shows blood), ``depth/depth_SSSSS.npy`` (the blood's thickness along each ray [cm], float32), with SSSSS
+the simulation step; ``empty.png`` (the empty cavity, the background a volume estimate divides by);
+``footprint.npy`` (the horizontal area each pixel covers on the tissue [cm²]) and ``render.json`` (the camera, the
+colour model, the settings and, per frame, its step, phase, the particles and the volume the view holds [ml]).
+Every file goes to a temporary name first; ``render.json`` is written last, so a folder without it is incomplete.
+Ctrl-C ends the run at the next step, keeps the frames written and writes ``render.json`` with
+``"interrupted": true`` (exit 130).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from . import presets
+from .cli_types import MAX_STEPS, integer
+
+RENDER_FORMAT = "hemosuction-render"
+RENDER_VERSION = 1
+DEFAULT_WIDTH = 320
+"""Default frame width [pixels]; the scene camera's own resolution is kept with --width 0."""
+
+
+def register(subparsers) -> None:
+    """Add the ``render`` subcommand."""
+    from hemosuction.mpc import POLICY_NAMES
+
+    from .experiment_cli import _add_run_flags
+
+    parser = subparsers.add_parser(
+        "render",
+        help="render what the scene's camera sees of a run: RGB frames and blood masks",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=(
+            "Run one episode (as 'hemosuction run': the warm-up, then the policy's first variant) and render what the\n"
+            "scene's camera sees every --every steps: the stage's own camera (a UsdGeom.Camera with\n"
+            "hemosuction:role = \"camera\") or the default one, straight down over the domain. The tissue is lit from\n"
+            "the camera; the blood (the particles splatted to a thickness along each ray) attenuates it by\n"
+            "Beer-Lambert, the model 'hemosuction bloodvolume' inverts. A mask marks where the thickness exceeds\n"
+            "0.2 cm."
+        ),
+        epilog=(
+            "writes: frames/frame_SSSSS.png, masks/mask_SSSSS.png, depth/depth_SSSSS.npy (SSSSS: the step),\n"
+            "empty.png, footprint.npy and render.json (written last: camera, colour model, settings, per frame the\n"
+            "volume the view holds [ml])\n\n"
+            "example (about a minute on a 2-core CPU):\n"
+            "  hemosuction render --scene case1 --policy fixed-middle --out out/frames"
+        ),
+    )
+    parser.add_argument("--scene", default="case1", metavar="NAME|PATH",
+                        help="a built-in scene or a USD file (default case1)")
+    parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (new or empty)")
+    parser.add_argument("--policy", default="mpc", choices=POLICY_NAMES, help="the controller (default mpc)")
+    parser.add_argument("--every", type=integer(1, MAX_STEPS), default=10, metavar="STEPS",
+                        help="steps between two frames (default 10)")
+    parser.add_argument("--width", type=integer(0, 4096), default=DEFAULT_WIDTH, metavar="PIXELS",
+                        help=f"frame width (default {DEFAULT_WIDTH}; the height in proportion); 0: the camera's own "
+                             "resolution")
+    _add_run_flags(parser)
+    parser.set_defaults(func=_render)
+
+
+def _fail(message: str) -> int:
+    print(f"hemosuction render: {message}", file=sys.stderr)
+    return 2
+
+
+def _check_folder(outputs, path: Path) -> Path:
+    from .outputs import OutputError
+
+    folder = outputs.folder("--out", path)
+    if any(folder.iterdir()):
+        raise OutputError(f"--out {path}: is not empty; name a new or empty folder (frames of two runs would mix)")
+    for sub in ("frames", "masks", "depth"):
+        outputs.folder("--out", folder / sub)
+    return folder
+
+
+def _render(args: argparse.Namespace) -> int:
+    clock = time.perf_counter()
+    settings = presets.resolve(args.preset, vars(args))
+    settings["seed"] = args.seed
+    from hemosuction.scenes import SceneError, resolve, scene_camera
+
+    from .outputs import OutputError, OutputPaths
+
+    try:
+        scene = resolve(args.scene)
+        camera = scene_camera(scene)
+        if args.width:
+            camera = camera.resized(args.width)
+    except (SceneError, ValueError) as exc:
+        return _fail(str(exc))
+    with OutputPaths() as outputs:
+        try:
+            folder = _check_folder(outputs, args.out)
+        except OutputError as exc:
+            return _fail(str(exc))
+        import warp as wp
+
+        from .interrupts import GracefulStop
+        from .warp_setup import init_warp
+
+        try:
+            device = init_warp(args.device)
+        except SystemExit as exc:
+            if not isinstance(exc.code, str):
+                raise
+            print(exc.code, file=sys.stderr)
+            return 2
+        with wp.ScopedDevice(device), GracefulStop("hemosuction render") as stop:
+            status = _execute(args, settings, scene, camera, folder, device, stop, clock)
+        outputs.created = []  # keep the folders: they hold what was written
+        return status
+
+
+def _execute(args, settings: dict, scene, camera, folder: Path, device, stop, clock: float) -> int:
+    import numpy as np
+    from tqdm import tqdm
+
+    from hemosuction.mpc import Episode, EpisodeSettings
+    from hemosuction.pbf.camera import BLOOD_ATTENUATION_RGB, MASK_DEPTH, TISSUE_RGB
+
+    from .interrupts import EXIT_INTERRUPTED
+    from .outputs import atomic_path, write_image, write_json
+    from .render import AMBIENT, FrameRenderer, render_run
+
+    episode = Episode(scene, args.policy, EpisodeSettings.from_dict(settings), device=device)
+    renderer = FrameRenderer(episode.model, camera, tool_height=scene.suction.height)
+    rows, cols = renderer.shape
+    total = settings["warmup"] + settings["steps"]
+    print(f"render {scene.name} with {args.policy}: {cols} x {rows} pixels every {args.every} steps "
+          f"({total // args.every + 1} frames), {'the stage' if scene.camera is not None else 'the default'} camera",
+          flush=True)
+    write_image(folder / "empty.png", renderer.frame(np.zeros(renderer.shape)))
+    with atomic_path(folder / "footprint.npy") as tmp:
+        with open(tmp, "wb") as f:
+            np.save(f, renderer.footprint.astype(np.float32))
+    frames = []
+    bar = tqdm(total=total // args.every + 1, unit="frame", disable=None, leave=False)
+
+    def write(r: dict) -> None:
+        name = f"{r['step']:05d}"
+        write_image(folder / "frames" / f"frame_{name}.png", r["frame"])
+        write_image(folder / "masks" / f"mask_{name}.png", (r["mask"] * 255).astype(np.uint8))
+        with atomic_path(folder / "depth" / f"depth_{name}.npy") as tmp:
+            with open(tmp, "wb") as f:
+                np.save(f, r["depth"].astype(np.float32))
+        frames.append({"step": r["step"], "phase": r["phase"], "frame": f"frames/frame_{name}.png",
+                       "mask": f"masks/mask_{name}.png", "depth": f"depth/depth_{name}.npy",
+                       "volume_ml": r["volume_ml"], "particles": r["particles"]})
+        bar.update(1)
+
+    try:
+        run = render_run(episode, renderer, write, every=args.every, stop=stop)
+    finally:
+        bar.close()
+    spacing = episode.model.params.rest_spacing
+    write_json(folder / "render.json", {
+        "format": RENDER_FORMAT, "version": RENDER_VERSION, "scene": scene.name, "scene_source": scene.source,
+        "solid_hash": scene.solid_hash, "policy": run["policy"], "variants": run["variants"],
+        "settings": {**settings, "every": args.every},
+        "camera": {"fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy, "width": camera.width,
+                   "height": camera.height, "pose": camera.pose.tolist(),
+                   "source": "stage" if scene.camera is not None else "default"},
+        "colour_model": {"tissue_rgb": TISSUE_RGB.tolist(), "attenuation_rgb_per_cm": BLOOD_ATTENUATION_RGB.tolist(),
+                         "ambient": AMBIENT, "light": "at the camera", "mask_depth_cm": MASK_DEPTH,
+                         "particle_volume_cm3": spacing**3, "splat_radius_cm": renderer.view.radius},
+        "empty": "empty.png", "footprint": "footprint.npy", "frames": frames, "interrupted": run["interrupted"],
+        "wall_seconds": time.perf_counter() - clock,
+    })
+    last = frames[-1] if frames else None
+    print(f"wrote {len(frames)} frames to {folder}" + (f" (last: step {last['step']}, {last['volume_ml']:.2f} ml "
+                                                       "in view)" if last else ""))
+    if run["variants"] > 1:
+        print(f"note: {args.policy} has {run['variants']} variants on {scene.name}; the frames show the first")
+    if run["interrupted"]:
+        print("hemosuction render: interrupted; render.json lists the frames written", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return 0
