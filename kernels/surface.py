@@ -18,10 +18,11 @@ component is
 
 integrated on the host and read from a table, and the pull is a G(d) / G(r) (−∇φ): ``SimParams.adhesion`` = a is
 the acceleration [cm/s²] on a particle resting on the wall (d = the particle radius r), so it reads as a fraction of
-gravity. It acts on the tissue's walls only (not on the domain box), within the kernel radius, and like gravity:
-before the walls (Algorithm 1 line 1), from where the particle starts the step. Surface tension needs the neighbour
-list, so it acts on the predicted positions after the neighbour search, before the density iterations:
-x ← x + Δt² F_st / m.
+gravity. The kernel reads a from the model's one-element array ``Model.adhesion``, a differentiable parameter (the
+adhesion is identified online from camera frames, ``mpc.AdhesionEstimator``). It acts on the tissue's walls only
+(not on the domain box), within the kernel radius, and like gravity: before the walls (Algorithm 1 line 1), from
+where the particle starts the step. Surface tension needs the neighbour list, so it acts on the predicted positions
+after the neighbour search, before the density iterations: x ← x + Δt² F_st / m.
 
 Every sum is ``atomic_add``-ed into a zeroed accumulator (kernels/__init__.py says why), and Warp generates the
 adjoints (tests/test_kernels.py checks each against finite differences).
@@ -172,12 +173,14 @@ def apply_surface_tension(
 # Adhesion applied as an external force beside gravity, before the walls (Algorithm 1 line 1): x ← x − Δt² a
 # G(φ)/G(r) ∇φ/|∇φ|, φ and ∇φ read where the particle starts the step. The walls that follow hold a particle pulled
 # against them as they hold one that gravity pulls down, however strong the pull. Only inside the grid, which then
-# reaches beyond the kernel radius (pbf/walls.py wall_margin): beyond it φ is only bounded from below.
+# reaches beyond the kernel radius (pbf/walls.py wall_margin): beyond it φ is only bounded from below. The strength a
+# [cm/s²] is read from a one-element array (``Model.adhesion``), so that a tape differentiates it (its ``.grad`` is
+# dL/da) and a captured graph reads the value set at run time (``Model.set_adhesion``).
 @wp.kernel(module=MODULE)
 def apply_adhesion(
     # Model:
     kernel_radius: float,
-    adhesion: float,
+    adhesion: wp.array(dtype=float),
     dt: float,
     profile: wp.array(dtype=float),
     sdf: wp.array3d(dtype=float),
@@ -199,5 +202,5 @@ def apply_adhesion(
             g = wall_gradient(sdf, origin, cell, s)
             glen = wp.length(g)
             if glen > 1.0e-6:
-                x = x - g * (adhesion * adhesion_pull(profile, d, kernel_radius) * dt * dt / glen)
+                x = x - g * (adhesion[0] * adhesion_pull(profile, d, kernel_radius) * dt * dt / glen)
     particle_x_out[i] = x

@@ -5,8 +5,9 @@ Two simulations of one scene run side by side, stepped with the same nozzle:
 
 - the **truth** plays the real cavity: physics the controller does not know (``TwinSettings``: adhesion to the
   tissue, XSPH viscosity, and a bleed ``bleed_factor`` times the scene's); every score is the truth's;
-- the **controller's own** simulation (the default physics, the scene's bleed) is what its policy plans on
-  (Algorithm 2 rolls its horizon out from this state, Algorithm 3 picks the start from it).
+- the **controller's own** simulation (the default physics, the scene's bleed; in run ``identify`` the adhesion of
+  its current estimate) is what its policy plans on (Algorithm 2 rolls its horizon out from this state, Algorithm 3
+  picks the start from it).
 
 What the controller is told of the truth depends on the run:
 
@@ -16,10 +17,19 @@ What the controller is told of the truth depends on the run:
   Beer–Lambert colour), from which it reads the blood's thickness (``pbf.unshade``) and corrects its simulation
   toward it (``correction.StateCorrector``: particles removed and added where the images disagree, then nudged down
   the image loss's gradient);
-- ``identify`` (d): as ``masks``, and the bleed rate estimated from the blood volume the frames show
-  (``correction.BleedRateEstimator``) and given to its simulation's emitter.
+- ``identify`` (d): as ``masks``, and two things the controller does not know identified from the frames: the bleed
+  rate, from the blood volume they show (``correction.BleedRateEstimator``), given to its simulation's emitter; and
+  the adhesion to the tissue (``identification.AdhesionEstimator``): the controller's simulation is built with the
+  adhesion ``TwinSettings.adhesion_prior`` (so that it has the adhesion stage; the other runs' has none), and at
+  every correction, before the state is corrected, the k steps since the last correction are replayed from the
+  state that correction left, on a tape, and the image loss of where they end against the frame is descended in
+  ln(adhesion) (directions from the gradient's sign, steps kept where the loss falls); the estimate is set on the
+  controller's model, which its MPC plans with from then on. The bleed
+  rate is updated after the adhesion, so that the replay bleeds as the controller's simulation did.
+  ``adhesion_prior = 0`` leaves the adhesion out (the controller's physics is then the default, as in ``masks``).
 
-``run_twin(scene, mode, settings, twin)`` runs one and returns a ``TwinResult``.
+``run_twin(scene, mode, settings, twin)`` runs one and returns a ``TwinResult``; ``run_twin(…, watch=f)`` shows
+each step's two states to ``f``.
 """
 
 from __future__ import annotations
@@ -32,18 +42,19 @@ from typing import Callable
 
 import numpy as np
 
-from hemosuction.pbf import SimParams
+from hemosuction.pbf import SimParams, State
 from hemosuction.pbf.camera import CameraView, shade, unshade
 from hemosuction.scenes import EmitterSpec, default_camera, resolve
 
 from .correction import BleedRateEstimator, StateCorrector, place_particles, with_rate
+from .identification import AdhesionEstimator
 from .episode import Episode, EpisodeSettings
 from .loop import Interrupted
 from .metrics import SuctionMetrics, remaining_fraction, suction_metrics
 
 TWIN_MODES = ("oracle", "open", "masks", "identify")
 """The twin experiment's runs: (a) the true state, (b) no correction, (c) correction from the frames, (d) correction
-and identification of the bleed rate."""
+and identification of the bleed rate and the adhesion."""
 
 
 @dataclass(kw_only=True)
@@ -51,7 +62,8 @@ class TwinSettings:
     """What the truth has that the controller does not know, and how the controller corrects itself."""
 
     adhesion: float = 1500.0
-    """The truth's adhesion to the tissue [cm/s²] (``SimParams.adhesion``; the controller's is 0)."""
+    """The truth's adhesion to the tissue [cm/s²] (``SimParams.adhesion``; the controller's is 0, but in run
+    ``identify``, where it starts from ``adhesion_prior``)."""
     xsph_viscosity: float = 0.05
     """The truth's XSPH viscosity (``SimParams.xsph_viscosity``; the controller's is 0)."""
     bleed_factor: float = 1.5
@@ -64,6 +76,18 @@ class TwinSettings:
     """The most a particle moves in one of them [cm]."""
     rate_gain: float = 0.5
     """Gain of the bleed-rate update (``BleedRateEstimator.gain``)."""
+    adhesion_prior: float = 500.0
+    """Run ``identify``: the adhesion [cm/s²] the controller's simulation is built with and its estimate starts
+    from (``AdhesionEstimator``; within its bounds, 50 cm/s² to particle_radius / dt² = 3000 at the defaults). 0:
+    the adhesion is not identified (the controller's physics stays the default)."""
+    adhesion_step: float = 0.3
+    """Run ``identify``: the adhesion's trial step in ln(adhesion) (``AdhesionEstimator.step``)."""
+    adhesion_trials: int = 3
+    """Run ``identify``: replays of the adhesion's descent per correction after the first (``AdhesionEstimator
+    .trials``); each costs a forward and backward pass over ``correct_every`` steps."""
+    adhesion_gain: float = 0.5
+    """Run ``identify``: the share of the way to a correction's best trial the estimate moves
+    (``AdhesionEstimator.gain``)."""
 
     def __post_init__(self) -> None:
         checks = {
@@ -74,6 +98,10 @@ class TwinSettings:
             "nudge_iterations": int(self.nudge_iterations) >= 0,
             "nudge_step": 0.0 < self.nudge_step <= 1.0,
             "rate_gain": 0.0 < self.rate_gain <= 1.0,
+            "adhesion_prior": self.adhesion_prior == 0.0 or 50.0 <= self.adhesion_prior <= 3000.0,
+            "adhesion_step": 0.0 < self.adhesion_step <= 2.0,
+            "adhesion_trials": int(self.adhesion_trials) >= 0,
+            "adhesion_gain": 0.0 < self.adhesion_gain <= 1.0,
         }
         for name, ok in checks.items():
             if not ok:
@@ -107,6 +135,15 @@ class TwinResult:
     """The truth's bleed rate [particles / step]."""
     rate_estimates: list = field(default_factory=list)
     """Run ``identify``: the estimate after each correction (the scene's rate first) [particles / step]."""
+    true_adhesion: float = 0.0
+    """The truth's adhesion to the tissue [cm/s²]."""
+    adhesion_estimates: list = field(default_factory=list)
+    """Run ``identify`` (``adhesion_prior`` > 0): the adhesion's estimate after each correction during the control
+    loop, the prior first [cm/s²]."""
+    adhesion_updates: list = field(default_factory=list)
+    """Per adhesion update: the step, the estimate before and after and the best trial [cm/s²], the replay's image
+    loss at the estimate and at the best trial [cm⁶], ∂L/∂a at the start, the replays it took and its seconds
+    (``AdhesionEstimator.updates``)."""
     corrections: list = field(default_factory=list)
     """Per correction: step, particles removed / added / dropped, image loss before and after, seconds."""
     image_error: list = field(default_factory=list)
@@ -115,7 +152,8 @@ class TwinResult:
     drifted)."""
     wall_time: dict = field(default_factory=dict)
     """Seconds: ``start_selection``, ``control`` (the control loop: the policy's steps and both simulations, without
-    the corrections), ``correction`` (the corrections during the loop), ``first_correction`` (the one at t0)."""
+    the corrections), ``correction`` (the corrections during the loop, the adhesion's identification included),
+    ``identification`` (that identification's part of it), ``first_correction`` (the one at t0)."""
     interrupted: bool = False
 
 
@@ -134,13 +172,20 @@ def _emitted(episode: Episode) -> int:
 
 def run_twin(scene, mode: str, settings: EpisodeSettings | None = None, twin: TwinSettings | None = None, *,
              policy: str = "mpc", camera=None, device=None, stop: Callable[[], bool] | None = None,
-             progress: Callable | None = None, on_step: Callable[[int], None] | None = None) -> TwinResult:
+             progress: Callable | None = None, on_step: Callable[[int], None] | None = None,
+             watch: Callable[[int, State, State, np.ndarray], None] | None = None) -> TwinResult:
     """One run of the twin experiment (module docstring) on ``scene`` with ``policy`` (default the MPC).
 
     ``scene``: a ``scenes.Scene`` or a built-in name or path (``scenes.resolve``); ``camera``: the endoscope
     (default ``scenes.default_camera``); ``stop()`` True ends the control phase early (the result says
     ``interrupted``) and the warm-ups or Algorithm 3 with ``Interrupted``; ``progress(n)``: Algorithm 3's look-ahead
-    steps; ``on_step(k)`` after each control step."""
+    steps; ``on_step(k)`` after each control step.
+
+    ``watch(k, truth, own, nozzle)``: called at t0 with k = −1 (after the start is chosen, the nozzle at the start)
+    and after each control step k = 0 … steps − 1 (after that step's correction, if any: the states the next step
+    plans from), with the truth's state, the controller's state and the nozzle [cm] (3,) during that step. The
+    states are the loops' own, stepped on in place: copy what must outlast the call, and change nothing. Its time
+    is left out of ``wall_time``."""
     if isinstance(scene, (str, os.PathLike)):
         scene = resolve(scene)
     if mode not in TWIN_MODES:
@@ -153,18 +198,27 @@ def run_twin(scene, mode: str, settings: EpisodeSettings | None = None, twin: Tw
     # The controller's emitter may bleed as long as the truth's (identification can raise its rate); spare slots
     # hold what a correction adds, up to the whole true state.
     own_emitter = dataclasses.replace(scene.emitter, max_particles=true_emitter.max_particles)
-    own = Episode(scene, policy, settings, emitters=[own_emitter], device=device,
+    # Identifying the adhesion needs the controller's simulation built with the adhesion stage: from the prior.
+    identify_adhesion = mode == "identify" and twin.adhesion_prior > 0.0
+    own_sim = SimParams(adhesion=float(twin.adhesion_prior)) if identify_adhesion else None
+    own = Episode(scene, policy, settings, emitters=[own_emitter], device=device, sim=own_sim,
                   extra_particles=true_emitter.max_particles)
     chosen = own.policies[0]
     truth_view, own_view = CameraView(truth.model, camera), CameraView(own.model, camera)
     corrector = StateCorrector(own.model, own_view, scene, iterations=twin.nudge_iterations, step=twin.nudge_step)
     estimator = BleedRateEstimator(scene.emitter.rate, gain=twin.rate_gain)
+    k_every = int(twin.correct_every)
+    adhesion = AdhesionEstimator(own.model, own_view, k_every, prior=twin.adhesion_prior, step=twin.adhesion_step,
+                                 trials=twin.adhesion_trials, gain=twin.adhesion_gain,
+                                 solver=own.solver) if identify_adhesion else None
     particle_volume = own_view.particle_volume
     footprint = own_view.surface[1]
     result = TwinResult(mode=mode, policy=chosen.name, remaining=np.ones(1), nozzle_path=np.zeros((1, 3)),
                         metrics=suction_metrics(np.ones(1), np.zeros((1, 3))), blood_at_t0=0,
-                        true_rate=true_emitter.rate)
+                        true_rate=true_emitter.rate, true_adhesion=float(twin.adhesion))
     clock = {"start_selection": 0.0, "control": 0.0, "correction": 0.0, "first_correction": 0.0}
+    if adhesion is not None:
+        clock["identification"] = 0.0
 
     def seen() -> np.ndarray:  # what the controller is given: a frame, read back as thickness
         return unshade(shade(truth_view.depth(truth.loop.state)[0]))
@@ -182,6 +236,8 @@ def run_twin(scene, mode: str, settings: EpisodeSettings | None = None, twin: Tw
         result.image_error.append(image_error(observed))
         done = corrector.correct(own.loop.state, observed)[0]
         result.corrections.append({"step": step, **done.to_dict()})
+        if adhesion is not None:  # the next replay starts here
+            adhesion.remember(own.loop.state)
         clock["correction"] += time.perf_counter() - t
         return volume(observed)
 
@@ -198,7 +254,9 @@ def run_twin(scene, mode: str, settings: EpisodeSettings | None = None, twin: Tw
     x = start[:1].copy()
     below = [int(truth.loop.counts_below()[0])]
     path = [x[0].copy()]
-    k_every = int(twin.correct_every)
+    if watch is not None:
+        watch(-1, truth.loop.state, own.loop.state, x[0].copy())
+    watched = 0.0  # the watcher's time, not the loop's
     t = time.perf_counter()
     for k in range(settings.steps):
         target, _ = chosen.act(own.loop.state, x, k)
@@ -213,6 +271,13 @@ def run_twin(scene, mode: str, settings: EpisodeSettings | None = None, twin: Tw
             if mode in ("masks", "identify"):
                 if mode == "identify":
                     observed = seen()
+                    if adhesion is not None:  # before the emitter changes: the replay bleeds as the loop did
+                        t_id = time.perf_counter()
+                        adhesion.update(np.asarray(path[-k_every:]), observed)
+                        adhesion.updates[-1]["step"] = k + 1
+                        spent = time.perf_counter() - t_id
+                        clock["identification"] += spent
+                        clock["correction"] += spent
                     rate = estimator.update(volume(observed) - seen_volume,
                                             volume(own_view.depth(own.loop.state)[0]) - predicted_from,
                                             k_every, particle_volume)
@@ -222,17 +287,24 @@ def run_twin(scene, mode: str, settings: EpisodeSettings | None = None, twin: Tw
                 predicted_from = volume(own_view.depth(own.loop.state)[0])
             else:
                 result.image_error.append(image_error(seen()))
+        if watch is not None:
+            t_watch = time.perf_counter()
+            watch(k, truth.loop.state, own.loop.state, x[0].copy())
+            watched += time.perf_counter() - t_watch
         if on_step is not None:
             on_step(k)
         if stop is not None and stop() and k + 1 < settings.steps:
             result.interrupted = True
             break
-    clock["control"] = time.perf_counter() - t - clock["correction"]
+    clock["control"] = time.perf_counter() - t - clock["correction"] - watched
     result.remaining = remaining_fraction(below)
     result.nozzle_path = np.asarray(path)
     result.metrics = suction_metrics(result.remaining, result.nozzle_path)
     result.blood_at_t0 = below[0]
     result.rate_estimates = list(estimator.history) if mode == "identify" else []
+    if adhesion is not None:
+        result.adhesion_estimates = list(adhesion.history)
+        result.adhesion_updates = [dict(u) for u in adhesion.updates]
     result.wall_time = clock
     return result
 
@@ -243,6 +315,8 @@ def twin_record(result: TwinResult) -> dict:
         "mode": result.mode, "policy": result.policy, **result.metrics.to_dict(),
         "blood_at_t0": result.blood_at_t0, "remaining": [float(v) for v in result.remaining],
         "true_rate": result.true_rate, "rate_estimates": result.rate_estimates,
+        "true_adhesion": result.true_adhesion, "adhesion_estimates": result.adhesion_estimates,
+        "adhesion_updates": result.adhesion_updates,
         "corrections": result.corrections, "image_error": result.image_error, "wall_time": result.wall_time,
         "interrupted": result.interrupted,
     }

@@ -7,6 +7,7 @@ neighbour search never mixes worlds. One world is the ordinary case.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -162,6 +163,14 @@ class Model:
     """The tissue solid's signed-distance grid (``SimParams.walls``: "sdf", or "auto" where it fits), else None (the
     mesh is queried)."""
     rest_density: float = field(init=False)
+    adhesion_stage: bool = field(init=False)
+    """Whether this model's steps apply the adhesion to the tissue (kernels/surface.py): built in when
+    ``params.adhesion`` ≠ 0 at construction, and fixed for the model's life (solvers and scratches are laid out
+    for it). A model built with the default physics (adhesion 0) has no such stage and no extra launch."""
+    adhesion: wp.array = field(init=False)
+    """The adhesion strength a [cm/s²], shape [1], read by every step of every solver and rollout of this model
+    (``kernels.apply_adhesion``; ``set_adhesion`` changes it at run time). With the adhesion stage it requires grad:
+    a recorded rollout's backward adds dL/da into ``adhesion.grad`` (``pbf.Rollout`` zeroes it with its own)."""
     emitter_data: wp.array = field(init=False)
     particle_world: wp.array = field(init=False)
     status_count_array: wp.array = field(init=False, repr=False)
@@ -170,6 +179,9 @@ class Model:
         self.rest_density = lattice_density(
             self.params.rest_spacing, self.params.kernel_radius, self.params.particle_mass, self.params.self_density
         )
+        self.adhesion_stage = self.params.adhesion != 0.0
+        self.adhesion = wp.array([self.params.adhesion], dtype=float, device=self.device,
+                                 requires_grad=self.adhesion_stage)
         self.emitter_data = wp.array(
             [emitter_data(e) for e in self.emitters], dtype=EmitterData, device=self.device
         )
@@ -301,6 +313,30 @@ class Model:
                              f"{self.particles_per_world} slots of a world")
         self.emitters = emitters
         self.emitter_data.assign(wp.array([emitter_data(e) for e in emitters], dtype=EmitterData, device=self.device))
+
+    def set_adhesion(self, adhesion: float) -> None:
+        """Set the adhesion to the tissue a [cm/s²] of every step from now on (``SimParams.adhesion``'s meaning):
+        the device value ``adhesion`` is overwritten in place, so every solver, rollout and captured graph of this
+        model (the episode's loop, the MPC's horizons) steps with it, and ``params`` is replaced by a copy with it
+        (a model built later from ``params``, e.g. Algorithm 3's candidates, gets it too). It must be finite, ≥ 0
+        and at most particle_radius / dt² (``SimParams``' bound). A model built without the adhesion stage
+        (``adhesion_stage``: ``SimParams.adhesion`` = 0 at construction) takes only 0."""
+        try:
+            a = float(adhesion)
+        except (TypeError, ValueError):
+            raise ValueError(f"Model.set_adhesion: adhesion = {adhesion!r} must be a number [cm/s²]") from None
+        p = self.params
+        if not (np.isfinite(a) and a >= 0.0):
+            raise ValueError(f"Model.set_adhesion: adhesion = {adhesion!r} must be finite and >= 0 [cm/s²]")
+        if a * p.dt**2 > p.particle_radius:
+            raise ValueError(f"Model.set_adhesion: adhesion = {a:g} cm/s² exceeds particle_radius / dt² = "
+                             f"{p.particle_radius / p.dt**2:g} cm/s² (the walls cannot hold that pull)")
+        if a != 0.0 and not self.adhesion_stage:
+            raise ValueError(f"Model.set_adhesion: adhesion = {a:g} cm/s² on a model built without the adhesion "
+                             "stage (SimParams.adhesion = 0 at construction); build the model with "
+                             "SimParams.adhesion > 0")
+        self.adhesion.assign(np.array([a], dtype=np.float32))
+        self.params = dataclasses.replace(p, adhesion=a)
 
     def state(self, requires_grad: bool = False, arena=None) -> State:
         """A fresh state: every slot waiting, parked outside the domain, step 0. With an ``Arena`` (pbf.arena),

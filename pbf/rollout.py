@@ -1,5 +1,6 @@
 """A differentiable horizon: h steps recorded on a ``wp.Tape``, the loss of paper eq. 5–6, and dL/dU for
-U = the nozzle tip at each step of the horizon (what Algorithm 2 descends on).
+U = the nozzle tip at each step of the horizon (what Algorithm 2 descends on); with the adhesion stage
+(``Model.adhesion_stage``) also dL/da for the adhesion a, in ``model.adhesion.grad``.
 
 Each step has its own scratch (fresh arrays per iteration) and its own neighbour list (DESIGN §4 rules 1–2). The
 buffers are allocated once and reused across calls: every call first overwrites what it later reads. The first
@@ -88,19 +89,38 @@ class Rollout:
 
     def _zero_gradients(self) -> None:
         """``Tape.reset`` in three memsets instead of one per array: the two arenas' gradient blocks, and any
-        gradient the tape found outside them (none, unless a caller passes arrays of its own)."""
+        gradient the tape found outside them (none, unless a caller passes arrays of its own); and the model's
+        adhesion gradient (``Model.adhesion.grad``, where the model has the adhesion stage: every rollout of the
+        model adds into it, so it is zeroed every pass, the first too)."""
         tape = self.tape
+        adhesion = self.model.adhesion.grad if self.model.adhesion_stage else None
         if wp.config.verify_autograd_array_access:  # Warp's read-flag bookkeeping lives in reset()
             tape.reset()
+            if adhesion is not None:
+                adhesion.zero_()
             return
         tape.launches = []
         tape.scopes = []
         self.arena.zero_grad_()
         self.accumulators.zero_grad_()
+        if adhesion is not None:
+            adhesion.zero_()
         if self._outside is None:  # the first pass: fresh gradients are zero, and the tape has not seen any yet
             return
         for g in self._outside:
             g.zero_()
+
+    def _find_outside(self) -> None:
+        """After the first backward pass: the gradients the tape holds outside the arenas (and other than the
+        model's adhesion gradient, zeroed on its own), for ``_zero_gradients``."""
+        if self._outside is not None:
+            return
+        adhesion = self.model.adhesion.grad
+        self._outside = [
+            g for g in self.tape.gradients.values()
+            if isinstance(g, wp.array) and g is not adhesion
+            and not (self.arena.holds_grad(g) or self.accumulators.holds_grad(g))
+        ]
 
     def set_start(self, state: State) -> None:
         """Copy ``state`` into the horizon's start (``states[0]``)."""
@@ -114,11 +134,22 @@ class Rollout:
         with self.tape:
             self.forward(self.tape)
         self.tape.backward(grads={self.loss: self._loss_seed})
-        if self._outside is None:
-            self._outside = [
-                g for g in self.tape.gradients.values()
-                if isinstance(g, wp.array) and not (self.arena.holds_grad(g) or self.accumulators.holds_grad(g))
-            ]
+        self._find_outside()
+
+    def record(self, state0: State, nozzle) -> None:
+        """The horizon from ``state0`` under ``nozzle`` (as ``loss_and_grad`` takes them) recorded on ``tape``, every
+        gradient zeroed first, for a loss of the caller's own on the states it leaves (e.g. an image loss of
+        ``final_state``, ``mpc.AdhesionEstimator``); then ``backward`` with that loss's gradient. Eager (no graph)."""
+        self._load(state0, nozzle)
+        self._zero_gradients()
+        with self.tape:
+            self.forward(self.tape)
+
+    def backward(self, grads: dict) -> None:
+        """Backpropagate the gradients ``grads`` ({array of a state: dloss/darray}) through the horizon ``record``
+        recorded: into ``nozzle_x.grad`` and, with the adhesion stage, ``model.adhesion.grad`` (dloss/da)."""
+        self.tape.backward(grads=grads)
+        self._find_outside()
 
     def _load(self, state0: State, nozzle) -> None:
         self.set_start(state0)

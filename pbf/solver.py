@@ -29,10 +29,11 @@ from .model import Control, Model, State
 from .neighbors import NeighborGrid
 
 
-def _scratch_spec(params) -> list[tuple[str, int | None, type, bool]]:
+def _scratch_spec(model: Model) -> list[tuple[str, int | None, type, bool]]:
     """The float arrays of a step's scratch: (attribute, copies (None: one array, k: a list of k), dtype,
     accumulator). Accumulators are the sums kernels add into; they are zeroed before every step. The density sums
     have ``K.PARTIALS`` columns (kernels/density.py), the rest one value a particle."""
+    params = model.params
     iters = max(params.iterations, 0)
     each = iters if params.suction_each_iteration else 0
     viscous = params.xsph_viscosity != 0.0 or params.vorticity_epsilon != 0.0
@@ -59,7 +60,7 @@ def _scratch_spec(params) -> list[tuple[str, int | None, type, bool]]:
     if params.cohesion != 0.0:
         spec += [("fluid_density", None, scalar, True), ("surface_normal", None, vec, True),
                  ("surface_force", None, vec, True), ("particle_x_surface", None, vec, False)]
-    if params.adhesion != 0.0:
+    if model.adhesion_stage:
         spec += [("particle_x_adhesion", None, vec, False)]
     return spec
 
@@ -84,7 +85,7 @@ class StepScratch:
         dev = model.device
         iters = max(p.iterations, 0)
         self.requires_grad = requires_grad
-        spec = _scratch_spec(p)
+        spec = _scratch_spec(model)
         self.owns_accumulators = accumulators is None
         if arena is None or accumulators is None:
             main_layout, acc_layout = StepScratch.layout(model)
@@ -133,7 +134,7 @@ class StepScratch:
         """Add one scratch's arrays to the layouts of a main arena and an accumulator arena (new ones if None)."""
         main = main or ArenaLayout()
         accumulators = accumulators or ArenaLayout()
-        for name, copies, dtype, acc in _scratch_spec(model.params):
+        for name, copies, dtype, acc in _scratch_spec(model):
             for _ in range(1 if copies is None else copies):
                 (accumulators if acc else main).add(_scratch_shape(name, model.particle_count), dtype)
         return main, accumulators
@@ -189,8 +190,9 @@ class SolverPBF:
         each thread's serial chain where a small scene leaves most of the GPU idle; on the CPU one thread a row."""
         self._scratch: StepScratch | None = None
         self.adhesion_profile = None
-        """G(d) / G(r) over 0 ≤ d ≤ h, the adhesion's table (kernels/surface.py), when ``SimParams.adhesion`` ≠ 0."""
-        if p.adhesion != 0.0:
+        """G(d) / G(r) over 0 ≤ d ≤ h, the adhesion's table (kernels/surface.py), when the model has the adhesion
+        stage (``Model.adhesion_stage``: ``SimParams.adhesion`` ≠ 0 when it was built)."""
+        if model.adhesion_stage:
             if model.walls is None:
                 raise ValueError(
                     "SimParams.adhesion needs the wall distance grid (SimParams.walls='sdf', or 'auto' where the "
@@ -368,9 +370,10 @@ class SolverPBF:
             [ws.particle_x_pred],
         )
         x = ws.particle_x_pred
-        if ws.particle_x_adhesion is not None:  # an external force beside gravity, before the walls (option)
+        if ws.particle_x_adhesion is not None:  # an external force beside gravity, before the walls (option; its
+            # strength is the model's array, Model.adhesion, which a tape differentiates)
             g = m.walls
-            self._launch(K.apply_adhesion, [p.kernel_radius, p.adhesion, dt, self.adhesion_profile, g.sdf,
+            self._launch(K.apply_adhesion, [p.kernel_radius, m.adhesion, dt, self.adhesion_profile, g.sdf,
                                             wp.vec3(*g.origin), g.cell, ws.particle_x_emit, x, status],
                          [ws.particle_x_adhesion])
             x = ws.particle_x_adhesion

@@ -417,7 +417,8 @@ def adhesion_table():
 
 def test_gradcheck_apply_surface_tension_and_adhesion(slab_grid):
     """The forces applied to the positions: surface tension's in the force sums, adhesion's in where the particle
-    started (φ, ∇φ and the table of G(φ) differentiated), above the slab and against its side."""
+    started (φ, ∇φ and the table of G(φ) differentiated) and in its strength a (the model's one-element array, what
+    ``mpc.AdhesionEstimator`` descends on), above the slab and against its side."""
     x = np.array([[1.0, 1.35, 1.5], [2.0, 1.7, 2.5], [3.0, 1.95, 1.0], [1.5, 3.5, 2.0], [2.5, 1.45, 3.0],
                   [-0.45, 0.6, 2.0]])
     n = len(x)
@@ -425,8 +426,35 @@ def test_gradcheck_apply_surface_tension_and_adhesion(slab_grid):
     check(K.apply_surface_tension, n, [1.0, 0.01, vec3(x), status(n), force], [nan_vec3(n)])
     g = slab_grid
     moved = x + np.random.default_rng(5).normal(0.0, 0.05, (n, 3))
-    check(K.apply_adhesion, n, [H, 800.0, 0.01, adhesion_table(), g.sdf, wp.vec3(*g.origin), g.cell, vec3(x),
-                                vec3(moved), status(n)], [nan_vec3(n)], eps=1e-3)
+    check(K.apply_adhesion, n, [H, scalars([800.0]), 0.01, adhesion_table(), g.sdf, wp.vec3(*g.origin), g.cell,
+                                vec3(x), vec3(moved), status(n)], [nan_vec3(n)], eps=1e-3)
+
+
+def test_gradcheck_adhesion_strength(slab_grid):
+    """dx/da of the adhesion's pull against central differences in a [cm/s²] (a step of 1 cm/s², where a moves a
+    particle by a · dt² · G/G(r)), with nothing else differentiated; the pull is linear in a, so the difference is
+    exact up to float32 rounding, and it must not vanish (particles within the kernel radius of the walls)."""
+    x = np.array([[1.0, 1.35, 1.5], [2.0, 1.7, 2.5], [3.0, 1.95, 1.0], [1.5, 3.5, 2.0], [2.5, 1.45, 3.0],
+                  [-0.45, 0.6, 2.0]])
+    n = len(x)
+    g = slab_grid
+    a = scalars([800.0])
+    inputs = [H, a, 0.01, adhesion_table(), g.sdf, wp.vec3(*g.origin), g.cell, vec3(x, False), vec3(x, False),
+              status(n)]
+    check(K.apply_adhesion, n, inputs, [nan_vec3(n)], eps=1.0, atol=1e-6, rtol=1e-2)
+    out = nan_vec3(n)
+    with wp.Tape() as tape:
+        wp.launch(K.apply_adhesion, n, inputs=inputs, outputs=[out])
+    seed = np.random.default_rng(6).normal(size=(n, 3)).astype(np.float32)
+    tape.backward(grads={out: wp.array(seed, dtype=wp.vec3)})
+    moved = []
+    for da in (1.0, -1.0):
+        o = nan_vec3(n, requires_grad=False)
+        wp.launch(K.apply_adhesion, n, inputs=[H, scalars([800.0 + da], False), *inputs[2:]], outputs=[o])
+        moved.append(o.numpy().astype(np.float64))
+    fd = float(np.sum(seed * (moved[0] - moved[1]) / 2.0))
+    assert abs(fd) > 1e-5
+    assert a.grad.numpy()[0] == pytest.approx(fd, rel=2e-2)
 
 
 def test_adhesion_pulls_toward_the_wall_within_the_kernel_radius(slab_grid):
@@ -436,7 +464,8 @@ def test_adhesion_pulls_toward_the_wall_within_the_kernel_radius(slab_grid):
     out = nan_vec3(len(x), requires_grad=False)
     g = slab_grid
     a, dt = 700.0, 0.01
-    wp.launch(K.apply_adhesion, len(x), inputs=[H, a, dt, adhesion_table(), g.sdf, wp.vec3(*g.origin), g.cell,
+    wp.launch(K.apply_adhesion, len(x), inputs=[H, scalars([a], False), dt, adhesion_table(), g.sdf,
+                                                wp.vec3(*g.origin), g.cell,
                                                 vec3(x, False), vec3(x, False), status(len(x))], outputs=[out])
     step = out.numpy() - x.astype(np.float32)
     dy = step[:, 1] / dt**2

@@ -83,6 +83,56 @@ def test_rollout_gradient_matches_finite_differences_with_surface_tension_and_ad
     assert loss[0] > 0 and error <= 1e-2
 
 
+def test_rollout_gradient_in_the_adhesion_matches_finite_differences():
+    """dL/da for the adhesion a [cm/s²] (``Model.adhesion.grad`` after a recorded rollout, kernels/surface.py) of a
+    5-step rollout in the settled box at a = 500, within 3 % of central differences of the loss at a ± 20 (the loss
+    moves by about 1e-4 of itself there: float32 rounding needs the wide step; the loss is smooth in a). The
+    gradient is zeroed between passes: a second pass gives the same, not twice it."""
+    model, solver, state = settled_box(params=SimParams(adhesion=500.0))
+    rollout = Rollout(model, 5, solver=solver)
+    u = trajectory([3.5, 1.0, 2.5], 5)
+    rollout.loss_and_grad(state, u)
+    grad = float(model.adhesion.grad.numpy()[0])
+    rollout.loss_and_grad(state, u)
+    assert float(model.adhesion.grad.numpy()[0]) == grad
+    losses = []
+    for a in (520.0, 480.0):
+        model.set_adhesion(a)
+        losses.append(float(rollout.loss_only(state, u)[0]))
+    model.set_adhesion(500.0)
+    fd = (losses[0] - losses[1]) / 40.0
+    assert abs(fd) > 1e-6
+    assert grad == pytest.approx(fd, rel=3e-2)
+
+
+def test_set_adhesion_reaches_captured_graphs_and_keeps_the_default_physics_bare():
+    """``Model.set_adhesion`` changes what a rollout whose graph was captured before computes (the kernel reads the
+    model's array): its loss and gradient then equal a fresh eager rollout's at the new value, bit for bit. The
+    value is checked against SimParams' bound, a model of the default physics has no adhesion stage (no extra
+    array, no extra launch) and takes only 0."""
+    model, solver, state = settled_box(steps=40, params=SimParams(adhesion=500.0))
+    graph = Rollout(model, 4, solver=solver)
+    u = trajectory([3.0, 1.0, 2.0], 4)
+    before = graph.loss_and_grad(state, u)
+    model.set_adhesion(2500.0)
+    assert model.params.adhesion == 2500.0 and model.adhesion.numpy()[0] == 2500.0
+    after = graph.loss_and_grad(state, u)
+    fresh = Rollout(model, 4, solver=solver, use_graph=False).loss_and_grad(state, u)
+    assert not np.array_equal(before[1], after[1])
+    np.testing.assert_array_equal(after[0], fresh[0])
+    np.testing.assert_array_equal(after[1], fresh[1])
+    with pytest.raises(ValueError, match=r"set_adhesion: adhesion = 3001 cm/s² exceeds particle_radius / dt²"):
+        model.set_adhesion(3001.0)
+    with pytest.raises(ValueError, match=r"set_adhesion: adhesion = -1.0 must be finite and >= 0"):
+        model.set_adhesion(-1.0)
+    bare, bare_solver, _ = settled_box(steps=1)
+    assert not bare.adhesion_stage and bare_solver.make_scratch(False).particle_x_adhesion is None
+    assert bare_solver.adhesion_profile is None and not bare.adhesion.requires_grad
+    bare.set_adhesion(0.0)
+    with pytest.raises(ValueError, match="without the adhesion stage"):
+        bare.set_adhesion(100.0)
+
+
 @pytest.mark.parametrize("physics", [{}, {"cohesion": 1.0, "adhesion": 1000.0}], ids=["default", "akinci"])
 def test_rollout_gradient_matches_finite_differences_in_the_cavity(physics):
     """The built-in cavity after its warm-up, the nozzle over the blood by the bleed (fillets, the corner of two

@@ -54,7 +54,9 @@ def test_wall_times_split_the_loop_from_its_corrections(runs):
         wall = r.wall_time
         assert wall["control"] > 0 and wall["correction"] >= 0 and wall["first_correction"] >= 0, mode
         assert (wall["correction"] > 0) == (mode in ("masks", "identify"))
-        assert 0.0 <= tw.correction_share(twin_record_of(r)) < 1.0
+        # (The adhesion's replays may well cost more than this tiny loop: four 5-step passes against 3-step plans.)
+        share = tw.correction_share(twin_record_of(r)) - wall.get("identification", 0.0) / wall["control"]
+        assert 0.0 <= share < 1.0
 
 
 def twin_record_of(result):
@@ -68,6 +70,84 @@ def test_identify_estimates_the_rate_after_each_correction(runs):
     assert len(r.rate_estimates) == 1 + 4 and r.rate_estimates[0] == 1.0
     assert all(0.25 <= v <= 4.0 for v in r.rate_estimates)
     assert runs["masks"].rate_estimates == [] and r.true_rate == 1.5
+
+
+def test_identify_records_the_adhesion_estimates(runs):
+    r = runs["identify"]
+    assert r.true_adhesion == 1500.0 and r.adhesion_estimates[0] == 500.0
+    assert len(r.adhesion_estimates) == 1 + 4 and len(r.adhesion_updates) == 4
+    assert [u["step"] for u in r.adhesion_updates] == [5, 10, 15, 20]
+    assert all(50.0 <= v <= 3000.0 for v in r.adhesion_estimates)
+    assert all(u["replays"] >= 1 and u["loss_best"] <= u["loss_before"] for u in r.adhesion_updates)
+    assert 0.0 < r.wall_time["identification"] <= r.wall_time["correction"]
+    assert runs["masks"].adhesion_estimates == [] and "identification" not in runs["masks"].wall_time
+    record = twin_record_of(r)
+    assert record["adhesion_estimates"] == r.adhesion_estimates and record["true_adhesion"] == 1500.0
+    summary = tw.summarise([{"seed": 0, **twin_record_of(x)} for x in runs.values()], list(runs))
+    assert summary["identify"]["adhesion_estimate"]["mean"] == r.adhesion_estimates[-1]
+    assert summary["identify"]["true_adhesion"] == 1500.0 and summary["masks"]["adhesion_estimate"]["n"] == 0
+    table = tw.format_twin(summary, "t")
+    assert f"{r.adhesion_estimates[-1]:.0f} ± 0 (true 1500)" in table and "adhesion [cm/s²]" in table
+
+
+def test_the_replay_at_the_estimate_is_the_controllers_own_simulation(case1):
+    """The estimator replays the k steps since a correction from the state it left: at the current estimate the
+    replay ends where the controller's simulation is (the image error the run records before the correction is the
+    replay's, to float rounding), and its gradient in the adhesion is finite and not zero."""
+    from hemosuction.mpc import identification as ident
+
+    seen = {}
+    original = ident.AdhesionEstimator.update
+
+    def spy(self, nozzle, observed):
+        if not seen:
+            seen["replay"] = self.loss_and_grad(self.adhesion, nozzle, observed)
+            depth = self.view.depth(self.rollout.final_state)[0]
+            seen["error"] = float(np.sum(np.abs(depth - observed)) / np.sum(observed))
+        return original(self, nozzle, observed)
+
+    ident.AdhesionEstimator.update = spy
+    try:
+        settings = EpisodeSettings(warmup=60, steps=6, horizon=3, iterations=2, start_samples=0, lookahead=2)
+        r = run_twin(case1, "identify", settings, TwinSettings(correct_every=5), device="cpu")
+    finally:
+        ident.AdhesionEstimator.update = original
+    assert seen["error"] == pytest.approx(r.image_error[1], rel=1e-6)
+    loss, grad = seen["replay"]
+    assert np.isfinite(grad) and grad != 0.0 and loss > 0.0
+
+
+@pytest.mark.parametrize("truth, prior", [(1500.0, 300.0), (0.0, 1500.0)], ids=["rises", "falls"])
+def test_the_adhesion_estimate_moves_toward_the_truth(case1, truth, prior):
+    """The truth's adhesion 1500 cm/s² from a prior of 300, and none (0) from a prior of 1500, the truth's other
+    physics the controller's own (to see the adhesion alone): after four corrections the estimate has moved the
+    right way by a clear factor (it has not arrived: one correction moves it by at most 1.57×)."""
+    settings = EpisodeSettings(warmup=200, steps=40, horizon=3, iterations=2, start_samples=0, lookahead=2)
+    twin = TwinSettings(correct_every=10, adhesion=truth, xsph_viscosity=0.0, bleed_factor=1.0,
+                        adhesion_prior=prior)
+    estimates = np.asarray(run_twin(case1, "identify", settings, twin, device="cpu").adhesion_estimates)
+    assert len(estimates) == 5 and estimates[0] == prior
+    if truth > prior:
+        assert estimates[-1] > 1.5 * prior, estimates
+    else:
+        assert estimates[-1] < 0.8 * prior, estimates
+
+
+def test_watch_sees_every_step_of_both_simulations(case1):
+    calls = []
+
+    def watch(k, truth, own, nozzle):
+        calls.append((k, truth.step_index(), own.step_index(), np.asarray(nozzle).copy(),
+                      int(np.sum(truth.particle_status.numpy() == 1))))
+
+    settings = EpisodeSettings(warmup=60, steps=8, horizon=3, iterations=2, start_samples=0, lookahead=2)
+    r = run_twin(case1, "masks", settings, TwinSettings(correct_every=4), device="cpu", watch=watch)
+    assert [c[0] for c in calls] == list(range(-1, 8))
+    assert [c[1] for c in calls] == [60 + k + 1 for k in range(-1, 8)]
+    assert [c[2] for c in calls] == [c[1] for c in calls]
+    np.testing.assert_allclose(np.array([c[3] for c in calls]), r.nozzle_path, atol=1e-6)
+    below = np.array([c[4] for c in calls], dtype=float)
+    np.testing.assert_allclose(below / below[0], r.remaining)
 
 
 def test_the_truth_does_not_depend_on_what_the_controller_is_told(case1):
@@ -84,6 +164,8 @@ def test_twin_settings_are_checked():
         TwinSettings(bleed_factor=0.0)
     with pytest.raises(ValueError, match="correct_every"):
         TwinSettings(correct_every=0)
+    with pytest.raises(ValueError, match="adhesion_prior"):
+        TwinSettings(adhesion_prior=10.0)
     with pytest.raises(ValueError, match="twin mode"):
         run_twin(resolve("case1"), "telepathy", TINY)
 

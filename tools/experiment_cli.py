@@ -4,7 +4,8 @@
     hemosuction experiment sweep --out out/sweep [--points all|N|i,j,k] [--runs R] [--workers W]
                                  [--backend pool|ray] [--address ADDR] …
     hemosuction experiment twin --scene case1 --out out/twin [--modes oracle,open,masks,identify] [--runs N]
-                                [--correct-every K] [--adhesion A] [--viscosity C] [--bleed-factor F] …
+                                [--correct-every K] [--adhesion A] [--viscosity C] [--bleed-factor F]
+                                [--adhesion-prior A0] [--adhesion-trials T] …
 
 Both accept the run flags of ``hemosuction run`` (``--preset``, ``--warmup``, ``--steps``, ``--horizon``,
 ``--iterations``, ``--start-samples``, ``--lookahead``, ``--seed``, ``--device``); run ``i`` of ``--runs N`` uses
@@ -109,7 +110,9 @@ def register(subparsers) -> None:
             "(the default physics) and is scored on the truth. Runs: (a) oracle: it is given the true state every\n"
             "step; (b) open: it is given nothing; (c) masks: every K steps it is given a camera frame of the truth\n"
             "(8-bit Beer-Lambert colour) and corrects its simulation toward it; (d) identify: as (c), and it\n"
-            "estimates the bleed rate from the blood volume the frames show. The camera is the scene's\n"
+            "estimates the bleed rate from the blood volume the frames show and the adhesion to the tissue from\n"
+            "the frames (its simulation starts from --adhesion-prior; at each correction the last K steps are\n"
+            "replayed on a tape and the image loss descended in the adhesion). The camera is the scene's\n"
             "(scenes.default_camera: straight down over the domain)."),
         epilog=("writes DIR/twin.json, DIR/twin.md (the table, its columns explained under it) and the journal\n"
                 "DIR/twin.jsonl (with DIR/twin-config.json, the settings it was made with)\n\n"
@@ -132,6 +135,12 @@ def register(subparsers) -> None:
                    help="the truth's XSPH viscosity (default 0.05)")
     g.add_argument("--bleed-factor", type=number(0.1, 10.0), default=1.5, metavar="F",
                    help="the truth bleeds F times the scene's rate (default 1.5)")
+    g.add_argument("--adhesion-prior", type=number(0.0, 3000.0), default=500.0, metavar="CM/S2",
+                   help="run identify: the adhesion the controller's simulation starts from and identifies "
+                        "[cm/s^2], 0 or 50-3000 (default 500; 0: the adhesion is not identified)")
+    g.add_argument("--adhesion-trials", type=integer(0, 20), default=3, metavar="T",
+                   help="run identify: replays of the adhesion's descent per correction after the first, each a "
+                        "forward and backward pass over K steps (default 3)")
     _add_run_flags(w)
     w.set_defaults(func=_twin)
 
@@ -407,8 +416,12 @@ def _twin_in(args: argparse.Namespace) -> int:
         scene = resolve(args.scene)
     except SceneError as exc:
         return _fail("twin", str(exc))
-    twin = TwinSettings(adhesion=args.adhesion, xsph_viscosity=args.viscosity, bleed_factor=args.bleed_factor,
-                        correct_every=args.correct_every)
+    try:
+        twin = TwinSettings(adhesion=args.adhesion, xsph_viscosity=args.viscosity, bleed_factor=args.bleed_factor,
+                            correct_every=args.correct_every, adhesion_prior=args.adhesion_prior,
+                            adhesion_trials=args.adhesion_trials)
+    except ValueError as exc:
+        return _fail("twin", str(exc).replace("TwinSettings.adhesion_prior", "--adhesion-prior"))
     camera = default_camera(scene)
     camera_info = {"fx": camera.fx, "fy": camera.fy, "width": camera.width, "height": camera.height,
                    "pose": camera.pose.tolist()}
@@ -443,6 +456,8 @@ def _twin_in(args: argparse.Namespace) -> int:
         tau = ", ".join(f"{k} {'–' if record[k] is None else record[k]}" for k in ("tau50", "tau90"))
         rate = f", bleed rate {result.rate_estimates[-1]:.2f} (true {result.true_rate:g})" if result.rate_estimates \
             else ""
+        if result.adhesion_estimates:
+            rate += f", adhesion {result.adhesion_estimates[-1]:.0f} cm/s^2 (true {result.true_adhesion:g})"
         print(f"  [{i + 1}/{len(todo)}] {mode} seed {seed}: residual {record['residual'] * 100:.1f} %, {tau}{rate}",
               flush=True)
     records = [journal.records[tw.run_key(m, s)] for s in seeds for m in modes]

@@ -2,7 +2,7 @@
 
 Each run (a mode of ``mpc.twin`` with a seed) is one journal record (``twin.jsonl``, resumable as the other
 experiments); ``summarise`` gives per mode the mean ± std of the truth's residual, τ50, τ90, the final bleed-rate
-estimate and the correction's share of the control time, and for the correcting modes the fraction of the gap
+and adhesion estimates (with the true values) and the correction's share of the control time, and for the correcting modes the fraction of the gap
 between no correction (b) and the oracle (a) that they close; ``format_twin`` prints it as Markdown.
 """
 
@@ -55,7 +55,8 @@ def correction_share(record: dict) -> float:
 
 
 def summarise(records: list[dict], modes: list[str]) -> dict:
-    """Per mode: residual, τ50, τ90 (mean, std, how many runs reached it), final rate estimate, correction share."""
+    """Per mode: residual, τ50, τ90 (mean, std, how many runs reached it), final rate and adhesion estimates (and
+    the true values), correction share. (Records written before the adhesion was identified have no adhesion.)"""
     out = {}
     for mode in modes:
         mine = [r for r in records if r["mode"] == mode]
@@ -69,6 +70,9 @@ def summarise(records: list[dict], modes: list[str]) -> dict:
             "tau90": _stats([r["tau90"] for r in mine]),
             "rate_estimate": _stats([r["rate_estimates"][-1] if r["rate_estimates"] else None for r in mine]),
             "true_rate": mine[0]["true_rate"],
+            "adhesion_estimate": _stats([r["adhesion_estimates"][-1] if r.get("adhesion_estimates") else None
+                                         for r in mine]),
+            "true_adhesion": mine[0].get("true_adhesion"),
             "image_error": _stats([float(np.mean(r["image_error"])) if r["image_error"] else None for r in mine]),
             "correction_share": _stats(share),
         }
@@ -91,7 +95,7 @@ def _cell(stat: dict, scale: float = 1.0, digits: int = 1) -> str:
 
 
 LABELS = {"oracle": "(a) oracle: the true state", "open": "(b) no correction", "masks": "(c) correction from frames",
-          "identify": "(d) correction + bleed rate"}
+          "identify": "(d) correction + bleed rate + adhesion"}
 
 
 LEGEND = (
@@ -99,19 +103,25 @@ LEGEND = (
     "from t0 until 50 % / 90 % was removed ('(k/N)': reached by k of N runs). gap closed: (b − this) / (b − a) of the "
     "residual, shown where the gap b − a exceeds both runs' seed spread. image error: |D_sim − D_seen|₁ / |D_seen|₁ "
     "of the controller's picture against the frame, just before each correction (every K steps for (a), (b); (a)'s "
-    "is the frame's 8-bit rounding). bleed rate: the estimate at the end [particles / step]. correction share: the "
-    "corrections' time during the control loop over the loop's time without them.")
+    "is the frame's 8-bit rounding). bleed rate: the estimate at the end [particles / step]. adhesion: the estimate of "
+    "the adhesion to the tissue at the end [cm/s^2], identified from the frames by descending the image loss of a "
+    "replay of the last K steps (mpc.AdhesionEstimator). correction share: the corrections' time (identification "
+    "included) during the control loop over the loop's time without them.")
 
 
 def format_twin(summary: dict, title: str) -> str:
     """The summary as a Markdown table."""
     lines = [f"**{title}**", "",
-             "| run | residual [%] | τ50 | τ90 | gap closed | image error | bleed rate | correction share |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+             "| run | residual [%] | τ50 | τ90 | gap closed | image error | bleed rate | adhesion [cm/s²] | "
+             "correction share |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for mode, s in summary.items():
         gap = s.get("gap_closed")
         rate = "–" if s["rate_estimate"]["mean"] is None else (
             f"{_cell(s['rate_estimate'], digits=2)} (true {s['true_rate']:g})")
+        adhesion = s.get("adhesion_estimate")
+        adhesion = "–" if adhesion is None or adhesion["mean"] is None else (
+            f"{_cell(adhesion, digits=0)} (true {s['true_adhesion']:g})")
         if gap is not None:
             gap_text = f"{gap * 100:.0f} %"
         elif "gap" in s:
@@ -120,7 +130,7 @@ def format_twin(summary: dict, title: str) -> str:
             gap_text = "–"
         lines.append(f"| {LABELS.get(mode, mode)} | {_cell(s['residual'], 100.0)} | {_cell(s['tau50'], digits=0)} | "
                      f"{_cell(s['tau90'], digits=0)} | {gap_text} | "
-                     f"{_cell(s['image_error'], 100.0, 0)} % | {rate} | "
+                     f"{_cell(s['image_error'], 100.0, 0)} % | {rate} | {adhesion} | "
                      f"{_cell(s['correction_share'], 100.0)} % |")
     lines += ["", LEGEND]
     return "\n".join(lines)
