@@ -19,7 +19,7 @@ from .global_policy import GlobalParams, MPCGlobalPolicy
 from .identification import AdhesionEstimator
 from .policies import PAPER_POLICIES, POLICY_NAMES, FixedPolicy, MPCPolicy, PathPolicy, Policy, baseline_variants, fixed_emission_point
 from .start import StartResult, replicate_state, sample_candidates, select_start, select_starts
-from .twin import TWIN_MODES, TwinResult, TwinSettings, run_twin
+from .twin import OBSERVED_MODES, TWIN_MODES, TwinResult, TwinSettings, run_observed, run_twin
 
 __all__ = [
     "ToolConstraints",
@@ -31,6 +31,7 @@ __all__ = [
     "TWIN_MODES",
     "TwinResult",
     "TwinSettings",
+    "run_observed",
     "run_twin",
     "MPCController",
     "MPCParams",
@@ -41,6 +42,7 @@ __all__ = [
     "EpisodeSettings",
     "Interrupted",
     "LoopRun",
+    "OBSERVED_MODES",
     "StepRecord",
     "average_variants",
     "make_policies",

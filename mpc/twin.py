@@ -35,6 +35,7 @@ each step's two states to ``f``.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -44,7 +45,7 @@ import numpy as np
 
 from hemosuction.pbf import SimParams, State
 from hemosuction.pbf.camera import CameraView, shade, unshade
-from hemosuction.scenes import EmitterSpec, default_camera, resolve
+from hemosuction.scenes import EmitterSpec, resolve, scene_camera
 
 from .correction import BleedRateEstimator, StateCorrector, place_particles, with_rate
 from .identification import AdhesionEstimator
@@ -177,34 +178,74 @@ def run_twin(scene, mode: str, settings: EpisodeSettings | None = None, twin: Tw
     """One run of the twin experiment (module docstring) on ``scene`` with ``policy`` (default the MPC).
 
     ``scene``: a ``scenes.Scene`` or a built-in name or path (``scenes.resolve``); ``camera``: the endoscope
-    (default ``scenes.default_camera``); ``stop()`` True ends the control phase early (the result says
-    ``interrupted``) and the warm-ups or Algorithm 3 with ``Interrupted``; ``progress(n)``: Algorithm 3's look-ahead
-    steps; ``on_step(k)`` after each control step.
+    (default ``scenes.scene_camera``: the stage's own, else straight down); ``stop()`` True ends the control phase
+    early (the result says ``interrupted``) and the warm-ups or Algorithm 3 with ``Interrupted``; ``progress(n)``:
+    Algorithm 3's look-ahead steps; ``on_step(k)`` after each control step.
 
     ``watch(k, truth, own, nozzle)``: called at t0 with k = −1 (after the start is chosen, the nozzle at the start)
     and after each control step k = 0 … steps − 1 (after that step's correction, if any: the states the next step
     plans from), with the truth's state, the controller's state and the nozzle [cm] (3,) during that step. The
     states are the loops' own, stepped on in place: copy what must outlast the call, and change nothing. Its time
     is left out of ``wall_time``."""
-    if isinstance(scene, (str, os.PathLike)):
-        scene = resolve(scene)
     if mode not in TWIN_MODES:
         raise ValueError(f"twin mode {mode!r}: choose from {', '.join(TWIN_MODES)}")
+    return _run(scene, mode, settings, twin, None, policy=policy, camera=camera, device=device, stop=stop,
+                progress=progress, on_step=on_step, watch=watch)
+
+
+OBSERVED_MODES = ("open", "masks", "identify")
+"""The runs ``run_observed`` makes (the oracle needs a truth to copy)."""
+
+
+def run_observed(scene, frames: Callable[[int], np.ndarray | None], mode: str = "masks",
+                 settings: EpisodeSettings | None = None, twin: TwinSettings | None = None, *, policy: str = "mpc",
+                 camera=None, device=None, stop: Callable[[], bool] | None = None, progress: Callable | None = None,
+                 on_step: Callable[[int], None] | None = None,
+                 watch: Callable[[int, None, State, np.ndarray], None] | None = None) -> TwinResult:
+    """The controller corrected from the frames of a camera it is given, with no truth simulated (a real cavity,
+    or frames recorded elsewhere): as ``run_twin``'s run ``mode`` (``masks``: corrections; ``identify``: and the
+    bleed rate and the adhesion from them; ``open``: the frames only watched), with ``frames(step)`` the blood's
+    thickness [cm] (rows, columns of ``camera``) in the frame of simulation step ``step`` (warm-up steps counted), NaN
+    where the frame cannot be read (a correction leaves the simulation as it is there), or None where no frame came
+    (that correction is skipped and recorded as such). ``camera`` must be the camera the frames were taken with.
+
+    The scores (``remaining``, ``metrics``) are then the controller's own simulation's, corrected: the best picture
+    of the cavity it has; ``true_rate`` and ``true_adhesion`` are NaN. ``watch(k, None, own, nozzle)`` as in
+    ``run_twin``. The controller's bleed may emit up to twice the scene's ``maxParticles`` (identification can raise
+    its rate), and as many spare slots hold what corrections add."""
+    if mode not in OBSERVED_MODES:
+        raise ValueError(f"observed mode {mode!r}: choose from {', '.join(OBSERVED_MODES)}")
+    if not callable(frames):
+        raise TypeError("run_observed: frames must be a callable frames(step) -> thickness image or None")
+    return _run(scene, mode, settings, twin, frames, policy=policy, camera=camera, device=device, stop=stop,
+                progress=progress, on_step=on_step, watch=watch)
+
+
+def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, progress, on_step, watch) -> TwinResult:
+    """``run_twin`` (``frames`` None: the truth simulated) and ``run_observed`` (the frames given)."""
+    if isinstance(scene, (str, os.PathLike)):
+        scene = resolve(scene)
     settings = settings or EpisodeSettings()
     twin = twin or TwinSettings()
-    camera = camera or default_camera(scene)
-    true_emitter = twin.truth_emitter(scene.emitter)
-    truth = Episode(scene, None, settings, sim=twin.truth_physics(), emitters=[true_emitter], device=device)
+    camera = camera or scene_camera(scene)
+    if frames is None:
+        true_emitter = twin.truth_emitter(scene.emitter)
+        truth = Episode(scene, None, settings, sim=twin.truth_physics(), emitters=[true_emitter], device=device)
+        capacity = true_emitter.max_particles
+    else:
+        truth, true_emitter = None, None
+        capacity = 2 * scene.emitter.max_particles
     # The controller's emitter may bleed as long as the truth's (identification can raise its rate); spare slots
     # hold what a correction adds, up to the whole true state.
-    own_emitter = dataclasses.replace(scene.emitter, max_particles=true_emitter.max_particles)
+    own_emitter = dataclasses.replace(scene.emitter, max_particles=capacity)
     # Identifying the adhesion needs the controller's simulation built with the adhesion stage: from the prior.
     identify_adhesion = mode == "identify" and twin.adhesion_prior > 0.0
     own_sim = SimParams(adhesion=float(twin.adhesion_prior)) if identify_adhesion else None
     own = Episode(scene, policy, settings, emitters=[own_emitter], device=device, sim=own_sim,
-                  extra_particles=true_emitter.max_particles)
+                  extra_particles=capacity)
     chosen = own.policies[0]
-    truth_view, own_view = CameraView(truth.model, camera), CameraView(own.model, camera)
+    truth_view = None if truth is None else CameraView(truth.model, camera)
+    own_view = CameraView(own.model, camera)
     corrector = StateCorrector(own.model, own_view, scene, iterations=twin.nudge_iterations, step=twin.nudge_step)
     estimator = BleedRateEstimator(scene.emitter.rate, gain=twin.rate_gain)
     k_every = int(twin.correct_every)
@@ -215,12 +256,24 @@ def run_twin(scene, mode: str, settings: EpisodeSettings | None = None, twin: Tw
     footprint = own_view.surface[1]
     result = TwinResult(mode=mode, policy=chosen.name, remaining=np.ones(1), nozzle_path=np.zeros((1, 3)),
                         metrics=suction_metrics(np.ones(1), np.zeros((1, 3))), blood_at_t0=0,
-                        true_rate=true_emitter.rate, true_adhesion=float(twin.adhesion))
+                        true_rate=math.nan if truth is None else true_emitter.rate,
+                        true_adhesion=math.nan if truth is None else float(twin.adhesion))
     clock = {"start_selection": 0.0, "control": 0.0, "correction": 0.0, "first_correction": 0.0}
     if adhesion is not None:
         clock["identification"] = 0.0
 
-    def seen() -> np.ndarray:  # what the controller is given: a frame, read back as thickness
+    def seen() -> np.ndarray | None:  # what the controller is given: a frame, read back as thickness
+        if truth is None:
+            observed = frames(own.loop.state.step_index())
+            if observed is None:
+                return None
+            observed = np.asarray(observed, dtype=float)
+            if observed.shape != own_view.shape:
+                raise ValueError(f"frames({own.loop.state.step_index()}): an image of shape {observed.shape}, the "
+                                 f"camera's is {own_view.shape}")
+            unknown = np.isnan(observed)
+            # Where the frame cannot be read, the controller's own picture stands (nothing is corrected there).
+            return np.where(unknown, own_view.depth(own.loop.state)[0], observed) if unknown.any() else observed
         return unshade(shade(truth_view.depth(truth.loop.state)[0]))
 
     def volume(depth: np.ndarray) -> float:
@@ -230,9 +283,13 @@ def run_twin(scene, mode: str, settings: EpisodeSettings | None = None, twin: Tw
         mine = own_view.depth(own.loop.state)[0]
         return float(np.sum(np.abs(mine - observed)) / max(np.sum(observed), 1e-9))
 
-    def correct(step: int) -> float:
+    def correct(step: int, observed: np.ndarray | None = None) -> float | None:
         t = time.perf_counter()
-        observed = seen()
+        observed = seen() if observed is None else observed
+        if observed is None:  # no frame came: nothing to correct toward
+            result.corrections.append({"step": step, "skipped": "no frame"})
+            clock["correction"] += time.perf_counter() - t
+            return None
         result.image_error.append(image_error(observed))
         done = corrector.correct(own.loop.state, observed)[0]
         result.corrections.append({"step": step, **done.to_dict()})
@@ -241,7 +298,8 @@ def run_twin(scene, mode: str, settings: EpisodeSettings | None = None, twin: Tw
         clock["correction"] += time.perf_counter() - t
         return volume(observed)
 
-    truth.warm_up(stop=stop)
+    if truth is not None:
+        truth.warm_up(stop=stop)
     own.warm_up(stop=stop)
     if mode == "oracle":
         place_particles(own.model, own.loop.state, 0, *_true_particles(truth))
@@ -252,25 +310,31 @@ def run_twin(scene, mode: str, settings: EpisodeSettings | None = None, twin: Tw
     start = np.asarray(chosen.reset(scene, own.loop.state, progress=progress, stop=stop), dtype=float).reshape(-1, 3)
     clock["start_selection"] = time.perf_counter() - t
     x = start[:1].copy()
-    below = [int(truth.loop.counts_below()[0])]
+    scored = own if truth is None else truth
+
+    def truth_state():
+        return None if truth is None else truth.loop.state
+
+    below = [int(scored.loop.counts_below()[0])]
     path = [x[0].copy()]
     if watch is not None:
-        watch(-1, truth.loop.state, own.loop.state, x[0].copy())
+        watch(-1, truth_state(), own.loop.state, x[0].copy())
     watched = 0.0  # the watcher's time, not the loop's
     t = time.perf_counter()
     for k in range(settings.steps):
         target, _ = chosen.act(own.loop.state, x, k)
         x = np.array(np.broadcast_to(np.asarray(target, dtype=float), (1, 3)))
-        truth.loop.advance(x)
+        if truth is not None:
+            truth.loop.advance(x)
         own.loop.advance(x)
-        below.append(int(truth.loop.counts_below()[0]))
+        below.append(int(scored.loop.counts_below()[0]))
         path.append(x[0].copy())
         if mode == "oracle":
             place_particles(own.model, own.loop.state, 0, *_true_particles(truth))
         if (k + 1) % k_every == 0:
             if mode in ("masks", "identify"):
-                if mode == "identify":
-                    observed = seen()
+                observed = seen()
+                if mode == "identify" and observed is not None and seen_volume is not None:
                     if adhesion is not None:  # before the emitter changes: the replay bleeds as the loop did
                         t_id = time.perf_counter()
                         adhesion.update(np.asarray(path[-k_every:]), observed)
@@ -283,13 +347,17 @@ def run_twin(scene, mode: str, settings: EpisodeSettings | None = None, twin: Tw
                                             k_every, particle_volume)
                     step_now = own.loop.state.step_index()
                     own.model.set_emitters([with_rate(own.model.emitters[0], rate, step_now, _emitted(own))])
-                seen_volume = correct(k + 1)
-                predicted_from = volume(own_view.depth(own.loop.state)[0])
+                # After a frame that did not come, the next identification waits for two frames in a row.
+                seen_volume = correct(k + 1, observed)
+                if seen_volume is not None:
+                    predicted_from = volume(own_view.depth(own.loop.state)[0])
             else:
-                result.image_error.append(image_error(seen()))
+                observed = seen()
+                if observed is not None:
+                    result.image_error.append(image_error(observed))
         if watch is not None:
             t_watch = time.perf_counter()
-            watch(k, truth.loop.state, own.loop.state, x[0].copy())
+            watch(k, truth_state(), own.loop.state, x[0].copy())
             watched += time.perf_counter() - t_watch
         if on_step is not None:
             on_step(k)
@@ -322,4 +390,5 @@ def twin_record(result: TwinResult) -> dict:
     }
 
 
-__all__ = ["TWIN_MODES", "Interrupted", "TwinResult", "TwinSettings", "run_twin", "twin_record"]
+__all__ = ["OBSERVED_MODES", "TWIN_MODES", "Interrupted", "TwinResult", "TwinSettings", "run_observed", "run_twin",
+           "twin_record"]

@@ -113,7 +113,7 @@ def register(subparsers) -> None:
             "estimates the bleed rate from the blood volume the frames show and the adhesion to the tissue from\n"
             "the frames (its simulation starts from --adhesion-prior; at each correction the last K steps are\n"
             "replayed on a tape and the image loss descended in the adhesion). The camera is the scene's\n"
-            "(scenes.default_camera: straight down over the domain)."),
+            "(scenes.scene_camera: the stage's own camera, else straight down over the domain)."),
         epilog=("writes DIR/twin.json, DIR/twin.md (the table, its columns explained under it) and the journal\n"
                 "DIR/twin.jsonl (with DIR/twin-config.json, the settings it was made with)\n\n"
                 "example (a few minutes on a 2-core CPU):\n"
@@ -382,7 +382,7 @@ def _twin(args: argparse.Namespace) -> int:
 def _twin_in(args: argparse.Namespace) -> int:
     from hemosuction.mpc import POLICY_NAMES, EpisodeSettings
     from hemosuction.mpc.twin import TWIN_MODES, TwinSettings, run_twin, twin_record
-    from hemosuction.scenes import SceneError, default_camera, resolve
+    from hemosuction.scenes import SceneError, resolve, scene_camera
 
     from . import experiment as ex
     from . import twin as tw
@@ -422,7 +422,7 @@ def _twin_in(args: argparse.Namespace) -> int:
                             adhesion_trials=args.adhesion_trials)
     except ValueError as exc:
         return _fail("twin", str(exc).replace("TwinSettings.adhesion_prior", "--adhesion-prior"))
-    camera = default_camera(scene)
+    camera = scene_camera(scene)
     camera_info = {"fx": camera.fx, "fy": camera.fy, "width": camera.width, "height": camera.height,
                    "pose": camera.pose.tolist()}
     config = tw.twin_config(_scene_ref(args.scene), settings, device, twin, args.policy, camera_info)

@@ -125,6 +125,25 @@ def register(subparsers) -> None:
                    help="seed of the start-candidate sampling (default 0); the same seed gives the same run")
     add_composition_flag(parser)
     parser.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: Warp's default)")
+    g = parser.add_argument_group(
+        "the camera in the loop (issue 17): the controller's simulation corrected from frames while it runs")
+    g.add_argument("--observe", metavar="twin|DIR",
+                   help="twin: a true simulation with physics the controller does not know (adhesion 1500 cm/s^2, "
+                        "XSPH viscosity 0.05, 1.5 x the bleed: the twin experiment's) plays the cavity, is seen "
+                        "through the scene's camera as 8-bit frames and is what the run scores; DIR: the frames "
+                        "frame_SSSSS.png of a folder (a 'hemosuction render' folder, or a camera's frames with "
+                        "--calibration), SSSSS the step; the run then scores its own simulation")
+    g.add_argument("--correct-every", type=integer(1, MAX_STEPS), default=10, metavar="K",
+                   help="control steps between two corrections, and one at t0 (default 10)")
+    g.add_argument("--identify", action="store_true",
+                   help="also estimate the bleed rate from the volume the frames show, and give it to the "
+                        "controller's bleed")
+    g.add_argument("--calibration", type=Path, metavar="CAL.json",
+                   help="with --observe DIR of a camera's frames: the 'hemosuction bloodvolume calibrate' file that "
+                        "reads a frame's blood thickness")
+    g.add_argument("--observe-timeout", type=float, default=0.0, metavar="S",
+                   help="with --observe DIR: seconds to wait for a frame not yet written (a live camera; default 0: "
+                        "a missing frame skips that correction)")
     g = parser.add_argument_group("outputs (written to a temporary name, renamed when complete)")
     g.add_argument("--rrd", type=Path, metavar="PATH", help="save a rerun recording (open it with: rerun PATH; check it "
                    "without a screen: rerun rrd verify PATH)")
@@ -228,9 +247,14 @@ def _variant_description(policy) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from . import run_observed
+
     clock = time.perf_counter()
     settings = presets.resolve(args.preset, vars(args))
     settings["seed"] = args.seed
+    problem = run_observed.check(args)
+    if problem:
+        return _fail(problem)
     from hemosuction.scenes import SceneError, resolve
 
     from .outputs import OutputError, OutputPaths
@@ -277,6 +301,8 @@ def _run(args: argparse.Namespace) -> int:
             print(exc.code, file=sys.stderr)
             return 2
         with wp.ScopedDevice(device), GracefulStop("hemosuction run") as stop:
+            if args.observe is not None:
+                return run_observed.execute(args, settings, scene, device, json_path, connect, clock, stop=stop)
             return execute(args, settings, scene, device, json_path, connect, clock, stop=stop)
 
 

@@ -1,0 +1,150 @@
+"""``hemosuction run --observe twin|DIR`` (tools/run_observed.py, tools/frames.py, mpc.run_observed): the controller
+corrected from frames while it runs, end to end on case1 at tiny settings; frames read back from a render; missing
+and late frames; bad flags refused before any simulation."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from hemosuction.pbf.camera import BLOOD_ATTENUATION_RGB
+from hemosuction.tools.cli import main
+from hemosuction.tools.frames import FrameFolder, read_thickness
+from hemosuction.tools.render import TOOL_RGB
+
+TINY = ["--policy", "fixed-middle", "--warmup", "40", "--steps", "20", "--iterations", "2", "--horizon", "3",
+        "--start-samples", "0", "--device", "cpu"]
+
+
+@pytest.fixture(scope="module")
+def render(tmp_path_factory):
+    """case1 under fixed-middle, a frame every 5 steps at the camera's own resolution."""
+    out = tmp_path_factory.mktemp("observe") / "frames"
+    assert main(["render", "--out", str(out), "--every", "5", "--width", "0", *TINY]) == 0
+    return out
+
+
+def test_observe_twin_scores_the_truth_and_corrects_every_k_steps(tmp_path, capsys):
+    out = tmp_path / "twin.json"
+    assert main(["run", "--observe", "twin", "--correct-every", "5", "--identify", "--json", str(out),
+                 "--rrd", str(tmp_path / "twin.rrd"), *TINY]) == 0
+    printed = capsys.readouterr().out
+    assert "observed (the truth)" in printed and "bleed rate estimate" in printed and "(true 1.5)" in printed
+    info = json.loads(out.read_text())
+    obs = info["observe"]
+    assert info["scored"] == "truth" and obs["source"] == "twin" and obs["mode"] == "identify"
+    assert [c["step"] for c in obs["corrections"]] == [0, 5, 10, 15, 20]
+    assert all(c["loss_after"] < c["loss_before"] for c in obs["corrections"])
+    assert obs["true_rate"] == 1.5 and len(obs["rate_estimates"]) == 5  # the scene's rate, then one a correction
+    assert obs["true_adhesion"] == 1500.0 and len(obs["adhesion_estimates"]) == 5
+    assert len(info["remaining"]) == 21 and info["residual"] == pytest.approx(info["remaining"][-1])
+    assert (tmp_path / "twin.rrd").stat().st_size > 0
+
+
+def test_frames_of_a_render_read_back_as_its_thickness(render):
+    """Green over the empty cavity gives each frame's thickness to 8 bits; the tool's pixels cannot be read."""
+    folder = FrameFolder(render)
+    info = json.loads((render / "render.json").read_text())
+    for f in info["frames"][1:]:
+        seen, true = folder.thickness(f["step"]), np.load(render / f["depth"])
+        unknown = np.isnan(seen)
+        assert unknown.any() and unknown.mean() < 0.1  # the tool, and nothing much else
+        np.testing.assert_allclose(seen[~unknown], true[~unknown], atol=0.05)
+    assert folder.thickness(3) is None  # no frame of step 3
+
+
+def test_read_thickness_refuses_what_is_not_blood_over_tissue():
+    background = np.full((2, 3, 3), [200.0, 170.0, 150.0])
+    depth = np.array([[0.0, 0.5, 2.0], [1.0, 0.0, 0.0]])
+    rgb = np.round(background * np.exp(-BLOOD_ATTENUATION_RGB * depth[..., None]))
+    rgb[1, 1] = TOOL_RGB  # a grey tool over the tissue
+    rgb[1, 2] = [40, 170, 150]  # red absorbed, green not: not blood
+    got = read_thickness(rgb, background, BLOOD_ATTENUATION_RGB)
+    np.testing.assert_allclose(got[0], depth[0], atol=0.02)
+    assert got[1, 0] == pytest.approx(1.0, abs=0.02) and np.isnan(got[1, 1]) and np.isnan(got[1, 2])
+
+
+def test_observe_a_render_folder_corrects_toward_its_frames(render, tmp_path, capsys):
+    """The same episode rendered and observed: at t0 the controller's picture is the frame's (to 8 bits and the
+    tool), and every correction finds a frame."""
+    out = tmp_path / "dir.json"
+    assert main(["run", "--observe", str(render), "--correct-every", "5", "--json", str(out), *TINY]) == 0
+    assert "observed (the controller's corrected simulation)" in capsys.readouterr().out
+    obs = json.loads(out.read_text())["observe"]
+    assert [c["step"] for c in obs["corrections"]] == [0, 5, 10, 15, 20]
+    assert not any("skipped" in c for c in obs["corrections"])
+    assert obs["image_error"][0] < 0.02
+    assert obs["true_rate"] is None and obs["truth"] is None
+
+
+def test_a_frame_that_does_not_come_skips_its_correction(render, tmp_path):
+    sparse = tmp_path / "sparse"
+    shutil.copytree(render, sparse)
+    for step in (45, 55):  # control steps 5 and 15
+        (sparse / "frames" / f"frame_{step:05d}.png").unlink()
+    out = tmp_path / "sparse.json"
+    assert main(["run", "--observe", str(sparse), "--correct-every", "5", "--identify", "--json", str(out),
+                 *TINY]) == 0
+    obs = json.loads(out.read_text())["observe"]
+    skipped = [c["step"] for c in obs["corrections"] if c.get("skipped") == "no frame"]
+    assert skipped == [5, 15] and len(obs["corrections"]) == 5
+    # The bleed rate is updated only across two frames in a row: after 10 (5 missing) and 20 (15 missing) none.
+    assert len(obs["rate_estimates"]) == 1
+
+
+def test_a_late_frame_is_waited_for(render, tmp_path):
+    live = tmp_path / "live"
+    shutil.copytree(render, live)
+    late = live / "frames" / "frame_00045.png"
+    held = late.read_bytes()
+    late.unlink()
+    folder = FrameFolder(live, timeout=30.0)
+
+    def write_later():
+        time.sleep(0.5)
+        late.write_bytes(held)
+
+    writer = threading.Thread(target=write_later)
+    writer.start()
+    try:
+        assert folder.thickness(45) is not None
+    finally:
+        writer.join()
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--identify"], "--identify needs --observe twin|DIR"),
+    (["--correct-every", "3"], "--correct-every needs --observe"),
+    (["--observe", "NOWHERE"], "--observe NOWHERE: no such folder of frames"),
+    (["--observe", "twin", "--usd", "x.usda"], "--usd is not written with --observe"),
+    (["--observe", "twin", "--calibration", "c.json"], "--calibration and --observe-timeout are for --observe DIR"),
+    (["--observe", "twin", "--observe-timeout", "-1"], "--observe-timeout -1.0"),
+])
+def test_bad_observe_flags_are_refused_before_any_run(tmp_path, capsys, flags, message, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", *flags, *TINY]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_folder_of_frames_without_a_render_needs_a_calibration(tmp_path, capsys):
+    (tmp_path / "cam").mkdir()
+    assert main(["run", "--observe", str(tmp_path / "cam"), *TINY]) == 2
+    assert "holds no render.json, so its frames need --calibration" in capsys.readouterr().err
+
+
+def test_a_frame_of_another_size_is_refused_by_name(render, tmp_path, capsys):
+    import cv2
+
+    odd = tmp_path / "odd"
+    shutil.copytree(render, odd)
+    cv2.imwrite(str(odd / "frames" / "frame_00045.png"), np.zeros((7, 9, 3), np.uint8))
+    assert main(["run", "--observe", str(odd), "--correct-every", "5", "--json", str(tmp_path / "o.json"),
+                 *TINY]) == 2
+    err = capsys.readouterr().err
+    assert "frame_00045.png: 9 x 7 pixels" in err and not (tmp_path / "o.json").exists()

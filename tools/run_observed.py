@@ -1,0 +1,227 @@
+"""``hemosuction run --observe twin|DIR``: one episode whose controller corrects its simulation from camera frames
+while it runs (issue 17; the library's ``mpc.run_twin`` and ``mpc.run_observed``).
+
+- ``--observe twin``: the twin experiment's truth (``mpc.TwinSettings``: adhesion, XSPH viscosity, 1.5 × the bleed)
+  plays the cavity; the controller sees it through the scene's camera as 8-bit frames every ``--correct-every``
+  steps (and at t0), and the run is scored on the truth. The recording shows both: ``world/truth`` and
+  ``world/controller`` (the controller's picture).
+- ``--observe DIR``: the frames of a folder (``tools.frames.FrameFolder``: a ``hemosuction render`` folder, or a
+  camera's ``frame_SSSSS.png`` read with ``--calibration``); no truth is simulated, so the run is scored on the
+  controller's own corrected simulation.
+
+``--identify`` adds the online identification (the bleed rate, and the adhesion from the prior
+``TwinSettings.adhesion_prior``). The JSON holds ``hemosuction run``'s keys for the scored simulation, plus
+``observe``: the source, the mode, ``correct_every``, every correction (its step, particles removed / added, the
+image loss before and after, or ``skipped``), the image error before each, the estimates and, for the twin, the
+truth's settings. The recording starts at t0 (the warm-ups are not drawn).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+
+def check(args) -> str | None:
+    """What is wrong with the ``--observe`` flags (a message naming the flag), or None; before any simulation."""
+    if args.observe is None:
+        for flag, given in (("--identify", args.identify), ("--calibration", args.calibration is not None),
+                            ("--observe-timeout", args.observe_timeout != 0.0),
+                            ("--correct-every", args.correct_every != 10)):
+            if given:
+                return f"{flag} needs --observe twin|DIR"
+        return None
+    if args.init_from is not None:
+        return "--init-from and --observe: choose one (with --observe the first frame seeds the controller at t0)"
+    if args.usd is not None:
+        return "--usd is not written with --observe (the recording, --rrd, shows the truth and the controller)"
+    if not (args.observe_timeout >= 0 and args.observe_timeout < float("inf")):
+        return f"--observe-timeout {args.observe_timeout!r}: expected a finite number of seconds >= 0"
+    if args.observe != "twin":
+        folder = Path(args.observe)
+        if not folder.is_dir():
+            return f"--observe {args.observe}: no such folder of frames (or 'twin' for the twin experiment's truth)"
+        if args.observe_timeout == 0 and args.calibration is None and not (folder / "render.json").is_file():
+            return (f"--observe {args.observe}: holds no render.json, so its frames need --calibration CAL.json "
+                    "(from 'hemosuction bloodvolume calibrate')")
+    elif args.calibration is not None or args.observe_timeout != 0.0:
+        return "--calibration and --observe-timeout are for --observe DIR, not twin"
+    return None
+
+
+def execute(args, settings: dict, scene, device, json_path: Path, connect: str | None, clock: float,
+            stop=None) -> int:
+    """Run the observed episode (module docstring) and write its outputs; returns the exit status."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from hemosuction.mpc import EpisodeSettings, Interrupted, StepRecord, TwinSettings, run_observed, run_twin
+    from hemosuction.pbf import SuctionParams
+    from hemosuction.scenes import scene_camera
+
+    from .frames import FrameFolder
+    from .interrupts import EXIT_INTERRUPTED
+    from .outputs import write_json
+    from .run_cli import _fail, _versions, metrics_line
+    from .viewer import EpisodeRecorder, NullViewer, RerunViewer, default_blueprint, make_frame
+
+    twin = TwinSettings(correct_every=args.correct_every)
+    mode = "identify" if args.identify else "masks"
+    camera = scene_camera(scene)
+    folder = None
+    if args.observe != "twin":
+        calibration = None
+        try:
+            if args.calibration is not None:
+                from .bloodvolume import Calibration
+
+                calibration = Calibration.load(args.calibration)
+            folder = FrameFolder(args.observe, camera=camera, calibration=calibration, timeout=args.observe_timeout)
+        except ValueError as exc:
+            flag = "--calibration" if args.calibration is not None and "calibration" in str(exc) else "--observe"
+            return _fail(f"{flag}: {exc}")
+        camera = folder.camera
+    source = "twin" if folder is None else str(Path(args.observe).resolve())
+    labels = ["truth", "controller"] if folder is None else ["controller"]
+    drawing = bool(args.rrd or connect or args.serve)
+    viewer = (RerunViewer(rrd=args.rrd, connect=connect, serve=args.serve,
+                          blueprint=default_blueprint(labels, show_mpc=False),
+                          name=f"{scene.name} {args.policy} observed")
+              if drawing else NullViewer())
+    recorders = {v: EpisodeRecorder(viewer, scene, variant=v) for v in labels}
+    floor = float(scene.tool_min[1])
+    print(f"hemosuction run: scene {scene.name}, policy {args.policy}, device {device.alias}; the controller corrected "
+          f"from {'the twin truth' if folder is None else source}'s frames every {args.correct_every} steps"
+          + (" with identification" if args.identify else "") + f" ({camera.width} x {camera.height} pixels); "
+          f"{settings['warmup']} warm-up + {settings['steps']} control steps", flush=True)
+    bar = tqdm(total=settings["steps"], desc="control", unit="step", file=sys.stderr, mininterval=0.5, leave=False)
+    warm = settings["warmup"]
+
+    gate = SuctionParams().gate_half_extent
+
+    def watch(k, truth, own, nozzle) -> None:
+        bar.update(0 if k < 0 else 1)
+        if not drawing:
+            return
+        for label, state in (("truth", truth), ("controller", own)):
+            if label in recorders and state is not None:
+                record = StepRecord(step=warm + k + 1, phase="control", state=state, nozzle=nozzle)
+                recorders[label].log(make_frame(record, _OneWorld(state.particle_x.shape[0], gate), floor))
+
+    interruption = None
+    result = None
+    try:
+        EpisodeRecorder.log_scene(viewer, scene)
+        for r in recorders.values():
+            r.begin(show_mpc=False)
+        settings_obj = EpisodeSettings.from_dict(settings)
+        try:
+            if folder is None:
+                result = run_twin(scene, mode, settings_obj, twin, policy=args.policy, camera=camera, device=device,
+                                  stop=stop, watch=watch)
+            else:
+                result = run_observed(scene, folder.thickness, mode, settings_obj, twin, policy=args.policy,
+                                      camera=camera, device=device, stop=stop, watch=watch)
+        except Interrupted as exc:
+            interruption = {"phase": exc.phase, "steps_done": exc.steps, "signal": getattr(stop, "signal", None)}
+        except ValueError as exc:  # a frame of the wrong size, an unreadable frame
+            viewer.abort()
+            return _fail(f"--observe {args.observe}: {exc}")
+        finally:
+            bar.close()
+        if result is not None and result.interrupted:
+            interruption = {"phase": "control", "steps_done": len(result.remaining) - 1,
+                            "signal": getattr(stop, "signal", None)}
+        summary = _summary(args, settings, scene, device, twin, mode, source, camera, result, interruption,
+                           _versions(), clock, json_path)
+        viewer.close()
+        write_json(json_path, summary)
+    except KeyboardInterrupt:
+        viewer.abort()
+        print("hemosuction run: aborted; no output was written", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except BaseException:
+        viewer.abort()
+        raise
+    files = ", ".join(str(p) for p in (args.rrd, json_path) if p)
+    if interruption is not None:
+        print(f"hemosuction run: interrupted ({interruption['signal'] or 'stop'}) in {interruption['phase']} after "
+              f"{interruption['steps_done']} steps; wrote {files}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    scored = "the truth" if folder is None else "the controller's corrected simulation"
+    print(f"{scene.name} / {args.policy} observed ({scored}): {metrics_line(summary)}")
+    obs = summary["observe"]
+    done = [c for c in obs["corrections"] if "skipped" not in c]
+    print(f"  {len(done)} corrections" + (f", {len(obs['corrections']) - len(done)} skipped (no frame)"
+                                          if len(done) < len(obs["corrections"]) else "")
+          + (f"; image error before a correction {np.mean(obs['image_error']):.0%} on average"
+             if obs["image_error"] else ""))
+    if obs["rate_estimates"]:
+        truth = "" if folder is not None else f" (true {obs['true_rate']:.3g})"
+        print(f"  bleed rate estimate {obs['rate_estimates'][-1]:.3g} particles/step{truth}")
+    if obs["adhesion_estimates"]:
+        truth = "" if folder is not None else f" (true {obs['true_adhesion']:.4g})"
+        print(f"  adhesion estimate {obs['adhesion_estimates'][-1]:.4g} cm/s²{truth}")
+    print(f"  wrote {files}   ({summary['wall_time']['total']:.1f} s)")
+    return 0
+
+
+class _OneWorld:
+    """What ``viewer.make_frame`` reads of a model, for a one-world state: its slots and the suction's gate [cm]."""
+
+    def __init__(self, particles: int, gate_half_extent: float):
+        self.particles_per_world = particles
+        self.suction = SimpleNamespace(gate_half_extent=gate_half_extent)
+
+
+def _summary(args, settings, scene, device, twin, mode, source, camera, result, interruption, versions,
+             clock, json_path) -> dict:
+    from hemosuction.pbf import SimParams
+
+    from .presets import differences
+
+    metrics = dict.fromkeys(("residual", "tau50", "tau90", "tau60", "path_length", "path_length_xz"))
+    if result is not None:
+        metrics.update({k: v for k, v in result.metrics.to_dict().items() if k in metrics})
+    return {
+        "scene": {"name": scene.name, "source": scene.source, "solid_hash": scene.solid_hash, "layers": scene.layers,
+                  "warnings": scene.warnings},
+        "policy": args.policy,
+        "preset": args.preset,
+        "settings": settings,
+        "not_paper_settings": {k: {"value": v, "paper": p} for k, (v, p) in
+                               differences(settings, mpc=args.policy in ("mpc", "mpc-global")).items()},
+        "params": {"sim": SimParams().to_dict()},
+        "flags": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "func"},
+        "seed": settings["seed"],
+        "device": {"alias": device.alias, "name": device.name},
+        "versions": versions,
+        **metrics,
+        "scored": "truth" if source == "twin" else "controller",
+        "remaining": [] if result is None else [float(v) for v in result.remaining],
+        "nozzle_path": None if result is None else result.nozzle_path.tolist(),
+        "blood_at_t0": None if result is None else result.blood_at_t0,
+        "observe": {
+            "source": source, "mode": mode, "correct_every": twin.correct_every,
+            "camera": {"fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy, "width": camera.width,
+                       "height": camera.height, "pose": camera.pose.tolist()},
+            "truth": dataclasses.asdict(twin) if source == "twin" else None,
+            "corrections": [] if result is None else result.corrections,
+            "image_error": [] if result is None else result.image_error,
+            "rate_estimates": [] if result is None else result.rate_estimates,
+            "true_rate": None if result is None or source != "twin" else result.true_rate,
+            "adhesion_estimates": [] if result is None else result.adhesion_estimates,
+            "true_adhesion": None if result is None or source != "twin" else result.true_adhesion,
+        },
+        "interrupted": interruption is not None,
+        "interruption": interruption,
+        "warnings": [],
+        "wall_time": {**({} if result is None else result.wall_time), "total": time.perf_counter() - clock},
+        "outputs": {"json": str(json_path), "rrd": str(args.rrd) if args.rrd else None},
+    }
+
+
+__all__ = ["check", "execute"]
