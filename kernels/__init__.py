@@ -49,7 +49,8 @@ from .surface import (
 )
 from .observe import cast_height_rays, splat_blood_depth, splat_weight
 from .view import (
-    accumulate_view_mismatch, camera_point, cast_view_rays, find_view_pixels, image_point, splat_view_depth,
+    accumulate_view_mismatch, camera_point, cast_view_rays, find_seen_particles, find_view_pixels, image_point,
+    splat_view_depth,
 )
 from .plan import (
     ToolLimits, begin_plan_iteration, clip_tool_step, finish_plan, project_tool_point, project_tool_points,
@@ -120,6 +121,7 @@ __all__ = [
     "camera_point",
     "image_point",
     "cast_view_rays",
+    "find_seen_particles",
     "find_view_pixels",
     "splat_weight",
     "project_tool_point",

@@ -12,11 +12,14 @@ ellipse of its footprint, radius a [cm] in the scene, (fx a / p_z, fy a / p_z) p
 to the blood's thickness D along the view [cm]: a camera looking straight down sees the column depth that
 ``scenes.from_observation`` seeds from, and Σ D · pixel area is the volume it sees. The shape is C² where it ends,
 so D is differentiable in every x_i (the pixel range a particle covers is a constant of its backward pass, as the
-neighbour set is of the solver's). Occlusion by the tissue is not modelled: the camera looks into an open cavity.
+neighbour set is of the solver's). The tissue hides a particle whose centre it stands in front of:
+``find_seen_particles`` casts the ray from the camera to each particle's centre (stopping a particle radius short,
+so the tissue a particle rests on does not hide it) and marks the hidden ones, whose whole footprint is then left
+out (a discrete choice, constant in the backward pass like the pixel range).
 
 Kernels as verbs: ``splat_view_depth`` (the image), ``accumulate_view_mismatch`` (the image loss), both taped;
-``cast_view_rays`` (where each pixel's ray meets the tissue) and ``find_view_pixels`` (the pixel each particle
-falls in), discrete.
+``find_seen_particles`` (which particles the tissue does not hide), ``cast_view_rays`` (where each pixel's ray meets
+the tissue) and ``find_view_pixels`` (the pixel each particle falls in), discrete.
 """
 
 import warp as wp
@@ -103,6 +106,34 @@ def accumulate_view_mismatch(
     w, v, u = wp.tid()
     d = depth_in[w, v, u] - observed_in[w, v, u]
     wp.atomic_add(loss_out, w, weight * d * d)
+
+
+# The particles the camera sees: active, and no tissue between the camera and the particle's centre (the ray stops
+# ``margin`` short of it) [status: STATUS_ACTIVE where seen, 0 where not], the status the splat then reads.
+@wp.kernel(module=DISCRETE_MODULE)
+def find_seen_particles(
+    # Model:
+    mesh: wp.uint64,
+    center: wp.vec3,
+    margin: float,
+    # State in:
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    # Out:
+    particle_seen_out: wp.array(dtype=int),
+):
+    i = wp.tid()
+    particle_seen_out[i] = 0
+    if particle_status_in[i] != STATUS_ACTIVE:
+        return
+    offset = particle_x_in[i] - center
+    distance = wp.length(offset)
+    if distance <= margin:
+        particle_seen_out[i] = STATUS_ACTIVE
+        return
+    q = wp.mesh_query_ray(mesh, center, offset / distance, distance - margin)
+    if not q.result:
+        particle_seen_out[i] = STATUS_ACTIVE
 
 
 # Where the ray through each pixel's centre first meets the tissue: the hit point [cm] and 1, or 0 where it misses

@@ -253,7 +253,6 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
                                  trials=twin.adhesion_trials, gain=twin.adhesion_gain,
                                  solver=own.solver) if identify_adhesion else None
     particle_volume = own_view.particle_volume
-    footprint = own_view.surface[1]
     result = TwinResult(mode=mode, policy=chosen.name, remaining=np.ones(1), nozzle_path=np.zeros((1, 3)),
                         metrics=suction_metrics(np.ones(1), np.zeros((1, 3))), blood_at_t0=0,
                         true_rate=math.nan if truth is None else true_emitter.rate,
@@ -277,7 +276,7 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
         return unshade(shade(truth_view.depth(truth.loop.state)[0]))
 
     def volume(depth: np.ndarray) -> float:
-        return float(np.sum(depth * footprint))
+        return own_view.volume(depth)
 
     def image_error(observed: np.ndarray) -> float:
         mine = own_view.depth(own.loop.state)[0]

@@ -1,8 +1,8 @@
 """A camera's view of every world of a model: the blood's thickness along each pixel's ray, differentiably.
 
 ``CameraView(model, camera)`` renders an image of ``camera.height`` × ``camera.width`` pixels for each world
-(``kernels.splat_view_depth``: each active particle spreads ``particle_volume`` over its footprint of radius
-``radius``). Three things read it:
+(``kernels.splat_view_depth``: each active particle that the tissue does not hide spreads ``particle_volume`` over
+its footprint of radius ``radius``). Three things read it:
 
 - ``depth(state)``: the thickness D [cm] per world, shape (num_worlds, rows, columns), for a look or a mask;
 - ``mismatch(x, status, observed)``: the image loss ``weight · Σ (D − D_observed)²`` per world, recorded on a
@@ -61,14 +61,20 @@ class CameraView:
         self._observed = wp.zeros((worlds, *self.shape), dtype=float, device=dev)
         self._loss = wp.zeros(worlds, dtype=float, device=dev, requires_grad=True)
         self._pixels = wp.zeros(model.particle_count, dtype=int, device=dev)
+        self._seen = wp.zeros(model.particle_count, dtype=int, device=dev)
         self._surface = None
+        self._pixel_area = None
 
     # --- the image ------------------------------------------------------------------------------------------------
 
     def _splat(self, x: wp.array, status: wp.array, out: wp.array) -> None:
+        # The tissue hides some particles (kernels/view.py): a discrete mask, outside the tape.
+        wp.launch(K.find_seen_particles, dim=self.model.particle_count,
+                  inputs=[self.model.mesh.id, self._center, self.model.params.particle_radius, x, status],
+                  outputs=[self._seen], device=self.model.device, record_tape=False)
         wp.launch(K.splat_view_depth, dim=self.model.particle_count,
                   inputs=[self.model.particles_per_world, self._rotation, self._center, self._focal, self._principal,
-                          self.radius, self.particle_volume, x, status],
+                          self.radius, self.particle_volume, x, self._seen],
                   outputs=[out], device=self.model.device)
 
     def depth(self, state: State) -> np.ndarray:
@@ -76,6 +82,14 @@ class CameraView:
         out = wp.zeros((self.model.num_worlds, *self.shape), dtype=float, device=self.model.device)
         self._splat(state.particle_x, state.particle_status, out)
         return out.numpy()
+
+    def seen(self, state: State) -> np.ndarray:
+        """Which particle slots the camera sees (active, and no tissue in front of them), shape (particle_count,)
+        bool."""
+        wp.launch(K.find_seen_particles, dim=self.model.particle_count,
+                  inputs=[self.model.mesh.id, self._center, self.model.params.particle_radius, state.particle_x,
+                          state.particle_status], outputs=[self._seen], device=self.model.device, record_tape=False)
+        return self._seen.numpy() == 1
 
     def mask(self, state: State) -> np.ndarray:
         """Pixels that show blood (thickness above ``MASK_DEPTH``), shape (num_worlds, rows, columns) bool."""
@@ -152,6 +166,23 @@ class CameraView:
         z = np.stack([c[..., 1] for c in corners], axis=-1)
         area = 0.5 * np.abs(np.sum(x * np.roll(z, -1, axis=-1) - np.roll(x, -1, axis=-1) * z, axis=-1))
         return points, np.where(hit, area, 0.0), hit
+
+    @property
+    def pixel_area(self) -> np.ndarray:
+        """The area [cm²] (rows, columns) that turns a pixel's thickness into volume: its cross-section across the
+        view at the depth where its ray meets the tissue, (z/fx)(z/fy) with z that point's distance along the
+        camera's axis, as the splat spreads a particle's volume (kernels/view.py); 0 where the ray meets no tissue.
+        Looking straight down it is the pixel's footprint on the floor; looking obliquely it is smaller than the
+        footprint by the slant, so that ``volume`` does not grow with the camera's tilt."""
+        if self._pixel_area is None:
+            points, _, hit = self.surface
+            z = (points - self.camera.pose[:3, 3]) @ self.camera.pose[:3, 2]
+            self._pixel_area = np.where(hit, (z / self.camera.fx) * (z / self.camera.fy), 0.0)
+        return self._pixel_area
+
+    def volume(self, depth) -> float:
+        """The blood a thickness image (rows, columns) [cm] shows, Σ D · ``pixel_area`` [cm³ = ml]."""
+        return float(np.sum(np.asarray(depth, dtype=float) * self.pixel_area))
 
     def pixels(self, state: State) -> np.ndarray:
         """The pixel (row · columns + column) each particle slot falls in, −1 where it is not active or not in the

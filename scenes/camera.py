@@ -100,18 +100,18 @@ class Camera:
                    width=width, height=height)
 
     @classmethod
-    def from_field_of_view(cls, pose, tan_half_x: float, tan_half_y: float, width: int, height: int) -> "Camera":
-        """A camera whose image of ``width`` × ``height`` pixels spans ``±tan_half_x`` / ``±tan_half_y`` (the tangents
-        of half its horizontal and vertical fields of view), its principal point at the image's centre."""
-        for name, v in (("tan_half_x", tan_half_x), ("tan_half_y", tan_half_y)):
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"camera {name}: expected a finite number > 0, got {v!r}")
-        return cls(fx=width / (2.0 * tan_half_x), fy=height / (2.0 * tan_half_y), cx=(width - 1) / 2.0,
-                   cy=(height - 1) / 2.0, pose=pose, width=width, height=height)
+    def from_field_of_view(cls, pose, tan_half_x: float, width: int, height: int) -> "Camera":
+        """A camera with square pixels whose image, ``width`` × ``height`` pixels, spans ``±tan_half_x`` across (the
+        tangent of half its horizontal field of view; the vertical one follows from the height), its principal point
+        at the image's centre."""
+        if not (math.isfinite(tan_half_x) and tan_half_x > 0):
+            raise ValueError(f"camera tan_half_x: expected a finite number > 0, got {tan_half_x!r}")
+        f = width / (2.0 * tan_half_x)
+        return cls(fx=f, fy=f, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0, pose=pose, width=width, height=height)
 
     def resized(self, width: int) -> "Camera":
-        """The same camera making images ``width`` pixels wide (the height in proportion, at least 1): the same
-        view, finer or coarser pixels."""
+        """The same camera making images ``width`` pixels wide: the same view and pixel shape, finer or coarser
+        pixels; the height in proportion (at least 1), the principal point kept where it was in the view."""
         if self.width is None or self.height is None:
             raise ValueError("camera: resized() needs a camera with an image size")
         if isinstance(width, bool) or not float(width).is_integer() or not 1 <= int(width) <= MAX_IMAGE_SIDE:
@@ -121,9 +121,9 @@ class Camera:
         if height > MAX_IMAGE_SIDE:
             raise ValueError(f"camera width {width}: the image would be {height} pixels high, more than "
                              f"{MAX_IMAGE_SIDE}")
-        sy = height / self.height
-        return Camera(fx=self.fx * s, fy=self.fy * sy, cx=s * (self.cx + 0.5) - 0.5, cy=sy * (self.cy + 0.5) - 0.5,
-                      pose=self.pose, width=int(width), height=height)
+        return Camera(fx=self.fx * s, fy=self.fy * s, cx=s * (self.cx + 0.5) - 0.5,
+                      cy=s * (self.cy + 0.5) - 0.5 + 0.5 * (height - self.height * s), pose=self.pose,
+                      width=int(width), height=height)
 
     @property
     def center(self) -> np.ndarray:
@@ -188,36 +188,63 @@ class CameraSpec:
         if abs(camera.cx - (camera.width - 1) / 2) > 1e-6 or abs(camera.cy - (camera.height - 1) / 2) > 1e-6:
             raise ValueError("CameraSpec.from_camera: a USD camera's principal point is the image's centre; this "
                              f"camera's is ({camera.cx:g}, {camera.cy:g}) in a {camera.width} x {camera.height} image")
+        if abs(camera.fx - camera.fy) > 1e-9 * camera.fx:
+            raise ValueError(f"CameraSpec.from_camera: a USD camera's pixels are square; this camera's fx "
+                             f"{camera.fx:g} and fy {camera.fy:g} differ")
         return cls(prim_path=prim_path, pose=camera.pose.copy(), tan_half_x=camera.width / (2.0 * camera.fx),
                    tan_half_y=camera.height / (2.0 * camera.fy), resolution=(camera.width, camera.height))
 
 
 def camera_from_spec(spec: CameraSpec, scene, pixel_size: float = DEFAULT_PIXEL_SIZE) -> Camera:
-    """The camera a stage states, its image size settled: the stage's ``hemosuction:camera:resolution``, else as
-    wide as makes pixels of ``pixel_size`` [cm] at the domain's centre (as :func:`default_camera`'s on the floor),
-    the height in the field of view's proportion. Raises ValueError if the camera does not look at the domain (its
-    centre behind the camera or outside the image)."""
-    lo, hi = np.asarray(scene.domain_min, float), np.asarray(scene.domain_max, float)
-    middle = 0.5 * (lo + hi)
-    depth = float((middle - spec.pose[:3, 3]) @ spec.pose[:3, 2])
-    where = f"the domain's centre ({', '.join(f'{c:.4g}' for c in middle)}) cm"
-    if not depth > 0:
-        raise ValueError(f"the camera does not look at the cavity: {where} lies {-depth:.4g} cm behind it")
+    """The camera a stage states, its image size settled. Pixels are square and the horizontal aperture sets the
+    field of view (USD's horizontal fit): the stage's ``hemosuction:camera:resolution`` gives the image size (its
+    height then sets the vertical view), else the image is as wide as makes pixels of ``pixel_size`` [cm] where the
+    camera looks at the cavity (as :func:`default_camera`'s on the floor) and as high as the apertures' proportion.
+
+    Where it looks at the cavity: the pool's point, the tool box's x–z centre at its lowest height (the floor under
+    the nozzle), if that lies in front of the camera and inside its image; else where the ray nearest the image's
+    centre of a 17 × 17 grid of them meets the tissue. Raises ValueError if the camera sees neither."""
+    tmin, tmax = np.asarray(scene.tool_min, float), np.asarray(scene.tool_max, float)
+    pool = np.array([0.5 * (tmin[0] + tmax[0]), tmin[1], 0.5 * (tmin[2] + tmax[2])])
+    # The view at its settled resolution, or at a fine one where the resolution is still to be chosen.
+    size = spec.resolution or (1000, max(1, int(round(1000 * spec.tan_half_y / spec.tan_half_x))))
+    probe = Camera.from_field_of_view(spec.pose, spec.tan_half_x, *size)
+
+    def seen(points: np.ndarray) -> np.ndarray:
+        z = (points - spec.pose[:3, 3]) @ spec.pose[:3, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = probe.project(points)
+        return (z > 0) & (uv[..., 0] >= -0.5) & (uv[..., 0] <= probe.width - 0.5) & (uv[..., 1] >= -0.5) \
+            & (uv[..., 1] <= probe.height - 0.5)
+
+    target = pool
+    if not seen(pool[None])[0]:
+        from .geometry import first_hits
+
+        # Rays through a grid of the image: the hit nearest to the image's centre is where it looks.
+        u, v = np.meshgrid(np.linspace(-0.5, probe.width - 0.5, 17), np.linspace(-0.5, probe.height - 0.5, 17))
+        rays = probe.ray_directions(u.ravel(), v.ravel())
+        t = first_hits(scene.tissue_vertices, scene.tissue_triangles, spec.pose[:3, 3], rays)
+        if not np.isfinite(t).any():
+            where = f"the pool's point ({', '.join(f'{c + 0.0:.4g}' for c in pool)}) cm"
+            z = float((pool - spec.pose[:3, 3]) @ spec.pose[:3, 2])
+            why = f"{where} lies {-z:.4g} cm behind it" if z <= 0 else f"{where} lies outside its image"
+            raise ValueError(f"the camera does not look at the cavity: {why}, and it sees no point of the tissue")
+        off_centre = (u.ravel() - probe.cx) ** 2 + (v.ravel() - probe.cy) ** 2
+        k = np.argmin(np.where(np.isfinite(t), off_centre, np.inf))
+        target = spec.pose[:3, 3] + t[k] * rays[k]
+    depth = float((target - spec.pose[:3, 3]) @ spec.pose[:3, 2])
     if spec.resolution is not None:
         width, height = spec.resolution
     else:
         width = int(np.ceil(2.0 * spec.tan_half_x * depth / pixel_size))
         if width > MAX_IMAGE_SIDE:
-            raise ValueError(f"the camera would need a {width}-pixel-wide image for pixels of {pixel_size:g} cm at "
-                             f"{where}, more than {MAX_IMAGE_SIDE}: give hemosuction:camera:resolution")
+            raise ValueError(f"the camera would need a {width}-pixel-wide image for pixels of {pixel_size:g} cm "
+                             f"{depth:.4g} cm in front of it, more than {MAX_IMAGE_SIDE}: give "
+                             "hemosuction:camera:resolution")
         width = max(width, 1)
         height = max(1, int(round(width * spec.tan_half_y / spec.tan_half_x)))
-    camera = Camera.from_field_of_view(spec.pose, spec.tan_half_x, spec.tan_half_y, width, height)
-    u, v = camera.project(middle)
-    if not (-0.5 <= u <= camera.width - 0.5 and -0.5 <= v <= camera.height - 0.5):
-        raise ValueError(f"the camera does not look at the cavity: {where} falls outside its image, at pixel "
-                         f"({u:.4g}, {v:.4g}) of {camera.width} x {camera.height}")
-    return camera
+    return Camera.from_field_of_view(spec.pose, spec.tan_half_x, width, height)
 
 
 def scene_camera(scene) -> Camera:

@@ -289,6 +289,30 @@ def signed_distance(scene: Scene, points) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------------------
 
 
+def first_hits(vertices: np.ndarray, triangles: np.ndarray, origin, directions) -> np.ndarray:
+    """Distance along each ray ``origin + t · direction`` (t > 0, directions (n, 3)) to the first triangle it
+    crosses (Möller–Trumbore), inf where it crosses none."""
+    v = np.asarray(vertices, float)[np.asarray(triangles)]
+    a, e1, e2 = v[:, 0], v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
+    d = np.asarray(directions, float)
+    out = np.full(len(d), np.inf)
+    o = np.asarray(origin, float)
+    for start in range(0, len(d), 64):  # rays in blocks: (64, triangles) intermediates
+        dd = d[start : start + 64, None, :]
+        p = np.cross(dd, e2[None])
+        det = np.sum(e1[None] * p, axis=-1)
+        ok = np.abs(det) > 1e-12
+        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+        s = o - a
+        u = np.sum(s[None] * p, axis=-1) * inv
+        q = np.cross(s, e1)
+        w = np.sum(dd * q[None], axis=-1) * inv
+        t = np.sum(e2 * q, axis=-1)[None] * inv
+        hit = ok & (u >= 0) & (w >= 0) & (u + w <= 1) & (t > 1e-9)
+        out[start : start + 64] = np.where(hit, t, np.inf).min(axis=1)
+    return out
+
+
 def lowest_top(vertices: np.ndarray, triangles: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float | None:
     """Lowest vertex height of an upward-facing triangle (normal·ŷ > 0.5) with its centroid in lo–hi in x–z."""
     tri = vertices[triangles]

@@ -145,7 +145,8 @@ class Scene:
     """The layer files the stage composed (its root layer first), as absolute paths; empty for a scene built in
     code."""
     warnings: list[str] = field(default_factory=list)
-    """What USD reported while composing the stage and was let through (``allow_composition_errors``)."""
+    """What USD reported while composing the stage and was let through (``allow_composition_errors``), and what the
+    loader took to be a mistake but could read (a ``UsdGeom.Camera`` without the camera role)."""
     camera: Camera | None = None
     """The stage's own endoscope camera (role ``"camera"``), its image size settled, or None: the scene then has
     ``scenes.default_camera`` (``scenes.scene_camera`` gives whichever it has)."""

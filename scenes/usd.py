@@ -590,9 +590,12 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
     path_prims: list[str] = []
     cameras: list = []
     points: dict[str, list] = {role: [] for role in ("emitter", "suction", "flowEnd", "flowMiddle", "fixedEmission")}
+    unassigned_cameras: list[str] = []
     for prim in Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)):
         attr = prim.GetAttribute(ROLE_ATTR)
         if not attr or not attr.HasAuthoredValue():
+            if prim.IsA(UsdGeom.Camera):
+                unassigned_cameras.append(str(prim.GetPath()))
             continue
         role = reader.raw(prim, ROLE_ATTR, ("string",), "string", required=True)
         if role not in ROLES:
@@ -652,8 +655,14 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
     domain_min = domain_max = None
     if default_prim:
         domain_min, domain_max = reader.box(default_prim, "hemosuction:domainMin", "hemosuction:domainMax")
+    notes = []
+    if not cameras and unassigned_cameras:
+        notes.append(f"{file}: <{unassigned_cameras[0]}> is a UsdGeom.Camera without {ROLE_ATTR} = \"camera\", so it "
+                     "is not the scene's camera; the scene looks straight down over the domain (give the prim the "
+                     "role to use it)")
     return SceneDescription(
         name=name,
+        warnings=notes,
         meshes=meshes,
         solid=solids[0] if solids else None,
         emitter=emitter,
@@ -699,6 +708,7 @@ def describe(path: str | os.PathLike, *, name: str | None = None,
             noted += [" ".join(str(d.commentary).split()) for d in trap.GetWarnings()]
             trap.Clear()
     described = {p.split(": ", 2)[-1] for p in problems}
-    description.warnings = problems + [f"{path}: USD: {n}" for n in noted if not any(d in n for d in described)]
+    description.warnings = problems + [f"{path}: USD: {n}" for n in noted if not any(d in n for d in described)] \
+        + description.warnings
     description.layers = used_layers(stage)
     return description

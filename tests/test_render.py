@@ -88,6 +88,56 @@ def test_surface_normals_of_a_plane_and_a_tilted_plane():
     assert not n[2, 3].any()
 
 
+def _tilted(scene, degrees):
+    """The default camera turned about x through the domain's centre, with square pixels."""
+    cam = default_camera(scene)
+    middle = 0.5 * (scene.domain_min + scene.domain_max)
+    a = np.radians(degrees)
+    rot = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    pose = cam.pose.copy()
+    pose[:3, :3] = rot @ pose[:3, :3]
+    pose[:3, 3] = middle + rot @ (pose[:3, 3] - middle)
+    return type(cam)(fx=cam.fx, fy=cam.fx, cx=cam.cx, cy=cam.cy, pose=pose, width=cam.width, height=cam.height)
+
+
+@pytest.mark.parametrize("degrees", [30.0, 45.0])
+def test_the_volume_in_view_does_not_grow_with_the_tilt(tmp_path, degrees):
+    """A tilted camera shows the volume of the blood it sees, as the straight-down one does (a horizontal footprint
+    would count 1/cos(tilt) too much); the walls hide the blood in the strip behind them."""
+    description = builtin_description("case1", with_solid=True)
+    description.camera = CameraSpec.from_camera(_tilted(resolve("case1"), degrees))
+    stage = write_stage(description, tmp_path / "tilt.usda")
+    out = tmp_path / "frames"
+    assert main(["render", "--scene", str(stage), "--out", str(out), *FLAGS, "--width", "128",
+                 "--control-only"]) == 0
+    info = json.loads((out / "render.json").read_text())
+    volume = info["colour_model"]["particle_volume_cm3"]
+    assert [f["step"] for f in info["frames"]] == [40, 50]  # from t0, and the last step
+    for f in info["frames"]:
+        assert 0.5 * f["particles"] < f["particles_seen"] <= f["particles"]
+        assert f["volume_ml"] == pytest.approx(f["particles_seen"] * volume, rel=0.06)
+
+
+def test_the_tissue_hides_the_blood_and_the_tool_behind_it(tmp_path):
+    """A camera under case1's floor, looking up at it: the blood and the tool lie behind the tissue."""
+    scene = resolve("case1")
+    cam = default_camera(scene)
+    pose = cam.pose.copy()
+    pose[:3, 1], pose[:3, 2] = -pose[:3, 1], -pose[:3, 2]  # looking up (a rotation of 180° about x)
+    pose[1, 3] = -30.0
+    description = builtin_description("case1", with_solid=True)
+    description.camera = CameraSpec.from_camera(type(cam)(fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, pose=pose,
+                                                          width=cam.width, height=cam.height))
+    out = tmp_path / "frames"
+    assert main(["render", "--scene", str(write_stage(description, tmp_path / "under.usda")), "--out", str(out),
+                 *FLAGS]) == 0
+    info = json.loads((out / "render.json").read_text())
+    empty = _rgb(out / info["empty"])
+    for f in info["frames"][1:]:
+        assert f["particles"] > 0 and f["particles_seen"] == 0 and f["volume_ml"] == 0.0
+        np.testing.assert_array_equal(_rgb(out / f["frame"]), empty)  # no blood, no tool
+
+
 def test_render_uses_the_stages_own_camera(tmp_path):
     scene = resolve("case1")
     cam = default_camera(scene)
@@ -145,7 +195,9 @@ def test_an_interrupted_render_keeps_its_frames_and_says_so(tmp_path):
     for sub in ("frames", "masks", "depth"):
         (out / sub).mkdir()
     camera = default_camera(scene).resized(64)
-    assert render_cli._execute(args, settings, scene, camera, out, "cpu", stop, 0.0) == 130
+    import warp as wp
+
+    assert render_cli._execute(args, settings, scene, camera, out, wp.get_device("cpu"), stop, 0.0) == 130
     info = json.loads((out / "render.json").read_text())
     assert info["interrupted"] is True
     assert [f["step"] for f in info["frames"]] == [0, 10, 20]

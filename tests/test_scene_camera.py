@@ -88,8 +88,11 @@ def test_a_dcc_camera_projects_as_usd_itself_projects(tmp_path):
     for p in corners:
         stage_point = Gf.Vec3d(p[0] / 100.0, -p[2] / 100.0, p[1] / 100.0)  # cm Y-up -> m Z-up
         ndc = projection.Transform(view.Transform(stage_point))
-        expected_u = (ndc[0] + 1.0) / 2.0 * cam.width - 0.5  # NDC ±1 at the apertures' edges; image y runs down
-        expected_v = (1.0 - ndc[1]) / 2.0 * cam.height - 0.5
+        # NDC ±1 at the apertures' edges; square pixels, the horizontal aperture across the width; image y down.
+        tan_x = usd_camera.horizontalAperture / (2 * usd_camera.focalLength)
+        tan_y = usd_camera.verticalAperture / (2 * usd_camera.focalLength)
+        expected_u = (ndc[0] + 1.0) / 2.0 * cam.width - 0.5
+        expected_v = cam.cy - ndc[1] * tan_y * cam.width / (2 * tan_x)
         u, v = cam.project(p)
         assert (u, v) == pytest.approx((expected_u, expected_v), abs=1e-6 * cam.width)
 
@@ -106,8 +109,10 @@ def test_the_default_resolution_gives_the_default_pixel_size(tmp_path, case1):
     description = builtin_description("case1", with_solid=True)
     description.camera = spec
     cam = load(write_stage(description, tmp_path / "c.usda")).camera
-    depth = float((0.5 * (case1.domain_min + case1.domain_max) - cam.center) @ cam.pose[:3, 2])
-    assert depth / cam.fx == pytest.approx(0.4, rel=0.05)  # one pixel's size at the domain's centre [cm]
+    pool = np.array([5.0, case1.tool_min[1], 4.1])  # the tool box's x–z centre at its lowest height
+    depth = float((pool - cam.center) @ cam.pose[:3, 2])
+    assert depth / cam.fx == pytest.approx(0.4, rel=0.05)  # one pixel's size where it looks at the pool [cm]
+    assert cam.fx == cam.fy  # square pixels
 
 
 def test_resized_keeps_the_view(case1):
@@ -173,6 +178,7 @@ def test_bad_cameras_are_refused_naming_prim_and_attribute(tmp_path):
 
     msg = _error(tmp_path, away)
     assert "</Cavity/Endoscope> xformOpOrder: the camera does not look at the cavity" in msg and "behind it" in msg
+    assert "it sees no point of the tissue" in msg
 
     def aside(stage):  # looking down, 40 cm to the side: the cavity is outside its narrow view
         camera = _define(stage)
@@ -180,7 +186,30 @@ def test_bad_cameras_are_refused_naming_prim_and_attribute(tmp_path):
         xf.AddTranslateOp().Set(Gf.Vec3d(45.0, 50.0, 4.1))
         xf.AddRotateXOp().Set(-90.0)
 
-    assert "falls outside its image" in _error(tmp_path, aside)
+    assert "lies outside its image" in _error(tmp_path, aside)
+
+
+def test_an_endoscope_close_over_the_pool_is_taken(tmp_path):
+    """2 cm over case1's floor, looking straight down, or low over the rim aimed into the pool: the domain's centre
+    is behind or beside such a camera, but it sees the cavity."""
+    from pxr import Gf, UsdGeom
+
+    def close(stage):
+        xf = UsdGeom.Xformable(_define(stage).GetPrim())
+        xf.AddTranslateOp().Set(Gf.Vec3d(3.0, 3.0, 1.5))
+        xf.AddRotateXOp().Set(-90.0)
+
+    cam = load(_stage_with(tmp_path, close, name="close.usda")).camera
+    assert np.allclose(cam.pose[:3, 2], [0, -1, 0]) and cam.width >= 1
+
+    def rim(stage):  # over the x = 10 wall, 4.5 cm up, aimed 50° down toward -x
+        xf = UsdGeom.Xformable(_define(stage).GetPrim())
+        xf.AddTranslateOp().Set(Gf.Vec3d(10.5, 4.5, 4.1))
+        xf.AddRotateYOp().Set(90.0)
+        xf.AddRotateXOp().Set(-50.0)
+
+    cam = load(_stage_with(tmp_path, rim, name="rim.usda")).camera
+    assert cam.pose[1, 2] < -0.7 and cam.pose[0, 2] < -0.5  # looking down and toward -x
 
 
 def test_scene_show_names_the_camera(tmp_path, capsys):
@@ -193,3 +222,15 @@ def test_scene_show_names_the_camera(tmp_path, capsys):
     path = write_stage(description, tmp_path / "c.usda")
     assert main(["scene", "show", str(path)]) == 0
     assert "camera    the stage's: at" in capsys.readouterr().out
+
+
+def test_a_camera_without_the_role_is_named_in_a_warning(tmp_path, capsys):
+    from hemosuction.tools.cli import main
+
+    path = _stage_with(tmp_path, lambda stage: _define(stage, role=False), name="norole.usda")
+    scene = load(path)
+    assert scene.camera is None
+    assert any("</Cavity/Endoscope> is a UsdGeom.Camera without hemosuction:role" in w for w in scene.warnings)
+    assert main(["scene", "validate", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "the default camera, 1 warning(s)" in out and "without hemosuction:role" in out

@@ -223,3 +223,15 @@ def test_summary_reports_the_gap_closed():
     s = tw.summarise(noisy, ["oracle", "open", "masks"])
     assert s["masks"]["gap_closed"] is None
     assert "gap within spread" in tw.format_twin(s, "t")
+
+
+def test_the_rate_after_50_steps_is_the_last_update_at_or_before_it():
+    corrections = [{"step": s} for s in range(0, 70, 10)]
+    record = {"rate_estimates": [1.0, 1.1, 1.2, 1.3, 1.4, 1.5, 1.6], "corrections": corrections,
+              "remaining": [1.0] * 61}
+    assert tw.rate_after(record) == 1.5
+    corrections[3] = {"step": 30, "skipped": "no frame"}  # no update at 30: one estimate fewer by step 50
+    record["rate_estimates"] = record["rate_estimates"][:-1]
+    assert tw.rate_after(record) == 1.4
+    assert tw.rate_after({**record, "remaining": [1.0] * 41}) is None  # a run shorter than 50 steps
+    assert tw.rate_after({**record, "rate_estimates": []}) is None

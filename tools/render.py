@@ -8,17 +8,20 @@ own is ``scenes.scene_camera(scene)``):
   with n the surface normal (from the hit points of neighbouring pixels) and l the direction back to the camera.
   A pixel whose ray meets no tissue is ``VOID_RGB``;
 - **the blood**: its thickness D [cm] along each pixel's ray, the particles splatted to the image
-  (``pbf.CameraView.depth``: each spreads its volume, spacing³, over a disc of radius h), attenuates each channel by
+  (``pbf.CameraView.depth``: each that the tissue does not hide spreads its volume, spacing³, over a disc of radius
+  h), attenuates each channel by
   Beer–Lambert, ``I = I_tissue · exp(−μ · D)`` with ``pbf.camera.BLOOD_ATTENUATION_RGB``: the model that
   ``tools.bloodvolume`` inverts (per-channel attenuation over the tissue's colour);
-- **the tool**: its column (tip to tip + height, ``NOZZLE_RADIUS``) drawn over everything in ``TOOL_RGB``.
+- **the tool**: its column (tip to tip + height, ``NOZZLE_RADIUS``) drawn in ``TOOL_RGB`` where the tissue does not
+  stand in front of it.
 
 A pixel is blood in the **mask** where D > ``pbf.camera.MASK_DEPTH``. ``volume(depth)`` is what the view holds,
-Σ D · footprint [cm³ = ml] (``CameraView.surface``'s horizontal footprint of each pixel), which a frame's
-ground truth records for checking a volume estimate (``hemosuction bloodvolume``).
+Σ D · A [cm³ = ml] with A the pixel's cross-section across the view where its ray meets the tissue
+(``CameraView.pixel_area``), which a frame's ground truth records for checking a volume estimate
+(``hemosuction bloodvolume``).
 
-``render_run`` runs an episode (``mpc.Episode``) and calls a writer every ``every`` steps; ``hemosuction render``
-(``tools.render_cli``) writes its frames, masks and ``render.json``.
+``render_run`` runs an episode (``mpc.Episode``) and calls a writer at step 0, every ``every`` steps and at the
+last step; ``hemosuction render`` (``tools.render_cli``) writes its frames, masks and ``render.json``.
 """
 
 from __future__ import annotations
@@ -68,7 +71,10 @@ class FrameRenderer:
         self.camera = camera
         self.tool_height = float(tool_height)
         """Length of the tool's column above its tip [cm] (``Scene.suction.height``)."""
-        points, self.footprint, self.hit = self.view.surface
+        points, _, self.hit = self.view.surface
+        self.pixel_area = self.view.pixel_area
+        """Each pixel's cross-section across the view at the tissue [cm²] (``CameraView.pixel_area``)."""
+        self._surface_depth = np.where(self.hit, (points - camera.center) @ camera.pose[:3, 2], np.inf)
         toward = camera.center
         normals = surface_normals(points, self.hit, toward)
         to_camera = toward - points
@@ -87,8 +93,8 @@ class FrameRenderer:
         return self.view.depth(state)[0]
 
     def volume(self, depth: np.ndarray) -> float:
-        """The blood a thickness image shows, Σ D · footprint [cm³ = ml]."""
-        return float(np.sum(np.asarray(depth) * self.footprint))
+        """The blood a thickness image shows, Σ D · ``pixel_area`` [cm³ = ml]."""
+        return self.view.volume(depth)
 
     def frame(self, depth: np.ndarray, nozzle=None) -> np.ndarray:
         """The RGB frame (rows, columns, 3) uint8 of a thickness image [cm], with the tool at ``nozzle`` [cm] (its
@@ -104,8 +110,8 @@ class FrameRenderer:
         return np.asarray(depth) > MASK_DEPTH
 
     def tool_mask(self, nozzle) -> np.ndarray:
-        """Pixels (rows, columns) bool that the tool's column covers: discs of ``NOZZLE_RADIUS`` projected along its
-        axis from the tip up, those in front of the camera only."""
+        """Pixels (rows, columns) bool where the tool's column is seen: discs of ``NOZZLE_RADIUS`` projected along
+        its axis from the tip up, where they lie in front of the camera and of the tissue that pixel's ray meets."""
         cam = self.camera
         tip = np.asarray(nozzle, dtype=float).reshape(3)
         rows, cols = self.shape
@@ -118,16 +124,19 @@ class FrameRenderer:
                 continue
             pu, pv = cam.project(p)
             radius = NOZZLE_RADIUS * cam.fx / depth
-            out |= (u - pu) ** 2 + (v - pv) ** 2 <= max(radius, 0.5) ** 2
+            disc = (u - pu) ** 2 + (v - pv) ** 2 <= max(radius, 0.5) ** 2
+            out |= disc & (depth - NOZZLE_RADIUS <= self._surface_depth)
         return out
 
 
 def render_run(episode, renderer: FrameRenderer, write: Callable[[dict], None], *, every: int = 10,
-               stop: Callable[[], bool] | None = None) -> dict:
-    """Run ``episode`` (its warm-up, then its first variant) and hand ``write`` a frame record at step 0 and every
-    ``every`` steps after: ``{"step", "phase", "depth", "frame", "mask", "volume_ml", "particles"}``. ``stop()`` True
-    ends the run at the next step (the returned dict says ``interrupted``). Returns ``{"frames", "interrupted",
-    "policy", "variants"}``."""
+               stop: Callable[[], bool] | None = None, first: int = 0) -> dict:
+    """Run ``episode`` (its warm-up, then its first variant) and hand ``write`` a frame record at step ``first``
+    (0, or the warm-up's length: t0), every ``every`` steps after it and at the last step: ``{"step", "phase", "depth", "frame", "mask", "volume_ml", "particles"}``. ``stop()`` True
+    ends the run at the next step (the returned dict says ``interrupted``). The last step of the episode is always
+    written. A record's ``particles`` counts the blood in the cavity, ``particles_seen`` what the camera sees of it
+    (the tissue hides none of it from a camera straight above). Returns ``{"frames", "interrupted", "policy",
+    "variants"}``."""
     from hemosuction.mpc import Interrupted
 
     if every < 1:
@@ -135,19 +144,26 @@ def render_run(episode, renderer: FrameRenderer, write: Callable[[dict], None], 
     written = {"frames": 0}
     nozzle_start = np.asarray(episode.scene.suction.start, dtype=float)
 
+    last = episode.settings.warmup + (episode.settings.steps if episode.policies else 0)
+
     def record(step: int, phase: str, state, nozzle) -> None:
         depth = renderer.depth(state)
-        status = state.particle_status.numpy()[: episode.model.particles_per_world]
+        n = episode.model.particles_per_world
+        status = state.particle_status.numpy()[:n]
+        seen = renderer.view.seen(state)[:n]
         write({"step": step, "phase": phase, "depth": depth, "frame": renderer.frame(depth, nozzle),
-               "mask": renderer.mask(depth), "volume_ml": renderer.volume(depth), "particles": int(np.sum(status == 1))})
+               "mask": renderer.mask(depth), "volume_ml": renderer.volume(depth), "particles": int(np.sum(status == 1)),
+               "particles_seen": int(np.sum(seen)), "nozzle": np.asarray(nozzle, dtype=float).reshape(3).tolist()})
         written["frames"] += 1
 
     def observer(r) -> None:
-        if (r.step + 1) % every == 0:
-            record(r.step + 1, r.phase, r.state, r.nozzle)
+        step = r.step + 1
+        if step >= first and ((step - first) % every == 0 or step == last):
+            record(step, r.phase, r.state, r.nozzle)
 
     interrupted = False
-    record(0, "warmup", episode.loop.state if episode.initial is None else episode.initial, nozzle_start)
+    if first == 0:
+        record(0, "warmup", episode.loop.state if episode.initial is None else episode.initial, nozzle_start)
     try:
         episode.warm_up(observer=observer, stop=stop)
         policy = episode.policies[0] if episode.policies else None

@@ -5,8 +5,12 @@
 Writes into ``--out`` (a new or empty folder): ``frames/frame_SSSSS.png`` (RGB), ``masks/mask_SSSSS.png`` (255 where
 the view shows blood), ``depth/depth_SSSSS.npy`` (the blood's thickness along each ray [cm], float32), with SSSSS
 the simulation step; ``empty.png`` (the empty cavity, the background a volume estimate divides by);
-``footprint.npy`` (the horizontal area each pixel covers on the tissue [cm²]) and ``render.json`` (the camera, the
-colour model, the settings and, per frame, its step, phase, the particles and the volume the view holds [ml]).
+``pixel_area.npy`` (per pixel the area [cm²] that turns its thickness into volume, ``pbf.CameraView.pixel_area``;
+0 where the ray meets no tissue) and ``render.json``: the camera (OpenCV axes: x right, y down, z forward; ``pose``
+maps camera to scene coordinates [cm], Y up), the colour model, ``pixel_area_cm2`` (its mean over the tissue: the
+``--pixel-area`` of ``hemosuction bloodvolume calibrate`` for a view straight down), the settings, device and
+versions and, per frame, its step, time [s], phase, the nozzle [cm], the particles in the cavity and those the
+camera sees (the tissue may hide some), and the volume the view holds [ml].
 Every file goes to a temporary name first; ``render.json`` is written last, so a folder without it is incomplete.
 Ctrl-C ends the run at the next step, keeps the frames written and writes ``render.json`` with
 ``"interrupted": true`` (exit 130).
@@ -26,6 +30,9 @@ RENDER_FORMAT = "hemosuction-render"
 RENDER_VERSION = 1
 DEFAULT_WIDTH = 320
 """Default frame width [pixels]; the scene camera's own resolution is kept with --width 0."""
+MIN_WIDTH, MAX_WIDTH = 16, 2048
+"""Frame widths ``--width`` takes [pixels]: below 16 a pixel is coarser than a particle's footprint and the splat no
+longer keeps the volume; above 2048 a frame costs seconds and gigabytes on a CPU."""
 
 
 def register(subparsers) -> None:
@@ -48,8 +55,9 @@ def register(subparsers) -> None:
         ),
         epilog=(
             "writes: frames/frame_SSSSS.png, masks/mask_SSSSS.png, depth/depth_SSSSS.npy (SSSSS: the step),\n"
-            "empty.png, footprint.npy and render.json (written last: camera, colour model, settings, per frame the\n"
-            "volume the view holds [ml])\n\n"
+            "empty.png, pixel_area.npy and render.json (written last: camera, colour model, settings, per frame the\n"
+            "volume the view holds [ml]); the last step is always rendered. Frames for 'hemosuction bloodvolume\n"
+            "curve': --control-only (from t0, when the suction starts)\n\n"
             "example (about a minute on a 2-core CPU):\n"
             "  hemosuction render --scene case1 --policy fixed-middle --out out/frames"
         ),
@@ -60,10 +68,15 @@ def register(subparsers) -> None:
     parser.add_argument("--policy", default="mpc", choices=POLICY_NAMES, help="the controller (default mpc)")
     parser.add_argument("--every", type=integer(1, MAX_STEPS), default=10, metavar="STEPS",
                         help="steps between two frames (default 10)")
-    parser.add_argument("--width", type=integer(0, 4096), default=DEFAULT_WIDTH, metavar="PIXELS",
-                        help=f"frame width (default {DEFAULT_WIDTH}; the height in proportion); 0: the camera's own "
-                             "resolution")
+    parser.add_argument("--width", type=integer(0, MAX_WIDTH), default=DEFAULT_WIDTH, metavar="PIXELS",
+                        help=f"frame width, {MIN_WIDTH}-{MAX_WIDTH} (default {DEFAULT_WIDTH}; square pixels, the "
+                             "height in the field of view's proportion); 0: the camera's own resolution")
+    parser.add_argument("--control-only", action="store_true",
+                        help="frames from t0 on only (the control phase), not the warm-up's")
     _add_run_flags(parser)
+    for action in parser._actions:
+        if action.dest == "seed":
+            action.help = "seed of the start-candidate sampling (default 0)"
     parser.set_defaults(func=_render)
 
 
@@ -91,6 +104,9 @@ def _render(args: argparse.Namespace) -> int:
 
     from .outputs import OutputError, OutputPaths
 
+    if 0 < args.width < MIN_WIDTH:
+        return _fail(f"--width {args.width}: at least {MIN_WIDTH} pixels (a coarser pixel than a particle's footprint "
+                     "loses the volume), or 0 for the camera's own resolution")
     try:
         scene = resolve(args.scene)
         camera = scene_camera(scene)
@@ -131,20 +147,30 @@ def _execute(args, settings: dict, scene, camera, folder: Path, device, stop, cl
     from .interrupts import EXIT_INTERRUPTED
     from .outputs import atomic_path, write_image, write_json
     from .render import AMBIENT, FrameRenderer, render_run
+    from .run_cli import _versions
 
     episode = Episode(scene, args.policy, EpisodeSettings.from_dict(settings), device=device)
     renderer = FrameRenderer(episode.model, camera, tool_height=scene.suction.height)
     rows, cols = renderer.shape
     total = settings["warmup"] + settings["steps"]
+    first = settings["warmup"] if args.control_only else 0
+    count = len(set(range(first, total + 1, args.every)) | {first, total})
     print(f"render {scene.name} with {args.policy}: {cols} x {rows} pixels every {args.every} steps "
-          f"({total // args.every + 1} frames), {'the stage' if scene.camera is not None else 'the default'} camera",
-          flush=True)
+          f"({count} frame{'s' if count != 1 else ''}), {'the stage' if scene.camera is not None else 'the default'} "
+          "camera", flush=True)
+    note = presets.describe_differences(settings, mpc=args.policy in ("mpc", "mpc-global"))
+    if note:
+        print(f"  {note}")
+    if args.every > total:
+        print(f"  note: --every {args.every} is longer than the episode ({total} steps): only the first and last "
+              "steps are rendered")
     write_image(folder / "empty.png", renderer.frame(np.zeros(renderer.shape)))
-    with atomic_path(folder / "footprint.npy") as tmp:
+    with atomic_path(folder / "pixel_area.npy") as tmp:
         with open(tmp, "wb") as f:
-            np.save(f, renderer.footprint.astype(np.float32))
+            np.save(f, renderer.pixel_area.astype(np.float32))
     frames = []
-    bar = tqdm(total=total // args.every + 1, unit="frame", disable=None, leave=False)
+    bar = tqdm(total=count, unit="frame", disable=None, leave=False)
+    dt = episode.model.params.dt
 
     def write(r: dict) -> None:
         name = f"{r['step']:05d}"
@@ -153,32 +179,40 @@ def _execute(args, settings: dict, scene, camera, folder: Path, device, stop, cl
         with atomic_path(folder / "depth" / f"depth_{name}.npy") as tmp:
             with open(tmp, "wb") as f:
                 np.save(f, r["depth"].astype(np.float32))
-        frames.append({"step": r["step"], "phase": r["phase"], "frame": f"frames/frame_{name}.png",
-                       "mask": f"masks/mask_{name}.png", "depth": f"depth/depth_{name}.npy",
-                       "volume_ml": r["volume_ml"], "particles": r["particles"]})
+        frames.append({"step": r["step"], "time_s": r["step"] * dt, "phase": r["phase"],
+                       "frame": f"frames/frame_{name}.png", "mask": f"masks/mask_{name}.png",
+                       "depth": f"depth/depth_{name}.npy", "volume_ml": r["volume_ml"], "particles": r["particles"],
+                       "particles_seen": r["particles_seen"], "nozzle": r["nozzle"]})
         bar.update(1)
 
     try:
-        run = render_run(episode, renderer, write, every=args.every, stop=stop)
+        run = render_run(episode, renderer, write, every=args.every, stop=stop, first=first)
     finally:
         bar.close()
     spacing = episode.model.params.rest_spacing
+    hit = renderer.hit
     write_json(folder / "render.json", {
         "format": RENDER_FORMAT, "version": RENDER_VERSION, "scene": scene.name, "scene_source": scene.source,
         "solid_hash": scene.solid_hash, "policy": run["policy"], "variants": run["variants"],
-        "settings": {**settings, "every": args.every},
+        "preset": args.preset, "settings": {**settings, "every": args.every, "control_only": args.control_only},
+        "not_paper_settings": {k: {"value": v, "paper": p} for k, (v, p) in presets.differences(
+            settings, mpc=args.policy in ("mpc", "mpc-global")).items()},
+        "device": {"alias": device.alias, "name": device.name}, "versions": _versions(), "dt": dt,
         "camera": {"fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy, "width": camera.width,
                    "height": camera.height, "pose": camera.pose.tolist(),
+                   "axes": "OpenCV: x right, y down, z forward; pose maps camera to scene [cm, Y up]",
                    "source": "stage" if scene.camera is not None else "default"},
+        "pixel_area": "pixel_area.npy",
+        "pixel_area_cm2": float(np.mean(renderer.pixel_area[hit])) if hit.any() else None,
         "colour_model": {"tissue_rgb": TISSUE_RGB.tolist(), "attenuation_rgb_per_cm": BLOOD_ATTENUATION_RGB.tolist(),
                          "ambient": AMBIENT, "light": "at the camera", "mask_depth_cm": MASK_DEPTH,
                          "particle_volume_cm3": spacing**3, "splat_radius_cm": renderer.view.radius},
-        "empty": "empty.png", "footprint": "footprint.npy", "frames": frames, "interrupted": run["interrupted"],
+        "empty": "empty.png", "frames": frames, "interrupted": run["interrupted"],
         "wall_seconds": time.perf_counter() - clock,
     })
     last = frames[-1] if frames else None
-    print(f"wrote {len(frames)} frames to {folder}" + (f" (last: step {last['step']}, {last['volume_ml']:.2f} ml "
-                                                       "in view)" if last else ""))
+    print(f"wrote {len(frames)} frame{'s' if len(frames) != 1 else ''} to {folder}"
+          + (f" (last: step {last['step']}, {last['volume_ml']:.2f} ml in view)" if last else ""))
     if run["variants"] > 1:
         print(f"note: {args.policy} has {run['variants']} variants on {scene.name}; the frames show the first")
     if run["interrupted"]:

@@ -129,7 +129,7 @@ def _list(args) -> int:
 
 
 def _vec(v) -> str:
-    return "(" + ", ".join(f"{float(c):.4g}" for c in v) + ")"
+    return "(" + ", ".join(f"{float(c) + 0.0:.4g}" for c in v) + ")"  # + 0.0: no "-0"
 
 
 def summary(scene) -> str:
@@ -209,7 +209,9 @@ def _validate(args) -> int:
     print(
         f"OK {args.path}: scene '{scene.name}', schema v1, {len(scene.tissue_triangles)} triangles "
         f"(solid {scene.solid_hash}), "
-        f"{len(scene.obstacle_boxes)} obstacle(s), {len(scene.landmarks.flow_ends)} flow end(s)"
+        f"{len(scene.obstacle_boxes)} obstacle(s), {len(scene.landmarks.flow_ends)} flow end(s), "
+        + (f"its own camera ({scene.camera.width} x {scene.camera.height} pixels)" if scene.camera is not None
+           else "the default camera")
         + (f", {len(scene.warnings)} warning(s):" if scene.warnings else "")
     )
     for warning in scene.warnings:

@@ -54,6 +54,22 @@ def correction_share(record: dict) -> float:
     return during / rest if rest > 0 else 0.0
 
 
+RATE_CHECK_STEP = 50
+"""Issue 17's check of the bleed-rate estimate: after this many control steps [steps]."""
+
+
+def rate_after(record: dict, steps: int = RATE_CHECK_STEP) -> float | None:
+    """The bleed-rate estimate a run (``identify``) held after ``steps`` control steps: the one the last update at
+    or before that step gave (the scene's rate before any), None for a run without estimates or shorter than that."""
+    estimates = record.get("rate_estimates") or []
+    if not estimates or len(record.get("remaining", [])) - 1 < steps:
+        return None
+    # One estimate per in-loop correction that was not skipped, in order, after the scene's own rate.
+    done = [c["step"] for c in record.get("corrections", []) if c["step"] > 0 and "skipped" not in c]
+    k = sum(1 for step in done if step <= steps)
+    return float(estimates[min(k, len(estimates) - 1)])
+
+
 def summarise(records: list[dict], modes: list[str]) -> dict:
     """Per mode: residual, τ50, τ90 (mean, std, how many runs reached it), final rate and adhesion estimates (and
     the true values), correction share. (Records written before the adhesion was identified have no adhesion.)"""
@@ -69,6 +85,7 @@ def summarise(records: list[dict], modes: list[str]) -> dict:
             "tau50": _stats([r["tau50"] for r in mine]),
             "tau90": _stats([r["tau90"] for r in mine]),
             "rate_estimate": _stats([r["rate_estimates"][-1] if r["rate_estimates"] else None for r in mine]),
+            "rate_estimate_50": _stats([rate_after(r) for r in mine]),
             "true_rate": mine[0]["true_rate"],
             "adhesion_estimate": _stats([r["adhesion_estimates"][-1] if r.get("adhesion_estimates") else None
                                          for r in mine]),
@@ -103,7 +120,8 @@ LEGEND = (
     "from t0 until 50 % / 90 % was removed ('(k/N)': reached by k of N runs). gap closed: (b − this) / (b − a) of the "
     "residual, shown where the gap b − a exceeds both runs' seed spread. image error: |D_sim − D_seen|₁ / |D_seen|₁ "
     "of the controller's picture against the frame, just before each correction (every K steps for (a), (b); (a)'s "
-    "is the frame's 8-bit rounding). bleed rate: the estimate at the end [particles / step]. adhesion: the estimate of "
+    "is the frame's 8-bit rounding). bleed rate: the estimate after 50 control steps / at the end [particles / step]. "
+    "adhesion: the estimate of "
     "the adhesion to the tissue at the end [cm/s^2], identified from the frames by descending the image loss of a "
     "replay of the last K steps (mpc.AdhesionEstimator). correction share: the corrections' time (identification "
     "included) during the control loop over the loop's time without them.")
@@ -112,13 +130,15 @@ LEGEND = (
 def format_twin(summary: dict, title: str) -> str:
     """The summary as a Markdown table."""
     lines = [f"**{title}**", "",
-             "| run | residual [%] | τ50 | τ90 | gap closed | image error | bleed rate | adhesion [cm/s²] | "
+             "| run | residual [%] | τ50 | τ90 | gap closed | image error | bleed rate at 50 / end | adhesion [cm/s²] | "
              "correction share |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for mode, s in summary.items():
         gap = s.get("gap_closed")
+        at50 = s.get("rate_estimate_50")
+        at50 = "–" if at50 is None or at50["mean"] is None else _cell(at50, digits=2)
         rate = "–" if s["rate_estimate"]["mean"] is None else (
-            f"{_cell(s['rate_estimate'], digits=2)} (true {s['true_rate']:g})")
+            f"{at50} / {_cell(s['rate_estimate'], digits=2)} (true {s['true_rate']:g})")
         adhesion = s.get("adhesion_estimate")
         adhesion = "–" if adhesion is None or adhesion["mean"] is None else (
             f"{_cell(adhesion, digits=0)} (true {s['true_adhesion']:g})")
