@@ -1,7 +1,10 @@
 """Blood volume from images: HSV segmentation, the Beer–Lambert calibration, the CLI (calibrate, estimate, curve).
 
 The images are synthetic: a pale tissue bowl under a pool of dyed water whose flat surface sits at a given level,
-rendered per channel by Beer–Lambert (blood attenuates G and B strongly, R weakly), with pixel noise, in BGR.
+rendered per channel by Beer–Lambert (blood attenuates G and B strongly, R weakly), with pixel noise, in BGR; and
+realistic-looking frames (``tests/_realistic_frames.py``: uneven pools with thin margins, specular highlights,
+uneven lighting, tissue-colour variation, another attenuation and a veiling glare) estimated with a calibration
+made on the plain bowl frames.
 """
 
 from __future__ import annotations
@@ -10,6 +13,7 @@ import argparse
 import csv
 import json
 
+import _realistic_frames as RF
 import cv2
 import numpy as np
 import pytest
@@ -18,6 +22,7 @@ from hemosuction.tools import bloodvolume_cli
 from hemosuction.tools.bloodvolume import (
     Calibration,
     HSVThresholds,
+    blood_mask,
     calibrate,
     estimate,
     segment,
@@ -187,3 +192,131 @@ def test_cli_bad_output_paths_are_refused_before_reading_frames(tmp_path, capsys
         err = capsys.readouterr().err
         assert f"{flag} " in err and words in err and "Traceback" not in err, err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file.txt"]
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Realistic frames (issue 17, item 7): thin margins, highlights, uneven lighting, tissue colour, another model.
+# ----------------------------------------------------------------------------------------------------------
+
+LEGACY = {"local_background": False, "margin_px": 0, "highlights": False}
+"""The new features off: the estimator as it was before issue 17 item 7."""
+
+
+@pytest.fixture(scope="module")
+def plain_calib() -> Calibration:
+    """Calibrated on plain bowl frames (the estimator's own model), as a user would on a dish of known volumes."""
+    images, volumes = RF.calibration_set()
+    return calibrate(images, volumes, RF.PIXEL_AREA)
+
+
+def _error(image, truth: float, calib: Calibration) -> float:
+    return (estimate(image, calib).volume_ml - truth) / truth
+
+
+def _plain(depth, light=None, alpha=None, tissue=None, seed: int = 0) -> tuple[np.ndarray, float]:
+    """A frame of the calibration's own attenuation (no veil) with one ingredient of the realistic frames added."""
+    shape = depth.shape
+    image = RF.compose(depth, np.broadcast_to(RF.TISSUE, shape + (3,)) if tissue is None else tissue,
+                       np.ones(shape) if light is None else light, np.zeros(shape) if alpha is None else alpha,
+                       np.random.default_rng(seed), mu=RF.MU, veil=0.0)
+    return image, float(depth.sum() * RF.PIXEL_AREA)
+
+
+def _bowl(level: float) -> np.ndarray:
+    yy, xx = np.mgrid[0:RF.H, 0:RF.W]
+    return np.maximum(level - 1.2 * (((xx - RF.W / 2) / (0.375 * RF.W)) ** 2
+                                     + ((yy - RF.H / 2) / (0.375 * RF.H)) ** 2), 0.0)
+
+
+def test_realistic_frames_within_5_percent_each(plain_calib):
+    """Every frame of the fixed realistic set (16 seeds, 0.9–6.3 ml, rendered with another model than the
+    calibration's) is estimated within 5 %; with the new features off most are not (so the test can fail)."""
+    frames = RF.frame_set()
+    volumes = [v for _, v in frames]
+    assert min(volumes) < 1.0 and max(volumes) > 6.0  # the set spans a range of volumes
+    errors = np.array([_error(image, v, plain_calib) for image, v in frames])
+    assert np.abs(errors).max() <= 0.05, np.round(100 * errors, 1).tolist()
+    assert np.abs(errors).mean() <= 0.03, np.round(100 * errors, 1).tolist()
+    legacy = Calibration(**{**vars(plain_calib), **LEGACY})
+    old = np.array([_error(image, v, legacy) for image, v in frames])
+    assert (np.abs(old) > 0.05).sum() >= 8 and np.abs(old).max() > 0.15, np.round(100 * old, 1).tolist()
+
+
+def test_a_highlight_on_a_pool_keeps_its_volume(plain_calib):
+    """Two saturated highlights on a pool: counted as blood with the depth around them (within 1 %), where
+    reading them as no blood loses volume; a highlight on the dry tissue is not counted."""
+    depth = _bowl(0.8)
+    alpha = np.maximum(RF._blob(depth.shape, 80, 60, 1.5, 2.0), RF._blob(depth.shape, 60, 50, 1.2, 2.0))
+    image, truth = _plain(depth, alpha=alpha)
+    result = estimate(image, plain_calib)
+    assert abs(result.volume_ml - truth) / truth < 0.01 and result.highlight_pixels > 50
+    off = Calibration(**{**vars(plain_calib), "highlights": False})
+    assert _error(image, truth, off) < -0.02
+
+    dry = RF._blob(depth.shape, 12, 12, 1.5, 2.0)
+    image, truth = _plain(depth, alpha=dry)
+    result = estimate(image, plain_calib)
+    assert result.highlight_pixels == 0 and abs(result.volume_ml - truth) / truth < 0.01
+    assert not blood_mask(image, plain_calib)[8:17, 8:17].any()
+
+
+def test_uneven_lighting_alone_does_not_bias_the_volume(plain_calib):
+    """A vignetting (0.85 in the corners) times a ±20 % gradient over the calibration's own model: within 1.5 % at
+    three levels, where one global I0 is off by more."""
+    yy, xx = np.mgrid[0:RF.H, 0:RF.W]
+    u, v = (xx - RF.W / 2) / (RF.W / 2), (yy - RF.H / 2) / (RF.H / 2)
+    light = (1 - 0.3 * (u**2 + v**2) / 2) * (1 + 0.15 * u)
+    glob = Calibration(**{**vars(plain_calib), "local_background": False})
+    for level in (0.4, 0.6, 0.8):
+        image, truth = _plain(_bowl(level), light=light, seed=int(10 * level))
+        assert abs(_error(image, truth, plain_calib)) < 0.015, level
+        assert abs(_error(image, truth, glob)) > 0.03, level
+
+
+def test_tissue_of_another_colour_does_not_bias_the_volume(plain_calib):
+    """Tissue darker and redder than the calibration's, with a smooth ±4 % texture: within 2 % (the I0 comes from
+    the frame's own tissue), where the calibration's I0 is far off."""
+    rng = np.random.default_rng(3)
+    tissue = RF.TISSUE * np.array([0.92, 0.9, 0.95]) * np.exp(0.04 * RF.smooth_field(rng, (RF.H, RF.W), 50))[..., None]
+    image, truth = _plain(_bowl(0.8), tissue=tissue)
+    assert abs(_error(image, truth, plain_calib)) < 0.02
+    assert abs(_error(image, truth, Calibration(**{**vars(plain_calib), "local_background": False}))) > 0.1
+
+
+def test_thin_margins_are_counted(plain_calib):
+    """A thin sheet (0.12 cm) whose rim tapers to 0 over 15 pixels, 5 % of its volume thinner than the 0.03 cm the
+    saturation threshold needs: within 1 % with the margins grown, more than 5 % short without; the margins do not
+    spread over the tissue."""
+    yy, xx = np.mgrid[0:RF.H, 0:RF.W]
+    r = np.hypot(xx - RF.W / 2, yy - RF.H / 2)
+    depth = 0.12 * np.clip((40 - r) / 15, 0, 1) ** 2
+    image, truth = _plain(depth)
+    assert abs(_error(image, truth, plain_calib)) < 0.01
+    assert _error(image, truth, Calibration(**{**vars(plain_calib), "margin_px": 0})) < -0.05
+    mask = blood_mask(image, plain_calib)
+    assert mask[depth > 0.005].mean() > 0.95 and not mask[r > 44].any()
+
+
+def test_calibration_settings_round_trip_and_version_1_still_loads(plain_calib, tmp_path):
+    """Version 2 files keep the settings; a version 1 file (no settings) loads with the new features off; a bad
+    setting is a ValueError naming it."""
+    custom = Calibration(**{**vars(plain_calib), "margin_px": 3, "highlights": False})
+    again = Calibration.load(custom.save(tmp_path / "c.json"))
+    assert (again.local_background, again.margin_px, again.highlights) == (True, 3, False)
+    data = json.loads((tmp_path / "c.json").read_text())
+    assert data["version"] == 2
+    for key in ("local_background", "margin_px", "highlights"):
+        del data[key]
+    data["version"] = 1
+    old = Calibration.from_dict(data)
+    assert (old.local_background, old.margin_px, old.highlights) == (False, 0, False)
+    data["version"] = 3
+    with pytest.raises(ValueError, match="version 3"):
+        Calibration.from_dict(data)
+    with pytest.raises(ValueError, match="margin_px"):
+        Calibration(**{**vars(plain_calib), "margin_px": -1})
+    with pytest.raises(ValueError, match="local_background"):
+        Calibration(**{**vars(plain_calib), "local_background": "yes"})
+    images, volumes = RF.calibration_set()
+    with pytest.raises(ValueError, match="margin_px"):
+        calibrate(images, volumes, RF.PIXEL_AREA, margin_px=2.5)

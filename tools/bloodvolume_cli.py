@@ -5,8 +5,10 @@
     hemosuction bloodvolume curve FOLDER --calib calib.json --out curve.csv [--png curve.png] [--fps 30]
 
 Blood is segmented by HSV thresholds (OpenCV units: hue 0-179, saturation and value 0-255; red wraps around hue 0,
-so the default takes hues 0-10 and 170-179); its depth comes from a per-channel Beer-Lambert fit to images of known
-volumes; volume = sum over blood pixels of depth [cm] x pixel area [cm^2] = ml.
+so the default takes hues 0-10 and 170-179), grown into its thin margins and with the specular highlights on it
+counted; its depth comes from a per-channel Beer-Lambert fit to images of known volumes, over the tissue colour seen
+around the blood in each frame (which follows uneven lighting); volume = sum over blood pixels of depth [cm] x pixel
+area [cm^2] = ml. See tools/bloodvolume.py for the model.
 """
 
 from __future__ import annotations
@@ -80,7 +82,7 @@ def register(subparsers) -> None:
 
     est = actions.add_parser("estimate", help="the blood volume one image shows (prints JSON)",
                              description="Print one JSON object: image, volume_ml, blood_pixels, area_cm2, "
-                                         "mean_depth_cm.")
+                                         "mean_depth_cm, highlight_pixels.")
     est.add_argument("image", metavar="IMAGE")
     est.add_argument("--calib", required=True, metavar="JSON", help="a file written by 'bloodvolume calibrate'")
     est.set_defaults(func=_estimate)
