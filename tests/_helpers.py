@@ -60,3 +60,17 @@ def neighbor_rows(x, active, per_world, radius, capacity=200, domain=(0.0, 5.0),
     grid.build(wp.array(np.asarray(x, np.float32), dtype=wp.vec3, device=device),
                wp.array(active.astype(np.int32), dtype=int, device=device), nbr, cnt, overflow)
     return grid, nbr.numpy(), cnt.numpy(), int(overflow.numpy()[0])
+
+
+def tilted_camera(scene, degrees: float):
+    """``scenes.default_camera(scene)`` turned about x by ``degrees`` through the domain's centre."""
+    from hemosuction.scenes import Camera, default_camera
+
+    cam = default_camera(scene)
+    middle = 0.5 * (scene.domain_min + scene.domain_max)
+    a = np.radians(degrees)
+    rot = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    pose = cam.pose.copy()
+    pose[:3, :3] = rot @ pose[:3, :3]
+    pose[:3, 3] = middle + rot @ (pose[:3, 3] - middle)
+    return Camera(fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, pose=pose, width=cam.width, height=cam.height)

@@ -10,6 +10,7 @@ import json
 import cv2
 import numpy as np
 import pytest
+from _helpers import tilted_camera
 
 from hemosuction.pbf.camera import BLOOD_ATTENUATION_RGB, MASK_DEPTH
 from hemosuction.scenes import CameraSpec, default_camera, resolve
@@ -88,24 +89,12 @@ def test_surface_normals_of_a_plane_and_a_tilted_plane():
     assert not n[2, 3].any()
 
 
-def _tilted(scene, degrees):
-    """The default camera turned about x through the domain's centre, with square pixels."""
-    cam = default_camera(scene)
-    middle = 0.5 * (scene.domain_min + scene.domain_max)
-    a = np.radians(degrees)
-    rot = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
-    pose = cam.pose.copy()
-    pose[:3, :3] = rot @ pose[:3, :3]
-    pose[:3, 3] = middle + rot @ (pose[:3, 3] - middle)
-    return type(cam)(fx=cam.fx, fy=cam.fx, cx=cam.cx, cy=cam.cy, pose=pose, width=cam.width, height=cam.height)
-
-
 @pytest.mark.parametrize("degrees", [30.0, 45.0])
 def test_the_volume_in_view_does_not_grow_with_the_tilt(tmp_path, degrees):
     """A tilted camera shows the volume of the blood it sees, as the straight-down one does (a horizontal footprint
     would count 1/cos(tilt) too much); the walls hide the blood in the strip behind them."""
     description = builtin_description("case1", with_solid=True)
-    description.camera = CameraSpec.from_camera(_tilted(resolve("case1"), degrees))
+    description.camera = CameraSpec.from_camera(tilted_camera(resolve("case1"), degrees))
     stage = write_stage(description, tmp_path / "tilt.usda")
     out = tmp_path / "frames"
     assert main(["render", "--scene", str(stage), "--out", str(out), *FLAGS, "--width", "128",

@@ -3,10 +3,10 @@ against USD's own projection, written back by scenes.write_stage, and refused wi
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest
+from _helpers import tilted_camera
 
 from hemosuction.scenes import Camera, CameraSpec, SceneError, default_camera, load, resolve, scene_camera
 from hemosuction.scenes.author import builtin_description, write_stage
@@ -15,18 +15,6 @@ from hemosuction.scenes.author import builtin_description, write_stage
 @pytest.fixture(scope="module")
 def case1():
     return resolve("case1")
-
-
-def _tilted(case1, degrees: float = 20.0) -> Camera:
-    """case1's default camera turned about x through the domain's centre."""
-    cam = default_camera(case1)
-    middle = 0.5 * (case1.domain_min + case1.domain_max)
-    a = math.radians(degrees)
-    rot = np.array([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]])
-    pose = cam.pose.copy()
-    pose[:3, :3] = rot @ pose[:3, :3]
-    pose[:3, 3] = middle + rot @ (pose[:3, 3] - middle)
-    return Camera(fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, pose=pose, width=cam.width, height=cam.height)
 
 
 def _stage_with(tmp_path, edit, *, meters_per_unit=0.01, up_axis="Y", name="cam.usda"):
@@ -53,7 +41,7 @@ def _define(stage, path="/Cavity/Endoscope", role=True):
 @pytest.mark.parametrize("meters_per_unit, up_axis", [(0.01, "Y"), (1.0, "Z"), (0.001, "Z")])
 def test_a_written_camera_reads_back_in_any_units_and_up_axis(case1, tmp_path, meters_per_unit, up_axis):
     description = builtin_description("case1", with_solid=True)
-    camera = _tilted(case1)
+    camera = tilted_camera(case1, 20.0)
     description.camera = CameraSpec.from_camera(camera)
     scene = load(write_stage(description, tmp_path / "c.usda", meters_per_unit=meters_per_unit, up_axis=up_axis))
     got = scene.camera
@@ -116,7 +104,7 @@ def test_the_default_resolution_gives_the_default_pixel_size(tmp_path, case1):
 
 
 def test_resized_keeps_the_view(case1):
-    cam = _tilted(case1)
+    cam = tilted_camera(case1, 20.0)
     big = cam.resized(4 * cam.width)
     points = np.array([[2.0, 1.0, 3.0], [8.0, 2.5, 6.0]])
     np.testing.assert_allclose((big.project(points) + 0.5) / 4, cam.project(points) + 0.5, rtol=0, atol=0.03)
@@ -218,7 +206,7 @@ def test_scene_show_names_the_camera(tmp_path, capsys):
     assert main(["scene", "show", "case1"]) == 0
     assert "camera    default (straight down)" in capsys.readouterr().out
     description = builtin_description("case1", with_solid=True)
-    description.camera = CameraSpec.from_camera(_tilted(resolve("case1")))
+    description.camera = CameraSpec.from_camera(tilted_camera(resolve("case1"), 20.0))
     path = write_stage(description, tmp_path / "c.usda")
     assert main(["scene", "show", str(path)]) == 0
     assert "camera    the stage's: at" in capsys.readouterr().out

@@ -498,23 +498,27 @@ class _Analysis:
     """Relative uncertainty of I0 common to the channels (None: 0)."""
 
 
+def _components(mask: np.ndarray, pad: int):
+    """Each 8-connected component of ``mask``: its bounding box grown by ``pad`` pixels (clipped to the image),
+    (y0, y1, x0, x1), and the component inside that box (bool)."""
+    count, labels = _cv2().connectedComponents(mask.astype(np.uint8), connectivity=8)
+    for k in range(1, count):
+        ys, xs = np.nonzero(labels == k)
+        y0, y1 = max(ys.min() - pad, 0), min(ys.max() + pad + 1, mask.shape[0])
+        x0, x1 = max(xs.min() - pad, 0), min(xs.max() + pad + 1, mask.shape[1])
+        yield (y0, y1, x0, x1), labels[y0:y1, x0:x1] == k
+
+
 def _highlights_on_blood(raw: np.ndarray, strong: np.ndarray, background: np.ndarray) -> np.ndarray:
     """Specular highlights on the blood: pixels of the unsmoothed image that are, in every channel, brighter than
     the tissue under them by ``HIGHLIGHT_GAIN`` or near white (``HIGHLIGHT_WHITE``), grown by ``HIGHLIGHT_RIM_PX``
     (their blended rim), kept where at least ``HIGHLIGHT_BLOOD_SHARE`` of the ring around them is blood."""
-    cv2 = _cv2()
     bg = np.broadcast_to(background, raw.shape)
     core = np.all(raw.astype(float) >= np.minimum(HIGHLIGHT_GAIN * bg, HIGHLIGHT_WHITE), axis=2)
     if not core.any():
         return np.zeros_like(strong)
-    count, labels = cv2.connectedComponents(core.astype(np.uint8), connectivity=8)
     out = np.zeros_like(strong)
-    pad = HIGHLIGHT_RIM_PX + 3
-    for k in range(1, count):
-        ys, xs = np.nonzero(labels == k)
-        y0, y1 = max(ys.min() - pad, 0), min(ys.max() + pad + 1, strong.shape[0])
-        x0, x1 = max(xs.min() - pad, 0), min(xs.max() + pad + 1, strong.shape[1])
-        comp = labels[y0:y1, x0:x1] == k
+    for (y0, y1, x0, x1), comp in _components(core, HIGHLIGHT_RIM_PX + 3):
         grown = _dilate(comp, HIGHLIGHT_RIM_PX)
         ring = _dilate(comp, HIGHLIGHT_RIM_PX + 2) & ~grown
         if ring.any() and strong[y0:y1, x0:x1][ring].mean() >= HIGHLIGHT_BLOOD_SHARE:
@@ -611,26 +615,19 @@ def _fill_highlights(depth: np.ndarray, known: np.ndarray, holes: np.ndarray) ->
     the ``known`` depth in a ring ``FILL_RING_PX`` wide around it (the pool's own curvature; a plane or the ring's
     mean where the ring is too small), clipped to [0, 1.5 × the ring's largest depth]; a highlight with almost no
     ring by normalized convolution of the known depth."""
-    cv2 = _cv2()
     out = depth.copy()
-    count, labels = cv2.connectedComponents(holes.astype(np.uint8), connectivity=8)
     rest = np.zeros_like(holes)
-    pad = FILL_RING_PX + 1
-    for k in range(1, count):
-        ys, xs = np.nonzero(labels == k)
-        y0, y1 = max(ys.min() - pad, 0), min(ys.max() + pad + 1, holes.shape[0])
-        x0, x1 = max(xs.min() - pad, 0), min(xs.max() + pad + 1, holes.shape[1])
-        comp = labels[y0:y1, x0:x1] == k
+    for (y0, y1, x0, x1), comp in _components(holes, FILL_RING_PX + 1):
         ring = _dilate(comp, FILL_RING_PX) & ~comp & known[y0:y1, x0:x1]
         ry, rx = np.nonzero(ring)
         if len(ry) < 3:
             rest[y0:y1, x0:x1] |= comp
             continue
-        centre = (ys.mean() - y0, xs.mean() - x0)
+        hy, hx = np.nonzero(comp)
+        centre = (hy.mean(), hx.mean())
         n = 6 if len(ry) >= 24 else 3 if len(ry) >= 8 else 1
         values = depth[y0:y1, x0:x1][ring]
         coef, *_ = np.linalg.lstsq(_quadric_terms(ry, rx, centre, n), values, rcond=None)
-        hy, hx = np.nonzero(comp)
         fill = np.clip(_quadric_terms(hy, hx, centre, n) @ coef, 0.0, 1.5 * values.max())
         out[hy + y0, hx + x0] = fill
     if rest.any():

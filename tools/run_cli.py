@@ -519,6 +519,20 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     return 0
 
 
+def summary_header(args, settings: dict, scene) -> dict:
+    """The first keys of a run's JSON summary: the scene, the policy, the preset, the settings and those that are
+    not the paper's."""
+    return {
+        "scene": {"name": scene.name, "source": scene.source, "solid_hash": scene.solid_hash, "layers": scene.layers,
+                  "warnings": scene.warnings},
+        "policy": args.policy,
+        "preset": args.preset,
+        "settings": settings,
+        "not_paper_settings": {k: {"value": v, "paper": p} for k, (v, p) in presets.differences(
+            settings, mpc=args.policy in ("mpc", "mpc-global")).items()},
+    }
+
+
 def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, blood, interruption=None) -> dict:
     """The JSON summary (module docstring); ``results`` may be empty or end in an interrupted episode."""
     from hemosuction.mpc import average_variants
@@ -570,13 +584,7 @@ def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, 
         start = variants[0]["start"] if len(complete) == 1 else None
         wall = {k: float(sum(r.wall_time.get(k, 0.0) for _, _, r in results)) for k in wall}
     return {
-        "scene": {"name": scene.name, "source": scene.source, "solid_hash": scene.solid_hash, "layers": scene.layers,
-                  "warnings": scene.warnings},
-        "policy": args.policy,
-        "preset": args.preset,
-        "settings": settings,
-        "not_paper_settings": {k: {"value": v, "paper": p}
-                               for k, (v, p) in presets.differences(settings, mpc=args.policy in ("mpc", "mpc-global")).items()},
+        **summary_header(args, settings, scene),
         "params": {"sim": sim.to_dict(), "suction": model.suction.to_dict(), "mpc": mpc.to_dict()},
         "walls": model.wall_model,
         "wall_grid": None if model.walls is None else {

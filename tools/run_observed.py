@@ -181,19 +181,13 @@ def _summary(args, settings, scene, device, twin, mode, source, camera, result, 
              clock, json_path) -> dict:
     from hemosuction.pbf import SimParams
 
-    from .presets import differences
+    from .run_cli import summary_header
 
     metrics = dict.fromkeys(("residual", "tau50", "tau90", "tau60", "path_length", "path_length_xz"))
     if result is not None:
         metrics.update({k: v for k, v in result.metrics.to_dict().items() if k in metrics})
     return {
-        "scene": {"name": scene.name, "source": scene.source, "solid_hash": scene.solid_hash, "layers": scene.layers,
-                  "warnings": scene.warnings},
-        "policy": args.policy,
-        "preset": args.preset,
-        "settings": settings,
-        "not_paper_settings": {k: {"value": v, "paper": p} for k, (v, p) in
-                               differences(settings, mpc=args.policy in ("mpc", "mpc-global")).items()},
+        **summary_header(args, settings, scene),
         "params": {"sim": SimParams().to_dict()},
         "flags": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "func"},
         "seed": settings["seed"],
