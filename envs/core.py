@@ -94,10 +94,10 @@ class SuctionBase:
     def _build(self, scene, sim: SimParams) -> SuctionWorlds:
         o = self.options
         if (self.randomization.cavity_kinds and sim.walls == "auto" and sim.adhesion == 0.0
-                and not wp.get_device(o["device"]).is_cuda):
+                and sim.wall_friction == 0.0 and not wp.get_device(o["device"]).is_cuda):
             # A new cavity every episode: on the CPU its wall grid would take seconds to sample at each reset (and
-            # is never met again), so "auto" meets those walls with the mesh query (SimParams.walls); adhesion needs
-            # the grid, and keeps it.
+            # is never met again), so "auto" meets those walls with the mesh query (SimParams.walls); adhesion and
+            # wall friction need the grid, and keep it.
             sim = dataclasses.replace(sim, walls="mesh")
         worlds = SuctionWorlds(scene, self.num_worlds, sim=sim, warmup=o["warmup"], max_steps=o["max_steps"],
                                observation=o["observation"], image_shape=o["image_shape"], max_step=o["max_step"],

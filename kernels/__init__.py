@@ -27,8 +27,8 @@ from .density import (
 from .suction import suction_displacement, apply_suction
 from .boundary import (
     CONTACT_SLOTS, closest_point_triangle, project_onto_contact, find_contacts, apply_contacts, wall_distance,
-    wall_gradient, project_onto_wall, sample_wall_sdf, refine_wall_sdf, find_wall_contacts, apply_wall_contacts,
-    push_out_of_tissue,
+    wall_gradient, project_onto_wall, wall_contact_friction, sample_wall_sdf, refine_wall_sdf, find_wall_contacts,
+    apply_wall_contacts, push_out_of_tissue,
 )
 from .integrate import (
     EmitterData,
@@ -91,6 +91,7 @@ __all__ = [
     "wall_distance",
     "wall_gradient",
     "project_onto_wall",
+    "wall_contact_friction",
     "sample_wall_sdf",
     "refine_wall_sdf",
     "find_wall_contacts",

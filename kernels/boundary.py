@@ -295,6 +295,23 @@ def project_onto_wall(
     return x + n * (radius - wall_distance(sdf, origin, cell, x))
 
 
+# Contact friction at a wall (Macklin, Müller, Chentanez and Kim 2014, "Unified particle physics for real-time
+# applications", §6.1), after one projection of ``find_wall_contacts`` / ``apply_wall_contacts`` took a particle from
+# ``y_before`` to ``y`` along the contact normal n: d = max(n · (y − y_before), 0) is the penetration the projection
+# removed, Δx_t the tangential part (on the contact plane) of the particle's displacement y − x_prev over the step
+# from where it started it. Static friction cancels Δx_t when |Δx_t| < μ d; kinetic friction shortens it by μ d.
+# Differentiable in x_prev and y (through d, which for a push reads φ at the moving point); n is a constant.
+@wp.func(module=MODULE)
+def wall_contact_friction(friction: float, n: wp.vec3, x_prev: wp.vec3, y_before: wp.vec3, y: wp.vec3) -> wp.vec3:
+    bound = friction * wp.max(wp.dot(y - y_before, n), 0.0)
+    step = y - x_prev
+    tangential = step - n * wp.dot(step, n)
+    slide = wp.length(tangential)
+    if slide < bound:
+        return y - tangential
+    return y - tangential * (bound / slide)
+
+
 # Sampling the signed distance of the tissue solid at the grid points (once, at model build), coarse grid first:
 # exact at every point, up to ``max_distance``. The sign is the winding number's, which stays right where the closest
 # point lies on a sharp edge between long thin triangles (the normal-based sign does not, there).
@@ -361,6 +378,9 @@ def refine_wall_sdf(
 # that started the step outside the solid is traced along its path (sphere tracing: steps of φ); if the path reaches
 # the surface, it crossed there, and goes onto the tangent plane at that point plus the radius, so a fast particle
 # cannot tunnel through a thin wall. Then, twice (concave corners), a particle with φ < r is pushed along ∇φ to φ = r.
+# With ``wall_friction`` μ > 0, each projection is followed by contact friction (``wall_contact_friction``, Macklin et
+# al. 2014 §6.1: the tangential displacement over the step, from ``particle_x_prev_in``, is cancelled or shortened by
+# μ times the penetration removed); μ = 0 skips it (the arithmetic of the frictionless walls, bit for bit).
 # The positions written, clamped into the domain box, are ``apply_wall_contacts``'s output bit for bit.
 @wp.kernel(module=DISCRETE_MODULE)
 def find_wall_contacts(
@@ -371,6 +391,7 @@ def find_wall_contacts(
     particle_radius: float,
     domain_lo: wp.vec3,
     domain_hi: wp.vec3,
+    wall_friction: float,
     # State in:
     particle_x_prev_in: wp.array(dtype=wp.vec3),
     particle_x_in: wp.array(dtype=wp.vec3),
@@ -408,7 +429,10 @@ def find_wall_contacts(
                     contact_kind_out[i, 0] = CONTACT_CROSSED
                     contact_normal_out[i, 0] = n
                     contact_point_out[i] = s
+                    y_before = y
                     y = project_onto_wall(sdf, origin, cell, CONTACT_CROSSED, n, s, y, particle_radius)
+                    if wall_friction > 0.0:
+                        y = wall_contact_friction(wall_friction, n, a, y_before, y)
                 t = path_len + 1.0
             t = t + d
             steps += 1
@@ -423,12 +447,17 @@ def find_wall_contacts(
                     kind = CONTACT_INSIDE
                 contact_kind_out[i, k] = kind
                 contact_normal_out[i, k] = n
+                y_before = y
                 y = project_onto_wall(sdf, origin, cell, kind, n, y, y, particle_radius)
+                if wall_friction > 0.0:
+                    y = wall_contact_friction(wall_friction, n, a, y_before, y)
     particle_x_out[i] = clamp_into_domain(y, domain_lo, domain_hi, particle_radius)
 
 
 # computeBoundaryCollision on the distance grid, the differentiable part: the projections ``find_wall_contacts``
-# chose, then into the domain box; into a fresh array. The solver runs only its adjoint.
+# chose, each followed by its contact friction when ``wall_friction`` > 0 (Macklin et al. 2014 §6.1; the tangential
+# displacement from ``particle_x_prev_in``, which gets its gradient too), then into the domain box; into a fresh
+# array. The solver runs only its adjoint.
 @wp.kernel(module=MODULE)
 def apply_wall_contacts(
     # Model:
@@ -438,7 +467,9 @@ def apply_wall_contacts(
     particle_radius: float,
     domain_lo: wp.vec3,
     domain_hi: wp.vec3,
+    wall_friction: float,
     # State in:
+    particle_x_prev_in: wp.array(dtype=wp.vec3),
     particle_x_in: wp.array(dtype=wp.vec3),
     particle_status_in: wp.array(dtype=int),
     contact_kind_in: wp.array2d(dtype=int),
@@ -451,9 +482,19 @@ def apply_wall_contacts(
     y = particle_x_in[i]
     if particle_status_in[i] == STATUS_ACTIVE:
         s = contact_point_in[i]
-        for k in range(CONTACT_SLOTS):
-            y = project_onto_wall(sdf, origin, cell, contact_kind_in[i, k], contact_normal_in[i, k], s, y,
-                                  particle_radius)
+        if wall_friction > 0.0:
+            a = particle_x_prev_in[i]
+            for k in range(CONTACT_SLOTS):
+                kind = contact_kind_in[i, k]
+                if kind != CONTACT_NONE:
+                    n = contact_normal_in[i, k]
+                    y_before = y
+                    y = project_onto_wall(sdf, origin, cell, kind, n, s, y, particle_radius)
+                    y = wall_contact_friction(wall_friction, n, a, y_before, y)
+        else:
+            for k in range(CONTACT_SLOTS):
+                y = project_onto_wall(sdf, origin, cell, contact_kind_in[i, k], contact_normal_in[i, k], s, y,
+                                      particle_radius)
         y = clamp_into_domain(y, domain_lo, domain_hi, particle_radius)
     particle_x_out[i] = y
 

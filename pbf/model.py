@@ -240,12 +240,13 @@ class Model:
         # and queries slower), and the same tree on every device.
         mesh = wp.Mesh(points=points, indices=indices, bvh_constructor="sah")
         walls = walls_for(params, mesh, verts, tris, device)
-        if params.adhesion != 0.0 and walls is None:
-            raise ValueError(
-                f"SimParams.adhesion = {params.adhesion!r} needs the wall distance grid, and this model meets its walls "
-                f"with the mesh query (SimParams.walls = {params.walls!r}"
-                + (": the grid of this solid would not fit in pbf.walls.MAX_WALL_CELLS; use a coarser wall_cell)"
-                   if params.walls == "auto" else ")"))
+        for name in ("adhesion", "wall_friction"):
+            if getattr(params, name) != 0.0 and walls is None:
+                raise ValueError(
+                    f"SimParams.{name} = {getattr(params, name)!r} needs the wall distance grid, and this model meets "
+                    f"its walls with the mesh query (SimParams.walls = {params.walls!r}"
+                    + (": the grid of this solid would not fit in pbf.walls.MAX_WALL_CELLS; use a coarser wall_cell)"
+                       if params.walls == "auto" else ")"))
         capacity = particles_per_world or max(e.max_particles for e in emitters)
         return cls(
             params=params,

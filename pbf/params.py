@@ -59,9 +59,19 @@ class SimParams:
     overhang. 0 turns it off (the default); at most particle_radius / dt² (3000 at the defaults: a stronger pull
     moves a resting particle more than its radius a step, which the walls cannot hold). It acts like gravity (before
     the walls), on the tissue only (not the domain box), within the kernel radius, and along the wall's normal only:
-    the model has no friction along walls, so it does not stop blood sliding down a slope. Needs the wall grid;
+    on its own it does not stop blood sliding down a slope; with ``wall_friction`` it raises the normal load that
+    friction grips with (a drop that runs off a 30° slope with μ = 0.3 clings there with 1500). Needs the wall grid;
     costs ≈ 3 % a step. Its gradients match finite differences as well as the default physics' up to about 1000;
     at 3000 the loss is rougher (4–10 % off in case1)."""
+    wall_friction: float = 0.0
+    """Coulomb friction coefficient μ [1] of the tissue walls, position-based (Macklin et al. 2014, "Unified particle
+    physics for real-time applications", §6.1; ``kernels.wall_contact_friction``): at each wall contact a step's
+    tangential displacement along the wall, from where the particle started the step, is cancelled if it is shorter
+    than μ times the penetration the contact removed along the normal (static friction: gravity's pull along a slope
+    of angle θ is held where tan θ < μ), else shortened by that much (kinetic friction). 0 turns it off (the default:
+    the walls only push out along their normal, and blood slides freely along them). On the tissue only (not the
+    domain box), and on the wall grid only (``walls="sdf"``, or ``"auto"`` where the grid fits; the mesh path has
+    none)."""
     max_speed: float = 250.0
     """Speed bound of a particle after a step, a CFL-style guard against blow-up [cm/s]."""
     boundary_query_distance: float = 1.0
@@ -103,9 +113,13 @@ class SimParams:
             "wall_cell": 0 < self.wall_cell <= self.particle_radius,
             "cohesion": self.cohesion >= 0,
             "adhesion": self.adhesion >= 0,
+            "wall_friction": self.wall_friction >= 0,
         }
         if self.walls not in ("auto", "sdf", "mesh"):
             raise ValueError(f"SimParams.walls = {self.walls!r} must be 'auto', 'sdf' or 'mesh'")
+        if self.wall_friction != 0.0 and self.walls == "mesh":
+            raise ValueError(f"SimParams.wall_friction = {self.wall_friction!r} needs the wall distance grid "
+                             f"(walls='sdf' or 'auto'); walls='mesh' has no friction")
         if math.isfinite(self.adhesion) and self.adhesion * self.dt**2 > self.particle_radius:
             raise ValueError(
                 f"SimParams.adhesion = {self.adhesion!r} moves a particle resting on a wall "
@@ -117,7 +131,7 @@ class SimParams:
                              f"scaled to a particle resting on the wall, one radius off it; here "
                              f"{self.particle_radius:g} >= {self.kernel_radius:g} cm)")
         ranges = {"wall_cell": f"(0, particle_radius = {self.particle_radius:g}] cm", "cohesion": "[0, ∞)",
-                  "adhesion": "[0, ∞) cm/s²"}
+                  "adhesion": "[0, ∞) cm/s²", "wall_friction": "[0, ∞)"}
         for name, ok in checks.items():
             value = getattr(self, name)
             if not ok or (isinstance(value, float) and not math.isfinite(value)):

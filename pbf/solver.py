@@ -232,9 +232,9 @@ class SolverPBF:
         lo, hi = wp.vec3(*m.domain_min), wp.vec3(*m.domain_max)
         if m.walls is not None:
             g = m.walls
-            walls = [g.sdf, wp.vec3(*g.origin), g.cell, p.particle_radius, lo, hi]
+            walls = [g.sdf, wp.vec3(*g.origin), g.cell, p.particle_radius, lo, hi, p.wall_friction]
             find, find_inputs = K.find_wall_contacts, [*walls, x_prev, x_in, status]
-            apply, inputs = K.apply_wall_contacts, [*walls, x_in, status, *contacts]
+            apply, inputs = K.apply_wall_contacts, [*walls, x_prev, x_in, status, *contacts]
         else:
             find = K.find_contacts
             find_inputs = [m.mesh.id, m.mesh_points, m.mesh_indices, p.particle_radius, p.boundary_query_distance,

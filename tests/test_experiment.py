@@ -244,3 +244,23 @@ def test_batched_runs_equal_single_runs(pool_records):
     for key, (record, error) in in_pool.items():
         assert error is None, error
         assert ex.comparable(record) == ex.comparable(alone[key])
+
+
+def test_a_journal_from_before_a_new_physics_option_resumes_and_one_of_other_physics_does_not(tmp_path):
+    """A SimParams field added since a journal was written comes at its default, which runs the physics as it was:
+    the journal's records stand. A field it recorded with another value is other physics: refused, named."""
+    import json
+
+    from hemosuction.tools.experiment import Journal, JournalError, journal_config
+
+    config = journal_config("table", "case1", {"steps": 5}, "cpu")
+    Journal(tmp_path / "runs.jsonl", config).append({"key": "mpc/0", "residual": 0.1})
+    path = tmp_path / "runs-config.json"
+    old = json.loads(path.read_text())
+    del old["sim"]["wall_friction"]  # as written before the option existed
+    path.write_text(json.dumps(old))
+    assert "mpc/0" in Journal(tmp_path / "runs.jsonl", config).records
+    old["sim"]["adhesion"] = 500.0  # made with adhesion on
+    path.write_text(json.dumps(old))
+    with pytest.raises(JournalError, match=r"sim.adhesion: 500.0 there, 0.0 now"):
+        Journal(tmp_path / "runs.jsonl", config)

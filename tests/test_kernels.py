@@ -292,7 +292,7 @@ def slab_grid(slab):
     return WallGrid.build(mesh, points.numpy(), indices.numpy().reshape(-1, 3), cell=0.05, margin=0.8, band=0.4, device="cpu")
 
 
-def wall_contacts(grid, x_prev, x, st=None, box=(-10.0, 10.0)):
+def wall_contacts(grid, x_prev, x, st=None, box=(-10.0, 10.0), friction=0.0):
     """The contacts of ``find_wall_contacts`` for particles that moved from ``x_prev`` to ``x`` (kind, normal,
     point), and the projected positions it writes (``wall_contacts.positions``)."""
     n = len(x)
@@ -300,58 +300,92 @@ def wall_contacts(grid, x_prev, x, st=None, box=(-10.0, 10.0)):
     normal = wp.full((n, K.CONTACT_SLOTS), wp.vec3(7.0), dtype=wp.vec3)
     point = wp.full(n, wp.vec3(7.0), dtype=wp.vec3)
     out = nan_vec3(n, requires_grad=False)
-    wp.launch(K.find_wall_contacts, n, inputs=[*wall_model(grid, box), vec3(x_prev, False), vec3(x, False),
+    wp.launch(K.find_wall_contacts, n, inputs=[*wall_model(grid, box, friction), vec3(x_prev, False), vec3(x, False),
                                                status(n) if st is None else st], outputs=[kind, normal, point, out])
     wall_contacts.positions = out.numpy()
     return kind, normal, point
 
 
-def wall_model(grid, box=(-10.0, 10.0)):
-    return [grid.sdf, wp.vec3(*grid.origin), grid.cell, 0.3, wp.vec3(box[0]), wp.vec3(box[1])]
+def wall_model(grid, box=(-10.0, 10.0), friction=0.0):
+    return [grid.sdf, wp.vec3(*grid.origin), grid.cell, 0.3, wp.vec3(box[0]), wp.vec3(box[1]), friction]
 
 
-def test_find_wall_contacts_writes_what_apply_wall_contacts_computes(slab_grid):
+@pytest.mark.parametrize("friction", [0.0, 0.4])
+def test_find_wall_contacts_writes_what_apply_wall_contacts_computes(slab_grid, friction):
     """On the distance grid too, the positions the discrete pass writes are the differentiable pass's output on its
-    contacts, bit for bit, for inside, near, free, tunnelling, out-of-box and inactive particles."""
+    contacts, bit for bit, for inside, near, free, tunnelling, out-of-box and inactive particles; with wall friction
+    too (the particles then also slid along the wall on the way)."""
     x = np.array([[1.0, 0.7, 1.5], [2.0, 1.1, 2.5], [3.0, 2.0, 1.0], [2.0, 0.05, 2.0], [3.9, 2.0, 0.1],
                   [1.0, 0.5, 1.0]])
     x_prev = x + [0.0, 0.8, 0.0]
     x_prev[3, 1] = 1.5
+    if friction:
+        x_prev += [[0.1, 0.0, 0.05], [0.3, 0.0, -0.2], [0.2, 0.0, 0.0], [-0.6, 0.0, 0.3], [0.0, 0.0, 0.0],
+                   [0.1, 0.0, 0.1]]
     st = wp.array([1, 1, 1, 1, 1, 0], dtype=int)
-    kind, normal, point = wall_contacts(slab_grid, x_prev, x, st, box=(0.0, 4.0))
+    kind, normal, point = wall_contacts(slab_grid, x_prev, x, st, box=(0.0, 4.0), friction=friction)
     found = wall_contacts.positions
     out = nan_vec3(len(x), requires_grad=False)
-    wp.launch(K.apply_wall_contacts, len(x), inputs=[*wall_model(slab_grid, (0.0, 4.0)), vec3(x, False), st, kind,
-                                                     normal, point], outputs=[out])
+    wp.launch(K.apply_wall_contacts, len(x), inputs=[*wall_model(slab_grid, (0.0, 4.0), friction),
+                                                     vec3(x_prev, False), vec3(x, False), st, kind, normal, point],
+              outputs=[out])
     np.testing.assert_array_equal(found, out.numpy())
     np.testing.assert_array_equal(found[5], x[5].astype(np.float32))  # inactive: left where it is
     assert found[4, 0] == np.float32(3.7) and found[4, 2] == np.float32(0.3)  # into the box
     assert (kind.numpy()[[0, 1, 3]] > 0).any(axis=1).all()
 
 
-def test_gradcheck_apply_wall_contacts(slab_grid):
+@pytest.mark.parametrize("friction", [0.0, 0.5])
+def test_gradcheck_apply_wall_contacts(slab_grid, friction):
     """The grid's projections pass the gradient of a projection onto the wall's tangent plane (I − n ∇φᵀ), for
-    particles inside, within the radius, free, and one that fell through most of the slab."""
+    particles inside, within the radius, free, and one that fell through most of the slab; with wall friction
+    (Macklin et al. 2014 §6.1) also that of the friction, in the positions and in where the particles started the
+    step, for particles it stops (static) and ones it only slows (kinetic)."""
     x = np.array([[1.0, 0.8, 1.5], [2.0, 1.1, 2.5], [3.0, 2.0, 1.0], [1.5, 0.95, 2.0], [2.5, 1.22, 2.0],
                   [2.0, 0.1, 2.0], [0.12, 0.93, 2.0]])
     x_prev = x + [0.0, 0.5, 0.0]
     x_prev[5, 1] = 1.5
     x_prev[6] = [0.12, 1.4, 2.0]
-    kind, normal, point = wall_contacts(slab_grid, x_prev, x)
+    if friction:  # slides along the top face: |Δx_t| against μ d, d the depth removed (0.5, 0.2, 0, 0.35, 0.08, 1.2)
+        x_prev += [[0.1, 0.0, 0.05], [0.3, 0.0, -0.2], [0.2, 0.0, 0.1], [0.05, 0.0, 0.3], [0.02, 0.0, 0.01],
+                   [0.2, 0.0, -0.1], [0.0, 0.0, 0.0]]
+    kind, normal, point = wall_contacts(slab_grid, x_prev, x, friction=friction)
     assert (kind.numpy()[:, 0] == 1).sum() == 4  # four crossed the top face on the way
     assert (kind.numpy()[:, 1] == 2).sum() >= 1  # one was only too close: pushed along ∇φ
-    check(K.apply_wall_contacts, len(x), [*wall_model(slab_grid), vec3(x), status(len(x)), kind, normal, point],
-          [nan_vec3(len(x))])
+    if friction:  # stopped where they started the step along the wall (static), or short of it (kinetic)
+        y = wall_contacts.positions
+        stopped = np.all(np.abs(y[:, [0, 2]] - x_prev[:, [0, 2]]) < 1e-5, axis=1)
+        np.testing.assert_array_equal(stopped, [True, False, False, False, True, True, True])
+    check(K.apply_wall_contacts, len(x), [*wall_model(slab_grid, friction=friction), vec3(x_prev), vec3(x),
+                                          status(len(x)), kind, normal, point], [nan_vec3(len(x))])
+    if friction:
+        return
     # The Jacobian of a pushed particle is the tangent projection: moving it along the normal does nothing.
     tape = wp.Tape()
     xa = vec3(x)
     out = nan_vec3(len(x))
     with tape:
-        wp.launch(K.apply_wall_contacts, len(x), inputs=[*wall_model(slab_grid), xa, status(len(x)), kind, normal,
-                                                         point], outputs=[out])
+        wp.launch(K.apply_wall_contacts, len(x), inputs=[*wall_model(slab_grid), vec3(x_prev), xa, status(len(x)),
+                                                         kind, normal, point], outputs=[out])
     tape.backward(grads={out: wp.array(np.tile([0.0, 1.0, 0.0], (len(x), 1)).astype(np.float32), dtype=wp.vec3)})
     np.testing.assert_allclose(xa.grad.numpy()[[0, 1, 3, 5]], 0.0, atol=1e-4)
     np.testing.assert_allclose(xa.grad.numpy()[2], [0.0, 1.0, 0.0], atol=1e-6)
+
+
+@pytest.mark.parametrize("friction, end", [(0.0, [1.1, 2.4]), (0.3, [1.04, 2.28]), (0.6, [1.0, 2.16]),
+                                           (1.5, [1.0, 2.0])])
+def test_wall_friction_stops_a_short_slide_and_shortens_a_long_one(slab_grid, friction, end):
+    """Position-based contact friction (Macklin et al. 2014 §6.1) on the slab's top face (y = 1, r = 0.3): a
+    particle resting on it, moved 0.1 along and 0.2 into it in a step, is pushed out by d = 0.2 and slides 0.1: μ d ≥
+    0.1 stops it where it started (static), a smaller μ d shortens the slide by μ d (kinetic); one that crossed the
+    face, 0.4 along, is projected out by d = 0.4 (0.9 → 1.3) and slides 0.4 − 0.4 μ, or not at all for μ ≥ 1."""
+    x_prev = np.array([[1.0, 1.3, 1.5], [2.0, 1.5, 2.0]])
+    x = np.array([[1.1, 1.1, 1.5], [2.4, 0.9, 2.0]])
+    kind, _, _ = wall_contacts(slab_grid, x_prev, x, friction=friction)
+    np.testing.assert_array_equal(kind.numpy()[:, :2], [[0, 2], [1, 0]])
+    y = wall_contacts.positions
+    np.testing.assert_allclose(y[:, 0], end, atol=1e-5)
+    np.testing.assert_allclose(y[:, 1:], [[1.3, 1.5], [1.3, 2.0]], atol=1e-5)
 
 
 def test_wall_grid_pushes_out_of_solid_and_stops_tunnelling(slab_grid):

@@ -133,11 +133,13 @@ def test_set_adhesion_reaches_captured_graphs_and_keeps_the_default_physics_bare
         bare.set_adhesion(100.0)
 
 
-@pytest.mark.parametrize("physics", [{}, {"cohesion": 1.0, "adhesion": 1000.0}], ids=["default", "akinci"])
+@pytest.mark.parametrize("physics", [{}, {"cohesion": 1.0, "adhesion": 1000.0},
+                                     {"wall_friction": 0.3}], ids=["default", "akinci", "friction"])
 def test_rollout_gradient_matches_finite_differences_in_the_cavity(physics):
     """The built-in cavity after its warm-up, the nozzle over the blood by the bleed (fillets, the corner of two
-    walls): dL/dU of a 2-step rollout on the wall grid within 3 % of central differences, with the default physics
-    and with surface tension and adhesion. eps = 3e-3: on this scene the float32 rounding of the loss dominates the
+    walls): dL/dU of a 2-step rollout on the wall grid within 3 % of central differences, with the default physics,
+    with surface tension and adhesion, and with wall friction (with adhesion and friction together, 5–13 % at eps
+    1e-3 – 1e-2: most particles of the pool then sit at friction's kink between sticking and sliding). eps = 3e-3: on this scene the float32 rounding of the loss dominates the
     difference below eps ≈ 1e-3 (20–80 % off at 3e-4 with the default physics, on the grid and on the mesh alike)."""
     from hemosuction.mpc import Episode, EpisodeSettings
     from hemosuction.scenes.builtin import load_builtin

@@ -316,6 +316,87 @@ def test_adhesion_holds_blood_under_an_overhang():
     assert fallen == 0.0 and fallen_median > 10.0
 
 
+SLOPE = np.radians(30.0)
+DOWN_SLOPE = np.array([np.cos(SLOPE), -np.sin(SLOPE), 0.0])
+OFF_SLOPE = np.array([np.sin(SLOPE), np.cos(SLOPE), 0.0])  # the slope's outward normal
+SLOPE_LENGTH = 20.0
+
+
+def _droplet_on_a_slope(friction: float, adhesion: float, steps: int):
+    """A 3 × 3 × 3 cube of fluid at rest spacing (27 particles), its bottom layer one radius above the top face of a
+    slab 20 × 1 × 10 cm tilted 30° (tan 30° = 0.58), falling along +x, 2 cm from its upper end, gravity on: how far
+    its centroid has moved down the slope after each step [cm] (``steps`` values), and at the end the active particles'
+    coordinates (down the slope from the upper end, off its plane [cm]) and their count."""
+    from hemosuction.scenes import EmitterSpec
+
+    p = SimParams(wall_friction=friction, adhesion=adhesion, wall_cell=0.1)
+    v, f = box_solid([0.0, -1.0, -3.0], [SLOPE_LENGTH, 0.0, 7.0])  # top face y = 0 before tilting, upper end x = 0
+    v = v[:, :1] * DOWN_SLOPE + v[:, 1:2] * OFF_SLOPE + v[:, 2:] * [0.0, 0.0, 1.0]
+    g = np.stack(np.meshgrid(*[np.arange(3)] * 3, indexing="ij"), -1).reshape(-1, 3) * p.rest_spacing
+    x = ((2.0 + g[:, :1]) * DOWN_SLOPE + (p.particle_radius + g[:, 1:2]) * OFF_SLOPE
+         + np.c_[np.zeros((27, 2)), 2.0 + g[:, 2] - p.rest_spacing])
+    e = EmitterSpec(position=(1.0, 2.0, 1.0), direction=(1.0, 0.0, 0.0), max_particles=27, start_step=NEVER)
+    model = Model.from_mesh(v, f, emitters=[e], domain_min=[-3.0, -14.0, -5.0], domain_max=[22.0, 4.0, 9.0],
+                            params=p, suction=SuctionParams(y_goal=30.0))
+    assert model.walls is not None
+    solver = SolverPBF(model)
+    a, b = model.state_with_particles(x), model.state()
+    control = model.control()
+    control.suction = False
+    start = x.mean(axis=0)
+    travel = []
+    for _ in range(steps):
+        solver.step(a, b, control)
+        a, b = b, a
+        y = a.particle_x.numpy()[a.particle_status.numpy() == 1]
+        travel.append(float((y.mean(axis=0) - start) @ DOWN_SLOPE))
+    return np.array(travel), y @ DOWN_SLOPE, y @ OFF_SLOPE, len(y)
+
+
+def test_a_droplet_runs_off_a_slope_without_adhesion():
+    """Wall friction μ = 0.3 on a 30° slope (SimParams.wall_friction; tan 30° = 0.58 > μ): gravity's pull along the
+    slope beats the friction its normal load gives, so a 27-particle droplet slides, slowed by kinetic friction: its
+    centroid moves 8.5 cm down the slope in 25 steps (15.9 cm without friction; a uniform slide would take
+    ½ g (sin 30° − μ cos 30°) t² = 7.4 cm), staying on the wall."""
+    travel, along, off, active = _droplet_on_a_slope(0.3, 0.0, 25)
+    assert active == 27
+    assert 6.0 < travel[-1] < 12.0, travel[-1]
+    assert along.max() < SLOPE_LENGTH and off.min() > 0.25  # still on the slope, outside the tissue
+
+
+def test_adhesion_and_wall_friction_hold_a_droplet_on_a_slope():
+    """Adhesion (1500 cm/s², Akinci et al. 2013) raises the normal load that wall friction (μ = 0.3) grips with, so
+    on the 30° slope the droplet clings: its upper layers settle onto the wall (the centroid moves 1.09 cm down the
+    slope in the first 20 steps, as the cube spreads into a film one radius off the wall) and then it stays, for
+    200 steps, not a millimetre further (< 0.001 cm measured; with adhesion 1000 it crept 3.0 cm before stopping, 800
+    ran off)."""
+    travel, along, off, active = _droplet_on_a_slope(0.3, 1500.0, 200)
+    assert active == 27
+    assert travel[24] < 1.5, travel[24]
+    assert abs(travel[-1] - travel[24]) < 0.05, travel[[24, -1]]
+    assert along.min() > 0.0 and along.max() < 10.0  # on the slope's upper half (the film spans 1.3–7.4 cm)
+    np.testing.assert_allclose(off, 0.3, atol=0.05)  # a film on the wall, one radius off it
+
+
+def test_adhesion_without_wall_friction_lets_a_droplet_run_off_a_slope():
+    """Adhesion pulls along the wall's normal only: without wall friction the droplet slides off the 30° slope with
+    adhesion on as without it (15.9 cm in 25 steps, as fast as ½ g sin 30° t²): it is the friction that holds it."""
+    travel, _, off, active = _droplet_on_a_slope(0.0, 1500.0, 25)
+    assert active == 27
+    assert travel[-1] > 12.0, travel[-1]
+
+
+def test_wall_friction_settings():
+    """SimParams.wall_friction is a coefficient ≥ 0, off by default, recorded by to_dict, and needs the wall grid."""
+    assert SimParams().wall_friction == 0.0 and SimParams(wall_friction=0.3).to_dict()["wall_friction"] == 0.3
+    with pytest.raises(ValueError, match=r"SimParams.wall_friction = -0.1 is out of range \(it must lie in \[0, ∞\)\)"):
+        SimParams(wall_friction=-0.1)
+    with pytest.raises(ValueError, match=r"SimParams.wall_friction = 'x' must be a number"):
+        SimParams(wall_friction="x")
+    with pytest.raises(ValueError, match=r"SimParams.wall_friction = 0.3 needs the wall distance grid"):
+        SimParams(wall_friction=0.3, walls="mesh")
+
+
 def test_adhesion_needs_the_wall_grid_and_the_settings_must_be_positive():
     scene = box_scene(size=(4.0, 4.0))
     with pytest.raises(ValueError, match=r"SimParams.adhesion = 100.0 needs the wall distance grid.*walls = 'mesh'"):

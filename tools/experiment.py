@@ -381,6 +381,16 @@ class JournalError(ValueError):
     """A journal folder that holds records made with other settings."""
 
 
+def _with_new_physics_defaults(config: dict) -> dict:
+    """A journal's config with the ``SimParams`` fields added since it was written at their defaults: a new field
+    comes as an option that is off by default (its default runs the physics as it was), so records made before it
+    are records of its default."""
+    sim = config.get("sim")
+    if not isinstance(sim, dict):
+        return config
+    return {**config, "sim": {**physics_config(), **sim}}
+
+
 class Journal:
     """Records of completed runs, one JSON object per line of ``path``, each appended and fsync'ed as it comes.
 
@@ -395,7 +405,7 @@ class Journal:
         self.config = jsonable(config)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if self.config_path.exists():
-            old = json.loads(self.config_path.read_text(encoding="utf-8"))
+            old = _with_new_physics_defaults(json.loads(self.config_path.read_text(encoding="utf-8")))
             if old != self.config and not (self.path.exists() and self.path.read_text(encoding="utf-8").strip()):
                 write_json(self.config_path, self.config)  # no record was made with the old settings
             elif old != self.config:
