@@ -155,7 +155,19 @@ class TwinResult:
     """Seconds: ``start_selection``, ``control`` (the control loop: the policy's steps and both simulations, without
     the corrections), ``correction`` (the corrections during the loop, the adhesion's identification included),
     ``identification`` (that identification's part of it), ``first_correction`` (the one at t0)."""
+    scored_by: str = "truth"
+    """What ``remaining`` and ``metrics`` score: ``"truth"`` (the twin's true simulation), ``"frames"`` (run_observed:
+    the volume the accepted frames show over t0's, held between frames) or ``"controller"`` (run_observed without a
+    frame at t0: the controller's own corrected simulation)."""
+    seen_volumes: list = field(default_factory=list)
+    """run_observed: (control step, volume [ml]) of each frame a correction accepted."""
     interrupted: bool = False
+
+
+IMPLAUSIBLE_CHANGE = 0.5
+"""run_observed: a frame whose volume differs from the last accepted one by more than this share of it (and four
+particles' volume) is not corrected toward (``corrections`` says why): a bad or misread frame would otherwise
+delete or add a pool."""
 
 
 def _true_particles(truth: Episode) -> tuple[np.ndarray, np.ndarray]:
@@ -209,9 +221,12 @@ def run_observed(scene, frames: Callable[[int], np.ndarray | None], mode: str = 
     where the frame cannot be read (a correction leaves the simulation as it is there), or None where no frame came
     (that correction is skipped and recorded as such). ``camera`` must be the camera the frames were taken with.
 
-    The scores (``remaining``, ``metrics``) are then the controller's own simulation's, corrected: the best picture
-    of the cavity it has; ``true_rate`` and ``true_adhesion`` are NaN. ``watch(k, None, own, nozzle)`` as in
-    ``run_twin``. The controller's bleed may emit up to twice the scene's ``maxParticles`` (identification can raise
+    The scores (``remaining``, ``metrics``) are then what the frames show: the volume in view of each frame a
+    correction accepted over t0's, held until the next (so τ50 and τ90 are known to ``correct_every`` steps); a
+    correction adds and removes particles, so the controller's own count is no score (it is the score only when
+    there is no frame at t0; ``scored_by`` says which). A frame whose volume jumps from the last accepted one's
+    (``IMPLAUSIBLE_CHANGE``) is not corrected toward, and no correction is made after the last step.
+    ``true_rate`` and ``true_adhesion`` are NaN. ``watch(k, None, own, nozzle)`` as in ``run_twin``. The controller's bleed may emit up to twice the scene's ``maxParticles`` (identification can raise
     its rate), and as many spare slots hold what corrections add."""
     if mode not in OBSERVED_MODES:
         raise ValueError(f"observed mode {mode!r}: choose from {', '.join(OBSERVED_MODES)}")
@@ -282,27 +297,39 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
         mine = own_view.depth(own.loop.state)[0]
         return float(np.sum(np.abs(mine - observed)) / max(np.sum(observed), 1e-9))
 
-    def correct(step: int, observed: np.ndarray | None = None) -> float | None:
+    seen_at: list[tuple[int, float]] = []  # frames mode: (control step, volume the frame shows [ml])
+
+    def correct(step: int, observed: np.ndarray | None) -> float | None:
         t = time.perf_counter()
-        observed = seen() if observed is None else observed
         if observed is None:  # no frame came: nothing to correct toward
-            result.corrections.append({"step": step, "skipped": "no frame"})
+            result.corrections.append({"step": step, "skipped": "no readable frame"})
             clock["correction"] += time.perf_counter() - t
             return None
+        shown = volume(observed)
+        if truth is None and seen_at:
+            last = seen_at[-1][1]
+            if abs(shown - last) > IMPLAUSIBLE_CHANGE * last + 4.0 * particle_volume:
+                # A frame that says the blood jumped (a bad frame, a misread one): kept out of the simulation.
+                result.corrections.append({"step": step, "skipped": f"implausible frame: {shown:.3g} ml after "
+                                                                    f"{last:.3g} ml {k_every} steps before"})
+                clock["correction"] += time.perf_counter() - t
+                return None
+        if truth is None:
+            seen_at.append((step, shown))
         result.image_error.append(image_error(observed))
         done = corrector.correct(own.loop.state, observed)[0]
         result.corrections.append({"step": step, **done.to_dict()})
         if adhesion is not None:  # the next replay starts here
             adhesion.remember(own.loop.state)
         clock["correction"] += time.perf_counter() - t
-        return volume(observed)
+        return shown
 
     if truth is not None:
         truth.warm_up(stop=stop)
     own.warm_up(stop=stop)
     if mode == "oracle":
         place_particles(own.model, own.loop.state, 0, *_true_particles(truth))
-    seen_volume = correct(0) if mode in ("masks", "identify") else None
+    seen_volume = correct(0, seen()) if mode in ("masks", "identify") else None
     clock["first_correction"], clock["correction"] = clock["correction"], 0.0  # t0's, before the control loop
     predicted_from = volume(own_view.depth(own.loop.state)[0])
     t = time.perf_counter()
@@ -330,7 +357,8 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
         path.append(x[0].copy())
         if mode == "oracle":
             place_particles(own.model, own.loop.state, 0, *_true_particles(truth))
-        if (k + 1) % k_every == 0:
+        # From frames, no correction after the last step: nothing would plan from it.
+        if (k + 1) % k_every == 0 and (truth is not None or k + 1 < settings.steps):
             if mode in ("masks", "identify"):
                 observed = seen()
                 if mode == "identify" and observed is not None and seen_volume is not None:
@@ -365,6 +393,17 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
             break
     clock["control"] = time.perf_counter() - t - clock["correction"] - watched
     result.remaining = remaining_fraction(below)
+    if truth is None and seen_at and seen_at[0][0] == 0 and seen_at[0][1] > 0:
+        # Scored by what the frames show, the only truth there is (the controller's own count moves with each
+        # correction): f(t) holds the last accepted frame's volume over t0's between frames.
+        curve = np.empty(len(below))
+        for (step, shown), nxt in zip(seen_at, [s for s, _ in seen_at[1:]] + [len(below)]):
+            curve[step:nxt] = shown / seen_at[0][1]
+        result.remaining = curve
+        result.scored_by = "frames"
+    elif truth is None:
+        result.scored_by = "controller"
+    result.seen_volumes = [(int(step), float(v)) for step, v in seen_at]
     result.nozzle_path = np.asarray(path)
     result.metrics = suction_metrics(result.remaining, result.nozzle_path)
     result.blood_at_t0 = below[0]
@@ -385,7 +424,7 @@ def twin_record(result: TwinResult) -> dict:
         "true_adhesion": result.true_adhesion, "adhesion_estimates": result.adhesion_estimates,
         "adhesion_updates": result.adhesion_updates,
         "corrections": result.corrections, "image_error": result.image_error, "wall_time": result.wall_time,
-        "interrupted": result.interrupted,
+        "scored_by": result.scored_by, "seen_volumes": result.seen_volumes, "interrupted": result.interrupted,
     }
 
 

@@ -74,12 +74,17 @@ def test_observe_a_render_folder_corrects_toward_its_frames(render, tmp_path, ca
     tool), and every correction finds a frame."""
     out = tmp_path / "dir.json"
     assert main(["run", "--observe", str(render), "--correct-every", "5", "--json", str(out), *TINY]) == 0
-    assert "observed (the controller's corrected simulation)" in capsys.readouterr().out
-    obs = json.loads(out.read_text())["observe"]
-    assert [c["step"] for c in obs["corrections"]] == [0, 5, 10, 15, 20]
+    assert "observed (the volume the frames show)" in capsys.readouterr().out
+    info = json.loads(out.read_text())
+    obs = info["observe"]
+    assert [c["step"] for c in obs["corrections"]] == [0, 5, 10, 15]  # none after the last step
     assert not any("skipped" in c for c in obs["corrections"])
     assert obs["image_error"][0] < 0.02
-    assert obs["true_rate"] is None and obs["truth"] is None
+    assert obs["true_rate"] is None and obs["truth"] is None and obs["thickness_from"] == "render"
+    # Scored by the frames: f(t) is the volume in view over t0's, held between frames.
+    assert info["scored"] == "frames" and info["warnings"] == []
+    seen = dict(obs["seen_volumes"])
+    assert info["remaining"][12] == pytest.approx(seen[10] / seen[0])
 
 
 def test_a_frame_that_does_not_come_skips_its_correction(render, tmp_path):
@@ -91,9 +96,9 @@ def test_a_frame_that_does_not_come_skips_its_correction(render, tmp_path):
     assert main(["run", "--observe", str(sparse), "--correct-every", "5", "--identify", "--json", str(out),
                  *TINY]) == 0
     obs = json.loads(out.read_text())["observe"]
-    skipped = [c["step"] for c in obs["corrections"] if c.get("skipped") == "no frame"]
-    assert skipped == [5, 15] and len(obs["corrections"]) == 5
-    # The bleed rate is updated only across two frames in a row: after 10 (5 missing) and 20 (15 missing) none.
+    skipped = [c["step"] for c in obs["corrections"] if c.get("skipped") == "no readable frame"]
+    assert skipped == [5, 15] and len(obs["corrections"]) == 4
+    # The bleed rate is updated only across two frames in a row: after 10 (5 missing) none.
     assert len(obs["rate_estimates"]) == 1
 
 
@@ -148,3 +153,57 @@ def test_a_frame_of_another_size_is_refused_by_name(render, tmp_path, capsys):
                  *TINY]) == 2
     err = capsys.readouterr().err
     assert "frame_00045.png: 9 x 7 pixels" in err and not (tmp_path / "o.json").exists()
+
+
+def test_a_frame_whose_volume_jumps_is_not_corrected_toward(render, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(render, bad)
+    shutil.copy(bad / "empty.png", bad / "frames" / "frame_00050.png")  # step 10 reads as no blood at all
+    out = tmp_path / "bad.json"
+    assert main(["run", "--observe", str(bad), "--correct-every", "5", "--json", str(out), *TINY]) == 0
+    corrections = {c["step"]: c for c in json.loads(out.read_text())["observe"]["corrections"]}
+    assert corrections[10]["skipped"].startswith("implausible frame: 0 ml")
+    assert "skipped" not in corrections[15]
+
+
+def test_frames_numbered_otherwise_are_refused_before_the_run(render, tmp_path, capsys):
+    odd = tmp_path / "odd"
+    shutil.copytree(render, odd)
+    for f in (odd / "frames").iterdir():  # renumbered from t0 instead of from the start of the warm-up
+        f.rename(f.with_name(f"frame_{int(f.stem[6:]) + 1000:05d}.png"))
+    assert main(["run", "--observe", str(odd), "--correct-every", "5", *TINY]) == 2
+    assert "numbered by the simulation step counted from the start of the warm-up" in capsys.readouterr().err
+
+
+def test_a_labs_own_frames_with_a_calibration(tmp_path, capsys):
+    """Frames without a render.json, twice the scene camera's resolution, read with a bloodvolume calibration made
+    on frames of that camera; a calibration of another resolution is refused before the run."""
+    from hemosuction.tools import bloodvolume as B
+
+    rendered = tmp_path / "render"
+    assert main(["render", "--out", str(rendered), "--every", "5", "--width", "50", *TINY]) == 0
+    info = json.loads((rendered / "render.json").read_text())
+    lab = tmp_path / "lab"
+    shutil.copytree(rendered / "frames", lab)
+    bgr = [B.read_image(rendered / f["frame"]) for f in info["frames"][2:5]]
+    calibration = B.calibrate(bgr, [f["volume_ml"] for f in info["frames"][2:5]], info["pixel_area_cm2"])
+    calibration.save(tmp_path / "cal.json")
+    out = tmp_path / "lab.json"
+    assert main(["run", "--observe", str(lab), "--calibration", str(tmp_path / "cal.json"), "--correct-every", "5",
+                 "--json", str(out), *TINY]) == 0
+    obs = json.loads(out.read_text())["observe"]
+    assert obs["thickness_from"] == "calibration" and obs["camera"]["width"] == 50
+    assert len([c for c in obs["corrections"] if "skipped" not in c]) >= 3
+    small = B.calibrate([cv2_resize(im, (25, 21)) for im in bgr], [f["volume_ml"] for f in info["frames"][2:5]],
+                        4 * info["pixel_area_cm2"])
+    small.save(tmp_path / "small.json")
+    assert main(["run", "--observe", str(lab), "--calibration", str(tmp_path / "small.json"), *TINY]) == 2
+    assert "the calibration was made on 25 x 21 frames" in capsys.readouterr().err
+    assert main(["run", "--observe", str(rendered), "--calibration", str(tmp_path / "cal.json"), *TINY]) == 2
+    assert "is a render (render.json)" in capsys.readouterr().err
+
+
+def cv2_resize(image, size):
+    import cv2
+
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA)

@@ -468,7 +468,10 @@ def _background_map(image: np.ndarray, tissue: np.ndarray, fallback) -> tuple[np
             coef = np.linalg.solve(ak.T @ ak + 1e-9 * np.eye(ak.shape[1]), ak.T @ y[keep])
             r = y - a @ coef
             mad = np.median(np.abs(r[keep] - np.median(r[keep]))) * 1.4826 + 1e-6
-            keep = np.abs(r) < 3.0 * mad
+            kept = np.abs(r) < 3.0 * mad
+            if kept.sum() < 4 * ak.shape[1]:  # too few inliers to fit again (a nearly uniform tissue): keep these
+                break
+            keep = kept
         surface = design @ coef
         residual = log_i[..., c] - surface
         # The tissue's darker parts (vessels) stay in: they run on under the blood, and leaving them out would make

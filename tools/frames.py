@@ -14,7 +14,8 @@ A folder of frames is either
   must have.
 
 SSSSS is the simulation step the frame shows (warm-up steps included, as ``hemosuction render`` numbers them).
-``thickness(step)`` waits up to ``timeout`` seconds for a frame that is not there yet (a live camera) and returns
+``thickness(step)`` waits up to ``timeout`` seconds for a frame that is not there yet or cannot be decoded yet (a
+live camera; a grabber should still write each frame under another name and rename it when complete) and returns
 None if it does not come.
 """
 
@@ -32,11 +33,13 @@ CONSISTENCY = 0.25
 
 
 class FrameFolder:
-    """The frames in ``folder`` (module docstring). ``camera``: the scene's, used where the folder is not a render;
-    ``calibration``: a ``tools.bloodvolume.Calibration`` (needed where the folder is not a render); ``timeout``:
-    seconds to wait for a frame. Raises ValueError naming what is missing or wrong."""
+    """The frames in ``folder`` (module docstring). ``camera``: the scene's, used where the folder is not a render
+    (frames of another size but the same proportions take it at their size, ``Camera.resized``); ``calibration``: a
+    ``tools.bloodvolume.Calibration`` (needed where the folder is not a render, refused where it is); ``timeout``:
+    seconds to wait for a frame; ``stop()``: True ends a wait (Ctrl-C); ``on_wait(path)``: called once when a wait
+    for a frame begins. Raises ValueError naming what is missing or wrong."""
 
-    def __init__(self, folder, *, camera=None, calibration=None, timeout: float = 0.0):
+    def __init__(self, folder, *, camera=None, calibration=None, timeout: float = 0.0, stop=None, on_wait=None):
         from hemosuction.scenes import Camera
 
         self.folder = Path(folder)
@@ -46,9 +49,14 @@ class FrameFolder:
             raise ValueError(f"timeout: expected a finite number of seconds >= 0, got {timeout!r}")
         self.timeout = float(timeout)
         self.calibration = calibration
+        self.stop = stop
+        self.on_wait = on_wait
         info_path = self.folder / "render.json"
         self.render = None
         if info_path.is_file():
+            if calibration is not None:
+                raise ValueError(f"{self.folder} is a render (render.json): its frames are read with its own colour "
+                                 "model, so a calibration is not used; leave --calibration out")
             try:
                 info = json.loads(info_path.read_text())
                 c, model = info["camera"], info["colour_model"]
@@ -64,6 +72,7 @@ class FrameFolder:
                                  f"camera's are {self.camera.width} x {self.camera.height}")
             self.render = info
             self.frames = self.folder / "frames"
+            self.source = "render"
         else:
             if calibration is None:
                 raise ValueError(f"{self.folder}: holds no render.json, so its frames need a calibration "
@@ -72,6 +81,63 @@ class FrameFolder:
                 raise ValueError("FrameFolder: frames without a render.json need the scene's camera")
             self.camera = camera
             self.frames = self.folder
+            self.source = "calibration"
+            present = self.steps()
+            if present:
+                self._settle_size(self.path(present[0]))
+
+    def _settle_size(self, first: Path) -> None:
+        """Take the scene camera at the frames' size (same proportions), and check the calibration's."""
+        rgb = _read_rgb(first)
+        rows, cols = rgb.shape[:2]
+        cam = self.camera
+        if (rows, cols) != (cam.height, cam.width):
+            if abs(round(cols * cam.height / cam.width) - rows) > 1:
+                raise ValueError(
+                    f"{first}: {cols} x {rows} pixels, not in the proportions of the scene's camera ({cam.width} x "
+                    f"{cam.height}); give the stage the camera that took the frames (a UsdGeom.Camera with "
+                    "hemosuction:role = \"camera\" and hemosuction:camera:resolution)")
+            self.camera = cam.resized(cols)
+        shape = getattr(self.calibration, "image_shape", None)
+        if shape is not None and tuple(shape) != (rows, cols):
+            raise ValueError(f"{first}: {cols} x {rows} pixels, the calibration was made on {shape[1]} x {shape[0]} "
+                             "frames (its pixel area would not hold); calibrate on frames of this camera")
+
+    def steps(self) -> list[int]:
+        """The steps of the frames now in the folder, in order."""
+        out = []
+        for p in self.frames.glob("frame_*.png"):
+            tail = p.stem[len("frame_"):]
+            if len(tail) == 5 and tail.isdigit():
+                out.append(int(tail))
+        return sorted(out)
+
+    def check_steps(self, wanted: list[int]) -> None:
+        """Raise if the folder holds frames but none at the steps a run will read (``wanted``): a numbering that does
+        not match (frames count simulation steps from the start of the warm-up, five digits)."""
+        present = self.steps()
+        others = sorted(p.name for p in self.frames.glob("frame_*.png"))
+        if not present and others:
+            raise ValueError(f"{self.frames}: its frames ({others[0]}, …) are not named frame_SSSSS.png with SSSSS the "
+                             "simulation step in five digits")
+        if present and not set(present) & set(wanted):
+            raise ValueError(f"{self.frames}: none of its {len(present)} frames (steps {present[0]}–{present[-1]}) is at "
+                             f"a step this run corrects at ({', '.join(map(str, wanted[:4]))}, …): frames are numbered "
+                             "by the simulation step counted from the start of the warm-up")
+
+    def differences(self, scene, settings: dict, policy: str) -> list[str]:
+        """What of a render's run differs from this one's (scene, solid, policy, warm-up, steps), as warnings."""
+        if self.render is None:
+            return []
+        r, out = self.render, []
+        for what, there, here in (("scene", r.get("scene"), scene.name), ("solid", r.get("solid_hash"),
+                                  scene.solid_hash), ("policy", r.get("policy"), policy),
+                                  ("warm-up", r.get("settings", {}).get("warmup"), settings["warmup"]),
+                                  ("steps", r.get("settings", {}).get("steps"), settings["steps"])):
+            if there != here:
+                out.append(f"{self.folder} was rendered with {what} {there}, this run has {here}: its frames show "
+                           "another run")
+        return out
 
     def path(self, step: int) -> Path:
         """The file of the frame of ``step``."""
@@ -79,14 +145,21 @@ class FrameFolder:
 
     def thickness(self, step: int) -> np.ndarray | None:
         """The blood's thickness [cm] (rows, columns) the frame of ``step`` shows, NaN where it cannot be read (a
-        render's tool); None if the frame does not come within ``timeout``."""
+        render's tool); None if no readable frame comes within ``timeout`` (a frame being written is waited for, as
+        a missing one is) or ``stop()`` ends the wait."""
         path = self.path(step)
         deadline = time.monotonic() + self.timeout
-        while not path.is_file():
-            if time.monotonic() >= deadline:
-                return None
+        told = False
+        while True:
+            rgb = _try_read_rgb(path)
+            if rgb is not None or time.monotonic() >= deadline or (self.stop is not None and self.stop()):
+                break
+            if not told and self.on_wait is not None:
+                self.on_wait(path)
+                told = True
             time.sleep(min(0.05, max(deadline - time.monotonic(), 0.0)))
-        rgb = _read_rgb(path)
+        if rgb is None:
+            return None
         if rgb.shape[:2] != (self.camera.height, self.camera.width):
             raise ValueError(f"{path}: {rgb.shape[1]} x {rgb.shape[0]} pixels, the camera's are "
                              f"{self.camera.width} x {self.camera.height}")
@@ -113,12 +186,20 @@ def read_thickness(rgb: np.ndarray, background: np.ndarray, attenuation) -> np.n
 
 
 def _read_rgb(path: Path) -> np.ndarray:
-    import cv2
-
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    image = _try_read_rgb(path)
     if image is None:
         raise ValueError(f"{path}: cannot be read as an image")
-    return image[..., ::-1]
+    return image
+
+
+def _try_read_rgb(path: Path) -> np.ndarray | None:
+    """The frame as RGB, or None where there is none or it cannot be decoded (yet: a grabber still writing it)."""
+    import cv2
+
+    if not path.is_file():
+        return None
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    return None if image is None else image[..., ::-1]
 
 
 __all__ = ["CONSISTENCY", "FrameFolder", "read_thickness"]

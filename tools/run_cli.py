@@ -44,7 +44,7 @@ import time
 from pathlib import Path
 
 from . import presets
-from .cli_types import MAX_STEPS, integer
+from .cli_types import MAX_STEPS, integer, number
 from .scene_cli import add_composition_flag
 
 _DEFAULT_GRPC = "127.0.0.1:9876"
@@ -132,12 +132,16 @@ def register(subparsers) -> None:
                         "XSPH viscosity 0.05, 1.5 x the bleed: the twin experiment's) plays the cavity, is seen "
                         "through the scene's camera as 8-bit frames and is what the run scores; DIR: the frames "
                         "frame_SSSSS.png of a folder (a 'hemosuction render' folder, or a camera's frames with "
-                        "--calibration), SSSSS the step; the run then scores its own simulation")
+                        "--calibration), SSSSS the simulation step counted from the start of the warm-up (five "
+                        "digits); the run is then scored by the volume the frames show")
     g.add_argument("--correct-every", type=integer(1, MAX_STEPS), default=10, metavar="K",
                    help="control steps between two corrections, and one at t0 (default 10)")
     g.add_argument("--identify", action="store_true",
                    help="also estimate the bleed rate from the volume the frames show, and give it to the "
                         "controller's bleed")
+    g.add_argument("--adhesion-prior", type=number(0.0, 3000.0), default=500.0, metavar="CM/S2",
+                   help="with --identify: the adhesion to the tissue the controller's simulation starts from and "
+                        "identifies [cm/s^2] (default 500; 0: the adhesion is not identified, only the bleed rate)")
     g.add_argument("--calibration", type=Path, metavar="CAL.json",
                    help="with --observe DIR of a camera's frames: the 'hemosuction bloodvolume calibrate' file that "
                         "reads a frame's blood thickness")

@@ -6,11 +6,11 @@ while it runs (issue 17; the library's ``mpc.run_twin`` and ``mpc.run_observed``
   steps (and at t0), and the run is scored on the truth. The recording shows both: ``world/truth`` and
   ``world/controller`` (the controller's picture).
 - ``--observe DIR``: the frames of a folder (``tools.frames.FrameFolder``: a ``hemosuction render`` folder, or a
-  camera's ``frame_SSSSS.png`` read with ``--calibration``); no truth is simulated, so the run is scored on the
-  controller's own corrected simulation.
+  camera's ``frame_SSSSS.png`` read with ``--calibration``; SSSSS the simulation step from the start of the
+  warm-up); no truth is simulated: the run is scored by the volume the accepted frames show.
 
-``--identify`` adds the online identification (the bleed rate, and the adhesion from the prior
-``TwinSettings.adhesion_prior``). The JSON holds ``hemosuction run``'s keys for the scored simulation, plus
+``--identify`` adds the online identification (the bleed rate, and the adhesion from the prior ``--adhesion-prior``,
+0: not the adhesion). From a folder the run is scored by what the frames show (the volume in view over t0's). The JSON holds ``hemosuction run``'s keys for the scored simulation, plus
 ``observe``: the source, the mode, ``correct_every``, every correction (its step, particles removed / added, the
 image loss before and after, or ``skipped``), the image error before each, the estimates and, for the twin, the
 truth's settings. The recording starts at t0 (the warm-ups are not drawn).
@@ -29,11 +29,14 @@ def check(args) -> str | None:
     """What is wrong with the ``--observe`` flags (a message naming the flag), or None; before any simulation."""
     if args.observe is None:
         for flag, given in (("--identify", args.identify), ("--calibration", args.calibration is not None),
+                            ("--adhesion-prior", args.adhesion_prior != 500.0),
                             ("--observe-timeout", args.observe_timeout != 0.0),
                             ("--correct-every", args.correct_every != 10)):
             if given:
                 return f"{flag} needs --observe twin|DIR"
         return None
+    if 0.0 < args.adhesion_prior < 50.0:
+        return f"--adhesion-prior {args.adhesion_prior:g}: 0 (not identified) or 50-3000 cm/s^2"
     if args.init_from is not None:
         return "--init-from and --observe: choose one (with --observe the first frame seeds the controller at t0)"
     if args.usd is not None:
@@ -62,16 +65,27 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     from hemosuction.pbf import SuctionParams
     from hemosuction.scenes import scene_camera
 
+    from . import presets
     from .frames import FrameFolder
     from .interrupts import EXIT_INTERRUPTED
     from .outputs import write_json
     from .run_cli import _fail, _versions, metrics_line
     from .viewer import EpisodeRecorder, NullViewer, RerunViewer, default_blueprint, make_frame
 
-    twin = TwinSettings(correct_every=args.correct_every)
+    twin = TwinSettings(correct_every=args.correct_every, adhesion_prior=args.adhesion_prior)
     mode = "identify" if args.identify else "masks"
     camera = scene_camera(scene)
     folder = None
+    warnings = []
+    waiting = {"bar": None}
+
+    def on_wait(path) -> None:
+        text = f"  waiting up to {args.observe_timeout:g} s for {path} …"
+        if waiting["bar"] is not None:
+            waiting["bar"].write(text, file=sys.stderr)
+        else:
+            print(text, file=sys.stderr, flush=True)
+
     if args.observe != "twin":
         calibration = None
         try:
@@ -79,11 +93,15 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
                 from .bloodvolume import Calibration
 
                 calibration = Calibration.load(args.calibration)
-            folder = FrameFolder(args.observe, camera=camera, calibration=calibration, timeout=args.observe_timeout)
+            folder = FrameFolder(args.observe, camera=camera, calibration=calibration, timeout=args.observe_timeout,
+                                 stop=stop, on_wait=on_wait)
+            warm, k = settings["warmup"], args.correct_every
+            folder.check_steps([warm + j for j in range(0, settings["steps"], k)])
         except ValueError as exc:
             flag = "--calibration" if args.calibration is not None and "calibration" in str(exc) else "--observe"
-            return _fail(f"{flag}: {exc}")
+            return _fail(f"{flag} {args.calibration if flag == '--calibration' else args.observe}: {exc}")
         camera = folder.camera
+        warnings += folder.differences(scene, settings, args.policy)
     source = "twin" if folder is None else str(Path(args.observe).resolve())
     labels = ["truth", "controller"] if folder is None else ["controller"]
     drawing = bool(args.rrd or connect or args.serve)
@@ -93,11 +111,19 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
               if drawing else NullViewer())
     recorders = {v: EpisodeRecorder(viewer, scene, variant=v) for v in labels}
     floor = float(scene.tool_min[1])
-    print(f"hemosuction run: scene {scene.name}, policy {args.policy}, device {device.alias}; the controller corrected "
-          f"from {'the twin truth' if folder is None else source}'s frames every {args.correct_every} steps"
-          + (" with identification" if args.identify else "") + f" ({camera.width} x {camera.height} pixels); "
-          f"{settings['warmup']} warm-up + {settings['steps']} control steps", flush=True)
+    print(f"hemosuction run: scene {scene.name} (solid {scene.solid_hash}), policy {args.policy}, device "
+          f"{device.alias}, preset {args.preset}; the controller corrected from "
+          f"{'the twin truth' if folder is None else source}'s frames every {args.correct_every} steps"
+          + (" with identification" if args.identify else "") + f" ({camera.width} x {camera.height} pixels"
+          + ("" if folder is None else f", read with {'the render' if folder.source == 'render' else 'the calibration'}"
+             "'s colour model") + f"); {settings['warmup']} warm-up + {settings['steps']} control steps", flush=True)
+    note = presets.describe_differences(settings, mpc=args.policy in ("mpc", "mpc-global"))
+    if note:
+        print(f"  {note}")
+    for warning in warnings:
+        print(f"  warning: {warning}")
     bar = tqdm(total=settings["steps"], desc="control", unit="step", file=sys.stderr, mininterval=0.5, leave=False)
+    waiting["bar"] = bar
     warm = settings["warmup"]
 
     gate = SuctionParams().gate_half_extent
@@ -137,6 +163,8 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
                             "signal": getattr(stop, "signal", None)}
         summary = _summary(args, settings, scene, device, twin, mode, source, camera, result, interruption,
                            _versions(), clock, json_path)
+        summary["warnings"] = warnings
+        summary["observe"]["thickness_from"] = "twin frames" if folder is None else folder.source
         viewer.close()
         write_json(json_path, summary)
     except KeyboardInterrupt:
@@ -150,13 +178,17 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     if interruption is not None:
         print(f"hemosuction run: interrupted ({interruption['signal'] or 'stop'}) in {interruption['phase']} after "
               f"{interruption['steps_done']} steps; wrote {files}", file=sys.stderr)
+        if summary["residual"] is not None:
+            print(f"  so far: {metrics_line(summary)}", file=sys.stderr)
         return EXIT_INTERRUPTED
-    scored = "the truth" if folder is None else "the controller's corrected simulation"
+    scored = {"truth": "the truth", "frames": "the volume the frames show",
+              "controller": "the controller's corrected simulation (no frame at t0)"}[summary["scored"]]
     print(f"{scene.name} / {args.policy} observed ({scored}): {metrics_line(summary)}")
     obs = summary["observe"]
     done = [c for c in obs["corrections"] if "skipped" not in c]
-    print(f"  {len(done)} corrections" + (f", {len(obs['corrections']) - len(done)} skipped (no frame)"
-                                          if len(done) < len(obs["corrections"]) else "")
+    skipped = len(obs["corrections"]) - len(done)
+    print(f"  {len(done)} correction{'s' if len(done) != 1 else ''}"
+          + (f", {skipped} skipped (no readable frame, or an implausible one: see the JSON)" if skipped else "")
           + (f"; image error before a correction {np.mean(obs['image_error']):.0%} on average"
              if obs["image_error"] else ""))
     if obs["rate_estimates"]:
@@ -194,7 +226,7 @@ def _summary(args, settings, scene, device, twin, mode, source, camera, result, 
         "device": {"alias": device.alias, "name": device.name},
         "versions": versions,
         **metrics,
-        "scored": "truth" if source == "twin" else "controller",
+        "scored": "truth" if result is None else result.scored_by,
         "remaining": [] if result is None else [float(v) for v in result.remaining],
         "nozzle_path": None if result is None else result.nozzle_path.tolist(),
         "blood_at_t0": None if result is None else result.blood_at_t0,
@@ -209,6 +241,7 @@ def _summary(args, settings, scene, device, twin, mode, source, camera, result, 
             "true_rate": None if result is None or source != "twin" else result.true_rate,
             "adhesion_estimates": [] if result is None else result.adhesion_estimates,
             "true_adhesion": None if result is None or source != "twin" else result.true_adhesion,
+            "seen_volumes": [] if result is None else result.seen_volumes,
         },
         "interrupted": interruption is not None,
         "interruption": interruption,
