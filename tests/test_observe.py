@@ -34,7 +34,8 @@ def test_observe_twin_scores_the_truth_and_corrects_every_k_steps(tmp_path, caps
     assert main(["run", "--observe", "twin", "--correct-every", "5", "--identify", "--json", str(out),
                  "--rrd", str(tmp_path / "twin.rrd"), *TINY]) == 0
     printed = capsys.readouterr().out
-    assert "observed (the truth)" in printed and "bleed rate estimate" in printed and "(true 1.5)" in printed
+    assert "observed (the truth)" in printed and "bleed rate estimate" in printed and ", true 1.5)" in printed
+    assert "adhesion estimate" in printed and "over the last 4 updates" in printed
     info = json.loads(out.read_text())
     obs = info["observe"]
     assert info["scored"] == "truth" and obs["source"] == "twin" and obs["mode"] == "identify"

@@ -191,12 +191,15 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
           + (f", {skipped} skipped (no readable frame, or an implausible one: see the JSON)" if skipped else "")
           + (f"; image error before a correction {np.mean(obs['image_error']):.0%} on average"
              if obs["image_error"] else ""))
-    if obs["rate_estimates"]:
-        truth = "" if folder is not None else f" (true {obs['true_rate']:.3g})"
-        print(f"  bleed rate estimate {obs['rate_estimates'][-1]:.3g} particles/step{truth}")
-    if obs["adhesion_estimates"]:
-        truth = "" if folder is not None else f" (true {obs['true_adhesion']:.4g})"
-        print(f"  adhesion estimate {obs['adhesion_estimates'][-1]:.4g} cm/s²{truth}")
+    for key, label, unit, digits in (("rate", "bleed rate", "particles/step", 3), ("adhesion", "adhesion", "cm/s²", 4)):
+        estimates = obs[f"{key}_estimates"]
+        if len(estimates) > 1:  # the first is the prior
+            truth = "" if folder is not None else f", true {obs[f'true_{key}']:.{digits}g}"
+            last = estimates[1:][-5:]
+            print(f"  {label} estimate {estimates[-1]:.{digits}g} {unit} (over the last {len(last)} update"
+                  f"{'s' if len(last) != 1 else ''}: {min(last):.{digits}g}–{max(last):.{digits}g}{truth})")
+        elif estimates:
+            print(f"  {label}: not updated (no two frames in a row); still the prior {estimates[0]:.{digits}g} {unit}")
     print(f"  wrote {files}   ({summary['wall_time']['total']:.1f} s)")
     return 0
 
