@@ -295,7 +295,10 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
 
     def image_error(observed: np.ndarray) -> float:
         mine = own_view.depth(own.loop.state)[0]
-        return float(np.sum(np.abs(mine - observed)) / max(np.sum(observed), 1e-9))
+        # From a camera's frames, over the larger of the two pictures: a frame that shows (nearly) no blood would
+        # otherwise make it unbounded.
+        scale = np.sum(observed) if truth is not None else max(np.sum(observed), np.sum(mine))
+        return float(np.sum(np.abs(mine - observed)) / max(scale, 1e-9))
 
     seen_at: list[tuple[int, float]] = []  # frames mode: (control step, volume the frame shows [ml])
 
