@@ -160,14 +160,17 @@ class TwinResult:
     the volume the accepted frames show over t0's, held between frames) or ``"controller"`` (run_observed without a
     frame at t0: the controller's own corrected simulation)."""
     seen_volumes: list = field(default_factory=list)
-    """run_observed: (control step, volume [ml]) of each frame a correction accepted."""
+    """run_observed: (control step, volume [ml]) of each frame a correction accepted, and of the last step's."""
+    score_note: str = ""
+    """run_observed scored by the controller: why (no frame at t0, or one that shows no blood)."""
     interrupted: bool = False
 
 
 IMPLAUSIBLE_CHANGE = 0.5
 """run_observed: a frame whose volume differs from the last accepted one by more than this share of it (and four
-particles' volume) is not corrected toward (``corrections`` says why): a bad or misread frame would otherwise
-delete or add a pool."""
+particles' volume, and on the way up three times what the scene's bleed adds meanwhile) is not corrected toward
+(``corrections`` says why): a bad or misread frame would otherwise delete or add a pool. The third such frame in a
+row is taken: it is the accepted one that was odd."""
 
 
 def _true_particles(truth: Episode) -> tuple[np.ndarray, np.ndarray]:
@@ -301,6 +304,15 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
         return float(np.sum(np.abs(mine - observed)) / max(scale, 1e-9))
 
     seen_at: list[tuple[int, float]] = []  # frames mode: (control step, volume the frame shows [ml])
+    rejected = [0]  # frames mode: implausible frames in a row since the last accepted one
+
+    def plausible(last: tuple[int, float], step: int, shown: float) -> bool:
+        """Whether a frame's volume can follow the last accepted one's: it may lose up to ``IMPLAUSIBLE_CHANGE`` of
+        it (and four particles), and gain that and up to three times what the scene's bleed adds meanwhile."""
+        last_step, before = last
+        slack = IMPLAUSIBLE_CHANGE * before + 4.0 * particle_volume
+        bleed = 3.0 * scene.emitter.rate * max(step - last_step, 1) * particle_volume
+        return before - slack <= shown <= before + slack + bleed
 
     def correct(step: int, observed: np.ndarray | None) -> float | None:
         t = time.perf_counter()
@@ -309,15 +321,16 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
             clock["correction"] += time.perf_counter() - t
             return None
         shown = volume(observed)
-        if truth is None and seen_at:
-            last = seen_at[-1][1]
-            if abs(shown - last) > IMPLAUSIBLE_CHANGE * last + 4.0 * particle_volume:
-                # A frame that says the blood jumped (a bad frame, a misread one): kept out of the simulation.
-                result.corrections.append({"step": step, "skipped": f"implausible frame: {shown:.3g} ml after "
-                                                                    f"{last:.3g} ml {k_every} steps before"})
-                clock["correction"] += time.perf_counter() - t
-                return None
+        if truth is None and seen_at and not plausible(seen_at[-1], step, shown) and rejected[0] < 2:
+            rejected[0] += 1
+            # A frame that says the blood jumped (a bad frame, a misread one): kept out of the simulation.
+            last_step, last = seen_at[-1]
+            result.corrections.append({"step": step, "skipped": f"implausible frame: {shown:.3g} ml after "
+                                                                f"{last:.3g} ml {step - last_step} steps before"})
+            clock["correction"] += time.perf_counter() - t
+            return None
         if truth is None:
+            rejected[0] = 0  # two frames in a row that disagree with the last accepted one: that one was the odd one
             seen_at.append((step, shown))
         result.image_error.append(image_error(observed))
         done = corrector.correct(own.loop.state, observed)[0]
@@ -360,8 +373,12 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
         path.append(x[0].copy())
         if mode == "oracle":
             place_particles(own.model, own.loop.state, 0, *_true_particles(truth))
-        # From frames, no correction after the last step: nothing would plan from it.
-        if (k + 1) % k_every == 0 and (truth is not None or k + 1 < settings.steps):
+        if truth is None and mode in ("masks", "identify") and k + 1 == settings.steps:
+            # From frames, the last step's frame scores the run; no correction after it (nothing would plan from it).
+            last_frame = seen()
+            if last_frame is not None and seen_at and plausible(seen_at[-1], k + 1, volume(last_frame)):
+                seen_at.append((k + 1, volume(last_frame)))
+        elif (k + 1) % k_every == 0:
             if mode in ("masks", "identify"):
                 observed = seen()
                 if mode == "identify" and observed is not None and seen_volume is not None:
@@ -396,7 +413,7 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
             break
     clock["control"] = time.perf_counter() - t - clock["correction"] - watched
     result.remaining = remaining_fraction(below)
-    if truth is None and seen_at and seen_at[0][0] == 0 and seen_at[0][1] > 0:
+    if truth is None and seen_at and seen_at[0][0] == 0 and seen_at[0][1] >= 4.0 * particle_volume:
         # Scored by what the frames show, the only truth there is (the controller's own count moves with each
         # correction): f(t) holds the last accepted frame's volume over t0's between frames.
         curve = np.empty(len(below))
@@ -406,6 +423,8 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
         result.scored_by = "frames"
     elif truth is None:
         result.scored_by = "controller"
+        result.score_note = ("the frame at t0 shows no blood: the fraction left is not defined"
+                             if seen_at and seen_at[0][0] == 0 else "no frame at t0")
     result.seen_volumes = [(int(step), float(v)) for step, v in seen_at]
     result.nozzle_path = np.asarray(path)
     result.metrics = suction_metrics(result.remaining, result.nozzle_path)

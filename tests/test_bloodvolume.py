@@ -320,3 +320,16 @@ def test_calibration_settings_round_trip_and_version_1_still_loads(plain_calib, 
     images, volumes = RF.calibration_set()
     with pytest.raises(ValueError, match="margin_px"):
         calibrate(images, volumes, RF.PIXEL_AREA, margin_px=2.5)
+
+
+def test_cli_calibrate_warns_when_it_misses_its_own_images(tmp_path, capsys):
+    """One volume given twice too large: the fit cannot match every image, and the command says so."""
+    paths, volumes = [], []
+    for seed, level in enumerate(CALIBRATION_LEVELS):
+        image, v = render(level, seed)
+        paths.append(str(tmp_path / f"cal{seed}.png"))
+        cv2.imwrite(paths[-1], image)
+        volumes.append(str(2 * v if seed == 0 else v))
+    assert _cli(["bloodvolume", "calibrate", *paths, "--volumes", *volumes, "--pixel-area", str(PIXEL_AREA),
+                 "--out", str(tmp_path / "calib.json")]) == 0
+    assert "warning: the calibration misses its own images by up to" in capsys.readouterr().err

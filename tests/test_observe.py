@@ -86,6 +86,7 @@ def test_observe_a_render_folder_corrects_toward_its_frames(render, tmp_path, ca
     assert info["scored"] == "frames" and info["warnings"] == []
     seen = dict(obs["seen_volumes"])
     assert info["remaining"][12] == pytest.approx(seen[10] / seen[0])
+    assert info["remaining"][-1] == pytest.approx(seen[20] / seen[0])  # the last step's frame scores the end
 
 
 def test_a_frame_that_does_not_come_skips_its_correction(render, tmp_path):
@@ -130,6 +131,7 @@ def test_a_late_frame_is_waited_for(render, tmp_path):
     (["--observe", "twin", "--usd", "x.usda"], "--usd is not written with --observe"),
     (["--observe", "twin", "--calibration", "c.json"], "--calibration and --observe-timeout are for --observe DIR"),
     (["--observe", "twin", "--observe-timeout", "-1"], "--observe-timeout -1.0"),
+    (["--observe", "twin", "--adhesion-prior", "800"], "--adhesion-prior needs --identify"),
 ])
 def test_bad_observe_flags_are_refused_before_any_run(tmp_path, capsys, flags, message, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -208,3 +210,32 @@ def cv2_resize(image, size):
     import cv2
 
     return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+
+
+def test_an_empty_frame_at_t0_leaves_the_score_undefined_and_is_outvoted(render, tmp_path, capsys):
+    """A t0 frame that shows no blood (a bad frame): the fraction left is not defined, so the controller's own count
+    scores the run, saying why; the frames after it disagree with it three times in a row and are taken."""
+    bad = tmp_path / "bad0"
+    shutil.copytree(render, bad)
+    shutil.copy(bad / "empty.png", bad / "frames" / "frame_00040.png")
+    out = tmp_path / "bad0.json"
+    assert main(["run", "--observe", str(bad), "--correct-every", "5", "--json", str(out), *TINY]) == 0
+    assert "the frame at t0 shows no blood" in capsys.readouterr().out
+    info = json.loads(out.read_text())
+    assert info["scored"] == "controller" and "no blood" in info["scored_note"]
+    skipped = [c["step"] for c in info["observe"]["corrections"] if "skipped" in c]
+    assert skipped == [5, 10]  # the third frame in a row that disagrees with t0's is taken
+
+
+def test_a_live_folder_still_empty_takes_the_calibrations_frame_size(tmp_path):
+    from types import SimpleNamespace
+
+    from hemosuction.scenes import resolve, scene_camera
+
+    (tmp_path / "live").mkdir()
+    folder = FrameFolder(tmp_path / "live", camera=scene_camera(resolve("case1")),
+                         calibration=SimpleNamespace(image_shape=[42, 50]))
+    assert (folder.camera.width, folder.camera.height) == (50, 42)
+    with pytest.raises(ValueError, match="not in the proportions"):
+        FrameFolder(tmp_path / "live", camera=scene_camera(resolve("case1")),
+                    calibration=SimpleNamespace(image_shape=[10, 50]))

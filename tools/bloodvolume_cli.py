@@ -39,6 +39,10 @@ def _hue_range(text: str) -> tuple[int, int]:
     return lo, hi
 
 
+POOR_FIT = 0.1
+"""A calibration that misses one of its own images' volumes by more than this share is reported (stderr)."""
+
+
 def register(subparsers) -> None:
     """Add the ``bloodvolume`` subcommand and its actions."""
     parser = subparsers.add_parser(
@@ -132,6 +136,11 @@ def _calibrate(args: argparse.Namespace) -> int:
             return _fail(f"cannot write {args.out!r}: {exc}")
     print(json.dumps({"calibration": str(args.out), "attenuation_per_cm": dict(zip("BGR", calib.attenuation)),
                       "background": dict(zip("BGR", calib.background)), **calib.fit}))
+    errors = [abs(float(e)) for e in calib.fit.get("relative_error", [])]
+    if errors and max(errors) > POOR_FIT:
+        print(f"hemosuction bloodvolume: warning: the calibration misses its own images by up to "
+              f"{100 * max(errors):.0f} % (relative_error above); check the thresholds, the --background image and "
+              "that every image shows blood", file=sys.stderr)
     return 0
 
 

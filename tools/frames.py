@@ -83,13 +83,20 @@ class FrameFolder:
             self.frames = self.folder
             self.source = "calibration"
             present = self.steps()
+            shape = getattr(calibration, "image_shape", None)
             if present:
                 self._settle_size(self.path(present[0]))
+            elif shape is not None:  # a live folder, still empty: the frames will be the calibration's size
+                self._settle_size(None, tuple(int(v) for v in shape))
 
-    def _settle_size(self, first: Path) -> None:
-        """Take the scene camera at the frames' size (same proportions), and check the calibration's."""
-        rgb = _read_rgb(first)
-        rows, cols = rgb.shape[:2]
+    def _settle_size(self, first: Path | None, size: tuple[int, int] | None = None) -> None:
+        """Take the scene camera at the frames' size (same proportions), and check the calibration's: the size of
+        the frame ``first``, or ``size`` (rows, columns) where there is no frame yet (the calibration's)."""
+        if first is not None:
+            rows, cols = _read_rgb(first).shape[:2]
+        else:
+            rows, cols = size
+            first = f"{self.frames} (frames of the calibration's {cols} x {rows} pixels)"
         cam = self.camera
         if (rows, cols) != (cam.height, cam.width):
             if abs(round(cols * cam.height / cam.width) - rows) > 1:

@@ -132,11 +132,12 @@ class FrameRenderer:
 def render_run(episode, renderer: FrameRenderer, write: Callable[[dict], None], *, every: int = 10,
                stop: Callable[[], bool] | None = None, first: int = 0) -> dict:
     """Run ``episode`` (its warm-up, then its first variant) and hand ``write`` a frame record at step ``first``
-    (0, or the warm-up's length: t0), every ``every`` steps after it and at the last step: ``{"step", "phase", "depth", "frame", "mask", "volume_ml", "particles"}``. ``stop()`` True
-    ends the run at the next step (the returned dict says ``interrupted``). The last step of the episode is always
-    written. A record's ``particles`` counts the blood in the cavity, ``particles_seen`` what the camera sees of it
-    (the tissue hides none of it from a camera straight above). Returns ``{"frames", "interrupted", "policy",
-    "variants"}``."""
+    (0, or the warm-up's length: t0), every ``every`` steps after it and at the last step: ``{"step", "phase",
+    "depth", "frame", "mask", "volume_ml", "particles", "particles_seen", "nozzle"}``. ``stop()`` True ends the run
+    at the next step (the returned dict says ``interrupted``). ``particles`` counts the blood in the cavity,
+    ``particles_seen`` the particles the tissue does not hide from the camera (some may lie outside the image, so
+    the volume in view can be less than theirs; from a camera straight above the tissue hides none). Returns
+    ``{"frames", "interrupted", "policy", "variants"}``."""
     from hemosuction.mpc import Interrupted
 
     if every < 1:

@@ -7,13 +7,15 @@ while it runs (issue 17; the library's ``mpc.run_twin`` and ``mpc.run_observed``
   ``world/controller`` (the controller's picture).
 - ``--observe DIR``: the frames of a folder (``tools.frames.FrameFolder``: a ``hemosuction render`` folder, or a
   camera's ``frame_SSSSS.png`` read with ``--calibration``; SSSSS the simulation step from the start of the
-  warm-up); no truth is simulated: the run is scored by the volume the accepted frames show.
+  warm-up); no truth is simulated: the run is scored by the volume the accepted frames show (the last step's frame
+  included).
 
 ``--identify`` adds the online identification (the bleed rate, and the adhesion from the prior ``--adhesion-prior``,
 0: not the adhesion). From a folder the run is scored by what the frames show (the volume in view over t0's). The JSON holds ``hemosuction run``'s keys for the scored simulation, plus
 ``observe``: the source, the mode, ``correct_every``, every correction (its step, particles removed / added, the
-image loss before and after, or ``skipped``), the image error before each, the estimates and, for the twin, the
-truth's settings. The recording starts at t0 (the warm-ups are not drawn).
+image loss before and after, or ``skipped``; ``step`` counts control steps from t0, the frame read is
+``frame_{warm-up + step}``), the image error before each, the estimates and, for the twin, the truth's settings.
+The recording starts at t0 (the warm-ups are not drawn).
 """
 
 from __future__ import annotations
@@ -35,6 +37,8 @@ def check(args) -> str | None:
             if given:
                 return f"{flag} needs --observe twin|DIR"
         return None
+    if args.adhesion_prior != 500.0 and not args.identify:
+        return "--adhesion-prior needs --identify (it is where the adhesion's identification starts)"
     if 0.0 < args.adhesion_prior < 50.0:
         return f"--adhesion-prior {args.adhesion_prior:g}: 0 (not identified) or 50-3000 cm/s^2"
     if args.init_from is not None:
@@ -182,7 +186,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
             print(f"  so far: {metrics_line(summary)}", file=sys.stderr)
         return EXIT_INTERRUPTED
     scored = {"truth": "the truth", "frames": "the volume the frames show",
-              "controller": "the controller's corrected simulation (no frame at t0)"}[summary["scored"]]
+              "controller": f"the controller's corrected simulation: {result.score_note}"}[summary["scored"]]
     print(f"{scene.name} / {args.policy} observed ({scored}): {metrics_line(summary)}")
     obs = summary["observe"]
     done = [c for c in obs["corrections"] if "skipped" not in c]
@@ -230,6 +234,7 @@ def _summary(args, settings, scene, device, twin, mode, source, camera, result, 
         "versions": versions,
         **metrics,
         "scored": "truth" if result is None else result.scored_by,
+        "scored_note": None if result is None else (result.score_note or None),
         "remaining": [] if result is None else [float(v) for v in result.remaining],
         "nozzle_path": None if result is None else result.nozzle_path.tolist(),
         "blood_at_t0": None if result is None else result.blood_at_t0,
