@@ -117,14 +117,21 @@ def test_estimate_refuses_an_image_of_another_size(calib):
         estimate(image, calib)
 
 
-def test_cli_calibrate_estimate_and_curve(tmp_path, capsys):
-    """calibrate writes JSON, estimate prints JSON with volume_ml, curve writes a CSV (first frame = 1) and a PNG."""
+def _calibration_files(folder):
+    """The calibration levels rendered to PNG files in ``folder``: (paths, true volumes [ml])."""
     paths, volumes = [], []
     for seed, level in enumerate(CALIBRATION_LEVELS):
         image, v = render(level, seed)
-        paths.append(str(tmp_path / f"cal{seed}.png"))
+        paths.append(str(folder / f"cal{seed}.png"))
         cv2.imwrite(paths[-1], image)
-        volumes.append(str(v))
+        volumes.append(v)
+    return paths, volumes
+
+
+def test_cli_calibrate_estimate_and_curve(tmp_path, capsys):
+    """calibrate writes JSON, estimate prints JSON with volume_ml, curve writes a CSV (first frame = 1) and a PNG."""
+    paths, volumes = _calibration_files(tmp_path)
+    volumes = [str(v) for v in volumes]
     calib_path = tmp_path / "calib.json"
     assert _cli(["bloodvolume", "calibrate", *paths, "--volumes", *volumes, "--pixel-area", str(PIXEL_AREA),
                  "--out", str(calib_path)]) == 0
@@ -324,12 +331,8 @@ def test_calibration_settings_round_trip_and_version_1_still_loads(plain_calib, 
 
 def test_cli_calibrate_warns_when_it_misses_its_own_images(tmp_path, capsys):
     """One volume given twice too large: the fit cannot match every image, and the command says so."""
-    paths, volumes = [], []
-    for seed, level in enumerate(CALIBRATION_LEVELS):
-        image, v = render(level, seed)
-        paths.append(str(tmp_path / f"cal{seed}.png"))
-        cv2.imwrite(paths[-1], image)
-        volumes.append(str(2 * v if seed == 0 else v))
+    paths, volumes = _calibration_files(tmp_path)
+    volumes = [str(2 * v if k == 0 else v) for k, v in enumerate(volumes)]
     assert _cli(["bloodvolume", "calibrate", *paths, "--volumes", *volumes, "--pixel-area", str(PIXEL_AREA),
                  "--out", str(tmp_path / "calib.json")]) == 0
     assert "warning: the calibration misses its own images by up to" in capsys.readouterr().err
