@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from _helpers import tilted_camera
 
-from hemosuction.scenes import Camera, CameraSpec, SceneError, default_camera, load, resolve, scene_camera
+from hemosuction.scenes import CameraSpec, SceneError, default_camera, load, resolve, scene_camera
 from hemosuction.scenes.author import builtin_description, write_stage
 
 
