@@ -144,20 +144,24 @@ class StateCorrector:
         """One world's removals and additions (module docstring, steps 1–2), cell by cell.
 
         The tissue under the image is cut into square x–z cells of ``cell`` [cm]; in each, the volume the camera
-        sees (Σ D_seen × footprint over the pixels whose ray meets the tissue there) is compared with the volume the
-        simulation shows there (the same sum of its own image). A cell that shows at least half a particle too much
+        sees (Σ D_seen × A over the pixels whose ray meets the tissue there, A the pixel's cross-section across the
+        view, ``CameraView.pixel_area``) is compared with the volume the simulation shows there (the same sum of its
+        own image). A cell that shows at least half a particle too much
         loses its highest particles (the surface the camera sees); one that shows too little gains columns where the
         camera sees more blood than the simulation shows, seeded above the tissue as ``scenes.from_observation``
-        seeds, lifted over the particles already in the cell. A cell the camera sees empty loses every particle.
+        seeds, lifted over the particles already in the cell: a column over a pixel's horizontal footprint F holds
+        its volume, D · A / F high (D itself for a camera straight above, where A = F; less for a tilted one, whose
+        rays cross the blood on a slant). A cell the camera sees empty loses every particle.
         Returns (slot indices within the world to remove, positions [cm] (n, 3) to add)."""
         m, view = self.model, self.view
         spacing, volume_each = m.params.rest_spacing, view.particle_volume
         hits, footprint, hit = view.surface
+        area = view.pixel_area
         lo = np.asarray(m.domain_min, float)[[0, 2]]
         pixel_cell = np.floor((hits[..., [0, 2]] - lo) / self.cell).astype(np.int64)
         key = pixel_cell[..., 0] * 1_000_003 + pixel_cell[..., 1]
-        seen = np.where(hit, observed * footprint, 0.0)
-        shown = np.where(hit, depth * footprint, 0.0)
+        seen = np.where(hit, observed * area, 0.0)
+        shown = np.where(hit, depth * area, 0.0)
         cells, inverse = np.unique(key[hit], return_inverse=True)
         seen_cell = np.bincount(inverse, weights=seen[hit], minlength=len(cells))
         shown_cell = np.bincount(inverse, weights=shown[hit], minlength=len(cells))
@@ -183,9 +187,10 @@ class StateCorrector:
                     continue
                 need = -excess * volume_each
                 extra = (observed - depth)[pix]
-                scale = need / max(float(np.sum(extra * footprint[pix])), 1e-12)
+                scale = need / max(float(np.sum(extra * area[pix])), 1e-12)
                 lift = float(x[mine, 1].max()) + 0.5 * spacing if len(mine) else None
-                columns.append((hits[pix], footprint[pix], extra * scale, lift))
+                height = extra * scale * area[pix] / np.maximum(footprint[pix], 1e-12)
+                columns.append((hits[pix], footprint[pix], height, lift))
         new = []
         for surface, area, d, lift in columns:
             cols = BloodColumns(surface=surface.copy(), footprint=area, depth=d, pixels=np.zeros((len(d), 2), int))

@@ -197,6 +197,22 @@ def test_correction_moves_the_image_toward_the_observation(model, case1):
     assert signed_distance(case1, x).min() > 0.3 - 0.02
 
 
+@pytest.mark.parametrize("degrees", [0.0, 40.0])
+def test_a_correction_adds_the_volume_it_sees_through_a_tilted_camera(model, case1, degrees):
+    """From an empty cavity toward a pool's image: the particles added hold the pool's volume, straight down and 40°
+    tilted (where the rays cross the blood on a slant: a column as high as the thickness along the ray would hold
+    1/cos 40° = 1.3 times too much)."""
+    from _helpers import tilted_camera
+
+    view = CameraView(model, tilted_camera(case1, degrees).resized(60))
+    _, truth = _pool(model, 120, seed=7, x=(3.0, 7.0), z=(3.0, 5.0))
+    seen = view.seen(truth).sum()
+    observed = view.depth(truth)[0]
+    empty = model.state_with_particles(np.zeros((0, 3)))
+    [done] = StateCorrector(model, view, case1, iterations=0).correct(empty, observed)
+    assert seen > 60 and done.added == pytest.approx(seen, rel=0.15)
+
+
 def test_correcting_toward_its_own_image_changes_nothing_much(model, case1):
     view = CameraView(model, default_camera(case1))
     x, state = _pool(model, 80, seed=5)
