@@ -13,7 +13,10 @@ the density sums, the next density pass applies x + Δx (density.py). On a GPU a
 
 from .common import DISCRETE_MODULE, MODULE, STATUS_ACTIVE, STATUS_COUNT, STATUS_LOST, STATUS_REMOVED, STATUS_WAITING
 from .sph import poly6, spiky_grad
-from .neighbors import bin_particles, cell_coord, cell_key, find_neighbors, scatter_particles, sort_neighbor_rows
+from .neighbors import (
+    bin_particles, cell_coord, cell_key, check_kept_neighbors, filter_kept_neighbors, find_neighbors,
+    keep_neighbor_positions, scatter_particles, sort_neighbor_rows,
+)
 from .density import (
     PARTIALS,
     corrected_position,
@@ -73,6 +76,9 @@ __all__ = [
     "scatter_particles",
     "find_neighbors",
     "sort_neighbor_rows",
+    "check_kept_neighbors",
+    "filter_kept_neighbors",
+    "keep_neighbor_positions",
     "PARTIALS",
     "corrected_position",
     "accumulate_density",

@@ -10,6 +10,10 @@ counts (cell starts), ``scatter_particles`` (particles sorted by cell). Query: `
 ``threads_per_row`` threads per particle, each over a share of the cells around it, and appends to the particle's
 row by an atomic counter; ``sort_neighbor_rows`` then puts each row in ascending order, so that every sum over a row
 runs in the same order in every world of a batch, on every run and on every device.
+
+Kept rows (``SimParams.neighbor_skin``): a step of a differentiable horizon keeps the rows it found at the search
+radius plus a skin, and each later pass of the same step (the MPC's next iteration) takes its rows from them
+(``filter_kept_neighbors``) while ``check_kept_neighbors`` finds them still complete; else they are found again.
 """
 
 import warp as wp
@@ -185,3 +189,91 @@ def sort_neighbor_rows(
             if neighbor_found_in[i, b] < key:
                 rank += 1
         neighbor_list_out[i, rank] = key
+
+
+# The rows a step of a horizon keeps from one pass to the next (``SimParams.neighbor_skin``, pbf.NeighborCache) hold
+# every pair within r + s of where they were found (r: the search radius, s: the skin). They still hold every pair
+# within r now if every particle active now was active then and none has moved more than s / 2 since (two particles
+# within r now were within r + s then). Otherwise ``stale_out[0]`` is raised (never lowered here); a position that
+# is not finite raises it too. Also empties each particle's row for ``filter_kept_neighbors``' appends.
+@wp.kernel(module=DISCRETE_MODULE)
+def check_kept_neighbors(
+    # Model:
+    half_skin: float,
+    # State in:
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    kept_x_in: wp.array(dtype=wp.vec3),
+    kept_status_in: wp.array(dtype=int),
+    # Out:
+    stale_out: wp.array(dtype=int),
+    neighbor_found_count_out: wp.array(dtype=int),
+):
+    i = wp.tid()
+    neighbor_found_count_out[i] = 0
+    if particle_status_in[i] == STATUS_ACTIVE:
+        d = particle_x_in[i] - kept_x_in[i]
+        if kept_status_in[i] != STATUS_ACTIVE or not (wp.dot(d, d) <= half_skin * half_skin):
+            stale_out[0] = 1
+
+
+# FindNeighboringParticles (paper Alg. 1, line 3) from the kept rows: the candidates j of row i that are active and
+# within the search radius now. Thread (i, t) takes candidates t, t + T, ... (T = threads_per_row) and appends them
+# to row i by an atomic counter, for ``sort_neighbor_rows``; with ``in_order`` (one thread a row, the CPU) it keeps
+# the kept (ascending) order and writes the count itself. With the test of ``check_kept_neighbors`` passed, each row
+# is the one ``find_neighbors`` (and ``sort_neighbor_rows``) would give: the same pairs (the same distance test, the
+# same float arithmetic) in the same order.
+@wp.kernel(module=DISCRETE_MODULE)
+def filter_kept_neighbors(
+    # Model:
+    search_radius: float,
+    threads_per_row: int,
+    in_order: int,
+    # State in:
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    kept_list_in: wp.array2d(dtype=int),
+    kept_count_in: wp.array(dtype=int),
+    # Out:
+    neighbor_found_count_out: wp.array(dtype=int),
+    neighbor_found_out: wp.array2d(dtype=int),
+):
+    i, t = wp.tid()
+    if particle_status_in[i] != STATUS_ACTIVE:
+        return
+    xi = particle_x_in[i]
+    r2max = search_radius * search_radius
+    count = int(0)
+    for a in range(t, kept_count_in[i], threads_per_row):
+        j = kept_list_in[i, a]
+        if particle_status_in[j] == STATUS_ACTIVE:
+            d = xi - particle_x_in[j]
+            if wp.dot(d, d) < r2max:
+                if in_order != 0:
+                    neighbor_found_out[i, count] = j
+                    count += 1
+                else:
+                    neighbor_found_out[i, wp.atomic_add(neighbor_found_count_out, i, 1)] = j
+    if in_order != 0:
+        neighbor_found_count_out[i] = count
+
+
+# The kept rows were found again: keep where the particles are and which are active, lower the stale flag, and count
+# the search (a statistic: ``NeighborCache.builds``).
+@wp.kernel(module=DISCRETE_MODULE)
+def keep_neighbor_positions(
+    # State in:
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    # Out:
+    kept_x_out: wp.array(dtype=wp.vec3),
+    kept_status_out: wp.array(dtype=int),
+    stale_out: wp.array(dtype=int),
+    builds_out: wp.array(dtype=int),
+):
+    i = wp.tid()
+    kept_x_out[i] = particle_x_in[i]
+    kept_status_out[i] = particle_status_in[i]
+    if i == 0:
+        stale_out[0] = 0
+        builds_out[0] = builds_out[0] + 1

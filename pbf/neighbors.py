@@ -90,3 +90,78 @@ class NeighborGrid:
         wp.launch(K.sort_neighbor_rows, dim=(n, self.sort_threads),
                   inputs=[self.sort_threads, self.found_count, self.found],
                   outputs=[neighbor_list, neighbor_count, neighbor_overflow], device=dev, record_tape=False)
+
+
+class NeighborCache:
+    """The neighbour rows one step of a horizon keeps from one pass to the next (``SimParams.neighbor_skin``).
+
+    A horizon's step t sees nearly the same particles, at nearly the same places, in every iteration of the MPC (the
+    same start, a slightly changed nozzle path). So the step keeps the rows it found within the search radius r plus
+    the skin s, with where the particles were and which were active, and each pass takes its rows from them
+    (``rows``): ``check_kept_neighbors`` raises ``stale`` if a particle active now was not active then or has moved
+    more than s / 2 since; if raised, the rows are found again (``wp.capture_if``, so inside a captured graph too);
+    then ``filter_kept_neighbors`` keeps the pairs within r, in order. The step's rows are therefore exactly those of
+    ``NeighborGrid.build`` at r, whichever way they came (tested); only the work differs. Kept rows hold at most
+    ``max_neighbors`` entries, like every row: what does not fit is counted in the step's overflow.
+    """
+
+    def __init__(self, grid: NeighborGrid, search_radius: float, skin: float, max_neighbors: int,
+                 filtered: tuple[wp.array, wp.array] | None = None):
+        n = grid.particle_count
+        dev = grid.device
+        self.grid = grid
+        """The search at r + s (shared by every step's cache: the steps run one after the other)."""
+        self.search_radius = float(search_radius)
+        self.half_skin = 0.5 * float(skin)
+        self.kept_list = wp.zeros((n, int(max_neighbors)), dtype=int, device=dev)
+        """The kept rows: every active particle within r + s when they were found, in ascending order."""
+        self.kept_count = wp.zeros(n, dtype=int, device=dev)
+        self.kept_x = wp.zeros(n, dtype=wp.vec3, device=dev)
+        """Where the particles were when the rows were found [cm]."""
+        self.kept_status = wp.zeros(n, dtype=int, device=dev)
+        """Their status then (kernels/common.py)."""
+        self.stale = wp.ones(1, dtype=int, device=dev)
+        """1 when the kept rows must be found again before use (nothing is kept yet)."""
+        self.builds = wp.zeros(1, dtype=int, device=dev)
+        """How many times the rows were found (a statistic: ``bench mpc`` reports it per pass)."""
+        if grid.query_threads > 1 and filtered is None:
+            filtered = (wp.zeros(n, dtype=int, device=dev), wp.zeros((n, int(max_neighbors)), dtype=int, device=dev))
+        self.filtered_count, self.filtered = filtered if filtered is not None else (None, None)
+        """The filter's unsorted rows where several threads share a row (a GPU; may be shared by the caches of
+        steps that run one after the other)."""
+
+    @property
+    def device(self):
+        return self.grid.device
+
+    def _find(self, particle_x: wp.array, particle_status: wp.array, neighbor_overflow: wp.array) -> None:
+        dev = self.device
+        self.grid.build(particle_x, particle_status, self.kept_list, self.kept_count, neighbor_overflow)
+        wp.launch(K.keep_neighbor_positions, dim=self.grid.particle_count, inputs=[particle_x, particle_status],
+                  outputs=[self.kept_x, self.kept_status, self.stale, self.builds], device=dev, record_tape=False)
+
+    def rows(self, particle_x: wp.array, particle_status: wp.array, neighbor_list: wp.array,
+             neighbor_count: wp.array, neighbor_overflow: wp.array) -> None:
+        """The step's sorted rows at r into ``neighbor_list`` / ``neighbor_count``, from the kept ones (found again
+        first if they no longer hold every pair)."""
+        dev = self.device
+        g = self.grid
+        n = g.particle_count
+        # One thread a row keeps the kept order straight into the step's list; several append and sort (the grid's
+        # query threads and sort pass, as a fresh search does).
+        in_order = g.query_threads == 1
+        count, rows = (neighbor_count, neighbor_list) if in_order else (self.filtered_count, self.filtered)
+        wp.launch(K.check_kept_neighbors, dim=n, inputs=[self.half_skin, particle_x, particle_status, self.kept_x,
+                                                       self.kept_status], outputs=[self.stale, count], device=dev,
+                  record_tape=False)
+        wp.capture_if(self.stale, on_true=lambda: self._find(particle_x, particle_status, neighbor_overflow))
+        wp.launch(K.filter_kept_neighbors, dim=(n, g.query_threads),
+                  inputs=[self.search_radius, g.query_threads, int(in_order), particle_x, particle_status,
+                          self.kept_list, self.kept_count], outputs=[count, rows], device=dev, record_tape=False)
+        if not in_order:
+            wp.launch(K.sort_neighbor_rows, dim=(n, g.sort_threads), inputs=[g.sort_threads, count, rows],
+                      outputs=[neighbor_list, neighbor_count, neighbor_overflow], device=dev, record_tape=False)
+
+    def forget(self) -> None:
+        """Find the rows again at the next use (e.g. after the buffers they index were rearranged)."""
+        self.stale.fill_(1)

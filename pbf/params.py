@@ -26,6 +26,14 @@ class SimParams:
     """Neighbour search radius as a multiple of h (the skin keeps finite differences clear of list changes)."""
     max_neighbors: int = 200
     """Capacity of a neighbour row; more neighbours are counted as overflow (never silently dropped)."""
+    neighbor_skin: float = 0.4
+    """Skin of the neighbour rows a differentiable horizon keeps between passes [cm] (``pbf.Rollout``,
+    ``pbf.NeighborCache``): each step of the horizon keeps the pairs within the search radius plus the skin, and the
+    MPC's next iterations take that step's rows from them, filtered by the true distance, until a particle active
+    there has moved more than half the skin from where they were found or was not active then; then the step finds
+    them again. The rows a step uses are exactly the ones it would find afresh (the same pairs in the same order), so
+    no result depends on it; it only saves work (issue 16). 0: every step finds its rows afresh in every pass (as
+    the plain ``SolverPBF.step`` always does)."""
     particle_mass: float = 1.0
     """Particle mass (normalised) [g]."""
     rest_spacing: float = 0.7613
@@ -105,6 +113,7 @@ class SimParams:
             "kernel_radius": self.kernel_radius > 0,
             "search_factor": self.search_factor >= 1.0,
             "max_neighbors": self.max_neighbors >= 1,
+            "neighbor_skin": 0 <= self.neighbor_skin <= self.kernel_radius,
             "particle_mass": self.particle_mass > 0,
             "rest_spacing": 0 < self.rest_spacing < self.kernel_radius,
             "relaxation": self.relaxation >= 0,
@@ -131,7 +140,8 @@ class SimParams:
                              f"scaled to a particle resting on the wall, one radius off it; here "
                              f"{self.particle_radius:g} >= {self.kernel_radius:g} cm)")
         ranges = {"wall_cell": f"(0, particle_radius = {self.particle_radius:g}] cm", "cohesion": "[0, ∞)",
-                  "adhesion": "[0, ∞) cm/s²", "wall_friction": "[0, ∞)"}
+                  "adhesion": "[0, ∞) cm/s²", "wall_friction": "[0, ∞)",
+                  "neighbor_skin": f"[0, kernel_radius = {self.kernel_radius:g}] cm"}
         for name, ok in checks.items():
             value = getattr(self, name)
             if not ok or (isinstance(value, float) and not math.isfinite(value)):

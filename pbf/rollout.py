@@ -2,7 +2,8 @@
 U = the nozzle tip at each step of the horizon (what Algorithm 2 descends on); with the adhesion stage
 (``Model.adhesion_stage``) also dL/da for the adhesion a, in ``model.adhesion.grad``.
 
-Each step has its own scratch (fresh arrays per iteration) and its own neighbour list (DESIGN §4 rules 1–2). The
+Each step has its own scratch (fresh arrays per iteration) and its own neighbour list (DESIGN §4 rules 1–2), which
+it keeps from one pass to the next and reuses while it still holds every pair (``SimParams.neighbor_skin``). The
 buffers are allocated once and reused across calls: every call first overwrites what it later reads. The first
 call captures forward, backward and the zeroing of gradients as one graph and later calls replay it (DESIGN §4
 rule 6). DESIGN asks for eager runs on the CPU, but Warp 1.19 captures CPU graphs too, and replaying one halves a
@@ -25,7 +26,8 @@ from .solver import SolverPBF, StepScratch
 class Rollout:
     """Simulate ``horizon`` steps from a state under a nozzle trajectory; the loss per world and its gradient."""
 
-    def __init__(self, model: Model, horizon: int, solver: SolverPBF | None = None, use_graph: bool | None = None):
+    def __init__(self, model: Model, horizon: int, solver: SolverPBF | None = None, use_graph: bool | None = None,
+                 keep_neighbors: bool | None = None):
         if horizon < 1:
             raise ValueError(f"Rollout.horizon = {horizon!r} must be >= 1")
         self.model = model
@@ -45,10 +47,15 @@ class Rollout:
         self.accumulators = Arena(acc.nbytes, model.device, requires_grad=True)
         self.states = [model.state()] + [model.state(arena=self.arena) for _ in range(horizon)]
         """states[t] is the state after t steps; states[0] is the start (written by ``run``)."""
+        if keep_neighbors is None:  # a captured graph needs conditional nodes for it on a GPU (CUDA 12.4+)
+            keep_neighbors = wp.get_device(model.device).is_cpu or wp.is_conditional_graph_supported()
         self.scratch = [
-            self.solver.make_scratch(requires_grad=True, arena=self.arena, accumulators=self.accumulators)
+            self.solver.make_scratch(requires_grad=True, arena=self.arena, accumulators=self.accumulators,
+                                     keep_neighbors=keep_neighbors)
             for _ in range(horizon)
         ]
+        """Each step's intermediates; with ``SimParams.neighbor_skin`` > 0 each keeps its neighbour rows from one
+        pass to the next (``pbf.NeighborCache``), since every pass runs the same steps from nearly the same states."""
         self.nozzle_x = self.arena.array((horizon, b), wp.vec3)
         """U: the nozzle tip of each world at each step [cm], shape [horizon, num_worlds]."""
         self.controls = [Control(self.nozzle_x, row=t, suction=True) for t in range(horizon)]
@@ -59,6 +66,20 @@ class Rollout:
         self.tape = wp.Tape()
         self.use_graph = True if use_graph is None else bool(use_graph)
         self._graph = None
+
+    @property
+    def neighbor_searches(self) -> int:
+        """How many times the horizon's steps have found their neighbour rows (with kept rows; else 0): over
+        ``horizon`` × passes, the share of searches the kept rows did not save."""
+        caches = [s.neighbor_cache for s in self.scratch if s.neighbor_cache is not None]
+        return int(sum(int(c.builds.numpy()[0]) for c in caches))
+
+    def forget_neighbors(self) -> None:
+        """Make every step search its neighbour rows afresh at its next pass (the kept rows are kept otherwise
+        while they hold; forgetting them changes no result, only the work)."""
+        for s in self.scratch:
+            if s.neighbor_cache is not None:
+                s.neighbor_cache.forget()
 
     @property
     def final_state(self) -> State:

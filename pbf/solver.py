@@ -26,7 +26,7 @@ from hemosuction import kernels as K
 
 from .arena import Arena, ArenaLayout
 from .model import Control, Model, State
-from .neighbors import NeighborGrid
+from .neighbors import NeighborCache, NeighborGrid
 
 
 def _scratch_spec(model: Model) -> list[tuple[str, int | None, type, bool]]:
@@ -79,7 +79,7 @@ class StepScratch:
     """
 
     def __init__(self, model: Model, requires_grad: bool, arena: Arena | None = None,
-                 accumulators: Arena | None = None):
+                 accumulators: Arena | None = None, neighbor_cache: NeighborCache | None = None):
         n = model.particle_count
         p = model.params
         dev = model.device
@@ -113,6 +113,9 @@ class StepScratch:
         self.neighbor_overflow = wp.zeros(1, dtype=int, device=dev)
         """Neighbours that did not fit a row, summed over every step this scratch served (0 unless max_neighbors
         is too small), shape [1]."""
+        self.neighbor_cache = neighbor_cache
+        """The rows this step keeps from one pass to the next (``SimParams.neighbor_skin``; a horizon's steps have
+        one), or None: the step finds its rows afresh every time."""
         self.particle_status_emit = wp.zeros(n, dtype=int, device=dev)
         passes = 2 + (iters if p.suction_each_iteration else 0)
         grid = model.walls is not None
@@ -185,6 +188,8 @@ class SolverPBF:
         p = model.params
         self.neighbors = NeighborGrid.for_model(model)
         """The neighbour search (a cell grid rebuilt every step)."""
+        self._wide_neighbors: NeighborGrid | None = None
+        self._filtered: tuple[wp.array, wp.array] | None = None  # the kept rows' filter buffers (GPU), shared
         self.sum_threads = K.PARTIALS if wp.get_device(model.device).is_cuda else 1
         """Threads a particle's neighbour sums are split over (kernels/density.py, PARTIALS): on a GPU they shorten
         each thread's serial chain where a small scene leaves most of the GPU idle; on the CPU one thread a row."""
@@ -202,9 +207,32 @@ class SolverPBF:
                 dtype=float, device=model.device)
 
     def make_scratch(self, requires_grad: bool, arena: Arena | None = None,
-                     accumulators: Arena | None = None) -> StepScratch:
-        """The intermediates of one step (a recorded horizon needs one per step); see ``StepScratch``."""
-        return StepScratch(self.model, requires_grad, arena, accumulators)
+                     accumulators: Arena | None = None, keep_neighbors: bool = False) -> StepScratch:
+        """The intermediates of one step (a recorded horizon needs one per step); see ``StepScratch``. With
+        ``keep_neighbors`` (and ``SimParams.neighbor_skin`` > 0) the step keeps its neighbour rows from one pass to
+        the next (``NeighborCache``): for a step that is run again and again from nearly the same state, as each
+        step of the MPC's horizon is."""
+        cache = None
+        skin = self.model.params.neighbor_skin
+        if keep_neighbors and skin > 0.0:
+            grid = self._kept_grid()
+            if grid.query_threads > 1 and self._filtered is None:
+                n, k = self.model.particle_count, self.model.params.max_neighbors
+                self._filtered = (wp.zeros(n, dtype=int, device=self.model.device),
+                                  wp.zeros((n, k), dtype=int, device=self.model.device))
+            cache = NeighborCache(grid, self.model.params.search_radius, skin, self.model.params.max_neighbors,
+                                  self._filtered)
+        return StepScratch(self.model, requires_grad, arena, accumulators, cache)
+
+    def _kept_grid(self) -> NeighborGrid:
+        """The search at the search radius plus the skin, shared by every kept row of this solver's steps."""
+        if self._wide_neighbors is None:
+            m, p = self.model, self.model.params
+            self._wide_neighbors = NeighborGrid(
+                domain_min=m.domain_min, domain_max=m.domain_max, search_radius=p.search_radius + p.neighbor_skin,
+                particle_count=m.particle_count, particles_per_world=m.particles_per_world,
+                max_neighbors=p.max_neighbors, device=m.device)
+        return self._wide_neighbors
 
     def _launch(self, kernel, inputs, outputs, record: bool = True, dim=None):
         wp.launch(
@@ -217,9 +245,13 @@ class SolverPBF:
         )
 
     def find_neighbors(self, particle_x: wp.array, status: wp.array, scratch: StepScratch) -> None:
-        """FindNeighboringParticles (Alg. 1 line 3) into the scratch's neighbour list; not recorded on a tape."""
-        self.neighbors.build(particle_x, status, scratch.neighbor_list, scratch.neighbor_count,
-                             scratch.neighbor_overflow)
+        """FindNeighboringParticles (Alg. 1 line 3) into the scratch's neighbour list, afresh or from the rows the
+        step keeps (``StepScratch.neighbor_cache``: the same rows); not recorded on a tape."""
+        rows = [particle_x, status, scratch.neighbor_list, scratch.neighbor_count, scratch.neighbor_overflow]
+        if scratch.neighbor_cache is not None:
+            scratch.neighbor_cache.rows(*rows)
+        else:
+            self.neighbors.build(*rows)
 
     def _boundaries(self, x_prev: wp.array, x_in: wp.array, status: wp.array, x_out: wp.array,
                     ws: StepScratch, tape: wp.Tape | None) -> None:

@@ -172,3 +172,30 @@ def test_cuda_camera_view_and_its_gradient_agree_with_the_cpu():
     np.testing.assert_allclose(out["cuda:0"][1], out["cpu"][1], rtol=1e-4)
     np.testing.assert_allclose(out["cuda:0"][2], out["cpu"][2], rtol=1e-3, atol=1e-4)
     assert out["cuda:0"][3].loss_after < 0.5 * out["cuda:0"][3].loss_before
+
+
+def test_cuda_kept_neighbor_rows_equal_fresh_ones_in_a_captured_graph():
+    """On CUDA the kept rows' search runs inside the captured graph as a conditional node (wp.capture_if): the
+    loss, dL/dU and rows equal a fresh search's pass after pass, and a repeated pass searches nothing."""
+    scene, model, solver, state = settled("cuda:0", steps=40)
+    if not wp.is_conditional_graph_supported():
+        pytest.skip("conditional graph nodes need CUDA 12.4+ (the rollout then searches afresh)")
+    with wp.ScopedDevice("cuda:0"):
+        kept = Rollout(model, 6, solver=solver, keep_neighbors=True)
+        fresh = Rollout(model, 6, solver=solver, keep_neighbors=False)
+        assert kept.use_graph and all(s.neighbor_cache is not None for s in kept.scratch)
+        searches = []
+        for u in (trajectory([3.0, 1.0, 2.0], 6), trajectory([3.0, 1.0, 2.0], 6), trajectory([3.01, 1.0, 2.0], 6),
+                  trajectory([3.6, 1.0, 2.4], 6)):
+            lk, gk = kept.loss_and_grad(state, u)
+            lf, gf = fresh.loss_and_grad(state, u)
+            np.testing.assert_array_equal(lk, lf)
+            np.testing.assert_array_equal(gk, gf)
+            for a, b in zip(kept.scratch, fresh.scratch):
+                ca, cb = a.neighbor_count.numpy(), b.neighbor_count.numpy()
+                np.testing.assert_array_equal(ca, cb)
+                ra, rb = a.neighbor_list.numpy(), b.neighbor_list.numpy()
+                for i in np.flatnonzero(ca):
+                    np.testing.assert_array_equal(ra[i, :ca[i]], rb[i, :cb[i]])
+            searches.append(kept.neighbor_searches)
+        assert searches[0] == 6 and searches[1] == 6

@@ -93,25 +93,35 @@ def test_bench_step_prints_valid_json():
 
 
 def test_bench_profile_counts_the_operations_of_an_iteration():
-    """``hemosuction bench profile`` prints one JSON object per configuration: every operation of an MPC iteration
-    by name, forward and backward, with counts that add up to the total."""
+    """``hemosuction bench profile`` prints one JSON object per configuration and skin: every operation of an MPC
+    iteration by name, forward and backward, with counts that add up to the total. With kept neighbour rows (the
+    default skin) the profiled pass repeats the one before and searches nothing; with skin 0 it searches every
+    step."""
     proc = subprocess.run(
         [sys.executable, "-m", "hemosuction.tools.cli", "bench", "profile", "--config", "authors", "--device", "cpu",
-         "--repeats", "1"],
+         "--repeats", "1", "--neighbor-skin", "0.4", "0"],
         capture_output=True, text=True, timeout=600,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
-    assert len(lines) == 1
-    record = json.loads(lines[0])
-    assert record["device"] == "cpu" and record["config"] == "authors" and record["horizon"] == 10
-    names = {op["name"]: op["count"] for op in record["operations"]}
-    assert names["accumulate_density"] == names["accumulate_density_backward"] == 10 * 3  # h steps × iterations
-    assert names["apply_suction"] == names["apply_suction (backward)"] == 10  # Warp's generated adjoint
-    assert names["apply_delta"] == 10 and "apply_delta (backward)" not in names  # once a step, its adjoint fused
-    assert "compute_lambda" not in names  # computed inside accumulate_delta
-    assert names["find_neighbors"] == 10 and "find_neighbors (backward)" not in names  # never taped
-    assert sum(names.values()) == record["operations_per_iteration"]
+    assert len(lines) == 2
+    kept, fresh = (json.loads(line) for line in lines)
+    assert (kept["neighbor_skin"], fresh["neighbor_skin"]) == (0.4, 0.0)
+    for record in (kept, fresh):
+        assert record["device"] == "cpu" and record["config"] == "authors" and record["horizon"] == 10
+        names = {op["name"]: op["count"] for op in record["operations"]}
+        assert names["accumulate_density"] == names["accumulate_density_backward"] == 10 * 3  # h steps × iterations
+        assert names["apply_suction"] == names["apply_suction (backward)"] == 10  # Warp's generated adjoint
+        assert names["apply_delta"] == 10 and "apply_delta (backward)" not in names  # once a step, adjoint fused
+        assert "compute_lambda" not in names  # computed inside accumulate_delta
+        assert "find_neighbors (backward)" not in names  # never taped
+        assert sum(names.values()) == record["operations_per_iteration"]
+        if record is kept:
+            assert names["check_kept_neighbors"] == names["filter_kept_neighbors"] == 10
+            assert "find_neighbors" not in names and record["neighbor_searches"] == 0
+        else:
+            assert names["find_neighbors"] == 10 and "filter_kept_neighbors" not in names
+    assert kept["operations_per_iteration"] < fresh["operations_per_iteration"]
 
 
 def test_bench_rejects_bad_sizes():

@@ -291,3 +291,92 @@ def test_step_refuses_shared_scratch_while_taping():
     with wp.Tape() as tape:
         with pytest.raises(RuntimeError, match="scratch of its own"):
             solver.step(state, out, model.control(), tape=tape)
+
+
+def _rows(rollout: Rollout) -> list[list[np.ndarray]]:
+    """Every step's neighbour rows (active particles' entries only) after a pass."""
+    out = []
+    for s in rollout.scratch:
+        counts, rows = s.neighbor_count.numpy(), s.neighbor_list.numpy()
+        out.append([rows[i, :counts[i]].copy() for i in range(len(counts))])
+    return out
+
+
+@pytest.mark.parametrize("threads", [None, (9, 32)], ids=["one-thread-rows", "gpu-split"])
+@pytest.mark.parametrize("emitting", [False, True], ids=["settled", "emitting"])
+def test_kept_neighbor_rows_equal_fresh_ones(emitting, threads):
+    """A horizon that keeps its steps' neighbour rows between passes (SimParams.neighbor_skin) gives, pass after
+    pass, exactly the rows, loss and dL/dU of one that searches every step afresh, and searches again only where it
+    must: a pass that repeats the last one searches nothing; a slightly changed nozzle path searches little; a
+    start with one particle moved by more than half the skin, or (emitting) particles that become active during the
+    horizon, make the steps search again. ``gpu-split``: the kept rows filtered by 9 threads a row and sorted by 32,
+    as on a GPU, against the CPU's fresh search."""
+    model, solver, state = settled_box(steps=12 if emitting else 80)
+    assert model.params.neighbor_skin == 0.4
+    if threads is not None:
+        solver._kept_grid().query_threads, solver._kept_grid().sort_threads = threads
+    kept = Rollout(model, 6, solver=solver, keep_neighbors=True)
+    fresh = Rollout(model, 6, solver=solver, keep_neighbors=False)
+    assert all(s.neighbor_cache is not None for s in kept.scratch)
+    assert (kept.scratch[0].neighbor_cache.filtered is not None) == (threads is not None)
+    assert all(s.neighbor_cache is None for s in fresh.scratch) and fresh.neighbor_searches == 0
+    moved = model.state()
+    moved.assign(state)
+    x = moved.particle_x.numpy()
+    active = np.flatnonzero(moved.particle_status.numpy() == 1)
+    x[active[0]] += [0.25, 0.0, 0.0]  # half the skin is 0.2 cm
+    moved.particle_x.assign(x)
+    base = trajectory([3.0, 1.0, 2.0], 6)
+    passes = [(state, base), (state, base), (state, base + [0.01, 0.0, 0.0]), (state, base + [0.02, 0.0, 0.01]),
+              (moved, base), (state, trajectory([3.6, 1.0, 2.4], 6))]
+    searches = []
+    for start, u in passes:
+        lk, gk = kept.loss_and_grad(start, u)
+        lf, gf = fresh.loss_and_grad(start, u)
+        np.testing.assert_array_equal(lk, lf)
+        np.testing.assert_array_equal(gk, gf)
+        for a, b in zip(_rows(kept), _rows(fresh)):
+            assert all(np.array_equal(p, q) for p, q in zip(a, b))
+        searches.append(kept.neighbor_searches)
+    per_pass = np.diff([0] + searches)
+    assert per_pass[0] == 6 and per_pass[1] == 0
+    assert per_pass[4] >= 1  # the moved particle
+    if emitting:
+        statuses = [s.particle_status.numpy() for s in kept.states]
+        assert (statuses[-1] == 1).sum() > (statuses[0] == 1).sum(), "the test needs particles emitted in the horizon"
+        assert per_pass[2] >= 1
+    else:
+        assert per_pass[2] + per_pass[3] < 2 * 6  # the MPC's small changes of the path keep some rows
+    assert sum(per_pass) < 6 * len(passes)
+    with pytest.raises(ValueError, match="neighbor_skin"):
+        SimParams(neighbor_skin=-0.1)
+    with pytest.raises(ValueError, match="neighbor_skin"):
+        SimParams(neighbor_skin=2.0)
+
+
+def test_kept_neighbor_rows_are_the_mpc_default_and_change_no_control_step():
+    """Algorithm 2 with kept rows (the default) and with a fresh search every pass (neighbor_skin = 0) plans the
+    same nozzle path bit for bit over several control steps, with far fewer searches than steps × iterations."""
+    from hemosuction.mpc import MPCController, MPCParams, ToolConstraints
+
+    plans = {}
+    for skin in (0.4, 0.0):
+        model, solver, state = settled_box(steps=40, params=SimParams(neighbor_skin=skin))
+        scene = box_scene(size=(5.0, 4.0), max_particles=60)
+        ctl = MPCController(model, ToolConstraints.from_scene(scene), MPCParams(horizon=6, iterations=5),
+                            solver=solver)
+        nozzle = np.array([2.5, 1.0, 2.0])
+        ctl.reset(nozzle)
+        out, path = model.state(), []
+        control = model.control()
+        for _ in range(4):
+            target, info = ctl.act(state, nozzle)
+            nozzle = target[0]
+            path.append(nozzle.copy())
+            control.set_nozzle(nozzle)
+            solver.step(state, out, control)
+            state, out = out, state
+        plans[skin] = (np.array(path), ctl.rollout.neighbor_searches, info.iterations)
+    np.testing.assert_array_equal(plans[0.4][0], plans[0.0][0])
+    assert plans[0.0][1] == 0
+    assert 4 * 6 <= plans[0.4][1] < 4 * 6 * plans[0.4][2]

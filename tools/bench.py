@@ -30,7 +30,7 @@ def device_record(device) -> dict:
 
 
 def dam_break(particles: int, *, iterations: int, device, num_worlds: int = 1, layers: int = 4,
-              order: str = "grid", walls: str = "auto"):
+              order: str = "grid", walls: str = "auto", neighbor_skin: float | None = None):
     """A block of ``particles`` at rest spacing, ``layers`` deep, in the corner of a box half again as wide: model
     and state. (A tall cube does not hold up: with the authors' soft constraint, ε = 100 at dt = 0.01 s, a column
     more than a few centimetres deep collapses onto itself and explodes; the blood films of the paper are 1–3 layers.)
@@ -42,6 +42,8 @@ def dam_break(particles: int, *, iterations: int, device, num_worlds: int = 1, l
     from hemosuction.scenes.box import box_solid
 
     params = SimParams(iterations=iterations, walls=walls)
+    if neighbor_skin is not None:
+        params = SimParams(**{**params.to_dict(), "neighbor_skin": float(neighbor_skin)})
     s = params.rest_spacing
     layers = max(1, min(int(layers), int(particles)))
     side = int(np.ceil(np.sqrt(particles / layers)))
@@ -134,21 +136,23 @@ def emit(record: dict) -> None:
     print(json.dumps(record), flush=True)
 
 
-def mpc_fixture(config: str, device, worlds: int = 1, walls: str = "auto"):
+def mpc_fixture(config: str, device, worlds: int = 1, walls: str = "auto", neighbor_skin: float | None = None):
     """A filled cavity and an MPC controller for ``bench mpc``, in ``worlds`` identical independent worlds (B MPC
     problems solved in the same launches).
 
     ``authors``: case1 as the authors' code ran it (``mpc.Episode``: 201 particles after the 200-step warm-up, at
     most 500; h = 10, 21 iterations). ``paper``: the paper's size, N = 2000 particles: the dam-break pool of
     ``bench step`` (case1's cavity cannot hold 2000 particles at rest), settled for 100 steps in ``mpc.ClosedLoop``;
-    h = 10, 10 iterations. Early stopping is off in both (``stop_loss = 0``). ``walls``: ``SimParams.walls``."""
+    h = 10, 10 iterations. Early stopping is off in both (``stop_loss = 0``). ``walls``: ``SimParams.walls``;
+    ``neighbor_skin``: ``SimParams.neighbor_skin`` (None: its default)."""
     from hemosuction.mpc import ClosedLoop, Episode, EpisodeSettings, MPCController, MPCParams, ToolConstraints
     from hemosuction.pbf import SimParams
     from hemosuction.scenes import load_builtin
     from hemosuction.scenes.box import box_scene
 
     if config == "paper":
-        model, state = dam_break(2000, iterations=3, device=device, num_worlds=worlds, walls=walls)
+        model, state = dam_break(2000, iterations=3, device=device, num_worlds=worlds, walls=walls,
+                                 neighbor_skin=neighbor_skin)
         loop = ClosedLoop(model)
         loop.state.assign(state)
         loop.run(100, nozzle=np.zeros(3), suction=False, count=False)
@@ -159,10 +163,11 @@ def mpc_fixture(config: str, device, worlds: int = 1, walls: str = "auto"):
         x = state.particle_x.numpy()[state.particle_status.numpy() == 1]
         nozzle = np.array([x[:, 0].mean(), 1.0, x[:, 2].mean()])
     elif config == "authors":
+        skin = {} if neighbor_skin is None else {"neighbor_skin": float(neighbor_skin)}
         scene = load_builtin("case1")  # the shipped walls, as `hemosuction run` has them
         params = MPCParams(horizon=10, iterations=21, stop_loss=0.0)
         episode = Episode(scene, "mpc", EpisodeSettings(warmup=200), mpc=params, device=device,
-                          emitters=[scene.emitter] * worlds, sim=SimParams(walls=walls))
+                          emitters=[scene.emitter] * worlds, sim=SimParams(walls=walls, **skin))
         model, state = episode.model, episode.warm_up()
         nozzle = np.asarray(scene.landmarks.flow_middle, float)
         return model, state, episode.policies[0].controller, nozzle
@@ -172,17 +177,24 @@ def mpc_fixture(config: str, device, worlds: int = 1, walls: str = "auto"):
     return model, state, controller, nozzle
 
 
-def bench_mpc(config: str, device, repeats: int = 5, worlds: int = 1, walls: str = "sdf") -> dict:
+def bench_mpc(config: str, device, repeats: int = 5, worlds: int = 1, walls: str = "sdf",
+              neighbor_skin: float | None = None) -> dict:
     """Median wall time of one MPC control step (Algorithm 2: every iteration runs the horizon forward and back).
 
-    Early stopping is off (``stop_loss = 0``), so every step runs all its iterations: the worst case."""
+    Early stopping is off (``stop_loss = 0``), so every step runs all its iterations: the worst case. The timed
+    steps all start from the same state; the rows their horizon keeps (``SimParams.neighbor_skin``) are forgotten
+    before each, so that its first iteration searches every step, as a run's new state mostly makes it do (the
+    worst case again); ``neighbor_searches``: the searches of the timed steps over their steps × iterations."""
     dev = wp.get_device(device)
     with wp.ScopedDevice(dev):
-        model, state, controller, nozzle = mpc_fixture(config, dev, worlds, walls)
+        model, state, controller, nozzle = mpc_fixture(config, dev, worlds, walls, neighbor_skin)
         controller.reset(nozzle)
         controller.act(state, nozzle)  # compile, capture the graph
+        searches = controller.rollout.neighbor_searches
         times = []
         for _ in range(repeats):
+            controller.rollout.forget_neighbors()
+            wp.synchronize_device(dev)
             t0 = time.perf_counter()
             target, info = controller.act(state, nozzle)
             wp.synchronize_device(dev)
@@ -200,6 +212,9 @@ def bench_mpc(config: str, device, repeats: int = 5, worlds: int = 1, walls: str
         "particle_slots": int(model.particle_count),
         "horizon": p.horizon,
         "iterations": p.iterations,
+        "neighbor_skin": model.params.neighbor_skin,
+        "neighbor_rows_kept": any(s.neighbor_cache is not None for s in controller.rollout.scratch),
+        "neighbor_searches": (controller.rollout.neighbor_searches - searches) / (repeats * p.horizon * p.iterations),
         "control_step_ms": _median_ms(times),
         "per_iteration_ms": _median_ms(times) / p.iterations,
         "repeats": repeats,
@@ -220,18 +235,21 @@ def _cuda_operation_name(name: str) -> str:
     return "memset" if name.startswith("memset") else name
 
 
-def bench_profile(config: str, device, repeats: int = 3, walls: str = "sdf") -> dict:
+def bench_profile(config: str, device, repeats: int = 3, walls: str = "sdf", neighbor_skin: float | None = None) -> dict:
     """Where one MPC iteration's time goes (``config`` as ``bench mpc``): the horizon forward and backward run
     eagerly, every kernel launch, memset, copy and scan counted and timed. On a GPU the times are Warp's CUDA
     activity timers (device time of each operation); on the CPU each launch is timed as it runs (kernels run
     synchronously there; the times include Warp's launch overhead). ``operations_per_iteration`` is what a captured
     graph holds as nodes (the CUDA scan adds a few of its own), the figure that bounds a GPU iteration from below.
-    The profiled pass runs ``repeats`` times; counts and times are per iteration (means)."""
+    The profiled pass runs ``repeats`` times; counts and times are per iteration (means). It repeats the pass before
+    it, so with kept neighbour rows (``SimParams.neighbor_skin`` > 0, the default) it is an iteration that finds them
+    all still whole and searches nothing, as most of the MPC's iterations do (``neighbor_searches``: the searches
+    of a profiled pass; ``bench mpc`` counts those of whole control steps)."""
     import collections
 
     dev = wp.get_device(device)
     with wp.ScopedDevice(dev):
-        model, state, controller, nozzle = mpc_fixture(config, dev, walls=walls)
+        model, state, controller, nozzle = mpc_fixture(config, dev, walls=walls, neighbor_skin=neighbor_skin)
         r = controller.rollout
         u = np.repeat(np.asarray(nozzle, np.float32)[None], r.horizon, axis=0)
         r.loss_and_grad(state, u)  # compile, capture
@@ -243,6 +261,7 @@ def bench_profile(config: str, device, repeats: int = 3, walls: str = "sdf") -> 
             wp.synchronize_device(dev)
             replay.append(time.perf_counter() - t0)
         ops: dict = collections.defaultdict(lambda: [0, 0.0])
+        searches = r.neighbor_searches
         if dev.is_cuda:
             with wp.ScopedTimer("profile", print=False, synchronize=True, cuda_filter=wp.TIMING_ALL) as timer:
                 for _ in range(repeats):
@@ -275,6 +294,7 @@ def bench_profile(config: str, device, repeats: int = 3, walls: str = "sdf") -> 
                     r.forward_backward()
             finally:
                 wp.launch, wp.array.zero_, wp.utils.array_scan = launch, zero, scan
+        searches = (r.neighbor_searches - searches) / repeats
     ops = {k: [v[0] // repeats, v[1] / repeats] for k, v in ops.items()}  # per iteration (mean over the repeats)
     top = sorted(ops.items(), key=lambda kv: -kv[1][1])
     return {
@@ -285,6 +305,8 @@ def bench_profile(config: str, device, repeats: int = 3, walls: str = "sdf") -> 
         "particles_active": int(model.status_counts(state)[0, 1]),
         "particle_slots": int(model.particle_count),
         "horizon": r.horizon,
+        "neighbor_skin": model.params.neighbor_skin,
+        "neighbor_searches": searches,
         "iteration_graph_ms": _median_ms(replay),
         "operations_per_iteration": int(sum(v[0] for v in ops.values())),
         "profiled_ms": float(sum(v[1] for v in ops.values())),

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .cli_types import MAX_STEPS, integer
+from .cli_types import MAX_STEPS, integer, number
 
 
 def register(subparsers) -> None:
@@ -49,6 +49,10 @@ def register(subparsers) -> None:
         help="independent MPC problems solved in the same launches, one record each (default 1)")
     mpc.add_argument("--walls", choices=("sdf", "mesh"), nargs="+", default=["sdf", "mesh"],
                      help="SimParams.walls, one record each (default: sdf, then mesh, the baseline before issue 16)")
+    mpc.add_argument("--neighbor-skin", type=number(0.0, 1.1), nargs="+", default=[None], metavar="CM",
+                     help="SimParams.neighbor_skin [cm], one record each; 0: every step searches its neighbours "
+                     "afresh in every iteration, the baseline before kept rows; at most the kernel radius, 1.1 (default: "
+                     "its default, 0.4)")
     mpc.set_defaults(func=_run_mpc)
 
     profile = sub.add_parser(
@@ -63,6 +67,9 @@ def register(subparsers) -> None:
     profile.add_argument("--repeats", type=integer(1), default=3, help="graph replays timed, and profiled passes averaged (default 3)")
     profile.add_argument("--walls", choices=("sdf", "mesh"), nargs="+", default=["sdf"],
                          help="SimParams.walls, one record each (default sdf)")
+    profile.add_argument("--neighbor-skin", type=number(0.0, 1.1), nargs="+", default=[None], metavar="CM",
+                         help="SimParams.neighbor_skin [cm], one record each; 0: the search of every step in every "
+                         "pass (default: its default, 0.4: a pass that reuses every step's kept rows)")
     profile.set_defaults(func=_run_profile)
 
     start = sub.add_parser(
@@ -137,7 +144,9 @@ def _run_mpc(args: argparse.Namespace) -> int:
     for config in args.config:
         for worlds in args.worlds:
             for walls in args.walls:
-                emit(bench_mpc(config, device, repeats=args.repeats, worlds=worlds, walls=walls))
+                for skin in args.neighbor_skin:
+                    emit(bench_mpc(config, device, repeats=args.repeats, worlds=worlds, walls=walls,
+                                   neighbor_skin=skin))
     return 0
 
 
@@ -148,7 +157,8 @@ def _run_profile(args: argparse.Namespace) -> int:
     device = init_warp(args.device)
     for config in args.config:
         for walls in args.walls:
-            emit(bench_profile(config, device, repeats=args.repeats, walls=walls))
+            for skin in args.neighbor_skin:
+                emit(bench_profile(config, device, repeats=args.repeats, walls=walls, neighbor_skin=skin))
     return 0
 
 
