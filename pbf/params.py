@@ -26,14 +26,16 @@ class SimParams:
     """Neighbour search radius as a multiple of h (the skin keeps finite differences clear of list changes)."""
     max_neighbors: int = 200
     """Capacity of a neighbour row; more neighbours are counted as overflow (never silently dropped)."""
-    neighbor_skin: float = 0.4
+    neighbor_skin: float = 0.0
     """Skin of the neighbour rows a differentiable horizon keeps between passes [cm] (``pbf.Rollout``,
     ``pbf.NeighborCache``): each step of the horizon keeps the pairs within the search radius plus the skin, and the
     MPC's next iterations take that step's rows from them, filtered by the true distance, until a particle active
     there has moved more than half the skin from where they were found or was not active then; then the step finds
     them again. The rows a step uses are exactly the ones it would find afresh (the same pairs in the same order), so
-    no result depends on it; it only saves work (issue 16). 0: every step finds its rows afresh in every pass (as
-    the plain ``SolverPBF.step`` always does)."""
+    no result depends on it; it changes only the work (issue 16): 0.4 saves 86–89 % of the searches of case1's MPC
+    (``bench policy``), but on the CPU filtering a kept row costs about what searching one does, so it gains nothing
+    there (``docs/BENCHMARKS.md``). 0 (the default): every step finds its rows afresh in every pass, as the plain
+    ``SolverPBF.step`` always does."""
     particle_mass: float = 1.0
     """Particle mass (normalised) [g]."""
     rest_spacing: float = 0.7613

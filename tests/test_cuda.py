@@ -177,7 +177,10 @@ def test_cuda_camera_view_and_its_gradient_agree_with_the_cpu():
 def test_cuda_kept_neighbor_rows_equal_fresh_ones_in_a_captured_graph():
     """On CUDA the kept rows' search runs inside the captured graph as a conditional node (wp.capture_if): the
     loss, dL/dU and rows equal a fresh search's pass after pass, and a repeated pass searches nothing."""
-    scene, model, solver, state = settled("cuda:0", steps=40)
+    scene = box_scene(size=(5.0, 4.0), max_particles=60)
+    with wp.ScopedDevice("cuda:0"):
+        episode = Episode(scene, None, EpisodeSettings(warmup=40), device="cuda:0", sim=SimParams(neighbor_skin=0.4))
+        model, solver, state = episode.model, episode.solver, episode.warm_up()
     if not wp.is_conditional_graph_supported():
         pytest.skip("conditional graph nodes need CUDA 12.4+ (the rollout then searches afresh)")
     with wp.ScopedDevice("cuda:0"):

@@ -94,8 +94,8 @@ def test_bench_step_prints_valid_json():
 
 def test_bench_profile_counts_the_operations_of_an_iteration():
     """``hemosuction bench profile`` prints one JSON object per configuration and skin: every operation of an MPC
-    iteration by name, forward and backward, with counts that add up to the total. With kept neighbour rows (the
-    default skin) the profiled pass repeats the one before and searches nothing; with skin 0 it searches every
+    iteration by name, forward and backward, with counts that add up to the total. With kept neighbour rows (skin
+    0.4) the profiled pass repeats the one before and searches nothing; with skin 0 it searches every
     step."""
     proc = subprocess.run(
         [sys.executable, "-m", "hemosuction.tools.cli", "bench", "profile", "--config", "authors", "--device", "cpu",

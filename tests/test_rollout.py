@@ -311,8 +311,7 @@ def test_kept_neighbor_rows_equal_fresh_ones(emitting, threads):
     start with one particle moved by more than half the skin, or (emitting) particles that become active during the
     horizon, make the steps search again. ``gpu-split``: the kept rows filtered by 9 threads a row and sorted by 32,
     as on a GPU, against the CPU's fresh search."""
-    model, solver, state = settled_box(steps=12 if emitting else 80)
-    assert model.params.neighbor_skin == 0.4
+    model, solver, state = settled_box(steps=12 if emitting else 80, params=SimParams(neighbor_skin=0.4))
     if threads is not None:
         solver._kept_grid().query_threads, solver._kept_grid().sort_threads = threads
     kept = Rollout(model, 6, solver=solver, keep_neighbors=True)
@@ -355,7 +354,7 @@ def test_kept_neighbor_rows_equal_fresh_ones(emitting, threads):
 
 
 def test_kept_neighbor_rows_are_the_mpc_default_and_change_no_control_step():
-    """Algorithm 2 with kept rows (the default) and with a fresh search every pass (neighbor_skin = 0) plans the
+    """Algorithm 2 with kept rows (neighbor_skin = 0.4) and with a fresh search every pass (0) plans the
     same nozzle path bit for bit over several control steps, with far fewer searches than steps × iterations."""
     from hemosuction.mpc import MPCController, MPCParams, ToolConstraints
 

@@ -242,7 +242,7 @@ def bench_profile(config: str, device, repeats: int = 3, walls: str = "sdf", nei
     synchronously there; the times include Warp's launch overhead). ``operations_per_iteration`` is what a captured
     graph holds as nodes (the CUDA scan adds a few of its own), the figure that bounds a GPU iteration from below.
     The profiled pass runs ``repeats`` times; counts and times are per iteration (means). It repeats the pass before
-    it, so with kept neighbour rows (``SimParams.neighbor_skin`` > 0, the default) it is an iteration that finds them
+    it, so with kept neighbour rows (``SimParams.neighbor_skin`` > 0) it is an iteration that finds them
     all still whole and searches nothing, as most of the MPC's iterations do (``neighbor_searches``: the searches
     of a profiled pass; ``bench mpc`` counts those of whole control steps)."""
     import collections
@@ -355,12 +355,14 @@ def bench_start(device, samples: int = 10, lookahead: int = 10, iterations: int 
 
 
 def bench_policy(device, policies=("mpc", "mpc-global"), scene: str = "case1", steps: int = 100,
-                 warmup: int = 200, horizon: int = 10, iterations: int = 21) -> list[dict]:
+                 warmup: int = 200, horizon: int = 10, iterations: int = 21, neighbor_skins=(None,)) -> list[dict]:
     """Wall time per control step of whole episodes (``mpc.Episode``: the warm-up, then ``steps`` control steps from
-    the scene's suction start, Algorithm 3 skipped), for each policy from the same filled cavity, in one run: the
-    median step and the mean (which carries what a policy does only now and then, e.g. ``mpc-global``'s
-    look-aheads)."""
+    the scene's suction start, Algorithm 3 skipped), for each policy (and ``SimParams.neighbor_skin``, None: its
+    default) from the same filled cavity, in one run: the median step and the mean (which carries what a policy does
+    only now and then, e.g. ``mpc-global``'s look-aheads); ``neighbor_searches``: the searches of the MPC's horizon
+    over its steps × iterations × horizon (kept rows; 0 without)."""
     from hemosuction.mpc import Episode, EpisodeSettings, MPCParams
+    from hemosuction.pbf import SimParams
     from hemosuction.scenes import resolve
 
     dev = wp.get_device(device)
@@ -369,9 +371,10 @@ def bench_policy(device, policies=("mpc", "mpc-global"), scene: str = "case1", s
         sc = resolve(scene)
         settings = EpisodeSettings(warmup=warmup, steps=steps, horizon=horizon, iterations=iterations,
                                    start_samples=0)
-        for name in policies:
+        for name, skin in [(n, k) for n in policies for k in neighbor_skins]:
             params = MPCParams(horizon=horizon, iterations=iterations, stop_loss=0.0)
-            episode = Episode(sc, name, settings, mpc=params, device=dev)
+            sim = SimParams() if skin is None else SimParams(neighbor_skin=float(skin))
+            episode = Episode(sc, name, settings, mpc=params, device=dev, sim=sim)
             episode.warm_up()
             times = []
             clock = [0.0]
@@ -387,9 +390,12 @@ def bench_policy(device, policies=("mpc", "mpc-global"), scene: str = "case1", s
             result = episode.run(observer=tick)[0][0]
             policy = episode.policies[0]
             looks = getattr(policy, "decisions", [])
+            controller = getattr(policy, "controller", None)
+            searches = controller.rollout.neighbor_searches if controller is not None else 0
             records.append({
                 "benchmark": "policy", **device_record(dev), "policy": name, "scene": sc.name, "steps": steps,
                 "horizon": horizon, "iterations": iterations, "early_stop": False,
+                "neighbor_skin": sim.neighbor_skin, "neighbor_searches": searches / (steps * iterations * horizon),
                 "step_ms_median": _median_ms(times[1:]), "step_ms_mean": 1000.0 * float(np.mean(times[1:])),
                 "looks": len(looks), "moves": int(sum(d["go"] for d in looks)),
                 "residual": float(result.metrics.residual),
@@ -398,7 +404,8 @@ def bench_policy(device, policies=("mpc", "mpc-global"), scene: str = "case1", s
     base = next((r for r in records if r["policy"] == "mpc"), None)
     for r in records:
         if base is not None:
-            r["mean_over_mpc"] = r["step_ms_mean"] / base["step_ms_mean"]
+            r["mean_over_mpc"] = r["step_ms_mean"] / base["step_ms_mean"]  # the first mpc record's
+
     return records
 
 

@@ -52,7 +52,7 @@ def register(subparsers) -> None:
     mpc.add_argument("--neighbor-skin", type=number(0.0, 1.1), nargs="+", default=[None], metavar="CM",
                      help="SimParams.neighbor_skin [cm], one record each; 0: every step searches its neighbours "
                      "afresh in every iteration, the baseline before kept rows; at most the kernel radius, 1.1 (default: "
-                     "its default, 0.4)")
+                     "its default, 0)")
     mpc.set_defaults(func=_run_mpc)
 
     profile = sub.add_parser(
@@ -69,7 +69,7 @@ def register(subparsers) -> None:
                          help="SimParams.walls, one record each (default sdf)")
     profile.add_argument("--neighbor-skin", type=number(0.0, 1.1), nargs="+", default=[None], metavar="CM",
                          help="SimParams.neighbor_skin [cm], one record each; 0: the search of every step in every "
-                         "pass (default: its default, 0.4: a pass that reuses every step's kept rows)")
+                         "pass; > 0: a pass that reuses every step's kept rows (default: its default, 0)")
     profile.set_defaults(func=_run_profile)
 
     start = sub.add_parser(
@@ -101,6 +101,8 @@ def register(subparsers) -> None:
     policy.add_argument("--horizon", type=integer(1, 1000), default=10, help="MPC horizon (default 10)")
     policy.add_argument("--iterations", type=integer(1, 1000), default=21, help="MPC iterations (default 21)")
     policy.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
+    policy.add_argument("--neighbor-skin", type=number(0.0, 1.1), nargs="+", default=[None], metavar="CM",
+                        help="SimParams.neighbor_skin [cm], one record per policy and skin (default: its default)")
     policy.set_defaults(func=_run_policy)
 
     env = sub.add_parser(
@@ -187,7 +189,8 @@ def _run_policy(args: argparse.Namespace) -> int:
         return 2
     device = init_warp(args.device)
     for record in bench_policy(device, args.policies, scene=args.scene, steps=args.steps, warmup=args.warmup,
-                               horizon=args.horizon, iterations=args.iterations):
+                               horizon=args.horizon, iterations=args.iterations,
+                               neighbor_skins=args.neighbor_skin):
         emit(record)
     return 0
 
