@@ -316,8 +316,10 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
 
     def correct(step: int, observed: np.ndarray | None) -> float | None:
         t = time.perf_counter()
-        if observed is None:  # no frame came: nothing to correct toward
-            result.corrections.append({"step": step, "skipped": "no readable frame"})
+        if observed is None:  # no frame came (or the wait for it was stopped): nothing to correct toward
+            stopped = stop is not None and stop()
+            result.corrections.append({"step": step, "skipped": "stopped while waiting for the frame" if stopped
+                                       else "no readable frame"})
             clock["correction"] += time.perf_counter() - t
             return None
         shown = volume(observed)

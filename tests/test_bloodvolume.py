@@ -336,3 +336,19 @@ def test_cli_calibrate_warns_when_it_misses_its_own_images(tmp_path, capsys):
     assert _cli(["bloodvolume", "calibrate", *paths, "--volumes", *volumes, "--pixel-area", str(PIXEL_AREA),
                  "--out", str(tmp_path / "calib.json")]) == 0
     assert "warning: the calibration misses its own images by up to" in capsys.readouterr().err
+
+
+def test_estimate_takes_the_calibration_by_the_flag_run_uses(tmp_path, capsys):
+    """``bloodvolume estimate`` takes the calibration as ``--calibration``, the name ``run --observe DIR`` uses, and
+    as ``--calib``: the two give the same estimate."""
+    paths, volumes = _calibration_files(tmp_path)
+    calib_path = tmp_path / "calib.json"
+    assert _cli(["bloodvolume", "calibrate", *paths, "--volumes", *map(str, volumes), "--pixel-area",
+                 str(PIXEL_AREA), "--out", str(calib_path)]) == 0
+    cv2.imwrite(str(tmp_path / "frame.png"), render(0.7, 42)[0])
+    capsys.readouterr()
+    outs = []
+    for flag in ("--calibration", "--calib"):
+        assert _cli(["bloodvolume", "estimate", str(tmp_path / "frame.png"), flag, str(calib_path)]) == 0
+        outs.append(json.loads(capsys.readouterr().out)["volume_ml"])
+    assert outs[0] == outs[1] > 0

@@ -104,6 +104,30 @@ def test_a_frame_that_does_not_come_skips_its_correction(render, tmp_path):
     assert len(obs["rate_estimates"]) == 1
 
 
+def test_a_wait_for_a_frame_cut_by_ctrl_c_is_recorded_as_stopped(render):
+    """A frame wait that a stop (Ctrl-C) ends is recorded as stopped, not as a frame that did not come, and the run
+    ends there as interrupted."""
+    from hemosuction.mpc import EpisodeSettings, run_observed
+    from hemosuction.scenes import resolve
+
+    folder = FrameFolder(render)
+    stopped, calls = [False], []
+
+    def frames(step):
+        calls.append(step)
+        if len(calls) == 2:  # the frame of the second correction (control step 10): Ctrl-C while it is awaited
+            stopped[0] = True
+            return None
+        return folder.thickness(step)
+
+    result = run_observed(resolve("case1"), frames, "masks", EpisodeSettings(warmup=40, steps=20, iterations=2,
+                          horizon=3, start_samples=0), policy="fixed-middle", camera=folder.camera, device="cpu",
+                          stop=lambda: stopped[0])
+    assert result.interrupted
+    assert result.corrections[-1] == {"step": 10, "skipped": "stopped while waiting for the frame"}
+    assert len(result.nozzle_path) == 11  # the loop ended after that step
+
+
 def test_a_late_frame_is_waited_for(render, tmp_path):
     live = tmp_path / "live"
     shutil.copytree(render, live)

@@ -1,8 +1,8 @@
 """``hemosuction bloodvolume``: blood volume from endoscope images (paper §IV-B, Fig. 7).
 
     hemosuction bloodvolume calibrate IMAGES… --volumes V… --pixel-area A --out calib.json
-    hemosuction bloodvolume estimate IMAGE --calib calib.json          prints one JSON object with volume_ml
-    hemosuction bloodvolume curve FOLDER --calib calib.json --out curve.csv [--png curve.png] [--fps 30]
+    hemosuction bloodvolume estimate IMAGE --calibration calib.json    prints one JSON object with volume_ml
+    hemosuction bloodvolume curve FOLDER --calibration calib.json --out curve.csv [--png curve.png] [--fps 30]
 
 Blood is segmented by HSV thresholds (OpenCV units: hue 0-179, saturation and value 0-255; red wraps around hue 0,
 so the default takes hues 0-10 and 170-179), grown into its thin margins and with the specular highlights on it
@@ -88,7 +88,9 @@ def register(subparsers) -> None:
                              description="Print one JSON object: image, volume_ml, blood_pixels, area_cm2, "
                                          "mean_depth_cm, highlight_pixels.")
     est.add_argument("image", metavar="IMAGE")
-    est.add_argument("--calib", required=True, metavar="JSON", help="a file written by 'bloodvolume calibrate'")
+    est.add_argument("--calibration", "--calib", dest="calib", required=True, metavar="JSON",
+                     help="a file written by 'bloodvolume calibrate' (the flag's name in 'run --observe DIR'; "
+                     "--calib is the same flag)")
     est.set_defaults(func=_estimate)
 
     curve = actions.add_parser(
@@ -98,7 +100,8 @@ def register(subparsers) -> None:
                     "the volume normalised by the first frame as CSV, and a plot of the normalised curve as PNG.",
     )
     curve.add_argument("folder", metavar="FOLDER")
-    curve.add_argument("--calib", required=True, metavar="JSON")
+    curve.add_argument("--calibration", "--calib", dest="calib", required=True, metavar="JSON",
+                       help="a file written by 'bloodvolume calibrate'")
     curve.add_argument("--out", required=True, metavar="CSV", help="columns frame,file,[time_s,]volume_ml,normalized")
     curve.add_argument("--png", metavar="PNG", help="the plot (default: --out with the suffix .png)")
     curve.add_argument("--fps", type=number(0.0, MAX_FPS, strict_minimum=True), metavar="HZ",
