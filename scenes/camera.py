@@ -24,6 +24,9 @@ DEFAULT_PIXEL_SIZE = 0.4
 """Footprint of a pixel of :func:`default_camera` on the domain's floor [cm] (about half a particle spacing)."""
 DEFAULT_CAMERA_HEIGHT = 40.0
 """Height of :func:`default_camera` above the domain's top [cm] (far enough that the view is nearly parallel)."""
+MIN_AUTO_WIDTH = 32
+"""Narrowest image a stage's camera without ``hemosuction:camera:resolution`` gets [pixels]: an endoscope close to
+the tissue sees a few centimetres, which pixels of ``DEFAULT_PIXEL_SIZE`` would cover with a handful of pixels."""
 
 
 def _check_pose(pose) -> np.ndarray:
@@ -199,7 +202,8 @@ def camera_from_spec(spec: CameraSpec, scene, pixel_size: float = DEFAULT_PIXEL_
     """The camera a stage states, its image size settled. Pixels are square and the horizontal aperture sets the
     field of view (USD's horizontal fit): the stage's ``hemosuction:camera:resolution`` gives the image size (its
     height then sets the vertical view), else the image is as wide as makes pixels of ``pixel_size`` [cm] where the
-    camera looks at the cavity (as :func:`default_camera`'s on the floor) and as high as the apertures' proportion.
+    camera looks at the cavity (as :func:`default_camera`'s on the floor), but at least ``MIN_AUTO_WIDTH``, and as
+    high as the apertures' proportion.
 
     Where it looks at the cavity: the pool's point, the tool box's x–z centre at its lowest height (the floor under
     the nozzle), if that lies in front of the camera and inside its image; else where the ray nearest the image's
@@ -242,7 +246,7 @@ def camera_from_spec(spec: CameraSpec, scene, pixel_size: float = DEFAULT_PIXEL_
             raise ValueError(f"the camera would need a {width}-pixel-wide image for pixels of {pixel_size:g} cm "
                              f"{depth:.4g} cm in front of it, more than {MAX_IMAGE_SIDE}: give "
                              "hemosuction:camera:resolution")
-        width = max(width, 1)
+        width = max(width, MIN_AUTO_WIDTH)  # a close camera: finer pixels rather than a handful
         height = max(1, int(round(width * spec.tan_half_y / spec.tan_half_x)))
     return Camera.from_field_of_view(spec.pose, spec.tan_half_x, width, height)
 
@@ -253,5 +257,5 @@ def scene_camera(scene) -> Camera:
     return own if own is not None else default_camera(scene)
 
 
-__all__ = ["Camera", "CameraSpec", "DEFAULT_CAMERA_HEIGHT", "DEFAULT_PIXEL_SIZE", "MAX_IMAGE_SIDE", "camera_from_spec",
-           "default_camera", "scene_camera"]
+__all__ = ["Camera", "CameraSpec", "DEFAULT_CAMERA_HEIGHT", "DEFAULT_PIXEL_SIZE", "MAX_IMAGE_SIDE", "MIN_AUTO_WIDTH",
+           "camera_from_spec", "default_camera", "scene_camera"]

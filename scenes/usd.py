@@ -49,8 +49,9 @@ The schema (DESIGN §6), as this loader reads it. Lengths are in stage units unl
   and its world transform rigid up to a uniform scale (no shear, no mirror). USD's camera looks along its local −z
   with +y up. Its field of view comes from ``focalLength`` and ``horizontalAperture`` / ``verticalAperture`` (their
   schema fallbacks where not authored; only their ratios matter). Optional ``hemosuction:camera:resolution`` int2
-  (width, height) [pixels], each 1–4096; default: pixels of 0.4 cm at the domain's centre, the height in the
-  apertures' proportion. The domain's centre must lie in front of the camera and inside its image.
+  (width, height) [pixels], each 1–4096; default: pixels of 0.4 cm where the camera looks at the cavity (the pool's
+  point, else the tissue nearest its image's centre), but at least 32 pixels wide, the height in the apertures'
+  proportion. The camera must see the pool's point or some of the tissue (``scenes.camera_from_spec``).
 * Domain: optional float3 ``hemosuction:domainMin`` / ``hemosuction:domainMax`` on the default prim.
   Default: the solid's bounds in x and z, and in y from the solid's lowest point to y_goal + 1 cm.
 * Tool box: ``hemosuction:toolMin`` / ``toolMax`` on the suction prim; either may be missing, and each

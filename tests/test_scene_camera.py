@@ -91,15 +91,28 @@ def test_without_a_camera_a_scene_has_the_default_one(case1):
     assert (cam.width, cam.height) == (25, 21) and np.allclose(cam.pose[:3, 2], [0, -1, 0])
 
 
-def test_the_default_resolution_gives_the_default_pixel_size(tmp_path, case1):
+@pytest.mark.parametrize("closer", [-1.0, 0.95], ids=["far", "close"])
+def test_the_default_resolution_gives_the_default_pixel_size(tmp_path, case1, closer):
+    """A stage's camera without a resolution gets pixels of 0.4 cm where it looks at the pool, unless that makes an
+    image narrower than MIN_AUTO_WIDTH (a camera close to the tissue): then that many, finer, pixels."""
+    from hemosuction.scenes.camera import MIN_AUTO_WIDTH
+
     spec = CameraSpec.from_camera(default_camera(case1))
     spec.resolution = None
+    pool = np.array([5.0, case1.tool_min[1], 4.1])  # the tool box's x–z centre at its lowest height
+    spec.pose = spec.pose.copy()
+    spec.pose[:3, 3] = pool + (1.0 - closer) * (spec.pose[:3, 3] - pool)
     description = builtin_description("case1", with_solid=True)
     description.camera = spec
     cam = load(write_stage(description, tmp_path / "c.usda")).camera
-    pool = np.array([5.0, case1.tool_min[1], 4.1])  # the tool box's x–z centre at its lowest height
     depth = float((pool - cam.center) @ cam.pose[:3, 2])
-    assert depth / cam.fx == pytest.approx(0.4, rel=0.05)  # one pixel's size where it looks at the pool [cm]
+    view = 2.0 * spec.tan_half_x * depth  # the image's width where it meets the pool [cm]
+    assert cam.width == max(int(np.ceil(view / 0.4)), MIN_AUTO_WIDTH)
+    if closer > 0:
+        assert cam.width == MIN_AUTO_WIDTH and depth / cam.fx < 0.1
+    else:
+        assert cam.width > MIN_AUTO_WIDTH  # twice the default camera's height: 50 pixels
+        assert depth / cam.fx == pytest.approx(0.4, rel=0.05)  # one pixel's size where it looks at the pool [cm]
     assert cam.fx == cam.fy  # square pixels
 
 
