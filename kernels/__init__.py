@@ -30,7 +30,7 @@ from .density import (
 from .suction import suction_displacement, apply_suction
 from .boundary import (
     CONTACT_SLOTS, closest_point_triangle, project_onto_contact, find_contacts, apply_contacts, wall_distance,
-    wall_gradient, project_onto_wall, wall_contact_friction, sample_wall_sdf, refine_wall_sdf, find_wall_contacts,
+    wall_gradient, wall_normal_direction, project_onto_wall, wall_contact_friction, sample_wall_sdf, refine_wall_sdf, find_wall_contacts,
     apply_wall_contacts, push_out_of_tissue,
 )
 from .integrate import (
@@ -96,6 +96,7 @@ __all__ = [
     "apply_contacts",
     "wall_distance",
     "wall_gradient",
+    "wall_normal_direction",
     "project_onto_wall",
     "wall_contact_friction",
     "sample_wall_sdf",

@@ -274,6 +274,43 @@ def wall_gradient(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, x:
     return wp.vec3(gx, gy, gz) / cell
 
 
+# ∇φ at grid point (i, j, k) by central differences of the grid (one-sided at its faces) [1].
+@wp.func(module=MODULE)
+def grid_point_gradient(sdf: wp.array3d(dtype=float), i: int, j: int, k: int, cell: float) -> wp.vec3:
+    i0, i1 = wp.max(i - 1, 0), wp.min(i + 1, sdf.shape[0] - 1)
+    j0, j1 = wp.max(j - 1, 0), wp.min(j + 1, sdf.shape[1] - 1)
+    k0, k1 = wp.max(k - 1, 0), wp.min(k + 1, sdf.shape[2] - 1)
+    return wp.vec3((sdf[i1, j, k] - sdf[i0, j, k]) / (float(i1 - i0) * cell),
+                   (sdf[i, j1, k] - sdf[i, j0, k]) / (float(j1 - j0) * cell),
+                   (sdf[i, j, k1] - sdf[i, j, k0]) / (float(k1 - k0) * cell))
+
+
+# The wall's normal direction at x for ``SimParams.wall_normals``: ``smooth`` = 0, ∇φ of the trilinear interpolant
+# (``wall_gradient``: exact within a cell, but it turns by up to a degree or so from one cell to the next, so a
+# particle pushed out by a few millimetres jumps by tens of micrometres as it crosses a cell face); ``smooth`` = 1,
+# the grid points' central-difference gradients interpolated trilinearly, which turns continuously (its direction
+# within O(cell²) of the other's where φ is smooth). Not normalised.
+@wp.func(module=MODULE)
+def wall_normal_direction(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, x: wp.vec3,
+                          smooth: int) -> wp.vec3:
+    if smooth == 0:
+        return wall_gradient(sdf, origin, cell, x)
+    qc = grid_coordinates(sdf, origin, cell, x)
+    c = grid_cell(sdf, qc)
+    i, j, k = c[0], c[1], c[2]
+    fx = qc[0] - float(i)
+    fy = qc[1] - float(j)
+    fz = qc[2] - float(k)
+    g00 = grid_point_gradient(sdf, i, j, k, cell) * (1.0 - fx) + grid_point_gradient(sdf, i + 1, j, k, cell) * fx
+    g10 = grid_point_gradient(sdf, i, j + 1, k, cell) * (1.0 - fx) + grid_point_gradient(sdf, i + 1, j + 1, k,
+                                                                                        cell) * fx
+    g01 = grid_point_gradient(sdf, i, j, k + 1, cell) * (1.0 - fx) + grid_point_gradient(sdf, i + 1, j, k + 1,
+                                                                                        cell) * fx
+    g11 = grid_point_gradient(sdf, i, j + 1, k + 1, cell) * (1.0 - fx) + grid_point_gradient(sdf, i + 1, j + 1,
+                                                                                            k + 1, cell) * fx
+    return (g00 * (1.0 - fy) + g10 * fy) * (1.0 - fz) + (g01 * (1.0 - fy) + g11 * fy) * fz
+
+
 # One projection decided by ``find_wall_contacts``; differentiable in x (the normal n and the surface point s are
 # constants). A crossing goes onto the tangent plane at s, plus the radius; a push moves x along n until φ = r
 # (to first order: by r − φ(x)).
@@ -377,7 +414,8 @@ def refine_wall_sdf(
 # computeBoundaryCollision on the distance grid, the discrete part: which projections a particle gets. A particle
 # that started the step outside the solid is traced along its path (sphere tracing: steps of φ); if the path reaches
 # the surface, it crossed there, and goes onto the tangent plane at that point plus the radius, so a fast particle
-# cannot tunnel through a thin wall. Then, twice (concave corners), a particle with φ < r is pushed along ∇φ to φ = r.
+# cannot tunnel through a thin wall. Then, twice (concave corners), a particle with φ < r is pushed along ∇φ to φ = r
+# (the normal of ``wall_normal_direction``: ``smooth_normals`` = 1 for ``SimParams.wall_normals = "smooth"``).
 # With ``wall_friction`` μ > 0, each projection is followed by contact friction (``wall_contact_friction``, Macklin et
 # al. 2014 §6.1: the tangential displacement over the step, from ``particle_x_prev_in``, is cancelled or shortened by
 # μ times the penetration removed); μ = 0 skips it (the arithmetic of the frictionless walls, bit for bit).
@@ -392,6 +430,7 @@ def find_wall_contacts(
     domain_lo: wp.vec3,
     domain_hi: wp.vec3,
     wall_friction: float,
+    smooth_normals: int,
     # State in:
     particle_x_prev_in: wp.array(dtype=wp.vec3),
     particle_x_in: wp.array(dtype=wp.vec3),
@@ -422,7 +461,7 @@ def find_wall_contacts(
             s = a + u * t
             d = wall_distance(sdf, origin, cell, s)
             if d < WALL_HIT_DISTANCE:
-                g = wall_gradient(sdf, origin, cell, s)
+                g = wall_normal_direction(sdf, origin, cell, s, smooth_normals)
                 if wp.length(g) > 1.0e-6:
                     n = wp.normalize(g)
                     s = s - n * d  # onto the surface (the trace stops up to WALL_HIT_DISTANCE short of it)
@@ -439,7 +478,7 @@ def find_wall_contacts(
     for k in range(1, CONTACT_SLOTS):
         d = wall_distance(sdf, origin, cell, y)
         if d < particle_radius - 1.0e-6:
-            g = wall_gradient(sdf, origin, cell, y)
+            g = wall_normal_direction(sdf, origin, cell, y, smooth_normals)
             if wp.length(g) > 1.0e-6:
                 n = wp.normalize(g)
                 kind = CONTACT_OUTSIDE
@@ -457,7 +496,10 @@ def find_wall_contacts(
 # computeBoundaryCollision on the distance grid, the differentiable part: the projections ``find_wall_contacts``
 # chose, each followed by its contact friction when ``wall_friction`` > 0 (Macklin et al. 2014 §6.1; the tangential
 # displacement from ``particle_x_prev_in``, which gets its gradient too), then into the domain box; into a fresh
-# array. The solver runs only its adjoint.
+# array. The solver runs only its adjoint. A push's normal is the stored constant, except with ``smooth_normals``:
+# then it is recomputed at the particle (the same value), so that the adjoint carries how it turns as the particle
+# moves ((r − φ) ∂n/∂y, which a push of a millimetre makes matter: without it dL/da of the adhesion in case1 was off by
+# 4× after one step and of the wrong sign after ten).
 @wp.kernel(module=MODULE)
 def apply_wall_contacts(
     # Model:
@@ -468,6 +510,7 @@ def apply_wall_contacts(
     domain_lo: wp.vec3,
     domain_hi: wp.vec3,
     wall_friction: float,
+    smooth_normals: int,
     # State in:
     particle_x_prev_in: wp.array(dtype=wp.vec3),
     particle_x_in: wp.array(dtype=wp.vec3),
@@ -488,13 +531,19 @@ def apply_wall_contacts(
                 kind = contact_kind_in[i, k]
                 if kind != CONTACT_NONE:
                     n = contact_normal_in[i, k]
+                    if smooth_normals != 0 and kind != CONTACT_CROSSED:
+                        n = wp.normalize(wall_normal_direction(sdf, origin, cell, y, 1))
                     y_before = y
                     y = project_onto_wall(sdf, origin, cell, kind, n, s, y, particle_radius)
                     y = wall_contact_friction(wall_friction, n, a, y_before, y)
         else:
             for k in range(CONTACT_SLOTS):
-                y = project_onto_wall(sdf, origin, cell, contact_kind_in[i, k], contact_normal_in[i, k], s, y,
-                                      particle_radius)
+                kind = contact_kind_in[i, k]
+                n = contact_normal_in[i, k]
+                if smooth_normals != 0 and (kind == CONTACT_OUTSIDE or kind == CONTACT_INSIDE):
+                    # the normal at y itself (the stored one, recomputed), so the adjoint sees how it turns with y
+                    n = wp.normalize(wall_normal_direction(sdf, origin, cell, y, 1))
+                y = project_onto_wall(sdf, origin, cell, kind, n, s, y, particle_radius)
         y = clamp_into_domain(y, domain_lo, domain_hi, particle_radius)
     particle_x_out[i] = y
 

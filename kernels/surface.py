@@ -30,7 +30,7 @@ adjoints (tests/test_kernels.py checks each against finite differences).
 
 import warp as wp
 
-from .boundary import grid_coordinates, wall_distance, wall_gradient
+from .boundary import grid_coordinates, wall_distance, wall_normal_direction
 from .common import MODULE, STATUS_ACTIVE
 from .sph import poly6, spiky_grad
 
@@ -186,6 +186,7 @@ def apply_adhesion(
     sdf: wp.array3d(dtype=float),
     origin: wp.vec3,
     cell: float,
+    smooth_normals: int,
     # State in:
     particle_x_start_in: wp.array(dtype=wp.vec3),
     particle_x_in: wp.array(dtype=wp.vec3),
@@ -199,7 +200,7 @@ def apply_adhesion(
         s = particle_x_start_in[i]
         if wp.length((s - origin) / cell - grid_coordinates(sdf, origin, cell, s)) == 0.0:
             d = wall_distance(sdf, origin, cell, s)
-            g = wall_gradient(sdf, origin, cell, s)
+            g = wall_normal_direction(sdf, origin, cell, s, smooth_normals)
             glen = wp.length(g)
             if glen > 1.0e-6:
                 x = x - g * (adhesion[0] * adhesion_pull(profile, d, kernel_radius) * dt * dt / glen)

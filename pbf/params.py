@@ -99,6 +99,16 @@ class SimParams:
     one episode."""
     wall_cell: float = 0.05
     """Spacing of the wall distance grid [cm] (``walls="sdf"``)."""
+    wall_normals: str = "cell"
+    """The walls' normal on the distance grid (``walls="sdf"``): ``"cell"`` (the default), the gradient of the
+    trilinear interpolant, exact within a grid cell but turning by up to a degree or so from one cell to the next, so
+    that a particle pushed out of the tissue by a millimetre jumps by tens of micrometres when a change of the input
+    (a nozzle path, the adhesion) moves it across a cell face: the loss is then only piecewise continuous at that
+    scale, and finite differences of it jump (``kernels.wall_normal_direction``); or ``"smooth"``, the grid points'
+    central-difference gradients interpolated trilinearly, which turn continuously, so losses are continuous in
+    the particles' positions (for gradient-based identification, ``mpc.AdhesionEstimator``). The tape treats a
+    contact's normal as a constant either way. ``"smooth"`` changes the forward simulation (each normal within
+    O(cell²) of the other's where the wall is smooth), so the results of ``docs/RESULTS.md`` are ``"cell"``'s."""
     suction_each_iteration: bool = False
     """Apply the suction inside every solver iteration, as Alg. 1 prints it (default: once per step after the
     iterations, as the authors' code did; it produced the published numbers)."""
@@ -126,6 +136,8 @@ class SimParams:
             "adhesion": self.adhesion >= 0,
             "wall_friction": self.wall_friction >= 0,
         }
+        if self.wall_normals not in ("cell", "smooth"):
+            raise ValueError(f"SimParams.wall_normals = {self.wall_normals!r} must be 'cell' or 'smooth'")
         if self.walls not in ("auto", "sdf", "mesh"):
             raise ValueError(f"SimParams.walls = {self.walls!r} must be 'auto', 'sdf' or 'mesh'")
         if self.wall_friction != 0.0 and self.walls == "mesh":

@@ -264,7 +264,8 @@ class SolverPBF:
         lo, hi = wp.vec3(*m.domain_min), wp.vec3(*m.domain_max)
         if m.walls is not None:
             g = m.walls
-            walls = [g.sdf, wp.vec3(*g.origin), g.cell, p.particle_radius, lo, hi, p.wall_friction]
+            walls = [g.sdf, wp.vec3(*g.origin), g.cell, p.particle_radius, lo, hi, p.wall_friction,
+                     int(p.wall_normals == "smooth")]
             find, find_inputs = K.find_wall_contacts, [*walls, x_prev, x_in, status]
             apply, inputs = K.apply_wall_contacts, [*walls, x_prev, x_in, status, *contacts]
         else:
@@ -406,7 +407,8 @@ class SolverPBF:
             # strength is the model's array, Model.adhesion, which a tape differentiates)
             g = m.walls
             self._launch(K.apply_adhesion, [p.kernel_radius, m.adhesion, dt, self.adhesion_profile, g.sdf,
-                                            wp.vec3(*g.origin), g.cell, ws.particle_x_emit, x, status],
+                                            wp.vec3(*g.origin), g.cell, int(p.wall_normals == "smooth"),
+                                            ws.particle_x_emit, x, status],
                          [ws.particle_x_adhesion])
             x = ws.particle_x_adhesion
         self._boundaries(ws.particle_x_emit, x, status, ws.particle_x_bound, ws, tape)

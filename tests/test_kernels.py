@@ -292,7 +292,7 @@ def slab_grid(slab):
     return WallGrid.build(mesh, points.numpy(), indices.numpy().reshape(-1, 3), cell=0.05, margin=0.8, band=0.4, device="cpu")
 
 
-def wall_contacts(grid, x_prev, x, st=None, box=(-10.0, 10.0), friction=0.0):
+def wall_contacts(grid, x_prev, x, st=None, box=(-10.0, 10.0), friction=0.0, smooth=0):
     """The contacts of ``find_wall_contacts`` for particles that moved from ``x_prev`` to ``x`` (kind, normal,
     point), and the projected positions it writes (``wall_contacts.positions``)."""
     n = len(x)
@@ -300,18 +300,20 @@ def wall_contacts(grid, x_prev, x, st=None, box=(-10.0, 10.0), friction=0.0):
     normal = wp.full((n, K.CONTACT_SLOTS), wp.vec3(7.0), dtype=wp.vec3)
     point = wp.full(n, wp.vec3(7.0), dtype=wp.vec3)
     out = nan_vec3(n, requires_grad=False)
-    wp.launch(K.find_wall_contacts, n, inputs=[*wall_model(grid, box, friction), vec3(x_prev, False), vec3(x, False),
-                                               status(n) if st is None else st], outputs=[kind, normal, point, out])
+    wp.launch(K.find_wall_contacts, n, inputs=[*wall_model(grid, box, friction, smooth), vec3(x_prev, False),
+                                               vec3(x, False), status(n) if st is None else st],
+              outputs=[kind, normal, point, out])
     wall_contacts.positions = out.numpy()
     return kind, normal, point
 
 
-def wall_model(grid, box=(-10.0, 10.0), friction=0.0):
-    return [grid.sdf, wp.vec3(*grid.origin), grid.cell, 0.3, wp.vec3(box[0]), wp.vec3(box[1]), friction]
+def wall_model(grid, box=(-10.0, 10.0), friction=0.0, smooth=0):
+    return [grid.sdf, wp.vec3(*grid.origin), grid.cell, 0.3, wp.vec3(box[0]), wp.vec3(box[1]), friction, smooth]
 
 
+@pytest.mark.parametrize("smooth", [0, 1], ids=["cell-normals", "smooth-normals"])
 @pytest.mark.parametrize("friction", [0.0, 0.4])
-def test_find_wall_contacts_writes_what_apply_wall_contacts_computes(slab_grid, friction):
+def test_find_wall_contacts_writes_what_apply_wall_contacts_computes(slab_grid, friction, smooth):
     """On the distance grid too, the positions the discrete pass writes are the differentiable pass's output on its
     contacts, bit for bit, for inside, near, free, tunnelling, out-of-box and inactive particles; with wall friction
     too (the particles then also slid along the wall on the way)."""
@@ -323,10 +325,10 @@ def test_find_wall_contacts_writes_what_apply_wall_contacts_computes(slab_grid, 
         x_prev += [[0.1, 0.0, 0.05], [0.3, 0.0, -0.2], [0.2, 0.0, 0.0], [-0.6, 0.0, 0.3], [0.0, 0.0, 0.0],
                    [0.1, 0.0, 0.1]]
     st = wp.array([1, 1, 1, 1, 1, 0], dtype=int)
-    kind, normal, point = wall_contacts(slab_grid, x_prev, x, st, box=(0.0, 4.0), friction=friction)
+    kind, normal, point = wall_contacts(slab_grid, x_prev, x, st, box=(0.0, 4.0), friction=friction, smooth=smooth)
     found = wall_contacts.positions
     out = nan_vec3(len(x), requires_grad=False)
-    wp.launch(K.apply_wall_contacts, len(x), inputs=[*wall_model(slab_grid, (0.0, 4.0), friction),
+    wp.launch(K.apply_wall_contacts, len(x), inputs=[*wall_model(slab_grid, (0.0, 4.0), friction, smooth),
                                                      vec3(x_prev, False), vec3(x, False), st, kind, normal, point],
               outputs=[out])
     np.testing.assert_array_equal(found, out.numpy())
@@ -449,7 +451,8 @@ def adhesion_table():
     return wp.array(adhesion_profile(0.3, H, K.surface.ADHESION_TABLE).astype(np.float32), dtype=float)
 
 
-def test_gradcheck_apply_surface_tension_and_adhesion(slab_grid):
+@pytest.mark.parametrize("smooth", [0, 1], ids=["cell-normals", "smooth-normals"])
+def test_gradcheck_apply_surface_tension_and_adhesion(slab_grid, smooth):
     """The forces applied to the positions: surface tension's in the force sums, adhesion's in where the particle
     started (φ, ∇φ and the table of G(φ) differentiated) and in its strength a (the model's one-element array, what
     ``mpc.AdhesionEstimator`` descends on), above the slab and against its side."""
@@ -461,7 +464,7 @@ def test_gradcheck_apply_surface_tension_and_adhesion(slab_grid):
     g = slab_grid
     moved = x + np.random.default_rng(5).normal(0.0, 0.05, (n, 3))
     check(K.apply_adhesion, n, [H, scalars([800.0]), 0.01, adhesion_table(), g.sdf, wp.vec3(*g.origin), g.cell,
-                                vec3(x), vec3(moved), status(n)], [nan_vec3(n)], eps=1e-3)
+                                smooth, vec3(x), vec3(moved), status(n)], [nan_vec3(n)], eps=1e-3)
 
 
 def test_gradcheck_adhesion_strength(slab_grid):
@@ -473,7 +476,7 @@ def test_gradcheck_adhesion_strength(slab_grid):
     n = len(x)
     g = slab_grid
     a = scalars([800.0])
-    inputs = [H, a, 0.01, adhesion_table(), g.sdf, wp.vec3(*g.origin), g.cell, vec3(x, False), vec3(x, False),
+    inputs = [H, a, 0.01, adhesion_table(), g.sdf, wp.vec3(*g.origin), g.cell, 0, vec3(x, False), vec3(x, False),
               status(n)]
     check(K.apply_adhesion, n, inputs, [nan_vec3(n)], eps=1.0, atol=1e-6, rtol=1e-2)
     out = nan_vec3(n)
@@ -499,7 +502,7 @@ def test_adhesion_pulls_toward_the_wall_within_the_kernel_radius(slab_grid):
     g = slab_grid
     a, dt = 700.0, 0.01
     wp.launch(K.apply_adhesion, len(x), inputs=[H, scalars([a], False), dt, adhesion_table(), g.sdf,
-                                                wp.vec3(*g.origin), g.cell,
+                                                wp.vec3(*g.origin), g.cell, 0,
                                                 vec3(x, False), vec3(x, False), status(len(x))], outputs=[out])
     step = out.numpy() - x.astype(np.float32)
     dy = step[:, 1] / dt**2

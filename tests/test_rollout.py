@@ -105,6 +105,37 @@ def test_rollout_gradient_in_the_adhesion_matches_finite_differences():
     assert grad == pytest.approx(fd, rel=3e-2)
 
 
+def test_rollout_gradient_in_the_adhesion_matches_finite_differences_in_the_cavity():
+    """dL/da in case1 after its warm-up at a = 1500 over 1 and 10 steps, with the walls' smooth normals: the loss is
+    smooth in a (central differences at a ± 0.3 and a ± 30 agree), and the tape's gradient is within 5 % of them.
+    (With the cell normals the same differences jump between a ± 0.3 and ± 30, by up to 100× and in sign, and the
+    tape's dL/da after 10 steps was 190× the differences and of the other sign: a pushed particle crossing a cell
+    face of the wall grid jumped, and the adjoint held each push's normal constant.)"""
+    from hemosuction.mpc import Episode, EpisodeSettings
+    from hemosuction.scenes.builtin import load_builtin
+
+    scene = load_builtin("case1")
+    episode = Episode(scene, None, EpisodeSettings(warmup=200), sim=SimParams(adhesion=1500.0, **SMOOTH))
+    state, model = episode.warm_up(), episode.model
+    for horizon in (1, 10):
+        rollout = Rollout(model, horizon)
+        u = np.repeat(np.asarray(scene.landmarks.flow_middle, np.float32)[None], horizon, axis=0)
+        model.set_adhesion(1500.0)
+        rollout.loss_and_grad(state, u)
+        grad = float(model.adhesion.grad.numpy()[0])
+        fd = {}
+        for eps in (0.3, 30.0):
+            losses = []
+            for a in (1500.0 + eps, 1500.0 - eps):
+                model.set_adhesion(a)
+                losses.append(float(rollout.loss_only(state, u)[0]))
+            fd[eps] = (losses[0] - losses[1]) / (2.0 * eps)
+        model.set_adhesion(1500.0)
+        assert abs(fd[30.0]) > 1e-6
+        assert fd[0.3] == pytest.approx(fd[30.0], rel=0.4)  # float32 rounding of the loss limits a ± 0.3
+        assert grad == pytest.approx(fd[30.0], rel=5e-2), horizon
+
+
 def test_set_adhesion_reaches_captured_graphs_and_keeps_the_default_physics_bare():
     """``Model.set_adhesion`` changes what a rollout whose graph was captured before computes (the kernel reads the
     model's array): its loss and gradient then equal a fresh eager rollout's at the new value, bit for bit. The
@@ -133,14 +164,22 @@ def test_set_adhesion_reaches_captured_graphs_and_keeps_the_default_physics_bare
         bare.set_adhesion(100.0)
 
 
-@pytest.mark.parametrize("physics", [{}, {"cohesion": 1.0, "adhesion": 1000.0},
-                                     {"wall_friction": 0.3}], ids=["default", "akinci", "friction"])
-def test_rollout_gradient_matches_finite_differences_in_the_cavity(physics):
+SMOOTH = {"wall_normals": "smooth"}
+
+
+@pytest.mark.parametrize("physics, tolerance", [
+    ({}, 3e-2), ({"cohesion": 1.0, "adhesion": 1000.0}, 3e-2), ({"wall_friction": 0.3}, 3e-2),
+    (SMOOTH, 5e-3), ({"cohesion": 1.0, "adhesion": 1000.0, **SMOOTH}, 5e-3), ({"wall_friction": 0.3, **SMOOTH}, 5e-3),
+    ({"wall_friction": 0.3, "adhesion": 1500.0, **SMOOTH}, 5e-2),
+], ids=["default", "akinci", "friction", "smooth", "smooth-akinci", "smooth-friction", "smooth-friction-adhesion"])
+def test_rollout_gradient_matches_finite_differences_in_the_cavity(physics, tolerance):
     """The built-in cavity after its warm-up, the nozzle over the blood by the bleed (fillets, the corner of two
     walls): dL/dU of a 2-step rollout on the wall grid within 3 % of central differences, with the default physics,
     with surface tension and adhesion, and with wall friction (with adhesion and friction together, 5–13 % at eps
     1e-3 – 1e-2: most particles of the pool then sit at friction's kink between sticking and sliding). eps = 3e-3: on this scene the float32 rounding of the loss dominates the
-    difference below eps ≈ 1e-3 (20–80 % off at 3e-4 with the default physics, on the grid and on the mesh alike)."""
+    difference below eps ≈ 1e-3 (20–80 % off at 3e-4 with the default physics, on the grid and on the mesh alike).
+    With the walls' smooth normals (``SimParams.wall_normals``) the loss is continuous where the cell normals make it
+    jump, and the same gradients are within 0.1 % (measured 0.02–0.08 %; with friction and adhesion 2.5 %)."""
     from hemosuction.mpc import Episode, EpisodeSettings
     from hemosuction.scenes.builtin import load_builtin
 
@@ -148,7 +187,7 @@ def test_rollout_gradient_matches_finite_differences_in_the_cavity(physics):
     state = episode.warm_up()
     assert episode.model.wall_model == "sdf"
     error, loss = gradient_error(Rollout(episode.model, 2), state, trajectory([2.0, 1.0, 1.2], horizon=2), 3e-3)
-    assert loss[0] > 0 and error <= 3e-2
+    assert loss[0] > 0 and error <= tolerance
 
 
 def test_rollout_gradient_matches_finite_differences_free_blob():

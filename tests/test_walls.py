@@ -35,6 +35,46 @@ def grid_distance(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, x_
     g_out[i] = K.wall_gradient(sdf, origin, cell, x_in[i])
 
 
+@wp.kernel
+def grid_normals(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, smooth: int,
+                 x_in: wp.array(dtype=wp.vec3), n_out: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    n_out[i] = wp.normalize(K.wall_normal_direction(sdf, origin, cell, x_in[i], smooth))
+
+
+def test_smooth_wall_normals_turn_continuously_across_the_grid_cells():
+    """At points of case1 where particles touch the walls (0 < φ < r), moved onto the nearest cell face of the wall
+    grid and nudged a hair (1e-4 cell) to either side: the cell normals (the gradient of the trilinear interpolant)
+    jump there where the wall curves, by up to tens of degrees at an edge; the smooth ones (SimParams.wall_normals =
+    "smooth") turn by less than 0.1°; both stay within a degree (median) of the mesh's exact direction."""
+    model = Model.from_scene(load_builtin("case1"))
+    g = model.walls
+    exact_d, exact_n, _, _ = compare(model, n=20_000, seed=1)
+    v = model.mesh_points.numpy()
+    x = np.random.default_rng(1).uniform(v.min(axis=0) - 0.5, v.max(axis=0) + 0.5, size=(20_000, 3))
+    band = (exact_d > 0.0) & (exact_d < 0.3)
+    xb = x[band].astype(np.float64)
+    assert len(xb) > 200
+    origin = np.asarray(g.origin, float)
+    face = origin[0] + np.round((xb[:, 0] - origin[0]) / g.cell) * g.cell
+    sides = [xb.copy(), xb.copy()]
+    sides[0][:, 0], sides[1][:, 0] = face - 1e-4 * g.cell, face + 1e-4 * g.cell
+    for smooth, bound in ((0, None), (1, 0.1)):
+        normals = []
+        for pts in [xb, *sides]:
+            n = wp.zeros(len(pts), dtype=wp.vec3)
+            wp.launch(grid_normals, len(pts), inputs=[g.sdf, wp.vec3(*g.origin), g.cell, smooth,
+                                                      wp.array(pts.astype(np.float32), dtype=wp.vec3)], outputs=[n])
+            normals.append(n.numpy())
+        jump = np.degrees(np.arccos(np.clip(np.sum(normals[1] * normals[2], axis=1), -1.0, 1.0)))
+        if bound is None:  # measured: 6 % of the points jump by more than 0.1°, the largest by 42° (at an edge)
+            assert (jump > 0.1).mean() > 0.02 and jump.max() > 5.0, np.percentile(jump, [50, 90, 100])
+        else:
+            assert jump.max() < bound, jump.max()
+        angle = np.degrees(np.arccos(np.clip(np.sum(normals[0] * exact_n[band], axis=1), -1.0, 1.0)))
+        assert np.median(angle) < 1.0, (smooth, np.percentile(angle, [50, 99]))
+
+
 def compare(model: Model, n: int = 200_000, seed: int = 0):
     """Exact and grid φ, exact normal and grid ∇φ at random points of the model's tissue box grown by 0.5 cm."""
     v = model.mesh_points.numpy()
@@ -120,6 +160,7 @@ def test_grids_are_built_once_per_solid_and_setting():
     ("wall_cell", 0.0, "SimParams.wall_cell = 0.0 is out of range"),
     ("wall_cell", 0.5, "SimParams.wall_cell = 0.5 is out of range"),
     ("wall_cell", float("nan"), "SimParams.wall_cell = nan is out of range"),
+    ("wall_normals", "exact", "SimParams.wall_normals = 'exact' must be 'cell' or 'smooth'"),
 ])
 def test_bad_wall_settings_are_refused(field, value, message):
     with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
