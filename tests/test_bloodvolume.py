@@ -352,3 +352,22 @@ def test_estimate_takes_the_calibration_by_the_flag_run_uses(tmp_path, capsys):
         assert _cli(["bloodvolume", "estimate", str(tmp_path / "frame.png"), flag, str(calib_path)]) == 0
         outs.append(json.loads(capsys.readouterr().out)["volume_ml"])
     assert outs[0] == outs[1] > 0
+
+
+def test_a_calibration_with_an_empty_cavity_estimates_as_its_fit_did(tmp_path):
+    """Calibrated with ``--background`` (the empty cavity: I0 per pixel), the calibration keeps that image, so an
+    estimate of one of its own images gives the fit's value, also after a round trip through its JSON. (It kept
+    only the image's median: an estimate then took I0 from the image's own tissue and read a new user's frames up
+    to 43 % below the fit.)"""
+    images, volumes = zip(*(render(level, seed) for seed, level in enumerate(CALIBRATION_LEVELS)))
+    empty, _ = render(0.0, 99)
+    cal = calibrate(list(images), list(volumes), PIXEL_AREA, background_image=empty)
+    assert cal.background_image is not None and cal.background_image.shape == empty.shape
+    cal.save(tmp_path / "c.json")
+    loaded = Calibration.load(tmp_path / "c.json")
+    np.testing.assert_array_equal(loaded.background_image, empty)
+    for image, fitted in zip(images, cal.fit["estimated_ml"]):
+        assert estimate(image, cal).volume_ml == pytest.approx(fitted, rel=1e-9)
+        assert estimate(image, loaded).volume_ml == pytest.approx(fitted, rel=1e-9)
+    without = calibrate(list(images), list(volumes), PIXEL_AREA)
+    assert without.background_image is None and "background_image_png" not in without.to_dict()

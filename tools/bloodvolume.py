@@ -219,6 +219,10 @@ def segment(image, thresholds: HSVThresholds | None = None) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------------------
 
 
+_SMOOTHED_BACKGROUND: dict = {}
+"""The last calibration's smoothed background image, by (id of its image, σ)."""
+
+
 @dataclass(kw_only=True)
 class Calibration:
     """A fitted Beer–Lambert model: depth from pixel value per channel, and the pixel area."""
@@ -244,6 +248,10 @@ class Calibration:
     """Reach of the thin margins grown from the HSV blood through weakly attenuated pixels [pixels]; 0: off."""
     highlights: bool = True
     """Count the specular highlights on blood, with the depth of the blood around them."""
+    background_image: np.ndarray | None = field(default=None, repr=False, compare=False)
+    """The empty cavity (BGR, as given to ``calibrate``), where the calibration was made with one: every estimate
+    then takes its I0 per pixel from it, as the fit did (the camera must not have moved); None: from each image's
+    own tissue."""
 
     def __post_init__(self) -> None:
         for name in ("local_background", "highlights"):
@@ -271,6 +279,26 @@ class Calibration:
             self.thresholds = HSVThresholds(**self.thresholds)
         self.background = [float(v) for v in bg]
         self.attenuation = [float(v) for v in mu]
+        if self.background_image is not None:
+            img = np.asarray(self.background_image)
+            if img.ndim != 3 or img.shape[2] != 3 or (self.image_shape is not None
+                                                      and list(img.shape[:2]) != list(self.image_shape)):
+                raise ValueError(f"calibration: the background image is {img.shape}, the images "
+                                 f"{self.image_shape} (H, W) with 3 channels")
+            self.background_image = img.astype(np.uint8)
+
+    def background_map(self) -> np.ndarray | None:
+        """The background image smoothed as the images are (the fit's and every estimate's I0 per pixel), or
+        None."""
+        if self.background_image is None or not self.local_background:
+            return None
+        key = (id(self.background_image), float(self.smooth))
+        held = _SMOOTHED_BACKGROUND.get(key)
+        if held is None or held[0] is not self.background_image:  # a curve reads many frames: smooth it once
+            _SMOOTHED_BACKGROUND.clear()
+            held = _SMOOTHED_BACKGROUND[key] = (self.background_image,
+                                                smooth_image(self.background_image, self.smooth))
+        return held[1]
 
     def to_dict(self) -> dict:
         return {
@@ -287,6 +315,8 @@ class Calibration:
             "margin_px": self.margin_px,
             "highlights": self.highlights,
             "fit": self.fit,
+            **({"background_image_png": _png_text(self.background_image)} if self.background_image is not None
+               else {}),
         }
 
     @classmethod
@@ -306,7 +336,9 @@ class Calibration:
                        fit=d.get("fit") or {},
                        local_background=d.get("local_background", not legacy),
                        margin_px=d.get("margin_px", 0 if legacy else MARGIN_PX),
-                       highlights=d.get("highlights", not legacy))
+                       highlights=d.get("highlights", not legacy),
+                       background_image=_png_image(d["background_image_png"]) if d.get("background_image_png")
+                       else None)
         except KeyError as exc:
             raise ValueError(f"calibration: missing key {exc.args[0]!r}") from None
         except TypeError as exc:
@@ -652,6 +684,34 @@ def blood_mask(image, calib: Calibration) -> np.ndarray:
     return _analyse(image, calib, _colour(calib.attenuation), raw=raw).mask
 
 
+def _png_text(image: np.ndarray) -> str:
+    """A BGR image as base64 PNG text (lossless), for the calibration's JSON."""
+    import base64
+
+    import cv2
+
+    ok, data = cv2.imencode(".png", np.ascontiguousarray(image, dtype=np.uint8))
+    if not ok:
+        raise ValueError("calibration: the background image cannot be encoded as PNG")
+    return base64.b64encode(data.tobytes()).decode("ascii")
+
+
+def _png_image(text: str) -> np.ndarray:
+    import base64
+    import binascii
+
+    import cv2
+
+    try:
+        data = np.frombuffer(base64.b64decode(text, validate=True), dtype=np.uint8)
+    except (binascii.Error, ValueError, TypeError):
+        raise ValueError("calibration: background_image_png is not base64 text") from None
+    image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    if image is None:
+        raise ValueError("calibration: background_image_png is not a PNG image")
+    return image
+
+
 def depth_map(image, calib: Calibration, mask: np.ndarray | None = None) -> np.ndarray:
     """Blood depth per pixel [cm], shape (H, W); 0 outside the blood mask (default: :func:`blood_mask`).
 
@@ -659,13 +719,15 @@ def depth_map(image, calib: Calibration, mask: np.ndarray | None = None) -> np.n
     outside it (locally, if the calibration says so) and no highlight is filled."""
     raw = check_image(image)
     image = smooth_image(raw, calib.smooth)
+    _check_shape(image, calib, "image")
     if mask is None:
-        found = _analyse(image, calib, _colour(calib.attenuation), raw=raw)
+        found = _analyse(image, calib, _colour(calib.attenuation), calib.background_map(), raw=raw)
     else:
         mask = np.asarray(mask, bool)
         if mask.shape != image.shape[:2]:
             raise ValueError(f"mask: shape {mask.shape} does not match the image's {image.shape[:2]}")
-        found = _analyse(image, replace(calib, highlights=False, margin_px=0), None, strong=mask, raw=raw)
+        found = _analyse(image, replace(calib, highlights=False, margin_px=0), None, calib.background_map(),
+                         strong=mask, raw=raw)
     return _depth(raw, found, calib.attenuation, calib.smooth)
 
 
@@ -692,12 +754,9 @@ class VolumeEstimate:
 def estimate(image, calib: Calibration, name: str = "image") -> VolumeEstimate:
     """The blood volume an image shows, by the calibration (its segmentation, depth model and pixel area)."""
     image = check_image(image, name)
-    if calib.image_shape is not None and list(image.shape[:2]) != list(calib.image_shape):
-        h, w = calib.image_shape
-        raise ValueError(f"{name} is {image.shape[1]}x{image.shape[0]} pixels but the calibration was made on "
-                         f"{w}x{h} images (the pixel area would not apply)")
+    _check_shape(image, calib, name)
     raw, image = image, smooth_image(image, calib.smooth)
-    found = _analyse(image, calib, _colour(calib.attenuation), raw=raw)
+    found = _analyse(image, calib, _colour(calib.attenuation), calib.background_map(), raw=raw)
     depth = _depth(raw, found, calib.attenuation, calib.smooth)
     mask = found.mask
     n = int(mask.sum())
@@ -705,6 +764,13 @@ def estimate(image, calib: Calibration, name: str = "image") -> VolumeEstimate:
     return VolumeEstimate(volume_ml=volume, blood_pixels=n, area_cm2=n * calib.pixel_area,
                           mean_depth_cm=float(depth[mask].mean()) if n else 0.0,
                           highlight_pixels=int(found.highlights.sum()))
+
+
+def _check_shape(image: np.ndarray, calib: Calibration, name: str) -> None:
+    if calib.image_shape is not None and list(image.shape[:2]) != list(calib.image_shape):
+        h, w = calib.image_shape
+        raise ValueError(f"{name} is {image.shape[1]}x{image.shape[0]} pixels but the calibration was made on "
+                         f"{w}x{h} images (the pixel area would not apply)")
 
 
 def estimate_volume(image, calib: Calibration) -> float:
@@ -839,7 +905,8 @@ def calibrate(images, volumes, pixel_area: float, *, thresholds: HSVThresholds |
         "blood_pixels": [int(m.sum()) for m in masks],
     }
     return replace(settings, background=background.tolist(), attenuation=attenuation.tolist(),
-                   image_shape=list(images[0].shape[:2]), fit=fit)
+                   image_shape=list(images[0].shape[:2]), fit=fit,
+                   background_image=None if background_image is None else check_image(background_image))
 
 
 # ----------------------------------------------------------------------------------------------------------
