@@ -19,7 +19,7 @@ from .global_policy import GlobalParams, MPCGlobalPolicy
 from .identification import AdhesionEstimator
 from .policies import PAPER_POLICIES, POLICY_NAMES, FixedPolicy, MPCPolicy, PathPolicy, Policy, baseline_variants, fixed_emission_point
 from .start import StartResult, replicate_state, sample_candidates, select_start, select_starts
-from .twin import OBSERVED_MODES, TWIN_MODES, TwinResult, TwinSettings, run_observed, run_twin
+from .twin import OBSERVED_MODES, TWIN_MODES, FrameSkipped, TwinResult, TwinSettings, run_observed, run_twin
 
 __all__ = [
     "ToolConstraints",
@@ -29,6 +29,7 @@ __all__ = [
     "StateCorrector",
     "place_particles",
     "TWIN_MODES",
+    "FrameSkipped",
     "TwinResult",
     "TwinSettings",
     "run_observed",

@@ -212,6 +212,11 @@ OBSERVED_MODES = ("open", "masks", "identify")
 """The runs ``run_observed`` makes (the oracle needs a truth to copy)."""
 
 
+class FrameSkipped(Exception):
+    """Raised by a ``run_observed`` frames callable for a frame it cannot give (missing, unreadable, another size):
+    the correction is skipped and the message recorded as the reason, and the run goes on."""
+
+
 def run_observed(scene, frames: Callable[[int], np.ndarray | None], mode: str = "masks",
                  settings: EpisodeSettings | None = None, twin: TwinSettings | None = None, *, policy: str = "mpc",
                  camera=None, device=None, stop: Callable[[], bool] | None = None, progress: Callable | None = None,
@@ -222,7 +227,8 @@ def run_observed(scene, frames: Callable[[int], np.ndarray | None], mode: str = 
     bleed rate and the adhesion from them; ``open``: the frames only watched), with ``frames(step)`` the blood's
     thickness [cm] (rows, columns of ``camera``) in the frame of simulation step ``step`` (warm-up steps counted), NaN
     where the frame cannot be read (a correction leaves the simulation as it is there), or None where no frame came
-    (that correction is skipped and recorded as such). ``camera`` must be the camera the frames were taken with.
+    (that correction is skipped and recorded as such), or raises ``FrameSkipped`` with the reason a frame cannot be
+    used (skipped alike, with that reason recorded). ``camera`` must be the camera the frames were taken with.
 
     The scores (``remaining``, ``metrics``) are then what the frames show: the volume in view of each frame a
     correction accepted over t0's, held until the next (so τ50 and τ90 are known to ``correct_every`` steps); a
@@ -279,9 +285,16 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
     if adhesion is not None:
         clock["identification"] = 0.0
 
+    skip_reason: list[str | None] = [None]  # why the last frame asked for was not given (FrameSkipped)
+
     def seen() -> np.ndarray | None:  # what the controller is given: a frame, read back as thickness
         if truth is None:
-            observed = frames(own.loop.state.step_index())
+            skip_reason[0] = None
+            try:
+                observed = frames(own.loop.state.step_index())
+            except FrameSkipped as exc:
+                skip_reason[0] = str(exc)
+                return None
             if observed is None:
                 return None
             observed = np.asarray(observed, dtype=float)
@@ -318,8 +331,8 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
         t = time.perf_counter()
         if observed is None:  # no frame came (or the wait for it was stopped): nothing to correct toward
             stopped = stop is not None and stop()
-            result.corrections.append({"step": step, "skipped": "stopped while waiting for the frame" if stopped
-                                       else "no readable frame"})
+            why = skip_reason[0] or ("stopped while waiting for the frame" if stopped else "no readable frame")
+            result.corrections.append({"step": step, "skipped": why})
             clock["correction"] += time.perf_counter() - t
             return None
         shown = volume(observed)

@@ -14,6 +14,7 @@ import pytest
 
 from hemosuction.pbf.camera import BLOOD_ATTENUATION_RGB
 from hemosuction.tools.cli import main
+from hemosuction.mpc import FrameSkipped
 from hemosuction.tools.frames import FrameFolder, read_thickness
 from hemosuction.tools.render import TOOL_RGB
 
@@ -56,7 +57,8 @@ def test_frames_of_a_render_read_back_as_its_thickness(render):
         unknown = np.isnan(seen)
         assert unknown.any() and unknown.mean() < 0.1  # the tool, and nothing much else
         np.testing.assert_allclose(seen[~unknown], true[~unknown], atol=0.05)
-    assert folder.thickness(3) is None  # no frame of step 3
+    with pytest.raises(FrameSkipped, match="frame_00003.png is not there"):  # no frame of step 3
+        folder.thickness(3)
 
 
 def test_read_thickness_refuses_what_is_not_blood_over_tissue():
@@ -98,10 +100,28 @@ def test_a_frame_that_does_not_come_skips_its_correction(render, tmp_path):
     assert main(["run", "--observe", str(sparse), "--correct-every", "5", "--identify", "--json", str(out),
                  *TINY]) == 0
     obs = json.loads(out.read_text())["observe"]
-    skipped = [c["step"] for c in obs["corrections"] if c.get("skipped") == "no readable frame"]
-    assert skipped == [5, 15] and len(obs["corrections"]) == 4
+    skipped = {c["step"]: c["skipped"] for c in obs["corrections"] if "skipped" in c}
+    assert list(skipped) == [5, 15] and len(obs["corrections"]) == 4
+    assert skipped[5].startswith("frame_00045.png is not there")  # the file, and why
     # The bleed rate is updated only across two frames in a row: after 10 (5 missing) none.
     assert len(obs["rate_estimates"]) == 1
+
+
+def test_a_frame_of_another_size_or_unreadable_mid_run_skips_its_correction(render, tmp_path):
+    """A frame mid-run of another size than the camera's, or one that is not an image, skips that correction with
+    the reason (naming the file) and the run goes on to write its JSON (it had ended the run with nothing written)."""
+    import cv2
+
+    odd = tmp_path / "odd"
+    shutil.copytree(render, odd)
+    cv2.imwrite(str(odd / "frames" / "frame_00050.png"), np.zeros((40, 80, 3), np.uint8))
+    (odd / "frames" / "frame_00055.png").write_bytes(b"not a png")
+    out = tmp_path / "odd.json"
+    assert main(["run", "--observe", str(odd), "--correct-every", "5", "--json", str(out), *TINY]) == 0
+    skipped = {c["step"]: c["skipped"] for c in json.loads(out.read_text())["observe"]["corrections"]
+               if "skipped" in c}
+    assert skipped[10].startswith("frame_00050.png: 80 x 40 pixels, the camera's are")
+    assert skipped[15].startswith("frame_00055.png cannot be read as an image")
 
 
 def test_a_wait_for_a_frame_cut_by_ctrl_c_is_recorded_as_stopped(render):
@@ -168,18 +188,6 @@ def test_a_folder_of_frames_without_a_render_needs_a_calibration(tmp_path, capsy
     (tmp_path / "cam").mkdir()
     assert main(["run", "--observe", str(tmp_path / "cam"), *TINY]) == 2
     assert "holds no render.json, so its frames need --calibration" in capsys.readouterr().err
-
-
-def test_a_frame_of_another_size_is_refused_by_name(render, tmp_path, capsys):
-    import cv2
-
-    odd = tmp_path / "odd"
-    shutil.copytree(render, odd)
-    cv2.imwrite(str(odd / "frames" / "frame_00045.png"), np.zeros((7, 9, 3), np.uint8))
-    assert main(["run", "--observe", str(odd), "--correct-every", "5", "--json", str(tmp_path / "o.json"),
-                 *TINY]) == 2
-    err = capsys.readouterr().err
-    assert "frame_00045.png: 9 x 7 pixels" in err and not (tmp_path / "o.json").exists()
 
 
 def test_a_frame_whose_volume_jumps_is_not_corrected_toward(render, tmp_path):

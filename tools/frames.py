@@ -152,8 +152,11 @@ class FrameFolder:
 
     def thickness(self, step: int) -> np.ndarray | None:
         """The blood's thickness [cm] (rows, columns) the frame of ``step`` shows, NaN where it cannot be read (a
-        render's tool); None if no readable frame comes within ``timeout`` (a frame being written is waited for, as
-        a missing one is) or ``stop()`` ends the wait."""
+        render's tool); None if ``stop()`` ends the wait. A frame that does not come within ``timeout`` (a frame being
+        written is waited for, as a missing one is), cannot be read, or has another size than the camera's raises
+        ``mpc.FrameSkipped`` with the reason, naming the file: the run skips that correction and goes on."""
+        from hemosuction.mpc import FrameSkipped
+
         path = self.path(step)
         deadline = time.monotonic() + self.timeout
         told = False
@@ -166,10 +169,13 @@ class FrameFolder:
                 told = True
             time.sleep(min(0.05, max(deadline - time.monotonic(), 0.0)))
         if rgb is None:
-            return None
+            if self.stop is not None and self.stop():
+                return None
+            what = "cannot be read as an image" if path.is_file() else "is not there"
+            raise FrameSkipped(f"{path.name} {what} (after {self.timeout:g} s)")
         if rgb.shape[:2] != (self.camera.height, self.camera.width):
-            raise ValueError(f"{path}: {rgb.shape[1]} x {rgb.shape[0]} pixels, the camera's are "
-                             f"{self.camera.width} x {self.camera.height}")
+            raise FrameSkipped(f"{path.name}: {rgb.shape[1]} x {rgb.shape[0]} pixels, the camera's are "
+                               f"{self.camera.width} x {self.camera.height}")
         if self.render is None:
             from .bloodvolume import depth_map
 
