@@ -51,7 +51,9 @@ The schema (DESIGN §6), as this loader reads it. Lengths are in stage units unl
   schema fallbacks where not authored; only their ratios matter). Optional ``hemosuction:camera:resolution`` int2
   (width, height) [pixels], each 1–4096; default: pixels of 0.4 cm where the camera looks at the cavity (the pool's
   point, else the tissue nearest its image's centre), but at least 32 pixels wide, the height in the apertures'
-  proportion. The camera must see the pool's point or some of the tissue (``scenes.camera_from_spec``).
+  proportion. The camera must look down into the cavity (at most 80° from straight down: a frame is read as the
+  blood's thickness under each pixel) and see the pool's point or some of the tissue (``scenes.camera_from_spec``).
+  Other ``hemosuction:`` attributes on it are named in a warning (a misspelt one would otherwise be ignored).
 * Domain: optional float3 ``hemosuction:domainMin`` / ``hemosuction:domainMax`` on the default prim.
   Default: the solid's bounds in x and z, and in y from the solid's lowest point to y_goal + 1 cm.
 * Tool box: ``hemosuction:toolMin`` / ``toolMax`` on the suction prim; either may be missing, and each
@@ -421,6 +423,11 @@ def _read_suction(reader: _StageReader, prim) -> tuple[SuctionSpec, np.ndarray |
     return spec, tool_min, tool_max
 
 
+MAX_CAMERA_TILT = 80.0
+"""The most a scene's camera may look away from straight down [degrees]."""
+MIN_DOWNWARD_LOOK = math.cos(math.radians(MAX_CAMERA_TILT))
+
+
 def _read_camera(reader: _StageReader, prim) -> CameraSpec:
     """A ``UsdGeom.Camera`` (role "camera") -> its pose in cm, Y up (OpenCV axes) and its field of view."""
     from pxr import UsdGeom
@@ -469,6 +476,13 @@ def _read_camera(reader: _StageReader, prim) -> CameraSpec:
     if np.linalg.det(unit) < 0:
         raise scene_error(file, path, "xformOpOrder", "the camera's world transform mirrors (det < 0)")
     x, y, z = (reader.rotation @ unit[k] for k in range(3))
+    look = -z / np.linalg.norm(z)
+    if look[1] > -MIN_DOWNWARD_LOOK:
+        tilt = math.degrees(math.acos(float(np.clip(-look[1], -1.0, 1.0))))
+        raise scene_error(file, path, "xformOpOrder", f"the camera looks {tilt:.0f}° from straight down (its view "
+                          f"direction is ({', '.join(f'{c + 0.0:.3g}' for c in look)}) in the scene's Y-up frame); "
+                          f"an endoscope must look down into the cavity, at most {MAX_CAMERA_TILT:.0f}° from "
+                          "vertical (its frames are read as the blood's thickness under each pixel)")
     pose = np.eye(4)
     pose[:3, 0], pose[:3, 1], pose[:3, 2] = x, -y, -z  # USD camera (+y up, looks along −z) -> OpenCV axes
     pose[:3, 3] = reader.world_translation(prim)
@@ -657,6 +671,13 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
     if default_prim:
         domain_min, domain_max = reader.box(default_prim, "hemosuction:domainMin", "hemosuction:domainMax")
     notes = []
+    for prim in cameras:  # a misspelt attribute would be ignored without a word
+        known = {ROLE_ATTR, "hemosuction:camera:resolution"}
+        for attr in prim.GetAuthoredAttributes():
+            name_ = attr.GetName()
+            if name_.startswith("hemosuction:") and name_ not in known:
+                notes.append(f"{file}: <{prim.GetPath()}> {name_}: not an attribute of the camera (it has "
+                             f"{ROLE_ATTR} and hemosuction:camera:resolution); ignored")
     if not cameras and unassigned_cameras:
         notes.append(f"{file}: <{unassigned_cameras[0]}> is a UsdGeom.Camera without {ROLE_ATTR} = \"camera\", so it "
                      "is not the scene's camera; the scene looks straight down over the domain (give the prim the "

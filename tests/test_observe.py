@@ -190,6 +190,23 @@ def test_a_folder_of_frames_without_a_render_needs_a_calibration(tmp_path, capsy
     assert "holds no render.json, so its frames need --calibration" in capsys.readouterr().err
 
 
+def test_a_file_or_an_empty_folder_without_a_wait_is_refused(render, tmp_path, capsys, monkeypatch):
+    """``--observe`` naming a file says it is one; an empty folder with no timeout (nothing can come) is refused
+    before any run, naming it; with a timeout it is a live grabber's folder and is taken."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "scene.usda").write_text("#usda 1.0\n")
+    assert main(["run", "--observe", "scene.usda", *TINY]) == 2
+    assert "--observe scene.usda: is a file, not a folder of frames" in capsys.readouterr().err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    shutil.copy(render / "render.json", empty / "render.json")
+    shutil.copy(render / "empty.png", empty / "empty.png")
+    assert main(["run", "--observe", str(empty), *TINY]) == 2
+    err = capsys.readouterr().err
+    assert "holds no frames (frame_SSSSS.png)" in err and "--observe-timeout" in err
+    assert not (tmp_path / "out").exists()
+
+
 def test_a_frame_whose_volume_jumps_is_not_corrected_toward(render, tmp_path):
     bad = tmp_path / "bad"
     shutil.copytree(render, bad)

@@ -107,24 +107,25 @@ def test_the_volume_in_view_does_not_grow_with_the_tilt(tmp_path, degrees):
         assert f["volume_ml"] == pytest.approx(f["particles_seen"] * volume, rel=0.06)
 
 
-def test_the_tissue_hides_the_blood_and_the_tool_behind_it(tmp_path):
-    """A camera under case1's floor, looking up at it: the blood and the tool lie behind the tissue."""
+def test_the_tissue_hides_the_blood_behind_it():
+    """A camera under case1's floor, looking up at it (a stage may not have one: scenes refuse a camera that does
+    not look down, but the view itself is general): the tissue hides every particle, which the camera straight
+    above sees, so its picture of the same state holds no blood."""
+    from hemosuction.mpc import Episode, EpisodeSettings
+    from hemosuction.pbf.camera import CameraView
+
     scene = resolve("case1")
+    episode = Episode(scene, None, EpisodeSettings(warmup=40), device="cpu")
+    state = episode.warm_up()
     cam = default_camera(scene)
     pose = cam.pose.copy()
     pose[:3, 1], pose[:3, 2] = -pose[:3, 1], -pose[:3, 2]  # looking up (a rotation of 180° about x)
     pose[1, 3] = -30.0
-    description = builtin_description("case1", with_solid=True)
-    description.camera = CameraSpec.from_camera(type(cam)(fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, pose=pose,
-                                                          width=cam.width, height=cam.height))
-    out = tmp_path / "frames"
-    assert main(["render", "--scene", str(write_stage(description, tmp_path / "under.usda")), "--out", str(out),
-                 *FLAGS]) == 0
-    info = json.loads((out / "render.json").read_text())
-    empty = _rgb(out / info["empty"])
-    for f in info["frames"][1:]:
-        assert f["particles"] > 0 and f["particles_seen"] == 0 and f["volume_ml"] == 0.0
-        np.testing.assert_array_equal(_rgb(out / f["frame"]), empty)  # no blood, no tool
+    under = type(cam)(fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, pose=pose, width=cam.width, height=cam.height)
+    above, below = CameraView(episode.model, cam), CameraView(episode.model, under)
+    active = int((state.particle_status.numpy() == 1).sum())
+    assert active > 20 and above.seen(state).sum() == active and above.depth(state)[0].max() > 0
+    assert below.seen(state).sum() == 0 and below.depth(state)[0].max() == 0.0
 
 
 def test_render_uses_the_stages_own_camera(tmp_path):

@@ -178,6 +178,32 @@ def test_bad_cameras_are_refused_naming_prim_and_attribute(tmp_path):
         xf.AddRotateXOp().Set(90.0)
 
     msg = _error(tmp_path, away)
+    assert "</Cavity/Endoscope> xformOpOrder: the camera looks 180° from straight down" in msg
+    assert "at most 80° from vertical" in msg
+
+    def under(stage):  # below the cavity's floor, looking up at it (it passed, and every correction emptied the pool)
+        camera = _define(stage)
+        xf = UsdGeom.Xformable(camera.GetPrim())
+        xf.AddTranslateOp().Set(Gf.Vec3d(5.0, -8.0, 4.1))
+        xf.AddRotateXOp().Set(90.0)
+
+    assert "the camera looks 180° from straight down" in _error(tmp_path, under)
+
+    def sideways(stage):  # level, looking along x
+        camera = _define(stage)
+        xf = UsdGeom.Xformable(camera.GetPrim())
+        xf.AddTranslateOp().Set(Gf.Vec3d(-20.0, 3.0, 4.1))
+        xf.AddRotateYOp().Set(-90.0)
+
+    assert "the camera looks 90° from straight down" in _error(tmp_path, sideways)
+
+    def below(stage):  # looking down, but from under the floor: the cavity is behind it
+        camera = _define(stage)
+        xf = UsdGeom.Xformable(camera.GetPrim())
+        xf.AddTranslateOp().Set(Gf.Vec3d(5.0, -30.0, 4.1))
+        xf.AddRotateXOp().Set(-90.0)
+
+    msg = _error(tmp_path, below)
     assert "</Cavity/Endoscope> xformOpOrder: the camera does not look at the cavity" in msg and "behind it" in msg
     assert "it sees no point of the tissue" in msg
 
@@ -223,6 +249,23 @@ def test_scene_show_names_the_camera(tmp_path, capsys):
     path = write_stage(description, tmp_path / "c.usda")
     assert main(["scene", "show", str(path)]) == 0
     assert "camera    the stage's: at" in capsys.readouterr().out
+
+
+def test_a_misspelt_camera_attribute_is_named_in_a_warning(tmp_path):
+    from pxr import Gf, Sdf, UsdGeom
+
+    def typo(stage):
+        camera = _define(stage)
+        xf = UsdGeom.Xformable(camera.GetPrim())
+        xf.AddTranslateOp().Set(Gf.Vec3d(5.0, 50.0, 4.1))
+        xf.AddRotateXOp().Set(-90.0)
+        camera.GetPrim().CreateAttribute("hemosuction:camera:resolutoin", Sdf.ValueTypeNames.Int2,
+                                         custom=True).Set(Gf.Vec2i(64, 48))
+
+    scene = load(_stage_with(tmp_path, typo))
+    assert any("</Cavity/Endoscope> hemosuction:camera:resolutoin: not an attribute of the camera" in w
+               for w in scene.warnings), scene.warnings
+    assert scene.camera.width != 64  # ignored: the default resolution
 
 
 def test_a_camera_without_the_role_is_named_in_a_warning(tmp_path, capsys):

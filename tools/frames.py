@@ -119,11 +119,16 @@ class FrameFolder:
                 out.append(int(tail))
         return sorted(out)
 
-    def check_steps(self, wanted: list[int]) -> None:
+    def check_steps(self, wanted: list[int], waits: bool = True) -> None:
         """Raise if the folder holds frames but none at the steps a run will read (``wanted``): a numbering that does
-        not match (frames count simulation steps from the start of the warm-up, five digits)."""
+        not match (frames count simulation steps from the start of the warm-up, five digits); or, where the run does
+        not wait for frames (``waits`` False: no timeout, so no grabber can still write them), if it holds none at
+        all."""
         present = self.steps()
         others = sorted(p.name for p in self.frames.glob("frame_*.png"))
+        if not present and not others and not waits:
+            raise ValueError(f"{self.frames}: holds no frames (frame_SSSSS.png), and a run that does not wait for "
+                             "them (--observe-timeout 0) would observe nothing; give a timeout for a live grabber")
         if not present and others:
             raise ValueError(f"{self.frames}: its frames ({others[0]}, …) are not named frame_SSSSS.png with SSSSS the "
                              "simulation step in five digits")

@@ -49,6 +49,8 @@ def check(args) -> str | None:
         return f"--observe-timeout {args.observe_timeout!r}: expected a finite number of seconds >= 0"
     if args.observe != "twin":
         folder = Path(args.observe)
+        if folder.exists() and not folder.is_dir():
+            return f"--observe {args.observe}: is a file, not a folder of frames (or 'twin' for the twin experiment's truth)"
         if not folder.is_dir():
             return f"--observe {args.observe}: no such folder of frames (or 'twin' for the twin experiment's truth)"
         if args.observe_timeout == 0 and args.calibration is None and not (folder / "render.json").is_file():
@@ -100,7 +102,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
             folder = FrameFolder(args.observe, camera=camera, calibration=calibration, timeout=args.observe_timeout,
                                  stop=stop, on_wait=on_wait)
             warm, k = settings["warmup"], args.correct_every
-            folder.check_steps([warm + j for j in range(0, settings["steps"], k)])
+            folder.check_steps([warm + j for j in range(0, settings["steps"], k)], waits=args.observe_timeout > 0)
         except ValueError as exc:
             flag = "--calibration" if args.calibration is not None and "calibration" in str(exc) else "--observe"
             return _fail(f"{flag} {args.calibration if flag == '--calibration' else args.observe}: {exc}")
