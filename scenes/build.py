@@ -181,6 +181,7 @@ def build_scene(description: SceneDescription) -> Scene:
     if d.camera is not None:
         try:
             scene.camera = camera_from_spec(d.camera, scene)
+            scene.camera_resolution = None if d.camera.resolution is None else tuple(int(v) for v in d.camera.resolution)
         except ValueError as exc:
             attribute = "hemosuction:camera:resolution" if "resolution" in str(exc) else "xformOpOrder"
             raise scene_error(file, d.camera.prim_path, attribute, str(exc)) from None

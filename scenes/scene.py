@@ -150,6 +150,9 @@ class Scene:
     camera: Camera | None = None
     """The stage's own endoscope camera (role ``"camera"``), its image size settled, or None: the scene then has
     ``scenes.default_camera`` (``scenes.scene_camera`` gives whichever it has)."""
+    camera_resolution: tuple[int, int] | None = None
+    """The image size the stage states for its camera (``hemosuction:camera:resolution``: width, height [pixels]),
+    or None (no camera, or one whose size was chosen for it): ``hemosuction render`` keeps a stated size."""
 
     @property
     def solid_hash(self) -> str:

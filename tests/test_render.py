@@ -128,6 +128,26 @@ def test_the_tissue_hides_the_blood_behind_it():
     assert below.seen(state).sum() == 0 and below.depth(state)[0].max() == 0.0
 
 
+def test_render_keeps_the_resolution_the_stage_states(tmp_path):
+    """Without --width, a stage's camera with hemosuction:camera:resolution renders at that size (it rendered at
+    320 pixels unless --width 0 was given); the built-in scene without one at 320."""
+    scene = resolve("case1")
+    cam = default_camera(scene)
+    description = builtin_description("case1", with_solid=True)
+    description.camera = CameraSpec.from_camera(cam.resized(40))
+    assert description.camera.resolution == (40, cam.resized(40).height)
+    stage = write_stage(description, tmp_path / "own.usda")
+    flags = [f for f in FLAGS]
+    k = flags.index("--width")
+    del flags[k:k + 2]
+    for where, expected in ((str(stage), 40), ("case1", 320)):
+        out = tmp_path / f"frames-{expected}"
+        assert main(["render", "--scene", where, "--out", str(out), *flags]) == 0
+        info = json.loads((out / "render.json").read_text())
+        assert info["camera"]["width"] == expected
+        assert _rgb(out / info["frames"][0]["frame"]).shape[1] == expected
+
+
 def test_render_uses_the_stages_own_camera(tmp_path):
     scene = resolve("case1")
     cam = default_camera(scene)

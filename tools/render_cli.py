@@ -29,7 +29,8 @@ from .cli_types import MAX_STEPS, integer
 RENDER_FORMAT = "hemosuction-render"
 RENDER_VERSION = 1
 DEFAULT_WIDTH = 320
-"""Default frame width [pixels]; the scene camera's own resolution is kept with --width 0."""
+"""Default frame width [pixels] where the stage states no resolution for its camera; --width 0 keeps the camera's
+own."""
 MIN_WIDTH, MAX_WIDTH = 16, 2048
 """Frame widths ``--width`` takes [pixels]: below 16 a pixel is coarser than a particle's footprint and the splat no
 longer keeps the volume; above 2048 a frame costs seconds and gigabytes on a CPU."""
@@ -68,9 +69,10 @@ def register(subparsers) -> None:
     parser.add_argument("--policy", default="mpc", choices=POLICY_NAMES, help="the controller (default mpc)")
     parser.add_argument("--every", type=integer(1, MAX_STEPS), default=10, metavar="STEPS",
                         help="steps between two frames (default 10)")
-    parser.add_argument("--width", type=integer(0, MAX_WIDTH), default=DEFAULT_WIDTH, metavar="PIXELS",
-                        help=f"frame width, {MIN_WIDTH}-{MAX_WIDTH} (default {DEFAULT_WIDTH}; square pixels, the "
-                             "height in the field of view's proportion); 0: the camera's own resolution")
+    parser.add_argument("--width", type=integer(0, MAX_WIDTH), default=None, metavar="PIXELS",
+                        help=f"frame width, {MIN_WIDTH}-{MAX_WIDTH} (square pixels, the height in the field of "
+                             "view's proportion); 0: the camera's own resolution (default: the resolution the stage "
+                             f"states for its camera, hemosuction:camera:resolution, else {DEFAULT_WIDTH})")
     parser.add_argument("--control-only", action="store_true",
                         help="frames from t0 on only (the control phase), not the warm-up's")
     _add_run_flags(parser)
@@ -104,14 +106,17 @@ def _render(args: argparse.Namespace) -> int:
 
     from .outputs import OutputError, OutputPaths
 
-    if 0 < args.width < MIN_WIDTH:
+    if args.width is not None and 0 < args.width < MIN_WIDTH:
         return _fail(f"--width {args.width}: at least {MIN_WIDTH} pixels (a coarser pixel than a particle's footprint "
                      "loses the volume), or 0 for the camera's own resolution")
     try:
         scene = resolve(args.scene)
         camera = scene_camera(scene)
-        if args.width:
-            camera = camera.resized(args.width)
+        width = args.width
+        if width is None:
+            width = 0 if getattr(scene, "camera_resolution", None) is not None else DEFAULT_WIDTH
+        if width:
+            camera = camera.resized(width)
     except (SceneError, ValueError) as exc:
         return _fail(str(exc))
     with OutputPaths() as outputs:
