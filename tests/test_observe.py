@@ -269,9 +269,12 @@ def test_an_empty_frame_at_t0_leaves_the_score_undefined_and_is_outvoted(render,
     shutil.copy(bad / "empty.png", bad / "frames" / "frame_00040.png")
     out = tmp_path / "bad0.json"
     assert main(["run", "--observe", str(bad), "--correct-every", "5", "--json", str(out), *TINY]) == 0
-    assert "the frame at t0 shows no blood" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "the frame at t0 shows no blood" in printed
+    assert "warning: scored by the controller's own corrected simulation, not by the frames" in printed
     info = json.loads(out.read_text())
     assert info["scored"] == "controller" and "no blood" in info["scored_note"]
+    assert any("not by the frames" in w for w in info["warnings"])
     skipped = [c["step"] for c in info["observe"]["corrections"] if "skipped" in c]
     assert skipped == [5, 10]  # the third frame in a row that disagrees with t0's is taken
 

@@ -169,6 +169,9 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
                             "signal": getattr(stop, "signal", None)}
         summary = _summary(args, settings, scene, device, twin, mode, source, camera, result, interruption,
                            _versions(), clock, json_path)
+        if summary["scored"] == "controller":  # from frames, but none at t0 to score against
+            warnings.append(f"scored by the controller's own corrected simulation, not by the frames: "
+                            f"{result.score_note}")
         summary["warnings"] = warnings
         summary["observe"]["thickness_from"] = "twin frames" if folder is None else folder.source
         viewer.close()
@@ -190,11 +193,13 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     scored = {"truth": "the truth", "frames": "the volume the frames show",
               "controller": f"the controller's corrected simulation: {result.score_note}"}[summary["scored"]]
     print(f"{scene.name} / {args.policy} observed ({scored}): {metrics_line(summary)}")
+    if summary["scored"] == "controller":
+        print(f"  warning: {warnings[-1]}")
     obs = summary["observe"]
     done = [c for c in obs["corrections"] if "skipped" not in c]
     skipped = len(obs["corrections"]) - len(done)
     print(f"  {len(done)} correction{'s' if len(done) != 1 else ''}"
-          + (f", {skipped} skipped (no readable frame, or an implausible one: see the JSON)" if skipped else "")
+          + (f", {skipped} skipped (each with its reason in the JSON)" if skipped else "")
           + (f"; image error before a correction {np.mean(obs['image_error']):.0%} on average"
              if obs["image_error"] else ""))
     for key, label, unit, digits in (("rate", "bleed rate", "particles/step", 3), ("adhesion", "adhesion", "cm/s²", 4)):
