@@ -205,9 +205,16 @@ def camera_from_spec(spec: CameraSpec, scene, pixel_size: float = DEFAULT_PIXEL_
     camera looks at the cavity (as :func:`default_camera`'s on the floor), but at least ``MIN_AUTO_WIDTH``, and as
     high as the apertures' proportion.
 
-    Where it looks at the cavity: the pool's point, the tool box's x–z centre at its lowest height (the floor under
+    A camera inside the tissue solid is refused (ValueError). Where it looks at the cavity: the pool's point, the tool box's x–z centre at its lowest height (the floor under
     the nozzle), if that lies in front of the camera and inside its image; else where the ray nearest the image's
     centre of a 17 × 17 grid of them meets the tissue. Raises ValueError if the camera sees neither."""
+    from .geometry import signed_distance
+
+    inside = float(signed_distance(scene, np.asarray(spec.pose[:3, 3], float)[None])[0])
+    if inside < 0.0:
+        where = ", ".join(f"{c + 0.0:.4g}" for c in spec.pose[:3, 3])
+        raise ValueError(f"the camera lies inside the tissue, {-inside:.3g} cm deep at ({where}) cm: it would see "
+                         "nothing of the cavity")
     tmin, tmax = np.asarray(scene.tool_min, float), np.asarray(scene.tool_max, float)
     pool = np.array([0.5 * (tmin[0] + tmax[0]), tmin[1], 0.5 * (tmin[2] + tmax[2])])
     # The view at its settled resolution, or at a fine one where the resolution is still to be chosen.

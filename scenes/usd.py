@@ -477,7 +477,7 @@ def _read_camera(reader: _StageReader, prim) -> CameraSpec:
         raise scene_error(file, path, "xformOpOrder", "the camera's world transform mirrors (det < 0)")
     x, y, z = (reader.rotation @ unit[k] for k in range(3))
     look = -z / np.linalg.norm(z)
-    if look[1] > -MIN_DOWNWARD_LOOK:
+    if look[1] > -MIN_DOWNWARD_LOOK + 1e-6:  # 80° itself is allowed
         tilt = math.degrees(math.acos(float(np.clip(-look[1], -1.0, 1.0))))
         raise scene_error(file, path, "xformOpOrder", f"the camera looks {tilt:.0f}° from straight down (its view "
                           f"direction is ({', '.join(f'{c + 0.0:.3g}' for c in look)}) in the scene's Y-up frame); "

@@ -197,6 +197,14 @@ def test_bad_cameras_are_refused_naming_prim_and_attribute(tmp_path):
 
     assert "the camera looks 90° from straight down" in _error(tmp_path, sideways)
 
+    def inside(stage):  # inside the tissue under the floor, looking down (it passed, and saw no blood ever)
+        camera = _define(stage)
+        xf = UsdGeom.Xformable(camera.GetPrim())
+        xf.AddTranslateOp().Set(Gf.Vec3d(5.0, 0.3, 4.1))
+        xf.AddRotateXOp().Set(-90.0)
+
+    assert "the camera lies inside the tissue" in _error(tmp_path, inside)
+
     def below(stage):  # looking down, but from under the floor: the cavity is behind it
         camera = _define(stage)
         xf = UsdGeom.Xformable(camera.GetPrim())
