@@ -371,3 +371,48 @@ def test_a_calibration_with_an_empty_cavity_estimates_as_its_fit_did(tmp_path):
         assert estimate(image, loaded).volume_ml == pytest.approx(fitted, rel=1e-9)
     without = calibrate(list(images), list(volumes), PIXEL_AREA)
     assert without.background_image is None and "background_image_png" not in without.to_dict()
+
+
+def test_a_per_pixel_area_map_gives_volumes_and_the_thickness_itself(tmp_path, capsys):
+    """Through a tilted camera each pixel covers its own area. Calibrated with that map (``--pixel-area MAP.npy``,
+    as ``hemosuction render`` writes it), held-out volumes are within 5 % and the thickness read from a frame (what
+    ``run --observe`` multiplies by the camera's own areas) is the true one; calibrated with the map's mean, the
+    volumes still fit but the thickness is off by the pool's area over the mean (the re-trial's 45 %)."""
+    from hemosuction.tools.bloodvolume import depth_map
+
+    yy, xx = np.mgrid[0:H, 0:W]
+    area = 0.004 + 0.03 * (xx / W) ** 2  # [cm²]: the pool in the middle sits where pixels are smaller than on average
+
+    def frame(level, seed):
+        bowl = 1.2 * (((xx - W / 2) / (0.375 * W)) ** 2 + ((yy - H / 2) / (0.375 * H)) ** 2)
+        depth = np.maximum(level - bowl, 0.0)
+        image = TISSUE * np.exp(-MU * depth[..., None]) + np.random.default_rng(seed).normal(0.0, 1.5, (H, W, 3))
+        return np.clip(np.rint(image), 0, 255).astype(np.uint8), depth, float(np.sum(depth * area))
+
+    cal_frames = [frame(level, seed) for seed, level in enumerate(CALIBRATION_LEVELS)]
+    images, volumes = [f[0] for f in cal_frames], [f[2] for f in cal_frames]
+    mapped = calibrate(images, volumes, area)
+    flat = calibrate(images, volumes, float(area.mean()))
+    assert mapped.pixel_area_map is not None and flat.pixel_area_map is None
+    image, depth, truth = frame(0.8, 41)
+    assert estimate(image, mapped).volume_ml == pytest.approx(truth, rel=0.05)
+    thick = depth_map(image, mapped)
+    assert thick.sum() == pytest.approx(depth.sum(), rel=0.05)
+    assert abs(depth_map(image, flat).sum() / depth.sum() - 1.0) > 0.1  # the mean is not the pool's area
+    # The map goes through the JSON and the CLI.
+    mapped.save(tmp_path / "m.json")
+    again = Calibration.load(tmp_path / "m.json")
+    np.testing.assert_array_equal(again.pixel_area_map, mapped.pixel_area_map)
+    assert estimate(image, again).volume_ml == estimate(image, mapped).volume_ml
+    np.save(tmp_path / "area.npy", area.astype(np.float32))
+    paths = []
+    for k, im in enumerate(images):
+        paths.append(str(tmp_path / f"c{k}.png"))
+        cv2.imwrite(paths[-1], im)
+    assert _cli(["bloodvolume", "calibrate", *paths, "--volumes", *map(str, volumes), "--pixel-area",
+                 str(tmp_path / "area.npy"), "--out", str(tmp_path / "cli.json")]) == 0
+    assert Calibration.load(tmp_path / "cli.json").pixel_area_map.shape == (H, W)
+    np.save(tmp_path / "small.npy", area[:10, :10])
+    assert _cli(["bloodvolume", "calibrate", *paths, "--volumes", *map(str, volumes), "--pixel-area",
+                 str(tmp_path / "small.npy"), "--out", str(tmp_path / "bad.json")]) == 2
+    assert "--pixel-area: pixel area map: 10x10 pixels, the images are 160x120" in capsys.readouterr().err

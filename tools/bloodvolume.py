@@ -248,6 +248,11 @@ class Calibration:
     """Reach of the thin margins grown from the HSV blood through weakly attenuated pixels [pixels]; 0: off."""
     highlights: bool = True
     """Count the specular highlights on blood, with the depth of the blood around them."""
+    pixel_area_map: np.ndarray | None = field(default=None, repr=False, compare=False)
+    """The area each pixel covers [cm²], (H, W), where the calibration was given one (a tilted camera's pixels
+    cover more of the tissue toward the far side: ``hemosuction render`` writes the map as ``pixel_area.npy``): the
+    fit and every estimate multiply each pixel's depth by its own area; ``pixel_area`` is then its mean over the
+    tissue. None: ``pixel_area`` for every pixel."""
     background_image: np.ndarray | None = field(default=None, repr=False, compare=False)
     """The empty cavity (BGR, as given to ``calibrate``), where the calibration was made with one: every estimate
     then takes its I0 per pixel from it, as the fit did (the camera must not have moved); None: from each image's
@@ -279,6 +284,8 @@ class Calibration:
             self.thresholds = HSVThresholds(**self.thresholds)
         self.background = [float(v) for v in bg]
         self.attenuation = [float(v) for v in mu]
+        if self.pixel_area_map is not None:
+            self.pixel_area_map = _check_area_map(self.pixel_area_map, self.image_shape)
         if self.background_image is not None:
             img = np.asarray(self.background_image)
             if img.ndim != 3 or img.shape[2] != 3 or (self.image_shape is not None
@@ -317,6 +324,7 @@ class Calibration:
             "fit": self.fit,
             **({"background_image_png": _png_text(self.background_image)} if self.background_image is not None
                else {}),
+            **({"pixel_area_map_f32": _array_text(self.pixel_area_map)} if self.pixel_area_map is not None else {}),
         }
 
     @classmethod
@@ -338,7 +346,9 @@ class Calibration:
                        margin_px=d.get("margin_px", 0 if legacy else MARGIN_PX),
                        highlights=d.get("highlights", not legacy),
                        background_image=_png_image(d["background_image_png"]) if d.get("background_image_png")
-                       else None)
+                       else None,
+                       pixel_area_map=_array_image(d["pixel_area_map_f32"], d.get("image_shape"))
+                       if d.get("pixel_area_map_f32") else None)
         except KeyError as exc:
             raise ValueError(f"calibration: missing key {exc.args[0]!r}") from None
         except TypeError as exc:
@@ -684,6 +694,37 @@ def blood_mask(image, calib: Calibration) -> np.ndarray:
     return _analyse(image, calib, _colour(calib.attenuation), raw=raw).mask
 
 
+def _check_area_map(area, shape) -> np.ndarray:
+    """A per-pixel area map [cm²] as float32 (H, W): finite, ≥ 0, some > 0, and of the images' shape."""
+    a = np.asarray(area, dtype=np.float64)
+    if a.ndim != 2:
+        raise ValueError(f"pixel area map: expected an (H, W) array [cm^2 per pixel], got shape {a.shape}")
+    if shape is not None and list(a.shape) != list(shape):
+        raise ValueError(f"pixel area map: {a.shape[1]}x{a.shape[0]} pixels, the images are {shape[1]}x{shape[0]}")
+    if not np.all(np.isfinite(a)) or a.min() < 0 or not a.max() > 0:
+        raise ValueError("pixel area map: its areas must be finite and >= 0 [cm^2], some > 0")
+    return a.astype(np.float32)
+
+
+def _array_text(a: np.ndarray) -> str:
+    import base64
+
+    return base64.b64encode(np.ascontiguousarray(a, dtype="<f4").tobytes()).decode("ascii")
+
+
+def _array_image(text: str, shape) -> np.ndarray:
+    import base64
+    import binascii
+
+    try:
+        data = np.frombuffer(base64.b64decode(text, validate=True), dtype="<f4")
+    except (binascii.Error, ValueError, TypeError):
+        raise ValueError("calibration: pixel_area_map_f32 is not base64 text") from None
+    if shape is None or data.size != int(np.prod(shape)):
+        raise ValueError(f"calibration: pixel_area_map_f32 holds {data.size} values, the images are {shape} (H, W)")
+    return data.reshape(shape)
+
+
 def _png_text(image: np.ndarray) -> str:
     """A BGR image as base64 PNG text (lossless), for the calibration's JSON."""
     import base64
@@ -760,8 +801,11 @@ def estimate(image, calib: Calibration, name: str = "image") -> VolumeEstimate:
     depth = _depth(raw, found, calib.attenuation, calib.smooth)
     mask = found.mask
     n = int(mask.sum())
-    volume = float(depth.sum() * calib.pixel_area)
-    return VolumeEstimate(volume_ml=volume, blood_pixels=n, area_cm2=n * calib.pixel_area,
+    area = calib.pixel_area if calib.pixel_area_map is None else calib.pixel_area_map.astype(float)
+    volume = float(np.sum(depth * area))
+    return VolumeEstimate(volume_ml=volume, blood_pixels=n,
+                          area_cm2=float(np.sum(mask * area)) if calib.pixel_area_map is not None
+                          else n * calib.pixel_area,
                           mean_depth_cm=float(depth[mask].mean()) if n else 0.0,
                           highlight_pixels=int(found.highlights.sum()))
 
@@ -791,12 +835,13 @@ def _same_size(images: list[np.ndarray], names: list[str]) -> None:
                              f"{img.shape[1]}x{img.shape[0]}")
 
 
-def calibrate(images, volumes, pixel_area: float, *, thresholds: HSVThresholds | None = None,
+def calibrate(images, volumes, pixel_area, *, thresholds: HSVThresholds | None = None,
               background_image=None, smooth: float = SMOOTH, names: list[str] | None = None,
               local_background: bool = True, margin_px: int = MARGIN_PX, highlights: bool = True) -> Calibration:
     """Fit the Beer–Lambert depth model to images (BGR arrays) of known blood volumes [ml].
 
-    ``pixel_area`` [cm² / pixel] is the tissue area one pixel covers. The global I0 per channel is the median of
+    ``pixel_area`` [cm² / pixel] is the tissue area one pixel covers: one number, or an (H, W) map of it (a tilted
+    camera: ``hemosuction render``'s ``pixel_area.npy``), kept in the calibration. The global I0 per channel is the median of
     the non-blood pixels of all the images, or of ``background_image`` (the empty cavity) when given. Every image
     is smoothed by a Gaussian of ``smooth`` pixels (kept in the calibration for the estimates). ``local_background``,
     ``margin_px`` and ``highlights`` switch the local I0 (per pixel: from each image's own tissue, or from the
@@ -816,6 +861,11 @@ def calibrate(images, volumes, pixel_area: float, *, thresholds: HSVThresholds |
         raise ValueError(f"calibration: volumes must be finite and >= 0 [ml], got {vols.tolist()}")
     if len(np.unique(vols)) < 2:
         raise ValueError("calibration needs at least two different volumes")
+    area_map = None
+    if isinstance(pixel_area, np.ndarray):
+        area_map = _check_area_map(pixel_area, images[0].shape[:2])
+        positive = area_map[area_map > 0]
+        pixel_area = float(positive.mean())
     if not (isinstance(pixel_area, (int, float)) and math.isfinite(pixel_area) and pixel_area > 0):
         raise ValueError(f"pixel area must be a finite area > 0 [cm^2 per pixel], got {pixel_area!r}")
     _same_size(images, names)
@@ -886,8 +936,8 @@ def calibrate(images, volumes, pixel_area: float, *, thresholds: HSVThresholds |
         found = [_analyse(im, settings, _colour(ratio), bg_img, m, raw)
                  for im, m, raw in zip(images, strong, raws)]
     masks = [f.mask for f in found]
-    sums = np.array([_depth(r, f, ratio, smooth).sum() for r, f in zip(raws, found)])
-    predictors = sums * pixel_area
+    area = pixel_area if area_map is None else area_map.astype(float)
+    predictors = np.array([np.sum(_depth(r, f, ratio, smooth) * area) for r, f in zip(raws, found)])
     if not np.any(predictors > 0):
         raise ValueError("calibration: no image shows attenuated blood to fit")
     scale = float(np.dot(predictors, vols) / np.dot(predictors, predictors))  # 1/β: depth = scale · depth(ratio)
@@ -905,7 +955,7 @@ def calibrate(images, volumes, pixel_area: float, *, thresholds: HSVThresholds |
         "blood_pixels": [int(m.sum()) for m in masks],
     }
     return replace(settings, background=background.tolist(), attenuation=attenuation.tolist(),
-                   image_shape=list(images[0].shape[:2]), fit=fit,
+                   image_shape=list(images[0].shape[:2]), fit=fit, pixel_area_map=area_map,
                    background_image=None if background_image is None else check_image(background_image))
 
 

@@ -66,8 +66,10 @@ def register(subparsers) -> None:
     cal.add_argument("images", nargs="+", metavar="IMAGE", help="images of the cavity holding known volumes")
     cal.add_argument("--volumes", nargs="+", type=number(0.0, MAX_VOLUME_ML), required=True, metavar="V",
                      help=f"the volume each image shows [ml], in [0, {MAX_VOLUME_ML:g}], in the same order")
-    cal.add_argument("--pixel-area", type=number(0.0, MAX_PIXEL_AREA, strict_minimum=True), required=True,
-                     metavar="A", help=f"tissue area one pixel covers [cm^2 per pixel], in (0, {MAX_PIXEL_AREA:g}]")
+    cal.add_argument("--pixel-area", type=_pixel_area, required=True, metavar="A|MAP.npy",
+                     help=f"tissue area one pixel covers [cm^2 per pixel], in (0, {MAX_PIXEL_AREA:g}]; or a .npy "
+                          "file of it per pixel, the images' size (a tilted camera: 'hemosuction render' writes "
+                          "its pixel_area.npy), kept in the calibration")
     cal.add_argument("--background", metavar="IMAGE",
                      help="an image of the empty cavity for the tissue colour I0 (default: the non-blood pixels)")
     cal.add_argument("--hue", type=_hue_range, action="append", metavar="LOW-HIGH",
@@ -114,6 +116,26 @@ def _fail(message: str) -> int:
     return 2
 
 
+def _pixel_area(text: str):
+    """--pixel-area: a number, or the path of a .npy map (read here, so a bad one is a usage error naming the
+    flag)."""
+    if text.lower().endswith(".npy"):
+        import numpy as np
+
+        try:
+            area = np.load(text, allow_pickle=False)
+        except FileNotFoundError:
+            raise argparse.ArgumentTypeError(f"no such file {text!r}") from None
+        except (OSError, ValueError) as exc:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a .npy array ({exc})") from None
+        if area.ndim != 2 or not np.issubdtype(area.dtype, np.number) or not np.all(np.isfinite(area)) \
+                or area.min() < 0 or not area.max() > 0 or area.max() > MAX_PIXEL_AREA:
+            raise argparse.ArgumentTypeError(f"{text!r}: expected an (H, W) map of areas in [0, {MAX_PIXEL_AREA:g}] "
+                                             f"cm^2, some > 0; got shape {area.shape}")
+        return area
+    return number(0.0, MAX_PIXEL_AREA, strict_minimum=True)(text)
+
+
 def _calibrate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -134,7 +156,7 @@ def _calibrate(args: argparse.Namespace) -> int:
                               names=[Path(p).name for p in args.images])
             calib.save(args.out)
         except (OutputError, ValueError) as exc:
-            return _fail(str(exc))
+            return _fail(("--pixel-area: " if str(exc).startswith("pixel area map") else "") + str(exc))
         except OSError as exc:
             return _fail(f"cannot write {args.out!r}: {exc}")
     print(json.dumps({"calibration": str(args.out), "attenuation_per_cm": dict(zip("BGR", calib.attenuation)),
