@@ -209,7 +209,7 @@ def test_an_interrupted_render_keeps_its_frames_and_says_so(tmp_path):
 
     assert render_cli._execute(args, settings, scene, camera, out, wp.get_device("cpu"), stop, 0.0) == 130
     info = json.loads((out / "render.json").read_text())
-    assert info["interrupted"] is True
+    assert info["interrupted"] is True and info["interrupted_in"] == "warmup" and 20 <= info["steps_done"] < 30
     assert [f["step"] for f in info["frames"]] == [0, 10, 20]
     assert sorted(p.name for p in (out / "frames").iterdir()) == ["frame_00000.png", "frame_00010.png",
                                                                   "frame_00020.png"]

@@ -137,7 +137,8 @@ def render_run(episode, renderer: FrameRenderer, write: Callable[[dict], None], 
     at the next step (the returned dict says ``interrupted``). ``particles`` counts the blood in the cavity,
     ``particles_seen`` the particles the tissue does not hide from the camera (some may lie outside the image, so
     the volume in view can be less than theirs; from a camera straight above the tissue hides none). Returns
-    ``{"frames", "interrupted", "policy", "variants"}``."""
+    ``{"frames", "interrupted", "steps_done", "phase", "policy", "variants"}`` (``steps_done``, ``phase``: the last
+    step simulated, counted from the start of the warm-up, and its phase)."""
     from hemosuction.mpc import Interrupted
 
     if every < 1:
@@ -157,8 +158,11 @@ def render_run(episode, renderer: FrameRenderer, write: Callable[[dict], None], 
                "particles_seen": int(np.sum(seen)), "nozzle": np.asarray(nozzle, dtype=float).reshape(3).tolist()})
         written["frames"] += 1
 
+    reached = {"step": 0, "phase": "warmup"}  # the last step simulated: where an interruption came
+
     def observer(r) -> None:
         step = r.step + 1
+        reached["step"], reached["phase"] = step, r.phase
         if step >= first and ((step - first) % every == 0 or step == last):
             record(step, r.phase, r.state, r.nozzle)
 
@@ -173,7 +177,8 @@ def render_run(episode, renderer: FrameRenderer, write: Callable[[dict], None], 
             interrupted = bool(results[0].interrupted)
     except Interrupted:
         interrupted = True
-    return {"frames": written["frames"], "interrupted": interrupted,
+    return {"frames": written["frames"], "interrupted": interrupted, "steps_done": reached["step"],
+            "phase": reached["phase"],
             "policy": episode.policies[0].name if episode.policies else None, "variants": len(episode.policies)}
 
 

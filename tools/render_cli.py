@@ -213,6 +213,7 @@ def _execute(args, settings: dict, scene, camera, folder: Path, device, stop, cl
                          "ambient": AMBIENT, "light": "at the camera", "mask_depth_cm": MASK_DEPTH,
                          "particle_volume_cm3": spacing**3, "splat_radius_cm": renderer.view.radius},
         "empty": "empty.png", "frames": frames, "interrupted": run["interrupted"],
+        **({"interrupted_in": run["phase"], "steps_done": run["steps_done"]} if run["interrupted"] else {}),
         "wall_seconds": time.perf_counter() - clock,
     })
     last = frames[-1] if frames else None
@@ -221,6 +222,7 @@ def _execute(args, settings: dict, scene, camera, folder: Path, device, stop, cl
     if run["variants"] > 1:
         print(f"note: {args.policy} has {run['variants']} variants on {scene.name}; the frames show the first")
     if run["interrupted"]:
-        print("hemosuction render: interrupted; render.json lists the frames written", file=sys.stderr)
+        print(f"hemosuction render: interrupted in {run['phase']} after {run['steps_done']} steps; render.json lists "
+              "the frames written", file=sys.stderr)
         return EXIT_INTERRUPTED
     return 0
