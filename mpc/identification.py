@@ -15,11 +15,12 @@ loss, and its gradient for the next trial) and kept if its loss is lower; if the
 direction is tried once (``probe``), later failures halve the step; ``trials`` such replays per correction. The
 best θ found moves the estimate by ``gain`` of the way, θ ← θ + gain (θ_best − θ) (default ½: the windows' optima
 scatter, and the gain averages them as ``BleedRateEstimator``'s does). Only the gradient's sign is used, and the
-opposite probe, because over a 10-step replay in a cavity the gradient is a poor guide to the loss at the scale of
-a factor on a: the loss is piecewise smooth (contacts with the walls, neighbours entering the kernel radius,
-removal), and the tape differentiates the pieces, not the jumps between them (in case1 its sign disagrees with
-central differences at ±10 cm/s² about as often as it agrees; in the box of tests/test_rollout.py, with few
-contacts changing, it matches them). The estimate stays in [``low``, ``high``] (default: 50 cm/s² to SimParams'
+opposite probe, because with the walls' default normals (``SimParams.wall_normals = "cell"``) the gradient over a
+10-step replay in a cavity is a poor guide to the loss: those normals turn in steps at the wall grid's cell faces,
+so pushed particles jump and the loss with them, and the tape differentiates the pieces, not the jumps (in case1
+its sign disagreed with central differences about as often as it agreed). With ``wall_normals = "smooth"`` the
+loss is continuous and the tape's dL/da is within 2 % of central differences after 10 steps in case1
+(tests/test_rollout.py); a descent on its value rather than its sign is not built yet. The estimate stays in [``low``, ``high``] (default: 50 cm/s² to SimParams'
 bound particle_radius / dt², 3000 at the defaults), and one correction moves it by a factor of at most
 exp(gain · trials · step) (1.57 at the defaults). The new estimate is set on the model (``Model.set_adhesion``):
 every solver and rollout of it (the episode's loop, the MPC's horizons) steps with it from then on.
