@@ -215,6 +215,7 @@ def test_a_frame_whose_volume_jumps_is_not_corrected_toward(render, tmp_path):
     assert main(["run", "--observe", str(bad), "--correct-every", "5", "--json", str(out), *TINY]) == 0
     corrections = {c["step"]: c for c in json.loads(out.read_text())["observe"]["corrections"]}
     assert corrections[10]["skipped"].startswith("implausible frame: 0 ml")
+    assert corrections[10]["frame"] == "frame_00050.png"  # which file it was
     assert "skipped" not in corrections[15]
 
 

@@ -250,7 +250,9 @@ def _summary(args, settings, scene, device, twin, mode, source, camera, result, 
             "camera": {"fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy, "width": camera.width,
                        "height": camera.height, "pose": camera.pose.tolist()},
             "truth": dataclasses.asdict(twin) if source == "twin" else None,
-            "corrections": [] if result is None else result.corrections,
+            "corrections": [] if result is None else (
+                result.corrections if source == "twin"  # from a folder: each correction names its frame's file
+                else [{**c, "frame": f"frame_{settings['warmup'] + int(c['step']):05d}.png"} for c in result.corrections]),
             "image_error": [] if result is None else result.image_error,
             "rate_estimates": [] if result is None else result.rate_estimates,
             "true_rate": None if result is None or source != "twin" else result.true_rate,
