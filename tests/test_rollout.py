@@ -244,10 +244,11 @@ wp.config.verify_autograd_array_access = True  # must be set before the kernels 
 sys.path.insert(0, {tests!r})
 from test_rollout import settled_box, trajectory
 from hemosuction.pbf import Rollout, SimParams
-model, solver, state = settled_box(steps=20, params=SimParams(xsph_viscosity=0.01, vorticity_epsilon=0.01,
-                                                              cohesion=1.0, adhesion=500.0))
 which = sys.argv[1]
-if which == "rollout":
+options = dict(wall_normals="smooth", neighbor_skin=0.4) if which == "rollout-smooth" else {{}}
+model, solver, state = settled_box(steps=20, params=SimParams(xsph_viscosity=0.01, vorticity_epsilon=0.01,
+                                                              cohesion=1.0, adhesion=500.0, **options))
+if which.startswith("rollout"):
     Rollout(model, 4, solver=solver).loss_and_grad(state, trajectory([3.0, 1.0, 2.0], 4))
 else:  # one scratch shared by two recorded steps: the misuse the check exists for
     s0, s1, s2 = model.state(True), model.state(True), model.state(True)
@@ -262,8 +263,9 @@ print("done")
 
 
 def test_rollout_records_no_array_overwrite(tmp_path):
-    """Under ``verify_autograd_array_access`` a rollout (XSPH, vorticity, surface tension and adhesion on) reports no
-    overwritten array, while reusing one scratch for two recorded steps does (the check can fail)."""
+    """Under ``verify_autograd_array_access`` a rollout (XSPH, vorticity, surface tension and adhesion on; also with
+    the walls' smooth normals and kept neighbour rows) reports no overwritten array, while reusing one scratch for
+    two recorded steps does (the check can fail)."""
     import pathlib
     import subprocess
     import sys
@@ -272,7 +274,7 @@ def test_rollout_records_no_array_overwrite(tmp_path):
     script.write_text(_VERIFY_SCRIPT.format(tests=str(pathlib.Path(__file__).parent)))
     marker = "may corrupt gradient computation"
     outputs = {}
-    for which in ("rollout", "shared"):
+    for which in ("rollout", "rollout-smooth", "shared"):
         proc = subprocess.run([sys.executable, str(script), which], capture_output=True, text=True, timeout=600)
         assert proc.returncode == 0 and "done" in proc.stdout, proc.stderr[-2000:]
         outputs[which] = proc.stdout + proc.stderr
@@ -287,7 +289,7 @@ def test_rollout_records_no_array_overwrite(tmp_path):
         return [line for line in text.splitlines()
                 if marker in line and not any(f"in kernel {name} " in line for name in discrete)]
 
-    assert recorded_warnings(outputs["rollout"]) == []
+    assert recorded_warnings(outputs["rollout"]) == [] and recorded_warnings(outputs["rollout-smooth"]) == []
     assert recorded_warnings(outputs["shared"])
 
 
