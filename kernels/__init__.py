@@ -23,6 +23,7 @@ from .density import (
     accumulate_density,
     accumulate_density_backward,
     compute_lambda,
+    compute_lambdas,
     accumulate_delta,
     accumulate_delta_backward,
     apply_delta,
@@ -30,7 +31,7 @@ from .density import (
 from .suction import suction_displacement, apply_suction
 from .boundary import (
     CONTACT_SLOTS, closest_point_triangle, project_onto_contact, find_contacts, apply_contacts, wall_distance,
-    wall_gradient, wall_normal_direction, project_onto_wall, wall_contact_friction, sample_wall_sdf, refine_wall_sdf, find_wall_contacts,
+    wall_gradient, wall_distance_and_gradient, wall_normal_direction, project_onto_wall, wall_contact_friction, sample_wall_sdf, refine_wall_sdf, find_wall_contacts,
     apply_wall_contacts, push_out_of_tissue,
 )
 from .integrate import (
@@ -85,6 +86,7 @@ __all__ = [
     "accumulate_density_backward",
     "accumulate_delta_backward",
     "compute_lambda",
+    "compute_lambdas",
     "accumulate_delta",
     "apply_delta",
     "suction_displacement",
@@ -96,6 +98,7 @@ __all__ = [
     "apply_contacts",
     "wall_distance",
     "wall_gradient",
+    "wall_distance_and_gradient",
     "wall_normal_direction",
     "project_onto_wall",
     "wall_contact_friction",

@@ -274,6 +274,43 @@ def wall_gradient(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, x:
     return wp.vec3(gx, gy, gz) / cell
 
 
+# φ at x and ∇φ of the trilinear interpolant there (``wall_distance`` and ``wall_gradient`` in one, from one read of
+# the cell's corners; the same arithmetic, so the same values bit for bit).
+@wp.func(module=MODULE)
+def wall_distance_and_gradient(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, x: wp.vec3):
+    qc = grid_coordinates(sdf, origin, cell, x)
+    c = grid_cell(sdf, qc)
+    i, j, k = c[0], c[1], c[2]
+    fx = qc[0] - float(i)
+    fy = qc[1] - float(j)
+    fz = qc[2] - float(k)
+    v000 = sdf[i, j, k]
+    v100 = sdf[i + 1, j, k]
+    v010 = sdf[i, j + 1, k]
+    v110 = sdf[i + 1, j + 1, k]
+    v001 = sdf[i, j, k + 1]
+    v101 = sdf[i + 1, j, k + 1]
+    v011 = sdf[i, j + 1, k + 1]
+    v111 = sdf[i + 1, j + 1, k + 1]
+    c00 = v000 * (1.0 - fx) + v100 * fx
+    c10 = v010 * (1.0 - fx) + v110 * fx
+    c01 = v001 * (1.0 - fx) + v101 * fx
+    c11 = v011 * (1.0 - fx) + v111 * fx
+    c0 = c00 * (1.0 - fy) + c10 * fy
+    c1 = c01 * (1.0 - fy) + c11 * fy
+    d = c0 * (1.0 - fz) + c1 * fz
+    out = wp.length((x - origin) / cell - qc) * cell
+    if out > 0.0:
+        d = wp.max(out, d - out)
+    gx = ((v100 - v000) * (1.0 - fy) + (v110 - v010) * fy) * (1.0 - fz) + (
+        (v101 - v001) * (1.0 - fy) + (v111 - v011) * fy) * fz
+    gy = ((v010 - v000) * (1.0 - fx) + (v110 - v100) * fx) * (1.0 - fz) + (
+        (v011 - v001) * (1.0 - fx) + (v111 - v101) * fx) * fz
+    gz = ((v001 - v000) * (1.0 - fx) + (v101 - v100) * fx) * (1.0 - fy) + (
+        (v011 - v010) * (1.0 - fx) + (v111 - v110) * fx) * fy
+    return d, wp.vec3(gx, gy, gz) / cell
+
+
 # ∇φ at grid point (i, j, k) by central differences of the grid (one-sided at its faces) [1].
 @wp.func(module=MODULE)
 def grid_point_gradient(sdf: wp.array3d(dtype=float), i: int, j: int, k: int, cell: float) -> wp.vec3:
@@ -453,13 +490,17 @@ def find_wall_contacts(
     a = particle_x_prev_in[i]
     path = y - a
     path_len = wp.length(path)
-    if path_len > 1.0e-7 and wall_distance(sdf, origin, cell, a) > 0.0:
+    d = float(-1.0)
+    if path_len > 1.0e-7:
+        d = wall_distance(sdf, origin, cell, a)
+    if d > 0.0:
         u = path / path_len
         t = float(0.0)
         steps = int(0)
         while t <= path_len and steps < WALL_TRACE_STEPS:
             s = a + u * t
-            d = wall_distance(sdf, origin, cell, s)
+            if steps > 0:  # the first point is a, whose φ is d already
+                d = wall_distance(sdf, origin, cell, s)
             if d < WALL_HIT_DISTANCE:
                 g = wall_normal_direction(sdf, origin, cell, s, smooth_normals)
                 if wp.length(g) > 1.0e-6:
@@ -476,9 +517,17 @@ def find_wall_contacts(
             t = t + d
             steps += 1
     for k in range(1, CONTACT_SLOTS):
-        d = wall_distance(sdf, origin, cell, y)
+        # φ(y), and with the cell normals its gradient from the same corners; a push moves y by (r − φ(y)) n, as
+        # ``project_onto_wall`` does (the same arithmetic, with the φ(y) just read)
+        d = float(0.0)
+        g = wp.vec3(0.0)
+        if smooth_normals == 0:
+            d, g = wall_distance_and_gradient(sdf, origin, cell, y)
+        else:
+            d = wall_distance(sdf, origin, cell, y)
         if d < particle_radius - 1.0e-6:
-            g = wall_normal_direction(sdf, origin, cell, y, smooth_normals)
+            if smooth_normals != 0:
+                g = wall_normal_direction(sdf, origin, cell, y, smooth_normals)
             if wp.length(g) > 1.0e-6:
                 n = wp.normalize(g)
                 kind = CONTACT_OUTSIDE
@@ -487,7 +536,7 @@ def find_wall_contacts(
                 contact_kind_out[i, k] = kind
                 contact_normal_out[i, k] = n
                 y_before = y
-                y = project_onto_wall(sdf, origin, cell, kind, n, y, y, particle_radius)
+                y = y + n * (particle_radius - d)
                 if wall_friction > 0.0:
                     y = wall_contact_friction(wall_friction, n, a, y_before, y)
     particle_x_out[i] = clamp_into_domain(y, domain_lo, domain_hi, particle_radius)

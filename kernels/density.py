@@ -17,29 +17,32 @@ next kernel adds the PARTIALS slots in a fixed order. Deterministic on any devic
 the other slots stay 0 and the sums are bit for bit those of one thread a row."""
 
 
-# x_i + Δx_i (Alg. 1 line 8) with Δx_i's partial sums added in a fixed order; x_i alone if ``apply_delta`` is 0.
+# x_i + Δx_i (Alg. 1 line 8) with Δx_i's partial sums [0, T) added in a fixed order (the others are 0: only threads
+# t < T write); x_i alone if ``apply_delta`` is 0.
 @wp.func(module=MODULE)
 def corrected_position(
-    particle_x: wp.array(dtype=wp.vec3), delta: wp.array2d(dtype=wp.vec3), apply_delta: int, i: int
+    particle_x: wp.array(dtype=wp.vec3), delta: wp.array2d(dtype=wp.vec3), apply_delta: int, threads_per_row: int,
+    i: int
 ) -> wp.vec3:
     x = particle_x[i]
     if apply_delta == 0:
         return x
     d = delta[i, 0]
-    for t in range(1, PARTIALS):
+    for t in range(1, threads_per_row):
         d += delta[i, t]
     return x + d
 
 
-# ρ_i, ∇_i C_i and Σ_{j≠i} |∇_j C_i|² of particle i: its partial sums added in a fixed order.
+# ρ_i, ∇_i C_i and Σ_{j≠i} |∇_j C_i|² of particle i: its partial sums [0, T) added in a fixed order.
 @wp.func(module=MODULE)
 def density_totals(
-    density: wp.array2d(dtype=float), grad_self: wp.array2d(dtype=wp.vec3), grad_sq: wp.array2d(dtype=float), i: int
+    density: wp.array2d(dtype=float), grad_self: wp.array2d(dtype=wp.vec3), grad_sq: wp.array2d(dtype=float),
+    threads_per_row: int, i: int
 ):
     rho = density[i, 0]
     g = grad_self[i, 0]
     g2 = grad_sq[i, 0]
-    for t in range(1, PARTIALS):
+    for t in range(1, threads_per_row):
         rho += density[i, t]
         g += grad_self[i, t]
         g2 += grad_sq[i, t]
@@ -56,11 +59,12 @@ def compute_lambda(
     density: wp.array2d(dtype=float),
     grad_self: wp.array2d(dtype=wp.vec3),
     grad_sq: wp.array2d(dtype=float),
+    threads_per_row: int,
     i: int,
 ) -> float:
     if particle_status[i] != STATUS_ACTIVE:
         return 0.0
-    rho, g, g2 = density_totals(density, grad_self, grad_sq, i)
+    rho, g, g2 = density_totals(density, grad_self, grad_sq, threads_per_row, i)
     c = rho / rest_density - 1.0
     return -c / (wp.dot(g, g) + g2 + relaxation)
 
@@ -93,7 +97,7 @@ def accumulate_density(
     grad_sq_out: wp.array2d(dtype=float),
 ):
     i, t = wp.tid()
-    xi = corrected_position(particle_x_in, delta_in, apply_delta, i)
+    xi = corrected_position(particle_x_in, delta_in, apply_delta, threads_per_row, i)
     if apply_delta != 0 and t == 0:
         particle_x_out[i] = xi
     if particle_status_in[i] != STATUS_ACTIVE:
@@ -105,11 +109,34 @@ def accumulate_density(
         wp.atomic_add(density_out, i, 0, self_weight * particle_mass * poly6(0.0, h))
     for k in range(t, neighbor_count_in[i], threads_per_row):
         j = neighbor_list_in[i, k]
-        r = xi - corrected_position(particle_x_in, delta_in, apply_delta, j)
+        r = xi - corrected_position(particle_x_in, delta_in, apply_delta, threads_per_row, j)
         wp.atomic_add(density_out, i, t, particle_mass * poly6(wp.dot(r, r), h))
         g = spiky_grad(r, h) * scale
         wp.atomic_add(grad_self_out, i, t, g)
         wp.atomic_add(grad_sq_out, i, t, wp.dot(g, g))
+
+
+# computeDensityConstraintMultiplier, part 2 (PBF eq. 11) as a pass of its own: λ_i of every particle from its
+# partial sums (``compute_lambda``), for ``accumulate_delta`` to read. The solver launches it with one thread a row
+# (the CPU), where computing λ_j again for every pair, as split rows do, costs more than a pass over the particles;
+# on a GPU the pass would be one more graph node. Its adjoint is part of ``accumulate_density_backward``.
+@wp.kernel(module=MODULE)
+def compute_lambdas(
+    # Model:
+    rest_density: float,
+    relaxation: float,
+    threads_per_row: int,
+    # State in:
+    particle_status_in: wp.array(dtype=int),
+    density_in: wp.array2d(dtype=float),
+    grad_self_in: wp.array2d(dtype=wp.vec3),
+    grad_sq_in: wp.array2d(dtype=float),
+    # Out:
+    lambda_out: wp.array(dtype=float),
+):
+    i = wp.tid()
+    lambda_out[i] = compute_lambda(rest_density, relaxation, particle_status_in, density_in, grad_self_in, grad_sq_in,
+                                   threads_per_row, i)
 
 
 # (W / W(Δq))ⁿ of s_corr; the usual n = 4 by two squarings instead of a general power.
@@ -122,9 +149,10 @@ def artificial_pressure_power(q: float, n: float) -> float:
 
 
 # solveDensityConstraint (Alg. 1 line 6, paper eq. 1): the position correction Δx_i, with the artificial pressure
-# s_corr against particle clustering, summed into zeroed partial sums (see PARTIALS). The multipliers λ_i, λ_j are
-# computed here from the density sums (``compute_lambda``), so they need no launch of their own; thread 0 of each
-# row writes λ_i to ``lambda_out`` for the backward pass.
+# s_corr against particle clustering, summed into zeroed partial sums (see PARTIALS). With T > 1 threads a row the
+# multipliers λ_i, λ_j are computed here from the density sums (``compute_lambda``), so they need no launch of their
+# own, and thread 0 of each row writes λ_i to ``lambda_out`` for the backward pass; with T = 1 they are read from
+# ``lambda_in`` (``compute_lambdas`` wrote them) and ``lambda_out`` is not written.
 @wp.kernel(module=MODULE)
 def accumulate_delta(
     # Model:
@@ -142,6 +170,7 @@ def accumulate_delta(
     density_in: wp.array2d(dtype=float),
     grad_self_in: wp.array2d(dtype=wp.vec3),
     grad_sq_in: wp.array2d(dtype=float),
+    lambda_in: wp.array(dtype=float),
     neighbor_list_in: wp.array2d(dtype=int),
     neighbor_count_in: wp.array(dtype=int),
     # Out:
@@ -149,18 +178,28 @@ def accumulate_delta(
     delta_out: wp.array2d(dtype=wp.vec3),
 ):
     i, t = wp.tid()
-    li = compute_lambda(rest_density, relaxation, particle_status_in, density_in, grad_self_in, grad_sq_in, i)
-    if t == 0:
-        lambda_out[i] = li
+    T = threads_per_row
+    li = float(0.0)
+    if T == 1:
+        li = lambda_in[i]
+    else:
+        li = compute_lambda(rest_density, relaxation, particle_status_in, density_in, grad_self_in, grad_sq_in, T, i)
+        if t == 0:
+            lambda_out[i] = li
     if particle_status_in[i] != STATUS_ACTIVE:
         return
     h = kernel_radius
     xi = particle_x_in[i]
     w_dq = poly6(scorr_dq * scorr_dq, h)
     scale = particle_mass / rest_density
-    for k in range(t, neighbor_count_in[i], threads_per_row):
+    for k in range(t, neighbor_count_in[i], T):
         j = neighbor_list_in[i, k]
-        lj = compute_lambda(rest_density, relaxation, particle_status_in, density_in, grad_self_in, grad_sq_in, j)
+        lj = float(0.0)
+        if T == 1:
+            lj = lambda_in[j]
+        else:
+            lj = compute_lambda(rest_density, relaxation, particle_status_in, density_in, grad_self_in, grad_sq_in,
+                                T, j)
         r = xi - particle_x_in[j]
         s_corr = -scorr_k * artificial_pressure_power(poly6(wp.dot(r, r), h) / w_dq, scorr_n)
         wp.atomic_add(delta_out, i, t, (li + lj + s_corr) * scale * spiky_grad(r, h))
@@ -177,7 +216,7 @@ def apply_delta(
     particle_x_out: wp.array(dtype=wp.vec3),
 ):
     i = wp.tid()
-    particle_x_out[i] = corrected_position(particle_x_in, delta_in, 1, i)
+    particle_x_out[i] = corrected_position(particle_x_in, delta_in, 1, PARTIALS, i)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -212,6 +251,23 @@ def spiky_grad_jvp(r: wp.vec3, h: float, v: wp.vec3) -> wp.vec3:
     f = k * c * c / d
     fp = -k * c * (h + d) / r2
     return v * f + r * (fp / d * wp.dot(r, v))
+
+
+# The two factors of the Spiky gradient and its Jacobian at r, computed once for both: spiky_grad(r) = f r and
+# J v = f v + e (r · v) r (``spiky_grad_jvp``), with f = k (h − d)² / d, e = f'(d) / d; (0, 0) where those are 0.
+# The same arithmetic as ``spiky_grad`` and ``spiky_grad_jvp``, so the same values bit for bit.
+@wp.func(module=MODULE)
+def spiky_factors(r: wp.vec3, h: float):
+    r2 = wp.dot(r, r)
+    if r2 >= h * h or r2 < 1.0e-12:
+        return 0.0, 0.0
+    d = wp.sqrt(r2)
+    c = h - d
+    h3 = h * h * h
+    k = -45.0 / (wp.pi * h3 * h3)
+    f = k * c * c / d
+    fp = -k * c * (h + d) / r2
+    return f, fp / d
 
 
 # d/dq of ``artificial_pressure_power``.
@@ -250,7 +306,7 @@ def accumulate_density_backward(
     if particle_status_in[i] != STATUS_ACTIVE:
         return
     # λ = −c / S with c = ρ / ρ0 − 1, S = g·g + Σ|∇C|² + ε: the same adjoint for every partial slot of a sum.
-    rho, g, g2 = density_totals(density_in, grad_self_in, grad_sq_in, i)
+    rho, g, g2 = density_totals(density_in, grad_self_in, grad_sq_in, threads_per_row, i)
     c = rho / rest_density - 1.0
     inv_s = 1.0 / (wp.dot(g, g) + g2 + relaxation)
     a_lam = adj_lambda_in[i]
@@ -264,9 +320,11 @@ def accumulate_density_backward(
     for k in range(t, neighbor_count_in[i], threads_per_row):
         j = neighbor_list_in[i, k]
         r = xi - particle_x_in[j]
-        gj = spiky_grad(r, h) * scale
+        f, e = spiky_factors(r, h)  # spiky_grad(r) = r f, its Jacobian's product with v: v f + r (e r · v)
+        gj = r * f * scale
         adj_g = a_g + gj * (2.0 * a_sq)
-        adj_r = r * (2.0 * particle_mass * poly6_dr2(wp.dot(r, r), h) * a_rho) + spiky_grad_jvp(r, h, adj_g) * scale
+        adj_r = r * (2.0 * particle_mass * poly6_dr2(wp.dot(r, r), h) * a_rho) + (
+            adj_g * f + r * (e * wp.dot(r, adj_g))) * scale
         adj_xi += adj_r
         wp.atomic_sub(adj_particle_x_out, j, adj_r)
     wp.atomic_add(adj_particle_x_out, i, adj_xi)
@@ -315,10 +373,12 @@ def accumulate_delta_backward(
         r2 = wp.dot(r, r)
         q = poly6(r2, h) / w_dq
         s_corr = -scorr_k * artificial_pressure_power(q, scorr_n)
-        grad = spiky_grad(r, h)
+        f, e = spiky_factors(r, h)  # as in accumulate_density_backward
+        grad = r * f
         # Δ += (λ_i + λ_j + s_corr) · scale · ∇W
         adj_coeff = scale * wp.dot(grad, a)
-        adj_r = spiky_grad_jvp(r, h, a * ((li + lambda_in[j] + s_corr) * scale))
+        v = a * ((li + lambda_in[j] + s_corr) * scale)
+        adj_r = v * f + r * (e * wp.dot(r, v))
         ds_dr2 = -scorr_k * artificial_pressure_power_derivative(q, scorr_n) * poly6_dr2(r2, h) / w_dq
         adj_r += r * (2.0 * ds_dr2 * adj_coeff)
         adj_li += adj_coeff

@@ -289,7 +289,8 @@ class SolverPBF:
         """computeDensityConstraintMultiplier's neighbour sums (Alg. 1 line 5) of iteration ``k`` at ``x`` +
         ``delta`` (the previous iteration's correction, applied on the fly and written to its output array
         ``particle_x_iter[k - 1]``) or at ``x`` if ``delta`` is None; on a tape, with the hand-written adjoint
-        (kernels/density.py). Returns the positions the sums were taken at."""
+        (kernels/density.py); with one thread a row also λ (line 5, part 2) into ``lam[k]``. Returns the positions
+        the sums were taken at."""
         m = self.model
         p = m.params
         T = self.sum_threads
@@ -298,12 +299,14 @@ class SolverPBF:
         sums = [ws.density[k], ws.grad_self[k], ws.grad_sq[k]]
         apply = delta is not None
         x_at = ws.particle_x_iter[k - 1] if apply else x
+        lam = ws.lam[k]
         self._launch(K.accumulate_density, [p.kernel_radius, p.particle_mass, m.rest_density,
                                             1.0 if p.self_density else 0.0, T, int(apply), x,
                                             delta if apply else ws.delta[k], status, *nbr], [x_at, *sums],
                      record=False, dim=dim)
+        if T == 1:  # λ once a particle, not once a pair (its adjoint is accumulate_density_backward's)
+            self._launch(K.compute_lambdas, [m.rest_density, p.relaxation, T, status, *sums], [lam], record=False)
         if tape is not None and x.requires_grad:
-            lam = ws.lam[k]
 
             def backward():
                 self._launch(K.accumulate_density_backward,
@@ -315,7 +318,7 @@ class SolverPBF:
 
     def _delta_sums(self, x: wp.array, status: wp.array, ws: StepScratch, k: int, tape: wp.Tape | None) -> None:
         """solveDensityConstraint's neighbour sums (Alg. 1 line 6) of iteration ``k`` with λ (line 5) computed
-        inside. x + Δx will be written to ``particle_x_iter[k]`` (by the next iteration's density sums or by
+        inside (split rows) or read from where the density sums wrote it (one thread a row). x + Δx will be written to ``particle_x_iter[k]`` (by the next iteration's density sums or by
         ``apply_delta``); the hand-written adjoint starts from that array's gradient."""
         m = self.model
         p = m.params
@@ -326,7 +329,7 @@ class SolverPBF:
         scorr = [p.scorr_k, p.scorr_dq * p.kernel_radius, p.scorr_n, T]
         lam, delta, x_next = ws.lam[k], ws.delta[k], ws.particle_x_iter[k]
         self._launch(K.accumulate_delta, [*model, p.relaxation, *scorr, x, status, ws.density[k], ws.grad_self[k],
-                                          ws.grad_sq[k], *nbr], [lam, delta], record=False, dim=dim)
+                                          ws.grad_sq[k], lam, *nbr], [lam, delta], record=False, dim=dim)
         if tape is not None and x.requires_grad:
             def backward():
                 self._launch(K.accumulate_delta_backward, [*model, *scorr, x, status, lam, *nbr, x_next.grad],

@@ -55,9 +55,12 @@ def partials(n, dtype=float):
     return wp.zeros((n, K.PARTIALS), dtype=dtype, requires_grad=True)
 
 
-def small_deltas(n, seed):
-    """Partial sums of a previous iteration's Δx [cm], small enough to keep every pair off the kernel radius."""
-    return vec3(np.random.default_rng(seed).normal(0.0, 0.004, (n, K.PARTIALS, 3)))
+def small_deltas(n, seed, threads):
+    """Partial sums of a previous iteration's Δx [cm] in the slots that ``threads`` threads a row write (the others
+    0, as the solver leaves them), small enough to keep every pair off the kernel radius."""
+    d = np.zeros((n, K.PARTIALS, 3))
+    d[:, :threads] = np.random.default_rng(seed).normal(0.0, 0.004, (n, threads, 3))
+    return vec3(d)
 
 
 def density_inputs(x, threads, apply, delta):
@@ -73,46 +76,73 @@ def test_gradcheck_accumulate_density(threads, apply):
     x = cluster()
     n = len(x)
     x_out = nan_vec3(n) if apply else vec3(np.zeros((n, 3)))  # not written without a Δx to apply
-    check(K.accumulate_density, (n, threads), density_inputs(x, threads, apply, small_deltas(n, 3)),
+    check(K.accumulate_density, (n, threads), density_inputs(x, threads, apply, small_deltas(n, 3, threads)),
           [x_out, partials(n), partials(n, wp.vec3), partials(n)])
 
 
-def random_density_sums(n, seed):
-    """Partial sums of ρ, ∇_i C_i and Σ|∇_j C_i|² spread over every slot, with C ≠ 0 and λ well conditioned."""
+def random_density_sums(n, seed, threads):
+    """Partial sums of ρ, ∇_i C_i and Σ|∇_j C_i|² spread over the slots of ``threads`` threads a row (the others 0),
+    with C ≠ 0 and λ well conditioned."""
     rng = np.random.default_rng(seed)
-    shape = (n, K.PARTIALS)
-    return [scalars(rng.uniform(0.1, 0.5, shape)), vec3(rng.normal(0.0, 0.3, (*shape, 3))),
-            scalars(rng.uniform(0.05, 0.5, shape))]
+    shape = (n, threads)
+    sums = [rng.uniform(0.1, 0.5, shape), rng.normal(0.0, 0.3, (*shape, 3)), rng.uniform(0.05, 0.5, shape)]
+    full = [np.zeros((n, K.PARTIALS, *a.shape[2:])) for a in sums]
+    for f, a in zip(full, sums):
+        f[:, :threads] = a
+    return [scalars(full[0]), vec3(full[1]), scalars(full[2])]
 
 
-def delta_inputs(x, threads, sums):
+def expected_lambda(sums, relaxation=0.7):
+    """λ = −C / (|Σ∇_i C|² + Σ|∇_j C|² + ε) of every particle from its partial sums, in float64."""
+    rho, g, g2 = (a.numpy().astype(np.float64).sum(axis=1) for a in sums)
+    return -(rho - 1.0) / ((g * g).sum(axis=1) + g2 + relaxation)
+
+
+def delta_inputs(x, threads, sums, lam=None):
     nbr, cnt = neighbor_arrays(x, P.search_radius)
-    return [H, 1.0, 1.0, 0.7, 0.1, 0.3 * H, 4.0, threads, vec3(x), status(len(x)), *sums, nbr, cnt]
+    lam = scalars(expected_lambda(sums)) if lam is None else lam
+    return [H, 1.0, 1.0, 0.7, 0.1, 0.3 * H, 4.0, threads, vec3(x), status(len(x)), *sums, lam, nbr, cnt]
 
 
 @pytest.mark.parametrize("threads", [1, 3])
 def test_gradcheck_accumulate_delta(threads):
-    """Δx with s_corr, and λ = −C / (Σ|∇C|² + ε) computed inside, are differentiated correctly in the positions and
-    in every partial slot of the density sums, one thread a row or split."""
+    """Δx with s_corr is differentiated correctly in the positions and in λ, which split rows compute inside from
+    every partial slot of the density sums (λ = −C / (Σ|∇C|² + ε)) and one thread a row reads (as
+    ``accumulate_density`` wrote it)."""
     x = cluster()
     n = len(x)
-    check(K.accumulate_delta, (n, threads), delta_inputs(x, threads, random_density_sums(n, 1)),
-          [nan_scalars(n), partials(n, wp.vec3)])
+    lam_out = nan_scalars(n) if threads > 1 else scalars(np.zeros(n))  # written only by split rows
+    check(K.accumulate_delta, (n, threads), delta_inputs(x, threads, random_density_sums(n, 1, threads)),
+          [lam_out, partials(n, wp.vec3)])
 
 
-def test_lambda_is_minus_c_over_gradient_norm():
-    """λ written by the Δx pass is −C / (|Σ∇_i C|² + Σ|∇_j C|² + ε), from all partial slots, and 0 where inactive."""
+@pytest.mark.parametrize("threads", [1, 3])
+def test_lambda_is_minus_c_over_gradient_norm(threads):
+    """λ is −C / (|Σ∇_i C|² + Σ|∇_j C|² + ε) from all the row's partial slots, and 0 where inactive, as the Δx pass
+    writes it when rows are split and as ``compute_lambdas`` does (one thread a row)."""
     x = cluster()
     n = len(x)
-    sums = random_density_sums(n, 4)
-    inputs = delta_inputs(x, 1, sums)
-    inputs[9] = wp.array(np.r_[np.zeros(1, np.int32), np.ones(n - 1, np.int32)], dtype=int)
-    lam = nan_scalars(n)
-    wp.launch(K.accumulate_delta, (n, 1), inputs=inputs, outputs=[lam, partials(n, wp.vec3)])
-    rho, g, g2 = (a.numpy().sum(axis=1) for a in sums)
-    expected = -(rho - 1.0) / ((g * g).sum(axis=1) + g2 + 0.7)
-    assert lam.numpy()[0] == 0.0
-    np.testing.assert_allclose(lam.numpy()[1:], expected[1:], rtol=1e-5)
+    sums = random_density_sums(n, 4, threads)
+    active = wp.array(np.r_[np.zeros(1, np.int32), np.ones(n - 1, np.int32)], dtype=int)
+    lams = [nan_scalars(n), nan_scalars(n)]
+    wp.launch(K.compute_lambdas, n, inputs=[1.0, 0.7, threads, active, *sums], outputs=[lams[0]])
+    if threads > 1:
+        inputs = delta_inputs(x, threads, sums, lam=nan_scalars(n))
+        inputs[9] = active
+        wp.launch(K.accumulate_delta, (n, threads), inputs=inputs, outputs=[lams[1], partials(n, wp.vec3)])
+    else:
+        lams.pop()
+    for lam in lams:
+        assert lam.numpy()[0] == 0.0
+        np.testing.assert_allclose(lam.numpy()[1:], expected_lambda(sums)[1:], rtol=1e-5)
+    if threads > 1:
+        np.testing.assert_array_equal(lams[0].numpy(), lams[1].numpy())  # the same function
+
+
+def test_gradcheck_compute_lambdas():
+    """λ of ``compute_lambdas`` is differentiated correctly in every partial slot of the density sums."""
+    n = 12
+    check(K.compute_lambdas, n, [1.0, 0.7, 3, status(n), *random_density_sums(n, 2, 3)], [nan_scalars(n)])
 
 
 def test_gradcheck_apply_delta():
@@ -131,7 +161,7 @@ def test_hand_written_adjoints_match_warps(threads):
     n = len(x)
     rng = np.random.default_rng(21)
     dim = (n, threads)
-    x_prev, d_prev = vec3(x), small_deltas(n, 8)
+    x_prev, d_prev = vec3(x), small_deltas(n, 8, threads)
     x_k, lam, d_k, x_next = nan_vec3(n), nan_scalars(n), partials(n, wp.vec3), nan_vec3(n)
     sums = [partials(n), partials(n, wp.vec3), partials(n)]
     seed = wp.array(rng.normal(size=(n, 3)).astype(np.float32), dtype=wp.vec3)
@@ -139,9 +169,11 @@ def test_hand_written_adjoints_match_warps(threads):
     d_in[6] = x_prev
     nbr, cnt = d_in[9], d_in[10]
     tape = wp.Tape()
-    with tape:
+    with tape:  # as the solver launches them: λ by a pass of its own (one thread a row) or inside the Δx pass
         wp.launch(K.accumulate_density, dim, inputs=d_in, outputs=[x_k, *sums])
-        e_in = delta_inputs(x, threads, sums)
+        if threads == 1:
+            wp.launch(K.compute_lambdas, n, inputs=[1.0, 0.7, threads, status(n), *sums], outputs=[lam])
+        e_in = delta_inputs(x, threads, sums, lam=lam)
         e_in[8] = x_k
         wp.launch(K.accumulate_delta, dim, inputs=e_in, outputs=[lam, d_k])
         wp.launch(K.apply_delta, n, inputs=[x_k, d_k], outputs=[x_next])
@@ -157,8 +189,9 @@ def test_hand_written_adjoints_match_warps(threads):
     hand = adj_x.numpy()  # x_k = x_prev + Σ Δ_prev: its gradient is that of x_prev and of every slot of Δ_prev
     assert np.abs(hand - seed.numpy()).max() > 0.1  # more than the pass-through of x + Δx
     np.testing.assert_allclose(hand, auto_x, rtol=1e-4, atol=1e-4 * np.abs(auto_x).max())
-    for t in range(K.PARTIALS):
+    for t in range(threads):  # the slots the rows write; the others are not read
         np.testing.assert_allclose(hand, auto_d[:, t], rtol=1e-4, atol=1e-4 * np.abs(auto_x).max())
+    assert not auto_d[:, threads:].any()
 
 
 def test_partial_sums_add_up_to_the_whole():

@@ -113,7 +113,7 @@ def test_bench_profile_counts_the_operations_of_an_iteration():
         assert names["accumulate_density"] == names["accumulate_density_backward"] == 10 * 3  # h steps × iterations
         assert names["apply_suction"] == names["apply_suction (backward)"] == 10  # Warp's generated adjoint
         assert names["apply_delta"] == 10 and "apply_delta (backward)" not in names  # once a step, adjoint fused
-        assert "compute_lambda" not in names  # computed inside accumulate_delta
+        assert names["compute_lambdas"] == 10 * 3  # one thread a row: λ once a particle, not once a pair
         assert "find_neighbors (backward)" not in names  # never taped
         assert sum(names.values()) == record["operations_per_iteration"]
         if record is kept:
