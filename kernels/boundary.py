@@ -274,11 +274,10 @@ def wall_gradient(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, x:
     return wp.vec3(gx, gy, gz) / cell
 
 
-# φ at x and ∇φ of the trilinear interpolant there (``wall_distance`` and ``wall_gradient`` in one, from one read of
-# the cell's corners; the same arithmetic, so the same values bit for bit).
+# The trilinear interpolant of the grid at the clamped grid coordinates qc (``grid_coordinates``) and its gradient
+# there [1] (the arithmetic of ``wall_distance`` and ``wall_gradient``, from one read of the cell's corners).
 @wp.func(module=MODULE)
-def wall_distance_and_gradient(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, x: wp.vec3):
-    qc = grid_coordinates(sdf, origin, cell, x)
+def trilinear_distance_and_gradient(sdf: wp.array3d(dtype=float), cell: float, qc: wp.vec3):
     c = grid_cell(sdf, qc)
     i, j, k = c[0], c[1], c[2]
     fx = qc[0] - float(i)
@@ -299,9 +298,6 @@ def wall_distance_and_gradient(sdf: wp.array3d(dtype=float), origin: wp.vec3, ce
     c0 = c00 * (1.0 - fy) + c10 * fy
     c1 = c01 * (1.0 - fy) + c11 * fy
     d = c0 * (1.0 - fz) + c1 * fz
-    out = wp.length((x - origin) / cell - qc) * cell
-    if out > 0.0:
-        d = wp.max(out, d - out)
     gx = ((v100 - v000) * (1.0 - fy) + (v110 - v010) * fy) * (1.0 - fz) + (
         (v101 - v001) * (1.0 - fy) + (v111 - v011) * fy) * fz
     gy = ((v010 - v000) * (1.0 - fx) + (v110 - v100) * fx) * (1.0 - fz) + (
@@ -309,6 +305,43 @@ def wall_distance_and_gradient(sdf: wp.array3d(dtype=float), origin: wp.vec3, ce
     gz = ((v001 - v000) * (1.0 - fx) + (v101 - v100) * fx) * (1.0 - fy) + (
         (v011 - v010) * (1.0 - fx) + (v111 - v110) * fx) * fy
     return d, wp.vec3(gx, gy, gz) / cell
+
+
+# φ at x and ∇φ of the trilinear interpolant there: ``wall_distance`` and ``wall_gradient`` in one, bit for bit.
+@wp.func(module=MODULE)
+def wall_distance_and_gradient(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, x: wp.vec3):
+    qc = grid_coordinates(sdf, origin, cell, x)
+    d, g = trilinear_distance_and_gradient(sdf, cell, qc)
+    out = wp.length((x - origin) / cell - qc) * cell
+    if out > 0.0:
+        d = wp.max(out, d - out)
+    return d, g
+
+
+# φ at x (``wall_distance``, bit for bit) and its exact derivative dφ/dx, what Warp's generated adjoint of
+# ``wall_distance`` gives up to rounding: the trilinear gradient in each direction in which x lies inside the grid
+# (0 ≤ q < N − 1 in cells; beyond, the clamp holds that coordinate), and beyond the grid the derivative of the lower
+# bound max(d, φ(x_c) − d), d the distance to the nearest grid point x_c.
+@wp.func(module=MODULE)
+def wall_distance_and_derivative(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, x: wp.vec3):
+    q = (x - origin) / cell
+    qc = grid_coordinates(sdf, origin, cell, x)
+    d, g = trilinear_distance_and_gradient(sdf, cell, qc)
+    for a in range(3):
+        if q[a] < 0.0 or q[a] >= float(sdf.shape[a] - 1):
+            g[a] = 0.0
+    e = q - qc
+    out = wp.length(e) * cell
+    if out > 0.0:
+        u = wp.vec3(0.0)
+        if wp.length(e) > 1.0e-6:
+            u = e / wp.length(e)
+        if out > d - out:
+            g = u
+        else:
+            g = g - u
+        d = wp.max(out, d - out)
+    return d, g
 
 
 # ∇φ at grid point (i, j, k) by central differences of the grid (one-sided at its faces) [1].
@@ -595,6 +628,74 @@ def apply_wall_contacts(
                 y = project_onto_wall(sdf, origin, cell, kind, n, s, y, particle_radius)
         y = clamp_into_domain(y, domain_lo, domain_hi, particle_radius)
     particle_x_out[i] = y
+
+
+# One projection of ``apply_wall_contacts`` without friction and with the cell normals (n a constant), replayed from
+# y: the point it projects to, and ∂(that point)/∂y transposed times ``adj``: a crossing y − n (n · (y − s) − r)
+# has I − n nᵀ, a push y + n (r − φ(y)) has I − n ∇φ(y)ᵀ.
+@wp.func(module=MODULE)
+def wall_projection_adjoint(
+    sdf: wp.array3d(dtype=float),
+    origin: wp.vec3,
+    cell: float,
+    kind: int,
+    n: wp.vec3,
+    s: wp.vec3,
+    y: wp.vec3,
+    radius: float,
+):
+    if kind == CONTACT_CROSSED:
+        return y - n * (wp.dot(y - s, n) - radius), n
+    if kind == CONTACT_NONE:
+        return y, wp.vec3(0.0)
+    d, g = wall_distance_and_derivative(sdf, origin, cell, y)
+    return y + n * (radius - d), g
+
+
+# The adjoint of ``apply_wall_contacts`` written out, for walls without friction and with the cell normals (the
+# default; the solver runs Warp's generated adjoint otherwise). Warp's replays the kernel's arithmetic and then
+# reverses every operation of it, the trilinear reads twice a push; this replays the (at most 3) projections to find
+# the points they started from, then takes each one's Jacobian (``wall_projection_adjoint``) in reverse order, after
+# the domain box's clamp (its gradient passes where lo + r ≤ y < hi − r, as Warp's clamp passes it).
+# ``adj_particle_x_out`` is added to, as a generated adjoint adds to its inputs' gradients.
+@wp.kernel(module=DISCRETE_MODULE)
+def apply_wall_contacts_backward(
+    # Model:
+    sdf: wp.array3d(dtype=float),
+    origin: wp.vec3,
+    cell: float,
+    particle_radius: float,
+    domain_lo: wp.vec3,
+    domain_hi: wp.vec3,
+    # State in:
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    contact_kind_in: wp.array2d(dtype=int),
+    contact_normal_in: wp.array2d(dtype=wp.vec3),
+    contact_point_in: wp.array(dtype=wp.vec3),
+    adj_particle_x_next_in: wp.array(dtype=wp.vec3),
+    # Out:
+    adj_particle_x_out: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    adj = adj_particle_x_next_in[i]
+    if particle_status_in[i] == STATUS_ACTIVE:
+        s = contact_point_in[i]
+        k0, k1, k2 = contact_kind_in[i, 0], contact_kind_in[i, 1], contact_kind_in[i, 2]
+        n0, n1, n2 = contact_normal_in[i, 0], contact_normal_in[i, 1], contact_normal_in[i, 2]
+        y0 = particle_x_in[i]
+        y1, g0 = wall_projection_adjoint(sdf, origin, cell, k0, n0, s, y0, particle_radius)
+        y2, g1 = wall_projection_adjoint(sdf, origin, cell, k1, n1, s, y1, particle_radius)
+        y3, g2 = wall_projection_adjoint(sdf, origin, cell, k2, n2, s, y2, particle_radius)
+        lo = domain_lo + wp.vec3(particle_radius)
+        hi = domain_hi - wp.vec3(particle_radius)
+        for a in range(3):
+            if y3[a] < lo[a] or y3[a] >= hi[a]:
+                adj[a] = 0.0
+        adj = adj - g2 * wp.dot(n2, adj)
+        adj = adj - g1 * wp.dot(n1, adj)
+        adj = adj - g0 * wp.dot(n0, adj)
+    adj_particle_x_out[i] = adj_particle_x_out[i] + adj
 
 
 # Put particles that a correction moved (``mpc.StateCorrector``) back outside the tissue: a particle inside the

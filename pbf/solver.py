@@ -257,7 +257,8 @@ class SolverPBF:
                     ws: StepScratch, tape: wp.Tape | None) -> None:
         """computeBoundaryCollision (Alg. 1 line 9): the contacts and the projected positions in one launch
         (kernels/boundary.py: on the distance grid, or on the mesh); on a tape, the adjoint of the projections
-        (``apply_wall_contacts`` / ``apply_contacts``)."""
+        (``apply_wall_contacts_backward`` for the frictionless grid walls with the cell normals, else Warp's
+        generated adjoint of ``apply_wall_contacts`` / ``apply_contacts``)."""
         m = self.model
         p = m.params
         contacts = ws.next_contacts()
@@ -275,14 +276,21 @@ class SolverPBF:
             apply, inputs = K.apply_contacts, [m.mesh_points, m.mesh_indices, p.particle_radius, lo, hi, x_in,
                                                status, *contacts]
         self._launch(find, find_inputs, [*contacts, x_out], False)
-        if tape is not None and x_in.requires_grad:
+        if tape is None or not x_in.requires_grad:
+            return
+        if m.walls is not None and p.wall_friction == 0.0 and p.wall_normals == "cell":
+
+            def backward():  # the frictionless grid walls' adjoint, written out (kernels/boundary.py)
+                self._launch(K.apply_wall_contacts_backward, [*walls[:6], x_in, status, *contacts, x_out.grad],
+                             [x_in.grad], record=False)
+        else:
 
             def backward():
                 wp.launch(apply, dim=m.particle_count, inputs=inputs, outputs=[x_out],
                           adj_inputs=[tape.get_adjoint(a) for a in inputs], adj_outputs=[x_out.grad],
                           adjoint=True, device=m.device, record_tape=False)
 
-            tape.record_func(backward, arrays=[x_in, x_out])
+        tape.record_func(backward, arrays=[x_in, x_out])
 
     def _density_sums(self, x: wp.array, delta: wp.array | None, status: wp.array, ws: StepScratch,
                       k: int, tape: wp.Tape | None) -> wp.array:

@@ -141,6 +141,98 @@ def test_grid_far_from_the_walls_is_coarse_and_beyond_it_a_lower_bound():
     assert np.all(gd.numpy() <= [7.5, 4.0, 3.0 + 1e-4])
 
 
+@wp.kernel
+def grid_distance_and_derivative(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float,
+                                 x_in: wp.array(dtype=wp.vec3), d_out: wp.array(dtype=float),
+                                 g_out: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    d, g = K.wall_distance_and_derivative(sdf, origin, cell, x_in[i])
+    d_out[i] = d
+    g_out[i] = g
+
+
+@wp.kernel
+def grid_distance_only(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, x_in: wp.array(dtype=wp.vec3),
+                       d_out: wp.array(dtype=float)):
+    i = wp.tid()
+    d_out[i] = K.wall_distance(sdf, origin, cell, x_in[i])
+
+
+def test_wall_distance_derivative_is_the_adjoint_of_the_distance():
+    """``wall_distance_and_derivative`` gives ``wall_distance``'s φ bit for bit and, as its derivative, what Warp's
+    generated adjoint of ``wall_distance`` gives (within float rounding): the trilinear gradient inside the grid,
+    with the clamped directions held and the lower bound's derivative beyond it (most of these points lie beyond
+    it, some of them in each branch of the bound)."""
+    model = Model.from_scene(load_builtin("case1"), device="cpu")
+    g = model.walls
+    v = model.mesh_points.numpy()
+    x = np.random.default_rng(7).uniform(v.min(axis=0) - 3.0, v.max(axis=0) + 3.0, (20_000, 3)).astype(np.float32)
+    xa = wp.array(x, dtype=wp.vec3, requires_grad=True)
+    d = wp.zeros(len(x), dtype=float, requires_grad=True)
+    tape = wp.Tape()
+    with tape:
+        wp.launch(grid_distance_only, len(x), inputs=[g.sdf, wp.vec3(*g.origin), g.cell, xa], outputs=[d])
+    tape.backward(grads={d: wp.ones(len(x), dtype=float)})
+    d2, g2 = wp.zeros(len(x), dtype=float), wp.zeros(len(x), dtype=wp.vec3)
+    wp.launch(grid_distance_and_derivative, len(x), inputs=[g.sdf, wp.vec3(*g.origin), g.cell, wp.array(x, dtype=wp.vec3)],
+              outputs=[d2, g2])
+    np.testing.assert_array_equal(d2.numpy(), d.numpy())
+    q = (x - np.asarray(g.origin)) / g.cell
+    beyond = ((q < 0.0) | (q >= np.array(g.sdf.shape) - 1)).any(axis=1)
+    assert 0.2 < beyond.mean() < 0.9
+    auto = xa.grad.numpy()
+    assert np.abs(auto[beyond]).max() > 0.5 and np.abs(auto[~beyond]).max() > 0.5
+    np.testing.assert_allclose(g2.numpy(), auto, atol=2e-5)
+
+
+def test_hand_written_wall_adjoint_matches_warps():
+    """``apply_wall_contacts_backward`` (the solver's adjoint of the frictionless grid walls with the cell normals)
+    gives what Warp's generated adjoint of ``apply_wall_contacts`` gives, within float rounding, for particles near
+    case1's walls that cross them, are pushed out from inside and from outside, or leave the domain box (whose clamp
+    stops the gradient of the clamped coordinate)."""
+    model = Model.from_scene(load_builtin("case1"), device="cpu")
+    g, p = model.walls, model.params
+    origin = wp.vec3(*g.origin)
+    rng = np.random.default_rng(11)
+    v = model.mesh_points.numpy()
+    pts = rng.uniform(v.min(axis=0) - 0.3, v.max(axis=0) + 0.3, (200_000, 3)).astype(np.float32)
+    d, _ = wp.zeros(len(pts), dtype=float), None
+    wp.launch(grid_distance_only, len(pts), inputs=[g.sdf, origin, g.cell, wp.array(pts, dtype=wp.vec3)],
+              outputs=[d])
+    d = d.numpy()
+    x_prev = pts[(d > 0.05) & (d < 0.5)][:3000]
+    x_in = x_prev + rng.normal(0.0, 0.25, x_prev.shape).astype(np.float32)
+    hi = np.asarray(model.domain_max, np.float32)
+    x_in[:40, 1] = hi[1] + 0.5  # out of the top of the domain box
+    n = len(x_prev)
+    lo_v, hi_v = wp.vec3(*model.domain_min), wp.vec3(*model.domain_max)
+    walls = [g.sdf, origin, g.cell, p.particle_radius, lo_v, hi_v, 0.0, 0]
+    xp, xi = wp.array(x_prev, dtype=wp.vec3, requires_grad=True), wp.array(x_in, dtype=wp.vec3, requires_grad=True)
+    status = wp.array(np.r_[np.zeros(5, np.int32), np.ones(n - 5, np.int32)], dtype=int)  # 5 not active
+    kind, normal = wp.zeros((n, K.CONTACT_SLOTS), dtype=int), wp.zeros((n, K.CONTACT_SLOTS), dtype=wp.vec3)
+    point, x_out = wp.zeros(n, dtype=wp.vec3), wp.zeros(n, dtype=wp.vec3)
+    wp.launch(K.find_wall_contacts, n, inputs=[*walls, xp, xi, status], outputs=[kind, normal, point, x_out])
+    k = kind.numpy()
+    assert all((k == c).any() for c in (K.boundary.CONTACT_CROSSED, K.boundary.CONTACT_OUTSIDE,
+                                          K.boundary.CONTACT_INSIDE))
+    top = hi[1] - p.particle_radius
+    assert (x_out.numpy()[5:40, 1] == np.float32(top)).sum() >= 20  # the others crossed the tissue on the way
+    seed = wp.array(rng.normal(size=(n, 3)).astype(np.float32), dtype=wp.vec3)
+    inputs = [*walls, xp, xi, status, kind, normal, point]
+    adj_inputs = [None] * len(inputs)
+    adj_inputs[8], adj_inputs[9] = xp.grad, xi.grad
+    wp.launch(K.apply_wall_contacts, n, inputs=inputs, outputs=[wp.zeros(n, dtype=wp.vec3)], adj_inputs=adj_inputs,
+              adj_outputs=[seed], adjoint=True)
+    hand = wp.array(np.ones((n, 3), np.float32), dtype=wp.vec3)  # added to, as a generated adjoint adds
+    wp.launch(K.apply_wall_contacts_backward, n, inputs=[*walls[:6], xi, status, kind, normal, point, seed],
+              outputs=[hand])
+    auto = xi.grad.numpy()
+    assert not xp.grad.numpy().any()  # without friction the start of the step gets no gradient
+    np.testing.assert_allclose(hand.numpy() - 1.0, auto, atol=2e-5 * np.abs(auto).max())
+    np.testing.assert_array_equal(auto[:5], seed.numpy()[:5])  # not active: passed through
+    assert np.abs(auto - seed.numpy()).max() > 0.5  # the projections act on the gradient
+
+
 def test_grids_are_built_once_per_solid_and_setting():
     """Two models of one cavity share one grid; another cell, or another cavity, gets its own."""
     scene = load_builtin("case1")
