@@ -11,10 +11,11 @@ from .common import DISCRETE_MODULE, MODULE, STATUS_ACTIVE
 from .sph import poly6, spiky_grad
 
 PARTIALS = wp.constant(4)
-"""Partial sums a neighbour sum is split into: ``accumulate_*`` launched with shape (n, T), T ≤ PARTIALS, lets
-thread (i, t) add neighbours t, t + T, ... of row i into slot [i, t] alone, so each slot is summed in one order; the
-next kernel adds the PARTIALS slots in a fixed order. Deterministic on any device and for any T; with T = 1 (the CPU)
-the other slots stay 0 and the sums are bit for bit those of one thread a row."""
+"""Partial sums a neighbour sum is split into on a GPU: ``accumulate_*`` launched with shape (n, T), T ≤ the sums'
+columns (PARTIALS on a GPU, 1 on the CPU: ``pbf.solver.sum_threads``), lets thread (i, t) add neighbours t, t + T, ...
+of row i into slot [i, t] alone, so each slot is summed in one order; the next kernel adds slots [0, T) in a fixed
+order (further columns, if any, stay 0). Deterministic on any device and for any T; with T = 1 the sums are bit for
+bit those of one thread a row."""
 
 
 # x_i + Δx_i (Alg. 1 line 8) with Δx_i's partial sums [0, T) added in a fixed order (the others are 0: only threads
@@ -205,7 +206,7 @@ def accumulate_delta(
         wp.atomic_add(delta_out, i, t, (li + lj + s_corr) * scale * spiky_grad(r, h))
 
 
-# Alg. 1 line 8 after the last iteration: x*_i ← x*_i + Δx_i (its partial sums added in a fixed order), into a fresh
+# Alg. 1 line 8 after the last iteration: x*_i ← x*_i + Δx_i (all its partial sums added in a fixed order), into a fresh
 # array (the input is never written). Earlier iterations apply it inside the next ``accumulate_density``.
 @wp.kernel(module=MODULE)
 def apply_delta(
@@ -216,7 +217,7 @@ def apply_delta(
     particle_x_out: wp.array(dtype=wp.vec3),
 ):
     i = wp.tid()
-    particle_x_out[i] = corrected_position(particle_x_in, delta_in, 1, PARTIALS, i)
+    particle_x_out[i] = corrected_position(particle_x_in, delta_in, 1, delta_in.shape[1], i)
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -38,7 +38,7 @@ class Rollout:
         n, b = model.particle_count, model.num_worlds
         main, acc = ArenaLayout(), ArenaLayout()
         for _ in range(horizon):
-            StepScratch.layout(model, main, acc)
+            StepScratch.layout(model, main, acc, partials=self.solver.sum_threads)
             main.add(n, wp.vec3)  # the state after the step: positions and velocities
             main.add(n, wp.vec3)
         main.add((horizon, b), wp.vec3)

@@ -32,7 +32,7 @@ from .neighbors import NeighborCache, NeighborGrid
 def _scratch_spec(model: Model) -> list[tuple[str, int | None, type, bool]]:
     """The float arrays of a step's scratch: (attribute, copies (None: one array, k: a list of k), dtype,
     accumulator). Accumulators are the sums kernels add into; they are zeroed before every step. The density sums
-    have ``K.PARTIALS`` columns (kernels/density.py), the rest one value a particle."""
+    have a column per thread a row (kernels/density.py, PARTIALS), the rest one value a particle."""
     params = model.params
     iters = max(params.iterations, 0)
     each = iters if params.suction_each_iteration else 0
@@ -65,9 +65,16 @@ def _scratch_spec(model: Model) -> list[tuple[str, int | None, type, bool]]:
     return spec
 
 
-def _scratch_shape(name: str, n: int) -> tuple[int, ...]:
-    """Shape of a scratch array: the density sums keep ``K.PARTIALS`` partial sums a particle."""
-    return (n, K.PARTIALS) if name in ("density", "grad_self", "grad_sq", "delta") else (n,)
+def _scratch_shape(name: str, n: int, partials: int) -> tuple[int, ...]:
+    """Shape of a scratch array: the density sums keep ``partials`` partial sums a particle (one a thread)."""
+    return (n, partials) if name in ("density", "grad_self", "grad_sq", "delta") else (n,)
+
+
+def sum_threads(device) -> int:
+    """Threads a particle's neighbour sums are split over on ``device`` (kernels/density.py, PARTIALS): on a GPU they
+    shorten each thread's serial chain where a small scene leaves most of the GPU idle; on the CPU one thread a
+    row."""
+    return K.PARTIALS if wp.get_device(device).is_cuda else 1
 
 
 class StepScratch:
@@ -75,20 +82,24 @@ class StepScratch:
 
     The float arrays are views into two arenas, one for the accumulators and one for the rest, so that zeroing the
     accumulators (every step) and the gradients (every backward pass) is one memset each. A rollout passes arenas
-    shared by all its steps and zeroes them itself; a scratch made alone owns its arenas.
+    shared by all its steps and zeroes them itself; a scratch made alone owns its arenas. ``partials``: the partial
+    sums a particle of each density sum (the solver's ``sum_threads``; default: the device's, ``sum_threads``).
     """
 
     def __init__(self, model: Model, requires_grad: bool, arena: Arena | None = None,
-                 accumulators: Arena | None = None, neighbor_cache: NeighborCache | None = None):
+                 accumulators: Arena | None = None, neighbor_cache: NeighborCache | None = None,
+                 partials: int | None = None):
         n = model.particle_count
         p = model.params
         dev = model.device
         iters = max(p.iterations, 0)
         self.requires_grad = requires_grad
+        self.partials = sum_threads(dev) if partials is None else int(partials)
+        """Partial sums a particle of each density sum: the most threads a row its solver may split them over."""
         spec = _scratch_spec(model)
         self.owns_accumulators = accumulators is None
         if arena is None or accumulators is None:
-            main_layout, acc_layout = StepScratch.layout(model)
+            main_layout, acc_layout = StepScratch.layout(model, partials=self.partials)
             arena = arena or Arena(main_layout.nbytes, dev, requires_grad)
             accumulators = accumulators or Arena(acc_layout.nbytes, dev, requires_grad)
         self.arena = arena
@@ -100,7 +111,7 @@ class StepScratch:
         self.particle_x_adhesion = None
         for name, copies, dtype, acc in spec:
             src = accumulators if acc else arena
-            shape = _scratch_shape(name, n)
+            shape = _scratch_shape(name, n, self.partials)
             if copies is None:
                 setattr(self, name, src.array(shape, dtype))
             else:
@@ -132,14 +143,15 @@ class StepScratch:
         self._next_contact = 0
 
     @staticmethod
-    def layout(model: Model, main: ArenaLayout | None = None,
-               accumulators: ArenaLayout | None = None) -> tuple[ArenaLayout, ArenaLayout]:
+    def layout(model: Model, main: ArenaLayout | None = None, accumulators: ArenaLayout | None = None,
+               partials: int | None = None) -> tuple[ArenaLayout, ArenaLayout]:
         """Add one scratch's arrays to the layouts of a main arena and an accumulator arena (new ones if None)."""
         main = main or ArenaLayout()
         accumulators = accumulators or ArenaLayout()
+        partials = sum_threads(model.device) if partials is None else int(partials)
         for name, copies, dtype, acc in _scratch_spec(model):
             for _ in range(1 if copies is None else copies):
-                (accumulators if acc else main).add(_scratch_shape(name, model.particle_count), dtype)
+                (accumulators if acc else main).add(_scratch_shape(name, model.particle_count, partials), dtype)
         return main, accumulators
 
     def reset(self) -> None:
@@ -190,9 +202,9 @@ class SolverPBF:
         """The neighbour search (a cell grid rebuilt every step)."""
         self._wide_neighbors: NeighborGrid | None = None
         self._filtered: tuple[wp.array, wp.array] | None = None  # the kept rows' filter buffers (GPU), shared
-        self.sum_threads = K.PARTIALS if wp.get_device(model.device).is_cuda else 1
-        """Threads a particle's neighbour sums are split over (kernels/density.py, PARTIALS): on a GPU they shorten
-        each thread's serial chain where a small scene leaves most of the GPU idle; on the CPU one thread a row."""
+        self.sum_threads = sum_threads(model.device)
+        """Threads a particle's neighbour sums are split over (``sum_threads``; a scratch holds one partial sum a
+        thread, so set it before the scratch is made)."""
         self._scratch: StepScratch | None = None
         self.adhesion_profile = None
         """G(d) / G(r) over 0 ≤ d ≤ h, the adhesion's table (kernels/surface.py), when the model has the adhesion
@@ -222,7 +234,7 @@ class SolverPBF:
                                   wp.zeros((n, k), dtype=int, device=self.model.device))
             cache = NeighborCache(grid, self.model.params.search_radius, skin, self.model.params.max_neighbors,
                                   self._filtered)
-        return StepScratch(self.model, requires_grad, arena, accumulators, cache)
+        return StepScratch(self.model, requires_grad, arena, accumulators, cache, partials=self.sum_threads)
 
     def _kept_grid(self) -> NeighborGrid:
         """The search at the search radius plus the skin, shared by every kept row of this solver's steps."""
@@ -302,6 +314,9 @@ class SolverPBF:
         m = self.model
         p = m.params
         T = self.sum_threads
+        if ws.partials < T:
+            raise RuntimeError(f"SolverPBF.sum_threads = {T} but the step's scratch holds {ws.partials} partial sums "
+                               "a particle: set sum_threads before the scratch is made")
         dim = (m.particle_count, T)
         nbr = [ws.neighbor_list, ws.neighbor_count]
         sums = [ws.density[k], ws.grad_self[k], ws.grad_sq[k]]

@@ -251,6 +251,21 @@ def test_neighbour_sums_split_over_threads_match_one_thread():
     np.testing.assert_array_equal(runs[1], runs[2])
 
 
+def test_a_scratch_narrower_than_the_thread_split_is_refused():
+    """A scratch holds one partial sum a thread of the split it was made for (one on the CPU); a solver told to split
+    the sums over more threads afterwards refuses to step into it instead of writing past its columns."""
+    p = SimParams()
+    model = model_with(27, p, size=(4.4, 4.4))
+    solver = SolverPBF(model)
+    scratch = solver.make_scratch(requires_grad=False)
+    assert scratch.partials == 1 and scratch.density[0].shape == (model.particle_count, 1)
+    solver.sum_threads = K.PARTIALS
+    a, b = model.state(), model.state()
+    with pytest.raises(RuntimeError, match="sum_threads = 4 but the step's scratch holds 1"):
+        solver.step(a, b, model.control(), scratch=scratch)
+    assert solver.make_scratch(requires_grad=False).density[0].shape == (model.particle_count, K.PARTIALS)
+
+
 def _free_block(shape, params, lo=6.0):
     """A block of particles at rest spacing in mid-air, far from a floor slab, emitter idle: model and state."""
     from hemosuction.scenes import EmitterSpec
