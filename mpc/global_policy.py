@@ -20,8 +20,10 @@ Algorithm 2 for every step near the blood and adds, per world:
    with a fresh plan.
 
 5. **A sweep at the start**: at t0 the nozzle may start anywhere, so Algorithm 3's start is weighed, by the same
-   look-ahead to the episode's end, against a sweep that starts at the farthest of the fullest cells and comes back
-   through the others to Algorithm 3's start; where it leaves less blood the nozzle starts the sweep.
+   look-ahead to the episode's end, against two sweeps: one that starts at the farthest of the fullest cells and
+   comes back through the others to Algorithm 3's start, and one along the blood's own flow (``flow_sweep``: from
+   the blood farthest from the bleed, by the way through the blood, back to the bleed); where one leaves less blood
+   the nozzle starts the better one.
 
 The controller runs every step in every world (a travelling world's plan is not used); a look costs ``lookahead``
 forward steps of (1 + ``candidates``) worlds per world of the model, without gradients.
@@ -74,6 +76,8 @@ class GlobalParams:
     """Steps a tour or a sweep holds at each of its cells [steps]."""
     sweep: int = 6
     """Cells of the start sweep weighed against Algorithm 3's start at t0 (``_sweep_start``); 0: none."""
+    flow_sweep: bool = True
+    """Weigh a sweep along the blood's flow (``flow_sweep``) at t0 too."""
     decide: str = "lookahead"
     """How a look decides: ``"lookahead"`` (the options simulated side by side, the default) or ``"picture"`` (the
     ablation without simulation: go to the best cell when its discounted blood exceeds ``advantage`` times the blood
@@ -100,17 +104,19 @@ def travel_step(constraints: ToolConstraints, nozzle: np.ndarray, goal: np.ndarr
 
 class Routes:
     """A nozzle route per world: waypoints [cm] visited in order at the step limit, ``dwell`` steps held at each but
-    the last (held for good); a waypoint the nozzle gets no closer to for ``stuck`` steps (a wall in the way) is
+    the last (held for good; one ``dwell`` for every route or one a route); a waypoint the nozzle gets no closer to for ``stuck`` steps (a wall in the way) is
     passed. The look-ahead's options and the executed trips are both routes."""
 
-    def __init__(self, constraints: ToolConstraints, waypoints: list, dwell: int, stuck: int):
+    def __init__(self, constraints: ToolConstraints, waypoints: list, dwell, stuck: int):
         self.constraints = constraints
         self.waypoints = [np.asarray(p, float).reshape(-1, 3) for p in waypoints]
         self.last = np.array([len(p) - 1 for p in self.waypoints])
         self.index = np.zeros(len(self.waypoints), dtype=int)
         self.clock = np.zeros(len(self.waypoints), dtype=int)
         self.still = np.zeros(len(self.waypoints), dtype=int)
-        self.dwell, self.stuck = int(dwell), int(stuck)
+        self.dwell = np.broadcast_to(np.asarray(dwell, dtype=int), (len(self.waypoints),)).copy()
+        """Steps held at each waypoint but the last, per route (one value for all, or one a route)."""
+        self.stuck = int(stuck)
         self.done = np.zeros(len(self.waypoints), dtype=bool)
         """At the last waypoint (or stuck short of it)."""
 
@@ -153,6 +159,60 @@ def plan_tour(cells: np.ndarray, values: np.ndarray, start_xz: np.ndarray, reach
         here = chosen[j]
         left.remove(j)
     return np.asarray([*order, start]).reshape(-1, 2)
+
+
+def flow_sweep(x: np.ndarray, bleed: np.ndarray, reach: float, cell: float, dry_cost: float = 4.0) -> np.ndarray:
+    """A sweep along the blood's flow: waypoints (x, z) [cm] from the blood farthest from the ``bleed`` [cm] (3,) back
+    to the bleed, for the blood ``x`` [cm] (n, 3) (active particles of one world).
+
+    The blood is binned on an x–z grid of ``cell``; the way from the bleed's cell to every cell is the shortest path
+    over the grid (8-connected) on which a step into a cell without blood costs ``dry_cost`` times one into a cell
+    with blood, so the way runs through the blood and crosses a dry pass between pools only where it must. The
+    sweep is the way to the farthest blood cell, walked back: its cells from the far end, each taken when it lies a
+    gate (``reach``, infinity norm) from the last one taken, then the bleed itself. The way the blood ran, walked
+    back, as the end-to-emit baseline walks its landmark path, but found in the blood."""
+    import heapq
+
+    start = np.asarray(bleed, float)[[0, 2]]
+    if len(x) == 0:
+        return start[None]
+    xz = x[:, [0, 2]]
+    lo = np.minimum(xz.min(axis=0), start) - cell
+    idx = np.floor((xz - lo) / cell).astype(int)
+    shape = np.maximum(idx.max(axis=0), np.floor((start - lo) / cell).astype(int)) + 2
+    counts = np.zeros(shape, dtype=int)
+    np.add.at(counts, (idx[:, 0], idx[:, 1]), 1)
+    source = tuple(np.floor((start - lo) / cell).astype(int))
+    dist = np.full(shape, np.inf)
+    prev = np.full((*shape, 2), -1, dtype=int)
+    dist[source] = 0.0
+    heap = [(0.0, source)]
+    moves = [(a, b, cell * float(np.hypot(a, b))) for a in (-1, 0, 1) for b in (-1, 0, 1) if (a, b) != (0, 0)]
+    while heap:
+        d, (i, j) = heapq.heappop(heap)
+        if d > dist[i, j]:
+            continue
+        for a, b, length in moves:
+            u, v = i + a, j + b
+            if 0 <= u < shape[0] and 0 <= v < shape[1]:
+                nd = d + length * (1.0 if counts[u, v] > 0 else dry_cost)
+                if nd < dist[u, v]:
+                    dist[u, v] = nd
+                    prev[u, v] = (i, j)
+                    heapq.heappush(heap, (nd, (u, v)))
+    wet = np.argwhere(counts > 0)
+    here = tuple(wet[int(np.argmax(dist[wet[:, 0], wet[:, 1]]))])
+    chain = []
+    while here != source:
+        chain.append(lo + (np.asarray(here) + 0.5) * cell)
+        here = tuple(prev[here])
+    chosen: list[np.ndarray] = []
+    for centre in chain:
+        if np.max(np.abs(centre - start)) < reach:
+            break  # in the bleed's own gate: the sweep ends at the bleed
+        if not chosen or np.max(np.abs(centre - chosen[-1])) >= reach:
+            chosen.append(centre)
+    return np.asarray([*chosen, start]).reshape(-1, 2)
 
 
 def blood_picture(x: np.ndarray, nozzle: np.ndarray, reach: float, cell: float):
@@ -233,8 +293,9 @@ class MPCGlobalPolicy(MPCPolicy):
 
     def _sweep_start(self, state: State, start: np.ndarray) -> np.ndarray:
         """At t0 the nozzle may start anywhere: weigh Algorithm 3's start against a sweep that starts at the farthest
-        of the fullest cells and comes back through the others to Algorithm 3's start (``plan_tour``), by a
-        look-ahead to the episode's end; the worlds where the sweep leaves less blood start it."""
+        of the fullest cells and comes back through the others to Algorithm 3's start (``plan_tour``) and a sweep
+        along the blood's flow back to the bleed (``flow_sweep``), by a look-ahead to the episode's end; the worlds
+        where a sweep leaves less blood start the better one."""
         g, c, b, k = self.global_params, self.constraints, self.model.num_worlds, self.options
         n = self.model.particles_per_world
         x = state.particle_x.numpy().reshape(b, n, 3)
@@ -242,37 +303,55 @@ class MPCGlobalPolicy(MPCPolicy):
         reach = float(self.model.suction.gate_half_extent)
         routes = [start[w][None] for w in range(b) for _ in range(k)]
         first = np.repeat(start, k, axis=0)
-        sweeps = {}
+        sweeps: dict[int, dict[int, np.ndarray]] = {}
+
+        def on_floor(xz: np.ndarray) -> np.ndarray:
+            return c.project_points(np.column_stack([xz[:, 0], np.full(len(xz), c.lower[1]), xz[:, 1]]))
+
         for w in range(b):
-            centres, value, far = blood_picture(x[w][active[w]], start[w], reach, g.cell)
+            blood = x[w][active[w]]
+            centres, value, far = blood_picture(blood, start[w], reach, g.cell)
             if far < g.far_fraction:
                 continue
+            options = {}
             tour = plan_tour(centres, value, start[w][[0, 2]], reach, g.sweep)
-            if len(tour) < 3:  # a sweep needs a cell to start at, one on the way, and the way back
-                continue
-            points = c.project_points(np.column_stack([tour[:, 0], np.full(len(tour), c.lower[1]), tour[:, 1]]))
-            points[-1] = start[w]
-            first[w * k + 1], routes[w * k + 1] = points[0], points[1:]
-            sweeps[w] = points
+            if len(tour) >= 3:  # a sweep needs a cell to start at, one on the way, and the way back
+                points = on_floor(tour)
+                points[-1] = start[w]
+                options[1] = points
+            if g.flow_sweep and k >= 3:
+                way = flow_sweep(blood, self.model.emitters[w].position, reach, g.cell)
+                if len(way) >= 3:
+                    options[2] = on_floor(way)
+            for j, points in options.items():
+                first[w * k + j], routes[w * k + j] = points[0], points[1:]
+            if options:
+                sweeps[w] = options
         if not sweeps:
             return start
         self.look.set_emitters([e for e in self.model.emitters for _ in range(k)])
         self.look_loop.state.assign(replicate_state(self.model, state, self.look, [w for w in range(b) for _ in range(k)]))
         horizon = g.lookahead if self.episode_steps is None else min(g.lookahead, self.episode_steps)
-        trips = Routes(c, routes, g.dwell, g.stuck)
+        dwell = [0 if j == 2 else g.dwell for _ in range(b) for j in range(k)]  # the flow sweep walks on
+        trips = Routes(c, routes, dwell, g.stuck)
         self.look_loop.run(max(horizon, 1), nozzle=first, act=lambda now, at, s: (trips.step(at), None),
                            count=False, phase="lookahead")
         left = self.look_loop.counts_below().reshape(b, k)
         swept = []
-        for w, points in sweeps.items():
-            go = left[w, 1] < left[w, 0] - max(2.0, g.margin * left[w, 0])
-            self.decisions.append({"step": 0, "world": w, "nozzle": start[w].tolist(), "options": points.tolist(),
-                                   "left": [int(left[w, 0]), int(left[w, 1])], "lookahead": horizon, "go": bool(go),
-                                   "choice": "sweep start" if go else None})
+        names = {1: "sweep start", 2: "flow sweep start"}
+        for w, options in sweeps.items():
+            best = min(options, key=lambda j: (left[w, j], j))
+            go = left[w, best] < left[w, 0] - max(2.0, g.margin * left[w, 0])
+            self.decisions.append({"step": 0, "world": w, "nozzle": start[w].tolist(),
+                                   "options": [options[j].tolist() for j in sorted(options)],
+                                   "kinds": [names[j] for j in sorted(options)],
+                                   "left": [int(left[w, 0]), *[int(left[w, j]) for j in sorted(options)]],
+                                   "lookahead": horizon, "go": bool(go), "choice": names[best] if go else None})
             if go:
+                points = options[best]
                 start[w] = points[0]
                 self.mode[w] = TRAVEL
-                self.routes[w] = Routes(c, [points[1:]], g.dwell, g.stuck)
+                self.routes[w] = Routes(c, [points[1:]], 0 if best == 2 else g.dwell, g.stuck)
                 swept.append(w)
         if swept:
             self.controller.reset(start, worlds=swept)
@@ -383,6 +462,11 @@ def no_sweep(**kwargs) -> MPCGlobalPolicy:
     return _ablation("mpc-global, no start sweep", GlobalParams(sweep=0), **kwargs)
 
 
+def no_flow_sweep(**kwargs) -> MPCGlobalPolicy:
+    """``mpc-global`` without the start sweep along the blood's flow (plug-in, as ``picture_only``)."""
+    return _ablation("mpc-global, no flow sweep", GlobalParams(flow_sweep=False), **kwargs)
+
+
 def no_travel_cost(**kwargs) -> MPCGlobalPolicy:
     """The ablation of ``mpc-global`` whose picture does not discount a cell by its travel (plug-in, as
     ``picture_only``)."""
@@ -398,5 +482,5 @@ def _ablation(name: str, params: GlobalParams, *, model, constraints, mpc=None, 
     return policy
 
 
-__all__ = ["GlobalParams", "MPCGlobalPolicy", "Routes", "blood_goals", "blood_picture", "no_sweep", "no_travel_cost",
-           "picture_only", "plan_tour", "travel_step", "with_tour"]
+__all__ = ["GlobalParams", "MPCGlobalPolicy", "Routes", "blood_goals", "blood_picture", "flow_sweep", "no_flow_sweep",
+           "no_sweep", "no_travel_cost", "picture_only", "plan_tour", "travel_step", "with_tour"]

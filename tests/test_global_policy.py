@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from hemosuction.mpc import Episode, EpisodeSettings, GlobalParams, ToolConstraints
-from hemosuction.mpc.global_policy import Routes, blood_goals, plan_tour, travel_step
+from hemosuction.mpc.global_policy import Routes, blood_goals, flow_sweep, plan_tour, travel_step
 from hemosuction.scenes.box import box_scene
 
 SPACING = 0.7613
@@ -158,6 +158,31 @@ def test_a_tour_sweeps_from_the_farthest_full_cell_back_to_the_start():
     np.testing.assert_allclose(tour, [[9.0, 1.0], [6.0, 1.0], [2.5, 1.0], [0.0, 1.0]])
 
 
+def test_a_flow_sweep_walks_the_blood_back_from_its_far_end_to_the_bleed():
+    """Blood in an L (10 cm along x from the bleed, then 6 cm along z): the sweep starts at the far end of the L (the
+    farthest by the way through the blood: the straight line to it is 11.7 cm, the way 16 cm) and comes back along
+    the L, never forth, with its stops a gate apart, to the bleed. A second pool 3 cm beyond a dry pass at the L's
+    far end is farther still: the sweep then starts there and crosses the pass."""
+    along = np.arange(0.0, 10.01, 0.25)
+    up = np.arange(0.25, 6.01, 0.25)
+    blood = np.vstack([np.column_stack([along, np.ones_like(along), np.zeros_like(along)]),
+                       np.column_stack([np.full_like(up, 10.0), np.ones_like(up), up])])
+    bleed = np.array([0.0, 1.0, 0.0])
+    way = flow_sweep(blood, bleed, reach=1.5, cell=1.0)
+    np.testing.assert_allclose(way[0], [10.0, 6.0], atol=1.0)  # the L's far end
+    np.testing.assert_allclose(way[-1], bleed[[0, 2]])
+    legs = way[:-1]
+    along_l = np.where(legs[:, 1] > 0.9, 10.0 + legs[:, 1], legs[:, 0])  # the way along the L
+    assert np.all(np.diff(along_l) < 0)  # back along the L, never forth
+    steps = np.max(np.abs(np.diff(way, axis=0)), axis=1)
+    assert steps[:-1].min() >= 1.5 and steps.max() <= 2.5 and len(way) >= 9  # a gate apart, all along the L
+    assert np.all(np.max(np.abs(legs - bleed[[0, 2]]), axis=1) >= 1.5)  # the bleed's own gate is its last stop
+    pool = np.column_stack([np.full(8, 10.0) + np.arange(8) * 0.2, np.ones(8), np.full(8, 9.5)])
+    way = flow_sweep(np.vstack([blood, pool]), bleed, reach=1.5, cell=1.0)
+    assert way[0][1] > 8.5 and way[1][1] > 5.0  # from the pool, over the pass, down the L
+    np.testing.assert_allclose(flow_sweep(blood[:0], bleed, 1.5, 1.0), [bleed[[0, 2]]])
+
+
 def test_at_the_start_a_sweep_from_the_far_pool_back_is_weighed_against_algorithm_3s_start():
     """No bleed, two pools: starting at the far pool and sweeping back clears both; the look-ahead says so."""
     scene, seeded = _two_pools(bleed=False)
@@ -165,10 +190,19 @@ def test_at_the_start_a_sweep_from_the_far_pool_back_is_weighed_against_algorith
     episode = Episode(scene, "mpc-global", settings, seeded=seeded)
     result = episode.run()[0][0]
     first = episode.policies[0].decisions[0]
-    assert first["step"] == 0 and first["choice"] == "sweep start" and first["left"][1] < first["left"][0]
+    assert first["step"] == 0 and first["kinds"] == ["sweep start", "flow sweep start"]
+    assert first["choice"] is not None and min(first["left"][1:]) < first["left"][0]
+    assert first["left"][1 + first["kinds"].index(first["choice"])] == min(first["left"][1:])  # the better sweep
     assert result.start[0] > 4.0  # it started over the far pool, not over the scene's start at x = 1.5
-    np.testing.assert_allclose(first["options"][-1], scene.suction.start, atol=1e-6)  # and swept back there
+    tour, flow = (np.asarray(o) for o in first["options"])
+    np.testing.assert_allclose(tour[-1], scene.suction.start, atol=1e-6)  # the tour sweeps back to the start,
+    np.testing.assert_allclose(flow[-1][[0, 2]], scene.emitter.position[[0, 2]], atol=1e-6)  # the flow to the bleed
+    assert flow[0][0] > 4.0
     assert _far_left(episode) == 0 and result.metrics.residual < 0.1
+    no_flow = Episode(scene, "hemosuction.mpc.global_policy:no_flow_sweep", settings, seeded=seeded)
+    no_flow.run()
+    first = no_flow.policies[0].decisions[0]
+    assert first["kinds"] == ["sweep start"] and first["choice"] == "sweep start"
     short = Episode(scene, "hemosuction.mpc.global_policy:no_sweep", settings, seeded=seeded)
     short.run()
     assert all(d["step"] > 0 for d in short.policies[0].decisions)
