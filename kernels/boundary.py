@@ -228,22 +228,7 @@ def grid_cell(sdf: wp.array3d(dtype=float), qc: wp.vec3) -> wp.vec3i:
 # nearest grid point x_c (φ is 1-Lipschitz and the solid lies inside the grid), so a sphere trace never overshoots.
 @wp.func(module=MODULE)
 def wall_distance(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, x: wp.vec3) -> float:
-    qc = grid_coordinates(sdf, origin, cell, x)
-    c = grid_cell(sdf, qc)
-    i, j, k = c[0], c[1], c[2]
-    fx = qc[0] - float(i)
-    fy = qc[1] - float(j)
-    fz = qc[2] - float(k)
-    c00 = sdf[i, j, k] * (1.0 - fx) + sdf[i + 1, j, k] * fx
-    c10 = sdf[i, j + 1, k] * (1.0 - fx) + sdf[i + 1, j + 1, k] * fx
-    c01 = sdf[i, j, k + 1] * (1.0 - fx) + sdf[i + 1, j, k + 1] * fx
-    c11 = sdf[i, j + 1, k + 1] * (1.0 - fx) + sdf[i + 1, j + 1, k + 1] * fx
-    c0 = c00 * (1.0 - fy) + c10 * fy
-    c1 = c01 * (1.0 - fy) + c11 * fy
-    d = c0 * (1.0 - fz) + c1 * fz
-    out = wp.length((x - origin) / cell - qc) * cell
-    if out > 0.0:
-        d = wp.max(out, d - out)
+    d, g = wall_distance_and_gradient(sdf, origin, cell, x)
     return d
 
 
@@ -251,31 +236,12 @@ def wall_distance(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, x:
 # beyond the grid).
 @wp.func(module=MODULE)
 def wall_gradient(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, x: wp.vec3) -> wp.vec3:
-    qc = grid_coordinates(sdf, origin, cell, x)
-    c = grid_cell(sdf, qc)
-    i, j, k = c[0], c[1], c[2]
-    fx = qc[0] - float(i)
-    fy = qc[1] - float(j)
-    fz = qc[2] - float(k)
-    v000 = sdf[i, j, k]
-    v100 = sdf[i + 1, j, k]
-    v010 = sdf[i, j + 1, k]
-    v110 = sdf[i + 1, j + 1, k]
-    v001 = sdf[i, j, k + 1]
-    v101 = sdf[i + 1, j, k + 1]
-    v011 = sdf[i, j + 1, k + 1]
-    v111 = sdf[i + 1, j + 1, k + 1]
-    gx = ((v100 - v000) * (1.0 - fy) + (v110 - v010) * fy) * (1.0 - fz) + (
-        (v101 - v001) * (1.0 - fy) + (v111 - v011) * fy) * fz
-    gy = ((v010 - v000) * (1.0 - fx) + (v110 - v100) * fx) * (1.0 - fz) + (
-        (v011 - v001) * (1.0 - fx) + (v111 - v101) * fx) * fz
-    gz = ((v001 - v000) * (1.0 - fx) + (v101 - v100) * fx) * (1.0 - fy) + (
-        (v011 - v010) * (1.0 - fx) + (v111 - v110) * fx) * fy
-    return wp.vec3(gx, gy, gz) / cell
+    d, g = wall_distance_and_gradient(sdf, origin, cell, x)
+    return g
 
 
 # The trilinear interpolant of the grid at the clamped grid coordinates qc (``grid_coordinates``) and its gradient
-# there [1] (the arithmetic of ``wall_distance`` and ``wall_gradient``, from one read of the cell's corners).
+# there [1], from one read of the cell's corners.
 @wp.func(module=MODULE)
 def trilinear_distance_and_gradient(sdf: wp.array3d(dtype=float), cell: float, qc: wp.vec3):
     c = grid_cell(sdf, qc)
@@ -307,7 +273,7 @@ def trilinear_distance_and_gradient(sdf: wp.array3d(dtype=float), cell: float, q
     return d, wp.vec3(gx, gy, gz) / cell
 
 
-# φ at x and ∇φ of the trilinear interpolant there: ``wall_distance`` and ``wall_gradient`` in one, bit for bit.
+# φ at x (``wall_distance``) and ∇φ of the trilinear interpolant there (``wall_gradient``) in one.
 @wp.func(module=MODULE)
 def wall_distance_and_gradient(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, x: wp.vec3):
     qc = grid_coordinates(sdf, origin, cell, x)
