@@ -89,6 +89,10 @@ class TwinSettings:
     adhesion_gain: float = 0.5
     """Run ``identify``: the share of the way to a correction's best trial the estimate moves
     (``AdhesionEstimator.gain``)."""
+    wall_normals: str = "cell"
+    """The walls' normals in both simulations (``SimParams.wall_normals``). ``"smooth"`` gives the adhesion's
+    gradient through the walls right (``docs/RESULTS.md``, *Gradients through the walls*), which the identification
+    of run ``identify`` descends; ``"cell"``, the default, keeps every table's physics."""
 
     def __post_init__(self) -> None:
         checks = {
@@ -103,15 +107,23 @@ class TwinSettings:
             "adhesion_step": 0.0 < self.adhesion_step <= 2.0,
             "adhesion_trials": int(self.adhesion_trials) >= 0,
             "adhesion_gain": 0.0 < self.adhesion_gain <= 1.0,
+            "wall_normals": self.wall_normals in ("cell", "smooth"),
         }
         for name, ok in checks.items():
             if not ok:
                 raise ValueError(f"TwinSettings.{name} = {getattr(self, name)!r} is out of range")
 
     def truth_physics(self, base: SimParams | None = None) -> SimParams:
-        """The truth's ``SimParams``: ``base`` (default: the authors') with this adhesion and viscosity."""
+        """The truth's ``SimParams``: ``base`` (default: the authors') with this adhesion, viscosity and wall
+        normals."""
         return dataclasses.replace(base or SimParams(), adhesion=float(self.adhesion),
-                                   xsph_viscosity=float(self.xsph_viscosity))
+                                   xsph_viscosity=float(self.xsph_viscosity), wall_normals=self.wall_normals)
+
+    def own_physics(self, identify_adhesion: bool) -> SimParams:
+        """The controller's ``SimParams``: the authors', with the adhesion stage from ``adhesion_prior`` when it is
+        identified, and these wall normals."""
+        return SimParams(adhesion=float(self.adhesion_prior) if identify_adhesion else 0.0,
+                         wall_normals=self.wall_normals)
 
     def truth_emitter(self, emitter: EmitterSpec) -> EmitterSpec:
         """The truth's bleed: ``bleed_factor`` times the rate and the particles of ``emitter``."""
@@ -264,7 +276,7 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
     own_emitter = dataclasses.replace(scene.emitter, max_particles=capacity)
     # Identifying the adhesion needs the controller's simulation built with the adhesion stage: from the prior.
     identify_adhesion = mode == "identify" and twin.adhesion_prior > 0.0
-    own_sim = SimParams(adhesion=float(twin.adhesion_prior)) if identify_adhesion else None
+    own_sim = twin.own_physics(identify_adhesion)
     own = Episode(scene, policy, settings, emitters=[own_emitter], device=device, sim=own_sim,
                   extra_particles=capacity)
     chosen = own.policies[0]

@@ -120,11 +120,13 @@ def test_the_replay_at_the_estimate_is_the_controllers_own_simulation(case1):
 @pytest.mark.parametrize("truth, prior", [(1500.0, 300.0), (0.0, 1500.0)], ids=["rises", "falls"])
 def test_the_adhesion_estimate_moves_toward_the_truth(case1, truth, prior):
     """The truth's adhesion 1500 cm/s² from a prior of 300, and none (0) from a prior of 1500, the truth's other
-    physics the controller's own (to see the adhesion alone): after four corrections the estimate has moved the
-    right way by a clear factor (it has not arrived: one correction moves it by at most 1.57×)."""
+    physics the controller's own (to see the adhesion alone), both with the smooth wall normals that make the
+    adhesion's gradient right: after four corrections the estimate has moved the right way by a clear factor (it
+    has not arrived: one correction moves it by at most 1.57×). (With the cell normals, whose gradient of the
+    adhesion is off and can have the wrong sign, it wanders: 1500 → 1291, 1392, 1198, 1392 from above.)"""
     settings = EpisodeSettings(warmup=200, steps=40, horizon=3, iterations=2, start_samples=0, lookahead=2)
     twin = TwinSettings(correct_every=10, adhesion=truth, xsph_viscosity=0.0, bleed_factor=1.0,
-                        adhesion_prior=prior)
+                        adhesion_prior=prior, wall_normals="smooth")
     estimates = np.asarray(run_twin(case1, "identify", settings, twin, device="cpu").adhesion_estimates)
     assert len(estimates) == 5 and estimates[0] == prior
     if truth > prior:
@@ -166,6 +168,8 @@ def test_twin_settings_are_checked():
         TwinSettings(correct_every=0)
     with pytest.raises(ValueError, match="adhesion_prior"):
         TwinSettings(adhesion_prior=10.0)
+    with pytest.raises(ValueError, match="TwinSettings.wall_normals"):
+        TwinSettings(wall_normals="bumpy")
     with pytest.raises(ValueError, match="twin mode"):
         run_twin(resolve("case1"), "telepathy", TINY)
 
@@ -193,6 +197,9 @@ def test_experiment_twin_end_to_end_and_resumes(tmp_path, capsys):
     # Other physics in the same folder is refused, naming what differs.
     assert experiment("twin", "--scene", "case1", "--out", out, "--adhesion", "500", *FLAGS) == 2
     assert "adhesion" in capsys.readouterr().err
+    assert data["config"]["twin"]["wall_normals"] == "cell"  # the tables' physics unless asked
+    assert experiment("twin", "--scene", "case1", "--out", out, "--wall-normals", "smooth", *FLAGS) == 2
+    assert "wall_normals" in capsys.readouterr().err
 
 
 def test_experiment_twin_rejects_bad_flags(tmp_path, capsys):
@@ -202,6 +209,9 @@ def test_experiment_twin_rejects_bad_flags(tmp_path, capsys):
     assert "missing.usda" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         experiment("twin", "--out", tmp_path / "c", "--bleed-factor", "0", *FLAGS)
+    with pytest.raises(SystemExit):
+        experiment("twin", "--out", tmp_path / "c", "--wall-normals", "bumpy", *FLAGS)
+    assert "--wall-normals: invalid choice: 'bumpy'" in capsys.readouterr().err
     assert experiment("twin", "--out", tmp_path / "d", "--policy", "nomodule:Cls", *FLAGS) == 2
     assert "cannot import module 'nomodule'" in capsys.readouterr().err
     (tmp_path / "e" / "twin.md").mkdir(parents=True)  # an output path that cannot be written: refused before any run

@@ -5,7 +5,7 @@
                                  [--backend pool|ray] [--address ADDR] …
     hemosuction experiment twin --scene case1 --out out/twin [--modes oracle,open,masks,identify] [--runs N]
                                 [--correct-every K] [--adhesion A] [--viscosity C] [--bleed-factor F]
-                                [--adhesion-prior A0] [--adhesion-trials T] …
+                                [--adhesion-prior A0] [--adhesion-trials T] [--wall-normals cell|smooth] …
 
 Both accept the run flags of ``hemosuction run`` (``--preset``, ``--warmup``, ``--steps``, ``--horizon``,
 ``--iterations``, ``--start-samples``, ``--lookahead``, ``--seed``, ``--device``); run ``i`` of ``--runs N`` uses
@@ -141,6 +141,10 @@ def register(subparsers) -> None:
     g.add_argument("--adhesion-trials", type=integer(0, 20), default=3, metavar="T",
                    help="run identify: replays of the adhesion's descent per correction after the first, each a "
                         "forward and backward pass over K steps (default 3)")
+    g.add_argument("--wall-normals", choices=("cell", "smooth"), default="cell",
+                   help="the walls' normals in both simulations (SimParams.wall_normals): smooth gives the "
+                        "adhesion's gradient through the walls right, which run identify descends (default cell, "
+                        "the tables' physics)")
     _add_run_flags(w)
     w.set_defaults(func=_twin)
 
@@ -419,7 +423,7 @@ def _twin_in(args: argparse.Namespace) -> int:
     try:
         twin = TwinSettings(adhesion=args.adhesion, xsph_viscosity=args.viscosity, bleed_factor=args.bleed_factor,
                             correct_every=args.correct_every, adhesion_prior=args.adhesion_prior,
-                            adhesion_trials=args.adhesion_trials)
+                            adhesion_trials=args.adhesion_trials, wall_normals=args.wall_normals)
     except ValueError as exc:
         return _fail("twin", str(exc).replace("TwinSettings.adhesion_prior", "--adhesion-prior"))
     camera = scene_camera(scene)
