@@ -32,7 +32,8 @@ from .suction import suction_displacement, apply_suction
 from .boundary import (
     CONTACT_SLOTS, closest_point_triangle, project_onto_contact, find_contacts, apply_contacts, wall_distance,
     wall_gradient, wall_distance_and_gradient, wall_normal_direction, project_onto_wall, wall_contact_friction, sample_wall_sdf, refine_wall_sdf, find_wall_contacts,
-    apply_wall_contacts, apply_wall_contacts_backward, wall_distance_and_derivative, push_out_of_tissue,
+    apply_wall_contacts, apply_wall_contacts_backward, wall_distance_and_derivative, measure_wall_distance,
+    push_out_of_tissue,
 )
 from .integrate import (
     EmitterData,
@@ -101,6 +102,7 @@ __all__ = [
     "wall_distance_and_gradient",
     "wall_distance_and_derivative",
     "apply_wall_contacts_backward",
+    "measure_wall_distance",
     "wall_normal_direction",
     "project_onto_wall",
     "wall_contact_friction",

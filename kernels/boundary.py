@@ -664,6 +664,35 @@ def apply_wall_contacts_backward(
     adj_particle_x_out[i] = adj_particle_x_out[i] + adj
 
 
+# φ of the walls at each point [cm] (negative inside the tissue): from the distance grid if there is one
+# (``has_grid`` = 1), else from the mesh (closest point, winding-number sign, up to ``max_distance``). For checks on
+# the host (where a nozzle went), not for the solver.
+@wp.kernel(module=DISCRETE_MODULE)
+def measure_wall_distance(
+    # Model:
+    has_grid: int,
+    sdf: wp.array3d(dtype=float),
+    origin: wp.vec3,
+    cell: float,
+    mesh: wp.uint64,
+    max_distance: float,
+    # State in:
+    point_in: wp.array(dtype=wp.vec3),
+    # Out:
+    distance_out: wp.array(dtype=float),
+):
+    i = wp.tid()
+    p = point_in[i]
+    if has_grid != 0:
+        distance_out[i] = wall_distance(sdf, origin, cell, p)
+    else:
+        q = wp.mesh_query_point_sign_winding_number(mesh, p, max_distance)
+        d = max_distance
+        if q.result:
+            d = wp.length(p - wp.mesh_eval_position(mesh, q.face, q.u, q.v)) * q.sign
+        distance_out[i] = d
+
+
 # Put particles that a correction moved (``mpc.StateCorrector``) back outside the tissue: a particle inside the
 # solid, or closer than its radius r to it, goes to r from its closest surface point (outward), twice for concave
 # corners, then into the domain box. Not on a tape: a correction is a discrete edit of the state.

@@ -31,6 +31,11 @@ from .global_policy import MPCGlobalPolicy
 from .policies import MPCPolicy, Policy, baseline_variants
 
 
+TIP_IN_TISSUE = 0.1
+"""How far inside the tissue [cm] a nozzle tip counts as in it (``EpisodeResult.steps_in_tissue``): beyond the
+wall grid's error and a tip resting on the tissue's top."""
+
+
 @dataclass(kw_only=True)
 class EpisodeSettings:
     """How long an episode runs and how hard the MPC works (defaults: the paper's, DESIGN §3b)."""
@@ -94,6 +99,11 @@ class EpisodeResult:
     """Particles deactivated because their step came out non-finite (0 in a healthy run)."""
     interrupted: bool = False
     """The control loop was stopped early (``stop``): ``remaining`` and the metrics cover the steps done."""
+    steps_in_tissue: int = 0
+    """Points of ``nozzle_path`` inside the tissue by more than ``TIP_IN_TISSUE`` (the walls' φ): the tool box's
+    floor is the lowest top of the tissue, so a tip can reach into raised tissue that is not an obstacle."""
+    deepest_in_tissue: float = 0.0
+    """How far inside the tissue the tip went at most [cm] (0 if never)."""
 
 
 def average_variants(results: list[EpisodeResult]) -> dict:
@@ -326,9 +336,11 @@ class Episode:
         starts = getattr(policy, "start_results", None)
         infos = [i for i in run.infos if i is not None]
         results = []
+        depth = -self.model.wall_distance(run.nozzle)  # (steps + 1, worlds): > 0 inside the tissue
         for w in range(worlds):
             remaining = remaining_fraction(list(run.below[:, w]))
             path = run.nozzle[:, w]
+            inside = depth[:, w] > TIP_IN_TISSUE
             sr = starts[w] if starts is not None else None
             results.append(EpisodeResult(
                 policy=policy.name, remaining=remaining, nozzle_path=path, metrics=suction_metrics(remaining, path),
@@ -342,6 +354,7 @@ class Episode:
                                                           "best_index": sr.best_index},
                 wall_time={k: v / worlds for k, v in clock.items()}, neighbor_overflow=run.neighbor_overflow,
                 lost_particles=int(counts[w, 3]), interrupted=run.interrupted,
+                steps_in_tissue=int(inside.sum()), deepest_in_tissue=float(max(depth[:, w].max(initial=0.0), 0.0)),
             ))
         return results
 

@@ -389,6 +389,21 @@ class Model:
         nozzle = wp.zeros((rows, self.num_worlds), dtype=wp.vec3, device=self.device, requires_grad=requires_grad)
         return Control(nozzle, row=0, suction=True)
 
+    def wall_distance(self, points) -> np.ndarray:
+        """The walls' signed distance φ [cm] at ``points`` (..., 3) [cm]: negative inside the tissue, from the
+        distance grid if the model has one, else from the mesh (at most 1e3 cm)."""
+        from hemosuction.kernels import measure_wall_distance
+
+        pts = np.asarray(points, np.float32).reshape(-1, 3)
+        out = wp.zeros(len(pts), dtype=float, device=self.device)
+        g = self.walls
+        dummy = wp.zeros((2, 2, 2), dtype=float, device=self.device) if g is None else g.sdf
+        wp.launch(measure_wall_distance, dim=len(pts), device=self.device, record_tape=False,
+                  inputs=[int(g is not None), dummy, wp.vec3(*(g.origin if g is not None else (0.0, 0.0, 0.0))),
+                          g.cell if g is not None else 1.0, self.mesh.id, 1.0e3,
+                          wp.array(pts, dtype=wp.vec3, device=self.device)], outputs=[out])
+        return out.numpy().reshape(np.shape(points)[:-1])
+
     def status_counts(self, state: State) -> np.ndarray:
         """Particles per world in each status: shape (num_worlds, 4) = (waiting, active, removed, lost)."""
         from hemosuction.kernels import count_status

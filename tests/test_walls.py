@@ -338,3 +338,43 @@ def test_numbers_that_are_not_numbers_are_refused_by_name():
         SimParams(wall_cell=True)
     with pytest.raises(ValueError, match=r"must lie in \(0, particle_radius = 0.3\] cm"):
         SimParams(wall_cell=1.0)
+
+
+def test_model_wall_distance_from_the_grid_and_from_the_mesh_agree():
+    """``Model.wall_distance``: φ at points near case1's walls from its grid and, for a model with the mesh walls,
+    from the mesh: the same within the grid's error, negative inside the tissue."""
+    grid = Model.from_scene(load_builtin("case1"), device="cpu")
+    mesh = Model.from_scene(load_builtin("case1"), params=SimParams(walls="mesh"), device="cpu")
+    assert grid.walls is not None and mesh.walls is None
+    v = grid.mesh_points.numpy()
+    x = np.random.default_rng(5).uniform(v.min(axis=0), v.max(axis=0), (4000, 3))
+    dg, dm = grid.wall_distance(x), mesh.wall_distance(x.reshape(40, 100, 3))
+    assert dm.shape == (40, 100)
+    near = np.abs(dm.ravel()) < 0.3
+    assert near.sum() > 100 and (dm < -0.3).sum() > 100
+    assert np.abs(dg[near] - dm.ravel()[near]).max() < 0.02
+
+
+def test_a_nozzle_inside_raised_tissue_is_counted_and_warned_about(tmp_path):
+    """The tool box's floor is the lowest top of the tissue, so in a bowl with a raised rim a baseline's fixed point
+    can lie inside the tissue: the episode counts those steps (and how deep), `hemosuction run` warns, naming the
+    fix; on case1 the count is 0."""
+    import json
+    import subprocess
+    import sys
+
+    from hemosuction.mpc import Episode, EpisodeSettings
+
+    bowl = procedural.generate_cavity("bowl", 1)
+    r = Episode(bowl.scene(), "fixed-emission", EpisodeSettings(warmup=5, steps=10), device="cpu").run()[0][0]
+    assert r.steps_in_tissue == 11 and 0.5 < r.deepest_in_tissue < 1.5
+    r = Episode(load_builtin("case1"), "fixed-emission", EpisodeSettings(warmup=5, steps=10), device="cpu").run()[0][0]
+    assert r.steps_in_tissue == 0
+    stage = procedural.write_cavity("bowl", 1, tmp_path / "bowl.usda")
+    proc = subprocess.run([sys.executable, "-m", "hemosuction.tools.cli", "run", "--scene", str(stage), "--policy",
+                           "fixed-emission", "--warmup", "5", "--steps", "10", "--device", "cpu", "--json",
+                           str(tmp_path / "out.json")], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    data = json.loads((tmp_path / "out.json").read_text())
+    assert any("inside the tissue at 11 of 11 steps" in w and "obstacle" in w for w in data["warnings"])
+    assert data["variants"][0]["steps_in_tissue"] == 11

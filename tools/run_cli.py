@@ -443,10 +443,15 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
                     if start_bar is not None:
                         start_bar.close()
                     sr = (getattr(policy, "start_results", None) or [None])[0]
+                    choice = _start_choice(policy)
                     if sr is not None:
-                        print(f"  start {np.round(sr.best, 3).tolist()} cm: candidate {sr.best_index + 1} of "
-                              f"{len(sr.candidates)} left {int(sr.remaining[sr.best_index])} particles below y_goal",
-                              flush=True)
+                        print(f"  Algorithm 3's start {np.round(sr.best, 3).tolist()} cm: candidate "
+                              f"{sr.best_index + 1} of {len(sr.candidates)} left {int(sr.remaining[sr.best_index])} "
+                              "particles below y_goal", flush=True)
+                    if choice is not None and choice["choice"] != "algorithm 3":
+                        print(f"  start {np.round(choice['route'][0], 3).tolist()} cm instead: the {choice['choice']} "
+                              f"(its look-ahead to the episode's end left {choice['left'][choice['choice']]} "
+                              f"particles, Algorithm 3's start {choice['left']['algorithm 3']})", flush=True)
                     bar = tqdm(total=settings["steps"], desc=label, unit="step", file=sys.stderr, mininterval=0.5,
                                dynamic_ncols=True)
                 if recording:
@@ -537,6 +542,20 @@ def summary_header(args, settings: dict, scene) -> dict:
     }
 
 
+def _start_choice(policy) -> dict | None:
+    """How ``mpc-global`` chose its start at t0 (its first decision), for the JSON and the console: ``choice``
+    ("algorithm 3", "sweep start" or "flow sweep start"), what the look-ahead left with each option ``left``, and the
+    chosen route's waypoints [cm]; None for a policy that makes no such choice (or did not weigh one: too little
+    blood away from Algorithm 3's start)."""
+    first = next((d for d in getattr(policy, "decisions", []) if d.get("step") == 0 and "kinds" in d), None)
+    if first is None:
+        return None
+    left = {"algorithm 3": first["left"][0], **dict(zip(first["kinds"], first["left"][1:]))}
+    chosen = first["choice"] or "algorithm 3"
+    route = first["options"][first["kinds"].index(chosen)] if chosen != "algorithm 3" else None
+    return {"choice": chosen, "left": left, "lookahead": first["lookahead"], "route": route}
+
+
 def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, blood, interruption=None) -> dict:
     """The JSON summary (module docstring); ``results`` may be empty or end in an interrupted episode."""
     from hemosuction.mpc import average_variants
@@ -546,6 +565,9 @@ def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, 
         start = {"position": r.start}
         if r.start_candidates is not None:
             start.update(r.start_candidates)
+        choice = _start_choice(policy)
+        if choice is not None:
+            start.update(choice)
         variants.append({
             "label": recorder.variant or args.policy,
             "description": _variant_description(policy),
@@ -561,6 +583,8 @@ def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, 
             "skipped_updates": r.skipped_updates,
             "neighbor_overflow": r.neighbor_overflow,
             "lost_particles": int(getattr(r, "lost_particles", 0)),
+            "steps_in_tissue": int(getattr(r, "steps_in_tissue", 0)),
+            "deepest_in_tissue": float(getattr(r, "deepest_in_tissue", 0.0)),
             "interrupted": r.interrupted,
             "wall_time": r.wall_time,
         })
@@ -572,6 +596,11 @@ def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, 
         if r.neighbor_overflow:
             warnings.append(f"{tag}{r.neighbor_overflow} neighbours were dropped from full rows (raise "
                             "SimParams.max_neighbors)")
+        if getattr(r, "steps_in_tissue", 0):
+            warnings.append(f"{tag}the nozzle tip was inside the tissue at {r.steps_in_tissue} of "
+                            f"{len(r.nozzle_path)} steps, up to {r.deepest_in_tissue:.2f} cm deep: the tool box's "
+                            "floor is the lowest top of the tissue, so mark raised tissue the nozzle can reach as "
+                            "an \"obstacle\" (or set hemosuction:toolMin) to keep it out")
         if r.metrics.residual > 1.0:
             left = int(round(r.remaining[-1] * r.blood_at_t0))
             warnings.append(f"{tag}residual above 100 %: {left} particles lie below y_goal at the end against "
