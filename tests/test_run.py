@@ -403,6 +403,30 @@ def test_a_second_signal_aborts_and_leaves_nothing(tmp_path, monkeypatch, capsys
     assert list(tmp_path.iterdir()) == []
 
 
+def test_end_to_emit_without_its_path_says_it_walks_a_straight_line(tmp_path, capsys):
+    """case1 without its endToEmitPath curve: end-to-emit walks straight from the flow end to the fixed-emission
+    point, and the run says so (console and JSON)."""
+    from pxr import Usd
+
+    from hemosuction.scenes import builtin_path
+
+    scene = tmp_path / "no_path.usda"
+    scene.write_text(builtin_path("case1").read_text())  # a copy: an edit of the built-in's layer would outlive the test
+    stage = Usd.Stage.Open(str(scene))
+    paths = [p.GetPath() for p in stage.Traverse() if p.GetAttribute("hemosuction:role").Get() == "endToEmitPath"]
+    assert paths
+    for path in paths:
+        stage.RemovePrim(path)
+    stage.GetRootLayer().Save()
+    out = tmp_path / "s.json"
+    assert run("--scene", scene, "--policy", "end-to-emit", "--json", out) == 0
+    text = "the scene has no endToEmitPath: end-to-emit walks straight from each flowEnd"
+    assert text in capsys.readouterr().out
+    assert any(text in w for w in json.loads(out.read_text())["warnings"])
+    assert run("--policy", "end-to-emit", "--json", out) == 0  # case1 itself has the path: no such warning
+    assert not any("endToEmitPath" in w for w in json.loads(out.read_text())["warnings"])
+
+
 def test_residual_above_100_percent_is_explained(tmp_path, capsys):
     """When the bleed outpaces the suction the summary says so, in the JSON and on the terminal."""
     path = tmp_path / "s.json"

@@ -358,6 +358,11 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     for warning in scene.warnings:  # composition problems let through by --allow-composition-errors
         print(f"  warning: {warning}")
         warnings.append(warning)
+    if args.policy == "end-to-emit" and not scene.landmarks.end_to_emit_paths:
+        text = ("the scene has no endToEmitPath: end-to-emit walks straight from each flowEnd to the fixed-emission "
+                "point (a straight line may cross tissue; draw the path as an endToEmitPath curve)")
+        print(f"  warning: {text}")
+        warnings.append(text)
 
     usd = None
     if args.usd:
