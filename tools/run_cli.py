@@ -99,7 +99,8 @@ def register(subparsers) -> None:
     parser.add_argument("--scene", default="case1", metavar="NAME|PATH",
                         help="a built-in scene (see 'hemosuction scene list') or a USD file (default case1)")
     parser.add_argument("--policy", default="mpc", choices=POLICY_NAMES,
-                        help="the MPC of the paper or a handcrafted baseline (default mpc)")
+                        help="the MPC of the paper (mpc), the MPC with a global choice of where to be (mpc-global), or "
+                             "a handcrafted baseline (default mpc)")
     parser.add_argument("--preset", default="paper", choices=tuple(presets.PRESETS),
                         help="named settings: paper (default) or quick (see below)")
     g = parser.add_argument_group("episode (steps of dt = 0.01 s)")
