@@ -168,7 +168,7 @@ class SuctionWorlds:
         """One control step of every world; returns per-world arrays: ``reward``, ``terminated``, ``truncated`` and
         what the info reports (``blood_particles``, ``removed_particles``, ``remaining``, ``step``, ...)."""
         a = np.clip(self.check_actions(actions), -self.max_step, self.max_step)
-        target = self.constraints.project_points(self.nozzle + a)
+        target = self.constraints.step_points(self.nozzle, self.nozzle + a)
         move = np.linalg.norm(target - self.nozzle, axis=1)
         self.loop.advance(target)
         counts = self.model.status_counts(self.loop.state)

@@ -58,8 +58,8 @@ from .view import (
     splat_view_depth,
 )
 from .plan import (
-    ToolLimits, begin_plan_iteration, clip_tool_step, finish_plan, project_tool_point, project_tool_points,
-    update_plan, warm_start_plan,
+    ToolLimits, begin_plan_iteration, clip_tool_step, finish_plan, measure_tool_floor, project_tool_point,
+    project_tool_points, step_tool_point, step_tool_points, tool_floor, update_plan, warm_start_plan,
 )
 
 __all__ = [
@@ -144,6 +144,10 @@ __all__ = [
     "update_plan",
     "begin_plan_iteration",
     "project_tool_points",
+    "step_tool_point",
+    "step_tool_points",
+    "tool_floor",
+    "measure_tool_floor",
     "ToolLimits",
     "warm_start_plan",
     "finish_plan",

@@ -8,7 +8,8 @@ constraints, on every device, in float32. A control step of ``mpc.MPCController`
 
 where an iteration is one captured graph with nothing copied to the host in between (the host reads one int, the
 worlds still running, to stop early). ``project_tool_points`` serves everything else that needs a feasible point
-(the baselines' landmarks, Algorithm 3's candidates). U has the rollout's layout everywhere: [horizon, num_worlds].
+(the baselines' landmarks, Algorithm 3's candidates) and ``step_tool_points`` every step of a closed loop; the
+floor under the tool, the tissue's top seen from above, is measured once by ``measure_tool_floor``. U has the rollout's layout everywhere: [horizon, num_worlds].
 The tests check these kernels against an independent float64 reference of Algorithm 2 (tests/_reference.py).
 Never differentiated.
 """
@@ -32,10 +33,37 @@ class ToolLimits:
     """Upper corners of the inflated obstacles [cm], shape [obstacles]."""
     max_step: float
     """Largest move per step in each coordinate [cm]."""
+    floor: wp.array2d(dtype=float)
+    """The tissue's top seen from above, the lowest tip height at each node of an x–z grid [cm], shape [nx, nz]
+    (``measure_tool_floor``; one node at ``lower[1]`` for a box without tissue under it)."""
+    floor_origin: wp.vec2
+    """x and z of node [0, 0] [cm]."""
+    floor_cell: float
+    """Node spacing [cm]."""
+
+
+# The lowest tip height at (x, z): the floor grid interpolated bilinearly, held at its edge beyond it.
+@wp.func(module=DISCRETE_MODULE)
+def tool_floor(limits: ToolLimits, x: float, z: float) -> float:
+    floor = limits.floor
+    nx = floor.shape[0]
+    nz = floor.shape[1]
+    u = wp.clamp((x - limits.floor_origin[0]) / limits.floor_cell, 0.0, float(nx - 1))
+    v = wp.clamp((z - limits.floor_origin[1]) / limits.floor_cell, 0.0, float(nz - 1))
+    i = wp.min(int(u), wp.max(nx - 2, 0))
+    k = wp.min(int(v), wp.max(nz - 2, 0))
+    i1 = wp.min(i + 1, nx - 1)
+    k1 = wp.min(k + 1, nz - 1)
+    a = u - float(i)
+    b = v - float(k)
+    return ((1.0 - a) * ((1.0 - b) * floor[i, k] + b * floor[i, k1])
+            + a * ((1.0 - b) * floor[i1, k] + b * floor[i1, k1]))
 
 
 # The feasible point nearest to p: into the box [lower, upper], then out of each (inflated) obstacle through its
-# nearest x–z side that lies in the box, any side if none does (ToolConstraints.project_points).
+# nearest x–z side that lies in the box, any side if none does, then up onto the tissue where the floor under it
+# is higher than the box's (ToolConstraints.project_points). The tool is a vertical column entering from above: it
+# leaves tissue upward, never sideways.
 @wp.func(module=DISCRETE_MODULE)
 def project_tool_point(p: wp.vec3, limits: ToolLimits) -> wp.vec3:
     lower = limits.lower
@@ -71,6 +99,7 @@ def project_tool_point(p: wp.vec3, limits: ToolLimits) -> wp.vec3:
                 q[0] = value[best]
             else:
                 q[2] = value[best]
+    q[1] = wp.min(wp.max(q[1], tool_floor(limits, q[0], q[2])), upper[1])
     return q
 
 
@@ -80,6 +109,38 @@ def clip_tool_step(previous: wp.vec3, target: wp.vec3, max_step: float) -> wp.ve
     d = target - previous
     return previous + wp.vec3(wp.clamp(d[0], -max_step, max_step), wp.clamp(d[1], -max_step, max_step),
                               wp.clamp(d[2], -max_step, max_step))
+
+
+# One step of the tool from a feasible ``previous`` toward ``target``: Π(clip(target)), and where the tissue under
+# it rises more than a step above ``previous`` (a ridge's side), only as far in x–z as the tip can climb in one
+# step: to the first point of the move whose floor is one step up (the first of 8 samples along it that is too
+# high, then 10 halvings), at most one step up. Without a floor rising that steeply it is exactly Π(clip(target)).
+@wp.func(module=DISCRETE_MODULE)
+def step_tool_point(previous: wp.vec3, target: wp.vec3, limits: ToolLimits) -> wp.vec3:
+    m = limits.max_step
+    c = clip_tool_step(previous, target, m)
+    q = project_tool_point(c, limits)
+    climb = previous[1] + m
+    if q[1] <= climb:
+        return q
+    dx = q[0] - previous[0]
+    dz = q[2] - previous[2]
+    lo = float(0.0)
+    hi = float(1.0)
+    for j in range(1, 9):
+        s = float(j) / 8.0
+        if hi == 1.0 and tool_floor(limits, previous[0] + s * dx, previous[2] + s * dz) > climb:
+            hi = s
+            lo = s - 1.0 / 8.0
+    for _ in range(10):
+        s = 0.5 * (lo + hi)
+        if tool_floor(limits, previous[0] + s * dx, previous[2] + s * dz) <= climb:
+            lo = s
+        else:
+            hi = s
+    x = previous[0] + lo * dx
+    z = previous[2] + lo * dz
+    return wp.vec3(x, wp.min(climb, wp.max(tool_floor(limits, x, z), wp.max(c[1], limits.lower[1]))), z)
 
 
 # Algorithm 2, one iteration's bookkeeping and update for world w (one thread a world), after the horizon's loss
@@ -155,7 +216,7 @@ def update_plan(
         if scale >= 1.0:
             g = g / scale
         target = project_tool_point(nozzle_x_in[t, w] - lr * g, limits)
-        prev = project_tool_point(clip_tool_step(prev, target, limits.max_step), limits)
+        prev = step_tool_point(prev, target, limits)
         nozzle_x_out[t, w] = prev
 
 
@@ -184,6 +245,52 @@ def project_tool_points(
     point_out[i] = project_tool_point(point_in[i], limits)
 
 
+# Each tool step of a closed loop (step_tool_point): the baselines', the travel's and the environments' moves.
+@wp.kernel(module=DISCRETE_MODULE)
+def step_tool_points(
+    # Model:
+    limits: ToolLimits,
+    # In:
+    previous_in: wp.array(dtype=wp.vec3),
+    target_in: wp.array(dtype=wp.vec3),
+    # Out:
+    point_out: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    point_out[i] = step_tool_point(previous_in[i], target_in[i], limits)
+
+
+# The tool's floor at node (i, k) of an x–z grid: the box's top where that point is inside the tissue (winding
+# number), else a ray straight down (−y) from there: the height where it first meets the tissue, the box's bottom
+# where it meets nothing above it. A height within ``snap`` of the bottom is the bottom: the box's floor is the
+# tissue's lowest top, and the ray's float32 distance from the top would otherwise lift a tip on it by ~1e-6 cm.
+@wp.kernel(module=DISCRETE_MODULE)
+def measure_tool_floor(
+    # Model:
+    mesh: wp.uint64,
+    origin: wp.vec2,
+    cell: float,
+    bottom: float,
+    top: float,
+    snap: float,
+    # Out:
+    floor_out: wp.array2d(dtype=float),
+):
+    i, k = wp.tid()
+    start = wp.vec3(origin[0] + float(i) * cell, top, origin[1] + float(k) * cell)
+    height = bottom
+    inside = wp.mesh_query_point_sign_winding_number(mesh, start, 1.0e6)
+    if inside.result and inside.sign < 0.0:
+        height = top
+    else:
+        hit = wp.mesh_query_ray(mesh, start, wp.vec3(0.0, -1.0, 0.0), top - bottom)
+        if hit.result:
+            height = top - hit.t
+    if height < bottom + snap:
+        height = bottom
+    floor_out[i, k] = height
+
+
 # The warm start of a control step for world w: the previous best trajectory shifted by one step (its last point
 # repeated), each point made feasible and reachable from the one before, starting from the nozzle now:
 # u_t = Π(clip(u_{t-1}, Π(best_{min(t+1, h-1)}))) with u_{-1} the nozzle.
@@ -202,7 +309,7 @@ def warm_start_plan(
     prev = nozzle_now_in[w]
     for t in range(horizon):
         target = project_tool_point(best_nozzle_x_in[wp.min(t + 1, horizon - 1), w], limits)
-        prev = project_tool_point(clip_tool_step(prev, target, limits.max_step), limits)
+        prev = step_tool_point(prev, target, limits)
         nozzle_x_out[t, w] = prev
 
 
@@ -229,4 +336,4 @@ def finish_plan(
         for t in range(horizon):
             best_nozzle_x_out[t, w] = nozzle_x_in[t, w]
     first = best_nozzle_x_in[0, w]
-    target_out[w] = project_tool_point(clip_tool_step(nozzle_now_in[w], first, limits.max_step), limits)
+    target_out[w] = step_tool_point(nozzle_now_in[w], first, limits)

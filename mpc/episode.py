@@ -100,8 +100,9 @@ class EpisodeResult:
     interrupted: bool = False
     """The control loop was stopped early (``stop``): ``remaining`` and the metrics cover the steps done."""
     steps_in_tissue: int = 0
-    """Points of ``nozzle_path`` inside the tissue by more than ``TIP_IN_TISSUE`` (the walls' φ): the tool box's
-    floor is the lowest top of the tissue, so a tip can reach into raised tissue that is not an obstacle."""
+    """Points of ``nozzle_path`` inside the tissue by more than ``TIP_IN_TISSUE`` (the walls' φ). The tip stays
+    above the tissue's top (``ToolConstraints.floor``), so this counts only where the tissue reaches above the tool
+    box's top (the tip is held at that top, inside it) or constraints without a floor were given."""
     deepest_in_tissue: float = 0.0
     """How far inside the tissue the tip went at most [cm] (0 if never)."""
 
@@ -218,8 +219,7 @@ class CheckedPolicy:
                              f"step {step}")
         target = self._points(out[0], f"act's target at step {step}")
         here = np.broadcast_to(np.asarray(nozzle, float), target.shape)
-        m = self.constraints.max_step
-        target = self.constraints.project_points(here + np.clip(target - here, -m, m))
+        target = self.constraints.step_points(here, target)
         return target, (out[1] if isinstance(out[1], PlanInfo) else None)
 
     def _points(self, value, what: str) -> np.ndarray:

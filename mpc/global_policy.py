@@ -14,8 +14,8 @@ Algorithm 2 for every step near the blood and adds, per world:
    or to the episode's end if that comes first (travel to the cell at the step limit, then hold it; "stay" holds the
    nozzle where it is); the nozzle leaves when the best cell leaves fewer particles below y_goal than staying by more
    than ``margin`` (a fraction of staying's). A trip that cannot pay off before the episode ends is not taken.
-4. **Travel** at the tool's step limit, straight at the tool's lowest height, every point projected into the tool box
-   and out of the obstacles (the MPC's own projection); it arrives within one step of the goal, or ends where it is
+4. **Travel** at the tool's step limit, straight at the tool's lowest height, every point projected into the tool box,
+   out of the obstacles and onto the tissue where it rises (the MPC's own projection and step); it arrives within one step of the goal, or ends where it is
    when the projection holds it still for ``stuck`` steps (a wall in the way); then Algorithm 2 takes over from there
    with a fresh plan.
 
@@ -98,8 +98,7 @@ class GlobalParams:
 
 def travel_step(constraints: ToolConstraints, nozzle: np.ndarray, goal: np.ndarray) -> np.ndarray:
     """One step from ``nozzle`` towards ``goal`` (both (k, 3) [cm]) at the step limit, made feasible."""
-    m = constraints.max_step
-    return constraints.project_points(nozzle + np.clip(goal - nozzle, -m, m))
+    return constraints.step_points(nozzle, goal)
 
 
 class Routes:

@@ -9,10 +9,27 @@ from __future__ import annotations
 import numpy as np
 
 
-def project_points(lower, upper, obstacles, points) -> np.ndarray:
+def floor_height(floor, x, z) -> np.ndarray:
+    """The lowest tip height at (x, z): ``floor`` = (grid (nx, nz) [cm], origin (x, z) [cm], spacing [cm]) read
+    bilinearly, the grid's edge value beyond it; None: no floor (−∞)."""
+    x, z = np.asarray(x, float), np.asarray(z, float)
+    if floor is None:
+        return np.full(np.broadcast(x, z).shape, -np.inf)
+    grid, origin, cell = np.asarray(floor[0], float), np.asarray(floor[1], float), float(floor[2])
+    u = np.clip((x - origin[0]) / cell, 0.0, grid.shape[0] - 1)
+    v = np.clip((z - origin[1]) / cell, 0.0, grid.shape[1] - 1)
+    i0, k0 = np.floor(u).astype(int), np.floor(v).astype(int)
+    i1, k1 = np.minimum(i0 + 1, grid.shape[0] - 1), np.minimum(k0 + 1, grid.shape[1] - 1)
+    a, b = u - i0, v - k0
+    return ((1 - a) * (1 - b) * grid[i0, k0] + (1 - a) * b * grid[i0, k1] + a * (1 - b) * grid[i1, k0]
+            + a * b * grid[i1, k1])
+
+
+def project_points(lower, upper, obstacles, points, floor=None) -> np.ndarray:
     """The feasible point nearest to each point (..., 3): into the box [lower, upper], then out of each (inflated)
     obstacle through its nearest x–z side whose coordinate lies in the box (any side if none does); ties go to the
-    first of x low, x high, z low, z high. The tool is a vertical column, so it never leaves an obstacle upward."""
+    first of x low, x high, z low, z high; then up onto the ``floor`` (``floor_height``), not above the box. The
+    tool is a vertical column, so it never leaves an obstacle upward, and leaves the tissue only upward."""
     q = np.clip(np.asarray(points, dtype=float), lower, upper)
     flat = q.reshape(-1, 3).copy()
     for lo, hi in obstacles:
@@ -24,6 +41,7 @@ def project_points(lower, upper, obstacles, points) -> np.ndarray:
             inside_box = [e for e in exits if lower[e[1]] <= e[2] <= upper[e[1]]]
             distance, axis, value = min(inside_box or exits, key=lambda e: e[0])  # min keeps the first of equals
             flat[i, axis] = value
+    flat[:, 1] = np.minimum(np.maximum(flat[:, 1], floor_height(floor, flat[:, 0], flat[:, 2])), upper[1])
     return flat.reshape(q.shape)
 
 
@@ -33,15 +51,38 @@ def clip_step(previous, target, max_step: float) -> np.ndarray:
     return previous + np.clip(np.asarray(target, dtype=float) - previous, -max_step, max_step)
 
 
-def feasible_trajectory(lower, upper, obstacles, max_step, start, trajectory) -> np.ndarray:
+def step_point(lower, upper, obstacles, max_step, previous, target, floor=None) -> np.ndarray:
+    """One tool step from the feasible ``previous`` toward ``target`` (3,): the clipped target made feasible; where
+    that lies more than a step above ``previous`` (the floor rises steeply), the tip goes in x–z only to the first
+    point of the move (found on 4 097 samples) whose floor is more than a step up, and at most one step up."""
+    previous = np.asarray(previous, dtype=float)
+    c = clip_step(previous, target, max_step)
+    q = project_points(lower, upper, obstacles, c, floor)
+    climb = previous[1] + max_step
+    if q[1] <= climb:
+        return q
+    s = np.linspace(0.0, 1.0, 4097)
+    too_high = floor_height(floor, previous[0] + s * (q[0] - previous[0]), previous[2] + s * (q[2] - previous[2]))
+    first = int(np.argmax(too_high > climb)) if (too_high > climb).any() else len(s)
+    f = s[max(first - 1, 0)]
+    x, z = previous[0] + f * (q[0] - previous[0]), previous[2] + f * (q[2] - previous[2])
+    return np.array([x, min(climb, max(float(floor_height(floor, x, z)), c[1], lower[1])), z])
+
+
+def feasible_trajectory(lower, upper, obstacles, max_step, start, trajectory, floor=None) -> np.ndarray:
     """Each point of a trajectory (h, 3) made feasible and reachable from the one before, from ``start``."""
     out = np.empty_like(np.asarray(trajectory, dtype=float))
     prev = np.asarray(start, dtype=float)
     for t, point in enumerate(np.asarray(trajectory, dtype=float)):
-        prev = project_points(lower, upper, obstacles, clip_step(prev, project_points(lower, upper, obstacles, point),
-                                                                 max_step))
+        prev = step_point(lower, upper, obstacles, max_step, prev,
+                          project_points(lower, upper, obstacles, point, floor), floor)
         out[t] = prev
     return out
+
+
+def floor_of(constraints):
+    """A ``ToolConstraints``' floor as these functions take it: (grid, origin, spacing)."""
+    return constraints.floor, constraints.floor_origin, constraints.floor_cell
 
 
 def normalize_gradient(grad) -> np.ndarray:
@@ -66,7 +107,7 @@ class ReferenceMPC:
 
     def _feasible(self, now, u):
         c = self.c
-        return np.stack([feasible_trajectory(c.lower, c.upper, c.obstacles, c.max_step, now[w], u[:, w])
+        return np.stack([feasible_trajectory(c.lower, c.upper, c.obstacles, c.max_step, now[w], u[:, w], floor_of(c))
                          for w in range(u.shape[1])], axis=1)
 
     def act(self, state, nozzle):
@@ -103,5 +144,6 @@ class ReferenceMPC:
         never = ~np.isfinite(best_loss)
         best_u[:, never] = u[:, never]
         self.plan = best_u
-        targets = project_points(c.lower, c.upper, c.obstacles, clip_step(now, best_u[0], c.max_step))
+        targets = np.array([step_point(c.lower, c.upper, c.obstacles, c.max_step, now[w], best_u[0, w], floor_of(c))
+                            for w in range(b)])
         return targets, best_u.copy(), best_loss, it, np.asarray(losses), skipped, first_norm

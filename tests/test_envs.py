@@ -386,10 +386,10 @@ def test_randomization_draws_a_procedural_cavity_per_reset():
 
 def test_vector_metrics_carry_a_tau_not_reached_as_nan():
     """Worlds ending together, some having reached τ50 and some not (a new user's crash)."""
-    vec = gym.make_vec(envs.ENV_ID, num_envs=8, max_steps=68)
+    vec = gym.make_vec(envs.ENV_ID, num_envs=8, max_steps=67)
     vec.reset(seed=0)
     vec.action_space.seed(0)
-    for _ in range(68):
+    for _ in range(67):
         *_, info = vec.step(vec.action_space.sample())
     tau50 = info["metrics"]["tau50"]
     assert info["_metrics"].all() and np.isnan(tau50).any() and np.isfinite(tau50).any()

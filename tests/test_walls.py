@@ -355,10 +355,11 @@ def test_model_wall_distance_from_the_grid_and_from_the_mesh_agree():
     assert np.abs(dg[near] - dm.ravel()[near]).max() < 0.02
 
 
-def test_a_nozzle_inside_raised_tissue_is_counted_and_warned_about(tmp_path):
-    """The tool box's floor is the lowest top of the tissue, so in a bowl with a raised rim a baseline's fixed point
-    can lie inside the tissue: the episode counts those steps (and how deep), `hemosuction run` warns, naming the
-    fix; on case1 the count is 0."""
+def test_a_nozzle_held_inside_tissue_above_the_tool_box_is_counted_and_warned_about(tmp_path):
+    """The tip rides on the tissue's top (ToolConstraints.floor), but where the tissue reaches above the tool box's
+    top it is held at that top, inside: in a bowl whose toolMax is lowered below the sloping side under the fixed
+    emission point, the episode counts those steps (and how deep) and `hemosuction run` warns, naming the fix; with
+    the bowl's own tool box, and on case1, the count is 0."""
     import json
     import subprocess
     import sys
@@ -367,14 +368,18 @@ def test_a_nozzle_inside_raised_tissue_is_counted_and_warned_about(tmp_path):
 
     bowl = procedural.generate_cavity("bowl", 1)
     r = Episode(bowl.scene(), "fixed-emission", EpisodeSettings(warmup=5, steps=10), device="cpu").run()[0][0]
-    assert r.steps_in_tissue == 11 and 0.5 < r.deepest_in_tissue < 1.5
+    assert r.steps_in_tissue == 0
     r = Episode(load_builtin("case1"), "fixed-emission", EpisodeSettings(warmup=5, steps=10), device="cpu").run()[0][0]
     assert r.steps_in_tissue == 0
     stage = procedural.write_cavity("bowl", 1, tmp_path / "bowl.usda")
+    text = stage.read_text()
+    assert "hemosuction:toolMax = (9.234547, 9, 10.397114)" in text  # the side under the emission point: 1.96 cm
+    stage.write_text(text.replace("hemosuction:toolMax = (9.234547, 9, 10.397114)",
+                                  "hemosuction:toolMax = (9.234547, 1.5, 10.397114)"))
     proc = subprocess.run([sys.executable, "-m", "hemosuction.tools.cli", "run", "--scene", str(stage), "--policy",
                            "fixed-emission", "--warmup", "5", "--steps", "10", "--device", "cpu", "--json",
                            str(tmp_path / "out.json")], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     data = json.loads((tmp_path / "out.json").read_text())
-    assert any("inside the tissue at 11 of 11 steps" in w and "obstacle" in w for w in data["warnings"])
-    assert data["variants"][0]["steps_in_tissue"] == 11
+    assert any("inside the tissue at 11 of 11 steps" in w and "toolMax" in w for w in data["warnings"])
+    assert data["variants"][0]["steps_in_tissue"] == 11 and 0.3 < data["variants"][0]["deepest_in_tissue"] < 0.6
