@@ -59,7 +59,7 @@ from .view import (
 )
 from .plan import (
     ToolLimits, begin_plan_iteration, clip_tool_step, finish_plan, measure_tool_floor, project_tool_point,
-    project_tool_points, step_tool_point, step_tool_points, tool_floor, update_plan, warm_start_plan,
+    project_tool_points, read_tool_floor, step_tool_point, step_tool_points, tool_floor, update_plan, warm_start_plan,
 )
 
 __all__ = [
@@ -148,6 +148,7 @@ __all__ = [
     "step_tool_points",
     "tool_floor",
     "measure_tool_floor",
+    "read_tool_floor",
     "ToolLimits",
     "warm_start_plan",
     "finish_plan",

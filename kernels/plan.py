@@ -260,6 +260,20 @@ def step_tool_points(
     point_out[i] = step_tool_point(previous_in[i], target_in[i], limits)
 
 
+# The lowest tip height under each point (tool_floor), for the host (ToolConstraints.floor_at).
+@wp.kernel(module=DISCRETE_MODULE)
+def read_tool_floor(
+    # Model:
+    limits: ToolLimits,
+    # In:
+    point_in: wp.array(dtype=wp.vec3),
+    # Out:
+    height_out: wp.array(dtype=float),
+):
+    i = wp.tid()
+    height_out[i] = tool_floor(limits, point_in[i][0], point_in[i][2])
+
+
 # The tool's floor at node (i, k) of an x–z grid: the box's top where that point is inside the tissue (winding
 # number), else a ray straight down (−y) from there: the height where it first meets the tissue, the box's bottom
 # where it meets nothing above it. A height within ``snap`` of the bottom is the bottom: the box's floor is the

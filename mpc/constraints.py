@@ -104,6 +104,18 @@ class ToolConstraints:
         floor rises steeply (``kernels.step_tool_point``). One launch; float32, returned as float64."""
         return self._launch(K.step_tool_points, previous, targets)
 
+    def floor_at(self, points) -> np.ndarray:
+        """The lowest tip height [cm] under each of ``points`` (..., 3) [cm] (their y unused): the floor read as the
+        projection reads it. Shape (...)."""
+        p = np.asarray(points, dtype=float)
+        flat = np.ascontiguousarray(p.reshape(-1, 3), dtype=np.float32)
+        dev = wp.get_device(self.device)
+        out = wp.empty(len(flat), dtype=float, device=dev)
+        if len(flat):
+            wp.launch(K.read_tool_floor, dim=len(flat), inputs=[self.limits(dev), wp.array(flat, dtype=wp.vec3,
+                      device=dev)], outputs=[out], device=dev)
+        return out.numpy().astype(float).reshape(p.shape[:-1])
+
     def _launch(self, kernel, *arrays) -> np.ndarray:
         p = np.broadcast_arrays(*[np.asarray(a, dtype=float) for a in arrays])
         flat = [np.ascontiguousarray(a.reshape(-1, 3), dtype=np.float32) for a in p]

@@ -48,16 +48,38 @@ class FixedPolicy:
 
 
 class PathPolicy:
-    """Moves the nozzle along a polyline at a constant speed (end-to-emit), then holds its last point."""
+    """Moves the nozzle along a polyline at a constant speed (end-to-emit), then holds its last point. The polyline is
+    laid on the tissue: where the tissue under a segment rises above it (``ToolConstraints.floor``), the segment is
+    cut into pieces of at most ``LAY_STEP`` and each point lifted onto the tissue (not above the tool box), so the
+    path climbs over a ridge and its length counts the climb."""
+
+    LAY_STEP = 0.02
+    """Longest piece of a segment laid on the tissue [cm]."""
 
     def __init__(self, name: str, waypoints, constraints: ToolConstraints, speed: float | None = None):
         self.name = name
         pts = np.array([constraints.project_point(p) for p in np.asarray(waypoints, dtype=float).reshape(-1, 3)])
-        self.waypoints = pts
+        self.waypoints = self.lay_on_tissue(pts, constraints)
         self.speed = constraints.max_step if speed is None else float(speed)
         """Distance along the path per step [cm] (at most the step limit, default exactly it)."""
-        seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        seg = np.linalg.norm(np.diff(self.waypoints, axis=0), axis=1)
         self._cum = np.concatenate([[0.0], np.cumsum(seg)])
+
+    @classmethod
+    def lay_on_tissue(cls, points: np.ndarray, constraints: ToolConstraints) -> np.ndarray:
+        """The polyline through ``points`` (k, 3) [cm] laid on the tissue: each segment as it is where the tissue
+        stays below it, else cut into pieces of at most ``LAY_STEP`` whose points are lifted onto the tissue."""
+        out = [points[:1]]
+        for a, b in zip(points[:-1], points[1:]):
+            pieces = max(int(np.ceil(np.max(np.abs(b - a)) / cls.LAY_STEP)), 1)
+            line = a + np.linspace(0.0, 1.0, pieces + 1)[1:, None] * (b - a)
+            lift = np.minimum(constraints.floor_at(line), constraints.upper[1]) - line[:, 1]
+            if lift.max() > 1e-5:
+                line[:, 1] += np.maximum(lift, 0.0)
+                out.append(line)
+            else:
+                out.append(b[None])
+        return np.concatenate(out, axis=0)
 
     def position_at(self, distance: float) -> np.ndarray:
         """The point at arc length ``distance`` [cm] along the path."""

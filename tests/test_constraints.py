@@ -141,3 +141,28 @@ def test_a_baseline_on_a_bowl_keeps_out_of_its_sloping_sides():
     path = np.asarray(r.nozzle_path)
     floor = R.floor_height(R.floor_of(ep.constraints), path[:, 0], path[:, 2])
     assert (floor > ep.constraints.lower[1] + 0.5).all() and np.allclose(path[:, 1], floor, atol=1e-3)
+
+
+def test_end_to_emit_walks_its_path_laid_on_the_tissue():
+    """End-to-emit's landmark path in a chain of pools crosses the raised passes between them: the path is laid on
+    the tissue (it climbs over each pass within the step limit, never inside the tissue), while on case1's flat
+    floor it is the landmark polyline itself."""
+    from hemosuction.mpc.policies import PathPolicy
+
+    scene = procedural.generate_cavity("pools", 1).scene()
+    ep = Episode(scene, "end-to-emit", EpisodeSettings(warmup=5, steps=120), device="cpu")
+    runs = [variants[0] for variants in ep.run()]  # one run per landmark path
+    c = ep.constraints
+    paths = [np.asarray(r.nozzle_path) for r in runs]
+    assert max(p[:, 1].max() for p in paths) > c.lower[1] + 0.5  # it climbed
+    for r, path in zip(runs, paths):
+        floor = R.floor_height(R.floor_of(c), path[:, 0], path[:, 2])
+        # Between two laid points 0.02 cm apart the path may cut under the tissue's curve, by less than the wall
+        # grid's own error (0.01 cm).
+        assert (path[:, 1] >= floor - 0.01).all() and np.abs(np.diff(path, axis=0)).max() <= c.max_step + 1e-6
+        assert r.steps_in_tissue == 0
+    case1 = load_builtin("case1")
+    flat = ToolConstraints.from_scene(case1)
+    waypoints = np.asarray(case1.landmarks.end_to_emit_paths[0], float)
+    laid = PathPolicy("end-to-emit", waypoints, flat).waypoints
+    np.testing.assert_array_equal(laid, np.array([flat.project_point(p) for p in waypoints]))
