@@ -15,9 +15,9 @@ Algorithm 2 for every step near the blood and adds, per world:
    nozzle where it is); the nozzle leaves when the best cell leaves fewer particles below y_goal than staying by more
    than ``margin`` (a fraction of staying's). A trip that cannot pay off before the episode ends is not taken.
 4. **Travel** at the tool's step limit, straight at the tool's lowest height, every point projected into the tool box,
-   out of the obstacles and onto the tissue where it rises (the MPC's own projection and step); it arrives within one step of the goal, or ends where it is
-   when the projection holds it still for ``stuck`` steps (a wall in the way); then Algorithm 2 takes over from there
-   with a fresh plan.
+   out of the obstacles and onto the tissue where it rises (the MPC's own projection and step); it arrives within one
+   step of the goal, or ends where it is when the projection holds it still for ``stuck`` steps (a wall in the way);
+   then Algorithm 2 takes over from there with a fresh plan.
 
 5. **A sweep at the start**: at t0 the nozzle may start anywhere, so Algorithm 3's start is weighed, by the same
    look-ahead to the episode's end, against two sweeps: one that starts at the farthest of the fullest cells and
@@ -164,12 +164,14 @@ def flow_sweep(x: np.ndarray, bleed: np.ndarray, reach: float, cell: float, dry_
     """A sweep along the blood's flow: waypoints (x, z) [cm] from the blood farthest from the ``bleed`` [cm] (3,) back
     to the bleed, for the blood ``x`` [cm] (n, 3) (active particles of one world).
 
-    The blood is binned on an x–z grid of ``cell``; the way from the bleed's cell to every cell is the shortest path
-    over the grid (8-connected) on which a step into a cell without blood costs ``dry_cost`` times one into a cell
-    with blood, so the way runs through the blood and crosses a dry pass between pools only where it must. The
-    sweep is the way to the farthest blood cell, walked back: its cells from the far end, each taken when it lies a
-    gate (``reach``, infinity norm) from the last one taken, then the bleed itself. The way the blood ran, walked
-    back, as the end-to-emit baseline walks its landmark path, but found in the blood."""
+    The blood is binned on an x–z grid of ``cell``; the way from the bleed's cell to every cell is the cheapest path
+    over the grid (8-connected). A step into a cell with blood costs its length divided by the cell's depth in the
+    blood (``blood_depth``: 1 at the blood's edge, 2 a cell further in, ...), so the way keeps to the middle of a
+    channel of blood rather than cutting its corners; a step into a cell without blood costs ``dry_cost`` times its
+    length, so the way crosses a dry pass between pools only where it must. The sweep is the way to the blood cell
+    farthest by that cost, walked back cell by cell to the bleed: the way the blood ran, as the end-to-emit baseline
+    walks its landmark path, but found in the blood. ``reach`` (the gate's half-side [cm]) ends the sweep at the
+    bleed once a cell lies in the bleed's own gate."""
     import heapq
 
     start = np.asarray(bleed, float)[[0, 2]]
@@ -181,6 +183,7 @@ def flow_sweep(x: np.ndarray, bleed: np.ndarray, reach: float, cell: float, dry_
     shape = np.maximum(idx.max(axis=0), np.floor((start - lo) / cell).astype(int)) + 2
     counts = np.zeros(shape, dtype=int)
     np.add.at(counts, (idx[:, 0], idx[:, 1]), 1)
+    cost = np.where(counts > 0, 1.0 / np.maximum(blood_depth(counts > 0), 1), dry_cost)
     source = tuple(np.floor((start - lo) / cell).astype(int))
     dist = np.full(shape, np.inf)
     prev = np.full((*shape, 2), -1, dtype=int)
@@ -194,24 +197,40 @@ def flow_sweep(x: np.ndarray, bleed: np.ndarray, reach: float, cell: float, dry_
         for a, b, length in moves:
             u, v = i + a, j + b
             if 0 <= u < shape[0] and 0 <= v < shape[1]:
-                nd = d + length * (1.0 if counts[u, v] > 0 else dry_cost)
+                nd = d + length * cost[u, v]
                 if nd < dist[u, v]:
                     dist[u, v] = nd
                     prev[u, v] = (i, j)
                     heapq.heappush(heap, (nd, (u, v)))
     wet = np.argwhere(counts > 0)
     here = tuple(wet[int(np.argmax(dist[wet[:, 0], wet[:, 1]]))])
-    chain = []
-    while here != source:
-        chain.append(lo + (np.asarray(here) + 0.5) * cell)
-        here = tuple(prev[here])
     chosen: list[np.ndarray] = []
-    for centre in chain:
+    while here != source:
+        centre = lo + (np.asarray(here) + 0.5) * cell
         if np.max(np.abs(centre - start)) < reach:
             break  # in the bleed's own gate: the sweep ends at the bleed
-        if not chosen or np.max(np.abs(centre - chosen[-1])) >= reach:
-            chosen.append(centre)
+        chosen.append(centre)
+        here = tuple(prev[here])
     return np.asarray([*chosen, start]).reshape(-1, 2)
+
+
+def blood_depth(wet: np.ndarray) -> np.ndarray:
+    """For each cell of a boolean grid, its chessboard distance in cells to the nearest cell that is not ``wet``
+    (0 there; the grid's outside counts as not wet)."""
+    depth = np.zeros(wet.shape, dtype=int)
+    inside = wet.copy()
+    level = 0
+    while inside.any():
+        level += 1
+        depth[inside] = level
+        padded = np.pad(inside, 1, constant_values=False)
+        rows, cols = inside.shape
+        shrunk = np.ones_like(inside)
+        for a in (0, 1, 2):
+            for b in (0, 1, 2):
+                shrunk &= padded[a:a + rows, b:b + cols]
+        inside = shrunk
+    return depth
 
 
 def blood_picture(x: np.ndarray, nozzle: np.ndarray, reach: float, cell: float):
@@ -481,5 +500,5 @@ def _ablation(name: str, params: GlobalParams, *, model, constraints, mpc=None, 
     return policy
 
 
-__all__ = ["GlobalParams", "MPCGlobalPolicy", "Routes", "blood_goals", "blood_picture", "flow_sweep", "no_flow_sweep",
-           "no_sweep", "no_travel_cost", "picture_only", "plan_tour", "travel_step", "with_tour"]
+__all__ = ["GlobalParams", "MPCGlobalPolicy", "Routes", "blood_depth", "blood_goals", "blood_picture", "flow_sweep",
+           "no_flow_sweep", "no_sweep", "no_travel_cost", "picture_only", "plan_tour", "travel_step", "with_tour"]

@@ -161,8 +161,8 @@ def test_a_tour_sweeps_from_the_farthest_full_cell_back_to_the_start():
 def test_a_flow_sweep_walks_the_blood_back_from_its_far_end_to_the_bleed():
     """Blood in an L (10 cm along x from the bleed, then 6 cm along z): the sweep starts at the far end of the L (the
     farthest by the way through the blood: the straight line to it is 11.7 cm, the way 16 cm) and comes back along
-    the L, never forth, with its stops a gate apart, to the bleed. A second pool 3 cm beyond a dry pass at the L's
-    far end is farther still: the sweep then starts there and crosses the pass."""
+    the L, never forth, cell by cell, to the bleed. A second pool 3 cm beyond a dry pass at the L's far end is
+    farther still: the sweep then starts there and crosses the pass."""
     along = np.arange(0.0, 10.01, 0.25)
     up = np.arange(0.25, 6.01, 0.25)
     blood = np.vstack([np.column_stack([along, np.ones_like(along), np.zeros_like(along)]),
@@ -175,12 +175,34 @@ def test_a_flow_sweep_walks_the_blood_back_from_its_far_end_to_the_bleed():
     along_l = np.where(legs[:, 1] > 0.9, 10.0 + legs[:, 1], legs[:, 0])  # the way along the L
     assert np.all(np.diff(along_l) < 0)  # back along the L, never forth
     steps = np.max(np.abs(np.diff(way, axis=0)), axis=1)
-    assert steps[:-1].min() >= 1.5 and steps.max() <= 2.5 and len(way) >= 9  # a gate apart, all along the L
+    assert np.allclose(steps[:-1], 1.0) and steps[-1] <= 2.5 and len(way) >= 14  # cell by cell, all along the L
     assert np.all(np.max(np.abs(legs - bleed[[0, 2]]), axis=1) >= 1.5)  # the bleed's own gate is its last stop
     pool = np.column_stack([np.full(8, 10.0) + np.arange(8) * 0.2, np.ones(8), np.full(8, 9.5)])
     way = flow_sweep(np.vstack([blood, pool]), bleed, reach=1.5, cell=1.0)
-    assert way[0][1] > 8.5 and way[1][1] > 5.0  # from the pool, over the pass, down the L
+    assert way[0][1] > 8.5 and 5.0 < way[3][1] < 7.0  # from the pool, over the pass, down the L
     np.testing.assert_allclose(flow_sweep(blood[:0], bleed, 1.5, 1.0), [bleed[[0, 2]]])
+
+
+def test_a_flow_sweep_keeps_to_the_middle_of_a_channel_of_blood():
+    """Blood filling a U-shaped channel 3 cm wide (the bleed at the end of one arm): the sweep starts at the end of
+    the other arm and walks back along the middle of each arm, not along the inner edge the shortest way would
+    hug; ``blood_depth`` is 1 at the blood's edge and 2 in the middle."""
+    from hemosuction.mpc.global_policy import blood_depth
+
+    g = np.arange(0.1, 10.0, 0.25)
+    xx, zz = np.meshgrid(g, g, indexing="ij")
+    u = ((zz < 3.0) | (xx < 3.0) | (zz > 7.0)) & (xx < 10.0)  # arms along x at z 0–3 and 7–10, joined at x 0–3
+    blood = np.column_stack([xx[u], np.ones(u.sum()), zz[u]])
+    bleed = np.array([9.5, 1.0, 8.5])
+    way = flow_sweep(blood, bleed, reach=1.5, cell=1.0)
+    assert way[0][0] > 8.0 and way[0][1] < 3.0  # the far arm's end
+    bottom, side, top = way[way[:, 1] < 2.9], way[(way[:, 1] > 3.1) & (way[:, 1] < 6.9)], way[way[:, 1] > 7.1]
+    assert len(bottom) >= 6 and len(side) >= 3 and len(top) >= 2
+    np.testing.assert_allclose(bottom[1:][bottom[1:, 0] > 3.0][:, 1], 1.5, atol=0.6)  # past its start: z 1–2
+    np.testing.assert_allclose(side[:, 0], 1.5, atol=0.6)  # the side arm's middle, x 1–2
+    wet = np.zeros((5, 5), bool)
+    wet[1:4, 1:4] = True
+    np.testing.assert_array_equal(blood_depth(wet)[1:4, 1:4], [[1, 1, 1], [1, 2, 1], [1, 1, 1]])
 
 
 def test_at_the_start_a_sweep_from_the_far_pool_back_is_weighed_against_algorithm_3s_start():
