@@ -354,7 +354,8 @@ class Episode:
                                                           "best_index": sr.best_index},
                 wall_time={k: v / worlds for k, v in clock.items()}, neighbor_overflow=run.neighbor_overflow,
                 lost_particles=int(counts[w, 3]), interrupted=run.interrupted,
-                steps_in_tissue=int(inside.sum()), deepest_in_tissue=float(max(depth[:, w].max(initial=0.0), 0.0)),
+                steps_in_tissue=int(inside.sum()),
+                deepest_in_tissue=float(max(depth[:, w].max(initial=0.0), 0.0)) + 0.0,  # never -0.0
             ))
         return results
 

@@ -108,6 +108,24 @@ def check_placement(scene: Scene, d: SceneDescription) -> None:
         raise scene_error(file, d.suction_path, "hemosuction:toolMin", f"the nozzle's lowest height "
                           f"{scene.tool_min[1]:.6g} cm lies above the tissue's rim (y = {rim:.6g} cm): it could not "
                           "reach the pool")
+    if _top_inside_tissue(scene):
+        raise scene_error(file, d.suction_path, "hemosuction:toolMax", f"the tool box {vec_text(scene.tool_min)} – "
+                          f"{vec_text(scene.tool_max)} cm lies inside the tissue: its top (y = "
+                          f"{scene.tool_max[1]:.6g} cm) is inside it everywhere, so the nozzle could never be above "
+                          "the tissue; raise toolMax's height above the cavity's floor")
+
+
+def _top_inside_tissue(scene: Scene, samples: int = 8) -> bool:
+    """Whether every point of a ``samples`` × ``samples`` grid (cell centres) over the tool box's top face lies
+    inside the solid (an odd number of the solid's surfaces above it on its vertical line)."""
+    lo, hi = np.asarray(scene.tool_min, float), np.asarray(scene.tool_max, float)
+    g = (np.arange(samples) + 0.5) / samples
+    for x in lo[0] + g * (hi[0] - lo[0]):
+        for z in lo[2] + g * (hi[2] - lo[2]):
+            crossings = heights_below(scene.tissue_vertices, scene.tissue_triangles, np.array([x, hi[1], z]))
+            if np.count_nonzero(crossings > hi[1]) % 2 == 0:
+                return False
+    return True
 
 
 def build_scene(description: SceneDescription) -> Scene:

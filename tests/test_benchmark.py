@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import csv
 import json
+from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -298,3 +300,24 @@ def test_ties_are_a_win_for_each():
     cell = s["cavities"]["b"]["policies"]["q"]
     assert cell["blood_left_ml"]["mean"] == pytest.approx(0.1 * 10 * 2.0)
     assert cell["wall_time"]["mean"] == 1.0  # the batch count is not a time
+    assert s["policies"]["p"]["runs_in_tissue"] == 0  # records without the count (older journals) count as clean
+
+
+def test_runs_whose_tip_went_into_the_tissue_are_counted_and_reported(bench):
+    """Every record carries the tip's steps inside the tissue (0 on these cavities, whose tool box reaches above
+    their tissue); a record with steps there is counted per policy and named in the report."""
+    out, _, records = bench
+    records = [dict(r) for r in records]
+    assert all(r["steps_in_tissue"] == 0 and 0.0 <= r["deepest_in_tissue"] < 0.1 for r in records)
+    records[0] = {**records[0], "steps_in_tissue": 7, "deepest_in_tissue": 0.4}
+    policy = records[0]["policy"]
+    config = json.loads((out / (Path(bm.JOURNAL).stem + "-config.json")).read_text())
+    cavities = sorted({bm.cavity_name(r) for r in records})
+    policies = sorted({r["policy"] for r in records})
+    summary = bm.benchmark_summary(config, records, cavities=cavities, policies=policies,
+                                   seeds=sorted({r["seed"] for r in records}))
+    assert summary["totals"][policy]["runs_in_tissue"] == 1
+    assert f"in 1 run(s) of `{policy}`" in bm.format_report(summary)
+    spec = SimpleNamespace(key=records[0]["key"], policy=policy, seed=records[0]["seed"])
+    line = bm.progress_line(spec, records[0], None, 1, 1)
+    assert line.endswith("the tip inside the tissue at 7 steps, up to 0.40 cm")

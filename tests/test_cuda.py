@@ -202,3 +202,20 @@ def test_cuda_kept_neighbor_rows_equal_fresh_ones_in_a_captured_graph():
                     np.testing.assert_array_equal(ra[i, :ca[i]], rb[i, :cb[i]])
             searches.append(kept.neighbor_searches)
         assert searches[0] == 6 and searches[1] == 6
+
+
+def test_cuda_tool_floor_projection_and_steps_agree_with_the_cpu():
+    """The tool's floor on a cavity whose tissue rises (a procedural chain of pools): the CUDA projection and steps,
+    climbs included, give the CPU's points to float32 rounding."""
+    from hemosuction.mpc import ToolConstraints
+    from hemosuction.scenes import procedural
+
+    scene = procedural.generate_cavity("pools", 1).scene()
+    cpu, gpu = (ToolConstraints.from_scene(scene, device=d) for d in ("cpu", "cuda:0"))
+    np.testing.assert_array_equal(cpu.floor, gpu.floor)  # measured once, on the CPU, for every device
+    rng = np.random.default_rng(0)
+    points = rng.uniform(scene.tool_min - 1.0, scene.tool_max + 1.0, (2000, 3))
+    np.testing.assert_allclose(gpu.project_points(points), cpu.project_points(points), atol=1e-5)
+    prev = cpu.project_points(points)
+    target = prev + rng.uniform(-0.3, 0.3, prev.shape)
+    np.testing.assert_allclose(gpu.step_points(prev, target), cpu.step_points(prev, target), atol=1e-5)

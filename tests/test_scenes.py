@@ -475,6 +475,11 @@ def _wide_domain_bleed_beside_the_tissue(stage):
     _move(E, (15.0, 1.5, 4.0))(stage)
 
 
+def _tool_box_inside_the_floor(stage):
+    _set(S, "hemosuction:toolMin", F3, Gf.Vec3f(0, 0.2, 0))(stage)
+    _set(S, "hemosuction:toolMax", F3, Gf.Vec3f(9.5, 0.8, 7.7))(stage)  # case1's floor: the tissue up to y = 1
+
+
 def _path_leaves_the_domain(stage):
     UsdGeom.BasisCurves(stage.GetPrimAtPath(PATH1)).GetPointsAttr().Set(
         Vt.Vec3fArray([Gf.Vec3f(2, 1, 7), Gf.Vec3f(7, 1, 7), Gf.Vec3f(7, 1, -5), Gf.Vec3f(2, 1, 2)]))
@@ -539,6 +544,7 @@ REJECTIONS = {
     "path outside the domain": (_path_leaves_the_domain, PATH1, "points"),
     "tool box far from the bleed": (_set(S, "hemosuction:toolMin", F3, Gf.Vec3f(8, 1, 6)), S, "hemosuction:toolMin"),
     "tool box above the rim": (_set(S, "hemosuction:toolMin", F3, Gf.Vec3f(0, 5, 0)), S, "hemosuction:toolMin"),
+    "tool box inside the tissue": (_tool_box_inside_the_floor, S, "hemosuction:toolMax"),
 }
 
 PLACEMENT_WORDS = {
@@ -550,6 +556,7 @@ PLACEMENT_WORDS = {
     "path outside the domain": "(7, 1, -5)",
     "tool box far from the bleed": "could not reach the pool",
     "tool box above the rim": "above the tissue's rim",
+    "tool box inside the tissue": "inside it everywhere",
 }
 """What each placement rejection must say (so that an earlier, unrelated check cannot pass for it)."""
 

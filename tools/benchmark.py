@@ -278,8 +278,9 @@ def summarize_benchmark(records: list[dict], cavities: list[str], policies: list
     (``residual``, the ``policies`` reaching it) and the best single run (``run``: residual, policy, seed); totals
     the ``median_residual``, ``mean_residual``, ``worst_residual`` (and ``worst_cavity``) over the cavities it ran
     on, ``wins`` (ties counted for each tied policy), ``shared_wins`` (how many of those were tied), ``won`` (those
-    cavities), ``label``, ``cavities``, ``runs`` and ``wall_time`` (its runs' seconds, summed). A policy without
-    any record is left out of the totals. ``volume``: blood per particle [cm³] (default ``particle_volume()``)."""
+    cavities), ``label``, ``cavities``, ``runs``, ``wall_time`` (its runs' seconds, summed) and ``runs_in_tissue``
+    (its runs whose tip went into the tissue: ``steps_in_tissue`` > 0). A policy without any record is left out of
+    the totals. ``volume``: blood per particle [cm³] (default ``particle_volume()``)."""
     volume = particle_volume() if volume is None else float(volume)
     wanted = set(seeds) if seeds is not None else None
     groups: dict[tuple[str, str], list[dict]] = {}
@@ -322,6 +323,8 @@ def summarize_benchmark(records: list[dict], cavities: list[str], policies: list
             "shared_wins": sum(len(out_cavities[c]["best"]["policies"]) > 1 for c in wins),
             "won": wins,
             "wall_time": float(sum(s["wall_time"] for cell in cells for s in cell["per_seed"])),
+            "runs_in_tissue": sum(int(r.get("steps_in_tissue", 0) > 0)
+                                  for c in cavities for r in groups.get((c, p), [])),
         }
     return {"cavities": out_cavities, "policies": totals}
 
@@ -428,6 +431,10 @@ def format_report(summary: dict, *, detail: bool = True) -> str:
                      f"{t['cavities']}", f"{t['runs']}", f"{t['wall_time']:.1f}"])
     lines += _table(["policy", "median residual", "mean residual", "worst residual", "wins", "cavities", "runs",
                      "wall time [s]"], rows, "lrrrrrrr")
+    inside = {p: totals[p].get("runs_in_tissue", 0) for p in policies if totals[p].get("runs_in_tissue", 0)}
+    if inside:
+        lines += ["", "The nozzle tip went more than 0.1 cm into the tissue (where it reaches above the tool box's "
+                  "top) in " + ", ".join(f"{n} run(s) of `{p}`" for p, n in inside.items()) + "."]
     lines += ["", "## Residual per cavity", ""]
     rows = []
     for c in cavities:
@@ -652,9 +659,12 @@ def progress_line(spec, record: dict | None, error: str | None, done: int, total
     def tau(v):
         return "–" if v is None else f"{v:g}"
 
+    inside = record.get("steps_in_tissue", 0)
     return head + (f"residual {100 * s['residual']:.1f} %  blood left {s['blood_left_ml']:.2f} ml  "
                    f"tau50 {tau(s['tau50'])}  tau90 {tau(s['tau90'])}  path {s['path_length']:.2f} cm  "
-                   f"({s['wall_time']:.1f} s)")
+                   f"({s['wall_time']:.1f} s)"
+                   + (f"  the tip inside the tissue at {inside} steps, up to {record['deepest_in_tissue']:.2f} cm"
+                      if inside else ""))
 
 
 __all__ = [

@@ -61,7 +61,7 @@ POLICY_LABELS = {
 RECORD_KEYS = (
     "key", "scene", "policy", "point", "seed", "settings", "device", "emitter", *METRICS, "remaining",
     "nozzle_path", "start", "start_candidates", "variants", "blood_at_t0", "emitted", "lost_particles",
-    "neighbor_overflow", "skipped_updates", "wall_time",
+    "neighbor_overflow", "skipped_updates", "steps_in_tissue", "deepest_in_tissue", "wall_time",
 )
 """Keys of a record. ``point``: index into ``scenes.wall_emitters()`` or None (the scene's own bleed);
 ``emitter``: the bleed used (position [cm], direction, speed [cm/s]); ``remaining``: f(t) for t = t0 … t0 + steps;
@@ -69,8 +69,10 @@ RECORD_KEYS = (
 nozzle's start [cm] (None for several variants); ``start_candidates``: Algorithm 3's ``candidates`` [cm], the
 particles each left below y_goal (``remaining``) and the winner's ``best_index`` (MPC with start samples, else
 None); ``variants``: per variant its metrics and start, and with several variants also its ``remaining`` and
-``nozzle_path`` (a policy of one variant has one entry); ``wall_time``: seconds of warm-up, start selection and
-control (the only key that differs between two runs of the same spec)."""
+``nozzle_path`` (a policy of one variant has one entry); ``steps_in_tissue`` / ``deepest_in_tissue``: the
+nozzle's steps more than ``mpc.episode.TIP_IN_TISSUE`` inside the tissue (summed over the variants) and how deep at
+most [cm] (0 unless the tissue reaches above the tool box's top); ``wall_time``: seconds of warm-up, start
+selection and control (the only key that differs between two runs of the same spec)."""
 
 TIMING_KEYS = ("wall_time",)
 
@@ -187,6 +189,8 @@ def _record(spec: RunSpec, sc, dev, results: list, warm_time: float) -> dict:
         "lost_particles": int(sum(r.lost_particles for r in results)),
         "neighbor_overflow": int(sum(r.neighbor_overflow for r in results)),
         "skipped_updates": int(sum(r.skipped_updates for r in results)),
+        "steps_in_tissue": int(sum(r.steps_in_tissue for r in results)),
+        "deepest_in_tissue": float(max(r.deepest_in_tissue for r in results)) + 0.0,
         "wall_time": wall,
     }
     # Through JSON once, so a record in memory equals the same record read back from a journal.

@@ -606,8 +606,8 @@ def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, 
             warnings.append(f"{tag}the nozzle tip was inside the tissue at {r.steps_in_tissue} of "
                             f"{len(r.nozzle_path)} steps, up to {r.deepest_in_tissue:.2f} cm deep: where the tissue "
                             "reaches above the tool box's top (hemosuction:toolMax) the tip is held at that top, "
-                            "inside it; raise toolMax or mark that tissue as an \"obstacle\" to keep the nozzle "
-                            "out")
+                            f"inside it; raise toolMax's height (by at least {r.deepest_in_tissue:.2f} cm there) or "
+                            "mark that tissue as an \"obstacle\" to keep the nozzle out")
         if r.metrics.residual > 1.0:
             left = int(round(r.remaining[-1] * r.blood_at_t0))
             warnings.append(f"{tag}residual above 100 %: {left} particles lie below y_goal at the end against "
