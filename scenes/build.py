@@ -74,42 +74,54 @@ def bleed_problem(scene: Scene, bleed) -> str | None:
     return None
 
 
+def _placement_error(d: SceneDescription, path: str, attribute: str, message: str):
+    """A placement error: positions in it are the scene's (cm, y up), so for a stage in other units or Z up it says
+    how to read them as the stage's own."""
+    file = d.source or "<scene built in code>"
+    mpu, up = float(d.source_meters_per_unit), d.source_up_axis
+    if mpu != 0.01 or up != "Y":
+        scale = 0.01 / mpu
+        axes = "(x, −z, y)" if up == "Z" else "(x, y, z)"
+        message += (f" [positions in cm, y up; in this stage's units (metersPerUnit {mpu:g}, {up} up) a point "
+                    f"(x, y, z) cm is {axes} × {scale:g}]")
+    return scene_error(file, path, attribute, message)
+
+
 def check_placement(scene: Scene, d: SceneDescription) -> None:
     """What the schema cannot say: the bleed in the cavity's fluid region (inside the domain box, not deeper than
     :data:`INSIDE_TOLERANCE` in the solid, not above its rim, tissue below it), the nozzle's start and every
     landmark inside the domain box, and a tool box that comes within :data:`TOOL_REACH` of the bleed with a
     lowest height below the rim (so the nozzle can reach the pool). Raises SceneError naming prim and attribute."""
-    file = d.source or "<scene built in code>"
     where = "xformOp (world translation)"
     low, high = scene.domain_min, scene.domain_max
     bleed = np.asarray(d.emitter.position, dtype=float)
     box = f"{vec_text(low)} – {vec_text(high)} cm"
     problem = bleed_problem(scene, bleed)
     if problem is not None:
-        raise scene_error(file, d.emitter_path, where, problem)
+        raise _placement_error(d, d.emitter_path, where, problem)
     rim = tissue_rim(scene)
     start = np.asarray(d.suction.start, dtype=float)
     if _outside_box(start[None], low, high) is not None:
-        raise scene_error(file, d.suction_path, where, f"the nozzle's start {vec_text(start)} cm lies outside the "
+        raise _placement_error(d, d.suction_path, where, f"the nozzle's start {vec_text(start)} cm lies outside the "
                           f"domain box {box}")
     for path, attribute, points in d.landmark_points:
         point = _outside_box(np.asarray(points, dtype=float), low, high)
         if point is not None:
-            raise scene_error(file, path, attribute, f"the landmark point {vec_text(point)} cm lies outside the "
+            raise _placement_error(d, path, attribute, f"the landmark point {vec_text(point)} cm lies outside the "
                               f"domain box {box}")
     nearest = np.clip(bleed, scene.tool_min, scene.tool_max)
     gap = float(np.hypot(*(bleed - nearest)[[0, 2]]))
     if gap > TOOL_REACH:
-        raise scene_error(file, d.suction_path, "hemosuction:toolMin", f"the tool box {vec_text(scene.tool_min)} "
+        raise _placement_error(d, d.suction_path, "hemosuction:toolMin", f"the tool box {vec_text(scene.tool_min)} "
                           f"– {vec_text(scene.tool_max)} cm keeps the nozzle {gap:.3g} cm from the bleed at "
                           f"{vec_text(bleed)} cm in x–z (the suction reaches {TOOL_REACH:g} cm): it could not reach "
                           "the pool")
     if scene.tool_min[1] > rim:
-        raise scene_error(file, d.suction_path, "hemosuction:toolMin", f"the nozzle's lowest height "
+        raise _placement_error(d, d.suction_path, "hemosuction:toolMin", f"the nozzle's lowest height "
                           f"{scene.tool_min[1]:.6g} cm lies above the tissue's rim (y = {rim:.6g} cm): it could not "
                           "reach the pool")
     if _top_inside_tissue(scene):
-        raise scene_error(file, d.suction_path, "hemosuction:toolMax", f"the tool box {vec_text(scene.tool_min)} – "
+        raise _placement_error(d, d.suction_path, "hemosuction:toolMax", f"the tool box {vec_text(scene.tool_min)} – "
                           f"{vec_text(scene.tool_max)} cm lies inside the tissue: its top (y = "
                           f"{scene.tool_max[1]:.6g} cm) is inside it everywhere, so the nozzle could never be above "
                           "the tissue; raise toolMax's height above the cavity's floor")

@@ -772,3 +772,22 @@ def test_a_missing_scene_names_the_built_ins():
     """`resolve` of a name that is neither a file nor a built-in says which built-ins there are."""
     with pytest.raises(scenes.SceneError, match="no such file .and no built-in scene has that name: case1, case2"):
         scenes.resolve("case3")
+
+
+def test_a_placement_error_in_a_mm_z_up_stage_says_how_to_read_its_positions(tmp_path):
+    """Positions in placement errors are the scene's (cm, y up); for a stage in mm with Z up the message says how to
+    turn them into the stage's own coordinates, and that rule gives back the point the user wrote."""
+    from hemosuction.scenes import procedural
+
+    path = procedural.write_cavity("bowl", 1, tmp_path / "bowl-mm.usda", meters_per_unit=0.001, up_axis="Z")
+    stage = Usd.Stage.Open(str(path))
+    prim = stage.GetPrimAtPath("/Cavity/Landmarks/FixedEmission")
+    UsdGeom.Xformable(prim).GetOrderedXformOps()[0].Set(Gf.Vec3d(40.0, 900.0, 20.0))  # mm, Z up: far beside it
+    stage.Save()
+    with pytest.raises(scenes.SceneError) as info:
+        scenes.load(path)
+    message = str(info.value)
+    assert "outside the domain box" in message and "metersPerUnit 0.001, Z up" in message
+    assert "(x, −z, y) × 10" in message
+    cm = np.array([float(v) for v in message.split("the landmark point (")[1].split(")")[0].split(",")])
+    np.testing.assert_allclose(np.array([cm[0], -cm[2], cm[1]]) * 10, [40.0, 900.0, 20.0], atol=1e-3)
