@@ -508,3 +508,15 @@ def test_a_closed_pipe_on_stdout_is_quiet(tmp_path):
         err = proc.stderr.read().decode()
         assert proc.wait(timeout=300) == 1 and "Traceback" not in err and "BrokenPipe" not in err, err
         assert not [p for p in tmp_path.iterdir() if ".tmp" in p.name]
+
+
+def test_an_rrd_named_like_its_default_json_is_explained(tmp_path, monkeypatch, capsys):
+    """`--rrd out/x.json` alone: the JSON would go next to it under the same name; the error says so (a new user
+    read "--rrd, --json and --usd must name different files" having named only --rrd)."""
+    _no_simulation(monkeypatch)
+    assert run("--policy", "fixed-middle", "--rrd", tmp_path / "x.json") == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"hemosuction run: --rrd {tmp_path / 'x.json'}: the JSON summary goes next to it") and \
+        "--json" in err, err
+    assert run("--policy", "fixed-middle", "--rrd", tmp_path / "x.rrd", "--json", tmp_path / "x.rrd") == 2
+    assert "must name different files" in capsys.readouterr().err
