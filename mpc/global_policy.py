@@ -23,7 +23,10 @@ Algorithm 2 for every step near the blood and adds, per world:
    look-ahead to the episode's end, against two sweeps: one that starts at the farthest of the fullest cells and
    comes back through the others to Algorithm 3's start, and one along the blood's own flow (``flow_sweep``: from
    the blood farthest from the bleed, by the way through the blood, back to the bleed); where one leaves less blood
-   the nozzle starts the better one.
+   the nozzle starts the better one. Staying is what Algorithm 2 from Algorithm 3's start does: the winner's own
+   run of Algorithm 3's look-ahead (the episode's first steps if it stays), then the nozzle held where that run
+   ended, to the same horizon (``_algorithm2_then_hold``; holding from the start alone, before, made a sweep look
+   better than Algorithm 2 there where the pool by the start refills: case2, seed 1).
 
 The controller runs every step in every world (a travelling world's plan is not used); a look costs ``lookahead``
 forward steps of (1 + ``candidates``) worlds per world of the model, without gradients.
@@ -355,16 +358,19 @@ class MPCGlobalPolicy(MPCPolicy):
         self.look_loop.run(max(horizon, 1), nozzle=first, act=lambda now, at, s: (trips.step(at), None),
                            count=False, phase="lookahead")
         left = self.look_loop.counts_below().reshape(b, k)
+        local = self._algorithm2_then_hold(horizon)
         swept = []
         names = {1: "sweep start", 2: "flow sweep start"}
         for w, options in sweeps.items():
             best = min(options, key=lambda j: (left[w, j], j))
-            go = left[w, best] < left[w, 0] - max(2.0, g.margin * left[w, 0])
+            stay = left[w, 0] if local is None else local[w]
+            go = left[w, best] < stay - max(2.0, g.margin * stay)
             self.decisions.append({"step": 0, "world": w, "nozzle": start[w].tolist(),
                                    "options": [options[j].tolist() for j in sorted(options)],
                                    "kinds": [names[j] for j in sorted(options)],
-                                   "left": [int(left[w, 0]), *[int(left[w, j]) for j in sorted(options)]],
-                                   "lookahead": horizon, "go": bool(go), "choice": names[best] if go else None})
+                                   "left": [int(stay), *[int(left[w, j]) for j in sorted(options)]],
+                                   "held": int(left[w, 0]), "lookahead": horizon, "go": bool(go),
+                                   "choice": names[best] if go else None})
             if go:
                 points = options[best]
                 start[w] = points[0]
@@ -374,6 +380,25 @@ class MPCGlobalPolicy(MPCPolicy):
         if swept:
             self.controller.reset(start, worlds=swept)
         return start
+
+    def _algorithm2_then_hold(self, horizon: int) -> np.ndarray | None:
+        """What staying at Algorithm 3's start leaves after ``horizon`` steps, per world: Algorithm 2 from there for
+        the steps of Algorithm 3's look-ahead (its winner's run, ``StartResult.end``: the episode's own first steps),
+        then the nozzle held where that run ended. None where Algorithm 3 did not run or its look-ahead is longer."""
+        results = self.start_results
+        if not results or any(r.end is None for r in results) or results[0].end["steps"] > horizon:
+            return None
+        ends = [r.end for r in results]
+        state = self.model.state()
+        state.set_numpy(particle_x=np.concatenate([e["particle_x"] for e in ends]),
+                        particle_v=np.concatenate([e["particle_v"] for e in ends]),
+                        particle_status=np.concatenate([e["particle_status"] for e in ends]),
+                        sim_step=ends[0]["sim_step"])
+        loop = ClosedLoop(self.model)
+        loop.state.assign(state)
+        loop.run(horizon - ends[0]["steps"], nozzle=np.stack([e["nozzle"] for e in ends]), count=False,
+                 phase="lookahead")
+        return loop.counts_below()
 
     def act(self, state: State, nozzle: np.ndarray, step: int) -> tuple[np.ndarray, PlanInfo]:
         g = self.global_params

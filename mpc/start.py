@@ -26,6 +26,11 @@ class StartResult:
     """Particles left below y_goal after the look-ahead, shape (k,)."""
     best_index: int
     """The winner (the first of the fewest)."""
+    end: dict | None = None
+    """Where the winner's look-ahead ended, so where Algorithm 2 from this start is after ``steps`` control steps:
+    ``particle_x``, ``particle_v`` [cm, cm/s] (n, 3) and ``particle_status`` (n,) of its world, ``sim_step``, the
+    ``nozzle`` [cm] (3,) of the last step and the ``steps`` it ran (``mpc-global`` weighs its start sweeps against
+    this)."""
 
     @property
     def best(self) -> np.ndarray:
@@ -68,9 +73,10 @@ def replicate_state(source_model: Model, source: State, target_model: Model, wor
 
 
 def _lookahead(model: Model, state: State, starts: np.ndarray, constraints: ToolConstraints, params: MPCParams,
-               lookahead: int, progress=None, stop=None) -> np.ndarray:
+               lookahead: int, progress=None, stop=None) -> tuple[np.ndarray, dict, np.ndarray]:
     """Run the MPC for ``lookahead`` steps from ``state`` in every world (world w starts at starts[w]); return the
-    particles left below y_goal per world. ``stop()`` True after a step raises ``mpc.Interrupted``."""
+    particles left below y_goal per world, the final state on the host (``State.to_numpy``) and each world's nozzle
+    of the last step. ``stop()`` True after a step raises ``mpc.Interrupted``."""
     from .loop import ClosedLoop, Interrupted
 
     loop = ClosedLoop(model)
@@ -88,7 +94,7 @@ def _lookahead(model: Model, state: State, starts: np.ndarray, constraints: Tool
     run = loop.run(lookahead, nozzle=starts, act=act, count=False, observer=observe, stop=stop, phase="lookahead")
     if run.interrupted or (stop is not None and stop()):  # a stop during the last step ends the search too
         raise Interrupted("start", run.steps)
-    return loop.counts_below()
+    return loop.counts_below(), loop.state.to_numpy(), run.nozzle[-1]
 
 
 def select_starts(model: Model, state: State, constraints: ToolConstraints, params: MPCParams | None = None, *,
@@ -111,10 +117,24 @@ def select_starts(model: Model, state: State, constraints: ToolConstraints, para
         params=model.params, suction=model.suction, particles_per_world=model.particles_per_world,
         device=model.device,
     )
-    remaining = _lookahead(many, replicate_state(model, state, many, worlds), np.concatenate(candidates),
-                           constraints, params, lookahead, progress, stop).reshape(b, samples)
-    return [StartResult(candidates=candidates[w], remaining=np.asarray(remaining[w]),
-                        best_index=int(np.argmin(remaining[w]))) for w in range(b)]
+    remaining, host, nozzles = _lookahead(many, replicate_state(model, state, many, worlds),
+                                          np.concatenate(candidates), constraints, params, lookahead, progress, stop)
+    remaining = remaining.reshape(b, samples)
+    results = []
+    for w in range(b):
+        best = int(np.argmin(remaining[w]))
+        results.append(StartResult(candidates=candidates[w], remaining=np.asarray(remaining[w]), best_index=best,
+                                   end=_world_end(host, nozzles, w * samples + best, model.particles_per_world,
+                                                  lookahead)))
+    return results
+
+
+def _world_end(host: dict, nozzles: np.ndarray, world: int, n: int, steps: int) -> dict:
+    """``StartResult.end`` of one world of a look-ahead's final state."""
+    rows = slice(world * n, (world + 1) * n)
+    return {"particle_x": host["particle_x"][rows].copy(), "particle_v": host["particle_v"][rows].copy(),
+            "particle_status": host["particle_status"][rows].copy(), "sim_step": host["sim_step"].copy(),
+            "nozzle": np.array(nozzles[world], dtype=float), "steps": int(steps)}
 
 
 def select_start(model: Model, state: State, constraints: ToolConstraints, params: MPCParams | None = None, *,
@@ -135,8 +155,9 @@ def select_start(model: Model, state: State, constraints: ToolConstraints, param
     if batched:
         return select_starts(one, start, constraints, params, samples=samples, lookahead=lookahead, seeds=[seed],
                              progress=progress, stop=stop)[0]
-    remaining = np.array([
-        _lookahead(one, start, candidates[k : k + 1], constraints, params, lookahead, progress, stop)[0]
-        for k in range(samples)
-    ])
-    return StartResult(candidates=candidates, remaining=np.asarray(remaining), best_index=int(np.argmin(remaining)))
+    runs = [_lookahead(one, start, candidates[k : k + 1], constraints, params, lookahead, progress, stop)
+            for k in range(samples)]
+    remaining = np.array([r[0][0] for r in runs])
+    best = int(np.argmin(remaining))
+    return StartResult(candidates=candidates, remaining=np.asarray(remaining), best_index=best,
+                       end=_world_end(runs[best][1], runs[best][2], 0, one.particles_per_world, lookahead))

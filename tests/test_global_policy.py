@@ -228,3 +228,36 @@ def test_at_the_start_a_sweep_from_the_far_pool_back_is_weighed_against_algorith
     short = Episode(scene, "hemosuction.mpc.global_policy:no_sweep", settings, seeded=seeded)
     short.run()
     assert all(d["step"] > 0 for d in short.policies[0].decisions)
+
+
+def test_at_the_start_staying_is_algorithm_2_for_algorithm_3s_look_ahead_then_holding():
+    """With Algorithm 3's start, "stay" in the start's look-ahead is what staying does: Algorithm 2 from that start
+    for Algorithm 3's look-ahead (the winner's own run), then the nozzle held where it got to, to the horizon;
+    checked against that run done here step by step. Holding from the start alone is kept as ``held``."""
+    from hemosuction.mpc import MPCController
+    from hemosuction.mpc.loop import ClosedLoop
+
+    scene, seeded = _two_pools(bleed=True)
+    settings = EpisodeSettings(warmup=30, steps=40, horizon=4, iterations=2, start_samples=2, lookahead=8)
+    episode = Episode(scene, "mpc-global", settings, seeded=seeded)
+    episode.warm_up()
+    policy = episode.policies[0]
+    episode.loop.state.assign(episode.start_state)
+    policy.reset(scene, episode.loop.state)
+    first = policy.decisions[0]
+    assert first["step"] == 0 and first["lookahead"] == 40
+    start = policy.start_results[0].best
+
+    def left_after(mpc_steps: int) -> int:
+        loop = ClosedLoop(episode.model)
+        loop.state.assign(episode.start_state)
+        controller = MPCController(episode.model, episode.constraints, episode.mpc, solver=loop.solver)
+        controller.reset(start[None])
+        run = loop.run(mpc_steps, nozzle=start, act=lambda now, at, k: controller.act(now, at), count=False)
+        loop.run(40 - mpc_steps, nozzle=run.nozzle[-1], count=False)
+        return int(loop.counts_below()[0])
+
+    assert first["left"][0] == left_after(8)
+    assert first["held"] == left_after(0)
+    assert left_after(8) != left_after(0)  # the two differ here, so the check above tells them apart
+

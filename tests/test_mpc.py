@@ -190,6 +190,32 @@ def test_batched_start_selection_equals_one_at_a_time(small):
     assert len(set(serial.remaining.tolist())) > 1 or serial.remaining[0] < model.status_counts(state)[0, 1]
 
 
+def test_the_winners_end_is_where_algorithm_2_from_its_start_is_after_the_look_ahead(small):
+    """``StartResult.end`` (batched or one at a time) is the state and nozzle that Algorithm 2 run from the winning
+    start for the look-ahead's steps reaches in a model of its own: the episode's own first steps."""
+    from hemosuction.mpc.loop import ClosedLoop
+
+    scene, model, solver, state = small
+    c = ToolConstraints.from_scene(scene)
+    params = MPCParams(horizon=3, iterations=2)
+    batched = select_start(model, state, c, params, samples=3, lookahead=6, seed=4, batched=True)
+    serial = select_start(model, state, c, params, samples=3, lookahead=6, seed=4, batched=False)
+    loop = ClosedLoop(model)
+    loop.state.assign(state)
+    controller = MPCController(model, c, params, solver=loop.solver)
+    controller.reset(batched.best[None])
+    run = loop.run(6, nozzle=batched.best, act=lambda now, at, k: controller.act(now, at), count=False)
+    own = loop.state.to_numpy()
+    for result in (batched, serial):
+        end = result.end
+        assert end["steps"] == 6 and int(end["sim_step"][0]) == int(own["sim_step"][0])
+        np.testing.assert_array_equal(end["particle_status"], own["particle_status"])
+        np.testing.assert_allclose(end["particle_x"], own["particle_x"], atol=1e-5)
+        np.testing.assert_allclose(end["particle_v"], own["particle_v"], atol=1e-3)
+        np.testing.assert_allclose(end["nozzle"], run.nozzle[-1][0], atol=1e-6)
+    assert not np.allclose(batched.end["nozzle"], batched.best)  # Algorithm 2 moved the nozzle: a real end
+
+
 def test_batched_worlds_step_like_single_worlds(small):
     """Worlds of one model with different nozzles evolve exactly like separate single-world models."""
     scene, model, solver, state = small
