@@ -7,8 +7,10 @@ Algorithm 2 for every step near the blood and adds, per world:
 1. **A picture of the blood**: the active particles binned on an x–z grid of ``cell`` cm; a cell's *value* is the
    blood inside the suction's gate box around its centre, discounted by the travel to it,
    value / (1 + steps / ``travel_cost``) (steps: the infinity-norm distance over the step limit).
-2. **When to look**: every ``window`` steps once the nozzle has held its spot for ``hold`` steps, if at least
-   ``far_fraction`` of the blood lies outside the gate around the nozzle (else there is nothing to go to).
+2. **When to look**: every ``window`` steps once the nozzle has held its spot for ``hold`` steps, if Algorithm 2
+   has stalled there (the blood below y_goal fell by less than ``stall`` of itself since the last such check, the
+   start or the arrival: while it is clearing the pool it is left to it) and at least ``far_fraction`` of the blood
+   lies outside the gate around the nozzle (else there is nothing to go to).
 3. **Where to go, by look-ahead over batched worlds** (as Algorithm 3 chooses the start): the ``candidates`` best
    cells and "stay" run side by side as the worlds of one model, from a copy of the state, for ``lookahead`` steps
    or to the episode's end if that comes first (travel to the cell at the step limit, then hold it; "stay" holds the
@@ -59,6 +61,10 @@ class GlobalParams:
     """Steps a spot is held (after the start or an arrival) before the first look [steps]."""
     far_fraction: float = 0.1
     """Look only when at least this fraction of the blood lies outside the gate around the nozzle."""
+    stall: float = 0.2
+    """Look only when the blood below y_goal fell by less than this fraction of itself since the last check (or the
+    start, or the arrival); 1: whenever a look is due (looked every ``window`` steps from case2's seed 1 at step 24,
+    while Algorithm 2 was still clearing the pool by the start, and got there 13 steps later than ``mpc``)."""
     cell: float = 1.0
     """Side of a cell of the blood picture [cm]."""
     travel_cost: float = 100.0
@@ -90,6 +96,7 @@ class GlobalParams:
 
     def __post_init__(self) -> None:
         checks = {"window": self.window >= 1, "hold": self.hold >= 0, "far_fraction": 0 <= self.far_fraction <= 1,
+                  "stall": 0 <= self.stall <= 1,
                   "cell": self.cell > 0, "travel_cost": self.travel_cost > 0, "candidates": self.candidates >= 1,
                   "lookahead": self.lookahead >= 1, "margin": self.margin >= 0, "stuck": self.stuck >= 1,
                   "decide": self.decide in ("lookahead", "picture"), "advantage": self.advantage > 0,
@@ -307,6 +314,8 @@ class MPCGlobalPolicy(MPCPolicy):
         """Each travelling world's route (a cell, or a tour of cells)."""
         self.held = np.zeros(b, dtype=int)
         """Steps since the spot was taken (the start or an arrival)."""
+        self.checked = self.model.status_counts(state)[:, 1].astype(float)
+        """Blood below y_goal at each world's last stall check (or the start, or its arrival)."""
         self.decisions = []
         if self.global_params.sweep > 1:
             start = self._sweep_start(state, np.array(start, dtype=float))
@@ -406,6 +415,11 @@ class MPCGlobalPolicy(MPCPolicy):
         nozzle = np.array(np.broadcast_to(np.asarray(nozzle, float), target.shape))
         self.held += 1
         due = np.flatnonzero((self.mode == LOCAL) & (self.held >= g.hold) & ((self.held - g.hold) % g.window == 0))
+        if len(due) and g.stall < 1:
+            now = self.model.status_counts(state)[:, 1].astype(float)
+            stalled = now[due] > (1.0 - g.stall) * self.checked[due]
+            self.checked[due] = now[due]
+            due = due[stalled]
         if len(due):
             self._look(state, nozzle, due, step)
         arrived = []
@@ -416,6 +430,7 @@ class MPCGlobalPolicy(MPCPolicy):
                 arrived.append(w)
         if arrived:
             self.mode[arrived], self.held[arrived] = LOCAL, 0
+            self.checked[arrived] = self.model.status_counts(state)[arrived, 1]
             for w in arrived:
                 self.routes[w] = None
             self.controller.reset(target, worlds=arrived)  # Algorithm 2 plans afresh from where it arrived

@@ -261,3 +261,31 @@ def test_at_the_start_staying_is_algorithm_2_for_algorithm_3s_look_ahead_then_ho
     assert first["held"] == left_after(0)
     assert left_after(8) != left_after(0)  # the two differ here, so the check above tells them apart
 
+
+@pytest.mark.parametrize("stall", [0.2, 1.0])
+def test_it_looks_around_only_once_algorithm_2_has_stalled(stall):
+    """Looks fall due every ``window`` steps after ``hold``; with ``stall`` < 1 a due look happens only where the
+    blood below y_goal fell by less than ``stall`` of itself since the last due check (the start at first): while
+    Algorithm 2 is still clearing the pool it starts over, it is not taken away from it. ``stall`` = 1 looks at every
+    due check."""
+    from hemosuction.mpc import MPCGlobalPolicy
+
+    scene, seeded = _two_pools(bleed=False)
+    settings = EpisodeSettings(warmup=30, steps=60, horizon=6, iterations=3, start_samples=0)
+    episode = Episode(scene, None, settings, seeded=seeded)
+    g = GlobalParams(hold=4, window=4, sweep=0, stall=stall)
+    policy = MPCGlobalPolicy(episode.model, episode.constraints, episode.mpc, solver=episode.solver, start_samples=0,
+                             global_params=g, episode_steps=settings.steps)
+    result = episode.run_policy(policy)[0]
+    left = np.asarray(result.remaining)
+    looked = [d["step"] for d in policy.decisions]
+    assert looked
+    if stall == 1.0:
+        assert looked[0] == g.hold - 1  # the first check, at once
+        return
+    first, previous = looked[0], 0
+    for due in range(g.hold - 1, first + 1, g.window):  # the due checks up to the first look (act k sees k steps)
+        fell = 1.0 - left[due] / left[previous]
+        assert (fell < stall) == (due == first), (due, fell)
+        previous = due
+    assert first > g.hold - 1  # it was still clearing the near pool at the first check
