@@ -87,6 +87,9 @@ class GlobalParams:
     """Cells of the start sweep weighed against Algorithm 3's start at t0 (``_sweep_start``); 0: none."""
     flow_sweep: bool = True
     """Weigh a sweep along the blood's flow (``flow_sweep``) at t0 too."""
+    stay_runs_algorithm_2: bool = True
+    """At t0, staying is Algorithm 3's run of Algorithm 2 from its start, then holding (``_algorithm2_then_hold``);
+    False: holding the nozzle at the start for the whole look-ahead (as before; ``hold_to_stay`` for the ablation)."""
     decide: str = "lookahead"
     """How a look decides: ``"lookahead"`` (the options simulated side by side, the default) or ``"picture"`` (the
     ablation without simulation: go to the best cell when its discounted blood exceeds ``advantage`` times the blood
@@ -367,7 +370,7 @@ class MPCGlobalPolicy(MPCPolicy):
         self.look_loop.run(max(horizon, 1), nozzle=first, act=lambda now, at, s: (trips.step(at), None),
                            count=False, phase="lookahead")
         left = self.look_loop.counts_below().reshape(b, k)
-        local = self._algorithm2_then_hold(horizon)
+        local = self._algorithm2_then_hold(horizon) if g.stay_runs_algorithm_2 else None
         swept = []
         names = {1: "sweep start", 2: "flow sweep start"}
         for w, options in sweeps.items():
@@ -531,6 +534,17 @@ def no_travel_cost(**kwargs) -> MPCGlobalPolicy:
     return _ablation("mpc-global, no travel cost", GlobalParams(travel_cost=1e12), **kwargs)
 
 
+def hold_to_stay(**kwargs) -> MPCGlobalPolicy:
+    """The ablation of ``mpc-global`` whose t0 look-ahead models staying as holding the nozzle at Algorithm 3's
+    start, not as Algorithm 2 running there (plug-in, as ``picture_only``)."""
+    return _ablation("mpc-global, staying held at t0", GlobalParams(stay_runs_algorithm_2=False), **kwargs)
+
+
+def always_look(**kwargs) -> MPCGlobalPolicy:
+    """The ablation of ``mpc-global`` that looks around at every due step, stalled or not (plug-in)."""
+    return _ablation("mpc-global, no stall test", GlobalParams(stall=1.0), **kwargs)
+
+
 def _ablation(name: str, params: GlobalParams, *, model, constraints, mpc=None, solver=None, seeds=(0,),
               start_samples: int = 10, lookahead: int = 100, episode_steps: int | None = None,
               **_) -> MPCGlobalPolicy:
@@ -540,5 +554,6 @@ def _ablation(name: str, params: GlobalParams, *, model, constraints, mpc=None, 
     return policy
 
 
-__all__ = ["GlobalParams", "MPCGlobalPolicy", "Routes", "blood_depth", "blood_goals", "blood_picture", "flow_sweep",
-           "no_flow_sweep", "no_sweep", "no_travel_cost", "picture_only", "plan_tour", "travel_step", "with_tour"]
+__all__ = ["GlobalParams", "MPCGlobalPolicy", "Routes", "always_look", "blood_depth", "blood_goals", "blood_picture",
+           "flow_sweep", "hold_to_stay", "no_flow_sweep", "no_sweep", "no_travel_cost", "picture_only", "plan_tour",
+           "travel_step", "with_tour"]

@@ -260,6 +260,11 @@ def test_at_the_start_staying_is_algorithm_2_for_algorithm_3s_look_ahead_then_ho
     assert first["left"][0] == left_after(8)
     assert first["held"] == left_after(0)
     assert left_after(8) != left_after(0)  # the two differ here, so the check above tells them apart
+    held = Episode(scene, "hemosuction.mpc.global_policy:hold_to_stay", settings, seeded=seeded)
+    held.warm_up()
+    held.loop.state.assign(held.start_state)
+    held.policies[0].reset(scene, held.loop.state)
+    assert held.policies[0].decisions[0]["left"][0] == left_after(0)  # the ablation: staying is holding
 
 
 @pytest.mark.parametrize("stall", [0.2, 1.0])
