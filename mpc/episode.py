@@ -105,6 +105,9 @@ class EpisodeResult:
     box's top (the tip is held at that top, inside it) or constraints without a floor were given."""
     deepest_in_tissue: float = 0.0
     """How far inside the tissue the tip went at most [cm] (0 if never)."""
+    decisions: list = field(default_factory=list)
+    """This world's looks around of a policy that makes them (``mpc-global``: ``MPCGlobalPolicy.decisions``, without
+    their ``world``), in order; empty for the others."""
 
 
 def average_variants(results: list[EpisodeResult]) -> dict:
@@ -334,6 +337,7 @@ class Episode:
         counts = self.model.status_counts(self.loop.state)
         per_world = self.model.particles_per_world
         starts = getattr(policy, "start_results", None)
+        looks = list(getattr(policy, "decisions", None) or [])
         infos = [i for i in run.infos if i is not None]
         results = []
         depth = -self.model.wall_distance(run.nozzle)  # (steps + 1, worlds): > 0 inside the tissue
@@ -356,6 +360,7 @@ class Episode:
                 lost_particles=int(counts[w, 3]), interrupted=run.interrupted,
                 steps_in_tissue=int(inside.sum()),
                 deepest_in_tissue=float(max(depth[:, w].max(initial=0.0), 0.0)) + 0.0,  # never -0.0
+                decisions=[{k: v for k, v in d.items() if k != "world"} for d in looks if d.get("world", 0) == w],
             ))
         return results
 

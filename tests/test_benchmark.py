@@ -55,6 +55,7 @@ def test_writes_every_file(bench):
     for name in ("residuals.png", "curves.png"):
         assert (out / name).read_bytes()[:8] == PNG
     assert len(records) == 12 and all(set(ex.RECORD_KEYS) <= set(r) for r in records)
+    assert all(r["decisions"] == [] for r in records if r["policy"] in ("mpc", "fixed-end"))  # they make no looks
     assert {(bm.cavity_name(r), r["policy"], r["seed"]) for r in records} == {
         (c, p, s) for c in CAVITIES for p in POLICIES for s in (3, 4)}
     assert all(r["settings"] == SETTINGS for r in records)

@@ -76,6 +76,9 @@ def test_it_goes_to_blood_the_mpc_cannot_feel_and_clears_it():
     assert runs["mpc-global"][0].metrics.residual < runs["mpc"][0].metrics.residual - 0.3
     decisions = runs["mpc-global"][2].policies[0].decisions
     assert decisions[0]["go"] and decisions[0]["left"][0] > min(decisions[0]["left"][1:])
+    # the results carry them (what the run JSON and the benchmark's journal write), mpc's none
+    assert runs["mpc-global"][0].decisions == [{k: v for k, v in d.items() if k != "world"} for d in decisions]
+    assert runs["mpc"][0].decisions == []
     path = runs["mpc-global"][0].nozzle_path
     assert np.max(np.abs(np.diff(path, axis=0))) <= 0.05 + 1e-6
 

@@ -65,6 +65,12 @@ def test_every_policy_runs_end_to_end(policy, tmp_path):
     assert len(s["nozzle_path"]) == STEPS + 1
     steps = np.abs(np.diff(np.asarray(s["nozzle_path"]), axis=0))
     assert np.all(steps <= 0.05 + 1e-6)
+    decisions = s["variants"][0]["decisions"]
+    if policy == "mpc-global":  # its looks are in the JSON, the one at t0 first (it weighs the sweeps there)
+        assert decisions and decisions[0]["step"] == 0 and "kinds" in decisions[0]
+        assert decisions[0]["go"] == (s["start"]["choice"] != "algorithm 3")
+    else:
+        assert decisions == []
 
 
 def test_two_flow_ends_are_averaged(tmp_path):

@@ -61,7 +61,7 @@ POLICY_LABELS = {
 RECORD_KEYS = (
     "key", "scene", "policy", "point", "seed", "settings", "device", "emitter", *METRICS, "remaining",
     "nozzle_path", "start", "start_candidates", "variants", "blood_at_t0", "emitted", "lost_particles",
-    "neighbor_overflow", "skipped_updates", "steps_in_tissue", "deepest_in_tissue", "wall_time",
+    "neighbor_overflow", "skipped_updates", "steps_in_tissue", "deepest_in_tissue", "decisions", "wall_time",
 )
 """Keys of a record. ``point``: index into ``scenes.wall_emitters()`` or None (the scene's own bleed);
 ``emitter``: the bleed used (position [cm], direction, speed [cm/s]); ``remaining``: f(t) for t = t0 … t0 + steps;
@@ -71,7 +71,8 @@ particles each left below y_goal (``remaining``) and the winner's ``best_index``
 None); ``variants``: per variant its metrics and start, and with several variants also its ``remaining`` and
 ``nozzle_path`` (a policy of one variant has one entry); ``steps_in_tissue`` / ``deepest_in_tissue``: the
 nozzle's steps more than ``mpc.episode.TIP_IN_TISSUE`` inside the tissue (summed over the variants) and how deep at
-most [cm] (0 unless the tissue reaches above the tool box's top); ``wall_time``: seconds of warm-up, start
+most [cm] (0 unless the tissue reaches above the tool box's top); ``decisions``: the looks around of a policy that
+makes them (``mpc-global``: ``MPCGlobalPolicy.decisions``, the first variant's; empty for the others); ``wall_time``: seconds of warm-up, start
 selection and control (the only key that differs between two runs of the same spec)."""
 
 TIMING_KEYS = ("wall_time",)
@@ -191,6 +192,7 @@ def _record(spec: RunSpec, sc, dev, results: list, warm_time: float) -> dict:
         "skipped_updates": int(sum(r.skipped_updates for r in results)),
         "steps_in_tissue": int(sum(r.steps_in_tissue for r in results)),
         "deepest_in_tissue": float(max(r.deepest_in_tissue for r in results)) + 0.0,
+        "decisions": results[0].decisions,
         "wall_time": wall,
     }
     # Through JSON once, so a record in memory equals the same record read back from a journal.
