@@ -15,6 +15,7 @@ flags, draws progress and writes files.
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -54,6 +55,15 @@ class EpisodeSettings:
     """Steps each start candidate runs the MPC for [steps]."""
     seed: int = 0
     """Seed of Algorithm 3's candidate sampling (world w of a batch: ``Episode(seeds=…)``)."""
+
+    def __post_init__(self) -> None:
+        least = {"warmup": 0, "steps": 1, "horizon": 1, "iterations": 1, "start_samples": 0, "lookahead": 1, "seed": 0}
+        for name, low in least.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise TypeError(f"EpisodeSettings.{name} = {value!r} must be an integer (steps or a count)")
+            if value < low:
+                raise ValueError(f"EpisodeSettings.{name} = {value!r} must be >= {low}")
 
     @classmethod
     def from_dict(cls, settings: dict) -> "EpisodeSettings":
@@ -239,7 +249,8 @@ class CheckedPolicy:
 
 
 class Episode:
-    """A scene and its settings assembled for one policy (module docstring).
+    """A scene and its settings assembled for one policy (module docstring). ``scene``: a ``Scene``, or a built-in
+    name or USD path (``scenes.resolve``).
 
     ``emitters``: one bleed per world (default: the scene's, one world); ``seeds``: Algorithm 3's seed per world
     (default ``settings.seed`` everywhere); ``seeded``: particles [cm] (n, 3) placed in the cavity before the
@@ -250,6 +261,10 @@ class Episode:
     def __init__(self, scene, policy: str | None, settings: EpisodeSettings | None = None, *, emitters=None, seeds=None,
                  seeded=None, sim: SimParams | None = None, suction: SuctionParams | None = None,
                  mpc: MPCParams | None = None, device=None, batched_start: bool = True, extra_particles: int = 0):
+        if isinstance(scene, (str, os.PathLike)):
+            from hemosuction.scenes import resolve
+
+            scene = resolve(scene)
         self.scene = scene
         self.settings = settings or EpisodeSettings()
         self.mpc = mpc or self.settings.mpc()

@@ -98,15 +98,27 @@ class GlobalParams:
     """``decide="picture"``: how much more blood a cell must promise than the gate holds now."""
 
     def __post_init__(self) -> None:
-        checks = {"window": self.window >= 1, "hold": self.hold >= 0, "far_fraction": 0 <= self.far_fraction <= 1,
-                  "stall": 0 <= self.stall <= 1,
-                  "cell": self.cell > 0, "travel_cost": self.travel_cost > 0, "candidates": self.candidates >= 1,
-                  "lookahead": self.lookahead >= 1, "margin": self.margin >= 0, "stuck": self.stuck >= 1,
-                  "decide": self.decide in ("lookahead", "picture"), "advantage": self.advantage > 0,
-                  "tour": self.tour >= 0, "dwell": self.dwell >= 0, "sweep": self.sweep >= 0}
-        for name, ok in checks.items():
-            if not ok:
-                raise ValueError(f"GlobalParams.{name} = {getattr(self, name)!r} is out of range")
+        ints = {"window": 1, "hold": 0, "candidates": 1, "lookahead": 1, "stuck": 1, "tour": 0, "dwell": 0, "sweep": 0}
+        for name, low in ints.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise TypeError(f"GlobalParams.{name} = {value!r} must be an integer >= {low}")
+            if value < low:
+                raise ValueError(f"GlobalParams.{name} = {value!r} must be >= {low}")
+        reals = {"far_fraction": "[0, 1]", "stall": "[0, 1]", "margin": ">= 0", "cell": "> 0", "travel_cost": "> 0",
+                 "advantage": "> 0"}
+        for name, bound in reals.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+                raise TypeError(f"GlobalParams.{name} = {value!r} must be a number {bound}")
+            ok = {"[0, 1]": 0 <= value <= 1, ">= 0": value >= 0, "> 0": value > 0}[bound]
+            if not ok or not np.isfinite(value):
+                raise ValueError(f"GlobalParams.{name} = {value!r} must be {'in ' if bound[0] == '[' else ''}{bound}")
+        for name in ("flow_sweep", "stay_runs_algorithm_2"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise TypeError(f"GlobalParams.{name} = {getattr(self, name)!r} must be True or False")
+        if self.decide not in ("lookahead", "picture"):
+            raise ValueError(f"GlobalParams.decide = {self.decide!r} must be 'lookahead' or 'picture'")
 
 
 def travel_step(constraints: ToolConstraints, nozzle: np.ndarray, goal: np.ndarray) -> np.ndarray:

@@ -192,4 +192,5 @@ def baseline_variants(name: str, scene, constraints: ToolConstraints) -> list:
             raise ValueError(f"scene {scene.name!r} has neither endToEmitPath nor flowEnd, which 'end-to-emit' needs")
         emit = fixed_emission_point(scene)
         return [PathPolicy(name, [end, emit], constraints) for end in lm.flow_ends]
-    raise ValueError(f"unknown policy {name!r}; choose one of {', '.join(POLICY_NAMES)}")
+    raise ValueError(f"unknown policy {name!r}; choose one of {', '.join(POLICY_NAMES)} or a plugged-in "
+                     "'module:Class'")

@@ -125,6 +125,22 @@ def check_placement(scene: Scene, d: SceneDescription) -> None:
                           f"{vec_text(scene.tool_max)} cm lies inside the tissue: its top (y = "
                           f"{scene.tool_max[1]:.6g} cm) is inside it everywhere, so the nozzle could never be above "
                           "the tissue; raise toolMax's height above the cavity's floor")
+    scene.warnings.extend(placement_warnings(scene, d))
+
+
+def placement_warnings(scene: Scene, d: SceneDescription) -> list[str]:
+    """What loads but will not do what it says: a nozzle's start outside the tool box (a policy starting there
+    starts at its projection into the box). Each names the prim and attribute. (Landmark points are not checked
+    against the tissue: they are read in x–z, a policy sent there rides on the tissue's top, and the procedural
+    cavities put them at the tool's lowest height, often under a slope.)"""
+    out = []
+    start = np.asarray(d.suction.start, dtype=float)
+    inside = np.clip(start, scene.tool_min, scene.tool_max)
+    if np.any(np.abs(inside - start) > 1e-6):
+        out.append(f"{d.suction_path} xformOp (world translation): the nozzle's start {vec_text(start)} cm lies outside "
+                   f"the tool box {vec_text(scene.tool_min)} – {vec_text(scene.tool_max)} cm; a policy that starts there "
+                   "starts at its projection into the box (and onto the tissue)")
+    return out
 
 
 def _top_inside_tissue(scene: Scene, samples: int = 8) -> bool:

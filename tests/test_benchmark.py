@@ -180,6 +180,7 @@ def test_changed_settings_are_refused(bench, capsys):
     (["--policies", "mpc,_plugin_policy:Missing"], "'_plugin_policy:Missing': module '_plugin_policy'"),
     (["--policies", "no_such_module_xq:Policy"], "cannot import module 'no_such_module_xq'"),
     (["--policies", "_plugin_policy:"], "written module:Class"),
+    (["--policies", "mpc,_plugin_policy:NotAPolicy"], "the class NotAPolicy has no reset or act method"),
     (["--cavities", "trough-01,trough-99"], "--cavities: unknown trough-99; suite 'standard' has trough-01"),
     (["--suite", "nope"], "--suite: no suite 'nope'; suites: standard"),
     (["--address", "auto"], "--address is for --backend ray"),
@@ -247,16 +248,16 @@ def test_interrupt_keeps_the_journal_and_resumes(tmp_path, capsys, monkeypatch):
 
 
 def test_a_failing_plugin_is_reported_and_the_rest_scored(tmp_path, capsys):
-    """A plug-in whose object is no policy fails its runs (exit 1, the reason named); the others are scored and the
-    failed runs are listed as missing."""
+    """A plug-in that fails in its runs (a non-finite target) fails them (exit 1, the reason named); the others are
+    scored and the failed runs are listed as missing."""
     out = tmp_path / "b"
     code = benchmark("run", "--out", out, "--suite", "standard", "--cavities", "channel-02", "--policies",
-                     "fixed-middle,_plugin_policy:NotAPolicy", *TINY)
+                     "fixed-middle,_plugin_policy:NaNTarget", *TINY)
     assert code == 1
-    assert "'_plugin_policy:NotAPolicy': NotAPolicy has no reset or act method" in capsys.readouterr().err
+    assert "act's target at step 0 is not finite" in capsys.readouterr().err
     summary = json.loads((out / "summary.json").read_text())
     assert list(summary["totals"]) == ["fixed-middle"]
-    assert summary["missing"] == ["channel-02/_plugin_policy:NotAPolicy/seed=0"]
+    assert summary["missing"] == ["channel-02/_plugin_policy:NaNTarget/seed=0"]
     assert "Not in the journal" in (out / "report.md").read_text()
 
 

@@ -100,10 +100,34 @@ def test_until_it_first_looks_it_is_the_papers_mpc():
 
 
 def test_bad_global_params_are_named():
-    with pytest.raises(ValueError, match="GlobalParams.window"):
+    """Each bad field is named with the values it takes, wrong types included."""
+    with pytest.raises(ValueError, match=r"GlobalParams.window = 0 must be >= 1"):
         GlobalParams(window=0)
-    with pytest.raises(ValueError, match="GlobalParams.far_fraction"):
+    with pytest.raises(ValueError, match=r"GlobalParams.far_fraction = 1.5 must be in \[0, 1\]"):
         GlobalParams(far_fraction=1.5)
+    with pytest.raises(ValueError, match=r"GlobalParams.stall = 2 must be in \[0, 1\]"):
+        GlobalParams(stall=2)
+    with pytest.raises(TypeError, match=r"GlobalParams.stall = '0.5' must be a number"):
+        GlobalParams(stall="0.5")
+    with pytest.raises(TypeError, match=r"GlobalParams.lookahead = 2.5 must be an integer >= 1"):
+        GlobalParams(lookahead=2.5)
+    with pytest.raises(TypeError, match=r"GlobalParams.stay_runs_algorithm_2 = 'no' must be True or False"):
+        GlobalParams(stay_runs_algorithm_2="no")
+    with pytest.raises(ValueError, match=r"GlobalParams.decide = 'pictures' must be 'lookahead' or 'picture'"):
+        GlobalParams(decide="pictures")
+    with pytest.raises(ValueError, match=r"GlobalParams.cell = nan must be > 0"):
+        GlobalParams(cell=float("nan"))
+
+
+def test_bad_episode_settings_are_named():
+    """EpisodeSettings refuses what the command line refuses, naming the field."""
+    with pytest.raises(ValueError, match=r"EpisodeSettings.steps = -3 must be >= 1"):
+        EpisodeSettings(steps=-3)
+    with pytest.raises(ValueError, match=r"EpisodeSettings.lookahead = 0 must be >= 1"):
+        EpisodeSettings(lookahead=0)
+    with pytest.raises(TypeError, match=r"EpisodeSettings.horizon = 2.5 must be an integer"):
+        EpisodeSettings(horizon=2.5)
+    assert EpisodeSettings(warmup=0, start_samples=0).warmup == 0
 
 
 def test_bench_policy_times_both_mpcs_from_the_same_cavity():

@@ -791,3 +791,16 @@ def test_a_placement_error_in_a_mm_z_up_stage_says_how_to_read_its_positions(tmp
     assert "(x, −z, y) × 10" in message
     cm = np.array([float(v) for v in message.split("the landmark point (")[1].split(")")[0].split(",")])
     np.testing.assert_allclose(np.array([cm[0], -cm[2], cm[1]]) * 10, [40.0, 900.0, 20.0], atol=1e-3)
+
+
+def test_a_nozzle_start_outside_the_tool_box_loads_with_a_warning_naming_it(case1_file, tmp_path):
+    """The start below the tool's lowest height is kept in the scene (it is where the warm-up holds the nozzle) and
+    named in the warnings (which `scene validate` and the run JSON show); case1 as shipped has none."""
+    assert scenes.load(case1_file).warnings == []
+    low = scenes.load(case1_file).tool_min
+    path = edited(case1_file, tmp_path, _move(S, (3.0, float(low[1]) - 0.8, 4.0)))
+    scene = scenes.load(path)
+    np.testing.assert_allclose(scene.suction.start, [3.0, float(low[1]) - 0.8, 4.0], atol=1e-6)
+    assert len(scene.warnings) == 1
+    assert scene.warnings[0].startswith("/Cavity/Suction xformOp (world translation): the nozzle's start")
+    assert "lies outside the tool box" in scene.warnings[0]

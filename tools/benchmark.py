@@ -105,8 +105,9 @@ def parse_names(text: str) -> list[str]:
 
 
 def check_plugin(name: str) -> None:
-    """Check that plug-in ``module:Class`` can be made: the module imports and has a callable ``Class`` (the class
-    is called only in the run, with the model: ``mpc.episode.plugin_policies``). Raises ``BenchmarkError``."""
+    """Check that plug-in ``module:Class`` can be made: the module imports and has a callable ``Class``, which, if
+    it is a class, has ``reset`` and ``act`` (it is called only in the run, with the model:
+    ``mpc.episode.plugin_policies``; what a factory function returns is checked there). Raises ``BenchmarkError``."""
     import importlib
 
     module_name, _, attr = name.partition(":")
@@ -117,9 +118,14 @@ def check_plugin(name: str) -> None:
     except Exception as exc:  # noqa: BLE001 - ImportError, or whatever the module raises on import
         raise BenchmarkError(f"--policies: {name!r}: cannot import module {module_name!r} "
                              f"({type(exc).__name__}: {exc})") from None
-    if not callable(getattr(module, attr, None)):
+    made = getattr(module, attr, None)
+    if not callable(made):
         raise BenchmarkError(f"--policies: {name!r}: module {module_name!r} ({getattr(module, '__file__', '?')}) "
                              f"has no class or function {attr!r}")
+    if isinstance(made, type) and not (callable(getattr(made, "reset", None)) and callable(getattr(made, "act", None))):
+        raise BenchmarkError(f"--policies: {name!r}: the class {attr} has no reset or act method, so it is no policy "
+                             "(mpc.Policy: name, reset(scene, state, *, progress, stop) -> start, act(state, nozzle, "
+                             "step) -> (target, info))")
 
 
 def parse_policies(text: str) -> list[str]:
