@@ -321,3 +321,13 @@ def test_it_looks_around_only_once_algorithm_2_has_stalled(stall):
         assert (fell < stall) == (due == first), (due, fell)
         previous = due
     assert first > g.hold - 1  # it was still clearing the near pool at the first check
+
+
+def test_an_episode_takes_a_scene_by_name_or_path(tmp_path):
+    """Episode("case1", …) resolves the name as scenes.resolve does; a bad one is the loader's clear error."""
+    from hemosuction.scenes import SceneError, resolve
+
+    episode = Episode("case1", None, EpisodeSettings(warmup=0, steps=1, start_samples=0))
+    assert episode.scene.solid_hash == resolve("case1").solid_hash
+    with pytest.raises(SceneError, match="no such file"):
+        Episode(tmp_path / "nope.usda", None, EpisodeSettings(steps=1))
