@@ -128,12 +128,27 @@ def check_placement(scene: Scene, d: SceneDescription) -> None:
     scene.warnings.extend(placement_warnings(scene, d))
 
 
+RIM_TOLERANCE = 0.01
+"""How close [cm] to the rim's height the tissue under a landmark may come before ``placement_warnings`` says no
+blood can pool there."""
+
+
 def placement_warnings(scene: Scene, d: SceneDescription) -> list[str]:
     """What loads but will not do what it says: a nozzle's start outside the tool box (a policy starting there
-    starts at its projection into the box). Each names the prim and attribute. (Landmark points are not checked
-    against the tissue: they are read in x–z, a policy sent there rides on the tissue's top, and the procedural
-    cavities put them at the tool's lowest height, often under a slope.)"""
+    starts at its projection into the box), and a landmark point over tissue as high as its rim (no blood can pool
+    there: a policy sent there parks on the tissue's top). Each names the prim and attribute. (How deep a landmark
+    lies in the tissue is not checked: landmarks are read in x–z, a policy sent there rides on the tissue's top, and
+    the procedural cavities put them at the tool's lowest height, often under a slope.)"""
     out = []
+    rim = tissue_rim(scene)
+    for path, attribute, points in d.landmark_points:
+        for point in np.asarray(points, dtype=float).reshape(-1, 3):
+            tops = heights_below(scene.tissue_vertices, scene.tissue_triangles, point)
+            if len(tops) and float(tops.max()) >= rim - RIM_TOLERANCE:
+                out.append(f"{path} {attribute}: the landmark point {vec_text(point)} cm lies over tissue as high as "
+                           f"its rim (y = {rim:.6g} cm), where no blood can pool; a policy sent there parks on the "
+                           "tissue's top")
+                break
     start = np.asarray(d.suction.start, dtype=float)
     inside = np.clip(start, scene.tool_min, scene.tool_max)
     if np.any(np.abs(inside - start) > 1e-6):

@@ -804,3 +804,12 @@ def test_a_nozzle_start_outside_the_tool_box_loads_with_a_warning_naming_it(case
     assert len(scene.warnings) == 1
     assert scene.warnings[0].startswith("/Cavity/Suction xformOp (world translation): the nozzle's start")
     assert "lies outside the tool box" in scene.warnings[0]
+
+
+def test_a_landmark_over_tissue_as_high_as_its_rim_loads_with_a_warning(case1_file, tmp_path):
+    """A flow end moved onto case1's rim plateau (tissue up to y = 3 at x, z = 0.3 cm), where no blood pools, is
+    named; in the pool (case1's own) it is not."""
+    path = edited(case1_file, tmp_path, _move("/Cavity/Landmarks/FlowEnd1", (0.3, 1.0, 0.3)))
+    warnings = scenes.load(path).warnings
+    assert len(warnings) == 1 and warnings[0].startswith("/Cavity/Landmarks/FlowEnd1 xformOp (world translation)")
+    assert "lies over tissue as high as its rim (y = 3 cm)" in warnings[0]
