@@ -24,6 +24,7 @@ import numpy as np
 
 from hemosuction.pbf import Model, SimParams, SolverPBF, State, SuctionParams
 
+from .checks import check_integers
 from .constraints import ToolConstraints
 from .controller import MPCParams, PlanInfo
 from .loop import ClosedLoop, Interrupted, LoopRun, StepRecord, Tool
@@ -57,13 +58,8 @@ class EpisodeSettings:
     """Seed of Algorithm 3's candidate sampling (world w of a batch: ``Episode(seeds=…)``)."""
 
     def __post_init__(self) -> None:
-        least = {"warmup": 0, "steps": 1, "horizon": 1, "iterations": 1, "start_samples": 0, "lookahead": 1, "seed": 0}
-        for name, low in least.items():
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-                raise TypeError(f"EpisodeSettings.{name} = {value!r} must be an integer (steps or a count)")
-            if value < low:
-                raise ValueError(f"EpisodeSettings.{name} = {value!r} must be >= {low}")
+        check_integers("EpisodeSettings", self, {"warmup": 0, "steps": 1, "horizon": 1, "iterations": 1,
+                                                 "start_samples": 0, "lookahead": 1, "seed": 0})
 
     @classmethod
     def from_dict(cls, settings: dict) -> "EpisodeSettings":

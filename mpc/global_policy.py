@@ -42,6 +42,7 @@ import numpy as np
 
 from hemosuction.pbf import Model, SolverPBF, State
 
+from .checks import check_integers
 from .constraints import ToolConstraints
 from .controller import MPCParams, PlanInfo
 from .loop import ClosedLoop
@@ -98,13 +99,8 @@ class GlobalParams:
     """``decide="picture"``: how much more blood a cell must promise than the gate holds now."""
 
     def __post_init__(self) -> None:
-        ints = {"window": 1, "hold": 0, "candidates": 1, "lookahead": 1, "stuck": 1, "tour": 0, "dwell": 0, "sweep": 0}
-        for name, low in ints.items():
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-                raise TypeError(f"GlobalParams.{name} = {value!r} must be an integer >= {low}")
-            if value < low:
-                raise ValueError(f"GlobalParams.{name} = {value!r} must be >= {low}")
+        check_integers("GlobalParams", self, {"window": 1, "hold": 0, "candidates": 1, "lookahead": 1, "stuck": 1,
+                                              "tour": 0, "dwell": 0, "sweep": 0})
         reals = {"far_fraction": "[0, 1]", "stall": "[0, 1]", "margin": ">= 0", "cell": "> 0", "travel_cost": "> 0",
                  "advantage": "> 0"}
         for name, bound in reals.items():
