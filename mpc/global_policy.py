@@ -316,14 +316,14 @@ class MPCGlobalPolicy(MPCPolicy):
         self.look_loop = ClosedLoop(self.look)
         self.decisions: list[dict] = []
         """Every look around, in order, a dict each. Always: ``step`` (the control step; 0: the start), ``world``,
-        ``nozzle`` [cm] (where it was; at t0 Algorithm 3's start), ``go`` (it left), ``left`` (particles below y_goal
-        at the look-ahead's end, staying first, then each option in the order of ``options``) and ``lookahead``
-        (steps). At t0 (``step`` 0): ``options`` the sweeps' waypoints [cm] (not staying), ``kinds`` their names
-        ("sweep start", "flow sweep start"), ``held`` (what holding the nozzle at the start would leave; ``left[0]``
-        is Algorithm 2 there, then holding, where Algorithm 3 ran, else ``held``) and ``choice`` (the sweep taken, or None: Algorithm 3's start). Later:
-        ``options`` the routes of every option, staying's (the nozzle itself) first, ``far_fraction`` (blood outside
-        the gate) and ``choice`` ("cell", "tour" or None: it stayed). With ``decide="picture"``: ``options`` the best cell
-        only, ``gate``, ``score`` and ``far_fraction``, no ``left`` or ``lookahead``."""
+        ``nozzle`` [cm] (where it was; at t0 Algorithm 3's start), ``go`` (it left), ``left`` (particles below y_goal at
+        the look-ahead's end, staying first, then each option in the order of ``options``) and ``lookahead`` (steps). At
+        t0 (``step`` 0): ``options`` the sweeps' waypoints [cm] (not staying), ``kinds`` their names ("sweep start",
+        "flow sweep start"), ``held`` (what holding the nozzle at the start would leave; ``left[0]`` is Algorithm 2
+        there, then holding, where Algorithm 3 ran, else ``held``) and ``choice`` (the sweep taken, or None: Algorithm
+        3's start). Later: ``options`` the routes of every option, staying's (the nozzle itself) first, ``far_fraction``
+        (blood outside the gate) and ``choice`` ("cell", "tour" or None: it stayed). With ``decide="picture"``:
+        ``options`` the best cell only, ``gate``, ``score`` and ``far_fraction``, no ``left`` or ``lookahead``."""
 
     def reset(self, scene, state: State, *, progress=None, stop=None) -> np.ndarray:
         start = super().reset(scene, state, progress=progress, stop=stop)
