@@ -456,9 +456,8 @@ def refine_wall_sdf(
 # al. 2014 §6.1: the tangential displacement over the step, from ``particle_x_prev_in``, is cancelled or shortened by
 # μ times the penetration removed); μ = 0 skips it (the arithmetic of the frictionless walls, bit for bit).
 # The positions written, clamped into the domain box, are ``apply_wall_contacts``'s output bit for bit.
-@wp.kernel(module=DISCRETE_MODULE)
-def find_wall_contacts(
-    # Model:
+@wp.func(module=DISCRETE_MODULE)
+def trace_wall_contacts(
     sdf: wp.array3d(dtype=float),
     origin: wp.vec3,
     cell: float,
@@ -467,17 +466,15 @@ def find_wall_contacts(
     domain_hi: wp.vec3,
     wall_friction: float,
     smooth_normals: int,
-    # State in:
     particle_x_prev_in: wp.array(dtype=wp.vec3),
     particle_x_in: wp.array(dtype=wp.vec3),
     particle_status_in: wp.array(dtype=int),
-    # Out:
     contact_kind_out: wp.array2d(dtype=int),
     contact_normal_out: wp.array2d(dtype=wp.vec3),
     contact_point_out: wp.array(dtype=wp.vec3),
     particle_x_out: wp.array(dtype=wp.vec3),
+    i: int,
 ):
-    i = wp.tid()
     for k in range(CONTACT_SLOTS):
         contact_kind_out[i, k] = CONTACT_NONE
         contact_normal_out[i, k] = wp.vec3(0.0)
@@ -539,6 +536,34 @@ def find_wall_contacts(
                 if wall_friction > 0.0:
                     y = wall_contact_friction(wall_friction, n, a, y_before, y)
     particle_x_out[i] = clamp_into_domain(y, domain_lo, domain_hi, particle_radius)
+
+
+# computeBoundaryCollision on the distance grid, the discrete part (``trace_wall_contacts``), for every particle.
+@wp.kernel(module=DISCRETE_MODULE)
+def find_wall_contacts(
+    # Model:
+    sdf: wp.array3d(dtype=float),
+    origin: wp.vec3,
+    cell: float,
+    particle_radius: float,
+    domain_lo: wp.vec3,
+    domain_hi: wp.vec3,
+    wall_friction: float,
+    smooth_normals: int,
+    # State in:
+    particle_x_prev_in: wp.array(dtype=wp.vec3),
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    # Out:
+    contact_kind_out: wp.array2d(dtype=int),
+    contact_normal_out: wp.array2d(dtype=wp.vec3),
+    contact_point_out: wp.array(dtype=wp.vec3),
+    particle_x_out: wp.array(dtype=wp.vec3),
+):
+    i = wp.tid()
+    trace_wall_contacts(sdf, origin, cell, particle_radius, domain_lo, domain_hi, wall_friction, smooth_normals,
+                        particle_x_prev_in, particle_x_in, particle_status_in, contact_kind_out, contact_normal_out,
+                        contact_point_out, particle_x_out, i)
 
 
 # computeBoundaryCollision on the distance grid, the differentiable part: the projections ``find_wall_contacts``

@@ -76,6 +76,70 @@ def compute_lambda(
 # so that an iteration needs two launches, not four; they are also written to ``particle_x_out`` (by thread 0 of
 # each row) for the Δx pass and the next iteration. With ``apply_delta`` = 0 the positions are ``particle_x_in``
 # and ``particle_x_out`` is not written.
+@wp.func(module=MODULE)
+def sum_density_row(
+    kernel_radius: float,
+    particle_mass: float,
+    rest_density: float,
+    self_weight: float,
+    threads_per_row: int,
+    apply_delta: int,
+    particle_x_in: wp.array(dtype=wp.vec3),
+    delta_in: wp.array2d(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    neighbor_list_in: wp.array2d(dtype=int),
+    neighbor_count_in: wp.array(dtype=int),
+    particle_x_out: wp.array(dtype=wp.vec3),
+    density_out: wp.array2d(dtype=float),
+    grad_self_out: wp.array2d(dtype=wp.vec3),
+    grad_sq_out: wp.array2d(dtype=float),
+    i: int,
+    t: int,
+):
+    xi = corrected_position(particle_x_in, delta_in, apply_delta, threads_per_row, i)
+    if apply_delta != 0 and t == 0:
+        particle_x_out[i] = xi
+    if particle_status_in[i] == STATUS_ACTIVE:
+        h = kernel_radius
+        scale = particle_mass / rest_density
+        # A particle's own term W(0) is optional (the authors' code leaves it out).
+        if t == 0:
+            wp.atomic_add(density_out, i, 0, self_weight * particle_mass * poly6(0.0, h))
+        for k in range(t, neighbor_count_in[i], threads_per_row):
+            j = neighbor_list_in[i, k]
+            r = xi - corrected_position(particle_x_in, delta_in, apply_delta, threads_per_row, j)
+            wp.atomic_add(density_out, i, t, particle_mass * poly6(wp.dot(r, r), h))
+            g = spiky_grad(r, h) * scale
+            wp.atomic_add(grad_self_out, i, t, g)
+            wp.atomic_add(grad_sq_out, i, t, wp.dot(g, g))
+
+
+# The replay of ``sum_density_row`` in a generated backward pass: nothing. (By default Warp's backward kernel would run
+# the function again before its adjoint, adding the sums into the outputs a second time.)
+@wp.func_replay(sum_density_row)
+def replay_sum_density_row(
+    kernel_radius: float,
+    particle_mass: float,
+    rest_density: float,
+    self_weight: float,
+    threads_per_row: int,
+    apply_delta: int,
+    particle_x_in: wp.array(dtype=wp.vec3),
+    delta_in: wp.array2d(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    neighbor_list_in: wp.array2d(dtype=int),
+    neighbor_count_in: wp.array(dtype=int),
+    particle_x_out: wp.array(dtype=wp.vec3),
+    density_out: wp.array2d(dtype=float),
+    grad_self_out: wp.array2d(dtype=wp.vec3),
+    grad_sq_out: wp.array2d(dtype=float),
+    i: int,
+    t: int,
+):
+    pass
+
+
+# computeDensityConstraintMultiplier, part 1 (``sum_density_row``) with ``threads_per_row`` threads a particle.
 @wp.kernel(module=MODULE)
 def accumulate_density(
     # Model:
@@ -98,23 +162,9 @@ def accumulate_density(
     grad_sq_out: wp.array2d(dtype=float),
 ):
     i, t = wp.tid()
-    xi = corrected_position(particle_x_in, delta_in, apply_delta, threads_per_row, i)
-    if apply_delta != 0 and t == 0:
-        particle_x_out[i] = xi
-    if particle_status_in[i] != STATUS_ACTIVE:
-        return
-    h = kernel_radius
-    scale = particle_mass / rest_density
-    # A particle's own term W(0) is optional (the authors' code leaves it out).
-    if t == 0:
-        wp.atomic_add(density_out, i, 0, self_weight * particle_mass * poly6(0.0, h))
-    for k in range(t, neighbor_count_in[i], threads_per_row):
-        j = neighbor_list_in[i, k]
-        r = xi - corrected_position(particle_x_in, delta_in, apply_delta, threads_per_row, j)
-        wp.atomic_add(density_out, i, t, particle_mass * poly6(wp.dot(r, r), h))
-        g = spiky_grad(r, h) * scale
-        wp.atomic_add(grad_self_out, i, t, g)
-        wp.atomic_add(grad_sq_out, i, t, wp.dot(g, g))
+    sum_density_row(kernel_radius, particle_mass, rest_density, self_weight, threads_per_row, apply_delta,
+                    particle_x_in, delta_in, particle_status_in, neighbor_list_in, neighbor_count_in, particle_x_out,
+                    density_out, grad_self_out, grad_sq_out, i, t)
 
 
 # computeDensityConstraintMultiplier, part 2 (PBF eq. 11) as a pass of its own: λ_i of every particle from its
@@ -154,6 +204,84 @@ def artificial_pressure_power(q: float, n: float) -> float:
 # multipliers λ_i, λ_j are computed here from the density sums (``compute_lambda``), so they need no launch of their
 # own, and thread 0 of each row writes λ_i to ``lambda_out`` for the backward pass; with T = 1 they are read from
 # ``lambda_in`` (``compute_lambdas`` wrote them) and ``lambda_out`` is not written.
+@wp.func(module=MODULE)
+def sum_delta_row(
+    kernel_radius: float,
+    particle_mass: float,
+    rest_density: float,
+    relaxation: float,
+    scorr_k: float,
+    scorr_dq: float,
+    scorr_n: float,
+    threads_per_row: int,
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    density_in: wp.array2d(dtype=float),
+    grad_self_in: wp.array2d(dtype=wp.vec3),
+    grad_sq_in: wp.array2d(dtype=float),
+    lambda_in: wp.array(dtype=float),
+    neighbor_list_in: wp.array2d(dtype=int),
+    neighbor_count_in: wp.array(dtype=int),
+    lambda_out: wp.array(dtype=float),
+    delta_out: wp.array2d(dtype=wp.vec3),
+    i: int,
+    t: int,
+):
+    T = threads_per_row
+    li = float(0.0)
+    if T == 1:
+        li = lambda_in[i]
+    else:
+        li = compute_lambda(rest_density, relaxation, particle_status_in, density_in, grad_self_in, grad_sq_in, T, i)
+        if t == 0:
+            lambda_out[i] = li
+    if particle_status_in[i] == STATUS_ACTIVE:
+        h = kernel_radius
+        xi = particle_x_in[i]
+        w_dq = poly6(scorr_dq * scorr_dq, h)
+        scale = particle_mass / rest_density
+        for k in range(t, neighbor_count_in[i], T):
+            j = neighbor_list_in[i, k]
+            lj = float(0.0)
+            if T == 1:
+                lj = lambda_in[j]
+            else:
+                lj = compute_lambda(rest_density, relaxation, particle_status_in, density_in, grad_self_in, grad_sq_in,
+                                    T, j)
+            r = xi - particle_x_in[j]
+            s_corr = -scorr_k * artificial_pressure_power(poly6(wp.dot(r, r), h) / w_dq, scorr_n)
+            wp.atomic_add(delta_out, i, t, (li + lj + s_corr) * scale * spiky_grad(r, h))
+
+
+# The replay of ``sum_delta_row`` in a generated backward pass: nothing. (By default Warp's backward kernel would run
+# the function again before its adjoint, adding the sums into the outputs a second time.)
+@wp.func_replay(sum_delta_row)
+def replay_sum_delta_row(
+    kernel_radius: float,
+    particle_mass: float,
+    rest_density: float,
+    relaxation: float,
+    scorr_k: float,
+    scorr_dq: float,
+    scorr_n: float,
+    threads_per_row: int,
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    density_in: wp.array2d(dtype=float),
+    grad_self_in: wp.array2d(dtype=wp.vec3),
+    grad_sq_in: wp.array2d(dtype=float),
+    lambda_in: wp.array(dtype=float),
+    neighbor_list_in: wp.array2d(dtype=int),
+    neighbor_count_in: wp.array(dtype=int),
+    lambda_out: wp.array(dtype=float),
+    delta_out: wp.array2d(dtype=wp.vec3),
+    i: int,
+    t: int,
+):
+    pass
+
+
+# solveDensityConstraint (``sum_delta_row``) with ``threads_per_row`` threads a particle.
 @wp.kernel(module=MODULE)
 def accumulate_delta(
     # Model:
@@ -179,31 +307,9 @@ def accumulate_delta(
     delta_out: wp.array2d(dtype=wp.vec3),
 ):
     i, t = wp.tid()
-    T = threads_per_row
-    li = float(0.0)
-    if T == 1:
-        li = lambda_in[i]
-    else:
-        li = compute_lambda(rest_density, relaxation, particle_status_in, density_in, grad_self_in, grad_sq_in, T, i)
-        if t == 0:
-            lambda_out[i] = li
-    if particle_status_in[i] != STATUS_ACTIVE:
-        return
-    h = kernel_radius
-    xi = particle_x_in[i]
-    w_dq = poly6(scorr_dq * scorr_dq, h)
-    scale = particle_mass / rest_density
-    for k in range(t, neighbor_count_in[i], T):
-        j = neighbor_list_in[i, k]
-        lj = float(0.0)
-        if T == 1:
-            lj = lambda_in[j]
-        else:
-            lj = compute_lambda(rest_density, relaxation, particle_status_in, density_in, grad_self_in, grad_sq_in,
-                                T, j)
-        r = xi - particle_x_in[j]
-        s_corr = -scorr_k * artificial_pressure_power(poly6(wp.dot(r, r), h) / w_dq, scorr_n)
-        wp.atomic_add(delta_out, i, t, (li + lj + s_corr) * scale * spiky_grad(r, h))
+    sum_delta_row(kernel_radius, particle_mass, rest_density, relaxation, scorr_k, scorr_dq, scorr_n, threads_per_row,
+                  particle_x_in, particle_status_in, density_in, grad_self_in, grad_sq_in, lambda_in, neighbor_list_in,
+                  neighbor_count_in, lambda_out, delta_out, i, t)
 
 
 # Alg. 1 line 8 after the last iteration: x*_i ← x*_i + Δx_i (all its partial sums added in a fixed order), into a fresh

@@ -30,10 +30,40 @@ def emitted_count(emitter: EmitterData, step: int) -> int:
     return wp.min(rows * emitter.count_across, emitter.max_particles)
 
 
-# Emission (a bleed): copies the state and turns on, at their bleed point and with the jet's velocity, the waiting
-# particles whose row is due at this step; advances the step counter. Slot k of a world is emitted in row
-# k // count_across, due at step start + row · period; a row due a fraction of a step earlier starts that fraction
-# of a step's travel down the jet (so rows emitted in the same step never coincide).
+# Emission (a bleed), for particle i at the start of step ``step``: its position, velocity and status after the
+# emitters have turned on, at their bleed point and with the jet's velocity, the waiting particles whose row is due
+# at this step. Slot k of a world is emitted in row k // count_across, due at step start + row · period; a row due a
+# fraction of a step earlier starts that fraction of a step's travel down the jet (so rows emitted in the same step
+# never coincide).
+@wp.func(module=MODULE)
+def emitted_particle(
+    particles_per_world: int,
+    emitters: wp.array(dtype=EmitterData),
+    dt: float,
+    step: int,
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_v_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    i: int,
+):
+    x = particle_x_in[i]
+    v = particle_v_in[i]
+    status = particle_status_in[i]
+    if status == STATUS_WAITING:
+        e = emitters[i // particles_per_world]
+        k = i % particles_per_world
+        if k < emitted_count(e, step + 1):
+            slot = k % e.count_across
+            # A row due part-way through the step (more than one row per step) starts that far down the jet.
+            due = float(e.start_step) + float(k // e.count_across) * e.period
+            age = wp.clamp(float(step) - due, 0.0, 1.0)
+            x = e.position + e.across * (float(slot) - 0.5 * float(e.count_across - 1)) + e.velocity * (age * dt)
+            v = e.velocity
+            status = STATUS_ACTIVE
+    return x, v, status
+
+
+# Emission (``emitted_particle``) into a copy of the state (never the input); advances the step counter.
 @wp.kernel(module=MODULE)
 def emit_particles(
     # Model:
@@ -55,23 +85,19 @@ def emit_particles(
     step = sim_step_in[0]
     if i == 0:
         sim_step_out[0] = step + 1
-    x = particle_x_in[i]
-    v = particle_v_in[i]
-    status = particle_status_in[i]
-    if status == STATUS_WAITING:
-        e = emitters[i // particles_per_world]
-        k = i % particles_per_world
-        if k < emitted_count(e, step + 1):
-            slot = k % e.count_across
-            # A row due part-way through the step (more than one row per step) starts that far down the jet.
-            due = float(e.start_step) + float(k // e.count_across) * e.period
-            age = wp.clamp(float(step) - due, 0.0, 1.0)
-            x = e.position + e.across * (float(slot) - 0.5 * float(e.count_across - 1)) + e.velocity * (age * dt)
-            v = e.velocity
-            status = STATUS_ACTIVE
+    x, v, status = emitted_particle(particles_per_world, emitters, dt, step, particle_x_in, particle_v_in,
+                                    particle_status_in, i)
     particle_x_out[i] = x
     particle_v_out[i] = v
     particle_status_out[i] = status
+
+
+# Alg. 1 lines 1–2 for one particle: v ← v + Δt g, x* ← x + Δt v if it is active.
+@wp.func(module=MODULE)
+def predicted_position(gravity: wp.vec3, dt: float, x: wp.vec3, v: wp.vec3, status: int) -> wp.vec3:
+    if status == STATUS_ACTIVE:
+        return x + (v + gravity * dt) * dt
+    return x
 
 
 # Alg. 1 lines 1–2: v_i ← v_i + Δt g, x*_i ← x_i + Δt v_i for the active particles.
@@ -88,16 +114,32 @@ def predict_positions(
     particle_x_out: wp.array(dtype=wp.vec3),
 ):
     i = wp.tid()
-    x = particle_x_in[i]
-    if particle_status_in[i] == STATUS_ACTIVE:
-        x = x + (particle_v_in[i] + gravity * dt) * dt
-    particle_x_out[i] = x
+    particle_x_out[i] = predicted_position(gravity, dt, particle_x_in[i], particle_v_in[i], particle_status_in[i])
 
 
-# Alg. 1 lines 10–11: v_i ← (x*_i − x_i) / Δt, bounded by ``max_speed`` (a CFL-style guard), x_i ← x*_i; a particle
-# lifted to y ≥ y_goal is removed: it keeps its position, stops, and leaves the simulation (DESIGN §4 rule 3). A
-# particle whose new position is not finite is lost: it stays where it was, stops and is counted, never kept as
-# garbage. (The domain box clamps every active particle, so none can leave the scene's bounds.)
+# Alg. 1 lines 10–11 for one particle: v ← (x* − x) / Δt, bounded by ``max_speed`` (a CFL-style guard), x ← x*; a
+# particle lifted to y ≥ y_goal is removed: it keeps its position, stops, and leaves the simulation (DESIGN §4 rule
+# 3). A particle whose new position is not finite is lost: it stays where it was, stops and is counted, never kept
+# as garbage. (The domain box clamps every active particle, so none can leave the scene's bounds.)
+@wp.func(module=MODULE)
+def updated_particle(dt: float, max_speed: float, y_goal: float, x: wp.vec3, xp: wp.vec3, v: wp.vec3, status: int):
+    if status == STATUS_ACTIVE:
+        if wp.isfinite(xp[0]) and wp.isfinite(xp[1]) and wp.isfinite(xp[2]):
+            v = (xp - x) / dt
+            speed2 = wp.dot(v, v)
+            if speed2 > max_speed * max_speed:
+                v = v * (max_speed / wp.sqrt(speed2))
+            x = xp
+            if x[1] >= y_goal:
+                status = STATUS_REMOVED
+                v = wp.vec3(0.0)
+        else:
+            status = STATUS_LOST
+            v = wp.vec3(0.0)
+    return x, v, status
+
+
+# Alg. 1 lines 10–11 (``updated_particle``) for every particle.
 @wp.kernel(module=MODULE)
 def update_velocities(
     # Model:
@@ -115,23 +157,8 @@ def update_velocities(
     particle_status_out: wp.array(dtype=int),
 ):
     i = wp.tid()
-    status = particle_status_in[i]
-    x = particle_x_in[i]
-    v = particle_v_in[i]
-    if status == STATUS_ACTIVE:
-        xp = particle_x_pred_in[i]
-        if wp.isfinite(xp[0]) and wp.isfinite(xp[1]) and wp.isfinite(xp[2]):
-            v = (xp - x) / dt
-            speed2 = wp.dot(v, v)
-            if speed2 > max_speed * max_speed:
-                v = v * (max_speed / wp.sqrt(speed2))
-            x = xp
-            if x[1] >= y_goal:
-                status = STATUS_REMOVED
-                v = wp.vec3(0.0)
-        else:
-            status = STATUS_LOST
-            v = wp.vec3(0.0)
+    x, v, status = updated_particle(dt, max_speed, y_goal, particle_x_in[i], particle_x_pred_in[i], particle_v_in[i],
+                                    particle_status_in[i])
     particle_x_out[i] = x
     particle_v_out[i] = v
     particle_status_out[i] = status

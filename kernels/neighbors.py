@@ -42,8 +42,35 @@ def cell_key(world: int, c: wp.vec3i, dims: wp.vec3i, table_size: int, hashed: i
     return int(h % wp.uint32(table_size))
 
 
-# Counting sort, pass 1: each active particle's cell and its rank among the cell's particles; the counts are
-# zeroed before the launch. Also empties every neighbour row of the step.
+# Counting sort, pass 1, for particle i: its cell and its rank among the cell's particles (the counts are zeroed
+# before); also empties its neighbour row for the query.
+@wp.func(module=DISCRETE_MODULE)
+def bin_particle(
+    origin: wp.vec3,
+    inv_cell: float,
+    dims: wp.vec3i,
+    table_size: int,
+    hashed: int,
+    particles_per_world: int,
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    cell_count_out: wp.array(dtype=int),
+    particle_cell_out: wp.array(dtype=int),
+    particle_rank_out: wp.array(dtype=int),
+    neighbor_found_count_out: wp.array(dtype=int),
+    i: int,
+):
+    neighbor_found_count_out[i] = 0
+    if particle_status_in[i] != STATUS_ACTIVE:
+        particle_cell_out[i] = -1
+        return
+    c = cell_coord(particle_x_in[i], origin, inv_cell, dims)
+    key = cell_key(i // particles_per_world, c, dims, table_size, hashed)
+    particle_cell_out[i] = key
+    particle_rank_out[i] = wp.atomic_add(cell_count_out, key, 1)
+
+
+# Counting sort, pass 1 (``bin_particle``) over every particle; the counts are zeroed before the launch.
 @wp.kernel(module=DISCRETE_MODULE)
 def bin_particles(
     # Model:
@@ -62,18 +89,25 @@ def bin_particles(
     particle_rank_out: wp.array(dtype=int),
     neighbor_found_count_out: wp.array(dtype=int),
 ):
-    i = wp.tid()
-    neighbor_found_count_out[i] = 0
-    if particle_status_in[i] != STATUS_ACTIVE:
-        particle_cell_out[i] = -1
-        return
-    c = cell_coord(particle_x_in[i], origin, inv_cell, dims)
-    key = cell_key(i // particles_per_world, c, dims, table_size, hashed)
-    particle_cell_out[i] = key
-    particle_rank_out[i] = wp.atomic_add(cell_count_out, key, 1)
+    bin_particle(origin, inv_cell, dims, table_size, hashed, particles_per_world, particle_x_in, particle_status_in,
+                 cell_count_out, particle_cell_out, particle_rank_out, neighbor_found_count_out, wp.tid())
 
 
-# Counting sort, pass 3 (after the scan of the counts): each active particle into its cell's range.
+# Counting sort, pass 3 (after the scan of the counts): active particle i into its cell's range.
+@wp.func(module=DISCRETE_MODULE)
+def scatter_particle(
+    cell_start_in: wp.array(dtype=int),
+    particle_cell_in: wp.array(dtype=int),
+    particle_rank_in: wp.array(dtype=int),
+    cell_particles_out: wp.array(dtype=int),
+    i: int,
+):
+    key = particle_cell_in[i]
+    if key >= 0:
+        cell_particles_out[cell_start_in[key] + particle_rank_in[i]] = i
+
+
+# Counting sort, pass 3 (``scatter_particle``) over every particle.
 @wp.kernel(module=DISCRETE_MODULE)
 def scatter_particles(
     # State in:
@@ -83,10 +117,7 @@ def scatter_particles(
     # Out:
     cell_particles_out: wp.array(dtype=int),
 ):
-    i = wp.tid()
-    key = particle_cell_in[i]
-    if key >= 0:
-        cell_particles_out[cell_start_in[key] + particle_rank_in[i]] = i
+    scatter_particle(cell_start_in, particle_cell_in, particle_rank_in, cell_particles_out, wp.tid())
 
 
 # FindNeighboringParticles (paper Alg. 1, line 3): every active particle of the same world within the search
@@ -96,9 +127,8 @@ def scatter_particles(
 # the row's capacity are counted by ``sort_neighbor_rows``. With ``sort_in_place`` (one thread a row, the CPU) the
 # thread keeps its row sorted as it goes (insertion: the rows arrive nearly sorted, cell by cell) and writes the
 # final count and the overflow itself, so no sort pass is needed.
-@wp.kernel(module=DISCRETE_MODULE)
-def find_neighbors(
-    # Model:
+@wp.func(module=DISCRETE_MODULE)
+def find_neighbor_row(
     origin: wp.vec3,
     inv_cell: float,
     dims: wp.vec3i,
@@ -108,18 +138,17 @@ def find_neighbors(
     search_radius: float,
     threads_per_row: int,
     sort_in_place: int,
-    # State in:
     particle_x_in: wp.array(dtype=wp.vec3),
     particle_cell_in: wp.array(dtype=int),
     cell_start_in: wp.array(dtype=int),
     cell_count_in: wp.array(dtype=int),
     cell_particles_in: wp.array(dtype=int),
-    # Out:
     neighbor_found_count_out: wp.array(dtype=int),
     neighbor_found_out: wp.array2d(dtype=int),
     neighbor_overflow_out: wp.array(dtype=int),
+    i: int,
+    t: int,
 ):
-    i, t = wp.tid()
     if particle_cell_in[i] < 0:
         return
     world = i // particles_per_world
@@ -159,6 +188,34 @@ def find_neighbors(
         if found > capacity:
             neighbor_found_count_out[i] = capacity
             wp.atomic_add(neighbor_overflow_out, 0, found - capacity)
+
+
+# FindNeighboringParticles (``find_neighbor_row``) with ``threads_per_row`` threads a particle.
+@wp.kernel(module=DISCRETE_MODULE)
+def find_neighbors(
+    # Model:
+    origin: wp.vec3,
+    inv_cell: float,
+    dims: wp.vec3i,
+    table_size: int,
+    hashed: int,
+    particles_per_world: int,
+    search_radius: float,
+    threads_per_row: int,
+    sort_in_place: int,
+    # State in:
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_cell_in: wp.array(dtype=int),
+    cell_start_in: wp.array(dtype=int),
+    cell_count_in: wp.array(dtype=int),
+    cell_particles_in: wp.array(dtype=int),
+    # Out:
+    neighbor_found_count_out: wp.array(dtype=int),
+    neighbor_found_out: wp.array2d(dtype=int),
+    neighbor_overflow_out: wp.array(dtype=int),
+):
+    i, t = wp.tid()
+    find_neighbor_row(origin, inv_cell, dims, table_size, hashed, particles_per_world, search_radius, threads_per_row, sort_in_place, particle_x_in, particle_cell_in, cell_start_in, cell_count_in, cell_particles_in, neighbor_found_count_out, neighbor_found_out, neighbor_overflow_out, i, t)
 
 
 # The rows of ``find_neighbors`` in ascending order (each entry goes to its rank), whatever order the threads

@@ -90,3 +90,20 @@ class Arena:
             return False
         lo = self._grad.ptr
         return lo <= grad.ptr and grad.ptr + grad.capacity <= lo + self.nbytes
+
+
+def stacked(arrays: list[wp.array]) -> wp.array:
+    """The arrays of a list as one array with a leading dimension, a view (no copy): they must have one shape and
+    dtype and lie one after the other at one stride, as an arena hands out the copies of a scratch array (a kernel
+    that runs every solver iteration takes the iterations' arrays so). Gradients are not stacked."""
+    first = arrays[0]
+    stride = arrays[1].ptr - first.ptr if len(arrays) > 1 else _nbytes(first.size, first.dtype)
+    for k, a in enumerate(arrays):
+        if a.shape != first.shape or a.dtype != first.dtype or not a.is_contiguous or \
+                a.ptr != first.ptr + k * stride or a.device != first.device:
+            raise ValueError("stacked: the arrays do not lie one after the other at one stride "
+                             f"(array {k}: shape {a.shape}, dtype {a.dtype}, offset {a.ptr - first.ptr} bytes)")
+    view = wp.array(ptr=first.ptr, dtype=first.dtype, shape=(len(arrays), *first.shape),
+                    strides=(stride, *first.strides), device=first.device)
+    view._ref = list(arrays)  # keeps the arrays' memory alive as long as the view
+    return view

@@ -36,6 +36,15 @@ class SimParams:
     (``bench policy``), but on the CPU filtering a kept row costs about what searching one does, so it gains nothing
     there (``docs/BENCHMARKS.md``). 0 (the default): every step finds its rows afresh in every pass, as the plain
     ``SolverPBF.step`` always does."""
+    step_block: int = 0
+    """Threads of the one block that runs each world's whole forward step (issue 16, item 3;
+    ``kernels.step_world_in_block``): one launch a step in place of about 20, for worlds small enough that a GPU
+    would sit idle in each of the staged step's launches. 0 (the default): the staged step. The results are the
+    staged step's (bit for bit with one thread a block, which the CPU runs unless ``warp.config.enable_cpu_blocks``),
+    and a tape records the staged step's adjoints, so gradients are the same too. Needs the wall grid, a dense
+    neighbour table, at least one iteration, and none of the options with stages of their own (the kept rows of
+    ``neighbor_skin``, ``suction_each_iteration``, viscosity, vorticity, cohesion, adhesion): ``SolverPBF`` names
+    what is missing. At most 1024 (a CUDA block)."""
     particle_mass: float = 1.0
     """Particle mass (normalised) [g]."""
     rest_spacing: float = 0.7613
@@ -125,6 +134,7 @@ class SimParams:
             "kernel_radius": self.kernel_radius > 0,
             "search_factor": self.search_factor >= 1.0,
             "max_neighbors": self.max_neighbors >= 1,
+            "step_block": 0 <= self.step_block <= 1024 and float(self.step_block).is_integer(),
             "neighbor_skin": 0 <= self.neighbor_skin <= self.kernel_radius,
             "particle_mass": self.particle_mass > 0,
             "rest_spacing": 0 < self.rest_spacing < self.kernel_radius,
@@ -155,7 +165,7 @@ class SimParams:
                              f"{self.particle_radius:g} >= {self.kernel_radius:g} cm)")
         ranges = {"wall_cell": f"(0, particle_radius = {self.particle_radius:g}] cm", "cohesion": "[0, ∞)",
                   "adhesion": "[0, ∞) cm/s²", "wall_friction": "[0, ∞)",
-                  "neighbor_skin": f"[0, kernel_radius = {self.kernel_radius:g}] cm"}
+                  "neighbor_skin": f"[0, kernel_radius = {self.kernel_radius:g}] cm", "step_block": "[0, 1024], a whole number"}
         for name, ok in checks.items():
             value = getattr(self, name)
             if not ok or (isinstance(value, float) and not math.isfinite(value)):

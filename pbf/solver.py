@@ -24,9 +24,9 @@ import warp as wp
 
 from hemosuction import kernels as K
 
-from .arena import Arena, ArenaLayout
+from .arena import Arena, ArenaLayout, stacked
 from .model import Control, Model, State
-from .neighbors import NeighborCache, NeighborGrid
+from .neighbors import MAX_DENSE_CELLS, NeighborCache, NeighborGrid
 
 
 def _scratch_spec(model: Model) -> list[tuple[str, int | None, type, bool]]:
@@ -192,6 +192,26 @@ def adhesion_profile(particle_radius: float, kernel_radius: float, samples: int)
     return adhesion_strength(d, kernel_radius) / adhesion_strength(particle_radius, kernel_radius)[0]
 
 
+def block_step_problems(model: Model, neighbors: NeighborGrid) -> list[str]:
+    """What keeps ``model`` from running its step in one block a world (``SimParams.step_block``): the options with
+    stages the block does not run, each named as the field to change; empty if nothing does."""
+    p = model.params
+    problems = {
+        "the wall distance grid (SimParams.walls = 'sdf', or 'auto' where the grid fits; this model meets its walls "
+        "with the mesh)": model.walls is None,
+        "at least one solver iteration (SimParams.iterations = 0)": p.iterations < 1,
+        f"a dense neighbour table (this domain has more cells than {MAX_DENSE_CELLS} for its worlds)": neighbors.hashed,
+        f"SimParams.neighbor_skin = 0 (it is {p.neighbor_skin:g}: the kept rows are a stage of their own)":
+            p.neighbor_skin > 0.0,
+        "SimParams.suction_each_iteration = False": p.suction_each_iteration,
+        f"SimParams.xsph_viscosity = 0 (it is {p.xsph_viscosity:g})": p.xsph_viscosity != 0.0,
+        f"SimParams.vorticity_epsilon = 0 (it is {p.vorticity_epsilon:g})": p.vorticity_epsilon != 0.0,
+        f"SimParams.cohesion = 0 (it is {p.cohesion:g})": p.cohesion != 0.0,
+        f"SimParams.adhesion = 0 (it is {p.adhesion:g})": model.adhesion_stage,
+    }
+    return [what for what, present in problems.items() if present]
+
+
 class SolverPBF:
     """Position-based fluids with the suction displacement (paper Alg. 1)."""
 
@@ -205,6 +225,15 @@ class SolverPBF:
         self.sum_threads = sum_threads(model.device)
         """Threads a particle's neighbour sums are split over (``sum_threads``; a scratch holds one partial sum a
         thread, so set it before the scratch is made)."""
+        self.block_dim = int(p.step_block)
+        """Threads of the block a world's step runs in (``SimParams.step_block``), or 0: the staged step."""
+        if self.block_dim:
+            missing = block_step_problems(model, self.neighbors)
+            if missing:
+                raise ValueError(f"SimParams.step_block = {self.block_dim}: the one-block step needs "
+                                 + "; ".join(missing))
+            self.sum_threads = 1  # the block sums a row in one thread
+        self._recording = False  # True while step() only records the staged step's adjoints (the block ran it)
         self._scratch: StepScratch | None = None
         self.adhesion_profile = None
         """G(d) / G(r) over 0 ≤ d ≤ h, the adhesion's table (kernels/surface.py), when the model has the adhesion
@@ -247,9 +276,14 @@ class SolverPBF:
         return self._wide_neighbors
 
     def _launch(self, kernel, inputs, outputs, record: bool = True, dim=None):
+        dim = self.model.particle_count if dim is None else dim
+        if self._recording:  # the block ran the step: record what the staged step's launch would (its adjoint)
+            if record:
+                self._tape.record_launch(kernel, dim, 0, inputs, outputs, self.model.device)
+            return
         wp.launch(
             kernel,
-            dim=self.model.particle_count if dim is None else dim,
+            dim=dim,
             inputs=inputs,
             outputs=outputs,
             device=self.model.device,
@@ -259,6 +293,8 @@ class SolverPBF:
     def find_neighbors(self, particle_x: wp.array, status: wp.array, scratch: StepScratch) -> None:
         """FindNeighboringParticles (Alg. 1 line 3) into the scratch's neighbour list, afresh or from the rows the
         step keeps (``StepScratch.neighbor_cache``: the same rows); not recorded on a tape."""
+        if self._recording:
+            return
         rows = [particle_x, status, scratch.neighbor_list, scratch.neighbor_count, scratch.neighbor_overflow]
         if scratch.neighbor_cache is not None:
             scratch.neighbor_cache.rows(*rows)
@@ -395,11 +431,11 @@ class SolverPBF:
         """Advance ``state_in`` by one step into ``state_out`` (Alg. 1). ``state_in`` is never written.
 
         ``scratch`` holds this step's intermediates. To record the step, run it inside ``with tape:`` and pass that
-        ``tape`` (the solver records its hand-written adjoints on it) and a scratch of the step's own.
+        ``tape`` (the solver records its hand-written adjoints on it) and a scratch of the step's own. With
+        ``SimParams.step_block`` the step is one launch (``kernels.step_world_in_block``) and the tape gets the
+        adjoints of the staged step, which wrote the same scratch.
         """
-        m = self.model
-        p = m.params
-        dt = p.dt if dt is None else float(dt)
+        dt = self.model.params.dt if dt is None else float(dt)
         if state_in is state_out:
             raise ValueError("SolverPBF.step: state_in and state_out must be different states")
         if scratch is None:
@@ -411,8 +447,23 @@ class SolverPBF:
             if self._scratch is None or self._scratch.requires_grad != state_in.requires_grad:
                 self._scratch = self.make_scratch(state_in.requires_grad)
             scratch = self._scratch
-        ws = scratch
-        ws.reset()
+        scratch.reset()
+        if not self.block_dim:
+            self._staged_step(state_in, state_out, control, dt, scratch, tape)
+            return
+        self._step_in_block(state_in, state_out, control, dt, scratch)
+        if tape is not None:  # the staged step's adjoints, recorded without its launches
+            self._recording, self._tape = True, tape
+            try:
+                self._staged_step(state_in, state_out, control, dt, scratch, tape)
+            finally:
+                self._recording, self._tape = False, None
+
+    def _staged_step(self, state_in: State, state_out: State, control: Control, dt: float, ws: StepScratch,
+                     tape: wp.Tape | None) -> None:
+        """Alg. 1 as a sequence of launches into the scratch ``ws`` (reset), recording the adjoints on ``tape``."""
+        m = self.model
+        p = m.params
         status = ws.particle_status_emit
 
         # Emission of the bleed (discrete: writes the copy, never the input).
@@ -480,6 +531,44 @@ class SolverPBF:
         )
         if viscous:
             self._viscosity_vorticity(state_out, ws, dt)
+
+    def _step_in_block(self, state_in: State, state_out: State, control: Control, dt: float,
+                       ws: StepScratch) -> None:
+        """Alg. 1 for every world in one launch, world w in block w (``kernels.step_world_in_block``), into the
+        scratch arrays the staged step writes."""
+        m = self.model
+        p = m.params
+        g = m.walls
+        s = m.suction
+        nb = self.neighbors
+        first, last = ([ws.contact_kind[k], ws.contact_normal[k], ws.contact_point[k]] for k in (0, 1))
+        wp.launch_tiled(
+            K.step_world_in_block,
+            dim=[m.num_worlds],
+            inputs=[
+                m.particles_per_world, m.emitter_data, dt, wp.vec3(*p.gravity),
+                g.sdf, wp.vec3(*g.origin), g.cell, p.particle_radius, wp.vec3(*m.domain_min), wp.vec3(*m.domain_max),
+                p.wall_friction, int(p.wall_normals == "smooth"),
+                nb.origin, nb.inv_cell, nb.dims, nb.search_radius,
+                p.kernel_radius, p.particle_mass, m.rest_density, 1.0 if p.self_density else 0.0, p.relaxation,
+                p.scorr_k, p.scorr_dq * p.kernel_radius, p.scorr_n, p.iterations,
+                int(bool(control.suction)), s.strength, s.sigma_x, s.sigma_z, s.pull_strength, s.pull_softening,
+                s.gate_half_extent, s.gate_width, s.gate_height_offset, p.max_speed, s.y_goal,
+                state_in.sim_step, state_in.particle_x, state_in.particle_v, state_in.particle_status,
+                control.nozzle_x, control.row,
+            ],
+            outputs=[
+                ws.particle_x_emit, ws.particle_v_emit, ws.particle_status_emit, ws.particle_x_pred, *first,
+                ws.particle_x_bound, nb.cell_count, nb.cell_start, nb.cell_particles, nb.particle_cell,
+                nb.particle_rank, ws.neighbor_list, ws.neighbor_count, ws.neighbor_overflow,
+                stacked(ws.density), stacked(ws.grad_self), stacked(ws.grad_sq), stacked(ws.lam), stacked(ws.delta),
+                stacked(ws.particle_x_iter), ws.particle_x_suction, *last, ws.particle_x_final,
+                state_out.sim_step, state_out.particle_x, state_out.particle_v, state_out.particle_status,
+            ],
+            block_dim=self.block_dim,
+            device=m.device,
+            record_tape=False,
+        )
 
     def _surface_tension(self, x: wp.array, status: wp.array, ws: StepScratch, dt: float) -> wp.array:
         """Surface tension (Akinci et al. 2013, kernels/surface.py) moving the predicted positions by Δt² F / m, into

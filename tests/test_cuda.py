@@ -219,3 +219,41 @@ def test_cuda_tool_floor_projection_and_steps_agree_with_the_cpu():
     prev = cpu.project_points(points)
     target = prev + rng.uniform(-0.3, 0.3, prev.shape)
     np.testing.assert_allclose(gpu.step_points(prev, target), cpu.step_points(prev, target), atol=1e-5)
+
+
+@pytest.mark.parametrize("block", [32, 256])
+def test_cuda_block_step_matches_the_staged_step(block):
+    """On CUDA the one-block step (``SimParams.step_block``) follows the staged step: two worlds of case1 filling
+    and sucked at two nozzles for 150 steps end within float tolerance of it (the compilers fuse differently), with
+    the same particles removed up to a few; from one settled box, a taped horizon's gradient agrees within 1 %."""
+    from hemosuction.scenes import load_builtin
+
+    scene = load_builtin("case1")
+    flow = np.asarray(scene.landmarks.flow_middle, np.float32)
+    finals = []
+    with wp.ScopedDevice("cuda:0"):
+        for step_block in (0, block):
+            model = Model.from_scene(scene, params=SimParams(step_block=step_block), num_worlds=2, device="cuda:0")
+            solver = SolverPBF(model)
+            a, b = model.state(), model.state()
+            control = model.control()
+            control.set_nozzle(np.stack([flow, flow + [1.0, 0.0, 0.5]]))
+            for k in range(150):
+                control.suction = k >= 100
+                solver.step(a, b, control)
+                a, b = b, a
+            finals.append(a.to_numpy())
+    s0, s1 = finals[0]["particle_status"], finals[1]["particle_status"]
+    assert (s0 == 1).sum() > 100 and abs(int((s0 == 2).sum()) - int((s1 == 2).sum())) <= 3
+    both = (s0 == 1) & (s1 == 1)
+    assert np.median(np.linalg.norm(finals[0]["particle_x"][both] - finals[1]["particle_x"][both], axis=1)) < 1e-3
+
+    box, model, solver, state = settled("cuda:0")
+    with wp.ScopedDevice("cuda:0"):
+        grads = []
+        for step_block in (0, block):
+            one = Model.from_scene(box, params=SimParams(step_block=step_block), device="cuda:0")
+            rollout = Rollout(one, 10, solver=SolverPBF(one))
+            grads.append(rollout.loss_and_grad(replicate_state(model, state, one), trajectory([3.5, 1.0, 2.5]))[1])
+    assert np.linalg.norm(grads[0]) > 0.1
+    assert np.linalg.norm(grads[1] - grads[0]) / np.linalg.norm(grads[0]) <= 1e-2

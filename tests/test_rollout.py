@@ -278,12 +278,17 @@ def test_rollout_records_no_array_overwrite(tmp_path):
         proc = subprocess.run([sys.executable, str(script), which], capture_output=True, text=True, timeout=600)
         assert proc.returncode == 0 and "done" in proc.stdout, proc.stderr[-2000:]
         outputs[which] = proc.stdout + proc.stderr
-    # Warp's codegen check also looks at the discrete module's kernels (neighbour rows kept sorted in place, the
-    # plan update), which no tape ever records: only warnings about a differentiable kernel count.
+    # Warp's codegen check also looks at the kernels and functions of the discrete modules (neighbour rows kept
+    # sorted in place, the plan update, the one-block step), which no tape ever records: only warnings about a
+    # differentiable kernel count.
+    import types
+
     from hemosuction import kernels as K
 
-    discrete = {k.key for k in vars(K).values() if isinstance(k, wp.Kernel) and k.module.name == K.DISCRETE_MODULE}
-    assert {"find_neighbors", "find_contacts"} <= discrete
+    discrete = {obj.key for part in vars(K).values() if isinstance(part, types.ModuleType)
+                for obj in vars(part).values()
+                if getattr(getattr(obj, "module", None), "name", None) in (K.DISCRETE_MODULE, K.BLOCK_MODULE)}
+    assert {"find_neighbors", "find_neighbor_row", "find_contacts", "step_world_in_block"} <= discrete
 
     def recorded_warnings(text):
         return [line for line in text.splitlines()

@@ -30,7 +30,7 @@ def device_record(device) -> dict:
 
 
 def dam_break(particles: int, *, iterations: int, device, num_worlds: int = 1, layers: int = 4,
-              order: str = "grid", walls: str = "auto", neighbor_skin: float | None = None):
+              order: str = "grid", walls: str = "auto", neighbor_skin: float | None = None, step_block: int = 0):
     """A block of ``particles`` at rest spacing, ``layers`` deep, in the corner of a box half again as wide: model
     and state. (A tall cube does not hold up: with the authors' soft constraint, ε = 100 at dt = 0.01 s, a column
     more than a few centimetres deep collapses onto itself and explodes; the blood films of the paper are 1–3 layers.)
@@ -41,7 +41,7 @@ def dam_break(particles: int, *, iterations: int, device, num_worlds: int = 1, l
     from hemosuction.scenes import EmitterSpec
     from hemosuction.scenes.box import box_solid
 
-    params = SimParams(iterations=iterations, walls=walls)
+    params = SimParams(iterations=iterations, walls=walls, step_block=int(step_block))
     if neighbor_skin is not None:
         params = SimParams(**{**params.to_dict(), "neighbor_skin": float(neighbor_skin)})
     s = params.rest_spacing
@@ -71,8 +71,15 @@ def _median_ms(samples: list[float]) -> float:
     return 1000.0 * statistics.median(samples)
 
 
+def block_threads(model) -> int:
+    """Threads a block of the model's one-block step really has (``SimParams.step_block``; 0: the staged step): on
+    the CPU one, unless ``warp.config.enable_cpu_blocks``."""
+    b = int(model.params.step_block)
+    return b if b == 0 or model.device.is_cuda or wp.config.enable_cpu_blocks else 1
+
+
 def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon: int = 5, repeats: int = 5,
-               order: str = "grid") -> dict:
+               order: str = "grid", step_block: int = 0) -> dict:
     """Forward step (replayed from a captured graph, and eager) and taped forward+backward step of the dam break,
     median ms per step. The forward steps run in ``mpc.ClosedLoop`` (the nozzle held still), timed step by step."""
     from hemosuction.mpc import ClosedLoop
@@ -80,7 +87,7 @@ def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon
 
     dev = wp.get_device(device)
     with wp.ScopedDevice(dev):
-        model, state = dam_break(particles, iterations=iterations, device=dev, order=order)
+        model, state = dam_break(particles, iterations=iterations, device=dev, order=order, step_block=step_block)
         solver = SolverPBF(model)
         # Suction on (its kernel runs) but at the far corner, away from the fluid, so the count stays N.
         corner = [model.domain_max[0] - 0.5, 1.0, model.domain_max[2] - 0.5]
@@ -119,6 +126,8 @@ def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon
         "iterations": int(iterations),
         "scene": "dam break (block 4 layers deep at rest spacing, box half again as wide)",
         "walls": model.wall_model,
+        "step_block": int(step_block),
+        "block_threads": block_threads(model),
         "particle_order": order,
         "steps_timed": steps,
         "particles_active": int(loop.counts_below()[0]),
@@ -136,7 +145,8 @@ def emit(record: dict) -> None:
     print(json.dumps(record), flush=True)
 
 
-def mpc_fixture(config: str, device, worlds: int = 1, walls: str = "auto", neighbor_skin: float | None = None):
+def mpc_fixture(config: str, device, worlds: int = 1, walls: str = "auto", neighbor_skin: float | None = None,
+                step_block: int = 0):
     """A filled cavity and an MPC controller for ``bench mpc``, in ``worlds`` identical independent worlds (B MPC
     problems solved in the same launches).
 
@@ -144,7 +154,7 @@ def mpc_fixture(config: str, device, worlds: int = 1, walls: str = "auto", neigh
     most 500; h = 10, 21 iterations). ``paper``: the paper's size, N = 2000 particles: the dam-break pool of
     ``bench step`` (case1's cavity cannot hold 2000 particles at rest), settled for 100 steps in ``mpc.ClosedLoop``;
     h = 10, 10 iterations. Early stopping is off in both (``stop_loss = 0``). ``walls``: ``SimParams.walls``;
-    ``neighbor_skin``: ``SimParams.neighbor_skin`` (None: its default)."""
+    ``neighbor_skin``: ``SimParams.neighbor_skin`` (None: its default); ``step_block``: ``SimParams.step_block``."""
     from hemosuction.mpc import ClosedLoop, Episode, EpisodeSettings, MPCController, MPCParams, ToolConstraints
     from hemosuction.pbf import SimParams
     from hemosuction.scenes import load_builtin
@@ -152,7 +162,7 @@ def mpc_fixture(config: str, device, worlds: int = 1, walls: str = "auto", neigh
 
     if config == "paper":
         model, state = dam_break(2000, iterations=3, device=device, num_worlds=worlds, walls=walls,
-                                 neighbor_skin=neighbor_skin)
+                                 neighbor_skin=neighbor_skin, step_block=step_block)
         loop = ClosedLoop(model)
         loop.state.assign(state)
         loop.run(100, nozzle=np.zeros(3), suction=False, count=False)
@@ -167,7 +177,8 @@ def mpc_fixture(config: str, device, worlds: int = 1, walls: str = "auto", neigh
         scene = load_builtin("case1")  # the shipped walls, as `hemosuction run` has them
         params = MPCParams(horizon=10, iterations=21, stop_loss=0.0)
         episode = Episode(scene, "mpc", EpisodeSettings(warmup=200), mpc=params, device=device,
-                          emitters=[scene.emitter] * worlds, sim=SimParams(walls=walls, **skin))
+                          emitters=[scene.emitter] * worlds,
+                          sim=SimParams(walls=walls, step_block=int(step_block), **skin))
         model, state = episode.model, episode.warm_up()
         nozzle = np.asarray(scene.landmarks.flow_middle, float)
         return model, state, episode.policies[0].controller, nozzle
@@ -178,7 +189,7 @@ def mpc_fixture(config: str, device, worlds: int = 1, walls: str = "auto", neigh
 
 
 def bench_mpc(config: str, device, repeats: int = 5, worlds: int = 1, walls: str = "sdf",
-              neighbor_skin: float | None = None) -> dict:
+              neighbor_skin: float | None = None, step_block: int = 0) -> dict:
     """Median wall time of one MPC control step (Algorithm 2: every iteration runs the horizon forward and back).
 
     Early stopping is off (``stop_loss = 0``), so every step runs all its iterations: the worst case. The timed
@@ -187,7 +198,7 @@ def bench_mpc(config: str, device, repeats: int = 5, worlds: int = 1, walls: str
     worst case again); ``neighbor_searches``: the searches of the timed steps over their steps × iterations."""
     dev = wp.get_device(device)
     with wp.ScopedDevice(dev):
-        model, state, controller, nozzle = mpc_fixture(config, dev, worlds, walls, neighbor_skin)
+        model, state, controller, nozzle = mpc_fixture(config, dev, worlds, walls, neighbor_skin, step_block)
         controller.reset(nozzle)
         controller.act(state, nozzle)  # compile, capture the graph
         searches = controller.rollout.neighbor_searches
@@ -213,6 +224,8 @@ def bench_mpc(config: str, device, repeats: int = 5, worlds: int = 1, walls: str
         "horizon": p.horizon,
         "iterations": p.iterations,
         "neighbor_skin": model.params.neighbor_skin,
+        "step_block": int(model.params.step_block),
+        "block_threads": block_threads(model),
         "neighbor_rows_kept": any(s.neighbor_cache is not None for s in controller.rollout.scratch),
         "neighbor_searches": (controller.rollout.neighbor_searches - searches) / (repeats * p.horizon * p.iterations),
         "control_step_ms": _median_ms(times),

@@ -7,6 +7,11 @@ import sys
 
 from .cli_types import MAX_STEPS, integer, number
 
+STEP_BLOCK_HELP = ("SimParams.step_block, one record each: 0, the staged step (about 20 launches a step); N > 0, each "
+                   "world's whole forward step in one block of N threads (one launch; on the CPU one thread a block, "
+                   "as warp.config.enable_cpu_blocks is off); e.g. 0 256: the staged baseline and the block in one "
+                   "run (default 0)")
+
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
@@ -33,6 +38,8 @@ def register(subparsers) -> None:
     step.add_argument("--order", choices=("grid", "shuffled"), default="grid",
         help="particle order in memory: the block's lattice order (neighbours close in memory) or a random "
         "permutation (how much memory locality is worth; default grid)")
+    step.add_argument("--step-block", type=integer(0, 1024), nargs="+", default=[0], metavar="THREADS",
+        help=STEP_BLOCK_HELP)
     step.set_defaults(func=_run_step)
 
     mpc = sub.add_parser(
@@ -53,6 +60,8 @@ def register(subparsers) -> None:
                      help="SimParams.neighbor_skin [cm], one record each; 0: every step searches its neighbours "
                      "afresh in every iteration, the baseline before kept rows; at most the kernel radius, 1.1 (default: "
                      "its default, 0)")
+    mpc.add_argument("--step-block", type=integer(0, 1024), nargs="+", default=[0], metavar="THREADS",
+                     help=STEP_BLOCK_HELP)
     mpc.set_defaults(func=_run_mpc)
 
     profile = sub.add_parser(
@@ -147,8 +156,9 @@ def _run_mpc(args: argparse.Namespace) -> int:
         for worlds in args.worlds:
             for walls in args.walls:
                 for skin in args.neighbor_skin:
-                    emit(bench_mpc(config, device, repeats=args.repeats, worlds=worlds, walls=walls,
-                                   neighbor_skin=skin))
+                    for block in args.step_block:
+                        emit(bench_mpc(config, device, repeats=args.repeats, worlds=worlds, walls=walls,
+                                       neighbor_skin=skin, step_block=block))
     return 0
 
 
@@ -241,6 +251,7 @@ def _run_step(args: argparse.Namespace) -> int:
 
     device = init_warp(args.device)
     for n in args.particles:
-        emit(bench_step(n, args.iterations, device, steps=args.steps, horizon=args.horizon, repeats=args.repeats,
-                        order=args.order))
+        for block in args.step_block:
+            emit(bench_step(n, args.iterations, device, steps=args.steps, horizon=args.horizon,
+                            repeats=args.repeats, order=args.order, step_block=block))
     return 0

@@ -1,0 +1,244 @@
+"""The whole forward step of one world in one thread block (issue 16, item 3): paper Alg. 1 as one launch.
+
+``SolverPBF.step`` runs a step as a sequence of about 20 launches (emission, prediction, walls, the neighbour search's
+four, two a solver iteration, suction, walls, velocities). A world of the paper's size (2 000 particles) leaves most
+of a GPU idle in each, so a step costs about as many launch latencies as it has stages. ``step_world_in_block`` runs
+all of them for world w in block w of ``block_dim`` threads, each thread taking particles first + lane, first + lane +
+block_dim, ...; where a stage reads other particles' results of the stage before, the block waits for all its
+threads (``wait_for_block``, a tile reduction: a ``__syncthreads`` on CUDA, the fibres' barrier on the CPU). Stages
+that read only a particle's own results run in one pass over the particles with no wait between them: emission,
+prediction and the first wall pass; the density sums and λ; the last Δx, the suction, the second wall pass and the
+velocity update.
+
+Every stage calls the same ``@wp.func`` as its kernel in the staged step (``emitted_particle``, ``predicted_position``,
+``trace_wall_contacts``, ``bin_particle``, ``scatter_particle``, ``find_neighbor_row``, ``sum_density_row``,
+``compute_lambda``, ``sum_delta_row``, ``corrected_position``, ``suction_displacement``, ``updated_particle``) and
+writes the same scratch arrays, so the tape's backward pass of a staged step serves this one unchanged (the solver
+records it). The neighbour sums run one thread a row (``threads_per_row`` = 1) and the search's table must be dense
+(one block of cells a world, ``NeighborGrid.hashed`` false); the cell starts come from a scan inside the block, each
+thread over a run of the world's cells, then a block scan of the runs' totals (``wp.tile_scan_exclusive``).
+
+With one thread a block (the CPU unless ``warp.config.enable_cpu_blocks``) the stages run in the staged step's
+order, particle by particle, and the results are those of the staged step bit for bit (tested); with more threads
+only a row that overflows ``max_neighbors`` can differ (which of its candidates it keeps).
+"""
+
+import warp as wp
+
+from .boundary import trace_wall_contacts
+from .common import STATUS_ACTIVE
+from .density import compute_lambda, corrected_position, sum_delta_row, sum_density_row
+from .integrate import EmitterData, emitted_particle, predicted_position, updated_particle
+from .neighbors import bin_particle, find_neighbor_row, scatter_particle
+from .suction import suction_displacement
+
+BLOCK_MODULE = "hemosuction_block"
+"""The Warp module of the one-block step, never differentiated (the tape runs the staged step's adjoints). A module of
+its own because Warp compiles a module for each block size it is launched with."""
+wp.get_module(BLOCK_MODULE).options.update({"enable_backward": False, "verify_autograd_array_access": False})
+
+
+# Wait until every thread of the block has reached this point: a reduction over the block's threads, which no
+# thread can finish before all have contributed (a barrier, with the block's memory writes visible after it).
+@wp.func(module=BLOCK_MODULE)
+def wait_for_block(lane: int) -> int:
+    return wp.tile_sum(wp.tile(lane))[0]
+
+
+# Algorithm 1, the whole forward step of world w (particles [w · particles_per_world, …) of the model) in block w:
+# emission and prediction, the walls, the neighbour search (counting sort into the world's block of cells, then the
+# rows), ``iterations`` (≥ 1) × (density sums and λ, Δx), the last Δx, the suction (``suction_on`` = 1), the walls,
+# the velocities. Writes what the staged step writes: the step's scratch (per-iteration arrays stacked: [iteration, ...])
+# and the new state. The accumulators (density sums, Δx) must be zeroed before, as for the staged step.
+@wp.kernel(module=BLOCK_MODULE)
+def step_world_in_block(
+    # Model:
+    particles_per_world: int,
+    emitters: wp.array(dtype=EmitterData),
+    dt: float,
+    gravity: wp.vec3,
+    sdf: wp.array3d(dtype=float),
+    wall_origin: wp.vec3,
+    wall_cell: float,
+    particle_radius: float,
+    domain_lo: wp.vec3,
+    domain_hi: wp.vec3,
+    wall_friction: float,
+    smooth_normals: int,
+    grid_origin: wp.vec3,
+    inv_cell: float,
+    dims: wp.vec3i,
+    search_radius: float,
+    kernel_radius: float,
+    particle_mass: float,
+    rest_density: float,
+    self_weight: float,
+    relaxation: float,
+    scorr_k: float,
+    scorr_dq: float,
+    scorr_n: float,
+    iterations: int,
+    suction_on: int,
+    strength: float,
+    sigma_x: float,
+    sigma_z: float,
+    pull_strength: float,
+    pull_softening: float,
+    gate_half_extent: float,
+    gate_width: float,
+    gate_height_offset: float,
+    max_speed: float,
+    y_goal: float,
+    # State in:
+    sim_step_in: wp.array(dtype=int),
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_v_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    nozzle_x_in: wp.array2d(dtype=wp.vec3),
+    nozzle_row: int,
+    # Out (the step's scratch):
+    particle_x_emit_out: wp.array(dtype=wp.vec3),
+    particle_v_emit_out: wp.array(dtype=wp.vec3),
+    particle_status_emit_out: wp.array(dtype=int),
+    particle_x_pred_out: wp.array(dtype=wp.vec3),
+    contact_kind_first_out: wp.array2d(dtype=int),
+    contact_normal_first_out: wp.array2d(dtype=wp.vec3),
+    contact_point_first_out: wp.array(dtype=wp.vec3),
+    particle_x_bound_out: wp.array(dtype=wp.vec3),
+    cell_count_out: wp.array(dtype=int),
+    cell_start_out: wp.array(dtype=int),
+    cell_particles_out: wp.array(dtype=int),
+    particle_cell_out: wp.array(dtype=int),
+    particle_rank_out: wp.array(dtype=int),
+    neighbor_list_out: wp.array2d(dtype=int),
+    neighbor_count_out: wp.array(dtype=int),
+    neighbor_overflow_out: wp.array(dtype=int),
+    density_out: wp.array3d(dtype=float),
+    grad_self_out: wp.array3d(dtype=wp.vec3),
+    grad_sq_out: wp.array3d(dtype=float),
+    lambda_out: wp.array2d(dtype=float),
+    delta_out: wp.array3d(dtype=wp.vec3),
+    particle_x_iter_out: wp.array2d(dtype=wp.vec3),
+    particle_x_suction_out: wp.array(dtype=wp.vec3),
+    contact_kind_last_out: wp.array2d(dtype=int),
+    contact_normal_last_out: wp.array2d(dtype=wp.vec3),
+    contact_point_last_out: wp.array(dtype=wp.vec3),
+    particle_x_final_out: wp.array(dtype=wp.vec3),
+    # Out (the new state):
+    sim_step_out: wp.array(dtype=int),
+    particle_x_out: wp.array(dtype=wp.vec3),
+    particle_v_out: wp.array(dtype=wp.vec3),
+    particle_status_out: wp.array(dtype=int),
+):
+    w, lane = wp.tid()
+    threads = wp.block_dim()
+    first = w * particles_per_world
+    last = wp.min(first + particles_per_world, particle_x_in.shape[0])
+    cells = dims[0] * dims[1] * dims[2]
+    first_cell = w * cells
+    step = sim_step_in[0]
+    if w == 0 and lane == 0:
+        sim_step_out[0] = step + 1
+    status = particle_status_emit_out
+
+    # Emission, prediction (Alg. 1 lines 1–2), the walls (line 9); the world's cells emptied.
+    i = first + lane
+    while i < last:
+        x, v, s = emitted_particle(particles_per_world, emitters, dt, step, particle_x_in, particle_v_in,
+                                   particle_status_in, i)
+        particle_x_emit_out[i] = x
+        particle_v_emit_out[i] = v
+        status[i] = s
+        particle_x_pred_out[i] = predicted_position(gravity, dt, x, v, s)
+        trace_wall_contacts(sdf, wall_origin, wall_cell, particle_radius, domain_lo, domain_hi, wall_friction,
+                            smooth_normals, particle_x_emit_out, particle_x_pred_out, status, contact_kind_first_out,
+                            contact_normal_first_out, contact_point_first_out, particle_x_bound_out, i)
+        i += threads
+    c = first_cell + lane
+    while c < first_cell + cells:
+        cell_count_out[c] = 0
+        c += threads
+    wait_for_block(lane)
+
+    # The neighbour search (Alg. 1 line 3): counting sort into the world's cells, the cells' starts, the rows.
+    x_bound = particle_x_bound_out
+    i = first + lane
+    while i < last:
+        bin_particle(grid_origin, inv_cell, dims, cells, 0, particles_per_world, x_bound, status, cell_count_out,
+                     particle_cell_out, particle_rank_out, neighbor_count_out, i)
+        i += threads
+    wait_for_block(lane)
+    run = (cells + threads - 1) // threads  # each thread scans a run of cells, then the runs' totals are scanned
+    run_first = first_cell + wp.min(lane * run, cells)
+    run_last = first_cell + wp.min(lane * run + run, cells)
+    total = int(0)
+    for c in range(run_first, run_last):
+        total += cell_count_out[c]
+    start = first + wp.tile_extract(wp.tile_scan_exclusive(wp.tile(total)), lane)
+    for c in range(run_first, run_last):
+        cell_start_out[c] = start
+        start += cell_count_out[c]
+    wait_for_block(lane)
+    i = first + lane
+    while i < last:
+        scatter_particle(cell_start_out, particle_cell_out, particle_rank_out, cell_particles_out, i)
+        i += threads
+    wait_for_block(lane)
+    i = first + lane
+    while i < last:
+        find_neighbor_row(grid_origin, inv_cell, dims, cells, 0, particles_per_world, search_radius, 1, 1, x_bound,
+                          particle_cell_out, cell_start_out, cell_count_out, cell_particles_out, neighbor_count_out,
+                          neighbor_list_out, neighbor_overflow_out, i, 0)
+        i += threads
+
+    # The solver iterations (Alg. 1 lines 4–8): the density sums (applying the last iteration's Δx) and λ, then Δx.
+    for k in range(iterations):
+        x_before = x_bound  # where the last iteration's sums were taken (Δx is applied to it on the fly)
+        if k > 1:
+            x_before = particle_x_iter_out[k - 2]
+        x_at = x_bound  # where this iteration's sums are taken
+        if k > 0:
+            x_at = particle_x_iter_out[k - 1]
+        i = first + lane
+        while i < last:
+            sum_density_row(kernel_radius, particle_mass, rest_density, self_weight, 1, wp.min(k, 1), x_before,
+                            delta_out[wp.max(k - 1, 0)], status, neighbor_list_out, neighbor_count_out, x_at,
+                            density_out[k], grad_self_out[k], grad_sq_out[k], i, 0)
+            lambda_out[k, i] = compute_lambda(rest_density, relaxation, status, density_out[k], grad_self_out[k],
+                                              grad_sq_out[k], 1, i)
+            i += threads
+        wait_for_block(lane)
+        i = first + lane
+        while i < last:
+            sum_delta_row(kernel_radius, particle_mass, rest_density, relaxation, scorr_k, scorr_dq, scorr_n, 1, x_at,
+                          status, density_out[k], grad_self_out[k], grad_sq_out[k], lambda_out[k], neighbor_list_out,
+                          neighbor_count_out, lambda_out[k], delta_out[k], i, 0)
+            i += threads
+        if k + 1 < iterations:
+            wait_for_block(lane)
+
+    # The last Δx (line 8), the suction, the walls (line 9), the velocities and removal (lines 10–11).
+    x_before = x_bound  # where the last iteration's sums were taken
+    if iterations > 1:
+        x_before = particle_x_iter_out[iterations - 2]
+    x_last = particle_x_iter_out[iterations - 1]
+    if suction_on != 0:
+        x_last = particle_x_suction_out
+    i = first + lane
+    while i < last:
+        x = corrected_position(x_before, delta_out[iterations - 1], 1, 1, i)
+        particle_x_iter_out[iterations - 1, i] = x
+        if suction_on != 0:
+            if status[i] == STATUS_ACTIVE:
+                x = x + suction_displacement(x, nozzle_x_in[nozzle_row, w], strength, sigma_x, sigma_z, pull_strength,
+                                             pull_softening, gate_half_extent, gate_width, gate_height_offset)
+            particle_x_suction_out[i] = x
+        trace_wall_contacts(sdf, wall_origin, wall_cell, particle_radius, domain_lo, domain_hi, wall_friction,
+                            smooth_normals, particle_x_emit_out, x_last, status, contact_kind_last_out,
+                            contact_normal_last_out, contact_point_last_out, particle_x_final_out, i)
+        xn, vn, sn = updated_particle(dt, max_speed, y_goal, particle_x_emit_out[i], particle_x_final_out[i],
+                                      particle_v_emit_out[i], status[i])
+        particle_x_out[i] = xn
+        particle_v_out[i] = vn
+        particle_status_out[i] = sn
+        i += threads
