@@ -25,12 +25,14 @@ only a row that overflows ``max_neighbors`` can differ (which of its candidates 
 
 import warp as wp
 
-from .boundary import trace_wall_contacts
-from .common import STATUS_ACTIVE
-from .density import compute_lambda, corrected_position, sum_delta_row, sum_density_row
-from .integrate import EmitterData, emitted_particle, predicted_position, updated_particle
+from .boundary import trace_wall_contacts, wall_contacts_adjoint
+from .common import STATUS_ACTIVE, STATUS_WAITING
+from .density import (
+    compute_lambda, corrected_position, delta_row_adjoint, density_row_adjoint, sum_delta_row, sum_density_row,
+)
+from .integrate import EmitterData, emitted_particle, predicted_position, updated_particle, updated_particle_adjoint
 from .neighbors import bin_particle, find_neighbor_row, scatter_particle
-from .suction import suction_displacement
+from .suction import suction_displacement, suction_displacement_adjoint
 
 BLOCK_MODULE = "hemosuction_block"
 """The Warp module of the one-block step, never differentiated (the tape runs the staged step's adjoints). A module of
@@ -241,4 +243,159 @@ def step_world_in_block(
         particle_x_out[i] = xn
         particle_v_out[i] = vn
         particle_status_out[i] = sn
+        i += threads
+
+
+# The adjoint of ``step_world_in_block`` for world w in block w: from the gradients of the new state (position and
+# velocity) back through the velocity update, the second wall pass, the suction, the iterations in reverse (Δx's
+# adjoint, then the density sums'), the first wall pass, the prediction and the emission, into the gradients of the
+# step's start, of its scratch arrays (as the staged step's adjoints fill them) and of the world's nozzle. The walls'
+# adjoint is the frictionless one with the cell normals (``wall_contacts_adjoint``); the solver keeps the staged
+# adjoints for the other walls. Gradients are added to, as Warp's adjoints add to theirs.
+@wp.kernel(module=BLOCK_MODULE)
+def step_world_in_block_backward(
+    # Model:
+    particles_per_world: int,
+    dt: float,
+    sdf: wp.array3d(dtype=float),
+    wall_origin: wp.vec3,
+    wall_cell: float,
+    particle_radius: float,
+    domain_lo: wp.vec3,
+    domain_hi: wp.vec3,
+    kernel_radius: float,
+    particle_mass: float,
+    rest_density: float,
+    relaxation: float,
+    scorr_k: float,
+    scorr_dq: float,
+    scorr_n: float,
+    iterations: int,
+    suction_on: int,
+    strength: float,
+    sigma_x: float,
+    sigma_z: float,
+    pull_strength: float,
+    pull_softening: float,
+    gate_half_extent: float,
+    gate_width: float,
+    gate_height_offset: float,
+    max_speed: float,
+    y_goal: float,
+    # State in (what the forward step read and wrote):
+    particle_status_in: wp.array(dtype=int),
+    particle_x_emit_in: wp.array(dtype=wp.vec3),
+    particle_v_emit_in: wp.array(dtype=wp.vec3),
+    particle_status_emit_in: wp.array(dtype=int),
+    particle_x_pred_in: wp.array(dtype=wp.vec3),
+    contact_kind_first_in: wp.array2d(dtype=int),
+    contact_normal_first_in: wp.array2d(dtype=wp.vec3),
+    contact_point_first_in: wp.array(dtype=wp.vec3),
+    particle_x_bound_in: wp.array(dtype=wp.vec3),
+    neighbor_list_in: wp.array2d(dtype=int),
+    neighbor_count_in: wp.array(dtype=int),
+    density_in: wp.array3d(dtype=float),
+    grad_self_in: wp.array3d(dtype=wp.vec3),
+    grad_sq_in: wp.array3d(dtype=float),
+    lambda_in: wp.array2d(dtype=float),
+    particle_x_iter_in: wp.array2d(dtype=wp.vec3),
+    particle_x_suction_in: wp.array(dtype=wp.vec3),
+    contact_kind_last_in: wp.array2d(dtype=int),
+    contact_normal_last_in: wp.array2d(dtype=wp.vec3),
+    contact_point_last_in: wp.array(dtype=wp.vec3),
+    particle_x_final_in: wp.array(dtype=wp.vec3),
+    nozzle_x_in: wp.array2d(dtype=wp.vec3),
+    nozzle_row: int,
+    adj_particle_x_new_in: wp.array(dtype=wp.vec3),
+    adj_particle_v_new_in: wp.array(dtype=wp.vec3),
+    # Out (gradients, added to):
+    adj_particle_x_final_out: wp.array(dtype=wp.vec3),
+    adj_particle_x_suction_out: wp.array(dtype=wp.vec3),
+    adj_particle_x_iter_out: wp.array2d(dtype=wp.vec3),
+    adj_lambda_out: wp.array2d(dtype=float),
+    adj_particle_x_bound_out: wp.array(dtype=wp.vec3),
+    adj_particle_x_pred_out: wp.array(dtype=wp.vec3),
+    adj_particle_x_emit_out: wp.array(dtype=wp.vec3),
+    adj_particle_v_emit_out: wp.array(dtype=wp.vec3),
+    adj_particle_x_start_out: wp.array(dtype=wp.vec3),
+    adj_particle_v_start_out: wp.array(dtype=wp.vec3),
+    adj_nozzle_x_out: wp.array2d(dtype=wp.vec3),
+):
+    w, lane = wp.tid()
+    threads = wp.block_dim()
+    first = w * particles_per_world
+    last = wp.min(first + particles_per_world, particle_x_emit_in.shape[0])
+    status = particle_status_emit_in
+    x_last = particle_x_iter_in[iterations - 1]
+    adj_x_last = adj_particle_x_iter_out[iterations - 1]
+    if suction_on != 0:
+        x_last = particle_x_suction_in
+        adj_x_last = adj_particle_x_suction_out
+
+    # The velocities (lines 10–11), the second wall pass, the suction: a particle's own arrays only.
+    adj_e = wp.vec3(0.0)
+    i = first + lane
+    while i < last:
+        adj_x, adj_xp, adj_v = updated_particle_adjoint(dt, max_speed, y_goal, particle_x_emit_in[i],
+                                                        particle_x_final_in[i], particle_v_emit_in[i], status[i],
+                                                        adj_particle_x_new_in[i], adj_particle_v_new_in[i])
+        adj_particle_x_emit_out[i] = adj_particle_x_emit_out[i] + adj_x
+        adj_particle_v_emit_out[i] = adj_particle_v_emit_out[i] + adj_v
+        adj_particle_x_final_out[i] = adj_particle_x_final_out[i] + adj_xp
+        wall_contacts_adjoint(sdf, wall_origin, wall_cell, particle_radius, domain_lo, domain_hi, x_last, status,
+                              contact_kind_last_in, contact_normal_last_in, contact_point_last_in,
+                              adj_particle_x_final_out, adj_x_last, i)
+        if suction_on != 0:
+            a = adj_particle_x_suction_out[i]
+            if status[i] == STATUS_ACTIVE:
+                ax, ae = suction_displacement_adjoint(particle_x_iter_in[iterations - 1, i], nozzle_x_in[nozzle_row, w],
+                                                      strength, sigma_x, sigma_z, pull_strength, pull_softening,
+                                                      gate_half_extent, gate_width, gate_height_offset, a)
+                a = a + ax
+                adj_e = adj_e + ae
+            adj_particle_x_iter_out[iterations - 1, i] = adj_particle_x_iter_out[iterations - 1, i] + a
+        i += threads
+    if suction_on != 0:
+        wp.atomic_add(adj_nozzle_x_out, nozzle_row, w, adj_e)
+
+    # The iterations in reverse (lines 4–8): Δx's adjoint (with the x + Δx after it), then the density sums' and λ's.
+    for step_back in range(iterations):
+        k = iterations - 1 - step_back
+        x_at = particle_x_bound_in
+        adj_x_at = adj_particle_x_bound_out
+        if k > 0:
+            x_at = particle_x_iter_in[k - 1]
+            adj_x_at = adj_particle_x_iter_out[k - 1]
+        wait_for_block(lane)
+        i = first + lane
+        while i < last:
+            delta_row_adjoint(kernel_radius, particle_mass, rest_density, scorr_k, scorr_dq, scorr_n, 1, x_at, status,
+                              lambda_in[k], neighbor_list_in, neighbor_count_in, adj_particle_x_iter_out[k], adj_x_at,
+                              adj_lambda_out[k], i, 0)
+            i += threads
+        wait_for_block(lane)
+        i = first + lane
+        while i < last:
+            density_row_adjoint(kernel_radius, particle_mass, rest_density, relaxation, 1, x_at, status,
+                                density_in[k], grad_self_in[k], grad_sq_in[k], neighbor_list_in, neighbor_count_in,
+                                adj_lambda_out[k], adj_x_at, i, 0)
+            i += threads
+    wait_for_block(lane)
+
+    # The first wall pass (line 9), the prediction (lines 1–2) and the emission.
+    i = first + lane
+    while i < last:
+        wall_contacts_adjoint(sdf, wall_origin, wall_cell, particle_radius, domain_lo, domain_hi, particle_x_pred_in,
+                              status, contact_kind_first_in, contact_normal_first_in, contact_point_first_in,
+                              adj_particle_x_bound_out, adj_particle_x_pred_out, i)
+        a = adj_particle_x_pred_out[i]
+        adj_x = adj_particle_x_emit_out[i] + a
+        adj_v = adj_particle_v_emit_out[i]
+        if status[i] == STATUS_ACTIVE:
+            adj_v = adj_v + a * dt
+        adj_particle_x_emit_out[i] = adj_x
+        adj_particle_v_emit_out[i] = adj_v
+        if not (particle_status_in[i] == STATUS_WAITING and status[i] == STATUS_ACTIVE):  # not emitted this step
+            adj_particle_x_start_out[i] = adj_particle_x_start_out[i] + adj_x
+            adj_particle_v_start_out[i] = adj_particle_v_start_out[i] + adj_v
         i += threads

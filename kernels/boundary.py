@@ -649,6 +649,44 @@ def wall_projection_adjoint(
 # the points they started from, then takes each one's Jacobian (``wall_projection_adjoint``) in reverse order, after
 # the domain box's clamp (its gradient passes where lo + r ≤ y < hi − r, as Warp's clamp passes it).
 # ``adj_particle_x_out`` is added to, as a generated adjoint adds to its inputs' gradients.
+@wp.func(module=DISCRETE_MODULE)
+def wall_contacts_adjoint(
+    sdf: wp.array3d(dtype=float),
+    origin: wp.vec3,
+    cell: float,
+    particle_radius: float,
+    domain_lo: wp.vec3,
+    domain_hi: wp.vec3,
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    contact_kind_in: wp.array2d(dtype=int),
+    contact_normal_in: wp.array2d(dtype=wp.vec3),
+    contact_point_in: wp.array(dtype=wp.vec3),
+    adj_particle_x_next_in: wp.array(dtype=wp.vec3),
+    adj_particle_x_out: wp.array(dtype=wp.vec3),
+    i: int,
+):
+    adj = adj_particle_x_next_in[i]
+    if particle_status_in[i] == STATUS_ACTIVE:
+        s = contact_point_in[i]
+        k0, k1, k2 = contact_kind_in[i, 0], contact_kind_in[i, 1], contact_kind_in[i, 2]
+        n0, n1, n2 = contact_normal_in[i, 0], contact_normal_in[i, 1], contact_normal_in[i, 2]
+        y0 = particle_x_in[i]
+        y1, g0 = wall_projection_adjoint(sdf, origin, cell, k0, n0, s, y0, particle_radius)
+        y2, g1 = wall_projection_adjoint(sdf, origin, cell, k1, n1, s, y1, particle_radius)
+        y3, g2 = wall_projection_adjoint(sdf, origin, cell, k2, n2, s, y2, particle_radius)
+        lo = domain_lo + wp.vec3(particle_radius)
+        hi = domain_hi - wp.vec3(particle_radius)
+        for a in range(3):
+            if y3[a] < lo[a] or y3[a] >= hi[a]:
+                adj[a] = 0.0
+        adj = adj - g2 * wp.dot(n2, adj)
+        adj = adj - g1 * wp.dot(n1, adj)
+        adj = adj - g0 * wp.dot(n0, adj)
+    adj_particle_x_out[i] = adj_particle_x_out[i] + adj
+
+
+# The adjoint of ``apply_wall_contacts`` (``wall_contacts_adjoint``) for every particle.
 @wp.kernel(module=DISCRETE_MODULE)
 def apply_wall_contacts_backward(
     # Model:
@@ -669,24 +707,9 @@ def apply_wall_contacts_backward(
     adj_particle_x_out: wp.array(dtype=wp.vec3),
 ):
     i = wp.tid()
-    adj = adj_particle_x_next_in[i]
-    if particle_status_in[i] == STATUS_ACTIVE:
-        s = contact_point_in[i]
-        k0, k1, k2 = contact_kind_in[i, 0], contact_kind_in[i, 1], contact_kind_in[i, 2]
-        n0, n1, n2 = contact_normal_in[i, 0], contact_normal_in[i, 1], contact_normal_in[i, 2]
-        y0 = particle_x_in[i]
-        y1, g0 = wall_projection_adjoint(sdf, origin, cell, k0, n0, s, y0, particle_radius)
-        y2, g1 = wall_projection_adjoint(sdf, origin, cell, k1, n1, s, y1, particle_radius)
-        y3, g2 = wall_projection_adjoint(sdf, origin, cell, k2, n2, s, y2, particle_radius)
-        lo = domain_lo + wp.vec3(particle_radius)
-        hi = domain_hi - wp.vec3(particle_radius)
-        for a in range(3):
-            if y3[a] < lo[a] or y3[a] >= hi[a]:
-                adj[a] = 0.0
-        adj = adj - g2 * wp.dot(n2, adj)
-        adj = adj - g1 * wp.dot(n1, adj)
-        adj = adj - g0 * wp.dot(n0, adj)
-    adj_particle_x_out[i] = adj_particle_x_out[i] + adj
+    wall_contacts_adjoint(sdf, origin, cell, particle_radius, domain_lo, domain_hi, particle_x_in, particle_status_in,
+                          contact_kind_in, contact_normal_in, contact_point_in, adj_particle_x_next_in,
+                          adj_particle_x_out, i)
 
 
 # φ of the walls at each point [cm] (negative inside the tissue): from the distance grid if there is one

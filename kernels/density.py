@@ -389,15 +389,13 @@ def artificial_pressure_power_derivative(q: float, n: float) -> float:
 # ``accumulate_delta_backward`` has run) through ρ_i and the gradient sums to the positions the sums were taken at
 # (``particle_x_in``: the ``particle_x_out`` of the forward launch if it applied Δx, else its ``particle_x_in``).
 # Those positions' own gradient passes on to the previous iteration in its ``accumulate_delta_backward``.
-@wp.kernel(module=DISCRETE_MODULE)
-def accumulate_density_backward(
-    # Model:
+@wp.func(module=DISCRETE_MODULE)
+def density_row_adjoint(
     kernel_radius: float,
     particle_mass: float,
     rest_density: float,
     relaxation: float,
     threads_per_row: int,
-    # State in:
     particle_x_in: wp.array(dtype=wp.vec3),
     particle_status_in: wp.array(dtype=int),
     density_in: wp.array2d(dtype=float),
@@ -406,10 +404,10 @@ def accumulate_density_backward(
     neighbor_list_in: wp.array2d(dtype=int),
     neighbor_count_in: wp.array(dtype=int),
     adj_lambda_in: wp.array(dtype=float),
-    # Out:
     adj_particle_x_out: wp.array(dtype=wp.vec3),
+    i: int,
+    t: int,
 ):
-    i, t = wp.tid()
     if particle_status_in[i] != STATUS_ACTIVE:
         return
     # λ = −c / S with c = ρ / ρ0 − 1, S = g·g + Σ|∇C|² + ε: the same adjoint for every partial slot of a sum.
@@ -437,12 +435,38 @@ def accumulate_density_backward(
     wp.atomic_add(adj_particle_x_out, i, adj_xi)
 
 
+# Adjoint of ``accumulate_density`` (``density_row_adjoint``) with ``threads_per_row`` threads a particle.
+@wp.kernel(module=DISCRETE_MODULE)
+def accumulate_density_backward(
+    # Model:
+    kernel_radius: float,
+    particle_mass: float,
+    rest_density: float,
+    relaxation: float,
+    threads_per_row: int,
+    # State in:
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    density_in: wp.array2d(dtype=float),
+    grad_self_in: wp.array2d(dtype=wp.vec3),
+    grad_sq_in: wp.array2d(dtype=float),
+    neighbor_list_in: wp.array2d(dtype=int),
+    neighbor_count_in: wp.array(dtype=int),
+    adj_lambda_in: wp.array(dtype=float),
+    # Out:
+    adj_particle_x_out: wp.array(dtype=wp.vec3),
+):
+    i, t = wp.tid()
+    density_row_adjoint(kernel_radius, particle_mass, rest_density, relaxation, threads_per_row, particle_x_in,
+                        particle_status_in, density_in, grad_self_in, grad_sq_in, neighbor_list_in, neighbor_count_in,
+                        adj_lambda_in, adj_particle_x_out, i, t)
+
+
 # Adjoint of ``accumulate_delta`` and of the x + Δx that follows it (applied by the next ``accumulate_density`` or
 # by ``apply_delta``): from the gradient of the corrected positions (``adj_particle_x_next_in``, complete by now)
 # to the positions before the correction and to λ (``lambda_in``: the values the forward launch wrote).
-@wp.kernel(module=DISCRETE_MODULE)
-def accumulate_delta_backward(
-    # Model:
+@wp.func(module=DISCRETE_MODULE)
+def delta_row_adjoint(
     kernel_radius: float,
     particle_mass: float,
     rest_density: float,
@@ -450,18 +474,17 @@ def accumulate_delta_backward(
     scorr_dq: float,
     scorr_n: float,
     threads_per_row: int,
-    # State in:
     particle_x_in: wp.array(dtype=wp.vec3),
     particle_status_in: wp.array(dtype=int),
     lambda_in: wp.array(dtype=float),
     neighbor_list_in: wp.array2d(dtype=int),
     neighbor_count_in: wp.array(dtype=int),
     adj_particle_x_next_in: wp.array(dtype=wp.vec3),
-    # Out:
     adj_particle_x_out: wp.array(dtype=wp.vec3),
     adj_lambda_out: wp.array(dtype=float),
+    i: int,
+    t: int,
 ):
-    i, t = wp.tid()
     a = adj_particle_x_next_in[i]  # x_next = x + Σ_t Δ[i, t]: the adjoint of x and of every slot Δ[i, t]
     if t == 0:
         wp.atomic_add(adj_particle_x_out, i, a)
@@ -494,3 +517,31 @@ def accumulate_delta_backward(
         wp.atomic_sub(adj_particle_x_out, j, adj_r)
     wp.atomic_add(adj_particle_x_out, i, adj_xi)
     wp.atomic_add(adj_lambda_out, i, adj_li)
+
+
+# Adjoint of ``accumulate_delta`` (``delta_row_adjoint``) with ``threads_per_row`` threads a particle.
+@wp.kernel(module=DISCRETE_MODULE)
+def accumulate_delta_backward(
+    # Model:
+    kernel_radius: float,
+    particle_mass: float,
+    rest_density: float,
+    scorr_k: float,
+    scorr_dq: float,
+    scorr_n: float,
+    threads_per_row: int,
+    # State in:
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    lambda_in: wp.array(dtype=float),
+    neighbor_list_in: wp.array2d(dtype=int),
+    neighbor_count_in: wp.array(dtype=int),
+    adj_particle_x_next_in: wp.array(dtype=wp.vec3),
+    # Out:
+    adj_particle_x_out: wp.array(dtype=wp.vec3),
+    adj_lambda_out: wp.array(dtype=float),
+):
+    i, t = wp.tid()
+    delta_row_adjoint(kernel_radius, particle_mass, rest_density, scorr_k, scorr_dq, scorr_n, threads_per_row,
+                      particle_x_in, particle_status_in, lambda_in, neighbor_list_in, neighbor_count_in,
+                      adj_particle_x_next_in, adj_particle_x_out, adj_lambda_out, i, t)

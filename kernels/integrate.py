@@ -139,6 +139,36 @@ def updated_particle(dt: float, max_speed: float, y_goal: float, x: wp.vec3, xp:
     return x, v, status
 
 
+# The adjoint of ``updated_particle`` for the upstream gradients (adj_x_new, adj_v_new) of its new position and
+# velocity: the gradients of x (the step's start) and of x* (the corrected prediction), and of v for a particle that
+# is not active (passed through). A bounded speed has the Jacobian (max / |v|)(I − v̂ v̂ᵀ); a removed or lost
+# particle's velocity (0) has none.
+@wp.func(module=MODULE)
+def updated_particle_adjoint(dt: float, max_speed: float, y_goal: float, x: wp.vec3, xp: wp.vec3, v: wp.vec3,
+                             status: int, adj_x_new: wp.vec3, adj_v_new: wp.vec3):
+    adj_x = wp.vec3(0.0)
+    adj_xp = wp.vec3(0.0)
+    adj_v = wp.vec3(0.0)
+    if status != STATUS_ACTIVE:
+        adj_x = adj_x_new
+        adj_v = adj_v_new
+    elif wp.isfinite(xp[0]) and wp.isfinite(xp[1]) and wp.isfinite(xp[2]):
+        adj_xp = adj_x_new
+        if xp[1] < y_goal:
+            u = (xp - x) / dt
+            a = adj_v_new
+            speed2 = wp.dot(u, u)
+            if speed2 > max_speed * max_speed:
+                speed = wp.sqrt(speed2)
+                n = u / speed
+                a = (a - n * wp.dot(n, a)) * (max_speed / speed)
+            adj_xp = adj_xp + a / dt
+            adj_x = -a / dt
+    else:
+        adj_x = adj_x_new
+    return adj_x, adj_xp, adj_v
+
+
 # Alg. 1 lines 10–11 (``updated_particle``) for every particle.
 @wp.kernel(module=MODULE)
 def update_velocities(

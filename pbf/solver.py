@@ -233,6 +233,7 @@ class SolverPBF:
                 raise ValueError(f"SimParams.step_block = {self.block_dim}: the one-block step needs "
                                  + "; ".join(missing))
             self.sum_threads = 1  # the block sums a row in one thread
+        self._spare_grads: list[wp.array] | None = None
         self._recording = False  # True while step() only records the staged step's adjoints (the block ran it)
         self._scratch: StepScratch | None = None
         self.adhesion_profile = None
@@ -452,7 +453,15 @@ class SolverPBF:
             self._staged_step(state_in, state_out, control, dt, scratch, tape)
             return
         self._step_in_block(state_in, state_out, control, dt, scratch)
-        if tape is not None:  # the staged step's adjoints, recorded without its launches
+        if tape is None:
+            return
+        p = self.model.params
+        if p.wall_friction == 0.0 and p.wall_normals == "cell":  # the block's own adjoint
+            grads = [a for a in (state_in.particle_x, state_in.particle_v, state_out.particle_x, state_out.particle_v,
+                                 control.nozzle_x) if a.grad is not None]
+            tape.record_func(lambda: self._step_in_block_backward(state_in, state_out, control, dt, scratch),
+                             arrays=grads + [scratch.particle_x_bound, *scratch.particle_x_iter])
+        else:  # the staged step's adjoints, recorded without its launches
             self._recording, self._tape = True, tape
             try:
                 self._staged_step(state_in, state_out, control, dt, scratch, tape)
@@ -564,6 +573,45 @@ class SolverPBF:
                 stacked(ws.density), stacked(ws.grad_self), stacked(ws.grad_sq), stacked(ws.lam), stacked(ws.delta),
                 stacked(ws.particle_x_iter), ws.particle_x_suction, *last, ws.particle_x_final,
                 state_out.sim_step, state_out.particle_x, state_out.particle_v, state_out.particle_status,
+            ],
+            block_dim=self.block_dim,
+            device=m.device,
+            record_tape=False,
+        )
+
+    def _step_in_block_backward(self, state_in: State, state_out: State, control: Control, dt: float,
+                                ws: StepScratch) -> None:
+        """The adjoint of ``_step_in_block`` in one launch (``kernels.step_world_in_block_backward``): from the new
+        state's gradients into the start's, the scratch's and the nozzle's."""
+        m = self.model
+        p = m.params
+        g = m.walls
+        s = m.suction
+        first, last = ([ws.contact_kind[k], ws.contact_normal[k], ws.contact_point[k]] for k in (0, 1))
+        n = m.particle_count
+        if self._spare_grads is None:  # where the gradients of a start without them go (never read)
+            self._spare_grads = [wp.zeros(n, dtype=wp.vec3, device=m.device) for _ in range(2)]
+        start_x = state_in.particle_x.grad if state_in.particle_x.grad is not None else self._spare_grads[0]
+        start_v = state_in.particle_v.grad if state_in.particle_v.grad is not None else self._spare_grads[1]
+        wp.launch_tiled(
+            K.step_world_in_block_backward,
+            dim=[m.num_worlds],
+            inputs=[
+                m.particles_per_world, dt, g.sdf, wp.vec3(*g.origin), g.cell, p.particle_radius,
+                wp.vec3(*m.domain_min), wp.vec3(*m.domain_max), p.kernel_radius, p.particle_mass, m.rest_density,
+                p.relaxation, p.scorr_k, p.scorr_dq * p.kernel_radius, p.scorr_n, p.iterations,
+                int(bool(control.suction)), s.strength, s.sigma_x, s.sigma_z, s.pull_strength, s.pull_softening,
+                s.gate_half_extent, s.gate_width, s.gate_height_offset, p.max_speed, s.y_goal,
+                state_in.particle_status, ws.particle_x_emit, ws.particle_v_emit, ws.particle_status_emit,
+                ws.particle_x_pred, *first, ws.particle_x_bound, ws.neighbor_list, ws.neighbor_count,
+                stacked(ws.density), stacked(ws.grad_self), stacked(ws.grad_sq), stacked(ws.lam),
+                stacked(ws.particle_x_iter), ws.particle_x_suction, *last, ws.particle_x_final,
+                control.nozzle_x, control.row, state_out.particle_x.grad, state_out.particle_v.grad,
+            ],
+            outputs=[
+                ws.particle_x_final.grad, ws.particle_x_suction.grad, stacked([a.grad for a in ws.particle_x_iter]),
+                stacked([a.grad for a in ws.lam]), ws.particle_x_bound.grad, ws.particle_x_pred.grad,
+                ws.particle_x_emit.grad, ws.particle_v_emit.grad, start_x, start_v, control.nozzle_x.grad,
             ],
             block_dim=self.block_dim,
             device=m.device,

@@ -1,7 +1,7 @@
-"""The one-block step (``SimParams.step_block``, ``kernels.step_world_in_block``) against the staged step of
-``SolverPBF``: the same states and scratch bit for bit (one thread a block, and several as Warp's CPU fibres run
-them), the same taped gradients, the same episode in a captured graph; and the settings it cannot run refused by
-name."""
+"""The one-block step (``SimParams.step_block``, ``kernels.step_world_in_block`` and its backward pass) against the
+staged step of ``SolverPBF``: the same states and scratch bit for bit (one thread a block, and several as Warp's CPU
+fibres run them), the same gradients within float rounding and against finite differences, the same episode in a
+captured graph; and the settings it cannot run refused by name."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from hemosuction.pbf import Model, Rollout, SimParams, SolverPBF
 from hemosuction.scenes import load_builtin
 from hemosuction.scenes.box import box_scene
 
-from test_rollout import settled_box, trajectory
+from test_rollout import finite_difference, relative_error, settled_box, trajectory
 
 
 @pytest.fixture
@@ -70,19 +70,44 @@ def test_a_block_of_many_threads_steps_exactly_as_the_staged_step(cpu_blocks):
     assert_same(run_case1(0), run_case1(32))
 
 
-def test_block_step_gradients_equal_the_staged_steps():
-    out = {}
-    for block in (0, 16):
-        model, solver, state = settled_box(params=SimParams(step_block=block))
-        rollout = Rollout(model, 10, solver=solver)
-        x = state.particle_x.numpy()[state.particle_status.numpy() == 1]
-        u = trajectory(x.mean(0) + [0.0, 1.0, 0.0])
-        loss, grad = rollout.loss_and_grad(state, u)
-        out[block] = (np.asarray(loss).copy(), grad.copy())
-    assert np.abs(out[0][1]).max() > 0.1  # a gradient that is there, in every step
-    assert np.all(np.abs(out[0][1]).reshape(10, -1).max(axis=1) > 0.0)
-    np.testing.assert_array_equal(out[0][0], out[16][0])
-    np.testing.assert_array_equal(out[0][1], out[16][1])
+def horizon_gradient(step_block: int, **params):
+    """Loss and dL/dU of the 10-step box rollout of tests/test_rollout.py, its steps in blocks or staged."""
+    model, solver, state = settled_box(params=SimParams(step_block=step_block, **params))
+    rollout = Rollout(model, 10, solver=solver)
+    u = trajectory([3.5, 1.0, 2.5])  # where the staged step's gradient is checked (test_rollout.py)
+    loss, grad = rollout.loss_and_grad(state, u)
+    return np.asarray(loss).copy(), grad.copy(), rollout, state, u
+
+
+def test_block_step_backward_matches_the_staged_adjoints_and_finite_differences():
+    """The block's own backward pass (``step_world_in_block_backward``) gives the staged step's dL/dU within float
+    rounding, and central finite differences of the block's loss within 1 %, as the staged step's do."""
+    loss0, grad0, _, _, _ = horizon_gradient(0)
+    loss1, grad1, rollout, state, u = horizon_gradient(16)
+    np.testing.assert_array_equal(loss0, loss1)  # the forward is the staged step's
+    assert np.all(np.abs(grad0).reshape(10, -1).max(axis=1) > 0.0)  # every step's nozzle has a gradient
+    assert np.linalg.norm(grad1 - grad0) / np.linalg.norm(grad0) < 1e-5
+    fd = finite_difference(rollout, state, u, eps=1e-3)
+    assert np.linalg.norm(fd) > 0.1
+    assert relative_error(grad1[:, 0], fd) <= 1e-2
+
+
+def test_block_step_backward_over_many_threads_matches_one_thread(cpu_blocks):
+    """With 32 threads a block (CPU fibres) the adjoint's scattered sums add in another order: the same dL/dU
+    within float rounding."""
+    _, grad1, _, _, _ = horizon_gradient(1)
+    _, grad32, _, _, _ = horizon_gradient(32)
+    assert np.linalg.norm(grad32 - grad1) / np.linalg.norm(grad1) < 1e-5
+
+
+def test_block_step_with_wall_friction_records_the_staged_adjoints():
+    """Walls with friction have no block adjoint: the tape gets the staged step's adjoints, so dL/dU is the staged
+    step's bit for bit."""
+    loss0, grad0, _, _, _ = horizon_gradient(0, wall_friction=0.3)
+    loss1, grad1, _, _, _ = horizon_gradient(16, wall_friction=0.3)
+    np.testing.assert_array_equal(loss0, loss1)
+    np.testing.assert_array_equal(grad0, grad1)
+    assert np.abs(grad0).max() > 0.1
 
 
 def test_block_step_in_a_captured_graph_runs_the_episode_of_the_staged_step():

@@ -706,3 +706,77 @@ def test_neighbor_overflow_is_counted():
     full = sum(len(r) for r in brute_neighbors(x, np.ones(n, bool), P.search_radius))
     assert (counts == 4).all()
     assert overflow == full - 4 * n
+
+
+@wp.kernel
+def _suction_adjoint(x_in: wp.array(dtype=wp.vec3), status_in: wp.array(dtype=int), e: wp.vec3,
+                     w_in: wp.array(dtype=wp.vec3), adj_x_out: wp.array(dtype=wp.vec3),
+                     adj_e_out: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    ax, ae = K.suction.suction_displacement_adjoint(x_in[i], e, 100.0, 0.7, 0.7, 4.0, 2.0, 1.5, 0.5, 1.0, w_in[i])
+    adj_x_out[i] = ax
+    adj_e_out[i] = ae
+
+
+def test_hand_written_suction_adjoint_matches_warps():
+    """``suction_displacement_adjoint`` (the one-block step's) gives Warp's generated adjoint of ``apply_suction``
+    for particles under, beside and far from the nozzle, for every upstream direction."""
+    rng = np.random.default_rng(11)
+    x = np.concatenate([rng.uniform([1.0, 0.5, 1.0], [3.0, 2.5, 3.0], (30, 3)), [[42.0, 1.2, 2.0]]])
+    n, e = len(x), [2.0, 1.2, 2.0]
+    w = rng.normal(size=(n, 3))
+    xa, nozzle, out = vec3(x), _nozzle(e), nan_vec3(n)
+    tape = wp.Tape()
+    with tape:
+        wp.launch(K.apply_suction, n, inputs=[n, 100.0, 0.7, 0.7, 4.0, 2.0, 1.5, 0.5, 1.0, xa, status(n), nozzle, 0],
+                  outputs=[out])
+    tape.backward(grads={out: vec3(w, False)})
+    adj_x, adj_e = nan_vec3(n, False), nan_vec3(n, False)
+    wp.launch(_suction_adjoint, n, inputs=[vec3(x, False), status(n), wp.vec3(*e), vec3(w, False)],
+              outputs=[adj_x, adj_e])
+    assert np.abs(adj_x.numpy()).max() > 1.0  # some particles are moved strongly
+    np.testing.assert_allclose(adj_x.numpy() + w, xa.grad.numpy(), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(adj_e.numpy().sum(axis=0), nozzle.grad.numpy()[0, 0], rtol=1e-4, atol=1e-4)
+
+
+@wp.kernel
+def _update_adjoint(x_in: wp.array(dtype=wp.vec3), xp_in: wp.array(dtype=wp.vec3), v_in: wp.array(dtype=wp.vec3),
+                    status_in: wp.array(dtype=int), ax_in: wp.array(dtype=wp.vec3), av_in: wp.array(dtype=wp.vec3),
+                    adj_x_out: wp.array(dtype=wp.vec3), adj_xp_out: wp.array(dtype=wp.vec3),
+                    adj_v_out: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    a, b, c = K.integrate.updated_particle_adjoint(0.01, 50.0, 9.0, x_in[i], xp_in[i], v_in[i], status_in[i],
+                                                   ax_in[i], av_in[i])
+    adj_x_out[i] = a
+    adj_xp_out[i] = b
+    adj_v_out[i] = c
+
+
+def test_hand_written_velocity_update_adjoint_matches_warps():
+    """``updated_particle_adjoint`` gives Warp's generated adjoint of ``update_velocities`` for slow, bounded
+    (faster than max_speed), removed, lost and inactive particles."""
+    rng = np.random.default_rng(12)
+    x = rng.uniform(1, 3, (10, 3))
+    xp = x + rng.normal(0, 0.02, (10, 3))
+    xp[2] = x[2] + [1.0, 0.3, -0.2]  # 100 cm/s: bounded to 50
+    xp[3, 1] = 9.5  # removed
+    xp[4, 0] = np.nan  # lost
+    st = np.ones(10, np.int32)
+    st[5] = 0  # waiting
+    v = rng.normal(size=(10, 3))
+    ax, av = rng.normal(size=(10, 3)), rng.normal(size=(10, 3))
+    xa, xpa, va = vec3(x), vec3(xp), vec3(v)
+    outs = [nan_vec3(10), nan_vec3(10), wp.zeros(10, dtype=int)]
+    tape = wp.Tape()
+    with tape:
+        wp.launch(K.update_velocities, 10, inputs=[0.01, 50.0, 9.0, xa, xpa, va, wp.array(st, dtype=int)],
+                  outputs=outs)
+    tape.backward(grads={outs[0]: vec3(ax, False), outs[1]: vec3(av, False)})
+    mine = [nan_vec3(10, False) for _ in range(3)]
+    wp.launch(_update_adjoint, 10, inputs=[vec3(x, False), vec3(xp, False), vec3(v, False), wp.array(st, dtype=int),
+                                           vec3(ax, False), vec3(av, False)], outputs=mine)
+    assert np.abs(mine[1].numpy()[2]).max() > 1.0  # the bounded particle's gradient is there
+    finite = np.isfinite(xp).all(axis=1)
+    np.testing.assert_allclose(mine[0].numpy(), xa.grad.numpy(), rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(mine[1].numpy()[finite], xpa.grad.numpy()[finite], rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(mine[2].numpy(), va.grad.numpy(), rtol=1e-4, atol=1e-3)
