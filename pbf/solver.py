@@ -233,7 +233,10 @@ class SolverPBF:
                 raise ValueError(f"SimParams.step_block = {self.block_dim}: the one-block step needs "
                                  + "; ".join(missing))
             self.sum_threads = 1  # the block sums a row in one thread
-        self._spare_grads: list[wp.array] | None = None
+        # Where the block's backward pass puts the gradients of a start that has none (never read); made here, not
+        # in the backward pass, which a CUDA graph may be capturing.
+        self._spare_grads = [wp.zeros(model.particle_count, dtype=wp.vec3, device=model.device)
+                             for _ in range(2)] if self.block_dim else None
         self._recording = False  # True while step() only records the staged step's adjoints (the block ran it)
         self._scratch: StepScratch | None = None
         self.adhesion_profile = None
@@ -588,9 +591,6 @@ class SolverPBF:
         g = m.walls
         s = m.suction
         first, last = ([ws.contact_kind[k], ws.contact_normal[k], ws.contact_point[k]] for k in (0, 1))
-        n = m.particle_count
-        if self._spare_grads is None:  # where the gradients of a start without them go (never read)
-            self._spare_grads = [wp.zeros(n, dtype=wp.vec3, device=m.device) for _ in range(2)]
         start_x = state_in.particle_x.grad if state_in.particle_x.grad is not None else self._spare_grads[0]
         start_v = state_in.particle_v.grad if state_in.particle_v.grad is not None else self._spare_grads[1]
         wp.launch_tiled(

@@ -144,3 +144,20 @@ def test_settings_the_block_cannot_run_are_refused_by_name(params, named):
 def test_step_block_out_of_range_is_refused(value):
     with pytest.raises(ValueError, match="SimParams.step_block"):
         SimParams(step_block=value)
+
+
+def test_mpc_episode_with_the_block_step_follows_the_staged_one():
+    """Algorithm 2 with Algorithm 3's start on case1, its iterations captured in a graph with the block's forward
+    and backward passes: the same start and, over 12 control steps, a nozzle path within 0.01 cm of the staged
+    step's (the gradients differ in their last bits) and the same blood left up to a particle or two."""
+    from hemosuction.mpc import Episode, EpisodeSettings
+
+    settings = EpisodeSettings(warmup=150, steps=12, horizon=4, iterations=3, start_samples=2, lookahead=3)
+    results = [Episode("case1", "mpc", settings, sim=SimParams(step_block=block), device="cpu").run()[0][0]
+               for block in (0, 8)]
+    staged, block = results
+    np.testing.assert_array_equal(staged.start, block.start)
+    path = np.asarray(staged.nozzle_path)
+    assert np.linalg.norm(path[-1] - path[0]) > 0.05  # the nozzle moved (by 0.09 cm)
+    assert np.abs(path - np.asarray(block.nozzle_path)).max() < 1e-2
+    assert abs(staged.remaining[-1] - block.remaining[-1]) <= 2

@@ -141,6 +141,24 @@ def test_same_seed_gives_the_same_metrics(mpc_run, tmp_path):
         assert again[key] == first[key], key
 
 
+def test_step_block_runs_the_same_episode(mpc_run, tmp_path):
+    """--step-block (each step one launch a world, forward and backward) runs the episode of the staged step: on the
+    CPU the same start and curve, the nozzle within float rounding of its path; the JSON records it."""
+    _, first = mpc_run
+    path = tmp_path / "block.json"
+    assert run("--policy", "mpc", "--seed", "3", "--json", path, "--step-block", "32") == 0
+    block = json.loads(path.read_text())
+    assert block["params"]["sim"]["step_block"] == 32 and first["params"]["sim"]["step_block"] == 0
+    assert block["remaining"] == first["remaining"] and block["start"] == first["start"]
+    np.testing.assert_allclose(block["nozzle_path"], first["nozzle_path"], atol=1e-3)
+
+
+def test_step_block_with_observe_is_refused(tmp_path, capsys):
+    assert run("--step-block", "32", "--observe", "twin", "--json", tmp_path / "x.json") == 2
+    err = capsys.readouterr().err
+    assert "--step-block 32" in err and "--observe" in err and not (tmp_path / "x.json").exists()
+
+
 def test_usd_points_have_one_sample_per_step(mpc_run):
     """The USD file opens with pxr: Points with one time sample per step, 100 per second, cm, y up."""
     from pxr import Usd, UsdGeom
@@ -161,7 +179,7 @@ def test_usd_points_have_one_sample_per_step(mpc_run):
 @pytest.mark.parametrize("flag,value", [
     ("--steps", "0"), ("--steps", "-5"), ("--warmup", "-1"), ("--iterations", "nan"), ("--horizon", "0"),
     ("--lookahead", "0"), ("--start-samples", "-2"), ("--seed", "-1"), ("--iterations", "2.5"), ("--serve", "0"),
-    ("--steps", "1e12"),
+    ("--steps", "1e12"), ("--step-block", "-1"), ("--step-block", "1025"),
 ])
 def test_bad_numbers_are_usage_errors(flag, value, capsys):
     """A bad number exits with status 2 and a message that names the flag, without a traceback."""

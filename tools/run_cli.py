@@ -127,6 +127,10 @@ def register(subparsers) -> None:
                    help="seed of the start-candidate sampling (default 0); the same seed gives the same run")
     add_composition_flag(parser)
     parser.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: Warp's default)")
+    parser.add_argument("--step-block", type=integer(0, 1024), default=0, metavar="THREADS",
+                        help="run each simulation step, forward and backward, as one launch a world of THREADS threads "
+                        "(SimParams.step_block; for a GPU, where it saves the staged step's launches, e.g. 256; the "
+                        "same results within float rounding; not with --observe; default 0: the staged step)")
     g = parser.add_argument_group(
         "the camera in the loop (issue 17): the controller's simulation corrected from frames while it runs")
     g.add_argument("--observe", metavar="twin|DIR",
@@ -261,6 +265,9 @@ def _run(args: argparse.Namespace) -> int:
     problem = run_observed.check(args)
     if problem:
         return _fail(problem)
+    if args.step_block and args.observe is not None:
+        return _fail(f"--step-block {args.step_block}: not with --observe (the twin's truth has adhesion and "
+                     "viscosity, stages the one-block step does not run)")
     from hemosuction.scenes import SceneError, resolve
 
     from .outputs import OutputError, OutputPaths
@@ -327,6 +334,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     from tqdm import tqdm
 
     from hemosuction.mpc import Episode, EpisodeSettings, Interrupted
+    from hemosuction.pbf import SimParams
 
     from .interrupts import EXIT_INTERRUPTED
     from .outputs import PointsWriter, write_json
@@ -345,9 +353,10 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
             settings["warmup"] = 0
     _announce_wall_grid(scene, device)
     try:
-        episode = Episode(scene, args.policy, EpisodeSettings.from_dict(settings), seeded=seeded, device=device)
-    except ValueError as exc:  # a baseline that needs a landmark the scene lacks
-        return _fail(str(exc))
+        episode = Episode(scene, args.policy, EpisodeSettings.from_dict(settings), seeded=seeded, device=device,
+                          sim=SimParams(step_block=args.step_block))
+    except ValueError as exc:  # a baseline that needs a landmark the scene lacks; a scene the block cannot step
+        return _fail(f"--step-block {args.step_block}: {exc}" if "step_block" in str(exc) else str(exc))
     model, sim, policies = episode.model, episode.model.params, episode.policies
     labels = [""] if len(policies) == 1 else [f"{args.policy}-{k + 1}" for k in range(len(policies))]
     is_mpc = args.policy in ("mpc", "mpc-global")
