@@ -57,7 +57,7 @@ from .view import (
     accumulate_view_mismatch, camera_point, cast_view_rays, find_seen_particles, find_view_pixels, image_point,
     splat_view_depth,
 )
-from .block import BLOCK_MODULE, step_world_in_block, step_world_in_block_backward, wait_for_block
+from .block import BLOCK_MODULE, BlockModel, step_world_in_block, step_world_in_block_backward, wait_for_block
 from .plan import (
     ToolLimits, begin_plan_iteration, clip_tool_step, finish_plan, measure_tool_floor, project_tool_point,
     project_tool_points, read_tool_floor, step_tool_point, step_tool_points, tool_floor, update_plan, warm_start_plan,
@@ -154,6 +154,7 @@ __all__ = [
     "warm_start_plan",
     "finish_plan",
     "BLOCK_MODULE",
+    "BlockModel",
     "step_world_in_block",
     "step_world_in_block_backward",
     "wait_for_block",

@@ -40,6 +40,46 @@ its own because Warp compiles a module for each block size it is launched with."
 wp.get_module(BLOCK_MODULE).options.update({"enable_backward": False, "verify_autograd_array_access": False})
 
 
+# The constants of a model that the one-block step reads (SimParams, SuctionParams, the wall grid, the neighbour
+# grid), as one argument of both of its kernels.
+@wp.struct
+class BlockModel:
+    particles_per_world: int  # particle slots of a world
+    emitters: wp.array(dtype=EmitterData)  # the bleed of each world
+    gravity: wp.vec3  # [cm/s²]
+    sdf: wp.array3d(dtype=float)  # the walls' signed distance grid [cm] (pbf/walls.py)
+    wall_origin: wp.vec3  # its first grid point [cm]
+    wall_cell: float  # its spacing [cm]
+    particle_radius: float  # [cm]
+    domain_lo: wp.vec3  # the domain box [cm]
+    domain_hi: wp.vec3
+    wall_friction: float  # μ of the walls
+    smooth_normals: int  # 1: SimParams.wall_normals = 'smooth'
+    grid_origin: wp.vec3  # the neighbour grid's origin [cm]
+    inv_cell: float  # 1 / its cell side [1/cm]
+    dims: wp.vec3i  # its cells along each axis (a world's block of the table)
+    search_radius: float  # [cm]
+    kernel_radius: float  # h [cm]
+    particle_mass: float  # [g]
+    rest_density: float  # ρ0
+    self_weight: float  # 1: a particle's own W(0) in its density
+    relaxation: float  # ε of λ
+    scorr_k: float  # s_corr's k
+    scorr_dq: float  # s_corr's Δq [cm]
+    scorr_n: float  # s_corr's n
+    iterations: int  # solver iterations (≥ 1)
+    strength: float  # the suction's K (SuctionParams)
+    sigma_x: float
+    sigma_z: float
+    pull_strength: float
+    pull_softening: float
+    gate_half_extent: float
+    gate_width: float
+    gate_height_offset: float
+    max_speed: float  # [cm/s]
+    y_goal: float  # removal height [cm]
+
+
 # Wait until every thread of the block has reached this point: a reduction over the block's threads, which no
 # thread can finish before all have contributed (a barrier, with the block's memory writes visible after it).
 @wp.func(module=BLOCK_MODULE)
@@ -49,48 +89,16 @@ def wait_for_block(lane: int) -> int:
 
 # Algorithm 1, the whole forward step of world w (particles [w · particles_per_world, …) of the model) in block w:
 # emission and prediction, the walls, the neighbour search (counting sort into the world's block of cells, then the
-# rows), ``iterations`` (≥ 1) × (density sums and λ, Δx), the last Δx, the suction (``suction_on`` = 1), the walls,
-# the velocities. Writes what the staged step writes: the step's scratch (per-iteration arrays stacked: [iteration, ...])
-# and the new state. The accumulators (density sums, Δx) must be zeroed before, as for the staged step.
+# rows), ``iterations`` (≥ 1) × (density sums and λ, Δx), the last Δx, the suction (``suction_on`` = 1), the
+# walls, the velocities. Writes what the staged step writes: the step's scratch (per-iteration arrays stacked:
+# [iteration, ...]) and the new state. The accumulators (density sums, Δx) must be zeroed before, as for the staged
+# step.
 @wp.kernel(module=BLOCK_MODULE)
 def step_world_in_block(
     # Model:
-    particles_per_world: int,
-    emitters: wp.array(dtype=EmitterData),
+    model: BlockModel,
     dt: float,
-    gravity: wp.vec3,
-    sdf: wp.array3d(dtype=float),
-    wall_origin: wp.vec3,
-    wall_cell: float,
-    particle_radius: float,
-    domain_lo: wp.vec3,
-    domain_hi: wp.vec3,
-    wall_friction: float,
-    smooth_normals: int,
-    grid_origin: wp.vec3,
-    inv_cell: float,
-    dims: wp.vec3i,
-    search_radius: float,
-    kernel_radius: float,
-    particle_mass: float,
-    rest_density: float,
-    self_weight: float,
-    relaxation: float,
-    scorr_k: float,
-    scorr_dq: float,
-    scorr_n: float,
-    iterations: int,
     suction_on: int,
-    strength: float,
-    sigma_x: float,
-    sigma_z: float,
-    pull_strength: float,
-    pull_softening: float,
-    gate_half_extent: float,
-    gate_width: float,
-    gate_height_offset: float,
-    max_speed: float,
-    y_goal: float,
     # State in:
     sim_step_in: wp.array(dtype=int),
     particle_x_in: wp.array(dtype=wp.vec3),
@@ -134,9 +142,9 @@ def step_world_in_block(
 ):
     w, lane = wp.tid()
     threads = wp.block_dim()
-    first = w * particles_per_world
-    last = wp.min(first + particles_per_world, particle_x_in.shape[0])
-    cells = dims[0] * dims[1] * dims[2]
+    first = w * model.particles_per_world
+    last = wp.min(first + model.particles_per_world, particle_x_in.shape[0])
+    cells = model.dims[0] * model.dims[1] * model.dims[2]
     first_cell = w * cells
     step = sim_step_in[0]
     if w == 0 and lane == 0:
@@ -146,15 +154,16 @@ def step_world_in_block(
     # Emission, prediction (Alg. 1 lines 1–2), the walls (line 9); the world's cells emptied.
     i = first + lane
     while i < last:
-        x, v, s = emitted_particle(particles_per_world, emitters, dt, step, particle_x_in, particle_v_in,
+        x, v, s = emitted_particle(model.particles_per_world, model.emitters, dt, step, particle_x_in, particle_v_in,
                                    particle_status_in, i)
         particle_x_emit_out[i] = x
         particle_v_emit_out[i] = v
         status[i] = s
-        particle_x_pred_out[i] = predicted_position(gravity, dt, x, v, s)
-        trace_wall_contacts(sdf, wall_origin, wall_cell, particle_radius, domain_lo, domain_hi, wall_friction,
-                            smooth_normals, particle_x_emit_out, particle_x_pred_out, status, contact_kind_first_out,
-                            contact_normal_first_out, contact_point_first_out, particle_x_bound_out, i)
+        particle_x_pred_out[i] = predicted_position(model.gravity, dt, x, v, s)
+        trace_wall_contacts(model.sdf, model.wall_origin, model.wall_cell, model.particle_radius, model.domain_lo,
+                            model.domain_hi, model.wall_friction, model.smooth_normals, particle_x_emit_out,
+                            particle_x_pred_out, status, contact_kind_first_out, contact_normal_first_out,
+                            contact_point_first_out, particle_x_bound_out, i)
         i += threads
     c = first_cell + lane
     while c < first_cell + cells:
@@ -166,8 +175,8 @@ def step_world_in_block(
     x_bound = particle_x_bound_out
     i = first + lane
     while i < last:
-        bin_particle(grid_origin, inv_cell, dims, cells, 0, particles_per_world, x_bound, status, cell_count_out,
-                     particle_cell_out, particle_rank_out, neighbor_count_out, i)
+        bin_particle(model.grid_origin, model.inv_cell, model.dims, cells, 0, model.particles_per_world, x_bound,
+                     status, cell_count_out, particle_cell_out, particle_rank_out, neighbor_count_out, i)
         i += threads
     wait_for_block(lane)
     run = (cells + threads - 1) // threads  # each thread scans a run of cells, then the runs' totals are scanned
@@ -188,13 +197,13 @@ def step_world_in_block(
     wait_for_block(lane)
     i = first + lane
     while i < last:
-        find_neighbor_row(grid_origin, inv_cell, dims, cells, 0, particles_per_world, search_radius, 1, 1, x_bound,
-                          particle_cell_out, cell_start_out, cell_count_out, cell_particles_out, neighbor_count_out,
-                          neighbor_list_out, neighbor_overflow_out, i, 0)
+        find_neighbor_row(model.grid_origin, model.inv_cell, model.dims, cells, 0, model.particles_per_world,
+                          model.search_radius, 1, 1, x_bound, particle_cell_out, cell_start_out, cell_count_out,
+                          cell_particles_out, neighbor_count_out, neighbor_list_out, neighbor_overflow_out, i, 0)
         i += threads
 
     # The solver iterations (Alg. 1 lines 4–8): the density sums (applying the last iteration's Δx) and λ, then Δx.
-    for k in range(iterations):
+    for k in range(model.iterations):
         x_before = x_bound  # where the last iteration's sums were taken (Δx is applied to it on the fly)
         if k > 1:
             x_before = particle_x_iter_out[k - 2]
@@ -203,43 +212,46 @@ def step_world_in_block(
             x_at = particle_x_iter_out[k - 1]
         i = first + lane
         while i < last:
-            sum_density_row(kernel_radius, particle_mass, rest_density, self_weight, 1, wp.min(k, 1), x_before,
-                            delta_out[wp.max(k - 1, 0)], status, neighbor_list_out, neighbor_count_out, x_at,
-                            density_out[k], grad_self_out[k], grad_sq_out[k], i, 0)
-            lambda_out[k, i] = compute_lambda(rest_density, relaxation, status, density_out[k], grad_self_out[k],
-                                              grad_sq_out[k], 1, i)
+            sum_density_row(model.kernel_radius, model.particle_mass, model.rest_density, model.self_weight, 1,
+                            wp.min(k, 1), x_before, delta_out[wp.max(k - 1, 0)], status, neighbor_list_out,
+                            neighbor_count_out, x_at, density_out[k], grad_self_out[k], grad_sq_out[k], i, 0)
+            lambda_out[k, i] = compute_lambda(model.rest_density, model.relaxation, status, density_out[k],
+                                              grad_self_out[k], grad_sq_out[k], 1, i)
             i += threads
         wait_for_block(lane)
         i = first + lane
         while i < last:
-            sum_delta_row(kernel_radius, particle_mass, rest_density, relaxation, scorr_k, scorr_dq, scorr_n, 1, x_at,
-                          status, density_out[k], grad_self_out[k], grad_sq_out[k], lambda_out[k], neighbor_list_out,
-                          neighbor_count_out, lambda_out[k], delta_out[k], i, 0)
+            sum_delta_row(model.kernel_radius, model.particle_mass, model.rest_density, model.relaxation, model.scorr_k,
+                          model.scorr_dq, model.scorr_n, 1, x_at, status, density_out[k], grad_self_out[k],
+                          grad_sq_out[k], lambda_out[k], neighbor_list_out, neighbor_count_out, lambda_out[k],
+                          delta_out[k], i, 0)
             i += threads
-        if k + 1 < iterations:
+        if k + 1 < model.iterations:
             wait_for_block(lane)
 
     # The last Δx (line 8), the suction, the walls (line 9), the velocities and removal (lines 10–11).
     x_before = x_bound  # where the last iteration's sums were taken
-    if iterations > 1:
-        x_before = particle_x_iter_out[iterations - 2]
-    x_last = particle_x_iter_out[iterations - 1]
+    if model.iterations > 1:
+        x_before = particle_x_iter_out[model.iterations - 2]
+    x_last = particle_x_iter_out[model.iterations - 1]
     if suction_on != 0:
         x_last = particle_x_suction_out
     i = first + lane
     while i < last:
-        x = corrected_position(x_before, delta_out[iterations - 1], 1, 1, i)
-        particle_x_iter_out[iterations - 1, i] = x
+        x = corrected_position(x_before, delta_out[model.iterations - 1], 1, 1, i)
+        particle_x_iter_out[model.iterations - 1, i] = x
         if suction_on != 0:
             if status[i] == STATUS_ACTIVE:
-                x = x + suction_displacement(x, nozzle_x_in[nozzle_row, w], strength, sigma_x, sigma_z, pull_strength,
-                                             pull_softening, gate_half_extent, gate_width, gate_height_offset)
+                x = x + suction_displacement(x, nozzle_x_in[nozzle_row, w], model.strength, model.sigma_x,
+                                             model.sigma_z, model.pull_strength, model.pull_softening,
+                                             model.gate_half_extent, model.gate_width, model.gate_height_offset)
             particle_x_suction_out[i] = x
-        trace_wall_contacts(sdf, wall_origin, wall_cell, particle_radius, domain_lo, domain_hi, wall_friction,
-                            smooth_normals, particle_x_emit_out, x_last, status, contact_kind_last_out,
-                            contact_normal_last_out, contact_point_last_out, particle_x_final_out, i)
-        xn, vn, sn = updated_particle(dt, max_speed, y_goal, particle_x_emit_out[i], particle_x_final_out[i],
-                                      particle_v_emit_out[i], status[i])
+        trace_wall_contacts(model.sdf, model.wall_origin, model.wall_cell, model.particle_radius, model.domain_lo,
+                            model.domain_hi, model.wall_friction, model.smooth_normals, particle_x_emit_out, x_last,
+                            status, contact_kind_last_out, contact_normal_last_out, contact_point_last_out,
+                            particle_x_final_out, i)
+        xn, vn, sn = updated_particle(dt, model.max_speed, model.y_goal, particle_x_emit_out[i],
+                                      particle_x_final_out[i], particle_v_emit_out[i], status[i])
         particle_x_out[i] = xn
         particle_v_out[i] = vn
         particle_status_out[i] = sn
@@ -255,33 +267,9 @@ def step_world_in_block(
 @wp.kernel(module=BLOCK_MODULE)
 def step_world_in_block_backward(
     # Model:
-    particles_per_world: int,
+    model: BlockModel,
     dt: float,
-    sdf: wp.array3d(dtype=float),
-    wall_origin: wp.vec3,
-    wall_cell: float,
-    particle_radius: float,
-    domain_lo: wp.vec3,
-    domain_hi: wp.vec3,
-    kernel_radius: float,
-    particle_mass: float,
-    rest_density: float,
-    relaxation: float,
-    scorr_k: float,
-    scorr_dq: float,
-    scorr_n: float,
-    iterations: int,
     suction_on: int,
-    strength: float,
-    sigma_x: float,
-    sigma_z: float,
-    pull_strength: float,
-    pull_softening: float,
-    gate_half_extent: float,
-    gate_width: float,
-    gate_height_offset: float,
-    max_speed: float,
-    y_goal: float,
     # State in (what the forward step read and wrote):
     particle_status_in: wp.array(dtype=int),
     particle_x_emit_in: wp.array(dtype=wp.vec3),
@@ -323,11 +311,11 @@ def step_world_in_block_backward(
 ):
     w, lane = wp.tid()
     threads = wp.block_dim()
-    first = w * particles_per_world
-    last = wp.min(first + particles_per_world, particle_x_emit_in.shape[0])
+    first = w * model.particles_per_world
+    last = wp.min(first + model.particles_per_world, particle_x_emit_in.shape[0])
     status = particle_status_emit_in
-    x_last = particle_x_iter_in[iterations - 1]
-    adj_x_last = adj_particle_x_iter_out[iterations - 1]
+    x_last = particle_x_iter_in[model.iterations - 1]
+    adj_x_last = adj_particle_x_iter_out[model.iterations - 1]
     if suction_on != 0:
         x_last = particle_x_suction_in
         adj_x_last = adj_particle_x_suction_out
@@ -336,31 +324,33 @@ def step_world_in_block_backward(
     adj_e = wp.vec3(0.0)
     i = first + lane
     while i < last:
-        adj_x, adj_xp, adj_v = updated_particle_adjoint(dt, max_speed, y_goal, particle_x_emit_in[i],
+        adj_x, adj_xp, adj_v = updated_particle_adjoint(dt, model.max_speed, model.y_goal, particle_x_emit_in[i],
                                                         particle_x_final_in[i], particle_v_emit_in[i], status[i],
                                                         adj_particle_x_new_in[i], adj_particle_v_new_in[i])
         adj_particle_x_emit_out[i] = adj_particle_x_emit_out[i] + adj_x
         adj_particle_v_emit_out[i] = adj_particle_v_emit_out[i] + adj_v
         adj_particle_x_final_out[i] = adj_particle_x_final_out[i] + adj_xp
-        wall_contacts_adjoint(sdf, wall_origin, wall_cell, particle_radius, domain_lo, domain_hi, x_last, status,
-                              contact_kind_last_in, contact_normal_last_in, contact_point_last_in,
-                              adj_particle_x_final_out, adj_x_last, i)
+        wall_contacts_adjoint(model.sdf, model.wall_origin, model.wall_cell, model.particle_radius, model.domain_lo,
+                              model.domain_hi, x_last, status, contact_kind_last_in, contact_normal_last_in,
+                              contact_point_last_in, adj_particle_x_final_out, adj_x_last, i)
         if suction_on != 0:
             a = adj_particle_x_suction_out[i]
             if status[i] == STATUS_ACTIVE:
-                ax, ae = suction_displacement_adjoint(particle_x_iter_in[iterations - 1, i], nozzle_x_in[nozzle_row, w],
-                                                      strength, sigma_x, sigma_z, pull_strength, pull_softening,
-                                                      gate_half_extent, gate_width, gate_height_offset, a)
+                ax, ae = suction_displacement_adjoint(particle_x_iter_in[model.iterations - 1, i],
+                                                      nozzle_x_in[nozzle_row, w], model.strength, model.sigma_x,
+                                                      model.sigma_z, model.pull_strength, model.pull_softening,
+                                                      model.gate_half_extent, model.gate_width,
+                                                      model.gate_height_offset, a)
                 a = a + ax
                 adj_e = adj_e + ae
-            adj_particle_x_iter_out[iterations - 1, i] = adj_particle_x_iter_out[iterations - 1, i] + a
+            adj_particle_x_iter_out[model.iterations - 1, i] = adj_particle_x_iter_out[model.iterations - 1, i] + a
         i += threads
     if suction_on != 0:
         wp.atomic_add(adj_nozzle_x_out, nozzle_row, w, adj_e)
 
     # The iterations in reverse (lines 4–8): Δx's adjoint (with the x + Δx after it), then the density sums' and λ's.
-    for step_back in range(iterations):
-        k = iterations - 1 - step_back
+    for step_back in range(model.iterations):
+        k = model.iterations - 1 - step_back
         x_at = particle_x_bound_in
         adj_x_at = adj_particle_x_bound_out
         if k > 0:
@@ -369,25 +359,26 @@ def step_world_in_block_backward(
         wait_for_block(lane)
         i = first + lane
         while i < last:
-            delta_row_adjoint(kernel_radius, particle_mass, rest_density, scorr_k, scorr_dq, scorr_n, 1, x_at, status,
-                              lambda_in[k], neighbor_list_in, neighbor_count_in, adj_particle_x_iter_out[k], adj_x_at,
-                              adj_lambda_out[k], i, 0)
+            delta_row_adjoint(model.kernel_radius, model.particle_mass, model.rest_density, model.scorr_k,
+                              model.scorr_dq, model.scorr_n, 1, x_at, status, lambda_in[k], neighbor_list_in,
+                              neighbor_count_in, adj_particle_x_iter_out[k], adj_x_at, adj_lambda_out[k], i, 0)
             i += threads
         wait_for_block(lane)
         i = first + lane
         while i < last:
-            density_row_adjoint(kernel_radius, particle_mass, rest_density, relaxation, 1, x_at, status,
-                                density_in[k], grad_self_in[k], grad_sq_in[k], neighbor_list_in, neighbor_count_in,
-                                adj_lambda_out[k], adj_x_at, i, 0)
+            density_row_adjoint(model.kernel_radius, model.particle_mass, model.rest_density, model.relaxation, 1, x_at,
+                                status, density_in[k], grad_self_in[k], grad_sq_in[k], neighbor_list_in,
+                                neighbor_count_in, adj_lambda_out[k], adj_x_at, i, 0)
             i += threads
     wait_for_block(lane)
 
     # The first wall pass (line 9), the prediction (lines 1–2) and the emission.
     i = first + lane
     while i < last:
-        wall_contacts_adjoint(sdf, wall_origin, wall_cell, particle_radius, domain_lo, domain_hi, particle_x_pred_in,
-                              status, contact_kind_first_in, contact_normal_first_in, contact_point_first_in,
-                              adj_particle_x_bound_out, adj_particle_x_pred_out, i)
+        wall_contacts_adjoint(model.sdf, model.wall_origin, model.wall_cell, model.particle_radius, model.domain_lo,
+                              model.domain_hi, particle_x_pred_in, status, contact_kind_first_in,
+                              contact_normal_first_in, contact_point_first_in, adj_particle_x_bound_out,
+                              adj_particle_x_pred_out, i)
         a = adj_particle_x_pred_out[i]
         adj_x = adj_particle_x_emit_out[i] + a
         adj_v = adj_particle_v_emit_out[i]

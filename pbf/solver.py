@@ -237,6 +237,7 @@ class SolverPBF:
         # in the backward pass, which a CUDA graph may be capturing.
         self._spare_grads = [wp.zeros(model.particle_count, dtype=wp.vec3, device=model.device)
                              for _ in range(2)] if self.block_dim else None
+        self._block = None  # the model's constants for the one-block step (kernels.BlockModel), made at first use
         self._recording = False  # True while step() only records the staged step's adjoints (the block ran it)
         self._scratch: StepScratch | None = None
         self.adhesion_profile = None
@@ -544,28 +545,48 @@ class SolverPBF:
         if viscous:
             self._viscosity_vorticity(state_out, ws, dt)
 
+    def _block_model(self) -> "K.BlockModel":
+        """The model's constants for the one-block step's kernels (made once; the emitters are the model's now,
+        which ``Model.set_emitters`` may have replaced)."""
+        if self._block is None:
+            m = self.model
+            p = m.params
+            g = m.walls
+            s = m.suction
+            nb = self.neighbors
+            b = K.BlockModel()
+            b.particles_per_world = m.particles_per_world
+            b.gravity = wp.vec3(*p.gravity)
+            b.sdf, b.wall_origin, b.wall_cell = g.sdf, wp.vec3(*g.origin), g.cell
+            b.particle_radius = p.particle_radius
+            b.domain_lo, b.domain_hi = wp.vec3(*m.domain_min), wp.vec3(*m.domain_max)
+            b.wall_friction, b.smooth_normals = p.wall_friction, int(p.wall_normals == "smooth")
+            b.grid_origin, b.inv_cell, b.dims, b.search_radius = nb.origin, nb.inv_cell, nb.dims, nb.search_radius
+            b.kernel_radius, b.particle_mass, b.rest_density = p.kernel_radius, p.particle_mass, m.rest_density
+            b.self_weight, b.relaxation = 1.0 if p.self_density else 0.0, p.relaxation
+            b.scorr_k, b.scorr_dq, b.scorr_n = p.scorr_k, p.scorr_dq * p.kernel_radius, p.scorr_n
+            b.iterations = p.iterations
+            b.strength, b.sigma_x, b.sigma_z = s.strength, s.sigma_x, s.sigma_z
+            b.pull_strength, b.pull_softening = s.pull_strength, s.pull_softening
+            b.gate_half_extent, b.gate_width, b.gate_height_offset = s.gate_half_extent, s.gate_width, \
+                s.gate_height_offset
+            b.max_speed, b.y_goal = p.max_speed, s.y_goal
+            self._block = b
+        self._block.emitters = self.model.emitter_data
+        return self._block
+
     def _step_in_block(self, state_in: State, state_out: State, control: Control, dt: float,
                        ws: StepScratch) -> None:
         """Alg. 1 for every world in one launch, world w in block w (``kernels.step_world_in_block``), into the
         scratch arrays the staged step writes."""
         m = self.model
-        p = m.params
-        g = m.walls
-        s = m.suction
         nb = self.neighbors
         first, last = ([ws.contact_kind[k], ws.contact_normal[k], ws.contact_point[k]] for k in (0, 1))
         wp.launch_tiled(
             K.step_world_in_block,
             dim=[m.num_worlds],
             inputs=[
-                m.particles_per_world, m.emitter_data, dt, wp.vec3(*p.gravity),
-                g.sdf, wp.vec3(*g.origin), g.cell, p.particle_radius, wp.vec3(*m.domain_min), wp.vec3(*m.domain_max),
-                p.wall_friction, int(p.wall_normals == "smooth"),
-                nb.origin, nb.inv_cell, nb.dims, nb.search_radius,
-                p.kernel_radius, p.particle_mass, m.rest_density, 1.0 if p.self_density else 0.0, p.relaxation,
-                p.scorr_k, p.scorr_dq * p.kernel_radius, p.scorr_n, p.iterations,
-                int(bool(control.suction)), s.strength, s.sigma_x, s.sigma_z, s.pull_strength, s.pull_softening,
-                s.gate_half_extent, s.gate_width, s.gate_height_offset, p.max_speed, s.y_goal,
+                self._block_model(), dt, int(bool(control.suction)),
                 state_in.sim_step, state_in.particle_x, state_in.particle_v, state_in.particle_status,
                 control.nozzle_x, control.row,
             ],
@@ -587,9 +608,6 @@ class SolverPBF:
         """The adjoint of ``_step_in_block`` in one launch (``kernels.step_world_in_block_backward``): from the new
         state's gradients into the start's, the scratch's and the nozzle's."""
         m = self.model
-        p = m.params
-        g = m.walls
-        s = m.suction
         first, last = ([ws.contact_kind[k], ws.contact_normal[k], ws.contact_point[k]] for k in (0, 1))
         start_x = state_in.particle_x.grad if state_in.particle_x.grad is not None else self._spare_grads[0]
         start_v = state_in.particle_v.grad if state_in.particle_v.grad is not None else self._spare_grads[1]
@@ -597,11 +615,7 @@ class SolverPBF:
             K.step_world_in_block_backward,
             dim=[m.num_worlds],
             inputs=[
-                m.particles_per_world, dt, g.sdf, wp.vec3(*g.origin), g.cell, p.particle_radius,
-                wp.vec3(*m.domain_min), wp.vec3(*m.domain_max), p.kernel_radius, p.particle_mass, m.rest_density,
-                p.relaxation, p.scorr_k, p.scorr_dq * p.kernel_radius, p.scorr_n, p.iterations,
-                int(bool(control.suction)), s.strength, s.sigma_x, s.sigma_z, s.pull_strength, s.pull_softening,
-                s.gate_half_extent, s.gate_width, s.gate_height_offset, p.max_speed, s.y_goal,
+                self._block_model(), dt, int(bool(control.suction)),
                 state_in.particle_status, ws.particle_x_emit, ws.particle_v_emit, ws.particle_status_emit,
                 ws.particle_x_pred, *first, ws.particle_x_bound, ws.neighbor_list, ws.neighbor_count,
                 stacked(ws.density), stacked(ws.grad_self), stacked(ws.grad_sq), stacked(ws.lam),
