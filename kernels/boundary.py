@@ -512,29 +512,33 @@ def trace_wall_contacts(
                 t = path_len + 1.0
             t = t + d
             steps += 1
+    pushed = int(1)  # a push that did not happen leaves y where it was, and the next would find the same: none
     for k in range(1, CONTACT_SLOTS):
         # φ(y), and with the cell normals its gradient from the same corners; a push moves y by (r − φ(y)) n, as
         # ``project_onto_wall`` does (the same arithmetic, with the φ(y) just read)
-        d = float(0.0)
-        g = wp.vec3(0.0)
-        if smooth_normals == 0:
-            d, g = wall_distance_and_gradient(sdf, origin, cell, y)
-        else:
-            d = wall_distance(sdf, origin, cell, y)
-        if d < particle_radius - 1.0e-6:
-            if smooth_normals != 0:
-                g = wall_normal_direction(sdf, origin, cell, y, smooth_normals)
-            if wp.length(g) > 1.0e-6:
-                n = wp.normalize(g)
-                kind = CONTACT_OUTSIDE
-                if d < 0.0:
-                    kind = CONTACT_INSIDE
-                contact_kind_out[i, k] = kind
-                contact_normal_out[i, k] = n
-                y_before = y
-                y = y + n * (particle_radius - d)
-                if wall_friction > 0.0:
-                    y = wall_contact_friction(wall_friction, n, a, y_before, y)
+        if pushed != 0:
+            pushed = 0
+            d = float(0.0)
+            g = wp.vec3(0.0)
+            if smooth_normals == 0:
+                d, g = wall_distance_and_gradient(sdf, origin, cell, y)
+            else:
+                d = wall_distance(sdf, origin, cell, y)
+            if d < particle_radius - 1.0e-6:
+                if smooth_normals != 0:
+                    g = wall_normal_direction(sdf, origin, cell, y, smooth_normals)
+                if wp.length(g) > 1.0e-6:
+                    n = wp.normalize(g)
+                    kind = CONTACT_OUTSIDE
+                    if d < 0.0:
+                        kind = CONTACT_INSIDE
+                    contact_kind_out[i, k] = kind
+                    contact_normal_out[i, k] = n
+                    y_before = y
+                    y = y + n * (particle_radius - d)
+                    if wall_friction > 0.0:
+                        y = wall_contact_friction(wall_friction, n, a, y_before, y)
+                    pushed = 1
     particle_x_out[i] = clamp_into_domain(y, domain_lo, domain_hi, particle_radius)
 
 

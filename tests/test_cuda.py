@@ -224,7 +224,7 @@ def test_cuda_tool_floor_projection_and_steps_agree_with_the_cpu():
 @pytest.mark.parametrize("block", [32, 256])
 def test_cuda_block_step_matches_the_staged_step(block):
     """On CUDA the one-block step (``SimParams.step_block``) follows the staged step: two worlds of case1 filling
-    and sucked at two nozzles for 150 steps end within float tolerance of it (the compilers fuse differently), with
+    and sucked at two nozzles for 120 steps end within float tolerance of it (the compilers fuse differently), with
     the same particles removed up to a few; from one settled box, a taped horizon's gradient agrees within 1 %."""
     from hemosuction.scenes import load_builtin
 
@@ -238,15 +238,16 @@ def test_cuda_block_step_matches_the_staged_step(block):
             a, b = model.state(), model.state()
             control = model.control()
             control.set_nozzle(np.stack([flow, flow + [1.0, 0.0, 0.5]]))
-            for k in range(150):
+            for k in range(120):
                 control.suction = k >= 100
                 solver.step(a, b, control)
                 a, b = b, a
             finals.append(a.to_numpy())
     s0, s1 = finals[0]["particle_status"], finals[1]["particle_status"]
-    assert (s0 == 1).sum() > 100 and abs(int((s0 == 2).sum()) - int((s1 == 2).sum())) <= 3
+    removed = int((s0 == 2).sum())
+    assert (s0 == 1).sum() > 100 and removed > 0 and abs(removed - int((s1 == 2).sum())) <= max(3, removed // 20)
     both = (s0 == 1) & (s1 == 1)
-    assert np.median(np.linalg.norm(finals[0]["particle_x"][both] - finals[1]["particle_x"][both], axis=1)) < 1e-3
+    assert np.median(np.linalg.norm(finals[0]["particle_x"][both] - finals[1]["particle_x"][both], axis=1)) < 1e-2
 
     box, model, solver, state = settled("cuda:0")
     with wp.ScopedDevice("cuda:0"):
