@@ -30,7 +30,7 @@ from .controller import MPCParams, PlanInfo
 from .loop import ClosedLoop, Interrupted, LoopRun, StepRecord, Tool
 from .metrics import SuctionMetrics, average_metrics, remaining_fraction, suction_metrics
 from .global_policy import MPCGlobalPolicy
-from .policies import MPCPolicy, Policy, baseline_variants
+from .policies import POLICY_NAMES, MPCPolicy, Policy, baseline_variants
 
 
 TIP_IN_TISSUE = 0.1
@@ -151,6 +151,36 @@ def make_policies(name: str, scene, model: Model, *, mpc: MPCParams | None = Non
                                seeds=list(seeds), start_samples=start_samples, lookahead=lookahead,
                                episode_steps=episode_steps)
     return baseline_variants(name, scene, constraints)
+
+
+def check_policy(name: str, flag: str = "policy") -> None:
+    """Check, before anything runs, that ``name`` is a policy an episode can make: one of ``POLICY_NAMES``, or a
+    plug-in ``module:Class`` whose module imports and has a callable ``Class`` that, if it is a class, has ``reset``
+    and ``act`` (what a factory function returns is checked when it is called, by ``plugin_policies``). Raises
+    ``ValueError`` naming ``flag`` (the command-line flag or argument the name came from)."""
+    import importlib
+
+    if ":" not in name:
+        if name not in POLICY_NAMES:
+            raise ValueError(f"{flag}: unknown policy {name!r}; choose from {', '.join(POLICY_NAMES)} or a plug-in "
+                             "module:Class (an importable module and its class)")
+        return
+    module_name, _, attr = name.partition(":")
+    if not module_name or not attr or ":" in attr:
+        raise ValueError(f"{flag}: {name!r}: a plugged-in policy is written module:Class")
+    try:
+        module = importlib.import_module(module_name)
+    except Exception as exc:  # noqa: BLE001 - ImportError, or whatever the module raises on import
+        raise ValueError(f"{flag}: {name!r}: cannot import module {module_name!r} "
+                         f"({type(exc).__name__}: {exc})") from None
+    made = getattr(module, attr, None)
+    if not callable(made):
+        raise ValueError(f"{flag}: {name!r}: module {module_name!r} ({getattr(module, '__file__', '?')}) "
+                         f"has no class or function {attr!r}")
+    if isinstance(made, type) and not (callable(getattr(made, "reset", None)) and callable(getattr(made, "act", None))):
+        raise ValueError(f"{flag}: {name!r}: the class {attr} has no reset or act method, so it is no policy "
+                         "(mpc.Policy: name, reset(scene, state, *, progress, stop) -> start, act(state, nozzle, "
+                         "step) -> (target, info))")
 
 
 PLUGIN_ARGUMENTS = ("scene", "model", "constraints", "mpc", "solver", "seeds", "start_samples", "lookahead",

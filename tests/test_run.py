@@ -544,3 +544,24 @@ def test_an_rrd_named_like_its_default_json_is_explained(tmp_path, monkeypatch, 
         "--json" in err, err
     assert run("--policy", "fixed-middle", "--rrd", tmp_path / "x.rrd", "--json", tmp_path / "x.rrd") == 2
     assert "must name different files" in capsys.readouterr().err
+
+
+def test_a_plugged_in_policy_runs_from_the_command_line(tmp_path):
+    """--policy module:Class runs a policy from outside the project (tests/_plugin_policy.py) end to end; its JSON
+    names it, and the default JSON name has no colon."""
+    path = tmp_path / "p.json"
+    assert run("--policy", "_plugin_policy:TowardsBlood", "--json", path) == 0
+    out = json.loads(path.read_text())
+    assert out["policy"] == "_plugin_policy:TowardsBlood" and len(out["remaining"]) == STEPS + 1
+
+
+@pytest.mark.parametrize("policy, message", [
+    ("psychic", "--policy: unknown policy 'psychic'; choose from mpc"),
+    ("no_such_module_xq:Policy", "--policy: 'no_such_module_xq:Policy': cannot import module 'no_such_module_xq'"),
+    ("_plugin_policy:Missing", "has no class or function 'Missing'"),
+    ("_plugin_policy:NotAPolicy", "the class NotAPolicy has no reset or act method"),
+])
+def test_a_bad_policy_is_refused_before_anything_runs(policy, message, tmp_path, capsys):
+    assert run("--policy", policy, "--json", tmp_path / "x.json") == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err and not (tmp_path / "x.json").exists()

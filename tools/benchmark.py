@@ -105,27 +105,13 @@ def parse_names(text: str) -> list[str]:
 
 
 def check_plugin(name: str) -> None:
-    """Check that plug-in ``module:Class`` can be made: the module imports and has a callable ``Class``, which, if
-    it is a class, has ``reset`` and ``act`` (it is called only in the run, with the model:
-    ``mpc.episode.plugin_policies``; what a factory function returns is checked there). Raises ``BenchmarkError``."""
-    import importlib
+    """Check that plug-in ``module:Class`` can be made (``mpc.episode.check_policy``). Raises ``BenchmarkError``."""
+    from hemosuction.mpc.episode import check_policy
 
-    module_name, _, attr = name.partition(":")
-    if not module_name or not attr or ":" in attr:
-        raise BenchmarkError(f"--policies: {name!r}: a plugged-in policy is written module:Class")
     try:
-        module = importlib.import_module(module_name)
-    except Exception as exc:  # noqa: BLE001 - ImportError, or whatever the module raises on import
-        raise BenchmarkError(f"--policies: {name!r}: cannot import module {module_name!r} "
-                             f"({type(exc).__name__}: {exc})") from None
-    made = getattr(module, attr, None)
-    if not callable(made):
-        raise BenchmarkError(f"--policies: {name!r}: module {module_name!r} ({getattr(module, '__file__', '?')}) "
-                             f"has no class or function {attr!r}")
-    if isinstance(made, type) and not (callable(getattr(made, "reset", None)) and callable(getattr(made, "act", None))):
-        raise BenchmarkError(f"--policies: {name!r}: the class {attr} has no reset or act method, so it is no policy "
-                             "(mpc.Policy: name, reset(scene, state, *, progress, stop) -> start, act(state, nozzle, "
-                             "step) -> (target, info))")
+        check_policy(name, "--policies")
+    except ValueError as exc:
+        raise BenchmarkError(str(exc)) from None
 
 
 def parse_policies(text: str) -> list[str]:

@@ -384,7 +384,7 @@ def _twin(args: argparse.Namespace) -> int:
 
 
 def _twin_in(args: argparse.Namespace) -> int:
-    from hemosuction.mpc import POLICY_NAMES, EpisodeSettings
+    from hemosuction.mpc import EpisodeSettings
     from hemosuction.mpc.twin import TWIN_MODES, TwinSettings, run_twin, twin_record
     from hemosuction.scenes import SceneError, resolve, scene_camera
 
@@ -397,19 +397,12 @@ def _twin_in(args: argparse.Namespace) -> int:
     if unknown or not modes:
         return _fail("twin", f"--modes: unknown {', '.join(unknown) or '(none given)'}; choose from "
                      f"{', '.join(TWIN_MODES)}")
-    if args.policy not in POLICY_NAMES and ":" not in args.policy:
-        return _fail("twin", f"--policy: unknown {args.policy!r}; choose from {', '.join(POLICY_NAMES)} or a "
-                     "plugged-in module:Class")
-    if ":" in args.policy:
-        import importlib
+    from hemosuction.mpc.episode import check_policy
 
-        module_name, _, attr = args.policy.partition(":")
-        try:
-            found = callable(getattr(importlib.import_module(module_name), attr, None))
-        except ImportError as exc:
-            return _fail("twin", f"--policy {args.policy}: cannot import module {module_name!r} ({exc})")
-        if not found:
-            return _fail("twin", f"--policy {args.policy}: module {module_name!r} has no class or function {attr!r}")
+    try:
+        check_policy(args.policy, "--policy")
+    except ValueError as exc:
+        return _fail("twin", str(exc))
     for name in ("twin.json", "twin.md", "twin.jsonl", "twin-config.json"):
         if (args.out / name).exists() and not (args.out / name).is_file():
             return _fail("twin", f"--out {args.out}: {args.out / name} is not a file; move it away")

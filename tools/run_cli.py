@@ -99,9 +99,11 @@ def register(subparsers) -> None:
     )
     parser.add_argument("--scene", default="case1", metavar="NAME|PATH",
                         help="a built-in scene (see 'hemosuction scene list') or a USD file (default case1)")
-    parser.add_argument("--policy", default="mpc", choices=POLICY_NAMES,
-                        help="the MPC of the paper (mpc), the MPC with a global choice of where to be (mpc-global), or "
-                             "a handcrafted baseline (default mpc)")
+    parser.add_argument("--policy", default="mpc", metavar="NAME|module:Class",
+                        help="the MPC of the paper (mpc), the MPC with a global choice of where to be (mpc-global), "
+                             f"a handcrafted baseline ({', '.join(n for n in POLICY_NAMES if not n.startswith('mpc'))})"
+                             ", or a policy of your own, module:Class (an importable module, e.g. on PYTHONPATH; see "
+                             "mpc.episode.plugin_policies) (default mpc)")
     parser.add_argument("--preset", default="paper", choices=tuple(presets.PRESETS),
                         help="named settings: paper (default) or quick (see below)")
     g = parser.add_argument_group("episode (steps of dt = 0.01 s)")
@@ -262,6 +264,12 @@ def _run(args: argparse.Namespace) -> int:
     clock = time.perf_counter()
     settings = presets.resolve(args.preset, vars(args))
     settings["seed"] = args.seed
+    from hemosuction.mpc.episode import check_policy
+
+    try:
+        check_policy(args.policy, "--policy")
+    except ValueError as exc:
+        return _fail(str(exc))
     problem = run_observed.check(args)
     if problem:
         return _fail(problem)
@@ -284,7 +292,7 @@ def _run(args: argparse.Namespace) -> int:
                 outputs.file("--rrd", args.rrd)
             json_path = args.json or (args.rrd.with_suffix(".json") if args.rrd else None)
             if json_path is None:
-                json_path = Path("out") / f"{scene.name}-{args.policy}.json"
+                json_path = Path("out") / f"{scene.name}-{args.policy.replace(':', '.')}.json"
             outputs.file("--json" if args.json or not args.rrd else "--json (default: next to --rrd)", json_path)
             if args.usd is not None:
                 outputs.file("--usd", args.usd)
