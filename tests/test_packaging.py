@@ -187,3 +187,19 @@ def test_bench_mpc_solves_several_worlds_in_one_record():
     assert out.returncode == 0, out.stderr
     (record,) = [json.loads(line) for line in out.stdout.splitlines()]
     assert record["worlds"] == 2 and record["particle_slots"] == 1000 and record["updates_skipped"] == 0
+
+
+def test_bench_mpc_runs_the_one_block_step_beside_the_staged_and_skips_what_it_cannot_run():
+    """``bench mpc --step-block 0 1``: a record each, saying what ran (``step_block``, ``block_threads``: one on the
+    CPU); the one-block step with the mesh walls is a record with the reason it was skipped, not a traceback."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "hemosuction.tools.cli", "bench", "mpc", "--config", "authors", "--device", "cpu",
+         "--repeats", "1", "--walls", "sdf", "mesh", "--step-block", "0", "64"],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    records = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
+    assert [(r["walls"], r["step_block"]) for r in records] == [("sdf", 0), ("sdf", 64), ("mesh", 0), ("mesh", 64)]
+    assert [r.get("block_threads") for r in records[:3]] == [0, 1, 0]
+    assert all(r["control_step_ms"] > 0 for r in records[:3])
+    assert "needs the wall distance grid" in records[3]["skipped"] and "control_step_ms" not in records[3]

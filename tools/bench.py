@@ -227,7 +227,8 @@ def bench_mpc(config: str, device, repeats: int = 5, worlds: int = 1, walls: str
         "step_block": int(model.params.step_block),
         "block_threads": block_threads(model),
         "neighbor_rows_kept": any(s.neighbor_cache is not None for s in controller.rollout.scratch),
-        "neighbor_searches": (controller.rollout.neighbor_searches - searches) / (repeats * p.horizon * p.iterations),
+        "neighbor_searches": (controller.rollout.neighbor_searches - searches) / (repeats * p.horizon * p.iterations)
+        if any(s.neighbor_cache is not None for s in controller.rollout.scratch) else None,
         "control_step_ms": _median_ms(times),
         "per_iteration_ms": _median_ms(times) / p.iterations,
         "repeats": repeats,

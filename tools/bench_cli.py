@@ -147,8 +147,19 @@ def register(subparsers) -> None:
     parser.set_defaults(func=lambda args: (parser.print_help(), 2)[1])
 
 
+def _emit_or_skip(make, record: dict) -> None:
+    """Print ``make()``'s record, or, for a combination of settings the model refuses (a ``ValueError`` naming the
+    setting, e.g. the one-block step with the mesh walls), ``record`` with ``"skipped"``: the reason."""
+    from .bench import emit
+
+    try:
+        emit(make())
+    except ValueError as exc:
+        emit({**record, "skipped": str(exc)})
+
+
 def _run_mpc(args: argparse.Namespace) -> int:
-    from .bench import bench_mpc, emit
+    from .bench import bench_mpc
     from .warp_setup import init_warp
 
     device = init_warp(args.device)
@@ -157,8 +168,10 @@ def _run_mpc(args: argparse.Namespace) -> int:
             for walls in args.walls:
                 for skin in args.neighbor_skin:
                     for block in args.step_block:
-                        emit(bench_mpc(config, device, repeats=args.repeats, worlds=worlds, walls=walls,
-                                       neighbor_skin=skin, step_block=block))
+                        _emit_or_skip(lambda: bench_mpc(config, device, repeats=args.repeats, worlds=worlds,
+                                                        walls=walls, neighbor_skin=skin, step_block=block),
+                                      {"benchmark": "mpc", "config": config, "worlds": worlds, "walls": walls,
+                                       "neighbor_skin": skin, "step_block": block})
     return 0
 
 
@@ -246,12 +259,13 @@ def _run_peer(args: argparse.Namespace) -> int:
 
 
 def _run_step(args: argparse.Namespace) -> int:
-    from .bench import bench_step, emit
+    from .bench import bench_step
     from .warp_setup import init_warp
 
     device = init_warp(args.device)
     for n in args.particles:
         for block in args.step_block:
-            emit(bench_step(n, args.iterations, device, steps=args.steps, horizon=args.horizon,
-                            repeats=args.repeats, order=args.order, step_block=block))
+            _emit_or_skip(lambda: bench_step(n, args.iterations, device, steps=args.steps, horizon=args.horizon,
+                                             repeats=args.repeats, order=args.order, step_block=block),
+                          {"benchmark": "step", "particles": n, "iterations": args.iterations, "step_block": block})
     return 0

@@ -222,7 +222,8 @@ def _execute(args, settings: dict, scene, camera, folder: Path, device, stop, cl
     if run["variants"] > 1:
         print(f"note: {args.policy} has {run['variants']} variants on {scene.name}; the frames show the first")
     if run["interrupted"]:
-        print(f"hemosuction render: interrupted in {run['phase']} after {run['steps_done']} steps; render.json lists "
-              "the frames written", file=sys.stderr)
+        done = run["steps_done"]
+        print(f"hemosuction render: interrupted in {run['phase']} after {done} step{'' if done == 1 else 's'}; "
+              "render.json lists the frames written", file=sys.stderr)
         return EXIT_INTERRUPTED
     return 0

@@ -130,11 +130,12 @@ def register(subparsers) -> None:
     add_composition_flag(parser)
     parser.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: Warp's default)")
     parser.add_argument("--step-block", type=integer(0, 1024), default=0, metavar="THREADS",
-                        help="run each simulation step, forward and backward, as one launch a world of THREADS threads "
-                        "(SimParams.step_block; for a GPU, where it saves the staged step's launches, e.g. 256; the "
-                        "same results within float rounding; not with --observe; default 0: the staged step)")
+                        help="run each simulation step as one launch, each world a block of THREADS threads (at most "
+                        "1024), and its backward pass as one more (SimParams.step_block; for a GPU, where it saves the "
+                        "staged step's ~20 launches, e.g. 256; on the CPU one thread a block; the same results within "
+                        "float rounding; not with --observe; default 0: the staged step)")
     g = parser.add_argument_group(
-        "the camera in the loop (issue 17): the controller's simulation corrected from frames while it runs")
+        "the camera in the loop: the controller's simulation corrected from frames while it runs")
     g.add_argument("--observe", metavar="twin|DIR",
                    help="twin: a true simulation with physics the controller does not know (adhesion 1500 cm/s^2, "
                         "XSPH viscosity 0.05, 1.5 x the bleed: the twin experiment's) plays the cavity, is seen "
@@ -178,6 +179,17 @@ def _walls_text(model) -> str:
     if g is None:
         return "the mesh query"
     return f"a {g.cell:g} cm distance grid ({' x '.join(str(d) for d in g.dims)})"
+
+
+def _block_text(sim, device) -> str:
+    """The one-block step, for the header line, with the threads a block really has (the CPU runs one unless
+    Warp's ``config.enable_cpu_blocks``)."""
+    if not sim.step_block:
+        return ""
+    import warp as wp
+
+    threads = sim.step_block if device.is_cuda or wp.config.enable_cpu_blocks else 1
+    return f"; step: one block a world, {threads} thread{'' if threads == 1 else 's'}"
 
 
 def _announce_wall_grid(scene, device) -> None:
@@ -274,8 +286,8 @@ def _run(args: argparse.Namespace) -> int:
     if problem:
         return _fail(problem)
     if args.step_block and args.observe is not None:
-        return _fail(f"--step-block {args.step_block}: not with --observe (the twin's truth has adhesion and "
-                     "viscosity, stages the one-block step does not run)")
+        return _fail(f"--step-block {args.step_block}: not with --observe (the observed runs, against the twin or "
+                     "a frames folder, build their simulations with the staged step)")
     from hemosuction.scenes import SceneError, resolve
 
     from .outputs import OutputError, OutputPaths
@@ -373,7 +385,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     print(f"hemosuction run: scene {scene.name} (solid {scene.solid_hash}), policy {args.policy}"
           + (f" ({len(policies)} variants, averaged)" if len(policies) > 1 else "")
           + f", device {device.alias}, preset {args.preset}; {settings['warmup']} warm-up + {settings['steps']} "
-          f"control steps of dt = {sim.dt:g} s; walls: {_walls_text(model)}")
+          f"control steps of dt = {sim.dt:g} s; walls: {_walls_text(model)}" + _block_text(sim, device))
     if note:
         print(f"  {note}")
         warnings.append(note)
@@ -542,8 +554,9 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     if interruption is not None:
         where = {"warmup": "the warm-up", "start": "the start-point search (Algorithm 3)",
                  "control": "control"}[interruption["phase"]]
-        print(f"hemosuction run: interrupted ({interruption['signal'] or 'stop'}) in {where} after "
-              f"{interruption['steps_done']} steps; wrote what was done: {files}", file=sys.stderr)
+        done = interruption["steps_done"]
+        print(f"hemosuction run: interrupted ({interruption['signal'] or 'stop'}) in {where} after {done} "
+              f"step{'' if done == 1 else 's'}; wrote what was done: {files}", file=sys.stderr)
         if summary["residual"] is not None:
             print(f"  so far: {metrics_line(summary)}", file=sys.stderr)
         return EXIT_INTERRUPTED

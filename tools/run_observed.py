@@ -185,8 +185,9 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         raise
     files = ", ".join(str(p) for p in (args.rrd, json_path) if p)
     if interruption is not None:
+        done = interruption["steps_done"]
         print(f"hemosuction run: interrupted ({interruption['signal'] or 'stop'}) in {interruption['phase']} after "
-              f"{interruption['steps_done']} steps; wrote {files}", file=sys.stderr)
+              f"{done} step{'' if done == 1 else 's'}; wrote {files}", file=sys.stderr)
         if summary["residual"] is not None:
             print(f"  so far: {metrics_line(summary)}", file=sys.stderr)
         return EXIT_INTERRUPTED
