@@ -369,12 +369,13 @@ def bench_start(device, samples: int = 10, lookahead: int = 10, iterations: int 
 
 
 def bench_policy(device, policies=("mpc", "mpc-global"), scene: str = "case1", steps: int = 100,
-                 warmup: int = 200, horizon: int = 10, iterations: int = 21, neighbor_skins=(None,)) -> list[dict]:
+                 warmup: int = 200, horizon: int = 10, iterations: int = 21, neighbor_skins=(None,),
+                 step_blocks=(0,)) -> list[dict]:
     """Wall time per control step of whole episodes (``mpc.Episode``: the warm-up, then ``steps`` control steps from
     the scene's suction start, Algorithm 3 skipped), for each policy (and ``SimParams.neighbor_skin``, None: its
-    default) from the same filled cavity, in one run: the median step and the mean (which carries what a policy does
-    only now and then, e.g. ``mpc-global``'s look-aheads); ``neighbor_searches``: the searches of the MPC's horizon
-    over its steps × iterations × horizon (kept rows; 0 without)."""
+    default, and ``SimParams.step_block``) from the same filled cavity, in one run: the median step and the mean
+    (which carries what a policy does only now and then, e.g. ``mpc-global``'s look-aheads); ``neighbor_searches``:
+    the searches of the MPC's horizon over its steps × iterations × horizon (kept rows; 0 without)."""
     from hemosuction.mpc import Episode, EpisodeSettings, MPCParams
     from hemosuction.pbf import SimParams
     from hemosuction.scenes import resolve
@@ -385,9 +386,10 @@ def bench_policy(device, policies=("mpc", "mpc-global"), scene: str = "case1", s
         sc = resolve(scene)
         settings = EpisodeSettings(warmup=warmup, steps=steps, horizon=horizon, iterations=iterations,
                                    start_samples=0)
-        for name, skin in [(n, k) for n in policies for k in neighbor_skins]:
+        for name, skin, block in [(n, k, b) for n in policies for k in neighbor_skins for b in step_blocks]:
             params = MPCParams(horizon=horizon, iterations=iterations, stop_loss=0.0)
-            sim = SimParams() if skin is None else SimParams(neighbor_skin=float(skin))
+            sim = SimParams(step_block=int(block)) if skin is None else SimParams(neighbor_skin=float(skin),
+                                                                                  step_block=int(block))
             episode = Episode(sc, name, settings, mpc=params, device=dev, sim=sim)
             episode.warm_up()
             times = []
@@ -410,6 +412,7 @@ def bench_policy(device, policies=("mpc", "mpc-global"), scene: str = "case1", s
                 "benchmark": "policy", **device_record(dev), "policy": name, "scene": sc.name, "steps": steps,
                 "horizon": horizon, "iterations": iterations, "early_stop": False,
                 "neighbor_skin": sim.neighbor_skin, "neighbor_searches": searches / (steps * iterations * horizon),
+                "step_block": sim.step_block, "block_threads": block_threads(episode.model),
                 "step_ms_median": _median_ms(times[1:]), "step_ms_mean": 1000.0 * float(np.mean(times[1:])),
                 "looks": len(looks), "moves": int(sum(d["go"] for d in looks)),
                 "residual": float(result.metrics.residual),
@@ -419,6 +422,10 @@ def bench_policy(device, policies=("mpc", "mpc-global"), scene: str = "case1", s
     for r in records:
         if base is not None:
             r["mean_over_mpc"] = r["step_ms_mean"] / base["step_ms_mean"]  # the first mpc record's
+        same = next((b for b in records if b["policy"] == "mpc" and b["step_block"] == r["step_block"]
+                     and b["neighbor_skin"] == r["neighbor_skin"]), None)
+        if same is not None:
+            r["mean_over_mpc_same_step"] = r["step_ms_mean"] / same["step_ms_mean"]  # mpc's with the same step
 
     return records
 

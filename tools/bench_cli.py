@@ -112,6 +112,8 @@ def register(subparsers) -> None:
     policy.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
     policy.add_argument("--neighbor-skin", type=number(0.0, 1.1), nargs="+", default=[None], metavar="CM",
                         help="SimParams.neighbor_skin [cm], one record per policy and skin (default: its default)")
+    policy.add_argument("--step-block", type=integer(0, 1024), nargs="+", default=[0], metavar="THREADS",
+                        help=STEP_BLOCK_HELP)
     policy.set_defaults(func=_run_policy)
 
     env = sub.add_parser(
@@ -213,7 +215,7 @@ def _run_policy(args: argparse.Namespace) -> int:
     device = init_warp(args.device)
     for record in bench_policy(device, args.policies, scene=args.scene, steps=args.steps, warmup=args.warmup,
                                horizon=args.horizon, iterations=args.iterations,
-                               neighbor_skins=args.neighbor_skin):
+                               neighbor_skins=args.neighbor_skin, step_blocks=args.step_block):
         emit(record)
     return 0
 
