@@ -134,7 +134,7 @@ class SimParams:
             "kernel_radius": self.kernel_radius > 0,
             "search_factor": self.search_factor >= 1.0,
             "max_neighbors": self.max_neighbors >= 1,
-            "step_block": 0 <= self.step_block <= 1024 and float(self.step_block).is_integer(),
+            "step_block": 0 <= self.step_block <= 1024,
             "neighbor_skin": 0 <= self.neighbor_skin <= self.kernel_radius,
             "particle_mass": self.particle_mass > 0,
             "rest_spacing": 0 < self.rest_spacing < self.kernel_radius,
@@ -146,6 +146,9 @@ class SimParams:
             "adhesion": self.adhesion >= 0,
             "wall_friction": self.wall_friction >= 0,
         }
+        if not float(self.step_block).is_integer():
+            raise ValueError(f"SimParams.step_block = {self.step_block!r} must be a whole number of threads")
+        self.step_block = int(self.step_block)
         if self.wall_normals not in ("cell", "smooth"):
             raise ValueError(f"SimParams.wall_normals = {self.wall_normals!r} must be 'cell' or 'smooth'")
         if self.walls not in ("auto", "sdf", "mesh"):
@@ -165,7 +168,7 @@ class SimParams:
                              f"{self.particle_radius:g} >= {self.kernel_radius:g} cm)")
         ranges = {"wall_cell": f"(0, particle_radius = {self.particle_radius:g}] cm", "cohesion": "[0, ∞)",
                   "adhesion": "[0, ∞) cm/s²", "wall_friction": "[0, ∞)",
-                  "neighbor_skin": f"[0, kernel_radius = {self.kernel_radius:g}] cm", "step_block": "[0, 1024], a whole number"}
+                  "neighbor_skin": f"[0, kernel_radius = {self.kernel_radius:g}] cm", "step_block": "[0, 1024]"}
         for name, ok in checks.items():
             value = getattr(self, name)
             if not ok or (isinstance(value, float) and not math.isfinite(value)):
