@@ -1,8 +1,11 @@
 """Warp kernels of the fluid model, one file per pipeline stage; only ``@wp.func`` and ``@wp.kernel`` live here.
 
-The kernels live in two Warp modules, so Warp compiles them in two units: ``MODULE`` (differentiable, with
-backward code) and ``DISCRETE_MODULE`` (neighbour lists, contact search and counts: never differentiated). Kernel
-parameters are grouped ``# Model:`` (constants), ``# State in:`` (read), ``# Out:`` (written), inputs before outputs.
+The kernels live in three Warp modules, so Warp compiles them in three units: ``MODULE`` (differentiable, with
+backward code), ``DISCRETE_MODULE`` (neighbour lists, contact search, counts and the hand-written adjoints: never
+differentiated by Warp) and ``BLOCK_MODULE`` (the whole step of a world in one thread block, forward and backward:
+block.py; compiled once for each block size it is launched with). A stage's per-particle work is a ``@wp.func``
+that its kernel and the one-block step both call. Kernel parameters are grouped ``# Model:`` (constants),
+``# State in:`` (read), ``# Out:`` (written), inputs before outputs.
 
 Why accumulators: Warp cannot differentiate a variable mutated inside a loop of dynamic length, so every sum over
 a particle's neighbours is ``wp.atomic_add``-ed into an output array (zeroed before the launch; each slot is added
