@@ -239,6 +239,7 @@ class SolverPBF:
                              for _ in range(2)] if self.block_dim else None
         self._block = None  # the model's constants for the one-block step (kernels.BlockModel), made at first use
         self._recording = False  # True while step() only records the staged step's adjoints (the block ran it)
+        self._tape: wp.Tape | None = None  # the tape they are recorded on, meanwhile
         self._scratch: StepScratch | None = None
         self.adhesion_profile = None
         """G(d) / G(r) over 0 ≤ d ≤ h, the adhesion's table (kernels/surface.py), when the model has the adhesion
@@ -437,9 +438,9 @@ class SolverPBF:
 
         ``scratch`` holds this step's intermediates. To record the step, run it inside ``with tape:`` and pass that
         ``tape`` (the solver records its hand-written adjoints on it) and a scratch of the step's own. With
-        ``SimParams.step_block`` the step is one launch (``kernels.step_world_in_block``) and the tape gets the
-        adjoints of the staged step, which wrote the same scratch.
-        """
+        ``SimParams.step_block`` the step is one launch (``kernels.step_world_in_block``) and the tape gets its
+        backward pass as one more (``step_world_in_block_backward``), or, for walls with friction or the smooth
+        normals, the staged step's adjoints (the block wrote the same scratch)."""
         dt = self.model.params.dt if dt is None else float(dt)
         if state_in is state_out:
             raise ValueError("SolverPBF.step: state_in and state_out must be different states")
