@@ -90,6 +90,8 @@ def test_bench_step_prints_valid_json():
         assert key in record
     assert record["device"] == "cpu" and record["particles"] == 64 and record["iterations"] == 2
     assert record["forward_ms"] > 0 and record["forward_backward_ms"] > 0
+    # a CPU capture replays recorded launches: the record must not claim a CUDA graph
+    assert record["captured_graph"] is True and record["cuda_graph"] is False
 
 
 def test_bench_profile_counts_the_operations_of_an_iteration():

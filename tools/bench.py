@@ -137,8 +137,14 @@ def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon
         "forward_backward_horizon": horizon,
         "backward_to_forward": statistics.median(fb) / statistics.median(fwd["graph"]),
         "mean_neighbors": float(counts[counts > 0].mean()) if np.any(counts > 0) else 0.0,
-        "cuda_graph": bool(rollout.use_graph),
+        **graph_record(rollout.use_graph, dev),
     }
+
+
+def graph_record(use_graph: bool, device) -> dict:
+    """How the timed launches ran: ``captured_graph`` (replayed from one capture, on any device) and ``cuda_graph``
+    (that capture is a CUDA graph, so true only on a GPU; a CPU capture replays the recorded launches in order)."""
+    return {"captured_graph": bool(use_graph), "cuda_graph": bool(use_graph) and wp.get_device(device).is_cuda}
 
 
 def emit(record: dict) -> None:
@@ -232,7 +238,7 @@ def bench_mpc(config: str, device, repeats: int = 5, worlds: int = 1, walls: str
         "control_step_ms": _median_ms(times),
         "per_iteration_ms": _median_ms(times) / p.iterations,
         "repeats": repeats,
-        "cuda_graph": bool(controller.rollout.use_graph),
+        **graph_record(controller.rollout.use_graph, dev),
         "updates_skipped": int(info.skipped),  # non-finite loss or gradient: a timing of a broken descent if > 0
         "authors_cpu_control_step_ms": 3750.0 if config == "authors" else None,
     }
