@@ -295,6 +295,15 @@ def test_ties_are_a_win_for_each():
                record("b", "q", 0, 0.1), record("c", "p", 0, 0.3), record("c", "q", 0, 0.9)]
     s = bm.summarize_benchmark(records, ["a", "b", "c"], ["p", "q"], volume=2.0)
     assert s["cavities"]["a"]["best"]["policies"] == ["p", "q"]
+    run = s["cavities"]["a"]["best"]["run"]
+    assert (run["policy"], run["tied"]) == ("p", [{"policy": "q", "seed": 0}])
+    assert s["cavities"]["b"]["best"]["run"]["tied"] == []
+    from hemosuction.tools import presets
+
+    config = bm.journal_config("standard", dict(presets.PAPER), "cpu")
+    summary = bm.benchmark_summary(config, records, cavities=["a", "b", "c"], policies=["p", "q"], seeds=[0])
+    report = bm.format_report(summary)
+    assert "(p, seed 0; 1 more tied, also q)" in report and "(q, seed 0)" in report
     assert (s["policies"]["p"]["wins"], s["policies"]["p"]["shared_wins"]) == (2, 1)
     assert (s["policies"]["q"]["wins"], s["policies"]["q"]["shared_wins"]) == (2, 1)
     assert s["policies"]["p"]["median_residual"] == pytest.approx(0.3)

@@ -267,7 +267,7 @@ def summarize_benchmark(records: list[dict], cavities: list[str], policies: list
     ``{"cavities": {cavity: {"policies": {policy: cell}, "best": best}}, "policies": {policy: totals}}``, where a
     cell holds per score (``CELL_METRICS``) ``{"mean", "std", "reached", "n"}``, the run count, the seeds, the
     variant count, the mean curve f(t) (``remaining``) and ``per_seed``; ``best`` the lowest mean residual there
-    (``residual``, the ``policies`` reaching it) and the best single run (``run``: residual, policy, seed); totals
+    (``residual``, the ``policies`` reaching it) and the best single run (``run``: residual, policy, seed, and ``tied``: the other runs as low); totals
     the ``median_residual``, ``mean_residual``, ``worst_residual`` (and ``worst_cavity``) over the cavities it ran
     on, ``wins`` (ties counted for each tied policy), ``shared_wins`` (how many of those were tied), ``won`` (those
     cavities), ``label``, ``cavities``, ``runs``, ``wall_time`` (its runs' seconds, summed) and ``runs_in_tissue``
@@ -292,7 +292,8 @@ def summarize_benchmark(records: list[dict], cavities: list[str], policies: list
             runs = [(s["residual"], p, s["seed"]) for p, cell in cells.items() for s in cell["per_seed"]
                     if s["residual"] is not None]
             r, p, s = min(runs, key=lambda t: t[0])
-            best["run"] = {"residual": r, "policy": p, "seed": s}
+            tied = [{"policy": q, "seed": t} for v, q, t in runs if v - r <= TIE_TOLERANCE and (q, t) != (p, s)]
+            best["run"] = {"residual": r, "policy": p, "seed": s, "tied": tied}
         out_cavities[c] = {"policies": cells, "best": best}
     totals = {}
     for p in policies:
@@ -376,6 +377,15 @@ def stat_text(stats: dict, metric: str) -> str:
     return stat_cell(metric, stats["mean"], stats["std"], stats["reached"], stats["n"])
 
 
+def _tied(run: dict) -> str:
+    """The runs that tie the best one, after it: the other policies by name, and how many runs in all."""
+    tied = run.get("tied") or []  # journals summarised before ties were kept have none
+    if not tied:
+        return ""
+    others = sorted({t["policy"] for t in tied} - {run["policy"]})
+    return f"; {len(tied)} more tied" + (f", also {', '.join(others)}" if others else "")
+
+
 def _table(head: list[str], rows: list[list[str]], align: str) -> list[str]:
     rule = ["---" if a == "l" else "---:" for a in align]
     return ["| " + " | ".join(r) + " |" for r in [head, rule, *rows]]
@@ -441,7 +451,7 @@ def format_report(summary: dict, *, detail: bool = True) -> str:
         best_text = "–" if best["residual"] is None else (
             f"{_pct(best['residual'])} ({', '.join(best['policies'])})")
         run = best["run"]
-        run_text = "–" if run is None else f"{_pct(run['residual'])} ({run['policy']}, seed {run['seed']})"
+        run_text = "–" if run is None else f"{_pct(run['residual'])} ({run['policy']}, seed {run['seed']}{_tied(run)})"
         rows.append([*cell_row, best_text, run_text])
     lines += _table(["cavity", *[f"`{p}`" for p in policies], "best mean", "best run"], rows,
                     "l" + "r" * (len(policies) + 2))
