@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import pathlib
 import re
 import subprocess
@@ -124,6 +125,37 @@ def test_bench_profile_counts_the_operations_of_an_iteration():
         else:
             assert names["find_neighbors"] == 10 and "filter_kept_neighbors" not in names
     assert kept["operations_per_iteration"] < fresh["operations_per_iteration"]
+
+
+def test_bench_peer_alternates_rounds_and_reports_medians(tmp_path):
+    """``bench peer --rounds 3`` with a stand-in peer (a script that prints the peer's JSON, each round a different
+    time, and a ``pysplishsplash`` package that the probe finds): three rounds, each with the peer's time and ours,
+    and the medians and their ratio over them."""
+    (tmp_path / "site" / "pysplishsplash").mkdir(parents=True)
+    (tmp_path / "site" / "pysplishsplash" / "__init__.py").write_text("")
+    counter = tmp_path / "calls"
+    script = tmp_path / "peer.py"
+    script.write_text(
+        "import json, pathlib\n"
+        f"c = pathlib.Path({str(counter)!r}); n = int(c.read_text()) if c.exists() else 0; c.write_text(str(n + 1))\n"
+        "print('SPlisHSPlasH says hello')\n"
+        "print(json.dumps({'particles': 64, 'iterations': 2, 'ms_per_step': [4.0, 1.0, 2.0][n % 3]}))\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path / "site"), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.run(
+        [sys.executable, "-m", "hemosuction.tools.cli", "bench", "peer", "--iterations", "2", "--rounds", "3",
+         "--peer-python", sys.executable, "--peer-script", str(script)],
+        capture_output=True, text=True, timeout=600, env=env,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    record = json.loads([line for line in proc.stdout.splitlines() if line.startswith("{")][-1])
+    assert "skipped" not in record, record
+    assert counter.read_text() == "3" and record["rounds"] == 3 and record["particles"] == 64
+    assert [r["peer_ms_per_step"] for r in record["per_round"]] == [4.0, 1.0, 2.0]
+    assert record["peer_ms_per_step"] == 2.0
+    ours = sorted(r["forward_ms"] for r in record["per_round"])
+    assert record["forward_ms"] == ours[1] and record["ratio_ours_over_peer"] == ours[1] / 2.0
+    ratios = [r["ratio_ours_over_peer"] for r in record["per_round"]]
+    assert (record["ratio_min"], record["ratio_max"]) == (min(ratios), max(ratios))
 
 
 def test_bench_rejects_bad_sizes():

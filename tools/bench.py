@@ -539,8 +539,10 @@ def find_peer_script() -> str | None:
 
 
 def bench_peer(device, side: int = 13, iterations: int = 3, peer_python: str | None = None,
-               peer_script: str | None = None, threads: int = 2, steps: int = 30) -> dict:
-    """The project's forward step beside SPlisHSPlasH's PBF at the same particle count and iterations, in one run.
+               peer_script: str | None = None, threads: int = 2, steps: int = 30, rounds: int = 3) -> dict:
+    """The project's forward step beside SPlisHSPlasH's PBF at the same particle count and iterations, in one run:
+    ``rounds`` times the peer then ours, alternating, so that a slow spell of a shared machine falls on both; the
+    medians over the rounds and their ratio, and each round's.
 
     Skips (``"skipped"`` says why) when the peer script or ``pysplishsplash`` is missing."""
     import os
@@ -561,21 +563,33 @@ def bench_peer(device, side: int = 13, iterations: int = 3, peer_python: str | N
     if probe.returncode != 0:
         return {**record, "skipped": f"pysplishsplash is not installed for {python} "
                                      "(python3 -m venv /tmp/peer && /tmp/peer/bin/pip install pysplishsplash)"}
-    proc = subprocess.run([python, script, "--side", str(side), "--iterations", str(iterations),
-                           "--threads", str(threads)], capture_output=True, text=True, timeout=1800)
-    lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
-    if proc.returncode != 0 or not lines:
-        return {**record, "skipped": f"the peer failed: {(proc.stderr or proc.stdout)[-500:]}"}
-    peer = json.loads(lines[-1])
-    ours = bench_step(int(peer["particles"]), iterations, device, steps=steps, horizon=2, repeats=2)
+    per_round = []
+    for _ in range(int(rounds)):
+        proc = subprocess.run([python, script, "--side", str(side), "--iterations", str(iterations),
+                               "--threads", str(threads)], capture_output=True, text=True, timeout=1800)
+        lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
+        if proc.returncode != 0 or not lines:
+            return {**record, "skipped": f"the peer failed: {(proc.stderr or proc.stdout)[-500:]}"}
+        peer = json.loads(lines[-1])
+        ours = bench_step(int(peer["particles"]), iterations, device, steps=steps, horizon=2, repeats=2)
+        per_round.append({"peer_ms_per_step": float(peer["ms_per_step"]), "forward_ms": ours["forward_ms"],
+                          "ratio_ours_over_peer": ours["forward_ms"] / float(peer["ms_per_step"])})
+    peer_ms = statistics.median(r["peer_ms_per_step"] for r in per_round)
+    ours_ms = statistics.median(r["forward_ms"] for r in per_round)
+    ratios = [r["ratio_ours_over_peer"] for r in per_round]
     return {
         **record,
         "particles": ours["particles"],
         "iterations": iterations,
         "peer_threads": threads,
-        "peer_ms_per_step": peer["ms_per_step"],
         "peer_dt": 0.005,
-        "forward_ms": ours["forward_ms"],
-        "ratio_ours_over_peer": ours["forward_ms"] / peer["ms_per_step"],
-        "note": "ours: 1 CPU thread (Warp runs CPU kernels serially), dt 0.01 s; peer: its own timer of SimStep",
+        "rounds": len(per_round),
+        "peer_ms_per_step": peer_ms,
+        "forward_ms": ours_ms,
+        "ratio_ours_over_peer": ours_ms / peer_ms,
+        "ratio_min": min(ratios),
+        "ratio_max": max(ratios),
+        "per_round": per_round,
+        "note": "ours: 1 CPU thread (Warp runs CPU kernels serially), dt 0.01 s; peer: its own timer of SimStep; "
+                "medians over the rounds, each round the peer then ours",
     }

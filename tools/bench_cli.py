@@ -135,7 +135,8 @@ def register(subparsers) -> None:
         "peer",
         help="forward step beside SPlisHSPlasH's PBF",
         description="SPlisHSPlasH's PBF (pip pysplishsplash, in its own venv) on a dam-break block, then this "
-        "project's forward step at the same particle count and iterations, with the ratio.",
+        "project's forward step at the same particle count and iterations, alternating for --rounds rounds, with the "
+        "medians and their ratio.",
     )
     peer.add_argument("--side", type=integer(2, 200), default=13,
         help="peer block side: about (side-1)^3 particles (13: 1728)")
@@ -145,6 +146,8 @@ def register(subparsers) -> None:
         help="python with pysplishsplash (default /tmp/peer/bin/python)")
     peer.add_argument("--peer-script", default=None, help="path of splishsplash_pbf.py (default: shared/peers/)")
     peer.add_argument("--device", default="cpu", help="Warp device for our side (default cpu)")
+    peer.add_argument("--rounds", type=integer(1, 100), default=3,
+        help="the peer, then ours, this many times, alternating; medians and each round's figures (default 3)")
     peer.set_defaults(func=_run_peer)
     parser.set_defaults(func=lambda args: (parser.print_help(), 2)[1])
 
@@ -256,7 +259,7 @@ def _run_peer(args: argparse.Namespace) -> int:
 
     device = init_warp(args.device)
     emit(bench_peer(device, side=args.side, iterations=args.iterations, peer_python=args.peer_python,
-                    peer_script=args.peer_script, threads=args.threads))
+                    peer_script=args.peer_script, threads=args.threads, rounds=args.rounds))
     return 0
 
 
