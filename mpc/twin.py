@@ -165,7 +165,10 @@ class TwinResult:
     drifted)."""
     wall_time: dict = field(default_factory=dict)
     """Seconds: ``start_selection``, ``control`` (the control loop: the policy's steps and both simulations, without
-    the corrections), ``correction`` (the corrections during the loop, the adhesion's identification included),
+    the corrections), ``policy`` (of that, the policy's own steps: what a control step costs the controller, the
+    two simulations' advance left out), ``truth`` (of that, the true simulation's steps and its camera's frames:
+    the world's time, which a controller of a real cavity does not spend), ``correction`` (the corrections during
+    the loop, the adhesion's identification included),
     ``identification`` (that identification's part of it), ``first_correction`` (the one at t0)."""
     scored_by: str = "truth"
     """What ``remaining`` and ``metrics`` score: ``"truth"`` (the twin's true simulation), ``"frames"`` (run_observed:
@@ -293,7 +296,8 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
                         metrics=suction_metrics(np.ones(1), np.zeros((1, 3))), blood_at_t0=0,
                         true_rate=math.nan if truth is None else true_emitter.rate,
                         true_adhesion=math.nan if truth is None else float(twin.adhesion))
-    clock = {"start_selection": 0.0, "control": 0.0, "correction": 0.0, "first_correction": 0.0}
+    clock = {"start_selection": 0.0, "control": 0.0, "policy": 0.0, "truth": 0.0, "correction": 0.0,
+             "first_correction": 0.0}
     if adhesion is not None:
         clock["identification"] = 0.0
 
@@ -316,7 +320,10 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
             unknown = np.isnan(observed)
             # Where the frame cannot be read, the controller's own picture stands (nothing is corrected there).
             return np.where(unknown, own_view.depth(own.loop.state)[0], observed) if unknown.any() else observed
-        return unshade(shade(truth_view.depth(truth.loop.state)[0]))
+        t_truth = time.perf_counter()  # the camera's frame of the truth: the world's time, not the controller's
+        frame = shade(truth_view.depth(truth.loop.state)[0])
+        clock["truth"] += time.perf_counter() - t_truth
+        return unshade(frame)
 
     def volume(depth: np.ndarray) -> float:
         return own_view.volume(depth)
@@ -389,12 +396,17 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
     if watch is not None:
         watch(-1, truth_state(), own.loop.state, x[0].copy())
     watched = 0.0  # the watcher's time, not the loop's
+    clock["truth"] = 0.0  # the loop's only
     t = time.perf_counter()
     for k in range(settings.steps):
+        t_act = time.perf_counter()
         target, _ = chosen.act(own.loop.state, x, k)
+        clock["policy"] += time.perf_counter() - t_act
         x = np.array(np.broadcast_to(np.asarray(target, dtype=float), (1, 3)))
         if truth is not None:
+            t_truth = time.perf_counter()
             truth.loop.advance(x)
+            clock["truth"] += time.perf_counter() - t_truth
         own.loop.advance(x)
         below.append(int(scored.loop.counts_below()[0]))
         path.append(x[0].copy())

@@ -9,6 +9,8 @@ import re
 import subprocess
 import sys
 
+import pytest
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
@@ -156,6 +158,26 @@ def test_bench_peer_alternates_rounds_and_reports_medians(tmp_path):
     assert record["forward_ms"] == ours[1] and record["ratio_ours_over_peer"] == ours[1] / 2.0
     ratios = [r["ratio_ours_over_peer"] for r in record["per_round"]]
     assert (record["ratio_min"], record["ratio_max"]) == (min(ratios), max(ratios))
+
+
+def test_bench_correct_times_a_correction_beside_a_control_step():
+    """``hemosuction bench correct`` on case1 at tiny settings: one record per mode, two corrections in 8 control
+    steps at k = 4, and the share is a correction over k of the controller's control steps; run ``masks`` has no
+    identification, run ``identify`` spends part of its correction on it."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "hemosuction.tools.cli", "bench", "correct", "--device", "cpu", "--steps", "8",
+         "--warmup", "40", "--iterations", "2", "--horizon", "3", "--correct-every", "4"],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    records = {r["mode"]: r for r in map(json.loads, (x for x in proc.stdout.splitlines() if x.startswith("{")))}
+    assert sorted(records) == ["identify", "masks"]
+    for mode, r in records.items():
+        assert r["corrections"] == 2 and r["correct_every"] == 4 and r["scene"] == "case1", mode
+        assert 0 < r["policy_step_ms"] < r["control_step_ms"] and r["correction_ms"] > 0
+        assert r["share_at_k"] == pytest.approx(r["correction_ms"] / (4 * r["control_step_ms"]))
+    assert records["masks"]["identification_ms"] is None
+    assert 0 < records["identify"]["identification_ms"] < records["identify"]["correction_ms"]
 
 
 def test_bench_rejects_bad_sizes():

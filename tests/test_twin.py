@@ -55,7 +55,11 @@ def test_wall_times_split_the_loop_from_its_corrections(runs):
         assert wall["control"] > 0 and wall["correction"] >= 0 and wall["first_correction"] >= 0, mode
         assert (wall["correction"] > 0) == (mode in ("masks", "identify"))
         # (The adhesion's replays may well cost more than this tiny loop: four 5-step passes against 3-step plans.)
-        share = tw.correction_share(twin_record_of(r)) - wall.get("identification", 0.0) / wall["control"]
+        # The controller's time: its policy and its simulation; the truth's steps and frames are the world's.
+        assert 0.0 < wall["policy"] and 0.0 < wall["truth"] and wall["policy"] + wall["truth"] < wall["control"]
+        mine = wall["control"] - wall["truth"]
+        assert tw.correction_share(twin_record_of(r)) == pytest.approx(wall["correction"] / mine)
+        share = tw.correction_share(twin_record_of(r)) - wall.get("identification", 0.0) / mine
         assert 0.0 <= share < 1.0
 
 

@@ -436,6 +436,49 @@ def bench_policy(device, policies=("mpc", "mpc-global"), scene: str = "case1", s
     return records
 
 
+def bench_correct(device, scene: str = "case1", modes=("masks", "identify"), steps: int = 30, warmup: int = 200,
+                  horizon: int = 10, iterations: int = 21, correct_every: int = 10, policy: str = "mpc") -> list[dict]:
+    """What correcting the controller's simulation from the camera costs beside a control step (issue 17's target:
+    at most 20 % at k = 10), from twin runs (``mpc.run_twin``: ``steps`` control steps from the scene's suction
+    start, Algorithm 3 skipped, a correction every ``correct_every``): per mode, the controller's control step (its
+    policy and its simulation; the true simulation and its camera are the world's), a correction's mean time (and
+    the adhesion's identification in it, run ``identify``), and ``share_at_k`` = a correction ÷ (k control steps)."""
+    from hemosuction.mpc import EpisodeSettings
+    from hemosuction.mpc.twin import TwinSettings, run_twin
+    from hemosuction.scenes import resolve
+
+    dev = wp.get_device(device)
+    records = []
+    with wp.ScopedDevice(dev):
+        sc = resolve(scene)
+        settings = EpisodeSettings(warmup=warmup, steps=steps, horizon=horizon, iterations=iterations,
+                                   start_samples=0)
+        for mode in modes:
+            result = run_twin(sc, mode, settings, TwinSettings(correct_every=correct_every), policy=policy,
+                              device=dev)
+            wall = result.wall_time
+            done = [c for c in result.corrections if c["step"] > 0 and "skipped" not in c]
+            control_ms = 1000.0 * (wall["control"] - wall["truth"]) / steps
+            correction_ms = 1000.0 * wall["correction"] / len(done) if done else None
+            records.append({
+                "benchmark": "correct", **device_record(dev), "scene": sc.name, "mode": mode, "policy": policy,
+                "steps": steps, "horizon": horizon, "iterations": iterations, "correct_every": correct_every,
+                "corrections": len(done),
+                "control_step_ms": control_ms,
+                "policy_step_ms": 1000.0 * wall["policy"] / steps,
+                "correction_ms": correction_ms,
+                "identification_ms": 1000.0 * wall["identification"] / len(done)
+                if done and "identification" in wall else None,
+                "first_correction_ms": 1000.0 * wall["first_correction"],
+                "share_at_k": correction_ms / (correct_every * control_ms) if done else None,
+                "target_share": 0.2,
+                "residual": float(result.metrics.residual),
+                "note": "means over the run (the first control step's compilation and graph capture included); "
+                        "control step: the controller's policy and simulation, the truth's steps and frames left out",
+            })
+    return records
+
+
 def _per_step_ms(dev, step, steps: int) -> float:
     """Median wall time of ``step()`` [ms], the device synchronised after each."""
     times = []

@@ -116,6 +116,26 @@ def register(subparsers) -> None:
                         help=STEP_BLOCK_HELP)
     policy.set_defaults(func=_run_policy)
 
+    correct = sub.add_parser(
+        "correct",
+        help="a correction from the camera beside a control step (twin runs)",
+        description="Twin runs (the truth with physics the controller does not know, seen through the camera) of "
+        "each --modes, a correction every --correct-every control steps: the controller's control step, a "
+        "correction's time and its share of k control steps (issue 17's target: at most 0.2 at k = 10).",
+    )
+    correct.add_argument("--scene", default="case1", help="built-in scene or USD path (default case1)")
+    correct.add_argument("--modes", nargs="+", choices=("masks", "identify"), default=["masks", "identify"],
+                         help="twin runs: masks (c), identify (d) (default both)")
+    correct.add_argument("--policy", default="mpc", help="the controller's policy (default mpc)")
+    correct.add_argument("--steps", type=integer(1, MAX_STEPS), default=30, help="control steps (default 30)")
+    correct.add_argument("--warmup", type=integer(0, MAX_STEPS), default=200, help="warm-up steps (default 200)")
+    correct.add_argument("--horizon", type=integer(1, 1000), default=10, help="MPC horizon (default 10)")
+    correct.add_argument("--iterations", type=integer(1, 1000), default=21, help="MPC iterations (default 21)")
+    correct.add_argument("--correct-every", type=integer(1, MAX_STEPS), default=10, metavar="K",
+                         help="control steps between corrections (default 10)")
+    correct.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
+    correct.set_defaults(func=_run_correct)
+
     env = sub.add_parser(
         "env",
         help="the Gymnasium environments' step beside the solver's",
@@ -251,6 +271,30 @@ def _scene_problem(bench: str, scene: str) -> bool:
         print(f"hemosuction bench {bench}: --scene: {exc}", file=sys.stderr)
         return True
     return False
+
+
+def _run_correct(args: argparse.Namespace) -> int:
+    from hemosuction.mpc import POLICY_NAMES
+
+    from .bench import bench_correct, emit
+    from .warp_setup import init_warp
+
+    if args.policy not in POLICY_NAMES:
+        print(f"hemosuction bench correct: --policy {args.policy!r}: choose from {', '.join(POLICY_NAMES)}",
+              file=sys.stderr)
+        return 2
+    if _scene_problem("correct", args.scene):
+        return 2
+    if args.correct_every > args.steps:
+        print(f"hemosuction bench correct: --correct-every {args.correct_every} is more than --steps "
+              f"{args.steps}: no correction would be timed", file=sys.stderr)
+        return 2
+    device = init_warp(args.device)
+    for record in bench_correct(device, scene=args.scene, modes=args.modes, steps=args.steps, warmup=args.warmup,
+                                horizon=args.horizon, iterations=args.iterations,
+                                correct_every=args.correct_every, policy=args.policy):
+        emit(record)
+    return 0
 
 
 def _run_peer(args: argparse.Namespace) -> int:

@@ -42,12 +42,14 @@ def _stats(values: list) -> dict:
 
 
 def correction_share(record: dict) -> float:
-    """The corrections' time during the control loop over the loop's time without them: what correcting every
-    ``correct_every`` steps adds to a control step. (Records written before ``first_correction`` was kept counted
-    t0's correction in ``correction`` and took it from ``control``; its time is that correction's own.)"""
+    """The corrections' time during the control loop over the controller's own time in it without them (its
+    policy's steps and its simulation's, the truth's steps and frames left out): what correcting every
+    ``correct_every`` steps adds to a control step. (Records written before ``truth`` was kept have the truth's
+    time in ``control``; those before ``first_correction`` was kept counted t0's correction in ``correction`` and
+    took it from ``control``; its time is that correction's own.)"""
     wall = record["wall_time"]
     if "first_correction" in wall:
-        during, rest = wall["correction"], wall["control"]
+        during, rest = wall["correction"], wall["control"] - wall.get("truth", 0.0)
     else:
         first = record["corrections"][0]["seconds"] if record["corrections"] else 0.0
         during, rest = wall["correction"] - first, wall["control"] + first
@@ -124,7 +126,8 @@ LEGEND = (
     "adhesion: the estimate of "
     "the adhesion to the tissue at the end [cm/s^2], identified from the frames by descending the image loss of a "
     "replay of the last K steps (mpc.AdhesionEstimator). correction share: the corrections' time (identification "
-    "included) during the control loop over the loop's time without them.")
+    "included) during the control loop over the controller's own time in the loop without them (its policy and its "
+    "simulation; the truth's steps and frames left out).")
 
 
 def format_twin(summary: dict, title: str) -> str:
