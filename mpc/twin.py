@@ -167,8 +167,10 @@ class TwinResult:
     """Seconds: ``start_selection``, ``control`` (the control loop: the policy's steps and both simulations, without
     the corrections), ``policy`` (of that, the policy's own steps: what a control step costs the controller, the
     two simulations' advance left out), ``truth`` (of that, the true simulation's steps and its camera's frames:
-    the world's time, which a controller of a real cavity does not spend), ``correction`` (the corrections during
-    the loop, the adhesion's identification included),
+    the world's time, which a controller of a real cavity does not spend), ``first_step`` and
+    ``first_policy_step`` (the controller's first control step, and its policy's part: they include compiling and
+    capturing what the policy runs), ``correction`` (the corrections during the loop, the adhesion's
+    identification included),
     ``identification`` (that identification's part of it), ``first_correction`` (the one at t0)."""
     scored_by: str = "truth"
     """What ``remaining`` and ``metrics`` score: ``"truth"`` (the twin's true simulation), ``"frames"`` (run_observed:
@@ -297,7 +299,7 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
                         true_rate=math.nan if truth is None else true_emitter.rate,
                         true_adhesion=math.nan if truth is None else float(twin.adhesion))
     clock = {"start_selection": 0.0, "control": 0.0, "policy": 0.0, "truth": 0.0, "correction": 0.0,
-             "first_correction": 0.0}
+             "first_correction": 0.0, "first_step": 0.0, "first_policy_step": 0.0}
     if adhesion is not None:
         clock["identification"] = 0.0
 
@@ -401,13 +403,18 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
     for k in range(settings.steps):
         t_act = time.perf_counter()
         target, _ = chosen.act(own.loop.state, x, k)
-        clock["policy"] += time.perf_counter() - t_act
+        acted = time.perf_counter() - t_act
+        clock["policy"] += acted
         x = np.array(np.broadcast_to(np.asarray(target, dtype=float), (1, 3)))
         if truth is not None:
             t_truth = time.perf_counter()
             truth.loop.advance(x)
             clock["truth"] += time.perf_counter() - t_truth
+        t_own = time.perf_counter()
         own.loop.advance(x)
+        if k == 0:  # the first step compiles and captures what the policy runs: kept apart for the benchmarks
+            clock["first_policy_step"] = acted
+            clock["first_step"] = acted + time.perf_counter() - t_own
         below.append(int(scored.loop.counts_below()[0]))
         path.append(x[0].copy())
         if mode == "oracle":

@@ -746,7 +746,7 @@ FLAGS = [
     (["bench", "policy"], "--steps", "int", 2, False, SENSIBLE, ABSURD),
     (["bench", "mpc"], "--worlds", "int", 1, False, 4096, 4096),
     (["bench", "policy"], "--iterations", "int", 1, False, SENSIBLE, ABSURD),
-    (["bench", "correct"], "--steps", "int", 1, False, SENSIBLE, ABSURD),
+    (["bench", "correct"], "--steps", "int", 2, False, SENSIBLE, ABSURD),
     (["bench", "correct"], "--correct-every", "int", 1, False, SENSIBLE, ABSURD),
     (["bench", "peer"], "--rounds", "int", 1, False, 100, 100),
     (["bench", "env"], "--worlds", "int", 1, False, SENSIBLE, ABSURD),

@@ -158,6 +158,14 @@ def test_bench_peer_alternates_rounds_and_reports_medians(tmp_path):
     assert record["forward_ms"] == ours[1] and record["ratio_ours_over_peer"] == ours[1] / 2.0
     ratios = [r["ratio_ours_over_peer"] for r in record["per_round"]]
     assert (record["ratio_min"], record["ratio_max"]) == (min(ratios), max(ratios))
+    # A path the user typed that names no program or file is refused by its flag, before anything runs.
+    for flags, words in ((["--peer-python", str(tmp_path / "nope")], "--peer-python"),
+                         (["--peer-python", str(tmp_path)], "--peer-python"),
+                         (["--peer-script", str(tmp_path / "nope.py")], "--peer-script")):
+        proc = subprocess.run([sys.executable, "-m", "hemosuction.tools.cli", "bench", "peer", *flags],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2 and proc.stderr.startswith(f"hemosuction bench peer: {words} "), proc.stderr
+        assert "Traceback" not in proc.stderr and proc.stdout == ""
 
 
 def test_bench_correct_times_a_correction_beside_a_control_step():
@@ -178,6 +186,22 @@ def test_bench_correct_times_a_correction_beside_a_control_step():
         assert r["share_at_k"] == pytest.approx(r["correction_ms"] / (4 * r["control_step_ms"]))
     assert records["masks"]["identification_ms"] is None
     assert 0 < records["identify"]["identification_ms"] < records["identify"]["correction_ms"]
+    assert 0.0 <= records["masks"]["truth_residual"] <= 2.0
+    assert "twin run masks (1/2)" in proc.stderr and "twin run identify (2/2)" in proc.stderr
+
+
+def test_a_device_that_is_not_here_is_a_one_line_usage_error():
+    """``--device gpu`` (no such name), and ``--device cuda:0`` on a machine without CUDA: exit 2, one line naming
+    the device and the devices there are, none of Warp's own error lines."""
+    import warp as wp
+
+    asked = ["gpu", "cpu:3"] + ([] if wp.is_cuda_available() else ["cuda:0", "cuda"])
+    for device in asked:
+        proc = subprocess.run([sys.executable, "-m", "hemosuction.tools.cli", "bench", "correct", "--device", device],
+                              capture_output=True, text=True, timeout=120)
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 2 and len(lines) == 1, (device, proc.stderr)
+        assert lines[0].startswith(f"hemosuction: --device {device!r} is not available here") and "devices: cpu" in lines[0]
 
 
 def test_bench_rejects_bad_sizes():

@@ -436,47 +436,61 @@ def bench_policy(device, policies=("mpc", "mpc-global"), scene: str = "case1", s
     return records
 
 
+CORRECT_TARGET = (0.2, 10)
+"""Issue 17's target for the correction's cost: at most this share of this many control steps."""
+
+
 def bench_correct(device, scene: str = "case1", modes=("masks", "identify"), steps: int = 30, warmup: int = 200,
-                  horizon: int = 10, iterations: int = 21, correct_every: int = 10, policy: str = "mpc") -> list[dict]:
-    """What correcting the controller's simulation from the camera costs beside a control step (issue 17's target:
-    at most 20 % at k = 10), from twin runs (``mpc.run_twin``: ``steps`` control steps from the scene's suction
-    start, Algorithm 3 skipped, a correction every ``correct_every``): per mode, the controller's control step (its
-    policy and its simulation; the true simulation and its camera are the world's), a correction's mean time (and
-    the adhesion's identification in it, run ``identify``), and ``share_at_k`` = a correction ÷ (k control steps)."""
+                  horizon: int = 10, iterations: int = 21, correct_every: int = 10, policy: str = "mpc",
+                  progress=None):
+    """What correcting the controller's simulation from the camera costs beside a control step, from twin runs
+    (``mpc.run_twin``: ``steps`` control steps from the scene's suction start, Algorithm 3 skipped, a correction
+    every ``correct_every``). Yields one record per mode as it finishes: the controller's control step (its policy
+    and its simulation; the true simulation and its camera are the world's; the first step, which compiles, left
+    out), a correction's mean time (and the adhesion's identification in it, run ``identify``; the one at t0 apart)
+    and ``share_at_k`` = a correction ÷ (``correct_every`` control steps). ``progress(mode, i, n)`` before each."""
     from hemosuction.mpc import EpisodeSettings
     from hemosuction.mpc.twin import TwinSettings, run_twin
     from hemosuction.scenes import resolve
 
     dev = wp.get_device(device)
-    records = []
+    modes = list(dict.fromkeys(modes))  # each once
     with wp.ScopedDevice(dev):
         sc = resolve(scene)
         settings = EpisodeSettings(warmup=warmup, steps=steps, horizon=horizon, iterations=iterations,
                                    start_samples=0)
-        for mode in modes:
+        for i, mode in enumerate(modes):
+            if progress is not None:
+                progress(mode, i, len(modes))
             result = run_twin(sc, mode, settings, TwinSettings(correct_every=correct_every), policy=policy,
                               device=dev)
             wall = result.wall_time
             done = [c for c in result.corrections if c["step"] > 0 and "skipped" not in c]
-            control_ms = 1000.0 * (wall["control"] - wall["truth"]) / steps
+            later = max(steps - 1, 1)  # the control steps after the first
+            control_ms = 1000.0 * (wall["control"] - wall["truth"] - wall["first_step"]) / later
             correction_ms = 1000.0 * wall["correction"] / len(done) if done else None
-            records.append({
-                "benchmark": "correct", **device_record(dev), "scene": sc.name, "mode": mode, "policy": policy,
-                "steps": steps, "horizon": horizon, "iterations": iterations, "correct_every": correct_every,
-                "corrections": len(done),
+            yield {
+                "benchmark": "correct", **device_record(dev), "scene": sc.name, "scene_source": str(scene),
+                "mode": mode, "policy": policy, "steps": steps, "horizon": horizon, "iterations": iterations,
+                "correct_every": correct_every, "corrections": len(done),
                 "control_step_ms": control_ms,
-                "policy_step_ms": 1000.0 * wall["policy"] / steps,
+                "policy_step_ms": 1000.0 * (wall["policy"] - wall["first_policy_step"]) / later,
+                "first_control_step_ms": 1000.0 * wall["first_step"],
                 "correction_ms": correction_ms,
                 "identification_ms": 1000.0 * wall["identification"] / len(done)
                 if done and "identification" in wall else None,
                 "first_correction_ms": 1000.0 * wall["first_correction"],
                 "share_at_k": correction_ms / (correct_every * control_ms) if done else None,
-                "target_share": 0.2,
-                "residual": float(result.metrics.residual),
-                "note": "means over the run (the first control step's compilation and graph capture included); "
-                        "control step: the controller's policy and simulation, the truth's steps and frames left out",
-            })
-    return records
+                "target_share": CORRECT_TARGET[0],
+                "target_k": CORRECT_TARGET[1],
+                "truth_residual": float(result.metrics.residual),
+                "note": "control_step_ms: the controller's control step (its policy, policy_step_ms, and its own "
+                        "simulation's step; the true simulation and its camera left out), mean over the steps after "
+                        "the first (first_control_step_ms, which compiles); correction_ms: mean over the corrections "
+                        "in the loop (first_correction_ms: the one at t0, before it); share_at_k: correction_ms / "
+                        "(correct_every x control_step_ms); the target is target_share at k = target_k; "
+                        "truth_residual: the true cavity's blood left at the end over its blood at t0 (a fraction)",
+            }
 
 
 def _per_step_ms(dev, step, steps: int) -> float:
@@ -599,10 +613,13 @@ def bench_peer(device, side: int = 13, iterations: int = 3, peer_python: str | N
     if not script:
         return {**record, "skipped": "peer script splishsplash_pbf.py not found (--peer-script)"}
     # find_spec, not import: the wheel's bundled GL libraries can crash a plain import (the peer script preloads them)
-    probe = subprocess.run(
-        [python, "-c", "import importlib.util, sys; sys.exit(importlib.util.find_spec('pysplishsplash') is None)"],
-        capture_output=True, text=True,
-    )
+    try:
+        probe = subprocess.run(
+            [python, "-c", "import importlib.util, sys; sys.exit(importlib.util.find_spec('pysplishsplash') is None)"],
+            capture_output=True, text=True,
+        )
+    except OSError as exc:  # e.g. HEMOSUCTION_PEER_PYTHON naming no program
+        return {**record, "skipped": f"the peer's python {python} cannot be run: {exc.strerror or exc}"}
     if probe.returncode != 0:
         return {**record, "skipped": f"pysplishsplash is not installed for {python} "
                                      "(python3 -m venv /tmp/peer && /tmp/peer/bin/pip install pysplishsplash)"}

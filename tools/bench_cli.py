@@ -121,13 +121,18 @@ def register(subparsers) -> None:
         help="a correction from the camera beside a control step (twin runs)",
         description="Twin runs (the truth with physics the controller does not know, seen through the camera) of "
         "each --modes, a correction every --correct-every control steps: the controller's control step, a "
-        "correction's time and its share of k control steps (issue 17's target: at most 0.2 at k = 10).",
+        "correction's time and its share of k control steps (the target: at most 0.2 at k = 10). One JSON record "
+        "per mode as it finishes: control_step_ms (the controller's step: its policy, policy_step_ms, and its own "
+        "simulation; the true simulation and its camera are left out, and so is the first step, which compiles), "
+        "correction_ms (mean over the corrections in the loop; identification_ms: the adhesion's identification in "
+        "it, run identify), share_at_k = correction_ms / (K x control_step_ms) with K = --correct-every, "
+        "truth_residual (a fraction of the true blood at t0).",
     )
     correct.add_argument("--scene", default="case1", help="built-in scene or USD path (default case1)")
     correct.add_argument("--modes", nargs="+", choices=("masks", "identify"), default=["masks", "identify"],
                          help="twin runs: masks (c), identify (d) (default both)")
     correct.add_argument("--policy", default="mpc", help="the controller's policy (default mpc)")
-    correct.add_argument("--steps", type=integer(1, MAX_STEPS), default=30, help="control steps (default 30)")
+    correct.add_argument("--steps", type=integer(2, MAX_STEPS), default=30, help="control steps (default 30; the first, which compiles, is not averaged)")
     correct.add_argument("--warmup", type=integer(0, MAX_STEPS), default=200, help="warm-up steps (default 200)")
     correct.add_argument("--horizon", type=integer(1, 1000), default=10, help="MPC horizon (default 10)")
     correct.add_argument("--iterations", type=integer(1, 1000), default=21, help="MPC iterations (default 21)")
@@ -156,15 +161,21 @@ def register(subparsers) -> None:
         help="forward step beside SPlisHSPlasH's PBF",
         description="SPlisHSPlasH's PBF (pip pysplishsplash, in its own venv) on a dam-break block, then this "
         "project's forward step at the same particle count and iterations, alternating for --rounds rounds, with the "
-        "medians and their ratio.",
+        "medians and their ratio. The peer runs through a driver script, splishsplash_pbf.py, which is not shipped "
+        "with this package: give it with --peer-script (or HEMOSUCTION_PEER_SCRIPT; otherwise a shared/peers/ "
+        "folder beside the checkout is searched). Without the script or pysplishsplash the record says 'skipped' "
+        "and why.",
     )
     peer.add_argument("--side", type=integer(2, 200), default=13,
-        help="peer block side: about (side-1)^3 particles (13: 1728)")
-    peer.add_argument("--iterations", type=integer(0, 1000), default=3)
+        help="peer block side: about (side-1)^3 particles (default 13: 1728)")
+    peer.add_argument("--iterations", type=integer(0, 1000), default=3,
+        help="pressure iterations a step, both solvers (default 3)")
     peer.add_argument("--threads", type=integer(1, 1024), default=2, help="OpenMP threads of the peer (default 2)")
     peer.add_argument("--peer-python", default=None,
-        help="python with pysplishsplash (default /tmp/peer/bin/python)")
-    peer.add_argument("--peer-script", default=None, help="path of splishsplash_pbf.py (default: shared/peers/)")
+        help="python with pysplishsplash (or HEMOSUCTION_PEER_PYTHON; default /tmp/peer/bin/python if it exists, "
+             "else this python)")
+    peer.add_argument("--peer-script", default=None,
+        help="path of splishsplash_pbf.py (or HEMOSUCTION_PEER_SCRIPT; default: shared/peers/ beside the checkout)")
     peer.add_argument("--device", default="cpu", help="Warp device for our side (default cpu)")
     peer.add_argument("--rounds", type=integer(1, 100), default=3,
         help="the peer, then ours, this many times, alternating; medians and each round's figures (default 3)")
@@ -290,17 +301,43 @@ def _run_correct(args: argparse.Namespace) -> int:
               f"{args.steps}: no correction would be timed", file=sys.stderr)
         return 2
     device = init_warp(args.device)
+
+    def progress(mode, i, n):
+        print(f"hemosuction bench correct: twin run {mode} ({i + 1}/{n}): {args.warmup} warm-up and {args.steps} "
+              f"control steps …", file=sys.stderr, flush=True)
+
     for record in bench_correct(device, scene=args.scene, modes=args.modes, steps=args.steps, warmup=args.warmup,
                                 horizon=args.horizon, iterations=args.iterations,
-                                correct_every=args.correct_every, policy=args.policy):
+                                correct_every=args.correct_every, policy=args.policy, progress=progress):
         emit(record)
     return 0
+
+
+def _path_problem(bench: str, flag: str, path: str | None, executable: bool = False) -> bool:
+    """Whether a path given with ``flag`` names no file (or, ``executable``, no program); then it said why."""
+    import os
+
+    if path is None:
+        return False
+    why = None
+    if not os.path.exists(path):
+        why = "no such file"
+    elif os.path.isdir(path):
+        why = "is a folder, not a file"
+    elif executable and not os.access(path, os.X_OK):
+        why = "is not an executable program"
+    if why:
+        print(f"hemosuction bench {bench}: {flag} {path}: {why}", file=sys.stderr)
+    return why is not None
 
 
 def _run_peer(args: argparse.Namespace) -> int:
     from .bench import bench_peer, emit
     from .warp_setup import init_warp
 
+    if (_path_problem("peer", "--peer-python", args.peer_python, executable=True)
+            or _path_problem("peer", "--peer-script", args.peer_script)):
+        return 2
     device = init_warp(args.device)
     emit(bench_peer(device, side=args.side, iterations=args.iterations, peer_python=args.peer_python,
                     peer_script=args.peer_script, threads=args.threads, rounds=args.rounds))

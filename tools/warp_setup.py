@@ -39,8 +39,9 @@ def _native_stderr(lines: list[str]):
 
 def init_warp(device: str | None = None, verbose: bool = False):
     """Initialise Warp (without its banner unless ``verbose``) and return the Warp device for ``device``
-    (``cpu``, ``cuda``, ``cuda:0``; ``None``: Warp's default). An unknown device is a usage error that says which
-    devices exist. The CUDA-driver warning is dropped unless ``device`` names a CUDA device."""
+    (``cpu``, ``cuda``, ``cuda:0``; ``None``: Warp's default). An unknown or missing device is a usage error (exit 2,
+    one line) that says which devices exist; the CUDA-driver warning is dropped (a missing driver is named in that
+    line when ``device`` asks for CUDA)."""
     import warp as wp
 
     if not verbose:
@@ -49,11 +50,22 @@ def init_warp(device: str | None = None, verbose: bool = False):
     printed: list[str] = []
     with _native_stderr(printed):  # wp.init() starts the library once; later calls print nothing
         wp.init()
+    no_driver = any(DRIVER_WARNING in line for line in printed)
     for line in printed:
-        if wants_cuda or DRIVER_WARNING not in line:
+        if DRIVER_WARNING not in line:
             print(line, file=sys.stderr)
+    names = ", ".join(d.alias for d in wp.get_devices())
+    if wants_cuda and not wp.is_cuda_available():
+        why = "no NVIDIA CUDA driver could be loaded" if no_driver else "Warp finds no CUDA device"
+        print(f"hemosuction: --device {device!r} is not available here ({why}); devices: {names}", file=sys.stderr)
+        raise SystemExit(2)
+    said: list[str] = []
     try:
-        return wp.get_device(device)
+        with _native_stderr(said):  # Warp's own error lines for a device it cannot open: the line below says it
+            found = wp.get_device(device)
     except (RuntimeError, ValueError) as exc:
-        names = ", ".join(d.alias for d in wp.get_devices())
-        raise SystemExit(f"hemosuction: --device {device!r} is not available here ({exc}); devices: {names}")
+        print(f"hemosuction: --device {device!r} is not available here ({exc}); devices: {names}", file=sys.stderr)
+        raise SystemExit(2) from None
+    for line in said:
+        print(line, file=sys.stderr)
+    return found
