@@ -45,7 +45,8 @@ def _single_value_actions(parser: argparse.ArgumentParser, argv: list[str]):
 
 def main(argv: list[str] | None = None) -> int:
     """Run ``hemosuction ARGV``; returns the exit status. A Ctrl-C (or SIGTERM) that no command handles itself ends
-    the process with 130 and one line, never a traceback; a closed pipe on stdout (``… | head``) ends it quietly."""
+    the process with 130 and one line, never a traceback; a closed pipe on stdout (``… | head``) ends it quietly; a
+    ``SystemExit`` with a message (a usage error found after parsing) prints it and ends with 2."""
     from .interrupts import EXIT_INTERRUPTED, interrupt_on_sigterm
 
     try:
@@ -54,6 +55,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("hemosuction: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except SystemExit as exc:
+        if not isinstance(exc.code, str):  # argparse's, or a command's own status
+            raise
+        print(exc.code, file=sys.stderr)  # a usage error found after parsing (e.g. a --device not here)
+        return 2
     except BrokenPipeError:
         import os
 

@@ -2,8 +2,8 @@
 
 On a machine without an NVIDIA driver, Warp's native library prints "Warp CUDA warning: Could not find or load
 the NVIDIA CUDA driver" to the process's stderr when it starts. That is news only to someone who asked for a GPU:
-``init_warp`` catches what the library prints while it starts and passes everything on except that line, unless
-``--device`` named a CUDA device (then the line explains why that device is missing).
+``init_warp`` catches what the library prints while it starts and passes everything on except that line; when
+``--device`` names a CUDA device that is not there, its one-line error says that no driver could be loaded.
 """
 
 from __future__ import annotations
@@ -39,8 +39,9 @@ def _native_stderr(lines: list[str]):
 
 def init_warp(device: str | None = None, verbose: bool = False):
     """Initialise Warp (without its banner unless ``verbose``) and return the Warp device for ``device``
-    (``cpu``, ``cuda``, ``cuda:0``; ``None``: Warp's default). An unknown or missing device is a usage error (exit 2,
-    one line) that says which devices exist; the CUDA-driver warning is dropped (a missing driver is named in that
+    (``cpu``, ``cuda``, ``cuda:0``; ``None``: Warp's default). An unknown or missing device is a usage error: a
+    ``SystemExit`` whose one-line message says which devices exist (a command may say it in its own words; the
+    ``hemosuction`` entry point exits 2 with it); the CUDA-driver warning is dropped (a missing driver is named in that
     line when ``device`` asks for CUDA)."""
     import warp as wp
 
@@ -57,15 +58,13 @@ def init_warp(device: str | None = None, verbose: bool = False):
     names = ", ".join(d.alias for d in wp.get_devices())
     if wants_cuda and not wp.is_cuda_available():
         why = "no NVIDIA CUDA driver could be loaded" if no_driver else "Warp finds no CUDA device"
-        print(f"hemosuction: --device {device!r} is not available here ({why}); devices: {names}", file=sys.stderr)
-        raise SystemExit(2)
+        raise SystemExit(f"hemosuction: --device {device!r} is not available here ({why}); devices: {names}")
     said: list[str] = []
     try:
         with _native_stderr(said):  # Warp's own error lines for a device it cannot open: the line below says it
             found = wp.get_device(device)
     except (RuntimeError, ValueError) as exc:
-        print(f"hemosuction: --device {device!r} is not available here ({exc}); devices: {names}", file=sys.stderr)
-        raise SystemExit(2) from None
+        raise SystemExit(f"hemosuction: --device {device!r} is not available here ({exc}); devices: {names}") from None
     for line in said:
         print(line, file=sys.stderr)
     return found
