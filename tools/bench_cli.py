@@ -104,12 +104,7 @@ def register(subparsers) -> None:
     )
     policy.add_argument("--policies", nargs="+", default=["mpc", "mpc-global"],
         help="policy names (default mpc mpc-global; ratios are to mpc)")
-    policy.add_argument("--scene", default="case1", help="built-in scene or USD path (default case1)")
-    policy.add_argument("--steps", type=integer(2, MAX_STEPS), default=100, help="control steps (default 100)")
-    policy.add_argument("--warmup", type=integer(0, MAX_STEPS), default=200, help="warm-up steps (default 200)")
-    policy.add_argument("--horizon", type=integer(1, 1000), default=10, help="MPC horizon (default 10)")
-    policy.add_argument("--iterations", type=integer(1, 1000), default=21, help="MPC iterations (default 21)")
-    policy.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
+    _episode_flags(policy, steps=100, steps_help="control steps (default 100)")
     policy.add_argument("--neighbor-skin", type=number(0.0, 1.1), nargs="+", default=[None], metavar="CM",
                         help="SimParams.neighbor_skin [cm], one record per policy and skin (default: its default)")
     policy.add_argument("--step-block", type=integer(0, 1024), nargs="+", default=[0], metavar="THREADS",
@@ -128,17 +123,13 @@ def register(subparsers) -> None:
         "it, run identify), share_at_k = correction_ms / (K x control_step_ms) with K = --correct-every, "
         "truth_residual (a fraction of the true blood at t0).",
     )
-    correct.add_argument("--scene", default="case1", help="built-in scene or USD path (default case1)")
+    _episode_flags(correct, steps=30, steps_help="control steps (default 30; the first, which compiles, is not "
+                   "averaged)")
     correct.add_argument("--modes", nargs="+", choices=("masks", "identify"), default=["masks", "identify"],
                          help="twin runs: masks (c), identify (d) (default both)")
     correct.add_argument("--policy", default="mpc", help="the controller's policy (default mpc)")
-    correct.add_argument("--steps", type=integer(2, MAX_STEPS), default=30, help="control steps (default 30; the first, which compiles, is not averaged)")
-    correct.add_argument("--warmup", type=integer(0, MAX_STEPS), default=200, help="warm-up steps (default 200)")
-    correct.add_argument("--horizon", type=integer(1, 1000), default=10, help="MPC horizon (default 10)")
-    correct.add_argument("--iterations", type=integer(1, 1000), default=21, help="MPC iterations (default 21)")
     correct.add_argument("--correct-every", type=integer(1, MAX_STEPS), default=10, metavar="K",
                          help="control steps between corrections (default 10)")
-    correct.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
     correct.set_defaults(func=_run_correct)
 
     env = sub.add_parser(
@@ -181,6 +172,16 @@ def register(subparsers) -> None:
         help="the peer, then ours, this many times, alternating; medians and each round's figures (default 3)")
     peer.set_defaults(func=_run_peer)
     parser.set_defaults(func=lambda args: (parser.print_help(), 2)[1])
+
+
+def _episode_flags(sub: argparse.ArgumentParser, *, steps: int, steps_help: str) -> None:
+    """The flags of a benchmark that runs episodes: the scene, how long, how hard the MPC works, the device."""
+    sub.add_argument("--scene", default="case1", help="built-in scene or USD path (default case1)")
+    sub.add_argument("--steps", type=integer(2, MAX_STEPS), default=steps, help=steps_help)
+    sub.add_argument("--warmup", type=integer(0, MAX_STEPS), default=200, help="warm-up steps (default 200)")
+    sub.add_argument("--horizon", type=integer(1, 1000), default=10, help="MPC horizon (default 10)")
+    sub.add_argument("--iterations", type=integer(1, 1000), default=21, help="MPC iterations (default 21)")
+    sub.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0")
 
 
 def _emit_or_skip(make, record: dict) -> None:
