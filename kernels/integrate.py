@@ -16,7 +16,7 @@ class EmitterData:
     across: wp.vec3  # spacing vector between neighbours of a row [cm]
     period: float  # steps between rows
     count_across: int  # particles per row
-    start_step: int  # step of the first row
+    start_step: float  # step of the first row (whole in a scene; fractional once re-anchored)
     max_particles: int  # particles this emitter ever emits
 
 
@@ -24,9 +24,9 @@ class EmitterData:
 # start of steps start, start + period, ...).
 @wp.func(module=MODULE)
 def emitted_count(emitter: EmitterData, step: int) -> int:
-    if step <= emitter.start_step:
+    if float(step) <= emitter.start_step:
         return 0
-    rows = int(wp.floor(float(step - 1 - emitter.start_step) / emitter.period + 1.0e-4)) + 1
+    rows = int(wp.floor((float(step - 1) - emitter.start_step) / emitter.period + 1.0e-4)) + 1
     return wp.min(rows * emitter.count_across, emitter.max_particles)
 
 
@@ -55,7 +55,7 @@ def emitted_particle(
         if k < emitted_count(e, step + 1):
             slot = k % e.count_across
             # A row due part-way through the step (more than one row per step) starts that far down the jet.
-            due = float(e.start_step) + float(k // e.count_across) * e.period
+            due = e.start_step + float(k // e.count_across) * e.period
             age = wp.clamp(float(step) - due, 0.0, 1.0)
             x = e.position + e.across * (float(slot) - 0.5 * float(e.count_across - 1)) + e.velocity * (age * dt)
             v = e.velocity

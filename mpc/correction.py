@@ -239,12 +239,22 @@ class StateCorrector:
 
 def with_rate(emitter: EmitterSpec, rate: float, state_step: int, emitted: int) -> EmitterSpec:
     """``emitter`` bleeding ``rate`` [particles / step] from step ``state_step`` on, after ``emitted`` particles:
-    its schedule re-anchored (``start_step``) so that the rows already emitted stay emitted and the next row comes
-    one new period later, instead of a burst (the schedule counts rows from its start)."""
+    its schedule re-anchored (``start_step``, fractional) so that the rows already emitted stay emitted (no burst,
+    no gap) and the next row keeps the progress the old schedule had made toward it: it comes when the same share
+    of a period is left, a period of the new rate. So a re-anchoring at the same rate changes nothing, and many in a
+    row bleed ``rate`` a step (the twin's identification re-anchors at every correction). A bleed that has not
+    started keeps its start."""
     count = int(emitter.count_across)
     period = count / float(rate)
     rows = int(np.ceil(emitted / count))
-    start = int(np.floor(state_step - 1 - (rows - 1) * period)) if rows > 0 else int(state_step)
+    now = float(int(state_step) - 1)  # the last step run: rows due by then are out
+    if rows == 0:
+        start = max(float(emitter.start_step), float(state_step))
+    else:
+        # The share of a period until the old schedule's next row (in (0, 1]), carried over to the new period; kept
+        # a hair above 0 so that the kernel's rounding allowance (kernels.emitted_count) does not let it out early.
+        left = (float(emitter.start_step) + rows * float(emitter.period) - now) / float(emitter.period)
+        start = now + float(np.clip(left, 1.0e-3, 1.0)) * period - rows * period
     return EmitterSpec(position=emitter.position, direction=emitter.direction, rate=float(rate),
                        speed=emitter.speed, max_particles=emitter.max_particles, width=emitter.width,
                        count_across=count, start_step=start)

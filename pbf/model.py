@@ -139,7 +139,7 @@ def emitter_data(emitter) -> EmitterData:
     data.across = wp.vec3(*(side * spacing))
     data.period = float(count / float(emitter.rate))
     data.count_across = count
-    data.start_step = int(emitter.start_step)
+    data.start_step = float(emitter.start_step)
     data.max_particles = int(emitter.max_particles)
     return data
 

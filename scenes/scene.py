@@ -52,8 +52,9 @@ class EmitterSpec:
     """Spread of a row of new particles across the jet, perpendicular to it in the horizontal plane [cm]."""
     count_across: int = 3
     """Particles per row across the jet; a row is emitted every ``count_across / rate`` steps."""
-    start_step: int = 0
-    """Simulation step of the first row [steps]."""
+    start_step: float = 0
+    """Simulation step of the first row [steps]: a whole step in a scene; fractional where a running bleed's
+    schedule was re-anchored to a new rate (``mpc.correction.with_rate``), so that it keeps its phase."""
 
     def __post_init__(self) -> None:
         self.position = np.asarray(self.position, dtype=float)

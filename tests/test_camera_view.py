@@ -11,7 +11,7 @@ from warp.autograd import gradcheck
 
 from hemosuction import kernels as K
 from hemosuction.mpc.correction import BleedRateEstimator, StateCorrector, free_slots, place_particles, with_rate
-from hemosuction.pbf import Model
+from hemosuction.pbf import Model, emitter_data
 from hemosuction.pbf.camera import MASK_DEPTH, CameraView, shade, unshade
 from hemosuction.scenes import Camera, EmitterSpec, default_camera, resolve
 from hemosuction.scenes.observation import keep_out
@@ -242,6 +242,73 @@ def test_with_rate_continues_the_schedule_without_a_burst():
         assert abs(count(step) - emitted) <= 3, rate  # no burst, no gap
         later = count(step + 300) - count(step)
         assert abs(later - 300 * rate) <= 6, rate  # the new rate from here on
+
+
+def _scheduled(emitter, step):
+    """Particles ``emitter`` has emitted once the steps before ``step`` ran (``kernels.emitted_count``, in numpy)."""
+    from hemosuction.pbf.model import emitter_data
+
+    data = emitter_data(emitter)
+    if step <= data.start_step:
+        return 0
+    rows = int(np.floor((step - 1 - data.start_step) / data.period + 1e-4)) + 1
+    return min(rows * data.count_across, data.max_particles)
+
+
+@pytest.mark.parametrize("rate", [0.5, 1.0, 1.5, 2.0, 2.9, 4.5])
+def test_with_rate_re_anchored_every_ten_steps_bleeds_its_rate(rate):
+    # The twin's identification re-anchors the controller's bleed at each correction. At the same rate that must
+    # change nothing, and over many corrections the bleed must come to the rate, not lose part of a row each time
+    # (it did: a row of 3 at 2 particles a step gave 18 a window of 10 steps, not 20).
+    e = EmitterSpec(position=(1, 1, 1), direction=(1, 0, 0), rate=1.0, max_particles=100000, start_step=7)
+    first = 151
+    e = with_rate(e, rate, first, _scheduled(e, first))
+    unchanged = e
+    for step in range(first + 10, first + 300, 10):
+        e = with_rate(e, rate, step, _scheduled(e, step))
+        assert _scheduled(e, step) == _scheduled(unchanged, step)
+        assert e.start_step == pytest.approx(unchanged.start_step, abs=1e-9), step
+    # Alternating rates: each window's bleed within a row of rate x 10, and the whole within a row of the sum.
+    e, total, expected = unchanged, 0, 0.0
+    for n, step in enumerate(range(first + 10, first + 400, 10)):
+        r = rate * (1.25 if n % 2 else 0.8)
+        before = _scheduled(e, step)
+        e = with_rate(e, r, step, before)
+        assert _scheduled(e, step) == before  # no burst, no gap
+        window = _scheduled(e, step + 10) - before
+        assert abs(window - 10 * r) <= e.count_across, (step, r, window)
+        total += window
+        expected += 10 * r
+    assert abs(total - expected) <= e.count_across, (total, expected)
+
+
+def test_a_re_anchored_bleed_emits_its_rate_in_the_kernel():
+    # The same on the device: kernels.emit_particles with the fractional starts that with_rate gives.
+    n, count = 3000, 3
+    e = EmitterSpec(position=(1.0, 1.0, 1.0), direction=(1.0, 0.0, 0.0), rate=1.0, max_particles=n)
+    step, x, v, st = (wp.array([0], dtype=int), wp.zeros(n, dtype=wp.vec3), wp.zeros(n, dtype=wp.vec3),
+                      wp.zeros(n, dtype=int))
+    emitted, rate = [], 1.0
+    for s in range(600):
+        if s % 10 == 0 and s > 0:
+            rate = 1.7 + 0.6 * np.sin(s)  # as an identification might move it
+            e = with_rate(e, rate, s, int((st.numpy() != 0).sum()))
+        out = [wp.zeros(1, dtype=int), wp.zeros(n, dtype=wp.vec3), wp.zeros(n, dtype=wp.vec3),
+               wp.zeros(n, dtype=int)]
+        wp.launch(K.emit_particles, n, inputs=[n, wp.array([emitter_data(e)], dtype=K.EmitterData), 0.01, step, x,
+                                               v, st], outputs=out)
+        step, x, v, st = out
+        emitted.append(int((st.numpy() != 0).sum()))
+    rates = [1.0] + [1.7 + 0.6 * np.sin(s) for s in range(10, 600, 10)]
+    for w in range(1, 60):  # each window of 10 steps within a row of its rate's share
+        assert abs((emitted[10 * w + 9] - emitted[10 * w - 1]) - 10 * rates[w]) <= count, w
+    assert abs((emitted[-1] - emitted[9]) - 10 * sum(rates[1:])) <= count
+
+
+def test_with_rate_keeps_the_start_of_a_bleed_that_has_not_begun():
+    e = EmitterSpec(position=(1, 1, 1), direction=(1, 0, 0), rate=1.0, max_particles=500, start_step=300)
+    later = with_rate(e, 2.0, 120, 0)
+    assert later.start_step == 300 and later.rate == 2.0 and _scheduled(later, 300) == 0
 
 
 def test_bleed_rate_estimator_steps_toward_the_volume_balance():
