@@ -179,15 +179,20 @@ class TwinResult:
     seen_volumes: list = field(default_factory=list)
     """run_observed: (control step, volume [ml]) of each frame a correction accepted, and of the last step's."""
     score_note: str = ""
-    """run_observed scored by the controller: why (no frame at t0, or one that shows no blood)."""
+    """run_observed: why its score is not what the frames show (scored by the controller: no frame at t0, or one that
+    shows no blood), or says nothing (scored by the frames, but only t0's was accepted); empty otherwise."""
     interrupted: bool = False
 
 
 IMPLAUSIBLE_CHANGE = 0.5
-"""run_observed: a frame whose volume differs from the last accepted one by more than this share of it (and four
-particles' volume, and on the way up three times what the scene's bleed adds meanwhile) is not corrected toward
-(``corrections`` says why): a bad or misread frame would otherwise delete or add a pool. The third such frame in a
-row is taken: it is the accepted one that was odd."""
+"""run_observed: a frame whose volume differs from the last accepted one's by more than this share of it over
+``PLAUSIBLE_STEPS`` steps (and four particles' volume, and on the way up three times what the scene's bleed adds
+meanwhile) is not corrected toward (``corrections`` says why): a bad or misread frame would otherwise delete or add a
+pool. Over more steps the suction may take more: a frame n steps later may keep as little as (1 − this)^(n /
+PLAUSIBLE_STEPS) of the volume. The third such frame in a row is taken: it is the accepted one that was odd."""
+
+PLAUSIBLE_STEPS = 10
+"""Steps over which a frame may lose ``IMPLAUSIBLE_CHANGE`` of the last accepted one's volume."""
 
 
 def _true_particles(truth: Episode) -> tuple[np.ndarray, np.ndarray]:
@@ -342,11 +347,18 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
 
     def plausible(last: tuple[int, float], step: int, shown: float) -> bool:
         """Whether a frame's volume can follow the last accepted one's: it may lose up to ``IMPLAUSIBLE_CHANGE`` of
-        it (and four particles), and gain that and up to three times what the scene's bleed adds meanwhile."""
+        it every ``PLAUSIBLE_STEPS`` steps (and four particles), and gain that share and up to three times what the
+        scene's bleed adds meanwhile."""
         last_step, before = last
-        slack = IMPLAUSIBLE_CHANGE * before + 4.0 * particle_volume
-        bleed = 3.0 * scene.emitter.rate * max(step - last_step, 1) * particle_volume
-        return before - slack <= shown <= before + slack + bleed
+        steps = max(step - last_step, 1)
+        kept = (1.0 - IMPLAUSIBLE_CHANGE) ** (steps / PLAUSIBLE_STEPS)
+        slack = 4.0 * particle_volume
+        bleed = 3.0 * scene.emitter.rate * steps * particle_volume
+        return kept * before - slack <= shown <= before + IMPLAUSIBLE_CHANGE * before + slack + bleed
+
+    def implausible(step: int, shown: float) -> str:
+        last_step, last = seen_at[-1]
+        return f"implausible frame: {shown:.3g} ml after {last:.3g} ml {step - last_step} steps before"
 
     def correct(step: int, observed: np.ndarray | None) -> float | None:
         t = time.perf_counter()
@@ -360,9 +372,7 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
         if truth is None and seen_at and not plausible(seen_at[-1], step, shown) and rejected[0] < 2:
             rejected[0] += 1
             # A frame that says the blood jumped (a bad frame, a misread one): kept out of the simulation.
-            last_step, last = seen_at[-1]
-            result.corrections.append({"step": step, "skipped": f"implausible frame: {shown:.3g} ml after "
-                                                                f"{last:.3g} ml {step - last_step} steps before"})
+            result.corrections.append({"step": step, "skipped": implausible(step, shown)})
             clock["correction"] += time.perf_counter() - t
             return None
         if truth is None:
@@ -424,6 +434,10 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
             last_frame = seen()
             if last_frame is not None and seen_at and plausible(seen_at[-1], k + 1, volume(last_frame)):
                 seen_at.append((k + 1, volume(last_frame)))
+            elif seen_at:  # listed with its reason like a skipped correction's frame (it only scores the run)
+                why = (skip_reason[0] or "no readable frame") if last_frame is None else \
+                    implausible(k + 1, volume(last_frame))
+                result.corrections.append({"step": k + 1, "skipped": why, "scores_only": True})
         elif (k + 1) % k_every == 0:
             if mode in ("masks", "identify"):
                 observed = seen()
@@ -467,10 +481,15 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
             curve[step:nxt] = shown / seen_at[0][1]
         result.remaining = curve
         result.scored_by = "frames"
+        if len(seen_at) == 1 and len(below) > 1:
+            result.score_note = ("only the frame at t0 was accepted (every later one was skipped: see the corrections), "
+                                 "so the fraction left stays 1")
     elif truth is None:
         result.scored_by = "controller"
+        first = result.corrections[0] if result.corrections and result.corrections[0]["step"] == 0 else {}
         result.score_note = ("the frame at t0 shows no blood: the fraction left is not defined"
-                             if seen_at and seen_at[0][0] == 0 else "no frame at t0")
+                             if seen_at and seen_at[0][0] == 0 else
+                             f"no frame at t0 ({first['skipped']})" if "skipped" in first else "no frame at t0")
     result.seen_volumes = [(int(step), float(v)) for step, v in seen_at]
     result.nozzle_path = np.asarray(path)
     result.metrics = suction_metrics(result.remaining, result.nozzle_path)

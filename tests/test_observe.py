@@ -35,8 +35,8 @@ def test_observe_twin_scores_the_truth_and_corrects_every_k_steps(tmp_path, caps
     assert main(["run", "--observe", "twin", "--correct-every", "5", "--identify", "--json", str(out),
                  "--rrd", str(tmp_path / "twin.rrd"), *TINY]) == 0
     printed = capsys.readouterr().out
-    assert "observed (the truth)" in printed and "bleed rate estimate" in printed and ", true 1.5)" in printed
-    assert "adhesion estimate" in printed and "over the last 4 updates" in printed
+    assert "observed (the truth)" in printed and "bleed rate estimate" in printed and "; true 1.5)" in printed
+    assert "adhesion estimate" in printed and "the latest (the last 4 updates" in printed
     info = json.loads(out.read_text())
     obs = info["observe"]
     assert info["scored"] == "truth" and obs["source"] == "twin" and obs["mode"] == "identify"
@@ -292,3 +292,78 @@ def test_a_live_folder_still_empty_takes_the_calibrations_frame_size(tmp_path):
     with pytest.raises(ValueError, match="not in the proportions"):
         FrameFolder(tmp_path / "live", camera=scene_camera(resolve("case1")),
                     calibration=SimpleNamespace(image_shape=[10, 50]))
+
+
+def _scaled_frames(render, factors: dict):
+    """frames(step) for mpc.run_observed: the render's frame at t0 (step 40), scaled by ``factors[step]`` at the
+    later steps (the same blood, thinner)."""
+    t0 = FrameFolder(render).thickness(40)
+
+    def frames(step):
+        return t0 * factors.get(step, 1.0)
+
+    return frames
+
+
+def test_over_more_steps_a_frame_may_show_more_of_the_blood_gone(render):
+    """A frame 20 steps after the last accepted one may keep a quarter of its volume (half every 10 steps): the
+    suction takes that much. 10 steps after, 0.3 of it is still implausible, and 20 steps after, 0.1; the last
+    frame, which only scores,
+    is listed with its reason when it is not taken, and a score from t0's frame alone says so."""
+    from hemosuction.mpc import EpisodeSettings, TwinSettings, run_observed
+
+    settings = EpisodeSettings(warmup=40, steps=20, iterations=2, horizon=3, start_samples=0)
+    far = run_observed("case1", _scaled_frames(render, {60: 0.3}), "masks", settings, TwinSettings(correct_every=20),
+                       policy="fixed-middle", device="cpu")
+    assert far.scored_by == "frames" and far.remaining[-1] == pytest.approx(0.3, abs=0.02)
+    assert not any("skipped" in c for c in far.corrections) and far.score_note == ""
+    near = run_observed("case1", _scaled_frames(render, {50: 0.3, 60: 0.1}), "masks", settings,
+                        TwinSettings(correct_every=10), policy="fixed-middle", device="cpu")
+    skipped = {c["step"]: c for c in near.corrections if "skipped" in c}
+    assert skipped[10]["skipped"].startswith("implausible frame") and "scores_only" not in skipped[10]
+    assert skipped[20]["scores_only"] and skipped[20]["skipped"].startswith("implausible frame")
+    assert near.remaining[-1] == 1.0 and "only the frame at t0 was accepted" in near.score_note
+
+
+def test_a_score_from_t0_alone_is_a_warning_on_the_command_line(render, tmp_path, capsys):
+    alone = tmp_path / "alone"
+    shutil.copytree(render, alone)
+    shutil.copy(alone / "empty.png", alone / "frames" / "frame_00060.png")  # the last frame shows no blood
+    out = tmp_path / "alone.json"
+    assert main(["run", "--observe", str(alone), "--correct-every", "20", "--json", str(out), *TINY]) == 0
+    assert "warning: the score says nothing of the run: only the frame at t0 was accepted" in capsys.readouterr().out
+    info = json.loads(out.read_text())
+    assert info["observe"]["corrections"][-1]["scores_only"]
+    assert any("only the frame at t0" in w for w in info["warnings"])
+
+
+def test_a_t0_frame_that_cannot_serve_or_another_cavitys_render_is_refused_before_the_run(render, tmp_path, capsys):
+    import cv2
+
+    small = tmp_path / "small"
+    shutil.copytree(render, small)
+    cv2.imwrite(str(small / "frames" / "frame_00040.png"), np.zeros((10, 12, 3), np.uint8))
+    assert main(["run", "--observe", str(small), "--correct-every", "5", *TINY]) == 2
+    err = capsys.readouterr().err
+    assert "frame_00040.png: 12 x 10 pixels, the camera's are" in err
+    other = tmp_path / "other"
+    shutil.copytree(render, other)
+    info = json.loads((other / "render.json").read_text())
+    (other / "render.json").write_text(json.dumps({**info, "solid_hash": "0123456789ab"}))
+    assert main(["run", "--observe", str(other), "--correct-every", "5", *TINY]) == 2
+    assert "rendered with tissue solid 0123456789ab" in capsys.readouterr().err
+    warm = [*TINY]
+    warm[warm.index("--warmup") + 1] = "45"
+    assert main(["run", "--observe", str(render), "--correct-every", "5", *warm]) == 2
+    assert "rendered with warm-up 40, this run has 45" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--correct-every", "10"], "--correct-every needs --observe"),
+    (["--adhesion-prior", "500"], "--adhesion-prior needs --observe"),
+    (["--observe", "twin", "--adhesion-prior", "500"], "--adhesion-prior needs --identify"),
+])
+def test_an_observe_flag_given_at_its_default_is_still_checked(tmp_path, capsys, flags, message, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", *flags, *TINY]) == 2
+    assert message in capsys.readouterr().err

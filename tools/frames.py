@@ -137,19 +137,45 @@ class FrameFolder:
                              f"a step this run corrects at ({', '.join(map(str, wanted[:4]))}, …): frames are numbered "
                              "by the simulation step counted from the start of the warm-up")
 
-    def differences(self, scene, settings: dict, policy: str) -> list[str]:
-        """What of a render's run differs from this one's (scene, solid, policy, warm-up, steps), as warnings."""
+    def differences(self, scene, settings: dict, policy: str) -> tuple[list[str], list[str]]:
+        """What of a render's run differs from this one's: (errors, warnings). Another tissue solid or another
+        warm-up makes the frames another cavity's or another moment's, so the run must not go on (errors); another
+        scene name (the same solid), another policy, or fewer control steps than the run has, are warnings."""
         if self.render is None:
-            return []
-        r, out = self.render, []
-        for what, there, here in (("scene", r.get("scene"), scene.name), ("solid", r.get("solid_hash"),
-                                  scene.solid_hash), ("policy", r.get("policy"), policy),
-                                  ("warm-up", r.get("settings", {}).get("warmup"), settings["warmup"]),
-                                  ("steps", r.get("settings", {}).get("steps"), settings["steps"])):
-            if there != here:
-                out.append(f"{self.folder} was rendered with {what} {there}, this run has {here}: its frames show "
-                           "another run")
-        return out
+            return [], []
+        r, errors, warnings = self.render, [], []
+        rendered = r.get("settings", {})
+        for what, there, here in (("tissue solid", r.get("solid_hash"), scene.solid_hash),
+                                  ("warm-up", rendered.get("warmup"), settings["warmup"])):
+            if there is not None and there != here:
+                errors.append(f"was rendered with {what} {there}, this run has {here}: its frames show another "
+                              + ("cavity" if what == "tissue solid" else "moment of the bleed (frame_SSSSS counts "
+                                 "steps from the start of the warm-up)"))
+        if r.get("scene") != scene.name and r.get("solid_hash") == scene.solid_hash:
+            warnings.append(f"{self.folder} was rendered from scene {r.get('scene')}, this run's is {scene.name} "
+                            "(the same tissue solid)")
+        if r.get("policy") != policy:
+            warnings.append(f"{self.folder} was rendered with policy {r.get('policy')}, this run has {policy}: the "
+                            "frames are a recording of that run's suction, they do not follow this run's nozzle")
+        steps = rendered.get("steps")
+        if isinstance(steps, int) and steps < settings["steps"]:
+            warnings.append(f"{self.folder} was rendered for {steps} control steps, this run has {settings['steps']}: "
+                            f"the corrections after step {steps} find no frame")
+        return errors, warnings
+
+    def check_frame(self, step: int) -> None:
+        """Raise ``ValueError`` naming the file if the frame of ``step`` is in the folder but cannot be read or has
+        another size than the camera's (a missing one is no error: a live grabber may still write it)."""
+        path = self.path(step)
+        if not path.is_file():
+            return
+        rgb = _try_read_rgb(path)
+        if rgb is None:
+            raise ValueError(f"{path}: cannot be read as an image")
+        if rgb.shape[:2] != (self.camera.height, self.camera.width):
+            raise ValueError(f"{path}: {rgb.shape[1]} x {rgb.shape[0]} pixels, the camera's are {self.camera.width} x "
+                             f"{self.camera.height}" + (" (the render's, render.json)" if self.render is not None else
+                                                        ""))
 
     def path(self, step: int) -> Path:
         """The file of the frame of ``step``."""

@@ -143,12 +143,12 @@ def register(subparsers) -> None:
                         "frame_SSSSS.png of a folder (a 'hemosuction render' folder, or a camera's frames with "
                         "--calibration), SSSSS the simulation step counted from the start of the warm-up (five "
                         "digits); the run is then scored by the volume the frames show")
-    g.add_argument("--correct-every", type=integer(1, MAX_STEPS), default=10, metavar="K",
+    g.add_argument("--correct-every", type=integer(1, MAX_STEPS), default=None, metavar="K",
                    help="control steps between two corrections, and one at t0 (default 10)")
     g.add_argument("--identify", action="store_true",
                    help="also estimate the bleed rate from the volume the frames show, and give it to the "
                         "controller's bleed")
-    g.add_argument("--adhesion-prior", type=number(0.0, 3000.0), default=500.0, metavar="CM/S2",
+    g.add_argument("--adhesion-prior", type=number(0.0, 3000.0), default=None, metavar="CM/S2",
                    help="with --identify: the adhesion to the tissue the controller's simulation starts from and "
                         "identifies [cm/s^2] (default 500; 0: the adhesion is not identified, only the bleed rate)")
     g.add_argument("--calibration", type=Path, metavar="CAL.json",

@@ -27,18 +27,28 @@ from pathlib import Path
 from types import SimpleNamespace
 
 
+CORRECT_EVERY = 10
+"""``--correct-every``'s default [control steps]."""
+ADHESION_PRIOR = 500.0
+"""``--adhesion-prior``'s default [cm/s²] (``mpc.TwinSettings.adhesion_prior``)."""
+
+
 def check(args) -> str | None:
-    """What is wrong with the ``--observe`` flags (a message naming the flag), or None; before any simulation."""
+    """What is wrong with the ``--observe`` flags (a message naming the flag), or None; before any simulation.
+    A flag given is told from one left out (its default is None), so ``--correct-every 10`` without ``--observe``
+    is refused like any other value; once the flags are right, the defaults are filled in."""
     if args.observe is None:
         for flag, given in (("--identify", args.identify), ("--calibration", args.calibration is not None),
-                            ("--adhesion-prior", args.adhesion_prior != 500.0),
+                            ("--adhesion-prior", args.adhesion_prior is not None),
                             ("--observe-timeout", args.observe_timeout != 0.0),
-                            ("--correct-every", args.correct_every != 10)):
+                            ("--correct-every", args.correct_every is not None)):
             if given:
                 return f"{flag} needs --observe twin|DIR"
         return None
-    if args.adhesion_prior != 500.0 and not args.identify:
+    if args.adhesion_prior is not None and not args.identify:
         return "--adhesion-prior needs --identify (it is where the adhesion's identification starts)"
+    args.correct_every = CORRECT_EVERY if args.correct_every is None else args.correct_every
+    args.adhesion_prior = ADHESION_PRIOR if args.adhesion_prior is None else args.adhesion_prior
     if 0.0 < args.adhesion_prior < 50.0:
         return f"--adhesion-prior {args.adhesion_prior:g}: 0 (not identified) or 50-3000 cm/s^2"
     if args.init_from is not None:
@@ -103,11 +113,21 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
                                  stop=stop, on_wait=on_wait)
             warm, k = settings["warmup"], args.correct_every
             folder.check_steps([warm + j for j in range(0, settings["steps"], k)], waits=args.observe_timeout > 0)
+            # The frame at t0 seeds the controller and scores the run: one of the wrong size or unreadable would
+            # leave the whole run unobserved, so it is refused now, not after the warm-up.
+            folder.check_frame(warm)
+            errors, found = folder.differences(scene, settings, args.policy)
+            if errors:
+                raise ValueError(errors[0])
         except ValueError as exc:
             flag = "--calibration" if args.calibration is not None and "calibration" in str(exc) else "--observe"
             return _fail(f"{flag} {args.calibration if flag == '--calibration' else args.observe}: {exc}")
         camera = folder.camera
-        warnings += folder.differences(scene, settings, args.policy)
+        warnings += found
+        if folder.source == "render" and args.identify and args.adhesion_prior > 0:
+            warnings.append(f"{args.observe} holds frames of 'hemosuction render', simulated with the default physics "
+                            f"(no adhesion to the tissue); --identify starts the adhesion at {args.adhesion_prior:g} "
+                            "cm/s^2 and identifies it from there (--adhesion-prior 0: the bleed rate only)")
     source = "twin" if folder is None else str(Path(args.observe).resolve())
     labels = ["truth", "controller"] if folder is None else ["controller"]
     drawing = bool(args.rrd or connect or args.serve)
@@ -172,6 +192,8 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         if summary["scored"] == "controller":  # from frames, but none at t0 to score against
             warnings.append(f"scored by the controller's own corrected simulation, not by the frames: "
                             f"{result.score_note}")
+        elif summary["scored"] == "frames" and result.score_note:
+            warnings.append(f"the score says nothing of the run: {result.score_note}")
         summary["warnings"] = warnings
         summary["observe"]["thickness_from"] = "twin frames" if folder is None else folder.source
         viewer.close()
@@ -194,7 +216,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     scored = {"truth": "the truth", "frames": "the volume the frames show",
               "controller": f"the controller's corrected simulation: {result.score_note}"}[summary["scored"]]
     print(f"{scene.name} / {args.policy} observed ({scored}): {metrics_line(summary)}")
-    if summary["scored"] == "controller":
+    if summary["scored"] == "controller" or (summary["scored"] == "frames" and result.score_note):
         print(f"  warning: {warnings[-1]}")
     obs = summary["observe"]
     done = [c for c in obs["corrections"] if "skipped" not in c]
@@ -206,10 +228,12 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     for key, label, unit, digits in (("rate", "bleed rate", "particles/step", 3), ("adhesion", "adhesion", "cm/s²", 4)):
         estimates = obs[f"{key}_estimates"]
         if len(estimates) > 1:  # the first is the prior
-            truth = "" if folder is not None else f", true {obs[f'true_{key}']:.{digits}g}"
+            truth = (f"{'the scene' + chr(39) + 's' if key == 'rate' else 'the prior'} {estimates[0]:.{digits}g}"
+                     if folder is not None else f"true {obs[f'true_{key}']:.{digits}g}")
             last = estimates[1:][-5:]
-            print(f"  {label} estimate {estimates[-1]:.{digits}g} {unit} (over the last {len(last)} update"
-                  f"{'s' if len(last) != 1 else ''}: {min(last):.{digits}g}–{max(last):.{digits}g}{truth})")
+            spread = (f"after its one update" if len(last) == 1 else
+                      f"the last {len(last)} updates {min(last):.{digits}g}–{max(last):.{digits}g}")
+            print(f"  {label} estimate {estimates[-1]:.{digits}g} {unit}, the latest ({spread}; {truth})")
         elif estimates:
             print(f"  {label}: not updated (no two frames in a row); still the prior {estimates[0]:.{digits}g} {unit}")
     print(f"  wrote {files}   ({summary['wall_time']['total']:.1f} s)")
@@ -241,7 +265,7 @@ def _summary(args, settings, scene, device, twin, mode, source, camera, result, 
         "device": {"alias": device.alias, "name": device.name},
         "versions": versions,
         **metrics,
-        "scored": "truth" if result is None else result.scored_by,
+        "scored": ("truth" if source == "twin" else None) if result is None else result.scored_by,
         "scored_note": None if result is None else (result.score_note or None),
         "remaining": [] if result is None else [float(v) for v in result.remaining],
         "nozzle_path": None if result is None else result.nozzle_path.tolist(),
