@@ -148,14 +148,26 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         print(f"  {note}")
     for warning in warnings:
         print(f"  warning: {warning}")
-    bar = tqdm(total=settings["steps"], desc="control", unit="step", file=sys.stderr, mininterval=0.5, leave=False)
-    waiting["bar"] = bar
+    print(f"  warm-up: {settings['warmup']} steps with the suction off ("
+          + ("the truth's and the controller's simulations; " if folder is None else "")
+          + "a first run also compiles Warp's kernels) …", flush=True)
+    bars = {"start": None, "control": None}
+    if args.policy in ("mpc", "mpc-global") and settings["start_samples"] > 0:
+        print(f"  then the start: {settings['start_samples']} candidates × {settings['lookahead']} look-ahead steps"
+              + (" (Algorithm 3)" if args.policy == "mpc" else " (Algorithm 3, or the flow sweep)") + " …", flush=True)
+        bars["start"] = tqdm(total=settings["lookahead"], desc="start", unit="step", file=sys.stderr, mininterval=0.5,
+                             leave=False, delay=0.1)
     warm = settings["warmup"]
 
     gate = SuctionParams().gate_half_extent
 
     def watch(k, truth, own, nozzle) -> None:
-        bar.update(0 if k < 0 else 1)
+        if bars["control"] is None:  # the start is chosen: the control phase begins
+            if bars["start"] is not None:
+                bars["start"].close()
+            bars["control"] = waiting["bar"] = tqdm(total=settings["steps"], desc="control", unit="step",
+                                                    file=sys.stderr, mininterval=0.5, leave=False)
+        bars["control"].update(0 if k < 0 else 1)
         if not drawing:
             return
         for label, state in (("truth", truth), ("controller", own)):
@@ -171,19 +183,22 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
             r.begin(show_mpc=False)
         settings_obj = EpisodeSettings.from_dict(settings)
         try:
+            progress = None if bars["start"] is None else bars["start"].update
             if folder is None:
                 result = run_twin(scene, mode, settings_obj, twin, policy=args.policy, camera=camera, device=device,
-                                  stop=stop, watch=watch)
+                                  stop=stop, watch=watch, progress=progress)
             else:
                 result = run_observed(scene, folder.thickness, mode, settings_obj, twin, policy=args.policy,
-                                      camera=camera, device=device, stop=stop, watch=watch)
+                                      camera=camera, device=device, stop=stop, watch=watch, progress=progress)
         except Interrupted as exc:
             interruption = {"phase": exc.phase, "steps_done": exc.steps, "signal": getattr(stop, "signal", None)}
         except ValueError as exc:  # a frame of the wrong size, an unreadable frame
             viewer.abort()
             return _fail(f"--observe {args.observe}: {exc}")
         finally:
-            bar.close()
+            for b in bars.values():
+                if b is not None:
+                    b.close()
         if result is not None and result.interrupted:
             interruption = {"phase": "control", "steps_done": len(result.remaining) - 1,
                             "signal": getattr(stop, "signal", None)}
