@@ -191,6 +191,13 @@ meanwhile) is not corrected toward (``corrections`` says why): a bad or misread 
 pool. Over more steps the suction may take more: a frame n steps later may keep as little as (1 − this)^(n /
 PLAUSIBLE_STEPS) of the volume. The third such frame in a row is taken: it is the accepted one that was odd."""
 
+AGREEMENT = 0.01
+"""A correction leaves the controller's simulation as it is where its picture already agrees with the frame within
+this image error (|D_sim − D_seen|₁ over the frame's, or over the larger of the two from a camera's frames): about a
+frame's own 8-bit rounding (the oracle's image error, 0–1 %). Nudging toward a frame's rounding would only perturb
+a simulation that is right, and a perturbed flow drifts: a render observed with its own physics and policy went
+from 0.6 to 10 % image error in 60 steps when every frame was corrected toward."""
+
 PLAUSIBLE_STEPS = 10
 """Steps over which a frame may lose ``IMPLAUSIBLE_CHANGE`` of the last accepted one's volume."""
 
@@ -378,9 +385,16 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
         if truth is None:
             rejected[0] = 0  # two frames in a row that disagree with the last accepted one: that one was the odd one
             seen_at.append((step, shown))
-        result.image_error.append(image_error(observed))
-        done = corrector.correct(own.loop.state, observed)[0]
-        result.corrections.append({"step": step, **done.to_dict()})
+        error = image_error(observed)
+        result.image_error.append(error)
+        if error <= AGREEMENT:
+            loss = float(own_view.mismatch(own.loop.state.particle_x, own.loop.state.particle_status, observed)[0])
+            result.corrections.append({"step": step, "removed": 0, "added": 0, "dropped": 0, "loss_before": loss,
+                                       "loss_after": loss, "seconds": time.perf_counter() - t,
+                                       "unchanged": f"the picture agrees with the frame within {AGREEMENT:.0%}"})
+        else:
+            done = corrector.correct(own.loop.state, observed)[0]
+            result.corrections.append({"step": step, **done.to_dict()})
         if adhesion is not None:  # the next replay starts here
             adhesion.remember(own.loop.state)
         clock["correction"] += time.perf_counter() - t

@@ -367,3 +367,17 @@ def test_an_observe_flag_given_at_its_default_is_still_checked(tmp_path, capsys,
     monkeypatch.chdir(tmp_path)
     assert main(["run", *flags, *TINY]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_a_picture_that_already_agrees_with_the_frame_is_left_as_it_is(render, tmp_path):
+    """The render observed with its own physics and policy: the controller's simulation is the render's, and its
+    picture agrees with every frame within the frames' 8-bit rounding, so no correction changes it (nudging toward
+    the rounding would perturb a right simulation, which then drifts: 0.6 % image error grew to 10 % in 60 steps)."""
+    from hemosuction.mpc.twin import AGREEMENT
+
+    out = tmp_path / "same.json"
+    assert main(["run", "--observe", str(render), "--correct-every", "5", "--json", str(out), *TINY]) == 0
+    obs = json.loads(out.read_text())["observe"]
+    assert len(obs["corrections"]) == 4 and all("unchanged" in c for c in obs["corrections"])
+    assert all(c["added"] == c["removed"] == 0 and c["loss_after"] == c["loss_before"] for c in obs["corrections"])
+    assert max(obs["image_error"]) <= AGREEMENT
