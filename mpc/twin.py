@@ -498,6 +498,9 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
         if len(seen_at) == 1 and len(below) > 1:
             result.score_note = ("only the frame at t0 was accepted (every later one was skipped: see the corrections), "
                                  "so the fraction left stays 1")
+        elif seen_at[-1][0] != len(below) - 1 and not result.interrupted:
+            result.score_note = (f"the last step's frame was not taken (see the corrections): the fraction left at the "
+                                 f"end is held from the frame of control step {seen_at[-1][0]}")
     elif truth is None:
         result.scored_by = "controller"
         first = result.corrections[0] if result.corrections and result.corrections[0]["step"] == 0 else {}

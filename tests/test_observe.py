@@ -331,7 +331,7 @@ def test_a_score_from_t0_alone_is_a_warning_on_the_command_line(render, tmp_path
     shutil.copy(alone / "empty.png", alone / "frames" / "frame_00060.png")  # the last frame shows no blood
     out = tmp_path / "alone.json"
     assert main(["run", "--observe", str(alone), "--correct-every", "20", "--json", str(out), *TINY]) == 0
-    assert "warning: the score says nothing of the run: only the frame at t0 was accepted" in capsys.readouterr().out
+    assert "warning: the score: only the frame at t0 was accepted" in capsys.readouterr().out
     info = json.loads(out.read_text())
     assert info["observe"]["corrections"][-1]["scores_only"]
     assert any("only the frame at t0" in w for w in info["warnings"])
@@ -381,3 +381,22 @@ def test_a_picture_that_already_agrees_with_the_frame_is_left_as_it_is(render, t
     assert len(obs["corrections"]) == 4 and all("unchanged" in c for c in obs["corrections"])
     assert all(c["added"] == c["removed"] == 0 and c["loss_after"] == c["loss_before"] for c in obs["corrections"])
     assert max(obs["image_error"]) <= AGREEMENT
+
+
+def test_frames_the_run_will_lack_and_a_held_score_are_said(render, tmp_path, capsys):
+    """A --correct-every that asks for frames the folder lacks (the render wrote one every 5 steps) is a warning up
+    front; a last frame that is missing leaves the score held from an earlier frame, which the run says."""
+    out = tmp_path / "three.json"
+    assert main(["run", "--observe", str(render), "--correct-every", "3", "--json", str(out), *TINY]) == 0
+    printed = capsys.readouterr().out
+    assert "has no frame at 5 of the 7 steps --correct-every 3 corrects at (frame_00043.png, …)" in printed
+    assert "the render wrote a frame every 5 steps" in printed
+    short = tmp_path / "short"
+    shutil.copytree(render, short)
+    (short / "frames" / "frame_00060.png").unlink()
+    out = tmp_path / "short.json"
+    assert main(["run", "--observe", str(short), "--correct-every", "5", "--json", str(out), *TINY]) == 0
+    assert "the fraction left at the end is held from the frame of control step 15" in capsys.readouterr().out
+    info = json.loads(out.read_text())
+    assert info["observe"]["corrections"][-1] == {"step": 20, "skipped": "frame_00060.png is not there",
+                                                  "scores_only": True, "frame": "frame_00060.png"}

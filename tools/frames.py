@@ -203,7 +203,7 @@ class FrameFolder:
             if self.stop is not None and self.stop():
                 return None
             what = "cannot be read as an image" if path.is_file() else "is not there"
-            raise FrameSkipped(f"{path.name} {what} (after {self.timeout:g} s)")
+            raise FrameSkipped(f"{path.name} {what}" + (f" (after {self.timeout:g} s)" if self.timeout > 0 else ""))
         if rgb.shape[:2] != (self.camera.height, self.camera.width):
             raise FrameSkipped(f"{path.name}: {rgb.shape[1]} x {rgb.shape[0]} pixels, the camera's are "
                                f"{self.camera.width} x {self.camera.height}")

@@ -124,6 +124,14 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
             return _fail(f"{flag} {args.calibration if flag == '--calibration' else args.observe}: {exc}")
         camera = folder.camera
         warnings += found
+        asked = [warm + j for j in range(0, settings["steps"], k)]
+        lacking = sorted(set(asked) - set(folder.steps()))
+        if lacking and args.observe_timeout == 0:
+            warnings.append(f"{args.observe} has no frame at {len(lacking)} of the {len(asked)} steps --correct-every "
+                            f"{k} corrects at ({folder.path(lacking[0]).name}"
+                            + (", …" if len(lacking) > 1 else "") + "): those corrections will be skipped"
+                            + (f" (the render wrote a frame every {folder.render['settings']['every']} steps)"
+                               if folder.render and folder.render.get("settings", {}).get("every") else ""))
         if folder.source == "render" and args.identify and args.adhesion_prior > 0:
             warnings.append(f"{args.observe} holds frames of 'hemosuction render', simulated with the default physics "
                             f"(no adhesion to the tissue); --identify starts the adhesion at {args.adhesion_prior:g} "
@@ -152,11 +160,17 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
           + ("the truth's and the controller's simulations; " if folder is None else "")
           + "a first run also compiles Warp's kernels) …", flush=True)
     bars = {"start": None, "control": None}
-    if args.policy in ("mpc", "mpc-global") and settings["start_samples"] > 0:
+    searches = args.policy in ("mpc", "mpc-global") and settings["start_samples"] > 0
+    if searches:
         print(f"  then the start: {settings['start_samples']} candidates × {settings['lookahead']} look-ahead steps"
               + (" (Algorithm 3)" if args.policy == "mpc" else " (Algorithm 3, or the flow sweep)") + " …", flush=True)
-        bars["start"] = tqdm(total=settings["lookahead"], desc="start", unit="step", file=sys.stderr, mininterval=0.5,
-                             leave=False, delay=0.1)
+
+    def on_progress(n: int = 1) -> None:  # the start search's bar, opened at its first step (not during the warm-up)
+        if bars["start"] is None:
+            bars["start"] = tqdm(total=settings["lookahead"], desc="start", unit="step", file=sys.stderr,
+                                 mininterval=0.5, leave=False)
+        bars["start"].update(n)
+
     warm = settings["warmup"]
 
     gate = SuctionParams().gate_half_extent
@@ -183,7 +197,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
             r.begin(show_mpc=False)
         settings_obj = EpisodeSettings.from_dict(settings)
         try:
-            progress = None if bars["start"] is None else bars["start"].update
+            progress = on_progress if searches else None
             if folder is None:
                 result = run_twin(scene, mode, settings_obj, twin, policy=args.policy, camera=camera, device=device,
                                   stop=stop, watch=watch, progress=progress)
@@ -208,7 +222,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
             warnings.append(f"scored by the controller's own corrected simulation, not by the frames: "
                             f"{result.score_note}")
         elif summary["scored"] == "frames" and result.score_note:
-            warnings.append(f"the score says nothing of the run: {result.score_note}")
+            warnings.append(f"the score: {result.score_note}")
         summary["warnings"] = warnings
         summary["observe"]["thickness_from"] = "twin frames" if folder is None else folder.source
         viewer.close()
