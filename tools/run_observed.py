@@ -112,7 +112,8 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
             folder = FrameFolder(args.observe, camera=camera, calibration=calibration, timeout=args.observe_timeout,
                                  stop=stop, on_wait=on_wait)
             warm, k = settings["warmup"], args.correct_every
-            folder.check_steps([warm + j for j in range(0, settings["steps"], k)], waits=args.observe_timeout > 0)
+            asked = [warm + j for j in range(0, settings["steps"], k)]  # the frames the corrections read
+            folder.check_steps(asked, waits=args.observe_timeout > 0)
             # The frame at t0 seeds the controller and scores the run: one of the wrong size or unreadable would
             # leave the whole run unobserved, so it is refused now, not after the warm-up.
             folder.check_frame(warm)
@@ -124,7 +125,6 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
             return _fail(f"{flag} {args.calibration if flag == '--calibration' else args.observe}: {exc}")
         camera = folder.camera
         warnings += found
-        asked = [warm + j for j in range(0, settings["steps"], k)]
         lacking = sorted(set(asked) - set(folder.steps()))
         if lacking and args.observe_timeout == 0:
             warnings.append(f"{args.observe} has no frame at {len(lacking)} of the {len(asked)} steps --correct-every "
