@@ -267,13 +267,18 @@ class BleedRateEstimator:
     from the first corrected state, predicts ΔV_sim. The bleed enters the volume as rate · k · V_particle, so
     ∂(ΔV_seen − ΔV_sim)² / ∂rate is known in closed form and one gradient step with the Gauss–Newton step length,
     ``rate += gain · (ΔV_seen − ΔV_sim) / (k · V_particle)``, moves the estimate; ``gain`` < 1 averages the noise of
-    the suction, which removes what the camera sees and what the simulation predicts differently. The estimate stays
-    within [``low``, ``high``] × the first guess."""
+    the suction, which removes what the camera sees and what the simulation predicts differently. A window whose
+    balance is within ``band`` particles (half a particle: the resolution of the correction, which adds and removes
+    blood by half a particle or more) leaves the estimate as it is: a frame's 8-bit rounding is not evidence of a
+    bleed, and a schedule re-anchored at a rate off by a hair can move a row of the bleed by a whole step. The
+    estimate stays within [``low``, ``high``] × the first guess."""
 
-    def __init__(self, rate: float, *, gain: float = 0.5, low: float = 0.25, high: float = 4.0):
+    def __init__(self, rate: float, *, gain: float = 0.5, low: float = 0.25, high: float = 4.0, band: float = 0.5):
         if not (np.isfinite(rate) and rate > 0):
             raise ValueError(f"BleedRateEstimator: rate must be > 0 [particles / step], got {rate!r}")
-        self.rate, self.gain = float(rate), float(gain)
+        if not (np.isfinite(band) and band >= 0):
+            raise ValueError(f"BleedRateEstimator: band must be >= 0 [particles], got {band!r}")
+        self.rate, self.gain, self.band = float(rate), float(gain), float(band)
         self.bounds = (low * float(rate), high * float(rate))
         self.history: list[float] = [float(rate)]
         """The estimate after each update, the first guess first [particles / step]."""
@@ -282,8 +287,9 @@ class BleedRateEstimator:
         """One update from the volume change seen and predicted over ``steps`` steps [cm³]; the new estimate."""
         if steps <= 0:
             return self.rate
-        delta = self.gain * (float(seen_change) - float(predicted_change)) / (steps * particle_volume)
-        self.rate = float(np.clip(self.rate + delta, *self.bounds))
+        missed = (float(seen_change) - float(predicted_change)) / particle_volume  # [particles]
+        if abs(missed) >= self.band:
+            self.rate = float(np.clip(self.rate + self.gain * missed / steps, *self.bounds))
         self.history.append(self.rate)
         return self.rate
 

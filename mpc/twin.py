@@ -77,6 +77,9 @@ class TwinSettings:
     """The most a particle moves in one of them [cm]."""
     rate_gain: float = 0.5
     """Gain of the bleed-rate update (``BleedRateEstimator.gain``)."""
+    rate_band: float = 0.5
+    """The volume balance of a window [particles] within which the bleed-rate estimate stays as it is
+    (``BleedRateEstimator.band``)."""
     adhesion_prior: float = 500.0
     """Run ``identify``: the adhesion [cm/s²] the controller's simulation is built with and its estimate starts
     from (``AdhesionEstimator``; within its bounds, 50 cm/s² to particle_radius / dt² = 3000 at the defaults). 0:
@@ -103,6 +106,7 @@ class TwinSettings:
             "nudge_iterations": int(self.nudge_iterations) >= 0,
             "nudge_step": 0.0 < self.nudge_step <= 1.0,
             "rate_gain": 0.0 < self.rate_gain <= 1.0,
+            "rate_band": 0.0 <= self.rate_band <= 100.0,
             "adhesion_prior": self.adhesion_prior == 0.0 or 50.0 <= self.adhesion_prior <= 3000.0,
             "adhesion_step": 0.0 < self.adhesion_step <= 2.0,
             "adhesion_trials": int(self.adhesion_trials) >= 0,
@@ -300,7 +304,7 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
     truth_view = None if truth is None else CameraView(truth.model, camera)
     own_view = CameraView(own.model, camera)
     corrector = StateCorrector(own.model, own_view, scene, iterations=twin.nudge_iterations, step=twin.nudge_step)
-    estimator = BleedRateEstimator(scene.emitter.rate, gain=twin.rate_gain)
+    estimator = BleedRateEstimator(scene.emitter.rate, gain=twin.rate_gain, band=twin.rate_band)
     k_every = int(twin.correct_every)
     adhesion = AdhesionEstimator(own.model, own_view, k_every, prior=twin.adhesion_prior, step=twin.adhesion_step,
                                  trials=twin.adhesion_trials, gain=twin.adhesion_gain,
@@ -466,8 +470,9 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
                     rate = estimator.update(volume(observed) - seen_volume,
                                             volume(own_view.depth(own.loop.state)[0]) - predicted_from,
                                             k_every, particle_volume)
-                    step_now = own.loop.state.step_index()
-                    own.model.set_emitters([with_rate(own.model.emitters[0], rate, step_now, _emitted(own))])
+                    if rate != own.model.emitters[0].rate:  # re-anchored only when the estimate moved
+                        step_now = own.loop.state.step_index()
+                        own.model.set_emitters([with_rate(own.model.emitters[0], rate, step_now, _emitted(own))])
                 # After a frame that did not come, the next identification waits for two frames in a row.
                 seen_volume = correct(k + 1, observed)
                 if seen_volume is not None:

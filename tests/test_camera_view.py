@@ -324,5 +324,17 @@ def test_bleed_rate_estimator_steps_toward_the_volume_balance():
         BleedRateEstimator(0.0)
 
 
+def test_bleed_rate_estimator_keeps_its_rate_within_half_a_particle():
+    est = BleedRateEstimator(1.0, gain=1.0)
+    # 0.4 of a particle more seen than predicted over 10 steps: within the band, the rate stays, and the window counts.
+    assert est.update(seen_change=0.4 * 0.44, predicted_change=0.0, steps=10, particle_volume=0.44) == 1.0
+    assert est.update(0.0, 0.4 * 0.44, 10, 0.44) == 1.0 and est.history == [1.0, 1.0, 1.0]
+    # 0.6 of a particle: an update, as without a band.
+    assert est.update(0.6 * 0.44, 0.0, 10, 0.44) == pytest.approx(1.06)
+    assert BleedRateEstimator(1.0, gain=1.0, band=0.0).update(0.01, 0.0, 10, 0.44) > 1.0
+    with pytest.raises(ValueError, match="band"):
+        BleedRateEstimator(1.0, band=-1.0)
+
+
 def test_mask_depth_is_a_fraction_of_a_layer(model):
     assert 0 < MASK_DEPTH < model.params.rest_spacing

@@ -383,6 +383,21 @@ def test_a_picture_that_already_agrees_with_the_frame_is_left_as_it_is(render, t
     assert max(obs["image_error"]) <= AGREEMENT
 
 
+def test_identifying_the_bleed_from_frames_that_agree_leaves_its_rate(render, tmp_path):
+    """The same render with ``--identify`` (and no adhesion to identify, as the render has none): every window's
+    volume balance is within the frames' rounding, so the bleed-rate estimate stays the scene's rate. (Before the
+    estimator's dead band, the first update moved it by a hair, which moved a row of the bleed by a whole step; the
+    image error then grew from 0.5 % to 20 % in 60 steps.)"""
+    from hemosuction.mpc.twin import AGREEMENT
+
+    out = tmp_path / "same.json"
+    assert main(["run", "--observe", str(render), "--correct-every", "5", "--identify", "--adhesion-prior", "0",
+                 "--json", str(out), *TINY]) == 0
+    obs = json.loads(out.read_text())["observe"]
+    assert obs["rate_estimates"] == [1.0] * 4  # the scene's rate, then one a window (t0's frame opens the first)
+    assert max(obs["image_error"]) <= AGREEMENT
+
+
 def test_frames_the_run_will_lack_and_a_held_score_are_said(render, tmp_path, capsys):
     """A --correct-every that asks for frames the folder lacks (the render wrote one every 5 steps) is a warning up
     front; a last frame that is missing leaves the score held from an earlier frame, which the run says."""
