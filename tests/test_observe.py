@@ -5,6 +5,7 @@ and late frames; bad flags refused before any simulation."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import threading
 import time
@@ -404,14 +405,31 @@ def test_frames_the_run_will_lack_and_a_held_score_are_said(render, tmp_path, ca
     out = tmp_path / "three.json"
     assert main(["run", "--observe", str(render), "--correct-every", "3", "--json", str(out), *TINY]) == 0
     printed = capsys.readouterr().out
-    assert "has no frame at 5 of the 7 steps --correct-every 3 corrects at (frame_00043.png, …)" in printed
-    assert "the render wrote a frame every 5 steps" in printed
+    assert ("has no frame at 5 of the 8 steps the run reads (t0, every --correct-every 3 steps and the last: "
+            "frame_00043.png, …): those corrections will be skipped (the render wrote a frame every 5 steps)") in printed
     short = tmp_path / "short"
     shutil.copytree(render, short)
     (short / "frames" / "frame_00060.png").unlink()
     out = tmp_path / "short.json"
     assert main(["run", "--observe", str(short), "--correct-every", "5", "--json", str(out), *TINY]) == 0
-    assert "the fraction left at the end is held from the frame of control step 15" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    # The interval matches the render's: a frame is missing, not asked for between the render's.
+    assert ("has no frame at 1 of the 5 steps the run reads (t0, every --correct-every 5 steps and the last: "
+            "frame_00060.png): those corrections will be skipped and the end scored by the last frame before it\n") \
+        in printed
+    assert "the fraction left at the end is held from the frame of control step 15" in printed
     info = json.loads(out.read_text())
     assert info["observe"]["corrections"][-1] == {"step": 20, "skipped": "frame_00060.png is not there",
                                                   "scores_only": True, "frame": "frame_00060.png"}
+
+
+def test_a_correction_interval_as_long_as_the_run_is_a_warning(render, tmp_path, capsys):
+    out = tmp_path / "long.json"
+    assert main(["run", "--observe", str(render), "--correct-every", "20", "--identify", "--adhesion-prior", "0",
+                 "--json", str(out), *TINY]) == 0
+    printed = capsys.readouterr().out
+    assert ("--correct-every 20 >= --steps 20: only the frame at t0 corrects the controller's simulation, and the "
+            "bleed rate is never updated") in printed
+    assert "bleed rate: not updated (no two frames in a row); still the prior 1 particles/step" in printed
+    # Under 10 %, the error prints with a decimal: the frames' rounding (about 0.5 %) is not "1 %", the threshold.
+    assert re.search(r"image error before a correction 0\.\d% on average", printed)

@@ -329,7 +329,8 @@ def _run_inline(task, progress: bool):
         where = f"{len(task)} runs batched from {where}"
     label = f"{where} seed {spec.seed}" + (" (Algorithm 3 first)" if spec.policy in ("mpc", "mpc-global") and
                                           spec.settings["start_samples"] > 0 else "")
-    with tqdm(desc=label, unit="step", file=sys.stderr, mininterval=1.0, dynamic_ncols=True, leave=False) as bar:
+    with tqdm(desc=label, unit="step", file=sys.stderr, mininterval=1.0, dynamic_ncols=True, leave=False,
+              disable=None) as bar:
         return _run_safely(task, lambda record: bar.update(1))
 
 

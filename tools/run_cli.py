@@ -472,7 +472,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
                       f"{settings['lookahead']} look-ahead steps, up to {settings['iterations']} iterations each …",
                       flush=True)
                 start_bar = tqdm(total=settings["lookahead"], desc="start", unit="step", file=sys.stderr,
-                                 mininterval=0.5, leave=False)
+                                 mininterval=0.5, leave=False, disable=None)
             bar = None
             prim = None if usd is None else usd.prims[k]
 
@@ -492,7 +492,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
                               f"(its look-ahead to the episode's end left {choice['left'][choice['choice']]} "
                               f"particles, Algorithm 3's start {choice['left']['algorithm 3']})", flush=True)
                     bar = tqdm(total=settings["steps"], desc=label, unit="step", file=sys.stderr, mininterval=0.5,
-                               dynamic_ncols=True)
+                               dynamic_ncols=True, disable=None)
                 if recording:
                     frame = make_frame(record, model, floor)
                     recorder.log(frame)

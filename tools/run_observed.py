@@ -93,6 +93,11 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     camera = scene_camera(scene)
     folder = None
     warnings = []
+    if args.correct_every >= settings["steps"]:
+        warnings.append(f"--correct-every {args.correct_every} >= --steps {settings['steps']}: only the frame at t0 "
+                        "corrects the controller's simulation" + (", and the bleed rate is never updated (it needs two "
+                                                                  "frames K steps apart before the end)"
+                                                                  if args.identify else ""))
     waiting = {"bar": None}
 
     def on_wait(path) -> None:
@@ -125,13 +130,15 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
             return _fail(f"{flag} {args.calibration if flag == '--calibration' else args.observe}: {exc}")
         camera = folder.camera
         warnings += found
-        lacking = sorted(set(asked) - set(folder.steps()))
+        read = asked + [warm + settings["steps"]]  # and the last step's frame, which scores the end
+        lacking = sorted(set(read) - set(folder.steps()))
+        every = (folder.render or {}).get("settings", {}).get("every")
         if lacking and args.observe_timeout == 0:
-            warnings.append(f"{args.observe} has no frame at {len(lacking)} of the {len(asked)} steps --correct-every "
-                            f"{k} corrects at ({folder.path(lacking[0]).name}"
+            warnings.append(f"{args.observe} has no frame at {len(lacking)} of the {len(read)} steps the run reads "
+                            f"(t0, every --correct-every {k} steps and the last: {folder.path(lacking[0]).name}"
                             + (", …" if len(lacking) > 1 else "") + "): those corrections will be skipped"
-                            + (f" (the render wrote a frame every {folder.render['settings']['every']} steps)"
-                               if folder.render and folder.render.get("settings", {}).get("every") else ""))
+                            + (" and the end scored by the last frame before it" if lacking[-1] == read[-1] else "")
+                            + (f" (the render wrote a frame every {every} steps)" if every and k % int(every) else ""))
         if folder.source == "render" and args.identify and args.adhesion_prior > 0:
             warnings.append(f"{args.observe} holds frames of 'hemosuction render', simulated with the default physics "
                             f"(no adhesion to the tissue); --identify starts the adhesion at {args.adhesion_prior:g} "
@@ -168,7 +175,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     def on_progress(n: int = 1) -> None:  # the start search's bar, opened at its first step (not during the warm-up)
         if bars["start"] is None:
             bars["start"] = tqdm(total=settings["lookahead"], desc="start", unit="step", file=sys.stderr,
-                                 mininterval=0.5, leave=False)
+                                 mininterval=0.5, leave=False, disable=None)
         bars["start"].update(n)
 
     warm = settings["warmup"]
@@ -180,7 +187,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
             if bars["start"] is not None:
                 bars["start"].close()
             bars["control"] = waiting["bar"] = tqdm(total=settings["steps"], desc="control", unit="step",
-                                                    file=sys.stderr, mininterval=0.5, leave=False)
+                                                    file=sys.stderr, mininterval=0.5, leave=False, disable=None)
         bars["control"].update(0 if k < 0 else 1)
         if not drawing:
             return
@@ -252,7 +259,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     skipped = len(obs["corrections"]) - len(done)
     print(f"  {len(done)} correction{'s' if len(done) != 1 else ''}"
           + (f", {skipped} skipped (each with its reason in the JSON)" if skipped else "")
-          + (f"; image error before a correction {np.mean(obs['image_error']):.0%} on average"
+          + (f"; image error before a correction {_percent(np.mean(obs['image_error']))} on average"
              if obs["image_error"] else ""))
     for key, label, unit, digits in (("rate", "bleed rate", "particles/step", 3), ("adhesion", "adhesion", "cm/s²", 4)):
         estimates = obs[f"{key}_estimates"]
@@ -267,6 +274,11 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
             print(f"  {label}: not updated (no two frames in a row); still the prior {estimates[0]:.{digits}g} {unit}")
     print(f"  wrote {files}   ({summary['wall_time']['total']:.1f} s)")
     return 0
+
+
+def _percent(fraction: float) -> str:
+    """A share as a percentage, with a decimal under 10 % (0.6 % is not "1 %", the threshold of AGREEMENT)."""
+    return f"{fraction:.1%}" if abs(fraction) < 0.1 else f"{fraction:.0%}"
 
 
 class _OneWorld:
