@@ -222,7 +222,7 @@ def _emitted(episode: Episode) -> int:
 def run_twin(scene, mode: str, settings: EpisodeSettings | None = None, twin: TwinSettings | None = None, *,
              policy: str = "mpc", camera=None, device=None, stop: Callable[[], bool] | None = None,
              progress: Callable | None = None, on_step: Callable[[int], None] | None = None,
-             watch: Callable[[int, State, State, np.ndarray], None] | None = None) -> TwinResult:
+             watch: Callable[[int, State, State, np.ndarray], None] | None = None, start=None) -> TwinResult:
     """One run of the twin experiment (module docstring) on ``scene`` with ``policy`` (default the MPC).
 
     ``scene``: a ``scenes.Scene`` or a built-in name or path (``scenes.resolve``); ``camera``: the endoscope
@@ -234,11 +234,21 @@ def run_twin(scene, mode: str, settings: EpisodeSettings | None = None, twin: Tw
     and after each control step k = 0 … steps − 1 (after that step's correction, if any: the states the next step
     plans from), with the truth's state, the controller's state and the nozzle [cm] (3,) during that step. The
     states are the loops' own, stepped on in place: copy what must outlast the call, and change nothing. Its time
-    is left out of ``wall_time``."""
+    is left out of ``wall_time``.
+
+    ``start`` [cm] (3,): the nozzle starts there instead of where the policy's own start search puts it (policy
+    ``mpc`` only: Algorithm 2 from a given point). Runs of several modes given one start differ only in what the
+    controller knows during the control loop (``experiment twin --shared-start``: the oracle's start)."""
     if mode not in TWIN_MODES:
         raise ValueError(f"twin mode {mode!r}: choose from {', '.join(TWIN_MODES)}")
+    if start is not None:
+        start = np.asarray(start, dtype=float).reshape(-1)
+        if policy != "mpc":
+            raise ValueError(f"a given start is for policy mpc (Algorithm 2 from that point), not {policy!r}")
+        if start.shape != (3,) or not np.all(np.isfinite(start)):
+            raise ValueError(f"start: expected a finite point (3,) [cm], got {start.tolist()!r}")
     return _run(scene, mode, settings, twin, None, policy=policy, camera=camera, device=device, stop=stop,
-                progress=progress, on_step=on_step, watch=watch)
+                progress=progress, on_step=on_step, watch=watch, start=start)
 
 
 OBSERVED_MODES = ("open", "masks", "identify")
@@ -274,11 +284,12 @@ def run_observed(scene, frames: Callable[[int], np.ndarray | None], mode: str = 
         raise ValueError(f"observed mode {mode!r}: choose from {', '.join(OBSERVED_MODES)}")
     if not callable(frames):
         raise TypeError("run_observed: frames must be a callable frames(step) -> thickness image or None")
-    return _run(scene, mode, settings, twin, frames, policy=policy, camera=camera, device=device, stop=stop,
+    return _run(scene, mode, settings, twin, frames, policy=policy, camera=camera, device=device, stop=stop, start=None,
                 progress=progress, on_step=on_step, watch=watch)
 
 
-def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, progress, on_step, watch) -> TwinResult:
+def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, progress, on_step, watch,
+         start) -> TwinResult:
     """``run_twin`` (``frames`` None: the truth simulated) and ``run_observed`` (the frames given)."""
     if isinstance(scene, (str, os.PathLike)):
         scene = resolve(scene)
@@ -301,6 +312,8 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
     own = Episode(scene, policy, settings, emitters=[own_emitter], device=device, sim=own_sim,
                   extra_particles=capacity)
     chosen = own.policies[0]
+    if start is not None:  # Algorithm 2 from the given point, no start search (run_twin checked the policy)
+        chosen.fixed_start = start
     truth_view = None if truth is None else CameraView(truth.model, camera)
     own_view = CameraView(own.model, camera)
     corrector = StateCorrector(own.model, own_view, scene, iterations=twin.nudge_iterations, step=twin.nudge_step)
@@ -413,9 +426,9 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
     clock["first_correction"], clock["correction"] = clock["correction"], 0.0  # t0's, before the control loop
     predicted_from = volume(own_view.depth(own.loop.state)[0])
     t = time.perf_counter()
-    start = np.asarray(chosen.reset(scene, own.loop.state, progress=progress, stop=stop), dtype=float).reshape(-1, 3)
+    starts = np.asarray(chosen.reset(scene, own.loop.state, progress=progress, stop=stop), dtype=float).reshape(-1, 3)
     clock["start_selection"] = time.perf_counter() - t
-    x = start[:1].copy()
+    x = starts[:1].copy()
     scored = own if truth is None else truth
 
     def truth_state():
@@ -534,6 +547,7 @@ def twin_record(result: TwinResult) -> dict:
         "adhesion_updates": result.adhesion_updates,
         "corrections": result.corrections, "image_error": result.image_error, "wall_time": result.wall_time,
         "scored_by": result.scored_by, "seen_volumes": result.seen_volumes, "interrupted": result.interrupted,
+        "start": [float(v) for v in np.asarray(result.nozzle_path)[0]],
     }
 
 

@@ -224,6 +224,48 @@ def test_experiment_twin_rejects_bad_flags(tmp_path, capsys):
     assert not (tmp_path / "e" / "twin.jsonl").exists()
 
 
+def test_a_given_start_replaces_the_start_search(case1):
+    given = np.array([3.0, 1.3, 2.0])
+    settings = EpisodeSettings(warmup=60, steps=3, horizon=3, iterations=2, start_samples=2, lookahead=2)
+    result = run_twin(case1, "open", settings, TwinSettings(correct_every=5), device="cpu", start=given)
+    assert np.allclose(result.nozzle_path[0], given, atol=1e-6)  # inside the tool box: kept as it is
+    assert result.wall_time["start_selection"] < 0.05  # no candidates were run
+    with pytest.raises(ValueError, match="policy mpc"):
+        run_twin(case1, "open", settings, device="cpu", policy="mpc-global", start=given)
+    with pytest.raises(ValueError, match="finite point"):
+        run_twin(case1, "open", settings, device="cpu", start=[1.0, np.nan, 2.0])
+
+
+def test_experiment_twin_with_a_shared_start(tmp_path, capsys):
+    """Every mode of a seed starts where its oracle run started; the oracle runs first even if listed last."""
+    out = tmp_path / "shared"
+    flags = [f for f in FLAGS if f not in ("--start-samples", "0", "--runs", "1")]
+    assert experiment("twin", "--scene", "case1", "--out", out, "--modes", "open,masks,oracle", "--shared-start",
+                      "--start-samples", "3", "--lookahead", "2", "--runs", "2", *flags) == 0
+    data = json.loads((out / "twin.json").read_text())
+    assert data["config"]["shared_start"] is True
+    assert "every mode of a seed from the oracle's start" in (out / "twin.md").read_text().splitlines()[0]
+    default = np.asarray(resolve("case1").suction.start, dtype=float)
+    for seed in (0, 1):
+        mine = {r["mode"]: r["start"] for r in data["records"] if r["seed"] == seed}
+        assert mine["open"] == mine["masks"] == mine["oracle"]
+        assert not np.allclose(mine["oracle"], default)  # Algorithm 3 chose it
+    lines = [json.loads(line)["mode"] for line in (out / "twin.jsonl").read_text().splitlines()]
+    assert lines[0] == "oracle" and lines[3] == "oracle"
+    capsys.readouterr()
+    assert experiment("twin", "--scene", "case1", "--out", tmp_path / "g", "--modes", "open", "--shared-start",
+                      *FLAGS) == 2
+    assert "--shared-start: the oracle's run of seed 0 chooses its start; add oracle to --modes" in \
+        capsys.readouterr().err
+    assert experiment("twin", "--scene", "case1", "--out", tmp_path / "h", "--shared-start", "--policy",
+                      "mpc-global", *FLAGS) == 2
+    assert "--shared-start is for --policy mpc" in capsys.readouterr().err
+    # A folder made without the flag is not resumed with it (its runs chose their own starts).
+    assert experiment("twin", "--scene", "case1", "--out", out, "--modes", "open,masks,oracle", "--start-samples",
+                      "3", "--lookahead", "2", "--runs", "2", *flags) == 2
+    assert "shared_start" in capsys.readouterr().err
+
+
 def test_summary_reports_the_gap_closed():
     records = [{"mode": m, "residual": r, "tau50": 10, "tau90": None, "rate_estimates": [], "true_rate": 1.5,
                 "image_error": [0.1], "wall_time": {"control": 1.0, "correction": 0.1, "first_correction": 0.0},

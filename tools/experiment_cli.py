@@ -126,6 +126,10 @@ def register(subparsers) -> None:
                    help="comma list of runs (default all four): oracle, open, masks, identify")
     w.add_argument("--policy", default="mpc", metavar="NAME", help=f"the controller (default mpc): "
                    f"{', '.join(POLICY_NAMES)}")
+    w.add_argument("--shared-start", action="store_true",
+                   help="every mode of a seed starts where that seed's oracle run started (Algorithm 3 on the true "
+                        "state at t0), so the runs differ only in what the controller knows during the control loop "
+                        "(policy mpc; the oracle runs first; a folder is made with or without it)")
     g = w.add_argument_group("the truth and the correction")
     g.add_argument("--correct-every", type=integer(1, MAX_STEPS), default=10, metavar="K",
                    help="control steps between two corrections (default 10)")
@@ -403,6 +407,9 @@ def _twin_in(args: argparse.Namespace) -> int:
         check_policy(args.policy, "--policy")
     except ValueError as exc:
         return _fail("twin", str(exc))
+    if args.shared_start and args.policy != "mpc":
+        return _fail("twin", f"--shared-start is for --policy mpc (Algorithm 2 from the oracle's start), not "
+                             f"{args.policy!r}")
     for name in ("twin.json", "twin.md", "twin.jsonl", "twin-config.json"):
         if (args.out / name).exists() and not (args.out / name).is_file():
             return _fail("twin", f"--out {args.out}: {args.out / name} is not a file; move it away")
@@ -423,12 +430,20 @@ def _twin_in(args: argparse.Namespace) -> int:
     camera_info = {"fx": camera.fx, "fy": camera.fy, "width": camera.width, "height": camera.height,
                    "pose": camera.pose.tolist()}
     config = tw.twin_config(_scene_ref(args.scene), settings, device, twin, args.policy, camera_info)
+    if args.shared_start:  # only then, so that folders made before the flag existed still resume
+        config["shared_start"] = True
     try:
         journal = tw.open_journal(args.out, config)
     except ex.JournalError as exc:
         return _fail("twin", str(exc))
     seeds = [args.seed + r for r in range(args.runs)]
     todo = [(m, s) for s in seeds for m in modes if tw.run_key(m, s) not in journal]
+    if args.shared_start:  # each seed's oracle first: it chooses the start the seed's other modes are given
+        todo.sort(key=lambda ms: (ms[1], ms[0] != "oracle"))
+        lacking = [s for s in seeds if "oracle" not in modes and tw.run_key("oracle", s) not in journal]
+        if lacking:
+            return _fail("twin", f"--shared-start: the oracle's run of seed {lacking[0]} chooses its start; add "
+                                 "oracle to --modes")
     print(f"{_PROG} twin: scene {scene.name}, policy {args.policy}, {len(modes)} mode(s) × {len(seeds)} seed(s), "
           f"{len(todo)} to run ({len(modes) * len(seeds) - len(todo)} in {journal.path}), device {device}, preset "
           f"{args.preset}; truth: adhesion {twin.adhesion:g} cm/s^2, viscosity {twin.xsph_viscosity:g}, bleed x"
@@ -444,8 +459,11 @@ def _twin_in(args: argparse.Namespace) -> int:
         print(f"  dropped {journal.dropped} incomplete line(s) from {journal.path}")
     for i, (mode, seed) in enumerate(todo):
         episode = EpisodeSettings.from_dict({**settings, "seed": seed})
+        start = journal.records[tw.run_key("oracle", seed)]["start"] if args.shared_start and mode != "oracle" \
+            else None
         try:
-            result = run_twin(scene, mode, episode, twin, policy=args.policy, camera=camera, device=device)
+            result = run_twin(scene, mode, episode, twin, policy=args.policy, camera=camera, device=device,
+                              start=start)
         except ValueError as exc:
             return _fail("twin", f"{mode} seed {seed}: {exc}")
         record = {"key": tw.run_key(mode, seed), "seed": seed, **twin_record(result)}

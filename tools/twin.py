@@ -165,7 +165,8 @@ def write_twin(out: Path, *, scene: str, config: dict, records: list[dict], mode
 
     summary = summarise(records, modes)
     seeds = sorted({int(r["seed"]) for r in records})
-    title = f"{scene}: twin experiment, {len(seeds)} seed(s), mean ± std"
+    title = f"{scene}: twin experiment, {len(seeds)} seed(s), mean ± std" + (
+        "; every mode of a seed from the oracle's start" if config.get("shared_start") else "")
     table = format_twin(summary, title)
     write_json(Path(out) / "twin.json", {"config": config, "summary": summary, "records": records})
     with atomic_path(Path(out) / "twin.md") as tmp:
