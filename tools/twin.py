@@ -72,9 +72,14 @@ def rate_after(record: dict, steps: int = RATE_CHECK_STEP) -> float | None:
     return float(estimates[min(k, len(estimates) - 1)])
 
 
-def summarise(records: list[dict], modes: list[str]) -> dict:
+def summarise(records: list[dict], modes: list[str], *, paired: bool = False) -> dict:
     """Per mode: residual, τ50, τ90 (mean, std, how many runs reached it), final rate and adhesion estimates (and
-    the true values), correction share. (Records written before the adhesion was identified have no adhesion.)"""
+    the true values), correction share. (Records written before the adhesion was identified have no adhesion.)
+
+    The gap closed: (b − this) / (b − a) of the mean residual where the gap b − a exceeds both runs' seed spread.
+    ``paired`` (every mode of a seed from one start, ``experiment twin --shared-start``): from the seeds' own
+    differences, mean(b_s − this_s) / mean(b_s − a_s) over the seeds that have all three, where the mean gap exceeds
+    the spread of the seeds' gaps (each pair shares its start, so what they share cancels)."""
     out = {}
     for mode in modes:
         mine = [r for r in records if r["mode"] == mode]
@@ -95,7 +100,19 @@ def summarise(records: list[dict], modes: list[str]) -> dict:
             "image_error": _stats([float(np.mean(r["image_error"])) if r["image_error"] else None for r in mine]),
             "correction_share": _stats(share),
         }
-    if "oracle" in out and "open" in out:
+    if paired and "oracle" in out and "open" in out:
+        by = {(r["mode"], int(r["seed"])): float(r["residual"]) for r in records}
+        seeds = sorted({s for m, s in by if m == "oracle"} & {s for m, s in by if m == "open"})
+        gaps = np.array([by["open", s] - by["oracle", s] for s in seeds])
+        gap, spread = float(np.mean(gaps)), float(np.std(gaps))
+        resolved = gap > max(spread, 1e-9)
+        for mode in GAP_MODES:
+            if mode in out:
+                mine = [s for s in seeds if (mode, s) in by]
+                closed = float(np.mean([by["open", s] - by[mode, s] for s in mine]) /
+                               np.mean([by["open", s] - by["oracle", s] for s in mine])) if resolved and mine else None
+                out[mode].update(gap=gap, gap_spread=spread, gap_closed=closed, paired=True)
+    elif "oracle" in out and "open" in out:
         a, b = out["oracle"]["residual"], out["open"]["residual"]
         gap = b["mean"] - a["mean"]
         resolved = gap > max(a["std"], b["std"], 1e-9)
@@ -117,6 +134,11 @@ LABELS = {"oracle": "(a) oracle: the true state", "open": "(b) no correction", "
           "identify": "(d) correction + bleed rate + adhesion"}
 
 
+GAP_LEGEND = ("gap closed: (b − this) / (b − a) of the residual, shown where the gap b − a exceeds both runs' seed "
+              "spread.")
+PAIRED_GAP_LEGEND = ("gap closed, paired (every mode of a seed from the oracle's start): mean over the seeds of (b − "
+                     "this) / mean of (b − a), shown where the mean gap exceeds the spread of the seeds' gaps (else "
+                     "the gap b − a [points], mean ± std over the seeds).")
 LEGEND = (
     "Scored on the truth. residual: its blood left below y_goal at the end, as a fraction of t0's; τ50 / τ90: steps "
     "from t0 until 50 % / 90 % was removed ('(k/N)': reached by k of N runs). gap closed: (b − this) / (b − a) of the "
@@ -147,6 +169,8 @@ def format_twin(summary: dict, title: str) -> str:
             f"{_cell(adhesion, digits=0)} (true {s['true_adhesion']:g})")
         if gap is not None:
             gap_text = f"{gap * 100:.0f} %"
+        elif "gap" in s and s.get("paired"):
+            gap_text = f"– (gap {s['gap'] * 100:.1f} ± {s['gap_spread'] * 100:.1f})"
         elif "gap" in s:
             gap_text = "– (gap within spread)"
         else:
@@ -155,7 +179,8 @@ def format_twin(summary: dict, title: str) -> str:
                      f"{_cell(s['tau90'], digits=0)} | {gap_text} | "
                      f"{_cell(s['image_error'], 100.0, 0)} % | {rate} | {adhesion} | "
                      f"{_cell(s['correction_share'], 100.0)} % |")
-    lines += ["", LEGEND]
+    paired = any(s.get("paired") for s in summary.values())
+    lines += ["", LEGEND.replace(GAP_LEGEND, PAIRED_GAP_LEGEND) if paired else LEGEND]
     return "\n".join(lines)
 
 
@@ -163,7 +188,7 @@ def write_twin(out: Path, *, scene: str, config: dict, records: list[dict], mode
     """``twin.json`` (config, summary, records) and ``twin.md`` (the table) in ``out``, each written atomically."""
     from .outputs import atomic_path
 
-    summary = summarise(records, modes)
+    summary = summarise(records, modes, paired=bool(config.get("shared_start")))
     seeds = sorted({int(r["seed"]) for r in records})
     title = f"{scene}: twin experiment, {len(seeds)} seed(s), mean ± std" + (
         "; every mode of a seed from the oracle's start" if config.get("shared_start") else "")
