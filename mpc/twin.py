@@ -12,6 +12,8 @@ Two simulations of one scene run side by side, stepped with the same nozzle:
 What the controller is told of the truth depends on the run:
 
 - ``oracle`` (a): the true state itself, every step (``correction.place_particles``);
+- ``oracle-k`` (a′, a diagnostic): the true state at t0 and every ``correct_every`` steps only, as often as a
+  correction: what a perfect correction at that interval would give;
 - ``open`` (b): nothing: it plans on its own simulation from its own warm-up;
 - ``masks`` (c): every ``correct_every`` steps (and at t0) a frame of the truth's camera (``pbf.shade``, 8-bit
   Beer–Lambert colour), from which it reads the blood's thickness (``pbf.unshade``) and corrects its simulation
@@ -53,7 +55,7 @@ from .episode import Episode, EpisodeSettings
 from .loop import Interrupted
 from .metrics import SuctionMetrics, remaining_fraction, suction_metrics
 
-TWIN_MODES = ("oracle", "open", "masks", "identify")
+TWIN_MODES = ("oracle", "open", "masks", "identify", "oracle-k")
 """The twin experiment's runs: (a) the true state, (b) no correction, (c) correction from the frames, (d) correction
 and identification of the bleed rate and the adhesion."""
 
@@ -420,7 +422,7 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
     if truth is not None:
         truth.warm_up(stop=stop)
     own.warm_up(stop=stop)
-    if mode == "oracle":
+    if mode in ("oracle", "oracle-k"):
         place_particles(own.model, own.loop.state, 0, *_true_particles(truth))
     seen_volume = correct(0, seen()) if mode in ("masks", "identify") else None
     clock["first_correction"], clock["correction"] = clock["correction"], 0.0  # t0's, before the control loop
@@ -494,6 +496,8 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
                 observed = seen()
                 if observed is not None:
                     result.image_error.append(image_error(observed))
+                if mode == "oracle-k":  # after the picture's drift was measured
+                    place_particles(own.model, own.loop.state, 0, *_true_particles(truth))
         if watch is not None:
             t_watch = time.perf_counter()
             watch(k, truth_state(), own.loop.state, x[0].copy())

@@ -156,6 +156,23 @@ def test_watch_sees_every_step_of_both_simulations(case1):
     np.testing.assert_allclose(below / below[0], r.remaining)
 
 
+def test_the_sparse_oracle_is_told_the_true_state_every_k_steps_only(case1):
+    """oracle-k (a′): the controller's simulation is the truth's at t0 and after every K-th step (same particles,
+    same positions), and drifts in between; its image error is measured before each placement, so it shows that
+    drift (the oracle's, measured after, is the frame's rounding)."""
+    seen = {}
+
+    def watch(k, truth, own, nozzle):
+        alive = [s.particle_status.numpy() == 1 for s in (truth, own)]
+        xs = [np.sort(s.particle_x.numpy()[a][:, 1]) for s, a in zip((truth, own), alive)]
+        seen[k] = len(xs[0]) == len(xs[1]) and np.allclose(xs[0], xs[1], atol=1e-5)
+
+    settings = EpisodeSettings(warmup=60, steps=10, horizon=3, iterations=2, start_samples=0, lookahead=2)
+    r = run_twin(case1, "oracle-k", settings, TwinSettings(correct_every=5), device="cpu", watch=watch)
+    assert [k for k, same in seen.items() if same] == [-1, 4, 9]
+    assert len(r.image_error) == 2 and min(r.image_error) > 0.03 and r.corrections == []
+
+
 def test_the_truth_does_not_depend_on_what_the_controller_is_told(case1):
     # A policy that ignores the state: the truth's curve is the same whatever the controller's picture is.
     twin = TwinSettings(correct_every=5)
@@ -260,10 +277,11 @@ def test_experiment_twin_with_a_shared_start(tmp_path, capsys):
     assert experiment("twin", "--scene", "case1", "--out", tmp_path / "h", "--shared-start", "--policy",
                       "mpc-global", *FLAGS) == 2
     assert "--shared-start is for --policy mpc" in capsys.readouterr().err
+    assert not (tmp_path / "g").exists()  # refused before the folder was made
     # A folder made without the flag is not resumed with it (its runs chose their own starts).
     assert experiment("twin", "--scene", "case1", "--out", out, "--modes", "open,masks,oracle", "--start-samples",
                       "3", "--lookahead", "2", "--runs", "2", *flags) == 2
-    assert "shared_start" in capsys.readouterr().err
+    assert "(--shared-start: on there, off now)" in capsys.readouterr().err
 
 
 def test_summary_reports_the_gap_closed():

@@ -123,7 +123,9 @@ def register(subparsers) -> None:
     w.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
     w.add_argument("--runs", type=integer(1), default=3, metavar="N", help="seeds per mode (default 3)")
     w.add_argument("--modes", default="oracle,open,masks,identify", metavar="M,…",
-                   help="comma list of runs (default all four): oracle, open, masks, identify")
+                   help="comma list of runs (default the four of the issue): oracle, open, masks, identify; and "
+                        "oracle-k, a diagnostic: the true state only at t0 and every K steps, as often as a "
+                        "correction")
     w.add_argument("--policy", default="mpc", metavar="NAME", help=f"the controller (default mpc): "
                    f"{', '.join(POLICY_NAMES)}")
     w.add_argument("--shared-start", action="store_true",
@@ -432,10 +434,17 @@ def _twin_in(args: argparse.Namespace) -> int:
     config = tw.twin_config(_scene_ref(args.scene), settings, device, twin, args.policy, camera_info)
     if args.shared_start:  # only then, so that folders made before the flag existed still resume
         config["shared_start"] = True
+        if "oracle" not in modes and not (args.out / "twin.jsonl").is_file():  # refused before the folder is made
+            return _fail("twin", f"--shared-start: the oracle's run of seed {args.seed} chooses its start; add oracle "
+                                 "to --modes")
     try:
         journal = tw.open_journal(args.out, config)
     except ex.JournalError as exc:
-        return _fail("twin", str(exc))
+        text = str(exc)
+        if "shared_start" in text:
+            text += (" (--shared-start: on there, off now)" if "True there" in text else
+                     " (--shared-start: off there, on now)")
+        return _fail("twin", text)
     seeds = [args.seed + r for r in range(args.runs)]
     todo = [(m, s) for s in seeds for m in modes if tw.run_key(m, s) not in journal]
     if args.shared_start:  # each seed's oracle first: it chooses the start the seed's other modes are given
@@ -452,6 +461,9 @@ def _twin_in(args: argparse.Namespace) -> int:
     note = presets.describe_differences(settings)
     if note:
         print(f"  {note}")
+    if args.shared_start and settings["start_samples"] == 0:
+        print("  note: with --start-samples 0 every mode starts at the scene's suction start anyway, so --shared-start "
+              "changes nothing")
     if len(seeds) > 1 and (settings["start_samples"] == 0 or args.policy not in ("mpc", "mpc-global")):
         print("  note: the seed drives only Algorithm 3's start sampling, so with --start-samples 0 or a baseline "
               "policy every seed gives the same run")

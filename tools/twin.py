@@ -15,7 +15,7 @@ import numpy as np
 
 from .experiment import Journal, journal_config, write_json
 
-GAP_MODES = ("masks", "identify")
+GAP_MODES = ("masks", "identify", "oracle-k")
 """The modes whose share of the (b) − (a) residual gap is reported."""
 
 
@@ -131,14 +131,14 @@ def _cell(stat: dict, scale: float = 1.0, digits: int = 1) -> str:
 
 
 LABELS = {"oracle": "(a) oracle: the true state", "open": "(b) no correction", "masks": "(c) correction from frames",
-          "identify": "(d) correction + bleed rate + adhesion"}
+          "identify": "(d) correction + bleed rate + adhesion", "oracle-k": "(a′) the true state every K steps"}
 
 
 GAP_LEGEND = ("gap closed: (b − this) / (b − a) of the residual, shown where the gap b − a exceeds both runs' seed "
               "spread.")
-PAIRED_GAP_LEGEND = ("gap closed, paired (every mode of a seed from the oracle's start): mean over the seeds of (b − "
-                     "this) / mean of (b − a), shown where the mean gap exceeds the spread of the seeds' gaps (else "
-                     "the gap b − a [points], mean ± std over the seeds).")
+PAIRED_GAP_LEGEND = ("gap closed, paired (every mode of a seed from the oracle's start): mean(b − this) / mean(b − a) "
+                     "over the seeds, shown where the mean gap exceeds the spread (std) of the seeds' gaps (else the "
+                     "gap b − a [points], mean ± std over the seeds).")
 LEGEND = (
     "Scored on the truth. residual: its blood left below y_goal at the end, as a fraction of t0's; τ50 / τ90: steps "
     "from t0 until 50 % / 90 % was removed ('(k/N)': reached by k of N runs). gap closed: (b − this) / (b − a) of the "
@@ -152,8 +152,9 @@ LEGEND = (
     "simulation; the truth's steps and frames left out).")
 
 
-def format_twin(summary: dict, title: str) -> str:
-    """The summary as a Markdown table."""
+def format_twin(summary: dict, title: str, *, paired: bool | None = None) -> str:
+    """The summary as a Markdown table; ``paired``: its legend explains the paired gap (default: if the summary
+    has one)."""
     lines = [f"**{title}**", "",
              "| run | residual [%] | τ50 | τ90 | gap closed | image error | bleed rate at 50 / end | adhesion [cm/s²] | "
              "correction share |",
@@ -179,7 +180,8 @@ def format_twin(summary: dict, title: str) -> str:
                      f"{_cell(s['tau90'], digits=0)} | {gap_text} | "
                      f"{_cell(s['image_error'], 100.0, 0)} % | {rate} | {adhesion} | "
                      f"{_cell(s['correction_share'], 100.0)} % |")
-    paired = any(s.get("paired") for s in summary.values())
+    if paired is None:
+        paired = any(s.get("paired") for s in summary.values())
     lines += ["", LEGEND.replace(GAP_LEGEND, PAIRED_GAP_LEGEND) if paired else LEGEND]
     return "\n".join(lines)
 
@@ -188,11 +190,12 @@ def write_twin(out: Path, *, scene: str, config: dict, records: list[dict], mode
     """``twin.json`` (config, summary, records) and ``twin.md`` (the table) in ``out``, each written atomically."""
     from .outputs import atomic_path
 
-    summary = summarise(records, modes, paired=bool(config.get("shared_start")))
+    paired = bool(config.get("shared_start"))
+    summary = summarise(records, modes, paired=paired)
     seeds = sorted({int(r["seed"]) for r in records})
     title = f"{scene}: twin experiment, {len(seeds)} seed(s), mean ± std" + (
         "; every mode of a seed from the oracle's start" if config.get("shared_start") else "")
-    table = format_twin(summary, title)
+    table = format_twin(summary, title, paired=paired)
     write_json(Path(out) / "twin.json", {"config": config, "summary": summary, "records": records})
     with atomic_path(Path(out) / "twin.md") as tmp:
         tmp.write_text(table + "\n", encoding="utf-8")
