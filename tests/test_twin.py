@@ -301,7 +301,8 @@ def test_summary_reports_the_gap_closed():
 
 def test_a_paired_summary_judges_the_gap_by_the_seeds_own_differences():
     """Seeds far apart (one pool easy, one hard) hide a gap that every seed shows, unpaired; paired by seed (one start
-    for all modes), the gap is each seed's own b − a, and the share closed is that of the seeds' mean gaps."""
+    for all modes), the gap is each seed's own b − a, the share closed is that of the seeds' mean gaps, and the table
+    shows it with the gap's standard error."""
     base = {"tau50": 10, "tau90": None, "rate_estimates": [], "true_rate": 1.5, "image_error": [0.1],
             "wall_time": {"control": 1.0, "correction": 0.1, "first_correction": 0.0}, "corrections": []}
     table = {"oracle": (0.10, 0.60), "open": (0.14, 0.66), "masks": (0.12, 0.63)}  # seeds 0 and 1
@@ -309,9 +310,11 @@ def test_a_paired_summary_judges_the_gap_by_the_seeds_own_differences():
     assert tw.summarise(records, list(table))["masks"]["gap_closed"] is None  # within the unpaired spread
     s = tw.summarise(records, list(table), paired=True)
     assert s["masks"]["gap"] == pytest.approx(0.05) and s["masks"]["gap_spread"] == pytest.approx(0.01)
+    assert s["masks"]["gap_se"] == pytest.approx(0.01)  # std (ddof 1) 0.0141 / √2
     assert s["masks"]["gap_closed"] == pytest.approx((0.02 + 0.03) / (0.04 + 0.06))
-    assert "gap closed, paired" in tw.format_twin(s, "t")
-    # Seeds whose gaps disagree in sign: no share, the gap and its spread are shown.
+    text = tw.format_twin(s, "t")
+    assert "gap closed, paired" in text and "| 50 % of the gap 5.0 ± 1.0 |" in text
+    # Seeds whose gaps cancel: no share, the gap and its standard error are shown.
     table["open"] = (0.14, 0.56)
     records = [dict(base, mode=m, seed=seed, residual=r[seed]) for m, r in table.items() for seed in (0, 1)]
     s = tw.summarise(records, list(table), paired=True)

@@ -78,8 +78,9 @@ def summarise(records: list[dict], modes: list[str], *, paired: bool = False) ->
 
     The gap closed: (b − this) / (b − a) of the mean residual where the gap b − a exceeds both runs' seed spread.
     ``paired`` (every mode of a seed from one start, ``experiment twin --shared-start``): from the seeds' own
-    differences, mean(b_s − this_s) / mean(b_s − a_s) over the seeds that have all three, where the mean gap exceeds
-    the spread of the seeds' gaps (each pair shares its start, so what they share cancels)."""
+    differences, mean(b_s − this_s) / mean(b_s − a_s) over the seeds that have all three, wherever the mean gap is
+    positive, with the gap's standard error (each pair shares its start, so what they share cancels; the seeds'
+    gaps scatter, so a share of a gap within about two standard errors of 0 says little: the table shows both)."""
     out = {}
     for mode in modes:
         mine = [r for r in records if r["mode"] == mode]
@@ -105,13 +106,14 @@ def summarise(records: list[dict], modes: list[str], *, paired: bool = False) ->
         seeds = sorted({s for m, s in by if m == "oracle"} & {s for m, s in by if m == "open"})
         gaps = np.array([by["open", s] - by["oracle", s] for s in seeds])
         gap, spread = float(np.mean(gaps)), float(np.std(gaps))
-        resolved = gap > max(spread, 1e-9)
+        se = float(np.std(gaps, ddof=1) / np.sqrt(len(gaps))) if len(gaps) > 1 else float("nan")
+        resolved = gap > 1e-9
         for mode in GAP_MODES:
             if mode in out:
                 mine = [s for s in seeds if (mode, s) in by]
                 closed = float(np.mean([by["open", s] - by[mode, s] for s in mine]) /
                                np.mean([by["open", s] - by["oracle", s] for s in mine])) if resolved and mine else None
-                out[mode].update(gap=gap, gap_spread=spread, gap_closed=closed, paired=True)
+                out[mode].update(gap=gap, gap_spread=spread, gap_se=se, gap_closed=closed, paired=True)
     elif "oracle" in out and "open" in out:
         a, b = out["oracle"]["residual"], out["open"]["residual"]
         gap = b["mean"] - a["mean"]
@@ -137,8 +139,9 @@ LABELS = {"oracle": "(a) oracle: the true state", "open": "(b) no correction", "
 GAP_LEGEND = ("gap closed: (b − this) / (b − a) of the residual, shown where the gap b − a exceeds both runs' seed "
               "spread.")
 PAIRED_GAP_LEGEND = ("gap closed, paired (every mode of a seed from the oracle's start): mean(b − this) / mean(b − a) "
-                     "over the seeds, shown where the mean gap exceeds the spread (std) of the seeds' gaps (else the "
-                     "gap b − a [points], mean ± std over the seeds).")
+                     "over the seeds, of the gap b − a [points] (its mean ± its standard error over the seeds; a "
+                     "share of a gap within about two standard errors of 0 says little), shown where the gap is "
+                     "positive.")
 LEGEND = (
     "Scored on the truth. residual: its blood left below y_goal at the end, as a fraction of t0's; τ50 / τ90: steps "
     "from t0 until 50 % / 90 % was removed ('(k/N)': reached by k of N runs). gap closed: (b − this) / (b − a) of the "
@@ -168,10 +171,11 @@ def format_twin(summary: dict, title: str, *, paired: bool | None = None) -> str
         adhesion = s.get("adhesion_estimate")
         adhesion = "–" if adhesion is None or adhesion["mean"] is None else (
             f"{_cell(adhesion, digits=0)} (true {s['true_adhesion']:g})")
-        if gap is not None:
+        if s.get("paired"):
+            of = f"gap {s['gap'] * 100:.1f} ± {s['gap_se'] * 100:.1f}"
+            gap_text = f"{gap * 100:.0f} % of the {of}" if gap is not None else f"– ({of})"
+        elif gap is not None:
             gap_text = f"{gap * 100:.0f} %"
-        elif "gap" in s and s.get("paired"):
-            gap_text = f"– (gap {s['gap'] * 100:.1f} ± {s['gap_spread'] * 100:.1f})"
         elif "gap" in s:
             gap_text = "– (gap within spread)"
         else:
