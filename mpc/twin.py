@@ -57,7 +57,8 @@ from .metrics import SuctionMetrics, remaining_fraction, suction_metrics
 
 TWIN_MODES = ("oracle", "open", "masks", "identify", "oracle-k")
 """The twin experiment's runs: (a) the true state, (b) no correction, (c) correction from the frames, (d) correction
-and identification of the bleed rate and the adhesion."""
+and identification of the bleed rate and the adhesion, and (a′) the true state every ``correct_every`` steps only
+(a diagnostic, not in the experiment's default list)."""
 
 
 @dataclass(kw_only=True)

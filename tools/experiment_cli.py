@@ -432,11 +432,13 @@ def _twin_in(args: argparse.Namespace) -> int:
     camera_info = {"fx": camera.fx, "fy": camera.fy, "width": camera.width, "height": camera.height,
                    "pose": camera.pose.tolist()}
     config = tw.twin_config(_scene_ref(args.scene), settings, device, twin, args.policy, camera_info)
+    def no_oracle(seed: int) -> int:
+        return _fail("twin", f"--shared-start: the oracle's run of seed {seed} chooses its start; add oracle to --modes")
+
     if args.shared_start:  # only then, so that folders made before the flag existed still resume
         config["shared_start"] = True
         if "oracle" not in modes and not (args.out / "twin.jsonl").is_file():  # refused before the folder is made
-            return _fail("twin", f"--shared-start: the oracle's run of seed {args.seed} chooses its start; add oracle "
-                                 "to --modes")
+            return no_oracle(args.seed)
     try:
         journal = tw.open_journal(args.out, config)
     except ex.JournalError as exc:
@@ -451,8 +453,7 @@ def _twin_in(args: argparse.Namespace) -> int:
         todo.sort(key=lambda ms: (ms[1], ms[0] != "oracle"))
         lacking = [s for s in seeds if "oracle" not in modes and tw.run_key("oracle", s) not in journal]
         if lacking:
-            return _fail("twin", f"--shared-start: the oracle's run of seed {lacking[0]} chooses its start; add "
-                                 "oracle to --modes")
+            return no_oracle(lacking[0])
     print(f"{_PROG} twin: scene {scene.name}, policy {args.policy}, {len(modes)} mode(s) × {len(seeds)} seed(s), "
           f"{len(todo)} to run ({len(modes) * len(seeds) - len(todo)} in {journal.path}), device {device}, preset "
           f"{args.preset}; truth: adhesion {twin.adhesion:g} cm/s^2, viscosity {twin.xsph_viscosity:g}, bleed x"
