@@ -12,7 +12,7 @@ unknown physics seen only through the camera.
 from .constraints import ToolConstraints
 from .correction import BleedRateEstimator, Correction, StateCorrector, place_particles
 from .controller import MPCController, MPCParams, PlanInfo
-from .episode import Episode, EpisodeResult, EpisodeSettings, average_variants, make_policies
+from .episode import Episode, EpisodeResult, EpisodeSettings, PolicyError, average_variants, make_policies
 from .loop import ClosedLoop, Interrupted, LoopRun, StepRecord
 from .metrics import SuctionMetrics, average_metrics, path_length, remaining_fraction, suction_metrics, tau
 from .global_policy import GlobalParams, MPCGlobalPolicy
@@ -42,6 +42,7 @@ __all__ = [
     "EpisodeResult",
     "EpisodeSettings",
     "Interrupted",
+    "PolicyError",
     "LoopRun",
     "OBSERVED_MODES",
     "StepRecord",

@@ -153,34 +153,109 @@ def make_policies(name: str, scene, model: Model, *, mpc: MPCParams | None = Non
     return baseline_variants(name, scene, constraints)
 
 
+class PolicyError(ValueError):
+    """A plugged-in policy that cannot be made, does not keep its contract (``mpc.Policy``), or raised: the message
+    names the policy, what it did wrong and, during an episode, the step. An exception the policy's own code raised is
+    the ``__cause__``."""
+
+
+POLICY_CONTRACT = ("mpc.Policy: reset(scene, state, *, progress, stop) -> start, act(state, nozzle, step) -> "
+                   "(target, info); a name attribute is optional")
+"""What a plugged-in policy provides, as its error messages state it."""
+
+
+def _named(spec: str, flag: str | None) -> str:
+    """How a message names plug-in ``spec``: with the flag it came from, or as a policy."""
+    return f"{flag}: {spec!r}" if flag else f"policy {spec!r}"
+
+
+def _import_plugin(name: str, flag: str | None):
+    """The module and the callable ``Class`` of plug-in ``module:Class``; ``PolicyError`` naming ``flag``."""
+    import importlib
+
+    module_name, _, attr = name.partition(":")
+    if not module_name or not attr or ":" in attr:
+        raise PolicyError(f"{_named(name, flag)}: a plugged-in policy is written module:Class")
+    try:
+        module = importlib.import_module(module_name)
+    except Exception as exc:  # noqa: BLE001 - ImportError, or whatever the module raises on import
+        hint = ""
+        if isinstance(exc, ModuleNotFoundError) and exc.name == module_name.split(".")[0]:
+            hint = ("; its folder must be on PYTHONPATH (e.g. PYTHONPATH=/path/to/folder), which the current folder "
+                    "is not for the hemosuction command")
+        raise PolicyError(f"{_named(name, flag)}: cannot import module {module_name!r} "
+                          f"({type(exc).__name__}: {exc}){hint}") from None
+    if not hasattr(module, attr):
+        raise PolicyError(f"{_named(name, flag)}: module {module_name!r} ({getattr(module, '__file__', '?')}) "
+                          f"has no class or function {attr!r}")
+    made = getattr(module, attr)
+    if not callable(made):
+        raise PolicyError(f"{_named(name, flag)}: {attr} in module {module_name!r} is not a class or function "
+                          f"(its type is {type(made).__name__})")
+    return module, made
+
+
+def _call_problem(function, *args, **kwargs) -> str | None:
+    """Why ``function(*args, **kwargs)`` could not be called by its signature, or None (also when it has none)."""
+    import inspect
+
+    try:
+        inspect.signature(function).bind(*args, **kwargs)
+    except TypeError as exc:
+        return str(exc)
+    except ValueError:  # no signature to read (a builtin)
+        return None
+    return None
+
+
+def _method_problems(policy, spec: str, flag: str | None, of_class: bool) -> None:
+    """``PolicyError`` if ``reset`` or ``act`` of ``policy`` (a class, or an instance) is missing or cannot be called
+    as an episode calls it."""
+    import inspect
+
+    label = policy.__name__ if of_class else type(policy).__name__
+    missing = [m for m in ("reset", "act") if not callable(getattr(policy, m, None))]
+    if missing:
+        raise PolicyError(f"{_named(spec, flag)}: {'the class ' if of_class else ''}{label} has no "
+                          f"{' or '.join(missing)} method, so it is no policy ({POLICY_CONTRACT})")
+    for method, args, kwargs in (("reset", (None, None), {"progress": None, "stop": None}),
+                                 ("act", (None, None, 0), {})):
+        function = getattr(policy, method)
+        if of_class and not isinstance(inspect.getattr_static(policy, method), (staticmethod, classmethod)):
+            args = (None, *args)  # self
+        problem = _call_problem(function, *args, **kwargs)
+        if problem:
+            raise PolicyError(f"{_named(spec, flag)}: {label}.{method} cannot be called as an episode calls it "
+                              f"({problem}); {POLICY_CONTRACT}")
+
+
 def check_policy(name: str, flag: str = "policy") -> None:
     """Check, before anything runs, that ``name`` is a policy an episode can make: one of ``POLICY_NAMES``, or a
-    plug-in ``module:Class`` whose module imports and has a callable ``Class`` that, if it is a class, has ``reset``
-    and ``act`` (what a factory function returns is checked when it is called, by ``plugin_policies``). Raises
-    ``ValueError`` naming ``flag`` (the command-line flag or argument the name came from)."""
-    import importlib
+    plug-in ``module:Class`` whose module imports and has a callable ``Class`` whose required arguments are among
+    ``PLUGIN_ARGUMENTS`` and that, if it is a class, has ``reset`` and ``act`` callable as an episode calls them
+    (what a factory function returns is checked when it is called, by ``plugin_policies``). Raises ``ValueError``
+    (``PolicyError`` for a plug-in) naming ``flag`` (the command-line flag or argument the name came from)."""
+    import inspect
 
     if ":" not in name:
         if name not in POLICY_NAMES:
             raise ValueError(f"{flag}: unknown policy {name!r}; choose from {', '.join(POLICY_NAMES)} or a plug-in "
                              "module:Class (an importable module and its class)")
         return
-    module_name, _, attr = name.partition(":")
-    if not module_name or not attr or ":" in attr:
-        raise ValueError(f"{flag}: {name!r}: a plugged-in policy is written module:Class")
+    _, made = _import_plugin(name, flag)
+    attr = name.partition(":")[2]
     try:
-        module = importlib.import_module(module_name)
-    except Exception as exc:  # noqa: BLE001 - ImportError, or whatever the module raises on import
-        raise ValueError(f"{flag}: {name!r}: cannot import module {module_name!r} "
-                         f"({type(exc).__name__}: {exc})") from None
-    made = getattr(module, attr, None)
-    if not callable(made):
-        raise ValueError(f"{flag}: {name!r}: module {module_name!r} ({getattr(module, '__file__', '?')}) "
-                         f"has no class or function {attr!r}")
-    if isinstance(made, type) and not (callable(getattr(made, "reset", None)) and callable(getattr(made, "act", None))):
-        raise ValueError(f"{flag}: {name!r}: the class {attr} has no reset or act method, so it is no policy "
-                         "(mpc.Policy: name, reset(scene, state, *, progress, stop) -> start, act(state, nozzle, "
-                         "step) -> (target, info))")
+        parameters = inspect.signature(made).parameters.values()
+    except (TypeError, ValueError):
+        parameters = []
+    required = [p.name for p in parameters if p.default is inspect.Parameter.empty
+                and p.kind not in (inspect.Parameter.VAR_POSITIONAL, inspect.Parameter.VAR_KEYWORD)]
+    unknown = [n for n in required if n not in PLUGIN_ARGUMENTS]
+    if unknown:
+        raise PolicyError(f"{_named(name, flag)}: {attr} requires {', '.join(unknown)}, which an episode cannot give: "
+                          f"it is called with those of these keywords that it names: {', '.join(PLUGIN_ARGUMENTS)}")
+    if isinstance(made, type):
+        _method_problems(made, name, flag, of_class=True)
 
 
 PLUGIN_ARGUMENTS = ("scene", "model", "constraints", "mpc", "solver", "seeds", "start_samples", "lookahead",
@@ -196,38 +271,30 @@ def plugin_policies(spec: str, **available) -> list:
     the solver, the per-world seeds, Algorithm 3's settings and the episode's control steps. It returns a policy
     (``mpc.Policy``: ``name``, ``reset(scene, state, *, progress, stop) -> start``, ``act(state, nozzle, step) ->
     (target, info)``) or a list of variants."""
-    import importlib
     import inspect
 
-    module_name, _, attr = spec.partition(":")
-    if not module_name or not attr:
-        raise ValueError(f"policy {spec!r}: a plugged-in policy is written module:Class")
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as exc:
-        raise ValueError(f"policy {spec!r}: cannot import module {module_name!r} ({exc})") from None
-    factory = getattr(module, attr, None)
-    if not callable(factory):
-        raise ValueError(f"policy {spec!r}: module {module_name!r} has no class or function {attr!r}")
+    _, factory = _import_plugin(spec, None)
+    attr = spec.partition(":")[2]
     try:
         parameters = inspect.signature(factory).parameters
     except (TypeError, ValueError):
         parameters = {}
     takes_all = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values())
+    given = {k: v for k, v in available.items() if takes_all or k in parameters}
+    problem = _call_problem(factory, **given)
+    if problem:
+        raise PolicyError(f"policy {spec!r}: {attr} cannot be called ({problem}); it is called with those of these "
+                          f"keywords that it names: {', '.join(PLUGIN_ARGUMENTS)}")
     try:
-        made = factory(**{k: v for k, v in available.items() if takes_all or k in parameters})
-    except TypeError as exc:
-        raise ValueError(f"policy {spec!r}: calling {attr} failed ({exc}); it is called with those of these "
-                         f"keywords that it names: {', '.join(PLUGIN_ARGUMENTS)}") from None
+        made = factory(**given)
+    except Exception as exc:  # noqa: BLE001 - the plug-in's own code
+        raise PolicyError(f"policy {spec!r}: making it, {attr}(...) raised {type(exc).__name__}: {exc}") from exc
     variants = list(made) if isinstance(made, (list, tuple)) else [made]
     for policy in variants:
         if isinstance(policy, type):
-            raise ValueError(f"policy {spec!r}: {attr} returned the class {policy.__name__}, not a policy (an "
-                             "instance of it; see mpc.Policy)")
-        missing = [m for m in ("reset", "act") if not callable(getattr(policy, m, None))]
-        if missing:
-            raise ValueError(f"policy {spec!r}: {type(policy).__name__} has no {' or '.join(missing)} method "
-                             "(see mpc.Policy)")
+            raise PolicyError(f"policy {spec!r}: {attr} returned the class {policy.__name__}, not a policy (an "
+                              "instance of it; see mpc.Policy)")
+        _method_problems(policy, spec, None, of_class=False)
         if not getattr(policy, "name", None):
             policy.name = spec
     constraints, worlds = available["constraints"], available["model"].num_worlds
@@ -248,29 +315,42 @@ class CheckedPolicy:
         return getattr(self.policy, name)
 
     def reset(self, scene, state: State, *, progress=None, stop=None) -> np.ndarray:
-        start = self._points(self.policy.reset(scene, state, progress=progress, stop=stop), "reset's start")
-        return self.constraints.project_points(start)
+        try:
+            start = self.policy.reset(scene, state, progress=progress, stop=stop)
+        except Interrupted:
+            raise
+        except Exception as exc:  # noqa: BLE001 - the plug-in's own code
+            raise PolicyError(f"policy {self.spec!r}: its reset raised {type(exc).__name__}: {exc}") from exc
+        return self.constraints.project_points(self._points(start, "reset's start"))
 
     def act(self, state: State, nozzle, step: int):
-        out = self.policy.act(state, nozzle, step)
+        try:
+            out = self.policy.act(state, nozzle, step)
+        except Interrupted:
+            raise
+        except Exception as exc:  # noqa: BLE001 - the plug-in's own code
+            raise PolicyError(f"policy {self.spec!r}: its act raised {type(exc).__name__} at control step {step}: "
+                              f"{exc}") from exc
         if not (isinstance(out, tuple) and len(out) == 2):
-            raise ValueError(f"policy {self.spec!r}: act must return (target, info), got {type(out).__name__} at "
-                             f"step {step}")
+            raise PolicyError(f"policy {self.spec!r}: act must return (target, info), got {type(out).__name__} at "
+                              f"control step {step}")
         target = self._points(out[0], f"act's target at step {step}")
         here = np.broadcast_to(np.asarray(nozzle, float), target.shape)
         target = self.constraints.step_points(here, target)
         return target, (out[1] if isinstance(out[1], PlanInfo) else None)
 
     def _points(self, value, what: str) -> np.ndarray:
+        b = self.num_worlds
+        if value is None:
+            raise PolicyError(f"policy {self.spec!r}: {what} is None; expected a point [cm] of shape (3,) or ({b}, 3)")
         try:
             p = np.asarray(value, dtype=float)
         except (TypeError, ValueError):
-            raise ValueError(f"policy {self.spec!r}: {what} is not numbers: {value!r}") from None
-        b = self.num_worlds
+            raise PolicyError(f"policy {self.spec!r}: {what} is not numbers: {value!r}") from None
         if p.shape not in ((3,), (b, 3)):
-            raise ValueError(f"policy {self.spec!r}: {what} has shape {p.shape}; expected (3,) or ({b}, 3) [cm]")
+            raise PolicyError(f"policy {self.spec!r}: {what} has shape {p.shape}; expected (3,) or ({b}, 3) [cm]")
         if not np.all(np.isfinite(p)):
-            raise ValueError(f"policy {self.spec!r}: {what} is not finite: {np.round(p, 4).tolist()}")
+            raise PolicyError(f"policy {self.spec!r}: {what} is not finite: {np.round(p, 4).tolist()}")
         return np.array(np.broadcast_to(p, (b, 3)))
 
 

@@ -73,3 +73,48 @@ class WrongShape(TowardsBlood):
 
     def act(self, state, nozzle, step):
         return np.zeros(2), None
+
+
+class ActTakesTwo(TowardsBlood):
+    """``act`` without the nozzle and the step: refused before the run, from its signature."""
+
+    def act(self, state):  # noqa: D102 - the mistake under test
+        return None
+
+
+class ResetWithoutKeywords(TowardsBlood):
+    """``reset`` without ``progress`` and ``stop``: refused before the run."""
+
+    def reset(self, scene, state):  # noqa: D102 - the mistake under test
+        return np.zeros(3)
+
+
+class NeedsConfig(TowardsBlood):
+    """A constructor argument no episode gives: refused before the run, naming it."""
+
+    def __init__(self, config_file):
+        self.config_file = config_file
+
+
+class BrokenConstructor(TowardsBlood):
+    """Its constructor raises: the run is refused naming the class and the error."""
+
+    def __init__(self, **kwargs):
+        raise ValueError("config file missing")
+
+
+class RaisesAtStep2(TowardsBlood):
+    """Raises from its own code at control step 2: the run fails, naming the policy and the step."""
+
+    def act(self, state, nozzle, step):
+        if step == 2:
+            _broken_helper()
+        return super().act(state, nozzle, step)
+
+
+def _broken_helper():
+    raise RuntimeError("a bug in the user's controller")
+
+
+NOT_CALLABLE = 3
+"""A module attribute that is no class or function."""

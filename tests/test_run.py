@@ -560,8 +560,38 @@ def test_a_plugged_in_policy_runs_from_the_command_line(tmp_path):
     ("no_such_module_xq:Policy", "--policy: 'no_such_module_xq:Policy': cannot import module 'no_such_module_xq'"),
     ("_plugin_policy:Missing", "has no class or function 'Missing'"),
     ("_plugin_policy:NotAPolicy", "the class NotAPolicy has no reset or act method"),
+    ("_plugin_policy:NOT_CALLABLE", "NOT_CALLABLE in module '_plugin_policy' is not a class or function (its type "
+                                    "is int)"),
+    ("_plugin_policy:ActTakesTwo", "ActTakesTwo.act cannot be called as an episode calls it (too many positional "
+                                   "arguments)"),
+    ("_plugin_policy:ResetWithoutKeywords", "ResetWithoutKeywords.reset cannot be called as an episode calls it (got "
+                                            "an unexpected keyword argument 'progress')"),
+    ("_plugin_policy:NeedsConfig", "NeedsConfig requires config_file, which an episode cannot give"),
 ])
 def test_a_bad_policy_is_refused_before_anything_runs(policy, message, tmp_path, capsys):
     assert run("--policy", policy, "--json", tmp_path / "x.json") == 2
-    err = capsys.readouterr().err
+    out, err = capsys.readouterr()
     assert message in err and "Traceback" not in err and not (tmp_path / "x.json").exists()
+    assert "warm-up" not in out  # refused before the cavity fills
+
+
+def test_a_module_off_the_path_is_refused_with_the_path_named(tmp_path, capsys):
+    assert run("--policy", "my_own_controller_xq:Policy", "--json", tmp_path / "x.json") == 2
+    assert "its folder must be on PYTHONPATH" in capsys.readouterr().err
+
+
+def test_a_plugin_that_fails_is_named_without_the_package_traceback(tmp_path, capsys):
+    """A constructor that raises is refused before the warm-up; a policy that raises mid-episode fails the run
+    (exit 2) naming the policy and the step, shows only its own code's frames, and leaves no output."""
+    rrd, path = tmp_path / "new" / "x.rrd", tmp_path / "x.json"
+    assert run("--policy", "_plugin_policy:BrokenConstructor", "--json", path) == 2
+    out, err = capsys.readouterr()
+    assert "policy '_plugin_policy:BrokenConstructor': making it, BrokenConstructor(...) raised ValueError: config " \
+           "file missing" in err and "warm-up" not in out
+    assert run("--policy", "_plugin_policy:RaisesAtStep2", "--json", path, "--rrd", rrd) == 2
+    err = capsys.readouterr().err
+    assert "policy '_plugin_policy:RaisesAtStep2': its act raised RuntimeError at control step 2: a bug in the " \
+           "user's controller; no output was written" in err
+    assert "_plugin_policy.py" in err and "_broken_helper" in err  # the user's frames
+    assert "episode.py" not in err and "run_cli.py" not in err  # not the package's
+    assert not path.exists() and not rrd.parent.exists()

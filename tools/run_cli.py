@@ -212,6 +212,23 @@ def _fail(message: str) -> int:
     return 2
 
 
+def _policy_failed(exc: Exception) -> int:
+    """Exit 2 for a plugged-in policy that failed (``mpc.PolicyError``): its message, and where the exception came
+    from in the policy's own code (the frames outside this package) when it raised one; no output is written."""
+    import traceback
+
+    cause = exc.__cause__
+    if cause is not None and cause.__traceback__ is not None:
+        package = Path(__file__).resolve().parents[1]  # the package's folders (tools/ is one of them)
+        ours = [package / name for name in ("kernels", "pbf", "mpc", "scenes", "tools", "envs")]
+        frames = [f for f in traceback.extract_tb(cause.__traceback__)
+                  if not any(folder in Path(f.filename).resolve().parents for folder in ours)]
+        if frames:
+            print("Traceback of the policy's own code (most recent call last):", file=sys.stderr)
+            print("".join(traceback.format_list(frames)).rstrip("\n"), file=sys.stderr)
+    return _fail(f"{exc}; no output was written")
+
+
 def _versions() -> dict:
     from importlib.metadata import PackageNotFoundError, version
 
@@ -353,7 +370,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     import numpy as np
     from tqdm import tqdm
 
-    from hemosuction.mpc import Episode, EpisodeSettings, Interrupted
+    from hemosuction.mpc import Episode, EpisodeSettings, Interrupted, PolicyError
     from hemosuction.pbf import SimParams
 
     from .interrupts import EXIT_INTERRUPTED
@@ -375,6 +392,8 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     try:
         episode = Episode(scene, args.policy, EpisodeSettings.from_dict(settings), seeded=seeded, device=device,
                           sim=SimParams(step_block=args.step_block))
+    except PolicyError as exc:  # a plug-in that cannot be made: before the warm-up
+        return _policy_failed(exc)
     except ValueError as exc:  # a baseline that needs a landmark the scene lacks; a scene the block cannot step
         return _fail(f"--step-block {args.step_block}: {exc}" if "step_block" in str(exc) else str(exc))
     model, sim, policies = episode.model, episode.model.params, episode.policies
@@ -546,6 +565,9 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         print("hemosuction run: aborted; " + (f"only {done} was written" if done else "no output was written"),
               file=sys.stderr)
         return EXIT_INTERRUPTED
+    except PolicyError as exc:  # a plug-in that broke its contract or raised during the episode: nothing is scored
+        viewer.abort()
+        return _policy_failed(exc)
     except BaseException:
         viewer.abort()
         raise
