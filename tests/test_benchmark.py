@@ -181,6 +181,8 @@ def test_changed_settings_are_refused(bench, capsys):
     (["--policies", "no_such_module_xq:Policy"], "cannot import module 'no_such_module_xq'"),
     (["--policies", "_plugin_policy:"], "written module:Class"),
     (["--policies", "mpc,_plugin_policy:NotAPolicy"], "the class NotAPolicy has no reset or act method"),
+    (["--policies", "mpc,_plugin_policy:ActTakesTwo"], "ActTakesTwo.act cannot be called as an episode calls it"),
+    (["--policies", "_plugin_policy:NeedsConfig"], "NeedsConfig requires config_file, which an episode cannot give"),
     (["--cavities", "trough-01,trough-99"], "--cavities: unknown trough-99; suite 'standard' has trough-01"),
     (["--suite", "nope"], "--suite: no suite 'nope'; suites: standard"),
     (["--address", "auto"], "--address is for --backend ray"),
@@ -254,11 +256,16 @@ def test_a_failing_plugin_is_reported_and_the_rest_scored(tmp_path, capsys):
     code = benchmark("run", "--out", out, "--suite", "standard", "--cavities", "channel-02", "--policies",
                      "fixed-middle,_plugin_policy:NaNTarget", *TINY)
     assert code == 1
-    assert "act's target at step 0 is not finite" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "act's target at step 0 is not finite" in err and "1 run failed" in err
     summary = json.loads((out / "summary.json").read_text())
     assert list(summary["totals"]) == ["fixed-middle"]
     assert summary["missing"] == ["channel-02/_plugin_policy:NaNTarget/seed=0"]
-    assert "Not in the journal" in (out / "report.md").read_text()
+    reason = "PolicyError: policy '_plugin_policy:NaNTarget': act's target at step 0 is not finite: [nan, nan, nan]"
+    assert summary["failed"] == {"channel-02/_plugin_policy:NaNTarget/seed=0": reason}
+    report = (out / "report.md").read_text()
+    assert f"- channel-02/_plugin_policy:NaNTarget/seed=0: {reason}" in report and "Not in the journal" not in report
+    assert benchmark("report", out) == 0 and reason in capsys.readouterr().out  # kept by the report command too
 
 
 def test_batched_seeds_run_their_own_policy(tmp_path, monkeypatch):

@@ -415,9 +415,15 @@ def format_report(summary: dict, *, detail: bool = True) -> str:
              "- residual: blood below y_goal at the end as a fraction of that at t0, mean ± sample std over seeds",
              "- wins: cavities where a policy's mean residual is the lowest; a tie counts as a win for each tied "
              "policy", ""]
-    if summary.get("missing"):
-        lines += [f"Not in the journal (failed or not run yet): {len(summary['missing'])} run(s): "
-                  + ", ".join(summary["missing"][:10]) + (" …" if len(summary["missing"]) > 10 else ""), ""]
+    failed = summary.get("failed") or {}
+    if isinstance(failed, dict) and failed:
+        lines += [f"Failed when last run: {len(failed)} run(s), not scored:"]
+        lines += [f"- {key}: {reason}" for key, reason in list(failed.items())[:10]]
+        lines += ([f"- … and {len(failed) - 10} more (summary.json)"] if len(failed) > 10 else []) + [""]
+    missing = [k for k in summary.get("missing") or [] if k not in failed]
+    if missing:
+        lines += [f"Not in the journal (not run yet{', or failed earlier' if not failed else ''}): {len(missing)} "
+                  "run(s): " + ", ".join(missing[:10]) + (" …" if len(missing) > 10 else ""), ""]
     not_run = summary.get("not_run") or {}
     for c, why in not_run.items():
         lines.append(f"Not run on {c}: " + "; ".join(f"`{p}` ({w})" for p, w in why.items()))
@@ -636,7 +642,8 @@ def load_benchmark(folder: str | os.PathLike) -> dict:
     journal = ex.Journal(folder / JOURNAL, config)
     records = list(journal.records.values())
     if not records:
-        raise BenchmarkError(f"{folder} holds a benchmark without any finished run yet ({journal.path} is empty)")
+        what = "is empty" if journal.path.exists() else "does not exist yet"
+        raise BenchmarkError(f"{folder} holds a benchmark without any finished run yet ({journal.path} {what})")
     saved = {}
     try:
         saved = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
@@ -647,7 +654,23 @@ def load_benchmark(folder: str | os.PathLike) -> dict:
     cavities, policies, seeds = journal_scope(records, config["suite"], saved.get("cavities", ()),
                                               saved.get("policies", ()), saved.get("seeds", ()))
     extra = {k: saved[k] for k in ("preset", "not_run") if k in saved}
+    if isinstance(saved.get("failed"), dict):  # the reasons of the last command's failed runs, still missing
+        extra["failed"] = {k: v for k, v in saved["failed"].items() if k not in journal.records}
     return benchmark_summary(config, records, cavities=cavities, policies=policies, seeds=seeds, extra=extra)
+
+
+def failure_reasons(failed: dict, specs) -> dict:
+    """``summary.json``'s ``failed``: for each failed run (``failed``: its error by spec key; ``specs``: the plan's),
+    named as ``missing`` names runs (cavity/policy/seed=N), the last line of its error, the exception's module path
+    left out."""
+    import re
+
+    names = {spec.key: f"{cavity_name(spec)}/{spec.policy}/seed={spec.seed}" for spec in specs}
+    reasons = {}
+    for key in sorted(failed, key=lambda k: names.get(k, k)):
+        last = (failed[key].strip().splitlines() or ["?"])[-1]
+        reasons[names.get(key, key)] = re.sub(r"^(?:[A-Za-z_][\w]*\.)+([A-Za-z_]\w*): ", r"\1: ", last)
+    return reasons
 
 
 def progress_line(spec, record: dict | None, error: str | None, done: int, total: int,

@@ -126,8 +126,11 @@ def _run(args: argparse.Namespace) -> int:
         try:
             return _run_in(args, cavities, policies)
         except KeyboardInterrupt:
-            print(f"{_PROG} run: interrupted; every finished run is kept in {args.out / bm.JOURNAL} (run the same "
-                  "command to go on and write the summary)", file=sys.stderr)
+            journal = args.out / bm.JOURNAL
+            kept = (f"every finished run is kept in {journal}" if journal.exists() else
+                    "no run had finished, so there is no journal yet")
+            print(f"{_PROG} run: interrupted; {kept} (run the same command to go on and write the summary)",
+                  file=sys.stderr)
             return EXIT_INTERRUPTED
 
 
@@ -187,11 +190,15 @@ def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> in
     cavities, policies, seeds = bm.journal_scope(records, args.suite, plan.cavities, plan.policies, plan.seeds)
     summary = bm.benchmark_summary(journal.config, records, cavities=cavities, policies=policies, seeds=seeds,
                                    extra={"preset": args.preset, "not_run": plan.not_run,
-                                          "failed": sorted(progress.failed)})
+                                          "failed": bm.failure_reasons(progress.failed, plan.specs)})
     files = bm.write_benchmark(args.out, summary)
     print()
     print(bm.format_report(summary, detail=False))
     print(f"  wrote {', '.join(str(p) for p in files.values())}   ({time.perf_counter() - clock:.1f} s)")
+    if progress.failed:
+        n = len(progress.failed)
+        print(f"{_PROG} run: {n} run{'' if n == 1 else 's'} failed (the reasons above, in summary.json and "
+              "report.md); the others are scored; the same command runs the failed ones again", file=sys.stderr)
     return 1 if progress.failed else 0
 
 
