@@ -34,6 +34,11 @@ def load_scene(scene):
     return resolve(scene)
 
 
+MAX_ACTION_STEP = 1.0
+"""Largest ``max_step`` [cm a step] an environment takes: 1 m/s at dt = 0.01 s, 20× the paper's tool; more is a
+mistake (``max_steps``, the episode's length, meant)."""
+
+
 class SuctionBase:
     """Settings, spaces, episode draws, rendering and recording of the suction envs over ``num_worlds`` worlds."""
 
@@ -60,6 +65,10 @@ class SuctionBase:
                                                                                            else 1e-9)):
                 raise ValueError(f"{name}: expected a finite number {'>= 0' if name == 'path_penalty' else '> 0'} "
                                  f"[cm], got {value!r}")
+        if max_step > MAX_ACTION_STEP:
+            raise ValueError(f"max_step: {max_step!r} cm a step is over {MAX_ACTION_STEP:g} cm ({MAX_ACTION_STEP:g} m/s "
+                             "at dt = 0.01 s); it is the clip of an action [cm a coordinate] (the paper's tool: "
+                             "0.05); the episode's length in control steps is max_steps")
         if randomization is not None and not isinstance(randomization, Randomization):
             raise ValueError(f"randomization: expected an envs.Randomization, got {type(randomization).__name__}")
         self.randomization = randomization or Randomization()

@@ -53,7 +53,10 @@ The schema (DESIGN §6), as this loader reads it. Lengths are in stage units unl
   point, else the tissue nearest its image's centre), but at least 32 pixels wide, the height in the apertures'
   proportion. The camera must look down into the cavity (at most 80° from straight down: a frame is read as the
   blood's thickness under each pixel) and see the pool's point or some of the tissue (``scenes.camera_from_spec``).
-  Other ``hemosuction:`` attributes on it are named in a warning (a misspelt one would otherwise be ignored).
+  Other ``hemosuction:`` attributes on it are named in a warning, as on every prim (below).
+* Any ``hemosuction:`` attribute that a prim of a role (or the default prim) does not read is named in a warning,
+  with where it belongs or the attribute it looks like (``ATTRIBUTES``), and ignored: a misspelt optional one would
+  otherwise take its default without a word. A required one that is missing names a look-alike the prim has.
 * Domain: optional float3 ``hemosuction:domainMin`` / ``hemosuction:domainMax`` on the default prim.
   Default: the solid's bounds in x and z, and in y from the solid's lowest point to y_goal + 1 cm.
 * Tool box: ``hemosuction:toolMin`` / ``toolMax`` on the suction prim; either may be missing, and each
@@ -247,7 +250,9 @@ class _StageReader:
         path = str(prim.GetPath())
         if not attr or not attr.HasAuthoredValue():
             if required:
-                raise scene_error(self.file, path, name, f"missing (required, of type {kind_name})")
+                near = _near_misses(prim, name)
+                hint = f"; the prim has {' and '.join(near)}: misspelt?" if near else ""
+                raise scene_error(self.file, path, name, f"missing (required, of type {kind_name}){hint}")
             return None
         type_name = attr.GetTypeName()
         if type_name.isArray or type_name.type.typeName not in kinds:
@@ -377,6 +382,67 @@ def _read_mesh(reader: _StageReader, prim, role: str) -> MeshPart:
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         indices = np.concatenate([indices[s : s + c][::-1] for s, c in zip(starts, counts)])
     return MeshPart(prim_path=path, role=role, vertices=world, face_counts=counts, face_indices=indices)
+
+
+ATTRIBUTES = {
+    "emitter": ("hemosuction:emitter:direction", "hemosuction:emitter:rate", "hemosuction:emitter:speed",
+                "hemosuction:emitter:maxParticles", "hemosuction:emitter:width"),
+    "suction": ("hemosuction:suction:strength", "hemosuction:suction:sigma", "hemosuction:suction:yGoal",
+                "hemosuction:suction:height", "hemosuction:toolMin", "hemosuction:toolMax"),
+    "camera": ("hemosuction:camera:resolution",),
+}
+"""The ``hemosuction:`` attributes each role reads besides ``hemosuction:role`` (the others read none)."""
+DOMAIN_ATTRIBUTES = ("hemosuction:domainMin", "hemosuction:domainMax")
+"""What the default prim reads (whatever its role)."""
+
+
+def _all_attributes() -> list[str]:
+    return [ROLE_ATTR, *DOMAIN_ATTRIBUTES, *(a for names in ATTRIBUTES.values() for a in names)]
+
+
+def _closest(name: str, names: list[str], n: int = 1) -> list[str]:
+    """Those of ``names`` that look like ``name`` (compared without the shared ``hemosuction:``)."""
+    import difflib
+
+    bare = {c.removeprefix("hemosuction:"): c for c in names}
+    return [bare[c] for c in difflib.get_close_matches(name.removeprefix("hemosuction:"), list(bare), n=n,
+                                                       cutoff=0.75)]
+
+
+def _near_misses(prim, name: str) -> list[str]:
+    """The prim's authored ``hemosuction:`` attributes that no role reads and that look like ``name``."""
+    known = set(_all_attributes())
+    authored = [a.GetName() for a in prim.GetAuthoredAttributes()
+                if a.GetName().startswith("hemosuction:") and a.GetName() not in known]
+    return _closest(name, authored, n=2)
+
+
+def _unread_attribute_notes(file: str, prim, role: str | None) -> list[str]:
+    """A warning for each ``hemosuction:`` attribute authored on ``prim`` (of ``role``; None: the default prim
+    without a role) that the loader does not read there, naming where it belongs or the nearest one it reads."""
+    if not prim:
+        return []
+    reads = {ROLE_ATTR, *ATTRIBUTES.get(role, ())} if role is not None else set()
+    if prim.GetStage().GetDefaultPrim() == prim:
+        reads |= set(DOMAIN_ATTRIBUTES)
+    notes = []
+    for attr in prim.GetAuthoredAttributes():
+        name = attr.GetName()
+        if not name.startswith("hemosuction:") or name in reads:
+            continue
+        close = _closest(name, sorted(reads))
+        elsewhere = [r for r, names in ATTRIBUTES.items() if name in names]
+        if elsewhere:
+            why = f"it belongs on the {elsewhere[0]} prim"
+        elif name in DOMAIN_ATTRIBUTES:
+            why = "it belongs on the default prim"
+        elif close:
+            why = f"did you mean {close[0]}?"
+        else:
+            what = f"the {role} prim" if role else "the default prim"
+            why = f"{what} reads " + (", ".join(sorted(reads)) if reads else "no hemosuction: attributes")
+        notes.append(f"{file}: <{prim.GetPath()}> {name}: not read here, ignored ({why})")
+    return notes
 
 
 def _read_emitter(reader: _StageReader, prim) -> EmitterSpec:
@@ -671,13 +737,18 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
     if default_prim:
         domain_min, domain_max = reader.box(default_prim, "hemosuction:domainMin", "hemosuction:domainMax")
     notes = []
-    for prim in cameras:  # a misspelt attribute would be ignored without a word
-        known = {ROLE_ATTR, "hemosuction:camera:resolution"}
-        for attr in prim.GetAuthoredAttributes():
-            name_ = attr.GetName()
-            if name_.startswith("hemosuction:") and name_ not in known:
-                notes.append(f"{file}: <{prim.GetPath()}> {name_}: not an attribute of the camera (it has "
-                             f"{ROLE_ATTR} and hemosuction:camera:resolution); ignored")
+    # A misspelt optional attribute would be ignored without a word: every hemosuction: attribute a prim of a role
+    # (or the default prim) does not read is named, with the nearest one it does read.
+    for role, prims in (("emitter", emitters), ("suction", suctions), ("camera", cameras),
+                        *((r, points[r]) for r in ("flowEnd", "flowMiddle", "fixedEmission"))):
+        for prim in prims:
+            notes += _unread_attribute_notes(file, prim, role)
+    for part in meshes + solids:
+        notes += _unread_attribute_notes(file, stage.GetPrimAtPath(part.prim_path), part.role)
+    for path in dict.fromkeys(path_prims):
+        notes += _unread_attribute_notes(file, stage.GetPrimAtPath(path), "endToEmitPath")
+    if default_prim and not default_prim.GetAttribute(ROLE_ATTR):
+        notes += _unread_attribute_notes(file, default_prim, None)
     if not cameras and unassigned_cameras:
         notes.append(f"{file}: <{unassigned_cameras[0]}> is a UsdGeom.Camera without {ROLE_ATTR} = \"camera\", so it "
                      "is not the scene's camera; the scene looks straight down over the domain (give the prim the "

@@ -199,9 +199,11 @@ def test_stepping_outside_an_episode_is_refused():
     ({"image_shape": 32}, r"image_shape: expected \(rows, columns\)"),
     ({"max_steps": 0}, r"max_steps: expected an integer >= 1"),
     ({"max_step": -0.1}, r"max_step: expected a finite number > 0"),
+    ({"max_step": 10}, r"max_step: 10 cm a step is over 1 cm .*the episode's length in control steps is max_steps"),
     ({"render_mode": "human"}, r"render_mode='human': choose one of rgb_array"),
     ({"scene": "no/such/cavity.usda"}, r"no/such/cavity.usda.*no such file"),
     ({"randomization": {"bleed_rate": (1, 2)}}, r"randomization: expected an envs.Randomization"),
+    ({"scenes": ["case1"]}, r"unexpected keyword argument 'scenes'"),  # it belongs to Randomization (README)
 ])
 def test_bad_settings_are_refused_naming_the_parameter(kwargs, message):
     with pytest.raises(Exception, match=message):

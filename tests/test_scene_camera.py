@@ -271,8 +271,8 @@ def test_a_misspelt_camera_attribute_is_named_in_a_warning(tmp_path):
                                          custom=True).Set(Gf.Vec2i(64, 48))
 
     scene = load(_stage_with(tmp_path, typo))
-    assert any("</Cavity/Endoscope> hemosuction:camera:resolutoin: not an attribute of the camera" in w
-               for w in scene.warnings), scene.warnings
+    assert any("</Cavity/Endoscope> hemosuction:camera:resolutoin: not read here, ignored (did you mean "
+               "hemosuction:camera:resolution?)" in w for w in scene.warnings), scene.warnings
     assert scene.camera.width != 64  # ignored: the default resolution
 
 

@@ -813,3 +813,35 @@ def test_a_landmark_over_tissue_as_high_as_its_rim_loads_with_a_warning(case1_fi
     warnings = scenes.load(path).warnings
     assert len(warnings) == 1 and warnings[0].startswith("/Cavity/Landmarks/FlowEnd1 xformOp (world translation)")
     assert "lies over tissue as high as its rim (y = 3 cm)" in warnings[0]
+
+
+def _rename(path: str, name: str, new_name: str):
+    """An edit that gives an authored attribute another name (a user's typo), keeping its type and value."""
+
+    def edit(stage):
+        prim = stage.GetPrimAtPath(path)
+        old = prim.GetAttribute(name)
+        value, type_name = old.Get(), old.GetTypeName()
+        prim.RemoveProperty(name)
+        prim.CreateAttribute(new_name, type_name, custom=True).Set(value)
+
+    return edit
+
+
+def test_a_misspelt_optional_attribute_is_named_with_the_one_meant(case1_file, tmp_path):
+    """An optional attribute with a typo would silently take its default: it is named in a warning with the
+    attribute meant (``scene validate`` and the run show it), and the default is what loads."""
+    path = edited(case1_file, tmp_path, _rename(S, "hemosuction:suction:yGoal", "hemosuction:suction:ygoal"))
+    scene = scenes.load(path)
+    assert scene.warnings == [f"{path}: <{S}> hemosuction:suction:ygoal: not read here, ignored (did you mean "
+                              "hemosuction:suction:yGoal?)"]
+    moved = edited(case1_file, tmp_path, _rename(E, "hemosuction:emitter:width", "hemosuction:toolMin"), "m.usda")
+    assert any("hemosuction:toolMin: not read here, ignored (it belongs on the suction prim)" in w
+               for w in scenes.load(moved).warnings)
+
+
+def test_a_misspelt_required_attribute_is_refused_naming_the_typo(case1_file, tmp_path):
+    path = edited(case1_file, tmp_path, _rename(E, "hemosuction:emitter:rate", "hemosuction:emitter:rat"))
+    with pytest.raises(scenes.SceneError, match=r"hemosuction:emitter:rate: missing \(required, of type float\); the "
+                                                r"prim has hemosuction:emitter:rat: misspelt\?"):
+        scenes.load(path)
