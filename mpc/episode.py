@@ -155,8 +155,26 @@ def make_policies(name: str, scene, model: Model, *, mpc: MPCParams | None = Non
 
 class PolicyError(ValueError):
     """A plugged-in policy that cannot be made, does not keep its contract (``mpc.Policy``), or raised: the message
-    names the policy, what it did wrong and, during an episode, the step. An exception the policy's own code raised is
-    the ``__cause__``."""
+    names the policy, what it did wrong and, during an episode, the control step. An exception the policy's own code
+    raised is the ``__cause__``."""
+
+    def report(self) -> str:
+        """The message, after the traceback of the policy's own code (the frames of the cause outside this package)
+        when it raised: what a user needs to fix it, without the package's frames."""
+        import traceback
+        from pathlib import Path
+
+        cause = self.__cause__
+        lines = []
+        if cause is not None and cause.__traceback__ is not None:
+            package = Path(__file__).resolve().parents[1]  # the package's folders (mpc/ is one of them)
+            ours = [package / name for name in ("kernels", "pbf", "mpc", "scenes", "tools", "envs")]
+            frames = [f for f in traceback.extract_tb(cause.__traceback__)
+                      if not any(folder in Path(f.filename).resolve().parents for folder in ours)]
+            if frames:
+                lines = ["Traceback of the policy's own code (most recent call last):",
+                         "".join(traceback.format_list(frames)).rstrip("\n")]
+        return "\n".join([*lines, str(self)])
 
 
 POLICY_CONTRACT = ("mpc.Policy: reset(scene, state, *, progress, stop) -> start, act(state, nozzle, step) -> "
@@ -287,7 +305,7 @@ def plugin_policies(spec: str, **available) -> list:
                           f"keywords that it names: {', '.join(PLUGIN_ARGUMENTS)}")
     try:
         made = factory(**given)
-    except Exception as exc:  # noqa: BLE001 - the plug-in's own code
+    except (Exception, SystemExit) as exc:  # noqa: BLE001 - the plug-in's own code
         raise PolicyError(f"policy {spec!r}: making it, {attr}(...) raised {type(exc).__name__}: {exc}") from exc
     variants = list(made) if isinstance(made, (list, tuple)) else [made]
     for policy in variants:
@@ -319,7 +337,7 @@ class CheckedPolicy:
             start = self.policy.reset(scene, state, progress=progress, stop=stop)
         except Interrupted:
             raise
-        except Exception as exc:  # noqa: BLE001 - the plug-in's own code
+        except (Exception, SystemExit) as exc:  # noqa: BLE001 - the plug-in's own code (sys.exit too)
             raise PolicyError(f"policy {self.spec!r}: its reset raised {type(exc).__name__}: {exc}") from exc
         return self.constraints.project_points(self._points(start, "reset's start"))
 
@@ -328,13 +346,14 @@ class CheckedPolicy:
             out = self.policy.act(state, nozzle, step)
         except Interrupted:
             raise
-        except Exception as exc:  # noqa: BLE001 - the plug-in's own code
+        except (Exception, SystemExit) as exc:  # noqa: BLE001 - the plug-in's own code (sys.exit too)
             raise PolicyError(f"policy {self.spec!r}: its act raised {type(exc).__name__} at control step {step}: "
                               f"{exc}") from exc
         if not (isinstance(out, tuple) and len(out) == 2):
-            raise PolicyError(f"policy {self.spec!r}: act must return (target, info), got {type(out).__name__} at "
-                              f"control step {step}")
-        target = self._points(out[0], f"act's target at step {step}")
+            got = f"a tuple of {len(out)}" if isinstance(out, tuple) else f"a {type(out).__name__}"
+            raise PolicyError(f"policy {self.spec!r}: act must return (target, info), got {got} at control step "
+                              f"{step}")
+        target = self._points(out[0], f"act's target at control step {step}")
         here = np.broadcast_to(np.asarray(nozzle, float), target.shape)
         target = self.constraints.step_points(here, target)
         return target, (out[1] if isinstance(out[1], PlanInfo) else None)
@@ -343,6 +362,8 @@ class CheckedPolicy:
         b = self.num_worlds
         if value is None:
             raise PolicyError(f"policy {self.spec!r}: {what} is None; expected a point [cm] of shape (3,) or ({b}, 3)")
+        if np.iscomplexobj(value):
+            raise PolicyError(f"policy {self.spec!r}: {what} is complex: {value!r}; expected real coordinates [cm]")
         try:
             p = np.asarray(value, dtype=float)
         except (TypeError, ValueError):

@@ -118,3 +118,19 @@ def _broken_helper():
 
 NOT_CALLABLE = 3
 """A module attribute that is no class or function."""
+
+
+class ExitsAtStep1(TowardsBlood):
+    """Calls ``sys.exit`` from its own code: the run fails naming it, the command or the benchmark goes on."""
+
+    def act(self, state, nozzle, step):
+        if step == 1:
+            raise SystemExit(5)
+        return super().act(state, nozzle, step)
+
+
+class ComplexTarget(TowardsBlood):
+    """Returns a complex target: refused (numpy would drop the imaginary part with only a warning)."""
+
+    def act(self, state, nozzle, step):
+        return np.asarray(nozzle, complex) + 1j, None

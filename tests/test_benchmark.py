@@ -257,11 +257,12 @@ def test_a_failing_plugin_is_reported_and_the_rest_scored(tmp_path, capsys):
                      "fixed-middle,_plugin_policy:NaNTarget", *TINY)
     assert code == 1
     err = capsys.readouterr().err
-    assert "act's target at step 0 is not finite" in err and "1 run failed" in err
+    assert "act's target at control step 0 is not finite" in err and "1 run failed" in err
+    assert "Traceback" not in err and "episode.py" not in err  # the contract's message, not the package's frames
     summary = json.loads((out / "summary.json").read_text())
     assert list(summary["totals"]) == ["fixed-middle"]
     assert summary["missing"] == ["channel-02/_plugin_policy:NaNTarget/seed=0"]
-    reason = "PolicyError: policy '_plugin_policy:NaNTarget': act's target at step 0 is not finite: [nan, nan, nan]"
+    reason = "policy '_plugin_policy:NaNTarget': act's target at control step 0 is not finite: [nan, nan, nan]"
     assert summary["failed"] == {"channel-02/_plugin_policy:NaNTarget/seed=0": reason}
     report = (out / "report.md").read_text()
     assert f"- channel-02/_plugin_policy:NaNTarget/seed=0: {reason}" in report and "Not in the journal" not in report

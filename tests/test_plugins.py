@@ -24,9 +24,13 @@ def test_a_plugged_in_policy_is_held_to_the_tool_box_and_the_step_limit():
 
 
 @pytest.mark.parametrize("plugin, message", [
-    ("_plugin_policy:NaNTarget", r"policy '_plugin_policy:NaNTarget': act's target at step 0 is not finite"),
-    ("_plugin_policy:WrongShape", r"act's target at step 0 has shape \(2,\); expected \(3,\) or \(1, 3\)"),
+    ("_plugin_policy:NaNTarget", r"policy '_plugin_policy:NaNTarget': act's target at control step 0 is not "
+                                 r"finite"),
+    ("_plugin_policy:WrongShape", r"act's target at control step 0 has shape \(2,\); expected \(3,\) or "
+                                  r"\(1, 3\)"),
     ("_plugin_policy:NotAPolicy", r"NotAPolicy has no reset or act method"),
+    ("_plugin_policy:ComplexTarget", r"act's target at control step 0 is complex"),
+    ("_plugin_policy:ExitsAtStep1", r"its act raised SystemExit at control step 1: 5"),
 ])
 def test_what_no_tool_can_do_is_refused_naming_the_policy(plugin, message):
     with pytest.raises(ValueError, match=message):
@@ -40,6 +44,6 @@ def test_a_failing_plugin_is_not_scored_by_the_benchmark(tmp_path, capsys):
                      "fixed-emission,_plugin_policy:NaNTarget", "--out", str(tmp_path / "b"), *tiny])
     assert code == 1
     err = capsys.readouterr().err
-    assert "act's target at step 0 is not finite" in err
+    assert "act's target at control step 0 is not finite" in err
     records = [json.loads(line) for line in (tmp_path / "b" / "runs.jsonl").read_text().splitlines()]
     assert [r["policy"] for r in records] == ["fixed-emission"]

@@ -659,13 +659,18 @@ def load_benchmark(folder: str | os.PathLike) -> dict:
     return benchmark_summary(config, records, cavities=cavities, policies=policies, seeds=seeds, extra=extra)
 
 
+def run_names(specs) -> dict:
+    """How the reports name each run (cavity/policy/seed=N, as ``missing`` does), by spec key."""
+    return {spec.key: f"{cavity_name(spec)}/{spec.policy}/seed={spec.seed}" for spec in specs}
+
+
 def failure_reasons(failed: dict, specs) -> dict:
     """``summary.json``'s ``failed``: for each failed run (``failed``: its error by spec key; ``specs``: the plan's),
     named as ``missing`` names runs (cavity/policy/seed=N), the last line of its error, the exception's module path
     left out."""
     import re
 
-    names = {spec.key: f"{cavity_name(spec)}/{spec.policy}/seed={spec.seed}" for spec in specs}
+    names = run_names(specs)
     reasons = {}
     for key in sorted(failed, key=lambda k: names.get(k, k)):
         last = (failed[key].strip().splitlines() or ["?"])[-1]

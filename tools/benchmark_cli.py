@@ -180,8 +180,9 @@ def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> in
         print(f"{_PROG} run: interrupted; {len(journal)} finished run(s) are kept in {journal.path} (run the same "
               "command to go on and write the summary)", file=sys.stderr)
         return 130
+    names = bm.run_names(plan.specs)
     for key, error in progress.failed.items():
-        print(f"  {key} failed:\n" + "\n".join("    " + line for line in error.rstrip().splitlines()),
+        print(f"  {names.get(key, key)} failed:\n" + "\n".join("    " + line for line in error.rstrip().splitlines()),
               file=sys.stderr)
     records = list(journal.records.values())  # the whole folder: earlier commands' policies and seeds too
     if not records:

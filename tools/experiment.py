@@ -248,8 +248,13 @@ def _run_safely(spec, observer: Callable | None = None) -> list[tuple[RunSpec, d
     ``(spec, None, traceback)`` when the run raised: one failing run does not stop the others (the journal does not
     get it, so a re-run retries it)."""
     specs = spec if isinstance(spec, list) else [spec]
+    from hemosuction.mpc import PolicyError
+
     try:
         return [(sp, record, None) for sp, record in zip(specs, run_batch(specs, observer))]
+    except PolicyError as exc:  # a plugged-in policy's failure: its message and its own code's frames only
+        error = exc.report()
+        return [(sp, None, error) for sp in specs]
     except Exception:  # noqa: BLE001 - reported to the caller with its traceback
         error = traceback.format_exc()
         return [(sp, None, error) for sp in specs]

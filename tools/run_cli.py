@@ -212,21 +212,13 @@ def _fail(message: str) -> int:
     return 2
 
 
-def _policy_failed(exc: Exception) -> int:
-    """Exit 2 for a plugged-in policy that failed (``mpc.PolicyError``): its message, and where the exception came
-    from in the policy's own code (the frames outside this package) when it raised one; no output is written."""
-    import traceback
-
-    cause = exc.__cause__
-    if cause is not None and cause.__traceback__ is not None:
-        package = Path(__file__).resolve().parents[1]  # the package's folders (tools/ is one of them)
-        ours = [package / name for name in ("kernels", "pbf", "mpc", "scenes", "tools", "envs")]
-        frames = [f for f in traceback.extract_tb(cause.__traceback__)
-                  if not any(folder in Path(f.filename).resolve().parents for folder in ours)]
-        if frames:
-            print("Traceback of the policy's own code (most recent call last):", file=sys.stderr)
-            print("".join(traceback.format_list(frames)).rstrip("\n"), file=sys.stderr)
-    return _fail(f"{exc}; no output was written")
+def _policy_failed(exc) -> int:
+    """Exit 2 for a plugged-in policy that failed (``mpc.PolicyError``): the traceback of its own code, if it raised,
+    and its message; no output is written."""
+    frames, _, message = exc.report().rpartition("\n")
+    if frames:
+        print(frames, file=sys.stderr)
+    return _fail(f"{message}; no output was written")
 
 
 def _versions() -> dict:
