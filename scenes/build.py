@@ -13,7 +13,7 @@ from .geometry import (
     check_same_solid, check_united, closed_solid, given_solid, heights_below, lowest_top, signed_distance,
     union_solids, vec_text,
 )
-from .scene import Landmarks, Scene, SceneDescription
+from .scene import Landmarks, Scene, SceneDescription, SceneError
 from .usd import ROLE_ATTR, describe, scene_error
 
 INSIDE_TOLERANCE = 0.3
@@ -265,4 +265,13 @@ def load(path: str | os.PathLike, *, name: str | None = None, allow_composition_
     reference cycle, an asset that is not a layer) is refused, each problem named (layer, prim, arc), unless
     ``allow_composition_errors``: then it loads as USD composed it, with the problems in ``Scene.warnings``.
     """
-    return build_scene(describe(path, name=name, allow_composition_errors=allow_composition_errors))
+    try:
+        description = describe(path, name=name, allow_composition_errors=allow_composition_errors)
+    except SceneError as exc:
+        from .author import BUILTIN_NAMES
+
+        if str(exc).endswith(": no such file") and str(path) in BUILTIN_NAMES:
+            raise SceneError(f"{exc} ({path} is a built-in scene: scenes.load_builtin({str(path)!r}), or "
+                             f"scenes.resolve({str(path)!r}) for a built-in name or a path)") from None
+        raise
+    return build_scene(description)

@@ -845,3 +845,11 @@ def test_a_misspelt_required_attribute_is_refused_naming_the_typo(case1_file, tm
     with pytest.raises(scenes.SceneError, match=r"hemosuction:emitter:rate: missing \(required, of type float\); the "
                                                 r"prim has hemosuction:emitter:rat: misspelt\?"):
         scenes.load(path)
+
+
+def test_loading_a_built_in_name_as_a_file_points_to_load_builtin(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # no file named case1 here
+    with pytest.raises(scenes.SceneError, match=r"case1: no such file \(case1 is a built-in scene: "
+                                                r"scenes.load_builtin\('case1'\)"):
+        scenes.load("case1")
+    assert scenes.resolve("case1").name == "case1"
