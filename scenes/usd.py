@@ -672,11 +672,14 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
     cameras: list = []
     points: dict[str, list] = {role: [] for role in ("emitter", "suction", "flowEnd", "flowMiddle", "fixedEmission")}
     unassigned_cameras: list[str] = []
+    role_typos: list[str] = []  # "<prim> name = value" of look-alikes of hemosuction:role on prims without it
     for prim in Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)):
         attr = prim.GetAttribute(ROLE_ATTR)
         if not attr or not attr.HasAuthoredValue():
             if prim.IsA(UsdGeom.Camera):
                 unassigned_cameras.append(str(prim.GetPath()))
+            for typo in _near_misses(prim, ROLE_ATTR):
+                role_typos.append(f"<{prim.GetPath()}> {typo} = {prim.GetAttribute(typo).Get()!r}")
             continue
         role = reader.raw(prim, ROLE_ATTR, ("string",), "string", required=True)
         if role not in ROLES:
@@ -715,10 +718,11 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
     if all(m.role != "tissue" for m in meshes):
         raise scene_error(file, "/", ROLE_ATTR, 'no Mesh prim has role "tissue" (a scene needs at least one)')
     emitters, suctions = points["emitter"], points["suction"]
+    typo = f"; misspelt? {', '.join(role_typos)}" if role_typos else ""
     if not emitters:
-        raise scene_error(file, "/", ROLE_ATTR, 'no Xform has role "emitter" (a scene needs exactly one)')
+        raise scene_error(file, "/", ROLE_ATTR, f'no Xform has role "emitter" (a scene needs exactly one){typo}')
     if not suctions:
-        raise scene_error(file, "/", ROLE_ATTR, 'no Xform has role "suction" (a scene needs exactly one)')
+        raise scene_error(file, "/", ROLE_ATTR, f'no Xform has role "suction" (a scene needs exactly one){typo}')
     landmarks = Landmarks(
         flow_ends=[reader.world_translation(prim) for prim in points["flowEnd"]],
         flow_middle=reader.world_translation(points["flowMiddle"][0]) if points["flowMiddle"] else None,
@@ -749,6 +753,7 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
         notes += _unread_attribute_notes(file, stage.GetPrimAtPath(path), "endToEmitPath")
     if default_prim and not default_prim.GetAttribute(ROLE_ATTR):
         notes += _unread_attribute_notes(file, default_prim, None)
+    notes += [f"{file}: {t}: not {ROLE_ATTR}, so the prim takes no part (misspelt?)" for t in role_typos]
     if not cameras and unassigned_cameras:
         notes.append(f"{file}: <{unassigned_cameras[0]}> is a UsdGeom.Camera without {ROLE_ATTR} = \"camera\", so it "
                      "is not the scene's camera; the scene looks straight down over the domain (give the prim the "

@@ -853,3 +853,16 @@ def test_loading_a_built_in_name_as_a_file_points_to_load_builtin(tmp_path, monk
                                                 r"scenes.load_builtin\('case1'\)"):
         scenes.load("case1")
     assert scenes.resolve("case1").name == "case1"
+
+
+def test_a_misspelt_role_is_named(case1_file, tmp_path):
+    """A prim whose hemosuction:role is misspelt takes no part: the scene says which prim and what it has."""
+    path = edited(case1_file, tmp_path, _rename("/Cavity/Landmarks/FlowEnd1", "hemosuction:role", "hemosuction:Role"))
+    scene = scenes.load(path)
+    assert scene.name == "edited"
+    assert any("</Cavity/Landmarks/FlowEnd1> hemosuction:Role = 'flowEnd': not hemosuction:role, so the prim takes "
+               "no part (misspelt?)" in w for w in scene.warnings), scene.warnings
+    path = edited(case1_file, tmp_path, _rename(E, "hemosuction:role", "hemosuction:rol"), "e.usda")
+    with pytest.raises(scenes.SceneError, match=r"no Xform has role \"emitter\" .*misspelt\? </Cavity/Emitter> "
+                                                r"hemosuction:rol = 'emitter'"):
+        scenes.load(path)
