@@ -184,7 +184,8 @@ def test_changed_settings_are_refused(bench, capsys):
     (["--policies", "mpc,_plugin_policy:ActTakesTwo"], "ActTakesTwo.act cannot be called as an episode calls it"),
     (["--policies", "_plugin_policy:NeedsConfig"], "NeedsConfig requires config_file, which an episode cannot give"),
     (["--cavities", "trough-01,trough-99"], "--cavities: unknown trough-99; suite 'standard' has trough-01"),
-    (["--suite", "nope"], "--suite: no suite 'nope'; suites: standard"),
+    (["--suite", "nope"], "--suite: no suite 'nope' and no such folder; suites: standard, or a folder of USD "
+                          "stages"),
     (["--address", "auto"], "--address is for --backend ray"),
 ])
 def test_bad_input_is_refused_before_any_work(tmp_path, capsys, change, message):
@@ -340,3 +341,49 @@ def test_runs_whose_tip_went_into_the_tissue_are_counted_and_reported(bench):
     spec = SimpleNamespace(key=records[0]["key"], policy=policy, seed=records[0]["seed"])
     line = bm.progress_line(spec, records[0], None, 1, 1)
     assert line.endswith("the tip inside the tissue at 7 steps, up to 0.40 cm")
+
+
+def test_a_folder_of_ones_own_stages_is_a_suite(tmp_path, capsys, monkeypatch):
+    """--suite DIR scores a user's own stages, named by their stems; the journal names the folder by its absolute
+    path (a relative path resumes it); the benchmark folder keeps a flattened copy of each stage, and a stage edited
+    since its runs is refused before anything is written."""
+    from hemosuction.scenes import load
+    from hemosuction.scenes.procedural import write_cavity
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    write_cavity("bowl", 3, mine / "my_bowl.usda")
+    write_cavity("trough", 2, mine / "my_trough.usda", meters_per_unit=0.001, up_axis="Z")
+    (mine / "notes.txt").write_text("not a stage")
+    out = tmp_path / "b"
+    args = ["--policies", "fixed-middle", "--out", out, *TINY]
+    assert benchmark("run", "--suite", mine, *args) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["suite"] == str(mine.resolve()) and summary["cavities"] == ["my_bowl", "my_trough"]
+    assert summary["generator"] is None  # no procedural generator behind these
+    for name in ("my_bowl", "my_trough"):  # the copy is the stage, composed into one layer
+        assert load(out / "cavities" / f"{name}.usda").solid_hash == load(mine / f"{name}.usda").solid_hash
+    monkeypatch.chdir(tmp_path)
+    capsys.readouterr()
+    assert benchmark("run", "--suite", "mine", *args) == 0
+    assert "2 already in" in capsys.readouterr().out
+    journal = (out / "runs.jsonl").read_text()
+    text = (mine / "my_bowl.usda").read_text()
+    (mine / "my_bowl.usda").write_text(text.replace("hemosuction:emitter:speed = ", "hemosuction:emitter:speed = 1"))
+    assert benchmark("run", "--suite", "mine", *args) == 2
+    assert f"{(mine / 'my_bowl.usda').resolve()} has changed since the runs in" in capsys.readouterr().err
+    assert (out / "runs.jsonl").read_text() == journal
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda d: None, "the folder holds no USD stage"),
+    (lambda d: (d / "a.usda").write_text("#usda 1.0\n"), "a stage does not load:"),
+    (lambda d: [(d / "a.usda").write_text("#usda 1.0\n"), (d / "a.usd").write_text("#usda 1.0\n")],
+     "a.usd and a.usda would be the same cavity 'a'"),
+])
+def test_a_bad_folder_suite_is_refused_before_any_work(tmp_path, capsys, make, message):
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    make(folder)
+    assert benchmark("run", "--suite", folder, "--policies", "fixed-middle", "--out", tmp_path / "b", *TINY) == 2
+    assert message in capsys.readouterr().err and not (tmp_path / "b").exists()

@@ -1,8 +1,10 @@
-"""The scored benchmark (issue 15): every cavity of a procedural suite × every policy × every seed, scored.
+"""The scored benchmark (issue 15): every cavity of a suite (procedural, or a folder of stages) × every policy × every
+seed, scored.
 
 A benchmark is made of the experiments' unit of work (``tools.experiment``): each (cavity, policy, seed) is a
 ``RunSpec`` whose scene is the cavity's stage ``OUT/cavities/NAME.usda`` (written once from its
-``scenes.procedural.CavitySpec``; a stage already there is kept, since the journal's runs ran on it), run by
+``scenes.procedural.CavitySpec``, or flattened from a folder suite's own stage, ``StageCavity``; a stage already there
+is kept, since the journal's runs ran on it, and a folder suite's stage edited since is refused), run by
 ``experiment.run_spec`` from an empty cavity (the warm-up, the policy's start, the control steps) through
 ``experiment.execute`` (in this process, a process pool or Ray; MPC seeds of one cavity optionally batched as the
 worlds of one model), its record appended to the journal ``OUT/runs.jsonl`` (``experiment.Journal``) as it
@@ -77,14 +79,76 @@ class BenchmarkError(ValueError):
 
 # ------------------------------------------------------------------------------------------------- selection
 
-def select_cavities(suite: str, names: list[str] | None = None) -> list:
-    """The ``CavitySpec``s of ``suite`` (``scenes.procedural.SUITES``) in the suite's order, all of them or those in
-    ``names``. An unknown suite or cavity raises ``BenchmarkError`` naming the flag and listing the choices."""
+STAGE_SUFFIXES = (".usda", ".usd", ".usdc", ".usdz")
+"""The files a folder suite takes as its cavities."""
+
+
+@dataclass(frozen=True)
+class StageCavity:
+    """A cavity of a folder suite (``--suite DIR``): a user's own USD stage, scored as it stands."""
+
+    name: str
+    """The file's stem."""
+    source: Path
+    """The stage [absolute path]."""
+
+    def flattened(self) -> str:
+        """The stage with its sublayers and references composed into one layer, as text (what the benchmark runs)."""
+        from pxr import Usd
+
+        return Usd.Stage.Open(str(self.source)).Flatten().ExportToString()
+
+    def write(self, folder: str | os.PathLike) -> Path:
+        """``folder/NAME.usda``: the stage flattened (so the benchmark folder holds what its runs ran on)."""
+        path = Path(folder) / f"{self.name}.usda"
+        with atomic_path(path) as tmp:
+            tmp.write_text(self.flattened(), encoding="utf-8")
+        return path
+
+
+def suite_label(suite: str) -> str:
+    """How the journal and the reports name ``--suite``: a named suite as it is, a folder by its absolute path."""
     from hemosuction.scenes.procedural import SUITES
 
-    if suite not in SUITES:
-        raise BenchmarkError(f"--suite: no suite {suite!r}; suites: {', '.join(SUITES)}")
-    specs = list(SUITES[suite])
+    return suite if suite in SUITES or not Path(suite).is_dir() else str(Path(suite).resolve())
+
+
+def folder_cavities(folder: str | os.PathLike) -> list[StageCavity]:
+    """The stages of a folder suite (``STAGE_SUFFIXES``), by name, each loaded and checked first; ``BenchmarkError``
+    naming the file and the problem (``scenes.SceneError``), a folder without stages, or two of one name."""
+    from hemosuction.scenes import SceneError, load
+
+    folder = Path(folder)
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in STAGE_SUFFIXES and p.is_file())
+    if not files:
+        raise BenchmarkError(f"--suite {folder}: the folder holds no USD stage ({', '.join(STAGE_SUFFIXES)})")
+    seen: dict[str, Path] = {}
+    for f in files:
+        if f.stem in seen:
+            raise BenchmarkError(f"--suite {folder}: {seen[f.stem].name} and {f.name} would be the same cavity "
+                                 f"{f.stem!r}; rename one")
+        seen[f.stem] = f
+    for f in files:
+        try:
+            load(f)
+        except SceneError as exc:
+            raise BenchmarkError(f"--suite {folder}: a stage does not load: {exc}") from None
+    return [StageCavity(name=f.stem, source=f.resolve()) for f in files]
+
+
+def select_cavities(suite: str, names: list[str] | None = None) -> list:
+    """The cavities of ``suite``: the ``CavitySpec``s of a named suite (``scenes.procedural.SUITES``) in its order,
+    or a folder's stages (``folder_cavities``) by name; all of them or those in ``names``. An unknown suite or
+    cavity raises ``BenchmarkError`` naming the flag and listing the choices."""
+    from hemosuction.scenes.procedural import SUITES
+
+    if suite in SUITES:
+        specs = list(SUITES[suite])
+    elif Path(suite).is_dir():
+        specs = folder_cavities(suite)
+    else:
+        raise BenchmarkError(f"--suite: no suite {suite!r} and no such folder; suites: {', '.join(SUITES)}, or a "
+                             "folder of USD stages")
     if names is None:
         return specs
     known = [s.name for s in specs]
@@ -143,7 +207,9 @@ def journal_config(suite: str, settings: dict, device: str) -> dict:
     the physics."""
     from hemosuction.scenes.procedural import GENERATOR_VERSION
 
-    return {"kind": KIND, "suite": suite, "generator": GENERATOR_VERSION,
+    from hemosuction.scenes.procedural import SUITES
+
+    return {"kind": KIND, "suite": suite, "generator": GENERATOR_VERSION if suite in SUITES else None,
             "settings": {k: settings[k] for k in sorted(settings)}, "device": device, "sim": ex.physics_config(),
             "format": FORMAT}
 
@@ -158,6 +224,11 @@ def write_cavities(folder: str | os.PathLike, cavities: list) -> dict[str, Path]
     """``folder/cavities/NAME.usda`` for each ``CavitySpec`` (absolute paths, by name), written atomically
     (``CavitySpec.write``) unless already there: a stage the journal's runs ran on is kept as it is."""
     where = Path(folder) / CAVITY_FOLDER
+    for spec in cavities:  # a folder suite's stage edited since the runs: refused before anything is written
+        path = where / f"{spec.name}.usda"
+        if isinstance(spec, StageCavity) and path.is_file() and path.read_text(encoding="utf-8") != spec.flattened():
+            raise BenchmarkError(f"--suite: {spec.source} has changed since the runs in {folder} (they ran on "
+                                 f"{path}); score it in a new --out folder, or give it a new file name")
     where.mkdir(parents=True, exist_ok=True)
     paths = {}
     for spec in cavities:
@@ -698,7 +769,8 @@ def progress_line(spec, record: dict | None, error: str | None, done: int, total
 
 
 __all__ = [
-    "CAVITY_FOLDER", "CELL_METRICS", "JOURNAL", "KIND", "OUTPUTS", "TIE_TOLERANCE", "BenchmarkError", "Plan",
+    "CAVITY_FOLDER", "CELL_METRICS", "JOURNAL", "KIND", "OUTPUTS", "STAGE_SUFFIXES", "TIE_TOLERANCE",
+    "BenchmarkError", "Plan", "StageCavity", "folder_cavities", "suite_label",
     "benchmark_summary", "cavity_name", "check_plugin", "format_report", "journal_config", "load_benchmark",
     "parse_names", "parse_policies", "particle_volume", "plan_benchmark", "plot_curves", "plot_residuals",
     "progress_line", "run_plan", "run_scores", "select_cavities", "stat_text", "summarize_benchmark",

@@ -1,6 +1,6 @@
-"""``hemosuction benchmark``: score policies on a suite of procedural cavities (``tools.benchmark``).
+"""``hemosuction benchmark``: score policies on a suite of cavities, procedural or your own (``tools.benchmark``).
 
-    hemosuction benchmark run --suite NAME --policies P,P,… --out DIR [--runs N] [--seed S] [--cavities C,C,…]
+    hemosuction benchmark run --suite NAME|DIR --policies P,P,… --out DIR [--runs N] [--seed S] [--cavities C,C,…]
                               [--batch B] [--backend pool|ray] [--workers W] [--address ADDR] [--device D]
                               [--preset paper|quick] [--warmup …] [--steps …] [--horizon …] [--iterations …]
                               [--start-samples …] [--lookahead …]
@@ -65,7 +65,10 @@ def register(subparsers) -> None:
             "  hemosuction benchmark run --suite standard --policies mpc,mpc-global --runs 3 --batch 3 \\\n"
             "      --device cuda:0 --out out/gpu"),
     )
-    r.add_argument("--suite", required=True, metavar="NAME", help="the suite of cavities, e.g. standard (24)")
+    r.add_argument("--suite", required=True, metavar="NAME|DIR",
+                   help="the suite of cavities: a named one, e.g. standard (24 procedural cavities), or a folder of "
+                   "your own USD stages (each file a cavity, named by its stem; each is checked before any run, and "
+                   "the benchmark folder keeps a flattened copy of what it ran on)")
     r.add_argument("--policies", required=True, metavar="P,…",
                    help=f"comma list of {', '.join(POLICY_NAMES)} (all: these six) and plug-ins module:Class (the "
                         "module importable, e.g. on PYTHONPATH; see mpc.episode.plugin_policies)")
@@ -108,6 +111,7 @@ def _run(args: argparse.Namespace) -> int:
 
     try:
         cavities = bm.select_cavities(args.suite, None if args.cavities is None else bm.parse_names(args.cavities))
+        args.suite = bm.suite_label(args.suite)  # a folder by its absolute path, in the journal and the reports
         policies = bm.parse_policies(args.policies)
     except bm.BenchmarkError as exc:
         return _fail("run", str(exc))
@@ -152,7 +156,7 @@ def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> in
     try:
         plan = bm.plan_benchmark(args.out, suite=args.suite, cavities=cavities, policies=policies, seeds=seeds,
                                  settings=settings, device=device)
-    except ex.JournalError as exc:
+    except (ex.JournalError, bm.BenchmarkError) as exc:
         return _fail("run", str(exc))
     except SceneError as exc:
         return _fail("run", f"a cavity's stage in {args.out / bm.CAVITY_FOLDER} does not load: {exc}")
