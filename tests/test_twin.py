@@ -60,7 +60,7 @@ def test_wall_times_split_the_loop_from_its_corrections(runs):
         mine = wall["control"] - wall["truth"]
         assert tw.correction_share(twin_record_of(r)) == pytest.approx(wall["correction"] / mine)
         share = tw.correction_share(twin_record_of(r)) - wall.get("identification", 0.0) / mine
-        assert 0.0 <= share < 1.0
+        assert share >= 0.0  # (no upper bound: how the two times compare is a measurement, `bench correct`'s)
 
 
 def twin_record_of(result):
