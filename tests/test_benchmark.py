@@ -344,9 +344,9 @@ def test_runs_whose_tip_went_into_the_tissue_are_counted_and_reported(bench):
 
 
 def test_a_folder_of_ones_own_stages_is_a_suite(tmp_path, capsys, monkeypatch):
-    """--suite DIR scores a user's own stages, named by their stems; the journal names the folder by its absolute
-    path (a relative path resumes it); the benchmark folder keeps a flattened copy of each stage, and a stage edited
-    since its runs is refused before anything is written."""
+    """--suite DIR scores a user's own stages, named by their stems (hidden files left out); the journal names the
+    folder by its name (another path to it, or the folder moved, resumes it); the benchmark folder keeps a flattened
+    copy of each stage, and a stage edited since its runs is refused before anything is written."""
     from hemosuction.scenes import load
     from hemosuction.scenes.procedural import write_cavity
 
@@ -355,15 +355,19 @@ def test_a_folder_of_ones_own_stages_is_a_suite(tmp_path, capsys, monkeypatch):
     write_cavity("bowl", 3, mine / "my_bowl.usda")
     write_cavity("trough", 2, mine / "my_trough.usda", meters_per_unit=0.001, up_axis="Z")
     (mine / "notes.txt").write_text("not a stage")
+    (mine / ".my_bowl.usda.swp.usda").write_text("an editor's")
     out = tmp_path / "b"
     args = ["--policies", "fixed-middle", "--out", out, *TINY]
     assert benchmark("run", "--suite", mine, *args) == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["suite"] == str(mine.resolve()) and summary["cavities"] == ["my_bowl", "my_trough"]
+    assert summary["suite"] == "mine/" and summary["cavities"] == ["my_bowl", "my_trough"]
     assert summary["generator"] is None  # no procedural generator behind these
     for name in ("my_bowl", "my_trough"):  # the copy is the stage, composed into one layer
         assert load(out / "cavities" / f"{name}.usda").solid_hash == load(mine / f"{name}.usda").solid_hash
-    monkeypatch.chdir(tmp_path)
+    moved = tmp_path / "elsewhere" / "mine"
+    mine.rename(moved.parent.mkdir() or moved)
+    mine = moved
+    monkeypatch.chdir(mine.parent)
     capsys.readouterr()
     assert benchmark("run", "--suite", "mine", *args) == 0
     assert "2 already in" in capsys.readouterr().out
@@ -377,9 +381,12 @@ def test_a_folder_of_ones_own_stages_is_a_suite(tmp_path, capsys, monkeypatch):
 
 @pytest.mark.parametrize("make, message", [
     (lambda d: None, "the folder holds no USD stage"),
-    (lambda d: (d / "a.usda").write_text("#usda 1.0\n"), "a stage does not load:"),
+    (lambda d: (d / "a.usda").write_text("#usda 1.0\n"), "1 problem:\n  "),
     (lambda d: [(d / "a.usda").write_text("#usda 1.0\n"), (d / "a.usd").write_text("#usda 1.0\n")],
      "a.usd and a.usda would be the same cavity 'a'"),
+    (lambda d: [(d / "a.usda").write_text("#usda 1.0\n"), (d / "b.usda").write_text("#usda 1.0\n")],
+     "2 problems:"),  # every bad stage named at once
+    (lambda d: (d / "x.usda").symlink_to(d / "nowhere.usda"), "x.usda: not a readable file (a broken link?)"),
 ])
 def test_a_bad_folder_suite_is_refused_before_any_work(tmp_path, capsys, make, message):
     folder = tmp_path / "mine"
@@ -387,3 +394,10 @@ def test_a_bad_folder_suite_is_refused_before_any_work(tmp_path, capsys, make, m
     make(folder)
     assert benchmark("run", "--suite", folder, "--policies", "fixed-middle", "--out", tmp_path / "b", *TINY) == 2
     assert message in capsys.readouterr().err and not (tmp_path / "b").exists()
+
+
+def test_a_file_as_the_suite_is_refused_as_a_file(tmp_path, capsys):
+    stage = tmp_path / "one.usda"
+    stage.write_text("#usda 1.0\n")
+    assert benchmark("run", "--suite", stage, "--policies", "fixed-middle", "--out", tmp_path / "b", *TINY) == 2
+    assert f"--suite {stage}: a file, not a folder" in capsys.readouterr().err

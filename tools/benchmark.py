@@ -96,7 +96,9 @@ class StageCavity:
         """The stage with its sublayers and references composed into one layer, as text (what the benchmark runs)."""
         from pxr import Usd
 
-        return Usd.Stage.Open(str(self.source)).Flatten().ExportToString()
+        layer = Usd.Stage.Open(str(self.source)).Flatten()
+        layer.documentation = f"hemosuction benchmark: the cavity {self.name}, its stage flattened"  # not its path
+        return layer.ExportToString()
 
     def write(self, folder: str | os.PathLike) -> Path:
         """``folder/NAME.usda``: the stage flattened (so the benchmark folder holds what its runs ran on)."""
@@ -107,32 +109,43 @@ class StageCavity:
 
 
 def suite_label(suite: str) -> str:
-    """How the journal and the reports name ``--suite``: a named suite as it is, a folder by its absolute path."""
+    """How the journal and the reports name ``--suite``: a named suite as it is, a folder by its name and a slash
+    (``mine/``): the stages' content, checked cavity by cavity (``write_cavities``), is what ties a benchmark folder
+    to them, so the folder may move."""
     from hemosuction.scenes.procedural import SUITES
 
-    return suite if suite in SUITES or not Path(suite).is_dir() else str(Path(suite).resolve())
+    return suite if suite in SUITES or not Path(suite).is_dir() else Path(suite).resolve().name + "/"
 
 
 def folder_cavities(folder: str | os.PathLike) -> list[StageCavity]:
-    """The stages of a folder suite (``STAGE_SUFFIXES``), by name, each loaded and checked first; ``BenchmarkError``
-    naming the file and the problem (``scenes.SceneError``), a folder without stages, or two of one name."""
+    """The stages of a folder suite (``STAGE_SUFFIXES``, any case; hidden files and subfolders left out), by name,
+    each loaded and checked first; ``BenchmarkError`` naming every file that does not load (``scenes.SceneError``),
+    is not a readable file (a broken link), or shares its name with another, or a folder without stages."""
     from hemosuction.scenes import SceneError, load
 
     folder = Path(folder)
-    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in STAGE_SUFFIXES and p.is_file())
-    if not files:
+    entries = sorted(p for p in folder.iterdir() if p.suffix.lower() in STAGE_SUFFIXES and not p.name.startswith("."))
+    files = [p for p in entries if p.is_file()]
+    problems = [f"{p}: not a readable file (a broken link?)" for p in entries if not p.is_file() and not p.is_dir()]
+    if not entries:
         raise BenchmarkError(f"--suite {folder}: the folder holds no USD stage ({', '.join(STAGE_SUFFIXES)})")
     seen: dict[str, Path] = {}
     for f in files:
         if f.stem in seen:
-            raise BenchmarkError(f"--suite {folder}: {seen[f.stem].name} and {f.name} would be the same cavity "
-                                 f"{f.stem!r}; rename one")
-        seen[f.stem] = f
+            problems.append(f"{seen[f.stem].name} and {f.name} would be the same cavity {f.stem!r}; rename one")
+        seen.setdefault(f.stem, f)
     for f in files:
         try:
             load(f)
         except SceneError as exc:
-            raise BenchmarkError(f"--suite {folder}: a stage does not load: {exc}") from None
+            text = str(exc)
+            if "--allow-composition-errors" in text:  # a flag of hemosuction run, not of the benchmark
+                text = text.split("\n(USD could not compose")[0] + ("\n(USD could not compose the stage as written; "
+                                                                    "the benchmark scores only stages that do)")
+            problems.append(text)
+    if problems:
+        raise BenchmarkError(f"--suite {folder}: {len(problems)} problem{'s' if len(problems) > 1 else ''}:\n  "
+                             + "\n  ".join(problems))
     return [StageCavity(name=f.stem, source=f.resolve()) for f in files]
 
 
@@ -146,6 +159,9 @@ def select_cavities(suite: str, names: list[str] | None = None) -> list:
         specs = list(SUITES[suite])
     elif Path(suite).is_dir():
         specs = folder_cavities(suite)
+    elif Path(suite).exists():
+        raise BenchmarkError(f"--suite {suite}: a file, not a folder; give the folder that holds your stages (each "
+                             "file a cavity), or a named suite")
     else:
         raise BenchmarkError(f"--suite: no suite {suite!r} and no such folder; suites: {', '.join(SUITES)}, or a "
                              "folder of USD stages")
@@ -228,7 +244,7 @@ def write_cavities(folder: str | os.PathLike, cavities: list) -> dict[str, Path]
         path = where / f"{spec.name}.usda"
         if isinstance(spec, StageCavity) and path.is_file() and path.read_text(encoding="utf-8") != spec.flattened():
             raise BenchmarkError(f"--suite: {spec.source} has changed since the runs in {folder} (they ran on "
-                                 f"{path}); score it in a new --out folder, or give it a new file name")
+                                 f"{path}); score it in a new --out folder, or as a new cavity (a new file stem)")
     where.mkdir(parents=True, exist_ok=True)
     paths = {}
     for spec in cavities:
@@ -471,6 +487,10 @@ def _settings_line(summary: dict) -> str:
     return text + ("" if diff else " (the paper's)")
 
 
+def _count(n: int, one: str, many: str) -> str:
+    return f"{n} {one if n == 1 else many}"
+
+
 def format_report(summary: dict, *, detail: bool = True) -> str:
     """The benchmark as Markdown: a title with the selection and settings; per policy its median, mean and worst
     residual and wins; a row per cavity with each policy's mean residual (± std over seeds; the cavity's lowest in
@@ -478,7 +498,8 @@ def format_report(summary: dict, *, detail: bool = True) -> str:
     cavities, policies = summary["cavities"], [p for p in summary["policies"] if p in summary["totals"]]
     results, totals = summary["results"], summary["totals"]
     seeds = summary["seeds"]
-    lines = [f"# Benchmark `{summary['suite']}`: {len(cavities)} cavities × {len(summary['policies'])} policies × "
+    lines = [f"# Benchmark `{summary['suite']}`: {_count(len(cavities), 'cavity', 'cavities')} × "
+             f"{_count(len(summary['policies']), 'policy', 'policies')} × "
              f"{len(seeds)} seed(s)", "",
              f"- seeds {', '.join(map(str, seeds))}; device {summary['device']}"
              + (f"; preset {summary['preset']}" if summary.get("preset") else ""),

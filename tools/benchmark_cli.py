@@ -163,7 +163,9 @@ def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> in
     journal = plan.journal
     where = (f"Ray at {args.address}" if args.address else "a local Ray instance") if args.backend == "ray" else (
         f"a pool of {args.workers} processes" if args.workers > 1 else "this process")
-    print(f"{_PROG} run: suite {args.suite}, {len(plan.cavities)} cavities × {len(policies)} policies × "
+    n_cav, n_pol = len(plan.cavities), len(policies)
+    print(f"{_PROG} run: suite {args.suite}, {n_cav} {'cavity' if n_cav == 1 else 'cavities'} × {n_pol} "
+          f"{'policy' if n_pol == 1 else 'policies'} × "
           f"{len(seeds)} seed(s) {seeds[0]}…{seeds[-1]} = {len(plan.specs)} runs, {len(plan.specs) - plan.todo} "
           f"already in {journal.path}; {plan.todo} to run on {where}, device {device}, preset {args.preset}; "
           f"{settings['warmup']} warm-up + {settings['steps']} control steps", flush=True)
@@ -181,8 +183,10 @@ def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> in
                                batch=args.batch, progress=sys.stderr.isatty(),
                                on_record=lambda *a: print(bm.progress_line(*a, volume=volume), flush=True))
     except KeyboardInterrupt:
-        print(f"{_PROG} run: interrupted; {len(journal)} finished run(s) are kept in {journal.path} (run the same "
-              "command to go on and write the summary)", file=sys.stderr)
+        kept = (f"{len(journal)} finished run(s) are kept in {journal.path}" if len(journal) else
+                "no run had finished")
+        print(f"{_PROG} run: interrupted; {kept} (run the same command to go on and write the summary)",
+              file=sys.stderr)
         return 130
     names = bm.run_names(plan.specs)
     for key, error in progress.failed.items():
