@@ -396,8 +396,8 @@ DOMAIN_ATTRIBUTES = ("hemosuction:domainMin", "hemosuction:domainMax")
 """What the default prim reads (whatever its role)."""
 
 
-def _all_attributes() -> list[str]:
-    return [ROLE_ATTR, *DOMAIN_ATTRIBUTES, *(a for names in ATTRIBUTES.values() for a in names)]
+KNOWN_ATTRIBUTES = frozenset([ROLE_ATTR, *DOMAIN_ATTRIBUTES, *(a for names in ATTRIBUTES.values() for a in names)])
+"""Every ``hemosuction:`` attribute some prim reads."""
 
 
 def _closest(name: str, names: list[str], n: int = 1) -> list[str]:
@@ -411,9 +411,8 @@ def _closest(name: str, names: list[str], n: int = 1) -> list[str]:
 
 def _near_misses(prim, name: str) -> list[str]:
     """The prim's authored ``hemosuction:`` attributes that no role reads and that look like ``name``."""
-    known = set(_all_attributes())
     authored = [a.GetName() for a in prim.GetAuthoredAttributes()
-                if a.GetName().startswith("hemosuction:") and a.GetName() not in known]
+                if a.GetName().startswith("hemosuction:") and a.GetName() not in KNOWN_ATTRIBUTES]
     return _closest(name, authored, n=2)
 
 
