@@ -103,6 +103,8 @@ def clamp_into_domain(y: wp.vec3, domain_lo: wp.vec3, domain_hi: wp.vec3, radius
 # the same order), so the forward pass needs no second launch; the tape runs ``apply_contacts``'s adjoint.
 @wp.kernel(module=DISCRETE_MODULE)
 def find_contacts(
+    # Range:
+    first: int,
     # Model:
     mesh: wp.uint64,
     mesh_points: wp.array(dtype=wp.vec3),
@@ -120,7 +122,7 @@ def find_contacts(
     contact_kind_out: wp.array2d(dtype=int),
     particle_x_out: wp.array(dtype=wp.vec3),
 ):
-    i = wp.tid()
+    i = first + wp.tid()
     for k in range(CONTACT_SLOTS):
         contact_face_out[i, k] = -1
         contact_kind_out[i, k] = CONTACT_NONE
@@ -545,6 +547,8 @@ def trace_wall_contacts(
 # computeBoundaryCollision on the distance grid, the discrete part (``trace_wall_contacts``), for every particle.
 @wp.kernel(module=DISCRETE_MODULE)
 def find_wall_contacts(
+    # Range:
+    first: int,
     # Model:
     sdf: wp.array3d(dtype=float),
     origin: wp.vec3,
@@ -564,7 +568,7 @@ def find_wall_contacts(
     contact_point_out: wp.array(dtype=wp.vec3),
     particle_x_out: wp.array(dtype=wp.vec3),
 ):
-    i = wp.tid()
+    i = first + wp.tid()
     trace_wall_contacts(sdf, origin, cell, particle_radius, domain_lo, domain_hi, wall_friction, smooth_normals,
                         particle_x_prev_in, particle_x_in, particle_status_in, contact_kind_out, contact_normal_out,
                         contact_point_out, particle_x_out, i)

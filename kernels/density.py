@@ -142,6 +142,8 @@ def replay_sum_density_row(
 # computeDensityConstraintMultiplier, part 1 (``sum_density_row``) with ``threads_per_row`` threads a particle.
 @wp.kernel(module=MODULE)
 def accumulate_density(
+    # Range:
+    first: int,
     # Model:
     kernel_radius: float,
     particle_mass: float,
@@ -161,7 +163,8 @@ def accumulate_density(
     grad_self_out: wp.array2d(dtype=wp.vec3),
     grad_sq_out: wp.array2d(dtype=float),
 ):
-    i, t = wp.tid()
+    row, t = wp.tid()
+    i = first + row
     sum_density_row(kernel_radius, particle_mass, rest_density, self_weight, threads_per_row, apply_delta,
                     particle_x_in, delta_in, particle_status_in, neighbor_list_in, neighbor_count_in, particle_x_out,
                     density_out, grad_self_out, grad_sq_out, i, t)
@@ -173,6 +176,8 @@ def accumulate_density(
 # on a GPU the pass would be one more graph node. Its adjoint is part of ``accumulate_density_backward``.
 @wp.kernel(module=MODULE)
 def compute_lambdas(
+    # Range:
+    first: int,
     # Model:
     rest_density: float,
     relaxation: float,
@@ -185,7 +190,7 @@ def compute_lambdas(
     # Out:
     lambda_out: wp.array(dtype=float),
 ):
-    i = wp.tid()
+    i = first + wp.tid()
     lambda_out[i] = compute_lambda(rest_density, relaxation, particle_status_in, density_in, grad_self_in, grad_sq_in,
                                    threads_per_row, i)
 
@@ -284,6 +289,8 @@ def replay_sum_delta_row(
 # solveDensityConstraint (``sum_delta_row``) with ``threads_per_row`` threads a particle.
 @wp.kernel(module=MODULE)
 def accumulate_delta(
+    # Range:
+    first: int,
     # Model:
     kernel_radius: float,
     particle_mass: float,
@@ -306,7 +313,8 @@ def accumulate_delta(
     lambda_out: wp.array(dtype=float),
     delta_out: wp.array2d(dtype=wp.vec3),
 ):
-    i, t = wp.tid()
+    row, t = wp.tid()
+    i = first + row
     sum_delta_row(kernel_radius, particle_mass, rest_density, relaxation, scorr_k, scorr_dq, scorr_n, threads_per_row,
                   particle_x_in, particle_status_in, density_in, grad_self_in, grad_sq_in, lambda_in, neighbor_list_in,
                   neighbor_count_in, lambda_out, delta_out, i, t)
@@ -316,13 +324,15 @@ def accumulate_delta(
 # array (the input is never written). Earlier iterations apply it inside the next ``accumulate_density``.
 @wp.kernel(module=MODULE)
 def apply_delta(
+    # Range:
+    first: int,
     # State in:
     particle_x_in: wp.array(dtype=wp.vec3),
     delta_in: wp.array2d(dtype=wp.vec3),
     # Out:
     particle_x_out: wp.array(dtype=wp.vec3),
 ):
-    i = wp.tid()
+    i = first + wp.tid()
     particle_x_out[i] = corrected_position(particle_x_in, delta_in, 1, delta_in.shape[1], i)
 
 

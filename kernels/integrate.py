@@ -66,6 +66,8 @@ def emitted_particle(
 # Emission (``emitted_particle``) into a copy of the state (never the input); advances the step counter.
 @wp.kernel(module=MODULE)
 def emit_particles(
+    # Range:
+    first: int,
     # Model:
     particles_per_world: int,
     emitters: wp.array(dtype=EmitterData),
@@ -81,7 +83,7 @@ def emit_particles(
     particle_v_out: wp.array(dtype=wp.vec3),
     particle_status_out: wp.array(dtype=int),
 ):
-    i = wp.tid()
+    i = first + wp.tid()
     step = sim_step_in[0]
     if i == 0:
         sim_step_out[0] = step + 1
@@ -103,6 +105,8 @@ def predicted_position(gravity: wp.vec3, dt: float, x: wp.vec3, v: wp.vec3, stat
 # Alg. 1 lines 1–2: v_i ← v_i + Δt g, x*_i ← x_i + Δt v_i for the active particles.
 @wp.kernel(module=MODULE)
 def predict_positions(
+    # Range:
+    first: int,
     # Model:
     gravity: wp.vec3,
     dt: float,
@@ -113,7 +117,7 @@ def predict_positions(
     # Out:
     particle_x_out: wp.array(dtype=wp.vec3),
 ):
-    i = wp.tid()
+    i = first + wp.tid()
     particle_x_out[i] = predicted_position(gravity, dt, particle_x_in[i], particle_v_in[i], particle_status_in[i])
 
 
@@ -172,6 +176,8 @@ def updated_particle_adjoint(dt: float, max_speed: float, y_goal: float, x: wp.v
 # Alg. 1 lines 10–11 (``updated_particle``) for every particle.
 @wp.kernel(module=MODULE)
 def update_velocities(
+    # Range:
+    first: int,
     # Model:
     dt: float,
     max_speed: float,
@@ -186,7 +192,7 @@ def update_velocities(
     particle_v_out: wp.array(dtype=wp.vec3),
     particle_status_out: wp.array(dtype=int),
 ):
-    i = wp.tid()
+    i = first + wp.tid()
     x, v, status = updated_particle(dt, max_speed, y_goal, particle_x_in[i], particle_x_pred_in[i], particle_v_in[i],
                                     particle_status_in[i])
     particle_x_out[i] = x

@@ -193,6 +193,8 @@ def find_neighbor_row(
 # FindNeighboringParticles (``find_neighbor_row``) with ``threads_per_row`` threads a particle.
 @wp.kernel(module=DISCRETE_MODULE)
 def find_neighbors(
+    # Range:
+    first: int,
     # Model:
     origin: wp.vec3,
     inv_cell: float,
@@ -214,7 +216,8 @@ def find_neighbors(
     neighbor_found_out: wp.array2d(dtype=int),
     neighbor_overflow_out: wp.array(dtype=int),
 ):
-    i, t = wp.tid()
+    row, t = wp.tid()
+    i = first + row
     find_neighbor_row(origin, inv_cell, dims, table_size, hashed, particles_per_world, search_radius, threads_per_row, sort_in_place, particle_x_in, particle_cell_in, cell_start_in, cell_count_in, cell_particles_in, neighbor_found_count_out, neighbor_found_out, neighbor_overflow_out, i, t)
 
 

@@ -121,6 +121,8 @@ def suction_displacement_adjoint(
 # nozzle of world w at nozzle_x[nozzle_row, w] (a row per horizon step when a rollout records a trajectory).
 @wp.kernel(module=MODULE)
 def apply_suction(
+    # Range:
+    first: int,
     # Model:
     particles_per_world: int,
     strength: float,
@@ -139,7 +141,7 @@ def apply_suction(
     # Out:
     particle_x_out: wp.array(dtype=wp.vec3),
 ):
-    i = wp.tid()
+    i = first + wp.tid()
     x = particle_x_in[i]
     if particle_status_in[i] == STATUS_ACTIVE:
         e = nozzle_x_in[nozzle_row, i // particles_per_world]

@@ -24,7 +24,7 @@ from typing import Callable
 
 import numpy as np
 
-from hemosuction.pbf import GraphStepper, Model, SolverPBF, State
+from hemosuction.pbf import GraphStepper, Model, SolverPBF, State, ThreadedStepper
 
 from .controller import PlanInfo
 
@@ -94,11 +94,16 @@ class LoopRun:
 class ClosedLoop:
     """The loop over every world of ``model``; ``state`` is where it stands (the next run starts there)."""
 
-    def __init__(self, model: Model, solver: SolverPBF | None = None, *, eager: bool = False):
+    def __init__(self, model: Model, solver: SolverPBF | None = None, *, eager: bool = False, threads: int = 1):
+        """``threads`` > 1 (a CPU model): each step split over that many CPU cores (``pbf.ThreadedStepper``, the same
+        results bit for bit); 1: one core, replayed from a captured graph (``pbf.GraphStepper``)."""
         self.model = model
         self.solver = solver or SolverPBF(model)
         self.control = model.control()
-        self.stepper = GraphStepper(self.solver, self.control, eager=eager)
+        if threads != 1:
+            self.stepper = ThreadedStepper(self.solver, self.control, threads=threads)
+        else:
+            self.stepper = GraphStepper(self.solver, self.control, eager=eager)
         self.state = model.state()
         """The current state of every world (a fresh, empty cavity until a run moves it)."""
         self._next = model.state()

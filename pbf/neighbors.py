@@ -65,31 +65,39 @@ class NeighborGrid:
                    max_neighbors=p.max_neighbors, device=model.device)
 
     def build(self, particle_x: wp.array, particle_status: wp.array, neighbor_list: wp.array,
-              neighbor_count: wp.array, neighbor_overflow: wp.array) -> None:
+              neighbor_count: wp.array, neighbor_overflow: wp.array, plan=None) -> None:
         """The sorted neighbour rows of every active particle into ``neighbor_list`` / ``neighbor_count``; entries
-        past a row's capacity are added to ``neighbor_overflow``."""
+        past a row's capacity are added to ``neighbor_overflow``. With ``plan`` (a ``pbf.threaded.StepPlan``) the
+        launches are recorded into it, not run."""
         n = self.particle_count
         dev = self.device
+        if plan is not None:
+            launch, call = plan.launch, plan.call
+        else:
+            def launch(kernel, dim, inputs, outputs):
+                wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=dev, record_tape=False)
+
+            def call(fn):
+                fn()
         grid = [self.origin, self.inv_cell, self.dims, self.table_size, int(self.hashed), self.particles_per_world]
         # One thread a row keeps the row sorted as it goes, straight into the step's list; several need a sort pass.
         in_place = self.query_threads == 1
         count, rows = (neighbor_count, neighbor_list) if in_place else (self.found_count, self.found)
-        self.cell_count.zero_()
-        wp.launch(K.bin_particles, dim=n, inputs=[*grid, particle_x, particle_status],
-                  outputs=[self.cell_count, self.particle_cell, self.particle_rank, count], device=dev,
-                  record_tape=False)
-        wp.utils.array_scan(self.cell_count, self.cell_start, inclusive=False)
-        wp.launch(K.scatter_particles, dim=n, inputs=[self.cell_start, self.particle_cell, self.particle_rank],
-                  outputs=[self.cell_particles], device=dev, record_tape=False)
-        wp.launch(K.find_neighbors, dim=(n, self.query_threads),
-                  inputs=[*grid, self.search_radius, self.query_threads, int(in_place), particle_x,
-                          self.particle_cell, self.cell_start, self.cell_count, self.cell_particles],
-                  outputs=[count, rows, neighbor_overflow], device=dev, record_tape=False)
+        call(self.cell_count.zero_)
+        launch(K.bin_particles, n, [*grid, particle_x, particle_status],
+               [self.cell_count, self.particle_cell, self.particle_rank, count])
+        call(lambda: wp.utils.array_scan(self.cell_count, self.cell_start, inclusive=False))
+        launch(K.scatter_particles, n, [self.cell_start, self.particle_cell, self.particle_rank],
+               [self.cell_particles])
+        # (Split over CPU threads, two rows that overflow at once may count one entry for two in the overflow
+        # counter, never none: it still says that something overflowed.)
+        launch(K.find_neighbors, (n, self.query_threads),
+               [0, *grid, self.search_radius, self.query_threads, int(in_place), particle_x, self.particle_cell,
+                self.cell_start, self.cell_count, self.cell_particles], [count, rows, neighbor_overflow])
         if in_place:
             return
-        wp.launch(K.sort_neighbor_rows, dim=(n, self.sort_threads),
-                  inputs=[self.sort_threads, self.found_count, self.found],
-                  outputs=[neighbor_list, neighbor_count, neighbor_overflow], device=dev, record_tape=False)
+        launch(K.sort_neighbor_rows, (n, self.sort_threads), [self.sort_threads, self.found_count, self.found],
+               [neighbor_list, neighbor_count, neighbor_overflow])
 
 
 class NeighborCache:

@@ -154,11 +154,11 @@ class StepScratch:
                 (accumulators if acc else main).add(_scratch_shape(name, model.particle_count, partials), dtype)
         return main, accumulators
 
-    def reset(self) -> None:
+    def reset(self, run=None) -> None:
         """Zero the accumulators if this scratch owns them (else its owner does); the overflow counter keeps
-        counting."""
+        counting. ``run``: what runs the zeroing (a ``StepPlan``'s ``call``, which records it), default: now."""
         if self.owns_accumulators:
-            self.accumulators.zero_()
+            (run or (lambda fn: fn()))(self.accumulators.zero_)
         self._next_contact = 0
 
     def next_contacts(self) -> list[wp.array]:
@@ -240,6 +240,7 @@ class SolverPBF:
         self._block = None  # the model's constants for the one-block step (kernels.BlockModel), made at first use
         self._recording = False  # True while step() only records the staged step's adjoints (the block ran it)
         self._tape: wp.Tape | None = None  # the tape they are recorded on, meanwhile
+        self._plan = None  # the pbf.threaded.StepPlan that step() records its launches into instead (plan_step)
         self._scratch: StepScratch | None = None
         self.adhesion_profile = None
         """G(d) / G(r) over 0 ≤ d ≤ h, the adhesion's table (kernels/surface.py), when the model has the adhesion
@@ -283,6 +284,9 @@ class SolverPBF:
 
     def _launch(self, kernel, inputs, outputs, record: bool = True, dim=None):
         dim = self.model.particle_count if dim is None else dim
+        if self._plan is not None:
+            self._plan.launch(kernel, dim, inputs, outputs)
+            return
         if self._recording:  # the block ran the step: record what the staged step's launch would (its adjoint)
             if record:
                 self._tape.record_launch(kernel, dim, 0, inputs, outputs, self.model.device)
@@ -303,9 +307,11 @@ class SolverPBF:
             return
         rows = [particle_x, status, scratch.neighbor_list, scratch.neighbor_count, scratch.neighbor_overflow]
         if scratch.neighbor_cache is not None:
+            if self._plan is not None:
+                raise ValueError("SolverPBF.plan_step: a step that keeps its neighbour rows cannot be planned")
             scratch.neighbor_cache.rows(*rows)
         else:
-            self.neighbors.build(*rows)
+            self.neighbors.build(*rows, plan=self._plan)
 
     def _boundaries(self, x_prev: wp.array, x_in: wp.array, status: wp.array, x_out: wp.array,
                     ws: StepScratch, tape: wp.Tape | None) -> None:
@@ -321,11 +327,11 @@ class SolverPBF:
             g = m.walls
             walls = [g.sdf, wp.vec3(*g.origin), g.cell, p.particle_radius, lo, hi, p.wall_friction,
                      int(p.wall_normals == "smooth")]
-            find, find_inputs = K.find_wall_contacts, [*walls, x_prev, x_in, status]
+            find, find_inputs = K.find_wall_contacts, [0, *walls, x_prev, x_in, status]
             apply, inputs = K.apply_wall_contacts, [*walls, x_prev, x_in, status, *contacts]
         else:
             find = K.find_contacts
-            find_inputs = [m.mesh.id, m.mesh_points, m.mesh_indices, p.particle_radius, p.boundary_query_distance,
+            find_inputs = [0, m.mesh.id, m.mesh_points, m.mesh_indices, p.particle_radius, p.boundary_query_distance,
                            lo, hi, x_prev, x_in, status]
             apply, inputs = K.apply_contacts, [m.mesh_points, m.mesh_indices, p.particle_radius, lo, hi, x_in,
                                                status, *contacts]
@@ -365,12 +371,12 @@ class SolverPBF:
         apply = delta is not None
         x_at = ws.particle_x_iter[k - 1] if apply else x
         lam = ws.lam[k]
-        self._launch(K.accumulate_density, [p.kernel_radius, p.particle_mass, m.rest_density,
+        self._launch(K.accumulate_density, [0, p.kernel_radius, p.particle_mass, m.rest_density,
                                             1.0 if p.self_density else 0.0, T, int(apply), x,
                                             delta if apply else ws.delta[k], status, *nbr], [x_at, *sums],
                      record=False, dim=dim)
         if T == 1:  # λ once a particle, not once a pair (its adjoint is accumulate_density_backward's)
-            self._launch(K.compute_lambdas, [m.rest_density, p.relaxation, T, status, *sums], [lam], record=False)
+            self._launch(K.compute_lambdas, [0, m.rest_density, p.relaxation, T, status, *sums], [lam], record=False)
         if tape is not None and x.requires_grad:
 
             def backward():
@@ -393,7 +399,7 @@ class SolverPBF:
         model = [p.kernel_radius, p.particle_mass, m.rest_density]
         scorr = [p.scorr_k, p.scorr_dq * p.kernel_radius, p.scorr_n, T]
         lam, delta, x_next = ws.lam[k], ws.delta[k], ws.particle_x_iter[k]
-        self._launch(K.accumulate_delta, [*model, p.relaxation, *scorr, x, status, ws.density[k], ws.grad_self[k],
+        self._launch(K.accumulate_delta, [0, *model, p.relaxation, *scorr, x, status, ws.density[k], ws.grad_self[k],
                                           ws.grad_sq[k], lam, *nbr], [lam, delta], record=False, dim=dim)
         if tape is not None and x.requires_grad:
             def backward():
@@ -408,6 +414,7 @@ class SolverPBF:
         self._launch(
             K.apply_suction,
             [
+                0,
                 m.particles_per_world,
                 s.strength,
                 s.sigma_x,
@@ -453,7 +460,7 @@ class SolverPBF:
             if self._scratch is None or self._scratch.requires_grad != state_in.requires_grad:
                 self._scratch = self.make_scratch(state_in.requires_grad)
             scratch = self._scratch
-        scratch.reset()
+        scratch.reset(run=self._plan.call if self._plan is not None else None)
         if not self.block_dim:
             self._staged_step(state_in, state_out, control, dt, scratch, tape)
             return
@@ -473,6 +480,22 @@ class SolverPBF:
             finally:
                 self._recording, self._tape = False, None
 
+    def plan_step(self, state_in: State, state_out: State, control: Control, scratch: StepScratch,
+                  dt: float | None = None) -> "StepPlan":
+        """The launches (and host calls) that ``step(state_in, state_out, control, dt, scratch)`` would run, in order,
+        recorded and not run (``pbf.threaded``: what splits a step over CPU threads). Forward only, the staged step."""
+        from .threaded import StepPlan
+
+        if self.block_dim:
+            raise ValueError("SolverPBF.plan_step: SimParams.step_block runs the step in one launch")
+        plan = StepPlan()
+        self._plan = plan
+        try:
+            self.step(state_in, state_out, control, dt=dt, scratch=scratch)
+        finally:
+            self._plan = None
+        return plan
+
     def _staged_step(self, state_in: State, state_out: State, control: Control, dt: float, ws: StepScratch,
                      tape: wp.Tape | None) -> None:
         """Alg. 1 as a sequence of launches into the scratch ``ws`` (reset), recording the adjoints on ``tape``."""
@@ -483,14 +506,14 @@ class SolverPBF:
         # Emission of the bleed (discrete: writes the copy, never the input).
         self._launch(
             K.emit_particles,
-            [m.particles_per_world, m.emitter_data, dt, state_in.sim_step, state_in.particle_x, state_in.particle_v,
+            [0, m.particles_per_world, m.emitter_data, dt, state_in.sim_step, state_in.particle_x, state_in.particle_v,
              state_in.particle_status],
             [state_out.sim_step, ws.particle_x_emit, ws.particle_v_emit, status],
         )
         # Alg. 1 lines 1–2: external forces and predicted positions; the walls after gravity.
         self._launch(
             K.predict_positions,
-            [wp.vec3(*p.gravity), dt, ws.particle_x_emit, ws.particle_v_emit, status],
+            [0, wp.vec3(*p.gravity), dt, ws.particle_x_emit, ws.particle_v_emit, status],
             [ws.particle_x_pred],
         )
         x = ws.particle_x_pred
@@ -519,7 +542,7 @@ class SolverPBF:
             self._delta_sums(x, status, ws, k, tape)
             pending = ws.delta[k]
             if p.suction_each_iteration:
-                self._launch(K.apply_delta, [x, pending], [ws.particle_x_iter[k]], record=False)
+                self._launch(K.apply_delta, [0, x, pending], [ws.particle_x_iter[k]], record=False)
                 x, pending = ws.particle_x_iter[k], None
                 if control.suction:
                     self._suction(x, status, control, ws.particle_x_iter_suction[k])
@@ -527,7 +550,7 @@ class SolverPBF:
                 self._boundaries(ws.particle_x_emit, x, status, ws.particle_x_iter_bound[k], ws, tape)
                 x = ws.particle_x_iter_bound[k]
         if pending is not None:  # Alg. 1 line 8 of the last iteration (its adjoint is in accumulate_delta_backward)
-            self._launch(K.apply_delta, [x, pending], [ws.particle_x_iter[p.iterations - 1]], record=False)
+            self._launch(K.apply_delta, [0, x, pending], [ws.particle_x_iter[p.iterations - 1]], record=False)
             x = ws.particle_x_iter[p.iterations - 1]
 
         # Suction once per step after the iterations (the authors' order), then the walls.
@@ -540,7 +563,7 @@ class SolverPBF:
         viscous = ws.particle_v_raw is not None
         self._launch(
             K.update_velocities,
-            [dt, p.max_speed, m.suction.y_goal, ws.particle_x_emit, ws.particle_x_final, ws.particle_v_emit, status],
+            [0, dt, p.max_speed, m.suction.y_goal, ws.particle_x_emit, ws.particle_x_final, ws.particle_v_emit, status],
             [state_out.particle_x, ws.particle_v_raw if viscous else state_out.particle_v, state_out.particle_status],
         )
         if viscous:

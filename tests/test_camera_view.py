@@ -295,7 +295,7 @@ def test_a_re_anchored_bleed_emits_its_rate_in_the_kernel():
             e = with_rate(e, rate, s, int((st.numpy() != 0).sum()))
         out = [wp.zeros(1, dtype=int), wp.zeros(n, dtype=wp.vec3), wp.zeros(n, dtype=wp.vec3),
                wp.zeros(n, dtype=int)]
-        wp.launch(K.emit_particles, n, inputs=[n, wp.array([emitter_data(e)], dtype=K.EmitterData), 0.01, step, x,
+        wp.launch(K.emit_particles, n, inputs=[0, n, wp.array([emitter_data(e)], dtype=K.EmitterData), 0.01, step, x,
                                                v, st], outputs=out)
         step, x, v, st = out
         emitted.append(int((st.numpy() != 0).sum()))

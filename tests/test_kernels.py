@@ -65,7 +65,7 @@ def small_deltas(n, seed, threads):
 
 def density_inputs(x, threads, apply, delta):
     nbr, cnt = neighbor_arrays(x, P.search_radius)
-    return [H, 1.0, 1.0, 0.0, threads, apply, vec3(x), delta, status(len(x)), nbr, cnt]
+    return [0, H, 1.0, 1.0, 0.0, threads, apply, vec3(x), delta, status(len(x)), nbr, cnt]
 
 
 @pytest.mark.parametrize("threads", [1, 3])
@@ -101,7 +101,7 @@ def expected_lambda(sums, relaxation=0.7):
 def delta_inputs(x, threads, sums, lam=None):
     nbr, cnt = neighbor_arrays(x, P.search_radius)
     lam = scalars(expected_lambda(sums)) if lam is None else lam
-    return [H, 1.0, 1.0, 0.7, 0.1, 0.3 * H, 4.0, threads, vec3(x), status(len(x)), *sums, lam, nbr, cnt]
+    return [0, H, 1.0, 1.0, 0.7, 0.1, 0.3 * H, 4.0, threads, vec3(x), status(len(x)), *sums, lam, nbr, cnt]
 
 
 @pytest.mark.parametrize("threads", [1, 3])
@@ -125,10 +125,10 @@ def test_lambda_is_minus_c_over_gradient_norm(threads):
     sums = random_density_sums(n, 4, threads)
     active = wp.array(np.r_[np.zeros(1, np.int32), np.ones(n - 1, np.int32)], dtype=int)
     lams = [nan_scalars(n), nan_scalars(n)]
-    wp.launch(K.compute_lambdas, n, inputs=[1.0, 0.7, threads, active, *sums], outputs=[lams[0]])
+    wp.launch(K.compute_lambdas, n, inputs=[0, 1.0, 0.7, threads, active, *sums], outputs=[lams[0]])
     if threads > 1:
         inputs = delta_inputs(x, threads, sums, lam=nan_scalars(n))
-        inputs[9] = active
+        inputs[10] = active
         wp.launch(K.accumulate_delta, (n, threads), inputs=inputs, outputs=[lams[1], partials(n, wp.vec3)])
     else:
         lams.pop()
@@ -142,13 +142,13 @@ def test_lambda_is_minus_c_over_gradient_norm(threads):
 def test_gradcheck_compute_lambdas():
     """λ of ``compute_lambdas`` is differentiated correctly in every partial slot of the density sums."""
     n = 12
-    check(K.compute_lambdas, n, [1.0, 0.7, 3, status(n), *random_density_sums(n, 2, 3)], [nan_scalars(n)])
+    check(K.compute_lambdas, n, [0, 1.0, 0.7, 3, status(n), *random_density_sums(n, 2, 3)], [nan_scalars(n)])
 
 
 def test_gradcheck_apply_delta():
     """x + Σ partial Δx passes gradients to the position and to every partial sum."""
     rng = np.random.default_rng(3)
-    check(K.apply_delta, 8, [vec3(rng.normal(size=(8, 3))), vec3(rng.normal(size=(8, K.PARTIALS, 3)))],
+    check(K.apply_delta, 8, [0, vec3(rng.normal(size=(8, 3))), vec3(rng.normal(size=(8, K.PARTIALS, 3)))],
           [nan_vec3(8)])
 
 
@@ -166,17 +166,17 @@ def test_hand_written_adjoints_match_warps(threads):
     sums = [partials(n), partials(n, wp.vec3), partials(n)]
     seed = wp.array(rng.normal(size=(n, 3)).astype(np.float32), dtype=wp.vec3)
     d_in = density_inputs(x, threads, 1, d_prev)
-    d_in[6] = x_prev
-    nbr, cnt = d_in[9], d_in[10]
+    d_in[7] = x_prev
+    nbr, cnt = d_in[10], d_in[11]
     tape = wp.Tape()
     with tape:  # as the solver launches them: λ by a pass of its own (one thread a row) or inside the Δx pass
         wp.launch(K.accumulate_density, dim, inputs=d_in, outputs=[x_k, *sums])
         if threads == 1:
-            wp.launch(K.compute_lambdas, n, inputs=[1.0, 0.7, threads, status(n), *sums], outputs=[lam])
+            wp.launch(K.compute_lambdas, n, inputs=[0, 1.0, 0.7, threads, status(n), *sums], outputs=[lam])
         e_in = delta_inputs(x, threads, sums, lam=lam)
-        e_in[8] = x_k
+        e_in[9] = x_k
         wp.launch(K.accumulate_delta, dim, inputs=e_in, outputs=[lam, d_k])
-        wp.launch(K.apply_delta, n, inputs=[x_k, d_k], outputs=[x_next])
+        wp.launch(K.apply_delta, n, inputs=[0, x_k, d_k], outputs=[x_next])
     tape.backward(grads={x_next: seed})
     auto_x, auto_d = x_prev.grad.numpy(), d_prev.grad.numpy()
 
@@ -202,7 +202,7 @@ def test_partial_sums_add_up_to_the_whole():
     for threads in (1, 3):
         out = [vec3(np.zeros((n, 3))), partials(n), partials(n, wp.vec3), partials(n)]
         inputs = density_inputs(x, threads, 0, partials(n, wp.vec3))
-        inputs[3] = 1.0
+        inputs[4] = 1.0
         wp.launch(K.accumulate_density, (n, threads), inputs=inputs, outputs=out)
         sums.append(out[1].numpy())
     assert np.count_nonzero(sums[0][:, 1:]) == 0
@@ -219,7 +219,7 @@ def test_gradcheck_apply_suction():
     rng = np.random.default_rng(4)
     x = rng.uniform([1.0, 1.0, 1.0], [3.0, 2.5, 3.0], (16, 3))
     check(K.apply_suction, 16,
-          [16, 100.0, 0.7, 0.7, 4.0, 2.0, 1.5, 0.5, 1.0, vec3(x), status(16), _nozzle([2.0, 1.2, 2.0]), 0],
+          [0, 16, 100.0, 0.7, 0.7, 4.0, 2.0, 1.5, 0.5, 1.0, vec3(x), status(16), _nozzle([2.0, 1.2, 2.0]), 0],
           [nan_vec3(16)], eps=1e-3, atol=5e-3, rtol=2e-2)
 
 
@@ -231,7 +231,7 @@ def test_apply_suction_gradient_is_finite_far_from_the_nozzle():
     out = nan_vec3(3)
     tape = wp.Tape()
     with tape:
-        wp.launch(K.apply_suction, 3, inputs=[3, 100.0, 0.7, 0.7, 4.0, 2.0, 1.5, 0.5, 1.0, xa, status(3), e, 0],
+        wp.launch(K.apply_suction, 3, inputs=[0, 3, 100.0, 0.7, 0.7, 4.0, 2.0, 1.5, 0.5, 1.0, xa, status(3), e, 0],
                   outputs=[out])
     tape.backward(grads={out: wp.array(np.ones((3, 3), np.float32), dtype=wp.vec3)})
     g = xa.grad.numpy()
@@ -257,7 +257,7 @@ def contacts(slab, x_prev, x, st=None, box=(-10.0, 10.0)):
     face = wp.full((n, K.CONTACT_SLOTS), -7, dtype=int)
     kind = wp.full((n, K.CONTACT_SLOTS), -7, dtype=int)
     out = nan_vec3(n, requires_grad=False)
-    wp.launch(K.find_contacts, n, inputs=[mesh.id, points, indices, 0.3, 1.0, wp.vec3(box[0]), wp.vec3(box[1]),
+    wp.launch(K.find_contacts, n, inputs=[0, mesh.id, points, indices, 0.3, 1.0, wp.vec3(box[0]), wp.vec3(box[1]),
                                           vec3(x_prev, False), vec3(x, False), status(n) if st is None else st],
               outputs=[face, kind, out])
     contacts.positions = out.numpy()
@@ -333,7 +333,7 @@ def wall_contacts(grid, x_prev, x, st=None, box=(-10.0, 10.0), friction=0.0, smo
     normal = wp.full((n, K.CONTACT_SLOTS), wp.vec3(7.0), dtype=wp.vec3)
     point = wp.full(n, wp.vec3(7.0), dtype=wp.vec3)
     out = nan_vec3(n, requires_grad=False)
-    wp.launch(K.find_wall_contacts, n, inputs=[*wall_model(grid, box, friction, smooth), vec3(x_prev, False),
+    wp.launch(K.find_wall_contacts, n, inputs=[0, *wall_model(grid, box, friction, smooth), vec3(x_prev, False),
                                                vec3(x, False), status(n) if st is None else st],
               outputs=[kind, normal, point, out])
     wall_contacts.positions = out.numpy()
@@ -576,7 +576,7 @@ def test_gradcheck_emit_particles():
     st[6:] = 0
     outs = [wp.zeros(1, dtype=int), nan_vec3(n), nan_vec3(n), wp.zeros(n, dtype=int)]
     check(K.emit_particles, n,
-          [n, _emitters(max_particles=n), 0.01, wp.array([3], dtype=int), vec3(rng.normal(size=(n, 3))),
+          [0, n, _emitters(max_particles=n), 0.01, wp.array([3], dtype=int), vec3(rng.normal(size=(n, 3))),
            vec3(rng.normal(size=(n, 3))), wp.array(st, dtype=int)], outs)
 
 
@@ -591,7 +591,7 @@ def test_emission_schedule():
     for s in range(10):
         out = [wp.zeros(1, dtype=int), vec3(np.zeros((n, 3)), False), vec3(np.zeros((n, 3)), False),
                wp.zeros(n, dtype=int)]
-        wp.launch(K.emit_particles, n, inputs=[n, emitters, 0.01, step, x, v, st], outputs=out)
+        wp.launch(K.emit_particles, n, inputs=[0, n, emitters, 0.01, step, x, v, st], outputs=out)
         step, x, v, st = out
         active.append(int((st.numpy() == 1).sum()))
     assert active == [3, 3, 3, 6, 6, 6, 7, 7, 7, 7]
@@ -612,7 +612,7 @@ def test_fast_bleed_rows_of_one_step_do_not_coincide():
     for _ in range(2):
         out = [wp.zeros(1, dtype=int), vec3(np.zeros((n, 3)), False), vec3(np.zeros((n, 3)), False),
                wp.zeros(n, dtype=int)]
-        wp.launch(K.emit_particles, n, inputs=[n, emitters, 0.01, step, x, v, st], outputs=out)
+        wp.launch(K.emit_particles, n, inputs=[0, n, emitters, 0.01, step, x, v, st], outputs=out)
         step, x, v, st = out
     assert (st.numpy() == 1).all()  # row 0 at step 0; rows 1 (due 0.5) and 2 (due 1.0) at step 1
     xs = x.numpy()
@@ -624,7 +624,7 @@ def test_gradcheck_predict_positions():
     """x + Δt (v + Δt g) is differentiated in x and v."""
     rng = np.random.default_rng(6)
     check(K.predict_positions, 8,
-          [wp.vec3(0.0, -981.0, 0.0), 0.01, vec3(rng.normal(size=(8, 3))), vec3(rng.normal(size=(8, 3))), status(8)],
+          [0, wp.vec3(0.0, -981.0, 0.0), 0.01, vec3(rng.normal(size=(8, 3))), vec3(rng.normal(size=(8, 3))), status(8)],
           [nan_vec3(8)])
 
 
@@ -634,7 +634,7 @@ def test_gradcheck_update_velocities():
     x = rng.uniform(1, 3, (8, 3))
     xp = x + rng.normal(0, 0.02, (8, 3))
     check(K.update_velocities, 8,
-          [0.01, 250.0, 9.0, vec3(x), vec3(xp), vec3(np.zeros((8, 3))), status(8)],
+          [0, 0.01, 250.0, 9.0, vec3(x), vec3(xp), vec3(np.zeros((8, 3))), status(8)],
           [nan_vec3(8), nan_vec3(8), wp.zeros(8, dtype=int)], eps=1e-4, atol=2e-2, rtol=2e-2)
 
 
@@ -644,7 +644,7 @@ def test_update_velocities_removes_lifted_and_bounds_speed():
     x = vec3([[1.0, 1.0, 1.0], [1.0, 8.0, 1.0], [2.0, 2.0, 2.0]], False)
     xp = vec3([[2.0, 1.0, 1.0], [1.0, 9.5, 1.0], [np.nan, 2.0, 2.0]], False)
     xo, vo, so = nan_vec3(3, False), nan_vec3(3, False), wp.zeros(3, dtype=int)
-    wp.launch(K.update_velocities, 3, inputs=[0.01, 50.0, 9.0, x, xp, vec3(np.ones((3, 3)), False), status(3)],
+    wp.launch(K.update_velocities, 3, inputs=[0, 0.01, 50.0, 9.0, x, xp, vec3(np.ones((3, 3)), False), status(3)],
               outputs=[xo, vo, so])
     np.testing.assert_allclose(vo.numpy(), [[50.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], atol=1e-4)
     np.testing.assert_allclose(xo.numpy()[2], [2.0, 2.0, 2.0])
@@ -728,7 +728,7 @@ def test_hand_written_suction_adjoint_matches_warps():
     xa, nozzle, out = vec3(x), _nozzle(e), nan_vec3(n)
     tape = wp.Tape()
     with tape:
-        wp.launch(K.apply_suction, n, inputs=[n, 100.0, 0.7, 0.7, 4.0, 2.0, 1.5, 0.5, 1.0, xa, status(n), nozzle, 0],
+        wp.launch(K.apply_suction, n, inputs=[0, n, 100.0, 0.7, 0.7, 4.0, 2.0, 1.5, 0.5, 1.0, xa, status(n), nozzle, 0],
                   outputs=[out])
     tape.backward(grads={out: vec3(w, False)})
     adj_x, adj_e = nan_vec3(n, False), nan_vec3(n, False)
@@ -769,7 +769,7 @@ def test_hand_written_velocity_update_adjoint_matches_warps():
     outs = [nan_vec3(10), nan_vec3(10), wp.zeros(10, dtype=int)]
     tape = wp.Tape()
     with tape:
-        wp.launch(K.update_velocities, 10, inputs=[0.01, 50.0, 9.0, xa, xpa, va, wp.array(st, dtype=int)],
+        wp.launch(K.update_velocities, 10, inputs=[0, 0.01, 50.0, 9.0, xa, xpa, va, wp.array(st, dtype=int)],
                   outputs=outs)
     tape.backward(grads={outs[0]: vec3(ax, False), outs[1]: vec3(av, False)})
     mine = [nan_vec3(10, False) for _ in range(3)]

@@ -56,11 +56,11 @@ def density_correction(x: np.ndarray, params: SimParams, rest_density: float):
     rho, gs, gq = wp.zeros(shape, dtype=float), wp.zeros(shape, dtype=wp.vec3), wp.zeros(shape, dtype=float)
     h = params.kernel_radius
     lam = wp.zeros(n, dtype=float)
-    wp.launch(K.accumulate_density, shape, inputs=[h, 1.0, rest_density, 0.0, K.PARTIALS, 0, xa,
+    wp.launch(K.accumulate_density, shape, inputs=[0, h, 1.0, rest_density, 0.0, K.PARTIALS, 0, xa,
                                                    wp.zeros(shape, dtype=wp.vec3), st, nbr, cnt],
               outputs=[xa, rho, gs, gq])
     dx = wp.zeros(shape, dtype=wp.vec3)
-    wp.launch(K.accumulate_delta, shape, inputs=[h, 1.0, rest_density, params.relaxation, params.scorr_k,
+    wp.launch(K.accumulate_delta, shape, inputs=[0, h, 1.0, rest_density, params.relaxation, params.scorr_k,
                                                  params.scorr_dq * h, params.scorr_n, K.PARTIALS, xa, st, rho, gs, gq,
                                                  lam, nbr, cnt], outputs=[lam, dx])
     return dx.numpy().sum(axis=1), lam.numpy(), rho.numpy().sum(axis=1)

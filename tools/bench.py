@@ -79,9 +79,11 @@ def block_threads(model) -> int:
 
 
 def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon: int = 5, repeats: int = 5,
-               order: str = "grid", step_block: int = 0) -> dict:
+               order: str = "grid", step_block: int = 0, threads: int = 1) -> dict:
     """Forward step (replayed from a captured graph, and eager) and taped forward+backward step of the dam break,
-    median ms per step. The forward steps run in ``mpc.ClosedLoop`` (the nozzle held still), timed step by step."""
+    median ms per step. The forward steps run in ``mpc.ClosedLoop`` (the nozzle held still), timed step by step.
+    With ``threads`` > 1 on the CPU (the staged step) also the forward step split over that many threads
+    (``pbf.ThreadedStepper``), beside the one-thread step in the same run."""
     from hemosuction.mpc import ClosedLoop
     from hemosuction.pbf import Rollout, SolverPBF
 
@@ -91,9 +93,10 @@ def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon
         solver = SolverPBF(model)
         # Suction on (its kernel runs) but at the far corner, away from the fluid, so the count stays N.
         corner = [model.domain_max[0] - 0.5, 1.0, model.domain_max[2] - 0.5]
+        threads = int(threads) if not dev.is_cuda and not step_block else 1
         fwd = {}
-        for mode in ("eager", "graph"):
-            loop = ClosedLoop(model, solver, eager=(mode == "eager"))
+        for mode in ("eager", "graph") + (("threads",) if threads > 1 else ()):
+            loop = ClosedLoop(model, solver, eager=(mode == "eager"), threads=threads if mode == "threads" else 1)
             loop.state.assign(state)
             loop.run(5, nozzle=corner, count=False)  # compile, capture, settle the first contacts
             wp.synchronize_device(dev)
@@ -108,6 +111,8 @@ def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon
 
             loop.run(steps, nozzle=corner, count=False, observer=tick)
             fwd[mode] = times
+            if mode == "threads":
+                loop.stepper.close()
 
         rollout = Rollout(model, horizon, solver=solver)
         u = np.repeat(np.asarray(corner, np.float32)[None], horizon, axis=0)
@@ -133,6 +138,10 @@ def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon
         "particles_active": int(loop.counts_below()[0]),
         "forward_ms": _median_ms(fwd["graph"]),
         "forward_eager_ms": _median_ms(fwd["eager"]),
+        "threads": threads,
+        **({"forward_threads_ms": _median_ms(fwd["threads"]),
+            "threads_speedup": statistics.median(fwd["graph"]) / statistics.median(fwd["threads"])}
+           if threads > 1 else {}),
         "forward_backward_ms": _median_ms(fb),
         "forward_backward_horizon": horizon,
         "backward_to_forward": statistics.median(fb) / statistics.median(fwd["graph"]),
@@ -631,25 +640,33 @@ def bench_peer(device, side: int = 13, iterations: int = 3, peer_python: str | N
         if proc.returncode != 0 or not lines:
             return {**record, "skipped": f"the peer failed: {(proc.stderr or proc.stdout)[-500:]}"}
         peer = json.loads(lines[-1])
-        ours = bench_step(int(peer["particles"]), iterations, device, steps=steps, horizon=2, repeats=2)
-        per_round.append({"peer_ms_per_step": float(peer["ms_per_step"]), "forward_ms": ours["forward_ms"],
-                          "ratio_ours_over_peer": ours["forward_ms"] / float(peer["ms_per_step"])})
+        ours = bench_step(int(peer["particles"]), iterations, device, steps=steps, horizon=2, repeats=2,
+                          threads=threads)
+        ours_ms = ours.get("forward_threads_ms", ours["forward_ms"])  # on as many threads as the peer
+        per_round.append({"peer_ms_per_step": float(peer["ms_per_step"]), "forward_ms": ours_ms,
+                          "forward_one_thread_ms": ours["forward_ms"],
+                          "ratio_ours_over_peer": ours_ms / float(peer["ms_per_step"])})
     peer_ms = statistics.median(r["peer_ms_per_step"] for r in per_round)
     ours_ms = statistics.median(r["forward_ms"] for r in per_round)
+    one_ms = statistics.median(r["forward_one_thread_ms"] for r in per_round)
     ratios = [r["ratio_ours_over_peer"] for r in per_round]
     return {
         **record,
         "particles": ours["particles"],
         "iterations": iterations,
         "peer_threads": threads,
+        "threads": ours["threads"],
         "peer_dt": 0.005,
         "rounds": len(per_round),
         "peer_ms_per_step": peer_ms,
         "forward_ms": ours_ms,
         "ratio_ours_over_peer": ours_ms / peer_ms,
+        "forward_one_thread_ms": one_ms,
+        "ratio_one_thread_over_peer": one_ms / peer_ms,
         "ratio_min": min(ratios),
         "ratio_max": max(ratios),
         "per_round": per_round,
-        "note": "ours: 1 CPU thread (Warp runs CPU kernels serially), dt 0.01 s; peer: its own timer of SimStep; "
-                "medians over the rounds, each round the peer then ours",
+        "note": "ours: the forward step on as many CPU threads as the peer's (pbf.ThreadedStepper; on a GPU, or "
+                "with one thread, the captured graph), and on one (forward_one_thread_ms), dt 0.01 s; peer: its own "
+                "timer of SimStep; medians over the rounds, each round the peer then ours",
     }

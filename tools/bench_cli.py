@@ -35,6 +35,9 @@ def register(subparsers) -> None:
     step.add_argument("--horizon", type=integer(1, 1000), default=5,
         help="steps per taped forward+backward (default 5)")
     step.add_argument("--repeats", type=integer(1), default=5, help="taped forward+backward repeats (default 5)")
+    step.add_argument("--threads", type=integer(1, 1024), default=None,
+        help="on the CPU, also time the forward step split over this many threads (default: the cores this "
+             "process may use; 1: not)")
     step.add_argument("--order", choices=("grid", "shuffled"), default="grid",
         help="particle order in memory: the block's lattice order (neighbours close in memory) or a random "
         "permutation (how much memory locality is worth; default grid)")
@@ -161,7 +164,8 @@ def register(subparsers) -> None:
         help="peer block side: about (side-1)^3 particles (default 13: 1728)")
     peer.add_argument("--iterations", type=integer(0, 1000), default=3,
         help="pressure iterations a step, both solvers (default 3)")
-    peer.add_argument("--threads", type=integer(1, 1024), default=2, help="OpenMP threads of the peer (default 2)")
+    peer.add_argument("--threads", type=integer(1, 1024), default=2,
+        help="threads of each: the peer's OpenMP threads and ours (pbf.ThreadedStepper; default 2)")
     peer.add_argument("--peer-python", default=None,
         help="python with pysplishsplash (or HEMOSUCTION_PEER_PYTHON; default /tmp/peer/bin/python if it exists, "
              "else this python)")
@@ -346,13 +350,17 @@ def _run_peer(args: argparse.Namespace) -> int:
 
 
 def _run_step(args: argparse.Namespace) -> int:
+    from hemosuction.pbf import cpu_threads
+
     from .bench import bench_step
     from .warp_setup import init_warp
 
     device = init_warp(args.device)
+    threads = cpu_threads() if args.threads is None else args.threads
     for n in args.particles:
         for block in args.step_block:
             _emit_or_skip(lambda: bench_step(n, args.iterations, device, steps=args.steps, horizon=args.horizon,
-                                             repeats=args.repeats, order=args.order, step_block=block),
+                                             repeats=args.repeats, order=args.order, step_block=block,
+                                             threads=threads),
                           {"benchmark": "step", "particles": n, "iterations": args.iterations, "step_block": block})
     return 0
