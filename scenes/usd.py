@@ -65,7 +65,8 @@ The schema (DESIGN §6), as this loader reads it. Lengths are in stage units unl
   minimum and y_goal for the maximum. The nozzle start is not checked against it (the controller projects).
   Domain corners may likewise be given one at a time.
 
-* Types and limits: a schema attribute must hold its declared type (``points`` an array of float3,
+* Types and limits: a schema attribute must hold its declared type (a scalar float may also be given as an int:
+  ``int hemosuction:emitter:rate = 2`` reads as 2.0; ``points`` an array of float3,
   ``faceVertexCounts`` / ``faceVertexIndices`` / ``curveVertexCounts`` arrays of ints; ``orientation``
   "rightHanded" or "leftHanded"), whatever type the file gives it. Every op that ``xformOpOrder`` names must
   exist and hold a finite value of its op's type, on the prim and on each ancestor. After conversion to cm,
@@ -266,7 +267,7 @@ class _StageReader:
         self, prim, name, *, required=False, low=None, low_inclusive=True, scale=1.0, length=False
     ) -> float | None:
         """A float attribute times ``scale``; ``length``: a coordinate or length, held to LENGTH_LIMIT [cm]."""
-        value = self.raw(prim, name, _FLOAT, "float", required=required)
+        value = self.raw(prim, name, _FLOAT + _INT, "float", required=required)  # an int reads as a float
         if value is None:
             return None
         value = float(value)

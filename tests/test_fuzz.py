@@ -200,17 +200,18 @@ def typed_value(type_names=None):
 
 # The attributes the loader reads: (prim, attribute, the types it accepts). Every other type must be refused.
 FLOAT_TYPES, INT_TYPES = (V.Float, V.Double, V.Half), (V.Int, V.Int64, V.UInt)
+NUMBER_TYPES = FLOAT_TYPES + INT_TYPES  # a scalar float may be given as an int
 FLOAT3_TYPES, FLOAT2_TYPES = (V.Float3, V.Double3, V.Point3f), (V.Float2,)
 TYPED_ATTRIBUTES = [
     (E, EM + "direction", FLOAT3_TYPES),
-    (E, EM + "rate", FLOAT_TYPES),
-    (E, EM + "speed", FLOAT_TYPES),
+    (E, EM + "rate", NUMBER_TYPES),
+    (E, EM + "speed", NUMBER_TYPES),
     (E, EM + "maxParticles", INT_TYPES),
-    (E, EM + "width", FLOAT_TYPES),
-    (S, SU + "strength", FLOAT_TYPES),
+    (E, EM + "width", NUMBER_TYPES),
+    (S, SU + "strength", NUMBER_TYPES),
     (S, SU + "sigma", FLOAT2_TYPES),
-    (S, SU + "yGoal", FLOAT_TYPES),
-    (S, SU + "height", FLOAT_TYPES),
+    (S, SU + "yGoal", NUMBER_TYPES),
+    (S, SU + "height", NUMBER_TYPES),
     (S, "hemosuction:toolMin", FLOAT3_TYPES),
     (S, "hemosuction:toolMax", FLOAT3_TYPES),
     (W, "hemosuction:domainMin", FLOAT3_TYPES),
@@ -653,7 +654,7 @@ def bad_attributes(draw):
     prim, name, allowed = draw(st.sampled_from(TYPED_ATTRIBUTES))
     own_number = name.startswith("hemosuction:") and allowed[0] in (V.Float, V.Float2, V.Float3)
     if own_number and draw(st.booleans()):
-        type_name = draw(st.sampled_from(allowed))
+        type_name = draw(st.sampled_from([t for t in allowed if t not in INT_TYPES]))  # non-finite: a float
         make = {V.Float2: Gf.Vec2f, V.Float3: Gf.Vec3f, V.Point3f: Gf.Vec3f, V.Double3: Gf.Vec3d}.get(type_name)
         size = 1 if make is None else len(make())
         values = draw(

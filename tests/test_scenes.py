@@ -313,6 +313,17 @@ def test_world_transforms_are_honoured(case1_file, case1_scene, tmp_path):
     assert_scenes_close(scenes.load(edited(case1_file, tmp_path, edit)), case1_scene, tol=1e-5)
 
 
+def test_a_scalar_float_given_as_an_int_reads_as_that_float(case1_file, tmp_path):
+    """``int hemosuction:emitter:rate = 2`` (an author's natural spelling of 2.0) loads as the float would."""
+    as_float = [_set(E, EM + "rate", F, 2.0), _set(E, EM + "width", F, 1.0), _set(S, SU + "strength", F, 120.0)]
+    as_int = [_set(E, EM + "rate", I, 2), _set(E, EM + "width", I, 1), _set(S, SU + "strength", I, 120)]
+    loaded = [scenes.load(edited(case1_file, tmp_path, lambda stage, edits=edits: [e(stage) for e in edits],
+                                 name=f"{kind}.usda"))
+              for kind, edits in (("float", as_float), ("int", as_int))]
+    assert loaded[0].emitter.rate == 2.0 and loaded[0].suction.strength == 120.0
+    assert_scenes_close(loaded[1], loaded[0], tol=1e-9)
+
+
 def test_polygons_of_any_size_are_triangulated(case1_file, tmp_path):
     """An obstacle built of hexagons and quads loads; its bounds and inside are right."""
     angles = np.arange(6) * math.pi / 3
