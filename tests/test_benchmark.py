@@ -49,7 +49,7 @@ def bench(tmp_path_factory):
 def test_writes_every_file(bench):
     """The journal (12 runs), the two stages only, summary.json, results.csv, two PNGs and report.md."""
     out, summary, records = bench
-    assert {p.name for p in out.iterdir()} == {"runs.jsonl", "runs-config.json", "cavities", "summary.json",
+    assert {p.name for p in out.iterdir()} == {"runs.jsonl", "runs-config.json", "plan.json", "cavities", "summary.json",
                                               "results.csv", "residuals.png", "curves.png", "report.md"}
     assert sorted(p.name for p in (out / "cavities").iterdir()) == ["channel-02.usda", "trough-01.usda"]
     for name in ("residuals.png", "curves.png"):
@@ -248,6 +248,27 @@ def test_interrupt_keeps_the_journal_and_resumes(tmp_path, capsys, monkeypatch):
     assert benchmark("run", *args) == 0
     assert "2 runs, 1 already in" in capsys.readouterr().out
     assert [r["seed"] for r in lines(out / "runs.jsonl")] == [0, 1]
+
+
+def test_report_of_a_folder_interrupted_before_its_summary_shows_what_was_planned(tmp_path, capsys, monkeypatch):
+    """Ctrl-C after the first of two cavities' runs: `report` lists both cavities, the second's run as not run yet."""
+    real = ex.execute
+
+    def interrupted(*args, **kwargs):
+        for k, item in enumerate(real(*args, **kwargs)):
+            if k == 1:
+                raise KeyboardInterrupt
+            yield item
+
+    out = tmp_path / "b"
+    monkeypatch.setattr(ex, "execute", interrupted)
+    assert benchmark("run", "--out", out, "--suite", "standard", "--cavities", "trough-01,channel-02", "--policies",
+                     "fixed-end", *TINY) == 130
+    capsys.readouterr()
+    assert benchmark("report", out) == 0
+    report = capsys.readouterr().out
+    assert "| trough-01 |" in report and "| channel-02 |" in report
+    assert "not run yet" in report and "channel-02/fixed-end/seed=0" in report
 
 
 def test_a_failing_plugin_is_reported_and_the_rest_scored(tmp_path, capsys):

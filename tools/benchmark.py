@@ -33,7 +33,8 @@ Per cavity: the best mean residual any policy reached (and which), and the best 
 progress on a cavity is visible.
 
 Files (``write_benchmark``; every one written atomically through ``tools.outputs`` / ``plots``): ``runs.jsonl`` and
-``runs-config.json`` (the journal), ``summary.json`` (selection, settings, every score, the curves),
+``runs-config.json`` (the journal), ``plan.json`` (the command's selection, written before its runs),
+``summary.json`` (selection, settings, every score, the curves),
 ``results.csv`` (a row per cavity and policy), ``residuals.png`` (per-cavity mean residual of each policy, grouped
 bars with the seeds' std), ``curves.png`` (f(t) per cavity, a small panel each, a line per policy) and
 ``report.md`` (``format_report``: the Markdown tables). ``load_benchmark(DIR)`` rebuilds the summary from a
@@ -61,6 +62,8 @@ CAVITY_FOLDER = "cavities"
 OUTPUTS = ("summary.json", "results.csv", "residuals.png", "curves.png", "report.md")
 """What ``write_benchmark`` writes into the output folder (besides the journal)."""
 KIND = "benchmark"
+PLAN = "plan.json"
+"""The last command's selection (cavities, policies, seeds), written before its runs start."""
 """The journal config's ``kind``: how a benchmark folder is told from an experiment's."""
 FORMAT = 1
 """Version of the journal config's layout."""
@@ -302,6 +305,9 @@ def plan_benchmark(folder: str | os.PathLike, *, suite: str, cavities: list, pol
             plan.not_run[name] = why
         plan.specs += [ex.RunSpec(scene=str(paths[name]), policy=p, settings=dict(settings), seed=s, device=device)
                        for p in ok for s in plan.seeds]
+    # The command's selection, for a report of a folder interrupted before its first summary (``load_benchmark``).
+    write_json(folder / PLAN, {"kind": KIND, "cavities": plan.cavities, "policies": plan.policies,
+                               "seeds": plan.seeds, "not_run": plan.not_run})
     return plan
 
 
@@ -743,6 +749,13 @@ def load_benchmark(folder: str | os.PathLike) -> dict:
         pass
     if saved.get("kind") != KIND:
         saved = {}
+    if not saved:  # interrupted before its first summary: the selection its command planned
+        try:
+            saved = json.loads((folder / PLAN).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            saved = {}
+        if not isinstance(saved, dict) or saved.get("kind") != KIND:
+            saved = {}
     cavities, policies, seeds = journal_scope(records, config["suite"], saved.get("cavities", ()),
                                               saved.get("policies", ()), saved.get("seeds", ()))
     extra = {k: saved[k] for k in ("preset", "not_run") if k in saved}
