@@ -1,4 +1,4 @@
-"""The project's policies as agents of the Gymnasium environments: the paper's MPC and the four baselines.
+"""The project's policies as agents of the Gymnasium environments: the paper's MPC, the baselines and plug-ins.
 
     env = SuctionEnv("case1")
     agent = PolicyAgent("mpc", env)           # or fixed-emission, fixed-end, fixed-middle, end-to-emit
@@ -21,18 +21,18 @@ from __future__ import annotations
 import numpy as np
 
 from hemosuction.mpc import MPCParams, make_policies
-from hemosuction.mpc.policies import POLICY_NAMES
+from hemosuction.mpc.episode import check_policy
 
 
 class PolicyAgent:
-    """Policy ``name`` (``mpc.POLICY_NAMES``) acting through ``env`` (a ``SuctionEnv`` or ``SuctionVectorEnv``,
+    """Policy ``name`` (``mpc.POLICY_NAMES``, or a plug-in ``module:Class`` as ``hemosuction run --policy`` takes)
+    acting through ``env`` (a ``SuctionEnv`` or ``SuctionVectorEnv``,
     wrapped or not). MPC settings as ``hemosuction run``'s (the paper's by default); ``variant``: which one of a
     baseline with several (e.g. ``fixed-end`` on a cavity with two flow ends)."""
 
     def __init__(self, name: str, env, *, horizon: int = 10, iterations: int = 21, start_samples: int = 10,
                  lookahead: int = 100, seed: int = 0, variant: int = 0):
-        if name not in POLICY_NAMES:
-            raise ValueError(f"PolicyAgent: unknown policy {name!r}; choose one of {', '.join(POLICY_NAMES)}")
+        check_policy(name, flag="PolicyAgent")  # one of POLICY_NAMES or a plug-in module:Class, checked now
         self.name = name
         self.env = env.unwrapped if hasattr(env, "unwrapped") else env
         if not hasattr(self.env, "worlds") or not hasattr(self.env, "place_nozzle"):

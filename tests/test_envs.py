@@ -12,7 +12,7 @@ from gymnasium.utils.env_checker import check_env  # noqa: E402
 
 import hemosuction.envs as envs  # noqa: E402
 from hemosuction.envs.worlds import SuctionWorlds  # noqa: E402
-from hemosuction.mpc import Episode, EpisodeSettings  # noqa: E402
+from hemosuction.mpc import Episode, EpisodeSettings, PolicyError  # noqa: E402
 from hemosuction.pbf import BloodMap, SimParams  # noqa: E402
 from hemosuction.scenes import load_builtin  # noqa: E402
 
@@ -241,9 +241,9 @@ def test_rewards_are_the_removed_volume_less_the_path_penalty():
     assert info["remaining"] == pytest.approx(info["blood_particles"] / env.worlds.blood[0, 0])
 
 
-@pytest.mark.parametrize("policy", ["mpc", "fixed-middle", "end-to-emit"])
+@pytest.mark.parametrize("policy", ["mpc", "fixed-middle", "end-to-emit", "_plugin_policy:TowardsBlood"])
 def test_the_projects_policies_through_the_env_equal_the_episode(policy):
-    """PolicyAgent through SuctionEnv gives mpc.Episode's remaining-blood curve and nozzle path."""
+    """PolicyAgent through SuctionEnv gives mpc.Episode's remaining-blood curve and nozzle path (a plug-in's too)."""
     scene = load_builtin("case1")
     settings = EpisodeSettings(warmup=40, steps=6, horizon=3, iterations=2, start_samples=2, lookahead=2)
     ref = Episode(scene, policy, settings).run()[0][0]
@@ -416,6 +416,10 @@ def test_more_mistakes_of_a_new_user_are_named():
         envs.PolicyAgent("fixed-middle", env).begin()
     with pytest.raises(ValueError, match="horizon must be an integer >= 1, got 0"):
         envs.PolicyAgent("mpc", env, horizon=0)
+    with pytest.raises(ValueError, match="PolicyAgent: unknown policy 'greedy'"):
+        envs.PolicyAgent("greedy", env)
+    with pytest.raises(PolicyError, match="PolicyAgent.*NotAPolicy has no"):
+        envs.PolicyAgent("_plugin_policy:NotAPolicy", env)
     with pytest.raises(ValueError, match="lookahead must be an integer >= 1, got 2.5"):
         envs.PolicyAgent("mpc", env, lookahead=2.5)
     with pytest.raises(ValueError, match="CartPoleEnv is not a hemosuction suction env"):
