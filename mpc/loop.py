@@ -23,8 +23,10 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
+import warp as wp
 
 from hemosuction.pbf import GraphStepper, Model, SolverPBF, State, ThreadedStepper
+from hemosuction.pbf.threaded import check_threads, threads_for
 
 from .controller import PlanInfo
 
@@ -94,19 +96,39 @@ class LoopRun:
 class ClosedLoop:
     """The loop over every world of ``model``; ``state`` is where it stands (the next run starts there)."""
 
-    def __init__(self, model: Model, solver: SolverPBF | None = None, *, eager: bool = False, threads: int = 1):
-        """``threads`` > 1 (a CPU model): each step split over that many CPU cores (``pbf.ThreadedStepper``, the same
-        results bit for bit); 1: one core, replayed from a captured graph (``pbf.GraphStepper``)."""
+    def __init__(self, model: Model, solver: SolverPBF | None = None, *, eager: bool = False,
+                 threads: int | None = 1):
+        """``threads`` (a CPU model): each step split over up to that many CPU cores (``pbf.ThreadedStepper``, the
+        same results bit for bit), one per ``pbf.threaded.MIN_SHARE`` = 500 particles, since below that the split
+        costs more than it saves; None: every core. 1, or a model too small to split: one core, replayed from a
+        captured graph (``pbf.GraphStepper``). ``close()`` (or a ``with`` block) ends the threads."""
         self.model = model
         self.solver = solver or SolverPBF(model)
         self.control = model.control()
-        if threads != 1:
-            self.stepper = ThreadedStepper(self.solver, self.control, threads=threads)
+        threads = check_threads(threads, "ClosedLoop")
+        if threads > 1 and wp.get_device(model.device).is_cuda:
+            raise ValueError(f"ClosedLoop: threads={threads} splits a CPU step; a model on {model.device} runs each "
+                             "step as one captured graph (threads=1)")
+        self.threads = threads_for(model.particle_count, threads)
+        """The threads a step runs on."""
+        if self.threads > 1:
+            self.stepper = ThreadedStepper(self.solver, self.control, threads=self.threads)
         else:
             self.stepper = GraphStepper(self.solver, self.control, eager=eager)
         self.state = model.state()
         """The current state of every world (a fresh, empty cavity until a run moves it)."""
         self._next = model.state()
+
+    def close(self) -> None:
+        """End the stepper's threads, if it has any (a later step starts them again)."""
+        if isinstance(self.stepper, ThreadedStepper):
+            self.stepper.close()
+
+    def __enter__(self) -> "ClosedLoop":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def counts_below(self) -> np.ndarray:
         """Particles below y_goal (active) in each world now, shape (num_worlds,)."""

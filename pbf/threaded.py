@@ -23,9 +23,12 @@ from __future__ import annotations
 
 import os
 import threading
+import warnings
+import weakref
 from dataclasses import dataclass, field
 from typing import Callable
 
+import numpy as np
 import warp as wp
 
 from hemosuction import kernels as K
@@ -124,33 +127,81 @@ def segments(plan: StepPlan, particles: int, threads: int, device) -> list[list[
     return [[_captured(ops, device) if ops else None for ops in segment] for segment in cut]
 
 
+MIN_SHARE = 500
+"""Particles a thread should have at least for a split step to pay here (below about a thousand particles, the
+barriers between segments, about 55 µs each on a 2-core VM, cost more than the split saves): ``threads_for``."""
+
+
+def check_threads(threads, owner: str) -> int:
+    """``threads`` as an int ≥ 1, or all the cores this process may use for None; ``ValueError`` naming ``owner``."""
+    if threads is None:
+        return cpu_threads()
+    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
+        raise ValueError(f"{owner}: threads must be an integer >= 1 (or None: every core), got {threads!r}")
+    return int(threads)
+
+
+def threads_for(particles: int, threads: int) -> int:
+    """At most ``threads``, and one per ``MIN_SHARE`` particles (at least one): what ``mpc.ClosedLoop`` splits a
+    step of ``particles`` particles over. More threads than cores is allowed, and warned about there."""
+    return max(1, min(int(threads), int(particles) // MIN_SHARE))
+
+
+class _Crew:
+    """What the worker threads share with the stepper: the barrier, the step's segments, a worker's error. The
+    workers hold this, not the stepper, so a stepper nobody holds is collected and its workers end."""
+
+    def __init__(self, threads: int):
+        self.barrier = threading.Barrier(threads)
+        self.work: list | None = None
+        self.error: BaseException | None = None
+
+
+def _serve(crew: _Crew, t: int) -> None:
+    barrier = crew.barrier
+    try:
+        while True:
+            barrier.wait()
+            for segment in crew.work:
+                if segment[t] is not None:
+                    segment[t]()
+                barrier.wait()
+    except threading.BrokenBarrierError:
+        return
+    except BaseException as exc:  # noqa: BLE001 - handed to the calling thread
+        crew.error = exc
+        barrier.abort()
+
+
 class ThreadedStepper:
     """``SolverPBF.step`` on ``threads`` CPU cores (the calling thread and ``threads - 1`` workers), forward only;
     the same interface as ``GraphStepper``. Results equal ``SolverPBF.step`` bit for bit (tested).
 
-    One plan per (state_in, state_out, suction on/off) triple, recorded on first use (the nozzle is read from the
-    control's array, as in a captured graph). Close it (``close``, or use it as a context manager) to end the
-    workers; they are daemon threads, so a forgotten stepper does not keep the process alive."""
+    ``threads``: an int ≥ 1 (at most one a particle), or None: every core this process may use. It splits as asked;
+    ``mpc.ClosedLoop(threads=N)`` asks for fewer where the particles are few (``threads_for``). One plan per
+    (state_in, state_out, suction on/off) triple, recorded on first use (the nozzle is read from the control's
+    array, as in a captured graph). The workers start at the first step and wait between steps; ``close`` (or the
+    end of a ``with`` block, or the stepper's collection) ends them, and a later step starts them again."""
 
     def __init__(self, solver: SolverPBF, control: Control, threads: int | None = None):
         model = solver.model
+        threads = check_threads(threads, "ThreadedStepper")
         if wp.get_device(model.device).is_cuda:
             raise ValueError("ThreadedStepper: the step is split over CPU threads; on a GPU use GraphStepper")
         if solver.block_dim:
             raise ValueError("ThreadedStepper: SimParams.step_block runs the step in one launch; it cannot be split")
-        threads = cpu_threads() if threads is None else int(threads)
-        if threads < 1:
-            raise ValueError(f"ThreadedStepper: threads must be at least 1, not {threads}")
+        if threads > cpu_threads():
+            warnings.warn(f"ThreadedStepper: {threads} threads on {cpu_threads()} cores: the threads take turns, and "
+                          "a step is slower than on as many threads as cores", stacklevel=2)
         self.solver = solver
         self.control = control
         self.threads = min(threads, max(1, model.particle_count))
         """Threads a step runs on (at most one a particle)."""
         self._scratch = solver.make_scratch(requires_grad=False)
         self._plans: dict = {}
-        self._barrier: threading.Barrier | None = None
+        self._crew: _Crew | None = None
         self._workers: list[threading.Thread] = []
-        self._work: list | None = None  # the segments of the step the workers are running
-        self._error: BaseException | None = None
+        self._finalizer = None
 
     @property
     def scratch(self) -> StepScratch:
@@ -169,24 +220,27 @@ class ThreadedStepper:
             for segment in work:
                 segment[0]()
             return
-        self._start()
-        self._work = work
+        crew = self._start()
+        crew.work = work
         try:
-            self._barrier.wait()  # the workers take this step's segments
+            crew.barrier.wait()  # the workers take this step's segments
             for segment in work:
                 if segment[0] is not None:
                     segment[0]()
-                self._barrier.wait()
+                crew.barrier.wait()
         except BaseException:  # Ctrl-C or a worker's error: stop the workers, report the cause
-            self._stop()
-            if self._error is not None:
-                error, self._error = self._error, None
-                raise RuntimeError(f"ThreadedStepper: a worker thread failed: {error!r}") from error
+            self.close()
+            if crew.error is not None:
+                raise RuntimeError(f"ThreadedStepper: a worker thread failed: {crew.error!r}") from crew.error
             raise
 
     def close(self) -> None:
         """End the worker threads (a later step starts them again)."""
-        self._stop()
+        if self._finalizer is not None:
+            self._finalizer()  # aborts the barrier: each worker returns
+        for worker in self._workers:
+            worker.join()
+        self._workers, self._crew, self._finalizer = [], None, None
 
     def __enter__(self) -> "ThreadedStepper":
         return self
@@ -194,37 +248,17 @@ class ThreadedStepper:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _start(self) -> None:
-        if self._workers:
-            return
-        self._barrier = threading.Barrier(self.threads)
-        self._workers = [threading.Thread(target=self._serve, args=(t,), name=f"hemosuction-step-{t}", daemon=True)
+    def _start(self) -> _Crew:
+        if self._crew is not None:
+            return self._crew
+        crew = self._crew = _Crew(self.threads)
+        self._workers = [threading.Thread(target=_serve, args=(crew, t), name=f"hemosuction-step-{t}", daemon=True)
                          for t in range(1, self.threads)]
         for worker in self._workers:
             worker.start()
-
-    def _stop(self) -> None:
-        if self._barrier is not None:
-            self._barrier.abort()
-        for worker in self._workers:
-            worker.join()
-        self._workers, self._barrier = [], None
-
-    def _serve(self, t: int) -> None:
-        barrier = self._barrier
-        try:
-            while True:
-                barrier.wait()
-                for segment in self._work:
-                    if segment[t] is not None:
-                        segment[t]()
-                    barrier.wait()
-        except threading.BrokenBarrierError:
-            return
-        except BaseException as exc:  # noqa: BLE001 - handed to the calling thread
-            self._error = exc
-            barrier.abort()
+        self._finalizer = weakref.finalize(self, crew.barrier.abort)
+        return crew
 
 
-__all__ = ["ROW_KERNELS", "PlannedLaunch", "StepPlan", "ThreadedStepper", "cpu_threads", "particle_ranges",
-           "segments", "takes_range"]
+__all__ = ["MIN_SHARE", "ROW_KERNELS", "PlannedLaunch", "StepPlan", "ThreadedStepper", "check_threads", "cpu_threads",
+           "particle_ranges", "segments", "takes_range", "threads_for"]

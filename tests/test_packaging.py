@@ -158,6 +158,16 @@ def test_bench_peer_alternates_rounds_and_reports_medians(tmp_path):
     assert record["forward_ms"] == ours[1] and record["ratio_ours_over_peer"] == ours[1] / 2.0
     ratios = [r["ratio_ours_over_peer"] for r in record["per_round"]]
     assert (record["ratio_min"], record["ratio_max"]) == (min(ratios), max(ratios))
+    # 64 particles are too few to split over the peer's 2 threads: ours ran on one (mpc.ClosedLoop's rule)
+    assert record["threads"] == 1 and record["forward_one_thread_ms"] == record["forward_ms"]
+    # A peer that exits 0 without its JSON line is skipped with that said, not with an empty reason.
+    silent = tmp_path / "silent.py"
+    silent.write_text("")
+    proc = subprocess.run([sys.executable, "-m", "hemosuction.tools.cli", "bench", "peer", "--rounds", "1",
+                           "--peer-python", sys.executable, "--peer-script", str(silent)],
+                          capture_output=True, text=True, timeout=600, env=env)
+    record = json.loads([line for line in proc.stdout.splitlines() if line.startswith("{")][-1])
+    assert proc.returncode == 0 and record["skipped"] == "the peer failed (exit 0 without a JSON line on its output)"
     # A path the user typed that names no program or file is refused by its flag, before anything runs.
     for flags, words in ((["--peer-python", str(tmp_path / "nope")], "--peer-python"),
                          (["--peer-python", str(tmp_path)], "--peer-python"),

@@ -11,7 +11,9 @@ import pytest
 from hemosuction import kernels as K
 from hemosuction.mpc import ClosedLoop
 from hemosuction.pbf import GraphStepper, Model, SimParams, SolverPBF, ThreadedStepper
-from hemosuction.pbf.threaded import ROW_KERNELS, PlannedLaunch, particle_ranges, segments, takes_range
+from hemosuction.pbf.threaded import (
+    ROW_KERNELS, PlannedLaunch, cpu_threads, particle_ranges, segments, takes_range, threads_for,
+)
 from hemosuction.scenes.box import box_scene
 
 
@@ -37,6 +39,7 @@ def steps_with(make_stepper, model: Model, steps: int = 60) -> dict:
     return a.to_numpy()
 
 
+@pytest.mark.filterwarnings("ignore:ThreadedStepper. 3 threads")
 @pytest.mark.parametrize("threads", [2, 3])
 @pytest.mark.parametrize("case", ["grid walls", "mesh walls, 2 worlds", "viscosity, suction each iteration"])
 def test_threaded_step_equals_the_one_thread_step_bit_for_bit(case, threads):
@@ -57,15 +60,50 @@ def test_threaded_step_equals_the_one_thread_step_bit_for_bit(case, threads):
 
 
 def test_closed_loop_on_two_threads_counts_the_same_curve():
-    """``ClosedLoop(threads=2)`` runs the same episode as one thread: the same remaining-blood counts."""
-    model = bleeding_box()
+    """``ClosedLoop(threads=2)`` on a model of 1 000 particles or more runs the same episode as one thread: the same
+    remaining-blood counts; on a smaller one it keeps one thread (the split would cost more than it saves)."""
+    model = bleeding_box(worlds=12)  # 1 080 particles
     runs = []
     for threads in (1, 2):
-        loop = ClosedLoop(model, threads=threads)
-        loop.run(40, nozzle=[2.5, 3.0, 2.0], suction=False, count=False)
-        runs.append(loop.run(30, nozzle=[2.5, 1.2, 2.0]))
+        with ClosedLoop(model, threads=threads) as loop:
+            assert loop.threads == threads and isinstance(loop.stepper, (GraphStepper, ThreadedStepper)[threads - 1])
+            loop.run(40, nozzle=[2.5, 3.0, 2.0], suction=False, count=False)
+            runs.append(loop.run(30, nozzle=[2.5, 1.2, 2.0]))
     np.testing.assert_array_equal(runs[0].below, runs[1].below)
-    assert runs[0].below[-1, 0] < runs[0].below[0, 0]
+    assert (runs[0].below[-1] < runs[0].below[0]).all()
+    small = ClosedLoop(bleeding_box(), threads=2)
+    assert small.threads == 1 and isinstance(small.stepper, GraphStepper)
+    assert threads_for(1728, 2) == 2 and threads_for(1728, 8) == 3 and threads_for(90, 4) == 1
+
+
+def test_the_thread_count_is_checked_by_name():
+    model = bleeding_box()
+    for bad in (0, -1, "2", 2.5, True):
+        with pytest.raises(ValueError, match=r"ClosedLoop: threads must be an integer >= 1 \(or None: every core\)"):
+            ClosedLoop(model, threads=bad)
+    assert ClosedLoop(model, threads=None).threads == threads_for(model.particle_count, cpu_threads())
+    with pytest.warns(UserWarning, match="threads on .* cores"):
+        ThreadedStepper(SolverPBF(model), model.control(), threads=cpu_threads() + 1)
+
+
+def test_a_stepper_nobody_holds_ends_its_workers():
+    """Loops made and dropped without ``close`` leave no waiting threads (the workers do not hold the stepper)."""
+    import gc
+
+    def workers():
+        return [w for w in threading.enumerate() if w.name.startswith("hemosuction-step-")]
+
+    model = bleeding_box(worlds=12)
+    assert not workers()
+    for _ in range(3):
+        loop = ClosedLoop(model, threads=2)
+        loop.run(2, nozzle=[2.5, 3.0, 2.0], suction=False, count=False)
+        assert len(workers()) == 1
+        del loop
+        gc.collect()
+        for worker in workers():
+            worker.join(timeout=10.0)  # a collected stepper's barrier was aborted: its worker returns
+        assert not workers()
 
 
 def test_a_gathering_kernel_starts_a_segment_and_row_kernels_join_one():
@@ -152,7 +190,7 @@ def test_an_interrupt_during_a_step_ends_the_workers():
 
 def test_what_cannot_be_split_is_refused_by_name():
     model = bleeding_box()
-    with pytest.raises(ValueError, match="threads must be at least 1"):
+    with pytest.raises(ValueError, match="ThreadedStepper: threads must be an integer >= 1"):
         ThreadedStepper(SolverPBF(model), model.control(), threads=0)
     kept = SolverPBF(bleeding_box(SimParams(neighbor_skin=0.1)))
     with pytest.raises(ValueError, match="keeps its neighbour rows"):

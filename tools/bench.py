@@ -82,10 +82,12 @@ def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon
                order: str = "grid", step_block: int = 0, threads: int = 1) -> dict:
     """Forward step (replayed from a captured graph, and eager) and taped forward+backward step of the dam break,
     median ms per step. The forward steps run in ``mpc.ClosedLoop`` (the nozzle held still), timed step by step.
-    With ``threads`` > 1 on the CPU (the staged step) also the forward step split over that many threads
-    (``pbf.ThreadedStepper``), beside the one-thread step in the same run."""
+    With ``threads`` > 1 on the CPU (the staged step) also the forward step split over up to that many threads
+    (``pbf.ThreadedStepper``, one per 500 particles as ``mpc.ClosedLoop`` splits it; the record's ``threads``),
+    beside the one-thread step in the same run."""
     from hemosuction.mpc import ClosedLoop
     from hemosuction.pbf import Rollout, SolverPBF
+    from hemosuction.pbf.threaded import threads_for
 
     dev = wp.get_device(device)
     with wp.ScopedDevice(dev):
@@ -93,7 +95,7 @@ def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon
         solver = SolverPBF(model)
         # Suction on (its kernel runs) but at the far corner, away from the fluid, so the count stays N.
         corner = [model.domain_max[0] - 0.5, 1.0, model.domain_max[2] - 0.5]
-        threads = int(threads) if not dev.is_cuda and not step_block else 1
+        threads = threads_for(model.particle_count, threads) if not dev.is_cuda and not step_block else 1
         fwd = {}
         for mode in ("eager", "graph") + (("threads",) if threads > 1 else ()):
             loop = ClosedLoop(model, solver, eager=(mode == "eager"), threads=threads if mode == "threads" else 1)
@@ -638,7 +640,9 @@ def bench_peer(device, side: int = 13, iterations: int = 3, peer_python: str | N
                                "--threads", str(threads)], capture_output=True, text=True, timeout=1800)
         lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
         if proc.returncode != 0 or not lines:
-            return {**record, "skipped": f"the peer failed: {(proc.stderr or proc.stdout)[-500:]}"}
+            said = (proc.stderr or proc.stdout).strip()[-500:]
+            why = f"exit {proc.returncode}" if proc.returncode != 0 else "exit 0 without a JSON line on its output"
+            return {**record, "skipped": f"the peer failed ({why})" + (f": {said}" if said else "")}
         peer = json.loads(lines[-1])
         ours = bench_step(int(peer["particles"]), iterations, device, steps=steps, horizon=2, repeats=2,
                           threads=threads)

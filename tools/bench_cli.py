@@ -36,12 +36,12 @@ def register(subparsers) -> None:
         help="steps per taped forward+backward (default 5)")
     step.add_argument("--repeats", type=integer(1), default=5, help="taped forward+backward repeats (default 5)")
     step.add_argument("--threads", type=integer(1, 1024), default=None,
-        help="on the CPU, also time the forward step split over this many threads (default: the cores this "
-             "process may use; 1: not)")
+        help="on the CPU, also time the forward step split over up to this many threads, one per 500 particles "
+             "(default: the cores this process may use; 1: not)")
     step.add_argument("--order", choices=("grid", "shuffled"), default="grid",
         help="particle order in memory: the block's lattice order (neighbours close in memory) or a random "
         "permutation (how much memory locality is worth; default grid)")
-    step.add_argument("--step-block", type=integer(0, 1024), nargs="+", default=[0], metavar="THREADS",
+    step.add_argument("--step-block", type=integer(0, 1024), nargs="+", default=[0], metavar="BLOCK",
         help=STEP_BLOCK_HELP)
     step.set_defaults(func=_run_step)
 
@@ -63,7 +63,7 @@ def register(subparsers) -> None:
                      help="SimParams.neighbor_skin [cm], one record each; 0: every step searches its neighbours "
                      "afresh in every iteration, the baseline before kept rows; at most the kernel radius, 1.1 (default: "
                      "its default, 0)")
-    mpc.add_argument("--step-block", type=integer(0, 1024), nargs="+", default=[0], metavar="THREADS",
+    mpc.add_argument("--step-block", type=integer(0, 1024), nargs="+", default=[0], metavar="BLOCK",
                      help=STEP_BLOCK_HELP)
     mpc.set_defaults(func=_run_mpc)
 
@@ -110,7 +110,7 @@ def register(subparsers) -> None:
     _episode_flags(policy, steps=100, steps_help="control steps (default 100)")
     policy.add_argument("--neighbor-skin", type=number(0.0, 1.1), nargs="+", default=[None], metavar="CM",
                         help="SimParams.neighbor_skin [cm], one record per policy and skin (default: its default)")
-    policy.add_argument("--step-block", type=integer(0, 1024), nargs="+", default=[0], metavar="THREADS",
+    policy.add_argument("--step-block", type=integer(0, 1024), nargs="+", default=[0], metavar="BLOCK",
                         help=STEP_BLOCK_HELP)
     policy.set_defaults(func=_run_policy)
 
