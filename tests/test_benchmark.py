@@ -223,21 +223,26 @@ def test_report_of_a_folder_without_a_benchmark(tmp_path, capsys):
     assert "holds no benchmark" in capsys.readouterr().err
 
 
-def test_interrupt_keeps_the_journal_and_resumes(tmp_path, capsys, monkeypatch):
-    """Ctrl-C after the first run: exit 130, the run is in the journal and the message says how to go on; `report`
-    scores what is there; the same command then runs only the second seed."""
-    real = ex.execute
+def interrupted_after_one(execute):
+    """``experiment.execute`` that raises KeyboardInterrupt (Ctrl-C) once its first run has been handed back."""
 
     def interrupted(*args, **kwargs):
-        for k, item in enumerate(real(*args, **kwargs)):
+        for k, item in enumerate(execute(*args, **kwargs)):
             if k == 1:
                 raise KeyboardInterrupt
             yield item
 
+    return interrupted
+
+
+def test_interrupt_keeps_the_journal_and_resumes(tmp_path, capsys, monkeypatch):
+    """Ctrl-C after the first run: exit 130, the run is in the journal and the message says how to go on; `report`
+    scores what is there; the same command then runs only the second seed."""
+    real = ex.execute
     out = tmp_path / "b"
     args = ["--out", out, "--suite", "standard", "--cavities", "trough-01", "--policies", "fixed-end", "--runs", 2,
             *TINY]
-    monkeypatch.setattr(ex, "execute", interrupted)
+    monkeypatch.setattr(ex, "execute", interrupted_after_one(real))
     assert benchmark("run", *args) == 130
     err = capsys.readouterr().err
     assert "interrupted" in err and "run the same command to go on" in err
@@ -252,16 +257,8 @@ def test_interrupt_keeps_the_journal_and_resumes(tmp_path, capsys, monkeypatch):
 
 def test_report_of_a_folder_interrupted_before_its_summary_shows_what_was_planned(tmp_path, capsys, monkeypatch):
     """Ctrl-C after the first of two cavities' runs: `report` lists both cavities, the second's run as not run yet."""
-    real = ex.execute
-
-    def interrupted(*args, **kwargs):
-        for k, item in enumerate(real(*args, **kwargs)):
-            if k == 1:
-                raise KeyboardInterrupt
-            yield item
-
     out = tmp_path / "b"
-    monkeypatch.setattr(ex, "execute", interrupted)
+    monkeypatch.setattr(ex, "execute", interrupted_after_one(ex.execute))
     assert benchmark("run", "--out", out, "--suite", "standard", "--cavities", "trough-01,channel-02", "--policies",
                      "fixed-end", *TINY) == 130
     capsys.readouterr()
