@@ -30,7 +30,7 @@ import numpy as np
 from .build import build_scene
 from .geometry import closed_solid, union_solids
 from .scene import EmitterSpec, Landmarks, MeshPart, Scene, SceneDescription, SuctionSpec
-from .usd import ROLE_ATTR, ROTATION_Z_UP, SCHEMA_KEY, SCHEMA_VERSION
+from .usd import ROLE_ATTR, ROTATION_Z_UP, SCHEMA_KEY, SCHEMA_VERSION, import_pxr
 
 # The cavity [cm] (DESIGN §3b).
 FLOOR_TOP = 1.0
@@ -245,6 +245,7 @@ def build_stage(description: SceneDescription, *, meters_per_unit: float = 0.01,
     The inverse of the loader's conversion: cm → stage units by ``0.01 / meters_per_unit``; Y-up → Z-up by
     (x, y, z) -> (x, −z, y). Meshes go under the default prim ``/Cavity`` by their prim names.
     """
+    import_pxr()
     from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
     if up_axis not in ("Y", "Z"):

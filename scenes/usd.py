@@ -128,6 +128,35 @@ def _tf_reason(exc) -> str:
     return "; ".join(" ".join(r.split()) for r in reasons) or " ".join(str(exc).split())[-300:]
 
 
+def import_pxr() -> None:
+    """Import USD's Python modules (pxr) with Ctrl-C held back until they are loaded; every reader and writer of a
+    stage calls this first. pxr's C++ loader imports the modules a library needs, and an interrupt during one of
+    those imports is printed ("Error loading lib sdf's module"), dropped, and leaves that module half made (later
+    calls fail with "No to_python converter"): a Ctrl-C in the first second or two of a command was lost and broke
+    USD. Held back (on the main thread: SIGINT's handler records it meanwhile), it is handed to the handler that was
+    there right after the import: a KeyboardInterrupt, or the command line's own."""
+    import signal
+    import sys
+    import threading
+
+    if "pxr.UsdGeom" in sys.modules:
+        return
+    if threading.current_thread() is not threading.main_thread():
+        from pxr import Gf, Sdf, Tf, Usd, UsdGeom, Vt  # noqa: F401
+        return
+    came = []
+    handler = signal.signal(signal.SIGINT, lambda signum, frame: came.append(frame))
+    try:
+        from pxr import Gf, Sdf, Tf, Usd, UsdGeom, Vt  # noqa: F401
+    finally:
+        signal.signal(signal.SIGINT, handler)
+    if came:
+        if callable(handler):
+            handler(signal.SIGINT, came[0])
+        elif handler != signal.SIG_IGN:
+            raise KeyboardInterrupt
+
+
 def _type_name(value) -> str:
     """The USD type name of a value as read (``float[]``, ``bool``…), for messages."""
     from pxr import Sdf
@@ -580,6 +609,7 @@ def _read_paths(reader: _StageReader, prim) -> list[np.ndarray]:
 
 def _open_stage(path: Path):
     """Open a stage with USD's own diagnostics caught (none reach the terminal): (stage, what USD warned of)."""
+    import_pxr()
     from pxr import Tf, Usd
 
     file = str(path)

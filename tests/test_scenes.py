@@ -877,3 +877,31 @@ def test_a_misspelt_role_is_named(case1_file, tmp_path):
     with pytest.raises(scenes.SceneError, match=r"no Xform has role \"emitter\" .*misspelt\? </Cavity/Emitter> "
                                                 r"hemosuction:rol = 'emitter'"):
         scenes.load(path)
+
+
+CTRL_C_DURING_THE_USD_IMPORT = '''
+import importlib.abc, os, signal, sys
+class CtrlC(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path, target=None):
+        if name == "pxr.Ar":  # imported by USD's C++ loader (Sdf needs it), inside its own error handling
+            sys.meta_path.remove(self)
+            os.kill(os.getpid(), signal.SIGINT)
+sys.meta_path.insert(0, CtrlC())
+from hemosuction import scenes
+try:
+    scenes.load_builtin("case1")
+    print("not interrupted")
+except KeyboardInterrupt:
+    print("interrupted")
+print("then loads", scenes.load_builtin("case1").name)
+'''
+
+
+def test_a_ctrl_c_during_the_usd_import_interrupts_and_leaves_usd_whole():
+    """Ctrl-C while pxr is being imported (the first second of a command) is a KeyboardInterrupt after the import,
+    not dropped by USD's module loader with a half-made module (the next load then failed)."""
+    proc = subprocess.run([sys.executable, "-c", CTRL_C_DURING_THE_USD_IMPORT], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split("\n")[-3:-1] == ["interrupted", "then loads case1"], proc.stdout
+    assert "Error loading lib" not in proc.stderr and "converter" not in proc.stderr
