@@ -99,8 +99,8 @@ class ClosedLoop:
     def __init__(self, model: Model, solver: SolverPBF | None = None, *, eager: bool = False,
                  threads: int | None = 1):
         """``threads`` (a CPU model): each step split over up to that many CPU cores (``pbf.ThreadedStepper``, the
-        same results bit for bit), one per ``pbf.threaded.MIN_SHARE`` = 500 particles, since below that the split
-        costs more than it saves; None: every core. 1, or a model too small to split: one core, replayed from a
+        same results bit for bit), at most the cores this process may use and one per ``pbf.threaded.MIN_SHARE`` =
+        500 particles, since below that the split costs more than it saves; None: every core. 1, or a model too small to split: one core, replayed from a
         captured graph (``pbf.GraphStepper``). ``close()`` (or a ``with`` block) ends the threads."""
         self.model = model
         self.solver = solver or SolverPBF(model)

@@ -70,12 +70,17 @@ class State:
         return int(self.sim_step.numpy()[0])
 
     def to_numpy(self) -> dict[str, np.ndarray]:
-        """Positions, velocities and status on the host."""
+        """Positions, velocities and status on the host: copies, on every device (on the CPU, Warp's ``numpy()`` is a
+        view of the array, which a loop that steps on overwrites; a saved state must stay as it was)."""
+        def host(a: wp.array) -> np.ndarray:
+            x = a.numpy()
+            return x.copy() if a.device.is_cpu else x
+
         return {
-            "particle_x": self.particle_x.numpy(),
-            "particle_v": self.particle_v.numpy(),
-            "particle_status": self.particle_status.numpy(),
-            "sim_step": self.sim_step.numpy(),
+            "particle_x": host(self.particle_x),
+            "particle_v": host(self.particle_v),
+            "particle_status": host(self.particle_status),
+            "sim_step": host(self.sim_step),
         }
 
     def set_numpy(self, particle_x=None, particle_v=None, particle_status=None, sim_step=None) -> None:

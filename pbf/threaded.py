@@ -142,9 +142,9 @@ def check_threads(threads, owner: str) -> int:
 
 
 def threads_for(particles: int, threads: int) -> int:
-    """At most ``threads``, and one per ``MIN_SHARE`` particles (at least one): what ``mpc.ClosedLoop`` splits a
-    step of ``particles`` particles over. More threads than cores is allowed, and warned about there."""
-    return max(1, min(int(threads), int(particles) // MIN_SHARE))
+    """At most ``threads``, at most the cores this process may use, and one per ``MIN_SHARE`` particles (at least
+    one): what ``mpc.ClosedLoop`` splits a step of ``particles`` particles over."""
+    return max(1, min(int(threads), cpu_threads(), int(particles) // MIN_SHARE))
 
 
 class _Crew:

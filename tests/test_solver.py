@@ -225,6 +225,24 @@ def test_graph_stepper_equals_eager_steps():
         np.testing.assert_array_equal(finals[0][key], finals[1][key])
 
 
+def test_a_state_taken_to_numpy_is_a_copy_that_later_steps_leave_alone():
+    """``State.to_numpy`` is a snapshot on every device (on the CPU Warp's numpy() is a view the loop overwrites)."""
+    model = Model.from_scene(box_scene(size=(5.0, 4.0), max_particles=60))
+    solver, control = SolverPBF(model), model.control()
+    a, b = model.state(), model.state()
+    for _ in range(20):
+        solver.step(a, b, control)
+        a, b = b, a
+    saved = a.to_numpy()
+    kept = {k: v.copy() for k, v in saved.items()}
+    for _ in range(10):
+        solver.step(a, b, control)
+        a, b = b, a
+    assert not np.array_equal(a.to_numpy()["particle_x"], kept["particle_x"])  # it moved on
+    for key in kept:
+        np.testing.assert_array_equal(saved[key], kept[key])
+
+
 def test_neighbour_sums_split_over_threads_match_one_thread():
     """Splitting every neighbour sum over PARTIALS threads (as on a GPU) changes only the order of float additions:
     a few steps of a settled pool match one thread a row to float precision, and the split itself is

@@ -66,14 +66,16 @@ def test_closed_loop_on_two_threads_counts_the_same_curve():
     runs = []
     for threads in (1, 2):
         with ClosedLoop(model, threads=threads) as loop:
-            assert loop.threads == threads and isinstance(loop.stepper, (GraphStepper, ThreadedStepper)[threads - 1])
+            assert loop.threads == min(threads, cpu_threads())  # (one thread on a one-core machine)
+            assert isinstance(loop.stepper, ThreadedStepper if loop.threads > 1 else GraphStepper)
             loop.run(40, nozzle=[2.5, 3.0, 2.0], suction=False, count=False)
             runs.append(loop.run(30, nozzle=[2.5, 1.2, 2.0]))
     np.testing.assert_array_equal(runs[0].below, runs[1].below)
     assert (runs[0].below[-1] < runs[0].below[0]).all()
     small = ClosedLoop(bleeding_box(), threads=2)
     assert small.threads == 1 and isinstance(small.stepper, GraphStepper)
-    assert threads_for(1728, 2) == 2 and threads_for(1728, 8) == 3 and threads_for(90, 4) == 1
+    assert threads_for(1728, 2) == min(2, cpu_threads()) and threads_for(90, 4) == 1
+    assert threads_for(1728, 8) == min(3, cpu_threads())  # one per 500 particles, and no more than the cores
 
 
 def test_the_thread_count_is_checked_by_name():
