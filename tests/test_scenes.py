@@ -881,6 +881,7 @@ def test_a_misspelt_role_is_named(case1_file, tmp_path):
 
 CTRL_C_DURING_THE_USD_IMPORT = '''
 import importlib.abc, os, signal, sys
+signal.signal(signal.SIGINT, signal.default_int_handler)  # as a terminal starts it (a pytest-xdist worker ignores it)
 class CtrlC(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path, target=None):
         if name == "pxr.Ar":  # imported by USD's C++ loader (Sdf needs it), inside its own error handling
