@@ -5,7 +5,10 @@ backward code), ``DISCRETE_MODULE`` (neighbour lists, contact search, counts and
 differentiated by Warp) and ``BLOCK_MODULE`` (the whole step of a world in one thread block, forward and backward:
 block.py; compiled once for each block size it is launched with). A stage's per-particle work is a ``@wp.func``
 that its kernel and the one-block step both call. Kernel parameters are grouped ``# Model:`` (constants),
-``# State in:`` (read), ``# Out:`` (written), inputs before outputs.
+``# State in:`` (read), ``# Out:`` (written), inputs before outputs. The eleven kernels of the staged forward step
+(emission, prediction, the wall contacts, the neighbour search, the density and Δx sums, λ, Δx, suction, the
+velocity update) come first with ``# Range:`` ``first``, the index of their launch's first particle: 0 for a whole
+launch, the start of a thread's share where ``pbf.ThreadedStepper`` splits a CPU step over cores.
 
 Why accumulators: Warp cannot differentiate a variable mutated inside a loop of dynamic length, so every sum over
 a particle's neighbours is ``wp.atomic_add``-ed into an output array (zeroed before the launch; each slot is added
