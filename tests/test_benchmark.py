@@ -341,6 +341,25 @@ def test_ties_are_a_win_for_each():
     assert s["policies"]["p"]["runs_in_tissue"] == 0  # records without the count (older journals) count as clean
 
 
+def test_a_selected_policy_without_runs_is_in_the_report_with_none():
+    """A policy selected but not in the journal yet (an interrupted run, or a --policies list resumed with one more)
+    keeps its row and column in the report, with no scores, and its runs are listed as missing."""
+    from hemosuction.tools import presets
+
+    records = [{"key": f"a.usda/p/point=-/seed={s}", "policy": "p", "seed": s, "residual": 0.25, "tau50": 3,
+                "tau90": None, "path_length": 1.0, "variants": [{}], "remaining": [1.0, 0.25], "blood_at_t0": 10,
+                "wall_time": {"warmup": 1.0, "batch": 1}} for s in (0, 1)]
+    config = bm.journal_config("standard", dict(presets.PAPER), "cpu")
+    summary = bm.benchmark_summary(config, records, cavities=["a"], policies=["p", "q"], seeds=[0, 1])
+    assert summary["missing"] == ["a/q/seed=0", "a/q/seed=1"] and "q" not in summary["totals"]
+    report = bm.format_report(summary)
+    assert "| `q` | – | – | – | – | 0 | 0 | – |" in report
+    header = next(line for line in report.splitlines() if line.startswith("| cavity | `p`"))
+    assert header.split(" | ")[:3] == ["| cavity", "`p`", "`q`"]
+    row = next(line for line in report.splitlines() if line.startswith("| a | "))
+    assert row.split(" | ")[1:3] == ["**25.0 ± 0.0 %**", "–"]
+
+
 def test_runs_whose_tip_went_into_the_tissue_are_counted_and_reported(bench):
     """Every record carries the tip's steps inside the tissue (0 on these cavities, whose tool box reaches above
     their tissue); a record with steps there is counted per policy and named in the report."""

@@ -501,8 +501,9 @@ def format_report(summary: dict, *, detail: bool = True) -> str:
     """The benchmark as Markdown: a title with the selection and settings; per policy its median, mean and worst
     residual and wins; a row per cavity with each policy's mean residual (± std over seeds; the cavity's lowest in
     bold) and the best any policy reached; with ``detail`` a row per cavity and policy with every score."""
-    cavities, policies = summary["cavities"], [p for p in summary["policies"] if p in summary["totals"]]
+    cavities, policies = summary["cavities"], list(summary["policies"])
     results, totals = summary["results"], summary["totals"]
+    scored = [p for p in policies if p in totals]
     seeds = summary["seeds"]
     lines = [f"# Benchmark `{summary['suite']}`: {_count(len(cavities), 'cavity', 'cavities')} × "
              f"{_count(len(summary['policies']), 'policy', 'policies')} × "
@@ -530,6 +531,9 @@ def format_report(summary: dict, *, detail: bool = True) -> str:
     lines += ["## Per policy", ""]
     rows = []
     for p in policies:
+        if p not in scored:  # selected, and no run of it is in the journal yet
+            rows.append([f"`{p}`", "–", "–", "–", "–", "0", "0", "–"])
+            continue
         t = totals[p]
         worst = "–" if t["worst_cavity"] is None else f"{_pct(t['worst_residual'])} ({t['worst_cavity']})"
         wins = f"{t['wins']}" + (f" ({t['shared_wins']} shared)" if t["shared_wins"] else "")
@@ -537,7 +541,7 @@ def format_report(summary: dict, *, detail: bool = True) -> str:
                      f"{t['cavities']}", f"{t['runs']}", f"{t['wall_time']:.1f}"])
     lines += _table(["policy", "median residual", "mean residual", "worst residual", "wins", "cavities", "runs",
                      "wall time [s]"], rows, "lrrrrrrr")
-    inside = {p: totals[p].get("runs_in_tissue", 0) for p in policies if totals[p].get("runs_in_tissue", 0)}
+    inside = {p: totals[p].get("runs_in_tissue", 0) for p in scored if totals[p].get("runs_in_tissue", 0)}
     if inside:
         lines += ["", "The nozzle tip went more than 0.1 cm into the tissue (where it reaches above the tool box's "
                   "top) in " + ", ".join(f"{n} run(s) of `{p}`" for p, n in inside.items()) + "."]
