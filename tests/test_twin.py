@@ -215,6 +215,13 @@ def test_experiment_twin_end_to_end_and_resumes(tmp_path, capsys):
     # Again: nothing to run, the same table.
     assert experiment("twin", "--scene", "case1", "--out", out, "--modes", "oracle,open,masks", *FLAGS) == 0
     assert "0 to run (3 in" in capsys.readouterr().out
+    # A folder written before a TwinSettings field existed (its config lacks it) resumes: its runs are the default's.
+    config_path = out / "twin-config.json"
+    config = json.loads(config_path.read_text())
+    del config["twin"]["rate_band"]
+    config_path.write_text(json.dumps(config))
+    assert experiment("twin", "--scene", "case1", "--out", out, "--modes", "oracle,open,masks", *FLAGS) == 0
+    assert "0 to run (3 in" in capsys.readouterr().out
     # Other physics in the same folder is refused, naming what differs.
     assert experiment("twin", "--scene", "case1", "--out", out, "--adhesion", "500", *FLAGS) == 2
     assert "adhesion" in capsys.readouterr().err

@@ -394,13 +394,20 @@ class JournalError(ValueError):
 
 
 def _with_new_physics_defaults(config: dict) -> dict:
-    """A journal's config with the ``SimParams`` fields added since it was written at their defaults: a new field
-    comes as an option that is off by default (its default runs the physics as it was), so records made before it
-    are records of its default."""
+    """A journal's config with the ``SimParams`` fields added since it was written at their defaults, and likewise a
+    twin journal's ``TwinSettings``: a new field comes as an option that is off by default (its default runs as
+    before it existed), so records made before it are records of its default."""
     sim = config.get("sim")
-    if not isinstance(sim, dict):
-        return config
-    return {**config, "sim": {**physics_config(), **sim}}
+    if isinstance(sim, dict):
+        config = {**config, "sim": {**physics_config(), **sim}}
+    twin = config.get("twin")
+    if isinstance(twin, dict):
+        import dataclasses
+
+        from hemosuction.mpc.twin import TwinSettings
+
+        config = {**config, "twin": {**dataclasses.asdict(TwinSettings()), **twin}}
+    return config
 
 
 class Journal:
