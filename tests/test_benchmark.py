@@ -268,6 +268,38 @@ def test_report_of_a_folder_interrupted_before_its_summary_shows_what_was_planne
     assert "not run yet" in report and "channel-02/fixed-end/seed=0" in report
 
 
+def test_report_lists_every_planned_run_still_missing_and_a_policy_added_later(tmp_path, capsys, monkeypatch):
+    """`report` takes the last command's selection (plan.json), also after an earlier command wrote a summary: every
+    run it planned and the journal lacks is missing, of a policy with runs already too; a policy that command added
+    has its row, with no scores."""
+    real = ex.execute
+    out = tmp_path / "b"
+    first = ["--out", out, "--suite", "standard", "--cavities", "trough-01,channel-02", "--runs", 2, *TINY]
+    monkeypatch.setattr(ex, "execute", interrupted_after_one(real))
+    assert benchmark("run", *first, "--policies", "fixed-end") == 130
+    capsys.readouterr()
+    assert benchmark("report", out) == 0
+    report = capsys.readouterr().out
+    assert "Not in the journal (not run yet, or failed earlier): 3 run(s): trough-01/fixed-end/seed=1, " \
+           "channel-02/fixed-end/seed=0, channel-02/fixed-end/seed=1" in report
+    monkeypatch.setattr(ex, "execute", real)
+    assert benchmark("run", *first, "--policies", "fixed-end") == 0 and (out / "summary.json").is_file()
+
+    def interrupted_at_once(*args, **kwargs):
+        raise KeyboardInterrupt
+        yield
+
+    monkeypatch.setattr(ex, "execute", interrupted_at_once)
+    assert benchmark("run", *first, "--policies", "fixed-end,fixed-middle") == 130
+    capsys.readouterr()
+    assert benchmark("report", out) == 0
+    report = capsys.readouterr().out
+    assert report.startswith("# Benchmark `standard`: 2 cavities × 2 policies × 2 seed(s)")
+    assert "| `fixed-middle` | – | – | – | – | 0 | 0 | – |" in report
+    assert "4 run(s): trough-01/fixed-middle/seed=0, trough-01/fixed-middle/seed=1, channel-02/fixed-middle/seed=0" \
+           in report
+
+
 def test_a_failing_plugin_is_reported_and_the_rest_scored(tmp_path, capsys):
     """A plug-in that fails in its runs (a non-finite target) fails them (exit 1, the reason named); the others are
     scored and the failed runs are listed as missing."""

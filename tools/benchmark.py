@@ -416,21 +416,31 @@ def summarize_benchmark(records: list[dict], cavities: list[str], policies: list
 
 
 def benchmark_summary(config: dict, records: list[dict], *, cavities: list[str], policies: list[str],
-                      seeds: list[int], extra: dict | None = None) -> dict:
+                      seeds: list[int], extra: dict | None = None, planned: dict | None = None) -> dict:
     """What ``summary.json`` holds: the journal's config (suite, generator, settings, device), the selection, the
     settings that are not the paper's, how the scores are made (``notes``), the scores (``summarize_benchmark``),
-    the runs not in the journal (``missing``: failed or not run yet) and ``extra`` (e.g. the preset)."""
+    the runs not in the journal (``missing``: failed or not run yet) and ``extra`` (e.g. the preset).
+
+    ``planned``: the last command's selection (``cavities``, ``policies``, ``seeds``; ``plan.json``): each of its
+    runs is due. Beyond it a policy is due the seeds it was run with anywhere in the folder (an earlier command's),
+    and without a plan, a policy with no run yet every seed."""
     from . import presets
 
     settings = config["settings"]
     volume = particle_volume()
     scores = summarize_benchmark(records, cavities, policies, seeds=seeds, volume=volume)
     have = {(cavity_name(r), r["policy"], r["seed"]) for r in records}
-    # A policy is due the seeds it was run with anywhere in the folder (a deterministic baseline may be run with one),
-    # or every seed if it has none yet.
-    run_seeds = {p: sorted({r["seed"] for r in records if r["policy"] == p}) or list(seeds) for p in policies}
-    missing = [f"{c}/{p}/seed={s}" for c in cavities for p in policies for s in run_seeds[p]
-               if (c, p, s) not in have and p not in (extra or {}).get("not_run", {}).get(c, {})]
+    run_seeds = {p: {r["seed"] for r in records if r["policy"] == p} for p in policies}
+    plan_cavities, plan_policies = set((planned or {}).get("cavities", ())), set((planned or {}).get("policies", ()))
+    plan_seeds = set((planned or {}).get("seeds", ()))
+
+    def due(c: str, p: str) -> list[int]:
+        wanted = set(run_seeds[p]) | (plan_seeds if c in plan_cavities and p in plan_policies else set())
+        return sorted(wanted if wanted or planned else seeds)
+
+    not_run = (extra or {}).get("not_run", {})
+    missing = [f"{c}/{p}/seed={s}" for c in cavities for p in policies for s in due(c, p)
+               if (c, p, s) not in have and p not in not_run.get(c, {})]
     return {
         **{k: config[k] for k in ("kind", "suite", "generator", "settings", "device")},
         "not_paper_settings": {k: {"value": v, "paper": p} for k, (v, p) in presets.differences(settings).items()},
@@ -721,8 +731,9 @@ def write_benchmark(folder: str | os.PathLike, summary: dict) -> dict:
 # ------------------------------------------------------------------------------------------------------ reading
 
 def load_benchmark(folder: str | os.PathLike) -> dict:
-    """The summary of a benchmark folder rebuilt from its journal (so it holds every run finished so far): the
-    selection of its ``summary.json`` when there is one, else every cavity, policy and seed the journal holds.
+    """The summary of a benchmark folder rebuilt from its journal (so it holds every run finished so far): every
+    cavity, policy and seed the journal holds, and those the last command selected (its ``plan.json``; in folders
+    from before plans were kept, its ``summary.json``), whose runs not in the journal are ``missing``.
     Raises ``BenchmarkError`` when the folder holds no benchmark or no finished run."""
     folder = Path(folder)
     config_path = folder / (Path(JOURNAL).stem + "-config.json")
@@ -746,26 +757,27 @@ def load_benchmark(folder: str | os.PathLike) -> dict:
     if not records:
         what = "is empty" if journal.path.exists() else "does not exist yet"
         raise BenchmarkError(f"{folder} holds a benchmark without any finished run yet ({journal.path} {what})")
-    saved = {}
-    try:
-        saved = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        pass
-    if saved.get("kind") != KIND:
-        saved = {}
-    if not saved:  # interrupted before its first summary: the selection its command planned
+    def read(name: str) -> dict:
         try:
-            saved = json.loads((folder / PLAN).read_text(encoding="utf-8"))
+            data = json.loads((folder / name).read_text(encoding="utf-8"))
         except (OSError, ValueError):
-            saved = {}
-        if not isinstance(saved, dict) or saved.get("kind") != KIND:
-            saved = {}
-    cavities, policies, seeds = journal_scope(records, config["suite"], saved.get("cavities", ()),
-                                              saved.get("policies", ()), saved.get("seeds", ()))
-    extra = {k: saved[k] for k in ("preset", "not_run") if k in saved}
+            return {}
+        return data if isinstance(data, dict) and data.get("kind") == KIND else {}
+
+    # The last command's selection: its plan (written before its runs), else (folders from before plans were kept)
+    # the last summary's.
+    saved, plan = read("summary.json"), read(PLAN)
+    selection = plan or saved
+    cavities, policies, seeds = journal_scope(records, config["suite"], selection.get("cavities", ()),
+                                              selection.get("policies", ()), selection.get("seeds", ()))
+    extra = {k: saved[k] for k in ("preset",) if k in saved}
+    not_run = {**(saved.get("not_run") or {}), **(plan.get("not_run") or {})}
+    if not_run:
+        extra["not_run"] = not_run
     if isinstance(saved.get("failed"), dict):  # the reasons of the last command's failed runs, still missing
         extra["failed"] = {k: v for k, v in saved["failed"].items() if k not in journal.records}
-    return benchmark_summary(config, records, cavities=cavities, policies=policies, seeds=seeds, extra=extra)
+    return benchmark_summary(config, records, cavities=cavities, policies=policies, seeds=seeds, extra=extra,
+                             planned=plan or None)
 
 
 def run_names(specs) -> dict:

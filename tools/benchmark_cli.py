@@ -199,7 +199,8 @@ def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> in
     cavities, policies, seeds = bm.journal_scope(records, args.suite, plan.cavities, plan.policies, plan.seeds)
     summary = bm.benchmark_summary(journal.config, records, cavities=cavities, policies=policies, seeds=seeds,
                                    extra={"preset": args.preset, "not_run": plan.not_run,
-                                          "failed": bm.failure_reasons(progress.failed, plan.specs)})
+                                          "failed": bm.failure_reasons(progress.failed, plan.specs)},
+                                   planned={"cavities": plan.cavities, "policies": plan.policies, "seeds": plan.seeds})
     files = bm.write_benchmark(args.out, summary)
     print()
     print(bm.format_report(summary, detail=False))
