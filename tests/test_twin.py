@@ -230,6 +230,31 @@ def test_experiment_twin_end_to_end_and_resumes(tmp_path, capsys):
     assert "wall_normals" in capsys.readouterr().err
 
 
+def test_experiment_twin_interrupted_says_what_it_kept(tmp_path, capsys, monkeypatch):
+    """Ctrl-C before any run finished: exit 130 and "no run had finished"; after one: how many runs the journal
+    keeps."""
+    import hemosuction.mpc.twin as twin_module
+
+    real, calls = twin_module.run_twin, []
+
+    def interrupted_second(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    def interrupted_first(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    out = tmp_path / "twin"
+    monkeypatch.setattr(twin_module, "run_twin", interrupted_first)
+    assert experiment("twin", "--scene", "case1", "--out", out, "--modes", "open,masks", *FLAGS) == 130
+    assert "interrupted; no run had finished (run the same command to start again)" in capsys.readouterr().err
+    monkeypatch.setattr(twin_module, "run_twin", interrupted_second)
+    assert experiment("twin", "--scene", "case1", "--out", out, "--modes", "open,masks", *FLAGS) == 130
+    assert f"interrupted; 1 finished run kept in {out / 'twin.jsonl'}" in capsys.readouterr().err
+
+
 def test_experiment_twin_rejects_bad_flags(tmp_path, capsys):
     assert experiment("twin", "--out", tmp_path / "a", "--modes", "oracle,psychic", *FLAGS) == 2
     assert "--modes: unknown psychic" in capsys.readouterr().err

@@ -224,9 +224,18 @@ def _print_failures(failed: dict) -> None:
               file=sys.stderr)
 
 
-def _in_folder(command: str, args: argparse.Namespace, body, writes: str) -> int:
+def _finished_runs(journal: Path) -> int:
+    """The records in a journal file (0 where there is none)."""
+    try:
+        return sum(1 for line in journal.read_text(encoding="utf-8").splitlines() if line.strip())
+    except OSError:
+        return 0
+
+
+def _in_folder(command: str, args: argparse.Namespace, body, writes: str, journal: str) -> int:
     """``body(args)`` with ``--out`` checked first (a folder made for it goes again if nothing lands there) and a
-    Ctrl-C or SIGTERM outside the runs' own handling (which reports the journal) answered in one line, exit 130."""
+    Ctrl-C or SIGTERM outside the runs' own handling (which reports the journal, ``journal`` in ``--out``) answered
+    in one line, exit 130."""
     from .interrupts import EXIT_INTERRUPTED
     from .outputs import OutputError, OutputPaths
 
@@ -238,13 +247,16 @@ def _in_folder(command: str, args: argparse.Namespace, body, writes: str) -> int
         try:
             return body(args)
         except KeyboardInterrupt:
-            print(f"{_PROG} {command}: interrupted; every finished run is kept in {args.out} (run the same command to "
-                  f"go on and write {writes})", file=sys.stderr)
+            n = _finished_runs(Path(args.out) / journal)
+            kept = (f"{n} finished run{'' if n == 1 else 's'} kept in {Path(args.out) / journal} (run the same command "
+                    f"to go on and write {writes})" if n else
+                    "no run had finished (run the same command to start again)")
+            print(f"{_PROG} {command}: interrupted; {kept}", file=sys.stderr)
             return EXIT_INTERRUPTED
 
 
 def _table(args: argparse.Namespace) -> int:
-    return _in_folder("table", args, _table_in, "the table")
+    return _in_folder("table", args, _table_in, "the table", "runs.jsonl")
 
 
 def _table_in(args: argparse.Namespace) -> int:
@@ -325,7 +337,7 @@ def _table_in(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    return _in_folder("sweep", args, _sweep_in, "the heatmaps")
+    return _in_folder("sweep", args, _sweep_in, "the heatmaps", "sweep.jsonl")
 
 
 def _sweep_in(args: argparse.Namespace) -> int:
@@ -386,7 +398,7 @@ def _sweep_in(args: argparse.Namespace) -> int:
 
 
 def _twin(args: argparse.Namespace) -> int:
-    return _in_folder("twin", args, _twin_in, "the twin table")
+    return _in_folder("twin", args, _twin_in, "the twin table", "twin.jsonl")
 
 
 def _twin_in(args: argparse.Namespace) -> int:
