@@ -211,7 +211,8 @@ def test_a_device_that_is_not_here_is_a_one_line_usage_error():
                               capture_output=True, text=True, timeout=120)
         lines = proc.stderr.strip().splitlines()
         assert proc.returncode == 2 and len(lines) == 1, (device, proc.stderr)
-        assert lines[0].startswith(f"hemosuction: --device {device!r} is not available here") and "devices: cpu" in lines[0]
+        assert lines[0].startswith(f"hemosuction bench correct: --device {device!r} is not available here"), lines
+        assert "devices: cpu" in lines[0]
 
 
 def test_bench_rejects_bad_sizes():

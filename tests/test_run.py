@@ -518,8 +518,8 @@ def test_a_ctrl_c_no_command_handles_is_one_line_and_130(monkeypatch, capsys):
 
 
 def test_a_closed_pipe_on_stdout_is_quiet(tmp_path):
-    """`hemosuction … | head` that stops reading: the command ends quietly (exit 1) at the first line it cannot
-    print, without a traceback and without a half-written output."""
+    """`hemosuction … | head` that stops reading: the command goes on without printing, without a traceback, and
+    writes its outputs whole (a new user's `benchmark run … | head -1` had lost its summary)."""
     import subprocess
     import sys
 
@@ -530,8 +530,10 @@ def test_a_closed_pipe_on_stdout_is_quiet(tmp_path):
                                 stderr=subprocess.PIPE)
         proc.stdout.close()  # nobody reads: the first print meets a broken pipe
         err = proc.stderr.read().decode()
-        assert proc.wait(timeout=300) == 1 and "Traceback" not in err and "BrokenPipe" not in err, err
+        assert proc.wait(timeout=300) == 0 and "Traceback" not in err and "BrokenPipe" not in err, err
         assert not [p for p in tmp_path.iterdir() if ".tmp" in p.name]
+        if output is not None:
+            assert json.loads(output.read_text())["policy"] == "fixed-middle"
 
 
 def test_an_rrd_named_like_its_default_json_is_explained(tmp_path, monkeypatch, capsys):

@@ -43,12 +43,27 @@ def _single_value_actions(parser: argparse.ArgumentParser, argv: list[str]):
             yield action
 
 
+def _command_words(argv: list[str]) -> list[str]:
+    """The command and subcommand names that ``argv`` starts with (``["bench", "mpc"]``)."""
+    parser, words = build_parser(), []
+    for word in argv:
+        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        if not subs or word not in subs[0].choices:
+            break
+        words.append(word)
+        parser = subs[0].choices[word]
+    return words
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run ``hemosuction ARGV``; returns the exit status. A Ctrl-C (or SIGTERM) that no command handles itself ends
-    the process with 130 and one line, never a traceback; a closed pipe on stdout (``… | head``) ends it quietly; a
+    the process with 130 and one line, never a traceback; a closed pipe on stdout (``… | head``) silences the rest of
+    its output and the command goes on to write its files; a
     ``SystemExit`` with a message (a usage error found after parsing) prints it and ends with 2."""
     from .interrupts import EXIT_INTERRUPTED, interrupt_on_sigterm
 
+    stdout = sys.stdout
+    sys.stdout = _ClosedPipeGuard(stdout)
     try:
         with interrupt_on_sigterm():
             return _main(argv)
@@ -58,14 +73,57 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:
         if not isinstance(exc.code, str):  # argparse's, or a command's own status
             raise
-        print(exc.code, file=sys.stderr)  # a usage error found after parsing (e.g. a --device not here)
+        # A usage error found after parsing (e.g. a --device not here), named after the command that met it.
+        text = exc.code
+        if text.startswith("hemosuction: "):
+            words = _command_words(sys.argv[1:] if argv is None else list(argv))
+            text = f"hemosuction {' '.join(words)}: " + text[len("hemosuction: "):] if words else text
+        print(text, file=sys.stderr)
         return 2
-    except BrokenPipeError:
-        import os
-
-        # The reader of stdout went away (``| head``): say nothing more, and let Python's final flush not fail.
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    except BrokenPipeError:  # what the guard did not see (a write that bypassed sys.stdout)
+        _silence(stdout)
         return 1
+    finally:
+        sys.stdout = stdout
+
+
+def _silence(stream) -> None:
+    """Send what is still written to ``stream`` (stdout, whose reader went away) to the null device, so that neither
+    the command's later lines nor Python's final flush fail."""
+    import os
+
+    os.dup2(os.open(os.devnull, os.O_WRONLY), stream.fileno())
+
+
+class _ClosedPipeGuard:
+    """stdout for a command: when its reader goes away (``… | head``) the command carries on and its later lines go
+    nowhere, so what it writes to files (a summary, a table) is still complete."""
+
+    def __init__(self, stream):
+        self._stream = stream
+        self._closed = False
+
+    def write(self, text: str) -> int:
+        if not self._closed:
+            try:
+                return self._stream.write(text)
+            except BrokenPipeError:
+                self._close()
+        return len(text)
+
+    def flush(self) -> None:
+        if not self._closed:
+            try:
+                self._stream.flush()
+            except BrokenPipeError:
+                self._close()
+
+    def _close(self) -> None:
+        self._closed = True
+        _silence(self._stream)
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
 
 
 def _main(argv: list[str] | None) -> int:

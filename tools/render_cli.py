@@ -134,7 +134,7 @@ def _render(args: argparse.Namespace) -> int:
         except SystemExit as exc:
             if not isinstance(exc.code, str):
                 raise
-            print(exc.code, file=sys.stderr)
+            print(f"hemosuction render: " + exc.code.removeprefix("hemosuction: "), file=sys.stderr)
             return 2
         with wp.ScopedDevice(device), GracefulStop("hemosuction render") as stop:
             status = _execute(args, settings, scene, camera, folder, device, stop, clock)

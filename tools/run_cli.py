@@ -343,7 +343,7 @@ def _run(args: argparse.Namespace) -> int:
         except SystemExit as exc:  # an unknown device: a usage error, with Warp's list of devices
             if not isinstance(exc.code, str):
                 raise
-            print(exc.code, file=sys.stderr)
+            print(f"hemosuction run: " + exc.code.removeprefix("hemosuction: "), file=sys.stderr)
             return 2
         with wp.ScopedDevice(device), GracefulStop("hemosuction run") as stop:
             if args.observe is not None:
