@@ -129,6 +129,11 @@ def check_placement(scene: Scene, d: SceneDescription) -> None:
 
 
 RIM_TOLERANCE = 0.01
+PLAUSIBLE_SIZE = (2.5, 250.0)
+"""The tissue's largest extent [cm] beyond which a scene is probably in the wrong units (a warning names
+``metersPerUnit``): the blood's particles lie 0.76 cm apart (``SimParams.rest_spacing``), so a smaller cavity holds
+a handful of them; a larger one is no body cavity, and every pass over the walls and the particles grows with it.
+The built-in cavities are 10 cm across, the procedural ones up to 35 cm."""
 """How close [cm] to the rim's height the tissue under a landmark may come before ``placement_warnings`` says no
 blood can pool there."""
 
@@ -140,6 +145,13 @@ def placement_warnings(scene: Scene, d: SceneDescription) -> list[str]:
     lies in the tissue is not checked: landmarks are read in x–z, a policy sent there rides on the tissue's top, and
     the procedural cavities put them at the tool's lowest height, often under a slope.)"""
     out = []
+    size = float(np.ptp(np.asarray(scene.tissue_vertices, dtype=float), axis=0).max())
+    if not PLAUSIBLE_SIZE[0] <= size <= PLAUSIBLE_SIZE[1]:
+        units = d.source_meters_per_unit
+        out.append(f"metersPerUnit = {units:g}: the tissue is {size:.3g} cm across ({size * 0.01 / units:.3g} stage "
+                   f"units), {'smaller' if size < PLAUSIBLE_SIZE[0] else 'larger'} than any cavity this simulates "
+                   f"({PLAUSIBLE_SIZE[0]:g}–{PLAUSIBLE_SIZE[1]:g} cm; its blood particles lie 0.76 cm apart); check "
+                   "the stage's units (metersPerUnit 0.01: cm, 0.001: mm, 1: m)")
     rim = tissue_rim(scene)
     for path, attribute, points in d.landmark_points:
         for point in np.asarray(points, dtype=float).reshape(-1, 3):

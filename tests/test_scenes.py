@@ -817,6 +817,17 @@ def test_a_nozzle_start_outside_the_tool_box_loads_with_a_warning_naming_it(case
     assert "lies outside the tool box" in scene.warnings[0]
 
 
+def test_a_stage_in_the_wrong_units_loads_with_a_warning_naming_metersPerUnit(case1_file, tmp_path):
+    """case1's stage with only its metersPerUnit changed from cm to mm (a new user's slip): it still loads (the
+    geometry is valid at any scale), 1 cm across, and the warning names metersPerUnit and the size."""
+    path = edited(case1_file, tmp_path, lambda stage: UsdGeom.SetStageMetersPerUnit(stage, 0.001))
+    scene = scenes.load(path)
+    assert float(np.ptp(scene.tissue_vertices, axis=0).max()) == pytest.approx(1.0, rel=1e-4)
+    [warning] = [w for w in scene.warnings if "metersPerUnit" in w]
+    assert warning.startswith("metersPerUnit = 0.001: the tissue is 1 cm across (10 stage units), smaller than")
+    assert "check the stage's units" in warning
+
+
 def test_a_landmark_over_tissue_as_high_as_its_rim_loads_with_a_warning(case1_file, tmp_path):
     """A flow end moved onto case1's rim plateau (tissue up to y = 3 at x, z = 0.3 cm), where no blood pools, is
     named; in the pool (case1's own) it is not."""
