@@ -138,6 +138,19 @@ The built-in cavities are 10 cm across, the procedural ones up to 35 cm."""
 blood can pool there."""
 
 
+def units_warning(vertices: np.ndarray, d: SceneDescription) -> str | None:
+    """Why the stage is probably in other units than its ``metersPerUnit`` says (a tissue outside
+    :data:`PLAUSIBLE_SIZE`), or None."""
+    size = float(np.ptp(np.asarray(vertices, dtype=float), axis=0).max())
+    if PLAUSIBLE_SIZE[0] <= size <= PLAUSIBLE_SIZE[1]:
+        return None
+    units = d.source_meters_per_unit
+    return (f"metersPerUnit = {units:g}: the tissue is {size:.3g} cm across ({size * 0.01 / units:.3g} stage units), "
+            f"{'smaller' if size < PLAUSIBLE_SIZE[0] else 'larger'} than any cavity this simulates "
+            f"({PLAUSIBLE_SIZE[0]:g}–{PLAUSIBLE_SIZE[1]:g} cm; its blood particles lie 0.76 cm apart); check the "
+            "stage's units (metersPerUnit 0.01: cm, 0.001: mm, 1: m)")
+
+
 def placement_warnings(scene: Scene, d: SceneDescription) -> list[str]:
     """What loads but will not do what it says: a nozzle's start outside the tool box (a policy starting there
     starts at its projection into the box), and a landmark point over tissue as high as its rim (no blood can pool
@@ -145,13 +158,9 @@ def placement_warnings(scene: Scene, d: SceneDescription) -> list[str]:
     lies in the tissue is not checked: landmarks are read in x–z, a policy sent there rides on the tissue's top, and
     the procedural cavities put them at the tool's lowest height, often under a slope.)"""
     out = []
-    size = float(np.ptp(np.asarray(scene.tissue_vertices, dtype=float), axis=0).max())
-    if not PLAUSIBLE_SIZE[0] <= size <= PLAUSIBLE_SIZE[1]:
-        units = d.source_meters_per_unit
-        out.append(f"metersPerUnit = {units:g}: the tissue is {size:.3g} cm across ({size * 0.01 / units:.3g} stage "
-                   f"units), {'smaller' if size < PLAUSIBLE_SIZE[0] else 'larger'} than any cavity this simulates "
-                   f"({PLAUSIBLE_SIZE[0]:g}–{PLAUSIBLE_SIZE[1]:g} cm; its blood particles lie 0.76 cm apart); check "
-                   "the stage's units (metersPerUnit 0.01: cm, 0.001: mm, 1: m)")
+    units = units_warning(scene.tissue_vertices, d)
+    if units is not None:
+        out.append(units)
     rim = tissue_rim(scene)
     for path, attribute, points in d.landmark_points:
         for point in np.asarray(points, dtype=float).reshape(-1, 3):
@@ -250,7 +259,13 @@ def build_scene(description: SceneDescription) -> Scene:
         warnings=list(d.warnings),
     )
 
-    check_placement(scene, d)
+    try:
+        check_placement(scene, d)
+    except SceneError as exc:
+        units = units_warning(vertices, d)  # a stage in m read as cm fails here first, on a bleed scaled with it
+        if units is None:
+            raise
+        raise SceneError(f"{exc}; note: {units}") from None
     if d.camera is not None:
         try:
             scene.camera = camera_from_spec(d.camera, scene)

@@ -819,13 +819,20 @@ def test_a_nozzle_start_outside_the_tool_box_loads_with_a_warning_naming_it(case
 
 def test_a_stage_in_the_wrong_units_loads_with_a_warning_naming_metersPerUnit(case1_file, tmp_path):
     """case1's stage with only its metersPerUnit changed from cm to mm (a new user's slip): it still loads (the
-    geometry is valid at any scale), 1 cm across, and the warning names metersPerUnit and the size."""
+    geometry is valid at any scale), 1 cm across, and the warning names metersPerUnit and the size; changed to m, it
+    is refused on its bleed, and the refusal names metersPerUnit too."""
     path = edited(case1_file, tmp_path, lambda stage: UsdGeom.SetStageMetersPerUnit(stage, 0.001))
     scene = scenes.load(path)
     assert float(np.ptp(scene.tissue_vertices, axis=0).max()) == pytest.approx(1.0, rel=1e-4)
     [warning] = [w for w in scene.warnings if "metersPerUnit" in w]
     assert warning.startswith("metersPerUnit = 0.001: the tissue is 1 cm across (10 stage units), smaller than")
     assert "check the stage's units" in warning
+    # In m, 10 m across: the bleed, scaled with it, lies inside the walls; the refusal says the units are the likely
+    # cause.
+    path = edited(case1_file, tmp_path, lambda stage: UsdGeom.SetStageMetersPerUnit(stage, 1.0), name="m.usda")
+    with pytest.raises(scenes.SceneError, match="inside the walls") as info:
+        scenes.load(path)
+    assert "; note: metersPerUnit = 1: the tissue is 1e+03 cm across (10 stage units), larger than" in str(info.value)
 
 
 def test_a_landmark_over_tissue_as_high_as_its_rim_loads_with_a_warning(case1_file, tmp_path):
