@@ -19,6 +19,15 @@ from .render import render_shape, render_top_view
 from .worlds import OBSERVATIONS, SuctionWorlds
 
 
+def _check_device(device) -> None:
+    """``ValueError`` naming ``device=`` and the devices there are, for a Warp device that is not here."""
+    try:
+        wp.get_device(device)
+    except (RuntimeError, ValueError, TypeError) as exc:
+        names = ", ".join(d.alias for d in wp.get_devices())
+        raise ValueError(f"device={device!r}: not a Warp device here ({exc}); devices: {names}") from None
+
+
 def _count(name: str, value, low: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
         raise ValueError(f"{name}: expected an integer >= {low}, got {value!r}")
@@ -64,7 +73,8 @@ class SuctionBase:
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= (0 if name == "path_penalty"
                                                                                            else 1e-9)):
                 raise ValueError(f"{name}: expected a finite number {'>= 0' if name == 'path_penalty' else '> 0'} "
-                                 f"[cm], got {value!r}")
+                                 f"[{'ml of reward per cm of path' if name == 'path_penalty' else 'cm'}], "
+                                 f"got {value!r}")
         if max_step > MAX_ACTION_STEP:
             raise ValueError(f"max_step: {max_step!r} cm a step is over {MAX_ACTION_STEP:g} cm ({MAX_ACTION_STEP:g} m/s "
                              "at dt = 0.01 s); it is the clip of an action [cm a coordinate] (the paper's tool: "
@@ -84,6 +94,8 @@ class SuctionBase:
         if record is not None and varies_cavity:
             raise ValueError("record: a recording shows one cavity; it cannot be made while randomization draws the "
                              "cavity per episode (scenes / cavity_kinds)")
+        if device is not None:
+            _check_device(device)
         self.render_mode = render_mode
         self.options = {"observation": observation, "image_shape": shape, "warmup": _count("warmup", warmup, 0),
                         "max_steps": _count("max_steps", max_steps, 1), "max_step": float(max_step),

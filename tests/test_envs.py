@@ -199,6 +199,8 @@ def test_stepping_outside_an_episode_is_refused():
     ({"image_shape": 32}, r"image_shape: expected \(rows, columns\)"),
     ({"max_steps": 0}, r"max_steps: expected an integer >= 1"),
     ({"max_step": -0.1}, r"max_step: expected a finite number > 0"),
+    ({"path_penalty": -1}, r"path_penalty: expected a finite number >= 0 \[ml of reward per cm of path\]"),
+    ({"device": "gpu"}, r"device='gpu': not a Warp device here .*; devices: cpu"),
     ({"max_step": 10}, r"max_step: 10 cm a step is over 1 cm .*the episode's length in control steps is max_steps"),
     ({"render_mode": "human"}, r"render_mode='human': choose one of rgb_array"),
     ({"scene": "no/such/cavity.usda"}, r"no/such/cavity.usda.*no such file"),
