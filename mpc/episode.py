@@ -232,19 +232,31 @@ def _method_problems(policy, spec: str, flag: str | None, of_class: bool) -> Non
     import inspect
 
     label = policy.__name__ if of_class else type(policy).__name__
-    missing = [m for m in ("reset", "act") if not callable(getattr(policy, m, None))]
+    missing = [m for m in ("reset", "act") if not hasattr(policy, m)]
     if missing:
         raise PolicyError(f"{_named(spec, flag)}: {'the class ' if of_class else ''}{label} has no "
                           f"{' or '.join(missing)} method, so it is no policy ({POLICY_CONTRACT})")
+    for method in ("reset", "act"):
+        if not callable(getattr(policy, method)):
+            raise PolicyError(f"{_named(spec, flag)}: {label}.{method} is not callable (its type is "
+                              f"{type(getattr(policy, method)).__name__}), so it is no method; {POLICY_CONTRACT}")
+    calls = {"reset": "reset(scene, state, progress=..., stop=...)", "act": "act(state, nozzle, step)"}
     for method, args, kwargs in (("reset", (None, None), {"progress": None, "stop": None}),
                                  ("act", (None, None, 0), {})):
         function = getattr(policy, method)
+        if inspect.iscoroutinefunction(function):
+            raise PolicyError(f"{_named(spec, flag)}: {label}.{method} is async def, and an episode calls it as a "
+                              f"plain function ({calls[method]}, no await): make it a def; {POLICY_CONTRACT}")
         if of_class and not isinstance(inspect.getattr_static(policy, method), (staticmethod, classmethod)):
             args = (None, *args)  # self
         problem = _call_problem(function, *args, **kwargs)
         if problem:
-            raise PolicyError(f"{_named(spec, flag)}: {label}.{method} cannot be called as an episode calls it "
-                              f"({problem}); {POLICY_CONTRACT}")
+            try:
+                theirs = f"{method}{inspect.signature(function)}"
+            except (TypeError, ValueError):
+                theirs = method
+            raise PolicyError(f"{_named(spec, flag)}: {label}.{theirs} cannot be called as an episode calls it, "
+                              f"{calls[method]} (Python says: {problem}); {POLICY_CONTRACT}")
 
 
 def check_policy(name: str, flag: str = "policy") -> None:

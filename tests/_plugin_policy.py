@@ -82,6 +82,19 @@ class ActTakesTwo(TowardsBlood):
         return None
 
 
+class ActNotCallable(TowardsBlood):
+    """``act`` an attribute that is no method: refused before the run, saying so."""
+
+    act = 3
+
+
+class AsyncAct(TowardsBlood):
+    """``act`` a coroutine function: refused before the run (an episode does not await)."""
+
+    async def act(self, state, nozzle, step):  # noqa: D102 - the mistake under test
+        return nozzle, None
+
+
 class ResetWithoutKeywords(TowardsBlood):
     """``reset`` without ``progress`` and ``stop``: refused before the run."""
 

@@ -181,7 +181,7 @@ def test_changed_settings_are_refused(bench, capsys):
     (["--policies", "no_such_module_xq:Policy"], "cannot import module 'no_such_module_xq'"),
     (["--policies", "_plugin_policy:"], "written module:Class"),
     (["--policies", "mpc,_plugin_policy:NotAPolicy"], "the class NotAPolicy has no reset or act method"),
-    (["--policies", "mpc,_plugin_policy:ActTakesTwo"], "ActTakesTwo.act cannot be called as an episode calls it"),
+    (["--policies", "mpc,_plugin_policy:ActTakesTwo"], "ActTakesTwo.act(self, state) cannot be called as an episode calls it"),
     (["--policies", "_plugin_policy:NeedsConfig"], "NeedsConfig requires config_file, which an episode cannot give"),
     (["--cavities", "trough-01,trough-99"], "--cavities: unknown trough-99; suite 'standard' has trough-01"),
     (["--suite", "nope"], "--suite: no suite 'nope' and no such folder; suites: standard, or a folder of USD "
@@ -282,6 +282,7 @@ def test_report_lists_every_planned_run_still_missing_and_a_policy_added_later(t
     report = capsys.readouterr().out
     assert "Not in the journal (not run yet, or failed earlier): 3 run(s): trough-01/fixed-end/seed=1, " \
            "channel-02/fixed-end/seed=0, channel-02/fixed-end/seed=1" in report
+    assert "- seeds 0, 1; device cpu; preset paper" in report  # from the plan: no summary was written yet
     monkeypatch.setattr(ex, "execute", real)
     assert benchmark("run", *first, "--policies", "fixed-end") == 0 and (out / "summary.json").is_file()
 

@@ -564,10 +564,13 @@ def test_a_plugged_in_policy_runs_from_the_command_line(tmp_path):
     ("_plugin_policy:NotAPolicy", "the class NotAPolicy has no reset or act method"),
     ("_plugin_policy:NOT_CALLABLE", "NOT_CALLABLE in module '_plugin_policy' is not a class or function (its type "
                                     "is int)"),
-    ("_plugin_policy:ActTakesTwo", "ActTakesTwo.act cannot be called as an episode calls it (too many positional "
-                                   "arguments)"),
-    ("_plugin_policy:ResetWithoutKeywords", "ResetWithoutKeywords.reset cannot be called as an episode calls it (got "
-                                            "an unexpected keyword argument 'progress')"),
+    ("_plugin_policy:ActTakesTwo", "ActTakesTwo.act(self, state) cannot be called as an episode calls it, "
+                                   "act(state, nozzle, step) (Python says: too many positional arguments)"),
+    ("_plugin_policy:ResetWithoutKeywords", "ResetWithoutKeywords.reset(self, scene, state) cannot be called as an "
+                                            "episode calls it, reset(scene, state, progress=..., stop=...) (Python "
+                                            "says: got an unexpected keyword argument 'progress')"),
+    ("_plugin_policy:ActNotCallable", "ActNotCallable.act is not callable (its type is int), so it is no method"),
+    ("_plugin_policy:AsyncAct", "AsyncAct.act is async def, and an episode calls it as a plain function"),
     ("_plugin_policy:NeedsConfig", "NeedsConfig requires config_file, which an episode cannot give"),
 ])
 def test_a_bad_policy_is_refused_before_anything_runs(policy, message, tmp_path, capsys):
