@@ -78,10 +78,15 @@ def test_observe_a_render_folder_corrects_toward_its_frames(render, tmp_path, ca
     tool), and every correction finds a frame."""
     out = tmp_path / "dir.json"
     assert main(["run", "--observe", str(render), "--correct-every", "5", "--json", str(out), *TINY]) == 0
-    assert "observed (the volume the frames show)" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "observed (the volume the frames show)" in printed
     info = json.loads(out.read_text())
     obs = info["observe"]
     assert [c["step"] for c in obs["corrections"]] == [0, 5, 10, 15]  # none after the last step
+    # The summary says how many of them changed nothing (its own frames: the picture agrees within 1 % at times).
+    unchanged = sum("unchanged" in c for c in obs["corrections"])
+    assert "  4 corrections from frames" + (
+        f" ({'all' if unchanged == 4 else unchanged} of them changed nothing" if unchanged else ";") in printed
     assert not any("skipped" in c for c in obs["corrections"])
     assert obs["image_error"][0] < 0.02
     assert obs["true_rate"] is None and obs["truth"] is None and obs["thickness_from"] == "render"

@@ -287,11 +287,12 @@ class Plan:
 
 
 def plan_benchmark(folder: str | os.PathLike, *, suite: str, cavities: list, policies: list[str], seeds: list[int],
-                   settings: dict, device: str) -> Plan:
+                   settings: dict, device: str, preset: str | None = None) -> Plan:
     """Open the folder's journal (``experiment.JournalError`` if it was made with other settings; before anything is
     written), write the missing stages (``write_cavities``), find where each policy can run
     (``experiment.applicable_policies``) and list the runs. ``cavities``: ``CavitySpec``s (``select_cavities``);
-    ``device``: a Warp alias (``experiment.ensure_warp(...).alias``)."""
+    ``device``: a Warp alias (``experiment.ensure_warp(...).alias``); ``preset``: the named settings the command
+    started from, for the report."""
     from hemosuction.scenes import resolve
 
     folder = Path(folder)
@@ -307,7 +308,8 @@ def plan_benchmark(folder: str | os.PathLike, *, suite: str, cavities: list, pol
                        for p in ok for s in plan.seeds]
     # The command's selection, for a report of a folder interrupted before its first summary (``load_benchmark``).
     write_json(folder / PLAN, {"kind": KIND, "cavities": plan.cavities, "policies": plan.policies,
-                               "seeds": plan.seeds, "not_run": plan.not_run})
+                               "seeds": plan.seeds, "not_run": plan.not_run,
+                               **({"preset": preset} if preset is not None else {})})
     return plan
 
 
@@ -770,7 +772,7 @@ def load_benchmark(folder: str | os.PathLike) -> dict:
     selection = plan or saved
     cavities, policies, seeds = journal_scope(records, config["suite"], selection.get("cavities", ()),
                                               selection.get("policies", ()), selection.get("seeds", ()))
-    extra = {k: saved[k] for k in ("preset",) if k in saved}
+    extra = {"preset": selection["preset"]} if "preset" in selection else {}
     not_run = {**(saved.get("not_run") or {}), **(plan.get("not_run") or {})}
     if not_run:
         extra["not_run"] = not_run

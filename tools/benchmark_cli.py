@@ -155,7 +155,7 @@ def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> in
     seeds = [args.seed + r for r in range(args.runs)]
     try:
         plan = bm.plan_benchmark(args.out, suite=args.suite, cavities=cavities, policies=policies, seeds=seeds,
-                                 settings=settings, device=device)
+                                 settings=settings, device=device, preset=args.preset)
     except (ex.JournalError, bm.BenchmarkError) as exc:
         return _fail("run", str(exc))
     except SceneError as exc:

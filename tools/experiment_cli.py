@@ -123,11 +123,12 @@ def register(subparsers) -> None:
     w.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
     w.add_argument("--runs", type=integer(1), default=3, metavar="N", help="seeds per mode (default 3)")
     w.add_argument("--modes", default="oracle,open,masks,identify", metavar="M,…",
-                   help="comma list of runs (default the four of the issue): oracle, open, masks, identify; and "
-                        "oracle-k, a diagnostic: the true state only at t0 and every K steps, as often as a "
-                        "correction")
+                   help="comma list of runs (default oracle,open,masks,identify): oracle, the true state every "
+                        "step; open, no correction; masks, corrected from camera frames every K steps; identify, "
+                        "that and the bleed rate and adhesion identified; and oracle-k, a diagnostic: the true state "
+                        "only at t0 and every K steps, as often as a correction")
     w.add_argument("--policy", default="mpc", metavar="NAME", help=f"the controller (default mpc): "
-                   f"{', '.join(POLICY_NAMES)}")
+                   f"{', '.join(POLICY_NAMES)}, or a plug-in module:Class (README)")
     w.add_argument("--shared-start", action="store_true",
                    help="every mode of a seed starts where that seed's oracle run started (Algorithm 3 on the true "
                         "state at t0), so the runs differ only in what the controller knows during the control loop "

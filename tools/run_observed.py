@@ -254,10 +254,15 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     print(f"{scene.name} / {args.policy} observed ({scored}): {metrics_line(summary)}")
     if summary["scored"] == "controller" or (summary["scored"] == "frames" and result.score_note):
         print(f"  warning: {warnings[-1]}")
+    from hemosuction.mpc.twin import AGREEMENT
+
     obs = summary["observe"]
     done = [c for c in obs["corrections"] if "skipped" not in c]
     skipped = len(obs["corrections"]) - len(done)
-    print(f"  {len(done)} correction{'s' if len(done) != 1 else ''}"
+    unchanged = sum("unchanged" in c for c in done)
+    print(f"  {len(done)} correction{'s' if len(done) != 1 else ''} from frames"
+          + (f" ({'all' if unchanged == len(done) else unchanged} of them changed nothing: the simulation agreed "
+             f"with the frame within {_percent(AGREEMENT)})" if unchanged else "")
           + (f", {skipped} skipped (each with its reason in the JSON)" if skipped else "")
           + (f"; image error before a correction {_percent(np.mean(obs['image_error']))} on average"
              if obs["image_error"] else ""))
