@@ -416,3 +416,29 @@ def test_a_per_pixel_area_map_gives_volumes_and_the_thickness_itself(tmp_path, c
     assert _cli(["bloodvolume", "calibrate", *paths, "--volumes", *map(str, volumes), "--pixel-area",
                  str(tmp_path / "small.npy"), "--out", str(tmp_path / "bad.json")]) == 2
     assert "--pixel-area: pixel area map: 10x10 pixels, the images are 160x120" in capsys.readouterr().err
+
+
+def test_frames_of_hemosuction_render_read_within_five_percent_while_the_suction_works(tmp_path):
+    """`hemosuction render` frames (case1, fixed-middle, 64 pixels wide), calibrated on warm-up frames with the empty
+    cavity: the control phase's frames read within 5 % of the render's own volume, with no highlight found (a
+    render has none).
+    (The highlight test compared the raw frame with the empty frame smoothed, which the void beside the cavity's rim
+    darkens: bare tissue there read as a highlight on blood, and a new user's estimates ran 6–35 % high once the
+    suction moved the pool.)"""
+    from hemosuction.tools import cli
+
+    out = tmp_path / "r"
+    assert cli.main(["render", "--scene", "case1", "--policy", "fixed-middle", "--warmup", "40", "--steps", "20",
+                     "--every", "5", "--width", "64", "--device", "cpu", "--out", str(out)]) == 0
+    info = json.loads((out / "render.json").read_text())
+    frames = {f["step"]: f for f in info["frames"]}
+    read = lambda f: cv2.imread(str(out / f["frame"]))  # noqa: E731
+    warm = [frames[s] for s in (10, 20, 30, 40)]
+    cal = calibrate([read(f) for f in warm], [f["volume_ml"] for f in warm], np.load(out / "pixel_area.npy"),
+                    background_image=cv2.imread(str(out / "empty.png")))
+    control = [f for f in info["frames"] if f["phase"] == "control"]
+    assert len(control) >= 4
+    for f in control:
+        got = estimate(read(f), cal)
+        assert got.volume_ml == pytest.approx(f["volume_ml"], rel=0.05), (f["step"], got, f["volume_ml"])
+        assert got.highlight_pixels == 0

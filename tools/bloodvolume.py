@@ -592,7 +592,12 @@ def _analyse(image: np.ndarray, calib: Calibration, colour, background_image: np
         background = np.broadcast_to(np.asarray(calib.background, float), image.shape).copy()
     highlights = np.zeros_like(strong)
     if calib.highlights:
-        highlights = _highlights_on_blood(image if raw is None else raw, strong, background)
+        # The unsmoothed image against an I0 that is not smoothed either: the empty frame smoothed is darkened by
+        # the void or shadow beside the cavity's rim, where bare tissue would then read as brighter than itself.
+        reference = background
+        if raw is not None and background_image is not None and calib.background_image is not None:
+            reference = np.maximum(calib.background_image.astype(float), 0.5)
+        highlights = _highlights_on_blood(image if raw is None else raw, strong, reference)
     mask = strong | highlights
     if calib.margin_px and colour is not None:
         # Weakly attenuated with the blood's colour (the common error δ of I0 solved for, so the tissue's texture does
@@ -900,7 +905,8 @@ def calibrate(images, volumes, pixel_area, *, thresholds: HSVThresholds | None =
         raise ValueError(f"margin_px must be an integer in [0, 1000] [pixels], got {margin_px!r}")
     settings = Calibration(pixel_area=float(pixel_area), background=np.where(usable, background, 1.0).tolist(),
                            attenuation=[1.0, 1.0, 1.0], thresholds=thresholds, smooth=float(smooth),
-                           local_background=local_background, margin_px=margin_px, highlights=highlights)
+                           local_background=local_background, margin_px=margin_px, highlights=highlights,
+                           background_image=None if background_image is None else check_image(background_image))
     # The same pipeline as the estimates (local I0, highlights), first without the margins: μ's channel order is
     # not known yet.
     found = [_analyse(im, settings, None, bg_img, m, raw) for im, m, raw in zip(images, strong, raws)]
