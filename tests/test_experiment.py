@@ -133,8 +133,12 @@ def test_table_rerun_reuses_the_journal(case2_table, capsys):
 def test_parse_points():
     """--points: all, an evenly spread count, or indices and ranges; anything else is an error."""
     assert ex.parse_points("all", 92) == list(range(92))
-    assert ex.parse_points("3", 92) == [0, 46, 91]
-    assert ex.parse_points("8", 92)[-1] == 91 and len(ex.parse_points("8", 92)) == 8
+    # The 92 emitters lie in a ring (91 is next to 0): N points are 92 / N apart all the way round.
+    assert ex.parse_points("3", 92) == [0, 31, 61]
+    eight = ex.parse_points("8", 92)
+    gaps = np.diff([*eight, eight[0] + 92])
+    assert len(eight) == 8 and set(gaps) <= {11, 12}, eight
+    assert ex.parse_points("1", 92) == [0] and ex.parse_points("92", 92) == list(range(92))
     assert ex.parse_points("5,1,2-4", 92) == [1, 2, 3, 4, 5]
     assert ex.parse_points("7,", 92) == [7]
     for bad in ("0", "93", "x", "5-2", "90-92", ","):

@@ -673,8 +673,9 @@ def write_table(out_dir: str | os.PathLike, *, scene: str, settings: dict, seeds
 # ------------------------------------------------------------------------------------------------------ sweeps
 
 def parse_points(text: str, count: int) -> list[int]:
-    """``all``; ``N`` (N points spread evenly over the ``count`` wall emitters, in their order around the cavity);
-    or a comma list of indices and ranges ``i-j`` (``3,7,10-12``; one index alone is written ``5,``)."""
+    """``all``; ``N`` (N points spread evenly over the ``count`` wall emitters, which lie in a ring around the cavity:
+    index ``count − 1`` is next to 0, so the points are ``count / N`` apart all the way round); or a comma list of
+    indices and ranges ``i-j`` (``3,7,10-12``; one index alone is written ``5,``)."""
     text = text.strip()
     if text == "all":
         return list(range(count))
@@ -682,7 +683,7 @@ def parse_points(text: str, count: int) -> list[int]:
         n = int(text)
         if not 1 <= n <= count:
             raise ValueError(f"--points {n}: choose 1 … {count} points")
-        return sorted({int(round(v)) for v in np.linspace(0, count - 1, n)}) if n > 1 else [0]
+        return sorted({int(round(v)) % count for v in np.linspace(0, count, n, endpoint=False)})
     points = []
     for part in filter(None, (p.strip() for p in text.split(","))):
         lo, _, hi = part.partition("-")
