@@ -351,6 +351,7 @@ BAD_FLAGS = {
                   "--meters-per-unit"),
     "x up": (["--kind", "trough", "--seed", 1, "--out", "{file}", "--up-axis", "X"], "--up-axis"),
     "not a USD suffix": (["--kind", "trough", "--seed", 1, "--out", "{tmp}/new/t.txt"], "--out"),
+    "a usdz package": (["--kind", "trough", "--seed", 1, "--out", "{tmp}/new/t.usdz"], "--out"),
     "out is a folder": (["--kind", "trough", "--seed", 1, "--out", "{folder}"], "--out"),
     "neither kind nor suite": (["--seed", 1, "--out", "{file}"], "--kind"),
     "kind and suite": (["--kind", "trough", "--suite", "standard", "--seed", 1, "--out", "{file}"], "--suite"),

@@ -341,7 +341,7 @@ def _no_simulation(monkeypatch):
 
 
 @pytest.mark.parametrize("case", ["missing root", "parent is a file", "a folder", "a device", "under a device",
-                                  "no name", "nul byte"])
+                                  "no name", "nul byte", "a usdz package", "not a USD suffix"])
 def test_bad_output_paths_exit_2_before_simulating_and_leave_no_folders(case, tmp_path, monkeypatch, capsys):
     """Each unwritable output path is a usage error naming the flag and the path, before any simulation; folders
     created for the other outputs are removed again."""
@@ -350,10 +350,13 @@ def test_bad_output_paths_exit_2_before_simulating_and_leave_no_folders(case, tm
         "missing root": ("--json", "/proc/nope/x.json", "cannot create the folder /proc/nope"),
         "parent is a file": ("--json", tmp_path / "file.txt" / "x.json", "is a file, not a folder"),
         "a folder": ("--json", tmp_path, "is a folder"),
-        "a device": ("--usd", "/dev/null", "not a regular file"),
+        "a device": ("--json", "/dev/null", "not a regular file"),
         "under a device": ("--rrd", "/dev/null/r.rrd", "is a file, not a folder"),
         "no name": ("--rrd", tmp_path / "..", "names no file"),
         "nul byte": ("--usd", f"{tmp_path}/a\0b.usda", "--usd"),
+        # USD cannot write a .usdz layer: it failed after the whole episode, with a traceback and no JSON.
+        "a usdz package": ("--usd", tmp_path / "p.usdz", "the suffix picks the format: .usda, .usdc, .usd (.usdz is"),
+        "not a USD suffix": ("--usd", tmp_path / "p.txt", "the suffix picks the format: .usda, .usdc, .usd"),
     }[case]
     _no_simulation(monkeypatch)
     others = ["--rrd", tmp_path / "new" / "deep" / "r.rrd"] if flag != "--rrd" else ["--json", tmp_path / "n" / "s.json"]

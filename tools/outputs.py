@@ -29,6 +29,10 @@ from pathlib import Path
 import numpy as np
 
 
+USD_SUFFIXES = (".usda", ".usdc", ".usd")
+"""Suffixes of the USD layers the project writes (the suffix picks the format)."""
+
+
 class OutputError(ValueError):
     """An output path that cannot be written; the message names the flag and the path."""
 
@@ -50,6 +54,15 @@ class OutputPaths:
 
     def __exit__(self, *exc) -> None:
         self.cleanup()
+
+    def usd_file(self, flag: str, path: str | os.PathLike) -> Path:
+        """``file``, for a USD layer this project writes: its suffix must pick a format USD writes layer by layer
+        (``USD_SUFFIXES``; a ``.usdz`` package cannot be written so, and another suffix is no USD file)."""
+        suffix = Path(path).suffix
+        if suffix not in USD_SUFFIXES:
+            why = " (.usdz is a package, which USD does not write layer by layer)" if suffix.lower() == ".usdz" else ""
+            raise OutputError(f"{flag} {path}: the suffix picks the format: {', '.join(USD_SUFFIXES)}{why}")
+        return self.file(flag, path)
 
     def file(self, flag: str, path: str | os.PathLike) -> Path:
         """Check that ``path`` can be written as a file (atomically, through a temporary name in its folder)."""
@@ -275,5 +288,5 @@ class PointsWriter:
         return self.path
 
 
-__all__ = ["OutputError", "OutputPaths", "PointsWriter", "atomic_path", "jsonable", "temporary_path", "write_csv",
+__all__ = ["USD_SUFFIXES", "OutputError", "OutputPaths", "PointsWriter", "atomic_path", "jsonable", "temporary_path", "write_csv",
            "write_json"]

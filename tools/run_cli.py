@@ -316,7 +316,7 @@ def _run(args: argparse.Namespace) -> int:
                 json_path = Path("out") / f"{scene.name}-{args.policy.replace(':', '.')}.json"
             outputs.file("--json" if args.json or not args.rrd else "--json (default: next to --rrd)", json_path)
             if args.usd is not None:
-                outputs.file("--usd", args.usd)
+                outputs.usd_file("--usd", args.usd)
         except OutputError as exc:
             return _fail(str(exc))
         named = [p for p in (args.rrd, json_path, args.usd) if p is not None]

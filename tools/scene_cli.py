@@ -229,7 +229,7 @@ def _author(args) -> int:
         return 2
     with OutputPaths() as outputs:
         try:
-            outputs.file("--out", args.out)
+            outputs.usd_file("--out", args.out)
             path = author_builtin(args.name, args.out, meters_per_unit=args.meters_per_unit, up_axis=args.up_axis)
         except OutputError as exc:
             print(f"hemosuction scene author: {exc}", file=sys.stderr)
@@ -239,9 +239,6 @@ def _author(args) -> int:
             return 2
     print(f"wrote {path} (built-in '{args.name}', metersPerUnit {args.meters_per_unit:g}, up axis {args.up_axis})")
     return 0
-
-
-_USD_SUFFIXES = (".usda", ".usdc", ".usd")
 
 
 def _generate(args) -> int:
@@ -267,9 +264,7 @@ def _generate(args) -> int:
     with OutputPaths() as outputs:
         try:
             if args.suite is None:
-                if Path(args.out).suffix not in _USD_SUFFIXES:
-                    raise OutputError(f"--out {args.out}: the suffix picks the format: {', '.join(_USD_SUFFIXES)}")
-                outputs.file("--out", args.out)
+                outputs.usd_file("--out", args.out)
             else:
                 specs = procedural.suite_stages(args.suite)
                 folder = outputs.folder("--out", args.out)
