@@ -119,6 +119,32 @@ def test_a_folder_of_another_physics_is_not_resumed(case2_table, capsys, tmp_pat
         assert message in capsys.readouterr().err
 
 
+def test_table_notes_identical_seeds_and_says_what_an_interrupt_kept(tmp_path, capsys, monkeypatch):
+    """With --start-samples 0 the seeds give the same run, and the table says so; a Ctrl-C before any run finished
+    says that none had, and after one, how many the journal keeps."""
+    flags = [f if f != "2" or i != TINY.index("--start-samples") + 1 else "0" for i, f in enumerate(TINY)]
+    args = ["table", "--scene", "case2", "--policies", "fixed-end", "--runs", 2, *flags]
+    assert experiment(*args, "--out", tmp_path / "a") == 0
+    assert "note: the seed drives only Algorithm 3's start sampling" in capsys.readouterr().out
+
+    real = ex.run_journaled
+
+    def interrupted(journal, specs, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ex, "run_journaled", interrupted)
+    assert experiment(*args, "--out", tmp_path / "b") == 130
+    assert "table: interrupted; no run had finished (run the same command to start again)" in capsys.readouterr().err
+
+    def after_one(journal, specs, **kwargs):
+        real(journal, specs[:1], **kwargs)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ex, "run_journaled", after_one)
+    assert experiment(*args, "--out", tmp_path / "c") == 130
+    assert f"interrupted; 1 finished run kept in {tmp_path / 'c' / 'runs.jsonl'}" in capsys.readouterr().err
+
+
 def test_table_rerun_reuses_the_journal(case2_table, capsys):
     """Running the same table again runs nothing and writes the same numbers."""
     out, table = case2_table

@@ -233,6 +233,13 @@ def _finished_runs(journal: Path) -> int:
         return 0
 
 
+def _kept(n: int, journal: Path, writes: str) -> str:
+    """What an interrupted command says it kept: ``n`` finished runs in ``journal``, or none."""
+    if not n:
+        return "no run had finished (run the same command to start again)"
+    return f"{n} finished run{'' if n == 1 else 's'} kept in {journal} (run the same command to go on and write {writes})"
+
+
 def _in_folder(command: str, args: argparse.Namespace, body, writes: str, journal: str) -> int:
     """``body(args)`` with ``--out`` checked first (a folder made for it goes again if nothing lands there) and a
     Ctrl-C or SIGTERM outside the runs' own handling (which reports the journal, ``journal`` in ``--out``) answered
@@ -248,11 +255,8 @@ def _in_folder(command: str, args: argparse.Namespace, body, writes: str, journa
         try:
             return body(args)
         except KeyboardInterrupt:
-            n = _finished_runs(Path(args.out) / journal)
-            kept = (f"{n} finished run{'' if n == 1 else 's'} kept in {Path(args.out) / journal} (run the same command "
-                    f"to go on and write {writes})" if n else
-                    "no run had finished (run the same command to start again)")
-            print(f"{_PROG} {command}: interrupted; {kept}", file=sys.stderr)
+            path = Path(args.out) / journal
+            print(f"{_PROG} {command}: interrupted; {_kept(_finished_runs(path), path, writes)}", file=sys.stderr)
             return EXIT_INTERRUPTED
 
 
@@ -301,6 +305,10 @@ def _table_in(args: argparse.Namespace) -> int:
         print(f"  {note}")
     for p, why in not_run.items():
         print(f"  not run: {p} ({why})")
+    seeded = [p for p in policies if p in ("mpc", "mpc-global")]
+    if len(seeds) > 1 and (settings["start_samples"] == 0 or not seeded):
+        print("  note: the seed drives only Algorithm 3's start sampling, so with --start-samples 0 (or for a "
+              "baseline) every seed gives the same run, and the ± over seeds is 0")
     done = sum(s.key in journal for s in specs)
     if done:
         print(f"  {done} of {len(specs)} runs already in {journal.path} (skipped; delete the folder to rerun)")
@@ -310,8 +318,7 @@ def _table_in(args: argparse.Namespace) -> int:
         progress = ex.run_journaled(journal, specs, workers=args.workers, progress=sys.stderr.isatty(),
                                     on_record=lambda *a: print(ex.report_line(*a), flush=True), batch=args.batch)
     except KeyboardInterrupt:
-        print(f"{_PROG} table: interrupted; {len(journal)} runs are kept in {journal.path} (run the same command "
-              "to go on)", file=sys.stderr)
+        print(f"{_PROG} table: interrupted; {_kept(len(journal), journal.path, 'the table')}", file=sys.stderr)
         return 130
     _print_failures(progress.failed)
     records = [journal.records[s.key] for s in specs if s.key in journal]
@@ -385,8 +392,7 @@ def _sweep_in(args: argparse.Namespace) -> int:
                                     on_record=lambda *a: print(ex.report_line(*a), flush=True), batch=args.batch)
     except KeyboardInterrupt:
         interrupted = True
-        print(f"{_PROG} sweep: interrupted; {len(journal)} runs are kept in {journal.path} (run the same command "
-              "to go on)", file=sys.stderr)
+        print(f"{_PROG} sweep: interrupted; {_kept(len(journal), journal.path, 'the heatmaps')}", file=sys.stderr)
     _print_failures(progress.failed)
     if len(journal):
         ex.write_sweep(args.out, journal, extra={"preset": args.preset})
