@@ -61,6 +61,9 @@ def test_rigid_transform_accepted_and_each_defect_named():
     shear = np.eye(4)
     shear[0, 1] = 0.2
     cases["orthonormal "] = shear
+    in_mm = np.eye(4)
+    in_mm[:3, 3] = (500.0, 0.0, 300.0)  # a base 0.58 m away, written in mm
+    cases[r"translates by 583.095 m, more than 10 m; transforms are in metres \(is this one in mm or cm\?\)"] = in_mm
     for word, m in cases.items():
         with pytest.raises(ValueError, match=word.strip()):
             check_rigid(m)

@@ -36,6 +36,9 @@ CM_TO_M = 0.01
 
 RIGID_TOLERANCE = 1e-4
 """How far RᵀR may be from I, det R from 1 and the last row from (0, 0, 0, 1), element-wise."""
+MAX_TRANSLATION = 10.0
+"""Longest translation a transform may have [m]: a camera, a scene and a robot's base in one operating room are a
+few metres apart at most; a longer one is most likely in mm or cm."""
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -45,7 +48,8 @@ RIGID_TOLERANCE = 1e-4
 
 def check_rigid(matrix, name: str = "transform") -> np.ndarray:
     """``matrix`` as a (4, 4) float array, after checking that it is a rigid transform; else a ValueError that says
-    what is wrong (shape, non-finite entries, last row, RᵀR ≠ I, det R ≠ +1)."""
+    what is wrong (shape, non-finite entries, last row, RᵀR ≠ I, det R ≠ +1, a translation over
+    ``MAX_TRANSLATION``)."""
     try:
         m = np.asarray(matrix, dtype=float)
     except (TypeError, ValueError):
@@ -66,6 +70,10 @@ def check_rigid(matrix, name: str = "transform") -> np.ndarray:
     det = float(np.linalg.det(r))
     if abs(det - 1.0) > RIGID_TOLERANCE:
         raise ValueError(f"{name}: det R = {det:.6g}, a rigid transform has det R = +1 (this one mirrors)")
+    shift = float(np.linalg.norm(m[:3, 3]))
+    if shift > MAX_TRANSLATION:
+        raise ValueError(f"{name}: translates by {shift:.6g} m, more than {MAX_TRANSLATION:g} m; transforms are in "
+                         "metres (is this one in mm or cm?)")
     m[3] = (0.0, 0.0, 0.0, 1.0)
     return m
 

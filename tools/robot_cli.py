@@ -55,8 +55,8 @@ def register(subparsers) -> None:
                              "points [cm]")
     export.add_argument("--variant", metavar="LABEL",
                         help="for a run of several variants (two flow ends), the one to export (label or index)")
-    export.add_argument("--transform", metavar="T", help="camera-to-base transform T^b_c (.json or .npy, m); "
-                                                         "default identity")
+    export.add_argument("--transform", metavar="T", help="camera-to-base transform T^b_c (.npy, or .json: "
+                        "{\"matrix\": [[4 rows of 4]]} or a bare 4x4 list; rigid, in m); default identity")
     export.add_argument("--registration", metavar="R", help="scene-to-camera registration (.json or .npy, m); "
                                                             "default identity")
     step_type = number(0.0, MAX_STEP_LIMIT, strict_minimum=True)
@@ -98,7 +98,8 @@ def register(subparsers) -> None:
     follow.add_argument("--max-step", type=step_type, default=MAX_STEP, metavar="M",
                         help=f"gamma_s [m], in (0, {MAX_STEP_LIMIT:g}] (default {MAX_STEP:g})")
     follow.add_argument("--transform", metavar="T",
-                        help="camera-to-base transform (.json or .npy, m); default identity")
+                        help="camera-to-base transform (.npy, or .json: {\"matrix\": [[4 rows of 4]]} or a bare 4x4 "
+                             "list; rigid, in m); default identity")
     follow.add_argument("--registration", metavar="R", help="scene-to-camera registration (.json or .npy, m); "
                                                             "default identity")
     follow.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: Warp's default)")
