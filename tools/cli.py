@@ -58,8 +58,8 @@ def _command_words(argv: list[str]) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     """Run ``hemosuction ARGV``; returns the exit status. A Ctrl-C (or SIGTERM) that no command handles itself ends
     the process with 130 and one line, never a traceback; a closed pipe on stdout (``… | head``) silences the rest of
-    its output and the command goes on to write its files; a
-    ``SystemExit`` with a message (a usage error found after parsing) prints it and ends with 2."""
+    its output and the command goes on to write its files; a ``SystemExit`` with a message (a usage error found after
+    parsing) prints it, named after the command, and ends with 2."""
     from .interrupts import EXIT_INTERRUPTED, interrupt_on_sigterm
 
     stdout = sys.stdout
