@@ -82,7 +82,7 @@ def test_bench_step_prints_valid_json():
     """``hemosuction bench step`` on a small size prints one JSON object with the documented keys."""
     proc = subprocess.run(
         [sys.executable, "-m", "hemosuction.tools.cli", "bench", "step", "--particles", "64", "--iterations", "2",
-         "--device", "cpu", "--steps", "2", "--repeats", "1", "--horizon", "2"],
+         "--device", "cpu", "--steps", "2", "--repeats", "1", "--horizon", "2", "--threads", "4"],
         capture_output=True, text=True, timeout=600,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -95,6 +95,9 @@ def test_bench_step_prints_valid_json():
     assert record["forward_ms"] > 0 and record["forward_backward_ms"] > 0
     # a CPU capture replays recorded launches: the record must not claim a CUDA graph
     assert record["captured_graph"] is True and record["cuda_graph"] is False
+    # 64 particles are one thread's share: the record says the 4 asked for were not used, and why
+    assert record["threads"] == 1 and record["threads_asked"] == 4
+    assert "one thread per 500 particles (64 here)" in record["threads_note"]
 
 
 def test_bench_profile_counts_the_operations_of_an_iteration():

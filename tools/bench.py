@@ -95,6 +95,7 @@ def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon
         solver = SolverPBF(model)
         # Suction on (its kernel runs) but at the far corner, away from the fluid, so the count stays N.
         corner = [model.domain_max[0] - 0.5, 1.0, model.domain_max[2] - 0.5]
+        asked = int(threads)
         threads = threads_for(model.particle_count, threads) if not dev.is_cuda and not step_block else 1
         fwd = {}
         for mode in ("eager", "graph") + (("threads",) if threads > 1 else ()):
@@ -141,6 +142,9 @@ def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon
         "forward_ms": _median_ms(fwd["graph"]),
         "forward_eager_ms": _median_ms(fwd["eager"]),
         "threads": threads,
+        **({"threads_asked": asked, "threads_note": _threads_note(asked, threads, dev, step_block,
+                                                                  model.particle_count)}
+           if asked != threads else {}),
         **({"forward_threads_ms": _median_ms(fwd["threads"]),
             "threads_speedup": statistics.median(fwd["graph"]) / statistics.median(fwd["threads"])}
            if threads > 1 else {}),
@@ -150,6 +154,19 @@ def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon
         "mean_neighbors": float(counts[counts > 0].mean()) if np.any(counts > 0) else 0.0,
         **graph_record(rollout.use_graph, dev),
     }
+
+
+def _threads_note(asked: int, used: int, device, step_block: int, particles: int) -> str:
+    """Why a forward step ran on fewer threads than ``--threads`` asked for (``pbf.threads_for``'s limits)."""
+    from hemosuction.pbf import cpu_threads
+    from hemosuction.pbf.threaded import MIN_SHARE
+
+    if device.is_cuda:
+        return "a GPU step runs on one host thread"
+    if step_block:
+        return "the block step (--step-block) runs on one thread"
+    return (f"at most the {cpu_threads()} core(s) this process may use and one thread per {MIN_SHARE} particles "
+            f"({particles} here)")
 
 
 def graph_record(use_graph: bool, device) -> dict:
