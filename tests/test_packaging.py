@@ -297,3 +297,18 @@ def test_bench_mpc_runs_the_one_block_step_beside_the_staged_and_skips_what_it_c
     assert [r.get("block_threads") for r in records[:3]] == [0, 1, 0]
     assert all(r["control_step_ms"] > 0 for r in records[:3])
     assert "needs the wall distance grid" in records[3]["skipped"] and "control_step_ms" not in records[3]
+
+
+def test_an_interrupt_after_the_command_is_done_leaves_its_status():
+    """A Ctrl-C or SIGTERM that reaches the console script after its command has returned (as one did while the
+    interpreter shut down, after a table was written: exit 130, no word) leaves the command's status, 0."""
+    script = ("import os, signal, sys\n"
+              "from hemosuction.tools.cli import main\n"
+              "sys.argv = ['hemosuction', 'scene', 'list']\n"
+              "status = main()\n"
+              "os.kill(os.getpid(), signal.SIGINT)\n"
+              "os.kill(os.getpid(), signal.SIGTERM)\n"
+              "sys.exit(status)\n")
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "case1" in proc.stdout and "Traceback" not in proc.stderr

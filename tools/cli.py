@@ -66,7 +66,10 @@ def main(argv: list[str] | None = None) -> int:
     sys.stdout = _ClosedPipeGuard(stdout)
     try:
         with interrupt_on_sigterm():
-            return _main(argv)
+            status = _main(argv)
+        if argv is None:  # the console script: the process ends next
+            _ignore_late_interrupts()
+        return status
     except KeyboardInterrupt:
         print("hemosuction: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
@@ -85,6 +88,16 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     finally:
         sys.stdout = stdout
+
+
+def _ignore_late_interrupts() -> None:
+    """A Ctrl-C or SIGTERM after the command has done its work and written its files changes nothing: the process
+    ends with the command's status. (Arriving while the interpreter shut down, one ended the process with 130 and
+    no word, after a complete run.)"""
+    import signal
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
 
 
 def _silence(stream) -> None:
