@@ -47,3 +47,26 @@ def test_a_failing_plugin_is_not_scored_by_the_benchmark(tmp_path, capsys):
     assert "act's target at control step 0 is not finite" in err
     records = [json.loads(line) for line in (tmp_path / "b" / "runs.jsonl").read_text().splitlines()]
     assert [r["policy"] for r in records] == ["fixed-emission"]
+
+
+def test_runs_that_fail_the_same_way_are_reported_once(tmp_path, capsys):
+    """A constructor that raises fails every run of its policy: stderr names the runs together and gives the error
+    once, not once a run."""
+    tiny = ["--warmup", "5", "--steps", "2", "--iterations", "1", "--horizon", "2", "--start-samples", "0",
+            "--lookahead", "1", "--device", "cpu", "--workers", "1", "--runs", "2"]
+    code = cli.main(["benchmark", "run", "--suite", "standard", "--cavities", "trough-01", "--policies",
+                     "_plugin_policy:BrokenConstructor", "--out", str(tmp_path / "b"), *tiny])
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "2 runs failed the same way: trough-01/_plugin_policy:BrokenConstructor/seed=0, " \
+           "trough-01/_plugin_policy:BrokenConstructor/seed=1:" in err
+    assert err.count("making it, BrokenConstructor(...) raised") == 1
+
+
+def test_failure_text_keeps_different_errors_apart():
+    from hemosuction.tools.experiment import failure_text
+
+    text = failure_text({"a": "Traceback\nValueError: x\n", "b": "ValueError: y", "c": "Traceback\nValueError: x"},
+                        {"a": "run A"})
+    assert text.splitlines() == ["  2 runs failed the same way: run A, c:", "    Traceback", "    ValueError: x",
+                                 "  b failed:", "    ValueError: y"]

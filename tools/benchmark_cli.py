@@ -189,9 +189,8 @@ def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> in
               file=sys.stderr)
         return 130
     names = bm.run_names(plan.specs)
-    for key, error in progress.failed.items():
-        print(f"  {names.get(key, key)} failed:\n" + "\n".join("    " + line for line in error.rstrip().splitlines()),
-              file=sys.stderr)
+    if progress.failed:
+        print(ex.failure_text(progress.failed, names), file=sys.stderr)
     records = list(journal.records.values())  # the whole folder: earlier commands' policies and seeds too
     if not records:
         print(f"{_PROG} run: no run finished; nothing to score", file=sys.stderr)

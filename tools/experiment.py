@@ -762,13 +762,30 @@ def report_line(spec: RunSpec, record: dict | None, error: str | None, done: int
                    f"path x–z {record['path_length_xz']:.2f} cm  ({wall:.1f} s)")
 
 
+def failure_text(failed: dict, names: dict | None = None) -> str:
+    """The failed runs (``failed``: the error by run key; ``names``: how to name a key, default the key), each
+    error given once: runs that failed the same way (a plug-in whose constructor raises fails every run of it) are
+    listed together above their one error."""
+    names = names or {}
+    by_error: dict[str, list[str]] = {}
+    for key, error in failed.items():
+        by_error.setdefault(error.rstrip(), []).append(str(names.get(key, key)))
+    blocks = []
+    for error, runs in by_error.items():
+        head = (f"  {runs[0]} failed:" if len(runs) == 1 else
+                f"  {len(runs)} runs failed the same way: {', '.join(runs)}:")
+        blocks.append(head + "\n" + "\n".join("    " + line for line in error.splitlines()))
+    return "\n".join(blocks)
+
+
 def stderr(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
 
 __all__ = [
     "BACKENDS", "HEATMAPS", "METRICS", "POLICY_LABELS", "RECORD_KEYS", "SWEEP_SCENE", "Journal", "JournalError",
-    "Progress", "RunSpec", "applicable_policies", "comparable", "ensure_warp", "execute", "format_table",
+    "Progress", "RunSpec", "applicable_policies", "comparable", "ensure_warp", "execute", "failure_text",
+    "format_table",
     "journal_config", "parse_points", "point_summary", "report_line", "run_journaled", "run_policy", "run_spec",
     "summarize", "summarize_table", "sweep_scene", "sweep_specs", "table_specs", "write_sweep", "write_table",
     "write_table_csv",

@@ -220,9 +220,10 @@ def _scene_ref(text: str) -> str:
 
 
 def _print_failures(failed: dict) -> None:
-    for key, error in failed.items():
-        print(f"  {key} failed:\n" + "\n".join("    " + line for line in error.rstrip().splitlines()),
-              file=sys.stderr)
+    from . import experiment as ex
+
+    if failed:
+        print(ex.failure_text(failed), file=sys.stderr)
 
 
 def _finished_runs(journal: Path) -> int:
