@@ -39,28 +39,34 @@ class SuctionEnv(SuctionBase, gym.Env):
                     max_steps=max_steps, max_step=max_step, path_penalty=path_penalty, sim=sim,
                     randomization=randomization, render_mode=render_mode, record=record, device=device)
         self.observation_space, self.action_space = self.single_observation_space, self.single_action_space
-        self._running = False
+        self._running = self._closed = False
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """A new episode: the cavity (and physics) drawn, the bleed drawn, the warm-up run. ``options``:
         ``{"nozzle": (3,)}`` puts the nozzle there at t0 (projected into the tool box)."""
+        if self._closed:
+            raise RuntimeError("SuctionEnv.reset: the env is closed")
         super().reset(seed=seed)
         options = dict(options or {})
         unknown = sorted(set(options) - {"nozzle"})
         if unknown:
             raise ValueError(f"SuctionEnv.reset: unknown option(s) {unknown}; the option is 'nozzle'")
+        if "nozzle" in options:
+            self.worlds.check_points(options["nozzle"], "SuctionEnv.reset: options['nozzle']")
         drawn = self._draw_model(self.np_random)
         info = self._reset_worlds([0], [self.np_random], drawn)[0]
         if "nozzle" in options:
-            self.worlds.place_nozzle(options["nozzle"])
+            self.worlds.place_nozzle(options["nozzle"], name="SuctionEnv.reset: options['nozzle']")
         self._running = True
         return self.observation(), info
 
     def step(self, action):
         """One control step (module docstring)."""
+        if self._closed:
+            raise RuntimeError("SuctionEnv.step: the env is closed")
         if not self._running:
             raise RuntimeError("SuctionEnv.step: the episode is over (or never began): call reset() first")
-        out = self.worlds.step(self.worlds.check_actions(action, "SuctionEnv.step: action"))
+        out = self.worlds.step(self.worlds.check_actions(action, "SuctionEnv.step: action", single=True))
         terminated, truncated = bool(out["terminated"][0]), bool(out["truncated"][0])
         info = {k: (v[0].item() if isinstance(v[0], np.generic) else v[0]) for k, v in out.items()
                 if k not in ("reward", "terminated", "truncated")}
@@ -76,7 +82,7 @@ class SuctionEnv(SuctionBase, gym.Env):
     def place_nozzle(self, point) -> dict:
         """Put the nozzle at ``point`` [cm] (projected into the tool box) before the episode's first step, e.g. where
         a policy starts (Algorithm 3); returns the observation from there."""
-        self.worlds.place_nozzle(point)
+        self.worlds.place_nozzle(point, name="SuctionEnv.place_nozzle: point")
         return self.observation()
 
     def render(self):
@@ -86,8 +92,9 @@ class SuctionEnv(SuctionBase, gym.Env):
         return self._frame(0)
 
     def close(self):
-        """Write the recording, if one was asked for."""
+        """Write the recording, if one was asked for; the env takes no more steps."""
         self._close_recording()
+        self._closed, self._running = True, False
 
 
 __all__ = ["SuctionEnv"]

@@ -46,10 +46,14 @@ class SuctionVectorEnv(SuctionBase, VectorEnv):
     def reset(self, *, seed: int | list | None = None, options: dict | None = None):
         """Every world anew; world ``i`` seeded with ``seed + i`` (or ``seed[i]`` for a list). ``options``:
         ``{"nozzle": (3,) or (B, 3)}`` puts the nozzles there at t0."""
+        if self.closed:
+            raise RuntimeError("SuctionVectorEnv.reset: the env is closed")
         options = dict(options or {})
         unknown = sorted(set(options) - {"nozzle"})
         if unknown:
             raise ValueError(f"SuctionVectorEnv.reset: unknown option(s) {unknown}; the option is 'nozzle'")
+        if "nozzle" in options:
+            self.worlds.check_points(options["nozzle"], "SuctionVectorEnv.reset: options['nozzle']")
         if seed is None:
             seeds = [None] * self.num_envs
         elif isinstance(seed, (int, np.integer)):
@@ -61,7 +65,7 @@ class SuctionVectorEnv(SuctionBase, VectorEnv):
         self._rngs = [seeding.np_random(s)[0] for s in seeds]
         infos = self._reset_all()
         if "nozzle" in options:
-            self.worlds.place_nozzle(options["nozzle"])
+            self.worlds.place_nozzle(options["nozzle"], name="SuctionVectorEnv.reset: options['nozzle']")
         return self.observation(), self._batch_infos(infos, np.ones(self.num_envs, bool))
 
     def _reset_all(self) -> list[dict]:
@@ -116,7 +120,7 @@ class SuctionVectorEnv(SuctionBase, VectorEnv):
     def place_nozzle(self, points) -> dict:
         """Put the nozzles at ``points`` ((3,) or (B, 3) [cm], projected into the tool box) before the first step of
         the worlds' episodes; returns the observation from there."""
-        self.worlds.place_nozzle(points)
+        self.worlds.place_nozzle(points, name="SuctionVectorEnv.place_nozzle: points")
         return self.observation()
 
     def render(self):

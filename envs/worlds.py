@@ -39,6 +39,18 @@ def copy_worlds(dst: State, src: State, worlds, per_world: int) -> None:
             wp.copy(getattr(dst, name), getattr(src, name), dest_offset=offset, src_offset=offset, count=per_world)
 
 
+
+def _numbers(values, expected: str) -> np.ndarray:
+    """``values`` as a float array, or ValueError ``expected``, got …: strings, objects and complex numbers are
+    refused (numpy would drop an imaginary part with only a warning)."""
+    try:
+        raw = np.asarray(values)
+        if np.iscomplexobj(raw):
+            raise TypeError
+        return np.asarray(raw, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{expected}, got {values!r}") from None
+
 class SuctionWorlds:
     """``num_worlds`` copies of ``scene`` and their episodes (module docstring)."""
 
@@ -127,37 +139,42 @@ class SuctionWorlds:
             self.path_length[w] = 0.0
             self._removed_total[w] = counts[w, 2]
 
-    def place_nozzle(self, points, worlds=None) -> None:
+    def place_nozzle(self, points, worlds=None, name: str = "place_nozzle") -> None:
         """Put the nozzle of ``worlds`` (default all) at ``points`` (projected into the tool box) before their first
-        control step (a policy's chosen start, Algorithm 3 for the MPC)."""
+        control step (a policy's chosen start, Algorithm 3 for the MPC). ``name``: how errors name ``points``."""
         worlds = list(range(self.num_worlds)) if worlds is None else [int(w) for w in worlds]
         started = [w for w in worlds if self.steps[w] > 0]
         if started:
-            raise RuntimeError(f"place_nozzle: world {started[0]} has already taken {self.steps[started[0]]} control "
+            raise RuntimeError(f"{name}: world {started[0]} has already taken {self.steps[started[0]]} control "
                                "steps; the nozzle is placed only at t0 (after reset)")
-        p = np.asarray(points, dtype=float)
-        if p.shape not in ((3,), (len(worlds), 3)) or not np.all(np.isfinite(p)):
-            raise ValueError(f"place_nozzle: expected finite points of shape (3,) or ({len(worlds)}, 3) [cm], got "
-                             f"shape {p.shape}")
+        p = self.check_points(points, name, len(worlds))
         p = self.constraints.project_points(np.broadcast_to(p, (len(worlds), 3)))
         self.nozzle[worlds] = p
         self.path[worlds, 0] = p
 
+    def check_points(self, points, name: str = "points", count: int | None = None) -> np.ndarray:
+        """Nozzle positions for ``count`` worlds (default all) as a (3,) or (count, 3) float array [cm], or
+        ValueError naming ``name`` and what is wrong (checked before a reset's warm-up, so a bad option costs none)."""
+        count = self.num_worlds if count is None else int(count)
+        shapes = "(3,)" if count == 1 else f"(3,) or ({count}, 3)"
+        p = _numbers(points, f"{name}: expected a point [cm] of shape {shapes}")
+        if p.shape not in ((3,), (count, 3)):
+            raise ValueError(f"{name}: expected a point [cm] of shape {shapes}, got shape {p.shape}")
+        if not np.all(np.isfinite(p)):
+            raise ValueError(f"{name} = {np.asarray(points).tolist()!r}: the point must be finite")
+        return p
+
     # ------------------------------------------------------------------ step
 
-    def check_actions(self, actions, name: str = "action") -> np.ndarray:
-        """The actions as a (num_worlds, 3) float array, or ValueError naming what is wrong."""
+    def check_actions(self, actions, name: str = "action", single: bool = False) -> np.ndarray:
+        """The actions as a (num_worlds, 3) float array, or ValueError naming what is wrong. ``single``: the action
+        of one world's env, which is (3,) only."""
         b = self.num_worlds
-        try:
-            a = np.asarray(actions, dtype=float)
-        except (TypeError, ValueError):
-            raise ValueError(f"{name}: expected numbers, a displacement [cm] of shape {(3,) if b == 1 else (b, 3)}, "
-                             f"got {actions!r}") from None
-        if b == 1 and a.shape == (3,):
-            a = a[None]
-        if a.shape != (b, 3):
-            raise ValueError(f"{name}: expected a displacement [cm] of shape {(3,) if b == 1 else (b, 3)}, got shape "
-                             f"{a.shape}")
+        shape = (3,) if single else (b, 3)
+        a = _numbers(actions, f"{name}: expected numbers, a displacement [cm] of shape {shape}")
+        if a.shape != shape and not (b == 1 and not single and a.shape == (3,)):
+            raise ValueError(f"{name}: expected a displacement [cm] of shape {shape}, got shape {a.shape}")
+        a = a.reshape(b, 3)
         if not np.all(np.isfinite(a)):
             bad = np.argwhere(~np.isfinite(a))[0]
             where = f"[{bad[1]}]" if b == 1 else f"[{bad[0]}, {bad[1]}]"

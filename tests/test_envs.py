@@ -162,6 +162,8 @@ def test_actions_are_clipped_to_the_step_limit_and_the_tool_box():
     (np.zeros(2), r"shape \(3,\), got shape \(2,\)"),
     (np.zeros((2, 3)), r"shape \(3,\), got shape \(2, 3\)"),
     ("left", r"expected numbers"),
+    (np.zeros((1, 3)), r"shape \(3,\), got shape \(1, 3\)"),  # one world's env takes one displacement
+    (np.array([0.01j, 0.0, 0.0]), r"expected numbers.*got array\(\[0\.\+0\.01j"),  # not its real part silently
 ])
 def test_bad_actions_are_refused_with_the_reason(action, message):
     env = envs.SuctionEnv("case1", **SHORT)
@@ -189,8 +191,25 @@ def test_stepping_outside_an_episode_is_refused():
     env.step(np.zeros(3))
     with pytest.raises(RuntimeError, match="episode is over"):
         env.step(np.zeros(3))
-    with pytest.raises(RuntimeError, match="place_nozzle: world 0 has already taken 1 control steps"):
+    with pytest.raises(RuntimeError, match="place_nozzle: point: world 0 has already taken 1 control steps"):
         env.place_nozzle([5.0, 1.0, 1.0])
+    env.close()
+    with pytest.raises(RuntimeError, match="SuctionEnv.step: the env is closed"):
+        env.step(np.zeros(3))
+    with pytest.raises(RuntimeError, match="SuctionEnv.reset: the env is closed"):
+        env.reset(seed=0)
+
+
+@pytest.mark.parametrize("nozzle, message", [
+    ([np.nan, 1.0, 4.0], r"SuctionEnv.reset: options\['nozzle'\] = \[nan, 1.0, 4.0\]: the point must be finite"),
+    ([1.0, 4.0], r"SuctionEnv.reset: options\['nozzle'\]: expected a point \[cm\] of shape \(3,\), got shape \(2,\)"),
+    ("middle", r"options\['nozzle'\]: expected a point \[cm\] of shape \(3,\), got 'middle'"),
+])
+def test_a_bad_start_point_is_refused_before_the_warm_up(nozzle, message, monkeypatch):
+    env = envs.SuctionEnv("case1", **SHORT)
+    monkeypatch.setattr(env, "_reset_worlds", lambda *a: pytest.fail("the warm-up ran before the option's check"))
+    with pytest.raises(ValueError, match=message):
+        env.reset(seed=0, options={"nozzle": nozzle})
 
 
 @pytest.mark.parametrize("kwargs, message", [
