@@ -213,3 +213,36 @@ def test_an_interrupted_render_keeps_its_frames_and_says_so(tmp_path):
     assert [f["step"] for f in info["frames"]] == [0, 10, 20]
     assert sorted(p.name for p in (out / "frames").iterdir()) == ["frame_00000.png", "frame_00010.png",
                                                                   "frame_00020.png"]
+
+
+def test_an_interrupted_render_counts_control_steps_as_run_does(tmp_path, capsys):
+    """Interrupted in control: the message counts the control steps done, as ``hemosuction run``'s does, and gives
+    the frames' step (counted from the warm-up's start) beside it."""
+    parser = argparse.ArgumentParser()
+    render_cli.register(parser.add_subparsers())
+    out = tmp_path / "frames"
+    args = parser.parse_args(["render", "--out", str(out), *FLAGS])
+    from hemosuction.tools import presets
+
+    settings = presets.resolve(args.preset, vars(args))
+    settings["seed"] = args.seed
+    scene = resolve("case1")
+    calls = {"n": 0}
+
+    def stop():
+        calls["n"] += 1
+        return calls["n"] > settings["warmup"] + 3
+
+    out.mkdir()
+    for sub in ("frames", "masks", "depth"):
+        (out / sub).mkdir()
+    camera = default_camera(scene).resized(64)
+    import warp as wp
+
+    assert render_cli._execute(args, settings, scene, camera, out, wp.get_device("cpu"), stop, 0.0) == 130
+    info = json.loads((out / "render.json").read_text())
+    assert info["interrupted_in"] == "control"
+    n = info["steps_done"] - settings["warmup"]
+    assert 1 <= n <= 5
+    assert (f"interrupted in control after {n} control step{'' if n == 1 else 's'} (step {info['steps_done']} with "
+            "the warm-up)") in capsys.readouterr().err

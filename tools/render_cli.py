@@ -222,8 +222,12 @@ def _execute(args, settings: dict, scene, camera, folder: Path, device, stop, cl
     if run["variants"] > 1:
         print(f"note: {args.policy} has {run['variants']} variants on {scene.name}; the frames show the first")
     if run["interrupted"]:
-        done = run["steps_done"]
-        print(f"hemosuction render: interrupted in {run['phase']} after {done} step{'' if done == 1 else 's'}; "
-              "render.json lists the frames written", file=sys.stderr)
+        done = run["steps_done"]  # counted from the warm-up's start, as the frames are
+        if run["phase"] == "control":
+            n = done - settings["warmup"]
+            where = f"control after {n} control step{'' if n == 1 else 's'} (step {done} with the warm-up)"
+        else:
+            where = f"the warm-up after {done} step{'' if done == 1 else 's'}"
+        print(f"hemosuction render: interrupted in {where}; render.json lists the frames written", file=sys.stderr)
         return EXIT_INTERRUPTED
     return 0
