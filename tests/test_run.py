@@ -415,6 +415,7 @@ def test_sigterm_in_the_warmup_writes_what_was_done(tmp_path, monkeypatch):
     assert summary["interruption"]["phase"] == "warmup" and summary["interruption"]["steps_done"] == 10
     assert summary["interruption"]["signal"] == "SIGTERM"
     assert summary["residual"] is None and summary["variants"] == [] and summary["remaining"] == []
+    assert summary["blood_at_t0"] is None  # t0 never came (it read 0)
     steps = rrd_steps(tmp_path / "r.rrd")
     assert sorted(steps["world/fixed-end-1/particles"]) == sorted(steps["world/fixed-end-2/particles"]) == list(
         range(10))

@@ -12,9 +12,9 @@ written to a temporary name and renamed when complete (parent folders created):
   ``MPCParams``, each ``to_dict()``), ``flags`` (the command line as parsed), ``seed``, ``device``, ``versions``,
   the metrics ``residual``, ``tau50``, ``tau90``, ``tau60`` (steps from t0; ``null`` when never reached),
   ``path_length``, ``path_length_xz`` [cm], ``remaining`` (f(t) for t = t0 … t0 + steps: steps + 1 values),
-  ``nozzle_path`` (tip at t0 and each control step [cm]), ``blood_at_t0``, ``start`` (the nozzle's start and, for
-  the MPC, Algorithm 3's candidates), ``variants`` (one entry per variant with its own metrics, curve, path,
-  start, MPC losses / gradient norms / iterations per step, ``decisions`` (``mpc-global``'s looks around:
+  ``nozzle_path`` (tip at t0 and each control step [cm]), ``blood_at_t0`` (``null`` if t0 was never reached),
+  ``start`` (the nozzle's start and, for the MPC, Algorithm 3's candidates), ``variants`` (one entry per variant
+  with its own metrics, curve, path, start, MPC losses / gradient norms / iterations per step, ``decisions`` (``mpc-global``'s looks around:
   ``MPCGlobalPolicy.decisions``; empty for the others) and wall time), ``interrupted`` (bool) and
   ``interruption`` (``null``, or the ``signal``, the ``phase`` it came in (``warmup``, ``start``, ``control``),
   ``steps_done`` in that phase, the ``variant`` and ``variants_done``: the metrics then cover the steps done),
@@ -429,7 +429,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     written = []
     interruption = None
     results = []
-    blood = 0
+    blood = None  # no t0 yet: an interrupt in the warm-up reports null, as it does the residual
 
     try:
         EpisodeRecorder.log_scene(viewer, scene)
