@@ -17,8 +17,9 @@ written to a temporary name and renamed when complete (parent folders created):
   with its own metrics, curve, path, start, MPC losses / gradient norms / iterations per step, ``decisions``
   (``mpc-global``'s looks around: ``MPCGlobalPolicy.decisions``; empty for the others) and wall time),
   ``interrupted`` (bool) and ``interruption`` (``null``, or the ``signal``, the ``phase`` it came in (``warmup``,
-  ``start``, ``control``), ``steps_done`` in that phase, the ``variant`` and ``variants_done``: the metrics then cover the steps done),
-  ``warnings`` (list of strings; a residual above 100 % is explained there), ``wall_time`` [s], ``outputs``,
+  ``start``, ``control``), ``steps_done`` in that phase, the ``variant`` and ``variants_done``: the metrics then
+  cover the steps done), ``warnings`` (list of strings; a residual above 100 % is explained there), ``wall_time``
+  [s], ``outputs``,
   ``walls`` (how the fluid met the tissue: ``"sdf"``, the distance grid, or ``"mesh"``, the BVH query; see
   ``SimParams.walls``) and ``wall_grid`` (``null`` for the mesh, else the grid's ``cell`` [cm], ``dims``, ``origin``
   [cm] and ``build_seconds``, what sampling it took when the process first built it);
