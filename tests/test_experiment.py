@@ -294,3 +294,16 @@ def test_a_journal_from_before_a_new_physics_option_resumes_and_one_of_other_phy
     path.write_text(json.dumps(old))
     with pytest.raises(JournalError, match=r"sim.adhesion: 500.0 there, 0.0 now"):
         Journal(tmp_path / "runs.jsonl", config)
+
+
+def test_a_runs_line_gives_the_path_the_table_averages():
+    """The per-run line leads with the 3-D path that the table's ``path [cm]`` row averages (it gave only the x–z
+    path, so two runs' lines did not average to the table's cell), the x–z path beside it."""
+    spec = ex.RunSpec("case1", "mpc", {}, seed=0)
+    records = [{"policy": "mpc", "seed": i, "residual": 0.1, "tau50": 3, "tau90": None, "tau60": 4, "path_length": p,
+                "path_length_xz": p - 1.0, "wall_time": {"control": 1.0}, "variants": [{}], "remaining": [1.0, 0.1],
+                "start": None, "lost_particles": 0} for i, p in enumerate((7.0, 8.0))]
+    lines = [ex.report_line(spec, r, None, i + 1, 2) for i, r in enumerate(records)]
+    assert "path 7.00 cm (x–z 6.00)" in lines[0] and "path 8.00 cm (x–z 7.00)" in lines[1]
+    table = ex.format_table(ex.summarize_table(records, ["mpc"]))
+    assert "7.50" in next(line for line in table.splitlines() if line.startswith("path [cm]"))

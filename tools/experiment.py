@@ -759,7 +759,7 @@ def report_line(spec: RunSpec, record: dict | None, error: str | None, done: int
     wall = sum(record["wall_time"].values())
     return head + (f"residual {100 * record['residual']:.1f} %  tau50 {tau(record['tau50'])}  "
                    f"tau90 {tau(record['tau90'])}  tau60 {tau(record['tau60'])}  "
-                   f"path x–z {record['path_length_xz']:.2f} cm  ({wall:.1f} s)")
+                   f"path {record['path_length']:.2f} cm (x–z {record['path_length_xz']:.2f})  ({wall:.1f} s)")
 
 
 def failure_text(failed: dict, names: dict | None = None) -> str:
