@@ -23,7 +23,7 @@ class EnvRecording:
         from hemosuction.tools.viewer import EpisodeRecorder, RerunViewer
 
         outputs = OutputPaths()
-        self.path = outputs.file("record", path)
+        self.path = outputs.rrd_file("record", path)
         self._outputs = outputs
         self.viewer = RerunViewer(rrd=self.path, name="hemosuction env")
         self._finalizer = weakref.finalize(self, self.viewer.close)  # at exit, if nobody closed it

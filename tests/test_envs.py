@@ -357,6 +357,8 @@ def test_record_writes_the_rrd_at_close_and_refuses_a_bad_path(tmp_path):
     (tmp_path / "folder.rrd").mkdir()
     with pytest.raises(ValueError, match="record .*folder.rrd: is a folder"):
         envs.SuctionEnv("case1", record=tmp_path / "folder.rrd", **SHORT)
+    with pytest.raises(ValueError, match="record .*env.txt: a rerun recording is named .rrd"):
+        envs.SuctionEnv("case1", record=tmp_path / "env.txt", **SHORT)
 
 
 def test_bench_env_prints_the_env_beside_the_solver():

@@ -540,14 +540,15 @@ def test_a_closed_pipe_on_stdout_is_quiet(tmp_path):
             assert json.loads(output.read_text())["policy"] == "fixed-middle"
 
 
-def test_an_rrd_named_like_its_default_json_is_explained(tmp_path, monkeypatch, capsys):
-    """`--rrd out/x.json` alone: the JSON would go next to it under the same name; the error says so (a new user
-    read "--rrd, --json and --usd must name different files" having named only --rrd)."""
+@pytest.mark.parametrize("name", ["x.json", "x.txt", "x"])
+def test_a_recording_not_named_rrd_is_refused(tmp_path, monkeypatch, capsys, name):
+    """`--rrd out/x.json` (where the JSON would go too: a new user read "--rrd, --json and --usd must name
+    different files" having named only --rrd) or `--rrd x.txt` (written, and taken for text): refused by name."""
     _no_simulation(monkeypatch)
-    assert run("--policy", "fixed-middle", "--rrd", tmp_path / "x.json") == 2
+    assert run("--policy", "fixed-middle", "--rrd", tmp_path / name) == 2
     err = capsys.readouterr().err
-    assert err.startswith(f"hemosuction run: --rrd {tmp_path / 'x.json'}: the JSON summary goes next to it") and \
-        "--json" in err, err
+    assert err.startswith(f"hemosuction run: --rrd {tmp_path / name}: a rerun recording is named .rrd"), err
+    assert not (tmp_path / name).exists()
     assert run("--policy", "fixed-middle", "--rrd", tmp_path / "x.rrd", "--json", tmp_path / "x.rrd") == 2
     assert "must name different files" in capsys.readouterr().err
 

@@ -64,6 +64,13 @@ class OutputPaths:
             raise OutputError(f"{flag} {path}: the suffix picks the format: {', '.join(USD_SUFFIXES)}{why}")
         return self.file(flag, path)
 
+    def rrd_file(self, flag: str, path: str | os.PathLike) -> Path:
+        """``file``, for a rerun recording: named ``.rrd``, which is what rerun opens and how a reader tells it (a
+        recording named ``x.txt`` or ``x.json`` is taken for something else, and the run's JSON may go next to it)."""
+        if Path(path).name not in ("", ".", "..") and Path(path).suffix != ".rrd":
+            raise OutputError(f"{flag} {path}: a rerun recording is named .rrd")
+        return self.file(flag, path)
+
     def file(self, flag: str, path: str | os.PathLike) -> Path:
         """Check that ``path`` can be written as a file (atomically, through a temporary name in its folder)."""
         path = Path(path)

@@ -311,7 +311,7 @@ def _run(args: argparse.Namespace) -> int:
     with OutputPaths() as outputs:
         try:
             if args.rrd is not None:
-                outputs.file("--rrd", args.rrd)
+                outputs.rrd_file("--rrd", args.rrd)
             json_path = args.json or (args.rrd.with_suffix(".json") if args.rrd else None)
             if json_path is None:
                 json_path = Path("out") / f"{scene.name}-{args.policy.replace(':', '.')}.json"
@@ -322,9 +322,6 @@ def _run(args: argparse.Namespace) -> int:
             return _fail(str(exc))
         named = [p for p in (args.rrd, json_path, args.usd) if p is not None]
         if len({p.resolve() for p in named}) != len(named):
-            if args.json is None and args.rrd is not None and args.rrd.resolve() == json_path.resolve():
-                return _fail(f"--rrd {args.rrd}: the JSON summary goes next to it as {json_path} (the --rrd path "
-                             "with .json), the same file; give the recording a .rrd name, or name the JSON with --json")
             return _fail("--rrd, --json and --usd must name different files")
         connect = None
         if args.connect is not None:
