@@ -312,3 +312,16 @@ def test_an_interrupt_after_the_command_is_done_leaves_its_status():
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "case1" in proc.stdout and "Traceback" not in proc.stderr
+
+
+def test_an_unknown_flag_is_refused_with_the_subcommands_usage(capsys):
+    """``hemosuction run --bogus``: the usage shown is run's, the error named after it (argparse's own showed the
+    top level's usage, which lists no flag of run's)."""
+    from hemosuction.tools import cli
+
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["bench", "step", "--particles", "64", "--bogus", "1"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("usage: hemosuction bench step ") and "--particles" in err
+    assert err.rstrip().endswith("hemosuction bench step: error: unrecognized arguments: --bogus 1")

@@ -43,16 +43,17 @@ def _single_value_actions(parser: argparse.ArgumentParser, argv: list[str]):
             yield action
 
 
-def _command_words(argv: list[str]) -> list[str]:
-    """The command and subcommand names that ``argv`` starts with (``["bench", "mpc"]``)."""
-    parser, words = build_parser(), []
+def _command_words(argv: list[str], parser: argparse.ArgumentParser | None = None):
+    """The command and subcommand names that ``argv`` starts with (``["bench", "mpc"]``), and the parser of the
+    last of them (``parser``'s own when there is none)."""
+    parser, words = parser or build_parser(), []
     for word in argv:
         subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
         if not subs or word not in subs[0].choices:
             break
         words.append(word)
         parser = subs[0].choices[word]
-    return words
+    return words, parser
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -79,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         # A usage error found after parsing (e.g. a --device not here), named after the command that met it.
         text = exc.code
         if text.startswith("hemosuction: "):
-            words = _command_words(sys.argv[1:] if argv is None else list(argv))
+            words, _ = _command_words(sys.argv[1:] if argv is None else list(argv))
             text = f"hemosuction {' '.join(words)}: " + text[len("hemosuction: "):] if words else text
         print(text, file=sys.stderr)
         return 2
@@ -142,7 +143,9 @@ class _ClosedPipeGuard:
 def _main(argv: list[str] | None) -> int:
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # refused by the subcommand's parser, with its usage (argparse's own gave the top level's)
+        _command_words(argv, parser)[1].error(f"unrecognized arguments: {' '.join(unknown)}")
     # Python 3.11's argparse takes '--flag=--' as an empty list without calling the type: refuse it by name.
     for action in _single_value_actions(parser, argv):
         if isinstance(getattr(args, action.dest, None), list):
