@@ -538,7 +538,8 @@ def bench_env(device, scene: str = "case1", worlds=(1, 64), steps: int = 50, war
 
     ``single``: ``SuctionEnv.step`` (random actions within the step limit) against, from the same filled cavity,
     the replayed ``SolverPBF.step`` graph the env runs and the eager ``SolverPBF.step``; the overhead is the env's
-    median over the graph's. ``vector``: ``SuctionVectorEnv.step`` for each B in ``worlds``, and its ratio to B = 1.
+    median over the graph's, less 1 (``overhead_over_eager`` likewise over the eager step's, which is below 0 where
+    the env's replayed graph beats the eager step: -0.5 is half its time). ``vector``: ``SuctionVectorEnv.step`` for each B in ``worlds``, and its ratio to B = 1.
     Needs the ``gym`` extra (gymnasium)."""
     from hemosuction.envs import SuctionEnv, SuctionVectorEnv
     from hemosuction.pbf import SolverPBF
