@@ -90,8 +90,8 @@ def register(subparsers) -> None:
         ),
         epilog=(
             "presets:\n"
-            "  paper   the paper's settings (default; the MPC takes ~3.5 min on a 2-core CPU, most of it in the\n"
-            "          start-point search, Algorithm 3)\n"
+            "  paper   the paper's settings (default; the MPC takes about 3 min on a 2-core CPU, most of it in\n"
+            "          the start-point search, Algorithm 3)\n"
             f"{quick}\n"
             "A flag given explicitly overrides the preset.\n\n"
             "example:\n"
