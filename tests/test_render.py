@@ -183,12 +183,11 @@ def test_bad_output_folders_are_refused_before_any_run(tmp_path, capsys):
     assert (busy / "notes.txt").read_text() == "mine" and sorted(p.name for p in busy.iterdir()) == ["notes.txt"]
 
 
-def test_an_interrupted_render_keeps_its_frames_and_says_so(tmp_path):
-    """Ctrl-C (the stop flag) during the warm-up: the frames written stay, render.json lists them and says
-    interrupted, exit 130."""
+def _interrupted_render(out, steps: int) -> tuple[dict, dict]:
+    """``render FLAGS`` into ``out`` with the stop flag raised after ``steps`` steps: its settings and render.json
+    (the command exits 130)."""
     parser = argparse.ArgumentParser()
     render_cli.register(parser.add_subparsers())
-    out = tmp_path / "frames"
     args = parser.parse_args(["render", "--out", str(out), *FLAGS])
     from hemosuction.tools import presets
 
@@ -199,7 +198,7 @@ def test_an_interrupted_render_keeps_its_frames_and_says_so(tmp_path):
 
     def stop():
         calls["n"] += 1
-        return calls["n"] > 25
+        return calls["n"] > steps
 
     out.mkdir()
     for sub in ("frames", "masks", "depth"):
@@ -208,7 +207,14 @@ def test_an_interrupted_render_keeps_its_frames_and_says_so(tmp_path):
     import warp as wp
 
     assert render_cli._execute(args, settings, scene, camera, out, wp.get_device("cpu"), stop, 0.0) == 130
-    info = json.loads((out / "render.json").read_text())
+    return settings, json.loads((out / "render.json").read_text())
+
+
+def test_an_interrupted_render_keeps_its_frames_and_says_so(tmp_path):
+    """Ctrl-C (the stop flag) during the warm-up: the frames written stay, render.json lists them and says
+    interrupted, exit 130."""
+    out = tmp_path / "frames"
+    _, info = _interrupted_render(out, 25)
     assert info["interrupted"] is True and info["interrupted_in"] == "warmup" and 20 <= info["steps_done"] < 30
     assert [f["step"] for f in info["frames"]] == [0, 10, 20]
     assert sorted(p.name for p in (out / "frames").iterdir()) == ["frame_00000.png", "frame_00010.png",
@@ -218,29 +224,8 @@ def test_an_interrupted_render_keeps_its_frames_and_says_so(tmp_path):
 def test_an_interrupted_render_counts_control_steps_as_run_does(tmp_path, capsys):
     """Interrupted in control: the message counts the control steps done, as ``hemosuction run``'s does, and gives
     the frames' step (counted from the warm-up's start) beside it."""
-    parser = argparse.ArgumentParser()
-    render_cli.register(parser.add_subparsers())
-    out = tmp_path / "frames"
-    args = parser.parse_args(["render", "--out", str(out), *FLAGS])
-    from hemosuction.tools import presets
-
-    settings = presets.resolve(args.preset, vars(args))
-    settings["seed"] = args.seed
-    scene = resolve("case1")
-    calls = {"n": 0}
-
-    def stop():
-        calls["n"] += 1
-        return calls["n"] > settings["warmup"] + 3
-
-    out.mkdir()
-    for sub in ("frames", "masks", "depth"):
-        (out / sub).mkdir()
-    camera = default_camera(scene).resized(64)
-    import warp as wp
-
-    assert render_cli._execute(args, settings, scene, camera, out, wp.get_device("cpu"), stop, 0.0) == 130
-    info = json.loads((out / "render.json").read_text())
+    warmup = int(FLAGS[FLAGS.index("--warmup") + 1])
+    settings, info = _interrupted_render(tmp_path / "frames", warmup + 3)
     assert info["interrupted_in"] == "control"
     n = info["steps_done"] - settings["warmup"]
     assert 1 <= n <= 5
