@@ -29,6 +29,8 @@ What the controller is told of the truth depends on the run:
   controller's model, which its MPC plans with from then on. The bleed
   rate is updated after the adhesion, so that the replay bleeds as the controller's simulation did.
   ``adhesion_prior = 0`` leaves the adhesion out (the controller's physics is then the default, as in ``masks``).
+  ``metered_suction`` adds what a metered suction line would tell: the volume the truth's nozzle lifted in each
+  window, which the bleed's balance then counts instead of the controller's prediction of it.
 
 ``run_twin(scene, mode, settings, twin)`` runs one and returns a ``TwinResult``; ``run_twin(…, watch=f)`` shows
 each step's two states to ``f``.
@@ -45,6 +47,7 @@ from typing import Callable
 
 import numpy as np
 
+from hemosuction.kernels import STATUS_REMOVED
 from hemosuction.pbf import SimParams, State
 from hemosuction.pbf.camera import CameraView, shade, unshade
 from hemosuction.scenes import EmitterSpec, resolve, scene_camera
@@ -95,6 +98,12 @@ class TwinSettings:
     adhesion_gain: float = 0.5
     """Run ``identify``: the share of the way to a correction's best trial the estimate moves
     (``AdhesionEstimator.gain``)."""
+    metered_suction: bool = False
+    """Run ``identify``: the suction line is metered, so what the truth's nozzle lifted in each window between two
+    frames is known (as a real suction canister's scale or flow sensor would give it), and the bleed-rate balance
+    counts that volume instead of the controller's own prediction of it (``docs/RESULTS.md``: the two differ by
+    about 15 % of a window's bleed, which the camera alone cannot tell from bleed). Needs the twin's truth (frames
+    from elsewhere come with no meter)."""
     wall_normals: str = "cell"
     """The walls' normals in both simulations (``SimParams.wall_normals``). ``"smooth"`` gives the adhesion's
     gradient through the walls right (``docs/RESULTS.md``, *Gradients through the walls*), which the identification
@@ -115,6 +124,7 @@ class TwinSettings:
             "adhesion_trials": int(self.adhesion_trials) >= 0,
             "adhesion_gain": 0.0 < self.adhesion_gain <= 1.0,
             "wall_normals": self.wall_normals in ("cell", "smooth"),
+            "metered_suction": isinstance(self.metered_suction, bool),
         }
         for name, ok in checks.items():
             if not ok:
@@ -304,6 +314,9 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
         truth = Episode(scene, None, settings, sim=twin.truth_physics(), emitters=[true_emitter], device=device)
         capacity = true_emitter.max_particles
     else:
+        if twin.metered_suction:
+            raise ValueError("TwinSettings.metered_suction: frames from elsewhere come with no suction meter; it is "
+                             "for the twin experiment, whose truth's nozzle is metered")
         truth, true_emitter = None, None
         capacity = 2 * scene.emitter.max_particles
     # The controller's emitter may bleed as long as the truth's (identification can raise its rate); spare slots
@@ -361,6 +374,15 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
 
     def volume(depth: np.ndarray) -> float:
         return own_view.volume(depth)
+
+    metered = truth is not None and mode == "identify" and twin.metered_suction
+
+    def lifted() -> tuple[int, int]:  # particles the truth's nozzle and the controller's have removed so far
+        if not metered:
+            return 0, 0
+        removed = int(STATUS_REMOVED)
+        return (int(truth.model.status_counts(truth.loop.state)[0, removed]),
+                int(own.model.status_counts(own.loop.state)[0, removed]))
 
     def image_error(observed: np.ndarray) -> float:
         mine = own_view.depth(own.loop.state)[0]
@@ -428,6 +450,7 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
     seen_volume = correct(0, seen()) if mode in ("masks", "identify") else None
     clock["first_correction"], clock["correction"] = clock["correction"], 0.0  # t0's, before the control loop
     predicted_from = volume(own_view.depth(own.loop.state)[0])
+    lifted_from = lifted()  # after the correction: a window's removals are the suction's alone
     t = time.perf_counter()
     starts = np.asarray(chosen.reset(scene, own.loop.state, progress=progress, stop=stop), dtype=float).reshape(-1, 3)
     clock["start_selection"] = time.perf_counter() - t
@@ -483,9 +506,11 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
                         spent = time.perf_counter() - t_id
                         clock["identification"] += spent
                         clock["correction"] += spent
-                    rate = estimator.update(volume(observed) - seen_volume,
-                                            volume(own_view.depth(own.loop.state)[0]) - predicted_from,
-                                            k_every, particle_volume)
+                    predicted = volume(own_view.depth(own.loop.state)[0]) - predicted_from
+                    if metered:  # what the truth's suction lifted beyond the prediction's is not missing bleed
+                        now = lifted()
+                        predicted -= ((now[0] - lifted_from[0]) - (now[1] - lifted_from[1])) * particle_volume
+                    rate = estimator.update(volume(observed) - seen_volume, predicted, k_every, particle_volume)
                     if rate != own.model.emitters[0].rate:  # re-anchored only when the estimate moved
                         step_now = own.loop.state.step_index()
                         own.model.set_emitters([with_rate(own.model.emitters[0], rate, step_now, _emitted(own))])
@@ -493,6 +518,7 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
                 seen_volume = correct(k + 1, observed)
                 if seen_volume is not None:
                     predicted_from = volume(own_view.depth(own.loop.state)[0])
+                    lifted_from = lifted()
             else:
                 observed = seen()
                 if observed is not None:

@@ -193,6 +193,27 @@ def test_twin_settings_are_checked():
         TwinSettings(wall_normals="bumpy")
     with pytest.raises(ValueError, match="twin mode"):
         run_twin(resolve("case1"), "telepathy", TINY)
+    with pytest.raises(ValueError, match="TwinSettings.metered_suction"):
+        TwinSettings(metered_suction="yes")
+    from hemosuction.mpc.twin import run_observed
+
+    with pytest.raises(ValueError, match="metered_suction: frames from elsewhere come with no suction meter"):
+        run_observed(resolve("case1"), lambda step: None, "identify", TINY, TwinSettings(metered_suction=True),
+                     device="cpu")
+
+
+def test_a_metered_suction_line_takes_the_suctions_mismatch_out_of_the_bleed_rate(case1):
+    """With the truth's lifted volume known, the bleed's balance of each window no longer charges the bleed with
+    what the truth's suction removed beyond the controller's: on case1 the estimate reaches the true 1.5 within 5 %
+    (without the meter the balances of the later windows fall within the dead band and it stays where the first
+    left it, 1.19), and the run is the same otherwise (the same nozzle path until the rate first differs)."""
+    settings = EpisodeSettings(warmup=60, steps=50, horizon=3, iterations=2, start_samples=0, lookahead=2)
+    plain, metered = (run_twin(case1, "identify", settings, TwinSettings(correct_every=10, metered_suction=m),
+                               device="cpu") for m in (False, True))
+    assert metered.rate_estimates[1] == plain.rate_estimates[1]  # the first window: both suctions lifted alike
+    assert abs(metered.rate_estimates[-1] - 1.5) < 0.05 * 1.5
+    assert abs(metered.rate_estimates[-1] - 1.5) < 0.5 * abs(plain.rate_estimates[-1] - 1.5)
+    np.testing.assert_array_equal(metered.nozzle_path[:11], plain.nozzle_path[:11])
 
 
 def experiment(*argv) -> int:
@@ -200,6 +221,21 @@ def experiment(*argv) -> int:
     experiment_cli.register(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["experiment", *map(str, argv)])
     return args.func(args)
+
+
+def test_experiment_twin_with_the_suction_metered(tmp_path, capsys):
+    """--metered-suction reaches run identify, the journal's settings and the table's title; a folder of runs
+    without it is refused, not mixed."""
+    out = tmp_path / "twin"
+    flags = [*FLAGS, "--modes", "identify", "--adhesion-prior", "0"]
+    assert experiment("twin", "--scene", "case1", "--out", out, *flags, "--metered-suction") == 0
+    text = capsys.readouterr().out
+    assert "run identify: the suction is metered" in text
+    data = json.loads((out / "twin.json").read_text())
+    assert data["config"]["twin"]["metered_suction"] is True
+    assert "; (d) with the suction metered**" in (out / "twin.md").read_text().splitlines()[0]
+    assert experiment("twin", "--scene", "case1", "--out", out, *flags) == 2
+    assert "metered_suction" in capsys.readouterr().err
 
 
 def test_experiment_twin_end_to_end_and_resumes(tmp_path, capsys):

@@ -5,7 +5,8 @@
                                  [--backend pool|ray] [--address ADDR] …
     hemosuction experiment twin --scene case1 --out out/twin [--modes oracle,open,masks,identify] [--runs N]
                                 [--correct-every K] [--adhesion A] [--viscosity C] [--bleed-factor F]
-                                [--adhesion-prior A0] [--adhesion-trials T] [--wall-normals cell|smooth] …
+                                [--adhesion-prior A0] [--adhesion-trials T] [--metered-suction]
+                                [--wall-normals cell|smooth] …
 
 Both accept the run flags of ``hemosuction run`` (``--preset``, ``--warmup``, ``--steps``, ``--horizon``,
 ``--iterations``, ``--start-samples``, ``--lookahead``, ``--seed``, ``--device``); run ``i`` of ``--runs N`` uses
@@ -148,6 +149,10 @@ def register(subparsers) -> None:
     g.add_argument("--adhesion-trials", type=integer(0, 20), default=3, metavar="T",
                    help="run identify: replays of the adhesion's descent per correction after the first, each a "
                         "forward and backward pass over K steps (default 3)")
+    g.add_argument("--metered-suction", action="store_true",
+                   help="run identify: the suction line is metered (what the truth's nozzle lifted between two "
+                        "frames is known, as a canister's scale or a flow sensor would tell it), and the bleed "
+                        "rate's balance counts it instead of the controller's prediction")
     g.add_argument("--wall-normals", choices=("cell", "smooth"), default="cell",
                    help="the walls' normals in both simulations (SimParams.wall_normals): smooth gives the "
                         "adhesion's gradient through the walls right, which run identify descends (default cell, "
@@ -445,7 +450,8 @@ def _twin_in(args: argparse.Namespace) -> int:
     try:
         twin = TwinSettings(adhesion=args.adhesion, xsph_viscosity=args.viscosity, bleed_factor=args.bleed_factor,
                             correct_every=args.correct_every, adhesion_prior=args.adhesion_prior,
-                            adhesion_trials=args.adhesion_trials, wall_normals=args.wall_normals)
+                            adhesion_trials=args.adhesion_trials, wall_normals=args.wall_normals,
+                            metered_suction=args.metered_suction)
     except ValueError as exc:
         return _fail("twin", str(exc).replace("TwinSettings.adhesion_prior", "--adhesion-prior"))
     camera = scene_camera(scene)
@@ -482,6 +488,9 @@ def _twin_in(args: argparse.Namespace) -> int:
     note = presets.describe_differences(settings)
     if note:
         print(f"  {note}")
+    if twin.metered_suction:
+        print("  run identify: the suction is metered (the truth's lifted volume enters the bleed rate's balance)"
+              + ("" if "identify" in modes else "; no identify run is asked for, so it changes nothing"))
     if args.shared_start and settings["start_samples"] == 0:
         print("  note: with --start-samples 0 every mode starts at the scene's suction start anyway, so --shared-start "
               "changes nothing")
