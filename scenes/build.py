@@ -47,6 +47,32 @@ def _scale_hint(low: np.ndarray, high: np.ndarray, d: SceneDescription) -> str:
             f"{d.source_meters_per_unit:g}: if that is not its size, set the stage's metersPerUnit)")
 
 
+def _authored(corner) -> np.ndarray:
+    """Which components of a box corner the stage gave (not NaN, not None)."""
+    return np.zeros(3, bool) if corner is None else ~np.isnan(np.asarray(corner, dtype=float))
+
+
+def _empty_box(low: np.ndarray, high: np.ndarray, sources: tuple[list[str], list[str]]) -> str:
+    """Why a box is empty, axis by axis, with where each bound came from (a corner given, or derived)."""
+    parts = [f"along {axis} its bottom {low[k]:g} cm ({sources[0][k]}) is not below its top {high[k]:g} cm "
+             f"({sources[1][k]})" for k, axis in enumerate("xyz") if not low[k] < high[k]]
+    return "; ".join(parts) + f" [min {vec_text(low)}, max {vec_text(high)} cm]"
+
+
+def _culprit(d: SceneDescription, fine: np.ndarray, given, low_name: str, high_name: str, prim: str):
+    """The prim and attribute an empty box's message names: a corner the stage gave (on ``prim``) on the first
+    empty axis, else (both derived) the suction's y_goal for y, the tissue for x and z."""
+    k = int(np.argmin(fine))
+    if given[1][k]:
+        return prim, high_name
+    if given[0][k]:
+        return prim, low_name
+    if k == 1:
+        return d.suction_path, "hemosuction:suction:yGoal"
+    tissue = next(m.prim_path for m in d.meshes if m.role == "tissue")
+    return tissue, "points"
+
+
 def tissue_rim(scene: Scene) -> float:
     """The tissue's highest point [cm]."""
     return float(scene.tissue_vertices[np.unique(scene.tissue_triangles)][:, 1].max())
@@ -193,7 +219,17 @@ def _top_inside_tissue(scene: Scene, samples: int = 8) -> bool:
 
 
 def build_scene(description: SceneDescription) -> Scene:
-    """Unite the meshes, fill in the defaults and cross-check a description; the loader's last stage."""
+    """Unite the meshes, fill in the defaults and cross-check a description; the loader's last stage. A refusal
+    adds the composed layers whose units differ from the stage's, the likely cause of what did not fit."""
+    try:
+        return _build_scene(description)
+    except SceneError as exc:
+        if not description.layer_notes:
+            raise
+        raise SceneError(f"{exc}; note: {'; '.join(description.layer_notes)}") from None
+
+
+def _build_scene(description: SceneDescription) -> Scene:
     d = description
     file = d.source or "<scene built in code>"
     tissue = [m for m in d.meshes if m.role == "tissue"]
@@ -217,20 +253,30 @@ def build_scene(description: SceneDescription) -> Scene:
     domain_min = _given_or(d.domain_min, low)
     domain_max = _given_or(d.domain_max, np.array([high[0], suction.y_goal + 1.0, high[2]]))
     if not (domain_min < domain_max).all():
-        raise scene_error(
-            file, d.default_prim_path, "hemosuction:domainMin",
-            f"domain is empty: min {domain_min} max {domain_max} cm" + _scale_hint(low, high, d),
-        )
+        given = (_authored(d.domain_min), _authored(d.domain_max))
+        sources = ([("hemosuction:domainMin" if g else "the tissue's lowest point" if k == 1 else "the tissue's bounds")
+                    for k, g in enumerate(given[0])],
+                   [("hemosuction:domainMax" if g else f"y_goal {suction.y_goal:g} cm + 1 cm" if k == 1 else
+                     "the tissue's bounds") for k, g in enumerate(given[1])])
+        prim, attribute = _culprit(d, domain_min < domain_max, given, "hemosuction:domainMin", "hemosuction:domainMax",
+                                   d.default_prim_path)
+        raise scene_error(file, prim, attribute, "domain is empty: " + _empty_box(domain_min, domain_max, sources)
+                          + _scale_hint(low, high, d))
 
     # Tool box: given, or the domain's x–z, y from the lowest tissue top to y_goal.
     top = lowest_top(vertices, triangles, domain_min, domain_max)
     tool_min = _given_or(d.tool_min, np.array([domain_min[0], domain_min[1] if top is None else top, domain_min[2]]))
     tool_max = _given_or(d.tool_max, np.array([domain_max[0], suction.y_goal, domain_max[2]]))
     if not (tool_min <= tool_max).all():
-        raise scene_error(
-            file, d.suction_path, "hemosuction:toolMin",
-            f"tool box is empty: min {tool_min} max {tool_max} cm" + _scale_hint(low, high, d),
-        )
+        given = (_authored(d.tool_min), _authored(d.tool_max))
+        sources = ([("hemosuction:toolMin" if g else "the lowest tissue top in the domain" if k == 1 and top is not None
+                     else "the domain") for k, g in enumerate(given[0])],
+                   [("hemosuction:toolMax" if g else f"y_goal {suction.y_goal:g} cm" if k == 1 else "the domain")
+                    for k, g in enumerate(given[1])])
+        prim, attribute = _culprit(d, tool_min <= tool_max, given, "hemosuction:toolMin", "hemosuction:toolMax",
+                                   d.suction_path)
+        raise scene_error(file, prim, attribute, "tool box is empty: " + _empty_box(tool_min, tool_max, sources)
+                          + _scale_hint(low, high, d))
     if not (tool_min[1] < suction.y_goal <= domain_max[1]):
         raise scene_error(
             file,

@@ -21,8 +21,13 @@ in bounds, relative to the scene's size (float32 points and a boolean library's 
 mesh moved by 0.1 mm in a 10 cm scene does not)."""
 
 
-def triangulate(face_counts: np.ndarray, face_indices: np.ndarray) -> np.ndarray:
-    """Fan-triangulate polygons (v0, v1, …, vk−1) into (v0, vi, vi+1); returns (T, 3) int64."""
+def triangulate(face_counts: np.ndarray, face_indices: np.ndarray, vertices: np.ndarray | None = None) -> np.ndarray:
+    """Fan-triangulate polygons (v0, v1, …, vk−1) into (v0, vi, vi+1); returns (T, 3) int64, in the polygons' order.
+
+    Given the ``vertices``, a polygon whose fan would hold a triangle of no area (v0 in line with two of its
+    neighbours: CAD exporters put edge midpoints into n-gons so) is cut into ears instead (``_ear_clip``): the fan's
+    flat triangle would use the polygon's edges twice and the mesh would read as not watertight. Every other
+    polygon keeps its fan, so a mesh without such polygons is triangulated exactly as before."""
     counts = np.asarray(face_counts, dtype=np.int64)
     indices = np.asarray(face_indices, dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
@@ -31,7 +36,65 @@ def triangulate(face_counts: np.ndarray, face_indices: np.ndarray) -> np.ndarray
     # Position of each triangle inside its polygon's fan: 0 … k−3.
     offset = np.arange(len(face_of_tri)) - np.repeat(np.cumsum(tris_per_face) - tris_per_face, tris_per_face)
     base = starts[face_of_tri]
-    return np.stack([indices[base], indices[base + offset + 1], indices[base + offset + 2]], axis=1)
+    fan = np.stack([indices[base], indices[base + offset + 1], indices[base + offset + 2]], axis=1)
+    if vertices is None or not (counts > 3).any():
+        return fan
+    v = np.asarray(vertices, dtype=np.float64)
+    a, b, c = (v[fan[:, k]] for k in range(3))
+    area2 = np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    scale = np.maximum(np.linalg.norm(b - a, axis=1), np.linalg.norm(c - a, axis=1))
+    flat = (area2 <= FLAT * scale**2) & (counts[face_of_tri] > 3)
+    if not flat.any():
+        return fan
+    pieces, first = [], 0
+    for face in np.unique(face_of_tri[flat]):
+        rows = np.flatnonzero(face_of_tri == face)
+        pieces += [fan[first : rows[0]], _ear_clip(indices[starts[face] : starts[face] + counts[face]], v)]
+        first = rows[-1] + 1
+    return np.concatenate(pieces + [fan[first:]])
+
+
+FLAT = 1e-10
+"""A triangle of a polygon's fan is flat when twice its area is below this share of its longest side from v0,
+squared (float64 points in line to their last digits)."""
+
+
+def _ear_clip(polygon: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+    """Triangles of one planar polygon (point indices in order), cut off ear by ear in the polygon's plane: each
+    ear a corner that turns the polygon's way with no other point of it in or on its triangle, so that a point in
+    line with its neighbours is never a corner of a flat triangle. Keeps the polygon's winding. A polygon with no
+    ear left (self-intersecting, or all in line) falls back to the fan of what is left."""
+    p = vertices[polygon]
+    normal = np.sum(np.cross(p - p.mean(axis=0), np.roll(p, -1, axis=0) - p.mean(axis=0)), axis=0)  # Newell
+    n = normal / max(np.linalg.norm(normal), 1e-300)
+    u = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    q = np.stack([p @ u, p @ np.cross(n, u)], axis=1)  # counter-clockwise, seen along -n
+    scale = float(np.ptp(q, axis=0).max()) or 1.0
+    eps = FLAT * scale**2
+
+    def cross(o, a, b):
+        return (q[a, 0] - q[o, 0]) * (q[b, 1] - q[o, 1]) - (q[a, 1] - q[o, 1]) * (q[b, 0] - q[o, 0])
+
+    left, out = list(range(len(polygon))), []
+    while len(left) > 3:
+        for i in range(len(left)):
+            a, b, c = left[i - 1], left[i], left[(i + 1) % len(left)]
+            if cross(a, b, c) <= eps:
+                continue  # reflex or in line: not an ear
+            if any(cross(a, b, o) >= -eps and cross(b, c, o) >= -eps and cross(c, a, o) >= -eps
+                   for o in left if o not in (a, b, c) and not np.array_equal(q[o], q[a])
+                   and not np.array_equal(q[o], q[b]) and not np.array_equal(q[o], q[c])):
+                continue
+            out.append((a, b, c))
+            del left[i]
+            break
+        else:
+            out += [(left[0], left[k], left[k + 1]) for k in range(1, len(left) - 1)]
+            left = []
+    if len(left) == 3:
+        out.append(tuple(left))
+    return polygon[np.asarray(out, dtype=np.int64)]
 
 
 def edge_problem(triangles: np.ndarray, point_name=None) -> str | None:
@@ -73,7 +136,7 @@ def closed_solid(part: MeshPart, file: str) -> tuple[np.ndarray, np.ndarray]:
     vertices = np.asarray(part.vertices, dtype=np.float64)
     if len(part.face_counts) == 0:
         raise scene_error(*where, "faceVertexCounts", "the mesh has no faces")
-    triangles = triangulate(part.face_counts, part.face_indices)
+    triangles = triangulate(part.face_counts, part.face_indices, vertices)
     # Points at exactly the same place are one point (DCC tools split them at UV seams).
     unique, inverse = np.unique(vertices, axis=0, return_inverse=True)
     triangles = inverse.reshape(-1)[triangles]
@@ -93,9 +156,7 @@ def closed_solid(part: MeshPart, file: str) -> tuple[np.ndarray, np.ndarray]:
     extent = float(np.ptp(vertices, axis=0).max())
     if not abs(volume) > 1e-12 * extent**3:
         raise scene_error(*where, "points", "the mesh encloses no volume")
-    if volume < 0:  # closed but inside-out: turn it outward
-        triangles = triangles[:, ::-1].copy()
-    return vertices, triangles
+    return vertices, face_outward(vertices, triangles)
 
 
 def union_solids(solids: list[tuple[np.ndarray, np.ndarray]], file: str, paths: list[str]):
@@ -133,7 +194,7 @@ def given_solid(part: MeshPart, file: str) -> tuple[np.ndarray, np.ndarray]:
     if len(part.face_counts) == 0:
         raise scene_error(*where, "faceVertexCounts", "the solid has no faces")
     vertices = np.asarray(part.vertices, dtype=np.float64)
-    triangles = triangulate(part.face_counts, part.face_indices)
+    triangles = triangulate(part.face_counts, part.face_indices, vertices)
     if len(triangles) < 4:
         raise scene_error(*where, "faceVertexIndices", "the solid encloses no volume (fewer than 4 triangles)")
     problem = edge_problem(triangles)
@@ -143,9 +204,51 @@ def given_solid(part: MeshPart, file: str) -> tuple[np.ndarray, np.ndarray]:
     extent = float(np.ptp(vertices[np.unique(triangles)], axis=0).max())
     if not abs(volume) > 1e-12 * extent**3:
         raise scene_error(*where, "points", "the solid encloses no volume")
-    if volume < 0:
+    return vertices, face_outward(vertices, triangles)
+
+
+def shells(triangles: np.ndarray) -> np.ndarray:
+    """The connected shell of each triangle of a mesh (triangles that share a point are of one shell): a label
+    per triangle, the least point index of its shell."""
+    label = np.arange(int(triangles.max()) + 1)
+    u, v = triangles.reshape(-1), np.roll(triangles, -1, axis=1).reshape(-1)
+    while True:  # hook every edge's ends onto the lesser label, then shortcut: labels settle on each shell's least
+        least = np.minimum(label[u], label[v])
+        hooked = label.copy()
+        np.minimum.at(hooked, u, least)
+        np.minimum.at(hooked, v, least)
+        hooked = hooked[hooked]
+        if np.array_equal(hooked, label):
+            return label[triangles[:, 0]]
+        label = hooked
+
+
+def face_outward(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """The triangles of a closed, consistently oriented mesh with each shell facing outward (a copy where one is
+    turned). A mesh that encloses negative volume is first turned whole (inside-out, as exported). Then a shell that
+    still encloses negative volume is turned too, unless it lies inside another shell: there it is a void in the
+    solid, which faces inward by right. (Joining objects in a DCC can leave one of them inside-out; turning only
+    the whole mesh by its total volume left such a shell inverted, so the walls took its inside for fluid.)"""
+    if signed_volume(vertices, triangles) < 0:
         triangles = triangles[:, ::-1].copy()
-    return vertices, triangles
+    label = shells(triangles)
+    ids = np.unique(label)
+    if len(ids) == 1:
+        return triangles
+    inverted = [i for i in ids if signed_volume(vertices, triangles[label == i]) < 0]
+    if not inverted:
+        return triangles
+    outward = triangles.copy()
+    for i in inverted:
+        outward[label == i] = outward[label == i][:, ::-1]
+    turned = triangles.copy()
+    for i in inverted:
+        mine = label == i
+        point = vertices[triangles[mine][0, 0]]
+        inside = winding_numbers(vertices, outward[~mine], point[None])[0] > 0.5
+        if not inside:
+            turned[mine] = turned[mine][:, ::-1]
+    return turned
 
 
 def solid_facts(vertices: np.ndarray, triangles: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:

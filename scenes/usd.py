@@ -13,10 +13,13 @@ The schema (DESIGN §6), as this loader reads it. Lengths are in stage units unl
   ignored; an unknown role is an error. Inactive prims are skipped; instance proxies are read. Animated
   values (and transforms) are read at their earliest time sample.
 * ``"tissue"`` / ``"obstacle"``: ``UsdGeom.Mesh`` prims (at least one tissue). World transforms are
-  honoured, polygons of any size are fan-triangulated (so they must be planar and convex), exactly coincident
-  points are merged, ``orientation = "leftHanded"`` and mirroring transforms are respected. Each mesh must
-  be watertight: every edge is shared by exactly two faces that run it in opposite directions. A mesh that
-  is closed but inside-out is turned outward. All tissue and obstacle meshes are united (manifold3d) into
+  honoured, polygons of any size are triangulated (fanned, or cut into ears where the fan would hold a flat
+  triangle: an n-gon through its edges' midpoints; so they must be planar), exactly coincident points are
+  merged, ``orientation = "leftHanded"`` and mirroring transforms are respected; the points are the surface
+  (a ``subdivisionScheme`` other than ``"none"`` is not applied: the control cage is taken, with a warning where
+  one is authored; ``visibility`` does not matter: a hidden mesh still collides). Each mesh must be watertight:
+  every edge is shared by exactly two faces that run it in opposite directions. Each closed shell of a mesh that
+  is inside-out is turned outward (a shell inside another, facing inward, is a void and stays). All tissue and obstacle meshes are united (manifold3d) into
   one watertight, outward-facing collision solid; each obstacle's axis-aligned bounds go to
   ``Scene.obstacle_boxes``. The united solid is checked: watertight and outward, its bounds those of the meshes,
   its volume between the largest mesh's and their sum.
@@ -683,6 +686,49 @@ def used_layers(stage) -> list[str]:
     return out
 
 
+def _layer_unit_notes(stage) -> list[str]:
+    """A warning for each layer the stage composes whose own metersPerUnit or upAxis differs from the root
+    layer's: USD does not rescale a referenced or sublayered layer, so its points are read in the root's units."""
+    root = stage.GetRootLayer()
+
+    def info(layer, key):
+        return layer.pseudoRoot.GetInfo(key) if layer.pseudoRoot.HasInfo(key) else None
+
+    notes = []
+    for layer in stage.GetUsedLayers():
+        if layer.anonymous or layer == root or layer == stage.GetSessionLayer():
+            continue
+        for key in ("metersPerUnit", "upAxis"):
+            mine, theirs = info(root, key), info(layer, key)
+            if theirs is not None and theirs != mine:
+                stage_value = repr(mine) if mine is not None else "unset (0.01: cm)" if key == "metersPerUnit" \
+                    else 'unset ("Y")'
+                notes.append(f"the layer {layer.realPath or layer.identifier} has {key} = {theirs!r}, the stage "
+                             f"{stage_value}; USD does not convert a composed layer: its values are read in the "
+                             "stage's units and axes, so the prim that brings it in must scale or turn it (or export "
+                             "it in the stage's units)")
+    return notes
+
+
+def _animation_notes(stage, file: str, paths: list[str]) -> list[str]:
+    """One warning if what the scene reads (the role prims and the transforms above them) is animated: a scene is
+    one still pose, read at each value's earliest time sample."""
+    seen: set[str] = set()
+    for path in paths:
+        prim = stage.GetPrimAtPath(path)
+        while prim and not prim.IsPseudoRoot():
+            if str(prim.GetPath()) not in seen:
+                seen.add(str(prim.GetPath()))
+                for attr in prim.GetAuthoredAttributes():
+                    times = attr.GetTimeSamples()
+                    if len(times) > 1:
+                        return [f"{file}: <{prim.GetPath()}> {attr.GetName()} is animated ({len(times)} time samples, "
+                                f"{times[0]:g} … {times[-1]:g}): a scene is one still pose, so every value is read at "
+                                f"its earliest time sample ({times[0]:g} here)"]
+            prim = prim.GetParent()
+    return []
+
+
 def read_description(stage, file: str, name: str) -> SceneDescription:
     """Read a schema-v1 stage into a description in cm, Y up (no union, no defaults yet)."""
     from pxr import Usd, UsdGeom
@@ -703,13 +749,19 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
     points: dict[str, list] = {role: [] for role in ("emitter", "suction", "flowEnd", "flowMiddle", "fixedEmission")}
     unassigned_cameras: list[str] = []
     role_typos: list[str] = []  # "<prim> name = value" of look-alikes of hemosuction:role on prims without it
+    strays: list = []  # prims without a role (and not the default prim) that carry hemosuction: attributes
+    default = stage.GetDefaultPrim()
     for prim in Usd.PrimRange.Stage(stage, Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)):
         attr = prim.GetAttribute(ROLE_ATTR)
         if not attr or not attr.HasAuthoredValue():
             if prim.IsA(UsdGeom.Camera):
                 unassigned_cameras.append(str(prim.GetPath()))
-            for typo in _near_misses(prim, ROLE_ATTR):
+            typos = _near_misses(prim, ROLE_ATTR)
+            for typo in typos:
                 role_typos.append(f"<{prim.GetPath()}> {typo} = {prim.GetAttribute(typo).Get()!r}")
+            if prim != default:
+                strays += [(prim, a.GetName()) for a in prim.GetAuthoredAttributes()
+                           if a.GetName().startswith("hemosuction:") and a.GetName() not in typos]
             continue
         role = reader.raw(prim, ROLE_ATTR, ("string",), "string", required=True)
         if role not in ROLES:
@@ -784,6 +836,24 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
     if default_prim and not default_prim.GetAttribute(ROLE_ATTR):
         notes += _unread_attribute_notes(file, default_prim, None)
     notes += [f"{file}: {t}: not {ROLE_ATTR}, so the prim takes no part (misspelt?)" for t in role_typos]
+    for prim, attr_name in strays:  # e.g. a domain box on a prim the stage does not name as its default prim
+        if attr_name in DOMAIN_ATTRIBUTES:
+            why = ("the domain box is read from the stage's default prim, "
+                   + (f"which is <{default.GetPath()}>" if default else "and the stage names none")
+                   + f'; set defaultPrim = "{prim.GetName()}" in the layer\'s metadata or move the box there')
+        else:
+            why = f"the prim has no {ROLE_ATTR}, so it takes no part"
+        notes.append(f"{file}: <{prim.GetPath()}> {attr_name}: not read here, ignored ({why})")
+    layer_notes = _layer_unit_notes(stage)
+    notes += [f"{file}: {n}" for n in layer_notes] + _animation_notes(
+        stage, file, [m.prim_path for m in meshes + solids] + [str(p.GetPath()) for ps in points.values() for p in ps]
+        + [str(c.GetPath()) for c in cameras] + path_prims)
+    for part in meshes + solids:
+        scheme = UsdGeom.Mesh(stage.GetPrimAtPath(part.prim_path)).GetSubdivisionSchemeAttr()
+        if scheme.HasAuthoredValue() and scheme.Get() != "none":
+            notes.append(f'{file}: <{part.prim_path}> subdivisionScheme = "{scheme.Get()}": not applied; its points '
+                         'as they stand (the control cage) are the surface that collides (author "none", or export '
+                         "the subdivided mesh)")
     if not cameras and unassigned_cameras:
         notes.append(f"{file}: <{unassigned_cameras[0]}> is a UsdGeom.Camera without {ROLE_ATTR} = \"camera\", so it "
                      "is not the scene's camera; the scene looks straight down over the domain (give the prim the "
@@ -791,6 +861,7 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
     return SceneDescription(
         name=name,
         warnings=notes,
+        layer_notes=layer_notes,
         meshes=meshes,
         solid=solids[0] if solids else None,
         emitter=emitter,

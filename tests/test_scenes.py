@@ -352,6 +352,71 @@ def test_triangulate_fans_polygons():
     assert tris.tolist() == [[0, 1, 2], [3, 4, 5], [3, 5, 6], [7, 8, 9], [7, 9, 10], [7, 10, 11]]
 
 
+def _box_faces(base: int = 0) -> list[list[int]]:
+    """The six quads of the box of ``_box_points``' corners, counter-clockwise seen from outside."""
+    quads = [[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4], [2, 3, 7, 6], [1, 2, 6, 5], [0, 4, 7, 3]]
+    return [[base + i for i in q] for q in quads]
+
+
+def _box_points(low, high) -> np.ndarray:
+    (x0, y0, z0), (x1, y1, z1) = low, high
+    return np.array([[x0, y0, z0], [x1, y0, z0], [x1, y0, z1], [x0, y0, z1],
+                     [x0, y1, z0], [x1, y1, z0], [x1, y1, z1], [x0, y1, z1]], dtype=float)
+
+
+def _solid(points, faces):
+    from hemosuction.scenes.geometry import closed_solid
+    from hemosuction.scenes.scene import MeshPart
+
+    part = MeshPart(prim_path="/T", role="tissue", vertices=np.asarray(points, float),
+                    face_counts=np.array([len(f) for f in faces]), face_indices=np.array([i for f in faces for i in f]))
+    return closed_solid(part, "t.usda")
+
+
+def test_an_ngon_with_points_in_line_is_triangulated_without_flat_triangles():
+    """A CAD-style box whose bottom is an octagon through its edges' midpoints and whose sides are pentagons that
+    share them: the fan from the octagon's corner would hold flat triangles (and the mesh read as not watertight, 4
+    faces on one edge); cut into ears it is closed, every triangle has area, and it encloses the box's volume."""
+    corners = _box_points([0, 0, 0], [10, 3, 8])
+    mids = np.array([[5, 0, 0], [10, 0, 4], [5, 0, 8], [0, 0, 4]], dtype=float)  # 8 … 11
+    points = np.concatenate([corners, mids])
+    bottom = [0, 11, 3, 10, 2, 9, 1, 8]  # facing down, from a corner: the fan's first triangle (0, 11, 3) is flat
+    sides = [[0, 8, 1, 5, 4], [2, 10, 3, 7, 6], [1, 9, 2, 6, 5], [0, 4, 7, 3, 11]]
+    top = [[4, 5, 6, 7]]
+    vertices, triangles = _solid(points, [bottom, *sides, *top])
+    assert edge_problem(triangles) is None
+    assert signed_volume(vertices, triangles) == pytest.approx(240.0)
+    a, b, c = (vertices[triangles[:, k]] for k in range(3))
+    assert np.linalg.norm(np.cross(b - a, c - a), axis=1).min() > 1e-6
+    # A polygon with nothing in line keeps its fan (every mesh that loaded before loads the same).
+    assert triangulate(np.array([4]), np.array([0, 1, 2, 3]), corners).tolist() == [[0, 1, 2], [0, 2, 3]]
+
+
+@pytest.mark.parametrize("inner, volume", [
+    (_box_faces(8), 240.0 + 2.0),                          # a second box beside it, wound inside-out: turned
+    ([f[::-1] for f in _box_faces(8)], 240.0 + 2.0),       # the same, wound right
+])
+def test_each_shell_of_a_mesh_faces_outward(inner, volume):
+    """One mesh of two shells (objects joined in a DCC), the second a 1 × 2 × 1 cm box away from the first: wound
+    either way, each shell ends up facing outward (the second was left inside-out when only the whole mesh's volume
+    was looked at, and the walls took its inside for fluid)."""
+    small = _box_points([11, 0, 0], [12, 2, 1])
+    faces = [f[::-1] for f in _box_faces()] + inner  # the quads as listed face inward: reversed, outward
+    vertices, triangles = _solid(np.concatenate([_box_points([0, 0, 0], [10, 3, 8]), small]), faces)
+    assert signed_volume(vertices, triangles) == pytest.approx(volume)
+    for shell in (triangles[:12], triangles[12:]):
+        assert signed_volume(vertices, shell) > 0
+
+
+def test_a_void_inside_a_shell_keeps_facing_inward():
+    """A closed shell inside another that faces inward is a void in the solid, not an inside-out object: kept."""
+    outer = [f[::-1] for f in _box_faces()]
+    void = _box_faces(8)  # facing inward
+    points = np.concatenate([_box_points([0, 0, 0], [10, 3, 8]), _box_points([4, 1, 3], [6, 2, 5])])
+    vertices, triangles = _solid(points, outer + void)
+    assert signed_volume(vertices, triangles) == pytest.approx(240.0 - 4.0)
+
+
 def test_default_domain_tool_box_and_fixed_emission(case1_file, tmp_path):
     """Without domain, tool box and fixedEmission the loader derives them as documented."""
 
@@ -867,6 +932,61 @@ def test_a_misspelt_optional_attribute_is_named_with_the_one_meant(case1_file, t
     moved = edited(case1_file, tmp_path, _rename(E, "hemosuction:emitter:width", "hemosuction:toolMin"), "m.usda")
     assert any("hemosuction:toolMin: not read here, ignored (it belongs on the suction prim)" in w
                for w in scenes.load(moved).warnings)
+
+
+@pytest.mark.parametrize("default", [None, "/Looks"])
+def test_a_domain_box_on_a_prim_not_the_default_is_named(case1_file, tmp_path, default):
+    """The domain box is read from the default prim: a stage that names none, or names another prim, had its box
+    dropped without a word (the default domain loaded). Now each of its corners is named in a warning."""
+
+    def edit(stage):
+        if default is None:
+            stage.ClearDefaultPrim()
+        else:
+            stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, default).GetPrim())
+
+    path = edited(case1_file, tmp_path, edit)
+    scene = scenes.load(path)
+    where = "which is </Looks>" if default else "and the stage names none"
+    assert scene.warnings == [f"{path}: </Cavity> hemosuction:{c}: not read here, ignored (the domain box is read "
+                              f"from the stage's default prim, {where}; set defaultPrim = \"Cavity\" in the layer's "
+                              "metadata or move the box there)" for c in ("domainMax", "domainMin")]
+
+
+def test_what_the_loader_reads_otherwise_than_a_viewer_shows_is_named(case1_file, tmp_path):
+    """A subdivision scheme (a viewer rounds the mesh; the walls take its cage), an animated transform (read at
+    its earliest sample) and a composed layer in other units (USD does not convert it) each get a warning."""
+    (tmp_path / "mm.usda").write_text('#usda 1.0\n(\n    metersPerUnit = 0.001\n)\n')
+
+    def edit(stage):
+        UsdGeom.Mesh(stage.GetPrimAtPath("/Cavity/Tissue")).GetSubdivisionSchemeAttr().Set("catmullClark")
+        op = UsdGeom.Xformable(stage.GetPrimAtPath(E)).GetOrderedXformOps()[0]
+        op.Set(Gf.Vec3d(0.7, 1, 1), 1.0)
+        op.Set(Gf.Vec3d(2.0, 1, 1), 24.0)
+        stage.GetRootLayer().subLayerPaths.append("mm.usda")
+
+    path = edited(case1_file, tmp_path, edit)
+    warnings = scenes.load(path).warnings
+    assert f'{path}: </Cavity/Tissue> subdivisionScheme = "catmullClark": not applied' in "\n".join(warnings)
+    assert any(w.startswith(f"{path}: <{E}> xformOp:translate is animated (2 time samples, 1 … 24)") and
+               w.endswith("read at its earliest time sample (1 here)") for w in warnings), warnings
+    assert any(f"the layer {tmp_path / 'mm.usda'} has metersPerUnit = 0.001, the stage 0.01; USD does not convert"
+               in w for w in warnings), warnings
+
+
+def test_an_empty_derived_domain_names_what_it_came_from(case1_file, tmp_path):
+    """With no domain authored, a y_goal below the tissue leaves the derived domain empty: the refusal names
+    y_goal and where each bound came from (it named hemosuction:domainMin, which nobody wrote)."""
+
+    def edit(stage):
+        stage.GetPrimAtPath("/Cavity").RemoveProperty("hemosuction:domainMin")
+        stage.GetPrimAtPath("/Cavity").RemoveProperty("hemosuction:domainMax")
+        stage.GetPrimAtPath(S).GetAttribute(SU + "yGoal").Set(-5.0)
+
+    with pytest.raises(scenes.SceneError, match=re.escape(
+            f"<{S}> hemosuction:suction:yGoal: domain is empty: along y its bottom 0 cm (the tissue's lowest point) "
+            "is not below its top -4 cm (y_goal -5 cm + 1 cm)")):
+        scenes.load(edited(case1_file, tmp_path, edit))
 
 
 def test_a_misspelt_required_attribute_is_refused_naming_the_typo(case1_file, tmp_path):
