@@ -164,13 +164,21 @@ The built-in cavities are 10 cm across, the procedural ones up to 35 cm."""
 blood can pool there."""
 
 
+UNSTATED_SIZE = 50.0
+"""Across how many cm a tissue in a stage that authors no ``metersPerUnit`` (read as cm) is warned about: a body
+cavity is smaller, and such a stage written in mm is ten times its size in cm."""
+
+
 def units_warning(vertices: np.ndarray, d: SceneDescription) -> str | None:
     """Why the stage is probably in other units than its ``metersPerUnit`` says (a tissue outside
     :data:`PLAUSIBLE_SIZE`), or None."""
     size = float(np.ptp(np.asarray(vertices, dtype=float), axis=0).max())
+    units = d.source_meters_per_unit
+    if not d.units_authored and UNSTATED_SIZE < size <= PLAUSIBLE_SIZE[1]:
+        return (f"metersPerUnit is not authored, so the stage is read in cm (USD's fallback) and the tissue is "
+                f"{size:.3g} cm across, larger than a body cavity; if the stage is in mm, author metersPerUnit = 0.001")
     if PLAUSIBLE_SIZE[0] <= size <= PLAUSIBLE_SIZE[1]:
         return None
-    units = d.source_meters_per_unit
     return (f"metersPerUnit = {units:g}: the tissue is {size:.3g} cm across ({size * 0.01 / units:.3g} stage units), "
             f"{'smaller' if size < PLAUSIBLE_SIZE[0] else 'larger'} than any cavity this simulates "
             f"({PLAUSIBLE_SIZE[0]:g}–{PLAUSIBLE_SIZE[1]:g} cm; its blood particles lie 0.76 cm apart); check the "

@@ -151,7 +151,7 @@ def closed_solid(part: MeshPart, file: str) -> tuple[np.ndarray, np.ndarray]:
     first[inverse.reshape(-1)[::-1]] = np.arange(len(part.vertices))[::-1]
     problem = edge_problem(triangles, lambda k: f"{first[used[k]]} {vec_text(vertices[k])} cm")
     if problem:
-        raise scene_error(*where, "faceVertexIndices", problem)
+        raise scene_error(*where, "faceVertexIndices", problem + _near_points(vertices, triangles, first[used]))
     volume = signed_volume(vertices, triangles)
     extent = float(np.ptp(vertices, axis=0).max())
     if not abs(volume) > 1e-12 * extent**3:
@@ -183,6 +183,26 @@ def union_solids(solids: list[tuple[np.ndarray, np.ndarray]], file: str, paths: 
     if len(triangles) == 0 or united.volume() <= 0:
         raise scene_error(file, paths[0], "points", "the tissue solid is empty")
     return vertices, triangles
+
+
+def _near_points(vertices: np.ndarray, triangles: np.ndarray, names: np.ndarray) -> str:
+    """A hint for a mesh that is not closed because points meant as one differ in their last digits: the open
+    edges' ends that lie within a millionth of the mesh's size of another point, or ""."""
+    directed = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+    keys, uses = np.unique(np.sort(directed, axis=1), axis=0, return_counts=True)
+    ends = np.unique(keys[uses != 2])
+    if len(ends) == 0 or len(vertices) > 20000:
+        return ""
+    reach = 1e-6 * float(np.ptp(vertices, axis=0).max())
+    for k in ends:
+        d = np.linalg.norm(vertices - vertices[k], axis=1)
+        d[k] = np.inf
+        j = int(np.argmin(d))
+        if d[j] <= reach:
+            return (f"; points {names[k]} {vec_text(vertices[k])} and {names[j]} {vec_text(vertices[j])} cm lie "
+                    f"{d[j]:.2g} cm apart: only exactly coincident points are merged, so weld them in the tool that "
+                    "wrote the mesh")
+    return ""
 
 
 def given_solid(part: MeshPart, file: str) -> tuple[np.ndarray, np.ndarray]:
@@ -273,7 +293,9 @@ def mass_moments(vertices: np.ndarray, triangles: np.ndarray, origin) -> tuple[f
 
 
 def vec_text(v) -> str:
-    return "(" + ", ".join(f"{float(c):.6g}" for c in v) + ")"
+    """A point as messages give it, ``(x, y, z)``, six digits; float noise about zero (a rotated or mirrored
+    stage's -1.8e-15) reads 0."""
+    return "(" + ", ".join(f"{(0.0 if abs(float(c)) < 1e-9 else float(c)):.6g}" for c in v) + ")"
 
 
 def check_united(united, parts: list[tuple[np.ndarray, np.ndarray]], file: str, path: str) -> None:

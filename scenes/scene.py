@@ -213,6 +213,8 @@ class SceneDescription:
     """``metersPerUnit`` of the source stage."""
     source_up_axis: str = "Y"
     """Up axis of the source stage."""
+    units_authored: bool = True
+    """Whether the source stage authors its ``metersPerUnit`` (else USD's fallback, cm, applies)."""
     layers: list[str] = field(default_factory=list)
     """The layer files the stage composed, its root layer first (absolute paths)."""
     warnings: list[str] = field(default_factory=list)

@@ -9,8 +9,8 @@ The schema (DESIGN §6), as this loader reads it. Lengths are in stage units unl
 * Stage: root layer ``customLayerData["hemosuction:schemaVersion"] = 1`` (an int); any ``metersPerUnit``
   (default 0.01) and ``upAxis`` "Y" or "Z". A Z-up stage is turned into Y-up by the proper (right-handed)
   rotation of −90° about x, ``(x, y, z) -> (x, z, −y)``: stage z becomes up, stage y becomes −z.
-* Roles: a prim takes part through a custom **string** attribute ``hemosuction:role``. Other prims are
-  ignored; an unknown role is an error. Inactive prims are skipped; instance proxies are read. Animated
+* Roles: a prim takes part through a custom **string** attribute ``hemosuction:role`` (a token reads alike).
+  Other prims are ignored; an unknown role is an error. Inactive prims are skipped; instance proxies are read. Animated
   values (and transforms) are read at their earliest time sample.
 * ``"tissue"`` / ``"obstacle"``: ``UsdGeom.Mesh`` prims (at least one tissue). World transforms are
   honoured, polygons of any size are triangulated (fanned, or cut into ears where the fan would hold a flat
@@ -632,7 +632,15 @@ def _open_stage(path: Path):
             stage = Usd.Stage.Open(file, Usd.Stage.LoadAll)
         except Tf.ErrorException as exc:
             trap.Clear()
-            raise SceneError(f"{file}: not a readable USD stage: {_tf_reason(exc)}") from None
+            suffix = path.suffix.lower()
+            if suffix in (".usda", ".usdc"):
+                hint = " (.usda is text and .usdc binary: does the suffix match what the file holds?)"
+            elif suffix not in (".usd", ".usdz"):
+                hint = (" (a USD stage is named .usda (text), .usdc (binary), .usd (either) or .usdz; "
+                        + (f"this one {path.suffix})" if path.suffix else "this one has no suffix)"))
+            else:
+                hint = ""
+            raise SceneError(f"{file}: not a readable USD stage: {_tf_reason(exc)}{hint}") from None
         noted = [" ".join(str(d.commentary).split()) for d in trap.GetWarnings()]
         trap.Clear()  # reported below, in the loader's words
     if stage is None:
@@ -763,7 +771,7 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
                 strays += [(prim, a.GetName()) for a in prim.GetAuthoredAttributes()
                            if a.GetName().startswith("hemosuction:") and a.GetName() not in typos]
             continue
-        role = reader.raw(prim, ROLE_ATTR, ("string",), "string", required=True)
+        role = reader.raw(prim, ROLE_ATTR, ("string", "TfToken"), "string", required=True)  # (DCCs write tokens)
         if role not in ROLES:
             known = ", ".join(ROLES)
             raise scene_error(file, str(prim.GetPath()), ROLE_ATTR, f"unknown role {role!r} (known: {known})")
@@ -873,6 +881,7 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
         tool_max=tool_max,
         source=file,
         source_meters_per_unit=reader.meters_per_unit,
+        units_authored=bool(stage.HasAuthoredMetadata("metersPerUnit")),
         source_up_axis=reader.up_axis,
         landmark_points=landmark_points,
         emitter_path=str(emitters[0].GetPath()),

@@ -606,7 +606,6 @@ REJECTIONS = {
     "maxParticles of type float": (_set(E, EM + "maxParticles", F, 500.0), E, EM + "maxParticles"),
     "direction of type float": (_set(E, EM + "direction", F, 1.0), E, EM + "direction"),
     "sigma of type float": (_set(S, SU + "sigma", F, 0.7), S, SU + "sigma"),
-    "role of type token": (_set(E, "hemosuction:role", Sdf.ValueTypeNames.Token, "emitter"), E, "hemosuction:role"),
     "unknown role": (_set(E, "hemosuction:role", STR, "bleed"), E, "hemosuction:role"),
     "tissue role on an Xform": (_set(S, "hemosuction:role", STR, "tissue"), S, "hemosuction:role"),
     "cubic path": (_cubic_path, PATH1, "type"),
@@ -842,6 +841,62 @@ def test_a_stage_in_mm_without_meters_per_unit_is_told_to_set_it(tmp_path):
         scenes.load(path)
     assert "the tissue spans 100 × 30 × 82 cm, read with metersPerUnit 0.01" in str(info.value), str(info.value)
     assert "set the stage's metersPerUnit" in str(info.value)
+
+
+def test_a_stage_in_mm_read_as_cm_is_told_its_units_were_not_authored(tmp_path):
+    """Case 1 in mm with its metersPerUnit removed but its boxes kept: 100 cm across in cm, under the general
+    bound (250 cm), so only the unauthored units can say why its bleed lies in the walls; the refusal says so."""
+    path = scenes.author_builtin("case1", tmp_path / "mm.usda", meters_per_unit=0.001)
+    stage = Usd.Stage.Open(str(path))
+    stage.GetRootLayer().pseudoRoot.ClearInfo("metersPerUnit")
+    stage.GetRootLayer().Save()
+    with pytest.raises(scenes.SceneError, match=re.escape(
+            "; note: metersPerUnit is not authored, so the stage is read in cm (USD's fallback) and the tissue is "
+            "100 cm across, larger than a body cavity; if the stage is in mm, author metersPerUnit = 0.001")):
+        scenes.load(path)
+
+
+@pytest.mark.parametrize("name, hint", [
+    ("stage.txt", "(a USD stage is named .usda (text), .usdc (binary), .usd (either) or .usdz; this one .txt)"),
+    ("stage", "this one has no suffix)"),
+    ("stage.usdc", "(.usda is text and .usdc binary: does the suffix match what the file holds?)"),
+])
+def test_a_stage_under_a_wrong_suffix_says_which_suffixes_there_are(case1_file, tmp_path, name, hint):
+    path = tmp_path / name
+    shutil.copy(case1_file, path)  # a text stage
+    with pytest.raises(scenes.SceneError, match="not a readable USD stage") as info:
+        scenes.load(path)
+    assert str(info.value).endswith(hint), str(info.value)
+
+
+def test_points_that_nearly_coincide_are_named_as_such(case1_file, tmp_path):
+    """Two copies of a point that differ in their last float digit leave the mesh open: the refusal says which
+    points nearly coincide and to weld them (it read like a hole)."""
+    from hemosuction.scenes.geometry import closed_solid
+    from hemosuction.scenes.scene import MeshPart
+
+    points = np.concatenate([_box_points([0, 0, 0], [10, 3, 8]), [[10, 3, 8 + 1e-6]]])
+    faces = [f[::-1] for f in _box_faces()]
+    faces[1] = [8 if i == 6 else i for i in faces[1]]  # one face takes the copy of point 6
+    part = MeshPart(prim_path="/T", role="tissue", vertices=points, face_counts=np.array([4] * 6),
+                    face_indices=np.array([i for f in faces for i in f]))
+    with pytest.raises(scenes.SceneError, match=r"not watertight.*; points (6|8) \(10, 3, 8\) and (8|6) \(10, 3, 8\) "
+                                                r"cm lie 1e-06 cm apart: only exactly coincident points are merged"):
+        closed_solid(part, "t.usda")
+
+
+def test_a_role_written_as_a_token_reads_as_the_string(case1_file, tmp_path):
+    """DCC tools write ``token hemosuction:role``: it reads as the string would; float noise about 0 in a
+    position reads 0 in messages."""
+    from hemosuction.scenes.geometry import vec_text
+
+    def edit(stage):
+        prim = stage.GetPrimAtPath(E)
+        prim.RemoveProperty("hemosuction:role")
+        prim.CreateAttribute("hemosuction:role", Sdf.ValueTypeNames.Token, custom=True).Set("emitter")
+
+    assert scenes.load(edited(case1_file, tmp_path, edit)).emitter.rate == scenes.load(case1_file).emitter.rate
+    assert vec_text([-1.776e-15, 3.155e-31, 2.5]) == "(0, 0, 2.5)"
 
 
 def test_a_missing_scene_names_the_built_ins():
