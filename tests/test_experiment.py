@@ -7,6 +7,8 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import re
+import sys
 
 import numpy as np
 import pytest
@@ -307,3 +309,68 @@ def test_a_runs_line_gives_the_path_the_table_averages():
     assert "path 7.00 cm (x–z 6.00)" in lines[0] and "path 8.00 cm (x–z 7.00)" in lines[1]
     table = ex.format_table(ex.summarize_table(records, ["mpc"]))
     assert "7.50" in next(line for line in table.splitlines() if line.startswith("path [cm]"))
+
+
+@pytest.fixture
+def fake_ray(monkeypatch):
+    """A stand-in ``ray`` module (CI has none): ``init`` records its keywords and, as Ray does, installs a SIGTERM
+    handler of its own."""
+    import signal
+    import types
+
+    calls = []
+
+    def init(**kwargs):
+        calls.append(kwargs)
+        signal.signal(signal.SIGTERM, lambda *a: None)
+
+    monkeypatch.setitem(sys.modules, "ray", types.SimpleNamespace(init=init, is_initialized=lambda: False))
+    return calls
+
+
+@pytest.mark.parametrize("address, message", [
+    ("127.0.0.1:abc", "--address '127.0.0.1:abc': expected auto, HOST:PORT"),
+    ("htp://x", "--address 'htp://x': expected auto, HOST:PORT"),
+    ("127.0.0.1:1", "--address 127.0.0.1:1: nothing answers at 127.0.0.1:1 within 10 s"),
+])
+def test_a_ray_address_that_cannot_work_is_refused_before_any_run(fake_ray, address, message):
+    """A cluster address that does not parse, or where nothing answers, is refused at once (Ray's own client
+    printed a traceback for the first two and retried for minutes on the third)."""
+    with pytest.raises(ex.BackendError, match=re.escape(message)):
+        ex.check_backend("ray", address)
+    with pytest.raises(ex.BackendError, match="--address is for --backend ray"):
+        ex.check_backend("pool", address)
+
+
+def test_a_local_ray_is_started_anew_and_leaves_the_sigterm_handler_in_place(fake_ray):
+    """A local instance is asked for with address="local" (a cluster that an earlier `ray start` left registered
+    made ray.init refuse num_cpus), and the SIGTERM handler in place before ray.init is put back (Ray's own exited
+    without the interrupt's clean stop: exit 134 and no word)."""
+    import signal
+
+    from hemosuction.tools.interrupts import interrupt_on_sigterm
+
+    with interrupt_on_sigterm():
+        ours = signal.getsignal(signal.SIGTERM)
+        ex._start_ray(sys.modules["ray"], 3, None)
+        assert signal.getsignal(signal.SIGTERM) is ours
+    assert fake_ray == [{"address": "local", "num_cpus": 3, "include_dashboard": False, "log_to_driver": False}]
+
+
+def test_table_takes_the_ray_backend_and_refuses_it_without_ray(tmp_path, capsys, monkeypatch):
+    """`experiment table --backend ray` (the README's "a process pool or a Ray cluster"; it had no such flag):
+    without the ray package it is refused before any folder is made."""
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray fails
+    out = tmp_path / "t"
+    code = experiment_cli_main(["table", "--out", str(out), "--backend", "ray", "--steps", "2"])
+    assert code == 2
+    assert 'table: --backend ray needs the ray package (pip install -c constraints.txt ".[ray]")' in \
+        capsys.readouterr().err
+    assert not out.exists()
+
+
+def experiment_cli_main(argv) -> int:
+    parser = argparse.ArgumentParser(prog="hemosuction")
+    experiment_cli.register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["experiment", *argv])
+    return args.func(args)

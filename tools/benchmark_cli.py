@@ -81,7 +81,8 @@ def register(subparsers) -> None:
     r.add_argument("--backend", default="pool", choices=BACKENDS,
                    help="pool: a local process pool (default); ray: Ray tasks, one CPU each")
     r.add_argument("--address", default=None, metavar="ADDR",
-                   help="Ray cluster address for ray.init (e.g. auto); default: a local Ray instance (every node "
+                   help="Ray cluster address for ray.init: auto, HOST:PORT (the head's, 6379 by default) or "
+                        "ray://HOST:10001 (needs \"ray[client]\"); default: a local Ray instance (every node "
                         "needs hemosuction installed and DIR on a shared file system)")
     r.add_argument("--batch", type=integer(1, 1024), default=1, metavar="B",
                    help="MPC seeds of one cavity simulated together as the worlds of one model (default 1); the "
@@ -106,6 +107,7 @@ def _run(args: argparse.Namespace) -> int:
     """Check the names and the backend, then ``--out`` (a folder made for it goes again if nothing lands there),
     then run; a Ctrl-C or SIGTERM is answered in one line that says how to go on, exit 130."""
     from . import benchmark as bm
+    from . import experiment as ex
     from .interrupts import EXIT_INTERRUPTED
     from .outputs import OutputError, OutputPaths
 
@@ -115,13 +117,10 @@ def _run(args: argparse.Namespace) -> int:
         policies = bm.parse_policies(args.policies)
     except bm.BenchmarkError as exc:
         return _fail("run", str(exc))
-    if args.backend == "pool" and args.address:
-        return _fail("run", "--address is for --backend ray")
-    if args.backend == "ray":
-        try:
-            import ray  # noqa: F401
-        except ImportError:
-            return _fail("run", '--backend ray needs the ray package (pip install -c constraints.txt ".[ray]")')
+    try:
+        ex.check_backend(args.backend, args.address)
+    except ex.BackendError as exc:
+        return _fail("run", str(exc))
     with OutputPaths() as outputs:
         try:
             outputs.folder("--out", args.out)
@@ -188,6 +187,8 @@ def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> in
         print(f"{_PROG} run: interrupted; {kept} (run the same command to go on and write the summary)",
               file=sys.stderr)
         return 130
+    except ex.BackendError as exc:  # Ray did not start or connect after all
+        return _fail("run", str(exc))
     names = bm.run_names(plan.specs)
     if progress.failed:
         print(ex.failure_text(progress.failed, names), file=sys.stderr)

@@ -29,6 +29,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+import tempfile
 import time
 import traceback
 from dataclasses import dataclass, field, replace
@@ -339,17 +340,86 @@ def _run_inline(task, progress: bool):
         return _run_safely(task, lambda record: bar.update(1))
 
 
+class BackendError(ValueError):
+    """A backend that cannot be used as asked (Ray missing, a cluster address that does not parse or answers not):
+    the message names the flag."""
+
+
+RAY_CONNECT_TIMEOUT = 10.0
+"""How long ``check_backend`` waits for a Ray cluster's address to answer [s] (Ray's own client retries for
+minutes)."""
+
+
+def check_backend(backend: str, address: str | None) -> None:
+    """What can be known of a backend before any folder is made or run started: the ray package, and for an
+    ``--address`` HOST:PORT or ray://HOST:PORT, that it parses and something answers there within
+    ``RAY_CONNECT_TIMEOUT`` (and, for ray://, that Ray's client is installed). ``BackendError`` naming the flag."""
+    if backend != "ray":
+        if address:
+            raise BackendError("--address is for --backend ray")
+        return
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        raise BackendError('--backend ray needs the ray package (pip install -c constraints.txt ".[ray]")') from None
+    if not address:
+        return
+    if address == "auto":  # what ray.init(address="auto") looks for: RAY_ADDRESS, or a cluster started here
+        if not os.environ.get("RAY_ADDRESS") and not Path(tempfile.gettempdir(), "ray", "ray_current_cluster").exists():
+            raise BackendError("--address auto: no Ray cluster was started on this machine (ray start --head) and "
+                               "RAY_ADDRESS is not set; give the head's HOST:PORT, or leave --address out for a "
+                               "local Ray instance")
+        return
+    import socket
+
+    client = address.startswith("ray://")
+    where = address.removeprefix("ray://")
+    host, _, port = where.rpartition(":")
+    if not host or "/" in where or not port.isdigit() or not 0 < int(port) < 65536:
+        raise BackendError(f"--address {address!r}: expected auto, HOST:PORT (a head's GCS, e.g. 10.0.0.5:6379) or "
+                           "ray://HOST:PORT (Ray's client, e.g. ray://10.0.0.5:10001)")
+    if client:
+        try:
+            import grpc  # noqa: F401  (what Ray's client needs beyond ray itself)
+        except ImportError:
+            raise BackendError(f"--address {address}: a ray:// address needs Ray's client (pip install "
+                               "\"ray[client]\"), or give the head's HOST:PORT (its GCS, port 6379 by default)") from None
+    try:
+        socket.create_connection((host, int(port)), timeout=RAY_CONNECT_TIMEOUT).close()
+    except OSError as exc:
+        raise BackendError(f"--address {address}: nothing answers at {host}:{port} within {RAY_CONNECT_TIMEOUT:g} s "
+                           f"({exc.strerror or exc}); start the cluster's head (ray start --head), or leave --address "
+                           "out for a local Ray instance") from None
+
+
+def _start_ray(ray, workers: int, address: str | None) -> None:
+    """``ray.init`` on ``address`` or a new local instance of ``workers`` CPUs (``address="local"``: not a cluster
+    some earlier ``ray start`` left registered), its errors as ``BackendError``; the SIGTERM handler that was in
+    place before is put back (Ray installs its own, which exits without the interrupt's clean stop)."""
+    import signal
+
+    before = signal.getsignal(signal.SIGTERM)
+    try:
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(address="local", num_cpus=max(1, workers), include_dashboard=False, log_to_driver=False)
+    except (ConnectionError, ValueError, RuntimeError) as exc:
+        raise BackendError(f"--address {address}: Ray could not connect: {exc}" if address else
+                           f"--backend ray: a local Ray instance did not start: {exc}") from None
+    finally:
+        if before is not None:
+            signal.signal(signal.SIGTERM, before)
+
+
 def _execute_ray(tasks: list, *, workers: int, address: str | None):
     try:
         import ray
     except ImportError as exc:
-        raise RuntimeError("the Ray backend needs the 'ray' package (pip install ray)") from exc
+        raise BackendError('--backend ray needs the ray package (pip install -c constraints.txt ".[ray]")') from exc
     started = False
     if not ray.is_initialized():
-        if address:
-            ray.init(address=address, log_to_driver=False)
-        else:
-            ray.init(num_cpus=max(1, workers), include_dashboard=False, log_to_driver=False)
+        _start_ray(ray, workers, address)
         started = True
     try:
         task = ray.remote(num_cpus=1)(_run_safely)
@@ -783,8 +853,8 @@ def stderr(message: str) -> None:
 
 
 __all__ = [
-    "BACKENDS", "HEATMAPS", "METRICS", "POLICY_LABELS", "RECORD_KEYS", "SWEEP_SCENE", "Journal", "JournalError",
-    "Progress", "RunSpec", "applicable_policies", "comparable", "ensure_warp", "execute", "failure_text",
+    "BACKENDS", "BackendError", "HEATMAPS", "METRICS", "POLICY_LABELS", "RECORD_KEYS", "SWEEP_SCENE", "Journal", "JournalError",
+    "Progress", "RunSpec", "applicable_policies", "check_backend", "comparable", "ensure_warp", "execute", "failure_text",
     "format_table",
     "journal_config", "parse_points", "point_summary", "report_line", "run_journaled", "run_policy", "run_spec",
     "summarize", "summarize_table", "sweep_scene", "sweep_specs", "table_specs", "write_sweep", "write_table",

@@ -1,6 +1,7 @@
 """``hemosuction experiment``: the paper's experiments (§IV-A).
 
-    hemosuction experiment table --scene case1 --out out/table1 [--runs N] [--policies mpc,…] [--workers W] …
+    hemosuction experiment table --scene case1 --out out/table1 [--runs N] [--policies mpc,…] [--workers W]
+                                 [--backend pool|ray] [--address ADDR] …
     hemosuction experiment sweep --out out/sweep [--points all|N|i,j,k] [--runs R] [--workers W]
                                  [--backend pool|ray] [--address ADDR] …
     hemosuction experiment twin --scene case1 --out out/twin [--modes oracle,open,masks,identify] [--runs N]
@@ -38,6 +39,21 @@ def _help(name: str, text: str) -> str:
     return f"{text} (" + (f"default {paper}" if paper == quick else f"paper {paper}, quick {quick}") + ")"
 
 
+def _add_backend_flags(p: argparse.ArgumentParser) -> None:
+    """--workers, --backend, --address: where the runs go (``tools.experiment.execute``)."""
+    from .experiment import BACKENDS
+
+    p.add_argument("--workers", type=integer(1), default=1, metavar="W",
+                   help="pool: processes at once (default 1: in this process); ray without --address: CPUs of the "
+                        "local Ray instance")
+    p.add_argument("--backend", default="pool", choices=BACKENDS,
+                   help="pool: a local process pool (default); ray: Ray tasks, one CPU each")
+    p.add_argument("--address", default=None, metavar="ADDR",
+                   help="Ray cluster address for ray.init: auto, HOST:PORT (the head's, 6379 by default) or "
+                        "ray://HOST:10001 (needs \"ray[client]\"); default: a local Ray instance (every node needs "
+                        "hemosuction installed)")
+
+
 def _add_run_flags(parser: argparse.ArgumentParser) -> None:
     """The flags of ``hemosuction run`` that set an episode and its optimiser."""
     parser.add_argument("--preset", default="paper", choices=tuple(presets.PRESETS),
@@ -63,8 +79,6 @@ def _add_run_flags(parser: argparse.ArgumentParser) -> None:
 def register(subparsers) -> None:
     """Add the ``experiment`` subcommand with ``table``, ``sweep`` and ``twin``."""
     from hemosuction.mpc import POLICY_NAMES
-
-    from .experiment import BACKENDS
 
     parser = subparsers.add_parser(
         "experiment", help="the paper's experiments: Tables I-II with the suction curves, the emission-point sweep; "
@@ -94,8 +108,7 @@ def register(subparsers) -> None:
     t.add_argument("--policies", default="all", metavar="P,…",
                    help=f"comma list of policies (default: the paper's five, those the scene supports): "
                    f"{', '.join(POLICY_NAMES)}")
-    t.add_argument("--workers", type=integer(1), default=1, metavar="W",
-                   help="runs at once in a local process pool (default 1: one after another in this process)")
+    _add_backend_flags(t)
     t.add_argument("--batch", type=integer(1, 1024), default=1, metavar="B",
                    help="MPC seeds simulated together as the worlds of one model (default 1). On a GPU a batch of "
                         "8–16 costs little more than one run; the records are those of the runs alone")
@@ -176,19 +189,12 @@ def register(subparsers) -> None:
                 "examples:\n"
                 "  hemosuction experiment sweep --out out/sweep --points 8 --preset quick --workers 2\n"
                 "  hemosuction experiment sweep --out out/sweep --points all --device cuda:0 --batch 16\n"
-                "  hemosuction experiment sweep --out out/sweep --runs 5 --backend ray --address ray://head:10001"),
+                "  hemosuction experiment sweep --out out/sweep --runs 5 --backend ray --address head:6379"),
     )
     s.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
     s.add_argument("--points", default="all", metavar="all|N|i,j,k", help="which wall emitters (default all)")
     s.add_argument("--runs", type=integer(1), default=1, metavar="R", help="seeds per point (default 1)")
-    s.add_argument("--workers", type=integer(1), default=1, metavar="W",
-                   help="pool: processes at once (default 1: in this process); ray without --address: CPUs of the "
-                        "local Ray instance")
-    s.add_argument("--backend", default="pool", choices=BACKENDS,
-                   help="pool: a local process pool (default); ray: Ray tasks, one CPU each")
-    s.add_argument("--address", default=None, metavar="ADDR",
-                   help="Ray cluster address for ray.init (e.g. auto, ray://host:10001); default: a local Ray "
-                        "instance (every node needs hemosuction installed)")
+    _add_backend_flags(s)
     s.add_argument("--batch", type=integer(1, 1024), default=1, metavar="B",
                    help="runs (points and seeds) simulated together as the worlds of one model (default 1). On a "
                         "GPU a batch of 8–16 costs little more than one run; the records are those of the runs alone")
@@ -277,6 +283,10 @@ def _table_in(args: argparse.Namespace) -> int:
     from . import experiment as ex
 
     clock = time.perf_counter()
+    try:
+        ex.check_backend(args.backend, args.address)
+    except ex.BackendError as exc:
+        return _fail("table", str(exc))
     settings, device = _setup("table", args)
     if settings is None:
         return device
@@ -303,8 +313,11 @@ def _table_in(args: argparse.Namespace) -> int:
     seeds = [args.seed + r for r in range(args.runs)]
     specs = ex.table_specs(ref, policies, settings, seeds, device)
 
-    print(f"{_PROG} table: scene {scene.name}, {len(policies)} policies × {len(seeds)} seed(s) "
-          f"{seeds[0]}…{seeds[-1]}, device {device}, preset {args.preset}; {settings['warmup']} warm-up + "
+    where = (f"Ray at {args.address}" if args.address else "a local Ray instance") if args.backend == "ray" else (
+        f"a pool of {args.workers} processes" if args.workers > 1 else "this process")
+    print(f"{_PROG} table: scene {scene.name}, {len(policies)} {'policy' if len(policies) == 1 else 'policies'} × "
+          f"{len(seeds)} seed(s) {seeds[0]}…{seeds[-1]} on {where}, device {device}, preset {args.preset}; "
+          f"{settings['warmup']} warm-up + "
           f"{settings['steps']} control steps", flush=True)
     note = presets.describe_differences(settings)
     if note:
@@ -321,11 +334,14 @@ def _table_in(args: argparse.Namespace) -> int:
     if journal.dropped:
         print(f"  dropped {journal.dropped} incomplete line(s) from {journal.path}")
     try:
-        progress = ex.run_journaled(journal, specs, workers=args.workers, progress=sys.stderr.isatty(),
+        progress = ex.run_journaled(journal, specs, backend=args.backend, workers=args.workers,
+                                    address=args.address, progress=sys.stderr.isatty(),
                                     on_record=lambda *a: print(ex.report_line(*a), flush=True), batch=args.batch)
     except KeyboardInterrupt:
         print(f"{_PROG} table: interrupted; {_kept(len(journal), journal.path, 'the table')}", file=sys.stderr)
         return 130
+    except ex.BackendError as exc:  # Ray did not start or connect after all
+        return _fail("table", str(exc))
     _print_failures(progress.failed)
     records = [journal.records[s.key] for s in specs if s.key in journal]
     have = [p for p in policies if any(r["policy"] == p for r in records)]
@@ -364,13 +380,10 @@ def _sweep_in(args: argparse.Namespace) -> int:
         points = ex.parse_points(args.points, len(wall_emitters()))
     except ValueError as exc:
         return _fail("sweep", str(exc))
-    if args.backend == "pool" and args.address:
-        return _fail("sweep", "--address is for --backend ray")
-    if args.backend == "ray":
-        try:
-            import ray  # noqa: F401
-        except ImportError:
-            return _fail("sweep", '--backend ray needs the ray package (pip install -c constraints.txt ".[ray]")')
+    try:
+        ex.check_backend(args.backend, args.address)
+    except ex.BackendError as exc:
+        return _fail("sweep", str(exc))
     settings, device = _setup("sweep", args)
     if settings is None:
         return device
@@ -399,6 +412,8 @@ def _sweep_in(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         interrupted = True
         print(f"{_PROG} sweep: interrupted; {_kept(len(journal), journal.path, 'the heatmaps')}", file=sys.stderr)
+    except ex.BackendError as exc:  # Ray did not start or connect after all
+        return _fail("sweep", str(exc))
     _print_failures(progress.failed)
     if len(journal):
         ex.write_sweep(args.out, journal, extra={"preset": args.preset})
