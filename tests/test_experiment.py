@@ -374,3 +374,28 @@ def experiment_cli_main(argv) -> int:
     experiment_cli.register(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["experiment", *argv])
     return args.func(args)
+
+
+@pytest.mark.parametrize("prepare, message", [
+    (lambda out: (out / "table.json").mkdir(parents=True),
+     "is a folder, where the command writes its file table.json"),
+    (lambda out: (out / "runs.jsonl").mkdir(parents=True), "is a folder, where the command writes its file runs.jsonl"),
+    (lambda out: (out.mkdir(), (out / "sweep-config.json").write_text("{}")),
+     "holds a sweep's files, not a table's; use another folder"),
+])
+def test_a_folder_the_table_cannot_be_written_in_is_refused_before_any_run(tmp_path, capsys, monkeypatch, prepare,
+                                                                          message):
+    """An output name taken by a folder (the table was simulated, then failed with IsADirectoryError) or a folder
+    of another experiment (their files were mixed): refused before any run, naming what is in the way."""
+    monkeypatch.setattr(ex, "run_journaled", lambda *a, **k: pytest.fail("a run started"))
+    out = tmp_path / "t"
+    prepare(out)
+    assert experiment_cli_main(["table", "--out", str(out), "--policies", "fixed-middle", "--steps", "2"]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_an_empty_out_is_refused_not_taken_for_this_folder(capsys):
+    with pytest.raises(SystemExit):
+        experiment_cli_main(["table", "--out", ""])
+    assert "argument --out: an empty path names no file or folder (an unset shell variable?)" in \
+        capsys.readouterr().err

@@ -305,7 +305,7 @@ def test_experiment_twin_rejects_bad_flags(tmp_path, capsys):
     assert "cannot import module 'nomodule'" in capsys.readouterr().err
     (tmp_path / "e" / "twin.md").mkdir(parents=True)  # an output path that cannot be written: refused before any run
     assert experiment("twin", "--out", tmp_path / "e", *FLAGS) == 2
-    assert "twin.md is not a file" in capsys.readouterr().err
+    assert "twin.md is a folder, where the command writes its file twin.md" in capsys.readouterr().err
     assert not (tmp_path / "e" / "twin.jsonl").exists()
 
 

@@ -22,11 +22,10 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 from . import presets
-from .cli_types import integer
-from .experiment_cli import _add_run_flags
+from .cli_types import integer, path
+from .experiment_cli import _add_run_flags, other_kind
 
 _PROG = "hemosuction benchmark"
 
@@ -72,7 +71,7 @@ def register(subparsers) -> None:
     r.add_argument("--policies", required=True, metavar="P,…",
                    help=f"comma list of {', '.join(POLICY_NAMES)} (all: these six) and plug-ins module:Class (the "
                         "module importable, e.g. on PYTHONPATH; see mpc.episode.plugin_policies)")
-    r.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
+    r.add_argument("--out", type=path, required=True, metavar="DIR", help="output folder (created)")
     r.add_argument("--cavities", default=None, metavar="C,…", help="only these cavities of the suite (default all)")
     r.add_argument("--runs", type=integer(1), default=1, metavar="N", help="seeds per cavity and policy (default 1)")
     r.add_argument("--workers", type=integer(1), default=1, metavar="W",
@@ -94,7 +93,7 @@ def register(subparsers) -> None:
         "report", help="print the Markdown tables of a benchmark folder",
         description="Print the Markdown tables of a benchmark folder (report.md's), rebuilt from its journal: every "
                     "run finished so far, also of a run that was interrupted.")
-    rep.add_argument("dir", type=Path, metavar="DIR", help="a folder written by 'hemosuction benchmark run'")
+    rep.add_argument("dir", type=path, metavar="DIR", help="a folder written by 'hemosuction benchmark run'")
     rep.set_defaults(func=_report)
 
 
@@ -124,6 +123,11 @@ def _run(args: argparse.Namespace) -> int:
     with OutputPaths() as outputs:
         try:
             outputs.folder("--out", args.out)
+            other = other_kind(args.out, bm.KIND)
+            if other:
+                raise OutputError(f"--out {args.out}: holds a {other}'s files, not a benchmark's; use another folder")
+            outputs.files_in("--out", args.out, [bm.JOURNAL, "runs-config.json", bm.PLAN, *bm.OUTPUTS],
+                             folders=[bm.CAVITY_FOLDER])
         except OutputError as exc:
             return _fail("run", str(exc))
         try:

@@ -1,4 +1,4 @@
-"""argparse value types shared by every subcommand: bounded integers and finite numbers.
+"""argparse value types shared by every subcommand: bounded integers, finite numbers and non-empty paths.
 
 A bad value is an ``argparse.ArgumentTypeError``, which argparse reports as a usage error that names the flag
 (exit 2, no traceback). Upper bounds keep an absurd value (``--steps 1e12``) from turning into a run that never
@@ -52,3 +52,13 @@ def number(minimum: float = -math.inf, maximum: float = math.inf, *, strict_mini
 
     parse.__name__ = "finite number"
     return parse
+
+
+def path(text: str):
+    """An argparse type: a path, not an empty string (``Path("")`` is the current folder, so ``--out "$DIR"`` with
+    ``DIR`` unset wrote there without a word)."""
+    from pathlib import Path
+
+    if not text.strip():
+        raise argparse.ArgumentTypeError("an empty path names no file or folder (an unset shell variable?)")
+    return Path(text)

@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 
 from . import presets
-from .cli_types import MAX_STEPS, integer, number
+from .cli_types import MAX_STEPS, integer, number, path
 
 _PROG = "hemosuction experiment"
 
@@ -103,7 +103,7 @@ def register(subparsers) -> None:
     )
     t.add_argument("--scene", default="case1", metavar="NAME|PATH", help="case1 (Table I, default), case2 "
                    "(Table II), or another built-in or USD scene")
-    t.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
+    t.add_argument("--out", type=path, required=True, metavar="DIR", help="output folder (created)")
     t.add_argument("--runs", type=integer(1), default=1, metavar="N", help="seeds per policy (default 1)")
     t.add_argument("--policies", default="all", metavar="P,…",
                    help=f"comma list of policies (default: the paper's five, those the scene supports): "
@@ -134,7 +134,7 @@ def register(subparsers) -> None:
                 "  hemosuction experiment twin --scene case1 --out out/twin --preset quick"),
     )
     w.add_argument("--scene", default="case1", metavar="NAME|PATH", help="a built-in or USD scene (default case1)")
-    w.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
+    w.add_argument("--out", type=path, required=True, metavar="DIR", help="output folder (created)")
     w.add_argument("--runs", type=integer(1), default=3, metavar="N", help="seeds per mode (default 3)")
     w.add_argument("--modes", default="oracle,open,masks,identify", metavar="M,…",
                    help="comma list of runs (default oracle,open,masks,identify): oracle, the true state every "
@@ -191,7 +191,7 @@ def register(subparsers) -> None:
                 "  hemosuction experiment sweep --out out/sweep --points all --device cuda:0 --batch 16\n"
                 "  hemosuction experiment sweep --out out/sweep --runs 5 --backend ray --address head:6379"),
     )
-    s.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
+    s.add_argument("--out", type=path, required=True, metavar="DIR", help="output folder (created)")
     s.add_argument("--points", default="all", metavar="all|N|i,j,k", help="which wall emitters (default all)")
     s.add_argument("--runs", type=integer(1), default=1, metavar="R", help="seeds per point (default 1)")
     _add_backend_flags(s)
@@ -252,16 +252,46 @@ def _kept(n: int, journal: Path, writes: str) -> str:
     return f"{n} finished run{'' if n == 1 else 's'} kept in {journal} (run the same command to go on and write {writes})"
 
 
-def _in_folder(command: str, args: argparse.Namespace, body, writes: str, journal: str) -> int:
-    """``body(args)`` with ``--out`` checked first (a folder made for it goes again if nothing lands there) and a
-    Ctrl-C or SIGTERM outside the runs' own handling (which reports the journal, ``journal`` in ``--out``) answered
-    in one line, exit 130."""
+FOLDER_KINDS = {"runs-config.json": None, "sweep-config.json": "sweep", "twin-config.json": "twin",
+                "plan.json": "benchmark"}
+"""The file that marks a folder as an experiment's (None: the kind is the file's own ``kind``, table or
+benchmark)."""
+
+
+def other_kind(folder: Path, kind: str) -> str | None:
+    """The kind of experiment (table, sweep, twin, benchmark) whose files ``folder`` holds, if not ``kind``."""
+    for name, marks in FOLDER_KINDS.items():
+        path = Path(folder) / name
+        if not path.is_file():
+            continue
+        if marks is None:
+            try:
+                import json
+
+                marks = json.loads(path.read_text(encoding="utf-8")).get("kind")
+            except (OSError, ValueError, AttributeError):
+                continue
+        if marks and marks != kind:
+            return marks
+    return None
+
+
+def _in_folder(command: str, args: argparse.Namespace, body, writes: str, journal: str, files=()) -> int:
+    """``body(args)`` with ``--out`` checked first (a folder made for it goes again if nothing lands there; a
+    folder of another kind of experiment is refused; ``journal``, its config and ``files`` must be writable there)
+    and a Ctrl-C or SIGTERM outside the runs' own handling (which reports the journal, ``journal`` in ``--out``)
+    answered in one line, exit 130."""
     from .interrupts import EXIT_INTERRUPTED
     from .outputs import OutputError, OutputPaths
 
     with OutputPaths() as outputs:
         try:
             outputs.folder("--out", args.out)
+            other = other_kind(args.out, command)
+            if other:
+                raise OutputError(f"--out {args.out}: holds a {other}'s files, not a {command}'s; use another folder")
+            stem = Path(journal).stem
+            outputs.files_in("--out", args.out, [journal, f"{stem}-config.json", *files])
         except OutputError as exc:
             return _fail(command, str(exc))
         try:
@@ -273,7 +303,7 @@ def _in_folder(command: str, args: argparse.Namespace, body, writes: str, journa
 
 
 def _table(args: argparse.Namespace) -> int:
-    return _in_folder("table", args, _table_in, "the table", "runs.jsonl")
+    return _in_folder("table", args, _table_in, "the table", "runs.jsonl", ("table.json", "table.csv", "curves.png"))
 
 
 def _table_in(args: argparse.Namespace) -> int:
@@ -367,7 +397,10 @@ def _table_in(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    return _in_folder("sweep", args, _sweep_in, "the heatmaps", "sweep.jsonl")
+    from .experiment import HEATMAPS
+
+    return _in_folder("sweep", args, _sweep_in, "the heatmaps", "sweep.jsonl",
+                      ("sweep.json", *(name for _, name, _ in HEATMAPS)))
 
 
 def _sweep_in(args: argparse.Namespace) -> int:
@@ -426,7 +459,7 @@ def _sweep_in(args: argparse.Namespace) -> int:
 
 
 def _twin(args: argparse.Namespace) -> int:
-    return _in_folder("twin", args, _twin_in, "the twin table", "twin.jsonl")
+    return _in_folder("twin", args, _twin_in, "the twin table", "twin.jsonl", ("twin.json", "twin.md"))
 
 
 def _twin_in(args: argparse.Namespace) -> int:
@@ -452,9 +485,6 @@ def _twin_in(args: argparse.Namespace) -> int:
     if args.shared_start and args.policy != "mpc":
         return _fail("twin", f"--shared-start is for --policy mpc (Algorithm 2 from the oracle's start), not "
                              f"{args.policy!r}")
-    for name in ("twin.json", "twin.md", "twin.jsonl", "twin-config.json"):
-        if (args.out / name).exists() and not (args.out / name).is_file():
-            return _fail("twin", f"--out {args.out}: {args.out / name} is not a file; move it away")
     settings, device = _setup("twin", args)
     if settings is None:
         return device

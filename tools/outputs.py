@@ -83,6 +83,8 @@ class OutputPaths:
                 raise OutputError(f"{flag} {path}: is a folder; name a file in it")
             if path.exists() and not path.is_file():
                 raise OutputError(f"{flag} {path}: exists and is not a regular file (a device or a pipe)")
+            if path.exists() and not os.access(path, os.W_OK):
+                raise OutputError(f"{flag} {path}: exists and cannot be written (permission denied)")
             self._make_folder(flag, path, path.parent)
         except ValueError as exc:  # e.g. an embedded NUL byte
             raise exc if isinstance(exc, OutputError) else OutputError(f"{flag} {path!r}: {exc}") from None
@@ -106,6 +108,21 @@ class OutputPaths:
         except OSError as exc:
             raise OutputError(f"{flag} {path}: {exc.strerror or exc}") from None
         return path
+
+    def files_in(self, flag: str, folder: str | os.PathLike, names, folders=()) -> None:
+        """Check, before any run, the files (``names``) and sub-folders (``folders``) a command writes in the folder
+        ``folder`` (made by ``folder``): a folder where a file goes (``table.json/``), a file where a folder goes,
+        a file that cannot be written. Each is named with ``flag``."""
+        folder = Path(folder)
+        for name in names:
+            target = folder / name
+            if target.is_dir():
+                raise OutputError(f"{flag} {folder}: {target} is a folder, where the command writes its file {name}")
+            self.file(flag, target)
+        for name in folders:
+            target = folder / name
+            if target.exists() and not target.is_dir():
+                raise OutputError(f"{flag} {folder}: {target} is a file, where the command writes its folder {name}")
 
     def _make_folder(self, flag: str, path: Path, folder: Path) -> None:
         missing = []

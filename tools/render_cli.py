@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 from . import presets
-from .cli_types import MAX_STEPS, integer
+from .cli_types import MAX_STEPS, integer, path
 
 RENDER_FORMAT = "hemosuction-render"
 RENDER_VERSION = 1
@@ -65,7 +65,7 @@ def register(subparsers) -> None:
     )
     parser.add_argument("--scene", default="case1", metavar="NAME|PATH",
                         help="a built-in scene or a USD file (default case1)")
-    parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (new or empty)")
+    parser.add_argument("--out", type=path, required=True, metavar="DIR", help="output folder (new or empty)")
     parser.add_argument("--policy", default="mpc", choices=POLICY_NAMES, help="the controller (default mpc)")
     parser.add_argument("--every", type=integer(1, MAX_STEPS), default=10, metavar="STEPS",
                         help="steps between two frames (default 10)")

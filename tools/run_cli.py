@@ -46,7 +46,7 @@ import time
 from pathlib import Path
 
 from . import presets
-from .cli_types import MAX_STEPS, integer, number
+from .cli_types import MAX_STEPS, integer, number, path
 from .scene_cli import add_composition_flag
 
 _DEFAULT_GRPC = "127.0.0.1:9876"
@@ -122,7 +122,7 @@ def register(subparsers) -> None:
                                      "suction point"))
     g.add_argument("--lookahead", type=integer(1, MAX_STEPS), metavar="STEPS",
                    help=_preset_help("lookahead", "steps each start candidate runs the MPC for"))
-    g.add_argument("--init-from", type=Path, metavar="OBS.npz",
+    g.add_argument("--init-from", type=path, metavar="OBS.npz",
                    help="start from the blood a camera saw (an observation .npz: mask, depth [cm], intrinsics, "
                         "camera-to-scene pose; see hemosuction.scenes.observation) instead of an empty cavity; the "
                         "warm-up then defaults to 0 steps")
@@ -152,18 +152,18 @@ def register(subparsers) -> None:
     g.add_argument("--adhesion-prior", type=number(0.0, 3000.0), default=None, metavar="CM/S2",
                    help="with --identify: the adhesion to the tissue the controller's simulation starts from and "
                         "identifies [cm/s^2] (default 500; 0: the adhesion is not identified, only the bleed rate)")
-    g.add_argument("--calibration", type=Path, metavar="CAL.json",
+    g.add_argument("--calibration", type=path, metavar="CAL.json",
                    help="with --observe DIR of a camera's frames: the 'hemosuction bloodvolume calibrate' file that "
                         "reads a frame's blood thickness")
     g.add_argument("--observe-timeout", type=float, default=0.0, metavar="S",
                    help="with --observe DIR: seconds to wait for a frame not yet written (a live camera; default 0: "
                         "a missing frame skips that correction)")
     g = parser.add_argument_group("outputs (written to a temporary name, renamed when complete)")
-    g.add_argument("--rrd", type=Path, metavar="PATH", help="save a rerun recording (open it with: rerun PATH; check it "
+    g.add_argument("--rrd", type=path, metavar="PATH", help="save a rerun recording (open it with: rerun PATH; check it "
                    "without a screen: rerun rrd verify PATH)")
-    g.add_argument("--json", type=Path, metavar="PATH",
+    g.add_argument("--json", type=path, metavar="PATH",
                    help="the JSON summary (default: next to --rrd, else out/<scene>-<policy>.json)")
-    g.add_argument("--usd", type=Path, metavar="PATH",
+    g.add_argument("--usd", type=path, metavar="PATH",
                    help="the active particles as time-sampled UsdGeom.Points (cm, y up, 100 samples per second)")
     g.add_argument("--connect", nargs="?", const=_DEFAULT_GRPC, metavar="ADDR",
                    help=f"stream live to a running rerun viewer at host:port or a rerun+http:// URL "
