@@ -399,3 +399,38 @@ def test_an_empty_out_is_refused_not_taken_for_this_folder(capsys):
         experiment_cli_main(["table", "--out", ""])
     assert "argument --out: an empty path names no file or folder (an unset shell variable?)" in \
         capsys.readouterr().err
+
+
+def test_an_interrupted_sweep_marks_its_heatmaps_partial(tmp_path, capsys, monkeypatch):
+    """A sweep interrupted after one of two runs draws its heatmaps from that one: sweep.json says it is not
+    complete and how many runs are missing, and the message says the heatmaps above are partial (it said "run the
+    same command to go on and write the heatmaps" just after writing them, and sweep.json did not tell)."""
+    real = ex.run_journaled
+
+    def after_one(journal, specs, **kwargs):
+        real(journal, specs[:1], **kwargs)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ex, "run_journaled", after_one)
+    out = tmp_path / "s"
+    assert experiment("sweep", "--out", out, "--points", "0,1", *TINY) == 130
+    captured = capsys.readouterr()
+    assert "(1 record; 1 of the 2 runs still missing)" in captured.out
+    assert (f"sweep: interrupted; 1 finished run kept in {out / 'sweep.jsonl'}, the heatmaps above drawn from them "
+            "(run the same command to go on and draw them in full)") in captured.err
+    data = json.loads((out / "sweep.json").read_text())
+    assert data["complete"] is False and data["missing_runs"] == 1
+
+
+def test_seeds_past_the_largest_and_more_workers_than_cores_are_told(tmp_path, capsys, monkeypatch):
+    """Run i of --runs N uses seed + i: a last seed past 2^32 - 1 is refused (it ran silently); a pool of more
+    processes than cores gets a note."""
+    assert experiment("table", "--out", tmp_path / "a", "--seed", 2**32 - 1, "--runs", 2, *TINY) == 2
+    assert "the last run's seed, 4294967296, is past the largest, 4294967295" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists()
+    import os
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    assert experiment("table", "--out", tmp_path / "b", "--policies", "fixed-middle", "--workers", 8, *TINY) == 0
+    assert "note: --workers 8 is more than the 2 core(s) this process may use: beyond 2 the runs only compete " \
+           "for them" in capsys.readouterr().out

@@ -25,7 +25,7 @@ import time
 
 from . import presets
 from .cli_types import integer, path
-from .experiment_cli import _add_run_flags, other_kind
+from .experiment_cli import _add_run_flags, other_kind, workers_note
 
 _PROG = "hemosuction benchmark"
 
@@ -148,6 +148,9 @@ def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> in
     from . import experiment as ex
 
     clock = time.perf_counter()
+    if args.seed + args.runs - 1 > 2**32 - 1:  # run i of --runs N uses seed + i: the last must be a seed too
+        return _fail("run", f"--seed {args.seed} with --runs {args.runs}: the last run's seed, "
+                            f"{args.seed + args.runs - 1}, is past the largest, {2**32 - 1}")
     settings = presets.resolve(args.preset, vars(args))
     try:
         device = ex.ensure_warp(args.device).alias
@@ -175,6 +178,8 @@ def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> in
     note = presets.describe_differences(settings)
     if note:
         print(f"  {note}")
+    if workers_note(args):
+        print(f"  {workers_note(args)}")
     for c, why in plan.not_run.items():
         for p, reason in why.items():
             print(f"  not run: {p} on {c} ({reason})")
@@ -186,8 +191,8 @@ def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> in
                                batch=args.batch, progress=sys.stderr.isatty(),
                                on_record=lambda *a: print(bm.progress_line(*a, volume=volume), flush=True))
     except KeyboardInterrupt:
-        kept = (f"{len(journal)} finished run(s) are kept in {journal.path}" if len(journal) else
-                "no run had finished")
+        n = len(journal)
+        kept = f"{n} finished run{'' if n == 1 else 's'} kept in {journal.path}" if n else "no run had finished"
         print(f"{_PROG} run: interrupted; {kept} (run the same command to go on and write the summary)",
               file=sys.stderr)
         return 130

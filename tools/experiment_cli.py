@@ -209,6 +209,10 @@ def _fail(command: str, message: str) -> int:
 
 def _setup(command: str, args):
     """Settings and the Warp device alias, or an exit status."""
+    last = args.seed + getattr(args, "runs", 1) - 1
+    if last > 2**32 - 1:  # run i of --runs N uses seed + i: the last must be a seed too
+        return None, _fail(command, f"--seed {args.seed} with --runs {args.runs}: the last run's seed, {last}, is "
+                                    f"past the largest, {2**32 - 1}")
     settings = presets.resolve(args.preset, vars(args))
     from .experiment import ensure_warp
 
@@ -219,6 +223,18 @@ def _setup(command: str, args):
             raise
         return None, _fail(command, exc.code.removeprefix("hemosuction: "))
     return settings, device.alias
+
+
+def workers_note(args) -> str | None:
+    """A note when a local pool is asked for more processes than this machine has cores (each run is one
+    process; beyond the cores they only compete: 64 on 2 cores took 33 s against 5 s one after another)."""
+    import os
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if args.backend == "pool" and args.workers > cores:
+        return (f"note: --workers {args.workers} is more than the {cores} core(s) this process may use: beyond "
+                f"{cores} the runs only compete for them")
+    return None
 
 
 def _scene_ref(text: str) -> str:
@@ -352,6 +368,8 @@ def _table_in(args: argparse.Namespace) -> int:
     note = presets.describe_differences(settings)
     if note:
         print(f"  {note}")
+    if workers_note(args):
+        print(f"  {workers_note(args)}")
     for p, why in not_run.items():
         print(f"  not run: {p} ({why})")
     seeded = [p for p in policies if p in ("mpc", "mpc-global")]
@@ -434,6 +452,8 @@ def _sweep_in(args: argparse.Namespace) -> int:
     note = presets.describe_differences(settings)
     if note:
         print(f"  {note}")
+    if workers_note(args):
+        print(f"  {workers_note(args)}")
     if journal.dropped:
         print(f"  dropped {journal.dropped} incomplete line(s) from {journal.path}")
     interrupted = False
@@ -444,16 +464,23 @@ def _sweep_in(args: argparse.Namespace) -> int:
                                     on_record=lambda *a: print(ex.report_line(*a), flush=True), batch=args.batch)
     except KeyboardInterrupt:
         interrupted = True
-        print(f"{_PROG} sweep: interrupted; {_kept(len(journal), journal.path, 'the heatmaps')}", file=sys.stderr)
     except ex.BackendError as exc:  # Ray did not start or connect after all
         return _fail("sweep", str(exc))
     _print_failures(progress.failed)
+    missing = sum(s.key not in journal for s in specs)
     if len(journal):
-        ex.write_sweep(args.out, journal, extra={"preset": args.preset})
-        print(f"  wrote {args.out / 'sweep.json'} ({len(journal)} records) and "
+        # Those of an interrupted or partly failed sweep say so: "complete" false, and how many runs are missing.
+        ex.write_sweep(args.out, journal, extra={"preset": args.preset, "complete": missing == 0,
+                                                 "missing_runs": missing})
+        print(f"  wrote {args.out / 'sweep.json'} ({len(journal)} record{'' if len(journal) == 1 else 's'}"
+              + (f"; {missing} of the {len(specs)} runs still missing" if missing else "") + ") and "
               + ", ".join(str(args.out / name) for _, name, _ in ex.HEATMAPS)
               + f"   ({time.perf_counter() - clock:.1f} s)")
     if interrupted:
+        print(f"{_PROG} sweep: interrupted; "
+              + (f"{len(journal)} finished run{'' if len(journal) == 1 else 's'} kept in {journal.path}, the "
+                 "heatmaps above drawn from them (run the same command to go on and draw them in full)"
+                 if len(journal) else "no run had finished (run the same command to start again)"), file=sys.stderr)
         return 130
     return 1 if progress.failed else 0
 
