@@ -232,9 +232,9 @@ def build_scene(description: SceneDescription) -> Scene:
     try:
         return _build_scene(description)
     except SceneError as exc:
-        if not description.layer_notes:
+        if not description.refusal_notes:
             raise
-        raise SceneError(f"{exc}; note: {'; '.join(description.layer_notes)}") from None
+        raise SceneError(f"{exc}; note: {'; '.join(description.refusal_notes)}") from None
 
 
 def _build_scene(description: SceneDescription) -> Scene:

@@ -219,9 +219,9 @@ class SceneDescription:
     """The layer files the stage composed, its root layer first (absolute paths)."""
     warnings: list[str] = field(default_factory=list)
     """Composition problems let through (``allow_composition_errors``), in the loader's message format."""
-    layer_notes: list[str] = field(default_factory=list)
-    """Composed layers whose units or up axis differ from the stage's (also among ``warnings``): added to a
-    refusal, as the likely cause of a box or point that does not fit."""
+    refusal_notes: list[str] = field(default_factory=list)
+    """What may explain a box or point that does not fit, added to a refusal (also among ``warnings``): composed
+    layers whose units or up axis differ from the stage's, and animation read at its earliest time sample."""
     landmark_points: list[tuple[str, str, np.ndarray]] = field(default_factory=list)
     """Every landmark's points for the checks' messages: (prim path, attribute, points [cm] (k, 3))."""
     emitter_path: str = "/Emitter"

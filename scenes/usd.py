@@ -15,14 +15,15 @@ The schema (DESIGN §6), as this loader reads it. Lengths are in stage units unl
 * ``"tissue"`` / ``"obstacle"``: ``UsdGeom.Mesh`` prims (at least one tissue). World transforms are
   honoured, polygons of any size are triangulated (fanned, or cut into ears where the fan would hold a flat
   triangle: an n-gon through its edges' midpoints; so they must be planar), exactly coincident points are
-  merged, ``orientation = "leftHanded"`` and mirroring transforms are respected; the points are the surface
-  (a ``subdivisionScheme`` other than ``"none"`` is not applied: the control cage is taken, with a warning where
-  one is authored; ``visibility`` does not matter: a hidden mesh still collides). Each mesh must be watertight:
-  every edge is shared by exactly two faces that run it in opposite directions. Each closed shell of a mesh that
-  is inside-out is turned outward (a shell inside another, facing inward, is a void and stays). All tissue and obstacle meshes are united (manifold3d) into
-  one watertight, outward-facing collision solid; each obstacle's axis-aligned bounds go to
-  ``Scene.obstacle_boxes``. The united solid is checked: watertight and outward, its bounds those of the meshes,
-  its volume between the largest mesh's and their sum.
+  merged, ``orientation = "leftHanded"`` and mirroring transforms are respected; faces in ``holeIndices`` are
+  left out, as USD leaves them; the points are the surface (a ``subdivisionScheme`` other than ``"none"`` is not
+  applied: the control cage is taken, with a warning where one is authored; ``visibility`` does not matter: a
+  hidden mesh still collides). Each mesh must be watertight: every edge is shared by exactly two faces that run it
+  in opposite directions. Each closed shell of a mesh that is inside-out is turned outward (a shell inside another,
+  facing inward, is a void and stays). All tissue and obstacle meshes are united (manifold3d) into one watertight,
+  outward-facing collision solid; each obstacle's axis-aligned bounds go to ``Scene.obstacle_boxes``. The united
+  solid is checked: watertight and outward, its bounds those of the meshes, its volume between the largest mesh's
+  and their sum.
 * ``"solid"``: optional, at most one ``UsdGeom.Mesh``: the collision solid itself, already united (the built-in
   stages carry one, so that their walls do not depend on the boolean library's version). When present it is used
   as it stands (triangulated, points neither merged nor reordered; it must be watertight, consistently oriented,
@@ -410,6 +411,16 @@ def _read_mesh(reader: _StageReader, prim, role: str) -> MeshPart:
         )
     if len(indices) and (indices.min() < 0 or indices.max() >= len(local)):
         raise scene_error(file, path, "faceVertexIndices", f"an index is outside the {len(local)} points")
+    holes = reader.array(prim, "holeIndices", "int")
+    if holes is not None and len(holes):  # faces USD leaves out of the surface: so does the loader
+        if holes.min() < 0 or holes.max() >= len(counts):
+            raise scene_error(file, path, "holeIndices", f"an index is outside the {len(counts)} faces")
+        keep = np.ones(len(counts), dtype=bool)
+        keep[holes] = False
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        indices = np.concatenate([indices[s : s + c] for s, c, k in zip(starts, counts, keep) if k] or
+                                 [np.zeros(0, dtype=indices.dtype)])
+        counts = counts[keep]
     world, mirrored = reader.world_points(prim, local)
     if mirrored != (orientation == "leftHanded"):  # reverse every polygon so that counter-clockwise faces outward
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
@@ -718,7 +729,7 @@ def _layer_unit_notes(stage) -> list[str]:
     return notes
 
 
-def _animation_notes(stage, file: str, paths: list[str]) -> list[str]:
+def _animation_notes(stage, paths: list[str]) -> list[str]:
     """One warning if what the scene reads (the role prims and the transforms above them) is animated: a scene is
     one still pose, read at each value's earliest time sample."""
     seen: set[str] = set()
@@ -730,9 +741,9 @@ def _animation_notes(stage, file: str, paths: list[str]) -> list[str]:
                 for attr in prim.GetAuthoredAttributes():
                     times = attr.GetTimeSamples()
                     if len(times) > 1:
-                        return [f"{file}: <{prim.GetPath()}> {attr.GetName()} is animated ({len(times)} time samples, "
-                                f"{times[0]:g} … {times[-1]:g}): a scene is one still pose, so every value is read at "
-                                f"its earliest time sample ({times[0]:g} here)"]
+                        return [f"<{prim.GetPath()}> {attr.GetName()} is animated ({len(times)} time samples, "
+                                f"{times[0]:g} … {times[-1]:g}): a scene is one still pose, so every value is read "
+                                f"at its earliest time sample ({times[0]:g} here)"]
             prim = prim.GetParent()
     return []
 
@@ -852,10 +863,10 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
         else:
             why = f"the prim has no {ROLE_ATTR}, so it takes no part"
         notes.append(f"{file}: <{prim.GetPath()}> {attr_name}: not read here, ignored ({why})")
-    layer_notes = _layer_unit_notes(stage)
-    notes += [f"{file}: {n}" for n in layer_notes] + _animation_notes(
-        stage, file, [m.prim_path for m in meshes + solids] + [str(p.GetPath()) for ps in points.values() for p in ps]
+    refusal_notes = _layer_unit_notes(stage) + _animation_notes(
+        stage, [m.prim_path for m in meshes + solids] + [str(p.GetPath()) for ps in points.values() for p in ps]
         + [str(c.GetPath()) for c in cameras] + path_prims)
+    notes += [f"{file}: {n}" for n in refusal_notes]
     for part in meshes + solids:
         scheme = UsdGeom.Mesh(stage.GetPrimAtPath(part.prim_path)).GetSubdivisionSchemeAttr()
         if scheme.HasAuthoredValue() and scheme.Get() != "none":
@@ -869,7 +880,7 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
     return SceneDescription(
         name=name,
         warnings=notes,
-        layer_notes=layer_notes,
+        refusal_notes=refusal_notes,
         meshes=meshes,
         solid=solids[0] if solids else None,
         emitter=emitter,

@@ -1029,6 +1029,48 @@ def test_what_the_loader_reads_otherwise_than_a_viewer_shows_is_named(case1_file
                in w for w in warnings), warnings
 
 
+def test_faces_in_hole_indices_are_left_out_as_usd_leaves_them(case1_file, tmp_path):
+    """A face listed in ``holeIndices`` is not part of the surface in USD: an extra copy of a face marked so leaves
+    the obstacle as it was (it was refused as not watertight, 3 faces on an edge), and marking one of its own faces
+    a hole opens it (it loaded closed)."""
+
+    def edit(stage, extra: bool):
+        _drop_solid(stage)
+        mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/Cavity/Obstacle"))
+        counts = list(mesh.GetFaceVertexCountsAttr().Get())
+        indices = list(mesh.GetFaceVertexIndicesAttr().Get())
+        if extra:
+            mesh.GetFaceVertexCountsAttr().Set(counts + [counts[0]])
+            mesh.GetFaceVertexIndicesAttr().Set(indices + indices[: counts[0]][::-1])
+            mesh.GetHoleIndicesAttr().Set([len(counts)])
+        else:
+            mesh.GetHoleIndicesAttr().Set([0])
+
+    plain = scenes.load(edited(case1_file, tmp_path, _drop_solid, "plain.usda"))
+    extra = scenes.load(edited(case1_file, tmp_path, lambda st: edit(st, True), "extra.usda"))
+    assert extra.solid_hash == plain.solid_hash
+    with pytest.raises(scenes.SceneError, match="</Cavity/Obstacle> faceVertexIndices: not watertight"):
+        scenes.load(edited(case1_file, tmp_path, lambda st: edit(st, False), "open.usda"))
+
+
+def test_a_refusal_of_an_animated_stage_says_which_pose_was_read(case1_file, tmp_path):
+    """The tissue's transform animated, its earliest sample 20 cm up (a rest pose before startTimeCode): the
+    refusal of the empty domain adds that the stage was read at that sample."""
+
+    def edit(stage):
+        _drop_solid(stage)
+        stage.GetPrimAtPath("/Cavity").RemoveProperty("hemosuction:domainMin")
+        stage.GetPrimAtPath("/Cavity").RemoveProperty("hemosuction:domainMax")
+        op = UsdGeom.Xformable(stage.GetPrimAtPath("/Cavity/Tissue")).AddTranslateOp()
+        op.Set(Gf.Vec3d(0, 20, 0), 0.0)
+        op.Set(Gf.Vec3d(0, 0, 0), 1.0)
+
+    with pytest.raises(scenes.SceneError, match=re.escape(
+            "; note: </Cavity/Tissue> xformOp:translate is animated (2 time samples, 0 … 1): a scene is one still "
+            "pose, so every value is read at its earliest time sample (0 here)")):
+        scenes.load(edited(case1_file, tmp_path, edit))
+
+
 def test_an_empty_derived_domain_names_what_it_came_from(case1_file, tmp_path):
     """With no domain authored, a y_goal below the tissue leaves the derived domain empty: the refusal names
     y_goal and where each bound came from (it named hemosuction:domainMin, which nobody wrote)."""

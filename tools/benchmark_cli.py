@@ -167,8 +167,7 @@ def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> in
     except SceneError as exc:
         return _fail("run", f"a cavity's stage in {args.out / bm.CAVITY_FOLDER} does not load: {exc}")
     journal = plan.journal
-    where = (f"Ray at {args.address}" if args.address else "a local Ray instance") if args.backend == "ray" else (
-        f"a pool of {args.workers} processes" if args.workers > 1 else "this process")
+    where = ex.where_runs(args.backend, args.address, args.workers, plan.todo)
     n_cav, n_pol = len(plan.cavities), len(policies)
     print(f"{_PROG} run: suite {args.suite}, {n_cav} {'cavity' if n_cav == 1 else 'cavities'} × {n_pol} "
           f"{'policy' if n_pol == 1 else 'policies'} × "

@@ -324,6 +324,15 @@ def execute(specs: Iterable[RunSpec], *, backend: str = "pool", workers: int = 1
     raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
 
 
+def where_runs(backend: str, address: str | None, workers: int, todo: int) -> str:
+    """Where ``execute`` runs ``todo`` runs, as the commands' headers say it (a pool has at most one process a
+    run)."""
+    if backend == "ray":
+        return f"Ray at {address}" if address else "a local Ray instance"
+    size = min(workers, max(todo, 1))
+    return f"a pool of {size} processes" if size > 1 else "this process"
+
+
 def _run_inline(task, progress: bool):
     if not progress:
         return _run_safely(task)
@@ -383,7 +392,8 @@ def check_backend(backend: str, address: str | None) -> None:
             import grpc  # noqa: F401  (what Ray's client needs beyond ray itself)
         except ImportError:
             raise BackendError(f"--address {address}: a ray:// address needs Ray's client (pip install "
-                               "\"ray[client]\"), or give the head's HOST:PORT (its GCS, port 6379 by default)") from None
+                               "\"ray[client]\"), or give the head's HOST:PORT (its GCS, port 6379 by "
+                               "default)") from None
     try:
         socket.create_connection((host, int(port)), timeout=RAY_CONNECT_TIMEOUT).close()
     except OSError as exc:
@@ -853,10 +863,9 @@ def stderr(message: str) -> None:
 
 
 __all__ = [
-    "BACKENDS", "BackendError", "HEATMAPS", "METRICS", "POLICY_LABELS", "RECORD_KEYS", "SWEEP_SCENE", "Journal", "JournalError",
-    "Progress", "RunSpec", "applicable_policies", "check_backend", "comparable", "ensure_warp", "execute", "failure_text",
-    "format_table",
-    "journal_config", "parse_points", "point_summary", "report_line", "run_journaled", "run_policy", "run_spec",
-    "summarize", "summarize_table", "sweep_scene", "sweep_specs", "table_specs", "write_sweep", "write_table",
-    "write_table_csv",
+    "BACKENDS", "BackendError", "HEATMAPS", "Journal", "JournalError", "METRICS", "POLICY_LABELS", "Progress",
+    "RECORD_KEYS", "RunSpec", "SWEEP_SCENE", "applicable_policies", "check_backend", "comparable", "ensure_warp",
+    "execute", "failure_text", "format_table", "journal_config", "parse_points", "point_summary", "report_line",
+    "run_journaled", "run_policy", "run_spec", "summarize", "summarize_table", "sweep_scene", "sweep_specs",
+    "table_specs", "where_runs", "write_sweep", "write_table", "write_table_csv",
 ]

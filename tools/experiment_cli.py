@@ -359,8 +359,7 @@ def _table_in(args: argparse.Namespace) -> int:
     seeds = [args.seed + r for r in range(args.runs)]
     specs = ex.table_specs(ref, policies, settings, seeds, device)
 
-    where = (f"Ray at {args.address}" if args.address else "a local Ray instance") if args.backend == "ray" else (
-        f"a pool of {args.workers} processes" if args.workers > 1 else "this process")
+    where = ex.where_runs(args.backend, args.address, args.workers, sum(s.key not in journal for s in specs))
     print(f"{_PROG} table: scene {scene.name}, {len(policies)} {'policy' if len(policies) == 1 else 'policies'} × "
           f"{len(seeds)} seed(s) {seeds[0]}…{seeds[-1]} on {where}, device {device}, preset {args.preset}; "
           f"{settings['warmup']} warm-up + "
@@ -444,8 +443,7 @@ def _sweep_in(args: argparse.Namespace) -> int:
         return _fail("sweep", str(exc))
     specs = ex.sweep_specs(points, args.runs, settings, args.seed, device)
     todo = sum(s.key not in journal for s in specs)
-    where = (f"Ray at {args.address}" if args.address else "a local Ray instance") if args.backend == "ray" else (
-        f"a pool of {args.workers} processes" if args.workers > 1 else "this process")
+    where = ex.where_runs(args.backend, args.address, args.workers, todo)
     print(f"{_PROG} sweep: MPC at {len(points)} wall emitter(s) × {args.runs} seed(s) = {len(specs)} runs, "
           f"{len(specs) - todo} already in {journal.path}; {todo} to run on {where}, device {device}, preset "
           f"{args.preset}; {settings['warmup']} warm-up + {settings['steps']} control steps", flush=True)
