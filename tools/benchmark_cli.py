@@ -25,7 +25,7 @@ import time
 
 from . import presets
 from .cli_types import integer, path
-from .experiment_cli import _add_run_flags, other_kind, workers_note
+from .experiment_cli import _add_run_flags, add_backend_flags, other_kind, workers_note
 
 _PROG = "hemosuction benchmark"
 
@@ -33,8 +33,6 @@ _PROG = "hemosuction benchmark"
 def register(subparsers) -> None:
     """Add the ``benchmark`` subcommand with ``run`` and ``report``."""
     from hemosuction.mpc import POLICY_NAMES
-
-    from .experiment import BACKENDS
 
     parser = subparsers.add_parser(
         "benchmark", help="score policies on a suite of procedural cavities: residuals, wins, plots, a report",
@@ -74,15 +72,7 @@ def register(subparsers) -> None:
     r.add_argument("--out", type=path, required=True, metavar="DIR", help="output folder (created)")
     r.add_argument("--cavities", default=None, metavar="C,…", help="only these cavities of the suite (default all)")
     r.add_argument("--runs", type=integer(1), default=1, metavar="N", help="seeds per cavity and policy (default 1)")
-    r.add_argument("--workers", type=integer(1), default=1, metavar="W",
-                   help="pool: processes at once (default 1: in this process); ray without --address: CPUs of the "
-                        "local Ray instance")
-    r.add_argument("--backend", default="pool", choices=BACKENDS,
-                   help="pool: a local process pool (default); ray: Ray tasks, one CPU each")
-    r.add_argument("--address", default=None, metavar="ADDR",
-                   help="Ray cluster address for ray.init: auto, HOST:PORT (the head's, 6379 by default) or "
-                        "ray://HOST:10001 (needs \"ray[client]\"); default: a local Ray instance (every node "
-                        "needs hemosuction installed and DIR on a shared file system)")
+    add_backend_flags(r, nodes_need="hemosuction installed and DIR on a shared file system")
     r.add_argument("--batch", type=integer(1, 1024), default=1, metavar="B",
                    help="MPC seeds of one cavity simulated together as the worlds of one model (default 1); the "
                         "records are those of the runs alone")

@@ -39,8 +39,9 @@ def _help(name: str, text: str) -> str:
     return f"{text} (" + (f"default {paper}" if paper == quick else f"paper {paper}, quick {quick}") + ")"
 
 
-def _add_backend_flags(p: argparse.ArgumentParser) -> None:
-    """--workers, --backend, --address: where the runs go (``tools.experiment.execute``)."""
+def add_backend_flags(p: argparse.ArgumentParser, nodes_need: str = "hemosuction installed") -> None:
+    """--workers, --backend, --address: where the runs go (``tools.experiment.execute``); ``nodes_need``: what
+    every Ray node needs, as the help says it."""
     from .experiment import BACKENDS
 
     p.add_argument("--workers", type=integer(1), default=1, metavar="W",
@@ -50,8 +51,8 @@ def _add_backend_flags(p: argparse.ArgumentParser) -> None:
                    help="pool: a local process pool (default); ray: Ray tasks, one CPU each")
     p.add_argument("--address", default=None, metavar="ADDR",
                    help="Ray cluster address for ray.init: auto, HOST:PORT (the head's, 6379 by default) or "
-                        "ray://HOST:10001 (needs \"ray[client]\"); default: a local Ray instance (every node needs "
-                        "hemosuction installed)")
+                        f"ray://HOST:10001 (needs \"ray[client]\"); default: a local Ray instance (every node needs "
+                        f"{nodes_need})")
 
 
 def _add_run_flags(parser: argparse.ArgumentParser) -> None:
@@ -108,7 +109,7 @@ def register(subparsers) -> None:
     t.add_argument("--policies", default="all", metavar="P,…",
                    help=f"comma list of policies (default: the paper's five, those the scene supports): "
                    f"{', '.join(POLICY_NAMES)}")
-    _add_backend_flags(t)
+    add_backend_flags(t)
     t.add_argument("--batch", type=integer(1, 1024), default=1, metavar="B",
                    help="MPC seeds simulated together as the worlds of one model (default 1). On a GPU a batch of "
                         "8–16 costs little more than one run; the records are those of the runs alone")
@@ -194,7 +195,7 @@ def register(subparsers) -> None:
     s.add_argument("--out", type=path, required=True, metavar="DIR", help="output folder (created)")
     s.add_argument("--points", default="all", metavar="all|N|i,j,k", help="which wall emitters (default all)")
     s.add_argument("--runs", type=integer(1), default=1, metavar="R", help="seeds per point (default 1)")
-    _add_backend_flags(s)
+    add_backend_flags(s)
     s.add_argument("--batch", type=integer(1, 1024), default=1, metavar="B",
                    help="runs (points and seeds) simulated together as the worlds of one model (default 1). On a "
                         "GPU a batch of 8–16 costs little more than one run; the records are those of the runs alone")
