@@ -66,7 +66,10 @@ def _ear_clip(polygon: np.ndarray, vertices: np.ndarray) -> np.ndarray:
     ear left (self-intersecting, or all in line) falls back to the fan of what is left."""
     p = vertices[polygon]
     normal = np.sum(np.cross(p - p.mean(axis=0), np.roll(p, -1, axis=0) - p.mean(axis=0)), axis=0)  # Newell
-    n = normal / max(np.linalg.norm(normal), 1e-300)
+    size = float(np.ptp(p, axis=0).max())
+    if not np.linalg.norm(normal) > FLAT * size**2:  # no area at all (every point in line): its fan, as it is
+        return polygon[np.asarray([(0, k, k + 1) for k in range(1, len(polygon) - 1)], dtype=np.int64)]
+    n = normal / np.linalg.norm(normal)
     u = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
     u /= np.linalg.norm(u)
     q = np.stack([p @ u, p @ np.cross(n, u)], axis=1)  # counter-clockwise, seen along -n

@@ -390,6 +390,14 @@ def test_an_ngon_with_points_in_line_is_triangulated_without_flat_triangles():
     assert np.linalg.norm(np.cross(b - a, c - a), axis=1).min() > 1e-6
     # A polygon with nothing in line keeps its fan (every mesh that loaded before loads the same).
     assert triangulate(np.array([4]), np.array([0, 1, 2, 3]), corners).tolist() == [[0, 1, 2], [0, 2, 3]]
+    # One with every point in line has no plane to cut ears in: its fan, without a word of numpy's (the loader
+    # then refuses the mesh as enclosing no volume or not closed).
+    line = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]], dtype=float)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert triangulate(np.array([4]), np.arange(4), line).tolist() == [[0, 1, 2], [0, 2, 3]]
 
 
 @pytest.mark.parametrize("inner, volume", [
