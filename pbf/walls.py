@@ -76,8 +76,9 @@ class WallGrid:
         t = np.ascontiguousarray(triangles, dtype=np.int32)
         digest = hashlib.sha256(v.tobytes() + b"|" + t.tobytes()).hexdigest()
         key = (digest, float(cell), float(margin), float(band), device.alias)
-        grid = _CACHE.get(key)
+        grid = _CACHE.pop(key, None)
         if grid is not None:
+            _CACHE[key] = grid  # the most recently used last: the oldest is the one dropped when the cache is full
             return grid
         started = time.perf_counter()
         lo, hi, dims = grid_box(v, cell, margin)
@@ -111,7 +112,7 @@ class WallGrid:
                    build_seconds=time.perf_counter() - started)
         _CACHE[key] = grid
         while len(_CACHE) > _CACHE_SIZE or sum(g.nbytes for g in _CACHE.values()) > CACHE_BYTES:
-            _CACHE.pop(next(iter(_CACHE)))  # the oldest first; the one just built stays
+            _CACHE.pop(next(iter(_CACHE)))  # the least recently used first; the one just built stays
             if len(_CACHE) == 1:
                 break
         return grid

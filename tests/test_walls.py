@@ -383,3 +383,20 @@ def test_a_nozzle_held_inside_tissue_above_the_tool_box_is_counted_and_warned_ab
     data = json.loads((tmp_path / "out.json").read_text())
     assert any("inside the tissue at 11 of 11 steps" in w and "toolMax" in w for w in data["warnings"])
     assert data["variants"][0]["steps_in_tissue"] == 11 and 0.3 < data["variants"][0]["deepest_in_tissue"] < 0.6
+
+
+def test_the_grid_cache_keeps_the_grid_used_last(monkeypatch):
+    """A full cache drops the grid least recently used, not the one built first: case1's grid, used again after
+    another was built, stays when a third comes (dropped by age, case2's model rebuilt it, and two models of one
+    solid held two grids: the test above failed when other tests had filled the cache first)."""
+    import hemosuction.pbf.walls as walls
+
+    monkeypatch.setattr(walls, "_CACHE", {})
+    monkeypatch.setattr(walls, "_CACHE_SIZE", 2)
+    scene = load_builtin("case1")
+    a = Model.from_scene(scene, device="cpu")
+    Model.from_scene(scene, params=SimParams(wall_cell=0.1), device="cpu")
+    assert Model.from_scene(scene, device="cpu").walls is a.walls  # used again: now the most recent
+    Model.from_scene(scene, params=SimParams(wall_cell=0.2), device="cpu")  # a third: the 0.1 grid goes
+    assert Model.from_scene(load_builtin("case2"), device="cpu").walls is a.walls
+    assert len(walls._CACHE) == 2
