@@ -167,8 +167,8 @@ def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> in
     note = presets.describe_differences(settings)
     if note:
         print(f"  {note}")
-    if workers_note(args):
-        print(f"  {workers_note(args)}")
+    if crowded := workers_note(args):
+        print(f"  {crowded}")
     for c, why in plan.not_run.items():
         for p, reason in why.items():
             print(f"  not run: {p} on {c} ({reason})")

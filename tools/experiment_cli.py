@@ -277,14 +277,14 @@ benchmark)."""
 
 def other_kind(folder: Path, kind: str) -> str | None:
     """The kind of experiment (table, sweep, twin, benchmark) whose files ``folder`` holds, if not ``kind``."""
+    import json
+
     for name, marks in FOLDER_KINDS.items():
         path = Path(folder) / name
         if not path.is_file():
             continue
         if marks is None:
             try:
-                import json
-
                 marks = json.loads(path.read_text(encoding="utf-8")).get("kind")
             except (OSError, ValueError, AttributeError):
                 continue
@@ -368,8 +368,8 @@ def _table_in(args: argparse.Namespace) -> int:
     note = presets.describe_differences(settings)
     if note:
         print(f"  {note}")
-    if workers_note(args):
-        print(f"  {workers_note(args)}")
+    if crowded := workers_note(args):
+        print(f"  {crowded}")
     for p, why in not_run.items():
         print(f"  not run: {p} ({why})")
     seeded = [p for p in policies if p in ("mpc", "mpc-global")]
@@ -451,8 +451,8 @@ def _sweep_in(args: argparse.Namespace) -> int:
     note = presets.describe_differences(settings)
     if note:
         print(f"  {note}")
-    if workers_note(args):
-        print(f"  {workers_note(args)}")
+    if crowded := workers_note(args):
+        print(f"  {crowded}")
     if journal.dropped:
         print(f"  dropped {journal.dropped} incomplete line(s) from {journal.path}")
     interrupted = False
