@@ -338,6 +338,26 @@ def test_cli_calibrate_warns_when_it_misses_its_own_images(tmp_path, capsys):
     assert "warning: the calibration misses its own images by up to" in capsys.readouterr().err
 
 
+def test_cli_calibrate_takes_an_image_of_the_empty_cavity_at_0_ml(tmp_path, capsys):
+    """An image of 0 ml among the calibration's (a render's first frame) has no relative error (``null`` in the
+    JSON): the command still ends with exit 0 and its summary, and no traceback (it raised a TypeError after
+    writing the calibration). The empty image fits near 0 ml, so no warning; one given as 0 ml that shows blood is
+    named in a warning."""
+    paths, volumes = _calibration_files(tmp_path)
+    empty, _ = render(0.0, 99)
+    cv2.imwrite(str(tmp_path / "empty.png"), empty)
+    out = tmp_path / "calib.json"
+    assert _cli(["bloodvolume", "calibrate", str(tmp_path / "empty.png"), *paths, "--volumes", "0",
+                 *map(str, volumes), "--pixel-area", str(PIXEL_AREA), "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    printed = json.loads(captured.out)
+    assert printed["relative_error"][0] is None and "Traceback" not in captured.err
+    assert "warning" not in captured.err and out.exists()
+    assert _cli(["bloodvolume", "calibrate", paths[1], *paths, "--volumes", "0", *map(str, volumes),
+                 "--pixel-area", str(PIXEL_AREA), "--out", str(tmp_path / "bad.json")]) == 0
+    assert "cal1.png, given as 0 ml, reads" in capsys.readouterr().err
+
+
 def test_estimate_takes_the_calibration_by_the_flag_run_uses(tmp_path, capsys):
     """``bloodvolume estimate`` takes the calibration as ``--calibration``, the name ``run --observe DIR`` uses, and
     as ``--calib``: the two give the same estimate."""

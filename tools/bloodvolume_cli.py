@@ -161,12 +161,26 @@ def _calibrate(args: argparse.Namespace) -> int:
             return _fail(f"cannot write {args.out!r}: {exc}")
     print(json.dumps({"calibration": str(args.out), "attenuation_per_cm": dict(zip("BGR", calib.attenuation)),
                       "background": dict(zip("BGR", calib.background)), **calib.fit}))
-    errors = [abs(float(e)) for e in calib.fit.get("relative_error", [])]
-    if errors and max(errors) > POOR_FIT:
-        print(f"hemosuction bloodvolume: warning: the calibration misses its own images by up to "
-              f"{100 * max(errors):.0f} % (relative_error above); check the thresholds, the --background image and "
-              "that every image shows blood", file=sys.stderr)
+    for line in _fit_warnings(calib.fit):
+        print(f"hemosuction bloodvolume: warning: {line}", file=sys.stderr)
     return 0
+
+
+def _fit_warnings(fit: dict) -> list[str]:
+    """What a calibration's fit of its own images should make its user check: a relative error above ``POOR_FIT``,
+    and an image of 0 ml (no relative error: ``null``) read as more than ``POOR_FIT`` of the smallest volume given."""
+    volumes, estimated = fit.get("volumes_ml", []), fit.get("estimated_ml", [])
+    errors = [abs(float(e)) for e in fit.get("relative_error", []) if e is not None]
+    lines = []
+    if errors and max(errors) > POOR_FIT:
+        lines.append(f"the calibration misses its own images by up to {100 * max(errors):.0f} % (relative_error "
+                     "above); check the thresholds, the --background image and that every image shows blood")
+    positive = [v for v in volumes if v > 0]
+    for name, v, e in zip(fit.get("images") or [f"image {k + 1}" for k in range(len(volumes))], volumes, estimated):
+        if v == 0 and positive and abs(e) > POOR_FIT * min(positive):
+            lines.append(f"{name}, given as 0 ml, reads {e:.3g} ml (the smallest volume given is "
+                         f"{min(positive):.3g} ml); check the thresholds and the --background image")
+    return lines
 
 
 def _estimate(args: argparse.Namespace) -> int:
