@@ -49,6 +49,28 @@ def test_render_writes_a_frame_a_mask_and_a_depth_every_k_steps(rendered):
     assert not list(out.rglob(".*tmp*"))  # nothing left under a temporary name
 
 
+def test_frames_keep_t0s_grid_when_the_warm_up_is_not_a_multiple_of_every(tmp_path, capsys):
+    """A warm-up of 23 steps, a frame every 10: the frames are at 0, then 3, 13, 23 (t0), 33, 43, so that a run
+    correcting every 10 steps finds a frame at each of its corrections (counted from step 0 they were at 0, 10, 20,
+    30, 40, 43: none at t0, and ``run --observe`` refused the folder). ``--control-only`` starts at t0."""
+    from hemosuction.tools.render import frame_steps
+
+    assert frame_steps(23, 33, 10) == [0, 3, 13, 23, 33]
+    assert frame_steps(23, 40, 10, first=23) == [23, 33, 40]
+    assert frame_steps(40, 50, 10) == [0, 10, 20, 30, 40, 50]
+    out = tmp_path / "frames"
+    flags = [*FLAGS[:2], "--warmup", "23", "--steps", "20", *FLAGS[6:]]
+    assert main(["render", "--scene", "case1", "--out", str(out), *flags]) == 0
+    assert "(6 frames)" in capsys.readouterr().out
+    info = json.loads((out / "render.json").read_text())
+    assert [f["step"] for f in info["frames"]] == [0, 3, 13, 23, 33, 43]
+    assert main(["run", "--scene", "case1", "--observe", str(out), "--correct-every", "10", "--json",
+                 str(tmp_path / "run.json"), *flags[:6], "--iterations", "1", "--start-samples", "0",
+                 "--device", "cpu"]) == 0
+    steps = [c["step"] for c in json.loads((tmp_path / "run.json").read_text())["observe"]["corrections"]]
+    assert steps == [0, 10]  # t0's and the one 10 steps later (none after the last step)
+
+
 def test_the_view_holds_the_blood_that_was_emitted(rendered):
     """All of case1's blood lies in the default camera's view: the volume the images hold is the particles'."""
     out, info = rendered

@@ -20,8 +20,8 @@ A pixel is blood in the **mask** where D > ``pbf.camera.MASK_DEPTH``. ``volume(d
 (``CameraView.pixel_area``), which a frame's ground truth records for checking a volume estimate
 (``hemosuction bloodvolume``).
 
-``render_run`` runs an episode (``mpc.Episode``) and calls a writer at step 0, every ``every`` steps and at the
-last step; ``hemosuction render`` (``tools.render_cli``) writes its frames, masks and ``render.json``.
+``render_run`` runs an episode (``mpc.Episode``) and calls a writer at step 0, at t0 and every ``every`` steps before
+and after it, and at the last step (``frame_steps``); ``hemosuction render`` (``tools.render_cli``) writes its frames, masks and ``render.json``.
 """
 
 from __future__ import annotations
@@ -129,10 +129,21 @@ class FrameRenderer:
         return out
 
 
+def frame_steps(warmup: int, total: int, every: int, first: int = 0) -> list[int]:
+    """The steps ``render_run`` writes a frame at, counted from the start of the warm-up: ``first`` (0, or t0 =
+    ``warmup`` for the control steps only), t0 and every ``every`` steps before and after it from ``first`` on, and
+    the last step ``total``. The warm-up's frames keep t0's step grid, so that a run correcting every multiple of
+    ``every`` finds a frame at each of its corrections whatever the warm-up's length (counted from step 0, a warm-up
+    that is not a multiple of ``every`` left no frame at t0)."""
+    if every < 1:
+        raise ValueError(f"render every: expected a whole number of steps ≥ 1, got {every!r}")
+    return sorted({s for s in range(first, total + 1) if (s - warmup) % every == 0} | {first, total})
+
+
 def render_run(episode, renderer: FrameRenderer, write: Callable[[dict], None], *, every: int = 10,
                stop: Callable[[], bool] | None = None, first: int = 0) -> dict:
-    """Run ``episode`` (its warm-up, then its first variant) and hand ``write`` a frame record at step ``first``
-    (0, or the warm-up's length: t0), every ``every`` steps after it and at the last step: ``{"step", "phase",
+    """Run ``episode`` (its warm-up, then its first variant) and hand ``write`` a frame record at each of
+    ``frame_steps`` (``first``: 0, or the warm-up's length t0 for the control steps only): ``{"step", "phase",
     "depth", "frame", "mask", "volume_ml", "particles", "particles_seen", "nozzle"}``. ``stop()`` True ends the run
     at the next step (the returned dict says ``interrupted``). ``particles`` counts the blood in the cavity,
     ``particles_seen`` the particles the tissue does not hide from the camera (some may lie outside the image, so
@@ -141,12 +152,11 @@ def render_run(episode, renderer: FrameRenderer, write: Callable[[dict], None], 
     step simulated, counted from the start of the warm-up, and its phase)."""
     from hemosuction.mpc import Interrupted
 
-    if every < 1:
-        raise ValueError(f"render every: expected a whole number of steps ≥ 1, got {every!r}")
+    warmup = episode.settings.warmup
+    last = warmup + (episode.settings.steps if episode.policies else 0)
+    steps = set(frame_steps(warmup, last, every, first))
     written = {"frames": 0}
     nozzle_start = np.asarray(episode.scene.suction.start, dtype=float)
-
-    last = episode.settings.warmup + (episode.settings.steps if episode.policies else 0)
 
     def record(step: int, phase: str, state, nozzle) -> None:
         depth = renderer.depth(state)
@@ -163,7 +173,7 @@ def render_run(episode, renderer: FrameRenderer, write: Callable[[dict], None], 
     def observer(r) -> None:
         step = r.step + 1
         reached["step"], reached["phase"] = step, r.phase
-        if step >= first and ((step - first) % every == 0 or step == last):
+        if step in steps:
             record(step, r.phase, r.state, r.nozzle)
 
     interrupted = False
@@ -182,4 +192,4 @@ def render_run(episode, renderer: FrameRenderer, write: Callable[[dict], None], 
             "policy": episode.policies[0].name if episode.policies else None, "variants": len(episode.policies)}
 
 
-__all__ = ["AMBIENT", "FrameRenderer", "NOZZLE_RADIUS", "TOOL_RGB", "VOID_RGB", "render_run", "surface_normals"]
+__all__ = ["AMBIENT", "FrameRenderer", "frame_steps", "NOZZLE_RADIUS", "TOOL_RGB", "VOID_RGB", "render_run", "surface_normals"]

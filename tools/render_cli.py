@@ -57,7 +57,8 @@ def register(subparsers) -> None:
         epilog=(
             "writes: frames/frame_SSSSS.png, masks/mask_SSSSS.png, depth/depth_SSSSS.npy (SSSSS: the step),\n"
             "empty.png, pixel_area.npy and render.json (written last: camera, colour model, settings, per frame the\n"
-            "volume the view holds [ml]); the last step is always rendered. Frames for 'hemosuction bloodvolume\n"
+            "volume the view holds [ml]); frames at step 0, at t0 (--warmup) and every --every steps before and after it (a\n"
+            "run correcting every multiple of --every finds its frames), and at the last step. Frames for 'hemosuction bloodvolume\n"
             "curve': --control-only (from t0, when the suction starts)\n\n"
             "example (about a minute on a 2-core CPU):\n"
             "  hemosuction render --scene case1 --policy fixed-middle --out out/frames"
@@ -151,7 +152,7 @@ def _execute(args, settings: dict, scene, camera, folder: Path, device, stop, cl
 
     from .interrupts import EXIT_INTERRUPTED
     from .outputs import atomic_path, write_image, write_json
-    from .render import AMBIENT, FrameRenderer, render_run
+    from .render import AMBIENT, FrameRenderer, frame_steps, render_run
     from .run_cli import _versions
 
     episode = Episode(scene, args.policy, EpisodeSettings.from_dict(settings), device=device)
@@ -159,7 +160,7 @@ def _execute(args, settings: dict, scene, camera, folder: Path, device, stop, cl
     rows, cols = renderer.shape
     total = settings["warmup"] + settings["steps"]
     first = settings["warmup"] if args.control_only else 0
-    count = len(set(range(first, total + 1, args.every)) | {first, total})
+    count = len(frame_steps(settings["warmup"], total, args.every, first))
     print(f"render {scene.name} with {args.policy}: {cols} x {rows} pixels every {args.every} steps "
           f"({count} frame{'s' if count != 1 else ''}), {'the stage' if scene.camera is not None else 'the default'} "
           "camera", flush=True)
