@@ -154,6 +154,27 @@ def test_a_wait_for_a_frame_cut_by_ctrl_c_is_recorded_as_stopped(render):
     assert len(result.nozzle_path) == 11  # the loop ended after that step
 
 
+def test_ctrl_c_while_t0s_frame_is_awaited_ends_the_run_before_its_control_steps(render):
+    """A stop while the frame at t0 is awaited (the warm-up done) ends the run there: ``Interrupted`` in the warm-up
+    after all of its steps, no control step run (it ran one, and the JSON said "control after 1 step")."""
+    from hemosuction.mpc import EpisodeSettings, Interrupted, run_observed
+    from hemosuction.scenes import resolve
+
+    folder = FrameFolder(render)
+    stopped, calls = [False], []
+
+    def frames(step):
+        calls.append(step)
+        stopped[0] = True
+        return None
+
+    with pytest.raises(Interrupted) as caught:
+        run_observed(resolve("case1"), frames, "masks", EpisodeSettings(warmup=40, steps=20, iterations=2, horizon=3,
+                     start_samples=0), policy="fixed-middle", camera=folder.camera, device="cpu",
+                     stop=lambda: stopped[0])
+    assert (caught.value.phase, caught.value.steps) == ("warmup", 40) and len(calls) == 1
+
+
 def test_a_late_frame_is_waited_for(render, tmp_path):
     live = tmp_path / "live"
     shutil.copytree(render, live)
