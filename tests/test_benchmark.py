@@ -211,6 +211,10 @@ def test_bad_flags_and_outputs(tmp_path, capsys):
     (tmp_path / "file").write_text("")
     assert benchmark("run", "--out", tmp_path / "file", *ARGS) == 2
     assert "--out" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:  # the cavity would start empty: every policy would score 0 %
+        benchmark("run", "--out", tmp_path / "x", *ARGS, "--warmup", 0)
+    assert exc.value.code == 2 and "--warmup: must be >= 1, got 0" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
 
 
 def test_report_of_a_folder_without_a_benchmark(tmp_path, capsys):

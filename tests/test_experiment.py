@@ -95,6 +95,19 @@ def test_format_table_paper_layout():
     assert ex.format_table(none).splitlines()[4].split()[-1] == "–"
 
 
+def test_a_run_with_no_blood_at_t0_fails_instead_of_scoring_0(monkeypatch):
+    """A run whose cavity held no blood below y_goal at t0 (a bleed that starts after the warm-up) is not scored:
+    f(t) is not defined, and ``remaining_fraction``'s zeros read as a perfect residual of 0 %. In a batch only that
+    run fails; the other is kept."""
+    specs = [ex.RunSpec(scene="case1", policy="mpc", settings={"warmup": 5}, seed=s, device="cpu") for s in (0, 1)]
+    records = [{"key": sp.key, "blood_at_t0": b, "settings": sp.settings, "residual": 0.0}
+               for sp, b in zip(specs, (0, 12))]
+    monkeypatch.setattr(ex, "run_batch", lambda specs, observer=None: records)
+    (first, none, why), (second, kept, error) = ex._run_safely(specs)
+    assert none is None and "no blood below y_goal at t0 (after the warm-up of 5 steps)" in why
+    assert kept is records[1] and error is None and (first, second) == tuple(specs)
+
+
 def test_table_refuses_other_settings_in_same_folder(case2_table, capsys):
     """A folder made with other settings is refused (exit 2), and an unknown policy is a usage error."""
     out, _ = case2_table

@@ -244,6 +244,16 @@ def run_batch(specs: list[RunSpec], observer: Callable | None = None) -> list[di
     return records
 
 
+def _unscored(record: dict) -> str | None:
+    """Why a run cannot be scored, or None: with no blood below y_goal at t0, f(t) = blood left / blood at t0 is not
+    defined (``mpc.remaining_fraction`` gives 0 throughout: a perfect score for a cavity that held nothing)."""
+    if int(record["blood_at_t0"]) > 0:
+        return None
+    return (f"no blood below y_goal at t0 (after the warm-up of {record['settings']['warmup']} steps): the residual, "
+            "tau50 and tau90 are not defined, so the run is not scored; give a longer --warmup, or a bleed that "
+            "starts earlier")
+
+
 def _run_safely(spec, observer: Callable | None = None) -> list[tuple[RunSpec, dict | None, str | None]]:
     """``[(spec, record, None)]`` for a spec or for each spec of a batch (a list of them), or the same with
     ``(spec, None, traceback)`` when the run raised: one failing run does not stop the others (the journal does not
@@ -252,7 +262,9 @@ def _run_safely(spec, observer: Callable | None = None) -> list[tuple[RunSpec, d
     from hemosuction.mpc import PolicyError
 
     try:
-        return [(sp, record, None) for sp, record in zip(specs, run_batch(specs, observer))]
+        records = run_batch(specs, observer)
+        return [(sp, None, why) if (why := _unscored(record)) else (sp, record, None)
+                for sp, record in zip(specs, records)]
     except PolicyError as exc:  # a plugged-in policy's failure: its message and its own code's frames only
         error = exc.report()
         return [(sp, None, error) for sp in specs]

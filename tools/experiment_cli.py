@@ -55,13 +55,16 @@ def add_backend_flags(p: argparse.ArgumentParser, nodes_need: str = "hemosuction
                         f"{nodes_need})")
 
 
-def _add_run_flags(parser: argparse.ArgumentParser) -> None:
-    """The flags of ``hemosuction run`` that set an episode and its optimiser."""
+def _add_run_flags(parser: argparse.ArgumentParser, scored: bool = True) -> None:
+    """The flags of ``hemosuction run`` that set an episode and its optimiser; ``scored``: the command scores its
+    runs against the blood at t0, so ``--warmup`` is at least 1 (with none the cavity starts empty)."""
     parser.add_argument("--preset", default="paper", choices=tuple(presets.PRESETS),
                         help="named settings of 'hemosuction run': paper (default) or quick; a flag overrides it")
     g = parser.add_argument_group("episode (steps of dt = 0.01 s)")
-    g.add_argument("--warmup", type=integer(0, MAX_STEPS), metavar="STEPS",
-                   help=_help("warmup", "steps with the suction off"))
+    g.add_argument("--warmup", type=integer(1 if scored else 0, MAX_STEPS), metavar="STEPS",
+                   help=_help("warmup", "steps with the suction off" + (
+                       "; at least 1: the cavity starts empty and every score is relative to the blood at t0"
+                       if scored else "")))
     g.add_argument("--steps", type=integer(1, MAX_STEPS), metavar="STEPS", help=_help("steps", "control steps"))
     g = parser.add_argument_group("MPC (Algorithms 2 and 3; ignored by the baselines)")
     g.add_argument("--horizon", type=integer(1, MAX_STEPS), metavar="STEPS",

@@ -76,7 +76,7 @@ def register(subparsers) -> None:
                              f"states for its camera, hemosuction:camera:resolution, else {DEFAULT_WIDTH})")
     parser.add_argument("--control-only", action="store_true",
                         help="frames from t0 on only (the control phase), not the warm-up's")
-    _add_run_flags(parser)
+    _add_run_flags(parser, scored=False)
     for action in parser._actions:
         if action.dest == "seed":
             action.help = "seed of the start-candidate sampling (default 0)"
