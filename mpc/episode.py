@@ -416,6 +416,10 @@ class Episode:
         self.constraints = ToolConstraints.from_scene(scene, max_step=self.mpc.max_step)
         worlds = self.model.num_worlds
         seeds = [self.settings.seed] * worlds if seeds is None else [int(s) for s in seeds]
+        if len(seeds) != worlds:  # a policy would be made for another number of worlds than the model's
+            raise ValueError(f"Episode: {len(seeds)} seeds for {worlds} world{'s' if worlds != 1 else ''} (one world "
+                             f"per emitter: {'the scene' if emitters is None else f'{len(emitters)} emitters'}); "
+                             "give one seed per world")
         self.policies = [] if policy is None else make_policies(
             policy, scene, self.model, mpc=self.mpc, start_samples=self.settings.start_samples,
             lookahead=self.settings.lookahead, seeds=seeds, batched_start=batched_start,

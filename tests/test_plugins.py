@@ -37,6 +37,19 @@ def test_what_no_tool_can_do_is_refused_naming_the_policy(plugin, message):
         Episode(load_builtin("case1"), plugin, SETTINGS).run()
 
 
+def test_seeds_for_another_number_of_worlds_are_refused_naming_them():
+    """``Episode(seeds=…)`` takes one seed per world: three seeds for two emitters, or two for the scene's one world,
+    are refused before any policy is made (the plug-in was made for 2 worlds and 3 seeds, and its start's shape was
+    blamed on it; two seeds and no emitters ran one world)."""
+    scene = load_builtin("case1")
+    with pytest.raises(ValueError, match=r"3 seeds for 2 worlds \(one world per emitter: 2 emitters\)"):
+        Episode(scene, "_plugin_policy:TowardsBlood", SETTINGS, emitters=[scene.emitter] * 2, seeds=[0, 1, 2])
+    with pytest.raises(ValueError, match=r"2 seeds for 1 world \(one world per emitter: the scene\)"):
+        Episode(scene, "mpc", SETTINGS, seeds=[0, 1])
+    assert Episode(scene, "_plugin_policy:TowardsBlood", SETTINGS, emitters=[scene.emitter] * 2,
+                   seeds=[0, 1]).model.num_worlds == 2
+
+
 def test_a_failing_plugin_is_not_scored_by_the_benchmark(tmp_path, capsys):
     tiny = ["--warmup", "20", "--steps", "4", "--iterations", "1", "--horizon", "2", "--start-samples", "0",
             "--lookahead", "1", "--device", "cpu", "--workers", "1"]

@@ -552,7 +552,7 @@ def format_report(summary: dict, *, detail: bool = True) -> str:
         rows.append([f"`{p}`", _pct(t["median_residual"]), _pct(t["mean_residual"]), worst, wins,
                      f"{t['cavities']}", f"{t['runs']}", f"{t['wall_time']:.1f}"])
     lines += _table(["policy", "median residual", "mean residual", "worst residual", "wins", "cavities", "runs",
-                     "wall time [s]"], rows, "lrrrrrrr")
+                     "wall time, all runs [s]"], rows, "lrrrrrrr")
     inside = {p: totals[p].get("runs_in_tissue", 0) for p in scored if totals[p].get("runs_in_tissue", 0)}
     if inside:
         lines += ["", "The nozzle tip went more than 0.1 cm into the tissue (where it reaches above the tool box's "
@@ -589,7 +589,7 @@ def format_report(summary: dict, *, detail: bool = True) -> str:
                 avg = f" (avg of {cell['variants']})" if cell["variants"] > 1 else ""
                 rows.append([c, f"`{p}`{avg}", *[stat_text(cell[m], m) for m in CELL_METRICS]])
         lines += _table(["cavity", "policy", "residual", "tau50", "tau90", "blood left [ml]", "path [cm]",
-                         "wall time [s]"], rows, "llrrrrrr")
+                         "wall time a run [s]"], rows, "llrrrrrr")
     return "\n".join(lines) + "\n"
 
 
