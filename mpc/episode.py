@@ -194,6 +194,11 @@ def _import_plugin(name: str, flag: str | None):
     module_name, _, attr = name.partition(":")
     if not module_name or not attr or ":" in attr:
         raise PolicyError(f"{_named(name, flag)}: a plugged-in policy is written module:Class")
+    if "/" in module_name or "\\" in module_name or module_name.endswith(".py"):
+        dotted = module_name.replace("\\", "/").removesuffix(".py").strip("/").replace("/", ".")
+        raise PolicyError(f"{_named(name, flag)}: {module_name!r} is a file's path; a plugged-in policy names its "
+                          f"module as Python imports it, dotted and without .py (e.g. {dotted}:{attr}, with the "
+                          "folder that holds the top package on PYTHONPATH)")
     try:
         module = importlib.import_module(module_name)
     except Exception as exc:  # noqa: BLE001 - ImportError, or whatever the module raises on import

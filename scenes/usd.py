@@ -644,8 +644,10 @@ def _open_stage(path: Path):
         except Tf.ErrorException as exc:
             trap.Clear()
             suffix = path.suffix.lower()
-            if suffix in (".usda", ".usdc"):
+            if suffix in (".usda", ".usdc") and not _holds_its_suffix(path, suffix):
                 hint = " (.usda is text and .usdc binary: does the suffix match what the file holds?)"
+            elif suffix in (".usda", ".usdc"):
+                hint = ""  # a text layer with an error in it, or a damaged binary one: USD's reason says where
             elif suffix not in (".usd", ".usdz"):
                 hint = (" (a USD stage is named .usda (text), .usdc (binary), .usd (either) or .usdz; "
                         + (f"this one {path.suffix})" if path.suffix else "this one has no suffix)"))
@@ -657,6 +659,16 @@ def _open_stage(path: Path):
     if stage is None:
         raise SceneError(f"{file}: not a readable USD stage")
     return stage, noted
+
+
+def _holds_its_suffix(path, suffix: str) -> bool:
+    """Whether the file starts as its suffix says: ``#usda`` for a text layer, ``PXR-USDC`` for a binary one."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8)
+    except OSError:
+        return True  # nothing to say about its content
+    return head.startswith(b"#usda") if suffix == ".usda" else head.startswith(b"PXR-USDC")
 
 
 def _arc(error) -> str:

@@ -877,6 +877,16 @@ def test_a_stage_under_a_wrong_suffix_says_which_suffixes_there_are(case1_file, 
     assert str(info.value).endswith(hint), str(info.value)
 
 
+def test_a_text_stage_with_a_syntax_error_is_not_told_to_check_its_suffix(case1_file, tmp_path):
+    """A .usda that is text with a typo in it gets USD's reason (file and line) and no hint about the suffix, which
+    would send its author the wrong way; the hint is for a file whose content is not what its suffix says."""
+    path = tmp_path / "typo.usda"
+    path.write_text(case1_file.read_text().replace("def Mesh", "def Mesh {", 1))
+    with pytest.raises(scenes.SceneError, match="not a readable USD stage") as info:
+        scenes.load(path)
+    assert "suffix" not in str(info.value) and "typo.usda" in str(info.value)
+
+
 def test_points_that_nearly_coincide_are_named_as_such(case1_file, tmp_path):
     """Two copies of a point that differ in their last float digit leave the mesh open: the refusal says which
     points nearly coincide and to weld them (it read like a hole)."""
