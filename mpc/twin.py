@@ -208,6 +208,26 @@ meanwhile) is not corrected toward (``corrections`` says why): a bad or misread 
 pool. Over more steps the suction may take more: a frame n steps later may keep as little as (1 − this)^(n /
 PLAUSIBLE_STEPS) of the volume. The third such frame in a row is taken: it is the accepted one that was odd."""
 
+SUCTION_ALLOWANCE = 2.0
+"""run_observed: a frame may also lose this many times the volume the controller's own simulation lost since the
+last accepted frame (in a small cavity the suction can take more than ``IMPLAUSIBLE_CHANGE`` in a few steps, and a
+true frame was refused)."""
+
+def plausible_change(before: float, shown: float, steps: int, own_loss: float, bleed_rate: float,
+                     particle_volume: float) -> bool:
+    """Whether a frame showing ``shown`` [ml] can follow an accepted one of ``before`` [ml] ``steps`` steps earlier,
+    the controller's own simulation having lost ``own_loss`` [ml] of what its camera sees meanwhile (its suction's
+    take less its bleed): it may lose up to ``IMPLAUSIBLE_CHANGE`` of it every ``PLAUSIBLE_STEPS`` steps or
+    ``SUCTION_ALLOWANCE`` times the simulation's loss, whichever is more (and four particles), and gain that share
+    and up to three times what the scene's bleed (``bleed_rate`` [particles / step]) adds meanwhile."""
+    steps = max(int(steps), 1)
+    kept = (1.0 - IMPLAUSIBLE_CHANGE) ** (steps / PLAUSIBLE_STEPS)
+    slack = 4.0 * particle_volume
+    bleed = 3.0 * bleed_rate * steps * particle_volume
+    low = min(kept * before, before - SUCTION_ALLOWANCE * max(float(own_loss), 0.0)) - slack
+    return low <= shown <= before + IMPLAUSIBLE_CHANGE * before + slack + bleed
+
+
 AGREEMENT = 0.01
 """A correction leaves the controller's simulation as it is where its picture already agrees with the frame within
 this image error (|D_sim − D_seen|₁ over the frame's, or over the larger of the two from a camera's frames): about a
@@ -395,15 +415,9 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
     rejected = [0]  # frames mode: implausible frames in a row since the last accepted one
 
     def plausible(last: tuple[int, float], step: int, shown: float) -> bool:
-        """Whether a frame's volume can follow the last accepted one's: it may lose up to ``IMPLAUSIBLE_CHANGE`` of
-        it every ``PLAUSIBLE_STEPS`` steps (and four particles), and gain that share and up to three times what the
-        scene's bleed adds meanwhile."""
         last_step, before = last
-        steps = max(step - last_step, 1)
-        kept = (1.0 - IMPLAUSIBLE_CHANGE) ** (steps / PLAUSIBLE_STEPS)
-        slack = 4.0 * particle_volume
-        bleed = 3.0 * scene.emitter.rate * steps * particle_volume
-        return kept * before - slack <= shown <= before + IMPLAUSIBLE_CHANGE * before + slack + bleed
+        own_loss = predicted_from - volume(own_view.depth(own.loop.state)[0])  # since the last accepted correction
+        return plausible_change(before, shown, step - last_step, own_loss, scene.emitter.rate, particle_volume)
 
     def implausible(step: int, shown: float) -> str:
         last_step, last = seen_at[-1]

@@ -246,6 +246,20 @@ def test_a_frame_whose_volume_jumps_is_not_corrected_toward(render, tmp_path):
     assert "skipped" not in corrections[15]
 
 
+def test_a_true_frame_may_lose_what_the_controllers_suction_lifted():
+    """A frame may lose more than half of the last one's volume in 10 steps when the controller's own simulation lost
+    as much meanwhile (a trial's small cavity lost 49 % in 7 steps, and its true frame was refused), and no more than
+    twice that: a frame of a pool gone while the simulation lost little is still refused."""
+    from hemosuction.mpc.twin import plausible_change
+
+    v = 0.44  # one particle [ml]
+    assert not plausible_change(22.1, 11.2, 7, 0.0, 1.0, v)  # the rule as it was: at most half in 10 steps
+    assert plausible_change(22.1, 11.2, 7, 9.0, 1.0, v)  # the simulation lost 9 ml: twice that allowed
+    assert not plausible_change(22.1, 0.0, 7, 5.0, 1.0, v)  # a frame of no blood after a loss of 5 ml: refused
+    assert plausible_change(22.1, 13.0, 10, 0.0, 1.0, v)  # half in 10 steps, as before
+    assert not plausible_change(10.0, 30.0, 10, 0.0, 1.0, v) and plausible_change(10.0, 25.0, 10, -3.0, 1.0, v)  # up
+
+
 def test_frames_numbered_otherwise_are_refused_before_the_run(render, tmp_path, capsys):
     odd = tmp_path / "odd"
     shutil.copytree(render, odd)
