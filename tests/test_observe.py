@@ -231,6 +231,11 @@ def test_a_file_or_an_empty_folder_without_a_wait_is_refused(render, tmp_path, c
     assert main(["run", "--observe", str(empty), *TINY]) == 2
     err = capsys.readouterr().err
     assert "holds no frames (frame_SSSSS.png)" in err and "--observe-timeout" in err
+    (empty / "frames").mkdir()
+    (empty / "frames" / "frame_00040.jpg").write_bytes(b"")  # frames of another format are named as what they are
+    assert main(["run", "--observe", str(empty), *TINY]) == 2
+    assert "holds no frames (frame_SSSSS.png) but 1 other image(s) (frame_00040.jpg, …): frames are read as PNG" \
+        in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
 
 
@@ -279,12 +284,17 @@ def test_a_labs_own_frames_with_a_calibration(tmp_path, capsys):
     info = json.loads((rendered / "render.json").read_text())
     lab = tmp_path / "lab"
     shutil.copytree(rendered / "frames", lab)
+    shutil.copy(lab / "frame_00045.png", lab / "frame_80.png")  # a frame misnamed: not read, and said so
     bgr = [B.read_image(rendered / f["frame"]) for f in info["frames"][2:5]]
     calibration = B.calibrate(bgr, [f["volume_ml"] for f in info["frames"][2:5]], info["pixel_area_cm2"])
     calibration.save(tmp_path / "cal.json")
     out = tmp_path / "lab.json"
     assert main(["run", "--observe", str(lab), "--calibration", str(tmp_path / "cal.json"), "--correct-every", "5",
                  "--json", str(out), *TINY]) == 0
+    printed = capsys.readouterr().out
+    assert "the frames are 50 x 42 pixels and the scene's camera 25 x 21: the camera is taken at the frames' size" \
+        in printed
+    assert "1 file(s) named like a frame are not read (frame_80.png)" in printed
     obs = json.loads(out.read_text())["observe"]
     assert obs["thickness_from"] == "calibration" and obs["camera"]["width"] == 50
     assert len([c for c in obs["corrections"] if "skipped" not in c]) >= 3

@@ -51,6 +51,8 @@ class FrameFolder:
         self.calibration = calibration
         self.stop = stop
         self.on_wait = on_wait
+        self.size_note = ""
+        """Where the frames are of another size than the scene's camera states: what was done about it."""
         info_path = self.folder / "render.json"
         self.render = None
         if info_path.is_file():
@@ -105,6 +107,8 @@ class FrameFolder:
                     f"{cam.height}); give the stage the camera that took the frames (a UsdGeom.Camera with "
                     "hemosuction:role = \"camera\" and hemosuction:camera:resolution)")
             self.camera = cam.resized(cols)
+            self.size_note = (f"the frames are {cols} x {rows} pixels and the scene's camera {cam.width} x "
+                              f"{cam.height}: the camera is taken at the frames' size (the same field of view)")
         shape = getattr(self.calibration, "image_shape", None)
         if shape is not None and tuple(shape) != (rows, cols):
             raise ValueError(f"{first}: {cols} x {rows} pixels, the calibration was made on {shape[1]} x {shape[0]} "
@@ -127,8 +131,14 @@ class FrameFolder:
         present = self.steps()
         others = sorted(p.name for p in self.frames.glob("frame_*.png"))
         if not present and not others and not waits:
-            raise ValueError(f"{self.frames}: holds no frames (frame_SSSSS.png), and a run that does not wait for "
-                             "them (--observe-timeout 0) would observe nothing; give a timeout for a live grabber")
+            kinds = (".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
+            images = sorted(p.name for p in (self.frames.iterdir() if self.frames.is_dir() else ())
+                            if p.suffix.lower() in kinds)
+            raise ValueError(f"{self.frames}: holds no frames (frame_SSSSS.png)"
+                             + (f" but {len(images)} other image(s) ({images[0]}, …): frames are read as PNG only"
+                                if images else "")
+                             + ", and a run that does not wait for them (--observe-timeout 0) would observe nothing; "
+                             "give a timeout for a live grabber")
         if not present and others:
             raise ValueError(f"{self.frames}: its frames ({others[0]}, …) are not named frame_SSSSS.png with SSSSS the "
                              "simulation step in five digits")
@@ -136,6 +146,11 @@ class FrameFolder:
             raise ValueError(f"{self.frames}: none of its {len(present)} frames (steps {present[0]}–{present[-1]}) is at "
                              f"a step this run corrects at ({', '.join(map(str, wanted[:4]))}, …): frames are numbered "
                              "by the simulation step counted from the start of the warm-up")
+
+    def strays(self) -> list[str]:
+        """Files named like a frame that are not read: frame_*.png whose step is not five digits."""
+        return sorted(p.name for p in self.frames.glob("frame_*.png")
+                      if not (len(p.stem) == len("frame_") + 5 and p.stem[len("frame_"):].isdigit()))
 
     def differences(self, scene, settings: dict, policy: str) -> tuple[list[str], list[str]]:
         """What of a render's run differs from this one's: (errors, warnings). Another tissue solid or another

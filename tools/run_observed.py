@@ -130,6 +130,13 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
             return _fail(f"{flag} {args.calibration if flag == '--calibration' else args.observe}: {exc}")
         camera = folder.camera
         warnings += found
+        if folder.size_note:
+            warnings.append(folder.size_note)
+        strays = folder.strays()
+        if strays:
+            warnings.append(f"{args.observe}: {len(strays)} file(s) named like a frame are not read ({strays[0]}"
+                            + (", …" if len(strays) > 1 else "") + "): a frame is frame_SSSSS.png, SSSSS the step in "
+                            "five digits")
         read = asked + [warm + settings["steps"]]  # and the last step's frame, which scores the end
         lacking = sorted(set(read) - set(folder.steps()))
         every = (folder.render or {}).get("settings", {}).get("every")
