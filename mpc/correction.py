@@ -55,6 +55,9 @@ class Correction:
     """Image loss after it [cm⁶]."""
     seconds: float = 0.0
     """Wall time of the correction (all worlds) [s]."""
+    reverted: bool = False
+    """The correction would have left the image loss higher than it found it (a particle removed whole where half of
+    one was too much, spread over pixels that agreed), so the world kept the state it had."""
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -123,6 +126,7 @@ class StateCorrector:
         depth = view.depth(state)
         data = state.to_numpy()
         status, px, pv = data["particle_status"], data["particle_x"], data["particle_v"]
+        was = {k: data[k].copy() for k in ("particle_status", "particle_x", "particle_v")}
         removed, added, dropped = [], [], []
         for w in range(worlds):
             gone, new = self._edit(px[w * ppw : (w + 1) * ppw], status[w * ppw : (w + 1) * ppw], depth[w], obs[w])
@@ -136,9 +140,19 @@ class StateCorrector:
             dropped.append(len(new) - n)
         state.set_numpy(particle_x=px, particle_v=pv, particle_status=status)
         after = self._nudge(state, obs)
+        worse = np.nonzero(after > before)[0]
+        if len(worse):  # a world the correction left further from the frame keeps the state it had
+            now = state.to_numpy()
+            for w in worse:
+                part = slice(w * ppw, (w + 1) * ppw)
+                for k in was:
+                    now[k][part] = was[k][part]
+                removed[w], added[w], after[w] = 0, 0, before[w]
+            state.set_numpy(**{k: now[k] for k in was})
         seconds = time.perf_counter() - t
         return [Correction(removed=removed[w], added=added[w], dropped=dropped[w], loss_before=float(before[w]),
-                           loss_after=float(after[w]), seconds=seconds) for w in range(worlds)]
+                           loss_after=float(after[w]), seconds=seconds, reverted=bool(w in worse))
+                for w in range(worlds)]
 
     def _edit(self, x: np.ndarray, status: np.ndarray, depth: np.ndarray, observed: np.ndarray):
         """One world's removals and additions (module docstring, steps 1–2), cell by cell.

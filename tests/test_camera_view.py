@@ -222,6 +222,26 @@ def test_correcting_toward_its_own_image_changes_nothing_much(model, case1):
     assert done.loss_after <= done.loss_before + 1e-6
 
 
+def test_a_correction_that_would_leave_the_image_worse_keeps_the_state(model, case1, monkeypatch):
+    """A correction whose edits leave the image loss higher than it found it is undone: the world keeps its
+    particles, positions and velocities, and the correction says ``reverted`` (a trial saw one removal raise the loss
+    fourfold). Here the edit is made to remove half the pool from a state that already matches its frame."""
+    view = CameraView(model, default_camera(case1))
+    _, state = _pool(model, 80, seed=5)
+    observed = view.depth(state)[0]
+    before = state.to_numpy()
+    corrector = StateCorrector(model, view, case1, iterations=0)
+    monkeypatch.setattr(corrector, "_edit", lambda x, status, *_: (np.nonzero(status == 1)[0][::2], np.zeros((0, 3))))
+    [done] = corrector.correct(state, observed)
+    after = state.to_numpy()
+    assert done.reverted and done.removed == 0 and done.loss_after == done.loss_before
+    for k in ("particle_status", "particle_x", "particle_v"):
+        np.testing.assert_array_equal(after[k], before[k])
+    monkeypatch.undo()
+    [kept] = StateCorrector(model, view, case1).correct(state, observed)  # a correction that does not hurt stays
+    assert not kept.reverted and kept.to_dict()["reverted"] is False
+
+
 def test_with_rate_continues_the_schedule_without_a_burst():
     from hemosuction.kernels.integrate import emitted_count  # noqa: F401  (the schedule the kernel counts)
     from hemosuction.pbf.model import emitter_data
