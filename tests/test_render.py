@@ -189,6 +189,21 @@ def test_render_uses_the_stages_own_camera(tmp_path):
     np.testing.assert_allclose(info["camera"]["pose"], pose)
 
 
+def test_a_camera_that_sees_none_of_the_blood_is_warned_about(tmp_path, capsys):
+    """A stage's camera tilted 79° (within the 80° a stage may have) sees the tissue, but the walls hide the pool: the
+    frames hold no blood although the cavity does, and the command says so (a trial's tilted camera rendered 0 ml in
+    view without a word); one tilted 30° gets no such warning."""
+    for degrees, warned in ((79.0, True), (30.0, False)):
+        description = builtin_description("case1", with_solid=True)
+        description.camera = CameraSpec.from_camera(tilted_camera(resolve("case1"), degrees))
+        stage = write_stage(description, tmp_path / f"tilt-{degrees:g}.usda")
+        out = tmp_path / f"frames-{degrees:g}"
+        assert main(["render", "--scene", str(stage), "--out", str(out), *FLAGS, "--warmup", "20", "--steps",
+                     "1"]) == 0
+        err = capsys.readouterr().err
+        assert ("warning: the camera sees none of the blood (up to" in err) == warned, err
+
+
 def test_bad_output_folders_are_refused_before_any_run(tmp_path, capsys):
     busy = tmp_path / "busy"
     busy.mkdir()

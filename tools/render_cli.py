@@ -222,6 +222,11 @@ def _execute(args, settings: dict, scene, camera, folder: Path, device, stop, cl
           + (f" (last: step {last['step']}, {last['volume_ml']:.2f} ml in view)" if last else ""))
     if run["variants"] > 1:
         print(f"note: {args.policy} has {run['variants']} variants on {scene.name}; the frames show the first")
+    held = max((f["particles"] for f in frames), default=0)
+    if held > 0 and max(f["particles_seen"] for f in frames) == 0:
+        print(f"hemosuction render: warning: the camera sees none of the blood (up to {held} particles in the "
+              "cavity, none in view or all hidden by the tissue): check its pose and field of view "
+              "(hemosuction scene show prints them)", file=sys.stderr)
     if run["interrupted"]:
         done = run["steps_done"]  # counted from the warm-up's start, as the frames are
         if run["phase"] == "control":
