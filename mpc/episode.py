@@ -187,6 +187,19 @@ def _named(spec: str, flag: str | None) -> str:
     return f"{flag}: {spec!r}" if flag else f"policy {spec!r}"
 
 
+def _module_hint(path_like: str, attr: str) -> str:
+    """How to name the module of a plug-in given as a file's path: its stem with its folder on PYTHONPATH, and for
+    a path relative to the current folder its dotted name from there."""
+    from pathlib import PurePosixPath
+
+    path = PurePosixPath(os.path.normpath(path_like.replace("\\", "/")))
+    stem = path.name.removesuffix(".py")
+    hint = f"{stem}:{attr} with PYTHONPATH={path.parent}"
+    if not path.is_absolute() and ".." not in path.parts and len(path.parts) > 1:
+        hint += f", or {'.'.join([*path.parent.parts, stem])}:{attr} with PYTHONPATH=. for a package"
+    return hint
+
+
 def _import_plugin(name: str, flag: str | None):
     """The module and the callable ``Class`` of plug-in ``module:Class``; ``PolicyError`` naming ``flag``."""
     import importlib
@@ -195,10 +208,9 @@ def _import_plugin(name: str, flag: str | None):
     if not module_name or not attr or ":" in attr:
         raise PolicyError(f"{_named(name, flag)}: a plugged-in policy is written module:Class")
     if "/" in module_name or "\\" in module_name or module_name.endswith(".py"):
-        dotted = module_name.replace("\\", "/").removesuffix(".py").strip("/").replace("/", ".")
-        raise PolicyError(f"{_named(name, flag)}: {module_name!r} is a file's path; a plugged-in policy names its "
-                          f"module as Python imports it, dotted and without .py (e.g. {dotted}:{attr}, with the "
-                          "folder that holds the top package on PYTHONPATH)")
+        raise PolicyError(f"{_named(name, flag)}: {module_name!r} is written as a file's path; a plugged-in policy "
+                          f"names its module as Python imports it, dotted and without .py: "
+                          f"{_module_hint(module_name, attr)}")
     try:
         module = importlib.import_module(module_name)
     except Exception as exc:  # noqa: BLE001 - ImportError, or whatever the module raises on import

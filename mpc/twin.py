@@ -206,25 +206,21 @@ IMPLAUSIBLE_CHANGE = 0.5
 ``PLAUSIBLE_STEPS`` steps (and four particles' volume, and on the way up three times what the scene's bleed adds
 meanwhile) is not corrected toward (``corrections`` says why): a bad or misread frame would otherwise delete or add a
 pool. Over more steps the suction may take more: a frame n steps later may keep as little as (1 − this)^(n /
-PLAUSIBLE_STEPS) of the volume. The third such frame in a row is taken: it is the accepted one that was odd."""
-
-SUCTION_ALLOWANCE = 2.0
-"""run_observed: a frame may also lose this many times the volume the controller's own simulation lost since the
-last accepted frame (in a small cavity the suction can take more than ``IMPLAUSIBLE_CHANGE`` in a few steps, and a
-true frame was refused)."""
+PLAUSIBLE_STEPS) of the volume, after what the controller's own simulation lost meanwhile (in a small cavity the
+suction takes more than half in a few steps, and true frames were refused: ``plausible_change``). The third such frame in a row is taken: it is the accepted one that was odd."""
 
 def plausible_change(before: float, shown: float, steps: int, own_loss: float, bleed_rate: float,
                      particle_volume: float) -> bool:
     """Whether a frame showing ``shown`` [ml] can follow an accepted one of ``before`` [ml] ``steps`` steps earlier,
     the controller's own simulation having lost ``own_loss`` [ml] of what its camera sees meanwhile (its suction's
-    take less its bleed): it may lose up to ``IMPLAUSIBLE_CHANGE`` of it every ``PLAUSIBLE_STEPS`` steps or
-    ``SUCTION_ALLOWANCE`` times the simulation's loss, whichever is more (and four particles), and gain that share
-    and up to three times what the scene's bleed (``bleed_rate`` [particles / step]) adds meanwhile."""
+    take less its bleed): it may lose what the simulation lost and up to ``IMPLAUSIBLE_CHANGE`` of what that leaves
+    every ``PLAUSIBLE_STEPS`` steps (and four particles), and gain that share of ``before`` and up to three times
+    what the scene's bleed (``bleed_rate`` [particles / step]) adds meanwhile."""
     steps = max(int(steps), 1)
     kept = (1.0 - IMPLAUSIBLE_CHANGE) ** (steps / PLAUSIBLE_STEPS)
     slack = 4.0 * particle_volume
     bleed = 3.0 * bleed_rate * steps * particle_volume
-    low = min(kept * before, before - SUCTION_ALLOWANCE * max(float(own_loss), 0.0)) - slack
+    low = kept * max(before - max(float(own_loss), 0.0), 0.0) - slack
     return low <= shown <= before + IMPLAUSIBLE_CHANGE * before + slack + bleed
 
 

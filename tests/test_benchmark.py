@@ -180,9 +180,11 @@ def test_changed_settings_are_refused(bench, capsys):
     (["--policies", "mpc,_plugin_policy:Missing"], "'_plugin_policy:Missing': module '_plugin_policy'"),
     (["--policies", "no_such_module_xq:Policy"], "cannot import module 'no_such_module_xq'"),
     (["--policies", "_plugin_policy:"], "written module:Class"),
-    (["--policies", "mylab/suction.py:Greedy"], "'mylab/suction.py' is a file's path; a plugged-in policy names its "
-                                                "module as Python imports it, dotted and without .py (e.g. "
-                                                "mylab.suction:Greedy"),
+    (["--policies", "./mylab/suction.py:Greedy"], "'./mylab/suction.py' is written as a file's path; a plugged-in "
+                                                  "policy names its module as Python imports it, dotted and without "
+                                                  ".py: suction:Greedy with PYTHONPATH=mylab, or mylab.suction:Greedy "
+                                                  "with PYTHONPATH=. for a package"),
+    (["--policies", "/labs/x/suction.py:Greedy"], "dotted and without .py: suction:Greedy with PYTHONPATH=/labs/x"),
     (["--policies", "mpc,_plugin_policy:NotAPolicy"], "the class NotAPolicy has no reset or act method"),
     (["--policies", "mpc,_plugin_policy:ActTakesTwo"], "ActTakesTwo.act(self, state) cannot be called as an episode calls it"),
     (["--policies", "_plugin_policy:NeedsConfig"], "NeedsConfig requires config_file, which an episode cannot give"),

@@ -237,6 +237,9 @@ def test_a_file_or_an_empty_folder_without_a_wait_is_refused(render, tmp_path, c
     assert "holds no frames (frame_SSSSS.png) but 1 other image(s) (frame_00040.jpg, …): frames are read as PNG" \
         in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+    # With a wait (a live grabber's folder) the run goes on, and says that the JPEGs will not be read.
+    assert main(["run", "--observe", str(empty), "--observe-timeout", "0.01", *TINY]) == 0
+    assert "holds no frame_SSSSS.png yet but 1 other image(s) (frame_00040.jpg, …)" in capsys.readouterr().out
 
 
 def test_a_frame_whose_volume_jumps_is_not_corrected_toward(render, tmp_path):
@@ -252,15 +255,17 @@ def test_a_frame_whose_volume_jumps_is_not_corrected_toward(render, tmp_path):
 
 
 def test_a_true_frame_may_lose_what_the_controllers_suction_lifted():
-    """A frame may lose more than half of the last one's volume in 10 steps when the controller's own simulation lost
-    as much meanwhile (a trial's small cavity lost 49 % in 7 steps, and its true frame was refused), and no more than
-    twice that: a frame of a pool gone while the simulation lost little is still refused."""
+    """A frame may lose what the controller's own simulation lost since the last accepted one, and half of what that
+    leaves every 10 steps (a trial's small cavity lost 49 % in 7 steps, and its true frame was refused); a frame of
+    a pool gone is still refused, also when the simulation lost half of it (the first rule taken, twice the
+    simulation's loss, let that one through and scored a fast clear)."""
     from hemosuction.mpc.twin import plausible_change
 
     v = 0.44  # one particle [ml]
     assert not plausible_change(22.1, 11.2, 7, 0.0, 1.0, v)  # the rule as it was: at most half in 10 steps
-    assert plausible_change(22.1, 11.2, 7, 9.0, 1.0, v)  # the simulation lost 9 ml: twice that allowed
+    assert plausible_change(22.1, 11.2, 7, 9.0, 1.0, v)  # the simulation lost 9 ml: 13.1 ml left, 8.1 may go
     assert not plausible_change(22.1, 0.0, 7, 5.0, 1.0, v)  # a frame of no blood after a loss of 5 ml: refused
+    assert not plausible_change(22.07, 0.0, 7, 11.0, 1.0, v)  # nor after a loss of half the pool
     assert plausible_change(22.1, 13.0, 10, 0.0, 1.0, v)  # half in 10 steps, as before
     assert not plausible_change(10.0, 30.0, 10, 0.0, 1.0, v) and plausible_change(10.0, 25.0, 10, -3.0, 1.0, v)  # up
 

@@ -192,7 +192,7 @@ def test_render_uses_the_stages_own_camera(tmp_path):
 def test_a_camera_that_sees_none_of_the_blood_is_warned_about(tmp_path, capsys):
     """A stage's camera tilted 79° (within the 80° a stage may have) sees the tissue, but the walls hide the pool: the
     frames hold no blood although the cavity does, and the command says so (a trial's tilted camera rendered 0 ml in
-    view without a word); one tilted 30° gets no such warning."""
+    view without a word, and 1 of its 60 particles in one frame once the warning came); one tilted 30° gets none."""
     for degrees, warned in ((79.0, True), (30.0, False)):
         description = builtin_description("case1", with_solid=True)
         description.camera = CameraSpec.from_camera(tilted_camera(resolve("case1"), degrees))
@@ -201,7 +201,7 @@ def test_a_camera_that_sees_none_of_the_blood_is_warned_about(tmp_path, capsys):
         assert main(["render", "--scene", str(stage), "--out", str(out), *FLAGS, "--warmup", "20", "--steps",
                      "1"]) == 0
         err = capsys.readouterr().err
-        assert ("warning: the camera sees none of the blood (up to" in err) == warned, err
+        assert ("warning: the camera sees almost none of the blood (at most 0 % of the particles" in err) == warned, err
 
 
 def test_bad_output_folders_are_refused_before_any_run(tmp_path, capsys):

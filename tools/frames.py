@@ -131,9 +131,7 @@ class FrameFolder:
         present = self.steps()
         others = sorted(p.name for p in self.frames.glob("frame_*.png"))
         if not present and not others and not waits:
-            kinds = (".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
-            images = sorted(p.name for p in (self.frames.iterdir() if self.frames.is_dir() else ())
-                            if p.suffix.lower() in kinds)
+            images = self.other_images()
             raise ValueError(f"{self.frames}: holds no frames (frame_SSSSS.png)"
                              + (f" but {len(images)} other image(s) ({images[0]}, …): frames are read as PNG only"
                                 if images else "")
@@ -146,6 +144,12 @@ class FrameFolder:
             raise ValueError(f"{self.frames}: none of its {len(present)} frames (steps {present[0]}–{present[-1]}) is at "
                              f"a step this run corrects at ({', '.join(map(str, wanted[:4]))}, …): frames are numbered "
                              "by the simulation step counted from the start of the warm-up")
+
+    def other_images(self) -> list[str]:
+        """Images in the frames' folder that are not PNG (frames are read as PNG only)."""
+        kinds = (".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
+        return sorted(p.name for p in (self.frames.iterdir() if self.frames.is_dir() else ())
+                      if p.suffix.lower() in kinds)
 
     def strays(self) -> list[str]:
         """Files named like a frame that are not read: frame_*.png whose step is not five digits."""

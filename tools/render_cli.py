@@ -32,6 +32,8 @@ DEFAULT_WIDTH = 320
 """Default frame width [pixels] where the stage states no resolution for its camera; --width 0 keeps the camera's
 own."""
 MIN_WIDTH, MAX_WIDTH = 16, 2048
+SEEN_SHARE = 0.1
+"""A render whose camera sees less than this share of the cavity's blood in every frame is warned about."""
 """Frame widths ``--width`` takes [pixels]: below 16 a pixel is coarser than a particle's footprint and the splat no
 longer keeps the volume; above 2048 a frame costs seconds and gigabytes on a CPU."""
 
@@ -222,11 +224,12 @@ def _execute(args, settings: dict, scene, camera, folder: Path, device, stop, cl
           + (f" (last: step {last['step']}, {last['volume_ml']:.2f} ml in view)" if last else ""))
     if run["variants"] > 1:
         print(f"note: {args.policy} has {run['variants']} variants on {scene.name}; the frames show the first")
-    held = max((f["particles"] for f in frames), default=0)
-    if held > 0 and max(f["particles_seen"] for f in frames) == 0:
-        print(f"hemosuction render: warning: the camera sees none of the blood (up to {held} particles in the "
-              "cavity, none in view or all hidden by the tissue): check its pose and field of view "
-              "(hemosuction scene show prints them)", file=sys.stderr)
+    shares = [f["particles_seen"] / f["particles"] for f in frames if f["particles"] > 0]
+    if shares and max(shares) < SEEN_SHARE:
+        held = max(f["particles"] for f in frames)
+        print(f"hemosuction render: warning: the camera sees almost none of the blood (at most {100 * max(shares):.0f} "
+              f"% of the particles in the cavity, up to {held}; the rest out of view or hidden by the tissue): check "
+              "its pose and field of view (hemosuction scene show prints them)", file=sys.stderr)
     if run["interrupted"]:
         done = run["steps_done"]  # counted from the warm-up's start, as the frames are
         if run["phase"] == "control":

@@ -132,6 +132,10 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         warnings += found
         if folder.size_note:
             warnings.append(folder.size_note)
+        others = folder.other_images() if not folder.steps() else []
+        if others:  # a live grabber may still write the PNGs, but these will not be read meanwhile
+            warnings.append(f"{args.observe} holds no frame_SSSSS.png yet but {len(others)} other image(s) "
+                            f"({others[0]}, …): frames are read as PNG only")
         strays = folder.strays()
         if strays:
             warnings.append(f"{args.observe}: {len(strays)} file(s) named like a frame are not read ({strays[0]}"
@@ -267,9 +271,12 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     done = [c for c in obs["corrections"] if "skipped" not in c]
     skipped = len(obs["corrections"]) - len(done)
     unchanged = sum("unchanged" in c for c in done)
+    reverted = sum(bool(c.get("reverted")) for c in done)
     print(f"  {len(done)} correction{'s' if len(done) != 1 else ''} from frames"
           + (f" ({'all' if unchanged == len(done) else unchanged} of them changed nothing: the simulation agreed "
              f"with the frame within {_percent(AGREEMENT)})" if unchanged else "")
+          + (f", {reverted} undone (it would have left the picture further from the frame: reverted)"
+             if reverted else "")
           + (f", {skipped} skipped (each with its reason in the JSON)" if skipped else "")
           + (f"; image error before a correction {_percent(np.mean(obs['image_error']))} on average"
              if obs["image_error"] else ""))
