@@ -26,7 +26,7 @@ only a row that overflows ``max_neighbors`` can differ (which of its candidates 
 import warp as wp
 
 from .boundary import trace_wall_contacts, wall_contacts_adjoint
-from .common import STATUS_ACTIVE, STATUS_WAITING
+from .common import STATUS_ACTIVE, STATUS_WAITING, build_reproducibly
 from .density import (
     compute_lambda, corrected_position, delta_row_adjoint, density_row_adjoint, sum_delta_row, sum_density_row,
 )
@@ -38,6 +38,7 @@ BLOCK_MODULE = "hemosuction_block"
 """The Warp module of the one-block step, never differentiated (the tape runs the staged step's adjoints). A module of
 its own because Warp compiles a module for each block size it is launched with."""
 wp.get_module(BLOCK_MODULE).options.update({"enable_backward": False, "verify_autograd_array_access": False})
+build_reproducibly(BLOCK_MODULE)
 
 
 # The constants of a model that the one-block step reads (SimParams, SuctionParams, the wall grid, the neighbour

@@ -780,3 +780,39 @@ def test_hand_written_velocity_update_adjoint_matches_warps():
     np.testing.assert_allclose(mine[0].numpy(), xa.grad.numpy(), rtol=1e-4, atol=1e-3)
     np.testing.assert_allclose(mine[1].numpy()[finite], xpa.grad.numpy()[finite], rtol=1e-4, atol=1e-3)
     np.testing.assert_allclose(mine[2].numpy(), va.grad.numpy(), rtol=1e-4, atol=1e-3)
+
+
+_EPISODE_BITS = """
+import hashlib, sys, warp as wp
+if sys.argv[1] == "generic":
+    wp.config.cpu_compiler_flags = ""  # Warp's generic target: no FMA on x86-64, whatever this CPU has
+    wp.config.kernel_cache_dir = sys.argv[2]
+wp.config.quiet = True
+wp.init()
+from hemosuction.mpc import Episode, EpisodeSettings
+episode = Episode("case1", "mpc", EpisodeSettings(warmup=100, steps=5, iterations=2, horizon=3, start_samples=0),
+                  device="cpu")
+state = episode.warm_up()
+result = episode.run()[0][0]
+print(hashlib.sha256(state.particle_x.numpy().tobytes() + result.nozzle_path.tobytes()).hexdigest())
+"""
+
+
+def test_the_cpu_build_for_this_host_and_the_generic_one_compute_the_same_bits(tmp_path):
+    """A warm-up and five MPC steps (the taped rollout and its gradient) give the same positions and nozzle path bit
+    for bit when the kernels are built for this CPU (Warp's ``-march=native``: FMA where it has it) and for the
+    generic x86-64 target (no FMA): ``kernels.CPU_FLAGS`` keeps multiply and add apart, so the same seed gives the
+    same run on another machine. Every module of the package is built with those flags."""
+    import subprocess
+    import sys
+
+    from hemosuction.kernels.common import CPU_FLAGS
+
+    for module in (K.MODULE, K.DISCRETE_MODULE, K.BLOCK_MODULE):
+        assert wp.get_module(module).options["cpu_compiler_flags"].endswith(CPU_FLAGS)
+    runs = [subprocess.run([sys.executable, "-c", _EPISODE_BITS, target, str(tmp_path / "cache")], capture_output=True,
+                           text=True, timeout=600) for target in ("host", "generic")]
+    for run in runs:
+        assert run.returncode == 0, run.stderr[-2000:]
+    host, generic = (run.stdout.split()[-1] for run in runs)
+    assert host == generic
