@@ -189,6 +189,20 @@ def test_cli_export_refuses_a_non_rigid_transform(tmp_path, capsys):
     assert not out.exists()
 
 
+def test_cli_export_refuses_to_write_over_its_own_input(tmp_path, capsys):
+    """``--out`` naming the run or the transform it reads (also through a link) is exit 2 before anything is written:
+    the run's JSON was replaced by the set-points' CSV."""
+    run_file = _run_json(tmp_path, [[1, 1, 1], [1, 1, 1.05]])
+    (tmp_path / "T.json").write_text(json.dumps({"matrix": _rigid().tolist()}))
+    (tmp_path / "link.json").symlink_to(run_file)
+    kept = run_file.read_text()
+    for out, flag in ((run_file, "--run"), (tmp_path / "T.json", "--transform"), (tmp_path / "link.json", "--run")):
+        rc = _cli(["robot", "export", "--run", str(run_file), "--transform", str(tmp_path / "T.json"), "--out",
+                   str(out)])
+        assert rc == 2 and f"is the file {flag} reads" in capsys.readouterr().err
+    assert run_file.read_text() == kept and json.loads((tmp_path / "T.json").read_text())["matrix"]
+
+
 def test_cli_follow_closed_loop_replans_while_the_robot_lags(tmp_path):
     """``robot follow`` (tiny settings): a row per step, tip steps ≤ γs, the tip trails its target, JSON has f(t)."""
     out = tmp_path / "follow.csv"

@@ -553,6 +553,23 @@ def test_a_recording_not_named_rrd_is_refused(tmp_path, monkeypatch, capsys, nam
     assert "must name different files" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("flag", ["--usd", "--json"])
+def test_an_output_that_is_the_scene_itself_is_refused(tmp_path, monkeypatch, capsys, flag):
+    """``--usd my.usda`` or ``--json my.usda`` with ``--scene my.usda`` (also through a link) is refused before any
+    run: it replaced the user's stage with the run's particles (or its JSON) without a word."""
+    from hemosuction import scenes
+
+    _no_simulation(monkeypatch)
+    stage = scenes.author_builtin("case1", tmp_path / "my.usda")
+    original = stage.read_bytes()
+    (tmp_path / "link.usda").symlink_to(stage)
+    for target in (stage, tmp_path / "link.usda"):
+        assert run("--policy", "fixed-middle", "--scene", stage, flag, target) == 2
+        err = capsys.readouterr().err
+        assert f"{flag} {target}: is the file --scene reads ({stage}); writing it would replace that input" in err
+    assert stage.read_bytes() == original
+
+
 def test_a_plugged_in_policy_runs_from_the_command_line(tmp_path):
     """--policy module:Class runs a policy from outside the project (tests/_plugin_policy.py) end to end; its JSON
     names it, and the default JSON name has no colon."""

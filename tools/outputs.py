@@ -92,6 +92,19 @@ class OutputPaths:
             raise OutputError(f"{flag} {path}: {exc.strerror or exc}") from None
         return path
 
+    @staticmethod
+    def apart_from_inputs(flag: str, path: str | os.PathLike, inputs: dict) -> None:
+        """``OutputError`` if output ``path`` is one of the command's input files (``inputs``: flag → path or None;
+        the same file by any name, links followed): writing it would replace what the command reads."""
+        out = Path(path)
+        for name, given in inputs.items():
+            if given is None or not Path(given).is_file():
+                continue
+            same = out.exists() and os.path.samefile(out, given) or out.resolve() == Path(given).resolve()
+            if same:
+                raise OutputError(f"{flag} {path}: is the file {name} reads ({given}); writing it would replace that "
+                                  "input: name another file")
+
     def folder(self, flag: str, path: str | os.PathLike) -> Path:
         """Check that ``path`` is (or can be made) a folder that files can be written in; creates it."""
         path = Path(path)

@@ -121,6 +121,8 @@ def _export(args: argparse.Namespace) -> int:
     with OutputPaths() as outputs:
         try:
             outputs.file("--out", args.out)
+            outputs.apart_from_inputs("--out", args.out, {"--run": args.run, "--transform": args.transform,
+                                                          "--registration": args.registration})
             frames = Frames(load_transform(args.transform, "--transform"),
                             load_transform(args.registration, "--registration"))
             path = load_nozzle_path(args.run, args.variant)
@@ -141,6 +143,8 @@ def _follow(args: argparse.Namespace) -> int:
     with OutputPaths() as outputs:  # --out checked before the run; a folder made for it goes if nothing is written
         try:
             outputs.file("--out", args.out)
+            outputs.apart_from_inputs("--out", args.out, {"--scene": args.scene, "--transform": args.transform,
+                                                          "--registration": args.registration})
         except OutputError as exc:
             return _fail(str(exc))
         try:  # (SIGTERM arrives as KeyboardInterrupt: tools.cli.main)

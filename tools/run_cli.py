@@ -318,6 +318,11 @@ def _run(args: argparse.Namespace) -> int:
             outputs.file("--json" if args.json or not args.rrd else "--json (default: next to --rrd)", json_path)
             if args.usd is not None:
                 outputs.usd_file("--usd", args.usd)
+            inputs = {"--scene": args.scene, "--init-from": args.init_from,
+                      "--calibration": getattr(args, "calibration", None)}
+            for flag, path in (("--rrd", args.rrd), ("--json", json_path), ("--usd", args.usd)):
+                if path is not None:
+                    outputs.apart_from_inputs(flag, path, inputs)
         except OutputError as exc:
             return _fail(str(exc))
         named = [p for p in (args.rrd, json_path, args.usd) if p is not None]
