@@ -258,6 +258,10 @@ def test_experiment_twin_end_to_end_and_resumes(tmp_path, capsys):
     config_path.write_text(json.dumps(config))
     assert experiment("twin", "--scene", "case1", "--out", out, "--modes", "oracle,open,masks", *FLAGS) == 0
     assert "0 to run (3 in" in capsys.readouterr().out
+    # Fewer modes asked for: the table still has every mode the journal holds (it lost the others' rows).
+    assert experiment("twin", "--scene", "case1", "--out", out, "--modes", "oracle", *FLAGS) == 0
+    assert "the table also has open, masks: runs of these seeds in the journal" in capsys.readouterr().out
+    assert set(json.loads((out / "twin.json").read_text())["summary"]) == {"oracle", "open", "masks"}
     # Other physics in the same folder is refused, naming what differs.
     assert experiment("twin", "--scene", "case1", "--out", out, "--adhesion", "500", *FLAGS) == 2
     assert "adhesion" in capsys.readouterr().err
@@ -294,6 +298,11 @@ def test_experiment_twin_interrupted_says_what_it_kept(tmp_path, capsys, monkeyp
 def test_experiment_twin_rejects_bad_flags(tmp_path, capsys):
     assert experiment("twin", "--out", tmp_path / "a", "--modes", "oracle,psychic", *FLAGS) == 2
     assert "--modes: unknown psychic" in capsys.readouterr().err
+    assert experiment("twin", "--out", tmp_path / "a", "--modes", "oracle,open,oracle", *FLAGS) == 2
+    assert "--modes: oracle given more than once" in capsys.readouterr().err
+    assert experiment("twin", "--out", tmp_path / "a", "--modes", "oracle,open", "--metered-suction", *FLAGS) == 2
+    assert "--metered-suction is for run identify" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists()
     assert experiment("twin", "--out", tmp_path / "b", "--scene", tmp_path / "missing.usda", *FLAGS) == 2
     assert "missing.usda" in capsys.readouterr().err
     with pytest.raises(SystemExit):

@@ -505,6 +505,12 @@ def _twin_in(args: argparse.Namespace) -> int:
     if unknown or not modes:
         return _fail("twin", f"--modes: unknown {', '.join(unknown) or '(none given)'}; choose from "
                      f"{', '.join(TWIN_MODES)}")
+    twice = sorted({m for m in modes if modes.count(m) > 1})
+    if twice:  # each would run (and count) twice under one key
+        return _fail("twin", f"--modes: {', '.join(twice)} given more than once")
+    if args.metered_suction and "identify" not in modes and not (args.out / "twin.jsonl").is_file():
+        return _fail("twin", "--metered-suction is for run identify (its bleed rate's balance); add identify to "
+                             "--modes, or leave the flag out")
     from hemosuction.mpc.episode import check_policy
 
     try:
@@ -591,8 +597,14 @@ def _twin_in(args: argparse.Namespace) -> int:
             rate += f", adhesion {result.adhesion_estimates[-1]:.0f} cm/s^2 (true {result.true_adhesion:g})"
         print(f"  [{i + 1}/{len(todo)}] {mode} seed {seed}: residual {record['residual'] * 100:.1f} %, {tau}{rate}",
               flush=True)
-    records = [journal.records[tw.run_key(m, s)] for s in seeds for m in modes]
-    table = tw.write_twin(args.out, scene=scene.name, config=config, records=records, modes=modes)
+    # The table covers every mode the journal holds for these seeds, not only those asked for now (a re-run with
+    # fewer modes rewrote it without the others' rows).
+    shown = [m for m in TWIN_MODES if m in modes or any(tw.run_key(m, s) in journal for s in seeds)]
+    records = [journal.records[tw.run_key(m, s)] for s in seeds for m in shown if tw.run_key(m, s) in journal]
+    if len(shown) > len(modes):
+        print(f"  the table also has {', '.join(m for m in shown if m not in modes)}: runs of these seeds in the "
+              "journal")
+    table = tw.write_twin(args.out, scene=scene.name, config=config, records=records, modes=shown)
     print()
     print(table["table"])
     print()
