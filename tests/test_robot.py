@@ -82,6 +82,29 @@ def test_load_transform_reads_json_object_bare_list_and_npy(tmp_path):
         load_transform(tmp_path / "nope.json")
 
 
+def test_a_transform_file_that_would_be_misread_is_refused(tmp_path):
+    """A trial's pose files that were read without a word: a matrix entry written as a string, a \"units\": \"mm\"
+    key (not converted), and a .npy that is text (numpy's message spoke of pickled data). A hand-typed 45° rotation
+    with three digits is refused with the tolerance and the hint to give more digits."""
+    m = _rigid().tolist()
+    m[0][0] = str(m[0][0])
+    (tmp_path / "s.json").write_text(json.dumps({"matrix": m}))
+    (tmp_path / "mm.json").write_text(json.dumps({"matrix": _rigid().tolist(), "units": "mm"}))
+    (tmp_path / "m.json").write_text(json.dumps({"matrix": _rigid().tolist(), "units": "m"}))
+    (tmp_path / "t.npy").write_text("1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n")
+    with pytest.raises(ValueError, match="holds text or true/false"):
+        load_transform(tmp_path / "s.json")
+    with pytest.raises(ValueError, match="says its units are 'mm'; transforms are read in metres only"):
+        load_transform(tmp_path / "mm.json")
+    np.testing.assert_allclose(load_transform(tmp_path / "m.json"), _rigid())
+    with pytest.raises(ValueError, match="is not a .npy file"):
+        load_transform(tmp_path / "t.npy")
+    c = 0.707
+    turned = [[c, 0, c, 0], [0, 1, 0, 0], [-c, 0, c, 0], [0, 0, 0, 1]]
+    with pytest.raises(ValueError, match=r"at most 0.0001 is taken.*give the entries more digits"):
+        check_rigid(turned)
+
+
 def test_frames_convert_cm_to_m_and_back():
     """Scene cm → camera → base applies 0.01, then R, then T; base_to_scene inverts it."""
     t, r = _rigid(), _rigid(1.1, (1, 0, 0), (0.02, 0.0, -0.01))
@@ -176,6 +199,17 @@ def test_cli_export_writes_header_and_rows_atomically(tmp_path):
     assert np.linalg.norm(np.diff(rows[:, 1:], axis=0), axis=1).max() <= MAX_STEP + 1e-12
     np.testing.assert_allclose(rows[:, 1:], base_setpoints(path, Frames(_rigid())), atol=1e-12)
     assert sorted(p.name for p in out.parent.iterdir()) == ["traj.csv"]
+
+
+def test_cli_export_says_how_many_moves_it_limited(tmp_path, capsys):
+    """Moves longer than --max-step are limited, and the command says how many (a path in mm, ten times too long a
+    move, was limited without a word): none for the path above, all 30 for the same path ×10, with the hint."""
+    path = [[1.0 + 0.05 * k, 1.0, 1.0 + 0.05 * k] for k in range(31)]
+    for scale, note in ((1.0, None), (10.0, "30 of the path's 30 moves were longer than --max-step")):
+        run_file = _run_json(tmp_path, (np.array(path) * scale).tolist())
+        assert _cli(["robot", "export", "--run", str(run_file), "--out", str(tmp_path / f"t{scale:g}.csv")]) == 0
+        printed = capsys.readouterr().out
+        assert ("note:" not in printed) if note is None else (note in printed and "is the path in cm" in printed), printed
 
 
 def test_cli_export_refuses_a_non_rigid_transform(tmp_path, capsys):

@@ -46,10 +46,21 @@ few metres apart at most; a longer one is most likely in mm or cm."""
 # ----------------------------------------------------------------------------------------------------------
 
 
+def _entries(value):
+    """The leaves of nested lists and tuples (a matrix read from JSON)."""
+    if isinstance(value, (list, tuple)):
+        for v in value:
+            yield from _entries(v)
+    else:
+        yield value
+
+
 def check_rigid(matrix, name: str = "transform") -> np.ndarray:
     """``matrix`` as a (4, 4) float array, after checking that it is a rigid transform; else a ValueError that says
     what is wrong (shape, non-finite entries, last row, RᵀR ≠ I, det R ≠ +1, a translation over
     ``MAX_TRANSLATION``)."""
+    if not isinstance(matrix, np.ndarray) and any(isinstance(v, (str, bytes, bool)) for v in _entries(matrix)):
+        raise ValueError(f"{name}: expected a 4x4 matrix of numbers, and it holds text or true/false")
     try:
         m = np.asarray(matrix, dtype=float)
     except (TypeError, ValueError):
@@ -64,8 +75,9 @@ def check_rigid(matrix, name: str = "transform") -> np.ndarray:
     err = float(np.max(np.abs(r.T @ r - np.eye(3))))
     if err > RIGID_TOLERANCE:
         raise ValueError(
-            f"{name}: its 3x3 rotation block is not orthonormal (max |R^T R - I| = {err:.3g}); a rigid transform "
-            "has no scale or shear"
+            f"{name}: its 3x3 rotation block is not orthonormal (max |R^T R - I| = {err:.3g}, at most "
+            f"{RIGID_TOLERANCE:g} is taken); a rigid transform has no scale or shear (typed by hand? give the entries "
+            "more digits: 0.7071068, not 0.707)"
         )
     det = float(np.linalg.det(r))
     if abs(det - 1.0) > RIGID_TOLERANCE:
@@ -88,6 +100,11 @@ def load_transform(source, name: str = "transform") -> np.ndarray:
         if not path.is_file():
             raise ValueError(f"{name}: no such file {str(path)!r}")
         if path.suffix.lower() == ".npy":
+            with open(path, "rb") as f:
+                magic = f.read(6)
+            if magic != b"\x93NUMPY":
+                raise ValueError(f"{name}: {str(path)!r} is not a .npy file (numpy.save writes one; a matrix as "
+                                 "text goes in a .json file)")
             try:
                 data = np.load(path, allow_pickle=False)
             except (OSError, ValueError) as exc:
@@ -100,6 +117,11 @@ def load_transform(source, name: str = "transform") -> np.ndarray:
             if isinstance(data, dict):
                 if "matrix" not in data:
                     raise ValueError(f"{name}: {str(path)!r} is a JSON object without a \"matrix\" key")
+                unit = next((data[k] for k in ("units", "unit") if k in data), "m")
+                if str(unit).strip().lower() not in ("m", "meter", "meters", "metre", "metres"):
+                    # not converted: the key would say one thing and the matrix be read as another
+                    raise ValueError(f"{name}: {str(path)!r} says its units are {unit!r}; transforms are read in "
+                                     "metres only: give the matrix in m (and \"units\": \"m\", or no units key)")
                 data = data["matrix"]
         return check_rigid(data, f"{name} ({path.name})")
     return check_rigid(source, name)

@@ -54,7 +54,8 @@ def register(subparsers) -> None:
                         help="the JSON summary of 'hemosuction run' (its nozzle_path), or a .npy / .csv of x,y,z "
                              "points [cm]")
     export.add_argument("--variant", metavar="LABEL",
-                        help="for a run of several variants (two flow ends), the one to export (label or index)")
+                        help="for a run of several variants (two flow ends), the one to export: its label (as the run's "
+                             "JSON lists them, e.g. fixed-end-2) or its index counted from 0")
     export.add_argument("--transform", metavar="T", help="camera-to-base transform T^b_c (.npy, or .json: "
                         "{\"matrix\": [[4 rows of 4]]} or a bare 4x4 list; rigid, in m); default identity")
     export.add_argument("--registration", metavar="R", help="scene-to-camera registration (.json or .npy, m); "
@@ -115,6 +116,8 @@ def _fail(message: str) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from .outputs import OutputError, OutputPaths
     from .robot import Frames, base_setpoints, load_nozzle_path, load_transform, write_trajectory
 
@@ -133,6 +136,13 @@ def _export(args: argparse.Namespace) -> int:
         except OSError as exc:
             return _fail(f"cannot write {args.out!r}: {exc}")
     print(f"wrote {out}: {len(setpoints)} set-points (base frame, m; step <= {args.max_step:g} m)")
+    wanted = np.linalg.norm(np.diff(frames.scene_to_base(path), axis=0), axis=1)
+    limited = int(np.sum(wanted > args.max_step * (1 + 1e-9)))
+    if limited:
+        print(f"  note: {limited} of the path's {len(wanted)} moves were longer than --max-step (the longest "
+              f"{wanted.max():.3g} m) and were limited to it; the set-points catch up later"
+              + (" (moves 5 or more times the step: is the path in cm, as a run's nozzle path is?)"
+                 if wanted.max() > 5 * args.max_step else ""))
     return 0
 
 
