@@ -192,12 +192,16 @@ def _module_hint(path_like: str, attr: str) -> str:
     a path relative to the current folder its dotted name from there."""
     from pathlib import PurePosixPath
 
+    import sys
+
     path = PurePosixPath(os.path.normpath(path_like.replace("\\", "/")))
     stem = path.name.removesuffix(".py")
-    hint = f"{stem}:{attr} with PYTHONPATH={path.parent}"
-    if not path.is_absolute() and ".." not in path.parts and len(path.parts) > 1:
-        hint += f", or {'.'.join([*path.parent.parts, stem])}:{attr} with PYTHONPATH=. for a package"
-    return hint
+    dotted = not path.is_absolute() and ".." not in path.parts and len(path.parts) > 1
+    package = f"{'.'.join([*path.parent.parts, stem])}:{attr} with PYTHONPATH=. for a package"
+    if stem in sys.stdlib_module_names:  # on PYTHONPATH under its own name it would shadow the standard module
+        return (package if dotted else "") + (", or " if dotted else "") + (
+            f"rename {path.name}: as a module of its own it would stand for Python's {stem!r}")
+    return f"{stem}:{attr} with PYTHONPATH={path.parent}" + (f", or {package}" if dotted else "")
 
 
 def _import_plugin(name: str, flag: str | None):

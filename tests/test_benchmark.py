@@ -185,6 +185,9 @@ def test_changed_settings_are_refused(bench, capsys):
                                                   ".py: suction:Greedy with PYTHONPATH=mylab, or mylab.suction:Greedy "
                                                   "with PYTHONPATH=. for a package"),
     (["--policies", "/labs/x/suction.py:Greedy"], "dotted and without .py: suction:Greedy with PYTHONPATH=/labs/x"),
+    (["--policies", "mylab/random.py:Greedy"], "mylab.random:Greedy with PYTHONPATH=. for a package, or rename "
+                                               "random.py: as a module of its own it would stand for Python's "
+                                               "'random'"),
     (["--policies", "mpc,_plugin_policy:NotAPolicy"], "the class NotAPolicy has no reset or act method"),
     (["--policies", "mpc,_plugin_policy:ActTakesTwo"], "ActTakesTwo.act(self, state) cannot be called as an episode calls it"),
     (["--policies", "_plugin_policy:NeedsConfig"], "NeedsConfig requires config_file, which an episode cannot give"),

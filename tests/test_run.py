@@ -622,3 +622,19 @@ def test_a_plugin_that_fails_is_named_without_the_package_traceback(tmp_path, ca
     assert "_plugin_policy.py" in err and "_broken_helper" in err  # the user's frames
     assert "episode.py" not in err and "run_cli.py" not in err  # not the package's
     assert not path.exists() and not rrd.parent.exists()
+
+
+def test_the_json_says_which_frame_its_points_are_in(tmp_path):
+    """A run's points are in the simulation's frame (cm, Y up): its JSON says so, with the stage's units and up axis
+    and, for a Z-up stage, how a stage point maps (a robot user holding only the JSON could not tell)."""
+    from hemosuction.scenes import procedural, resolve
+    from hemosuction.tools.run_cli import frame_note
+
+    assert frame_note(resolve("case1")) == ("simulation frame: cm, Y up (the stage: metersPerUnit 0.01, upAxis Y; "
+                                            "converted to cm)")
+    stage = procedural.write_cavity("trough", 2, tmp_path / "t.usda", meters_per_unit=0.001, up_axis="Z")
+    note = frame_note(resolve(str(stage)))
+    assert "metersPerUnit 0.001, upAxis Z" in note and "a stage point (x, y, z) is (x, z, -y) here" in note
+    out = tmp_path / "run.json"
+    assert run("--scene", "case1", "--policy", "fixed-middle", "--warmup", 5, "--steps", 2, "--json", out) == 0
+    assert json.loads(out.read_text())["frame"] == frame_note(resolve("case1"))

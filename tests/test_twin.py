@@ -262,6 +262,10 @@ def test_experiment_twin_end_to_end_and_resumes(tmp_path, capsys):
     assert experiment("twin", "--scene", "case1", "--out", out, "--modes", "oracle", *FLAGS) == 0
     assert "the table also has open, masks: runs of these seeds in the journal" in capsys.readouterr().out
     assert set(json.loads((out / "twin.json").read_text())["summary"]) == {"oracle", "open", "masks"}
+    # One more seed of the oracle only: the rows now hold different seed counts, and the note says which.
+    assert experiment("twin", "--scene", "case1", "--out", out, "--modes", "oracle", *FLAGS, "--runs", "2") == 0
+    assert "(seeds per mode: oracle 2, open 1, masks 1 of 2; each row is the mean over its own)" in \
+        capsys.readouterr().out
     # Other physics in the same folder is refused, naming what differs.
     assert experiment("twin", "--scene", "case1", "--out", out, "--adhesion", "500", *FLAGS) == 2
     assert "adhesion" in capsys.readouterr().err

@@ -602,8 +602,10 @@ def _twin_in(args: argparse.Namespace) -> int:
     shown = [m for m in TWIN_MODES if m in modes or any(tw.run_key(m, s) in journal for s in seeds)]
     records = [journal.records[tw.run_key(m, s)] for s in seeds for m in shown if tw.run_key(m, s) in journal]
     if len(shown) > len(modes):
+        counts = {m: sum(tw.run_key(m, s) in journal for s in seeds) for m in shown}
         print(f"  the table also has {', '.join(m for m in shown if m not in modes)}: runs of these seeds in the "
-              "journal")
+              "journal" + ("" if len(set(counts.values())) == 1 else " (seeds per mode: " + ", ".join(
+                  f"{m} {n}" for m, n in counts.items()) + f" of {len(seeds)}; each row is the mean over its own)"))
     table = tw.write_twin(args.out, scene=scene.name, config=config, records=records, modes=shown)
     print()
     print(table["table"])

@@ -208,6 +208,14 @@ def _announce_wall_grid(scene, device) -> None:
               "once per solid)", flush=True)
 
 
+def frame_note(scene) -> str:
+    """What the JSON's points (nozzle_path, start) are in: the simulation's frame, and how the stage maps to it."""
+    up = getattr(scene, "source_up_axis", "Y")
+    mpu = getattr(scene, "source_meters_per_unit", 0.01)
+    turn = "; a stage point (x, y, z) is (x, z, -y) here" if up == "Z" else ""
+    return (f"simulation frame: cm, Y up (the stage: metersPerUnit {mpu:g}, upAxis {up}; converted to cm{turn})")
+
+
 def _fail(message: str) -> int:
     print(f"hemosuction run: {message}", file=sys.stderr)
     return 2
@@ -689,6 +697,7 @@ def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, 
         **{k: top[k] for k in ("residual", "tau50", "tau90", "tau60", "path_length", "path_length_xz")},
         "remaining": remaining,
         "nozzle_path": path,
+        "frame": frame_note(scene),
         "blood_at_t0": blood,
         "start": start,
         "variants": variants,
