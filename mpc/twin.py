@@ -207,7 +207,9 @@ IMPLAUSIBLE_CHANGE = 0.5
 meanwhile) is not corrected toward (``corrections`` says why): a bad or misread frame would otherwise delete or add a
 pool. Over more steps the suction may take more: a frame n steps later may keep as little as (1 − this)^(n /
 PLAUSIBLE_STEPS) of the volume, after what the controller's own simulation lost meanwhile (in a small cavity the
-suction takes more than half in a few steps, and true frames were refused: ``plausible_change``). The third such frame in a row is taken: it is the accepted one that was odd."""
+suction takes more than half in a few steps, and true frames were refused: ``plausible_change``). The third such
+frame in a row is taken: it is the accepted one that was odd."""
+
 
 def plausible_change(before: float, shown: float, steps: int, own_loss: float, bleed_rate: float,
                      particle_volume: float) -> bool:

@@ -32,6 +32,12 @@ CONSISTENCY = 0.25
 """Largest disagreement between the green and red channels' thickness of a pixel that still reads as blood [cm]."""
 
 
+def _frame_step(path: Path) -> int | None:
+    """The step of a frame named frame_SSSSS.png (five digits), or None."""
+    tail = path.stem[len("frame_"):]
+    return int(tail) if len(tail) == 5 and tail.isdigit() else None
+
+
 class FrameFolder:
     """The frames in ``folder`` (module docstring). ``camera``: the scene's, used where the folder is not a render
     (frames of another size but the same proportions take it at their size, ``Camera.resized``); ``calibration``: a
@@ -116,12 +122,7 @@ class FrameFolder:
 
     def steps(self) -> list[int]:
         """The steps of the frames now in the folder, in order."""
-        out = []
-        for p in self.frames.glob("frame_*.png"):
-            tail = p.stem[len("frame_"):]
-            if len(tail) == 5 and tail.isdigit():
-                out.append(int(tail))
-        return sorted(out)
+        return sorted(s for s in map(_frame_step, self.frames.glob("frame_*.png")) if s is not None)
 
     def check_steps(self, wanted: list[int], waits: bool = True) -> None:
         """Raise if the folder holds frames but none at the steps a run will read (``wanted``): a numbering that does
@@ -153,8 +154,7 @@ class FrameFolder:
 
     def strays(self) -> list[str]:
         """Files named like a frame that are not read: frame_*.png whose step is not five digits."""
-        return sorted(p.name for p in self.frames.glob("frame_*.png")
-                      if not (len(p.stem) == len("frame_") + 5 and p.stem[len("frame_"):].isdigit()))
+        return sorted(p.name for p in self.frames.glob("frame_*.png") if _frame_step(p) is None)
 
     def differences(self, scene, settings: dict, policy: str) -> tuple[list[str], list[str]]:
         """What of a render's run differs from this one's: (errors, warnings). Another tissue solid or another

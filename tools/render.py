@@ -21,7 +21,8 @@ A pixel is blood in the **mask** where D > ``pbf.camera.MASK_DEPTH``. ``volume(d
 (``hemosuction bloodvolume``).
 
 ``render_run`` runs an episode (``mpc.Episode``) and calls a writer at step 0, at t0 and every ``every`` steps before
-and after it, and at the last step (``frame_steps``); ``hemosuction render`` (``tools.render_cli``) writes its frames, masks and ``render.json``.
+and after it, and at the last step (``frame_steps``); ``hemosuction render`` (``tools.render_cli``) writes its
+frames, masks and ``render.json``.
 """
 
 from __future__ import annotations
@@ -192,4 +193,5 @@ def render_run(episode, renderer: FrameRenderer, write: Callable[[dict], None], 
             "policy": episode.policies[0].name if episode.policies else None, "variants": len(episode.policies)}
 
 
-__all__ = ["AMBIENT", "FrameRenderer", "frame_steps", "NOZZLE_RADIUS", "TOOL_RGB", "VOID_RGB", "render_run", "surface_normals"]
+__all__ = ["AMBIENT", "FrameRenderer", "NOZZLE_RADIUS", "TOOL_RGB", "VOID_RGB", "frame_steps", "render_run",
+           "surface_normals"]

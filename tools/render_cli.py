@@ -59,9 +59,9 @@ def register(subparsers) -> None:
         epilog=(
             "writes: frames/frame_SSSSS.png, masks/mask_SSSSS.png, depth/depth_SSSSS.npy (SSSSS: the step),\n"
             "empty.png, pixel_area.npy and render.json (written last: camera, colour model, settings, per frame the\n"
-            "volume the view holds [ml]); frames at step 0, at t0 (--warmup) and every --every steps before and after it (a\n"
-            "run correcting every multiple of --every finds its frames), and at the last step. Frames for 'hemosuction bloodvolume\n"
-            "curve': --control-only (from t0, when the suction starts)\n\n"
+            "volume the view holds [ml]); frames at step 0, at t0 (--warmup) and every --every steps before and\n"
+            "after it (a run correcting every multiple of --every finds its frames), and at the last step. Frames\n"
+            "for 'hemosuction bloodvolume curve': --control-only (from t0, when the suction starts)\n\n"
             "example (about a minute on a 2-core CPU):\n"
             "  hemosuction render --scene case1 --policy fixed-middle --out out/frames"
         ),

@@ -54,8 +54,8 @@ def register(subparsers) -> None:
                         help="the JSON summary of 'hemosuction run' (its nozzle_path), or a .npy / .csv of x,y,z "
                              "points [cm]")
     export.add_argument("--variant", metavar="LABEL",
-                        help="for a run of several variants (two flow ends), the one to export: its label (as the run's "
-                             "JSON lists them, e.g. fixed-end-2) or its index counted from 0")
+                        help="for a run of several variants (two flow ends), the one to export: its label (as "
+                             "the run's JSON lists them, e.g. fixed-end-2) or its index counted from 0")
     export.add_argument("--transform", metavar="T", help="camera-to-base transform T^b_c (.npy, or .json: "
                         "{\"matrix\": [[4 rows of 4]]} or a bare 4x4 list; rigid, in m); default identity")
     export.add_argument("--registration", metavar="R", help="scene-to-camera registration (.json or .npy, m); "
