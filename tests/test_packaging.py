@@ -92,6 +92,7 @@ def test_bench_step_prints_valid_json():
     for key in ("device", "particles", "iterations", "forward_ms", "forward_backward_ms"):
         assert key in record
     assert record["device"] == "cpu" and record["particles"] == 64 and record["iterations"] == 2
+    assert record["repeats"] == 1  # how many timings each median is of
     assert record["forward_ms"] > 0 and record["forward_backward_ms"] > 0
     # a CPU capture replays recorded launches: the record must not claim a CUDA graph
     assert record["captured_graph"] is True and record["cuda_graph"] is False

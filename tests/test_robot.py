@@ -183,6 +183,9 @@ def test_load_nozzle_path_from_run_json_npy_csv_and_variants(tmp_path):
     with pytest.raises(ValueError, match="--variant"):
         load_nozzle_path(two)
     assert len(load_nozzle_path(two, "end 2")) == 2
+    assert len(load_nozzle_path(two, "1")) == 2  # an index counts from 0
+    with pytest.raises(ValueError, match=r"its variants: end 1, end 2 \(or their index, 0 to 1\)"):
+        load_nozzle_path(two, "2")
 
 
 def test_cli_export_writes_header_and_rows_atomically(tmp_path):

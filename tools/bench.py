@@ -138,6 +138,7 @@ def bench_step(particles: int, iterations: int, device, steps: int = 30, horizon
         "block_threads": block_threads(model),
         "particle_order": order,
         "steps_timed": steps,
+        "repeats": repeats,
         "particles_active": int(loop.counts_below()[0]),
         "forward_ms": _median_ms(fwd["graph"]),
         "forward_eager_ms": _median_ms(fwd["eager"]),

@@ -272,7 +272,8 @@ def load_nozzle_path(path, variant: str | None = None) -> np.ndarray:
             chosen = variants[int(variant)]
         else:
             raise ValueError(f"run: {str(path)!r} has no variant {variant!r}; its variants: "
-                             f"{', '.join(labels) or 'none'}")
+                             f"{', '.join(labels) or 'none'}"
+                             + (f" (or their index, 0 to {len(variants) - 1})" if variants else ""))
         points = chosen.get("nozzle_path")
     else:
         points = data.get("nozzle_path")

@@ -199,7 +199,8 @@ def write_twin(out: Path, *, scene: str, config: dict, records: list[dict], mode
     seeds = sorted({int(r["seed"]) for r in records})
     title = f"{scene}: twin experiment, {len(seeds)} seed(s), mean ± std" + (
         "; every mode of a seed from the oracle's start" if config.get("shared_start") else "") + (
-        "; (d) with the suction metered" if config.get("twin", {}).get("metered_suction") else "")
+        "; (d) with the suction metered" if config.get("twin", {}).get("metered_suction") and "identify" in summary
+        else "")
     table = format_twin(summary, title, paired=paired)
     write_json(Path(out) / "twin.json", {"config": config, "summary": summary, "records": records})
     with atomic_path(Path(out) / "twin.md") as tmp:
