@@ -215,6 +215,37 @@ def test_cli_export_says_how_many_moves_it_limited(tmp_path, capsys):
         assert ("note:" not in printed) if note is None else (note in printed and "is the path in cm" in printed), printed
 
 
+def test_cli_export_asks_whether_a_point_file_is_in_metres(tmp_path, capsys):
+    """A .csv path whose points all lie within 0.5 cm of the origin (a path written in m: read in cm, 100 times too
+    small) gets a note; the same path in cm, and a run's JSON (cm by construction) near the origin, get none."""
+    path_m = np.array([[0.02 + 0.0005 * k, 0.01, 0.03] for k in range(10)])
+    for name, points, asked in (("m.csv", path_m, True), ("cm.csv", path_m * 100, False)):
+        (tmp_path / name).write_text("x,y,z\n" + "".join(f"{a},{b},{c}\n" for a, b, c in points))
+        assert _cli(["robot", "export", "--run", str(tmp_path / name), "--out", str(tmp_path / f"{name}.out")]) == 0
+        printed = capsys.readouterr().out
+        assert ("is the path in m?" in printed) == asked, printed
+        assert not asked or f"every point of {str(tmp_path / name)!r} lies within 0.03 cm" in printed
+    assert _cli(["robot", "export", "--run", str(_run_json(tmp_path, path_m.tolist())), "--out",
+                 str(tmp_path / "j.out")]) == 0
+    assert "is the path in m?" not in capsys.readouterr().out
+
+
+def test_pose_and_path_refusals_name_the_file_as_given(tmp_path):
+    """Every refusal of a transform or a nozzle path names the file by the path it was given (one named only its
+    base name, another the path, for the same file)."""
+    sub = tmp_path / "poses"
+    sub.mkdir()
+    (sub / "T.json").write_text(json.dumps(np.diag([2.0, 2.0, 2.0, 1.0]).tolist()))
+    (sub / "p.csv").write_text("x,y,z\n1,2,3\n1,two,3\n")
+    np.save(sub / "p.npy", np.array([[1.0, 2.0, np.nan]]))
+    (sub / "r.json").write_text(json.dumps({"nozzle_path": [[1, 2]]}))
+    for load, name in ((load_transform, "T.json"), (load_nozzle_path, "p.csv"), (load_nozzle_path, "p.npy"),
+                       (load_nozzle_path, "r.json"), (load_nozzle_path, "missing.csv")):
+        with pytest.raises(ValueError) as exc:
+            load(sub / name)
+        assert repr(str(sub / name)) in str(exc.value), str(exc.value)
+
+
 def test_cli_export_refuses_a_non_rigid_transform(tmp_path, capsys):
     """A scaled transform is exit 2 with the problem on stderr and no output file."""
     (tmp_path / "T.json").write_text(json.dumps(np.diag([2.0, 2.0, 2.0, 1.0]).tolist()))

@@ -123,7 +123,7 @@ def load_transform(source, name: str = "transform") -> np.ndarray:
                     raise ValueError(f"{name}: {str(path)!r} says its units are {unit!r}; transforms are read in "
                                      "metres only: give the matrix in m (and \"units\": \"m\", or no units key)")
                 data = data["matrix"]
-        return check_rigid(data, f"{name} ({path.name})")
+        return check_rigid(data, f"{name} {str(path)!r}")
     return check_rigid(source, name)
 
 
@@ -252,11 +252,11 @@ def load_nozzle_path(path, variant: str | None = None) -> np.ndarray:
     suffix = path.suffix.lower()
     if suffix == ".npy":
         try:
-            return check_path(np.load(path, allow_pickle=False), f"nozzle path ({path.name})")
+            return check_path(np.load(path, allow_pickle=False), f"run {str(path)!r}")
         except OSError as exc:
             raise ValueError(f"run: cannot read {str(path)!r} ({exc})") from None
     if suffix == ".csv":
-        return check_path(_read_csv_points(path), f"nozzle path ({path.name})")
+        return check_path(_read_csv_points(path), f"run {str(path)!r}")
     try:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -284,7 +284,7 @@ def load_nozzle_path(path, variant: str | None = None) -> np.ndarray:
             raise ValueError(f"run: {str(path)!r} holds several variants ({labels}); pick one with --variant")
     if points is None:
         raise ValueError(f"run: {str(path)!r} has no \"nozzle_path\"")
-    return check_path(points, f"nozzle path ({path.name})")
+    return check_path(points, f"run {str(path)!r}")
 
 
 def _read_csv_points(path: Path) -> np.ndarray:
@@ -298,9 +298,9 @@ def _read_csv_points(path: Path) -> np.ndarray:
             except ValueError:
                 if not rows:
                     continue  # a header
-                raise ValueError(f"nozzle path ({path.name}): row {row!r} is not numbers") from None
+                raise ValueError(f"run {str(path)!r}: row {row!r} is not numbers") from None
             if len(values) not in (3, 4):
-                raise ValueError(f"nozzle path ({path.name}): expected x, y, z (or t, x, y, z) per row, got {row!r}")
+                raise ValueError(f"run {str(path)!r}: expected x, y, z (or t, x, y, z) per row, got {row!r}")
             rows.append(values[-3:])
     return np.asarray(rows, dtype=float).reshape(-1, 3)
 

@@ -22,6 +22,8 @@ MAX_STEP_LIMIT = 0.1
 """Largest --max-step a flag accepts [m]: 10 m/s at the 100 Hz control rate, far beyond any surgical robot."""
 MAX_LAG = 3600.0
 """Largest --lag a flag accepts [s]."""
+SMALL_PATH_CM = 0.5
+"""A .npy/.csv path whose every coordinate is smaller than this [cm] gets a note asking whether it is in m."""
 MAX_REACH = 10.0
 """Largest |coordinate| of --start [m, base frame]; a larger one is a unit mistake (mm for m)."""
 
@@ -143,6 +145,10 @@ def _export(args: argparse.Namespace) -> int:
               f"{wanted.max():.3g} m) and were limited to it; the set-points catch up later"
               + (" (moves 5 or more times the step: is the path in cm, as a run's nozzle path is?)"
                  if wanted.max() > 5 * args.max_step else ""))
+    reach = float(np.abs(path).max())
+    if str(args.run).lower().endswith((".npy", ".csv")) and reach < SMALL_PATH_CM:
+        print(f"  note: every point of {args.run!r} lies within {reach:.3g} cm of the scene's origin: is the path in "
+              "m? The points are read in cm, as a run's nozzle path is (a path in m is 100 times too small)")
     return 0
 
 
