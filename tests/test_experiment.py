@@ -55,6 +55,22 @@ def test_table_has_every_policy_and_its_files(case2_table, capsys):
     assert table["seeds"] == [4, 5] and table["settings"] == SETTINGS
 
 
+def test_table_json_is_written_after_the_plot_and_the_csv(case2_table, tmp_path, monkeypatch):
+    """A table stopped while its plot is drawn leaves no table.json that would pass for a complete table (one
+    stopped there used to have table.json and table.csv but no curves.png)."""
+    out, table = case2_table
+    records = [json.loads(line) for line in (out / "runs.jsonl").read_text().splitlines() if line.strip()]
+
+    def stopped(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(plots, "suction_curves", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        ex.write_table(tmp_path, scene="case2", settings=SETTINGS, seeds=table["seeds"], records=records,
+                       policies=list(table["policies"]), device="cpu")
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
 def test_table_mean_and_std_over_seeds(case2_table):
     """With --runs 2 each metric is the mean of the per-seed values with their sample std; baselines have std 0."""
     _, table = case2_table

@@ -738,7 +738,8 @@ def write_table_csv(path: str | os.PathLike, summary: dict) -> Path:
 def write_table(out_dir: str | os.PathLike, *, scene: str, settings: dict, seeds: list[int], records: list[dict],
                 policies: list[str], device: str, skipped_policies: dict | None = None, extra: dict | None = None
                 ) -> dict:
-    """Write ``table.json``, ``table.csv`` and ``curves.png`` into ``out_dir``; returns the table as written."""
+    """Write ``curves.png``, ``table.csv`` and, last, ``table.json`` into ``out_dir``, each atomically; returns the
+    table as written."""
     from . import plots, presets
 
     out = Path(out_dir)
@@ -756,9 +757,11 @@ def write_table(out_dir: str | os.PathLike, *, scene: str, settings: dict, seeds
         "not_run": skipped_policies or {},
         **(extra or {}),
     }
-    write_json(out / "table.json", table)
-    write_table_csv(out / "table.csv", summary)
+    # table.json last: where it is new, so are the plot and the CSV (a run stopped while writing leaves the old
+    # table.json, or none, and the same command again writes all three from the journal)
     plots.suction_curves(out / "curves.png", summary, warmup=settings["warmup"], title=f"{scene}: suction curves")
+    write_table_csv(out / "table.csv", summary)
+    write_json(out / "table.json", table)
     return table
 
 
