@@ -234,6 +234,12 @@ def test_experiment_twin_with_the_suction_metered(tmp_path, capsys):
     data = json.loads((out / "twin.json").read_text())
     assert data["config"]["twin"]["metered_suction"] is True
     assert "; (d) with the suction metered**" in (out / "twin.md").read_text().splitlines()[0]
+    # The same folder's settings over a table without a (d) row: no heading about (d)'s meter.
+    (other := tmp_path / "other").mkdir()
+    opened = [{**r, "mode": "open"} for r in data["records"]]
+    tw.write_twin(other, scene="case1", config=data["config"], records=opened, modes=["open"])
+    heading = (other / "twin.md").read_text().splitlines()[0]
+    assert "twin experiment" in heading and "metered" not in heading, heading
     assert experiment("twin", "--scene", "case1", "--out", out, *flags) == 2
     assert "metered_suction" in capsys.readouterr().err
 
