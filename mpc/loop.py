@@ -40,12 +40,14 @@ Tool = Callable[[np.ndarray], np.ndarray]
 class Interrupted(Exception):
     """A phase stopped before its end because its ``stop()`` returned True (Ctrl-C in the command line)."""
 
-    def __init__(self, phase: str, steps: int):
-        super().__init__(f"interrupted in the {phase} after {steps} steps")
+    def __init__(self, phase: str, steps: int, detail: str | None = None):
+        super().__init__(f"interrupted in the {phase} after {steps} steps" + (f" ({detail})" if detail else ""))
         self.phase = phase
         """Where: "warmup" or "start" (Algorithm 3's look-ahead)."""
         self.steps = steps
         """Steps that phase had completed."""
+        self.detail = detail
+        """What the phase was doing when it stopped, where that is more than its steps (e.g. awaiting a frame)."""
 
 
 @dataclass

@@ -461,7 +461,8 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
         place_particles(own.model, own.loop.state, 0, *_true_particles(truth))
     seen_volume = correct(0, seen()) if mode in ("masks", "identify") else None
     if stop is not None and stop():  # stopped while t0's frame was awaited: the control phase does not begin
-        raise Interrupted("warmup", settings.warmup)
+        skipped = result.corrections[-1].get("skipped") if result.corrections else None
+        raise Interrupted("warmup", settings.warmup, f"the correction at t0: {skipped}" if skipped else None)
     clock["first_correction"], clock["correction"] = clock["correction"], 0.0  # t0's, before the control loop
     predicted_from = volume(own_view.depth(own.loop.state)[0])
     lifted_from = lifted()  # after the correction: a window's removals are the suction's alone

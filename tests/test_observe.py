@@ -173,6 +173,8 @@ def test_ctrl_c_while_t0s_frame_is_awaited_ends_the_run_before_its_control_steps
                      start_samples=0), policy="fixed-middle", camera=folder.camera, device="cpu",
                      stop=lambda: stopped[0])
     assert (caught.value.phase, caught.value.steps) == ("warmup", 40) and len(calls) == 1
+    # what it was doing, for the JSON's interruption (the skipped correction at t0 was lost with the result)
+    assert caught.value.detail == "the correction at t0: stopped while waiting for the frame"
 
 
 def test_a_late_frame_is_waited_for(render, tmp_path):

@@ -223,7 +223,8 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
                 result = run_observed(scene, folder.thickness, mode, settings_obj, twin, policy=args.policy,
                                       camera=camera, device=device, stop=stop, watch=watch, progress=progress)
         except Interrupted as exc:
-            interruption = {"phase": exc.phase, "steps_done": exc.steps, "signal": getattr(stop, "signal", None)}
+            interruption = {"phase": exc.phase, "steps_done": exc.steps, "signal": getattr(stop, "signal", None),
+                            **({"detail": exc.detail} if exc.detail else {})}
         except ValueError as exc:  # a frame of the wrong size, an unreadable frame
             viewer.abort()
             return _fail(f"--observe {args.observe}: {exc}")
@@ -255,8 +256,9 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     files = ", ".join(str(p) for p in (args.rrd, json_path) if p)
     if interruption is not None:
         done = interruption["steps_done"]
+        detail = f" ({interruption['detail']})" if interruption.get("detail") else ""
         print(f"hemosuction run: interrupted ({interruption['signal'] or 'stop'}) in {interruption['phase']} after "
-              f"{done} step{'' if done == 1 else 's'}; wrote {files}", file=sys.stderr)
+              f"{done} step{'' if done == 1 else 's'}{detail}; wrote {files}", file=sys.stderr)
         if summary["residual"] is not None:
             print(f"  so far: {metrics_line(summary)}", file=sys.stderr)
         return EXIT_INTERRUPTED
