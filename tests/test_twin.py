@@ -384,6 +384,9 @@ def test_summary_reports_the_gap_closed():
     s = tw.summarise(noisy, ["oracle", "open", "masks"])
     assert s["masks"]["gap_closed"] is None
     assert "gap within spread" in tw.format_twin(s, "t")
+    # ± is the population's std, and the legend says so (the table's and the benchmark's are the sample's)
+    assert s["oracle"]["residual"]["std"] == pytest.approx(0.4)  # residuals 0.1, 0.9: ddof 0
+    assert "of the population (ddof 0" in tw.format_twin(s, "t")
 
 
 def test_a_paired_summary_judges_the_gap_by_the_seeds_own_differences():

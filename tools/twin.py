@@ -143,7 +143,9 @@ PAIRED_GAP_LEGEND = ("gap closed, paired (every mode of a seed from the oracle's
                      "share of a gap within about two standard errors of 0 says little), shown where the gap is "
                      "positive.")
 LEGEND = (
-    "Scored on the truth. residual: its blood left below y_goal at the end, as a fraction of t0's; τ50 / τ90: steps "
+    "Scored on the truth. ± is the standard deviation over the seeds, of the population (ddof 0; the table's and "
+    "the benchmark's are the sample's, ddof 1). residual: its blood left below y_goal at the end, as a fraction of "
+    "t0's; τ50 / τ90: steps "
     "from t0 until 50 % / 90 % was removed ('(k/N)': reached by k of N runs). gap closed: (b − this) / (b − a) of the "
     "residual, shown where the gap b − a exceeds both runs' seed spread. image error: |D_sim − D_seen|₁ / |D_seen|₁ "
     "of the controller's picture against the frame, just before each correction (every K steps for (a), (b); (a)'s "
