@@ -164,6 +164,38 @@ The built-in cavities are 10 cm across, the procedural ones up to 35 cm."""
 blood can pool there."""
 
 
+MAX_SIZE = 1000.0
+"""The largest tissue [cm] a scene may span; a larger one is refused (always a unit mistake: a stage in mm declared
+in m is 100 or 1000 times its size). The tool's floor is measured on a 0.1 cm grid over the tool box
+(``mpc.constraints.measure_floor``), 10⁸ cells at this size, and the camera's image and the walls grow with it."""
+
+
+def size_problem(vertices: np.ndarray, d: SceneDescription) -> str | None:
+    """Why the tissue is too large to simulate (over :data:`MAX_SIZE`), with the units it was read in, or None."""
+    size = float(np.ptp(np.asarray(vertices, dtype=float), axis=0).max())
+    if size <= MAX_SIZE * (1.0 + 1e-6):
+        return None
+    return (f"the tissue is {size:.4g} cm across ({size * 0.01 / d.source_meters_per_unit:.4g} stage units at "
+            f"metersPerUnit = {d.source_meters_per_unit:g}), more than the {MAX_SIZE:g} cm any scene may span (its "
+            "tool's floor grid alone would not fit in memory); check the stage's units (metersPerUnit 0.01: cm, "
+            "0.001: mm, 1: m)")
+
+
+def _refuse_a_box_too_large(file: str, d: SceneDescription, what: str, low, high, prim: str, names, given) -> None:
+    """A SceneError if the box spans more than :data:`MAX_SIZE` along an axis: it names the corner the stage gave on
+    that axis (an authored box in the wrong units), else the tissue it was derived from."""
+    extent = np.asarray(high, float) - np.asarray(low, float)
+    k = int(np.argmax(extent))
+    if extent[k] <= MAX_SIZE * (1.0 + 1e-6):
+        return
+    authored = [_authored(c)[k] for c in given]
+    attribute = names[1] if authored[1] else names[0] if authored[0] else None
+    problem = (f"the {what} spans {extent[k]:.4g} cm along {'xyz'[k]} ({vec_text(low)} – {vec_text(high)} cm), more "
+               f"than the {MAX_SIZE:g} cm any scene may span (its tool's floor grid alone would not fit in memory); "
+               f"check its units (read in the stage's, metersPerUnit = {d.source_meters_per_unit:g})")
+    raise scene_error(file, prim if attribute else "/", attribute or "metersPerUnit", problem)
+
+
 UNSTATED_SIZE = 50.0
 """Across how many cm a tissue in a stage that authors no ``metersPerUnit`` (read as cm) is warned about: a body
 cavity is smaller, and such a stage written in mm is ten times its size in cm."""
@@ -256,6 +288,10 @@ def _build_scene(description: SceneDescription) -> Scene:
     ]
     suction = d.suction
 
+    too_large = size_problem(vertices, d)  # before anything that grows with the size
+    if too_large is not None:
+        raise scene_error(file, "/", "metersPerUnit", too_large)
+
     # Domain: given, or the solid's x–z bounds and y from its bottom to y_goal + 1.
     low, high = vertices.min(axis=0), vertices.max(axis=0)
     domain_min = _given_or(d.domain_min, low)
@@ -271,6 +307,9 @@ def _build_scene(description: SceneDescription) -> Scene:
         raise scene_error(file, prim, attribute, "domain is empty: " + _empty_box(domain_min, domain_max, sources)
                           + _scale_hint(low, high, d))
 
+    _refuse_a_box_too_large(file, d, "domain", domain_min, domain_max, d.default_prim_path,
+                            ("hemosuction:domainMin", "hemosuction:domainMax"), (d.domain_min, d.domain_max))
+
     # Tool box: given, or the domain's x–z, y from the lowest tissue top to y_goal.
     top = lowest_top(vertices, triangles, domain_min, domain_max)
     tool_min = _given_or(d.tool_min, np.array([domain_min[0], domain_min[1] if top is None else top, domain_min[2]]))
@@ -285,6 +324,8 @@ def _build_scene(description: SceneDescription) -> Scene:
                                    d.suction_path)
         raise scene_error(file, prim, attribute, "tool box is empty: " + _empty_box(tool_min, tool_max, sources)
                           + _scale_hint(low, high, d))
+    _refuse_a_box_too_large(file, d, "tool box", tool_min, tool_max, d.suction_path,
+                            ("hemosuction:toolMin", "hemosuction:toolMax"), (d.tool_min, d.tool_max))
     if not (tool_min[1] < suction.y_goal <= domain_max[1]):
         raise scene_error(
             file,

@@ -973,6 +973,35 @@ def test_a_stage_in_the_wrong_units_loads_with_a_warning_naming_metersPerUnit(ca
     assert "; note: metersPerUnit = 1: the tissue is 1e+03 cm across (10 stage units), larger than" in str(info.value)
 
 
+def test_a_stage_too_large_to_simulate_is_refused_naming_metersperunit(tmp_path):
+    """A generated bowl modelled in mm and declared in m (111.6 m across) passed validation with a warning, and then
+    ``run`` tried to allocate 35 GB for the tool's floor grid (a traceback). It is refused at load, naming
+    metersPerUnit and the size; the same stage with its true units loads."""
+    from hemosuction.scenes import procedural
+
+    path = procedural.write_cavity("bowl", 7, tmp_path / "mm.usda", meters_per_unit=0.001, up_axis="Z")
+    assert scenes.load(path).tissue_vertices.size
+    wrong = tmp_path / "m.usda"
+    wrong.write_text(path.read_text().replace("metersPerUnit = 0.001", "metersPerUnit = 1"))
+    with pytest.raises(scenes.SceneError, match=r"m.usda: </> metersPerUnit: the tissue is 1.1\d*e\+04 cm across "
+                       r"\(111.\d stage units at metersPerUnit = 1\), more than the 1000 cm any scene may span"):
+        scenes.load(wrong)
+
+
+def test_an_authored_box_too_large_to_simulate_is_refused_naming_its_corner(case1_file, tmp_path):
+    """case1 with its domain's top corner or its tool box's written in mm (6000 cm along x): refused at load, the
+    message naming the corner the stage gave, before anything is sized on the box."""
+    def far(prim, name):
+        return lambda stage: stage.GetPrimAtPath(prim).GetAttribute(name).Set(Gf.Vec3f(6000, 9, 7.7))
+
+    for prim, name, what in (("/Cavity", "hemosuction:domainMax", "domain"),
+                             ("/Cavity/Suction", "hemosuction:toolMax", "tool box")):
+        path = edited(case1_file, tmp_path, far(prim, name), name=f"{what[0]}.usda")
+        with pytest.raises(scenes.SceneError, match=rf"<{prim}> {name}: the {what} spans \d+ cm along x .* more "
+                           "than the 1000 cm any scene may span"):
+            scenes.load(path)
+
+
 def test_a_landmark_over_tissue_as_high_as_its_rim_loads_with_a_warning(case1_file, tmp_path):
     """A flow end moved onto case1's rim plateau (tissue up to y = 3 at x, z = 0.3 cm), where no blood pools, is
     named; in the pool (case1's own) it is not."""

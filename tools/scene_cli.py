@@ -164,10 +164,14 @@ def summary(scene) -> str:
             lines.append("          end-to-emit " + " → ".join(_vec(p) for p in path))
     else:
         lines.append("          end-to-emit none (straight from each end to the emitter)")
-    camera = scene_camera(scene)
     whose = "the stage's" if scene.camera is not None else "default (straight down)"
-    lines.append(f"camera    {whose}: at {_vec(camera.center)} cm looking along {_vec(camera.pose[:3, 2])}, "
-                 f"{camera.width} x {camera.height} pixels, fx {camera.fx:.4g} fy {camera.fy:.4g}")
+    try:
+        camera = scene_camera(scene)
+    except ValueError as exc:  # a domain too wide for the default camera's image: said, not a traceback
+        lines.append(f"camera    {whose}: none can be made ({exc})")
+    else:
+        lines.append(f"camera    {whose}: at {_vec(camera.center)} cm looking along {_vec(camera.pose[:3, 2])}, "
+                     f"{camera.width} x {camera.height} pixels, fx {camera.fx:.4g} fy {camera.fy:.4g}")
     if scene.layers:
         home = Path(scene.layers[0]).resolve().parent
         outside = [layer for layer in scene.layers[1:] if not _inside(layer, home)]
