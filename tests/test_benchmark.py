@@ -461,6 +461,33 @@ def test_a_folder_of_ones_own_stages_is_a_suite(tmp_path, capsys, monkeypatch):
     assert (out / "runs.jsonl").read_text() == journal
 
 
+def test_a_stage_edited_before_any_run_on_it_is_taken_as_edited(tmp_path):
+    """A folder whose benchmark stopped (or failed) before its first run: the user fixes a stage and runs the same
+    command again. It was refused as "changed since the runs", with no run in the journal; now the copy is written
+    anew. Once a run has been scored on it, an edit is refused (the test above)."""
+    from hemosuction.scenes.procedural import write_cavity
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    write_cavity("bowl", 3, mine / "my_bowl.usda")
+    settings = {"warmup": 20, "steps": 5, "iterations": 1, "horizon": 2, "start_samples": 0, "lookahead": 1}
+
+    def plan():
+        return bm.plan_benchmark(tmp_path / "b", suite=str(mine), cavities=bm.select_cavities(str(mine)),
+                                 policies=["fixed-middle"], seeds=[0], settings=settings, device="cpu")
+
+    plan()  # the stage copied, no run made
+    text = (mine / "my_bowl.usda").read_text()
+    (mine / "my_bowl.usda").write_text(text.replace("hemosuction:emitter:speed = ", "hemosuction:emitter:speed = 1"))
+    fixed = bm.select_cavities(str(mine))[0].flattened()
+    assert plan().todo == 1
+    assert (tmp_path / "b" / "cavities" / "my_bowl.usda").read_text() == fixed
+    bm.run_plan(plan())  # one run, in this process
+    (mine / "my_bowl.usda").write_text(text)
+    with pytest.raises(bm.BenchmarkError, match="has changed since the runs"):
+        plan()
+
+
 @pytest.mark.parametrize("make, message", [
     (lambda d: None, "the folder holds no USD stage"),
     (lambda d: (d / "a.usda").write_text("#usda 1.0\n"), "1 problem:\n  "),

@@ -239,20 +239,26 @@ def cavity_name(record_or_spec) -> str:
     return Path(key.split("/", 1)[0]).stem
 
 
-def write_cavities(folder: str | os.PathLike, cavities: list) -> dict[str, Path]:
+def write_cavities(folder: str | os.PathLike, cavities: list, records=()) -> dict[str, Path]:
     """``folder/cavities/NAME.usda`` for each ``CavitySpec`` (absolute paths, by name), written atomically
-    (``CavitySpec.write``) unless already there: a stage the journal's runs ran on is kept as it is."""
+    (``CavitySpec.write``) unless already there: a stage that runs of ``records`` (the journal's) ran on is kept as
+    it is, and one that none ran on (a command stopped or failed before its first run) is written anew."""
     where = Path(folder) / CAVITY_FOLDER
+    scored = {cavity_name(r) for r in records}
+    stale = set()
     for spec in cavities:  # a folder suite's stage edited since the runs: refused before anything is written
         path = where / f"{spec.name}.usda"
         if isinstance(spec, StageCavity) and path.is_file() and path.read_text(encoding="utf-8") != spec.flattened():
+            if spec.name not in scored:
+                stale.add(spec.name)
+                continue
             raise BenchmarkError(f"--suite: {spec.source} has changed since the runs in {folder} (they ran on "
                                  f"{path}); score it in a new --out folder, or as a new cavity (a new file stem)")
     where.mkdir(parents=True, exist_ok=True)
     paths = {}
     for spec in cavities:
         path = where / f"{spec.name}.usda"
-        if not path.is_file():
+        if not path.is_file() or spec.name in stale:
             spec.write(where)
         paths[spec.name] = path.resolve()
     return paths
@@ -297,7 +303,7 @@ def plan_benchmark(folder: str | os.PathLike, *, suite: str, cavities: list, pol
 
     folder = Path(folder)
     journal = ex.Journal(folder / JOURNAL, journal_config(suite, settings, device))
-    paths = write_cavities(folder, cavities)
+    paths = write_cavities(folder, cavities, journal.records.values())
     plan = Plan(folder=folder, suite=suite, cavities=[c.name for c in cavities], policies=list(policies),
                 seeds=[int(s) for s in seeds], settings=dict(settings), device=device, journal=journal, paths=paths)
     for name in plan.cavities:
