@@ -550,6 +550,9 @@ def test_a_recording_not_named_rrd_is_refused(tmp_path, monkeypatch, capsys, nam
     assert err.startswith(f"hemosuction run: --rrd {tmp_path / name}: a rerun recording is named .rrd"), err
     assert not (tmp_path / name).exists()
     assert run("--policy", "fixed-middle", "--rrd", tmp_path / "x.rrd", "--json", tmp_path / "x.rrd") == 2
+    assert "a JSON summary is named .json" in capsys.readouterr().err
+    (tmp_path / "y.json").symlink_to(tmp_path / "x.rrd")  # the same file by two names
+    assert run("--policy", "fixed-middle", "--rrd", tmp_path / "x.rrd", "--json", tmp_path / "y.json") == 2
     assert "must name different files" in capsys.readouterr().err
 
 
@@ -563,11 +566,33 @@ def test_an_output_that_is_the_scene_itself_is_refused(tmp_path, monkeypatch, ca
     stage = scenes.author_builtin("case1", tmp_path / "my.usda")
     original = stage.read_bytes()
     (tmp_path / "link.usda").symlink_to(stage)
-    for target in (stage, tmp_path / "link.usda"):
+    (tmp_path / "link.json").symlink_to(stage)  # --json takes a .json name only (the next test)
+    targets = (stage, tmp_path / "link.usda") if flag == "--usd" else (tmp_path / "link.json",)
+    for target in targets:
         assert run("--policy", "fixed-middle", "--scene", stage, flag, target) == 2
         err = capsys.readouterr().err
         assert f"{flag} {target}: is the file --scene reads ({stage}); writing it would replace that input" in err
     assert stage.read_bytes() == original
+
+
+def test_a_summary_not_named_json_or_in_an_experiments_folder_is_refused(tmp_path, monkeypatch, capsys):
+    """``--json B/runs.jsonl`` replaced a benchmark's journal with a run's summary (and ``--json B/summary.json``
+    its summary), and the next ``benchmark run`` ran everything again: a summary is named .json, and no output of
+    a run goes into a benchmark's or an experiment's folder. Nothing is touched."""
+    _no_simulation(monkeypatch)
+    bench = tmp_path / "B"
+    bench.mkdir()
+    (bench / "plan.json").write_text('{"kind": "benchmark"}')
+    (bench / "runs.jsonl").write_text("{}\n")
+    (bench / "summary.json").write_text("{}")
+    assert run("--policy", "fixed-middle", "--json", bench / "runs.jsonl") == 2
+    assert f"--json {bench / 'runs.jsonl'}: a JSON summary is named .json" in capsys.readouterr().err
+    for flag, name in (("--json", "summary.json"), ("--rrd", "x.rrd")):
+        assert run("--policy", "fixed-middle", flag, bench / name) == 2
+        err = capsys.readouterr().err
+        assert f"{flag} {bench / name}: lies in a benchmark's folder" in err, err
+    assert sorted(p.name for p in bench.iterdir()) == ["plan.json", "runs.jsonl", "summary.json"]
+    assert (bench / "runs.jsonl").read_text() == "{}\n" and (bench / "summary.json").read_text() == "{}"
 
 
 def test_a_plugged_in_policy_runs_from_the_command_line(tmp_path):

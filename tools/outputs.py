@@ -71,6 +71,14 @@ class OutputPaths:
             raise OutputError(f"{flag} {path}: a rerun recording is named .rrd")
         return self.file(flag, path)
 
+    def json_file(self, flag: str, path: str | os.PathLike) -> Path:
+        """``file``, for a JSON summary: named ``.json`` (``--json runs.jsonl`` replaced a benchmark's journal).
+        What ``file`` refuses (a folder, a device) is said first."""
+        checked = self.file(flag, path)
+        if checked.suffix != ".json":
+            raise OutputError(f"{flag} {path}: a JSON summary is named .json")
+        return checked
+
     def file(self, flag: str, path: str | os.PathLike) -> Path:
         """Check that ``path`` can be written as a file (atomically, through a temporary name in its folder)."""
         path = Path(path)

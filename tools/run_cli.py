@@ -208,6 +208,18 @@ def _announce_wall_grid(scene, device) -> None:
               "once per solid)", flush=True)
 
 
+def _outside_experiments(flag: str, path) -> None:
+    """``OutputError`` if ``path`` lies in an experiment's or a benchmark's folder: a run's file there could replace
+    one of its files (``--json B/summary.json``) or be taken for one."""
+    from .experiment_cli import other_kind
+    from .outputs import OutputError
+
+    kind = other_kind(Path(path).parent, "run")
+    if kind is not None:
+        raise OutputError(f"{flag} {path}: lies in a {kind}'s folder, whose files a run's could replace or be taken "
+                          "for; write it elsewhere")
+
+
 def frame_note(scene) -> str:
     """What the JSON's points (nozzle_path, start) are in: the simulation's frame, and how the stage maps to it."""
     up = getattr(scene, "source_up_axis", "Y")
@@ -323,7 +335,7 @@ def _run(args: argparse.Namespace) -> int:
             json_path = args.json or (args.rrd.with_suffix(".json") if args.rrd else None)
             if json_path is None:
                 json_path = Path("out") / f"{scene.name}-{args.policy.replace(':', '.')}.json"
-            outputs.file("--json" if args.json or not args.rrd else "--json (default: next to --rrd)", json_path)
+            outputs.json_file("--json" if args.json or not args.rrd else "--json (default: next to --rrd)", json_path)
             if args.usd is not None:
                 outputs.usd_file("--usd", args.usd)
             inputs = {"--scene": args.scene, "--init-from": args.init_from,
@@ -331,6 +343,7 @@ def _run(args: argparse.Namespace) -> int:
             for flag, path in (("--rrd", args.rrd), ("--json", json_path), ("--usd", args.usd)):
                 if path is not None:
                     outputs.apart_from_inputs(flag, path, inputs)
+                    _outside_experiments(flag, path)
         except OutputError as exc:
             return _fail(str(exc))
         named = [p for p in (args.rrd, json_path, args.usd) if p is not None]
