@@ -461,6 +461,30 @@ def test_a_folder_of_ones_own_stages_is_a_suite(tmp_path, capsys, monkeypatch):
     assert (out / "runs.jsonl").read_text() == journal
 
 
+def test_the_report_scores_the_last_selections_seeds_only(tmp_path, capsys):
+    """A first command on one cavity with seeds 1–2, then a second on both cavities with seeds 0–1: the report
+    named 3 seeds, scored the first cavity's fixed-end over seeds 0–2 beside fixed-middle over 0–1, and listed two
+    runs of seed 2 that no command would make as "not in the journal". Now every cell is over seeds 0–1, nothing
+    is missing, and the run at seed 2 is counted as not scored."""
+    out = tmp_path / "b"
+    first, both = ["--cavities", CAVITIES[0]], ["--cavities", ",".join(CAVITIES)]
+    assert benchmark("run", "--suite", "standard", *first, "--policies", "fixed-end", "--runs", 2, "--seed", 1,
+                     "--out", out, *TINY) == 0
+    assert benchmark("run", "--suite", "standard", *both, "--policies", "fixed-end,fixed-middle", "--runs", 2,
+                     "--out", out, *TINY) == 0
+    capsys.readouterr()
+    assert benchmark("report", out) == 0
+    report = capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["seeds"] == [0, 1] and summary["missing"] == []
+    assert summary["outside"] == {"runs": 1, "seeds": [2]}
+    for cavity in CAVITIES:
+        for policy in ("fixed-end", "fixed-middle"):
+            assert summary["results"][cavity]["policies"][policy]["seeds"] == [0, 1]
+    assert "× 2 seed(s)" in report and "Not in the journal" not in report
+    assert "Not scored here: 1 run in the journal at 1 seed outside this selection (2;" in report
+
+
 def test_a_stage_edited_before_any_run_on_it_is_taken_as_edited(tmp_path):
     """A folder whose benchmark stopped (or failed) before its first run: the user fixes a stage and runs the same
     command again. It was refused as "changed since the runs", with no run in the journal; now the copy is written

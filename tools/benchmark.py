@@ -429,9 +429,10 @@ def benchmark_summary(config: dict, records: list[dict], *, cavities: list[str],
     settings that are not the paper's, how the scores are made (``notes``), the scores (``summarize_benchmark``),
     the runs not in the journal (``missing``: failed or not run yet) and ``extra`` (e.g. the preset).
 
-    ``planned``: the last command's selection (``cavities``, ``policies``, ``seeds``; ``plan.json``): each of its
-    runs is due. Beyond it a policy is due the seeds it was run with anywhere in the folder (an earlier command's),
-    and without a plan, a policy with no run yet every seed."""
+    ``planned``: the last command's selection (``cavities``, ``policies``, ``seeds``; ``plan.json``): its runs are
+    the ones due (``missing`` lists those not in the journal); without a plan (a folder from before plans were
+    kept) a policy is due the seeds it was run with anywhere in the folder, and one with no run yet every seed.
+    Records at seeds outside ``seeds`` are not scored; ``outside`` counts them (``runs``, ``seeds``)."""
     from . import presets
 
     settings = config["settings"]
@@ -443,8 +444,11 @@ def benchmark_summary(config: dict, records: list[dict], *, cavities: list[str],
     plan_seeds = set((planned or {}).get("seeds", ()))
 
     def due(c: str, p: str) -> list[int]:
-        wanted = set(run_seeds[p]) | (plan_seeds if c in plan_cavities and p in plan_policies else set())
-        return sorted(wanted if wanted or planned else seeds)
+        if planned:  # what the last command asked for, no more (an earlier command's other seeds are not due)
+            return sorted(plan_seeds) if c in plan_cavities and p in plan_policies else []
+        return sorted(run_seeds[p] or seeds)
+
+    outside = [r for r in records if r["seed"] not in set(seeds)]
 
     not_run = (extra or {}).get("not_run", {})
     missing = [f"{c}/{p}/seed={s}" for c in cavities for p in policies for s in due(c, p)
@@ -469,6 +473,7 @@ def benchmark_summary(config: dict, records: list[dict], *, cavities: list[str],
         },
         **(extra or {}),
         "missing": missing,
+        "outside": {"runs": len(outside), "seeds": sorted({r["seed"] for r in outside})},
         "results": scores["cavities"],
         "totals": scores["policies"],
     }
@@ -541,6 +546,12 @@ def format_report(summary: dict, *, detail: bool = True) -> str:
     if missing:
         lines += [f"Not in the journal (not run yet{', or failed earlier' if not failed else ''}): {len(missing)} "
                   "run(s): " + ", ".join(missing[:10]) + (" …" if len(missing) > 10 else ""), ""]
+    outside = summary.get("outside") or {}
+    if outside.get("runs"):
+        lines += [f"Not scored here: {_count(outside['runs'], 'run', 'runs')} in the journal at "
+                  f"{_count(len(outside['seeds']), 'seed', 'seeds')} outside this selection "
+                  f"({', '.join(map(str, outside['seeds']))}; an earlier command's), so that every cell is over the "
+                  "same seeds; select them with --seed and --runs to score them", ""]
     not_run = summary.get("not_run") or {}
     for c, why in not_run.items():
         lines.append(f"Not run on {c}: " + "; ".join(f"`{p}` ({w})" for p, w in why.items()))
@@ -712,15 +723,18 @@ def plot_curves(path: str | os.PathLike, summary: dict) -> Path:
 
 
 def journal_scope(records: list[dict], suite: str, cavities=(), policies=(), seeds=()) -> tuple[list, list, list]:
-    """What a folder's summary covers: every cavity, policy and seed its journal holds runs of, with the given ones
-    (a command's own) first where they are present; cavities in the suite's order, seeds sorted."""
+    """What a folder's summary covers: the given seeds (the last command's), or with none every seed the journal
+    holds; and every cavity and policy with runs at those seeds, the given ones (the command's own) first.
+    Cavities in the suite's order, seeds sorted. (Runs at other seeds, an earlier command's, are left out, so that
+    every cell of a row is scored over the same seeds: ``benchmark_summary``'s ``outside``.)"""
     from hemosuction.scenes.procedural import SUITES
 
-    present = {cavity_name(r) for r in records} | set(cavities)
+    seeds = sorted(set(seeds)) if seeds else sorted({r["seed"] for r in records})
+    scoped = [r for r in records if r["seed"] in set(seeds)]
+    present = {cavity_name(r) for r in scoped} | set(cavities)
     order = [s.name for s in SUITES.get(suite, ())]
     cavities = [c for c in order if c in present] + sorted(present - set(order))
-    policies = list(dict.fromkeys([*policies, *(r["policy"] for r in records)]))
-    seeds = sorted({*seeds, *(r["seed"] for r in records)})
+    policies = list(dict.fromkeys([*policies, *(r["policy"] for r in scoped)]))
     return cavities, policies, seeds
 
 
