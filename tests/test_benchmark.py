@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -453,6 +454,10 @@ def test_a_folder_of_ones_own_stages_is_a_suite(tmp_path, capsys, monkeypatch):
     capsys.readouterr()
     assert benchmark("run", "--suite", "mine", *args) == 0
     assert "2 already in" in capsys.readouterr().out
+    shutil.copytree(mine, mine.parent / "renamed")  # the same stages under another folder name: another suite
+    assert benchmark("run", "--suite", "renamed", *args) == 2
+    assert "(a folder suite is known by its folder's name: the folder may move, under that name)" in \
+        capsys.readouterr().err
     journal = (out / "runs.jsonl").read_text()
     text = (mine / "my_bowl.usda").read_text()
     (mine / "my_bowl.usda").write_text(text.replace("hemosuction:emitter:speed = ", "hemosuction:emitter:speed = 1"))

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from pathlib import Path
 
 from . import presets
 from .cli_types import integer, path
@@ -152,7 +153,11 @@ def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> in
     try:
         plan = bm.plan_benchmark(args.out, suite=args.suite, cavities=cavities, policies=policies, seeds=seeds,
                                  settings=settings, device=device, preset=args.preset)
-    except (ex.JournalError, bm.BenchmarkError) as exc:
+    except ex.JournalError as exc:
+        renamed = "suite: '" in str(exc) and str(args.suite).rstrip("/\\") and Path(args.suite).is_dir()
+        return _fail("run", str(exc) + (" (a folder suite is known by its folder's name: the folder may move, "
+                                        "under that name)" if renamed else ""))
+    except bm.BenchmarkError as exc:
         return _fail("run", str(exc))
     except SceneError as exc:
         return _fail("run", f"a cavity's stage in {args.out / bm.CAVITY_FOLDER} does not load: {exc}")
