@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import re
 
 import numpy as np
 import pytest
@@ -244,6 +245,27 @@ def test_pose_and_path_refusals_name_the_file_as_given(tmp_path):
         with pytest.raises(ValueError) as exc:
             load(sub / name)
         assert repr(str(sub / name)) in str(exc.value), str(exc.value)
+    for load in (load_transform, load_nozzle_path):  # a folder is named as one (it was "no such file")
+        with pytest.raises(ValueError, match=rf"{re.escape(repr(str(sub)))} is a folder; name a"):
+            load(sub)
+
+
+def test_cli_export_of_an_interrupted_run(tmp_path, capsys):
+    """A run stopped in its warm-up has no path, and the refusal says why (it said only 'has no "nozzle_path"'); one
+    stopped in its control loop exports the part it ran, with a note saying so. Refusals name the flag."""
+    warm = tmp_path / "warm.json"
+    warm.write_text(json.dumps({"nozzle_path": None, "variants": [], "interrupted": True,
+                                "interruption": {"phase": "warmup", "steps_done": 1}}))
+    assert _cli(["robot", "export", "--run", str(warm), "--out", str(tmp_path / "w.csv")]) == 2
+    err = capsys.readouterr().err
+    assert f"--run: {str(warm)!r} is of a run interrupted in its warm-up, before its first control step" in err
+    path = [[1.0 + 0.05 * k, 1.0, 1.0] for k in range(11)]
+    run = _run_json(tmp_path, path)
+    data = json.loads(run.read_text())
+    data.update(interrupted=True, interruption={"phase": "control", "steps_done": 10}, settings={"steps": 300})
+    run.write_text(json.dumps(data))
+    assert _cli(["robot", "export", "--run", str(run), "--out", str(tmp_path / "c.csv")]) == 0
+    assert "note: the run was interrupted after 10 of its 300 control steps" in capsys.readouterr().out
 
 
 def test_cli_export_refuses_a_non_rigid_transform(tmp_path, capsys):

@@ -97,6 +97,8 @@ def load_transform(source, name: str = "transform") -> np.ndarray:
         return np.eye(4)
     if isinstance(source, (str, os.PathLike)):
         path = Path(source)
+        if path.is_dir():
+            raise ValueError(f"{name}: {str(path)!r} is a folder; name a .json or .npy file")
         if not path.is_file():
             raise ValueError(f"{name}: no such file {str(path)!r}")
         if path.suffix.lower() == ".npy":
@@ -242,27 +244,29 @@ def check_path(points, name: str = "nozzle path") -> np.ndarray:
     return p
 
 
-def load_nozzle_path(path, variant: str | None = None) -> np.ndarray:
+def load_nozzle_path(path, variant: str | None = None, name: str = "run") -> np.ndarray:
     """The nozzle path [cm], shape (k, 3), from a run's JSON (its ``nozzle_path``; for a run of several variants,
     the one named or numbered by ``variant``), a ``.npy`` array or a ``.csv`` of x, y, z rows (a header and a
-    leading step column are allowed)."""
+    leading step column are allowed). ``name`` opens every refusal (the flag that gave the path)."""
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{name}: {str(path)!r} is a folder; name a run's JSON or a .npy / .csv file")
     if not path.is_file():
-        raise ValueError(f"run: no such file {str(path)!r}")
+        raise ValueError(f"{name}: no such file {str(path)!r}")
     suffix = path.suffix.lower()
     if suffix == ".npy":
         try:
-            return check_path(np.load(path, allow_pickle=False), f"run {str(path)!r}")
+            return check_path(np.load(path, allow_pickle=False), f"{name} {str(path)!r}")
         except OSError as exc:
-            raise ValueError(f"run: cannot read {str(path)!r} ({exc})") from None
+            raise ValueError(f"{name}: cannot read {str(path)!r} ({exc})") from None
     if suffix == ".csv":
-        return check_path(_read_csv_points(path), f"run {str(path)!r}")
+        return check_path(_read_csv_points(path, name), f"{name} {str(path)!r}")
     try:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"run: cannot read {str(path)!r} as JSON ({exc})") from None
+        raise ValueError(f"{name}: cannot read {str(path)!r} as JSON ({exc})") from None
     if not isinstance(data, dict):
-        raise ValueError(f"run: {str(path)!r} is not a run summary (a JSON object with \"nozzle_path\")")
+        raise ValueError(f"{name}: {str(path)!r} is not a run summary (a JSON object with \"nozzle_path\")")
     variants = data.get("variants") or []
     if variant is not None:
         labels = [str(v.get("label")) for v in variants]
@@ -271,7 +275,7 @@ def load_nozzle_path(path, variant: str | None = None) -> np.ndarray:
         elif variant.isdigit() and int(variant) < len(variants):
             chosen = variants[int(variant)]
         else:
-            raise ValueError(f"run: {str(path)!r} has no variant {variant!r}; its variants: "
+            raise ValueError(f"{name}: {str(path)!r} has no variant {variant!r}; its variants: "
                              f"{', '.join(labels) or 'none'}"
                              + (f" (or their index, 0 to {len(variants) - 1})" if variants else ""))
         points = chosen.get("nozzle_path")
@@ -281,13 +285,32 @@ def load_nozzle_path(path, variant: str | None = None) -> np.ndarray:
             points = variants[0].get("nozzle_path")
         if points is None and len(variants) > 1:
             labels = ", ".join(str(v.get("label")) for v in variants)
-            raise ValueError(f"run: {str(path)!r} holds several variants ({labels}); pick one with --variant")
+            raise ValueError(f"{name}: {str(path)!r} holds several variants ({labels}); pick one with --variant")
     if points is None:
-        raise ValueError(f"run: {str(path)!r} has no \"nozzle_path\"")
-    return check_path(points, f"run {str(path)!r}")
+        stop = data.get("interruption") if isinstance(data.get("interruption"), dict) else {}
+        if stop.get("phase") in ("warmup", "start"):
+            phase = {"warmup": "warm-up", "start": "start selection"}[stop["phase"]]
+            raise ValueError(f"{name}: {str(path)!r} is of a run interrupted in its {phase}, before its first "
+                             "control step: it has no nozzle path")
+        raise ValueError(f"{name}: {str(path)!r} has no \"nozzle_path\"")
+    return check_path(points, f"{name} {str(path)!r}")
 
 
-def _read_csv_points(path: Path) -> np.ndarray:
+def interruption_note(path) -> str | None:
+    """For a run's JSON that was interrupted in its control loop: that its nozzle path is partial, and how long."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+    stop = data.get("interruption") if isinstance(data, dict) else None
+    if not isinstance(stop, dict) or stop.get("phase") != "control":
+        return None
+    done = stop.get("steps_done")
+    return (f"the run was interrupted after {done} of its {data.get('settings', {}).get('steps', '?')} control steps: "
+            "the set-points follow the part of the path it ran")
+
+
+def _read_csv_points(path: Path, name: str = "run") -> np.ndarray:
     rows = []
     with open(path, newline="") as f:
         for row in csv.reader(f):
@@ -298,9 +321,9 @@ def _read_csv_points(path: Path) -> np.ndarray:
             except ValueError:
                 if not rows:
                     continue  # a header
-                raise ValueError(f"run {str(path)!r}: row {row!r} is not numbers") from None
+                raise ValueError(f"{name} {str(path)!r}: row {row!r} is not numbers") from None
             if len(values) not in (3, 4):
-                raise ValueError(f"run {str(path)!r}: expected x, y, z (or t, x, y, z) per row, got {row!r}")
+                raise ValueError(f"{name} {str(path)!r}: expected x, y, z (or t, x, y, z) per row, got {row!r}")
             rows.append(values[-3:])
     return np.asarray(rows, dtype=float).reshape(-1, 3)
 
@@ -488,7 +511,7 @@ def follow(scene, *, frames: Frames | None = None, steps: int = 300, warmup: int
     )
 
 
-__all__ = [
+__all__ = ["interruption_note", 
     "MAX_STEP",
     "Frames",
     "FollowResult",

@@ -121,7 +121,7 @@ def _export(args: argparse.Namespace) -> int:
     import numpy as np
 
     from .outputs import OutputError, OutputPaths
-    from .robot import Frames, base_setpoints, load_nozzle_path, load_transform, write_trajectory
+    from .robot import Frames, base_setpoints, interruption_note, load_nozzle_path, load_transform, write_trajectory
 
     with OutputPaths() as outputs:
         try:
@@ -130,7 +130,7 @@ def _export(args: argparse.Namespace) -> int:
                                                           "--registration": args.registration})
             frames = Frames(load_transform(args.transform, "--transform"),
                             load_transform(args.registration, "--registration"))
-            path = load_nozzle_path(args.run, args.variant)
+            path = load_nozzle_path(args.run, args.variant, "--run")
             setpoints = base_setpoints(path, frames, max_step=args.max_step, start=args.start)
             out = write_trajectory(args.out, setpoints)
         except (OutputError, ValueError) as exc:
@@ -145,6 +145,9 @@ def _export(args: argparse.Namespace) -> int:
               f"{wanted.max():.3g} m) and were limited to it; the set-points catch up later"
               + (" (moves 5 or more times the step: is the path in cm, as a run's nozzle path is?)"
                  if wanted.max() > 5 * args.max_step else ""))
+    partial = interruption_note(args.run) if str(args.run).lower().endswith(".json") else None
+    if partial:
+        print(f"  note: {partial}")
     reach = float(np.abs(path).max())
     if str(args.run).lower().endswith((".npy", ".csv")) and reach < SMALL_PATH_CM:
         print(f"  note: every point of {args.run!r} lies within {reach:.3g} cm of the scene's origin: is the path in "
