@@ -110,6 +110,13 @@ def load_observation(path) -> Observation:
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"no such observation file {str(path)!r}")
+    with open(path, "rb") as f:
+        magic = f.read(4)
+    if magic != b"PK\x03\x04":  # not a zip: numpy would speak of pickled data
+        usd = " (it looks like a USD stage: that goes to --scene)" if path.suffix.lower() in (".usd", ".usda",
+                                                                                                 ".usdc") else ""
+        raise ValueError(f"{str(path)!r} is not an observation .npz (a zip of arrays, as save_observation writes)"
+                         + usd)
     try:
         with np.load(path, allow_pickle=False) as data:
             entries = {k: data[k] for k in data.files}

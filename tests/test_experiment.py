@@ -201,6 +201,8 @@ def test_parse_points():
     for bad in ("0", "93", "x", "5-2", "90-92", ","):
         with pytest.raises(ValueError):
             ex.parse_points(bad, 92)
+    with pytest.raises(ValueError, match=r"'5-3' runs backwards; write the range low to high \(3-5\)"):
+        ex.parse_points("5-3", 92)  # both ends in range: it said "out of 0 … 91"
 
 
 def test_sweep_records_resume_and_heatmaps(tmp_path, capsys):

@@ -128,3 +128,8 @@ def test_bad_observations_are_named(scene, tmp_path):
     np.savez(tmp_path / "bad.npz", mask=mask, depth=depth)
     with pytest.raises(ValueError, match="lacks fx, fy, cx, cy, pose"):
         load_observation(tmp_path / "bad.npz")
+    # A stage given as the observation: said so, not numpy's advice on pickled data.
+    (tmp_path / "cavity.usda").write_text("#usda 1.0\n")
+    with pytest.raises(ValueError, match=r"is not an observation .npz .* \(it looks like a USD stage: that goes to "
+                       r"--scene\)"):
+        load_observation(tmp_path / "cavity.usda")

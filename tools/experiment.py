@@ -785,8 +785,10 @@ def parse_points(text: str, count: int) -> list[int]:
         if not lo.isdigit() or (hi and not hi.isdigit()):
             raise ValueError(f"--points: {part!r} is not an index or a range i-j")
         a, b = int(lo), int(hi or lo)
-        if a > b or b >= count:
+        if b >= count:
             raise ValueError(f"--points: {part!r} is out of 0 … {count - 1}")
+        if a > b:
+            raise ValueError(f"--points: {part!r} runs backwards; write the range low to high ({b}-{a})")
         points.extend(range(a, b + 1))
     if not points:
         raise ValueError("--points: no index given")
