@@ -691,6 +691,25 @@ def test_cli_list_and_show():
         assert text in show.stdout, show.stdout
 
 
+def test_cli_author_and_generate_replace_only_stages_they_wrote(tmp_path):
+    """``scene author`` / ``scene generate --out F`` over a stage of the user's own replaced it without a word: such
+    a file is kept (exit 2, it is named); a stage that hemosuction wrote is replaced, as a re-run expects. A suite
+    written into a folder of other stages says that a suite of the folder would score them too."""
+    mine = tmp_path / "mine.usda"
+    mine.write_text("#usda 1.0\n(\n    metersPerUnit = 0.0254\n)\n")
+    original = mine.read_bytes()
+    for args in (("author", "case1"), ("generate", "--kind", "bowl", "--seed", "1")):
+        refused = _cli(*args, "--out", str(mine))
+        assert refused.returncode == 2 and f"--out {mine}: exists and is not a stage that hemosuction wrote" in \
+            refused.stderr, refused.stderr
+        assert mine.read_bytes() == original
+    for args in (("author", "case1"), ("author", "case2"), ("generate", "--kind", "bowl", "--seed", "2")):
+        assert _cli(*args, "--out", str(tmp_path / "ours.usda")).returncode == 0
+    suite = _cli("generate", "--suite", "standard", "--out", str(tmp_path))
+    assert suite.returncode == 0, suite.stderr
+    assert "also holds 2 other stages (mine.usda, ours.usda)" in suite.stdout
+
+
 def test_cli_author_then_validate_ok_and_bad(tmp_path):
     """`scene author` writes a stage that `scene validate` accepts; a broken one exits 2 with the reason on stderr."""
     out = tmp_path / "c2.usda"
