@@ -340,7 +340,7 @@ def _no_simulation(monkeypatch):
     monkeypatch.setattr(Episode, "warm_up", refuse)
 
 
-@pytest.mark.parametrize("case", ["missing root", "parent is a file", "a folder", "a device", "under a device",
+@pytest.mark.parametrize("case", ["missing root", "parent is a file", "a folder", "a folder for the recording", "a device", "under a device",
                                   "no name", "nul byte", "a usdz package", "not a USD suffix"])
 def test_bad_output_paths_exit_2_before_simulating_and_leave_no_folders(case, tmp_path, monkeypatch, capsys):
     """Each unwritable output path is a usage error naming the flag and the path, before any simulation; folders
@@ -350,6 +350,7 @@ def test_bad_output_paths_exit_2_before_simulating_and_leave_no_folders(case, tm
         "missing root": ("--json", "/proc/nope/x.json", "cannot create the folder /proc/nope"),
         "parent is a file": ("--json", tmp_path / "file.txt" / "x.json", "is a file, not a folder"),
         "a folder": ("--json", tmp_path, "is a folder"),
+        "a folder for the recording": ("--rrd", tmp_path, "is a folder"),  # it said "a recording is named .rrd"
         "a device": ("--json", "/dev/null", "not a regular file"),
         "under a device": ("--rrd", "/dev/null/r.rrd", "is a file, not a folder"),
         "no name": ("--rrd", tmp_path / "..", "names no file"),

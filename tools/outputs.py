@@ -58,18 +58,20 @@ class OutputPaths:
     def usd_file(self, flag: str, path: str | os.PathLike) -> Path:
         """``file``, for a USD layer this project writes: its suffix must pick a format USD writes layer by layer
         (``USD_SUFFIXES``; a ``.usdz`` package cannot be written so, and another suffix is no USD file)."""
-        suffix = Path(path).suffix
+        checked = self.file(flag, path)  # a folder, a device: said first
+        suffix = checked.suffix
         if suffix not in USD_SUFFIXES:
             why = " (.usdz is a package, which USD does not write layer by layer)" if suffix.lower() == ".usdz" else ""
             raise OutputError(f"{flag} {path}: the suffix picks the format: {', '.join(USD_SUFFIXES)}{why}")
-        return self.file(flag, path)
+        return checked
 
     def rrd_file(self, flag: str, path: str | os.PathLike) -> Path:
         """``file``, for a rerun recording: named ``.rrd``, which is what rerun opens and how a reader tells it (a
         recording named ``x.txt`` or ``x.json`` is taken for something else, and the run's JSON may go next to it)."""
-        if Path(path).name not in ("", ".", "..") and Path(path).suffix != ".rrd":
+        checked = self.file(flag, path)  # a folder, a device: said first
+        if checked.suffix != ".rrd":
             raise OutputError(f"{flag} {path}: a rerun recording is named .rrd")
-        return self.file(flag, path)
+        return checked
 
     def json_file(self, flag: str, path: str | os.PathLike) -> Path:
         """``file``, for a JSON summary: named ``.json`` (``--json runs.jsonl`` replaced a benchmark's journal).
