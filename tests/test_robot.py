@@ -222,12 +222,12 @@ def test_cli_export_asks_whether_a_point_file_is_in_metres(tmp_path, capsys):
     path_m = np.array([[0.02 + 0.0005 * k, 0.01, 0.03] for k in range(10)])
     for name, points, asked in (("m.csv", path_m, True), ("cm.csv", path_m * 100, False)):
         (tmp_path / name).write_text("x,y,z\n" + "".join(f"{a},{b},{c}\n" for a, b, c in points))
-        assert _cli(["robot", "export", "--run", str(tmp_path / name), "--out", str(tmp_path / f"{name}.out")]) == 0
+        assert _cli(["robot", "export", "--run", str(tmp_path / name), "--out", str(tmp_path / f"out-{name}")]) == 0
         printed = capsys.readouterr().out
         assert ("is the path in m?" in printed) == asked, printed
         assert not asked or f"every point of {str(tmp_path / name)!r} lies within 0.03 cm" in printed
     assert _cli(["robot", "export", "--run", str(_run_json(tmp_path, path_m.tolist())), "--out",
-                 str(tmp_path / "j.out")]) == 0
+                 str(tmp_path / "j.csv")]) == 0
     assert "is the path in m?" not in capsys.readouterr().out
 
 
@@ -284,13 +284,21 @@ def test_cli_export_refuses_to_write_over_its_own_input(tmp_path, capsys):
     the run's JSON was replaced by the set-points' CSV."""
     run_file = _run_json(tmp_path, [[1, 1, 1], [1, 1, 1.05]])
     (tmp_path / "T.json").write_text(json.dumps({"matrix": _rigid().tolist()}))
-    (tmp_path / "link.json").symlink_to(run_file)
-    kept = run_file.read_text()
-    for out, flag in ((run_file, "--run"), (tmp_path / "T.json", "--transform"), (tmp_path / "link.json", "--run")):
-        rc = _cli(["robot", "export", "--run", str(run_file), "--transform", str(tmp_path / "T.json"), "--out",
-                   str(out)])
+    (tmp_path / "link.csv").symlink_to(run_file)
+    (tmp_path / "tlink.csv").symlink_to(tmp_path / "T.json")
+    points = tmp_path / "p.csv"
+    points.write_text("x,y,z\n1,1,1\n1,1,1.05\n")
+    kept = run_file.read_text(), points.read_text()
+    for run, out, flag in ((run_file, tmp_path / "link.csv", "--run"), (run_file, tmp_path / "tlink.csv",
+                           "--transform"), (points, points, "--run")):
+        rc = _cli(["robot", "export", "--run", str(run), "--transform", str(tmp_path / "T.json"), "--out", str(out)])
         assert rc == 2 and f"is the file {flag} reads" in capsys.readouterr().err
-    assert run_file.read_text() == kept and json.loads((tmp_path / "T.json").read_text())["matrix"]
+    # named .csv only: the run's JSON given as --out is refused by its name (a CSV went over a stage so)
+    for out in (run_file, tmp_path / "cavity.usda"):
+        assert _cli(["robot", "export", "--run", str(run_file), "--out", str(out)]) == 2
+        assert f"--out {out}: the output is named .csv" in capsys.readouterr().err
+    assert (run_file.read_text(), points.read_text()) == kept and json.loads((tmp_path / "T.json").read_text())
+    assert not (tmp_path / "cavity.usda").exists()
 
 
 def test_cli_follow_closed_loop_replans_while_the_robot_lags(tmp_path):

@@ -594,6 +594,39 @@ def test_a_summary_not_named_json_or_in_an_experiments_folder_is_refused(tmp_pat
         assert f"{flag} {bench / name}: lies in a benchmark's folder" in err, err
     assert sorted(p.name for p in bench.iterdir()) == ["plan.json", "runs.jsonl", "summary.json"]
     assert (bench / "runs.jsonl").read_text() == "{}\n" and (bench / "summary.json").read_text() == "{}"
+    # nor into a folder of one (the benchmark's copies of its cavities), nor into a render's folder
+    (bench / "cavities").mkdir()
+    render = tmp_path / "R"
+    render.mkdir()
+    (render / "render.json").write_text('{"camera": {}}')
+    for flag, path in (("--usd", bench / "cavities" / "A.usda"), ("--json", render / "render.json")):
+        assert run("--policy", "fixed-middle", flag, path) == 2
+        assert f"{flag} {path}: lies in a " in capsys.readouterr().err
+    assert not list((bench / "cavities").iterdir()) and (render / "render.json").read_text() == '{"camera": {}}'
+
+
+def test_a_users_own_stage_is_not_replaced_by_the_runs_particles(tmp_path, monkeypatch, capsys):
+    """``--usd hand.usda`` replaced a hand-written stage with the run's particles: a USD file there is replaced only
+    if hemosuction wrote it (a run's particles, a generated or authored scene)."""
+    from hemosuction import scenes
+
+    _no_simulation(monkeypatch)
+    hand = tmp_path / "hand.usda"
+    hand.write_text("#usda 1.0\n")
+    assert run("--policy", "fixed-middle", "--usd", hand) == 2
+    assert f"--usd {hand}: exists and is not a stage that hemosuction wrote" in capsys.readouterr().err
+    assert hand.read_text() == "#usda 1.0\n"
+    ours = scenes.author_builtin("case1", tmp_path / "ours.usda")
+    from hemosuction.tools.outputs import OutputPaths, written_by_hemosuction
+
+    assert written_by_hemosuction(ours) and not written_by_hemosuction(hand)
+    from hemosuction.tools.outputs import PointsWriter
+
+    points = PointsWriter(tmp_path / "p.usda")
+    points.add("Blood", 0, [[1.0, 2.0, 3.0]])
+    assert written_by_hemosuction(points.close())  # a run's particles, replaced by the next run
+    with OutputPaths() as outputs:
+        assert outputs.usd_file("--usd", ours) == ours
 
 
 def test_a_plugged_in_policy_runs_from_the_command_line(tmp_path):

@@ -273,13 +273,14 @@ def _kept(n: int, journal: Path, writes: str) -> str:
 
 
 FOLDER_KINDS = {"runs-config.json": None, "sweep-config.json": "sweep", "twin-config.json": "twin",
-                "plan.json": "benchmark"}
-"""The file that marks a folder as an experiment's (None: the kind is the file's own ``kind``, table or
+                "plan.json": "benchmark", "render.json": "render"}
+"""The file that marks a folder as an experiment's or a render's (None: the kind is the file's own ``kind``, table or
 benchmark)."""
 
 
 def other_kind(folder: Path, kind: str) -> str | None:
-    """The kind of experiment (table, sweep, twin, benchmark) whose files ``folder`` holds, if not ``kind``."""
+    """The kind of experiment (table, sweep, twin, benchmark) or render whose files ``folder`` holds, if not
+    ``kind``."""
     import json
 
     for name, marks in FOLDER_KINDS.items():

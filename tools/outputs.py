@@ -57,12 +57,25 @@ class OutputPaths:
 
     def usd_file(self, flag: str, path: str | os.PathLike) -> Path:
         """``file``, for a USD layer this project writes: its suffix must pick a format USD writes layer by layer
-        (``USD_SUFFIXES``; a ``.usdz`` package cannot be written so, and another suffix is no USD file)."""
+        (``USD_SUFFIXES``; a ``.usdz`` package cannot be written so, and another suffix is no USD file), and a file
+        already there must be one this project wrote (``written_by_hemosuction``): a user's own stage is kept."""
         checked = self.file(flag, path)  # a folder, a device: said first
         suffix = checked.suffix
         if suffix not in USD_SUFFIXES:
             why = " (.usdz is a package, which USD does not write layer by layer)" if suffix.lower() == ".usdz" else ""
             raise OutputError(f"{flag} {path}: the suffix picks the format: {', '.join(USD_SUFFIXES)}{why}")
+        if checked.is_file() and not written_by_hemosuction(checked):
+            raise OutputError(f"{flag} {path}: exists and is not a stage that hemosuction wrote (one of your own?); "
+                              "it is not replaced: remove it first, or choose another name")
+        return checked
+
+    def csv_file(self, flag: str, path: str | os.PathLike, *, or_json: bool = False) -> Path:
+        """``file``, for a table of numbers: named ``.csv`` (or, with ``or_json``, ``.json``; ``robot export --out
+        cavity.usda`` wrote a CSV over a stage)."""
+        checked = self.file(flag, path)
+        suffixes = (".csv", ".json") if or_json else (".csv",)
+        if checked.suffix.lower() not in suffixes:
+            raise OutputError(f"{flag} {path}: the output is named {' or '.join(suffixes)} (its format)")
         return checked
 
     def rrd_file(self, flag: str, path: str | os.PathLike) -> Path:
@@ -195,6 +208,23 @@ def temporary_path(path: str | os.PathLike) -> Path:
     os.umask(umask)
     os.chmod(name, 0o666 & ~umask)  # mkstemp makes it private; the final file gets the usual permissions
     return Path(name)
+
+
+WRITTEN_BY_US = ("hemosuction scene '", "hemosuction procedural cavity '", "hemosuction run:")
+"""How the documentation (scenes) or the comment (a run's particles) of every stage this project writes begins."""
+
+
+def written_by_hemosuction(path: str | os.PathLike) -> bool:
+    """Whether the file at ``path`` is a USD layer that this project wrote (its documentation or comment)."""
+    try:
+        from pxr import Sdf
+
+        layer = Sdf.Layer.OpenAsAnonymous(str(path))
+    except Exception:  # not a USD file at all
+        return False
+    if layer is None:
+        return False
+    return any(str(text).startswith(WRITTEN_BY_US) for text in (layer.documentation, layer.comment))
 
 
 @contextlib.contextmanager
@@ -335,5 +365,5 @@ class PointsWriter:
         return self.path
 
 
-__all__ = ["USD_SUFFIXES", "OutputError", "OutputPaths", "PointsWriter", "atomic_path", "jsonable", "temporary_path", "write_csv",
+__all__ = ["USD_SUFFIXES", "WRITTEN_BY_US", "OutputError", "OutputPaths", "PointsWriter", "atomic_path", "jsonable", "temporary_path", "write_csv",
            "write_json"]

@@ -125,7 +125,7 @@ def _export(args: argparse.Namespace) -> int:
 
     with OutputPaths() as outputs:
         try:
-            outputs.file("--out", args.out)
+            outputs.csv_file("--out", args.out)
             outputs.apart_from_inputs("--out", args.out, {"--run": args.run, "--transform": args.transform,
                                                           "--registration": args.registration})
             frames = Frames(load_transform(args.transform, "--transform"),
@@ -161,7 +161,7 @@ def _follow(args: argparse.Namespace) -> int:
 
     with OutputPaths() as outputs:  # --out checked before the run; a folder made for it goes if nothing is written
         try:
-            outputs.file("--out", args.out)
+            outputs.csv_file("--out", args.out, or_json=True)
             outputs.apart_from_inputs("--out", args.out, {"--scene": args.scene, "--transform": args.transform,
                                                           "--registration": args.registration})
         except OutputError as exc:

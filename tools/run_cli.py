@@ -209,15 +209,18 @@ def _announce_wall_grid(scene, device) -> None:
 
 
 def _outside_experiments(flag: str, path) -> None:
-    """``OutputError`` if ``path`` lies in an experiment's or a benchmark's folder: a run's file there could replace
-    one of its files (``--json B/summary.json``) or be taken for one."""
+    """``OutputError`` if ``path`` lies in an experiment's, a benchmark's or a render's folder, or in a folder of
+    one (a benchmark's ``cavities/``): a run's file there could replace one of its files (``--json B/summary.json``,
+    ``--usd B/cavities/A.usda``) or be taken for one."""
     from .experiment_cli import other_kind
     from .outputs import OutputError
 
-    kind = other_kind(Path(path).parent, "run")
-    if kind is not None:
-        raise OutputError(f"{flag} {path}: lies in a {kind}'s folder, whose files a run's could replace or be taken "
-                          "for; write it elsewhere")
+    parent = Path(path).parent
+    for folder in (parent, parent.parent):
+        kind = other_kind(folder, "run")
+        if kind is not None:
+            raise OutputError(f"{flag} {path}: lies in a {kind}'s folder ({folder}), whose files a run's could "
+                              "replace or be taken for; write it elsewhere")
 
 
 def frame_note(scene) -> str:

@@ -223,32 +223,6 @@ def _validate(args) -> int:
     return 0
 
 
-WRITTEN_BY_US = ("hemosuction scene '", "hemosuction procedural cavity '")
-"""How the documentation of every stage ``scene author`` / ``scene generate`` writes begins."""
-
-
-def _replaceable(flag: str, path) -> None:
-    """``OutputError`` if ``path`` exists and is not a stage this project wrote (by its layer's documentation): a
-    user's own stage is not replaced by a built-in or a generated one (one was, without a word)."""
-    from pathlib import Path
-
-    from .outputs import OutputError
-
-    path = Path(path)
-    if not path.is_file():
-        return
-    try:
-        from pxr import Sdf
-
-        layer = Sdf.Layer.OpenAsAnonymous(str(path))
-        ours = layer is not None and str(layer.documentation).startswith(WRITTEN_BY_US)
-    except Exception:  # not a USD file at all
-        ours = False
-    if not ours:
-        raise OutputError(f"{flag} {path}: exists and is not a stage that hemosuction wrote (one of your own?); "
-                          "it is not replaced: remove it first, or choose another name")
-
-
 def _author(args) -> int:
     from hemosuction.scenes import author_builtin, builtin_names
 
@@ -260,7 +234,6 @@ def _author(args) -> int:
     with OutputPaths() as outputs:
         try:
             outputs.usd_file("--out", args.out)
-            _replaceable("--out", args.out)
             path = author_builtin(args.name, args.out, meters_per_unit=args.meters_per_unit, up_axis=args.up_axis)
         except OutputError as exc:
             print(f"hemosuction scene author: {exc}", file=sys.stderr)
@@ -296,13 +269,11 @@ def _generate(args) -> int:
         try:
             if args.suite is None:
                 outputs.usd_file("--out", args.out)
-                _replaceable("--out", args.out)
             else:
                 specs = procedural.suite_stages(args.suite)
                 folder = outputs.folder("--out", args.out)
                 for spec in specs:
-                    outputs.file("--out", folder / f"{spec.name}.usda")
-                    _replaceable("--out", folder / f"{spec.name}.usda")
+                    outputs.usd_file("--out", folder / f"{spec.name}.usda")
                 names = {f"{spec.name}.usda" for spec in specs}
                 others = sorted(p.name for p in folder.iterdir() if p.suffix.lower() in (".usd", ".usda", ".usdc")
                                 and p.name not in names and not p.name.startswith("."))
