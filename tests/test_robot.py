@@ -225,7 +225,7 @@ def test_cli_export_asks_whether_a_point_file_is_in_metres(tmp_path, capsys):
         assert _cli(["robot", "export", "--run", str(tmp_path / name), "--out", str(tmp_path / f"out-{name}")]) == 0
         printed = capsys.readouterr().out
         assert ("is the path in m?" in printed) == asked, printed
-        assert not asked or f"every point of {str(tmp_path / name)!r} lies within 0.03 cm" in printed
+        assert not asked or f"every point of {str(tmp_path / name)!r} lies within 0.04 cm" in printed
     assert _cli(["robot", "export", "--run", str(_run_json(tmp_path, path_m.tolist())), "--out",
                  str(tmp_path / "j.csv")]) == 0
     assert "is the path in m?" not in capsys.readouterr().out
@@ -246,7 +246,7 @@ def test_pose_and_path_refusals_name_the_file_as_given(tmp_path):
             load(sub / name)
         assert repr(str(sub / name)) in str(exc.value), str(exc.value)
     for load in (load_transform, load_nozzle_path):  # a folder is named as one (it was "no such file")
-        with pytest.raises(ValueError, match=rf"{re.escape(repr(str(sub)))} is a folder; name a"):
+        with pytest.raises(ValueError, match=rf"{re.escape(repr(str(sub)))}: is a folder; name a"):
             load(sub)
 
 
@@ -258,7 +258,7 @@ def test_cli_export_of_an_interrupted_run(tmp_path, capsys):
                                 "interruption": {"phase": "warmup", "steps_done": 1}}))
     assert _cli(["robot", "export", "--run", str(warm), "--out", str(tmp_path / "w.csv")]) == 2
     err = capsys.readouterr().err
-    assert f"--run: {str(warm)!r} is of a run interrupted in its warm-up, before its first control step" in err
+    assert f"--run {str(warm)!r}: is of a run interrupted in its warm-up, before its first control step" in err
     path = [[1.0 + 0.05 * k, 1.0, 1.0] for k in range(11)]
     run = _run_json(tmp_path, path)
     data = json.loads(run.read_text())
@@ -266,6 +266,30 @@ def test_cli_export_of_an_interrupted_run(tmp_path, capsys):
     run.write_text(json.dumps(data))
     assert _cli(["robot", "export", "--run", str(run), "--out", str(tmp_path / "c.csv")]) == 0
     assert "note: the run was interrupted after 10 of its 300 control steps" in capsys.readouterr().out
+    # Two variants, the second interrupted: the first exports without the note; neither goes without --variant.
+    full = [[1.0 + 0.05 * k, 1.0, 1.0] for k in range(301)]
+    data.update(nozzle_path=path, variants=[{"label": "end 1", "nozzle_path": full},
+                                            {"label": "end 2", "nozzle_path": path}])
+    data["interruption"]["variant"] = "end 2"
+    run.write_text(json.dumps(data))
+    for variant, noted in (("0", False), ("end 1", False), ("end 2", True), ("1", True)):
+        assert _cli(["robot", "export", "--run", str(run), "--variant", variant, "--out", str(tmp_path / "v.csv")]) == 0
+        assert ("interrupted after 10" in capsys.readouterr().out) == noted, variant
+    assert _cli(["robot", "export", "--run", str(run), "--out", str(tmp_path / "v.csv")]) == 2
+    assert "holds several variants (end 1, end 2); pick one with --variant" in capsys.readouterr().err
+
+
+def test_cli_export_point_files_misread_are_refused(tmp_path, capsys):
+    """A CSV separated by spaces (every line was taken for a header: "got (0, 3)"), and --variant on a point file
+    (ignored without a word)."""
+    spaced = tmp_path / "s.csv"
+    spaced.write_text("x y z\n1 1 1\n1 1 1.05\n")
+    plain = tmp_path / "p.csv"
+    plain.write_text("1,1,1\n1,1,1.05\n")
+    for args, message in ((["--run", str(spaced)], "no row of comma-separated numbers"),
+                          (["--run", str(plain), "--variant", "1"], "--variant picks one of a run's JSON variants")):
+        assert _cli(["robot", "export", *args, "--out", str(tmp_path / "o.csv")]) == 2
+        assert message in capsys.readouterr().err
 
 
 def test_cli_export_refuses_a_non_rigid_transform(tmp_path, capsys):

@@ -97,35 +97,36 @@ def load_transform(source, name: str = "transform") -> np.ndarray:
         return np.eye(4)
     if isinstance(source, (str, os.PathLike)):
         path = Path(source)
+        where = f"{name} {str(path)!r}"
         if path.is_dir():
-            raise ValueError(f"{name}: {str(path)!r} is a folder; name a .json or .npy file")
+            raise ValueError(f"{where}: is a folder; name a .json or .npy file")
         if not path.is_file():
-            raise ValueError(f"{name}: no such file {str(path)!r}")
+            raise ValueError(f"{where}: no such file")
         if path.suffix.lower() == ".npy":
             with open(path, "rb") as f:
                 magic = f.read(6)
             if magic != b"\x93NUMPY":
-                raise ValueError(f"{name}: {str(path)!r} is not a .npy file (numpy.save writes one; a matrix as "
+                raise ValueError(f"{where}: is not a .npy file (numpy.save writes one; a matrix as "
                                  "text goes in a .json file)")
             try:
                 data = np.load(path, allow_pickle=False)
             except (OSError, ValueError) as exc:
-                raise ValueError(f"{name}: cannot read {str(path)!r} as a .npy array ({exc})") from None
+                raise ValueError(f"{where}: cannot read it as a .npy array ({exc})") from None
         else:
             try:
                 data = json.loads(path.read_text())
             except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-                raise ValueError(f"{name}: cannot read {str(path)!r} as JSON ({exc})") from None
+                raise ValueError(f"{where}: cannot read it as JSON ({exc})") from None
             if isinstance(data, dict):
                 if "matrix" not in data:
-                    raise ValueError(f"{name}: {str(path)!r} is a JSON object without a \"matrix\" key")
+                    raise ValueError(f"{where}: is a JSON object without a \"matrix\" key")
                 unit = next((data[k] for k in ("units", "unit") if k in data), "m")
                 if str(unit).strip().lower() not in ("m", "meter", "meters", "metre", "metres"):
                     # not converted: the key would say one thing and the matrix be read as another
-                    raise ValueError(f"{name}: {str(path)!r} says its units are {unit!r}; transforms are read in "
+                    raise ValueError(f"{where}: says its units are {unit!r}; transforms are read in "
                                      "metres only: give the matrix in m (and \"units\": \"m\", or no units key)")
                 data = data["matrix"]
-        return check_rigid(data, f"{name} {str(path)!r}")
+        return check_rigid(data, where)
     return check_rigid(source, name)
 
 
@@ -247,26 +248,34 @@ def check_path(points, name: str = "nozzle path") -> np.ndarray:
 def load_nozzle_path(path, variant: str | None = None, name: str = "run") -> np.ndarray:
     """The nozzle path [cm], shape (k, 3), from a run's JSON (its ``nozzle_path``; for a run of several variants,
     the one named or numbered by ``variant``), a ``.npy`` array or a ``.csv`` of x, y, z rows (a header and a
-    leading step column are allowed). ``name`` opens every refusal (the flag that gave the path)."""
+    leading step column are allowed). ``name`` and the path open every refusal (the flag that gave it)."""
     path = Path(path)
+    where = f"{name} {str(path)!r}"
     if path.is_dir():
-        raise ValueError(f"{name}: {str(path)!r} is a folder; name a run's JSON or a .npy / .csv file")
+        raise ValueError(f"{where}: is a folder; name a run's JSON or a .npy / .csv file")
     if not path.is_file():
-        raise ValueError(f"{name}: no such file {str(path)!r}")
+        raise ValueError(f"{where}: no such file")
     suffix = path.suffix.lower()
+    if suffix in (".npy", ".csv") and variant is not None:
+        raise ValueError(f"{where}: --variant picks one of a run's JSON variants; a {suffix} file holds one path")
     if suffix == ".npy":
         try:
-            return check_path(np.load(path, allow_pickle=False), f"{name} {str(path)!r}")
-        except OSError as exc:
-            raise ValueError(f"{name}: cannot read {str(path)!r} ({exc})") from None
+            return check_path(np.load(path, allow_pickle=False), where)
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{where}: cannot read it as a .npy array ({exc})") from None
     if suffix == ".csv":
-        return check_path(_read_csv_points(path, name), f"{name} {str(path)!r}")
+        return check_path(_read_csv_points(path, where), where)
     try:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{name}: cannot read {str(path)!r} as JSON ({exc})") from None
+        raise ValueError(f"{where}: cannot read it as JSON ({exc})") from None
     if not isinstance(data, dict):
-        raise ValueError(f"{name}: {str(path)!r} is not a run summary (a JSON object with \"nozzle_path\")")
+        raise ValueError(f"{where}: is not a run summary (a JSON object with \"nozzle_path\")")
+    stop = data.get("interruption") if isinstance(data.get("interruption"), dict) else {}
+    if stop.get("phase") in ("warmup", "start") and not data.get("variants"):
+        phase = {"warmup": "warm-up", "start": "start selection"}[stop["phase"]]
+        raise ValueError(f"{where}: is of a run interrupted in its {phase}, before its first control step: it has "
+                         "no nozzle path")
     variants = data.get("variants") or []
     if variant is not None:
         labels = [str(v.get("label")) for v in variants]
@@ -275,29 +284,25 @@ def load_nozzle_path(path, variant: str | None = None, name: str = "run") -> np.
         elif variant.isdigit() and int(variant) < len(variants):
             chosen = variants[int(variant)]
         else:
-            raise ValueError(f"{name}: {str(path)!r} has no variant {variant!r}; its variants: "
+            raise ValueError(f"{where}: has no variant {variant!r}; its variants: "
                              f"{', '.join(labels) or 'none'}"
                              + (f" (or their index, 0 to {len(variants) - 1})" if variants else ""))
         points = chosen.get("nozzle_path")
+    elif len(variants) > 1:  # an interrupted run of several keeps a top-level path too: which one is not said
+        labels = ", ".join(str(v.get("label")) for v in variants)
+        raise ValueError(f"{where}: holds several variants ({labels}); pick one with --variant")
     else:
         points = data.get("nozzle_path")
         if points is None and len(variants) == 1:
             points = variants[0].get("nozzle_path")
-        if points is None and len(variants) > 1:
-            labels = ", ".join(str(v.get("label")) for v in variants)
-            raise ValueError(f"{name}: {str(path)!r} holds several variants ({labels}); pick one with --variant")
     if points is None:
-        stop = data.get("interruption") if isinstance(data.get("interruption"), dict) else {}
-        if stop.get("phase") in ("warmup", "start"):
-            phase = {"warmup": "warm-up", "start": "start selection"}[stop["phase"]]
-            raise ValueError(f"{name}: {str(path)!r} is of a run interrupted in its {phase}, before its first "
-                             "control step: it has no nozzle path")
-        raise ValueError(f"{name}: {str(path)!r} has no \"nozzle_path\"")
-    return check_path(points, f"{name} {str(path)!r}")
+        raise ValueError(f"{where}: has no \"nozzle_path\"")
+    return check_path(points, where)
 
 
-def interruption_note(path) -> str | None:
-    """For a run's JSON that was interrupted in its control loop: that its nozzle path is partial, and how long."""
+def interruption_note(path, variant: str | None = None) -> str | None:
+    """For a run's JSON that was interrupted in its control loop: that the exported path (of ``variant``, as
+    ``load_nozzle_path`` takes it) is partial, and how long; None for a complete one."""
     try:
         data = json.loads(Path(path).read_text())
     except (OSError, UnicodeDecodeError, ValueError):
@@ -305,13 +310,20 @@ def interruption_note(path) -> str | None:
     stop = data.get("interruption") if isinstance(data, dict) else None
     if not isinstance(stop, dict) or stop.get("phase") != "control":
         return None
+    variants = data.get("variants") or []
+    if variant is not None and variants:
+        labels = [str(v.get("label")) for v in variants]
+        label = variant if variant in labels else labels[int(variant)] if variant.isdigit() else variant
+        if stop.get("variant") is not None and label != str(stop["variant"]):
+            return None  # a variant that ran to its end before the one interrupted
     done = stop.get("steps_done")
     return (f"the run was interrupted after {done} of its {data.get('settings', {}).get('steps', '?')} control steps: "
             "the set-points follow the part of the path it ran")
 
 
-def _read_csv_points(path: Path, name: str = "run") -> np.ndarray:
-    rows = []
+def _read_csv_points(path: Path, where: str) -> np.ndarray:
+    """x, y, z rows (or t, x, y, z) of a CSV, a header and ``#`` comments skipped; ``where`` opens a refusal."""
+    rows, skipped = [], 0
     with open(path, newline="") as f:
         for row in csv.reader(f):
             if not row or row[0].lstrip().startswith("#"):
@@ -320,11 +332,15 @@ def _read_csv_points(path: Path, name: str = "run") -> np.ndarray:
                 values = [float(v) for v in row]
             except ValueError:
                 if not rows:
+                    skipped += 1
                     continue  # a header
-                raise ValueError(f"{name} {str(path)!r}: row {row!r} is not numbers") from None
+                raise ValueError(f"{where}: row {row!r} is not numbers") from None
             if len(values) not in (3, 4):
-                raise ValueError(f"{name} {str(path)!r}: expected x, y, z (or t, x, y, z) per row, got {row!r}")
+                raise ValueError(f"{where}: expected x, y, z (or t, x, y, z) per row, got {row!r}")
             rows.append(values[-3:])
+    if not rows and skipped > 1:  # every line taken for a header: not comma-separated
+        raise ValueError(f"{where}: no row of comma-separated numbers (x,y,z or t,x,y,z); are they separated by "
+                         "spaces or tabs?")
     return np.asarray(rows, dtype=float).reshape(-1, 3)
 
 

@@ -23,7 +23,7 @@ MAX_STEP_LIMIT = 0.1
 MAX_LAG = 3600.0
 """Largest --lag a flag accepts [s]."""
 SMALL_PATH_CM = 0.5
-"""A .npy/.csv path whose every coordinate is smaller than this [cm] gets a note asking whether it is in m."""
+"""A .npy/.csv path whose every point lies closer than this to the origin [cm] gets a note asking whether it is in m."""
 MAX_REACH = 10.0
 """Largest |coordinate| of --start [m, base frame]; a larger one is a unit mistake (mm for m)."""
 
@@ -138,18 +138,19 @@ def _export(args: argparse.Namespace) -> int:
         except OSError as exc:
             return _fail(f"cannot write {args.out!r}: {exc}")
     print(f"wrote {out}: {len(setpoints)} set-points (base frame, m; step <= {args.max_step:g} m)")
+    reach = float(np.linalg.norm(path, axis=1).max())
+    in_metres = str(args.run).lower().endswith((".npy", ".csv")) and reach < SMALL_PATH_CM
     wanted = np.linalg.norm(np.diff(frames.scene_to_base(path), axis=0), axis=1)
     limited = int(np.sum(wanted > args.max_step * (1 + 1e-9)))
     if limited:
         print(f"  note: {limited} of the path's {len(wanted)} moves were longer than --max-step (the longest "
               f"{wanted.max():.3g} m) and were limited to it; the set-points catch up later"
               + (" (moves 5 or more times the step: is the path in cm, as a run's nozzle path is?)"
-                 if wanted.max() > 5 * args.max_step else ""))
-    partial = interruption_note(args.run) if str(args.run).lower().endswith(".json") else None
+                 if wanted.max() > 5 * args.max_step and not in_metres else ""))
+    partial = interruption_note(args.run, args.variant) if str(args.run).lower().endswith(".json") else None
     if partial:
         print(f"  note: {partial}")
-    reach = float(np.abs(path).max())
-    if str(args.run).lower().endswith((".npy", ".csv")) and reach < SMALL_PATH_CM:
+    if in_metres:
         print(f"  note: every point of {args.run!r} lies within {reach:.3g} cm of the scene's origin: is the path in "
               "m? The points are read in cm, as a run's nozzle path is (a path in m is 100 times too small)")
     return 0
