@@ -108,6 +108,8 @@ def save_observation(path, mask, depth, camera: Camera) -> Path:
 def load_observation(path) -> Observation:
     """Read an observation written by :func:`save_observation`; a ValueError names a missing or bad entry."""
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{str(path)!r} is a folder; name an observation .npz file")
     if not path.is_file():
         raise ValueError(f"no such observation file {str(path)!r}")
     with open(path, "rb") as f:

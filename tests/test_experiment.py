@@ -198,7 +198,7 @@ def test_parse_points():
     assert ex.parse_points("1", 92) == [0] and ex.parse_points("92", 92) == list(range(92))
     assert ex.parse_points("5,1,2-4", 92) == [1, 2, 3, 4, 5]
     assert ex.parse_points("7,", 92) == [7]
-    for bad in ("0", "93", "x", "5-2", "90-92", ","):
+    for bad in ("0", "93", "x", "5-2", "90-92", ",", "88-", "-3"):
         with pytest.raises(ValueError):
             ex.parse_points(bad, 92)
     with pytest.raises(ValueError, match=r"'5-3' runs backwards; write the range low to high \(3-5\)"):

@@ -133,3 +133,5 @@ def test_bad_observations_are_named(scene, tmp_path):
     with pytest.raises(ValueError, match=r"is not an observation .npz .* \(it looks like a USD stage: that goes to "
                        r"--scene\)"):
         load_observation(tmp_path / "cavity.usda")
+    with pytest.raises(ValueError, match="is a folder; name an observation .npz file"):
+        load_observation(tmp_path)

@@ -550,8 +550,8 @@ def format_report(summary: dict, *, detail: bool = True) -> str:
     if outside.get("runs"):
         lines += [f"Not scored here: {_count(outside['runs'], 'run', 'runs')} in the journal at "
                   f"{_count(len(outside['seeds']), 'seed', 'seeds')} outside this selection "
-                  f"({', '.join(map(str, outside['seeds']))}; an earlier command's), so that every cell is over the "
-                  "same seeds; select them with --seed and --runs to score them", ""]
+                  f"({', '.join(map(str, outside['seeds']))}; an earlier command's): the cells are over this "
+                  "selection's seeds; select those with --seed and --runs to score them", ""]
     not_run = summary.get("not_run") or {}
     for c, why in not_run.items():
         lines.append(f"Not run on {c}: " + "; ".join(f"`{p}` ({w})" for p, w in why.items()))

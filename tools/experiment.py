@@ -781,8 +781,8 @@ def parse_points(text: str, count: int) -> list[int]:
         return sorted({int(round(v)) % count for v in np.linspace(0, count, n, endpoint=False)})
     points = []
     for part in filter(None, (p.strip() for p in text.split(","))):
-        lo, _, hi = part.partition("-")
-        if not lo.isdigit() or (hi and not hi.isdigit()):
+        lo, dash, hi = part.partition("-")
+        if not lo.isdigit() or (dash and not hi.isdigit()):  # "88-" too: an open range is not taken for "88"
             raise ValueError(f"--points: {part!r} is not an index or a range i-j")
         a, b = int(lo), int(hi or lo)
         if b >= count:

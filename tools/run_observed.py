@@ -235,6 +235,9 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         if result is not None and result.interrupted:
             interruption = {"phase": "control", "steps_done": len(result.remaining) - 1,
                             "signal": getattr(stop, "signal", None)}
+            last = result.corrections[-1] if result.corrections else {}
+            if "stopped while waiting" in str(last.get("skipped", "")):  # as at t0: what it was doing
+                interruption["detail"] = f"the correction at step {last['step']}: {last['skipped']}"
         summary = _summary(args, settings, scene, device, twin, mode, source, camera, result, interruption,
                            _versions(), clock, json_path)
         if summary["scored"] == "controller":  # from frames, but none at t0 to score against
