@@ -213,7 +213,7 @@ def test_cli_export_says_how_many_moves_it_limited(tmp_path, capsys):
         run_file = _run_json(tmp_path, (np.array(path) * scale).tolist())
         assert _cli(["robot", "export", "--run", str(run_file), "--out", str(tmp_path / f"t{scale:g}.csv")]) == 0
         printed = capsys.readouterr().out
-        assert ("note:" not in printed) if note is None else (note in printed and "is the path in cm" in printed), printed
+        assert ("note:" not in printed) if note is None else (note in printed and "is this one in mm?" in printed), printed
 
 
 def test_cli_export_asks_whether_a_point_file_is_in_metres(tmp_path, capsys):
@@ -284,9 +284,14 @@ def test_cli_export_point_files_misread_are_refused(tmp_path, capsys):
     (ignored without a word)."""
     spaced = tmp_path / "s.csv"
     spaced.write_text("x y z\n1 1 1\n1 1 1.05\n")
+    (tmp_path / "one.csv").write_text("0.4 0.4 0.4\n")
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r" / "render.json").write_text('{"camera": {}, "variants": 1}')  # a render's: it raised TypeError
     plain = tmp_path / "p.csv"
     plain.write_text("1,1,1\n1,1,1.05\n")
     for args, message in ((["--run", str(spaced)], "no row of comma-separated numbers"),
+                          (["--run", str(tmp_path / "one.csv")], "are they separated by spaces, tabs or semicolons?"),
+                          (["--run", str(tmp_path / "r" / "render.json")], "is not a run summary"),
                           (["--run", str(plain), "--variant", "1"], "--variant picks one of a run's JSON variants")):
         assert _cli(["robot", "export", *args, "--out", str(tmp_path / "o.csv")]) == 2
         assert message in capsys.readouterr().err

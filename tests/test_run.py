@@ -605,6 +605,34 @@ def test_a_summary_not_named_json_or_in_an_experiments_folder_is_refused(tmp_pat
     assert not list((bench / "cavities").iterdir()) and (render / "render.json").read_text() == '{"camera": {}}'
 
 
+def test_no_command_writes_into_an_experiments_folder_at_any_depth(tmp_path, monkeypatch, capsys):
+    """The guard looked one and two folders up from the path as typed: ``cd BENCH/cavities; run --usd A.usda``, a
+    path through a link or one folder deeper replaced a benchmark's cavity; scene generate/author, robot export and
+    a benchmark or table into a subfolder wrote there too. Every one is refused now, nothing written."""
+    from hemosuction.tools import cli
+
+    _no_simulation(monkeypatch)
+    bench = tmp_path / "B"
+    (bench / "cavities" / "sub").mkdir(parents=True)
+    (bench / "plan.json").write_text('{"kind": "benchmark"}')
+    (tmp_path / "L").symlink_to(bench / "cavities")
+    monkeypatch.chdir(bench / "cavities")
+    for flag, path in (("--usd", "A.usda"), ("--json", "sub/A.json"), ("--json", tmp_path / "L" / "A.json")):
+        elsewhere = ["--json", tmp_path / "r.json"] if flag != "--json" else []
+        assert run("--policy", "fixed-middle", *elsewhere, flag, path) == 2
+        assert f"{flag} {path}: lies in a benchmark's folder ({bench.resolve()})" in capsys.readouterr().err
+    for argv in (["scene", "generate", "--kind", "bowl", "--seed", "1", "--out", "A.usda"],
+                 ["scene", "author", "case1", "--out", "sub/c.usda"],
+                 ["scene", "generate", "--suite", "standard", "--out", "sub"],
+                 ["robot", "export", "--run", str(tmp_path / "p.csv"), "--out", "x.csv"],
+                 ["benchmark", "run", "--suite", "standard", "--policies", "fixed-end", "--out", "sub/b"],
+                 ["experiment", "table", "--out", "t", "--warmup", "10", "--steps", "2"]):
+        (tmp_path / "p.csv").write_text("1,1,1\n")
+        assert cli.main(argv) == 2, argv
+        assert "lies in a benchmark's folder" in capsys.readouterr().err, argv
+    assert sorted(p.name for p in (bench / "cavities").rglob("*")) == ["sub"]
+
+
 def test_a_users_own_stage_is_not_replaced_by_the_runs_particles(tmp_path, monkeypatch, capsys):
     """``--usd hand.usda`` replaced a hand-written stage with the run's particles: a USD file there is replaced only
     if hemosuction wrote it (a run's particles, a generated or authored scene)."""

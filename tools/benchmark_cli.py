@@ -26,7 +26,7 @@ from pathlib import Path
 
 from . import presets
 from .cli_types import integer, path
-from .experiment_cli import _add_run_flags, add_backend_flags, other_kind, workers_note
+from .experiment_cli import _add_run_flags, add_backend_flags, other_kind, outside_others, workers_note
 
 _PROG = "hemosuction benchmark"
 
@@ -117,6 +117,7 @@ def _run(args: argparse.Namespace) -> int:
             other = other_kind(args.out, bm.KIND)
             if other:
                 raise OutputError(f"--out {args.out}: holds a {other}'s files, not a benchmark's; use another folder")
+            outside_others("--out", args.out)
             outputs.files_in("--out", args.out, [bm.JOURNAL, "runs-config.json", bm.PLAN, *bm.OUTPUTS],
                              folders=[bm.CAVITY_FOLDER])
         except OutputError as exc:

@@ -297,6 +297,32 @@ def other_kind(folder: Path, kind: str) -> str | None:
     return None
 
 
+def enclosing_kind(path) -> tuple[str, Path] | None:
+    """The kind of experiment, benchmark or render whose folder holds ``path`` (a file or a folder) at any depth,
+    links followed, and that folder; None if none does. An output there could replace one of its files or be taken
+    for one (``--usd BENCH/cavities/A.usda`` replaced a benchmark's copy of a cavity)."""
+    try:
+        above = Path(path).resolve().parents
+    except (OSError, RuntimeError):
+        return None
+    for folder in above:
+        kind = other_kind(folder, "")
+        if kind is not None:
+            return kind, folder
+    return None
+
+
+def outside_others(flag: str, path) -> None:
+    """``OutputError`` if ``path`` lies in an experiment's, a benchmark's or a render's folder (``enclosing_kind``):
+    every command's outputs keep out of them."""
+    from .outputs import OutputError
+
+    inside = enclosing_kind(path)
+    if inside is not None:
+        raise OutputError(f"{flag} {path}: lies in a {inside[0]}'s folder ({inside[1]}), whose files it could replace "
+                          "or be taken for; write it elsewhere")
+
+
 def _in_folder(command: str, args: argparse.Namespace, body, writes: str, journal: str, files=()) -> int:
     """``body(args)`` with ``--out`` checked first (a folder made for it goes again if nothing lands there; a
     folder of another kind of experiment is refused; ``journal``, its config and ``files`` must be writable there)
@@ -311,6 +337,7 @@ def _in_folder(command: str, args: argparse.Namespace, body, writes: str, journa
             other = other_kind(args.out, command)
             if other:
                 raise OutputError(f"--out {args.out}: holds a {other}'s files, not a {command}'s; use another folder")
+            outside_others("--out", args.out)
             stem = Path(journal).stem
             outputs.files_in("--out", args.out, [journal, f"{stem}-config.json", *files])
         except OutputError as exc:

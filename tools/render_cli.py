@@ -93,7 +93,10 @@ def _fail(message: str) -> int:
 def _check_folder(outputs, path: Path) -> Path:
     from .outputs import OutputError
 
+    from .experiment_cli import outside_others
+
     folder = outputs.folder("--out", path)
+    outside_others("--out", folder / "render.json")
     if any(folder.iterdir()):
         raise OutputError(f"--out {path}: is not empty; name a new or empty folder (frames of two runs would mix)")
     for sub in ("frames", "masks", "depth"):

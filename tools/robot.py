@@ -269,8 +269,9 @@ def load_nozzle_path(path, variant: str | None = None, name: str = "run") -> np.
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{where}: cannot read it as JSON ({exc})") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"{where}: is not a run summary (a JSON object with \"nozzle_path\")")
+    if not isinstance(data, dict) or not isinstance(data.get("variants", []), list):  # a render.json, say
+        raise ValueError(f"{where}: is not a run summary (a JSON object with \"nozzle_path\" and a list of "
+                         "\"variants\", as 'hemosuction run --json' writes)")
     stop = data.get("interruption") if isinstance(data.get("interruption"), dict) else {}
     if stop.get("phase") in ("warmup", "start") and not data.get("variants"):
         phase = {"warmup": "warm-up", "start": "start selection"}[stop["phase"]]
@@ -286,7 +287,9 @@ def load_nozzle_path(path, variant: str | None = None, name: str = "run") -> np.
         else:
             raise ValueError(f"{where}: has no variant {variant!r}; its variants: "
                              f"{', '.join(labels) or 'none'}"
-                             + (f" (or their index, 0 to {len(variants) - 1})" if variants else ""))
+                             + (f" (or their index, 0 to {len(variants) - 1})" if variants else "")
+                             + (f"; the run was interrupted (in {stop.get('variant') or 'its ' + stop['phase']}), "
+                                "and the variants after that were not run" if stop.get("phase") else ""))
         points = chosen.get("nozzle_path")
     elif len(variants) > 1:  # an interrupted run of several keeps a top-level path too: which one is not said
         labels = ", ".join(str(v.get("label")) for v in variants)
@@ -338,9 +341,9 @@ def _read_csv_points(path: Path, where: str) -> np.ndarray:
             if len(values) not in (3, 4):
                 raise ValueError(f"{where}: expected x, y, z (or t, x, y, z) per row, got {row!r}")
             rows.append(values[-3:])
-    if not rows and skipped > 1:  # every line taken for a header: not comma-separated
-        raise ValueError(f"{where}: no row of comma-separated numbers (x,y,z or t,x,y,z); are they separated by "
-                         "spaces or tabs?")
+    if not rows:  # empty, or every line taken for a header: not comma-separated
+        raise ValueError(f"{where}: no row of comma-separated numbers (x,y,z or t,x,y,z)"
+                         + ("; are they separated by spaces, tabs or semicolons?" if skipped else ""))
     return np.asarray(rows, dtype=float).reshape(-1, 3)
 
 

@@ -15,6 +15,7 @@ import argparse
 import sys
 
 from .cli_types import MAX_STEPS, integer, number
+from .experiment_cli import outside_others
 from .robot import MAX_STEP
 
 
@@ -126,6 +127,7 @@ def _export(args: argparse.Namespace) -> int:
     with OutputPaths() as outputs:
         try:
             outputs.csv_file("--out", args.out)
+            outside_others("--out", args.out)
             outputs.apart_from_inputs("--out", args.out, {"--run": args.run, "--transform": args.transform,
                                                           "--registration": args.registration})
             frames = Frames(load_transform(args.transform, "--transform"),
@@ -145,7 +147,7 @@ def _export(args: argparse.Namespace) -> int:
     if limited:
         print(f"  note: {limited} of the path's {len(wanted)} moves were longer than --max-step (the longest "
               f"{wanted.max():.3g} m) and were limited to it; the set-points catch up later"
-              + (" (moves 5 or more times the step: is the path in cm, as a run's nozzle path is?)"
+              + (" (moves 5 or more times the step: a run's nozzle path is in cm; is this one in mm?)"
                  if wanted.max() > 5 * args.max_step and not in_metres else ""))
     partial = interruption_note(args.run, args.variant) if str(args.run).lower().endswith(".json") else None
     if partial:
@@ -163,6 +165,7 @@ def _follow(args: argparse.Namespace) -> int:
     with OutputPaths() as outputs:  # --out checked before the run; a folder made for it goes if nothing is written
         try:
             outputs.csv_file("--out", args.out, or_json=True)
+            outside_others("--out", args.out)
             outputs.apart_from_inputs("--out", args.out, {"--scene": args.scene, "--transform": args.transform,
                                                           "--registration": args.registration})
         except OutputError as exc:

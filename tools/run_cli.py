@@ -208,21 +208,6 @@ def _announce_wall_grid(scene, device) -> None:
               "once per solid)", flush=True)
 
 
-def _outside_experiments(flag: str, path) -> None:
-    """``OutputError`` if ``path`` lies in an experiment's, a benchmark's or a render's folder, or in a folder of
-    one (a benchmark's ``cavities/``): a run's file there could replace one of its files (``--json B/summary.json``,
-    ``--usd B/cavities/A.usda``) or be taken for one."""
-    from .experiment_cli import other_kind
-    from .outputs import OutputError
-
-    parent = Path(path).parent
-    for folder in (parent, parent.parent):
-        kind = other_kind(folder, "run")
-        if kind is not None:
-            raise OutputError(f"{flag} {path}: lies in a {kind}'s folder ({folder}), whose files a run's could "
-                              "replace or be taken for; write it elsewhere")
-
-
 def frame_note(scene) -> str:
     """What the JSON's points (nozzle_path, start) are in: the simulation's frame, and how the stage maps to it."""
     up = getattr(scene, "source_up_axis", "Y")
@@ -341,12 +326,14 @@ def _run(args: argparse.Namespace) -> int:
             outputs.json_file("--json" if args.json or not args.rrd else "--json (default: next to --rrd)", json_path)
             if args.usd is not None:
                 outputs.usd_file("--usd", args.usd)
+            from .experiment_cli import outside_others
+
             inputs = {"--scene": args.scene, "--init-from": args.init_from,
                       "--calibration": getattr(args, "calibration", None)}
             for flag, path in (("--rrd", args.rrd), ("--json", json_path), ("--usd", args.usd)):
                 if path is not None:
                     outputs.apart_from_inputs(flag, path, inputs)
-                    _outside_experiments(flag, path)
+                    outside_others(flag, path)
         except OutputError as exc:
             return _fail(str(exc))
         named = [p for p in (args.rrd, json_path, args.usd) if p is not None]

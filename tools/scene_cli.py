@@ -226,6 +226,7 @@ def _validate(args) -> int:
 def _author(args) -> int:
     from hemosuction.scenes import author_builtin, builtin_names
 
+    from .experiment_cli import outside_others
     from .outputs import OutputError, OutputPaths
 
     if args.name not in builtin_names():
@@ -234,6 +235,7 @@ def _author(args) -> int:
     with OutputPaths() as outputs:
         try:
             outputs.usd_file("--out", args.out)
+            outside_others("--out", args.out)
             path = author_builtin(args.name, args.out, meters_per_unit=args.meters_per_unit, up_axis=args.up_axis)
         except OutputError as exc:
             print(f"hemosuction scene author: {exc}", file=sys.stderr)
@@ -250,6 +252,7 @@ def _generate(args) -> int:
     then each stage drawn and written atomically (``scenes.procedural.write_cavity``)."""
     from hemosuction.scenes import procedural
 
+    from .experiment_cli import outside_others
     from .outputs import OutputError, OutputPaths
 
     def fail(message: str) -> int:
@@ -269,9 +272,11 @@ def _generate(args) -> int:
         try:
             if args.suite is None:
                 outputs.usd_file("--out", args.out)
+                outside_others("--out", args.out)
             else:
                 specs = procedural.suite_stages(args.suite)
                 folder = outputs.folder("--out", args.out)
+                outside_others("--out", folder / specs[0].name)  # the folder itself or one it lies in
                 for spec in specs:
                     outputs.usd_file("--out", folder / f"{spec.name}.usda")
                 names = {f"{spec.name}.usda" for spec in specs}
