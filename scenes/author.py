@@ -380,10 +380,48 @@ def write_stage(
     return export_layer(stage.GetRootLayer(), out_path)
 
 
+FINGERPRINT_KEY = "hemosuction:written"
+"""Key, in the root layer's customLayerData of every stage ``export_layer`` writes, of a fingerprint of the rest of
+the layer (``layer_fingerprint``): a stage whose content no longer matches it was edited after hemosuction wrote
+it, and is not replaced (``edited_since_written``)."""
+
+
+def layer_fingerprint(layer) -> str:
+    """SHA-256 of a layer's content as USD writes it in text (``ExportToString``), its ``FINGERPRINT_KEY`` left out:
+    the same for a layer and for the file it was written to (text or binary), however the file was saved since,
+    as long as nothing in it changed."""
+    import hashlib
+
+    data = dict(layer.customLayerData)
+    if FINGERPRINT_KEY in data:
+        copy = type(layer).CreateAnonymous(".usda")
+        copy.TransferContent(layer)
+        data.pop(FINGERPRINT_KEY)
+        copy.customLayerData = data
+        layer = copy
+    return hashlib.sha256(layer.ExportToString().encode("utf-8")).hexdigest()
+
+
+def edited_since_written(path: str | os.PathLike) -> bool | None:
+    """Whether the stage at ``path`` was changed after ``export_layer`` wrote it: ``None`` where it holds no
+    fingerprint (written by a release before the fingerprint, by another program, or no USD file at all)."""
+    from pxr import Sdf
+
+    try:
+        layer = Sdf.Layer.OpenAsAnonymous(str(path))
+    except Exception:  # not a USD file at all
+        return None
+    if layer is None or FINGERPRINT_KEY not in layer.customLayerData:
+        return None
+    return layer.customLayerData[FINGERPRINT_KEY] != layer_fingerprint(layer)
+
+
 def export_layer(layer, out_path: str | os.PathLike) -> Path:
     """Write a stage's root layer to ``out_path`` (format from the suffix) through a temporary name in the same folder
-    and ``os.replace``, so that a reader never sees half a file. Returns the path written."""
+    and ``os.replace``, so that a reader never sees half a file; the layer is stamped with its fingerprint first
+    (``FINGERPRINT_KEY``). Returns the path written."""
     out_path = Path(out_path)
+    layer.customLayerData = {**layer.customLayerData, FINGERPRINT_KEY: layer_fingerprint(layer)}
     temporary = out_path.with_name(f".{out_path.stem}.{os.getpid()}.tmp{out_path.suffix or '.usda'}")
     try:
         if not layer.Export(str(temporary)):

@@ -654,7 +654,11 @@ def test_a_users_own_stage_is_not_replaced_by_the_runs_particles(tmp_path, monke
     points.add("Blood", 0, [[1.0, 2.0, 3.0]])
     assert written_by_hemosuction(points.close())  # a run's particles, replaced by the next run
     with OutputPaths() as outputs:
-        assert outputs.usd_file("--usd", ours) == ours
+        assert outputs.usd_file("--usd", ours) == ours  # a scene, replaced by a scene writer
+    assert run("--policy", "fixed-middle", "--usd", ours) == 2  # but not by a run's particles: a scene is kept
+    assert f"--usd {ours}: is a scene that hemosuction wrote (scene author or generate), not a run's particles" in \
+        capsys.readouterr().err
+    assert "hemosuction scene 'case1'" in ours.read_text()
 
 
 def test_a_plugged_in_policy_runs_from_the_command_line(tmp_path):

@@ -703,11 +703,24 @@ def test_cli_author_and_generate_replace_only_stages_they_wrote(tmp_path):
         assert refused.returncode == 2 and f"--out {mine}: exists and is not a stage that hemosuction wrote" in \
             refused.stderr, refused.stderr
         assert mine.read_bytes() == original
+    ours = tmp_path / "ours.usda"
     for args in (("author", "case1"), ("author", "case2"), ("generate", "--kind", "bowl", "--seed", "2")):
-        assert _cli(*args, "--out", str(tmp_path / "ours.usda")).returncode == 0
+        assert _cli(*args, "--out", str(ours)).returncode == 0
     suite = _cli("generate", "--suite", "standard", "--out", str(tmp_path))
     assert suite.returncode == 0, suite.stderr
     assert "also holds 2 other stages (mine.usda, ours.usda)" in suite.stdout
+    from pxr import Sdf
+
+    layer = Sdf.Layer.FindOrOpen(str(ours))  # saved again by a tool, unchanged: still ours to replace
+    assert layer.Export(str(ours)) and _cli("generate", "--kind", "bowl", "--seed", "3", "--out", str(ours)).returncode == 0
+    text = ours.read_text()  # a stage hemosuction wrote, edited by hand since: kept as edited
+    assert "hemosuction:emitter:rate = 1" in text
+    ours.write_text(text.replace("hemosuction:emitter:rate = 1", "hemosuction:emitter:rate = 2"))
+    for args in (("author", "case1"), ("generate", "--kind", "bowl", "--seed", "1")):
+        refused = _cli(*args, "--out", str(ours))
+        assert refused.returncode == 2 and f"--out {ours}: hemosuction wrote this stage, but it has been edited since" \
+            in refused.stderr, refused.stderr
+        assert "hemosuction:emitter:rate = 2" in ours.read_text()
 
 
 def test_cli_author_then_validate_ok_and_bad(tmp_path):

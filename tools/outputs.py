@@ -55,18 +55,28 @@ class OutputPaths:
     def __exit__(self, *exc) -> None:
         self.cleanup()
 
-    def usd_file(self, flag: str, path: str | os.PathLike) -> Path:
+    def usd_file(self, flag: str, path: str | os.PathLike, *, replaces: tuple[str, ...] = ("run", "scene")) -> Path:
         """``file``, for a USD layer this project writes: its suffix must pick a format USD writes layer by layer
         (``USD_SUFFIXES``; a ``.usdz`` package cannot be written so, and another suffix is no USD file), and a file
-        already there must be one this project wrote (``written_by_hemosuction``): a user's own stage is kept."""
+        already there must be one this project wrote of a kind in ``replaces`` (``stage_origin``: a run's particles,
+        a scene), unchanged since: a user's own stage, or one of ours they edited, is kept."""
         checked = self.file(flag, path)  # a folder, a device: said first
         suffix = checked.suffix
         if suffix not in USD_SUFFIXES:
             why = " (.usdz is a package, which USD does not write layer by layer)" if suffix.lower() == ".usdz" else ""
             raise OutputError(f"{flag} {path}: the suffix picks the format: {', '.join(USD_SUFFIXES)}{why}")
-        if checked.is_file() and not written_by_hemosuction(checked):
-            raise OutputError(f"{flag} {path}: exists and is not a stage that hemosuction wrote (one of your own?); "
-                              "it is not replaced: remove it first, or choose another name")
+        if checked.is_file():
+            origin = stage_origin(checked)
+            keep = "it is not replaced: remove it first, or choose another name"
+            if origin is None:
+                raise OutputError(f"{flag} {path}: exists and is not a stage that hemosuction wrote (one of your own?); "
+                                  f"{keep}")
+            if origin == "edited":
+                raise OutputError(f"{flag} {path}: hemosuction wrote this stage, but it has been edited since (its "
+                                  f"content no longer matches what was written); {keep}")
+            if origin not in replaces:
+                raise OutputError(f"{flag} {path}: is a scene that hemosuction wrote (scene author or generate), "
+                                  f"not {' or '.join('a ' + ORIGINS[o] for o in replaces)}; {keep}")
         return checked
 
     def csv_file(self, flag: str, path: str | os.PathLike, *, or_json: bool = False) -> Path:
@@ -212,19 +222,34 @@ def temporary_path(path: str | os.PathLike) -> Path:
 
 WRITTEN_BY_US = ("hemosuction scene '", "hemosuction procedural cavity '", "hemosuction run:")
 """How the documentation (scenes) or the comment (a run's particles) of every stage this project writes begins."""
+ORIGINS = {"run": "run's particles (run --usd)", "scene": "scene"}
+"""The kinds of stage this project writes, as ``stage_origin`` tells them, and how a message names them."""
 
 
-def written_by_hemosuction(path: str | os.PathLike) -> bool:
-    """Whether the file at ``path`` is a USD layer that this project wrote (its documentation or comment)."""
+def stage_origin(path: str | os.PathLike) -> str | None:
+    """What the file at ``path`` is: ``"run"`` (a run's particles), ``"scene"`` (a scene that ``scene author`` or
+    ``scene generate`` wrote, unchanged since: ``scenes.author.edited_since_written``), ``"edited"`` (such a scene,
+    changed since), or ``None`` (no USD layer that this project wrote)."""
     try:
         from pxr import Sdf
 
         layer = Sdf.Layer.OpenAsAnonymous(str(path))
     except Exception:  # not a USD file at all
-        return False
+        return None
     if layer is None:
-        return False
-    return any(str(text).startswith(WRITTEN_BY_US) for text in (layer.documentation, layer.comment))
+        return None
+    if str(layer.comment).startswith(WRITTEN_BY_US[2]):
+        return "run"
+    if not str(layer.documentation).startswith(WRITTEN_BY_US[:2]):
+        return None
+    from hemosuction.scenes.author import edited_since_written
+
+    return "edited" if edited_since_written(path) else "scene"
+
+
+def written_by_hemosuction(path: str | os.PathLike) -> bool:
+    """Whether the file at ``path`` is a USD layer that this project wrote and nobody has changed since."""
+    return stage_origin(path) in ORIGINS
 
 
 @contextlib.contextmanager
@@ -365,5 +390,5 @@ class PointsWriter:
         return self.path
 
 
-__all__ = ["USD_SUFFIXES", "WRITTEN_BY_US", "OutputError", "OutputPaths", "PointsWriter", "atomic_path", "jsonable", "temporary_path", "write_csv",
-           "write_json"]
+__all__ = ["ORIGINS", "USD_SUFFIXES", "WRITTEN_BY_US", "OutputError", "OutputPaths", "PointsWriter", "atomic_path", "jsonable", "stage_origin", "temporary_path",
+           "write_csv", "write_json", "written_by_hemosuction"]

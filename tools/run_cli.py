@@ -325,7 +325,7 @@ def _run(args: argparse.Namespace) -> int:
                 json_path = Path("out") / f"{scene.name}-{args.policy.replace(':', '.')}.json"
             outputs.json_file("--json" if args.json or not args.rrd else "--json (default: next to --rrd)", json_path)
             if args.usd is not None:
-                outputs.usd_file("--usd", args.usd)
+                outputs.usd_file("--usd", args.usd, replaces=("run",))  # a scene is not the run's to replace
             from .experiment_cli import outside_others
 
             inputs = {"--scene": args.scene, "--init-from": args.init_from,
