@@ -259,6 +259,7 @@ def test_interrupt_keeps_the_journal_and_resumes(tmp_path, capsys, monkeypatch):
     assert benchmark("run", *args) == 130
     err = capsys.readouterr().err
     assert "interrupted" in err and "run the same command to go on" in err
+    assert f"1 of this command's 2 runs are finished and kept in {out / 'runs.jsonl'} (run" in err
     assert len(lines(out / "runs.jsonl")) == 1 and not (out / "summary.json").exists()
     assert benchmark("report", out) == 0
     assert "| trough-01 |" in capsys.readouterr().out
@@ -305,13 +306,17 @@ def test_report_lists_every_planned_run_still_missing_and_a_policy_added_later(t
 
     monkeypatch.setattr(ex, "execute", interrupted_at_once)
     assert benchmark("run", *first, "--policies", "fixed-end,fixed-middle") == 130
-    capsys.readouterr()
+    err = capsys.readouterr().err  # the 4 runs of fixed-end are this command's too; none of another's
+    assert "4 of this command's 8 runs are finished and kept in" in err and "beside" not in err
     assert benchmark("report", out) == 0
     report = capsys.readouterr().out
     assert report.startswith("# Benchmark `standard`: 2 cavities × 2 policies × 2 seed(s)")
     assert "| `fixed-middle` | – | – | – | – | 0 | 0 | – |" in report
     assert "4 run(s): trough-01/fixed-middle/seed=0, trough-01/fixed-middle/seed=1, channel-02/fixed-middle/seed=0" \
            in report
+    assert benchmark("run", *first, "--policies", "fixed-middle") == 130  # none of this one's: the others beside
+    assert f"0 of this command's 4 runs are finished and kept in {out / 'runs.jsonl'}, beside 4 of other commands" \
+        in capsys.readouterr().err
 
 
 def test_a_failing_plugin_is_reported_and_the_rest_scored(tmp_path, capsys):

@@ -186,8 +186,10 @@ def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> in
                                batch=args.batch, progress=sys.stderr.isatty(),
                                on_record=lambda *a: print(bm.progress_line(*a, volume=volume), flush=True))
     except KeyboardInterrupt:
-        n = len(journal)
-        kept = f"{n} finished run{'' if n == 1 else 's'} kept in {journal.path}" if n else "no run had finished"
+        done = len(plan.specs) - plan.todo  # this command's runs (earlier commands' are no part of it)
+        others = len(journal) - done
+        kept = (f"{done} of this command's {len(plan.specs)} runs are finished and kept in {journal.path}"
+                + (f", beside {others} of other commands" if others else ""))
         print(f"{_PROG} run: interrupted; {kept} (run the same command to go on and write the summary)",
               file=sys.stderr)
         return 130
