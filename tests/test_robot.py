@@ -189,8 +189,9 @@ def test_load_nozzle_path_from_run_json_npy_csv_and_variants(tmp_path):
         load_nozzle_path(two, "2")
 
 
-def test_cli_export_writes_header_and_rows_atomically(tmp_path):
-    """``robot export`` writes t,x,y,z (one row per set-point, t from 0) within the step limit, and no temp file."""
+def test_cli_export_writes_header_and_rows_atomically(tmp_path, capsys):
+    """``robot export`` writes t,x_m,y_m,z_m (one row per set-point, t from 0) within the step limit, and no temp
+    file; that CSV given back as --run is refused (it is in m, in the base frame), with the reason."""
     path = [[1.0, 1.0, 1.0]] + [[1.0 + 0.05 * k, 1.0, 1.0 + 0.05 * k] for k in range(1, 31)]
     (tmp_path / "T.json").write_text(json.dumps({"matrix": _rigid().tolist()}))
     out = tmp_path / "sub" / "traj.csv"
@@ -198,11 +199,14 @@ def test_cli_export_writes_header_and_rows_atomically(tmp_path):
                "--out", str(out)])
     assert rc == 0
     header, rows = _read_csv(out)
-    assert header == ["t", "x", "y", "z"]
+    assert header == ["t", "x_m", "y_m", "z_m"]
     assert rows.shape == (31, 4) and rows[0, 0] == 0 and rows[-1, 0] == 30
     assert np.linalg.norm(np.diff(rows[:, 1:], axis=0), axis=1).max() <= MAX_STEP + 1e-12
     np.testing.assert_allclose(rows[:, 1:], base_setpoints(path, Frames(_rigid())), atol=1e-12)
     assert sorted(p.name for p in out.parent.iterdir()) == ["traj.csv"]
+    again = tmp_path / "again.csv"
+    assert _cli(["robot", "export", "--run", str(out), "--out", str(again)]) == 2 and not again.exists()
+    assert f"hemosuction robot export: --run '{out}': its header (t,x_m,y_m,z_m) says metres" in capsys.readouterr().err
 
 
 def test_cli_export_says_how_many_moves_it_limited(tmp_path, capsys):

@@ -324,8 +324,14 @@ def interruption_note(path, variant: str | None = None) -> str | None:
             "the set-points follow the part of the path it ran")
 
 
+TRAJECTORY_HEADER = ["t", "x_m", "y_m", "z_m"]
+"""The header of ``robot export``'s CSV: the control step, then the set-point in the robot's base frame [m]."""
+
+
 def _read_csv_points(path: Path, where: str) -> np.ndarray:
-    """x, y, z rows (or t, x, y, z) of a CSV, a header and ``#`` comments skipped; ``where`` opens a refusal."""
+    """x, y, z rows (or t, x, y, z) of a CSV, a header and ``#`` comments skipped; ``where`` opens a refusal. A
+    header that says metres (``x_m``: what ``write_trajectory`` writes, set-points in the base frame) is refused: a
+    nozzle path is in the scene's frame, in cm."""
     rows, skipped = [], 0
     with open(path, newline="") as f:
         for row in csv.reader(f):
@@ -336,6 +342,11 @@ def _read_csv_points(path: Path, where: str) -> np.ndarray:
             except ValueError:
                 if not rows:
                     skipped += 1
+                    if any(v.strip().lower().endswith("_m") for v in row):
+                        raise ValueError(
+                            f"{where}: its header ({','.join(row)}) says metres, as the set-points that 'robot "
+                            "export' writes in the robot's base frame; a nozzle path is in the scene's frame, in cm "
+                            "(a run's JSON, or x,y,z rows in cm)") from None
                     continue  # a header
                 raise ValueError(f"{where}: row {row!r} is not numbers") from None
             if len(values) not in (3, 4):
@@ -348,11 +359,11 @@ def _read_csv_points(path: Path, where: str) -> np.ndarray:
 
 
 def write_trajectory(path, setpoints) -> Path:
-    """Write set-points [m] as ``t,x,y,z`` rows (t the control step, 0 for the start), atomically."""
+    """Write set-points [m] as rows of ``TRAJECTORY_HEADER`` (t, the control step, 0 for the start), atomically."""
     from .outputs import write_csv
 
     sp = check_path(setpoints, "set-points")
-    return write_csv(path, ["t", "x", "y", "z"], ([t, *p] for t, p in enumerate(sp)))
+    return write_csv(path, TRAJECTORY_HEADER, ([t, *p] for t, p in enumerate(sp)))
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -530,7 +541,7 @@ def follow(scene, *, frames: Frames | None = None, steps: int = 300, warmup: int
     )
 
 
-__all__ = ["interruption_note", 
+__all__ = ["TRAJECTORY_HEADER", "interruption_note", 
     "MAX_STEP",
     "Frames",
     "FollowResult",

@@ -46,11 +46,11 @@ def register(subparsers) -> None:
 
     export = actions.add_parser(
         "export",
-        help="base-frame set-points [m] of a run's nozzle path, as CSV (t,x,y,z)",
+        help="base-frame set-points [m] of a run's nozzle path, as CSV (t,x_m,y_m,z_m)",
         description=(
             "Base-frame set-points b_0 ... b_k [m] for a run's nozzle path (its tip at t0, then one target per control "
             "step): b_t+1 = b_t + d_t with d_t = T R x_e,t - b_t shortened to --max-step (eq. 7-8). Writes a header "
-            "and one row 't,x,y,z' per step (t = 0: the start), atomically."
+            "and one row 't,x_m,y_m,z_m' per step (t = 0: the start), atomically."
         ),
     )
     export.add_argument("--run", required=True, metavar="RUN",
@@ -70,7 +70,7 @@ def register(subparsers) -> None:
     export.add_argument("--start", type=number(-MAX_REACH, MAX_REACH), nargs=3, metavar=("X", "Y", "Z"),
                         help=f"b_0, the robot's tip when the run starts [m, base frame], each within +-{MAX_REACH:g} "
                              "(default: the path's first point, transformed)")
-    export.add_argument("--out", required=True, metavar="CSV", help="output CSV (t,x,y,z; metres, base frame)")
+    export.add_argument("--out", required=True, metavar="CSV", help="output CSV (t,x_m,y_m,z_m: metres, base frame)")
     export.set_defaults(func=_export)
 
     follow = actions.add_parser(
@@ -113,8 +113,8 @@ def register(subparsers) -> None:
     follow.set_defaults(func=_follow)
 
 
-def _fail(message: str) -> int:
-    print(f"hemosuction robot: {message}", file=sys.stderr)
+def _fail(action: str, message: str) -> int:
+    print(f"hemosuction robot {action}: {message}", file=sys.stderr)
     return 2
 
 
@@ -136,9 +136,9 @@ def _export(args: argparse.Namespace) -> int:
             setpoints = base_setpoints(path, frames, max_step=args.max_step, start=args.start)
             out = write_trajectory(args.out, setpoints)
         except (OutputError, ValueError) as exc:
-            return _fail(str(exc))
+            return _fail("export", str(exc))
         except OSError as exc:
-            return _fail(f"cannot write {args.out!r}: {exc}")
+            return _fail("export", f"cannot write {args.out!r}: {exc}")
     print(f"wrote {out}: {len(setpoints)} set-points (base frame, m; step <= {args.max_step:g} m)")
     reach = float(np.linalg.norm(path, axis=1).max())
     in_metres = str(args.run).lower().endswith((".npy", ".csv")) and reach < SMALL_PATH_CM
@@ -169,7 +169,7 @@ def _follow(args: argparse.Namespace) -> int:
             outputs.apart_from_inputs("--out", args.out, {"--scene": args.scene, "--transform": args.transform,
                                                           "--registration": args.registration})
         except OutputError as exc:
-            return _fail(str(exc))
+            return _fail("follow", str(exc))
         try:  # (SIGTERM arrives as KeyboardInterrupt: tools.cli.main)
             return _follow_checked(args)
         except KeyboardInterrupt:
@@ -187,7 +187,7 @@ def _follow_checked(args: argparse.Namespace) -> int:
         frames = Frames(load_transform(args.transform, "--transform"),
                         load_transform(args.registration, "--registration"))
     except ValueError as exc:
-        return _fail(str(exc))
+        return _fail("follow", str(exc))
 
     import warp as wp
 
@@ -200,7 +200,7 @@ def _follow_checked(args: argparse.Namespace) -> int:
     try:
         scene = resolve(args.scene)
     except (SceneError, KeyError, OSError) as exc:
-        return _fail(f"--scene: {exc}")
+        return _fail("follow", f"--scene: {exc}")
     mpc = MPCParams(horizon=args.horizon, iterations=args.iterations)
     from tqdm import tqdm
 
@@ -211,7 +211,7 @@ def _follow_checked(args: argparse.Namespace) -> int:
                             start_samples=args.start_samples, lookahead=args.lookahead, max_step=args.max_step,
                             lag=args.lag, device=device, seed=args.seed, observer=lambda record: bar.update(1))
     except ValueError as exc:  # e.g. a scene the MPC cannot use
-        return _fail(str(exc))
+        return _fail("follow", str(exc))
     out = Path(args.out)
     try:
         if out.suffix.lower() == ".json":
@@ -222,7 +222,7 @@ def _follow_checked(args: argparse.Namespace) -> int:
         else:
             write_csv(out, FollowResult.HEADER, result.rows())
     except OSError as exc:
-        return _fail(f"cannot write {args.out!r}: {exc}")
+        return _fail("follow", f"cannot write {args.out!r}: {exc}")
     err = result.tracking_error
     residual = result.metrics.get("residual")
     print(f"robot follow: {args.steps} steps, residual {residual:.3f}, tracking error mean "
