@@ -324,12 +324,13 @@ def _run(args: argparse.Namespace) -> int:
             if json_path is None:
                 json_path = Path("out") / f"{scene.name}-{args.policy.replace(':', '.')}.json"
             outputs.json_file("--json" if args.json or not args.rrd else "--json (default: next to --rrd)", json_path)
+            inputs = {"--scene": args.scene, "--init-from": args.init_from,
+                      "--calibration": getattr(args, "calibration", None)}
             if args.usd is not None:
+                outputs.apart_from_inputs("--usd", args.usd, inputs)  # the input named as such, before its kind
                 outputs.usd_file("--usd", args.usd, replaces=("run",))  # a scene is not the run's to replace
             from .experiment_cli import outside_others
 
-            inputs = {"--scene": args.scene, "--init-from": args.init_from,
-                      "--calibration": getattr(args, "calibration", None)}
             for flag, path in (("--rrd", args.rrd), ("--json", json_path), ("--usd", args.usd)):
                 if path is not None:
                     outputs.apart_from_inputs(flag, path, inputs)
