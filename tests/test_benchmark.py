@@ -319,6 +319,24 @@ def test_report_lists_every_planned_run_still_missing_and_a_policy_added_later(t
         in capsys.readouterr().err
 
 
+def test_report_names_the_empty_cells_that_no_command_selected(tmp_path, capsys):
+    """Two commands on one folder, each its own cavity and policy: the report's grid holds both cavities and both
+    policies, and the two pairs that neither command ran showed "–" without a word; they are named, as never
+    selected (none is missing: no command asked for them)."""
+    out = tmp_path / "b"
+    base = ["--out", out, "--suite", "standard", *TINY]
+    assert benchmark("run", *base, "--cavities", "trough-01", "--policies", "fixed-end") == 0
+    assert benchmark("run", *base, "--cavities", "channel-02", "--policies", "fixed-middle") == 0
+    capsys.readouterr()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["unselected"] == ["trough-01/fixed-middle", "channel-02/fixed-end"] and summary["missing"] == []
+    assert benchmark("report", out) == 0
+    assert "Never selected (empty cells: no command asked for them): 2 pair(s): trough-01/fixed-middle, " \
+           "channel-02/fixed-end" in capsys.readouterr().out
+    assert benchmark("run", *base, "--cavities", "trough-01,channel-02", "--policies", "fixed-end,fixed-middle") == 0
+    assert json.loads((out / "summary.json").read_text())["unselected"] == []
+
+
 def test_a_failing_plugin_is_reported_and_the_rest_scored(tmp_path, capsys):
     """A plug-in that fails in its runs (a non-finite target) fails them (exit 1, the reason named); the others are
     scored and the failed runs are listed as missing."""

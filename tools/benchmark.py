@@ -453,6 +453,9 @@ def benchmark_summary(config: dict, records: list[dict], *, cavities: list[str],
     not_run = (extra or {}).get("not_run", {})
     missing = [f"{c}/{p}/seed={s}" for c in cavities for p in policies for s in due(c, p)
                if (c, p, s) not in have and p not in not_run.get(c, {})]
+    scored = {(c, p) for c, p, s in have if s in set(seeds)}
+    unselected = [f"{c}/{p}" for c in cavities for p in policies  # an empty cell that no command asked for
+                  if (c, p) not in scored and not due(c, p) and p not in not_run.get(c, {})]
     return {
         **{k: config[k] for k in ("kind", "suite", "generator", "settings", "device")},
         "not_paper_settings": {k: {"value": v, "paper": p} for k, (v, p) in presets.differences(settings).items()},
@@ -473,6 +476,7 @@ def benchmark_summary(config: dict, records: list[dict], *, cavities: list[str],
         },
         **(extra or {}),
         "missing": missing,
+        "unselected": unselected,
         "outside": {"runs": len(outside), "seeds": sorted({r["seed"] for r in outside})},
         "results": scores["cavities"],
         "totals": scores["policies"],
@@ -546,6 +550,11 @@ def format_report(summary: dict, *, detail: bool = True) -> str:
     if missing:
         lines += [f"Not in the journal (not run yet{', or failed earlier' if not failed else ''}): {len(missing)} "
                   "run(s): " + ", ".join(missing[:10]) + (" …" if len(missing) > 10 else ""), ""]
+    unselected = summary.get("unselected") or []
+    if unselected:
+        lines += [f"Never selected (empty cells: no command asked for them): {len(unselected)} pair(s): "
+                  + ", ".join(unselected[:10]) + (" …" if len(unselected) > 10 else "")
+                  + "; run them with --cavities and --policies, at this selection's seeds", ""]
     outside = summary.get("outside") or {}
     if outside.get("runs"):
         lines += [f"Not scored here: {_count(outside['runs'], 'run', 'runs')} in the journal at "
