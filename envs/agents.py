@@ -11,7 +11,8 @@
 
 The MPC is model-based: it plans on the env's own simulation (its state and model, ``env.unwrapped.worlds``), as
 ``hemosuction run`` does, so an episode through the env is ``mpc.Episode``'s episode step for step. The action is
-the policy's target less the nozzle's position. On a ``SuctionVectorEnv`` one agent acts for every world (the MPC
+the policy's target less the nozzle's position; the agent also tells the env the target itself (``intend``), which a
+float32 action cannot hold exactly, so the nozzle goes where ``hemosuction run`` puts it, to the bit. On a ``SuctionVectorEnv`` one agent acts for every world (the MPC
 batched over them, world w's Algorithm 3 seeded ``seed + w``); after an autoreset, call ``begin`` again for a
 fresh start (the MPC's plan is per episode).
 """
@@ -85,6 +86,7 @@ class PolicyAgent:
         action = np.broadcast_to(np.asarray(target, float), worlds.nozzle.shape) - worlds.nozzle
         # Within the action space even where float rounding puts a step at the limit a hair beyond it.
         action = np.clip(action.astype(np.float32), -np.float32(worlds.max_step), np.float32(worlds.max_step))
+        worlds.intend(action, target)  # the step then goes to the target itself, as mpc.Episode's does
         return action if hasattr(self.env, "num_envs") else action[0]
 
 

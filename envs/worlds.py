@@ -92,6 +92,7 @@ class SuctionWorlds:
         """Called with each step's ``mpc.StepRecord`` of world 0, warm-up included (a recording)."""
         self.ready = np.zeros(b, dtype=bool)
         """Which worlds have been filled (``reset``) since the worlds were made."""
+        self._intended = None  # (actions, targets) of envs.PolicyAgent's last act: ``intend``
 
     @property
     def num_worlds(self) -> int:
@@ -102,6 +103,7 @@ class SuctionWorlds:
     def reset(self, worlds, emitters) -> None:
         """Refill ``worlds`` (indices) with the given bleeds (``EmitterSpec``, one each): warm-up from empty."""
         worlds = [int(w) for w in worlds]
+        self._intended = None
         model, loop = self.model, self.loop
         for w, e in zip(worlds, emitters, strict=True):
             self.base_emitters[w] = e
@@ -181,11 +183,25 @@ class SuctionWorlds:
             raise ValueError(f"{name}{where} = {float(a[tuple(bad)])!r}: the displacement must be finite")
         return a
 
+    def intend(self, actions, targets) -> None:
+        """``envs.PolicyAgent``'s: the targets [cm], (num_worlds, 3), that its ``actions`` (float32, as the action
+        space holds them) stand for. If the next ``step`` is given these actions, its nozzle goes to these targets,
+        as ``mpc.Episode`` moves it: a float32 displacement cannot carry a float64 target, and the tool's float32
+        step limit then held a path at the limit (end-to-emit) a float32 step behind the episode's, which changed its
+        scores. Any other actions (changed by a wrapper, the user's) are stepped as actions are."""
+        self._intended = (np.array(actions, dtype=np.float32).reshape(self.num_worlds, 3),
+                          np.array(np.broadcast_to(np.asarray(targets, dtype=float), (self.num_worlds, 3))))
+
     def step(self, actions) -> dict:
         """One control step of every world; returns per-world arrays: ``reward``, ``terminated``, ``truncated`` and
         what the info reports (``blood_particles``, ``removed_particles``, ``remaining``, ``step``, ...)."""
-        a = np.clip(self.check_actions(actions), -self.max_step, self.max_step)
-        target = self.constraints.step_points(self.nozzle, self.nozzle + a)
+        given = self.check_actions(actions)
+        intended, self._intended = self._intended, None
+        if intended is not None and np.array_equal(given.astype(np.float32), intended[0]):
+            target = intended[1]  # a project's policy, as mpc.Episode moves it (``intend``)
+        else:
+            a = np.clip(given, -self.max_step, self.max_step)
+            target = self.constraints.step_points(self.nozzle, self.nozzle + a)
         move = np.linalg.norm(target - self.nozzle, axis=1)
         self.loop.advance(target)
         counts = self.model.status_counts(self.loop.state)

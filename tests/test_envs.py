@@ -264,7 +264,8 @@ def test_rewards_are_the_removed_volume_less_the_path_penalty():
 
 @pytest.mark.parametrize("policy", ["mpc", "fixed-middle", "end-to-emit", "_plugin_policy:TowardsBlood"])
 def test_the_projects_policies_through_the_env_equal_the_episode(policy):
-    """PolicyAgent through SuctionEnv gives mpc.Episode's remaining-blood curve and nozzle path (a plug-in's too)."""
+    """PolicyAgent through SuctionEnv gives mpc.Episode's remaining-blood curve and nozzle path (a plug-in's too),
+    the nozzle the simulation is given equal to the bit."""
     scene = load_builtin("case1")
     settings = EpisodeSettings(warmup=40, steps=6, horizon=3, iterations=2, start_samples=2, lookahead=2)
     ref = Episode(scene, policy, settings).run()[0][0]
@@ -279,8 +280,27 @@ def test_the_projects_policies_through_the_env_equal_the_episode(policy):
         if terminated or truncated:
             break
     np.testing.assert_allclose(np.asarray(path), ref.nozzle_path, atol=1e-6)
+    # What the simulation is given (float32) is the same to the bit: a path one float32 step behind the episode's,
+    # a step at a time, made end-to-emit's curve part from step 51 of the paper's 300.
+    np.testing.assert_array_equal(np.asarray(path, np.float32), ref.nozzle_path.astype(np.float32))
     assert info["metrics"]["residual"] == pytest.approx(ref.metrics.residual)
     np.testing.assert_array_equal(env.worlds.blood[0, : len(ref.remaining)] / env.worlds.blood[0, 0], ref.remaining)
+
+
+def test_an_agents_action_changed_on_its_way_is_stepped_as_an_action():
+    """The agent tells the env the target behind its action (``Worlds.intend``); an action changed on its way (by a
+    wrapper, by the user) is not that target's: it moves the nozzle by itself, and an unchanged one goes to it."""
+    env = envs.SuctionEnv("case1", warmup=20, max_steps=4)
+    agent = envs.PolicyAgent("end-to-emit", env)
+    obs, _ = env.reset(seed=0)
+    agent.begin(obs)
+    here = env.worlds.nozzle[0].copy()
+    action = agent.act()
+    env.step(action / 2)
+    np.testing.assert_allclose(env.worlds.nozzle[0], here + action / 2, atol=1e-6)
+    target = agent.policy.act(env.worlds.loop.state, env.worlds.nozzle.copy(), 1)[0]
+    env.step(agent.act())
+    np.testing.assert_array_equal(env.worlds.nozzle[0], np.broadcast_to(target, (1, 3))[0])
 
 
 def test_mpc_agent_acts_for_every_world_of_a_vector_env():
