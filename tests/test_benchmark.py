@@ -449,6 +449,22 @@ def test_runs_whose_tip_went_into_the_tissue_are_counted_and_reported(bench):
     assert line.endswith("the tip inside the tissue at 7 steps, up to 0.40 cm")
 
 
+def test_the_suite_folder_is_no_benchmark_folder(tmp_path, capsys):
+    """``--out`` the ``--suite`` folder itself (or a folder holding it) ran, and the benchmark's files then lay with
+    the stages, where no new stage could be written (it lay in a benchmark's folder): refused before anything is
+    written, naming both."""
+    from hemosuction.scenes.procedural import write_cavity
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    write_cavity("bowl", 3, mine / "my_bowl.usda")
+    for out, said in ((mine, "is the --suite folder"), (tmp_path, f"holds the --suite folder {mine}")):
+        assert benchmark("run", "--suite", mine, "--policies", "fixed-middle", "--out", out, *TINY) == 2
+        assert f"--out {out}: {said}; a benchmark's files would lie with the stages" in capsys.readouterr().err
+        assert sorted(p.name for p in mine.iterdir()) == ["my_bowl.usda"] and not (tmp_path / "runs.jsonl").exists()
+    assert benchmark("run", "--suite", mine, "--policies", "fixed-middle", "--out", mine / "b", *TINY) == 0
+
+
 def test_a_folder_of_ones_own_stages_is_a_suite(tmp_path, capsys, monkeypatch):
     """--suite DIR scores a user's own stages, named by their stems (hidden files left out); the journal names the
     folder by its name (another path to it, or the folder moved, resumes it); the benchmark folder keeps a flattened

@@ -103,7 +103,9 @@ def _run(args: argparse.Namespace) -> int:
 
     try:
         cavities = bm.select_cavities(args.suite, None if args.cavities is None else bm.parse_names(args.cavities))
-        args.suite = bm.suite_label(args.suite)  # a folder by its absolute path, in the journal and the reports
+        label = bm.suite_label(args.suite)  # a folder by its name, in the journal and the reports
+        suite_folder = Path(args.suite).resolve() if label.endswith("/") else None
+        args.suite = label
         policies = bm.parse_policies(args.policies)
     except bm.BenchmarkError as exc:
         return _fail("run", str(exc))
@@ -118,6 +120,12 @@ def _run(args: argparse.Namespace) -> int:
             if other:
                 raise OutputError(f"--out {args.out}: holds a {other}'s files, not a benchmark's; use another folder")
             outside_others("--out", args.out)
+            out = Path(args.out).resolve()
+            if suite_folder is not None and (out == suite_folder or out in suite_folder.parents):
+                where = "is the --suite folder" if out == suite_folder else f"holds the --suite folder {suite_folder}"
+                raise OutputError(f"--out {args.out}: {where}; a benchmark's files would lie with the stages, and no "
+                                  "stage could then be added to the suite (it would lie in a benchmark's folder): "
+                                  "choose a folder outside it")
             outputs.files_in("--out", args.out, [bm.JOURNAL, "runs-config.json", bm.PLAN, *bm.OUTPUTS],
                              folders=[bm.CAVITY_FOLDER])
         except OutputError as exc:
