@@ -220,12 +220,12 @@ def test_bad_output_folders_are_refused_before_any_run(tmp_path, capsys):
     assert (busy / "notes.txt").read_text() == "mine" and sorted(p.name for p in busy.iterdir()) == ["notes.txt"]
 
 
-def _interrupted_render(out, steps: int) -> tuple[dict, dict]:
+def _interrupted_render(out, steps: int, flags=FLAGS) -> tuple[dict, dict]:
     """``render FLAGS`` into ``out`` with the stop flag raised after ``steps`` steps: its settings and render.json
     (the command exits 130)."""
     parser = argparse.ArgumentParser()
     render_cli.register(parser.add_subparsers())
-    args = parser.parse_args(["render", "--out", str(out), *FLAGS])
+    args = parser.parse_args(["render", "--out", str(out), *flags])
     from hemosuction.tools import presets
 
     settings = presets.resolve(args.preset, vars(args))
@@ -256,6 +256,16 @@ def test_an_interrupted_render_keeps_its_frames_and_says_so(tmp_path):
     assert [f["step"] for f in info["frames"]] == [0, 10, 20]
     assert sorted(p.name for p in (out / "frames").iterdir()) == ["frame_00000.png", "frame_00010.png",
                                                                   "frame_00020.png"]
+
+
+def test_a_render_interrupted_in_the_start_search_says_so(tmp_path, capsys):
+    """Stopped after the warm-up, in the MPC's start-point search: it said "in the warm-up after 40 steps" and
+    render.json "warmup"; it names the search, as ``hemosuction run`` does ("start")."""
+    flags = ["--policy", "mpc", "--warmup", "40", "--steps", "3", "--start-samples", "2", "--lookahead", "2",
+             "--iterations", "1", "--horizon", "2", "--every", "10", "--width", "64", "--device", "cpu"]
+    _, info = _interrupted_render(tmp_path / "frames", 41, flags)
+    assert info["interrupted_in"] == "start" and info["steps_done"] == 40
+    assert "interrupted in the start-point search (Algorithm 3), after the warm-up's 40 steps" in capsys.readouterr().err
 
 
 def test_an_interrupted_render_counts_control_steps_as_run_does(tmp_path, capsys):

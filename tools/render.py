@@ -150,7 +150,8 @@ def render_run(episode, renderer: FrameRenderer, write: Callable[[dict], None], 
     ``particles_seen`` the particles the tissue does not hide from the camera (some may lie outside the image, so
     the volume in view can be less than theirs; from a camera straight above the tissue hides none). Returns
     ``{"frames", "interrupted", "steps_done", "phase", "policy", "variants"}`` (``steps_done``, ``phase``: the last
-    step simulated, counted from the start of the warm-up, and its phase)."""
+    step simulated, counted from the start of the warm-up, and its phase: "warmup", "start" (the warm-up done, in the
+    start-point search) or "control", as ``hemosuction run``'s JSON names them)."""
     from hemosuction.mpc import Interrupted
 
     warmup = episode.settings.warmup
@@ -182,6 +183,8 @@ def render_run(episode, renderer: FrameRenderer, write: Callable[[dict], None], 
         record(0, "warmup", episode.loop.state if episode.initial is None else episode.initial, nozzle_start)
     try:
         episode.warm_up(observer=observer, stop=stop)
+        if reached["step"] >= warmup:
+            reached["phase"] = "start"  # the start-point search (Algorithm 3), until the first control step
         policy = episode.policies[0] if episode.policies else None
         if policy is not None:
             results = episode.run_policy(policy, observer=observer, stop=stop)

@@ -238,6 +238,8 @@ def _execute(args, settings: dict, scene, camera, folder: Path, device, stop, cl
         if run["phase"] == "control":
             n = done - settings["warmup"]
             where = f"control after {n} control step{'' if n == 1 else 's'} (step {done} with the warm-up)"
+        elif run["phase"] == "start":
+            where = f"the start-point search (Algorithm 3), after the warm-up's {done} steps"
         else:
             where = f"the warm-up after {done} step{'' if done == 1 else 's'}"
         print(f"hemosuction render: interrupted in {where}; render.json lists the frames written", file=sys.stderr)
