@@ -356,3 +356,20 @@ def test_cli_follow_closed_loop_replans_while_the_robot_lags(tmp_path):
     summary = json.loads(summary_path.read_text())
     assert len(summary["remaining"]) == 6 and summary["remaining"][0] == 1.0
     assert summary["tracking_error_cm"]["max"] > 0 and "residual" in summary
+
+
+def test_cli_export_says_where_a_start_off_the_path_reaches_it(tmp_path, capsys):
+    """``--start 5 1 2`` (cm for m) was taken without a word, and the set-points stayed metres from the path: a start
+    off the path says how far it is and when the set-points reach the path (or that they do not), and one farther than
+    a cavity asks about the units; a start on the path says nothing."""
+    path = [[1.0 + 0.05 * k, 1.0, 1.0] for k in range(31)]  # cm: the first point is (0.01, 0.01, 0.01) m
+    run_file = _run_json(tmp_path, path)
+    for start, said in (((0.01, 0.01, 0.01), None),
+                        ((0.0125, 0.01, 0.01), "--start lies 0.0025 m from the path's first point in the base "
+                                               "frame; the set-points reach the path at step"),
+                        ((5.0, 1.0, 2.0), "the set-points do not reach the path in its 30 steps (--start is in m: "
+                                          "is it in cm or mm?)")):
+        assert _cli(["robot", "export", "--run", str(run_file), "--start", *map(str, start), "--out",
+                     str(tmp_path / "t.csv")]) == 0
+        printed = capsys.readouterr().out
+        assert ("--start lies" not in printed) if said is None else (said in printed), printed

@@ -113,6 +113,10 @@ def register(subparsers) -> None:
     follow.set_defaults(func=_follow)
 
 
+FAR_START = 0.25
+"""A ``--start`` farther than this from the path's first point [m] is asked whether it is in cm or mm."""
+
+
 def _fail(action: str, message: str) -> int:
     print(f"hemosuction robot {action}: {message}", file=sys.stderr)
     return 2
@@ -149,6 +153,15 @@ def _export(args: argparse.Namespace) -> int:
               f"{wanted.max():.3g} m) and were limited to it; the set-points catch up later"
               + (" (moves 5 or more times the step: a run's nozzle path is in cm; is this one in mm?)"
                  if wanted.max() > 5 * args.max_step and not in_metres else ""))
+    if args.start is not None:  # a start far off the path (in cm, say) went without a word
+        targets = frames.scene_to_base(path)
+        gap = float(np.linalg.norm(np.asarray(args.start, dtype=float) - targets[0]))
+        if gap > args.max_step:
+            caught = np.flatnonzero(np.linalg.norm(setpoints - targets, axis=1) <= 1e-9)
+            when = (f"the set-points reach the path at step {caught[0]}" if len(caught) else
+                    f"the set-points do not reach the path in its {len(targets) - 1} steps")
+            print(f"  note: --start lies {gap:.3g} m from the path's first point in the base frame; {when}"
+                  + (" (--start is in m: is it in cm or mm?)" if gap > FAR_START else ""))
     partial = interruption_note(args.run, args.variant) if str(args.run).lower().endswith(".json") else None
     if partial:
         print(f"  note: {partial}")
