@@ -97,6 +97,25 @@ def test_observe_a_render_folder_corrects_toward_its_frames(render, tmp_path, ca
     assert info["remaining"][-1] == pytest.approx(seen[20] / seen[0])  # the last step's frame scores the end
 
 
+def test_observing_an_interrupted_render_says_it_was(render, tmp_path):
+    """A render stopped early, observed: the run said only that later frames were skipped; it says the render was
+    interrupted (render.json) and where its frames end."""
+    cut = tmp_path / "cut"
+    shutil.copytree(render, cut)
+    info = json.loads((cut / "render.json").read_text())
+    info.update(interrupted=True, interrupted_in="control", steps_done=52)
+    info["frames"] = [f for f in info["frames"] if f["step"] <= 50]
+    (cut / "render.json").write_text(json.dumps(info))
+    for f in (cut / "frames").glob("frame_*.png"):
+        if int(f.stem.split("_")[1]) > 50:
+            f.unlink()
+    out = tmp_path / "cut.json"
+    assert main(["run", "--observe", str(cut), "--correct-every", "5", "--json", str(out), *TINY]) == 0
+    warnings = json.loads(out.read_text())["warnings"]
+    assert f"{cut}: the render was interrupted (in control, after 52 steps; render.json), so its frames end at " \
+           "step 50" in warnings, warnings
+
+
 def test_a_frame_that_does_not_come_skips_its_correction(render, tmp_path):
     sparse = tmp_path / "sparse"
     shutil.copytree(render, sparse)
