@@ -218,6 +218,12 @@ def test_bad_output_folders_are_refused_before_any_run(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "missing.usda" in err and not (tmp_path / "x").exists()
     assert (busy / "notes.txt").read_text() == "mine" and sorted(p.name for p in busy.iterdir()) == ["notes.txt"]
+    done = tmp_path / "done"  # a render's folder, given again: said of the folder, not of its render.json
+    done.mkdir()
+    (done / "render.json").write_text("{}")
+    assert main(["render", "--out", str(done), *FLAGS]) == 2
+    assert f"--out {done}: holds a render already (its render.json); a render goes to a new or empty folder: name " \
+           "another, or remove this one" in capsys.readouterr().err
 
 
 def _interrupted_render(out, steps: int, flags=FLAGS) -> tuple[dict, dict]:
