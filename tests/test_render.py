@@ -284,3 +284,22 @@ def test_an_interrupted_render_counts_control_steps_as_run_does(tmp_path, capsys
     assert 1 <= n <= 5
     assert (f"interrupted in control after {n} control step{'' if n == 1 else 's'} (step {info['steps_done']} with "
             "the warm-up)") in capsys.readouterr().err
+
+
+def test_a_plugged_in_policy_is_rendered_and_one_that_fails_leaves_no_render(tmp_path, capsys):
+    """``--policy module:Class`` was refused ("invalid choice"): a user's own controller is rendered as run runs it;
+    one that breaks the policy contract mid-run exits 2 naming it, and leaves no render (nor its folder); a name
+    that does not import is refused before anything is written."""
+    flags = [f for f in FLAGS if f != "fixed-middle"]
+    flags.remove("--policy")
+    out = tmp_path / "mine"
+    assert main(["render", "--policy", "_plugin_policy:TowardsBlood", "--out", str(out), *flags]) == 0
+    info = json.loads((out / "render.json").read_text())
+    assert info["policy"] == "_plugin_policy:TowardsBlood" and len(info["frames"]) == 6
+    bad = tmp_path / "bad"
+    assert main(["render", "--policy", "_plugin_policy:NaNTarget", "--out", str(bad), *flags]) == 2
+    err = capsys.readouterr().err
+    assert "act's target at control step 0 is not finite" in err and "no render was written" in err
+    assert not bad.exists()
+    assert main(["render", "--policy", "no_such_module:X", "--out", str(bad), *flags]) == 2
+    assert "--policy" in capsys.readouterr().err and not bad.exists()

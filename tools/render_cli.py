@@ -69,7 +69,9 @@ def register(subparsers) -> None:
     parser.add_argument("--scene", default="case1", metavar="NAME|PATH",
                         help="a built-in scene or a USD file (default case1)")
     parser.add_argument("--out", type=path, required=True, metavar="DIR", help="output folder (new or empty)")
-    parser.add_argument("--policy", default="mpc", choices=POLICY_NAMES, help="the controller (default mpc)")
+    parser.add_argument("--policy", default="mpc", metavar="NAME|module:Class",
+                        help=f"the controller (default mpc): {', '.join(POLICY_NAMES)}, or a policy of your own, "
+                             "module:Class, as 'hemosuction run --policy' takes it")
     parser.add_argument("--every", type=integer(1, MAX_STEPS), default=10, metavar="STEPS",
                         help="steps between two frames (default 10)")
     parser.add_argument("--width", type=integer(0, MAX_WIDTH), default=None, metavar="PIXELS",
@@ -115,6 +117,12 @@ def _render(args: argparse.Namespace) -> int:
 
     from .outputs import OutputError, OutputPaths
 
+    from hemosuction.mpc.episode import check_policy
+
+    try:
+        check_policy(args.policy, "--policy")  # a plug-in imported and checked before any output or simulation
+    except ValueError as exc:
+        return _fail(str(exc))
     if args.width is not None and 0 < args.width < MIN_WIDTH:
         return _fail(f"--width {args.width}: at least {MIN_WIDTH} pixels (a coarser pixel than a particle's footprint "
                      "loses the volume), or 0 for the camera's own resolution")
@@ -145,8 +153,23 @@ def _render(args: argparse.Namespace) -> int:
                 raise
             print(f"hemosuction render: " + exc.code.removeprefix("hemosuction: "), file=sys.stderr)
             return 2
-        with wp.ScopedDevice(device), GracefulStop("hemosuction render") as stop:
-            status = _execute(args, settings, scene, camera, folder, device, stop, clock)
+        from hemosuction.mpc import PolicyError
+
+        try:
+            with wp.ScopedDevice(device), GracefulStop("hemosuction render") as stop:
+                status = _execute(args, settings, scene, camera, folder, device, stop, clock)
+        except PolicyError as exc:  # a plug-in that broke its contract or raised: its frames are no render
+            frames, _, message = exc.report().rpartition("\n")
+            if frames:
+                print(frames, file=sys.stderr)
+            import shutil
+
+            shutil.rmtree(folder / "frames", ignore_errors=True)
+            for sub in ("masks", "depth"):
+                shutil.rmtree(folder / sub, ignore_errors=True)
+            for name in ("empty.png", "pixel_area.npy"):
+                (folder / name).unlink(missing_ok=True)
+            return _fail(f"{message}; no render was written")
         outputs.created = []  # keep the folders: they hold what was written
         return status
 
