@@ -403,10 +403,14 @@ def test_bench_env_prints_the_env_beside_the_solver():
 def test_the_example_scores_agents_through_the_api(capsys):
     from hemosuction.envs.examples.score_agents import main
 
-    assert main(["--scenes", "case1", "--agents", "random", "fixed-middle", "--warmup", "30", "--steps", "5"]) == 0
+    assert main(["--scenes", "case1", "--agents", "random", "fixed-middle", "_plugin_policy:TowardsBlood", "--warmup",
+                 "30", "--steps", "5"]) == 0
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| case1")]
-    assert [r.split("|")[2].strip() for r in rows] == ["random", "fixed-middle"]
+    assert [r.split("|")[2].strip() for r in rows] == ["random", "fixed-middle", "_plugin_policy:TowardsBlood"]
     assert all(float(r.split("|")[3]) > 0.0 and float(r.split("|")[6]) >= 0.0 for r in rows)  # residual, return
+    with pytest.raises(SystemExit):  # a plug-in that does not import: refused before any episode
+        main(["--scenes", "case1", "--agents", "no_such_module:X"])
+    assert "argument --agents" in capsys.readouterr().err
 
 
 def test_randomization_draws_a_procedural_cavity_per_reset():

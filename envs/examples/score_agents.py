@@ -6,7 +6,9 @@ Every agent gets the same episodes (the env reset with the same seeds) and acts 
 and the baseline are ``envs.PolicyAgent``s (they choose their start at t0, as in ``hemosuction run``), the random
 agent starts where the scene puts the nozzle and moves uniformly within the step limit. Prints a Markdown table of
 the paper's metrics (residual, τ50, τ90) and the return (blood removed [ml]) per cavity and agent, means over the
-seeds. Add your own agent: anything with ``begin(obs) -> obs`` and ``act(obs) -> action``.
+seeds. Add your own agent: a policy plug-in ``module:Class`` (as ``hemosuction run --policy`` takes it) in
+``--agents``, or, in a script of your own, anything with ``begin(obs) -> obs`` and ``act(obs) -> action`` scored by
+``episode(env, agent, seed)``.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import numpy as np
 from hemosuction.envs import PolicyAgent, SuctionEnv
 from hemosuction.envs.core import load_scene
 from hemosuction.mpc import POLICY_NAMES
+from hemosuction.mpc.episode import check_policy
 from hemosuction.scenes import SceneError
 
 
@@ -75,7 +78,7 @@ def main(argv=None) -> int:
     p.add_argument("--scenes", nargs="+", default=["case1", "case2"], help="built-in names or USD paths")
     p.add_argument("--seeds", type=_count(0), nargs="+", default=[0], help="env reset seeds, one episode each")
     p.add_argument("--agents", nargs="+", default=["random", "mpc", "fixed-middle"],
-                   help="random, or a policy: " + ", ".join(POLICY_NAMES))
+                   help="random, or a policy: " + ", ".join(POLICY_NAMES) + ", or a plug-in module:Class")
     p.add_argument("--warmup", type=_count(0), default=200, help="steps the cavity fills before control")
     p.add_argument("--steps", type=_count(1), default=300, help="control steps per episode")
     p.add_argument("--iterations", type=_count(1), default=5, help="MPC iterations per step (paper 21)")
@@ -84,9 +87,15 @@ def main(argv=None) -> int:
     p.add_argument("--lookahead", type=_count(1), default=20, help="Algorithm 3 look-ahead steps (paper 100)")
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: Warp's)")
     args = p.parse_args(argv)
-    unknown = [a for a in args.agents if a != "random" and a not in POLICY_NAMES]
+    unknown = [a for a in args.agents if a != "random" and a not in POLICY_NAMES and ":" not in a]
     if unknown:
-        p.error(f"argument --agents: unknown {', '.join(unknown)}; choose from random, {', '.join(POLICY_NAMES)}")
+        p.error(f"argument --agents: unknown {', '.join(unknown)}; choose from random, {', '.join(POLICY_NAMES)}, "
+                "or a plug-in module:Class")
+    for name in (a for a in args.agents if ":" in a):
+        try:
+            check_policy(name, "--agents")  # imported and checked before any episode
+        except ValueError as exc:
+            p.error(f"argument {exc}")
     try:
         scenes = [load_scene(s) for s in args.scenes]
     except SceneError as exc:
