@@ -372,14 +372,22 @@ def test_experiment_twin_with_a_shared_start(tmp_path, capsys):
 
 
 def test_summary_reports_the_gap_closed():
-    records = [{"mode": m, "residual": r, "tau50": 10, "tau90": None, "rate_estimates": [], "true_rate": 1.5,
-                "image_error": [0.1], "wall_time": {"control": 1.0, "correction": 0.1, "first_correction": 0.0},
-                "corrections": []}
-               for m, r in (("oracle", 0.1), ("open", 0.5), ("masks", 0.2))]
+    """The share of the gap b − a that a mode closes, where the gap exceeds the seeds' spread; one seed (a spread of
+    0, so any gap passed: "200 %" of a gap of 0.3 points) gives none, and the table says why."""
+    base = {"tau50": 10, "tau90": None, "rate_estimates": [], "true_rate": 1.5, "image_error": [0.1],
+            "wall_time": {"control": 1.0, "correction": 0.1, "first_correction": 0.0}, "corrections": []}
+    one = [dict(base, mode=m, seed=0, residual=r) for m, r in (("oracle", 0.1), ("open", 0.5), ("masks", 0.2))]
+    s = tw.summarise(one, ["oracle", "open", "masks"])
+    assert s["masks"]["gap_closed"] is None and s["masks"]["one_seed"]
+    assert "| – (one seed: no spread to judge the gap by) |" in tw.format_twin(s, "t")
+    paired = tw.summarise(one, ["oracle", "open", "masks"], paired=True)
+    assert paired["masks"]["gap_closed"] is None and "one seed" in tw.format_twin(paired, "t")
+    records = one + [dict(r, seed=1, residual=r["residual"] + 0.02) for r in one]
     s = tw.summarise(records, ["oracle", "open", "masks"])
     assert s["masks"]["gap_closed"] == pytest.approx(0.75)
     assert s["masks"]["tau90"]["n"] == 0
     # A gap inside the seeds' spread is not turned into a fraction.
+    records = one
     noisy = records + [dict(records[0], residual=0.9), dict(records[1], residual=0.1)]
     s = tw.summarise(noisy, ["oracle", "open", "masks"])
     assert s["masks"]["gap_closed"] is None

@@ -76,7 +76,8 @@ def summarise(records: list[dict], modes: list[str], *, paired: bool = False) ->
     """Per mode: residual, τ50, τ90 (mean, std, how many runs reached it), final rate and adhesion estimates (and
     the true values), correction share. (Records written before the adhesion was identified have no adhesion.)
 
-    The gap closed: (b − this) / (b − a) of the mean residual where the gap b − a exceeds both runs' seed spread.
+    The gap closed: (b − this) / (b − a) of the mean residual where the gap b − a exceeds both runs' seed spread
+    (so never from one seed, whose spread is 0: ``one_seed``).
     ``paired`` (every mode of a seed from one start, ``experiment twin --shared-start``): from the seeds' own
     differences, mean(b_s − this_s) / mean(b_s − a_s) over the seeds that have all three, wherever the mean gap is
     positive, with the gap's standard error (each pair shares its start, so what they share cancels; the seeds'
@@ -107,20 +108,22 @@ def summarise(records: list[dict], modes: list[str], *, paired: bool = False) ->
         gaps = np.array([by["open", s] - by["oracle", s] for s in seeds])
         gap, spread = float(np.mean(gaps)), float(np.std(gaps))
         se = float(np.std(gaps, ddof=1) / np.sqrt(len(gaps))) if len(gaps) > 1 else float("nan")
-        resolved = gap > 1e-9
+        resolved = gap > 1e-9 and len(gaps) > 1  # one seed's gap has no spread to be judged by
         for mode in GAP_MODES:
             if mode in out:
                 mine = [s for s in seeds if (mode, s) in by]
                 closed = float(np.mean([by["open", s] - by[mode, s] for s in mine]) /
                                np.mean([by["open", s] - by["oracle", s] for s in mine])) if resolved and mine else None
-                out[mode].update(gap=gap, gap_spread=spread, gap_se=se, gap_closed=closed, paired=True)
+                out[mode].update(gap=gap, gap_spread=spread, gap_se=se, gap_closed=closed, paired=True,
+                                 one_seed=len(gaps) < 2)
     elif "oracle" in out and "open" in out:
         a, b = out["oracle"]["residual"], out["open"]["residual"]
         gap = b["mean"] - a["mean"]
-        resolved = gap > max(a["std"], b["std"], 1e-9)
+        one_seed = min(out["oracle"]["runs"], out["open"]["runs"]) < 2  # a spread of 0: any gap would pass
+        resolved = gap > max(a["std"], b["std"], 1e-9) and not one_seed
         for mode in GAP_MODES:
             if mode in out:
-                out[mode]["gap"] = gap
+                out[mode]["gap"], out[mode]["one_seed"] = gap, one_seed
                 out[mode]["gap_closed"] = (b["mean"] - out[mode]["residual"]["mean"]) / gap if resolved else None
     return out
 
@@ -173,7 +176,9 @@ def format_twin(summary: dict, title: str, *, paired: bool | None = None) -> str
         adhesion = s.get("adhesion_estimate")
         adhesion = "–" if adhesion is None or adhesion["mean"] is None else (
             f"{_cell(adhesion, digits=0)} (true {s['true_adhesion']:g})")
-        if s.get("paired"):
+        if s.get("one_seed"):
+            gap_text = "– (one seed: no spread to judge the gap by)"
+        elif s.get("paired"):
             of = f"gap {s['gap'] * 100:.1f} ± {s['gap_se'] * 100:.1f}"
             gap_text = f"{gap * 100:.0f} % of the {of}" if gap is not None else f"– ({of})"
         elif gap is not None:
