@@ -282,6 +282,28 @@ def test_report_of_a_folder_interrupted_before_its_summary_shows_what_was_planne
     assert "not run yet" in report and "channel-02/fixed-end/seed=0" in report
 
 
+def test_a_cavity_with_runs_still_to_do_is_no_policys_win(tmp_path, capsys, monkeypatch):
+    """Interrupted after the first of two policies' runs on a cavity: the one policy run there won it. Its best is
+    shown, marked, and counted as nobody's win until the other policy has run there too."""
+    out = tmp_path / "b"
+    args = ["run", "--out", out, "--suite", "standard", "--cavities", "trough-01", "--policies",
+            "fixed-end,fixed-middle", *TINY]
+    monkeypatch.setattr(ex, "execute", interrupted_after_one(ex.execute))
+    assert benchmark(*args) == 130
+    capsys.readouterr()
+    summary = bm.load_benchmark(out)
+    assert summary["totals"]["fixed-end"]["wins"] == 0 and summary["results"]["trough-01"]["best"]["unfinished"]
+    assert benchmark("report", out) == 0
+    report = capsys.readouterr().out
+    assert "No win counted yet on 1 cavity with runs still to do: trough-01 (its best so far is marked *)" in report
+    assert "(fixed-end) *" in report
+    monkeypatch.undo()
+    assert benchmark(*args) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert sum(t["wins"] for t in summary["totals"].values()) >= 1
+    assert "unfinished" not in summary["results"]["trough-01"]["best"]
+
+
 def test_report_lists_every_planned_run_still_missing_and_a_policy_added_later(tmp_path, capsys, monkeypatch):
     """`report` takes the last command's selection (plan.json), also after an earlier command wrote a summary: every
     run it planned and the journal lacks is missing, of a policy with runs already too; a policy that command added

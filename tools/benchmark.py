@@ -28,7 +28,8 @@ Scores, per cavity and policy, each as mean, sample standard deviation (ddof 1) 
 
 Per policy (``summarize_benchmark``): the median, mean and worst (largest) of its per-cavity mean residuals, and its
 **wins**: the cavities where its mean residual is the lowest of all policies run there. Ties (means within
-``TIE_TOLERANCE``) count as a win for **each** tied policy; ``shared_wins`` says how many of its wins were tied.
+``TIE_TOLERANCE``) count as a win for **each** tied policy; ``shared_wins`` says how many of its wins were tied. A
+cavity with runs still to do (an interrupted benchmark) is nobody's win until they are done.
 Per cavity: the best mean residual any policy reached (and which), and the best single run (policy, seed), so that
 progress on a cavity is visible.
 
@@ -362,7 +363,8 @@ def _cell(runs: list[dict], volume: float) -> dict:
 
 
 def summarize_benchmark(records: list[dict], cavities: list[str], policies: list[str], *,
-                        seeds: list[int] | None = None, volume: float | None = None) -> dict:
+                        seeds: list[int] | None = None, volume: float | None = None,
+                        unfinished=()) -> dict:
     """Scores of the records of the given cavities and policies (and seeds, if given), in those orders:
 
     ``{"cavities": {cavity: {"policies": {policy: cell}, "best": best}}, "policies": {policy: totals}}``, where a
@@ -373,7 +375,9 @@ def summarize_benchmark(records: list[dict], cavities: list[str], policies: list
     on, ``wins`` (ties counted for each tied policy), ``shared_wins`` (how many of those were tied), ``won`` (those
     cavities), ``label``, ``cavities``, ``runs``, ``wall_time`` (its runs' seconds, summed) and ``runs_in_tissue``
     (its runs whose tip went into the tissue: ``steps_in_tissue`` > 0). A policy without any record is left out of
-    the totals. ``volume``: blood per particle [cm³] (default ``particle_volume()``)."""
+    the totals. ``volume``: blood per particle [cm³] (default ``particle_volume()``). ``unfinished``: cavities with
+    runs still due (an interrupted benchmark): their best stands, but is no policy's win (``best["unfinished"]``):
+    the one policy run there so far would win it."""
     volume = particle_volume() if volume is None else float(volume)
     wanted = set(seeds) if seeds is not None else None
     groups: dict[tuple[str, str], list[dict]] = {}
@@ -395,6 +399,8 @@ def summarize_benchmark(records: list[dict], cavities: list[str], policies: list
             r, p, s = min(runs, key=lambda t: t[0])
             tied = [{"policy": q, "seed": t} for v, q, t in runs if v - r <= TIE_TOLERANCE and (q, t) != (p, s)]
             best["run"] = {"residual": r, "policy": p, "seed": s, "tied": tied}
+        if c in set(unfinished):
+            best["unfinished"] = True
         out_cavities[c] = {"policies": cells, "best": best}
     totals = {}
     for p in policies:
@@ -403,7 +409,7 @@ def summarize_benchmark(records: list[dict], cavities: list[str], policies: list
         cells = [d["policies"][p] for d in out_cavities.values() if p in d["policies"]]
         if not cells:
             continue
-        wins = [c for c, d in out_cavities.items() if p in d["best"]["policies"]]
+        wins = [c for c, d in out_cavities.items() if p in d["best"]["policies"] and not d["best"].get("unfinished")]
         worst = max(per, key=per.get) if per else None
         totals[p] = {
             "label": ex.POLICY_LABELS.get(p, p),
@@ -437,7 +443,6 @@ def benchmark_summary(config: dict, records: list[dict], *, cavities: list[str],
 
     settings = config["settings"]
     volume = particle_volume()
-    scores = summarize_benchmark(records, cavities, policies, seeds=seeds, volume=volume)
     have = {(cavity_name(r), r["policy"], r["seed"]) for r in records}
     run_seeds = {p: {r["seed"] for r in records if r["policy"] == p} for p in policies}
     plan_cavities, plan_policies = set((planned or {}).get("cavities", ())), set((planned or {}).get("policies", ()))
@@ -453,6 +458,9 @@ def benchmark_summary(config: dict, records: list[dict], *, cavities: list[str],
     not_run = (extra or {}).get("not_run", {})
     missing = [f"{c}/{p}/seed={s}" for c in cavities for p in policies for s in due(c, p)
                if (c, p, s) not in have and p not in not_run.get(c, {})]
+    failed = set((extra or {}).get("failed") or {})  # a run that failed is the policy's loss, not one still to do
+    unfinished = sorted({m.split("/")[0] for m in missing if m not in failed}, key=list(cavities).index)
+    scores = summarize_benchmark(records, cavities, policies, seeds=seeds, volume=volume, unfinished=unfinished)
     scored = {(c, p) for c, p, s in have if s in set(seeds)}
     unselected = [f"{c}/{p}" for c in cavities for p in policies  # an empty cell that no command asked for
                   if (c, p) not in scored and not due(c, p) and p not in not_run.get(c, {})]
@@ -566,6 +574,11 @@ def format_report(summary: dict, *, detail: bool = True) -> str:
         lines.append(f"Not run on {c}: " + "; ".join(f"`{p}` ({w})" for p, w in why.items()))
     if not_run:
         lines.append("")
+    unfinished = [c for c in cavities if results[c]["best"].get("unfinished")]
+    if unfinished:
+        lines += [f"No win counted yet on {_count(len(unfinished), 'cavity', 'cavities')} with runs still to do: "
+                  + ", ".join(unfinished[:10]) + (" …" if len(unfinished) > 10 else "")
+                  + " (its best so far is marked *)", ""]
     lines += ["## Per policy", ""]
     rows = []
     for p in policies:
@@ -595,7 +608,7 @@ def format_report(summary: dict, *, detail: bool = True) -> str:
                 text = f"**{text}**"
             cell_row.append(text)
         best_text = "–" if best["residual"] is None else (
-            f"{_pct(best['residual'])} ({', '.join(best['policies'])})")
+            f"{_pct(best['residual'])} ({', '.join(best['policies'])})" + (" *" if best.get("unfinished") else ""))
         run = best["run"]
         run_text = "–" if run is None else f"{_pct(run['residual'])} ({run['policy']}, seed {run['seed']}{_tied(run)})"
         rows.append([*cell_row, best_text, run_text])
