@@ -600,3 +600,17 @@ def test_a_file_as_the_suite_is_refused_as_a_file(tmp_path, capsys):
     stage.write_text("#usda 1.0\n")
     assert benchmark("run", "--suite", stage, "--policies", "fixed-middle", "--out", tmp_path / "b", *TINY) == 2
     assert f"--suite {stage}: a file, not a folder" in capsys.readouterr().err
+
+
+def test_report_of_a_journal_cut_short_says_so_and_writes_nothing(tmp_path, capsys):
+    """A journal holding only a line cut short was reported "is empty"; the report names the cut line, and leaves the
+    file as it was (the next run mends it)."""
+    out = tmp_path / "b"
+    assert benchmark("run", "--out", out, "--suite", "standard", "--cavities", "trough-01", "--policies",
+                     "fixed-end", *TINY) == 0
+    journal = out / "runs.jsonl"
+    journal.write_text(journal.read_text()[:40])
+    capsys.readouterr()
+    assert benchmark("report", out) == 2
+    assert "runs.jsonl holds only a line cut short: a run killed while writing it" in capsys.readouterr().err
+    assert len(journal.read_text()) == 40

@@ -329,6 +329,28 @@ def test_a_journal_from_before_a_new_physics_option_resumes_and_one_of_other_phy
         Journal(tmp_path / "runs.jsonl", config)
 
 
+def test_a_journal_drops_only_a_last_line_cut_short_and_refuses_one_in_the_middle(tmp_path):
+    """A kill cuts only the last line short: that line is dropped (the file mended, unless read only). A line that is
+    no record before others was dropped too, with the run it held, without a word: it is refused, named."""
+    from hemosuction.tools.experiment import Journal, JournalError, journal_config
+
+    config = journal_config("table", "case1", {"steps": 5}, "cpu")
+    path = tmp_path / "runs.jsonl"
+    for key in ("mpc/0", "mpc/1"):
+        Journal(path, config).append({"key": key, "residual": 0.1})
+    good = path.read_text()
+    path.write_text(good + '{"key": "mpc/2", "resid')  # cut short
+    reader = Journal(path, config, read_only=True)
+    assert sorted(reader.records) == ["mpc/0", "mpc/1"] and reader.dropped == 1
+    assert path.read_text().endswith('"resid')  # a reader leaves the file as it is
+    assert Journal(path, config).dropped == 1 and path.read_text() == good  # a writer mends it
+    lines = good.splitlines()
+    path.write_text(lines[0][:-3] + "\n" + lines[1] + "\n")  # the first line spoiled, another after it
+    with pytest.raises(JournalError, match=r"runs.jsonl: line 1 is no record .*mend it or remove it"):
+        Journal(path, config)
+    assert path.read_text().splitlines()[1] == lines[1]  # nothing dropped
+
+
 def test_a_runs_line_gives_the_path_the_table_averages():
     """The per-run line leads with the 3-D path that the table's ``path [cm]`` row averages (it gave only the x–z
     path, so two runs' lines did not average to the table's cell), the x–z path beside it."""

@@ -796,10 +796,14 @@ def load_benchmark(folder: str | os.PathLike) -> dict:
         kind = config.get("kind") if isinstance(config, dict) else None
         raise BenchmarkError(f"{folder} holds no benchmark: its {config_path.name} is of "
                              f"{'an experiment ' + repr(kind) if kind else 'something else'}")
-    journal = ex.Journal(folder / JOURNAL, config)
+    try:
+        journal = ex.Journal(folder / JOURNAL, config, read_only=True)  # a report writes nothing
+    except ex.JournalError as exc:
+        raise BenchmarkError(str(exc)) from None
     records = list(journal.records.values())
     if not records:
-        what = "is empty" if journal.path.exists() else "does not exist yet"
+        what = ("holds only a line cut short: a run killed while writing it" if journal.dropped else
+                "is empty" if journal.path.exists() else "does not exist yet")
         raise BenchmarkError(f"{folder} holds a benchmark without any finished run yet ({journal.path} {what})")
     def read(name: str) -> dict:
         try:

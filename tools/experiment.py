@@ -507,44 +507,57 @@ class Journal:
 
     ``config`` (the settings every record shares) is kept in ``<path stem>-config.json`` next to it; opening a
     journal whose config differs raises ``JournalError`` (unless it holds no record yet: then the new config
-    replaces the old). A line cut short by a kill is dropped on opening (the
-    file is rewritten without it), so appending goes on cleanly."""
+    replaces the old). A last line cut short by a kill is dropped on opening (the file is rewritten without it, unless
+    ``read_only``), so appending goes on cleanly; a line that is no record before others is no kill's, and is refused
+    (``JournalError`` naming it) rather than dropped with what it held."""
 
-    def __init__(self, path: str | os.PathLike, config: dict):
+    def __init__(self, path: str | os.PathLike, config: dict, *, read_only: bool = False):
         self.path = Path(path)
         self.config_path = self.path.with_name(self.path.stem + "-config.json")
         self.config = jsonable(config)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        if self.config_path.exists():
-            old = _with_new_physics_defaults(json.loads(self.config_path.read_text(encoding="utf-8")))
-            if old != self.config and not (self.path.exists() and self.path.read_text(encoding="utf-8").strip()):
-                write_json(self.config_path, self.config)  # no record was made with the old settings
-            elif old != self.config:
-                raise JournalError(
-                    f"{self.path.parent} holds runs made with other settings ({'; '.join(_differences(old, self.config))}"
-                    "); use another output folder or delete it")
-        else:
-            write_json(self.config_path, self.config)
+        if not read_only:  # (read only: as it stands, no config written, none compared)
+            self._settle_config()
         self.records: dict[str, dict] = {}
         self.dropped = 0
+        """Lines dropped on opening: a last line cut short (a run killed while writing it)."""
         if self.path.exists():
-            self._load()
+            self._load(read_only)
 
-    def _load(self) -> None:
+    def _settle_config(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if not self.config_path.exists():
+            write_json(self.config_path, self.config)
+            return
+        old = _with_new_physics_defaults(json.loads(self.config_path.read_text(encoding="utf-8")))
+        if old != self.config and not (self.path.exists() and self.path.read_text(encoding="utf-8").strip()):
+            write_json(self.config_path, self.config)  # no record was made with the old settings
+        elif old != self.config:
+            raise JournalError(
+                f"{self.path.parent} holds runs made with other settings ({'; '.join(_differences(old, self.config))}"
+                "); use another output folder or delete it")
+
+    def _load(self, read_only: bool = False) -> None:
         good = []
         text = self.path.read_text(encoding="utf-8")
-        for line in text.splitlines():
+        lines = text.splitlines()
+        last = max((i for i, line in enumerate(lines) if line.strip()), default=-1)
+        for i, line in enumerate(lines):
             if not line.strip():
                 continue
             try:
                 record = json.loads(line)
                 key = record["key"]
             except (json.JSONDecodeError, KeyError, TypeError):
+                if i != last:
+                    raise JournalError(
+                        f"{self.path}: line {i + 1} is no record ({line[:60]!r}{'…' if len(line) > 60 else ''}); a "
+                        "run killed while writing cuts only the last line short, so this one was changed by hand or "
+                        "by another program: mend it or remove it (its run is then made again)") from None
                 self.dropped += 1
                 continue
             self.records[key] = record
             good.append(line)
-        if self.dropped or (text and not text.endswith("\n")):
+        if not read_only and (self.dropped or (text and not text.endswith("\n"))):
             from .outputs import atomic_path
 
             with atomic_path(self.path) as tmp:
