@@ -155,11 +155,12 @@ def check_placement(scene: Scene, d: SceneDescription) -> None:
 
 
 RIM_TOLERANCE = 0.01
-PLAUSIBLE_SIZE = (2.5, 250.0)
+PLAUSIBLE_SIZE = (2.5, 60.0)
 """The tissue's largest extent [cm] beyond which a scene is probably in the wrong units (a warning names
 ``metersPerUnit``): the blood's particles lie 0.76 cm apart (``SimParams.rest_spacing``), so a smaller cavity holds
-a handful of them; a larger one is no body cavity, and every pass over the walls and the particles grows with it.
-The built-in cavities are 10 cm across, the procedural ones up to 35 cm."""
+a handful of them; a larger one is no body cavity (an adult's abdomen is about 40 cm across), and every pass over
+the walls and the particles grows with it. The built-in cavities are 10 cm across, the procedural ones up to 35 cm.
+(It was 250 cm: a 10 cm cavity in mm declared in cm, 100 cm across, loaded without a word.)"""
 """How close [cm] to the rim's height the tissue under a landmark may come before ``placement_warnings`` says no
 blood can pool there."""
 
@@ -206,7 +207,7 @@ def units_warning(vertices: np.ndarray, d: SceneDescription) -> str | None:
     :data:`PLAUSIBLE_SIZE`), or None."""
     size = float(np.ptp(np.asarray(vertices, dtype=float), axis=0).max())
     units = d.source_meters_per_unit
-    if not d.units_authored and UNSTATED_SIZE < size <= PLAUSIBLE_SIZE[1]:
+    if not d.units_authored and size > UNSTATED_SIZE:  # the likelier cause, said first
         return (f"metersPerUnit is not authored, so the stage is read in cm (USD's fallback) and the tissue is "
                 f"{size:.3g} cm across, larger than a body cavity; if the stage is in mm, author metersPerUnit = 0.001")
     if PLAUSIBLE_SIZE[0] <= size <= PLAUSIBLE_SIZE[1]:

@@ -884,8 +884,9 @@ def test_a_stage_in_mm_without_meters_per_unit_is_told_to_set_it(tmp_path):
 
 
 def test_a_stage_in_mm_read_as_cm_is_told_its_units_were_not_authored(tmp_path):
-    """Case 1 in mm with its metersPerUnit removed but its boxes kept: 100 cm across in cm, under the general
-    bound (250 cm), so only the unauthored units can say why its bleed lies in the walls; the refusal says so."""
+    """Case 1 in mm with its metersPerUnit removed but its boxes kept: 100 cm across in cm, so its bleed lies in the
+    walls; the refusal says that the units were not authored (and not only that the size is past the general bound,
+    60 cm, as it would for units stated wrong)."""
     path = scenes.author_builtin("case1", tmp_path / "mm.usda", meters_per_unit=0.001)
     stage = Usd.Stage.Open(str(path))
     stage.GetRootLayer().pseudoRoot.ClearInfo("metersPerUnit")
@@ -1003,6 +1004,20 @@ def test_a_stage_in_the_wrong_units_loads_with_a_warning_naming_metersPerUnit(ca
     with pytest.raises(scenes.SceneError, match="inside the walls") as info:
         scenes.load(path)
     assert "; note: metersPerUnit = 1: the tissue is 1e+03 cm across (10 stage units), larger than" in str(info.value)
+
+
+def test_a_stage_in_mm_declared_in_cm_is_warned_about(tmp_path):
+    """A bowl modelled in mm and declared in cm (139 cm across) loaded without a word: the general bound was 250 cm.
+    It is 60 cm (no body cavity is larger), so it loads with the warning naming metersPerUnit; in mm it has none."""
+    from hemosuction.scenes import procedural
+
+    path = procedural.write_cavity("bowl", 3, tmp_path / "mm.usda", meters_per_unit=0.001)
+    assert not [w for w in scenes.load(path).warnings if "metersPerUnit" in w]
+    wrong = tmp_path / "cm.usda"
+    wrong.write_text(path.read_text().replace("metersPerUnit = 0.001", "metersPerUnit = 0.01"))
+    [warning] = [w for w in scenes.load(wrong).warnings if "metersPerUnit" in w]
+    assert warning.startswith("metersPerUnit = 0.01: the tissue is 139 cm across (139 stage units), larger than any "
+                              "cavity this simulates (2.5–60 cm")
 
 
 def test_a_stage_too_large_to_simulate_is_refused_naming_metersperunit(tmp_path):
