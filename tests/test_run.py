@@ -406,12 +406,12 @@ def test_interrupt_in_control_keeps_the_recording_and_the_metrics_so_far(tmp_pat
 
 
 def test_sigterm_in_the_warmup_writes_what_was_done(tmp_path, monkeypatch):
-    """A SIGTERM during the warm-up of a two-variant baseline stops it there: exit 130, no metrics (null), the
-    recording of the warm-up so far in both variants' subtrees."""
+    """A SIGTERM during the warm-up of a two-variant baseline stops it there: exit 143 (SIGTERM's, where Ctrl-C's is
+    130), no metrics (null), the recording of the warm-up so far in both variants' subtrees."""
     import signal as signals
 
     _signal_at(monkeypatch, "warm_up", 9, (signals.SIGTERM,))
-    assert run("--scene", "case2", "--policy", "fixed-end", "--rrd", tmp_path / "r.rrd") == 130
+    assert run("--scene", "case2", "--policy", "fixed-end", "--rrd", tmp_path / "r.rrd") == 143
     summary = json.loads((tmp_path / "r.json").read_text())
     assert summary["interruption"]["phase"] == "warmup" and summary["interruption"]["steps_done"] == 10
     assert summary["interruption"]["signal"] == "SIGTERM"
@@ -420,6 +420,21 @@ def test_sigterm_in_the_warmup_writes_what_was_done(tmp_path, monkeypatch):
     steps = rrd_steps(tmp_path / "r.rrd")
     assert sorted(steps["world/fixed-end-1/particles"]) == sorted(steps["world/fixed-end-2/particles"]) == list(
         range(10))
+
+
+def test_the_exit_status_names_the_signal_that_stopped_the_command(tmp_path, monkeypatch):
+    """Ctrl-C first: 130, also when a SIGTERM follows it (the second signal aborts); SIGTERM first: 143, as shells
+    report a process that SIGTERM ended (a scheduler's kill at a job's time limit read as a Ctrl-C)."""
+    import signal as signals
+
+    _signal_at(monkeypatch, "run_policy", WARMUP + 2, (signals.SIGINT, signals.SIGTERM))
+    assert run("--policy", "fixed-middle", "--json", tmp_path / "a.json") == 130
+    monkeypatch.undo()
+    _signal_at(monkeypatch, "run_policy", WARMUP + 2, (signals.SIGTERM, signals.SIGINT))
+    assert run("--policy", "fixed-middle", "--json", tmp_path / "b.json") == 143
+    monkeypatch.undo()
+    _signal_at(monkeypatch, "run_policy", WARMUP + 2, (signals.SIGINT,))  # a fresh command forgets the last one's
+    assert run("--policy", "fixed-middle", "--json", tmp_path / "c.json") == 130
 
 
 def test_a_second_signal_aborts_and_leaves_nothing(tmp_path, monkeypatch, capsys):

@@ -14,7 +14,7 @@ and ``report.md``, then prints the summary tables. Run ``i`` of ``--runs N`` use
 prints the Markdown tables of a folder, rebuilt from its journal.
 
 Exit status 0; 1 when some run failed (the others are kept and scored); 2 for a usage error (a flag, a name, a
-folder); 130 when interrupted (Ctrl-C or SIGTERM: every finished run stays in the journal; the same command goes on).
+folder); 130 when interrupted (Ctrl-C; 143 for SIGTERM: every finished run stays in the journal; the same command goes on).
 """
 
 from __future__ import annotations
@@ -95,7 +95,7 @@ def _fail(command: str, message: str) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     """Check the names and the backend, then ``--out`` (a folder made for it goes again if nothing lands there),
-    then run; a Ctrl-C or SIGTERM is answered in one line that says how to go on, exit 130."""
+    then run; a Ctrl-C or SIGTERM is answered in one line that says how to go on, exit 130 (143 for SIGTERM)."""
     from . import benchmark as bm
     from . import experiment as ex
     from .interrupts import EXIT_INTERRUPTED
@@ -146,6 +146,7 @@ def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> in
 
     from . import benchmark as bm
     from . import experiment as ex
+    from .interrupts import EXIT_INTERRUPTED
 
     clock = time.perf_counter()
     if args.seed + args.runs - 1 > 2**32 - 1:  # run i of --runs N uses seed + i: the last must be a seed too
@@ -200,7 +201,7 @@ def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> in
                 + (f", beside {others} of other commands" if others else ""))
         print(f"{_PROG} run: interrupted; {kept} (run the same command to go on and write the summary)",
               file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     except ex.BackendError as exc:  # Ray did not start or connect after all
         return _fail("run", str(exc))
     names = bm.run_names(plan.specs)

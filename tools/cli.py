@@ -58,22 +58,23 @@ def _command_words(argv: list[str], parser: argparse.ArgumentParser | None = Non
 
 def main(argv: list[str] | None = None) -> int:
     """Run ``hemosuction ARGV``; returns the exit status. A Ctrl-C (or SIGTERM) that no command handles itself ends
-    the process with 130 and one line, never a traceback; a closed pipe on stdout (``… | head``) silences the rest of
+    the process with 130 (143 for SIGTERM) and one line, never a traceback; a closed pipe on stdout (``… | head``) silences the rest of
     its output and the command goes on to write its files; a ``SystemExit`` with a message (a usage error found after
     parsing) prints it, named after the command, and ends with 2."""
-    from .interrupts import EXIT_INTERRUPTED, interrupt_on_sigterm
+    from .interrupts import EXIT_INTERRUPTED, exit_status, forget_signals, interrupt_on_sigterm
 
     stdout = sys.stdout
     sys.stdout = _ClosedPipeGuard(stdout)
+    forget_signals()
     try:
         with interrupt_on_sigterm():
-            status = _main(argv)
+            status = exit_status(_main(argv))
         if argv is None:  # the console script: the process ends next
             _ignore_late_interrupts()
         return status
     except KeyboardInterrupt:
         print("hemosuction: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return exit_status(EXIT_INTERRUPTED)
     except SystemExit as exc:
         if not isinstance(exc.code, str):  # argparse's, or a command's own status
             raise

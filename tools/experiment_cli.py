@@ -18,7 +18,7 @@ loses only the runs in flight. A folder made with other settings is refused (exi
 Outputs: ``table``: ``table.json``, ``table.csv``, ``curves.png`` (see ``experiment.write_table``); ``sweep``:
 ``sweep.json`` and ``heatmap_path_length.png``, ``heatmap_residual.png``, ``heatmap_tau60.png``; ``twin``:
 ``twin.json``, ``twin.md`` (``tools.twin``; journal ``twin.jsonl``). Exit status 0; 1
-when some run failed (the others are kept); 2 for a usage error; 130 when interrupted.
+when some run failed (the others are kept); 2 for a usage error; 130 when interrupted (143 by SIGTERM).
 """
 
 from __future__ import annotations
@@ -327,7 +327,7 @@ def _in_folder(command: str, args: argparse.Namespace, body, writes: str, journa
     """``body(args)`` with ``--out`` checked first (a folder made for it goes again if nothing lands there; a
     folder of another kind of experiment is refused; ``journal``, its config and ``files`` must be writable there)
     and a Ctrl-C or SIGTERM outside the runs' own handling (which reports the journal, ``journal`` in ``--out``)
-    answered in one line, exit 130."""
+    answered in one line, exit 130 (143 for SIGTERM)."""
     from .interrupts import EXIT_INTERRUPTED
     from .outputs import OutputError, OutputPaths
 

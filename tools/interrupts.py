@@ -5,7 +5,8 @@ current simulation step (the loop polls the object: ``stop()`` is True from then
 close its recording and write its summary; a second one aborts at once (``KeyboardInterrupt``).
 
 ``interrupt_on_sigterm`` (``tools.cli.main``, around every command): SIGTERM raised as ``KeyboardInterrupt`` like
-Ctrl-C, so that a killed command takes the same way out (journals kept, temporaries removed, exit 130).
+Ctrl-C, so that a killed command takes the same way out (journals kept, temporaries removed; exit 143, where
+Ctrl-C's is 130: ``exit_status``).
 
 Handlers are installed only in the main thread (Python's rule), and the previous ones come back on exit.
 """
@@ -18,7 +19,25 @@ import sys
 import threading
 
 EXIT_INTERRUPTED = 130
-"""Exit status of an interrupted command (128 + SIGINT, as shells report it)."""
+"""Exit status of an interrupted command (128 + SIGINT, as shells report it); ``exit_status`` makes it 143 (128 +
+SIGTERM) for a command that SIGTERM stopped."""
+EXIT_TERMINATED = 143
+"""Exit status of a command that SIGTERM stopped (a cluster's scheduler at a job's time limit, ``kill``)."""
+
+_received: list[str] = []  # the signals that reached this process's handlers since ``forget_signals``
+
+
+def forget_signals() -> None:
+    """Start a command afresh: no signal received yet (``tools.cli.main``, which tests call many times)."""
+    _received.clear()
+
+
+def exit_status(status: int) -> int:
+    """A command's exit status as the process reports it: an interruption by SIGTERM first (no Ctrl-C before it) is
+    143, as shells report a process that SIGTERM ended, not 130 (Ctrl-C); any other status as it is."""
+    if status == EXIT_INTERRUPTED and _received[:1] == ["SIGTERM"]:
+        return EXIT_TERMINATED
+    return status
 
 
 class GracefulStop:
@@ -34,6 +53,7 @@ class GracefulStop:
         return self.signal is not None
 
     def _handle(self, signum, frame) -> None:
+        _received.append(signal.Signals(signum).name)
         if self.signal is not None:
             raise KeyboardInterrupt
         self.signal = signal.Signals(signum).name
@@ -60,6 +80,7 @@ def interrupt_on_sigterm():
         return
 
     def handle(signum, frame):
+        _received.append("SIGTERM")
         raise KeyboardInterrupt
 
     previous = signal.signal(signal.SIGTERM, handle)
@@ -69,4 +90,5 @@ def interrupt_on_sigterm():
         signal.signal(signal.SIGTERM, previous)
 
 
-__all__ = ["EXIT_INTERRUPTED", "GracefulStop", "interrupt_on_sigterm"]
+__all__ = ["EXIT_INTERRUPTED", "EXIT_TERMINATED", "GracefulStop", "exit_status", "forget_signals",
+           "interrupt_on_sigterm"]

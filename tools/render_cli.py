@@ -13,7 +13,7 @@ versions and, per frame, its step, time [s], phase, the nozzle [cm], the particl
 camera sees (the tissue may hide some), and the volume the view holds [ml].
 Every file goes to a temporary name first; ``render.json`` is written last, so a folder without it is incomplete.
 Ctrl-C ends the run at the next step, keeps the frames written and writes ``render.json`` with
-``"interrupted": true`` (exit 130).
+``"interrupted": true`` (exit 130; 143 for SIGTERM).
 """
 
 from __future__ import annotations

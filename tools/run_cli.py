@@ -33,7 +33,7 @@ written to a temporary name and renamed when complete (parent folders created):
 - ``--usd``: the active particles as a time-sampled ``UsdGeom.Points`` (one sample per step, 100 per second).
 
 Every output path is checked before the simulation starts (exit 2 naming the flag and the path). Ctrl-C or SIGTERM
-stops the run after the current step and writes what was done (exit 130); a second Ctrl-C aborts at once.
+stops the run after the current step and writes what was done (exit 130; 143 for SIGTERM); a second Ctrl-C aborts at once.
 """
 
 from __future__ import annotations
