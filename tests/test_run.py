@@ -650,7 +650,7 @@ def test_no_command_writes_into_an_experiments_folder_at_any_depth(tmp_path, mon
 
 def test_a_users_own_stage_is_not_replaced_by_the_runs_particles(tmp_path, monkeypatch, capsys):
     """``--usd hand.usda`` replaced a hand-written stage with the run's particles: a USD file there is replaced only
-    if hemosuction wrote it (a run's particles, a generated or authored scene)."""
+    if hemosuction wrote it, and by a writer of its kind: a run's particles by a run, a scene by a scene writer."""
     from hemosuction import scenes
 
     _no_simulation(monkeypatch)
@@ -660,16 +660,19 @@ def test_a_users_own_stage_is_not_replaced_by_the_runs_particles(tmp_path, monke
     assert f"--usd {hand}: exists and is not a stage that hemosuction wrote" in capsys.readouterr().err
     assert hand.read_text() == "#usda 1.0\n"
     ours = scenes.author_builtin("case1", tmp_path / "ours.usda")
-    from hemosuction.tools.outputs import OutputPaths, written_by_hemosuction
+    from hemosuction.tools.outputs import OutputError, OutputPaths, written_by_hemosuction
 
     assert written_by_hemosuction(ours) and not written_by_hemosuction(hand)
     from hemosuction.tools.outputs import PointsWriter
 
     points = PointsWriter(tmp_path / "p.usda")
     points.add("Blood", 0, [[1.0, 2.0, 3.0]])
-    assert written_by_hemosuction(points.close())  # a run's particles, replaced by the next run
+    recording = points.close()
+    assert written_by_hemosuction(recording)  # a run's particles, replaced by the next run
     with OutputPaths() as outputs:
-        assert outputs.usd_file("--usd", ours) == ours  # a scene, replaced by a scene writer
+        assert outputs.usd_file("--out", ours, replaces=("scene",)) == ours  # a scene, replaced by a scene writer
+        with pytest.raises(OutputError, match="is a run's particles that hemosuction wrote .run --usd., not a scene"):
+            outputs.usd_file("--out", recording, replaces=("scene",))  # a recording, kept from a scene writer
     assert run("--policy", "fixed-middle", "--usd", ours) == 2  # but not by a run's particles: a scene is kept
     assert f"--usd {ours}: is a scene that hemosuction wrote (scene author or generate), not a run's particles" in \
         capsys.readouterr().err

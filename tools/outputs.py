@@ -55,11 +55,12 @@ class OutputPaths:
     def __exit__(self, *exc) -> None:
         self.cleanup()
 
-    def usd_file(self, flag: str, path: str | os.PathLike, *, replaces: tuple[str, ...] = ("run", "scene")) -> Path:
+    def usd_file(self, flag: str, path: str | os.PathLike, *, replaces: tuple[str, ...]) -> Path:
         """``file``, for a USD layer this project writes: its suffix must pick a format USD writes layer by layer
         (``USD_SUFFIXES``; a ``.usdz`` package cannot be written so, and another suffix is no USD file), and a file
-        already there must be one this project wrote of a kind in ``replaces`` (``stage_origin``: a run's particles,
-        a scene), unchanged since: a user's own stage, or one of ours they edited, is kept."""
+        already there must be one this project wrote of a kind in ``replaces`` (``stage_origin``: ``"run"``, a run's
+        particles; ``"scene"``), unchanged since: a user's own stage, one of ours they edited, or one of the other kind
+        (a recording a scene would replace, a scene a recording would) is kept."""
         checked = self.file(flag, path)  # a folder, a device: said first
         suffix = checked.suffix
         if suffix not in USD_SUFFIXES:
@@ -75,8 +76,8 @@ class OutputPaths:
                 raise OutputError(f"{flag} {path}: hemosuction wrote this stage, but it has been edited since (its "
                                   f"content no longer matches what was written); {keep}")
             if origin not in replaces:
-                raise OutputError(f"{flag} {path}: is a scene that hemosuction wrote (scene author or generate), "
-                                  f"not {' or '.join('a ' + ORIGINS[o] for o in replaces)}; {keep}")
+                raise OutputError(f"{flag} {path}: is {WRITTEN_AS[origin]}, not "
+                                  f"{' or '.join('a ' + ORIGINS[o] for o in replaces)}; {keep}")
         return checked
 
     def csv_file(self, flag: str, path: str | os.PathLike, *, or_json: bool = False) -> Path:
@@ -224,6 +225,9 @@ WRITTEN_BY_US = ("hemosuction scene '", "hemosuction procedural cavity '", "hemo
 """How the documentation (scenes) or the comment (a run's particles) of every stage this project writes begins."""
 ORIGINS = {"run": "run's particles (run --usd)", "scene": "scene"}
 """The kinds of stage this project writes, as ``stage_origin`` tells them, and how a message names them."""
+WRITTEN_AS = {"run": "a run's particles that hemosuction wrote (run --usd)",
+              "scene": "a scene that hemosuction wrote (scene author or generate)"}
+"""How a refusal names a stage of each kind that is there."""
 
 
 def stage_origin(path: str | os.PathLike) -> str | None:

@@ -234,7 +234,7 @@ def _author(args) -> int:
         return 2
     with OutputPaths() as outputs:
         try:
-            outputs.usd_file("--out", args.out)
+            outputs.usd_file("--out", args.out, replaces=("scene",))
             outside_others("--out", args.out)
             path = author_builtin(args.name, args.out, meters_per_unit=args.meters_per_unit, up_axis=args.up_axis)
         except OutputError as exc:
@@ -271,14 +271,14 @@ def _generate(args) -> int:
     with OutputPaths() as outputs:
         try:
             if args.suite is None:
-                outputs.usd_file("--out", args.out)
+                outputs.usd_file("--out", args.out, replaces=("scene",))
                 outside_others("--out", args.out)
             else:
                 specs = procedural.suite_stages(args.suite)
                 folder = outputs.folder("--out", args.out)
                 outside_others("--out", folder / specs[0].name)  # the folder itself or one it lies in
                 for spec in specs:
-                    outputs.usd_file("--out", folder / f"{spec.name}.usda")
+                    outputs.usd_file("--out", folder / f"{spec.name}.usda", replaces=("scene",))
                 names = {f"{spec.name}.usda" for spec in specs}
                 others = sorted(p.name for p in folder.iterdir() if p.suffix.lower() in (".usd", ".usda", ".usdc")
                                 and p.name not in names and not p.name.startswith("."))
