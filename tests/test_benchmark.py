@@ -609,8 +609,17 @@ def test_report_of_a_journal_cut_short_says_so_and_writes_nothing(tmp_path, caps
     assert benchmark("run", "--out", out, "--suite", "standard", "--cavities", "trough-01", "--policies",
                      "fixed-end", *TINY) == 0
     journal = out / "runs.jsonl"
-    journal.write_text(journal.read_text()[:40])
+    whole = journal.read_text()
+    journal.write_text(whole[:40])
     capsys.readouterr()
     assert benchmark("report", out) == 2
     assert "runs.jsonl holds only a line cut short: a run killed while writing it" in capsys.readouterr().err
     assert len(journal.read_text()) == 40
+    journal.write_text(whole + whole[:40])  # a record, then a line cut short: scored, and the cut line said
+    assert benchmark("report", out) == 0
+    assert "The journal's last line was cut short (a run killed while writing it): not counted" in \
+        capsys.readouterr().out
+    assert journal.read_text() == whole + whole[:40]
+    journal.write_text(whole.replace('"residual": ', '"residual": "abc", "x": ', 1))  # a record spoiled by hand
+    assert benchmark("report", out) == 2
+    assert "runs.jsonl: line 1 is no record (its residual 'abc' is not a number" in capsys.readouterr().err

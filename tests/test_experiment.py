@@ -346,9 +346,25 @@ def test_a_journal_drops_only_a_last_line_cut_short_and_refuses_one_in_the_middl
     assert Journal(path, config).dropped == 1 and path.read_text() == good  # a writer mends it
     lines = good.splitlines()
     path.write_text(lines[0][:-3] + "\n" + lines[1] + "\n")  # the first line spoiled, another after it
-    with pytest.raises(JournalError, match=r"runs.jsonl: line 1 is no record .*mend it or remove it"):
+    with pytest.raises(JournalError, match=r"runs.jsonl: line 1 is no record \(not JSON: .*mend it or remove it"):
         Journal(path, config)
     assert path.read_text().splitlines()[1] == lines[1]  # nothing dropped
+    path.write_text(good + "garbage\n")  # a whole last line, end of line and all: no kill's either
+    with pytest.raises(JournalError, match=r"line 3 is no record \(not JSON: 'garbage'\)"):
+        Journal(path, config)
+    path.write_text(good + '{"key": 5}\n')  # JSON, but no record: it went on into a traceback
+    with pytest.raises(JournalError, match=r'line 3 is no record \(not an object with a "key" of text'):
+        Journal(path, config)
+    from hemosuction.tools.experiment import run_record_problem
+
+    record = json.loads(lines[0]) | {"policy": "mpc", "scene": "case1", "seed": 0, "remaining": [1.0, 0.5]}
+    assert run_record_problem(record) is None
+    for change, said in (({"residual": "abc"}, "its residual 'abc' is not a number"),
+                         ({"seed": 1.5}, "its seed 1.5 is not an integer"), ({"tau50": "x"}, "its tau50 'x'"),
+                         ({"remaining": [1, None]}, "its remaining is not a list of numbers")):
+        path.write_text(json.dumps(record | change) + "\n")
+        with pytest.raises(JournalError, match=f"line 1 is no record \\({re.escape(said)}"):
+            Journal(path, config, check=run_record_problem)
 
 
 def test_a_runs_line_gives_the_path_the_table_averages():

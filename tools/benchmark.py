@@ -303,7 +303,7 @@ def plan_benchmark(folder: str | os.PathLike, *, suite: str, cavities: list, pol
     from hemosuction.scenes import resolve
 
     folder = Path(folder)
-    journal = ex.Journal(folder / JOURNAL, journal_config(suite, settings, device))
+    journal = ex.Journal(folder / JOURNAL, journal_config(suite, settings, device), check=ex.run_record_problem)
     paths = write_cavities(folder, cavities, journal.records.values())
     plan = Plan(folder=folder, suite=suite, cavities=[c.name for c in cavities], policies=list(policies),
                 seeds=[int(s) for s in seeds], settings=dict(settings), device=device, journal=journal, paths=paths)
@@ -558,6 +558,9 @@ def format_report(summary: dict, *, detail: bool = True) -> str:
     if missing:
         lines += [f"Not in the journal (not run yet{', or failed earlier' if not failed else ''}): {len(missing)} "
                   "run(s): " + ", ".join(missing[:10]) + (" …" if len(missing) > 10 else ""), ""]
+    if summary.get("cut_short"):
+        lines += ["The journal's last line was cut short (a run killed while writing it): not counted; the next "
+                  "`benchmark run` drops it and makes that run again.", ""]
     unselected = summary.get("unselected") or []
     if unselected:
         lines += [f"Never selected (empty cells: no command asked for them): {len(unselected)} pair(s): "
@@ -797,7 +800,8 @@ def load_benchmark(folder: str | os.PathLike) -> dict:
         raise BenchmarkError(f"{folder} holds no benchmark: its {config_path.name} is of "
                              f"{'an experiment ' + repr(kind) if kind else 'something else'}")
     try:
-        journal = ex.Journal(folder / JOURNAL, config, read_only=True)  # a report writes nothing
+        journal = ex.Journal(folder / JOURNAL, config, read_only=True,  # a report writes nothing
+                             check=ex.run_record_problem)
     except ex.JournalError as exc:
         raise BenchmarkError(str(exc)) from None
     records = list(journal.records.values())
@@ -819,6 +823,8 @@ def load_benchmark(folder: str | os.PathLike) -> dict:
     cavities, policies, seeds = journal_scope(records, config["suite"], selection.get("cavities", ()),
                                               selection.get("policies", ()), selection.get("seeds", ()))
     extra = {"preset": selection["preset"]} if "preset" in selection else {}
+    if journal.dropped:  # read as it stands: the line cut short is still there, for the next run to drop
+        extra["cut_short"] = journal.dropped
     not_run = {**(saved.get("not_run") or {}), **(plan.get("not_run") or {})}
     if not_run:
         extra["not_run"] = not_run

@@ -27,6 +27,7 @@ Units: lengths in cm, time in simulation steps of dt = 0.01 s; τ's count steps 
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import tempfile
@@ -502,21 +503,51 @@ def _with_new_physics_defaults(config: dict) -> dict:
     return config
 
 
+def run_record_problem(record: dict) -> str | None:
+    """What is wrong with a run's record read back from a journal (``Journal(check=)``: table, sweep, benchmark), in
+    the fields the summaries read, or None. Fields a record of an earlier release lacks are not asked for."""
+    def number(v) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+    if not isinstance(record.get("policy"), str) or not isinstance(record.get("scene", ""), str):
+        return "its policy or scene is not text"
+    seed = record.get("seed")
+    if not isinstance(seed, int) or isinstance(seed, bool):
+        return f"its seed {seed!r} is not an integer"
+    for name in ("residual", "path_length", "path_length_xz"):
+        if record.get(name) is not None and not number(record[name]):
+            return f"its {name} {record[name]!r} is not a number"
+    for name in ("tau50", "tau90", "tau60", "steps_in_tissue"):
+        v = record.get(name)
+        if v is not None and (not isinstance(v, int) or isinstance(v, bool)):
+            return f"its {name} {v!r} is not a whole number of steps"
+    remaining = record.get("remaining", [])
+    if not isinstance(remaining, list) or not all(number(v) for v in remaining):
+        return "its remaining is not a list of numbers"
+    wall = record.get("wall_time", {})
+    if not isinstance(wall, dict) or not all(number(v) for v in wall.values()):
+        return "its wall_time is not an object of numbers"
+    return None
+
+
 class Journal:
     """Records of completed runs, one JSON object per line of ``path``, each appended and fsync'ed as it comes.
 
     ``config`` (the settings every record shares) is kept in ``<path stem>-config.json`` next to it; opening a
     journal whose config differs raises ``JournalError`` (unless it holds no record yet: then the new config
     replaces the old). A last line cut short by a kill is dropped on opening (the file is rewritten without it, unless
-    ``read_only``), so appending goes on cleanly; a line that is no record before others is no kill's, and is refused
-    (``JournalError`` naming it) rather than dropped with what it held."""
+    ``read_only``), so appending goes on cleanly; any other line that is no record (not JSON, no text ``key``, or
+    what ``check`` finds wrong with it) is no kill's, and is refused (``JournalError`` naming it) rather than dropped
+    with what it held, or read into a traceback later."""
 
-    def __init__(self, path: str | os.PathLike, config: dict, *, read_only: bool = False):
+    def __init__(self, path: str | os.PathLike, config: dict, *, read_only: bool = False, check=None):
         self.path = Path(path)
         self.config_path = self.path.with_name(self.path.stem + "-config.json")
         self.config = jsonable(config)
         if not read_only:  # (read only: as it stands, no config written, none compared)
             self._settle_config()
+        self.check = check
+        """``check(record) -> str | None``: what is wrong with a record read back (its fields), or None."""
         self.records: dict[str, dict] = {}
         self.dropped = 0
         """Lines dropped on opening: a last line cut short (a run killed while writing it)."""
@@ -546,16 +577,23 @@ class Journal:
                 continue
             try:
                 record = json.loads(line)
-                key = record["key"]
-            except (json.JSONDecodeError, KeyError, TypeError):
-                if i != last:
-                    raise JournalError(
-                        f"{self.path}: line {i + 1} is no record ({line[:60]!r}{'…' if len(line) > 60 else ''}); a "
-                        "run killed while writing cuts only the last line short, so this one was changed by hand or "
-                        "by another program: mend it or remove it (its run is then made again)") from None
-                self.dropped += 1
-                continue
-            self.records[key] = record
+            except json.JSONDecodeError:
+                record, problem = None, "not JSON"
+            else:
+                problem = (None if isinstance(record, dict) and isinstance(record.get("key"), str) else
+                           "not an object with a \"key\" of text")
+                if problem is None and self.check is not None:
+                    problem = self.check(record)
+            if problem is not None:
+                if record is None and i == last and not text.endswith("\n"):  # what a kill while appending leaves
+                    self.dropped += 1
+                    continue
+                raise JournalError(
+                    f"{self.path}: line {i + 1} is no record ({problem}: {line[:60]!r}{'…' if len(line) > 60 else ''}); "
+                    "a run killed while writing leaves only its last line cut short, with no end of line, so this "
+                    "one was changed by hand or by another program: mend it or remove it (its run is then made "
+                    "again)")
+            self.records[record["key"]] = record
             good.append(line)
         if not read_only and (self.dropped or (text and not text.endswith("\n"))):
             from .outputs import atomic_path
@@ -896,6 +934,6 @@ __all__ = [
     "BACKENDS", "BackendError", "HEATMAPS", "Journal", "JournalError", "METRICS", "POLICY_LABELS", "Progress",
     "RECORD_KEYS", "RunSpec", "SWEEP_SCENE", "applicable_policies", "check_backend", "comparable", "ensure_warp",
     "execute", "failure_text", "format_table", "journal_config", "parse_points", "point_summary", "report_line",
-    "run_journaled", "run_policy", "run_spec", "summarize", "summarize_table", "sweep_scene", "sweep_specs",
+    "run_journaled", "run_policy", "run_record_problem", "run_spec", "summarize", "summarize_table", "sweep_scene", "sweep_specs",
     "table_specs", "where_runs", "write_sweep", "write_table", "write_table_csv",
 ]

@@ -385,7 +385,8 @@ def _table_in(args: argparse.Namespace) -> int:
         return _fail("table", "; ".join(not_run.values()))
     ref = _scene_ref(args.scene)
     try:
-        journal = ex.Journal(args.out / "runs.jsonl", ex.journal_config("table", ref, settings, device))
+        journal = ex.Journal(args.out / "runs.jsonl", ex.journal_config("table", ref, settings, device),
+                             check=ex.run_record_problem)
     except ex.JournalError as exc:
         return _fail("table", str(exc))
     seeds = [args.seed + r for r in range(args.runs)]
@@ -470,7 +471,8 @@ def _sweep_in(args: argparse.Namespace) -> int:
     if settings is None:
         return device
     try:
-        journal = ex.Journal(args.out / "sweep.jsonl", ex.journal_config("sweep", ex.SWEEP_SCENE, settings, device))
+        journal = ex.Journal(args.out / "sweep.jsonl", ex.journal_config("sweep", ex.SWEEP_SCENE, settings, device),
+                             check=ex.run_record_problem)
     except ex.JournalError as exc:
         return _fail("sweep", str(exc))
     specs = ex.sweep_specs(points, args.runs, settings, args.seed, device)
