@@ -259,7 +259,7 @@ def test_interrupt_keeps_the_journal_and_resumes(tmp_path, capsys, monkeypatch):
     assert benchmark("run", *args) == 130
     err = capsys.readouterr().err
     assert "interrupted" in err and "run the same command to go on" in err
-    assert f"1 of this command's 2 runs are finished and kept in {out / 'runs.jsonl'} (run" in err
+    assert f"1 of this command's 2 runs are finished (1 of them now) and kept in {out / 'runs.jsonl'} (run" in err
     assert len(lines(out / "runs.jsonl")) == 1 and not (out / "summary.json").exists()
     assert benchmark("report", out) == 0
     assert "| trough-01 |" in capsys.readouterr().out
@@ -329,7 +329,7 @@ def test_report_lists_every_planned_run_still_missing_and_a_policy_added_later(t
     monkeypatch.setattr(ex, "execute", interrupted_at_once)
     assert benchmark("run", *first, "--policies", "fixed-end,fixed-middle") == 130
     err = capsys.readouterr().err  # the 4 runs of fixed-end are this command's too; none of another's
-    assert "4 of this command's 8 runs are finished and kept in" in err and "beside" not in err
+    assert "4 of this command's 8 runs are finished (0 of them now) and kept in" in err and "beside" not in err
     assert benchmark("report", out) == 0
     report = capsys.readouterr().out
     assert report.startswith("# Benchmark `standard`: 2 cavities × 2 policies × 2 seed(s)")
@@ -337,7 +337,8 @@ def test_report_lists_every_planned_run_still_missing_and_a_policy_added_later(t
     assert "4 run(s): trough-01/fixed-middle/seed=0, trough-01/fixed-middle/seed=1, channel-02/fixed-middle/seed=0" \
            in report
     assert benchmark("run", *first, "--policies", "fixed-middle") == 130  # none of this one's: the others beside
-    assert f"0 of this command's 4 runs are finished and kept in {out / 'runs.jsonl'}, beside 4 of other commands" \
+    assert f"0 of this command's 4 runs are finished (0 of them now) and kept in {out / 'runs.jsonl'}, beside 4 of " \
+           "other commands" \
         in capsys.readouterr().err
 
 
@@ -448,7 +449,8 @@ def test_a_selected_policy_without_runs_is_in_the_report_with_none():
     header = next(line for line in report.splitlines() if line.startswith("| cavity | `p`"))
     assert header.split(" | ")[:3] == ["| cavity", "`p`", "`q`"]
     row = next(line for line in report.splitlines() if line.startswith("| a | "))
-    assert row.split(" | ")[1:3] == ["**25.0 ± 0.0 %**", "–"]
+    assert row.split(" | ")[1:3] == ["25.0 ± 0.0 %", "–"]  # q's runs still to do: p's best is no win yet, not bold
+    assert "25.0 % (p) *" in row and summary["totals"]["p"]["wins"] == 0
 
 
 def test_runs_whose_tip_went_into_the_tissue_are_counted_and_reported(bench):

@@ -411,6 +411,11 @@ def test_the_example_scores_agents_through_the_api(capsys):
     with pytest.raises(SystemExit):  # a plug-in that does not import: refused before any episode
         main(["--scenes", "case1", "--agents", "no_such_module:X"])
     assert "argument --agents" in capsys.readouterr().err
+    # One that breaks the contract mid-episode: its message, exit 2 (it was a PolicyError's traceback).
+    assert main(["--scenes", "case1", "--agents", "_plugin_policy:NaNTarget", "--warmup", "30", "--steps", "5"]) == 2
+    err = capsys.readouterr().err
+    assert "score_agents: policy '_plugin_policy:NaNTarget': act's target at control step 0 is not finite" in err
+    assert "Traceback" not in err
 
 
 def test_randomization_draws_a_procedural_cavity_per_reset():

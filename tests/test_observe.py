@@ -97,7 +97,7 @@ def test_observe_a_render_folder_corrects_toward_its_frames(render, tmp_path, ca
     assert info["remaining"][-1] == pytest.approx(seen[20] / seen[0])  # the last step's frame scores the end
 
 
-def test_observing_an_interrupted_render_says_it_was(render, tmp_path):
+def test_observing_an_interrupted_render_says_it_was(render, tmp_path, capsys):
     """A render stopped early, observed: the run said only that later frames were skipped; it says the render was
     interrupted (render.json) and where its frames end."""
     cut = tmp_path / "cut"
@@ -114,6 +114,17 @@ def test_observing_an_interrupted_render_says_it_was(render, tmp_path):
     warnings = json.loads(out.read_text())["warnings"]
     assert f"{cut}: the render was interrupted (in control, after 52 steps; render.json), so its frames end at " \
            "step 50" in warnings, warnings
+    assert not any("was rendered for" in w for w in warnings)  # its settings' steps, which it never reached
+    info.update(interrupted_in="warmup", steps_done=33)  # stopped before t0: no frame this run can read
+    info["frames"] = [f for f in info["frames"] if f["step"] <= 30]
+    (cut / "render.json").write_text(json.dumps(info))
+    for f in (cut / "frames").glob("frame_*.png"):
+        if int(f.stem.split("_")[1]) > 30:
+            f.unlink()
+    capsys.readouterr()
+    assert main(["run", "--observe", str(cut), "--correct-every", "5", "--json", str(out), *TINY]) == 2
+    assert "is at a step this run corrects at (40, 45, 50, 55, …): the render was interrupted (in the warm-up, after " \
+           "33 steps; render.json), before the first" in capsys.readouterr().err
 
 
 def test_a_frame_that_does_not_come_skips_its_correction(render, tmp_path):

@@ -645,6 +645,8 @@ def test_no_command_writes_into_an_experiments_folder_at_any_depth(tmp_path, mon
         (tmp_path / "p.csv").write_text("1,1,1\n")
         assert cli.main(argv) == 2, argv
         assert "lies in a benchmark's folder" in capsys.readouterr().err, argv
+    assert cli.main(["render", "--out", "sub/frames", "--warmup", "10", "--steps", "2"]) == 2
+    assert "--out sub/frames: lies in a benchmark's folder" in capsys.readouterr().err  # the folder given, as given
     assert sorted(p.name for p in (bench / "cavities").rglob("*")) == ["sub"]
 
 

@@ -607,7 +607,7 @@ def format_report(summary: dict, *, detail: bool = True) -> str:
         for p in policies:
             cell = results[c]["policies"].get(p)
             text = "–" if cell is None else stat_text(cell["residual"], "residual")
-            if cell is not None and p in best["policies"]:
+            if cell is not None and p in best["policies"] and not best.get("unfinished"):  # no win yet: not bold
                 text = f"**{text}**"
             cell_row.append(text)
         best_text = "–" if best["residual"] is None else (

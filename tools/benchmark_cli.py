@@ -171,8 +171,8 @@ def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> in
         return _fail("run", str(exc))
     except SceneError as exc:
         return _fail("run", f"a cavity's stage in {args.out / bm.CAVITY_FOLDER} does not load: {exc}")
-    journal = plan.journal
-    where = ex.where_runs(args.backend, args.address, args.workers, plan.todo)
+    journal, todo = plan.journal, plan.todo
+    where = ex.where_runs(args.backend, args.address, args.workers, todo)
     n_cav, n_pol = len(plan.cavities), len(policies)
     print(f"{_PROG} run: suite {args.suite}, {n_cav} {'cavity' if n_cav == 1 else 'cavities'} × {n_pol} "
           f"{'policy' if n_pol == 1 else 'policies'} × "
@@ -196,9 +196,9 @@ def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> in
                                on_record=lambda *a: print(bm.progress_line(*a, volume=volume), flush=True))
     except KeyboardInterrupt:
         done = len(plan.specs) - plan.todo  # this command's runs (earlier commands' are no part of it)
-        others = len(journal) - done
-        kept = (f"{done} of this command's {len(plan.specs)} runs are finished and kept in {journal.path}"
-                + (f", beside {others} of other commands" if others else ""))
+        now, others = done - (len(plan.specs) - todo), len(journal) - done
+        kept = (f"{done} of this command's {len(plan.specs)} runs are finished ({now} of them now) and kept in "
+                f"{journal.path}" + (f", beside {others} of other commands" if others else ""))
         print(f"{_PROG} run: interrupted; {kept} (run the same command to go on and write the summary)",
               file=sys.stderr)
         return EXIT_INTERRUPTED

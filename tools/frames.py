@@ -38,6 +38,10 @@ def _frame_step(path: Path) -> int | None:
     return int(tail) if len(tail) == 5 and tail.isdigit() else None
 
 
+INTERRUPTED_IN = {"warmup": "the warm-up", "start": "the start-point search", "control": "control"}
+"""How a message names the phase an interrupted render stopped in (its render.json's ``interrupted_in``)."""
+
+
 class FrameFolder:
     """The frames in ``folder`` (module docstring). ``camera``: the scene's, used where the folder is not a render
     (frames of another size but the same proportions take it at their size, ``Camera.resized``); ``calibration``: a
@@ -142,9 +146,12 @@ class FrameFolder:
             raise ValueError(f"{self.frames}: its frames ({others[0]}, …) are not named frame_SSSSS.png with SSSSS the "
                              "simulation step in five digits")
         if present and not set(present) & set(wanted):
+            cut = self.render or {}
+            why = (f"the render was interrupted (in {INTERRUPTED_IN.get(cut.get('interrupted_in'), '?')}, after "
+                   f"{cut.get('steps_done')} steps; render.json), before the first" if cut.get("interrupted") else
+                   "frames are numbered by the simulation step counted from the start of the warm-up")
             raise ValueError(f"{self.frames}: none of its {len(present)} frames (steps {present[0]}–{present[-1]}) is at "
-                             f"a step this run corrects at ({', '.join(map(str, wanted[:4]))}, …): frames are numbered "
-                             "by the simulation step counted from the start of the warm-up")
+                             f"a step this run corrects at ({', '.join(map(str, wanted[:4]))}, …): {why}")
 
     def other_images(self) -> list[str]:
         """Images in the frames' folder that are not PNG (frames are read as PNG only)."""
@@ -177,7 +184,7 @@ class FrameFolder:
             warnings.append(f"{self.folder} was rendered with policy {r.get('policy')}, this run has {policy}: the "
                             "frames are a recording of that run's suction, they do not follow this run's nozzle")
         steps = rendered.get("steps")
-        if isinstance(steps, int) and steps < settings["steps"]:
+        if isinstance(steps, int) and steps < settings["steps"] and not r.get("interrupted"):  # (else said of that)
             warnings.append(f"{self.folder} was rendered for {steps} control steps, this run has {settings['steps']}: "
                             f"the corrections after step {steps} find no frame")
         return errors, warnings
@@ -265,4 +272,4 @@ def _try_read_rgb(path: Path) -> np.ndarray | None:
     return None if image is None else image[..., ::-1]
 
 
-__all__ = ["CONSISTENCY", "FrameFolder", "read_thickness"]
+__all__ = ["CONSISTENCY", "INTERRUPTED_IN", "FrameFolder", "read_thickness"]

@@ -101,7 +101,7 @@ def _check_folder(outputs, path: Path) -> Path:
     if (folder / "render.json").is_file():  # said of the folder given, not of a file in it the user never named
         raise OutputError(f"--out {path}: holds a render already (its render.json); a render goes to a new or empty "
                           "folder: name another, or remove this one to render it again")
-    outside_others("--out", folder / "render.json")
+    outside_others("--out", path)  # (the folder itself a render's: said above)
     if any(folder.iterdir()):
         raise OutputError(f"--out {path}: is not empty; name a new or empty folder (frames of two runs would mix)")
     for sub in ("frames", "masks", "depth"):

@@ -343,10 +343,13 @@ def _read_csv_points(path: Path, where: str) -> np.ndarray:
                 if not rows:
                     skipped += 1
                     if any(v.strip().lower().endswith("_m") for v in row):
+                        follow = row[0].strip() == "step" and "target_x_cm" in row
+                        made = ("'robot follow''s per-step table, whose set-points and tips are in m in the "
+                                "robot's base frame" if follow else
+                                "the set-points that 'robot export' writes in the robot's base frame")
                         raise ValueError(
-                            f"{where}: its header ({','.join(row)}) says metres, as the set-points that 'robot "
-                            "export' writes in the robot's base frame; a nozzle path is in the scene's frame, in cm "
-                            "(a run's JSON, or x,y,z rows in cm)") from None
+                            f"{where}: its header ({','.join(row)}) says metres, as {made}; a nozzle path is in the "
+                            "scene's frame, in cm (a run's JSON, or x,y,z rows in cm)") from None
                     continue  # a header
                 raise ValueError(f"{where}: row {row!r} is not numbers") from None
             if len(values) not in (3, 4):

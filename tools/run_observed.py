@@ -134,8 +134,9 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
             warnings.append(folder.size_note)
         render = folder.render or {}
         if render.get("interrupted"):  # its frames end early: said, not left to the skipped corrections to tell
-            phase = {"warmup": "the warm-up", "start": "the start-point search", "control": "control"}.get(
-                render.get("interrupted_in"), "?")
+            from .frames import INTERRUPTED_IN
+
+            phase = INTERRUPTED_IN.get(render.get("interrupted_in"), "?")
             present = folder.steps()
             warnings.append(f"{args.observe}: the render was interrupted (in {phase}, after {render.get('steps_done')} "
                             f"steps; render.json), so its frames end at step {present[-1] if present else '–'}")

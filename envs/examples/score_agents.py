@@ -20,7 +20,7 @@ import numpy as np
 
 from hemosuction.envs import PolicyAgent, SuctionEnv
 from hemosuction.envs.core import load_scene
-from hemosuction.mpc import POLICY_NAMES
+from hemosuction.mpc import POLICY_NAMES, PolicyError
 from hemosuction.mpc.episode import check_policy
 from hemosuction.scenes import SceneError
 
@@ -105,6 +105,12 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("score_agents: interrupted; the rows above are complete", file=sys.stderr)
         return 130
+    except PolicyError as exc:  # a plug-in that broke its contract or raised: its own frames, then its message
+        frames, _, message = exc.report().rpartition("\n")
+        if frames:
+            print(frames, file=sys.stderr)
+        print(f"score_agents: {message}; the rows above are complete", file=sys.stderr)
+        return 2
     return 0
 
 
