@@ -357,8 +357,12 @@ def test_a_journal_drops_only_a_last_line_cut_short_and_refuses_one_in_the_middl
         Journal(path, config)
     from hemosuction.tools.experiment import run_record_problem
 
-    record = json.loads(lines[0]) | {"policy": "mpc", "scene": "case1", "seed": 0, "remaining": [1.0, 0.5]}
+    record = json.loads(lines[0]) | {"policy": "mpc", "scene": "case1", "seed": 0, "remaining": [1.0, 0.5],
+                                     "tau50": 3, "tau90": None, "tau60": 5, "path_length": 1.0, "path_length_xz": 0.9,
+                                     "blood_at_t0": 40, "wall_time": {"control": 1.0}}
     assert run_record_problem(record) is None
+    short = {k: v for k, v in record.items() if k not in ("residual", "tau60")}  # fields deleted by hand
+    assert run_record_problem(short) == "it has no residual, tau60"
     for change, said in (({"residual": "abc"}, "its residual 'abc' is not a number"),
                          ({"seed": 1.5}, "its seed 1.5 is not an integer"), ({"tau50": "x"}, "its tau50 'x'"),
                          ({"remaining": [1, None]}, "its remaining is not a list of numbers")):

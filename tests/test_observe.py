@@ -125,6 +125,12 @@ def test_observing_an_interrupted_render_says_it_was(render, tmp_path, capsys):
     assert main(["run", "--observe", str(cut), "--correct-every", "5", "--json", str(out), *TINY]) == 2
     assert "is at a step this run corrects at (40, 45, 50, 55, …): the render was interrupted (in the warm-up, after " \
            "33 steps; render.json), before the first" in capsys.readouterr().err
+    for f in (cut / "frames").glob("frame_*.png"):  # one stopped before its first frame (--control-only)
+        f.unlink()
+    for timeout in ("0", "2"):  # whether or not the run would wait: no grabber adds to a render
+        assert main(["run", "--observe", str(cut), "--observe-timeout", timeout, "--json", str(out), *TINY]) == 2
+        assert "holds no frames: the render was interrupted (in the warm-up, after 33 steps; render.json) before it " \
+               "wrote one" in capsys.readouterr().err
 
 
 def test_a_frame_that_does_not_come_skips_its_correction(render, tmp_path):

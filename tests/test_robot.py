@@ -373,3 +373,13 @@ def test_cli_export_says_where_a_start_off_the_path_reaches_it(tmp_path, capsys)
                      str(tmp_path / "t.csv")]) == 0
         printed = capsys.readouterr().out
         assert ("--start lies" not in printed) if said is None else (said in printed), printed
+
+
+def test_robot_follows_table_is_no_nozzle_path(tmp_path):
+    """``robot follow``'s per-step CSV given as --run is refused as that table (it was said to be export's)."""
+    from hemosuction.tools.robot import FollowResult
+
+    table = tmp_path / "follow.csv"
+    table.write_text(",".join(FollowResult.HEADER) + "\n" + ",".join(["0"] * len(FollowResult.HEADER)) + "\n")
+    with pytest.raises(ValueError, match="says metres, as the per-step table that 'robot follow' writes"):
+        load_nozzle_path(table, name="--run")

@@ -503,11 +503,19 @@ def _with_new_physics_defaults(config: dict) -> dict:
     return config
 
 
+RUN_RECORD_NEEDS = ("policy", "seed", *METRICS, "remaining", "blood_at_t0", "wall_time")
+"""The fields of a run's record that the tables, sweeps and benchmarks read."""
+
+
 def run_record_problem(record: dict) -> str | None:
     """What is wrong with a run's record read back from a journal (``Journal(check=)``: table, sweep, benchmark), in
-    the fields the summaries read, or None. Fields a record of an earlier release lacks are not asked for."""
+    the fields the summaries read (``RUN_RECORD_NEEDS``: each must be there), or None."""
     def number(v) -> bool:
         return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+    absent = [name for name in RUN_RECORD_NEEDS if name not in record]
+    if absent:
+        return f"it has no {', '.join(absent)}"
 
     if not isinstance(record.get("policy"), str) or not isinstance(record.get("scene", ""), str):
         return "its policy or scene is not text"
@@ -517,6 +525,9 @@ def run_record_problem(record: dict) -> str | None:
     for name in ("residual", "path_length", "path_length_xz"):
         if record.get(name) is not None and not number(record[name]):
             return f"its {name} {record[name]!r} is not a number"
+    if record["blood_at_t0"] is not None and (not isinstance(record["blood_at_t0"], int)
+                                              or isinstance(record["blood_at_t0"], bool)):
+        return f"its blood_at_t0 {record['blood_at_t0']!r} is not a count"
     for name in ("tau50", "tau90", "tau60", "steps_in_tissue"):
         v = record.get(name)
         if v is not None and (not isinstance(v, int) or isinstance(v, bool)):

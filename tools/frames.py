@@ -135,6 +135,11 @@ class FrameFolder:
         all."""
         present = self.steps()
         others = sorted(p.name for p in self.frames.glob("frame_*.png"))
+        cut = self.render or {}
+        if not present and not others and cut.get("interrupted"):  # no grabber will add to a render's folder
+            raise ValueError(f"{self.frames}: holds no frames: the render was interrupted (in "
+                             f"{INTERRUPTED_IN.get(cut.get('interrupted_in'), '?')}, after {cut.get('steps_done')} "
+                             "steps; render.json) before it wrote one")
         if not present and not others and not waits:
             images = self.other_images()
             raise ValueError(f"{self.frames}: holds no frames (frame_SSSSS.png)"
@@ -146,7 +151,6 @@ class FrameFolder:
             raise ValueError(f"{self.frames}: its frames ({others[0]}, …) are not named frame_SSSSS.png with SSSSS the "
                              "simulation step in five digits")
         if present and not set(present) & set(wanted):
-            cut = self.render or {}
             why = (f"the render was interrupted (in {INTERRUPTED_IN.get(cut.get('interrupted_in'), '?')}, after "
                    f"{cut.get('steps_done')} steps; render.json), before the first" if cut.get("interrupted") else
                    "frames are numbered by the simulation step counted from the start of the warm-up")

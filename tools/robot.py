@@ -344,8 +344,8 @@ def _read_csv_points(path: Path, where: str) -> np.ndarray:
                     skipped += 1
                     if any(v.strip().lower().endswith("_m") for v in row):
                         follow = row[0].strip() == "step" and "target_x_cm" in row
-                        made = ("'robot follow''s per-step table, whose set-points and tips are in m in the "
-                                "robot's base frame" if follow else
+                        made = ("the per-step table that 'robot follow' writes, whose set-points and tips are in m "
+                                "in the robot's base frame" if follow else
                                 "the set-points that 'robot export' writes in the robot's base frame")
                         raise ValueError(
                             f"{where}: its header ({','.join(row)}) says metres, as {made}; a nozzle path is in the "
