@@ -429,3 +429,20 @@ def test_the_rate_after_50_steps_is_the_last_update_at_or_before_it():
     assert tw.rate_after(record) == 1.4
     assert tw.rate_after({**record, "remaining": [1.0] * 41}) is None  # a run shorter than 50 steps
     assert tw.rate_after({**record, "rate_estimates": []}) is None
+
+
+def test_a_twin_journal_refuses_a_record_its_table_cannot_read(tmp_path):
+    """A twin record spoiled by hand (a field deleted, a residual not a number) was read into a traceback later; the
+    journal refuses it, naming the line and what is wrong. A whole record passes."""
+    from hemosuction.tools.experiment import JournalError
+
+    record = {"key": "open/seed0", "mode": "open", "seed": 0, "residual": 0.2, "tau50": 30, "tau90": None,
+              "rate_estimates": [], "true_rate": 1.5, "image_error": [0.4], "wall_time": {"control": 1.0},
+              "corrections": []}
+    assert tw.twin_record_problem(record) is None
+    config = {"kind": "twin"}
+    for spoiled, said in (({k: v for k, v in record.items() if k != "residual"}, "it has no residual"),
+                          (record | {"residual": "abc"}, "its residual 'abc' is not a number")):
+        (tmp_path / "twin.jsonl").write_text(json.dumps(spoiled) + "\n")
+        with pytest.raises(JournalError, match=f"twin.jsonl: line 1 is no record \\({said}"):
+            tw.open_journal(tmp_path, config)

@@ -26,8 +26,38 @@ def twin_config(scene_ref: str, settings: dict, device: str, twin, policy: str, 
     return config
 
 
+TWIN_RECORD_NEEDS = ("mode", "seed", "residual", "tau50", "tau90", "rate_estimates", "true_rate", "image_error",
+                     "wall_time", "corrections")
+"""The fields of a twin run's record that its table reads."""
+
+
+def twin_record_problem(record: dict) -> str | None:
+    """What is wrong with a twin run's record read back from its journal (``Journal(check=)``), in the fields its
+    table reads (``TWIN_RECORD_NEEDS``), or None."""
+    def number(v) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+
+    absent = [name for name in TWIN_RECORD_NEEDS if name not in record]
+    if absent:
+        return f"it has no {', '.join(absent)}"
+    if not isinstance(record["mode"], str):
+        return f"its mode {record['mode']!r} is not text"
+    if not isinstance(record["seed"], int) or isinstance(record["seed"], bool):
+        return f"its seed {record['seed']!r} is not an integer"
+    if record["residual"] is not None and not number(record["residual"]):
+        return f"its residual {record['residual']!r} is not a number"
+    for name in ("rate_estimates", "image_error"):
+        if not isinstance(record[name], list) or not all(number(v) for v in record[name]):
+            return f"its {name} is not a list of numbers"
+    if not isinstance(record["wall_time"], dict) or not all(number(v) for v in record["wall_time"].values()):
+        return "its wall_time is not an object of numbers"
+    if not isinstance(record["corrections"], list) or not all(isinstance(c, dict) for c in record["corrections"]):
+        return "its corrections are not a list of objects"
+    return None
+
+
 def open_journal(out: Path, config: dict) -> Journal:
-    return Journal(Path(out) / "twin.jsonl", config)
+    return Journal(Path(out) / "twin.jsonl", config, check=twin_record_problem)
 
 
 def run_key(mode: str, seed: int) -> str:
