@@ -220,8 +220,12 @@ def _import_plugin(name: str, flag: str | None):
     except Exception as exc:  # noqa: BLE001 - ImportError, or whatever the module raises on import
         hint = ""
         if isinstance(exc, ModuleNotFoundError) and exc.name == module_name.split(".")[0]:
-            hint = ("; its folder must be on PYTHONPATH (e.g. PYTHONPATH=/path/to/folder), which the current folder "
-                    "is not for the hemosuction command")
+            import os
+            import sys
+
+            here = "" in sys.path or os.getcwd() in sys.path  # python -m puts the current folder there; a script not
+            hint = ("; its folder must be on PYTHONPATH (e.g. PYTHONPATH=/path/to/folder)"
+                    + ("" if here else ", which the current folder is not for the hemosuction command"))
         raise PolicyError(f"{_named(name, flag)}: cannot import module {module_name!r} "
                           f"({type(exc).__name__}: {exc}){hint}") from None
     if not hasattr(module, attr):

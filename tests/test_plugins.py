@@ -83,3 +83,22 @@ def test_failure_text_keeps_different_errors_apart():
                         {"a": "run A"})
     assert text.splitlines() == ["  2 runs failed the same way: run A, c:", "    Traceback", "    ValueError: x",
                                  "  b failed:", "    ValueError: y"]
+
+
+def test_the_import_hint_speaks_of_the_current_folder_only_where_it_is_not_on_the_path(monkeypatch, tmp_path):
+    """A plug-in that does not import is told its folder must be on PYTHONPATH, "which the current folder is not" only
+    where that is so (the hemosuction command); under ``python -m`` the current folder is on the path, and the hint
+    said otherwise."""
+    import sys
+
+    from hemosuction.mpc import PolicyError
+    from hemosuction.mpc.episode import check_policy
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", str(tmp_path))])
+    with pytest.raises(PolicyError, match="which the current folder is not for the hemosuction command"):
+        check_policy("no_such_module_xq:P", "--policy")
+    monkeypatch.setattr(sys, "path", ["", *sys.path])
+    with pytest.raises(PolicyError) as info:
+        check_policy("no_such_module_xq:P", "--policy")
+    assert "on PYTHONPATH" in str(info.value) and "current folder" not in str(info.value)
