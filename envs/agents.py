@@ -12,9 +12,9 @@
 The MPC is model-based: it plans on the env's own simulation (its state and model, ``env.unwrapped.worlds``), as
 ``hemosuction run`` does, so an episode through the env is ``mpc.Episode``'s episode step for step. The action is
 the policy's target less the nozzle's position; the agent also tells the env the target itself (``intend``), which a
-float32 action cannot hold exactly, so the nozzle goes where ``hemosuction run`` puts it, to the bit. On a ``SuctionVectorEnv`` one agent acts for every world (the MPC
-batched over them, world w's Algorithm 3 seeded ``seed + w``); after an autoreset, call ``begin`` again for a
-fresh start (the MPC's plan is per episode).
+float32 action cannot hold exactly, so the nozzle goes where ``hemosuction run`` puts it, to the bit. On a
+``SuctionVectorEnv`` one agent acts for every world (the MPC batched over them, world w's Algorithm 3 seeded
+``seed + w``); after an autoreset, call ``begin`` again for a fresh start (the MPC's plan is per episode).
 """
 
 from __future__ import annotations

@@ -507,12 +507,15 @@ RUN_RECORD_NEEDS = ("policy", "seed", *METRICS, "remaining", "blood_at_t0", "wal
 """The fields of a run's record that the tables, sweeps and benchmarks read."""
 
 
+def finite_number(v) -> bool:
+    """Whether a value read back from JSON is a finite number (not a bool, a text or null)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
 def run_record_problem(record: dict) -> str | None:
     """What is wrong with a run's record read back from a journal (``Journal(check=)``: table, sweep, benchmark), in
     the fields the summaries read (``RUN_RECORD_NEEDS``: each must be there), or None."""
-    def number(v) -> bool:
-        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
+    number = finite_number
     absent = [name for name in RUN_RECORD_NEEDS if name not in record]
     if absent:
         return f"it has no {', '.join(absent)}"
@@ -600,7 +603,8 @@ class Journal:
                     self.dropped += 1
                     continue
                 raise JournalError(
-                    f"{self.path}: line {i + 1} is no record ({problem}: {line[:60]!r}{'…' if len(line) > 60 else ''}); "
+                    f"{self.path}: line {i + 1} is no record ({problem}: {line[:60]!r}"
+                    f"{'…' if len(line) > 60 else ''}); "
                     "a run killed while writing leaves only its last line cut short, with no end of line, so this "
                     "one was changed by hand or by another program: mend it or remove it (its run is then made "
                     "again)")
@@ -944,7 +948,8 @@ def stderr(message: str) -> None:
 __all__ = [
     "BACKENDS", "BackendError", "HEATMAPS", "Journal", "JournalError", "METRICS", "POLICY_LABELS", "Progress",
     "RECORD_KEYS", "RunSpec", "SWEEP_SCENE", "applicable_policies", "check_backend", "comparable", "ensure_warp",
-    "execute", "failure_text", "format_table", "journal_config", "parse_points", "point_summary", "report_line",
-    "run_journaled", "run_policy", "run_record_problem", "run_spec", "summarize", "summarize_table", "sweep_scene", "sweep_specs",
+    "execute", "failure_text", "finite_number", "format_table", "journal_config", "parse_points", "point_summary",
+    "report_line", "run_journaled", "run_policy", "run_record_problem", "run_spec", "summarize", "summarize_table",
+    "sweep_scene", "sweep_specs",
     "table_specs", "where_runs", "write_sweep", "write_table", "write_table_csv",
 ]

@@ -154,8 +154,8 @@ class FrameFolder:
             why = (f"the render was interrupted (in {INTERRUPTED_IN.get(cut.get('interrupted_in'), '?')}, after "
                    f"{cut.get('steps_done')} steps; render.json), before the first" if cut.get("interrupted") else
                    "frames are numbered by the simulation step counted from the start of the warm-up")
-            raise ValueError(f"{self.frames}: none of its {len(present)} frames (steps {present[0]}–{present[-1]}) is at "
-                             f"a step this run corrects at ({', '.join(map(str, wanted[:4]))}, …): {why}")
+            raise ValueError(f"{self.frames}: none of its {len(present)} frames (steps {present[0]}–{present[-1]}) "
+                             f"is at a step this run corrects at ({', '.join(map(str, wanted[:4]))}, …): {why}")
 
     def other_images(self) -> list[str]:
         """Images in the frames' folder that are not PNG (frames are read as PNG only)."""

@@ -70,8 +70,8 @@ class OutputPaths:
             origin = stage_origin(checked)
             keep = "it is not replaced: remove it first, or choose another name"
             if origin is None:
-                raise OutputError(f"{flag} {path}: exists and is not a stage that hemosuction wrote (one of your own?); "
-                                  f"{keep}")
+                raise OutputError(f"{flag} {path}: exists and is not a stage that hemosuction wrote (one of your "
+                                  f"own?); {keep}")
             if origin == "edited":
                 raise OutputError(f"{flag} {path}: hemosuction wrote this stage, but it has been edited since (its "
                                   f"content no longer matches what was written); {keep}")
@@ -394,5 +394,5 @@ class PointsWriter:
         return self.path
 
 
-__all__ = ["ORIGINS", "USD_SUFFIXES", "WRITTEN_BY_US", "OutputError", "OutputPaths", "PointsWriter", "atomic_path", "jsonable", "stage_origin", "temporary_path",
-           "write_csv", "write_json", "written_by_hemosuction"]
+__all__ = ["ORIGINS", "USD_SUFFIXES", "WRITTEN_BY_US", "OutputError", "OutputPaths", "PointsWriter", "atomic_path",
+           "jsonable", "stage_origin", "temporary_path", "write_csv", "write_json", "written_by_hemosuction"]

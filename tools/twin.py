@@ -34,8 +34,7 @@ TWIN_RECORD_NEEDS = ("mode", "seed", "residual", "tau50", "tau90", "rate_estimat
 def twin_record_problem(record: dict) -> str | None:
     """What is wrong with a twin run's record read back from its journal (``Journal(check=)``), in the fields its
     table reads (``TWIN_RECORD_NEEDS``), or None."""
-    def number(v) -> bool:
-        return isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+    from .experiment import finite_number as number
 
     absent = [name for name in TWIN_RECORD_NEEDS if name not in record]
     if absent:
