@@ -418,6 +418,17 @@ def test_the_example_scores_agents_through_the_api(capsys):
     assert "Traceback" not in err
 
 
+def test_the_example_starts_warp_quietly_and_refuses_a_device_it_lacks():
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "hemosuction.envs.examples.score_agents", "--device", "cuda:7"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 2 and out.stdout == ""  # no Warp banner, no table header before the refusal
+    assert "score_agents: error: --device 'cuda:7' is not available here" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
 def test_randomization_draws_a_procedural_cavity_per_reset():
     r = envs.Randomization(cavity_kinds=["channel", "pools"])
     env = envs.SuctionEnv(randomization=r, warmup=30, max_steps=3)

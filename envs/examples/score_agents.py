@@ -23,6 +23,7 @@ from hemosuction.envs.core import load_scene
 from hemosuction.mpc import POLICY_NAMES, PolicyError
 from hemosuction.mpc.episode import check_policy
 from hemosuction.scenes import SceneError
+from hemosuction.tools.warp_setup import init_warp
 
 
 class _Help(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
@@ -87,6 +88,10 @@ def main(argv=None) -> int:
     p.add_argument("--lookahead", type=_count(1), default=20, help="Algorithm 3 look-ahead steps (paper 100)")
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu or cuda:0 (default: Warp's)")
     args = p.parse_args(argv)
+    try:  # Warp without its banner, and an unknown device refused before anything is built
+        init_warp(args.device)
+    except SystemExit as exc:
+        p.error(str(exc).removeprefix("hemosuction: "))
     unknown = [a for a in args.agents if a != "random" and a not in POLICY_NAMES and ":" not in a]
     if unknown:
         p.error(f"argument --agents: unknown {', '.join(unknown)}; choose from random, {', '.join(POLICY_NAMES)}, "
