@@ -91,7 +91,7 @@ def test_identify_records_the_adhesion_estimates(runs):
     assert summary["identify"]["adhesion_estimate"]["mean"] == r.adhesion_estimates[-1]
     assert summary["identify"]["true_adhesion"] == 1500.0 and summary["masks"]["adhesion_estimate"]["n"] == 0
     table = tw.format_twin(summary, "t")
-    assert f"{r.adhesion_estimates[-1]:.0f} ± 0 (true 1500)" in table and "adhesion [cm/s²]" in table
+    assert f"| {r.adhesion_estimates[-1]:.0f} (true 1500) |" in table and "adhesion [cm/s²]" in table
 
 
 def test_the_replay_at_the_estimate_is_the_controllers_own_simulation(case1):
@@ -379,7 +379,9 @@ def test_summary_reports_the_gap_closed():
     one = [dict(base, mode=m, seed=0, residual=r) for m, r in (("oracle", 0.1), ("open", 0.5), ("masks", 0.2))]
     s = tw.summarise(one, ["oracle", "open", "masks"])
     assert s["masks"]["gap_closed"] is None and s["masks"]["one_seed"]
-    assert "| – (one seed: no spread to judge the gap by) |" in tw.format_twin(s, "t")
+    table = tw.format_twin(s, "t")
+    assert "| – (one seed: no spread to judge the gap by) |" in table
+    assert "| (c) correction from frames | 20.0 | 10 | – |" in table and "± 0.0" not in table  # no spread of one
     paired = tw.summarise(one, ["oracle", "open", "masks"], paired=True)
     assert paired["masks"]["gap_closed"] is None and "one seed" in tw.format_twin(paired, "t")
     records = one + [dict(r, seed=1, residual=r["residual"] + 0.02) for r in one]

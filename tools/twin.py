@@ -160,7 +160,9 @@ def summarise(records: list[dict], modes: list[str], *, paired: bool = False) ->
 def _cell(stat: dict, scale: float = 1.0, digits: int = 1) -> str:
     if stat["mean"] is None:
         return "–"
-    text = f"{stat['mean'] * scale:.{digits}f} ± {stat['std'] * scale:.{digits}f}"
+    text = f"{stat['mean'] * scale:.{digits}f}"
+    if stat["n"] > 1:  # one value has no spread: no "± 0.0", as the experiments' tables print it
+        text += f" ± {stat['std'] * scale:.{digits}f}"
     return text + (f" ({stat['n']}/{stat['of']})" if stat["n"] < stat["of"] else "")
 
 
