@@ -56,6 +56,7 @@ class BlockModel:
     domain_hi: wp.vec3
     wall_friction: float  # μ of the walls
     smooth_normals: int  # 1: SimParams.wall_normals = 'smooth'
+    wall_pushes: int  # SimParams.wall_pushes
     grid_origin: wp.vec3  # the neighbour grid's origin [cm]
     inv_cell: float  # 1 / its cell side [1/cm]
     dims: wp.vec3i  # its cells along each axis (a world's block of the table)
@@ -162,7 +163,8 @@ def step_world_in_block(
         status[i] = s
         particle_x_pred_out[i] = predicted_position(model.gravity, dt, x, v, s)
         trace_wall_contacts(model.sdf, model.wall_origin, model.wall_cell, model.particle_radius, model.domain_lo,
-                            model.domain_hi, model.wall_friction, model.smooth_normals, particle_x_emit_out,
+                            model.domain_hi, model.wall_friction, model.smooth_normals, model.wall_pushes,
+                            particle_x_emit_out,
                             particle_x_pred_out, status, contact_kind_first_out, contact_normal_first_out,
                             contact_point_first_out, particle_x_bound_out, i)
         i += threads
@@ -248,7 +250,8 @@ def step_world_in_block(
                                              model.gate_half_extent, model.gate_width, model.gate_height_offset)
             particle_x_suction_out[i] = x
         trace_wall_contacts(model.sdf, model.wall_origin, model.wall_cell, model.particle_radius, model.domain_lo,
-                            model.domain_hi, model.wall_friction, model.smooth_normals, particle_x_emit_out, x_last,
+                            model.domain_hi, model.wall_friction, model.smooth_normals, model.wall_pushes,
+                            particle_x_emit_out, x_last,
                             status, contact_kind_last_out, contact_normal_last_out, contact_point_last_out,
                             particle_x_final_out, i)
         xn, vn, sn = updated_particle(dt, model.max_speed, model.y_goal, particle_x_emit_out[i],

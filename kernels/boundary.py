@@ -53,8 +53,9 @@ CONTACT_OUTSIDE = wp.constant(2)
 """Outside but closer than the radius to this face: out along the direction from its closest point."""
 CONTACT_INSIDE = wp.constant(3)
 """Inside the solid, nearest to this face: out through its closest point."""
-CONTACT_SLOTS = wp.constant(3)
-"""Projections per particle and boundary pass: the crossed face, then up to two closest faces (concave corners)."""
+CONTACT_SLOTS = wp.constant(5)
+"""Projections per particle and boundary pass: the crossed face, then up to four pushes out of the closest face
+(``SimParams.wall_pushes``, 2 by default: a concave edge; 3–4: a corner where three faces meet)."""
 
 
 # One projection onto a contact face found by ``find_contacts``; differentiable in x (the face is a constant).
@@ -86,19 +87,25 @@ def project_onto_contact(
     return cp + n * radius
 
 
-# The domain box [domain_lo + r, domain_hi − r] a particle of radius r must stay in.
+# The domain box [domain_lo + r, domain_hi − r] a particle of radius r must stay in. A position that is not finite
+# (a step that blew up) is left as it is: clamped, a NaN or inf would become a corner of the box, and the particle
+# would live on there (inside the tissue, as often as not) instead of being counted lost by ``updated_particle``.
 @wp.func(module=MODULE)
 def clamp_into_domain(y: wp.vec3, domain_lo: wp.vec3, domain_hi: wp.vec3, radius: float) -> wp.vec3:
     lo = domain_lo + wp.vec3(radius)
     hi = domain_hi - wp.vec3(radius)
-    return wp.vec3(wp.clamp(y[0], lo[0], hi[0]), wp.clamp(y[1], lo[1], hi[1]), wp.clamp(y[2], lo[2], hi[2]))
+    c = wp.vec3(wp.clamp(y[0], lo[0], hi[0]), wp.clamp(y[1], lo[1], hi[1]), wp.clamp(y[2], lo[2], hi[2]))
+    if not (wp.isfinite(y[0]) and wp.isfinite(y[1]) and wp.isfinite(y[2])):
+        c = y
+    return c
 
 
 # computeBoundaryCollision, the discrete part (not differentiable, like the neighbour search): which faces each
 # particle is projected onto. The face a particle crossed on its way from ``particle_x_prev_in`` (where it started
 # the step, outside the solid) is found by a ray, so that a fast particle cannot tunnel through a thin wall; then
-# the closest face within ``query_distance`` if the particle is inside the solid or closer than its radius, twice
-# (for concave corners). The sign test needs a watertight solid (DESIGN §4 rule 4). The projected positions, clamped
+# the closest face within ``query_distance`` if the particle is inside the solid or closer than its radius, up to
+# ``wall_pushes`` times (``SimParams.wall_pushes``: 2 for a concave edge, more for a corner of three faces). The sign
+# test needs a watertight solid (DESIGN §4 rule 4). The projected positions, clamped
 # into the domain box, are written too: they are ``apply_contacts``'s output, bit for bit (the same projections in
 # the same order), so the forward pass needs no second launch; the tape runs ``apply_contacts``'s adjoint.
 @wp.kernel(module=DISCRETE_MODULE)
@@ -113,6 +120,7 @@ def find_contacts(
     query_distance: float,
     domain_lo: wp.vec3,
     domain_hi: wp.vec3,
+    wall_pushes: int,
     # State in:
     particle_x_prev_in: wp.array(dtype=wp.vec3),
     particle_x_in: wp.array(dtype=wp.vec3),
@@ -140,7 +148,7 @@ def find_contacts(
                 contact_kind_out[i, 0] = CONTACT_CROSSED
                 y = project_onto_contact(mesh_points, mesh_indices, ray.face, CONTACT_CROSSED, y, particle_radius)
     slot = int(1)
-    for _round in range(2):
+    for _round in range(wall_pushes):
         if slot == _round + 1:
             q = wp.mesh_query_point_sign_normal(mesh, y, query_distance)
             if q.result:
@@ -452,8 +460,9 @@ def refine_wall_sdf(
 # computeBoundaryCollision on the distance grid, the discrete part: which projections a particle gets. A particle
 # that started the step outside the solid is traced along its path (sphere tracing: steps of φ); if the path reaches
 # the surface, it crossed there, and goes onto the tangent plane at that point plus the radius, so a fast particle
-# cannot tunnel through a thin wall. Then, twice (concave corners), a particle with φ < r is pushed along ∇φ to φ = r
-# (the normal of ``wall_normal_direction``: ``smooth_normals`` = 1 for ``SimParams.wall_normals = "smooth"``).
+# cannot tunnel through a thin wall. Then, up to ``wall_pushes`` times (``SimParams.wall_pushes``: 2 for a concave
+# edge, 3–4 for a corner of three faces), a particle with φ < r is pushed along ∇φ to φ = r (the normal of
+# ``wall_normal_direction``: ``smooth_normals`` = 1 for ``SimParams.wall_normals = "smooth"``).
 # With ``wall_friction`` μ > 0, each projection is followed by contact friction (``wall_contact_friction``, Macklin et
 # al. 2014 §6.1: the tangential displacement over the step, from ``particle_x_prev_in``, is cancelled or shortened by
 # μ times the penetration removed); μ = 0 skips it (the arithmetic of the frictionless walls, bit for bit).
@@ -468,6 +477,7 @@ def trace_wall_contacts(
     domain_hi: wp.vec3,
     wall_friction: float,
     smooth_normals: int,
+    wall_pushes: int,
     particle_x_prev_in: wp.array(dtype=wp.vec3),
     particle_x_in: wp.array(dtype=wp.vec3),
     particle_status_in: wp.array(dtype=int),
@@ -515,7 +525,7 @@ def trace_wall_contacts(
             t = t + d
             steps += 1
     pushed = int(1)  # a push that did not happen leaves y where it was, and the next would find the same: none
-    for k in range(1, CONTACT_SLOTS):
+    for k in range(1, 1 + wall_pushes):
         # φ(y), and with the cell normals its gradient from the same corners; a push moves y by (r − φ(y)) n, as
         # ``project_onto_wall`` does (the same arithmetic, with the φ(y) just read)
         if pushed != 0:
@@ -558,6 +568,7 @@ def find_wall_contacts(
     domain_hi: wp.vec3,
     wall_friction: float,
     smooth_normals: int,
+    wall_pushes: int,
     # State in:
     particle_x_prev_in: wp.array(dtype=wp.vec3),
     particle_x_in: wp.array(dtype=wp.vec3),
@@ -570,7 +581,7 @@ def find_wall_contacts(
 ):
     i = first + wp.tid()
     trace_wall_contacts(sdf, origin, cell, particle_radius, domain_lo, domain_hi, wall_friction, smooth_normals,
-                        particle_x_prev_in, particle_x_in, particle_status_in, contact_kind_out, contact_normal_out,
+                        wall_pushes, particle_x_prev_in, particle_x_in, particle_status_in, contact_kind_out, contact_normal_out,
                         contact_point_out, particle_x_out, i)
 
 

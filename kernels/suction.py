@@ -1,7 +1,9 @@
 """The suction model of the paper, §III-B: a Gaussian lift along ŷ and a pull toward the nozzle.
 
 Δu_i = K · exp(−dx² / (2σx²) − dz² / (2σz²)) / (2π σx σz)                 (paper eq. 3)
-Δp_i = (x_e − x_i) / |x_e − x_i| · a / (|x_e − x_i|² + d)                   (paper eq. 4; a = 1 in the paper)
+Δp_i = (x_e − x_i) / |x_e − x_i| · a / (|x_e − x_i|² + d)                   (paper eq. 4)
+
+The paper's eq. 4 has a = 1; the authors' code, and the default here (``SuctionParams.pull_strength``), a = 4.
 
 Both are switched on near the tool only, by smooth logistic gates (as the authors' code does): a box in x and z
 around the nozzle and a height gate that opens above the nozzle tip minus an offset.

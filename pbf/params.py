@@ -9,6 +9,8 @@ import math
 import numbers
 from dataclasses import asdict, dataclass, field
 
+import numpy as np
+
 
 @dataclass(kw_only=True)
 class SimParams:
@@ -118,6 +120,17 @@ class SimParams:
     the particles' positions (for gradient-based identification, ``mpc.AdhesionEstimator``). The tape treats a
     contact's normal as a constant either way. ``"smooth"`` changes the forward simulation (each normal within
     O(cell²) of the other's where the wall is smooth), so the results of ``docs/RESULTS.md`` are ``"cell"``'s."""
+    wall_pushes: int = 2
+    """Pushes out of the tissue per boundary pass, after the crossing (kernels/boundary.py; the grid and the mesh
+    walls alike), each of a particle still closer than its radius to the nearest wall, out along that wall's normal;
+    a pass stops pushing once none is needed, so more cost only where they act. 2 (the default, the physics every
+    result of ``docs/RESULTS.md`` was measured with) holds a particle off both faces of a concave edge. Where three
+    faces meet square (a floor and two walls: a box-shaped basin's corners, a step's foot against a wall) a deep
+    pool presses a particle into the corner, and 2 pushes leave it up to 0.15 cm inside its radius of the third face,
+    jittering at 5–20 cm/s for ever (on the grid; ``tests/test_solver.py``); 3 stops the jitter, 4 also holds it a
+    radius off all three faces. More than 2 changes the forward simulation wherever a third push fires (case1's MPC
+    episode of the Quickstart with 4: residual 3.0 → 5.0 %, a chaotic flow within the seeds' spread), so it is not
+    the default until ``docs/RESULTS.md`` is re-run with it. 1 to 4."""
     suction_each_iteration: bool = False
     """Apply the suction inside every solver iteration, as Alg. 1 prints it (default: once per step after the
     iterations, as the authors' code did; it produced the published numbers)."""
@@ -127,6 +140,17 @@ class SimParams:
             value = getattr(self, name)
             if f.type in ("float", "int") and (isinstance(value, bool) or not isinstance(value, numbers.Real)):
                 raise ValueError(f"SimParams.{name} = {value!r} must be a number")
+            if f.type == "int" and not float(value).is_integer():  # a count: 2.5 iterations is no setting
+                raise ValueError(f"SimParams.{name} = {value!r} must be a whole number")
+            if f.type == "int":
+                setattr(self, name, int(value))
+            if f.type == "bool" and not isinstance(value, (bool, np.bool_)):  # "no" would count as True
+                raise ValueError(f"SimParams.{name} = {value!r} must be True or False")
+        gravity = tuple(self.gravity) if isinstance(self.gravity, (tuple, list, np.ndarray)) else ()
+        if len(gravity) != 3 or not all(isinstance(g, numbers.Real) and not isinstance(g, bool) and math.isfinite(g)
+                                        for g in gravity):
+            raise ValueError(f"SimParams.gravity = {self.gravity!r} must be three finite numbers [cm/s²]")
+        self.gravity = tuple(float(g) for g in gravity)
         checks = {
             "dt": self.dt > 0,
             "iterations": self.iterations >= 0,
@@ -139,16 +163,19 @@ class SimParams:
             "particle_mass": self.particle_mass > 0,
             "rest_spacing": 0 < self.rest_spacing < self.kernel_radius,
             "relaxation": self.relaxation >= 0,
+            "scorr_k": self.scorr_k >= 0,
+            "scorr_dq": 0 <= self.scorr_dq < 1,
+            "scorr_n": self.scorr_n > 0,
+            "xsph_viscosity": 0 <= self.xsph_viscosity <= 1,
+            "vorticity_epsilon": self.vorticity_epsilon >= 0,
             "max_speed": self.max_speed > 0,
             "boundary_query_distance": self.boundary_query_distance > self.particle_radius,
             "wall_cell": 0 < self.wall_cell <= self.particle_radius,
             "cohesion": self.cohesion >= 0,
             "adhesion": self.adhesion >= 0,
             "wall_friction": self.wall_friction >= 0,
+            "wall_pushes": 1 <= self.wall_pushes <= 4,
         }
-        if not float(self.step_block).is_integer():
-            raise ValueError(f"SimParams.step_block = {self.step_block!r} must be a whole number of threads")
-        self.step_block = int(self.step_block)
         if self.wall_normals not in ("cell", "smooth"):
             raise ValueError(f"SimParams.wall_normals = {self.wall_normals!r} must be 'cell' or 'smooth'")
         if self.walls not in ("auto", "sdf", "mesh"):
@@ -168,7 +195,11 @@ class SimParams:
                              f"{self.particle_radius:g} >= {self.kernel_radius:g} cm)")
         ranges = {"wall_cell": f"(0, particle_radius = {self.particle_radius:g}] cm", "cohesion": "[0, ∞)",
                   "adhesion": "[0, ∞) cm/s²", "wall_friction": "[0, ∞)",
-                  "neighbor_skin": f"[0, kernel_radius = {self.kernel_radius:g}] cm", "step_block": "[0, 1024]"}
+                  "neighbor_skin": f"[0, kernel_radius = {self.kernel_radius:g}] cm", "step_block": "[0, 1024]",
+                  "scorr_k": "[0, ∞)",
+                  "scorr_dq": "[0, 1): a fraction of h; at 1, W(Δq) = 0 and s_corr divides by it",
+                  "scorr_n": "(0, ∞)", "xsph_viscosity": "[0, 1] (a blend toward the neighbours' velocity)",
+                  "vorticity_epsilon": "[0, ∞)", "wall_pushes": "1, 2, 3 or 4"}
         for name, ok in checks.items():
             value = getattr(self, name)
             if not ok or (isinstance(value, float) and not math.isfinite(value)):
@@ -208,11 +239,11 @@ class SuctionParams:
     """A particle lifted to this height is removed [cm] (the paper writes 10; the authors' code used 9)."""
 
     def __post_init__(self) -> None:
-        for name in ("strength", "sigma_x", "sigma_z", "pull_softening", "gate_width"):
+        for name in ("strength", "sigma_x", "sigma_z", "pull_softening", "gate_width", "gate_half_extent"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"SuctionParams.{name} = {value!r} must be finite and > 0")
-        for name in ("pull_strength", "gate_half_extent", "gate_height_offset", "y_goal"):
+        for name in ("pull_strength", "gate_height_offset", "y_goal"):
             value = getattr(self, name)
             if not math.isfinite(value):
                 raise ValueError(f"SuctionParams.{name} = {value!r} must be finite")

@@ -327,12 +327,12 @@ class SolverPBF:
             g = m.walls
             walls = [g.sdf, wp.vec3(*g.origin), g.cell, p.particle_radius, lo, hi, p.wall_friction,
                      int(p.wall_normals == "smooth")]
-            find, find_inputs = K.find_wall_contacts, [0, *walls, x_prev, x_in, status]
+            find, find_inputs = K.find_wall_contacts, [0, *walls, p.wall_pushes, x_prev, x_in, status]
             apply, inputs = K.apply_wall_contacts, [*walls, x_prev, x_in, status, *contacts]
         else:
             find = K.find_contacts
             find_inputs = [0, m.mesh.id, m.mesh_points, m.mesh_indices, p.particle_radius, p.boundary_query_distance,
-                           lo, hi, x_prev, x_in, status]
+                           lo, hi, p.wall_pushes, x_prev, x_in, status]
             apply, inputs = K.apply_contacts, [m.mesh_points, m.mesh_indices, p.particle_radius, lo, hi, x_in,
                                                status, *contacts]
         self._launch(find, find_inputs, [*contacts, x_out], False)
@@ -585,6 +585,7 @@ class SolverPBF:
             b.particle_radius = p.particle_radius
             b.domain_lo, b.domain_hi = wp.vec3(*m.domain_min), wp.vec3(*m.domain_max)
             b.wall_friction, b.smooth_normals = p.wall_friction, int(p.wall_normals == "smooth")
+            b.wall_pushes = p.wall_pushes
             b.grid_origin, b.inv_cell, b.dims, b.search_radius = nb.origin, nb.inv_cell, nb.dims, nb.search_radius
             b.kernel_radius, b.particle_mass, b.rest_density = p.kernel_radius, p.particle_mass, m.rest_density
             b.self_weight, b.relaxation = 1.0 if p.self_density else 0.0, p.relaxation

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import numbers
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,6 +29,12 @@ def solid_hash(vertices, triangles) -> str:
     digest.update(np.ascontiguousarray(np.asarray(vertices).reshape(-1, 3), dtype="<f4").tobytes())
     digest.update(np.ascontiguousarray(np.asarray(triangles).reshape(-1, 3), dtype="<i4").tobytes())
     return digest.hexdigest()[:12]
+
+
+def _whole(value) -> bool:
+    """A count: a real number without a fraction (240.7 particles is no setting; not a bool, not a string)."""
+    return (isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+            and float(value).is_integer())
 
 
 @dataclass(kw_only=True)
@@ -65,13 +72,15 @@ class EmitterSpec:
             and float(np.linalg.norm(self.direction)) >= 1e-9,
             "rate": math.isfinite(self.rate) and self.rate > 0,
             "speed": math.isfinite(self.speed) and self.speed >= 0,
-            "max_particles": int(self.max_particles) >= 1,
+            "max_particles": _whole(self.max_particles) and self.max_particles >= 1,
             "width": math.isfinite(self.width) and self.width >= 0,
-            "count_across": int(self.count_across) >= 1,
+            "count_across": _whole(self.count_across) and self.count_across >= 1,
         }
         for name, ok in checks.items():
             if not ok:
-                raise ValueError(f"EmitterSpec.{name} = {getattr(self, name)!r} is out of range")
+                whole = " (a whole number >= 1)" if name in ("max_particles", "count_across") else ""
+                raise ValueError(f"EmitterSpec.{name} = {getattr(self, name)!r} is out of range{whole}")
+        self.max_particles, self.count_across = int(self.max_particles), int(self.count_across)
 
     @property
     def period(self) -> float:

@@ -257,7 +257,7 @@ def contacts(slab, x_prev, x, st=None, box=(-10.0, 10.0)):
     face = wp.full((n, K.CONTACT_SLOTS), -7, dtype=int)
     kind = wp.full((n, K.CONTACT_SLOTS), -7, dtype=int)
     out = nan_vec3(n, requires_grad=False)
-    wp.launch(K.find_contacts, n, inputs=[0, mesh.id, points, indices, 0.3, 1.0, wp.vec3(box[0]), wp.vec3(box[1]),
+    wp.launch(K.find_contacts, n, inputs=[0, mesh.id, points, indices, 0.3, 1.0, wp.vec3(box[0]), wp.vec3(box[1]), 2,
                                           vec3(x_prev, False), vec3(x, False), status(n) if st is None else st],
               outputs=[face, kind, out])
     contacts.positions = out.numpy()
@@ -333,7 +333,7 @@ def wall_contacts(grid, x_prev, x, st=None, box=(-10.0, 10.0), friction=0.0, smo
     normal = wp.full((n, K.CONTACT_SLOTS), wp.vec3(7.0), dtype=wp.vec3)
     point = wp.full(n, wp.vec3(7.0), dtype=wp.vec3)
     out = nan_vec3(n, requires_grad=False)
-    wp.launch(K.find_wall_contacts, n, inputs=[0, *wall_model(grid, box, friction, smooth), vec3(x_prev, False),
+    wp.launch(K.find_wall_contacts, n, inputs=[0, *wall_model(grid, box, friction, smooth), 2, vec3(x_prev, False),
                                                vec3(x, False), status(n) if st is None else st],
               outputs=[kind, normal, point, out])
     wall_contacts.positions = out.numpy()

@@ -1235,3 +1235,16 @@ def test_a_ctrl_c_during_the_usd_import_interrupts_and_leaves_usd_whole():
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.split("\n")[-3:-1] == ["interrupted", "then loads case1"], proc.stdout
     assert "Error loading lib" not in proc.stderr and "converter" not in proc.stderr
+
+
+@pytest.mark.parametrize("settings,field", [({"max_particles": 240.7}, "max_particles"),
+                                            ({"count_across": 2.5}, "count_across"),
+                                            ({"count_across": True}, "count_across"),
+                                            ({"max_particles": float("inf")}, "max_particles")])
+def test_an_emitter_count_that_is_not_whole_is_refused(settings, field):
+    """A bleed's counts are whole numbers: 240.7 particles or 2.5 across were cut to ints without a word."""
+    with pytest.raises(ValueError, match=rf"EmitterSpec.{field} = .* is out of range \(a whole number >= 1\)"):
+        scenes.EmitterSpec(position=(1.0, 1.0, 1.0), direction=(1.0, 0.0, 0.0), **settings)
+    e = scenes.EmitterSpec(position=(1.0, 1.0, 1.0), direction=(1.0, 0.0, 0.0), max_particles=np.int64(240),
+                           count_across=3.0)
+    assert (e.max_particles, e.count_across) == (240, 3) and type(e.count_across) is int

@@ -116,8 +116,9 @@ def test_settled_pool_density_error_falls_with_iterations():
 
 
 def test_settled_pool_near_rest_density_when_stiff():
-    """With a stiff constraint (ε = 1) and enough iterations the settled pool is within 2 % of rest density."""
-    assert abs(settled_density_error(12, relaxation=1.0)) <= 0.02
+    """With a stiff constraint (ε = 1) and enough iterations the settled pool is within 1 % of rest density (the
+    README's figure; measured 0.24 %)."""
+    assert abs(settled_density_error(12, relaxation=1.0)) <= 0.01
 
 
 FLOOR = ([-1.0, 0.0, -1.0], [5.0, 1.0, 5.0])
@@ -167,6 +168,65 @@ def test_drop_onto_tissue_never_ends_inside(walls):
     # The fluid came to rest on the tissue: on the floor or the bump, none below the floor top.
     assert x[:, 1].min() >= 1.0 + p.particle_radius - 1e-3
     assert np.all(np.isfinite(x))
+
+
+def corner_pool(walls: str, pushes: int, steps: int = 400):
+    """A column of 144 particles settled into the corner where a floor and two walls meet square (tissue x < 1,
+    y < 1, z < 1 around the fluid): over the last 50 of ``steps``, the least distance of a particle to the three
+    faces [cm] and the fastest particle [cm/s]."""
+    boxes = [([-1.0, 0.0, -1.0], [6.0, 1.0, 6.0]), ([-1.0, 0.0, -1.0], [1.0, 8.0, 6.0]),
+             ([-1.0, 0.0, -1.0], [6.0, 8.0, 1.0])]
+    vertices, triangles = union_solids([box_solid(*b) for b in boxes], "<test>", ["floor", "wall x", "wall z"])
+    p = SimParams(walls=walls, wall_pushes=pushes)
+    model = model_with(144, p, size=(5.0, 5.0), vertices=vertices, triangles=triangles)
+    column = np.stack(np.meshgrid(np.arange(4), np.arange(9), np.arange(4), indexing="ij"), -1).reshape(-1, 3)
+    state = model.state_with_particles(column * p.rest_spacing + 1.35)
+    state.set_numpy(sim_step=NEVER)
+    solver = SolverPBF(model)
+    a, b = model.state(), model.state()
+    a.assign(state)
+    control = model.control()
+    control.suction = False
+    closest, fastest = np.inf, 0.0
+    for step in range(steps):
+        solver.step(a, b, control)
+        a, b = b, a
+        if step >= steps - 50:
+            closest = min(closest, float((a.particle_x.numpy()[:144] - 1.0).min()))
+            fastest = max(fastest, float(np.linalg.norm(a.particle_v.numpy()[:144], axis=1).max()))
+    assert (a.particle_status.numpy()[:144] == K.STATUS_ACTIVE).all()
+    return closest, fastest
+
+
+def test_a_pool_in_a_corner_of_three_faces_rests_off_all_three_with_more_pushes():
+    """``SimParams.wall_pushes = 4``: a pool pressed into a corner of three faces rests a radius off each (on the
+    wall grid). With the default 2 pushes the corner's particle is left 0.12 cm inside its radius of the third face
+    and jitters at ~15 cm/s for ever (a new user's basin: 7–15 cm/s); 2 stays the default because every result of
+    docs/RESULTS.md was measured with it."""
+    radius = SimParams().particle_radius
+    closest, fastest = corner_pool("sdf", 4)
+    assert closest >= radius - 1e-3 and fastest < 2.0
+    closest, fastest = corner_pool("sdf", 2)
+    assert closest < radius - 0.05 and fastest > 5.0
+
+
+@pytest.mark.parametrize("walls,step_block", [("sdf", 0), ("mesh", 0), ("sdf", 32)])
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_a_particle_whose_step_is_not_finite_is_lost_where_it_was(walls, step_block, bad):
+    """A particle whose velocity is not finite (what a blow-up gives) is lost: it keeps its last position, stops and
+    is counted, and the others go on. The domain box's clamp must not turn its NaN or inf into a finite corner of the
+    box (it did: such a particle lived on at the corner, inside the tissue, still active)."""
+    p = SimParams(walls=walls, step_block=step_block)
+    model = model_with(27, p)
+    x0 = block(3, p.rest_spacing, (1.0, 1.0, 1.0))
+    v0 = np.zeros_like(x0)
+    v0[13] = (bad, 0.0, 0.0)
+    state = model.state_with_particles(x0, v0)
+    state.set_numpy(sim_step=NEVER)
+    a, _ = run(model, state, 3)
+    status, x = a.particle_status.numpy()[:27], a.particle_x.numpy()[:27]
+    assert status[13] == K.STATUS_LOST and np.allclose(x[13], x0[13])
+    assert np.all(np.delete(status, 13) == K.STATUS_ACTIVE) and np.all(np.isfinite(x))
 
 
 def test_suction_removes_particles_under_the_nozzle_and_leaves_distant_ones():
@@ -428,6 +488,37 @@ def test_wall_friction_settings():
         SimParams(wall_friction="x")
     with pytest.raises(ValueError, match=r"SimParams.wall_friction = 0.3 needs the wall distance grid"):
         SimParams(wall_friction=0.3, walls="mesh")
+
+
+@pytest.mark.parametrize("settings,message", [
+    ({"iterations": 2.5}, r"SimParams.iterations = 2.5 must be a whole number"),  # was a TypeError in the solver
+    ({"max_neighbors": 10.5}, r"SimParams.max_neighbors = 10.5 must be a whole number"),
+    ({"self_density": "no"}, r"SimParams.self_density = 'no' must be True or False"),  # "no" counted as True
+    ({"suction_each_iteration": 1}, r"SimParams.suction_each_iteration = 1 must be True or False"),
+    ({"scorr_dq": 1.0}, r"SimParams.scorr_dq = 1.0 is out of range \(it must lie in \[0, 1\): .*divides"),  # was NaN
+    ({"scorr_k": -0.001}, r"SimParams.scorr_k = -0.001 is out of range"),
+    ({"scorr_n": 0.0}, r"SimParams.scorr_n = 0.0 is out of range"),
+    ({"xsph_viscosity": -0.05}, r"SimParams.xsph_viscosity = -0.05 is out of range"),  # an anti-viscosity
+    ({"xsph_viscosity": 1.5}, r"SimParams.xsph_viscosity = 1.5 is out of range"),
+    ({"vorticity_epsilon": -1.0}, r"SimParams.vorticity_epsilon = -1.0 is out of range"),
+    ({"gravity": (0.0, float("nan"), 0.0)}, r"SimParams.gravity = \(0.0, nan, 0.0\) must be three finite numbers"),
+    ({"gravity": (0.0, -981.0)}, r"SimParams.gravity = \(0.0, -981.0\) must be three finite numbers"),
+    ({"gravity": (0.0, "-981", 0.0)}, r"SimParams.gravity = .* must be three finite numbers"),
+])
+def test_fluid_settings_out_of_their_domain_are_refused(settings, message):
+    """Each setting is refused where the model has no meaning for it, naming the field: counts that are not whole,
+    flags that are not bools, an s_corr that divides by W(Δq) = 0, negative strengths, a gravity that is not three
+    finite numbers (each of these was taken and gave a TypeError mid-run, NaN, or a silent other model)."""
+    with pytest.raises(ValueError, match=message):
+        SimParams(**settings)
+
+
+def test_whole_settings_are_kept_as_ints_and_gravity_as_floats():
+    p = SimParams(iterations=3.0, max_neighbors=np.int64(100), gravity=[0, -981, 0], self_density=np.bool_(False))
+    assert (p.iterations, p.max_neighbors, p.gravity) == (3, 100, (0.0, -981.0, 0.0))
+    assert type(p.iterations) is int and type(p.max_neighbors) is int
+    with pytest.raises(ValueError, match=r"SuctionParams.gate_half_extent = -1.5 must be finite and > 0"):
+        SuctionParams(gate_half_extent=-1.5)  # it switched the suction off without a word
 
 
 def test_adhesion_needs_the_wall_grid_and_the_settings_must_be_positive():

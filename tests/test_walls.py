@@ -211,7 +211,7 @@ def test_hand_written_wall_adjoint_matches_warps():
     status = wp.array(np.r_[np.zeros(5, np.int32), np.ones(n - 5, np.int32)], dtype=int)  # 5 not active
     kind, normal = wp.zeros((n, K.CONTACT_SLOTS), dtype=int), wp.zeros((n, K.CONTACT_SLOTS), dtype=wp.vec3)
     point, x_out = wp.zeros(n, dtype=wp.vec3), wp.zeros(n, dtype=wp.vec3)
-    wp.launch(K.find_wall_contacts, n, inputs=[0, *walls, xp, xi, status], outputs=[kind, normal, point, x_out])
+    wp.launch(K.find_wall_contacts, n, inputs=[0, *walls, 2, xp, xi, status], outputs=[kind, normal, point, x_out])
     k = kind.numpy()
     assert all((k == c).any() for c in (K.boundary.CONTACT_CROSSED, K.boundary.CONTACT_OUTSIDE,
                                           K.boundary.CONTACT_INSIDE))
