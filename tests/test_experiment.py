@@ -236,6 +236,13 @@ def test_sweep_records_resume_and_heatmaps(tmp_path, capsys):
     np.testing.assert_allclose(data["records"][2]["emitter"]["position"], wall_emitters()[2].position)
     for _, name, _ in ex.HEATMAPS:
         assert is_png(out / name)
+    # A later command on part of the folder draws its own points, as a table draws its own seeds: sweep.json and the
+    # heatmaps showed every record the journal held (all three points for a command of one).
+    assert experiment("sweep", "--out", out, "--points", "1,", *TINY) == 0
+    assert "1 record of this command's points and seeds; 2 other records of the journal" in capsys.readouterr().out
+    data = json.loads((out / "sweep.json").read_text())
+    assert [(r["point"], r["seed"]) for r in data["records"]] == [(1, 0)] and data["journal_count"] == 3
+    assert [p["point"] for p in data["points"]] == [1] and data["count"] == 1
 
 
 def test_sweep_runs_each_seed(tmp_path):
@@ -488,9 +495,9 @@ def test_an_interrupted_sweep_marks_its_heatmaps_partial(tmp_path, capsys, monke
     out = tmp_path / "s"
     assert experiment("sweep", "--out", out, "--points", "0,1", *TINY) == 130
     captured = capsys.readouterr()
-    assert "(1 record; 1 of the 2 runs still missing)" in captured.out
-    assert (f"sweep: interrupted; 1 finished run kept in {out / 'sweep.jsonl'}, the heatmaps above drawn from them "
-            "(run the same command to go on and draw them in full)") in captured.err
+    assert "(1 record of this command's points and seeds; 1 of its 2 runs still missing)" in captured.out
+    assert (f"sweep: interrupted; 1 of this command's runs finished and kept in {out / 'sweep.jsonl'}, the heatmaps "
+            "above drawn from them (run the same command to go on and draw them in full)") in captured.err
     data = json.loads((out / "sweep.json").read_text())
     assert data["complete"] is False and data["missing_runs"] == 1
 

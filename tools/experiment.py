@@ -892,15 +892,20 @@ HEATMAPS = (
 """The sweep's heatmaps: (metric, file name, colour-bar label)."""
 
 
-def write_sweep(out_dir: str | os.PathLike, journal: Journal, extra: dict | None = None) -> dict:
-    """Write ``sweep.json`` (the config, every record of the journal sorted by point and seed, the per-point
-    summary) and the heatmap PNGs (``HEATMAPS``) into ``out_dir``; returns what ``sweep.json`` holds."""
+def write_sweep(out_dir: str | os.PathLike, journal: Journal, extra: dict | None = None,
+                specs: list | None = None) -> dict:
+    """Write ``sweep.json`` (the config, the records of ``specs`` that the journal holds, sorted by point and seed,
+    and the per-point summary) and the heatmap PNGs (``HEATMAPS``) into ``out_dir``; returns what ``sweep.json``
+    holds. ``specs``: the command's runs (``sweep_specs``), so that its files show what it asked for, as a table's do,
+    whatever else an earlier command put in the journal; None: every record of the journal."""
     from . import plots
 
     out = Path(out_dir)
-    records = sorted(journal.records.values(), key=lambda r: (r["point"], r["seed"]))
+    chosen = journal.records.values() if specs is None else [journal.records[s.key] for s in specs if s.key in journal]
+    records = sorted(chosen, key=lambda r: (r["point"], r["seed"]))
     points = point_summary(records)
-    data = {**journal.config, "date": time.strftime("%Y-%m-%d"), "count": len(records), **(extra or {}),
+    data = {**journal.config, "date": time.strftime("%Y-%m-%d"), "count": len(records),
+            "journal_count": len(journal), **(extra or {}),
             "points": points, "records": records}
     write_json(out / "sweep.json", data)
     for metric, name, label in HEATMAPS:

@@ -188,8 +188,8 @@ def register(subparsers) -> None:
             "completes; the same command again skips what is there."),
         epilog=("--points: 'all' (default); N (N points spread evenly around the cavity); or indices and ranges,\n"
                 "e.g. '0,5,10-12' (one index alone: '7,').\n\n"
-                "writes DIR/sweep.jsonl (journal), DIR/sweep.json (all records and a per-point summary) and\n"
-                "DIR/heatmap_path_length.png, DIR/heatmap_residual.png, DIR/heatmap_tau60.png\n\n"
+                "writes DIR/sweep.jsonl (journal), DIR/sweep.json (this command's records and a per-point\n"
+                "summary) and DIR/heatmap_path_length.png, DIR/heatmap_residual.png, DIR/heatmap_tau60.png\n\n"
                 "examples:\n"
                 "  hemosuction experiment sweep --out out/sweep --points 8 --preset quick --workers 2\n"
                 "  hemosuction experiment sweep --out out/sweep --points all --device cuda:0 --batch 16\n"
@@ -500,19 +500,24 @@ def _sweep_in(args: argparse.Namespace) -> int:
         return _fail("sweep", str(exc))
     _print_failures(progress.failed)
     missing = sum(s.key not in journal for s in specs)
-    if len(journal):
+    have = len(specs) - missing  # this command's runs in the journal: what its files show
+    others = len(journal) - have
+    if have:
         # Those of an interrupted or partly failed sweep say so: "complete" false, and how many runs are missing.
-        ex.write_sweep(args.out, journal, extra={"preset": args.preset, "complete": missing == 0,
-                                                 "missing_runs": missing})
-        print(f"  wrote {args.out / 'sweep.json'} ({len(journal)} record{'' if len(journal) == 1 else 's'}"
-              + (f"; {missing} of the {len(specs)} runs still missing" if missing else "") + ") and "
+        ex.write_sweep(args.out, journal, specs=specs, extra={"preset": args.preset, "complete": missing == 0,
+                                                              "missing_runs": missing})
+        print(f"  wrote {args.out / 'sweep.json'} ({have} record{'' if have == 1 else 's'} of this command's points "
+              "and seeds" + (f"; {missing} of its {len(specs)} runs still missing" if missing else "")
+              + (f"; {others} other record{'' if others == 1 else 's'} of the journal, of other points or seeds, "
+                 "left out" if others else "") + ") and "
               + ", ".join(str(args.out / name) for _, name, _ in ex.HEATMAPS)
               + f"   ({time.perf_counter() - clock:.1f} s)")
     if interrupted:
         print(f"{_PROG} sweep: interrupted; "
-              + (f"{len(journal)} finished run{'' if len(journal) == 1 else 's'} kept in {journal.path}, the "
-                 "heatmaps above drawn from them (run the same command to go on and draw them in full)"
-                 if len(journal) else "no run had finished (run the same command to start again)"), file=sys.stderr)
+              + (f"{have} of this command's runs finished and kept in {journal.path}, the heatmaps above drawn "
+                 "from them (run the same command to go on and draw them in full)"
+                 if have else "none of this command's runs had finished (run the same command to start again)"),
+              file=sys.stderr)
         return 130
     return 1 if progress.failed else 0
 
