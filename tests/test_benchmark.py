@@ -597,6 +597,24 @@ def test_a_bad_folder_suite_is_refused_before_any_work(tmp_path, capsys, make, m
     assert message in capsys.readouterr().err and not (tmp_path / "b").exists()
 
 
+def test_cavities_of_a_folder_suite_are_checked_alone(tmp_path):
+    """--cavities on a folder suite loads and checks only the stages named: a broken stage beside them no longer
+    stops their runs (it did, until the folder was cleaned); unnamed, every stage is checked, as before."""
+    from hemosuction.scenes.procedural import write_cavity
+
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    write_cavity("bowl", 3, folder / "good.usda")
+    (folder / "broken.usda").write_text("#usda 1.0\n")
+    assert [c.name for c in bm.select_cavities(str(folder), ["good"])] == ["good"]
+    with pytest.raises(bm.BenchmarkError, match=r"1 problem:\n  .*broken.usda"):
+        bm.select_cavities(str(folder))
+    with pytest.raises(bm.BenchmarkError, match=r"--cavities: unknown nope; suite .* has broken, good"):
+        bm.select_cavities(str(folder), ["nope"])
+    with pytest.raises(bm.BenchmarkError, match=r"1 problem:\n  .*broken.usda"):
+        bm.select_cavities(str(folder), ["broken", "good"])
+
+
 def test_a_file_as_the_suite_is_refused_as_a_file(tmp_path, capsys):
     stage = tmp_path / "one.usda"
     stage.write_text("#usda 1.0\n")

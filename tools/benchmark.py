@@ -121,18 +121,27 @@ def suite_label(suite: str) -> str:
     return suite if suite in SUITES or not Path(suite).is_dir() else Path(suite).resolve().name + "/"
 
 
-def folder_cavities(folder: str | os.PathLike) -> list[StageCavity]:
+def folder_cavities(folder: str | os.PathLike, names: list[str] | None = None) -> list[StageCavity]:
     """The stages of a folder suite (``STAGE_SUFFIXES``, any case; hidden files and subfolders left out), by name,
     each loaded and checked first; ``BenchmarkError`` naming every file that does not load (``scenes.SceneError``),
-    is not a readable file (a broken link), or shares its name with another, or a folder without stages."""
+    is not a readable file (a broken link), or shares its name with another, or a folder without stages. ``names``
+    (``--cavities``): only those stages are loaded and checked (an unknown name is refused, listing the folder's), so
+    that a broken stage elsewhere in the folder does not stop a run of the others."""
     from hemosuction.scenes import SceneError, load
 
     folder = Path(folder)
     entries = sorted(p for p in folder.iterdir() if p.suffix.lower() in STAGE_SUFFIXES and not p.name.startswith("."))
-    files = [p for p in entries if p.is_file()]
-    problems = [f"{p}: not a readable file (a broken link?)" for p in entries if not p.is_file() and not p.is_dir()]
     if not entries:
         raise BenchmarkError(f"--suite {folder}: the folder holds no USD stage ({', '.join(STAGE_SUFFIXES)})")
+    if names is not None:
+        known = sorted({p.stem for p in entries})
+        unknown = [n for n in names if n not in known]
+        if unknown or not names:
+            raise BenchmarkError(f"--cavities: {'unknown ' + ', '.join(unknown) if unknown else 'none given'}; suite "
+                                 f"{str(folder)!r} has {', '.join(known)}")
+        entries = [p for p in entries if p.stem in names]
+    files = [p for p in entries if p.is_file()]
+    problems = [f"{p}: not a readable file (a broken link?)" for p in entries if not p.is_file() and not p.is_dir()]
     seen: dict[str, Path] = {}
     for f in files:
         if f.stem in seen:
@@ -162,7 +171,7 @@ def select_cavities(suite: str, names: list[str] | None = None) -> list:
     if suite in SUITES:
         specs = list(SUITES[suite])
     elif Path(suite).is_dir():
-        specs = folder_cavities(suite)
+        specs = folder_cavities(suite, names)  # only the stages asked for are loaded
     elif Path(suite).exists():
         raise BenchmarkError(f"--suite {suite}: a file, not a folder; give the folder that holds your stages (each "
                              "file a cavity), or a named suite")
