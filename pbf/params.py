@@ -129,7 +129,7 @@ class SimParams:
     pool presses a particle into the corner, and 2 pushes leave it up to 0.15 cm inside its radius of the third face,
     jittering at 5–20 cm/s for ever (on the grid; ``tests/test_solver.py``); 3 stops the jitter, 4 also holds it a
     radius off all three faces. More than 2 changes the forward simulation wherever a third push fires (case1's MPC
-    episode of the Quickstart with 4: residual 3.0 → 5.0 %, a chaotic flow within the seeds' spread), so it is not
+    episode of the Quickstart with 4: residual 3.0 → 6.0 %, τ90 181 → 193, a chaotic flow), so it is not
     the default until ``docs/RESULTS.md`` is re-run with it. 1 to 4."""
     suction_each_iteration: bool = False
     """Apply the suction inside every solver iteration, as Alg. 1 prints it (default: once per step after the

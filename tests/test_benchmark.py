@@ -177,7 +177,8 @@ def test_changed_settings_are_refused(bench, capsys):
 
 
 @pytest.mark.parametrize("change, message", [
-    (["--policies", "mpc,nope"], "--policies: unknown policy 'nope'"),
+    (["--policies", "mpc,nope"], "--policies: unknown policy 'nope'; choose from"),
+    (["--policies", "mpc,fixed-midle"], "--policies: unknown policy 'fixed-midle' (did you mean 'fixed-middle'?)"),
     (["--policies", "mpc,_plugin_policy:Missing"], "'_plugin_policy:Missing': module '_plugin_policy'"),
     (["--policies", "no_such_module_xq:Policy"], "cannot import module 'no_such_module_xq'"),
     (["--policies", "_plugin_policy:"], "written module:Class"),
@@ -231,6 +232,10 @@ def test_report_of_a_folder_without_a_benchmark(tmp_path, capsys):
     assert "holds no benchmark" in capsys.readouterr().err
     assert benchmark("report", tmp_path / "missing") == 2
     assert "no such folder" in capsys.readouterr().err
+    (tmp_path / "sweep.jsonl").write_text("")
+    assert benchmark("report", tmp_path) == 2  # a sweep's folder: say what it holds
+    assert "holds no benchmark: it holds an experiment's journal (sweep.jsonl), no runs-config.json" in \
+        capsys.readouterr().err
     (tmp_path / "runs-config.json").write_text(json.dumps({"kind": "table", "scene": "case1"}))
     assert benchmark("report", tmp_path) == 2
     assert "holds no benchmark" in capsys.readouterr().err
@@ -446,6 +451,11 @@ def test_a_selected_policy_without_runs_is_in_the_report_with_none():
     assert summary["missing"] == ["a/q/seed=0", "a/q/seed=1"] and "q" not in summary["totals"]
     report = bm.format_report(summary)
     assert "| `q` | – | – | – | – | 0 | 0 | – |" in report
+    # A cavity with no run yet has no best to mark (the note said each one's best was marked *).
+    two = bm.format_report(bm.benchmark_summary(config, records, cavities=["a", "b"], policies=["p", "q"],
+                                                seeds=[0, 1]))
+    assert ("No win counted yet on 2 cavities with runs still to do: a, b (the best so far on the 1 of them with runs "
+            "is marked *; the others have none yet)") in two
     header = next(line for line in report.splitlines() if line.startswith("| cavity | `p`"))
     assert header.split(" | ")[:3] == ["| cavity", "`p`", "`q`"]
     row = next(line for line in report.splitlines() if line.startswith("| a | "))

@@ -44,6 +44,7 @@ folder's journal (``hemosuction benchmark report``).
 
 from __future__ import annotations
 
+import difflib
 import json
 import math
 import os
@@ -224,8 +225,11 @@ def parse_policies(text: str) -> list[str]:
         if ":" in name:
             check_plugin(name)
         elif name not in POLICY_NAMES:
-            raise BenchmarkError(f"--policies: unknown policy {name!r}; choose from {', '.join(POLICY_NAMES)} or a "
-                                 "plug-in module:Class (an importable module and its class)")
+            near = difflib.get_close_matches(name, POLICY_NAMES, n=1)
+            raise BenchmarkError(f"--policies: unknown policy {name!r}"
+                                 + (f" (did you mean {near[0]!r}?)" if near else "")
+                                 + f"; choose from {', '.join(POLICY_NAMES)} or a plug-in module:Class (an "
+                                 "importable module and its class)")
     return names
 
 
@@ -588,9 +592,11 @@ def format_report(summary: dict, *, detail: bool = True) -> str:
         lines.append("")
     unfinished = [c for c in cavities if results[c]["best"].get("unfinished")]
     if unfinished:
+        with_runs = sum(results[c]["best"]["residual"] is not None for c in unfinished)
+        marked = ("" if not with_runs else " (its best so far is marked *)" if with_runs == len(unfinished) else
+                  f" (the best so far on the {with_runs} of them with runs is marked *; the others have none yet)")
         lines += [f"No win counted yet on {_count(len(unfinished), 'cavity', 'cavities')} with runs still to do: "
-                  + ", ".join(unfinished[:10]) + (" …" if len(unfinished) > 10 else "")
-                  + " (its best so far is marked *)", ""]
+                  + ", ".join(unfinished[:10]) + (" …" if len(unfinished) > 10 else "") + marked, ""]
     lines += ["## Per policy", ""]
     rows = []
     for p in policies:
@@ -801,7 +807,9 @@ def load_benchmark(folder: str | os.PathLike) -> dict:
     try:
         config = json.loads(config_path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise BenchmarkError(f"{folder} holds no benchmark: no {config_path.name} ({hint})") from None
+        others = sorted(p.name for p in folder.glob("*.jsonl") if p.name != JOURNAL)  # an experiment's journal
+        what = f"it holds an experiment's journal ({', '.join(others)}), " if others else ""
+        raise BenchmarkError(f"{folder} holds no benchmark: {what}no {config_path.name} ({hint})") from None
     except (OSError, ValueError) as exc:
         raise BenchmarkError(f"{config_path}: cannot read it ({exc})") from None
     if not isinstance(config, dict) or config.get("kind") != KIND:
