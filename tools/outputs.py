@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import errno
 import io
 import json
 import math
@@ -198,7 +199,10 @@ class OutputPaths:
             os.close(fd)
             os.unlink(name)
         except OSError as exc:
-            raise OutputError(f"{flag} {path}: cannot write in {folder}: {exc.strerror or exc}") from None
+            why = exc.strerror or str(exc)
+            if exc.errno == errno.ENOENT and folder.is_dir():  # what /proc and /sys answer: "no such file"
+                why = "the folder takes no new files (a virtual file system such as /proc or /sys?)"
+            raise OutputError(f"{flag} {path}: cannot write in {folder}: {why}") from None
 
     def cleanup(self) -> None:
         """Remove the folders the checks created that are still empty."""
