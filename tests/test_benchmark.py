@@ -625,6 +625,15 @@ def test_cavities_of_a_folder_suite_are_checked_alone(tmp_path):
         bm.select_cavities(str(folder), ["broken", "good"])
 
 
+def test_another_suite_in_a_folder_is_named_without_the_generator():
+    """Resuming a folder of one suite with another names the suites; the generator's version, which follows the suite
+    (None for a folder of one's own stages), is left out ("generator: None there, 1 now" read as internals)."""
+    here = bm.journal_config("mine/", {"steps": 5}, "cpu")
+    there = bm.journal_config("standard", {"steps": 5}, "cpu")
+    assert ex._differences(there, here) == ["suite: 'standard' there, 'mine/' now"]
+    assert ex._differences(there, {**there, "generator": 2}) == ["generator: 1 there, 2 now"]
+
+
 def test_a_file_as_the_suite_is_refused_as_a_file(tmp_path, capsys):
     stage = tmp_path / "one.usda"
     stage.write_text("#usda 1.0\n")

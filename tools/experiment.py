@@ -479,6 +479,8 @@ def _differences(there: dict, now: dict, prefix: str = "") -> list[str]:
             out.append(f"{prefix}{key}: not recorded there (the runs of an earlier version)")
         elif a != b:
             out.append(f"{prefix}{key}: {a!r} there, {b!r} now")
+    if not prefix and there.get("suite") != now.get("suite"):  # a benchmark's generator version follows its suite
+        out = [line for line in out if not line.startswith("generator:")]
     return out
 
 
