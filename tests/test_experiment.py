@@ -502,6 +502,19 @@ def test_an_interrupted_sweep_marks_its_heatmaps_partial(tmp_path, capsys, monke
     assert data["complete"] is False and data["missing_runs"] == 1
 
 
+def test_a_pool_worker_leaves_ctrl_c_to_the_command():
+    """Ctrl-C reaches the whole process group, the pool's workers too: a worker ignores it (the command stops the
+    pool), so it prints no "Process SpawnPoolWorker-1:" traceback on the terminal (it did, and died)."""
+    import multiprocessing as mp
+    import os
+    import signal
+
+    with mp.get_context("spawn").Pool(1, initializer=ex._start_pool_worker, initargs=("cpu",)) as pool:
+        pid = pool.apply(os.getpid)
+        os.kill(pid, signal.SIGINT)
+        assert pool.apply(os.getpid) == pid  # the same worker, alive (a dead one is replaced by a new process)
+
+
 def test_seeds_past_the_largest_and_more_workers_than_cores_are_told(tmp_path, capsys, monkeypatch):
     """Run i of --runs N uses seed + i: a last seed past 2^32 - 1 is refused (it ran silently); a pool of more
     processes than cores gets a note."""

@@ -118,6 +118,15 @@ def ensure_warp(device: str | None = None):
     return _WARP_DEVICES[device]
 
 
+def _start_pool_worker(device: str | None = None) -> None:
+    """A pool worker's start: Ctrl-C is the parent's to handle (it stops the pool), so the worker ignores SIGINT and
+    prints no "Process SpawnPoolWorker-1:" traceback when the terminal sends it to the whole group; then Warp."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    ensure_warp(device)
+
+
 def sweep_scene(scene, point: int):
     """``scene`` with its bleed moved to wall emitter ``point`` (so the fixed-at-emission point follows it)."""
     from hemosuction.scenes import wall_emitters
@@ -323,7 +332,7 @@ def execute(specs: Iterable[RunSpec], *, backend: str = "pool", workers: int = 1
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
-        with ctx.Pool(min(workers, len(tasks)), initializer=ensure_warp, initargs=(specs[0].device,)) as pool:
+        with ctx.Pool(min(workers, len(tasks)), initializer=_start_pool_worker, initargs=(specs[0].device,)) as pool:
             try:
                 for results in pool.imap_unordered(_run_safely, tasks):
                     yield from results
