@@ -73,8 +73,9 @@ def expected_cells(records) -> dict:
         for p in POLICIES:
             runs = sorted((r for r in records if bm.cavity_name(r) == c and r["policy"] == p), key=lambda r: r["seed"])
             left = [r["remaining"][-1] * r["blood_at_t0"] * SPACING**3 for r in runs]
-            wall = [r["wall_time"]["warmup"] + r["wall_time"]["start_selection"] + r["wall_time"]["control"]
-                    for r in runs]
+            # the set-up (loading the stage, building the model and its wall grid) counts: it was left out
+            wall = [r["wall_time"]["setup"] + r["wall_time"]["warmup"] + r["wall_time"]["start_selection"]
+                    + r["wall_time"]["control"] for r in runs]
             tau50 = [r["tau50"] for r in runs if r["tau50"] is not None]
             out[c, p] = {"residual": [r["residual"] for r in runs], "blood_left_ml": left, "wall_time": wall,
                          "path_length": [r["path_length"] for r in runs], "tau50": tau50}

@@ -71,8 +71,9 @@ FORMAT = 1
 """Version of the journal config's layout."""
 CELL_METRICS = ("residual", "tau50", "tau90", "blood_left_ml", "path_length", "wall_time")
 """Scores of a run and of a (cavity, policy) cell (module docstring)."""
-WALL_KEYS = ("warmup", "start_selection", "control")
-"""Parts of a record's ``wall_time`` [s] that add up to a run's wall time (``batch`` is a count, not a time)."""
+WALL_KEYS = ("setup", "warmup", "start_selection", "control")
+"""Parts of a record's ``wall_time`` [s] that add up to a run's wall time (``batch`` is a count, not a time;
+``setup``, loading the stage and building the model with its wall grid, is in records since 2026-12-18)."""
 TIE_TOLERANCE = 1e-9
 """Mean residuals closer than this (a fraction) tie for a cavity's win."""
 

@@ -74,7 +74,8 @@ None); ``variants``: per variant its metrics and start, and with several variant
 ``nozzle_path`` (a policy of one variant has one entry); ``steps_in_tissue`` / ``deepest_in_tissue``: the
 nozzle's steps more than ``mpc.episode.TIP_IN_TISSUE`` inside the tissue (summed over the variants) and how deep at
 most [cm] (0 unless the tissue reaches above the tool box's top); ``decisions``: the looks around of a policy that
-makes them (``mpc-global``: ``MPCGlobalPolicy.decisions``, the first variant's; empty for the others); ``wall_time``: seconds of warm-up, start
+makes them (``mpc-global``: ``MPCGlobalPolicy.decisions``, the first variant's; empty for the others);
+``wall_time``: seconds of set-up (loading the stage, building the model and its wall grid), warm-up, start
 selection and control (the only key that differs between two runs of the same spec)."""
 
 TIMING_KEYS = ("wall_time",)
@@ -155,17 +156,19 @@ def run_policy(scene: str, policy: str, settings: dict, *, seed: int = 0, point:
     spec = RunSpec(scene=str(scene), policy=policy, settings=dict(settings), seed=int(seed), point=point,
                    device=device)
     dev = ensure_warp(device)
+    clock = time.perf_counter()
     sc = resolve(scene)
     if point is not None:
         sc = sweep_scene(sc, point)
     with wp.ScopedDevice(dev):
         episode = Episode(sc, policy, EpisodeSettings.from_dict({**spec.settings, "seed": spec.seed}), device=dev)
+        setup = time.perf_counter() - clock
         episode.warm_up()
         results = [world[0] for world in episode.run(observer=observer)]
-    return _record(spec, sc, dev, results, episode.wall_time["warmup"])
+    return _record(spec, sc, dev, results, episode.wall_time["warmup"], setup)
 
 
-def _record(spec: RunSpec, sc, dev, results: list, warm_time: float) -> dict:
+def _record(spec: RunSpec, sc, dev, results: list, warm_time: float, setup_time: float = 0.0) -> dict:
     """The record of a run (``RECORD_KEYS``) from its episode results (one per variant), JSON-ready."""
     from hemosuction.mpc import average_variants
 
@@ -178,6 +181,7 @@ def _record(spec: RunSpec, sc, dev, results: list, warm_time: float) -> dict:
     summary = average_variants(results)
     top, remaining, path, start = (summary[k] for k in ("metrics", "remaining", "nozzle_path", "start"))
     wall = summary["wall_time"]
+    wall["setup"] = setup_time  # loading the stage and building the model: its wall grid, the first time a process
     wall["warmup"] = warm_time
     if len(results) == 1 and "batch" in results[0].wall_time:
         wall["batch"] = results[0].wall_time["batch"]
@@ -239,18 +243,20 @@ def run_batch(specs: list[RunSpec], observer: Callable | None = None) -> list[di
     from hemosuction.scenes import resolve
 
     dev = ensure_warp(specs[0].device)
+    clock = time.perf_counter()
     base = resolve(specs[0].scene)
     scenes = [sweep_scene(base, spec.point) if spec.point is not None else base for spec in specs]
     with wp.ScopedDevice(dev):
         episode = Episode(scenes[0], specs[0].policy, EpisodeSettings.from_dict(specs[0].settings), device=dev,
                           emitters=[sc.emitter for sc in scenes], seeds=[spec.seed for spec in specs])
+        setup = (time.perf_counter() - clock) / len(specs)
         episode.warm_up()
         (results,) = episode.run(observer=observer)
     warm_time = episode.wall_time["warmup"] / len(specs)
     records = []
     for spec, sc, result in zip(specs, scenes, results):
         result.wall_time["batch"] = len(specs)
-        records.append(_record(spec, sc, dev, [result], warm_time))
+        records.append(_record(spec, sc, dev, [result], warm_time, setup))
     return records
 
 
@@ -935,10 +941,13 @@ def report_line(spec: RunSpec, record: dict | None, error: str | None, done: int
     def tau(v):
         return "–" if v is None else f"{v:g}"
 
-    wall = sum(record["wall_time"].values())
+    wall = sum(v for k, v in record["wall_time"].items() if k != "batch")  # batch is a count of runs, not seconds
+    setup = record["wall_time"].get("setup", 0.0)
+    took = f"({wall:.1f} s" + (f", {setup:.1f} s of it loading the cavity and building its walls)" if setup >= 1.0
+                               else ")")
     return head + (f"residual {100 * record['residual']:.1f} %  tau50 {tau(record['tau50'])}  "
                    f"tau90 {tau(record['tau90'])}  tau60 {tau(record['tau60'])}  "
-                   f"path {record['path_length']:.2f} cm (x–z {record['path_length_xz']:.2f})  ({wall:.1f} s)")
+                   f"path {record['path_length']:.2f} cm (x–z {record['path_length_xz']:.2f})  {took}")
 
 
 def failure_text(failed: dict, names: dict | None = None) -> str:
