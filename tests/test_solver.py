@@ -46,6 +46,19 @@ def run(model: Model, state, steps: int, nozzle=(0.0, 0.0, 0.0), suction=False):
     return a, solver
 
 
+def settling(model: Model, state, steps: int):
+    """The state after each of ``steps`` steps from ``state``, suction off (one state object, stepped on)."""
+    solver = SolverPBF(model)
+    a, b = model.state(), model.state()
+    a.assign(state)
+    control = model.control()
+    control.suction = False
+    for _ in range(steps):
+        solver.step(a, b, control)
+        a, b = b, a
+        yield a
+
+
 def density_correction(x: np.ndarray, params: SimParams, rest_density: float):
     """One density iteration (λ and Δx) of positions ``x`` with brute-force neighbours."""
     n = len(x)
@@ -150,15 +163,8 @@ def test_drop_onto_tissue_never_ends_inside(walls):
     model = model_with(125, p, vertices=vertices, triangles=triangles)
     state = model.state_with_particles(block(5, p.rest_spacing, (0.45, 3.5, 0.45)))
     state.set_numpy(sim_step=NEVER)
-    solver = SolverPBF(model)
-    a, b = model.state(), model.state()
-    a.assign(state)
-    control = model.control()
-    control.suction = False
     inside_counts = []
-    for step in range(1000):
-        solver.step(a, b, control)
-        a, b = b, a
+    for step, a in enumerate(settling(model, state, 1000)):
         if step % 100 == 99:
             x = a.particle_x.numpy()[a.particle_status.numpy() == 1]
             assert len(x) == 125
@@ -182,15 +188,8 @@ def corner_pool(walls: str, pushes: int, steps: int = 400):
     column = np.stack(np.meshgrid(np.arange(4), np.arange(9), np.arange(4), indexing="ij"), -1).reshape(-1, 3)
     state = model.state_with_particles(column * p.rest_spacing + 1.35)
     state.set_numpy(sim_step=NEVER)
-    solver = SolverPBF(model)
-    a, b = model.state(), model.state()
-    a.assign(state)
-    control = model.control()
-    control.suction = False
     closest, fastest = np.inf, 0.0
-    for step in range(steps):
-        solver.step(a, b, control)
-        a, b = b, a
+    for step, a in enumerate(settling(model, state, steps)):
         if step >= steps - 50:
             closest = min(closest, float((a.particle_x.numpy()[:144] - 1.0).min()))
             fastest = max(fastest, float(np.linalg.norm(a.particle_v.numpy()[:144], axis=1).max()))
