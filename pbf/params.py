@@ -144,6 +144,8 @@ class SimParams:
                 raise ValueError(f"SimParams.{name} = {value!r} must be a whole number")
             if f.type == "int":
                 setattr(self, name, int(value))
+            elif f.type == "float":  # a NumPy scalar as a Python float: its inf is then caught below, like any
+                setattr(self, name, float(value))
             if f.type == "bool" and not isinstance(value, (bool, np.bool_)):  # "no" would count as True
                 raise ValueError(f"SimParams.{name} = {value!r} must be True or False")
         gravity = tuple(self.gravity) if isinstance(self.gravity, (tuple, list, np.ndarray)) else ()
@@ -157,7 +159,7 @@ class SimParams:
             "particle_radius": self.particle_radius > 0,
             "kernel_radius": self.kernel_radius > 0,
             "search_factor": self.search_factor >= 1.0,
-            "max_neighbors": self.max_neighbors >= 1,
+            "max_neighbors": 1 <= self.max_neighbors <= 10_000,
             "step_block": 0 <= self.step_block <= 1024,
             "neighbor_skin": 0 <= self.neighbor_skin <= self.kernel_radius,
             "particle_mass": self.particle_mass > 0,
@@ -196,13 +198,18 @@ class SimParams:
         ranges = {"wall_cell": f"(0, particle_radius = {self.particle_radius:g}] cm", "cohesion": "[0, ∞)",
                   "adhesion": "[0, ∞) cm/s²", "wall_friction": "[0, ∞)",
                   "neighbor_skin": f"[0, kernel_radius = {self.kernel_radius:g}] cm", "step_block": "[0, 1024]",
+                  "max_neighbors": "[1, 10000]: a kernel's sphere holds about 15 particles at rest",
                   "scorr_k": "[0, ∞)",
                   "scorr_dq": "[0, 1): a fraction of h; at 1, W(Δq) = 0 and s_corr divides by it",
                   "scorr_n": "(0, ∞)", "xsph_viscosity": "[0, 1] (a blend toward the neighbours' velocity)",
                   "vorticity_epsilon": "[0, ∞)", "wall_pushes": "1, 2, 3 or 4"}
+        for name, f in self.__dataclass_fields__.items():  # every number finite, the ranges' bounds aside
+            value = getattr(self, name)
+            if f.type == "float" and not math.isfinite(value):
+                raise ValueError(f"SimParams.{name} = {value!r} is out of range (it must be finite)")
         for name, ok in checks.items():
             value = getattr(self, name)
-            if not ok or (isinstance(value, float) and not math.isfinite(value)):
+            if not ok:
                 within = f" (it must lie in {ranges[name]})" if name in ranges else ""
                 raise ValueError(f"SimParams.{name} = {value!r} is out of range{within}")
 
@@ -239,6 +246,11 @@ class SuctionParams:
     """A particle lifted to this height is removed [cm] (the paper writes 10; the authors' code used 9)."""
 
     def __post_init__(self) -> None:
+        for name in self.__dataclass_fields__:  # numbers must be numbers (not strings, None or bools)
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Real):
+                raise ValueError(f"SuctionParams.{name} = {value!r} must be a number")
+            setattr(self, name, float(value))
         for name in ("strength", "sigma_x", "sigma_z", "pull_softening", "gate_width", "gate_half_extent"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):

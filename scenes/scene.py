@@ -66,6 +66,10 @@ class EmitterSpec:
     def __post_init__(self) -> None:
         self.position = np.asarray(self.position, dtype=float)
         self.direction = np.asarray(self.direction, dtype=float)
+        for name in ("rate", "speed", "width", "start_step", "max_particles", "count_across"):
+            value = getattr(self, name)  # numbers must be numbers (not strings, None or bools)
+            if isinstance(value, bool) or not isinstance(value, numbers.Real):
+                raise ValueError(f"EmitterSpec.{name} = {value!r} must be a number")
         checks = {
             "position": self.position.shape == (3,) and bool(np.isfinite(self.position).all()),
             "direction": self.direction.shape == (3,) and bool(np.isfinite(self.direction).all())
@@ -75,6 +79,7 @@ class EmitterSpec:
             "max_particles": _whole(self.max_particles) and self.max_particles >= 1,
             "width": math.isfinite(self.width) and self.width >= 0,
             "count_across": _whole(self.count_across) and self.count_across >= 1,
+            "start_step": math.isfinite(self.start_step),
         }
         for name, ok in checks.items():
             if not ok:

@@ -341,7 +341,8 @@ def _no_simulation(monkeypatch):
 
 
 @pytest.mark.parametrize("case", ["missing root", "parent is a file", "a folder", "a folder for the recording", "a device", "under a device",
-                                  "no name", "nul byte", "a usdz package", "not a USD suffix", "in /proc"])
+                                  "no name", "nul byte", "a usdz package", "not a USD suffix", "in /proc",
+                                  "a folder in /proc"])
 def test_bad_output_paths_exit_2_before_simulating_and_leave_no_folders(case, tmp_path, monkeypatch, capsys):
     """Each unwritable output path is a usage error naming the flag and the path, before any simulation; folders
     created for the other outputs are removed again."""
@@ -359,7 +360,8 @@ def test_bad_output_paths_exit_2_before_simulating_and_leave_no_folders(case, tm
         "a usdz package": ("--usd", tmp_path / "p.usdz", "the suffix picks the format: .usda, .usdc, .usd (.usdz is"),
         "not a USD suffix": ("--usd", tmp_path / "p.txt", "the suffix picks the format: .usda, .usdc, .usd"),
         # /proc exists and takes no file: it said "No such file or directory" of a folder that is there
-        "in /proc": ("--json", "/proc/x.json", "cannot write in /proc: the folder takes no new files (a virtual"),
+        "in /proc": ("--json", "/proc/x.json", "cannot write in /proc: /proc takes no new files or folders (a virtual"),
+        "a folder in /proc": ("--json", "/proc/sub/x.json", "cannot create the folder /proc/sub: /proc takes no new"),
     }[case]
     _no_simulation(monkeypatch)
     others = ["--rrd", tmp_path / "new" / "deep" / "r.rrd"] if flag != "--rrd" else ["--json", tmp_path / "n" / "s.json"]

@@ -1239,12 +1239,16 @@ def test_a_ctrl_c_during_the_usd_import_interrupts_and_leaves_usd_whole():
 
 @pytest.mark.parametrize("settings,field", [({"max_particles": 240.7}, "max_particles"),
                                             ({"count_across": 2.5}, "count_across"),
-                                            ({"count_across": True}, "count_across"),
                                             ({"max_particles": float("inf")}, "max_particles")])
 def test_an_emitter_count_that_is_not_whole_is_refused(settings, field):
     """A bleed's counts are whole numbers: 240.7 particles or 2.5 across were cut to ints without a word."""
     with pytest.raises(ValueError, match=rf"EmitterSpec.{field} = .* is out of range \(a whole number >= 1\)"):
         scenes.EmitterSpec(position=(1.0, 1.0, 1.0), direction=(1.0, 0.0, 0.0), **settings)
+    for bad in ({"rate": "1"}, {"rate": True}, {"start_step": "a"}):  # a bare TypeError, or True taken as 1
+        with pytest.raises(ValueError, match=rf"EmitterSpec.{next(iter(bad))} = .* must be a number"):
+            scenes.EmitterSpec(position=(1.0, 1.0, 1.0), direction=(1.0, 0.0, 0.0), **bad)
+    with pytest.raises(ValueError, match=r"EmitterSpec.start_step = nan is out of range"):
+        scenes.EmitterSpec(position=(1.0, 1.0, 1.0), direction=(1.0, 0.0, 0.0), start_step=float("nan"))
     e = scenes.EmitterSpec(position=(1.0, 1.0, 1.0), direction=(1.0, 0.0, 0.0), max_particles=np.int64(240),
                            count_across=3.0)
     assert (e.max_particles, e.count_across) == (240, 3) and type(e.count_across) is int

@@ -503,6 +503,9 @@ def test_wall_friction_settings():
     ({"gravity": (0.0, float("nan"), 0.0)}, r"SimParams.gravity = \(0.0, nan, 0.0\) must be three finite numbers"),
     ({"gravity": (0.0, -981.0)}, r"SimParams.gravity = \(0.0, -981.0\) must be three finite numbers"),
     ({"gravity": (0.0, "-981", 0.0)}, r"SimParams.gravity = .* must be three finite numbers"),
+    ({"dt": np.float32("inf")}, r"SimParams.dt = inf is out of range \(it must be finite\)"),  # NumPy's inf got by
+    ({"cohesion": np.float64("nan")}, r"SimParams.cohesion = nan is out of range"),
+    ({"max_neighbors": 10**12}, r"SimParams.max_neighbors = 1000000000000 is out of range"),  # terabytes of rows
 ])
 def test_fluid_settings_out_of_their_domain_are_refused(settings, message):
     """Each setting is refused where the model has no meaning for it, naming the field: counts that are not whole,
@@ -516,8 +519,12 @@ def test_whole_settings_are_kept_as_ints_and_gravity_as_floats():
     p = SimParams(iterations=3.0, max_neighbors=np.int64(100), gravity=[0, -981, 0], self_density=np.bool_(False))
     assert (p.iterations, p.max_neighbors, p.gravity) == (3, 100, (0.0, -981.0, 0.0))
     assert type(p.iterations) is int and type(p.max_neighbors) is int
+    assert type(SimParams(dt=np.float32(0.01)).dt) is float
     with pytest.raises(ValueError, match=r"SuctionParams.gate_half_extent = -1.5 must be finite and > 0"):
         SuctionParams(gate_half_extent=-1.5)  # it switched the suction off without a word
+    for bad in ("100", None, True):  # a bare TypeError without the field, or True taken as 1
+        with pytest.raises(ValueError, match=rf"SuctionParams.strength = {bad!r} must be a number"):
+            SuctionParams(strength=bad)
 
 
 def test_adhesion_needs_the_wall_grid_and_the_settings_must_be_positive():

@@ -191,7 +191,7 @@ class OutputPaths:
                 if not new.is_dir():
                     raise OutputError(f"{flag} {path}: {new} is a file, not a folder") from None
             except OSError as exc:
-                raise OutputError(f"{flag} {path}: cannot create the folder {new}: {exc.strerror or exc}") from None
+                raise OutputError(f"{flag} {path}: cannot create the folder {new}: {_why(exc, new.parent)}") from None
             else:
                 self.created.append(new)
         try:  # writable, for whoever runs this (root too): create and remove a file there
@@ -199,10 +199,7 @@ class OutputPaths:
             os.close(fd)
             os.unlink(name)
         except OSError as exc:
-            why = exc.strerror or str(exc)
-            if exc.errno == errno.ENOENT and folder.is_dir():  # what /proc and /sys answer: "no such file"
-                why = "the folder takes no new files (a virtual file system such as /proc or /sys?)"
-            raise OutputError(f"{flag} {path}: cannot write in {folder}: {why}") from None
+            raise OutputError(f"{flag} {path}: cannot write in {folder}: {_why(exc, folder)}") from None
 
     def cleanup(self) -> None:
         """Remove the folders the checks created that are still empty."""
@@ -210,6 +207,14 @@ class OutputPaths:
             with contextlib.suppress(OSError):
                 folder.rmdir()
         self.created = [f for f in self.created if f.exists()]
+
+
+def _why(exc: OSError, folder: Path) -> str:
+    """What an OSError says, but for the "No such file or directory" that /proc and /sys answer for a new file or
+    folder in a folder that is there."""
+    if exc.errno == errno.ENOENT and folder.is_dir():
+        return f"{folder} takes no new files or folders (a virtual file system such as /proc or /sys?)"
+    return exc.strerror or str(exc)
 
 
 def temporary_path(path: str | os.PathLike) -> Path:
