@@ -73,9 +73,8 @@ def expected_cells(records) -> dict:
         for p in POLICIES:
             runs = sorted((r for r in records if bm.cavity_name(r) == c and r["policy"] == p), key=lambda r: r["seed"])
             left = [r["remaining"][-1] * r["blood_at_t0"] * SPACING**3 for r in runs]
-            # the set-up (loading the stage, building the model and its wall grid) counts: it was left out
-            wall = [r["wall_time"]["setup"] + r["wall_time"]["warmup"] + r["wall_time"]["start_selection"]
-                    + r["wall_time"]["control"] for r in runs]
+            wall = [r["wall_time"]["warmup"] + r["wall_time"]["start_selection"] + r["wall_time"]["control"]
+                    for r in runs]
             tau50 = [r["tau50"] for r in runs if r["tau50"] is not None]
             out[c, p] = {"residual": [r["residual"] for r in runs], "blood_left_ml": left, "wall_time": wall,
                          "path_length": [r["path_length"] for r in runs], "tau50": tau50}
@@ -87,6 +86,10 @@ def test_scores_match_the_journal(bench):
     residual per cavity and each policy's median, worst and wins, recomputed from the records."""
     _, summary, records = bench
     cells = expected_cells(records)
+    # Loading the cavities and building their wall grids is summed apart: the first run of a cavity pays it, so in
+    # a cell it made the policy run first look slow (fixed-middle 7.4 s, mpc 0.3 s; the other way round swapped).
+    assert summary["setup_seconds"] == pytest.approx(sum(r["wall_time"]["setup"] for r in records))
+    assert summary["setup_seconds"] > 0
     for (c, p), want in cells.items():
         got = summary["results"][c]["policies"][p]
         assert got["runs"] == 2 and got["seeds"] == [3, 4]
@@ -127,6 +130,7 @@ def test_csv_and_report_hold_the_same_numbers(bench):
         assert float(r["blood_left_ml_mean"]) == pytest.approx(np.mean(want["blood_left_ml"]), rel=1e-10)
         assert int(r["win"]) == (r["policy"] in summary["results"][r["cavity"]]["best"]["policies"])
     report = (out / "report.md").read_text()
+    assert f"Besides: {summary['setup_seconds']:.1f} s loading the cavities and building their wall grids" in report
     table = report.split("## Residual per cavity")[1].split("##")[0]
     head = [line for line in table.splitlines() if line.startswith("| cavity")][0]
     assert head.split(" | ")[1:1 + len(POLICIES)] == [f"`{p}`" for p in POLICIES]
@@ -235,8 +239,9 @@ def test_report_of_a_folder_without_a_benchmark(tmp_path, capsys):
     assert "no such folder" in capsys.readouterr().err
     (tmp_path / "sweep.jsonl").write_text("")
     assert benchmark("report", tmp_path) == 2  # a sweep's folder: say what it holds
-    assert "holds no benchmark: it holds an experiment's journal (sweep.jsonl), no runs-config.json" in \
-        capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "holds no benchmark: it holds an experiment's journal (sweep.jsonl), no runs-config.json" in err
+    assert "benchmark run" not in err  # it suggested running one there, which is refused
     (tmp_path / "runs-config.json").write_text(json.dumps({"kind": "table", "scene": "case1"}))
     assert benchmark("report", tmp_path) == 2
     assert "holds no benchmark" in capsys.readouterr().err
@@ -482,6 +487,8 @@ def test_runs_whose_tip_went_into_the_tissue_are_counted_and_reported(bench):
     spec = SimpleNamespace(key=records[0]["key"], policy=policy, seed=records[0]["seed"])
     line = bm.progress_line(spec, records[0], None, 1, 1)
     assert line.endswith("the tip inside the tissue at 7 steps, up to 0.40 cm")
+    slow = {**records[0], "wall_time": {**records[0]["wall_time"], "setup": 6.8}}  # a cavity's first run
+    assert "s, and 6.8 s loading the cavity and building its walls)" in bm.progress_line(spec, slow, None, 1, 1)
 
 
 def test_the_suite_folder_is_no_benchmark_folder(tmp_path, capsys):

@@ -71,9 +71,10 @@ FORMAT = 1
 """Version of the journal config's layout."""
 CELL_METRICS = ("residual", "tau50", "tau90", "blood_left_ml", "path_length", "wall_time")
 """Scores of a run and of a (cavity, policy) cell (module docstring)."""
-WALL_KEYS = ("setup", "warmup", "start_selection", "control")
-"""Parts of a record's ``wall_time`` [s] that add up to a run's wall time (``batch`` is a count, not a time;
-``setup``, loading the stage and building the model with its wall grid, is in records since 2026-12-18)."""
+WALL_KEYS = ("warmup", "start_selection", "control")
+"""Parts of a record's ``wall_time`` [s] that add up to a run's wall time, the policy's own (``batch`` is a count,
+not a time; ``setup``, loading the stage and building the model with its wall grid, in records since 2026-12-18, is
+paid by whichever run of a cavity a process makes first, so it is summed apart: ``setup_seconds``)."""
 TIE_TOLERANCE = 1e-9
 """Mean residuals closer than this (a fraction) tie for a cavity's win."""
 
@@ -495,7 +496,12 @@ def benchmark_summary(config: dict, records: list[dict], *, cavities: list[str],
             "wins": "cavities where the policy's mean residual is the lowest; a tie (within "
                     f"{TIE_TOLERANCE:g}) counts as a win for each tied policy ('shared_wins' of them)",
             "wall_time": "seconds of warm-up, start selection and control per run (a batch's shared by its runs)",
+            "setup_seconds": "seconds the scored runs spent loading their cavities and building the models with "
+                             "their wall grids, in all (paid by a process's first run of each cavity; not in "
+                             "wall_time)",
         },
+        "setup_seconds": float(sum(float(r["wall_time"].get("setup", 0.0)) for r in records
+                                   if r["seed"] in set(seeds))),
         **(extra or {}),
         "missing": missing,
         "unselected": unselected,
@@ -611,6 +617,9 @@ def format_report(summary: dict, *, detail: bool = True) -> str:
                      f"{t['cavities']}", f"{t['runs']}", f"{t['wall_time']:.1f}"])
     lines += _table(["policy", "median residual", "mean residual", "worst residual", "wins", "cavities", "runs",
                      "wall time, all runs [s]"], rows, "lrrrrrrr")
+    if summary.get("setup_seconds"):  # folders from before 2026-12-18 have none recorded
+        lines += ["", f"Besides: {summary['setup_seconds']:.1f} s loading the cavities and building their wall grids "
+                      "(paid by the first run of each cavity in each process, so left out of the policies' times)."]
     inside = {p: totals[p].get("runs_in_tissue", 0) for p in scored if totals[p].get("runs_in_tissue", 0)}
     if inside:
         lines += ["", "The nozzle tip went more than 0.1 cm into the tissue (where it reaches above the tool box's "
@@ -809,8 +818,11 @@ def load_benchmark(folder: str | os.PathLike) -> dict:
         config = json.loads(config_path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         others = sorted(p.name for p in folder.glob("*.jsonl") if p.name != JOURNAL)  # an experiment's journal
-        what = f"it holds an experiment's journal ({', '.join(others)}), " if others else ""
-        raise BenchmarkError(f"{folder} holds no benchmark: {what}no {config_path.name} ({hint})") from None
+        if others:  # no benchmark can be run there either: it would be refused as an experiment's folder
+            raise BenchmarkError(f"{folder} holds no benchmark: it holds an experiment's journal "
+                                 f"({', '.join(others)}), no {config_path.name}; a benchmark is run into a folder "
+                                 "of its own") from None
+        raise BenchmarkError(f"{folder} holds no benchmark: no {config_path.name} ({hint})") from None
     except (OSError, ValueError) as exc:
         raise BenchmarkError(f"{config_path}: cannot read it ({exc})") from None
     if not isinstance(config, dict) or config.get("kind") != KIND:
@@ -883,9 +895,11 @@ def progress_line(spec, record: dict | None, error: str | None, done: int, total
         return "–" if v is None else f"{v:g}"
 
     inside = record.get("steps_in_tissue", 0)
+    setup = float(record["wall_time"].get("setup", 0.0))
+    took = f"({s['wall_time']:.1f} s" + (f", and {setup:.1f} s loading the cavity and building its walls)"
+                                         if setup >= 1.0 else ")")
     return head + (f"residual {100 * s['residual']:.1f} %  blood left {s['blood_left_ml']:.2f} ml  "
-                   f"tau50 {tau(s['tau50'])}  tau90 {tau(s['tau90'])}  path {s['path_length']:.2f} cm  "
-                   f"({s['wall_time']:.1f} s)"
+                   f"tau50 {tau(s['tau50'])}  tau90 {tau(s['tau90'])}  path {s['path_length']:.2f} cm  {took}"
                    + (f"  the tip inside the tissue at {inside} steps, up to {record['deepest_in_tissue']:.2f} cm"
                       if inside else ""))
 
