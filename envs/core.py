@@ -79,6 +79,9 @@ class SuctionBase:
             raise ValueError(f"max_step: {max_step!r} cm a step is over {MAX_ACTION_STEP:g} cm ({MAX_ACTION_STEP:g} m/s "
                              "at dt = 0.01 s); it is the clip of an action [cm a coordinate] (the paper's tool: "
                              "0.05); the episode's length in control steps is max_steps")
+        if sim is not None and not isinstance(sim, SimParams):  # a dict of fields failed later, deep in the build
+            raise ValueError(f"sim: expected a pbf.SimParams (e.g. SimParams(wall_pushes=4)), got "
+                             f"{type(sim).__name__}")
         if randomization is not None and not isinstance(randomization, Randomization):
             raise ValueError(f"randomization: expected an envs.Randomization, got {type(randomization).__name__}")
         self.randomization = randomization or Randomization()

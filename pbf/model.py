@@ -59,7 +59,11 @@ class State:
         return self.particle_x.requires_grad
 
     def assign(self, other: "State") -> None:
-        """Copy ``other`` into this state's arrays (gradients are not copied)."""
+        """Copy ``other`` into this state's arrays (gradients are not copied); a state of another size (another
+        model's) is refused: a copy would fill part of this one."""
+        if other.particle_x.shape != self.particle_x.shape:
+            raise ValueError(f"State.assign: a state of {other.particle_x.shape[0]} particle slots into one of "
+                             f"{self.particle_x.shape[0]} (a state of another model?)")
         wp.copy(self.particle_x, other.particle_x)
         wp.copy(self.particle_v, other.particle_v)
         wp.copy(self.particle_status, other.particle_status)

@@ -126,9 +126,9 @@ class SimParams:
     a pass stops pushing once none is needed, so more cost only where they act. 2 (the default, the physics every
     result of ``docs/RESULTS.md`` was measured with) holds a particle off both faces of a concave edge. Where three
     faces meet square (a floor and two walls: a box-shaped basin's corners, a step's foot against a wall) a deep
-    pool presses a particle into the corner, and 2 pushes leave it up to 0.15 cm inside its radius of the third face,
-    jittering at 5–20 cm/s for ever (on the grid; ``tests/test_solver.py``); 3 stops the jitter, 4 also holds it a
-    radius off all three faces. More than 2 changes the forward simulation wherever a third push fires (case1's MPC
+    pool presses a particle into the corner, and 2 pushes leave it inside its radius of the third face (0.08–0.23 cm
+    in testers' basins), jittering at 5–30 cm/s for ever (on the grid; ``tests/test_solver.py``); 3 lessen it, 4
+    hold it a radius off all three faces at rest. More than 2 changes the forward simulation wherever a third push fires (case1's MPC
     episode of the Quickstart with 4: residual 3.0 → 6.0 %, τ90 181 → 193, a chaotic flow), so it is not
     the default until ``docs/RESULTS.md`` is re-run with it. 1 to 4."""
     suction_each_iteration: bool = False

@@ -13,6 +13,8 @@ graphs are the default on every device; ``use_graph=False`` runs eagerly.
 
 from __future__ import annotations
 
+import numbers
+
 import numpy as np
 import warp as wp
 
@@ -28,8 +30,8 @@ class Rollout:
 
     def __init__(self, model: Model, horizon: int, solver: SolverPBF | None = None, use_graph: bool | None = None,
                  keep_neighbors: bool | None = None):
-        if horizon < 1:
-            raise ValueError(f"Rollout.horizon = {horizon!r} must be >= 1")
+        if isinstance(horizon, bool) or not isinstance(horizon, numbers.Integral) or horizon < 1:
+            raise ValueError(f"Rollout.horizon = {horizon!r} must be a whole number of steps >= 1")
         self.model = model
         self.horizon = int(horizon)
         self.solver = solver or SolverPBF(model)
@@ -182,6 +184,8 @@ class Rollout:
                 f"Rollout: nozzle trajectory of shape {u.shape}, expected ({self.horizon}, 3) or "
                 f"({self.horizon}, {self.model.num_worlds}, 3)"
             )
+        if not np.isfinite(u).all():  # the loss came out finite and dL/dU NaN
+            raise ValueError("Rollout: the nozzle trajectory is not finite (a NaN or inf in it)")
         self.nozzle_x.assign(u)
 
     def loss_and_grad(self, state0: State, nozzle) -> tuple[np.ndarray, np.ndarray]:

@@ -418,6 +418,11 @@ def test_the_example_scores_agents_through_the_api(capsys):
     assert "Traceback" not in err
 
 
+def test_sim_must_be_simparams():
+    with pytest.raises(ValueError, match=r"sim: expected a pbf.SimParams \(e.g. SimParams\(wall_pushes=4\)\), got dict"):
+        envs.SuctionEnv("case1", sim={"wall_pushes": 4})  # an AttributeError deep in the build
+
+
 def test_the_example_starts_warp_quietly_and_refuses_a_device_it_lacks():
     import subprocess
     import sys

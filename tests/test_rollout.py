@@ -220,6 +220,23 @@ def test_rollout_gradient_matches_finite_differences_suction_each_iteration(thre
     assert relative_error(grad[:, 0], fd) <= 1e-2
 
 
+def test_rollout_refuses_what_it_cannot_differentiate():
+    """A horizon that is no whole number, a trajectory with a NaN (the loss came out finite and dL/dU NaN) and a
+    start state of another model (it was copied in part: a loss of 217 against about 16) are refused, each named."""
+    model, solver, state = settled_box()
+    with pytest.raises(ValueError, match=r"Rollout.horizon = 2.5 must be a whole number of steps >= 1"):
+        Rollout(model, 2.5, solver=solver)
+    rollout = Rollout(model, 2, solver=solver)
+    u = trajectory([3.5, 1.0, 2.5], horizon=2)
+    u[1, 0] = np.nan
+    with pytest.raises(ValueError, match=r"Rollout: the nozzle trajectory is not finite"):
+        rollout.loss_and_grad(state, u)
+    other = Model.from_scene(box_scene(size=(4.0, 4.0), max_particles=30))
+    with pytest.raises(ValueError, match=r"State.assign: a state of 30 particle slots into one of \d+ \(a state "
+                                         r"of another model\?\)"):
+        rollout.loss_and_grad(other.state(), trajectory([3.5, 1.0, 2.5], horizon=2))
+
+
 def test_rollout_does_not_write_its_start_state():
     """A rollout reads the start state and never writes it; the same call twice gives the same loss and gradient."""
     model, solver, state = settled_box(steps=40)

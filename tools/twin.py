@@ -235,7 +235,7 @@ def write_twin(out: Path, *, scene: str, config: dict, records: list[dict], mode
     paired = bool(config.get("shared_start"))
     summary = summarise(records, modes, paired=paired)
     seeds = sorted({int(r["seed"]) for r in records})
-    title = f"{scene}: twin experiment, {len(seeds)} seed(s), mean ± std" + (
+    title = f"{scene}: twin experiment, " + ("1 seed" if len(seeds) == 1 else f"{len(seeds)} seeds, mean ± std") + (
         "; every mode of a seed from the oracle's start" if config.get("shared_start") else "") + (
         "; (d) with the suction metered" if config.get("twin", {}).get("metered_suction") and "identify" in summary
         else "")
