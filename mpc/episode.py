@@ -294,8 +294,12 @@ def check_policy(name: str, flag: str = "policy") -> None:
 
     if ":" not in name:
         if name not in POLICY_NAMES:
-            raise ValueError(f"{flag}: unknown policy {name!r}; choose from {', '.join(POLICY_NAMES)} or a plug-in "
-                             "module:Class (an importable module and its class)")
+            import difflib
+
+            near = [name.lower()] if name.lower() in POLICY_NAMES else difflib.get_close_matches(name, POLICY_NAMES, 1)
+            raise ValueError(f"{flag}: unknown policy {name!r}" + (f" (did you mean {near[0]!r}?)" if near else "")
+                             + f"; choose from {', '.join(POLICY_NAMES)} or a plug-in module:Class (an importable "
+                             "module and its class)")
         return
     _, made = _import_plugin(name, flag)
     attr = name.partition(":")[2]

@@ -696,6 +696,8 @@ def test_a_plugged_in_policy_runs_from_the_command_line(tmp_path):
 
 @pytest.mark.parametrize("policy, message", [
     ("psychic", "--policy: unknown policy 'psychic'; choose from mpc"),
+    ("fixed-midle", "--policy: unknown policy 'fixed-midle' (did you mean 'fixed-middle'?); choose from"),
+    ("MPC", "--policy: unknown policy 'MPC' (did you mean 'mpc'?)"),
     ("no_such_module_xq:Policy", "--policy: 'no_such_module_xq:Policy': cannot import module 'no_such_module_xq'"),
     ("_plugin_policy:Missing", "has no class or function 'Missing'"),
     ("_plugin_policy:NotAPolicy", "the class NotAPolicy has no reset or act method"),

@@ -44,7 +44,6 @@ folder's journal (``hemosuction benchmark report``).
 
 from __future__ import annotations
 
-import difflib
 import json
 import math
 import os
@@ -201,7 +200,8 @@ def parse_names(text: str) -> list[str]:
 
 
 def check_plugin(name: str) -> None:
-    """Check that plug-in ``module:Class`` can be made (``mpc.episode.check_policy``). Raises ``BenchmarkError``."""
+    """Check that policy ``name``, a project's or a plug-in ``module:Class``, can be made
+    (``mpc.episode.check_policy``). Raises ``BenchmarkError``."""
     from hemosuction.mpc.episode import check_policy
 
     try:
@@ -224,14 +224,7 @@ def parse_policies(text: str) -> list[str]:
         raise BenchmarkError(f"--policies: none given; choose from {', '.join(POLICY_NAMES)} or a plug-in "
                              "module:Class")
     for name in names:
-        if ":" in name:
-            check_plugin(name)
-        elif name not in POLICY_NAMES:
-            near = difflib.get_close_matches(name, POLICY_NAMES, n=1)
-            raise BenchmarkError(f"--policies: unknown policy {name!r}"
-                                 + (f" (did you mean {near[0]!r}?)" if near else "")
-                                 + f"; choose from {', '.join(POLICY_NAMES)} or a plug-in module:Class (an "
-                                 "importable module and its class)")
+        check_plugin(name)  # a project policy by its name (with the nearest one for a typo), or a plug-in
     return names
 
 
