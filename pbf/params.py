@@ -199,6 +199,8 @@ class SimParams:
                   "adhesion": "[0, ∞) cm/s²", "wall_friction": "[0, ∞)",
                   "neighbor_skin": f"[0, kernel_radius = {self.kernel_radius:g}] cm", "step_block": "[0, 1024]",
                   "max_neighbors": "[1, 10000]: a kernel's sphere holds about 15 particles at rest",
+                  "boundary_query_distance": f"({self.particle_radius:g}, ∞) cm: beyond particle_radius",
+                  "rest_spacing": f"(0, kernel_radius = {self.kernel_radius:g}) cm",
                   "scorr_k": "[0, ∞)",
                   "scorr_dq": "[0, 1): a fraction of h; at 1, W(Δq) = 0 and s_corr divides by it",
                   "scorr_n": "(0, ∞)", "xsph_viscosity": "[0, 1] (a blend toward the neighbours' velocity)",

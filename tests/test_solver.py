@@ -506,6 +506,8 @@ def test_wall_friction_settings():
     ({"dt": np.float32("inf")}, r"SimParams.dt = inf is out of range \(it must be finite\)"),  # NumPy's inf got by
     ({"cohesion": np.float64("nan")}, r"SimParams.cohesion = nan is out of range"),
     ({"max_neighbors": 10**12}, r"SimParams.max_neighbors = 1000000000000 is out of range"),  # terabytes of rows
+    ({"particle_radius": 5.0}, r"boundary_query_distance = 1.0 is out of range \(it must lie in \(5, ∞\) cm: beyond "
+                               r"particle_radius\)"),  # it named the other field without saying why
 ])
 def test_fluid_settings_out_of_their_domain_are_refused(settings, message):
     """Each setting is refused where the model has no meaning for it, naming the field: counts that are not whole,
