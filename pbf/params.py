@@ -112,7 +112,8 @@ class SimParams:
     """Spacing of the wall distance grid [cm] (``walls="sdf"``)."""
     wall_normals: str = "cell"
     """The walls' normal on the distance grid (``walls="sdf"``): ``"cell"`` (the default), the gradient of the
-    trilinear interpolant, exact within a grid cell but turning by up to a degree or so from one cell to the next, so
+    trilinear interpolant, exact within a grid cell but turning in steps from one cell to the next (by up to a degree
+    or so on a smooth wall, tens of degrees at an edge), so
     that a particle pushed out of the tissue by a millimetre jumps by tens of micrometres when a change of the input
     (a nozzle path, the adhesion) moves it across a cell face: the loss is then only piecewise continuous at that
     scale, and finite differences of it jump (``kernels.wall_normal_direction``); or ``"smooth"``, the grid points'
@@ -128,9 +129,9 @@ class SimParams:
     faces meet square (a floor and two walls: a box-shaped basin's corners, a step's foot against a wall) a deep
     pool presses a particle into the corner, and 2 pushes leave it inside its radius of the third face (0.08–0.23 cm
     in testers' basins), jittering at 5–30 cm/s for ever (on the grid; ``tests/test_solver.py``); 3 lessen it, 4
-    hold it a radius off all three faces at rest. More than 2 changes the forward simulation wherever a third push fires (case1's MPC
-    episode of the Quickstart with 4: residual 3.0 → 6.0 %, τ90 181 → 193, a chaotic flow), so it is not
-    the default until ``docs/RESULTS.md`` is re-run with it. 1 to 4."""
+    hold it a radius off all three faces at rest. More than 2 changes the forward simulation wherever a third push
+    fires (case1's MPC episode of the Quickstart with 4: residual 3.0 → 6.0 %, τ90 181 → 193, a chaotic flow), so it
+    is not the default until ``docs/RESULTS.md`` is re-run with it (its Tables I–II with 4 are there). 1 to 4."""
     suction_each_iteration: bool = False
     """Apply the suction inside every solver iteration, as Alg. 1 prints it (default: once per step after the
     iterations, as the authors' code did; it produced the published numbers)."""
@@ -204,7 +205,7 @@ class SimParams:
                   "scorr_k": "[0, ∞)",
                   "scorr_dq": "[0, 1): a fraction of h; at 1, W(Δq) = 0 and s_corr divides by it",
                   "scorr_n": "(0, ∞)", "xsph_viscosity": "[0, 1] (a blend toward the neighbours' velocity)",
-                  "vorticity_epsilon": "[0, ∞)", "wall_pushes": "1, 2, 3 or 4"}
+                  "vorticity_epsilon": "[0, ∞)", "wall_pushes": "[1, 4]"}
         for name, f in self.__dataclass_fields__.items():  # every number finite, the ranges' bounds aside
             value = getattr(self, name)
             if f.type == "float" and not math.isfinite(value):

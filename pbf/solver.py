@@ -451,6 +451,10 @@ class SolverPBF:
         dt = self.model.params.dt if dt is None else float(dt)
         if state_in is state_out:
             raise ValueError("SolverPBF.step: state_in and state_out must be different states")
+        for name, state in (("state_in", state_in), ("state_out", state_out)):
+            if state.particle_x.shape[0] != self.model.particle_count:  # the kernels would read past its arrays
+                raise ValueError(f"SolverPBF.step: {name} has {state.particle_x.shape[0]} particle slots, the model "
+                                 f"{self.model.particle_count} (a state of another model?)")
         if scratch is None:
             if tape is not None:
                 raise RuntimeError(

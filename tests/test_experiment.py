@@ -130,6 +130,10 @@ def test_table_refuses_other_settings_in_same_folder(case2_table, capsys):
     assert experiment("table", "--scene", "case2", "--out", out, *TINY, "--steps", 9) == 2
     assert "other settings" in capsys.readouterr().err
     assert experiment("table", "--scene", "case2", "--out", out, "--policies", "nope", *TINY) == 2
+    assert "--policies: unknown nope; choose from" in capsys.readouterr().err
+    assert experiment("table", "--scene", "case2", "--out", out, "--policies", "fixed-midle,MPC", *TINY) == 2
+    assert ("--policies: unknown fixed-midle (did you mean fixed-middle?), MPC (did you mean mpc?)"
+            in capsys.readouterr().err)
 
 
 def test_a_folder_of_another_physics_is_not_resumed(case2_table, capsys, tmp_path):

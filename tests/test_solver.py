@@ -517,6 +517,16 @@ def test_fluid_settings_out_of_their_domain_are_refused(settings, message):
         SimParams(**settings)
 
 
+def test_a_state_of_another_model_is_refused_by_the_step():
+    """A state of another size would be read past its arrays (a segfault, no message)."""
+    model, other = model_with(27), model_with(30)
+    solver = SolverPBF(model)
+    with pytest.raises(ValueError, match=r"SolverPBF.step: state_in has 30 particle slots, the model 27"):
+        solver.step(other.state(), model.state(), model.control())
+    with pytest.raises(ValueError, match=r"SolverPBF.step: state_out has 30 particle slots, the model 27"):
+        solver.step(model.state(), other.state(), model.control())
+
+
 def test_whole_settings_are_kept_as_ints_and_gravity_as_floats():
     p = SimParams(iterations=3.0, max_neighbors=np.int64(100), gravity=[0, -981, 0], self_density=np.bool_(False))
     assert (p.iterations, p.max_neighbors, p.gravity) == (3, 100, (0.0, -981.0, 0.0))

@@ -308,6 +308,8 @@ def test_experiment_twin_interrupted_says_what_it_kept(tmp_path, capsys, monkeyp
 def test_experiment_twin_rejects_bad_flags(tmp_path, capsys):
     assert experiment("twin", "--out", tmp_path / "a", "--modes", "oracle,psychic", *FLAGS) == 2
     assert "--modes: unknown psychic" in capsys.readouterr().err
+    assert experiment("twin", "--out", tmp_path / "a", "--modes", "oracel", *FLAGS) == 2
+    assert "--modes: unknown oracel (did you mean oracle?)" in capsys.readouterr().err
     assert experiment("twin", "--out", tmp_path / "a", "--modes", "oracle,open,oracle", *FLAGS) == 2
     assert "--modes: oracle given more than once" in capsys.readouterr().err
     assert experiment("twin", "--out", tmp_path / "a", "--modes", "oracle,open", "--metered-suction", *FLAGS) == 2
