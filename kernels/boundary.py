@@ -581,7 +581,8 @@ def find_wall_contacts(
 ):
     i = first + wp.tid()
     trace_wall_contacts(sdf, origin, cell, particle_radius, domain_lo, domain_hi, wall_friction, smooth_normals,
-                        wall_pushes, particle_x_prev_in, particle_x_in, particle_status_in, contact_kind_out, contact_normal_out,
+                        wall_pushes, particle_x_prev_in, particle_x_in, particle_status_in, contact_kind_out,
+                        contact_normal_out,
                         contact_point_out, particle_x_out, i)
 
 

@@ -204,7 +204,7 @@ class SimParams:
                   "rest_spacing": f"(0, kernel_radius = {self.kernel_radius:g}) cm",
                   "scorr_k": "[0, ∞)",
                   "scorr_dq": "[0, 1): a fraction of h; at 1, W(Δq) = 0 and s_corr divides by it",
-                  "scorr_n": "(0, ∞)", "xsph_viscosity": "[0, 1] (a blend toward the neighbours' velocity)",
+                  "scorr_n": "(0, ∞)", "xsph_viscosity": "[0, 1]: a blend toward the neighbours' velocity",
                   "vorticity_epsilon": "[0, ∞)", "wall_pushes": "[1, 4]"}
         for name, f in self.__dataclass_fields__.items():  # every number finite, the ranges' bounds aside
             value = getattr(self, name)

@@ -11,7 +11,8 @@ Accuracy (tests/test_walls.py measures it against the mesh query): where φ is s
 order cell² × curvature; along the kinks of φ, which start at unfilleted concave edges of the solid (an obstacle
 standing on the floor), it is of order cell/4, and there it underestimates φ, so particles stay a hair further from
 the corner, never closer, as long as the pushes suffice: where three faces meet, the default two pushes a pass
-(``SimParams.wall_pushes``) can leave a particle pressed into the corner inside its radius of the third face. A grid is built once per (mesh, cell, margin, device) and shared by every model of the
+(``SimParams.wall_pushes``) can leave a particle pressed into the corner inside its radius of the third face. A
+grid is built once per (mesh, cell, margin, device) and shared by every model of the
 process that needs the same one (the MPC's rollouts, the start candidates, the tests).
 """
 
