@@ -21,10 +21,13 @@ from .worlds import OBSERVATIONS, SuctionWorlds
 
 def _check_device(device) -> None:
     """``ValueError`` naming ``device=`` and the devices there are, for a Warp device that is not here."""
+    names = ", ".join(d.alias for d in wp.get_devices())
+    if str(device).startswith("cuda") and not wp.is_cuda_available():  # say why, as the commands do
+        raise ValueError(f"device={device!r}: not a Warp device here (Warp finds no CUDA device: no NVIDIA driver, "
+                         f"or no GPU); devices: {names}")
     try:
         wp.get_device(device)
     except (RuntimeError, ValueError, TypeError) as exc:
-        names = ", ".join(d.alias for d in wp.get_devices())
         raise ValueError(f"device={device!r}: not a Warp device here ({exc}); devices: {names}") from None
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import warp as wp
 
 import gymnasium as gym
 
@@ -416,6 +417,13 @@ def test_the_example_scores_agents_through_the_api(capsys):
     err = capsys.readouterr().err
     assert "score_agents: policy '_plugin_policy:NaNTarget': act's target at control step 0 is not finite" in err
     assert "Traceback" not in err
+
+
+@pytest.mark.skipif(wp.is_cuda_available(), reason="a machine with a GPU has CUDA devices to name")
+def test_a_cuda_device_without_cuda_says_why():
+    with pytest.raises(ValueError, match=r"device='cuda:0': not a Warp device here \(Warp finds no CUDA device: no "
+                                         r"NVIDIA driver, or no GPU\); devices: cpu"):
+        envs.SuctionEnv("case1", device="cuda:0")  # it said only "Invalid device identifier", unlike the commands
 
 
 def test_sim_must_be_simparams():

@@ -384,6 +384,7 @@ def test_summary_reports_the_gap_closed():
     table = tw.format_twin(s, "t")
     assert "| – (one seed: no spread to judge the gap by) |" in table
     assert "| (c) correction from frames | 20.0 | 10 | – |" in table and "± 0.0" not in table  # no spread of one
+    assert "One seed: no spread (±) is given." in table and "± is the standard deviation" not in table
     paired = tw.summarise(one, ["oracle", "open", "masks"], paired=True)
     assert paired["masks"]["gap_closed"] is None and "one seed" in tw.format_twin(paired, "t")
     records = one + [dict(r, seed=1, residual=r["residual"] + 0.02) for r in one]

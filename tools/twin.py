@@ -176,9 +176,10 @@ PAIRED_GAP_LEGEND = ("gap closed, paired (every mode of a seed from the oracle's
                      "over the seeds, of the gap b − a [points] (its mean ± its standard error over the seeds; a "
                      "share of a gap within about two standard errors of 0 says little), shown where the gap is "
                      "positive.")
+SPREAD_LEGEND = ("± is the standard deviation over the seeds, of the population (ddof 0; the table's and the "
+                 "benchmark's are the sample's, ddof 1).")
 LEGEND = (
-    "Scored on the truth. ± is the standard deviation over the seeds, of the population (ddof 0; the table's and "
-    "the benchmark's are the sample's, ddof 1). residual: its blood left below y_goal at the end, as a fraction of "
+    "Scored on the truth. " + SPREAD_LEGEND + " residual: its blood left below y_goal at the end, as a fraction of "
     "t0's; τ50 / τ90: steps "
     "from t0 until 50 % / 90 % was removed ('(k/N)': reached by k of N runs). gap closed: (b − this) / (b − a) of the "
     "residual, shown where the gap b − a exceeds both runs' seed spread. image error: |D_sim − D_seen|₁ / |D_seen|₁ "
@@ -224,7 +225,10 @@ def format_twin(summary: dict, title: str, *, paired: bool | None = None) -> str
                      f"{_cell(s['correction_share'], 100.0)} % |")
     if paired is None:
         paired = any(s.get("paired") for s in summary.values())
-    lines += ["", LEGEND.replace(GAP_LEGEND, PAIRED_GAP_LEGEND) if paired else LEGEND]
+    legend = LEGEND.replace(GAP_LEGEND, PAIRED_GAP_LEGEND) if paired else LEGEND
+    if all(s["residual"]["n"] <= 1 for s in summary.values()):  # no ± in the table to explain
+        legend = legend.replace(SPREAD_LEGEND, "One seed: no spread (±) is given.")
+    lines += ["", legend]
     return "\n".join(lines)
 
 
