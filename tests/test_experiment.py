@@ -507,13 +507,14 @@ def test_an_interrupted_sweep_marks_its_heatmaps_partial(tmp_path, capsys, monke
 
 
 def test_a_runs_progress_line_counts_its_set_up_and_not_its_batch():
-    """A run's time on its progress line includes loading the cavity and building its walls, which it left out (a
-    new cavity's grid: "(0.1 s)" for a run of 7 s), and not the batch count, which it added as seconds."""
+    """A run's progress line says what loading the cavity and building its walls took beside the run's own time (a
+    new cavity's grid: "(0.1 s)" for a run of 7 s), as the benchmark's does, and no longer adds the batch count as
+    seconds."""
     spec = ex.RunSpec(scene="case1", policy="mpc", settings=dict(SETTINGS), seed=0)
     record = {"residual": 0.1, "tau50": 3, "tau90": None, "tau60": 4, "path_length": 1.0, "path_length_xz": 0.9,
               "wall_time": {"setup": 6.8, "warmup": 0.1, "start_selection": 0.0, "control": 0.1, "batch": 4}}
     line = ex.report_line(spec, record, None, 1, 2)
-    assert line.endswith("(7.0 s, 6.8 s of it loading the cavity and building its walls)")
+    assert line.endswith("(0.2 s, and 6.8 s loading the cavity and building its walls)")
     record["wall_time"]["setup"] = 0.05
     assert ex.report_line(spec, record, None, 1, 2).endswith("(0.2 s)")
 

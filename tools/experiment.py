@@ -941,9 +941,11 @@ def report_line(spec: RunSpec, record: dict | None, error: str | None, done: int
     def tau(v):
         return "–" if v is None else f"{v:g}"
 
-    wall = sum(v for k, v in record["wall_time"].items() if k != "batch")  # batch is a count of runs, not seconds
+    # the run's own time, as the benchmark's line gives it: not the batch (a count of runs) nor the set-up (paid by a
+    # process's first run of a cavity), which follows it where it took a second or more
+    wall = sum(v for k, v in record["wall_time"].items() if k not in ("batch", "setup"))
     setup = record["wall_time"].get("setup", 0.0)
-    took = f"({wall:.1f} s" + (f", {setup:.1f} s of it loading the cavity and building its walls)" if setup >= 1.0
+    took = f"({wall:.1f} s" + (f", and {setup:.1f} s loading the cavity and building its walls)" if setup >= 1.0
                                else ")")
     return head + (f"residual {100 * record['residual']:.1f} %  tau50 {tau(record['tau50'])}  "
                    f"tau90 {tau(record['tau90'])}  tau60 {tau(record['tau60'])}  "
