@@ -176,6 +176,15 @@ class Rollout:
 
     def _load(self, state0: State, nozzle) -> None:
         self.set_start(state0)
+        start = self.states[0].to_numpy()
+        active = start["particle_status"] == K.STATUS_ACTIVE
+        for name, what in (("particle_x", "position"), ("particle_v", "velocity")):
+            bad = np.flatnonzero(active & ~np.isfinite(start[name]).all(axis=1))
+            if len(bad):  # the first step loses such a particle, but its NaN reaches dL/dU through the adjoints
+                raise ValueError(
+                    f"Rollout: the start state has {len(bad)} active particle(s) whose {what} is not finite (slot "
+                    f"{bad[0]}: {start[name][bad[0]].tolist()}; a state from a step that blew up?): the loss would "
+                    f"be finite and dL/dU NaN")
         u = np.asarray(nozzle, dtype=np.float32)
         if u.ndim == 2:  # (horizon, 3): the same trajectory for every world
             u = np.repeat(u[:, None, :], self.model.num_worlds, axis=1)

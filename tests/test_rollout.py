@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import warp as wp
 
+from hemosuction import kernels as K
 from hemosuction.pbf import Model, Rollout, SimParams, SolverPBF
 from hemosuction.scenes.box import box_scene
 
@@ -221,8 +222,8 @@ def test_rollout_gradient_matches_finite_differences_suction_each_iteration(thre
 
 
 def test_rollout_refuses_what_it_cannot_differentiate():
-    """A horizon that is no whole number, a trajectory with a NaN (the loss came out finite and dL/dU NaN) and a
-    start state of another model (it was copied in part: a loss of 217 against about 16) are refused, each named."""
+    """A horizon that is no whole number, a trajectory with a NaN (the loss came out finite and dL/dU NaN), a start
+    state with a NaN position or velocity (the same) and a start state of another model (it was copied in part: a loss of 217 against about 16) are refused, each named."""
     model, solver, state = settled_box()
     with pytest.raises(ValueError, match=r"Rollout.horizon = 2.5 must be a whole number of steps >= 1"):
         Rollout(model, 2.5, solver=solver)
@@ -231,6 +232,16 @@ def test_rollout_refuses_what_it_cannot_differentiate():
     u[1, 0] = np.nan
     with pytest.raises(ValueError, match=r"Rollout: the nozzle trajectory is not finite"):
         rollout.loss_and_grad(state, u)
+    for field, what in (("particle_v", "velocity"), ("particle_x", "position")):
+        bad = state.to_numpy()
+        slot = int(np.flatnonzero(bad["particle_status"] == K.STATUS_ACTIVE)[3])
+        bad[field][slot, 1] = np.nan  # a finite loss and a NaN dL/dU
+        broken = model.state()
+        broken.assign(state)
+        broken.set_numpy(**{field: bad[field]})
+        with pytest.raises(ValueError, match=rf"Rollout: the start state has 1 active particle\(s\) whose {what} is "
+                                             rf"not finite \(slot {slot}: "):
+            rollout.loss_and_grad(broken, trajectory([3.5, 1.0, 2.5], horizon=2))
     other = Model.from_scene(box_scene(size=(4.0, 4.0), max_particles=30))
     with pytest.raises(ValueError, match=r"State.assign: a state of 30 particle slots into one of \d+ \(a state "
                                          r"of another model\?\)"):
