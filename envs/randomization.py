@@ -91,6 +91,13 @@ class Randomization:
                 numeric = sorted(n for n, f in fields.items() if f.type in ("float", "int", float, int))
                 raise ValueError(f"Randomization.fluid: {name!r} is not a numeric SimParams field ({', '.join(numeric)})")
             fluid[name] = _range(f"fluid[{name!r}]", value)
+            for end in fluid[name]:  # each end of the range must be a setting SimParams takes (else a reset fails)
+                v = int(round(end)) if fields[name].type in ("int", int) else end
+                try:
+                    SimParams(**{name: v})
+                except ValueError as exc:
+                    raise ValueError(f"Randomization.fluid[{name!r}]: the range {fluid[name]} reaches a setting "
+                                     f"SimParams refuses ({exc})") from None
         self.fluid = fluid
         self.bleed_rate = _range("bleed_rate", self.bleed_rate, 1e-6)
         self.bleed_speed = _range("bleed_speed", self.bleed_speed, 0.0)

@@ -234,6 +234,8 @@ def test_bad_settings_are_refused_naming_the_parameter(kwargs, message):
 
 @pytest.mark.parametrize("kwargs, message", [
     ({"fluid": {"viscosity": (0, 1)}}, r"'viscosity' is not a numeric SimParams field"),
+    ({"fluid": {"xsph_viscosity": (0, 2)}}, r"fluid\['xsph_viscosity'\]: the range \(0.0, 2.0\) reaches a setting "
+                                            r"SimParams refuses \(SimParams.xsph_viscosity = 2.0 is out of range"),
     ({"bleed_rate": (2.0, 1.0)}, r"bleed_rate: expected finite low <= high"),
     ({"bleed_offset": -1}, r"bleed_offset: expected a finite value >= 0"),
     ({"scenes": []}, r"scenes: the list is empty"),
@@ -412,6 +414,10 @@ def test_the_example_scores_agents_through_the_api(capsys):
     with pytest.raises(SystemExit):  # a plug-in that does not import: refused before any episode
         main(["--scenes", "case1", "--agents", "no_such_module:X"])
     assert "argument --agents" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # a misspelt name gets the nearest
+        main(["--scenes", "case1", "--agents", "Random", "fixed-midle"])
+    assert ("argument --agents: unknown Random (did you mean random?), fixed-midle (did you mean fixed-middle?)"
+            in capsys.readouterr().err)
     # One that breaks the contract mid-episode: its message, exit 2 (it was a PolicyError's traceback).
     assert main(["--scenes", "case1", "--agents", "_plugin_policy:NaNTarget", "--warmup", "30", "--steps", "5"]) == 2
     err = capsys.readouterr().err

@@ -1,4 +1,5 @@
-"""argparse value types shared by every subcommand: bounded integers, finite numbers and non-empty paths.
+"""argparse value types shared by every subcommand: bounded integers, finite numbers and non-empty paths; and the
+nearest name for a misspelt choice.
 
 A bad value is an ``argparse.ArgumentTypeError``, which argparse reports as a usage error that names the flag
 (exit 2, no traceback). Upper bounds keep an absurd value (``--steps 1e12``) from turning into a run that never
@@ -62,3 +63,14 @@ def path(text: str):
     if not text.strip():
         raise argparse.ArgumentTypeError("an empty path names no file or folder (an unset shell variable?)")
     return Path(text)
+
+
+def with_nearest(unknown: list[str], choices) -> str:
+    """The unknown names, each with the nearest of ``choices`` where one is near (a typo, or another case)."""
+    import difflib
+
+    def one(name: str) -> str:
+        near = [name.lower()] if name.lower() in choices else difflib.get_close_matches(name, list(choices), 1)
+        return f"{name} (did you mean {near[0]}?)" if near else name
+
+    return ", ".join(one(n) for n in unknown)

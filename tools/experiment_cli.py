@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 
 from . import presets
-from .cli_types import MAX_STEPS, integer, number, path
+from .cli_types import MAX_STEPS, integer, number, path, with_nearest
 
 _PROG = "hemosuction experiment"
 
@@ -378,7 +378,7 @@ def _table_in(args: argparse.Namespace) -> int:
         wanted = [p.strip() for p in args.policies.split(",") if p.strip()]
         unknown = [p for p in wanted if p not in POLICY_NAMES]
         if unknown or not wanted:
-            return _fail("table", f"--policies: unknown {_with_nearest(unknown, POLICY_NAMES) or '(none given)'}; "
+            return _fail("table", f"--policies: unknown {with_nearest(unknown, POLICY_NAMES) or '(none given)'}; "
                          f"choose from {', '.join(POLICY_NAMES)}")
     policies, not_run = ex.applicable_policies(scene, wanted)
     if args.policies != "all" and not_run:
@@ -444,17 +444,6 @@ def _table_in(args: argparse.Namespace) -> int:
     print(f"  wrote {args.out / 'table.json'}, {args.out / 'table.csv'}, {args.out / 'curves.png'}   "
           f"({time.perf_counter() - clock:.1f} s)")
     return 1 if progress.failed else 0
-
-
-def _with_nearest(unknown: list[str], choices) -> str:
-    """The unknown names, each with the nearest of ``choices`` where one is near (a typo, or another case)."""
-    import difflib
-
-    def one(name: str) -> str:
-        near = [name.lower()] if name.lower() in choices else difflib.get_close_matches(name, list(choices), 1)
-        return f"{name} (did you mean {near[0]}?)" if near else name
-
-    return ", ".join(one(n) for n in unknown)
 
 
 def _sweep(args: argparse.Namespace) -> int:
@@ -549,7 +538,7 @@ def _twin_in(args: argparse.Namespace) -> int:
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     unknown = [m for m in modes if m not in TWIN_MODES]
     if unknown or not modes:
-        return _fail("twin", f"--modes: unknown {_with_nearest(unknown, TWIN_MODES) or '(none given)'}; choose from "
+        return _fail("twin", f"--modes: unknown {with_nearest(unknown, TWIN_MODES) or '(none given)'}; choose from "
                      f"{', '.join(TWIN_MODES)}")
     twice = sorted({m for m in modes if modes.count(m) > 1})
     if twice:  # each would run (and count) twice under one key

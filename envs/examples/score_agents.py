@@ -23,6 +23,7 @@ from hemosuction.envs.core import load_scene
 from hemosuction.mpc import POLICY_NAMES, PolicyError
 from hemosuction.mpc.episode import check_policy
 from hemosuction.scenes import SceneError
+from hemosuction.tools.cli_types import with_nearest
 from hemosuction.tools.warp_setup import init_warp
 
 
@@ -94,7 +95,8 @@ def main(argv=None) -> int:
         p.error(str(exc).removeprefix("hemosuction: "))
     unknown = [a for a in args.agents if a != "random" and a not in POLICY_NAMES and ":" not in a]
     if unknown:
-        p.error(f"argument --agents: unknown {', '.join(unknown)}; choose from random, {', '.join(POLICY_NAMES)}, "
+        p.error(f"argument --agents: unknown {with_nearest(unknown, ['random', *POLICY_NAMES])}; choose from random, "
+                f"{', '.join(POLICY_NAMES)}, "
                 "or a plug-in module:Class")
     for name in (a for a in args.agents if ":" in a):
         try:
