@@ -665,9 +665,10 @@ def wall_projection_adjoint(
 
 # The adjoint of ``apply_wall_contacts`` written out, for walls without friction and with the cell normals (the
 # default; the solver runs Warp's generated adjoint otherwise). Warp's replays the kernel's arithmetic and then
-# reverses every operation of it, the trilinear reads twice a push; this replays the (at most 3) projections to find
-# the points they started from, then takes each one's Jacobian (``wall_projection_adjoint``) in reverse order, after
-# the domain box's clamp (its gradient passes where lo + r ≤ y < hi − r, as Warp's clamp passes it).
+# reverses every operation of it, the trilinear reads twice a push; this replays the projections of the
+# ``CONTACT_SLOTS`` slots (the crossing and up to four pushes, written out one by one) to find the points they started
+# from, then takes each one's Jacobian (``wall_projection_adjoint``) in reverse order, after the domain box's clamp
+# (its gradient passes where lo + r ≤ y < hi − r, as Warp's clamp passes it).
 # ``adj_particle_x_out`` is added to, as a generated adjoint adds to its inputs' gradients.
 @wp.func(module=DISCRETE_MODULE)
 def wall_contacts_adjoint(
@@ -689,17 +690,21 @@ def wall_contacts_adjoint(
     adj = adj_particle_x_next_in[i]
     if particle_status_in[i] == STATUS_ACTIVE:
         s = contact_point_in[i]
-        k0, k1, k2 = contact_kind_in[i, 0], contact_kind_in[i, 1], contact_kind_in[i, 2]
         n0, n1, n2 = contact_normal_in[i, 0], contact_normal_in[i, 1], contact_normal_in[i, 2]
+        n3, n4 = contact_normal_in[i, 3], contact_normal_in[i, 4]
         y0 = particle_x_in[i]
-        y1, g0 = wall_projection_adjoint(sdf, origin, cell, k0, n0, s, y0, particle_radius)
-        y2, g1 = wall_projection_adjoint(sdf, origin, cell, k1, n1, s, y1, particle_radius)
-        y3, g2 = wall_projection_adjoint(sdf, origin, cell, k2, n2, s, y2, particle_radius)
+        y1, g0 = wall_projection_adjoint(sdf, origin, cell, contact_kind_in[i, 0], n0, s, y0, particle_radius)
+        y2, g1 = wall_projection_adjoint(sdf, origin, cell, contact_kind_in[i, 1], n1, s, y1, particle_radius)
+        y3, g2 = wall_projection_adjoint(sdf, origin, cell, contact_kind_in[i, 2], n2, s, y2, particle_radius)
+        y4, g3 = wall_projection_adjoint(sdf, origin, cell, contact_kind_in[i, 3], n3, s, y3, particle_radius)
+        y5, g4 = wall_projection_adjoint(sdf, origin, cell, contact_kind_in[i, 4], n4, s, y4, particle_radius)
         lo = domain_lo + wp.vec3(particle_radius)
         hi = domain_hi - wp.vec3(particle_radius)
         for a in range(3):
-            if y3[a] < lo[a] or y3[a] >= hi[a]:
+            if y5[a] < lo[a] or y5[a] >= hi[a]:
                 adj[a] = 0.0
+        adj = adj - g4 * wp.dot(n4, adj)
+        adj = adj - g3 * wp.dot(n3, adj)
         adj = adj - g2 * wp.dot(n2, adj)
         adj = adj - g1 * wp.dot(n1, adj)
         adj = adj - g0 * wp.dot(n0, adj)

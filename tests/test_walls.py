@@ -185,11 +185,13 @@ def test_wall_distance_derivative_is_the_adjoint_of_the_distance():
     np.testing.assert_allclose(g2.numpy(), auto, atol=2e-5)
 
 
-def test_hand_written_wall_adjoint_matches_warps():
+@pytest.mark.parametrize("pushes", [2, 4])
+def test_hand_written_wall_adjoint_matches_warps(pushes):
     """``apply_wall_contacts_backward`` (the solver's adjoint of the frictionless grid walls with the cell normals)
     gives what Warp's generated adjoint of ``apply_wall_contacts`` gives, within float rounding, for particles near
     case1's walls that cross them, are pushed out from inside and from outside, or leave the domain box (whose clamp
-    stops the gradient of the clamped coordinate)."""
+    stops the gradient of the clamped coordinate); with ``wall_pushes`` 4, for particles pushed three and four times
+    too (the adjoint took only the first three projections)."""
     model = Model.from_scene(load_builtin("case1"), device="cpu")
     g, p = model.walls, model.params
     origin = wp.vec3(*g.origin)
@@ -211,10 +213,12 @@ def test_hand_written_wall_adjoint_matches_warps():
     status = wp.array(np.r_[np.zeros(5, np.int32), np.ones(n - 5, np.int32)], dtype=int)  # 5 not active
     kind, normal = wp.zeros((n, K.CONTACT_SLOTS), dtype=int), wp.zeros((n, K.CONTACT_SLOTS), dtype=wp.vec3)
     point, x_out = wp.zeros(n, dtype=wp.vec3), wp.zeros(n, dtype=wp.vec3)
-    wp.launch(K.find_wall_contacts, n, inputs=[0, *walls, 2, xp, xi, status], outputs=[kind, normal, point, x_out])
+    wp.launch(K.find_wall_contacts, n, inputs=[0, *walls, pushes, xp, xi, status],
+              outputs=[kind, normal, point, x_out])
     k = kind.numpy()
     assert all((k == c).any() for c in (K.boundary.CONTACT_CROSSED, K.boundary.CONTACT_OUTSIDE,
                                           K.boundary.CONTACT_INSIDE))
+    assert (k[:, pushes] != K.boundary.CONTACT_NONE).sum() >= 3  # the last push a pass may make, made
     top = hi[1] - p.particle_radius
     assert (x_out.numpy()[5:40, 1] == np.float32(top)).sum() >= 20  # the others crossed the tissue on the way
     seed = wp.array(rng.normal(size=(n, 3)).astype(np.float32), dtype=wp.vec3)
