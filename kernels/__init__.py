@@ -18,7 +18,7 @@ the density sums, the next density pass applies x + Δx (density.py). On a GPU a
 """
 
 from .common import DISCRETE_MODULE, MODULE, STATUS_ACTIVE, STATUS_COUNT, STATUS_LOST, STATUS_REMOVED, STATUS_WAITING
-from .sph import poly6, spiky_grad
+from .sph import poly6, spiky_grad, spiky_grad_pair
 from .neighbors import (
     bin_particles, cell_coord, cell_key, check_kept_neighbors, filter_kept_neighbors, find_neighbors,
     keep_neighbor_positions, scatter_particles, sort_neighbor_rows,
@@ -79,6 +79,7 @@ __all__ = [
     "STATUS_COUNT",
     "poly6",
     "spiky_grad",
+    "spiky_grad_pair",
     "cell_coord",
     "cell_key",
     "bin_particles",

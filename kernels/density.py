@@ -8,7 +8,7 @@ s_corr = −k (W(x_i − x_j) / W(Δq))ⁿ                                      
 import warp as wp
 
 from .common import DISCRETE_MODULE, MODULE, STATUS_ACTIVE
-from .sph import poly6, spiky_grad
+from .sph import poly6, spiky_grad_pair
 
 PARTIALS = wp.constant(4)
 """Partial sums a neighbour sum is split into on a GPU: ``accumulate_*`` launched with shape (n, T), T ≤ the sums'
@@ -109,7 +109,7 @@ def sum_density_row(
             j = neighbor_list_in[i, k]
             r = xi - corrected_position(particle_x_in, delta_in, apply_delta, threads_per_row, j)
             wp.atomic_add(density_out, i, t, particle_mass * poly6(wp.dot(r, r), h))
-            g = spiky_grad(r, h) * scale
+            g = spiky_grad_pair(r, h, i, j) * scale
             wp.atomic_add(grad_self_out, i, t, g)
             wp.atomic_add(grad_sq_out, i, t, wp.dot(g, g))
 
@@ -255,7 +255,7 @@ def sum_delta_row(
                                     T, j)
             r = xi - particle_x_in[j]
             s_corr = -scorr_k * artificial_pressure_power(poly6(wp.dot(r, r), h) / w_dq, scorr_n)
-            wp.atomic_add(delta_out, i, t, (li + lj + s_corr) * scale * spiky_grad(r, h))
+            wp.atomic_add(delta_out, i, t, (li + lj + s_corr) * scale * spiky_grad_pair(r, h, i, j))
 
 
 # The replay of ``sum_delta_row`` in a generated backward pass: nothing. (By default Warp's backward kernel would run
@@ -436,7 +436,7 @@ def density_row_adjoint(
         j = neighbor_list_in[i, k]
         r = xi - particle_x_in[j]
         f, e = spiky_factors(r, h)  # spiky_grad(r) = r f, its Jacobian's product with v: v f + r (e r · v)
-        gj = r * f * scale
+        gj = r * f * scale  # a pair on one point has spiky_grad_pair's fixed gradient, but f = e = 0: no term here
         adj_g = a_g + gj * (2.0 * a_sq)
         adj_r = r * (2.0 * particle_mass * poly6_dr2(wp.dot(r, r), h) * a_rho) + (
             adj_g * f + r * (e * wp.dot(r, adj_g))) * scale
@@ -514,7 +514,7 @@ def delta_row_adjoint(
         q = poly6(r2, h) / w_dq
         s_corr = -scorr_k * artificial_pressure_power(q, scorr_n)
         f, e = spiky_factors(r, h)  # as in accumulate_density_backward
-        grad = r * f
+        grad = spiky_grad_pair(r, h, i, j)
         # Δ += (λ_i + λ_j + s_corr) · scale · ∇W
         adj_coeff = scale * wp.dot(grad, a)
         v = a * ((li + lambda_in[j] + s_corr) * scale)

@@ -152,16 +152,23 @@ def test_gradcheck_apply_delta():
           [nan_vec3(8)])
 
 
+@pytest.mark.parametrize("coincident", [False, True])
 @pytest.mark.parametrize("threads", [1, 3])
-def test_hand_written_adjoints_match_warps(threads):
+def test_hand_written_adjoints_match_warps(threads, coincident):
     """One solver iteration as the solver launches it (density sums at x + Δx_prev applied on the fly, Δx with λ
     inside, x + Δx): the hand-written adjoints give the gradients Warp generates for it, for a random gradient of
-    the corrected positions, one thread a row or split."""
+    the corrected positions, one thread a row or split; also with two particles on one point, whose pair gradient
+    is ``spiky_grad_pair``'s fixed one."""
     x = cluster(16, spread=1.8, seed=5)
     n = len(x)
     rng = np.random.default_rng(21)
     dim = (n, threads)
     x_prev, d_prev = vec3(x), small_deltas(n, 8, threads)
+    if coincident:  # particle 1 where particle 0 is, after the previous Δx too
+        x[1] = x[0]
+        d = d_prev.numpy()
+        d[1] = d[0]
+        x_prev, d_prev = vec3(x), vec3(d)
     x_k, lam, d_k, x_next = nan_vec3(n), nan_scalars(n), partials(n, wp.vec3), nan_vec3(n)
     sums = [partials(n), partials(n, wp.vec3), partials(n)]
     seed = wp.array(rng.normal(size=(n, 3)).astype(np.float32), dtype=wp.vec3)

@@ -100,6 +100,55 @@ def test_compressed_pair_is_pushed_apart():
     assert np.linalg.norm(y[1] - y[0]) > 0.2 + 1e-4
 
 
+def test_particles_on_one_point_are_pushed_apart():
+    """Two over-dense particles on the same point get opposite, non-zero corrections (∇W has no direction at r = 0:
+    ``kernels.spiky_grad_pair`` gives the pair one), and a stack of nine on one point, alone in space, comes apart in
+    one step of the staged and of the one-block solver, alike, its centre staying where it was."""
+    p = SimParams()
+    shell = block(3, 0.45, (-0.45, -0.45, -0.45))
+    x = np.vstack([np.zeros((2, 3)), shell[np.linalg.norm(shell, axis=1) > 0.3]])
+    dx, lam, _ = density_correction(x, p, rest_density=1.0)
+    assert lam[0] < 0 and lam[1] < 0
+    assert np.linalg.norm(dx[0]) > 1e-3
+    np.testing.assert_allclose(dx[0], -dx[1], atol=1e-6)
+    moved = {}
+    for step_block in (0, 32):
+        model = model_with(9, SimParams(gravity=(0.0, 0.0, 0.0), walls="sdf", step_block=step_block))
+        state = model.state_with_particles(np.full((9, 3), (2.0, 5.0, 2.0)))
+        state.set_numpy(sim_step=NEVER)
+        out, _ = run(model, state, 1)
+        y = out.particle_x.numpy()[:9]
+        gaps = np.linalg.norm(y[:, None] - y[None], axis=-1)[np.triu_indices(9, 1)]
+        assert gaps.min() > 0.05, step_block  # they stayed on one point for ever
+        np.testing.assert_allclose(y.mean(axis=0), (2.0, 5.0, 2.0), atol=1e-4)
+        moved[step_block] = y
+    np.testing.assert_allclose(moved[32], moved[0], atol=1e-4)
+
+
+def test_a_stack_in_a_corner_of_three_faces_comes_apart_and_stays_out_of_the_tissue():
+    """The pushes out of a corner of three faces send every particle inside the corner's cube to the one point a
+    radius off all three. Nine particles there, with a block falling onto them (mesh walls), come apart and none is
+    lost. They used to stay on that point, their λ grew without bound and the pool was thrown about: in a user's
+    basin it reached 250 cm/s and a third of it ended inside the tissue."""
+    boxes = [([-1.0, 0.0, -1.0], [6.0, 1.0, 6.0]), ([-1.0, 0.0, -1.0], [1.0, 8.0, 6.0]),
+             ([-1.0, 0.0, -1.0], [6.0, 8.0, 1.0])]
+    vertices, triangles = union_solids([box_solid(*b) for b in boxes], "<test>", ["floor", "wall x", "wall z"])
+    p = SimParams(walls="mesh")
+    model = model_with(73, p, size=(5.0, 5.0), vertices=vertices, triangles=triangles)
+    corner = np.full((9, 3), 1.0 + p.particle_radius)
+    x0 = np.vstack([corner, block(4, p.rest_spacing, (1.3, 2.0, 1.3))])
+    state = model.state_with_particles(x0)
+    state.set_numpy(sim_step=NEVER)
+    deepest = 0.0
+    for a in settling(model, state, 150):
+        deepest = max(deepest, float((1.0 - a.particle_x.numpy()[:73]).max()))
+    x = a.particle_x.numpy()[:73]
+    assert (a.particle_status.numpy()[:73] == K.STATUS_ACTIVE).all()
+    assert deepest <= 0.0
+    gaps = np.linalg.norm(x[:, None] - x[None], axis=-1)[np.triu_indices(73, 1)]
+    assert gaps.min() > 0.1
+
+
 def test_density_corrections_conserve_momentum():
     """Internal density corrections sum to zero (Δx_ij = −Δx_ji): the fluid's centre of mass does not drift."""
     rng = np.random.default_rng(0)
@@ -199,14 +248,15 @@ def corner_pool(walls: str, pushes: int, steps: int = 400):
 
 def test_a_pool_in_a_corner_of_three_faces_rests_off_all_three_with_more_pushes():
     """``SimParams.wall_pushes = 4``: a pool pressed into a corner of three faces rests a radius off each (on the
-    wall grid). With the default 2 pushes the corner's particle is left 0.12 cm inside its radius of the third face
-    and jitters at ~15 cm/s for ever (a new user's basin: 7–15 cm/s); 2 stays the default because every result of
-    docs/RESULTS.md was measured with it."""
+    wall grid, within 0.005 cm). With the default 2 pushes the corner's particle is left 0.12 cm inside its radius
+    of the third face (in new users' basins it also jitters there at 10–27 cm/s; this column did at 15 cm/s until
+    particles put on one point were parted, ``kernels.spiky_grad_pair``); 2 stays the default because every result
+    of docs/RESULTS.md was measured with it."""
     radius = SimParams().particle_radius
     closest, fastest = corner_pool("sdf", 4)
-    assert closest >= radius - 1e-3 and fastest < 2.0
-    closest, fastest = corner_pool("sdf", 2)
-    assert closest < radius - 0.05 and fastest > 5.0
+    assert closest >= radius - 5e-3 and fastest < 2.0
+    closest, _ = corner_pool("sdf", 2)
+    assert closest < radius - 0.05
 
 
 @pytest.mark.parametrize("walls,step_block", [("sdf", 0), ("mesh", 0), ("sdf", 32)])
