@@ -418,6 +418,11 @@ def test_the_example_scores_agents_through_the_api(capsys):
         main(["--scenes", "case1", "--agents", "Random", "fixed-midle"])
     assert ("argument --agents: unknown Random (did you mean random?), fixed-midle (did you mean fixed-middle?)"
             in capsys.readouterr().err)
+    # A baseline whose landmark the scene lacks: its row says why, and the others are scored (it was a traceback).
+    assert main(["--scenes", "cavity", "--agents", "fixed-middle", "random", "--warmup", "30", "--steps", "5"]) == 0
+    out = capsys.readouterr().out
+    assert "| cavity | fixed-middle | n/a: scene 'cavity' has no flowMiddle landmark" in out
+    assert any(line.startswith("| cavity | random | ") for line in out.splitlines())
     # One that breaks the contract mid-episode: its message, exit 2 (it was a PolicyError's traceback).
     assert main(["--scenes", "case1", "--agents", "_plugin_policy:NaNTarget", "--warmup", "30", "--steps", "5"]) == 2
     err = capsys.readouterr().err

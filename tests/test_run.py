@@ -475,6 +475,31 @@ def test_end_to_emit_without_its_path_says_it_walks_a_straight_line(tmp_path, ca
     assert not any("endToEmitPath" in w for w in json.loads(out.read_text())["warnings"])
 
 
+def test_a_baseline_without_its_landmark_is_refused_before_the_walls_are_built(tmp_path, monkeypatch, capsys):
+    """case1 without its flowMiddle: fixed-middle is refused with the reason, exit 2, before the wall grid is
+    sampled (a user's cavity waited seconds for it) and with nothing written."""
+    from pxr import Usd
+
+    from hemosuction.pbf import Model
+    from hemosuction.scenes import builtin_path
+
+    scene = tmp_path / "no_middle.usda"
+    scene.write_text(builtin_path("case1").read_text())
+    stage = Usd.Stage.Open(str(scene))
+    for prim in [p for p in stage.Traverse() if p.GetAttribute("hemosuction:role").Get() == "flowMiddle"]:
+        stage.RemovePrim(prim.GetPath())
+    stage.GetRootLayer().Save()
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the model was built before the policy was checked")
+
+    monkeypatch.setattr(Model, "from_scene", refuse)
+    out = tmp_path / "s.json"
+    assert run("--scene", scene, "--policy", "fixed-middle", "--json", out) == 2
+    assert "scene 'no_middle' has no flowMiddle landmark, which policy 'fixed-middle' needs" in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_residual_above_100_percent_is_explained(tmp_path, capsys):
     """When the bleed outpaces the suction the summary says so, in the JSON and on the terminal."""
     path = tmp_path / "s.json"

@@ -395,6 +395,11 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
             return _fail(f"--init-from {args.init_from}: {exc}")
         if args.warmup is None:
             settings["warmup"] = 0
+    from .experiment import applicable_policies
+
+    _, why = applicable_policies(scene, [args.policy])
+    if why:  # a baseline that needs a landmark the scene lacks: before the wall grid is built
+        return _fail(why[args.policy])
     _announce_wall_grid(scene, device)
     try:
         episode = Episode(scene, args.policy, EpisodeSettings.from_dict(settings), seeded=seeded, device=device,

@@ -125,9 +125,15 @@ def score(scenes, args) -> None:
     """Print the table's rows, one per scene and agent, as they are done."""
     print("| scene | agent | residual % | τ50 | τ90 | return (ml) |")
     print("|---|---|---:|---:|---:|---:|")
+    from hemosuction.tools.experiment import applicable_policies
+
     for scene in scenes:
+        _, why = applicable_policies(scene, [a for a in args.agents if a != "random"])
         env = SuctionEnv(scene, warmup=args.warmup, max_steps=args.steps, device=args.device)
         for name in args.agents:
+            if name in why:  # a baseline that needs a landmark the scene lacks: its row says why
+                print(f"| {env.worlds.scene.name} | {name} | n/a: {why[name]} | | | |", flush=True)
+                continue
             agent = RandomAgent(env) if name == "random" else PolicyAgent(
                 name, env, horizon=args.horizon, iterations=args.iterations, start_samples=args.start_samples,
                 lookahead=args.lookahead)
