@@ -17,7 +17,7 @@ the density sums, the next density pass applies x + Δx (density.py). On a GPU a
 ``PARTIALS`` threads, each with a slot of its own, added in a fixed order.
 """
 
-from .common import DISCRETE_MODULE, MODULE, STATUS_ACTIVE, STATUS_COUNT, STATUS_LOST, STATUS_REMOVED, STATUS_WAITING
+from .common import CPU_FLAGS, DISCRETE_MODULE, MODULE, STATUS_ACTIVE, STATUS_COUNT, STATUS_LOST, STATUS_REMOVED, STATUS_WAITING
 from .sph import poly6, spiky_grad, spiky_grad_pair
 from .neighbors import (
     bin_particles, cell_coord, cell_key, check_kept_neighbors, filter_kept_neighbors, find_neighbors,
@@ -72,6 +72,7 @@ from .plan import (
 __all__ = [
     "MODULE",
     "DISCRETE_MODULE",
+    "CPU_FLAGS",
     "STATUS_WAITING",
     "STATUS_ACTIVE",
     "STATUS_REMOVED",

@@ -796,8 +796,12 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
             continue
         role = reader.raw(prim, ROLE_ATTR, ("string", "TfToken"), "string", required=True)  # (DCCs write tokens)
         if role not in ROLES:
+            import difflib
+
             known = ", ".join(ROLES)
-            raise scene_error(file, str(prim.GetPath()), ROLE_ATTR, f"unknown role {role!r} (known: {known})")
+            near = [r for r in ROLES if r.lower() == str(role).lower()] or difflib.get_close_matches(str(role), ROLES, 1)
+            hint = f" (did you mean {near[0]!r}?)" if near else ""
+            raise scene_error(file, str(prim.GetPath()), ROLE_ATTR, f"unknown role {role!r}{hint} (known: {known})")
         if role in ("tissue", "obstacle"):
             meshes.append(_read_mesh(reader, prim, role))
         elif role == "solid":

@@ -615,6 +615,7 @@ REJECTIONS = {
     "direction of type float": (_set(E, EM + "direction", F, 1.0), E, EM + "direction"),
     "sigma of type float": (_set(S, SU + "sigma", F, 0.7), S, SU + "sigma"),
     "unknown role": (_set(E, "hemosuction:role", STR, "bleed"), E, "hemosuction:role"),
+    "a role in another case": (_set(E, "hemosuction:role", STR, "Emitter"), E, "hemosuction:role"),
     "tissue role on an Xform": (_set(S, "hemosuction:role", STR, "tissue"), S, "hemosuction:role"),
     "cubic path": (_cubic_path, PATH1, "type"),
     # Placement (beyond the schema): scenes.build.check_placement.
@@ -631,6 +632,7 @@ REJECTIONS = {
 }
 
 PLACEMENT_WORDS = {
+    "a role in another case": "unknown role 'Emitter' (did you mean 'emitter'?)",
     "emitter far outside the domain": "outside the domain box",
     "emitter above the rim": "above the tissue's rim",
     "no tissue below the emitter": "no tissue below",
