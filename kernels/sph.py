@@ -37,7 +37,8 @@ def spiky_grad(r: wp.vec3, h: float) -> wp.vec3:
 # one iteration (a 6 cm basin whose pool reached 250 cm/s and ended a third inside the tissue). The limit of ∇W as
 # |r| → 0 along a direction u is −45 / (π h⁶) h² u; here u is a fixed direction drawn from |i − j| (the same for
 # every world of a batch, whose particles differ by an offset) with the sign of j − i, so that the pair's gradients
-# are opposite and its constraint pushes the two apart. A constant of the adjoint: its Jacobian is taken as 0.
+# are opposite and its constraint pushes the two apart (a pool pressing both back into a corner can keep a pair
+# there at rest, but stacks no longer grow). A constant of the adjoint: its Jacobian is taken as 0.
 @wp.func(module=MODULE)
 def spiky_grad_pair(r: wp.vec3, h: float, i: int, j: int) -> wp.vec3:
     if wp.dot(r, r) >= 1.0e-12 or i == j:

@@ -500,6 +500,30 @@ def test_a_baseline_without_its_landmark_is_refused_before_the_walls_are_built(t
     assert not out.exists()
 
 
+@pytest.mark.parametrize("command", [
+    ["render", "--policy", "fixed-end", "--out", "{out}"],
+    ["bench", "policy", "--policies", "fixed-emission", "fixed-end", "--warmup", "5", "--steps", "2"],
+    ["experiment", "twin", "--policy", "fixed-end", "--out", "{out}", "--warmup", "5", "--steps", "2"],
+    ["experiment", "table", "--policies", "fixed-end", "--out", "{out}", "--warmup", "5", "--steps", "2"],
+])
+def test_every_command_refuses_a_baseline_without_its_landmark_in_one_line(command, tmp_path, monkeypatch, capsys):
+    """The built-in "cavity" has no flowEnd: each command names the reason, exits 2 and leaves no folder (render and
+    bench policy were a traceback; twin refused only after writing its config)."""
+    from hemosuction.pbf import Model
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the model was built before the policy was checked")
+
+    monkeypatch.setattr(Model, "from_scene", refuse)
+    out = tmp_path / "out"
+    argv = [a.format(out=out) for a in command] + ["--scene", "cavity"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "scene 'cavity' has no flowEnd landmark, which policy 'fixed-end' needs" in err
+    assert "Traceback" not in err
+    assert not out.exists()
+
+
 def test_residual_above_100_percent_is_explained(tmp_path, capsys):
     """When the bleed outpaces the suction the summary says so, in the JSON and on the terminal."""
     path = tmp_path / "s.json"

@@ -251,7 +251,15 @@ def _run_policy(args: argparse.Namespace) -> int:
         return 2
     if _scene_problem("policy", args.scene):
         return 2
+    from hemosuction.scenes import resolve
+
+    from .experiment import applicable_policies
+
     device = init_warp(args.device)
+    _, why = applicable_policies(resolve(args.scene), args.policies)
+    if why:  # a baseline that needs a landmark the scene lacks
+        print(f"hemosuction bench policy: --policies: {'; '.join(why.values())}", file=sys.stderr)
+        return 2
     for record in bench_policy(device, args.policies, scene=args.scene, steps=args.steps, warmup=args.warmup,
                                horizon=args.horizon, iterations=args.iterations,
                                neighbor_skins=args.neighbor_skin, step_blocks=args.step_block):

@@ -562,6 +562,9 @@ def _twin_in(args: argparse.Namespace) -> int:
         scene = resolve(args.scene)
     except SceneError as exc:
         return _fail("twin", str(exc))
+    _, why = ex.applicable_policies(scene, [args.policy])
+    if why:  # a baseline that needs a landmark the scene lacks: before the folder and its config are written
+        return _fail("twin", f"--policy: {why[args.policy]}")
     try:
         twin = TwinSettings(adhesion=args.adhesion, xsph_viscosity=args.viscosity, bleed_factor=args.bleed_factor,
                             correct_every=args.correct_every, adhesion_prior=args.adhesion_prior,

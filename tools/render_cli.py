@@ -153,6 +153,11 @@ def _render(args: argparse.Namespace) -> int:
                 raise
             print(f"hemosuction render: " + exc.code.removeprefix("hemosuction: "), file=sys.stderr)
             return 2
+        from .experiment import applicable_policies
+
+        _, why = applicable_policies(scene, [args.policy])
+        if why:  # a baseline that needs a landmark the scene lacks: before any simulation (the folder goes again)
+            return _fail(why[args.policy])
         from hemosuction.mpc import PolicyError
 
         try:
