@@ -51,6 +51,7 @@ from .integrate import (
     accumulate_vorticity,
     accumulate_vorticity_gradient,
     apply_viscosity_vorticity,
+    count_nonfinite_particles,
     count_status,
 )
 from .loss import accumulate_horizon_loss
@@ -136,6 +137,7 @@ __all__ = [
     "accumulate_vorticity",
     "accumulate_vorticity_gradient",
     "apply_viscosity_vorticity",
+    "count_nonfinite_particles",
     "count_status",
     "accumulate_horizon_loss",
     "cast_height_rays",

@@ -313,3 +313,29 @@ def count_status(
 ):
     i = wp.tid()
     wp.atomic_add(status_count_out, i // particles_per_world, particle_status_in[i], 1)
+
+
+# The active particles whose position (slot 0) or velocity (slot 1) is not finite, a state from a step that blew up:
+# how many, and the first slot (``first_out`` starts at the particle count). A rollout's check of its start state,
+# on the device, read back with the loss (no copy of the state to the host).
+@wp.kernel(module=DISCRETE_MODULE)
+def count_nonfinite_particles(
+    # State in:
+    particle_x_in: wp.array(dtype=wp.vec3),
+    particle_v_in: wp.array(dtype=wp.vec3),
+    particle_status_in: wp.array(dtype=int),
+    # Out:
+    count_out: wp.array(dtype=int),
+    first_out: wp.array(dtype=int),
+):
+    i = wp.tid()
+    if particle_status_in[i] != STATUS_ACTIVE:
+        return
+    x = particle_x_in[i]
+    v = particle_v_in[i]
+    if not (wp.isfinite(x[0]) and wp.isfinite(x[1]) and wp.isfinite(x[2])):
+        wp.atomic_add(count_out, 0, 1)
+        wp.atomic_min(first_out, 0, i)
+    if not (wp.isfinite(v[0]) and wp.isfinite(v[1]) and wp.isfinite(v[2])):
+        wp.atomic_add(count_out, 1, 1)
+        wp.atomic_min(first_out, 1, i)

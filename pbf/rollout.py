@@ -68,6 +68,8 @@ class Rollout:
         self.tape = wp.Tape()
         self.use_graph = True if use_graph is None else bool(use_graph)
         self._graph = None
+        self._nonfinite = wp.zeros(2, dtype=int, device=model.device)
+        self._first_nonfinite = wp.zeros(2, dtype=int, device=model.device)
 
     @property
     def neighbor_searches(self) -> int:
@@ -164,6 +166,7 @@ class Rollout:
         gradient zeroed first, for a loss of the caller's own on the states it leaves (e.g. an image loss of
         ``final_state``, ``mpc.AdhesionEstimator``); then ``backward`` with that loss's gradient. Eager (no graph)."""
         self._load(state0, nozzle)
+        self._check_start()
         self._zero_gradients()
         with self.tape:
             self.forward(self.tape)
@@ -176,15 +179,13 @@ class Rollout:
 
     def _load(self, state0: State, nozzle) -> None:
         self.set_start(state0)
-        start = self.states[0].to_numpy()
-        active = start["particle_status"] == K.STATUS_ACTIVE
-        for name, what in (("particle_x", "position"), ("particle_v", "velocity")):
-            bad = np.flatnonzero(active & ~np.isfinite(start[name]).all(axis=1))
-            if len(bad):  # the first step loses such a particle, but its NaN reaches dL/dU through the adjoints
-                raise ValueError(
-                    f"Rollout: the start state has {len(bad)} active particle(s) whose {what} is not finite (slot "
-                    f"{bad[0]}: {start[name][bad[0]].tolist()}; a state from a step that blew up?): the loss would "
-                    f"be finite and dL/dU NaN")
+        # The start's non-finite particles, counted on the device and read back with the loss (``_check_start``)
+        s = self.states[0]
+        self._nonfinite.zero_()
+        self._first_nonfinite.fill_(self.model.particle_count)
+        wp.launch(K.count_nonfinite_particles, self.model.particle_count,
+                  inputs=[s.particle_x, s.particle_v, s.particle_status],
+                  outputs=[self._nonfinite, self._first_nonfinite], device=self.model.device)
         u = np.asarray(nozzle, dtype=np.float32)
         if u.ndim == 2:  # (horizon, 3): the same trajectory for every world
             u = np.repeat(u[:, None, :], self.model.num_worlds, axis=1)
@@ -196,6 +197,19 @@ class Rollout:
         if not np.isfinite(u).all():  # the loss came out finite and dL/dU NaN
             raise ValueError("Rollout: the nozzle trajectory is not finite (a NaN or inf in it)")
         self.nozzle_x.assign(u)
+
+    def _check_start(self) -> None:
+        """Refuse a start state with an active particle whose position or velocity is not finite: the first step loses
+        it, but its NaN reaches dL/dU through the adjoints while the loss comes out finite."""
+        counts = self._nonfinite.numpy()
+        for k, what in enumerate(("position", "velocity")):
+            if counts[k]:
+                slot = int(self._first_nonfinite.numpy()[k])
+                array = self.states[0].particle_x if k == 0 else self.states[0].particle_v
+                raise ValueError(
+                    f"Rollout: the start state has {counts[k]} active particle(s) whose {what} is not finite (slot "
+                    f"{slot}: {array[slot:slot + 1].numpy()[0].tolist()}; a state from a step that blew up?): the "
+                    f"loss would be finite and dL/dU NaN")
 
     def loss_and_grad(self, state0: State, nozzle) -> tuple[np.ndarray, np.ndarray]:
         """Loss per world (shape [num_worlds]) and dL/dU (shape [horizon, num_worlds, 3]) for a start state and a
@@ -211,10 +225,12 @@ class Rollout:
             wp.capture_launch(self._graph)
         else:
             self.forward_backward()
+        self._check_start()
         return self.loss.numpy().copy(), self.nozzle_x.grad.numpy().copy()
 
     def loss_only(self, state0: State, nozzle) -> np.ndarray:
         """Loss per world without recording a tape (for line searches and finite differences)."""
         self._load(state0, nozzle)
         self.forward()
+        self._check_start()
         return self.loss.numpy().copy()
