@@ -36,10 +36,10 @@ from .density import (
 )
 from .suction import suction_displacement, apply_suction
 from .boundary import (
-    CONTACT_SLOTS, closest_point_triangle, project_onto_contact, find_contacts, apply_contacts, wall_distance,
-    wall_gradient, wall_distance_and_gradient, wall_normal_direction, project_onto_wall, wall_contact_friction, sample_wall_sdf, refine_wall_sdf, find_wall_contacts,
-    apply_wall_contacts, apply_wall_contacts_backward, wall_distance_and_derivative, measure_wall_distance,
-    push_out_of_tissue,
+    CONTACT_SLOTS, CROSSING_SLOTS, closest_point_triangle, project_onto_contact, find_contacts, apply_contacts,
+    wall_distance, wall_gradient, wall_distance_and_gradient, wall_normal_direction, project_onto_wall,
+    wall_contact_friction, sample_wall_sdf, refine_wall_sdf, find_wall_contacts, apply_wall_contacts,
+    apply_wall_contacts_backward, wall_distance_and_derivative, measure_wall_distance, push_out_of_tissue,
 )
 from .integrate import (
     EmitterData,
@@ -104,6 +104,7 @@ __all__ = [
     "apply_suction",
     "closest_point_triangle",
     "CONTACT_SLOTS",
+    "CROSSING_SLOTS",
     "project_onto_contact",
     "find_contacts",
     "apply_contacts",

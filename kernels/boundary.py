@@ -53,9 +53,12 @@ CONTACT_OUTSIDE = wp.constant(2)
 """Outside but closer than the radius to this face: out along the direction from its closest point."""
 CONTACT_INSIDE = wp.constant(3)
 """Inside the solid, nearest to this face: out through its closest point."""
-CONTACT_SLOTS = wp.constant(5)
-"""Projections per particle and boundary pass: the crossed face, then up to four pushes out of the closest face
-(``SimParams.wall_pushes``, 2 by default: a concave edge; 3–4: a corner where three faces meet)."""
+CONTACT_SLOTS = wp.constant(6)
+"""Projections per particle and boundary pass: the crossed face, a second crossed face (a slide along the first that
+ends past the middle of a thinner wall beside it; the slot stays empty otherwise), then up to four pushes out of the
+closest face (``SimParams.wall_pushes``, 2 by default: a concave edge; 3–4: a corner where three faces meet)."""
+CROSSING_SLOTS = wp.constant(2)
+"""Crossings per particle and boundary pass, in the first slots: the grid walls keep each one's surface point."""
 
 
 # One projection onto a contact face found by ``find_contacts``; differentiable in x (the face is a constant).
@@ -102,8 +105,11 @@ def clamp_into_domain(y: wp.vec3, domain_lo: wp.vec3, domain_hi: wp.vec3, radius
 
 # computeBoundaryCollision, the discrete part (not differentiable, like the neighbour search): which faces each
 # particle is projected onto. The face a particle crossed on its way from ``particle_x_prev_in`` (where it started
-# the step, outside the solid) is found by a ray, so that a fast particle cannot tunnel through a thin wall; then
-# the closest face within ``query_distance`` if the particle is inside the solid or closer than its radius, up to
+# the step, outside the solid) is found by a ray, so that a fast particle cannot tunnel through a thin wall; if the
+# slide that the projection onto its plane keeps ends past the middle of a thinner wall beside it, or beyond it, a
+# second ray from the crossing finds that wall's near face, a second crossing (the push out of the nearest face, the
+# far one, would take the particle through the wall); then the closest face within ``query_distance`` if the
+# particle is inside the solid or closer than its radius, up to
 # ``wall_pushes`` times (``SimParams.wall_pushes``: 2 for a concave edge, more for a corner of three faces). The sign
 # test needs a watertight solid (DESIGN §4 rule 4). The projected positions, clamped
 # into the domain box, are written too: they are ``apply_contacts``'s output, bit for bit (the same projections in
@@ -140,16 +146,55 @@ def find_contacts(
         return
     path = y - particle_x_prev_in[i]
     path_len = wp.length(path)
+    first_push = int(1)
     if path_len > 1.0e-7:
-        ray = wp.mesh_query_ray(mesh, particle_x_prev_in[i], path / path_len, path_len)
+        u = path / path_len
+        ray = wp.mesh_query_ray(mesh, particle_x_prev_in[i], u, path_len)
         if ray.result:
             if wp.dot(ray.normal, path) < 0.0:  # entered the solid through this face on the way
                 contact_face_out[i, 0] = ray.face
                 contact_kind_out[i, 0] = CONTACT_CROSSED
                 y = project_onto_contact(mesh_points, mesh_indices, ray.face, CONTACT_CROSSED, y, particle_radius)
-    slot = int(1)
+                # the slide along the face's plane can end past the middle of a thinner wall beside it, or beyond
+                # it: then it crossed that wall's near face too, on its way from the crossing (e, a radius off the
+                # face); a slide that ends just inside a wall (its closest point toward e) is left to the pushes
+                e = particle_x_prev_in[i] + u * ray.t + wp.normalize(ray.normal) * particle_radius
+                q = wp.mesh_query_point_sign_normal(mesh, y, query_distance)
+                pushes_take_it = False
+                if q.result and q.sign < 0.0:
+                    pushes_take_it = wp.dot(wp.mesh_eval_position(mesh, q.face, q.u, q.v) - y, e - y) >= 0.0
+                if not pushes_take_it:
+                    slide = y - e
+                    slide_len = wp.length(slide)
+                    if slide_len > 1.0e-7:
+                        ray2 = wp.mesh_query_ray(mesh, e, slide / slide_len, slide_len)
+                        if ray2.result:
+                            # entered through that face, and y lies behind its plane by more than 1e-3 cm (a slide
+                            # that ends on the face is left to the pushes)
+                            behind = (slide_len - ray2.t) * wp.dot(wp.normalize(ray2.normal), slide / slide_len)
+                            if wp.dot(ray2.normal, slide) < 0.0 and behind < -1.0e-3:
+                                contact_face_out[i, 1] = ray2.face
+                                contact_kind_out[i, 1] = CONTACT_CROSSED
+                                y = project_onto_contact(mesh_points, mesh_indices, ray2.face, CONTACT_CROSSED,
+                                                         y, particle_radius)
+                                first_push = 2
+        if contact_kind_out[i, 0] == CONTACT_NONE:
+            # no face crossed: the step started inside the solid or on its surface (a bleed on a wall whose jet
+            # goes into it). Where the particle ended past the middle of that wall, its nearest face facing away
+            # from its start's (the normals opposed), the push out of it would take the particle out of the far
+            # side: it leaves through the face nearest its start instead, as a crossing.
+            q = wp.mesh_query_point_sign_normal(mesh, y, query_distance)
+            if q.result and q.sign < 0.0:
+                qa = wp.mesh_query_point_sign_normal(mesh, particle_x_prev_in[i], query_distance)
+                if qa.result:
+                    if wp.dot(wp.mesh_eval_face_normal(mesh, qa.face), wp.mesh_eval_face_normal(mesh, q.face)) < 0.0:
+                        contact_face_out[i, 0] = qa.face
+                        contact_kind_out[i, 0] = CONTACT_CROSSED
+                        y = project_onto_contact(mesh_points, mesh_indices, qa.face, CONTACT_CROSSED, y,
+                                                 particle_radius)
+    slot = first_push
     for _round in range(wall_pushes):
-        if slot == _round + 1:
+        if slot == _round + first_push:
             q = wp.mesh_query_point_sign_normal(mesh, y, query_distance)
             if q.result:
                 a = mesh_points[mesh_indices[q.face * 3 + 0]]
@@ -457,12 +502,50 @@ def refine_wall_sdf(
     sdf_out[i, j, k] = d
 
 
+# Sphere tracing from a (outside the solid, φ(a) = d > 0) along the unit direction u for up to ``length``: whether
+# the way reaches the surface (φ below WALL_HIT_DISTANCE), the point where it does, moved onto the surface, and the
+# wall's unit normal there (``wall_normal_direction``).
+@wp.func(module=DISCRETE_MODULE)
+def trace_to_wall(
+    sdf: wp.array3d(dtype=float),
+    origin: wp.vec3,
+    cell: float,
+    smooth_normals: int,
+    a: wp.vec3,
+    d: float,
+    u: wp.vec3,
+    length: float,
+):
+    hit = int(0)
+    s_hit = wp.vec3(0.0)
+    n_hit = wp.vec3(0.0)
+    t = float(0.0)
+    steps = int(0)
+    while t <= length and steps < WALL_TRACE_STEPS:
+        s = a + u * t
+        if steps > 0:  # the first point is a, whose φ is d already
+            d = wall_distance(sdf, origin, cell, s)
+        if d < WALL_HIT_DISTANCE:
+            g = wall_normal_direction(sdf, origin, cell, s, smooth_normals)
+            if wp.length(g) > 1.0e-6:
+                n_hit = wp.normalize(g)
+                s_hit = s - n_hit * d  # onto the surface (the trace stops up to WALL_HIT_DISTANCE short of it)
+                hit = 1
+            t = length + 1.0
+        t = t + d
+        steps += 1
+    return hit, s_hit, n_hit
+
+
 # computeBoundaryCollision on the distance grid, the discrete part: which projections a particle gets. A particle
 # that started the step outside the solid is traced along its path (sphere tracing: steps of φ); if the path reaches
 # the surface, it crossed there, and goes onto the tangent plane at that point plus the radius, so a fast particle
-# cannot tunnel through a thin wall. Then, up to ``wall_pushes`` times (``SimParams.wall_pushes``: 2 for a concave
-# edge, 3–4 for a corner of three faces), a particle with φ < r is pushed along ∇φ to φ = r (the normal of
-# ``wall_normal_direction``: ``smooth_normals`` = 1 for ``SimParams.wall_normals = "smooth"``).
+# cannot tunnel through a thin wall. That keeps its slide along the plane, which can end past the middle of a thinner
+# wall beside it, or beyond it: a second trace, from the crossing to where it slid, finds that wall's near face, a
+# second crossing (slot 1), so the pushes do not take it out of the wall's far side. Then, up to ``wall_pushes``
+# times (``SimParams.wall_pushes``: 2 for a concave edge, 3–4 for a corner of three faces), a particle with φ < r is
+# pushed along ∇φ to φ = r (the normal of ``wall_normal_direction``: ``smooth_normals`` = 1 for
+# ``SimParams.wall_normals = "smooth"``).
 # With ``wall_friction`` μ > 0, each projection is followed by contact friction (``wall_contact_friction``, Macklin et
 # al. 2014 §6.1: the tangential displacement over the step, from ``particle_x_prev_in``, is cancelled or shortened by
 # μ times the penetration removed); μ = 0 skips it (the arithmetic of the frictionless walls, bit for bit).
@@ -483,14 +566,15 @@ def trace_wall_contacts(
     particle_status_in: wp.array(dtype=int),
     contact_kind_out: wp.array2d(dtype=int),
     contact_normal_out: wp.array2d(dtype=wp.vec3),
-    contact_point_out: wp.array(dtype=wp.vec3),
+    contact_point_out: wp.array2d(dtype=wp.vec3),
     particle_x_out: wp.array(dtype=wp.vec3),
     i: int,
 ):
     for k in range(CONTACT_SLOTS):
         contact_kind_out[i, k] = CONTACT_NONE
         contact_normal_out[i, k] = wp.vec3(0.0)
-    contact_point_out[i] = wp.vec3(0.0)
+    for k in range(CROSSING_SLOTS):
+        contact_point_out[i, k] = wp.vec3(0.0)
     y = particle_x_in[i]
     if particle_status_in[i] != STATUS_ACTIVE:
         particle_x_out[i] = y
@@ -501,31 +585,63 @@ def trace_wall_contacts(
     d = float(-1.0)
     if path_len > 1.0e-7:
         d = wall_distance(sdf, origin, cell, a)
+    first_push = int(1)
     if d > 0.0:
-        u = path / path_len
-        t = float(0.0)
-        steps = int(0)
-        while t <= path_len and steps < WALL_TRACE_STEPS:
-            s = a + u * t
-            if steps > 0:  # the first point is a, whose φ is d already
-                d = wall_distance(sdf, origin, cell, s)
-            if d < WALL_HIT_DISTANCE:
-                g = wall_normal_direction(sdf, origin, cell, s, smooth_normals)
-                if wp.length(g) > 1.0e-6:
-                    n = wp.normalize(g)
-                    s = s - n * d  # onto the surface (the trace stops up to WALL_HIT_DISTANCE short of it)
-                    contact_kind_out[i, 0] = CONTACT_CROSSED
-                    contact_normal_out[i, 0] = n
-                    contact_point_out[i] = s
-                    y_before = y
-                    y = project_onto_wall(sdf, origin, cell, CONTACT_CROSSED, n, s, y, particle_radius)
-                    if wall_friction > 0.0:
-                        y = wall_contact_friction(wall_friction, n, a, y_before, y)
-                t = path_len + 1.0
-            t = t + d
-            steps += 1
+        hit, s, n = trace_to_wall(sdf, origin, cell, smooth_normals, a, d, path / path_len, path_len)
+        if hit != 0:
+            contact_kind_out[i, 0] = CONTACT_CROSSED
+            contact_normal_out[i, 0] = n
+            contact_point_out[i, 0] = s
+            y_before = y
+            y = project_onto_wall(sdf, origin, cell, CONTACT_CROSSED, n, s, y, particle_radius)
+            if wall_friction > 0.0:
+                y = wall_contact_friction(wall_friction, n, a, y_before, y)
+            # The slide along the crossed face's tangent plane can end inside a thinner wall beside it past that
+            # wall's middle, where φ's gradient points out of its far side, or beyond the wall: then the particle
+            # crossed that wall's near face too, on its way from the crossing (e, a radius off the surface) to where
+            # it slid, and goes onto that face's tangent plane, plus the radius. A slide that ends just inside a
+            # wall (φ's gradient pointing back toward e) is left to the pushes.
+            dy, gy = wall_distance_and_gradient(sdf, origin, cell, y)
+            e = s + n * particle_radius
+            if dy >= 0.0 or wp.dot(gy, e - y) < 0.0:
+                de = wall_distance(sdf, origin, cell, e)
+                slide = y - e
+                slide_len = wp.length(slide)
+                if de > 0.0 and slide_len > 1.0e-7:
+                    hit2, s2, n2 = trace_to_wall(sdf, origin, cell, smooth_normals, e, de, slide / slide_len,
+                                                 slide_len)
+                    # through that face: y lies behind its tangent plane by more than a cell (a slide that ends
+                    # on the surface, or in a concave edge the grid rounds within a cell, is left to the pushes)
+                    if hit2 != 0 and wp.dot(y - s2, n2) < -cell:
+                        contact_kind_out[i, 1] = CONTACT_CROSSED
+                        contact_normal_out[i, 1] = n2
+                        contact_point_out[i, 1] = s2
+                        y_before = y
+                        y = project_onto_wall(sdf, origin, cell, CONTACT_CROSSED, n2, s2, y, particle_radius)
+                        if wall_friction > 0.0:
+                            y = wall_contact_friction(wall_friction, n2, a, y_before, y)
+                        first_push = 2
+    elif path_len > 1.0e-7:
+        # The step started inside the solid or on its surface (a bleed on a wall whose jet, or whose row's start
+        # down it, goes into the wall). Where the particle ended past the middle of that wall, its nearest surface
+        # facing away from its start's (the normals opposed), the push out of it would take the particle out of
+        # the far side: it leaves through the surface nearest its start instead, a crossing there, onto that
+        # tangent plane plus the radius.
+        dy, gy = wall_distance_and_gradient(sdf, origin, cell, y)
+        if dy < 0.0:
+            ga = wall_normal_direction(sdf, origin, cell, a, smooth_normals)
+            if wp.length(ga) > 1.0e-6 and wp.dot(ga, gy) < 0.0:
+                n = wp.normalize(ga)
+                s = a - n * d
+                contact_kind_out[i, 0] = CONTACT_CROSSED
+                contact_normal_out[i, 0] = n
+                contact_point_out[i, 0] = s
+                y_before = y
+                y = project_onto_wall(sdf, origin, cell, CONTACT_CROSSED, n, s, y, particle_radius)
+                if wall_friction > 0.0:
+                    y = wall_contact_friction(wall_friction, n, a, y_before, y)
     pushed = int(1)  # a push that did not happen leaves y where it was, and the next would find the same: none
-    for k in range(1, 1 + wall_pushes):
+    for k in range(first_push, first_push + wall_pushes):
         # φ(y), and with the cell normals its gradient from the same corners; a push moves y by (r − φ(y)) n, as
         # ``project_onto_wall`` does (the same arithmetic, with the φ(y) just read)
         if pushed != 0:
@@ -576,7 +692,7 @@ def find_wall_contacts(
     # Out:
     contact_kind_out: wp.array2d(dtype=int),
     contact_normal_out: wp.array2d(dtype=wp.vec3),
-    contact_point_out: wp.array(dtype=wp.vec3),
+    contact_point_out: wp.array2d(dtype=wp.vec3),
     particle_x_out: wp.array(dtype=wp.vec3),
 ):
     i = first + wp.tid()
@@ -610,20 +726,20 @@ def apply_wall_contacts(
     particle_status_in: wp.array(dtype=int),
     contact_kind_in: wp.array2d(dtype=int),
     contact_normal_in: wp.array2d(dtype=wp.vec3),
-    contact_point_in: wp.array(dtype=wp.vec3),
+    contact_point_in: wp.array2d(dtype=wp.vec3),
     # Out:
     particle_x_out: wp.array(dtype=wp.vec3),
 ):
     i = wp.tid()
     y = particle_x_in[i]
     if particle_status_in[i] == STATUS_ACTIVE:
-        s = contact_point_in[i]
         if wall_friction > 0.0:
             a = particle_x_prev_in[i]
             for k in range(CONTACT_SLOTS):
                 kind = contact_kind_in[i, k]
                 if kind != CONTACT_NONE:
                     n = contact_normal_in[i, k]
+                    s = contact_point_in[i, wp.min(k, CROSSING_SLOTS - 1)]
                     if smooth_normals != 0 and kind != CONTACT_CROSSED:
                         n = wp.normalize(wall_normal_direction(sdf, origin, cell, y, 1))
                     y_before = y
@@ -633,6 +749,7 @@ def apply_wall_contacts(
             for k in range(CONTACT_SLOTS):
                 kind = contact_kind_in[i, k]
                 n = contact_normal_in[i, k]
+                s = contact_point_in[i, wp.min(k, CROSSING_SLOTS - 1)]  # a crossing's surface point (pushes: unused)
                 if smooth_normals != 0 and (kind == CONTACT_OUTSIDE or kind == CONTACT_INSIDE):
                     # the normal at y itself (the stored one, recomputed), so the adjoint sees how it turns with y
                     n = wp.normalize(wall_normal_direction(sdf, origin, cell, y, 1))
@@ -666,7 +783,7 @@ def wall_projection_adjoint(
 # The adjoint of ``apply_wall_contacts`` written out, for walls without friction and with the cell normals (the
 # default; the solver runs Warp's generated adjoint otherwise). Warp's replays the kernel's arithmetic and then
 # reverses every operation of it, the trilinear reads twice a push; this replays the projections of the
-# ``CONTACT_SLOTS`` slots (the crossing and up to four pushes, written out one by one) to find the points they started
+# ``CONTACT_SLOTS`` slots (two crossings and up to four pushes, written out one by one) to find the points they started
 # from, then takes each one's Jacobian (``wall_projection_adjoint``) in reverse order, after the domain box's clamp
 # (its gradient passes where lo + r ≤ y < hi − r, as Warp's clamp passes it).
 # ``adj_particle_x_out`` is added to, as a generated adjoint adds to its inputs' gradients.
@@ -682,27 +799,29 @@ def wall_contacts_adjoint(
     particle_status_in: wp.array(dtype=int),
     contact_kind_in: wp.array2d(dtype=int),
     contact_normal_in: wp.array2d(dtype=wp.vec3),
-    contact_point_in: wp.array(dtype=wp.vec3),
+    contact_point_in: wp.array2d(dtype=wp.vec3),
     adj_particle_x_next_in: wp.array(dtype=wp.vec3),
     adj_particle_x_out: wp.array(dtype=wp.vec3),
     i: int,
 ):
     adj = adj_particle_x_next_in[i]
     if particle_status_in[i] == STATUS_ACTIVE:
-        s = contact_point_in[i]
+        s0, s1 = contact_point_in[i, 0], contact_point_in[i, 1]  # the crossings' surface points (slots 0 and 1)
         n0, n1, n2 = contact_normal_in[i, 0], contact_normal_in[i, 1], contact_normal_in[i, 2]
-        n3, n4 = contact_normal_in[i, 3], contact_normal_in[i, 4]
+        n3, n4, n5 = contact_normal_in[i, 3], contact_normal_in[i, 4], contact_normal_in[i, 5]
         y0 = particle_x_in[i]
-        y1, g0 = wall_projection_adjoint(sdf, origin, cell, contact_kind_in[i, 0], n0, s, y0, particle_radius)
-        y2, g1 = wall_projection_adjoint(sdf, origin, cell, contact_kind_in[i, 1], n1, s, y1, particle_radius)
-        y3, g2 = wall_projection_adjoint(sdf, origin, cell, contact_kind_in[i, 2], n2, s, y2, particle_radius)
-        y4, g3 = wall_projection_adjoint(sdf, origin, cell, contact_kind_in[i, 3], n3, s, y3, particle_radius)
-        y5, g4 = wall_projection_adjoint(sdf, origin, cell, contact_kind_in[i, 4], n4, s, y4, particle_radius)
+        y1, g0 = wall_projection_adjoint(sdf, origin, cell, contact_kind_in[i, 0], n0, s0, y0, particle_radius)
+        y2, g1 = wall_projection_adjoint(sdf, origin, cell, contact_kind_in[i, 1], n1, s1, y1, particle_radius)
+        y3, g2 = wall_projection_adjoint(sdf, origin, cell, contact_kind_in[i, 2], n2, s1, y2, particle_radius)
+        y4, g3 = wall_projection_adjoint(sdf, origin, cell, contact_kind_in[i, 3], n3, s1, y3, particle_radius)
+        y5, g4 = wall_projection_adjoint(sdf, origin, cell, contact_kind_in[i, 4], n4, s1, y4, particle_radius)
+        y6, g5 = wall_projection_adjoint(sdf, origin, cell, contact_kind_in[i, 5], n5, s1, y5, particle_radius)
         lo = domain_lo + wp.vec3(particle_radius)
         hi = domain_hi - wp.vec3(particle_radius)
         for a in range(3):
-            if y5[a] < lo[a] or y5[a] >= hi[a]:
+            if y6[a] < lo[a] or y6[a] >= hi[a]:
                 adj[a] = 0.0
+        adj = adj - g5 * wp.dot(n5, adj)
         adj = adj - g4 * wp.dot(n4, adj)
         adj = adj - g3 * wp.dot(n3, adj)
         adj = adj - g2 * wp.dot(n2, adj)
@@ -726,7 +845,7 @@ def apply_wall_contacts_backward(
     particle_status_in: wp.array(dtype=int),
     contact_kind_in: wp.array2d(dtype=int),
     contact_normal_in: wp.array2d(dtype=wp.vec3),
-    contact_point_in: wp.array(dtype=wp.vec3),
+    contact_point_in: wp.array2d(dtype=wp.vec3),
     adj_particle_x_next_in: wp.array(dtype=wp.vec3),
     # Out:
     adj_particle_x_out: wp.array(dtype=wp.vec3),

@@ -138,8 +138,10 @@ class StepScratch:
         self.contact_normal = [wp.zeros((n, K.CONTACT_SLOTS), dtype=wp.vec3, device=dev) for _ in range(passes)] \
             if grid else None
         """Normals of each particle's projections, per boundary pass (``walls="sdf"``)."""
-        self.contact_point = [wp.zeros(n, dtype=wp.vec3, device=dev) for _ in range(passes)] if grid else None
-        """Where a particle's path crossed the surface, per boundary pass (``walls="sdf"``)."""
+        self.contact_point = [wp.zeros((n, K.CROSSING_SLOTS), dtype=wp.vec3, device=dev) for _ in range(passes)] \
+            if grid else None
+        """Where a particle's path crossed the surface (its first and second crossing), per boundary pass
+        (``walls="sdf"``)."""
         self._next_contact = 0
 
     @staticmethod

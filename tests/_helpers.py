@@ -74,3 +74,32 @@ def tilted_camera(scene, degrees: float):
     pose[:3, :3] = rot @ pose[:3, :3]
     pose[:3, 3] = middle + rot @ (pose[:3, 3] - middle)
     return Camera(fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, pose=pose, width=cam.width, height=cam.height)
+
+
+THIN_WALL_PATHS = np.array([
+    # (start, predicted end) of one step: down through the floor (y < 1) first, then its slide along the floor's
+    # plane ends inside the thin wall (1.4 < x < 2), 0.2 cm from its far face and 0.4 from its near face
+    [(2.5, 1.3, 2.5), (1.6, 0.3, 3.5)],
+    [(2.6, 1.4, 4.0), (1.62, 0.5, 3.2)],
+    [(2.4, 1.35, 1.5), (1.55, 0.45, 2.4)],
+], np.float32)
+"""Paths of one step in the basin of ``thin_wall_model`` whose slide along the crossed floor ends past the middle of
+the thin wall beside it."""
+
+
+def thin_wall_model(walls: str, particles: int = 8, emitter=None, **params):
+    """A floor (top at y = 1, 1 cm thick, on the domain's bottom) and a wall 0.6 cm thin standing on it (1.4 < x <
+    2, up to y = 8) across a 6 × 6 cm domain, fluid on both sides of the wall; the given ``scenes.EmitterSpec``, or
+    none (the fluid is what a test places)."""
+    from dataclasses import replace
+    from hemosuction.pbf import Model, SimParams
+    from hemosuction.scenes.box import box_scene, box_solid
+    from hemosuction.scenes.geometry import union_solids
+    scene = box_scene(size=(6.0, 6.0), max_particles=particles)
+    boxes = [([-1.0, 0.0, -1.0], [7.0, 1.0, 7.0]), ([1.4, 0.0, -1.0], [2.0, 8.0, 7.0])]
+    scene.tissue_vertices, scene.tissue_triangles = union_solids([box_solid(*b) for b in boxes], "<test>",
+                                                                 ["floor", "thin wall"])
+    if emitter is None:
+        emitter = replace(scene.emitter)
+        emitter.start_step = 10**9
+    return Model.from_scene(scene, params=SimParams(walls=walls, **params), emitters=[emitter])

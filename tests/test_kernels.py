@@ -338,7 +338,7 @@ def wall_contacts(grid, x_prev, x, st=None, box=(-10.0, 10.0), friction=0.0, smo
     n = len(x)
     kind = wp.full((n, K.CONTACT_SLOTS), -7, dtype=int)
     normal = wp.full((n, K.CONTACT_SLOTS), wp.vec3(7.0), dtype=wp.vec3)
-    point = wp.full(n, wp.vec3(7.0), dtype=wp.vec3)
+    point = wp.full((n, K.CROSSING_SLOTS), wp.vec3(7.0), dtype=wp.vec3)
     out = nan_vec3(n, requires_grad=False)
     wp.launch(K.find_wall_contacts, n, inputs=[0, *wall_model(grid, box, friction, smooth), 2, vec3(x_prev, False),
                                                vec3(x, False), status(n) if st is None else st],

@@ -168,16 +168,18 @@ def test_set_adhesion_reaches_captured_graphs_and_keeps_the_default_physics_bare
 SMOOTH = {"wall_normals": "smooth"}
 
 
-@pytest.mark.parametrize("physics, tolerance", [
-    ({}, 3e-2), ({"cohesion": 1.0, "adhesion": 1000.0}, 3e-2), ({"wall_friction": 0.3}, 3e-2),
-    (SMOOTH, 5e-3), ({"cohesion": 1.0, "adhesion": 1000.0, **SMOOTH}, 5e-3), ({"wall_friction": 0.3, **SMOOTH}, 5e-3),
-    ({"wall_friction": 0.3, "adhesion": 1500.0, **SMOOTH}, 5e-2),
+@pytest.mark.parametrize("physics, tolerance, eps", [
+    ({}, 3e-2, 3e-3), ({"cohesion": 1.0, "adhesion": 1000.0}, 3e-2, 3e-3), ({"wall_friction": 0.3}, 3e-2, 3e-3),
+    (SMOOTH, 5e-3, 3e-3), ({"cohesion": 1.0, "adhesion": 1000.0, **SMOOTH}, 5e-3, 3e-3),
+    ({"wall_friction": 0.3, **SMOOTH}, 5e-3, 3e-3), ({"wall_friction": 0.3, "adhesion": 1500.0, **SMOOTH}, 5e-2, 1e-3),
 ], ids=["default", "akinci", "friction", "smooth", "smooth-akinci", "smooth-friction", "smooth-friction-adhesion"])
-def test_rollout_gradient_matches_finite_differences_in_the_cavity(physics, tolerance):
+def test_rollout_gradient_matches_finite_differences_in_the_cavity(physics, tolerance, eps):
     """The built-in cavity after its warm-up, the nozzle over the blood by the bleed (fillets, the corner of two
     walls): dL/dU of a 2-step rollout on the wall grid within 3 % of central differences, with the default physics,
-    with surface tension and adhesion, and with wall friction (with adhesion and friction together, 5–13 % at eps
-    1e-3 – 1e-2: most particles of the pool then sit at friction's kink between sticking and sliding). eps = 3e-3: on this scene the float32 rounding of the loss dominates the
+    with surface tension and adhesion, and with wall friction (with adhesion and friction together at eps 1e-3, 1.9
+    %: at 2e-3 – 1e-2 it is 8–14 %, most particles of the pool then sitting at friction's kink between sticking and
+    sliding, which a wider difference straddles). eps = 3e-3 otherwise: on this scene the float32 rounding of the
+    loss dominates the
     difference below eps ≈ 1e-3 (20–80 % off at 3e-4 with the default physics, on the grid and on the mesh alike).
     With the walls' smooth normals (``SimParams.wall_normals``) the loss is continuous where the cell normals make it
     jump, and the same gradients are within 0.1 % (measured 0.02–0.08 %; with friction and adhesion 2.5 %)."""
@@ -187,7 +189,7 @@ def test_rollout_gradient_matches_finite_differences_in_the_cavity(physics, tole
     episode = Episode(load_builtin("case1"), None, EpisodeSettings(warmup=200), sim=SimParams(**physics))
     state = episode.warm_up()
     assert episode.model.wall_model == "sdf"
-    error, loss = gradient_error(Rollout(episode.model, 2), state, trajectory([2.0, 1.0, 1.2], horizon=2), 3e-3)
+    error, loss = gradient_error(Rollout(episode.model, 2), state, trajectory([2.0, 1.0, 1.2], horizon=2), eps)
     assert loss[0] > 0 and error <= tolerance
 
 

@@ -13,7 +13,7 @@ from hemosuction.pbf import GraphStepper, Model, SimParams, SolverPBF, SuctionPa
 from hemosuction.scenes.box import box_scene, box_solid
 from hemosuction.scenes.geometry import edge_problem, signed_volume, union_solids
 
-from _helpers import neighbor_arrays
+from _helpers import THIN_WALL_PATHS, neighbor_arrays, thin_wall_model
 
 NEVER = 10**9  # an emitter start step that never comes: the fluid is what the test places
 
@@ -257,6 +257,51 @@ def test_a_pool_in_a_corner_of_three_faces_rests_off_all_three_with_more_pushes(
     assert closest >= radius - 5e-3 and fastest < 2.0
     closest, _ = corner_pool("sdf", 2)
     assert closest < radius - 0.05
+
+
+@pytest.mark.parametrize("walls,step_block", [("sdf", 0), ("mesh", 0), ("sdf", 32)])
+def test_a_slide_along_a_crossed_floor_into_a_thin_wall_stays_on_its_side(walls, step_block):
+    """A step down through the floor is projected onto the floor's plane, keeping its slide along it; where the slide
+    ends inside a thinner wall beside it, past the wall's middle, the particle crossed the wall's near face too and
+    goes onto that face's plane. Each boundary pass was pushing it out of the wall's far side, through the wall (both
+    wall models); the step's second pass, tracing from the step's start, mostly took it back, but the density
+    iterations between the two saw it beyond the wall, and a second pass that slid too went through as well."""
+    p = SimParams(walls=walls, step_block=step_block)
+    start, end = THIN_WALL_PATHS[:, 0], THIN_WALL_PATHS[:, 1]
+    model = thin_wall_model(walls, len(start), step_block=step_block)
+    g = np.asarray(p.gravity, np.float32)
+    state = model.state_with_particles(start, (end - start) / p.dt - g * p.dt)
+    state.set_numpy(sim_step=NEVER)
+    solver = SolverPBF(model)
+    scratch = solver.make_scratch(False)
+    out = model.state()
+    control = model.control()
+    control.suction = False
+    solver.step(state, out, control, scratch=scratch)
+    for x in (scratch.particle_x_bound.numpy(), out.particle_x.numpy()):  # after the first pass, after the step
+        np.testing.assert_allclose(x[:, 0], 2.0 + p.particle_radius, atol=2e-3)  # on the near side, a radius off
+        np.testing.assert_allclose(x[:, 1], 1.0 + p.particle_radius, atol=2e-3)  # and on the floor
+        assert (model.wall_distance(x) >= p.particle_radius - 2e-3).all()
+    assert (out.particle_status.numpy() == K.STATUS_ACTIVE).all()
+
+
+@pytest.mark.parametrize("walls,step_block", [("sdf", 0), ("mesh", 0), ("sdf", 32)])
+@pytest.mark.parametrize("bleed,direction", [((2.1, 2.5, 3.0), (-1.0, -1.0, 0.0)), ((4.0, 1.0, 3.0), (1.0, -1.0, 0.0))])
+def test_blood_jetting_into_a_wall_from_beside_it_stays_on_its_side(walls, step_block, bleed, direction):
+    """A bleed 0.1 cm from the thin wall's face jetting into it, and a bleed on the floor jetting down into it, at
+    50 cm/s and 2 particles a step: every other row starts half a step down the jet (``kernels.emitted_particle``),
+    inside the wall or the floor, and its first step ends past their middle. The walls took such particles out of the
+    far side: a new user's partition let half the blood through, and a floor on the domain's bottom kept half of it
+    inside for good. They now leave through the surface nearest where the step started."""
+    from hemosuction.scenes import EmitterSpec
+    emitter = EmitterSpec(position=bleed, direction=direction, speed=50.0, rate=2.0, max_particles=60)
+    model = thin_wall_model(walls, 60, emitter=emitter, step_block=step_block)
+    a, _ = run(model, model.state(), 45)
+    active = a.particle_status.numpy() == K.STATUS_ACTIVE
+    x = a.particle_x.numpy()[active]
+    assert active.sum() >= 55
+    assert (x[:, 0] > 2.0).all()  # on the bleed's side of the wall
+    assert (model.wall_distance(x) > -0.05).all()  # and none inside the tissue
 
 
 @pytest.mark.parametrize("walls,step_block", [("sdf", 0), ("mesh", 0), ("sdf", 32)])

@@ -14,6 +14,8 @@ from hemosuction.pbf.walls import WallGrid
 from hemosuction.scenes import procedural
 from hemosuction.scenes.builtin import load_builtin
 
+from _helpers import THIN_WALL_PATHS, thin_wall_model
+
 
 @wp.kernel
 def exact_distance(mesh: wp.uint64, x_in: wp.array(dtype=wp.vec3), d_out: wp.array(dtype=float),
@@ -212,7 +214,7 @@ def test_hand_written_wall_adjoint_matches_warps(pushes):
     xp, xi = wp.array(x_prev, dtype=wp.vec3, requires_grad=True), wp.array(x_in, dtype=wp.vec3, requires_grad=True)
     status = wp.array(np.r_[np.zeros(5, np.int32), np.ones(n - 5, np.int32)], dtype=int)  # 5 not active
     kind, normal = wp.zeros((n, K.CONTACT_SLOTS), dtype=int), wp.zeros((n, K.CONTACT_SLOTS), dtype=wp.vec3)
-    point, x_out = wp.zeros(n, dtype=wp.vec3), wp.zeros(n, dtype=wp.vec3)
+    point, x_out = wp.zeros((n, K.CROSSING_SLOTS), dtype=wp.vec3), wp.zeros(n, dtype=wp.vec3)
     wp.launch(K.find_wall_contacts, n, inputs=[0, *walls, pushes, xp, xi, status],
               outputs=[kind, normal, point, x_out])
     k = kind.numpy()
@@ -235,6 +237,56 @@ def test_hand_written_wall_adjoint_matches_warps(pushes):
     np.testing.assert_allclose(hand.numpy() - 1.0, auto, atol=2e-5 * np.abs(auto).max())
     np.testing.assert_array_equal(auto[:5], seed.numpy()[:5])  # not active: passed through
     assert np.abs(auto - seed.numpy()).max() > 0.5  # the projections act on the gradient
+
+
+def test_a_second_crossing_has_the_gradient_of_both_planes():
+    """A slide along a crossed floor into a thin wall beside it, past its middle, goes onto the wall's near face too
+    (a second crossing, slot 1, with its own surface point). The written-out adjoint gives what Warp's generated one
+    gives, and both what central differences of the boundary pass give: the two planes' projections, I − n₂n₂ᵀ
+    after I − n₁n₁ᵀ (the floor's normal y and the wall's x both drop out)."""
+    model = thin_wall_model("sdf")
+    g, p = model.walls, model.params
+    walls = [g.sdf, wp.vec3(*g.origin), g.cell, p.particle_radius, wp.vec3(*model.domain_min),
+             wp.vec3(*model.domain_max), 0.0, 0]
+    x_prev, x_in = THIN_WALL_PATHS[:, 0], THIN_WALL_PATHS[:, 1]
+    n = len(x_prev)
+    status = wp.ones(n, dtype=int)
+
+    def boundary_pass(x):
+        kind, normal = wp.zeros((n, K.CONTACT_SLOTS), dtype=int), wp.zeros((n, K.CONTACT_SLOTS), dtype=wp.vec3)
+        point, out = wp.zeros((n, K.CROSSING_SLOTS), dtype=wp.vec3), wp.zeros(n, dtype=wp.vec3)
+        wp.launch(K.find_wall_contacts, n, inputs=[0, *walls, p.wall_pushes, wp.array(x_prev, dtype=wp.vec3),
+                                                   wp.array(x, dtype=wp.vec3), status],
+                  outputs=[kind, normal, point, out])
+        return kind, normal, point, out.numpy()
+
+    kind, normal, point, y = boundary_pass(x_in)
+    assert (kind.numpy()[:, :2] == K.boundary.CONTACT_CROSSED).all()  # the floor, then the wall's near face
+    np.testing.assert_allclose(y[:, :2], [[2.0 + p.particle_radius, 1.0 + p.particle_radius]] * n, atol=2e-3)
+    seed = np.random.default_rng(3).normal(size=(n, 3)).astype(np.float32)
+    xi = wp.array(x_in, dtype=wp.vec3, requires_grad=True)
+    xp = wp.array(x_prev, dtype=wp.vec3, requires_grad=True)
+    inputs = [*walls, xp, xi, status, kind, normal, point]
+    adj_inputs = [None] * len(inputs)
+    adj_inputs[8], adj_inputs[9] = xp.grad, xi.grad
+    replay = wp.zeros(n, dtype=wp.vec3)
+    wp.launch(K.apply_wall_contacts, n, inputs=inputs, outputs=[replay])
+    np.testing.assert_array_equal(replay.numpy(), y)  # the differentiable pass replays both crossings, bit for bit
+    wp.launch(K.apply_wall_contacts, n, inputs=inputs, outputs=[wp.zeros(n, dtype=wp.vec3)], adj_inputs=adj_inputs,
+              adj_outputs=[wp.array(seed, dtype=wp.vec3)], adjoint=True)
+    hand = wp.zeros(n, dtype=wp.vec3)
+    wp.launch(K.apply_wall_contacts_backward, n,
+              inputs=[*walls[:6], xi, status, kind, normal, point, wp.array(seed, dtype=wp.vec3)], outputs=[hand])
+    eps = 1e-3
+    fd = np.zeros((n, 3))
+    for a in range(3):
+        dx = np.zeros((n, 3), np.float32)
+        dx[:, a] = eps
+        fd[:, a] = ((boundary_pass(x_in + dx)[3] - boundary_pass(x_in - dx)[3]) * seed).sum(axis=1) / (2 * eps)
+    np.testing.assert_allclose(hand.numpy(), xi.grad.numpy(), atol=1e-5)
+    np.testing.assert_allclose(hand.numpy(), fd, atol=2e-3)
+    np.testing.assert_allclose(hand.numpy()[:, :2], 0.0, atol=1e-4)  # both planes' normals drop out (the grid's
+    np.testing.assert_allclose(hand.numpy()[:, 2], seed[:, 2], atol=1e-4)  # normals within 1e-4 of the axes)
 
 
 def test_grids_are_built_once_per_solid_and_setting():
