@@ -131,21 +131,15 @@ class Control:
 
 
 def emitter_data(emitter) -> EmitterData:
-    """The kernels' form of an emitter (a ``scenes.EmitterSpec``, or anything with its fields): the jet's velocity
-    [cm/s], the spacing vector of a row, horizontal and perpendicular to the jet (along x for a vertical jet) [cm],
+    """The kernels' form of an emitter (a ``scenes.EmitterSpec``): the jet's velocity [cm/s], the spacing vector of
+    a row, horizontal and perpendicular to the jet (along x for a vertical jet) [cm] (``EmitterSpec.row_layout``),
     and the schedule."""
-    d = np.asarray(emitter.direction, dtype=float)
-    d = d / np.linalg.norm(d)
-    side = np.cross(d, [0.0, 1.0, 0.0])
-    if np.linalg.norm(side) < 1e-6:  # a vertical jet: spread along x
-        side = np.array([1.0, 0.0, 0.0])
-    side = side / np.linalg.norm(side)
+    velocity, across = emitter.row_layout()
     count = int(emitter.count_across)
-    spacing = float(emitter.width) / (count - 1) if count > 1 else 0.0
     data = EmitterData()
     data.position = wp.vec3(*(float(v) for v in emitter.position))
-    data.velocity = wp.vec3(*(d * float(emitter.speed)))
-    data.across = wp.vec3(*(side * spacing))
+    data.velocity = wp.vec3(*velocity)
+    data.across = wp.vec3(*across)
     data.period = float(count / float(emitter.rate))
     data.count_across = count
     data.start_step = float(emitter.start_step)

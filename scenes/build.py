@@ -20,6 +20,9 @@ INSIDE_TOLERANCE = 0.3
 """How deep a bleed point may lie inside the solid before it is rejected [cm]: one particle radius
 (DESIGN §3); the solver's wall projection pushes such particles out on their first step. The authors' own
 bleed points sit on the floor, y = 1, inside the r = 0.5 fillet by 0.08 cm."""
+JET_FIRST_STEP = 0.01
+"""How long a new row of the bleed travels down its jet before the walls first meet it [s]: one step at
+``pbf.SimParams``' default ``dt`` (a row due part-way through a step starts up to a step's travel down the jet)."""
 TOOL_REACH = 2.0
 """How far from the nozzle the suction acts in x–z [cm]: ``pbf.SuctionParams``' gate, 1.5 cm, plus its 0.5 cm
 logistic width. A tool box farther than this from the bleed could never clear the pool."""
@@ -100,6 +103,63 @@ def bleed_problem(scene: Scene, bleed) -> str | None:
     return None
 
 
+def _row_ages(emitter, rows: int = 4096) -> np.ndarray:
+    """The distinct fractions of a step by which the bleed's rows start down the jet (``kernels.emitted_particle``:
+    a row due part-way through a step starts that far down it), over its first ``rows`` rows."""
+    due = emitter.start_step + np.arange(min(rows, -(-emitter.max_particles // emitter.count_across))) * emitter.period
+    emitted_at = np.floor(due - 1e-4 * emitter.period) + 1.0  # the step whose emission covers the row
+    return np.unique(np.round(np.clip(emitted_at - due, 0.0, 1.0) * 32.0) / 32.0)  # to 1/32 of a step
+
+
+def _gradients(scene: Scene, points: np.ndarray, h: float = 1e-3) -> np.ndarray:
+    """∇ of the walls' signed distance at ``points`` (n, 3) [1], by central differences."""
+    offsets = np.vstack([np.eye(3), -np.eye(3)]) * h
+    around = signed_distance(scene, (points[:, None, :] + offsets[None]).reshape(-1, 3)).reshape(-1, 6)
+    return (around[:, :3] - around[:, 3:]) / (2 * h)
+
+
+def jet_problem(scene: Scene, emitter, dt: float = JET_FIRST_STEP) -> str | None:
+    """Why the bleed's new blood would start beyond the middle of a wall, or beyond a wall: a row due part-way
+    through a step starts that far down its jet (``kernels.emitted_particle``), and a jet that runs into the tissue
+    can put it there, from where the walls push it out of the wall's far side. A start inside a wall nearer the side
+    the jet came from is fine (the walls take it back out there: ``kernels.find_wall_contacts``). None when every
+    row's start is fine."""
+    velocity, across = emitter.row_layout()
+    bleed = np.asarray(emitter.position, dtype=float)
+    speed = float(np.linalg.norm(velocity))
+    ages = _row_ages(emitter)
+    longest = float(ages.max()) * dt
+    if longest * speed <= 1e-9:
+        return None
+    slots = bleed + (np.arange(emitter.count_across) - 0.5 * (emitter.count_across - 1))[:, None] * across
+    way = np.linspace(0.0, longest, int(np.ceil(longest * speed / 0.02)) + 2)  # samples 0.02 cm apart at most
+    samples = slots[:, None, :] + way[None, :, None] * velocity  # (slots, samples, 3)
+    inside = signed_distance(scene, samples.reshape(-1, 3)).reshape(len(slots), len(way)) < -1e-3
+    starts = slots[:, None, :] + (ages * dt)[None, :, None] * velocity  # (slots, ages, 3)
+    depth = -signed_distance(scene, starts.reshape(-1, 3)).reshape(len(slots), len(ages))
+    # where each slot's way entered a wall (the row's place, if that is inside already)
+    entry = samples[np.arange(len(slots)), np.maximum(np.argmax(inside, axis=1) - 1, 0)]
+    problems = []
+    deep = np.argwhere(depth > 1e-3)
+    if len(deep):
+        facing = np.sum(_gradients(scene, starts[deep[:, 0], deep[:, 1]]) * _gradients(scene, entry)[deep[:, 0]],
+                        axis=1)
+        problems += [(k, j, f"{depth[k, j]:.3g} cm inside a wall and past its middle")
+                     for (k, j), f in zip(deep, facing) if f < 0.0]  # normals opposed: past the middle
+    for k, j in np.argwhere(depth <= 1e-3):
+        crossed = inside[k, way <= ages[j] * dt + 1e-12]
+        if crossed.any():
+            problems.append((k, j, "beyond a wall its way there crossed"))
+    if not problems:
+        return None
+    k, j, where = min(problems, key=lambda p: (p[1], p[0]))
+    return (f"new blood from the bleed point {vec_text(bleed)} cm (rows of {emitter.count_across} across "
+            f"{float(emitter.width):g} cm, jetting along {vec_text(velocity / speed)} at {speed:g} cm/s; a row due "
+            f"part-way through a step starts that far down the jet) would start at {vec_text(starts[k, j])} cm, "
+            f"{where}, and leave through the wall's far side: move the bleed point away from the wall, or turn the "
+            "jet")
+
+
 def _placement_error(d: SceneDescription, path: str, attribute: str, message: str):
     """A placement error: positions in it are the scene's (cm, y up), so for a stage in other units or Z up it says
     how to read them as the stage's own."""
@@ -125,6 +185,9 @@ def check_placement(scene: Scene, d: SceneDescription) -> None:
     problem = bleed_problem(scene, bleed)
     if problem is not None:
         raise _placement_error(d, d.emitter_path, where, problem)
+    problem = jet_problem(scene, d.emitter)
+    if problem is not None:
+        raise _placement_error(d, d.emitter_path, "hemosuction:emitter:direction", problem)
     rim = tissue_rim(scene)
     start = np.asarray(d.suction.start, dtype=float)
     if _outside_box(start[None], low, high) is not None:

@@ -92,6 +92,19 @@ class EmitterSpec:
         """Steps between two rows [steps]."""
         return self.count_across / self.rate
 
+    def row_layout(self) -> tuple[np.ndarray, np.ndarray]:
+        """The jet's velocity [cm/s] and the spacing vector of a row [cm]: horizontal and perpendicular to the jet
+        (along x for a vertical jet); slot k of a row starts at ``position + spacing · (k − (count_across − 1) / 2)``.
+        """
+        d = np.asarray(self.direction, dtype=float)
+        d = d / np.linalg.norm(d)
+        side = np.cross(d, [0.0, 1.0, 0.0])
+        if np.linalg.norm(side) < 1e-6:  # a vertical jet: spread along x
+            side = np.array([1.0, 0.0, 0.0])
+        side = side / np.linalg.norm(side)
+        spacing = float(self.width) / (self.count_across - 1) if self.count_across > 1 else 0.0
+        return d * float(self.speed), side * spacing
+
 
 @dataclass(kw_only=True)
 class SuctionSpec:

@@ -990,6 +990,28 @@ def test_a_nozzle_start_outside_the_tool_box_loads_with_a_warning_naming_it(case
     assert "lies outside the tool box" in scene.warnings[0]
 
 
+def test_a_jet_whose_new_blood_would_start_past_the_middle_of_a_wall_is_refused(case1_file, tmp_path):
+    """case1's bleed sits on the floor (1 cm thick). Turned straight down at 150 cm/s, with 2 particles a step (a
+    row every 1.5 steps, so every other row starts half a step, 0.75 cm, down the jet), new blood would start 0.25
+    cm above the floor's bottom, past its middle, and the walls would push it out through the bottom: refused,
+    naming the emitter's direction. With one row every 3 steps (every row starts at the bleed) it loads."""
+
+    def down(rate):
+        def edit(stage):
+            prim = stage.GetPrimAtPath(E)
+            prim.GetAttribute("hemosuction:emitter:direction").Set(Gf.Vec3f(0.0, -1.0, 0.0))
+            prim.GetAttribute("hemosuction:emitter:speed").Set(150.0)
+            prim.GetAttribute("hemosuction:emitter:rate").Set(rate)
+        return edit
+
+    with pytest.raises(scenes.SceneError) as info:
+        scenes.load(edited(case1_file, tmp_path, down(2.0)))
+    message = str(info.value)
+    assert "</Cavity/Emitter> hemosuction:emitter:direction: new blood from the bleed point (0.7, 1, 1) cm" in message
+    assert "would start at (0.7, 0.25, 1) cm, 0.25 cm inside a wall and past its middle" in message
+    assert scenes.load(edited(case1_file, tmp_path, down(1.0), name="slow.usda")).emitter.rate == 1.0
+
+
 def test_a_stage_in_the_wrong_units_loads_with_a_warning_naming_metersPerUnit(case1_file, tmp_path):
     """case1's stage with only its metersPerUnit changed from cm to mm (a new user's slip): it still loads (the
     geometry is valid at any scale), 1 cm across, and the warning names metersPerUnit and the size; changed to m, it
