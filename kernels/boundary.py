@@ -537,6 +537,34 @@ def trace_to_wall(
     return hit, s_hit, n_hit
 
 
+# A crossing found by ``trace_wall_contacts`` in contact slot ``slot`` (its normal n and surface point s kept for the
+# differentiable pass): y onto the tangent plane at s plus the radius, then its contact friction with μ > 0.
+@wp.func(module=DISCRETE_MODULE)
+def record_wall_crossing(
+    sdf: wp.array3d(dtype=float),
+    origin: wp.vec3,
+    cell: float,
+    particle_radius: float,
+    wall_friction: float,
+    slot: int,
+    n: wp.vec3,
+    s: wp.vec3,
+    a: wp.vec3,
+    y: wp.vec3,
+    contact_kind_out: wp.array2d(dtype=int),
+    contact_normal_out: wp.array2d(dtype=wp.vec3),
+    contact_point_out: wp.array2d(dtype=wp.vec3),
+    i: int,
+) -> wp.vec3:
+    contact_kind_out[i, slot] = CONTACT_CROSSED
+    contact_normal_out[i, slot] = n
+    contact_point_out[i, slot] = s
+    y_out = project_onto_wall(sdf, origin, cell, CONTACT_CROSSED, n, s, y, particle_radius)
+    if wall_friction > 0.0:
+        y_out = wall_contact_friction(wall_friction, n, a, y, y_out)
+    return y_out
+
+
 # computeBoundaryCollision on the distance grid, the discrete part: which projections a particle gets. A particle
 # that started the step outside the solid is traced along its path (sphere tracing: steps of φ); if the path reaches
 # the surface, it crossed there, and goes onto the tangent plane at that point plus the radius, so a fast particle
@@ -589,13 +617,8 @@ def trace_wall_contacts(
     if d > 0.0:
         hit, s, n = trace_to_wall(sdf, origin, cell, smooth_normals, a, d, path / path_len, path_len)
         if hit != 0:
-            contact_kind_out[i, 0] = CONTACT_CROSSED
-            contact_normal_out[i, 0] = n
-            contact_point_out[i, 0] = s
-            y_before = y
-            y = project_onto_wall(sdf, origin, cell, CONTACT_CROSSED, n, s, y, particle_radius)
-            if wall_friction > 0.0:
-                y = wall_contact_friction(wall_friction, n, a, y_before, y)
+            y = record_wall_crossing(sdf, origin, cell, particle_radius, wall_friction, 0, n, s, a, y,
+                                     contact_kind_out, contact_normal_out, contact_point_out, i)
             # The slide along the crossed face's tangent plane can end inside a thinner wall beside it past that
             # wall's middle, where φ's gradient points out of its far side, or beyond the wall: then the particle
             # crossed that wall's near face too, on its way from the crossing (e, a radius off the surface) to where
@@ -613,13 +636,8 @@ def trace_wall_contacts(
                     # through that face: y lies behind its tangent plane by more than a cell (a slide that ends
                     # on the surface, or in a concave edge the grid rounds within a cell, is left to the pushes)
                     if hit2 != 0 and wp.dot(y - s2, n2) < -cell:
-                        contact_kind_out[i, 1] = CONTACT_CROSSED
-                        contact_normal_out[i, 1] = n2
-                        contact_point_out[i, 1] = s2
-                        y_before = y
-                        y = project_onto_wall(sdf, origin, cell, CONTACT_CROSSED, n2, s2, y, particle_radius)
-                        if wall_friction > 0.0:
-                            y = wall_contact_friction(wall_friction, n2, a, y_before, y)
+                        y = record_wall_crossing(sdf, origin, cell, particle_radius, wall_friction, 1, n2, s2, a, y,
+                                                 contact_kind_out, contact_normal_out, contact_point_out, i)
                         first_push = 2
     elif path_len > 1.0e-7:
         # The step started inside the solid or on its surface (a bleed on a wall whose jet, or whose row's start
@@ -632,14 +650,8 @@ def trace_wall_contacts(
             ga = wall_normal_direction(sdf, origin, cell, a, smooth_normals)
             if wp.length(ga) > 1.0e-6 and wp.dot(ga, gy) < 0.0:
                 n = wp.normalize(ga)
-                s = a - n * d
-                contact_kind_out[i, 0] = CONTACT_CROSSED
-                contact_normal_out[i, 0] = n
-                contact_point_out[i, 0] = s
-                y_before = y
-                y = project_onto_wall(sdf, origin, cell, CONTACT_CROSSED, n, s, y, particle_radius)
-                if wall_friction > 0.0:
-                    y = wall_contact_friction(wall_friction, n, a, y_before, y)
+                y = record_wall_crossing(sdf, origin, cell, particle_radius, wall_friction, 0, n, a - n * d, a, y,
+                                         contact_kind_out, contact_normal_out, contact_point_out, i)
     pushed = int(1)  # a push that did not happen leaves y where it was, and the next would find the same: none
     for k in range(first_push, first_push + wall_pushes):
         # φ(y), and with the cell normals its gradient from the same corners; a push moves y by (r − φ(y)) n, as
