@@ -147,51 +147,77 @@ def find_contacts(
     path = y - particle_x_prev_in[i]
     path_len = wp.length(path)
     first_push = int(1)
+    face = int(-1)
+    e = wp.vec3(0.0)  # the crossing, a radius off the face
     if path_len > 1.0e-7:
         u = path / path_len
         ray = wp.mesh_query_ray(mesh, particle_x_prev_in[i], u, path_len)
         if ray.result:
             if wp.dot(ray.normal, path) < 0.0:  # entered the solid through this face on the way
-                contact_face_out[i, 0] = ray.face
-                contact_kind_out[i, 0] = CONTACT_CROSSED
-                y = project_onto_contact(mesh_points, mesh_indices, ray.face, CONTACT_CROSSED, y, particle_radius)
-                # the slide along the face's plane can end past the middle of a thinner wall beside it, or beyond
-                # it: then it crossed that wall's near face too, on its way from the crossing (e, a radius off the
-                # face); a slide that ends just inside a wall (its closest point toward e) is left to the pushes
+                face = ray.face
                 e = particle_x_prev_in[i] + u * ray.t + wp.normalize(ray.normal) * particle_radius
-                q = wp.mesh_query_point_sign_normal(mesh, y, query_distance)
-                pushes_take_it = False
-                if q.result and q.sign < 0.0:
-                    pushes_take_it = wp.dot(wp.mesh_eval_position(mesh, q.face, q.u, q.v) - y, e - y) >= 0.0
-                if not pushes_take_it:
-                    slide = y - e
-                    slide_len = wp.length(slide)
-                    if slide_len > 1.0e-7:
-                        ray2 = wp.mesh_query_ray(mesh, e, slide / slide_len, slide_len)
-                        if ray2.result:
-                            # entered through that face, and y lies behind its plane by more than 1e-3 cm (a slide
-                            # that ends on the face is left to the pushes)
-                            behind = (slide_len - ray2.t) * wp.dot(wp.normalize(ray2.normal), slide / slide_len)
-                            if wp.dot(ray2.normal, slide) < 0.0 and behind < -1.0e-3:
-                                contact_face_out[i, 1] = ray2.face
-                                contact_kind_out[i, 1] = CONTACT_CROSSED
-                                y = project_onto_contact(mesh_points, mesh_indices, ray2.face, CONTACT_CROSSED,
-                                                         y, particle_radius)
-                                first_push = 2
-        if contact_kind_out[i, 0] == CONTACT_NONE:
+        if face < 0:
             # no face crossed: the step started inside the solid or on its surface (a bleed on a wall whose jet
-            # goes into it). Where the particle ended past the middle of that wall, its nearest face facing away
-            # from its start's (the normals opposed), the push out of it would take the particle out of the far
-            # side: it leaves through the face nearest its start instead, as a crossing.
-            q = wp.mesh_query_point_sign_normal(mesh, y, query_distance)
-            if q.result and q.sign < 0.0:
-                qa = wp.mesh_query_point_sign_normal(mesh, particle_x_prev_in[i], query_distance)
-                if qa.result:
-                    if wp.dot(wp.mesh_eval_face_normal(mesh, qa.face), wp.mesh_eval_face_normal(mesh, q.face)) < 0.0:
-                        contact_face_out[i, 0] = qa.face
-                        contact_kind_out[i, 0] = CONTACT_CROSSED
-                        y = project_onto_contact(mesh_points, mesh_indices, qa.face, CONTACT_CROSSED, y,
+            # goes into it), entering through the face nearest its start. Where it ended past the middle of that
+            # wall (the way from that face to where the push would take it goes through the wall, deeper than 0.1
+            # cm), or beyond the wall (the way from a radius off that
+            # face crosses another, and the step ends behind its plane), the pushes would take it out of the far
+            # side: it crosses at the face nearest its start, or at that crossing, instead.
+            qa = wp.mesh_query_point_sign_normal(mesh, particle_x_prev_in[i], query_distance)
+            if qa.result:
+                n_a = wp.mesh_eval_face_normal(mesh, qa.face)
+                e_a = wp.mesh_eval_position(mesh, qa.face, qa.u, qa.v) + n_a * particle_radius
+                q = wp.mesh_query_point_sign_normal(mesh, y, query_distance)
+                if q.result and q.sign < 0.0:
+                    # the way from the face nearest its start to where the push would take it goes through the wall
+                    s_a = wp.mesh_eval_position(mesh, qa.face, qa.u, qa.v)
+                    exit_y = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
+                    deepest = float(1.0e9)
+                    for k in range(8):
+                        p = s_a + (exit_y - s_a) * ((float(k) + 1.0) / 9.0)
+                        qp = wp.mesh_query_point_sign_normal(mesh, p, query_distance)
+                        if qp.result and qp.sign < 0.0:
+                            deepest = wp.min(deepest, -wp.length(p - wp.mesh_eval_position(mesh, qp.face, qp.u,
+                                                                                                qp.v)))
+                    if deepest < -0.1:
+                        face = qa.face
+                        e = e_a
+                else:
+                    way = y - e_a
+                    way_len = wp.length(way)
+                    if qa.sign < 0.0 and way_len > 1.0e-7:
+                        ray_a = wp.mesh_query_ray(mesh, e_a, way / way_len, way_len)
+                        if ray_a.result:
+                            behind = (way_len - ray_a.t) * wp.dot(wp.normalize(ray_a.normal), way / way_len)
+                            if wp.dot(ray_a.normal, way) < 0.0 and behind < -1.0e-3:
+                                face = ray_a.face
+                                e = e_a + (way / way_len) * ray_a.t + wp.normalize(ray_a.normal) * particle_radius
+    if face >= 0:
+        contact_face_out[i, 0] = face
+        contact_kind_out[i, 0] = CONTACT_CROSSED
+        y = project_onto_contact(mesh_points, mesh_indices, face, CONTACT_CROSSED, y, particle_radius)
+        # the slide along the face's plane can end past the middle of a thinner wall beside it, or beyond it: then
+        # it crossed that wall's near face too, on its way from the crossing (e); a slide that ends just inside a
+        # wall (its closest point toward e) is left to the pushes
+        q = wp.mesh_query_point_sign_normal(mesh, y, query_distance)
+        pushes_take_it = False
+        if q.result and q.sign < 0.0:
+            pushes_take_it = wp.dot(wp.mesh_eval_position(mesh, q.face, q.u, q.v) - y, e - y) >= 0.0
+        if not pushes_take_it:
+            slide = y - e
+            slide_len = wp.length(slide)
+            if slide_len > 1.0e-7:
+                ray2 = wp.mesh_query_ray(mesh, e, slide / slide_len, slide_len)
+                if ray2.result:
+                    # entered through that face, and y lies behind its plane by more than 1e-3 cm (a slide that
+                    # ends on the face is left to the pushes)
+                    behind = (slide_len - ray2.t) * wp.dot(wp.normalize(ray2.normal), slide / slide_len)
+                    if wp.dot(ray2.normal, slide) < 0.0 and behind < -1.0e-3:
+                        contact_face_out[i, 1] = ray2.face
+                        contact_kind_out[i, 1] = CONTACT_CROSSED
+                        y = project_onto_contact(mesh_points, mesh_indices, ray2.face, CONTACT_CROSSED, y,
                                                  particle_radius)
+                        first_push = 2
     slot = first_push
     for _round in range(wall_pushes):
         if slot == _round + first_push:
@@ -255,6 +281,10 @@ WALL_TRACE_STEPS = wp.constant(24)
 """Sphere-tracing steps along a particle's path through the grid before giving up on finding a crossing."""
 WALL_HIT_DISTANCE = wp.constant(1.0e-3)
 """φ below which the trace has reached the surface [cm]."""
+WALL_CHECK_SAMPLES = wp.constant(8)
+"""Points along the way from where a step entered a wall to where a push would take it (``deepest_between``)."""
+WALL_THROUGH_DEPTH = wp.constant(0.1)
+"""How deep that way may go into the solid before the push counts as going out of the wall's far side [cm]."""
 
 
 # Where x lies in the grid, in cells from its origin, clamped into the grid (beyond it, the nearest grid point).
@@ -502,6 +532,18 @@ def refine_wall_sdf(
     sdf_out[i, j, k] = d
 
 
+# The least φ at WALL_CHECK_SAMPLES points along the segment from p to q (its ends left out) [cm]: how deep the way
+# between them goes into the solid. A push out of the surface nearest a particle that takes it to a point the way from
+# its entry reaches only through the wall (deeper than WALL_THROUGH_DEPTH) takes it out of the wall's far side.
+@wp.func(module=DISCRETE_MODULE)
+def deepest_between(sdf: wp.array3d(dtype=float), origin: wp.vec3, cell: float, p: wp.vec3, q: wp.vec3) -> float:
+    deepest = float(1.0e9)
+    for k in range(WALL_CHECK_SAMPLES):
+        f = (float(k) + 1.0) / (float(WALL_CHECK_SAMPLES) + 1.0)
+        deepest = wp.min(deepest, wall_distance(sdf, origin, cell, p + (q - p) * f))
+    return deepest
+
+
 # Sphere tracing from a (outside the solid, φ(a) = d > 0) along the unit direction u for up to ``length``: whether
 # the way reaches the surface (φ below WALL_HIT_DISTANCE), the point where it does, moved onto the surface, and the
 # wall's unit normal there (``wall_normal_direction``).
@@ -568,12 +610,13 @@ def record_wall_crossing(
 # computeBoundaryCollision on the distance grid, the discrete part: which projections a particle gets. A particle
 # that started the step outside the solid is traced along its path (sphere tracing: steps of φ); if the path reaches
 # the surface, it crossed there, and goes onto the tangent plane at that point plus the radius, so a fast particle
-# cannot tunnel through a thin wall. That keeps its slide along the plane, which can end past the middle of a thinner
-# wall beside it, or beyond it: a second trace, from the crossing to where it slid, finds that wall's near face, a
-# second crossing (slot 1), so the pushes do not take it out of the wall's far side. Then, up to ``wall_pushes``
-# times (``SimParams.wall_pushes``: 2 for a concave edge, 3–4 for a corner of three faces), a particle with φ < r is
-# pushed along ∇φ to φ = r (the normal of ``wall_normal_direction``: ``smooth_normals`` = 1 for
-# ``SimParams.wall_normals = "smooth"``).
+# cannot tunnel through a thin wall; a step that started inside the solid crosses at the surface nearest its start
+# where it would otherwise leave through the far side. A crossing keeps its slide along the plane, which can end
+# past the middle of a thinner wall beside it, or beyond it: a second trace, from the crossing to where it slid,
+# finds that wall's near face, a second crossing (slot 1), so the pushes do not take it out of the wall's far side.
+# Then, up to ``wall_pushes`` times (``SimParams.wall_pushes``: 2 for a concave edge, 3–4 for a corner of three
+# faces), a particle with φ < r is pushed along ∇φ to φ = r (the normal of ``wall_normal_direction``:
+# ``smooth_normals`` = 1 for ``SimParams.wall_normals = "smooth"``).
 # With ``wall_friction`` μ > 0, each projection is followed by contact friction (``wall_contact_friction``, Macklin et
 # al. 2014 §6.1: the tangential displacement over the step, from ``particle_x_prev_in``, is cancelled or shortened by
 # μ times the penetration removed); μ = 0 skips it (the arithmetic of the frictionless walls, bit for bit).
@@ -614,44 +657,60 @@ def trace_wall_contacts(
     if path_len > 1.0e-7:
         d = wall_distance(sdf, origin, cell, a)
     first_push = int(1)
+    hit = int(0)
+    s = wp.vec3(0.0)
+    n = wp.vec3(0.0)
     if d > 0.0:
         hit, s, n = trace_to_wall(sdf, origin, cell, smooth_normals, a, d, path / path_len, path_len)
-        if hit != 0:
-            y = record_wall_crossing(sdf, origin, cell, particle_radius, wall_friction, 0, n, s, a, y,
-                                     contact_kind_out, contact_normal_out, contact_point_out, i)
-            # The slide along the crossed face's tangent plane can end inside a thinner wall beside it past that
-            # wall's middle, where φ's gradient points out of its far side, or beyond the wall: then the particle
-            # crossed that wall's near face too, on its way from the crossing (e, a radius off the surface) to where
-            # it slid, and goes onto that face's tangent plane, plus the radius. A slide that ends just inside a
-            # wall (φ's gradient pointing back toward e) is left to the pushes.
-            dy, gy = wall_distance_and_gradient(sdf, origin, cell, y)
-            e = s + n * particle_radius
-            if dy >= 0.0 or wp.dot(gy, e - y) < 0.0:
-                de = wall_distance(sdf, origin, cell, e)
-                slide = y - e
-                slide_len = wp.length(slide)
-                if de > 0.0 and slide_len > 1.0e-7:
-                    hit2, s2, n2 = trace_to_wall(sdf, origin, cell, smooth_normals, e, de, slide / slide_len,
-                                                 slide_len)
-                    # through that face: y lies behind its tangent plane by more than a cell (a slide that ends
-                    # on the surface, or in a concave edge the grid rounds within a cell, is left to the pushes)
-                    if hit2 != 0 and wp.dot(y - s2, n2) < -cell:
-                        y = record_wall_crossing(sdf, origin, cell, particle_radius, wall_friction, 1, n2, s2, a, y,
-                                                 contact_kind_out, contact_normal_out, contact_point_out, i)
-                        first_push = 2
     elif path_len > 1.0e-7:
         # The step started inside the solid or on its surface (a bleed on a wall whose jet, or whose row's start
-        # down it, goes into the wall). Where the particle ended past the middle of that wall, its nearest surface
-        # facing away from its start's (the normals opposed), the push out of it would take the particle out of
-        # the far side: it leaves through the surface nearest its start instead, a crossing there, onto that
-        # tangent plane plus the radius.
+        # down it, goes into the wall): it entered through the surface nearest its start (s_a, normal n_a). Where
+        # it ended past the middle of that wall (the way from s_a to where the push would take it goes through the
+        # wall, deeper than WALL_THROUGH_DEPTH), or beyond the wall (the
+        # way from a radius off s_a crosses the surface, and the step ends behind that crossing's plane by more
+        # than a cell), the pushes would take it out of the far side: it crosses at s_a, or at that crossing,
+        # instead. A step that ends just inside, nearer the side it entered, is left to the pushes.
+        ga = wall_normal_direction(sdf, origin, cell, a, smooth_normals)
+        if wp.length(ga) > 1.0e-6:
+            n_a = wp.normalize(ga)
+            s_a = a - n_a * d
+            dy, gy = wall_distance_and_gradient(sdf, origin, cell, y)
+            if dy < 0.0:
+                if wp.length(gy) > 1.0e-6:
+                    exit_y = y - wp.normalize(gy) * dy  # where the push out of the nearest surface would leave
+                    if deepest_between(sdf, origin, cell, s_a, exit_y) < -WALL_THROUGH_DEPTH:
+                        hit, s, n = 1, s_a, n_a
+            else:
+                e = s_a + n_a * particle_radius
+                de = wall_distance(sdf, origin, cell, e)
+                way = y - e
+                way_len = wp.length(way)
+                if de > 0.0 and way_len > 1.0e-7:
+                    hit_e, s_e, n_e = trace_to_wall(sdf, origin, cell, smooth_normals, e, de, way / way_len, way_len)
+                    if hit_e != 0 and wp.dot(y - s_e, n_e) < -cell:
+                        hit, s, n = 1, s_e, n_e
+    if hit != 0:
+        y = record_wall_crossing(sdf, origin, cell, particle_radius, wall_friction, 0, n, s, a, y,
+                                 contact_kind_out, contact_normal_out, contact_point_out, i)
+        # The slide along the crossed face's tangent plane can end inside a thinner wall beside it past that
+        # wall's middle, where φ's gradient points out of its far side, or beyond the wall: then the particle
+        # crossed that wall's near face too, on its way from the crossing (e, a radius off the surface) to where
+        # it slid, and goes onto that face's tangent plane, plus the radius. A slide that ends just inside a
+        # wall (φ's gradient pointing back toward e) is left to the pushes.
         dy, gy = wall_distance_and_gradient(sdf, origin, cell, y)
-        if dy < 0.0:
-            ga = wall_normal_direction(sdf, origin, cell, a, smooth_normals)
-            if wp.length(ga) > 1.0e-6 and wp.dot(ga, gy) < 0.0:
-                n = wp.normalize(ga)
-                y = record_wall_crossing(sdf, origin, cell, particle_radius, wall_friction, 0, n, a - n * d, a, y,
-                                         contact_kind_out, contact_normal_out, contact_point_out, i)
+        e = s + n * particle_radius
+        if dy >= 0.0 or wp.dot(gy, e - y) < 0.0:
+            de = wall_distance(sdf, origin, cell, e)
+            slide = y - e
+            slide_len = wp.length(slide)
+            if de > 0.0 and slide_len > 1.0e-7:
+                hit2, s2, n2 = trace_to_wall(sdf, origin, cell, smooth_normals, e, de, slide / slide_len, slide_len)
+                # through that face: y lies behind its tangent plane by more than a cell (a slide that ends on the
+                # surface, or in a concave edge the grid rounds within a cell, is left to the pushes)
+                if hit2 != 0 and wp.dot(y - s2, n2) < -cell:
+                    y = record_wall_crossing(sdf, origin, cell, particle_radius, wall_friction, 1, n2, s2, a, y,
+                                             contact_kind_out, contact_normal_out, contact_point_out, i)
+                    first_push = 2
     pushed = int(1)  # a push that did not happen leaves y where it was, and the next would find the same: none
     for k in range(first_push, first_push + wall_pushes):
         # φ(y), and with the cell normals its gradient from the same corners; a push moves y by (r − φ(y)) n, as

@@ -119,45 +119,61 @@ def _gradients(scene: Scene, points: np.ndarray, h: float = 1e-3) -> np.ndarray:
 
 
 def jet_problem(scene: Scene, emitter, dt: float = JET_FIRST_STEP) -> str | None:
-    """Why the bleed's new blood would start beyond the middle of a wall, or beyond a wall: a row due part-way
-    through a step starts that far down its jet (``kernels.emitted_particle``), and a jet that runs into the tissue
-    can put it there, from where the walls push it out of the wall's far side. A start inside a wall nearer the side
-    the jet came from is fine (the walls take it back out there: ``kernels.find_wall_contacts``). None when every
-    row's start is fine."""
+    """Why the bleed's new blood would start past the middle of a wall, or beyond a wall: a row's particles start
+    across it (``EmitterSpec.width``) and, for a row due part-way through a step, that far down its jet
+    (``kernels.emitted_particle``), so a bleed beside a wall, jetting into or along it, can put a start where the
+    walls push it out of the wall's far side. A start inside a wall nearer the side its way from the bleed entered is
+    fine (the walls take it back out there: ``kernels.find_wall_contacts``). None when every start is fine."""
     velocity, across = emitter.row_layout()
     bleed = np.asarray(emitter.position, dtype=float)
     speed = float(np.linalg.norm(velocity))
     ages = _row_ages(emitter)
     longest = float(ages.max()) * dt
-    if longest * speed <= 1e-9:
-        return None
-    slots = bleed + (np.arange(emitter.count_across) - 0.5 * (emitter.count_across - 1))[:, None] * across
-    way = np.linspace(0.0, longest, int(np.ceil(longest * speed / 0.02)) + 2)  # samples 0.02 cm apart at most
-    samples = slots[:, None, :] + way[None, :, None] * velocity  # (slots, samples, 3)
-    inside = signed_distance(scene, samples.reshape(-1, 3)).reshape(len(slots), len(way)) < -1e-3
-    starts = slots[:, None, :] + (ages * dt)[None, :, None] * velocity  # (slots, ages, 3)
-    depth = -signed_distance(scene, starts.reshape(-1, 3)).reshape(len(slots), len(ages))
-    # where each slot's way entered a wall (the row's place, if that is inside already)
-    entry = samples[np.arange(len(slots)), np.maximum(np.argmax(inside, axis=1) - 1, 0)]
+    offsets = np.arange(emitter.count_across) - 0.5 * (emitter.count_across - 1)
+    # each slot's way from the bleed: across the row to its place, then down the jet; samples 0.02 cm apart at most
+    side = float(np.linalg.norm(across)) * float(np.abs(offsets).max())
+    n_side = int(np.ceil(side / 0.02)) + 2
+    n_jet = int(np.ceil(longest * speed / 0.02)) + 2
+    f = np.linspace(0.0, 1.0, n_side)
+    t = np.linspace(0.0, longest, n_jet)[1:]
+    ways = np.concatenate([bleed + f[None, :, None] * (offsets[:, None, None] * across),
+                           bleed + offsets[:, None, None] * across + t[None, :, None] * velocity], axis=1)
+    inside = signed_distance(scene, ways.reshape(-1, 3)).reshape(ways.shape[:2]) < -1e-3
+    starts = bleed + offsets[:, None, None] * across + (ages * dt)[None, :, None] * velocity  # (slots, ages, 3)
+    depth = -signed_distance(scene, starts.reshape(-1, 3)).reshape(starts.shape[:2])
+    reach = n_side - 1 + np.searchsorted(t, ages * dt + 1e-12, side="right")  # the samples up to each start
     problems = []
-    deep = np.argwhere(depth > 1e-3)
+    # per slot: the first sample inside a wall, and the first inside one after a sample outside (a way beyond a
+    # wall must enter it from outside: the bleed itself may lie inside by INSIDE_TOLERANCE)
+    entered = [int(np.argmax(row)) if row.any() else len(row) for row in inside]
+    out_at = [int(np.argmax(~row)) if (~row).any() else len(row) for row in inside]
+    beyond_from = [o + int(np.argmax(row[o:])) if row[o:].any() else len(row) for o, row in zip(out_at, inside)]
+    deep = np.array([(k, j) for k, j in np.argwhere(depth > 1e-3) if entered[k] <= reach[j]], dtype=int)
     if len(deep):
-        facing = np.sum(_gradients(scene, starts[deep[:, 0], deep[:, 1]]) * _gradients(scene, entry)[deep[:, 0]],
-                        axis=1)
-        problems += [(k, j, f"{depth[k, j]:.3g} cm inside a wall and past its middle")
-                     for (k, j), f in zip(deep, facing) if f < 0.0]  # normals opposed: past the middle
+        # past the middle: the way from where it entered the wall (the bleed, if inside already) to where the walls
+        # would push the start out (its nearest surface point) goes through the wall, deeper than the walls' own
+        # test (kernels.boundary.WALL_THROUGH_DEPTH, 0.1 cm)
+        entries = ways[deep[:, 0], np.maximum(np.asarray(entered)[deep[:, 0]] - 1, 0)]
+        at = starts[deep[:, 0], deep[:, 1]]
+        g = _gradients(scene, at)
+        exits = at + g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12) * depth[deep[:, 0], deep[:, 1],
+                                                                                             None]
+        f = (np.arange(8) + 1.0) / 9.0
+        between = entries[:, None, :] + (exits - entries)[:, None, :] * f[None, :, None]
+        deepest = signed_distance(scene, between.reshape(-1, 3)).reshape(len(deep), 8).min(axis=1)
+        problems += [(j, k, f"past the middle of a wall ({depth[k, j]:.3g} cm from its far side)")
+                     for (k, j), d in zip(deep, deepest) if d < -0.1]
     for k, j in np.argwhere(depth <= 1e-3):
-        crossed = inside[k, way <= ages[j] * dt + 1e-12]
-        if crossed.any():
-            problems.append((k, j, "beyond a wall its way there crossed"))
+        if beyond_from[k] <= reach[j]:
+            problems.append((j, k, "beyond a wall its way from the bleed crosses"))
     if not problems:
         return None
-    k, j, where = min(problems, key=lambda p: (p[1], p[0]))
+    j, k, where = min(problems)
     return (f"new blood from the bleed point {vec_text(bleed)} cm (rows of {emitter.count_across} across "
-            f"{float(emitter.width):g} cm, jetting along {vec_text(velocity / speed)} at {speed:g} cm/s; a row due "
-            f"part-way through a step starts that far down the jet) would start at {vec_text(starts[k, j])} cm, "
-            f"{where}, and leave through the wall's far side: move the bleed point away from the wall, or turn the "
-            "jet")
+            f"{float(emitter.width):g} cm, jetting along {vec_text(velocity / max(speed, 1e-12))} at {speed:g} cm/s; a "
+            f"row due part-way through a step starts that far down the jet) would start at {vec_text(starts[k, j])} "
+            f"cm, {where}, and leave through the wall's far side: move the bleed point away from the wall, turn or "
+            "slow the jet (hemosuction:emitter:speed), or narrow the row (hemosuction:emitter:width)")
 
 
 def _placement_error(d: SceneDescription, path: str, attribute: str, message: str):

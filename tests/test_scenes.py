@@ -1002,14 +1002,34 @@ def test_a_jet_whose_new_blood_would_start_past_the_middle_of_a_wall_is_refused(
             prim.GetAttribute("hemosuction:emitter:direction").Set(Gf.Vec3f(0.0, -1.0, 0.0))
             prim.GetAttribute("hemosuction:emitter:speed").Set(150.0)
             prim.GetAttribute("hemosuction:emitter:rate").Set(rate)
+            prim.GetAttribute("hemosuction:emitter:width").Set(0.01)  # the row's spread: the next test
         return edit
 
     with pytest.raises(scenes.SceneError) as info:
         scenes.load(edited(case1_file, tmp_path, down(2.0)))
     message = str(info.value)
     assert "</Cavity/Emitter> hemosuction:emitter:direction: new blood from the bleed point (0.7, 1, 1) cm" in message
-    assert "would start at (0.7, 0.25, 1) cm, 0.25 cm inside a wall and past its middle" in message
+    assert "would start at (0.695, 0.25, 1) cm, past the middle of a wall (0.25 cm from its far side)" in message
     assert scenes.load(edited(case1_file, tmp_path, down(1.0), name="slow.usda")).emitter.rate == 1.0
+
+
+def test_a_row_spread_past_the_middle_of_a_wall_is_refused(case1_file, tmp_path):
+    """A row's particles start across the jet (``hemosuction:emitter:width``, 1 cm by default). case1's bleed, 0.2 cm
+    from the wall at x = 0.5, turned straight down (a vertical jet spreads its row along x): its first particle would
+    start at x = 0.2, past the middle of that wall, and the walls would push it out of the far side. Refused, at
+    every rate; with a row 0.2 cm wide it loads."""
+
+    def down(width):
+        def edit(stage):
+            prim = stage.GetPrimAtPath(E)
+            prim.GetAttribute("hemosuction:emitter:direction").Set(Gf.Vec3f(0.0, -1.0, 0.0))
+            prim.GetAttribute("hemosuction:emitter:width").Set(width)
+        return edit
+
+    with pytest.raises(scenes.SceneError, match=r"would start at \(0\.2, 1, 1\) cm, past the middle of a wall "
+                                                r"\(0\.2 cm from its far side\)"):
+        scenes.load(edited(case1_file, tmp_path, down(1.0)))
+    assert scenes.load(edited(case1_file, tmp_path, down(0.2), name="narrow.usda")).emitter.width == pytest.approx(0.2)
 
 
 def test_a_stage_in_the_wrong_units_loads_with_a_warning_naming_metersPerUnit(case1_file, tmp_path):

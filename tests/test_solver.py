@@ -286,15 +286,18 @@ def test_a_slide_along_a_crossed_floor_into_a_thin_wall_stays_on_its_side(walls,
 
 
 @pytest.mark.parametrize("walls,step_block", [("sdf", 0), ("mesh", 0), ("sdf", 32)])
-@pytest.mark.parametrize("bleed,direction", [((2.1, 2.5, 3.0), (-1.0, -1.0, 0.0)), ((4.0, 1.0, 3.0), (1.0, -1.0, 0.0))])
-def test_blood_jetting_into_a_wall_from_beside_it_stays_on_its_side(walls, step_block, bleed, direction):
-    """A bleed 0.1 cm from the thin wall's face jetting into it, and a bleed on the floor jetting down into it, at
-    50 cm/s and 2 particles a step: every other row starts half a step down the jet (``kernels.emitted_particle``),
-    inside the wall or the floor, and its first step ends past their middle. The walls took such particles out of the
-    far side: a new user's partition let half the blood through, and a floor on the domain's bottom kept half of it
-    inside for good. They now leave through the surface nearest where the step started."""
+@pytest.mark.parametrize("bleed,direction,speed", [((2.1, 2.5, 3.0), (-1.0, -1.0, 0.0), 50.0),
+                                                   ((2.05, 2.5, 3.0), (-1.0, -0.2, 0.0), 60.0),
+                                                   ((4.0, 1.0, 3.0), (1.0, -1.0, 0.0), 50.0)])
+def test_blood_jetting_into_a_wall_from_beside_it_stays_on_its_side(walls, step_block, bleed, direction, speed):
+    """A bleed 0.1 or 0.05 cm from the thin wall's face jetting into it, and a bleed on the floor jetting down into
+    it, at 2 particles a step: every other row starts half a step down the jet (``kernels.emitted_particle``), inside
+    the wall or the floor, nearer the side it entered, and its first step ends past their middle, or (the second)
+    beyond the wall. The walls took such particles out of the far side: new users' partitions let half the blood
+    through, and a floor on the domain's bottom kept half of it inside for good. They now leave through the surface
+    nearest where the step started."""
     from hemosuction.scenes import EmitterSpec
-    emitter = EmitterSpec(position=bleed, direction=direction, speed=50.0, rate=2.0, max_particles=60)
+    emitter = EmitterSpec(position=bleed, direction=direction, speed=speed, rate=2.0, max_particles=60)
     model = thin_wall_model(walls, 60, emitter=emitter, step_block=step_block)
     a, _ = run(model, model.state(), 45)
     active = a.particle_status.numpy() == K.STATUS_ACTIVE
