@@ -11,7 +11,7 @@ import numpy as np
 from .camera import camera_from_spec
 from .geometry import (
     check_same_solid, check_united, closed_solid, given_solid, heights_below, lowest_top, signed_distance,
-    union_solids, vec_text,
+    signed_distance_normals, union_solids, vec_text,
 )
 from .scene import Landmarks, Scene, SceneDescription, SceneError
 from .usd import ROLE_ATTR, describe, scene_error
@@ -111,13 +111,6 @@ def _row_ages(emitter, rows: int = 4096) -> np.ndarray:
     return np.unique(np.round(np.clip(emitted_at - due, 0.0, 1.0) * 32.0) / 32.0)  # to 1/32 of a step
 
 
-def _gradients(scene: Scene, points: np.ndarray, h: float = 1e-3) -> np.ndarray:
-    """∇ of the walls' signed distance at ``points`` (n, 3) [1], by central differences."""
-    offsets = np.vstack([np.eye(3), -np.eye(3)]) * h
-    around = signed_distance(scene, (points[:, None, :] + offsets[None]).reshape(-1, 3)).reshape(-1, 6)
-    return (around[:, :3] - around[:, 3:]) / (2 * h)
-
-
 def jet_problem(scene: Scene, emitter, dt: float = JET_FIRST_STEP) -> str | None:
     """Why the bleed's new blood would start past the middle of a wall, or beyond a wall: a row's particles start
     across it (``EmitterSpec.width``) and, for a row due part-way through a step, that far down its jet
@@ -155,9 +148,7 @@ def jet_problem(scene: Scene, emitter, dt: float = JET_FIRST_STEP) -> str | None
         # test (kernels.boundary.WALL_THROUGH_DEPTH, 0.1 cm)
         entries = ways[deep[:, 0], np.maximum(np.asarray(entered)[deep[:, 0]] - 1, 0)]
         at = starts[deep[:, 0], deep[:, 1]]
-        g = _gradients(scene, at)
-        exits = at + g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12) * depth[deep[:, 0], deep[:, 1],
-                                                                                             None]
+        exits = at + signed_distance_normals(scene, at) * depth[deep[:, 0], deep[:, 1], None]
         f = (np.arange(8) + 1.0) / 9.0
         between = entries[:, None, :] + (exits - entries)[:, None, :] * f[None, :, None]
         deepest = signed_distance(scene, between.reshape(-1, 3)).reshape(len(deep), 8).min(axis=1)

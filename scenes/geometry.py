@@ -412,6 +412,17 @@ def signed_distance(scene: Scene, points) -> np.ndarray:
     return np.where(winding_numbers(vertices, triangles, points) > 0.5, -distance, distance)
 
 
+def signed_distance_normals(scene: Scene, points: np.ndarray, eps: float = 1e-3) -> np.ndarray:
+    """The unit gradient of :func:`signed_distance` at ``points`` (n, 3), by central differences of ``eps`` [cm]:
+    outward, away from the nearest surface (straight up where the differences vanish), shape (n, 3)."""
+    points = np.asarray(points, dtype=float)
+    offsets = np.vstack([np.eye(3), -np.eye(3)]) * eps
+    around = signed_distance(scene, (points[:, None, :] + offsets[None]).reshape(-1, 3)).reshape(-1, 6)
+    g = (around[:, :3] - around[:, 3:]) / (2 * eps)
+    n = np.linalg.norm(g, axis=1, keepdims=True)
+    return np.where(n > 1e-9, g / np.maximum(n, 1e-9), np.array([0.0, 1.0, 0.0]))
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Heights: the lowest top of the tissue, where a vertical line meets the solid.
 # ----------------------------------------------------------------------------------------------------------

@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from .camera import Camera
-from .geometry import signed_distance
+from .geometry import signed_distance, signed_distance_normals
 from .scene import Scene
 
 REST_SPACING = 0.7613
@@ -226,16 +226,6 @@ def observed_volume(mask, depth, camera: Camera, scene: Scene) -> float:
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _sdf_gradient(scene: Scene, points: np.ndarray, eps: float = 1e-3) -> np.ndarray:
-    g = np.zeros_like(points)
-    for k in range(3):
-        step = np.zeros(3)
-        step[k] = eps
-        g[:, k] = (signed_distance(scene, points + step) - signed_distance(scene, points - step)) / (2 * eps)
-    n = np.linalg.norm(g, axis=1, keepdims=True)
-    return np.where(n > 1e-9, g / np.maximum(n, 1e-9), np.array([0.0, 1.0, 0.0]))
-
-
 def _check_lattice(spacing: float, clearance: float) -> None:
     if not (math.isfinite(spacing) and spacing > 0):
         raise ValueError(f"spacing must be a finite length > 0 [cm], got {spacing!r}")
@@ -312,7 +302,7 @@ def keep_out(x: np.ndarray, scene: Scene, clearance: float, tries: int = 8) -> n
         bad = sd < clearance
         if not bad.any():
             break
-        g = _sdf_gradient(scene, x[bad])
+        g = signed_distance_normals(scene, x[bad])
         x[bad] = np.clip(x[bad] + (clearance - sd[bad] + margin)[:, None] * g, lo, hi)
         sd[bad] = signed_distance(scene, x[bad])
     return x[sd >= clearance]
