@@ -178,7 +178,7 @@ class SuctionBase:
         w = self.worlds
         emitters, infos = [], []
         for k, (world, rng) in enumerate(zip(worlds, rngs, strict=True)):
-            emitter, drawn = self.randomization.draw_bleed(rng, w.scene)
+            emitter, drawn = self.randomization.draw_bleed(rng, w.scene, distance=w.model.wall_distance)
             emitters.append(emitter)
             model_draw = drawn_model[k] if isinstance(drawn_model, list) else drawn_model
             infos.append({**model_draw, **drawn})

@@ -10,7 +10,8 @@ gets the same episode on any machine. Everything is off by default (the scene as
 - ``bleed_rate`` / ``bleed_speed``: factors (low, high) on the scene's emission rate and jet speed.
 - ``bleed_offset``: the bleed point moved by up to this much in x and z [cm], redrawn (up to 100 times) until the
   blood would still enter the cavity (``scenes.build.bleed_problem``); ``bleed_turn``: the jet turned about the
-  vertical by up to this many degrees.
+  vertical by up to this many degrees. A drawn bleed whose new blood would start past the middle of a wall or beyond
+  one (``scenes.build.jet_problem``, what a stage's load refuses) is drawn again.
 
 The cavity and the fluid belong to a model; a ``SuctionVectorEnv``'s worlds share one, drawn from world 0's
 generator when every world resets together, while each world draws its own bleed.
@@ -28,6 +29,9 @@ from hemosuction.pbf import SimParams
 
 BLEED_TRIES = 100
 """Draws of a bleed offset before giving up on a cavity where it cannot be placed."""
+JET_TRIES = 20
+"""Draws of a whole bleed before giving up on one whose new blood would start past the middle of a wall or beyond
+one (``scenes.build.jet_problem``)."""
 
 
 def _range(name: str, value, low_bound: float = -math.inf) -> tuple[float, float] | None:
@@ -139,8 +143,34 @@ class Randomization:
             drawn["fluid"] = values
         return scene, sim, drawn
 
-    def draw_bleed(self, rng: np.random.Generator, scene) -> tuple[object, dict]:
-        """The bleed of one episode in ``scene`` (an ``EmitterSpec``) and what was drawn."""
+    def draw_bleed(self, rng: np.random.Generator, scene, distance=None) -> tuple[object, dict]:
+        """The bleed of one episode in ``scene`` (an ``EmitterSpec``) and what was drawn.
+
+        A drawn bleed is kept only if its blood would enter the cavity (``scenes.build.bleed_problem``, the point;
+        up to :data:`BLEED_TRIES` offsets a draw) and its new blood would not start past the middle of a wall or
+        beyond one (``scenes.build.jet_problem``, the rows and the jet: a faster or turned jet, or a moved point, can
+        put them there, as a stage's load refuses). Otherwise the whole bleed is drawn again, up to
+        :data:`JET_TRIES` times. A first draw that passes is what it was before the jet was checked. ``distance``
+        measures the walls for the jet's check (``Model.wall_distance``, the walls the fluid meets; by default the
+        exact distance to the scene's solid, up to half a second a check)."""
+        from hemosuction.scenes.build import jet_problem
+
+        e = scene.emitter
+        problem = None
+        for _ in range(JET_TRIES):
+            emitter, drawn = self._draw_bleed_once(rng, scene)
+            if emitter is e:
+                return e, drawn
+            problem = jet_problem(scene, emitter, distance=distance)
+            if problem is None:
+                return emitter, drawn
+        raise ValueError(f"Randomization: no bleed drawn in {JET_TRIES} tries in scene {scene.name!r} would keep its "
+                         f"new blood on the cavity's side of the walls (bleed_rate {self.bleed_rate}, bleed_speed "
+                         f"{self.bleed_speed}, bleed_turn {self.bleed_turn:g}, bleed_offset {self.bleed_offset:g}); "
+                         f"the last: {problem}")
+
+    def _draw_bleed_once(self, rng: np.random.Generator, scene) -> tuple[object, dict]:
+        """One draw of the bleed: the rate, speed and turn, then offsets until the point is in the cavity."""
         from hemosuction.scenes.build import bleed_problem
 
         e, drawn = scene.emitter, {}

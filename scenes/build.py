@@ -11,7 +11,7 @@ import numpy as np
 from .camera import camera_from_spec
 from .geometry import (
     check_same_solid, check_united, closed_solid, given_solid, heights_below, lowest_top, signed_distance,
-    signed_distance_normals, union_solids, vec_text,
+    distance_normals, triangulate, union_solids, unsigned_distances, vec_text, winding_numbers,
 )
 from .scene import Landmarks, Scene, SceneDescription, SceneError
 from .usd import ROLE_ATTR, describe, scene_error
@@ -111,12 +111,26 @@ def _row_ages(emitter, rows: int = 4096) -> np.ndarray:
     return np.unique(np.round(np.clip(emitted_at - due, 0.0, 1.0) * 32.0) / 32.0)  # to 1/32 of a step
 
 
-def jet_problem(scene: Scene, emitter, dt: float = JET_FIRST_STEP) -> str | None:
+def jet_problem(scene: Scene, emitter, dt: float = JET_FIRST_STEP, distance=None) -> str | None:
     """Why the bleed's new blood would start past the middle of a wall, or beyond a wall: a row's particles start
     across it (``EmitterSpec.width``) and, for a row due part-way through a step, that far down its jet
     (``kernels.emitted_particle``), so a bleed beside a wall, jetting into or along it, can put a start where the
     walls push it out of the wall's far side. A start inside a wall nearer the side its way from the bleed entered is
-    fine (the walls take it back out there: ``kernels.find_wall_contacts``). None when every start is fine."""
+    fine (the walls take it back out there: ``kernels.find_wall_contacts``). None when every start is fine.
+
+    ``distance`` (points (n, 3) [cm] → signed distances (n,)) measures the walls; by default the exact distance to
+    the scene's solid (``geometry.signed_distance``, up to half a second here). ``Model.wall_distance`` gives the
+    walls the fluid meets, the grid's or the mesh's, in a few milliseconds (``envs.Randomization`` uses it)."""
+    found = _jet_start_problem(scene, emitter, dt, distance)
+    return None if found is None else found[1]
+
+
+def _jet_start_problem(scene: Scene, emitter, dt: float, distance=None) -> tuple[np.ndarray, str] | None:
+    """``jet_problem``'s finding: (a point inside the wall the first start that is not fine is past the middle of,
+    or beyond [cm]; why), or None."""
+    if distance is None:
+        def distance(x):
+            return signed_distance(scene, x)
     velocity, across = emitter.row_layout()
     bleed = np.asarray(emitter.position, dtype=float)
     speed = float(np.linalg.norm(velocity))
@@ -131,9 +145,9 @@ def jet_problem(scene: Scene, emitter, dt: float = JET_FIRST_STEP) -> str | None
     t = np.linspace(0.0, longest, n_jet)[1:]
     ways = np.concatenate([bleed + f[None, :, None] * (offsets[:, None, None] * across),
                            bleed + offsets[:, None, None] * across + t[None, :, None] * velocity], axis=1)
-    inside = signed_distance(scene, ways.reshape(-1, 3)).reshape(ways.shape[:2]) < -1e-3
+    inside = np.asarray(distance(ways.reshape(-1, 3)), float).reshape(ways.shape[:2]) < -1e-3
     starts = bleed + offsets[:, None, None] * across + (ages * dt)[None, :, None] * velocity  # (slots, ages, 3)
-    depth = -signed_distance(scene, starts.reshape(-1, 3)).reshape(starts.shape[:2])
+    depth = -np.asarray(distance(starts.reshape(-1, 3)), float).reshape(starts.shape[:2])
     reach = n_side - 1 + np.searchsorted(t, ages * dt + 1e-12, side="right")  # the samples up to each start
     problems = []
     # per slot: the first sample inside a wall, and the first inside one after a sample outside (a way beyond a
@@ -148,23 +162,37 @@ def jet_problem(scene: Scene, emitter, dt: float = JET_FIRST_STEP) -> str | None
         # test (kernels.boundary.WALL_THROUGH_DEPTH, 0.1 cm)
         entries = ways[deep[:, 0], np.maximum(np.asarray(entered)[deep[:, 0]] - 1, 0)]
         at = starts[deep[:, 0], deep[:, 1]]
-        exits = at + signed_distance_normals(scene, at) * depth[deep[:, 0], deep[:, 1], None]
+        exits = at + distance_normals(distance, at) * depth[deep[:, 0], deep[:, 1], None]
         f = (np.arange(8) + 1.0) / 9.0
         between = entries[:, None, :] + (exits - entries)[:, None, :] * f[None, :, None]
-        deepest = signed_distance(scene, between.reshape(-1, 3)).reshape(len(deep), 8).min(axis=1)
-        problems += [(j, k, f"past the middle of a wall ({depth[k, j]:.3g} cm from its far side)")
+        deepest = np.asarray(distance(between.reshape(-1, 3)), float).reshape(len(deep), 8).min(axis=1)
+        problems += [(j, k, f"past the middle of a wall ({depth[k, j]:.3g} cm from its far side)", starts[k, j])
                      for (k, j), d in zip(deep, deepest) if d < -0.1]
     for k, j in np.argwhere(depth <= 1e-3):
         if beyond_from[k] <= reach[j]:
-            problems.append((j, k, "beyond a wall its way from the bleed crosses"))
+            problems.append((j, k, "beyond a wall its way from the bleed crosses", ways[k, beyond_from[k]]))
     if not problems:
         return None
-    j, k, where = min(problems)
-    return (f"new blood from the bleed point {vec_text(bleed)} cm (rows of {emitter.count_across} across "
+    j, k, where, in_wall = min(problems, key=lambda p: p[:2])
+    return in_wall, (f"new blood from the bleed point {vec_text(bleed)} cm (rows of {emitter.count_across} across "
             f"{float(emitter.width):g} cm, jetting along {vec_text(velocity / max(speed, 1e-12))} at {speed:g} cm/s; a "
             f"row due part-way through a step starts that far down the jet) would start at {vec_text(starts[k, j])} "
             f"cm, {where}, and leave through the wall's far side: move the bleed point away from the wall, turn or "
             "slow the jet (hemosuction:emitter:speed), or narrow the row (hemosuction:emitter:width)")
+
+
+def _wall_at(d: SceneDescription, point: np.ndarray) -> str:
+    """The prim path and role of the tissue or obstacle mesh that holds ``point`` [cm] deepest, else the nearest
+    one, for a message."""
+    point = np.asarray(point, float)[None]
+    depth = []
+    for m in d.meshes:
+        triangles = triangulate(m.face_counts, m.face_indices, m.vertices)
+        distance = unsigned_distances(m.vertices, triangles, point)[0]
+        inside = winding_numbers(m.vertices, triangles, point)[0] > 0.5
+        depth.append(distance if inside else -distance)
+    m = d.meshes[int(np.argmax(depth))]
+    return f"<{m.prim_path}> ({m.role})"
 
 
 def _placement_error(d: SceneDescription, path: str, attribute: str, message: str):
@@ -191,10 +219,14 @@ def check_placement(scene: Scene, d: SceneDescription) -> None:
     box = f"{vec_text(low)} – {vec_text(high)} cm"
     problem = bleed_problem(scene, bleed)
     if problem is not None:
+        if -float(signed_distance(scene, bleed[None])[0]) > INSIDE_TOLERANCE:
+            problem += f"; it lies in {_wall_at(d, bleed)}"
         raise _placement_error(d, d.emitter_path, where, problem)
-    problem = jet_problem(scene, d.emitter)
-    if problem is not None:
-        raise _placement_error(d, d.emitter_path, "hemosuction:emitter:direction", problem)
+    found = _jet_start_problem(scene, d.emitter, JET_FIRST_STEP)
+    if found is not None:
+        start, problem = found
+        raise _placement_error(d, d.emitter_path, "hemosuction:emitter:direction",
+                               problem.replace("the wall's far side", f"the far side of the wall {_wall_at(d, start)}"))
     rim = tissue_rim(scene)
     start = np.asarray(d.suction.start, dtype=float)
     if _outside_box(start[None], low, high) is not None:

@@ -382,27 +382,43 @@ def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray
 
 
 def unsigned_distances(vertices: np.ndarray, triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Distance from each point to the nearest triangle, shape (n,)."""
+    """Distance from each point to the nearest triangle, shape (n,).
+
+    Each block of points is measured against only the triangles that could be nearest to one of them: a triangle
+    whose bounding sphere (about its centroid) lies farther from a point than another triangle's sphere reaches is
+    skipped. The skipped ones are never the nearest, and every distance is the same arithmetic on the same
+    triangle, so the result equals the all-triangle minimum bit for bit."""
     points = np.atleast_2d(np.asarray(points, dtype=np.float64))
     tri = vertices[triangles]
+    centre = tri.mean(axis=1)
+    reach = np.linalg.norm(tri - centre[:, None, :], axis=-1).max(axis=1)
+    out = np.empty(len(points))
+    for start in range(0, len(points), 128):
+        p = points[start : start + 128]
+        to_centre = np.linalg.norm(p[:, None, :] - centre[None], axis=-1)  # (p, T)
+        bound = (to_centre + reach).min(axis=1) * (1.0 + 1e-9) + 1e-12  # each point's nearest triangle is this near
+        near = ((to_centre - reach) <= bound[:, None]).any(axis=0)
+        out[start : start + 128] = _nearest_distances(tri[near], p)
+    return out
+
+
+def _nearest_distances(tri: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Distance from each point (p, 3) to the nearest of the triangles ``tri`` (T, 3, 3), shape (p,)."""
     a0, b0, c0 = tri[:, 0], tri[:, 1], tri[:, 2]
     normal = np.cross(b0 - a0, c0 - a0)
     length = np.linalg.norm(normal, axis=-1)
     unit = normal / np.maximum(length, 1e-300)[:, None]
-    out = np.empty(len(points))
-    for start in range(0, len(points), 128):
-        p = points[start : start + 128, None, :]
-        height = np.einsum("ptk,tk->pt", p - a0, unit)
-        q = p - height[..., None] * unit
-        # q lies inside the triangle when it is on the inner side of all three edges.
-        inside = length > 0
-        for u, v in ((a0, b0), (b0, c0), (c0, a0)):
-            inside = inside & (np.einsum("ptk,tk->pt", np.cross(v - u, q - u), unit) >= 0)
-        edges = np.minimum(
-            np.minimum(_segment_distance(p, a0, b0), _segment_distance(p, b0, c0)), _segment_distance(p, c0, a0)
-        )
-        out[start : start + 128] = np.where(inside, np.abs(height), edges).min(axis=1)
-    return out
+    p = points[:, None, :]
+    height = np.einsum("ptk,tk->pt", p - a0, unit)
+    q = p - height[..., None] * unit
+    # q lies inside the triangle when it is on the inner side of all three edges.
+    inside = length > 0
+    for u, v in ((a0, b0), (b0, c0), (c0, a0)):
+        inside = inside & (np.einsum("ptk,tk->pt", np.cross(v - u, q - u), unit) >= 0)
+    edges = np.minimum(
+        np.minimum(_segment_distance(p, a0, b0), _segment_distance(p, b0, c0)), _segment_distance(p, c0, a0)
+    )
+    return np.where(inside, np.abs(height), edges).min(axis=1)
 
 
 def signed_distance(scene: Scene, points) -> np.ndarray:
@@ -415,9 +431,15 @@ def signed_distance(scene: Scene, points) -> np.ndarray:
 def signed_distance_normals(scene: Scene, points: np.ndarray, eps: float = 1e-3) -> np.ndarray:
     """The unit gradient of :func:`signed_distance` at ``points`` (n, 3), by central differences of ``eps`` [cm]:
     outward, away from the nearest surface (straight up where the differences vanish), shape (n, 3)."""
+    return distance_normals(lambda x: signed_distance(scene, x), points, eps)
+
+
+def distance_normals(distance, points: np.ndarray, eps: float = 1e-3) -> np.ndarray:
+    """The unit gradient of a signed distance ``distance`` (a function of points (m, 3) → (m,)) at ``points`` (n,
+    3), by central differences of ``eps`` [cm], straight up where the differences vanish, shape (n, 3)."""
     points = np.asarray(points, dtype=float)
     offsets = np.vstack([np.eye(3), -np.eye(3)]) * eps
-    around = signed_distance(scene, (points[:, None, :] + offsets[None]).reshape(-1, 3)).reshape(-1, 6)
+    around = np.asarray(distance((points[:, None, :] + offsets[None]).reshape(-1, 3)), float).reshape(-1, 6)
     g = (around[:, :3] - around[:, 3:]) / (2 * eps)
     n = np.linalg.norm(g, axis=1, keepdims=True)
     return np.where(n > 1e-9, g / np.maximum(n, 1e-9), np.array([0.0, 1.0, 0.0]))

@@ -87,18 +87,24 @@ THIN_WALL_PATHS = np.array([
 the thin wall beside it."""
 
 
-def thin_wall_model(walls: str, particles: int = 8, emitter=None, **params):
+def thin_wall_scene(particles: int = 8):
     """A floor (top at y = 1, 1 cm thick, on the domain's bottom) and a wall 0.6 cm thin standing on it (1.4 < x <
-    2, up to y = 8) across a 6 × 6 cm domain, fluid on both sides of the wall; the given ``scenes.EmitterSpec``, or
-    none (the fluid is what a test places)."""
-    from dataclasses import replace
-    from hemosuction.pbf import Model, SimParams
+    2, up to y = 8) across a 6 × 6 cm domain (``scenes.Scene``, the box scene's bleed)."""
     from hemosuction.scenes.box import box_scene, box_solid
     from hemosuction.scenes.geometry import union_solids
     scene = box_scene(size=(6.0, 6.0), max_particles=particles)
     boxes = [([-1.0, 0.0, -1.0], [7.0, 1.0, 7.0]), ([1.4, 0.0, -1.0], [2.0, 8.0, 7.0])]
     scene.tissue_vertices, scene.tissue_triangles = union_solids([box_solid(*b) for b in boxes], "<test>",
                                                                  ["floor", "thin wall"])
+    return scene
+
+
+def thin_wall_model(walls: str, particles: int = 8, emitter=None, **params):
+    """``thin_wall_scene``'s basin, fluid on both sides of the wall; the given ``scenes.EmitterSpec``, or none (the
+    fluid is what a test places)."""
+    from dataclasses import replace
+    from hemosuction.pbf import Model, SimParams
+    scene = thin_wall_scene(particles)
     if emitter is None:
         emitter = replace(scene.emitter)
         emitter.start_step = 10**9

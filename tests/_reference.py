@@ -147,3 +147,32 @@ class ReferenceMPC:
         targets = np.array([step_point(c.lower, c.upper, c.obstacles, c.max_step, now[w], best_u[0, w], floor_of(c))
                             for w in range(b)])
         return targets, best_u.copy(), best_loss, it, np.asarray(losses), skipped, first_norm
+
+
+def point_triangle_distance(p, a, b, c) -> float:
+    """Distance from point p to triangle abc, by the closest point's Voronoi regions (Ericson, Real-Time Collision
+    Detection §5.1.5), one point and triangle at a time."""
+    p, a, b, c = (np.asarray(v, dtype=float) for v in (p, a, b, c))
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = ab @ ap, ac @ ap
+    if d1 <= 0 and d2 <= 0:
+        return float(np.linalg.norm(p - a))
+    bp = p - b
+    d3, d4 = ab @ bp, ac @ bp
+    if d3 >= 0 and d4 <= d3:
+        return float(np.linalg.norm(p - b))
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0 and d1 >= 0 and d3 <= 0:
+        return float(np.linalg.norm(p - (a + d1 / (d1 - d3) * ab)))
+    cp = p - c
+    d5, d6 = ab @ cp, ac @ cp
+    if d6 >= 0 and d5 <= d6:
+        return float(np.linalg.norm(p - c))
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0 and d2 >= 0 and d6 <= 0:
+        return float(np.linalg.norm(p - (a + d2 / (d2 - d6) * ac)))
+    va = d3 * d6 - d5 * d4
+    if va <= 0 and (d4 - d3) >= 0 and (d5 - d6) >= 0:
+        return float(np.linalg.norm(p - (b + (d4 - d3) / ((d4 - d3) + (d5 - d6)) * (c - b))))
+    denom = 1.0 / (va + vb + vc)
+    return float(np.linalg.norm(p - (a + ab * (vb * denom) + ac * (vc * denom))))

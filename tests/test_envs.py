@@ -3,6 +3,8 @@ policies as agents equal to ``mpc.Episode``, the blood map against a reference, 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import warp as wp
@@ -249,6 +251,39 @@ def test_a_bleed_that_cannot_be_placed_is_refused_with_the_last_reason():
     env = envs.SuctionEnv("case1", randomization=envs.Randomization(bleed_offset=200.0), **SHORT)
     with pytest.raises(ValueError, match="no valid bleed point found.*outside the domain box"):
         env.reset(seed=0)
+
+
+@pytest.mark.parametrize("walls", [None, "sdf", "mesh"])
+def test_a_drawn_bleed_whose_new_blood_would_start_past_a_wall_is_drawn_again(walls):
+    """A bleed 0.2 cm before a 0.6 cm wall's face, jetting along it at 150 cm/s, two particles a step (every other
+    row starts 0.75 cm down the jet): turned by more than about 42° toward the wall, its new blood would start past
+    the wall's middle, which a stage's load refuses (``scenes.build.jet_problem``). Such a draw is drawn again; a
+    first draw that passes is kept as drawn. The walls measured exactly (None, a stage's load) or as a model meets
+    them (``Model.wall_distance``, what an env passes), on the grid or the mesh."""
+    from dataclasses import replace
+    from hemosuction.scenes.build import jet_problem
+    from tests._helpers import thin_wall_model, thin_wall_scene
+
+    scene = thin_wall_scene()
+    scene.emitter = replace(scene.emitter, position=np.array([1.2, 1.5, 3.0]), direction=np.array([0.0, 0.0, 1.0]),
+                            speed=150.0, rate=2.0, width=0.01)
+    distance = None if walls is None else thin_wall_model(walls).wall_distance
+    assert jet_problem(scene, scene.emitter, distance=distance) is None
+    r = envs.Randomization(bleed_turn=90.0)
+    redrawn = 0
+    for seed in range(24):
+        emitter, drawn = r.draw_bleed(np.random.default_rng(seed), scene, distance=distance)
+        assert jet_problem(scene, emitter, distance=distance) is None, seed
+        first = math.radians(np.random.default_rng(seed).uniform(-90.0, 90.0))  # the seed's first draw of the turn
+        if math.isclose(math.radians(drawn["bleed_turn_degrees"]), first):
+            continue
+        redrawn += 1
+        turned = replace(scene.emitter, direction=np.array([math.sin(first), 0.0, math.cos(first)]))
+        assert "past the middle of a wall" in jet_problem(scene, turned, distance=distance), seed
+    assert 3 <= redrawn <= 12  # about a quarter of the turns go more than 42° toward the wall
+    into = replace(scene, emitter=replace(scene.emitter, direction=np.array([1.0, 0.0, 0.0])))
+    with pytest.raises(ValueError, match=r"no bleed drawn in 20 tries in scene .* the last: new blood from the bleed"):
+        envs.Randomization(bleed_turn=1.0).draw_bleed(np.random.default_rng(0), into, distance=distance)
 
 
 def test_rewards_are_the_removed_volume_less_the_path_penalty():

@@ -633,6 +633,8 @@ REJECTIONS = {
 
 PLACEMENT_WORDS = {
     "a role in another case": "unknown role 'Emitter' (did you mean 'emitter'?)",
+    "emitter inside tissue": "cm inside the walls (tissue and obstacles; at most 0.3 cm allowed); it lies in "
+                             "</Cavity/Tissue> (tissue)",
     "emitter far outside the domain": "outside the domain box",
     "emitter above the rim": "above the tissue's rim",
     "no tissue below the emitter": "no tissue below",
@@ -990,6 +992,24 @@ def test_a_nozzle_start_outside_the_tool_box_loads_with_a_warning_naming_it(case
     assert "lies outside the tool box" in scene.warnings[0]
 
 
+def test_unsigned_distances_match_a_point_by_point_reference(case1_scene):
+    """The distance to the nearest triangle of case1's solid (472 triangles), for points near its surface, inside
+    it and far outside the domain (where most triangles are skipped as too far to be the nearest), against the
+    closest point on each triangle found one at a time."""
+    from tests._reference import point_triangle_distance
+
+    v, t = case1_scene.tissue_vertices, case1_scene.tissue_triangles
+    rng = np.random.default_rng(7)
+    near = v[rng.integers(len(v), size=40)] + rng.normal(0.0, 0.05, (40, 3))
+    inside = rng.uniform([0.5, 0.1, 0.5], [9.5, 0.9, 7.7], (20, 3))
+    far = rng.uniform(-30.0, 30.0, (20, 3)) + np.sign(rng.uniform(-1, 1, (20, 3))) * 25.0
+    points = np.vstack([near, inside, far])
+    reference = [min(point_triangle_distance(p, *v[tri]) for tri in t) for p in points]
+    np.testing.assert_allclose(unsigned_distances(v, t, points), reference, rtol=0, atol=1e-9)
+    one_by_one = [unsigned_distances(v, t, p[None])[0] for p in points]  # a block of one skips the most
+    np.testing.assert_allclose(one_by_one, reference, rtol=0, atol=1e-9)
+
+
 def test_a_jet_whose_new_blood_would_start_past_the_middle_of_a_wall_is_refused(case1_file, tmp_path):
     """case1's bleed sits on the floor (1 cm thick). Turned straight down at 150 cm/s, with 2 particles a step (a
     row every 1.5 steps, so every other row starts half a step, 0.75 cm, down the jet), new blood would start 0.25
@@ -1010,7 +1030,27 @@ def test_a_jet_whose_new_blood_would_start_past_the_middle_of_a_wall_is_refused(
     message = str(info.value)
     assert "</Cavity/Emitter> hemosuction:emitter:direction: new blood from the bleed point (0.7, 1, 1) cm" in message
     assert "would start at (0.695, 0.25, 1) cm, past the middle of a wall (0.25 cm from its far side)" in message
+    assert "and leave through the far side of the wall </Cavity/Tissue> (tissue): move the bleed point" in message
     assert scenes.load(edited(case1_file, tmp_path, down(1.0), name="slow.usda")).emitter.rate == 1.0
+
+
+def test_a_jet_refusal_names_the_obstacle_it_would_pass_through(case1_file, tmp_path):
+    """case1's obstacle is a ridge 2.4 cm thick (2.9 < z < 5.3). A bleed 0.2 cm before its face jetting into it at
+    300 cm/s, a row every half step: every other row would start 1.5 cm down the jet, past the ridge's middle. The
+    refusal names the obstacle's prim, not the tissue's."""
+
+    def into_the_ridge(stage):
+        prim = stage.GetPrimAtPath(E)
+        UsdGeom.Xformable(prim).GetOrderedXformOps()[0].Set(Gf.Vec3d(3.0, 1.5, 2.7))
+        prim.GetAttribute("hemosuction:emitter:direction").Set(Gf.Vec3f(0.0, 0.0, 1.0))
+        prim.GetAttribute("hemosuction:emitter:speed").Set(300.0)
+        prim.GetAttribute("hemosuction:emitter:rate").Set(2.0)
+        prim.GetAttribute("hemosuction:emitter:width").Set(0.01)
+
+    with pytest.raises(scenes.SceneError, match=r"would start at \(3\.005, 1\.5, 4\.2\) cm, past the middle of a wall "
+                                                r"\(1\.1 cm from its far side\), and leave through the far side of the "
+                                                r"wall </Cavity/Obstacle> \(obstacle\)"):
+        scenes.load(edited(case1_file, tmp_path, into_the_ridge))
 
 
 def test_a_row_spread_past_the_middle_of_a_wall_is_refused(case1_file, tmp_path):
