@@ -286,6 +286,22 @@ def test_a_drawn_bleed_whose_new_blood_would_start_past_a_wall_is_drawn_again(wa
         envs.Randomization(bleed_turn=1.0).draw_bleed(np.random.default_rng(0), into, distance=distance)
 
 
+def test_a_randomised_bleed_keeps_its_blood_out_of_case1s_walls():
+    """case1's bleed sits in a corner where the walls are 0.6 cm thick and its row (1 cm across) already starts 0.27
+    cm inside one. Moved by up to 0.3 cm and turned, two draws in three put a row's end past that wall's middle, and
+    the walls pushed such blood out of the cavity (8 of 28 particles 0.25 cm or deeper in the walls after 100 steps
+    with seed 0, before such draws were drawn again). Now none."""
+    r = envs.Randomization(bleed_rate=(0.5, 1.5), bleed_speed=(0.8, 1.2), bleed_offset=0.3, bleed_turn=20.0)
+    env = envs.SuctionEnv("case1", randomization=r, warmup=40, max_steps=200)
+    env.reset(seed=0)
+    for _ in range(100):
+        env.step(np.zeros(3, np.float32))
+    w = env.worlds
+    x, status = w.loop.state.particle_x.numpy(), w.loop.state.particle_status.numpy()
+    assert (status == 1).sum() > 20
+    assert w.model.wall_distance(x[status == 1]).min() > -0.25
+
+
 def test_rewards_are_the_removed_volume_less_the_path_penalty():
     env = envs.SuctionEnv("case1", path_penalty=2.0, **SHORT)
     obs, _ = env.reset(seed=0)
