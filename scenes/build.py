@@ -157,10 +157,15 @@ def _jet_start_problem(scene: Scene, emitter, dt: float, distance=None) -> tuple
     beyond_from = [o + int(np.argmax(row[o:])) if row[o:].any() else len(row) for o, row in zip(out_at, inside)]
     deep = np.array([(k, j) for k, j in np.argwhere(depth > 1e-3) if entered[k] <= reach[j]], dtype=int)
     if len(deep):
-        # past the middle: the way from where it entered the wall (the bleed, if inside already) to where the walls
-        # would push the start out (its nearest surface point) goes through the wall, deeper than the walls' own
-        # test (kernels.boundary.WALL_THROUGH_DEPTH, 0.1 cm)
-        entries = ways[deep[:, 0], np.maximum(np.asarray(entered)[deep[:, 0]] - 1, 0)]
+        # past the middle: the way from where it entered the wall (for a bleed inside already, the bleed's nearest
+        # surface point: the walls' own test starts there, kernels.boundary) to where the walls would push the start
+        # out (its nearest surface point) goes through the wall, deeper than the walls' own test
+        # (kernels.boundary.WALL_THROUGH_DEPTH, 0.1 cm)
+        first = np.asarray(entered)[deep[:, 0]]
+        entries = ways[deep[:, 0], np.maximum(first - 1, 0)]
+        if (first == 0).any():
+            bleed_depth = max(-float(np.asarray(distance(bleed[None]), float)[0]), 0.0)
+            entries[first == 0] = bleed + distance_normals(distance, bleed[None])[0] * bleed_depth
         at = starts[deep[:, 0], deep[:, 1]]
         exits = at + distance_normals(distance, at) * depth[deep[:, 0], deep[:, 1], None]
         f = (np.arange(8) + 1.0) / 9.0

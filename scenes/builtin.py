@@ -45,6 +45,12 @@ WALL_SEGMENTS = (
     ("wall x=0.5, low z", (_X0, _OZ0), (_X0, _Z0), (1.0, 0.0), 0.4),  # 2.4 cm: 6
 )
 """The heatmap's wall segments: (label, start (x, z), end (x, z), inward normal (x, z), spacing) [cm]."""
+CORNER_ROW_WIDTHS = {0: 0.75, 17: 0.75, 18: 0.95, 31: 0.95, 32: 0.75, 49: 0.75, 50: 0.65, 56: 0.8, 85: 0.8, 91: 0.65}
+"""The rows [cm] of the wall emitters beside a corner (wall emitter index → width): a row of the default 1 cm
+across would start its end particle past the middle of the corner's other wall (0.6 cm thick at the floor), whose
+far side the walls push it out of (``scenes.build.jet_problem``): a third of the bleed, 50–67 of 201 particles
+after the 200-step warm-up, ended inside the walls. Each is the widest row, in steps of 0.05 cm, that the check
+passes (``tests/test_scenes.py`` checks both)."""
 
 
 def builtin_names() -> tuple[str, ...]:
@@ -101,7 +107,8 @@ def wall_emitters(scene: Scene | None = None) -> list[EmitterSpec]:
     normal at 5 cm/s; along a segment they are spaced as ``WALL_SEGMENTS`` says, centred. Those off the outer
     walls lie inside the r = 0.5 floor fillet by 0.08 cm, like the authors' own bleed points (the solver's wall
     projection lifts them). Rate, particle cap, width and row size are copied from ``scene.emitter`` when a
-    scene is given (the geometry is always the built-in cavity's), else the ``EmitterSpec`` defaults.
+    scene is given (the geometry is always the built-in cavity's), else the ``EmitterSpec`` defaults; the ten
+    beside a corner have a narrower row (``CORNER_ROW_WIDTHS``, when the copied width is wider).
     """
     template = scene.emitter if scene is not None else EmitterSpec(position=np.zeros(3), direction=np.ones(3))
     emitters = []
@@ -119,6 +126,7 @@ def wall_emitters(scene: Scene | None = None) -> list[EmitterSpec]:
                     position=np.array([x, FLOOR_TOP, z]),
                     direction=np.array([normal[0], 0.0, normal[1]]),
                     speed=WALL_EMITTER_SPEED,
+                    width=min(float(template.width), CORNER_ROW_WIDTHS.get(len(emitters), np.inf)),
                 )
             )
     return emitters

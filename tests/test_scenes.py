@@ -506,6 +506,24 @@ def test_wall_emitters_are_92_inside_the_fluid_and_face_away_from_their_walls():
     assert len({tuple(p) for p in positions.round(6)}) == 92
 
 
+def test_no_wall_emitter_starts_new_blood_past_the_middle_of_a_wall():
+    """Every one of the 92 passes the load's jet check; the ten beside a corner only with their narrower rows
+    (``CORNER_ROW_WIDTHS``), each the widest of 0.05 cm steps that passes. With the full 1 cm row they fail."""
+    from dataclasses import replace
+    from hemosuction.scenes.build import jet_problem
+    from hemosuction.scenes.builtin import CORNER_ROW_WIDTHS
+
+    scene = scenes.load_builtin("cavity")
+    emitters = scenes.wall_emitters(scene)
+    assert [k for k, e in enumerate(emitters) if e.width != scene.emitter.width] == sorted(CORNER_ROW_WIDTHS)
+    for k, e in enumerate(emitters):
+        assert jet_problem(scene, e) is None, k
+    for k, width in CORNER_ROW_WIDTHS.items():
+        assert emitters[k].width == width
+        assert "past the middle of a wall" in jet_problem(scene, replace(emitters[k], width=round(width + 0.05, 2)))
+        assert "past the middle of a wall" in jet_problem(scene, replace(emitters[k], width=1.0))
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Rejections: each names the file, the prim and the attribute
 # ----------------------------------------------------------------------------------------------------------
