@@ -29,7 +29,7 @@ from hemosuction.pbf import SimParams
 
 BLEED_TRIES = 100
 """Draws of a bleed offset before giving up on a cavity where it cannot be placed."""
-JET_TRIES = 20
+JET_TRIES = 100
 """Draws of a whole bleed before giving up on one whose new blood would start past the middle of a wall or beyond
 one (``scenes.build.jet_problem``)."""
 

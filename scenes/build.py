@@ -319,7 +319,8 @@ def units_warning(vertices: np.ndarray, d: SceneDescription) -> str | None:
                 f"{size:.3g} cm across, larger than a body cavity; if the stage is in mm, author metersPerUnit = 0.001")
     if PLAUSIBLE_SIZE[0] <= size <= PLAUSIBLE_SIZE[1]:
         return None
-    return (f"metersPerUnit = {units:g}: the tissue is {size:.3g} cm across ({size * 0.01 / units:.3g} stage units), "
+    said = f"metersPerUnit = {units:g}" if d.units_authored else "metersPerUnit is not authored (read as cm, 0.01)"
+    return (f"{said}: the tissue is {size:.3g} cm across ({size * 0.01 / units:.3g} stage units), "
             f"{'smaller' if size < PLAUSIBLE_SIZE[0] else 'larger'} than any cavity this simulates "
             f"({PLAUSIBLE_SIZE[0]:g}–{PLAUSIBLE_SIZE[1]:g} cm; its blood particles lie 0.76 cm apart); check the "
             "stage's units (metersPerUnit 0.01: cm, 0.001: mm, 1: m)")

@@ -535,6 +535,31 @@ def test_residual_above_100_percent_is_explained(tmp_path, capsys):
     assert "residual above 100 %" in capsys.readouterr().out
 
 
+def test_a_run_with_no_blood_at_t0_is_not_scored(tmp_path, monkeypatch, capsys):
+    """A cavity that holds no blood when the suction starts (a stage in the wrong units can lose it all): f(t) is
+    not defined, and its zeros would read as a perfect residual of 0 %. The run writes its outputs but says it was
+    not scored and exits 1, as an experiment's run does."""
+    import warp as wp
+    from hemosuction.mpc import Episode
+
+    warm_up = Episode.warm_up
+
+    def nothing_left(self, *args, **kwargs):  # every particle removed at t0
+        state = warm_up(self, *args, **kwargs)
+        status = state.particle_status.numpy()
+        state.particle_status.assign(np.where(status == 1, 2, status).astype(np.int32))
+        wp.synchronize()
+        return state
+
+    monkeypatch.setattr(Episode, "warm_up", nothing_left)
+    path = tmp_path / "s.json"
+    assert run("--policy", "fixed-middle", "--json", path) == 1
+    out = capsys.readouterr().out
+    assert "case1 / fixed-middle: not scored: no blood below y_goal at t0 (after the warm-up of" in out
+    assert "residual 0.0 %" not in out
+    assert json.loads(path.read_text())["blood_at_t0"] == 0
+
+
 def test_a_cpu_run_prints_no_cuda_driver_warning(tmp_path):
     """On a machine without a GPU, a run on the CPU does not print Warp's CUDA-driver warning."""
     import subprocess

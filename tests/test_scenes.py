@@ -1120,6 +1120,12 @@ def test_a_stage_in_mm_declared_in_cm_is_warned_about(tmp_path):
     [warning] = [w for w in scenes.load(wrong).warnings if "metersPerUnit" in w]
     assert warning.startswith("metersPerUnit = 0.01: the tissue is 139 cm across (139 stage units), larger than any "
                               "cavity this simulates (2.5–60 cm")
+    # In m with no metersPerUnit at all: read as cm, 0.14 cm across; the warning says it was not authored.
+    path = procedural.write_cavity("bowl", 3, tmp_path / "m.usda", meters_per_unit=1.0)
+    unstated = tmp_path / "unstated.usda"
+    unstated.write_text("\n".join(line for line in path.read_text().splitlines() if "metersPerUnit" not in line))
+    [warning] = [w for w in scenes.load(unstated).warnings if "metersPerUnit" in w]
+    assert warning.startswith("metersPerUnit is not authored (read as cm, 0.01): the tissue is 0.139 cm across")
 
 
 def test_a_stage_too_large_to_simulate_is_refused_naming_metersperunit(tmp_path):

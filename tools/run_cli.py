@@ -594,12 +594,18 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         if summary["residual"] is not None:
             print(f"  so far: {metrics_line(summary)}", file=sys.stderr)
         return EXIT_INTERRUPTED
-    print(f"{scene.name} / {args.policy}" + (" (average)" if len(results) > 1 else "") + ": "
-          + metrics_line(summary))
+    if blood == 0:  # f(t) = blood left / blood at t0 is not defined: its zeros would read as a perfect score
+        print(f"{scene.name} / {args.policy}: not scored: no blood below y_goal at t0 (after the warm-up of "
+              f"{settings['warmup']} steps), so the residual, tau50 and tau90 are not defined (the JSON's read 0 and "
+              "the curve is all zeros); give a longer --warmup, or check the warnings: a stage in the wrong units, "
+              "or a y_goal below the pool, holds no blood to remove")
+    else:
+        print(f"{scene.name} / {args.policy}" + (" (average)" if len(results) > 1 else "") + ": "
+              + metrics_line(summary))
     for w in summary["warnings"]:
         print(f"  warning: {w}")
     print(f"  wrote {files}   ({summary['wall_time']['total']:.1f} s)")
-    return 0
+    return 1 if blood == 0 else 0
 
 
 def summary_header(args, settings: dict, scene) -> dict:
