@@ -209,6 +209,20 @@ def test_parse_points():
         ex.parse_points("5-3", 92)  # both ends in range: it said "out of 0 … 91"
 
 
+def test_a_sweep_journal_of_the_old_corner_rows_is_not_resumed(tmp_path, capsys):
+    """A sweep's journal made before the corner emitters' rows were narrowed (its config names no rows) holds runs
+    whose bleed put a third of its blood in the walls: it is refused, not resumed and mixed with new runs."""
+    out = tmp_path / "sweep"
+    assert experiment("sweep", "--out", out, "--points", "1,", *TINY) == 0
+    config = out / "sweep-config.json"
+    old = json.loads(config.read_text())
+    del old["corner_rows"]
+    config.write_text(json.dumps(old))
+    capsys.readouterr()
+    assert experiment("sweep", "--out", out, "--points", "0-1", *TINY) == 2
+    assert "holds runs made with other settings (corner_rows: not recorded there" in capsys.readouterr().err
+
+
 def test_sweep_records_resume_and_heatmaps(tmp_path, capsys):
     """Two of three points, then all three: only the third runs, the first two records stay byte for byte; a line
     cut short by a kill is dropped and its run done again; sweep.json has one record per (point, seed) and the three
@@ -238,6 +252,7 @@ def test_sweep_records_resume_and_heatmaps(tmp_path, capsys):
         assert set(ex.RECORD_KEYS) <= set(r) and r["policy"] == "mpc" and r["settings"] == SETTINGS
         assert len(r["remaining"]) == 8 + 1 and len(r["nozzle_path"]) == 8 + 1
     np.testing.assert_allclose(data["records"][2]["emitter"]["position"], wall_emitters()[2].position)
+    assert data["records"][0]["emitter"]["width"] == 0.75  # a corner's row (scenes.builtin.CORNER_ROW_WIDTHS)
     for _, name, _ in ex.HEATMAPS:
         assert is_png(out / name)
     # A later command on part of the folder draws its own points, as a table draws its own seeds: sweep.json and the

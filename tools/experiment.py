@@ -66,7 +66,7 @@ RECORD_KEYS = (
     "neighbor_overflow", "skipped_updates", "steps_in_tissue", "deepest_in_tissue", "decisions", "wall_time",
 )
 """Keys of a record. ``point``: index into ``scenes.wall_emitters()`` or None (the scene's own bleed);
-``emitter``: the bleed used (position [cm], direction, speed [cm/s]); ``remaining``: f(t) for t = t0 … t0 + steps;
+``emitter``: the bleed used (position [cm], direction, speed [cm/s], the row's width [cm]); ``remaining``: f(t) for t = t0 … t0 + steps;
 ``nozzle_path``: tip at t0 and each control step [cm] (None for a policy of several variants); ``start``: the
 nozzle's start [cm] (None for several variants); ``start_candidates``: Algorithm 3's ``candidates`` [cm], the
 particles each left below y_goal (``remaining``) and the winner's ``best_index`` (MPC with start samples, else
@@ -193,7 +193,8 @@ def _record(spec: RunSpec, sc, dev, results: list, warm_time: float, setup_time:
         "seed": spec.seed,
         "settings": s,
         "device": dev.alias,
-        "emitter": {"position": sc.emitter.position, "direction": sc.emitter.direction, "speed": sc.emitter.speed},
+        "emitter": {"position": sc.emitter.position, "direction": sc.emitter.direction, "speed": sc.emitter.speed,
+                    "width": sc.emitter.width},
         **{k: top[k] for k in METRICS},
         "remaining": remaining,
         "nozzle_path": path,
@@ -659,8 +660,13 @@ def physics_config() -> dict:
 
 def journal_config(kind: str, scene: str, settings: dict, device: str) -> dict:
     """What every record of a journal shares: the command, the scene, the settings, the device and the physics."""
-    return {"kind": kind, "scene": str(scene), "settings": {k: settings[k] for k in sorted(settings)},
-            "device": device, "sim": physics_config(), "format": 1}
+    config = {"kind": kind, "scene": str(scene), "settings": {k: settings[k] for k in sorted(settings)},
+              "device": device, "sim": physics_config(), "format": 1}
+    if kind == "sweep":  # the bleeds' rows: a sweep's journal of the 1 cm corner rows is not resumed with these
+        from hemosuction.scenes.builtin import CORNER_ROW_WIDTHS
+
+        config["corner_rows"] = {str(k): w for k, w in sorted(CORNER_ROW_WIDTHS.items())}
+    return config
 
 
 @dataclass
