@@ -179,11 +179,12 @@ def _jet_start_problem(scene: Scene, emitter, dt: float, distance=None) -> tuple
     if not problems:
         return None
     j, k, where, in_wall = min(problems, key=lambda p: p[:2])
-    return in_wall, (f"new blood from the bleed point {vec_text(bleed)} cm (rows of {emitter.count_across} across "
-            f"{float(emitter.width):g} cm, jetting along {vec_text(velocity / max(speed, 1e-12))} at {speed:g} cm/s; a "
-            f"row due part-way through a step starts that far down the jet) would start at {vec_text(starts[k, j])} "
-            f"cm, {where}, and leave through the wall's far side: move the bleed point away from the wall, turn or "
-            "slow the jet (hemosuction:emitter:speed), or narrow the row (hemosuction:emitter:width)")
+    why = (f"new blood from the bleed point {vec_text(bleed)} cm (rows of {emitter.count_across} across "
+           f"{float(emitter.width):g} cm, jetting along {vec_text(velocity / max(speed, 1e-12))} at {speed:g} cm/s; a "
+           f"row due part-way through a step starts that far down the jet) would start at {vec_text(starts[k, j])} "
+           f"cm, {where}, and leave through the wall's far side: move the bleed point away from the wall, turn or "
+           "slow the jet (hemosuction:emitter:speed), or narrow the row (hemosuction:emitter:width)")
+    return in_wall, why
 
 
 def _wall_at(d: SceneDescription, point: np.ndarray) -> str:
