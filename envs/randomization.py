@@ -166,8 +166,9 @@ class Randomization:
                 return emitter, drawn
         raise ValueError(f"Randomization: no bleed drawn in {JET_TRIES} tries in scene {scene.name!r} would keep its "
                          f"new blood on the cavity's side of the walls (bleed_rate {self.bleed_rate}, bleed_speed "
-                         f"{self.bleed_speed}, bleed_turn {self.bleed_turn:g}, bleed_offset {self.bleed_offset:g}); "
-                         f"the last: {problem}")
+                         f"{self.bleed_speed}, bleed_turn {self.bleed_turn:g}, bleed_offset {self.bleed_offset:g}): "
+                         "narrow these ranges, or move the scene's own bleed away from the wall; the last draw's "
+                         f"problem: {problem}")
 
     def _draw_bleed_once(self, rng: np.random.Generator, scene) -> tuple[object, dict]:
         """One draw of the bleed: the rate, speed and turn, then offsets until the point is in the cavity."""

@@ -183,7 +183,9 @@ def _jet_start_problem(scene: Scene, emitter, dt: float, distance=None) -> tuple
            f"{float(emitter.width):g} cm, jetting along {vec_text(velocity / max(speed, 1e-12))} at {speed:g} cm/s; a "
            f"row due part-way through a step starts that far down the jet) would start at {vec_text(starts[k, j])} "
            f"cm, {where}, and leave through the wall's far side: move the bleed point away from the wall, turn or "
-           "slow the jet (hemosuction:emitter:speed), or narrow the row (hemosuction:emitter:width)")
+           "slow the jet (hemosuction:emitter:speed), narrow the row (hemosuction:emitter:width), or give a rate at "
+           f"which every row falls on a step's start ({emitter.count_across} / hemosuction:emitter:rate a whole "
+           "number)")
     return in_wall, why
 
 
@@ -226,7 +228,7 @@ def check_placement(scene: Scene, d: SceneDescription) -> None:
     problem = bleed_problem(scene, bleed)
     if problem is not None:
         if -float(signed_distance(scene, bleed[None])[0]) > INSIDE_TOLERANCE:
-            problem += f"; it lies in {_wall_at(d, bleed)}"
+            problem += f"; it lies in {_wall_at(d, bleed)}: move it out, into the cavity's fluid"
         raise _placement_error(d, d.emitter_path, where, problem)
     found = _jet_start_problem(scene, d.emitter, JET_FIRST_STEP)
     if found is not None:

@@ -282,7 +282,7 @@ def test_a_drawn_bleed_whose_new_blood_would_start_past_a_wall_is_drawn_again(wa
         assert "past the middle of a wall" in jet_problem(scene, turned, distance=distance), seed
     assert 3 <= redrawn <= 12  # about a quarter of the turns go more than 42° toward the wall
     into = replace(scene, emitter=replace(scene.emitter, direction=np.array([1.0, 0.0, 0.0])))
-    with pytest.raises(ValueError, match=r"no bleed drawn in 100 tries in scene .* the last: new blood from the bleed"):
+    with pytest.raises(ValueError, match=r"no bleed drawn in 100 tries in scene .*: narrow these ranges, .* the last draw's problem: new blood from"):
         envs.Randomization(bleed_turn=1.0).draw_bleed(np.random.default_rng(0), into, distance=distance)
 
 

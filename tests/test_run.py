@@ -557,7 +557,10 @@ def test_a_run_with_no_blood_at_t0_is_not_scored(tmp_path, monkeypatch, capsys):
     out = capsys.readouterr().out
     assert "case1 / fixed-middle: not scored: no blood below y_goal at t0 (after the warm-up of" in out
     assert "residual 0.0 %" not in out
-    assert json.loads(path.read_text())["blood_at_t0"] == 0
+    summary = json.loads(path.read_text())
+    assert summary["blood_at_t0"] == 0 and summary["variants"][0]["blood_at_t0"] == 0
+    for key in ("residual", "tau50", "tau90", "tau60"):  # null, not a perfect score
+        assert summary[key] is None and summary["variants"][0][key] is None
 
 
 def test_a_cpu_run_prints_no_cuda_driver_warning(tmp_path):

@@ -596,9 +596,8 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         return EXIT_INTERRUPTED
     if blood == 0:  # f(t) = blood left / blood at t0 is not defined: its zeros would read as a perfect score
         print(f"{scene.name} / {args.policy}: not scored: no blood below y_goal at t0 (after the warm-up of "
-              f"{settings['warmup']} steps), so the residual, tau50 and tau90 are not defined (the JSON's read 0 and "
-              "the curve is all zeros); give a longer --warmup, or check the warnings: a stage in the wrong units, "
-              "or a y_goal below the pool, holds no blood to remove")
+              f"{settings['warmup']} steps), so the residual, tau50, tau90 and tau60 are not defined (null in the "
+              "JSON); give a longer --warmup, or check the warnings: a stage in the wrong units can hold no blood")
     else:
         print(f"{scene.name} / {args.policy}" + (" (average)" if len(results) > 1 else "") + ": "
               + metrics_line(summary))
@@ -634,6 +633,10 @@ def _start_choice(policy) -> dict | None:
     chosen = first["choice"] or "algorithm 3"
     route = first["options"][first["kinds"].index(chosen)] if chosen != "algorithm 3" else None
     return {"choice": chosen, "left": left, "lookahead": first["lookahead"], "route": route}
+
+
+UNDEFINED_WITHOUT_BLOOD = ("residual", "tau50", "tau90", "tau60")
+"""The metrics a run's JSON leaves null when no blood lay below y_goal at t0 (they are relative to it)."""
 
 
 def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, blood, interruption=None) -> dict:
@@ -698,6 +701,10 @@ def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, 
         top, remaining, path, wall = (top_level[k] for k in ("metrics", "remaining", "nozzle_path", "wall_time"))
         start = variants[0]["start"] if len(complete) == 1 else None
         wall = {k: float(sum(r.wall_time.get(k, 0.0) for _, _, r in results)) for k in wall}
+    if blood == 0:  # not scored: f(t) = blood left / blood at t0 is not defined (its zeros read as a perfect score)
+        top = {**top, **dict.fromkeys(UNDEFINED_WITHOUT_BLOOD)}
+        for v in variants:
+            v.update(dict.fromkeys(UNDEFINED_WITHOUT_BLOOD))
     return {
         **summary_header(args, settings, scene),
         "params": {"sim": sim.to_dict(), "suction": model.suction.to_dict(), "mpc": mpc.to_dict()},
