@@ -66,8 +66,8 @@ RECORD_KEYS = (
     "neighbor_overflow", "skipped_updates", "steps_in_tissue", "deepest_in_tissue", "decisions", "wall_time",
 )
 """Keys of a record. ``point``: index into ``scenes.wall_emitters()`` or None (the scene's own bleed);
-``emitter``: the bleed used (position [cm], direction, speed [cm/s], the row's width [cm]); ``remaining``: f(t) for t = t0 … t0 + steps;
-``nozzle_path``: tip at t0 and each control step [cm] (None for a policy of several variants); ``start``: the
+``emitter``: the bleed used (position [cm], direction, speed [cm/s], the row's width [cm]); ``remaining``: f(t) for
+t = t0 … t0 + steps; ``nozzle_path``: tip at t0 and each control step [cm] (None for a policy of several variants); ``start``: the
 nozzle's start [cm] (None for several variants); ``start_candidates``: Algorithm 3's ``candidates`` [cm], the
 particles each left below y_goal (``remaining``) and the winner's ``best_index`` (MPC with start samples, else
 None); ``variants``: per variant its metrics and start, and with several variants also its ``remaining`` and

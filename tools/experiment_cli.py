@@ -184,8 +184,8 @@ def register(subparsers) -> None:
             "Run the MPC on the built-in cavity with the bleed at each chosen wall emitter (92 along the 8 straight\n"
             "wall segments, 0.2 cm off the wall, jetting along its inward normal at 5 cm/s, the ten beside a corner\n"
             "with rows 0.65–0.95 cm across instead of 1 so that no blood starts past the corner wall's middle; the\n"
-            "paper used 76 of them × 5 runs), and draw heatmaps over the cavity of the nozzle's x–z path length, the residual and\n"
-            "tau60 (steps until 60 % is removed). Each record (point, seed) is appended to DIR/sweep.jsonl as it\n"
+            "paper used 76 of them × 5 runs), and draw heatmaps over the cavity of the nozzle's x–z path length,\n"
+            "the residual and tau60 (steps until 60 % is removed). Each record (point, seed) is appended to DIR/sweep.jsonl as it\n"
             "completes; the same command again skips what is there."),
         epilog=("--points: 'all' (default); N (N points spread evenly around the cavity); or indices and ranges,\n"
                 "e.g. '0,5,10-12' (one index alone: '7,').\n\n"
