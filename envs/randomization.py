@@ -150,20 +150,21 @@ class Randomization:
         up to :data:`BLEED_TRIES` offsets a draw) and its new blood would not start past the middle of a wall or
         beyond one (``scenes.build.jet_problem``, the rows and the jet: a faster or turned jet, or a moved point, can
         put them there, as a stage's load refuses). Otherwise the whole bleed is drawn again, up to
-        :data:`JET_TRIES` times. A first draw that passes is what it was before the jet was checked. ``distance``
+        :data:`JET_TRIES` times; what was drawn says how many draws were refused (``bleed_draws_refused``). A first
+        draw that passes is what it was before the jet was checked. ``distance``
         measures the walls for the jet's check (``Model.wall_distance``, the walls the fluid meets; by default the
         exact distance to the scene's solid, up to half a second a check)."""
         from hemosuction.scenes.build import jet_problem
 
         e = scene.emitter
         problem = None
-        for _ in range(JET_TRIES):
+        for refused in range(JET_TRIES):
             emitter, drawn = self._draw_bleed_once(rng, scene)
             if emitter is e:
                 return e, drawn
             problem = jet_problem(scene, emitter, distance=distance)
             if problem is None:
-                return emitter, drawn
+                return emitter, {**drawn, "bleed_draws_refused": refused}
         raise ValueError(f"Randomization: no bleed drawn in {JET_TRIES} tries in scene {scene.name!r} would keep its "
                          f"new blood on the cavity's side of the walls (bleed_rate {self.bleed_rate}, bleed_speed "
                          f"{self.bleed_speed}, bleed_turn {self.bleed_turn:g}, bleed_offset {self.bleed_offset:g}): "

@@ -276,7 +276,9 @@ def test_a_drawn_bleed_whose_new_blood_would_start_past_a_wall_is_drawn_again(wa
         assert jet_problem(scene, emitter, distance=distance) is None, seed
         first = math.radians(np.random.default_rng(seed).uniform(-90.0, 90.0))  # the seed's first draw of the turn
         if math.isclose(math.radians(drawn["bleed_turn_degrees"]), first):
+            assert drawn["bleed_draws_refused"] == 0
             continue
+        assert drawn["bleed_draws_refused"] >= 1
         redrawn += 1
         turned = replace(scene.emitter, direction=np.array([math.sin(first), 0.0, math.cos(first)]))
         assert "past the middle of a wall" in jet_problem(scene, turned, distance=distance), seed
