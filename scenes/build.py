@@ -111,6 +111,10 @@ def _row_ages(emitter, rows: int = 4096) -> np.ndarray:
     return np.unique(np.round(np.clip(emitted_at - due, 0.0, 1.0) * 32.0) / 32.0)  # to 1/32 of a step
 
 
+#: What a jet refusal names as at fault: the check is of the whole jet, and each of these is one of its fixes.
+JET_ATTRIBUTES = "its jet (xformOp, hemosuction:emitter:direction, :speed, :width, :rate)"
+
+
 def jet_problem(scene: Scene, emitter, dt: float = JET_FIRST_STEP, distance=None) -> str | None:
     """Why the bleed's new blood would start past the middle of a wall, or beyond a wall: a row's particles start
     across it (``EmitterSpec.width``) and, for a row due part-way through a step, that far down its jet
@@ -182,8 +186,9 @@ def _jet_start_problem(scene: Scene, emitter, dt: float, distance=None) -> tuple
     why = (f"new blood from the bleed point {vec_text(bleed)} cm (rows of {emitter.count_across} across "
            f"{float(emitter.width):g} cm, jetting along {vec_text(velocity / max(speed, 1e-12))} at {speed:g} cm/s; a "
            f"row due part-way through a step starts that far down the jet) would start at {vec_text(starts[k, j])} "
-           f"cm, {where}, and leave through the wall's far side: move the bleed point away from the wall, turn or "
-           "slow the jet (hemosuction:emitter:speed), narrow the row (hemosuction:emitter:width), or give a rate at "
+           f"cm, {where}, and leave through the wall's far side: move the bleed point away from the wall (its "
+           "xformOp), turn the jet (hemosuction:emitter:direction) or slow it (hemosuction:emitter:speed), narrow "
+           "the row (hemosuction:emitter:width), or give a rate at "
            f"which every row falls on a step's start ({emitter.count_across} / hemosuction:emitter:rate a whole "
            "number)")
     return in_wall, why
@@ -233,7 +238,7 @@ def check_placement(scene: Scene, d: SceneDescription) -> None:
     found = _jet_start_problem(scene, d.emitter, JET_FIRST_STEP)
     if found is not None:
         start, problem = found
-        raise _placement_error(d, d.emitter_path, "hemosuction:emitter:direction",
+        raise _placement_error(d, d.emitter_path, JET_ATTRIBUTES,
                                problem.replace("the wall's far side", f"the far side of the wall {_wall_at(d, start)}"))
     rim = tissue_rim(scene)
     start = np.asarray(d.suction.start, dtype=float)

@@ -1032,7 +1032,7 @@ def test_a_jet_whose_new_blood_would_start_past_the_middle_of_a_wall_is_refused(
     """case1's bleed sits on the floor (1 cm thick). Turned straight down at 150 cm/s, with 2 particles a step (a
     row every 1.5 steps, so every other row starts half a step, 0.75 cm, down the jet), new blood would start 0.25
     cm above the floor's bottom, past its middle, and the walls would push it out through the bottom: refused,
-    naming the emitter's direction. With one row every 3 steps (every row starts at the bleed) it loads."""
+    naming the jet's attributes, each a fix. With one row every 3 steps (every row starts at the bleed) it loads."""
 
     def down(rate):
         def edit(stage):
@@ -1046,9 +1046,11 @@ def test_a_jet_whose_new_blood_would_start_past_the_middle_of_a_wall_is_refused(
     with pytest.raises(scenes.SceneError) as info:
         scenes.load(edited(case1_file, tmp_path, down(2.0)))
     message = str(info.value)
-    assert "</Cavity/Emitter> hemosuction:emitter:direction: new blood from the bleed point (0.7, 1, 1) cm" in message
+    assert ("</Cavity/Emitter> its jet (xformOp, hemosuction:emitter:direction, :speed, :width, :rate): new blood "
+            "from the bleed point (0.7, 1, 1) cm") in message
     assert "would start at (0.695, 0.25, 1) cm, past the middle of a wall (0.25 cm from its far side)" in message
     assert "and leave through the far side of the wall </Cavity/Tissue> (tissue): move the bleed point" in message
+    assert "turn the jet (hemosuction:emitter:direction) or slow it (hemosuction:emitter:speed)" in message
     assert scenes.load(edited(case1_file, tmp_path, down(1.0), name="slow.usda")).emitter.rate == 1.0
 
 
