@@ -10,8 +10,8 @@ import numpy as np
 
 from .camera import camera_from_spec
 from .geometry import (
-    check_same_solid, check_united, closed_solid, given_solid, heights_below, lowest_top, signed_distance,
-    distance_normals, triangulate, union_solids, unsigned_distances, vec_text, winding_numbers,
+    check_same_solid, check_united, closed_solid, distance_normals, fluid_joined, given_solid, heights_below,
+    lowest_top, signed_distance, triangulate, union_solids, unsigned_distances, vec_text, winding_numbers,
 )
 from .scene import Landmarks, Scene, SceneDescription, SceneError
 from .usd import ROLE_ATTR, describe, scene_error
@@ -23,6 +23,11 @@ bleed points sit on the floor, y = 1, inside the r = 0.5 fillet by 0.08 cm."""
 JET_FIRST_STEP = 0.01
 """How long a new row of the bleed travels down its jet before the walls first meet it [s]: one step at
 ``pbf.SimParams``' default ``dt`` (a row due part-way through a step starts up to a step's travel down the jet)."""
+JET_DETOUR = 0.3
+"""How far beside a jet's way the fluid may lead around a wall that the way cuts through [cm]
+(``geometry.fluid_joined``'s margin): a way that clips a corner has a start in the same fluid as the bleed, joined
+within this; a start behind a partition is not (unless the partition ends this close to the way: then the blood
+jets over its end). One particle radius, as :data:`INSIDE_TOLERANCE`."""
 TOOL_REACH = 2.0
 """How far from the nozzle the suction acts in x–z [cm]: ``pbf.SuctionParams``' gate, 1.5 cm, plus its 0.5 cm
 logistic width. A tool box farther than this from the bleed could never clear the pool."""
@@ -119,8 +124,10 @@ def jet_problem(scene: Scene, emitter, dt: float = JET_FIRST_STEP, distance=None
     """Why the bleed's new blood would start past the middle of a wall, or beyond a wall: a row's particles start
     across it (``EmitterSpec.width``) and, for a row due part-way through a step, that far down its jet
     (``kernels.emitted_particle``), so a bleed beside a wall, jetting into or along it, can put a start where the
-    walls push it out of the wall's far side. A start inside a wall nearer the side its way from the bleed entered is
-    fine (the walls take it back out there: ``kernels.find_wall_contacts``). None when every start is fine.
+    walls push it out of the wall's far side, or put a start behind a thin wall. A start inside a wall nearer the
+    side its way from the bleed entered is fine (the walls take it back out there: ``kernels.find_wall_contacts``),
+    and so is a start beyond a wall that the fluid joins to the bleed's side within :data:`JET_DETOUR` of the way
+    (a jet that clips a corner: ``geometry.fluid_joined``). None when every start is fine.
 
     ``distance`` (points (n, 3) [cm] → signed distances (n,)) measures the walls; by default the exact distance to
     the scene's solid (``geometry.signed_distance``, up to half a second here). ``Model.wall_distance`` gives the
@@ -135,6 +142,11 @@ def _jet_start_problem(scene: Scene, emitter, dt: float, distance=None) -> tuple
     if distance is None:
         def distance(x):
             return signed_distance(scene, x)
+
+        def clearance(x):  # its size alone, without the inside test: for fluid_joined
+            return unsigned_distances(scene.tissue_vertices, scene.tissue_triangles, x)
+    else:
+        clearance = distance
     velocity, across = emitter.row_layout()
     bleed = np.asarray(emitter.position, dtype=float)
     speed = float(np.linalg.norm(velocity))
@@ -175,18 +187,30 @@ def _jet_start_problem(scene: Scene, emitter, dt: float, distance=None) -> tuple
         f = (np.arange(8) + 1.0) / 9.0
         between = entries[:, None, :] + (exits - entries)[:, None, :] * f[None, :, None]
         deepest = np.asarray(distance(between.reshape(-1, 3)), float).reshape(len(deep), 8).min(axis=1)
-        problems += [(j, k, f"past the middle of a wall ({depth[k, j]:.3g} cm from its far side)", starts[k, j])
+        problems += [(j, k, f"past the middle of a wall ({depth[k, j]:.3g} cm from its far side), and leave "
+                      "through the wall's far side", starts[k, j])
                      for (k, j), d in zip(deep, deepest) if d < -0.1]
-    for k, j in np.argwhere(depth <= 1e-3):
-        if beyond_from[k] <= reach[j]:
-            problems.append((j, k, "beyond a wall its way from the bleed crosses", ways[k, beyond_from[k]]))
+    beyond = np.array([(k, j) for k, j in np.argwhere(depth <= 1e-3) if beyond_from[k] <= reach[j]], dtype=int)
+    if len(beyond):
+        # beyond a wall, unless the fluid joins the start, close by, to the way before it entered the wall (the way
+        # clipped a corner: the start lies in the same fluid, not behind a wall); from the way's sample with the
+        # most room, of those outside before it entered
+        origin = {}
+        for k in set(beyond[:, 0].tolist()):
+            ahead = np.arange(out_at[k], beyond_from[k])
+            origin[k] = ways[k, ahead[int(np.argmax(np.abs(np.asarray(clearance(ways[k, ahead]), float))))]]
+        joined = fluid_joined(clearance, np.array([origin[k] for k in beyond[:, 0]]),
+                              starts[beyond[:, 0], beyond[:, 1]], margin=JET_DETOUR)
+        problems += [(j, k, "behind the wall its way from the bleed crosses, where no fluid near the way joins it "
+                      "to the bleed's side", ways[k, beyond_from[k]])
+                     for (k, j), ok in zip(beyond, joined) if not ok]
     if not problems:
         return None
     j, k, where, in_wall = min(problems, key=lambda p: p[:2])
     why = (f"new blood from the bleed point {vec_text(bleed)} cm (rows of {emitter.count_across} across "
            f"{float(emitter.width):g} cm, jetting along {vec_text(velocity / max(speed, 1e-12))} at {speed:g} cm/s; a "
            f"row due part-way through a step starts that far down the jet) would start at {vec_text(starts[k, j])} "
-           f"cm, {where}, and leave through the wall's far side: move the bleed point away from the wall (its "
+           f"cm, {where}: move the bleed point away from the wall (its "
            "xformOp), turn the jet (hemosuction:emitter:direction) or slow it (hemosuction:emitter:speed), narrow "
            "the row (hemosuction:emitter:width), or give a rate at "
            f"which every row falls on a step's start ({emitter.count_across} / hemosuction:emitter:rate a whole "
@@ -239,7 +263,8 @@ def check_placement(scene: Scene, d: SceneDescription) -> None:
     if found is not None:
         start, problem = found
         raise _placement_error(d, d.emitter_path, JET_ATTRIBUTES,
-                               problem.replace("the wall's far side", f"the far side of the wall {_wall_at(d, start)}"))
+                               problem.replace("the wall's far side", f"the far side of the wall {_wall_at(d, start)}")
+                               .replace("the wall its way", f"the wall {_wall_at(d, start)} that its way"))
     rim = tissue_rim(scene)
     start = np.asarray(d.suction.start, dtype=float)
     if _outside_box(start[None], low, high) is not None:

@@ -445,6 +445,60 @@ def distance_normals(distance, points: np.ndarray, eps: float = 1e-3) -> np.ndar
     return np.where(n > 1e-9, g / np.maximum(n, 1e-9), np.array([0.0, 1.0, 0.0]))
 
 
+def fluid_joined(distance, origins, points, spacing: float = 0.1, margin: float = 0.3,
+                 tolerance: float = 0.01) -> np.ndarray:
+    """Whether the fluid joins each of ``points`` (n, 3) [cm] to its origin (``origins``: (n, 3), or one point for
+    all, in the fluid) without leaving the box around them all, widened by ``margin`` [cm]: a step from the origin to
+    a corner of its cell of a lattice ``spacing`` apart, a path of lattice steps, and a step to the point, each clear
+    of the walls' surface. ``distance`` gives the distance to that surface (points (m, 3) → (m,); signed or not: its
+    size is what counts, so the unsigned distance, without the inside test, will do). A step between points at
+    distances d₁, d₂ a length l apart is clear when d₁ + d₂ > l + ``tolerance``: no point of it can touch the
+    surface, even if each distance is off by up to half the tolerance [cm] (the wall grid's is within 0.01 cm; a
+    step that only grazes the surface is not clear). So the answer is sound, never a way through a wall, and not
+    complete: a gap narrower than about two spacings may be missed. Shape (n,), bool."""
+    points = np.asarray(points, dtype=float).reshape(-1, 3)
+    origins = np.broadcast_to(np.asarray(origins, dtype=float), points.shape)
+    first = np.floor((np.minimum(origins.min(axis=0), points.min(axis=0)) - margin) / spacing).astype(int)
+    last = np.ceil((np.maximum(origins.max(axis=0), points.max(axis=0)) + margin) / spacing).astype(int)
+    shape = tuple(last - first + 1)
+    lattice = ((np.indices(shape).reshape(3, -1).T + first) * spacing).reshape(shape + (3,))
+    d = np.abs(np.asarray(distance(lattice.reshape(-1, 3)), float)).reshape(shape)
+    clear = [(d.take(range(shape[a] - 1), axis=a) + d.take(range(1, shape[a]), axis=a)) > spacing + tolerance
+             for a in range(3)]
+    corners = np.indices((2, 2, 2)).reshape(3, -1).T
+
+    def cell_steps(x: np.ndarray, own: np.ndarray):
+        """For points x (m, 3) at distances own (m,): the index of each corner of each one's cell (8, m, 3), and
+        whether the step to it is clear (8, m)."""
+        at = np.floor(x / spacing).astype(int) - first + corners[:, None, :]
+        at = np.minimum(at, np.array(shape) - 1)
+        q = lattice[at[..., 0], at[..., 1], at[..., 2]]
+        return at, d[at[..., 0], at[..., 1], at[..., 2]] + own[None] > np.linalg.norm(q - x[None], axis=-1) + tolerance
+
+    to_point = cell_steps(points, np.abs(np.asarray(distance(points), float)))
+    unique, which = np.unique(origins, axis=0, return_inverse=True)
+    from_origin = cell_steps(unique, np.abs(np.asarray(distance(unique), float)))
+    joined = np.zeros(len(points), bool)
+    for o in range(len(unique)):
+        reached = np.zeros(shape, bool)
+        at, ok = from_origin[0][:, o], from_origin[1][:, o]
+        reached[at[ok, 0], at[ok, 1], at[ok, 2]] = True
+        while True:  # spread along the clear steps until nothing new is reached
+            grown = reached.copy()
+            for a in range(3):
+                lo, hi = [slice(None)] * 3, [slice(None)] * 3
+                lo[a], hi[a] = slice(0, -1), slice(1, None)
+                grown[tuple(hi)] |= reached[tuple(lo)] & clear[a]
+                grown[tuple(lo)] |= reached[tuple(hi)] & clear[a]
+            if (grown == reached).all():
+                break
+            reached = grown
+        mine = np.flatnonzero(which.reshape(-1) == o)
+        at, ok = to_point[0][:, mine], to_point[1][:, mine]
+        joined[mine] = (ok & reached[at[..., 0], at[..., 1], at[..., 2]]).any(axis=0)
+    return joined
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Heights: the lowest top of the tissue, where a vertical line meets the solid.
 # ----------------------------------------------------------------------------------------------------------

@@ -1073,6 +1073,66 @@ def test_a_jet_refusal_names_the_obstacle_it_would_pass_through(case1_file, tmp_
         scenes.load(edited(case1_file, tmp_path, into_the_ridge))
 
 
+def _jet(edit_position, direction, speed):
+    """An edit of case1's emitter: moved, turned, at ``speed`` cm/s, 2 particles a step (a row every 1.5 steps, so
+    every other row starts half a step down the jet), a row 0.01 cm across."""
+
+    def edit(stage):
+        prim = stage.GetPrimAtPath(E)
+        UsdGeom.Xformable(prim).GetOrderedXformOps()[0].Set(Gf.Vec3d(*edit_position))
+        prim.GetAttribute("hemosuction:emitter:direction").Set(Gf.Vec3f(*direction))
+        prim.GetAttribute("hemosuction:emitter:speed").Set(speed)
+        prim.GetAttribute("hemosuction:emitter:rate").Set(2.0)
+        prim.GetAttribute("hemosuction:emitter:width").Set(0.01)
+    return edit
+
+
+def test_a_jet_behind_the_obstacle_is_refused_and_one_that_clips_its_edge_loads(case1_file, tmp_path):
+    """case1's ridge (2.9 < z < 5.3, top at y = 3). From 0.2 cm before its face at 600 cm/s straight into it, every
+    other row would start 3 cm down the jet, at z = 5.7: behind the ridge, in the pool on its other side, with no
+    way round it near the jet. Refused, naming the ridge. From 0.1 cm before the face and 0.25 cm below its top,
+    jetting up and over at 45° at 300 cm/s, the way cuts through the ridge's top edge and every other row starts
+    0.8 cm above the ridge: in the same fluid as the bleed, around the edge. It loads (the check once refused it
+    as beyond a wall)."""
+    with pytest.raises(scenes.SceneError, match=r"would start at \(3\.005, 1\.5, 5\.7\) cm, behind the wall "
+                                                r"</Cavity/Obstacle> \(obstacle\) that its way from the bleed crosses, "
+                                                r"where no fluid near the way joins it to the bleed's side: move"):
+        scenes.load(edited(case1_file, tmp_path, _jet((3.0, 1.5, 2.7), (0.0, 0.0, 1.0), 600.0)))
+    over = scenes.load(edited(case1_file, tmp_path, _jet((3.0, 2.75, 2.8), (0.0, 1.0, 1.0), 300.0), name="over.usda"))
+    assert over.emitter.speed == 300.0
+    # the way does cut through the ridge: the row due half a step in starts 0.75 cm down the jet, and a point of its
+    # way lies inside the solid
+    way = np.array([3.0, 2.75, 2.8]) + np.linspace(0.0, 0.75, 76)[:, None] * np.array([0.0, 1.0, 1.0]) / np.sqrt(2)
+    assert (scenes.signed_distance(over, way) < -0.05).any()
+
+
+def test_fluid_joined_never_passes_through_a_wall_and_finds_the_way_round_one():
+    """``geometry.fluid_joined`` on a floor and a wall 0.6 cm thin (1.4 < x < 2, up to y = 8), against what the
+    geometry says: points on the wall's other side are joined only when the box reaches over the wall's top, points
+    on the same side always, and no point behind the wall is ever joined through it, from 200 random origins
+    and targets at three lattice spacings (at 0.3 cm every lattice step across the wall only grazes its faces, and so
+    is not clear: the check allows for the distance's error)."""
+    from hemosuction.scenes.geometry import fluid_joined
+    from tests._helpers import thin_wall_scene
+    scene = thin_wall_scene()
+
+    def distance(x):
+        return unsigned_distances(scene.tissue_vertices, scene.tissue_triangles, x)
+
+    origin = [1.2, 4.0, 3.0]
+    assert fluid_joined(distance, origin, [[2.3, 4.0, 3.0], [1.0, 4.0, 3.0], [0.5, 4.2, 2.5]]).tolist() == \
+        [False, True, True]
+    assert fluid_joined(distance, [1.2, 7.5, 3.0], [[2.3, 7.5, 3.0]], margin=0.8).tolist() == [True]  # over, y > 8
+    assert fluid_joined(distance, [1.2, 7.5, 3.0], [[2.3, 7.5, 3.0]], margin=0.3).tolist() == [False]
+    rng = np.random.default_rng(0)
+    left = np.column_stack([rng.uniform(0.9, 1.35, 200), rng.uniform(2.0, 4.0, 200), rng.uniform(2.5, 3.5, 200)])
+    right = np.column_stack([rng.uniform(2.05, 2.5, 200), rng.uniform(2.0, 4.0, 200), rng.uniform(2.5, 3.5, 200)])
+    for spacing in (0.1, 0.15, 0.3):
+        assert not fluid_joined(distance, left[:100], right[:100], spacing=spacing, margin=0.5).any()
+        assert not fluid_joined(distance, right[100:], left[100:], spacing=spacing, margin=0.5).any()
+    assert fluid_joined(distance, left[:100], left[100:], margin=0.3).all()
+
+
 def test_a_row_spread_past_the_middle_of_a_wall_is_refused(case1_file, tmp_path):
     """A row's particles start across the jet (``hemosuction:emitter:width``, 1 cm by default). case1's bleed, 0.2 cm
     from the wall at x = 0.5, turned straight down (a vertical jet spreads its row along x): its first particle would
