@@ -111,6 +111,12 @@ class EpisodeResult:
     box's top (the tip is held at that top, inside it) or constraints without a floor were given."""
     deepest_in_tissue: float = 0.0
     """How far inside the tissue the tip went at most [cm] (0 if never)."""
+    start_asked: np.ndarray | None = None
+    """Where a plugged-in policy's ``reset`` asked the nozzle to start [cm], before it was put into the tool box
+    (``start``); None for the project's policies, which start inside it."""
+    start_moved: float = 0.0
+    """How far the tool box moved that start [cm]: far (``START_MOVED_WARNING``) is a sign of a start in other
+    units or another frame."""
     decisions: list = field(default_factory=list)
     """This world's looks around of a policy that makes them (``mpc-global``: ``MPCGlobalPolicy.decisions``, without
     their ``world``), in order; empty for the others."""
@@ -202,6 +208,26 @@ def _module_hint(path_like: str, attr: str) -> str:
         return (package if dotted else "") + (", or " if dotted else "") + (
             f"rename {path.name}: as a module of its own it would stand for Python's {stem!r}")
     return f"{stem}:{attr} with PYTHONPATH={path.parent}" + (f", or {package}" if dotted else "")
+
+
+SETTING_ARGUMENTS = {"horizon": "mpc", "iterations": "mpc", "start_samples": "start_samples",
+                     "lookahead": "lookahead"}
+"""The MPC's settings (``tools.presets``) and the plug-in keyword (``PLUGIN_ARGUMENTS``) that hands each over."""
+
+
+def plugin_settings(spec: str) -> set[str]:
+    """Which of the MPC's settings (``SETTING_ARGUMENTS``) the plug-in ``module:Class`` is handed: those whose
+    keyword its constructor names, all if it takes ``**kwargs`` (``PolicyError`` if it cannot be imported)."""
+    import inspect
+
+    _, factory = _import_plugin(spec, None)
+    try:
+        parameters = inspect.signature(factory).parameters
+    except (TypeError, ValueError):
+        return set(SETTING_ARGUMENTS)
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
+        return set(SETTING_ARGUMENTS)
+    return {k for k, keyword in SETTING_ARGUMENTS.items() if keyword in parameters}
 
 
 def _import_plugin(name: str, flag: str | None):
@@ -317,6 +343,9 @@ def check_policy(name: str, flag: str = "policy") -> None:
         _method_problems(made, name, flag, of_class=True)
 
 
+START_MOVED_WARNING = 1.0
+"""How far [cm] the tool box may move a plugged-in policy's start before ``hemosuction run`` warns of it."""
+
 PLUGIN_ARGUMENTS = ("scene", "model", "constraints", "mpc", "solver", "seeds", "start_samples", "lookahead",
                     "episode_steps")
 """What a plugged-in policy's constructor may take (by keyword; it takes the ones it names)."""
@@ -380,7 +409,11 @@ class CheckedPolicy:
             raise
         except (Exception, SystemExit) as exc:  # noqa: BLE001 - the plug-in's own code (sys.exit too)
             raise PolicyError(f"policy {self.spec!r}: its reset raised {type(exc).__name__}: {exc}") from exc
-        return self.constraints.project_points(self._points(start, "reset's start"))
+        asked = self._points(start, "reset's start")
+        placed = self.constraints.project_points(asked)
+        self.start_asked = asked
+        self.start_moved = np.linalg.norm(np.asarray(placed, float) - asked, axis=-1)  # per world [cm]
+        return placed
 
     def act(self, state: State, nozzle, step: int):
         try:
@@ -533,6 +566,7 @@ class Episode:
             path = run.nozzle[:, w]
             inside = depth[:, w] > TIP_IN_TISSUE
             sr = starts[w] if starts is not None else None
+            asked, moved = getattr(policy, "start_asked", None), getattr(policy, "start_moved", None)
             results.append(EpisodeResult(
                 policy=policy.name, remaining=remaining, nozzle_path=path, metrics=suction_metrics(remaining, path),
                 start=start[w], blood_at_t0=int(run.below[0, w]),
@@ -547,11 +581,14 @@ class Episode:
                 lost_particles=int(counts[w, 3]), interrupted=run.interrupted,
                 steps_in_tissue=int(inside.sum()),
                 deepest_in_tissue=float(max(depth[:, w].max(initial=0.0), 0.0)) + 0.0,  # never -0.0
+                start_asked=None if asked is None else np.array(asked[w]),
+                start_moved=0.0 if moved is None else float(moved[w]),
                 decisions=[{k: v for k, v in d.items() if k != "world"} for d in looks if d.get("world", 0) == w],
             ))
         return results
 
 
 __all__ = ["CheckedPolicy", "Episode", "EpisodeResult", "EpisodeSettings", "Interrupted", "PLUGIN_ARGUMENTS",
+           "START_MOVED_WARNING",
            "StepRecord",
            "average_variants", "make_policies", "plugin_policies"]

@@ -670,3 +670,75 @@ def test_report_of_a_journal_cut_short_says_so_and_writes_nothing(tmp_path, caps
     journal.write_text(whole.replace('"residual": ', '"residual": "abc", "x": ', 1))  # a record spoiled by hand
     assert benchmark("report", out) == 2
     assert "runs.jsonl: line 1 is no record (its residual 'abc' is not a number" in capsys.readouterr().err
+
+
+def test_a_folder_stage_s_load_warnings_are_printed_and_kept_in_the_report(tmp_path, capsys):
+    """A user's stage with y_goal misspelt (``hemosuction:suction:ygoal``) loads with a warning naming the attribute
+    meant, and is scored with the default y_goal. The benchmark printed nothing of it and kept it nowhere; it now
+    prints the warning before the runs, and keeps it in report.md and summary.json (also as ``report`` rebuilds
+    them)."""
+    from hemosuction.scenes.procedural import write_cavity
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    write_cavity("bowl", 3, mine / "typo.usda")
+    text = (mine / "typo.usda").read_text()
+    assert "hemosuction:suction:yGoal" in text
+    (mine / "typo.usda").write_text(text.replace("hemosuction:suction:yGoal", "hemosuction:suction:ygoal"))
+    out = tmp_path / "b"
+    assert benchmark("run", "--suite", mine, "--policies", "fixed-middle", "--out", out, *TINY) == 0
+    printed = capsys.readouterr().out
+    said = "hemosuction:suction:ygoal: not read here, ignored (did you mean hemosuction:suction:yGoal?)"
+    header, _, after = printed.partition("\n")
+    assert said in after.split("fixed-middle")[0]  # before the runs' progress lines
+    assert said in (out / "report.md").read_text()
+    assert any(said in w for w in json.loads((out / "summary.json").read_text())["warnings"]["typo"])
+    assert benchmark("report", out) == 0
+    assert said in capsys.readouterr().out
+
+
+def test_out_at_a_folder_of_other_files_is_refused_and_a_begun_one_goes_on(tmp_path, capsys):
+    """``--out`` at a folder of one's own files (the controller's code) mixed the benchmark's journal, stages and
+    plots in with them. Refused before anything is written, naming some of the files; so is an experiment's. A
+    benchmark folder to which a user added a note goes on."""
+    mine = tmp_path / "mylab"
+    mine.mkdir()
+    (mine / "suction.py").write_text("class Greedy: ...\n")
+    (mine / "__init__.py").write_text("")
+    (mine / ".hidden").write_text("")
+    args = ["--suite", "standard", "--cavities", "trough-01", "--policies", "fixed-middle", *TINY]
+    assert benchmark("run", "--out", mine, *args) == 2
+    assert (f"--out {mine}: holds files that no benchmark wrote (__init__.py, suction.py); a benchmark writes its "
+            "journal, results and plots there: name a new or empty folder") in capsys.readouterr().err
+    assert sorted(p.name for p in mine.iterdir()) == [".hidden", "__init__.py", "suction.py"]
+    assert cli.main(["experiment", "table", "--scene", "case1", "--policies", "fixed-middle", "--out", str(mine),
+                     *map(str, TINY)]) == 2
+    assert f"--out {mine}: holds files that no table wrote" in capsys.readouterr().err
+    out = tmp_path / "b"
+    assert benchmark("run", "--out", out, *args) == 0
+    (out / "notes.txt").write_text("my notes")
+    assert benchmark("run", "--out", out, *args) == 0
+    assert "1 already in" in capsys.readouterr().out
+
+
+def test_a_policy_whose_runs_repeat_one_run_is_said_to_draw_nothing_from_the_seed():
+    """Seeds change only Algorithm 3's draw: a baseline's runs at several seeds are one run repeated, which the
+    report's "± 0.0" made look like a measured spread. The report names each policy whose runs came out the same at
+    every seed on every cavity, and no other (one with any spread, or with one seed, is not named)."""
+    from hemosuction.tools import presets
+
+    def record(cavity, policy, seed, residual):
+        return {"key": f"{cavity}.usda/{policy}/point=-/seed={seed}", "policy": policy, "seed": seed,
+                "residual": residual, "tau50": None, "tau90": None, "path_length": 1.0, "variants": [{}],
+                "remaining": [1.0, residual], "blood_at_t0": 10, "wall_time": {"warmup": 1.0}}
+
+    records = [record(c, "fixed", s, 0.1 + 0.3 * k) for k, c in enumerate("ab") for s in (0, 1)]
+    records += [record(c, "drawn", s, 0.2 + 0.1 * s) if c == "a" else record(c, "drawn", s, 0.5)
+                for c in "ab" for s in (0, 1)]
+    config = bm.journal_config("standard", dict(presets.PAPER), "cpu")
+    report = bm.format_report(bm.benchmark_summary(config, records, cavities=["a", "b"], policies=["fixed", "drawn"],
+                                                   seeds=[0, 1]))
+    assert "Every run of `fixed` came out the same at each seed, on every cavity (± 0.0)" in report
+    one = bm.format_report(bm.benchmark_summary(config, [r for r in records if r["seed"] == 0], cavities=["a", "b"],
+                                                policies=["fixed", "drawn"], seeds=[0]))
+    assert "came out the same at each seed" not in one

@@ -769,6 +769,28 @@ def test_a_plugged_in_policy_runs_from_the_command_line(tmp_path):
     assert run("--policy", "_plugin_policy:TowardsBlood", "--json", path) == 0
     out = json.loads(path.read_text())
     assert out["policy"] == "_plugin_policy:TowardsBlood" and len(out["remaining"]) == STEPS + 1
+    assert not any("the policy's start" in w for w in out["warnings"])
+    # TINY's MPC flags reach no part of it: its constructor takes only the model, the constraints and the seeds
+    assert ("note: --horizon, --iterations, --start-samples, --lookahead do not change _plugin_policy:TowardsBlood: "
+            "its constructor names none of mpc, start_samples, lookahead, so it is not handed them") in out["warnings"]
+    assert main(["run", "--warmup", str(WARMUP), "--steps", str(STEPS), "--device", "cpu", "--policy",
+                 "_plugin_policy:TowardsBlood", "--json", str(path)]) == 0  # none given: no note
+    assert not any("do not change" in w for w in json.loads(path.read_text())["warnings"])
+
+
+def test_a_plugged_in_start_far_outside_the_tool_box_is_warned_of(tmp_path, capsys):
+    """A plug-in whose reset asks for a start in other units (``Teleport``: (1000, 1000, 1000) cm) is put into the
+    tool box, as documented; that was silent, and hid a unit slip. The run now warns, with the point asked for, how
+    far it was moved and where it went."""
+    path = tmp_path / "t.json"
+    assert run("--policy", "_plugin_policy:Teleport", "--json", path) == 0
+    out = json.loads(path.read_text())
+    start = out["variants"][0]["start"]["position"]
+    said = [w for w in out["warnings"] if "the policy's start (1000, 1000, 1000) cm lies" in w]
+    assert len(said) == 1 and "from the tool box and was put into it, at" in said[0]
+    assert "is the policy's reset in cm, in the scene's frame (y up)?" in said[0]
+    assert f"{np.linalg.norm(np.array(start) - 1000.0):.1f} cm" in said[0]
+    assert said[0] in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("policy, message", [

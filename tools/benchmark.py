@@ -292,6 +292,8 @@ class Plan:
     """Cavity name → its stage [absolute path]."""
     not_run: dict = field(default_factory=dict)
     """Cavity → {policy: why it cannot run there} (a baseline without its landmark)."""
+    warnings: dict = field(default_factory=dict)
+    """Cavity → its stage's load warnings (``Scene.warnings``: an attribute not read, a tissue of an odd size, …)."""
     specs: list = field(default_factory=list)
     """The runs (``RunSpec``), cavity by cavity, policy by policy, seed by seed."""
 
@@ -316,14 +318,17 @@ def plan_benchmark(folder: str | os.PathLike, *, suite: str, cavities: list, pol
     plan = Plan(folder=folder, suite=suite, cavities=[c.name for c in cavities], policies=list(policies),
                 seeds=[int(s) for s in seeds], settings=dict(settings), device=device, journal=journal, paths=paths)
     for name in plan.cavities:
-        ok, why = ex.applicable_policies(resolve(str(paths[name])), plan.policies)
+        scene = resolve(str(paths[name]))
+        if scene.warnings:
+            plan.warnings[name] = list(scene.warnings)
+        ok, why = ex.applicable_policies(scene, plan.policies)
         if why:
             plan.not_run[name] = why
         plan.specs += [ex.RunSpec(scene=str(paths[name]), policy=p, settings=dict(settings), seed=s, device=device)
                        for p in ok for s in plan.seeds]
     # The command's selection, for a report of a folder interrupted before its first summary (``load_benchmark``).
     write_json(folder / PLAN, {"kind": KIND, "cavities": plan.cavities, "policies": plan.policies,
-                               "seeds": plan.seeds, "not_run": plan.not_run,
+                               "seeds": plan.seeds, "not_run": plan.not_run, "warnings": plan.warnings,
                                **({"preset": preset} if preset is not None else {})})
     return plan
 
@@ -545,6 +550,13 @@ def _count(n: int, one: str, many: str) -> str:
     return f"{n} {one if n == 1 else many}"
 
 
+def _repeats_one_run(results: dict, cavities, policy: str) -> bool:
+    """Whether every cavity's runs of ``policy`` at several seeds have one residual (no spread at all)."""
+    cells = [results[c]["policies"][policy]["residual"] for c in cavities if policy in results[c]["policies"]]
+    cells = [cell for cell in cells if cell["n"] > 1 and cell["mean"] is not None]
+    return bool(cells) and all(cell["std"] is not None and cell["std"] <= 1e-12 for cell in cells)
+
+
 def format_report(summary: dict, *, detail: bool = True) -> str:
     """The benchmark as Markdown: a title with the selection and settings; per policy its median, mean and worst
     residual and wins; a row per cavity with each policy's mean residual (± std over seeds; the cavity's lowest in
@@ -590,6 +602,10 @@ def format_report(summary: dict, *, detail: bool = True) -> str:
         lines.append(f"Not run on {c}: " + "; ".join(f"`{p}` ({w})" for p, w in why.items()))
     if not_run:
         lines.append("")
+    warned = summary.get("warnings") or {}
+    if warned:
+        lines += ["Warnings of the cavities' stages when they loaded (the runs used the stages as they load):"]
+        lines += [f"- {c}: {w}" for c, ws in warned.items() for w in ws] + [""]
     unfinished = [c for c in cavities if results[c]["best"].get("unfinished")]
     if unfinished:
         with_runs = sum(results[c]["best"]["residual"] is not None for c in unfinished)
@@ -610,6 +626,12 @@ def format_report(summary: dict, *, detail: bool = True) -> str:
                      f"{t['cavities']}", f"{t['runs']}", f"{t['wall_time']:.1f}"])
     lines += _table(["policy", "median residual", "mean residual", "worst residual", "wins", "cavities", "runs",
                      "wall time, all runs [s]"], rows, "lrrrrrrr")
+    repeated = [p for p in scored if _repeats_one_run(results, cavities, p)]
+    if repeated:
+        lines += ["", "Every run of " + ", ".join(f"`{p}`" for p in repeated) + " came out the same at each seed, on "
+                  "every cavity (± 0.0): a seed changes only Algorithm 3's draw of start candidates (`mpc`, "
+                  "`mpc-global`; not with `--start-samples 0`) and what a plug-in draws from its `seeds`, and these "
+                  "draw nothing from it."]
     if summary.get("setup_seconds"):  # folders from before 2026-12-18 have none recorded
         lines += ["", f"Besides: {summary['setup_seconds']:.1f} s loading the cavities and building their wall grids "
                       "(paid by the first run of each cavity in each process, so left out of the policies' times)."]
@@ -851,6 +873,9 @@ def load_benchmark(folder: str | os.PathLike) -> dict:
     not_run = {**(saved.get("not_run") or {}), **(plan.get("not_run") or {})}
     if not_run:
         extra["not_run"] = not_run
+    warnings = plan.get("warnings", saved.get("warnings")) or {}
+    if warnings:
+        extra["warnings"] = warnings
     if isinstance(saved.get("failed"), dict):  # the reasons of the last command's failed runs, still missing
         extra["failed"] = {k: v for k, v in saved["failed"].items() if k not in journal.records}
     return benchmark_summary(config, records, cavities=cavities, policies=policies, seeds=seeds, extra=extra,

@@ -26,7 +26,9 @@ from pathlib import Path
 
 from . import presets
 from .cli_types import integer, path
-from .experiment_cli import _add_run_flags, add_backend_flags, other_kind, outside_others, workers_note
+from .experiment_cli import (
+    _add_run_flags, add_backend_flags, not_ours, other_kind, outside_others, unused_settings_note, workers_note,
+)
 
 _PROG = "hemosuction benchmark"
 
@@ -126,6 +128,8 @@ def _run(args: argparse.Namespace) -> int:
                 raise OutputError(f"--out {args.out}: {where}; a benchmark's files would lie with the stages, and no "
                                   "stage could then be added to the suite (it would lie in a benchmark's folder): "
                                   "choose a folder outside it")
+            not_ours("--out", args.out, "benchmark", [bm.JOURNAL, "runs-config.json", bm.PLAN],
+                     [bm.JOURNAL, "runs-config.json", bm.PLAN, *bm.OUTPUTS, bm.CAVITY_FOLDER])
             outputs.files_in("--out", args.out, [bm.JOURNAL, "runs-config.json", bm.PLAN, *bm.OUTPUTS],
                              folders=[bm.CAVITY_FOLDER])
         except OutputError as exc:
@@ -184,9 +188,14 @@ def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> in
         print(f"  {note}")
     if crowded := workers_note(args):
         print(f"  {crowded}")
+    if unused := unused_settings_note(args, policies):
+        print(f"  {unused}")
     for c, why in plan.not_run.items():
         for p, reason in why.items():
             print(f"  not run: {p} on {c} ({reason})")
+    for c, warned in plan.warnings.items():
+        for w in warned:
+            print(f"  warning: {c}: {w}")
     if journal.dropped:
         print(f"  dropped {journal.dropped} incomplete line(s) from {journal.path}")
     volume = bm.particle_volume()
@@ -213,7 +222,7 @@ def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> in
         return 1
     cavities, policies, seeds = bm.journal_scope(records, args.suite, plan.cavities, plan.policies, plan.seeds)
     summary = bm.benchmark_summary(journal.config, records, cavities=cavities, policies=policies, seeds=seeds,
-                                   extra={"preset": args.preset, "not_run": plan.not_run,
+                                   extra={"preset": args.preset, "not_run": plan.not_run, "warnings": plan.warnings,
                                           "failed": bm.failure_reasons(progress.failed, plan.specs)},
                                    planned={"cavities": plan.cavities, "policies": plan.policies, "seeds": plan.seeds})
     files = bm.write_benchmark(args.out, summary)

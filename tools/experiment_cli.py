@@ -230,6 +230,27 @@ def _setup(command: str, args):
     return settings, device.alias
 
 
+def unused_settings_note(args, policies) -> str | None:
+    """A note naming the MPC flags given (not the preset's) that a plugged-in policy among ``policies`` is not
+    handed (its constructor names no ``mpc``, ``start_samples`` or ``lookahead``): they do not change it."""
+    from hemosuction.mpc.episode import PolicyError, SETTING_ARGUMENTS, plugin_settings
+
+    given = [k for k in SETTING_ARGUMENTS if getattr(args, k, None) is not None]
+    notes = []
+    for spec in (p for p in policies if ":" in p):
+        try:
+            unused = [k for k in given if k not in plugin_settings(spec)]
+        except PolicyError:  # refused elsewhere, with its reason
+            continue
+        if unused:
+            keywords = list(dict.fromkeys(SETTING_ARGUMENTS[k] for k in unused))
+            names = f"no {keywords[0]}" if len(keywords) == 1 else f"none of {', '.join(keywords)}"
+            notes.append(f"{', '.join(presets.flag(k) for k in unused)} do{'es' if len(unused) == 1 else ''} not "
+                         f"change {spec}: its constructor names {names}, so it is not handed "
+                         f"{'it' if len(unused) == 1 else 'them'}")
+    return "note: " + "; ".join(notes) if notes else None
+
+
 def workers_note(args) -> str | None:
     """A note when a local pool is asked for more processes than this machine has cores (each run is one
     process; beyond the cores they only compete: 64 on 2 cores took 33 s against 5 s one after another)."""
@@ -324,6 +345,23 @@ def outside_others(flag: str, path) -> None:
                           "or be taken for; write it elsewhere")
 
 
+def not_ours(flag: str, folder, kind: str, marks, outputs) -> None:
+    """``OutputError`` if ``folder`` holds files that no ``kind`` wrote: entries other than its ``outputs`` (names of
+    files and folders; hidden ones aside) and none of its ``marks`` (the journal and config it writes first, so a
+    folder it began and that a user then added a note to goes on). Else its outputs would lie among a user's own
+    files (``--out`` at one's code) and could replace one of the same name."""
+    from .outputs import OutputError
+
+    folder = Path(folder)
+    if not folder.is_dir() or any((folder / m).exists() for m in marks):
+        return
+    foreign = sorted(p.name for p in folder.iterdir() if not p.name.startswith(".") and p.name not in set(outputs))
+    if foreign:
+        shown = ", ".join(foreign[:3]) + (f", … ({len(foreign)} in all)" if len(foreign) > 3 else "")
+        raise OutputError(f"{flag} {folder}: holds files that no {kind} wrote ({shown}); a {kind} writes its journal, "
+                          "results and plots there: name a new or empty folder")
+
+
 def _in_folder(command: str, args: argparse.Namespace, body, writes: str, journal: str, files=()) -> int:
     """``body(args)`` with ``--out`` checked first (a folder made for it goes again if nothing lands there; a
     folder of another kind of experiment is refused; ``journal``, its config and ``files`` must be writable there)
@@ -340,6 +378,8 @@ def _in_folder(command: str, args: argparse.Namespace, body, writes: str, journa
                 raise OutputError(f"--out {args.out}: holds a {other}'s files, not a {command}'s; use another folder")
             outside_others("--out", args.out)
             stem = Path(journal).stem
+            not_ours("--out", args.out, command, [journal, f"{stem}-config.json"],
+                     [journal, f"{stem}-config.json", *files])
             outputs.files_in("--out", args.out, [journal, f"{stem}-config.json", *files])
         except OutputError as exc:
             return _fail(command, str(exc))
@@ -607,6 +647,8 @@ def _twin_in(args: argparse.Namespace) -> int:
     note = presets.describe_differences(settings)
     if note:
         print(f"  {note}")
+    if unused := unused_settings_note(args, [args.policy]):
+        print(f"  {unused}")
     if twin.metered_suction:
         print("  run identify: the suction is metered (the truth's lifted volume enters the bleed rate's balance)"
               + ("" if "identify" in modes else "; no identify run is asked for, so it changes nothing"))

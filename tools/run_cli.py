@@ -420,6 +420,11 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     if note:
         print(f"  {note}")
         warnings.append(note)
+    from .experiment_cli import unused_settings_note
+
+    if unused := unused_settings_note(args, [args.policy]):
+        print(f"  {unused}")
+        warnings.append(unused)
     for warning in scene.warnings:  # composition problems let through by --allow-composition-errors
         print(f"  warning: {warning}")
         warnings.append(warning)
@@ -642,6 +647,8 @@ UNDEFINED_WITHOUT_BLOOD = ("residual", "tau50", "tau90", "tau60")
 def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, blood, interruption=None) -> dict:
     """The JSON summary (module docstring); ``results`` may be empty or end in an interrupted episode."""
     from hemosuction.mpc import average_variants
+    from hemosuction.mpc.episode import START_MOVED_WARNING
+    from hemosuction.scenes.geometry import vec_text
 
     variants = []
     for (policy, recorder, r) in results:
@@ -680,6 +687,10 @@ def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, 
         if r.neighbor_overflow:
             warnings.append(f"{tag}{r.neighbor_overflow} neighbours were dropped from full rows (raise "
                             "SimParams.max_neighbors)")
+        if getattr(r, "start_moved", 0.0) > START_MOVED_WARNING:
+            warnings.append(f"{tag}the policy's start {vec_text(r.start_asked)} cm lies {r.start_moved:.1f} cm from "
+                            f"the tool box and was put into it, at {vec_text(r.start)} cm: is the policy's reset in "
+                            "cm, in the scene's frame (y up)?")
         if getattr(r, "steps_in_tissue", 0):
             warnings.append(f"{tag}the nozzle tip was inside the tissue at {r.steps_in_tissue} of "
                             f"{len(r.nozzle_path)} steps, up to {r.deepest_in_tissue:.2f} cm deep: where the tissue "
