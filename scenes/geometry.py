@@ -445,6 +445,10 @@ def distance_normals(distance, points: np.ndarray, eps: float = 1e-3) -> np.ndar
     return np.where(n > 1e-9, g / np.maximum(n, 1e-9), np.array([0.0, 1.0, 0.0]))
 
 
+LATTICE_POINTS = 200_000
+"""The most lattice points ``fluid_joined`` measures (a larger box gets a coarser lattice: fewer ways found)."""
+
+
 def fluid_joined(distance, origins, points, spacing: float = 0.1, margin: float = 0.3,
                  tolerance: float = 0.01) -> np.ndarray:
     """Whether the fluid joins each of ``points`` (n, 3) [cm] to its origin (``origins``: (n, 3), or one point for
@@ -455,9 +459,12 @@ def fluid_joined(distance, origins, points, spacing: float = 0.1, margin: float 
     distances d₁, d₂ a length l apart is clear when d₁ + d₂ > l + ``tolerance``: no point of it can touch the
     surface, even if each distance is off by up to half the tolerance [cm] (the wall grid's is within 0.01 cm; a
     step that only grazes the surface is not clear). So the answer is sound, never a way through a wall, and not
-    complete: a gap narrower than about two spacings may be missed. Shape (n,), bool."""
+    complete: a gap narrower than about two spacings may be missed (the spacing grows where the box would need more
+    than ``LATTICE_POINTS``). Shape (n,), bool."""
     points = np.asarray(points, dtype=float).reshape(-1, 3)
     origins = np.broadcast_to(np.asarray(origins, dtype=float), points.shape)
+    size = np.maximum(origins.max(axis=0), points.max(axis=0)) - np.minimum(origins.min(axis=0), points.min(axis=0))
+    spacing = max(spacing, float(np.prod(size + 2 * margin) / LATTICE_POINTS) ** (1 / 3))  # coarser: still sound
     first = np.floor((np.minimum(origins.min(axis=0), points.min(axis=0)) - margin) / spacing).astype(int)
     last = np.ceil((np.maximum(origins.max(axis=0), points.max(axis=0)) + margin) / spacing).astype(int)
     shape = tuple(last - first + 1)
