@@ -51,6 +51,13 @@ class NotAPolicy:
         pass
 
 
+class StartsInTheRidge(TowardsBlood):
+    """Starts inside case1's ridge (2.9 < z < 5.3, top at y = 3), in the tool box: the tip is lifted onto the ridge."""
+
+    def reset(self, scene, state, *, progress=None, stop=None):
+        return np.array([4.75, 1.0, 3.85])
+
+
 class NaNTarget(TowardsBlood):
     """Starts well, then returns a NaN target: the run fails, naming the policy and the step, and is not scored."""
 

@@ -692,7 +692,8 @@ def test_a_folder_stage_s_load_warnings_are_printed_and_kept_in_the_report(tmp_p
     header, _, after = printed.partition("\n")
     assert said in after.split("fixed-middle")[0]  # before the runs' progress lines
     assert said in (out / "report.md").read_text()
-    assert any(said in w for w in json.loads((out / "summary.json").read_text())["warnings"]["typo"])
+    kept = json.loads((out / "summary.json").read_text())["warnings"]["typo"]
+    assert any(said in w and w.startswith(f"{(mine / 'typo.usda').resolve()}: ") for w in kept)  # the user's file
     assert benchmark("report", out) == 0
     assert said in capsys.readouterr().out
 
@@ -724,7 +725,8 @@ def test_out_at_a_folder_of_other_files_is_refused_and_a_begun_one_goes_on(tmp_p
 def test_a_policy_whose_runs_repeat_one_run_is_said_to_draw_nothing_from_the_seed():
     """Seeds change only Algorithm 3's draw: a baseline's runs at several seeds are one run repeated, which the
     report's "± 0.0" made look like a measured spread. The report names each policy whose runs came out the same at
-    every seed on every cavity, and no other (one with any spread, or with one seed, is not named)."""
+    every seed on every cavity (start, path, curve), and no other: not one with any spread, nor one whose seeds
+    started apart and scored alike, nor one run at a single seed."""
     from hemosuction.tools import presets
 
     def record(cavity, policy, seed, residual):
@@ -735,10 +737,15 @@ def test_a_policy_whose_runs_repeat_one_run_is_said_to_draw_nothing_from_the_see
     records = [record(c, "fixed", s, 0.1 + 0.3 * k) for k, c in enumerate("ab") for s in (0, 1)]
     records += [record(c, "drawn", s, 0.2 + 0.1 * s) if c == "a" else record(c, "drawn", s, 0.5)
                 for c in "ab" for s in (0, 1)]
+    # the same score at each seed from another start: a different run (a tester's mpc at one control step)
+    records += [{**record(c, "started", s, 0.4), "start": [1.0 + s, 1.0, 2.0]} for c in "ab" for s in (0, 1)]
     config = bm.journal_config("standard", dict(presets.PAPER), "cpu")
-    report = bm.format_report(bm.benchmark_summary(config, records, cavities=["a", "b"], policies=["fixed", "drawn"],
-                                                   seeds=[0, 1]))
-    assert "Every run of `fixed` came out the same at each seed, on every cavity (± 0.0)" in report
+    policies = ["fixed", "drawn", "started"]
+    summary = bm.benchmark_summary(config, records, cavities=["a", "b"], policies=policies, seeds=[0, 1])
+    assert summary["repeats_one_run"] == ["fixed"]
+    report = bm.format_report(summary)
+    assert ("Every run of `fixed` came out the same at each seed, on every cavity (the same start, path and curve: "
+            "± 0.0)") in report
     one = bm.format_report(bm.benchmark_summary(config, [r for r in records if r["seed"] == 0], cavities=["a", "b"],
-                                                policies=["fixed", "drawn"], seeds=[0]))
+                                                policies=policies, seeds=[0]))
     assert "came out the same at each seed" not in one

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from hemosuction.mpc import POLICY_NAMES
+from hemosuction.scenes.geometry import vec_text
 from hemosuction.tools import presets
 from hemosuction.tools.cli import main
 
@@ -771,8 +772,8 @@ def test_a_plugged_in_policy_runs_from_the_command_line(tmp_path):
     assert out["policy"] == "_plugin_policy:TowardsBlood" and len(out["remaining"]) == STEPS + 1
     assert not any("the policy's start" in w for w in out["warnings"])
     # TINY's MPC flags reach no part of it: its constructor takes only the model, the constraints and the seeds
-    assert ("note: --horizon, --iterations, --start-samples, --lookahead do not change _plugin_policy:TowardsBlood: "
-            "its constructor names none of mpc, start_samples, lookahead, so it is not handed them") in out["warnings"]
+    assert ("--horizon, --iterations, --start-samples, --lookahead do not change _plugin_policy:TowardsBlood: its "
+            "constructor names none of mpc, start_samples, lookahead, so it is not handed them") in out["warnings"]
     assert main(["run", "--warmup", str(WARMUP), "--steps", str(STEPS), "--device", "cpu", "--policy",
                  "_plugin_policy:TowardsBlood", "--json", str(path)]) == 0  # none given: no note
     assert not any("do not change" in w for w in json.loads(path.read_text())["warnings"])
@@ -786,11 +787,15 @@ def test_a_plugged_in_start_far_outside_the_tool_box_is_warned_of(tmp_path, caps
     assert run("--policy", "_plugin_policy:Teleport", "--json", path) == 0
     out = json.loads(path.read_text())
     start = out["variants"][0]["start"]["position"]
-    said = [w for w in out["warnings"] if "the policy's start (1000, 1000, 1000) cm lies" in w]
-    assert len(said) == 1 and "from the tool box and was put into it, at" in said[0]
-    assert "is the policy's reset in cm, in the scene's frame (y up)?" in said[0]
-    assert f"{np.linalg.norm(np.array(start) - 1000.0):.1f} cm" in said[0]
+    said = [w for w in out["warnings"] if "the policy's start (1000, 1000, 1000) cm lies outside the tool box" in w]
+    assert len(said) == 1 and "is the policy's reset in cm, in the scene's frame (y up)?" in said[0]
+    assert f"and was moved {np.linalg.norm(np.array(start) - 1000.0):.1f} cm, to {vec_text(start)} cm" in said[0]
     assert said[0] in capsys.readouterr().out
+    assert run("--policy", "_plugin_policy:StartsInTheRidge", "--json", path) == 0  # in the box, under the ridge's top
+    said = [w for w in json.loads(path.read_text())["warnings"] if "the policy's start" in w]
+    assert len(said) == 1 and said[0].startswith("the policy's start (4.75, 1, 3.85) cm lies in the tool box but "
+                                                 "under the tissue's top (the tip rides on the tissue) and was moved")
+    assert "units" not in said[0] and "in cm" not in said[0]
 
 
 @pytest.mark.parametrize("policy, message", [
@@ -854,3 +859,30 @@ def test_the_json_says_which_frame_its_points_are_in(tmp_path):
     out = tmp_path / "run.json"
     assert run("--scene", "case1", "--policy", "fixed-middle", "--warmup", 5, "--steps", 2, "--json", out) == 0
     assert json.loads(out.read_text())["frame"] == frame_note(resolve("case1"))
+
+
+def test_one_mpc_iteration_is_said_to_hold_the_nozzle_still(tmp_path):
+    """Algorithm 2 keeps the best plan it evaluated; one iteration evaluates only the warm start, so the nozzle never
+    moves (a tester's "path 0.00 cm", said nowhere). The run says so; with 2 it moves and says nothing."""
+    path = tmp_path / "one.json"
+    assert main(["run", *TINY, "--iterations", "1", "--start-samples", "0", "--json", str(path)]) == 0
+    out = json.loads(path.read_text())
+    assert out["path_length"] == 0.0
+    assert any(w.startswith("--iterations 1: Algorithm 2 keeps the best plan it evaluated") for w in out["warnings"])
+    assert main(["run", *TINY, "--start-samples", "0", "--json", str(path)]) == 0
+    out = json.loads(path.read_text())
+    assert out["path_length"] > 0.0 and not any("--iterations 1" in w for w in out["warnings"])
+
+
+def test_a_run_with_little_blood_at_t0_says_its_scores_are_fractions_of_few(tmp_path):
+    """Five warm-up steps leave 6 particles below y_goal: a residual of 1/6 steps and a tau reached when those few
+    are gone read like scores of a pool. The run warns; the tiny settings' 30 warm-up steps (30 particles) do not."""
+    path = tmp_path / "few.json"
+    assert main(["run", "--policy", "fixed-middle", "--warmup", "5", "--steps", "2", "--device", "cpu", "--json",
+                 str(path)]) == 0
+    out = json.loads(path.read_text())
+    assert out["blood_at_t0"] == 6
+    assert ("only 6 particles lay below y_goal when the suction started: the scores are fractions of so few (one "
+            "particle is 17 %)") in " ".join(out["warnings"])
+    assert run("--policy", "fixed-middle", "--json", path) == 0
+    assert not any("lay below y_goal when the suction started" in w for w in json.loads(path.read_text())["warnings"])

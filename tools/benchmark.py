@@ -317,10 +317,13 @@ def plan_benchmark(folder: str | os.PathLike, *, suite: str, cavities: list, pol
     paths = write_cavities(folder, cavities, journal.records.values())
     plan = Plan(folder=folder, suite=suite, cavities=[c.name for c in cavities], policies=list(policies),
                 seeds=[int(s) for s in seeds], settings=dict(settings), device=device, journal=journal, paths=paths)
+    sources = {c.name: c.source for c in cavities if isinstance(c, StageCavity)}
     for name in plan.cavities:
         scene = resolve(str(paths[name]))
-        if scene.warnings:
-            plan.warnings[name] = list(scene.warnings)
+        if scene.warnings:  # a folder suite's: said of the user's stage, not of the copy it ran on
+            copy = str(paths[name])
+            plan.warnings[name] = [w.replace(copy, str(sources[name])) if name in sources else w
+                                   for w in scene.warnings]
         ok, why = ex.applicable_policies(scene, plan.policies)
         if why:
             plan.not_run[name] = why
@@ -506,7 +509,24 @@ def benchmark_summary(config: dict, records: list[dict], *, cavities: list[str],
         "outside": {"runs": len(outside), "seeds": sorted({r["seed"] for r in outside})},
         "results": scores["cavities"],
         "totals": scores["policies"],
+        "repeats_one_run": repeats_one_run(records, policies, seeds),
     }
+
+
+def repeats_one_run(records: list[dict], policies, seeds) -> list[str]:
+    """The policies whose runs at several seeds are one run repeated on every cavity: the same start, nozzle path
+    and remaining-blood curve (a seed changes only Algorithm 3's draw and what a plug-in draws from ``seeds``)."""
+    runs: dict = {}
+    for r in records:
+        if r["seed"] in set(seeds):
+            what = json.dumps([r.get("start"), r.get("nozzle_path"), r.get("remaining"), r.get("variants")])
+            runs.setdefault((cavity_name(r), r["policy"]), []).append(what)
+    out = []
+    for p in policies:
+        cells = [v for (c, q), v in runs.items() if q == p and len(v) > 1]
+        if cells and all(len(set(v)) == 1 for v in cells):
+            out.append(p)
+    return out
 
 
 # ------------------------------------------------------------------------------------------------------ report
@@ -548,13 +568,6 @@ def _settings_line(summary: dict) -> str:
 
 def _count(n: int, one: str, many: str) -> str:
     return f"{n} {one if n == 1 else many}"
-
-
-def _repeats_one_run(results: dict, cavities, policy: str) -> bool:
-    """Whether every cavity's runs of ``policy`` at several seeds have one residual (no spread at all)."""
-    cells = [results[c]["policies"][policy]["residual"] for c in cavities if policy in results[c]["policies"]]
-    cells = [cell for cell in cells if cell["n"] > 1 and cell["mean"] is not None]
-    return bool(cells) and all(cell["std"] is not None and cell["std"] <= 1e-12 for cell in cells)
 
 
 def format_report(summary: dict, *, detail: bool = True) -> str:
@@ -626,10 +639,10 @@ def format_report(summary: dict, *, detail: bool = True) -> str:
                      f"{t['cavities']}", f"{t['runs']}", f"{t['wall_time']:.1f}"])
     lines += _table(["policy", "median residual", "mean residual", "worst residual", "wins", "cavities", "runs",
                      "wall time, all runs [s]"], rows, "lrrrrrrr")
-    repeated = [p for p in scored if _repeats_one_run(results, cavities, p)]
+    repeated = [p for p in summary.get("repeats_one_run") or [] if p in scored]  # none in folders before it
     if repeated:
         lines += ["", "Every run of " + ", ".join(f"`{p}`" for p in repeated) + " came out the same at each seed, on "
-                  "every cavity (± 0.0): a seed changes only Algorithm 3's draw of start candidates (`mpc`, "
+                  "every cavity (the same start, path and curve: ± 0.0): a seed changes only Algorithm 3's draw of start candidates (`mpc`, "
                   "`mpc-global`; not with `--start-samples 0`) and what a plug-in draws from its `seeds`, and these "
                   "draw nothing from it."]
     if summary.get("setup_seconds"):  # folders from before 2026-12-18 have none recorded

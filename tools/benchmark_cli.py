@@ -189,7 +189,7 @@ def _run_in(args: argparse.Namespace, cavities: list, policies: list[str]) -> in
     if crowded := workers_note(args):
         print(f"  {crowded}")
     if unused := unused_settings_note(args, policies):
-        print(f"  {unused}")
+        print(f"  note: {unused}")
     for c, why in plan.not_run.items():
         for p, reason in why.items():
             print(f"  not run: {p} on {c} ({reason})")

@@ -70,7 +70,9 @@ def _add_run_flags(parser: argparse.ArgumentParser, scored: bool = True) -> None
     g.add_argument("--horizon", type=integer(1, MAX_STEPS), metavar="STEPS",
                    help=_help("horizon", "planning horizon h"))
     g.add_argument("--iterations", type=integer(1), metavar="N",
-                   help=_help("iterations", "most gradient iterations per control step"))
+                   help=_help("iterations", "most gradient iterations per control step; each evaluates a "
+                                       "plan and the best is kept, so 1 keeps the warm start (from rest the nozzle "
+                                       "holds still)"))
     g.add_argument("--start-samples", type=integer(0), metavar="N",
                    help=_help("start_samples", "start candidates of Algorithm 3; 0: the scene's suction point"))
     g.add_argument("--lookahead", type=integer(1, MAX_STEPS), metavar="STEPS",
@@ -248,7 +250,7 @@ def unused_settings_note(args, policies) -> str | None:
             notes.append(f"{', '.join(presets.flag(k) for k in unused)} do{'es' if len(unused) == 1 else ''} not "
                          f"change {spec}: its constructor names {names}, so it is not handed "
                          f"{'it' if len(unused) == 1 else 'them'}")
-    return "note: " + "; ".join(notes) if notes else None
+    return "; ".join(notes) if notes else None
 
 
 def workers_note(args) -> str | None:
@@ -648,7 +650,7 @@ def _twin_in(args: argparse.Namespace) -> int:
     if note:
         print(f"  {note}")
     if unused := unused_settings_note(args, [args.policy]):
-        print(f"  {unused}")
+        print(f"  note: {unused}")
     if twin.metered_suction:
         print("  run identify: the suction is metered (the truth's lifted volume enters the bleed rate's balance)"
               + ("" if "identify" in modes else "; no identify run is asked for, so it changes nothing"))

@@ -116,7 +116,9 @@ def register(subparsers) -> None:
     g.add_argument("--horizon", type=integer(1, MAX_STEPS), metavar="STEPS",
                    help=_preset_help("horizon", "planning horizon h, in steps"))
     g.add_argument("--iterations", type=integer(1), metavar="N",
-                   help=_preset_help("iterations", "most gradient iterations per control step"))
+                   help=_preset_help("iterations", "most gradient iterations per control step; each evaluates a "
+                                       "plan and the best is kept, so 1 keeps the warm start (from rest the nozzle "
+                                       "holds still)"))
     g.add_argument("--start-samples", type=integer(0), metavar="N",
                    help=_preset_help("start_samples", "start candidates of Algorithm 3; 0: start at the scene's "
                                      "suction point"))
@@ -423,8 +425,14 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     from .experiment_cli import unused_settings_note
 
     if unused := unused_settings_note(args, [args.policy]):
-        print(f"  {unused}")
+        print(f"  note: {unused}")
         warnings.append(unused)
+    if args.policy == "mpc" and settings["iterations"] == 1:
+        still = ("--iterations 1: Algorithm 2 keeps the best plan it evaluated, and one iteration evaluates only its "
+                 "warm start (the last plan shifted; from rest, holding still), so the nozzle never moves: give at "
+                 "least 2")
+        print(f"  note: {still}")
+        warnings.append(still)
     for warning in scene.warnings:  # composition problems let through by --allow-composition-errors
         print(f"  warning: {warning}")
         warnings.append(warning)
@@ -644,8 +652,14 @@ UNDEFINED_WITHOUT_BLOOD = ("residual", "tau50", "tau90", "tau60")
 """The metrics a run's JSON leaves null when no blood lay below y_goal at t0 (they are relative to it)."""
 
 
+FEW_AT_T0 = 20
+"""Fewer particles below y_goal at t0 than this, and a run warns that its scores are fractions of very few."""
+
+
 def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, blood, interruption=None) -> dict:
     """The JSON summary (module docstring); ``results`` may be empty or end in an interrupted episode."""
+    import numpy as np
+
     from hemosuction.mpc import average_variants
     from hemosuction.mpc.episode import START_MOVED_WARNING
     from hemosuction.scenes.geometry import vec_text
@@ -688,15 +702,23 @@ def _summary(args, settings, scene, device, sim, model, mpc, results, warnings, 
             warnings.append(f"{tag}{r.neighbor_overflow} neighbours were dropped from full rows (raise "
                             "SimParams.max_neighbors)")
         if getattr(r, "start_moved", 0.0) > START_MOVED_WARNING:
-            warnings.append(f"{tag}the policy's start {vec_text(r.start_asked)} cm lies {r.start_moved:.1f} cm from "
-                            f"the tool box and was put into it, at {vec_text(r.start)} cm: is the policy's reset in "
-                            "cm, in the scene's frame (y up)?")
+            asked = np.asarray(r.start_asked, float)
+            outside = bool((asked < scene.tool_min - 1e-6).any() or (asked > scene.tool_max + 1e-6).any())
+            where = ("lies outside the tool box" if outside else "lies in the tool box but under the tissue's top "
+                     "(the tip rides on the tissue)")
+            warnings.append(f"{tag}the policy's start {vec_text(asked)} cm {where} and was moved {r.start_moved:.1f} cm, "
+                            f"to {vec_text(r.start)} cm" + (": is the policy's reset in cm, in the scene's frame (y "
+                                                            "up)?" if outside else ""))
         if getattr(r, "steps_in_tissue", 0):
             warnings.append(f"{tag}the nozzle tip was inside the tissue at {r.steps_in_tissue} of "
                             f"{len(r.nozzle_path)} steps, up to {r.deepest_in_tissue:.2f} cm deep: where the tissue "
                             "reaches above the tool box's top (hemosuction:toolMax) the tip is held at that top, "
                             f"inside it; raise toolMax's height (by at least {r.deepest_in_tissue:.2f} cm there) or "
                             "mark that tissue as an \"obstacle\" to keep the nozzle out")
+        if 0 < r.blood_at_t0 < FEW_AT_T0:
+            warnings.append(f"{tag}only {r.blood_at_t0} particle{'s' if r.blood_at_t0 > 1 else ''} lay below y_goal "
+                            f"when the suction started: the scores are fractions of so few (one particle is "
+                            f"{100 / r.blood_at_t0:.0f} %), and a tau is reached as soon as those are gone")
         if r.metrics.residual > 1.0:
             left = int(round(r.remaining[-1] * r.blood_at_t0))
             warnings.append(f"{tag}residual above 100 %: {left} particles lie below y_goal at the end against "
