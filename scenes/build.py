@@ -359,6 +359,50 @@ def units_warning(vertices: np.ndarray, d: SceneDescription) -> str | None:
             "stage's units (metersPerUnit 0.01: cm, 0.001: mm, 1: m)")
 
 
+CAMERA_POOL_SHARE = 0.02
+"""Less of a stage camera's image than this on the pool (``pool_share``), and the load warns: an endoscope that
+sees the cavity as a few pixels (a camera placed in cm in a stage in m) gives nothing to correct from."""
+
+
+def _clip(polygon: list, inside, crossing) -> list:
+    """Sutherland–Hodgman: the part of a convex ``polygon`` (points) where ``inside(p)``; ``crossing(a, b)`` is where
+    the edge a–b crosses the boundary."""
+    out = []
+    for a, b in zip(polygon, polygon[1:] + polygon[:1]):
+        if inside(a):
+            out.append(a)
+        if inside(a) != inside(b):
+            out.append(crossing(a, b))
+    return out
+
+
+def pool_share(camera, tool_min, tool_max) -> float:
+    """The share of ``camera``'s image that the pool covers: the tool box's x–z rectangle at its lowest height,
+    its part in front of the camera projected, clipped to the image."""
+    low, high = np.asarray(tool_min, float), np.asarray(tool_max, float)
+    corners = np.array([[low[0], low[1], low[2]], [high[0], low[1], low[2]], [high[0], low[1], high[2]],
+                        [low[0], low[1], high[2]]])
+    near = 1e-3  # [cm] in front of the camera's centre
+    local = list((corners - camera.pose[:3, 3]) @ camera.pose[:3, :3])  # camera axes: +z forward
+
+    def at_depth(a, b, axis=2, bound=near):
+        return a + (bound - a[axis]) / (b[axis] - a[axis]) * (b - a)
+
+    polygon = _clip(local, lambda p: p[2] >= near, at_depth)
+    polygon = [np.array([camera.fx * p[0] / p[2] + camera.cx, camera.fy * p[1] / p[2] + camera.cy]) for p in polygon]
+    w, h = float(camera.width), float(camera.height)
+    for axis, bound, below in ((0, -0.5, False), (0, w - 0.5, True), (1, -0.5, False), (1, h - 0.5, True)):
+        if not polygon:
+            return 0.0
+        polygon = _clip(polygon, (lambda p, a=axis, b=bound, k=below: p[a] <= b if k else p[a] >= b),
+                        lambda a, b, ax=axis, bd=bound: at_depth(a, b, ax, bd))
+    if len(polygon) < 3:
+        return 0.0
+    xy = np.array(polygon)
+    area = 0.5 * abs(float(np.dot(xy[:, 0], np.roll(xy[:, 1], -1)) - np.dot(xy[:, 1], np.roll(xy[:, 0], -1))))
+    return area / (w * h)
+
+
 def placement_warnings(scene: Scene, d: SceneDescription) -> list[str]:
     """What loads but will not do what it says: a nozzle's start outside the tool box (a policy starting there
     starts at its projection into the box), and a landmark point over tissue as high as its rim (no blood can pool
@@ -510,6 +554,14 @@ def _build_scene(description: SceneDescription) -> Scene:
         except ValueError as exc:
             attribute = "hemosuction:camera:resolution" if "resolution" in str(exc) else "xformOpOrder"
             raise scene_error(file, d.camera.prim_path, attribute, str(exc)) from None
+        share = pool_share(scene.camera, scene.tool_min, scene.tool_max)
+        if share < CAMERA_POOL_SHARE:
+            distance = float(np.linalg.norm(scene.camera.pose[:3, 3] - 0.5 * (scene.tool_min + scene.tool_max)))
+            scene.warnings.append(
+                f"{file}: <{d.camera.prim_path}> xformOpOrder: the camera sees the pool (the nozzle's box at its lowest "
+                f"height) in {share:.2%} of its {scene.camera.width} x {scene.camera.height} image, from "
+                f"{distance:.4g} cm away: too little to correct the blood from or to render it; is it placed in the "
+                f"stage's units (metersPerUnit {float(d.source_meters_per_unit):g})?")
     if scene.landmarks.fixed_emission is None:
         point = np.array(d.emitter.position, dtype=float)
         point[1] = tool_min[1]

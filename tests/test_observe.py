@@ -358,17 +358,21 @@ def cv2_resize(image, size):
 
 def test_an_empty_frame_at_t0_leaves_the_score_undefined_and_is_outvoted(render, tmp_path, capsys):
     """A t0 frame that shows no blood (a bad frame): the fraction left is not defined, so the controller's own count
-    scores the run, saying why; the frames after it disagree with it three times in a row and are taken."""
+    would score the run, saying why; corrected toward that frame it has none at t0 either, so the run is not scored
+    (exit 1). The frames after it disagree with it three times in a row and are taken."""
     bad = tmp_path / "bad0"
     shutil.copytree(render, bad)
     shutil.copy(bad / "empty.png", bad / "frames" / "frame_00040.png")
     out = tmp_path / "bad0.json"
-    assert main(["run", "--observe", str(bad), "--correct-every", "5", "--json", str(out), *TINY]) == 0
+    assert main(["run", "--observe", str(bad), "--correct-every", "5", "--json", str(out), *TINY]) == 1
     printed = capsys.readouterr().out
     assert "the frame at t0 shows no blood" in printed
     assert "warning: scored by the controller's own corrected simulation, not by the frames" in printed
     info = json.loads(out.read_text())
     assert info["scored"] == "controller" and "no blood" in info["scored_note"]
+    # corrected toward that frame, the controller's own simulation holds none at t0 either: not scored (it read as
+    # residual 0.0 %, tau50 0, a perfect score)
+    assert info["blood_at_t0"] == 0 and info["residual"] is None and "observed: not scored" in printed
     assert any("not by the frames" in w for w in info["warnings"])
     skipped = [c["step"] for c in info["observe"]["corrections"] if "skipped" in c]
     assert skipped == [5, 10]  # the third frame in a row that disagrees with t0's is taken
@@ -526,3 +530,43 @@ def test_a_correction_interval_as_long_as_the_run_is_a_warning(render, tmp_path,
     assert "bleed rate: not updated (no two frames in a row); still the prior 1 particles/step" in printed
     # Under 10 %, the error prints with a decimal: the frames' rounding (about 0.5 %) is not "1 %", the threshold.
     assert re.search(r"image error before a correction 0\.\d% on average", printed)
+
+
+def test_frames_that_never_show_blood_leave_the_run_unscored(render, tmp_path, capsys):
+    """Every frame the empty cavity (a tester's blank frames): the correction at t0 empties the controller's
+    simulation, and with no blood at t0 anywhere the fraction left is not defined. It printed "residual 0.0 %" and
+    exited 0, a perfect score; it is now not scored (exit 1, the metrics null), as a run with no blood at t0."""
+    blank = tmp_path / "blank"
+    shutil.copytree(render, blank)
+    for frame in (blank / "frames").glob("frame_*.png"):
+        shutil.copy(blank / "empty.png", frame)
+    out = tmp_path / "blank.json"
+    assert main(["run", "--observe", str(blank), "--correct-every", "5", "--json", str(out), *TINY]) == 1
+    printed = capsys.readouterr().out
+    assert "observed: not scored: the controller's simulation, corrected toward the frame at t0, holds no blood" \
+        in printed and "residual 0.0 %" not in printed
+    info = json.loads(out.read_text())
+    assert info["blood_at_t0"] == 0 and all(info[k] is None for k in ("residual", "tau50", "tau90", "tau60"))
+
+
+def test_frames_unlike_the_controllers_picture_are_warned_of(render, tmp_path, capsys):
+    """Frames of noise (not of this cavity): most of their pixels are no colour of blood over tissue, so only a few
+    correct the simulation. The run now says the frames may not be of this scene, camera or colour model (a tester's
+    noise frames were taken without a word); the render's own frames are not warned of."""
+    import cv2
+
+    noise = tmp_path / "noise"
+    shutil.copytree(render, noise)
+    rng = np.random.default_rng(0)
+    for frame in sorted((noise / "frames").glob("frame_*.png")):
+        shape = cv2.imread(str(frame)).shape
+        cv2.imwrite(str(frame), rng.integers(0, 256, shape, dtype=np.uint8))
+    out = tmp_path / "noise.json"
+    main(["run", "--observe", str(noise), "--correct-every", "5", "--json", str(out), *TINY])
+    said = [w for w in json.loads(out.read_text())["warnings"] if "of the frames' pixels (the median of 5 frames) are "
+            "not blood over this cavity's tissue by the colour model" in w]
+    assert len(said) == 1 and "are the frames of this scene, from its camera" in said[0]
+    assert f"warning: {said[0]}" in capsys.readouterr().out
+    fine = tmp_path / "fine.json"
+    assert main(["run", "--observe", str(render), "--correct-every", "5", "--json", str(fine), *TINY]) == 0
+    assert not any("frames' pixels" in w or "frames disagree" in w for w in json.loads(fine.read_text())["warnings"])

@@ -286,3 +286,32 @@ def test_a_camera_without_the_role_is_named_in_a_warning(tmp_path, capsys):
     assert main(["scene", "validate", str(path)]) == 0
     out = capsys.readouterr().out
     assert "the default camera, 1 warning(s)" in out and "without hemosuction:role" in out
+
+
+def test_a_camera_that_sees_the_pool_as_a_few_pixels_is_warned_of(tmp_path):
+    """A tester's camera placed in cm in a stage in metres stood 5 m over the cavity and saw it in 4 of its 3 072
+    pixels; the stage validated without a word, and a render showed 0.38 ml of 13. Now the load warns, naming the
+    camera's prim, the share of its image on the pool and metersPerUnit; cameras that see the pool do not warn."""
+    from pxr import Gf, Sdf, UsdGeom
+
+    def far(stage):
+        camera = _define(stage)
+        xf = UsdGeom.Xformable(camera.GetPrim())
+        xf.AddTranslateOp().Set(Gf.Vec3d(5.0, 500.0, 4.0))
+        xf.AddRotateXOp().Set(-90.0)
+        camera.GetPrim().CreateAttribute("hemosuction:camera:resolution", Sdf.ValueTypeNames.Int2,
+                                         custom=True).Set(Gf.Vec2i(64, 48))
+
+    scene = load(_stage_with(tmp_path, far, name="far.usda"))
+    said = [w for w in scene.warnings if "the camera sees the pool" in w]
+    assert len(said) == 1 and "</Cavity/Endoscope> xformOpOrder:" in said[0]
+    assert "of its 64 x 48 image, from " in said[0] and "(metersPerUnit 0.01)?" in said[0]
+    share = float(said[0].split("in ")[1].split("%")[0]) / 100
+    assert 0.0 < share < 0.02
+
+    def close(stage):
+        xf = UsdGeom.Xformable(_define(stage).GetPrim())
+        xf.AddTranslateOp().Set(Gf.Vec3d(3.0, 3.0, 1.5))
+        xf.AddRotateXOp().Set(-90.0)
+
+    assert not any("sees the pool" in w for w in load(_stage_with(tmp_path, close, name="near.usda")).warnings)

@@ -228,7 +228,15 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
                 result = run_twin(scene, mode, settings_obj, twin, policy=args.policy, camera=camera, device=device,
                                   stop=stop, watch=watch, progress=progress)
             else:
-                result = run_observed(scene, folder.thickness, mode, settings_obj, twin, policy=args.policy,
+                unreadable = []  # each frame's share of pixels that are not blood over tissue (NaN)
+
+                def thickness(step, read=folder.thickness):
+                    seen = read(step)
+                    if seen is not None:
+                        unreadable.append(float(np.isnan(seen).mean()))
+                    return seen
+
+                result = run_observed(scene, thickness, mode, settings_obj, twin, policy=args.policy,
                                       camera=camera, device=device, stop=stop, watch=watch, progress=progress)
         except Interrupted as exc:
             interruption = {"phase": exc.phase, "steps_done": exc.steps, "signal": getattr(stop, "signal", None),
@@ -248,6 +256,21 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
                 interruption["detail"] = f"the correction at step {last['step']}: {last['skipped']}"
         summary = _summary(args, settings, scene, device, twin, mode, source, camera, result, interruption,
                            _versions(), clock, json_path)
+        unscored = result is not None and result.blood_at_t0 == 0 and result.scored_by != "frames"
+        if unscored:  # f(t) is relative to the blood at t0: its zeros would read as a perfect score
+            summary.update(dict.fromkeys(("residual", "tau50", "tau90", "tau60")))
+        share = float(np.median(unreadable)) if folder is not None and unreadable else 0.0
+        if share > UNREADABLE_SHARE:
+            warnings.append(f"{_percent(share)} of the frames' pixels (the median of {len(unreadable)} frames) are not "
+                            "blood over this cavity's tissue by the colour model, and only the others correct the "
+                            "simulation: are the frames of this scene, from its camera, and is the colour model (the "
+                            "render's, or the calibration) theirs?")
+        errors = summary["observe"]["image_error"]
+        if errors and float(np.mean(errors)) > FRAMES_UNLIKE:
+            warnings.append(f"the frames disagree with the controller's picture by {_percent(np.mean(errors))} of "
+                            "the blood they show on average, before each correction (at most "
+                            f"{_percent(FRAMES_UNLIKE)} is taken as a picture of this cavity): are they of this scene, "
+                            "from its camera, and is the calibration of this camera's empty cavity?")
         if summary["scored"] == "controller":  # from frames, but none at t0 to score against
             warnings.append(f"scored by the controller's own corrected simulation, not by the frames: "
                             f"{result.score_note}")
@@ -275,9 +298,16 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         return EXIT_INTERRUPTED
     scored = {"truth": "the truth", "frames": "the volume the frames show",
               "controller": f"the controller's corrected simulation: {result.score_note}"}[summary["scored"]]
-    print(f"{scene.name} / {args.policy} observed ({scored}): {metrics_line(summary)}")
-    if summary["scored"] == "controller" or (summary["scored"] == "frames" and result.score_note):
-        print(f"  warning: {warnings[-1]}")
+    if unscored:
+        why = ("the controller's simulation, corrected toward the frame at t0, holds no blood below y_goal at t0"
+               + (f" ({result.score_note})" if result.score_note else ""))
+        print(f"{scene.name} / {args.policy} observed: not scored: {why}; the residual and tau's are relative to "
+              "the blood at t0 (the JSON's are null)")
+    else:
+        print(f"{scene.name} / {args.policy} observed ({scored}): {metrics_line(summary)}")
+    for w in warnings:
+        if w.startswith(("scored by the controller's", "the score:", "the frames disagree")) or "of the frames' pixels" in w:
+            print(f"  warning: {w}")
     from hemosuction.mpc.twin import AGREEMENT
 
     obs = summary["observe"]
@@ -305,7 +335,15 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         elif estimates:
             print(f"  {label}: not updated (no two frames in a row); still the prior {estimates[0]:.{digits}g} {unit}")
     print(f"  wrote {files}   ({summary['wall_time']['total']:.1f} s)")
-    return 0
+    return 1 if unscored else 0
+
+
+UNREADABLE_SHARE = 0.5
+"""More of a frame's pixels than this not readable as blood over tissue (the median over the frames), and the run
+warns that the frames may not be of this cavity, camera or colour model (a render's own: the nozzle's few pixels)."""
+FRAMES_UNLIKE = 1.0
+"""A mean image error before the corrections above this (more than the blood the frames show) and the run warns that
+the frames may not be of this cavity, camera or calibration (the twin's runs: 17–80 %)."""
 
 
 def _percent(fraction: float) -> str:
