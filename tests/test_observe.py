@@ -367,13 +367,12 @@ def test_an_empty_frame_at_t0_leaves_the_score_undefined_and_is_outvoted(render,
     assert main(["run", "--observe", str(bad), "--correct-every", "5", "--json", str(out), *TINY]) == 1
     printed = capsys.readouterr().out
     assert "the frame at t0 shows no blood" in printed
-    assert "warning: scored by the controller's own corrected simulation, not by the frames" in printed
     info = json.loads(out.read_text())
-    assert info["scored"] == "controller" and "no blood" in info["scored_note"]
+    assert info["scored"] is None and "no blood" in info["scored_note"]  # nothing scored it
     # corrected toward that frame, the controller's own simulation holds none at t0 either: not scored (it read as
     # residual 0.0 %, tau50 0, a perfect score)
     assert info["blood_at_t0"] == 0 and info["residual"] is None and "observed: not scored" in printed
-    assert any("not by the frames" in w for w in info["warnings"])
+    assert "scored by" not in printed and not any("not by the frames" in w for w in info["warnings"])
     skipped = [c["step"] for c in info["observe"]["corrections"] if "skipped" in c]
     assert skipped == [5, 10]  # the third frame in a row that disagrees with t0's is taken
 
@@ -547,6 +546,7 @@ def test_frames_that_never_show_blood_leave_the_run_unscored(render, tmp_path, c
         in printed and "residual 0.0 %" not in printed
     info = json.loads(out.read_text())
     assert info["blood_at_t0"] == 0 and all(info[k] is None for k in ("residual", "tau50", "tau90", "tau60"))
+    assert info["scored"] is None and not any(w.startswith("the frames disagree") for w in info["warnings"])
 
 
 def test_frames_unlike_the_controllers_picture_are_warned_of(render, tmp_path, capsys):
@@ -570,3 +570,43 @@ def test_frames_unlike_the_controllers_picture_are_warned_of(render, tmp_path, c
     fine = tmp_path / "fine.json"
     assert main(["run", "--observe", str(render), "--correct-every", "5", "--json", str(fine), *TINY]) == 0
     assert not any("frames' pixels" in w or "frames disagree" in w for w in json.loads(fine.read_text())["warnings"])
+
+
+def test_render_and_an_observed_run_print_the_stages_warnings(tmp_path, capsys):
+    """A stage with y_goal misspelt loads with a warning that ``hemosuction run`` prints; ``render`` and ``run
+    --observe`` said nothing of it (a tester's far camera went unsaid the same way). Both now print it."""
+    from hemosuction.scenes import author_builtin
+
+    stage = author_builtin("case1", tmp_path / "typo.usda")
+    stage.write_text(stage.read_text().replace("hemosuction:suction:yGoal", "hemosuction:suction:ygoal"))
+    said = "hemosuction:suction:ygoal: not read here, ignored (did you mean hemosuction:suction:yGoal?)"
+    assert main(["render", "--scene", str(stage), "--out", str(tmp_path / "r"), "--every", "10", "--width", "0",
+                 *TINY]) == 0
+    assert f"warning: {stage}: </Cavity/Suction> {said}" in capsys.readouterr().out
+    out = tmp_path / "t.json"
+    assert main(["run", "--scene", str(stage), "--observe", "twin", "--correct-every", "10", "--json", str(out),
+                 *TINY]) == 0
+    assert said in capsys.readouterr().out and any(said in w for w in json.loads(out.read_text())["warnings"])
+
+
+def test_a_render_observed_through_a_stage_with_another_camera_says_whose_view_it_reads(render, tmp_path, capsys):
+    """The render's frames are read with its own camera (render.json). A stage whose own camera looks otherwise was
+    observed without a word of it; the run now says the frames show the render's view."""
+    from pxr import Gf, Sdf, Usd, UsdGeom
+
+    from hemosuction.scenes import author_builtin
+
+    stage = author_builtin("case1", tmp_path / "higher.usda")  # case1's solid, and a camera of its own, higher up
+    usd = Usd.Stage.Open(str(stage))
+    camera = UsdGeom.Camera.Define(usd, "/Cavity/Endoscope")
+    camera.GetPrim().CreateAttribute("hemosuction:role", Sdf.ValueTypeNames.String, custom=True).Set("camera")
+    xf = UsdGeom.Xformable(camera.GetPrim())
+    xf.AddTranslateOp().Set(Gf.Vec3d(5.0, 30.0, 4.1))
+    xf.AddRotateXOp().Set(-90.0)
+    usd.GetRootLayer().Save()
+    out = tmp_path / "o.json"
+    main(["run", "--scene", str(stage), "--observe", str(render), "--correct-every", "5", "--json", str(out), *TINY])
+    said = "its frames are read with the render's camera (render.json), not the stage's own"
+    assert said in capsys.readouterr().out and any(said in w for w in json.loads(out.read_text())["warnings"])
+    main(["run", "--observe", str(render), "--correct-every", "5", "--json", str(out), *TINY])  # case1: no camera
+    assert not any(said in w for w in json.loads(out.read_text())["warnings"])

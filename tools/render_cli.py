@@ -203,6 +203,8 @@ def _execute(args, settings: dict, scene, camera, folder: Path, device, stop, cl
     note = presets.describe_differences(settings, mpc=args.policy in ("mpc", "mpc-global"))
     if note:
         print(f"  {note}")
+    for warning in scene.warnings:  # the stage's own (an attribute not read, a camera that sees the pool as dots)
+        print(f"  warning: {warning}")
     if args.every > total:
         print(f"  note: --every {args.every} is longer than the episode ({total} steps): only the first and last "
               "steps are rendered")

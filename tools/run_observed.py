@@ -92,7 +92,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     mode = "identify" if args.identify else "masks"
     camera = scene_camera(scene)
     folder = None
-    warnings = []
+    warnings = list(scene.warnings)  # the stage's own (an attribute not read, a camera that sees the pool as dots)
     if args.correct_every >= settings["steps"]:
         warnings.append(f"--correct-every {args.correct_every} >= --steps {settings['steps']}: only the frame at t0 "
                         "corrects the controller's simulation" + (", and the bleed rate is never updated (it needs two "
@@ -128,6 +128,13 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         except ValueError as exc:
             flag = "--calibration" if args.calibration is not None and "calibration" in str(exc) else "--observe"
             return _fail(f"{flag} {args.calibration if flag == '--calibration' else args.observe}: {exc}")
+        own = getattr(scene, "camera", None)
+        if folder.source == "render" and own is not None and not (
+                np.allclose(own.pose, folder.camera.pose, atol=1e-6)
+                and np.allclose([own.fx, own.fy], [folder.camera.fx, folder.camera.fy], rtol=1e-6)):
+            warnings.append(f"{args.observe}: its frames are read with the render's camera (render.json), not the "
+                            f"stage's own {scene.camera.width} x {scene.camera.height} camera, which looks otherwise: "
+                            "the frames show the render's view")
         camera = folder.camera
         warnings += found
         if folder.size_note:
@@ -266,12 +273,14 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
                             "simulation: are the frames of this scene, from its camera, and is the colour model (the "
                             "render's, or the calibration) theirs?")
         errors = summary["observe"]["image_error"]
-        if errors and float(np.mean(errors)) > FRAMES_UNLIKE:
+        if errors and not unscored and float(np.mean(errors)) > FRAMES_UNLIKE:
             warnings.append(f"the frames disagree with the controller's picture by {_percent(np.mean(errors))} of "
                             "the blood they show on average, before each correction (at most "
                             f"{_percent(FRAMES_UNLIKE)} is taken as a picture of this cavity): are they of this scene, "
                             "from its camera, and is the calibration of this camera's empty cavity?")
-        if summary["scored"] == "controller":  # from frames, but none at t0 to score against
+        if unscored:
+            summary["scored"] = None  # nothing scored it; scored_note keeps why the frames could not
+        elif summary["scored"] == "controller":  # from frames, but none at t0 to score against
             warnings.append(f"scored by the controller's own corrected simulation, not by the frames: "
                             f"{result.score_note}")
         elif summary["scored"] == "frames" and result.score_note:
@@ -296,14 +305,14 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         if summary["residual"] is not None:
             print(f"  so far: {metrics_line(summary)}", file=sys.stderr)
         return EXIT_INTERRUPTED
-    scored = {"truth": "the truth", "frames": "the volume the frames show",
-              "controller": f"the controller's corrected simulation: {result.score_note}"}[summary["scored"]]
     if unscored:
         why = ("the controller's simulation, corrected toward the frame at t0, holds no blood below y_goal at t0"
                + (f" ({result.score_note})" if result.score_note else ""))
         print(f"{scene.name} / {args.policy} observed: not scored: {why}; the residual and tau's are relative to "
               "the blood at t0 (the JSON's are null)")
     else:
+        scored = {"truth": "the truth", "frames": "the volume the frames show",
+                  "controller": f"the controller's corrected simulation: {result.score_note}"}[summary["scored"]]
         print(f"{scene.name} / {args.policy} observed ({scored}): {metrics_line(summary)}")
     for w in warnings:
         if w.startswith(("scored by the controller's", "the score:", "the frames disagree")) or "of the frames' pixels" in w:
