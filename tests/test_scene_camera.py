@@ -38,6 +38,18 @@ def _define(stage, path="/Cavity/Endoscope", role=True):
     return camera
 
 
+def _looking_down(stage, height: float, resolution: str = "hemosuction:camera:resolution"):
+    """A camera over case1's middle at ``height`` (stage units), looking straight down, 64 × 48 pixels given as the
+    attribute ``resolution`` (a misspelt name: a typo's)."""
+    from pxr import Gf, Sdf, UsdGeom
+
+    camera = _define(stage)
+    xf = UsdGeom.Xformable(camera.GetPrim())
+    xf.AddTranslateOp().Set(Gf.Vec3d(5.0, height, 4.1))
+    xf.AddRotateXOp().Set(-90.0)
+    camera.GetPrim().CreateAttribute(resolution, Sdf.ValueTypeNames.Int2, custom=True).Set(Gf.Vec2i(64, 48))
+
+
 @pytest.mark.parametrize("meters_per_unit, up_axis", [(0.01, "Y"), (1.0, "Z"), (0.001, "Z")])
 def test_a_written_camera_reads_back_in_any_units_and_up_axis(case1, tmp_path, meters_per_unit, up_axis):
     description = builtin_description("case1", with_solid=True)
@@ -260,15 +272,8 @@ def test_scene_show_names_the_camera(tmp_path, capsys):
 
 
 def test_a_misspelt_camera_attribute_is_named_in_a_warning(tmp_path):
-    from pxr import Gf, Sdf, UsdGeom
-
     def typo(stage):
-        camera = _define(stage)
-        xf = UsdGeom.Xformable(camera.GetPrim())
-        xf.AddTranslateOp().Set(Gf.Vec3d(5.0, 50.0, 4.1))
-        xf.AddRotateXOp().Set(-90.0)
-        camera.GetPrim().CreateAttribute("hemosuction:camera:resolutoin", Sdf.ValueTypeNames.Int2,
-                                         custom=True).Set(Gf.Vec2i(64, 48))
+        _looking_down(stage, 50.0, resolution="hemosuction:camera:resolutoin")
 
     scene = load(_stage_with(tmp_path, typo))
     assert any("</Cavity/Endoscope> hemosuction:camera:resolutoin: not read here, ignored (did you mean "
@@ -292,15 +297,10 @@ def test_a_camera_that_sees_the_pool_as_a_few_pixels_is_warned_of(tmp_path):
     """A tester's camera placed in cm in a stage in metres stood 5 m over the cavity and saw it in 4 of its 3 072
     pixels; the stage validated without a word, and a render showed 0.38 ml of 13. Now the load warns, naming the
     camera's prim, the share of its image on the pool and metersPerUnit; cameras that see the pool do not warn."""
-    from pxr import Gf, Sdf, UsdGeom
+    from pxr import Gf, UsdGeom
 
     def far(stage):
-        camera = _define(stage)
-        xf = UsdGeom.Xformable(camera.GetPrim())
-        xf.AddTranslateOp().Set(Gf.Vec3d(5.0, 500.0, 4.0))
-        xf.AddRotateXOp().Set(-90.0)
-        camera.GetPrim().CreateAttribute("hemosuction:camera:resolution", Sdf.ValueTypeNames.Int2,
-                                         custom=True).Set(Gf.Vec2i(64, 48))
+        _looking_down(stage, 500.0)
 
     scene = load(_stage_with(tmp_path, far, name="far.usda"))
     said = [w for w in scene.warnings if "the camera sees the pool" in w]
