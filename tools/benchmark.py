@@ -517,8 +517,9 @@ def repeats_one_run(records: list[dict], policies, seeds) -> list[str]:
     """The policies whose runs at several seeds are one run repeated on every cavity: the same start, nozzle path
     and remaining-blood curve (a seed changes only Algorithm 3's draw and what a plug-in draws from ``seeds``)."""
     runs: dict = {}
+    selected = set(seeds)
     for r in records:
-        if r["seed"] in set(seeds):
+        if r["seed"] in selected:
             what = json.dumps([r.get("start"), r.get("nozzle_path"), r.get("remaining"), r.get("variants")])
             runs.setdefault((cavity_name(r), r["policy"]), []).append(what)
     out = []

@@ -357,7 +357,8 @@ def not_ours(flag: str, folder, kind: str, marks, outputs) -> None:
     folder = Path(folder)
     if not folder.is_dir() or any((folder / m).exists() for m in marks):
         return
-    foreign = sorted(p.name for p in folder.iterdir() if not p.name.startswith(".") and p.name not in set(outputs))
+    ours = set(outputs)
+    foreign = sorted(p.name for p in folder.iterdir() if not p.name.startswith(".") and p.name not in ours)
     if foreign:
         shown = ", ".join(foreign[:3]) + (f", … ({len(foreign)} in all)" if len(foreign) > 3 else "")
         raise OutputError(f"{flag} {folder}: holds files that no {kind} wrote ({shown}); a {kind} writes its journal, "
