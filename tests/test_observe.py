@@ -133,18 +133,22 @@ def test_observing_an_interrupted_render_says_it_was(render, tmp_path, capsys):
                "wrote one" in capsys.readouterr().err
 
 
-def test_a_frame_that_does_not_come_skips_its_correction(render, tmp_path):
+def test_a_frame_that_does_not_come_skips_its_correction(render, tmp_path, capsys):
     sparse = tmp_path / "sparse"
     shutil.copytree(render, sparse)
     for step in (45, 55):  # control steps 5 and 15
         (sparse / "frames" / f"frame_{step:05d}.png").unlink()
     out = tmp_path / "sparse.json"
+    # A render is finished: the timeout is not waited out for its missing frames (it was, 300 s each), and said.
     assert main(["run", "--observe", str(sparse), "--correct-every", "5", "--identify", "--json", str(out),
-                 *TINY]) == 0
+                 "--observe-timeout", "300", *TINY]) == 0
+    printed = capsys.readouterr()
+    assert "is a finished render (its render.json is written last)" in printed.out
+    assert "waiting up to" not in printed.err and "has no frame at 2 of the 5 steps the run reads" in printed.out
     obs = json.loads(out.read_text())["observe"]
     skipped = {c["step"]: c["skipped"] for c in obs["corrections"] if "skipped" in c}
     assert list(skipped) == [5, 15] and len(obs["corrections"]) == 4
-    assert skipped[5].startswith("frame_00045.png is not there")  # the file, and why
+    assert skipped[5].startswith(f"{sparse / 'frames' / 'frame_00045.png'} is not there")  # the file, and why
     # The bleed rate is updated only across two frames in a row: after 10 (5 missing) none.
     assert len(obs["rate_estimates"]) == 1
 
@@ -162,8 +166,8 @@ def test_a_frame_of_another_size_or_unreadable_mid_run_skips_its_correction(rend
     assert main(["run", "--observe", str(odd), "--correct-every", "5", "--json", str(out), *TINY]) == 0
     skipped = {c["step"]: c["skipped"] for c in json.loads(out.read_text())["observe"]["corrections"]
                if "skipped" in c}
-    assert skipped[10].startswith("frame_00050.png: 80 x 40 pixels, the camera's are")
-    assert skipped[15].startswith("frame_00055.png cannot be read as an image")
+    assert skipped[10].startswith(f"{odd / 'frames' / 'frame_00050.png'}: 80 x 40 pixels, the camera's are")
+    assert skipped[15].startswith(f"{odd / 'frames' / 'frame_00055.png'} cannot be read as an image")
 
 
 def test_a_wait_for_a_frame_cut_by_ctrl_c_is_recorded_as_stopped(render):
@@ -213,13 +217,26 @@ def test_ctrl_c_while_t0s_frame_is_awaited_ends_the_run_before_its_control_steps
     assert caught.value.detail == "the correction at t0: stopped while waiting for the frame"
 
 
-def test_a_late_frame_is_waited_for(render, tmp_path):
+def test_a_late_frame_is_waited_for_in_a_live_folder_not_in_a_finished_render(render, tmp_path, monkeypatch):
+    """A live grabber's folder (no render.json) is waited on for a frame that comes late; a render's folder is
+    finished (render.json is written last), so a timeout given for it is not waited out for a frame it lacks, and
+    the folder says so (it waited the whole timeout for each missing frame)."""
+    from types import SimpleNamespace
+
+    from hemosuction.tools import bloodvolume as B
+
+    # The wait is under test, not the colour model: the tiny render's frames are too few pixels to calibrate on.
+    monkeypatch.setattr(B, "depth_map", lambda bgr, calibration: np.zeros(bgr.shape[:2]))
+    calibration = SimpleNamespace(image_shape=None)
     live = tmp_path / "live"
-    shutil.copytree(render, live)
-    late = live / "frames" / "frame_00045.png"
+    shutil.copytree(render / "frames", live)
+    late = live / "frame_00045.png"
     held = late.read_bytes()
     late.unlink()
-    folder = FrameFolder(live, timeout=30.0)
+    waits = []
+    folder = FrameFolder(live, camera=FrameFolder(render).camera, calibration=calibration, timeout=30.0,
+                         on_wait=waits.append)
+    assert folder.timeout == 30.0 and folder.timeout_note == ""
 
     def write_later():
         time.sleep(0.5)
@@ -231,6 +248,16 @@ def test_a_late_frame_is_waited_for(render, tmp_path):
         assert folder.thickness(45) is not None
     finally:
         writer.join()
+    assert waits == [late]
+    finished = tmp_path / "finished"
+    shutil.copytree(render, finished)
+    (finished / "frames" / "frame_00045.png").unlink()
+    waits.clear()
+    folder = FrameFolder(finished, timeout=30.0, on_wait=waits.append)
+    assert folder.timeout == 0.0 and "is a finished render" in folder.timeout_note
+    with pytest.raises(FrameSkipped, match=r"frame_00045.png is not there$"):  # no "(after 30 s)"
+        folder.thickness(45)
+    assert waits == []
 
 
 @pytest.mark.parametrize("flags, message", [
@@ -257,7 +284,8 @@ def test_a_folder_of_frames_without_a_render_needs_a_calibration(tmp_path, capsy
 
 def test_a_file_or_an_empty_folder_without_a_wait_is_refused(render, tmp_path, capsys, monkeypatch):
     """``--observe`` naming a file says it is one; an empty folder with no timeout (nothing can come) is refused
-    before any run, naming it; with a timeout it is a live grabber's folder and is taken."""
+    before any run, naming it, and so is a render's with none, with or without a timeout (the render is finished);
+    with a timeout a folder without render.json is a live grabber's and is taken."""
     monkeypatch.chdir(tmp_path)
     (tmp_path / "scene.usda").write_text("#usda 1.0\n")
     assert main(["run", "--observe", "scene.usda", *TINY]) == 2
@@ -268,15 +296,28 @@ def test_a_file_or_an_empty_folder_without_a_wait_is_refused(render, tmp_path, c
     shutil.copy(render / "empty.png", empty / "empty.png")
     assert main(["run", "--observe", str(empty), *TINY]) == 2
     err = capsys.readouterr().err
-    assert "holds no frames (frame_SSSSS.png)" in err and "--observe-timeout" in err
+    assert "holds no frames (frame_SSSSS.png); the render is finished (its render.json is written last)" in err
+    assert "give a timeout" not in err  # a timeout would bring no frame to a finished render
     (empty / "frames").mkdir()
     (empty / "frames" / "frame_00040.jpg").write_bytes(b"")  # frames of another format are named as what they are
     assert main(["run", "--observe", str(empty), *TINY]) == 2
     assert "holds no frames (frame_SSSSS.png) but 1 other image(s) (frame_00040.jpg, …): frames are read as PNG" \
         in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
-    # With a wait (a live grabber's folder) the run goes on, and says that the JPEGs will not be read.
-    assert main(["run", "--observe", str(empty), "--observe-timeout", "0.01", *TINY]) == 0
+    # A render's folder is finished (render.json is written last): a wait would not bring a frame, so it is refused.
+    assert main(["run", "--observe", str(empty), "--observe-timeout", "0.01", *TINY]) == 2
+    assert "frames are read as PNG only; the render is finished (its render.json is written last), so none will " \
+        "come" in capsys.readouterr().err
+    # With a wait, a live grabber's folder (no render.json) goes on, and says that the JPEGs will not be read.
+    from hemosuction.tools.bloodvolume import Calibration
+
+    live = tmp_path / "live"
+    live.mkdir()
+    (live / "frame_00040.jpg").write_bytes(b"")
+    Calibration(pixel_area=0.16, background=[150.0, 170.0, 200.0], attenuation=[0.5, 1.0, 2.0]).save(
+        tmp_path / "cal.json")
+    assert main(["run", "--observe", str(live), "--calibration", str(tmp_path / "cal.json"), "--observe-timeout",
+                 "0.01", *TINY]) == 0
     assert "holds no frame_SSSSS.png yet but 1 other image(s) (frame_00040.jpg, …)" in capsys.readouterr().out
 
 
@@ -515,7 +556,7 @@ def test_frames_the_run_will_lack_and_a_held_score_are_said(render, tmp_path, ca
         in printed
     assert "the fraction left at the end is held from the frame of control step 15" in printed
     info = json.loads(out.read_text())
-    assert info["observe"]["corrections"][-1] == {"step": 20, "skipped": "frame_00060.png is not there",
+    assert info["observe"]["corrections"][-1] == {"step": 20, "skipped": f"{short / 'frames' / 'frame_00060.png'} is not there",
                                                   "scores_only": True, "frame": "frame_00060.png"}
 
 

@@ -400,6 +400,11 @@ def test_summary_reports_the_gap_closed():
     # ± is the population's std, and the legend says so (the table's and the benchmark's are the sample's)
     assert s["oracle"]["residual"]["std"] == pytest.approx(0.4)  # residuals 0.1, 0.9: ddof 0
     assert "of the population (ddof 0" in tw.format_twin(s, "t")
+    # An oracle's image error is the frame's 8-bit rounding, under 1 %: it is shown, not rounded to "0 %".
+    small = [dict(r, image_error=[0.0047]) if r["mode"] == "oracle" else r for r in one]
+    rows = {line.split(" | ")[0]: line for line in tw.format_twin(tw.summarise(small, ["oracle", "open"]), "t")
+            .splitlines() if line.startswith("| (")}
+    assert "| 0.5 % |" in rows["| (a) oracle: the true state"] and "| 10 % |" in rows["| (b) no correction"]
 
 
 def test_a_paired_summary_judges_the_gap_by_the_seeds_own_differences():

@@ -63,6 +63,8 @@ class FrameFolder:
         self.on_wait = on_wait
         self.size_note = ""
         """Where the frames are of another size than the scene's camera states: what was done about it."""
+        self.timeout_note = ""
+        """Where a timeout was given for a finished render's folder, which is not waited on: said so."""
         info_path = self.folder / "render.json"
         self.render = None
         if info_path.is_file():
@@ -85,6 +87,11 @@ class FrameFolder:
             self.render = info
             self.frames = self.folder / "frames"
             self.source = "render"
+            if self.timeout > 0:  # render.json is written last: no frame will come after it
+                self.timeout_note = (f"{self.folder} is a finished render (its render.json is written last): every "
+                                     f"frame it will have is there, so the run does not wait {self.timeout:g} s "
+                                     "(--observe-timeout) for one it lacks")
+                self.timeout = 0.0
         else:
             if calibration is None:
                 raise ValueError(f"{self.folder}: holds no render.json, so its frames need a calibration "
@@ -140,13 +147,15 @@ class FrameFolder:
             raise ValueError(f"{self.frames}: holds no frames: the render was interrupted (in "
                              f"{INTERRUPTED_IN.get(cut.get('interrupted_in'), '?')}, after {cut.get('steps_done')} "
                              "steps; render.json) before it wrote one")
-        if not present and not others and not waits:
+        if not present and not others and (self.render is not None or not waits):
             images = self.other_images()
-            raise ValueError(f"{self.frames}: holds no frames (frame_SSSSS.png)"
-                             + (f" but {len(images)} other image(s) ({images[0]}, …): frames are read as PNG only"
-                                if images else "")
-                             + ", and a run that does not wait for them (--observe-timeout 0) would observe nothing; "
-                             "give a timeout for a live grabber")
+            text = f"{self.frames}: holds no frames (frame_SSSSS.png)" + (
+                f" but {len(images)} other image(s) ({images[0]}, …): frames are read as PNG only" if images else "")
+            if self.render is not None:  # no grabber adds to a finished render's folder, whatever the wait
+                raise ValueError(text + "; the render is finished (its render.json is written last), so none will "
+                                 "come")
+            raise ValueError(text + ", and a run that does not wait for them (--observe-timeout 0) would observe "
+                             "nothing; give a timeout for a live grabber")
         if not present and others:
             raise ValueError(f"{self.frames}: its frames ({others[0]}, …) are not named frame_SSSSS.png with SSSSS the "
                              "simulation step in five digits")
@@ -233,9 +242,9 @@ class FrameFolder:
             if self.stop is not None and self.stop():
                 return None
             what = "cannot be read as an image" if path.is_file() else "is not there"
-            raise FrameSkipped(f"{path.name} {what}" + (f" (after {self.timeout:g} s)" if self.timeout > 0 else ""))
+            raise FrameSkipped(f"{path} {what}" + (f" (after {self.timeout:g} s)" if self.timeout > 0 else ""))
         if rgb.shape[:2] != (self.camera.height, self.camera.width):
-            raise FrameSkipped(f"{path.name}: {rgb.shape[1]} x {rgb.shape[0]} pixels, the camera's are "
+            raise FrameSkipped(f"{path}: {rgb.shape[1]} x {rgb.shape[0]} pixels, the camera's are "
                                f"{self.camera.width} x {self.camera.height}")
         if self.render is None:
             from .bloodvolume import depth_map

@@ -159,7 +159,7 @@ def register(subparsers) -> None:
                         "reads a frame's blood thickness")
     g.add_argument("--observe-timeout", type=float, default=0.0, metavar="S",
                    help="with --observe DIR: seconds to wait for a frame not yet written (a live camera; default 0: "
-                        "a missing frame skips that correction)")
+                        "a missing frame skips that correction; a render's folder is finished and not waited on)")
     g = parser.add_argument_group("outputs (written to a temporary name, renamed when complete)")
     g.add_argument("--rrd", type=path, metavar="PATH", help="save a rerun recording (open it with: rerun PATH; check it "
                    "without a screen: rerun rrd verify PATH)")

@@ -118,7 +118,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
                                  stop=stop, on_wait=on_wait)
             warm, k = settings["warmup"], args.correct_every
             asked = [warm + j for j in range(0, settings["steps"], k)]  # the frames the corrections read
-            folder.check_steps(asked, waits=args.observe_timeout > 0)
+            folder.check_steps(asked, waits=folder.timeout > 0)
             # The frame at t0 seeds the controller and scores the run: one of the wrong size or unreadable would
             # leave the whole run unobserved, so it is refused now, not after the warm-up.
             folder.check_frame(warm)
@@ -139,6 +139,8 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         warnings += found
         if folder.size_note:
             warnings.append(folder.size_note)
+        if folder.timeout_note:
+            warnings.append(folder.timeout_note)
         render = folder.render or {}
         if render.get("interrupted"):  # its frames end early: said, not left to the skipped corrections to tell
             from .frames import INTERRUPTED_IN
@@ -159,7 +161,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         read = asked + [warm + settings["steps"]]  # and the last step's frame, which scores the end
         lacking = sorted(set(read) - set(folder.steps()))
         every = (folder.render or {}).get("settings", {}).get("every")
-        if lacking and args.observe_timeout == 0:
+        if lacking and folder.timeout == 0:
             warnings.append(f"{args.observe} has no frame at {len(lacking)} of the {len(read)} steps the run reads "
                             f"(t0, every --correct-every {k} steps and the last: {folder.path(lacking[0]).name}"
                             + (", …" if len(lacking) > 1 else "") + "): those corrections will be skipped"

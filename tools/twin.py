@@ -166,6 +166,11 @@ def _cell(stat: dict, scale: float = 1.0, digits: int = 1) -> str:
     return text + (f" ({stat['n']}/{stat['of']})" if stat["n"] < stat["of"] else "")
 
 
+def _image_error_digits(stat: dict) -> int:
+    """Whole per cent, or one decimal under 10 %: an oracle's 8-bit rounding (0.47 %) is not "0 %"."""
+    return 1 if stat["mean"] is not None and stat["mean"] < 0.1 else 0
+
+
 LABELS = {"oracle": "(a) oracle: the true state", "open": "(b) no correction", "masks": "(c) correction from frames",
           "identify": "(d) correction + bleed rate + adhesion", "oracle-k": "(a′) the true state every K steps"}
 
@@ -221,7 +226,7 @@ def format_twin(summary: dict, title: str, *, paired: bool | None = None) -> str
             gap_text = "–"
         lines.append(f"| {LABELS.get(mode, mode)} | {_cell(s['residual'], 100.0)} | {_cell(s['tau50'], digits=0)} | "
                      f"{_cell(s['tau90'], digits=0)} | {gap_text} | "
-                     f"{_cell(s['image_error'], 100.0, 0)} % | {rate} | {adhesion} | "
+                     f"{_cell(s['image_error'], 100.0, _image_error_digits(s['image_error']))} % | {rate} | {adhesion} | "
                      f"{_cell(s['correction_share'], 100.0)} % |")
     if paired is None:
         paired = any(s.get("paired") for s in summary.values())
