@@ -111,8 +111,11 @@ def bleed_problem(scene: Scene, bleed) -> str | None:
 def _row_ages(emitter, rows: int = 4096) -> np.ndarray:
     """The distinct fractions of a step by which the bleed's rows start down the jet (``kernels.emitted_particle``:
     a row due part-way through a step starts that far down it), over its first ``rows`` rows."""
-    due = emitter.start_step + np.arange(min(rows, -(-emitter.max_particles // emitter.count_across))) * emitter.period
-    emitted_at = np.floor(due - 1e-4 * emitter.period) + 1.0  # the step whose emission covers the row
+    count, period = min(rows, -(-emitter.max_particles // emitter.count_across)), float(emitter.period)
+    if not np.isfinite(period):  # a rate so small (5e-324) that 3 / rate overflows: the first row is the only one
+        count, period = 1, 0.0
+    due = emitter.start_step + np.arange(count) * period
+    emitted_at = np.floor(due - 1e-4 * period) + 1.0  # the step whose emission covers the row
     return np.unique(np.round(np.clip(emitted_at - due, 0.0, 1.0) * 32.0) / 32.0)  # to 1/32 of a step
 
 
@@ -410,6 +413,7 @@ def placement_warnings(scene: Scene, d: SceneDescription) -> list[str]:
     lies in the tissue is not checked: landmarks are read in x–z, a policy sent there rides on the tissue's top, and
     the procedural cavities put them at the tool's lowest height, often under a slope.)"""
     out = []
+    file = d.source or "<scene built in code>"
     units = units_warning(scene.tissue_vertices, d)
     if units is not None:
         out.append(units)
@@ -418,16 +422,83 @@ def placement_warnings(scene: Scene, d: SceneDescription) -> list[str]:
         for point in np.asarray(points, dtype=float).reshape(-1, 3):
             tops = heights_below(scene.tissue_vertices, scene.tissue_triangles, point)
             if len(tops) and float(tops.max()) >= rim - RIM_TOLERANCE:
-                out.append(f"{path} {attribute}: the landmark point {vec_text(point)} cm lies over tissue as high as "
-                           f"its rim (y = {rim:.6g} cm), where no blood can pool; a policy sent there parks on the "
-                           "tissue's top")
+                out.append(f"{file}: <{path}> {attribute}: the landmark point {vec_text(point)} cm lies over tissue as "
+                           f"high as its rim (y = {rim:.6g} cm), where no blood can pool; a policy sent there parks on "
+                           "the tissue's top")
                 break
     start = np.asarray(d.suction.start, dtype=float)
     inside = np.clip(start, scene.tool_min, scene.tool_max)
     if np.any(np.abs(inside - start) > 1e-6):
-        out.append(f"{d.suction_path} xformOp (world translation): the nozzle's start {vec_text(start)} cm lies outside "
-                   f"the tool box {vec_text(scene.tool_min)} – {vec_text(scene.tool_max)} cm; a policy that starts there "
-                   "starts at its projection into the box (and onto the tissue)")
+        out.append(f"{file}: <{d.suction_path}> xformOp (world translation): the nozzle's start {vec_text(start)} cm "
+                   f"lies outside the tool box {vec_text(scene.tool_min)} – {vec_text(scene.tool_max)} cm; a policy "
+                   "that starts there starts at its projection into the box (and onto the tissue)")
+    top = np.array([inside[0], scene.tool_max[1], inside[2]])
+    if _inside_tissue(scene, top):  # the tip is held at the box's top there, inside the tissue
+        out.append(f"{file}: <{d.suction_path}> xformOp (world translation): the nozzle's start {vec_text(start)} cm "
+                   f"lies under tissue that reaches above the tool box's top (y = {scene.tool_max[1]:.6g} cm) there, "
+                   f"in {_wall_at(d, top)}: a run that starts there (--start-samples 0, or a policy that starts at "
+                   "the suction point) holds the tip inside that tissue, at the box's top; move the start over the "
+                   "cavity's floor, or raise the box's top above that tissue (hemosuction:toolMax, or yGoal)")
+    out += _goal_warnings(scene, d, file, rim)
+    out += _jet_warnings(scene, d, file)
+    return out
+
+
+HELD_INSIDE = 0.05
+"""How deep [cm] the tool box's top may lie in the tissue over the nozzle's start before the load warns."""
+
+
+def _inside_tissue(scene: Scene, point: np.ndarray) -> bool:
+    """Whether ``point`` [cm] lies deeper than :data:`HELD_INSIDE` inside the solid (by its signed distance: a ray
+    count is fooled by a line through a shared edge)."""
+    return -float(signed_distance(scene, np.asarray(point, dtype=float)[None])[0]) > HELD_INSIDE
+
+
+def _goal_warnings(scene: Scene, d: SceneDescription, file: str, rim: float) -> list[str]:
+    """A removal height taken by default (the built-ins' 9 cm, whatever the cavity's size), and one below the
+    tissue's rim (blood that pools above it, still in the cavity, is taken as removed)."""
+    out, y_goal = [], scene.suction.y_goal
+    attribute = f"{file}: <{d.suction_path}> hemosuction:suction:yGoal"
+    if not d.y_goal_authored:
+        out.append(f"{attribute}: not authored, so the removal height is the default {y_goal:g} cm (the built-ins', "
+                   f"{y_goal - rim:+.3g} cm from this tissue's rim at y = {rim:.6g} cm): blood lifted above it counts "
+                   "as removed and the nozzle's box reaches up to it; author it (in stage units, along the up axis) "
+                   "for this cavity")
+    if y_goal < rim - RIM_TOLERANCE:
+        out.append(f"{attribute}: the removal height y = {y_goal:.6g} cm lies below the tissue's rim (y = {rim:.6g} "
+                   "cm): blood that pools or splashes above it, still in the cavity, leaves the simulation as removed "
+                   "(also during the warm-up, with the suction off); put it above the rim")
+    return out
+
+
+GRAVITY = 981.0
+"""The acceleration of gravity [cm/s²] (``pbf.SimParams.gravity``'s default) by which a jet's rise is judged."""
+ROW_SPACING_MIN = 0.1
+"""The closest [cm] a row's particles may start before the load warns: the blood's rest spacing is 0.76 cm
+(``SimParams.rest_spacing``) and the authors' rows 0.5 cm apart; a row packed much closer is born compressed and
+the solver flings it apart in its first step."""
+
+
+def _jet_warnings(scene: Scene, d: SceneDescription, file: str) -> list[str]:
+    """A jet that throws its blood above the removal height (where it leaves the simulation as removed, suction or
+    not), and a row packed much closer than the blood's spacing (``ROW_SPACING_MIN``)."""
+    e, out = scene.emitter, []
+    rise = max(float(e.direction[1]) * e.speed, 0.0) ** 2 / (2.0 * GRAVITY)
+    apex = float(e.position[1]) + rise
+    if apex > scene.suction.y_goal:
+        out.append(f"{file}: <{d.emitter_path}> {JET_ATTRIBUTES}: the jet ({e.speed:.4g} cm/s, {e.direction[1]:+.2f} "
+                   f"of it upward) throws its blood up to y = {apex:.4g} cm, above the removal height y_goal = "
+                   f"{scene.suction.y_goal:.6g} cm: blood that rises above it leaves the simulation as removed, "
+                   "with the suction off too, and never pools; aim the jet into the cavity or slow it")
+    if e.count_across > 1:
+        spacing = e.width / (e.count_across - 1)
+        if spacing < ROW_SPACING_MIN:
+            units = float(d.source_meters_per_unit or 0.01)
+            out.append(f"{file}: <{d.emitter_path}> hemosuction:emitter:width: {e.width:.4g} cm across its "
+                       f"{e.count_across} particles ({spacing:.3g} cm apart, the blood's own spacing is 0.76 cm): "
+                       "the row starts packed and the solver flings it apart; the width is in the stage's units "
+                       f"(metersPerUnit {units:g}, so {e.width * 0.01 / units:.4g} is {e.width:.4g} cm; the default, "
+                       f"1 cm, is {0.01 / units:.4g} here)")
     return out
 
 

@@ -242,6 +242,8 @@ class SceneDescription:
     """Up axis of the source stage."""
     units_authored: bool = True
     """Whether the source stage authors its ``metersPerUnit`` (else USD's fallback, cm, applies)."""
+    y_goal_authored: bool = True
+    """Whether the suction prim authors ``hemosuction:suction:yGoal`` (else the default, 9 cm, applies)."""
     layers: list[str] = field(default_factory=list)
     """The layer files the stage composed, its root layer first (absolute paths)."""
     warnings: list[str] = field(default_factory=list)

@@ -779,6 +779,7 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
     cameras: list = []
     points: dict[str, list] = {role: [] for role in ("emitter", "suction", "flowEnd", "flowMiddle", "fixedEmission")}
     unassigned_cameras: list[str] = []
+    unassigned_meshes: list[str] = []  # Mesh prims without a role: they do not collide
     role_typos: list[str] = []  # "<prim> name = value" of look-alikes of hemosuction:role on prims without it
     strays: list = []  # prims without a role (and not the default prim) that carry hemosuction: attributes
     default = stage.GetDefaultPrim()
@@ -787,6 +788,8 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
         if not attr or not attr.HasAuthoredValue():
             if prim.IsA(UsdGeom.Camera):
                 unassigned_cameras.append(str(prim.GetPath()))
+            if prim.IsA(UsdGeom.Mesh):
+                unassigned_meshes.append(str(prim.GetPath()))
             typos = _near_misses(prim, ROLE_ATTR)
             for typo in typos:
                 role_typos.append(f"<{prim.GetPath()}> {typo} = {prim.GetAttribute(typo).Get()!r}")
@@ -889,6 +892,15 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
             notes.append(f'{file}: <{part.prim_path}> subdivisionScheme = "{scheme.Get()}": not applied; its points '
                          'as they stand (the control cage) are the surface that collides (author "none", or export '
                          "the subdivided mesh)")
+    if unassigned_meshes:  # a wall whose role was left out (or misspelt) would be open air without a word
+        more = f" and {len(unassigned_meshes) - 1} more" if len(unassigned_meshes) > 1 else ""
+        notes.append(f"{file}: <{unassigned_meshes[0]}>{more}: a UsdGeom.Mesh without {ROLE_ATTR}, so it takes no "
+                     'part: it is no wall and the blood passes through it (give it role "tissue" or "obstacle" to '
+                     "make it collide)")
+    if not stage.HasAuthoredMetadata("upAxis"):  # USD's fallback is Y; most CAD and Blender exports are Z up
+        notes.append(f'{file}: upAxis is not authored, so the stage is read Y up (USD\'s fallback); a cavity modelled '
+                     'Z up (as Blender and most CAD tools export) then lies on its side: author upAxis = "Z", or '
+                     '"Y" to say that it is Y up')
     if not cameras and unassigned_cameras:
         notes.append(f"{file}: <{unassigned_cameras[0]}> is a UsdGeom.Camera without {ROLE_ATTR} = \"camera\", so it "
                      "is not the scene's camera; the scene looks straight down over the domain (give the prim the "
@@ -909,6 +921,7 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
         source=file,
         source_meters_per_unit=reader.meters_per_unit,
         units_authored=bool(stage.HasAuthoredMetadata("metersPerUnit")),
+        y_goal_authored=bool(suctions[0].GetAttribute("hemosuction:suction:yGoal").HasAuthoredValue()),
         source_up_axis=reader.up_axis,
         landmark_points=landmark_points,
         emitter_path=str(emitters[0].GetPath()),

@@ -1006,7 +1006,7 @@ def test_a_nozzle_start_outside_the_tool_box_loads_with_a_warning_naming_it(case
     scene = scenes.load(path)
     np.testing.assert_allclose(scene.suction.start, [3.0, float(low[1]) - 0.8, 4.0], atol=1e-6)
     assert len(scene.warnings) == 1
-    assert scene.warnings[0].startswith("/Cavity/Suction xformOp (world translation): the nozzle's start")
+    assert scene.warnings[0].startswith(f"{path}: </Cavity/Suction> xformOp (world translation): the nozzle's start")
     assert "lies outside the tool box" in scene.warnings[0]
 
 
@@ -1052,6 +1052,67 @@ def test_a_jet_whose_new_blood_would_start_past_the_middle_of_a_wall_is_refused(
     assert "and leave through the far side of the wall </Cavity/Tissue> (tissue): move the bleed point" in message
     assert "turn the jet (hemosuction:emitter:direction) or slow it (hemosuction:emitter:speed)" in message
     assert scenes.load(edited(case1_file, tmp_path, down(1.0), name="slow.usda")).emitter.rate == 1.0
+
+
+def test_a_bleed_rate_so_small_that_its_period_overflows_loads(case1_file, tmp_path):
+    """A rate of 5e-324 particles a step (3 / rate overflows to infinity) crashed the jet check with "cannot convert
+    float NaN to integer" (a fuzzer's find); its only row is its first, at the bleed."""
+    path = edited(case1_file, tmp_path, _set(E, "hemosuction:emitter:rate", Sdf.ValueTypeNames.Double, 5e-324))
+    assert scenes.load(path).emitter.rate == 5e-324
+
+
+def _one_warning(path, *phrases) -> str:
+    """The one load warning of the stage at ``path`` that holds every phrase (a test fails on none or several)."""
+    [warning] = [w for w in scenes.load(path).warnings if all(p in w for p in phrases)]
+    return warning
+
+
+def test_what_a_new_users_stage_leaves_out_or_gets_wrong_is_warned_of(case1_file, tmp_path):
+    """Five slips of a new user's hand-written stage that loaded without a word (a trial's finds): each is named
+    at load, with the prim and attribute; case1 as shipped has none of them."""
+    assert scenes.load(case1_file).warnings == []
+    # no upAxis: a Z-up cavity read Y up lies on its side
+    path = edited(case1_file, tmp_path, lambda stage: stage.GetRootLayer().pseudoRoot.ClearInfo("upAxis"), "up.usda")
+    assert _one_warning(path, "upAxis").startswith(f"{path}: upAxis is not authored, so the stage is read Y up")
+    # a wall whose role was left out: no wall at all
+    def no_role(stage):
+        _drop_solid(stage)  # (the solid would hold the obstacle still)
+        stage.GetPrimAtPath("/Cavity/Obstacle").RemoveProperty("hemosuction:role")
+
+    path = edited(case1_file, tmp_path, no_role, "role.usda")
+    assert _one_warning(path, "without hemosuction:role") == (
+        f"{path}: </Cavity/Obstacle>: a UsdGeom.Mesh without hemosuction:role, so it takes no part: it is no wall and "
+        'the blood passes through it (give it role "tissue" or "obstacle" to make it collide)')
+    # the nozzle's start under tissue that rises above the tool box's top (the rim plateau, 3 cm, over a 2 cm box)
+    def low_box(stage):
+        stage.GetPrimAtPath(S).GetAttribute("hemosuction:toolMax").Set(Gf.Vec3f(9.5, 2.5, 7.7))
+        _move(S, (0.3, 1.0, 0.3))(stage)
+
+    path = edited(case1_file, tmp_path, low_box, "start.usda")
+    warning = _one_warning(path, "lies under tissue")
+    assert warning.startswith(f"{path}: </Cavity/Suction> xformOp (world translation): the nozzle's start (0.3, 1, "
+                              "0.3) cm lies under tissue that reaches above the tool box's top (y = 2.5 cm) there")
+    assert "holds the tip inside that tissue" in warning
+    assert not [w for w in scenes.load(edited(case1_file, tmp_path, lambda stage: stage.GetPrimAtPath(S).GetAttribute(
+        "hemosuction:toolMax").Set(Gf.Vec3f(9.5, 2.5, 7.7)), "box.usda")).warnings if "lies under tissue" in w]
+    # a removal height below the rim: blood still in the cavity leaves as removed
+    path = edited(case1_file, tmp_path, lambda stage: stage.GetPrimAtPath(S).GetAttribute(
+        "hemosuction:suction:yGoal").Set(2.5), "goal.usda")
+    assert "the removal height y = 2.5 cm lies below the tissue's rim (y = 3 cm)" in _one_warning(path, "yGoal")
+    # a jet thrown above the removal height, and a row packed 0.005 cm apart (a width meant in cm, in mm)
+    def up(stage):
+        prim = stage.GetPrimAtPath(E)
+        prim.GetAttribute("hemosuction:emitter:direction").Set(Gf.Vec3f(0.0, 1.0, 0.0))
+        prim.GetAttribute("hemosuction:emitter:speed").Set(200.0)
+        prim.GetAttribute("hemosuction:emitter:width").Set(0.01)
+
+    path = edited(case1_file, tmp_path, up, "jet.usda")
+    assert ("the jet (200 cm/s, +1.00 of it upward) throws its blood up to y = 21.39 cm, above the removal height "
+            "y_goal = 9 cm") in _one_warning(path, "throws its blood")
+    assert _one_warning(path, "hemosuction:emitter:width").endswith(
+        "0.01 cm across its 3 particles (0.005 cm apart, the blood's own spacing is 0.76 cm): the row starts packed "
+        "and the solver flings it apart; the width is in the stage's units (metersPerUnit 0.01, so 0.01 is 0.01 cm; "
+        "the default, 1 cm, is 1 here)")
 
 
 def test_a_jet_refusal_names_the_obstacle_it_would_pass_through(case1_file, tmp_path):
@@ -1159,7 +1220,7 @@ def test_a_stage_in_the_wrong_units_loads_with_a_warning_naming_metersPerUnit(ca
     path = edited(case1_file, tmp_path, lambda stage: UsdGeom.SetStageMetersPerUnit(stage, 0.001))
     scene = scenes.load(path)
     assert float(np.ptp(scene.tissue_vertices, axis=0).max()) == pytest.approx(1.0, rel=1e-4)
-    [warning] = [w for w in scene.warnings if "metersPerUnit" in w]
+    [warning] = [w for w in scene.warnings if "metersPerUnit" in w and "the tissue is" in w]
     assert warning.startswith("metersPerUnit = 0.001: the tissue is 1 cm across (10 stage units), smaller than")
     assert "check the stage's units" in warning
     # In m, 10 m across: the bleed, scaled with it, lies inside the walls; the refusal says the units are the likely
@@ -1179,14 +1240,14 @@ def test_a_stage_in_mm_declared_in_cm_is_warned_about(tmp_path):
     assert not [w for w in scenes.load(path).warnings if "metersPerUnit" in w]
     wrong = tmp_path / "cm.usda"
     wrong.write_text(path.read_text().replace("metersPerUnit = 0.001", "metersPerUnit = 0.01"))
-    [warning] = [w for w in scenes.load(wrong).warnings if "metersPerUnit" in w]
+    [warning] = [w for w in scenes.load(wrong).warnings if "metersPerUnit" in w and "the tissue is" in w]
     assert warning.startswith("metersPerUnit = 0.01: the tissue is 139 cm across (139 stage units), larger than any "
                               "cavity this simulates (2.5–60 cm")
     # In m with no metersPerUnit at all: read as cm, 0.14 cm across; the warning says it was not authored.
     path = procedural.write_cavity("bowl", 3, tmp_path / "m.usda", meters_per_unit=1.0)
     unstated = tmp_path / "unstated.usda"
     unstated.write_text("\n".join(line for line in path.read_text().splitlines() if "metersPerUnit" not in line))
-    [warning] = [w for w in scenes.load(unstated).warnings if "metersPerUnit" in w]
+    [warning] = [w for w in scenes.load(unstated).warnings if "metersPerUnit" in w and "the tissue is" in w]
     assert warning.startswith("metersPerUnit is not authored (read as cm, 0.01): the tissue is 0.139 cm across")
 
 
@@ -1224,7 +1285,8 @@ def test_a_landmark_over_tissue_as_high_as_its_rim_loads_with_a_warning(case1_fi
     named; in the pool (case1's own) it is not."""
     path = edited(case1_file, tmp_path, _move("/Cavity/Landmarks/FlowEnd1", (0.3, 1.0, 0.3)))
     warnings = scenes.load(path).warnings
-    assert len(warnings) == 1 and warnings[0].startswith("/Cavity/Landmarks/FlowEnd1 xformOp (world translation)")
+    assert len(warnings) == 1
+    assert warnings[0].startswith(f"{path}: </Cavity/Landmarks/FlowEnd1> xformOp (world translation)")
     assert "lies over tissue as high as its rim (y = 3 cm)" in warnings[0]
 
 
@@ -1246,8 +1308,13 @@ def test_a_misspelt_optional_attribute_is_named_with_the_one_meant(case1_file, t
     attribute meant (``scene validate`` and the run show it), and the default is what loads."""
     path = edited(case1_file, tmp_path, _rename(S, "hemosuction:suction:yGoal", "hemosuction:suction:ygoal"))
     scene = scenes.load(path)
-    assert scene.warnings == [f"{path}: <{S}> hemosuction:suction:ygoal: not read here, ignored (did you mean "
-                              "hemosuction:suction:yGoal?)"]
+    assert scene.warnings[0] == (f"{path}: <{S}> hemosuction:suction:ygoal: not read here, ignored (did you mean "
+                                 "hemosuction:suction:yGoal?)")
+    # and the default it took instead is said (the built-ins' 9 cm, whatever the cavity)
+    assert scene.warnings[1:] == [f"{path}: <{S}> hemosuction:suction:yGoal: not authored, so the removal height is "
+                                  "the default 9 cm (the built-ins', +6 cm from this tissue's rim at y = 3 cm): blood "
+                                  "lifted above it counts as removed and the nozzle's box reaches up to it; author it "
+                                  "(in stage units, along the up axis) for this cavity"]
     moved = edited(case1_file, tmp_path, _rename(E, "hemosuction:emitter:width", "hemosuction:toolMin"), "m.usda")
     assert any("hemosuction:toolMin: not read here, ignored (it belongs on the suction prim)" in w
                for w in scenes.load(moved).warnings)
