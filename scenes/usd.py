@@ -445,18 +445,34 @@ KNOWN_ATTRIBUTES = frozenset([ROLE_ATTR, *DOMAIN_ATTRIBUTES, *(a for names in AT
 
 
 def _closest(name: str, names: list[str], n: int = 1) -> list[str]:
-    """Those of ``names`` that look like ``name`` (compared without the shared ``hemosuction:``)."""
+    """Those of ``names`` that look like ``name`` (compared without the shared ``hemosuction:``; a namespace
+    misspelt, ``hemosuciton:emitter:speed``, is compared whole)."""
     import difflib
 
-    bare = {c.removeprefix("hemosuction:"): c for c in names}
-    return [bare[c] for c in difflib.get_close_matches(name.removeprefix("hemosuction:"), list(bare), n=n,
-                                                       cutoff=0.75)]
+    def likeness(other: str) -> float:
+        a, b = name, other
+        if a.startswith("hemosuction:") and b.startswith("hemosuction:"):
+            a, b = a.removeprefix("hemosuction:"), b.removeprefix("hemosuction:")
+        return difflib.SequenceMatcher(None, a, b).ratio()
+
+    scored = sorted(((likeness(c), c) for c in names), key=lambda sc: -sc[0])
+    return [c for score, c in scored if score >= 0.75][:n]
+
+
+def _looks_ours(name: str) -> bool:
+    """Whether an attribute's name is in the ``hemosuction:`` namespace, or in one spelt like it (a typo)."""
+    import difflib
+
+    space = name.split(":", 1)[0] if ":" in name else ""
+    return space == "hemosuction" or (bool(space) and difflib.SequenceMatcher(None, space.lower(),
+                                                                             "hemosuction").ratio() >= 0.8)
 
 
 def _near_misses(prim, name: str) -> list[str]:
-    """The prim's authored ``hemosuction:`` attributes that no role reads and that look like ``name``."""
+    """The prim's authored ``hemosuction:`` attributes (or ones whose namespace is spelt like it) that no role reads
+    and that look like ``name``."""
     authored = [a.GetName() for a in prim.GetAuthoredAttributes()
-                if a.GetName().startswith("hemosuction:") and a.GetName() not in KNOWN_ATTRIBUTES]
+                if _looks_ours(a.GetName()) and a.GetName() not in KNOWN_ATTRIBUTES]
     return _closest(name, authored, n=2)
 
 
@@ -471,7 +487,7 @@ def _unread_attribute_notes(file: str, prim, role: str | None) -> list[str]:
     notes = []
     for attr in prim.GetAuthoredAttributes():
         name = attr.GetName()
-        if not name.startswith("hemosuction:") or name in reads:
+        if not _looks_ours(name) or name in reads:
             continue
         close = _closest(name, sorted(reads))
         elsewhere = [r for r, names in ATTRIBUTES.items() if name in names]
@@ -644,7 +660,9 @@ def _open_stage(path: Path):
         except Tf.ErrorException as exc:
             trap.Clear()
             suffix = path.suffix.lower()
-            if suffix in (".usda", ".usdc") and not _holds_its_suffix(path, suffix):
+            if path.stat().st_size == 0:
+                hint = " (the file is empty: a stage holds at least its '#usda 1.0' header)"
+            elif suffix in (".usda", ".usdc") and not _holds_its_suffix(path, suffix):
                 hint = " (.usda is text and .usdc binary: does the suffix match what the file holds?)"
             elif suffix in (".usda", ".usdc"):
                 hint = ""  # a text layer with an error in it, or a damaged binary one: USD's reason says where

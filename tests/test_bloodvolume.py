@@ -179,6 +179,15 @@ def test_cli_bad_input_exits_2_with_the_message(tmp_path, capsys):
     assert _cli(["bloodvolume", "curve", str(frames), "--calib", str(tmp_path / "c.json"), "--out",
                  str(tmp_path / "curve.csv")]) == 2
     assert "different sizes" in capsys.readouterr().err
+    # a render's frames from step 0, before any blood: the curve is not normalised, and the reason points to the
+    # render's --control-only
+    rendered = tmp_path / "rendered"
+    rendered.mkdir()
+    cv2.imwrite(str(rendered / "frame_00000.png"), render(0.0, 4)[0])
+    cv2.imwrite(str(rendered / "frame_00005.png"), images[1])
+    assert _cli(["bloodvolume", "curve", str(rendered), "--calib", str(tmp_path / "c.json"), "--out",
+                 str(tmp_path / "curve.csv")]) == 2
+    assert "frame_00000.png shows no blood" in (err := capsys.readouterr().err) and "--control-only" in err
     assert _cli(["bloodvolume", "estimate", str(tmp_path / "missing.png"), "--calib", str(tmp_path / "c.json")]) == 2
     assert "missing.png" in capsys.readouterr().err
 

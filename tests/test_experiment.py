@@ -511,8 +511,14 @@ def test_an_interrupted_sweep_marks_its_heatmaps_partial(tmp_path, capsys, monke
         raise KeyboardInterrupt
 
     monkeypatch.setattr(ex, "run_journaled", after_one)
+    from hemosuction.tools import plots
+
+    titles, heatmap = [], plots.heatmap
+    monkeypatch.setattr(plots, "heatmap", lambda *a, **k: (titles.append(k["title"]), heatmap(*a, **k))[1])
     out = tmp_path / "s"
     assert experiment("sweep", "--out", out, "--points", "0,1", *TINY) == 130
+    # the images say so too: they are written under their final names
+    assert len(titles) == 3 and all(t.endswith(" (1 of 2 runs: not complete)") for t in titles), titles
     captured = capsys.readouterr()
     assert "(1 record of this command's points and seeds; 1 of its 2 runs still missing)" in captured.out
     assert (f"sweep: interrupted; 1 of this command's runs finished and kept in {out / 'sweep.jsonl'}, the heatmaps "

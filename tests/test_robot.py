@@ -187,6 +187,11 @@ def test_load_nozzle_path_from_run_json_npy_csv_and_variants(tmp_path):
     assert len(load_nozzle_path(two, "1")) == 2  # an index counts from 0
     with pytest.raises(ValueError, match=r"its variants: end 1, end 2 \(or their index, 0 to 1\)"):
         load_nozzle_path(two, "2")
+    # the recording given for the JSON beside it: said, with the JSON's name
+    (tmp_path / "run.rrd").write_bytes(b"RRF2")
+    (tmp_path / "run.json").write_text("{}")
+    with pytest.raises(ValueError, match=r"is a rerun recording; name the run's JSON \(written beside it: .*run.json\)"):
+        load_nozzle_path(tmp_path / "run.rrd")
 
 
 def test_cli_export_writes_header_and_rows_atomically(tmp_path, capsys):

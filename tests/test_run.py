@@ -763,6 +763,45 @@ def test_a_users_own_stage_is_not_replaced_by_the_runs_particles(tmp_path, monke
     assert "hemosuction scene 'case1'" in ours.read_text()
 
 
+def test_a_users_own_json_or_recording_is_not_replaced(tmp_path, monkeypatch, capsys):
+    """``--json mine.json`` and ``--rrd mine.rrd`` replaced a user's own files without a word (``--usd`` keeps
+    them): a file there is replaced only if it is a run's JSON or a rerun recording, before any simulation."""
+    _no_simulation(monkeypatch)
+    mine, text = tmp_path / "mine.json", '{"my": "notes"}'
+    mine.write_text(text)
+    assert run("--policy", "fixed-middle", "--json", mine) == 2
+    assert f"--json {mine}: exists and is not a run's JSON that hemosuction wrote (one of your own?); it is not " \
+        "replaced" in capsys.readouterr().err
+    recording = tmp_path / "mine.rrd"
+    recording.write_text("my notes\n")
+    assert run("--policy", "fixed-middle", "--rrd", recording, "--json", tmp_path / "r.json") == 2
+    assert f"--rrd {recording}: exists and is not a rerun recording (one of your own?)" in capsys.readouterr().err
+    assert mine.read_text() == text and recording.read_text() == "my notes\n"
+
+
+def test_a_killed_writers_leftover_is_removed_by_the_next_write(tmp_path):
+    """A run killed with SIGKILL leaves its temporary file (no handler runs); the next write of the same file
+    removes it when its process is gone and it has not changed for a minute, and keeps a live writer's."""
+    import os
+    import subprocess
+    import sys
+
+    from hemosuction.tools.outputs import STALE_AFTER, write_json
+
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead = int(gone.stdout)
+    old = tmp_path / f".out.json.{dead}.abc123.tmp.json"
+    fresh = tmp_path / f".out.json.{dead}.def456.tmp.json"
+    live = tmp_path / f".out.json.{os.getpid()}.ghi789.tmp.json"
+    other = tmp_path / f".other.json.{dead}.jkl012.tmp.json"
+    for leftover in (old, fresh, live, other):
+        leftover.write_text("{")
+    for leftover in (old, live, other):
+        os.utime(leftover, (0, os.path.getmtime(leftover) - 2 * STALE_AFTER))
+    write_json(tmp_path / "out.json", {"a": 1})
+    assert not old.exists() and fresh.exists() and live.exists() and other.exists()
+
+
 def test_a_plugged_in_policy_runs_from_the_command_line(tmp_path):
     """--policy module:Class runs a policy from outside the project (tests/_plugin_policy.py) end to end; its JSON
     names it, and the default JSON name has no colon."""

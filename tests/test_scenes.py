@@ -1320,6 +1320,23 @@ def test_a_misspelt_optional_attribute_is_named_with_the_one_meant(case1_file, t
                for w in scenes.load(moved).warnings)
 
 
+def test_a_misspelt_namespace_is_named_like_a_misspelt_name(case1_file, tmp_path):
+    """``hemosuciton:emitter:speed`` (the namespace misspelt) was not named: the required speed was "missing" with no
+    hint, and an optional attribute so spelt was dropped without a word. Both are named now, as a misspelt name
+    (``:rat``) was; an empty file is said to be empty."""
+    path = edited(case1_file, tmp_path, _rename(E, "hemosuction:emitter:speed", "hemosuciton:emitter:speed"))
+    with pytest.raises(scenes.SceneError, match=r"hemosuction:emitter:speed: missing \(required, of type float\); "
+                       r"the prim has hemosuciton:emitter:speed: misspelt\?"):
+        scenes.load(path)
+    path = edited(case1_file, tmp_path, _rename(S, "hemosuction:suction:strength", "Hemosuction:suction:strength"),
+                  "opt.usda")
+    assert (f"{path}: <{S}> Hemosuction:suction:strength: not read here, ignored (did you mean "
+            "hemosuction:suction:strength?)") in scenes.load(path).warnings
+    (tmp_path / "empty.usda").write_text("")
+    with pytest.raises(scenes.SceneError, match="the file is empty"):
+        scenes.load(tmp_path / "empty.usda")
+
+
 @pytest.mark.parametrize("default", [None, "/Looks"])
 def test_a_domain_box_on_a_prim_not_the_default_is_named(case1_file, tmp_path, default):
     """The domain box is read from the default prim: a stage that names none, or names another prim, had its box

@@ -997,7 +997,10 @@ def volume_curve(files, calib: Calibration) -> tuple[np.ndarray, np.ndarray]:
         volumes.append(estimate(image, calib, f.name).volume_ml)
     v = np.asarray(volumes)
     if not v[0] > 0:
-        raise ValueError(f"the first frame {files[0].name} shows no blood, so the curve cannot be normalised by it")
+        raise ValueError(f"the first frame {files[0].name} shows no blood, so the curve cannot be normalised by it"
+                         + (" (a render's frames start at step 0, before the warm-up has bled: 'hemosuction render "
+                            "--control-only' writes the control steps' frames only)"
+                            if files[0].name == "frame_00000.png" else ""))
     return v, v / v[0]
 
 

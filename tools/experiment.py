@@ -931,9 +931,12 @@ def write_sweep(out_dir: str | os.PathLike, journal: Journal, extra: dict | None
             "journal_count": len(journal), **(extra or {}),
             "points": points, "records": records}
     write_json(out / "sweep.json", data)
+    # a sweep stopped part-way redraws its maps under their final names: the title says they are not all of it
+    partial = f" ({len(records)} of {len(specs)} runs: not complete)" if specs is not None and \
+        len(records) < len(specs) else ""
     for metric, name, label in HEATMAPS:
         plots.heatmap(out / name, points, metric, label=label,
-                      title=f"MPC at {len(points)} emission points: {label}")
+                      title=f"MPC at {len(points)} emission points: {label}{partial}")
     return data
 
 

@@ -38,6 +38,31 @@ class OutputError(ValueError):
     """An output path that cannot be written; the message names the flag and the path."""
 
 
+KEEP = "it is not replaced: remove it first, or choose another name"
+"""How a refusal to replace a file that is there ends."""
+RRD_MAGIC = b"RRF"
+"""How every rerun recording file begins."""
+
+
+def _starts_with(path: Path, magic: bytes) -> bool:
+    try:
+        with open(path, "rb") as f:
+            return f.read(len(magic)) == magic
+    except OSError:
+        return False
+
+
+def _a_runs_json(path: Path) -> bool:
+    """Whether ``path`` holds the JSON of a ``hemosuction run`` (an object with the versions it ran with, ours
+    among them), which the next run may replace."""
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(data, dict) and isinstance(data.get("versions"), dict) and "hemosuction" in data["versions"] \
+        and "scene" in data
+
+
 class OutputPaths:
     """The output paths of one command, checked up front.
 
@@ -69,7 +94,7 @@ class OutputPaths:
             raise OutputError(f"{flag} {path}: the suffix picks the format: {', '.join(USD_SUFFIXES)}{why}")
         if checked.is_file():
             origin = stage_origin(checked)
-            keep = "it is not replaced: remove it first, or choose another name"
+            keep = KEEP
             if origin is None:
                 raise OutputError(f"{flag} {path}: exists and is not a stage that hemosuction wrote (one of your "
                                   f"own?); {keep}")
@@ -96,6 +121,8 @@ class OutputPaths:
         checked = self.file(flag, path)  # a folder, a device: said first
         if checked.suffix != ".rrd":
             raise OutputError(f"{flag} {path}: a rerun recording is named .rrd")
+        if checked.is_file() and not _starts_with(checked, RRD_MAGIC):
+            raise OutputError(f"{flag} {path}: exists and is not a rerun recording (one of your own?); {KEEP}")
         return checked
 
     def json_file(self, flag: str, path: str | os.PathLike) -> Path:
@@ -104,6 +131,9 @@ class OutputPaths:
         checked = self.file(flag, path)
         if checked.suffix != ".json":
             raise OutputError(f"{flag} {path}: a JSON summary is named .json")
+        if checked.is_file() and not _a_runs_json(checked):
+            raise OutputError(f"{flag} {path}: exists and is not a run's JSON that hemosuction wrote (one of your "
+                              f"own?); {KEEP}")
         return checked
 
     def file(self, flag: str, path: str | os.PathLike) -> Path:
@@ -217,11 +247,54 @@ def _why(exc: OSError, folder: Path) -> str:
     return exc.strerror or str(exc)
 
 
+STALE_AFTER = 60.0
+"""Seconds since a leftover temporary file was last written before ``temporary_path`` may remove it."""
+
+
+def _alive(pid: int) -> bool:
+    """Whether a process ``pid`` runs on this machine (one we may not signal counts as running)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return True
+    return True
+
+
+def remove_leftovers(path: str | os.PathLike) -> list[Path]:
+    """Remove the temporary files of ``path`` (``temporary_path``'s names) that a process killed while writing left
+    behind (``kill -9``, a power cut: no handler runs): those of a process no longer running here, untouched for
+    :data:`STALE_AFTER` s (a file written from another machine of a cluster, into a shared folder, keeps changing).
+    Returns what was removed."""
+    import time
+
+    final, removed = Path(path), []
+    prefix, suffix = f".{final.name}.", f".tmp{final.suffix}"
+    try:
+        names = [n for n in os.listdir(final.parent) if n.startswith(prefix) and n.endswith(suffix)]
+    except OSError:
+        return removed
+    for name in names:
+        pid = name[len(prefix):].split(".", 1)[0]
+        leftover = final.parent / name
+        try:
+            if not pid.isdigit() or _alive(int(pid)) or time.time() - leftover.stat().st_mtime < STALE_AFTER:
+                continue
+            leftover.unlink()
+        except OSError:
+            continue
+        removed.append(leftover)
+    return removed
+
+
 def temporary_path(path: str | os.PathLike) -> Path:
     """A fresh temporary file in ``path``'s folder (created, with the parents), keeping ``path``'s suffix so that
-    format-by-suffix writers (USD) pick the right format. The caller moves it into place or removes it."""
+    format-by-suffix writers (USD) pick the right format. The caller moves it into place or removes it. The
+    leftovers of a writer killed before it could remove its own go first (``remove_leftovers``)."""
     final = Path(path)
     final.parent.mkdir(parents=True, exist_ok=True)
+    remove_leftovers(final)
     fd, name = tempfile.mkstemp(dir=final.parent, prefix=f".{final.name}.{os.getpid()}.", suffix=f".tmp{final.suffix}")
     os.close(fd)
     umask = os.umask(0)

@@ -256,6 +256,10 @@ def load_nozzle_path(path, variant: str | None = None, name: str = "run") -> np.
     if not path.is_file():
         raise ValueError(f"{where}: no such file")
     suffix = path.suffix.lower()
+    if suffix == ".rrd":  # the recording was given for the run's JSON beside it
+        beside = path.with_suffix(".json")
+        raise ValueError(f"{where}: is a rerun recording; name the run's JSON" + (
+            f" (written beside it: {beside})" if beside.is_file() else "") + ", or a .npy / .csv file of the path")
     if suffix in (".npy", ".csv") and variant is not None:
         raise ValueError(f"{where}: --variant picks one of a run's JSON variants; a {suffix} file holds one path")
     if suffix == ".npy":
