@@ -271,12 +271,13 @@ def test_failed_run_leaves_no_partial_output(tmp_path, monkeypatch):
         return real(self, policy, observer=boom, **kwargs)
 
     monkeypatch.setattr(Episode, "run_policy", failing)
-    (tmp_path / "s.json").write_text("old\n")
+    old = '{"scene": {"name": "case1"}, "versions": {"hemosuction": "0.1.0"}}\n'  # an earlier run's
+    (tmp_path / "s.json").write_text(old)
     with pytest.raises(RuntimeError, match="simulated failure"):
         run("--policy", "fixed-middle", "--rrd", tmp_path / "r.rrd", "--usd", tmp_path / "p.usda",
             "--json", tmp_path / "s.json")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.json"]
-    assert (tmp_path / "s.json").read_text() == "old\n"
+    assert (tmp_path / "s.json").read_text() == old
 
 
 def test_quick_preset_prints_what_differs(tmp_path, capsys):

@@ -121,8 +121,6 @@ class OutputPaths:
         checked = self.file(flag, path)  # a folder, a device: said first
         if checked.suffix != ".rrd":
             raise OutputError(f"{flag} {path}: a rerun recording is named .rrd")
-        if checked.is_file() and not _starts_with(checked, RRD_MAGIC):
-            raise OutputError(f"{flag} {path}: exists and is not a rerun recording (one of your own?); {KEEP}")
         return checked
 
     def json_file(self, flag: str, path: str | os.PathLike) -> Path:
@@ -131,10 +129,21 @@ class OutputPaths:
         checked = self.file(flag, path)
         if checked.suffix != ".json":
             raise OutputError(f"{flag} {path}: a JSON summary is named .json")
-        if checked.is_file() and not _a_runs_json(checked):
+        return checked
+
+    @staticmethod
+    def ours_to_replace(flag: str, path: str | os.PathLike) -> None:
+        """``OutputError`` if a file at ``path`` (a run's ``.json`` or ``.rrd``) is not one that a run writes: a
+        user's own notes named ``mine.json`` were replaced without a word. (After the checks that say more: the
+        file is the scene itself, it lies in an experiment's folder.)"""
+        path = Path(path)
+        if not path.is_file():
+            return
+        if path.suffix == ".rrd" and not _starts_with(path, RRD_MAGIC):
+            raise OutputError(f"{flag} {path}: exists and is not a rerun recording (one of your own?); {KEEP}")
+        if path.suffix == ".json" and not _a_runs_json(path):
             raise OutputError(f"{flag} {path}: exists and is not a run's JSON that hemosuction wrote (one of your "
                               f"own?); {KEEP}")
-        return checked
 
     def file(self, flag: str, path: str | os.PathLike) -> Path:
         """Check that ``path`` can be written as a file (atomically, through a temporary name in its folder)."""

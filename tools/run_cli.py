@@ -337,6 +337,9 @@ def _run(args: argparse.Namespace) -> int:
                 if path is not None:
                     outputs.apart_from_inputs(flag, path, inputs)
                     outside_others(flag, path)
+            for flag, path in (("--rrd", args.rrd), ("--json", json_path)):
+                if path is not None:
+                    outputs.ours_to_replace(flag, path)
         except OutputError as exc:
             return _fail(str(exc))
         named = [p for p in (args.rrd, json_path, args.usd) if p is not None]
