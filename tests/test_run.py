@@ -780,6 +780,21 @@ def test_a_users_own_json_or_recording_is_not_replaced(tmp_path, monkeypatch, ca
     assert mine.read_text() == text and recording.read_text() == "my notes\n"
 
 
+def test_checking_an_output_folder_leaves_its_time_as_it_was(tmp_path):
+    """The check that a folder can be written creates and removes a file there: the folder's modification time is
+    put back, so a folder whose output is then refused shows no change (a user's trial saw its time move)."""
+    import os
+
+    from hemosuction.tools.outputs import OutputPaths
+
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    os.utime(folder, (1_000_000_000, 1_000_000_000))
+    with OutputPaths() as outputs:
+        outputs.file("--json", folder / "x.json")
+    assert os.stat(folder).st_mtime == 1_000_000_000 and not list(folder.iterdir())
+
+
 def test_a_killed_writers_leftover_is_removed_by_the_next_write(tmp_path):
     """A run killed with SIGKILL leaves its temporary file (no handler runs); the next write of the same file
     removes it when its process is gone and it has not changed for a minute, and keeps a live writer's."""

@@ -234,11 +234,14 @@ class OutputPaths:
             else:
                 self.created.append(new)
         try:  # writable, for whoever runs this (root too): create and remove a file there
+            times = os.stat(folder)
             fd, name = tempfile.mkstemp(dir=folder, prefix=".hemosuction-probe.")
             os.close(fd)
             os.unlink(name)
         except OSError as exc:
             raise OutputError(f"{flag} {path}: cannot write in {folder}: {_why(exc, folder)}") from None
+        with contextlib.suppress(OSError):  # the probe leaves the folder as it found it (a refused one too)
+            os.utime(folder, ns=(times.st_atime_ns, times.st_mtime_ns))
 
     def cleanup(self) -> None:
         """Remove the folders the checks created that are still empty."""
