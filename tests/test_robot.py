@@ -189,9 +189,13 @@ def test_load_nozzle_path_from_run_json_npy_csv_and_variants(tmp_path):
         load_nozzle_path(two, "2")
     # the recording given for the JSON beside it: said, with the JSON's name
     (tmp_path / "run.rrd").write_bytes(b"RRF2")
-    (tmp_path / "run.json").write_text("{}")
+    assert _run_json(tmp_path, path) == tmp_path / "run.json"  # a run's JSON beside it
     with pytest.raises(ValueError, match=r"is a rerun recording; name the run's JSON \(written beside it: .*run.json\)"):
         load_nozzle_path(tmp_path / "run.rrd")
+    (tmp_path / "notes.rrd").write_text("my notes")  # not a recording, and the JSON beside it is no run's
+    (tmp_path / "notes.json").write_text("{}")
+    with pytest.raises(ValueError, match=r"is named as a rerun recording; name the run's JSON, or a .npy"):
+        load_nozzle_path(tmp_path / "notes.rrd")
 
 
 def test_cli_export_writes_header_and_rows_atomically(tmp_path, capsys):

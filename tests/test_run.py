@@ -271,7 +271,8 @@ def test_failed_run_leaves_no_partial_output(tmp_path, monkeypatch):
         return real(self, policy, observer=boom, **kwargs)
 
     monkeypatch.setattr(Episode, "run_policy", failing)
-    old = '{"scene": {"name": "case1"}, "versions": {"hemosuction": "0.1.0"}}\n'  # an earlier run's
+    old = ('{"scene": {"name": "case1"}, "policy": "mpc", "remaining": [1.0], "versions": {"hemosuction": '
+           '"0.1.0"}}\n')  # an earlier run's
     (tmp_path / "s.json").write_text(old)
     with pytest.raises(RuntimeError, match="simulated failure"):
         run("--policy", "fixed-middle", "--rrd", tmp_path / "r.rrd", "--usd", tmp_path / "p.usda",
@@ -778,6 +779,25 @@ def test_a_users_own_json_or_recording_is_not_replaced(tmp_path, monkeypatch, ca
     assert run("--policy", "fixed-middle", "--rrd", recording, "--json", tmp_path / "r.json") == 2
     assert f"--rrd {recording}: exists and is not a rerun recording (one of your own?)" in capsys.readouterr().err
     assert mine.read_text() == text and recording.read_text() == "my notes\n"
+    # another program's recording, and another command's JSON (a render's), are kept too
+    import rerun as rr
+
+    lab = tmp_path / "lab.rrd"
+    stream = rr.RecordingStream("mylab_robot_log")
+    stream.save(str(lab))
+    stream.log("x", rr.Points3D([[0.0, 0.0, 0.0]]))
+    stream.flush()
+    del stream
+    held = lab.read_bytes()
+    assert held.startswith(b"RRF") and run("--policy", "fixed-middle", "--rrd", lab, "--json", tmp_path / "l.json") == 2
+    assert f"--rrd {lab}: exists and is a rerun recording of another program's; it is not replaced" in \
+        capsys.readouterr().err
+    rendered = tmp_path / "r.json"
+    rendered.write_text(json.dumps({"format": "hemosuction-render", "scene": "case1", "policy": "mpc",
+                                    "remaining": [], "versions": {"hemosuction": "0.1.0"}}))
+    assert run("--policy", "fixed-middle", "--json", rendered) == 2
+    assert "is not a run's JSON that hemosuction wrote" in capsys.readouterr().err
+    assert lab.read_bytes() == held
 
 
 def test_checking_an_output_folder_leaves_its_time_as_it_was(tmp_path):
@@ -809,13 +829,14 @@ def test_a_killed_writers_leftover_is_removed_by_the_next_write(tmp_path):
     old = tmp_path / f".out.json.{dead}.abc123.tmp.json"
     fresh = tmp_path / f".out.json.{dead}.def456.tmp.json"
     live = tmp_path / f".out.json.{os.getpid()}.ghi789.tmp.json"
-    other = tmp_path / f".other.json.{dead}.jkl012.tmp.json"
-    for leftover in (old, fresh, live, other):
+    other = tmp_path / f".other.rrd.{dead}.jkl_012.tmp.rrd"  # another output's, in the same folder
+    mine = tmp_path / ".notes.tmp"  # a user's own hidden file, not named as ours are
+    for leftover in (old, fresh, live, other, mine):
         leftover.write_text("{")
-    for leftover in (old, live, other):
+    for leftover in (old, live, other, mine):
         os.utime(leftover, (0, os.path.getmtime(leftover) - 2 * STALE_AFTER))
     write_json(tmp_path / "out.json", {"a": 1})
-    assert not old.exists() and fresh.exists() and live.exists() and other.exists()
+    assert not old.exists() and not other.exists() and fresh.exists() and live.exists() and mine.exists()
 
 
 def test_a_plugged_in_policy_runs_from_the_command_line(tmp_path):

@@ -24,6 +24,7 @@ import io
 import json
 import math
 import os
+import re
 import tempfile
 from pathlib import Path
 
@@ -42,6 +43,8 @@ KEEP = "it is not replaced: remove it first, or choose another name"
 """How a refusal to replace a file that is there ends."""
 RRD_MAGIC = b"RRF"
 """How every rerun recording file begins."""
+RRD_APPLICATION = b"hemosuction"
+"""The application id of this project's recordings (``tools.viewer``), which rerun writes near a file's start."""
 
 
 def _starts_with(path: Path, magic: bytes) -> bool:
@@ -54,13 +57,25 @@ def _starts_with(path: Path, magic: bytes) -> bool:
 
 def _a_runs_json(path: Path) -> bool:
     """Whether ``path`` holds the JSON of a ``hemosuction run`` (an object with the versions it ran with, ours
-    among them), which the next run may replace."""
+    among them, and its curve; not another command's file, which names its ``format``), which the next run may
+    replace."""
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return False
     return isinstance(data, dict) and isinstance(data.get("versions"), dict) and "hemosuction" in data["versions"] \
-        and "scene" in data
+        and {"scene", "policy", "remaining"} <= set(data) and "format" not in data
+
+
+def _our_recording(path: Path) -> bool:
+    """Whether ``path`` is a rerun recording that this project wrote (its application id in the file's first
+    block), which the next run may replace; another program's recording is kept."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4096)
+    except OSError:
+        return False
+    return head.startswith(RRD_MAGIC) and RRD_APPLICATION in head
 
 
 class OutputPaths:
@@ -139,8 +154,10 @@ class OutputPaths:
         path = Path(path)
         if not path.is_file():
             return
-        if path.suffix == ".rrd" and not _starts_with(path, RRD_MAGIC):
-            raise OutputError(f"{flag} {path}: exists and is not a rerun recording (one of your own?); {KEEP}")
+        if path.suffix == ".rrd" and not _our_recording(path):
+            what = "a rerun recording of another program's" if _starts_with(path, RRD_MAGIC) else \
+                "not a rerun recording (one of your own?)"
+            raise OutputError(f"{flag} {path}: exists and is {what}; {KEEP}")
         if path.suffix == ".json" and not _a_runs_json(path):
             raise OutputError(f"{flag} {path}: exists and is not a run's JSON that hemosuction wrote (one of your "
                               f"own?); {KEEP}")
@@ -274,24 +291,26 @@ def _alive(pid: int) -> bool:
     return True
 
 
+LEFTOVER = re.compile(r"^\.[^/]+\.(\d+)\.[A-Za-z0-9_]+\.tmp(\.[A-Za-z0-9]+)?$")
+"""The name ``temporary_path`` gives a temporary file: ``.<name>.<pid>.<random>.tmp<suffix>``."""
+
+
 def remove_leftovers(path: str | os.PathLike) -> list[Path]:
-    """Remove the temporary files of ``path`` (``temporary_path``'s names) that a process killed while writing left
-    behind (``kill -9``, a power cut: no handler runs): those of a process no longer running here, untouched for
-    :data:`STALE_AFTER` s (a file written from another machine of a cluster, into a shared folder, keeps changing).
-    Returns what was removed."""
+    """Remove the temporary files in ``path``'s folder (``temporary_path``'s names, of any final file) that a
+    process killed while writing left behind (``kill -9``, a power cut: no handler runs): those of a process no
+    longer running here, untouched for :data:`STALE_AFTER` s (a file written from another machine of a cluster, into
+    a shared folder, keeps changing). Returns what was removed."""
     import time
 
     final, removed = Path(path), []
-    prefix, suffix = f".{final.name}.", f".tmp{final.suffix}"
     try:
-        names = [n for n in os.listdir(final.parent) if n.startswith(prefix) and n.endswith(suffix)]
+        found = [(n, m.group(1)) for n in os.listdir(final.parent) if (m := LEFTOVER.match(n))]
     except OSError:
         return removed
-    for name in names:
-        pid = name[len(prefix):].split(".", 1)[0]
+    for name, pid in found:
         leftover = final.parent / name
         try:
-            if not pid.isdigit() or _alive(int(pid)) or time.time() - leftover.stat().st_mtime < STALE_AFTER:
+            if _alive(int(pid)) or time.time() - leftover.stat().st_mtime < STALE_AFTER:
                 continue
             leftover.unlink()
         except OSError:
