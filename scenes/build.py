@@ -262,6 +262,14 @@ def check_placement(scene: Scene, d: SceneDescription) -> None:
         if -float(signed_distance(scene, bleed[None])[0]) > INSIDE_TOLERANCE:
             problem += f"; it lies in {_wall_at(d, bleed)}: move it out, into the cavity's fluid"
         raise _placement_error(d, d.emitter_path, where, problem)
+    size = _cavity_size(scene)
+    if d.emitter.width > size:
+        units = float(d.source_meters_per_unit or 0.01)
+        raise _placement_error(d, d.emitter_path, "hemosuction:emitter:width",
+                               f"a row of new blood {d.emitter.width:.4g} cm across, wider than the tissue "
+                               f"({size:.4g} cm across): the width is in the stage's units (metersPerUnit {units:g}, "
+                               f"so {d.emitter.width * 0.01 / units:.4g} is {d.emitter.width:.4g} cm; the default, "
+                               f"1 cm, is {0.01 / units:.4g} here)")
     found = _jet_start_problem(scene, d.emitter, JET_FIRST_STEP)
     if found is not None:
         start, problem = found
@@ -464,6 +472,13 @@ def _goal_warnings(scene: Scene, d: SceneDescription, file: str, rim: float) -> 
                    f"{y_goal - rim:+.3g} cm from this tissue's rim at y = {rim:.6g} cm): blood lifted above it counts "
                    "as removed and the nozzle's box reaches up to it; author it (in stage units, along the up axis) "
                    "for this cavity")
+    size = _cavity_size(scene)
+    if y_goal - rim > max(2.0 * size, GOAL_FAR):
+        units = float(d.source_meters_per_unit or 0.01)
+        out.append(f"{attribute}: the removal height y = {y_goal:.6g} cm lies {y_goal - rim:.4g} cm above the tissue's "
+                   f"rim (y = {rim:.6g} cm), more than twice the cavity's size ({size:.4g} cm across): is it in the "
+                   f"stage's units (metersPerUnit {units:g}, so {y_goal * 0.01 / units:.4g} is {y_goal:.6g} cm)? The "
+                   "domain and the nozzle's box reach up to it")
     if y_goal < rim - RIM_TOLERANCE:
         out.append(f"{attribute}: the removal height y = {y_goal:.6g} cm lies below the tissue's rim (y = {rim:.6g} "
                    "cm): blood that pools or splashes above it, still in the cavity, leaves the simulation as removed "
@@ -471,8 +486,20 @@ def _goal_warnings(scene: Scene, d: SceneDescription, file: str, rim: float) -> 
     return out
 
 
+GOAL_FAR = 20.0
+"""How far [cm] above the tissue's rim a removal height may lie (and at least twice the cavity's size) before the
+load asks whether it is in other units (the built-ins': 6 cm above a 10 cm cavity's rim)."""
+
+
+def _cavity_size(scene: Scene) -> float:
+    """The tissue's largest horizontal extent [cm]."""
+    return float(np.ptp(np.asarray(scene.tissue_vertices, float)[:, [0, 2]], axis=0).max())
+
+
 GRAVITY = 981.0
 """The acceleration of gravity [cm/s²] (``pbf.SimParams.gravity``'s default) by which a jet's rise is judged."""
+JET_STEP = 0.01
+"""The simulation's step [s] (``pbf.SimParams.dt``'s default), by which a jet's speed is judged against the cavity."""
 ROW_SPACING_MIN = 0.1
 """The closest [cm] a row's particles may start before the load warns: the blood's rest spacing is 0.76 cm
 (``SimParams.rest_spacing``) and the authors' rows 0.5 cm apart; a row packed much closer is born compressed and
@@ -483,6 +510,13 @@ def _jet_warnings(scene: Scene, d: SceneDescription, file: str) -> list[str]:
     """A jet that throws its blood above the removal height (where it leaves the simulation as removed, suction or
     not), and a row packed much closer than the blood's spacing (``ROW_SPACING_MIN``)."""
     e, out = scene.emitter, []
+    units = float(d.source_meters_per_unit or 0.01)
+    size = _cavity_size(scene)
+    if e.speed * JET_STEP > 0.5 * size:
+        out.append(f"{file}: <{d.emitter_path}> hemosuction:emitter:speed: {e.speed:.4g} cm/s carries new blood "
+                   f"{e.speed * JET_STEP:.3g} cm a step ({JET_STEP:g} s), more than half the cavity ({size:.4g} cm "
+                   f"across): is it in the stage's units a second (metersPerUnit {units:g}, so "
+                   f"{e.speed * 0.01 / units:.4g} is {e.speed:.4g} cm/s)?")
     rise = max(float(e.direction[1]) * e.speed, 0.0) ** 2 / (2.0 * GRAVITY)
     apex = float(e.position[1]) + rise
     if apex > scene.suction.y_goal:
@@ -493,7 +527,6 @@ def _jet_warnings(scene: Scene, d: SceneDescription, file: str) -> list[str]:
     if e.count_across > 1:
         spacing = e.width / (e.count_across - 1)
         if spacing < ROW_SPACING_MIN:
-            units = float(d.source_meters_per_unit or 0.01)
             out.append(f"{file}: <{d.emitter_path}> hemosuction:emitter:width: {e.width:.4g} cm across its "
                        f"{e.count_across} particles ({spacing:.3g} cm apart, the blood's own spacing is 0.76 cm): "
                        "the row starts packed and the solver flings it apart; the width is in the stage's units "

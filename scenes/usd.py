@@ -129,7 +129,15 @@ def _tf_reason(exc) -> str:
     """The reasons in a pxr ``Tf.ErrorException`` without its C++ locations (its last 300 characters if none)."""
     # pxr's text is "Error in 'Function' at line N in file F : 'what went wrong'", one per error.
     reasons = re.findall(r" : '(.*?)'\s*(?=Error in|$)", str(exc), flags=re.S)
-    return "; ".join(" ".join(r.split()) for r in reasons) or " ".join(str(exc).split())[-300:]
+    text = "; ".join(" ".join(r.split()) for r in reasons) or " ".join(str(exc).split())[-300:]
+    # the parser's C++ names ("matching pxrInternal_v0_26_11__pxrReserved__::Sdf_TextFileFormatParser::TupleValueClose
+    # at ''") say only what it expected next: "(expected a tuple's close, at the end of the file)"
+    def expected(m) -> str:
+        words = re.sub(r"(?<=[a-z])(?=[A-Z])", " ", m.group(1)).lower()
+        where = "the end of the file" if m.group(2) == "" else repr(m.group(2))
+        return f": expected {words}, at {where}"
+
+    return re.sub(r" matching pxrInternal_[A-Za-z0-9_]+::(?:Sdf_)?[A-Za-z]+::([A-Za-z]+) at '([^']*)'", expected, text)
 
 
 def import_pxr() -> None:
@@ -782,10 +790,14 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
     """Read a schema-v1 stage into a description in cm, Y up (no union, no defaults yet)."""
     from pxr import Usd, UsdGeom
 
-    version = stage.GetRootLayer().customLayerData.get(SCHEMA_KEY)
+    data = stage.GetRootLayer().customLayerData
+    version = data.get(SCHEMA_KEY)
     where = (file, "/", f'customLayerData["{SCHEMA_KEY}"]')
     if version is None:
-        raise scene_error(*where, f"missing from the root layer (this loader reads schema version {SCHEMA_VERSION})")
+        near = _closest(SCHEMA_KEY, [str(k) for k in data], n=1)
+        hint = f'; the layer has "{near[0]}": misspelt?' if near else ""
+        raise scene_error(*where, f"missing from the root layer (this loader reads schema version {SCHEMA_VERSION})"
+                          + hint)
     if isinstance(version, bool) or not isinstance(version, int) or version != SCHEMA_VERSION:
         raise scene_error(*where, f"is {version!r}; this loader reads schema version {SCHEMA_VERSION} (an int)")
     reader = _StageReader(stage, file)
@@ -917,8 +929,8 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
                      "make it collide)")
     if not stage.HasAuthoredMetadata("upAxis"):  # USD's fallback is Y; most CAD and Blender exports are Z up
         notes.append(f'{file}: upAxis is not authored, so the stage is read Y up (USD\'s fallback); a cavity modelled '
-                     'Z up (as Blender and most CAD tools export) then lies on its side: author upAxis = "Z", or '
-                     '"Y" to say that it is Y up')
+                     'Z up (as Blender and most CAD tools export) then lies on its side, and the warnings after this '
+                     'one may all follow from that: author upAxis = "Z", or "Y" to say that it is Y up')
     if not cameras and unassigned_cameras:
         notes.append(f"{file}: <{unassigned_cameras[0]}> is a UsdGeom.Camera without {ROLE_ATTR} = \"camera\", so it "
                      "is not the scene's camera; the scene looks straight down over the domain (give the prim the "

@@ -276,10 +276,33 @@ def test_bad_observe_flags_are_refused_before_any_run(tmp_path, capsys, flags, m
     assert not (tmp_path / "out").exists()
 
 
-def test_a_folder_of_frames_without_a_render_needs_a_calibration(tmp_path, capsys):
+def test_a_folder_of_frames_without_a_render_needs_a_calibration(render, tmp_path, capsys):
+    """... and where the folder is part of a render, says which folder to give: the render's, not its frames
+    folder; and a render that did not finish (killed before its render.json) is said to be one, by ``run
+    --observe``, by ``render --out`` (which refused it only as "not empty") and by ``bloodvolume curve`` (which read
+    the render's empty.png as its first frame)."""
     (tmp_path / "cam").mkdir()
     assert main(["run", "--observe", str(tmp_path / "cam"), *TINY]) == 2
-    assert "holds no render.json, so its frames need --calibration" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "holds no render.json, so its frames need --calibration" in err and "render" not in err.split(")")[-1]
+    assert main(["run", "--observe", str(render / "frames"), *TINY]) == 2
+    assert f"it is the frames folder of the render {render}: give that folder itself" in capsys.readouterr().err
+    killed = tmp_path / "killed"
+    shutil.copytree(render, killed)
+    (killed / "render.json").unlink()
+    assert main(["run", "--observe", str(killed), *TINY]) == 2
+    assert "looks like a render that did not finish" in capsys.readouterr().err
+    assert main(["render", "--out", str(killed), *TINY]) == 2
+    assert f"--out {killed}: holds a render that did not finish" in capsys.readouterr().err
+    from hemosuction.tools.bloodvolume import Calibration
+
+    Calibration(pixel_area=0.16, background=[150.0, 170.0, 200.0], attenuation=[0.5, 1.0, 2.0]).save(
+        tmp_path / "c.json")
+    for folder, said in ((render, f"is a render's folder (render.json): its frames are in '{render / 'frames'}'"),
+                         (render / "masks", f"holds a render's masks, not its frames: give '{render / 'frames'}'")):
+        assert main(["bloodvolume", "curve", str(folder), "--calibration", str(tmp_path / "c.json"), "--out",
+                     str(tmp_path / "c.csv")]) == 2
+        assert said in capsys.readouterr().err
 
 
 def test_a_file_or_an_empty_folder_without_a_wait_is_refused(render, tmp_path, capsys, monkeypatch):

@@ -9,6 +9,8 @@ import shutil
 import subprocess
 import sys
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from pxr import Gf, Sdf, Usd, UsdGeom, Vt
@@ -1318,6 +1320,59 @@ def test_a_misspelt_optional_attribute_is_named_with_the_one_meant(case1_file, t
     moved = edited(case1_file, tmp_path, _rename(E, "hemosuction:emitter:width", "hemosuction:toolMin"), "m.usda")
     assert any("hemosuction:toolMin: not read here, ignored (it belongs on the suction prim)" in w
                for w in scenes.load(moved).warnings)
+
+
+def test_a_goal_speed_or_width_in_another_unit_than_the_stages_is_named(tmp_path):
+    """A bowl in metres with yGoal, :speed or :width written as if in cm (a re-check's finds): the removal height
+    600 cm above an 8 cm cavity and a jet of 500 cm/s (5 cm a step) loaded without a word; a 100 cm row was refused as a jet
+    behind a wall, its first fix "move the bleed point". Each now names the attribute and the units."""
+    from hemosuction.scenes import procedural
+
+    path = procedural.write_cavity("bowl", 3, tmp_path / "m.usda", meters_per_unit=1.0, up_axis="Z")
+    text = path.read_text()
+    assert scenes.load(path).warnings == []
+
+    def variant(name, old, new):
+        assert old in text, old
+        (tmp_path / name).write_text(text.replace(old, new))
+        return tmp_path / name
+
+    goal = re.search(r"float hemosuction:suction:yGoal = [^\n]+", text).group(0)
+    high = variant("goal.usda", goal, "float hemosuction:suction:yGoal = 6")
+    high.write_text("\n".join(line for line in high.read_text().splitlines()  # boxes left to their defaults
+                              if "domainMax" not in line and "toolMax" not in line))
+    [warning] = [w for w in scenes.load(high).warnings if "yGoal" in w]
+    assert "the removal height y = 600 cm lies" in warning and "is it in the stage's units (metersPerUnit 1, so 6 " \
+        "is 600 cm)?" in warning
+    speed = re.search(r"float hemosuction:emitter:speed = [^\n]+", text).group(0)
+    fast = variant("speed.usda", speed, "float hemosuction:emitter:speed = 10")
+    [warning] = [w for w in scenes.load(fast).warnings if "speed" in w]
+    assert "hemosuction:emitter:speed: 1000 cm/s carries new blood 10 cm a step" in warning
+    assert "(metersPerUnit 1, so 10 is 1000 cm/s)?" in warning
+    width = re.search(r"float hemosuction:emitter:width = [^\n]+", text)
+    wide = variant("width.usda", width.group(0), "float hemosuction:emitter:width = 1") if width else variant(
+        "width.usda", speed, speed + "\n        custom float hemosuction:emitter:width = 1")
+    with pytest.raises(scenes.SceneError, match=r"hemosuction:emitter:width: a row of new blood 100 cm across, wider "
+                       r"than the tissue \(.* cm across\): the width is in the stage's units \(metersPerUnit 1, so 1 "
+                       r"is 100 cm; the default, 1 cm, is 0.01 here\)"):
+        scenes.load(wide)
+
+
+def test_a_misspelt_schema_key_and_a_truncated_file_are_told_in_plain_words(case1_file, tmp_path):
+    """The schema key misspelt got only "missing from the root layer"; a file cut short named the parser's C++
+    class (pxrInternal_v0_26_11__pxrReserved__::Sdf_TextFileFormatParser::TupleValueClose)."""
+    text = Path(case1_file).read_text()
+    assert '"hemosuction:schemaVersion"' in text
+    (tmp_path / "key.usda").write_text(text.replace('"hemosuction:schemaVersion"', '"hemosuciton:schemaVersion"'))
+    with pytest.raises(scenes.SceneError, match=r'missing from the root layer .*; the layer has '
+                       r'"hemosuciton:schemaVersion": misspelt\?'):
+        scenes.load(tmp_path / "key.usda")
+    cut = text[:text.index("point3f[] points = [") + len("point3f[] points = [(0, 0")]
+    (tmp_path / "cut.usda").write_text(cut)
+    with pytest.raises(scenes.SceneError) as info:
+        scenes.load(tmp_path / "cut.usda")
+    assert "pxrInternal" not in str(info.value) and "parse error: expected " in str(info.value)
+    assert "at the end of the file" in str(info.value)
 
 
 def test_a_misspelt_namespace_is_named_like_a_misspelt_name(case1_file, tmp_path):

@@ -975,6 +975,12 @@ def frame_files(folder) -> list[Path]:
     folder = Path(folder)
     if not folder.is_dir():
         raise ValueError(f"no such folder {str(folder)!r}")
+    if (folder / "render.json").is_file():  # its own images are the empty cavity and the frames' folder is below
+        raise ValueError(f"{str(folder)!r} is a render's folder (render.json): its frames are in "
+                         f"{str(folder / 'frames')!r}; give that folder")
+    if folder.name in ("masks", "depth") and (folder.parent / "render.json").is_file():
+        raise ValueError(f"{str(folder)!r} holds a render's {folder.name}, not its frames: give "
+                         f"{str(folder.parent / 'frames')!r}")
     files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
     if not files:
         raise ValueError(f"{str(folder)!r} holds no images ({', '.join(IMAGE_SUFFIXES)})")

@@ -42,6 +42,17 @@ INTERRUPTED_IN = {"warmup": "the warm-up", "start": "the start-point search", "c
 """How a message names the phase an interrupted render stopped in (its render.json's ``interrupted_in``)."""
 
 
+def render_hint(folder: Path) -> str:
+    """What a folder without render.json is, where it is part of a render: the frames folder of one (give the
+    render's folder), or a render that did not finish (render.json is written last)."""
+    if folder.name == "frames" and (folder.parent / "render.json").is_file():
+        return f"; it is the frames folder of the render {folder.parent}: give that folder itself"
+    if (folder / "frames").is_dir() and (folder / "empty.png").is_file():
+        return ("; it looks like a render that did not finish (frames/ and empty.png but no render.json, which a "
+                "render writes last): render it again")
+    return ""
+
+
 class FrameFolder:
     """The frames in ``folder`` (module docstring). ``camera``: the scene's, used where the folder is not a render
     (frames of another size but the same proportions take it at their size, ``Camera.resized``); ``calibration``: a
@@ -95,7 +106,8 @@ class FrameFolder:
         else:
             if calibration is None:
                 raise ValueError(f"{self.folder}: holds no render.json, so its frames need a calibration "
-                                 "(--calibration CAL.json from 'hemosuction bloodvolume calibrate')")
+                                 "(--calibration CAL.json from 'hemosuction bloodvolume calibrate')"
+                                 + render_hint(self.folder))
             if camera is None or camera.width is None:
                 raise ValueError("FrameFolder: frames without a render.json need the scene's camera")
             self.camera = camera

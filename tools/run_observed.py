@@ -64,8 +64,10 @@ def check(args) -> str | None:
         if not folder.is_dir():
             return f"--observe {args.observe}: no such folder of frames (or 'twin' for the twin experiment's truth)"
         if args.observe_timeout == 0 and args.calibration is None and not (folder / "render.json").is_file():
+            from .frames import render_hint
+
             return (f"--observe {args.observe}: holds no render.json, so its frames need --calibration CAL.json "
-                    "(from 'hemosuction bloodvolume calibrate')")
+                    "(from 'hemosuction bloodvolume calibrate')" + render_hint(folder))
     elif args.calibration is not None or args.observe_timeout != 0.0:
         return "--calibration and --observe-timeout are for --observe DIR, not twin"
     return None
