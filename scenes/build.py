@@ -265,7 +265,7 @@ def check_placement(scene: Scene, d: SceneDescription) -> None:
     size = _cavity_size(scene)
     if d.emitter.width > size:
         units = float(d.source_meters_per_unit or 0.01)
-        raise _placement_error(d, d.emitter_path, "hemosuction:emitter:width",
+        raise scene_error(d.source or "<scene built in code>", d.emitter_path, "hemosuction:emitter:width",
                                f"a row of new blood {d.emitter.width:.4g} cm across, wider than the tissue "
                                f"({size:.4g} cm across): the width is in the stage's units (metersPerUnit {units:g}, "
                                f"so {d.emitter.width * 0.01 / units:.4g} is {d.emitter.width:.4g} cm; the default, "
@@ -441,7 +441,16 @@ def placement_warnings(scene: Scene, d: SceneDescription) -> list[str]:
                    f"lies outside the tool box {vec_text(scene.tool_min)} – {vec_text(scene.tool_max)} cm; a policy "
                    "that starts there starts at its projection into the box (and onto the tissue)")
     top = np.array([inside[0], scene.tool_max[1], inside[2]])
-    if _inside_tissue(scene, top):  # the tip is held at the box's top there, inside the tissue
+    tops = heights_below(scene.tissue_vertices, scene.tissue_triangles, top)
+    held = _inside_tissue(scene, top)
+    if not held and len(tops) and float(tops.max()) >= rim - RIM_TOLERANCE:  # on a wall's top, as a landmark is
+        out.append(f"{file}: <{d.suction_path}> xformOp (world translation): the nozzle's start {vec_text(start)} cm "
+                   f"lies over tissue as high as its rim (y = {rim:.6g} cm), "
+                   + (f"{float(tops.max()) - start[1]:.3g} cm under its top, in {_wall_at(d, start)}, "
+                      if start[1] < float(tops.max()) - HELD_INSIDE else "")
+                   + "where no blood can pool: a run that starts there (--start-samples 0, or a policy that starts "
+                   "at the suction point) starts on the tissue's top; move the start over the cavity's floor")
+    if held:  # the tip is held at the box's top there, inside the tissue
         out.append(f"{file}: <{d.suction_path}> xformOp (world translation): the nozzle's start {vec_text(start)} cm "
                    f"lies under tissue that reaches above the tool box's top (y = {scene.tool_max[1]:.6g} cm) there, "
                    f"in {_wall_at(d, top)}: a run that starts there (--start-samples 0, or a policy that starts at "
@@ -498,6 +507,9 @@ def _cavity_size(scene: Scene) -> float:
 
 GRAVITY = 981.0
 """The acceleration of gravity [cm/s²] (``pbf.SimParams.gravity``'s default) by which a jet's rise is judged."""
+JET_REACH = 0.25
+"""The share of the cavity's size a jet may carry its new blood in one step before the load asks whether its speed
+is in other units (case1's 5 cm/s carries it 0.05 cm; 5 in a stage in metres, 500 cm/s, 5 cm)."""
 JET_STEP = 0.01
 """The simulation's step [s] (``pbf.SimParams.dt``'s default), by which a jet's speed is judged against the cavity."""
 ROW_SPACING_MIN = 0.1
@@ -512,9 +524,9 @@ def _jet_warnings(scene: Scene, d: SceneDescription, file: str) -> list[str]:
     e, out = scene.emitter, []
     units = float(d.source_meters_per_unit or 0.01)
     size = _cavity_size(scene)
-    if e.speed * JET_STEP > 0.5 * size:
+    if e.speed * JET_STEP > JET_REACH * size:
         out.append(f"{file}: <{d.emitter_path}> hemosuction:emitter:speed: {e.speed:.4g} cm/s carries new blood "
-                   f"{e.speed * JET_STEP:.3g} cm a step ({JET_STEP:g} s), more than half the cavity ({size:.4g} cm "
+                   f"{e.speed * JET_STEP:.3g} cm a step ({JET_STEP:g} s), more than {JET_REACH:g} of the cavity ({size:.4g} cm "
                    f"across): is it in the stage's units a second (metersPerUnit {units:g}, so "
                    f"{e.speed * 0.01 / units:.4g} is {e.speed:.4g} cm/s)?")
     rise = max(float(e.direction[1]) * e.speed, 0.0) ** 2 / (2.0 * GRAVITY)

@@ -134,7 +134,7 @@ def _tf_reason(exc) -> str:
     # at ''") say only what it expected next: "(expected a tuple's close, at the end of the file)"
     def expected(m) -> str:
         words = re.sub(r"(?<=[a-z])(?=[A-Z])", " ", m.group(1)).lower()
-        where = "the end of the file" if m.group(2) == "" else repr(m.group(2))
+        where = "the end of the file (is it cut short?)" if m.group(2) == "" else repr(m.group(2))
         return f": expected {words}, at {where}"
 
     return re.sub(r" matching pxrInternal_[A-Za-z0-9_]+::(?:Sdf_)?[A-Za-z]+::([A-Za-z]+) at '([^']*)'", expected, text)
@@ -912,7 +912,14 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
         else:
             why = f"the prim has no {ROLE_ATTR}, so it takes no part"
         notes.append(f"{file}: <{prim.GetPath()}> {attr_name}: not read here, ignored ({why})")
-    refusal_notes = _layer_unit_notes(stage) + _animation_notes(
+    refusal_notes = []
+    if unassigned_meshes:  # a wall whose role was left out (or misspelt) would be open air without a word; and a
+        # refusal that follows from it (no tissue under the bleed) says so too
+        more = f" and {len(unassigned_meshes) - 1} more" if len(unassigned_meshes) > 1 else ""
+        refusal_notes.append(f"<{unassigned_meshes[0]}>{more}: a UsdGeom.Mesh without {ROLE_ATTR}, so it takes no "
+                             'part: it is no wall and the blood passes through it (give it role "tissue" or '
+                             '"obstacle" to make it collide)')
+    refusal_notes += _layer_unit_notes(stage) + _animation_notes(
         stage, [m.prim_path for m in meshes + solids] + [str(p.GetPath()) for ps in points.values() for p in ps]
         + [str(c.GetPath()) for c in cameras] + path_prims)
     notes += [f"{file}: {n}" for n in refusal_notes]
@@ -922,11 +929,6 @@ def read_description(stage, file: str, name: str) -> SceneDescription:
             notes.append(f'{file}: <{part.prim_path}> subdivisionScheme = "{scheme.Get()}": not applied; its points '
                          'as they stand (the control cage) are the surface that collides (author "none", or export '
                          "the subdivided mesh)")
-    if unassigned_meshes:  # a wall whose role was left out (or misspelt) would be open air without a word
-        more = f" and {len(unassigned_meshes) - 1} more" if len(unassigned_meshes) > 1 else ""
-        notes.append(f"{file}: <{unassigned_meshes[0]}>{more}: a UsdGeom.Mesh without {ROLE_ATTR}, so it takes no "
-                     'part: it is no wall and the blood passes through it (give it role "tissue" or "obstacle" to '
-                     "make it collide)")
     if not stage.HasAuthoredMetadata("upAxis"):  # USD's fallback is Y; most CAD and Blender exports are Z up
         notes.append(f'{file}: upAxis is not authored, so the stage is read Y up (USD\'s fallback); a cavity modelled '
                      'Z up (as Blender and most CAD tools export) then lies on its side, and the warnings after this '

@@ -292,6 +292,9 @@ def test_a_folder_of_frames_without_a_render_needs_a_calibration(render, tmp_pat
     (killed / "render.json").unlink()
     assert main(["run", "--observe", str(killed), *TINY]) == 2
     assert "looks like a render that did not finish" in capsys.readouterr().err
+    assert main(["run", "--observe", str(render / "masks"), *TINY]) == 2
+    assert f"it holds the masks of the render {render}, not its frames: give that folder itself" in \
+        capsys.readouterr().err
     assert main(["render", "--out", str(killed), *TINY]) == 2
     assert f"--out {killed}: holds a render that did not finish" in capsys.readouterr().err
     from hemosuction.tools.bloodvolume import Calibration

@@ -796,7 +796,12 @@ def test_a_users_own_json_or_recording_is_not_replaced(tmp_path, monkeypatch, ca
     rendered.write_text(json.dumps({"format": "hemosuction-render", "scene": "case1", "policy": "mpc",
                                     "remaining": [], "versions": {"hemosuction": "0.1.0"}}))
     assert run("--policy", "fixed-middle", "--json", rendered) == 2
-    assert "is not a run's JSON that hemosuction wrote" in capsys.readouterr().err
+    assert "is not a run's JSON that hemosuction wrote (another command's (hemosuction-render))" in \
+        capsys.readouterr().err
+    # the JSON named by default beside --rrd is said to be that one, not a --json never given
+    (tmp_path / "beside.json").write_text(text)
+    assert run("--policy", "fixed-middle", "--rrd", tmp_path / "beside.rrd") == 2
+    assert f"--json (default: next to --rrd) {tmp_path / 'beside.json'}: exists and is not" in capsys.readouterr().err
     assert lab.read_bytes() == held
 
 

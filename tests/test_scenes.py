@@ -1004,9 +1004,9 @@ def test_a_nozzle_start_outside_the_tool_box_loads_with_a_warning_naming_it(case
     named in the warnings (which `scene validate` and the run JSON show); case1 as shipped has none."""
     assert scenes.load(case1_file).warnings == []
     low = scenes.load(case1_file).tool_min
-    path = edited(case1_file, tmp_path, _move(S, (3.0, float(low[1]) - 0.8, 4.0)))
+    path = edited(case1_file, tmp_path, _move(S, (7.0, float(low[1]) - 0.8, 4.0)))  # under the pool's floor
     scene = scenes.load(path)
-    np.testing.assert_allclose(scene.suction.start, [3.0, float(low[1]) - 0.8, 4.0], atol=1e-6)
+    np.testing.assert_allclose(scene.suction.start, [7.0, float(low[1]) - 0.8, 4.0], atol=1e-6)
     assert len(scene.warnings) == 1
     assert scene.warnings[0].startswith(f"{path}: </Cavity/Suction> xformOp (world translation): the nozzle's start")
     assert "lies outside the tool box" in scene.warnings[0]
@@ -1085,6 +1085,15 @@ def test_what_a_new_users_stage_leaves_out_or_gets_wrong_is_warned_of(case1_file
     assert _one_warning(path, "without hemosuction:role") == (
         f"{path}: </Cavity/Obstacle>: a UsdGeom.Mesh without hemosuction:role, so it takes no part: it is no wall and "
         'the blood passes through it (give it role "tissue" or "obstacle" to make it collide)')
+    # ... and where that leaves the bleed with no tissue under it, the refusal says so too (it named only the bleed)
+    def no_floor(stage):
+        _drop_solid(stage)
+        stage.GetPrimAtPath("/Cavity/Tissue").RemoveProperty("hemosuction:role")
+        stage.GetPrimAtPath("/Cavity/Obstacle").GetAttribute("hemosuction:role").Set("tissue")
+
+    with pytest.raises(scenes.SceneError, match=r"; note: </Cavity/Tissue>: a UsdGeom.Mesh without "
+                       r"hemosuction:role, so it takes no part"):
+        scenes.load(edited(case1_file, tmp_path, no_floor, "floor.usda"))
     # the nozzle's start under tissue that rises above the tool box's top (the rim plateau, 3 cm, over a 2 cm box)
     def low_box(stage):
         stage.GetPrimAtPath(S).GetAttribute("hemosuction:toolMax").Set(Gf.Vec3f(9.5, 2.5, 7.7))
@@ -1097,6 +1106,12 @@ def test_what_a_new_users_stage_leaves_out_or_gets_wrong_is_warned_of(case1_file
     assert "holds the tip inside that tissue" in warning
     assert not [w for w in scenes.load(edited(case1_file, tmp_path, lambda stage: stage.GetPrimAtPath(S).GetAttribute(
         "hemosuction:toolMax").Set(Gf.Vec3f(9.5, 2.5, 7.7)), "box.usda")).warnings if "lies under tissue" in w]
+    # the start inside the rim plateau, below its top: the tip starts on the tissue's top, where no blood pools
+    path = edited(case1_file, tmp_path, _move(S, (0.3, 2.0, 0.3)), "rim.usda")
+    warning = _one_warning(path, "the nozzle's start")
+    assert warning.startswith(f"{path}: </Cavity/Suction> xformOp (world translation): the nozzle's start (0.3, 2, "
+                              "0.3) cm lies over tissue as high as its rim (y = 3 cm), 1 cm under its top, in ")
+    assert warning.endswith("starts on the tissue's top; move the start over the cavity's floor")
     # a removal height below the rim: blood still in the cavity leaves as removed
     path = edited(case1_file, tmp_path, lambda stage: stage.GetPrimAtPath(S).GetAttribute(
         "hemosuction:suction:yGoal").Set(2.5), "goal.usda")
@@ -1345,10 +1360,13 @@ def test_a_goal_speed_or_width_in_another_unit_than_the_stages_is_named(tmp_path
     assert "the removal height y = 600 cm lies" in warning and "is it in the stage's units (metersPerUnit 1, so 6 " \
         "is 600 cm)?" in warning
     speed = re.search(r"float hemosuction:emitter:speed = [^\n]+", text).group(0)
-    fast = variant("speed.usda", speed, "float hemosuction:emitter:speed = 10")
+    fast = variant("speed.usda", speed, "float hemosuction:emitter:speed = 5")  # case1's value, in m
     [warning] = [w for w in scenes.load(fast).warnings if "speed" in w]
-    assert "hemosuction:emitter:speed: 1000 cm/s carries new blood 10 cm a step" in warning
-    assert "(metersPerUnit 1, so 10 is 1000 cm/s)?" in warning
+    assert "hemosuction:emitter:speed: 500 cm/s carries new blood 5 cm a step (0.01 s), more than 0.25 of the " \
+        "cavity" in warning
+    assert "(metersPerUnit 1, so 5 is 500 cm/s)?" in warning
+    fine = variant("fine.usda", speed, "float hemosuction:emitter:speed = 0.5")  # 50 cm/s: no warning
+    assert not [w for w in scenes.load(fine).warnings if "speed" in w]
     width = re.search(r"float hemosuction:emitter:width = [^\n]+", text)
     wide = variant("width.usda", width.group(0), "float hemosuction:emitter:width = 1") if width else variant(
         "width.usda", speed, speed + "\n        custom float hemosuction:emitter:width = 1")
@@ -1372,7 +1390,7 @@ def test_a_misspelt_schema_key_and_a_truncated_file_are_told_in_plain_words(case
     with pytest.raises(scenes.SceneError) as info:
         scenes.load(tmp_path / "cut.usda")
     assert "pxrInternal" not in str(info.value) and "parse error: expected " in str(info.value)
-    assert "at the end of the file" in str(info.value)
+    assert "at the end of the file (is it cut short?)" in str(info.value)
 
 
 def test_a_misspelt_namespace_is_named_like_a_misspelt_name(case1_file, tmp_path):

@@ -47,9 +47,11 @@ def render_hint(folder: Path) -> str:
     render's folder), or a render that did not finish (render.json is written last)."""
     if folder.name == "frames" and (folder.parent / "render.json").is_file():
         return f"; it is the frames folder of the render {folder.parent}: give that folder itself"
+    if folder.name in ("masks", "depth") and (folder.parent / "render.json").is_file():
+        return f"; it holds the {folder.name} of the render {folder.parent}, not its frames: give that folder itself"
     if (folder / "frames").is_dir() and (folder / "empty.png").is_file():
         return ("; it looks like a render that did not finish (frames/ and empty.png but no render.json, which a "
-                "render writes last): render it again")
+                "render writes last): remove it and render again, or render into a new folder")
     return ""
 
 

@@ -67,6 +67,17 @@ def _a_runs_json(path: Path) -> bool:
         and {"scene", "policy", "remaining"} <= set(data) and "format" not in data
 
 
+def _json_format(path: Path) -> str | None:
+    """The ``format`` a JSON file names (our other commands' files do: ``hemosuction-render``, a calibration's), or
+    None."""
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    kind = data.get("format") if isinstance(data, dict) else None
+    return kind if isinstance(kind, str) and kind else None
+
+
 def _our_recording(path: Path) -> bool:
     """Whether ``path`` is a rerun recording that this project wrote (its application id in the file's first
     block), which the next run may replace; another program's recording is kept."""
@@ -159,8 +170,9 @@ class OutputPaths:
                 "not a rerun recording (one of your own?)"
             raise OutputError(f"{flag} {path}: exists and is {what}; {KEEP}")
         if path.suffix == ".json" and not _a_runs_json(path):
-            raise OutputError(f"{flag} {path}: exists and is not a run's JSON that hemosuction wrote (one of your "
-                              f"own?); {KEEP}")
+            kind = _json_format(path)
+            what = f"another command's ({kind})" if kind else "one of your own?"
+            raise OutputError(f"{flag} {path}: exists and is not a run's JSON that hemosuction wrote ({what}); {KEEP}")
 
     def file(self, flag: str, path: str | os.PathLike) -> Path:
         """Check that ``path`` can be written as a file (atomically, through a temporary name in its folder)."""

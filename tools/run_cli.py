@@ -337,7 +337,8 @@ def _run(args: argparse.Namespace) -> int:
                 if path is not None:
                     outputs.apart_from_inputs(flag, path, inputs)
                     outside_others(flag, path)
-            for flag, path in (("--rrd", args.rrd), ("--json", json_path)):
+            json_flag = "--json" if args.json or not args.rrd else "--json (default: next to --rrd)"
+            for flag, path in (("--rrd", args.rrd), (json_flag, json_path)):
                 if path is not None:
                     outputs.ours_to_replace(flag, path)
         except OutputError as exc:
