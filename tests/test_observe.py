@@ -297,6 +297,13 @@ def test_a_folder_of_frames_without_a_render_needs_a_calibration(render, tmp_pat
         capsys.readouterr().err
     assert main(["render", "--out", str(killed), *TINY]) == 2
     assert f"--out {killed}: holds a render that did not finish" in capsys.readouterr().err
+    early = tmp_path / "early"  # killed before its first frame: only the folders a render makes first
+    for sub in ("frames", "masks", "depth"):
+        (early / sub).mkdir(parents=True)
+    assert main(["run", "--observe", str(early), *TINY]) == 2
+    assert "looks like a render that did not finish" in capsys.readouterr().err
+    assert main(["render", "--out", str(early), *TINY]) == 2
+    assert f"--out {early}: holds a render that did not finish" in capsys.readouterr().err
     from hemosuction.tools.bloodvolume import Calibration
 
     Calibration(pixel_area=0.16, background=[150.0, 170.0, 200.0], attenuation=[0.5, 1.0, 2.0]).save(

@@ -42,6 +42,12 @@ INTERRUPTED_IN = {"warmup": "the warm-up", "start": "the start-point search", "c
 """How a message names the phase an interrupted render stopped in (its render.json's ``interrupted_in``)."""
 
 
+def unfinished_render(folder: Path) -> bool:
+    """Whether ``folder`` holds what a render makes first (its frames/ and masks/ folders, made before any frame)
+    but not the render.json it writes last: a render that was killed."""
+    return (folder / "frames").is_dir() and (folder / "masks").is_dir() and not (folder / "render.json").is_file()
+
+
 def render_hint(folder: Path) -> str:
     """What a folder without render.json is, where it is part of a render: the frames folder of one (give the
     render's folder), or a render that did not finish (render.json is written last)."""
@@ -49,9 +55,9 @@ def render_hint(folder: Path) -> str:
         return f"; it is the frames folder of the render {folder.parent}: give that folder itself"
     if folder.name in ("masks", "depth") and (folder.parent / "render.json").is_file():
         return f"; it holds the {folder.name} of the render {folder.parent}, not its frames: give that folder itself"
-    if (folder / "frames").is_dir() and (folder / "empty.png").is_file():
-        return ("; it looks like a render that did not finish (frames/ and empty.png but no render.json, which a "
-                "render writes last): remove it and render again, or render into a new folder")
+    if unfinished_render(folder):
+        return ("; it looks like a render that did not finish (a render's frames/ and masks/ but no render.json, "
+                "which a render writes last): remove it and render again, or render into a new folder")
     return ""
 
 

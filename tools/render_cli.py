@@ -103,8 +103,10 @@ def _check_folder(outputs, path: Path) -> Path:
                           "folder: name another, or remove this one to render it again")
     outside_others("--out", path)  # (the folder itself a render's: said above)
     if any(folder.iterdir()):
-        if (folder / "frames").is_dir() and (folder / "empty.png").is_file():  # a render killed before render.json
-            raise OutputError(f"--out {path}: holds a render that did not finish (frames/ and empty.png, but no "
+        from .frames import unfinished_render
+
+        if unfinished_render(folder):  # a render killed before its render.json (even before its first frame)
+            raise OutputError(f"--out {path}: holds a render that did not finish (its frames/ and masks/, but no "
                               "render.json, which a render writes last: was it killed?); remove it to render it "
                               "again, or name a new or empty folder")
         raise OutputError(f"--out {path}: is not empty; name a new or empty folder (frames of two runs would mix)")
