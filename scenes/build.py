@@ -264,12 +264,10 @@ def check_placement(scene: Scene, d: SceneDescription) -> None:
         raise _placement_error(d, d.emitter_path, where, problem)
     size = _cavity_size(scene)
     if d.emitter.width > size:
-        units = float(d.source_meters_per_unit or 0.01)
         raise scene_error(d.source or "<scene built in code>", d.emitter_path, "hemosuction:emitter:width",
-                               f"a row of new blood {d.emitter.width:.4g} cm across, wider than the tissue "
-                               f"({size:.4g} cm across): the width is in the stage's units (metersPerUnit {units:g}, "
-                               f"so {d.emitter.width * 0.01 / units:.4g} is {d.emitter.width:.4g} cm; the default, "
-                               f"1 cm, is {0.01 / units:.4g} here)")
+                          f"a row of new blood {d.emitter.width:.4g} cm across, wider than the tissue ({size:.4g} cm "
+                          f"across): the width is in the stage's units ({_in_stage_units(d, d.emitter.width)}; the "
+                          f"default, 1 cm, is {_stage_value(d, 1.0):.4g} here)")
     found = _jet_start_problem(scene, d.emitter, JET_FIRST_STEP)
     if found is not None:
         start, problem = found
@@ -483,11 +481,9 @@ def _goal_warnings(scene: Scene, d: SceneDescription, file: str, rim: float) -> 
                    "for this cavity")
     size = _cavity_size(scene)
     if y_goal - rim > max(2.0 * size, GOAL_FAR):
-        units = float(d.source_meters_per_unit or 0.01)
         out.append(f"{attribute}: the removal height y = {y_goal:.6g} cm lies {y_goal - rim:.4g} cm above the tissue's "
                    f"rim (y = {rim:.6g} cm), more than twice the cavity's size ({size:.4g} cm across): is it in the "
-                   f"stage's units (metersPerUnit {units:g}, so {y_goal * 0.01 / units:.4g} is {y_goal:.6g} cm)? The "
-                   "domain and the nozzle's box reach up to it")
+                   f"stage's units ({_in_stage_units(d, y_goal)})? The domain and the nozzle's box reach up to it")
     if y_goal < rim - RIM_TOLERANCE:
         out.append(f"{attribute}: the removal height y = {y_goal:.6g} cm lies below the tissue's rim (y = {rim:.6g} "
                    "cm): blood that pools or splashes above it, still in the cavity, leaves the simulation as removed "
@@ -498,6 +494,17 @@ def _goal_warnings(scene: Scene, d: SceneDescription, file: str, rim: float) -> 
 GOAL_FAR = 20.0
 """How far [cm] above the tissue's rim a removal height may lie (and at least twice the cavity's size) before the
 load asks whether it is in other units (the built-ins': 6 cm above a 10 cm cavity's rim)."""
+
+
+def _stage_value(d: SceneDescription, value_cm: float) -> float:
+    """A length (or a length a second) [cm] in the stage's units."""
+    return value_cm * 0.01 / float(d.source_meters_per_unit or 0.01)
+
+
+def _in_stage_units(d: SceneDescription, value_cm: float, unit: str = "cm") -> str:
+    """How a value read from the stage was taken: "metersPerUnit 1, so 6 is 600 cm" (``unit``: "cm", "cm/s")."""
+    return (f"metersPerUnit {float(d.source_meters_per_unit or 0.01):g}, so {_stage_value(d, value_cm):.4g} is "
+            f"{value_cm:.4g} {unit}")
 
 
 def _cavity_size(scene: Scene) -> float:
@@ -522,13 +529,11 @@ def _jet_warnings(scene: Scene, d: SceneDescription, file: str) -> list[str]:
     """A jet that throws its blood above the removal height (where it leaves the simulation as removed, suction or
     not), and a row packed much closer than the blood's spacing (``ROW_SPACING_MIN``)."""
     e, out = scene.emitter, []
-    units = float(d.source_meters_per_unit or 0.01)
     size = _cavity_size(scene)
     if e.speed * JET_STEP > JET_REACH * size:
         out.append(f"{file}: <{d.emitter_path}> hemosuction:emitter:speed: {e.speed:.4g} cm/s carries new blood "
                    f"{e.speed * JET_STEP:.3g} cm a step ({JET_STEP:g} s), more than {JET_REACH:g} of the cavity ({size:.4g} cm "
-                   f"across): is it in the stage's units a second (metersPerUnit {units:g}, so "
-                   f"{e.speed * 0.01 / units:.4g} is {e.speed:.4g} cm/s)?")
+                   f"across): is it in the stage's units a second ({_in_stage_units(d, e.speed, 'cm/s')})?")
     rise = max(float(e.direction[1]) * e.speed, 0.0) ** 2 / (2.0 * GRAVITY)
     apex = float(e.position[1]) + rise
     if apex > scene.suction.y_goal:
@@ -542,8 +547,7 @@ def _jet_warnings(scene: Scene, d: SceneDescription, file: str) -> list[str]:
             out.append(f"{file}: <{d.emitter_path}> hemosuction:emitter:width: {e.width:.4g} cm across its "
                        f"{e.count_across} particles ({spacing:.3g} cm apart, the blood's own spacing is 0.76 cm): "
                        "the row starts packed and the solver flings it apart; the width is in the stage's units "
-                       f"(metersPerUnit {units:g}, so {e.width * 0.01 / units:.4g} is {e.width:.4g} cm; the default, "
-                       f"1 cm, is {0.01 / units:.4g} here)")
+                       f"({_in_stage_units(d, e.width)}; the default, 1 cm, is {_stage_value(d, 1.0):.4g} here)")
     return out
 
 

@@ -55,27 +55,20 @@ def _starts_with(path: Path, magic: bytes) -> bool:
         return False
 
 
-def _a_runs_json(path: Path) -> bool:
-    """Whether ``path`` holds the JSON of a ``hemosuction run`` (an object with the versions it ran with, ours
-    among them, and its curve; not another command's file, which names its ``format``), which the next run may
-    replace."""
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return False
-    return isinstance(data, dict) and isinstance(data.get("versions"), dict) and "hemosuction" in data["versions"] \
-        and {"scene", "policy", "remaining"} <= set(data) and "format" not in data
-
-
-def _json_format(path: Path) -> str | None:
-    """The ``format`` a JSON file names (our other commands' files do: ``hemosuction-render``, a calibration's), or
-    None."""
+def json_object(path: Path) -> dict | None:
+    """The JSON object in ``path``, or None (not readable, not JSON, not an object)."""
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None
-    kind = data.get("format") if isinstance(data, dict) else None
-    return kind if isinstance(kind, str) and kind else None
+    return data if isinstance(data, dict) else None
+
+
+def _a_runs_json(data: dict | None) -> bool:
+    """Whether ``data`` is the JSON of a ``hemosuction run`` (the versions it ran with, ours among them, and its
+    curve; not another command's file, which names its ``format``), which the next run may replace."""
+    return data is not None and isinstance(data.get("versions"), dict) and "hemosuction" in data["versions"] \
+        and {"scene", "policy", "remaining"} <= set(data) and "format" not in data
 
 
 def _our_recording(path: Path) -> bool:
@@ -169,9 +162,10 @@ class OutputPaths:
             what = "a rerun recording of another program's" if _starts_with(path, RRD_MAGIC) else \
                 "not a rerun recording (one of your own?)"
             raise OutputError(f"{flag} {path}: exists and is {what}; {KEEP}")
-        if path.suffix == ".json" and not _a_runs_json(path):
-            kind = _json_format(path)
-            what = f"another command's ({kind})" if kind else "one of your own?"
+        data = json_object(path) if path.suffix == ".json" else None
+        if path.suffix == ".json" and not _a_runs_json(data):
+            kind = (data or {}).get("format")  # our other commands' files name theirs (hemosuction-render, …)
+            what = f"another command's ({kind})" if isinstance(kind, str) and kind else "one of your own?"
             raise OutputError(f"{flag} {path}: exists and is not a run's JSON that hemosuction wrote ({what}); {KEEP}")
 
     def file(self, flag: str, path: str | os.PathLike) -> Path:
@@ -331,13 +325,22 @@ def remove_leftovers(path: str | os.PathLike) -> list[Path]:
     return removed
 
 
+_SWEPT: set[str] = set()
+"""The folders ``temporary_path`` has cleared of leftovers in this process (once each: a render writes hundreds of
+frames into one folder, and listing it for each would grow with its square)."""
+
+
 def temporary_path(path: str | os.PathLike) -> Path:
     """A fresh temporary file in ``path``'s folder (created, with the parents), keeping ``path``'s suffix so that
     format-by-suffix writers (USD) pick the right format. The caller moves it into place or removes it. The
-    leftovers of a writer killed before it could remove its own go first (``remove_leftovers``)."""
+    leftovers of a writer killed before it could remove its own go first, once a folder in a process
+    (``remove_leftovers``)."""
     final = Path(path)
     final.parent.mkdir(parents=True, exist_ok=True)
-    remove_leftovers(final)
+    folder = os.path.abspath(final.parent)
+    if folder not in _SWEPT:
+        remove_leftovers(final)
+        _SWEPT.add(folder)
     fd, name = tempfile.mkstemp(dir=final.parent, prefix=f".{final.name}.{os.getpid()}.", suffix=f".tmp{final.suffix}")
     os.close(fd)
     umask = os.umask(0)

@@ -245,15 +245,6 @@ def check_path(points, name: str = "nozzle path") -> np.ndarray:
     return p
 
 
-def _holds_a_path(path: Path) -> bool:
-    """Whether ``path`` is a JSON object with a nozzle path, as a run's is (for a hint)."""
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return False
-    return isinstance(data, dict) and "nozzle_path" in data
-
-
 def load_nozzle_path(path, variant: str | None = None, name: str = "run") -> np.ndarray:
     """The nozzle path [cm], shape (k, 3), from a run's JSON (its ``nozzle_path``; for a run of several variants,
     the one named or numbered by ``variant``), a ``.npy`` array or a ``.csv`` of x, y, z rows (a header and a
@@ -266,13 +257,13 @@ def load_nozzle_path(path, variant: str | None = None, name: str = "run") -> np.
         raise ValueError(f"{where}: no such file")
     suffix = path.suffix.lower()
     if suffix == ".rrd":  # the recording was given for the run's JSON beside it
-        from .outputs import RRD_MAGIC
+        from .outputs import RRD_MAGIC, json_object
 
         beside = path.with_suffix(".json")
         with open(path, "rb") as f:
             what = "is a rerun recording" if f.read(len(RRD_MAGIC)) == RRD_MAGIC else "is named as a rerun recording"
         raise ValueError(f"{where}: {what}; name the run's JSON" + (
-            f" (written beside it: {beside})" if _holds_a_path(beside) else "") + ", or a .npy / .csv file of the path")
+            f" (written beside it: {beside})" if "nozzle_path" in (json_object(beside) or {}) else "") + ", or a .npy / .csv file of the path")
     if suffix in (".npy", ".csv") and variant is not None:
         raise ValueError(f"{where}: --variant picks one of a run's JSON variants; a {suffix} file holds one path")
     if suffix == ".npy":
