@@ -274,6 +274,13 @@ def with_rate(emitter: EmitterSpec, rate: float, state_step: int, emitted: int) 
                        count_across=count, start_step=start)
 
 
+SUCTION_NOISE = 3.0
+"""What a window's volume balance misses when the suction runs [particles, one standard deviation]: the truth's
+suction removes from nearly the same pool −8 to +9 particles a window of 10 steps more than the controller's
+predicts (std 3.1 over 60 windows of four scenes; ``docs/RESULTS.md``, *What limits the bleed estimate*), which the
+camera cannot tell from bleed."""
+
+
 class BleedRateEstimator:
     """The bleed rate [particles / step] identified from the volume the camera sees (module docstring).
 
@@ -285,17 +292,42 @@ class BleedRateEstimator:
     balance is within ``band`` particles (half a particle: the resolution of the correction, which adds and removes
     blood by half a particle or more) leaves the estimate as it is: a frame's 8-bit rounding is not evidence of a
     bleed, and a schedule re-anchored at a rate off by a hair can move a row of the bleed by a whole step. The
-    estimate stays within [``low``, ``high``] × the first guess."""
+    estimate stays within [``low``, ``high``] × the first guess.
 
-    def __init__(self, rate: float, *, gain: float = 0.5, low: float = 0.25, high: float = 4.0, band: float = 0.5):
+    ``settle`` takes a balance with the suction off (the cavity filling before control): there nothing but the bleed
+    changes the volume, to within a row of the bleed (``row`` particles, its ``count_across``), so the estimate
+    becomes what that balance says, and it is known to a variance of (row / 2 / steps)². From then on each window's
+    balance is weighed against it as a Kalman filter of a constant rate weighs a measurement: its variance is
+    ((row / 2)² + ``suction_noise``²) / k², the gain P / (P + that), and P shrinks with each window. Before a
+    settled balance no variance is known for the first guess (the scene's own rate), and the fixed ``gain`` is used."""
+
+    def __init__(self, rate: float, *, gain: float = 0.5, low: float = 0.25, high: float = 4.0, band: float = 0.5,
+                 row: int = 3, suction_noise: float = SUCTION_NOISE):
         if not (np.isfinite(rate) and rate > 0):
             raise ValueError(f"BleedRateEstimator: rate must be > 0 [particles / step], got {rate!r}")
         if not (np.isfinite(band) and band >= 0):
             raise ValueError(f"BleedRateEstimator: band must be >= 0 [particles], got {band!r}")
+        if not (int(row) == row and row >= 1):
+            raise ValueError(f"BleedRateEstimator: row must be a whole number >= 1 [particles], got {row!r}")
+        if not (np.isfinite(suction_noise) and suction_noise >= 0):
+            raise ValueError(f"BleedRateEstimator: suction_noise must be >= 0 [particles], got {suction_noise!r}")
         self.rate, self.gain, self.band = float(rate), float(gain), float(band)
+        self.row, self.suction_noise = int(row), float(suction_noise)
         self.bounds = (low * float(rate), high * float(rate))
+        self.variance: float | None = None
+        """The estimate's variance [(particles / step)²] once a balance was settled (``settle``); None before."""
         self.history: list[float] = [float(rate)]
         """The estimate after each update, the first guess first [particles / step]."""
+
+    def settle(self, seen_change: float, predicted_change: float, steps: int, particle_volume: float) -> float:
+        """The estimate from a balance over ``steps`` steps with the suction off [cm³]; the new estimate."""
+        if steps <= 0:
+            raise ValueError(f"BleedRateEstimator.settle: steps must be >= 1, got {steps!r}")
+        missed = (float(seen_change) - float(predicted_change)) / particle_volume  # [particles]
+        self.rate = float(np.clip(self.rate + missed / steps, *self.bounds))
+        self.variance = (0.5 * self.row / steps) ** 2
+        self.history.append(self.rate)
+        return self.rate
 
     def update(self, seen_change: float, predicted_change: float, steps: int, particle_volume: float) -> float:
         """One update from the volume change seen and predicted over ``steps`` steps [cm³]; the new estimate."""
@@ -303,9 +335,15 @@ class BleedRateEstimator:
             return self.rate
         missed = (float(seen_change) - float(predicted_change)) / particle_volume  # [particles]
         if abs(missed) >= self.band:
-            self.rate = float(np.clip(self.rate + self.gain * missed / steps, *self.bounds))
+            gain = self.gain
+            if self.variance is not None:
+                noise = ((0.5 * self.row) ** 2 + self.suction_noise ** 2) / steps ** 2
+                gain = self.variance / (self.variance + noise)
+                self.variance *= 1.0 - gain
+            self.rate = float(np.clip(self.rate + gain * missed / steps, *self.bounds))
         self.history.append(self.rate)
         return self.rate
 
 
-__all__ = ["BleedRateEstimator", "Correction", "StateCorrector", "free_slots", "place_particles", "with_rate"]
+__all__ = ["SUCTION_NOISE", "BleedRateEstimator", "Correction", "StateCorrector", "free_slots", "place_particles",
+           "with_rate"]

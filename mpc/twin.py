@@ -30,7 +30,9 @@ What the controller is told of the truth depends on the run:
   rate is updated after the adhesion, so that the replay bleeds as the controller's simulation did.
   ``adhesion_prior = 0`` leaves the adhesion out (the controller's physics is then the default, as in ``masks``).
   ``metered_suction`` adds what a metered suction line would tell: the volume the truth's nozzle lifted in each
-  window, which the bleed's balance then counts instead of the controller's prediction of it.
+  window, which the bleed's balance then counts instead of the controller's prediction of it. ``fill_window``
+  watches the cavity fill before t0, the suction off: the frame that many steps before t0 and t0's give the bleed a
+  balance that nothing else changes (``BleedRateEstimator.settle``), from the camera alone.
 
 ``run_twin(scene, mode, settings, twin)`` runs one and returns a ``TwinResult``; ``run_twin(…, watch=f)`` shows
 each step's two states to ``f``.
@@ -104,6 +106,11 @@ class TwinSettings:
     counts that volume instead of the controller's own prediction of it (``docs/RESULTS.md``: the two differ by
     about 15 % of a window's bleed, which the camera alone cannot tell from bleed). Needs the twin's truth (frames
     from elsewhere come with no meter)."""
+    fill_window: int = 0
+    """Run ``identify``: steps before t0 over which the camera watches the cavity fill with the suction off [steps]
+    (0: not watched). The frame that many steps before t0 and t0's give the bleed rate a balance with no suction in
+    it (``BleedRateEstimator.settle``), which the windows of the control loop then weigh against by their variance
+    (``docs/RESULTS.md``, *The bleed rate from the fill*). Less than the warm-up's steps."""
     wall_normals: str = "cell"
     """The walls' normals in both simulations (``SimParams.wall_normals``). ``"smooth"`` gives the adhesion's
     gradient through the walls right (``docs/RESULTS.md``, *Gradients through the walls*), which the identification
@@ -125,6 +132,7 @@ class TwinSettings:
             "adhesion_gain": 0.0 < self.adhesion_gain <= 1.0,
             "wall_normals": self.wall_normals in ("cell", "smooth"),
             "metered_suction": isinstance(self.metered_suction, bool),
+            "fill_window": int(self.fill_window) == self.fill_window and self.fill_window >= 0,
         }
         for name, ok in checks.items():
             if not ok:
@@ -164,7 +172,12 @@ class TwinResult:
     true_rate: float
     """The truth's bleed rate [particles / step]."""
     rate_estimates: list = field(default_factory=list)
-    """Run ``identify``: the estimate after each correction (the scene's rate first) [particles / step]."""
+    """Run ``identify``: the estimate after each correction (the scene's rate first; with ``fill_window``, the
+    fill's balance second, at t0) [particles / step]."""
+    fill: dict = field(default_factory=dict)
+    """Run ``identify`` with ``TwinSettings.fill_window``: the fill's balance: ``steps``, the particles the frames
+    show added (``seen``) and the controller's warm-up added at the scene's rate (``predicted``), the ``rate`` it
+    gives; or ``skipped``, why not (a frame that did not come). Empty otherwise."""
     true_adhesion: float = 0.0
     """The truth's adhesion to the tissue [cm/s²]."""
     adhesion_estimates: list = field(default_factory=list)
@@ -351,7 +364,12 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
     truth_view = None if truth is None else CameraView(truth.model, camera)
     own_view = CameraView(own.model, camera)
     corrector = StateCorrector(own.model, own_view, scene, iterations=twin.nudge_iterations, step=twin.nudge_step)
-    estimator = BleedRateEstimator(scene.emitter.rate, gain=twin.rate_gain, band=twin.rate_band)
+    estimator = BleedRateEstimator(scene.emitter.rate, gain=twin.rate_gain, band=twin.rate_band,
+                                   row=scene.emitter.count_across)
+    fill_window = int(twin.fill_window) if mode == "identify" else 0
+    if fill_window >= max(settings.warmup, 1):
+        raise ValueError(f"TwinSettings.fill_window = {fill_window}: the fill is watched during the warm-up, which "
+                         f"has {settings.warmup} steps; give fewer")
     k_every = int(twin.correct_every)
     adhesion = AdhesionEstimator(own.model, own_view, k_every, prior=twin.adhesion_prior, step=twin.adhesion_step,
                                  trials=twin.adhesion_trials, gain=twin.adhesion_gain,
@@ -454,12 +472,49 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
         clock["correction"] += time.perf_counter() - t
         return shown
 
+    fill_step = settings.warmup - fill_window  # the fill's first frame, counted from the warm-up's start
+    filled = {}  # the thickness each simulation shows fill_window steps before t0 [cm]
+
+    def watch_fill(name: str, view: CameraView, framed: bool):
+        def observer(record) -> None:
+            if record.step + 1 == fill_step:  # the state after the step: fill_step steps simulated
+                depth = np.array(view.depth(record.state)[0], dtype=float)
+                filled[name] = unshade(shade(depth)) if framed else depth
+        return observer if fill_window else None
+
     if truth is not None:
-        truth.warm_up(stop=stop)
-    own.warm_up(stop=stop)
+        truth.warm_up(stop=stop, observer=watch_fill("seen", truth_view, True))
+    own.warm_up(stop=stop, observer=watch_fill("own", own_view, False))
+    if fill_window and truth is None:  # the camera's frame of the fill, from the frames given
+        try:
+            observed = frames(fill_step)
+        except FrameSkipped as exc:
+            result.fill = {"steps": fill_window, "skipped": str(exc)}
+        else:
+            if observed is None:
+                result.fill = {"steps": fill_window, "skipped": "no readable frame"}
+            else:
+                observed = np.asarray(observed, dtype=float)
+                if observed.shape != own_view.shape:
+                    raise ValueError(f"frames({fill_step}): an image of shape {observed.shape}, the camera's is "
+                                     f"{own_view.shape}")
+                # Where the frame cannot be read, the controller's own picture stands, as at a correction.
+                filled["seen"] = np.where(np.isnan(observed), filled["own"], observed)
     if mode in ("oracle", "oracle-k"):
         place_particles(own.model, own.loop.state, 0, *_true_particles(truth))
-    seen_volume = correct(0, seen()) if mode in ("masks", "identify") else None
+    first_frame = seen() if mode in ("masks", "identify") else None
+    if fill_window and "seen" in filled:
+        if first_frame is None:
+            result.fill = {"steps": fill_window, "skipped": f"no frame at t0 ({skip_reason[0] or 'no readable frame'})"}
+        else:  # the fill's balance: nothing but the bleed changed either volume
+            seen_change = volume(first_frame) - volume(filled["seen"])
+            own_change = volume(own_view.depth(own.loop.state)[0]) - volume(filled["own"])
+            rate = estimator.settle(seen_change, own_change, fill_window, particle_volume)
+            result.fill = {"steps": fill_window, "seen": seen_change / particle_volume,
+                           "predicted": own_change / particle_volume, "rate": rate}
+            own.model.set_emitters([with_rate(own.model.emitters[0], rate, own.loop.state.step_index(),
+                                              _emitted(own))])
+    seen_volume = correct(0, first_frame) if mode in ("masks", "identify") else None
     if stop is not None and stop():  # stopped while t0's frame was awaited: the control phase does not begin
         skipped = result.corrections[-1].get("skipped") if result.corrections else None
         raise Interrupted("warmup", settings.warmup, f"the correction at t0: {skipped}" if skipped else None)
@@ -588,7 +643,7 @@ def twin_record(result: TwinResult) -> dict:
     return {
         "mode": result.mode, "policy": result.policy, **result.metrics.to_dict(),
         "blood_at_t0": result.blood_at_t0, "remaining": [float(v) for v in result.remaining],
-        "true_rate": result.true_rate, "rate_estimates": result.rate_estimates,
+        "true_rate": result.true_rate, "rate_estimates": result.rate_estimates, "fill": result.fill,
         "true_adhesion": result.true_adhesion, "adhesion_estimates": result.adhesion_estimates,
         "adhesion_updates": result.adhesion_updates,
         "corrections": result.corrections, "image_error": result.image_error, "wall_time": result.wall_time,

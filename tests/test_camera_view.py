@@ -358,3 +358,31 @@ def test_bleed_rate_estimator_keeps_its_rate_within_half_a_particle():
 
 def test_mask_depth_is_a_fraction_of_a_layer(model):
     assert 0 < MASK_DEPTH < model.params.rest_spacing
+
+
+def test_a_balance_with_the_suction_off_settles_the_bleed_rate_and_weighs_the_later_windows():
+    """``settle``: the fill's balance sets the rate (gain 1) and its variance, (row / 2 / steps)²; a later window
+    with the suction on then moves it by the Kalman gain P / (P + R), R = ((row / 2)² + suction_noise²) / k², and
+    P shrinks by (1 − gain); without a settled balance the fixed gain is used, as before."""
+    est = BleedRateEstimator(1.0, gain=0.5, row=3, suction_noise=3.0)
+    # 50 steps of fill: 75 particles seen, 50 predicted at the scene's rate: 0.5 a step more.
+    assert est.settle(75 * 0.44, 50 * 0.44, 50, 0.44) == pytest.approx(1.5)
+    assert est.variance == pytest.approx((1.5 / 50) ** 2)
+    p, r = est.variance, (1.5 ** 2 + 3.0 ** 2) / 10 ** 2
+    gain = p / (p + r)
+    # A window whose balance says 10 particles more: a hundredth of the way, not half of it.
+    assert est.update(10 * 0.44, 0.0, 10, 0.44) == pytest.approx(1.5 + gain * 1.0)
+    assert gain < 0.01 and est.variance == pytest.approx(p * (1 - gain))
+    assert est.history == [1.0, pytest.approx(1.5), pytest.approx(1.5 + gain)]
+    # With no suction noise and a short fill, the windows count as much as the fill did, step for step.
+    est = BleedRateEstimator(1.0, row=3, suction_noise=0.0)
+    est.settle(10 * 0.44, 10 * 0.44, 10, 0.44)
+    assert est.update(10 * 0.44, 0.0, 10, 0.44) == pytest.approx(1.5)  # gain 1/2: two equal measurements
+    plain = BleedRateEstimator(1.0, gain=0.5)
+    assert plain.update(10 * 0.44, 0.0, 10, 0.44) == pytest.approx(1.5) and plain.variance is None
+    with pytest.raises(ValueError, match="steps"):
+        BleedRateEstimator(1.0).settle(1.0, 0.0, 0, 0.44)
+    with pytest.raises(ValueError, match="row"):
+        BleedRateEstimator(1.0, row=0)
+    with pytest.raises(ValueError, match="suction_noise"):
+        BleedRateEstimator(1.0, suction_noise=-1.0)

@@ -97,6 +97,25 @@ def test_observe_a_render_folder_corrects_toward_its_frames(render, tmp_path, ca
     assert info["remaining"][-1] == pytest.approx(seen[20] / seen[0])  # the last step's frame scores the end
 
 
+def test_the_fill_watched_in_a_render_gives_the_bleed_rate_at_t0(render, tmp_path, capsys):
+    """--fill-window W reads the render's frame W steps before t0: its own physics bleed at the scene's rate, so the
+    fill's balance gives 1 a step; a W whose frame the render lacks is refused before the run, naming the file and
+    the frames there are."""
+    out = tmp_path / "fill.json"
+    assert main(["run", "--observe", str(render), "--identify", "--adhesion-prior", "0", "--fill-window", "20",
+                 "--correct-every", "5", "--json", str(out), *TINY]) == 0
+    printed = capsys.readouterr().out
+    assert "the fill's last 20 steps before t0 (the suction off)" in printed
+    fill = json.loads(out.read_text())["observe"]["fill"]
+    assert fill["steps"] == 20 and fill["rate"] == pytest.approx(1.0, abs=0.1)
+    assert fill["seen"] == pytest.approx(fill["predicted"], abs=2.0)
+    assert main(["run", "--observe", str(render), "--identify", "--fill-window", "17", "--json",
+                 str(tmp_path / "no.json"), *TINY]) == 2
+    err = capsys.readouterr().err
+    assert "--fill-window 17: no frame of step 23 (warm-up 40 - 17), frame_00023.png" in err, err
+    assert "the frames before t0 are of steps 0, 5, 10, …, 30, 35" in err and not (tmp_path / "no.json").exists()
+
+
 def test_observing_an_interrupted_render_says_it_was(render, tmp_path, capsys):
     """A render stopped early, observed: the run said only that later frames were skipped; it says the render was
     interrupted (render.json) and where its frames end."""
@@ -268,6 +287,10 @@ def test_a_late_frame_is_waited_for_in_a_live_folder_not_in_a_finished_render(re
     (["--observe", "twin", "--calibration", "c.json"], "--calibration and --observe-timeout are for --observe DIR"),
     (["--observe", "twin", "--observe-timeout", "-1"], "--observe-timeout -1.0"),
     (["--observe", "twin", "--adhesion-prior", "800"], "--adhesion-prior needs --identify"),
+    (["--fill-window", "10"], "--fill-window needs --observe"),
+    (["--observe", "twin", "--fill-window", "10"], "--fill-window needs --identify"),
+    (["--observe", "twin", "--identify", "--fill-window", "40"],
+     "--fill-window 40: the fill is watched during the warm-up, which has 40 steps (--warmup); give fewer"),
 ])
 def test_bad_observe_flags_are_refused_before_any_run(tmp_path, capsys, flags, message, monkeypatch):
     monkeypatch.chdir(tmp_path)

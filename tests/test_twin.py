@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from hemosuction.mpc import EpisodeSettings
-from hemosuction.mpc.twin import TwinSettings, run_twin
+from hemosuction.mpc.twin import TwinSettings, run_twin, twin_record
 from hemosuction.scenes import resolve
 from hemosuction.tools import experiment_cli
 from hemosuction.tools import twin as tw
@@ -216,6 +216,30 @@ def test_a_metered_suction_line_takes_the_suctions_mismatch_out_of_the_bleed_rat
     np.testing.assert_array_equal(metered.nozzle_path[:11], plain.nozzle_path[:11])
 
 
+def test_watching_the_fill_gives_the_bleed_rate_before_the_suction_starts(case1):
+    """With ``fill_window``, run identify balances the frames 30 steps before t0 and at t0, the cavity filling with
+    the suction off: the estimate at t0 is within 5 % of the truth's 1.5 (the scene's rate is 1; without the fill
+    the first window's balance, the suction on, gives 1.19 on this run), and the later windows, weighed by their
+    variance, keep it there. The other runs do not watch the fill; a window as long as the warm-up is refused."""
+    settings = EpisodeSettings(warmup=60, steps=30, horizon=3, iterations=2, start_samples=0, lookahead=2)
+    twin = TwinSettings(correct_every=10, fill_window=30)
+    watched = run_twin(case1, "identify", settings, twin, device="cpu")
+    plain = run_twin(case1, "identify", settings, TwinSettings(correct_every=10), device="cpu")
+    fill = watched.fill
+    assert fill["steps"] == 30 and fill["predicted"] == pytest.approx(30.0, abs=3.0)  # the scene's 1 a step
+    assert fill["seen"] == pytest.approx(45.0, abs=3.0) and fill["rate"] == watched.rate_estimates[1]
+    assert watched.rate_estimates[0] == 1.0 and len(watched.rate_estimates) == len(plain.rate_estimates) + 1
+    assert all(abs(r - 1.5) < 0.05 * 1.5 for r in watched.rate_estimates[1:])
+    assert abs(plain.rate_estimates[1] - 1.5) > 0.1 * 1.5 and plain.fill == {}
+    assert tw.rate_after({**twin_record(watched), "seed": 0}, 10) == watched.rate_estimates[2]
+    masks = run_twin(case1, "masks", TINY, twin, device="cpu")
+    assert masks.fill == {} and masks.rate_estimates == []
+    with pytest.raises(ValueError, match="fill_window = 60: the fill is watched during the warm-up, which has 60"):
+        run_twin(case1, "identify", settings, TwinSettings(fill_window=60), device="cpu")
+    with pytest.raises(ValueError, match="TwinSettings.fill_window"):
+        TwinSettings(fill_window=-1)
+
+
 def experiment(*argv) -> int:
     parser = argparse.ArgumentParser(prog="hemosuction")
     experiment_cli.register(parser.add_subparsers(dest="command"))
@@ -242,6 +266,19 @@ def test_experiment_twin_with_the_suction_metered(tmp_path, capsys):
     assert "twin experiment" in heading and "metered" not in heading, heading
     assert experiment("twin", "--scene", "case1", "--out", out, *flags) == 2
     assert "metered_suction" in capsys.readouterr().err
+
+
+def test_experiment_twin_watching_the_fill(tmp_path, capsys):
+    """--fill-window reaches run identify (its record's fill), the journal's settings and the table's title."""
+    out = tmp_path / "twin"
+    flags = [*FLAGS, "--modes", "identify", "--adhesion-prior", "0", "--fill-window", "20"]
+    assert experiment("twin", "--scene", "case1", "--out", out, *flags) == 0
+    assert "the camera watches the fill's last 20 steps before t0" in capsys.readouterr().out
+    data = json.loads((out / "twin.json").read_text())
+    assert data["config"]["twin"]["fill_window"] == 20
+    (record,) = data["records"]
+    assert record["fill"]["steps"] == 20 and record["fill"]["rate"] == record["rate_estimates"][1]
+    assert "; (d) watching the fill's last 20 steps**" in (out / "twin.md").read_text().splitlines()[0]
 
 
 def test_experiment_twin_end_to_end_and_resumes(tmp_path, capsys):
@@ -314,6 +351,11 @@ def test_experiment_twin_rejects_bad_flags(tmp_path, capsys):
     assert "--modes: oracle given more than once" in capsys.readouterr().err
     assert experiment("twin", "--out", tmp_path / "a", "--modes", "oracle,open", "--metered-suction", *FLAGS) == 2
     assert "--metered-suction is for run identify" in capsys.readouterr().err
+    assert experiment("twin", "--out", tmp_path / "a", "--modes", "oracle,open", "--fill-window", "20", *FLAGS) == 2
+    assert "--fill-window is for run identify" in capsys.readouterr().err
+    assert experiment("twin", "--out", tmp_path / "a", "--modes", "identify", "--fill-window", "60", *FLAGS) == 2
+    assert "--fill-window 60: the fill is watched during the warm-up, which has 60 steps (--warmup)" in \
+        capsys.readouterr().err
     assert not (tmp_path / "a").exists()
     assert experiment("twin", "--out", tmp_path / "b", "--scene", tmp_path / "missing.usda", *FLAGS) == 2
     assert "missing.usda" in capsys.readouterr().err

@@ -7,7 +7,7 @@
     hemosuction experiment twin --scene case1 --out out/twin [--modes oracle,open,masks,identify] [--runs N]
                                 [--correct-every K] [--adhesion A] [--viscosity C] [--bleed-factor F]
                                 [--adhesion-prior A0] [--adhesion-trials T] [--metered-suction]
-                                [--wall-normals cell|smooth] …
+                                [--fill-window W] [--wall-normals cell|smooth] …
 
 Both accept the run flags of ``hemosuction run`` (``--preset``, ``--warmup``, ``--steps``, ``--horizon``,
 ``--iterations``, ``--start-samples``, ``--lookahead``, ``--seed``, ``--device``); run ``i`` of ``--runs N`` uses
@@ -172,6 +172,10 @@ def register(subparsers) -> None:
                    help="run identify: the suction line is metered (what the truth's nozzle lifted between two "
                         "frames is known, as a canister's scale or a flow sensor would tell it), and the bleed "
                         "rate's balance counts it instead of the controller's prediction")
+    g.add_argument("--fill-window", type=integer(0, MAX_STEPS), default=0, metavar="W",
+                   help="run identify: the camera watches the last W steps of the warm-up, the cavity filling with "
+                        "the suction off, and the bleed rate starts from that balance, which has no suction in it "
+                        "(default 0: not watched; fewer than the warm-up's steps)")
     g.add_argument("--wall-normals", choices=("cell", "smooth"), default="cell",
                    help="the walls' normals in both simulations (SimParams.wall_normals): smooth gives the "
                         "adhesion's gradient through the walls right, which run identify descends (default cell, "
@@ -590,6 +594,9 @@ def _twin_in(args: argparse.Namespace) -> int:
     if args.metered_suction and "identify" not in modes and not (args.out / "twin.jsonl").is_file():
         return _fail("twin", "--metered-suction is for run identify (its bleed rate's balance); add identify to "
                              "--modes, or leave the flag out")
+    if args.fill_window and "identify" not in modes and not (args.out / "twin.jsonl").is_file():
+        return _fail("twin", "--fill-window is for run identify (its bleed rate's first balance); add identify to "
+                             "--modes, or leave the flag out")
     from hemosuction.mpc.episode import check_policy
 
     try:
@@ -613,9 +620,12 @@ def _twin_in(args: argparse.Namespace) -> int:
         twin = TwinSettings(adhesion=args.adhesion, xsph_viscosity=args.viscosity, bleed_factor=args.bleed_factor,
                             correct_every=args.correct_every, adhesion_prior=args.adhesion_prior,
                             adhesion_trials=args.adhesion_trials, wall_normals=args.wall_normals,
-                            metered_suction=args.metered_suction)
+                            metered_suction=args.metered_suction, fill_window=args.fill_window)
     except ValueError as exc:
         return _fail("twin", str(exc).replace("TwinSettings.adhesion_prior", "--adhesion-prior"))
+    if twin.fill_window >= settings["warmup"] and twin.fill_window:  # before the folder is made
+        return _fail("twin", f"--fill-window {twin.fill_window}: the fill is watched during the warm-up, which has "
+                             f"{settings['warmup']} steps (--warmup); give fewer")
     camera = scene_camera(scene)
     camera_info = {"fx": camera.fx, "fy": camera.fy, "width": camera.width, "height": camera.height,
                    "pose": camera.pose.tolist()}
@@ -654,6 +664,10 @@ def _twin_in(args: argparse.Namespace) -> int:
         print(f"  note: {unused}")
     if twin.metered_suction:
         print("  run identify: the suction is metered (the truth's lifted volume enters the bleed rate's balance)"
+              + ("" if "identify" in modes else "; no identify run is asked for, so it changes nothing"))
+    if twin.fill_window:
+        print(f"  run identify: the camera watches the fill's last {twin.fill_window} steps before t0 (the bleed "
+              "rate's first balance, the suction off)"
               + ("" if "identify" in modes else "; no identify run is asked for, so it changes nothing"))
     if args.shared_start and settings["start_samples"] == 0:
         print("  note: with --start-samples 0 every mode starts at the scene's suction start anyway, so --shared-start "

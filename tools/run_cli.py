@@ -154,6 +154,10 @@ def register(subparsers) -> None:
     g.add_argument("--adhesion-prior", type=number(0.0, 3000.0), default=None, metavar="CM/S2",
                    help="with --identify: the adhesion to the tissue the controller's simulation starts from and "
                         "identifies [cm/s^2] (default 500; 0: the adhesion is not identified, only the bleed rate)")
+    g.add_argument("--fill-window", type=integer(1, MAX_STEPS), default=None, metavar="W",
+                   help="with --identify: the bleed rate starts from the frames W steps before t0 and at t0, the "
+                        "cavity filling with the suction off (a balance with no suction in it); fewer than the "
+                        "warm-up's steps (--observe DIR: the frame of step warmup - W must be there)")
     g.add_argument("--calibration", type=path, metavar="CAL.json",
                    help="with --observe DIR of a camera's frames: the 'hemosuction bloodvolume calibrate' file that "
                         "reads a frame's blood thickness")

@@ -11,7 +11,8 @@ while it runs (issue 17; the library's ``mpc.run_twin`` and ``mpc.run_observed``
   included).
 
 ``--identify`` adds the online identification (the bleed rate, and the adhesion from the prior ``--adhesion-prior``,
-0: not the adhesion). From a folder the run is scored by what the frames show (the volume in view over t0's). The JSON holds ``hemosuction run``'s keys for the scored simulation, plus
+0: not the adhesion); ``--fill-window W`` starts the bleed rate from the frames W steps before t0 and at t0, the
+cavity filling with the suction off (``mpc.TwinSettings.fill_window``; the JSON's ``observe.fill``). From a folder the run is scored by what the frames show (the volume in view over t0's). The JSON holds ``hemosuction run``'s keys for the scored simulation, plus
 ``observe``: the source, the mode, ``correct_every``, every correction (its step, particles removed / added, the
 image loss before and after, or ``skipped``; ``step`` counts control steps from t0, the frame read is
 ``frame_{warm-up + step}``), the image error before each, the estimates and, for the twin, the truth's settings.
@@ -40,6 +41,7 @@ def check(args) -> str | None:
     if args.observe is None:
         for flag, given in (("--identify", args.identify), ("--calibration", args.calibration is not None),
                             ("--adhesion-prior", args.adhesion_prior is not None),
+                            ("--fill-window", args.fill_window is not None),
                             ("--observe-timeout", args.observe_timeout != 0.0),
                             ("--correct-every", args.correct_every is not None)):
             if given:
@@ -47,6 +49,8 @@ def check(args) -> str | None:
         return None
     if args.adhesion_prior is not None and not args.identify:
         return "--adhesion-prior needs --identify (it is where the adhesion's identification starts)"
+    if args.fill_window is not None and not args.identify:
+        return "--fill-window needs --identify (it is the bleed rate's first balance)"
     args.correct_every = CORRECT_EVERY if args.correct_every is None else args.correct_every
     args.adhesion_prior = ADHESION_PRIOR if args.adhesion_prior is None else args.adhesion_prior
     if 0.0 < args.adhesion_prior < 50.0:
@@ -90,7 +94,11 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     from .run_cli import _fail, _versions, metrics_line
     from .viewer import EpisodeRecorder, NullViewer, RerunViewer, default_blueprint, make_frame
 
-    twin = TwinSettings(correct_every=args.correct_every, adhesion_prior=args.adhesion_prior)
+    fill = args.fill_window or 0
+    if fill and fill >= settings["warmup"]:
+        return _fail(f"--fill-window {fill}: the fill is watched during the warm-up, which has {settings['warmup']} "
+                     "steps (--warmup); give fewer")
+    twin = TwinSettings(correct_every=args.correct_every, adhesion_prior=args.adhesion_prior, fill_window=fill)
     mode = "identify" if args.identify else "masks"
     camera = scene_camera(scene)
     folder = None
@@ -124,6 +132,14 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
             # The frame at t0 seeds the controller and scores the run: one of the wrong size or unreadable would
             # leave the whole run unobserved, so it is refused now, not after the warm-up.
             folder.check_frame(warm)
+            if fill:  # the fill's first frame: a finished render or a folder not waited on has it now or never
+                folder.check_frame(warm - fill)
+                if not folder.path(warm - fill).is_file() and (folder.render is not None or folder.timeout <= 0):
+                    near = [s for s in folder.steps() if s < warm]
+                    raise ValueError(f"--fill-window {fill}: no frame of step {warm - fill} (warm-up {warm} - {fill}), "
+                                     f"{folder.path(warm - fill).name}, to watch the fill from"
+                                     + (f"; the frames before t0 are of steps {_steps_text(near)}" if near else
+                                        "; there is none before t0"))
             errors, found = folder.differences(scene, settings, args.policy)
             if errors:
                 raise ValueError(errors[0])
@@ -289,6 +305,9 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
                             f"{result.score_note}")
         elif summary["scored"] == "frames" and result.score_note:
             warnings.append(f"the score: {result.score_note}")
+        if result is not None and "skipped" in result.fill:  # the bleed rate then starts from the scene's
+            warnings.append(f"--fill-window {twin.fill_window}: the fill was not watched ({result.fill['skipped']}); "
+                            "the bleed rate started from the scene's own")
         summary["warnings"] = warnings
         summary["observe"]["thickness_from"] = "twin frames" if folder is None else folder.source
         viewer.close()
@@ -319,7 +338,8 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
                   "controller": f"the controller's corrected simulation: {result.score_note}"}[summary["scored"]]
         print(f"{scene.name} / {args.policy} observed ({scored}): {metrics_line(summary)}")
     for w in warnings:
-        if w.startswith(("scored by the controller's", "the score:", "the frames disagree")) or "of the frames' pixels" in w:
+        if w.startswith(("scored by the controller's", "the score:", "the frames disagree", "--fill-window")) or \
+                "of the frames' pixels" in w:
             print(f"  warning: {w}")
     from hemosuction.mpc.twin import AGREEMENT
 
@@ -336,6 +356,11 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
           + (f", {skipped} skipped (each with its reason in the JSON)" if skipped else "")
           + (f"; image error before a correction {_percent(np.mean(obs['image_error']))} on average"
              if obs["image_error"] else ""))
+    fill = obs["fill"]
+    if "rate" in fill:
+        print(f"  the fill's last {fill['steps']} steps before t0 (the suction off): {fill['seen']:.1f} particles' volume "
+              f"added in the frames, {fill['predicted']:.1f} in the controller's simulation at the scene's rate: bleed "
+              f"rate {fill['rate']:.3g} particles/step from t0")
     for key, label, unit, digits in (("rate", "bleed rate", "particles/step", 3), ("adhesion", "adhesion", "cm/s²", 4)):
         estimates = obs[f"{key}_estimates"]
         if len(estimates) > 1:  # the first is the prior
@@ -357,6 +382,12 @@ warns that the frames may not be of this cavity, camera or colour model (a rende
 FRAMES_UNLIKE = 1.0
 """A mean image error before the corrections above this (more than the blood the frames show) and the run warns that
 the frames may not be of this cavity, camera or calibration (the twin's runs: 17–80 %)."""
+
+
+def _steps_text(steps: list[int]) -> str:
+    """Steps as a short list: all of up to six, else the first three, "…" and the last two."""
+    shown = [str(s) for s in steps] if len(steps) <= 6 else [*map(str, steps[:3]), "…", *map(str, steps[-2:])]
+    return ", ".join(shown)
 
 
 def _percent(fraction: float) -> str:
@@ -404,6 +435,7 @@ def _summary(args, settings, scene, device, twin, mode, source, camera, result, 
                 else [{**c, "frame": f"frame_{settings['warmup'] + int(c['step']):05d}.png"} for c in result.corrections]),
             "image_error": [] if result is None else result.image_error,
             "rate_estimates": [] if result is None else result.rate_estimates,
+            "fill": {} if result is None else result.fill,
             "true_rate": None if result is None or source != "twin" else result.true_rate,
             "adhesion_estimates": [] if result is None else result.adhesion_estimates,
             "true_adhesion": None if result is None or source != "twin" else result.true_adhesion,

@@ -95,9 +95,10 @@ def rate_after(record: dict, steps: int = RATE_CHECK_STEP) -> float | None:
     estimates = record.get("rate_estimates") or []
     if not estimates or len(record.get("remaining", [])) - 1 < steps:
         return None
-    # One estimate per in-loop correction that was not skipped, in order, after the scene's own rate.
+    # One estimate per in-loop correction that was not skipped, in order, after the scene's own rate (and the
+    # fill's, at t0, where it was watched).
     done = [c["step"] for c in record.get("corrections", []) if c["step"] > 0 and "skipped" not in c]
-    k = sum(1 for step in done if step <= steps)
+    k = sum(1 for step in done if step <= steps) + (1 if "rate" in (record.get("fill") or {}) else 0)
     return float(estimates[min(k, len(estimates) - 1)])
 
 
@@ -247,7 +248,9 @@ def write_twin(out: Path, *, scene: str, config: dict, records: list[dict], mode
     title = f"{scene}: twin experiment, " + ("1 seed" if len(seeds) == 1 else f"{len(seeds)} seeds, mean ± std") + (
         "; every mode of a seed from the oracle's start" if config.get("shared_start") else "") + (
         "; (d) with the suction metered" if config.get("twin", {}).get("metered_suction") and "identify" in summary
-        else "")
+        else "") + (
+        f"; (d) watching the fill's last {fill} steps" if (fill := config.get("twin", {}).get("fill_window"))
+        and "identify" in summary else "")
     table = format_twin(summary, title, paired=paired)
     write_json(Path(out) / "twin.json", {"config": config, "summary": summary, "records": records})
     with atomic_path(Path(out) / "twin.md") as tmp:
