@@ -175,9 +175,12 @@ class TwinResult:
     """Run ``identify``: the estimate after each correction (the scene's rate first; with ``fill_window``, the
     fill's balance second, at t0) [particles / step]."""
     fill: dict = field(default_factory=dict)
-    """Run ``identify`` with ``TwinSettings.fill_window``: the fill's balance: ``steps``, the particles the frames
-    show added (``seen``) and the controller's warm-up added at the scene's rate (``predicted``), the ``rate`` it
-    gives; or ``skipped``, why not (a frame that did not come). Empty otherwise."""
+    """Run ``identify`` with ``TwinSettings.fill_window``: the fill's balance: ``steps``, the two ``frames`` (steps
+    from the warm-up's start), the particles' volume the frames show added (``seen``) and the controller's warm-up
+    added at the scene's rate (``predicted``) over the pixels readable in both (``readable``, their share), the
+    ``rate`` it gives [particles / step]; ``bounded``, the rate the balance said where the estimate's bounds held it;
+    ``truth_bleed_ended`` (the twin), where the truth's bleed had emitted all its particles by t0. Or ``skipped``,
+    why not (a frame that did not come or cannot be read). Empty otherwise."""
     true_adhesion: float = 0.0
     """The truth's adhesion to the tissue [cm/s²]."""
     adhesion_estimates: list = field(default_factory=list)
@@ -261,6 +264,33 @@ def _emitted(episode: Episode) -> int:
     status = episode.loop.state.particle_status.numpy()[: episode.model.particles_per_world]
     cap = int(episode.model.emitters[0].max_particles)
     return int(np.sum(status[:cap] != 0))
+
+
+FILL_READABLE = 0.5
+"""``fill_window``: the share of the pixels that must be readable (blood over tissue) in both the fill's first
+frame and t0's for the fill's balance; the balance is taken over the pixels readable in both."""
+FILL_ROWS = 5
+"""``fill_window``: fewer of the bleed's rows than this in the window and the balance is noisy (``fill_note``)."""
+
+
+def fill_note(emitter: EmitterSpec, fill_window: int) -> str | None:
+    """Why a fill window of ``fill_window`` steps is short for ``emitter``'s bleed (fewer than ``FILL_ROWS`` of its
+    rows, so the balance is off by up to half a row over few steps), or None."""
+    period = emitter.count_across / emitter.rate  # steps between two rows
+    if not fill_window or fill_window >= FILL_ROWS * period:
+        return None
+    return (f"--fill-window {fill_window}: the window holds fewer than {FILL_ROWS} of the bleed's rows (one every "
+            f"{period:.3g} steps at the scene's rate, {emitter.count_across} particles each), so its balance may be "
+            f"off by {0.5 * emitter.count_across / fill_window:.2g} particles a step; give {math.ceil(FILL_ROWS * period)} "
+            "or more")
+
+
+def fill_window_problem(fill_window: int, warmup: int) -> str | None:
+    """What is wrong with watching the fill's last ``fill_window`` steps of a warm-up of ``warmup`` steps, or None."""
+    if fill_window and fill_window >= warmup:
+        return (f"--fill-window {fill_window}: the fill is watched during the warm-up (--warmup {warmup}), which "
+                "must be longer than the window")
+    return None
 
 
 def run_twin(scene, mode: str, settings: EpisodeSettings | None = None, twin: TwinSettings | None = None, *,
@@ -367,7 +397,7 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
     estimator = BleedRateEstimator(scene.emitter.rate, gain=twin.rate_gain, band=twin.rate_band,
                                    row=scene.emitter.count_across)
     fill_window = int(twin.fill_window) if mode == "identify" else 0
-    if fill_window >= max(settings.warmup, 1):
+    if fill_window_problem(fill_window, settings.warmup):
         raise ValueError(f"TwinSettings.fill_window = {fill_window}: the fill is watched during the warm-up, which "
                          f"has {settings.warmup} steps; give fewer")
     k_every = int(twin.correct_every)
@@ -385,6 +415,7 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
         clock["identification"] = 0.0
 
     skip_reason: list[str | None] = [None]  # why the last frame asked for was not given (FrameSkipped)
+    unreadable: list[np.ndarray | None] = [None]  # frames mode: the pixels of the last frame that could not be read
 
     def seen() -> np.ndarray | None:  # what the controller is given: a frame, read back as thickness
         if truth is None:
@@ -401,6 +432,7 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
                 raise ValueError(f"frames({own.loop.state.step_index()}): an image of shape {observed.shape}, the "
                                  f"camera's is {own_view.shape}")
             unknown = np.isnan(observed)
+            unreadable[0] = unknown
             # Where the frame cannot be read, the controller's own picture stands (nothing is corrected there).
             return np.where(unknown, own_view.depth(own.loop.state)[0], observed) if unknown.any() else observed
         t_truth = time.perf_counter()  # the camera's frame of the truth: the world's time, not the controller's
@@ -498,20 +530,38 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
                 if observed.shape != own_view.shape:
                     raise ValueError(f"frames({fill_step}): an image of shape {observed.shape}, the camera's is "
                                      f"{own_view.shape}")
-                # Where the frame cannot be read, the controller's own picture stands, as at a correction.
-                filled["seen"] = np.where(np.isnan(observed), filled["own"], observed)
+                filled["seen"] = observed  # NaN where it cannot be read: the balance leaves those pixels out
     if mode in ("oracle", "oracle-k"):
         place_particles(own.model, own.loop.state, 0, *_true_particles(truth))
     first_frame = seen() if mode in ("masks", "identify") else None
     if fill_window and "seen" in filled:
+        frames_used = [fill_step, settings.warmup]  # counted from the warm-up's start
+        readable = ~np.isnan(filled["seen"])
+        if first_frame is not None and unreadable[0] is not None and truth is None:
+            readable &= ~unreadable[0]
         if first_frame is None:
-            result.fill = {"steps": fill_window, "skipped": f"no frame at t0 ({skip_reason[0] or 'no readable frame'})"}
-        else:  # the fill's balance: nothing but the bleed changed either volume
-            seen_change = volume(first_frame) - volume(filled["seen"])
-            own_change = volume(own_view.depth(own.loop.state)[0]) - volume(filled["own"])
+            result.fill = {"steps": fill_window, "frames": frames_used,
+                           "skipped": f"no frame at t0 ({skip_reason[0] or 'no readable frame'})"}
+        elif readable.mean() < FILL_READABLE:
+            result.fill = {"steps": fill_window, "frames": frames_used,
+                           "skipped": f"{readable.mean():.0%} of the pixels are readable as blood over tissue in both "
+                                      f"the fill's first frame (step {fill_step}) and t0's, under "
+                                      f"{FILL_READABLE:.0%}: are they this cavity's frames?"}
+        else:  # the fill's balance, over the pixels read in both: nothing but the bleed changed either volume
+            def change(before: np.ndarray, after: np.ndarray) -> float:
+                return volume(np.where(readable, after, 0.0)) - volume(np.where(readable, before, 0.0))
+
+            seen_change = change(filled["seen"], first_frame)
+            own_change = change(filled["own"], own_view.depth(own.loop.state)[0])
+            implied = estimator.rate + (seen_change - own_change) / particle_volume / fill_window
             rate = estimator.settle(seen_change, own_change, fill_window, particle_volume)
-            result.fill = {"steps": fill_window, "seen": seen_change / particle_volume,
-                           "predicted": own_change / particle_volume, "rate": rate}
+            result.fill = {"steps": fill_window, "frames": frames_used, "seen": seen_change / particle_volume,
+                           "predicted": own_change / particle_volume, "rate": rate,
+                           "readable": float(readable.mean())}
+            if not math.isclose(implied, rate, rel_tol=1e-9):
+                result.fill["bounded"] = implied  # the balance said this; the estimate is held at its bound
+            if truth is not None and _emitted(truth) >= int(truth.model.emitters[0].max_particles):
+                result.fill["truth_bleed_ended"] = True  # its max_particles all out by t0: it stopped meanwhile
             own.model.set_emitters([with_rate(own.model.emitters[0], rate, own.loop.state.step_index(),
                                               _emitted(own))])
     seen_volume = correct(0, first_frame) if mode in ("masks", "identify") else None
@@ -652,5 +702,5 @@ def twin_record(result: TwinResult) -> dict:
     }
 
 
-__all__ = ["OBSERVED_MODES", "TWIN_MODES", "Interrupted", "TwinResult", "TwinSettings", "run_observed", "run_twin",
-           "twin_record"]
+__all__ = ["FILL_READABLE", "FILL_ROWS", "OBSERVED_MODES", "TWIN_MODES", "Interrupted", "TwinResult", "TwinSettings",
+           "fill_note", "fill_window_problem", "run_observed", "run_twin", "twin_record"]

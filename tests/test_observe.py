@@ -116,6 +116,25 @@ def test_the_fill_watched_in_a_render_gives_the_bleed_rate_at_t0(render, tmp_pat
     assert "the frames before t0 are of steps 0, 5, 10, …, 30, 35" in err and not (tmp_path / "no.json").exists()
 
 
+def test_a_fill_frame_that_cannot_be_read_is_not_balanced(render, tmp_path, capsys):
+    """The fill's first frame black (nothing in it reads as blood over tissue): the fill is skipped with the reason,
+    not balanced against the controller's own picture (which would give the scene's rate, as if watched)."""
+    import cv2
+
+    copy = tmp_path / "render"
+    shutil.copytree(render, copy)
+    frame = copy / "frames" / "frame_00020.png"
+    cv2.imwrite(str(frame), np.zeros_like(cv2.imread(str(frame))))
+    out = tmp_path / "black.json"
+    assert main(["run", "--observe", str(copy), "--identify", "--adhesion-prior", "0", "--fill-window", "20",
+                 "--json", str(out), *TINY]) == 0
+    printed = capsys.readouterr().out
+    assert "warning: --fill-window 20: the fill was not watched (0% of the pixels are readable as blood over tissue" \
+        in printed and "the bleed rate started from the scene's own" in printed
+    fill = json.loads(out.read_text())["observe"]["fill"]
+    assert "rate" not in fill and fill["frames"] == [20, 40]
+
+
 def test_observing_an_interrupted_render_says_it_was(render, tmp_path, capsys):
     """A render stopped early, observed: the run said only that later frames were skipped; it says the render was
     interrupted (render.json) and where its frames end."""
@@ -290,7 +309,7 @@ def test_a_late_frame_is_waited_for_in_a_live_folder_not_in_a_finished_render(re
     (["--fill-window", "10"], "--fill-window needs --observe"),
     (["--observe", "twin", "--fill-window", "10"], "--fill-window needs --identify"),
     (["--observe", "twin", "--identify", "--fill-window", "40"],
-     "--fill-window 40: the fill is watched during the warm-up, which has 40 steps (--warmup); give fewer"),
+     "--fill-window 40: the fill is watched during the warm-up (--warmup 40), which must be longer than the window"),
 ])
 def test_bad_observe_flags_are_refused_before_any_run(tmp_path, capsys, flags, message, monkeypatch):
     monkeypatch.chdir(tmp_path)

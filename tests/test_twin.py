@@ -4,6 +4,7 @@ run is told of the truth, that the truth never depends on it, and the command en
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 
 import numpy as np
@@ -240,6 +241,25 @@ def test_watching_the_fill_gives_the_bleed_rate_before_the_suction_starts(case1)
         TwinSettings(fill_window=-1)
 
 
+def test_a_fill_whose_true_bleed_had_ended_is_held_at_its_bound_and_says_so(case1):
+    """The truth's bleed emits its last particle (60 = 1.5 × 40) at step 40 of a 60-step warm-up: the fill's window
+    (steps 45–60) sees no bleed while the controller's bleeds on at 1, so the balance says 0 a step; the estimate is
+    held at its bound (a quarter of the scene's rate), and the record says both."""
+    short = dataclasses.replace(case1, emitter=dataclasses.replace(case1.emitter, max_particles=40))
+    settings = EpisodeSettings(warmup=60, steps=10, horizon=3, iterations=2, start_samples=0, lookahead=2)
+    r = run_twin(short, "identify", settings, TwinSettings(fill_window=15, adhesion_prior=0.0), device="cpu")
+    assert r.fill["seen"] == pytest.approx(0.0, abs=1.0) and r.fill["predicted"] == pytest.approx(15.0, abs=3.0)
+    assert r.fill["rate"] == 0.25 and r.fill["bounded"] < 0.25 and r.fill["truth_bleed_ended"] is True
+    assert r.fill["frames"] == [45, 60] and r.fill["readable"] == 1.0
+
+
+def test_a_short_fill_window_is_said_to_be_noisy(case1):
+    from hemosuction.mpc.twin import fill_note
+
+    assert "fewer than 5 of the bleed's rows (one every 3 steps" in fill_note(case1.emitter, 10)
+    assert fill_note(case1.emitter, 15) is None and fill_note(case1.emitter, 0) is None
+
+
 def experiment(*argv) -> int:
     parser = argparse.ArgumentParser(prog="hemosuction")
     experiment_cli.register(parser.add_subparsers(dest="command"))
@@ -279,6 +299,10 @@ def test_experiment_twin_watching_the_fill(tmp_path, capsys):
     (record,) = data["records"]
     assert record["fill"]["steps"] == 20 and record["fill"]["rate"] == record["rate_estimates"][1]
     assert "; (d) watching the fill's last 20 steps**" in (out / "twin.md").read_text().splitlines()[0]
+    # Another mode into the folder: refused without the flag (another setting), with the way to give it.
+    assert experiment("twin", "--scene", "case1", "--out", out, *FLAGS, "--modes", "masks") == 2
+    assert "runs of other modes join such a folder with its --fill-window / --metered-suction given as there" in \
+        capsys.readouterr().err
 
 
 def test_experiment_twin_end_to_end_and_resumes(tmp_path, capsys):
@@ -354,7 +378,7 @@ def test_experiment_twin_rejects_bad_flags(tmp_path, capsys):
     assert experiment("twin", "--out", tmp_path / "a", "--modes", "oracle,open", "--fill-window", "20", *FLAGS) == 2
     assert "--fill-window is for run identify" in capsys.readouterr().err
     assert experiment("twin", "--out", tmp_path / "a", "--modes", "identify", "--fill-window", "60", *FLAGS) == 2
-    assert "--fill-window 60: the fill is watched during the warm-up, which has 60 steps (--warmup)" in \
+    assert "--fill-window 60: the fill is watched during the warm-up (--warmup 60), which must be longer than the window" in \
         capsys.readouterr().err
     assert not (tmp_path / "a").exists()
     assert experiment("twin", "--out", tmp_path / "b", "--scene", tmp_path / "missing.usda", *FLAGS) == 2

@@ -623,9 +623,10 @@ def _twin_in(args: argparse.Namespace) -> int:
                             metered_suction=args.metered_suction, fill_window=args.fill_window)
     except ValueError as exc:
         return _fail("twin", str(exc).replace("TwinSettings.adhesion_prior", "--adhesion-prior"))
-    if twin.fill_window >= settings["warmup"] and twin.fill_window:  # before the folder is made
-        return _fail("twin", f"--fill-window {twin.fill_window}: the fill is watched during the warm-up, which has "
-                             f"{settings['warmup']} steps (--warmup); give fewer")
+    from hemosuction.mpc.twin import fill_note, fill_window_problem
+
+    if problem := fill_window_problem(twin.fill_window, settings["warmup"]):  # before the folder is made
+        return _fail("twin", problem)
     camera = scene_camera(scene)
     camera_info = {"fx": camera.fx, "fy": camera.fy, "width": camera.width, "height": camera.height,
                    "pose": camera.pose.tolist()}
@@ -644,6 +645,9 @@ def _twin_in(args: argparse.Namespace) -> int:
         if "shared_start" in text:
             text += (" (--shared-start: on there, off now)" if "True there" in text else
                      " (--shared-start: off there, on now)")
+        elif "twin.fill_window" in text or "twin.metered_suction" in text:  # a setting of run identify's alone
+            text += ("; runs of other modes join such a folder with its --fill-window / --metered-suction given as "
+                     "there")
         return _fail("twin", text)
     seeds = [args.seed + r for r in range(args.runs)]
     todo = [(m, s) for s in seeds for m in modes if tw.run_key(m, s) not in journal]
@@ -666,6 +670,8 @@ def _twin_in(args: argparse.Namespace) -> int:
         print("  run identify: the suction is metered (the truth's lifted volume enters the bleed rate's balance)"
               + ("" if "identify" in modes else "; no identify run is asked for, so it changes nothing"))
     if twin.fill_window:
+        if "identify" in modes and (note := fill_note(scene.emitter, twin.fill_window)):
+            print(f"  warning: {note}")
         print(f"  run identify: the camera watches the fill's last {twin.fill_window} steps before t0 (the bleed "
               "rate's first balance, the suction off)"
               + ("" if "identify" in modes else "; no identify run is asked for, so it changes nothing"))

@@ -84,6 +84,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     from tqdm import tqdm
 
     from hemosuction.mpc import EpisodeSettings, Interrupted, StepRecord, TwinSettings, run_observed, run_twin
+    from hemosuction.mpc.twin import fill_note, fill_window_problem
     from hemosuction.pbf import SuctionParams
     from hemosuction.scenes import scene_camera
 
@@ -95,14 +96,15 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     from .viewer import EpisodeRecorder, NullViewer, RerunViewer, default_blueprint, make_frame
 
     fill = args.fill_window or 0
-    if fill and fill >= settings["warmup"]:
-        return _fail(f"--fill-window {fill}: the fill is watched during the warm-up, which has {settings['warmup']} "
-                     "steps (--warmup); give fewer")
+    if problem := fill_window_problem(fill, settings["warmup"]):
+        return _fail(problem)
     twin = TwinSettings(correct_every=args.correct_every, adhesion_prior=args.adhesion_prior, fill_window=fill)
     mode = "identify" if args.identify else "masks"
     camera = scene_camera(scene)
     folder = None
     warnings = list(scene.warnings)  # the stage's own (an attribute not read, a camera that sees the pool as dots)
+    if note := fill_note(scene.emitter, fill):
+        warnings.append(note)
     if args.correct_every >= settings["steps"]:
         warnings.append(f"--correct-every {args.correct_every} >= --steps {settings['steps']}: only the frame at t0 "
                         "corrects the controller's simulation" + (", and the bleed rate is never updated (it needs two "
@@ -209,6 +211,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         print(f"  {note}")
     for warning in warnings:
         print(f"  warning: {warning}")
+    early = len(warnings)  # printed now; the run's own come after it
     print(f"  warm-up: {settings['warmup']} steps with the suction off ("
           + ("the truth's and the controller's simulations; " if folder is None else "")
           + "a first run also compiles Warp's kernels) …", flush=True)
@@ -308,6 +311,16 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         if result is not None and "skipped" in result.fill:  # the bleed rate then starts from the scene's
             warnings.append(f"--fill-window {twin.fill_window}: the fill was not watched ({result.fill['skipped']}); "
                             "the bleed rate started from the scene's own")
+        if result is not None and "bounded" in result.fill:
+            low, high = 0.25 * scene.emitter.rate, 4.0 * scene.emitter.rate
+            warnings.append(f"--fill-window {twin.fill_window}: the fill's balance gives a bleed of "
+                            f"{result.fill['bounded']:.2f} particles a step, outside the estimate's bounds "
+                            f"({low:.2f}–{high:.2f}, a quarter to 4 times the scene's {scene.emitter.rate:g}); held at "
+                            f"{result.fill['rate']:.2f}: had the bleed stopped, or are the frames of another cavity?")
+        if result is not None and result.fill.get("truth_bleed_ended"):
+            warnings.append(f"--fill-window {twin.fill_window}: the truth's bleed had emitted all its particles by "
+                            f"t0, so it stopped before or during the fill's window: the fill saw less than its rate "
+                            f"(true {result.true_rate:g} while it ran); give a shorter --warmup")
         summary["warnings"] = warnings
         summary["observe"]["thickness_from"] = "twin frames" if folder is None else folder.source
         viewer.close()
@@ -337,10 +350,8 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
         scored = {"truth": "the truth", "frames": "the volume the frames show",
                   "controller": f"the controller's corrected simulation: {result.score_note}"}[summary["scored"]]
         print(f"{scene.name} / {args.policy} observed ({scored}): {metrics_line(summary)}")
-    for w in warnings:
-        if w.startswith(("scored by the controller's", "the score:", "the frames disagree", "--fill-window")) or \
-                "of the frames' pixels" in w:
-            print(f"  warning: {w}")
+    for w in warnings[early:]:
+        print(f"  warning: {w}")
     from hemosuction.mpc.twin import AGREEMENT
 
     obs = summary["observe"]
@@ -360,7 +371,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     if "rate" in fill:
         print(f"  the fill's last {fill['steps']} steps before t0 (the suction off): {fill['seen']:.1f} particles' volume "
               f"added in the frames, {fill['predicted']:.1f} in the controller's simulation at the scene's rate: bleed "
-              f"rate {fill['rate']:.3g} particles/step from t0")
+              f"rate {fill['rate']:.2f} particles/step from t0")
     for key, label, unit, digits in (("rate", "bleed rate", "particles/step", 3), ("adhesion", "adhesion", "cm/s²", 4)):
         estimates = obs[f"{key}_estimates"]
         if len(estimates) > 1:  # the first is the prior
