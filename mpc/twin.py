@@ -398,8 +398,8 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
                                    row=scene.emitter.count_across)
     fill_window = int(twin.fill_window) if mode == "identify" else 0
     if fill_window_problem(fill_window, settings.warmup):
-        raise ValueError(f"TwinSettings.fill_window = {fill_window}: the fill is watched during the warm-up, which "
-                         f"has {settings.warmup} steps; give fewer")
+        raise ValueError(f"TwinSettings.fill_window = {fill_window}: the fill is watched during the warm-up "
+                         f"(EpisodeSettings.warmup = {settings.warmup}), which must be longer than the window")
     k_every = int(twin.correct_every)
     adhesion = AdhesionEstimator(own.model, own_view, k_every, prior=twin.adhesion_prior, step=twin.adhesion_step,
                                  trials=twin.adhesion_trials, gain=twin.adhesion_gain,

@@ -235,7 +235,7 @@ def test_watching_the_fill_gives_the_bleed_rate_before_the_suction_starts(case1)
     assert tw.rate_after({**twin_record(watched), "seed": 0}, 10) == watched.rate_estimates[2]
     masks = run_twin(case1, "masks", TINY, twin, device="cpu")
     assert masks.fill == {} and masks.rate_estimates == []
-    with pytest.raises(ValueError, match="fill_window = 60: the fill is watched during the warm-up, which has 60"):
+    with pytest.raises(ValueError, match=r"fill_window = 60: the fill is watched during the warm-up \(EpisodeSettings.warmup = 60\), which must"):
         run_twin(case1, "identify", settings, TwinSettings(fill_window=60), device="cpu")
     with pytest.raises(ValueError, match="TwinSettings.fill_window"):
         TwinSettings(fill_window=-1)
