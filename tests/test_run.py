@@ -412,6 +412,19 @@ def test_interrupt_in_control_keeps_the_recording_and_the_metrics_so_far(tmp_pat
     assert sorted(p.name for p in out.iterdir()) == ["p.usda", "r.json", "r.rrd"]
 
 
+def test_ctrl_c_while_the_fill_is_watched_says_the_fill_was_not(tmp_path, monkeypatch):
+    """A SIGINT in the twin's warm-up while --fill-window watches it: exit 130, and the JSON's fill says it was not
+    watched and why (it read {}, as if no window had been asked for)."""
+    import signal as signals
+
+    _signal_at(monkeypatch, "warm_up", 25, (signals.SIGINT,))
+    out = tmp_path / "fill.json"
+    assert run("--observe", "twin", "--identify", "--fill-window", "10", "--json", out) == 130
+    summary = json.loads(out.read_text())
+    assert summary["interruption"]["phase"] == "warmup"
+    assert summary["observe"]["fill"] == {"steps": 10, "skipped": "the run was interrupted before t0"}
+
+
 def test_sigterm_in_the_warmup_writes_what_was_done(tmp_path, monkeypatch):
     """A SIGTERM during the warm-up of a two-variant baseline stops it there: exit 143 (SIGTERM's, where Ctrl-C's is
     130), no metrics (null), the recording of the warm-up so far in both variants' subtrees."""

@@ -369,7 +369,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
              if obs["image_error"] else ""))
     fill = obs["fill"]
     if "rate" in fill:
-        print(f"  the fill's last {fill['steps']} steps before t0 (the suction off): {fill['seen']:.1f} particles' volume "
+        print(f"  the fill's last {fill['steps']} step{'s' if fill['steps'] != 1 else ''} before t0 (the suction off): {fill['seen']:.1f} particles' volume "
               f"added in the frames, {fill['predicted']:.1f} in the controller's simulation at the scene's rate: bleed "
               f"rate {fill['rate']:.2f} particles/step from t0")
     for key, label, unit, digits in (("rate", "bleed rate", "particles/step", 3), ("adhesion", "adhesion", "cm/s²", 4)):
@@ -446,7 +446,8 @@ def _summary(args, settings, scene, device, twin, mode, source, camera, result, 
                 else [{**c, "frame": f"frame_{settings['warmup'] + int(c['step']):05d}.png"} for c in result.corrections]),
             "image_error": [] if result is None else result.image_error,
             "rate_estimates": [] if result is None else result.rate_estimates,
-            "fill": {} if result is None else result.fill,
+            "fill": result.fill if result is not None else (
+                {"steps": twin.fill_window, "skipped": "the run was interrupted before t0"} if twin.fill_window else {}),
             "true_rate": None if result is None or source != "twin" else result.true_rate,
             "adhesion_estimates": [] if result is None else result.adhesion_estimates,
             "true_adhesion": None if result is None or source != "twin" else result.true_adhesion,
