@@ -178,7 +178,7 @@ class TwinResult:
     """Run ``identify`` with ``TwinSettings.fill_window``: the fill's balance: ``steps``, the two ``frames`` (steps
     from the warm-up's start), the particles' volume the frames show added (``seen``) and the controller's warm-up
     added at the scene's rate (``predicted``) over the pixels readable in both (``readable``, their share), the
-    ``rate`` it gives [particles / step]; ``bounded``, the rate the balance said where the estimate's bounds held it;
+    ``rate`` it gives [particles / step]; ``bounded``, the rate the balance said where the estimate's ``bounds`` held it;
     ``truth_bleed_ended`` (the twin), where the truth's bleed had emitted all its particles by t0. Or ``skipped``,
     why not (a frame that did not come or cannot be read). Empty otherwise."""
     true_adhesion: float = 0.0
@@ -560,6 +560,7 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
                            "readable": float(readable.mean())}
             if not math.isclose(implied, rate, rel_tol=1e-9):
                 result.fill["bounded"] = implied  # the balance said this; the estimate is held at its bound
+                result.fill["bounds"] = list(estimator.bounds)
             if truth is not None and _emitted(truth) >= int(truth.model.emitters[0].max_particles):
                 result.fill["truth_bleed_ended"] = True  # its max_particles all out by t0: it stopped meanwhile
             own.model.set_emitters([with_rate(own.model.emitters[0], rate, own.loop.state.step_index(),

@@ -135,6 +135,23 @@ def test_a_fill_frame_that_cannot_be_read_is_not_balanced(render, tmp_path, caps
     assert "rate" not in fill and fill["frames"] == [20, 40]
 
 
+def test_a_fill_after_the_true_bleed_ended_is_warned_of(tmp_path, capsys):
+    """A bleed of 40 particles (the truth's 60, all out by step 40 of the 60-step warm-up): the fill's window sees no
+    bleed, and the run says that its balance was held at the estimate's bound and that the truth's bleed had ended."""
+    from importlib.resources import files
+
+    stage = tmp_path / "short.usda"
+    text = (files("hemosuction.scenes") / "data" / "case1.usda").read_text()
+    stage.write_text(text.replace("hemosuction:emitter:maxParticles = 500", "hemosuction:emitter:maxParticles = 40"))
+    flags = [f if f != "40" else "60" for f in TINY]  # a 60-step warm-up
+    assert main(["run", "--scene", str(stage), "--observe", "twin", "--identify", "--adhesion-prior", "0",
+                 "--fill-window", "15", "--json", str(tmp_path / "s.json"), *flags]) == 0
+    printed = capsys.readouterr().out
+    assert "warning: --fill-window 15: the fill's balance gives a bleed of " in printed
+    assert "outside the estimate's bounds (0.25–4.00, a quarter to 4 times the scene's 1); held at 0.25" in printed
+    assert "warning: --fill-window 15: the truth's bleed had emitted all its particles by t0" in printed
+
+
 def test_observing_an_interrupted_render_says_it_was(render, tmp_path, capsys):
     """A render stopped early, observed: the run said only that later frames were skipped; it says the render was
     interrupted (render.json) and where its frames end."""

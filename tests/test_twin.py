@@ -250,7 +250,7 @@ def test_a_fill_whose_true_bleed_had_ended_is_held_at_its_bound_and_says_so(case
     r = run_twin(short, "identify", settings, TwinSettings(fill_window=15, adhesion_prior=0.0), device="cpu")
     assert r.fill["seen"] == pytest.approx(0.0, abs=1.0) and r.fill["predicted"] == pytest.approx(15.0, abs=3.0)
     assert r.fill["rate"] == 0.25 and r.fill["bounded"] < 0.25 and r.fill["truth_bleed_ended"] is True
-    assert r.fill["frames"] == [45, 60] and r.fill["readable"] == 1.0
+    assert r.fill["frames"] == [45, 60] and r.fill["readable"] == 1.0 and r.fill["bounds"] == [0.25, 4.0]
 
 
 def test_a_short_fill_window_is_said_to_be_noisy(case1):

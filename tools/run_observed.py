@@ -312,7 +312,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
             warnings.append(f"--fill-window {twin.fill_window}: the fill was not watched ({result.fill['skipped']}); "
                             "the bleed rate started from the scene's own")
         if result is not None and "bounded" in result.fill:
-            low, high = 0.25 * scene.emitter.rate, 4.0 * scene.emitter.rate
+            low, high = result.fill["bounds"]
             warnings.append(f"--fill-window {twin.fill_window}: the fill's balance gives a bleed of "
                             f"{result.fill['bounded']:.2f} particles a step, outside the estimate's bounds "
                             f"({low:.2f}–{high:.2f}, a quarter to 4 times the scene's {scene.emitter.rate:g}); held at "
@@ -369,9 +369,10 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
              if obs["image_error"] else ""))
     fill = obs["fill"]
     if "rate" in fill:
-        print(f"  the fill's last {fill['steps']} step{'s' if fill['steps'] != 1 else ''} before t0 (the suction off): {fill['seen']:.1f} particles' volume "
-              f"added in the frames, {fill['predicted']:.1f} in the controller's simulation at the scene's rate: bleed "
-              f"rate {fill['rate']:.2f} particles/step from t0")
+        steps = f"{fill['steps']} step{'s' if fill['steps'] != 1 else ''}"
+        print(f"  the fill's last {steps} before t0 (the suction off): {fill['seen']:.1f} particles' volume added in "
+              f"the frames, {fill['predicted']:.1f} in the controller's simulation at the scene's rate: bleed rate "
+              f"{fill['rate']:.2f} particles/step from t0")
     for key, label, unit, digits in (("rate", "bleed rate", "particles/step", 3), ("adhesion", "adhesion", "cm/s²", 4)):
         estimates = obs[f"{key}_estimates"]
         if len(estimates) > 1:  # the first is the prior
