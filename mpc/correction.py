@@ -320,11 +320,14 @@ class BleedRateEstimator:
         """The estimate after each update, the first guess first [particles / step]."""
 
     def settle(self, seen_change: float, predicted_change: float, steps: int, particle_volume: float) -> float:
-        """The estimate from a balance over ``steps`` steps with the suction off [cm³]; the new estimate."""
+        """The estimate from a balance over ``steps`` steps with the suction off [cm³]; the new estimate. A balance
+        within ``band`` leaves the rate as it is (frames of the simulation's own physics), and settles it all the
+        same."""
         if steps <= 0:
             raise ValueError(f"BleedRateEstimator.settle: steps must be >= 1, got {steps!r}")
         missed = (float(seen_change) - float(predicted_change)) / particle_volume  # [particles]
-        self.rate = float(np.clip(self.rate + missed / steps, *self.bounds))
+        if abs(missed) >= self.band:  # within it the rate is the scene's to the balance's resolution: kept exactly
+            self.rate = float(np.clip(self.rate + missed / steps, *self.bounds))
         self.variance = (0.5 * self.row / steps) ** 2
         self.history.append(self.rate)
         return self.rate

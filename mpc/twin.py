@@ -267,22 +267,31 @@ def _emitted(episode: Episode) -> int:
 
 
 FILL_READABLE = 0.5
-"""``fill_window``: the share of the pixels that must be readable (blood over tissue) in both the fill's first
-frame and t0's for the fill's balance; the balance is taken over the pixels readable in both."""
+"""From frames: the share of a frame's pixels that must be readable (blood over tissue) for a correction to use it
+(else it is skipped, with the reason), and of the pixels readable in both the fill's first frame and t0's for the
+fill's balance (``fill_window``), which is taken over those."""
 FILL_ROWS = 5
 """``fill_window``: fewer of the bleed's rows than this in the window and the balance is noisy (``fill_note``)."""
 
 
-def fill_note(emitter: EmitterSpec, fill_window: int) -> str | None:
-    """Why a fill window of ``fill_window`` steps is short for ``emitter``'s bleed (fewer than ``FILL_ROWS`` of its
-    rows, so the balance is off by up to half a row over few steps), or None."""
+def fill_note(emitter: EmitterSpec, fill_window: int, warmup: int | None = None) -> str | None:
+    """Why a fill window of ``fill_window`` steps of a warm-up of ``warmup`` steps is a poor one for ``emitter``'s
+    bleed, or None: it holds fewer than ``FILL_ROWS`` of its rows (the balance is off by up to a row over few
+    steps), or the bleed has emitted all its particles before t0 (the window sees it stopped)."""
+    if not fill_window:
+        return None
     period = emitter.count_across / emitter.rate  # steps between two rows
-    if not fill_window or fill_window >= FILL_ROWS * period:
+    ends = emitter.start_step + emitter.max_particles / emitter.rate  # the step its last row is out
+    if warmup is not None and ends < warmup:
+        return (f"--fill-window {fill_window}: the scene's bleed has emitted all its {emitter.max_particles} particles "
+                f"(maxParticles) by step {math.ceil(ends)}, before t0 (the warm-up's {warmup} steps), so the window "
+                f"sees {'it stopped' if ends <= warmup - fill_window else 'it stop'}: give a shorter --warmup")
+    if fill_window >= FILL_ROWS * period:
         return None
     return (f"--fill-window {fill_window}: the window holds fewer than {FILL_ROWS} of the bleed's rows (one every "
             f"{period:.3g} steps at the scene's rate, {emitter.count_across} particles each), so its balance may be "
-            f"off by {0.5 * emitter.count_across / fill_window:.2g} particles a step; give {math.ceil(FILL_ROWS * period)} "
-            "or more")
+            f"off by up to {emitter.count_across / fill_window:.2g} particles a step; give "
+            f"{math.ceil(FILL_ROWS * period)} or more")
 
 
 def fill_window_problem(fill_window: int, warmup: int) -> str | None:
@@ -433,6 +442,10 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
                                  f"camera's is {own_view.shape}")
             unknown = np.isnan(observed)
             unreadable[0] = unknown
+            if unknown.mean() > 1.0 - FILL_READABLE:  # the picture would be the controller's own, not the camera's
+                skip_reason[0] = (f"the frame of step {own.loop.state.step_index()}: {unknown.mean():.1%} of its "
+                                  f"pixels are not blood over tissue (at most {1.0 - FILL_READABLE:.0%} may be)")
+                return None
             # Where the frame cannot be read, the controller's own picture stands (nothing is corrected there).
             return np.where(unknown, own_view.depth(own.loop.state)[0], observed) if unknown.any() else observed
         t_truth = time.perf_counter()  # the camera's frame of the truth: the world's time, not the controller's
@@ -544,7 +557,7 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
                            "skipped": f"no frame at t0 ({skip_reason[0] or 'no readable frame'})"}
         elif readable.mean() < FILL_READABLE:
             result.fill = {"steps": fill_window, "frames": frames_used,
-                           "skipped": f"{readable.mean():.0%} of the pixels are readable as blood over tissue in both "
+                           "skipped": f"{readable.mean():.1%} of the pixels are readable as blood over tissue in both "
                                       f"the fill's first frame (step {fill_step}) and t0's, under "
                                       f"{FILL_READABLE:.0%}: are they this cavity's frames?"}
         else:  # the fill's balance, over the pixels read in both: nothing but the bleed changed either volume

@@ -386,3 +386,6 @@ def test_a_balance_with_the_suction_off_settles_the_bleed_rate_and_weighs_the_la
         BleedRateEstimator(1.0, row=0)
     with pytest.raises(ValueError, match="suction_noise"):
         BleedRateEstimator(1.0, suction_noise=-1.0)
+    # A fill's balance within half a particle (frames of the simulation's own physics) keeps the rate exactly.
+    own = BleedRateEstimator(1.0, row=3)
+    assert own.settle(20.3 * 0.44, 20.0 * 0.44, 20, 0.44) == 1.0 and own.variance == pytest.approx((1.5 / 20) ** 2)

@@ -129,10 +129,30 @@ def test_a_fill_frame_that_cannot_be_read_is_not_balanced(render, tmp_path, caps
     assert main(["run", "--observe", str(copy), "--identify", "--adhesion-prior", "0", "--fill-window", "20",
                  "--json", str(out), *TINY]) == 0
     printed = capsys.readouterr().out
-    assert "warning: --fill-window 20: the fill was not watched (0% of the pixels are readable as blood over tissue" \
+    assert "warning: --fill-window 20: the fill was not watched (0.0% of the pixels are readable as blood over tissue" \
         in printed and "the bleed rate started from the scene's own" in printed
     fill = json.loads(out.read_text())["observe"]["fill"]
     assert "rate" not in fill and fill["frames"] == [20, 40]
+
+
+def test_a_frame_mostly_unreadable_is_skipped_not_taken_for_the_controllers_picture(render, tmp_path):
+    """A black frame at t0 or at a correction: its pixels are not blood over tissue, and the controller's own
+    picture would stand in for all of them (a correction "within 1 %" that changes nothing, a volume balance of the
+    controller against itself); it is skipped with the reason instead."""
+    import cv2
+
+    copy = tmp_path / "render"
+    shutil.copytree(render, copy)
+    for step in (40, 50):  # t0 and the second correction
+        frame = copy / "frames" / f"frame_{step:05d}.png"
+        cv2.imwrite(str(frame), np.zeros_like(cv2.imread(str(frame))))
+    out = tmp_path / "black.json"
+    assert main(["run", "--observe", str(copy), "--identify", "--adhesion-prior", "0", "--correct-every", "5",
+                 "--json", str(out), *TINY]) == 0
+    corrections = json.loads(out.read_text())["observe"]["corrections"]
+    skipped = {c["step"]: c["skipped"] for c in corrections if "skipped" in c}
+    assert set(skipped) == {0, 10}, skipped
+    assert skipped[10] == "the frame of step 50: 100.0% of its pixels are not blood over tissue (at most 50% may be)"
 
 
 def test_a_fill_after_the_true_bleed_ended_is_warned_of(tmp_path, capsys):

@@ -257,7 +257,12 @@ def test_a_short_fill_window_is_said_to_be_noisy(case1):
     from hemosuction.mpc.twin import fill_note
 
     assert "fewer than 5 of the bleed's rows (one every 3 steps" in fill_note(case1.emitter, 10)
+    assert "off by up to 0.3 particles a step; give 15 or more" in fill_note(case1.emitter, 10, 200)
     assert fill_note(case1.emitter, 15) is None and fill_note(case1.emitter, 0) is None
+    # case1 bleeds its 500 particles by step 500: a warm-up of 600 watches it stopped, one of 520 watches it stop.
+    assert "all its 500 particles (maxParticles) by step 500, before t0 (the warm-up's 600 steps), so the window " \
+           "sees it stopped: give a shorter --warmup" in fill_note(case1.emitter, 50, 600)
+    assert "sees it stop:" in fill_note(case1.emitter, 50, 520) and fill_note(case1.emitter, 50, 500) is None
 
 
 def experiment(*argv) -> int:
@@ -299,6 +304,18 @@ def test_experiment_twin_watching_the_fill(tmp_path, capsys):
     (record,) = data["records"]
     assert record["fill"]["steps"] == 20 and record["fill"]["rate"] == record["rate_estimates"][1]
     assert "; (d) watching the fill's last 20 steps**" in (out / "twin.md").read_text().splitlines()[0]
+    # A bleed that has ended before the window (40 particles, out by step 40 of 60): said before and after the run.
+    from importlib.resources import files
+
+    stage = tmp_path / "short.usda"
+    stage.write_text((files("hemosuction.scenes") / "data" / "case1.usda").read_text().replace(
+        "hemosuction:emitter:maxParticles = 500", "hemosuction:emitter:maxParticles = 40"))
+    assert experiment("twin", "--scene", stage, "--out", tmp_path / "short", *flags) == 0
+    text = capsys.readouterr().out
+    assert "warning: --fill-window 20: the scene's bleed has emitted all its 40 particles (maxParticles) by step 40" \
+        in text
+    assert "    warning: the fill balance gives " in text and "held at the bound 0.25; the truth's bleed had emitted " \
+        "all its particles by t0" in text
     # Another mode into the folder: refused without the flag (another setting), with the way to give it.
     assert experiment("twin", "--scene", "case1", "--out", out, *FLAGS, "--modes", "masks") == 2
     assert "runs of other modes join such a folder with its --fill-window / --metered-suction given as there" in \

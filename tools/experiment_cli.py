@@ -670,7 +670,7 @@ def _twin_in(args: argparse.Namespace) -> int:
         print("  run identify: the suction is metered (the truth's lifted volume enters the bleed rate's balance)"
               + ("" if "identify" in modes else "; no identify run is asked for, so it changes nothing"))
     if twin.fill_window:
-        if "identify" in modes and (note := fill_note(scene.emitter, twin.fill_window)):
+        if "identify" in modes and (note := fill_note(scene.emitter, twin.fill_window, settings["warmup"])):
             print(f"  warning: {note}")
         print(f"  run identify: the camera watches the fill's last {twin.fill_window} steps before t0 (the bleed "
               "rate's first balance, the suction off)"
@@ -701,6 +701,13 @@ def _twin_in(args: argparse.Namespace) -> int:
             rate += f", adhesion {result.adhesion_estimates[-1]:.0f} cm/s^2 (true {result.true_adhesion:g})"
         print(f"  [{i + 1}/{len(todo)}] {mode} seed {seed}: residual {record['residual'] * 100:.1f} %, {tau}{rate}",
               flush=True)
+        fill = result.fill
+        if "skipped" in fill or "bounded" in fill or fill.get("truth_bleed_ended"):  # as hemosuction run warns
+            print("    warning: the fill " + (f"was not watched ({fill['skipped']})" if "skipped" in fill else (
+                f"balance gives {fill['bounded']:.2f} particles a step, held at the bound {fill['rate']:.2f}"
+                if "bounded" in fill else f"gives {fill['rate']:.2f} particles a step"))
+                + ("; the truth's bleed had emitted all its particles by t0" if fill.get("truth_bleed_ended") else ""),
+                flush=True)
     # The table covers every mode the journal holds for these seeds, not only those asked for now (a re-run with
     # fewer modes rewrote it without the others' rows).
     shown = [m for m in TWIN_MODES if m in modes or any(tw.run_key(m, s) in journal for s in seeds)]

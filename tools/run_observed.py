@@ -103,7 +103,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     camera = scene_camera(scene)
     folder = None
     warnings = list(scene.warnings)  # the stage's own (an attribute not read, a camera that sees the pool as dots)
-    if note := fill_note(scene.emitter, fill):
+    if note := fill_note(scene.emitter, fill, settings["warmup"]):
         warnings.append(note)
     if args.correct_every >= settings["steps"]:
         warnings.append(f"--correct-every {args.correct_every} >= --steps {settings['steps']}: only the frame at t0 "
@@ -370,9 +370,10 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     fill = obs["fill"]
     if "rate" in fill:
         steps = f"{fill['steps']} step{'s' if fill['steps'] != 1 else ''}"
+        part = "" if fill["readable"] >= 0.9 else f" (over the {fill['readable']:.0%} of the pixels readable in both)"
         print(f"  the fill's last {steps} before t0 (the suction off): {fill['seen']:.1f} particles' volume added in "
-              f"the frames, {fill['predicted']:.1f} in the controller's simulation at the scene's rate: bleed rate "
-              f"{fill['rate']:.2f} particles/step from t0")
+              f"the frames, {fill['predicted']:.1f} in the controller's simulation at the scene's rate{part}: bleed "
+              f"rate {fill['rate']:.2f} particles/step from t0")
     for key, label, unit, digits in (("rate", "bleed rate", "particles/step", 3), ("adhesion", "adhesion", "cm/s²", 4)):
         estimates = obs[f"{key}_estimates"]
         if len(estimates) > 1:  # the first is the prior
