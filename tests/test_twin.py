@@ -304,6 +304,8 @@ def test_experiment_twin_watching_the_fill(tmp_path, capsys):
     (record,) = data["records"]
     assert record["fill"]["steps"] == 20 and record["fill"]["rate"] == record["rate_estimates"][1]
     assert "; (d) watching the fill's last 20 steps**" in (out / "twin.md").read_text().splitlines()[0]
+    # --adhesion-prior 0: the adhesion is not identified, and the row does not say it is.
+    assert "| (d) correction + bleed rate | " in (out / "twin.md").read_text()
     # A bleed that has ended before the window (40 particles, out by step 40 of 60): said before and after the run.
     from importlib.resources import files
 

@@ -225,7 +225,10 @@ def format_twin(summary: dict, title: str, *, paired: bool | None = None) -> str
             gap_text = "– (gap within spread)"
         else:
             gap_text = "–"
-        lines.append(f"| {LABELS.get(mode, mode)} | {_cell(s['residual'], 100.0)} | {_cell(s['tau50'], digits=0)} | "
+        label = LABELS.get(mode, mode)
+        if mode == "identify" and adhesion == "–":  # built with adhesion_prior 0: the bleed rate alone
+            label = "(d) correction + bleed rate"
+        lines.append(f"| {label} | {_cell(s['residual'], 100.0)} | {_cell(s['tau50'], digits=0)} | "
                      f"{_cell(s['tau90'], digits=0)} | {gap_text} | "
                      f"{_cell(s['image_error'], 100.0, _image_error_digits(s['image_error']))} % | {rate} | {adhesion} | "
                      f"{_cell(s['correction_share'], 100.0)} % |")
