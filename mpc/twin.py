@@ -571,7 +571,7 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
             result.fill = {"steps": fill_window, "frames": frames_used, "seen": seen_change / particle_volume,
                            "predicted": own_change / particle_volume, "rate": rate,
                            "readable": float(readable.mean())}
-            if not math.isclose(implied, rate, rel_tol=1e-9):
+            if not estimator.bounds[0] <= implied <= estimator.bounds[1]:
                 result.fill["bounded"] = implied  # the balance said this; the estimate is held at its bound
                 result.fill["bounds"] = list(estimator.bounds)
             if truth is not None and _emitted(truth) >= int(truth.model.emitters[0].max_particles):

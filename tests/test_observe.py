@@ -106,8 +106,9 @@ def test_the_fill_watched_in_a_render_gives_the_bleed_rate_at_t0(render, tmp_pat
                  "--correct-every", "5", "--json", str(out), *TINY]) == 0
     printed = capsys.readouterr().out
     assert "the fill's last 20 steps before t0 (the suction off)" in printed
+    assert "--fill-window 20: the fill's balance gives" not in printed  # within the bounds, and within the band
     fill = json.loads(out.read_text())["observe"]["fill"]
-    assert fill["steps"] == 20 and fill["rate"] == pytest.approx(1.0, abs=0.1)
+    assert fill["steps"] == 20 and fill["rate"] == 1.0 and "bounded" not in fill
     assert fill["seen"] == pytest.approx(fill["predicted"], abs=2.0)
     assert main(["run", "--observe", str(render), "--identify", "--fill-window", "17", "--json",
                  str(tmp_path / "no.json"), *TINY]) == 2
