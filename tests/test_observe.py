@@ -471,9 +471,9 @@ def test_frames_numbered_otherwise_are_refused_before_the_run(render, tmp_path, 
     assert "numbered by the simulation step counted from the start of the warm-up" in capsys.readouterr().err
 
 
-def test_a_labs_own_frames_with_a_calibration(tmp_path, capsys):
-    """Frames without a render.json, twice the scene camera's resolution, read with a bloodvolume calibration made
-    on frames of that camera; a calibration of another resolution is refused before the run."""
+def _labs_frames(tmp_path):
+    """A render at twice the scene camera's width, its frames copied to a folder of their own (a lab's camera: no
+    render.json) and a bloodvolume calibration made on three of them: (render, folder, render.json, its frames)."""
     from hemosuction.tools import bloodvolume as B
 
     rendered = tmp_path / "render"
@@ -481,10 +481,19 @@ def test_a_labs_own_frames_with_a_calibration(tmp_path, capsys):
     info = json.loads((rendered / "render.json").read_text())
     lab = tmp_path / "lab"
     shutil.copytree(rendered / "frames", lab)
-    shutil.copy(lab / "frame_00045.png", lab / "frame_80.png")  # a frame misnamed: not read, and said so
     bgr = [B.read_image(rendered / f["frame"]) for f in info["frames"][2:5]]
     calibration = B.calibrate(bgr, [f["volume_ml"] for f in info["frames"][2:5]], info["pixel_area_cm2"])
     calibration.save(tmp_path / "cal.json")
+    return rendered, lab, info, bgr
+
+
+def test_a_labs_own_frames_with_a_calibration(tmp_path, capsys):
+    """Frames without a render.json, twice the scene camera's resolution, read with a bloodvolume calibration made
+    on frames of that camera; a calibration of another resolution is refused before the run."""
+    from hemosuction.tools import bloodvolume as B
+
+    rendered, lab, info, bgr = _labs_frames(tmp_path)
+    shutil.copy(lab / "frame_00045.png", lab / "frame_80.png")  # a frame misnamed: not read, and said so
     out = tmp_path / "lab.json"
     assert main(["run", "--observe", str(lab), "--calibration", str(tmp_path / "cal.json"), "--correct-every", "5",
                  "--json", str(out), *TINY]) == 0
@@ -502,6 +511,35 @@ def test_a_labs_own_frames_with_a_calibration(tmp_path, capsys):
     assert "the calibration was made on 25 x 21 frames" in capsys.readouterr().err
     assert main(["run", "--observe", str(rendered), "--calibration", str(tmp_path / "cal.json"), *TINY]) == 2
     assert "is a render (render.json)" in capsys.readouterr().err
+
+
+def test_a_calibrated_frame_without_light_or_signal_is_not_an_empty_pool(tmp_path):
+    """A lab's frame gone black (the light or the signal lost) or blown out white: the calibration's segmentation
+    reads those pixels as no blood, so the frame read as an empty pool and the correction removed the controller's
+    blood toward it. They are unknown, and such a frame is skipped with its reason; a pixel clipped white that the
+    calibration reads as blood (a highlight on the pool) is kept."""
+    import cv2
+
+    from hemosuction.tools.frames import calibrated_thickness
+
+    rgb = np.full((2, 3, 3), 120, dtype=np.uint8)
+    rgb[0, 0], rgb[0, 1], rgb[0, 2], rgb[1, 0] = 0, 255, (1, 1, 200), 255
+    depth = np.array([[0.0, 0.0, 0.0], [0.3, 0.2, 0.0]])
+    read = calibrated_thickness(rgb, depth)
+    assert np.isnan(read[0, 0]) and np.isnan(read[0, 1])  # black, white: no blood read there
+    assert read[0, 2] == 0.0 and read[1, 0] == 0.3 and read[1, 2] == 0.0  # a dark red pixel, a highlight on blood
+    _, lab, _, _ = _labs_frames(tmp_path)
+    for step, value in ((50, 0), (55, 255)):
+        frame = lab / f"frame_{step:05d}.png"
+        cv2.imwrite(str(frame), np.full_like(cv2.imread(str(frame)), value))
+    out = tmp_path / "lab.json"
+    assert main(["run", "--observe", str(lab), "--calibration", str(tmp_path / "cal.json"), "--correct-every", "5",
+                 "--json", str(out), *TINY]) == 0
+    corrections = {c["step"]: c for c in json.loads(out.read_text())["observe"]["corrections"]}
+    for step in (10, 15):
+        assert corrections[step]["skipped"] == (f"the frame of step {step + 40}: 100.0% of its pixels are not blood "
+                                                "over tissue (at most 50% may be)"), corrections[step]
+    assert "skipped" not in corrections[0] and "skipped" not in corrections[5]
 
 
 def cv2_resize(image, size):

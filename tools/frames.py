@@ -11,7 +11,8 @@ A folder of frames is either
 - **a camera's frames** (``frame_SSSSS.png`` in the folder, e.g. written by a lab's own grabber while the robot
   runs), read with a ``hemosuction bloodvolume`` calibration (``tools.bloodvolume.depth_map``: HSV segmentation,
   per-channel Beer–Lambert); the camera is then the scene's (``scenes.scene_camera``), whose image size the frames
-  must have.
+  must have. A pixel clipped black or white in every channel that the calibration does not read as blood is
+  unknown (``calibrated_thickness``): a frame without light or signal is not an empty pool.
 
 SSSSS is the simulation step the frame shows (warm-up steps included, as ``hemosuction render`` numbers them).
 ``thickness(step)`` waits up to ``timeout`` seconds for a frame that is not there yet or cannot be decoded yet (a
@@ -269,8 +270,23 @@ class FrameFolder:
         if self.render is None:
             from .bloodvolume import depth_map
 
-            return depth_map(rgb[..., ::-1], self.calibration)
+            return calibrated_thickness(rgb, depth_map(rgb[..., ::-1], self.calibration))
         return read_thickness(rgb, self.background, self.attenuation)
+
+
+def calibrated_thickness(rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """A calibrated frame's thickness [cm] (``depth``, read by ``tools.bloodvolume.depth_map`` from ``rgb``), NaN
+    where the frame shows nothing: a pixel clipped black or white in every channel (``bloodvolume.CLIP_LOW``,
+    ``CLIP_HIGH``) that the calibration did not read as blood. The calibration's segmentation calls such a pixel
+    "no blood", so a black frame (a camera that lost its light or its signal) or a blown-out one would read as an
+    empty pool; as unknown, the correction leaves the simulation as it is there, and a frame mostly of them is
+    skipped (``mpc.twin.FILL_READABLE``). A highlight on blood is read as blood by the calibration and stays."""
+    from .bloodvolume import CLIP_HIGH, CLIP_LOW
+
+    rgb = np.asarray(rgb)
+    depth = np.asarray(depth, dtype=float)
+    blank = (rgb.max(axis=-1) < CLIP_LOW) | (rgb.min(axis=-1) > CLIP_HIGH)
+    return np.where(blank & ~(depth > 0.0), np.nan, depth)
 
 
 def read_thickness(rgb: np.ndarray, background: np.ndarray, attenuation) -> np.ndarray:
@@ -305,4 +321,4 @@ def _try_read_rgb(path: Path) -> np.ndarray | None:
     return None if image is None else image[..., ::-1]
 
 
-__all__ = ["CONSISTENCY", "INTERRUPTED_IN", "FrameFolder", "read_thickness"]
+__all__ = ["CONSISTENCY", "INTERRUPTED_IN", "FrameFolder", "calibrated_thickness", "read_thickness"]
