@@ -32,7 +32,10 @@ What the controller is told of the truth depends on the run:
   ``metered_suction`` adds what a metered suction line would tell: the volume the truth's nozzle lifted in each
   window, which the bleed's balance then counts instead of the controller's prediction of it. ``fill_window``
   watches the cavity fill before t0, the suction off: the frame that many steps before t0 and t0's give the bleed a
-  balance that nothing else changes (``BleedRateEstimator.settle``), from the camera alone.
+  balance that nothing else changes (``BleedRateEstimator.settle``), from the camera alone;
+- ``known`` (d*, a diagnostic): as ``masks``, but the controller's simulation has the truth's physics and bleed
+  from the start: what ``identify`` would reach with a perfect identification (``docs/RESULTS.md``: it leaves more
+  than ``identify`` and ``masks``; the MPC plans better on the default physics).
 
 ``run_twin(scene, mode, settings, twin)`` runs one and returns a ``TwinResult``; ``run_twin(…, watch=f)`` shows
 each step's two states to ``f``.
@@ -60,10 +63,10 @@ from .episode import Episode, EpisodeSettings
 from .loop import Interrupted
 from .metrics import SuctionMetrics, remaining_fraction, suction_metrics
 
-TWIN_MODES = ("oracle", "open", "masks", "identify", "oracle-k")
+TWIN_MODES = ("oracle", "open", "masks", "identify", "oracle-k", "known")
 """The twin experiment's runs: (a) the true state, (b) no correction, (c) correction from the frames, (d) correction
-and identification of the bleed rate and the adhesion, and (a′) the true state every ``correct_every`` steps only
-(a diagnostic, not in the experiment's default list)."""
+and identification of the bleed rate and the adhesion; two diagnostics, not in the experiment's default list: (a′)
+the true state every ``correct_every`` steps only, and (d*) correction with the truth's physics and bleed known."""
 
 
 @dataclass(kw_only=True)
@@ -334,6 +337,9 @@ def run_twin(scene, mode: str, settings: EpisodeSettings | None = None, twin: Tw
                 progress=progress, on_step=on_step, watch=watch, start=start)
 
 
+CORRECTED = ("masks", "identify", "known")
+"""The runs whose controller corrects its simulation from the camera's frames."""
+
 OBSERVED_MODES = ("open", "masks", "identify")
 """The runs ``run_observed`` makes (the oracle needs a truth to copy)."""
 
@@ -391,10 +397,10 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
         capacity = 2 * scene.emitter.max_particles
     # The controller's emitter may bleed as long as the truth's (identification can raise its rate); spare slots
     # hold what a correction adds, up to the whole true state.
-    own_emitter = dataclasses.replace(scene.emitter, max_particles=capacity)
+    own_emitter = dataclasses.replace(true_emitter if mode == "known" else scene.emitter, max_particles=capacity)
     # Identifying the adhesion needs the controller's simulation built with the adhesion stage: from the prior.
     identify_adhesion = mode == "identify" and twin.adhesion_prior > 0.0
-    own_sim = twin.own_physics(identify_adhesion)
+    own_sim = twin.truth_physics() if mode == "known" else twin.own_physics(identify_adhesion)
     own = Episode(scene, policy, settings, emitters=[own_emitter], device=device, sim=own_sim,
                   extra_particles=capacity)
     chosen = own.policies[0]
@@ -546,7 +552,7 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
                 filled["seen"] = observed  # NaN where it cannot be read: the balance leaves those pixels out
     if mode in ("oracle", "oracle-k"):
         place_particles(own.model, own.loop.state, 0, *_true_particles(truth))
-    first_frame = seen() if mode in ("masks", "identify") else None
+    first_frame = seen() if mode in CORRECTED else None
     if fill_window and "seen" in filled:
         frames_used = [fill_step, settings.warmup]  # counted from the warm-up's start
         readable = ~np.isnan(filled["seen"])
@@ -578,7 +584,7 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
                 result.fill["truth_bleed_ended"] = True  # its max_particles all out by t0: it stopped meanwhile
             own.model.set_emitters([with_rate(own.model.emitters[0], rate, own.loop.state.step_index(),
                                               _emitted(own))])
-    seen_volume = correct(0, first_frame) if mode in ("masks", "identify") else None
+    seen_volume = correct(0, first_frame) if mode in CORRECTED else None
     if stop is not None and stop():  # stopped while t0's frame was awaited: the control phase does not begin
         skipped = result.corrections[-1].get("skipped") if result.corrections else None
         raise Interrupted("warmup", settings.warmup, f"the correction at t0: {skipped}" if skipped else None)
@@ -620,7 +626,7 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
         path.append(x[0].copy())
         if mode == "oracle":
             place_particles(own.model, own.loop.state, 0, *_true_particles(truth))
-        if truth is None and mode in ("masks", "identify") and k + 1 == settings.steps:
+        if truth is None and mode in CORRECTED and k + 1 == settings.steps:
             # From frames, the last step's frame scores the run; no correction after it (nothing would plan from it).
             last_frame = seen()
             if last_frame is not None and seen_at and plausible(seen_at[-1], k + 1, volume(last_frame)):
@@ -630,7 +636,7 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
                     implausible(k + 1, volume(last_frame))
                 result.corrections.append({"step": k + 1, "skipped": why, "scores_only": True})
         elif (k + 1) % k_every == 0:
-            if mode in ("masks", "identify"):
+            if mode in CORRECTED:
                 observed = seen()
                 if mode == "identify" and observed is not None and seen_volume is not None:
                     if adhesion is not None:  # before the emitter changes: the replay bleeds as the loop did

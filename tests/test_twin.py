@@ -174,6 +174,28 @@ def test_the_sparse_oracle_is_told_the_true_state_every_k_steps_only(case1):
     assert len(r.image_error) == 2 and min(r.image_error) > 0.03 and r.corrections == []
 
 
+def test_the_known_diagnostic_plans_on_the_truths_physics_and_bleed(case1):
+    """known (d*): corrected as masks, but the controller's simulation steps with the truth's adhesion, viscosity
+    and bleed, so between two frames its picture stays on the truth's (the frame's 8-bit rounding) where masks'
+    drifts, and it bleeds what the truth bleeds."""
+    settings = EpisodeSettings(warmup=60, steps=10, horizon=3, iterations=2, start_samples=0, lookahead=2)
+    twin = TwinSettings(correct_every=5)
+    alive = {}
+
+    def watch(k, truth, own, nozzle):
+        alive.setdefault(mode, []).append([int((s.particle_status.numpy() == 1).sum()) for s in (truth, own)])
+
+    runs = {}
+    for mode in ("masks", "known"):
+        runs[mode] = run_twin(case1, mode, settings, twin, device="cpu", watch=watch)
+    known, masks = runs["known"], runs["masks"]
+    assert len(known.corrections) == len(masks.corrections) == 3  # t0, after steps 5 and 10
+    assert max(known.image_error[1:]) < 0.02 < min(masks.image_error[1:])
+    lag = {m: max(t - o for t, o in counts) for m, counts in alive.items()}
+    assert lag["known"] == 0 < lag["masks"], lag  # masks' simulation bleeds the scene's rate, 2/3 of the truth's
+    assert known.rate_estimates == [] and known.adhesion_estimates == []
+
+
 def test_the_truth_does_not_depend_on_what_the_controller_is_told(case1):
     # A policy that ignores the state: the truth's curve is the same whatever the controller's picture is.
     twin = TwinSettings(correct_every=5)

@@ -145,8 +145,9 @@ def register(subparsers) -> None:
     w.add_argument("--modes", default="oracle,open,masks,identify", metavar="M,…",
                    help="comma list of runs (default oracle,open,masks,identify): oracle, the true state every "
                         "step; open, no correction; masks, corrected from camera frames every K steps; identify, "
-                        "that and the bleed rate and adhesion identified; and oracle-k, a diagnostic: the true state "
-                        "only at t0 and every K steps, as often as a correction")
+                        "that and the bleed rate and adhesion identified; and two diagnostics: oracle-k, the true state "
+                        "only at t0 and every K steps, as often as a correction; known, corrected as masks with the "
+                        "truth's physics and bleed known (what a perfect identification would give)")
     w.add_argument("--policy", default="mpc", metavar="NAME", help=f"the controller (default mpc): "
                    f"{', '.join(POLICY_NAMES)}, or a plug-in module:Class (README)")
     w.add_argument("--shared-start", action="store_true",

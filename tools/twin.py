@@ -15,7 +15,7 @@ import numpy as np
 
 from .experiment import Journal, journal_config, write_json
 
-GAP_MODES = ("masks", "identify", "oracle-k")
+GAP_MODES = ("masks", "identify", "oracle-k", "known")
 """The modes whose share of the (b) − (a) residual gap is reported."""
 
 
@@ -173,7 +173,8 @@ def _image_error_digits(stat: dict) -> int:
 
 
 LABELS = {"oracle": "(a) oracle: the true state", "open": "(b) no correction", "masks": "(c) correction from frames",
-          "identify": "(d) correction + bleed rate + adhesion", "oracle-k": "(a′) the true state every K steps"}
+          "identify": "(d) correction + bleed rate + adhesion", "oracle-k": "(a′) the true state every K steps",
+          "known": "(d*) correction, the truth's physics and bleed known"}
 
 
 GAP_LEGEND = ("gap closed: (b − this) / (b − a) of the residual, shown where the gap b − a exceeds both runs' seed "
