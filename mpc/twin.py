@@ -277,6 +277,24 @@ FILL_ROWS = 5
 """``fill_window``: fewer of the bleed's rows than this in the window and the balance is noisy (``fill_note``)."""
 
 
+FILL_VISIBLE = 0.85
+"""``fill_window``: a camera that shows less than this share of the volume the controller's own simulation bled over
+the window (or more than its inverse) sees only part of the fill, and its balance is warned of: the blood it cannot
+see is the controller's own guess (the fill's ``visible``; a camera straight down over case1 shows 1.03, one tilted
+30° 0.70, and its bleed rate came out 7 % low)."""
+
+
+def fill_visibility_note(fill: dict) -> str | None:
+    """Why the fill's balance (``TwinResult.fill``) may be off because the camera sees only part of it, or None."""
+    visible = fill.get("visible")
+    if visible is None or FILL_VISIBLE <= visible <= 1.0 / FILL_VISIBLE:
+        return None
+    return (f"the camera shows {visible:.0%} of the volume the controller's own simulation bled over the fill's "
+            f"{fill['steps']} steps (walls or the image's edge hide part of the pool, or the pool lies outside the "
+            "view), so the fill's bleed rate rests on the part it sees and may be off: a camera that sees the whole "
+            "pool, e.g. looking straight down, reads it best")
+
+
 def fill_note(emitter: EmitterSpec, fill_window: int, warmup: int | None = None) -> str | None:
     """Why a fill window of ``fill_window`` steps of a warm-up of ``warmup`` steps is a poor one for ``emitter``'s
     bleed, or None: it holds fewer than ``FILL_ROWS`` of its rows (the balance is off by up to a row over few
@@ -531,6 +549,9 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
             if record.step + 1 == fill_step:  # the state after the step: fill_step steps simulated
                 depth = np.array(view.depth(record.state)[0], dtype=float)
                 filled[name] = unshade(shade(depth)) if framed else depth
+                if name == "own":  # what its emitter had let out then: the window's bleed, to compare the view with
+                    status = record.state.particle_status.numpy()[: own.model.particles_per_world]
+                    filled["own_emitted"] = int(np.sum(status[: int(own.model.emitters[0].max_particles)] != 0))
         return observer if fill_window else None
 
     if truth is not None:
@@ -577,6 +598,9 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
             result.fill = {"steps": fill_window, "frames": frames_used, "seen": seen_change / particle_volume,
                            "predicted": own_change / particle_volume, "rate": rate,
                            "readable": float(readable.mean())}
+            bled = _emitted(own) - filled.get("own_emitted", _emitted(own))
+            if bled > 0:  # the share of its own window's bleed the controller's picture shows
+                result.fill["visible"] = own_change / (bled * particle_volume)
             if not estimator.bounds[0] <= implied <= estimator.bounds[1]:
                 result.fill["bounded"] = implied  # the balance said this; the estimate is held at its bound
                 result.fill["bounds"] = list(estimator.bounds)
@@ -722,5 +746,6 @@ def twin_record(result: TwinResult) -> dict:
     }
 
 
-__all__ = ["FILL_READABLE", "FILL_ROWS", "OBSERVED_MODES", "TWIN_MODES", "Interrupted", "TwinResult", "TwinSettings",
-           "fill_note", "fill_window_problem", "run_observed", "run_twin", "twin_record"]
+__all__ = ["FILL_READABLE", "FILL_ROWS", "FILL_VISIBLE", "OBSERVED_MODES", "TWIN_MODES", "Interrupted", "TwinResult",
+           "TwinSettings", "fill_note", "fill_visibility_note", "fill_window_problem", "run_observed", "run_twin",
+           "twin_record"]

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from hemosuction.mpc import EpisodeSettings
-from hemosuction.mpc.twin import TwinSettings, run_twin, twin_record
+from hemosuction.mpc.twin import FILL_VISIBLE, TwinSettings, fill_visibility_note, run_twin, twin_record
 from hemosuction.scenes import resolve
 from hemosuction.tools import experiment_cli
 from hemosuction.tools import twin as tw
@@ -174,6 +174,23 @@ def test_the_sparse_oracle_is_told_the_true_state_every_k_steps_only(case1):
     assert len(r.image_error) == 2 and min(r.image_error) > 0.03 and r.corrections == []
 
 
+def test_a_camera_that_sees_part_of_the_fill_is_warned_of(case1):
+    """A camera tilted 45° over case1 shows about two thirds of what the controller's own simulation bled over the
+    fill's window (walls hide the rest) and its fill reads the bleed 15 % low (1.27 against 1.5): the fill says how
+    much it saw, and the note names the cause. Straight down it sees it all (the fill test above)."""
+    from _helpers import tilted_camera
+
+    settings = EpisodeSettings(warmup=60, steps=1, horizon=3, iterations=1, start_samples=0, lookahead=2)
+    r = run_twin(case1, "identify", settings, TwinSettings(adhesion_prior=0.0, fill_window=30), device="cpu",
+                 camera=tilted_camera(case1, 45.0))
+    assert r.fill["visible"] < FILL_VISIBLE and r.fill["rate"] < 0.9 * 1.5
+    note = fill_visibility_note(r.fill)
+    assert note.startswith(f"the camera shows {r.fill['visible']:.0%} of the volume the controller's own simulation "
+                           "bled over the fill's 30 steps (walls or the image's edge hide part of the pool")
+    assert fill_visibility_note({"steps": 30, "visible": 1.0 / FILL_VISIBLE + 0.01}) is not None  # or more
+    assert fill_visibility_note({"steps": 30}) is None  # not watched: nothing to say
+
+
 def test_the_known_diagnostic_plans_on_the_truths_physics_and_bleed(case1):
     """known (d*): corrected as masks, but the controller's simulation steps with the truth's adhesion, viscosity
     and bleed, so between two frames its picture stays on the truth's (the frame's 8-bit rounding) where masks'
@@ -250,6 +267,7 @@ def test_watching_the_fill_gives_the_bleed_rate_before_the_suction_starts(case1)
     plain = run_twin(case1, "identify", settings, TwinSettings(correct_every=10), device="cpu")
     fill = watched.fill
     assert fill["steps"] == 30 and fill["predicted"] == pytest.approx(30.0, abs=3.0)  # the scene's 1 a step
+    assert fill["visible"] == pytest.approx(1.0, abs=0.05) and fill_visibility_note(fill) is None  # straight down
     assert fill["seen"] == pytest.approx(45.0, abs=3.0) and fill["rate"] == watched.rate_estimates[1]
     assert watched.rate_estimates[0] == 1.0 and len(watched.rate_estimates) == len(plain.rate_estimates) + 1
     assert all(abs(r - 1.5) < 0.05 * 1.5 for r in watched.rate_estimates[1:])

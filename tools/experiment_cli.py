@@ -624,7 +624,7 @@ def _twin_in(args: argparse.Namespace) -> int:
                             metered_suction=args.metered_suction, fill_window=args.fill_window)
     except ValueError as exc:
         return _fail("twin", str(exc).replace("TwinSettings.adhesion_prior", "--adhesion-prior"))
-    from hemosuction.mpc.twin import fill_note, fill_window_problem
+    from hemosuction.mpc.twin import fill_note, fill_visibility_note, fill_window_problem
 
     if problem := fill_window_problem(twin.fill_window, settings["warmup"]):  # before the folder is made
         return _fail("twin", problem)
@@ -709,6 +709,8 @@ def _twin_in(args: argparse.Namespace) -> int:
                 if "bounded" in fill else f"gives {fill['rate']:.2f} particles a step"))
                 + ("; the truth's bleed had emitted all its particles by t0" if fill.get("truth_bleed_ended") else ""),
                 flush=True)
+        if note := fill_visibility_note(fill):
+            print(f"    warning: {note}", flush=True)
     # The table covers every mode the journal holds for these seeds, not only those asked for now (a re-run with
     # fewer modes rewrote it without the others' rows).
     shown = [m for m in TWIN_MODES if m in modes or any(tw.run_key(m, s) in journal for s in seeds)]

@@ -84,7 +84,7 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
     from tqdm import tqdm
 
     from hemosuction.mpc import EpisodeSettings, Interrupted, StepRecord, TwinSettings, run_observed, run_twin
-    from hemosuction.mpc.twin import fill_note, fill_window_problem
+    from hemosuction.mpc.twin import fill_note, fill_visibility_note, fill_window_problem
     from hemosuction.pbf import SuctionParams
     from hemosuction.scenes import scene_camera
 
@@ -317,6 +317,8 @@ def execute(args, settings: dict, scene, device, json_path: Path, connect: str |
                             f"{result.fill['bounded']:.2f} particles a step, outside the estimate's bounds "
                             f"({low:.2f}–{high:.2f}, a quarter to 4 times the scene's {scene.emitter.rate:g}); held at "
                             f"{result.fill['rate']:.2f}: had the bleed stopped, or are the frames of another cavity?")
+        if result is not None and (note := fill_visibility_note(result.fill)):
+            warnings.append(f"--fill-window {twin.fill_window}: {note}")
         if result is not None and result.fill.get("truth_bleed_ended"):
             warnings.append(f"--fill-window {twin.fill_window}: the truth's bleed had emitted all its particles by "
                             f"t0, so it stopped before or during the fill's window: the fill saw less than its rate "
