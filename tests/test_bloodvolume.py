@@ -24,6 +24,7 @@ from hemosuction.tools.bloodvolume import (
     HSVThresholds,
     blood_mask,
     calibrate,
+    depth_map,
     estimate,
     segment,
 )
@@ -256,6 +257,60 @@ def test_realistic_frames_within_5_percent_each(plain_calib):
     legacy = Calibration(**{**vars(plain_calib), **LEGACY})
     old = np.array([_error(image, v, legacy) for image, v in frames])
     assert (np.abs(old) > 0.05).sum() >= 8 and np.abs(old).max() > 0.15, np.round(100 * old, 1).tolist()
+
+
+def test_black_pixels_are_not_read_as_deep_blood(plain_calib):
+    """A black patch on a pool (the sensor without signal there, a frame gone black): every channel clipped, so the
+    channels' fallback weights read its absorbance ln(I0 / 0.5) as blood 5–7 cm deep, and the margins grew into it
+    (a trial's lab frame: 12.0 ml read as 22.5 with a 20 x 20 black patch). It is not blood and is reported as
+    unreadable; the pool outside it reads as before, and a blown-out white frame is unreadable too."""
+    image, truth = _plain(_bowl(0.45))
+    clean = estimate(image, plain_calib)
+    spoiled = image.copy()
+    patch = np.zeros(image.shape[:2], bool)
+    h, w = image.shape[:2]
+    patch[h // 2 - 8: h // 2 + 8, w // 2 - 30: w // 2 - 14] = True  # on the pool, off its middle
+    spoiled[patch] = 0
+    found = estimate(spoiled, plain_calib)
+    inside = float(np.sum(depth_map(image, plain_calib)[patch]) * plain_calib.pixel_area)
+    assert inside > 0.05 * truth  # the patch hid blood
+    assert found.volume_ml == pytest.approx(clean.volume_ml - inside, abs=0.01 * truth)
+    assert found.unreadable_share == pytest.approx(patch.mean()) and clean.unreadable_share == 0.0
+    assert np.all(depth_map(spoiled, plain_calib)[patch] == 0.0)
+    white = estimate(np.full_like(image, 255), plain_calib)
+    assert white.volume_ml == 0.0 and white.unreadable_share == 1.0
+
+
+def test_cli_curve_leaves_a_black_or_blown_frame_out(tmp_path, capsys):
+    """A black and a white frame in a folder: no volume in the curve (an empty pool there read as 100 % removed),
+    empty cells, and a warning naming them; estimate warns of what its volume could not see."""
+    paths, volumes = _calibration_files(tmp_path)
+    calib_path = tmp_path / "calib.json"
+    assert _cli(["bloodvolume", "calibrate", *paths, "--volumes", *[str(v) for v in volumes], "--pixel-area",
+                 str(PIXEL_AREA), "--out", str(calib_path)]) == 0
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for k, level in enumerate((1.0, 0.8, 0.6)):
+        cv2.imwrite(str(frames / f"f{k:03d}.png"), render(level, 50 + k)[0])
+    first = cv2.imread(str(frames / "f000.png"))
+    cv2.imwrite(str(frames / "f001.png"), np.zeros_like(first))
+    cv2.imwrite(str(frames / "f002.png"), np.full_like(first, 255))
+    capsys.readouterr()
+    out = tmp_path / "curve.csv"
+    assert _cli(["bloodvolume", "curve", str(frames), "--calib", str(calib_path), "--out", str(out)]) == 0
+    with open(out, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["volume_ml"] == "" for r in rows] == [False, True, True] and rows[0]["normalized"] == "1"
+    captured = capsys.readouterr()
+    assert "2 frame(s) show nothing over more than 50% of their pixels (black or blown out) and have no volume" \
+        in captured.err and "f001.png, f002.png" in captured.err
+    assert _cli(["bloodvolume", "estimate", str(frames / "f001.png"), "--calib", str(calib_path)]) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["unreadable_share"] == 1.0
+    assert "f001.png: 100% of its pixels show nothing" in captured.err and "no reading of the pool" in captured.err
+    cv2.imwrite(str(frames / "f000.png"), np.zeros_like(first))
+    assert _cli(["bloodvolume", "curve", str(frames), "--calib", str(calib_path), "--out", str(out)]) == 2
+    assert "the first frame f000.png shows nothing over more than 50% of its pixels" in capsys.readouterr().err
 
 
 def test_a_highlight_on_a_pool_keeps_its_volume(plain_calib):

@@ -70,6 +70,10 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 CLIP_LOW, CLIP_HIGH = 2, 253
 """A channel value outside [CLIP_LOW, CLIP_HIGH] is taken as clipped by the sensor and not used for depth."""
 
+UNREADABLE_SHARE = 0.5
+"""An image more than this share of whose pixels show nothing (``unreadable``) is not read: its volume would be of
+the rest only (``volume_curve`` leaves its volume out; ``estimate`` says so)."""
+
 SMOOTH = 1.0
 """Default Gaussian smoothing of an image before segmentation and depth [pixels, σ]."""
 
@@ -385,6 +389,20 @@ def _valid(image: np.ndarray) -> np.ndarray:
     return (image >= CLIP_LOW) & (image <= CLIP_HIGH)
 
 
+def dark(image: np.ndarray) -> np.ndarray:
+    """Pixels clipped black in every channel, (H, W): no signal (a camera without light, a dead region of the
+    sensor, a black frame). They hold no colour to read blood from, and are never counted as blood: through the
+    channels' fallback weights their absorbance ln(I0 / 0.5) would read as blood 5–7 cm deep."""
+    return np.all(np.asarray(image) < CLIP_LOW, axis=2)
+
+
+def unreadable(image: np.ndarray, blood: np.ndarray) -> np.ndarray:
+    """Pixels that show nothing, (H, W): clipped black in every channel (``dark``), or white in every channel and
+    not counted as blood (``blood``: a highlight on the pool is blood, a blown-out frame is not an empty pool)."""
+    image = np.asarray(image)
+    return dark(image) | (np.all(image > CLIP_HIGH, axis=2) & ~np.asarray(blood, bool))
+
+
 def _combined_depth(image: np.ndarray, background, attenuation, spread: float | None = None,
                     smooth: float = 0.0) -> np.ndarray:
     """Per-pixel depth [cm] (for the given μ), the channels combined by weighted least squares; shape (H, W).
@@ -579,6 +597,8 @@ def _analyse(image: np.ndarray, calib: Calibration, colour, background_image: np
     ``background_image`` (smoothed): I0 per pixel, instead of the image's own tissue."""
     if strong is None:
         strong = segment(image, calib.thresholds)
+    blank = dark(image if raw is None else raw)
+    strong = strong & ~blank
     if not (calib.local_background or calib.highlights or calib.margin_px):
         return _Analysis(np.asarray(calib.background, float), strong, np.zeros_like(strong), strong)
     spread = None
@@ -603,7 +623,7 @@ def _analyse(image: np.ndarray, calib: Calibration, colour, background_image: np
         # Weakly attenuated with the blood's colour (the common error δ of I0 solved for, so the tissue's texture does
         # not pass): the absorbance that blood of this depth would give in its most attenuated channel.
         src, sigma = (image, 0.0) if raw is None else (raw, calib.smooth)
-        weak = _combined_depth(src, background, colour, spread, sigma) >= MARGIN_ABSORBANCE
+        weak = (_combined_depth(src, background, colour, spread, sigma) >= MARGIN_ABSORBANCE) & ~blank
         cv2 = _cv2()
         kernel = np.ones((3, 3), np.uint8)
         grown = mask.astype(np.uint8)
@@ -792,6 +812,9 @@ class VolumeEstimate:
     highlight_pixels: int = 0
     """Of them, pixels of specular highlights and their rims (depth unmixed from the white or filled from the blood
     around them)."""
+    unreadable_share: float = 0.0
+    """The share of the image's pixels that show nothing (``unreadable``: black, or white off the blood); the volume
+    is of the rest."""
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -812,7 +835,8 @@ def estimate(image, calib: Calibration, name: str = "image") -> VolumeEstimate:
                           area_cm2=float(np.sum(mask * area)) if calib.pixel_area_map is not None
                           else n * calib.pixel_area,
                           mean_depth_cm=float(depth[mask].mean()) if n else 0.0,
-                          highlight_pixels=int(found.highlights.sum()))
+                          highlight_pixels=int(found.highlights.sum()),
+                          unreadable_share=float(unreadable(raw, mask).mean()))
 
 
 def _check_shape(image: np.ndarray, calib: Calibration, name: str) -> None:
@@ -988,7 +1012,8 @@ def frame_files(folder) -> list[Path]:
 
 
 def volume_curve(files, calib: Calibration) -> tuple[np.ndarray, np.ndarray]:
-    """Volumes [ml] of a sequence of frames and the same normalised by the first frame's (paper Fig. 7)."""
+    """Volumes [ml] of a sequence of frames and the same normalised by the first frame's (paper Fig. 7). A frame
+    more than ``UNREADABLE_SHARE`` of which shows nothing (black or blown out) has no volume: NaN in both."""
     files = [Path(f) for f in files]
     if not files:
         raise ValueError("a curve needs at least one frame")
@@ -1000,8 +1025,12 @@ def volume_curve(files, calib: Calibration) -> tuple[np.ndarray, np.ndarray]:
         elif image.shape[:2] != shape:
             raise ValueError(f"images of different sizes: {files[0].name} is {shape[1]}x{shape[0]} pixels, {f.name} "
                              f"is {image.shape[1]}x{image.shape[0]}")
-        volumes.append(estimate(image, calib, f.name).volume_ml)
+        found = estimate(image, calib, f.name)
+        volumes.append(np.nan if found.unreadable_share > UNREADABLE_SHARE else found.volume_ml)
     v = np.asarray(volumes)
+    if np.isnan(v[0]):
+        raise ValueError(f"the first frame {files[0].name} shows nothing over more than {UNREADABLE_SHARE:.0%} of its "
+                         "pixels (black or blown out), so the curve cannot be normalised by it")
     if not v[0] > 0:
         raise ValueError(f"the first frame {files[0].name} shows no blood, so the curve cannot be normalised by it"
                          + (" (a render's frames start at step 0, before the warm-up has bled: 'hemosuction render "
@@ -1043,12 +1072,14 @@ def plot_curve(path, normalized, fps: float | None = None, title: str | None = N
 
 __all__ = [
     "CHANNELS",
+    "UNREADABLE_SHARE",
     "Calibration",
     "HSVThresholds",
     "VolumeEstimate",
     "blood_mask",
     "calibrate",
     "check_image",
+    "dark",
     "depth_map",
     "estimate",
     "estimate_volume",
@@ -1057,5 +1088,6 @@ __all__ = [
     "read_image",
     "segment",
     "smooth_image",
+    "unreadable",
     "volume_curve",
 ]

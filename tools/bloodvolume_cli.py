@@ -186,13 +186,18 @@ def _fit_warnings(fit: dict) -> list[str]:
 def _estimate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from .bloodvolume import Calibration, estimate, read_image
+    from .bloodvolume import UNREADABLE_SHARE, Calibration, estimate, read_image
 
     try:
         calib = Calibration.load(args.calib)
         result = estimate(read_image(args.image), calib, Path(args.image).name)
     except ValueError as exc:
         return _fail(str(exc))
+    if result.unreadable_share > 0.01:
+        print(f"hemosuction bloodvolume: warning: {args.image}: {result.unreadable_share:.0%} of its pixels show "
+              "nothing (black, or blown out white off the blood); the volume is of the rest"
+              + (" only, and with so little to read it is no reading of the pool"
+                 if result.unreadable_share > UNREADABLE_SHARE else ""), file=sys.stderr)
     print(json.dumps({"image": str(args.image), **result.to_dict()}))
     return 0
 
@@ -200,7 +205,9 @@ def _estimate(args: argparse.Namespace) -> int:
 def _curve(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from .bloodvolume import Calibration, frame_files, plot_curve, volume_curve
+    import numpy as np
+
+    from .bloodvolume import UNREADABLE_SHARE, Calibration, frame_files, plot_curve, volume_curve
     from .outputs import OutputError, OutputPaths, write_csv
 
     with OutputPaths() as outputs:  # both outputs checked before any frame is read; no empty folder left
@@ -214,7 +221,8 @@ def _curve(args: argparse.Namespace) -> int:
             files = frame_files(args.folder)
             volumes, normalized = volume_curve(files, calib)
             header = ["frame", "file"] + (["time_s"] if args.fps else []) + ["volume_ml", "normalized"]
-            rows = [[k, f.name] + ([k / args.fps] if args.fps else []) + [float(v), float(n)]
+            rows = [[k, f.name] + ([k / args.fps] if args.fps else []) +
+                    (["", ""] if np.isnan(v) else [float(v), float(n)])
                     for k, (f, v, n) in enumerate(zip(files, volumes, normalized))]
             write_csv(out, header, rows)
             plot_curve(png, normalized, fps=args.fps, title=f"blood volume, {Path(args.folder).name}")
@@ -222,8 +230,14 @@ def _curve(args: argparse.Namespace) -> int:
             return _fail(str(exc))
         except OSError as exc:
             return _fail(f"cannot write the curve: {exc}")
-    print(f"wrote {out} and {png}: {len(files)} frames, volume {volumes[0]:.3g} -> {volumes[-1]:.3g} ml "
-          f"({normalized[-1]:.1%} of the first frame)")
+    blank = [f.name for f, v in zip(files, volumes) if np.isnan(v)]
+    if blank:
+        print(f"hemosuction bloodvolume curve: warning: {len(blank)} frame(s) show nothing over more than "
+              f"{UNREADABLE_SHARE:.0%} of their pixels (black or blown out) and have no volume in the curve (empty "
+              f"cells): {', '.join(blank[:5])}{' …' if len(blank) > 5 else ''}", file=sys.stderr)
+    last = max(k for k, v in enumerate(volumes) if not np.isnan(v))  # the first frame has one
+    print(f"wrote {out} and {png}: {len(files)} frames, volume {volumes[0]:.3g} -> {volumes[last]:.3g} ml "
+          f"({normalized[last]:.1%} of the first frame" + (f", at {files[last].name})" if last < len(files) - 1 else ")"))
     return 0
 
 
