@@ -581,3 +581,32 @@ def test_a_twin_journal_refuses_a_record_its_table_cannot_read(tmp_path):
         (tmp_path / "twin.jsonl").write_text(json.dumps(spoiled) + "\n")
         with pytest.raises(JournalError, match=f"twin.jsonl: line 1 is no record \\({said}"):
             tw.open_journal(tmp_path, config)
+
+
+def test_a_twin_folder_is_not_resumed_on_a_stage_edited_since(tmp_path, capsys):
+    """A user's stage whose bleed rate was changed after its runs, resumed into the same folder under the same path:
+    refused, naming the fingerprint and why (a trial's table averaged a seed of each stage in one row); a folder made
+    before the fingerprint was kept resumes, and keeps it from then on."""
+    from importlib.resources import files
+
+    stage = tmp_path / "mine.usda"
+    text = (files("hemosuction.scenes") / "data" / "case1.usda").read_text()
+    stage.write_text(text)
+    out = tmp_path / "twin"
+    flags = [*FLAGS, "--modes", "open"]
+    assert experiment("twin", "--scene", stage, "--out", out, *flags) == 0
+    config_path = out / "twin-config.json"
+    config = json.loads(config_path.read_text())
+    assert len(config["scene_content"]) == 12
+    stage.write_text(text.replace("hemosuction:emitter:rate = 1", "hemosuction:emitter:rate = 2"))
+    assert stage.read_text() != text
+    capsys.readouterr()
+    assert experiment("twin", "--scene", stage, "--out", out, *flags, "--runs", "2") == 2
+    err = capsys.readouterr().err
+    assert "scene_content: " in err and "the stage --scene names: its bleed, suction, walls or landmarks have " \
+        "changed since those runs" in err
+    stage.write_text(text)
+    del config["scene_content"]  # as a folder of an older hemosuction wrote it
+    config_path.write_text(json.dumps(config))
+    assert experiment("twin", "--scene", stage, "--out", out, *flags) == 0
+    assert "scene_content" in json.loads(config_path.read_text())

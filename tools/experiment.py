@@ -26,6 +26,7 @@ Units: lengths in cm, time in simulation steps of dt = 0.01 s; τ's count steps 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -592,6 +593,10 @@ class Journal:
             write_json(self.config_path, self.config)
             return
         old = _with_new_physics_defaults(json.loads(self.config_path.read_text(encoding="utf-8")))
+        if "scene_content" in self.config and "scene_content" not in old:  # made before the fingerprint was kept
+            old = {**old, "scene_content": self.config["scene_content"]}
+            if old == self.config:  # the same otherwise: it resumes, and keeps the fingerprint from now on
+                write_json(self.config_path, self.config)
         if old != self.config and not (self.path.exists() and self.path.read_text(encoding="utf-8").strip()):
             write_json(self.config_path, self.config)  # no record was made with the old settings
         elif old != self.config:
@@ -658,10 +663,29 @@ def physics_config() -> dict:
     return SimParams().to_dict()
 
 
-def journal_config(kind: str, scene: str, settings: dict, device: str) -> dict:
-    """What every record of a journal shares: the command, the scene, the settings, the device and the physics."""
+def scene_content(scene) -> str:
+    """A fingerprint of what a run on ``scene`` (a ``scenes.Scene``) depends on that a stage holds: the tissue's
+    solid (``Scene.solid_hash``), the bleed, the suction, the domain, the tool's box, the obstacles and the
+    landmarks. A journal keeps it (``journal_config``), so that a stage edited since its runs (a user's own file, its
+    bleed's rate changed, say) is not resumed into them under the same path."""
+    import hashlib
+
+    content = {"solid": scene.solid_hash, "emitter": dataclasses.asdict(scene.emitter),
+               "suction": dataclasses.asdict(scene.suction), "domain": [scene.domain_min, scene.domain_max],
+               "tool": [scene.tool_min, scene.tool_max], "obstacles": list(scene.obstacle_boxes),
+               "landmarks": dataclasses.asdict(scene.landmarks)}
+    text = json.dumps(jsonable(content), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def journal_config(kind: str, scene: str, settings: dict, device: str, content: str | None = None) -> dict:
+    """What every record of a journal shares: the command, the scene, the settings, the device and the physics;
+    ``content``: the scene's ``scene_content``, for a stage of the user's (a folder made before it was kept resumes
+    without it, and keeps it from then on)."""
     config = {"kind": kind, "scene": str(scene), "settings": {k: settings[k] for k in sorted(settings)},
               "device": device, "sim": physics_config(), "format": 1}
+    if content is not None:
+        config["scene_content"] = content
     if kind == "sweep":  # the bleeds' rows: a sweep's journal of the 1 cm corner rows is not resumed with these
         from hemosuction.scenes.builtin import CORNER_ROW_WIDTHS
 

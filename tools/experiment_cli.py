@@ -32,6 +32,8 @@ from . import presets
 from .cli_types import MAX_STEPS, integer, number, path, with_nearest
 
 _PROG = "hemosuction experiment"
+STAGE_CHANGED = (" (scene_content is the fingerprint of the stage --scene names: its bleed, suction, walls or "
+                 "landmarks have changed since those runs; score the edited stage in another --out folder)")
 
 
 def _help(name: str, text: str) -> str:
@@ -434,10 +436,11 @@ def _table_in(args: argparse.Namespace) -> int:
         return _fail("table", "; ".join(not_run.values()))
     ref = _scene_ref(args.scene)
     try:
-        journal = ex.Journal(args.out / "runs.jsonl", ex.journal_config("table", ref, settings, device),
+        journal = ex.Journal(args.out / "runs.jsonl", ex.journal_config("table", ref, settings, device,
+                                                                        ex.scene_content(scene)),
                              check=ex.run_record_problem)
     except ex.JournalError as exc:
-        return _fail("table", str(exc))
+        return _fail("table", str(exc) + (STAGE_CHANGED if "scene_content" in str(exc) else ""))
     seeds = [args.seed + r for r in range(args.runs)]
     specs = ex.table_specs(ref, policies, settings, seeds, device)
 
@@ -631,7 +634,8 @@ def _twin_in(args: argparse.Namespace) -> int:
     camera = scene_camera(scene)
     camera_info = {"fx": camera.fx, "fy": camera.fy, "width": camera.width, "height": camera.height,
                    "pose": camera.pose.tolist()}
-    config = tw.twin_config(_scene_ref(args.scene), settings, device, twin, args.policy, camera_info)
+    config = tw.twin_config(_scene_ref(args.scene), settings, device, twin, args.policy, camera_info,
+                            ex.scene_content(scene))
     def no_oracle(seed: int) -> int:
         return _fail("twin", f"--shared-start: the oracle's run of seed {seed} chooses its start; add oracle to --modes")
 
@@ -643,7 +647,9 @@ def _twin_in(args: argparse.Namespace) -> int:
         journal = tw.open_journal(args.out, config)
     except ex.JournalError as exc:
         text = str(exc)
-        if "shared_start" in text:
+        if "scene_content" in text:
+            text += STAGE_CHANGED
+        elif "shared_start" in text:
             text += (" (--shared-start: on there, off now)" if "True there" in text else
                      " (--shared-start: off there, on now)")
         elif "twin.fill_window" in text or "twin.metered_suction" in text:  # a setting of run identify's alone

@@ -19,9 +19,11 @@ GAP_MODES = ("masks", "identify", "oracle-k", "known")
 """The modes whose share of the (b) − (a) residual gap is reported."""
 
 
-def twin_config(scene_ref: str, settings: dict, device: str, twin, policy: str, camera: dict) -> dict:
-    """What every record of a twin journal shares (the experiment's config plus the truth's physics and camera)."""
-    config = journal_config("twin", scene_ref, settings, device)
+def twin_config(scene_ref: str, settings: dict, device: str, twin, policy: str, camera: dict,
+                content: str | None = None) -> dict:
+    """What every record of a twin journal shares (the experiment's config plus the truth's physics and camera);
+    ``content``: the scene's fingerprint (``experiment.scene_content``)."""
+    config = journal_config("twin", scene_ref, settings, device, content)
     config.update({"twin": dataclasses.asdict(twin), "policy": policy, "camera": camera})
     return config
 
