@@ -532,7 +532,7 @@ def test_summary_reports_the_gap_closed():
     assert "| 0.5 % |" in rows["| (a) oracle: the true state"] and "| 10 % |" in rows["| (b) no correction"]
 
 
-def test_a_paired_summary_judges_the_gap_by_the_seeds_own_differences():
+def test_a_paired_summary_judges_the_gap_by_the_seeds_own_differences(tmp_path):
     """Seeds far apart (one pool easy, one hard) hide a gap that every seed shows, unpaired; paired by seed (one start
     for all modes), the gap is each seed's own b − a, the share closed is that of the seeds' mean gaps, and the table
     shows it with the gap's standard error."""
@@ -552,6 +552,19 @@ def test_a_paired_summary_judges_the_gap_by_the_seeds_own_differences():
     records = [dict(base, mode=m, seed=seed, residual=r[seed]) for m, r in table.items() for seed in (0, 1)]
     s = tw.summarise(records, list(table), paired=True)
     assert s["masks"]["gap_closed"] is None and "– (gap 0.0 ± 4.0)" in tw.format_twin(s, "t")
+    # A folder extended by a seed for (a) and (b) only: (c)'s share and the gap it shows are over its own two seeds
+    # (the gap of all three beside the share of two read "20 % of the gap 1.5" where it closed 2.8 points), and the
+    # title says each row is over its own.
+    table["open"] = (0.14, 0.66)
+    records = [dict(base, mode=m, seed=seed, residual=r[seed]) for m, r in table.items() for seed in (0, 1)]
+    records += [dict(base, mode=m, seed=2, residual=r) for m, r in (("oracle", 0.2), ("open", 0.3))]
+    s = tw.summarise(records, list(table), paired=True)
+    assert s["masks"]["gap"] == pytest.approx(0.05) and s["masks"]["gap_seeds"] == 2
+    assert s["masks"]["gap_closed"] == pytest.approx(0.5)
+    out = tmp_path
+    tw.write_twin(out, scene="x", config={"shared_start": True}, records=records, modes=list(table))
+    title = (out / "twin.md").read_text().splitlines()[0]
+    assert "3 seeds, each row over its own (oracle 3, open 3, masks 2), mean ± std" in title, title
 
 
 def test_the_rate_after_50_steps_is_the_last_update_at_or_before_it():

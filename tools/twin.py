@@ -143,11 +143,14 @@ def summarise(records: list[dict], modes: list[str], *, paired: bool = False) ->
         resolved = gap > 1e-9 and len(gaps) > 1  # one seed's gap has no spread to be judged by
         for mode in GAP_MODES:
             if mode in out:
-                mine = [s for s in seeds if (mode, s) in by]
-                closed = float(np.mean([by["open", s] - by[mode, s] for s in mine]) /
-                               np.mean([by["open", s] - by["oracle", s] for s in mine])) if resolved and mine else None
-                out[mode].update(gap=gap, gap_spread=spread, gap_se=se, gap_closed=closed, paired=True,
-                                 one_seed=len(gaps) < 2)
+                mine = [s for s in seeds if (mode, s) in by]  # the gap over this row's own seeds
+                own = np.array([by["open", s] - by["oracle", s] for s in mine])
+                own_gap = float(np.mean(own)) if mine else gap
+                own_se = float(np.std(own, ddof=1) / np.sqrt(len(own))) if len(own) > 1 else float("nan")
+                closed = float(np.mean([by["open", s] - by[mode, s] for s in mine]) / own_gap) \
+                    if resolved and len(mine) > 1 and own_gap > 1e-9 else None
+                out[mode].update(gap=own_gap, gap_spread=float(np.std(own)) if mine else spread, gap_se=own_se,
+                                 gap_closed=closed, paired=True, one_seed=len(mine) < 2, gap_seeds=len(mine))
     elif "oracle" in out and "open" in out:
         a, b = out["oracle"]["residual"], out["open"]["residual"]
         gap = b["mean"] - a["mean"]
@@ -251,7 +254,13 @@ def write_twin(out: Path, *, scene: str, config: dict, records: list[dict], mode
     paired = bool(config.get("shared_start"))
     summary = summarise(records, modes, paired=paired)
     seeds = sorted({int(r["seed"]) for r in records})
-    title = f"{scene}: twin experiment, " + ("1 seed" if len(seeds) == 1 else f"{len(seeds)} seeds, mean ± std") + (
+    runs = {mode: s["runs"] for mode, s in summary.items()}
+    if len(set(runs.values())) > 1:  # a folder extended for some modes only: each row is over its own seeds
+        counted = (f"{len(seeds)} seeds, each row over its own (" + ", ".join(f"{m} {n}" for m, n in runs.items())
+                   + "), mean ± std")
+    else:
+        counted = "1 seed" if len(seeds) == 1 else f"{len(seeds)} seeds, mean ± std"
+    title = f"{scene}: twin experiment, " + counted + (
         "; every mode of a seed from the oracle's start" if config.get("shared_start") else "") + (
         "; (d) with the suction metered" if config.get("twin", {}).get("metered_suction") and "identify" in summary
         else "") + (
