@@ -583,10 +583,13 @@ def _run(scene, mode, settings, twin, frames, *, policy, camera, device, stop, p
             result.fill = {"steps": fill_window, "frames": frames_used,
                            "skipped": f"no frame at t0 ({skip_reason[0] or 'no readable frame'})"}
         elif readable.mean() < FILL_READABLE:
+            first_share = float(np.mean(~np.isnan(filled["seen"])))
+            t0_share = 1.0 - float(np.mean(unreadable[0])) if unreadable[0] is not None and truth is None else 1.0
             result.fill = {"steps": fill_window, "frames": frames_used,
                            "skipped": f"{readable.mean():.1%} of the pixels are readable as blood over tissue in both "
-                                      f"the fill's first frame (step {fill_step}) and t0's, under "
-                                      f"{FILL_READABLE:.0%}: are they this cavity's frames?"}
+                                      f"the fill's first frame (step {fill_step}: {first_share:.0%} of its own) and "
+                                      f"t0's ({t0_share:.0%}), under {FILL_READABLE:.0%}: are they this cavity's "
+                                      "frames?"}
         else:  # the fill's balance, over the pixels read in both: nothing but the bleed changed either volume
             def change(before: np.ndarray, after: np.ndarray) -> float:
                 return volume(np.where(readable, after, 0.0)) - volume(np.where(readable, before, 0.0))

@@ -522,7 +522,7 @@ def test_summary_reports_the_gap_closed():
     s = tw.summarise(noisy, ["oracle", "open", "masks"])
     assert s["masks"]["gap_closed"] is None
     assert "gap within spread" in tw.format_twin(s, "t")
-    # ± is the population's std, and the legend says so (the table's and the benchmark's are the sample's)
+    # ± is the population's std, and the legend says so (experiment table's and benchmark report's are the sample's)
     assert s["oracle"]["residual"]["std"] == pytest.approx(0.4)  # residuals 0.1, 0.9: ddof 0
     assert "of the population (ddof 0" in tw.format_twin(s, "t")
     # An oracle's image error is the frame's 8-bit rounding, under 1 %: it is shown, not rounded to "0 %".
@@ -565,6 +565,13 @@ def test_a_paired_summary_judges_the_gap_by_the_seeds_own_differences(tmp_path):
     tw.write_twin(out, scene="x", config={"shared_start": True}, records=records, modes=list(table))
     title = (out / "twin.md").read_text().splitlines()[0]
     assert "3 seeds, each row over its own (oracle 3, open 3, masks 2), mean ± std" in title, title
+    config = {"shared_start": True, "twin": {"adhesion": 1500.0, "xsph_viscosity": 0.05, "bleed_factor": 1.5,
+                                             "correct_every": 5}, "settings": {"warmup": 200, "steps": 300},
+              "policy": "mpc", "device": "cpu"}
+    tw.write_twin(out, scene="x", config=config, records=records, modes=list(table))
+    setup = (out / "twin.md").read_text().splitlines()[2]
+    assert setup.startswith("Truth: adhesion 1500 cm/s², XSPH viscosity 0.05, bleed ×1.5; a frame every 5 steps; "
+                            "policy mpc; warmup 200, steps 300; device cpu. Runs (`--modes`): (a) oracle, (b) open"), setup
 
 
 def test_the_rate_after_50_steps_is_the_last_update_at_or_before_it():

@@ -188,8 +188,8 @@ PAIRED_GAP_LEGEND = ("gap closed, paired (every mode of a seed from the oracle's
                      "over the seeds, of the gap b − a [points] (its mean ± its standard error over the seeds; a "
                      "share of a gap within about two standard errors of 0 says little), shown where the gap is "
                      "positive.")
-SPREAD_LEGEND = ("± is the standard deviation over the seeds, of the population (ddof 0; the table's and the "
-                 "benchmark's are the sample's, ddof 1).")
+SPREAD_LEGEND = ("± is the standard deviation over the seeds, of the population (ddof 0; those of `experiment "
+                 "table` and `benchmark report` are the sample's, ddof 1).")
 LEGEND = (
     "Scored on the truth. " + SPREAD_LEGEND + " residual: its blood left below y_goal at the end, as a fraction of "
     "t0's; τ50 / τ90: steps "
@@ -247,6 +247,25 @@ def format_twin(summary: dict, title: str, *, paired: bool | None = None) -> str
     return "\n".join(lines)
 
 
+MODE_FLAGS = {"oracle": "(a) oracle", "open": "(b) open", "masks": "(c) masks", "identify": "(d) identify",
+              "oracle-k": "(a′) oracle-k", "known": "(d*) known"}
+"""Each row's mode, as ``--modes`` names it."""
+
+
+def settings_line(config: dict) -> str | None:
+    """The truth, the correction and the episode's settings of a twin journal's ``config``, in one line (None for a
+    config without them)."""
+    twin, settings = config.get("twin"), config.get("settings")
+    if not isinstance(twin, dict) or not isinstance(settings, dict):
+        return None
+    episode = ", ".join(f"{k} {settings[k]}" for k in ("warmup", "steps", "horizon", "iterations", "start_samples",
+                                                         "lookahead") if k in settings)
+    return (f"Truth: adhesion {twin.get('adhesion', 0):g} cm/s², XSPH viscosity {twin.get('xsph_viscosity', 0):g}, "
+            f"bleed ×{twin.get('bleed_factor', 1):g}; a frame every {twin.get('correct_every')} steps; policy "
+            f"{config.get('policy', 'mpc')}; {episode}; device {config.get('device')}. Runs (`--modes`): "
+            + ", ".join(MODE_FLAGS.values()) + ".")
+
+
 def write_twin(out: Path, *, scene: str, config: dict, records: list[dict], modes: list[str]) -> dict:
     """``twin.json`` (config, summary, records) and ``twin.md`` (the table) in ``out``, each written atomically."""
     from .outputs import atomic_path
@@ -267,10 +286,14 @@ def write_twin(out: Path, *, scene: str, config: dict, records: list[dict], mode
         f"; (d) watching the fill's last {fill} steps" if (fill := config.get("twin", {}).get("fill_window"))
         and "identify" in summary else "")
     table = format_twin(summary, title, paired=paired)
+    if (setup := settings_line(config)) is not None:  # what the runs were, under the title
+        head, rest = table.split("\n", 1)
+        table = f"{head}\n\n{setup}\n{rest}"
     write_json(Path(out) / "twin.json", {"config": config, "summary": summary, "records": records})
     with atomic_path(Path(out) / "twin.md") as tmp:
         tmp.write_text(table + "\n", encoding="utf-8")
     return {"summary": summary, "table": table}
 
 
-__all__ = ["GAP_MODES", "format_twin", "open_journal", "run_key", "summarise", "twin_config", "write_twin"]
+__all__ = ["GAP_MODES", "MODE_FLAGS", "format_twin", "open_journal", "run_key", "settings_line", "summarise",
+           "twin_config", "write_twin"]
