@@ -289,10 +289,14 @@ def fill_visibility_note(fill: dict) -> str | None:
     visible = fill.get("visible")
     if visible is None or FILL_VISIBLE <= visible <= 1.0 / FILL_VISIBLE:
         return None
+    readable = fill.get("readable", 1.0)
+    why = (f"{1.0 - readable:.0%} of the pixels could not be read in both frames (black, or not blood over tissue)"
+           if readable < 0.9 else
+           "walls or the image's edge hide part of the pool, or the pool lies outside the view")
     return (f"the camera shows {visible:.0%} of the volume the controller's own simulation bled over the fill's "
-            f"{fill['steps']} steps (walls or the image's edge hide part of the pool, or the pool lies outside the "
-            "view), so the fill's bleed rate rests on the part it sees and may be off: a camera that sees the whole "
-            "pool, e.g. looking straight down, reads it best")
+            f"{fill['steps']} steps ({why}), so the fill's bleed rate rests on the part it sees and may be off: "
+            + ("frames read whole read it best" if readable < 0.9 else
+               "a camera that sees the whole pool, e.g. looking straight down, reads it best"))
 
 
 def fill_note(emitter: EmitterSpec, fill_window: int, warmup: int | None = None) -> str | None:

@@ -295,13 +295,18 @@ def test_cli_curve_leaves_a_black_or_blown_frame_out(tmp_path, capsys):
     first = cv2.imread(str(frames / "f000.png"))
     cv2.imwrite(str(frames / "f001.png"), np.zeros_like(first))
     cv2.imwrite(str(frames / "f002.png"), np.full_like(first, 255))
+    half = render(0.5, 60)[0]
+    half[: half.shape[0] // 2] = 0
+    cv2.imwrite(str(frames / "f003.png"), half)  # half black: read, over the other half, and said so
     capsys.readouterr()
     out = tmp_path / "curve.csv"
     assert _cli(["bloodvolume", "curve", str(frames), "--calib", str(calib_path), "--out", str(out)]) == 0
     with open(out, newline="") as f:
         rows = list(csv.DictReader(f))
-    assert [r["volume_ml"] == "" for r in rows] == [False, True, True] and rows[0]["normalized"] == "1"
+    assert [r["volume_ml"] == "" for r in rows] == [False, True, True, False] and rows[0]["normalized"] == "1"
     captured = capsys.readouterr()
+    assert "1 frame(s) partly show nothing (black, or blown out white off the blood), so their volume is of the " \
+        "rest only: f003.png (50%)" in captured.err
     assert "2 frame(s) show nothing over more than 50% of their pixels (black or blown out) and have no volume" \
         in captured.err and "f001.png, f002.png" in captured.err
     assert _cli(["bloodvolume", "estimate", str(frames / "f001.png"), "--calib", str(calib_path)]) == 0
@@ -311,6 +316,9 @@ def test_cli_curve_leaves_a_black_or_blown_frame_out(tmp_path, capsys):
     cv2.imwrite(str(frames / "f000.png"), np.zeros_like(first))
     assert _cli(["bloodvolume", "curve", str(frames), "--calib", str(calib_path), "--out", str(out)]) == 2
     assert "the first frame f000.png shows nothing over more than 50% of its pixels" in capsys.readouterr().err
+    (bad := tmp_path / "other.json").write_text('{"format": "something else"}')
+    assert _cli(["bloodvolume", "estimate", str(frames / "f003.png"), "--calib", str(bad)]) == 2
+    assert f"{bad}: " in capsys.readouterr().err  # which of a user's files it is
 
 
 def test_a_highlight_on_a_pool_keeps_its_volume(plain_calib):

@@ -189,6 +189,8 @@ def test_a_camera_that_sees_part_of_the_fill_is_warned_of(case1):
                            "bled over the fill's 30 steps (walls or the image's edge hide part of the pool")
     assert fill_visibility_note({"steps": 30, "visible": 1.0 / FILL_VISIBLE + 0.01}) is not None  # or more
     assert fill_visibility_note({"steps": 30}) is None  # not watched: nothing to say
+    half = fill_visibility_note({"steps": 30, "visible": 0.51, "readable": 0.5})  # half the frame black, not walls
+    assert "(50% of the pixels could not be read in both frames (black, or not blood over tissue))" in half
 
 
 def test_the_known_diagnostic_plans_on_the_truths_physics_and_bleed(case1):
@@ -570,8 +572,9 @@ def test_a_paired_summary_judges_the_gap_by_the_seeds_own_differences(tmp_path):
               "policy": "mpc", "device": "cpu"}
     tw.write_twin(out, scene="x", config=config, records=records, modes=list(table))
     setup = (out / "twin.md").read_text().splitlines()[2]
-    assert setup.startswith("Truth: adhesion 1500 cm/s², XSPH viscosity 0.05, bleed ×1.5; a frame every 5 steps; "
-                            "policy mpc; warmup 200, steps 300; device cpu. Runs (`--modes`): (a) oracle, (b) open"), setup
+    assert setup == ("Truth: adhesion 1500 cm/s², XSPH viscosity 0.05, bleed ×1.5; walls' normals cell in both; a "
+                     "frame every 5 steps; policy mpc; warmup 200, steps 300; device cpu. Runs (`--modes`): (a) "
+                     "oracle, (b) open, (c) masks."), setup  # the modes it has, no (d) settings without a (d)
 
 
 def test_the_rate_after_50_steps_is_the_last_update_at_or_before_it():

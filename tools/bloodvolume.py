@@ -373,7 +373,10 @@ class Calibration:
             raise ValueError(f"no such calibration file {str(path)!r}") from None
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise ValueError(f"cannot read calibration {str(path)!r} ({exc})") from None
-        return cls.from_dict(data)
+        try:
+            return cls.from_dict(data)
+        except ValueError as exc:  # named by its file: a user may hold several
+            raise ValueError(f"{path}: {exc}") from None
 
 
 def _absorbance(image: np.ndarray, background) -> np.ndarray:
@@ -1011,9 +1014,10 @@ def frame_files(folder) -> list[Path]:
     return files
 
 
-def volume_curve(files, calib: Calibration) -> tuple[np.ndarray, np.ndarray]:
+def volume_curve(files, calib: Calibration, unreadable_shares: list | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Volumes [ml] of a sequence of frames and the same normalised by the first frame's (paper Fig. 7). A frame
-    more than ``UNREADABLE_SHARE`` of which shows nothing (black or blown out) has no volume: NaN in both."""
+    more than ``UNREADABLE_SHARE`` of which shows nothing (black or blown out) has no volume: NaN in both.
+    ``unreadable_shares``: a list to which each frame's share of such pixels is appended."""
     files = [Path(f) for f in files]
     if not files:
         raise ValueError("a curve needs at least one frame")
@@ -1027,6 +1031,8 @@ def volume_curve(files, calib: Calibration) -> tuple[np.ndarray, np.ndarray]:
                              f"is {image.shape[1]}x{image.shape[0]}")
         found = estimate(image, calib, f.name)
         volumes.append(np.nan if found.unreadable_share > UNREADABLE_SHARE else found.volume_ml)
+        if unreadable_shares is not None:
+            unreadable_shares.append(found.unreadable_share)
     v = np.asarray(volumes)
     if np.isnan(v[0]):
         raise ValueError(f"the first frame {files[0].name} shows nothing over more than {UNREADABLE_SHARE:.0%} of its "

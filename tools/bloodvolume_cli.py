@@ -219,7 +219,8 @@ def _curve(args: argparse.Namespace) -> int:
                 return _fail("--out and --png must name different files")
             calib = Calibration.load(args.calib)
             files = frame_files(args.folder)
-            volumes, normalized = volume_curve(files, calib)
+            shares: list[float] = []
+            volumes, normalized = volume_curve(files, calib, shares)
             header = ["frame", "file"] + (["time_s"] if args.fps else []) + ["volume_ml", "normalized"]
             rows = [[k, f.name] + ([k / args.fps] if args.fps else []) +
                     (["", ""] if np.isnan(v) else [float(v), float(n)])
@@ -230,6 +231,12 @@ def _curve(args: argparse.Namespace) -> int:
             return _fail(str(exc))
         except OSError as exc:
             return _fail(f"cannot write the curve: {exc}")
+    partly = [(f.name, u) for f, v, u in zip(files, volumes, shares) if not np.isnan(v) and u > 0.01]
+    if partly:
+        print(f"hemosuction bloodvolume curve: warning: {len(partly)} frame(s) partly show nothing (black, or blown "
+              "out white off the blood), so their volume is of the rest only: "
+              + ", ".join(f"{name} ({u:.0%})" for name, u in partly[:5]) + (" …" if len(partly) > 5 else ""),
+              file=sys.stderr)
     blank = [f.name for f, v in zip(files, volumes) if np.isnan(v)]
     if blank:
         print(f"hemosuction bloodvolume curve: warning: {len(blank)} frame(s) show nothing over more than "

@@ -185,7 +185,7 @@ LABELS = {"oracle": "(a) oracle: the true state", "open": "(b) no correction", "
 GAP_LEGEND = ("gap closed: (b − this) / (b − a) of the residual, shown where the gap b − a exceeds both runs' seed "
               "spread.")
 PAIRED_GAP_LEGEND = ("gap closed, paired (every mode of a seed from the oracle's start): mean(b − this) / mean(b − a) "
-                     "over the seeds, of the gap b − a [points] (its mean ± its standard error over the seeds; a "
+                     "over the seeds this row has, of the gap b − a [points] over them (its mean ± its standard error over the seeds; a "
                      "share of a gap within about two standard errors of 0 says little), shown where the gap is "
                      "positive.")
 SPREAD_LEGEND = ("± is the standard deviation over the seeds, of the population (ddof 0; those of `experiment "
@@ -252,18 +252,22 @@ MODE_FLAGS = {"oracle": "(a) oracle", "open": "(b) open", "masks": "(c) masks", 
 """Each row's mode, as ``--modes`` names it."""
 
 
-def settings_line(config: dict) -> str | None:
-    """The truth, the correction and the episode's settings of a twin journal's ``config``, in one line (None for a
-    config without them)."""
+def settings_line(config: dict, modes: list[str] | None = None) -> str | None:
+    """The truth, the correction and the episode's settings of a twin journal's ``config``, and the flags of
+    ``modes`` (default all), in one line (None for a config without them)."""
     twin, settings = config.get("twin"), config.get("settings")
     if not isinstance(twin, dict) or not isinstance(settings, dict):
         return None
     episode = ", ".join(f"{k} {settings[k]}" for k in ("warmup", "steps", "horizon", "iterations", "start_samples",
                                                          "lookahead") if k in settings)
+    identify = "" if "identify" not in (modes or ["identify"]) else (
+        f"; (d): adhesion prior {twin.get('adhesion_prior', 0):g} cm/s², {twin.get('adhesion_trials')} trials"
+        if twin.get("adhesion_prior") else "; (d): the adhesion not identified (adhesion prior 0)")
+    shown = [MODE_FLAGS[m] for m in (modes or MODE_FLAGS) if m in MODE_FLAGS]
     return (f"Truth: adhesion {twin.get('adhesion', 0):g} cm/s², XSPH viscosity {twin.get('xsph_viscosity', 0):g}, "
-            f"bleed ×{twin.get('bleed_factor', 1):g}; a frame every {twin.get('correct_every')} steps; policy "
-            f"{config.get('policy', 'mpc')}; {episode}; device {config.get('device')}. Runs (`--modes`): "
-            + ", ".join(MODE_FLAGS.values()) + ".")
+            f"bleed ×{twin.get('bleed_factor', 1):g}; walls' normals {twin.get('wall_normals', 'cell')} in both; a frame "
+            f"every {twin.get('correct_every')} steps{identify}; policy {config.get('policy', 'mpc')}; {episode}; "
+            f"device {config.get('device')}. Runs (`--modes`): " + ", ".join(shown) + ".")
 
 
 def write_twin(out: Path, *, scene: str, config: dict, records: list[dict], modes: list[str]) -> dict:
@@ -286,7 +290,7 @@ def write_twin(out: Path, *, scene: str, config: dict, records: list[dict], mode
         f"; (d) watching the fill's last {fill} steps" if (fill := config.get("twin", {}).get("fill_window"))
         and "identify" in summary else "")
     table = format_twin(summary, title, paired=paired)
-    if (setup := settings_line(config)) is not None:  # what the runs were, under the title
+    if (setup := settings_line(config, list(summary))) is not None:  # what the runs were, under the title
         head, rest = table.split("\n", 1)
         table = f"{head}\n\n{setup}\n{rest}"
     write_json(Path(out) / "twin.json", {"config": config, "summary": summary, "records": records})
