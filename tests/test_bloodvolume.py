@@ -281,6 +281,30 @@ def test_black_pixels_are_not_read_as_deep_blood(plain_calib):
     assert white.volume_ml == 0.0 and white.unreadable_share == 1.0
 
 
+def test_a_grey_object_beside_the_pool_is_not_read_as_blood(plain_calib):
+    """A grey object (the tool's shaft, (40, 40, 40)) at the pool's edge is dark in every channel alike: the depth's
+    fit, its brightness held to the tissue's spread, read it as blood and the margins grew into it (a trial's frame
+    of 11.3 ml read 20.0). By its colour, the brightness left free, it is no blood: not counted, and unknown, since
+    it may hide blood under it."""
+    from hemosuction.tools.bloodvolume import depth_and_unknown
+
+    image, truth = _plain(_bowl(0.45))
+    clean = estimate(image, plain_calib)
+    blood = depth_map(image, plain_calib) > 0
+    ys, xs = np.nonzero(blood)
+    patch = np.zeros(blood.shape, bool)
+    y0, x0 = int(ys.mean()), int(xs.max())  # the pool's right edge, half on it and half off
+    patch[y0 - 8: y0 + 8, x0 - 8: x0 + 8] = True
+    spoiled = image.copy()
+    spoiled[patch] = 40
+    found = estimate(spoiled, plain_calib)
+    depth, unknown = depth_and_unknown(spoiled, plain_calib)
+    under = float(np.sum(depth_map(image, plain_calib)[patch]) * plain_calib.pixel_area)
+    assert found.volume_ml <= clean.volume_ml - 0.5 * under  # what it hides is not counted, and nothing more is
+    assert np.all(depth[patch & unknown] == 0.0) and (patch & unknown).sum() >= 0.3 * patch.sum()
+    assert found.unreadable_share > 0.3 * patch.mean()
+
+
 def test_cli_curve_leaves_a_black_or_blown_frame_out(tmp_path, capsys):
     """A black and a white frame in a folder: no volume in the curve (an empty pool there read as 100 % removed),
     empty cells, and a warning naming them; estimate warns of what its volume could not see."""
@@ -305,14 +329,14 @@ def test_cli_curve_leaves_a_black_or_blown_frame_out(tmp_path, capsys):
         rows = list(csv.DictReader(f))
     assert [r["volume_ml"] == "" for r in rows] == [False, True, True, False] and rows[0]["normalized"] == "1"
     captured = capsys.readouterr()
-    assert "1 frame(s) partly show nothing (black, or blown out white off the blood), so their volume is of the " \
-        "rest only: f003.png (50%)" in captured.err
+    assert "1 frame(s) cannot be read in part (black, blown out white off the blood, or dark beside the blood " \
+        "without its colour, as the tool's shaft), so their volume is of the rest only: f003.png (50%)" in captured.err
     assert "2 frame(s) show nothing over more than 50% of their pixels (black or blown out) and have no volume" \
         in captured.err and "f001.png, f002.png" in captured.err
     assert _cli(["bloodvolume", "estimate", str(frames / "f001.png"), "--calib", str(calib_path)]) == 0
     captured = capsys.readouterr()
     assert json.loads(captured.out)["unreadable_share"] == 1.0
-    assert "f001.png: 100% of its pixels show nothing" in captured.err and "no reading of the pool" in captured.err
+    assert "f001.png: 100% of its pixels cannot be read" in captured.err and "no reading of the pool" in captured.err
     cv2.imwrite(str(frames / "f000.png"), np.zeros_like(first))
     assert _cli(["bloodvolume", "curve", str(frames), "--calib", str(calib_path), "--out", str(out)]) == 2
     assert "the first frame f000.png shows nothing over more than 50% of its pixels" in capsys.readouterr().err

@@ -302,7 +302,8 @@ def test_a_late_frame_is_waited_for_in_a_live_folder_not_in_a_finished_render(re
     from hemosuction.tools import bloodvolume as B
 
     # The wait is under test, not the colour model: the tiny render's frames are too few pixels to calibrate on.
-    monkeypatch.setattr(B, "depth_map", lambda bgr, calibration: np.zeros(bgr.shape[:2]))
+    monkeypatch.setattr(B, "depth_and_unknown",
+                        lambda bgr, calibration: (np.zeros(bgr.shape[:2]), np.zeros(bgr.shape[:2], bool)))
     calibration = SimpleNamespace(image_shape=None)
     live = tmp_path / "live"
     shutil.copytree(render / "frames", live)

@@ -80,6 +80,11 @@ SMOOTH = 1.0
 MARGIN_PX = 6
 """Default reach of the thin margins grown around the HSV blood [pixels] (``Calibration.margin_px``)."""
 MARGIN_ABSORBANCE = 0.02
+MARGIN_PALE = 0.2
+"""A margin pixel reading more than this absorbance (darker than a pale rim) is taken only where its colour, with
+the tissue's brightness under it left free (``FREE_BRIGHTNESS``), still reads as blood."""
+FREE_BRIGHTNESS = 1.0e3
+"""The spread of ln I0 that leaves the brightness free in the depth's fit (``_combined_depth``'s ``spread``)."""
 """A margin pixel reads at least this absorbance, ln(I0 / I), in the channel blood attenuates most (its depth times
 that channel's μ, read with the blood's colour, so the tissue's texture does not pass)."""
 GUARD_PX = 3
@@ -562,6 +567,9 @@ class _Analysis:
     """Every pixel counted as blood: HSV ∪ thin margins ∪ highlights on blood."""
     spread: float | None = None
     """Relative uncertainty of I0 common to the channels (None: 0)."""
+    colourless: np.ndarray | None = None
+    """Pixels beside the blood dark enough to be more than a pale rim but not blood by their colour (a grey object
+    such as the tool's shaft, which may hide blood under it): not counted, and unknown (``unreadable``)."""
 
 
 def _components(mask: np.ndarray, pad: int):
@@ -626,14 +634,24 @@ def _analyse(image: np.ndarray, calib: Calibration, colour, background_image: np
         # Weakly attenuated with the blood's colour (the common error δ of I0 solved for, so the tissue's texture does
         # not pass): the absorbance that blood of this depth would give in its most attenuated channel.
         src, sigma = (image, 0.0) if raw is None else (raw, calib.smooth)
-        weak = (_combined_depth(src, background, colour, spread, sigma) >= MARGIN_ABSORBANCE) & ~blank
+        rim = _combined_depth(src, background, colour, spread, sigma)
+        # A pixel dark enough to be more than a pale rim must be blood by its colour, its brightness left free:
+        # a grey or shadowed object (the tool's shaft) is dark in every channel alike, which the fit with δ held
+        # to the tissue's spread reads as blood, and with δ free as none.
+        coloured = (rim <= MARGIN_PALE) | (_combined_depth(src, background, colour, FREE_BRIGHTNESS, sigma) > 0.0)
+        weak = (rim >= MARGIN_ABSORBANCE) & coloured & ~blank
+        colourless = ~coloured & ~blank
         cv2 = _cv2()
         kernel = np.ones((3, 3), np.uint8)
         grown = mask.astype(np.uint8)
         for _ in range(int(calib.margin_px)):  # hysteresis: grow through weakly attenuated pixels only
             grown = cv2.dilate(grown, kernel) & (weak | mask).astype(np.uint8)
         mask = grown > 0
-    return _Analysis(background, strong, highlights, mask, spread)
+    else:
+        colourless = None
+    if colourless is not None:  # only those the margins would have reached: beside the blood, not the frame's rim
+        colourless = colourless & ~mask & _dilate(mask, int(calib.margin_px))
+    return _Analysis(background, strong, highlights, mask, spread, colourless)
 
 
 def _depth(image: np.ndarray, found: _Analysis, attenuation, smooth: float = 0.0) -> np.ndarray:
@@ -781,6 +799,21 @@ def _png_image(text: str) -> np.ndarray:
     return image
 
 
+def _colourless(found: _Analysis) -> np.ndarray:
+    return found.colourless if found.colourless is not None else np.zeros(found.mask.shape, bool)
+
+
+def depth_and_unknown(image, calib: Calibration) -> tuple[np.ndarray, np.ndarray]:
+    """``depth_map`` (default mask) and the pixels it cannot read (H, W) bool: ``unreadable`` (black, or white off
+    the blood) and the dark pixels beside the blood that are not blood by their colour (``_Analysis.colourless``:
+    the tool's shaft, which may hide blood). ``run --observe`` leaves the simulation as it is there."""
+    raw = check_image(image)
+    image = smooth_image(raw, calib.smooth)
+    _check_shape(image, calib, "image")
+    found = _analyse(image, calib, _colour(calib.attenuation), calib.background_map(), raw=raw)
+    return _depth(raw, found, calib.attenuation, calib.smooth), unreadable(raw, found.mask) | _colourless(found)
+
+
 def depth_map(image, calib: Calibration, mask: np.ndarray | None = None) -> np.ndarray:
     """Blood depth per pixel [cm], shape (H, W); 0 outside the blood mask (default: :func:`blood_mask`).
 
@@ -816,8 +849,8 @@ class VolumeEstimate:
     """Of them, pixels of specular highlights and their rims (depth unmixed from the white or filled from the blood
     around them)."""
     unreadable_share: float = 0.0
-    """The share of the image's pixels that show nothing (``unreadable``: black, or white off the blood); the volume
-    is of the rest."""
+    """The share of the image's pixels it cannot read (``depth_and_unknown``: black, white off the blood, or dark
+    beside the blood without its colour, as the tool's shaft); the volume is of the rest."""
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -839,7 +872,7 @@ def estimate(image, calib: Calibration, name: str = "image") -> VolumeEstimate:
                           else n * calib.pixel_area,
                           mean_depth_cm=float(depth[mask].mean()) if n else 0.0,
                           highlight_pixels=int(found.highlights.sum()),
-                          unreadable_share=float(unreadable(raw, mask).mean()))
+                          unreadable_share=float((unreadable(raw, mask) | _colourless(found)).mean()))
 
 
 def _check_shape(image: np.ndarray, calib: Calibration, name: str) -> None:
@@ -1086,6 +1119,7 @@ __all__ = [
     "calibrate",
     "check_image",
     "dark",
+    "depth_and_unknown",
     "depth_map",
     "estimate",
     "estimate_volume",

@@ -194,8 +194,9 @@ def _estimate(args: argparse.Namespace) -> int:
     except ValueError as exc:
         return _fail(str(exc))
     if result.unreadable_share > 0.01:
-        print(f"hemosuction bloodvolume: warning: {args.image}: {result.unreadable_share:.0%} of its pixels show "
-              "nothing (black, or blown out white off the blood); the volume is of the rest"
+        print(f"hemosuction bloodvolume: warning: {args.image}: {result.unreadable_share:.0%} of its pixels cannot "
+              "be read (black, blown out white off the blood, or dark beside the blood without its colour, as the "
+              "tool's shaft); the volume is of the rest"
               + (" only, and with so little to read it is no reading of the pool"
                  if result.unreadable_share > UNREADABLE_SHARE else ""), file=sys.stderr)
     print(json.dumps({"image": str(args.image), **result.to_dict()}))
@@ -233,8 +234,9 @@ def _curve(args: argparse.Namespace) -> int:
             return _fail(f"cannot write the curve: {exc}")
     partly = [(f.name, u) for f, v, u in zip(files, volumes, shares) if not np.isnan(v) and u > 0.01]
     if partly:
-        print(f"hemosuction bloodvolume curve: warning: {len(partly)} frame(s) partly show nothing (black, or blown "
-              "out white off the blood), so their volume is of the rest only: "
+        print(f"hemosuction bloodvolume curve: warning: {len(partly)} frame(s) cannot be read in part (black, blown "
+              "out white off the blood, or dark beside the blood without its colour, as the tool's shaft), so their "
+              "volume is of the rest only: "
               + ", ".join(f"{name} ({u:.0%})" for name, u in partly[:5]) + (" …" if len(partly) > 5 else ""),
               file=sys.stderr)
     blank = [f.name for f, v in zip(files, volumes) if np.isnan(v)]

@@ -268,9 +268,10 @@ class FrameFolder:
             raise FrameSkipped(f"{path}: {rgb.shape[1]} x {rgb.shape[0]} pixels, the camera's are "
                                f"{self.camera.width} x {self.camera.height}")
         if self.render is None:
-            from .bloodvolume import depth_map
+            from .bloodvolume import depth_and_unknown
 
-            return calibrated_thickness(rgb, depth_map(rgb[..., ::-1], self.calibration))
+            depth, unknown = depth_and_unknown(rgb[..., ::-1], self.calibration)
+            return np.where(unknown, np.nan, calibrated_thickness(rgb, depth))
         return read_thickness(rgb, self.background, self.attenuation)
 
 
