@@ -12,7 +12,8 @@ A folder of frames is either
   runs), read with a ``hemosuction bloodvolume`` calibration (``tools.bloodvolume.depth_map``: HSV segmentation,
   per-channel Beer–Lambert); the camera is then the scene's (``scenes.scene_camera``), whose image size the frames
   must have. A pixel clipped black or white in every channel that the calibration does not read as blood is
-  unknown (``calibrated_thickness``): a frame without light or signal is not an empty pool.
+  unknown (``calibrated_thickness``): a frame without light or signal is not an empty pool; so is a dark pixel
+  beside the pool without blood's colour (``bloodvolume.depth_and_unknown``: the tool, which may hide blood).
 
 SSSSS is the simulation step the frame shows (warm-up steps included, as ``hemosuction render`` numbers them).
 ``thickness(step)`` waits up to ``timeout`` seconds for a frame that is not there yet or cannot be decoded yet (a
