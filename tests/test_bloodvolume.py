@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+from pathlib import Path
 
 import _realistic_frames as RF
 import cv2
@@ -303,6 +304,26 @@ def test_a_grey_object_beside_the_pool_is_not_read_as_blood(plain_calib):
     assert found.volume_ml <= clean.volume_ml - 0.5 * under  # what it hides is not counted, and nothing more is
     assert np.all(depth[patch & unknown] == 0.0) and (patch & unknown).sum() >= 0.3 * patch.sum()
     assert found.unreadable_share > 0.3 * patch.mean()
+
+
+def test_cli_calibrate_warns_of_frames_where_something_covers_the_pool(tmp_path, capsys):
+    """A calibration frame with a grey object over the pool's edge: the volume given counts the blood under it, the
+    reading cannot see it, so the fit would scale every reading up; calibrate says so, naming the frame."""
+    paths, volumes = _calibration_files(tmp_path)
+    image = cv2.imread(paths[-1])
+    blood = segment(image)
+    ys, xs = np.nonzero(blood)
+    y0, x0 = int(ys.mean()), int(xs.max())
+    image[y0 - 8: y0 + 8, x0 - 8: x0 + 8] = 40
+    cv2.imwrite(paths[-1], image)
+    capsys.readouterr()
+    assert _cli(["bloodvolume", "calibrate", *paths, "--volumes", *[str(v) for v in volumes], "--pixel-area",
+                 str(PIXEL_AREA), "--out", str(tmp_path / "c.json")]) == 0
+    err = capsys.readouterr().err
+    assert "dark pixels beside the pool without blood's colour (the tool, a shadow) in " in err, err
+    assert Path(paths[-1]).name in err and "calibrate on frames where nothing covers the pool" in err
+    fit = json.loads((tmp_path / "c.json").read_text())["fit"]
+    assert fit["unknown_beside_blood"][-1] >= 20 and fit["unknown_beside_blood"][0] == 0
 
 
 def test_cli_curve_leaves_a_black_or_blown_frame_out(tmp_path, capsys):

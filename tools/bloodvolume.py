@@ -412,7 +412,7 @@ def unreadable(image: np.ndarray, blood: np.ndarray) -> np.ndarray:
 
 
 def _combined_depth(image: np.ndarray, background, attenuation, spread: float | None = None,
-                    smooth: float = 0.0) -> np.ndarray:
+                    smooth: float = 0.0, ignore: np.ndarray | None = None) -> np.ndarray:
     """Per-pixel depth [cm] (for the given μ), the channels combined by weighted least squares; shape (H, W).
 
     Channel c reads the absorbance a_c = ln(I0_c / I_c) = μ_c · d + δ with a pixel noise of PIXEL_NOISE / I_c (so
@@ -429,6 +429,8 @@ def _combined_depth(image: np.ndarray, background, attenuation, spread: float | 
     a = _absorbance(image, np.where(used, bg, 1.0)) * used
     i = np.maximum(image.astype(float), 0.5)
     valid = _valid(image)
+    if ignore is not None:  # pixels read as no blood's (the tool): not smoothed into the blood beside them
+        valid = valid & ~np.asarray(ignore, bool)[..., None]
     if smooth > 0:
         num_a, den = _normalized_blur(a, valid, float(smooth))
         num_i, _ = _normalized_blur(i, valid, float(smooth))
@@ -657,7 +659,8 @@ def _analyse(image: np.ndarray, calib: Calibration, colour, background_image: np
 def _depth(image: np.ndarray, found: _Analysis, attenuation, smooth: float = 0.0) -> np.ndarray:
     """Depth [cm] on the counted pixels of the (unsmoothed) image, 0 elsewhere; absorbances smoothed by ``smooth``;
     the highlights' slightly whitened rims unmixed, the rest of them filled from the blood around them."""
-    depth = np.where(found.mask, _combined_depth(image, found.background, attenuation, found.spread, smooth), 0.0)
+    depth = np.where(found.mask, _combined_depth(image, found.background, attenuation, found.spread, smooth,
+                                                 found.colourless), 0.0)
     if found.highlights.any():
         unmixed, resolved = _unmix_highlights(image, found.background, attenuation, found.highlights)
         depth = np.where(resolved, unmixed, depth)
@@ -1019,6 +1022,7 @@ def calibrate(images, volumes, pixel_area, *, thresholds: HSVThresholds | None =
         "relative_error": rel,
         "reference_channel": CHANNELS[ref],
         "blood_pixels": [int(m.sum()) for m in masks],
+        "unknown_beside_blood": [int(_colourless(f).sum()) for f in found],
     }
     return replace(settings, background=background.tolist(), attenuation=attenuation.tolist(),
                    image_shape=list(images[0].shape[:2]), fit=fit, pixel_area_map=area_map,

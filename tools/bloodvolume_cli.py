@@ -166,6 +166,10 @@ def _calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+COVERED_PIXELS = 20
+"""A calibration image with this many pixels beside its pool that the reading leaves unknown is warned of."""
+
+
 def _fit_warnings(fit: dict) -> list[str]:
     """What a calibration's fit of its own images should make its user check: a relative error above ``POOR_FIT``,
     and an image of 0 ml (no relative error: ``null``) read as more than ``POOR_FIT`` of the smallest volume given."""
@@ -180,6 +184,13 @@ def _fit_warnings(fit: dict) -> list[str]:
         if v == 0 and positive and abs(e) > POOR_FIT * min(positive):
             lines.append(f"{name}, given as 0 ml, reads {e:.3g} ml (the smallest volume given is "
                          f"{min(positive):.3g} ml); check the thresholds and the --background image")
+    names = fit.get("images") or [f"image {k + 1}" for k in range(len(volumes))]
+    covered = [(n, k) for n, k in zip(names, fit.get("unknown_beside_blood", [])) if k >= COVERED_PIXELS]
+    if covered:
+        lines.append("dark pixels beside the pool without blood's colour (the tool, a shadow) in "
+                     + ", ".join(f"{n} ({k} pixels)" for n, k in covered)
+                     + ": blood under them is in the volume given but not in what is read, which scales every "
+                     "reading up; calibrate on frames where nothing covers the pool")
     return lines
 
 
