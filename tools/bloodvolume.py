@@ -80,13 +80,13 @@ SMOOTH = 1.0
 MARGIN_PX = 6
 """Default reach of the thin margins grown around the HSV blood [pixels] (``Calibration.margin_px``)."""
 MARGIN_ABSORBANCE = 0.02
+"""A margin pixel reads at least this absorbance, ln(I0 / I), in the channel blood attenuates most (its depth times
+that channel's μ, read with the blood's colour, so the tissue's texture does not pass)."""
 MARGIN_PALE = 0.2
 """A margin pixel reading more than this absorbance (darker than a pale rim) is taken only where its colour, with
 the tissue's brightness under it left free (``FREE_BRIGHTNESS``), still reads as blood."""
 FREE_BRIGHTNESS = 1.0e3
 """The spread of ln I0 that leaves the brightness free in the depth's fit (``_combined_depth``'s ``spread``)."""
-"""A margin pixel reads at least this absorbance, ln(I0 / I), in the channel blood attenuates most (its depth times
-that channel's μ, read with the blood's colour, so the tissue's texture does not pass)."""
 GUARD_PX = 3
 """Tissue used for the local I0 keeps this far (beyond the margins' reach) from the blood [pixels]."""
 MIN_TISSUE_SHARE = 0.02
@@ -822,17 +822,16 @@ def depth_map(image, calib: Calibration, mask: np.ndarray | None = None) -> np.n
 
     The image is smoothed by the calibration's ``smooth`` first. With a ``mask`` given, I0 comes from the pixels
     outside it (locally, if the calibration says so) and no highlight is filled."""
+    if mask is None:
+        return depth_and_unknown(image, calib)[0]
     raw = check_image(image)
     image = smooth_image(raw, calib.smooth)
     _check_shape(image, calib, "image")
-    if mask is None:
-        found = _analyse(image, calib, _colour(calib.attenuation), calib.background_map(), raw=raw)
-    else:
-        mask = np.asarray(mask, bool)
-        if mask.shape != image.shape[:2]:
-            raise ValueError(f"mask: shape {mask.shape} does not match the image's {image.shape[:2]}")
-        found = _analyse(image, replace(calib, highlights=False, margin_px=0), None, calib.background_map(),
-                         strong=mask, raw=raw)
+    mask = np.asarray(mask, bool)
+    if mask.shape != image.shape[:2]:
+        raise ValueError(f"mask: shape {mask.shape} does not match the image's {image.shape[:2]}")
+    found = _analyse(image, replace(calib, highlights=False, margin_px=0), None, calib.background_map(),
+                     strong=mask, raw=raw)
     return _depth(raw, found, calib.attenuation, calib.smooth)
 
 

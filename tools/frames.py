@@ -272,23 +272,22 @@ class FrameFolder:
             from .bloodvolume import depth_and_unknown
 
             depth, unknown = depth_and_unknown(rgb[..., ::-1], self.calibration)
-            return np.where(unknown, np.nan, calibrated_thickness(rgb, depth))
+            return np.where(unknown, np.nan, depth)
         return read_thickness(rgb, self.background, self.attenuation)
 
 
 def calibrated_thickness(rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
     """A calibrated frame's thickness [cm] (``depth``, read by ``tools.bloodvolume.depth_map`` from ``rgb``), NaN
-    where the frame shows nothing: a pixel clipped black or white in every channel (``bloodvolume.CLIP_LOW``,
-    ``CLIP_HIGH``) that the calibration did not read as blood. The calibration's segmentation calls such a pixel
-    "no blood", so a black frame (a camera that lost its light or its signal) or a blown-out one would read as an
-    empty pool; as unknown, the correction leaves the simulation as it is there, and a frame mostly of them is
-    skipped (``mpc.twin.FILL_READABLE``). A highlight on blood is read as blood by the calibration and stays."""
-    from .bloodvolume import CLIP_HIGH, CLIP_LOW
+    where the frame shows nothing (``bloodvolume.unreadable``: clipped black in every channel, or white and not read
+    as blood). The calibration's segmentation calls such a pixel "no blood", so a black frame (a camera that lost
+    its light or its signal) or a blown-out one would read as an empty pool; as unknown, the correction leaves the
+    simulation as it is there, and a frame mostly of them is skipped (``mpc.twin.FILL_READABLE``). A highlight on
+    blood is read as blood by the calibration and stays. (``FrameFolder`` reads its frames with
+    ``bloodvolume.depth_and_unknown``, which also leaves the tool beside the pool unknown.)"""
+    from .bloodvolume import unreadable
 
-    rgb = np.asarray(rgb)
     depth = np.asarray(depth, dtype=float)
-    blank = (rgb.max(axis=-1) < CLIP_LOW) | (rgb.min(axis=-1) > CLIP_HIGH)
-    return np.where(blank & ~(depth > 0.0), np.nan, depth)
+    return np.where(unreadable(np.asarray(rgb), depth > 0.0), np.nan, depth)
 
 
 def read_thickness(rgb: np.ndarray, background: np.ndarray, attenuation) -> np.ndarray:
