@@ -343,12 +343,15 @@ def test_cli_curve_leaves_a_black_or_blown_frame_out(tmp_path, capsys):
     half = render(0.5, 60)[0]
     half[: half.shape[0] // 2] = 0
     cv2.imwrite(str(frames / "f003.png"), half)  # half black: read, over the other half, and said so
+    speck = render(0.45, 61)[0]
+    speck[:31, :31] = 0  # 5 %: as much as the tool in view leaves unknown, no news
+    cv2.imwrite(str(frames / "f004.png"), speck)
     capsys.readouterr()
     out = tmp_path / "curve.csv"
     assert _cli(["bloodvolume", "curve", str(frames), "--calib", str(calib_path), "--out", str(out)]) == 0
     with open(out, newline="") as f:
         rows = list(csv.DictReader(f))
-    assert [r["volume_ml"] == "" for r in rows] == [False, True, True, False] and rows[0]["normalized"] == "1"
+    assert [r["volume_ml"] == "" for r in rows] == [False, True, True, False, False] and rows[0]["normalized"] == "1"
     captured = capsys.readouterr()
     assert "1 frame(s) cannot be read in part (black, blown out white off the blood, or dark beside the blood " \
         "without its colour, as the tool's shaft), so their volume is of the rest only: f003.png (50%)" in captured.err

@@ -166,6 +166,10 @@ def _calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+PARTLY_UNREADABLE = 0.1
+"""``estimate`` and ``curve`` warn of an image more than this share of which cannot be read (the JSON and the
+``unreadable_share`` always give it): the tool in view leaves 2–4 % of a frame unknown, which is no news."""
+
 COVERED_PIXELS = 20
 """A calibration image with this many pixels beside its pool that the reading leaves unknown is warned of."""
 
@@ -204,7 +208,7 @@ def _estimate(args: argparse.Namespace) -> int:
         result = estimate(read_image(args.image), calib, Path(args.image).name)
     except ValueError as exc:
         return _fail(str(exc))
-    if result.unreadable_share > 0.01:
+    if result.unreadable_share > PARTLY_UNREADABLE:
         print(f"hemosuction bloodvolume: warning: {args.image}: {result.unreadable_share:.0%} of its pixels cannot "
               "be read (black, blown out white off the blood, or dark beside the blood without its colour, as the "
               "tool's shaft); the volume is of the rest"
@@ -243,7 +247,7 @@ def _curve(args: argparse.Namespace) -> int:
             return _fail(str(exc))
         except OSError as exc:
             return _fail(f"cannot write the curve: {exc}")
-    partly = [(f.name, u) for f, v, u in zip(files, volumes, shares) if not np.isnan(v) and u > 0.01]
+    partly = [(f.name, u) for f, v, u in zip(files, volumes, shares) if not np.isnan(v) and u > PARTLY_UNREADABLE]
     if partly:
         print(f"hemosuction bloodvolume curve: warning: {len(partly)} frame(s) cannot be read in part (black, blown "
               "out white off the blood, or dark beside the blood without its colour, as the tool's shaft), so their "
